@@ -203,6 +203,21 @@ TRACK_WEIGHT = 0.1
 """Tracking weight (Eq. 20) of every free vertex, targets at rest: the tracking constraint is live."""
 
 
+def parse_method(spec):
+    """"gauss_seidel" | "jacobi" | "blockN" (Gauss-Seidel, one CUDA block of N threads per scene).
+
+    Returns (method, block_dim) for SolverXPBD; block_dim None is the solver's default.
+    """
+    if spec.startswith("block"):
+        try:
+            return "gauss_seidel", int(spec[5:])
+        except ValueError:
+            raise SystemExit(f"--method {spec!r}: blockN needs a thread count, e.g. block256") from None
+    if spec not in ("gauss_seidel", "jacobi"):
+        raise SystemExit(f"--method {spec!r}: expected gauss_seidel, jacobi or blockN")
+    return spec, None
+
+
 class DecafCase:
     """decafsim SolverXPBD on ``scenes`` copies of the inputs, one cycle of frames captured as a graph.
 
@@ -218,6 +233,9 @@ class DecafCase:
         from decafsim.solver import SolverXPBD
 
         self.device = wp.get_device(device)
+        method, self.block_dim = parse_method(method)
+        if self.device.is_cpu:  # the CPU runs its sequential kernel (the block kernel's reference)
+            self.block_dim = None
         self.variant = variant
         full = variant == "full"
         t0 = time.perf_counter()
@@ -234,7 +252,8 @@ class DecafCase:
         self.scenes, self.cycle, self.dt = scenes, (T if full else 2), 1.0 / fps
         self.s0, self.s1 = model.state(), model.state()
         self.ctrl = model.control()
-        self.solver = SolverXPBD(model, substeps=substeps, iterations=iterations, method=method)
+        self.solver = SolverXPBD(model, substeps=substeps, iterations=iterations, method=method,
+                                 block_dim=self.block_dim)
         t0 = time.perf_counter()
         if full:
             self.ctrl.set_hand(cyc_a[0], cyc_b[0], radius, teleport=True)
@@ -317,7 +336,7 @@ class DecafCase:
         from decafsim.solver import SolverXPBD
 
         solver = SolverXPBD(self.model, substeps=self.solver.substeps, iterations=self.solver.iterations,
-                            method=self.solver.method, record_residual=True)
+                            method=self.solver.method, record_residual=True, block_dim=self.block_dim)
         s0, s1 = self.model.state(), self.model.state()
         s0.assign(self.s0)
         solver.step(s0, s1, self.ctrl, self.dt)
@@ -456,11 +475,13 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
     r_max, r_p99 = case.stretch_residual()
     rec = {
         "case": (f"{'head' if 'default' in inputs['name'] else 'mesh'}{'' if full else '_stretch_bend'}"
-                 f"{'' if case.solver.method == 'gauss_seidel' else '_' + case.solver.method}_x{B}"),
+                 f"{'' if case.solver.method == 'gauss_seidel' else '_' + case.solver.method}"
+                 f"{'_block%d' % case.solver.block_dim if case.solver.block_dim else ''}_x{B}"),
         "variant": case.variant, "constraints": "stretch+bending+collision+tracking" if full else "stretch+bending",
         "mesh": inputs["name"], "hand": inputs["hand"] if full else "none (seeded random initial velocity)",
         "device": str(dev), "device_name": dev.name, "host": platform.node(),
-        "warp_version": wp.__version__, "method": case.solver.method, "decafsim_commit": _commit(),
+        "warp_version": wp.__version__, "method": case.solver.method, "block_dim": case.solver.block_dim,
+        "decafsim_commit": _commit(),
         "scenes": B, "vertices": V1, "edges": E1, "bends": B1, "colours": m.colour_count,
         "capsules": m.scene_capsule_count, "substeps": S, "iterations": I, "fps": 1.0 / case.dt,
         "frames_per_round": max(1, -(-frames // case.cycle)) * case.cycle, "rounds": rounds,
@@ -555,7 +576,7 @@ def main(argv=None):
     p.add_argument("--fps", type=float, default=50.0)
     p.add_argument("--frames", type=int, default=10, help="frames per timed round (whole hand cycles)")
     p.add_argument("--rounds", type=int, default=5, help="interleaved decafsim / Newton rounds")
-    p.add_argument("--method", default="gauss_seidel", help="comma list of gauss_seidel, jacobi")
+    p.add_argument("--method", default="gauss_seidel", help="comma list of gauss_seidel, jacobi, blockN (CUDA: GS, one block of N threads per scene)")
     p.add_argument("--variants", default="full,stretch_bend",
                    help="full (stretch+bending+collision+tracking, hand cycle) and/or stretch_bend (Newton's problem)")
     p.add_argument("--no-newton", action="store_true")
