@@ -204,17 +204,21 @@ TRACK_WEIGHT = 0.1
 
 
 def parse_method(spec):
-    """"gauss_seidel" | "jacobi" | "blockN" (Gauss-Seidel, one CUDA block of N threads per scene).
+    """"gauss_seidel" | "jacobi" | "colours" | "blockN" -> (method, block_dim) for SolverXPBD.
 
-    Returns (method, block_dim) for SolverXPBD; block_dim None is the solver's default.
+    "gauss_seidel" is the solver's default (on CUDA the one-block-per-scene kernel of
+    ``decafsim.solver.CUDA_BLOCK_DIM`` threads); "colours" is Gauss-Seidel with one launch per
+    colour; "blockN" the block kernel with N threads per scene.
     """
+    if spec == "colours":
+        return "gauss_seidel", 0
     if spec.startswith("block"):
         try:
             return "gauss_seidel", int(spec[5:])
         except ValueError:
             raise SystemExit(f"--method {spec!r}: blockN needs a thread count, e.g. block256") from None
     if spec not in ("gauss_seidel", "jacobi"):
-        raise SystemExit(f"--method {spec!r}: expected gauss_seidel, jacobi or blockN")
+        raise SystemExit(f"--method {spec!r}: expected gauss_seidel, jacobi, colours or blockN")
     return spec, None
 
 
@@ -459,6 +463,14 @@ def _commit():
         return "unknown"
 
 
+def _gs_kind(case):
+    """Case-name suffix of the Gauss-Seidel path: "" (CPU sequential), "_blockN" or "_colours"."""
+    s = case.solver
+    if s.method != "gauss_seidel" or not case.device.is_cuda:
+        return ""
+    return f"_block{s.block_dim}" if s.block_dim else "_colours"
+
+
 def _median(x):
     return float(statistics.median(x)) if x else float("nan")
 
@@ -476,7 +488,7 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
     rec = {
         "case": (f"{'head' if 'default' in inputs['name'] else 'mesh'}{'' if full else '_stretch_bend'}"
                  f"{'' if case.solver.method == 'gauss_seidel' else '_' + case.solver.method}"
-                 f"{'_block%d' % case.solver.block_dim if case.solver.block_dim else ''}_x{B}"),
+                 f"{_gs_kind(case)}_x{B}"),
         "variant": case.variant, "constraints": "stretch+bending+collision+tracking" if full else "stretch+bending",
         "mesh": inputs["name"], "hand": inputs["hand"] if full else "none (seeded random initial velocity)",
         "device": str(dev), "device_name": dev.name, "host": platform.node(),
@@ -576,7 +588,8 @@ def main(argv=None):
     p.add_argument("--fps", type=float, default=50.0)
     p.add_argument("--frames", type=int, default=10, help="frames per timed round (whole hand cycles)")
     p.add_argument("--rounds", type=int, default=5, help="interleaved decafsim / Newton rounds")
-    p.add_argument("--method", default="gauss_seidel", help="comma list of gauss_seidel, jacobi, blockN (CUDA: GS, one block of N threads per scene)")
+    p.add_argument("--method", default="gauss_seidel", help="comma list of gauss_seidel, jacobi, colours (GS, a launch per colour), blockN (CUDA GS, "
+                   "one block of N threads per scene)")
     p.add_argument("--variants", default="full,stretch_bend",
                    help="full (stretch+bending+collision+tracking, hand cycle) and/or stretch_bend (Newton's problem)")
     p.add_argument("--no-newton", action="store_true")

@@ -34,6 +34,9 @@ __all__ = ["SolverXPBD", "hand_distance"]
 
 _METHODS = ("gauss_seidel", "jacobi")
 
+CUDA_BLOCK_DIM = 256
+"""Threads per scene of the CUDA one-block Gauss-Seidel kernel when ``block_dim`` is None."""
+
 
 class SolverXPBD:
     """XPBD solver for a :class:`decafsim.scene.Model`.
@@ -56,9 +59,9 @@ class SolverXPBD:
             scene in one launch per frame; False uses the per-colour launches of the GPU path
             (same order, same result; for verification).
         block_dim: CUDA, Gauss-Seidel, not differentiable: threads of the one block per scene
-            that runs a whole frame in one launch (kernels/xpbd_block.py), e.g. 256; None or 0
-            uses the per-colour launches (the default until the block kernel is verified on a
-            GPU). On CPU only 1 is valid (for tests).
+            that runs a whole frame in one launch (kernels/xpbd_block.py, the same order and
+            result as the CPU sequential kernel); None (default) is :data:`CUDA_BLOCK_DIM`
+            there, 0 the per-colour launches. On CPU only 0 and 1 are valid (1: for tests).
     """
 
     def __new__(cls, model, **kwargs):
@@ -91,7 +94,7 @@ class SolverXPBD:
         fast_gs = not model.requires_grad and method == "gauss_seidel"
         self.sequential = cpu_sequential and model.device.is_cpu and fast_gs and not block_dim
         if block_dim is None:
-            block_dim = 0
+            block_dim = CUDA_BLOCK_DIM if model.device.is_cuda else 0
         if model.device.is_cpu and block_dim not in (0, 1):
             raise SolverError(f"block_dim must be 0 or 1 on CPU (one thread per block), got {block_dim}")
         self.block_dim = int(block_dim) if fast_gs else 0
