@@ -357,15 +357,16 @@ class VolumetricBuilder:
     def finalize(self, device=None, *, requires_grad: bool = False) -> "ModelVolumetric":
         """Build the static :class:`ModelVolumetric` on ``device``.
 
+        ``requires_grad``: the model, its states and controls carry gradients (tet_mu,
+        tet_lambda, the capsules, pin targets, q, qd) and :class:`SolverVolumetric` records
+        pure launches a ``wp.Tape`` can reverse (docs/volumetric.md, "Gradients").
+
         Raises:
-            SceneError: no head, or ``requires_grad`` (not implemented for the volumetric head yet).
+            SceneError: no head.
         """
         if self._head is None:
             raise SceneError("the scene has no head: call add_head(VolumetricHead.from_surface(...)) first")
-        if requires_grad:
-            raise SceneError("the volumetric head is not differentiable yet (requires_grad); use the surface head "
-                             "(decafsim.scene) for gradients")
-        return ModelVolumetric(self, wp.get_device(device))
+        return ModelVolumetric(self, wp.get_device(device), requires_grad=bool(requires_grad))
 
 
 class ModelVolumetric:
@@ -379,15 +380,17 @@ class ModelVolumetric:
         rest_q: rest node positions [m], vec3 [N]. inv_mass [1/kg] [N] (0: kinematic).
         kinematic: int32 [N]. tets: vec4i [T] sorted by (colour, scene); dm_inv: mat33 [T];
         rest_volume [m^3] [T]; tet_mu, tet_lambda: Lame parameters [Pa] [T] (editable after
-        finalize: read every step); colour_offsets, seg_start (per colour and scene).
+        finalize, e.g. :meth:`set_youngs_modulus`: read every step; with requires_grad their
+        ``.grad`` holds dL/dmu, dL/dlambda, :meth:`youngs_modulus_grad` dL/dE); colour_offsets,
+        seg_start (per colour and scene). poisson_ratio: nu of tet_lambda.
         skin_nodes: vec4i [S] the 4 nodes of each skin vertex's tet; skin_weights: vec4 [S];
         skin_scene: int32 [S]; skin_count = S = scene_count * scene_skin_count.
         head: the :class:`VolumetricHead` of one scene. faces: skin triangles of all scenes.
     """
 
-    def __init__(self, builder: VolumetricBuilder, device):
+    def __init__(self, builder: VolumetricBuilder, device, *, requires_grad=False):
         self.device = device
-        self.requires_grad = False
+        self.requires_grad = rg = bool(requires_grad)
         head = builder._head
         self.head = head
         B = builder._replicas or 1
@@ -404,12 +407,13 @@ class ModelVolumetric:
         order, offsets1 = color_order(colours)
         C = len(offsets1) - 1
         self.colour_count = C
-        g_tets, g_src, seg = [], [], [0]
+        g_tets, g_src, g_scene, seg = [], [], [], [0]
         for k in range(C):
             sel = order[offsets1[k]:offsets1[k + 1]]
             for b in range(B):
                 g_tets.append(tets1[sel] + b * n)
                 g_src.append(sel)
+                g_scene.append(np.full(len(sel), b))
                 seg.append(seg[-1] + len(sel))
         tets = np.concatenate(g_tets)
         src = np.concatenate(g_src)
@@ -431,9 +435,11 @@ class ModelVolumetric:
         self.tets = wp.array(tets.astype(np.int32), dtype=wp.vec4i, device=dev)
         self.dm_inv = wp.array(dm_inv1[src].astype(np.float32), dtype=wp.mat33, device=dev)
         self.rest_volume = f32(vol1[src])
-        self.tet_mu = f32(mu1[src])
-        self.tet_lambda = f32(lam1[src])
+        self.poisson_ratio = float(head.poisson_ratio)
+        self.tet_mu = wp.array(mu1[src].astype(np.float32), dtype=float, device=dev, requires_grad=rg)
+        self.tet_lambda = wp.array(lam1[src].astype(np.float32), dtype=float, device=dev, requires_grad=rg)
         self.tet_source = src  # host: index in head.tets of each (global) tet, modulo scene
+        self.tet_scene = np.concatenate(g_scene)  # host: scene of each (global) tet
         self.seg_start = i32(seg)
         self.scene_node_start = i32(np.arange(B + 1) * n)
         self.scene_skin_start = i32(np.arange(B + 1) * S1)
@@ -459,6 +465,54 @@ class ModelVolumetric:
         self.hand_mu_kinetic = f32([h["mu_k"] for b in range(B) for h in hs] or [0.0])
         self._skin_buffer = wp.zeros(self.skin_count, dtype=wp.vec3, device=dev)
 
+    def set_youngs_modulus(self, youngs_modulus, *, poisson_ratio=None):
+        """Set the material of every tet: writes tet_mu and tet_lambda (no reallocation).
+
+        Args:
+            youngs_modulus: E [Pa] > 0: a scalar, [scene_tet_count] (``head.tets`` order, every
+                scene) or [scene_count, scene_tet_count].
+            poisson_ratio: nu in (0, 0.5); None keeps :attr:`poisson_ratio`.
+
+        Raises:
+            ShapeError (shape), SceneError (E <= 0 or not finite, nu outside (0, 0.5)).
+        """
+        nu = self.poisson_ratio if poisson_ratio is None else float(poisson_ratio)
+        if not np.isfinite(nu) or not 0.0 < nu < 0.5:
+            raise SceneError(f"poisson_ratio must lie in (0, 0.5), got {nu}")
+        E = np.asarray(youngs_modulus, np.float64)
+        B, T1 = self.scene_count, self.scene_tet_count
+        if E.ndim == 0:
+            E = np.full((B, T1), float(E))
+        elif E.shape == (T1,):
+            E = np.tile(E, (B, 1))
+        elif E.shape != (B, T1):
+            raise ShapeError(f"youngs_modulus must be a scalar, [{T1}] or [{B}, {T1}] [Pa], got {E.shape}")
+        if not np.all(np.isfinite(E)) or E.min() <= 0.0:
+            raise SceneError(f"youngs_modulus must be finite and > 0 [Pa], got min {E.min()}")
+        mu, lam = lame_parameters(E[self.tet_scene, self.tet_source], nu)
+        self.tet_mu.assign(mu.astype(np.float32))
+        self.tet_lambda.assign(lam.astype(np.float32))
+        self.poisson_ratio = nu
+
+    def youngs_modulus_grad(self) -> np.ndarray:
+        """dL/dE per tet [loss / Pa] at fixed nu, from ``tet_mu.grad`` and ``tet_lambda.grad``.
+
+        Chain rule of :func:`lame_parameters`: dL/dE = dL/dmu / (2 (1 + nu)) + dL/dlambda nu /
+        ((1 + nu)(1 - 2 nu)). Returns float64 [scene_count, scene_tet_count] in ``head.tets`` order.
+
+        Raises:
+            SolverError: the model was not finalized with requires_grad (no gradients).
+        """
+        if not self.requires_grad or self.tet_mu.grad is None:
+            raise SolverError("youngs_modulus_grad needs a model finalized with requires_grad=True and a "
+                              "wp.Tape backward pass through SolverVolumetric")
+        nu = self.poisson_ratio
+        g = (self.tet_mu.grad.numpy().astype(np.float64) / (2.0 * (1.0 + nu))
+             + self.tet_lambda.grad.numpy().astype(np.float64) * nu / ((1.0 + nu) * (1.0 - 2.0 * nu)))
+        out = np.zeros((self.scene_count, self.scene_tet_count))
+        out[self.tet_scene, self.tet_source] = g
+        return out
+
     def state(self) -> "StateVolumetric":
         """A new state at rest with zero velocity."""
         return StateVolumetric(self)
@@ -473,7 +527,8 @@ class ModelVolumetric:
         """Skin vertices [m] of every scene from the nodes: numpy float32 [skin_count, 3].
 
         With ``out`` (a vec3 wp.array [skin_count] on the model's device) the positions are
-        written there by a kernel (capturable, no host copy) and ``out`` is returned.
+        written there by a kernel (capturable, no host copy) and ``out`` is returned; under a
+        ``wp.Tape`` with ``out.requires_grad`` this launch is differentiable (a loss on the skin).
         """
         from .kernels import xpbd_volumetric as kv
 
@@ -488,8 +543,9 @@ class StateVolumetric:
     [skin_count], 1 where a skin vertex touched a hand during the last step."""
 
     def __init__(self, model: ModelVolumetric):
-        self.q = wp.clone(model.rest_q)
-        self.qd = wp.zeros(model.node_count, dtype=wp.vec3, device=model.device)
+        rg = model.requires_grad
+        self.q = wp.clone(model.rest_q, requires_grad=rg)
+        self.qd = wp.zeros(model.node_count, dtype=wp.vec3, device=model.device, requires_grad=rg)
         self.contact = wp.zeros(model.skin_count, dtype=float, device=model.device)
 
     def assign(self, other: "StateVolumetric"):
@@ -497,6 +553,17 @@ class StateVolumetric:
         wp.copy(self.q, other.q)
         wp.copy(self.qd, other.qd)
         wp.copy(self.contact, other.contact)
+
+
+def _bytes(x):
+    """Bytes held by the wp.arrays (and their gradients) in nested dicts / lists."""
+    if isinstance(x, dict):
+        return sum(_bytes(v) for v in x.values())
+    if isinstance(x, list):
+        return sum(_bytes(v) for v in x)
+    if isinstance(x, wp.array):
+        return x.capacity * (2 if x.requires_grad else 1)
+    return 0
 
 
 _METHODS = ("gauss_seidel", "jacobi")
@@ -524,14 +591,25 @@ class SolverVolumetric:
         damping: velocity damping [1/s] >= 0.
         check_finite: after each step (not while capturing) raise SolverError on NaN/inf.
         cpu_sequential: on CPU with Gauss-Seidel run each substep's iterations in one launch
-            (one thread per scene), same order as the coloured launches.
+            (one thread per scene), same order as the coloured launches (not differentiable:
+            ignored with requires_grad).
+        tape_frames: differentiable models (``finalize(requires_grad=True)``) only: frames one
+            wp.Tape may hold. Every pass of every substep of that many frames writes its own
+            pre-allocated buffer (ping-pong, as :class:`decafsim.solver.SolverXPBD`); frame k
+            uses slot k % tape_frames, so a taped rollout must not exceed it. ``tape_bytes``:
+            what these buffers and their gradients hold.
 
-    Limitations: not differentiable yet; no mesh colliders; tracking targets of the Control
-    are ignored (the skull holds the tissue); the hand is kinematic.
+    Differentiable (requires_grad): ``tape.backward`` gives d(loss)/d ``model.tet_mu`` /
+    ``tet_lambda`` (:meth:`ModelVolumetric.youngs_modulus_grad`), the capsules and radii, the
+    pin targets and the initial state. Contact gradients hold away from contacts switching;
+    friction's stick/slip switch is a kink (tests run with friction 0).
+
+    Limitations: no mesh colliders; tracking targets of the Control are ignored (the skull
+    holds the tissue); the hand is kinematic.
     """
 
     def __init__(self, model, *, substeps=10, iterations=10, method="gauss_seidel", material="corotated", damping=0.0,
-                 check_finite=True, cpu_sequential=True):
+                 check_finite=True, cpu_sequential=True, tape_frames=1):
         if material not in _MATERIALS:
             raise SolverError(f"material must be one of {tuple(_MATERIALS)}, got {material!r}")
         self.material = material
@@ -542,12 +620,15 @@ class SolverVolumetric:
             raise SolverError(f"substeps and iterations must be >= 1, got {substeps}, {iterations}")
         if not damping >= 0.0:
             raise SolverError(f"damping must be >= 0 [1/s], got {damping}")
+        if int(tape_frames) < 1:
+            raise SolverError(f"tape_frames must be >= 1, got {tape_frames}")
         self.model = model
         self.substeps, self.iterations = int(substeps), int(iterations)
         self.method = method
         self.damping = float(damping)
         self.check_finite = bool(check_finite)
-        self.sequential = bool(cpu_sequential) and model.device.is_cpu and method == "gauss_seidel"
+        self.sequential = (bool(cpu_sequential) and model.device.is_cpu and method == "gauss_seidel"
+                           and not model.requires_grad)
         self.frame = 0
         dev, N, S = model.device, model.node_count, model.skin_count
         self._x_prev = wp.zeros(N, dtype=wp.vec3, device=dev)
@@ -562,6 +643,37 @@ class SolverVolumetric:
         self._flag = wp.zeros(1, dtype=wp.int32, device=dev)
         self._colours = [(model.colour_offsets[k], model.colour_offsets[k + 1] - model.colour_offsets[k])
                          for k in range(model.colour_count)]
+        self._slots = []
+        self.tape_bytes = 0
+        if model.requires_grad:
+            self._alloc_tape(int(tape_frames))
+
+    def _alloc_tape(self, frames):
+        """Buffers of the differentiable path: per frame slot, substep, iteration (and colour)."""
+        m, dev = self.model, self.model.device
+        N, S, T, H = m.node_count, m.skin_count, m.tet_count, max(m.hand_count, 1)
+        z = lambda n, dt=wp.vec3, rg=True: wp.zeros(n, dtype=dt, device=dev, requires_grad=rg)  # noqa: E731
+        touched = np.zeros((m.colour_count, N), np.int32)
+        for k, (off, cnt) in enumerate(self._colours):
+            touched[k, m.tets_host[off:off + cnt].ravel()] = 1
+        self._touched = [wp.array(touched[k], dtype=wp.int32, device=dev) for k in range(m.colour_count)]
+        self._lam_zero, self._acc_zero = z(T, wp.vec2), z(S, float)
+        self._src_none = wp.array(np.full(S, -1, np.int32), dtype=wp.int32, device=dev)  # SOURCE_NONE
+        gs, hands = self.method == "gauss_seidel", m.hand_count > 0
+        # nodes / skin points of one Jacobi or contact pass: summed corrections and their counts
+        jac = lambda n, rows: dict(delta=z(n), count=z(n, float, False), q=z(n), **rows)  # noqa: E731
+        for _ in range(frames):
+            slot = dict(lo=z(H, rg=False), hi=z(H, rg=False), sub=[])
+            for _ in range(self.substeps):
+                sub = dict(x_prev=z(N), q0=z(N), q_end=z(N), qd_end=z(N), fric=jac(N, {}), it=[])
+                for _ in range(self.iterations):
+                    sub["it"].append(dict(
+                        lam=z(T, wp.vec2), q_col=[z(N) for _ in self._colours] if gs else [],
+                        jacobi=None if gs else jac(N, {}),
+                        contact=jac(N, dict(acc=z(S, float), src=z(S, wp.int32, False))) if hands else None))
+                slot["sub"].append(sub)
+            self._slots.append(slot)
+        self.tape_bytes = _bytes(self._slots)
 
     def _hand_model(self):
         m = self.model
@@ -575,19 +687,30 @@ class SolverVolumetric:
         """Advance one frame of ``dt`` [s] from ``state_in`` to ``state_out`` (distinct states).
 
         Allocates nothing (capturable with wp.ScopedCapture); ``state_in`` is not modified.
+        With a differentiable model the launches are pure (fresh buffers per pass) and a
+        ``wp.Tape`` around the steps reverses them.
         Raises :class:`SolverError` for dt <= 0, aliased states, or (``check_finite``) a
         non-finite node position after the frame.
         """
-        from .kernels import xpbd_misc as km
-        from .kernels import xpbd_volumetric as kv
-
         if not dt > 0.0:
             raise SolverError(f"dt must be > 0 [s], got {dt}")
         if state_in is state_out or state_in.q.ptr == state_out.q.ptr:
             raise SolverError("step needs two distinct states (double buffering): step(state_a, state_b, ...)")
+        if self.model.requires_grad:
+            self._step_tape(state_in, state_out, control, float(dt))
+        else:
+            self._step_fast(state_in, state_out, control, float(dt))
+        self.frame += 1
+        if self.check_finite and not self.model.device.is_capturing:
+            self.check(state_out)
+
+    def _step_fast(self, state_in, state_out, control, dt):
+        from .kernels import xpbd_misc as km
+        from .kernels import xpbd_volumetric as kv
+
         m, dev = self.model, self.model.device
         S, I = self.substeps, self.iterations
-        h = float(dt) / S
+        h = dt / S
         inv_h2 = 1.0 / (h * h)
         q, qd = state_out.q, state_out.qd
         N, SK, T = m.node_count, m.skin_count, m.tet_count
@@ -602,8 +725,8 @@ class SolverVolumetric:
         for sub in range(S):
             s0, s1 = sub / S, (sub + 1) / S
             wp.launch(kv.predict_nodes, dim=N, device=dev,
-                      inputs=[m.inv_mass, m.kinematic, m.gravity, h, s1, control.pin_target0, control.pin_target1],
-                      outputs=[q, qd, self._x_prev])
+                      inputs=[m.inv_mass, m.kinematic, m.gravity, h, s1, control.pin_target0, control.pin_target1, q, qd],
+                      outputs=[self._x_prev, q])
             wp.launch(kv.clear_skin, dim=SK, device=dev, outputs=[self._acc, self._src])
             wp.launch(kv.clear_tets, dim=T, device=dev, outputs=[self._lam])
             tet_model = [m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.inv_mass, inv_h2]
@@ -617,25 +740,96 @@ class SolverVolumetric:
                 for _ in range(I):
                     if self.method == "gauss_seidel":
                         for off, cnt in self._colours:
-                            wp.launch(kv.solve_tets_colour, dim=cnt, device=dev, inputs=[off, self._material] + tet_model, outputs=[q, self._lam])
+                            wp.launch(kv.solve_tets_colour, dim=cnt, device=dev, inputs=[off, self._material] + tet_model
+                                      + [q, self._lam], outputs=[q, self._lam])
                     else:
-                        wp.launch(kv.solve_tets_jacobi, dim=T, device=dev, inputs=[self._material] + tet_model,
-                                  outputs=[q, self._lam, self._delta, self._count])
-                        wp.launch(kv.apply_delta, dim=N, device=dev, outputs=[q, self._delta, self._count])
+                        wp.launch(kv.solve_tets_jacobi, dim=T, device=dev, inputs=[self._material] + tet_model + [q, self._lam],
+                                  outputs=[self._lam, self._delta, self._count])
+                        wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[1, q, self._delta, self._count], outputs=[q])
                     if m.hand_count:
-                        wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact,
-                                  outputs=[q, self._acc, self._src, self._delta, self._count])
-                        wp.launch(kv.apply_delta, dim=N, device=dev, outputs=[q, self._delta, self._count])
+                        wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, self._acc, self._src],
+                                  outputs=[self._delta, self._count, self._acc, self._src])
+                        wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[1, q, self._delta, self._count], outputs=[q])
             if m.hand_count:
                 wp.launch(kv.friction_skin, dim=SK, device=dev,
                           inputs=[m.skin_nodes, m.skin_weights, m.inv_mass, m.hand_capsule_start, m.hand_capsule_count,
                                   m.hand_smooth, m.hand_mu_static, m.hand_mu_kinetic] + caps + [s0, s1],
                           outputs=[self._x_prev, q, self._acc, self._src, self._delta, self._count, state_out.contact])
-            wp.launch(kv.finish_nodes, dim=N, device=dev, inputs=[h, damp],
-                      outputs=[self._x_prev, q, self._delta, self._count, qd])
-        self.frame += 1
-        if self.check_finite and not dev.is_capturing:
-            self.check(state_out)
+            wp.launch(kv.finish_nodes, dim=N, device=dev, inputs=[h, damp, 1, self._x_prev, q, self._delta, self._count],
+                      outputs=[q, qd])
+
+    def _step_tape(self, state_in, state_out, control, dt):
+        """The fast path's passes out of place: every launch writes a buffer of this frame's slot."""
+        from .kernels import xpbd_misc as km
+        from .kernels import xpbd_solve as ksolve
+        from .kernels import xpbd_volumetric as kv
+
+        m, dev = self.model, self.model.device
+        S, I = self.substeps, self.iterations
+        h = dt / S
+        inv_h2 = 1.0 / (h * h)
+        N, SK, T = m.node_count, m.skin_count, m.tet_count
+        slot = self._slots[self.frame % len(self._slots)]
+        lo, hi = slot["lo"], slot["hi"]
+        caps = self._capsules(control)
+        # not differentiated: contact flags, the hand's bounding boxes (C > 0 outside them), zeroing
+        wp.launch(km.fill_float, dim=SK, device=dev, inputs=[0.0], outputs=[state_out.contact], record_tape=False)
+        if m.hand_count:
+            wp.launch(km.hand_bounds, dim=m.hand_count, device=dev, record_tape=False,
+                      inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness] + caps,
+                      outputs=[lo, hi])
+
+        def zero(p):
+            wp.launch(km.fill_vec3, dim=N, device=dev, outputs=[p["delta"]], record_tape=False)
+            wp.launch(km.fill_float, dim=N, device=dev, inputs=[0.0], outputs=[p["count"]], record_tape=False)
+
+        damp = max(0.0, 1.0 - self.damping * h)
+        tet_model = [m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.inv_mass, inv_h2]
+        q, qd = state_in.q, state_in.qd
+        for sub in range(S):
+            s0, s1 = sub / S, (sub + 1) / S
+            b = slot["sub"][sub]
+            wp.launch(kv.predict_nodes, dim=N, device=dev,
+                      inputs=[m.inv_mass, m.kinematic, m.gravity, h, s1, control.pin_target0, control.pin_target1, q, qd],
+                      outputs=[b["x_prev"], b["q0"]])
+            q, lam, acc, src = b["q0"], self._lam_zero, self._acc_zero, self._src_none
+            contact = [m.skin_scene, m.skin_nodes, m.skin_weights, m.inv_mass] + self._hand_model() + [lo, hi] + caps + [s1]
+            for it in range(I):
+                r = b["it"][it]
+                if self.method == "gauss_seidel":
+                    for k, (off, cnt) in enumerate(self._colours):
+                        q_next = r["q_col"][k]
+                        wp.launch(ksolve.copy_untouched, dim=N, device=dev, inputs=[self._touched[k], q], outputs=[q_next])
+                        wp.launch(kv.solve_tets_colour, dim=cnt, device=dev, inputs=[off, self._material] + tet_model + [q, lam],
+                                  outputs=[q_next, r["lam"]])
+                        q = q_next
+                else:
+                    p = r["jacobi"]
+                    zero(p)
+                    wp.launch(kv.solve_tets_jacobi, dim=T, device=dev, inputs=[self._material] + tet_model + [q, lam],
+                              outputs=[r["lam"], p["delta"], p["count"]])
+                    wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[0, q, p["delta"], p["count"]], outputs=[p["q"]])
+                    q = p["q"]
+                lam = r["lam"]
+                if m.hand_count:
+                    p = r["contact"]
+                    zero(p)
+                    wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, acc, src],
+                              outputs=[p["delta"], p["count"], p["acc"], p["src"]])
+                    wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[0, q, p["delta"], p["count"]], outputs=[p["q"]])
+                    q, acc, src = p["q"], p["acc"], p["src"]
+            last = sub == S - 1
+            q_end, qd_end = (state_out.q, state_out.qd) if last else (b["q_end"], b["qd_end"])
+            f = b["fric"]
+            zero(f)
+            if m.hand_count:
+                wp.launch(kv.friction_skin, dim=SK, device=dev,
+                          inputs=[m.skin_nodes, m.skin_weights, m.inv_mass, m.hand_capsule_start, m.hand_capsule_count,
+                                  m.hand_smooth, m.hand_mu_static, m.hand_mu_kinetic] + caps + [s0, s1],
+                          outputs=[b["x_prev"], q, acc, src, f["delta"], f["count"], state_out.contact])
+            wp.launch(kv.finish_nodes, dim=N, device=dev, inputs=[h, damp, 0, b["x_prev"], q, f["delta"], f["count"]],
+                      outputs=[q_end, qd_end])
+            q, qd = q_end, qd_end
 
     def check(self, state):
         """Raise :class:`SolverError` if any node position of ``state`` is NaN/inf (naming the first node)."""
@@ -643,7 +837,7 @@ class SolverVolumetric:
 
         self._flag.zero_()
         wp.launch(kv.flag_nonfinite, dim=self.model.node_count, device=self.model.device, inputs=[state.q],
-                  outputs=[self._flag])
+                  outputs=[self._flag], record_tape=False)
         if int(self._flag.numpy()[0]):
             q = state.q.numpy()
             v = int(np.flatnonzero(~np.isfinite(q).all(axis=1))[0])

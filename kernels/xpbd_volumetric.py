@@ -59,7 +59,8 @@ def tet_corotated_correction(
     cof = wp.matrix_from_cols(wp.cross(f1, f2), wp.cross(f2, f0), wp.cross(f0, f1))
     c_h = wp.determinant(f) - 1.0
     dev = f - r
-    c_d = wp.sqrt(wp.ddot(dev, dev))
+    # max(., 1e-30): same value wherever c_d is used, and a finite adjoint of sqrt at F == R
+    c_d = wp.sqrt(wp.max(wp.ddot(dev, dev), 1.0e-30))
     zero = wp.vec3(0.0, 0.0, 0.0)
     h0, h1, h2, h3 = _node_gradients(cof, dm_inv)
     a = w0 * wp.dot(h0, h0) + w1 * wp.dot(h1, h1) + w2 * wp.dot(h2, h2) + w3 * wp.dot(h3, h3) + alpha_h_t
@@ -137,22 +138,45 @@ def scatter(nodes: wp.vec4i, w: wp.vec4, inv_mass: wp.array[float], big_w: float
 @wp.func
 def tet_project(material: int, t: int, tets: wp.array[wp.vec4i], dm_inv: wp.array[wp.mat33], rest_volume: wp.array[float],
                 tet_mu: wp.array[float], tet_lambda: wp.array[float], inv_mass: wp.array[float], inv_h2: float,
-                q: wp.array[wp.vec3], lam: wp.array[wp.vec2]):
-    """Project tet ``t`` in place (coupled Neo-Hookean pair) and update its multipliers."""
+                q_in: wp.array[wp.vec3], lam_in: wp.array[wp.vec2], q_out: wp.array[wp.vec3], lam_out: wp.array[wp.vec2]):
+    """Project tet ``t`` (coupled pair of ``material``) and update its multipliers.
+
+    In and out may alias (in place, fast path); distinct arrays make it pure (the tape path).
+    """
     e = tets[t]
     v0 = rest_volume[t]
     mu = tet_mu[t]
     la = tet_lambda[t]
-    l = lam[t]
+    l = lam_in[t]
+    x0 = q_in[e[0]]
+    x1 = q_in[e[1]]
+    x2 = q_in[e[2]]
+    x3 = q_in[e[3]]
     d0, d1, d2, d3, dlh, dld = tet_correction(
-        material, q[e[0]], q[e[1]], q[e[2]], q[e[3]],
+        material, x0, x1, x2, x3,
         inv_mass[e[0]], inv_mass[e[1]], inv_mass[e[2]], inv_mass[e[3]],
         dm_inv[t], mu, la, v0, inv_h2, l[0], l[1])
-    q[e[0]] = q[e[0]] + d0
-    q[e[1]] = q[e[1]] + d1
-    q[e[2]] = q[e[2]] + d2
-    q[e[3]] = q[e[3]] + d3
-    lam[t] = wp.vec2(l[0] + dlh, l[1] + dld)
+    q_out[e[0]] = x0 + d0
+    q_out[e[1]] = x1 + d1
+    q_out[e[2]] = x2 + d2
+    q_out[e[3]] = x3 + d3
+    lam_out[t] = wp.vec2(l[0] + dlh, l[1] + dld)
+
+
+@wp.func
+def near_hands(p: wp.vec3, scene: int, scene_hand_start: wp.array[wp.int32], scene_hand_count: wp.array[wp.int32],
+               hand_lo: wp.array[wp.vec3], hand_hi: wp.array[wp.vec3]):
+    """True when ``p`` lies in the swept box of one of its scene's hands.
+
+    A function of its own: Warp 1.19's adjoint does not replay a dynamic loop before the code
+    after it in the same function (see kernels/xpbd_contact.py), a call it does replay.
+    """
+    near = bool(False)
+    for hk in range(scene_hand_count[scene]):
+        hh = scene_hand_start[scene] + hk
+        if inside_box(p, hand_lo[hh], hand_hi[hh]):
+            near = True
+    return near
 
 
 @wp.func
@@ -181,31 +205,36 @@ def skin_contact(
     s: float,
     # State:
     q: wp.array[wp.vec3],
-    acc: wp.array[float],
-    src: wp.array[wp.int32],
+    acc_in: wp.array[float],
+    src_in: wp.array[wp.int32],
     delta: wp.array[wp.vec3],
     count: wp.array[float],
+    acc_out: wp.array[float],
+    src_out: wp.array[wp.int32],
 ):
-    """Collision of skin point ``j`` with its scene's hands (Eq. 19 on the embedded point)."""
+    """Collision of skin point ``j`` with its scene's hands (Eq. 19 on the embedded point).
+
+    Adds the node corrections to ``delta`` / ``count``; acc_out = acc_in + removed penetration
+    (in and out may alias).
+    """
     nodes = skin_nodes[j]
     w = skin_weights[j]
     p = embed(nodes, w, q)
-    near = bool(False)
-    for hk in range(scene_hand_count[scene]):
-        hh = scene_hand_start[scene] + hk
-        if inside_box(p, hand_lo[hh], hand_hi[hh]):
-            near = True
-    if near:
+    ac = acc_in[j]
+    sr = src_in[j]
+    if near_hands(p, scene, scene_hand_start, scene_hand_count, hand_lo, hand_hi):
         big_w = embedded_inverse_mass(nodes, w, inv_mass)
         if big_w > 0.0:
-            dp, dacc, sr = contact_hands(
-                p, src[j], scene, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+            dp, dacc, sr_new = contact_hands(
+                p, sr, scene, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
                 hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,
             )
             if dacc > 0.0:
                 scatter(nodes, w, inv_mass, big_w, dp, delta, count)
-                acc[j] = acc[j] + dacc
-                src[j] = sr
+                ac = ac + dacc
+                sr = sr_new
+    acc_out[j] = ac
+    src_out[j] = sr
 
 
 @wp.func
@@ -263,11 +292,31 @@ def apply_node(i: int, q: wp.array[wp.vec3], delta: wp.array[wp.vec3], count: wp
         count[i] = 0.0
 
 
+@wp.func
+def apply_node_to(i: int, q_in: wp.array[wp.vec3], delta: wp.array[wp.vec3], count: wp.array[float], clear: int,
+                  q_out: wp.array[wp.vec3]):
+    """q_out_i = q_in_i + delta_i / max(count_i, 1) (arrays may alias); ``clear``: zero delta_i, count_i.
+
+    The tape path passes clear = 0: its backward pass re-reads delta and count.
+    """
+    x = q_in[i]
+    c = count[i]
+    if c > 0.0:
+        x = x + delta[i] / wp.max(c, 1.0)
+        if clear != 0:
+            delta[i] = wp.vec3(0.0, 0.0, 0.0)
+            count[i] = 0.0
+    q_out[i] = x
+    return x
+
+
 # ---------------------------------------------------------------------------------------------
-# kernels (forward, in place; launched per substep)
+# kernels, launched per substep. "In" and "out" arrays may alias: the fast path passes the
+# same array (in place), the differentiable path fresh pre-allocated ones (pure launches a
+# wp.Tape can reverse). The kernels the tape records keep Warp's backward pass.
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def predict_nodes(
     # Model:
     inv_mass: wp.array[float],
@@ -278,19 +327,23 @@ def predict_nodes(
     # Control:
     pin_target0: wp.array[wp.vec3],
     pin_target1: wp.array[wp.vec3],
-    # State:
-    q: wp.array[wp.vec3],
-    qd: wp.array[wp.vec3],
+    # State in:
+    q_in: wp.array[wp.vec3],
+    qd_in: wp.array[wp.vec3],
+    # State out:
     x_prev: wp.array[wp.vec3],
+    q_out: wp.array[wp.vec3],
 ):
     """x_prev = q; q = q + h (v + h g), or a kinematic node's target at frame fraction ``s1``."""
     i = wp.tid()
-    x = q[i]
+    x = q_in[i]
     x_prev[i] = x
+    p = x
     if kinematic[i] != 0:
-        q[i] = pin_target0[i] * (1.0 - s1) + pin_target1[i] * s1
+        p = pin_target0[i] * (1.0 - s1) + pin_target1[i] * s1
     elif inv_mass[i] > 0.0:
-        q[i] = x + (qd[i] + gravity * h) * h
+        p = x + (qd_in[i] + gravity * h) * h
+    q_out[i] = p
 
 
 @wp.kernel(enable_backward=False)
@@ -311,7 +364,7 @@ def clear_tets(lam: wp.array[wp.vec2]):
     lam[wp.tid()] = wp.vec2(0.0, 0.0)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def solve_tets_colour(
     offset: int,
     material: int,
@@ -323,15 +376,22 @@ def solve_tets_colour(
     tet_lambda: wp.array[float],
     inv_mass: wp.array[float],
     inv_h2: float,
-    # State (in place):
-    q: wp.array[wp.vec3],
-    lam: wp.array[wp.vec2],
+    # State in:
+    q_in: wp.array[wp.vec3],
+    lam_in: wp.array[wp.vec2],
+    # State out:
+    q_out: wp.array[wp.vec3],
+    lam_out: wp.array[wp.vec2],
 ):
-    """Gauss-Seidel over one colour of tets (no two share a node), launched with dim = colour size."""
-    tet_project(material, offset + wp.tid(), tets, dm_inv, rest_volume, tet_mu, tet_lambda, inv_mass, inv_h2, q, lam)
+    """Gauss-Seidel over one colour of tets (no two share a node), launched with dim = colour size.
+
+    Out of place it moves only the colour's nodes: fill the others with ``copy_untouched``.
+    """
+    tet_project(material, offset + wp.tid(), tets, dm_inv, rest_volume, tet_mu, tet_lambda, inv_mass, inv_h2,
+                q_in, lam_in, q_out, lam_out)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def solve_tets_jacobi(
     material: int,
     # Model:
@@ -342,9 +402,11 @@ def solve_tets_jacobi(
     tet_lambda: wp.array[float],
     inv_mass: wp.array[float],
     inv_h2: float,
-    # State:
+    # State in:
     q: wp.array[wp.vec3],
-    lam: wp.array[wp.vec2],
+    lam_in: wp.array[wp.vec2],
+    # State out:
+    lam_out: wp.array[wp.vec2],
     delta: wp.array[wp.vec3],
     count: wp.array[float],
 ):
@@ -354,7 +416,7 @@ def solve_tets_jacobi(
     v0 = rest_volume[t]
     mu = tet_mu[t]
     la = tet_lambda[t]
-    l = lam[t]
+    l = lam_in[t]
     d0, d1, d2, d3, dlh, dld = tet_correction(
         material, q[e[0]], q[e[1]], q[e[2]], q[e[3]],
         inv_mass[e[0]], inv_mass[e[1]], inv_mass[e[2]], inv_mass[e[3]],
@@ -365,21 +427,24 @@ def solve_tets_jacobi(
     wp.atomic_add(delta, e[3], d3)
     for k in range(4):
         wp.atomic_add(count, e[k], 1.0)
-    lam[t] = wp.vec2(l[0] + dlh, l[1] + dld)
+    lam_out[t] = wp.vec2(l[0] + dlh, l[1] + dld)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def apply_delta(
-    # State:
-    q: wp.array[wp.vec3],
+    clear: int,
+    # State in:
+    q_in: wp.array[wp.vec3],
     delta: wp.array[wp.vec3],
     count: wp.array[float],
+    # State out:
+    q_out: wp.array[wp.vec3],
 ):
-    """q_i += delta_i / count_i (Jacobi averaging), then clear delta_i, count_i."""
-    apply_node(wp.tid(), q, delta, count)
+    """q_out_i = q_in_i + delta_i / count_i (Jacobi averaging); ``clear``: then zero delta_i, count_i."""
+    apply_node_to(wp.tid(), q_in, delta, count, clear, q_out)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def contact_skin(
     # Model:
     skin_scene: wp.array[wp.int32],
@@ -402,21 +467,24 @@ def contact_skin(
     r0: wp.array[wp.vec2],
     r1: wp.array[wp.vec2],
     s: float,
-    # State:
+    # State in:
     q: wp.array[wp.vec3],
-    acc: wp.array[float],
-    src: wp.array[wp.int32],
+    acc_in: wp.array[float],
+    src_in: wp.array[wp.int32],
+    # State out:
     delta: wp.array[wp.vec3],
     count: wp.array[float],
+    acc_out: wp.array[float],
+    src_out: wp.array[wp.int32],
 ):
     """Hand collision of every skin point (Jacobi; apply with :func:`apply_delta`)."""
     j = wp.tid()
     skin_contact(j, skin_scene[j], skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
                  hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
-                 a0, b0, a1, b1, r0, r1, s, q, acc, src, delta, count)
+                 a0, b0, a1, b1, r0, r1, s, q, acc_in, src_in, delta, count, acc_out, src_out)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def friction_skin(
     # Model:
     skin_nodes: wp.array[wp.vec4i],
@@ -451,21 +519,24 @@ def friction_skin(
                   contact)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def finish_nodes(
     h: float,
     damping_factor: float,
-    # State:
+    clear: int,
+    # State in:
     x_prev: wp.array[wp.vec3],
-    q: wp.array[wp.vec3],
+    q_in: wp.array[wp.vec3],
     delta: wp.array[wp.vec3],
     count: wp.array[float],
+    # State out:
+    q_out: wp.array[wp.vec3],
     qd: wp.array[wp.vec3],
 ):
     """Apply the friction corrections, then v = (q - x_prev) / h * damping_factor."""
     i = wp.tid()
-    apply_node(i, q, delta, count)
-    qd[i] = (q[i] - x_prev[i]) * (damping_factor / h)
+    p = apply_node_to(i, q_in, delta, count, clear, q_out)
+    qd[i] = (p - x_prev[i]) * (damping_factor / h)
 
 
 @wp.kernel(enable_backward=False)
@@ -520,16 +591,16 @@ def iterate_scene_sequential(
     for it in range(iterations):
         for k in range(colour_count):
             for t in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
-                tet_project(material, t, tets, dm_inv, rest_volume, tet_mu, tet_lambda, inv_mass, inv_h2, q, lam)
+                tet_project(material, t, tets, dm_inv, rest_volume, tet_mu, tet_lambda, inv_mass, inv_h2, q, lam, q, lam)
         for j in range(scene_skin_start[b], scene_skin_start[b + 1]):
             skin_contact(j, b, skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
                          hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
-                         a0, b0, a1, b1, r0, r1, s, q, acc, src, delta, count)
+                         a0, b0, a1, b1, r0, r1, s, q, acc, src, delta, count, acc, src)
         for i in range(scene_node_start[b], scene_node_start[b + 1]):
             apply_node(i, q, delta, count)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def embed_skin(
     # Model:
     skin_nodes: wp.array[wp.vec4i],

@@ -220,8 +220,8 @@ def test_builder_and_solver_errors():
     b.add_head(head)
     with pytest.raises(SceneError, match="one head"):
         b.add_head(head)
-    with pytest.raises(SceneError, match="not differentiable"):
-        b.finalize("cpu", requires_grad=True)
+    mg = b.finalize("cpu", requires_grad=True)  # differentiable: tests/test_volumetric_grad.py
+    assert mg.requires_grad and mg.tet_mu.requires_grad and mg.state().q.requires_grad and mg.control().capsule_a1.requires_grad
     m = b.finalize("cpu")
     with pytest.raises(SolverError, match="method"):
         SolverVolumetric(m, method="newton")
