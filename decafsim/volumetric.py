@@ -21,6 +21,12 @@ is the visible skin that is pushed out. Same API shape as the surface solver::
     solver.step(state_a, state_b, control, dt)
     skin = model.skin_positions(state_b)        # [scene_count * skin_vertex_count, 3] numpy
 
+Differentiable like the surface model: ``finalize(requires_grad=True)`` and
+``SolverVolumetric(model, tape_frames=K)`` record pure launches on a ``wp.Tape``; gradients of
+a loss on the nodes or the embedded skin reach ``model.tet_mu`` / ``tet_lambda``
+(:meth:`ModelVolumetric.youngs_modulus_grad`), the capsules, the pin targets and the initial
+state (docs/volumetric.md, "Gradients", for how, what is checked and the limitations).
+
 Material defaults (facial soft tissue; see docs/volumetric.md for the sources and how sure
 they are): E from 3 kPa (s = 0, thick soft tissue) to 15 kPa (s = 1, thin tissue over bone),
 log-linear in the SSD stiffness s like the surface compliances; nu = 0.45; density

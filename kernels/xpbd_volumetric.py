@@ -18,6 +18,11 @@ so contact and friction are Jacobi passes: every point adds its node corrections
 and ``count`` (atomics), then :func:`apply_delta` moves each node by delta / count (averaging,
 Macklin et al. 2014) and clears both. The CPU sequential kernel runs the same passes in one
 thread per scene (the tets then in the coloured order, so both paths compute the same tets).
+
+Differentiable path (decafsim.volumetric, ``requires_grad``): the per-substep kernels below take
+separate in / out arrays that the fast path aliases (in place) and the taped path keeps
+distinct (pure launches, Warp backward enabled); :func:`apply_node_to` then does not clear
+delta / count, which the backward pass reads again. The CPU sequential kernel is forward only.
 """
 
 import warp as wp
