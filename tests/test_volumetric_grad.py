@@ -227,6 +227,37 @@ def test_grad_capsule_translation_with_friction():
         check(f"translation[{axis}] with friction", float(g["translation"][axis]), fd)
 
 
+def test_batched_taped_scenes_give_each_scene_its_gradient():
+    """Two replicas, loss weights w and w / 2: each scene's forward and dL/dE equal the scene alone's (scaled)."""
+    taped = tape_grads()
+    b = VolumetricBuilder(gravity=(0.0, 0.0, -9.81))
+    b.add_head(HEAD)
+    b.add_hand(1, friction_static=0.0, friction_kinetic=0.0, smooth=1e-3)
+    b.replicate(2)
+    m = b.finalize("cpu", requires_grad=True)
+    m.set_youngs_modulus(E0)
+    controls = [m.control() for _ in range(K)]
+    for k, c in enumerate(controls):
+        c.set_hand(*hand_at(k - 1, np.zeros(3)), RADII, teleport=True)
+        c.set_hand(*hand_at(k, np.zeros(3)), RADII)
+    solver = SolverVolumetric(m, substeps=S, iterations=I, tape_frames=K)
+    states = [m.state() for _ in range(K + 1)]
+    skin = wp.zeros(m.skin_count, dtype=wp.vec3, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        for k in range(K):
+            solver.step(states[k], states[k + 1], controls[k], DT)
+        m.skin_positions(states[K], out=skin)
+    tape.backward(grads={skin: wp.array(np.concatenate([W, 0.5 * W]), dtype=wp.vec3)})
+    q = states[K].q.numpy().reshape(2, -1, 3)
+    gE = m.youngs_modulus_grad()
+    scale = np.abs(taped["E"]).max()
+    dq = max(float(np.abs(q[b] - taped["q"]).max()) for b in (0, 1))
+    d0 = float(np.abs(gE[0] - taped["E"]).max()) / scale
+    d1 = float(np.abs(gE[1] - 0.5 * taped["E"]).max()) / scale
+    assert dq <= 1e-7 and d0 <= 1e-5 and d1 <= 1e-5, f"max |dq| {dq:.2e} m, dL/dE rel. error scene 0 {d0:.2e}, scene 1 {d1:.2e}"
+
+
 @pytest.mark.parametrize("method", ["gauss_seidel", "jacobi"])
 def test_taped_steps_allocate_nothing(method, monkeypatch):
     """Every buffer of the taped path exists before step(): no wp.array is constructed during taped steps."""
