@@ -69,7 +69,8 @@ class SolverXPBD:
         from .volumetric import ModelVolumetric, SolverVolumetric
 
         if isinstance(model, ModelVolumetric):
-            allowed = {"substeps", "iterations", "method", "damping", "check_finite", "cpu_sequential", "material"}
+            allowed = {"substeps", "iterations", "method", "damping", "check_finite", "cpu_sequential", "material",
+                       "tape_frames"}
             return SolverVolumetric(model, **{k: v for k, v in kwargs.items() if k in allowed})
         return super().__new__(cls)
 

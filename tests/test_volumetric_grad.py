@@ -295,3 +295,11 @@ def test_gradient_api_errors():
         m.set_youngs_modulus(1e4, poisson_ratio=0.5)
     with pytest.raises(SolverError, match="tape_frames"):
         SolverVolumetric(build(True), tape_frames=0)
+
+
+def test_solver_xpbd_passes_tape_frames_to_the_volumetric_solver():
+    # SceneBuilder.add_head(volumetric=True) users construct SolverXPBD: a K-frame tape needs K slots
+    from decafsim.solver import SolverXPBD
+
+    s = SolverXPBD(build(True), substeps=2, iterations=2, tape_frames=3)
+    assert isinstance(s, SolverVolumetric) and len(s._slots) == 3, (type(s).__name__, len(getattr(s, "_slots", [])))
