@@ -1,0 +1,301 @@
+"""XPBD solver of the volumetric head (:class:`SolverVolumetric`): tets + contact on the embedded skin.
+
+The model, its states and the tissue mesh live in :mod:`decafsim.volumetric` (which re-exports
+this class); the kernels in ``kernels/xpbd_volumetric.py`` and ``kernels/xpbd_tet.py``.
+"""
+
+import numpy as np
+import warp as wp
+
+from .errors import SolverError
+
+
+def _bytes(x):
+    """Bytes held by the wp.arrays (and their gradients) in nested dicts / lists."""
+    if isinstance(x, dict):
+        return sum(_bytes(v) for v in x.values())
+    if isinstance(x, list):
+        return sum(_bytes(v) for v in x)
+    if isinstance(x, wp.array):
+        return x.capacity * (2 if x.requires_grad else 1)
+    return 0
+
+
+_METHODS = ("gauss_seidel", "jacobi")
+_MATERIALS = {"corotated": 0, "neohookean": 1}  # kernels/xpbd_volumetric.py MATERIAL_*
+
+
+class SolverVolumetric:
+    """XPBD for a :class:`ModelVolumetric`: stable Neo-Hookean tets + hand contact on the embedded skin.
+
+    Per frame ``substeps`` substeps of h = dt / substeps; each predicts the nodes (kinematic
+    ones go to their targets), resets the multipliers, runs ``iterations`` times [all tets
+    (coloured Gauss-Seidel, or Jacobi with averaging), then the embedded skin contacts
+    (Jacobi with averaging)], applies friction once and sets v = (x - x_prev) / h (times
+    max(0, 1 - damping h)). References: Macklin, Mueller, Chentanez 2016 (XPBD); Macklin &
+    Mueller 2021 (stable Neo-Hookean constraints); Mueller et al. 2007 (friction).
+
+    Args:
+        model: the finalized scene. substeps, iterations: >= 1.
+        method: "gauss_seidel" (default) or "jacobi" (tets; the contacts are always Jacobi).
+        material: "corotated" (default: C_D = ||F - R||, C_H = det F - 1, linear elasticity for
+            small strain, unconditionally rest-stable) or "neohookean" (the stable Neo-Hookean
+            pair of Macklin & Mueller 2021; its multipliers carry the rest prestress, which makes
+            it stable only while roughly mu h^2 / (rho l^2) is small: soft tissue, coarse tets or
+            small substeps; docs/volumetric.md gives the measured limit).
+        damping: velocity damping [1/s] >= 0.
+        check_finite: after each step (not while capturing) raise SolverError on NaN/inf.
+        cpu_sequential: on CPU with Gauss-Seidel run each substep's iterations in one launch
+            (one thread per scene), same order as the coloured launches (not differentiable:
+            ignored with requires_grad).
+        tape_frames: differentiable models (``finalize(requires_grad=True)``) only: frames one
+            wp.Tape may hold. Every pass of every substep of that many frames writes its own
+            pre-allocated buffer (ping-pong, as :class:`decafsim.solver.SolverXPBD`); frame k
+            uses slot k % tape_frames, so a taped rollout must not exceed it. ``tape_bytes``:
+            what these buffers and their gradients hold.
+
+    Differentiable (requires_grad): ``tape.backward`` gives d(loss)/d ``model.tet_mu`` /
+    ``tet_lambda`` (:meth:`ModelVolumetric.youngs_modulus_grad`), the capsules and radii, the
+    pin targets and the initial state. Contact gradients hold away from contacts switching;
+    friction's stick/slip switch is a kink (tests run with friction 0).
+
+    Limitations: no mesh colliders; tracking targets of the Control are ignored (the skull
+    holds the tissue); the hand is kinematic.
+    """
+
+    def __init__(self, model, *, substeps=10, iterations=10, method="gauss_seidel", material="corotated", damping=0.0,
+                 check_finite=True, cpu_sequential=True, tape_frames=1):
+        if material not in _MATERIALS:
+            raise SolverError(f"material must be one of {tuple(_MATERIALS)}, got {material!r}")
+        self.material = material
+        self._material = _MATERIALS[material]
+        if method not in _METHODS:
+            raise SolverError(f"method must be one of {_METHODS}, got {method!r}")
+        if int(substeps) < 1 or int(iterations) < 1:
+            raise SolverError(f"substeps and iterations must be >= 1, got {substeps}, {iterations}")
+        if not damping >= 0.0:
+            raise SolverError(f"damping must be >= 0 [1/s], got {damping}")
+        if int(tape_frames) < 1:
+            raise SolverError(f"tape_frames must be >= 1, got {tape_frames}")
+        self.model = model
+        self.substeps, self.iterations = int(substeps), int(iterations)
+        self.method = method
+        self.damping = float(damping)
+        self.check_finite = bool(check_finite)
+        self.sequential = (bool(cpu_sequential) and model.device.is_cpu and method == "gauss_seidel"
+                           and not model.requires_grad)
+        self.frame = 0
+        dev, N, S = model.device, model.node_count, model.skin_count
+        self._x_prev = wp.zeros(N, dtype=wp.vec3, device=dev)
+        self._delta = wp.zeros(N, dtype=wp.vec3, device=dev)
+        self._count = wp.zeros(N, dtype=float, device=dev)
+        self._lam = wp.zeros(model.tet_count, dtype=wp.vec2, device=dev)
+        self._acc = wp.zeros(S, dtype=float, device=dev)
+        self._src = wp.zeros(S, dtype=wp.int32, device=dev)
+        H = max(model.hand_count, 1)
+        self._lo = wp.zeros(H, dtype=wp.vec3, device=dev)
+        self._hi = wp.zeros(H, dtype=wp.vec3, device=dev)
+        self._flag = wp.zeros(1, dtype=wp.int32, device=dev)
+        self._colours = [(model.colour_offsets[k], model.colour_offsets[k + 1] - model.colour_offsets[k])
+                         for k in range(model.colour_count)]
+        self._slots = []
+        self.tape_bytes = 0
+        if model.requires_grad:
+            self._alloc_tape(int(tape_frames))
+
+    def _alloc_tape(self, frames):
+        """Buffers of the differentiable path: per frame slot, substep, iteration (and colour)."""
+        m, dev = self.model, self.model.device
+        N, S, T, H = m.node_count, m.skin_count, m.tet_count, max(m.hand_count, 1)
+        z = lambda n, dt=wp.vec3, rg=True: wp.zeros(n, dtype=dt, device=dev, requires_grad=rg)  # noqa: E731
+        touched = np.zeros((m.colour_count, N), np.int32)
+        for k, (off, cnt) in enumerate(self._colours):
+            touched[k, m.tets_host[off:off + cnt].ravel()] = 1
+        self._touched = [wp.array(touched[k], dtype=wp.int32, device=dev) for k in range(m.colour_count)]
+        self._lam_zero, self._acc_zero = z(T, wp.vec2), z(S, float)
+        self._src_none = wp.array(np.full(S, -1, np.int32), dtype=wp.int32, device=dev)  # SOURCE_NONE
+        gs, hands = self.method == "gauss_seidel", m.hand_count > 0
+        # nodes / skin points of one Jacobi or contact pass: summed corrections and their counts
+        jac = lambda n, rows: dict(delta=z(n), count=z(n, float, False), q=z(n), **rows)  # noqa: E731
+        for _ in range(frames):
+            slot = dict(lo=z(H, rg=False), hi=z(H, rg=False), sub=[])
+            for _ in range(self.substeps):
+                sub = dict(x_prev=z(N), q0=z(N), q_end=z(N), qd_end=z(N), fric=jac(N, {}), it=[])
+                for _ in range(self.iterations):
+                    sub["it"].append(dict(
+                        lam=z(T, wp.vec2), q_col=[z(N) for _ in self._colours] if gs else [],
+                        jacobi=None if gs else jac(N, {}),
+                        contact=jac(N, dict(acc=z(S, float), src=z(S, wp.int32, False))) if hands else None))
+                slot["sub"].append(sub)
+            self._slots.append(slot)
+        self.tape_bytes = _bytes(self._slots)
+
+    def _hand_model(self):
+        m = self.model
+        return [m.scene_hand_start, m.scene_hand_count, m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth,
+                m.hand_thickness]
+
+    def _capsules(self, c):
+        return [c.capsule_a0, c.capsule_b0, c.capsule_a1, c.capsule_b1, c.capsule_radius0, c.capsule_radius1]
+
+    def step(self, state_in, state_out, control, dt):
+        """Advance one frame of ``dt`` [s] from ``state_in`` to ``state_out`` (distinct states).
+
+        Allocates nothing (capturable with wp.ScopedCapture); ``state_in`` is not modified.
+        With a differentiable model the launches are pure (fresh buffers per pass) and a
+        ``wp.Tape`` around the steps reverses them.
+        Raises :class:`SolverError` for dt <= 0, aliased states, or (``check_finite``) a
+        non-finite node position after the frame.
+        """
+        if not dt > 0.0:
+            raise SolverError(f"dt must be > 0 [s], got {dt}")
+        if state_in is state_out or state_in.q.ptr == state_out.q.ptr:
+            raise SolverError("step needs two distinct states (double buffering): step(state_a, state_b, ...)")
+        if self.model.requires_grad:
+            self._step_tape(state_in, state_out, control, float(dt))
+        else:
+            self._step_fast(state_in, state_out, control, float(dt))
+        self.frame += 1
+        if self.check_finite and not self.model.device.is_capturing:
+            self.check(state_out)
+
+    def _step_fast(self, state_in, state_out, control, dt):
+        from .kernels import xpbd_misc as km
+        from .kernels import xpbd_volumetric as kv
+
+        m, dev = self.model, self.model.device
+        S, I = self.substeps, self.iterations
+        h = dt / S
+        inv_h2 = 1.0 / (h * h)
+        q, qd = state_out.q, state_out.qd
+        N, SK, T = m.node_count, m.skin_count, m.tet_count
+        wp.launch(kv.begin_nodes, dim=N, device=dev, inputs=[state_in.q, state_in.qd], outputs=[q, qd])
+        wp.launch(km.fill_float, dim=SK, device=dev, inputs=[0.0], outputs=[state_out.contact])
+        caps = self._capsules(control)
+        if m.hand_count:
+            wp.launch(km.hand_bounds, dim=m.hand_count, device=dev,
+                      inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness] + caps,
+                      outputs=[self._lo, self._hi])
+        damp = max(0.0, 1.0 - self.damping * h)
+        for sub in range(S):
+            s0, s1 = sub / S, (sub + 1) / S
+            wp.launch(kv.predict_nodes, dim=N, device=dev,
+                      inputs=[m.inv_mass, m.kinematic, m.gravity, h, s1, control.pin_target0, control.pin_target1, q, qd],
+                      outputs=[self._x_prev, q])
+            wp.launch(kv.clear_skin, dim=SK, device=dev, outputs=[self._acc, self._src])
+            wp.launch(kv.clear_tets, dim=T, device=dev, outputs=[self._lam])
+            tet_model = [m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.inv_mass, inv_h2]
+            contact = [m.skin_scene, m.skin_nodes, m.skin_weights, m.inv_mass] + self._hand_model() + [self._lo, self._hi] + caps + [s1]
+            if self.sequential:
+                wp.launch(kv.iterate_scene_sequential, dim=m.scene_count, device=dev,
+                          inputs=[self._material, I, m.colour_count, m.scene_count, m.seg_start, m.scene_node_start, m.scene_skin_start]
+                          + tet_model + [m.skin_nodes, m.skin_weights] + self._hand_model() + [self._lo, self._hi] + caps + [s1],
+                          outputs=[q, self._lam, self._acc, self._src, self._delta, self._count])
+            else:
+                for _ in range(I):
+                    if self.method == "gauss_seidel":
+                        for off, cnt in self._colours:
+                            wp.launch(kv.solve_tets_colour, dim=cnt, device=dev, inputs=[off, self._material] + tet_model
+                                      + [q, self._lam], outputs=[q, self._lam])
+                    else:
+                        wp.launch(kv.solve_tets_jacobi, dim=T, device=dev, inputs=[self._material] + tet_model + [q, self._lam],
+                                  outputs=[self._lam, self._delta, self._count])
+                        wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[1, q, self._delta, self._count], outputs=[q])
+                    if m.hand_count:
+                        wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, self._acc, self._src],
+                                  outputs=[self._delta, self._count, self._acc, self._src])
+                        wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[1, q, self._delta, self._count], outputs=[q])
+            if m.hand_count:
+                wp.launch(kv.friction_skin, dim=SK, device=dev,
+                          inputs=[m.skin_nodes, m.skin_weights, m.inv_mass, m.hand_capsule_start, m.hand_capsule_count,
+                                  m.hand_smooth, m.hand_mu_static, m.hand_mu_kinetic] + caps + [s0, s1],
+                          outputs=[self._x_prev, q, self._acc, self._src, self._delta, self._count, state_out.contact])
+            wp.launch(kv.finish_nodes, dim=N, device=dev, inputs=[h, damp, 1, self._x_prev, q, self._delta, self._count],
+                      outputs=[q, qd])
+
+    def _step_tape(self, state_in, state_out, control, dt):
+        """The fast path's passes out of place: every launch writes a buffer of this frame's slot."""
+        from .kernels import xpbd_misc as km
+        from .kernels import xpbd_solve as ksolve
+        from .kernels import xpbd_volumetric as kv
+
+        m, dev = self.model, self.model.device
+        S, I = self.substeps, self.iterations
+        h = dt / S
+        inv_h2 = 1.0 / (h * h)
+        N, SK, T = m.node_count, m.skin_count, m.tet_count
+        slot = self._slots[self.frame % len(self._slots)]
+        lo, hi = slot["lo"], slot["hi"]
+        caps = self._capsules(control)
+        # not differentiated: contact flags, the hand's bounding boxes (C > 0 outside them), zeroing
+        wp.launch(km.fill_float, dim=SK, device=dev, inputs=[0.0], outputs=[state_out.contact], record_tape=False)
+        if m.hand_count:
+            wp.launch(km.hand_bounds, dim=m.hand_count, device=dev, record_tape=False,
+                      inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness] + caps,
+                      outputs=[lo, hi])
+
+        def zero(p):
+            wp.launch(km.fill_vec3, dim=N, device=dev, outputs=[p["delta"]], record_tape=False)
+            wp.launch(km.fill_float, dim=N, device=dev, inputs=[0.0], outputs=[p["count"]], record_tape=False)
+
+        damp = max(0.0, 1.0 - self.damping * h)
+        tet_model = [m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.inv_mass, inv_h2]
+        q, qd = state_in.q, state_in.qd
+        for sub in range(S):
+            s0, s1 = sub / S, (sub + 1) / S
+            b = slot["sub"][sub]
+            wp.launch(kv.predict_nodes, dim=N, device=dev,
+                      inputs=[m.inv_mass, m.kinematic, m.gravity, h, s1, control.pin_target0, control.pin_target1, q, qd],
+                      outputs=[b["x_prev"], b["q0"]])
+            q, lam, acc, src = b["q0"], self._lam_zero, self._acc_zero, self._src_none
+            contact = [m.skin_scene, m.skin_nodes, m.skin_weights, m.inv_mass] + self._hand_model() + [lo, hi] + caps + [s1]
+            for it in range(I):
+                r = b["it"][it]
+                if self.method == "gauss_seidel":
+                    for k, (off, cnt) in enumerate(self._colours):
+                        q_next = r["q_col"][k]
+                        wp.launch(ksolve.copy_untouched, dim=N, device=dev, inputs=[self._touched[k], q], outputs=[q_next])
+                        wp.launch(kv.solve_tets_colour, dim=cnt, device=dev, inputs=[off, self._material] + tet_model + [q, lam],
+                                  outputs=[q_next, r["lam"]])
+                        q = q_next
+                else:
+                    p = r["jacobi"]
+                    zero(p)
+                    wp.launch(kv.solve_tets_jacobi, dim=T, device=dev, inputs=[self._material] + tet_model + [q, lam],
+                              outputs=[r["lam"], p["delta"], p["count"]])
+                    wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[0, q, p["delta"], p["count"]], outputs=[p["q"]])
+                    q = p["q"]
+                lam = r["lam"]
+                if m.hand_count:
+                    p = r["contact"]
+                    zero(p)
+                    wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, acc, src],
+                              outputs=[p["delta"], p["count"], p["acc"], p["src"]])
+                    wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[0, q, p["delta"], p["count"]], outputs=[p["q"]])
+                    q, acc, src = p["q"], p["acc"], p["src"]
+            last = sub == S - 1
+            q_end, qd_end = (state_out.q, state_out.qd) if last else (b["q_end"], b["qd_end"])
+            f = b["fric"]
+            zero(f)
+            if m.hand_count:
+                wp.launch(kv.friction_skin, dim=SK, device=dev,
+                          inputs=[m.skin_nodes, m.skin_weights, m.inv_mass, m.hand_capsule_start, m.hand_capsule_count,
+                                  m.hand_smooth, m.hand_mu_static, m.hand_mu_kinetic] + caps + [s0, s1],
+                          outputs=[b["x_prev"], q, acc, src, f["delta"], f["count"], state_out.contact])
+            wp.launch(kv.finish_nodes, dim=N, device=dev, inputs=[h, damp, 0, b["x_prev"], q, f["delta"], f["count"]],
+                      outputs=[q_end, qd_end])
+            q, qd = q_end, qd_end
+
+    def check(self, state):
+        """Raise :class:`SolverError` if any node position of ``state`` is NaN/inf (naming the first node)."""
+        from .kernels import xpbd_volumetric as kv
+
+        self._flag.zero_()
+        wp.launch(kv.flag_nonfinite, dim=self.model.node_count, device=self.model.device, inputs=[state.q],
+                  outputs=[self._flag], record_tape=False)
+        if int(self._flag.numpy()[0]):
+            q = state.q.numpy()
+            v = int(np.flatnonzero(~np.isfinite(q).all(axis=1))[0])
+            raise SolverError(f"non-finite node position after frame {self.frame - 1} (node {v}, scene "
+                              f"{v // self.model.scene_node_count}); check the hand capsules, pin targets and material "
+                              "(E, nu) for NaN/inf, or reduce dt")
