@@ -541,24 +541,14 @@ def build_reference(params: EpisodeParams, head, hand_model, *, frames: int, fps
             rots[f], transl[f] = _place(R_hand, c, wrist, p)
 
     # to the world: world = Rw canonical + tw; the hand turns about its wrist, so compose
-    hv, hj, ca, cb, cr = [], [], [], [], []
+    wrist = hand_model.forward64(None, hshape)[1][0]  # the wrist joint does not depend on the pose
     rot_world = np.empty((T, 3))
     trans_world = np.empty((T, 3))
     for f in range(T):
-        Rh = axis_angle_to_matrix(rots[f])
-        wrist = hand_model.forward64(poses[f], hshape)[1][0]
-        R = Rw[f] @ Rh
-        rw = matrix_to_axis_angle(R)
+        rot_world[f] = matrix_to_axis_angle(Rw[f] @ axis_angle_to_matrix(rots[f]))
         # canonical wrist position after posing: Rh (wrist - wrist) + wrist + transl = wrist + transl
-        wrist_world = Rw[f] @ (wrist + transl[f]) + tw[f]
-        trans_world[f] = wrist_world - wrist
-        rot_world[f] = rw
-        V, J, A, B, Rad = hand_model.forward64(poses[f], hshape, rw, trans_world[f])
-        hv.append(V)
-        hj.append(J)
-        ca.append(A)
-        cb.append(B)
-        cr.append(Rad)
+        trans_world[f] = Rw[f] @ (wrist + transl[f]) + tw[f] - wrist
+    hv, hj, ca, cb, cr = hand_model.forward64_batch(poses, hshape, rot_world, trans_world)
     f32 = lambda x: np.ascontiguousarray(np.asarray(x), np.float32)  # noqa: E731
     return Reference(
         head_canonical=f32(Vc), head_vertices=head_V, head_rotation=f32(rot), head_translation=f32(trans),
@@ -633,19 +623,17 @@ def _pinch(params, hand_model, hshape, Vc, N, head, b, poses, rots, transl):
 
         p0, p1 = mirror_pose(p0).astype(np.float64), mirror_pose(p1).astype(np.float64)
     blend = np.linspace(0.0, 1.0, 21)
-    gaps = []
-    for c in blend:
-        J = hand_model.forward64((1 - c) * p0 + c * p1, hshape)[1]
-        gaps.append(np.linalg.norm(J[_FINGER["index"]] - J[_FINGER["thumb"]]))
-    gaps = np.asarray(gaps)
+    J = hand_model.forward64_batch([(1 - c) * p0 + c * p1 for c in blend], hshape)[1]
+    gaps = np.array([np.linalg.norm(j[_FINGER["index"]] - j[_FINGER["thumb"]]) for j in J])  # 1-D norms, as per call
     order = np.argsort(gaps)
     wanted = width + 2.0 * (params.approach * (1.0 - b) - params.depth * b)
     axis = _unit(B - A)
     palm = np.array([0.0, -1.0, 0.0])  # palm normal of the hand frame (either side)
-    for f in range(len(b)):
-        c = float(np.interp(wanted[f], gaps[order], blend[order]))
+    blends = [float(np.interp(wanted[f], gaps[order], blend[order])) for f in range(len(b))]
+    frame_J = hand_model.forward64_batch([(1 - c) * p0 + c * p1 for c in blends], hshape)[1]
+    for f, c in enumerate(blends):
         pose = (1 - c) * p0 + c * p1
-        J = hand_model.forward64(pose, hshape)[1]
+        J = frame_J[f]
         tip_mid = 0.5 * (J[_FINGER["index"]] + J[_FINGER["thumb"]])
         local_axis = J[_FINGER["index"]] - J[_FINGER["thumb"]]
         local_in = tip_mid - J[0]  # wrist -> tips: points into the face

@@ -196,17 +196,35 @@ def crop_image(image, box, *, size: int = 224, interpolation: str = "bilinear", 
         if img.ndim == 3:
             fu, fv = fu[..., None], fv[..., None]
         ic0, ic1 = np.clip(i0, 0, W - 1), np.clip(i0 + 1, 0, W - 1)
-        rows0, rows1 = img[np.clip(j0, 0, H - 1)], img[np.clip(j0 + 1, 0, H - 1)]  # gather rows once
-        a, b = rows0[:, ic0].astype(np.float32), rows0[:, ic1].astype(np.float32)
-        c, d = rows1[:, ic0].astype(np.float32), rows1[:, ic1].astype(np.float32)
-        top = a + (b - a) * fu
-        out = top + ((c + (d - c) * fu) - top) * fv
+        jr0, jr1 = np.clip(j0, 0, H - 1), np.clip(j0 + 1, 0, H - 1)
+        # horizontal pass once per source row the crop reads (a zoomed crop reads each row many times),
+        # then the vertical pass: per crop pixel the same float32 operations as interpolating it alone
+        rows, inverse = np.unique(np.concatenate([jr0, jr1]), return_inverse=True)
+        src = img[rows]
+        a = np.take(src, ic0, axis=1).astype(np.float32)  # take keeps C order (src[:, ic0] would not)
+        across = np.take(src, ic1, axis=1).astype(np.float32)
+        across -= a
+        across *= fu
+        across += a  # a + (b - a) * fu per source row
+        top, bottom = np.take(across, inverse[:size], axis=0), np.take(across, inverse[size:], axis=0)
+        bottom -= top
+        bottom *= fv
+        out = np.add(top, bottom, out=top)
         if np.issubdtype(img.dtype, np.integer):
             info = np.iinfo(img.dtype)
-            out = out + 0.5 if info.min == 0 else np.floor(out + 0.5)  # casting truncates: round half up
-            out = np.clip(out, info.min, info.max)
+            if info.min == 0:  # casting truncates: round half up
+                out += 0.5
+            else:
+                out = np.floor(out + 0.5)
+            np.clip(out, info.min, info.max, out=out)
         out = out.astype(img.dtype)
-        inside = ((v >= -0.5) & (v < H - 0.5))[:, None] & ((u >= -0.5) & (u < W - 0.5))[None, :]
+        inside_v = (v >= -0.5) & (v < H - 0.5)
+        inside_u = (u >= -0.5) & (u < W - 0.5)
+        if not inside_v.all():
+            out[~inside_v] = fill
+        if not inside_u.all():
+            out[:, ~inside_u] = fill
+        return out
     else:
         raise SceneError(f"crop_image: interpolation {interpolation!r} is not 'bilinear' or 'nearest'")
     out = np.array(out)

@@ -215,3 +215,63 @@ def test_left_hand_reference(assets):
     pen = max(-capsule_distance(ref.head_vertices[k], ref.capsule_a[k], ref.capsule_b[k], ref.capsule_radius[k]).min()
               for k in range(FRAMES))
     assert 0.6 * p.depth < pen < 1.6 * p.depth + 1e-3, f"left hand penetration {pen * 1e3:.2f} mm for depth {p.depth * 1e3:.2f} mm"
+
+
+def _forward64_per_frame(m, pose, shape, rotation, translation):
+    """Oracle: HandModel.forward64 as it was before the batched rewrite (one einsum per frame)."""
+    from decafsim.assets.hand import KEYPOINT_SOURCE
+
+    pose, beta, rot, trans = m.check_parameters(pose, shape, rotation, translation)
+    J = m.joints_rest + np.einsum("jck,k->jc", m.joint_shapedirs, beta)
+    T = m.v_template + np.einsum("vck,k->vc", m.shapedirs, beta)
+    R_local = axis_angle_to_matrix(np.concatenate([rot[None], pose.reshape(15, 3)]))
+    if m.posedirs is not None:
+        T = T + np.einsum("vce,e->vc", m.posedirs, (R_local[1:] - np.eye(3)).reshape(-1))
+    R, t = np.zeros((16, 3, 3)), np.zeros((16, 3))
+    for j in range(16):
+        p = m.parents[j]
+        R[j], t[j] = (R_local[j], J[j]) if p < 0 else (R[p] @ R_local[j], t[p] + R[p] @ (J[j] - J[p]))
+    V = np.einsum("vj,jab,vb->va", m.weights, R, T) + m.weights @ (t - np.einsum("jab,jb->ja", R, J)) + trans
+    kp = np.array([t[s] + trans if s >= 0 else V[m.tip_vertex_ids[-1 - s]] for s in KEYPOINT_SOURCE])
+    r = m.capsule_radius + np.einsum("cek,k->ce", m.capsule_radius_shapedirs, beta)
+    a, b = kp[m.capsule_joint_pairs[:, 0]], kp[m.capsule_joint_pairs[:, 1]].copy()
+    tip = (m.capsule_joint_pairs[:, 1] > 0) & (m.capsule_joint_pairs[:, 1] % 4 == 0)
+    b[tip] -= (b[tip] - a[tip]) / np.linalg.norm(b[tip] - a[tip], axis=1, keepdims=True) * r[tip, 1:]
+    return V, kp, a, b, r
+
+
+def test_batched_hand_forward_is_bitwise_the_per_frame_einsum(assets):
+    """forward64_batch over T frames and forward64 equal the per-frame einsum oracle bit for bit (both
+    hands, and a MANO-like model with dense weights and pose correctives)."""
+    from dataclasses import replace
+
+    from decafsim.assets import default_hand
+    from decafsim.errors import ShapeError
+
+    rng = np.random.default_rng(7)
+    right = assets[1]
+    dense = replace(right, weights=rng.dirichlet(np.ones(16), size=right.vertex_count).astype(np.float32),
+                    posedirs=rng.normal(0.0, 1e-3, (right.vertex_count, 3, 135)).astype(np.float32), source="synthetic")
+    names = ("vertices", "joints", "capsule_a", "capsule_b", "capsule_radius")
+    for m in (right, default_hand("left"), dense):
+        T = 6
+        P, rot, tr = rng.normal(0.0, 0.5, (T, 45)), rng.normal(0.0, 1.0, (T, 3)), rng.normal(0.0, 0.1, (T, 3))
+        P[0], rot[0] = 0.0, 0.0  # the rest pose, identity rotation
+        beta = rng.normal(0.0, 1.0, 7)
+        batch = m.forward64_batch(P, beta, rot, tr)
+        for f in range(T):
+            want = _forward64_per_frame(m, P[f], beta, rot[f], tr[f])
+            single = m.forward64(P[f], beta, rot[f], tr[f])
+            for name, w, b, s in zip(names, want, batch, single):
+                assert b[f].tobytes() == w.tobytes() and s.tobytes() == w.tobytes(), (
+                    f"{m.source}/{m.side} frame {f} {name}: max |batch - oracle| {np.abs(b[f] - w).max():.3g}, "
+                    f"|single - oracle| {np.abs(s - w).max():.3g}")
+    for f in range(3):  # build_reference takes the wrist from the zero pose: it does not depend on the pose
+        wrist = right.forward64(rng.normal(0.0, 0.5, 45), beta, rng.normal(size=3))[1][0]
+        assert wrist.tobytes() == right.forward64(None, beta)[1][0].tobytes(), f"wrist {wrist} moved with the pose"
+    P = np.zeros((3, 45))
+    P[2, 4] = np.nan
+    with pytest.raises(ShapeError, match="frame 2"):
+        right.forward64_batch(P)
+    with pytest.raises(ShapeError, match=r"\[3, 3\]"):
+        right.forward64_batch(np.zeros((3, 45)), rotations=np.zeros((2, 3)))

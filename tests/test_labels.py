@@ -249,3 +249,45 @@ def test_frame_labeller_bad_input(device):
         lab.label(**kwargs)
     with pytest.raises(SceneError, match="must start with"):
         lab.label(face_landmarks=np.zeros((68, 3)), params={"jaw": np.zeros(3)}, **kwargs)
+
+
+def _crop_bilinear_oracle(img, box, size):
+    """Oracle: crop_image's bilinear path before the row-shared rewrite (four float32 gathers per pixel)."""
+    H, W = img.shape[:2]
+    grid = from_crop(np.stack([np.arange(size), np.arange(size)], axis=1), box, size=size)
+    u, v = grid[:, 0], grid[:, 1]
+    i0, j0 = np.floor(u).astype(np.intp), np.floor(v).astype(np.intp)
+    fu, fv = (u - i0).astype(np.float32)[None, :], (v - j0).astype(np.float32)[:, None]
+    if img.ndim == 3:
+        fu, fv = fu[..., None], fv[..., None]
+    ic0, ic1 = np.clip(i0, 0, W - 1), np.clip(i0 + 1, 0, W - 1)
+    rows0, rows1 = img[np.clip(j0, 0, H - 1)], img[np.clip(j0 + 1, 0, H - 1)]
+    a, b = rows0[:, ic0].astype(np.float32), rows0[:, ic1].astype(np.float32)
+    c, d = rows1[:, ic0].astype(np.float32), rows1[:, ic1].astype(np.float32)
+    top = a + (b - a) * fu
+    out = top + ((c + (d - c) * fu) - top) * fv
+    if np.issubdtype(img.dtype, np.integer):
+        info = np.iinfo(img.dtype)
+        out = np.clip(out + 0.5 if info.min == 0 else np.floor(out + 0.5), info.min, info.max)
+    out = out.astype(img.dtype)
+    out[~(((v >= -0.5) & (v < H - 0.5))[:, None] & ((u >= -0.5) & (u < W - 0.5))[None, :])] = 0
+    return out
+
+
+def test_bilinear_crop_is_bitwise_the_per_pixel_oracle():
+    """The row-shared bilinear crop equals the per-pixel oracle bit for bit: zoom in and out, boxes past the
+    image edges, uint8 / int16 / float32, with and without channels."""
+    rng = np.random.default_rng(11)
+    for trial in range(60):
+        H, W = (int(x) for x in rng.integers(8, 120, 2))
+        dtype = (np.uint8, np.int16, np.float32)[trial % 3]
+        shape = (H, W) if trial % 2 else (H, W, 3)
+        img = rng.uniform(-300.0 if dtype == np.int16 else 0.0, 255.0, shape).astype(dtype)
+        x1, y1 = rng.uniform(-40.0, 100.0, 2)
+        side = rng.uniform(2.0, 250.0)
+        box = np.array([x1, y1, x1 + side, y1 + side], np.float32)
+        size = int(rng.integers(8, 130))
+        got, want = crop_image(img, box, size=size), _crop_bilinear_oracle(img, box, size)
+        assert got.dtype == want.dtype and got.shape == want.shape, f"trial {trial}: {got.dtype}{got.shape} vs {want.dtype}{want.shape}"
+        diff = np.abs(got.astype(np.float64) - want).max()
+        assert got.tobytes() == want.tobytes(), f"trial {trial} ({dtype.__name__}, {shape}, box {box}, size {size}): max diff {diff}"

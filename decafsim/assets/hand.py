@@ -111,6 +111,7 @@ class HandModel:
     side: str = "right"
     source: str = "embedded"
     _chain: np.ndarray = field(default=None, init=False, repr=False)
+    _skin_plan: list = field(default=None, init=False, repr=False)
 
     def __post_init__(self):
         src = self.source
@@ -241,32 +242,107 @@ class HandModel:
     def forward64(self, pose=None, shape=None, rotation=None, translation=None):
         """:meth:`forward` in float64: (vertices, joints, capsule_a, capsule_b, capsule_radius)."""
         pose, beta, rot, trans = self.check_parameters(pose, shape, rotation, translation)
+        return tuple(x[0] for x in self._forward64(pose[None], beta, rot[None], trans[None]))
+
+    def forward64_batch(self, poses, shape=None, rotations=None, translations=None):
+        """:meth:`forward64` of T frames sharing one shape, in one pass; bitwise equal to T calls.
+
+        Args:
+            poses: axis-angle [rad], [T, 45] (or [T, 15, 3]).
+            shape: shape coefficients [<= shape_count] (zero-padded); default zeros.
+            rotations: global axis-angle about the wrist [rad], [T, 3]; translations: [m], [T, 3];
+                None means zeros.
+
+        Returns:
+            (vertices [T, V, 3], joints [T, 21, 3], capsule_a [T, C, 3], capsule_b [T, C, 3],
+            capsule_radius [T, C, 2]), float64.
+
+        Raises:
+            ShapeError: wrong lengths or non-finite values (the message names the frame).
+        """
+        P = np.asarray(poses, np.float64)
+        T = len(P) if P.ndim >= 2 else -1
+        if T < 0 or P[0].size != 45:
+            raise ShapeError(f"HandModel.forward64_batch: poses have shape {list(P.shape)}, expected [T, 45] or [T, 15, 3]")
+        rots, transl = (np.zeros((T, 3)) if x is None else np.asarray(x, np.float64) for x in (rotations, translations))
+        if rots.shape != (T, 3) or transl.shape != (T, 3):
+            raise ShapeError(f"HandModel.forward64_batch: rotations {list(rots.shape)} and translations {list(transl.shape)} "
+                             f"must be [{T}, 3] like the poses")
+        beta = self.check_parameters(shape=shape)[1]
+        for f in range(T):
+            try:
+                self.check_parameters(P[f], None, rots[f], transl[f])
+            except ShapeError as e:
+                raise ShapeError(f"frame {f}: {e}") from None
+        return self._forward64(P.reshape(T, 45), beta, rots, transl)
+
+    def _forward64(self, pose, beta, rot, trans):
+        """Validated pose [T, 45], beta [shape_count], rot / trans [T, 3] -> forward64 per frame, stacked.
+
+        Per frame the same floating-point operations as one frame alone: frame-independent terms are
+        computed once, small per-joint products are stacked matmuls (one BLAS call per frame, as
+        before) or per-frame einsums, and the skinning sum is :meth:`_skin`.
+        """
+        T = len(pose)
         J = self.joints_rest + np.einsum("jck,k->jc", self.joint_shapedirs, beta)
-        T = self.v_template + np.einsum("vck,k->vc", self.shapedirs, beta)
-        R_local = axis_angle_to_matrix(np.concatenate([rot[None], pose.reshape(15, 3)]))
+        Tv = self.v_template + np.einsum("vck,k->vc", self.shapedirs, beta)
+        R_local = axis_angle_to_matrix(np.concatenate([rot[:, None], pose.reshape(T, 15, 3)], axis=1))
         if self.posedirs is not None:
-            T = T + np.einsum("vce,e->vc", self.posedirs, (R_local[1:] - np.eye(3)).reshape(-1))
-        R = np.zeros((16, 3, 3))
-        t = np.zeros((16, 3))
+            Tv = np.stack([Tv + np.einsum("vce,e->vc", self.posedirs, (R_local[f, 1:] - np.eye(3)).reshape(-1)) for f in range(T)])
+        R = np.zeros((T, 16, 3, 3))
+        t = np.zeros((T, 16, 3))
         for j in range(16):
             p = self.parents[j]
             if p < 0:
-                R[j], t[j] = R_local[j], J[j]
+                R[:, j], t[:, j] = R_local[:, j], J[j]
             else:
-                R[j] = R[p] @ R_local[j]
-                t[j] = t[p] + R[p] @ (J[j] - J[p])
-        skin_t = t - np.einsum("jab,jb->ja", R, J)
-        V = np.einsum("vj,jab,vb->va", self.weights, R, T) + self.weights @ skin_t + trans
-        keypoints = np.zeros((21, 3))
+                R[:, j] = R[:, p] @ R_local[:, j]
+                t[:, j] = t[:, p] + R[:, p] @ (J[j] - J[p])
+        skin_t = np.stack([t[f] - np.einsum("jab,jb->ja", R[f], J) for f in range(T)])
+        V = self._skin(R, Tv) + self.weights @ skin_t + trans[:, None]
+        keypoints = np.zeros((T, 21, 3))
         for k, s in enumerate(KEYPOINT_SOURCE):
-            keypoints[k] = t[s] + trans if s >= 0 else V[self.tip_vertex_ids[-1 - s]]
+            keypoints[:, k] = t[:, s] + trans if s >= 0 else V[:, self.tip_vertex_ids[-1 - s]]
         r = self.capsule_radius + np.einsum("cek,k->ce", self.capsule_radius_shapedirs, beta)
-        a = keypoints[self.capsule_joint_pairs[:, 0]]
-        b = keypoints[self.capsule_joint_pairs[:, 1]].copy()
+        a = keypoints[:, self.capsule_joint_pairs[:, 0]]
+        b = keypoints[:, self.capsule_joint_pairs[:, 1]].copy()
         tip = (self.capsule_joint_pairs[:, 1] > 0) & (self.capsule_joint_pairs[:, 1] % 4 == 0)
-        axis = b[tip] - a[tip]
-        b[tip] -= axis / np.linalg.norm(axis, axis=1, keepdims=True) * r[tip, 1:]
-        return V, keypoints, a, b, r
+        axis = b[:, tip] - a[:, tip]
+        b[:, tip] -= axis / np.linalg.norm(axis, axis=-1, keepdims=True) * r[tip, 1:]
+        return V, keypoints, a, b, np.repeat(r[None], T, axis=0)
+
+    def _skin(self, R, Tv):
+        """Linear blend skinning sum_j w_vj R_j T_v [T, V, 3] of joint rotations R [T, 16, 3, 3] and
+        rest-pose vertices Tv [V, 3] or [T, V, 3].
+
+        Bitwise equal to ``np.einsum("vj,jab,vb->va", weights, R[f], Tv)`` per frame: that einsum adds,
+        for every joint j in increasing order, s_j = sum_b (w_vj R_jab) T_vb (b = 0, 1, 2) to the
+        output; joints with w_vj = 0 add exactly +0, so only the <= 5 joints of each vertex are visited.
+        """
+        if self._skin_plan is None:
+            order = np.argsort(self.weights == 0, axis=1, kind="stable")  # nonzero joints first, ascending
+            count = (self.weights != 0).sum(axis=1)
+            plan = []
+            for k in range(int(count.max(initial=0))):
+                verts = np.flatnonzero(count > k)
+                joints = order[verts, k]
+                plan.append((None if len(verts) == len(count) else verts, joints, self.weights[verts, joints].astype(np.float64)))
+            self._skin_plan = plan
+        T = len(R)
+        Rt = np.ascontiguousarray(np.swapaxes(R, 2, 3))  # [T, 16, b, a]
+        out = np.zeros((T, self.vertex_count, 3))
+        for verts, joints, w in self._skin_plan:
+            wR = np.take(Rt, joints, axis=1)
+            wR *= w[None, :, None, None]
+            X = Tv if verts is None else Tv[..., verts, :]
+            s = wR[:, :, 0] * X[..., 0:1]
+            s += wR[:, :, 1] * X[..., 1:2]
+            s += wR[:, :, 2] * X[..., 2:3]
+            if verts is None:
+                out += s
+            else:
+                out[:, verts] += s
+        return out
 
     def mirrored(self) -> "HandModel":
         """The other hand by reflection x -> -x (faces reversed so they stay outward).
