@@ -98,7 +98,7 @@ def content_digest(labels: dict, images: dict) -> str:
         for name in sorted(group):
             a = np.ascontiguousarray(group[name])
             h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-            h.update(a.tobytes())
+            h.update(a.reshape(-1).view(np.uint8))  # the array's bytes, without the copy tobytes() makes
     return h.hexdigest()
 
 
@@ -271,20 +271,15 @@ class EpisodeRunner:
         labeller = FrameLabeller(camera, head_vertices=rest_w[0], head_faces=h.F, hand_vertices=ref.hand_vertices[0],
                                  hand_faces=self.hand.faces, face_landmark_indices=h.landmarks, crop_size=c.crop_size,
                                  head_albedo=params.skin_albedo, hand_albedo=params.hand_albedo, device=self.device)
-        expression = self._expression(params)
-        frames_l, frames_i = [], []
-        for f in range(ref.frame_count):
-            fp = {"head_shape": params.head_shape, "head_expression": expression, "head_jaw": params.jaw,
-                  "head_rotation": ref.head_rotation[f], "head_translation": ref.head_translation[f],
-                  "hand_pose": ref.hand_pose[f], "hand_shape": ref.hand_shape, "hand_rotation": ref.hand_rotation[f],
-                  "hand_translation": ref.hand_translation[f], "hand_reference_depth": [ref.depth[f]]}
-            labels, images = labeller.label(head_vertices=deformed_w[f], head_rest=rest_w[f], hand_vertices=ref.hand_vertices[f],
-                                            hand_joints=ref.hand_joints[f], head_rotation=R[f], light=light, params=fp)
-            frames_l.append(labels)
-            frames_i.append(images)
-        labels = {k: np.stack([fl[k] for fl in frames_l]) for k in frames_l[0]}
+        T = ref.frame_count
+        each = lambda x: np.broadcast_to(np.asarray(x, np.float32), (T,) + np.shape(x))  # noqa: E731  same every frame
+        fp = {"head_shape": each(params.head_shape), "head_expression": each(self._expression(params)),
+              "head_jaw": each(params.jaw), "head_rotation": ref.head_rotation, "head_translation": ref.head_translation,
+              "hand_pose": ref.hand_pose, "hand_shape": each(ref.hand_shape), "hand_rotation": ref.hand_rotation,
+              "hand_translation": ref.hand_translation, "hand_reference_depth": ref.depth[:, None]}
+        labels, images = labeller.label_frames(head_vertices=deformed_w, head_rest=rest_w, hand_vertices=ref.hand_vertices,
+                                               hand_joints=ref.hand_joints, head_rotation=R, light=light, params=fp)
         labels.update(labeller.static_labels())
-        images = {k: np.stack([fi[k] for fi in frames_i]) for k in frames_i[0]}
         labels = {k: _schema_cast(k, v) for k, v in labels.items()}
         out_meta = {"params": params.to_dict(), "action": params.action, "expression": params.expression,
                     "target_vertex": ref.target_vertex, "sim": c.to_dict(), "device": str(self.device),

@@ -92,18 +92,24 @@ def visibility(uv, z, depth, *, tolerance: float) -> np.ndarray:
         depth: rendered depth [m], float [H, W], 0 = background.
         tolerance: how far behind the rendered surface [m] a point still counts as visible.
     """
-    depth = np.asarray(depth)
-    H, W = depth.shape
+    uv = np.asarray(uv, np.float64)
+    return _visible(uv.reshape((1,) + uv.shape), np.asarray(z).reshape((1,) + np.shape(z)), np.asarray(depth)[None],
+                    tolerance=tolerance)[0]
+
+
+def _visible(uv, z, depth, *, tolerance):
+    """:func:`visibility` of T frames: uv [T, K, 2], z [T, K], depth [T, H, W] -> bool [T, K]."""
+    H, W = depth.shape[1:]
     ok = in_image(uv, z, width=W, height=H)
     out = np.zeros(ok.shape, bool)
-    idx = np.flatnonzero(ok.reshape(-1))
-    if len(idx):
-        uvf = np.asarray(uv, np.float64).reshape(-1, 2)[idx]
+    t, k = np.nonzero(ok.reshape(len(ok), -1))
+    if len(t):
+        uvf = uv.reshape(len(uv), -1, 2)[t, k]
         i = np.clip(np.floor(uvf[:, 0] + 0.5).astype(int), 0, W - 1)
         j = np.clip(np.floor(uvf[:, 1] + 0.5).astype(int), 0, H - 1)
-        d = depth[j, i]
-        zf = np.asarray(z, np.float64).reshape(-1)[idx]
-        out.reshape(-1)[idx] = (d <= 0) | (zf <= d + tolerance)
+        d = depth[t, j, i]
+        zf = np.asarray(z, np.float64).reshape(len(uv), -1)[t, k]
+        out.reshape(len(out), -1)[t, k] = (d <= 0) | (zf <= d + tolerance)
     return out
 
 
@@ -112,16 +118,19 @@ def bounding_box(uv, z, *, width: int, height: int) -> np.ndarray:
 
     Returns [-1, -1, -1, -1] when their box does not overlap the image (or all are behind the camera).
     """
-    uv = np.asarray(uv, np.float64).reshape(-1, 2)
-    front = np.asarray(z).reshape(-1) > 0
-    if not front.any():
-        return NO_BOX.copy()
-    p = uv[front]
-    if np.any(p.max(axis=0) < 0.0) or np.any(p.min(axis=0) > [width - 1, height - 1]):
-        return NO_BOX.copy()
-    lo = np.clip(p.min(axis=0), 0.0, [width - 1, height - 1])
-    hi = np.clip(p.max(axis=0), 0.0, [width - 1, height - 1])
-    return np.array([lo[0], lo[1], hi[0], hi[1]], np.float32)
+    return _boxes(np.asarray(uv, np.float64).reshape(1, -1, 2), np.asarray(z).reshape(1, -1), width=width, height=height)[0]
+
+
+def _boxes(uv, z, *, width, height):
+    """:func:`bounding_box` of T frames: uv [T, N, 2], z [T, N] -> float32 [T, 4] (min / max are exact in any order)."""
+    front = z > 0
+    lim = np.array([width - 1, height - 1], np.float64)
+    lo = np.where(front[..., None], uv, np.inf).min(axis=1)
+    hi = np.where(front[..., None], uv, -np.inf).max(axis=1)
+    none = ~front.any(axis=1) | (hi < 0.0).any(axis=1) | (lo > lim).any(axis=1)
+    out = np.concatenate([np.clip(lo, 0.0, lim), np.clip(hi, 0.0, lim)], axis=1).astype(np.float32)
+    out[none] = NO_BOX
+    return out
 
 
 def square_crop_box(box, *, margin: float = 0.2, min_side: float = 8.0) -> np.ndarray:
@@ -133,11 +142,18 @@ def square_crop_box(box, *, margin: float = 0.2, min_side: float = 8.0) -> np.nd
     b = np.asarray(box, np.float64)
     if b.shape != (4,):
         raise ShapeError(f"square_crop_box: box has shape {b.shape}, expected [4]")
-    if np.all(b == -1):
-        return NO_BOX.copy()
-    c = 0.5 * (b[:2] + b[2:])
-    side = max(float(max(b[2] - b[0], b[3] - b[1])) * (1.0 + 2.0 * margin), min_side)
-    return np.array([c[0] - side / 2, c[1] - side / 2, c[0] + side / 2, c[1] + side / 2], np.float32)
+    return _square_boxes(b[None], margin=margin, min_side=min_side)[0]
+
+
+def _square_boxes(b, *, margin, min_side):
+    """:func:`square_crop_box` of T boxes [T, 4] -> float32 [T, 4]."""
+    b = np.asarray(b, np.float64)
+    c = 0.5 * (b[:, :2] + b[:, 2:])
+    side = np.maximum(np.maximum(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]) * (1.0 + 2.0 * margin), float(min_side))
+    half = (side / 2)[:, None]
+    out = np.concatenate([c - half, c + half], axis=1).astype(np.float32)
+    out[np.all(b == -1, axis=1)] = NO_BOX
+    return out
 
 
 def _crop_scale(box, size):
@@ -193,16 +209,16 @@ def crop_image(image, box, *, size: int = 224, interpolation: str = "bilinear", 
         j0 = np.floor(v).astype(np.intp)
         fu = (u - i0).astype(np.float32)[None, :]
         fv = (v - j0).astype(np.float32)[:, None]
-        if img.ndim == 3:
-            fu, fv = fu[..., None], fv[..., None]
+        if img.ndim == 3:  # fu repeated per channel: a broadcast along the innermost axis is slow
+            fu, fv = np.repeat(fu[..., None], img.shape[2], axis=2), fv[..., None]
         ic0, ic1 = np.clip(i0, 0, W - 1), np.clip(i0 + 1, 0, W - 1)
         jr0, jr1 = np.clip(j0, 0, H - 1), np.clip(j0 + 1, 0, H - 1)
         # horizontal pass once per source row the crop reads (a zoomed crop reads each row many times),
         # then the vertical pass: per crop pixel the same float32 operations as interpolating it alone
         rows, inverse = np.unique(np.concatenate([jr0, jr1]), return_inverse=True)
-        src = img[rows]
-        a = np.take(src, ic0, axis=1).astype(np.float32)  # take keeps C order (src[:, ic0] would not)
-        across = np.take(src, ic1, axis=1).astype(np.float32)
+        src = img[rows].astype(np.float32)
+        a = np.take(src, ic0, axis=1)  # take keeps C order (src[:, ic0] would not)
+        across = np.take(src, ic1, axis=1)
         across -= a
         across *= fu
         across += a  # a + (b - a) * fu per source row
@@ -252,18 +268,20 @@ def mesh_signed_distance(points, vertices, faces, *, search_radius: float = 0.05
 
 
 def canonical_displacement(deformed, rest, rotation) -> np.ndarray:
-    """Displacement in the canonical head frame [m], float32 [V, 3]: ``R^T (deformed - rest)``.
+    """Displacement in the canonical head frame [m], float32 [..., V, 3]: ``R^T (deformed - rest)``.
 
     Args:
-        deformed, rest: head vertices in the world frame [m], [V, 3].
-        rotation: the head's global rotation, axis-angle [3] (radians) or a matrix [3, 3].
+        deformed, rest: head vertices in the world frame [m], [V, 3] (or T frames [T, V, 3]).
+        rotation: the head's global rotation, axis-angle [3] (radians) or a matrix [3, 3]
+            (T frames: [T, 3] or [T, 3, 3]).
     """
     from .assets.head_model import axis_angle_to_matrix
 
+    D = np.asarray(deformed, np.float64) - np.asarray(rest, np.float64)
+    lead = D.shape[:-2]
     R = np.asarray(rotation, np.float64)
-    R = axis_angle_to_matrix(R.reshape(3)) if R.shape != (3, 3) else R
-    return ((np.asarray(deformed, np.float64) - np.asarray(rest, np.float64)) @ R).astype(np.float32)
-
+    R = axis_angle_to_matrix(R.reshape(lead + (3,))) if R.shape != lead + (3, 3) else R
+    return (D @ R).astype(np.float32)  # T frames: one stacked matmul, per frame the same BLAS call
 
 
 class FrameLabeller:
@@ -326,6 +344,8 @@ class FrameLabeller:
         return out
 
     def _contacts(self):
+        """Signed distances of the current meshes' vertices (head to hand, hand to head) [m]; views that the
+        next call overwrites (on CPU)."""
         from .kernels import raycast
 
         head, hand = self.renderer.meshes
@@ -334,7 +354,7 @@ class FrameLabeller:
                   outputs=[self._head_distance], device=self.device)
         wp.launch(raycast.signed_distance_to_mesh, dim=hand_pts.shape[0], inputs=[head.id, self.search_radius, 2.0, 0.5, hand_pts],
                   outputs=[self._hand_distance], device=self.device)
-        return self._head_distance.numpy().copy(), self._hand_distance.numpy().copy()
+        return self._head_distance.numpy(), self._hand_distance.numpy()
 
     def label(self, *, head_vertices, head_rest, hand_vertices, hand_joints, head_rotation, face_landmarks=None,
               light=None, camera: Camera | None = None, params: dict | None = None):
@@ -343,7 +363,7 @@ class FrameLabeller:
         Args:
             head_vertices: deformed (simulated) head [m], [Vh, 3]; head_rest: undeformed head [m], [Vh, 3].
             hand_vertices: hand surface [m], [Vk, 3]; hand_joints: 21 hand joints [m], [21, 3].
-            head_rotation: global head rotation, axis-angle [3] (for the canonical displacement).
+            head_rotation: global head rotation, axis-angle [3] or a matrix [3, 3] (for the canonical displacement).
             face_landmarks: 68 landmark positions [m] [68, 3]; default the deformed head's
                 ``face_landmark_indices`` vertices.
             light: :class:`decafsim.render.Light`; camera: this frame's camera (default the labeller's).
@@ -353,61 +373,107 @@ class FrameLabeller:
         Returns:
             (labels, images): dicts of numpy arrays of this frame, keys and shapes as in docs/dataset.md.
         """
+        from .assets.head_model import axis_angle_to_matrix
+
+        R = np.asarray(head_rotation, np.float64)
+        R = axis_angle_to_matrix(R.reshape(3)) if R.shape != (3, 3) else R
+        one = lambda x: None if x is None else np.asarray(x)[None]  # noqa: E731
+        labels, images = self.label_frames(
+            head_vertices=one(head_vertices), head_rest=one(head_rest), hand_vertices=one(hand_vertices),
+            hand_joints=one(hand_joints), head_rotation=R[None], face_landmarks=one(face_landmarks), light=light,
+            camera=camera, params={k: one(v) for k, v in (params or {}).items()})
+        return {k: v[0] for k, v in labels.items()}, {k: v[0] for k, v in images.items()}
+
+    def label_frames(self, *, head_vertices, head_rest, hand_vertices, hand_joints, head_rotation, face_landmarks=None,
+                     light=None, camera: Camera | None = None, params: dict | None = None):
+        """:meth:`label` of T frames seen by one camera under one light: per frame the same arrays, stacked.
+
+        Renders and queries contacts frame by frame; projections, boxes, visibility and displacements
+        are computed for all frames at once (per frame bitwise equal to :meth:`label`).
+
+        Args:
+            head_vertices, head_rest: [T, Vh, 3] [m]; hand_vertices: [T, Vk, 3]; hand_joints: [T, 21, 3];
+            head_rotation: [T, 3] axis-angle or [T, 3, 3]; face_landmarks: [T, 68, 3] or None;
+            params: name -> [T, ...] (see :meth:`label`); light, camera: as in :meth:`label`.
+
+        Returns:
+            (labels, images): dicts of numpy arrays [T, ...], keys as in docs/dataset.md.
+
+        Raises:
+            ShapeError: arrays without the same leading frame count T >= 1 or with the wrong vertex counts.
+            SceneError: no landmarks (see :meth:`label`), a parameter name without ``head_`` / ``hand_``.
+        """
         from .render import Light
 
         camera = self.camera if camera is None else camera
         light = Light() if light is None else light
-        head_vertices = np.asarray(head_vertices, np.float32)
-        hand_vertices = np.asarray(hand_vertices, np.float32)
-        out = self.renderer.render([head_vertices, hand_vertices], camera=camera, light=light)
-        rgb, depth, mask = out.numpy()
-        head_distance, hand_distance = self._contacts()
+        hv = np.array(head_vertices, np.float32)  # copies: the labels never alias the caller's arrays
+        kv = np.array(hand_vertices, np.float32)
+        rest = np.asarray(head_rest)
+        kj = np.array(hand_joints, np.float32)
+        T = len(hv) if hv.ndim == 3 else 0
+        for name, a, n in (("head_vertices", hv, self.head_vertex_count), ("head_rest", rest, self.head_vertex_count),
+                           ("hand_vertices", kv, self.hand_vertex_count), ("hand_joints", kj, None)):
+            if a.ndim != 3 or a.shape[0] != T or T < 1 or a.shape[2] != 3 or (n is not None and a.shape[1] != n):
+                raise ShapeError(f"FrameLabeller.label_frames: {name} has shape {list(a.shape)}, expected "
+                                 f"[T >= 1, {n if n is not None else 'K'}, 3] with the T of head_vertices ({T})")
         if face_landmarks is None:
             if self.face_landmark_indices is None:
                 raise SceneError("FrameLabeller.label: pass face_landmarks or build the labeller with face_landmark_indices")
-            face_landmarks = head_vertices[self.face_landmark_indices]
-        face_landmarks = np.asarray(face_landmarks, np.float32)
-        hand_joints = np.asarray(hand_joints, np.float32)
-        W, H = int(camera.width), int(camera.height)
+            face_landmarks = hv[:, self.face_landmark_indices]
+        fl = np.array(face_landmarks, np.float32)
+        W, H, size = int(camera.width), int(camera.height), self.crop_size
         labels = {
-            "head_vertices": head_vertices.copy(),
-            "head_rest": np.asarray(head_rest, np.float32).copy(),
-            "head_displacement": canonical_displacement(head_vertices, head_rest, head_rotation),
-            "hand_vertices": hand_vertices.copy(),
-            "head_signed_distance": head_distance,
-            "hand_signed_distance": hand_distance,
-            "head_contact": head_distance <= self.contact_threshold,
-            "hand_contact": hand_distance <= self.contact_threshold,
-            "face_joints3d": face_landmarks,
-            "hand_joints3d": hand_joints,
-            "camera_K": np.asarray(camera.K, np.float64).copy(),
-            "camera_world_to_camera": np.asarray(camera.world_to_camera, np.float64).copy(),
-            "light_direction": np.asarray(light.direction, np.float32),
-            "light_color": np.asarray(light.color, np.float32),
-            "light_ambient": np.asarray(light.ambient, np.float32),
+            "head_vertices": hv,
+            "head_rest": np.array(rest, np.float32),
+            "head_displacement": canonical_displacement(hv, rest, head_rotation),
+            "hand_vertices": kv,
+            "head_signed_distance": np.empty((T, self.head_vertex_count), np.float32),
+            "hand_signed_distance": np.empty((T, self.hand_vertex_count), np.float32),
+            "face_joints3d": fl,
+            "hand_joints3d": kj,
+            "camera_K": np.repeat(np.asarray(camera.K, np.float64)[None], T, axis=0),
+            "camera_world_to_camera": np.repeat(np.asarray(camera.world_to_camera, np.float64)[None], T, axis=0),
+            "light_direction": np.repeat(np.asarray(light.direction, np.float32)[None], T, axis=0),
+            "light_color": np.repeat(np.asarray(light.color, np.float32)[None], T, axis=0),
+            "light_ambient": np.repeat(np.asarray(light.ambient, np.float32)[None], T, axis=0),
         }
-        images = {"rgb": rgb, "depth": depth, "mask": mask}
-        for part, joints, verts, tol in (("face", face_landmarks, head_vertices, self.face_tolerance),
-                                         ("hand", hand_joints, hand_vertices, self.hand_tolerance)):
-            uv, z = project(joints, camera)
+        images = {"rgb": np.empty((T, H, W, 3), np.uint8), "depth": np.empty((T, H, W), np.float32),
+                  "mask": np.empty((T, H, W), np.uint8)}
+        parts = (("face", fl, hv, self.face_tolerance), ("hand", kj, kv, self.hand_tolerance))
+        projected = {}
+        for part, joints, verts, _ in parts:
+            projected[part] = project(joints, camera)
+            box = _boxes(*project(verts, camera), width=W, height=H)
+            labels[f"{part}_bbox"], labels[f"{part}_crop_box"] = box, _square_boxes(box, margin=self.crop_margin, min_side=8.0)
+            images[f"{part}_crop"] = np.zeros((T, size, size, 3), np.uint8)
+        for f in range(T):
+            out = self.renderer.render([hv[f], kv[f]], camera=camera, light=light)
+            for name, a in zip(("rgb", "depth", "mask"), out.numpy(copy=False)):
+                images[name][f] = a
+            labels["head_signed_distance"][f], labels["hand_signed_distance"][f] = self._contacts()
+            for part, *_ in parts:
+                crop_box = labels[f"{part}_crop_box"][f]
+                if np.all(crop_box == -1):
+                    continue
+                if self.crop_mode == "render":
+                    cam = crop_camera(camera, crop_box, size=size)
+                    images[f"{part}_crop"][f] = self.renderer.render(camera=cam, light=light).numpy(copy=False)[0]
+                else:
+                    images[f"{part}_crop"][f] = crop_image(images["rgb"][f], crop_box, size=size)
+        labels["head_contact"] = labels["head_signed_distance"] <= self.contact_threshold
+        labels["hand_contact"] = labels["hand_signed_distance"] <= self.contact_threshold
+        for part, _, _, tol in parts:
+            uv, z = projected[part]
             labels[f"{part}_keypoints2d"] = uv.astype(np.float32)
-            labels[f"{part}_keypoints_visible"] = visibility(uv, z, depth, tolerance=tol)
-            vuv, vz = project(verts, camera)
-            box = bounding_box(vuv, vz, width=W, height=H)
-            crop_box = square_crop_box(box, margin=self.crop_margin)
-            labels[f"{part}_bbox"] = box
-            labels[f"{part}_crop_box"] = crop_box
-            size = self.crop_size
-            if np.all(crop_box == -1):
-                images[f"{part}_crop"] = np.zeros((size, size, 3), np.uint8)
-            elif self.crop_mode == "render":
-                cam = crop_camera(camera, crop_box, size=size)
-                images[f"{part}_crop"] = self.renderer.render(camera=cam, light=light).numpy()[0]
-            else:
-                images[f"{part}_crop"] = crop_image(rgb, crop_box, size=size)
+            labels[f"{part}_keypoints_visible"] = _visible(uv, z, images["depth"], tolerance=tol)
         for name, value in (params or {}).items():
-            part, _, rest = name.partition("_")
-            if part not in ("head", "hand") or not rest:
+            part, _, rest_name = name.partition("_")
+            if part not in ("head", "hand") or not rest_name:
                 raise SceneError(f"FrameLabeller.label: parameter {name!r} must start with 'head_' or 'hand_'")
-            labels[f"{part}_param_{rest}"] = np.asarray(value, np.float32).reshape(-1)
-        return labels, images
+            labels[f"{part}_param_{rest_name}"] = np.ascontiguousarray(np.asarray(value, np.float32).reshape(T, -1))
+        first = ("head_vertices", "head_rest", "head_displacement", "hand_vertices", "head_signed_distance",
+                 "hand_signed_distance", "head_contact", "hand_contact", "face_joints3d", "hand_joints3d", "camera_K",
+                 "camera_world_to_camera", "light_direction", "light_color", "light_ambient")
+        per_part = [f"{p}_{k}" for p, *_ in parts for k in ("keypoints2d", "keypoints_visible", "bbox", "crop_box")]
+        return {k: labels.pop(k) for k in first + tuple(per_part)} | labels, images  # keys in the schema's order

@@ -291,3 +291,89 @@ def test_bilinear_crop_is_bitwise_the_per_pixel_oracle():
         assert got.dtype == want.dtype and got.shape == want.shape, f"trial {trial}: {got.dtype}{got.shape} vs {want.dtype}{want.shape}"
         diff = np.abs(got.astype(np.float64) - want).max()
         assert got.tobytes() == want.tobytes(), f"trial {trial} ({dtype.__name__}, {shape}, box {box}, size {size}): max diff {diff}"
+
+
+def _box_oracle(uv, z, W, H):
+    """Oracle: bounding_box before the batched rewrite (one frame, boolean selection, python branches)."""
+    front = z > 0
+    if not front.any():
+        return np.full(4, -1.0, np.float32)
+    p = uv[front]
+    if np.any(p.max(axis=0) < 0.0) or np.any(p.min(axis=0) > [W - 1, H - 1]):
+        return np.full(4, -1.0, np.float32)
+    lo, hi = np.clip(p.min(axis=0), 0.0, [W - 1, H - 1]), np.clip(p.max(axis=0), 0.0, [W - 1, H - 1])
+    return np.array([lo[0], lo[1], hi[0], hi[1]], np.float32)
+
+
+def _square_oracle(b, margin):
+    b = np.asarray(b, np.float64)
+    if np.all(b == -1):
+        return np.full(4, -1.0, np.float32)
+    c = 0.5 * (b[:2] + b[2:])
+    side = max(float(max(b[2] - b[0], b[3] - b[1])) * (1.0 + 2.0 * margin), 8.0)
+    return np.array([c[0] - side / 2, c[1] - side / 2, c[0] + side / 2, c[1] + side / 2], np.float32)
+
+
+def _visibility_oracle(uv, z, depth, tol):
+    H, W = depth.shape
+    ok = in_image(uv, z, width=W, height=H)
+    out = np.zeros(ok.shape, bool)
+    for k in np.flatnonzero(ok):
+        i = min(max(int(np.floor(uv[k, 0] + 0.5)), 0), W - 1)
+        j = min(max(int(np.floor(uv[k, 1] + 0.5)), 0), H - 1)
+        out[k] = depth[j, i] <= 0 or z[k] <= depth[j, i] + np.float32(tol)
+    return out
+
+
+def test_batched_boxes_and_visibility_equal_the_per_frame_oracles():
+    """bounding_box, square_crop_box and visibility (one frame through the batched helpers) equal the old
+    per-frame code bit for bit: points behind the camera, boxes off the image, occluded and background keypoints."""
+    from decafsim.labels import _boxes, _square_boxes, _visible
+
+    rng = np.random.default_rng(12)
+    W, H, T = 60, 40, 40
+    uv = rng.uniform(-30.0, 90.0, (T, 50, 2)) + rng.uniform(-60.0, 60.0, (T, 1, 2))
+    z = rng.uniform(-0.2, 1.0, (T, 50))
+    z[0] = -1.0  # all behind the camera
+    uv[1] += 500.0  # entirely right of / below the image
+    depth = np.where(rng.uniform(size=(T, H, W)) < 0.3, 0.0, rng.uniform(0.1, 1.0, (T, H, W))).astype(np.float32)
+    boxes = _boxes(uv, z, width=W, height=H)
+    squares = _square_boxes(boxes, margin=0.2, min_side=8.0)
+    vis = _visible(uv, z, depth, tolerance=0.05)
+    for f in range(T):
+        want = _box_oracle(uv[f], z[f], W, H)
+        assert boxes[f].tobytes() == want.tobytes() == bounding_box(uv[f], z[f], width=W, height=H).tobytes(), \
+            f"frame {f}: box {boxes[f]} vs oracle {want}"
+        sq = _square_oracle(want, 0.2)
+        assert squares[f].tobytes() == sq.tobytes() == square_crop_box(want).tobytes(), f"frame {f}: {squares[f]} vs {sq}"
+        v = _visibility_oracle(uv[f], z[f], depth[f], 0.05)
+        assert np.array_equal(vis[f], v) and np.array_equal(visibility(uv[f], z[f], depth[f], tolerance=0.05), v), \
+            f"frame {f}: {int((vis[f] != v).sum())} visibility flags differ"
+    assert boxes[0].tolist() == [-1] * 4 and boxes[1].tolist() == [-1] * 4 and (boxes[2:] != -1).any()
+
+
+@pytest.mark.parametrize("crop_mode", ["render", "resample"])
+def test_label_frames_equals_label_per_frame(device, crop_mode):
+    """label_frames over T frames gives, per frame, exactly the arrays of label() on that frame alone."""
+    lab, head_V, hand_V, hand_c = _scene(device, crop_mode=crop_mode)
+    rng = np.random.default_rng(13)
+    T = 4
+    shift = np.array([0.0, 0.0, 1.0]) * np.linspace(-0.004, 0.03, T)[:, None]
+    hv = (head_V[None] + rng.normal(scale=1e-3, size=(T,) + head_V.shape)).astype(np.float64)
+    kv = (hand_V[None] + shift[:, None]).astype(np.float32)
+    kj = hand_c + shift[:, None] + rng.normal(scale=0.01, size=(T, 21, 3))
+    rot = rng.normal(scale=0.3, size=(T, 3))
+    params = {"head_shape": np.tile(np.arange(4.0), (T, 1)), "hand_pose": rng.normal(size=(T, 6))}
+    labels, images = lab.label_frames(head_vertices=hv, head_rest=np.repeat(head_V[None], T, 0), hand_vertices=kv,
+                                      hand_joints=kj, head_rotation=rot, params=params)
+    for f in range(T):
+        one_l, one_i = lab.label(head_vertices=hv[f], head_rest=head_V, hand_vertices=kv[f], hand_joints=kj[f],
+                                 head_rotation=rot[f], params={k: v[f] for k, v in params.items()})
+        assert list(one_l) == list(labels) and list(one_i) == list(images), "same keys in the same order"
+        for group, one in ((labels, one_l), (images, one_i)):
+            for k, v in one.items():
+                assert group[k][f].dtype == v.dtype and group[k][f].tobytes() == v.tobytes(), \
+                    f"frame {f} {k}: max diff {np.abs(group[k][f].astype(np.float64) - v).max()}"
+    assert labels["head_contact"][0].any() and not labels["head_contact"][-1].any(), "the hand leaves contact over the frames"
+    with pytest.raises(ShapeError, match="hand_vertices"):
+        lab.label_frames(head_vertices=hv, head_rest=hv, hand_vertices=kv[:2], hand_joints=kj, head_rotation=rot)
