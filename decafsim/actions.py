@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .assets.hand import matrix_to_axis_angle  # re-exported: part of this module's API
 from .assets.head_model import axis_angle_to_matrix
 from .errors import SceneError, ShapeError
 from .topology import vertex_normals
@@ -426,38 +427,33 @@ def _target(head, Vc, N, params):
     return int(named["pogonion"])
 
 
-def matrix_to_axis_angle(R) -> np.ndarray:
-    """Rotation matrix [3, 3] -> axis-angle [3] [rad] (angle in [0, pi]), via the unit quaternion."""
-    R = np.asarray(R, np.float64)
-    tr = np.trace(R)
-    # Shepperd's method: pick the largest of 4 quaternion components for stability
-    cand = np.array([tr, R[0, 0], R[1, 1], R[2, 2]])
-    k = int(np.argmax(cand))
-    if k == 0:
-        w = 0.5 * np.sqrt(max(1.0 + tr, 0.0))
-        x, y, z = (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)
-    else:
-        i, j, m = k - 1, k % 3, (k + 1) % 3
-        q = np.zeros(3)
-        q[i] = 0.5 * np.sqrt(max(1.0 + R[i, i] - R[j, j] - R[m, m], 0.0))
-        q[j] = (R[j, i] + R[i, j]) / (4 * q[i])
-        q[m] = (R[m, i] + R[i, m]) / (4 * q[i])
-        w = (R[m, j] - R[j, m]) / (4 * q[i])
-        x, y, z = q
-    v = np.array([x, y, z])
-    if w < 0:
-        w, v = -w, -v
-    s = np.linalg.norm(v)
-    if s < 1e-15:
-        return 2.0 * v
-    return v / s * 2.0 * np.arctan2(s, w)
-
-
 def _place(R_hand, c_rest, wrist, point):
     """Rotation (axis-angle) and translation that map the rest contact point c_rest to ``point``."""
     rot = matrix_to_axis_angle(R_hand)
     R = axis_angle_to_matrix(rot)
     return rot, point - (R @ (c_rest - wrist) + wrist)
+
+
+def _posed_heads(model, shape, expr, jaw, rot, trans):
+    """``model(shape, expr, jaw, rot[f], trans[f])`` for all frames, float32 [T, V, 3], bitwise equal
+    (tested): :class:`HeadModel`'s call with its pose-independent part (blendshapes, joints) done once."""
+    from .assets.head_model import HeadModel
+
+    if type(model).__call__ is not HeadModel.__call__:  # a subclass: call it per frame
+        return np.stack([model(shape, expr, jaw, r, t) for r, t in zip(rot, trans)])
+    v = model.v_template.astype(np.float64) + model._blend(model.shapedirs, shape, "shape")
+    v = v + model._blend(model.exprdirs, expr, "expression")
+    w = model.weights.astype(np.float64)
+    joints = model.joints.astype(np.float64) + (w.T @ (v - model.v_template)) / np.maximum(w.sum(axis=0), 1e-12)[:, None]
+    vh = np.concatenate([v, np.ones((len(v), 1))], axis=1)
+    out = np.empty((len(rot), len(v), 3), np.float32)
+    pose = np.zeros((len(model.joints), 3))
+    for f in range(len(rot)):
+        pose[0] = np.asarray(rot[f], np.float64).reshape(3)
+        pose[model.jaw_joint] = np.asarray(jaw, np.float64).reshape(3)
+        G = np.einsum("vj,jab->vab", w, model._forward_kinematics(joints, pose))
+        out[f] = np.einsum("vab,vb->va", G, vh)[:, :3] + np.asarray(trans[f], np.float64).reshape(1, 3)
+    return out
 
 
 def build_reference(params: EpisodeParams, head, hand_model, *, frames: int, fps: float) -> Reference:
@@ -495,11 +491,10 @@ def build_reference(params: EpisodeParams, head, hand_model, *, frames: int, fps
     w = 2.0 * np.pi * params.head_motion_frequency
     rot = np.asarray(params.head_rotation0) + np.asarray(params.head_rotation_amplitude) * np.sin(w * time[:, None] + ph[:3])
     trans = np.asarray(params.head_translation0) + np.asarray(params.head_translation_amplitude) * np.sin(w * time[:, None] + ph[3:])
-    head_V = np.empty((T, len(Vc), 3), np.float32)
+    head_V = _posed_heads(model, shape, expr, jaw, rot, trans)
     Rw = axis_angle_to_matrix(rot)
     tw = np.empty((T, 3))
     for f in range(T):
-        head_V[f] = model(shape, expr, jaw, rot[f], trans[f])
         tw[f] = head_V[f].astype(np.float64).mean(axis=0) - Rw[f] @ mean_c  # exact for a rigid head pose
 
     # hand trajectory in the canonical head frame
@@ -587,21 +582,32 @@ def _surface_height(V, q, direction, *, radius=0.004):
 
 def _calibrate_depth(hand_model, pose, shape, R_hand, c, wrist, Vc, vid, approach, depth):
     """Offset s of the contact point along ``approach`` at which the deepest head vertex lies
-    ``depth`` inside the hand's capsules (so a flat palm on a curved cheek is not buried)."""
+    ``depth`` inside the hand's capsules (so a flat palm on a curved cheek is not buried).
+
+    Bisection on pen(s) = -min_n d_n(s). Each step evaluates only the vertices that can still be
+    the minimum on the remaining interval [lo, hi]: d_n is ``lip``-Lipschitz in s, so a vertex
+    more than 2 lip (hi - lo) above the minimum at one s of the interval is never the minimum
+    there; pen is bitwise the value over all vertices (each vertex's distance is computed alone).
+    """
     rot, tr = _place(R_hand, c, wrist, Vc[vid])
     _, _, A, B, Rad = hand_model.forward64(pose, shape, rot, tr)
     near = np.linalg.norm(Vc - Vc[vid], axis=1) < 0.12
     P = Vc[near]
+    lip = 1.0 + float(np.max(np.abs(Rad[:, 1] - Rad[:, 0]) / np.maximum(np.linalg.norm(B - A, axis=1), 1e-12)))
 
-    def pen(s):
-        return -capsule_distance(P - s * approach, A, B, Rad).min()
+    def candidates(P, s, width):  # (pen(s), the vertices that may be the minimum within `width` of s)
+        d = capsule_distance(P - s * approach, A, B, Rad)
+        m = d.min()
+        return -m, P[d <= m + 2.0 * lip * width + 1e-9]
 
     lo, hi = -0.05, depth
-    if pen(hi) <= depth:
+    pen, P = candidates(P, hi, hi - lo)
+    if pen <= depth:
         return hi
     for _ in range(30):
         mid = 0.5 * (lo + hi)
-        if pen(mid) > depth:
+        pen, P = candidates(P, mid, 0.5 * (hi - lo))
+        if pen > depth:
             hi = mid
         else:
             lo = mid

@@ -275,3 +275,62 @@ def test_batched_hand_forward_is_bitwise_the_per_frame_einsum(assets):
         right.forward64_batch(P)
     with pytest.raises(ShapeError, match=r"\[3, 3\]"):
         right.forward64_batch(np.zeros((3, 45)), rotations=np.zeros((2, 3)))
+
+
+def test_posed_heads_are_bitwise_the_per_frame_head_model(assets):
+    """build_reference poses the head for all frames at once; each frame equals HeadModel(...) called alone."""
+    from decafsim.actions import _posed_heads
+
+    model = assets[0].model
+    rng = np.random.default_rng(8)
+    shape, expr = rng.normal(0.0, 0.6, model.shape_count), rng.uniform(0.0, 1.0, model.expression_count)
+    jaw = np.array([0.12, 0.0, 0.0])
+    rot, trans = rng.normal(0.0, 0.2, (5, 3)), rng.normal(0.0, 0.01, (5, 3))
+    got = _posed_heads(model, shape, expr, jaw, rot, trans)
+    for f in range(5):
+        want = model(shape, expr, jaw, rot[f], trans[f])
+        assert got[f].dtype == want.dtype and got[f].tobytes() == want.tobytes(), \
+            f"frame {f}: max |batched - HeadModel| {np.abs(got[f] - want).max():.3g} m"
+
+
+def test_pruned_depth_calibration_equals_the_full_bisection(assets):
+    """_calibrate_depth skips vertices that cannot be the deepest (Lipschitz bound); the offset is bitwise that
+    of the bisection over all vertices, and capsule_distance of a subset is the subset of capsule_distance."""
+    from decafsim.actions import _calibrate_depth, _frame, _place, _rest_rig
+    from decafsim.topology import vertex_normals
+
+    head, hand = assets
+    Vc = head.V.astype(np.float64)
+    N = vertex_normals(Vc, head.F)
+
+    def full(pose, shape, R_hand, c, wrist, vid, approach, depth):  # oracle: the bisection before pruning
+        _, _, A, B, Rad = hand.forward64(pose, shape, *_place(R_hand, c, wrist, Vc[vid]))
+        P = Vc[np.linalg.norm(Vc - Vc[vid], axis=1) < 0.12]
+        pen = lambda s: -capsule_distance(P - s * approach, A, B, Rad).min()  # noqa: E731
+        lo, hi = -0.05, depth
+        if pen(hi) <= depth:
+            return hi
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if pen(mid) > depth else (mid, hi)
+        return 0.5 * (lo + hi)
+
+    rng = np.random.default_rng(9)
+    checked = 0
+    for action in ("push_cheek_palm", "poke_cheek_pointing", "punch_cheek", "rub_cheek"):
+        shape = rng.normal(0.0, 0.7, 10)
+        pose, c, a_loc, up_loc = _rest_rig(hand, action, shape, "right")
+        vid = int(head.named_points["left_cheek"])
+        approach = -N[vid] / np.linalg.norm(N[vid])
+        R_hand = _frame(approach, [0.0, 1.0, 0.0]) @ _frame(a_loc, up_loc).T
+        wrist = hand.forward64(pose, shape)[1][0]
+        for depth in (0.002, 0.008, 0.016):
+            want = full(pose, shape, R_hand, c, wrist, vid, approach, depth)
+            got = _calibrate_depth(hand, pose, shape, R_hand, c, wrist, Vc, vid, approach, depth)
+            assert got == want, f"{action} depth {depth}: pruned offset {got!r} vs full bisection {want!r}"
+            checked += want != depth
+    assert checked >= 4, f"only {checked} cases ran the bisection (the others returned the depth unchanged)"
+    _, _, A, B, Rad = hand.forward64(pose, shape)
+    P = rng.normal(0.0, 0.05, (300, 3))
+    sub = rng.choice(300, 40, replace=False)
+    assert capsule_distance(P[sub], A, B, Rad).tobytes() == capsule_distance(P, A, B, Rad)[sub].tobytes()

@@ -32,7 +32,7 @@ from .head_model import axis_angle_to_matrix
 
 __all__ = [
     "HandModel", "HandPose", "default_hand", "pointing_pose", "fist_pose", "open_pose", "align_fingertip",
-    "mirror_pose", "FINGER_NAMES", "KEYPOINT_SOURCE",
+    "mirror_pose", "matrix_to_axis_angle", "FINGER_NAMES", "KEYPOINT_SOURCE",
 ]
 
 FINGER_NAMES = ("thumb", "index", "middle", "ring", "pinky")
@@ -420,6 +420,33 @@ def pointing_pose() -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- aiming
+def matrix_to_axis_angle(R) -> np.ndarray:
+    """Rotation matrix [3, 3] -> axis-angle [3] [rad] (angle in [0, pi]), via the unit quaternion."""
+    R = np.asarray(R, np.float64)
+    tr = np.trace(R)
+    # Shepperd's method: pick the largest of 4 quaternion components for stability
+    cand = np.array([tr, R[0, 0], R[1, 1], R[2, 2]])
+    k = int(np.argmax(cand))
+    if k == 0:
+        w = 0.5 * np.sqrt(max(1.0 + tr, 0.0))
+        x, y, z = (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)
+    else:
+        i, j, m = k - 1, k % 3, (k + 1) % 3
+        q = np.zeros(3)
+        q[i] = 0.5 * np.sqrt(max(1.0 + R[i, i] - R[j, j] - R[m, m], 0.0))
+        q[j] = (R[j, i] + R[i, j]) / (4 * q[i])
+        q[m] = (R[m, i] + R[i, m]) / (4 * q[i])
+        w = (R[m, j] - R[j, m]) / (4 * q[i])
+        x, y, z = q
+    v = np.array([x, y, z])
+    if w < 0:
+        w, v = -w, -v
+    s = np.linalg.norm(v)
+    if s < 1e-15:
+        return 2.0 * v
+    return v / s * 2.0 * np.arctan2(s, w)
+
+
 def _matrix_to_axis_angle(R):
     R = np.asarray(R, np.float64)
     c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
