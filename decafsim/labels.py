@@ -332,8 +332,6 @@ class FrameLabeller:
         self.crop_size, self.crop_margin, self.crop_mode = int(crop_size), float(crop_margin), crop_mode
         self.contact_threshold, self.search_radius = float(contact_threshold), float(search_radius)
         self.face_tolerance, self.hand_tolerance = float(face_tolerance), float(hand_tolerance)
-        self._head_distance = wp.zeros(nh, dtype=wp.float32, device=self.device)
-        self._hand_distance = wp.zeros(nk, dtype=wp.float32, device=self.device)
 
     def static_labels(self) -> dict:
         """Arrays shared by all frames: head_faces, hand_faces (and face_landmark_indices), int32."""
@@ -343,18 +341,16 @@ class FrameLabeller:
             out["face_landmark_indices"] = self.face_landmark_indices.copy()
         return out
 
-    def _contacts(self):
-        """Signed distances of the current meshes' vertices (head to hand, hand to head) [m]; views that the
-        next call overwrites (on CPU)."""
+    def _contacts(self, head_out, hand_out):
+        """Signed distances [m] of the current meshes' vertices (head to hand, hand to head) into wp arrays [Vh], [Vk]."""
         from .kernels import raycast
 
         head, hand = self.renderer.meshes
         head_pts, hand_pts = self.renderer._points
         wp.launch(raycast.signed_distance_to_mesh, dim=head_pts.shape[0], inputs=[hand.id, self.search_radius, 2.0, 0.5, head_pts],
-                  outputs=[self._head_distance], device=self.device)
+                  outputs=[head_out], device=self.device)
         wp.launch(raycast.signed_distance_to_mesh, dim=hand_pts.shape[0], inputs=[head.id, self.search_radius, 2.0, 0.5, hand_pts],
-                  outputs=[self._hand_distance], device=self.device)
-        return self._head_distance.numpy(), self._hand_distance.numpy()
+                  outputs=[hand_out], device=self.device)
 
     def label(self, *, head_vertices, head_rest, hand_vertices, hand_joints, head_rotation, face_landmarks=None,
               light=None, camera: Camera | None = None, params: dict | None = None):
@@ -388,8 +384,10 @@ class FrameLabeller:
                      light=None, camera: Camera | None = None, params: dict | None = None):
         """:meth:`label` of T frames seen by one camera under one light: per frame the same arrays, stacked.
 
-        Renders and queries contacts frame by frame; projections, boxes, visibility and displacements
-        are computed for all frames at once (per frame bitwise equal to :meth:`label`).
+        Renders and queries contacts frame by frame into [T, ...] device arrays (on CUDA: one upload of
+        the vertices and one download per array, no host sync inside the frame loop); projections,
+        boxes, visibility, displacements and crops are computed for all frames at once on the host
+        (per frame bitwise equal to :meth:`label`).
 
         Args:
             head_vertices, head_rest: [T, Vh, 3] [m]; hand_vertices: [T, Vk, 3]; hand_joints: [T, 21, 3];
@@ -403,7 +401,7 @@ class FrameLabeller:
             ShapeError: arrays without the same leading frame count T >= 1 or with the wrong vertex counts.
             SceneError: no landmarks (see :meth:`label`), a parameter name without ``head_`` / ``hand_``.
         """
-        from .render import Light
+        from .render import Light, RenderOutput, _as_vertices
 
         camera = self.camera if camera is None else camera
         light = Light() if light is None else light
@@ -428,8 +426,6 @@ class FrameLabeller:
             "head_rest": np.array(rest, np.float32),
             "head_displacement": canonical_displacement(hv, rest, head_rotation),
             "hand_vertices": kv,
-            "head_signed_distance": np.empty((T, self.head_vertex_count), np.float32),
-            "hand_signed_distance": np.empty((T, self.hand_vertex_count), np.float32),
             "face_joints3d": fl,
             "hand_joints3d": kj,
             "camera_K": np.repeat(np.asarray(camera.K, np.float64)[None], T, axis=0),
@@ -438,8 +434,7 @@ class FrameLabeller:
             "light_color": np.repeat(np.asarray(light.color, np.float32)[None], T, axis=0),
             "light_ambient": np.repeat(np.asarray(light.ambient, np.float32)[None], T, axis=0),
         }
-        images = {"rgb": np.empty((T, H, W, 3), np.uint8), "depth": np.empty((T, H, W), np.float32),
-                  "mask": np.empty((T, H, W), np.uint8)}
+        images = {}
         parts = (("face", fl, hv, self.face_tolerance), ("hand", kj, kv, self.hand_tolerance))
         projected = {}
         for part, joints, verts, _ in parts:
@@ -447,20 +442,33 @@ class FrameLabeller:
             box = _boxes(*project(verts, camera), width=W, height=H)
             labels[f"{part}_bbox"], labels[f"{part}_crop_box"] = box, _square_boxes(box, margin=self.crop_margin, min_side=8.0)
             images[f"{part}_crop"] = np.zeros((T, size, size, 3), np.uint8)
+        r, dev = self.renderer, self.device
+        if dev.is_cpu:
+            sources = (hv, kv)  # update() copies each frame into the meshes' points
+        else:  # one upload; per frame a device-to-device copy
+            for m, a in enumerate((hv, kv)):
+                for f in range(T):
+                    _as_vertices(a[f], f"mesh {m}")  # MeshError on non-finite vertices, as update() would raise
+            sources = [wp.array(a, dtype=wp.vec3, device=dev) for a in (hv, kv)]
+        img = (wp.empty((T, H, W, 3), dtype=wp.uint8, device=dev), wp.empty((T, H, W), dtype=wp.float32, device=dev),
+               wp.empty((T, H, W), dtype=wp.uint8, device=dev))
+        dist = (wp.empty((T, self.head_vertex_count), dtype=wp.float32, device=dev),
+                wp.empty((T, self.hand_vertex_count), dtype=wp.float32, device=dev))
         for f in range(T):
-            out = self.renderer.render([hv[f], kv[f]], camera=camera, light=light)
-            for name, a in zip(("rgb", "depth", "mask"), out.numpy(copy=False)):
-                images[name][f] = a
-            labels["head_signed_distance"][f], labels["hand_signed_distance"][f] = self._contacts()
+            r.render([sources[0][f], sources[1][f]], camera=camera, light=light, out=RenderOutput(*(a[f] for a in img)))
+            self._contacts(dist[0][f], dist[1][f])
             for part, *_ in parts:
                 crop_box = labels[f"{part}_crop_box"][f]
-                if np.all(crop_box == -1):
-                    continue
-                if self.crop_mode == "render":
+                if self.crop_mode == "render" and not np.all(crop_box == -1):
                     cam = crop_camera(camera, crop_box, size=size)
-                    images[f"{part}_crop"][f] = self.renderer.render(camera=cam, light=light).numpy(copy=False)[0]
-                else:
-                    images[f"{part}_crop"][f] = crop_image(images["rgb"][f], crop_box, size=size)
+                    images[f"{part}_crop"][f] = r.render(camera=cam, light=light).numpy(copy=False)[0]
+        for name, a in zip(("rgb", "depth", "mask"), img):
+            images[name] = a.numpy()  # CPU: the arrays themselves; CUDA: one download
+        labels["head_signed_distance"], labels["hand_signed_distance"] = (a.numpy() for a in dist)
+        if self.crop_mode == "resample":
+            for part, *_ in parts:
+                for f in np.flatnonzero(~np.all(labels[f"{part}_crop_box"] == -1, axis=1)):
+                    images[f"{part}_crop"][f] = crop_image(images["rgb"][f], labels[f"{part}_crop_box"][f], size=size)
         labels["head_contact"] = labels["head_signed_distance"] <= self.contact_threshold
         labels["hand_contact"] = labels["hand_signed_distance"] <= self.contact_threshold
         for part, _, _, tol in parts:
@@ -476,4 +484,5 @@ class FrameLabeller:
                  "hand_signed_distance", "head_contact", "hand_contact", "face_joints3d", "hand_joints3d", "camera_K",
                  "camera_world_to_camera", "light_direction", "light_color", "light_ambient")
         per_part = [f"{p}_{k}" for p, *_ in parts for k in ("keypoints2d", "keypoints_visible", "bbox", "crop_box")]
-        return {k: labels.pop(k) for k in first + tuple(per_part)} | labels, images  # keys in the schema's order
+        images = {k: images[k] for k in ("rgb", "depth", "mask", "face_crop", "hand_crop")}
+        return {k: labels.pop(k) for k in first + tuple(per_part)} | labels, images  # keys in label()'s order

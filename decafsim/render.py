@@ -300,7 +300,8 @@ class Renderer:
             )
         return self._buffers[key]
 
-    def render(self, vertices: Sequence | None = None, *, camera: Camera | None = None, light: Light | None = None) -> RenderOutput:
+    def render(self, vertices: Sequence | None = None, *, camera: Camera | None = None, light: Light | None = None,
+               out: RenderOutput | None = None) -> RenderOutput:
         """Render one image.
 
         Args:
@@ -308,10 +309,15 @@ class Renderer:
             camera: camera for this image (default: the renderer's), e.g. a crop camera from
                 :func:`decafsim.labels.crop_camera`; buffers are allocated once per image size.
             light: :class:`Light` (default ``Light()``).
+            out: buffers to render into instead of the renderer's own (on this device, the camera's
+                size), e.g. one frame's views of [T, H, W(, 3)] arrays, so frames need no copy.
 
         Returns:
             :class:`RenderOutput` with rgb uint8 [H, W, 3], depth float32 [H, W] [m] (0 = background),
             mask uint8 [H, W].
+
+        Raises:
+            ShapeError: ``out`` buffers of another size or type.
         """
         from .kernels import raycast
 
@@ -322,7 +328,15 @@ class Renderer:
             check_camera(camera)
         light = Light() if light is None else light
         self._update_normals()
-        out = self._buffers_for(camera.width, camera.height)
+        if out is None:
+            out = self._buffers_for(camera.width, camera.height)
+        else:
+            H, W = int(camera.height), int(camera.width)
+            want = ((H, W, 3), wp.uint8), ((H, W), wp.float32), ((H, W), wp.uint8)
+            if any(tuple(a.shape) != shp or a.dtype != dt or a.device != self.device
+                   for a, (shp, dt) in zip((out.rgb, out.depth, out.mask), want)):
+                raise ShapeError(f"Renderer.render: out buffers rgb {out.rgb.shape}, depth {out.depth.shape}, mask "
+                                 f"{out.mask.shape} must be uint8 [{H}, {W}, 3], float32 and uint8 [{H}, {W}] on {self.device}")
         K = np.asarray(camera.K, np.float64)
         E = np.asarray(camera.world_to_camera, np.float64)
         R, t = E[:3, :3], E[:3, 3]

@@ -270,3 +270,25 @@ def test_hard_shadow_of_occluder(device, shadows):
     assert mask[40, 40] == 1 and abs(lit_px - lit) <= 1, f"lit plane pixel {lit_px}, expected {lit:.1f}"
     expected = 255 * 0.1 if shadows else lit
     assert abs(shadow_px - expected) <= 1, f"shadows={shadows}: pixel in the ball's shadow is {shadow_px}, expected {expected:.1f}"
+
+
+def test_render_into_given_buffers(device):
+    """render(out=...) writes exactly the renderer's own image into frame slots of [T, H, W(, 3)] arrays;
+    buffers of the wrong size or type are refused."""
+    from decafsim.render import RenderOutput
+
+    V, F = sphere(0.1)
+    cam = axis_camera(1.0, size=33, f=40.0)
+    r = Renderer(cam, vertices=[V], faces=[F], device=device)
+    T = 3
+    rgb, depth, mask = (wp.zeros((T, 33, 33, 3), dtype=wp.uint8, device=device), wp.zeros((T, 33, 33), dtype=wp.float32, device=device),
+                        wp.zeros((T, 33, 33), dtype=wp.uint8, device=device))
+    for f in range(T):
+        shifted = V + np.array([0.02 * f, 0.0, 0.0], np.float32)
+        r.render([shifted], out=RenderOutput(rgb[f], depth[f], mask[f]))
+        own = r.render([shifted]).numpy()
+        for name, got, want in zip(("rgb", "depth", "mask"), (rgb.numpy()[f], depth.numpy()[f], mask.numpy()[f]), own):
+            assert got.tobytes() == want.tobytes(), f"frame {f} {name}: {int((got != want).sum())} pixels differ"
+    assert (mask.numpy()[0] != mask.numpy()[2]).any(), "the frames show the sphere at different places"
+    with pytest.raises(ShapeError, match="out buffers"):
+        r.render(out=RenderOutput(rgb[0], depth[0], mask[0]), camera=axis_camera(1.0, size=32, f=40.0))
