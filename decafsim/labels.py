@@ -183,68 +183,99 @@ def crop_camera(camera: Camera, box, *, size: int = 224) -> Camera:
                   width=int(size), height=int(size))
 
 
-def crop_image(image, box, *, size: int = 224, interpolation: str = "bilinear", fill=0) -> np.ndarray:
+def crop_image(image, box, *, size: int = 224, interpolation: str = "bilinear", fill=0, out=None) -> np.ndarray:
     """Resample the square ``box`` of ``image`` [H, W] or [H, W, C] to [size, size(, C)], same dtype.
 
     Crop pixel (row r, column c) shows image point ``from_crop((c, r))``. ``interpolation`` is
     "bilinear" (RGB) or "nearest" (masks, depth); pixels outside the image get ``fill``.
-    An invalid box ([-1]*4) gives an image filled with ``fill``.
+    An invalid box ([-1]*4) gives an image filled with ``fill``. ``out``: an array [size, size(, C)]
+    of the image's dtype to write into (returned).
     """
+    return _crop(image, box, size=size, interpolation=interpolation, fill=fill, out=out)
+
+
+def _scratch(scratch, name, shape, dtype=np.float32):
+    """A C-contiguous work array: fresh, or a view of a buffer in ``scratch`` kept across calls (large
+    temporaries allocated anew each call cost page faults that dominate a 224 px crop)."""
+    n = int(np.prod(shape))
+    if scratch is None:
+        return np.empty(shape, dtype)
+    b = scratch.get(name)
+    if b is None or b.dtype != dtype or b.size < n:
+        b = scratch[name] = np.empty(n, dtype)
+    return b[:n].reshape(shape)
+
+
+def _crop(image, box, *, size, interpolation="bilinear", fill=0, out=None, scratch=None):
+    """:func:`crop_image`; ``scratch`` (a dict owned by the caller) reuses the work arrays."""
     img = np.asarray(image)
     if img.ndim not in (2, 3):
         raise ShapeError(f"crop_image: image has shape {img.shape}, expected [H, W] or [H, W, C]")
     out_shape = (size, size) + img.shape[2:]
+    if out is None:
+        out = np.empty(out_shape, img.dtype)
+    elif out.shape != out_shape or out.dtype != img.dtype:
+        raise ShapeError(f"crop_image: out is {out.dtype} {list(out.shape)}, expected {img.dtype} {list(out_shape)}")
     if np.all(np.asarray(box) == -1):
-        return np.full(out_shape, fill, img.dtype)
+        out[...] = fill
+        return out
     H, W = img.shape[:2]
     grid = from_crop(np.stack([np.arange(size), np.arange(size)], axis=1), box, size=size)
     u, v = grid[:, 0], grid[:, 1]
     if interpolation == "nearest":
         i = np.floor(u + 0.5).astype(int)
         j = np.floor(v + 0.5).astype(int)
-        out = img[np.clip(j, 0, H - 1)][:, np.clip(i, 0, W - 1)]
-        inside = ((j >= 0) & (j < H))[:, None] & ((i >= 0) & (i < W))[None, :]
+        out[...] = img[np.clip(j, 0, H - 1)][:, np.clip(i, 0, W - 1)]
+        inside_v, inside_u = (j >= 0) & (j < H), (i >= 0) & (i < W)
     elif interpolation == "bilinear":
         i0 = np.floor(u).astype(np.intp)
         j0 = np.floor(v).astype(np.intp)
+        C = img.shape[2:]
         fu = (u - i0).astype(np.float32)[None, :]
         fv = (v - j0).astype(np.float32)[:, None]
-        if img.ndim == 3:  # fu repeated per channel: a broadcast along the innermost axis is slow
-            fu, fv = np.repeat(fu[..., None], img.shape[2], axis=2), fv[..., None]
+        if C:  # fu repeated per channel: a broadcast along the innermost axis is slow
+            fu, fv = np.repeat(fu[..., None], C[0], axis=2), fv[..., None]
         ic0, ic1 = np.clip(i0, 0, W - 1), np.clip(i0 + 1, 0, W - 1)
-        jr0, jr1 = np.clip(j0, 0, H - 1), np.clip(j0 + 1, 0, H - 1)
         # horizontal pass once per source row the crop reads (a zoomed crop reads each row many times),
         # then the vertical pass: per crop pixel the same float32 operations as interpolating it alone
-        rows, inverse = np.unique(np.concatenate([jr0, jr1]), return_inverse=True)
-        src = img[rows].astype(np.float32)
-        a = np.take(src, ic0, axis=1)  # take keeps C order (src[:, ic0] would not)
-        across = np.take(src, ic1, axis=1)
+        rows, inverse = np.unique(np.concatenate([np.clip(j0, 0, H - 1), np.clip(j0 + 1, 0, H - 1)]), return_inverse=True)
+        n = len(rows)
+        src = _scratch(scratch, "src", (n, W) + C)
+        np.copyto(src, np.take(img, rows, axis=0, out=_scratch(scratch, "rows", (n, W) + C, img.dtype), mode="clip"))
+        a, across = _scratch(scratch, "a", (n, size) + C), _scratch(scratch, "b", (n, size) + C)
+        if C:  # gather whole pixels: one C * 4-byte item per column
+            item = np.dtype((np.void, 4 * C[0]))
+            src, a_, b_ = (x.view(item).reshape(x.shape[:2]) for x in (src, a, across))
+        else:
+            a_, b_ = a, across
+        np.take(src, ic0, axis=1, out=a_, mode="clip")  # mode "clip": indices are valid; "raise" would buffer out
+        np.take(src, ic1, axis=1, out=b_, mode="clip")
         across -= a
         across *= fu
         across += a  # a + (b - a) * fu per source row
-        top, bottom = np.take(across, inverse[:size], axis=0), np.take(across, inverse[size:], axis=0)
+        top = np.take(across, inverse[:size], axis=0, out=_scratch(scratch, "top", out_shape), mode="clip")
+        bottom = np.take(across, inverse[size:], axis=0, out=_scratch(scratch, "bottom", out_shape), mode="clip")
         bottom -= top
         bottom *= fv
-        out = np.add(top, bottom, out=top)
+        top += bottom
         if np.issubdtype(img.dtype, np.integer):
             info = np.iinfo(img.dtype)
             if info.min == 0:  # casting truncates: round half up
-                out += 0.5
+                top += 0.5
             else:
-                out = np.floor(out + 0.5)
-            np.clip(out, info.min, info.max, out=out)
-        out = out.astype(img.dtype)
+                np.floor(top + 0.5, out=top)
+            np.clip(top, info.min, info.max, out=top)
+        out[...] = top  # the same cast as astype
         inside_v = (v >= -0.5) & (v < H - 0.5)
         inside_u = (u >= -0.5) & (u < W - 0.5)
-        if not inside_v.all():
-            out[~inside_v] = fill
-        if not inside_u.all():
-            out[:, ~inside_u] = fill
-        return out
     else:
         raise SceneError(f"crop_image: interpolation {interpolation!r} is not 'bilinear' or 'nearest'")
-    out = np.array(out)
-    out[~inside] = fill
+    for axis, inside in ((0, inside_v), (1, inside_u)):  # u and v increase: the inside is one run of pixels
+        if not inside.all():
+            first, stop = (int(np.argmax(inside)), int(len(inside) - np.argmax(inside[::-1]))) if inside.any() else (0, 0)
+            view = np.moveaxis(out, axis, 0)
+            view[:first] = fill
+            view[stop:] = fill
     return out
 
 
@@ -332,6 +363,7 @@ class FrameLabeller:
         self.crop_size, self.crop_margin, self.crop_mode = int(crop_size), float(crop_margin), crop_mode
         self.contact_threshold, self.search_radius = float(contact_threshold), float(search_radius)
         self.face_tolerance, self.hand_tolerance = float(face_tolerance), float(hand_tolerance)
+        self._crop_scratch = {}  # work arrays of the crops, reused frame after frame
 
     def static_labels(self) -> dict:
         """Arrays shared by all frames: head_faces, hand_faces (and face_landmark_indices), int32."""
@@ -468,7 +500,8 @@ class FrameLabeller:
         if self.crop_mode == "resample":
             for part, *_ in parts:
                 for f in np.flatnonzero(~np.all(labels[f"{part}_crop_box"] == -1, axis=1)):
-                    images[f"{part}_crop"][f] = crop_image(images["rgb"][f], labels[f"{part}_crop_box"][f], size=size)
+                    _crop(images["rgb"][f], labels[f"{part}_crop_box"][f], size=size, out=images[f"{part}_crop"][f],
+                          scratch=self._crop_scratch)
         labels["head_contact"] = labels["head_signed_distance"] <= self.contact_threshold
         labels["hand_contact"] = labels["hand_signed_distance"] <= self.contact_threshold
         for part, _, _, tol in parts:
