@@ -125,8 +125,9 @@ def _boxes(uv, z, *, width, height):
     """:func:`bounding_box` of T frames: uv [T, N, 2], z [T, N] -> float32 [T, 4] (min / max are exact in any order)."""
     front = z > 0
     lim = np.array([width - 1, height - 1], np.float64)
-    lo = np.where(front[..., None], uv, np.inf).min(axis=1)
-    hi = np.where(front[..., None], uv, -np.inf).max(axis=1)
+    every = bool(front.all())  # per coordinate: a reduction over the middle axis of [T, N, 2] is ~10x slower
+    lo = np.stack([(c if every else np.where(front, c, np.inf)).min(axis=1) for c in (uv[..., 0], uv[..., 1])], axis=1)
+    hi = np.stack([(c if every else np.where(front, c, -np.inf)).max(axis=1) for c in (uv[..., 0], uv[..., 1])], axis=1)
     none = ~front.any(axis=1) | (hi < 0.0).any(axis=1) | (lo > lim).any(axis=1)
     out = np.concatenate([np.clip(lo, 0.0, lim), np.clip(hi, 0.0, lim)], axis=1).astype(np.float32)
     out[none] = NO_BOX
