@@ -385,3 +385,27 @@ def test_label_frames_equals_label_per_frame(device, crop_mode):
     assert labels["head_contact"][0].any() and not labels["head_contact"][-1].any(), "the hand leaves contact over the frames"
     with pytest.raises(ShapeError, match="hand_vertices"):
         lab.label_frames(head_vertices=hv, head_rest=hv, hand_vertices=kv[:2], hand_joints=kj, head_rotation=rot)
+
+
+def test_label_frames_device_upload_path_is_bitwise_the_same(device):
+    """The CUDA path of label_frames (all frames uploaded once, per frame a device-to-device copy into the
+    meshes) gives the same labels and images as passing each frame's numpy vertices; forced on this device.
+    Non-finite vertices raise the renderer's MeshError on that path too."""
+    from decafsim.errors import MeshError
+
+    lab, head_V, hand_V, hand_c = _scene(device)
+    T = 3
+    shift = np.array([0.0, 0.0, 0.01], np.float32) * np.arange(T)[:, None]
+    kwargs = dict(head_vertices=np.repeat(head_V[None], T, 0), head_rest=np.repeat(head_V[None], T, 0),
+                  hand_vertices=hand_V[None] + shift[:, None], hand_joints=hand_c + np.zeros((T, 21, 3)) + shift[:, None],
+                  head_rotation=np.zeros((T, 3)))
+    want = lab.label_frames(**kwargs)
+    lab._upload_frames = True
+    got = lab.label_frames(**kwargs)
+    for w, g in zip(want, got):
+        for k in w:
+            assert g[k].tobytes() == w[k].tobytes(), f"{k}: {int((g[k] != w[k]).sum())} values differ on the upload path"
+    kwargs["hand_vertices"] = kwargs["hand_vertices"].copy()
+    kwargs["hand_vertices"][2, 5, 1] = np.nan
+    with pytest.raises(MeshError, match="mesh 1 vertex 5"):
+        lab.label_frames(**kwargs)
