@@ -365,7 +365,6 @@ class FrameLabeller:
         self.contact_threshold, self.search_radius = float(contact_threshold), float(search_radius)
         self.face_tolerance, self.hand_tolerance = float(face_tolerance), float(hand_tolerance)
         self._crop_scratch = {}  # work arrays of the crops, reused frame after frame
-        self._upload_frames = None  # label_frames uploads all frames at once: None = on CUDA (tests force it on CPU)
 
     def static_labels(self) -> dict:
         """Arrays shared by all frames: head_faces, hand_faces (and face_landmark_indices), int32."""
@@ -477,13 +476,11 @@ class FrameLabeller:
             labels[f"{part}_bbox"], labels[f"{part}_crop_box"] = box, _square_boxes(box, margin=self.crop_margin, min_side=8.0)
             images[f"{part}_crop"] = np.zeros((T, size, size, 3), np.uint8)
         r, dev = self.renderer, self.device
-        if not (dev.is_cuda if self._upload_frames is None else self._upload_frames):
-            sources = (hv, kv)  # update() copies each frame into the meshes' points
-        else:  # CUDA: one upload; per frame a device-to-device copy
-            for m, a in enumerate((hv, kv)):
-                for f in range(T):
-                    _as_vertices(a[f], f"mesh {m}")  # MeshError on non-finite vertices, as update() would raise
-            sources = [wp.array(a, dtype=wp.vec3, device=dev) for a in (hv, kv)]
+        for m, a in enumerate((hv, kv)):  # the renderer's MeshError, naming the first non-finite vertex
+            bad = np.flatnonzero(~np.isfinite(a).all(axis=(1, 2)))
+            if len(bad):
+                _as_vertices(a[bad[0]], f"mesh {m}")
+        sources = [wp.array(a, dtype=wp.vec3, device=dev) for a in (hv, kv)]  # one upload; per frame a copy into the meshes
         img = (wp.empty((T, H, W, 3), dtype=wp.uint8, device=dev), wp.empty((T, H, W), dtype=wp.float32, device=dev),
                wp.empty((T, H, W), dtype=wp.uint8, device=dev))
         dist = (wp.empty((T, self.head_vertex_count), dtype=wp.float32, device=dev),

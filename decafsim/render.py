@@ -248,6 +248,7 @@ class Renderer:
         check_camera(camera)
         self.camera = camera
         self._normals_dirty = True
+        self._ray_setup = None  # (camera key, K^-1, R^T, camera origin) of the last render
 
     # ------------------------------------------------------------------ per-frame updates
     def _upload(self, m, V):
@@ -339,16 +340,17 @@ class Renderer:
                                  f"{out.mask.shape} must be uint8 [{H}, {W}, 3], float32 and uint8 [{H}, {W}] on {self.device}")
         K = np.asarray(camera.K, np.float64)
         E = np.asarray(camera.world_to_camera, np.float64)
-        R, t = E[:3, :3], E[:3, 3]
+        key = K.tobytes() + E.tobytes()
+        if self._ray_setup is None or self._ray_setup[0] != key:  # the same camera frame after frame: once
+            R, t = E[:3, :3], E[:3, 3]
+            self._ray_setup = (key, wp.mat33(*np.linalg.inv(K).astype(np.float32).reshape(-1)),
+                               wp.mat33(*R.T.astype(np.float32).reshape(-1)), wp.vec3(*(-R.T @ t).astype(np.float32)))
         wp.launch(
             raycast.render_rays,
             dim=(int(camera.height), int(camera.width)),
             inputs=[
                 self._mesh_ids, self._segment_ids, self._offsets, self._albedo, self._normals, int(self.smooth_normals),
-                int(self.shadows), self.shadow_offset,
-                wp.mat33(*np.linalg.inv(K).astype(np.float32).reshape(-1)),
-                wp.mat33(*R.T.astype(np.float32).reshape(-1)),
-                wp.vec3(*(-R.T @ t).astype(np.float32)),
+                int(self.shadows), self.shadow_offset, *self._ray_setup[1:],
                 self.depth_far,
                 wp.vec3(*light.direction), wp.vec3(*light.color), wp.vec3(*light.ambient), wp.vec3(*self.background_color),
             ],

@@ -387,24 +387,30 @@ def test_label_frames_equals_label_per_frame(device, crop_mode):
         lab.label_frames(head_vertices=hv, head_rest=hv, hand_vertices=kv[:2], hand_joints=kj, head_rotation=rot)
 
 
-def test_label_frames_device_upload_path_is_bitwise_the_same(device):
-    """The CUDA path of label_frames (all frames uploaded once, per frame a device-to-device copy into the
-    meshes) gives the same labels and images as passing each frame's numpy vertices; forced on this device.
-    Non-finite vertices raise the renderer's MeshError on that path too."""
+def test_label_frames_images_equal_a_renderer_fed_each_frame(device):
+    """label_frames uploads all frames once and copies each into the meshes on the device; its images and
+    signed distances equal a second renderer fed each frame's numpy vertices (and mesh_signed_distance)
+    bit for bit. Non-finite vertices raise the renderer's MeshError naming the vertex."""
     from decafsim.errors import MeshError
+    from decafsim.render import SEGMENT_FACE, SEGMENT_HAND
 
     lab, head_V, hand_V, hand_c = _scene(device)
+    head_F, hand_F = (m.indices.numpy().reshape(-1, 3) for m in lab.renderer.meshes)
     T = 3
     shift = np.array([0.0, 0.0, 0.01], np.float32) * np.arange(T)[:, None]
     kwargs = dict(head_vertices=np.repeat(head_V[None], T, 0), head_rest=np.repeat(head_V[None], T, 0),
                   hand_vertices=hand_V[None] + shift[:, None], hand_joints=hand_c + np.zeros((T, 21, 3)) + shift[:, None],
                   head_rotation=np.zeros((T, 3)))
-    want = lab.label_frames(**kwargs)
-    lab._upload_frames = True
-    got = lab.label_frames(**kwargs)
-    for w, g in zip(want, got):
-        for k in w:
-            assert g[k].tobytes() == w[k].tobytes(), f"{k}: {int((g[k] != w[k]).sum())} values differ on the upload path"
+    labels, images = lab.label_frames(**kwargs)
+    other = Renderer(lab.camera, vertices=[head_V, hand_V], faces=[head_F, hand_F], segment_ids=[SEGMENT_FACE, SEGMENT_HAND],
+                     device=device)
+    for f in range(T):
+        for name, want in zip(("rgb", "depth", "mask"), other.render([head_V, kwargs["hand_vertices"][f]]).numpy()):
+            got = images[name][f]
+            assert got.tobytes() == want.tobytes(), f"frame {f} {name}: {int((got != want).sum())} pixels differ"
+        d = mesh_signed_distance(head_V, kwargs["hand_vertices"][f], hand_F, device=device)
+        assert labels["head_signed_distance"][f].tobytes() == d.tobytes(), f"frame {f}: head signed distances differ"
+    assert (images["mask"][0] != images["mask"][-1]).any(), "the hand moves between the frames"
     kwargs["hand_vertices"] = kwargs["hand_vertices"].copy()
     kwargs["hand_vertices"][2, 5, 1] = np.nan
     with pytest.raises(MeshError, match="mesh 1 vertex 5"):
