@@ -245,15 +245,24 @@ class EpisodeRunner:
         ca = np.einsum("btji,btcj->btci", Rs, np.stack([r.capsule_a for r in padded]) - ts[:, :, None])
         cb = np.einsum("btji,btcj->btci", Rs, np.stack([r.capsule_b for r in padded]) - ts[:, :, None])
         cr = np.stack([r.capsule_radius for r in padded])
-        out = np.empty((B, T, m.scene_vertex_count, 3), np.float32)
+        # Control.set_hand on the device: all frames uploaded once; per frame the frame-end pose becomes the
+        # frame-start pose (the first frame starts where it ends) and the solved q is copied to a frame slot,
+        # so the loop has no host sync (CUDA) and nothing is copied through numpy per frame
+        hand = [wp.array(np.ascontiguousarray(x.transpose(1, 0, 2, 3).reshape(T, B * C, x.shape[-1]), np.float32),
+                         dtype=dtype, device=m.device) for x, dtype in ((ca, wp.vec3), (cb, wp.vec3), (cr, wp.vec2))]
+        ends = [(control.capsule_a0, control.capsule_a1), (control.capsule_b0, control.capsule_b1),
+                (control.capsule_radius0, control.capsule_radius1)]
+        q = wp.empty((T, state_in.q.shape[0]), dtype=wp.vec3, device=m.device)
         dt = 1.0 / self.config.fps
         for f in range(T):
-            control.set_hand(ca[:, f].reshape(B * C, 3), cb[:, f].reshape(B * C, 3), cr[:, f].reshape(B * C, 2))
+            for (start, end), frames in zip(ends, hand):
+                wp.copy(start, frames[f] if f == 0 else end)
+                wp.copy(end, frames[f])
             self.solver.step(state_in, state_out, control, dt)
             state_in, state_out = state_out, state_in
-            out[:, f] = state_in.q.numpy().reshape(B, -1, 3)
-        wp.synchronize_device(self.device)
-        return out[: len(refs)]
+            wp.copy(q[f], state_in.q)
+        out = q.numpy().reshape(T, B, m.scene_vertex_count, 3)
+        return np.ascontiguousarray(out[:, : len(refs)].transpose(1, 0, 2, 3))
 
     # ------------------------------------------------------------------ labels and images
     def label(self, params: EpisodeParams, ref: Reference, deformed_canonical: np.ndarray, *, meta: dict | None = None) -> EpisodeResult:

@@ -239,3 +239,26 @@ def test_cli_main_writes_and_reports_errors(tmp_path, capsys):
     assert "wrote 1 episodes" in capsys.readouterr().out
     rc = cmd.main(["--out", str(tmp_path / "bad"), "--episodes", "0", "--quiet"])
     assert rc == 1 and "episodes 0 >= 1" in capsys.readouterr().err
+
+
+def test_simulate_equals_the_per_frame_set_hand_loop(runner):
+    """simulate() drives the hand on the device (all frames uploaded once, frame-end -> frame-start copies);
+    the frames are bitwise those of the documented host loop: Control.set_hand per frame, then step."""
+    import warp as wp
+
+    refs = runner.references([sample_episode(SEED, 1), sample_episode(SEED, 5)])
+    got = runner.simulate(refs)
+    m, B, C = runner.model, runner.batch_size, runner.hand.capsule_count
+    set_scene_rest(m, np.stack([r.head_canonical for r in refs]))
+    s0, s1, control = m.state(), m.state(), m.control()
+    Rs, ts = np.stack([r.head_to_world_R for r in refs]), np.stack([r.head_to_world_t for r in refs])
+    ca, cb = (np.einsum("btji,btcj->btci", Rs, np.stack([getattr(r, k) for r in refs]) - ts[:, :, None])
+              for k in ("capsule_a", "capsule_b"))
+    cr = np.stack([r.capsule_radius for r in refs])
+    for f in range(CFG.frames):
+        control.set_hand(ca[:, f].reshape(B * C, 3), cb[:, f].reshape(B * C, 3), cr[:, f].reshape(B * C, 2))
+        runner.solver.step(s0, s1, control, 1.0 / CFG.fps)
+        s0, s1 = s1, s0
+        want = s0.q.numpy().reshape(B, -1, 3)
+        assert got[:, f].tobytes() == want.tobytes(), f"frame {f}: max |diff| {np.abs(got[:, f] - want).max()} m"
+    wp.synchronize_device(m.device)
