@@ -111,7 +111,7 @@ class HandModel:
     side: str = "right"
     source: str = "embedded"
     _chain: np.ndarray = field(default=None, init=False, repr=False)
-    _skin_plan: list = field(default=None, init=False, repr=False)
+    _skin_plan: tuple = field(default=None, init=False, repr=False, compare=False)  # (weights, plan) of _skin
 
     def __post_init__(self):
         src = self.source
@@ -317,9 +317,10 @@ class HandModel:
 
         Bitwise equal to ``np.einsum("vj,jab,vb->va", weights, R[f], Tv)`` per frame: that einsum adds,
         for every joint j in increasing order, s_j = sum_b (w_vj R_jab) T_vb (b = 0, 1, 2) to the
-        output; joints with w_vj = 0 add exactly +0, so only the <= 5 joints of each vertex are visited.
+        output; joints with w_vj = 0 add exactly +0, so only the <= 5 joints of each vertex are visited (the
+        plan is rebuilt when ``weights`` is replaced, not when it is edited in place).
         """
-        if self._skin_plan is None:
+        if self._skin_plan is None or self._skin_plan[0] is not self.weights:  # (re)built when the weights change
             order = np.argsort(self.weights == 0, axis=1, kind="stable")  # nonzero joints first, ascending
             count = (self.weights != 0).sum(axis=1)
             plan = []
@@ -327,11 +328,11 @@ class HandModel:
                 verts = np.flatnonzero(count > k)
                 joints = order[verts, k]
                 plan.append((None if len(verts) == len(count) else verts, joints, self.weights[verts, joints].astype(np.float64)))
-            self._skin_plan = plan
+            self._skin_plan = (self.weights, plan)
         T = len(R)
         Rt = np.ascontiguousarray(np.swapaxes(R, 2, 3))  # [T, 16, b, a]
         out = np.zeros((T, self.vertex_count, 3))
-        for verts, joints, w in self._skin_plan:
+        for verts, joints, w in self._skin_plan[1]:
             wR = np.take(Rt, joints, axis=1)
             wR *= w[None, :, None, None]
             X = Tv if verts is None else Tv[..., verts, :]
