@@ -245,6 +245,9 @@ class EpisodeRunner:
         ca = np.einsum("btji,btcj->btci", Rs, np.stack([r.capsule_a for r in padded]) - ts[:, :, None])
         cb = np.einsum("btji,btcj->btci", Rs, np.stack([r.capsule_b for r in padded]) - ts[:, :, None])
         cr = np.stack([r.capsule_radius for r in padded])
+        if not np.all(cr > 0.0):  # what Control.set_hand checks
+            raise SceneError("EpisodeRunner.simulate: capsule_radius must be > 0 [m]; the hand shape gives "
+                             f"{float(cr.min()):.4g} m (episode {int(np.argmin(cr.min(axis=(1, 2, 3))))} of the batch)")
         # Control.set_hand on the device: all frames uploaded once; per frame the frame-end pose becomes the
         # frame-start pose (the first frame starts where it ends) and the solved q is copied to a frame slot,
         # so the loop has no host sync (CUDA) and nothing is copied through numpy per frame

@@ -243,7 +243,10 @@ def test_cli_main_writes_and_reports_errors(tmp_path, capsys):
 
 def test_simulate_equals_the_per_frame_set_hand_loop(runner):
     """simulate() drives the hand on the device (all frames uploaded once, frame-end -> frame-start copies);
-    the frames are bitwise those of the documented host loop: Control.set_hand per frame, then step."""
+    the frames are bitwise those of the documented host loop: Control.set_hand per frame, then step.
+    Non-positive capsule radii are refused as set_hand refuses them."""
+    from dataclasses import replace
+
     import warp as wp
 
     refs = runner.references([sample_episode(SEED, 1), sample_episode(SEED, 5)])
@@ -262,3 +265,6 @@ def test_simulate_equals_the_per_frame_set_hand_loop(runner):
         want = s0.q.numpy().reshape(B, -1, 3)
         assert got[:, f].tobytes() == want.tobytes(), f"frame {f}: max |diff| {np.abs(got[:, f] - want).max()} m"
     wp.synchronize_device(m.device)
+    bad = [replace(r, capsule_radius=-r.capsule_radius) for r in refs]
+    with pytest.raises(SceneError, match="capsule_radius must be > 0"):
+        runner.simulate(bad)
