@@ -34,8 +34,10 @@ __all__ = ["SolverXPBD", "hand_distance"]
 
 _METHODS = ("gauss_seidel", "jacobi")
 
-CUDA_BLOCK_DIM = 256
-"""Threads per scene of the CUDA one-block Gauss-Seidel kernel when ``block_dim`` is None."""
+CUDA_BLOCK_DIM = 0
+"""``block_dim`` used on CUDA when None is given: 0 (one launch per colour) until the one-block
+kernel has been checked on a GPU (``benchmarks/bench_solver.py --check-cpu`` compares it with the
+CPU sequential kernel); then its thread count, e.g. 256."""
 
 
 class SolverXPBD:
@@ -60,8 +62,8 @@ class SolverXPBD:
             (same order, same result; for verification).
         block_dim: CUDA, Gauss-Seidel, not differentiable: threads of the one block per scene
             that runs a whole frame in one launch (kernels/xpbd_block.py, the same order and
-            result as the CPU sequential kernel); None (default) is :data:`CUDA_BLOCK_DIM`
-            there, 0 the per-colour launches. On CPU only 0 and 1 are valid (1: for tests).
+            result as the CPU sequential kernel), e.g. 256; 0 the per-colour launches; None
+            (default) is :data:`CUDA_BLOCK_DIM` there. On CPU only 0 and 1 are valid (1: tests).
     """
 
     def __new__(cls, model, **kwargs):
