@@ -206,9 +206,9 @@ TRACK_WEIGHT = 0.1
 def parse_method(spec):
     """"gauss_seidel" | "jacobi" | "colours" | "blockN" -> (method, block_dim) for SolverXPBD.
 
-    "gauss_seidel" is the solver's default (on CUDA the one-block-per-scene kernel of
-    ``decafsim.solver.CUDA_BLOCK_DIM`` threads); "colours" is Gauss-Seidel with one launch per
-    colour; "blockN" the block kernel with N threads per scene.
+    "gauss_seidel" is the solver's default (on CUDA ``decafsim.solver.CUDA_BLOCK_DIM``: 0, one
+    launch per colour, until the block kernel is verified there); "colours" is Gauss-Seidel with
+    one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene.
     """
     if spec == "colours":
         return "gauss_seidel", 0

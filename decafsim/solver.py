@@ -171,7 +171,7 @@ class SolverXPBD:
         if m.hand_count:
             wp.launch(km.hand_bounds, dim=m.hand_count, device=dev,
                       inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness] + self._capsules(control),
-                      outputs=[lo, hi])
+                      outputs=[lo, hi], record_tape=False)  # culling boxes: no adjoint needed
 
     def _predict(self, control, h, s1, q_in, qd_in, x_prev, q_out, acc, src, lt):
         m = self.model
@@ -235,7 +235,8 @@ class SolverXPBD:
         dt = float(dt)
         m = self.model
         if self.record_residual:
-            wp.launch(km.fill_float, dim=len(self._residual), inputs=[0.0], outputs=[self._residual], device=m.device)
+            wp.launch(km.fill_float, dim=len(self._residual), inputs=[0.0], outputs=[self._residual], device=m.device,
+                      record_tape=False)
         if m.requires_grad:
             self._step_tape(state_in, state_out, control, dt)
         else:
@@ -344,7 +345,8 @@ class SolverXPBD:
             q_end = state_out.q if last else b["q_end"]
             qd_end = state_out.qd if last else b["qd_end"]
             if s == 0:
-                wp.launch(km.fill_float, dim=m.vertex_count, inputs=[0.0], outputs=[state_out.contact], device=m.device)
+                wp.launch(km.fill_float, dim=m.vertex_count, inputs=[0.0], outputs=[state_out.contact], device=m.device,
+                          record_tape=False)  # contact flags: labels, not differentiated
             self._finish(control, h, s0, s1, b["x_prev"], q, acc, src, q_end, qd_end, state_out.contact)
             q, qd = q_end, qd_end
 
@@ -364,8 +366,9 @@ class SolverXPBD:
         """
         m = self.model
         self._flag.zero_()
-        wp.launch(km.flag_nonfinite_vec3, dim=m.vertex_count, inputs=[state_out.q], outputs=[self._flag], device=m.device)
-        wp.launch(km.flag_nonfinite_vec3, dim=m.vertex_count, inputs=[state_out.qd], outputs=[self._flag], device=m.device)
+        for x in (state_out.q, state_out.qd):
+            wp.launch(km.flag_nonfinite_vec3, dim=m.vertex_count, inputs=[x], outputs=[self._flag], device=m.device,
+                      record_tape=False)
         if int(self._flag.numpy()[0]) == 0:
             return
         raise SolverError(self._diagnose(state_in, state_out, control, dt))

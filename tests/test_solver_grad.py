@@ -160,3 +160,19 @@ def test_grad_hand_translation_with_friction():
         d[axis] = eps
         fd = (forward(shift=d, mu=0.5) - forward(shift=-d, mu=0.5)) / (2 * eps)
         check(f"translation[{axis}] with friction", float(g["translation"][axis]), fd)
+
+
+
+def test_tape_records_only_differentiable_kernels():
+    # zeroing, culling boxes and the finite check stay off the tape (backward has nothing to warn about)
+    m = build(True)
+    c = m.control()
+    c.set_hand(CA, CB, CR)
+    solver = SolverXPBD(m, substeps=2, iterations=2, tape_frames=1)
+    sa, sb = m.state(), m.state()
+    tape = wp.Tape()
+    with tape:
+        solver.step(sa, sb, c, 1.0 / FPS)
+    off = sorted({k.key for k, *_ in (x for x in tape.launches if not callable(x))
+                  if k.options.get("enable_backward", k.module.options.get("enable_backward")) is False})
+    assert not off, f"kernels without an adjoint recorded on the tape: {off}"

@@ -26,7 +26,6 @@ when that standard deviation resolves a 10 % change of its factor.
 
 import math
 import time
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -135,10 +134,7 @@ class Rollout:
                     self.solver.step(self._in, self._out, c, pr.dt)
                 seed_q = wp.array(a_q + adj[:, f].reshape(-1, 3), dtype=wp.vec3, device=m.device)
                 seed_qd = wp.array(a_qd, dtype=wp.vec3, device=m.device)
-                with warnings.catch_warnings():
-                    # fill_float (zeroing) and hand_bounds (culling boxes) have no adjoint and need none
-                    warnings.filterwarnings("ignore", message=".*enable_backward=False.*")
-                    tape.backward(grads={self._out.q: seed_q, self._out.qd: seed_qd})
+                tape.backward(grads={self._out.q: seed_q, self._out.qd: seed_qd})
                 a_q = self._in.q.grad.numpy().copy()
                 a_qd = self._in.qd.grad.numpy().copy()
                 g_s += m.vertex_stiffness.grad.numpy()

@@ -1,0 +1,150 @@
+"""SolverXPBD on CUDA vs CPU: the block kernel and the colour launches, capture, determinism, gradients.
+
+Run on the GPU machine from the repository root (benchmarks/gpu/README.md); writes
+``$OUT/check_solver_gpu.json``: per path the largest |q_cuda - q_cpu| [m] after a 6-frame
+press of a 9 x 9 sheet, whether two CUDA runs are bitwise equal, the closest hand distance
+[m]; capture vs eager; relative CPU-vs-CUDA differences of the Tape gradients. Timings belong
+to bench_solver.py.
+"""
+
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+wp.config.log_level = wp.LOG_WARNING
+sys.path.insert(0, "benchmarks")
+
+from decafsim.scene import SceneBuilder  # noqa: E402
+from decafsim.solver import SolverXPBD, hand_distance  # noqa: E402
+
+OUT = os.environ.get("OUT", "/tmp")
+GPU = os.environ.get("CHECK_DEVICE", "cuda:0")  # "cpu" runs the script logic here (block_dim -> 1)
+R = {"device": None}
+
+
+def grid(nx, ny, d):
+    xs, zs = np.meshgrid(np.arange(nx) * d, np.arange(ny) * d, indexing="ij")
+    V = np.stack([xs.ravel(), np.zeros(nx * ny), zs.ravel()], 1)
+    F = []
+    for i in range(nx - 1):
+        for j in range(ny - 1):
+            a, b = i * ny + j, (i + 1) * ny + j
+            F += [[a, a + 1, b], [b, a + 1, b + 1]]
+    return V, np.array(F)
+
+
+def finger(depth, x=0.02, z=0.02):
+    tip = np.array([x, -depth, z])
+    a = np.array([tip + [0, 0.006, 0], tip + [0.004, 0.02, 0.004]])
+    b = np.array([tip + [0.004, 0.02, 0.004], tip + [0.01, 0.035, 0.012]])
+    return a, b, np.array([[0.005, 0.0055], [0.0055, 0.006]])
+
+
+def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_dim=None):
+    V, F = grid(9, 9, 0.005)
+    ij = np.arange(len(V))
+    b = SceneBuilder(gravity=(0, -9.81, 0))
+    b.add_head(V, F, stiffness=0.4, pinned=(ij // 9 == 0) | (ij // 9 == 8), track_weight=0.05)
+    b.add_hand(2)
+    m = b.finalize(device)
+    # on CPU (the reference) block_dim None: the sequential kernel, same order as the block kernel
+    s = SolverXPBD(m, substeps=5, iterations=5, method=method, block_dim=block_dim if device != "cpu" else None)
+    sa, sb, c = m.state(), m.state(), m.control()
+    for f in range(frames):
+        c.set_hand(*finger(0.004 * min(f + 1, 4) / 4))
+        s.step(sa, sb, c, 0.02)
+        sa, sb = sb, sa
+    return sa.q.numpy(), hand_distance(m, c, sa.q).min()
+
+
+def checks():
+    for method, bd in (("gauss_seidel", 256), ("gauss_seidel", 1024), ("gauss_seidel", 0), ("jacobi", None)):
+        qc, _ = press("cpu", method)
+        qg, pen = press(GPU, method, block_dim=bd)
+        qg2, _ = press(GPU, method, block_dim=bd)
+        tag = f"{method}_{bd}"
+        R[f"cpu_vs_cuda_{tag}_max_m"] = float(np.abs(qc - qg).max())
+        R[f"cuda_deterministic_{tag}"] = bool(np.array_equal(qg, qg2))
+        R[f"cuda_min_hand_distance_{tag}_m"] = float(pen)
+    # capture == eager on CUDA
+    V, F = grid(9, 9, 0.005)
+    b = SceneBuilder(gravity=(0, -9.81, 0))
+    b.add_head(V, F, stiffness=0.4, pinned=np.arange(81) < 9)
+    b.add_hand(2)
+    m = b.finalize(GPU)
+    s = SolverXPBD(m, substeps=4, iterations=4)
+    c = m.control()
+    c.set_hand(*finger(0.003))
+    ea, eb = m.state(), m.state()
+    s.step(ea, eb, c, 0.02)
+    ea, eb = m.state(), m.state()
+    for _ in range(6):
+        s.step(ea, eb, c, 0.02)
+        ea, eb = eb, ea
+    sa, sb = m.state(), m.state()
+    with wp.ScopedCapture(device=GPU) as cap:
+        s.step(sa, sb, c, 0.02)
+        s.step(sb, sa, c, 0.02)
+    sa.q.assign(m.rest_q)
+    sa.qd.zero_()
+    for _ in range(3):
+        wp.capture_launch(cap.graph)
+    R["cuda_capture_vs_eager_max_m"] = float(np.abs(sa.q.numpy() - ea.q.numpy()).max())
+
+
+def grad_checks():
+    # gradients on CUDA vs CPU (tape)
+    sys.path.insert(0, "tests")
+    import test_solver_grad as G
+
+    def grads(device):
+        G_build = G.build
+
+        def build(rg):
+            m = G_build(rg)
+            return m
+
+        bb = SceneBuilder(gravity=(0.0, -9.81, 0.0))
+        bb.add_head(G.V, G.F, stiffness=G.S0, pinned=G.PIN, track_weight=0.1, stretch_compliance_range=(3e-3, 3e-1),
+                    bend_compliance_range=(1e2, 1e4))
+        bb.add_hand(2, friction_static=0.0, friction_kinetic=0.0, smooth=1e-3)
+        m = bb.finalize(device, requires_grad=True)
+        c = m.control()
+        c.set_hand(G.CA, G.CB, G.CR)
+        c.set_track_targets(G.TARGET)
+        solver = SolverXPBD(m, substeps=G.S, iterations=G.I, tape_frames=G.K)
+        states = [m.state() for _ in range(G.K + 1)]
+        tape = wp.Tape()
+        with tape:
+            for k in range(G.K):
+                solver.step(states[k], states[k + 1], c, 0.02)
+        tape.backward(grads={states[G.K].q: wp.array(G.W, dtype=wp.vec3, device=device)})
+        return m.vertex_stiffness.grad.numpy(), c.track_target.grad.numpy(), c.capsule_a1.grad.numpy()
+
+    gc, gg = grads("cpu"), grads(GPU)
+    R["grad_cpu_vs_cuda_rel"] = [float(np.abs(a - b).max() / max(np.abs(a).max(), 1e-12)) for a, b in zip(gc, gg)]
+
+
+def main():
+    wp.init()
+    R["device"] = wp.get_device(GPU).name
+    t = time.time()
+    for name, fn in (("checks", checks), ("grad", grad_checks)):
+        if name == "grad" and os.environ.get("SKIP_GRAD"):
+            continue
+        try:
+            fn()
+        except Exception as e:  # noqa: BLE001  (report every failure, run the rest)
+            R[f"{name}_error"] = repr(e)[:300]
+    R["seconds"] = time.time() - t
+    print(json.dumps(R, indent=1), flush=True)
+    with open(os.path.join(OUT, "check_solver_gpu.json"), "w") as f:
+        json.dump(R, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
