@@ -31,8 +31,9 @@ class SolverVolumetric:
     Per frame ``substeps`` substeps of h = dt / substeps; each predicts the nodes (kinematic
     ones go to their targets), resets the multipliers, runs ``iterations`` times [all tets
     (coloured Gauss-Seidel, or Jacobi with averaging), then the embedded skin contacts
-    (Jacobi with averaging)], applies friction once and sets v = (x - x_prev) / h (times
-    max(0, 1 - damping h)). References: Macklin, Mueller, Chentanez 2016 (XPBD); Macklin &
+    (Jacobi with averaging)], applies friction once, then one more contact pass (friction slides
+    skin points along the finger, where it curves some back inside), and sets
+    v = (x - x_prev) / h (times max(0, 1 - damping h)). References: Macklin, Mueller, Chentanez 2016 (XPBD); Macklin &
     Mueller 2021 (stable Neo-Hookean constraints); Mueller et al. 2007 (friction).
 
     Args:
@@ -120,7 +121,8 @@ class SolverVolumetric:
         for _ in range(frames):
             slot = dict(lo=z(H, rg=False), hi=z(H, rg=False), sub=[])
             for _ in range(self.substeps):
-                sub = dict(x_prev=z(N), q0=z(N), q_end=z(N), qd_end=z(N), fric=jac(N, {}), it=[])
+                sub = dict(x_prev=z(N), q0=z(N), q_end=z(N), qd_end=z(N), fric=jac(N, {}), it=[],
+                           post=jac(N, dict(acc=z(S, float), src=z(S, wp.int32, False))) if hands else None)
                 for _ in range(self.iterations):
                     sub["it"].append(dict(
                         lam=z(T, wp.vec2), q_col=[z(N) for _ in self._colours] if gs else [],
@@ -210,6 +212,11 @@ class SolverVolumetric:
                           inputs=[m.skin_nodes, m.skin_weights, m.inv_mass, m.hand_capsule_start, m.hand_capsule_count,
                                   m.hand_smooth, m.hand_mu_static, m.hand_mu_kinetic] + caps + [s0, s1],
                           outputs=[self._x_prev, q, self._acc, self._src, self._delta, self._count, state_out.contact])
+                # friction moves skin points along the finger, where it curves some back inside: one more
+                # contact pass after it (applied by finish_nodes) leaves the skin outside the hand
+                wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[1, q, self._delta, self._count], outputs=[q])
+                wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, self._acc, self._src],
+                          outputs=[self._delta, self._count, self._acc, self._src])
             wp.launch(kv.finish_nodes, dim=N, device=dev, inputs=[h, damp, 1, self._x_prev, q, self._delta, self._count],
                       outputs=[q, qd])
 
@@ -282,6 +289,12 @@ class SolverVolumetric:
                           inputs=[m.skin_nodes, m.skin_weights, m.inv_mass, m.hand_capsule_start, m.hand_capsule_count,
                                   m.hand_smooth, m.hand_mu_static, m.hand_mu_kinetic] + caps + [s0, s1],
                           outputs=[b["x_prev"], q, acc, src, f["delta"], f["count"], state_out.contact])
+                # the contact pass after friction (as the fast path)
+                wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[0, q, f["delta"], f["count"]], outputs=[f["q"]])
+                q, f = f["q"], b["post"]
+                zero(f)
+                wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, acc, src],
+                          outputs=[f["delta"], f["count"], f["acc"], f["src"]])
             wp.launch(kv.finish_nodes, dim=N, device=dev, inputs=[h, damp, 0, b["x_prev"], q, f["delta"], f["count"]],
                       outputs=[q_end, qd_end])
             q, qd = q_end, qd_end
