@@ -22,6 +22,7 @@ COMMANDS = {
     "tune": "tune",
     "generate": "generate",
     "dataset-check": "dataset_check",
+    "train": "train",
 }
 
 

@@ -1,1 +1,28 @@
-"""decafsim.learning"""
+"""decafsim.learning: DefConNet and DePriNet (paper Sec. 3.2-3.4) trained on decafsim datasets (torch).
+
+The only part of decafsim that imports torch. ``import decafsim`` does not import this package.
+
+- :mod:`.data`: :class:`FrameDataset` (per-frame crops, displacements, contacts; Theta and canonical
+  hand joints for DePriNet), :class:`EpisodeBlockSampler`, :func:`split_episodes`.
+- :mod:`.networks`: :class:`ResNet18Encoder`, :class:`DefConNet`, :class:`DePriNet`, :func:`sample_weights`.
+- :mod:`.losses`: Eq. 1 (:func:`contact_loss`), Eq. 2-3 (:func:`deformation_loss`), Eq. 12 (:func:`cvae_loss`).
+- :mod:`.train`: :class:`TrainConfig`, :func:`train`, :func:`evaluate`, :func:`load_checkpoint`.
+
+See docs/learning.md.
+"""
+
+from .data import (CONDITION_DIM, EpisodeBlockSampler, FrameDataset, canonical_hand_joints, conditioning_vector,
+                   head_rotation_in_camera, manifest_digest, rotation_6d, split_episodes)
+from .losses import contact_loss, cvae_loss, deformation_loss, kl_standard_normal
+from .networks import DefConNet, DePriNet, MLPDecoder, ResNet18Encoder, sample_weights
+from .train import (Checkpoint, CheckpointError, TrainingError, TrainConfig, TrainResult, build_network, compute_loss, evaluate,
+                    load_checkpoint, plot_loss_curve, save_checkpoint, train)
+
+__all__ = [
+    "FrameDataset", "EpisodeBlockSampler", "split_episodes", "conditioning_vector", "canonical_hand_joints",
+    "head_rotation_in_camera", "rotation_6d", "manifest_digest", "CONDITION_DIM",
+    "ResNet18Encoder", "MLPDecoder", "DefConNet", "DePriNet", "sample_weights",
+    "contact_loss", "deformation_loss", "kl_standard_normal", "cvae_loss",
+    "TrainConfig", "TrainResult", "Checkpoint", "CheckpointError", "TrainingError", "build_network", "compute_loss", "evaluate",
+    "train", "save_checkpoint", "load_checkpoint", "plot_loss_curve",
+]

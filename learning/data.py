@@ -1,0 +1,289 @@
+"""Torch datasets over a decafsim dataset folder (docs/dataset.md) for DefConNet and DePriNet.
+
+:class:`FrameDataset` gives one item per frame, read through ``decafsim.dataset.open(path)``:
+
+``network="defconnet"`` (Sec. 3.2)::
+
+    face_image     float32 [3, P, P]  face crop (``face_crop``) / 255, in [0, 1]
+    hand_image     float32 [3, P, P]  hand crop (``hand_crop``) / 255
+    displacement   float32 [V, 3]     ``head_displacement``, canonical head frame [m]
+    face_contact   float32 [V]        ``head_contact`` as 0 / 1
+    hand_contact   float32 [Vh]       ``hand_contact`` as 0 / 1
+
+``network="deprinet"`` (Sec. 3.3, Eq. 12)::
+
+    condition      float32 [273]      Theta, :func:`conditioning_vector`
+    hand_joints    float32 [21, 3]    hand joints in the canonical face frame [m], :func:`canonical_hand_joints`
+
+and ``episode`` (episode id) and ``frame`` (t) as int64 in both. P is the stored crop size S unless
+``image_size`` asks for another (bilinear resampling with antialiasing, ``torch.nn.functional.interpolate``).
+
+The format stores no hand joints in a head frame; they are computed from what it stores (see
+:func:`canonical_hand_joints`): the canonical face frame is the head's canonical (FLAME) frame with
+its origin moved to the centroid of the undeformed head, J* = R^T (J - mean_v head_rest), R from
+``head_param_rotation``.
+"""
+
+import hashlib
+import json
+import os
+from collections import OrderedDict
+
+import numpy as np
+
+from decafsim._optional import require
+from decafsim.errors import DatasetError
+
+torch = require("torch")
+
+__all__ = ["FrameDataset", "EpisodeBlockSampler", "conditioning_vector", "canonical_hand_joints", "rotation_6d",
+           "head_rotation_in_camera", "split_episodes", "manifest_digest", "FACE_ROOT_INDEX", "CONDITION_DIM",
+           "NETWORKS"]
+
+NETWORKS = ("defconnet", "deprinet")
+FACE_ROOT_INDEX = 30  # iBUG-68 nose tip: the root of the face-root relative keypoints
+FACE_KEYPOINTS, HAND_KEYPOINTS = 68, 21
+CONDITION_DIM = 3 * FACE_KEYPOINTS + 3 * HAND_KEYPOINTS + 6  # (u, v, visibility) per keypoint + 6D rotation
+
+
+def rotation_6d(R) -> np.ndarray:
+    """6D rotation representation of Zhou et al. 2019: the first two columns of R, [..., 3, 3] -> [..., 6]
+    ordered (R00, R10, R20, R01, R11, R21)."""
+    R = np.asarray(R)
+    return np.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1)
+
+
+def head_rotation_in_camera(head_rotation, world_to_camera) -> np.ndarray:
+    """The head's rotation in the camera frame, float64 [T, 3, 3]: R_cam = R_world_to_camera @ R_head.
+
+    Args:
+        head_rotation: ``head_param_rotation``, axis-angle [T, 3] [rad] (world = R_head canonical + t).
+        world_to_camera: ``camera_world_to_camera`` [T, 4, 4].
+    """
+    from decafsim.assets.head_model import axis_angle_to_matrix
+
+    return np.asarray(world_to_camera, np.float64)[..., :3, :3] @ axis_angle_to_matrix(head_rotation)
+
+
+def canonical_hand_joints(hand_joints3d, head_rest, head_rotation) -> np.ndarray:
+    """Hand joints in the canonical face frame [m], float32 [T, 21, 3]: J* = R^T (J - c).
+
+    The dataset stores the undeformed head in the world, head_rest = R V_c + t (V_c the canonical
+    head, rigidly posed), but not t. With c = mean over vertices of head_rest, R^T (x - c) is the
+    canonical frame translated by -mean(V_c), which is constant over an episode (shape, expression
+    and jaw are per episode): a head-fixed frame, exactly recoverable from the stored arrays.
+
+    Args:
+        hand_joints3d: [T, 21, 3] world [m]; head_rest: [T, V, 3] world [m];
+        head_rotation: ``head_param_rotation`` axis-angle [T, 3] [rad].
+    """
+    from decafsim.assets.head_model import axis_angle_to_matrix
+
+    R = axis_angle_to_matrix(np.asarray(head_rotation, np.float64))
+    c = np.asarray(head_rest, np.float64).mean(axis=-2)
+    J = np.asarray(hand_joints3d, np.float64) - c[..., None, :]
+    return np.einsum("tji,tkj->tki", R, J).astype(np.float32)
+
+
+def conditioning_vector(face_keypoints2d, face_visible, hand_keypoints2d, hand_visible, image_size,
+                        head_rotation_camera, *, root_index: int = FACE_ROOT_INDEX) -> np.ndarray:
+    """DePriNet's conditioning vector Theta (Sec. 3.3), float32 [T, 273].
+
+    Layout: 68 face then 21 hand keypoints as (u, v, confidence), u and v relative to the face root
+    (landmark ``root_index``, the nose tip) and divided by the image width and height; then the
+    head rotation in the camera frame in the 6D representation (:func:`rotation_6d`). The synthetic
+    data has no detector confidences: the stored visibility (0 / 1) stands in for them. A keypoint
+    without a pixel (NaN: behind the camera) is written as (0, 0, 0).
+
+    Args:
+        face_keypoints2d: [T, 68, 2] px; face_visible: bool [T, 68]; hand_keypoints2d: [T, 21, 2] px;
+        hand_visible: bool [T, 21]; image_size: (W, H) px; head_rotation_camera: [T, 3, 3].
+    """
+    W, H = (float(s) for s in image_size)
+    scale = np.array([W, H])
+    fk = np.asarray(face_keypoints2d, np.float64)
+    hk = np.asarray(hand_keypoints2d, np.float64)
+    root = np.nan_to_num(fk[:, root_index : root_index + 1, :], nan=0.0)
+    parts = []
+    for kp, vis in ((fk, face_visible), (hk, hand_visible)):
+        rel = (kp - root) / scale
+        ok = np.isfinite(rel).all(axis=-1)
+        conf = (np.asarray(vis, bool) & ok).astype(np.float64)
+        rel = np.where(ok[..., None], rel, 0.0)
+        parts.append(np.concatenate([rel, conf[..., None]], axis=-1).reshape(len(kp), -1))
+    parts.append(rotation_6d(np.asarray(head_rotation_camera, np.float64)))
+    return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+def manifest_digest(root) -> str:
+    """sha256 (hex) of a dataset's identity: format, version, generator parameters and the episode list
+    with every file's checksum, from manifest.json (its timestamps are left out)."""
+    from decafsim.dataset import read_manifest
+
+    m = read_manifest(root)
+    key = {k: m.get(k) for k in ("format", "version", "generator", "episodes")}
+    return hashlib.sha256(json.dumps(key, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def split_episodes(episode_count: int, *, val_fraction: float = 0.2, seed: int = 0):
+    """Train / validation split by episode: (train indices, validation indices), sorted lists of
+    episode indices (positions in id order). round(val_fraction * N) episodes, at least 1 when
+    val_fraction > 0 and N >= 2, go to validation; chosen by a permutation seeded with ``seed``."""
+    n = int(episode_count)
+    if not 0.0 <= float(val_fraction) < 1.0:
+        raise ValueError(f"val_fraction {val_fraction} must be in [0, 1)")
+    k = 0 if val_fraction == 0 or n < 2 else min(n - 1, max(1, int(round(val_fraction * n))))
+    perm = np.random.default_rng(int(seed)).permutation(n)
+    return sorted(int(i) for i in perm[k:]), sorted(int(i) for i in perm[:k])
+
+
+class FrameDataset(torch.utils.data.Dataset):
+    """One item per frame of the chosen episodes (see the module docstring for the items).
+
+    Args:
+        root: dataset folder (holding manifest.json).
+        network: "defconnet" or "deprinet" (which items to build).
+        episodes: episode indices (positions in id order) to use; None = all.
+        image_size: crop side P [px] of the images given to DefConNet; None = the stored crop size.
+        cache_episodes: how many episodes' arrays to keep in memory (least recently used go first);
+            use :class:`EpisodeBlockSampler` so that shuffling stays within cached episodes.
+
+    Attributes:
+        face_vertex_count V, hand_vertex_count Vh, crop_size S, image_size P, manifest_sha256,
+        episode_ids (ids of the chosen episodes), index (int64 [N, 2]: episode position, frame).
+
+    Raises:
+        DatasetError: no dataset at ``root`` (or a foreign / unsupported one), no episode chosen,
+            episodes whose vertex counts or crop sizes differ, or arrays DePriNet needs that are missing.
+    """
+
+    def __init__(self, root, *, network: str = "defconnet", episodes=None, image_size: int | None = None,
+                 cache_episodes: int = 8):
+        import decafsim.dataset
+
+        if network not in NETWORKS:
+            raise ValueError(f"network {network!r} must be one of {NETWORKS}")
+        self.root, self.network = os.fspath(root), network
+        self._ds = decafsim.dataset.open(self.root)
+        n = len(self._ds)
+        chosen = list(range(n)) if episodes is None else [int(i) for i in episodes]
+        if not chosen:
+            raise DatasetError(f"{self.root}: no episodes to train on ({n} in the dataset); generate some with "
+                               "`decafsim generate` or choose other episodes")
+        bad = [i for i in chosen if not 0 <= i < n]
+        if bad:
+            raise DatasetError(f"{self.root}: episode indices {bad} out of range for {n} episodes")
+        self.episodes = chosen
+        self._entries = [self._ds.episode(i) for i in chosen]
+        self.episode_ids = [e.id for e in self._entries]
+        self.manifest_sha256 = manifest_digest(self.root)
+        self.index = np.array([(k, t) for k, e in enumerate(self._entries) for t in range(e.frames)], np.int64)
+        if len(self.index) == 0:
+            raise DatasetError(f"{self.root}: the chosen episodes {self.episode_ids} have no frames")
+        self._cache = OrderedDict()
+        self.cache_episodes = max(1, int(cache_episodes))
+        first = self._episode(0)
+        self.face_vertex_count, self.hand_vertex_count = first["_counts"]
+        self.crop_size = first["_crop"]
+        self.image_size = int(image_size) if image_size else self.crop_size
+        if network == "defconnet" and self.image_size < 32:
+            raise ValueError(f"image_size {self.image_size} px must be >= 32 (ResNet-18 downsamples 32x)")
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _episode(self, k: int) -> dict:
+        if k in self._cache:
+            self._cache.move_to_end(k)
+            return self._cache[k]
+        ep = self._entries[k]
+        L = ep.labels
+        counts = (L["head_displacement"].shape[1], L["hand_contact"].shape[1])
+        crop = int(ep.images("face_crop").shape[1]) if self.network == "defconnet" else int(ep.meta.get("crop_size", 0))
+        if hasattr(self, "face_vertex_count"):
+            if counts != (self.face_vertex_count, self.hand_vertex_count):
+                raise DatasetError(
+                    f"{ep.path}: episode {ep.id} has {counts[0]} head / {counts[1]} hand vertices, the first episode "
+                    f"{self.episode_ids[0]} {self.face_vertex_count} / {self.hand_vertex_count}; one network needs one "
+                    "topology: train on episodes of one head and hand")
+            if self.network == "defconnet" and crop != self.crop_size:
+                raise DatasetError(f"{ep.path}: episode {ep.id} has {crop} px crops, the first episode {self.crop_size} px; "
+                                   "regenerate with one crop size")
+        if self.network == "defconnet":
+            arrays = {"face_crop": ep.images("face_crop"), "hand_crop": ep.images("hand_crop"),
+                      "displacement": L["head_displacement"], "face_contact": L["head_contact"],
+                      "hand_contact": L["hand_contact"]}
+        else:
+            if "head_param_rotation" not in L:
+                raise DatasetError(f"{ep.path}/labels.npz: no 'head_param_rotation' (the head's axis-angle rotation); "
+                                   "DePriNet needs it for the canonical face frame and Theta; regenerate with "
+                                   "`decafsim generate`")
+            W, H = ep.meta.get("image_size", (None, None))
+            if not W or not H:
+                raise DatasetError(f"{ep.path}/episode.json: no image_size [W, H]; run `decafsim dataset-check`")
+            rot_cam = head_rotation_in_camera(L["head_param_rotation"], L["camera_world_to_camera"])
+            arrays = {"condition": conditioning_vector(L["face_keypoints2d"], L["face_keypoints_visible"],
+                                                       L["hand_keypoints2d"], L["hand_keypoints_visible"], (W, H), rot_cam),
+                      "hand_joints": canonical_hand_joints(L["hand_joints3d"], L["head_rest"], L["head_param_rotation"])}
+        arrays["_counts"], arrays["_crop"] = counts, crop
+        self._cache[k] = arrays
+        while len(self._cache) > self.cache_episodes:
+            self._cache.popitem(last=False)
+        return arrays
+
+    def _image(self, crop):
+        x = torch.from_numpy(np.ascontiguousarray(crop)).permute(2, 0, 1).to(torch.float32) / 255.0
+        if self.image_size != x.shape[-1]:
+            x = torch.nn.functional.interpolate(x[None], size=(self.image_size, self.image_size), mode="bilinear",
+                                                align_corners=False, antialias=True)[0]
+        return x
+
+    def __getitem__(self, i: int) -> dict:
+        k, t = (int(v) for v in self.index[int(i)])
+        a = self._episode(k)
+        out = {"episode": torch.tensor(self.episode_ids[k]), "frame": torch.tensor(t)}
+        if self.network == "defconnet":
+            out["face_image"] = self._image(a["face_crop"][t])
+            out["hand_image"] = self._image(a["hand_crop"][t])
+            out["displacement"] = torch.from_numpy(np.array(a["displacement"][t], np.float32))
+            out["face_contact"] = torch.from_numpy(a["face_contact"][t].astype(np.float32))
+            out["hand_contact"] = torch.from_numpy(a["hand_contact"][t].astype(np.float32))
+        else:
+            out["condition"] = torch.from_numpy(a["condition"][t].copy())
+            out["hand_joints"] = torch.from_numpy(a["hand_joints"][t].copy())
+        return out
+
+    def episode_frames(self) -> list:
+        """Dataset item indices per chosen episode: list of int arrays."""
+        return [np.flatnonzero(self.index[:, 0] == k) for k in range(len(self._entries))]
+
+
+class EpisodeBlockSampler(torch.utils.data.Sampler):
+    """Shuffles episodes, then frames within blocks of ``block_episodes`` episodes, so a
+    :class:`FrameDataset` with ``cache_episodes >= block_episodes`` decompresses each episode once per epoch.
+
+    Args:
+        dataset: a :class:`FrameDataset`; block_episodes: episodes mixed together (>= 1);
+        shuffle: False keeps the stored order; seed: the permutation of epoch e uses seed + e
+            (:meth:`set_epoch`), so every run with the same seed sees the same order.
+    """
+
+    def __init__(self, dataset, *, block_episodes: int = 8, shuffle: bool = True, seed: int = 0):
+        self.groups = dataset.episode_frames()
+        self.block, self.shuffle, self.seed, self.epoch = max(1, int(block_episodes)), bool(shuffle), int(seed), 0
+
+    def set_epoch(self, epoch: int):
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return sum(len(g) for g in self.groups)
+
+    def __iter__(self):
+        if not self.shuffle:
+            yield from (int(i) for g in self.groups for i in g)
+            return
+        rng = np.random.default_rng([self.seed, self.epoch])
+        order = rng.permutation(len(self.groups))
+        for s in range(0, len(order), self.block):
+            idx = np.concatenate([self.groups[j] for j in order[s : s + self.block]])
+            yield from (int(i) for i in idx[rng.permutation(len(idx))])

@@ -1,0 +1,423 @@
+"""Training DefConNet and DePriNet on a decafsim dataset (CPU, deterministic).
+
+``train(data, out, TrainConfig(network="defconnet"))``: Adam with lr 3e-4 (paper Sec. 5
+implementation details), a train / validation split by episode, metrics per epoch, checkpoints and a
+metrics JSON under ``out``. Same seed, same data, same torch build and thread count -> bitwise
+the same weights (``torch.use_deterministic_algorithms`` is on while training).
+
+Losses: DefConNet L = L_labels (Eq. 1) + deformation_weight * L_def (Eq. 2-3, lengths in
+``displacement_unit``); DePriNet L_vae (Eq. 12, lengths in ``joint_unit``).
+
+Metrics (validation episodes; the training episodes when there is no validation split):
+``defe_mm`` mean |p - p_hat| over all vertices and frames [mm] (DefE), ``defe_moved_mm`` the same
+over vertices with |p_hat| > 1 mm, ``face_f1`` / ``face_iou`` / ``hand_f1`` / ``hand_iou`` of
+contacts sigmoid > 0.5, micro-averaged over all (frame, vertex) pairs; DePriNet ``mpjpe_recon_mm``
+(decoder at z = mu), ``mpjpe_prior_mm`` (decoder at z = 0) [mm], ``kl``.
+
+A checkpoint (``torch.save`` of plain types) holds: format ``decafsim-checkpoint``, version, the
+network name and its constructor arguments, the :class:`TrainConfig`, the ``state_dict``, the epoch
+and its metrics, and the dataset: folder, manifest digest
+(:func:`decafsim.learning.data.manifest_digest`), vertex counts, crop and image size, the train and
+validation episode ids. :func:`load_checkpoint` restores the network in evaluation mode.
+"""
+
+import dataclasses
+import json
+import math
+import os
+from dataclasses import dataclass
+
+from decafsim._optional import require
+from decafsim.errors import DatasetError, DecafsimError
+
+from . import losses as L
+from .data import CONDITION_DIM, NETWORKS, EpisodeBlockSampler, FrameDataset, manifest_digest, split_episodes
+from .networks import DefConNet, DePriNet
+
+torch = require("torch")
+
+__all__ = ["TrainConfig", "TrainResult", "Checkpoint", "CheckpointError", "TrainingError", "build_network", "compute_loss",
+           "evaluate", "train", "save_checkpoint", "load_checkpoint", "plot_loss_curve",
+           "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION"]
+
+CHECKPOINT_FORMAT = "decafsim-checkpoint"
+CHECKPOINT_VERSION = 1
+CHECKPOINT_FILE, BEST_FILE, METRICS_FILE, CURVE_FILE = "checkpoint.pt", "best.pt", "metrics.json", "loss_curve.png"
+
+
+class CheckpointError(DecafsimError, ValueError):
+    """A checkpoint file is missing, unreadable, not a decafsim checkpoint or does not fit the data."""
+
+
+class TrainingError(DecafsimError, RuntimeError):
+    """Training diverged (a non-finite loss)."""
+
+
+@dataclass
+class TrainConfig:
+    """Training settings (all stored in the checkpoint).
+
+    Attributes:
+        network: "defconnet" or "deprinet". epochs >= 1; batch_size >= 2 (batch norm);
+        lr: Adam learning rate (3e-4, paper); seed: weights, shuffling, split and CVAE noise.
+        image_size: crop side [px] fed to DefConNet (None: the stored crop size; 224 in the paper).
+        val_fraction: share of the episodes held out for validation (by episode).
+        decoder_hidden: DefConNet decoder width (1024); cvae_hidden, latent: DePriNet (128, 50).
+        displacement_unit [m]: DefConNet output unit and length unit of Eq. 2 (1e-3: mm).
+        joint_unit [m]: DePriNet joint unit and length unit of Eq. 12 (1e-2: cm).
+        deformation_weight: factor on L_def; contact_pos_weight: BCE positive-class weight (None: 1).
+        kl_weight: factor on the KL term of Eq. 12 (1).
+        rest_tolerance [m]: |p_hat| at most this counts as undeformed in Eq. 3.
+        cache_episodes: episodes kept decompressed in memory (and shuffled together).
+    """
+
+    network: str = "defconnet"
+    epochs: int = 10
+    batch_size: int = 8
+    lr: float = 3e-4
+    seed: int = 0
+    image_size: int | None = None
+    val_fraction: float = 0.2
+    decoder_hidden: int = 1024
+    cvae_hidden: int = 128
+    latent: int = 50
+    displacement_unit: float = 1e-3
+    joint_unit: float = 1e-2
+    deformation_weight: float = 1.0
+    contact_pos_weight: float | None = None
+    kl_weight: float = 1.0
+    rest_tolerance: float = L.REST_TOLERANCE
+    cache_episodes: int = 8
+
+    def __post_init__(self):
+        if self.network not in NETWORKS:
+            raise ValueError(f"TrainConfig: network {self.network!r} must be one of {NETWORKS}")
+        if int(self.epochs) < 1 or int(self.batch_size) < 2 or not self.lr > 0:
+            raise ValueError(f"TrainConfig: epochs {self.epochs} >= 1, batch_size {self.batch_size} >= 2 (batch norm) "
+                             f"and lr {self.lr} > 0 are required")
+        if not 0.0 <= float(self.val_fraction) < 1.0:
+            raise ValueError(f"TrainConfig: val_fraction {self.val_fraction} must be in [0, 1)")
+        if self.image_size is not None and int(self.image_size) < 32:
+            raise ValueError(f"TrainConfig: image_size {self.image_size} px must be >= 32")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns: the trained network (evaluation mode), per-epoch metrics
+    (list of dicts), per-step training losses, and the files written (None without ``out``)."""
+
+    model: object
+    history: list
+    step_losses: list
+    checkpoint: str | None
+    best: str | None
+    metrics_path: str | None
+
+
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint: ``model`` (evaluation mode), ``network`` name, ``config``
+    (:class:`TrainConfig`), ``dataset`` (dict, see the module docstring), ``epoch``, ``metrics``."""
+
+    model: object
+    network: str
+    config: TrainConfig
+    dataset: dict
+    epoch: int
+    metrics: dict
+
+
+def _network_args(config: TrainConfig, face_vertex_count: int, hand_vertex_count: int) -> dict:
+    if config.network == "defconnet":
+        return {"face_vertex_count": int(face_vertex_count), "hand_vertex_count": int(hand_vertex_count),
+                "hidden": int(config.decoder_hidden), "displacement_unit": float(config.displacement_unit)}
+    return {"condition_dim": CONDITION_DIM, "joint_count": 21, "hidden": int(config.cvae_hidden),
+            "latent": int(config.latent), "joint_unit": float(config.joint_unit)}
+
+
+def _make(network: str, args: dict):
+    return DefConNet(**args) if network == "defconnet" else DePriNet(**args)
+
+
+def build_network(config: TrainConfig, *, face_vertex_count: int, hand_vertex_count: int):
+    """The network ``config.network`` for V head and Vh hand vertices, initialised from ``config.seed``."""
+    torch.manual_seed(int(config.seed))
+    return _make(config.network, _network_args(config, face_vertex_count, hand_vertex_count))
+
+
+def compute_loss(model, batch: dict, config: TrainConfig, *, generator=None):
+    """Training loss of one batch (items of :class:`FrameDataset`, stacked): (scalar tensor, dict of
+    float parts, the network's output dict), DefConNet Eq. 1 + Eq. 2, DePriNet Eq. 12 (``generator``
+    drives the CVAE noise)."""
+    if config.network == "defconnet":
+        out = model(batch["face_image"], batch["hand_image"])
+        lab = L.contact_loss(out["face_contact_logits"], batch["face_contact"], out["hand_contact_logits"],
+                             batch["hand_contact"], pos_weight=config.contact_pos_weight)
+        dfm = L.deformation_loss(out["displacement"], batch["displacement"], length_unit=config.displacement_unit,
+                                 rest_tolerance=config.rest_tolerance)
+        return lab + config.deformation_weight * dfm, {"labels": lab.item(), "deformation": dfm.item()}, out
+    out = model(batch["hand_joints"], batch["condition"], generator=generator)
+    total, recon, kl = L.cvae_loss(out["joints"], batch["hand_joints"], out["mu"], out["logvar"],
+                                   length_unit=config.joint_unit, kl_weight=config.kl_weight)
+    return total, {"reconstruction": recon.item(), "kl": kl.item()}, out
+
+
+def _batches(dataset, indices, batch_size, *, drop_single):
+    idx = list(indices)
+    for s in range(0, len(idx), batch_size):
+        chunk = idx[s : s + batch_size]
+        if drop_single and len(chunk) < 2:
+            continue  # batch norm cannot train on one sample
+        yield torch.utils.data.default_collate([dataset[i] for i in chunk])
+
+
+@torch.no_grad()
+def evaluate(model, dataset, config: TrainConfig) -> dict:
+    """Loss and metrics (module docstring) of ``model`` over every frame of ``dataset``, in evaluation mode."""
+    was = model.training
+    model.eval()
+    gen = torch.Generator().manual_seed(int(config.seed) + 7)
+    sums, frames = {}, 0
+    cnt = {"face": [0, 0, 0], "hand": [0, 0, 0]}
+    de = [0.0, 0, 0.0, 0]
+    jerr = {"recon": 0.0, "prior": 0.0, "n": 0}
+    try:
+        sampler = EpisodeBlockSampler(dataset, block_episodes=config.cache_episodes, shuffle=False)
+        for batch in _batches(dataset, sampler, config.batch_size, drop_single=False):
+            b = len(batch["episode"])
+            loss, parts, out = compute_loss(model, batch, config, generator=gen)
+            for k, v in {"loss": loss.item(), **parts}.items():
+                sums[k] = sums.get(k, 0.0) + v * b
+            frames += b
+            if config.network == "defconnet":
+                for i, v in enumerate(L.deformation_error_mm(out["displacement"], batch["displacement"])):
+                    de[i] += v
+                for side, key in (("face", "face_contact"), ("hand", "hand_contact")):
+                    for i, v in enumerate(L.contact_counts(out[f"{side}_contact_logits"], batch[key])):
+                        cnt[side][i] += v
+            else:
+                mu, _ = model.encode(batch["hand_joints"], batch["condition"])
+                for name, z in (("recon", mu), ("prior", torch.zeros_like(mu))):
+                    err = torch.linalg.vector_norm(model.decode(z, batch["condition"]) - batch["hand_joints"], dim=-1)
+                    jerr[name] += float(err.sum()) * 1e3
+                jerr["n"] += int(batch["hand_joints"].shape[0] * batch["hand_joints"].shape[1])
+    finally:
+        model.train(was)
+    m = {k: v / max(frames, 1) for k, v in sums.items()}
+    if config.network == "defconnet":
+        m["defe_mm"] = de[0] / max(de[1], 1)
+        m["defe_moved_mm"] = de[2] / de[3] if de[3] else None
+        for side in ("face", "hand"):
+            m[f"{side}_f1"], m[f"{side}_iou"] = L.f1_iou(*cnt[side])
+    else:
+        m["mpjpe_recon_mm"] = jerr["recon"] / max(jerr["n"], 1)
+        m["mpjpe_prior_mm"] = jerr["prior"] / max(jerr["n"], 1)
+    return m
+
+
+def _progress(total, enabled):
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, unit="batch", desc="train", disable=not enabled, dynamic_ncols=True)
+
+
+def _atomic(path, write):
+    tmp = f"{path}.tmp"
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _write_text(path, text):
+    with open(path, "w") as f:
+        f.write(text)
+
+
+def save_checkpoint(path, model, config: TrainConfig, dataset_info: dict, *, epoch: int, metrics: dict):
+    """Write a checkpoint (module docstring) to ``path`` atomically (temporary file + rename)."""
+    net_args = _network_args(config, dataset_info["face_vertex_count"], dataset_info["hand_vertex_count"])
+    blob = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "network": config.network,
+            "network_args": net_args, "config": config.to_dict(), "state_dict": model.state_dict(),
+            "epoch": int(epoch), "metrics": metrics, "dataset": dataset_info, "torch_version": str(torch.__version__),
+            "torch_threads": torch.get_num_threads()}
+    _atomic(os.fspath(path), lambda p: torch.save(blob, p))
+
+
+def load_checkpoint(path, *, dataset=None) -> Checkpoint:
+    """Restore a checkpoint written by :func:`train` / :func:`save_checkpoint`.
+
+    Args:
+        path: the ``.pt`` file.
+        dataset: optional :class:`FrameDataset` (or dataset folder) the network will be used on; its
+            vertex counts must match the checkpoint's.
+
+    Raises:
+        CheckpointError: missing or unreadable file, not a decafsim checkpoint, another version, a
+            state dict that does not fit the network, or a dataset of other vertex counts.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{path}: no such checkpoint file; train one with `decafsim train`")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises RuntimeError, pickle / zip errors, EOFError ...
+        raise CheckpointError(f"{path}: unreadable checkpoint ({type(exc).__name__}: {exc}); it is truncated or "
+                              "not a torch file: retrain or restore it") from exc
+    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
+        found = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
+        raise CheckpointError(f"{path}: format {found!r} is not {CHECKPOINT_FORMAT!r}; not a decafsim checkpoint")
+    if blob.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {blob.get('version')!r}, this decafsim reads "
+                              f"{CHECKPOINT_VERSION}; retrain with this release")
+    network = blob.get("network")
+    if network not in NETWORKS:
+        raise CheckpointError(f"{path}: unknown network {network!r}, expected one of {NETWORKS}")
+    try:
+        config = TrainConfig(**blob["config"])
+        model = _make(network, blob["network_args"])
+        model.load_state_dict(blob["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: the stored network does not load ({type(exc).__name__}: {exc}); "
+                              "the file is damaged or from another decafsim; retrain") from exc
+    model.eval()
+    info = blob.get("dataset", {})
+    if dataset is not None:
+        ds = dataset if isinstance(dataset, FrameDataset) else FrameDataset(dataset, network=network)
+        have = (ds.face_vertex_count, ds.hand_vertex_count)
+        want = (info.get("face_vertex_count"), info.get("hand_vertex_count"))
+        if network == "defconnet" and have != want:
+            raise CheckpointError(f"{path}: trained for {want[0]} head / {want[1]} hand vertices, the dataset "
+                                  f"{ds.root} has {have[0]} / {have[1]}; use a checkpoint trained on this topology")
+    return Checkpoint(model=model, network=network, config=config, dataset=info, epoch=int(blob.get("epoch", 0)),
+                      metrics=blob.get("metrics", {}))
+
+
+def plot_loss_curve(history: list, step_losses: list, path):
+    """PNG of the training loss per step and the train / validation loss per epoch (matplotlib, Agg)."""
+    require("matplotlib")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 4.0), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    steps_per_epoch = max(1, len(step_losses) // max(1, len(history)))
+    if step_losses:
+        ax.plot([(i + 1) / steps_per_epoch for i in range(len(step_losses))], step_losses, lw=0.8, alpha=0.5,
+                label="train (per batch)")
+    ep = [h["epoch"] for h in history]
+    ax.plot(ep, [h["train_loss"] for h in history], "o-", label="train (epoch mean)")
+    val = [h.get("val_loss") for h in history]
+    if any(v is not None for v in val):
+        ax.plot(ep, val, "s-", label="validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("loss")
+    if all(v > 0 for v in step_losses + [h["train_loss"] for h in history]):
+        ax.set_yscale("log")
+    ax.legend()
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    _atomic(os.fspath(path), lambda p: fig.savefig(p, format="png"))
+
+
+def train(data, out=None, config: TrainConfig | None = None, *, progress: bool = True, plot: bool = True,
+          log=None) -> TrainResult:
+    """Train ``config.network`` on the dataset folder ``data``.
+
+    Args:
+        data: decafsim dataset folder; out: output folder (created) for ``checkpoint.pt`` (last epoch),
+            ``best.pt`` (lowest validation loss), ``metrics.json`` and ``loss_curve.png``; None writes nothing.
+        config: :class:`TrainConfig`; progress: tqdm bar (when tqdm is installed);
+        plot: write the loss-curve PNG (needs matplotlib); log: callable(str) for one line per epoch.
+
+    Raises:
+        DatasetError: missing / foreign dataset, mixed topologies, fewer than 2 training frames.
+    """
+    config = config or TrainConfig()
+    import decafsim.dataset
+
+    episode_count = len(decafsim.dataset.open(data))
+    train_eps, val_eps = split_episodes(episode_count, val_fraction=config.val_fraction, seed=config.seed)
+    kw = {"network": config.network, "image_size": config.image_size, "cache_episodes": config.cache_episodes}
+    train_ds = FrameDataset(data, episodes=train_eps, **kw) if train_eps else None
+    if train_ds is None or len(train_ds) < 2:
+        raise DatasetError(f"{data}: {0 if train_ds is None else len(train_ds)} training frames; batch norm needs at "
+                           "least 2: generate more episodes or frames")
+    val_ds = FrameDataset(data, episodes=val_eps, **kw) if val_eps else None
+    if val_ds is not None and (val_ds.face_vertex_count, val_ds.hand_vertex_count) != (
+            train_ds.face_vertex_count, train_ds.hand_vertex_count):
+        raise DatasetError(f"{data}: validation episodes {val_ds.episode_ids} have another topology than the "
+                           "training episodes; train on episodes of one head and hand")
+    info = {"root": os.path.abspath(os.fspath(data)), "manifest_sha256": manifest_digest(data),
+            "face_vertex_count": train_ds.face_vertex_count, "hand_vertex_count": train_ds.hand_vertex_count,
+            "crop_size": train_ds.crop_size, "image_size": train_ds.image_size,
+            "train_episode_ids": train_ds.episode_ids, "val_episode_ids": [] if val_ds is None else val_ds.episode_ids}
+    prev_det = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        model = build_network(config, face_vertex_count=train_ds.face_vertex_count,
+                              hand_vertex_count=train_ds.hand_vertex_count)
+        model.train()
+        opt = torch.optim.Adam(model.parameters(), lr=float(config.lr))
+        gen = torch.Generator().manual_seed(int(config.seed) + 1)
+        sampler = EpisodeBlockSampler(train_ds, block_episodes=config.cache_episodes, seed=config.seed)
+        per_epoch = sum(1 for _ in range(0, len(train_ds), config.batch_size))
+        bar = _progress(per_epoch * int(config.epochs), progress)
+        if out is not None:
+            os.makedirs(out, exist_ok=True)
+        history, step_losses, best_loss = [], [], math.inf
+        paths = {k: (None if out is None else os.path.join(out, f)) for k, f in
+                 (("last", CHECKPOINT_FILE), ("best", BEST_FILE), ("metrics", METRICS_FILE), ("curve", CURVE_FILE))}
+        try:
+            for epoch in range(1, int(config.epochs) + 1):
+                sampler.set_epoch(epoch)
+                tot, n = 0.0, 0
+                for batch in _batches(train_ds, sampler, config.batch_size, drop_single=True):
+                    loss, _, _ = compute_loss(model, batch, config, generator=gen)
+                    lv = loss.item()
+                    if not math.isfinite(lv):
+                        raise TrainingError(f"train: non-finite loss {lv} at epoch {epoch}, step "
+                                            f"{len(step_losses) + 1}; lower the learning rate ({config.lr})")
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    opt.step()
+                    b = len(batch["episode"])
+                    tot, n = tot + lv * b, n + b
+                    step_losses.append(lv)
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(loss=f"{lv:.4g}")
+                rec = {"epoch": epoch, "train_loss": tot / max(n, 1)}
+                ev = evaluate(model, val_ds if val_ds is not None else train_ds, config)
+                rec["metrics_on"] = "validation" if val_ds is not None else "train"
+                rec["val_loss"] = ev.pop("loss") if val_ds is not None else None
+                if val_ds is None:
+                    ev.pop("loss")
+                rec.update(ev)
+                history.append(rec)
+                if log is not None:
+                    log(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in rec.items()))
+                if out is not None:
+                    save_checkpoint(paths["last"], model, config, info, epoch=epoch, metrics=rec)
+                    key = rec["val_loss"] if rec["val_loss"] is not None else rec["train_loss"]
+                    if key < best_loss:
+                        best_loss = key
+                        save_checkpoint(paths["best"], model, config, info, epoch=epoch, metrics=rec)
+                    doc = {"network": config.network, "config": config.to_dict(), "dataset": info,
+                           "torch_version": str(torch.__version__), "torch_threads": torch.get_num_threads(),
+                           "epochs": history, "step_losses": step_losses}
+                    _atomic(paths["metrics"], lambda p: _write_text(p, json.dumps(doc, indent=1)))
+        finally:
+            if bar is not None:
+                bar.close()
+        if out is not None and plot:
+            plot_loss_curve(history, step_losses, paths["curve"])
+    finally:
+        torch.use_deterministic_algorithms(prev_det)
+    model.eval()
+    return TrainResult(model=model, history=history, step_losses=step_losses, checkpoint=paths["last"],
+                       best=paths["best"], metrics_path=paths["metrics"])
