@@ -1,7 +1,7 @@
 """Training DefConNet and DePriNet on a decafsim dataset (CPU, deterministic).
 
-``train(data, out, TrainConfig(network="defconnet"))``: Adam with lr 3e-4 (paper Sec. 5
-implementation details), a train / validation split by episode, metrics per epoch, checkpoints and a
+``train(data, out, TrainConfig(network="defconnet"))``: Adam with lr 3e-4 (paper Sec. 5.1
+implementation and training details), a train / validation split by episode, metrics per epoch, checkpoints and a
 metrics JSON under ``out``. Same seed, same data, same torch build and thread count -> bitwise
 the same weights (``torch.use_deterministic_algorithms`` is on while training).
 

@@ -128,10 +128,8 @@ def test_deprinet_shapes_and_sampling():
     assert [m.out_features for m in lin] == [128, 128, 100] and lin[0].in_features == 63 + 273
     out = net(torch.rand(4, 21, 3) * 0.1, torch.rand(4, 273))
     assert out["joints"].shape == (4, 21, 3) and out["mu"].shape == (4, 50) and out["z"].shape == (4, 50)
-    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
-    J, z = net.sample(torch.rand(3, 273), 6, generator=g1)
+    J, z = net.sample(torch.rand(3, 273), 6, generator=torch.Generator().manual_seed(5))
     assert J.shape == (3, 6, 21, 3) and z.shape == (3, 6, 50) and net.training, "sample() changed the mode"
-    J2, _ = net.sample(torch.rand(3, 273), 6, generator=g2)
     cond = torch.rand(3, 273)
     a, _ = net.sample(cond, 2, generator=torch.Generator().manual_seed(1))
     b, _ = net.sample(cond, 2, generator=torch.Generator().manual_seed(1))
