@@ -15,6 +15,8 @@ __all__ = [
     "SolverError",
     "UsdError",
     "DatasetError",
+    "CheckpointError",
+    "TrainingError",
 ]
 
 
@@ -56,3 +58,11 @@ class UsdError(DecafsimError):
 
 class DatasetError(DecafsimError):
     """A dataset on disk is missing, corrupt or does not match its schema."""
+
+
+class CheckpointError(DecafsimError, ValueError):
+    """A checkpoint file is missing, unreadable, not a decafsim checkpoint or does not fit the data."""
+
+
+class TrainingError(DecafsimError, RuntimeError):
+    """Training diverged (a non-finite loss)."""

@@ -28,7 +28,7 @@ import os
 from dataclasses import dataclass
 
 from decafsim._optional import require
-from decafsim.errors import DatasetError, DecafsimError
+from decafsim.errors import CheckpointError, DatasetError, TrainingError
 
 from . import losses as L
 from .data import CONDITION_DIM, NETWORKS, EpisodeBlockSampler, FrameDataset, manifest_digest, split_episodes
@@ -43,14 +43,6 @@ __all__ = ["TrainConfig", "TrainResult", "Checkpoint", "CheckpointError", "Train
 CHECKPOINT_FORMAT = "decafsim-checkpoint"
 CHECKPOINT_VERSION = 1
 CHECKPOINT_FILE, BEST_FILE, METRICS_FILE, CURVE_FILE = "checkpoint.pt", "best.pt", "metrics.json", "loss_curve.png"
-
-
-class CheckpointError(DecafsimError, ValueError):
-    """A checkpoint file is missing, unreadable, not a decafsim checkpoint or does not fit the data."""
-
-
-class TrainingError(DecafsimError, RuntimeError):
-    """Training diverged (a non-finite loss)."""
 
 
 @dataclass
