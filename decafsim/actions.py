@@ -434,28 +434,6 @@ def _place(R_hand, c_rest, wrist, point):
     return rot, point - (R @ (c_rest - wrist) + wrist)
 
 
-def _posed_heads(model, shape, expr, jaw, rot, trans):
-    """``model(shape, expr, jaw, rot[f], trans[f])`` for all frames, float32 [T, V, 3], bitwise equal
-    (tested): :class:`HeadModel`'s call with its pose-independent part (blendshapes, joints) done once."""
-    from .assets.head_model import HeadModel
-
-    if type(model).__call__ is not HeadModel.__call__:  # a subclass: call it per frame
-        return np.stack([model(shape, expr, jaw, r, t) for r, t in zip(rot, trans)])
-    v = model.v_template.astype(np.float64) + model._blend(model.shapedirs, shape, "shape")
-    v = v + model._blend(model.exprdirs, expr, "expression")
-    w = model.weights.astype(np.float64)
-    joints = model.joints.astype(np.float64) + (w.T @ (v - model.v_template)) / np.maximum(w.sum(axis=0), 1e-12)[:, None]
-    vh = np.concatenate([v, np.ones((len(v), 1))], axis=1)
-    out = np.empty((len(rot), len(v), 3), np.float32)
-    pose = np.zeros((len(model.joints), 3))
-    for f in range(len(rot)):
-        pose[0] = np.asarray(rot[f], np.float64).reshape(3)
-        pose[model.jaw_joint] = np.asarray(jaw, np.float64).reshape(3)
-        G = np.einsum("vj,jab->vab", w, model._forward_kinematics(joints, pose))
-        out[f] = np.einsum("vab,vb->va", G, vh)[:, :3] + np.asarray(trans[f], np.float64).reshape(1, 3)
-    return out
-
-
 def build_reference(params: EpisodeParams, head, hand_model, *, frames: int, fps: float) -> Reference:
     """The kinematic reference of an episode (see the module docstring).
 
@@ -491,7 +469,7 @@ def build_reference(params: EpisodeParams, head, hand_model, *, frames: int, fps
     w = 2.0 * np.pi * params.head_motion_frequency
     rot = np.asarray(params.head_rotation0) + np.asarray(params.head_rotation_amplitude) * np.sin(w * time[:, None] + ph[:3])
     trans = np.asarray(params.head_translation0) + np.asarray(params.head_translation_amplitude) * np.sin(w * time[:, None] + ph[3:])
-    head_V = _posed_heads(model, shape, expr, jaw, rot, trans)
+    head_V = model.pose_frames(shape, expr, jaw, rot, trans)
     Rw = axis_angle_to_matrix(rot)
     tw = np.empty((T, 3))
     for f in range(T):

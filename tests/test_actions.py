@@ -15,7 +15,7 @@ from decafsim.actions import (
     sample_episode,
 )
 from decafsim.assets.head_model import axis_angle_to_matrix
-from decafsim.errors import SceneError
+from decafsim.errors import SceneError, ShapeError
 
 FRAMES, FPS = 12, 30.0
 
@@ -279,18 +279,22 @@ def test_batched_hand_forward_is_bitwise_the_per_frame_einsum(assets):
 
 def test_posed_heads_are_bitwise_the_per_frame_head_model(assets):
     """build_reference poses the head for all frames at once; each frame equals HeadModel(...) called alone."""
-    from decafsim.actions import _posed_heads
-
     model = assets[0].model
     rng = np.random.default_rng(8)
     shape, expr = rng.normal(0.0, 0.6, model.shape_count), rng.uniform(0.0, 1.0, model.expression_count)
     jaw = np.array([0.12, 0.0, 0.0])
     rot, trans = rng.normal(0.0, 0.2, (5, 3)), rng.normal(0.0, 0.01, (5, 3))
-    got = _posed_heads(model, shape, expr, jaw, rot, trans)
+    got = model.pose_frames(shape, expr, jaw, rot, trans)
     for f in range(5):
         want = model(shape, expr, jaw, rot[f], trans[f])
         assert got[f].dtype == want.dtype and got[f].tobytes() == want.tobytes(), \
             f"frame {f}: max |batched - HeadModel| {np.abs(got[f] - want).max():.3g} m"
+    only_rot = model.pose_frames(shape, None, None, rot)
+    for f in range(5):
+        want = model(shape, None, None, rot[f])
+        assert only_rot[f].tobytes() == want.tobytes(), f"frame {f} (rotations only): {np.abs(only_rot[f] - want).max():.3g} m"
+    with pytest.raises(ShapeError, match="pose_frames"):
+        model.pose_frames(shape)
 
 
 def test_pruned_depth_calibration_equals_the_full_bisection(assets):

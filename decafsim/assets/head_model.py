@@ -125,6 +125,37 @@ class HeadModel:
             out = out + np.asarray(translation, np.float64).reshape(1, 3)
         return out.astype(np.float32)
 
+    def pose_frames(self, shape=None, expression=None, jaw=None, rotations=None, translations=None) -> np.ndarray:
+        """``self(shape, expression, jaw, rotations[t], translations[t])`` for T frames, float32 [T, vertex_count, 3].
+
+        Bitwise equal to calling the model per frame; the pose-independent part (blendshapes,
+        joints) is computed once. rotations: axis-angle [T, 3] (radians); translations: [T, 3] [m];
+        either may be None (zeros) if the other gives T. A subclass that overrides ``__call__`` is
+        called per frame.
+        """
+        if rotations is None and translations is None:
+            raise ShapeError("HeadModel.pose_frames: give rotations [T, 3] or translations [T, 3]")
+        T = len(rotations if rotations is not None else translations)
+        if type(self).__call__ is not HeadModel.__call__:
+            return np.stack([self(shape, expression, jaw, None if rotations is None else rotations[t],
+                                  None if translations is None else translations[t]) for t in range(T)])
+        v = self.v_template.astype(np.float64) + self._blend(self.shapedirs, shape, "shape")
+        v = v + self._blend(self.exprdirs, expression, "expression")
+        w = self.weights.astype(np.float64)
+        joints = self.joints.astype(np.float64) + (w.T @ (v - self.v_template)) / np.maximum(w.sum(axis=0), 1e-12)[:, None]
+        vh = np.concatenate([v, np.ones((len(v), 1))], axis=1)
+        out = np.empty((T, len(v), 3), np.float32)
+        pose = np.zeros((len(self.joints), 3))
+        if jaw is not None:
+            pose[self.jaw_joint] = np.asarray(jaw, np.float64).reshape(3)
+        for t in range(T):
+            if rotations is not None:
+                pose[0] = np.asarray(rotations[t], np.float64).reshape(3)
+            G = np.einsum("vj,jab->vab", w, self._forward_kinematics(joints, pose))
+            x = np.einsum("vab,vb->va", G, vh)[:, :3]
+            out[t] = x if translations is None else x + np.asarray(translations[t], np.float64).reshape(1, 3)
+        return out
+
     def _blend(self, dirs, coeffs, name):
         if coeffs is None:
             return 0.0
