@@ -23,6 +23,7 @@ COMMANDS = {
     "generate": "generate",
     "dataset-check": "dataset_check",
     "train": "train",
+    "evaluate": "evaluate",
 }
 
 

@@ -7,6 +7,8 @@ The only part of decafsim that imports torch. ``import decafsim`` does not impor
 - :mod:`.networks`: :class:`ResNet18Encoder`, :class:`DefConNet`, :class:`DePriNet`, :func:`sample_weights`.
 - :mod:`.losses`: Eq. 1 (:func:`contact_loss`), Eq. 2-3 (:func:`deformation_loss`), Eq. 12 (:func:`cvae_loss`).
 - :mod:`.train`: :class:`TrainConfig`, :func:`train`, :func:`evaluate`, :func:`load_checkpoint`.
+- :mod:`.evaluation`: :func:`evaluate_checkpoint` (a checkpoint on a dataset, totals and per episode),
+  :func:`write_evaluation`, :func:`plot_deformation`, :func:`plot_hand_joints`.
 
 See docs/learning.md.
 """
@@ -17,6 +19,7 @@ from .losses import contact_loss, cvae_loss, deformation_loss, kl_standard_norma
 from .networks import DefConNet, DePriNet, MLPDecoder, ResNet18Encoder, sample_weights
 from .train import (Checkpoint, CheckpointError, TrainingError, TrainConfig, TrainResult, build_network, compute_loss, evaluate,
                     load_checkpoint, plot_loss_curve, save_checkpoint, train)
+from .evaluation import evaluate_checkpoint, plot_deformation, plot_hand_joints, write_evaluation
 
 __all__ = [
     "FrameDataset", "EpisodeBlockSampler", "split_episodes", "conditioning_vector", "canonical_hand_joints",
@@ -25,4 +28,5 @@ __all__ = [
     "contact_loss", "deformation_loss", "kl_standard_normal", "cvae_loss",
     "TrainConfig", "TrainResult", "Checkpoint", "CheckpointError", "TrainingError", "build_network", "compute_loss", "evaluate",
     "train", "save_checkpoint", "load_checkpoint", "plot_loss_curve",
+    "evaluate_checkpoint", "write_evaluation", "plot_deformation", "plot_hand_joints",
 ]
