@@ -301,10 +301,10 @@ class SolverVolumetric:
 
     def check(self, state):
         """Raise :class:`SolverError` if any node position of ``state`` is NaN/inf (naming the first node)."""
-        from .kernels import xpbd_volumetric as kv
+        from .kernels import xpbd_misc as km
 
         self._flag.zero_()
-        wp.launch(kv.flag_nonfinite, dim=self.model.node_count, device=self.model.device, inputs=[state.q],
+        wp.launch(km.flag_nonfinite_vec3, dim=self.model.node_count, device=self.model.device, inputs=[state.q],
                   outputs=[self._flag], record_tape=False)
         if int(self._flag.numpy()[0]):
             q = state.q.numpy()

@@ -621,17 +621,6 @@ def embed_skin(
 
 
 @wp.kernel(enable_backward=False)
-def flag_nonfinite(
-    q_in: wp.array[wp.vec3],
-    flag_out: wp.array[wp.int32],
-):
-    """flag_out[0] = 1 if any node position is NaN or infinite."""
-    v = q_in[wp.tid()]
-    if not (wp.isfinite(v[0]) and wp.isfinite(v[1]) and wp.isfinite(v[2])):
-        flag_out[0] = 1
-
-
-@wp.kernel(enable_backward=False)
 def begin_nodes(
     # State in:
     q_in: wp.array[wp.vec3],
