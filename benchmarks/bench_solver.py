@@ -374,7 +374,21 @@ class DecafCase:
         finally:
             wp.launch, wp.copy = real_launch, real_copy
         wp.synchronize_device(self.device)
-        return {k: {"per_frame": counts[k] / 2, "ms_per_frame": seconds.get(k, 0.0) * 1e3 / 2} for k in counts}
+        prof = {k: {"per_frame": counts[k] / 2, "ms_per_frame": seconds.get(k, 0.0) * 1e3 / 2} for k in counts}
+        if sync:  # GPU time of each kernel (CUDA events), without the host's launch and sync cost
+            wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+            self._step()
+            self._step()
+            wp.synchronize_device(self.device)
+            self.gpu_kernel_raw = {}
+            for r in wp.timing_end():
+                self.gpu_kernel_raw[r.name] = self.gpu_kernel_raw.get(r.name, 0.0) + r.elapsed / 2
+                name = r.name.split(" ")[-1]
+                for k in prof:
+                    if k == name or k.endswith(name) or name.endswith(k):
+                        prof[k]["gpu_ms_per_frame"] = prof[k].get("gpu_ms_per_frame", 0.0) + r.elapsed / 2
+                        break
+        return prof
 
 
 def _compliance(s, log_range):
@@ -517,6 +531,13 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         prof = case.launch_profile()
         rec["launches_per_frame"] = sum(v["per_frame"] for k, v in prof.items() if k != "wp.copy")
         rec["launch_profile"] = prof
+        if any("gpu_ms_per_frame" in v for v in prof.values()):  # busy GPU time; the rest of a frame is gaps
+            rec["gpu_kernel_raw_ms_per_frame"] = getattr(case, "gpu_kernel_raw", {})
+            rec["gpu_kernel_ms_per_frame"] = sum(v.get("gpu_ms_per_frame", 0.0) for v in prof.values())
+            top = sorted(prof.items(), key=lambda kv: -kv[1].get("gpu_ms_per_frame", 0.0))[:4]
+            print(f"  {rec['case']}: GPU kernel time {rec['gpu_kernel_ms_per_frame']:.3f} ms/frame in "
+                  f"{rec['launches_per_frame']:.0f} launches; top: " + ", ".join(
+                      f"{k} x{v['per_frame']:.0f} {v.get('gpu_ms_per_frame', 0.0):.3f} ms" for k, v in top), flush=True)
     rl = roofline(edges=E1, bends=B1, vertices=V1, substeps=S, iterations=I, scenes=B,
                   bandwidth=bandwidth or 3.35e12, launches_per_frame=rec.get("launches_per_frame"),
                   seconds_per_launch=launch_s, contact=full, track=full)
