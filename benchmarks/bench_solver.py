@@ -204,22 +204,25 @@ TRACK_WEIGHT = 0.1
 
 
 def parse_method(spec):
-    """"gauss_seidel" | "jacobi" | "colours" | "blockN" -> (method, block_dim) for SolverXPBD.
+    """"gauss_seidel" | "jacobi" | "jacobi_persistent" | "colours" | "blockN" -> SolverXPBD keywords.
 
     "gauss_seidel" is the solver's default (on CUDA ``decafsim.solver.CUDA_BLOCK_DIM``: 0, one
     launch per colour, until the block kernel is verified there); "colours" is Gauss-Seidel with
-    one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene.
+    one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene;
+    "jacobi_persistent" Jacobi in one launch per frame with grid barriers.
     """
     if spec == "colours":
-        return "gauss_seidel", 0
+        return dict(method="gauss_seidel", block_dim=0)
+    if spec == "jacobi_persistent":
+        return dict(method="jacobi", persistent=True)
     if spec.startswith("block"):
         try:
-            return "gauss_seidel", int(spec[5:])
+            return dict(method="gauss_seidel", block_dim=int(spec[5:]))
         except ValueError:
             raise SystemExit(f"--method {spec!r}: blockN needs a thread count, e.g. block256") from None
     if spec not in ("gauss_seidel", "jacobi"):
-        raise SystemExit(f"--method {spec!r}: expected gauss_seidel, jacobi, colours or blockN")
-    return spec, None
+        raise SystemExit(f"--method {spec!r}: expected gauss_seidel, jacobi, jacobi_persistent, colours or blockN")
+    return dict(method=spec, block_dim=None)
 
 
 class DecafCase:
@@ -237,9 +240,9 @@ class DecafCase:
         from decafsim.solver import SolverXPBD
 
         self.device = wp.get_device(device)
-        method, self.block_dim = parse_method(method)
-        if self.device.is_cpu:  # the CPU runs its sequential kernel (the block kernel's reference)
-            self.block_dim = None
+        self.solver_kw = parse_method(method)
+        if self.device.is_cpu and "block_dim" in self.solver_kw:  # the CPU runs its sequential kernel (the block kernel's reference)
+            self.solver_kw["block_dim"] = None
         self.variant = variant
         full = variant == "full"
         t0 = time.perf_counter()
@@ -256,8 +259,7 @@ class DecafCase:
         self.scenes, self.cycle, self.dt = scenes, (T if full else 2), 1.0 / fps
         self.s0, self.s1 = model.state(), model.state()
         self.ctrl = model.control()
-        self.solver = SolverXPBD(model, substeps=substeps, iterations=iterations, method=method,
-                                 block_dim=self.block_dim)
+        self.solver = SolverXPBD(model, substeps=substeps, iterations=iterations, **self.solver_kw)
         t0 = time.perf_counter()
         if full:
             self.ctrl.set_hand(cyc_a[0], cyc_b[0], radius, teleport=True)
@@ -340,7 +342,7 @@ class DecafCase:
         from decafsim.solver import SolverXPBD
 
         solver = SolverXPBD(self.model, substeps=self.solver.substeps, iterations=self.solver.iterations,
-                            method=self.solver.method, record_residual=True, block_dim=self.block_dim)
+                            record_residual=True, **self.solver_kw)
         s0, s1 = self.model.state(), self.model.state()
         s0.assign(self.s0)
         solver.step(s0, s1, self.ctrl, self.dt)
@@ -480,6 +482,8 @@ def _commit():
 def _gs_kind(case):
     """Case-name suffix of the Gauss-Seidel path: "" (CPU sequential), "_blockN" or "_colours"."""
     s = case.solver
+    if s.persistent:
+        return "_persistent"
     if s.method != "gauss_seidel" or not case.device.is_cuda:
         return ""
     return f"_block{s.block_dim}" if s.block_dim else "_colours"
@@ -506,7 +510,7 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         "variant": case.variant, "constraints": "stretch+bending+collision+tracking" if full else "stretch+bending",
         "mesh": inputs["name"], "hand": inputs["hand"] if full else "none (seeded random initial velocity)",
         "device": str(dev), "device_name": dev.name, "host": platform.node(),
-        "warp_version": wp.__version__, "method": case.solver.method, "block_dim": case.solver.block_dim,
+        "warp_version": wp.__version__, "method": case.solver.method, "block_dim": case.solver.block_dim, "persistent": case.solver.persistent,
         "decafsim_commit": _commit(),
         "scenes": B, "vertices": V1, "edges": E1, "bends": B1, "colours": m.colour_count,
         "capsules": m.scene_capsule_count, "substeps": S, "iterations": I, "fps": 1.0 / case.dt,

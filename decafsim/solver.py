@@ -27,6 +27,7 @@ from .errors import SolverError
 from .kernels import xpbd_block as kb
 from .kernels import xpbd_integrate as ki
 from .kernels import xpbd_misc as km
+from .kernels import xpbd_persistent as kp
 from .kernels import xpbd_sequential as ks
 from .kernels import xpbd_solve as kv
 
@@ -64,6 +65,10 @@ class SolverXPBD:
             that runs a whole frame in one launch (kernels/xpbd_block.py, the same order and
             result as the CPU sequential kernel), e.g. 256; 0 the per-colour launches; None
             (default) is :data:`CUDA_BLOCK_DIM` there. On CPU only 0 and 1 are valid (1: tests).
+        persistent: Jacobi, not differentiable: one launch per frame (kernels/xpbd_persistent.py):
+            on CUDA one block of 256 threads per SM meets at grid barriers between dependent
+            passes, instead of ~2 launches per iteration; on CPU one thread, bitwise the
+            launch-per-pass Jacobi path (tests). Off by default until measured on a GPU.
     """
 
     def __new__(cls, model, **kwargs):
@@ -78,7 +83,7 @@ class SolverXPBD:
 
     def __init__(self, model, *, substeps=10, iterations=10, method="gauss_seidel", damping=0.0,
                  record_residual=False, jacobi_averaging=True, check_finite=True, tape_frames=1,
-                 cpu_sequential=True, block_dim=None):
+                 cpu_sequential=True, block_dim=None, persistent=False):
         if method not in _METHODS:
             raise SolverError(f"method must be one of {_METHODS}, got {method!r}")
         if int(substeps) < 1 or int(iterations) < 1:
@@ -101,6 +106,15 @@ class SolverXPBD:
         if model.device.is_cpu and block_dim not in (0, 1):
             raise SolverError(f"block_dim must be 0 or 1 on CPU (one thread per block), got {block_dim}")
         self.block_dim = int(block_dim) if fast_gs else 0
+        if persistent and (method != "jacobi" or model.requires_grad):
+            raise SolverError("persistent=True needs method='jacobi' and a model without requires_grad")
+        self.persistent = bool(persistent)
+        self._sync = wp.zeros(2, dtype=wp.int32, device=model.device)  # grid barrier: arrivals, timed-out flag
+        if model.device.is_cuda:
+            work = max(model.element_count, model.vertex_count, 1)
+            self._grid = (min(model.device.sm_count, -(-work // 256)), 256)  # blocks (<= 1 per SM), threads per block
+        else:
+            self._grid = (1, 1)
         dev, N, M = model.device, model.vertex_count, max(model.element_count, 1)
         H = max(model.hand_count, 1)
         z = lambda n, dt=float, rg=False: wp.zeros(n, dtype=dt, device=dev, requires_grad=rg)  # noqa: E731
@@ -256,6 +270,19 @@ class SolverXPBD:
         self._frame_setup(control, self._compliance, self._lo, self._hi)
         if diagnose:
             diagnose("setup", -1, -1, None)
+        if self.persistent and not diagnose:
+            blocks, bd = self._grid
+            self._sync.zero_()
+            wp.launch(kp.solve_frame_jacobi, dim=blocks * bd, block_dim=bd, device=dev,
+                      inputs=[blocks * bd, blocks, S, I, h, max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned,
+                              m.hand_mu_static, m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
+                              m.element_count, N, m.elem_idx, m.elem_rest, self._compliance,
+                              m.inv_count if self.jacobi_averaging else self._ones]
+                      + self._vertex_model(inv_h2, 1.0)[:-1] + [int(self.record_residual), control.pin_target0, control.pin_target1]
+                      + self._vertex_control(control, self._lo, self._hi),
+                      outputs=[q, qd, state_out.contact, self._x_prev, self._lam, self._delta, self._acc, self._src,
+                               self._lam_track, self._residual, self._sync])
+            return
         if (self.sequential or self.block_dim) and not diagnose:
             mm = self._vertex_model(inv_h2, 1.0)
             bd = self.block_dim
@@ -369,6 +396,9 @@ class SolverXPBD:
         for x in (state_out.q, state_out.qd):
             wp.launch(km.flag_nonfinite_vec3, dim=m.vertex_count, inputs=[x], outputs=[self._flag], device=m.device,
                       record_tape=False)
+        if self.persistent and int(self._sync.numpy()[1]):
+            raise SolverError(f"frame {self.frame - 1}: the persistent Jacobi kernel's grid barrier timed out (its "
+                              f"{self._grid[0]} blocks were not all resident at once; the frame is wrong): use persistent=False")
         if int(self._flag.numpy()[0]) == 0:
             return
         raise SolverError(self._diagnose(state_in, state_out, control, dt))

@@ -284,6 +284,25 @@ def test_block_kernel_equals_sequential_on_cpu():
         SolverXPBD(m, block_dim=64)
 
 
+def test_persistent_jacobi_equals_launch_per_pass_jacobi_on_cpu():
+    """The one-launch-per-frame Jacobi kernel (grid barriers on CUDA), run on CPU with one thread,
+    equals the launch-per-pass Jacobi path bitwise: positions, velocities, contacts, residuals."""
+    m, _ = press_model(scenes=2)
+    runs = []
+    for persistent in (False, True):
+        solver = SolverXPBD(m, substeps=4, iterations=4, method="jacobi", record_residual=True, persistent=persistent)
+        state, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
+        runs.append((state.q.numpy(), state.qd.numpy(), state.contact.numpy(), solver.residual))
+    (qa, va, ca, ra), (qb, vb, cb, rb) = runs
+    assert ca.sum() > 0, "the press should touch the sheet"
+    assert np.array_equal(qa, qb), f"q differs by {np.abs(qa - qb).max():.3e} m"
+    assert np.array_equal(va, vb), f"qd differs by {np.abs(va - vb).max():.3e} m/s"
+    assert np.array_equal(ca, cb), f"contacts differ at {np.flatnonzero(ca != cb)[:5]}"
+    assert np.array_equal(ra, rb), f"residuals differ by {np.abs(ra - rb).max():.3e}"
+    with pytest.raises(SolverError, match="persistent"):
+        SolverXPBD(m, method="gauss_seidel", persistent=True)
+
+
 def test_simd_sequential_path_equals_coloured_launches_on_degenerate_elements():
     """The CPU fast path (8 elements per SIMD call) is bitwise equal to the per-colour launches
     on a mesh with a zero-length edge's neighbours, zero-area triangles, pinned vertices and

@@ -44,7 +44,7 @@ def finger(depth, x=0.02, z=0.02):
     return a, b, np.array([[0.005, 0.0055], [0.0055, 0.006]])
 
 
-def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_dim=None):
+def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_dim=None, persistent=False):
     V, F = grid(9, 9, 0.005)
     ij = np.arange(len(V))
     b = SceneBuilder(gravity=(0, -9.81, 0))
@@ -52,7 +52,8 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
     b.add_hand(2)
     m = b.finalize(device)
     # on CPU (the reference) block_dim None: the sequential kernel, same order as the block kernel
-    s = SolverXPBD(m, substeps=5, iterations=5, method=method, block_dim=block_dim if device != "cpu" else None)
+    s = SolverXPBD(m, substeps=5, iterations=5, method=method, block_dim=block_dim if device != "cpu" else None,
+                   persistent=persistent and device != "cpu")
     sa, sb, c = m.state(), m.state(), m.control()
     for f in range(frames):
         c.set_hand(*finger(0.004 * min(f + 1, 4) / 4))
@@ -62,11 +63,12 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
 
 
 def checks():
-    for method, bd in (("gauss_seidel", 256), ("gauss_seidel", 1024), ("gauss_seidel", 0), ("jacobi", None)):
+    for method, bd, pers in (("gauss_seidel", 256, False), ("gauss_seidel", 1024, False), ("gauss_seidel", 0, False),
+                             ("jacobi", None, False), ("jacobi", None, True)):
         qc, _ = press("cpu", method)
-        qg, pen = press(GPU, method, block_dim=bd)
-        qg2, _ = press(GPU, method, block_dim=bd)
-        tag = f"{method}_{bd}"
+        qg, pen = press(GPU, method, block_dim=bd, persistent=pers)
+        qg2, _ = press(GPU, method, block_dim=bd, persistent=pers)
+        tag = f"{method}_{'persistent' if pers else bd}"
         R[f"cpu_vs_cuda_{tag}_max_m"] = float(np.abs(qc - qg).max())
         R[f"cuda_deterministic_{tag}"] = bool(np.array_equal(qg, qg2))
         R[f"cuda_min_hand_distance_{tag}_m"] = float(pen)
