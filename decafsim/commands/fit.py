@@ -1,0 +1,255 @@
+"""``decafsim fit EPISODE_OR_DATASET --out DIR``: Decaf's global fitting (paper Sec. 3.3) on a dataset episode.
+
+Observations come from the episode (2D keypoints with visibility as confidence, the camera); contacts and the
+displacement p0 are the episode's ground truth unless ``--defconnet`` gives a checkpoint whose predictions
+replace them; ``--deprinet`` adds the depth prior (Eq. 13). Writes ``OUT/fit.json`` (per-term losses, 2D
+reprojection error [px], 3D errors against the ground truth [mm], the fitted parameters) and ``OUT/fit.png``
+(loss curves and the fitted keypoints over the image). See docs/learning.md. torch is imported only when
+the command runs.
+"""
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+NAME = "fit"
+HELP = "fit head and hand models to an episode's 2D keypoints with contacts and deformations (paper Sec. 3.3; torch + Warp, CPU)"
+
+__all__ = ["NAME", "HELP", "add_arguments", "run", "resolve_episode", "defconnet_predictions", "plot_fit",
+           "write_fit"]
+
+
+def add_arguments(parser):
+    parser.add_argument("path", help="dataset folder (holding manifest.json) or one of its episode folders")
+    parser.add_argument("--out", required=True, help="output folder for fit.json and fit.png")
+    parser.add_argument("--episode", type=int, default=None, help="episode id in the dataset (default: the first)")
+    parser.add_argument("--frames", type=int, nargs="+", default=None, metavar="F", help="frame indices (default all)")
+    parser.add_argument("--iterations", type=int, default=200, help="Adam steps (default 200)")
+    parser.add_argument("--defconnet", default=None, metavar="CKPT",
+                        help="DefConNet checkpoint: its displacement and contacts replace the ground truth")
+    parser.add_argument("--deprinet", default=None, metavar="CKPT", help="DePriNet checkpoint for the depth prior (Eq. 13)")
+    parser.add_argument("--init", choices=("perturbed", "keypoints"), default="perturbed",
+                        help="start: the ground truth perturbed (rotation 0.05 rad, translation 5 mm, pose 0.05 rad, the "
+                             "hand 4 cm farther along the camera ray; default) or from the keypoints alone")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the perturbation, keypoint noise and DePriNet samples")
+    parser.add_argument("--keypoint-noise", type=float, default=0.0, metavar="PX", help="Gaussian 2D keypoint noise [px]")
+    parser.add_argument("--occluded-confidence", type=float, default=1.0,
+                        help="confidence of occluded keypoints (default 1: a detector reports all of them)")
+    parser.add_argument("--naive", action="store_true", help="2D-only fit: no touch, collision or depth terms (Fig. 3)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--no-plot", action="store_true", help="write fit.json only (no matplotlib needed)")
+
+
+def resolve_episode(path, episode_id=None):
+    """(dataset root, Episode) for a dataset folder (+ optional id) or an episode folder. Raises DatasetError."""
+    import decafsim.dataset
+    from decafsim.errors import DatasetError
+
+    p = Path(path)
+    if not (p / "manifest.json").is_file() and (p / "episode.json").is_file():
+        root = p.parent.parent
+        try:
+            eid = int(json.loads((p / "episode.json").read_text())["id"])
+        except (OSError, ValueError, KeyError) as exc:
+            raise DatasetError(f"{p}/episode.json: unreadable ({exc}); give the dataset folder instead") from exc
+        if episode_id is not None and int(episode_id) != eid:
+            raise DatasetError(f"{p} is episode {eid}, but --episode {episode_id} was given")
+        episode_id = eid
+    else:
+        root = p
+    ds = decafsim.dataset.open(root)
+    if len(ds) == 0:
+        raise DatasetError(f"{root}: the dataset has no episodes")
+    if episode_id is None:
+        return root, ds.episode(0)
+    try:
+        return root, ds.episode_by_id(int(episode_id))
+    except (KeyError, IndexError, DatasetError) as exc:
+        raise DatasetError(f"{root}: no episode with id {episode_id} ({exc})") from exc
+
+
+def defconnet_predictions(checkpoint, root, episode, frames=None) -> dict:
+    """DefConNet's displacement [T, V, 3] [m] and contact probabilities (sigmoid of the logits) for an episode."""
+    import torch
+
+    from decafsim.errors import CheckpointError
+    from decafsim.learning import FrameDataset, load_checkpoint
+
+    ck = load_checkpoint(checkpoint, dataset=root)
+    if ck.network != "defconnet":
+        raise CheckpointError(f"{checkpoint}: a {ck.network} checkpoint, --defconnet needs a DefConNet")
+    ds = FrameDataset(root, episodes=[_episode_index(root, episode.id)], image_size=ck.dataset.get("image_size") or ck.config.image_size)
+    sel = range(len(ds)) if frames is None else frames
+    items = [ds[int(i)] for i in sel]
+    with torch.no_grad():
+        out = ck.model(torch.stack([it["face_image"] for it in items]), torch.stack([it["hand_image"] for it in items]))
+    return {"displacement": out["displacement"].double().numpy(),
+            "face_contact": torch.sigmoid(out["face_contact_logits"]).double().numpy(),
+            "hand_contact": torch.sigmoid(out["hand_contact_logits"]).double().numpy()}
+
+
+def _episode_index(root, episode_id):
+    import decafsim.dataset
+
+    ds = decafsim.dataset.open(root)
+    for i in range(len(ds)):
+        if ds.episode(i).id == episode_id:
+            return i
+    raise KeyError(episode_id)
+
+
+def _along_camera_ray(inputs, distance):
+    """[3] offset that moves the (ground-truth) hand ``distance`` [m] away from the camera along its viewing ray."""
+    E = inputs.world_to_camera[0]
+    cam = -E[:3, :3].T @ E[:3, 3]
+    ray = inputs.ground_truth["hand_joints"][:, 0].astype(np.float64).mean(0) - cam
+    return distance * ray / np.linalg.norm(ray)
+
+
+def plot_fit(result, inputs, path, *, initial=None, dpi=110):
+    """``path`` PNG: loss terms per iteration (log scale) and, at the frame with the most face contacts, the image with
+    the observed keypoints (white), the fitted projections (red) and the starting ones (blue)."""
+    import torch
+
+    from decafsim._optional import require
+    from decafsim.learning.fitting_terms import project_points
+
+    plt = require("matplotlib.pyplot")
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4.6))
+    for k, v in result.history.items():
+        v = np.asarray(v, np.float64)
+        if np.any(v > 0):
+            a0.semilogy(np.maximum(v, 1e-16), label=k)
+    a0.set_xlabel("iteration")
+    a0.set_ylabel("term value (unweighted)")
+    a0.legend(fontsize=7)
+    a0.set_title("loss terms")
+    t = int(np.argmax(np.asarray(inputs.face_contact).sum(1)))
+    if inputs.rgb is not None:
+        a1.imshow(inputs.rgb[t])
+    K, E = (torch.from_numpy(np.asarray(x, np.float64)[t:t + 1]) for x in (inputs.camera_K, inputs.world_to_camera))
+    lmk = np.asarray(inputs.face_landmark_indices)
+    for r, colour, label in ((initial, "tab:blue", "start"), (result, "tab:red", "fit")):
+        if r is None:
+            continue
+        for pts in (r.head_vertices[t][lmk], r.hand_joints[t]):
+            uv = project_points(torch.from_numpy(pts[None].astype(np.float64)), K, E)[0][0].numpy()
+            a1.plot(uv[:, 0], uv[:, 1], "o", ms=2.5, color=colour, label=label)
+            label = None
+    for kp in (inputs.face_keypoints2d[t], inputs.hand_keypoints2d[t]):
+        a1.plot(kp[:, 0], kp[:, 1], "+", ms=5, color="white", mec="k", mew=0.6, label=None)
+    W, H = inputs.image_size
+    a1.set_xlim(-0.5, W - 0.5)
+    a1.set_ylim(H - 0.5, -0.5)
+    a1.legend(fontsize=7, loc="lower right")
+    a1.set_title(f"frame {t}: observed (+), start (blue), fit (red)")
+    fig.tight_layout()
+    tmp = str(path) + ".partial.png"
+    fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return str(path)
+
+
+def _clean(x):
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, np.ndarray):
+        return _clean(x.tolist())
+    return x
+
+
+def write_fit(doc: dict, out) -> str:
+    """``out/fit.json`` written atomically (non-finite numbers as null)."""
+    os.makedirs(out, exist_ok=True)
+    path = os.path.join(out, "fit.json")
+    with open(path + ".partial", "w") as f:
+        json.dump(_clean(doc), f, indent=1)
+        f.write("\n")
+    os.replace(path + ".partial", path)
+    return path
+
+
+def run(args) -> int:
+    import dataclasses
+    import sys
+
+    for name in ("iterations", "threads"):
+        v = getattr(args, name)
+        if v is not None and v < (0 if name == "iterations" else 1):
+            print(f"decafsim fit: error: --{name} {v} must be >= {0 if name == 'iterations' else 1}", file=sys.stderr)
+            return 2
+    import torch
+
+    from decafsim.assets import default_hand, default_head
+    from decafsim.learning.fitting import FitConfig, FitInputs, fit_metrics, fit_sequence
+
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    quiet = getattr(args, "quiet", False)
+    root, episode = resolve_episode(args.path, args.episode)
+    pred = defconnet_predictions(args.defconnet, root, episode, args.frames) if args.defconnet else None
+    inputs = FitInputs.from_episode(episode, frames=args.frames, keypoint_noise_px=args.keypoint_noise, predictions=pred,
+                                    occluded_confidence=args.occluded_confidence, seed=args.seed)
+    prior = None
+    if args.deprinet:
+        from decafsim.errors import CheckpointError
+        from decafsim.learning import load_checkpoint
+
+        ck = load_checkpoint(args.deprinet)
+        if ck.network != "deprinet":
+            raise CheckpointError(f"{args.deprinet}: a {ck.network} checkpoint, --deprinet needs a DePriNet")
+        prior = ck.model
+    head = default_head()
+    hand = default_hand(episode.meta.get("params", {}).get("params", {}).get("hand_side", "right"))
+    gt = (inputs.ground_truth or {}).get("params")
+    if args.init == "perturbed":
+        if gt is None:
+            from decafsim.errors import DatasetError
+
+            raise DatasetError(f"{inputs.source}: no ground-truth parameters to perturb; use --init keypoints")
+        init = gt.perturbed(seed=args.seed, rotation=0.05, translation=0.005, pose=0.05,
+                            hand_translation=_along_camera_ray(inputs, 0.04))
+        init.displacement = np.asarray(inputs.displacement0, np.float64).copy()
+    else:
+        init = None
+    config = FitConfig(iterations=args.iterations, seed=args.seed)
+    if args.naive:
+        config = config.naive()
+    t0 = time.perf_counter()
+    start = fit_sequence(inputs, dataclasses.replace(config, iterations=0), head_model=head, hand_model=hand, init=init,
+                         depth_prior=prior, progress=False)
+    result = fit_sequence(inputs, config, head_model=head, hand_model=hand, init=start.initial, depth_prior=prior,
+                          progress=not quiet)
+    seconds = time.perf_counter() - t0
+    metrics, metrics0 = fit_metrics(result, inputs), fit_metrics(start, inputs)
+    paths = {"json": os.path.join(args.out, "fit.json")}
+    os.makedirs(args.out, exist_ok=True)
+    if not args.no_plot:
+        paths["png"] = plot_fit(result, inputs, os.path.join(args.out, "fit.png"), initial=start)
+    doc = {"format": "decafsim-fit", "version": 1, "dataset": str(root), "episode": int(episode.id),
+           "frames": list(range(inputs.frame_count)) if args.frames is None else list(args.frames),
+           "source": inputs.source, "init": args.init, "defconnet": args.defconnet, "deprinet": args.deprinet,
+           "config": dataclasses.asdict(config), "seconds": seconds, "metrics": metrics, "metrics_start": metrics0,
+           "final_terms": result.final, "start_terms": start.final, "history": result.history,
+           "collision_count": result.collision_count.tolist(), "params": result.params.to_dict(), "outputs": paths}
+    write_fit(doc, args.out)
+    if not quiet:
+        show = ("face_reprojection_px", "hand_reprojection_px", "hand_relative_error_mm", "penetration_max_mm",
+                "contact_distance_mm")
+        fmt = lambda m: ", ".join(f"{k} {m[k]:.3g}" for k in show if m.get(k) is not None)  # noqa: E731
+        print(f"fit: episode {episode.id}, {inputs.frame_count} frames, {config.iterations} iterations in {seconds:.1f} s")
+        print(f"  start: {fmt(metrics0)}")
+        print(f"  fit:   {fmt(metrics)}")
+        print(f"  wrote {', '.join(paths.values())}")
+    return 0

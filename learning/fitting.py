@@ -1,0 +1,549 @@
+"""Global fitting optimisation of Decaf (paper Sec. 3.3, Eq. 4-11 and 13): heads and hands of T frames.
+
+``fit_sequence(inputs, config, head_model=..., hand_model=...)`` minimises Eq. 4,
+L_opt = L_face + L_hand with
+
+- L_face (Eq. 5) = L_2D (Eq. 6, 68 face landmarks) + L_reg (Eq. 7: shape, expression, head vertex
+  velocity and acceleration);
+- L_hand (Eq. 8) = L_2D (21 hand keypoints) + L_reg (shape, hand vertex velocity, acceleration)
+  + lambda_touch L_touch (Eq. 9) + lambda_col L_col (Eq. 10, which contains L_regDef, Eq. 11)
+  + lambda_depth L_depth (Eq. 13, with DePriNet samples),
+
+over the head (rotation, translation, shape beta_f, expression Psi, jaw) and hand (pose, rotation,
+translation, shape beta_h) parameters of every frame and the refined deformation p, with torch's
+Adam. The head model runs in torch (:class:`~decafsim.learning.fitting_terms.TorchHeadModel`);
+the hand (:class:`~decafsim.hand_kinematics.HandKinematics`) and Eq. 9-11 run in Warp kernels
+recorded on ``wp.Tape`` and bridged into autograd (:mod:`decafsim.learning.fitting_terms`).
+
+Choices the paper leaves open (docs/learning.md, "Global fitting"): L_2D is measured in image
+coordinates divided by the image width and height (as the Decaf code normalises keypoints), 3D terms
+in metres, angles in radians; every per-frame term is averaged over frames; shape is shared by the
+frames of a sequence, everything else is per frame; the final head is V_f* = F(Phi_f) + R p with p
+in the canonical head frame (the dataset's ``head_displacement``).
+"""
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from decafsim.errors import DecafsimError, ShapeError, TrainingError
+
+from .fitting_terms import (TERM_SLOTS, GeometryTerms, HandFK, TorchHeadModel, axis_angle_to_matrix_torch, default_init,
+                            fit_metrics, project_points)
+
+__all__ = ["FitConfig", "FitInputs", "FitParams", "FitResult", "DepthPriorSamples", "fit_sequence", "fit_metrics",
+           "LOSS_TERMS"]
+
+#: Names of the per-term loss history (unweighted values; the weights are in :class:`FitConfig`).
+LOSS_TERMS = ("face_2d", "face_reg", "hand_2d", "hand_reg", "touch", "collision", "regdef", "depth", "total")
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Settings of :func:`fit_sequence`; weights default to the paper's (Sec. 5.1, implementation details).
+
+    Attributes:
+        iterations: Adam steps. seed: seed of the DePriNet samples (the fit itself has no randomness).
+        face_shape_weight, face_expression_weight, face_velocity_weight, face_acceleration_weight:
+            lambda_beta, lambda_Psi, lambda_V', lambda_V'' of Eq. 7 for the face (1e-5, 1e-3, 3e-4, 3e-4).
+        hand_shape_weight, hand_velocity_weight, hand_acceleration_weight: Eq. 7 for the hand (Eq. 8).
+        touch_weight, collision_weight, depth_weight: lambda_touch 0.1, lambda_col 1.0, lambda_depth 3e-3 (Eq. 8).
+        regdef_edge_weight, regdef_bend_weight, regdef_displacement_weight: factors on the three terms
+            of Eq. 11 (1: the paper's sum).
+        use_touch, use_collision, use_depth: switch Eq. 9 / 10 (with 11) / 13 off for the ablations; all off is
+            the naive 2D fit of the paper's Fig. 3. Without L_col, p stays p0.
+        contact_threshold: c > threshold makes an effective contact (0.5, Sec. 3.3).
+        depth_samples: u of Eq. 13 (100).
+        lr_*: Adam learning rates per parameter group (rotations [rad], translations [m], shape and
+            expression coefficients, jaw and hand pose [rad], displacement [m]). Adam moves every
+            coordinate by about lr per step whatever its gradient, so the displacement's is small
+            (1e-5 m): with 2e-4 m the first steps crumpled p (L_regDef 0.18 -> 7 on the test episode).
+        fit_head_shape, fit_expression, fit_jaw, fit_hand_shape: which optional groups are optimised.
+        winding_number: Eq. 10's inside test by the winding number (slow) instead of face normals.
+        leak_distance: Eq. 10 ignores hand points farther than this from the head surface [m] (5 cm).
+    """
+
+    iterations: int = 200
+    seed: int = 0
+    face_shape_weight: float = 1e-5
+    face_expression_weight: float = 1e-3
+    face_velocity_weight: float = 3e-4
+    face_acceleration_weight: float = 3e-4
+    hand_shape_weight: float = 1e-5
+    hand_velocity_weight: float = 3e-4
+    hand_acceleration_weight: float = 3e-4
+    touch_weight: float = 0.1
+    collision_weight: float = 1.0
+    depth_weight: float = 3e-3
+    regdef_edge_weight: float = 1.0
+    regdef_bend_weight: float = 1.0
+    regdef_displacement_weight: float = 1.0
+    use_touch: bool = True
+    use_collision: bool = True
+    use_depth: bool = True
+    contact_threshold: float = 0.5
+    depth_samples: int = 100
+    lr_rotation: float = 1e-2
+    lr_translation: float = 2e-3
+    lr_shape: float = 2e-2
+    lr_expression: float = 2e-2
+    lr_pose: float = 1e-2
+    lr_displacement: float = 1e-5
+    fit_head_shape: bool = True
+    fit_expression: bool = True
+    fit_jaw: bool = True
+    fit_hand_shape: bool = True
+    winding_number: bool = False
+    leak_distance: float = 0.05
+
+    def __post_init__(self):
+        if int(self.iterations) < 0 or int(self.depth_samples) < 1:
+            raise ValueError(f"FitConfig: iterations {self.iterations} must be >= 0 and depth_samples "
+                             f"{self.depth_samples} >= 1")
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, float) and not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"FitConfig: {f.name} = {v} must be finite and >= 0")
+
+    def naive(self) -> "FitConfig":
+        """The same settings without L_touch, L_col and L_depth: the naive 2D fit (paper Fig. 3)."""
+        return dataclasses.replace(self, use_touch=False, use_collision=False, use_depth=False)
+
+
+@dataclass
+class FitParams:
+    """Head and hand parameters of T frames (float64 NumPy).
+
+    Attributes:
+        head_shape [S] (beta_f, shared), head_expression [T, E] (Psi), head_jaw [T, 3] [rad],
+        head_rotation [T, 3] (axis-angle [rad] about the root joint), head_translation [T, 3] [m];
+        hand_pose [T, 45] [rad], hand_shape [Sh] (beta_h, shared), hand_rotation [T, 3] [rad],
+        hand_translation [T, 3] [m]; displacement p [T, V, 3] [m], canonical head frame.
+    """
+
+    head_shape: np.ndarray
+    head_expression: np.ndarray
+    head_jaw: np.ndarray
+    head_rotation: np.ndarray
+    head_translation: np.ndarray
+    hand_pose: np.ndarray
+    hand_shape: np.ndarray
+    hand_rotation: np.ndarray
+    hand_translation: np.ndarray
+    displacement: np.ndarray
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            setattr(self, f.name, np.array(getattr(self, f.name), np.float64))
+        T = len(self.head_rotation)
+        want = {"head_expression": (T, None), "head_jaw": (T, 3), "head_rotation": (T, 3), "head_translation": (T, 3),
+                "hand_pose": (T, 45), "hand_rotation": (T, 3), "hand_translation": (T, 3), "displacement": (T, None, 3),
+                "head_shape": (None,), "hand_shape": (None,)}
+        for name, shape in want.items():
+            a = getattr(self, name)
+            if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
+                raise ShapeError(f"FitParams: {name} has shape {list(a.shape)}, expected "
+                                 f"[{', '.join('*' if s is None else str(s) for s in shape)}] (T = {T} frames)")
+            if not np.isfinite(a).all():
+                raise ShapeError(f"FitParams: {name} holds non-finite values")
+
+    @property
+    def frame_count(self) -> int:
+        return len(self.head_rotation)
+
+    def copy(self) -> "FitParams":
+        return FitParams(**{f.name: getattr(self, f.name).copy() for f in dataclasses.fields(self)})
+
+    def perturbed(self, *, seed: int = 0, rotation: float = 0.0, translation: float = 0.0, pose: float = 0.0,
+                  shape: float = 0.0, expression: float = 0.0, hand_translation=None) -> "FitParams":
+        """A copy with Gaussian noise (deterministic per seed): rotation [rad] and pose [rad] per
+        component, translation [m] per component, shape / expression per coefficient (standard
+        deviations); ``hand_translation`` [3] [m] adds a fixed offset to every frame's hand."""
+        rng = np.random.default_rng(seed)
+        p = self.copy()
+        T = p.frame_count
+        p.head_rotation += rng.normal(0.0, rotation, (T, 3))
+        p.head_translation += rng.normal(0.0, translation, (T, 3))
+        p.hand_rotation += rng.normal(0.0, rotation, (T, 3))
+        p.hand_translation += rng.normal(0.0, translation, (T, 3))
+        p.hand_pose += rng.normal(0.0, pose, p.hand_pose.shape)
+        p.head_shape += rng.normal(0.0, shape, p.head_shape.shape)
+        p.hand_shape += rng.normal(0.0, shape, p.hand_shape.shape)
+        p.head_expression += rng.normal(0.0, expression, p.head_expression.shape)
+        if hand_translation is not None:
+            p.hand_translation += np.asarray(hand_translation, np.float64).reshape(1, 3)
+        return p
+
+    def to_dict(self) -> dict:
+        """JSON-able lists (displacement left out: it is [T, V, 3])."""
+        return {f.name: getattr(self, f.name).tolist() for f in dataclasses.fields(self) if f.name != "displacement"}
+
+
+@dataclass
+class DepthPriorSamples:
+    """Depth candidates of Eq. 13: hand joints in the canonical face frame J*_{h,i} [m], [T, u, 21, 3], and
+    their weights w_i (Eq. 14) [T, u]. :func:`fit_sequence` draws them from a DePriNet, or takes these."""
+
+    joints: np.ndarray
+    weights: np.ndarray
+
+    def __post_init__(self):
+        self.joints = np.asarray(self.joints, np.float64)
+        self.weights = np.asarray(self.weights, np.float64)
+        if self.joints.ndim != 4 or self.joints.shape[2:] != (21, 3) or self.weights.shape != self.joints.shape[:2]:
+            raise ShapeError(f"DepthPriorSamples: joints {list(self.joints.shape)} must be [T, u, 21, 3] and weights "
+                             f"{list(self.weights.shape)} [T, u]")
+
+
+@dataclass
+class FitInputs:
+    """Per-frame observations of one sequence of T frames (what Decaf's fitting reads).
+
+    Attributes:
+        face_keypoints2d: [T, 68, 2] px (iBUG-68; NaN where missing); face_confidence: [T, 68] in [0, 1].
+        hand_keypoints2d: [T, 21, 2] px (MediaPipe order); hand_confidence: [T, 21].
+        camera_K: [T, 3, 3] px; world_to_camera: [T, 4, 4] (camera point = R X + t, m).
+        image_size: (W, H) px.
+        face_landmark_indices: int [68], head vertex of each landmark.
+        face_contact: c_f [T, V] probabilities; hand_contact: c_h [T, Vh].
+        displacement0: p0 [T, V, 3] [m], canonical head frame (DefConNet's estimate).
+        ground_truth: optional dict (from a dataset): ``params`` (:class:`FitParams`), ``head_vertices``
+            (deformed, world [T, V, 3]), ``head_rest`` [T, V, 3], ``hand_vertices`` [T, Vh, 3],
+            ``hand_joints`` [T, 21, 3], ``displacement`` [T, V, 3] [m].
+        source: where the observations came from (text).
+    """
+
+    face_keypoints2d: np.ndarray
+    face_confidence: np.ndarray
+    hand_keypoints2d: np.ndarray
+    hand_confidence: np.ndarray
+    camera_K: np.ndarray
+    world_to_camera: np.ndarray
+    image_size: tuple
+    face_landmark_indices: np.ndarray
+    face_contact: np.ndarray
+    hand_contact: np.ndarray
+    displacement0: np.ndarray
+    ground_truth: dict | None = None
+    source: str = ""
+    rgb: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def frame_count(self) -> int:
+        return int(np.shape(self.face_keypoints2d)[0])
+
+    def validate(self, *, head_vertex_count: int, hand_vertex_count: int):
+        """Raise :class:`~decafsim.errors.ShapeError` naming the first array of the wrong shape (or no frames)."""
+        T, V, Vh = self.frame_count, int(head_vertex_count), int(hand_vertex_count)
+        if T < 1:
+            raise ShapeError(f"FitInputs ({self.source}): no frames; give at least one frame of keypoints")
+        want = {"face_keypoints2d": (T, 68, 2), "face_confidence": (T, 68), "hand_keypoints2d": (T, 21, 2),
+                "hand_confidence": (T, 21), "camera_K": (T, 3, 3), "world_to_camera": (T, 4, 4),
+                "face_landmark_indices": (68,), "face_contact": (T, V), "hand_contact": (T, Vh),
+                "displacement0": (T, V, 3)}
+        for name, shape in want.items():
+            got = tuple(np.shape(getattr(self, name)))
+            if got != shape:
+                raise ShapeError(f"FitInputs ({self.source}): {name} has shape {list(got)}, expected {list(shape)} "
+                                 f"(T = {T} frames, head V = {V}, hand Vh = {Vh} vertices)")
+        lm = np.asarray(self.face_landmark_indices)
+        if lm.min() < 0 or lm.max() >= V:
+            raise ShapeError(f"FitInputs ({self.source}): face_landmark_indices reach vertex {int(lm.max())}, the head "
+                             f"has {V}")
+        for name in ("camera_K", "world_to_camera", "displacement0", "face_confidence", "hand_confidence"):
+            if not np.isfinite(np.asarray(getattr(self, name), np.float64)).all():
+                raise ShapeError(f"FitInputs ({self.source}): {name} holds non-finite values")
+
+    @classmethod
+    def from_episode(cls, episode, *, frames=None, keypoint_noise_px: float = 0.0, displacement_scale: float = 1.0,
+                     predictions: dict | None = None, occluded_confidence: float = 0.0, seed: int = 0) -> "FitInputs":
+        """Observations from a :class:`decafsim.dataset.Episode`: its 2D keypoints with the visibility as the
+        confidence, camera K and extrinsics, and its contacts and displacement standing in for DefConNet's.
+
+        Args:
+            frames: optional frame indices (default all).
+            keypoint_noise_px: standard deviation of Gaussian noise added to the 2D keypoints [px].
+            displacement_scale: p0 = scale * ground-truth displacement (1: the truth).
+            predictions: optional DefConNet outputs replacing the truth: ``displacement`` [T, V, 3] [m],
+                ``face_contact`` [T, V], ``hand_contact`` [T, Vh] probabilities (for the chosen frames).
+            occluded_confidence: confidence of keypoints that project but are occluded (the dataset's
+                visibility is 0 there; a detector such as MediaPipe still reports all 21 hand keypoints).
+            seed: seed of the keypoint noise.
+        """
+        L = episode.labels
+        T_all = int(episode.frames)
+        sel = np.arange(T_all) if frames is None else np.asarray(frames, int).reshape(-1)
+        if len(sel) == 0:
+            raise ShapeError(f"FitInputs.from_episode (episode {episode.id}): no frames selected")
+        if sel.min() < 0 or sel.max() >= T_all:
+            raise ShapeError(f"FitInputs.from_episode (episode {episode.id}): frames {sel.tolist()} outside 0..{T_all - 1}")
+        if "face_landmark_indices" not in L:
+            raise DecafsimError(f"episode {episode.id}: no face_landmark_indices; the fit needs the landmark vertices")
+        need = ["head_param_shape", "head_param_expression", "head_param_jaw", "head_param_rotation",
+                "head_param_translation", "hand_param_pose", "hand_param_shape", "hand_param_rotation",
+                "hand_param_translation"]
+        rng = np.random.default_rng(seed)
+        g = lambda k: np.asarray(L[k])[sel]  # noqa: E731
+        fk = g("face_keypoints2d").astype(np.float64)
+        hk = g("hand_keypoints2d").astype(np.float64)
+        if keypoint_noise_px > 0:
+            fk = fk + rng.normal(0.0, keypoint_noise_px, fk.shape)
+            hk = hk + rng.normal(0.0, keypoint_noise_px, hk.shape)
+        gt = {"head_vertices": g("head_vertices"), "head_rest": g("head_rest"), "hand_vertices": g("hand_vertices"),
+              "hand_joints": g("hand_joints3d"), "displacement": g("head_displacement")}
+        if all(k in L for k in need):
+            gt["params"] = FitParams(
+                head_shape=g("head_param_shape")[0], head_expression=g("head_param_expression"),
+                head_jaw=g("head_param_jaw"), head_rotation=g("head_param_rotation"),
+                head_translation=g("head_param_translation"), hand_pose=g("hand_param_pose"),
+                hand_shape=g("hand_param_shape")[0], hand_rotation=g("hand_param_rotation"),
+                hand_translation=g("hand_param_translation"), displacement=g("head_displacement"))
+        pred = predictions or {}
+        try:
+            rgb = episode.images("rgb")[sel]
+        except Exception:  # noqa: BLE001  images are optional for the fit (only the picture uses them)
+            rgb = None
+        conf = lambda vis, kp: np.where(g(vis), 1.0, np.where(np.isfinite(kp).all(-1), float(occluded_confidence), 0.0))  # noqa: E731
+        return cls(face_keypoints2d=fk, face_confidence=conf("face_keypoints_visible", fk),
+                   hand_keypoints2d=hk, hand_confidence=conf("hand_keypoints_visible", hk),
+                   camera_K=g("camera_K").astype(np.float64), world_to_camera=g("camera_world_to_camera").astype(np.float64),
+                   image_size=tuple(int(s) for s in episode.meta.get("image_size", (0, 0))),
+                   face_landmark_indices=np.asarray(L["face_landmark_indices"], np.int64),
+                   face_contact=np.asarray(pred.get("face_contact", g("head_contact")), np.float64),
+                   hand_contact=np.asarray(pred.get("hand_contact", g("hand_contact")), np.float64),
+                   displacement0=np.asarray(pred.get("displacement", displacement_scale * g("head_displacement").astype(np.float64))),
+                   ground_truth=gt, source=f"{getattr(episode, 'path', '')} episode {episode.id}", rgb=rgb)
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit_sequence` returns.
+
+    Attributes:
+        params: the fitted :class:`FitParams`; initial: the parameters it started from.
+        head_vertices: deformed head V_f* = F(Phi_f) + R p, world [m] [T, V, 3]; head_rest: F(Phi_f) [T, V, 3].
+        hand_vertices [T, Vh, 3], hand_joints [T, 21, 3]: world [m].
+        history: term -> list of per-iteration values (:data:`LOSS_TERMS`, unweighted; the iteration
+            before each step, plus the final state last), float.
+        final: term -> value after the last step. config: the :class:`FitConfig`.
+        collision_count: hand vertices inside the head per frame after the fit, int [T].
+        head_faces: int [F, 3], the head's triangles (for metrics and pictures).
+    """
+
+    params: FitParams
+    initial: FitParams
+    head_vertices: np.ndarray
+    head_rest: np.ndarray
+    hand_vertices: np.ndarray
+    hand_joints: np.ndarray
+    history: dict
+    final: dict
+    config: FitConfig
+    collision_count: np.ndarray
+    head_faces: np.ndarray
+
+
+def _head_stiffness(head_model, head_faces):
+    """(edges, s_edge, bends, s_bend) of Eq. 11: SSD stiffness (Sec. 4.2) when the head comes with a skull
+    (a :class:`decafsim.assets.head.HeadAsset`), else uniform 1."""
+    from decafsim.stiffness import ssd_stiffness, uniform_stiffness
+
+    if hasattr(head_model, "skull_V"):
+        s = ssd_stiffness(head_model.V, head_model.F, head_model.skull_V, head_model.skull_F, device="cpu")
+    else:
+        s = uniform_stiffness(head_faces, len(head_model.v_template), device="cpu")
+    return s.edges, s.edge_stiffness, s.bends, s.bend_stiffness
+
+
+def _depth_samples(depth_prior, inputs, init, config, head_model):
+    """Eq. 13 candidates from a DePriNet (conditioned on Theta with the initial head rotation) or given samples."""
+    if depth_prior is None:
+        return None
+    if isinstance(depth_prior, DepthPriorSamples):
+        s = depth_prior
+    else:
+        from .data import conditioning_vector, head_rotation_in_camera
+        from .networks import sample_weights
+
+        Rc = head_rotation_in_camera(init.head_rotation, inputs.world_to_camera)
+        vis = lambda c, k: (np.asarray(c) > 0.5) & np.isfinite(k).all(-1)  # noqa: E731
+        cond = conditioning_vector(inputs.face_keypoints2d, vis(inputs.face_confidence, inputs.face_keypoints2d),
+                                   inputs.hand_keypoints2d, vis(inputs.hand_confidence, inputs.hand_keypoints2d),
+                                   inputs.image_size, Rc)
+        gen = torch.Generator().manual_seed(int(config.seed))
+        with torch.no_grad():
+            joints, z = depth_prior.sample(torch.from_numpy(cond), int(config.depth_samples), generator=gen)
+            s = DepthPriorSamples(joints.double().numpy(), sample_weights(z).double().numpy())
+    if s.joints.shape[0] != inputs.frame_count:
+        raise ShapeError(f"depth prior: samples for {s.joints.shape[0]} frames, the inputs have {inputs.frame_count}")
+    return s
+
+
+def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_model, hand_model, init=None,
+                 depth_prior=None, progress: bool = True) -> FitResult:
+    """Solve Eq. 4 for T frames (see the module docstring).
+
+    Args:
+        inputs: :class:`FitInputs`. config: :class:`FitConfig` (default settings when None).
+        head_model: :class:`decafsim.assets.head_model.HeadModel`, or a
+            :class:`decafsim.assets.head.HeadAsset` (its model; its skull gives the SSD stiffness of Eq. 11,
+            otherwise s_edge = s_bend = 1).
+        hand_model: :class:`decafsim.assets.hand.HandModel` (the side of the observed hand).
+        init: :class:`FitParams` to start from (e.g. ``inputs.ground_truth["params"].perturbed(...)``); None
+            starts from zero pose, shape and expression with the head 0.6 m in front of the camera and the hand
+            beside it (a poor start: give one).
+        depth_prior: a DePriNet (``decafsim.learning.DePriNet``), :class:`DepthPriorSamples` or None (no Eq. 13).
+        progress: print a line every 10 % of the iterations.
+
+    Raises:
+        ShapeError: inputs or init of the wrong shape, no frames. TrainingError: a non-finite loss.
+    """
+    config = config or FitConfig()
+    asset = head_model
+    model = getattr(head_model, "model", head_model)
+    T, V, Vh = inputs.frame_count, model.vertex_count, hand_model.vertex_count
+    inputs.validate(head_vertex_count=V, hand_vertex_count=Vh)
+    init = (init if init is not None else default_init(inputs, model, hand_model)).copy()
+    if init.frame_count != T or init.displacement.shape != (T, V, 3):
+        raise ShapeError(f"fit_sequence: init has {init.frame_count} frames and displacement {list(init.displacement.shape)}, "
+                         f"the inputs {T} frames of a {V}-vertex head")
+    if init.head_expression.shape[1] > model.expression_count or init.head_shape.shape[0] > model.shape_count:
+        raise ShapeError(f"fit_sequence: init has {init.head_expression.shape[1]} expression / {init.head_shape.shape[0]} "
+                         f"shape coefficients, the head model {model.expression_count} / {model.shape_count}")
+    if init.hand_shape.shape[0] > max(hand_model.shape_count, 0):
+        raise ShapeError(f"fit_sequence: init has {init.hand_shape.shape[0]} hand shape coefficients, the hand model "
+                         f"{hand_model.shape_count}")
+    samples = _depth_samples(depth_prior, inputs, init, config, model) if config.use_depth else None
+
+    from decafsim.hand_kinematics import HandKinematics
+
+    f64 = torch.float64
+    th = TorchHeadModel(model)
+    kin = HandKinematics(hand_model, batch_size=T, device="cpu", requires_grad=True)
+    edges, s_edge, bends, s_bend = _head_stiffness(asset, model.faces)
+    thr = float(config.contact_threshold)
+    geom = GeometryTerms(frame_count=T, head_faces=model.faces, head_vertex_count=V, hand_vertex_count=Vh,
+                         edges=edges, edge_stiffness=s_edge, bends=bends, bend_stiffness=s_bend,
+                         face_contact=np.asarray(inputs.face_contact) > thr, hand_contact=np.asarray(inputs.hand_contact) > thr,
+                         displacement0=inputs.displacement0, leak_distance=config.leak_distance,
+                         winding_number=config.winding_number)
+
+    # observations (torch, float64)
+    W, H = (float(s) for s in inputs.image_size)
+    if not (W > 0 and H > 0):
+        raise ShapeError(f"FitInputs ({inputs.source}): image_size {inputs.image_size} must be positive")
+    scale = torch.tensor([W, H], dtype=f64)
+    obs = {}
+    for side, kp, conf in (("face", inputs.face_keypoints2d, inputs.face_confidence),
+                           ("hand", inputs.hand_keypoints2d, inputs.hand_confidence)):
+        kp = np.asarray(kp, np.float64)
+        ok = np.isfinite(kp).all(-1)
+        obs[side] = (torch.from_numpy(np.where(ok[..., None], kp, 0.0)), torch.from_numpy(np.where(ok, conf, 0.0)))
+    K = torch.from_numpy(np.asarray(inputs.camera_K, np.float64))
+    E = torch.from_numpy(np.asarray(inputs.world_to_camera, np.float64))
+    lmk = torch.from_numpy(np.asarray(inputs.face_landmark_indices, np.int64))
+    p0 = torch.from_numpy(np.asarray(inputs.displacement0, np.float32))
+
+    # parameters
+    P = lambda x, grad=True, dt=f64: torch.tensor(x, dtype=dt, requires_grad=grad)  # noqa: E731
+    fit_p = bool(config.use_collision)
+    prm = {
+        "head_rotation": P(init.head_rotation), "head_translation": P(init.head_translation),
+        "head_shape": P(init.head_shape, config.fit_head_shape), "head_expression": P(init.head_expression, config.fit_expression),
+        "head_jaw": P(init.head_jaw, config.fit_jaw),
+        "hand_pose": P(init.hand_pose, dt=torch.float32), "hand_rotation": P(init.hand_rotation, dt=torch.float32),
+        "hand_translation": P(init.hand_translation, dt=torch.float32),
+        "hand_shape": P(init.hand_shape, config.fit_hand_shape, torch.float32),
+        "displacement": P(init.displacement if fit_p else inputs.displacement0, fit_p, torch.float32),
+    }
+    lr = {"head_rotation": config.lr_rotation, "hand_rotation": config.lr_rotation,
+          "head_translation": config.lr_translation, "hand_translation": config.lr_translation,
+          "head_shape": config.lr_shape, "hand_shape": config.lr_shape, "head_expression": config.lr_expression,
+          "head_jaw": config.lr_pose, "hand_pose": config.lr_pose, "displacement": config.lr_displacement}
+    groups = [{"params": [v], "lr": lr[k]} for k, v in prm.items() if v.requires_grad and v.numel()]
+    opt = torch.optim.Adam(groups) if groups else None
+    if samples is not None:
+        zs = torch.from_numpy(samples.joints)
+        zw = torch.from_numpy(samples.weights)
+
+    def smooth(x):  # velocity and acceleration terms of Eq. 7: |V_t+1 - V_t|^2, |V_t+1 - 2 V_t + V_t-1|^2
+        v = (x[1:] - x[:-1]).pow(2).sum((1, 2)).mean() if len(x) > 1 else x.new_zeros(())
+        a = (x[2:] - 2 * x[1:-1] + x[:-2]).pow(2).sum((1, 2)).mean() if len(x) > 2 else x.new_zeros(())
+        return v, a
+
+    def reproj(points, side):  # Eq. 6 in normalised image coordinates, mean over keypoints and frames
+        kp, w = obs[side]
+        uv, _ = project_points(points, K, E)
+        return (w * ((uv - kp) / scale).pow(2).sum(-1)).mean()
+
+    def evaluate():
+        c = config
+        rest = th.vertices(prm["head_shape"], prm["head_expression"], prm["head_jaw"], prm["head_rotation"],
+                           prm["head_translation"])
+        R = axis_angle_to_matrix_torch(prm["head_rotation"])
+        head = rest + prm["displacement"].double() @ R.transpose(1, 2)
+        hshape = prm["hand_shape"][None].expand(T, -1)
+        hv, hj = HandFK.apply(kin, prm["hand_pose"], hshape, prm["hand_rotation"], prm["hand_translation"])
+        hv, hj = hv.double(), hj.double()
+        rest_c = rest.detach()  # Eq. 11 regularises the update of p: Phi_f is a constant there
+        reg_head = rest_c + prm["displacement"].double() @ R.detach().transpose(1, 2)
+        terms = geom.apply(head.float(), reg_head.float(), rest_c.float(), prm["displacement"], hv.float()).double()
+        fv, fa = smooth(rest)
+        hvv, hva = smooth(hv)
+        val = {
+            "face_2d": reproj(head[:, lmk], "face"),
+            "face_reg": (c.face_shape_weight * prm["head_shape"].pow(2).sum()
+                         + c.face_expression_weight * prm["head_expression"].pow(2).sum(-1).mean()
+                         + c.face_velocity_weight * fv + c.face_acceleration_weight * fa),
+            "hand_2d": reproj(hj, "hand"),
+            "hand_reg": (c.hand_shape_weight * prm["hand_shape"].double().pow(2).sum() + c.hand_velocity_weight * hvv
+                         + c.hand_acceleration_weight * hva),
+            "touch": terms[0] + terms[1],
+            "collision": terms[2],
+            "regdef": c.regdef_edge_weight * terms[3] + c.regdef_bend_weight * terms[4]
+                      + c.regdef_displacement_weight * terms[5],
+        }
+        if samples is not None:  # Eq. 13: camera depth of the hand joints vs T(J*_i) = R J* + c
+            cen = rest.mean(1)
+            cand = torch.einsum("tab,tukb->tuka", R, zs) + cen[:, None, None, :]
+            zc = cand @ E[:, None, :3, :3].transpose(-1, -2) + E[:, None, None, :3, 3]
+            _, zh = project_points(hj, K, E)
+            val["depth"] = (zw * (zh[:, None, :] - zc[..., 2]).pow(2).sum(-1)).sum(-1).mean()
+        else:
+            val["depth"] = head.new_zeros(())
+        total = (val["face_2d"] + val["face_reg"] + val["hand_2d"] + val["hand_reg"]
+                 + (c.touch_weight * val["touch"] if c.use_touch else 0.0)
+                 + (c.collision_weight * (val["collision"] + val["regdef"]) if c.use_collision else 0.0)
+                 + (c.depth_weight * val["depth"] if samples is not None else 0.0))
+        val["total"] = total
+        return total, val, (head, rest, hv, hj)
+
+    history = {k: [] for k in LOSS_TERMS}
+    n = int(config.iterations)
+    for it in range(n + 1):
+        if opt is not None and it < n:
+            opt.zero_grad(set_to_none=True)
+        with torch.set_grad_enabled(it < n and opt is not None):
+            total, val, out = evaluate()
+        if not math.isfinite(total.item()):
+            raise TrainingError(f"fit_sequence ({inputs.source}): non-finite loss at iteration {it} "
+                                f"({ {k: float(torch.as_tensor(v).detach()) for k, v in val.items()} }); lower the learning rates or give a better init")
+        for k in LOSS_TERMS:
+            history[k].append(float(val[k].detach()) if torch.is_tensor(val[k]) else float(val[k]))
+        if it == n or opt is None:
+            break
+        total.backward()
+        opt.step()
+        if progress and n >= 10 and (it + 1) % max(n // 10, 1) == 0:
+            v = {k: history[k][-1] for k in LOSS_TERMS}
+            print(f"fit: iteration {it + 1}/{n}, loss {v['total']:.6g}, 2D face {v['face_2d']:.3g} hand {v['hand_2d']:.3g}, "
+                  f"touch {v['touch']:.3g}, col {v['collision']:.3g}")
+    head, rest, hv, hj = (x.detach().numpy() for x in out)
+    fitted = FitParams(**{k: prm[k].detach().double().numpy().copy() for k in prm})
+    return FitResult(params=fitted, initial=init, head_vertices=head.astype(np.float32), head_rest=rest.astype(np.float32),
+                     hand_vertices=hv.astype(np.float32), hand_joints=hj.astype(np.float32), history=history,
+                     final={k: v[-1] for k, v in history.items()}, config=config, collision_count=geom.collision_count,
+                     head_faces=np.asarray(model.faces))

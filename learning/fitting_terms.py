@@ -1,0 +1,445 @@
+"""Pieces of the global fitting (paper Sec. 3.3): the head model in torch and the Warp <-> torch bridges.
+
+- :class:`TorchHeadModel`: :class:`decafsim.assets.head_model.HeadModel` (linear blendshapes + LBS)
+  written in torch, batched over frames, float64 (equal to the NumPy model to float32 rounding).
+- :class:`HandFK`: ``torch.autograd.Function`` around :class:`decafsim.hand_kinematics.HandKinematics`
+  (Warp FK + LBS recorded on a ``wp.Tape``; the backward runs ``tape.backward``).
+- :class:`GeometryTerms`: owns the Warp buffers, the per-frame head meshes and the contact sets, and
+  evaluates Eq. 9 (touch), Eq. 10 (collision) and Eq. 11 (regDef) with :mod:`decafsim.kernels.fitting`;
+  :meth:`GeometryTerms.apply` is the autograd entry point (a ``torch.autograd.Function`` whose
+  backward runs ``tape.backward``).
+- :func:`default_init` (a start from the keypoints alone) and :func:`fit_metrics` (errors of a fit).
+
+Tensors cross the boundary as float32 copies through NumPy (CPU). Buffers are allocated once per
+fit; one evaluation records one tape, and its backward must run before the next evaluation
+(what one optimiser step does).
+"""
+
+import numpy as np
+import torch
+import warp as wp
+
+from decafsim.errors import DecafsimError, ShapeError
+from decafsim.kernels import fitting as kf
+
+__all__ = ["TorchHeadModel", "axis_angle_to_matrix_torch", "project_points", "HandFK", "GeometryTerms",
+           "TERM_SLOTS", "default_init", "fit_metrics"]
+
+#: Slots of the loss array :class:`GeometryTerms` returns.
+TERM_SLOTS = ("touch_face_to_hand", "touch_hand_to_face", "collision", "regdef_edge", "regdef_bend",
+              "regdef_displacement")
+
+
+def axis_angle_to_matrix_torch(r):
+    """Rodrigues' formula, axis-angle [..., 3] [rad] -> rotation matrices [..., 3, 3] (differentiable at 0)."""
+    t2 = (r * r).sum(-1, keepdim=True)[..., None]  # [..., 1, 1]
+    small = t2 < 1e-8
+    t2s = torch.where(small, torch.ones_like(t2), t2)
+    ts = t2s.sqrt()
+    a = torch.where(small, 1.0 - t2 / 6.0, torch.sin(ts) / ts)
+    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - torch.cos(ts)) / t2s)
+    zero = torch.zeros_like(r[..., 0])
+    K = torch.stack([zero, -r[..., 2], r[..., 1], r[..., 2], zero, -r[..., 0], -r[..., 1], r[..., 0], zero],
+                    dim=-1).reshape(r.shape[:-1] + (3, 3))
+    eye = torch.eye(3, dtype=r.dtype).expand(K.shape)
+    return eye + a * K + b * (K @ K)
+
+
+def project_points(points, K, world_to_camera):
+    """OpenCV pinhole projection (docs/dataset.md): points [T, N, 3] world [m] -> ((u, v) [T, N, 2] px, z [T, N] m).
+
+    K [T, 3, 3], world_to_camera [T, 4, 4] (camera point = R X + t).
+    """
+    R = world_to_camera[:, :3, :3]
+    t = world_to_camera[:, :3, 3]
+    xc = points @ R.transpose(1, 2) + t[:, None, :]
+    uvw = xc @ K.transpose(1, 2)
+    return uvw[..., :2] / uvw[..., 2:3], xc[..., 2]
+
+
+class TorchHeadModel:
+    """The decafsim head model's forward pass in torch (float64), batched over T frames.
+
+    ``vertices(shape [S'], expression [T, E'], jaw [T, 3], rotation [T, 3], translation [T, 3])`` ->
+    [T, V, 3] [m], the same as ``HeadModel.__call__`` per frame (S' <= shape_count, E' <=
+    expression_count coefficients; the rest are zero). Also gives ``rest_joints`` and ``faces``.
+    """
+
+    def __init__(self, model):
+        f64 = torch.float64
+        self.model = model
+        self.template = torch.tensor(model.v_template, dtype=f64)
+        self.shapedirs = torch.tensor(model.shapedirs, dtype=f64)
+        self.exprdirs = torch.tensor(model.exprdirs, dtype=f64)
+        self.joints = torch.tensor(model.joints, dtype=f64)
+        self.weights = torch.tensor(model.weights, dtype=f64)
+        self.wsum = self.weights.sum(0).clamp_min(1e-12)
+        self.parents = [int(p) for p in model.parents]
+        self.jaw_joint = int(model.jaw_joint)
+        self.vertex_count = model.vertex_count
+
+    def shaped(self, shape, expression):
+        """Blendshaped rest vertices [T, V, 3] and their joints [T, J, 3] (before posing)."""
+        v = self.template
+        if shape is not None and shape.numel():
+            if shape.shape[-1] > self.shapedirs.shape[2]:
+                raise ShapeError(f"TorchHeadModel: {shape.shape[-1]} shape coefficients, the model has {self.shapedirs.shape[2]}")
+            v = v + torch.einsum("vck,k->vc", self.shapedirs[:, :, : shape.shape[-1]], shape)
+        v = v.expand(expression.shape[0], -1, -1)
+        if expression.shape[-1]:
+            if expression.shape[-1] > self.exprdirs.shape[2]:
+                raise ShapeError(f"TorchHeadModel: {expression.shape[-1]} expression coefficients, the model has "
+                                 f"{self.exprdirs.shape[2]}")
+            v = v + torch.einsum("vck,tk->tvc", self.exprdirs[:, :, : expression.shape[-1]], expression)
+        joints = self.joints + torch.einsum("vj,tvc->tjc", self.weights, v - self.template) / self.wsum[:, None]
+        return v, joints
+
+    def vertices(self, shape, expression, jaw, rotation, translation):
+        """Posed vertices [T, V, 3] [m] (float64); arguments as the class docstring."""
+        v, joints = self.shaped(shape, expression)
+        T, J = expression.shape[0], len(self.parents)
+        eye = torch.eye(3, dtype=v.dtype).expand(T, 3, 3)
+        Rg, tg = [], []
+        for j in range(J):
+            if j == 0:
+                Rl = axis_angle_to_matrix_torch(rotation)
+            elif j == self.jaw_joint:
+                Rl = axis_angle_to_matrix_torch(jaw)
+            else:
+                Rl = eye
+            p = self.parents[j]
+            off = joints[:, j] - (joints[:, p] if p >= 0 else 0.0)
+            if p < 0:
+                Rg.append(Rl)
+                tg.append(off)
+            else:
+                Rg.append(Rg[p] @ Rl)
+                tg.append(tg[p] + (Rg[p] @ off[..., None])[..., 0])
+        R = torch.stack(Rg, 1)  # [T, J, 3, 3]
+        # G_j x = R_j (x - J_j) + t_j (the rest pose removed)
+        tj = torch.stack(tg, 1) - (R @ joints[..., None])[..., 0]
+        Rv = torch.einsum("vj,tjab->tvab", self.weights, R)
+        tv = torch.einsum("vj,tja->tva", self.weights, tj)
+        out = (Rv @ v[..., None])[..., 0] + tv
+        return out + translation[:, None, :]
+
+
+class HandFK(torch.autograd.Function):
+    """Hand vertices and keypoints from MANO-layout parameters by :class:`~decafsim.hand_kinematics.HandKinematics`.
+
+    ``HandFK.apply(kin, pose [T, 45], shape [T, S], rotation [T, 3], translation [T, 3])`` ->
+    (vertices [T, Vh, 3], keypoints [T, 21, 3]) [m], float32 tensors; ``kin`` is a HandKinematics
+    built with ``batch_size=T, requires_grad=True``. Forward records ``kin.update()`` on a tape;
+    backward seeds ``kin.vertices.grad`` / ``kin.joints.grad`` and runs ``tape.backward``.
+    """
+
+    @staticmethod
+    def forward(ctx, kin, pose, shape, rotation, translation):
+        T = kin.batch_size
+        f32 = lambda x: np.ascontiguousarray(x.detach().numpy(), np.float32)  # noqa: E731
+        kin.pose.assign(f32(pose))
+        kin.shape.assign(f32(shape) if shape.shape[1] else np.zeros(kin.shape.shape, np.float32))
+        kin.rotation.assign(f32(rotation))
+        kin.translation.assign(f32(translation))
+        tape = wp.Tape()
+        with tape:
+            kin.update()
+        ctx.kin, ctx.tape, ctx.shape_width = kin, tape, shape.shape[1]
+        kin._fit_generation = getattr(kin, "_fit_generation", 0) + 1
+        ctx.generation = kin._fit_generation
+        V = torch.from_numpy(kin.vertices.numpy().reshape(T, kin.vertex_count, 3).copy())
+        J = torch.from_numpy(kin.joints.numpy().reshape(T, 21, 3).copy())
+        return V, J
+
+    @staticmethod
+    def backward(ctx, grad_vertices, grad_joints):
+        kin, tape = ctx.kin, ctx.tape
+        if ctx.generation != kin._fit_generation:
+            raise DecafsimError("HandFK.backward: the hand was evaluated again before this backward; run backward "
+                                "once per forward (one optimiser step)")
+        tape.zero()
+        z = lambda g, shape: np.zeros(shape, np.float32) if g is None else np.ascontiguousarray(g.numpy(), np.float32)  # noqa: E731
+        kin.vertices.grad.assign(z(grad_vertices, (kin.vertices.shape[0], 3)).reshape(-1, 3))
+        kin.joints.grad.assign(z(grad_joints, (kin.joints.shape[0], 3)).reshape(-1, 3))
+        tape.backward()
+        g = lambda a: torch.from_numpy(a.grad.numpy().copy())  # noqa: E731
+        gshape = g(kin.shape)[:, : ctx.shape_width]
+        out = (None, g(kin.pose), gshape, g(kin.rotation), g(kin.translation))
+        tape.reset()
+        return out
+
+
+class _GeometryFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, geom, head, regdef_head, regdef_rest, displacement, hand):
+        loss = geom._forward(head, regdef_head, regdef_rest, displacement, hand)
+        ctx.geom, ctx.generation = geom, geom._generation
+        return loss
+
+    @staticmethod
+    def backward(ctx, grad_loss):
+        return (None,) + ctx.geom._backward(grad_loss, ctx.generation)
+
+
+class GeometryTerms:
+    """Warp evaluation of the geometric fitting terms (Eq. 9, 10, 11) for T frames.
+
+    Args:
+        frame_count: T.
+        head_faces: int [F, 3]; head_vertex_count: V.
+        hand_vertex_count: Vh.
+        edges: int [E, 2] (:func:`decafsim.topology.unique_edges`); edge_stiffness: [E] (s_edge).
+        bends: int [B, 4] (:func:`decafsim.topology.bend_quads`); bend_stiffness: [B] (s_bend).
+        face_contact: bool [T, V] effective face contacts C_f (c_f > 0.5).
+        hand_contact: bool [T, Vh] effective hand contacts C_h (c_h > 0.5).
+        displacement0: p0 [T, V, 3] [m] (canonical head frame, DefConNet's estimate).
+        leak_distance: collision search radius [m] (5 cm, DICE's clamp).
+        winding_number: inside test of Eq. 10 by the generalised winding number (as the dataset's
+            labels; ~150 ms per evaluation for 4 x 1500 hand vertices on this CPU) instead of the
+            closest face's normal (default; a few ms, the same answer near a smooth surface).
+        device: Warp device (CPU).
+
+    :meth:`apply` (differentiable) returns the loss slots :data:`TERM_SLOTS`, each the mean over frames
+    of its per-frame value: the two directed Chamfer sums of Eq. 9 [m^2] (frames where C_f or C_h
+    is empty add 0), Eq. 10's penetration term [m^2], Eq. 11's edge [m^2], bending [rad^2] and
+    displacement [m^2] terms. After a call, :attr:`penetration` holds the penetration depth [m] of
+    every hand vertex [T, Vh] and :attr:`collision_count` the colliding vertices per frame.
+    """
+
+    def __init__(self, *, frame_count, head_faces, head_vertex_count, hand_vertex_count, edges, edge_stiffness,
+                 bends, bend_stiffness, face_contact, hand_contact, displacement0, leak_distance=0.05, winding_number=False, device="cpu"):
+        T, V, Vh = int(frame_count), int(head_vertex_count), int(hand_vertex_count)
+        self.T, self.V, self.Vh = T, V, Vh
+        d = self.device = wp.get_device(device)
+        self.leak_distance = float(leak_distance)
+        self.winding_number = bool(winding_number)
+        edges = np.ascontiguousarray(edges, np.int32)
+        bends = np.ascontiguousarray(bends, np.int32)
+        if len(edge_stiffness) != len(edges) or len(bend_stiffness) != len(bends):
+            raise ShapeError(f"GeometryTerms: {len(edge_stiffness)} edge stiffnesses for {len(edges)} edges, "
+                             f"{len(bend_stiffness)} bend stiffnesses for {len(bends)} bends")
+        face_contact = np.asarray(face_contact, bool)
+        hand_contact = np.asarray(hand_contact, bool)
+        if face_contact.shape != (T, V) or hand_contact.shape != (T, Vh):
+            raise ShapeError(f"GeometryTerms: face_contact {face_contact.shape} / hand_contact {hand_contact.shape}, "
+                             f"expected ({T}, {V}) / ({T}, {Vh})")
+        self.frame_weight = 1.0 / T
+        self._edges = wp.array(edges, dtype=int, device=d)
+        self._bends = wp.array(bends, dtype=int, device=d)
+        self._s_edge = wp.array(np.asarray(edge_stiffness, np.float32), dtype=float, device=d)
+        self._s_bend = wp.array(np.asarray(bend_stiffness, np.float32), dtype=float, device=d)
+        self.edge_count, self.bend_count = len(edges), len(bends)
+
+        g = dict(dtype=wp.vec3, device=d, requires_grad=True)
+        self.head = wp.zeros(T * V, **g)
+        self.regdef_head = wp.zeros(T * V, **g)
+        self.head_rest = wp.zeros(T * V, **g)
+        self.displacement = wp.zeros(T * V, **g)
+        self.hand = wp.zeros(T * Vh, **g)
+        self.displacement0 = wp.array(np.ascontiguousarray(np.asarray(displacement0, np.float32).reshape(-1, 3)),
+                                      dtype=wp.vec3, device=d)
+        if self.displacement0.shape[0] != T * V:
+            raise ShapeError(f"GeometryTerms: displacement0 has {self.displacement0.shape[0]} rows, expected T*V = {T * V}")
+        self.loss = wp.zeros(len(TERM_SLOTS), dtype=float, device=d, requires_grad=True)
+
+        # contact sets (Eq. 9): face queries -> hand targets and hand queries -> face targets
+        self._touch = []
+        for q_mask, t_mask, q_n, t_n in ((face_contact, hand_contact, V, Vh), (hand_contact, face_contact, Vh, V)):
+            q_idx, q_frame, q_w, t_idx, t_start, t_count = [], [], [], [], [], []
+            for t in range(T):
+                qi, ti = np.flatnonzero(q_mask[t]), np.flatnonzero(t_mask[t])
+                t_start.append(len(t_idx))
+                t_count.append(len(ti))
+                t_idx.extend((ti + t * t_n).tolist())
+                if len(qi) and len(ti):
+                    q_idx.extend((qi + t * q_n).tolist())
+                    q_frame.extend([t] * len(qi))
+                    q_w.extend([self.frame_weight / len(qi)] * len(qi))
+            n = len(q_idx)
+            ia = lambda x: wp.array(np.asarray(x if len(x) else [0], np.int32), dtype=int, device=d)  # noqa: E731
+            self._touch.append(dict(n=n, q_idx=ia(q_idx), q_frame=ia(q_frame), t_idx=ia(t_idx), t_start=ia(t_start),
+                                    t_count=ia(t_count),
+                                    q_w=wp.array(np.asarray(q_w if n else [0.0], np.float32), dtype=float, device=d),
+                                    nearest=wp.full(max(n, 1), -1, dtype=int, device=d)))
+        self.face_contact_count = face_contact.sum(1)
+        self.hand_contact_count = hand_contact.sum(1)
+
+        # collision (Eq. 10): one mesh per frame over its own points buffer, refit per evaluation
+        indices = np.ascontiguousarray(np.asarray(head_faces, np.int32).reshape(-1))
+        self._mesh_points = [wp.zeros(V, dtype=wp.vec3, device=d) for _ in range(T)]
+        self._meshes = [wp.Mesh(points=p, indices=wp.array(indices, dtype=wp.int32, device=d),
+                                support_winding_number=True) for p in self._mesh_points]
+        self._mesh_ids = wp.array(np.array([m.id for m in self._meshes], np.uint64), dtype=wp.uint64, device=d)
+        self._col_nearest = wp.full(T * Vh, -1, dtype=int, device=d)
+        self._penetration = wp.zeros(T * Vh, dtype=float, device=d)
+        self._tape = None
+        self._generation = 0
+
+    def apply(self, head, regdef_head, regdef_rest, displacement, hand):
+        """Loss slots [len(TERM_SLOTS)] (float32 tensor), differentiable w.r.t. every input.
+
+        Args:
+            head: deformed head, world [m], [T, V, 3] (Eq. 9, 10).
+            regdef_head, regdef_rest: the deformed and undeformed head Eq. 11 compares [T, V, 3] [m], in any
+                frame per frame (lengths and angles are rigid invariants). :func:`fit_sequence` passes
+                F(Phi_f) + R p and F(Phi_f) with Phi_f detached, so L_regDef regularises the update of p only.
+            displacement: p [T, V, 3] [m] (canonical frame, compared with p0); hand: [T, Vh, 3] world [m].
+        """
+        return _GeometryFunction.apply(self, head, regdef_head, regdef_rest, displacement, hand)
+
+    @property
+    def penetration(self) -> np.ndarray:
+        """Penetration depth [m] of each hand vertex at the last evaluation, [T, Vh] (0 outside)."""
+        return self._penetration.numpy().reshape(self.T, self.Vh).copy()
+
+    @property
+    def collision_count(self) -> np.ndarray:
+        """Hand vertices inside the head per frame at the last evaluation, int [T]."""
+        return (self._col_nearest.numpy().reshape(self.T, self.Vh) >= 0).sum(1)
+
+    def _assign(self, arr, x, name, rows):
+        a = np.ascontiguousarray(x.detach().numpy(), np.float32)
+        if a.shape != (self.T, rows, 3):
+            raise ShapeError(f"GeometryTerms: {name} has shape {list(a.shape)}, expected [{self.T}, {rows}, 3]")
+        arr.assign(a.reshape(-1, 3))
+        return a
+
+    def _forward(self, head, regdef_head, regdef_rest, displacement, hand):
+        d, T, V, Vh = self.device, self.T, self.V, self.Vh
+        head_np = self._assign(self.head, head, "head", V)
+        self._assign(self.regdef_head, regdef_head, "regdef_head", V)
+        self._assign(self.head_rest, regdef_rest, "regdef_rest", V)
+        self._assign(self.displacement, displacement, "displacement", V)
+        self._assign(self.hand, hand, "hand", Vh)
+        for t in range(T):
+            self._mesh_points[t].assign(head_np[t])
+            self._meshes[t].refit()
+        # searches: piecewise-constant indices, not on the tape
+        for k, (qp, tp) in enumerate(((self.head, self.hand), (self.hand, self.head))):
+            s = self._touch[k]
+            if s["n"]:
+                wp.launch(kf.nearest_in_set, s["n"], device=d,
+                          inputs=[s["q_idx"], s["q_frame"], s["t_idx"], s["t_start"], s["t_count"], qp, tp],
+                          outputs=[s["nearest"]])
+        wp.launch(kf.collision_detect, T * Vh, device=d,
+                  inputs=[self._mesh_ids, V, Vh, self.leak_distance, int(self.winding_number), 2.0, 0.5, self.head, self.hand],
+                  outputs=[self._col_nearest, self._penetration])
+        self.loss.zero_()
+        tape = wp.Tape()
+        w = self.frame_weight
+        with tape:
+            for k, (qp, tp) in enumerate(((self.head, self.hand), (self.hand, self.head))):
+                s = self._touch[k]
+                if s["n"]:
+                    wp.launch(kf.touch_chamfer, s["n"], device=d, inputs=[s["q_idx"], s["q_w"], k, qp, tp, s["nearest"]],
+                              outputs=[self.loss])
+            wp.launch(kf.collision_penalty, T * Vh, device=d, inputs=[w, 2, self.hand, self.head, self._col_nearest],
+                      outputs=[self.loss])
+            wp.launch(kf.edge_length_energy, T * self.edge_count, device=d,
+                      inputs=[self._edges, self._s_edge, self.edge_count, V, w, 3, self.regdef_head, self.head_rest],
+                      outputs=[self.loss])
+            wp.launch(kf.dihedral_energy, T * self.bend_count, device=d,
+                      inputs=[self._bends, self._s_bend, self.bend_count, V, w, 4, self.regdef_head, self.head_rest],
+                      outputs=[self.loss])
+            wp.launch(kf.displacement_energy, T * V, device=d, inputs=[w, 5, self.displacement, self.displacement0],
+                      outputs=[self.loss])
+        self._tape = tape
+        self._generation += 1
+        return torch.from_numpy(self.loss.numpy().copy())
+
+    def _backward(self, grad_loss, generation):
+        if generation != self._generation or self._tape is None:
+            raise DecafsimError("GeometryTerms.backward: the terms were evaluated again before this backward; run "
+                                "backward once per evaluation (one optimiser step)")
+        tape = self._tape
+        tape.zero()
+        self.loss.grad.assign(np.ascontiguousarray(grad_loss.numpy(), np.float32))
+        tape.backward()
+        T, V, Vh = self.T, self.V, self.Vh
+        g = lambda a, n: torch.from_numpy(a.grad.numpy().reshape(T, n, 3).copy())  # noqa: E731
+        out = (g(self.head, V), g(self.regdef_head, V), g(self.head_rest, V), g(self.displacement, V), g(self.hand, Vh))
+        tape.reset()
+        self._tape = None
+        return out
+
+
+def default_init(inputs, model, hand_model):
+    """A start for :func:`~decafsim.learning.fitting.fit_sequence` from the keypoints alone: zero pose, shape and expression; head rotated to face the camera, its landmark centroid on the ray through
+    the observed landmarks' mean, 0.6 m away; the hand's wrist on the ray through its keypoints at the same depth."""
+    from decafsim.assets.head_model import axis_angle_to_matrix
+    from decafsim.assets.hand import matrix_to_axis_angle
+
+    T, V = inputs.frame_count, model.vertex_count
+    from .fitting import FitParams
+
+    p = FitParams(head_shape=np.zeros(model.shape_count), head_expression=np.zeros((T, model.expression_count)),
+                  head_jaw=np.zeros((T, 3)), head_rotation=np.zeros((T, 3)), head_translation=np.zeros((T, 3)),
+                  hand_pose=np.zeros((T, 45)), hand_shape=np.zeros(hand_model.shape_count), hand_rotation=np.zeros((T, 3)),
+                  hand_translation=np.zeros((T, 3)), displacement=np.asarray(inputs.displacement0, np.float64))
+    lm = model.v_template[np.asarray(inputs.face_landmark_indices)].astype(np.float64).mean(0)
+    J0 = model.joints[0].astype(np.float64)
+    wrist = hand_model.forward64(None, None)[1][0]
+    for t in range(T):
+        Rwc, twc = inputs.world_to_camera[t][:3, :3], inputs.world_to_camera[t][:3, 3]
+        fwd, up = Rwc.T @ [0.0, 0.0, 1.0], Rwc.T @ [0.0, -1.0, 0.0]
+        z = -fwd
+        y = up - z * (up @ z)
+        y /= np.linalg.norm(y)
+        Rh = np.stack([np.cross(y, z), y, z], axis=1)
+        p.head_rotation[t] = matrix_to_axis_angle(Rh)
+        Kinv = np.linalg.inv(inputs.camera_K[t])
+
+        def point_at(kp, conf, depth):
+            ok = (np.asarray(conf) > 0) & np.isfinite(kp).all(-1)
+            uv = kp[ok].mean(0) if ok.any() else np.array([inputs.image_size[0] / 2, inputs.image_size[1] / 2])
+            xc = depth * (Kinv @ np.array([uv[0], uv[1], 1.0]))
+            return Rwc.T @ (xc - twc)
+
+        X = point_at(inputs.face_keypoints2d[t], inputs.face_confidence[t], 0.6)
+        p.head_translation[t] = X - axis_angle_to_matrix(p.head_rotation[t]) @ (lm - J0) - J0
+        p.hand_translation[t] = point_at(inputs.hand_keypoints2d[t], inputs.hand_confidence[t], 0.55) - wrist
+    return p
+
+
+def fit_metrics(result, inputs) -> dict:
+    """Errors of a :class:`~decafsim.learning.fitting.FitResult` on its :class:`~decafsim.learning.fitting.FitInputs` [px, mm]: 2D reprojection (mean over keypoints with confidence > 0), and with ground truth
+    head vertex error (deformed, world), hand joint / vertex error, hand joints relative to the head centroid,
+    DefE (mean |p - p_hat| over vertices and frames, canonical), penetration (winding-number signed distance of
+    the hand vertices to the fitted deformed head: deepest, and DICE's Col. Dist. = sum of depths / Vh, mean
+    over frames) and the Eq. 9 contact-set distance (RMS of the nearest distances of both sets)."""
+    from decafsim.labels import mesh_signed_distance
+
+    K, E = (torch.from_numpy(np.asarray(x, np.float64)) for x in (inputs.camera_K, inputs.world_to_camera))
+    m = {}
+    lmk = np.asarray(inputs.face_landmark_indices)
+    for side, pts, kp, conf in (("face", result.head_vertices[:, lmk], inputs.face_keypoints2d, inputs.face_confidence),
+                                ("hand", result.hand_joints, inputs.hand_keypoints2d, inputs.hand_confidence)):
+        uv = project_points(torch.from_numpy(pts.astype(np.float64)), K, E)[0].numpy()
+        ok = (np.asarray(conf) > 0) & np.isfinite(kp).all(-1)
+        m[f"{side}_reprojection_px"] = float(np.linalg.norm(uv - kp, axis=-1)[ok].mean()) if ok.any() else None
+    faces = result.head_faces
+    gt = inputs.ground_truth or {}
+    mm = 1e3
+    if "head_vertices" in gt:
+        m["head_vertex_error_mm"] = float(np.linalg.norm(result.head_vertices - gt["head_vertices"], axis=-1).mean() * mm)
+        m["hand_joint_error_mm"] = float(np.linalg.norm(result.hand_joints - gt["hand_joints"], axis=-1).mean() * mm)
+        m["hand_vertex_error_mm"] = float(np.linalg.norm(result.hand_vertices - gt["hand_vertices"], axis=-1).mean() * mm)
+        rel = (result.hand_joints - result.head_rest.mean(1, keepdims=True)) - (gt["hand_joints"] - gt["head_rest"].mean(1, keepdims=True))
+        m["hand_relative_error_mm"] = float(np.linalg.norm(rel, axis=-1).mean() * mm)
+        m["defe_mm"] = float(np.linalg.norm(result.params.displacement - gt["displacement"], axis=-1).mean() * mm)
+    if faces is not None:
+        depth = np.stack([np.minimum(mesh_signed_distance(result.hand_vertices[t], result.head_vertices[t], faces), 0.0)
+                          for t in range(len(result.hand_vertices))])
+        depth = -np.where(np.isfinite(depth), depth, 0.0)
+        m["penetration_max_mm"] = float(depth.max() * mm)
+        m["penetration_mean_mm"] = float(depth.sum(1).mean() / depth.shape[1] * mm)
+        m["collision_frames"] = int((depth.max(1) > 0.005).sum())
+    fc, hc = np.asarray(inputs.face_contact) > result.config.contact_threshold, np.asarray(inputs.hand_contact) > result.config.contact_threshold
+    dists = []
+    for t in range(len(fc)):
+        if fc[t].any() and hc[t].any():
+            a, b = result.head_vertices[t][fc[t]], result.hand_vertices[t][hc[t]]
+            d = np.linalg.norm(a[:, None] - b[None], axis=-1)
+            dists.extend(d.min(1).tolist() + d.min(0).tolist())
+    m["contact_distance_mm"] = float(np.sqrt(np.mean(np.square(dists))) * mm) if dists else None
+    return m

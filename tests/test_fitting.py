@@ -1,0 +1,361 @@
+"""Global fitting (paper Sec. 3.3): Warp terms (Eq. 9-11) against NumPy oracles and finite differences, the torch
+head against the NumPy model, the hand bridge's gradient, fits of a synthetic episode, determinism, errors, CLI."""
+
+import argparse
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from decafsim.errors import DatasetError, DecafsimError, ShapeError, TrainingError  # noqa: E402
+from decafsim.learning.fitting import (DepthPriorSamples, FitConfig, FitInputs, FitParams, fit_metrics,  # noqa: E402
+                                       fit_sequence)
+from decafsim.learning.fitting_terms import TERM_SLOTS, GeometryTerms, HandFK, TorchHeadModel  # noqa: E402
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One torch thread (the shared 2-core machine; see tests/test_learning.py)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def assets():
+    from decafsim.assets import default_hand, default_head
+
+    return default_head(), default_hand("right")
+
+
+@pytest.fixture(scope="module")
+def episode(tmp_path_factory):
+    """One 4-frame episode at 256 px (seed 3: a cheek poke, contacts in frames 1-2), about 1 s."""
+    import decafsim.dataset
+    from decafsim.episode import SimConfig
+    from decafsim.generate import generate
+
+    out = tmp_path_factory.mktemp("fit") / "ds"
+    cfg = SimConfig(frames=4, fps=30.0, resolution=256, crop_size=32, substeps=2, iterations=2)
+    r = generate(out, episodes=1, seed=3, config=cfg, workers=1, device="cpu", progress=False, contact_sheet=False)
+    assert r.written == 1, r
+    return out, decafsim.dataset.open(out).episode(0)
+
+
+# ------------------------------------------------------------------------------------------------ NumPy oracles
+def _dihedral(P, bends):
+    p1, p2, p3, p4 = (P[..., bends[:, k], :] for k in range(4))
+    e = p2 - p1
+    na, nb = np.cross(e, p3 - p1), np.cross(p1 - p2, p4 - p2)
+    s = np.einsum("...i,...i->...", np.cross(na, nb), e) / np.linalg.norm(e, axis=-1)
+    return np.arctan2(s, np.einsum("...i,...i->...", na, nb))
+
+
+def _oracle(head, reg_head, reg_rest, disp, p0, hand, fc, hc, edges, s_edge, bends, s_bend, radius):
+    """Float64 values of the 6 slots (TERM_SLOTS) for a sphere-like head of the given radius (inside = |x| < radius)."""
+    T = len(head)
+    out = np.zeros(6)
+    for t in range(T):
+        if fc[t].any() and hc[t].any():
+            d = ((head[t][fc[t]][:, None] - hand[t][hc[t]][None]) ** 2).sum(-1)
+            out[0] += d.min(1).mean() / T
+            out[1] += d.min(0).mean() / T
+        inside = np.linalg.norm(hand[t], axis=1) < radius
+        if inside.any():
+            d = ((hand[t][inside][:, None] - head[t][None]) ** 2).sum(-1)
+            out[2] += d.min(1).sum() / T
+    l = np.linalg.norm(reg_head[:, edges[:, 1]] - reg_head[:, edges[:, 0]], axis=-1)
+    l0 = np.linalg.norm(reg_rest[:, edges[:, 1]] - reg_rest[:, edges[:, 0]], axis=-1)
+    out[3] = (s_edge * (l - l0) ** 2).sum() / T
+    out[4] = (s_bend * (_dihedral(reg_head, bends) - _dihedral(reg_rest, bends)) ** 2).sum() / T
+    out[5] = ((disp - p0) ** 2).sum() / T
+    return out
+
+
+@pytest.fixture(scope="module")
+def sphere_case():
+    """Two frames of an icosphere head (162 vertices, r = 5 cm) and 24 hand points (6 clearly inside)."""
+    import trimesh
+
+    from decafsim.topology import bend_quads, unique_edges
+
+    rng = np.random.default_rng(7)
+    m = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    V0, F = np.asarray(m.vertices), np.asarray(m.faces)
+    T, V, Vh = 2, len(V0), 24
+    rest = np.stack([V0 + rng.normal(0, 2e-4, V0.shape) for _ in range(T)])
+    disp = rng.normal(0, 1e-3, (T, V, 3))
+    head = rest + disp
+    dirs = rng.normal(size=(T, Vh, 3))
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    r = np.where(np.arange(Vh) < 6, rng.uniform(0.035, 0.042, Vh), rng.uniform(0.055, 0.07, Vh))
+    hand = dirs * r[None, :, None]
+    fc = rng.random((T, V)) < 0.15
+    hc = rng.random((T, Vh)) < 0.4
+    E, B = unique_edges(F), bend_quads(F)
+    s_edge, s_bend = rng.uniform(0.2, 1.0, len(E)), rng.uniform(0.2, 1.0, len(B))
+    p0 = disp + rng.normal(0, 5e-4, disp.shape)
+    geom = GeometryTerms(frame_count=T, head_faces=F, head_vertex_count=V, hand_vertex_count=Vh, edges=E,
+                         edge_stiffness=s_edge, bends=B, bend_stiffness=s_bend, face_contact=fc, hand_contact=hc,
+                         displacement0=p0)
+    args = dict(head=head, reg_head=head, reg_rest=rest, disp=disp, hand=hand)
+    return geom, args, dict(p0=p0, fc=fc, hc=hc, edges=E, s_edge=s_edge, bends=B, s_bend=s_bend, radius=0.05)
+
+
+def _eval(geom, a):
+    xs = [torch.tensor(a[k], dtype=torch.float32, requires_grad=True) for k in ("head", "reg_head", "reg_rest", "disp", "hand")]
+    return geom.apply(*xs), xs
+
+
+def test_geometry_terms_match_numpy_oracle(sphere_case):
+    """Eq. 9 (both Chamfer directions), Eq. 10 and the three Eq. 11 terms equal their float64 NumPy values."""
+    geom, a, k = sphere_case
+    got = _eval(geom, a)[0].detach().numpy().astype(np.float64)
+    want = _oracle(a["head"], a["reg_head"], a["reg_rest"], a["disp"], hand=a["hand"], **k)
+    assert (want > 0).all(), f"every slot should be active in this case: {dict(zip(TERM_SLOTS, want))}"
+    rel = np.abs(got - want) / want
+    assert rel.max() < 2e-3, {s: (g, w) for s, g, w in zip(TERM_SLOTS, got, want)}
+    assert geom.collision_count.tolist() == [6, 6], f"inside hand points per frame {geom.collision_count}"
+    pen = geom.penetration
+    assert np.allclose(pen[:, :6], 0.05 - np.linalg.norm(a["hand"][:, :6], axis=-1), atol=1.5e-3) and (pen[:, 6:] == 0).all(), pen
+
+
+@pytest.mark.parametrize("slot", range(len(TERM_SLOTS)))
+def test_geometry_term_gradients_match_finite_differences(sphere_case, slot):
+    """d(slot)/d(inputs) from tape.backward within 2 % (relative norm) of central differences of the float64 oracle."""
+    geom, a, k = sphere_case
+    loss, xs = _eval(geom, a)
+    g = torch.zeros(len(TERM_SLOTS))
+    g[slot] = 1.0
+    loss.backward(g)
+    rng = np.random.default_rng(slot)
+    names = ("head", "reg_head", "reg_rest", "disp", "hand")
+    h = 1e-7
+    for name, x in zip(names, xs):
+        got = x.grad.numpy().astype(np.float64)
+        # FD along the gradient's largest entries plus a random subset of the others
+        flat = np.abs(got).reshape(-1)
+        pick = np.unique(np.concatenate([np.argsort(flat)[-12:], rng.choice(flat.size, 12, replace=False)]))
+        fd = np.zeros(len(pick))
+        for n, idx in enumerate(pick):
+            vals = []
+            for sgn in (1, -1):
+                b = {kk: v.copy() for kk, v in a.items()}
+                b[name].reshape(-1)[idx] += sgn * h
+                vals.append(_oracle(b["head"], b["reg_head"], b["reg_rest"], b["disp"], hand=b["hand"], **k)[slot])
+            fd[n] = (vals[0] - vals[1]) / (2 * h)
+        gp = got.reshape(-1)[pick]
+        scale = max(np.linalg.norm(fd), 1e-12)
+        err = np.linalg.norm(gp - fd) / scale
+        if np.linalg.norm(fd) < 1e-9 and np.linalg.norm(gp) < 1e-6:
+            continue  # the slot does not depend on this input
+        assert err < 0.02, f"{TERM_SLOTS[slot]} d/d{name}: relative error {err:.4f}; tape {gp[:4]}, FD {fd[:4]}"
+
+
+def test_backward_after_a_new_evaluation_is_refused(sphere_case):
+    """One tape per evaluation: backward of an older evaluation raises DecafsimError."""
+    geom, a, _ = sphere_case
+    first, _ = _eval(geom, a)
+    second, _ = _eval(geom, a)
+    with pytest.raises(DecafsimError, match="evaluated again"):
+        first.sum().backward()
+    second.sum().backward()
+
+
+# ------------------------------------------------------------------------------------------------ models
+def test_torch_head_equals_numpy_head_model(assets):
+    """TorchHeadModel = HeadModel.__call__ per frame to 1e-6 m with random shape, expression, jaw and pose."""
+    model = assets[0].model
+    rng = np.random.default_rng(0)
+    T = 3
+    shape, expr = rng.normal(0, 1, model.shape_count), rng.normal(0, 1, (T, model.expression_count))
+    jaw, rot, trans = rng.normal(0, 0.1, (T, 3)), rng.normal(0, 0.3, (T, 3)), rng.normal(0, 0.05, (T, 3))
+    rot[0] = 0.0  # the small-angle branch
+    got = TorchHeadModel(model).vertices(*(torch.tensor(x) for x in (shape, expr, jaw, rot, trans))).numpy()
+    want = np.stack([model(shape, expr[t], jaw[t], rot[t], trans[t]) for t in range(T)])
+    err = np.abs(got - want).max()
+    assert err < 1e-6, f"torch vs numpy head: max |dx| = {err:.3g} m"
+
+
+def test_hand_bridge_gradient_matches_finite_differences(assets):
+    """HandFK (Warp FK + LBS on a tape) vs central differences of HandModel.forward64 (float64), within 2 %."""
+    from decafsim.assets.hand import pointing_pose
+    from decafsim.hand_kinematics import HandKinematics
+
+    hand = assets[1]
+    rng = np.random.default_rng(1)
+    T = 2
+    pose = np.stack([pointing_pose() + rng.normal(0, 0.1, 45) for _ in range(T)])
+    beta, rot, trans = rng.normal(0, 0.5, hand.shape_count), rng.normal(0, 0.4, (T, 3)), rng.normal(0, 0.05, (T, 3))
+    cv, cj = rng.normal(size=(T, hand.vertex_count, 3)), rng.normal(size=(T, 21, 3))
+    kin = HandKinematics(hand, batch_size=T, requires_grad=True)
+    xs = [torch.tensor(x, dtype=torch.float32, requires_grad=True) for x in (pose, beta, rot, trans)]
+    V, J = HandFK.apply(kin, xs[0], xs[1][None].expand(T, -1), xs[2], xs[3])
+    assert np.abs(V.detach().numpy() - np.stack([hand.forward64(pose[t], beta, rot[t], trans[t])[0] for t in range(T)])).max() < 1e-5
+    ((V * torch.tensor(cv, dtype=torch.float32)).sum() + (J * torch.tensor(cj, dtype=torch.float32)).sum()).backward()
+
+    def f64(p, b, r, tr):
+        out = 0.0
+        for t in range(T):
+            v, j = hand.forward64(p[t], b, r[t], tr[t])[:2]
+            out += (v * cv[t]).sum() + (j * cj[t]).sum()
+        return out
+
+    base = [pose, beta, rot, trans]
+    h = 1e-6
+    for n, name in enumerate(("pose", "shape", "rotation", "translation")):
+        got = xs[n].grad.numpy().reshape(-1).astype(np.float64)
+        idx = rng.choice(got.size, min(got.size, 8), replace=False)
+        fd = []
+        for i in idx:
+            vals = []
+            for s in (1, -1):
+                args = [x.copy() for x in base]
+                args[n].reshape(-1)[i] += s * h
+                vals.append(f64(*args))
+            fd.append((vals[0] - vals[1]) / (2 * h))
+        fd = np.array(fd)
+        err = np.linalg.norm(got[idx] - fd) / np.linalg.norm(fd)
+        assert err < 0.02, f"d/d{name}: relative error {err:.4f}, tape {got[idx][:3]}, FD {fd[:3]}"
+
+
+# ------------------------------------------------------------------------------------------------ fits
+_NO_SMOOTH = dict(face_velocity_weight=0.0, face_acceleration_weight=0.0, hand_velocity_weight=0.0,
+                  hand_acceleration_weight=0.0)  # the 4-frame episode spans a whole action: cm per frame
+
+
+def _ray(inputs, d):
+    E = inputs.world_to_camera[0]
+    cam = -E[:3, :3].T @ E[:3, 3]
+    ray = inputs.ground_truth["hand_joints"][:, 0].astype(np.float64).mean(0) - cam
+    return d * ray / np.linalg.norm(ray)
+
+
+def test_fit_reprojection_drops_and_is_deterministic(episode, assets):
+    """GT keypoints, a perturbed start: reprojection error from > 10 px to < 2 px (face and hand); bitwise repeatable."""
+    _, ep = episode
+    inputs = FitInputs.from_episode(ep, occluded_confidence=1.0)
+    init = inputs.ground_truth["params"].perturbed(seed=0, rotation=0.1, translation=0.02, pose=0.05)
+    head, hand = assets
+    cfg = FitConfig(iterations=150, **_NO_SMOOTH)
+    start = fit_metrics(fit_sequence(inputs, dataclasses.replace(cfg, iterations=0), head_model=head, hand_model=hand,
+                                     init=init, progress=False), inputs)
+    res = fit_sequence(inputs, cfg, head_model=head, hand_model=hand, init=init, progress=False)
+    m = fit_metrics(res, inputs)
+    for side in ("face", "hand"):
+        a, b = start[f"{side}_reprojection_px"], m[f"{side}_reprojection_px"]
+        assert a > 10.0 and b < 2.0, f"{side} reprojection {a:.2f} px -> {b:.2f} px"
+    h = res.history
+    assert h["face_2d"][-1] < 0.1 * h["face_2d"][0] and h["hand_2d"][-1] < 0.1 * h["hand_2d"][0], (
+        f"L_2D face {h['face_2d'][0]:.3g} -> {h['face_2d'][-1]:.3g}, hand {h['hand_2d'][0]:.3g} -> {h['hand_2d'][-1]:.3g}")
+    short = dataclasses.replace(cfg, iterations=12)
+    r1 = fit_sequence(inputs, short, head_model=head, hand_model=hand, init=init, progress=False)
+    r2 = fit_sequence(inputs, short, head_model=head, hand_model=hand, init=init, progress=False)
+    for f in dataclasses.fields(FitParams):
+        assert np.array_equal(getattr(r1.params, f.name), getattr(r2.params, f.name)), f"{f.name} differs between runs"
+    assert r1.history == r2.history and np.array_equal(r1.hand_vertices, r2.hand_vertices)
+
+
+def test_touch_collision_depth_beat_the_naive_fit(episode, assets):
+    """Hand 4 cm too far along the camera ray, 1 px keypoint noise (Fig. 3 / Table 2): with L_touch + L_col the hand
+    relative to the face, the contact-set distance and the penetration end closer to the truth than the 2D-only fit;
+    adding L_depth with depth candidates around the truth (an oracle DePriNet) brings the hand closer still."""
+    _, ep = episode
+    inputs = FitInputs.from_episode(ep, occluded_confidence=1.0, keypoint_noise_px=1.0, seed=1)
+    gt = inputs.ground_truth
+    init = gt["params"].perturbed(seed=1, rotation=0.05, translation=0.005, pose=0.05, hand_translation=_ray(inputs, 0.04))
+    head, hand = assets
+    cfg = FitConfig(iterations=150, **_NO_SMOOTH)
+    run = lambda c, prior=None: fit_metrics(fit_sequence(inputs, c, head_model=head, hand_model=hand, init=init,  # noqa: E731
+                                                         depth_prior=prior, progress=False), inputs)
+    naive, full = run(cfg.naive()), run(cfg)
+    keys = ("hand_relative_error_mm", "contact_distance_mm", "penetration_max_mm", "face_reprojection_px",
+            "hand_reprojection_px")
+    msg = {k: (round(naive[k], 2), round(full[k], 2)) for k in keys}
+    assert full["hand_relative_error_mm"] < 0.8 * naive["hand_relative_error_mm"], msg
+    assert full["contact_distance_mm"] < 0.6 * naive["contact_distance_mm"], msg
+    assert full["penetration_max_mm"] <= naive["penetration_max_mm"], msg
+    assert full["hand_reprojection_px"] < 2.0 and full["face_reprojection_px"] < 2.0, msg
+    # Eq. 13 with candidates J* = canonical truth + 3 mm noise (u = 8, weights from Eq. 14 stand-ins)
+    from decafsim.learning import canonical_hand_joints
+
+    rng = np.random.default_rng(2)
+    Jc = canonical_hand_joints(gt["hand_joints"], gt["head_rest"], gt["params"].head_rotation).astype(np.float64)
+    samples = DepthPriorSamples(Jc[:, None] + rng.normal(0, 0.003, (len(Jc), 8, 21, 3)), rng.uniform(0, 1, (len(Jc), 8)))
+    depth = run(cfg, samples)
+    msg["depth"] = round(depth["hand_relative_error_mm"], 2)
+    assert depth["hand_relative_error_mm"] < full["hand_relative_error_mm"], msg
+
+
+def test_deprinet_prior_runs_in_the_fit(episode, assets):
+    """A (small, untrained) DePriNet is sampled for Eq. 13: u candidates per frame, a finite depth term."""
+    from decafsim.learning import DePriNet
+
+    _, ep = episode
+    inputs = FitInputs.from_episode(ep, frames=[1, 2])
+    torch.manual_seed(0)
+    net = DePriNet(hidden=16).eval()
+    r = fit_sequence(inputs, FitConfig(iterations=2, depth_samples=5), head_model=assets[0], hand_model=assets[1],
+                     init=inputs.ground_truth["params"], depth_prior=net, progress=False)
+    assert np.isfinite(r.history["depth"]).all() and r.history["depth"][0] > 0, r.history["depth"]
+
+
+# ------------------------------------------------------------------------------------------------ errors
+def test_errors(episode, assets):
+    """ShapeError for wrong shapes / no frames / a foreign init, ValueError for bad settings, TrainingError for NaN."""
+    _, ep = episode
+    head, hand = assets
+    inputs = FitInputs.from_episode(ep)
+    bad = dataclasses.replace(inputs, face_keypoints2d=inputs.face_keypoints2d[:, :60])
+    with pytest.raises(ShapeError, match=r"face_keypoints2d has shape \[4, 60, 2\], expected \[4, 68, 2\]"):
+        fit_sequence(bad, FitConfig(iterations=1), head_model=head, hand_model=hand, progress=False)
+    empty = dataclasses.replace(inputs, face_keypoints2d=inputs.face_keypoints2d[:0])
+    with pytest.raises(ShapeError, match="no frames"):
+        fit_sequence(empty, FitConfig(iterations=1), head_model=head, hand_model=hand, progress=False)
+    with pytest.raises(ShapeError, match="no frames selected"):
+        FitInputs.from_episode(ep, frames=[])
+    short = FitInputs.from_episode(ep, frames=[0, 1])
+    with pytest.raises(ShapeError, match="init has 4 frames"):
+        fit_sequence(short, FitConfig(iterations=1), head_model=head, hand_model=hand, init=inputs.ground_truth["params"],
+                     progress=False)
+    with pytest.raises(ShapeError, match="head_jaw has shape"):
+        FitParams(**{**{f.name: getattr(inputs.ground_truth["params"], f.name) for f in dataclasses.fields(FitParams)},
+                     "head_jaw": np.zeros((4, 2))})
+    with pytest.raises(ShapeError, match="DepthPriorSamples"):
+        DepthPriorSamples(np.zeros((4, 3, 20, 3)), np.zeros((4, 3)))
+    with pytest.raises(ValueError, match="iterations"):
+        FitConfig(iterations=-1)
+    with pytest.raises(ValueError, match="touch_weight"):
+        FitConfig(touch_weight=float("nan"))
+    zeroK = dataclasses.replace(inputs, camera_K=np.zeros_like(inputs.camera_K))
+    with pytest.raises(TrainingError, match="non-finite loss at iteration 0"):
+        fit_sequence(zeroK, FitConfig(iterations=1), head_model=head, hand_model=hand, init=inputs.ground_truth["params"],
+                     progress=False)
+
+
+# ------------------------------------------------------------------------------------------------ command
+def test_fit_command_writes_json_and_png(episode, tmp_path):
+    """`decafsim fit EPISODE_DIR --out DIR` (called through the command module): fit.json with the metrics, fit.png."""
+    from decafsim.commands import fit as cmd
+
+    root, ep = episode
+    p = argparse.ArgumentParser()
+    p.add_argument("--quiet", action="store_true")
+    cmd.add_arguments(p)
+    out = tmp_path / "fit"
+    args = p.parse_args([str(ep.path), "--out", str(out), "--iterations", "8", "--quiet"])
+    assert cmd.run(args) == 0
+    doc = json.loads((out / "fit.json").read_text())
+    for k in ("face_reprojection_px", "hand_reprojection_px", "head_vertex_error_mm", "hand_joint_error_mm",
+              "hand_relative_error_mm", "defe_mm", "penetration_max_mm", "contact_distance_mm"):
+        assert doc["metrics"][k] is not None, k
+    assert len(doc["history"]["total"]) == 9 and doc["episode"] == ep.id
+    assert doc["metrics"]["face_reprojection_px"] < doc["metrics_start"]["face_reprojection_px"], doc["metrics"]
+    assert (out / "fit.png").stat().st_size > 10_000
+    assert cmd.run(p.parse_args([str(root), "--out", str(out), "--iterations", "-1", "--quiet"])) == 2
+    with pytest.raises(DatasetError, match="no episode with id 7"):
+        cmd.run(p.parse_args([str(root), "--episode", "7", "--out", str(out), "--quiet"]))
