@@ -359,3 +359,34 @@ def test_fit_command_writes_json_and_png(episode, tmp_path):
     assert cmd.run(p.parse_args([str(root), "--out", str(out), "--iterations", "-1", "--quiet"])) == 2
     with pytest.raises(DatasetError, match="no episode with id 7"):
         cmd.run(p.parse_args([str(root), "--episode", "7", "--out", str(out), "--quiet"]))
+
+
+def test_fit_command_with_network_checkpoints(episode, tmp_path):
+    """--defconnet replaces p0 / c_f / c_h by the network's outputs (here an untrained one), --deprinet adds Eq. 13;
+    a DePriNet given to --defconnet is refused with CheckpointError."""
+    from decafsim.commands import fit as cmd
+    from decafsim.errors import CheckpointError
+    from decafsim.learning import DefConNet, DePriNet, TrainConfig, save_checkpoint
+
+    root, ep = episode
+    V, Vh = ep.labels["head_vertices"].shape[1], ep.labels["hand_vertices"].shape[1]
+    info = {"face_vertex_count": V, "hand_vertex_count": Vh, "crop_size": 32, "image_size": 32}
+    torch.manual_seed(0)
+    dc, dp = tmp_path / "defconnet.pt", tmp_path / "deprinet.pt"
+    save_checkpoint(dc, DefConNet(V, Vh, hidden=8), TrainConfig(network="defconnet", decoder_hidden=8, image_size=32),
+                    info, epoch=0, metrics={})
+    save_checkpoint(dp, DePriNet(hidden=16), TrainConfig(network="deprinet", cvae_hidden=16), info, epoch=0, metrics={})
+    pred = cmd.defconnet_predictions(dc, root, ep, [0, 2])
+    assert pred["displacement"].shape == (2, V, 3) and pred["face_contact"].shape == (2, V)
+    assert ((pred["hand_contact"] > 0) & (pred["hand_contact"] < 1)).all(), "contacts are probabilities"
+    p = argparse.ArgumentParser()
+    p.add_argument("--quiet", action="store_true")
+    cmd.add_arguments(p)
+    out = tmp_path / "fit"
+    args = p.parse_args([str(root), "--out", str(out), "--iterations", "2", "--frames", "1", "2", "--defconnet", str(dc),
+                         "--deprinet", str(dp), "--no-plot", "--quiet"])
+    assert cmd.run(args) == 0
+    doc = json.loads((out / "fit.json").read_text())
+    assert doc["frames"] == [1, 2] and doc["history"]["depth"][0] > 0 and not (out / "fit.png").exists(), doc["history"]
+    with pytest.raises(CheckpointError, match="needs a DefConNet"):
+        cmd.run(p.parse_args([str(root), "--out", str(out), "--defconnet", str(dp), "--quiet"]))
