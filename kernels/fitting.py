@@ -122,7 +122,8 @@ def collision_detect(
     t's head mesh: with ``use_winding_number`` 1 the generalised winding number
     (``wp.mesh_query_point_sign_winding_number``, robust on the open neck, what the dataset labels
     use; ~25 us per point on CPU), with 0 the normal of the closest face
-    (``wp.mesh_query_point_sign_normal``, ~1 us, the same answer for points near a smooth surface); points farther than ``leak_distance`` [m] from the surface are not counted (DICE suppresses
+    (``wp.mesh_query_point_sign_normal``, ~1 us, the same answer for points near a smooth surface).
+    Points farther than ``leak_distance`` [m] from the surface are not counted (DICE suppresses
     signed distances beyond 5 cm the same way). Writes the global index of the nearest head vertex
     (brute force over the frame's V vertices) or -1, and the penetration depth [m] (0 outside).
     """

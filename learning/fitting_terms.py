@@ -127,7 +127,7 @@ class TorchHeadModel:
 class HandFK(torch.autograd.Function):
     """Hand vertices and keypoints from MANO-layout parameters by :class:`~decafsim.hand_kinematics.HandKinematics`.
 
-    ``HandFK.apply(kin, pose [T, 45], shape [T, S], rotation [T, 3], translation [T, 3])`` ->
+    ``HandFK.apply(kin, pose [T, 45], shape [T, S' <= S], rotation [T, 3], translation [T, 3])`` ->
     (vertices [T, Vh, 3], keypoints [T, 21, 3]) [m], float32 tensors; ``kin`` is a HandKinematics
     built with ``batch_size=T, requires_grad=True``. Forward records ``kin.update()`` on a tape;
     backward seeds ``kin.vertices.grad`` / ``kin.joints.grad`` and runs ``tape.backward``.
@@ -138,7 +138,11 @@ class HandFK(torch.autograd.Function):
         T = kin.batch_size
         f32 = lambda x: np.ascontiguousarray(x.detach().numpy(), np.float32)  # noqa: E731
         kin.pose.assign(f32(pose))
-        kin.shape.assign(f32(shape) if shape.shape[1] else np.zeros(kin.shape.shape, np.float32))
+        if shape.shape[1] > kin.shape_count:
+            raise ShapeError(f"HandFK: {shape.shape[1]} shape coefficients, the hand model has {kin.shape_count}")
+        beta = np.zeros(kin.shape.shape, np.float32)
+        beta[:, : shape.shape[1]] = f32(shape)
+        kin.shape.assign(beta)
         kin.rotation.assign(f32(rotation))
         kin.translation.assign(f32(translation))
         tape = wp.Tape()
@@ -430,7 +434,7 @@ def fit_metrics(result, inputs) -> dict:
     if faces is not None:
         depth = np.stack([np.minimum(mesh_signed_distance(result.hand_vertices[t], result.head_vertices[t], faces), 0.0)
                           for t in range(len(result.hand_vertices))])
-        depth = -np.where(np.isfinite(depth), depth, 0.0)
+        depth = np.where(np.isfinite(depth) & (depth < 0.0), -depth, 0.0)
         m["penetration_max_mm"] = float(depth.max() * mm)
         m["penetration_mean_mm"] = float(depth.sum(1).mean() / depth.shape[1] * mm)
         m["collision_frames"] = int((depth.max(1) > 0.005).sum())

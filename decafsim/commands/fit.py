@@ -68,7 +68,9 @@ def resolve_episode(path, episode_id=None):
         return root, ds.episode(0)
     try:
         return root, ds.episode_by_id(int(episode_id))
-    except (KeyError, IndexError, DatasetError) as exc:
+    except DatasetError:
+        raise
+    except (KeyError, IndexError) as exc:
         raise DatasetError(f"{root}: no episode with id {episode_id} ({exc})") from exc
 
 
