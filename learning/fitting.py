@@ -57,6 +57,8 @@ class FitConfig:
             the naive 2D fit of the paper's Fig. 3. Without L_col, p stays p0.
         contact_threshold: c > threshold makes an effective contact (0.5, Sec. 3.3).
         depth_samples: u of Eq. 13 (100).
+        depth_resample_every: draw new DePriNet candidates every this many iterations, conditioned on the
+            head rotation being optimised (0: once, with the initial rotation).
         lr_*: Adam learning rates per parameter group (rotations [rad], translations [m], shape and
             expression coefficients, jaw and hand pose [rad], displacement [m]). Adam moves every
             coordinate by about lr per step whatever its gradient, so the displacement's is small
@@ -86,6 +88,7 @@ class FitConfig:
     use_depth: bool = True
     contact_threshold: float = 0.5
     depth_samples: int = 100
+    depth_resample_every: int = 50
     lr_rotation: float = 1e-2
     lr_translation: float = 2e-3
     lr_shape: float = 2e-2
@@ -100,9 +103,9 @@ class FitConfig:
     leak_distance: float = 0.05
 
     def __post_init__(self):
-        if int(self.iterations) < 0 or int(self.depth_samples) < 1:
-            raise ValueError(f"FitConfig: iterations {self.iterations} must be >= 0 and depth_samples "
-                             f"{self.depth_samples} >= 1")
+        if int(self.iterations) < 0 or int(self.depth_samples) < 1 or int(self.depth_resample_every) < 0:
+            raise ValueError(f"FitConfig: iterations {self.iterations} and depth_resample_every "
+                             f"{self.depth_resample_every} must be >= 0, depth_samples {self.depth_samples} >= 1")
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if isinstance(v, float) and not (math.isfinite(v) and v >= 0.0):
@@ -358,8 +361,8 @@ def _head_stiffness(head_model, head_faces):
     return s.edges, s.edge_stiffness, s.bends, s.bend_stiffness
 
 
-def _depth_samples(depth_prior, inputs, init, config, head_model):
-    """Eq. 13 candidates from a DePriNet (conditioned on Theta with the initial head rotation) or given samples."""
+def _depth_samples(depth_prior, inputs, head_rotation, config, generator):
+    """Eq. 13 candidates from a DePriNet (conditioned on Theta with the given head rotation [T, 3]) or given samples."""
     if depth_prior is None:
         return None
     if isinstance(depth_prior, DepthPriorSamples):
@@ -368,14 +371,13 @@ def _depth_samples(depth_prior, inputs, init, config, head_model):
         from .data import conditioning_vector, head_rotation_in_camera
         from .networks import sample_weights
 
-        Rc = head_rotation_in_camera(init.head_rotation, inputs.world_to_camera)
+        Rc = head_rotation_in_camera(head_rotation, inputs.world_to_camera)
         vis = lambda c, k: (np.asarray(c) > 0.5) & np.isfinite(k).all(-1)  # noqa: E731
         cond = conditioning_vector(inputs.face_keypoints2d, vis(inputs.face_confidence, inputs.face_keypoints2d),
                                    inputs.hand_keypoints2d, vis(inputs.hand_confidence, inputs.hand_keypoints2d),
                                    inputs.image_size, Rc)
-        gen = torch.Generator().manual_seed(int(config.seed))
         with torch.no_grad():
-            joints, z = depth_prior.sample(torch.from_numpy(cond), int(config.depth_samples), generator=gen)
+            joints, z = depth_prior.sample(torch.from_numpy(cond), int(config.depth_samples), generator=generator)
             s = DepthPriorSamples(joints.double().numpy(), sample_weights(z).double().numpy())
     if s.joints.shape[0] != inputs.frame_count:
         raise ShapeError(f"depth prior: samples for {s.joints.shape[0]} frames, the inputs have {inputs.frame_count}")
@@ -416,7 +418,10 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
     if init.hand_shape.shape[0] > max(hand_model.shape_count, 0):
         raise ShapeError(f"fit_sequence: init has {init.hand_shape.shape[0]} hand shape coefficients, the hand model "
                          f"{hand_model.shape_count}")
-    samples = _depth_samples(depth_prior, inputs, init, config, model) if config.use_depth else None
+    gen = torch.Generator().manual_seed(int(config.seed))
+    samples = _depth_samples(depth_prior, inputs, init.head_rotation, config, gen) if config.use_depth else None
+    from_net = samples is not None and not isinstance(depth_prior, DepthPriorSamples)
+    resample = int(config.depth_resample_every) if from_net else 0
 
     from decafsim.hand_kinematics import HandKinematics
 
@@ -465,9 +470,9 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
           "head_jaw": config.lr_pose, "hand_pose": config.lr_pose, "displacement": config.lr_displacement}
     groups = [{"params": [v], "lr": lr[k]} for k, v in prm.items() if v.requires_grad and v.numel()]
     opt = torch.optim.Adam(groups) if groups else None
+    prior = {}
     if samples is not None:
-        zs = torch.from_numpy(samples.joints)
-        zw = torch.from_numpy(samples.weights)
+        prior["joints"], prior["weights"] = torch.from_numpy(samples.joints), torch.from_numpy(samples.weights)
 
     def smooth(x):  # velocity and acceleration terms of Eq. 7: |V_t+1 - V_t|^2, |V_t+1 - 2 V_t + V_t-1|^2
         v = (x[1:] - x[:-1]).pow(2).sum((1, 2)).mean() if len(x) > 1 else x.new_zeros(())
@@ -508,10 +513,10 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
         }
         if samples is not None:  # Eq. 13: camera depth of the hand joints vs T(J*_i) = R J* + c
             cen = rest.mean(1)
-            cand = torch.einsum("tab,tukb->tuka", R, zs) + cen[:, None, None, :]
+            cand = torch.einsum("tab,tukb->tuka", R, prior["joints"]) + cen[:, None, None, :]
             zc = cand @ E[:, None, :3, :3].transpose(-1, -2) + E[:, None, None, :3, 3]
             _, zh = project_points(hj, K, E)
-            val["depth"] = (zw * (zh[:, None, :] - zc[..., 2]).pow(2).sum(-1)).sum(-1).mean()
+            val["depth"] = (prior["weights"] * (zh[:, None, :] - zc[..., 2]).pow(2).sum(-1)).sum(-1).mean()
         else:
             val["depth"] = head.new_zeros(())
         total = (val["face_2d"] + val["face_reg"] + val["hand_2d"] + val["hand_reg"]
@@ -524,6 +529,9 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
     history = {k: [] for k in LOSS_TERMS}
     n = int(config.iterations)
     for it in range(n + 1):
+        if resample and it and it % resample == 0:  # Theta with the head rotation being optimised (Sec. 3.3)
+            s2 = _depth_samples(depth_prior, inputs, prm["head_rotation"].detach().numpy(), config, gen)
+            prior["joints"], prior["weights"] = torch.from_numpy(s2.joints), torch.from_numpy(s2.weights)
         if opt is not None and it < n:
             opt.zero_grad(set_to_none=True)
         with torch.set_grad_enabled(it < n and opt is not None):

@@ -292,16 +292,20 @@ def test_touch_collision_depth_beat_the_naive_fit(episode, assets):
 
 
 def test_deprinet_prior_runs_in_the_fit(episode, assets):
-    """A (small, untrained) DePriNet is sampled for Eq. 13: u candidates per frame, a finite depth term."""
+    """A (small, untrained) DePriNet is sampled for Eq. 13: a finite depth term, re-sampled when asked."""
     from decafsim.learning import DePriNet
 
     _, ep = episode
     inputs = FitInputs.from_episode(ep, frames=[1, 2])
     torch.manual_seed(0)
     net = DePriNet(hidden=16).eval()
-    r = fit_sequence(inputs, FitConfig(iterations=2, depth_samples=5), head_model=assets[0], hand_model=assets[1],
-                     init=inputs.ground_truth["params"], depth_prior=net, progress=False)
-    assert np.isfinite(r.history["depth"]).all() and r.history["depth"][0] > 0, r.history["depth"]
+    runs = [fit_sequence(inputs, FitConfig(iterations=2, depth_samples=5, depth_resample_every=k), head_model=assets[0],
+                         hand_model=assets[1], init=inputs.ground_truth["params"], depth_prior=net, progress=False)
+            for k in (0, 1)]
+    once, every = runs[0].history["depth"], runs[1].history["depth"]
+    assert np.isfinite(once + every).all() and once[0] > 0, (once, every)
+    # the same first draw; re-sampling every iteration (Theta with the current rotation) changes the candidates
+    assert once[0] == every[0] and once[1] != every[1], (once, every)
 
 
 # ------------------------------------------------------------------------------------------------ errors
