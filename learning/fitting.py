@@ -217,6 +217,9 @@ class FitInputs:
             (deformed, world [T, V, 3]), ``head_rest`` [T, V, 3], ``hand_vertices`` [T, Vh, 3],
             ``hand_joints`` [T, 21, 3], ``displacement`` [T, V, 3] [m].
         source: where the observations came from (text).
+        hand_keypoints3d: optional wrist-relative 3D hand keypoints [T, 21, 3] [m] (world axes), for the
+            inverse-kinematics start of :func:`~decafsim.learning.fitting_terms.default_init`.
+        rgb: optional images [T, H, W, 3] uint8 (pictures only).
     """
 
     face_keypoints2d: np.ndarray
@@ -232,6 +235,7 @@ class FitInputs:
     displacement0: np.ndarray
     ground_truth: dict | None = None
     source: str = ""
+    hand_keypoints3d: np.ndarray | None = None
     rgb: np.ndarray | None = field(default=None, repr=False)
 
     @property
@@ -262,7 +266,8 @@ class FitInputs:
 
     @classmethod
     def from_episode(cls, episode, *, frames=None, keypoint_noise_px: float = 0.0, displacement_scale: float = 1.0,
-                     predictions: dict | None = None, occluded_confidence: float = 0.0, seed: int = 0) -> "FitInputs":
+                     predictions: dict | None = None, occluded_confidence: float = 0.0,
+                     keypoints3d_noise_m: float | None = None, seed: int = 0) -> "FitInputs":
         """Observations from a :class:`decafsim.dataset.Episode`: its 2D keypoints with the visibility as the
         confidence, camera K and extrinsics, and its contacts and displacement standing in for DefConNet's.
 
@@ -274,6 +279,8 @@ class FitInputs:
                 ``face_contact`` [T, V], ``hand_contact`` [T, Vh] probabilities (for the chosen frames).
             occluded_confidence: confidence of keypoints that project but are occluded (the dataset's
                 visibility is 0 there; a detector such as MediaPipe still reports all 21 hand keypoints).
+            keypoints3d_noise_m: when given, ``hand_keypoints3d`` = the true wrist-relative hand keypoints plus
+                Gaussian noise of this standard deviation [m] (a stand-in for MediaPipe's 3D keypoints).
             seed: seed of the keypoint noise.
         """
         L = episode.labels
@@ -305,6 +312,10 @@ class FitInputs:
                 hand_shape=g("hand_param_shape")[0], hand_rotation=g("hand_param_rotation"),
                 hand_translation=g("hand_param_translation"), displacement=g("head_displacement"))
         pred = predictions or {}
+        k3 = None
+        if keypoints3d_noise_m is not None:
+            J = g("hand_joints3d").astype(np.float64)
+            k3 = J - J[:, :1] + rng.normal(0.0, float(keypoints3d_noise_m), J.shape)
         try:
             rgb = episode.images("rgb")[sel]
         except Exception:  # noqa: BLE001  images are optional for the fit (only the picture uses them)
@@ -318,7 +329,8 @@ class FitInputs:
                    face_contact=np.asarray(pred.get("face_contact", g("head_contact")), np.float64),
                    hand_contact=np.asarray(pred.get("hand_contact", g("hand_contact")), np.float64),
                    displacement0=np.asarray(pred.get("displacement", displacement_scale * g("head_displacement").astype(np.float64))),
-                   ground_truth=gt, source=f"{getattr(episode, 'path', '')} episode {episode.id}", rgb=rgb)
+                   ground_truth=gt, source=f"{getattr(episode, 'path', '')} episode {episode.id}",
+                   hand_keypoints3d=k3, rgb=rgb)
 
 
 @dataclass
@@ -395,8 +407,7 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
             otherwise s_edge = s_bend = 1).
         hand_model: :class:`decafsim.assets.hand.HandModel` (the side of the observed hand).
         init: :class:`FitParams` to start from (e.g. ``inputs.ground_truth["params"].perturbed(...)``); None
-            starts from zero pose, shape and expression with the head 0.6 m in front of the camera and the hand
-            beside it (a poor start: give one).
+            starts from :func:`~decafsim.learning.fitting_terms.default_init` (the observations alone).
         depth_prior: a DePriNet (``decafsim.learning.DePriNet``), :class:`DepthPriorSamples` or None (no Eq. 13).
         progress: print a line every 10 % of the iterations.
 

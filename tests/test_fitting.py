@@ -394,3 +394,29 @@ def test_fit_command_with_network_checkpoints(episode, tmp_path):
     assert doc["frames"] == [1, 2] and doc["history"]["depth"][0] > 0 and not (out / "fit.png").exists(), doc["history"]
     with pytest.raises(CheckpointError, match="needs a DefConNet"):
         cmd.run(p.parse_args([str(root), "--out", str(out), "--defconnet", str(dp), "--quiet"]))
+
+
+def test_default_init_from_keypoints(episode, assets):
+    """Without an init: the head depth from the landmark spread and the hand pose by IK on wrist-relative 3D
+    keypoints (the paper's optional MediaPipe step) start near the truth; then the fit reduces the 2D error."""
+    from decafsim.learning.fitting_terms import default_init
+
+    _, ep = episode
+    head, hand = assets
+    inputs = FitInputs.from_episode(ep, occluded_confidence=1.0, keypoints3d_noise_m=0.0)
+    p = default_init(inputs, head.model, hand)
+    gt = inputs.ground_truth
+    E = inputs.world_to_camera
+    depth = lambda X: (np.einsum("tij,tj->ti", E[:, :3, :3], X) + E[:, :3, 3])[:, 2]  # noqa: E731
+    rest = np.stack([head.model(p.head_shape, p.head_expression[t], p.head_jaw[t], p.head_rotation[t],
+                                p.head_translation[t]) for t in range(len(E))]).astype(np.float64)
+    z_fit, z_true = depth(rest.mean(1)), depth(gt["head_rest"].astype(np.float64).mean(1))
+    assert np.all(np.abs(z_fit / z_true - 1.0) < 0.15), f"head depth {z_fit} m vs true {z_true} m"
+    J = np.stack([hand.forward64(p.hand_pose[t], None, p.hand_rotation[t], None)[1] for t in range(len(E))])
+    Jt = gt["hand_joints"].astype(np.float64)
+    err = np.linalg.norm((J - J[:, :1]) - (Jt - Jt[:, :1]), axis=-1).mean() * 1e3
+    assert err < 8.0, f"IK: wrist-relative keypoint error {err:.2f} mm"
+    res = fit_sequence(inputs, FitConfig(iterations=60, **_NO_SMOOTH), head_model=head, hand_model=hand, progress=False)
+    h = res.history
+    assert h["face_2d"][-1] < 0.5 * h["face_2d"][0] and h["hand_2d"][-1] < 0.5 * h["hand_2d"][0], (
+        h["face_2d"][::10], h["hand_2d"][::10])

@@ -34,7 +34,11 @@ def add_arguments(parser):
     parser.add_argument("--deprinet", default=None, metavar="CKPT", help="DePriNet checkpoint for the depth prior (Eq. 13)")
     parser.add_argument("--init", choices=("perturbed", "keypoints"), default="perturbed",
                         help="start: the ground truth perturbed (rotation 0.05 rad, translation 5 mm, pose 0.05 rad, the "
-                             "hand 4 cm farther along the camera ray; default) or from the keypoints alone")
+                             "hand 4 cm farther along the camera ray; default) or from the keypoints alone (2D, and the "
+                             "hand's wrist-relative 3D keypoints with --keypoints3d-noise for its pose by IK)")
+    parser.add_argument("--keypoints3d-noise", type=float, default=0.005, metavar="M",
+                        help="--init keypoints: noise [m] on the true wrist-relative 3D hand keypoints standing in for "
+                             "MediaPipe's (default 0.005; negative: no 3D keypoints, the flat hand)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the perturbation, keypoint noise and DePriNet samples")
     parser.add_argument("--keypoint-noise", type=float, default=0.0, metavar="PX", help="Gaussian 2D keypoint noise [px]")
     parser.add_argument("--occluded-confidence", type=float, default=1.0,
@@ -201,8 +205,9 @@ def run(args) -> int:
     quiet = getattr(args, "quiet", False)
     root, episode = resolve_episode(args.path, args.episode)
     pred = defconnet_predictions(args.defconnet, root, episode, args.frames) if args.defconnet else None
+    k3 = args.keypoints3d_noise if args.init == "keypoints" and args.keypoints3d_noise >= 0 else None
     inputs = FitInputs.from_episode(episode, frames=args.frames, keypoint_noise_px=args.keypoint_noise, predictions=pred,
-                                    occluded_confidence=args.occluded_confidence, seed=args.seed)
+                                    occluded_confidence=args.occluded_confidence, keypoints3d_noise_m=k3, seed=args.seed)
     prior = None
     if args.deprinet:
         from decafsim.errors import CheckpointError
