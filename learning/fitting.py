@@ -256,6 +256,9 @@ class FitInputs:
             if got != shape:
                 raise ShapeError(f"FitInputs ({self.source}): {name} has shape {list(got)}, expected {list(shape)} "
                                  f"(T = {T} frames, head V = {V}, hand Vh = {Vh} vertices)")
+        size = tuple(np.shape(self.image_size))
+        if size != (2,) or not all(float(s) > 0 for s in self.image_size):
+            raise ShapeError(f"FitInputs ({self.source}): image_size {self.image_size} must be (W, H) > 0 px")
         lm = np.asarray(self.face_landmark_indices)
         if lm.min() < 0 or lm.max() >= V:
             raise ShapeError(f"FitInputs ({self.source}): face_landmark_indices reach vertex {int(lm.max())}, the head "
@@ -449,8 +452,6 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
 
     # observations (torch, float64)
     W, H = (float(s) for s in inputs.image_size)
-    if not (W > 0 and H > 0):
-        raise ShapeError(f"FitInputs ({inputs.source}): image_size {inputs.image_size} must be positive")
     scale = torch.tensor([W, H], dtype=f64)
     obs = {}
     for side, kp, conf in (("face", inputs.face_keypoints2d, inputs.face_confidence),
@@ -461,7 +462,6 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
     K = torch.from_numpy(np.asarray(inputs.camera_K, np.float64))
     E = torch.from_numpy(np.asarray(inputs.world_to_camera, np.float64))
     lmk = torch.from_numpy(np.asarray(inputs.face_landmark_indices, np.int64))
-    p0 = torch.from_numpy(np.asarray(inputs.displacement0, np.float32))
 
     # parameters
     P = lambda x, grad=True, dt=f64: torch.tensor(x, dtype=dt, requires_grad=grad)  # noqa: E731

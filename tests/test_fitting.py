@@ -320,6 +320,9 @@ def test_errors(episode, assets):
     empty = dataclasses.replace(inputs, face_keypoints2d=inputs.face_keypoints2d[:0])
     with pytest.raises(ShapeError, match="no frames"):
         fit_sequence(empty, FitConfig(iterations=1), head_model=head, hand_model=hand, progress=False)
+    with pytest.raises(ShapeError, match=r"image_size \(0, 256\) must be"):
+        fit_sequence(dataclasses.replace(inputs, image_size=(0, 256)), FitConfig(iterations=1), head_model=head,
+                     hand_model=hand, progress=False)
     with pytest.raises(ShapeError, match="no frames selected"):
         FitInputs.from_episode(ep, frames=[])
     short = FitInputs.from_episode(ep, frames=[0, 1])
