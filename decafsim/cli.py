@@ -24,6 +24,7 @@ COMMANDS = {
     "dataset-check": "dataset_check",
     "train": "train",
     "evaluate": "evaluate",
+    "fit": "fit",
 }
 
 

@@ -9,6 +9,8 @@ The only part of decafsim that imports torch. ``import decafsim`` does not impor
 - :mod:`.train`: :class:`TrainConfig`, :func:`train`, :func:`evaluate`, :func:`load_checkpoint`.
 - :mod:`.evaluation`: :func:`evaluate_checkpoint` (a checkpoint on a dataset, totals and per episode),
   :func:`write_evaluation`, :func:`plot_deformation`, :func:`plot_hand_joints`.
+- :mod:`.fitting`: the global fitting of Sec. 3.3 (Eq. 4-11, 13): :func:`fit_sequence`, :class:`FitConfig`,
+  :class:`FitInputs`, :class:`FitResult`; its geometric terms run in Warp kernels on wp.Tape (:mod:`.fitting_terms`).
 
 See docs/learning.md.
 """
@@ -20,6 +22,7 @@ from .networks import DefConNet, DePriNet, MLPDecoder, ResNet18Encoder, sample_w
 from .train import (Checkpoint, CheckpointError, TrainingError, TrainConfig, TrainResult, build_network, compute_loss, evaluate,
                     load_checkpoint, plot_loss_curve, save_checkpoint, train)
 from .evaluation import evaluate_checkpoint, plot_deformation, plot_hand_joints, write_evaluation
+from .fitting import DepthPriorSamples, FitConfig, FitInputs, FitParams, FitResult, fit_metrics, fit_sequence
 
 __all__ = [
     "FrameDataset", "EpisodeBlockSampler", "split_episodes", "conditioning_vector", "canonical_hand_joints",
@@ -29,4 +32,5 @@ __all__ = [
     "TrainConfig", "TrainResult", "Checkpoint", "CheckpointError", "TrainingError", "build_network", "compute_loss", "evaluate",
     "train", "save_checkpoint", "load_checkpoint", "plot_loss_curve",
     "evaluate_checkpoint", "write_evaluation", "plot_deformation", "plot_hand_joints",
+    "FitConfig", "FitInputs", "FitParams", "FitResult", "DepthPriorSamples", "fit_sequence", "fit_metrics",
 ]

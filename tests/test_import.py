@@ -18,7 +18,7 @@ def test_import_pulls_in_no_heavy_package():
         "import json, sys, decafsim, decafsim.assets, decafsim.cli, decafsim.io, decafsim.usd, decafsim.dataset, "
         "decafsim.render, decafsim.labels, decafsim.scenario, decafsim.simulation, decafsim.scene, decafsim.solver, "
         "decafsim.stiffness, decafsim.recording, decafsim.tetra, decafsim.volumetric, decafsim.volumetric_solver, "
-        "decafsim.episode, decafsim.generate, decafsim.commands.train; "
+        "decafsim.episode, decafsim.generate, decafsim.commands.train, decafsim.commands.fit; "
         f"print(json.dumps([m for m in {HEAVY!r} if m in sys.modules]))"
     )
     loaded = _probe(code)
