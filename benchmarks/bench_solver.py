@@ -206,8 +206,8 @@ TRACK_WEIGHT = 0.1
 def parse_method(spec):
     """"gauss_seidel" | "jacobi" | "jacobi_persistent" | "colours" | "blockN" -> SolverXPBD keywords.
 
-    "gauss_seidel" is the solver's default (on CUDA ``decafsim.solver.CUDA_BLOCK_DIM``: 0, one
-    launch per colour, until the block kernel is verified there); "colours" is Gauss-Seidel with
+    "gauss_seidel" is the solver's default (on CUDA the block kernel from
+    ``decafsim.solver.CUDA_BLOCK_MIN_SCENES`` scenes on, else a launch per colour); "colours" is Gauss-Seidel with
     one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene;
     "jacobi_persistent" Jacobi in one launch per frame with grid barriers.
     """

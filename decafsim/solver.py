@@ -35,10 +35,16 @@ __all__ = ["SolverXPBD", "hand_distance"]
 
 _METHODS = ("gauss_seidel", "jacobi")
 
-CUDA_BLOCK_DIM = 0
-"""``block_dim`` used on CUDA when None is given: 0 (one launch per colour) until the one-block
-kernel has been checked on a GPU (``benchmarks/bench_solver.py --check-cpu`` compares it with the
-CPU sequential kernel); then its thread count, e.g. 256."""
+CUDA_BLOCK_DIM = 256
+"""Threads per scene of the one-block-per-scene Gauss-Seidel kernel that CUDA uses by default
+(``block_dim=None``) for models of at least :data:`CUDA_BLOCK_MIN_SCENES` scenes. Checked on an
+H200 (benchmarks/gpu/check_solver.py): equal to the CPU sequential kernel within 3.7e-9 m and
+deterministic; 1024 threads do not launch there (the kernel's registers)."""
+
+CUDA_BLOCK_MIN_SCENES = 64
+"""Fewer scenes than this use one launch per colour on CUDA: one block cannot hide the latency of
+one head (H200, 5k-vertex head, 10 x 10: 32.9 ms per frame vs 22.0 for the colour launches) while
+from 64 scenes on the block kernel is as fast or faster (64: 37.9 vs 39.1 ms; 256: 55.9 vs 93.4)."""
 
 
 class SolverXPBD:
@@ -64,7 +70,8 @@ class SolverXPBD:
         block_dim: CUDA, Gauss-Seidel, not differentiable: threads of the one block per scene
             that runs a whole frame in one launch (kernels/xpbd_block.py, the same order and
             result as the CPU sequential kernel), e.g. 256; 0 the per-colour launches; None
-            (default) is :data:`CUDA_BLOCK_DIM` there. On CPU only 0 and 1 are valid (1: tests).
+            (default) is :data:`CUDA_BLOCK_DIM` for models of at least :data:`CUDA_BLOCK_MIN_SCENES`
+            scenes, else 0. On CPU only 0 and 1 are valid (1: tests).
         persistent: Jacobi, not differentiable: one launch per frame (kernels/xpbd_persistent.py):
             on CUDA one block of 256 threads per SM meets at grid barriers between dependent
             passes, instead of ~2 launches per iteration; on CPU one thread, bitwise the
@@ -102,7 +109,7 @@ class SolverXPBD:
         fast_gs = not model.requires_grad and method == "gauss_seidel"
         self.sequential = cpu_sequential and model.device.is_cpu and fast_gs and not block_dim
         if block_dim is None:
-            block_dim = CUDA_BLOCK_DIM if model.device.is_cuda else 0
+            block_dim = CUDA_BLOCK_DIM if model.device.is_cuda and model.scene_count >= CUDA_BLOCK_MIN_SCENES else 0
         if model.device.is_cpu and block_dim not in (0, 1):
             raise SolverError(f"block_dim must be 0 or 1 on CPU (one thread per block), got {block_dim}")
         self.block_dim = int(block_dim) if fast_gs else 0
@@ -278,16 +285,17 @@ class SolverXPBD:
                               m.hand_mu_static, m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
                               m.element_count, N, m.elem_idx, m.elem_rest, self._compliance,
                               m.inv_count if self.jacobi_averaging else self._ones]
-                      + self._vertex_model(inv_h2, 1.0)[:-1] + [int(self.record_residual), control.pin_target0, control.pin_target1]
+                      + self._vertex_model(inv_h2, 1.0)[:-1] + [int(self.record_residual), m.hand_count, control.pin_target0,
+                                                                 control.pin_target1]
                       + self._vertex_control(control, self._lo, self._hi),
                       outputs=[q, qd, state_out.contact, self._x_prev, self._lam, self._delta, self._acc, self._src,
-                               self._lam_track, self._residual, self._sync])
+                               self._lam_track, self._residual, self._cull_sphere, self._sync])
             return
         if (self.sequential or self.block_dim) and not diagnose:
             mm = self._vertex_model(inv_h2, 1.0)
             bd = self.block_dim
             if bd:
-                kernel, dim, extra, scratch = kb.solve_scene_block, m.scene_count * bd, [bd], []
+                kernel, dim, extra, scratch = kb.solve_scene_block, m.scene_count * bd, [bd], [self._cull_sphere]
             else:
                 kernel, dim, extra = ks.solve_scene_sequential, m.scene_count, []
                 scratch = [self._cull_sphere, self._qw, self._elem_k]

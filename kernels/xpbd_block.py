@@ -5,13 +5,17 @@ The launch-per-colour path costs substeps x iterations x colours dependent launc
 block of ``block_dim`` threads owns one scene: it walks the same colours in the same order as
 :mod:`decafsim.kernels.xpbd_sequential` (threads stride over a colour's elements, which share
 no vertex) with a block barrier (``__syncthreads``) after every colour and pass, so the
-result equals the CPU sequential path. One launch per frame; forward only; CUDA only.
+result equals the CPU sequential path. One launch per frame; forward only; CUDA only. The hand
+contact runs only for vertices inside a capsule's cull sphere, as in the sequential kernel (an
+exact test; measured on an H200, evaluating every capsule for each vertex inside the hand's box
+made the per-vertex passes cost half as much as all element passes).
 """
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_hands, contact_mesh, inside_box
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, capsule_at, contact_hands, contact_mesh, inside_box
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
+from decafsim.kernels.xpbd_sequential import CULL_SLACK, capsule_cull_sphere, near_capsules
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
@@ -84,6 +88,7 @@ def solve_scene_block(
     src: wp.array[wp.int32],
     lam_track: wp.array[float],
     residual_out: wp.array[float],
+    cull_sphere: wp.array[wp.vec4],
 ):
     """One whole frame of one scene per thread block (Eq. 17-20), in place, barriers between passes."""
     tid = wp.tid()
@@ -104,6 +109,14 @@ def solve_scene_block(
         for k in range(colour_count):
             for c in range(seg_start[k * scene_count + b] + lane, seg_start[k * scene_count + b + 1], block_dim):
                 lam[c] = wp.vec2(0.0, 0.0)
+        for hk in range(lane, scene_hand_count[b], block_dim):
+            hh = scene_hand_start[b] + hk
+            cnt = hand_capsule_count[hh]
+            reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(cnt)) * 1.001 + CULL_SLACK
+            for kc in range(cnt):
+                ci = hand_capsule_start[hh] + kc
+                ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
+                cull_sphere[ci] = capsule_cull_sphere(ca, cb, ra, rb, reach)
         block_sync()
         for it in range(iterations):
             for k in range(colour_count):
@@ -141,7 +154,8 @@ def solve_scene_block(
                 for hk in range(scene_hand_count[b]):
                     hh = scene_hand_start[b] + hk
                     if inside_box(p, hand_lo[hh], hand_hi[hh]):
-                        near = True
+                        if near_capsules(p, cull_sphere, hand_capsule_start[hh], hand_capsule_count[hh]):
+                            near = True
                 if near:
                     dp, dacc, sr = contact_hands(
                         p, src[i], b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,

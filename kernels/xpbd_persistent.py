@@ -9,7 +9,7 @@ Phases of substep ``sub`` (``i`` over vertices and ``c`` over elements, grid-str
 owns the same vertices in every vertex phase, so vertex phases that follow each other need
 no barrier):
 
-    predict (i), clear multipliers (c)                      | barrier
+    predict (i), clear multipliers (c), capsule cull spheres (hands) | barrier
     per iteration: elements, atomic deltas (c)              | barrier
                    apply delta / count + tracking + contact (i) | barrier (not after the last)
     friction and velocity (i)
@@ -18,15 +18,22 @@ On CPU the kernel runs with one thread (``threads == 1``, the barrier is a no-op
 order of the launch-per-pass Jacobi path, which it equals bitwise (tested). Forward only.
 
 The barrier needs every block resident at once: the solver launches at most one block per
-SM. If a block waits longer than ~1 s (blocks not co-resident), it sets ``sync[1] = 1`` and
+SM. The per-vertex pass is the one of :mod:`decafsim.kernels.xpbd_sequential` (tracking only
+where the weight is > 0; the hand contact only for vertices inside a capsule's cull sphere, an
+exact test): measured on an H200, evaluating every capsule for each vertex inside the hand's
+box cost more than all stretch and bending projections together.
+
+If a block waits longer than ~1 s (blocks not co-resident), it sets ``sync[1] = 1`` and
 goes on; the solver turns that flag into a SolverError instead of hanging the GPU.
 """
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import SOURCE_NONE
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, capsule_at, contact_hands, contact_mesh, inside_box
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
-from decafsim.kernels.xpbd_solve import element_correction, vertex_correction
+from decafsim.kernels.xpbd_sequential import CULL_SLACK, capsule_cull_sphere, near_capsules
+from decafsim.kernels.xpbd_solve import element_correction
+from decafsim.kernels.xpbd_track import track_correction
 
 wp.set_module_options({"enable_backward": False})
 
@@ -91,6 +98,7 @@ def solve_frame_jacobi(
     mesh_clearance: wp.array[float],
     inv_h2: float,
     record: int,
+    hand_count: int,
     # Control:
     pin_target0: wp.array[wp.vec3],
     pin_target1: wp.array[wp.vec3],
@@ -115,6 +123,7 @@ def solve_frame_jacobi(
     src: wp.array[wp.int32],
     lam_track: wp.array[float],
     residual_out: wp.array[float],
+    cull_sphere: wp.array[wp.vec4],
     sync: wp.array[wp.int32],
 ):
     """One whole frame of every scene, Jacobi with averaging (Eq. 17-20), in place, grid barriers between passes."""
@@ -134,6 +143,13 @@ def solve_frame_jacobi(
                 delta[i] = wp.vec3(0.0, 0.0, 0.0)
         for c in range(tid, element_count, threads):
             lam[c] = wp.vec2(0.0, 0.0)
+        for hh in range(tid, hand_count, threads):
+            cnt = hand_capsule_count[hh]
+            reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(cnt)) * 1.001 + CULL_SLACK
+            for k in range(cnt):
+                ci = hand_capsule_start[hh] + k
+                ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
+                cull_sphere[ci] = capsule_cull_sphere(ca, cb, ra, rb, reach)
         arrivals += blocks
         grid_barrier(sync, arrivals)
         for it in range(iterations):
@@ -157,18 +173,35 @@ def solve_frame_jacobi(
             arrivals += blocks
             grid_barrier(sync, arrivals)
             for i in range(tid, vertex_count, threads):
+                # vertex_correction (tracking, hand, mesh) with the exact culls of the sequential kernel
                 p = q[i] + delta[i] * inv_count[i]
                 delta[i] = wp.vec3(0.0, 0.0, 0.0)
-                p, ac, sr, lt = vertex_correction(
-                    i, p, acc[i], src[i], lam_track[i],
-                    inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
-                    hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
-                    mesh_clearance, inv_h2, s, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
-                )
+                w = inv_mass[i]
+                if w > 0.0:
+                    tw = track_weight[i]
+                    if tw > 0.0:
+                        p, lt = track_correction(p, w, track_target[i], tw, track_compliance[i], inv_h2, lam_track[i])
+                        lam_track[i] = lt
+                    b = vertex_scene[i]
+                    near = bool(False)
+                    for hk in range(scene_hand_count[b]):
+                        hh = scene_hand_start[b] + hk
+                        if inside_box(p, hand_lo[hh], hand_hi[hh]):
+                            if near_capsules(p, cull_sphere, hand_capsule_start[hh], hand_capsule_count[hh]):
+                                near = True
+                    if near:
+                        dp, dacc, sr = contact_hands(
+                            p, src[i], b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+                            hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,
+                        )
+                        p = p + dp
+                        acc[i] = acc[i] + dacc
+                        src[i] = sr
+                    if mesh != wp.uint64(0) and wp.length(p - mesh_rest[i]) > mesh_clearance[i]:
+                        p, ac, sr = contact_mesh(p, acc[i], src[i], mesh, mesh_thickness, mesh_max_dist)
+                        acc[i] = ac
+                        src[i] = sr
                 q[i] = p
-                acc[i] = ac
-                src[i] = sr
-                lam_track[i] = lt
             if it < iterations - 1 or record != 0:
                 arrivals += blocks
                 grid_barrier(sync, arrivals)

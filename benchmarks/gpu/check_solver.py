@@ -63,12 +63,17 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
 
 
 def checks():
-    for method, bd, pers in (("gauss_seidel", 256, False), ("gauss_seidel", 1024, False), ("gauss_seidel", 0, False),
+    # block_dim 1024 does not launch on an H200 ("too many resources requested": the kernel's registers)
+    for method, bd, pers in (("gauss_seidel", 256, False), ("gauss_seidel", 512, False), ("gauss_seidel", 0, False),
                              ("jacobi", None, False), ("jacobi", None, True)):
-        qc, _ = press("cpu", method)
-        qg, pen = press(GPU, method, block_dim=bd, persistent=pers)
-        qg2, _ = press(GPU, method, block_dim=bd, persistent=pers)
         tag = f"{method}_{'persistent' if pers else bd}"
+        try:
+            qc, _ = press("cpu", method)
+            qg, pen = press(GPU, method, block_dim=bd, persistent=pers)
+            qg2, _ = press(GPU, method, block_dim=bd, persistent=pers)
+        except Exception as e:  # noqa: BLE001  (report it, check the other paths)
+            R[f"{tag}_error"] = repr(e)[:300]
+            continue
         R[f"cpu_vs_cuda_{tag}_max_m"] = float(np.abs(qc - qg).max())
         R[f"cuda_deterministic_{tag}"] = bool(np.array_equal(qg, qg2))
         R[f"cuda_min_hand_distance_{tag}_m"] = float(pen)
