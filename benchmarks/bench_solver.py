@@ -385,9 +385,9 @@ class DecafCase:
             self.gpu_kernel_raw = {}
             for r in wp.timing_end():
                 self.gpu_kernel_raw[r.name] = self.gpu_kernel_raw.get(r.name, 0.0) + r.elapsed / 2
-                name = r.name.split(" ")[-1]
+                name = r.name.split(" ")[-1]  # "forward kernel solve_elements_1a2b3c4d": the key plus a hash
                 for k in prof:
-                    if k == name or k.endswith(name) or name.endswith(k):
+                    if name == k or name.rsplit("_", 1)[0] == k:
                         prof[k]["gpu_ms_per_frame"] = prof[k].get("gpu_ms_per_frame", 0.0) + r.elapsed / 2
                         break
         return prof
@@ -535,8 +535,9 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         prof = case.launch_profile()
         rec["launches_per_frame"] = sum(v["per_frame"] for k, v in prof.items() if k != "wp.copy")
         rec["launch_profile"] = prof
+        if getattr(case, "gpu_kernel_raw", None) is not None:
+            rec["gpu_kernel_raw_ms_per_frame"] = case.gpu_kernel_raw
         if any("gpu_ms_per_frame" in v for v in prof.values()):  # busy GPU time; the rest of a frame is gaps
-            rec["gpu_kernel_raw_ms_per_frame"] = getattr(case, "gpu_kernel_raw", {})
             rec["gpu_kernel_ms_per_frame"] = sum(v.get("gpu_ms_per_frame", 0.0) for v in prof.values())
             top = sorted(prof.items(), key=lambda kv: -kv[1].get("gpu_ms_per_frame", 0.0))[:4]
             print(f"  {rec['case']}: GPU kernel time {rec['gpu_kernel_ms_per_frame']:.3f} ms/frame in "

@@ -217,22 +217,33 @@ class SolverXPBD:
                   outputs=[q_out, lam_out])
 
     def _jacobi(self, control, lo, hi, inv_h2, s, compliance, q_in, lam_in, delta, lam_out, clear,
-                acc_in, src_in, lt_in, q_out, acc_out, src_out, lt_out):
-        """One Jacobi iteration: all elements (atomic deltas), then apply + per-vertex constraints."""
+                acc_in, src_in, lt_in, q_out, acc_out, src_out, lt_out, cull=False):
+        """One Jacobi iteration: all elements (atomic deltas), then apply + per-vertex constraints.
+
+        ``cull``: this substep's capsule cull spheres are in ``_cull_sphere`` (:meth:`_cull_spheres`)."""
         m = self.model
         if m.element_count:
             wp.launch(kv.solve_elements_jacobi, dim=m.element_count, device=m.device,
                       inputs=[m.elem_idx, m.elem_rest, compliance, m.inv_mass, inv_h2, q_in, lam_in], outputs=[delta, lam_out])
         wp.launch(kv.solve_vertices_jacobi, dim=m.vertex_count, device=m.device,
                   inputs=[m.inv_count if self.jacobi_averaging else self._ones, int(clear)] + self._vertex_model(inv_h2, s)
-                  + self._vertex_control(control, lo, hi) + [q_in, delta, acc_in, src_in, lt_in],
+                  + [int(cull), self._cull_sphere] + self._vertex_control(control, lo, hi) + [q_in, delta, acc_in, src_in, lt_in],
                   outputs=[q_out, acc_out, src_out, lt_out])
 
-    def _vertices(self, control, lo, hi, inv_h2, s, q_in, acc_in, src_in, lt_in, q_out, acc_out, src_out, lt_out, track_weight=None):
+    def _vertices(self, control, lo, hi, inv_h2, s, q_in, acc_in, src_in, lt_in, q_out, acc_out, src_out, lt_out, track_weight=None,
+                  cull=False):
         m = self.model
         wp.launch(kv.solve_vertices, dim=m.vertex_count, device=m.device,
-                  inputs=self._vertex_model(inv_h2, s) + self._vertex_control(control, lo, hi, track_weight)
+                  inputs=self._vertex_model(inv_h2, s) + [int(cull), self._cull_sphere] + self._vertex_control(control, lo, hi, track_weight)
                   + [q_in, acc_in, src_in, lt_in], outputs=[q_out, acc_out, src_out, lt_out])
+
+    def _cull_spheres(self, control, s):
+        """Capsule cull spheres at frame fraction ``s`` into ``_cull_sphere`` (fast path: exact contact culling)."""
+        m = self.model
+        if m.hand_count:
+            wp.launch(km.capsule_cull_spheres, dim=m.hand_count, device=m.device,
+                      inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness, s] + self._capsules(control),
+                      outputs=[self._cull_sphere], record_tape=False)
 
     def _record(self, slot, q):
         m = self.model
@@ -318,13 +329,14 @@ class SolverXPBD:
                 wp.launch(km.fill_vec2, dim=len(self._lam), outputs=[self._lam], device=dev)
             if self.method == "jacobi" and s == 0:
                 wp.launch(km.fill_vec3, dim=N, outputs=[self._delta], device=dev)
+            self._cull_spheres(control, s1)
             for it in range(I):
                 if self.method == "gauss_seidel":
                     for k in range(m.colour_count):
                         self._elements(k, inv_h2, self._compliance, q, self._lam, q, self._lam)
                         if diagnose:
                             diagnose("elements", s, it, k)
-                    self._vertices(control, self._lo, self._hi, inv_h2, s1, *vtx)
+                    self._vertices(control, self._lo, self._hi, inv_h2, s1, *vtx, cull=True)
                 elif diagnose:  # unfused, to tell element from vertex failures
                     if m.element_count:
                         wp.launch(kv.solve_elements_jacobi, dim=m.element_count, device=dev,
@@ -334,10 +346,10 @@ class SolverXPBD:
                               q, self._delta], outputs=[q])
                     wp.launch(km.fill_vec3, dim=N, outputs=[self._delta], device=dev)
                     diagnose("elements", s, it, None)
-                    self._vertices(control, self._lo, self._hi, inv_h2, s1, *vtx)
+                    self._vertices(control, self._lo, self._hi, inv_h2, s1, *vtx, cull=True)
                 else:
                     self._jacobi(control, self._lo, self._hi, inv_h2, s1, self._compliance, q, self._lam, self._delta,
-                                 self._lam, True, *vtx[1:])
+                                 self._lam, True, *vtx[1:], cull=True)
                 if diagnose:
                     diagnose("vertices", s, it, None)
                 self._record(s * I + it, q)

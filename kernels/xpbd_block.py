@@ -13,9 +13,8 @@ made the per-vertex passes cost half as much as all element passes).
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, capsule_at, contact_hands, contact_mesh, inside_box
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_hands, contact_mesh, hand_cull_spheres, near_hands
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
-from decafsim.kernels.xpbd_sequential import CULL_SLACK, capsule_cull_sphere, near_capsules
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
@@ -110,13 +109,8 @@ def solve_scene_block(
             for c in range(seg_start[k * scene_count + b] + lane, seg_start[k * scene_count + b + 1], block_dim):
                 lam[c] = wp.vec2(0.0, 0.0)
         for hk in range(lane, scene_hand_count[b], block_dim):
-            hh = scene_hand_start[b] + hk
-            cnt = hand_capsule_count[hh]
-            reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(cnt)) * 1.001 + CULL_SLACK
-            for kc in range(cnt):
-                ci = hand_capsule_start[hh] + kc
-                ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
-                cull_sphere[ci] = capsule_cull_sphere(ca, cb, ra, rb, reach)
+            hand_cull_spheres(scene_hand_start[b] + hk, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+                              a0, b0, a1, b1, r0, r1, s, cull_sphere)
         block_sync()
         for it in range(iterations):
             for k in range(colour_count):
@@ -150,13 +144,8 @@ def solve_scene_block(
                 if tw > 0.0:
                     p, lt = track_correction(p, w, track_target[i], tw, track_compliance[i], inv_h2, lam_track[i])
                     lam_track[i] = lt
-                near = bool(False)
-                for hk in range(scene_hand_count[b]):
-                    hh = scene_hand_start[b] + hk
-                    if inside_box(p, hand_lo[hh], hand_hi[hh]):
-                        if near_capsules(p, cull_sphere, hand_capsule_start[hh], hand_capsule_count[hh]):
-                            near = True
-                if near:
+                if near_hands(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count, hand_lo, hand_hi,
+                              cull_sphere):
                     dp, dacc, sr = contact_hands(
                         p, src[i], b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
                         hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,

@@ -273,6 +273,81 @@ def contact_hands(
     return dp, dacc, src_new
 
 
+# slack [m] of the capsule-sphere cull: far above float32 rounding at head scale (~1e-8 m)
+CULL_SLACK = wp.constant(1.0e-6)
+
+
+@wp.func
+def capsule_cull_sphere(a: wp.vec3, b: wp.vec3, ra: float, rb: float, reach: float):
+    """(centre, radius) [m] of a sphere outside which the capsule's distance exceeds ``reach``.
+
+    Same bound as :func:`capsule_lower_bound`: d >= |p - mid| - |ab| / 2 - max(ra, rb).
+    """
+    m = (a + b) * 0.5
+    return wp.vec4(m[0], m[1], m[2], wp.length(b - a) * 0.5 + wp.max(ra, rb) + reach)
+
+
+@wp.func
+def hand_cull_spheres(
+    hh: int,
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    s: float,
+    cull_sphere: wp.array[wp.vec4],
+):
+    """Write the cull sphere of each capsule of hand ``hh`` at frame fraction ``s``: outside all of
+    them the hand's constraint C = phi - thickness is > 0 (the soft minimum lies at most
+    smooth * log(count) below the hard one), so the contact can be skipped exactly."""
+    cnt = hand_capsule_count[hh]
+    reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(cnt)) * 1.001 + CULL_SLACK
+    for k in range(cnt):
+        ci = hand_capsule_start[hh] + k
+        ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
+        cull_sphere[ci] = capsule_cull_sphere(ca, cb, ra, rb, reach)
+
+
+@wp.func
+def near_capsules(p: wp.vec3, spheres: wp.array[wp.vec4], start: int, count: int):
+    """False only when ``p`` lies outside every cull sphere [start, start + count) (NaN: True)."""
+    near = bool(False)
+    for k in range(count):
+        c = spheres[start + k]
+        d = p - wp.vec3(c[0], c[1], c[2])
+        if not (wp.dot(d, d) >= c[3] * c[3]):
+            near = True
+    return near
+
+
+@wp.func
+def near_hands(
+    p: wp.vec3,
+    scene: int,
+    scene_hand_start: wp.array[wp.int32],
+    scene_hand_count: wp.array[wp.int32],
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_lo: wp.array[wp.vec3],
+    hand_hi: wp.array[wp.vec3],
+    cull_sphere: wp.array[wp.vec4],
+):
+    """False only when ``p`` is outside every hand of its scene: outside the hand's box or all its cull spheres."""
+    near = bool(False)
+    for hk in range(scene_hand_count[scene]):
+        hh = scene_hand_start[scene] + hk
+        if inside_box(p, hand_lo[hh], hand_hi[hh]):
+            if near_capsules(p, cull_sphere, hand_capsule_start[hh], hand_capsule_count[hh]):
+                near = True
+    return near
+
+
 @wp.func
 def contact_mesh(p: wp.vec3, acc: float, src: int, mesh: wp.uint64, thickness: float, max_dist: float):
     """Project ``p`` out of a closed triangle mesh collider (Eq. 19 against its surface).

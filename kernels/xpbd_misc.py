@@ -2,7 +2,7 @@
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import capsule_at, hand_sdf_lerp  # noqa: F401
+from decafsim.kernels.xpbd_contact import capsule_at, hand_cull_spheres, hand_sdf_lerp  # noqa: F401
 
 
 @wp.kernel
@@ -144,6 +144,29 @@ def hand_bounds(
     pad = wp.vec3(m, m, m)
     lo_out[h] = lo - pad
     hi_out[h] = hi + pad
+
+
+@wp.kernel(enable_backward=False)
+def capsule_cull_spheres(
+    # Model:
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    s: float,
+    # Control:
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    # State out:
+    cull_sphere_out: wp.array[wp.vec4],
+):
+    """Cull spheres (centre, radius) [m] of every capsule of hand h at frame fraction ``s`` (one thread per hand)."""
+    hand_cull_spheres(wp.tid(), hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1,
+                      s, cull_sphere_out)
 
 
 @wp.kernel(enable_backward=False)

@@ -29,9 +29,8 @@ goes on; the solver turns that flag into a SolverError instead of hanging the GP
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, capsule_at, contact_hands, contact_mesh, inside_box
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_hands, contact_mesh, hand_cull_spheres, near_hands
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
-from decafsim.kernels.xpbd_sequential import CULL_SLACK, capsule_cull_sphere, near_capsules
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
@@ -144,12 +143,8 @@ def solve_frame_jacobi(
         for c in range(tid, element_count, threads):
             lam[c] = wp.vec2(0.0, 0.0)
         for hh in range(tid, hand_count, threads):
-            cnt = hand_capsule_count[hh]
-            reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(cnt)) * 1.001 + CULL_SLACK
-            for k in range(cnt):
-                ci = hand_capsule_start[hh] + k
-                ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
-                cull_sphere[ci] = capsule_cull_sphere(ca, cb, ra, rb, reach)
+            hand_cull_spheres(hh, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+                              a0, b0, a1, b1, r0, r1, s, cull_sphere)
         arrivals += blocks
         grid_barrier(sync, arrivals)
         for it in range(iterations):
@@ -183,13 +178,8 @@ def solve_frame_jacobi(
                         p, lt = track_correction(p, w, track_target[i], tw, track_compliance[i], inv_h2, lam_track[i])
                         lam_track[i] = lt
                     b = vertex_scene[i]
-                    near = bool(False)
-                    for hk in range(scene_hand_count[b]):
-                        hh = scene_hand_start[b] + hk
-                        if inside_box(p, hand_lo[hh], hand_hi[hh]):
-                            if near_capsules(p, cull_sphere, hand_capsule_start[hh], hand_capsule_count[hh]):
-                                near = True
-                    if near:
+                    if near_hands(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count, hand_lo, hand_hi,
+                                  cull_sphere):
                         dp, dacc, sr = contact_hands(
                             p, src[i], b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
                             hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,

@@ -17,39 +17,12 @@ capsule's cull sphere.
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, capsule_at, contact_hands, contact_mesh, inside_box
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_hands, contact_mesh, hand_cull_spheres, inside_box, near_capsules
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
 wp.set_module_options({"enable_backward": False})
-
-# slack [m] of the capsule-sphere cull: far above float32 rounding at head scale (~1e-8 m)
-CULL_SLACK = wp.constant(1.0e-6)
-
-
-@wp.func
-def capsule_cull_sphere(a: wp.vec3, b: wp.vec3, ra: float, rb: float, reach: float):
-    """(centre, radius) [m] of a sphere outside which the capsule's distance exceeds ``reach``.
-
-    Same bound as :func:`~decafsim.kernels.xpbd_contact.capsule_lower_bound`: d >= |p - mid| -
-    |ab| / 2 - max(ra, rb).
-    """
-    m = (a + b) * 0.5
-    return wp.vec4(m[0], m[1], m[2], wp.length(b - a) * 0.5 + wp.max(ra, rb) + reach)
-
-
-@wp.func
-def near_capsules(p: wp.vec3, spheres: wp.array[wp.vec4], start: int, count: int):
-    """False only when ``p`` lies outside every cull sphere [start, start + count) (NaN: True)."""
-    near = bool(False)
-    for k in range(count):
-        c = spheres[start + k]
-        d = p - wp.vec3(c[0], c[1], c[2])
-        if not (wp.dot(d, d) >= c[3] * c[3]):
-            near = True
-    return near
-
 
 # ---------------------------------------------------------------------------------------------
 # Several elements at once (CPU SIMD). One colour's elements share no vertex, so LANES
@@ -292,13 +265,8 @@ def solve_scene_sequential(
             src[i] = SOURCE_NONE
             lam_track[i] = 0.0
         for hk in range(scene_hand_count[b]):
-            hh = scene_hand_start[b] + hk
-            cnt = hand_capsule_count[hh]
-            reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(cnt)) * 1.001 + CULL_SLACK
-            for k in range(cnt):
-                ci = hand_capsule_start[hh] + k
-                ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
-                cull_sphere[ci] = capsule_cull_sphere(ca, cb, ra, rb, reach)
+            hand_cull_spheres(scene_hand_start[b] + hk, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+                              a0, b0, a1, b1, r0, r1, s, cull_sphere)
         for k in range(colour_count):
             for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
                 lam[c] = wp.vec2(0.0, 0.0)

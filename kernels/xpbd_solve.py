@@ -14,7 +14,7 @@ not move). In and out arrays may alias in every kernel here.
 import warp as wp
 
 from decafsim.kernels.xpbd_bend import fast_atan2, wrap_angle
-from decafsim.kernels.xpbd_contact import contact_hands, contact_mesh
+from decafsim.kernels.xpbd_contact import contact_hands, contact_mesh, near_hands
 from decafsim.kernels.xpbd_track import track_correction
 
 MIN_AREA2 = wp.constant(1.0e-20)
@@ -219,6 +219,8 @@ def vertex_correction(
     mesh_clearance: wp.array[float],
     inv_h2: float,
     s: float,
+    cull: int,
+    cull_sphere: wp.array[wp.vec4],
     # Control:
     track_weight: wp.array[float],
     track_target: wp.array[wp.vec3],
@@ -231,16 +233,25 @@ def vertex_correction(
     r0: wp.array[wp.vec2],
     r1: wp.array[wp.vec2],
 ):
-    """Per-vertex constraints of one iteration: tracking (Eq. 20), then collisions (Eq. 19)."""
+    """Per-vertex constraints of one iteration: tracking (Eq. 20), then collisions (Eq. 19).
+
+    With ``cull`` != 0 the hand contact runs only for vertices inside a capsule's cull sphere
+    (``cull_sphere`` of this substep, :func:`~decafsim.kernels.xpbd_contact.hand_cull_spheres`):
+    exact, as outside every sphere C > 0. The taped path passes 0 (one sphere buffer per
+    substep would be needed for the adjoint's replay).
+    """
     w = inv_mass[i]
     if w > 0.0:
         p, lam_t = track_correction(p, w, track_target[i], track_weight[i], track_compliance[i], inv_h2, lam_t)
-        dp, dacc, src = contact_hands(
-            p, src, vertex_scene[i], scene_hand_start, scene_hand_count, hand_capsule_start,
-            hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,
-        )
-        p = p + dp
-        acc = acc + dacc
+        b = vertex_scene[i]
+        if cull == 0 or near_hands(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+                                   hand_lo, hand_hi, cull_sphere):
+            dp, dacc, src = contact_hands(
+                p, src, b, scene_hand_start, scene_hand_count, hand_capsule_start,
+                hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,
+            )
+            p = p + dp
+            acc = acc + dacc
         # cull: a vertex closer to its rest position than that position's clearance cannot touch
         if mesh != wp.uint64(0) and wp.length(p - mesh_rest[i]) > mesh_clearance[i]:
             p, acc, src = contact_mesh(p, acc, src, mesh, mesh_thickness, mesh_max_dist)
@@ -266,6 +277,8 @@ def solve_vertices(
     mesh_clearance: wp.array[float],
     inv_h2: float,
     s: float,
+    cull: int,
+    cull_sphere: wp.array[wp.vec4],
     # Control:
     track_weight: wp.array[float],
     track_target: wp.array[wp.vec3],
@@ -294,7 +307,7 @@ def solve_vertices(
         i, q_in[i], acc_in[i], src_in[i], lam_track_in[i],
         inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
         hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest, mesh_clearance, inv_h2, s,
-        track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
+        cull, cull_sphere, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
     )
     q_out[i] = p
     acc_out[i] = acc
@@ -343,6 +356,8 @@ def solve_vertices_jacobi(
     mesh_clearance: wp.array[float],
     inv_h2: float,
     s: float,
+    cull: int,
+    cull_sphere: wp.array[wp.vec4],
     # Control:
     track_weight: wp.array[float],
     track_target: wp.array[wp.vec3],
@@ -379,7 +394,7 @@ def solve_vertices_jacobi(
         i, p, acc_in[i], src_in[i], lam_track_in[i],
         inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
         hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest, mesh_clearance, inv_h2, s,
-        track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
+        cull, cull_sphere, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
     )
     q_out[i] = p
     acc_out[i] = acc
