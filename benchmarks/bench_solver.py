@@ -213,8 +213,11 @@ def parse_method(spec):
     """
     if spec == "colours":
         return dict(method="gauss_seidel", block_dim=0)
-    if spec == "jacobi_persistent":
-        return dict(method="jacobi", persistent=True)
+    if spec.startswith("jacobi_persistent"):  # "jacobi_persistent" or "jacobi_persistentN" (N threads per block)
+        try:
+            return dict(method="jacobi", persistent=int(spec[17:]) if spec[17:] else True)
+        except ValueError:
+            raise SystemExit(f"--method {spec!r}: jacobi_persistentN needs a thread count, e.g. jacobi_persistent512") from None
     if spec.startswith("block"):
         try:
             return dict(method="gauss_seidel", block_dim=int(spec[5:]))
@@ -483,7 +486,7 @@ def _gs_kind(case):
     """Case-name suffix of the Gauss-Seidel path: "" (CPU sequential), "_blockN" or "_colours"."""
     s = case.solver
     if s.persistent:
-        return "_persistent"
+        return "_persistent" if s._grid[1] == 256 or not case.device.is_cuda else f"_persistent{s._grid[1]}"
     if s.method != "gauss_seidel" or not case.device.is_cuda:
         return ""
     return f"_block{s.block_dim}" if s.block_dim else "_colours"

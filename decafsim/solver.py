@@ -73,9 +73,10 @@ class SolverXPBD:
             (default) is :data:`CUDA_BLOCK_DIM` for models of at least :data:`CUDA_BLOCK_MIN_SCENES`
             scenes, else 0. On CPU only 0 and 1 are valid (1: tests).
         persistent: Jacobi, not differentiable: one launch per frame (kernels/xpbd_persistent.py):
-            on CUDA one block of 256 threads per SM meets at grid barriers between dependent
-            passes, instead of ~2 launches per iteration; on CPU one thread, bitwise the
-            launch-per-pass Jacobi path (tests). Off by default until measured on a GPU.
+            on CUDA at most one block per SM (True: 256 threads per block, or that many threads)
+            meets at grid barriers between dependent passes, instead of ~2 launches per
+            iteration; on CPU one thread, bitwise the launch-per-pass Jacobi path (tests). Off by
+            default (see docs/solver.md for the H200 numbers).
     """
 
     def __new__(cls, model, **kwargs):
@@ -116,10 +117,13 @@ class SolverXPBD:
         if persistent and (method != "jacobi" or model.requires_grad):
             raise SolverError("persistent=True needs method='jacobi' and a model without requires_grad")
         self.persistent = bool(persistent)
+        threads = 256 if persistent is True else int(persistent)
+        if self.persistent and not 32 <= threads <= 1024:
+            raise SolverError(f"persistent: threads per block must be in [32, 1024], got {threads}")
         self._sync = wp.zeros(2, dtype=wp.int32, device=model.device)  # grid barrier: arrivals, timed-out flag
         if model.device.is_cuda:
             work = max(model.element_count, model.vertex_count, 1)
-            self._grid = (min(model.device.sm_count, -(-work // 256)), 256)  # blocks (<= 1 per SM), threads per block
+            self._grid = (min(model.device.sm_count, -(-work // threads)), threads)  # blocks (<= 1 per SM), threads per block
         else:
             self._grid = (1, 1)
         dev, N, M = model.device, model.vertex_count, max(model.element_count, 1)

@@ -301,6 +301,8 @@ def test_persistent_jacobi_equals_launch_per_pass_jacobi_on_cpu():
     assert np.array_equal(ra, rb), f"residuals differ by {np.abs(ra - rb).max():.3e}"
     with pytest.raises(SolverError, match="persistent"):
         SolverXPBD(m, method="gauss_seidel", persistent=True)
+    with pytest.raises(SolverError, match="threads per block"):
+        SolverXPBD(m, method="jacobi", persistent=8)
 
 
 def test_simd_sequential_path_equals_coloured_launches_on_degenerate_elements():
