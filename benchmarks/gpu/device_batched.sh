@@ -1,5 +1,9 @@
-# Call 4 (machine still warm): 64 and 256 heads vs Newton (1,024: call 2).
+# Call 4+ (machine still warm): batches vs Newton, one bench run per method so that a killed call keeps
+# what finished (each writes its own JSON); full variant, 2 rounds x one hand cycle. SCENES=64,256,1024.
 T0=$(date +%s); source /root/w/gpu/device_env.sh
-timeout 360 python3 benchmarks/bench_solver.py --mesh /root/w/gpu/head.npz --device cuda:0 --scenes ${SCENES:-64,256} \
-  --method ${METHODS:-block256,colours,jacobi,jacobi_persistent} --frames 10 --rounds 3 --no-profile --json $OUT/bench_solver_gpu_batched.json 2>&1 | grep -v Warning
+for M in ${METHODS:-block256 colours jacobi_persistent}; do
+  timeout $(( 570 - ($(date +%s) - T0) )) python3 benchmarks/bench_solver.py --mesh /root/w/gpu/head.npz --device cuda:0 \
+    --scenes ${SCENES:-1024} --method $M --variants full --frames 2 --rounds 2 --no-profile \
+    --json $OUT/bench_solver_gpu_batched_$M.json 2>&1 | grep -v Warning
+done
 echo "rc $? after $(( $(date +%s) - T0 )) s"

@@ -1,4 +1,4 @@
-# Call 3 (machine still warm): labelled frames/s (1 and 12 worker processes on one GPU), volumetric head.
+# Call 5 (machine still warm): labelled frames/s (1 and 12 worker processes on one GPU), volumetric head.
 T0=$(date +%s); source /root/w/gpu/device_env.sh
 timeout 120 python3 benchmarks/bench_generate.py --device cuda --workers 1 --batch 32 --episodes 64 --frames 30 \
   --solver 10x10 --stages --no-compress --json $OUT/bench_generate_gpu_w1.json 2>&1 | grep -v Warning | tail -6
