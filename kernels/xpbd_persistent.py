@@ -45,9 +45,9 @@ if (threadIdx.x == 0) {
     atomicAdd(&sync.data[0], 1);
     volatile int* arrived = (volatile int*)sync.data;
     long long spins = 0;
-    while (arrived[0] < target) {
-        __nanosleep(32);
-        if (++spins > 20000000LL) { atomicExch(&sync.data[1], 1); break; }
+    while (arrived[0] < target) {  // spin on L2; back off only after a while (a short wait costs no sleep quantum)
+        if (++spins > 256) __nanosleep(64);
+        if (spins > 20000000LL) { atomicExch(&sync.data[1], 1); break; }
     }
     __threadfence();
 }
