@@ -18,6 +18,14 @@
 and ``episode`` (episode id) and ``frame`` (t) as int64 in both. P is the stored crop size S unless
 ``image_size`` asks for another (bilinear resampling with antialiasing, ``torch.nn.functional.interpolate``).
 
+Frame windows (Sec. 3.1: DefConNet reads T = 5 successive frames): with ``sequence_length=T > 1`` the
+item of frame t holds the crops of the causal window t-T+1 .. t of the same episode, oldest first
+(``face_image`` / ``hand_image`` float32 [T, 3, P, P], the target frame t last), plus ``window``
+int64 [T], the frame index of each slot. Frames before the episode's start repeat its first frame
+(slot j shows frame max(t - T + 1 + j, 0)), so every frame of an episode, the first ones included,
+is a training sample. The labels (``displacement``, contacts) are frame t's only. T = 1 gives the
+single-frame items above, unchanged (no ``window``).
+
 The format stores no hand joints in a head frame; they are computed from what it stores (see
 :func:`canonical_hand_joints`): the canonical face frame is the head's canonical (FLAME) frame with
 its origin moved to the centroid of the undeformed head, J* = R^T (J - mean_v head_rest), R from
@@ -26,6 +34,7 @@ its origin moved to the centroid of the undeformed head, J* = R^T (J - mean_v he
 
 import hashlib
 import json
+import numbers
 import os
 from collections import OrderedDict
 
@@ -38,12 +47,29 @@ torch = require("torch")
 
 __all__ = ["FrameDataset", "EpisodeBlockSampler", "conditioning_vector", "canonical_hand_joints", "rotation_6d",
            "head_rotation_in_camera", "split_episodes", "manifest_digest", "FACE_ROOT_INDEX", "CONDITION_DIM",
-           "NETWORKS"]
+           "NETWORKS", "check_sequence_length", "window_frames"]
 
 NETWORKS = ("defconnet", "deprinet")
 FACE_ROOT_INDEX = 30  # iBUG-68 nose tip: the root of the face-root relative keypoints
 FACE_KEYPOINTS, HAND_KEYPOINTS = 68, 21
 CONDITION_DIM = 3 * FACE_KEYPOINTS + 3 * HAND_KEYPOINTS + 6  # (u, v, visibility) per keypoint + 6D rotation
+
+
+def check_sequence_length(sequence_length, *, where: str) -> int:
+    """``sequence_length`` as an int >= 1 (bools and non-integral numbers are refused); ValueError otherwise."""
+    T = sequence_length
+    ok = not isinstance(T, bool) and isinstance(T, numbers.Real) and float(T).is_integer() and T >= 1
+    if not ok:
+        raise ValueError(f"{where}: sequence_length {T!r} must be an integer >= 1 (frames per window; 5 in the paper, "
+                         "1 for single frames)")
+    return int(T)
+
+
+
+def window_frames(t: int, sequence_length: int) -> np.ndarray:
+    """Frame indices int64 [T] of the causal window ending at frame t: max(t - T + 1 + j, 0), j = 0 .. T-1
+    (oldest first, t last; frames before the episode's start repeat frame 0)."""
+    return np.maximum(np.arange(int(t) - int(sequence_length) + 1, int(t) + 1, dtype=np.int64), 0)
 
 
 def rotation_6d(R) -> np.ndarray:
@@ -138,7 +164,8 @@ def split_episodes(episode_count: int, *, val_fraction: float = 0.2, seed: int =
 
 
 class FrameDataset(torch.utils.data.Dataset):
-    """One item per frame of the chosen episodes (see the module docstring for the items).
+    """One item per frame of the chosen episodes (see the module docstring for the items; with
+    ``sequence_length`` T > 1 a DefConNet item holds the window of T frames ending at it).
 
     Args:
         root: dataset folder (holding manifest.json).
@@ -147,22 +174,31 @@ class FrameDataset(torch.utils.data.Dataset):
         image_size: crop side P [px] of the images given to DefConNet; None = the stored crop size.
         cache_episodes: how many episodes' arrays to keep in memory (least recently used go first);
             use :class:`EpisodeBlockSampler` so that shuffling stays within cached episodes.
+        sequence_length: frames T per DefConNet item (1): the causal window t-T+1 .. t of frame t's
+            episode, images [T, 3, P, P], frames before the start repeat frame 0 (module docstring).
 
     Attributes:
         face_vertex_count V, hand_vertex_count Vh, crop_size S, image_size P, manifest_sha256,
-        episode_ids (ids of the chosen episodes), index (int64 [N, 2]: episode position, frame).
+        episode_ids (ids of the chosen episodes), index (int64 [N, 2]: episode position, frame),
+        sequence_length T.
 
     Raises:
         DatasetError: no dataset at ``root`` (or a foreign / unsupported one), no episode chosen,
             episodes whose vertex counts or crop sizes differ, or arrays DePriNet needs that are missing.
+        ValueError: an unknown network, ``image_size`` < 32, ``sequence_length`` not an integer >= 1, or
+            ``sequence_length`` > 1 for DePriNet (it reads one frame's Theta).
     """
 
     def __init__(self, root, *, network: str = "defconnet", episodes=None, image_size: int | None = None,
-                 cache_episodes: int = 8):
+                 cache_episodes: int = 8, sequence_length: int = 1):
         import decafsim.dataset
 
         if network not in NETWORKS:
             raise ValueError(f"network {network!r} must be one of {NETWORKS}")
+        self.sequence_length = check_sequence_length(sequence_length, where="FrameDataset")
+        if network != "defconnet" and self.sequence_length != 1:
+            raise ValueError(f"FrameDataset: sequence_length {self.sequence_length} is for DefConNet; {network} reads "
+                             "one frame per item (sequence_length=1)")
         self.root, self.network = os.fspath(root), network
         self._ds = decafsim.dataset.open(self.root)
         n = len(self._ds)
@@ -243,8 +279,14 @@ class FrameDataset(torch.utils.data.Dataset):
         a = self._episode(k)
         out = {"episode": torch.tensor(self.episode_ids[k]), "frame": torch.tensor(t)}
         if self.network == "defconnet":
-            out["face_image"] = self._image(a["face_crop"][t])
-            out["hand_image"] = self._image(a["hand_crop"][t])
+            if self.sequence_length == 1:
+                out["face_image"] = self._image(a["face_crop"][t])
+                out["hand_image"] = self._image(a["hand_crop"][t])
+            else:
+                w = window_frames(t, self.sequence_length)
+                out["window"] = torch.from_numpy(w)
+                out["face_image"] = torch.stack([self._image(a["face_crop"][j]) for j in w])
+                out["hand_image"] = torch.stack([self._image(a["hand_crop"][j]) for j in w])
             out["displacement"] = torch.from_numpy(np.array(a["displacement"][t], np.float32))
             out["face_contact"] = torch.from_numpy(a["face_contact"][t].astype(np.float32))
             out["hand_contact"] = torch.from_numpy(a["hand_contact"][t].astype(np.float32))

@@ -9,6 +9,10 @@ each batch are split into frames, and each frame's loss and metric sums come fro
 ``contact_counts`` / ``f1_iou``); the batches, their order and the CVAE noise are the ones ``train.evaluate``
 draws for the same batch size, so the totals equal it (tested).
 
+A DefConNet trained on windows of T frames (``sequence_length``, stored in the checkpoint) is evaluated on the
+same causal windows (:class:`~decafsim.learning.data.FrameDataset` with that T): every frame is scored, its
+window's earlier slots repeating the episode's first frame where the episode starts.
+
 ``write_evaluation(result, out)`` writes ``metrics.json`` and a PNG: DefConNet ``deformation.png`` (the frame
 with the largest ground-truth displacement: the head in the canonical face frame coloured by |predicted
 displacement| beside |ground truth| on one scale [mm], and predicted contact probability beside the true face
@@ -65,6 +69,11 @@ def _choose_episodes(ck, data, episodes, path):
                                   "digest is the training one; the dataset was edited: pass --episodes")
         return val, "validation"
     return list(ids), "all" if same or not ck.dataset.get("manifest_sha256") else "all (not the training dataset)"
+
+
+def _sequence_length(ck) -> int:
+    """Frames per item the checkpoint's network reads (DefConNet's T; 1 for DePriNet and older checkpoints)."""
+    return int(getattr(ck.model, "sequence_length", 1))
 
 
 def _frame_records(model, ds, config, network):
@@ -128,7 +137,7 @@ def evaluate_checkpoint(checkpoint, data, *, episodes=None, batch: int = 8) -> d
     Returns:
         dict (JSON-ready): ``network``, ``checkpoint`` (path), ``epoch``, ``data`` (path), ``manifest_sha256``,
         ``trained_on_this_dataset`` (bool), ``episodes_from`` ("given", "validation", "all", ...),
-        ``episode_ids``, ``frames``, ``image_size`` [px], ``metrics`` (as ``train.evaluate``: ``loss`` and its
+        ``episode_ids``, ``frames``, ``image_size`` [px], ``sequence_length`` (frames per window T), ``metrics`` (as ``train.evaluate``: ``loss`` and its
         parts; DefConNet ``defe_mm``, ``defe_moved_mm`` [mm] (None without moved vertices), ``face_f1``,
         ``face_iou``, ``hand_f1``, ``hand_iou``; DePriNet ``mpjpe_recon_mm``, ``mpjpe_prior_mm`` [mm]),
         ``per_episode`` (list of {``episode``, ``frames``, the same metrics}), ``per_frame`` (list of
@@ -150,7 +159,7 @@ def evaluate_checkpoint(checkpoint, data, *, episodes=None, batch: int = 8) -> d
     all_ids = decafsim.dataset.open(data).episode_ids
     size = ck.dataset.get("image_size") or ck.config.image_size
     ds = FrameDataset(data, network=ck.network, episodes=[all_ids.index(e) for e in ids], image_size=size,
-                      cache_episodes=ck.config.cache_episodes)
+                      cache_episodes=ck.config.cache_episodes, sequence_length=_sequence_length(ck))
     ck = load_checkpoint(path, dataset=ds)  # the topology check
     config = dataclasses.replace(ck.config, batch_size=int(batch))
     records = _frame_records(ck.model, ds, config, ck.network)
@@ -171,7 +180,8 @@ def evaluate_checkpoint(checkpoint, data, *, episodes=None, batch: int = 8) -> d
     res = {"network": ck.network, "checkpoint": os.path.abspath(path), "epoch": ck.epoch,
            "data": os.path.abspath(os.fspath(data)), "manifest_sha256": digest,
            "trained_on_this_dataset": digest == ck.dataset.get("manifest_sha256"), "episodes_from": source,
-           "episode_ids": ids, "frames": len(records), "image_size": ds.image_size, "batch": int(batch),
+           "episode_ids": ids, "frames": len(records), "image_size": ds.image_size,
+           "sequence_length": ds.sequence_length, "batch": int(batch),
            "metrics": _aggregate(records, ck.network), "per_episode": per_episode, "per_frame": per_frame}
     if ck.network == "defconnet":
         k = int(np.argmax([f["gt_max_mm"] for f in per_frame]))
@@ -233,7 +243,7 @@ def plot_deformation(checkpoint, data, episode: int, frame: int, path, *, dpi: i
     if int(episode) not in ids:
         raise DatasetError(f"{data}: no episode with id {episode} (ids {ids[:20]})")
     size = ck.dataset.get("image_size") or ck.config.image_size
-    ds = FrameDataset(data, episodes=[ids.index(int(episode))], image_size=size)
+    ds = FrameDataset(data, episodes=[ids.index(int(episode))], image_size=size, sequence_length=_sequence_length(ck))
     ck = load_checkpoint(checkpoint, dataset=ds)
     item, ep = _item(ds, episode, frame)
     out = ck.model(item["face_image"][None], item["hand_image"][None])

@@ -7,7 +7,10 @@
 - :class:`DefConNet`: a face-crop and a hand-crop encoder; their 512-d features are concatenated
   (1024-d) and fed to three decoders of the same architecture: face deformation [V*3], face contact
   logits [V], hand contact logits [Vh]. The paper does not say how the decoders see the two
-  encoders; here every decoder reads both features.
+  encoders; here every decoder reads both features. On a window of T frames (Sec. 3.1: T = 5; the
+  target frame is the last) each frame goes through the same two encoders and the T per-frame
+  1024-d features are concatenated in time order (T * 1024-d) into the decoders (the paper does not
+  say how the network sees T frames either); T = 1 is the single-frame network.
 - :class:`DePriNet`: a conditional VAE (Sohn et al. 2015): encoder q(Z | J*, Theta) and decoder
   p(J* | Z, Theta), each 3 linear layers with batch norm and ReLU (the last layer of each is linear),
   hidden 128, latent 50. ``sample(cond, n)`` draws depth candidates for Eq. 13;
@@ -19,6 +22,9 @@ Units: the networks take and return metres. Internally DefConNet's deformation d
 """
 
 from decafsim._optional import require
+from decafsim.errors import ShapeError
+
+from .data import check_sequence_length
 
 torch = require("torch")
 nn = torch.nn
@@ -106,32 +112,65 @@ class MLPDecoder(nn.Module):
 
 
 class DefConNet(nn.Module):
-    """Deformation and contact network (Sec. 3.2, 3.4).
+    """Deformation and contact network (Sec. 3.2, 3.4) on a causal window of T frames.
 
     Args:
         face_vertex_count: head vertices V; hand_vertex_count: hand vertices Vh.
         hidden: decoder hidden width (1024).
         displacement_unit: unit of the deformation decoder's raw output [m] (1e-3: millimetres).
+        sequence_length: frames T per prediction (1; the paper feeds T = 5). The outputs are those of
+            the window's last frame.
 
-    ``forward(face_image, hand_image)`` with images float [B, 3, H, W] in [0, 1] returns a dict:
-    ``displacement`` float [B, V, 3] [m] (canonical head frame), ``face_contact_logits`` [B, V],
-    ``hand_contact_logits`` [B, Vh] (contact probability = sigmoid of the logit).
+    Temporal design (not given by the paper): the face and hand encoders are shared by the T frames;
+    frame j's features are [face_j (512), hand_j (512)], and the decoders read the T of them
+    concatenated oldest first, float [B, T * 1024] (the first decoder layer is the learned temporal
+    fusion). T = 1 is exactly the single-frame network (same parameter names and shapes, same
+    initialisation from the same seed), so single-frame checkpoints load.
+
+    ``forward(face_image, hand_image)`` with images float [B, T, 3, H, W] in [0, 1] (frames oldest
+    first; for T = 1 also [B, 3, H, W]) returns a dict: ``displacement`` float [B, V, 3] [m]
+    (canonical head frame), ``face_contact_logits`` [B, V], ``hand_contact_logits`` [B, Vh] (contact
+    probability = sigmoid of the logit).
+
+    Raises:
+        ValueError: ``sequence_length`` not an integer >= 1.
+        ShapeError (forward): images of another shape than [B, T, 3, H, W] (or [B, 3, H, W] when
+            T = 1), or face and hand batches of different sizes.
     """
 
     def __init__(self, face_vertex_count: int, hand_vertex_count: int, *, hidden: int = 1024,
-                 displacement_unit: float = 1e-3):
+                 displacement_unit: float = 1e-3, sequence_length: int = 1):
         super().__init__()
+        self.sequence_length = check_sequence_length(sequence_length, where="DefConNet")
         self.face_vertex_count, self.hand_vertex_count = int(face_vertex_count), int(hand_vertex_count)
         self.displacement_unit = float(displacement_unit)
         self.face_encoder = ResNet18Encoder()
         self.hand_encoder = ResNet18Encoder()
-        feat = 2 * ResNet18Encoder.feature_dim
+        feat = 2 * ResNet18Encoder.feature_dim * self.sequence_length
         self.deformation_decoder = MLPDecoder(feat, 3 * self.face_vertex_count, hidden=hidden)
         self.face_contact_decoder = MLPDecoder(feat, self.face_vertex_count, hidden=hidden)
         self.hand_contact_decoder = MLPDecoder(feat, self.hand_vertex_count, hidden=hidden)
 
+    def _frames(self, x, name):
+        """[B, T, 3, H, W] (or [B, 3, H, W] when T = 1) -> [B * T, 3, H, W]."""
+        T = self.sequence_length
+        if T == 1 and x.dim() == 4 and x.shape[1] == 3:
+            return x
+        if x.dim() != 5 or x.shape[1] != T or x.shape[2] != 3:
+            want = "[B, 1, 3, H, W] or [B, 3, H, W]" if T == 1 else f"[B, {T}, 3, H, W]"
+            raise ShapeError(f"DefConNet(sequence_length={T}): {name} has shape {list(x.shape)}, expected {want} "
+                             f"(the last frame is the target); build the FrameDataset with sequence_length={T}")
+        return x.reshape(x.shape[0] * T, *x.shape[2:])
+
     def forward(self, face_image, hand_image) -> dict:
-        f = torch.cat([self.face_encoder(face_image), self.hand_encoder(hand_image)], dim=1)
+        if face_image.shape[0] != hand_image.shape[0]:
+            raise ShapeError(f"DefConNet: face_image batch {face_image.shape[0]} != hand_image batch "
+                             f"{hand_image.shape[0]}; pass the crops of the same frames")
+        B = face_image.shape[0]
+        f = torch.cat([self.face_encoder(self._frames(face_image, "face_image")),
+                       self.hand_encoder(self._frames(hand_image, "hand_image"))], dim=1)
+        if self.sequence_length > 1:
+            f = f.reshape(B, -1)  # [B * T, 1024] -> [B, T * 1024], frame-major: oldest first
         disp = self.deformation_decoder(f).view(-1, self.face_vertex_count, 3) * self.displacement_unit
         return {"displacement": disp, "face_contact_logits": self.face_contact_decoder(f),
                 "hand_contact_logits": self.hand_contact_decoder(f)}

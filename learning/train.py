@@ -17,8 +17,10 @@ contacts sigmoid > 0.5, micro-averaged over all (frame, vertex) pairs; DePriNet 
 A checkpoint (``torch.save`` of plain types) holds: format ``decafsim-checkpoint``, version, the
 network name and its constructor arguments, the :class:`TrainConfig`, the ``state_dict``, the epoch
 and its metrics, and the dataset: folder, manifest digest
-(:func:`decafsim.learning.data.manifest_digest`), vertex counts, crop and image size, the train and
-validation episode ids. :func:`load_checkpoint` restores the network in evaluation mode.
+(:func:`decafsim.learning.data.manifest_digest`), vertex counts, crop and image size, sequence length
+T, the train and validation episode ids. :func:`load_checkpoint` restores the network in evaluation
+mode. DefConNet's T (``sequence_length``) is in the network arguments and the config; a checkpoint
+written before T existed loads as T = 1 (single frames).
 """
 
 import dataclasses
@@ -31,7 +33,8 @@ from decafsim._optional import require
 from decafsim.errors import CheckpointError, DatasetError, TrainingError
 
 from . import losses as L
-from .data import CONDITION_DIM, NETWORKS, EpisodeBlockSampler, FrameDataset, manifest_digest, split_episodes
+from .data import (CONDITION_DIM, NETWORKS, EpisodeBlockSampler, FrameDataset, check_sequence_length, manifest_digest,
+                   split_episodes)
 from .networks import DefConNet, DePriNet
 
 torch = require("torch")
@@ -61,6 +64,8 @@ class TrainConfig:
         kl_weight: factor on the KL term of Eq. 12 (1).
         rest_tolerance [m]: |p_hat| at most this counts as undeformed in Eq. 3.
         cache_episodes: episodes kept decompressed in memory (and shuffled together).
+        sequence_length: DefConNet's frames per prediction T (1; 5 in the paper, Sec. 3.1): the causal
+            window t-T+1 .. t of :class:`~decafsim.learning.data.FrameDataset`; DePriNet takes 1 only.
     """
 
     network: str = "defconnet"
@@ -80,6 +85,7 @@ class TrainConfig:
     kl_weight: float = 1.0
     rest_tolerance: float = L.REST_TOLERANCE
     cache_episodes: int = 8
+    sequence_length: int = 1
 
     def __post_init__(self):
         if self.network not in NETWORKS:
@@ -91,6 +97,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig: val_fraction {self.val_fraction} must be in [0, 1)")
         if self.image_size is not None and int(self.image_size) < 32:
             raise ValueError(f"TrainConfig: image_size {self.image_size} px must be >= 32")
+        self.sequence_length = check_sequence_length(self.sequence_length, where="TrainConfig")
+        if self.network != "defconnet" and self.sequence_length != 1:
+            raise ValueError(f"TrainConfig: sequence_length {self.sequence_length} is for DefConNet; {self.network} "
+                             "reads one frame (sequence_length=1)")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -112,7 +122,12 @@ class TrainResult:
 @dataclass
 class Checkpoint:
     """A loaded checkpoint: ``model`` (evaluation mode), ``network`` name, ``config``
-    (:class:`TrainConfig`), ``dataset`` (dict, see the module docstring), ``epoch``, ``metrics``."""
+    (:class:`TrainConfig`), ``dataset`` (dict, see the module docstring), ``epoch``, ``metrics``.
+
+    A DefConNet is called ``model(face, hand)`` with crops float [B, T, 3, P, P] (T =
+    ``model.sequence_length`` = ``config.sequence_length``, frames oldest first, the predicted frame
+    last), or [B, 3, P, P] when T = 1: ``FrameDataset(..., sequence_length=model.sequence_length)``
+    builds such items."""
 
     model: object
     network: str
@@ -125,7 +140,8 @@ class Checkpoint:
 def _network_args(config: TrainConfig, face_vertex_count: int, hand_vertex_count: int) -> dict:
     if config.network == "defconnet":
         return {"face_vertex_count": int(face_vertex_count), "hand_vertex_count": int(hand_vertex_count),
-                "hidden": int(config.decoder_hidden), "displacement_unit": float(config.displacement_unit)}
+                "hidden": int(config.decoder_hidden), "displacement_unit": float(config.displacement_unit),
+                "sequence_length": int(config.sequence_length)}
     return {"condition_dim": CONDITION_DIM, "joint_count": 21, "hidden": int(config.cvae_hidden),
             "latent": int(config.latent), "joint_unit": float(config.joint_unit)}
 
@@ -334,7 +350,8 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
 
     episode_count = len(decafsim.dataset.open(data))
     train_eps, val_eps = split_episodes(episode_count, val_fraction=config.val_fraction, seed=config.seed)
-    kw = {"network": config.network, "image_size": config.image_size, "cache_episodes": config.cache_episodes}
+    kw = {"network": config.network, "image_size": config.image_size, "cache_episodes": config.cache_episodes,
+          "sequence_length": config.sequence_length}
     train_ds = FrameDataset(data, episodes=train_eps, **kw) if train_eps else None
     if train_ds is None or len(train_ds) < 2:
         raise DatasetError(f"{data}: {0 if train_ds is None else len(train_ds)} training frames; batch norm needs at "
@@ -347,7 +364,7 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
     info = {"root": os.path.abspath(os.fspath(data)), "manifest_sha256": manifest_digest(data),
             "face_vertex_count": train_ds.face_vertex_count, "hand_vertex_count": train_ds.hand_vertex_count,
             "crop_size": train_ds.crop_size, "image_size": train_ds.image_size,
-            "train_episode_ids": train_ds.episode_ids, "val_episode_ids": [] if val_ds is None else val_ds.episode_ids}
+            "sequence_length": train_ds.sequence_length, "train_episode_ids": train_ds.episode_ids, "val_episode_ids": [] if val_ds is None else val_ds.episode_ids}
     prev_det = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(True)
     try:

@@ -3,7 +3,9 @@
 Writes ``OUT/metrics.json`` (totals, per episode, per frame; the metrics of ``decafsim train``) and a PNG:
 ``OUT/deformation.png`` (DefConNet: the frame with the largest true displacement, predicted vs true
 |displacement| [mm] and face contacts) or ``OUT/hand_joints.png`` (DePriNet: predicted vs true hand joints in
-the canonical face frame). See docs/learning.md. torch is imported only when the command runs.
+the canonical face frame). A DefConNet trained on frame windows (``decafsim train --sequence-length T``) is
+evaluated on the same windows: T is read from the checkpoint. See docs/learning.md. torch is imported only when
+the command runs.
 """
 
 NAME = "evaluate"
@@ -43,6 +45,7 @@ def run(args) -> int:
         shown = ("defe_mm", "defe_moved_mm", "face_f1", "hand_f1") if result["network"] == "defconnet" else (
             "mpjpe_prior_mm", "mpjpe_recon_mm", "kl")
         nums = ", ".join(f"{k} {m[k]:.4g}" if m[k] is not None else f"{k} -" for k in shown)
-        print(f"{result['network']} on {result['frames']} frames of episodes {result['episode_ids']} "
+        seq = f", windows of {result['sequence_length']} frames" if result.get("sequence_length", 1) > 1 else ""
+        print(f"{result['network']} on {result['frames']} frames of episodes {result['episode_ids']}{seq} "
               f"({result['episodes_from']}): loss {m['loss']:.4g}, {nums}; wrote {', '.join(paths.values())}")
     return 0

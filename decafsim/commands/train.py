@@ -17,6 +17,8 @@ def add_arguments(parser):
     parser.add_argument("--seed", type=int, default=0, help="seed of weights, split and shuffling (default 0)")
     parser.add_argument("--image-size", type=int, default=None,
                         help="crop side [px] fed to DefConNet (default: the stored crop size)")
+    parser.add_argument("--sequence-length", type=int, default=1, metavar="T",
+                        help="DefConNet: frames per prediction, the causal window t-T+1..t (default 1; 5 in the paper)")
     parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default 3e-4, the paper's)")
     parser.add_argument("--val-fraction", type=float, default=0.2, help="share of episodes for validation (0.2)")
     parser.add_argument("--hidden", type=int, default=None,
@@ -36,7 +38,8 @@ def run(args) -> int:
         kw["decoder_hidden" if args.network == "defconnet" else "cvae_hidden"] = args.hidden
     try:
         config = TrainConfig(network=args.network, epochs=args.epochs, batch_size=args.batch, seed=args.seed,
-                             image_size=args.image_size, lr=args.lr, val_fraction=args.val_fraction, **kw)
+                             image_size=args.image_size, lr=args.lr, val_fraction=args.val_fraction,
+                             sequence_length=args.sequence_length, **kw)
     except ValueError as exc:
         print(f"decafsim train: error: {exc}", file=sys.stderr)
         return 2
