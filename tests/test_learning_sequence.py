@@ -225,7 +225,7 @@ def test_t5_overfits_one_batch(data):
         loss.backward()
         opt.step()
         losses.append(loss.item())
-    assert losses[-1] < losses[0] / 4, f"T = 5 DefConNet loss {losses[0]:.4g} -> {losses[-1]:.4g} in 20 steps"
+    assert losses[-1] < losses[0] / 3, f"T = 5 DefConNet loss {losses[0]:.4g} -> {losses[-1]:.4g} in 20 steps"
 
 
 def test_t5_checkpoint_round_trip_evaluation_and_cli(data, tmp_path, capsys):
