@@ -386,6 +386,21 @@ def test_fit_command_with_network_checkpoints(episode, tmp_path):
     pred = cmd.defconnet_predictions(dc, root, ep, [0, 2])
     assert pred["displacement"].shape == (2, V, 3) and pred["face_contact"].shape == (2, V)
     assert ((pred["hand_contact"] > 0) & (pred["hand_contact"] < 1)).all(), "contacts are probabilities"
+    # a T = 3 checkpoint: windows of 3 frames ending at each fitted frame; frame 0's window repeats frame 0,
+    # so at frame 0 it must give what the network gives for three copies of frame 0's crops
+    dc3 = tmp_path / "defconnet3.pt"
+    net3 = DefConNet(V, Vh, hidden=8, sequence_length=3)
+    save_checkpoint(dc3, net3, TrainConfig(network="defconnet", decoder_hidden=8, image_size=32, sequence_length=3),
+                    info, epoch=0, metrics={})
+    pred3 = cmd.defconnet_predictions(dc3, root, ep, [0, 2])
+    assert pred3["displacement"].shape == (2, V, 3), pred3["displacement"].shape
+    from decafsim.learning import FrameDataset
+    it0 = FrameDataset(root, image_size=32)[0]
+    with torch.no_grad():
+        net3.eval()
+        ref = net3(it0["face_image"][None, None].repeat(1, 3, 1, 1, 1), it0["hand_image"][None, None].repeat(1, 3, 1, 1, 1))
+    err = np.abs(pred3["displacement"][0] - ref["displacement"][0].double().numpy()).max()
+    assert err < 1e-6, f"T = 3 prediction at frame 0 differs from the repeated-frame window by {err:.3e} m"
     p = argparse.ArgumentParser()
     p.add_argument("--quiet", action="store_true")
     cmd.add_arguments(p)

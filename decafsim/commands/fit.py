@@ -88,7 +88,8 @@ def defconnet_predictions(checkpoint, root, episode, frames=None) -> dict:
     ck = load_checkpoint(checkpoint, dataset=root)
     if ck.network != "defconnet":
         raise CheckpointError(f"{checkpoint}: a {ck.network} checkpoint, --defconnet needs a DefConNet")
-    ds = FrameDataset(root, episodes=[_episode_index(root, episode.id)], image_size=ck.dataset.get("image_size") or ck.config.image_size)
+    ds = FrameDataset(root, episodes=[_episode_index(root, episode.id)], image_size=ck.dataset.get("image_size") or ck.config.image_size,
+                      sequence_length=ck.model.sequence_length)  # T > 1: windows of T frames ending at each frame
     sel = range(len(ds)) if frames is None else frames
     items = [ds[int(i)] for i in sel]
     with torch.no_grad():
