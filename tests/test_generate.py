@@ -268,3 +268,13 @@ def test_simulate_equals_the_per_frame_set_hand_loop(runner):
     bad = [replace(r, capsule_radius=-r.capsule_radius) for r in refs]
     with pytest.raises(SceneError, match="capsule_radius must be > 0"):
         runner.simulate(bad)
+
+
+def test_default_batch_is_one_on_cpu_and_the_block_kernel_range_on_cuda():
+    """--batch defaults to 1 episode per solve on CPU and to CUDA_BLOCK_MIN_SCENES scenes on CUDA; an explicit value wins."""
+    from decafsim.commands.generate import default_batch
+    from decafsim.solver import CUDA_BLOCK_MIN_SCENES
+
+    got = (default_batch(None, "cpu"), default_batch(None, "cuda"), default_batch(None, "cuda:1"), default_batch(3, "cuda"))
+    assert got == (1, CUDA_BLOCK_MIN_SCENES, CUDA_BLOCK_MIN_SCENES, 3), got
+    assert CUDA_BLOCK_MIN_SCENES > 1, CUDA_BLOCK_MIN_SCENES

@@ -28,13 +28,24 @@ def add_arguments(parser):
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--workers", type=int, default=1, help="worker processes on this machine (default 1)")
     group.add_argument("--ray", default=None, metavar="ADDRESS", help="run on Ray: 'auto' or a cluster address")
-    parser.add_argument("--batch", type=int, default=1, help="episodes solved together as scenes of one model")
+    parser.add_argument("--batch", type=int, default=None,
+                        help="episodes solved together as scenes of one model (default 1 on CPU, 64 on CUDA: from 64 "
+                             "scenes on the GPU solver runs one thread block per scene)")
     parser.add_argument("--resume", action="store_true", help="finish an interrupted run in --out")
     parser.add_argument("--device", default="cpu", help="Warp device of the workers: cpu or cuda (default cpu)")
     parser.add_argument("--hand", default="right", choices=("right", "left"), help="hand side (default right)")
     parser.add_argument("--usd", action="store_true", help="also write usd/ep_XXXXXX.usda per episode")
     parser.add_argument("--no-contact-sheet", action="store_true", help="skip the per-episode preview PNG")
     parser.add_argument("--no-compress", action="store_true", help="store the npz files uncompressed (faster)")
+
+
+def default_batch(batch, device) -> int:
+    """``--batch``, or its default: 1 on CPU, 64 on CUDA (``decafsim.solver.CUDA_BLOCK_MIN_SCENES``)."""
+    if batch is not None:
+        return int(batch)
+    from decafsim.solver import CUDA_BLOCK_MIN_SCENES
+
+    return CUDA_BLOCK_MIN_SCENES if str(device).startswith("cuda") else 1
 
 
 def run(args) -> int:
@@ -46,7 +57,7 @@ def run(args) -> int:
                        substeps=args.substeps, iterations=args.iterations)
     quiet = getattr(args, "quiet", False)
     result = generate(args.out, episodes=args.episodes, seed=args.seed, config=config, workers=args.workers, ray=args.ray,
-                      resume=args.resume, device=args.device, batch_size=args.batch, hand_side=args.hand,
+                      resume=args.resume, device=args.device, batch_size=default_batch(args.batch, args.device), hand_side=args.hand,
                       progress=not quiet, contact_sheet=not args.no_contact_sheet, compress=not args.no_compress,
                       usd=args.usd)
     if not quiet:
