@@ -47,6 +47,19 @@ one head (H200, 5k-vertex head, 10 x 10: 32.9 ms per frame vs 22.0 for the colou
 from 64 scenes on the block kernel is as fast or faster (64: 37.9 vs 39.1 ms; 256: 55.9 vs 93.4)."""
 
 
+def persistent_grid(persistent, *, sm_count: int, work: int):
+    """(blocks, threads per block) of the persistent Jacobi kernel on CUDA.
+
+    ``persistent``: True (256 threads per block) or a thread count in [32, 1024]; at most one block
+    per SM (``sm_count``) so that all are resident for the grid barrier, and no more blocks than
+    ``work`` (max of elements and vertices) needs at one item per thread.
+    """
+    threads = 256 if persistent is True else int(persistent)
+    if isinstance(persistent, bool) and not persistent or not 32 <= threads <= 1024:
+        raise SolverError(f"persistent: threads per block must be True or in [32, 1024], got {persistent!r}")
+    return min(int(sm_count), -(-int(work) // threads)), threads
+
+
 class SolverXPBD:
     """XPBD solver for a :class:`decafsim.scene.Model`.
 
@@ -117,15 +130,13 @@ class SolverXPBD:
         if persistent and (method != "jacobi" or model.requires_grad):
             raise SolverError("persistent=True needs method='jacobi' and a model without requires_grad")
         self.persistent = bool(persistent)
-        threads = 256 if persistent is True else int(persistent)
-        if self.persistent and not 32 <= threads <= 1024:
-            raise SolverError(f"persistent: threads per block must be in [32, 1024], got {threads}")
         self._sync = wp.zeros(2, dtype=wp.int32, device=model.device)  # grid barrier: arrivals, timed-out flag
-        if model.device.is_cuda:
-            work = max(model.element_count, model.vertex_count, 1)
-            self._grid = (min(model.device.sm_count, -(-work // threads)), threads)  # blocks (<= 1 per SM), threads per block
-        else:
-            self._grid = (1, 1)
+        self._grid = (1, 1)  # CPU: one thread
+        if self.persistent and model.device.is_cuda:
+            self._grid = persistent_grid(persistent, sm_count=model.device.sm_count,
+                                         work=max(model.element_count, model.vertex_count, 1))
+        elif self.persistent:
+            persistent_grid(persistent, sm_count=1, work=1)  # validates the thread count on CPU too
         dev, N, M = model.device, model.vertex_count, max(model.element_count, 1)
         H = max(model.hand_count, 1)
         z = lambda n, dt=float, rg=False: wp.zeros(n, dtype=dt, device=dev, requires_grad=rg)  # noqa: E731

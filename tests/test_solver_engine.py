@@ -303,6 +303,14 @@ def test_persistent_jacobi_equals_launch_per_pass_jacobi_on_cpu():
         SolverXPBD(m, method="gauss_seidel", persistent=True)
     with pytest.raises(SolverError, match="threads per block"):
         SolverXPBD(m, method="jacobi", persistent=8)
+    # the CUDA grid: <= one block per SM, no more blocks than one item per thread needs
+    from decafsim.solver import persistent_grid
+
+    got = [persistent_grid(True, sm_count=132, work=14934), persistent_grid(512, sm_count=132, work=14934),
+           persistent_grid(True, sm_count=132, work=15_000_000), persistent_grid(128, sm_count=132, work=10)]
+    assert got == [(59, 256), (30, 512), (132, 256), (1, 128)], got
+    with pytest.raises(SolverError, match="threads per block"):
+        persistent_grid(False, sm_count=132, work=10)
 
 
 def test_simd_sequential_path_equals_coloured_launches_on_degenerate_elements():
