@@ -4,7 +4,7 @@
 its solver) and turns episode parameters (:func:`decafsim.actions.sample_episode`) into the
 frames the dataset stores (:meth:`EpisodeRunner.run_batch`):
 
-1. reference: :func:`decafsim.actions.build_reference` (head from the HeadModel with the
+1. reference: :func:`decafsim.reference.build_reference` (head from the HeadModel with the
    episode's identity and expression, rigid head motion, hand on the action's trajectory);
 2. solve (paper Sec. 4.3, Eq. 17-20): B episodes are B scenes of one Model
    (``SceneBuilder.replicate``) solved together by :class:`decafsim.solver.SolverXPBD`.
@@ -34,7 +34,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .actions import EpisodeParams, Reference, build_reference
+from .actions import EpisodeParams
+from .reference import Reference, build_reference
 from .errors import SceneError
 
 __all__ = ["SimConfig", "EpisodeRunner", "EpisodeResult", "episode_camera", "episode_light", "content_digest",
@@ -216,7 +217,7 @@ class EpisodeRunner:
 
     # ------------------------------------------------------------------ simulation
     def references(self, params_list) -> list:
-        """Kinematic references of the episodes (host NumPy, see :func:`decafsim.actions.build_reference`)."""
+        """Kinematic references of the episodes (host NumPy, see :func:`decafsim.reference.build_reference`)."""
         c = self.config
         return [build_reference(p, self.head, self.hand, frames=c.frames, fps=c.fps) for p in params_list]
 

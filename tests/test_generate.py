@@ -94,7 +94,7 @@ def test_batch_result_equals_single_episode(runner):
 def test_solve_deforms_only_under_the_hand(runner):
     """No contact -> the head stays at the reference (zero displacement); contact -> the skin yields and the
     hand's penetration of the reference (several mm) is resolved to below 1 mm."""
-    from decafsim.actions import capsule_distance
+    from decafsim.reference import capsule_distance
 
     cfg = SimConfig(frames=8, fps=30.0, resolution=32, crop_size=16, substeps=4, iterations=4)
     r = EpisodeRunner(cfg, batch_size=1, device="cpu")
