@@ -7,8 +7,9 @@ block of ``block_dim`` threads owns one scene: it walks the same colours in the 
 no vertex) with a block barrier (``__syncthreads``) after every colour and pass, so the
 result equals the CPU sequential path. One launch per frame; forward only; CUDA only. The hand
 contact runs only for vertices inside a capsule's cull sphere, as in the sequential kernel (an
-exact test; measured on an H200, evaluating every capsule for each vertex inside the hand's box
-made the per-vertex passes cost half as much as all element passes).
+exact test). On an H200, before this cull, the per-vertex passes (tracking + contact) added half
+the element passes' time (32.9 vs 21.5 ms per frame for one head); every vertex inside the hand's
+box then evaluated all capsules, which is what the cull removes (not yet re-timed on a GPU).
 """
 
 import warp as wp

@@ -20,8 +20,9 @@ order of the launch-per-pass Jacobi path, which it equals bitwise (tested). Forw
 The barrier needs every block resident at once: the solver launches at most one block per
 SM. The per-vertex pass is the one of :mod:`decafsim.kernels.xpbd_sequential` (tracking only
 where the weight is > 0; the hand contact only for vertices inside a capsule's cull sphere, an
-exact test): measured on an H200, evaluating every capsule for each vertex inside the hand's
-box cost more than all stretch and bending projections together.
+exact test). On an H200, before this cull, the per-vertex passes with tracking and contact made a
+frame 3.20 instead of 0.90 ms; every vertex inside the hand's box then evaluated all capsules,
+which is what the cull removes (not yet re-timed on a GPU).
 
 If a block waits longer than ~1 s (blocks not co-resident), it sets ``sync[1] = 1`` and
 goes on; the solver turns that flag into a SolverError instead of hanging the GPU.
