@@ -14,10 +14,9 @@ box then evaluated all capsules, which is what the cull removes (not yet re-time
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_hands, contact_mesh, hand_cull_spheres, near_hands
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, hand_cull_spheres
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
-from decafsim.kernels.xpbd_solve import element_correction
-from decafsim.kernels.xpbd_track import track_correction
+from decafsim.kernels.xpbd_solve import element_correction, vertex_correction
 
 wp.set_module_options({"enable_backward": False})
 
@@ -134,31 +133,17 @@ def solve_scene_block(
                     lam[c] = lam[c] + dl
                 block_sync()
             for i in range(v0 + lane, v1, block_dim):
-                # the per-vertex pass of vertex_correction inlined (same order: tracking,
-                # hand, mesh): Warp passes array arguments by value, so the array-heavy
-                # contact call is made only for vertices inside a hand's box
-                w = inv_mass[i]
-                if w == 0.0:
-                    continue
-                p = q[i]
-                tw = track_weight[i]
-                if tw > 0.0:
-                    p, lt = track_correction(p, w, track_target[i], tw, track_compliance[i], inv_h2, lam_track[i])
-                    lam_track[i] = lt
-                if near_hands(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count, hand_lo, hand_hi,
-                              cull_sphere):
-                    dp, dacc, sr = contact_hands(
-                        p, src[i], b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
-                        hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,
-                    )
-                    p = p + dp
-                    acc[i] = acc[i] + dacc
-                    src[i] = sr
-                if mesh != wp.uint64(0) and wp.length(p - mesh_rest[i]) > mesh_clearance[i]:
-                    p, ac, sr = contact_mesh(p, acc[i], src[i], mesh, mesh_thickness, mesh_max_dist)
-                    acc[i] = ac
-                    src[i] = sr
+                # tracking, hand (culled by the capsule spheres: exact), mesh: as the per-colour path
+                p, ac, sr, lt = vertex_correction(
+                    i, q[i], acc[i], src[i], lam_track[i],
+                    inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
+                    hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
+                    mesh_clearance, inv_h2, s, 1, cull_sphere, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
+                )
                 q[i] = p
+                acc[i] = ac
+                src[i] = sr
+                lam_track[i] = lt
             block_sync()
             if record != 0:
                 r = float(0.0)

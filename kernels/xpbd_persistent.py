@@ -18,10 +18,9 @@ On CPU the kernel runs with one thread (``threads == 1``, the barrier is a no-op
 order of the launch-per-pass Jacobi path, which it equals bitwise (tested). Forward only.
 
 The barrier needs every block resident at once: the solver launches at most one block per
-SM. The per-vertex pass is the one of :mod:`decafsim.kernels.xpbd_sequential` (tracking only
-where the weight is > 0; the hand contact only for vertices inside a capsule's cull sphere, an
-exact test). On an H200, before this cull, the per-vertex passes with tracking and contact made a
-frame 3.20 instead of 0.90 ms; every vertex inside the hand's box then evaluated all capsules,
+SM. The per-vertex pass is :func:`~decafsim.kernels.xpbd_solve.vertex_correction` with the hand
+contact only for vertices inside a capsule's cull sphere (an exact test). On an H200, before
+this cull, the per-vertex passes with tracking and contact made a frame 3.20 instead of 0.90 ms; every vertex inside the hand's box then evaluated all capsules,
 which is what the cull removes (not yet re-timed on a GPU).
 
 If a block waits longer than ~1 s (blocks not co-resident), it sets ``sync[1] = 1`` and
@@ -30,10 +29,9 @@ goes on; the solver turns that flag into a SolverError instead of hanging the GP
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_hands, contact_mesh, hand_cull_spheres, near_hands
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, hand_cull_spheres
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
-from decafsim.kernels.xpbd_solve import element_correction
-from decafsim.kernels.xpbd_track import track_correction
+from decafsim.kernels.xpbd_solve import element_correction, vertex_correction
 
 wp.set_module_options({"enable_backward": False})
 
@@ -169,30 +167,19 @@ def solve_frame_jacobi(
             arrivals += blocks
             grid_barrier(sync, arrivals)
             for i in range(tid, vertex_count, threads):
-                # vertex_correction (tracking, hand, mesh) with the exact culls of the sequential kernel
-                p = q[i] + delta[i] * inv_count[i]
+                # tracking, hand (culled by the capsule spheres: exact), mesh: as the launch-per-pass Jacobi
+                p0 = q[i] + delta[i] * inv_count[i]
                 delta[i] = wp.vec3(0.0, 0.0, 0.0)
-                w = inv_mass[i]
-                if w > 0.0:
-                    tw = track_weight[i]
-                    if tw > 0.0:
-                        p, lt = track_correction(p, w, track_target[i], tw, track_compliance[i], inv_h2, lam_track[i])
-                        lam_track[i] = lt
-                    b = vertex_scene[i]
-                    if near_hands(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count, hand_lo, hand_hi,
-                                  cull_sphere):
-                        dp, dacc, sr = contact_hands(
-                            p, src[i], b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
-                            hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,
-                        )
-                        p = p + dp
-                        acc[i] = acc[i] + dacc
-                        src[i] = sr
-                    if mesh != wp.uint64(0) and wp.length(p - mesh_rest[i]) > mesh_clearance[i]:
-                        p, ac, sr = contact_mesh(p, acc[i], src[i], mesh, mesh_thickness, mesh_max_dist)
-                        acc[i] = ac
-                        src[i] = sr
+                p, ac, sr, lt = vertex_correction(
+                    i, p0, acc[i], src[i], lam_track[i],
+                    inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
+                    hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
+                    mesh_clearance, inv_h2, s, 1, cull_sphere, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
+                )
                 q[i] = p
+                acc[i] = ac
+                src[i] = sr
+                lam_track[i] = lt
             if it < iterations - 1 or record != 0:
                 arrivals += blocks
                 grid_barrier(sync, arrivals)
