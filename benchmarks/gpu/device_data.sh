@@ -1,9 +1,10 @@
-# Call 5 (machine still warm): labelled frames/s (1 and 12 worker processes on one GPU), volumetric head.
+# Call 5 (machine still warm): labelled frames/s, 1 worker (with the per-stage split) and WORKERS worker
+# processes sharing the GPU, BATCH episodes per solve (the block kernel's throughput grows to ~256 scenes).
 T0=$(date +%s); source /root/w/gpu/device_env.sh
-timeout 120 python3 benchmarks/bench_generate.py --device cuda --workers 1 --batch 64 --episodes 64 --frames 30 \
+B=${BATCH:-128}; W=${WORKERS:-12}
+timeout 150 python3 benchmarks/bench_generate.py --device cuda --workers 1 --batch $B --episodes $B --frames 30 \
   --solver 10x10 --stages --no-compress --json $OUT/bench_generate_gpu_w1.json 2>&1 | grep -v Warning | tail -6
-timeout 150 python3 benchmarks/bench_generate.py --device cuda --workers ${WORKERS:-12} --batch 64 --episodes ${EPISODES:-768} \
-  --frames 30 --solver 10x10 --no-compress --json $OUT/bench_generate_gpu_wN.json 2>&1 | grep -v Warning | tail -6
-timeout $(( 420 - ($(date +%s) - T0) )) python3 benchmarks/bench_volumetric.py --mesh /root/w/gpu/vol_head.npz --device cuda \
-  --json $OUT/bench_volumetric_gpu.json 2>&1 | grep -v Warning | tail -20
+timeout $(( 400 - ($(date +%s) - T0) )) python3 benchmarks/bench_generate.py --device cuda --workers $W --batch $B \
+  --episodes ${EPISODES:-$(( W * B ))} --frames 30 --solver 10x10 --no-compress \
+  --json $OUT/bench_generate_gpu_w$W.json 2>&1 | grep -v Warning | tail -6
 echo "rc $? after $(( $(date +%s) - T0 )) s"

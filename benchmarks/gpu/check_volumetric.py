@@ -1,0 +1,142 @@
+"""SolverVolumetric on CUDA vs CPU: paths, materials, batching, capture, determinism, Tape gradients.
+
+Run on the GPU machine from the repository root (benchmarks/gpu/README.md); writes
+``$OUT/check_volumetric_gpu.json``. Scene: a 40 x 30 x 12 mm tissue block of 864 tets on a
+rigid base, a sphere (capsule with a = b) pressed 3 mm into its top over 6 frames. Per path
+(Gauss-Seidel colour launches, Jacobi) and material the largest |q_cuda - q_cpu| [m] (CPU:
+the colour launches, the order CUDA runs) and whether two CUDA runs are bitwise equal; a
+3-scene batch on CUDA vs each scene alone; a captured frame vs eager; the Tape gradients
+d loss / d E (per tet) and d loss / d capsule translation, CUDA vs CPU. Timings belong to
+bench_volumetric.py. ``CHECK_DEVICE=cpu`` runs the script's logic here.
+"""
+
+import json
+import os
+import time
+
+import numpy as np
+import warp as wp
+
+wp.config.log_level = wp.LOG_WARNING
+
+from decafsim.volumetric import SolverVolumetric, VolumetricBuilder, VolumetricHead  # noqa: E402
+
+OUT = os.environ.get("OUT", "/tmp")
+GPU = os.environ.get("CHECK_DEVICE", "cuda:0")
+RADIUS = 0.005  # sphere radius [m]
+DT = 0.02
+
+
+def block(nx=8, ny=6, nz=3, size=(0.04, 0.03, 0.012)):
+    """Structured tet block on z = 0 (6 tets per cell); returns nodes [m], tets, base mask, top-node indices."""
+    xs, ys, zs = (np.linspace(0, s, n + 1) for s, n in zip(size, (nx, ny, nz)))
+    idx = lambda i, j, k: (i * (ny + 1) + j) * (nz + 1) + k  # noqa: E731
+    P = np.array([[x, y, z] for x in xs for y in ys for z in zs])
+    T = []
+    corners = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)]
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                c = [idx(i + a, j + b, k + d) for a, b, d in corners]
+                for a, b in [(1, 2), (2, 3), (3, 7), (7, 4), (4, 5), (5, 1)]:
+                    T.append([c[0], c[a], c[b], c[6]])
+    return P, np.array(T), P[:, 2] < 1e-9, np.flatnonzero(np.isclose(P[:, 2], size[2]))
+
+
+P, T, BASE, TOP = block()
+HEAD = VolumetricHead.from_tets(P, T, kinematic=BASE, skin_V=P[TOP], skin_F=np.zeros((0, 3), np.int64),
+                                youngs_modulus=(4e3, 12e3), tet_stiffness=np.random.default_rng(3).random(len(T)))
+CENTRES = np.array([[0.02, 0.015, 0.012 + RADIUS], [0.012, 0.01, 0.012 + RADIUS], [0.028, 0.02, 0.012 + RADIUS]])
+W = np.random.default_rng(4).normal(size=(len(TOP), 3)).astype(np.float32)
+
+
+def sphere_at(centres, f, frames, shift=np.zeros(3)):
+    d = 0.003 * min(1.0, (f + 1) / frames)
+    a = (np.asarray(centres) + shift - [0.0, 0.0, d]).astype(np.float32)
+    return a, a, np.full((len(a), 2), RADIUS, np.float32)
+
+
+def press(device, centres, *, method="gauss_seidel", material="corotated", frames=6, capture=False):
+    """Final node positions [B * N, 3] and skin positions [B, S, 3] after the press."""
+    b = VolumetricBuilder(gravity=(0.0, 0.0, -9.81))
+    b.add_head(HEAD)
+    b.add_hand(1, smooth=1e-4)
+    if len(centres) > 1:
+        b.replicate(len(centres))
+    m = b.finalize(device)
+    sa, sb, c = m.state(), m.state(), m.control()
+    solver = SolverVolumetric(m, substeps=5, iterations=5, method=method, material=material, damping=5.0,
+                              cpu_sequential=False)
+    for f in range(frames):
+        c.set_hand(*sphere_at(centres, f, frames))
+        if capture and f == frames - 1:
+            with wp.ScopedCapture(device=device) as cap:
+                solver.step(sa, sb, c, DT)
+            sb.q.zero_()
+            wp.capture_launch(cap.graph)
+        else:
+            solver.step(sa, sb, c, DT)
+        sa, sb = sb, sa
+    wp.synchronize_device(device)
+    return sa.q.numpy().copy(), m.skin_positions(sa).reshape(len(centres), -1, 3)
+
+
+def taped(device, material="corotated", frames=3):
+    """Loss sum(W . skin) after a taped rollout, d loss / d E [per tet] and d loss / d translation [3]."""
+    b = VolumetricBuilder(gravity=(0.0, 0.0, -9.81))
+    b.add_head(HEAD)
+    b.add_hand(1, friction_static=0.0, friction_kinetic=0.0, smooth=1e-3)
+    m = b.finalize(device, requires_grad=True)
+    controls = [m.control() for _ in range(frames)]
+    for k, c in enumerate(controls):
+        c.set_hand(*sphere_at(CENTRES[:1], k - 1, frames), teleport=True)
+        c.set_hand(*sphere_at(CENTRES[:1], k, frames))
+    solver = SolverVolumetric(m, substeps=4, iterations=4, material=material, tape_frames=frames)
+    states = [m.state() for _ in range(frames + 1)]
+    skin = wp.zeros(m.skin_count, dtype=wp.vec3, device=device, requires_grad=True)
+    tape = wp.Tape()
+    with tape:
+        for k in range(frames):
+            solver.step(states[k], states[k + 1], controls[k], DT)
+        m.skin_positions(states[frames], out=skin)
+    tape.backward(grads={skin: wp.array(W, dtype=wp.vec3, device=device)})
+    translation = sum(a.grad.numpy() for c in controls for a in (c.capsule_a0, c.capsule_b0, c.capsule_a1, c.capsule_b1))
+    return float(np.sum(skin.numpy() * W)), m.youngs_modulus_grad()[0], translation.sum(axis=0)
+
+
+def rel(a, b):
+    return float(np.abs(np.asarray(a) - np.asarray(b)).max() / max(np.abs(np.asarray(b)).max(), 1e-30))
+
+
+def main():
+    t0 = time.perf_counter()
+    wp.init()
+    R = {"device": wp.get_device(GPU).name, "tets": int(len(T)), "nodes": int(len(P)), "paths": {}}
+    for method in ("gauss_seidel", "jacobi"):
+        for material in ("corotated", "neohookean"):
+            cpu, skin_cpu = press("cpu", CENTRES[:1], method=method, material=material)
+            gpu, skin_gpu = press(GPU, CENTRES[:1], method=method, material=material)
+            again, _ = press(GPU, CENTRES[:1], method=method, material=material)
+            phi = np.linalg.norm(skin_gpu[0] - sphere_at(CENTRES[:1], 5, 6)[0][0], axis=1) - RADIUS
+            R["paths"][f"{method}/{material}"] = {
+                "max_abs_diff_m": float(np.abs(gpu - cpu).max()), "bitwise_deterministic": bool(np.array_equal(gpu, again)),
+                "max_displacement_m": float(np.abs(skin_gpu[0] - P[TOP]).max()), "min_sphere_distance_m": float(phi.min())}
+            print(method, material, R["paths"][f"{method}/{material}"], flush=True)
+    _, batch = press(GPU, CENTRES)
+    R["batch_vs_alone_m"] = max(float(np.abs(batch[k] - press(GPU, CENTRES[k:k + 1])[1][0]).max()) for k in range(3))
+    eager, _ = press(GPU, CENTRES[:1])
+    captured, _ = press(GPU, CENTRES[:1], capture=True)
+    R["capture_vs_eager_m"] = float(np.abs(captured - eager).max())
+    print("batch", R["batch_vs_alone_m"], "capture", R["capture_vs_eager_m"], flush=True)
+    lc, ec, tc = taped("cpu")
+    lg, eg, tg = taped(GPU)
+    R["grad"] = {"loss_cpu": lc, "loss_gpu": lg, "dE_rel_diff": rel(eg, ec), "dtranslation_rel_diff": rel(tg, tc),
+                 "dtranslation_cpu": tc.tolist(), "dtranslation_gpu": tg.tolist(), "dE_norm_cpu": float(np.linalg.norm(ec))}
+    print("grad", R["grad"], flush=True)
+    R["seconds"] = round(time.perf_counter() - t0, 1)
+    with open(os.path.join(OUT, "check_volumetric_gpu.json"), "w") as f:
+        json.dump(R, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
