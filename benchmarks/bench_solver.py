@@ -208,7 +208,8 @@ def parse_method(spec):
 
     "gauss_seidel" is the solver's default (on CUDA the block kernel from
     ``decafsim.solver.CUDA_BLOCK_MIN_SCENES`` scenes on, else a launch per colour); "colours" is Gauss-Seidel with
-    one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene;
+    one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene ("blockNrM": at most
+    M registers per thread);
     "jacobi_persistent" Jacobi in one launch per frame with grid barriers.
     """
     if spec == "colours":
@@ -219,10 +220,14 @@ def parse_method(spec):
         except ValueError:
             raise SystemExit(f"--method {spec!r}: jacobi_persistentN needs a thread count, e.g. jacobi_persistent512") from None
     if spec.startswith("block"):
+        threads, _, registers = spec[5:].partition("r")
         try:
-            return dict(method="gauss_seidel", block_dim=int(spec[5:]))
+            kw = dict(method="gauss_seidel", block_dim=int(threads))
+            if registers:
+                kw["block_registers"] = int(registers)
+            return kw
         except ValueError:
-            raise SystemExit(f"--method {spec!r}: blockN needs a thread count, e.g. block256") from None
+            raise SystemExit(f"--method {spec!r}: blockN[rM] needs a thread count, e.g. block256 or block128r64") from None
     if spec not in ("gauss_seidel", "jacobi"):
         raise SystemExit(f"--method {spec!r}: expected gauss_seidel, jacobi, jacobi_persistent, colours or blockN")
     return dict(method=spec, block_dim=None)
@@ -246,6 +251,7 @@ class DecafCase:
         self.solver_kw = parse_method(method)
         if self.device.is_cpu and "block_dim" in self.solver_kw:  # the CPU runs its sequential kernel (the block kernel's reference)
             self.solver_kw["block_dim"] = None
+            self.solver_kw.pop("block_registers", None)
         self.variant = variant
         full = variant == "full"
         t0 = time.perf_counter()
@@ -489,7 +495,9 @@ def _gs_kind(case):
         return "_persistent" if s._grid[1] == 256 or not case.device.is_cuda else f"_persistent{s._grid[1]}"
     if s.method != "gauss_seidel" or not case.device.is_cuda:
         return ""
-    return f"_block{s.block_dim}" if s.block_dim else "_colours"
+    if not s.block_dim:
+        return "_colours"
+    return f"_block{s.block_dim}" + (f"r{s.block_registers}" if s.block_registers else "")
 
 
 def _median(x):
@@ -513,7 +521,8 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         "variant": case.variant, "constraints": "stretch+bending+collision+tracking" if full else "stretch+bending",
         "mesh": inputs["name"], "hand": inputs["hand"] if full else "none (seeded random initial velocity)",
         "device": str(dev), "device_name": dev.name, "host": platform.node(),
-        "warp_version": wp.__version__, "method": case.solver.method, "block_dim": case.solver.block_dim, "persistent": case.solver.persistent,
+        "warp_version": wp.__version__, "method": case.solver.method, "block_dim": case.solver.block_dim,
+        "block_registers": case.solver.block_registers, "persistent": case.solver.persistent,
         "decafsim_commit": _commit(),
         "scenes": B, "vertices": V1, "edges": E1, "bends": B1, "colours": m.colour_count,
         "capsules": m.scene_capsule_count, "substeps": S, "iterations": I, "fps": 1.0 / case.dt,

@@ -85,6 +85,10 @@ class SolverXPBD:
             result as the CPU sequential kernel), e.g. 256; 0 the per-colour launches; None
             (default) is :data:`CUDA_BLOCK_DIM` for models of at least :data:`CUDA_BLOCK_MIN_SCENES`
             scenes, else 0. On CPU only 0 and 1 are valid (1: tests).
+        block_registers: with the block kernel, at most this many registers per thread (CUDA
+            ``__maxnreg__``, 32 to 255; None: the compiler's 119). Fewer registers fit more
+            scenes per SM (at 256 threads: 2 uncapped, 4 at 64) at the cost of spills; the same
+            result. For large batches; benchmarks/README.md gives the measured effect.
         persistent: Jacobi, not differentiable: one launch per frame (kernels/xpbd_persistent.py):
             on CUDA at most one block per SM (True: 256 threads per block, or that many threads)
             meets at grid barriers between dependent passes, instead of ~2 launches per
@@ -104,7 +108,7 @@ class SolverXPBD:
 
     def __init__(self, model, *, substeps=10, iterations=10, method="gauss_seidel", damping=0.0,
                  record_residual=False, jacobi_averaging=True, check_finite=True, tape_frames=1,
-                 cpu_sequential=True, block_dim=None, persistent=False):
+                 cpu_sequential=True, block_dim=None, persistent=False, block_registers=None):
         if method not in _METHODS:
             raise SolverError(f"method must be one of {_METHODS}, got {method!r}")
         if int(substeps) < 1 or int(iterations) < 1:
@@ -127,6 +131,10 @@ class SolverXPBD:
         if model.device.is_cpu and block_dim not in (0, 1):
             raise SolverError(f"block_dim must be 0 or 1 on CPU (one thread per block), got {block_dim}")
         self.block_dim = int(block_dim) if fast_gs else 0
+        if block_registers is not None and not (self.block_dim and 32 <= int(block_registers) <= 255):
+            raise SolverError(f"block_registers needs the block kernel (block_dim > 0, Gauss-Seidel) and a count in "
+                              f"[32, 255], got {block_registers!r} with block_dim {self.block_dim}")
+        self.block_registers = None if block_registers is None else int(block_registers)
         if persistent and (method != "jacobi" or model.requires_grad):
             raise SolverError("persistent=True needs method='jacobi' and a model without requires_grad")
         self.persistent = bool(persistent)
@@ -321,7 +329,8 @@ class SolverXPBD:
             mm = self._vertex_model(inv_h2, 1.0)
             bd = self.block_dim
             if bd:
-                kernel, dim, extra, scratch = kb.solve_scene_block, m.scene_count * bd, [bd], [self._cull_sphere]
+                kernel = kb.solve_scene_block if self.block_registers is None else kb.solve_scene_block_capped(self.block_registers)
+                dim, extra, scratch = m.scene_count * bd, [bd], [self._cull_sphere]
             else:
                 kernel, dim, extra = ks.solve_scene_sequential, m.scene_count, []
                 scratch = [self._cull_sphere, self._qw, self._elem_k]

@@ -27,8 +27,7 @@ def block_sync():
     ...
 
 
-@wp.kernel
-def solve_scene_block(
+def _solve_scene_block(
     # Model:
     block_dim: int,
     substeps: int,
@@ -169,3 +168,22 @@ def solve_scene_block(
             qd[i] = (p - x) * (damping_factor / h)
             if ac > 0.0:
                 contact[i] = 1.0
+
+
+solve_scene_block = wp.kernel(_solve_scene_block, name="solve_scene_block")
+_CAPPED = {}
+
+
+def solve_scene_block_capped(max_registers: int):
+    """:data:`solve_scene_block` compiled with at most ``max_registers`` registers per thread.
+
+    CUDA ``__maxnreg__``: the compiler spills what does not fit (to L1-cached local memory),
+    and more blocks (scenes) are resident per SM: uncapped the kernel takes 119 registers, so 2
+    blocks of 256 threads fit an SM's 65,536; at 64, 4 blocks (benchmarks/gpu/kernel_registers.py).
+    Same code, same result; each cap is its own small module, compiled when first used.
+    """
+    n = int(max_registers)
+    if n not in _CAPPED:
+        _CAPPED[n] = wp.kernel(_solve_scene_block, name=f"solve_scene_block_r{n}", cuda_max_registers=n,
+                               module="unique", enable_backward=False)
+    return _CAPPED[n]

@@ -284,6 +284,20 @@ def test_block_kernel_equals_sequential_on_cpu():
         SolverXPBD(m, block_dim=64)
 
 
+def test_register_capped_block_kernel_is_the_same_kernel():
+    """block_registers compiles the block kernel with __maxnreg__ (CUDA only): the same code, so on CPU
+    it equals the sequential path bitwise; it needs the block kernel and a count in [32, 255]."""
+    m, _ = press_model(scenes=2)
+    a, _ = rollout(m, SolverXPBD(m, substeps=4, iterations=4), 3, scene_offsets=[0.0, 0.003])
+    solver = SolverXPBD(m, substeps=4, iterations=4, block_dim=1, block_registers=64)
+    b, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
+    assert np.array_equal(a.q.numpy(), b.q.numpy()), f"differ by {np.abs(a.q.numpy() - b.q.numpy()).max():.3e} m"
+    for kw in (dict(block_registers=64), dict(block_dim=1, block_registers=16), dict(block_dim=1, block_registers=300),
+               dict(block_dim=1, block_registers=64, method="jacobi")):
+        with pytest.raises(SolverError, match="block_registers"):
+            SolverXPBD(m, **kw)
+
+
 def test_persistent_jacobi_equals_launch_per_pass_jacobi_on_cpu():
     """The one-launch-per-frame Jacobi kernel (grid barriers on CUDA), run on CPU with one thread,
     equals the launch-per-pass Jacobi path bitwise: positions, velocities, contacts, residuals."""
