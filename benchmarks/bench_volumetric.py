@@ -5,7 +5,8 @@ finger pressing the left cheek in a cycle of frames; 50 fps, 10 substeps x 10 it
 Peers in the same process, same machine, interleaved: decafsim's surface SolverXPBD on the
 skin mesh, and Newton 1.8's SolverXPBD on the *same tet mesh* (add_soft_mesh, same Lame
 parameters per tet, same masses, kinematic nodes with mass 0, no hand: Newton has no capsule
-SDF) captured as one graph per frame as Newton's examples do.
+SDF) captured as one graph per frame as Newton's examples do. On CUDA decafsim's two solvers
+replay captured graphs too (one per state parity; the hand's per-frame update stays a host copy).
 
     python benchmarks/bench_volumetric.py --export .device/bench/vol_head.npz     # needs pytetwild etc.
     python benchmarks/bench_volumetric.py --mesh .device/bench/vol_head.npz --device cuda \\
@@ -65,6 +66,19 @@ def _time_frames(step, frames, device):
     return (time.perf_counter() - t0) * 1e3 / frames
 
 
+def _graphed(step, states, control_update, device):
+    """A frame function ``f -> None``: ``control_update(f)`` then the solver's frame ``states[f % 2] ->
+    states[(f + 1) % 2]``; on CUDA the solver's launches replay from one captured graph per parity."""
+    if not wp.get_device(device).is_cuda:
+        return lambda f: (control_update(f), step(states[f % 2], states[(f + 1) % 2]))
+    graphs = []
+    for parity in (0, 1):
+        with wp.ScopedCapture(device=device) as cap:
+            step(states[parity], states[1 - parity])
+        graphs.append(cap.graph)
+    return lambda f: (control_update(f), wp.capture_launch(graphs[f % 2]))
+
+
 def run(mesh, *, device, frames, substeps, iterations, material, newton_peer=True):
     from decafsim.scene import SceneBuilder
     from decafsim.solver import SolverXPBD
@@ -91,13 +105,15 @@ def run(mesh, *, device, frames, substeps, iterations, material, newton_peer=Tru
     ctl = m.control()
     solver = SolverVolumetric(m, substeps=substeps, iterations=iterations, material=material, check_finite=False)
 
-    def vstep(f):
+    def vhand(f):
         k = f % CYCLE
         ctl.set_hand(ca[k], cb[k], cr[k])
-        solver.step(st[f % 2], st[(f + 1) % 2], ctl, dt)
 
-    vstep(0)  # compile
+    vhand(0)
+    solver.step(st[0], st[1], ctl, dt)  # compile
+    vstep = _graphed(lambda a, b: solver.step(a, b, ctl, dt), st, vhand, dev)
     rec["volumetric_ms_per_frame"] = _time_frames(vstep, frames, dev)
+    rec["graph_replay"] = bool(dev.is_cuda)
     rec["volumetric_colours"] = m.colour_count
 
     sb = SceneBuilder()
@@ -109,12 +125,13 @@ def run(mesh, *, device, frames, substeps, iterations, material, newton_peer=Tru
     sc = sm.control()
     ssolver = SolverXPBD(sm, substeps=substeps, iterations=iterations, check_finite=False)
 
-    def sstep(f):
+    def shand(f):
         k = f % CYCLE
         sc.set_hand(ca[k], cb[k], cr[k])
-        ssolver.step(ss[f % 2], ss[(f + 1) % 2], sc, dt)
 
-    sstep(0)
+    shand(0)
+    ssolver.step(ss[0], ss[1], sc, dt)  # compile
+    sstep = _graphed(lambda a, b: ssolver.step(a, b, sc, dt), ss, shand, dev)
     rec["surface_ms_per_frame"] = _time_frames(sstep, frames, dev)
     rec["surface_vertices"] = int(len(z["skin_V"]))
 
