@@ -308,11 +308,15 @@ class EpisodeRunner:
         return e
 
     def run_batch(self, params_list) -> list:
-        """Reference, solve, labels and images of up to ``batch_size`` episodes -> [EpisodeResult]."""
-        out = []
+        """Reference, solve, labels and images of the episodes ``params_list`` -> [EpisodeResult]."""
+        return list(self.iter_batch(params_list))
+
+    def iter_batch(self, params_list):
+        """:meth:`run_batch` as a generator: each episode's result as soon as it is labelled (solved
+        ``batch_size`` at a time), so a caller can write and drop it before the next is labelled."""
         for start in range(0, len(params_list), self.batch_size):
             chunk = list(params_list[start:start + self.batch_size])
             refs = self.references(chunk)
             deformed = self.simulate(refs)
-            out.extend(self.label(p, r, d) for p, r, d in zip(chunk, refs, deformed))
-        return out
+            for p, r, d in zip(chunk, refs, deformed):
+                yield self.label(p, r, d)

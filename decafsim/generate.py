@@ -1,15 +1,18 @@
 """Synthetic dataset generation at scale: per-episode seeds, worker processes or Ray, resume.
 
 ``generate(out, episodes=N, seed=S, ...)`` writes episodes ``0 .. N-1`` of the run seeded
-``S`` into a dataset folder (docs/dataset.md) through one :class:`decafsim.dataset.EpisodeWriter`
-in this process; the episodes themselves are computed by :class:`decafsim.episode.EpisodeRunner`
-in this process (``workers=1``), in ``workers`` spawned processes, or as Ray tasks
-(``ray="auto"`` or a cluster address). Episode ``i`` depends only on ``(S, i)`` and the
+``S`` into a dataset folder (docs/dataset.md) that one :class:`decafsim.dataset.EpisodeWriter`
+in this process owns (lock, manifest); the episodes themselves are computed by
+:class:`decafsim.episode.EpisodeRunner` in this process (``workers=1``), in ``workers`` spawned
+processes, which write their episode folders themselves
+(:func:`decafsim.dataset.writer.write_episode_folder`) and return only the manifest entries, or
+as Ray tasks (``ray="auto"`` or a cluster address), which return the arrays to this process
+(a cluster need not share a file system). Episode ``i`` depends only on ``(S, i)`` and the
 :class:`~decafsim.episode.SimConfig` (:func:`decafsim.actions.episode_seed`), so the dataset
 is the same whatever the worker count, batch size or order of completion.
 
-Resume: the writer publishes an episode with one atomic rename and then updates the
-manifest; an interrupted run (Ctrl-C, kill -9) leaves only complete episodes plus a
+Resume: an episode is published with one atomic rename; the manifest is rewritten after each
+batch of episodes; an interrupted run (Ctrl-C, kill -9) leaves only complete episodes plus a
 ``.partial`` folder that the next writer deletes. ``resume=True`` skips the complete episodes
 and computes the rest; the generator parameters must match the stored ones.
 
@@ -87,8 +90,23 @@ def run_episodes(seed: int, ids, config: SimConfig, batch_size: int, device, han
     return runner.run_batch([sample_episode(seed, i, hand_side=hand_side) for i in ids])
 
 
-def _pool_task(job):
-    return run_episodes(*job)
+def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str, *,
+                   compress: bool = True, contact_sheet: bool = True) -> list:
+    """Compute the episodes ``ids`` and write each as a complete folder of the dataset ``out`` as soon as
+    it is labelled (worker side; the driver's EpisodeWriter owns the folder) -> their manifest entries."""
+    from .dataset import format as fmt
+    from .dataset.writer import write_episode_folder
+
+    runner = _runner(config, batch_size, device, hand_side)
+    episodes_dir = os.path.join(os.fspath(out), fmt.EPISODES_DIR)
+    return [write_episode_folder(episodes_dir, r.index, labels=r.labels, images=r.images, meta=r.meta, compress=compress,
+                                 contact_sheet=contact_sheet)
+            for r in runner.iter_batch([sample_episode(seed, i, hand_side=hand_side) for i in ids])]
+
+
+def _pool_task(args):
+    job, out, options = args
+    return write_episodes(out, *job, **options)
 
 
 # ---------------------------------------------------------------------------------- driver
@@ -151,17 +169,21 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
         jobs = [(int(seed), ids, config, int(batch_size), device, hand_side) for ids in batches(todo, batch_size)]
         bar = _progress(len(todo) * config.frames, progress and bool(todo))
 
-        def publish(results):
+        def published(ids):
             nonlocal written, frames
-            for r in results:
-                if writer.has_episode(r.index):
-                    continue
-                writer.write_episode(r.index, labels=r.labels, images=r.images, meta=r.meta)
+            for i in ids:
                 if usd:
-                    export_episode_usd(out, r.index, os.path.join(out, "usd", f"{fmt.episode_folder(r.index)}.usda"))
+                    export_episode_usd(out, i, os.path.join(out, "usd", f"{fmt.episode_folder(i)}.usda"))
                 written += 1
                 frames += config.frames
                 bar.update(config.frames)
+
+        def publish(results):  # arrays computed here or returned by Ray tasks
+            for r in results:
+                if not writer.has_episode(r.index):
+                    writer.write_episode(r.index, labels=r.labels, images=r.images, meta=r.meta, manifest=False)
+                    published([r.index])
+            writer.flush()
 
         try:
             if not jobs:
@@ -170,12 +192,14 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
                 _run_ray(jobs, ray, publish)
             elif int(workers) == 1:
                 for job in jobs:
-                    publish(run_episodes(*job))
-            else:
+                    publish(_runner(*job[2:]).iter_batch([sample_episode(seed, i, hand_side=hand_side) for i in job[1]]))
+            else:  # the workers write their episode folders; this process registers them
                 ctx = mp.get_context("spawn")
+                options = {"compress": compress, "contact_sheet": contact_sheet}
                 with ctx.Pool(processes=min(int(workers), len(jobs))) as pool:
-                    for results in pool.imap_unordered(_pool_task, jobs):
-                        publish(results)
+                    for entries in pool.imap_unordered(_pool_task, [(job, out, options) for job in jobs]):
+                        writer.add_episodes(entries)
+                        published([e["id"] for e in entries])
         finally:
             bar.close()
     finally:

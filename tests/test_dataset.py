@@ -276,3 +276,27 @@ def test_rendered_episode_end_to_end(tmp_path, device):
             assert np.array_equal(got[k], v, equal_nan=np.asarray(v).dtype.kind == "f"), f"frame {t} '{k}' differs"
     contact = episode.labels["head_contact"].sum(axis=1)
     assert contact[0] == 0 and contact[-1] > 0, f"head contact counts per frame {contact.tolist()}: the hand approaches"
+
+
+def test_worker_written_folders_and_deferred_manifest(tmp_path):
+    """Workers write complete folders (write_episode_folder) and the writer registers their entries;
+    manifest=False defers the manifest to flush()/close(); conflicts are errors."""
+    from decafsim.dataset.writer import write_episode_folder
+
+    with EpisodeWriter(tmp_path, generator_params={"seed": 7}, contact_sheet=False) as w:
+        entries = [write_episode_folder(w.episodes_dir, i, labels=make_episode(3, seed=i)[0], images=make_episode(3, seed=i)[1],
+                                        meta={"seed": i}, contact_sheet=False) for i in (4, 2)]
+        assert [e["id"] for e in entries] == [4, 2] and all(e["frames"] == 3 for e in entries), f"{entries}"
+        w.add_episodes(entries)
+        assert dataset.open(tmp_path).episode_ids == [2, 4], "add_episodes should rewrite the manifest"
+        with pytest.raises(DatasetError, match="registered twice"):
+            w.add_episodes(entries[:1])
+        with pytest.raises(DatasetError, match="already a complete episode"):
+            write_episode_folder(w.episodes_dir, 2, labels=make_episode(3)[0], images=make_episode(3)[1], contact_sheet=False)
+        with pytest.raises(DatasetError, match="missing"):
+            w.add_episodes([dict(entries[0], id=9, folder="episodes/ep_000009")])
+        labels, images = make_episode(3, seed=5)
+        w.write_episode(5, labels=labels, images=images, manifest=False)
+        assert dataset.open(tmp_path).episode_ids == [2, 4], "manifest=False must not rewrite the manifest yet"
+    assert dataset.open(tmp_path).episode_ids == [2, 4, 5], "close() should write the deferred manifest"
+    assert check_dataset(tmp_path) == [], f"{check_dataset(tmp_path)}"

@@ -7,7 +7,9 @@ existing folder resumes it: complete episodes are kept (and registered if a cras
 between the rename and the manifest update), stray ``.partial`` folders are deleted.
 
 One writer per folder at a time (an advisory ``flock`` on ``DIR/.writer.lock`` enforces it on
-POSIX); parallel workers hand their arrays to one writer or write separate folders.
+POSIX). Parallel workers either hand their arrays to that writer or write complete episode folders
+themselves with :func:`write_episode_folder` (the same temporary name + rename) and hand the
+writer only the manifest entries it returns (:meth:`EpisodeWriter.add_episodes`).
 """
 
 import builtins
@@ -23,7 +25,7 @@ from .. import __version__
 from ..errors import DatasetError
 from . import format as fmt
 
-__all__ = ["EpisodeWriter", "EpisodeBuilder", "sha256_file"]
+__all__ = ["EpisodeWriter", "EpisodeBuilder", "sha256_file", "write_episode_folder"]
 
 
 def sha256_file(path, *, chunk: int = 1 << 20) -> str:
@@ -79,6 +81,83 @@ def _savez(path, arrays, compress):
         os.fsync(f.fileno())
 
 
+def _cast(name, value, table=None):
+    spec = (table or {**fmt.FRAME_LABELS, **fmt.STATIC_LABELS, **fmt.OPTIONAL_STATIC_LABELS}).get(name)
+    if spec is None and fmt.PARAM_PATTERN.match(name):
+        spec = fmt.PARAM_SPEC
+    arr = np.asarray(value)
+    return arr.astype(spec[0], copy=False) if spec is not None else arr
+
+
+def _folder_entry(eid, path):
+    """The manifest entry of a complete episode folder: its files' sha256 and sizes, its frame count."""
+    files = {}
+    for name in sorted(os.listdir(path)):
+        full = os.path.join(path, name)
+        if os.path.isfile(full):
+            files[name] = {"sha256": sha256_file(full), "bytes": os.path.getsize(full)}
+    try:
+        with builtins.open(os.path.join(path, fmt.META_FILE)) as f:
+            frames = int(json.load(f)["frames"])
+    except (OSError, ValueError, KeyError) as exc:
+        raise DatasetError(f"{path}: complete episode folder without a readable {fmt.META_FILE} ({exc}); "
+                           "delete the folder and resume the writer") from exc
+    return {"id": int(eid), "folder": f"{fmt.EPISODES_DIR}/{fmt.episode_folder(eid)}", "frames": frames, "files": files}
+
+
+def write_episode_folder(episodes_dir, episode_id: int, *, labels: dict, images: dict, meta: dict | None = None,
+                         compress: bool = True, contact_sheet: bool = True) -> dict:
+    """Validate and write one complete episode folder under ``episodes_dir`` -> its manifest entry.
+
+    The folder is written under a ``.partial`` name and renamed when every file is on disk (a
+    reader never sees half an episode). Arguments as :meth:`EpisodeWriter.write_episode`; the
+    entry goes to :meth:`EpisodeWriter.add_episodes` (workers that write their own episodes).
+
+    Raises:
+        DatasetError: a bad id, arrays that do not match the schema (all problems listed), or a
+            complete folder of that id already on disk; nothing is left on disk then.
+    """
+    eid = int(episode_id)
+    if eid < 0:
+        raise DatasetError(f"episode id {eid} must be >= 0")
+    labels = {k: _cast(k, v) for k, v in labels.items()}
+    images = {k: _cast(k, v, fmt.IMAGES) for k, v in images.items()}
+    frames = int(np.asarray(labels["head_vertices"]).shape[0]) if "head_vertices" in labels else 0
+    problems = fmt.schema_problems(labels, images)
+    if frames < 1:
+        problems.append(fmt.Problem(fmt.LABELS_FILE, "episode has no frames", "add at least one frame"))
+    if problems:
+        raise DatasetError(f"episode {eid} does not match the dataset schema:\n  " + "\n  ".join(map(str, problems)))
+    folder = fmt.episode_folder(eid)
+    final = os.path.join(episodes_dir, folder)
+    if os.path.isdir(final):
+        raise DatasetError(f"{final} is already a complete episode; resume skips it (EpisodeWriter.has_episode)")
+    tmp = final + fmt.PARTIAL_SUFFIX
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    try:
+        _savez(os.path.join(tmp, fmt.LABELS_FILE), labels, compress)
+        _savez(os.path.join(tmp, fmt.IMAGES_FILE), images, compress)
+        H, W = images["rgb"].shape[1:3]
+        meta_out = {"id": eid, "frames": frames, "image_size": [int(W), int(H)],
+                    "crop_size": int(images["face_crop"].shape[1]),
+                    "params": _jsonable(meta or {}, f"episode {eid} meta")}
+        _write_json(os.path.join(tmp, fmt.META_FILE), meta_out)
+        if contact_sheet:
+            from ..render import contact_sheet as draw_contact_sheet
+
+            draw_contact_sheet(os.path.join(tmp, fmt.SHEET_FILE), images["rgb"], mask=images["mask"], depth=images["depth"],
+                          keypoints=[(labels["face_keypoints2d"], labels["face_keypoints_visible"], (60, 230, 60)),
+                                     (labels["hand_keypoints2d"], labels["hand_keypoints_visible"], (240, 60, 200))],
+                          crops=[images["face_crop"], images["hand_crop"]])
+        entry = _folder_entry(eid, tmp)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return entry
+
+
 def _now():
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
@@ -126,6 +205,7 @@ class EpisodeWriter:
                         "generator": params, "episodes": []}
         self.manifest = manifest
         self._entries = {int(e["id"]): e for e in manifest.get("episodes", [])}
+        self._dirty = False
         self._recover()
 
     # ------------------------------------------------------------------ bookkeeping
@@ -144,7 +224,9 @@ class EpisodeWriter:
         return f
 
     def close(self) -> None:
-        """Release the folder lock (the manifest is already up to date after every episode)."""
+        """Rewrite the manifest if episodes were written without it, and release the folder lock."""
+        if self._dirty:
+            self._write_manifest()
         if self._lock_file is not None:
             self._lock_file.close()
             self._lock_file = None
@@ -166,7 +248,7 @@ class EpisodeWriter:
             if eid is None or eid in self._entries or not os.path.isdir(path):
                 continue
             # renamed but not yet in the manifest (crash in between): the folder is complete
-            self._entries[eid] = self._entry(eid, path)
+            self._entries[eid] = _folder_entry(eid, path)
             changed = True
         for eid in [e for e in self._entries if not os.path.isdir(os.path.join(self.episodes_dir, fmt.episode_folder(e)))]:
             del self._entries[eid]  # listed but deleted by hand
@@ -174,26 +256,13 @@ class EpisodeWriter:
         if changed or not os.path.exists(os.path.join(self.root, fmt.MANIFEST_FILE)):
             self._write_manifest()
 
-    def _entry(self, eid, path):
-        files = {}
-        for name in sorted(os.listdir(path)):
-            full = os.path.join(path, name)
-            if os.path.isfile(full):
-                files[name] = {"sha256": sha256_file(full), "bytes": os.path.getsize(full)}
-        try:
-            with builtins.open(os.path.join(path, fmt.META_FILE)) as f:
-                frames = int(json.load(f)["frames"])
-        except (OSError, ValueError, KeyError) as exc:
-            raise DatasetError(f"{path}: complete episode folder without a readable {fmt.META_FILE} ({exc}); "
-                               "delete the folder and resume the writer") from exc
-        return {"id": int(eid), "folder": f"{fmt.EPISODES_DIR}/{fmt.episode_folder(eid)}", "frames": frames, "files": files}
-
     def _write_manifest(self):
         episodes = [self._entries[k] for k in sorted(self._entries)]
         self.manifest.update({"format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "updated": _now(),
                               "decafsim_version": __version__, "episodes": episodes,
                               "episode_count": len(episodes), "frame_count": sum(e["frames"] for e in episodes)})
         _write_json(os.path.join(self.root, fmt.MANIFEST_FILE), self.manifest)
+        self._dirty = False
 
     # ------------------------------------------------------------------ public API
     @property
@@ -209,7 +278,8 @@ class EpisodeWriter:
         """A builder that collects frames and writes the episode when its ``with`` block ends cleanly."""
         return EpisodeBuilder(self, episode_id, static=static, meta=meta)
 
-    def write_episode(self, episode_id: int, *, labels: dict, images: dict, meta: dict | None = None) -> str:
+    def write_episode(self, episode_id: int, *, labels: dict, images: dict, meta: dict | None = None,
+                      manifest: bool = True) -> str:
         """Validate and write one complete episode; returns its folder.
 
         Args:
@@ -218,60 +288,43 @@ class EpisodeWriter:
                 hand_faces, ...), keys and shapes as in docs/dataset.md; cast to the schema dtypes.
             images: rgb, depth, mask, face_crop, hand_crop stacks [T, ...].
             meta: episode parameters (JSON-able: seed, action, ...), stored in episode.json.
+            manifest: rewrite the manifest now (False: at the next :meth:`flush`; a crash before it
+                loses nothing, the next writer registers the complete folder).
 
         Raises:
             DatasetError: the episode exists already, or the arrays do not match the schema (all
                 problems listed); nothing is left on disk then.
         """
         eid = int(episode_id)
-        if eid < 0:
-            raise DatasetError(f"episode id {eid} must be >= 0")
         if eid in self._entries:
             raise DatasetError(f"{self.root}: episode {eid} is already complete; check has_episode() before writing it")
-        labels = {k: self._cast(k, v) for k, v in labels.items()}
-        images = {k: self._cast(k, v, fmt.IMAGES) for k, v in images.items()}
-        frames = int(np.asarray(labels["head_vertices"]).shape[0]) if "head_vertices" in labels else 0
-        problems = fmt.schema_problems(labels, images)
-        if frames < 1:
-            problems.append(fmt.Problem(fmt.LABELS_FILE, "episode has no frames", "add at least one frame"))
-        if problems:
-            raise DatasetError(f"episode {eid} does not match the dataset schema:\n  " + "\n  ".join(map(str, problems)))
-        folder = fmt.episode_folder(eid)
-        final = os.path.join(self.episodes_dir, folder)
-        tmp = final + fmt.PARTIAL_SUFFIX
-        shutil.rmtree(tmp, ignore_errors=True)
-        os.makedirs(tmp)
-        try:
-            _savez(os.path.join(tmp, fmt.LABELS_FILE), labels, self.compress)
-            _savez(os.path.join(tmp, fmt.IMAGES_FILE), images, self.compress)
-            H, W = images["rgb"].shape[1:3]
-            meta_out = {"id": eid, "frames": frames, "image_size": [int(W), int(H)],
-                        "crop_size": int(images["face_crop"].shape[1]),
-                        "params": _jsonable(meta or {}, f"episode {eid} meta")}
-            _write_json(os.path.join(tmp, fmt.META_FILE), meta_out)
-            if self.contact_sheet:
-                from ..render import contact_sheet
-
-                contact_sheet(os.path.join(tmp, fmt.SHEET_FILE), images["rgb"], mask=images["mask"], depth=images["depth"],
-                              keypoints=[(labels["face_keypoints2d"], labels["face_keypoints_visible"], (60, 230, 60)),
-                                         (labels["hand_keypoints2d"], labels["hand_keypoints_visible"], (240, 60, 200))],
-                              crops=[images["face_crop"], images["hand_crop"]])
-            entry = self._entry(eid, tmp)
-            os.replace(tmp, final)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+        entry = write_episode_folder(self.episodes_dir, eid, labels=labels, images=images, meta=meta,
+                                     compress=self.compress, contact_sheet=self.contact_sheet)
         self._entries[eid] = entry
-        self._write_manifest()
-        return final
+        self._dirty = True
+        if manifest:
+            self._write_manifest()
+        return os.path.join(self.episodes_dir, fmt.episode_folder(eid))
 
-    @staticmethod
-    def _cast(name, value, table=None):
-        spec = (table or {**fmt.FRAME_LABELS, **fmt.STATIC_LABELS, **fmt.OPTIONAL_STATIC_LABELS}).get(name)
-        if spec is None and fmt.PARAM_PATTERN.match(name):
-            spec = fmt.PARAM_SPEC
-        arr = np.asarray(value)
-        return arr.astype(spec[0], copy=False) if spec is not None else arr
+    def add_episodes(self, entries) -> None:
+        """Register episodes that workers wrote with :func:`write_episode_folder` (its entries) and
+        rewrite the manifest once.
+
+        Raises:
+            DatasetError: an entry's folder is missing, or its id is already registered.
+        """
+        for entry in entries:
+            eid = int(entry["id"])
+            if eid in self._entries:
+                raise DatasetError(f"{self.root}: episode {eid} is registered twice")
+            if not os.path.isdir(os.path.join(self.root, entry["folder"])):
+                raise DatasetError(f"{self.root}: episode {eid} was reported written but {entry['folder']} is missing")
+            self._entries[eid] = entry
+        self._write_manifest()
+
+    def flush(self) -> None:
+        """Rewrite the manifest now (after :meth:`write_episode` calls with ``manifest=False``)."""
+        self._write_manifest()
 
 
 class EpisodeBuilder:
