@@ -6,7 +6,9 @@ Cases:
   ``--workers`` value (CPU) or with ``--batch`` scenes per solve (CUDA); frames_per_s is frames
   written / wall time including worker start-up (kernels come from Warp's cache).
 - ``stages`` (``--stages``): one in-process EpisodeRunner batch, timed per stage (reference on
-  the host, XPBD solve, labels + images), to show where the time goes.
+  the host, XPBD solve, labels + images, writing the episode folders), to show where the time
+  goes; ``host_top`` lists the functions with the most own time in the label + write stages
+  (cProfile), ms per frame.
 
 Runs with warp + numpy only (tqdm and pillow are optional: no contact sheets are written). On a
 machine without trimesh / libigl, copy the built assets first: ``DECAFSIM_CACHE=DIR`` with
@@ -71,15 +73,37 @@ def run_stages(args, substeps, iterations):
     deformed = runner.simulate(refs)
     wp.synchronize_device(runner.device)
     t2 = time.perf_counter()
-    for p, r, d in zip(params, refs, deformed):
-        runner.label(p, r, d)
+    import cProfile
+    import pstats
+
+    from decafsim.dataset.writer import write_episode_folder
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench_generate_stages_"))
+    profile = cProfile.Profile()
+    write_s = 0.0
+    try:
+        profile.enable()
+        for p, r, d in zip(params, refs, deformed):
+            result = runner.label(p, r, d)
+            tw = time.perf_counter()
+            write_episode_folder(tmp, result.index, labels=result.labels, images=result.images, meta=result.meta,
+                                 compress=not args.no_compress, contact_sheet=False)
+            write_s += time.perf_counter() - tw
+        profile.disable()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     t3 = time.perf_counter()
     frames = args.batch * args.frames
+    stats = pstats.Stats(profile).stats  # (file, line, name) -> (calls, primitive, own s, cumulative s, callers)
+    top = sorted(stats.items(), key=lambda kv: -kv[1][2])[:15]
+    host_top = [{"function": f"{Path(k[0]).name}:{k[1]}({k[2]})", "calls": v[0], "own_ms_per_frame": round(v[2] * 1e3 / frames, 3)}
+                for k, v in top]
     return {"case": "stages", "device": args.device, "device_name": _device_name(args.device), "workers": 1,
             "batch": args.batch, "resolution": args.resolution, "frames": frames, "substeps": substeps,
             "iterations": iterations, "reference_s": round(t1 - t0, 3), "simulate_s": round(t2 - t1, 3),
-            "label_render_s": round(t3 - t2, 3), "simulate_frames_per_s": round(frames / (t2 - t1), 1),
-            "frames_per_s": round(frames / (t3 - t0), 2)}
+            "label_render_s": round(t3 - t2 - write_s, 3), "write_s": round(write_s, 3), "compress": not args.no_compress,
+            "simulate_frames_per_s": round(frames / (t2 - t1), 1), "frames_per_s": round(frames / (t3 - t0), 2),
+            "host_top": host_top}
 
 
 def main(argv=None):

@@ -279,8 +279,9 @@ class EpisodeRunner:
         rest_c = ref.head_canonical.astype(np.float64)
         camera = episode_camera(params, ref, resolution=c.resolution)
         light = episode_light(params, camera)
-        deformed_w = np.einsum("tij,tvj->tvi", R, deformed_canonical.astype(np.float64)) + t[:, None]
-        rest_w = np.einsum("tij,vj->tvi", R, rest_c) + t[:, None]
+        Rt = np.ascontiguousarray(np.swapaxes(R, 1, 2))  # x_world = R x + t as row vectors: x R^T (stacked BLAS matmuls)
+        deformed_w = deformed_canonical.astype(np.float64) @ Rt + t[:, None]
+        rest_w = rest_c @ Rt + t[:, None]
         labeller = FrameLabeller(camera, head_vertices=rest_w[0], head_faces=h.F, hand_vertices=ref.hand_vertices[0],
                                  hand_faces=self.hand.faces, face_landmark_indices=h.landmarks, crop_size=c.crop_size,
                                  head_albedo=params.skin_albedo, hand_albedo=params.hand_albedo, device=self.device)

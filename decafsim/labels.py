@@ -364,7 +364,6 @@ class FrameLabeller:
         self.crop_size, self.crop_margin, self.crop_mode = int(crop_size), float(crop_margin), crop_mode
         self.contact_threshold, self.search_radius = float(contact_threshold), float(search_radius)
         self.face_tolerance, self.hand_tolerance = float(face_tolerance), float(hand_tolerance)
-        self._crop_scratch = {}  # work arrays of the crops, reused frame after frame
 
     def static_labels(self) -> dict:
         """Arrays shared by all frames: head_faces, hand_faces (and face_landmark_indices), int32."""
@@ -496,11 +495,14 @@ class FrameLabeller:
         for name, a in zip(("rgb", "depth", "mask"), img):
             images[name] = a.numpy()  # CPU: the arrays themselves; CUDA: one download
         labels["head_signed_distance"], labels["hand_signed_distance"] = (a.numpy() for a in dist)
-        if self.crop_mode == "resample":
+        if self.crop_mode == "resample":  # on the device, from the rendered stack (equal to crop_image on CPU)
+            from .kernels.image_crop import crop_bilinear_rgb
+
+            crops = wp.empty((T, size, size, 3), dtype=wp.uint8, device=dev)
             for part, *_ in parts:
-                for f in np.flatnonzero(~np.all(labels[f"{part}_crop_box"] == -1, axis=1)):
-                    _crop(images["rgb"][f], labels[f"{part}_crop_box"][f], size=size, out=images[f"{part}_crop"][f],
-                          scratch=self._crop_scratch)
+                boxes = wp.array(labels[f"{part}_crop_box"].astype(np.float64), dtype=wp.float64, device=dev)
+                wp.launch(crop_bilinear_rgb, dim=(T, size, size), inputs=[img[0], boxes, size], outputs=[crops], device=dev)
+                images[f"{part}_crop"] = crops.numpy().copy() if dev.is_cpu else crops.numpy()
         labels["head_contact"] = labels["head_signed_distance"] <= self.contact_threshold
         labels["hand_contact"] = labels["hand_signed_distance"] <= self.contact_threshold
         for part, _, _, tol in parts:

@@ -202,6 +202,11 @@ def test_frame_labeller_contacts_and_schema(device, crop_mode):
     assert np.allclose(labels["head_displacement"], 0.0), "undeformed head has zero displacement"
     assert labels["hand_keypoints_visible"].sum() == 0, "hand joints at the centre of the hand sphere are occluded by 2 cm of it"
     assert images["face_crop"].shape == (32, 32, 3) and images["face_crop"].any(), "face crop rendered"
+    if crop_mode == "resample":  # the device kernel's crops are the host crop_image of the rendered frame
+        for part in ("face", "hand"):
+            want = crop_image(images["rgb"], labels[f"{part}_crop_box"], size=32)
+            diff = np.abs(images[f"{part}_crop"].astype(int) - want.astype(int))
+            assert diff.max() <= (0 if device == "cpu" else 1), f"{part} crop differs from crop_image by up to {diff.max()}"
     assert labels["head_param_shape"].shape == (4,) and labels["hand_param_pose"].dtype == np.float32
     stacked = {k: v[None] for k, v in labels.items()}
     stacked.update(lab.static_labels())
@@ -415,3 +420,27 @@ def test_label_frames_images_equal_a_renderer_fed_each_frame(device):
     kwargs["hand_vertices"][2, 5, 1] = np.nan
     with pytest.raises(MeshError, match="mesh 1 vertex 5"):
         lab.label_frames(**kwargs)
+
+
+def test_device_crop_kernel_equals_crop_image():
+    """The labeller's crops come from the device kernel (kernels/image_crop.py): on CPU it equals the
+    host crop_image bitwise for boxes inside, across the border, fully outside and invalid."""
+    import warp as wp
+
+    from decafsim.kernels.image_crop import crop_bilinear_rgb
+
+    rng = np.random.default_rng(3)
+    T, H, W, S = 5, 60, 80, 32
+    img = rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8)
+    boxes = np.array([[10.3, 5.7, 50.1, 45.5], [-20.0, -10.0, 30.0, 40.0], [-1.0] * 4, [60.2, 40.0, 100.0, 80.0],
+                      [90.0, 70.0, 120.0, 100.0]], np.float32)
+    out = wp.empty((T, S, S, 3), dtype=wp.uint8, device="cpu")
+    wp.launch(crop_bilinear_rgb, dim=(T, S, S), inputs=[wp.array(img, device="cpu"), wp.array(boxes.astype(np.float64)), S],
+              outputs=[out], device="cpu")
+    got = out.numpy()
+    for t in range(T):
+        want = crop_image(img[t], boxes[t], size=S)
+        diff = np.abs(got[t].astype(int) - want.astype(int))
+        assert diff.max() == 0, f"box {boxes[t].tolist()}: {int((diff > 0).sum())} pixels differ, by up to {diff.max()}"
+    assert got[2].max() == 0 and got[4].max() == 0, "an invalid box and a box outside the image give black crops"
+    assert got[0].std() > 10, "the crop inside the image should show the image"
