@@ -9,6 +9,7 @@ G=.device/gpu
 rm -rf $G && mkdir -p $G/src $G/pkg $G/cache/assets
 git archive HEAD decafsim kernels benchmarks tests | tar x -C $G/src
 cp -r $G/src/decafsim $G/pkg/ && cp -r $G/src/kernels $G/pkg/decafsim/kernels   # setup.py's package_dir
+ln -s ../kernels $G/src/decafsim/kernels  # scripts that put src/ first on sys.path import the same package
 git rev-parse --short HEAD > $G/COMMIT
 python - "$G/cache/assets" <<'PY'
 import shutil, sys
