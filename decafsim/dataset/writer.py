@@ -64,19 +64,34 @@ def _write_json(path, obj):
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)  # fixed entry time: the same arrays give the same bytes (and checksums)
 
 
+DEFLATE_LEVEL = 1
+"""zlib level of compressed members: ~2x the speed of the default 6 for the same size on these arrays."""
+
+
+def _deflates(array) -> bool:
+    """Whether a member is worth deflating: not float coordinates [..., 3] (vertices, joints,
+    displacements: deflate keeps ~92 % of their bytes at ~40 MB/s); images, depth, masks, distances,
+    integers and booleans shrink to 1-35 %."""
+    a = np.asanyarray(array)
+    return not (a.dtype.kind == "f" and a.ndim >= 1 and a.shape[-1] == 3 and a.size > 64)
+
+
 def _savez(path, arrays, compress):
-    """An ``.npz`` numpy reads, written byte-for-byte repeatably (np.savez stamps entries with the clock)."""
+    """An ``.npz`` numpy reads, written byte-for-byte repeatably (np.savez stamps entries with the clock).
+
+    ``compress``: deflate (level :data:`DEFLATE_LEVEL`) the members :func:`_deflates` picks, store the rest."""
     import zipfile
 
-    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
     with builtins.open(path, "wb") as f:
-        with zipfile.ZipFile(f, "w", compression=method, allowZip64=True) as zf:
+        with zipfile.ZipFile(f, "w", allowZip64=True) as zf:
             for name in sorted(arrays):
+                array = np.asanyarray(arrays[name])
                 info = zipfile.ZipInfo(name + ".npy", date_time=_ZIP_EPOCH)
-                info.compress_type = method
+                info.compress_type = zipfile.ZIP_DEFLATED if compress and _deflates(array) else zipfile.ZIP_STORED
+                info._compresslevel = DEFLATE_LEVEL  # what ZipFile.writestr sets; open(info, "w") reads it
                 info.external_attr = 0o644 << 16
                 with zf.open(info, "w", force_zip64=True) as entry:
-                    np.lib.format.write_array(entry, np.asanyarray(arrays[name]), allow_pickle=False)
+                    np.lib.format.write_array(entry, array, allow_pickle=False)
         f.flush()
         os.fsync(f.fileno())
 
@@ -170,7 +185,8 @@ class EpisodeWriter:
         generator_params: parameters of the generator run (JSON-able), stored in the manifest. On
             resume they must equal the stored ones (a different run belongs in a new folder).
         contact_sheet: write ``contact_sheet.png`` per episode (needs pillow).
-        compress: deflate the npz files (smaller, ~3x slower to write).
+        compress: deflate the npz members that shrink (images, depth, masks, distances, integers;
+            float coordinates are stored): ~2.3x smaller than stored, see docs/dataset.md.
 
     Example::
 
