@@ -300,3 +300,25 @@ def test_worker_written_folders_and_deferred_manifest(tmp_path):
         assert dataset.open(tmp_path).episode_ids == [2, 4], "manifest=False must not rewrite the manifest yet"
     assert dataset.open(tmp_path).episode_ids == [2, 4, 5], "close() should write the deferred manifest"
     assert check_dataset(tmp_path) == [], f"{check_dataset(tmp_path)}"
+
+
+def test_compressed_members_deflate_only_where_it_pays(tmp_path):
+    """compress=True deflates images, masks and integer labels and stores float coordinates [..., 3];
+    both read back exactly."""
+    import zipfile
+
+    labels, images = make_episode(4, seed=1)
+    images["mask"][:] = 0  # a compressible member
+    with EpisodeWriter(tmp_path, generator_params={"seed": 7}, contact_sheet=False, compress=True) as w:
+        folder = w.write_episode(0, labels=labels, images=images)
+    methods = {}
+    for name in (fmt.LABELS_FILE, fmt.IMAGES_FILE):
+        with zipfile.ZipFile(os.path.join(folder, name)) as z:
+            methods.update({i.filename[:-4]: (i.compress_type, i.compress_size, i.file_size) for i in z.infolist()})
+    assert methods["head_vertices"][0] == zipfile.ZIP_STORED, f"head_vertices {methods['head_vertices']}"
+    assert methods["head_contact"][0] == zipfile.ZIP_DEFLATED and methods["mask"][0] == zipfile.ZIP_DEFLATED, \
+        f"contact {methods['head_contact']}, mask {methods['mask']}"
+    assert methods["mask"][1] < 0.1 * methods["mask"][2], f"an all-zero mask should deflate: {methods['mask']}"
+    ep = dataset.open(tmp_path).episode(0)
+    assert np.array_equal(ep.labels["head_vertices"], labels["head_vertices"].astype(np.float32))
+    assert np.array_equal(ep.images("mask"), images["mask"]) and np.array_equal(ep.images("rgb"), images["rgb"])

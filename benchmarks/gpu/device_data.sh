@@ -1,10 +1,11 @@
 # Call 5 (machine still warm): labelled frames/s, 1 worker (with the per-stage split) and WORKERS worker
-# processes sharing the GPU, BATCH episodes per solve; uncompressed: ~0.94 MB per frame on disk (W x B x 30 frames).
+# processes sharing the GPU, BATCH episodes per solve, compressed npz (~0.37 MB per frame on disk;
+# COMPRESS=0: stored, ~0.94 MB). Disk use: WORKERS x BATCH x 30 frames.
 T0=$(date +%s); source /root/w/gpu/device_env.sh
-B=${BATCH:-64}; W=${WORKERS:-14}
+B=${BATCH:-128}; W=${WORKERS:-12}; C=""; [ "${COMPRESS:-1}" = 0 ] && C=--no-compress
 timeout 150 python3 benchmarks/bench_generate.py --device cuda --workers 1 --batch $B --episodes $B --frames 30 \
-  --solver 10x10 --stages --no-compress --json $OUT/bench_generate_gpu_w1.json 2>&1 | grep -v Warning | tail -4
+  --solver 10x10 --stages $C --json $OUT/bench_generate_gpu_w1.json 2>&1 | grep -v Warning | tail -4
 timeout $(( 400 - ($(date +%s) - T0) )) python3 benchmarks/bench_generate.py --device cuda --workers $W --batch $B \
-  --episodes ${EPISODES:-$(( W * B ))} --frames 30 --solver 10x10 --no-compress \
+  --episodes ${EPISODES:-$(( W * B ))} --frames 30 --solver 10x10 $C \
   --json $OUT/bench_generate_gpu_w$W.json 2>&1 | grep -v Warning | tail -4
 echo "rc $? after $(( $(date +%s) - T0 )) s"
