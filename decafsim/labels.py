@@ -473,7 +473,8 @@ class FrameLabeller:
             projected[part] = project(joints, camera)
             box = _boxes(*project(verts, camera), width=W, height=H)
             labels[f"{part}_bbox"], labels[f"{part}_crop_box"] = box, _square_boxes(box, margin=self.crop_margin, min_side=8.0)
-            images[f"{part}_crop"] = np.zeros((T, size, size, 3), np.uint8)
+            if self.crop_mode == "render":
+                images[f"{part}_crop"] = np.zeros((T, size, size, 3), np.uint8)
         r, dev = self.renderer, self.device
         for m, a in enumerate((hv, kv)):  # the renderer's MeshError, naming the first non-finite vertex
             bad = np.flatnonzero(~np.isfinite(a).all(axis=(1, 2)))

@@ -88,7 +88,7 @@ class SolverXPBD:
         block_registers: with the block kernel, at most this many registers per thread (CUDA
             ``__maxnreg__``, 32 to 255; None: the compiler's 119). Fewer registers fit more
             scenes per SM (at 256 threads: 2 uncapped, 4 at 64) at the cost of spills; the same
-            result. For large batches; benchmarks/README.md gives the measured effect.
+            result. On an H200 64 registers made 1,024 heads 13-19 % slower (benchmarks/README.md).
         persistent: Jacobi, not differentiable: one launch per frame (kernels/xpbd_persistent.py):
             on CUDA at most one block per SM (True: 256 threads per block, or that many threads)
             meets at grid barriers between dependent passes, instead of ~2 launches per

@@ -180,7 +180,8 @@ def solve_scene_block_capped(max_registers: int):
     CUDA ``__maxnreg__``: the compiler spills what does not fit (to L1-cached local memory),
     and more blocks (scenes) are resident per SM: uncapped the kernel takes 119 registers, so 2
     blocks of 256 threads fit an SM's 65,536; at 64, 4 blocks (benchmarks/gpu/kernel_registers.py).
-    Same code, same result; each cap is its own small module, compiled when first used.
+    Same code, same result; each cap is its own small module, compiled when first used. On an
+    H200 at 1,024 heads a cap of 64 was 13-19 % slower than none: the spills cost more.
     """
     n = int(max_registers)
     if n not in _CAPPED:
