@@ -162,9 +162,9 @@ def write_episode_folder(episodes_dir, episode_id: int, *, labels: dict, images:
             from ..render import contact_sheet as draw_contact_sheet
 
             draw_contact_sheet(os.path.join(tmp, fmt.SHEET_FILE), images["rgb"], mask=images["mask"], depth=images["depth"],
-                          keypoints=[(labels["face_keypoints2d"], labels["face_keypoints_visible"], (60, 230, 60)),
-                                     (labels["hand_keypoints2d"], labels["hand_keypoints_visible"], (240, 60, 200))],
-                          crops=[images["face_crop"], images["hand_crop"]])
+                               keypoints=[(labels["face_keypoints2d"], labels["face_keypoints_visible"], (60, 230, 60)),
+                                          (labels["hand_keypoints2d"], labels["hand_keypoints_visible"], (240, 60, 200))],
+                               crops=[images["face_crop"], images["hand_crop"]])
         entry = _folder_entry(eid, tmp)
         os.replace(tmp, final)
     except BaseException:
