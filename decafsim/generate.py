@@ -84,10 +84,16 @@ def _runner(config: SimConfig, batch_size: int, device, hand_side: str) -> Episo
     return _RUNNER[key]
 
 
-def run_episodes(seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str) -> list:
-    """Compute the episodes ``ids`` of the run seeded ``seed`` (in the calling process) -> [EpisodeResult]."""
+def iter_episodes(seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str):
+    """The episodes ``ids`` of the run seeded ``seed``, computed in the calling process, one
+    :class:`~decafsim.episode.EpisodeResult` at a time as each is labelled."""
     runner = _runner(config, batch_size, device, hand_side)
-    return runner.run_batch([sample_episode(seed, i, hand_side=hand_side) for i in ids])
+    return runner.iter_batch([sample_episode(seed, i, hand_side=hand_side) for i in ids])
+
+
+def run_episodes(seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str) -> list:
+    """:func:`iter_episodes` as a list (what a Ray task returns) -> [EpisodeResult]."""
+    return list(iter_episodes(seed, ids, config, batch_size, device, hand_side))
 
 
 def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str, *,
@@ -97,11 +103,10 @@ def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, devi
     from .dataset import format as fmt
     from .dataset.writer import write_episode_folder
 
-    runner = _runner(config, batch_size, device, hand_side)
     episodes_dir = os.path.join(os.fspath(out), fmt.EPISODES_DIR)
     return [write_episode_folder(episodes_dir, r.index, labels=r.labels, images=r.images, meta=r.meta, compress=compress,
                                  contact_sheet=contact_sheet)
-            for r in runner.iter_batch([sample_episode(seed, i, hand_side=hand_side) for i in ids])]
+            for r in iter_episodes(seed, ids, config, batch_size, device, hand_side)]
 
 
 def _pool_task(args):
@@ -192,7 +197,7 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
                 _run_ray(jobs, ray, publish)
             elif int(workers) == 1:
                 for job in jobs:
-                    publish(_runner(*job[2:]).iter_batch([sample_episode(seed, i, hand_side=hand_side) for i in job[1]]))
+                    publish(iter_episodes(*job))
             else:  # the workers write their episode folders; this process registers them
                 ctx = mp.get_context("spawn")
                 options = {"compress": compress, "contact_sheet": contact_sheet}

@@ -499,11 +499,11 @@ class FrameLabeller:
         if self.crop_mode == "resample":  # on the device, from the rendered stack (equal to crop_image on CPU)
             from .kernels.image_crop import crop_bilinear_rgb
 
-            crops = wp.empty((T, size, size, 3), dtype=wp.uint8, device=dev)
             for part, *_ in parts:
                 boxes = wp.array(labels[f"{part}_crop_box"].astype(np.float64), dtype=wp.float64, device=dev)
+                crops = wp.empty((T, size, size, 3), dtype=wp.uint8, device=dev)
                 wp.launch(crop_bilinear_rgb, dim=(T, size, size), inputs=[img[0], boxes, size], outputs=[crops], device=dev)
-                images[f"{part}_crop"] = crops.numpy().copy() if dev.is_cpu else crops.numpy()
+                images[f"{part}_crop"] = crops.numpy()  # CPU: the array itself; CUDA: one download
         labels["head_contact"] = labels["head_signed_distance"] <= self.contact_threshold
         labels["hand_contact"] = labels["hand_signed_distance"] <= self.contact_threshold
         for part, _, _, tol in parts:

@@ -7,20 +7,9 @@ import warp as wp
 from decafsim.errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
 from decafsim.scene import SceneBuilder
 from decafsim.solver import SolverXPBD, hand_distance
+from shapes import grid
 
 FPS = 50.0
-
-
-def grid(nx, ny, d):
-    """Flat grid in the XZ plane (y = 0), nx * ny vertices spaced d [m]."""
-    xs, zs = np.meshgrid(np.arange(nx) * d, np.arange(ny) * d, indexing="ij")
-    V = np.stack([xs.ravel(), np.zeros(nx * ny), zs.ravel()], 1)
-    F = []
-    for i in range(nx - 1):
-        for j in range(ny - 1):
-            a, b = i * ny + j, (i + 1) * ny + j
-            F += [[a, a + 1, b], [b, a + 1, b + 1]]
-    return V, np.array(F)
 
 
 def finger(depth, x=0.02, z=0.02):

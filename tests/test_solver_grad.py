@@ -13,20 +13,10 @@ import warp as wp
 
 from decafsim.scene import SceneBuilder
 from decafsim.solver import SolverXPBD
+from shapes import grid
 
 FPS = 50.0
 K, S, I = 3, 4, 4
-
-
-def grid(nx, ny, d):
-    xs, zs = np.meshgrid(np.arange(nx) * d, np.arange(ny) * d, indexing="ij")
-    V = np.stack([xs.ravel(), np.zeros(nx * ny), zs.ravel()], 1)
-    F = []
-    for i in range(nx - 1):
-        for j in range(ny - 1):
-            a, b = i * ny + j, (i + 1) * ny + j
-            F += [[a, a + 1, b], [b, a + 1, b + 1]]
-    return V, np.array(F)
 
 
 V, F = grid(6, 6, 0.005)

@@ -5,20 +5,9 @@ import pytest
 
 from decafsim.scene import SceneBuilder, _dihedral_np
 from decafsim.solver import SolverXPBD, hand_distance
+from shapes import grid
 
 FPS = 50.0
-
-
-def grid(nx, ny, d):
-    """Flat grid in the XZ plane (y = 0), nx * ny vertices spaced d [m], faces with +Y normals."""
-    xs, zs = np.meshgrid(np.arange(nx) * d, np.arange(ny) * d, indexing="ij")
-    V = np.stack([xs.ravel(), np.zeros(nx * ny), zs.ravel()], 1)
-    F = []
-    for i in range(nx - 1):
-        for j in range(ny - 1):
-            a, b = i * ny + j, (i + 1) * ny + j
-            F += [[a, a + 1, b], [b, a + 1, b + 1]]
-    return V, np.array(F)
 
 
 def run(model, control, frames, *, solver=None, drive=None, **kw):

@@ -8,29 +8,10 @@ import warp as wp
 
 from decafsim.errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
 from decafsim.volumetric import SolverVolumetric, VolumetricBuilder, VolumetricHead, lame_parameters
+from shapes import tet_block as block
 
 wp.config.log_level = wp.LOG_WARNING
 R_SPHERE = 0.005  # indenter radius [m]
-
-
-def block(nx, ny, nz, length, width, thickness):
-    """Structured tet block on z = 0 (6 tets per cell); the top surface z = thickness(x) is the skin.
-
-    Returns nodes [m], tets, kinematic (bottom) mask, top-node indices.
-    """
-    xs, ys = np.linspace(0, length, nx + 1), np.linspace(0, width, ny + 1)
-    idx = lambda i, j, k: (i * (ny + 1) + j) * (nz + 1) + k  # noqa: E731
-    P = np.array([[x, y, thickness(x) * k / nz] for x in xs for y in ys for k in range(nz + 1)])
-    T = []
-    corners = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)]
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                c = [idx(i + a, j + b, k + d) for a, b, d in corners]
-                for a, b in [(1, 2), (2, 3), (3, 7), (7, 4), (4, 5), (5, 1)]:  # Kuhn split along c0-c6
-                    T.append([c[0], c[a], c[b], c[6]])
-    top = np.flatnonzero(np.isclose(P[:, 2], [thickness(x) for x in P[:, 0]]))
-    return P, np.array(T), P[:, 2] < 1e-9, top
 
 
 def _step_thick(x):

@@ -19,28 +19,13 @@ import warp as wp
 
 from decafsim.errors import SceneError, ShapeError, SolverError
 from decafsim.volumetric import SolverVolumetric, VolumetricBuilder, VolumetricHead
+from shapes import tet_block as block
 
 wp.config.log_level = wp.LOG_WARNING
 K, S, I = 3, 4, 4
 DT = 0.02
 R = 0.004  # capsule radius [m]
 DEPTH = 0.0015  # final press depth below the first frame's [m]
-
-
-def block(nx, ny, nz, length, width, thickness):
-    """Structured tet block on z = 0 (6 tets per cell, Kuhn split); returns nodes, tets, base mask, top-node indices."""
-    xs, ys, zs = np.linspace(0, length, nx + 1), np.linspace(0, width, ny + 1), np.linspace(0, thickness, nz + 1)
-    idx = lambda i, j, k: (i * (ny + 1) + j) * (nz + 1) + k  # noqa: E731
-    P = np.array([[x, y, z] for x in xs for y in ys for z in zs])
-    T = []
-    corners = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)]
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                c = [idx(i + a, j + b, k + d) for a, b, d in corners]
-                for a, b in [(1, 2), (2, 3), (3, 7), (7, 4), (4, 5), (5, 1)]:
-                    T.append([c[0], c[a], c[b], c[6]])
-    return P, np.array(T), P[:, 2] < 1e-9, np.flatnonzero(np.isclose(P[:, 2], thickness))
 
 
 P, T, BASE, TOP = block(3, 3, 2, 0.015, 0.015, 0.008)

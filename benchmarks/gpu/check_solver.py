@@ -17,24 +17,15 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 sys.path.insert(0, "benchmarks")
+sys.path.insert(0, "tests")
 
 from decafsim.scene import SceneBuilder  # noqa: E402
 from decafsim.solver import SolverXPBD, hand_distance  # noqa: E402
+from shapes import grid  # noqa: E402  (tests/shapes.py)
 
 OUT = os.environ.get("OUT", "/tmp")
 GPU = os.environ.get("CHECK_DEVICE", "cuda:0")  # "cpu" runs the script logic here (block_dim -> 1)
 R = {"device": None}
-
-
-def grid(nx, ny, d):
-    xs, zs = np.meshgrid(np.arange(nx) * d, np.arange(ny) * d, indexing="ij")
-    V = np.stack([xs.ravel(), np.zeros(nx * ny), zs.ravel()], 1)
-    F = []
-    for i in range(nx - 1):
-        for j in range(ny - 1):
-            a, b = i * ny + j, (i + 1) * ny + j
-            F += [[a, a + 1, b], [b, a + 1, b + 1]]
-    return V, np.array(F)
 
 
 def finger(depth, x=0.02, z=0.02):
@@ -106,7 +97,6 @@ def checks():
 
 def grad_checks():
     # gradients on CUDA vs CPU (tape)
-    sys.path.insert(0, "tests")
     import test_solver_grad as G
 
     def grads(device):

@@ -12,6 +12,7 @@ bench_volumetric.py. ``CHECK_DEVICE=cpu`` runs the script's logic here.
 
 import json
 import os
+import sys
 import time
 
 import numpy as np
@@ -21,29 +22,16 @@ wp.config.log_level = wp.LOG_WARNING
 
 from decafsim.volumetric import SolverVolumetric, VolumetricBuilder, VolumetricHead  # noqa: E402
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "tests"))
+from shapes import tet_block  # noqa: E402  (tests/shapes.py)
+
 OUT = os.environ.get("OUT", "/tmp")
 GPU = os.environ.get("CHECK_DEVICE", "cuda:0")
 RADIUS = 0.005  # sphere radius [m]
 DT = 0.02
 
 
-def block(nx=8, ny=6, nz=3, size=(0.04, 0.03, 0.012)):
-    """Structured tet block on z = 0 (6 tets per cell); returns nodes [m], tets, base mask, top-node indices."""
-    xs, ys, zs = (np.linspace(0, s, n + 1) for s, n in zip(size, (nx, ny, nz)))
-    idx = lambda i, j, k: (i * (ny + 1) + j) * (nz + 1) + k  # noqa: E731
-    P = np.array([[x, y, z] for x in xs for y in ys for z in zs])
-    T = []
-    corners = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)]
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                c = [idx(i + a, j + b, k + d) for a, b, d in corners]
-                for a, b in [(1, 2), (2, 3), (3, 7), (7, 4), (4, 5), (5, 1)]:
-                    T.append([c[0], c[a], c[b], c[6]])
-    return P, np.array(T), P[:, 2] < 1e-9, np.flatnonzero(np.isclose(P[:, 2], size[2]))
-
-
-P, T, BASE, TOP = block()
+P, T, BASE, TOP = tet_block(8, 6, 3, 0.04, 0.03, 0.012)
 HEAD = VolumetricHead.from_tets(P, T, kinematic=BASE, skin_V=P[TOP], skin_F=np.zeros((0, 3), np.int64),
                                 youngs_modulus=(4e3, 12e3), tet_stiffness=np.random.default_rng(3).random(len(T)))
 CENTRES = np.array([[0.02, 0.015, 0.012 + RADIUS], [0.012, 0.01, 0.012 + RADIUS], [0.028, 0.02, 0.012 + RADIUS]])

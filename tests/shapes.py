@@ -1,0 +1,43 @@
+"""Small meshes that the solver tests and the GPU check scripts share (numpy only).
+
+``grid``: a flat triangle sheet; ``tet_block``: a structured tetrahedral tissue block on a
+rigid base. Imported as ``from shapes import ...`` (pytest puts tests/ on sys.path; the scripts
+in benchmarks/gpu insert it).
+"""
+
+import numpy as np
+
+
+def grid(nx, ny, d):
+    """Flat grid in the XZ plane (y = 0), nx * ny vertices spaced d [m], faces with +Y normals."""
+    xs, zs = np.meshgrid(np.arange(nx) * d, np.arange(ny) * d, indexing="ij")
+    V = np.stack([xs.ravel(), np.zeros(nx * ny), zs.ravel()], 1)
+    F = []
+    for i in range(nx - 1):
+        for j in range(ny - 1):
+            a, b = i * ny + j, (i + 1) * ny + j
+            F += [[a, a + 1, b], [b, a + 1, b + 1]]
+    return V, np.array(F)
+
+
+def tet_block(nx, ny, nz, length, width, thickness):
+    """Structured tet block on z = 0 (6 tets per cell, Kuhn split along each cell's diagonal).
+
+    ``thickness`` [m]: a number (flat top) or a function of x (the top at z = thickness(x)).
+    Returns nodes [m], tets, the base mask (z = 0) and the indices of the top nodes (the skin).
+    """
+    xs, ys = np.linspace(0, length, nx + 1), np.linspace(0, width, ny + 1)
+    top_of = thickness if callable(thickness) else (lambda x: thickness)
+    zs = None if callable(thickness) else np.linspace(0, thickness, nz + 1)
+    idx = lambda i, j, k: (i * (ny + 1) + j) * (nz + 1) + k  # noqa: E731
+    P = np.array([[x, y, thickness(x) * k / nz if zs is None else zs[k]] for x in xs for y in ys for k in range(nz + 1)])
+    T = []
+    corners = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)]
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                c = [idx(i + a, j + b, k + d) for a, b, d in corners]
+                for a, b in [(1, 2), (2, 3), (3, 7), (7, 4), (4, 5), (5, 1)]:
+                    T.append([c[0], c[a], c[b], c[6]])
+    top = np.flatnonzero(np.isclose(P[:, 2], [top_of(x) for x in P[:, 0]]))
+    return P, np.array(T), P[:, 2] < 1e-9, top
