@@ -12,3 +12,39 @@ def device():
     """The Warp device the tests run on: cuda:0 when present, else cpu."""
     wp.init()
     return "cuda:0" if wp.is_cuda_available() else "cpu"
+
+
+@pytest.fixture(scope="module")
+def torch_one_thread():
+    """One torch thread for a module: on this shared 2-core machine two threads ran the learning
+    over-fit test ~10x slower (9 s vs 100 s). Use: ``pytestmark = pytest.mark.usefixtures("torch_one_thread")``."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="session")
+def small_dataset(tmp_path_factory):
+    """``make(episodes=3, frames=4, seed=3, resolution=64)`` -> a dataset folder that ``decafsim.generate``
+    wrote on the CPU (32 px crops, a 2 x 2 solver, ~0.5 s per episode), once per setting for the
+    session: tests only read it (copy it before damaging it)."""
+    made = {}
+
+    def make(*, episodes=3, frames=4, seed=3, resolution=64):
+        key = (episodes, frames, seed, resolution)
+        if key not in made:
+            from decafsim.episode import SimConfig
+            from decafsim.generate import generate
+
+            out = tmp_path_factory.mktemp("dataset") / "ds"
+            cfg = SimConfig(frames=frames, fps=30.0, resolution=resolution, crop_size=32, substeps=2, iterations=2)
+            r = generate(out, episodes=episodes, seed=seed, config=cfg, workers=1, device="cpu", progress=False,
+                         contact_sheet=False)
+            assert r.written == episodes, r
+            made[key] = out
+        return made[key]
+
+    return make

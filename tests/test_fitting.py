@@ -16,13 +16,7 @@ from decafsim.learning.fitting import (DepthPriorSamples, FitConfig, FitInputs, 
 from decafsim.learning.fitting_terms import TERM_SLOTS, GeometryTerms, HandFK, TorchHeadModel  # noqa: E402
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One torch thread (the shared 2-core machine; see tests/test_learning.py)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.fixture(scope="module")
@@ -33,16 +27,11 @@ def assets():
 
 
 @pytest.fixture(scope="module")
-def episode(tmp_path_factory):
+def episode(small_dataset):
     """One 4-frame episode at 256 px (seed 3: a cheek poke, contacts in frames 1-2), about 1 s."""
     import decafsim.dataset
-    from decafsim.episode import SimConfig
-    from decafsim.generate import generate
 
-    out = tmp_path_factory.mktemp("fit") / "ds"
-    cfg = SimConfig(frames=4, fps=30.0, resolution=256, crop_size=32, substeps=2, iterations=2)
-    r = generate(out, episodes=1, seed=3, config=cfg, workers=1, device="cpu", progress=False, contact_sheet=False)
-    assert r.written == 1, r
+    out = small_dataset(episodes=1, frames=4, seed=3, resolution=256)
     return out, decafsim.dataset.open(out).episode(0)
 
 

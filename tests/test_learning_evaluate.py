@@ -17,25 +17,13 @@ from decafsim.learning import (  # noqa: E402
 from decafsim.learning.evaluation import ADDITIVE_METRICS  # noqa: E402
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    """3 episodes x 4 frames, 64 px images, 32 px crops, a 2 x 2 solver (as tests/test_learning.py)."""
-    from decafsim.episode import SimConfig
-    from decafsim.generate import generate
-
-    out = tmp_path_factory.mktemp("evaluate") / "ds"
-    cfg = SimConfig(frames=4, fps=30.0, resolution=64, crop_size=32, substeps=2, iterations=2)
-    r = generate(out, episodes=3, seed=3, config=cfg, workers=1, device="cpu", progress=False, contact_sheet=False)
-    assert r.written == 3, r
-    return out
+def data(small_dataset):
+    """3 episodes x 4 frames, 64 px images, 32 px crops, a 2 x 2 solver (the one tests/test_learning.py reads)."""
+    return small_dataset(episodes=3, frames=4, seed=3)
 
 
 @pytest.fixture(scope="module")

@@ -19,26 +19,13 @@ from decafsim.learning.data import window_frames  # noqa: E402
 T5 = 5
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """One torch thread (two threads on this shared 2-core machine are ~10x slower, tests/test_learning.py)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    """3 episodes x 6 frames, 64 px images, 32 px crops, a 2 x 2 solver: windows of 5 with and without repeats."""
-    from decafsim.episode import SimConfig
-    from decafsim.generate import generate
-
-    out = tmp_path_factory.mktemp("sequence") / "ds"
-    cfg = SimConfig(frames=6, fps=30.0, resolution=64, crop_size=32, substeps=2, iterations=2)
-    r = generate(out, episodes=3, seed=5, config=cfg, workers=1, device="cpu", progress=False, contact_sheet=False)
-    assert r.written == 3, r
-    return out
+def data(small_dataset):
+    """3 episodes x 6 frames, 64 px images: windows of 5 with and without repeats."""
+    return small_dataset(episodes=3, frames=6, seed=5)
 
 
 def _batch(ds, idx):
