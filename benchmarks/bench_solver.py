@@ -209,7 +209,7 @@ def parse_method(spec):
     "gauss_seidel" is the solver's default (on CUDA the block kernel from
     ``decafsim.solver.CUDA_BLOCK_MIN_SCENES`` scenes on, else a launch per colour); "colours" is Gauss-Seidel with
     one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene ("blockNrM": at most
-    M registers per thread);
+    M registers per thread; a trailing "s": the scene's positions in shared memory, ``block_shared``);
     "jacobi_persistent" Jacobi in one launch per frame with grid barriers.
     """
     if spec == "colours":
@@ -220,14 +220,17 @@ def parse_method(spec):
         except ValueError:
             raise SystemExit(f"--method {spec!r}: jacobi_persistentN needs a thread count, e.g. jacobi_persistent512") from None
     if spec.startswith("block"):
-        threads, _, registers = spec[5:].partition("r")
+        shared = spec.endswith("s")
+        threads, _, registers = spec[5:len(spec) - shared].partition("r")
         try:
             kw = dict(method="gauss_seidel", block_dim=int(threads))
             if registers:
                 kw["block_registers"] = int(registers)
+            kw["block_shared"] = shared  # "blockN": positions in global memory, whatever the solver's default
             return kw
         except ValueError:
-            raise SystemExit(f"--method {spec!r}: blockN[rM] needs a thread count, e.g. block256 or block128r64") from None
+            raise SystemExit(f"--method {spec!r}: blockN[rM][s] needs a thread count, e.g. block256, block128r64 or "
+                             f"block256s") from None
     if spec not in ("gauss_seidel", "jacobi"):
         raise SystemExit(f"--method {spec!r}: expected gauss_seidel, jacobi, jacobi_persistent, colours or blockN")
     return dict(method=spec, block_dim=None)
@@ -252,6 +255,7 @@ class DecafCase:
         if self.device.is_cpu and "block_dim" in self.solver_kw:  # the CPU runs its sequential kernel (the block kernel's reference)
             self.solver_kw["block_dim"] = None
             self.solver_kw.pop("block_registers", None)
+            self.solver_kw.pop("block_shared", None)
         self.variant = variant
         full = variant == "full"
         t0 = time.perf_counter()
@@ -497,7 +501,7 @@ def _gs_kind(case):
         return ""
     if not s.block_dim:
         return "_colours"
-    return f"_block{s.block_dim}" + (f"r{s.block_registers}" if s.block_registers else "")
+    return f"_block{s.block_dim}" + (f"r{s.block_registers}" if s.block_registers else "") + ("s" if s.block_shared else "")
 
 
 def _median(x):
@@ -522,7 +526,8 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         "mesh": inputs["name"], "hand": inputs["hand"] if full else "none (seeded random initial velocity)",
         "device": str(dev), "device_name": dev.name, "host": platform.node(),
         "warp_version": wp.__version__, "method": case.solver.method, "block_dim": case.solver.block_dim,
-        "block_registers": case.solver.block_registers, "persistent": case.solver.persistent,
+        "block_registers": case.solver.block_registers,
+        "block_shared": case.solver.block_shared, "persistent": case.solver.persistent,
         "decafsim_commit": _commit(),
         "scenes": B, "vertices": V1, "edges": E1, "bends": B1, "colours": m.colour_count,
         "capsules": m.scene_capsule_count, "substeps": S, "iterations": I, "fps": 1.0 / case.dt,

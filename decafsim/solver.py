@@ -89,6 +89,10 @@ class SolverXPBD:
             ``__maxnreg__``, 32 to 255; None: the compiler's 119). Fewer registers fit more
             scenes per SM (at 256 threads: 2 uncapped, 4 at 64) at the cost of spills; the same
             result. On an H200 64 registers made 1,024 heads 13-19 % slower (benchmarks/README.md).
+        block_shared: with the block kernel, keep each scene's positions and inverse masses in the
+            block's shared memory for the whole frame (16 B per vertex, up to the device's shared
+            memory per block: ~14,000 vertices on an H100); the same result bitwise. None (default):
+            on CUDA whenever the largest scene fits; True: always (an error if it does not fit).
         persistent: Jacobi, not differentiable: one launch per frame (kernels/xpbd_persistent.py):
             on CUDA at most one block per SM (True: 256 threads per block, or that many threads)
             meets at grid barriers between dependent passes, instead of ~2 launches per
@@ -108,7 +112,8 @@ class SolverXPBD:
 
     def __init__(self, model, *, substeps=10, iterations=10, method="gauss_seidel", damping=0.0,
                  record_residual=False, jacobi_averaging=True, check_finite=True, tape_frames=1,
-                 cpu_sequential=True, block_dim=None, persistent=False, block_registers=None):
+                 cpu_sequential=True, block_dim=None, persistent=False, block_registers=None,
+                 block_shared=None):
         if method not in _METHODS:
             raise SolverError(f"method must be one of {_METHODS}, got {method!r}")
         if int(substeps) < 1 or int(iterations) < 1:
@@ -135,6 +140,7 @@ class SolverXPBD:
             raise SolverError(f"block_registers needs the block kernel (block_dim > 0, Gauss-Seidel) and a count in "
                               f"[32, 255], got {block_registers!r} with block_dim {self.block_dim}")
         self.block_registers = None if block_registers is None else int(block_registers)
+        self.block_shared = self._shared_capacity(block_shared)
         if persistent and (method != "jacobi" or model.requires_grad):
             raise SolverError("persistent=True needs method='jacobi' and a model without requires_grad")
         self.persistent = bool(persistent)
@@ -152,7 +158,7 @@ class SolverXPBD:
         self._acc, self._lam_track, self._src = z(N), z(N), z(N, wp.int32)
         self._lam, self._compliance = z(M, wp.vec2), z(M, wp.vec2)
         self._lo, self._hi = z(H, wp.vec3), z(H, wp.vec3)
-        self._cull_sphere = z(max(model.capsule_count, 1), wp.vec4)
+        self._capsule_now = z(3 * max(model.capsule_count, 1), wp.vec4)  # kernels.xpbd_contact.NOW_STRIDE
         if self.sequential:  # scratch of the CPU frame kernel: (q, inv_mass) and (rest, compliance / h^2)
             self._qw, self._elem_k = z(N, wp.vec4), z(M, wp.vec4)
         self._residual = z(self.substeps * self.iterations)
@@ -163,6 +169,23 @@ class SolverXPBD:
         self._slots = []
         if model.requires_grad:
             self._alloc_tape(int(tape_frames))
+
+    def _shared_capacity(self, block_shared):
+        """Vertices per block in shared memory for the block kernel (0: positions stay in global memory)."""
+        m = self.model
+        explicit = block_shared is not None
+        if not explicit and not (m.device.is_cuda and self.block_dim > 0) or explicit and not block_shared:
+            return 0
+        if not self.block_dim:
+            raise SolverError(f"block_shared needs the block kernel (block_dim > 0, Gauss-Seidel), got block_dim "
+                              f"{self.block_dim}")
+        capacity = kb.shared_capacity_for(int(np.diff(m.scene_vertex_start.numpy()).max()))
+        limit = m.device.max_shared_memory_per_block if m.device.is_cuda else 256 * 1024
+        fits = 16 * capacity + 4096 <= limit  # + Warp's per-thread tile bookkeeping
+        if not fits and explicit:
+            raise SolverError(f"block_shared: {capacity} vertices need {16 * capacity} B of shared memory per block, the "
+                              f"device allows {limit} B")
+        return capacity if fits else 0
 
     # ------------------------------------------------------------------ buffers
     def _alloc_tape(self, frames):
@@ -243,30 +266,30 @@ class SolverXPBD:
                 acc_in, src_in, lt_in, q_out, acc_out, src_out, lt_out, cull=False):
         """One Jacobi iteration: all elements (atomic deltas), then apply + per-vertex constraints.
 
-        ``cull``: this substep's capsule cull spheres are in ``_cull_sphere`` (:meth:`_cull_spheres`)."""
+        ``cull``: this substep's capsules are in ``_capsule_now`` (:meth:`_capsules_now`)."""
         m = self.model
         if m.element_count:
             wp.launch(kv.solve_elements_jacobi, dim=m.element_count, device=m.device,
                       inputs=[m.elem_idx, m.elem_rest, compliance, m.inv_mass, inv_h2, q_in, lam_in], outputs=[delta, lam_out])
         wp.launch(kv.solve_vertices_jacobi, dim=m.vertex_count, device=m.device,
                   inputs=[m.inv_count if self.jacobi_averaging else self._ones, int(clear)] + self._vertex_model(inv_h2, s)
-                  + [int(cull), self._cull_sphere] + self._vertex_control(control, lo, hi) + [q_in, delta, acc_in, src_in, lt_in],
+                  + [int(cull), self._capsule_now] + self._vertex_control(control, lo, hi) + [q_in, delta, acc_in, src_in, lt_in],
                   outputs=[q_out, acc_out, src_out, lt_out])
 
     def _vertices(self, control, lo, hi, inv_h2, s, q_in, acc_in, src_in, lt_in, q_out, acc_out, src_out, lt_out, track_weight=None,
                   cull=False):
         m = self.model
         wp.launch(kv.solve_vertices, dim=m.vertex_count, device=m.device,
-                  inputs=self._vertex_model(inv_h2, s) + [int(cull), self._cull_sphere] + self._vertex_control(control, lo, hi, track_weight)
+                  inputs=self._vertex_model(inv_h2, s) + [int(cull), self._capsule_now] + self._vertex_control(control, lo, hi, track_weight)
                   + [q_in, acc_in, src_in, lt_in], outputs=[q_out, acc_out, src_out, lt_out])
 
-    def _cull_spheres(self, control, s):
-        """Capsule cull spheres at frame fraction ``s`` into ``_cull_sphere`` (fast path: exact contact culling)."""
+    def _capsules_now(self, control, s):
+        """The capsules at frame fraction ``s`` and their bound spheres into ``_capsule_now`` (untaped passes)."""
         m = self.model
         if m.hand_count:
-            wp.launch(km.capsule_cull_spheres, dim=m.hand_count, device=m.device,
-                      inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness, s] + self._capsules(control),
-                      outputs=[self._cull_sphere], record_tape=False)
+            wp.launch(km.capsules_now, dim=m.hand_count, device=m.device,
+                      inputs=[m.hand_capsule_start, m.hand_capsule_count, s] + self._capsules(control),
+                      outputs=[self._capsule_now], record_tape=False)
 
     def _record(self, slot, q):
         m = self.model
@@ -323,17 +346,17 @@ class SolverXPBD:
                                                                  control.pin_target1]
                       + self._vertex_control(control, self._lo, self._hi),
                       outputs=[q, qd, state_out.contact, self._x_prev, self._lam, self._delta, self._acc, self._src,
-                               self._lam_track, self._residual, self._cull_sphere, self._sync])
+                               self._lam_track, self._residual, self._capsule_now, self._sync])
             return
         if (self.sequential or self.block_dim) and not diagnose:
             mm = self._vertex_model(inv_h2, 1.0)
             bd = self.block_dim
             if bd:
-                kernel = kb.solve_scene_block if self.block_registers is None else kb.solve_scene_block_capped(self.block_registers)
-                dim, extra, scratch = m.scene_count * bd, [bd], [self._cull_sphere]
+                kernel = kb.block_kernel(self.block_shared, self.block_registers)
+                dim, extra, scratch = m.scene_count * bd, [bd], [self._capsule_now]
             else:
                 kernel, dim, extra = ks.solve_scene_sequential, m.scene_count, []
-                scratch = [self._cull_sphere, self._qw, self._elem_k]
+                scratch = [self._capsule_now, self._qw, self._elem_k]
             wp.launch(kernel, dim=dim, device=dev, block_dim=max(bd, 1) if bd else 256,
                       inputs=extra + [S, I, h, max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned, m.hand_mu_static,
                               m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
@@ -353,7 +376,7 @@ class SolverXPBD:
                 wp.launch(km.fill_vec2, dim=len(self._lam), outputs=[self._lam], device=dev)
             if self.method == "jacobi" and s == 0:
                 wp.launch(km.fill_vec3, dim=N, outputs=[self._delta], device=dev)
-            self._cull_spheres(control, s1)
+            self._capsules_now(control, s1)
             for it in range(I):
                 if self.method == "gauss_seidel":
                     for k in range(m.colour_count):

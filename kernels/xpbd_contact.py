@@ -276,24 +276,23 @@ def contact_hands(
 # slack [m] of the capsule-sphere cull: far above float32 rounding at head scale (~1e-8 m)
 CULL_SLACK = wp.constant(1.0e-6)
 
-
-@wp.func
-def capsule_cull_sphere(a: wp.vec3, b: wp.vec3, ra: float, rb: float, reach: float):
-    """(centre, radius) [m] of a sphere outside which the capsule's distance exceeds ``reach``.
-
-    Same bound as :func:`capsule_lower_bound`: d >= |p - mid| - |ab| / 2 - max(ra, rb).
-    """
-    m = (a + b) * 0.5
-    return wp.vec4(m[0], m[1], m[2], wp.length(b - a) * 0.5 + wp.max(ra, rb) + reach)
+# vec4 per capsule in a capsules-now buffer: (centre, bound radius), (a, ra), (b, rb)
+NOW_STRIDE = wp.constant(3)
 
 
 @wp.func
-def hand_cull_spheres(
+def hand_reach(hh: int, hand_capsule_count: wp.array[wp.int32], hand_smooth: wp.array[float],
+               hand_thickness: wp.array[float]):
+    """Distance [m] beyond a capsule's bound sphere at which hand ``hh``'s constraint C = phi - thickness
+    is surely > 0: thickness plus the soft-min bulge smooth * log(count), with slack."""
+    return hand_thickness[hh] + hand_smooth[hh] * wp.log(float(hand_capsule_count[hh])) * 1.001 + CULL_SLACK
+
+
+@wp.func
+def hand_capsules_now(
     hh: int,
     hand_capsule_start: wp.array[wp.int32],
     hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_thickness: wp.array[float],
     a0: wp.array[wp.vec3],
     b0: wp.array[wp.vec3],
     a1: wp.array[wp.vec3],
@@ -301,27 +300,30 @@ def hand_cull_spheres(
     r0: wp.array[wp.vec2],
     r1: wp.array[wp.vec2],
     s: float,
-    cull_sphere: wp.array[wp.vec4],
+    capsule_now: wp.array[wp.vec4],
 ):
-    """Write the cull sphere of each capsule of hand ``hh`` at frame fraction ``s``: outside all of
-    them the hand's constraint C = phi - thickness is > 0 (the soft minimum lies at most
-    smooth * log(count) below the hard one), so the contact can be skipped exactly."""
-    cnt = hand_capsule_count[hh]
-    reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(cnt)) * 1.001 + CULL_SLACK
-    for k in range(cnt):
+    """Write hand ``hh``'s capsules at frame fraction ``s`` into ``capsule_now`` (NOW_STRIDE vec4 each):
+    the bound sphere (centre m, radius |ab| / 2 + max(ra, rb): the capsule's distance is at least
+    |p - m| minus that radius, as :func:`capsule_lower_bound`), then (a, ra) and (b, rb), the values
+    :func:`capsule_at` gives. The per-vertex passes then read 2 vec4 per capsule instead of 6 arrays."""
+    for k in range(hand_capsule_count[hh]):
         ci = hand_capsule_start[hh] + k
         ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
-        cull_sphere[ci] = capsule_cull_sphere(ca, cb, ra, rb, reach)
+        m = (ca + cb) * 0.5
+        capsule_now[NOW_STRIDE * ci] = wp.vec4(m[0], m[1], m[2], wp.length(cb - ca) * 0.5 + wp.max(ra, rb))
+        capsule_now[NOW_STRIDE * ci + 1] = wp.vec4(ca[0], ca[1], ca[2], ra)
+        capsule_now[NOW_STRIDE * ci + 2] = wp.vec4(cb[0], cb[1], cb[2], rb)
 
 
 @wp.func
-def near_capsules(p: wp.vec3, spheres: wp.array[wp.vec4], start: int, count: int):
-    """False only when ``p`` lies outside every cull sphere [start, start + count) (NaN: True)."""
+def near_capsules(p: wp.vec3, capsule_now: wp.array[wp.vec4], start: int, count: int, reach: float):
+    """False only when ``p`` is farther than ``reach`` [m] from every bound sphere [start, start + count) (NaN: True)."""
     near = bool(False)
     for k in range(count):
-        c = spheres[start + k]
+        c = capsule_now[NOW_STRIDE * (start + k)]
         d = p - wp.vec3(c[0], c[1], c[2])
-        if not (wp.dot(d, d) >= c[3] * c[3]):
+        rr = c[3] + reach
+        if not (wp.dot(d, d) >= rr * rr):
             near = True
     return near
 
@@ -334,18 +336,92 @@ def near_hands(
     scene_hand_count: wp.array[wp.int32],
     hand_capsule_start: wp.array[wp.int32],
     hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
     hand_lo: wp.array[wp.vec3],
     hand_hi: wp.array[wp.vec3],
-    cull_sphere: wp.array[wp.vec4],
+    capsule_now: wp.array[wp.vec4],
 ):
-    """False only when ``p`` is outside every hand of its scene: outside the hand's box or all its cull spheres."""
+    """False only when ``p`` is outside every hand of its scene: outside the hand's box or beyond its reach
+    of all its capsules' bound spheres; there C > 0 exactly (the soft minimum lies at most
+    smooth * log(count) below the hard one)."""
     near = bool(False)
     for hk in range(scene_hand_count[scene]):
         hh = scene_hand_start[scene] + hk
         if inside_box(p, hand_lo[hh], hand_hi[hh]):
-            if near_capsules(p, cull_sphere, hand_capsule_start[hh], hand_capsule_count[hh]):
+            reach = hand_reach(hh, hand_capsule_count, hand_smooth, hand_thickness)
+            if near_capsules(p, capsule_now, hand_capsule_start[hh], hand_capsule_count[hh], reach):
                 near = True
     return near
+
+
+@wp.func
+def hand_sdf_now(p: wp.vec3, capsule_now: wp.array[wp.vec4], start: int, count: int, smooth: float):
+    """:func:`hand_sdf_lerp` at this substep's fraction from the ``capsule_now`` buffer, in one pass.
+
+    An online log-sum-exp: the shift m is the running minimum, and the sums are rescaled by
+    exp(-(m_old - m_new) / smooth) when it drops, so every capsule's distance is evaluated once
+    (the two-pass form evaluates most twice and reads 6 arrays per capsule). Capsules whose bound
+    exceeds the running minimum by SKIP * smooth (weight < e^-30) are skipped. Equal to the
+    two-pass form to float rounding; forward only (its adjoint would have to replay the rescaling).
+    """
+    m = float(1.0e10)
+    wsum = float(0.0)
+    gsum = wp.vec3(0.0, 0.0, 0.0)
+    for k in range(count):
+        j = NOW_STRIDE * (start + k)
+        c = capsule_now[j]
+        lower = wp.length(p - wp.vec3(c[0], c[1], c[2])) - c[3]
+        if not (lower - m >= SKIP * smooth):  # NaN capsules are evaluated (and reported)
+            ca = capsule_now[j + 1]
+            cb = capsule_now[j + 2]
+            d, g = tapered_capsule_sdf(p, wp.vec3(ca[0], ca[1], ca[2]), wp.vec3(cb[0], cb[1], cb[2]), ca[3], cb[3])
+            if d < m:
+                scale = wp.exp((d - m) / smooth)
+                wsum = wsum * scale + 1.0
+                gsum = gsum * scale + g
+                m = d
+            else:
+                w = wp.exp(-(d - m) / smooth)
+                wsum += w
+                gsum += g * w
+    return m - smooth * wp.log(wsum), gsum / wsum
+
+
+@wp.func
+def contact_hands_now(
+    p: wp.vec3,
+    src: int,
+    scene: int,
+    # Model:
+    scene_hand_start: wp.array[wp.int32],
+    scene_hand_count: wp.array[wp.int32],
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    # Control:
+    hand_lo: wp.array[wp.vec3],
+    hand_hi: wp.array[wp.vec3],
+    capsule_now: wp.array[wp.vec4],
+):
+    """:func:`contact_hands` (Eq. 19) with the hands of this substep's ``capsule_now`` buffer and
+    :func:`hand_sdf_now`: the forward-only passes (block, persistent, sequential, untaped launches)."""
+    h0 = scene_hand_start[scene]
+    dp = wp.vec3(0.0, 0.0, 0.0)
+    dacc = float(0.0)
+    src_new = src
+    for k in range(scene_hand_count[scene]):
+        h = h0 + k
+        if inside_box(p, hand_lo[h], hand_hi[h]):
+            phi, grad = hand_sdf_now(p, capsule_now, hand_capsule_start[h], hand_capsule_count[h], hand_smooth[h])
+            c = phi - hand_thickness[h]
+            g2 = wp.dot(grad, grad)
+            if not (c >= 0.0) and not (g2 <= 1.0e-12):
+                dp += grad * (-c / g2)
+                dacc += -c
+                src_new = h
+    return dp, dacc, src_new
 
 
 @wp.func

@@ -2,7 +2,7 @@
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import capsule_at, hand_cull_spheres, hand_sdf_lerp  # noqa: F401
+from decafsim.kernels.xpbd_contact import capsule_at, hand_capsules_now, hand_sdf_lerp, hand_sdf_now  # noqa: F401
 
 
 @wp.kernel
@@ -147,12 +147,10 @@ def hand_bounds(
 
 
 @wp.kernel(enable_backward=False)
-def capsule_cull_spheres(
+def capsules_now(
     # Model:
     hand_capsule_start: wp.array[wp.int32],
     hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_thickness: wp.array[float],
     s: float,
     # Control:
     a0: wp.array[wp.vec3],
@@ -162,11 +160,28 @@ def capsule_cull_spheres(
     r0: wp.array[wp.vec2],
     r1: wp.array[wp.vec2],
     # State out:
-    cull_sphere_out: wp.array[wp.vec4],
+    capsule_now_out: wp.array[wp.vec4],
 ):
-    """Cull spheres (centre, radius) [m] of every capsule of hand h at frame fraction ``s`` (one thread per hand)."""
-    hand_cull_spheres(wp.tid(), hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1,
-                      s, cull_sphere_out)
+    """Every capsule of hand h at frame fraction ``s``: bound sphere, (a, ra), (b, rb) [m] (one thread per hand;
+    :func:`~decafsim.kernels.xpbd_contact.hand_capsules_now`)."""
+    hand_capsules_now(wp.tid(), hand_capsule_start, hand_capsule_count, a0, b0, a1, b1, r0, r1, s, capsule_now_out)
+
+
+@wp.kernel(enable_backward=False)
+def eval_hand_sdf_now(
+    capsule_now: wp.array[wp.vec4],
+    start: int,
+    count: int,
+    smooth: float,
+    points_in: wp.array[wp.vec3],
+    phi_out: wp.array[float],
+    grad_out: wp.array[wp.vec3],
+):
+    """:func:`~decafsim.kernels.xpbd_contact.hand_sdf_now` at many points (tests)."""
+    i = wp.tid()
+    phi, grad = hand_sdf_now(points_in[i], capsule_now, start, count, smooth)
+    phi_out[i] = phi
+    grad_out[i] = grad
 
 
 @wp.kernel(enable_backward=False)

@@ -29,7 +29,7 @@ goes on; the solver turns that flag into a SolverError instead of hanging the GP
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, hand_cull_spheres
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, hand_capsules_now
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
 from decafsim.kernels.xpbd_solve import element_correction, vertex_correction
 
@@ -121,7 +121,7 @@ def solve_frame_jacobi(
     src: wp.array[wp.int32],
     lam_track: wp.array[float],
     residual_out: wp.array[float],
-    cull_sphere: wp.array[wp.vec4],
+    capsule_now: wp.array[wp.vec4],
     sync: wp.array[wp.int32],
 ):
     """One whole frame of every scene, Jacobi with averaging (Eq. 17-20), in place, grid barriers between passes."""
@@ -142,8 +142,8 @@ def solve_frame_jacobi(
         for c in range(tid, element_count, threads):
             lam[c] = wp.vec2(0.0, 0.0)
         for hh in range(tid, hand_count, threads):
-            hand_cull_spheres(hh, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
-                              a0, b0, a1, b1, r0, r1, s, cull_sphere)
+            hand_capsules_now(hh, hand_capsule_start, hand_capsule_count,
+                              a0, b0, a1, b1, r0, r1, s, capsule_now)
         arrivals += blocks
         grid_barrier(sync, arrivals)
         for it in range(iterations):
@@ -174,7 +174,7 @@ def solve_frame_jacobi(
                     i, p0, acc[i], src[i], lam_track[i],
                     inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
                     hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
-                    mesh_clearance, inv_h2, s, 1, cull_sphere, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
+                    mesh_clearance, inv_h2, s, 1, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
                 )
                 q[i] = p
                 acc[i] = ac

@@ -17,7 +17,9 @@ capsule's cull sphere.
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_hands, contact_mesh, hand_cull_spheres, inside_box, near_capsules
+from decafsim.kernels.xpbd_contact import (
+    SOURCE_NONE, contact_hands_now, contact_mesh, hand_capsules_now, hand_reach, inside_box, near_capsules,
+)
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
@@ -231,13 +233,13 @@ def solve_scene_sequential(
     lam_track: wp.array[float],
     residual_out: wp.array[float],
     # Scratch:
-    cull_sphere: wp.array[wp.vec4],
+    capsule_now: wp.array[wp.vec4],
     qw: wp.array[wp.vec4],
     elem_k: wp.array[wp.vec4],
 ):
     """One whole frame (all substeps and iterations, Eq. 17-20) of scene ``tid``, in place.
 
-    ``cull_sphere`` [capsule_count] is scratch: per substep, a sphere per capsule outside
+    ``capsule_now`` [capsule_count] is scratch: per substep, a sphere per capsule outside
     which no point can touch the hand (the soft minimum lies at most smooth log(count) below
     the hard minimum), so the exact contact of Eq. 19 runs only for vertices inside one; it
     gives the same result as testing every vertex in the hand's box.
@@ -265,8 +267,8 @@ def solve_scene_sequential(
             src[i] = SOURCE_NONE
             lam_track[i] = 0.0
         for hk in range(scene_hand_count[b]):
-            hand_cull_spheres(scene_hand_start[b] + hk, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
-                              a0, b0, a1, b1, r0, r1, s, cull_sphere)
+            hand_capsules_now(scene_hand_start[b] + hk, hand_capsule_start, hand_capsule_count,
+                              a0, b0, a1, b1, r0, r1, s, capsule_now)
         for k in range(colour_count):
             for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
                 lam[c] = wp.vec2(0.0, 0.0)
@@ -315,12 +317,13 @@ def solve_scene_sequential(
                 for hk in range(scene_hand_count[b]):
                     hh = scene_hand_start[b] + hk
                     if inside_box(p, hand_lo[hh], hand_hi[hh]):
-                        if near_capsules(p, cull_sphere, hand_capsule_start[hh], hand_capsule_count[hh]):
+                        reach = hand_reach(hh, hand_capsule_count, hand_smooth, hand_thickness)
+                        if near_capsules(p, capsule_now, hand_capsule_start[hh], hand_capsule_count[hh], reach):
                             near = True
                 if near:
-                    dp, dacc, sr = contact_hands(
+                    dp, dacc, sr = contact_hands_now(
                         p, src[i], b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
-                        hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,
+                        hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now,
                     )
                     p = p + dp
                     acc[i] = acc[i] + dacc

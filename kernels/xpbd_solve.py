@@ -14,7 +14,7 @@ not move). In and out arrays may alias in every kernel here.
 import warp as wp
 
 from decafsim.kernels.xpbd_bend import fast_atan2, wrap_angle
-from decafsim.kernels.xpbd_contact import contact_hands, contact_mesh, near_hands
+from decafsim.kernels.xpbd_contact import contact_hands, contact_hands_now, contact_mesh, near_hands
 from decafsim.kernels.xpbd_track import track_correction
 
 MIN_AREA2 = wp.constant(1.0e-20)
@@ -220,7 +220,7 @@ def vertex_correction(
     inv_h2: float,
     s: float,
     cull: int,
-    cull_sphere: wp.array[wp.vec4],
+    capsule_now: wp.array[wp.vec4],
     # Control:
     track_weight: wp.array[float],
     track_target: wp.array[wp.vec3],
@@ -235,20 +235,29 @@ def vertex_correction(
 ):
     """Per-vertex constraints of one iteration: tracking (Eq. 20), then collisions (Eq. 19).
 
-    With ``cull`` != 0 the hand contact runs only for vertices inside a capsule's cull sphere
-    (``cull_sphere`` of this substep, :func:`~decafsim.kernels.xpbd_contact.hand_cull_spheres`):
-    exact, as outside every sphere C > 0. The taped path passes 0 (one sphere buffer per
-    substep would be needed for the adjoint's replay).
+    With ``cull`` != 0 (the forward-only passes) the hand contact reads this substep's capsules from
+    ``capsule_now`` (:func:`~decafsim.kernels.xpbd_contact.hand_capsules_now`), runs only for vertices
+    within reach of a capsule's bound sphere (exact: elsewhere C > 0) and takes the one-pass soft
+    minimum :func:`~decafsim.kernels.xpbd_contact.hand_sdf_now`. The taped path passes 0: the
+    two-pass soft minimum of the interpolated capsules, whose adjoint Warp generates (a buffer per
+    substep would be needed for the replay of ``capsule_now``).
     """
     w = inv_mass[i]
     if w > 0.0:
         p, lam_t = track_correction(p, w, track_target[i], track_weight[i], track_compliance[i], inv_h2, lam_t)
         b = vertex_scene[i]
-        if cull == 0 or near_hands(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
-                                   hand_lo, hand_hi, cull_sphere):
+        if cull == 0:
             dp, dacc, src = contact_hands(
                 p, src, b, scene_hand_start, scene_hand_count, hand_capsule_start,
                 hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,
+            )
+            p = p + dp
+            acc = acc + dacc
+        elif near_hands(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count, hand_smooth,
+                        hand_thickness, hand_lo, hand_hi, capsule_now):
+            dp, dacc, src = contact_hands_now(
+                p, src, b, scene_hand_start, scene_hand_count, hand_capsule_start,
+                hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now,
             )
             p = p + dp
             acc = acc + dacc
@@ -278,7 +287,7 @@ def solve_vertices(
     inv_h2: float,
     s: float,
     cull: int,
-    cull_sphere: wp.array[wp.vec4],
+    capsule_now: wp.array[wp.vec4],
     # Control:
     track_weight: wp.array[float],
     track_target: wp.array[wp.vec3],
@@ -307,7 +316,7 @@ def solve_vertices(
         i, q_in[i], acc_in[i], src_in[i], lam_track_in[i],
         inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
         hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest, mesh_clearance, inv_h2, s,
-        cull, cull_sphere, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
+        cull, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
     )
     q_out[i] = p
     acc_out[i] = acc
@@ -357,7 +366,7 @@ def solve_vertices_jacobi(
     inv_h2: float,
     s: float,
     cull: int,
-    cull_sphere: wp.array[wp.vec4],
+    capsule_now: wp.array[wp.vec4],
     # Control:
     track_weight: wp.array[float],
     track_target: wp.array[wp.vec3],
@@ -394,7 +403,7 @@ def solve_vertices_jacobi(
         i, p, acc_in[i], src_in[i], lam_track_in[i],
         inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
         hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest, mesh_clearance, inv_h2, s,
-        cull, cull_sphere, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
+        cull, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
     )
     q_out[i] = p
     acc_out[i] = acc

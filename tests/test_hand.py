@@ -342,3 +342,33 @@ def test_build_is_deterministic_and_cached(hand, tmp_path, monkeypatch):
     cached = default_hand()
     assert list((tmp_path / "assets").glob("hand-*.npz")), "no cache file written"
     np.testing.assert_array_equal(cached.v_template, hand.v_template)
+
+
+def test_one_pass_soft_min_equals_two_pass_sdf(hand, device):
+    """hand_sdf_now (the solver's forward passes: packed capsules, online log-sum-exp) equals the two-pass
+    eval_hand_sdf on the posed hand, near the surface, inside and far away, to float rounding."""
+    from decafsim.kernels.xpbd_misc import capsules_now, eval_hand_sdf_now
+
+    pose = hand.forward(pointing_pose())
+    C = len(pose.capsule_a)
+    rng = np.random.default_rng(4)
+    lo, hi = pose.capsule_a.min(0) - 0.03, pose.capsule_a.max(0) + 0.03
+    pts = np.concatenate([rng.uniform(lo, hi, (3000, 3)), pose.capsule_a + rng.normal(0, 0.004, pose.capsule_a.shape),
+                          rng.uniform(lo - 0.3, hi + 0.3, (200, 3))]).astype(np.float32)
+    phi2, g2 = _sdf(pose, pts, device, hand.sdf_smooth)
+    v3 = lambda x: wp.array(np.asarray(x, np.float32), dtype=wp.vec3, device=device)  # noqa: E731
+    r = wp.array(pose.capsule_radius, dtype=wp.vec2, device=device)
+    now = wp.zeros(3 * C, dtype=wp.vec4, device=device)
+    # frame start far away, frame end the pose: fraction 1 gives the pose's capsules exactly
+    wp.launch(capsules_now, dim=1, inputs=[wp.array([0], dtype=wp.int32, device=device),
+              wp.array([C], dtype=wp.int32, device=device), 1.0, v3(pose.capsule_a + 1.0), v3(pose.capsule_b + 1.0),
+              v3(pose.capsule_a), v3(pose.capsule_b), r, r], outputs=[now], device=device)
+    phi1 = wp.zeros(len(pts), dtype=float, device=device)
+    g1 = wp.zeros(len(pts), dtype=wp.vec3, device=device)
+    wp.launch(eval_hand_sdf_now, len(pts), inputs=[now, 0, C, hand.sdf_smooth, v3(pts)], outputs=[phi1, g1], device=device)
+    phi1, g1 = phi1.numpy(), g1.numpy()
+    assert (phi2 < 0).sum() > 50 and (phi2 > 0.05).sum() > 50, "the sample should cover inside and far points"
+    dphi = np.abs(phi1 - phi2).max()
+    dg = np.abs(g1 - g2).max()
+    assert dphi < 5e-8, f"one-pass phi differs from the two-pass SDF by {dphi:.3e} m"
+    assert dg < 1e-5, f"one-pass gradient differs from the two-pass SDF by {dg:.3e}"

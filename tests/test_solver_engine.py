@@ -349,3 +349,20 @@ def test_simd_sequential_path_equals_coloured_launches_on_degenerate_elements():
         assert counts.max() > 8, f"colour sizes {counts.tolist()}: no colour fills a SIMD lane group"
     assert np.all(np.isfinite(out[0])), "non-finite positions on the fast path"
     assert np.array_equal(out[0], out[1]), f"fast path differs from per-colour launches by {np.abs(out[0] - out[1]).max():.3e} m"
+
+
+def test_shared_memory_block_kernel_equals_sequential_on_cpu():
+    """block_shared keeps each scene's positions and inverse masses in the block's shared tile: the same
+    operations in the same order as the sequential path, so the same result bitwise (CPU, one thread per
+    block); it needs the block kernel and a scene that fits."""
+    m, _ = press_model(scenes=2)
+    a, _ = rollout(m, SolverXPBD(m, substeps=4, iterations=4), 3, scene_offsets=[0.0, 0.003])
+    solver = SolverXPBD(m, substeps=4, iterations=4, block_dim=1, block_shared=True)
+    per_scene = m.vertex_count // m.scene_count
+    assert solver.block_shared >= per_scene and solver.block_shared % 512 == 0, (solver.block_shared, per_scene)
+    b, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
+    moved = np.abs(a.q.numpy() - m.state().q.numpy()).max()
+    assert moved > 1e-4, f"the press moved the head by {moved:.2e} m only: the comparison is empty"
+    assert np.array_equal(a.q.numpy(), b.q.numpy()), f"differ by {np.abs(a.q.numpy() - b.q.numpy()).max():.3e} m"
+    with pytest.raises(SolverError, match="block_shared"):
+        SolverXPBD(m, block_shared=True)

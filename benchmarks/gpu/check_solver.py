@@ -35,7 +35,8 @@ def finger(depth, x=0.02, z=0.02):
     return a, b, np.array([[0.005, 0.0055], [0.0055, 0.006]])
 
 
-def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_dim=None, persistent=False, registers=None):
+def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_dim=None, persistent=False, registers=None,
+          shared=False):
     V, F = grid(9, 9, 0.005)
     ij = np.arange(len(V))
     b = SceneBuilder(gravity=(0, -9.81, 0))
@@ -44,7 +45,8 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
     m = b.finalize(device)
     # on CPU (the reference) block_dim None: the sequential kernel, same order as the block kernel
     s = SolverXPBD(m, substeps=5, iterations=5, method=method, block_dim=block_dim if device != "cpu" else None,
-                   persistent=persistent and device != "cpu", block_registers=registers if device != "cpu" else None)
+                   persistent=persistent and device != "cpu", block_registers=registers if device != "cpu" else None,
+                   block_shared=shared and device != "cpu")
     sa, sb, c = m.state(), m.state(), m.control()
     for f in range(frames):
         c.set_hand(*finger(0.004 * min(f + 1, 4) / 4))
@@ -55,14 +57,15 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
 
 def checks():
     # block_dim 1024 does not launch on an H200 ("too many resources requested": the kernel's registers)
-    for method, bd, pers, regs in (("gauss_seidel", 256, False, None), ("gauss_seidel", 512, False, None),
-                                   ("gauss_seidel", 128, False, 64), ("gauss_seidel", 256, False, 64),
-                                   ("gauss_seidel", 0, False, None), ("jacobi", None, False, None), ("jacobi", None, True, None)):
-        tag = f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}"
+    for method, bd, pers, regs, sh in (("gauss_seidel", 256, False, None, True), ("gauss_seidel", 128, False, None, True),
+                                       ("gauss_seidel", 256, False, None, False), ("gauss_seidel", 512, False, None, False),
+                                       ("gauss_seidel", 128, False, 64, False), ("gauss_seidel", 0, False, None, False),
+                                       ("jacobi", None, False, None, False), ("jacobi", None, True, None, False)):
+        tag = f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{'s' if sh else ''}"
         try:
             qc, _ = press("cpu", method)
-            qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs)
-            qg2, _ = press(GPU, method, block_dim=bd, persistent=pers, registers=regs)
+            qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh)
+            qg2, _ = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh)
         except Exception as e:  # noqa: BLE001  (report it, check the other paths)
             R[f"{tag}_error"] = repr(e)[:300]
             continue
