@@ -209,7 +209,8 @@ def parse_method(spec):
     "gauss_seidel" is the solver's default (on CUDA the block kernel from
     ``decafsim.solver.CUDA_BLOCK_MIN_SCENES`` scenes on, else a launch per colour); "colours" is Gauss-Seidel with
     one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene ("blockNrM": at most
-    M registers per thread; a trailing "s": the scene's positions in shared memory, ``block_shared``);
+    M registers per thread; a trailing "s": the scene's positions and masses in shared memory, ``block_shared``;
+    "s3": positions only, ``block_shared="xyz"``);
     "jacobi_persistent" Jacobi in one launch per frame with grid barriers.
     """
     if spec == "colours":
@@ -220,8 +221,8 @@ def parse_method(spec):
         except ValueError:
             raise SystemExit(f"--method {spec!r}: jacobi_persistentN needs a thread count, e.g. jacobi_persistent512") from None
     if spec.startswith("block"):
-        shared = spec.endswith("s")
-        threads, _, registers = spec[5:len(spec) - shared].partition("r")
+        shared = "xyz" if spec.endswith("s3") else spec.endswith("s")
+        threads, _, registers = spec[5:len(spec) - (2 if shared == "xyz" else bool(shared))].partition("r")
         try:
             kw = dict(method="gauss_seidel", block_dim=int(threads))
             if registers:
@@ -501,7 +502,7 @@ def _gs_kind(case):
         return ""
     if not s.block_dim:
         return "_colours"
-    return f"_block{s.block_dim}" + (f"r{s.block_registers}" if s.block_registers else "") + ("s" if s.block_shared else "")
+    return f"_block{s.block_dim}" + (f"r{s.block_registers}" if s.block_registers else "") + (("s" if s._shared_masses else "s3") if s.block_shared else "")
 
 
 def _median(x):

@@ -91,8 +91,9 @@ class SolverXPBD:
             result. On an H200 64 registers made 1,024 heads 13-19 % slower (benchmarks/README.md).
         block_shared: with the block kernel, keep each scene's positions and inverse masses in the
             block's shared memory for the whole frame (16 B per vertex, up to the device's shared
-            memory per block: ~14,000 vertices on an H100); the same result bitwise. None (default):
-            on CUDA whenever the largest scene fits; True: always (an error if it does not fit).
+            memory per block: ~14,000 vertices on an H100); "xyz": positions only (12 B per vertex);
+            the same result bitwise. None (default): on CUDA whenever the largest scene fits; True:
+            always (an error if it does not fit).
         persistent: Jacobi, not differentiable: one launch per frame (kernels/xpbd_persistent.py):
             on CUDA at most one block per SM (True: 256 threads per block, or that many threads)
             meets at grid barriers between dependent passes, instead of ~2 launches per
@@ -140,7 +141,10 @@ class SolverXPBD:
             raise SolverError(f"block_registers needs the block kernel (block_dim > 0, Gauss-Seidel) and a count in "
                               f"[32, 255], got {block_registers!r} with block_dim {self.block_dim}")
         self.block_registers = None if block_registers is None else int(block_registers)
+        if block_shared not in (None, True, False, "xyz"):
+            raise SolverError(f"block_shared must be None, True, False or 'xyz', got {block_shared!r}")
         self.block_shared = self._shared_capacity(block_shared)
+        self._shared_masses = block_shared != "xyz"
         if persistent and (method != "jacobi" or model.requires_grad):
             raise SolverError("persistent=True needs method='jacobi' and a model without requires_grad")
         self.persistent = bool(persistent)
@@ -181,9 +185,10 @@ class SolverXPBD:
                               f"{self.block_dim}")
         capacity = kb.shared_capacity_for(int(np.diff(m.scene_vertex_start.numpy()).max()))
         limit = m.device.max_shared_memory_per_block if m.device.is_cuda else 256 * 1024
-        fits = 16 * capacity + 4096 <= limit  # + Warp's per-thread tile bookkeeping
+        per_vertex = 12 if block_shared == "xyz" else 16
+        fits = per_vertex * capacity + 4096 <= limit  # + Warp's per-thread tile bookkeeping
         if not fits and explicit:
-            raise SolverError(f"block_shared: {capacity} vertices need {16 * capacity} B of shared memory per block, the "
+            raise SolverError(f"block_shared: {capacity} vertices need {per_vertex * capacity} B of shared memory per block, the "
                               f"device allows {limit} B")
         return capacity if fits else 0
 
@@ -352,7 +357,7 @@ class SolverXPBD:
             mm = self._vertex_model(inv_h2, 1.0)
             bd = self.block_dim
             if bd:
-                kernel = kb.block_kernel(self.block_shared, self.block_registers)
+                kernel = kb.block_kernel(self.block_shared, self.block_registers, self._shared_masses)
                 dim, extra, scratch = m.scene_count * bd, [bd], [self._capsule_now]
             else:
                 kernel, dim, extra = ks.solve_scene_sequential, m.scene_count, []

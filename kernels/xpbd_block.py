@@ -33,21 +33,23 @@ def block_sync():
     ...
 
 
-def _vertex_access(shared: bool, capacity: int):
-    """Loads and stores of a scene's positions [m] and inverse masses [1/kg]: from the global arrays,
-    or (``shared``) from the block's shared tile of ``capacity`` vec4 (x, y, z, w), local index i - v0."""
-    tile_type = wp.tile(dtype=wp.vec4, shape=(capacity,), storage="shared")
+def _vertex_access(shared: bool, capacity: int, masses: bool):
+    """Loads and stores of a scene's positions [m] and inverse masses [1/kg]: from the global arrays, or
+    (``shared``) from the block's shared tile of ``capacity`` entries at local index i - v0: vec4
+    (x, y, z, w) with ``masses``, else vec3 positions (12 B per vertex; masses from the global array)."""
+    dtype = wp.vec4 if masses else wp.vec3
+    tile_type = wp.tile(dtype=dtype, shape=(capacity,), storage="shared")
 
     # element access without the barrier that Warp's tile element assignment adds (the passes below
     # write from divergent loops and place their own barriers)
     @wp.func_native("auto& e = t.data.ptr[i];\ne[0] = v[0];\ne[1] = v[1];\ne[2] = v[2];\n")
     def sh_store_xyz(t: tile_type, i: int, v: wp.vec3): ...
 
-    @wp.func_native("t.data.ptr[i] = v;\n")
-    def sh_store(t: tile_type, i: int, v: wp.vec4): ...
-
     @wp.func_native("return t.data.ptr[i];\n")
-    def sh_load(t: tile_type, i: int) -> wp.vec4: ...
+    def sh_load(t: tile_type, i: int) -> dtype: ...
+
+    @wp.func_native("t.data.ptr[i][3] = w;\n")
+    def sh_store_w(t: tile_type, i: int, w: float): ...
 
     @wp.func
     def vload(q: wp.array[wp.vec3], sh: tile_type, i: int, v0: int):
@@ -58,7 +60,7 @@ def _vertex_access(shared: bool, capacity: int):
 
     @wp.func
     def wload(inv_mass: wp.array[float], sh: tile_type, i: int, v0: int):
-        if wp.static(shared):
+        if wp.static(shared and masses):
             return sh_load(sh, i - v0)[3]
         return inv_mass[i]
 
@@ -69,13 +71,21 @@ def _vertex_access(shared: bool, capacity: int):
         else:
             q[i] = p
 
-    return sh_store, vload, wload, vstore
+    @wp.func
+    def vfill(q: wp.array[wp.vec3], inv_mass: wp.array[float], sh: tile_type, i: int, v0: int):
+        """Copy vertex i into the shared tile (frame start)."""
+        sh_store_xyz(sh, i - v0, q[i])
+        if wp.static(masses):
+            sh_store_w(sh, i - v0, inv_mass[i])
+
+    return vfill, vload, wload, vstore
 
 
-def _make_block_kernel(shared_capacity: int, max_registers, module):
+def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module):
     SHARED = shared_capacity > 0
     CAPACITY = max(int(shared_capacity), 1)
-    sh_store, vload, wload, vstore = _vertex_access(SHARED, CAPACITY)
+    vfill, vload, wload, vstore = _vertex_access(SHARED, CAPACITY, masses)
+    TILE_DTYPE = wp.vec4 if masses else wp.vec3
 
     def _solve_scene_block(
         # Model:
@@ -144,10 +154,10 @@ def _make_block_kernel(shared_capacity: int, max_registers, module):
         lane = tid - b * block_dim
         v0 = scene_vertex_start[b]
         v1 = scene_vertex_start[b + 1]
-        sh = wp.tile_zeros(shape=CAPACITY, dtype=wp.vec4, storage="shared")
+        sh = wp.tile_zeros(shape=CAPACITY, dtype=TILE_DTYPE, storage="shared")
         if wp.static(SHARED):
             for i in range(v0 + lane, v1, block_dim):
-                sh_store(sh, i - v0, wp.vec4(q[i][0], q[i][1], q[i][2], inv_mass[i]))
+                vfill(q, inv_mass, sh, i, v0)
             block_sync()
         for sub in range(substeps):
             s0 = float(sub) / float(substeps)
@@ -229,38 +239,39 @@ def _make_block_kernel(shared_capacity: int, max_registers, module):
             for i in range(v0 + lane, v1, block_dim):
                 q[i] = vload(q, sh, i, v0)
 
-    suffix = (f"_shared{shared_capacity}" if SHARED else "") + (f"_r{max_registers}" if max_registers else "")
+    suffix = (f"_shared{shared_capacity}" + ("" if masses else "xyz") if SHARED else "") + (f"_r{max_registers}" if max_registers else "")
     options = {"module": module, "enable_backward": False}
     if max_registers:
         options["cuda_max_registers"] = int(max_registers)
     return wp.kernel(_solve_scene_block, name="solve_scene_block" + suffix, **options)
 
 
-solve_scene_block = _make_block_kernel(0, None, module=None)
-_KERNELS = {(0, None): solve_scene_block}
+solve_scene_block = _make_block_kernel(0, None, True, module=None)
+_KERNELS = {(0, None, True): solve_scene_block}
 
 SHARED_GRANULE = 512
 """Shared capacities are rounded up to a multiple of this many vertices (one compiled kernel each)."""
 
 
 def shared_capacity_for(max_scene_vertices: int) -> int:
-    """Vertices the shared tile holds for scenes of up to ``max_scene_vertices`` vertices (16 B each)."""
+    """Vertices the shared tile holds for scenes of up to ``max_scene_vertices`` vertices."""
     return -(-max(int(max_scene_vertices), 1) // SHARED_GRANULE) * SHARED_GRANULE
 
 
-def block_kernel(shared_capacity: int = 0, max_registers=None):
+def block_kernel(shared_capacity: int = 0, max_registers=None, masses: bool = True):
     """The block kernel: positions in global memory (``shared_capacity`` 0, :data:`solve_scene_block`)
     or in a shared tile of that many vertices (at least the largest scene's vertex count; see
-    :func:`shared_capacity_for`), compiled with at most ``max_registers`` registers per thread (CUDA
+    :func:`shared_capacity_for`) holding positions and inverse masses (``masses``, 16 B per vertex) or
+    positions only (12 B), compiled with at most ``max_registers`` registers per thread (CUDA
     ``__maxnreg__``; None: the compiler's choice).
 
-    Capped kernels: the compiler spills what does not fit (to L1-cached local memory), and more
-    blocks (scenes) are resident per SM: uncapped the global-memory kernel takes 119 registers, so 2
-    blocks of 256 threads fit an SM's 65,536; at 64, 4 blocks (benchmarks/gpu/kernel_registers.py).
-    On an H200 at 1,024 heads a cap of 64 was 13-19 % slower than none: the spills cost more. Every
-    variant is the same code with the same result; each is its own small module, compiled when first used.
+    Resident blocks (scenes) per SM are bounded by registers (65,536 per SM: the kernel's ~120 per
+    thread allow 2 blocks of 256 threads, a cap of 80 allows 3) and by shared memory (228 KB per
+    H100 SM: 2 tiles of 80 KB, 3 of 60 KB); capped kernels spill what does not fit to L1-cached
+    local memory (benchmarks/gpu/kernel_registers.py). Every variant is the same code with the same
+    result; each is its own small module, compiled when first used.
     """
-    key = (int(shared_capacity), None if max_registers is None else int(max_registers))
+    key = (int(shared_capacity), None if max_registers is None else int(max_registers), bool(masses))
     if key not in _KERNELS:
-        _KERNELS[key] = _make_block_kernel(key[0], key[1], module="unique")
+        _KERNELS[key] = _make_block_kernel(key[0], key[1], key[2], module="unique")
     return _KERNELS[key]

@@ -357,12 +357,16 @@ def test_shared_memory_block_kernel_equals_sequential_on_cpu():
     block); it needs the block kernel and a scene that fits."""
     m, _ = press_model(scenes=2)
     a, _ = rollout(m, SolverXPBD(m, substeps=4, iterations=4), 3, scene_offsets=[0.0, 0.003])
-    solver = SolverXPBD(m, substeps=4, iterations=4, block_dim=1, block_shared=True)
-    per_scene = m.vertex_count // m.scene_count
-    assert solver.block_shared >= per_scene and solver.block_shared % 512 == 0, (solver.block_shared, per_scene)
-    b, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
     moved = np.abs(a.q.numpy() - m.state().q.numpy()).max()
     assert moved > 1e-4, f"the press moved the head by {moved:.2e} m only: the comparison is empty"
-    assert np.array_equal(a.q.numpy(), b.q.numpy()), f"differ by {np.abs(a.q.numpy() - b.q.numpy()).max():.3e} m"
+    per_scene = m.vertex_count // m.scene_count
+    for layout in (True, "xyz"):  # positions and inverse masses, positions only
+        solver = SolverXPBD(m, substeps=4, iterations=4, block_dim=1, block_shared=layout)
+        assert solver.block_shared >= per_scene and solver.block_shared % 512 == 0, (solver.block_shared, per_scene)
+        b, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
+        assert np.array_equal(a.q.numpy(), b.q.numpy()), \
+            f"{layout}: differ by {np.abs(a.q.numpy() - b.q.numpy()).max():.3e} m"
     with pytest.raises(SolverError, match="block_shared"):
         SolverXPBD(m, block_shared=True)
+    with pytest.raises(SolverError, match="block_shared"):
+        SolverXPBD(m, block_dim=1, block_shared="xyzw")

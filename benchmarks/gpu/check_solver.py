@@ -57,11 +57,11 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
 
 def checks():
     # block_dim 1024 does not launch on an H200 ("too many resources requested": the kernel's registers)
-    for method, bd, pers, regs, sh in (("gauss_seidel", 256, False, None, True), ("gauss_seidel", 128, False, None, True),
+    for method, bd, pers, regs, sh in (("gauss_seidel", 256, False, None, True), ("gauss_seidel", 256, False, 80, "xyz"),
                                        ("gauss_seidel", 256, False, None, False), ("gauss_seidel", 512, False, None, False),
                                        ("gauss_seidel", 128, False, 64, False), ("gauss_seidel", 0, False, None, False),
                                        ("jacobi", None, False, None, False), ("jacobi", None, True, None, False)):
-        tag = f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{'s' if sh else ''}"
+        tag = f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{('s3' if sh == 'xyz' else 's') if sh else ''}"
         try:
             qc, _ = press("cpu", method)
             qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh)
