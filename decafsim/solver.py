@@ -46,6 +46,12 @@ CUDA_BLOCK_MIN_SCENES = 64
 one head (H200, 5k-vertex head, 10 x 10: 32.9 ms per frame vs 22.0 for the colour launches) while
 from 64 scenes on the block kernel is as fast or faster (64: 37.9 vs 39.1 ms; 256: 55.9 vs 93.4)."""
 
+CUDA_SHARED_BLOCK_REGISTERS = 80
+"""Register cap of the default CUDA block kernel (positions in shared memory) when a model has more
+than two scenes per SM: 3 blocks of 256 threads then fit an SM (registers and 3 x 60 KB of shared
+memory for a 5k head) instead of 2. H100, 1,024 heads, 10 x 10, full: 91.5 ms per frame capped vs
+100.3 uncapped (benchmarks/README.md); with fewer scenes the cap would only add spills."""
+
 
 def persistent_grid(persistent, *, sm_count: int, work: int):
     """(blocks, threads per block) of the persistent Jacobi kernel on CUDA.
@@ -92,8 +98,9 @@ class SolverXPBD:
         block_shared: with the block kernel, keep each scene's positions and inverse masses in the
             block's shared memory for the whole frame (16 B per vertex, up to the device's shared
             memory per block: ~14,000 vertices on an H100); "xyz": positions only (12 B per vertex);
-            the same result bitwise. None (default): on CUDA whenever the largest scene fits; True:
-            always (an error if it does not fit).
+            the same result bitwise. None (default): "xyz" on CUDA whenever the largest scene fits,
+            capped at :data:`CUDA_SHARED_BLOCK_REGISTERS` registers above two scenes per SM (unless
+            ``block_registers`` is given); True or "xyz": always (an error if it does not fit).
         persistent: Jacobi, not differentiable: one launch per frame (kernels/xpbd_persistent.py):
             on CUDA at most one block per SM (True: 256 threads per block, or that many threads)
             meets at grid barriers between dependent passes, instead of ~2 launches per
@@ -143,8 +150,11 @@ class SolverXPBD:
         self.block_registers = None if block_registers is None else int(block_registers)
         if block_shared not in (None, True, False, "xyz"):
             raise SolverError(f"block_shared must be None, True, False or 'xyz', got {block_shared!r}")
+        self._shared_masses = block_shared not in (None, "xyz")  # the default keeps positions only
         self.block_shared = self._shared_capacity(block_shared)
-        self._shared_masses = block_shared != "xyz"
+        self._shared_masses = self._shared_masses or not self.block_shared  # global memory: the one prebuilt kernel
+        if block_shared is None and block_registers is None and self.block_shared and model.scene_count > 2 * model.device.sm_count:
+            self.block_registers = CUDA_SHARED_BLOCK_REGISTERS
         if persistent and (method != "jacobi" or model.requires_grad):
             raise SolverError("persistent=True needs method='jacobi' and a model without requires_grad")
         self.persistent = bool(persistent)
@@ -185,7 +195,7 @@ class SolverXPBD:
                               f"{self.block_dim}")
         capacity = kb.shared_capacity_for(int(np.diff(m.scene_vertex_start.numpy()).max()))
         limit = m.device.max_shared_memory_per_block if m.device.is_cuda else 256 * 1024
-        per_vertex = 12 if block_shared == "xyz" else 16
+        per_vertex = 16 if self._shared_masses else 12
         fits = per_vertex * capacity + 4096 <= limit  # + Warp's per-thread tile bookkeeping
         if not fits and explicit:
             raise SolverError(f"block_shared: {capacity} vertices need {per_vertex * capacity} B of shared memory per block, the "

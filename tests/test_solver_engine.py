@@ -370,3 +370,16 @@ def test_shared_memory_block_kernel_equals_sequential_on_cpu():
         SolverXPBD(m, block_shared=True)
     with pytest.raises(SolverError, match="block_shared"):
         SolverXPBD(m, block_dim=1, block_shared="xyzw")
+
+
+def test_block_kernel_defaults():
+    """On CPU the defaults never pick the shared-memory block kernel; the CUDA default (positions only in
+    shared memory, capped registers above two scenes per SM) is exercised by benchmarks/gpu/check_solver.py."""
+    import decafsim.solver as solver_module
+
+    m, _ = press_model(scenes=2)
+    s = SolverXPBD(m, block_dim=1)
+    assert (s.block_shared, s.block_registers) == (0, None), (s.block_shared, s.block_registers)
+    s = SolverXPBD(m, block_dim=1, block_shared="xyz")
+    assert s.block_shared == 512 and not s._shared_masses and s.block_registers is None, (s.block_shared, s.block_registers)
+    assert solver_module.CUDA_SHARED_BLOCK_REGISTERS * 256 * 3 <= 65536, "the cap must fit 3 blocks of 256 threads per SM"

@@ -46,7 +46,7 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
     # on CPU (the reference) block_dim None: the sequential kernel, same order as the block kernel
     s = SolverXPBD(m, substeps=5, iterations=5, method=method, block_dim=block_dim if device != "cpu" else None,
                    persistent=persistent and device != "cpu", block_registers=registers if device != "cpu" else None,
-                   block_shared=shared and device != "cpu")
+                   block_shared=shared if device != "cpu" else False)
     sa, sb, c = m.state(), m.state(), m.control()
     for f in range(frames):
         c.set_hand(*finger(0.004 * min(f + 1, 4) / 4))
