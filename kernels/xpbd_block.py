@@ -8,14 +8,12 @@ no vertex) with a block barrier (``__syncthreads``) after every colour and pass,
 result equals the CPU sequential path. One launch per frame; forward only; CUDA only (on CPU one
 thread per block, for tests).
 
-With ``shared_capacity`` > 0 the block keeps its scene's positions and inverse masses in shared
-memory for the whole frame (one vec4 per vertex, :func:`block_kernel`): the element passes' gathers
-and scatters then cost shared-memory latency instead of L2 / DRAM latency. Same operations in the
-same order, so the same result bitwise. The hand
-contact runs only for vertices inside a capsule's cull sphere, as in the sequential kernel (an
-exact test). On an H200, before this cull, the per-vertex passes (tracking + contact) added half
-the element passes' time (32.9 vs 21.5 ms per frame for one head); every vertex inside the hand's
-box then evaluated all capsules, which is what the cull removes (not yet re-timed on a GPU).
+With ``shared_capacity`` > 0 the block keeps its scene's positions (and optionally inverse masses)
+in shared memory for the whole frame (vec3 or vec4 per vertex, :func:`block_kernel`): the element
+passes' gathers and scatters then cost shared-memory latency instead of L2 / DRAM latency (H100,
+1,024 heads: 221.7 -> 91.5 ms per frame with 3 blocks per SM). Same operations in the same order,
+so the same result bitwise. The hand contact runs only for vertices within reach of a capsule's
+bound sphere, as in the sequential kernel (an exact test), with this substep's packed capsules.
 """
 
 import warp as wp
