@@ -182,18 +182,19 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
                         i2 = e[1]
                         i3 = wp.max(e[2], 0)
                         i4 = wp.max(e[3], 0)
+                        le = lam[c]  # one load: the compiler cannot tell the shared stores below from lam
                         d1, d2, d3, d4, dl = element_correction(
                             e, vload(q, sh, i1, v0), vload(q, sh, i2, v0), vload(q, sh, i3, v0), vload(q, sh, i4, v0),
                             wload(inv_mass, sh, i1, v0), wload(inv_mass, sh, i2, v0), wload(inv_mass, sh, i3, v0),
                             wload(inv_mass, sh, i4, v0),
-                            elem_rest[c], elem_compliance[c] * inv_h2, lam[c],
+                            elem_rest[c], elem_compliance[c] * inv_h2, le,
                         )
                         vstore(q, sh, i1, v0, vload(q, sh, i1, v0) + d1)
                         vstore(q, sh, i2, v0, vload(q, sh, i2, v0) + d2)
                         if e[2] >= 0:
                             vstore(q, sh, i3, v0, vload(q, sh, i3, v0) + d3)
                             vstore(q, sh, i4, v0, vload(q, sh, i4, v0) + d4)
-                        lam[c] = lam[c] + dl
+                        lam[c] = le + dl
                     block_sync()
                 for i in range(v0 + lane, v1, block_dim):
                     # tracking, hand (culled by the capsule spheres: exact), mesh: as the per-colour path
