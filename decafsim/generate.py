@@ -96,17 +96,58 @@ def run_episodes(seed: int, ids, config: SimConfig, batch_size: int, device, han
     return list(iter_episodes(seed, ids, config, batch_size, device, hand_side))
 
 
+WRITE_THREADS = 1
+"""Threads per process that write labelled episodes while the next ones are simulated and labelled
+(deflate, sha256, file writes and fsync release the GIL); 0 writes in the computing thread."""
+
+
 def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str, *,
-                   compress: bool = True, contact_sheet: bool = True) -> list:
-    """Compute the episodes ``ids`` and write each as a complete folder of the dataset ``out`` as soon as
-    it is labelled (worker side; the driver's EpisodeWriter owns the folder) -> their manifest entries."""
+                   compress: bool = True, contact_sheet: bool = True, write_threads: int = WRITE_THREADS,
+                   on_written=None) -> list:
+    """Compute the episodes ``ids`` and write each as a complete folder of the dataset ``out`` once it
+    is labelled (the driver's EpisodeWriter owns the folder and registers the entries) -> their
+    manifest entries, in the order of ``ids``.
+
+    ``write_threads`` > 0 writes in that many background threads, at most 2 episodes per thread
+    waiting, so the next episode is computed meanwhile; ``on_written(entry)`` is called in order as
+    each episode is complete on disk.
+    """
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
     from .dataset import format as fmt
     from .dataset.writer import write_episode_folder
 
     episodes_dir = os.path.join(os.fspath(out), fmt.EPISODES_DIR)
-    return [write_episode_folder(episodes_dir, r.index, labels=r.labels, images=r.images, meta=r.meta, compress=compress,
-                                 contact_sheet=contact_sheet)
-            for r in iter_episodes(seed, ids, config, batch_size, device, hand_side)]
+    entries = []
+
+    def write(r):
+        return write_episode_folder(episodes_dir, r.index, labels=r.labels, images=r.images, meta=r.meta,
+                                    compress=compress, contact_sheet=contact_sheet)
+
+    def done(entry):
+        entries.append(entry)
+        if on_written is not None:
+            on_written(entry)
+
+    episodes = iter_episodes(seed, ids, config, batch_size, device, hand_side)
+    if int(write_threads) <= 0:
+        for r in episodes:
+            done(write(r))
+        return entries
+    with ThreadPoolExecutor(max_workers=int(write_threads), thread_name_prefix="decafsim-write") as pool:
+        pending = deque()
+        try:
+            for r in episodes:
+                pending.append(pool.submit(write, r))
+                while len(pending) > 2 * int(write_threads):  # bound the labelled episodes held in memory
+                    done(pending.popleft().result())
+            while pending:
+                done(pending.popleft().result())
+        finally:
+            for f in pending:  # an error: let the queued writes finish (each publishes atomically) or not start
+                f.cancel()
+    return entries
 
 
 def _pool_task(args):
@@ -195,9 +236,10 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
                 pass
             elif ray is not None:
                 _run_ray(jobs, ray, publish)
-            elif int(workers) == 1:
+            elif int(workers) == 1:  # computed here, written by a background thread while the next is computed
+                options = {"compress": compress, "contact_sheet": contact_sheet}
                 for job in jobs:
-                    publish(iter_episodes(*job))
+                    writer.add_episodes(write_episodes(out, *job, **options, on_written=lambda e: published([e["id"]])))
             else:  # the workers write their episode folders; this process registers them
                 ctx = mp.get_context("spawn")
                 options = {"compress": compress, "contact_sheet": contact_sheet}
