@@ -102,13 +102,13 @@ WRITE_THREADS = 1
 
 
 def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str, *,
-                   compress: bool = True, contact_sheet: bool = True, write_threads: int = WRITE_THREADS,
+                   compress: bool = True, contact_sheet: bool = True, write_threads: int | None = None,
                    on_written=None) -> list:
     """Compute the episodes ``ids`` and write each as a complete folder of the dataset ``out`` once it
     is labelled (the driver's EpisodeWriter owns the folder and registers the entries) -> their
     manifest entries, in the order of ``ids``.
 
-    ``write_threads`` > 0 writes in that many background threads, at most 2 episodes per thread
+    ``write_threads`` (None: :data:`WRITE_THREADS`) > 0 writes in that many background threads, at most 2 episodes per thread
     waiting, so the next episode is computed meanwhile; ``on_written(entry)`` is called in order as
     each episode is complete on disk.
     """
@@ -131,7 +131,8 @@ def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, devi
             on_written(entry)
 
     episodes = iter_episodes(seed, ids, config, batch_size, device, hand_side)
-    if int(write_threads) <= 0:
+    write_threads = WRITE_THREADS if write_threads is None else int(write_threads)
+    if write_threads <= 0:
         for r in episodes:
             done(write(r))
         return entries
