@@ -138,6 +138,21 @@ def test_label_shapes_and_digest(runner):
     json.dumps(res.meta)
 
 
+def test_writing_in_the_computing_thread_gives_the_same_dataset(reference_run, tmp_path, monkeypatch):
+    """The reference run writes in a background thread (WRITE_THREADS = 1); writing in the computing
+    thread (0) gives the same dataset, and the manifest lists every episode with a valid checksum."""
+    import decafsim.generate as g
+    from decafsim.dataset.check import check_dataset
+
+    assert g.WRITE_THREADS >= 1, "the reference run should exercise the background writer"
+    monkeypatch.setattr(g, "WRITE_THREADS", 0)
+    out = tmp_path / "inline"
+    g.generate(out, episodes=EPISODES, seed=SEED, config=CFG, workers=1, device="cpu", progress=False, contact_sheet=False)
+    _assert_same_dataset(reference_run, out)
+    problems = check_dataset(reference_run)
+    assert problems == [], problems
+
+
 def test_two_workers_give_the_single_process_dataset(reference_run, tmp_path):
     """--workers 2 (spawned processes, batches of 2) writes the same dataset as one process."""
     from decafsim.generate import generate
