@@ -192,23 +192,6 @@ def crop_image(image, box, *, size: int = 224, interpolation: str = "bilinear", 
     An invalid box ([-1]*4) gives an image filled with ``fill``. ``out``: an array [size, size(, C)]
     of the image's dtype to write into (returned).
     """
-    return _crop(image, box, size=size, interpolation=interpolation, fill=fill, out=out)
-
-
-def _scratch(scratch, name, shape, dtype=np.float32):
-    """A C-contiguous work array: fresh, or a view of a buffer in ``scratch`` kept across calls (large
-    temporaries allocated anew each call cost page faults that dominate a 224 px crop)."""
-    n = int(np.prod(shape))
-    if scratch is None:
-        return np.empty(shape, dtype)
-    b = scratch.get(name)
-    if b is None or b.dtype != dtype or b.size < n:
-        b = scratch[name] = np.empty(n, dtype)
-    return b[:n].reshape(shape)
-
-
-def _crop(image, box, *, size, interpolation="bilinear", fill=0, out=None, scratch=None):
-    """:func:`crop_image`; ``scratch`` (a dict owned by the caller) reuses the work arrays."""
     img = np.asarray(image)
     if img.ndim not in (2, 3):
         raise ShapeError(f"crop_image: image has shape {img.shape}, expected [H, W] or [H, W, C]")
@@ -241,9 +224,9 @@ def _crop(image, box, *, size, interpolation="bilinear", fill=0, out=None, scrat
         # then the vertical pass: per crop pixel the same float32 operations as interpolating it alone
         rows, inverse = np.unique(np.concatenate([np.clip(j0, 0, H - 1), np.clip(j0 + 1, 0, H - 1)]), return_inverse=True)
         n = len(rows)
-        src = _scratch(scratch, "src", (n, W) + C)
-        np.copyto(src, np.take(img, rows, axis=0, out=_scratch(scratch, "rows", (n, W) + C, img.dtype), mode="clip"))
-        a, across = _scratch(scratch, "a", (n, size) + C), _scratch(scratch, "b", (n, size) + C)
+        src = np.empty((n, W) + C, np.float32)
+        np.copyto(src, np.take(img, rows, axis=0, out=np.empty((n, W) + C, img.dtype), mode="clip"))
+        a, across = np.empty((n, size) + C, np.float32), np.empty((n, size) + C, np.float32)
         if C:  # gather whole pixels: one C * 4-byte item per column
             item = np.dtype((np.void, 4 * C[0]))
             src, a_, b_ = (x.view(item).reshape(x.shape[:2]) for x in (src, a, across))
@@ -254,8 +237,8 @@ def _crop(image, box, *, size, interpolation="bilinear", fill=0, out=None, scrat
         across -= a
         across *= fu
         across += a  # a + (b - a) * fu per source row
-        top = np.take(across, inverse[:size], axis=0, out=_scratch(scratch, "top", out_shape), mode="clip")
-        bottom = np.take(across, inverse[size:], axis=0, out=_scratch(scratch, "bottom", out_shape), mode="clip")
+        top = np.take(across, inverse[:size], axis=0, out=np.empty(out_shape, np.float32), mode="clip")
+        bottom = np.take(across, inverse[size:], axis=0, out=np.empty(out_shape, np.float32), mode="clip")
         bottom -= top
         bottom *= fv
         top += bottom

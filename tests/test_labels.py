@@ -282,10 +282,7 @@ def _crop_bilinear_oracle(img, box, size):
 def test_bilinear_crop_is_bitwise_the_per_pixel_oracle():
     """The row-shared bilinear crop equals the per-pixel oracle bit for bit: zoom in and out, boxes past the
     image edges, uint8 / int16 / float32, with and without channels."""
-    from decafsim.labels import _crop
-
     rng = np.random.default_rng(11)
-    scratch = {}  # FrameLabeller's path: work arrays kept across calls of changing sizes, result written into out
     for trial in range(60):
         H, W = (int(x) for x in rng.integers(8, 120, 2))
         dtype = (np.uint8, np.int16, np.float32)[trial % 3]
@@ -300,8 +297,8 @@ def test_bilinear_crop_is_bitwise_the_per_pixel_oracle():
         diff = np.abs(got.astype(np.float64) - want).max()
         assert got.tobytes() == want.tobytes(), f"trial {trial} ({dtype.__name__}, {shape}, box {box}, size {size}): max diff {diff}"
         into = np.full(want.shape, 7, want.dtype)
-        assert _crop(img, box, size=size, out=into, scratch=scratch) is into and into.tobytes() == want.tobytes(), \
-            f"trial {trial}: the scratch / out path differs from the oracle by {np.abs(into.astype(np.float64) - want).max()}"
+        assert crop_image(img, box, size=size, out=into) is into and into.tobytes() == want.tobytes(), \
+            f"trial {trial}: the out path differs from the oracle by {np.abs(into.astype(np.float64) - want).max()}"
     with pytest.raises(ShapeError, match="out is"):
         crop_image(np.zeros((8, 8, 3), np.uint8), np.array([0.0, 0.0, 4.0, 4.0]), size=4, out=np.zeros((4, 4, 3), np.float32))
 
