@@ -424,5 +424,7 @@ def contact_sheet(path, rgb: np.ndarray, *, mask: np.ndarray | None = None, dept
     sheet = np.concatenate([np.concatenate(r, axis=1) for r in tiles], axis=0)
     path = os.fspath(path)
     tmp = path + ".partial.png"
-    Image.fromarray(sheet).save(tmp, format="PNG")
+    # zlib level 1: 38 vs 85 ms for a 6-frame 224 px sheet (1344 x 1120) at 387 vs 320 kB: per episode
+    # the sheet's encoding otherwise costs more than deflating all its arrays
+    Image.fromarray(sheet).save(tmp, format="PNG", compress_level=1)
     os.replace(tmp, path)
