@@ -322,3 +322,32 @@ def test_compressed_members_deflate_only_where_it_pays(tmp_path):
     ep = dataset.open(tmp_path).episode(0)
     assert np.array_equal(ep.labels["head_vertices"], labels["head_vertices"].astype(np.float32))
     assert np.array_equal(ep.images("mask"), images["mask"]) and np.array_equal(ep.images("rgb"), images["rgb"])
+
+
+def test_depth_and_mask_deflate_with_run_lengths(tmp_path):
+    """Single-channel image stacks (depth, mask) are deflated with zlib's RLE strategy (the member's size
+    is exactly RLE's, not the default strategy's): a standard deflate stream numpy reads back exactly.
+    (Which strategy is smaller depends on the data; on rendered depth RLE is, see writer._run_length.)"""
+    import zipfile
+    import zlib
+
+    labels, images = make_episode(4, seed=2)
+    T, H, W = images["depth"].shape
+    assert H >= 16 and W >= 16, (H, W)
+    depth = np.zeros((T, H, W), np.float32)
+    y, x = np.mgrid[0:H, 0:W]
+    depth[:, H // 4:H // 2, :] = (0.5 + 1e-3 * np.hypot(y - H / 3, x - W / 2))[H // 4:H // 2]  # a bump, empty background
+    images["depth"] = depth
+    with EpisodeWriter(tmp_path, generator_params={"seed": 7}, contact_sheet=False, compress=True) as w:
+        folder = w.write_episode(0, labels=labels, images=images)
+    with zipfile.ZipFile(os.path.join(folder, fmt.IMAGES_FILE)) as z:
+        info = z.getinfo("depth.npy")
+        raw = z.read("depth.npy")
+    sizes = {}
+    for name, strategy in (("default", zlib.Z_DEFAULT_STRATEGY), ("rle", zlib.Z_RLE)):
+        c = zlib.compressobj(1, zlib.DEFLATED, -15, 8, strategy)
+        sizes[name] = len(c.compress(raw) + c.flush())
+    assert sizes["rle"] != sizes["default"], f"the test image does not tell the strategies apart: {sizes}"
+    assert info.compress_type == zipfile.ZIP_DEFLATED and info.compress_size == sizes["rle"], \
+        f"depth member: {info.compress_size} B deflated; RLE gives {sizes['rle']} B, the default strategy {sizes['default']} B"
+    assert np.array_equal(dataset.open(tmp_path).episode(0).images("depth"), depth)

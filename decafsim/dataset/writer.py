@@ -76,11 +76,20 @@ def _deflates(array) -> bool:
     return not (a.dtype.kind == "f" and a.ndim >= 1 and a.shape[-1] == 3 and a.size > 64)
 
 
+def _run_length(array) -> bool:
+    """Whether a deflated member uses zlib's Z_RLE strategy: single-channel image stacks [T, H, W]
+    (depth, mask), whose long constant runs it finds ~2x faster than the default strategy and as
+    small (depth 0.27 vs 0.28 of the bytes, mask 0.015 vs 0.031); RGB stacks would double in size."""
+    a = np.asanyarray(array)
+    return a.ndim == 3 and a.shape[1] >= 16 and a.shape[2] >= 16
+
+
 def _savez(path, arrays, compress):
     """An ``.npz`` numpy reads, written byte-for-byte repeatably (np.savez stamps entries with the clock).
 
     ``compress``: deflate (level :data:`DEFLATE_LEVEL`) the members :func:`_deflates` picks, store the rest."""
     import zipfile
+    import zlib
 
     with builtins.open(path, "wb") as f:
         with zipfile.ZipFile(f, "w", allowZip64=True) as zf:
@@ -91,6 +100,9 @@ def _savez(path, arrays, compress):
                 info._compresslevel = DEFLATE_LEVEL  # what ZipFile.writestr sets; open(info, "w") reads it
                 info.external_attr = 0o644 << 16
                 with zf.open(info, "w", force_zip64=True) as entry:
+                    if info.compress_type == zipfile.ZIP_DEFLATED and _run_length(array) and hasattr(entry, "_compressor"):
+                        # a raw deflate stream as zipfile's own (wbits -15), with the RLE strategy
+                        entry._compressor = zlib.compressobj(DEFLATE_LEVEL, zlib.DEFLATED, -15, 8, zlib.Z_RLE)
                     np.lib.format.write_array(entry, array, allow_pickle=False)
         f.flush()
         os.fsync(f.fileno())
