@@ -150,9 +150,7 @@ class SolverXPBD:
         self.block_registers = None if block_registers is None else int(block_registers)
         if block_shared not in (None, True, False, "xyz"):
             raise SolverError(f"block_shared must be None, True, False or 'xyz', got {block_shared!r}")
-        self._shared_masses = block_shared not in (None, "xyz")  # the default keeps positions only
-        self.block_shared = self._shared_capacity(block_shared)
-        self._shared_masses = self._shared_masses or not self.block_shared  # global memory: the one prebuilt kernel
+        self.block_shared, self._shared_masses = self._shared_layout(block_shared)
         if block_shared is None and block_registers is None and self.block_shared and model.scene_count > 2 * model.device.sm_count:
             self.block_registers = CUDA_SHARED_BLOCK_REGISTERS
         if persistent and (method != "jacobi" or model.requires_grad):
@@ -184,23 +182,25 @@ class SolverXPBD:
         if model.requires_grad:
             self._alloc_tape(int(tape_frames))
 
-    def _shared_capacity(self, block_shared):
-        """Vertices per block in shared memory for the block kernel (0: positions stay in global memory)."""
+    def _shared_layout(self, block_shared):
+        """(vertices per block in the block kernel's shared tile, whether it holds inverse masses too);
+        (0, True): positions stay in global memory (the prebuilt :data:`kernels.xpbd_block.solve_scene_block`)."""
         m = self.model
         explicit = block_shared is not None
         if not explicit and not (m.device.is_cuda and self.block_dim > 0) or explicit and not block_shared:
-            return 0
+            return 0, True
+        masses = block_shared is True  # the default and "xyz": positions only
         if not self.block_dim:
             raise SolverError(f"block_shared needs the block kernel (block_dim > 0, Gauss-Seidel), got block_dim "
                               f"{self.block_dim}")
         capacity = kb.shared_capacity_for(int(np.diff(m.scene_vertex_start.numpy()).max()))
         limit = m.device.max_shared_memory_per_block if m.device.is_cuda else 256 * 1024
-        per_vertex = 16 if self._shared_masses else 12
+        per_vertex = 16 if masses else 12
         fits = per_vertex * capacity + 4096 <= limit  # + Warp's per-thread tile bookkeeping
         if not fits and explicit:
             raise SolverError(f"block_shared: {capacity} vertices need {per_vertex * capacity} B of shared memory per block, the "
                               f"device allows {limit} B")
-        return capacity if fits else 0
+        return (capacity, masses) if fits else (0, True)
 
     # ------------------------------------------------------------------ buffers
     def _alloc_tape(self, frames):

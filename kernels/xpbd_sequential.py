@@ -239,10 +239,11 @@ def solve_scene_sequential(
 ):
     """One whole frame (all substeps and iterations, Eq. 17-20) of scene ``tid``, in place.
 
-    ``capsule_now`` [capsule_count] is scratch: per substep, a sphere per capsule outside
-    which no point can touch the hand (the soft minimum lies at most smooth log(count) below
-    the hard minimum), so the exact contact of Eq. 19 runs only for vertices inside one; it
-    gives the same result as testing every vertex in the hand's box.
+    ``capsule_now`` [3 * capsule_count] is scratch: per substep, each capsule at this substep's
+    fraction and its bound sphere (:func:`~decafsim.kernels.xpbd_contact.hand_capsules_now`); no
+    point farther than the hand's reach from every sphere can touch the hand (the soft minimum lies
+    at most smooth log(count) below the hard minimum), so the exact contact of Eq. 19 runs only
+    for vertices within it; it gives the same result as testing every vertex in the hand's box.
     ``qw`` [N] (position, inverse mass) and ``elem_k`` [elements] (rest values, compliance / h^2)
     are scratch: during the frame the positions live in ``qw`` so one element gathers a vertex
     with one aligned 16-byte load (same values, same arithmetic as with q and inv_mass).
