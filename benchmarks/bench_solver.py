@@ -230,7 +230,7 @@ def parse_method(spec):
             kw["block_shared"] = shared  # "blockN": positions in global memory, whatever the solver's default
             return kw
         except ValueError:
-            raise SystemExit(f"--method {spec!r}: blockN[rM][s] needs a thread count, e.g. block256, block128r64 or "
+            raise SystemExit(f"--method {spec!r}: blockN[rM][s|s3] needs a thread count, e.g. block256, block128r64 or "
                              f"block256s") from None
     if spec not in ("gauss_seidel", "jacobi"):
         raise SystemExit(f"--method {spec!r}: expected gauss_seidel, jacobi, jacobi_persistent, colours or blockN")
