@@ -373,8 +373,10 @@ def test_shared_memory_block_kernel_equals_sequential_on_cpu():
 
 
 def test_block_kernel_defaults():
-    """On CPU the defaults never pick the shared-memory block kernel; the CUDA default (positions only in
-    shared memory, capped registers above two scenes per SM) is exercised by benchmarks/gpu/check_solver.py."""
+    """On CPU the defaults never pick the shared-memory block kernel, and an explicit "xyz" keeps the
+    compiler's registers. The CUDA default (positions only, 80 registers above two scenes per SM) runs
+    only on a GPU: its kernel is benchmarks/gpu/check_solver.py's 256r80s3 case, and the H100 bench of
+    the default path picked it (benchmarks/README.md)."""
     import decafsim.solver as solver_module
 
     m, _ = press_model(scenes=2)
