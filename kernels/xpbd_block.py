@@ -80,6 +80,7 @@ def _vertex_access(shared: bool, capacity: int, masses: bool):
 
 
 def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module):
+    """Build one variant of the block kernel (see :func:`block_kernel`); the body is the same for all."""
     SHARED = shared_capacity > 0
     CAPACITY = max(int(shared_capacity), 1)
     vfill, vload, wload, vstore = _vertex_access(SHARED, CAPACITY, masses)
