@@ -150,9 +150,7 @@ class SolverXPBD:
         self.block_registers = None if block_registers is None else int(block_registers)
         if block_shared not in (None, True, False, "xyz"):
             raise SolverError(f"block_shared must be None, True, False or 'xyz', got {block_shared!r}")
-        self.block_shared, self._shared_masses = self._shared_layout(block_shared)
-        if block_shared is None and block_registers is None and self.block_shared and model.scene_count > 2 * model.device.sm_count:
-            self.block_registers = CUDA_SHARED_BLOCK_REGISTERS
+        self.block_shared, self._shared_masses, self.block_registers = self._shared_layout(block_shared, self.block_registers)
         if persistent and (method != "jacobi" or model.requires_grad):
             raise SolverError("persistent=True needs method='jacobi' and a model without requires_grad")
         self.persistent = bool(persistent)
@@ -182,13 +180,14 @@ class SolverXPBD:
         if model.requires_grad:
             self._alloc_tape(int(tape_frames))
 
-    def _shared_layout(self, block_shared):
-        """(vertices per block in the block kernel's shared tile, whether it holds inverse masses too);
-        (0, True): positions stay in global memory (the prebuilt :data:`kernels.xpbd_block.solve_scene_block`)."""
+    def _shared_layout(self, block_shared, block_registers):
+        """(vertices per block in the block kernel's shared tile, whether it holds inverse masses too,
+        registers per thread); (0, True, ...): positions stay in global memory (the prebuilt
+        :data:`kernels.xpbd_block.solve_scene_block`). Reads only ``self.model`` and ``self.block_dim``."""
         m = self.model
         explicit = block_shared is not None
         if not explicit and not (m.device.is_cuda and self.block_dim > 0) or explicit and not block_shared:
-            return 0, True
+            return 0, True, block_registers
         masses = block_shared is True  # the default and "xyz": positions only
         if not self.block_dim:
             raise SolverError(f"block_shared needs the block kernel (block_dim > 0, Gauss-Seidel), got block_dim "
@@ -200,7 +199,11 @@ class SolverXPBD:
         if not fits and explicit:
             raise SolverError(f"block_shared: {capacity} vertices need {per_vertex * capacity} B of shared memory per block, the "
                               f"device allows {limit} B")
-        return (capacity, masses) if fits else (0, True)
+        if not fits:
+            return 0, True, block_registers
+        if not explicit and block_registers is None and m.scene_count > 2 * m.device.sm_count:
+            block_registers = CUDA_SHARED_BLOCK_REGISTERS  # 3 blocks per SM instead of 2
+        return capacity, masses, block_registers
 
     # ------------------------------------------------------------------ buffers
     def _alloc_tape(self, frames):

@@ -385,3 +385,29 @@ def test_block_kernel_defaults():
     s = SolverXPBD(m, block_dim=1, block_shared="xyz")
     assert s.block_shared == 512 and not s._shared_masses and s.block_registers is None, (s.block_shared, s.block_registers)
     assert solver_module.CUDA_SHARED_BLOCK_REGISTERS * 256 * 3 <= 65536, "the cap must fit 3 blocks of 256 threads per SM"
+
+
+def test_cuda_default_shared_layout_logic():
+    """The CUDA default's choice, on a stand-in for a CUDA model (no GPU here): positions only in shared
+    memory when the scene fits, the register cap only above two scenes per SM, global memory when the
+    scene does not fit (an error only when block_shared is asked for)."""
+    from types import SimpleNamespace
+
+    import decafsim.solver as solver_module
+
+    def layout(vertices, scenes, block_shared=None, block_registers=None, smem=227 * 1024):
+        device = SimpleNamespace(is_cuda=True, sm_count=132, max_shared_memory_per_block=smem)
+        start = SimpleNamespace(numpy=lambda: np.arange(scenes + 1) * vertices)
+        fake = SimpleNamespace(model=SimpleNamespace(device=device, scene_vertex_start=start, scene_count=scenes),
+                               block_dim=256)
+        return SolverXPBD._shared_layout(fake, block_shared, block_registers)
+
+    cap = solver_module.CUDA_SHARED_BLOCK_REGISTERS
+    assert layout(4980, 1024) == (5120, False, cap), layout(4980, 1024)
+    assert layout(4980, 264) == (5120, False, None), "two scenes per SM or fewer: no cap"
+    assert layout(4980, 1024, block_registers=96) == (5120, False, 96), "an explicit register count wins"
+    assert layout(4980, 1024, block_shared=True) == (5120, True, None), "explicit layouts keep the compiler's registers"
+    assert layout(20000, 1024) == (0, True, None), "a scene that does not fit stays in global memory"
+    with pytest.raises(SolverError, match="block_shared"):
+        layout(20000, 1024, block_shared="xyz")
+    assert layout(4980, 1024, block_shared=False) == (0, True, None)
