@@ -94,3 +94,19 @@ def test_bench_solver_tiny_run_writes_finite_records(tmp_path):
         else:
             assert r["contact_vertices"] == 0 and r["capsules"] == 0, (r["contact_vertices"], r["capsules"])
         assert math.isclose(r["ratio_min"], r["newton_ms_per_frame_min"] / r["ms_per_frame_min"], rel_tol=1e-12), r
+
+
+def test_plot_batched_reads_the_results_file(tmp_path):
+    """plot_batched: one bar per record of the sixth session's H100 file, Newton's mean from the records
+    that have one (NaN elsewhere), and a PNG."""
+    plot = _load("plot_batched")
+    with open(os.path.join(BENCH, "results", "bench_solver_h100_x1024_s6.json")) as f:
+        records = json.load(f)
+    rows, newton = plot.bars(records)
+    assert len(rows) == len(records) and len(newton) == 3, (len(rows), newton)
+    assert rows[1] == ("block256", records[1]["ms_per_frame"], records[1]["machine"]), rows[1]
+    assert all(200.0 < n < 300.0 for n in newton), newton
+    out = tmp_path / "bars.png"
+    plot.plot(records, out)
+    with open(out, "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n", "not a PNG"
