@@ -302,11 +302,11 @@ class SolverXPBD:
                   + [q_in, acc_in, src_in, lt_in], outputs=[q_out, acc_out, src_out, lt_out])
 
     def _capsules_now(self, control, s):
-        """The capsules at frame fraction ``s`` and their bound spheres into ``_capsule_now`` (untaped passes)."""
+        """The capsules at frame fraction ``s`` and their cull spheres into ``_capsule_now`` (untaped passes)."""
         m = self.model
         if m.hand_count:
             wp.launch(km.capsules_now, dim=m.hand_count, device=m.device,
-                      inputs=[m.hand_capsule_start, m.hand_capsule_count, s] + self._capsules(control),
+                      inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness, s] + self._capsules(control),
                       outputs=[self._capsule_now], record_tape=False)
 
     def _record(self, slot, q):

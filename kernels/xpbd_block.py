@@ -12,8 +12,8 @@ With ``shared_capacity`` > 0 the block keeps its scene's positions (and optional
 in shared memory for the whole frame (vec3 or vec4 per vertex, :func:`block_kernel`): the element
 passes' gathers and scatters then cost shared-memory latency instead of L2 / DRAM latency (H100,
 1,024 heads: 221.7 -> 91.5 ms per frame with 3 blocks per SM). Same operations in the same order,
-so the same result bitwise. The hand contact runs only for vertices within reach of a capsule's
-bound sphere, as in the sequential kernel (an exact test), with this substep's packed capsules.
+so the same result bitwise. The hand contact runs only for vertices inside a capsule's cull
+sphere, as in the sequential kernel (an exact test), with this substep's packed capsules.
 """
 
 import warp as wp
@@ -172,7 +172,7 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
                 for c in range(seg_start[k * scene_count + b] + lane, seg_start[k * scene_count + b + 1], block_dim):
                     lam[c] = wp.vec2(0.0, 0.0)
             for hk in range(lane, scene_hand_count[b], block_dim):
-                hand_capsules_now(scene_hand_start[b] + hk, hand_capsule_start, hand_capsule_count,
+                hand_capsules_now(scene_hand_start[b] + hk, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
                                   a0, b0, a1, b1, r0, r1, s, capsule_now)
             block_sync()
             for it in range(iterations):

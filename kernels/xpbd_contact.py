@@ -222,6 +222,18 @@ def inside_box(p: wp.vec3, lo: wp.vec3, hi: wp.vec3):
 
 
 @wp.func
+def push_out(phi: float, grad: wp.vec3, thickness: float):
+    """Hard (alpha = 0) projection of Eq. 19 for one hand: (dp, removed penetration) with
+    C = phi - thickness, dp = -C grad / |grad|^2 when C < 0, else (0, 0). Written so that NaN (bad
+    capsules) propagates and is reported, never skipped."""
+    c = phi - thickness
+    g2 = wp.dot(grad, grad)
+    if not (c >= 0.0) and not (g2 <= 1.0e-12):
+        return grad * (-c / g2), -c
+    return wp.vec3(0.0, 0.0, 0.0), 0.0
+
+
+@wp.func
 def contact_hands(
     p: wp.vec3,
     src: int,
@@ -263,12 +275,10 @@ def contact_hands(
             phi, grad = hand_sdf_lerp(
                 p, a0, b0, a1, b1, r0, r1, s, hand_capsule_start[h], hand_capsule_count[h], hand_smooth[h]
             )
-            c = phi - hand_thickness[h]
-            g2 = wp.dot(grad, grad)
-            # written so that NaN (bad capsules) propagates and is reported, never skipped
-            if not (c >= 0.0) and not (g2 <= 1.0e-12):
-                dp += grad * (-c / g2)
-                dacc += -c
+            ddp, removed = push_out(phi, grad, hand_thickness[h])
+            if removed != 0.0:
+                dp += ddp
+                dacc += removed
                 src_new = h
     return dp, dacc, src_new
 
@@ -281,18 +291,12 @@ NOW_STRIDE = wp.constant(3)
 
 
 @wp.func
-def hand_reach(hh: int, hand_capsule_count: wp.array[wp.int32], hand_smooth: wp.array[float],
-               hand_thickness: wp.array[float]):
-    """Distance [m] beyond a capsule's bound sphere at which hand ``hh``'s constraint C = phi - thickness
-    is surely > 0: thickness plus the soft-min bulge smooth * log(count), with slack."""
-    return hand_thickness[hh] + hand_smooth[hh] * wp.log(float(hand_capsule_count[hh])) * 1.001 + CULL_SLACK
-
-
-@wp.func
 def hand_capsules_now(
     hh: int,
     hand_capsule_start: wp.array[wp.int32],
     hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
     a0: wp.array[wp.vec3],
     b0: wp.array[wp.vec3],
     a1: wp.array[wp.vec3],
@@ -303,27 +307,31 @@ def hand_capsules_now(
     capsule_now: wp.array[wp.vec4],
 ):
     """Write hand ``hh``'s capsules at frame fraction ``s`` into ``capsule_now`` (NOW_STRIDE vec4 each):
-    the bound sphere (centre m, radius |ab| / 2 + max(ra, rb): the capsule's distance is at least
-    |p - m| minus that radius, as :func:`capsule_lower_bound`), then (a, ra) and (b, rb), the values
-    :func:`capsule_at` gives. The per-vertex passes then read 2 vec4 per capsule instead of 6 arrays."""
-    for k in range(hand_capsule_count[hh]):
+    the cull sphere (centre m, radius |ab| / 2 + max(ra, rb) + reach), then (a, ra) and (b, rb), the
+    values :func:`capsule_at` gives. The capsule's distance is at least |p - m| minus that radius
+    plus reach (as :func:`capsule_lower_bound`); reach = thickness + smooth * log(count) (with slack)
+    bounds how far below the hard minimum the soft one lies, so outside every sphere the hand's
+    constraint C = phi - thickness is > 0. The per-vertex passes then read 2 vec4 per capsule instead
+    of 6 arrays."""
+    cnt = hand_capsule_count[hh]
+    reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(cnt)) * 1.001 + CULL_SLACK
+    for k in range(cnt):
         ci = hand_capsule_start[hh] + k
         ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
         m = (ca + cb) * 0.5
-        capsule_now[NOW_STRIDE * ci] = wp.vec4(m[0], m[1], m[2], wp.length(cb - ca) * 0.5 + wp.max(ra, rb))
+        capsule_now[NOW_STRIDE * ci] = wp.vec4(m[0], m[1], m[2], wp.length(cb - ca) * 0.5 + wp.max(ra, rb) + reach)
         capsule_now[NOW_STRIDE * ci + 1] = wp.vec4(ca[0], ca[1], ca[2], ra)
         capsule_now[NOW_STRIDE * ci + 2] = wp.vec4(cb[0], cb[1], cb[2], rb)
 
 
 @wp.func
-def near_capsules(p: wp.vec3, capsule_now: wp.array[wp.vec4], start: int, count: int, reach: float):
-    """False only when ``p`` is farther than ``reach`` [m] from every bound sphere [start, start + count) (NaN: True)."""
+def near_capsules(p: wp.vec3, capsule_now: wp.array[wp.vec4], start: int, count: int):
+    """False only when ``p`` lies outside every cull sphere [start, start + count) (NaN: True)."""
     near = bool(False)
     for k in range(count):
         c = capsule_now[NOW_STRIDE * (start + k)]
         d = p - wp.vec3(c[0], c[1], c[2])
-        rr = c[3] + reach
-        if not (wp.dot(d, d) >= rr * rr):
+        if not (wp.dot(d, d) >= c[3] * c[3]):
             near = True
     return near
 
@@ -336,21 +344,17 @@ def near_hands(
     scene_hand_count: wp.array[wp.int32],
     hand_capsule_start: wp.array[wp.int32],
     hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_thickness: wp.array[float],
     hand_lo: wp.array[wp.vec3],
     hand_hi: wp.array[wp.vec3],
     capsule_now: wp.array[wp.vec4],
 ):
-    """False only when ``p`` is outside every hand of its scene: outside the hand's box or beyond its reach
-    of all its capsules' bound spheres; there C > 0 exactly (the soft minimum lies at most
-    smooth * log(count) below the hard one)."""
+    """False only when ``p`` is outside every hand of its scene: outside the hand's box or all its
+    capsules' cull spheres (:func:`hand_capsules_now`); there C > 0 exactly."""
     near = bool(False)
     for hk in range(scene_hand_count[scene]):
         hh = scene_hand_start[scene] + hk
         if inside_box(p, hand_lo[hh], hand_hi[hh]):
-            reach = hand_reach(hh, hand_capsule_count, hand_smooth, hand_thickness)
-            if near_capsules(p, capsule_now, hand_capsule_start[hh], hand_capsule_count[hh], reach):
+            if near_capsules(p, capsule_now, hand_capsule_start[hh], hand_capsule_count[hh]):
                 near = True
     return near
 
@@ -361,8 +365,9 @@ def hand_sdf_now(p: wp.vec3, capsule_now: wp.array[wp.vec4], start: int, count: 
 
     An online log-sum-exp: the shift m is the running minimum, and the sums are rescaled by
     exp(-(m_old - m_new) / smooth) when it drops, so every capsule's distance is evaluated once
-    (the two-pass form evaluates most twice and reads 6 arrays per capsule). Capsules whose bound
-    exceeds the running minimum by SKIP * smooth (weight < e^-30) are skipped. Equal to the
+    (the two-pass form evaluates most twice and reads 6 arrays per capsule). Capsules whose lower
+    bound |p - m| - (cull radius) (loose by the hand's reach, still a bound) exceeds the running
+    minimum by SKIP * smooth (weight < e^-30) are skipped. Equal to the
     two-pass form to float rounding; forward only (its adjoint would have to replay the rescaling).
     """
     m = float(1.0e10)
@@ -415,11 +420,10 @@ def contact_hands_now(
         h = h0 + k
         if inside_box(p, hand_lo[h], hand_hi[h]):
             phi, grad = hand_sdf_now(p, capsule_now, hand_capsule_start[h], hand_capsule_count[h], hand_smooth[h])
-            c = phi - hand_thickness[h]
-            g2 = wp.dot(grad, grad)
-            if not (c >= 0.0) and not (g2 <= 1.0e-12):
-                dp += grad * (-c / g2)
-                dacc += -c
+            ddp, removed = push_out(phi, grad, hand_thickness[h])
+            if removed != 0.0:
+                dp += ddp
+                dacc += removed
                 src_new = h
     return dp, dacc, src_new
 

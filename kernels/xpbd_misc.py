@@ -151,6 +151,8 @@ def capsules_now(
     # Model:
     hand_capsule_start: wp.array[wp.int32],
     hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
     s: float,
     # Control:
     a0: wp.array[wp.vec3],
@@ -162,9 +164,9 @@ def capsules_now(
     # State out:
     capsule_now_out: wp.array[wp.vec4],
 ):
-    """Every capsule of hand h at frame fraction ``s``: bound sphere, (a, ra), (b, rb) [m] (one thread per hand;
+    """Every capsule of hand h at frame fraction ``s``: cull sphere, (a, ra), (b, rb) [m] (one thread per hand;
     :func:`~decafsim.kernels.xpbd_contact.hand_capsules_now`)."""
-    hand_capsules_now(wp.tid(), hand_capsule_start, hand_capsule_count, a0, b0, a1, b1, r0, r1, s, capsule_now_out)
+    hand_capsules_now(wp.tid(), hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s, capsule_now_out)
 
 
 @wp.kernel(enable_backward=False)

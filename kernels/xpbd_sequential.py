@@ -18,7 +18,7 @@ capsule's cull sphere.
 import warp as wp
 
 from decafsim.kernels.xpbd_contact import (
-    SOURCE_NONE, contact_hands_now, contact_mesh, hand_capsules_now, hand_reach, inside_box, near_capsules,
+    SOURCE_NONE, contact_hands_now, contact_mesh, hand_capsules_now, inside_box, near_capsules,
 )
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
 from decafsim.kernels.xpbd_solve import element_correction
@@ -240,10 +240,10 @@ def solve_scene_sequential(
     """One whole frame (all substeps and iterations, Eq. 17-20) of scene ``tid``, in place.
 
     ``capsule_now`` [3 * capsule_count] is scratch: per substep, each capsule at this substep's
-    fraction and its bound sphere (:func:`~decafsim.kernels.xpbd_contact.hand_capsules_now`); no
-    point farther than the hand's reach from every sphere can touch the hand (the soft minimum lies
-    at most smooth log(count) below the hard minimum), so the exact contact of Eq. 19 runs only
-    for vertices within it; it gives the same result as testing every vertex in the hand's box.
+    fraction and its cull sphere (:func:`~decafsim.kernels.xpbd_contact.hand_capsules_now`); no
+    point outside every sphere can touch the hand (the soft minimum lies at most smooth log(count)
+    below the hard minimum), so the exact contact of Eq. 19 runs only for vertices inside one; it
+    gives the same result as testing every vertex in the hand's box.
     ``qw`` [N] (position, inverse mass) and ``elem_k`` [elements] (rest values, compliance / h^2)
     are scratch: during the frame the positions live in ``qw`` so one element gathers a vertex
     with one aligned 16-byte load (same values, same arithmetic as with q and inv_mass).
@@ -268,7 +268,7 @@ def solve_scene_sequential(
             src[i] = SOURCE_NONE
             lam_track[i] = 0.0
         for hk in range(scene_hand_count[b]):
-            hand_capsules_now(scene_hand_start[b] + hk, hand_capsule_start, hand_capsule_count,
+            hand_capsules_now(scene_hand_start[b] + hk, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
                               a0, b0, a1, b1, r0, r1, s, capsule_now)
         for k in range(colour_count):
             for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
@@ -318,8 +318,7 @@ def solve_scene_sequential(
                 for hk in range(scene_hand_count[b]):
                     hh = scene_hand_start[b] + hk
                     if inside_box(p, hand_lo[hh], hand_hi[hh]):
-                        reach = hand_reach(hh, hand_capsule_count, hand_smooth, hand_thickness)
-                        if near_capsules(p, capsule_now, hand_capsule_start[hh], hand_capsule_count[hh], reach):
+                        if near_capsules(p, capsule_now, hand_capsule_start[hh], hand_capsule_count[hh]):
                             near = True
                 if near:
                     dp, dacc, sr = contact_hands_now(

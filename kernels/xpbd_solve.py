@@ -237,7 +237,7 @@ def vertex_correction(
 
     With ``cull`` != 0 (the forward-only passes) the hand contact reads this substep's capsules from
     ``capsule_now`` (:func:`~decafsim.kernels.xpbd_contact.hand_capsules_now`), runs only for vertices
-    within reach of a capsule's bound sphere (exact: elsewhere C > 0) and takes the one-pass soft
+    inside a capsule's cull sphere (exact: elsewhere C > 0) and takes the one-pass soft
     minimum :func:`~decafsim.kernels.xpbd_contact.hand_sdf_now`. The taped path passes 0: the
     two-pass soft minimum of the interpolated capsules, whose adjoint Warp generates (a buffer per
     substep would be needed for the replay of ``capsule_now``).
@@ -253,8 +253,8 @@ def vertex_correction(
             )
             p = p + dp
             acc = acc + dacc
-        elif near_hands(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count, hand_smooth,
-                        hand_thickness, hand_lo, hand_hi, capsule_now):
+        elif near_hands(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+                        hand_lo, hand_hi, capsule_now):
             dp, dacc, src = contact_hands_now(
                 p, src, b, scene_hand_start, scene_hand_count, hand_capsule_start,
                 hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now,

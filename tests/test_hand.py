@@ -360,8 +360,9 @@ def test_one_pass_soft_min_equals_two_pass_sdf(hand, device):
     r = wp.array(pose.capsule_radius, dtype=wp.vec2, device=device)
     now = wp.zeros(3 * C, dtype=wp.vec4, device=device)
     # frame start far away, frame end the pose: fraction 1 gives the pose's capsules exactly
+    one = lambda x: wp.array([x], dtype=float, device=device)  # noqa: E731
     wp.launch(capsules_now, dim=1, inputs=[wp.array([0], dtype=wp.int32, device=device),
-              wp.array([C], dtype=wp.int32, device=device), 1.0, v3(pose.capsule_a + 1.0), v3(pose.capsule_b + 1.0),
+              wp.array([C], dtype=wp.int32, device=device), one(hand.sdf_smooth), one(0.001), 1.0, v3(pose.capsule_a + 1.0), v3(pose.capsule_b + 1.0),
               v3(pose.capsule_a), v3(pose.capsule_b), r, r], outputs=[now], device=device)
     phi1 = wp.zeros(len(pts), dtype=float, device=device)
     g1 = wp.zeros(len(pts), dtype=wp.vec3, device=device)
