@@ -280,7 +280,11 @@ class Model:
         (differentiable). stiffness_scale: [scene_count] (differentiable).
         elem_idx: vec4i [M], one element per edge: (p1, p2, p3, p4) for an interior edge p1-p2
         with its hinge, (p1, p2, -1, -1) for a boundary edge; sorted by (colour, scene).
-        elem_rest: (l0 [m], theta0 [rad]) vec2 [M]. edge_count, bend_count: constraints. heads: per-head host dicts
+        elem_rest: (l0 [m], theta0 [rad]) vec2 [M]. scene_elem_idx, scene_elem_rest: the same for one
+        scene's M1 = M / scene_count elements with scene-local vertex indices, colour-major;
+        colour_start: int32 [colour_count + 1], where colour k starts among them (element t of
+        colour k of scene b is element colour_start[k] * scene_count + b * n_k + t - colour_start[k]
+        of the model, n_k = colour_start[k + 1] - colour_start[k]). edge_count, bend_count: constraints. heads: per-head host dicts
         (V, F, offset) of scene 0. faces: int32 [scene_count * F_total, 3] of all scenes.
     """
 
@@ -369,6 +373,11 @@ class Model:
         self.elem_log_alpha = wp.array(np.concatenate(g_logs).astype(np.float32) if m1 else np.zeros((0, 4), np.float32), dtype=wp.vec4, device=dev)
         self.elem_scene = i32(np.concatenate(g_scene) if m1 else np.zeros(0))
         self.seg_start = i32(np.asarray(seg))
+        # one scene's elements (every scene's: replicas are identical), scene-local vertex indices,
+        # colour-major: the CUDA block kernel reads them from L2 for all scenes
+        self.colour_start = i32(np.asarray(offsets1))
+        self.scene_elem_idx = wp.array(idx1[order].astype(np.int32).reshape(-1, 4), dtype=wp.vec4i, device=dev)
+        self.scene_elem_rest = wp.array(rest1e[order].astype(np.float32).reshape(-1, 2), dtype=wp.vec2, device=dev)
 
         # hands: capsules of scene b at [b * capsules_per_scene, ...)
         H1 = len(builder._hands)

@@ -372,13 +372,15 @@ class SolverXPBD:
             if bd:
                 kernel = kb.block_kernel(self.block_shared, self.block_registers, self._shared_masses)
                 dim, extra, scratch = m.scene_count * bd, [bd], [self._capsule_now]
+                elements = [m.colour_start, m.scene_elem_idx, m.scene_elem_rest]
             else:
                 kernel, dim, extra = ks.solve_scene_sequential, m.scene_count, []
                 scratch = [self._capsule_now, self._qw, self._elem_k]
+                elements = [m.seg_start, m.elem_idx, m.elem_rest]
             wp.launch(kernel, dim=dim, device=dev, block_dim=max(bd, 1) if bd else 256,
                       inputs=extra + [S, I, h, max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned, m.hand_mu_static,
                               m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
-                              m.colour_count, m.scene_count, m.seg_start, m.elem_idx, m.elem_rest, self._compliance,
+                              m.colour_count, m.scene_count] + elements + [self._compliance,
                               m.scene_vertex_start] + mm[:-1] + [int(self.record_residual), control.pin_target0, control.pin_target1]
                       + self._vertex_control(control, self._lo, self._hi),
                       outputs=[q, qd, state_out.contact, self._x_prev, self._lam, self._acc, self._src, self._lam_track, self._residual]

@@ -32,8 +32,9 @@ def block_sync():
 
 
 def _vertex_access(shared: bool, capacity: int, masses: bool):
-    """Loads and stores of a scene's positions [m] and inverse masses [1/kg]: from the global arrays, or
-    (``shared``) from the block's shared tile of ``capacity`` entries at local index i - v0: vec4
+    """Loads and stores of a scene's positions [m] and inverse masses [1/kg] by scene-local vertex index j
+    (global index v0 + j): from the global arrays, or (``shared``) from the block's shared tile of
+    ``capacity`` entries at j: vec4
     (x, y, z, w) with ``masses``, else vec3 positions (12 B per vertex; masses from the global array)."""
     dtype = wp.vec4 if masses else wp.vec3
     tile_type = wp.tile(dtype=dtype, shape=(capacity,), storage="shared")
@@ -50,31 +51,31 @@ def _vertex_access(shared: bool, capacity: int, masses: bool):
     def sh_store_w(t: tile_type, i: int, w: float): ...
 
     @wp.func
-    def vload(q: wp.array[wp.vec3], sh: tile_type, i: int, v0: int):
+    def vload(q: wp.array[wp.vec3], sh: tile_type, j: int, v0: int):
         if wp.static(shared):
-            c = sh_load(sh, i - v0)
+            c = sh_load(sh, j)
             return wp.vec3(c[0], c[1], c[2])
-        return q[i]
+        return q[v0 + j]
 
     @wp.func
-    def wload(inv_mass: wp.array[float], sh: tile_type, i: int, v0: int):
+    def wload(inv_mass: wp.array[float], sh: tile_type, j: int, v0: int):
         if wp.static(shared and masses):
-            return sh_load(sh, i - v0)[3]
-        return inv_mass[i]
+            return sh_load(sh, j)[3]
+        return inv_mass[v0 + j]
 
     @wp.func
-    def vstore(q: wp.array[wp.vec3], sh: tile_type, i: int, v0: int, p: wp.vec3):
+    def vstore(q: wp.array[wp.vec3], sh: tile_type, j: int, v0: int, p: wp.vec3):
         if wp.static(shared):
-            sh_store_xyz(sh, i - v0, p)
+            sh_store_xyz(sh, j, p)
         else:
-            q[i] = p
+            q[v0 + j] = p
 
     @wp.func
-    def vfill(q: wp.array[wp.vec3], inv_mass: wp.array[float], sh: tile_type, i: int, v0: int):
-        """Copy vertex i into the shared tile (frame start)."""
-        sh_store_xyz(sh, i - v0, q[i])
+    def vfill(q: wp.array[wp.vec3], inv_mass: wp.array[float], sh: tile_type, j: int, v0: int):
+        """Copy vertex v0 + j into the shared tile (frame start)."""
+        sh_store_xyz(sh, j, q[v0 + j])
         if wp.static(masses):
-            sh_store_w(sh, i - v0, inv_mass[i])
+            sh_store_w(sh, j, inv_mass[v0 + j])
 
     return vfill, vload, wload, vstore
 
@@ -101,9 +102,9 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
         mesh_mu_kinetic: float,
         colour_count: int,
         scene_count: int,
-        seg_start: wp.array[wp.int32],
-        elem_idx: wp.array[wp.vec4i],
-        elem_rest: wp.array[wp.vec2],
+        colour_start: wp.array[wp.int32],
+        scene_elem_idx: wp.array[wp.vec4i],
+        scene_elem_rest: wp.array[wp.vec2],
         elem_compliance: wp.array[wp.vec2],
         scene_vertex_start: wp.array[wp.int32],
         inv_mass: wp.array[float],
@@ -155,21 +156,24 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
         v1 = scene_vertex_start[b + 1]
         sh = wp.tile_zeros(shape=CAPACITY, dtype=TILE_DTYPE, storage="shared")
         if wp.static(SHARED):
-            for i in range(v0 + lane, v1, block_dim):
-                vfill(q, inv_mass, sh, i, v0)
+            for j in range(lane, v1 - v0, block_dim):
+                vfill(q, inv_mass, sh, j, v0)
             block_sync()
         for sub in range(substeps):
             s0 = float(sub) / float(substeps)
             s = float(sub + 1) / float(substeps)
             for i in range(v0 + lane, v1, block_dim):
-                x = vload(q, sh, i, v0)
+                x = vload(q, sh, i - v0, v0)
                 x_prev[i] = x
-                vstore(q, sh, i, v0, predict_vertex(i, x, qd[i], inv_mass, pinned, gravity, h, s, pin_target0, pin_target1))
+                vstore(q, sh, i - v0, v0, predict_vertex(i, x, qd[i], inv_mass, pinned, gravity, h, s, pin_target0, pin_target1))
                 acc[i] = 0.0
                 src[i] = SOURCE_NONE
                 lam_track[i] = 0.0
             for k in range(colour_count):
-                for c in range(seg_start[k * scene_count + b] + lane, seg_start[k * scene_count + b + 1], block_dim):
+                t0 = colour_start[k]
+                n = colour_start[k + 1] - t0
+                c0 = t0 * scene_count + b * n
+                for c in range(c0 + lane, c0 + n, block_dim):
                     lam[c] = wp.vec2(0.0, 0.0)
             for hk in range(lane, scene_hand_count[b], block_dim):
                 hand_capsules_now(scene_hand_start[b] + hk, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
@@ -177,8 +181,12 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
             block_sync()
             for it in range(iterations):
                 for k in range(colour_count):
-                    for c in range(seg_start[k * scene_count + b] + lane, seg_start[k * scene_count + b + 1], block_dim):
-                        e = elem_idx[c]
+                    t0 = colour_start[k]
+                    n = colour_start[k + 1] - t0
+                    dc = t0 * (scene_count - 1) + b * n  # element t of this scene is c = t + dc
+                    for t in range(t0 + lane, t0 + n, block_dim):
+                        c = t + dc
+                        e = scene_elem_idx[t]
                         i1 = e[0]
                         i2 = e[1]
                         i3 = wp.max(e[2], 0)
@@ -188,7 +196,7 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
                             e, vload(q, sh, i1, v0), vload(q, sh, i2, v0), vload(q, sh, i3, v0), vload(q, sh, i4, v0),
                             wload(inv_mass, sh, i1, v0), wload(inv_mass, sh, i2, v0), wload(inv_mass, sh, i3, v0),
                             wload(inv_mass, sh, i4, v0),
-                            elem_rest[c], elem_compliance[c] * inv_h2, le,
+                            scene_elem_rest[t], elem_compliance[c] * inv_h2, le,
                         )
                         vstore(q, sh, i1, v0, vload(q, sh, i1, v0) + d1)
                         vstore(q, sh, i2, v0, vload(q, sh, i2, v0) + d2)
@@ -200,44 +208,43 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
                 for i in range(v0 + lane, v1, block_dim):
                     # tracking, hand (culled by the capsule spheres: exact), mesh: as the per-colour path
                     p, ac, sr, lt = vertex_correction(
-                        i, vload(q, sh, i, v0), acc[i], src[i], lam_track[i],
+                        i, vload(q, sh, i - v0, v0), acc[i], src[i], lam_track[i],
                         inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
                         hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
                         mesh_clearance, inv_h2, s, 1, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
                     )
-                    vstore(q, sh, i, v0, p)
+                    vstore(q, sh, i - v0, v0, p)
                     acc[i] = ac
                     src[i] = sr
                     lam_track[i] = lt
                 block_sync()
                 if record != 0:
                     r = float(0.0)
-                    for k in range(colour_count):
-                        for c in range(seg_start[k * scene_count + b] + lane, seg_start[k * scene_count + b + 1], block_dim):
-                            e = elem_idx[c]
-                            l0 = elem_rest[c][0]
-                            if l0 > 0.0:
-                                r = wp.max(r, wp.abs(wp.length(vload(q, sh, e[0], v0) - vload(q, sh, e[1], v0)) - l0) / l0)
+                    for t in range(lane, colour_start[colour_count], block_dim):
+                        e = scene_elem_idx[t]
+                        l0 = scene_elem_rest[t][0]
+                        if l0 > 0.0:
+                            r = wp.max(r, wp.abs(wp.length(vload(q, sh, e[0], v0) - vload(q, sh, e[1], v0)) - l0) / l0)
                     wp.atomic_max(residual_out, sub * iterations + it, r)
                     block_sync()
             for i in range(v0 + lane, v1, block_dim):
                 x = x_prev[i]
                 ac = acc[i]
-                p = vload(q, sh, i, v0)
+                p = vload(q, sh, i - v0, v0)
                 if ac > 0.0:
                     p = finish_vertex(
                         i, x, p, ac, src[i], hand_capsule_start, hand_capsule_count, hand_smooth, hand_mu_static,
                         hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic, a0, b0, a1, b1, r0, r1,
                         s0, s,
                     )
-                vstore(q, sh, i, v0, p)
+                vstore(q, sh, i - v0, v0, p)
                 qd[i] = (p - x) * (damping_factor / h)
                 if ac > 0.0:
                     contact[i] = 1.0
         if wp.static(SHARED):
             block_sync()
             for i in range(v0 + lane, v1, block_dim):
-                q[i] = vload(q, sh, i, v0)
+                q[i] = vload(q, sh, i - v0, v0)
 
     suffix = (f"_shared{shared_capacity}" + ("" if masses else "xyz") if SHARED else "") + (f"_r{max_registers}" if max_registers else "")
     options = {"module": module, "enable_backward": False}

@@ -372,6 +372,34 @@ def test_shared_memory_block_kernel_equals_sequential_on_cpu():
         SolverXPBD(m, block_dim=1, block_shared="xyzw")
 
 
+def test_block_kernel_reads_one_scenes_elements_for_every_scene():
+    """The block kernel reads the elements of one scene (scene-local vertex indices, shared by all
+    replicas) and each scene's own compliance and multipliers at the documented model index: with
+    three scenes of different stiffness it equals the sequential path bitwise, in both memory layouts."""
+    m, _ = press_model(scenes=3)
+    m.stiffness_scale.assign(np.array([1.0, 0.2, 5.0], np.float32))
+    B, n = m.scene_count, m.scene_vertex_count
+    full, local, start = m.elem_idx.numpy(), m.scene_elem_idx.numpy(), m.colour_start.numpy()
+    rest, local_rest = m.elem_rest.numpy(), m.scene_elem_rest.numpy()
+    assert start[-1] * B == len(full), (start[-1], B, len(full))
+    for k in range(m.colour_count):
+        nk = start[k + 1] - start[k]
+        for b in range(B):
+            c0 = start[k] * B + b * nk
+            want = np.where(local[start[k]:start[k + 1]] >= 0, local[start[k]:start[k + 1]] + b * n, -1)
+            assert np.array_equal(full[c0:c0 + nk], want), f"colour {k} scene {b}: model elements != scene elements + {b * n}"
+            assert np.array_equal(rest[c0:c0 + nk], local_rest[start[k]:start[k + 1]]), f"colour {k} scene {b}: rest values"
+    offsets = [0.0, 0.003, -0.002]
+    a, _ = rollout(m, SolverXPBD(m, substeps=4, iterations=4), 3, scene_offsets=offsets)
+    q = a.q.numpy().reshape(B, n, 3)
+    spread = np.abs(q[1] - q[2]).max()
+    assert spread > 1e-4, f"scenes 1 and 2 differ by {spread:.2e} m only: the comparison cannot see a mix-up"
+    for layout in (False, "xyz"):
+        b, _ = rollout(m, SolverXPBD(m, substeps=4, iterations=4, block_dim=1, block_shared=layout), 3, scene_offsets=offsets)
+        assert np.array_equal(a.q.numpy(), b.q.numpy()), \
+            f"{layout}: differ by {np.abs(a.q.numpy() - b.q.numpy()).max():.3e} m"
+
+
 def test_block_kernel_defaults():
     """On CPU the defaults never pick the shared-memory block kernel, and an explicit "xyz" keeps the
     compiler's registers. The CUDA default (positions only, 80 registers above two scenes per SM) runs
