@@ -15,7 +15,7 @@ EXTRAS = {
     "tetra": ["pytetwild>=0.4,<0.5", "pyvista>=0.44"],  # pytetwild imports pyvista without declaring it
     "viz": ["matplotlib>=3.8", "pillow"],
     "learning": ["torch==2.13.0"],  # the CPU build on this machine; any other pin pulls a CUDA build
-    "data": ["pyyaml>=6", "ray==2.60.0"],
+    "data": ["pyyaml>=6", "ray==2.60.0", "isal>=1.7"],  # isal: ISA-L deflate for the dataset writer
     "dev": ["pytest>=8"],
 }
 EXTRAS["all"] = sorted({req for reqs in EXTRAS.values() for req in reqs})

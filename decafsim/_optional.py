@@ -18,6 +18,7 @@ _EXTRAS = {
     "torch": ("torch==2.13.0", "learning"),
     "yaml": ("pyyaml", "data"),
     "ray": ("ray", "data"),
+    "isal": ("isal", "data"),
 }
 
 

@@ -302,11 +302,17 @@ def test_worker_written_folders_and_deferred_manifest(tmp_path):
     assert check_dataset(tmp_path) == [], f"{check_dataset(tmp_path)}"
 
 
-def test_compressed_members_deflate_only_where_it_pays(tmp_path):
-    """compress=True deflates images, masks and integer labels and stores float coordinates [..., 3];
-    both read back exactly."""
+@pytest.mark.parametrize("deflater", ["isal", "zlib"])
+def test_compressed_members_deflate_only_where_it_pays(tmp_path, monkeypatch, deflater):
+    """compress=True deflates images, masks and integer labels; float coordinates [..., 3] too with
+    ISA-L, stored with zlib (too slow for their ~8 %); all read back exactly with numpy alone."""
     import zipfile
 
+    from decafsim import _deflate
+
+    if deflater == "zlib":
+        monkeypatch.setattr(_deflate, "ISAL", None)
+    assert (_deflate.ISAL is not None) == (deflater == "isal"), "isal (the data extra) is not installed"
     labels, images = make_episode(4, seed=1)
     images["mask"][:] = 0  # a compressible member
     with EpisodeWriter(tmp_path, generator_params={"seed": 7}, contact_sheet=False, compress=True) as w:
@@ -315,22 +321,32 @@ def test_compressed_members_deflate_only_where_it_pays(tmp_path):
     for name in (fmt.LABELS_FILE, fmt.IMAGES_FILE):
         with zipfile.ZipFile(os.path.join(folder, name)) as z:
             methods.update({i.filename[:-4]: (i.compress_type, i.compress_size, i.file_size) for i in z.infolist()})
-    assert methods["head_vertices"][0] == zipfile.ZIP_STORED, f"head_vertices {methods['head_vertices']}"
+    want = zipfile.ZIP_DEFLATED if deflater == "isal" else zipfile.ZIP_STORED
+    assert methods["head_vertices"][0] == want, f"head_vertices {methods['head_vertices']}"
     assert methods["head_contact"][0] == zipfile.ZIP_DEFLATED and methods["mask"][0] == zipfile.ZIP_DEFLATED, \
         f"contact {methods['head_contact']}, mask {methods['mask']}"
     assert methods["mask"][1] < 0.1 * methods["mask"][2], f"an all-zero mask should deflate: {methods['mask']}"
     ep = dataset.open(tmp_path).episode(0)
     assert np.array_equal(ep.labels["head_vertices"], labels["head_vertices"].astype(np.float32))
     assert np.array_equal(ep.images("mask"), images["mask"]) and np.array_equal(ep.images("rgb"), images["rgb"])
+    assert check_dataset(tmp_path) == [], f"{check_dataset(tmp_path)}"
 
 
-def test_depth_and_mask_deflate_with_run_lengths(tmp_path):
-    """Single-channel image stacks (depth, mask) are deflated with zlib's RLE strategy (the member's size
-    is exactly RLE's, not the default strategy's): a standard deflate stream numpy reads back exactly.
-    (Which strategy is smaller depends on the data; on rendered depth RLE is, see writer._run_length.)"""
+@pytest.mark.parametrize("deflater", ["isal", "zlib"])
+def test_members_are_the_chosen_deflate_stream(tmp_path, monkeypatch, deflater):
+    """A member's bytes are exactly the chosen raw deflate stream of its .npy: ISA-L level 1 when isal is
+    installed; else zlib level 1 with the RLE strategy for single-channel image stacks (depth, mask).
+    numpy reads either back exactly. (Which zlib strategy is smaller depends on the data; on rendered
+    depth RLE is, see writer._run_length.)"""
     import zipfile
     import zlib
 
+    from isal import isal_zlib
+
+    from decafsim import _deflate
+
+    if deflater == "zlib":
+        monkeypatch.setattr(_deflate, "ISAL", None)
     labels, images = make_episode(4, seed=2)
     T, H, W = images["depth"].shape
     assert H >= 16 and W >= 16, (H, W)
@@ -344,10 +360,13 @@ def test_depth_and_mask_deflate_with_run_lengths(tmp_path):
         info = z.getinfo("depth.npy")
         raw = z.read("depth.npy")
     sizes = {}
-    for name, strategy in (("default", zlib.Z_DEFAULT_STRATEGY), ("rle", zlib.Z_RLE)):
-        c = zlib.compressobj(1, zlib.DEFLATED, -15, 8, strategy)
-        sizes[name] = len(c.compress(raw) + c.flush())
-    assert sizes["rle"] != sizes["default"], f"the test image does not tell the strategies apart: {sizes}"
-    assert info.compress_type == zipfile.ZIP_DEFLATED and info.compress_size == sizes["rle"], \
-        f"depth member: {info.compress_size} B deflated; RLE gives {sizes['rle']} B, the default strategy {sizes['default']} B"
+    for name, c in (("zlib", zlib.compressobj(1, zlib.DEFLATED, -15, 8, zlib.Z_DEFAULT_STRATEGY)),
+                    ("zlib_rle", zlib.compressobj(1, zlib.DEFLATED, -15, 8, zlib.Z_RLE)),
+                    ("isal", isal_zlib.compressobj(1, isal_zlib.DEFLATED, -15))):
+        head = len(raw) - depth.nbytes  # fed as numpy's write_array feeds it: the .npy header, then the data
+        sizes[name] = len(c.compress(raw[:head]) + c.compress(raw[head:]) + c.flush())
+    assert len(set(sizes.values())) == 3, f"the test image does not tell the deflaters apart: {sizes}"
+    want = sizes["isal" if deflater == "isal" else "zlib_rle"]
+    assert info.compress_type == zipfile.ZIP_DEFLATED and info.compress_size == want, \
+        f"depth member: {info.compress_size} B deflated; {deflater} should give {want} B (all: {sizes})"
     assert np.array_equal(dataset.open(tmp_path).episode(0).images("depth"), depth)

@@ -255,6 +255,29 @@ def test_contact_sheet_png(tmp_path, device):
     assert not any(p.name.endswith(".partial.png") for p in tmp_path.iterdir()), "temporary file left behind"
 
 
+@pytest.mark.parametrize("deflater", ["isal", "zlib"])
+def test_png_encoder_round_trips(monkeypatch, deflater):
+    """_encode_png (Up filter, one IDAT, ISA-L or zlib) decodes with PIL to exactly the pixels, including
+    rows whose differences wrap around 256; bad input is refused."""
+    import io
+
+    from decafsim import _deflate
+    from decafsim.render import _encode_png
+
+    Image = pytest.importorskip("PIL.Image")
+    if deflater == "zlib":
+        monkeypatch.setattr(_deflate, "ISAL", None)
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 256, (37, 29, 3), dtype=np.uint8)
+    img[5:9] = 0  # flat rows below random ones: differences wrap
+    img[9] = 255
+    back = np.asarray(Image.open(io.BytesIO(_encode_png(img))).convert("RGB"))
+    assert back.shape == img.shape and np.array_equal(back, img), \
+        f"{deflater}: {np.count_nonzero(back != img) if back.shape == img.shape else back.shape} pixels differ"
+    with pytest.raises(ShapeError, match="uint8"):
+        _encode_png(img.astype(np.float32))
+
+
 @pytest.mark.parametrize("shadows", [True, False])
 def test_hard_shadow_of_occluder(device, shadows):
     """A sphere between the light and a plane darkens the plane to the ambient term along the light direction only with shadows on."""

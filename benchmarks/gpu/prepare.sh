@@ -5,6 +5,9 @@
 set -euo pipefail
 [ -f .device/warp.part.aa ] || bash ../shared/tools/device-warp-prepare.sh
 [ -f .whl/newton-1.8.0-py3-none-any.whl ] || python -m pip download -q --no-deps -d .whl newton==1.8.0
+# the dataset writer's deflater (the device has Python 3.12 and no package index)
+ls .whl/isal-*-cp312-*.whl >/dev/null 2>&1 || python -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
+  --platform manylinux2014_x86_64 -d .whl "isal>=1.7"
 G=.device/gpu
 rm -rf $G && mkdir -p $G/src $G/pkg $G/cache/assets
 git archive HEAD decafsim kernels benchmarks tests | tar x -C $G/src

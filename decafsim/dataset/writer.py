@@ -21,7 +21,7 @@ import shutil
 
 import numpy as np
 
-from .. import __version__
+from .. import __version__, _deflate
 from ..errors import DatasetError
 from . import format as fmt
 
@@ -64,20 +64,20 @@ def _write_json(path, obj):
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)  # fixed entry time: the same arrays give the same bytes (and checksums)
 
 
-DEFLATE_LEVEL = 1
-"""zlib level of compressed members: ~2x the speed of the default 6 for the same size on these arrays."""
+DEFLATE_LEVEL = _deflate.LEVEL
+"""Deflate level of compressed members (ISA-L when installed, else zlib: :mod:`decafsim._deflate`)."""
 
 
-def _deflates(array) -> bool:
-    """Whether a member is worth deflating: not float coordinates [..., 3] (vertices, joints,
-    displacements: deflate keeps ~92 % of their bytes at ~40 MB/s); images, depth, masks, distances,
-    integers and booleans shrink to 1-35 %."""
+def _deflates(array, fast: bool) -> bool:
+    """Whether a member is worth deflating. Images, depth, masks, distances, integers and booleans shrink
+    to 1-35 %; float coordinates [..., 3] (vertices, joints, displacements) only to ~92 %: deflated
+    with ISA-L (``fast``, ~0.1 ms per 60 kB), stored with zlib (~40 MB/s, 1.5 ms per 60 kB)."""
     a = np.asanyarray(array)
-    return not (a.dtype.kind == "f" and a.ndim >= 1 and a.shape[-1] == 3 and a.size > 64)
+    return fast or not (a.dtype.kind == "f" and a.ndim >= 1 and a.shape[-1] == 3 and a.size > 64)
 
 
 def _run_length(array) -> bool:
-    """Whether a deflated member uses zlib's Z_RLE strategy: single-channel image stacks [T, H, W]
+    """Whether zlib deflates a member with its Z_RLE strategy: single-channel image stacks [T, H, W]
     (depth, mask), whose long constant runs it finds ~2x faster than the default strategy and as
     small (depth 0.27 vs 0.28 of the bytes, mask 0.015 vs 0.031); RGB stacks would double in size."""
     a = np.asanyarray(array)
@@ -87,22 +87,24 @@ def _run_length(array) -> bool:
 def _savez(path, arrays, compress):
     """An ``.npz`` numpy reads, written byte-for-byte repeatably (np.savez stamps entries with the clock).
 
-    ``compress``: deflate (level :data:`DEFLATE_LEVEL`) the members :func:`_deflates` picks, store the rest."""
+    ``compress``: deflate (level :data:`DEFLATE_LEVEL`, ISA-L when installed, else zlib) the members
+    :func:`_deflates` picks, store the rest. The bytes depend on the deflater, the arrays do not
+    (``content_sha256`` in episode.json is the same either way)."""
     import zipfile
-    import zlib
 
+    fast = _deflate.ISAL is not None
     with builtins.open(path, "wb") as f:
         with zipfile.ZipFile(f, "w", allowZip64=True) as zf:
             for name in sorted(arrays):
                 array = np.asanyarray(arrays[name])
                 info = zipfile.ZipInfo(name + ".npy", date_time=_ZIP_EPOCH)
-                info.compress_type = zipfile.ZIP_DEFLATED if compress and _deflates(array) else zipfile.ZIP_STORED
+                deflate = compress and _deflates(array, fast)
+                info.compress_type = zipfile.ZIP_DEFLATED if deflate else zipfile.ZIP_STORED
                 info._compresslevel = DEFLATE_LEVEL  # what ZipFile.writestr sets; open(info, "w") reads it
                 info.external_attr = 0o644 << 16
                 with zf.open(info, "w", force_zip64=True) as entry:
-                    if info.compress_type == zipfile.ZIP_DEFLATED and _run_length(array) and hasattr(entry, "_compressor"):
-                        # a raw deflate stream as zipfile's own (wbits -15), with the RLE strategy
-                        entry._compressor = zlib.compressobj(DEFLATE_LEVEL, zlib.DEFLATED, -15, 8, zlib.Z_RLE)
+                    if deflate:  # a raw deflate stream (wbits -15) as zipfile's own, from the chosen deflater
+                        entry._compressor = _deflate.compressobj(-15, run_length=_run_length(array))
                     np.lib.format.write_array(entry, array, allow_pickle=False)
         f.flush()
         os.fsync(f.fileno())
