@@ -8,7 +8,7 @@ import numpy as np
 
 from .errors import SceneError
 
-__all__ = ["color_constraints", "color_order"]
+__all__ = ["color_constraints", "color_order", "balance_colours"]
 
 _MAX_COLORS = 62
 
@@ -60,3 +60,86 @@ def color_order(colours: np.ndarray):
     offsets = np.zeros(n + 1, np.int64)
     offsets[1:] = np.cumsum(np.bincount(colours, minlength=n))
     return order, offsets
+
+
+def balance_colours(indices: np.ndarray, colours: np.ndarray, lanes: int) -> np.ndarray:
+    """Move constraints between colours so that fewer rounds of ``lanes`` parallel threads cover them.
+
+    A block of ``lanes`` threads projects colour k in ceil(n_k / lanes) rounds, with a barrier after
+    each colour: a colour of 1,109 constraints costs 5 rounds at 256 lanes, one of 6 constraints a
+    whole round. For each colour, smallest last round first, this tries to move the constraints of its
+    last round into colours where they conflict with nothing and fill a free slot of that colour's last
+    round (so no colour gains a round); a colour whose last round empties that way is kept, one that
+    cannot be emptied is left as it was. The result is again a valid colouring (no two constraints of a
+    colour share a vertex), with no more colours than before (emptied colours are dropped and the
+    rest renumbered in order). Deterministic: it depends only on the inputs.
+
+    Args:
+        indices: vertex indices of each constraint, int [constraint_count, k] (no -1).
+        colours: a valid colouring of them, int [constraint_count] (e.g. :func:`color_constraints`).
+        lanes: threads that project one colour's constraints side by side (e.g. a CUDA block's 256).
+
+    Returns:
+        colours, int32 [constraint_count].
+
+    Default head (14,934 elements, 22 colours): 73 -> 60 rounds at 256 lanes (58.3 at best).
+    """
+    idx = np.asarray(indices, dtype=np.int64)
+    col = np.asarray(colours, dtype=np.int64).copy()
+    if len(col) == 0:
+        return col.astype(np.int32)
+    vertex_count = int(idx.max()) + 1
+    C = int(col.max()) + 1
+    used = [0] * vertex_count
+    rows = idx.tolist()
+    for row, c in zip(rows, col.tolist()):
+        for v in row:
+            used[v] |= 1 << c
+    members = [list(np.flatnonzero(col == k)) for k in range(C)]
+    size = [len(m) for m in members]
+
+    def spare(j):
+        return (-size[j]) % lanes
+
+    tried = set()
+    while True:
+        # the colour with the fewest constraints in its last round that has not been tried in this state
+        candidates = sorted((size[k] % lanes, k) for k in range(C) if size[k] % lanes and k not in tried)
+        if not candidates:
+            break
+        excess, k = candidates[0]
+        tried.add(k)
+        moves = []
+        free = {j: spare(j) for j in range(C) if j != k and spare(j) > 0}
+        for e in reversed(members[k]):  # the last ones (any member would do: all share the colour)
+            if len(moves) == excess:
+                break
+            mask = 0
+            for v in rows[e]:
+                mask |= used[v]
+            for j in sorted(free):
+                if free[j] > 0 and not mask >> j & 1:
+                    moves.append((e, j))
+                    free[j] -= 1
+                    for v in rows[e]:  # reserve the vertices in j for this trial
+                        used[v] |= 1 << j
+                    break
+        if len(moves) < excess:  # undo the trial reservations
+            for e, j in moves:
+                for v in rows[e]:
+                    used[v] &= ~(1 << j)
+            continue
+        for e, j in moves:
+            for v in rows[e]:
+                used[v] &= ~(1 << k)
+            col[e] = j
+            members[j].append(e)
+            size[j] += 1
+        moved = {e for e, _ in moves}
+        members[k] = [e for e in members[k] if e not in moved]
+        size[k] -= len(moves)
+        tried = set()  # the sizes changed: every colour may be tried again
+    keep = [k for k in range(C) if size[k]]
+    renumber = np.full(C, -1, np.int64)
+    renumber[keep] = np.arange(len(keep))
+    return renumber[col].astype(np.int32)

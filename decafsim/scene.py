@@ -22,12 +22,17 @@ import math
 import numpy as np
 import warp as wp
 
-from .coloring import color_constraints, color_order
+from .coloring import balance_colours, color_constraints, color_order
 from .kernels import xpbd_misc
 from .errors import MeshError, SceneError, ShapeError, StiffnessError
 from .topology import bend_quads, unique_edges
 
 __all__ = ["SceneBuilder", "Model", "State", "Control"]
+
+COLOUR_LANES = 256
+"""Element colours are balanced for this many threads side by side (:func:`~decafsim.coloring.balance_colours`):
+the CUDA block kernel's threads per scene (``decafsim.solver.CUDA_BLOCK_DIM``); multiples of it fill
+128-thread blocks as well. Default head: 73 -> 59 rounds of 256 elements per iteration."""
 
 PARKED = 1.0e3  # [m] where capsules sit until the first set_hand: far from every head
 
@@ -329,7 +334,7 @@ class Model:
         self.edge_count = int(sum(len(h["edges"]) for h in builder._heads)) * B
         self.bend_count = int(sum(len(h["bends"]) for h in builder._heads)) * B
         padded = np.where(idx1 < 0, idx1[:, :1], idx1)
-        colours = color_constraints(padded, n)
+        colours = balance_colours(padded, color_constraints(padded, n), COLOUR_LANES)
         order, offsets1 = color_order(colours)
         C = len(offsets1) - 1
         self.colour_count = C

@@ -23,3 +23,40 @@ def test_vertex_normals_are_radial_on_the_octahedron():
     assert np.abs(scaled - OCT_V).max() < 1e-12, "normals depend on scale or translation"
     flipped = vertex_normals(OCT_V, OCT_F[:, ::-1])
     assert np.abs(flipped + OCT_V).max() < 1e-12, "reversed winding must flip the normals"
+
+
+def _conflicts(idx, colours):
+    """Pairs of constraints of one colour that share a vertex."""
+    bad = 0
+    for k in np.unique(colours):
+        rows = idx[colours == k]
+        v = np.concatenate([np.unique(r) for r in rows])
+        bad += len(v) - len(np.unique(v))
+    return bad
+
+
+def test_balanced_colours_fill_the_rounds_of_a_block():
+    """balance_colours keeps a valid colouring with no more colours and brings the rounds of 256 (and 128)
+    lanes within 10 % of the bound ceil(total / lanes) on a grid's edge + hinge elements (greedy 50 and
+    92 rounds, balanced 45 and 84, bounds 42 and 83)."""
+    from decafsim.coloring import balance_colours, color_constraints
+
+    n = 60
+    ij = np.arange(n * n).reshape(n, n)
+    quads = np.stack([ij[:-1, :-1], ij[:-1, 1:], ij[1:, 1:], ij[1:, :-1]], -1).reshape(-1, 4)
+    F = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    hinges = bend_quads(F)  # one per interior edge (its two vertices first), as the model's elements
+    E = np.sort(unique_edges(F), axis=1)
+    interior = {tuple(sorted(h[:2])) for h in hinges.tolist()}
+    boundary = np.array([e for e in E.tolist() if tuple(e) not in interior])
+    idx = np.concatenate([hinges, boundary[:, [0, 1, 0, 0]]])  # boundary edges padded to 4 as the model pads them
+    greedy = color_constraints(idx, n * n)
+    for lanes in (256, 128):
+        rounds = lambda c: int(np.ceil(np.bincount(c) / lanes).sum())  # noqa: E731
+        balanced = balance_colours(idx, greedy, lanes)
+        best = int(np.ceil(len(idx) / lanes))
+        assert _conflicts(idx, balanced) == 0, f"{lanes} lanes: {_conflicts(idx, balanced)} conflicts"
+        assert balanced.max() <= greedy.max(), f"{balanced.max() + 1} colours, greedy had {greedy.max() + 1}"
+        assert rounds(balanced) <= int(np.ceil(1.1 * best)) and rounds(balanced) <= rounds(greedy) - 3, \
+            f"{lanes} lanes: {rounds(balanced)} rounds after balancing, greedy {rounds(greedy)}, bound {best}"
+        assert np.array_equal(balance_colours(idx, greedy, lanes), balanced), "not deterministic"
