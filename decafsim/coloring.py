@@ -66,13 +66,13 @@ def balance_colours(indices: np.ndarray, colours: np.ndarray, lanes: int) -> np.
     """Move constraints between colours so that fewer rounds of ``lanes`` parallel threads cover them.
 
     A block of ``lanes`` threads projects colour k in ceil(n_k / lanes) rounds, with a barrier after
-    each colour: a colour of 1,109 constraints costs 5 rounds at 256 lanes, one of 6 constraints a
-    whole round. For each colour, smallest last round first, this tries to move the constraints of its
-    last round into colours where they conflict with nothing and fill a free slot of that colour's last
-    round (so no colour gains a round); a colour whose last round empties that way is kept, one that
-    cannot be emptied is left as it was. The result is again a valid colouring (no two constraints of a
-    colour share a vertex), with no more colours than before (emptied colours are dropped and the
-    rest renumbered in order). Deterministic: it depends only on the inputs.
+    each colour: a colour of 1,109 constraints costs 5 rounds at 256 lanes, 4 would be full. For each
+    colour of more than ``lanes`` constraints, smallest last round first, this tries to move the
+    constraints of its last round into colours where they conflict with nothing and fill a free slot of
+    that colour's last round (so no colour gains a round); a trial that cannot move the whole last round
+    is undone. The result is again a valid colouring (no two constraints of a colour share a vertex) of
+    the same colours, none emptied; a mesh whose colours all fit one round is left as it is.
+    Deterministic: it depends only on the inputs.
 
     Args:
         indices: vertex indices of each constraint, int [constraint_count, k] (no -1).
@@ -82,7 +82,7 @@ def balance_colours(indices: np.ndarray, colours: np.ndarray, lanes: int) -> np.
     Returns:
         colours, int32 [constraint_count].
 
-    Default head (14,934 elements, 22 colours): 73 -> 60 rounds at 256 lanes (58.3 at best).
+    Default head (14,934 elements, 22 colours): 73 -> 59 rounds at 256 lanes (58.3 at best).
     """
     idx = np.asarray(indices, dtype=np.int64)
     col = np.asarray(colours, dtype=np.int64).copy()
@@ -103,8 +103,8 @@ def balance_colours(indices: np.ndarray, colours: np.ndarray, lanes: int) -> np.
 
     tried = set()
     while True:
-        # the colour with the fewest constraints in its last round that has not been tried in this state
-        candidates = sorted((size[k] % lanes, k) for k in range(C) if size[k] % lanes and k not in tried)
+        # the colour with the fewest constraints in its last round that has not been tried since the last move
+        candidates = sorted((size[k] % lanes, k) for k in range(C) if size[k] > lanes and size[k] % lanes and k not in tried)
         if not candidates:
             break
         excess, k = candidates[0]
@@ -139,7 +139,4 @@ def balance_colours(indices: np.ndarray, colours: np.ndarray, lanes: int) -> np.
         members[k] = [e for e in members[k] if e not in moved]
         size[k] -= len(moves)
         tried = set()  # the sizes changed: every colour may be tried again
-    keep = [k for k in range(C) if size[k]]
-    renumber = np.full(C, -1, np.int64)
-    renumber[keep] = np.arange(len(keep))
-    return renumber[col].astype(np.int32)
+    return col.astype(np.int32)

@@ -14,6 +14,12 @@ passes' gathers and scatters then cost shared-memory latency instead of L2 / DRA
 1,024 heads: 221.7 -> 91.5 ms per frame with 3 blocks per SM). Same operations in the same order,
 so the same result bitwise. The hand contact runs only for vertices inside a capsule's cull
 sphere, as in the sequential kernel (an exact test), with this substep's packed capsules.
+
+Every scene of a model is a replica of one scene, so all blocks read the same element list (scene-local
+vertex indices and rest values, ``Model.scene_elem_idx`` / ``scene_elem_rest``: ~360 KB for a 5k head,
+resident in L2) and only each scene's compliance and multipliers stream (24 of the 48 B per element
+and iteration). The model's colours are balanced for 256 threads (``decafsim.scene.COLOUR_LANES``):
+fewer rounds of a block's threads per colour.
 """
 
 import warp as wp

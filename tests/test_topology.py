@@ -36,7 +36,7 @@ def _conflicts(idx, colours):
 
 
 def test_balanced_colours_fill_the_rounds_of_a_block():
-    """balance_colours keeps a valid colouring with no more colours and brings the rounds of 256 (and 128)
+    """balance_colours keeps a valid colouring of the same colours and brings the rounds of 256 (and 128)
     lanes within 10 % of the bound ceil(total / lanes) on a grid's edge + hinge elements (greedy 50 and
     92 rounds, balanced 45 and 84, bounds 42 and 83)."""
     from decafsim.coloring import balance_colours, color_constraints
@@ -60,3 +60,6 @@ def test_balanced_colours_fill_the_rounds_of_a_block():
         assert rounds(balanced) <= int(np.ceil(1.1 * best)) and rounds(balanced) <= rounds(greedy) - 3, \
             f"{lanes} lanes: {rounds(balanced)} rounds after balancing, greedy {rounds(greedy)}, bound {best}"
         assert np.array_equal(balance_colours(idx, greedy, lanes), balanced), "not deterministic"
+        assert np.array_equal(np.unique(balanced), np.unique(greedy)), "colours were emptied or added"
+    small = idx[:200]  # every colour fits one round: left as it is
+    assert np.array_equal(balance_colours(small, color_constraints(small, n * n), 256), color_constraints(small, n * n))
