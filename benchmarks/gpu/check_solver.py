@@ -36,20 +36,26 @@ def finger(depth, x=0.02, z=0.02):
 
 
 def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_dim=None, persistent=False, registers=None,
-          shared=False):
+          shared=False, scenes=1):
+    """``scenes`` > 1: replicas with stiffness scales 1, 0.2, 5, ... and the finger 3 mm further along x per scene."""
     V, F = grid(9, 9, 0.005)
     ij = np.arange(len(V))
     b = SceneBuilder(gravity=(0, -9.81, 0))
     b.add_head(V, F, stiffness=0.4, pinned=(ij // 9 == 0) | (ij // 9 == 8), track_weight=0.05)
     b.add_hand(2)
+    if scenes > 1:
+        b.replicate(scenes)
     m = b.finalize(device)
+    if scenes > 1:
+        m.stiffness_scale.assign(np.resize(np.array([1.0, 0.2, 5.0], np.float32), scenes))
     # on CPU (the reference) block_dim None: the sequential kernel, same order as the block kernel
     s = SolverXPBD(m, substeps=5, iterations=5, method=method, block_dim=block_dim if device != "cpu" else None,
                    persistent=persistent and device != "cpu", block_registers=registers if device != "cpu" else None,
                    block_shared=shared if device != "cpu" else False)
     sa, sb, c = m.state(), m.state(), m.control()
     for f in range(frames):
-        c.set_hand(*finger(0.004 * min(f + 1, 4) / 4))
+        for k in range(scenes):
+            c.set_hand(*finger(0.004 * min(f + 1, 4) / 4, x=0.02 + 0.003 * k), scene=k if scenes > 1 else None)
         s.step(sa, sb, c, 0.02)
         sa, sb = sb, sa
     return sa.q.numpy(), hand_distance(m, c, sa.q).min()
@@ -72,6 +78,17 @@ def checks():
         R[f"cpu_vs_cuda_{tag}_max_m"] = float(np.abs(qc - qg).max())
         R[f"cuda_deterministic_{tag}"] = bool(np.array_equal(qg, qg2))
         R[f"cuda_min_hand_distance_{tag}_m"] = float(pen)
+    # three scenes of different stiffness: every block reads the one scene's element list
+    for bd, regs, sh in ((256, 80, "xyz"), (256, None, False)):
+        tag = f"gauss_seidel_{bd}{f'r{regs}' if regs else ''}{'s3' if sh else ''}_x3"
+        try:
+            qc, _ = press("cpu", scenes=3)
+            qg, _ = press(GPU, block_dim=bd, registers=regs, shared=sh, scenes=3)
+        except Exception as e:  # noqa: BLE001
+            R[f"{tag}_error"] = repr(e)[:300]
+            continue
+        R[f"cpu_vs_cuda_{tag}_max_m"] = float(np.abs(qc - qg).max())
+        R[f"scene_spread_{tag}_m"] = float(np.abs(qc.reshape(3, -1, 3)[1] - qc.reshape(3, -1, 3)[2]).max())
     # capture == eager on CUDA
     V, F = grid(9, 9, 0.005)
     b = SceneBuilder(gravity=(0, -9.81, 0))
