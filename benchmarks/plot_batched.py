@@ -1,7 +1,7 @@
-"""Bar chart of a batched bench_solver results file: ms per frame per method, Newton's time and 3x Newton.
+"""Bar chart of batched bench_solver results files: ms per frame per method, Newton's time and 3x Newton.
 
     python benchmarks/plot_batched.py benchmarks/results/bench_solver_h100_x1024_s6.json \
-        --out benchmarks/results/bench_solver_h100_x1024_s6.png
+        benchmarks/results/bench_solver_h100_x1024_s7.json --out benchmarks/results/bench_solver_h100_x1024_s7.png
 
 Reads the records ``bench_solver.py --json`` writes (one list, or several concatenated as in the
 sixth session's file, each record possibly tagged with a ``machine``); every record with a Newton
@@ -56,12 +56,14 @@ def plot(records, out, *, title=None):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("json")
+    ap.add_argument("json", nargs="+", help="results files, their records drawn in order")
     ap.add_argument("--out", required=True)
     ap.add_argument("--title")
     a = ap.parse_args(argv)
-    with open(a.json) as f:
-        records = json.load(f)
+    records = []
+    for path in a.json:
+        with open(path) as f:
+            records += json.load(f)
     plot(records, a.out, title=a.title)
     print(f"wrote {a.out}")
 

@@ -21,6 +21,7 @@ over the array bytes); :func:`dataset_digest` combines them, so two runs can be 
 even though the container files carry write timestamps.
 """
 
+import contextlib
 import hashlib
 import multiprocessing as mp
 import os
@@ -151,6 +152,28 @@ def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, devi
     return entries
 
 
+WORKER_BLAS_THREADS = 1
+"""BLAS / OpenMP threads of each worker process (``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS``,
+``MKL_NUM_THREADS``, unless already set in the environment): numpy's OpenBLAS otherwise starts one
+thread per core in every worker, K workers then hold K x cores threads that spin between calls (Ray
+sets ``OMP_NUM_THREADS=1`` in its workers for the same reason)."""
+
+_BLAS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextlib.contextmanager
+def _worker_env():
+    """The environment spawned workers inherit: :data:`WORKER_BLAS_THREADS` for the variables not set."""
+    added = [k for k in _BLAS_ENV if k not in os.environ]
+    for k in added:
+        os.environ[k] = str(int(WORKER_BLAS_THREADS))
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
 def _pool_task(args):
     job, out, options = args
     return write_episodes(out, *job, **options)
@@ -244,7 +267,7 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
             else:  # the workers write their episode folders; this process registers them
                 ctx = mp.get_context("spawn")
                 options = {"compress": compress, "contact_sheet": contact_sheet}
-                with ctx.Pool(processes=min(int(workers), len(jobs))) as pool:
+                with _worker_env(), ctx.Pool(processes=min(int(workers), len(jobs))) as pool:
                     for entries in pool.imap_unordered(_pool_task, [(job, out, options) for job in jobs]):
                         writer.add_episodes(entries)
                         published([e["id"] for e in entries])

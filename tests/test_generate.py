@@ -163,6 +163,25 @@ def test_two_workers_give_the_single_process_dataset(reference_run, tmp_path):
     _assert_same_dataset(reference_run, out)
 
 
+def test_worker_processes_start_with_one_blas_thread(monkeypatch):
+    """Spawned workers inherit OMP / OpenBLAS / MKL thread counts of WORKER_BLAS_THREADS (a variable the
+    user set is kept); the parent's environment is restored afterwards."""
+    import multiprocessing as mp
+
+    from decafsim import generate as gen
+
+    for k in gen._BLAS_ENV:
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")
+    with gen._worker_env(), mp.get_context("spawn").Pool(1) as pool:
+        child = dict(zip(gen._BLAS_ENV, pool.map(os.getenv, gen._BLAS_ENV)))
+    want = {"OMP_NUM_THREADS": str(gen.WORKER_BLAS_THREADS), "OPENBLAS_NUM_THREADS": str(gen.WORKER_BLAS_THREADS),
+            "MKL_NUM_THREADS": "3"}
+    assert child == want, f"worker environment {child}, expected {want}"
+    parent = {k: os.environ.get(k) for k in gen._BLAS_ENV}
+    assert parent == {"OMP_NUM_THREADS": None, "OPENBLAS_NUM_THREADS": None, "MKL_NUM_THREADS": "3"}, parent
+
+
 def test_ray_local_cluster_gives_the_single_process_dataset(reference_run, tmp_path):
     """A local Ray cluster with 2 workers writes the same dataset (digests of the manifest episodes equal)."""
     ray = pytest.importorskip("ray")
