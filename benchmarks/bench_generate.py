@@ -8,7 +8,10 @@ Cases:
 - ``stages`` (``--stages``): one in-process EpisodeRunner batch, timed per stage (reference on
   the host, XPBD solve, labels + images, writing the episode folders), to show where the time
   goes; ``host_top`` lists the functions with the most own time in the label + write stages
-  (cProfile), ms per frame.
+  (cProfile), ms per frame. On CUDA also ``gpu_ms_per_frame``: the GPU's busy time (kernels,
+  Warp's built-in kernels such as BVH refits, copies; CUDA activity timing) per labelled frame of the
+  solve and of the labelling of up to 8 episodes, with the largest activities in ``gpu_top``. Worker
+  processes time-slice one GPU, so their GPU busy times add up.
 
 Runs with warp + numpy only (tqdm and pillow are optional: no contact sheets are written). On a
 machine without trimesh / libigl, copy the built assets first: ``DECAFSIM_CACHE=DIR`` with
@@ -62,6 +65,20 @@ def run_generate(args, workers, substeps, iterations):
             "seconds": round(r.seconds, 3), "frames_per_s": round(r.frames_per_s, 2)}
 
 
+def _gpu_activity(fn, frames):
+    """(GPU busy ms per frame, [(activity, ms per frame)] largest first) of ``fn()`` on CUDA."""
+    import warp as wp
+
+    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+    fn()
+    per = {}
+    for r in wp.timing_end():
+        name = r.name.split(" ")[-1].rsplit("_", 1)[0] if "kernel" in r.name else r.name
+        per[name] = per.get(name, 0.0) + r.elapsed
+    top = sorted(per.items(), key=lambda kv: -kv[1])[:8]
+    return round(sum(per.values()) / frames, 4), [(k, round(v / frames, 4)) for k, v in top]
+
+
 def run_stages(args, substeps, iterations):
     import warp as wp
 
@@ -100,6 +117,13 @@ def run_stages(args, substeps, iterations):
         shutil.rmtree(tmp, ignore_errors=True)
     t3 = time.perf_counter()
     frames = args.batch * args.frames
+    gpu = {}
+    if runner.device.is_cuda:
+        n = min(len(params), 8)
+        solve_ms, solve_top = _gpu_activity(lambda: runner.simulate(refs), frames)
+        label_ms, label_top = _gpu_activity(lambda: [runner.label(p, r, d) for p, r, d in
+                                                     zip(params[:n], refs[:n], deformed[:n])], n * args.frames)
+        gpu = {"gpu_ms_per_frame": {"solve": solve_ms, "label": label_ms}, "gpu_top": {"solve": solve_top, "label": label_top}}
     stats = pstats.Stats(profile).stats  # (file, line, name) -> (calls, primitive, own s, cumulative s, callers)
     top = sorted(stats.items(), key=lambda kv: -kv[1][2])[:15]
     host_top = [{"function": f"{Path(k[0]).name}:{k[1]}({k[2]})", "calls": v[0], "own_ms_per_frame": round(v[2] * 1e3 / frames, 3)}
@@ -109,7 +133,7 @@ def run_stages(args, substeps, iterations):
             "iterations": iterations, "reference_s": round(t1 - t0, 3), "simulate_s": round(t2 - t1, 3),
             "label_render_s": round(t3 - t2 - write_s, 3), "write_s": round(write_s, 3), "compress": not args.no_compress,
             "deflater": _deflater(), "simulate_frames_per_s": round(frames / (t2 - t1), 1), "frames_per_s": round(frames / (t3 - t0), 2),
-            "host_top": host_top}
+            "host_top": host_top, **gpu}
 
 
 def main(argv=None):

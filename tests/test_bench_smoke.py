@@ -110,3 +110,23 @@ def test_plot_batched_reads_the_results_file(tmp_path):
     plot.plot(records, out)
     with open(out, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n", "not a PNG"
+
+
+def test_generate_gpu_activity_sums_per_frame(monkeypatch):
+    """bench_generate._gpu_activity: CUDA activity records (stand-ins; no GPU here) grouped by kernel
+    name without Warp's hash suffix, summed, per frame, largest first."""
+    import warp as wp
+
+    bg = _load("bench_generate")
+
+    class Record:
+        def __init__(self, name, elapsed):
+            self.name, self.elapsed = name, elapsed
+
+    records = [Record("forward kernel raycast_ab12cd34", 1.5), Record("forward kernel raycast_ab12cd34", 0.5),
+               Record("memcpy DtoH", 0.3), Record("forward kernel solve_scene_block_shared5120xyz_r80_1234abcd", 3.0)]
+    monkeypatch.setattr(wp, "timing_begin", lambda cuda_filter=None: None)
+    monkeypatch.setattr(wp, "timing_end", lambda: records)
+    total, top = bg._gpu_activity(lambda: None, 2)
+    assert total == 2.65, f"GPU busy time per frame {total} ms, expected (1.5 + 0.5 + 0.3 + 3.0) / 2 = 2.65"
+    assert top == [("solve_scene_block_shared5120xyz_r80", 1.5), ("raycast", 1.0), ("memcpy DtoH", 0.15)], top
