@@ -502,7 +502,7 @@ def _gs_kind(case):
         return ""
     if not s.block_dim:
         return "_colours"
-    return f"_block{s.block_dim}" + (f"r{s.block_registers}" if s.block_registers else "") + (("s" if s._shared_masses else "s3") if s.block_shared else "")
+    return f"_block{s.block_dim}" + (f"r{s.block_registers}" if s.block_registers else "") + (("s" if s.block_shared_masses else "s3") if s.block_shared else "")
 
 
 def _median(x):

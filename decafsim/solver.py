@@ -101,6 +101,8 @@ class SolverXPBD:
             the same result bitwise. None (default): "xyz" on CUDA whenever the largest scene fits,
             capped at :data:`CUDA_SHARED_BLOCK_REGISTERS` registers above two scenes per SM (unless
             ``block_registers`` is given); True or "xyz": always (an error if it does not fit).
+            After construction ``block_shared`` is the tile's vertex capacity (0: global memory),
+            ``block_shared_masses`` whether it holds the inverse masses, ``block_registers`` the cap.
         persistent: Jacobi, not differentiable: one launch per frame (kernels/xpbd_persistent.py):
             on CUDA at most one block per SM (True: 256 threads per block, or that many threads)
             meets at grid barriers between dependent passes, instead of ~2 launches per
@@ -150,7 +152,7 @@ class SolverXPBD:
         self.block_registers = None if block_registers is None else int(block_registers)
         if block_shared not in (None, True, False, "xyz"):
             raise SolverError(f"block_shared must be None, True, False or 'xyz', got {block_shared!r}")
-        self.block_shared, self._shared_masses, self.block_registers = self._shared_layout(block_shared, self.block_registers)
+        self.block_shared, self.block_shared_masses, self.block_registers = self._shared_layout(block_shared, self.block_registers)
         if persistent and (method != "jacobi" or model.requires_grad):
             raise SolverError("persistent=True needs method='jacobi' and a model without requires_grad")
         self.persistent = bool(persistent)
@@ -370,7 +372,7 @@ class SolverXPBD:
             mm = self._vertex_model(inv_h2, 1.0)
             bd = self.block_dim
             if bd:
-                kernel = kb.block_kernel(self.block_shared, self.block_registers, self._shared_masses)
+                kernel = kb.block_kernel(self.block_shared, self.block_registers, self.block_shared_masses)
                 dim, extra, scratch = m.scene_count * bd, [bd], [self._capsule_now]
                 elements = [m.colour_start, m.scene_elem_idx, m.scene_elem_rest]
             else:

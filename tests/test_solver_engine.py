@@ -411,7 +411,7 @@ def test_block_kernel_defaults():
     s = SolverXPBD(m, block_dim=1)
     assert (s.block_shared, s.block_registers) == (0, None), (s.block_shared, s.block_registers)
     s = SolverXPBD(m, block_dim=1, block_shared="xyz")
-    assert s.block_shared == 512 and not s._shared_masses and s.block_registers is None, (s.block_shared, s.block_registers)
+    assert s.block_shared == 512 and not s.block_shared_masses and s.block_registers is None, (s.block_shared, s.block_registers)
     assert solver_module.CUDA_SHARED_BLOCK_REGISTERS * 256 * 3 <= 65536, "the cap must fit 3 blocks of 256 threads per SM"
 
 
