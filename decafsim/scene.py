@@ -289,7 +289,8 @@ class Model:
         scene's M1 = M / scene_count elements with scene-local vertex indices, colour-major;
         colour_start: int32 [colour_count + 1], where colour k starts among them (element t of
         colour k of scene b is element colour_start[k] * scene_count + b * n_k + t - colour_start[k]
-        of the model, n_k = colour_start[k + 1] - colour_start[k]). edge_count, bend_count: constraints. heads: per-head host dicts
+        of the model, n_k = colour_start[k + 1] - colour_start[k]).
+        edge_count, bend_count: constraints. heads: per-head host dicts
         (V, F, offset) of scene 0. faces: int32 [scene_count * F_total, 3] of all scenes.
     """
 
