@@ -400,6 +400,30 @@ def test_block_kernel_reads_one_scenes_elements_for_every_scene():
             f"{layout}: differ by {np.abs(a.q.numpy() - b.q.numpy()).max():.3e} m"
 
 
+def test_model_colours_fill_the_block_kernels_rounds():
+    """The model's element colours are balanced for decafsim.scene.COLOUR_LANES threads: on a 50 x 50 grid
+    the rounds of 256 elements per iteration are within 10 % of ceil(elements / 256), with as many
+    colours as the greedy colouring, and the colouring is valid (no vertex twice in a colour)."""
+    from decafsim.coloring import color_constraints
+    from decafsim.scene import COLOUR_LANES
+
+    V, F = grid(50, 50, 0.005)
+    b = SceneBuilder()
+    b.add_head(V, F, stiffness=0.5)
+    m = b.finalize("cpu")
+    sizes = np.diff(m.colour_start.numpy())
+    idx = m.scene_elem_idx.numpy()
+    padded = np.where(idx < 0, idx[:, :1], idx)
+    rounds, bound = int(np.ceil(sizes / COLOUR_LANES).sum()), int(np.ceil(len(idx) / COLOUR_LANES))
+    greedy = np.bincount(color_constraints(padded, len(V)))
+    assert rounds <= np.ceil(1.1 * bound), f"{rounds} rounds of {COLOUR_LANES}, bound {bound}; colour sizes {sizes.tolist()}"
+    assert len(sizes) == len(greedy), f"{len(sizes)} colours, greedy {len(greedy)}"
+    for k in range(len(sizes)):
+        rows = padded[m.colour_start.numpy()[k]:m.colour_start.numpy()[k + 1]]
+        verts = np.concatenate([np.unique(r) for r in rows])
+        assert len(verts) == len(np.unique(verts)), f"colour {k}: a vertex appears in two of its elements"
+
+
 def test_block_kernel_defaults():
     """On CPU the defaults never pick the shared-memory block kernel, and an explicit "xyz" keeps the
     compiler's registers. The CUDA default (positions only, 80 registers above two scenes per SM) runs
