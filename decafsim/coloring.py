@@ -110,14 +110,14 @@ def balance_colours(indices: np.ndarray, colours: np.ndarray, lanes: int) -> np.
         excess, k = candidates[0]
         tried.add(k)
         moves = []
-        free = {j: spare(j) for j in range(C) if j != k and spare(j) > 0}
+        free = {j: spare(j) for j in range(C) if j != k and spare(j) > 0}  # in colour order
         for e in reversed(members[k]):  # the last ones (any member would do: all share the colour)
             if len(moves) == excess:
                 break
             mask = 0
             for v in rows[e]:
                 mask |= used[v]
-            for j in sorted(free):
+            for j in free:
                 if free[j] > 0 and not mask >> j & 1:
                     moves.append((e, j))
                     free[j] -= 1

@@ -1,8 +1,9 @@
 """Small meshes that the solver tests and the GPU check scripts share (numpy only).
 
 ``grid``: a flat triangle sheet; ``tet_block``: a structured tetrahedral tissue block on a
-rigid base. Imported as ``from shapes import ...`` (pytest puts tests/ on sys.path; the scripts
-in benchmarks/gpu insert it).
+rigid base; ``colour_conflicts``: checks a constraint colouring. Imported as
+``from shapes import ...`` (pytest puts tests/ on sys.path; the scripts in benchmarks/gpu
+insert it).
 """
 
 import numpy as np
@@ -41,3 +42,12 @@ def tet_block(nx, ny, nz, length, width, thickness):
                     T.append([c[0], c[a], c[b], c[6]])
     top = np.flatnonzero(np.isclose(P[:, 2], [top_of(x) for x in P[:, 0]]))
     return P, np.array(T), P[:, 2] < 1e-9, top
+
+
+def colour_conflicts(idx, colours):
+    """Vertex repeats inside a colour of constraints ``idx`` [M, k] coloured ``colours`` [M] (0: valid)."""
+    bad = 0
+    for k in np.unique(colours):
+        v = np.concatenate([np.unique(r) for r in idx[colours == k]])
+        bad += len(v) - len(np.unique(v))
+    return bad

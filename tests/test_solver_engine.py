@@ -7,7 +7,7 @@ import warp as wp
 from decafsim.errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
 from decafsim.scene import SceneBuilder
 from decafsim.solver import SolverXPBD, hand_distance
-from shapes import grid
+from shapes import colour_conflicts, grid
 
 FPS = 50.0
 
@@ -418,10 +418,8 @@ def test_model_colours_fill_the_block_kernels_rounds():
     greedy = np.bincount(color_constraints(padded, len(V)))
     assert rounds <= np.ceil(1.1 * bound), f"{rounds} rounds of {COLOUR_LANES}, bound {bound}; colour sizes {sizes.tolist()}"
     assert len(sizes) == len(greedy), f"{len(sizes)} colours, greedy {len(greedy)}"
-    for k in range(len(sizes)):
-        rows = padded[m.colour_start.numpy()[k]:m.colour_start.numpy()[k + 1]]
-        verts = np.concatenate([np.unique(r) for r in rows])
-        assert len(verts) == len(np.unique(verts)), f"colour {k}: a vertex appears in two of its elements"
+    colours = np.repeat(np.arange(len(sizes)), sizes)
+    assert colour_conflicts(padded, colours) == 0, f"{colour_conflicts(padded, colours)} vertex repeats inside colours"
 
 
 def test_block_kernel_defaults():

@@ -3,6 +3,7 @@
 import numpy as np
 
 from decafsim.topology import bend_quads, unique_edges, vertex_normals
+from shapes import colour_conflicts
 
 # a regular octahedron, faces counter-clockwise seen from outside
 OCT_V = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
@@ -25,16 +26,6 @@ def test_vertex_normals_are_radial_on_the_octahedron():
     assert np.abs(flipped + OCT_V).max() < 1e-12, "reversed winding must flip the normals"
 
 
-def _conflicts(idx, colours):
-    """Pairs of constraints of one colour that share a vertex."""
-    bad = 0
-    for k in np.unique(colours):
-        rows = idx[colours == k]
-        v = np.concatenate([np.unique(r) for r in rows])
-        bad += len(v) - len(np.unique(v))
-    return bad
-
-
 def test_balanced_colours_fill_the_rounds_of_a_block():
     """balance_colours keeps a valid colouring of the same colours and brings the rounds of 256 (and 128)
     lanes within 10 % of the bound ceil(total / lanes) on a grid's edge + hinge elements (greedy 50 and
@@ -55,7 +46,7 @@ def test_balanced_colours_fill_the_rounds_of_a_block():
         rounds = lambda c: int(np.ceil(np.bincount(c) / lanes).sum())  # noqa: E731
         balanced = balance_colours(idx, greedy, lanes)
         best = int(np.ceil(len(idx) / lanes))
-        assert _conflicts(idx, balanced) == 0, f"{lanes} lanes: {_conflicts(idx, balanced)} conflicts"
+        assert colour_conflicts(idx, balanced) == 0, f"{lanes} lanes: {colour_conflicts(idx, balanced)} conflicts"
         assert balanced.max() <= greedy.max(), f"{balanced.max() + 1} colours, greedy had {greedy.max() + 1}"
         assert rounds(balanced) <= int(np.ceil(1.1 * best)) and rounds(balanced) <= rounds(greedy) - 3, \
             f"{lanes} lanes: {rounds(balanced)} rounds after balancing, greedy {rounds(greedy)}, bound {best}"
