@@ -211,19 +211,10 @@ def parse_method(spec):
     one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene ("blockNrM": at most
     M registers per thread; a trailing "s": the scene's positions and masses in shared memory, ``block_shared``;
     "s3": positions only, ``block_shared="xyz"``);
-    "jacobi_persistent" Jacobi in one launch per frame with grid barriers; "jacobi_clusterN" the same kernel
-    as one thread-block cluster of N blocks with the hardware cluster barrier ("jacobi_clusterNtT": T threads
-    per block, default 512).
+    "jacobi_persistent" Jacobi in one launch per frame with grid barriers.
     """
     if spec == "colours":
         return dict(method="gauss_seidel", block_dim=0)
-    if spec.startswith("jacobi_cluster"):
-        blocks, _, threads = spec[14:].partition("t")
-        try:
-            return dict(method="jacobi", persistent=int(threads) if threads else 512, cluster=int(blocks))
-        except ValueError:
-            raise SystemExit(f"--method {spec!r}: jacobi_clusterN[tT] needs a block count, e.g. jacobi_cluster16 or "
-                             f"jacobi_cluster8t1024") from None
     if spec.startswith("jacobi_persistent"):  # "jacobi_persistent" or "jacobi_persistentN" (N threads per block)
         try:
             return dict(method="jacobi", persistent=int(spec[17:]) if spec[17:] else True)
@@ -505,8 +496,6 @@ def _commit():
 def _gs_kind(case):
     """Case-name suffix of the Gauss-Seidel path: "" (CPU sequential), "_blockN" or "_colours"."""
     s = case.solver
-    if s.persistent and s.cluster:
-        return f"_cluster{s.cluster}" + (f"t{s._grid[1]}" if case.device.is_cuda else "")
     if s.persistent:
         return "_persistent" if s._grid[1] == 256 or not case.device.is_cuda else f"_persistent{s._grid[1]}"
     if s.method != "gauss_seidel" or not case.device.is_cuda:
@@ -539,7 +528,7 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         "device": str(dev), "device_name": dev.name, "host": platform.node(),
         "warp_version": wp.__version__, "method": case.solver.method, "block_dim": case.solver.block_dim,
         "block_registers": case.solver.block_registers,
-        "block_shared": case.solver.block_shared, "persistent": case.solver.persistent, "cluster": case.solver.cluster,
+        "block_shared": case.solver.block_shared, "persistent": case.solver.persistent,
         "decafsim_commit": _commit(),
         "scenes": B, "vertices": V1, "edges": E1, "bends": B1, "colours": m.colour_count,
         "capsules": m.scene_capsule_count, "substeps": S, "iterations": I, "fps": 1.0 / case.dt,

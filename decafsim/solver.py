@@ -66,12 +66,6 @@ def persistent_grid(persistent, *, sm_count: int, work: int):
     return min(int(sm_count), -(-int(work) // threads)), threads
 
 
-def persistent_registers(threads: int):
-    """Register cap of the persistent kernel at ``threads`` per block: None up to 512 (the compiler's ~120
-    fit 65,536 registers per SM), else 65,536 // threads (64 at 1,024; the rest spills to local memory)."""
-    return None if int(threads) <= 512 else 65536 // int(threads)
-
-
 class SolverXPBD:
     """XPBD solver for a :class:`decafsim.scene.Model`.
 
@@ -114,11 +108,6 @@ class SolverXPBD:
             meets at grid barriers between dependent passes, instead of ~2 launches per
             iteration; on CPU one thread, bitwise the launch-per-pass Jacobi path (tests). Off by
             default (see docs/solver.md for the H200 numbers).
-        cluster: with ``persistent``, 2 .. 16: the kernel's blocks are one thread-block cluster of
-            that many blocks (CUDA, compute capability >= 9.0) meeting at the hardware cluster
-            barrier instead of the software grid barrier; every scene then runs on ``cluster`` SMs
-            (meant for one head). 0 (default): the software barrier. On CPU the same one-thread
-            kernel (bitwise the launch-per-pass Jacobi path).
     """
 
     def __new__(cls, model, **kwargs):
@@ -134,7 +123,7 @@ class SolverXPBD:
     def __init__(self, model, *, substeps=10, iterations=10, method="gauss_seidel", damping=0.0,
                  record_residual=False, jacobi_averaging=True, check_finite=True, tape_frames=1,
                  cpu_sequential=True, block_dim=None, persistent=False, block_registers=None,
-                 block_shared=None, cluster=0):
+                 block_shared=None):
         if method not in _METHODS:
             raise SolverError(f"method must be one of {_METHODS}, got {method!r}")
         if int(substeps) < 1 or int(iterations) < 1:
@@ -167,22 +156,13 @@ class SolverXPBD:
         if persistent and (method != "jacobi" or model.requires_grad):
             raise SolverError("persistent=True needs method='jacobi' and a model without requires_grad")
         self.persistent = bool(persistent)
-        self.cluster = int(cluster)
-        if self.cluster and not (self.persistent and 2 <= self.cluster <= kp.CLUSTER_MAX):
-            raise SolverError(f"cluster {cluster!r} needs persistent and a block count in 2..{kp.CLUSTER_MAX}")
-        if self.cluster and model.device.is_cuda and model.device.arch < 90:
-            raise SolverError(f"cluster needs a GPU of compute capability >= 9.0; {model.device} has "
-                              f"{model.device.arch // 10}.{model.device.arch % 10}")
         self._sync = wp.zeros(2, dtype=wp.int32, device=model.device)  # grid barrier: arrivals, timed-out flag
         self._grid = (1, 1)  # CPU: one thread
         if self.persistent and model.device.is_cuda:
-            self._grid = persistent_grid(persistent, sm_count=self.cluster or model.device.sm_count,
+            self._grid = persistent_grid(persistent, sm_count=model.device.sm_count,
                                          work=max(model.element_count, model.vertex_count, 1))
-            if self.cluster:  # exactly one cluster, however little work
-                self._grid = (self.cluster, self._grid[1])
         elif self.persistent:
             persistent_grid(persistent, sm_count=1, work=1)  # validates the thread count on CPU too
-        self._frame_kernel = kp.frame_kernel(self.cluster, persistent_registers(self._grid[1])) if self.persistent else None
         dev, N, M = model.device, model.vertex_count, max(model.element_count, 1)
         H = max(model.hand_count, 1)
         z = lambda n, dt=float, rg=False: wp.zeros(n, dtype=dt, device=dev, requires_grad=rg)  # noqa: E731
@@ -377,7 +357,7 @@ class SolverXPBD:
         if self.persistent and not diagnose:
             blocks, bd = self._grid
             self._sync.zero_()
-            wp.launch(self._frame_kernel, dim=blocks * bd, block_dim=bd, device=dev,
+            wp.launch(kp.solve_frame_jacobi, dim=blocks * bd, block_dim=bd, device=dev,
                       inputs=[blocks * bd, blocks, S, I, h, max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned,
                               m.hand_mu_static, m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
                               m.element_count, N, m.elem_idx, m.elem_rest, self._compliance,

@@ -25,13 +25,6 @@ which is what the cull removes (not yet re-timed on a GPU).
 
 If a block waits longer than ~1 s (blocks not co-resident), it sets ``sync[1] = 1`` and
 goes on; the solver turns that flag into a SolverError instead of hanging the GPU.
-
-:func:`frame_kernel` ``(cluster=N)``: the same kernel compiled for one thread-block cluster of N
-blocks (Hopper and later, N <= 16): the blocks of a cluster are co-scheduled by the hardware, and
-the hardware cluster barrier (``barrier.cluster`` with release / acquire semantics, so the global
-writes of a phase are visible to every block of the cluster in the next) replaces the software
-barrier; the solver launches exactly one cluster. Fewer SMs than the software-barrier grid, but a
-barrier that costs a fraction of it.
 """
 
 import warp as wp
@@ -66,202 +59,150 @@ def grid_barrier(sync: wp.array[wp.int32], target: int) -> int:
     ...
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-#if __CUDA_ARCH__ >= 900
-asm volatile("barrier.cluster.arrive.release;\\n" ::: "memory");
-asm volatile("barrier.cluster.wait.acquire;\\n" ::: "memory");
-#else
-__trap();  // no clusters before sm_90 (the solver refuses such a device first)
-#endif
-#endif
-return 0;
-""")
-def cluster_barrier(sync: wp.array[wp.int32], target: int) -> int:
-    """Barrier of every thread of the thread-block cluster, ordering memory at cluster scope; a no-op on
-    CPU (the arguments of :func:`grid_barrier`, unused, so the kernel calls either the same way)."""
-    ...
-
-
-def _make_frame_kernel(cluster: int, max_registers, module):
-    CLUSTER = int(cluster)
-
-    barrier = cluster_barrier if CLUSTER else grid_barrier
-
-    def _solve_frame_jacobi(
-        # Model:
-        threads: int,
-        blocks: int,
-        substeps: int,
-        iterations: int,
-        h: float,
-        damping_factor: float,
-        gravity: wp.vec3,
-        pinned: wp.array[wp.int32],
-        hand_mu_static: wp.array[float],
-        hand_mu_kinetic: wp.array[float],
-        mesh_mu_static: float,
-        mesh_mu_kinetic: float,
-        element_count: int,
-        vertex_count: int,
-        elem_idx: wp.array[wp.vec4i],
-        elem_rest: wp.array[wp.vec2],
-        elem_compliance: wp.array[wp.vec2],
-        inv_count: wp.array[float],
-        inv_mass: wp.array[float],
-        vertex_scene: wp.array[wp.int32],
-        track_compliance: wp.array[float],
-        scene_hand_start: wp.array[wp.int32],
-        scene_hand_count: wp.array[wp.int32],
-        hand_capsule_start: wp.array[wp.int32],
-        hand_capsule_count: wp.array[wp.int32],
-        hand_smooth: wp.array[float],
-        hand_thickness: wp.array[float],
-        mesh: wp.uint64,
-        mesh_thickness: float,
-        mesh_max_dist: float,
-        mesh_rest: wp.array[wp.vec3],
-        mesh_clearance: wp.array[float],
-        inv_h2: float,
-        record: int,
-        hand_count: int,
-        # Control:
-        pin_target0: wp.array[wp.vec3],
-        pin_target1: wp.array[wp.vec3],
-        track_weight: wp.array[wp.float32],
-        track_target: wp.array[wp.vec3],
-        hand_lo: wp.array[wp.vec3],
-        hand_hi: wp.array[wp.vec3],
-        a0: wp.array[wp.vec3],
-        b0: wp.array[wp.vec3],
-        a1: wp.array[wp.vec3],
-        b1: wp.array[wp.vec3],
-        r0: wp.array[wp.vec2],
-        r1: wp.array[wp.vec2],
-        # State out (in place):
-        q: wp.array[wp.vec3],
-        qd: wp.array[wp.vec3],
-        contact: wp.array[float],
-        x_prev: wp.array[wp.vec3],
-        lam: wp.array[wp.vec2],
-        delta: wp.array[wp.vec3],
-        acc: wp.array[float],
-        src: wp.array[wp.int32],
-        lam_track: wp.array[float],
-        residual_out: wp.array[float],
-        capsule_now: wp.array[wp.vec4],
-        sync: wp.array[wp.int32],
-    ):
-        """One whole frame of every scene, Jacobi with averaging (Eq. 17-20), in place, grid barriers between passes."""
-        # CLUSTER (the factory's closure): 0 = the software grid barrier, N = the hardware barrier of a cluster of N blocks
-        tid = wp.tid()
-        arrivals = int(0)
-        for sub in range(substeps):
-            s0 = float(sub) / float(substeps)
-            s = float(sub + 1) / float(substeps)
-            for i in range(tid, vertex_count, threads):
-                x = q[i]
-                x_prev[i] = x
-                q[i] = predict_vertex(i, x, qd[i], inv_mass, pinned, gravity, h, s, pin_target0, pin_target1)
-                acc[i] = 0.0
-                src[i] = SOURCE_NONE
-                lam_track[i] = 0.0
-                if sub == 0:
-                    delta[i] = wp.vec3(0.0, 0.0, 0.0)
+@wp.kernel
+def solve_frame_jacobi(
+    # Model:
+    threads: int,
+    blocks: int,
+    substeps: int,
+    iterations: int,
+    h: float,
+    damping_factor: float,
+    gravity: wp.vec3,
+    pinned: wp.array[wp.int32],
+    hand_mu_static: wp.array[float],
+    hand_mu_kinetic: wp.array[float],
+    mesh_mu_static: float,
+    mesh_mu_kinetic: float,
+    element_count: int,
+    vertex_count: int,
+    elem_idx: wp.array[wp.vec4i],
+    elem_rest: wp.array[wp.vec2],
+    elem_compliance: wp.array[wp.vec2],
+    inv_count: wp.array[float],
+    inv_mass: wp.array[float],
+    vertex_scene: wp.array[wp.int32],
+    track_compliance: wp.array[float],
+    scene_hand_start: wp.array[wp.int32],
+    scene_hand_count: wp.array[wp.int32],
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    mesh: wp.uint64,
+    mesh_thickness: float,
+    mesh_max_dist: float,
+    mesh_rest: wp.array[wp.vec3],
+    mesh_clearance: wp.array[float],
+    inv_h2: float,
+    record: int,
+    hand_count: int,
+    # Control:
+    pin_target0: wp.array[wp.vec3],
+    pin_target1: wp.array[wp.vec3],
+    track_weight: wp.array[wp.float32],
+    track_target: wp.array[wp.vec3],
+    hand_lo: wp.array[wp.vec3],
+    hand_hi: wp.array[wp.vec3],
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    # State out (in place):
+    q: wp.array[wp.vec3],
+    qd: wp.array[wp.vec3],
+    contact: wp.array[float],
+    x_prev: wp.array[wp.vec3],
+    lam: wp.array[wp.vec2],
+    delta: wp.array[wp.vec3],
+    acc: wp.array[float],
+    src: wp.array[wp.int32],
+    lam_track: wp.array[float],
+    residual_out: wp.array[float],
+    capsule_now: wp.array[wp.vec4],
+    sync: wp.array[wp.int32],
+):
+    """One whole frame of every scene, Jacobi with averaging (Eq. 17-20), in place, grid barriers between passes."""
+    tid = wp.tid()
+    arrivals = int(0)
+    for sub in range(substeps):
+        s0 = float(sub) / float(substeps)
+        s = float(sub + 1) / float(substeps)
+        for i in range(tid, vertex_count, threads):
+            x = q[i]
+            x_prev[i] = x
+            q[i] = predict_vertex(i, x, qd[i], inv_mass, pinned, gravity, h, s, pin_target0, pin_target1)
+            acc[i] = 0.0
+            src[i] = SOURCE_NONE
+            lam_track[i] = 0.0
+            if sub == 0:
+                delta[i] = wp.vec3(0.0, 0.0, 0.0)
+        for c in range(tid, element_count, threads):
+            lam[c] = wp.vec2(0.0, 0.0)
+        for hh in range(tid, hand_count, threads):
+            hand_capsules_now(hh, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+                              a0, b0, a1, b1, r0, r1, s, capsule_now)
+        arrivals += blocks
+        grid_barrier(sync, arrivals)
+        for it in range(iterations):
             for c in range(tid, element_count, threads):
-                lam[c] = wp.vec2(0.0, 0.0)
-            for hh in range(tid, hand_count, threads):
-                hand_capsules_now(hh, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
-                                  a0, b0, a1, b1, r0, r1, s, capsule_now)
+                e = elem_idx[c]
+                i1 = e[0]
+                i2 = e[1]
+                i3 = wp.max(e[2], 0)
+                i4 = wp.max(e[3], 0)
+                d1, d2, d3, d4, dl = element_correction(
+                    e, q[i1], q[i2], q[i3], q[i4],
+                    inv_mass[i1], inv_mass[i2], inv_mass[i3], inv_mass[i4],
+                    elem_rest[c], elem_compliance[c] * inv_h2, lam[c],
+                )
+                wp.atomic_add(delta, i1, d1)
+                wp.atomic_add(delta, i2, d2)
+                if e[2] >= 0:
+                    wp.atomic_add(delta, i3, d3)
+                    wp.atomic_add(delta, i4, d4)
+                lam[c] = lam[c] + dl
             arrivals += blocks
-            barrier(sync, arrivals)
-            for it in range(iterations):
-                for c in range(tid, element_count, threads):
-                    e = elem_idx[c]
-                    i1 = e[0]
-                    i2 = e[1]
-                    i3 = wp.max(e[2], 0)
-                    i4 = wp.max(e[3], 0)
-                    d1, d2, d3, d4, dl = element_correction(
-                        e, q[i1], q[i2], q[i3], q[i4],
-                        inv_mass[i1], inv_mass[i2], inv_mass[i3], inv_mass[i4],
-                        elem_rest[c], elem_compliance[c] * inv_h2, lam[c],
-                    )
-                    wp.atomic_add(delta, i1, d1)
-                    wp.atomic_add(delta, i2, d2)
-                    if e[2] >= 0:
-                        wp.atomic_add(delta, i3, d3)
-                        wp.atomic_add(delta, i4, d4)
-                    lam[c] = lam[c] + dl
-                arrivals += blocks
-                barrier(sync, arrivals)
-                for i in range(tid, vertex_count, threads):
-                    # tracking, hand (culled by the capsule spheres: exact), mesh: as the launch-per-pass Jacobi
-                    p0 = q[i] + delta[i] * inv_count[i]
-                    delta[i] = wp.vec3(0.0, 0.0, 0.0)
-                    p, ac, sr, lt = vertex_correction(
-                        i, p0, acc[i], src[i], lam_track[i],
-                        inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
-                        hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
-                        mesh_clearance, inv_h2, s, 1, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
-                    )
-                    q[i] = p
-                    acc[i] = ac
-                    src[i] = sr
-                    lam_track[i] = lt
-                if it < iterations - 1 or record != 0:
-                    arrivals += blocks
-                    barrier(sync, arrivals)
-                if record != 0:
-                    r = float(0.0)
-                    for c in range(tid, element_count, threads):
-                        e = elem_idx[c]
-                        l0 = elem_rest[c][0]
-                        if l0 > 0.0:
-                            r = wp.max(r, wp.abs(wp.length(q[e[0]] - q[e[1]]) - l0) / l0)
-                    wp.atomic_max(residual_out, sub * iterations + it, r)
-                    if it == iterations - 1:
-                        arrivals += blocks
-                        barrier(sync, arrivals)
+            grid_barrier(sync, arrivals)
             for i in range(tid, vertex_count, threads):
-                x = x_prev[i]
-                ac = acc[i]
-                p = finish_vertex(
-                    i, x, q[i], ac, src[i], hand_capsule_start, hand_capsule_count, hand_smooth, hand_mu_static,
-                    hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic, a0, b0, a1, b1, r0, r1,
-                    s0, s,
+                # tracking, hand (culled by the capsule spheres: exact), mesh: as the launch-per-pass Jacobi
+                p0 = q[i] + delta[i] * inv_count[i]
+                delta[i] = wp.vec3(0.0, 0.0, 0.0)
+                p, ac, sr, lt = vertex_correction(
+                    i, p0, acc[i], src[i], lam_track[i],
+                    inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
+                    hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
+                    mesh_clearance, inv_h2, s, 1, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
                 )
                 q[i] = p
-                qd[i] = (p - x) * (damping_factor / h)
-                if ac > 0.0:
-                    contact[i] = 1.0
-
-    options = {"module": module, "enable_backward": False}
-    if CLUSTER:
-        options["cluster_dim"] = CLUSTER
-    if max_registers:
-        options["cuda_max_registers"] = int(max_registers)
-    suffix = (f"_cluster{CLUSTER}" if CLUSTER else "") + (f"_r{max_registers}" if max_registers else "")
-    return wp.kernel(_solve_frame_jacobi, name="solve_frame_jacobi" + suffix, **options)
-
-
-solve_frame_jacobi = _make_frame_kernel(0, None, None)
-_KERNELS = {(0, None): solve_frame_jacobi}
-
-CLUSTER_MAX = 16
-"""Largest thread-block cluster (blocks) on Hopper (16 is the non-portable size; 8 is portable)."""
-
-
-def frame_kernel(cluster: int = 0, max_registers=None):
-    """The persistent Jacobi frame kernel: the software grid barrier (``cluster`` 0,
-    :data:`solve_frame_jacobi`) or one thread-block cluster of ``cluster`` blocks (2 .. 16) with the
-    hardware cluster barrier; at most ``max_registers`` registers per thread (CUDA ``__maxnreg__``;
-    None: the compiler's ~120, which allow 512 threads per block). Each variant is its own small
-    module, compiled when first used; every variant computes the same result.
-    """
-    key = (int(cluster), None if max_registers is None else int(max_registers))
-    if key[0] != 0 and not 2 <= key[0] <= CLUSTER_MAX:
-        raise ValueError(f"frame_kernel: cluster must be 0 or in 2..{CLUSTER_MAX}, got {cluster}")
-    if key not in _KERNELS:
-        _KERNELS[key] = _make_frame_kernel(key[0], key[1], module="unique")
-    return _KERNELS[key]
+                acc[i] = ac
+                src[i] = sr
+                lam_track[i] = lt
+            if it < iterations - 1 or record != 0:
+                arrivals += blocks
+                grid_barrier(sync, arrivals)
+            if record != 0:
+                r = float(0.0)
+                for c in range(tid, element_count, threads):
+                    e = elem_idx[c]
+                    l0 = elem_rest[c][0]
+                    if l0 > 0.0:
+                        r = wp.max(r, wp.abs(wp.length(q[e[0]] - q[e[1]]) - l0) / l0)
+                wp.atomic_max(residual_out, sub * iterations + it, r)
+                if it == iterations - 1:
+                    arrivals += blocks
+                    grid_barrier(sync, arrivals)
+        for i in range(tid, vertex_count, threads):
+            x = x_prev[i]
+            ac = acc[i]
+            p = finish_vertex(
+                i, x, q[i], ac, src[i], hand_capsule_start, hand_capsule_count, hand_smooth, hand_mu_static,
+                hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic, a0, b0, a1, b1, r0, r1,
+                s0, s,
+            )
+            q[i] = p
+            qd[i] = (p - x) * (damping_factor / h)
+            if ac > 0.0:
+                contact[i] = 1.0

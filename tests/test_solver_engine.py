@@ -292,28 +292,20 @@ def test_persistent_jacobi_equals_launch_per_pass_jacobi_on_cpu():
     equals the launch-per-pass Jacobi path bitwise: positions, velocities, contacts, residuals."""
     m, _ = press_model(scenes=2)
     runs = []
-    for persistent, cluster in ((False, 0), (True, 0), (True, 16)):
-        solver = SolverXPBD(m, substeps=4, iterations=4, method="jacobi", record_residual=True, persistent=persistent,
-                            cluster=cluster)
+    for persistent in (False, True):
+        solver = SolverXPBD(m, substeps=4, iterations=4, method="jacobi", record_residual=True, persistent=persistent)
         state, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
         runs.append((state.q.numpy(), state.qd.numpy(), state.contact.numpy(), solver.residual))
-    qa, va, ca, ra = runs[0]
+    (qa, va, ca, ra), (qb, vb, cb, rb) = runs
     assert ca.sum() > 0, "the press should touch the sheet"
-    for name, (qb, vb, cb, rb) in zip(("grid barrier", "cluster barrier"), runs[1:]):
-        assert np.array_equal(qa, qb), f"{name}: q differs by {np.abs(qa - qb).max():.3e} m"
-        assert np.array_equal(va, vb), f"{name}: qd differs by {np.abs(va - vb).max():.3e} m/s"
-        assert np.array_equal(ca, cb), f"{name}: contacts differ at {np.flatnonzero(ca != cb)[:5]}"
-        assert np.array_equal(ra, rb), f"{name}: residuals differ by {np.abs(ra - rb).max():.3e}"
+    assert np.array_equal(qa, qb), f"q differs by {np.abs(qa - qb).max():.3e} m"
+    assert np.array_equal(va, vb), f"qd differs by {np.abs(va - vb).max():.3e} m/s"
+    assert np.array_equal(ca, cb), f"contacts differ at {np.flatnonzero(ca != cb)[:5]}"
+    assert np.array_equal(ra, rb), f"residuals differ by {np.abs(ra - rb).max():.3e}"
     with pytest.raises(SolverError, match="persistent"):
         SolverXPBD(m, method="gauss_seidel", persistent=True)
     with pytest.raises(SolverError, match="threads per block"):
         SolverXPBD(m, method="jacobi", persistent=8)
-    for cluster, persistent in ((16, False), (1, True), (17, True)):
-        with pytest.raises(SolverError, match="cluster"):
-            SolverXPBD(m, method="jacobi", persistent=persistent, cluster=cluster)
-    from decafsim.solver import persistent_registers
-
-    assert [persistent_registers(t) for t in (256, 512, 1024)] == [None, None, 64]
     # the CUDA grid: <= one block per SM, no more blocks than one item per thread needs
     from decafsim.solver import persistent_grid
 

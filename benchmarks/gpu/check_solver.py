@@ -36,7 +36,7 @@ def finger(depth, x=0.02, z=0.02):
 
 
 def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_dim=None, persistent=False, registers=None,
-          shared=False, scenes=1, cluster=0):
+          shared=False, scenes=1):
     """``scenes`` > 1: replicas with stiffness scales 1, 0.2, 5, ... and the finger 3 mm further along x per scene."""
     V, F = grid(9, 9, 0.005)
     ij = np.arange(len(V))
@@ -51,7 +51,7 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
     # on CPU (the reference) block_dim None: the sequential kernel, same order as the block kernel
     s = SolverXPBD(m, substeps=5, iterations=5, method=method, block_dim=block_dim if device != "cpu" else None,
                    persistent=persistent and device != "cpu", block_registers=registers if device != "cpu" else None,
-                   block_shared=shared if device != "cpu" else False, cluster=cluster if device != "cpu" else 0)
+                   block_shared=shared if device != "cpu" else False)
     sa, sb, c = m.state(), m.state(), m.control()
     for f in range(frames):
         for k in range(scenes):
@@ -73,19 +73,6 @@ def checks():
             qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh)
             qg2, _ = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh)
         except Exception as e:  # noqa: BLE001  (report it, check the other paths)
-            R[f"{tag}_error"] = repr(e)[:300]
-            continue
-        R[f"cpu_vs_cuda_{tag}_max_m"] = float(np.abs(qc - qg).max())
-        R[f"cuda_deterministic_{tag}"] = bool(np.array_equal(qg, qg2))
-        R[f"cuda_min_hand_distance_{tag}_m"] = float(pen)
-    # the persistent Jacobi kernel as one thread-block cluster (hardware cluster barrier), vs the CPU's Jacobi
-    for blocks, threads in ((16, 512), (8, 512), (16, 1024), (16, 256)):
-        tag = f"jacobi_cluster{blocks}t{threads}"
-        try:
-            qc, _ = press("cpu", "jacobi")
-            qg, pen = press(GPU, "jacobi", persistent=threads, cluster=blocks)
-            qg2, _ = press(GPU, "jacobi", persistent=threads, cluster=blocks)
-        except Exception as e:  # noqa: BLE001
             R[f"{tag}_error"] = repr(e)[:300]
             continue
         R[f"cpu_vs_cuda_{tag}_max_m"] = float(np.abs(qc - qg).max())
