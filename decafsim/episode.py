@@ -13,8 +13,11 @@ frames the dataset stores (:meth:`EpisodeRunner.run_batch`):
    is carried by vertex correspondence, as the paper carries it to FLAME), the pinned neck,
    skull-backing tracking (Eq. 20, :func:`decafsim.simulation.skull_backing_weights`) and the
    hand capsules with collision and friction (Eq. 19, mu = 0.5);
-3. labels and images: :class:`decafsim.labels.FrameLabeller` per episode (camera, light and
-   albedo of the episode), written by the caller through :class:`decafsim.dataset.EpisodeWriter`.
+3. labels and images: one :class:`decafsim.labels.FrameLabeller` per runner, built once from the
+   canonical head and the hand template (the BVH topology every frame refits, so an episode's labels
+   do not depend on the episodes labelled before it), with :data:`LABEL_FRAMES` frame slots (up to
+   that many frames per ray-cast and contact launch); per episode its camera, light and albedo;
+   written by the caller through :class:`decafsim.dataset.EpisodeWriter`.
 
 Frame of the solve (a design choice, see docs/generate.md): the head moves rigidly, so the
 solve runs in the head's canonical frame, where the reference is the static rest shape (track
@@ -39,7 +42,12 @@ from .reference import Reference, build_reference
 from .errors import SceneError
 
 __all__ = ["SimConfig", "EpisodeRunner", "EpisodeResult", "episode_camera", "episode_light", "content_digest",
-           "set_scene_rest"]
+           "set_scene_rest", "LABEL_FRAMES"]
+
+LABEL_FRAMES = 32
+"""Frame slots of the runner's labeller: an episode's frames are ray-cast and contact-queried up to this
+many per launch (one BVH per slot and mesh). On an H100 one frame per launch left the GPU ~2 ms per
+labelled frame, mostly waiting on the latency of few contact queries (benchmarks/README.md)."""
 
 
 @dataclass(frozen=True)
@@ -214,6 +222,7 @@ class EpisodeRunner:
             builder.replicate(self.batch_size)
         self.model = builder.finalize(device=self.device)
         self.solver = SolverXPBD(self.model, substeps=config.substeps, iterations=config.iterations, damping=config.damping)
+        self._labeller = None  # FrameLabeller, built by the first label()
 
     # ------------------------------------------------------------------ simulation
     def references(self, params_list) -> list:
@@ -282,9 +291,12 @@ class EpisodeRunner:
         Rt = np.ascontiguousarray(np.swapaxes(R, 1, 2))  # x_world = R x + t as row vectors: x R^T (stacked BLAS matmuls)
         deformed_w = deformed_canonical.astype(np.float64) @ Rt + t[:, None]
         rest_w = rest_c @ Rt + t[:, None]
-        labeller = FrameLabeller(camera, head_vertices=rest_w[0], head_faces=h.F, hand_vertices=ref.hand_vertices[0],
-                                 hand_faces=self.hand.faces, face_landmark_indices=h.landmarks, crop_size=c.crop_size,
-                                 head_albedo=params.skin_albedo, hand_albedo=params.hand_albedo, device=self.device)
+        if self._labeller is None:  # built once from fixed shapes: the same BVH topology for every episode
+            self._labeller = FrameLabeller(camera, head_vertices=h.V, head_faces=h.F, hand_vertices=self.hand.v_template,
+                                           hand_faces=self.hand.faces, face_landmark_indices=h.landmarks, crop_size=c.crop_size,
+                                           device=self.device, frames=min(c.frames, LABEL_FRAMES))
+        labeller = self._labeller
+        labeller.set_albedo(params.skin_albedo, params.hand_albedo)
         T = ref.frame_count
         each = lambda x: np.broadcast_to(np.asarray(x, np.float32), (T,) + np.shape(x))  # noqa: E731  same every frame
         fp = {"head_shape": each(params.head_shape), "head_expression": each(self._expression(params)),
@@ -292,7 +304,7 @@ class EpisodeRunner:
               "hand_pose": ref.hand_pose, "hand_shape": each(ref.hand_shape), "hand_rotation": ref.hand_rotation,
               "hand_translation": ref.hand_translation, "hand_reference_depth": ref.depth[:, None]}
         labels, images = labeller.label_frames(head_vertices=deformed_w, head_rest=rest_w, hand_vertices=ref.hand_vertices,
-                                               hand_joints=ref.hand_joints, head_rotation=R, light=light, params=fp)
+                                               hand_joints=ref.hand_joints, head_rotation=R, light=light, camera=camera, params=fp)
         labels.update(labeller.static_labels())
         labels = {k: _schema_cast(k, v) for k, v in labels.items()}
         out_meta = {"params": params.to_dict(), "action": params.action, "expression": params.expression,

@@ -276,10 +276,11 @@ def mesh_signed_distance(points, vertices, faces, *, search_radius: float = 0.05
     mesh = wp.Mesh(points=wp.array(np.asarray(vertices, np.float32), dtype=wp.vec3, device=device),
                    indices=wp.array(np.asarray(faces, np.int32).reshape(-1), dtype=wp.int32, device=device),
                    support_winding_number=True)
-    out = wp.zeros(P.shape[0], dtype=wp.float32, device=device)
-    wp.launch(raycast.signed_distance_to_mesh, dim=P.shape[0], inputs=[mesh.id, float(search_radius), 2.0, 0.5, P],
-              outputs=[out], device=device)
-    return out.numpy()
+    out = wp.zeros((1, P.shape[0]), dtype=wp.float32, device=device)
+    ids = wp.array(np.array([mesh.id], np.uint64), dtype=wp.uint64, device=device)
+    wp.launch(raycast.signed_distance_to_mesh, dim=(1, P.shape[0]), inputs=[ids, float(search_radius), 2.0, 0.5,
+              P.reshape((1, P.shape[0]))], outputs=[out], device=device)
+    return out.numpy()[0]
 
 
 def canonical_displacement(deformed, rest, rotation) -> np.ndarray:
@@ -304,7 +305,11 @@ class FrameLabeller:
 
     Owns a :class:`decafsim.render.Renderer` (head = mesh 0, segment 1; hand = mesh 1, segment 2)
     whose refit meshes also answer the contact queries; per frame it allocates only the numpy
-    label arrays it returns.
+    label arrays it returns. With ``frames`` > 1 it renders and queries up to that many frames
+    per launch (one BVH per frame slot); reuse one labeller for many episodes (its camera, light
+    and albedo are per call or :meth:`set_albedo`): the initial vertices fix the BVH topology
+    that every frame refits, so a labeller built from the same vertices gives the same labels
+    whatever it labelled before.
 
     Args:
         camera: camera of the full image.
@@ -320,20 +325,22 @@ class FrameLabeller:
         contact_threshold: contact distance [m]; search_radius: deepest labelled point [m].
         face_tolerance, hand_tolerance: visibility depth tolerances [m] (hand joints sit inside the skin).
         head_albedo, hand_albedo, background_color, device: passed to the renderer.
+        frames: frame slots of the renderer (frames per launch); the same labels for any value.
     """
 
     def __init__(self, camera: Camera, *, head_vertices, head_faces, hand_vertices, hand_faces,
                  face_landmark_indices=None, crop_size: int = 224, crop_margin: float = 0.2, crop_mode: str = "resample",
                  contact_threshold: float = 0.005, search_radius: float = 0.05, face_tolerance: float = 0.01,
                  hand_tolerance: float = 0.02, head_albedo=None, hand_albedo=None, background_color=(0.0, 0.0, 0.0),
-                 device=None):
+                 device=None, frames: int = 1):
         from .render import SEGMENT_FACE, SEGMENT_HAND, Renderer
 
         if crop_mode not in ("render", "resample"):
             raise SceneError(f"FrameLabeller: crop_mode {crop_mode!r} is not 'render' or 'resample'")
         self.renderer = Renderer(camera, vertices=[head_vertices, hand_vertices], faces=[head_faces, hand_faces],
                                  segment_ids=[SEGMENT_FACE, SEGMENT_HAND], albedo=[head_albedo, hand_albedo],
-                                 background_color=background_color, device=device, support_winding_number=True)
+                                 background_color=background_color, device=device, support_winding_number=True,
+                                 frames=frames)
         self.device = self.renderer.device
         nh, nk = (p.shape[0] for p in self.renderer._points)
         self.head_vertex_count, self.hand_vertex_count = nh, nk
@@ -347,6 +354,7 @@ class FrameLabeller:
         self.crop_size, self.crop_margin, self.crop_mode = int(crop_size), float(crop_margin), crop_mode
         self.contact_threshold, self.search_radius = float(contact_threshold), float(search_radius)
         self.face_tolerance, self.hand_tolerance = float(face_tolerance), float(hand_tolerance)
+        self._pinned = {}  # (name, shape, dtype) -> pinned host buffer of the downloads (CUDA)
 
     def static_labels(self) -> dict:
         """Arrays shared by all frames: head_faces, hand_faces (and face_landmark_indices), int32."""
@@ -356,15 +364,38 @@ class FrameLabeller:
             out["face_landmark_indices"] = self.face_landmark_indices.copy()
         return out
 
-    def _contacts(self, head_out, hand_out):
-        """Signed distances [m] of the current meshes' vertices (head to hand, hand to head) into wp arrays [Vh], [Vk]."""
+    def _to_host(self, arrays: dict) -> dict:
+        """name -> numpy copy of each device array. CPU: the arrays themselves. CUDA: copies into pinned
+        host buffers kept per name and shape (page-locked memory copies ~10x faster than the pageable
+        memory of ``wp.array.numpy()``), one synchronisation, then host copies the caller owns."""
+        if self.device.is_cpu:
+            return {name: a.numpy() for name, a in arrays.items()}
+        staged = {}
+        for name, a in arrays.items():
+            key = (name, tuple(a.shape), a.dtype)
+            if key not in self._pinned:
+                self._pinned = {k: v for k, v in self._pinned.items() if k[0] != name}  # drop the old size
+                self._pinned[key] = wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=True)
+            wp.copy(self._pinned[key], a)
+            staged[name] = self._pinned[key]
+        wp.synchronize_device(self.device)
+        return {name: np.array(buf.numpy()) for name, buf in staged.items()}
+
+    def set_albedo(self, head_albedo=None, hand_albedo=None) -> None:
+        """Albedo of the head and the hand (as the constructor's), e.g. for the next episode."""
+        self.renderer.set_albedo([head_albedo, hand_albedo])
+
+    def _contacts(self, count, head_out, hand_out):
+        """Signed distances [m] of frame slots 0 .. count-1 (head vertices to the hand, hand vertices to the
+        head) into wp arrays [count, Vh], [count, Vk]: one launch each."""
         from .kernels import raycast
 
-        head, hand = self.renderer.meshes
-        head_pts, hand_pts = self.renderer._points
-        wp.launch(raycast.signed_distance_to_mesh, dim=head_pts.shape[0], inputs=[hand.id, self.search_radius, 2.0, 0.5, head_pts],
+        r = self.renderer
+        head_pts, hand_pts = (r.frame_points[m][:count] for m in (0, 1))
+        head_ids, hand_ids = (r.frame_mesh_ids[m, :count] for m in (0, 1))
+        wp.launch(raycast.signed_distance_to_mesh, dim=head_pts.shape, inputs=[hand_ids, self.search_radius, 2.0, 0.5, head_pts],
                   outputs=[head_out], device=self.device)
-        wp.launch(raycast.signed_distance_to_mesh, dim=hand_pts.shape[0], inputs=[head.id, self.search_radius, 2.0, 0.5, hand_pts],
+        wp.launch(raycast.signed_distance_to_mesh, dim=hand_pts.shape, inputs=[head_ids, self.search_radius, 2.0, 0.5, hand_pts],
                   outputs=[hand_out], device=self.device)
 
     def label(self, *, head_vertices, head_rest, hand_vertices, hand_joints, head_rotation, face_landmarks=None,
@@ -468,17 +499,18 @@ class FrameLabeller:
                wp.empty((T, H, W), dtype=wp.uint8, device=dev))
         dist = (wp.empty((T, self.head_vertex_count), dtype=wp.float32, device=dev),
                 wp.empty((T, self.hand_vertex_count), dtype=wp.float32, device=dev))
-        for f in range(T):
-            r.render([sources[0][f], sources[1][f]], camera=camera, light=light, out=RenderOutput(*(a[f] for a in img)))
-            self._contacts(dist[0][f], dist[1][f])
-            for part, *_ in parts:
-                crop_box = labels[f"{part}_crop_box"][f]
-                if self.crop_mode == "render" and not np.all(crop_box == -1):
-                    cam = crop_camera(camera, crop_box, size=size)
-                    images[f"{part}_crop"][f] = r.render(camera=cam, light=light).numpy(copy=False)[0]
-        for name, a in zip(("rgb", "depth", "mask"), img):
-            images[name] = a.numpy()  # CPU: the arrays themselves; CUDA: one download
-        labels["head_signed_distance"], labels["hand_signed_distance"] = (a.numpy() for a in dist)
+        for start in range(0, T, r.frames):  # up to r.frames frames per launch
+            stop = min(start + r.frames, T)
+            n = r.update_frames([sources[0][start:stop], sources[1][start:stop]])
+            r.render_frames(n, camera=camera, light=light, out=RenderOutput(*(a[start:start + n] for a in img)))
+            self._contacts(n, dist[0][start:start + n], dist[1][start:start + n])
+            for f in range(start, start + n) if self.crop_mode == "render" else ():
+                for part, *_ in parts:
+                    crop_box = labels[f"{part}_crop_box"][f]
+                    if not np.all(crop_box == -1):
+                        cam = crop_camera(camera, crop_box, size=size)
+                        images[f"{part}_crop"][f] = r.render(camera=cam, light=light, frame=f - start).numpy(copy=False)[0]
+        device_out = dict(zip(("rgb", "depth", "mask", "head_signed_distance", "hand_signed_distance"), img + dist))
         if self.crop_mode == "resample":  # on the device, from the rendered stack (equal to crop_image on CPU)
             from .kernels.image_crop import crop_bilinear_rgb
 
@@ -486,7 +518,9 @@ class FrameLabeller:
                 boxes = wp.array(labels[f"{part}_crop_box"].astype(np.float64), dtype=wp.float64, device=dev)
                 crops = wp.empty((T, size, size, 3), dtype=wp.uint8, device=dev)
                 wp.launch(crop_bilinear_rgb, dim=(T, size, size), inputs=[img[0], boxes, size], outputs=[crops], device=dev)
-                images[f"{part}_crop"] = crops.numpy()  # CPU: the array itself; CUDA: one download
+                device_out[f"{part}_crop"] = crops
+        for name, a in self._to_host(device_out).items():
+            (labels if name.endswith("signed_distance") else images)[name] = a
         labels["head_contact"] = labels["head_signed_distance"] <= self.contact_threshold
         labels["hand_contact"] = labels["hand_signed_distance"] <= self.contact_threshold
         for part, _, _, tol in parts:

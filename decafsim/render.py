@@ -3,6 +3,8 @@
 One camera ray per pixel against a BVH per mesh (``wp.Mesh`` + ``wp.mesh_query_ray``, kernels in
 ``decafsim.kernels.raycast``). Meshes are refit each frame after their points are updated in
 place (``mesh.refit()``); after the first frame of a given image size nothing is allocated.
+A renderer with ``frames=T`` holds T copies of every mesh and renders T frames in one launch
+(:meth:`Renderer.update_frames`, :meth:`Renderer.render_frames`).
 Runs on CPU and CUDA with only warp + numpy.
 
 Image conventions (also in docs/dataset.md):
@@ -182,7 +184,8 @@ class Renderer:
 
     Args:
         camera: default :class:`decafsim.recording.Camera` (each :meth:`render` may pass another).
-        vertices: initial vertices [m] per mesh, float32 [vertex_count_m, 3] each (head first, hand second).
+        vertices: initial vertices [m] per mesh, float32 [vertex_count_m, 3] each (head first, hand second);
+            they fix the vertex counts and the BVH topology that every later frame refits.
         faces: triangles per mesh, int32 [face_count_m, 3].
         segment_ids: mask value per mesh, default ``[1, 2, 3, ...]`` (1 = face, 2 = hand).
         albedo: per mesh an RGB in [0, 1] ([3]) or per-vertex colours [vertex_count_m, 3]; default skin tones.
@@ -194,26 +197,37 @@ class Renderer:
         device: Warp device (default: Warp's default device).
         support_winding_number: build meshes able to answer winding-number sign queries (the contact
             labels in ``decafsim.labels`` reuse these refit meshes).
+        frames: frame slots: every mesh has this many copies (BVHs), so that :meth:`render_frames`
+            renders up to ``frames`` frames in one launch (one ray per pixel of every frame; on a GPU
+            one frame's rays are too few to hide the BVH traversals' latency). Slot 0 is the one
+            :meth:`update` and :meth:`render` use.
+
+    Attributes:
+        meshes: slot 0's wp.Mesh per mesh; frame_meshes: per mesh its wp.Mesh per slot;
+        frame_points: per mesh the slots' points, wp.array of vec3 [frames, vertex_count_m];
+        frame_mesh_ids: uint64 [meshes, frames], the slots' mesh ids (for queries of one mesh per slot).
     """
 
     def __init__(self, camera: Camera, *, vertices: Sequence, faces: Sequence, segment_ids: Sequence[int] | None = None,
                  albedo: Sequence | None = None, smooth_normals: bool = True, shadows: bool = True,
                  shadow_offset: float = 1e-4, background_color=(0.0, 0.0, 0.0),
-                 depth_far: float = 100.0, device=None, support_winding_number: bool = True):
+                 depth_far: float = 100.0, device=None, support_winding_number: bool = True, frames: int = 1):
         if len(vertices) != len(faces) or len(vertices) == 0:
             raise SceneError(f"Renderer: got {len(vertices)} vertex arrays and {len(faces)} face arrays; pass one of each per mesh")
+        if int(frames) < 1:
+            raise SceneError(f"Renderer: frames {frames} must be >= 1")
         self.device = wp.get_device(device)
         self.mesh_count = len(vertices)
+        self.frames = int(frames)
         segment_ids = list(range(1, self.mesh_count + 1)) if segment_ids is None else [int(s) for s in segment_ids]
         if len(segment_ids) != self.mesh_count or any(not 0 < s < 256 for s in segment_ids):
             raise SceneError(f"Renderer: segment_ids {segment_ids} must be one value in 1..255 per mesh")
-        default_albedo = [(0.86, 0.67, 0.55), (0.80, 0.58, 0.47)]
         self.smooth_normals = bool(smooth_normals)
         self.shadows, self.shadow_offset = bool(shadows), float(shadow_offset)
         self.background_color = tuple(float(c) for c in np.broadcast_to(np.asarray(background_color, np.float64), (3,)))
         self.depth_far = float(depth_far)
-        self._points, self._staging, self.meshes, self.face_counts, offsets = [], [], [], [], [0]
-        albedo_all = []
+        # per mesh: points [frames, V] (row f is frame slot f's mesh points), staging, one wp.Mesh per slot
+        self.frame_points, self._staging, self.frame_meshes, self.face_counts, offsets = [], [], [], [], [0]
         for m, (V, F) in enumerate(zip(vertices, faces)):
             V = _as_vertices(V, f"mesh {m}")
             n = V.shape[0]
@@ -223,32 +237,46 @@ class Renderer:
             if F.min() < 0 or F.max() >= n:
                 bad = int(np.flatnonzero((F < 0).any(axis=1) | (F >= n).any(axis=1))[0])
                 raise MeshError(f"Renderer: mesh {m} face {bad} = {F[bad].tolist()} indexes outside 0..{n - 1}")
-            points = wp.zeros(n, dtype=wp.vec3, device=self.device)
-            self._points.append(points)
+            V = np.asarray(V.numpy() if isinstance(V, wp.array) else V, np.float32)
+            points = wp.array(np.ascontiguousarray(np.broadcast_to(V, (self.frames, n, 3))), dtype=wp.vec3, device=self.device)
+            self.frame_points.append(points)
             self._staging.append(None if self.device.is_cpu else wp.zeros(n, dtype=wp.vec3, device="cpu", pinned=True))
-            self._upload(m, V)
             indices = wp.array(np.ascontiguousarray(F, np.int32).reshape(-1), dtype=wp.int32, device=self.device)
-            self.meshes.append(wp.Mesh(points=points, indices=indices, support_winding_number=support_winding_number))
+            self.frame_meshes.append([wp.Mesh(points=points[f], indices=indices, support_winding_number=support_winding_number)
+                                      for f in range(self.frames)])
             self.face_counts.append(len(F))
             offsets.append(offsets[-1] + n)
+        self.vertex_offsets = offsets[:-1]
+        self.meshes = [ms[0] for ms in self.frame_meshes]  # slot 0: what update() and render() use
+        self._points = [p[0] for p in self.frame_points]
+        ids = np.array([[mesh.id for mesh in ms] for ms in self.frame_meshes], np.uint64)  # [meshes, frames]
+        self.frame_mesh_ids = wp.array(ids, dtype=wp.uint64, device=self.device)
+        self._mesh_ids = wp.array(np.ascontiguousarray(ids.T), dtype=wp.uint64, device=self.device)  # [frames, meshes]
+        self._segment_ids = wp.array(np.array(segment_ids, np.int32), dtype=wp.int32, device=self.device)
+        self._offsets = wp.array(np.array(self.vertex_offsets, np.int32), dtype=wp.int32, device=self.device)
+        self._albedo = wp.zeros(offsets[-1], dtype=wp.vec3, device=self.device)
+        self.set_albedo(albedo)
+        self._normals = wp.zeros((self.frames, offsets[-1]), dtype=wp.vec3, device=self.device)
+        self._buffers = {}
+        self.segment_ids = segment_ids
+        check_camera(camera)
+        self.camera = camera
+        self._normals_dirty = self.frames  # frame slots [0, n) whose normals are stale
+        self._ray_setup = None  # (camera key, K^-1, R^T, camera origin) of the last render
+
+    def set_albedo(self, albedo: Sequence | None) -> None:
+        """Per mesh an RGB in [0, 1] ([3]) or per-vertex colours [vertex_count_m, 3]; None (or a None
+        entry): the default skin tones."""
+        default_albedo = [(0.86, 0.67, 0.55), (0.80, 0.58, 0.47)]
+        albedo_all = []
+        for m, n in enumerate(p.shape[1] for p in self.frame_points):
             a = default_albedo[m % 2] if albedo is None or albedo[m] is None else albedo[m]
             a = np.asarray(a, np.float32)
             a = np.broadcast_to(a, (n, 3)) if a.shape == (3,) else a
             if a.shape != (n, 3):
                 raise ShapeError(f"Renderer: albedo of mesh {m} has shape {a.shape}, expected [3] or [{n}, 3]")
             albedo_all.append(a)
-        self.vertex_offsets = offsets[:-1]
-        self._mesh_ids = wp.array(np.array([mesh.id for mesh in self.meshes], np.uint64), dtype=wp.uint64, device=self.device)
-        self._segment_ids = wp.array(np.array(segment_ids, np.int32), dtype=wp.int32, device=self.device)
-        self._offsets = wp.array(np.array(self.vertex_offsets, np.int32), dtype=wp.int32, device=self.device)
-        self._albedo = wp.array(np.concatenate(albedo_all).astype(np.float32), dtype=wp.vec3, device=self.device)
-        self._normals = wp.zeros(offsets[-1], dtype=wp.vec3, device=self.device)
-        self._buffers = {}
-        self.segment_ids = segment_ids
-        check_camera(camera)
-        self.camera = camera
-        self._normals_dirty = True
-        self._ray_setup = None  # (camera key, K^-1, R^T, camera origin) of the last render
+        self._albedo.assign(np.concatenate(albedo_all).astype(np.float32))
 
     # ------------------------------------------------------------------ per-frame updates
     def _upload(self, m, V):
@@ -268,8 +296,8 @@ class Renderer:
             wp.copy(points, self._staging[m])
 
     def update(self, vertices: Sequence) -> None:
-        """Set new vertex positions [m] (numpy or wp.array [vertex_count_m, 3] per mesh, None = unchanged)
-        and refit the BVHs; allocates nothing."""
+        """Set new vertex positions [m] of frame slot 0 (numpy or wp.array [vertex_count_m, 3] per mesh,
+        None = unchanged) and refit its BVHs; allocates nothing."""
         if len(vertices) != self.mesh_count:
             raise SceneError(f"Renderer.update: got {len(vertices)} vertex arrays for {self.mesh_count} meshes (use None to keep one)")
         for m, V in enumerate(vertices):
@@ -277,19 +305,45 @@ class Renderer:
                 continue
             self._upload(m, _as_vertices(V, f"mesh {m}"))
             self.meshes[m].refit()
-        self._normals_dirty = True
+        self._normals_dirty = max(self._normals_dirty, 1)
+
+    def update_frames(self, vertices: Sequence) -> int:
+        """Set the vertices [m] of frame slots ``0 .. T-1`` and refit their BVHs -> T.
+
+        ``vertices``: per mesh a wp.array of vec3 [T, vertex_count_m] on this device (e.g. rows of an
+        episode's uploaded frames), T <= :attr:`frames`, the same T for every mesh."""
+        if len(vertices) != self.mesh_count:
+            raise SceneError(f"Renderer.update_frames: got {len(vertices)} vertex arrays for {self.mesh_count} meshes")
+        T = None
+        for m, V in enumerate(vertices):
+            P = self.frame_points[m]
+            if not isinstance(V, wp.array) or V.ndim != 2 or V.shape[1] != P.shape[1] or V.device != self.device:
+                raise ShapeError(f"Renderer.update_frames: mesh {m} needs a wp.array [T, {P.shape[1]}] of vec3 on "
+                                 f"{self.device}, got {getattr(V, 'shape', type(V))}")
+            if T is None:
+                T = V.shape[0]
+            if not 1 <= V.shape[0] <= self.frames or V.shape[0] != T:
+                raise ShapeError(f"Renderer.update_frames: mesh {m} has {V.shape[0]} frames; expected the same "
+                                 f"1 <= T <= {self.frames} for every mesh")
+            wp.copy(P[:T], V)
+            for f in range(T):
+                self.frame_meshes[m][f].refit()
+        self._normals_dirty = max(self._normals_dirty, T)
+        return T
 
     def _update_normals(self):
-        if not self.smooth_normals or not self._normals_dirty:
+        if not self.smooth_normals or self._normals_dirty == 0:
             return
         from .kernels import raycast
 
-        self._normals.zero_()
-        for m, mesh in enumerate(self.meshes):
-            wp.launch(raycast.accumulate_vertex_normals, dim=self.face_counts[m],
-                      inputs=[mesh.id, self.face_counts[m], self.vertex_offsets[m]], outputs=[self._normals], device=self.device)
-        wp.launch(raycast.normalize_vectors, dim=self._normals.shape[0], outputs=[self._normals], device=self.device)
-        self._normals_dirty = False
+        n = self._normals_dirty
+        normals = self._normals[:n]
+        normals.zero_()
+        for m in range(self.mesh_count):
+            wp.launch(raycast.accumulate_vertex_normals, dim=(n, self.face_counts[m]),
+                      inputs=[self._mesh_ids[:n], m, self.vertex_offsets[m]], outputs=[normals], device=self.device)
+        wp.launch(raycast.normalize_vectors, dim=normals.shape, outputs=[normals], device=self.device)
+        self._normals_dirty = 0
 
     def _buffers_for(self, width, height):
         key = (int(height), int(width))
@@ -302,11 +356,11 @@ class Renderer:
         return self._buffers[key]
 
     def render(self, vertices: Sequence | None = None, *, camera: Camera | None = None, light: Light | None = None,
-               out: RenderOutput | None = None) -> RenderOutput:
-        """Render one image.
+               out: RenderOutput | None = None, frame: int = 0) -> RenderOutput:
+        """Render one image of frame slot ``frame`` (0: the one :meth:`update` sets).
 
         Args:
-            vertices: new positions per mesh (see :meth:`update`), or None to render the current ones.
+            vertices: new positions per mesh of slot 0 (see :meth:`update`), or None to render the current ones.
             camera: camera for this image (default: the renderer's), e.g. a crop camera from
                 :func:`decafsim.labels.crop_camera`; buffers are allocated once per image size.
             light: :class:`Light` (default ``Light()``).
@@ -320,24 +374,49 @@ class Renderer:
         Raises:
             ShapeError: ``out`` buffers of another size or type.
         """
-        from .kernels import raycast
-
         if vertices is not None:
             self.update(vertices)
+        camera = self.camera if camera is None else camera
+        if out is None:
+            out = self._buffers_for(camera.width, camera.height)
+        H, W = int(camera.height), int(camera.width)
+        self._check_out(out, (H, W))
+        self.render_frames(1, camera=camera, light=light, first=frame,
+                           out=RenderOutput(out.rgb.reshape((1, H, W, 3)), out.depth.reshape((1, H, W)), out.mask.reshape((1, H, W))))
+        return out
+
+    def _check_out(self, out, lead):
+        want = ((*lead, 3), wp.uint8), (lead, wp.float32), (lead, wp.uint8)
+        if any(tuple(a.shape) != shp or a.dtype != dt or a.device != self.device or not a.is_contiguous
+               for a, (shp, dt) in zip((out.rgb, out.depth, out.mask), want)):
+            shape = ", ".join(map(str, lead))
+            raise ShapeError(f"Renderer.render: out buffers rgb {out.rgb.shape}, depth {out.depth.shape}, mask "
+                             f"{out.mask.shape} must be contiguous uint8 [{shape}, 3], float32 and uint8 [{shape}] on {self.device}")
+
+    def render_frames(self, count: int, *, camera: Camera | None = None, light: Light | None = None,
+                      out: RenderOutput, first: int = 0) -> RenderOutput:
+        """Render frame slots ``first .. first + count - 1`` (set by :meth:`update_frames`) in one launch.
+
+        Args:
+            count: frames; camera, light: as in :meth:`render`, the same for every frame.
+            out: :class:`RenderOutput` of rgb uint8 [count, H, W, 3], depth float32 [count, H, W],
+                mask uint8 [count, H, W] on this device.
+
+        Raises:
+            ShapeError: ``out`` of another size or type, slots outside ``0 .. frames-1``.
+        """
+        from .kernels import raycast
+
         camera = self.camera if camera is None else camera
         if camera is not self.camera:
             check_camera(camera)
         light = Light() if light is None else light
+        count, first = int(count), int(first)
+        if count < 1 or first < 0 or first + count > self.frames:
+            raise ShapeError(f"Renderer.render_frames: slots {first} .. {first + count - 1} are not in 0 .. {self.frames - 1}")
+        H, W = int(camera.height), int(camera.width)
+        self._check_out(out, (count, H, W))
         self._update_normals()
-        if out is None:
-            out = self._buffers_for(camera.width, camera.height)
-        else:
-            H, W = int(camera.height), int(camera.width)
-            want = ((H, W, 3), wp.uint8), ((H, W), wp.float32), ((H, W), wp.uint8)
-            if any(tuple(a.shape) != shp or a.dtype != dt or a.device != self.device
-                   for a, (shp, dt) in zip((out.rgb, out.depth, out.mask), want)):
-                raise ShapeError(f"Renderer.render: out buffers rgb {out.rgb.shape}, depth {out.depth.shape}, mask "
-                                 f"{out.mask.shape} must be uint8 [{H}, {W}, 3], float32 and uint8 [{H}, {W}] on {self.device}")
         K = np.asarray(camera.K, np.float64)
         E = np.asarray(camera.world_to_camera, np.float64)
         key = K.tobytes() + E.tobytes()
@@ -347,9 +426,10 @@ class Renderer:
                                wp.mat33(*R.T.astype(np.float32).reshape(-1)), wp.vec3(*(-R.T @ t).astype(np.float32)))
         wp.launch(
             raycast.render_rays,
-            dim=(int(camera.height), int(camera.width)),
+            dim=(count, H, W),
             inputs=[
-                self._mesh_ids, self._segment_ids, self._offsets, self._albedo, self._normals, int(self.smooth_normals),
+                self._mesh_ids[first:first + count], self._segment_ids, self._offsets, self._albedo,
+                self._normals[first:first + count], int(self.smooth_normals),
                 int(self.shadows), self.shadow_offset, *self._ray_setup[1:],
                 self.depth_far,
                 wp.vec3(*light.direction), wp.vec3(*light.color), wp.vec3(*light.ambient), wp.vec3(*self.background_color),

@@ -12,6 +12,11 @@ Conventions (shared with the host code):
   ray parameter ``t`` of a hit *is* the camera-frame depth z [m] (no normalisation needed).
 - Barycentrics as ``wp.mesh_eval_position``: p = u p0 + v p1 + (1 - u - v) p2.
 
+Batched frames: every kernel runs over a leading frame index ``f`` (launch dim ``(T, ...)``), with
+one BVH per frame and mesh (``mesh_ids[f, m]``), so that T frames of an episode are one launch of
+T times the threads: a single frame's rays and contact queries occupy only a small part of a GPU
+while each thread's BVH traversal is latency-bound. One frame is T = 1.
+
 Kernels only; all buffers are allocated by :class:`decafsim.render.Renderer`.
 """
 
@@ -21,16 +26,17 @@ import warp as wp
 @wp.kernel
 def accumulate_vertex_normals(
     # Model:
-    mesh: wp.uint64,
-    face_count: int,
+    mesh_ids: wp.array2d[wp.uint64],
+    mesh_index: int,
     vertex_offset: int,
     # State out:
-    normal_out: wp.array[wp.vec3],
+    normal_out: wp.array2d[wp.vec3],
 ):
-    """Add each face's area-weighted normal (cross product, winding order) to its three vertices."""
-    f = wp.tid()
-    if f >= face_count:
-        return
+    """Add each face's area-weighted normal (cross product, winding order) to its three vertices.
+
+    Launch dim (T, face_count of mesh ``mesh_index``); normal_out [T, total vertex count]."""
+    fr, f = wp.tid()
+    mesh = mesh_ids[fr, mesh_index]
     i0 = wp.mesh_get_index(mesh, f * 3 + 0)
     i1 = wp.mesh_get_index(mesh, f * 3 + 1)
     i2 = wp.mesh_get_index(mesh, f * 3 + 2)
@@ -38,32 +44,32 @@ def accumulate_vertex_normals(
     p1 = wp.mesh_get_point(mesh, f * 3 + 1)
     p2 = wp.mesh_get_point(mesh, f * 3 + 2)
     n = wp.cross(p1 - p0, p2 - p0)
-    wp.atomic_add(normal_out, vertex_offset + i0, n)
-    wp.atomic_add(normal_out, vertex_offset + i1, n)
-    wp.atomic_add(normal_out, vertex_offset + i2, n)
+    wp.atomic_add(normal_out, fr, vertex_offset + i0, n)
+    wp.atomic_add(normal_out, fr, vertex_offset + i1, n)
+    wp.atomic_add(normal_out, fr, vertex_offset + i2, n)
 
 
 @wp.kernel
 def normalize_vectors(
     # State out:
-    vector_out: wp.array[wp.vec3],
+    vector_out: wp.array2d[wp.vec3],
 ):
-    """Normalise in place (zero vectors stay zero)."""
-    i = wp.tid()
-    v = vector_out[i]
+    """Normalise in place (zero vectors stay zero); launch dim (T, count)."""
+    f, i = wp.tid()
+    v = vector_out[f, i]
     length = wp.length(v)
     if length > 0.0:
-        vector_out[i] = v / length
+        vector_out[f, i] = v / length
 
 
 @wp.kernel
 def render_rays(
     # Model:
-    mesh_ids: wp.array[wp.uint64],
+    mesh_ids: wp.array2d[wp.uint64],
     segment_ids: wp.array[wp.int32],
     vertex_offsets: wp.array[wp.int32],
     vertex_albedo: wp.array[wp.vec3],
-    vertex_normal: wp.array[wp.vec3],
+    vertex_normal: wp.array2d[wp.vec3],
     smooth_normals: int,
     shadows: int,
     shadow_offset: float,
@@ -78,11 +84,12 @@ def render_rays(
     ambient_color: wp.vec3,
     background_color: wp.vec3,
     # State out:
-    rgb_out: wp.array3d[wp.uint8],
-    depth_out: wp.array2d[float],
-    mask_out: wp.array2d[wp.uint8],
+    rgb_out: wp.array4d[wp.uint8],
+    depth_out: wp.array3d[float],
+    mask_out: wp.array3d[wp.uint8],
 ):
-    """One ray per pixel; nearest hit over all meshes wins (z-buffer).
+    """One ray per pixel of each frame (launch dim (T, H, W), frame ``f`` sees the meshes
+    ``mesh_ids[f]``); nearest hit over all meshes wins (z-buffer).
 
     With ``shadows`` a second ray from the hit point (lifted ``shadow_offset`` [m] off the surface)
     towards the light drops the directional term where any mesh blocks it (hard shadows).
@@ -90,7 +97,7 @@ def render_rays(
     max(0, n . light_direction))), n turned towards the camera (two-sided); depth = camera z [m]
     of the hit, 0 for background; mask = segment id of the hit mesh, 0 for background.
     """
-    j, i = wp.tid()
+    f, j, i = wp.tid()
     d_cam = inverse_K * wp.vec3(float(i), float(j), 1.0)
     d_cam = d_cam / d_cam[2]
     direction = camera_to_world_rotation * d_cam
@@ -101,8 +108,8 @@ def render_rays(
     best_u = float(0.0)
     best_v = float(0.0)
     best_normal = wp.vec3(0.0, 0.0, 0.0)
-    for m in range(mesh_ids.shape[0]):
-        q = wp.mesh_query_ray(mesh_ids[m], camera_origin, direction, best_t)
+    for m in range(mesh_ids.shape[1]):
+        q = wp.mesh_query_ray(mesh_ids[f, m], camera_origin, direction, best_t)
         if q.result:
             if q.t > 0.0 and q.t < best_t:
                 best_t = q.t
@@ -113,13 +120,13 @@ def render_rays(
                 best_normal = q.normal
 
     if best_mesh < 0:
-        depth_out[j, i] = 0.0
-        mask_out[j, i] = wp.uint8(0)
+        depth_out[f, j, i] = 0.0
+        mask_out[f, j, i] = wp.uint8(0)
         for c in range(3):
-            rgb_out[j, i, c] = wp.uint8(int(wp.clamp(background_color[c], 0.0, 1.0) * 255.0 + 0.5))
+            rgb_out[f, j, i, c] = wp.uint8(int(wp.clamp(background_color[c], 0.0, 1.0) * 255.0 + 0.5))
         return
 
-    mesh = mesh_ids[best_mesh]
+    mesh = mesh_ids[f, best_mesh]
     offset = vertex_offsets[best_mesh]
     i0 = offset + wp.mesh_get_index(mesh, best_face * 3 + 0)
     i1 = offset + wp.mesh_get_index(mesh, best_face * 3 + 1)
@@ -132,46 +139,48 @@ def render_rays(
         side = -1.0
     n = side * best_normal
     if smooth_normals != 0:
-        ns = best_u * vertex_normal[i0] + best_v * vertex_normal[i1] + w * vertex_normal[i2]
+        ns = best_u * vertex_normal[f, i0] + best_v * vertex_normal[f, i1] + w * vertex_normal[f, i2]
         if wp.length(ns) > 0.0:
             n = side * wp.normalize(ns)
     lambert = wp.max(wp.dot(n, light_direction), 0.0)
     if shadows != 0 and lambert > 0.0:
         # shadow ray from just above the surface (geometric normal side) towards the light
         p = camera_origin + best_t * direction + (side * shadow_offset) * best_normal
-        for m in range(mesh_ids.shape[0]):
-            if wp.mesh_query_ray_anyhit(mesh_ids[m], p, light_direction, depth_far, -1):
+        for m in range(mesh_ids.shape[1]):
+            if wp.mesh_query_ray_anyhit(mesh_ids[f, m], p, light_direction, depth_far, -1):
                 lambert = 0.0
     shade = ambient_color + lambert * light_color
-    depth_out[j, i] = best_t
-    mask_out[j, i] = wp.uint8(segment_ids[best_mesh])
+    depth_out[f, j, i] = best_t
+    mask_out[f, j, i] = wp.uint8(segment_ids[best_mesh])
     for c in range(3):
         value = wp.clamp(albedo[c] * shade[c], 0.0, 1.0)
-        rgb_out[j, i, c] = wp.uint8(int(value * 255.0 + 0.5))
+        rgb_out[f, j, i, c] = wp.uint8(int(value * 255.0 + 0.5))
 
 
 @wp.kernel
 def signed_distance_to_mesh(
     # Model:
-    mesh: wp.uint64,
+    mesh_ids: wp.array[wp.uint64],
     search_radius: float,
     winding_accuracy: float,
     winding_threshold: float,
     # State in:
-    point_in: wp.array[wp.vec3],
+    point_in: wp.array2d[wp.vec3],
     # State out:
-    distance_out: wp.array[float],
+    distance_out: wp.array2d[float],
 ):
-    """Signed distance [m] of each point to the mesh surface, negative inside.
+    """Signed distance [m] of each point to the mesh surface, negative inside; launch dim (T, N):
+    frame ``f``'s points [f, :] against the mesh ``mesh_ids[f]``.
 
     Inside/outside from the generalised winding number (robust on open meshes such as FLAME's
     neck opening). Points farther than ``search_radius`` from every face get +inf.
     """
-    k = wp.tid()
-    p = point_in[k]
+    f, k = wp.tid()
+    mesh = mesh_ids[f]
+    p = point_in[f, k]
     q = wp.mesh_query_point_sign_winding_number(mesh, p, search_radius, winding_accuracy, winding_threshold)
     if q.result:
         closest = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
-        distance_out[k] = q.sign * wp.length(p - closest)
+        distance_out[f, k] = q.sign * wp.length(p - closest)
     else:
-        distance_out[k] = wp.inf
+        distance_out[f, k] = wp.inf

@@ -389,6 +389,36 @@ def test_label_frames_equals_label_per_frame(device, crop_mode):
         lab.label_frames(head_vertices=hv, head_rest=hv, hand_vertices=kv[:2], hand_joints=kj, head_rotation=rot)
 
 
+@pytest.mark.parametrize("crop_mode", ["render", "resample"])
+def test_frames_per_launch_change_no_label(device, crop_mode):
+    """A labeller with 3 frame slots (5 frames: launches of 3 + 2) gives bitwise the labels and images of
+    one with 1 slot (a launch per frame), and the same again after labelling another episode with other
+    albedo in between (the BVHs are refit from the same topology, whatever came before)."""
+    rng = np.random.default_rng(5)
+    T = 5
+    runs = []
+    for slots in (1, 3):
+        lab, head_V, hand_V, hand_c = _scene(device, crop_mode=crop_mode, frames=slots)
+        shift = np.array([0.0, 0.0, 1.0]) * np.linspace(-0.004, 0.03, T)[:, None]
+        kw = dict(head_vertices=(head_V[None] + rng.normal(scale=1e-3, size=(T,) + head_V.shape)),
+                  head_rest=np.repeat(head_V[None], T, 0), hand_vertices=(hand_V[None] + shift[:, None]),
+                  hand_joints=hand_c + shift[:, None] + np.zeros((T, 21, 3)), head_rotation=np.zeros((T, 3)))
+        first = lab.label_frames(**kw)
+        lab.set_albedo((0.2, 0.9, 0.1), (0.5, 0.5, 0.5))
+        lab.label_frames(**{**kw, "hand_vertices": kw["hand_vertices"][:, ::-1] * 1.1})  # another "episode"
+        lab.set_albedo(None, None)
+        runs.append((first, lab.label_frames(**kw)))
+        rng = np.random.default_rng(5)
+    (one, one_again), (three, three_again) = runs
+    assert one[0]["head_contact"].any() and not one[0]["head_contact"][-1].any(), "contact comes and goes"
+    for name, (labels, images) in (("3 slots", three), ("3 slots, second time", three_again), ("1 slot, second time", one_again)):
+        for group, ref in ((labels, one[0]), (images, one[1])):
+            assert list(group) == list(ref), f"{name}: keys differ"
+            for k, v in ref.items():
+                assert group[k].dtype == v.dtype and group[k].tobytes() == v.tobytes(), \
+                    f"{name} {k}: {int((group[k] != v).sum())} values differ, max {np.abs(group[k].astype(np.float64) - v).max()}"
+
+
 def test_label_frames_images_equal_a_renderer_fed_each_frame(device):
     """label_frames uploads all frames once and copies each into the meshes on the device; its images and
     signed distances equal a second renderer fed each frame's numpy vertices (and mesh_signed_distance)

@@ -295,6 +295,44 @@ def test_hard_shadow_of_occluder(device, shadows):
     assert abs(shadow_px - expected) <= 1, f"shadows={shadows}: pixel in the ball's shadow is {shadow_px}, expected {expected:.1f}"
 
 
+def test_render_frames_equals_one_render_per_frame(device):
+    """render_frames over 4 frame slots (one launch) is bitwise the image of render() fed each frame;
+    set_albedo recolours; slots outside the renderer's frames and vertex arrays of the wrong size are refused."""
+    from decafsim.render import RenderOutput
+
+    V, F = sphere(0.1)
+    W, F2 = sphere(0.03, subdivisions=2)
+    cam = axis_camera(1.0, size=33, f=40.0)
+    T = 4
+    moves = np.array([0.02, 0.0, 0.0], np.float32) * np.arange(T)[:, None]
+    head = np.stack([V + m for m in moves])
+    hand = np.stack([W + np.array([0.0, 0.0, -0.12], np.float32) - m for m in moves])
+    batched = Renderer(cam, vertices=[V, W], faces=[F, F2], device=device, frames=T)
+    single = Renderer(cam, vertices=[V, W], faces=[F, F2], device=device)
+    for albedo in (None, [(0.1, 0.8, 0.3), (0.9, 0.1, 0.1)]):
+        batched.set_albedo(albedo)
+        single.set_albedo(albedo)
+        n = batched.update_frames([wp.array(a, dtype=wp.vec3, device=device) for a in (head, hand)])
+        out = RenderOutput(wp.zeros((T, 33, 33, 3), dtype=wp.uint8, device=device), wp.zeros((T, 33, 33), dtype=wp.float32, device=device),
+                           wp.zeros((T, 33, 33), dtype=wp.uint8, device=device))
+        got = [a.numpy() for a in (batched.render_frames(n, out=out).rgb, out.depth, out.mask)]
+        for f in range(T):
+            want = single.render([head[f], hand[f]]).numpy()
+            for name, g, w in zip(("rgb", "depth", "mask"), got, want):
+                assert g[f].tobytes() == w.tobytes(), f"albedo {albedo}, frame {f} {name}: {int((g[f] != w).sum())} pixels differ"
+            one = batched.render(frame=f).numpy()
+            assert one[0].tobytes() == want[0].tobytes(), f"render(frame={f}) differs from the single renderer"
+        assert (got[2][0] != got[2][-1]).any() and (got[2] == 2).any(), "the frames differ and the hand is seen"
+    red = got[0][got[2] == 2].mean(axis=0)
+    assert n == T and red[0] > 2 * red[1], f"set_albedo made the hand red: mean RGB {red}"
+    with pytest.raises(ShapeError, match="slots"):
+        batched.render_frames(2, out=out, first=3)
+    with pytest.raises(ShapeError, match="update_frames"):
+        batched.update_frames([wp.zeros((T + 1, len(V)), dtype=wp.vec3, device=device), wp.zeros((T + 1, len(W)), dtype=wp.vec3, device=device)])
+    with pytest.raises(ShapeError, match="update_frames"):
+        batched.update_frames([head, hand])
+
+
 def test_render_into_given_buffers(device):
     """render(out=...) writes exactly the renderer's own image into frame slots of [T, H, W(, 3)] arrays;
     buffers of the wrong size or type are refused."""
