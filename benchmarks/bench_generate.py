@@ -47,6 +47,12 @@ def _deflater():
     return "isal" if _deflate.ISAL is not None else "zlib"
 
 
+def _refit_streams(device):
+    from decafsim import render
+
+    return render.REFIT_STREAMS if str(device).startswith("cuda") else 1
+
+
 def run_generate(args, workers, substeps, iterations):
     from decafsim.episode import SimConfig
     from decafsim.generate import generate
@@ -62,7 +68,7 @@ def run_generate(args, workers, substeps, iterations):
     return {"case": "generate", "device": args.device, "device_name": _device_name(args.device), "workers": workers,
             "batch": args.batch, "episodes": args.episodes, "resolution": args.resolution, "frames": r.frames,
             "substeps": substeps, "iterations": iterations, "compress": not args.no_compress, "deflater": _deflater(),
-            "seconds": round(r.seconds, 3), "frames_per_s": round(r.frames_per_s, 2)}
+            "refit_streams": _refit_streams(args.device), "seconds": round(r.seconds, 3), "frames_per_s": round(r.frames_per_s, 2)}
 
 
 def _gpu_activity(fn, frames):
@@ -132,7 +138,7 @@ def run_stages(args, substeps, iterations):
             "batch": args.batch, "resolution": args.resolution, "frames": frames, "substeps": substeps,
             "iterations": iterations, "reference_s": round(t1 - t0, 3), "simulate_s": round(t2 - t1, 3),
             "label_render_s": round(t3 - t2 - write_s, 3), "write_s": round(write_s, 3), "compress": not args.no_compress,
-            "deflater": _deflater(), "simulate_frames_per_s": round(frames / (t2 - t1), 1), "frames_per_s": round(frames / (t3 - t0), 2),
+            "deflater": _deflater(), "refit_streams": _refit_streams(args.device), "simulate_frames_per_s": round(frames / (t2 - t1), 1), "frames_per_s": round(frames / (t3 - t0), 2),
             "host_top": host_top, **gpu}
 
 

@@ -23,6 +23,7 @@ Example::
     rgb, depth, mask = out.numpy()
 """
 
+import os
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -48,6 +49,12 @@ __all__ = [
 SEGMENT_BACKGROUND = 0
 SEGMENT_FACE = 1
 SEGMENT_HAND = 2
+
+REFIT_STREAMS = int(os.environ.get("DECAFSIM_REFIT_STREAMS", 4))
+"""CUDA streams over which :meth:`Renderer.update_frames` spreads the refits of its frame slots' BVHs
+(each refit walks its tree bottom-up, a chain of dependent steps that leaves the GPU mostly idle, so
+refits of different slots overlap); 1 refits them one after another on the current stream. The
+result is the same (each refit writes only its own tree). Environment: ``DECAFSIM_REFIT_STREAMS``."""
 
 
 @dataclass
@@ -326,10 +333,27 @@ class Renderer:
                 raise ShapeError(f"Renderer.update_frames: mesh {m} has {V.shape[0]} frames; expected the same "
                                  f"1 <= T <= {self.frames} for every mesh")
             wp.copy(P[:T], V)
-            for f in range(T):
-                self.frame_meshes[m][f].refit()
+        self._refit([mesh for ms in self.frame_meshes for mesh in ms[:T]])
         self._normals_dirty = max(self._normals_dirty, T)
         return T
+
+    def _refit(self, meshes):
+        """Refit ``meshes``; on CUDA spread over :data:`REFIT_STREAMS` streams that start after and end
+        before the current stream's work (no host synchronisation)."""
+        count = min(int(REFIT_STREAMS), len(meshes)) if self.device.is_cuda else 1
+        if count <= 1:
+            for mesh in meshes:
+                mesh.refit()
+            return
+        if len(getattr(self, "_streams", ())) < count:
+            self._streams = [wp.Stream(self.device) for _ in range(count)]
+        main = wp.get_stream(self.device)
+        for k, stream in enumerate(self._streams[:count]):
+            with wp.ScopedStream(stream, sync_enter=True):  # waits for the points copied on the current stream
+                for mesh in meshes[k::count]:
+                    mesh.refit()
+        for stream in self._streams[:count]:
+            main.wait_stream(stream)
 
     def _update_normals(self):
         if not self.smooth_normals or self._normals_dirty == 0:
