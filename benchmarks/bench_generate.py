@@ -57,6 +57,10 @@ def run_generate(args, workers, substeps, iterations):
     from decafsim.episode import SimConfig
     from decafsim.generate import generate
 
+    jobs = -(-args.episodes // args.batch)
+    if workers > jobs:
+        print(f"bench_generate: {workers} workers but {jobs} batches of {args.batch} episodes: {workers - jobs} workers idle "
+              f"(pass --episodes {workers * args.batch})", file=sys.stderr)
     cfg = SimConfig(frames=args.frames, resolution=args.resolution, crop_size=min(args.resolution, 224),
                     substeps=substeps, iterations=iterations)
     tmp = Path(tempfile.mkdtemp(prefix="bench_generate_"))

@@ -112,6 +112,22 @@ def test_plot_batched_reads_the_results_file(tmp_path):
         assert f.read(8) == b"\x89PNG\r\n\x1a\n", "not a PNG"
 
 
+def test_plot_generate_counts_the_workers_that_had_a_batch(tmp_path):
+    """plot_generate: the eighth session's H100 files give (busy workers, frames/s) - 512 episodes in
+    batches of 128 keep 4 of 8 workers busy, 1,344 keep 11 of 14 - and a PNG."""
+    import glob
+
+    plot = _load("plot_generate")
+    files = sorted(glob.glob(os.path.join(BENCH, "results", "bench_generate_h100_s8b_w*.json")))
+    pts = plot.points(files)
+    assert [w for w, _ in pts] == [1, 4, 11, 16, 16], pts
+    assert all(fps > 100.0 for _, fps in pts), pts
+    out = tmp_path / "workers.png"
+    plot.plot([("eighth", pts)], out, target=1000)
+    with open(out, "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n", "not a PNG"
+
+
 def test_generate_gpu_activity_sums_per_frame(monkeypatch):
     """bench_generate._gpu_activity: CUDA activity records (stand-ins; no GPU here) grouped by kernel
     name without Warp's hash suffix, summed, per frame, largest first."""
