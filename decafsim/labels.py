@@ -430,10 +430,10 @@ class FrameLabeller:
                      light=None, camera: Camera | None = None, params: dict | None = None):
         """:meth:`label` of T frames seen by one camera under one light: per frame the same arrays, stacked.
 
-        Renders and queries contacts frame by frame into [T, ...] device arrays (on CUDA: one upload of
-        the vertices and one download per array, no host sync inside the frame loop); projections,
-        boxes, visibility, displacements and crops are computed for all frames at once on the host
-        (per frame bitwise equal to :meth:`label`).
+        Renders and queries contacts into [T, ...] device arrays, up to ``frames`` (the constructor's)
+        frames per launch (on CUDA: one upload of the vertices, one pinned download per array and one
+        host sync); projections, boxes, visibility and displacements are computed for all frames at
+        once on the host, the resampled crops on the device (per frame bitwise equal to :meth:`label`).
 
         Args:
             head_vertices, head_rest: [T, Vh, 3] [m]; hand_vertices: [T, Vk, 3]; hand_joints: [T, 21, 3];
@@ -494,7 +494,7 @@ class FrameLabeller:
             bad = np.flatnonzero(~np.isfinite(a).all(axis=(1, 2)))
             if len(bad):
                 _as_vertices(a[bad[0]], f"mesh {m}")
-        sources = [wp.array(a, dtype=wp.vec3, device=dev) for a in (hv, kv)]  # one upload; per frame a copy into the meshes
+        sources = [wp.array(a, dtype=wp.vec3, device=dev) for a in (hv, kv)]  # one upload; per launch a copy into the frame slots
         img = (wp.empty((T, H, W, 3), dtype=wp.uint8, device=dev), wp.empty((T, H, W), dtype=wp.float32, device=dev),
                wp.empty((T, H, W), dtype=wp.uint8, device=dev))
         dist = (wp.empty((T, self.head_vertex_count), dtype=wp.float32, device=dev),
