@@ -57,10 +57,11 @@ def run_generate(args, workers, substeps, iterations):
     from decafsim.episode import SimConfig
     from decafsim.generate import generate
 
-    jobs = -(-args.episodes // args.batch)
-    if workers > jobs:
-        print(f"bench_generate: {workers} workers but {jobs} batches of {args.batch} episodes: {workers - jobs} workers idle "
-              f"(pass --episodes {workers * args.batch})", file=sys.stderr)
+    from decafsim.generate import batches, idle_workers_note
+
+    note = idle_workers_note(workers, len(batches(range(args.episodes), args.batch)), args.batch)
+    if note:  # generate() warns too; the rate below is then that of fewer workers
+        print(f"bench_generate: {note}; or --episodes {workers * args.batch}", file=sys.stderr)
     cfg = SimConfig(frames=args.frames, resolution=args.resolution, crop_size=min(args.resolution, 224),
                     substeps=substeps, iterations=iterations)
     tmp = Path(tempfile.mkdtemp(prefix="bench_generate_"))

@@ -26,6 +26,7 @@ import hashlib
 import multiprocessing as mp
 import os
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,6 +63,16 @@ def generator_params(seed: int, config: SimConfig, *, hand_side: str = "right") 
 
     return {"generator": "decafsim.generate", "seed": int(seed), "hand_side": hand_side, "sim": config.to_dict(),
             "decafsim_version": __version__}
+
+
+def idle_workers_note(workers: int, jobs: int, batch_size: int) -> str | None:
+    """The warning :func:`generate` gives when there are fewer batches than workers (each worker
+    process takes whole batches), else None."""
+    if jobs >= workers:
+        return None
+    return (f"generate: {jobs} batch{'es' if jobs != 1 else ''} of up to {batch_size} episodes for {workers} workers: "
+            f"{workers - jobs} would have nothing to do, so only {jobs} run; use batch_size <= "
+            f"{max(1, jobs * batch_size // workers)} (--batch) or more episodes to use them all")
 
 
 def batches(ids, size: int) -> list:
@@ -265,6 +276,9 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
                 for job in jobs:
                     writer.add_episodes(write_episodes(out, *job, **options, on_written=lambda e: published([e["id"]])))
             else:  # the workers write their episode folders; this process registers them
+                note = idle_workers_note(int(workers), len(jobs), int(batch_size))
+                if note:
+                    warnings.warn(note, stacklevel=2)
                 ctx = mp.get_context("spawn")
                 options = {"compress": compress, "contact_sheet": contact_sheet}
                 with _worker_env(), ctx.Pool(processes=min(int(workers), len(jobs))) as pool:

@@ -304,11 +304,23 @@ def test_simulate_equals_the_per_frame_set_hand_loop(runner):
         runner.simulate(bad)
 
 
-def test_default_batch_is_one_on_cpu_and_the_block_kernel_range_on_cuda():
-    """--batch defaults to 1 episode per solve on CPU and to CUDA_BLOCK_MIN_SCENES scenes on CUDA; an explicit value wins."""
-    from decafsim.commands.generate import default_batch
+def test_idle_workers_note():
+    """Fewer batches than workers: the note names the counts and a batch size that keeps every worker busy."""
+    from decafsim.generate import batches, idle_workers_note
+
+    jobs = len(batches(range(512), 128))
+    note = idle_workers_note(8, jobs, 128)
+    assert jobs == 4 and "4 batches of up to 128 episodes for 8 workers" in note and "batch_size <= 64" in note, note
+    assert idle_workers_note(8, 8, 128) is None and idle_workers_note(1, 1, 4) is None
+    assert len(batches(range(512), 64)) == 8, "the suggested batch size gives each of the 8 workers a batch"
+
+
+def test_default_batch_is_one_on_cpu_and_in_the_block_kernel_range_on_cuda():
+    """--batch defaults to 1 episode per solve on CPU and to CUDA_BATCH (128) scenes on CUDA, within the
+    block kernel's range (>= CUDA_BLOCK_MIN_SCENES); an explicit value wins."""
+    from decafsim.commands.generate import CUDA_BATCH, default_batch
     from decafsim.solver import CUDA_BLOCK_MIN_SCENES
 
     got = (default_batch(None, "cpu"), default_batch(None, "cuda"), default_batch(None, "cuda:1"), default_batch(3, "cuda"))
-    assert got == (1, CUDA_BLOCK_MIN_SCENES, CUDA_BLOCK_MIN_SCENES, 3), got
-    assert CUDA_BLOCK_MIN_SCENES > 1, CUDA_BLOCK_MIN_SCENES
+    assert got == (1, 128, 128, 3) and CUDA_BATCH == 128, got
+    assert CUDA_BATCH >= CUDA_BLOCK_MIN_SCENES > 1, (CUDA_BATCH, CUDA_BLOCK_MIN_SCENES)

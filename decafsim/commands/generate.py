@@ -29,8 +29,9 @@ def add_arguments(parser):
     group.add_argument("--workers", type=int, default=1, help="worker processes on this machine (default 1)")
     group.add_argument("--ray", default=None, metavar="ADDRESS", help="run on Ray: 'auto' or a cluster address")
     parser.add_argument("--batch", type=int, default=None,
-                        help="episodes solved together as scenes of one model (default 1 on CPU, 64 on CUDA: from 64 "
-                             "scenes on the GPU solver runs one thread block per scene)")
+                        help="episodes solved together as scenes of one model (default 1 on CPU, 128 on CUDA: the GPU "
+                             "solver runs one thread block per scene, and 128 scenes cost ~0.25 ms per labelled frame on "
+                             "an H100, 64 cost 0.43); give every worker a batch: episodes >= workers x batch")
     parser.add_argument("--resume", action="store_true", help="finish an interrupted run in --out")
     parser.add_argument("--device", default="cpu", help="Warp device of the workers: cpu or cuda (default cpu)")
     parser.add_argument("--hand", default="right", choices=("right", "left"), help="hand side (default right)")
@@ -39,13 +40,17 @@ def add_arguments(parser):
     parser.add_argument("--no-compress", action="store_true", help="store the npz files uncompressed (faster)")
 
 
+CUDA_BATCH = 128
+"""Default ``--batch`` on CUDA: episodes per solve. The block kernel needs >= ``decafsim.solver.CUDA_BLOCK_MIN_SCENES``
+(64) scenes; on an H100 a solve of 128 kept the GPU 0.25 ms per labelled frame, one of 64 0.43
+(benchmarks/README.md, eighth session; same solver)."""
+
+
 def default_batch(batch, device) -> int:
-    """``--batch``, or its default: 1 on CPU, 64 on CUDA (``decafsim.solver.CUDA_BLOCK_MIN_SCENES``)."""
+    """``--batch``, or its default: 1 on CPU, :data:`CUDA_BATCH` on CUDA."""
     if batch is not None:
         return int(batch)
-    from decafsim.solver import CUDA_BLOCK_MIN_SCENES
-
-    return CUDA_BLOCK_MIN_SCENES if str(device).startswith("cuda") else 1
+    return CUDA_BATCH if str(device).startswith("cuda") else 1
 
 
 def run(args) -> int:
