@@ -50,7 +50,14 @@ SEGMENT_BACKGROUND = 0
 SEGMENT_FACE = 1
 SEGMENT_HAND = 2
 
-REFIT_STREAMS = int(os.environ.get("DECAFSIM_REFIT_STREAMS", 4))
+def _env_count(name: str, default: int) -> int:
+    value = os.environ.get(name, str(default))
+    if not value.strip().isdigit() or int(value) < 1:
+        raise SceneError(f"environment variable {name}={value!r} must be a whole number >= 1")
+    return int(value)
+
+
+REFIT_STREAMS = _env_count("DECAFSIM_REFIT_STREAMS", 4)
 """CUDA streams over which :meth:`Renderer.update_frames` spreads the refits of its frame slots' BVHs
 (each refit walks its tree bottom-up, a chain of dependent steps that leaves the GPU mostly idle, so
 refits of different slots overlap); 1 refits them one after another on the current stream. The
@@ -269,6 +276,7 @@ class Renderer:
         check_camera(camera)
         self.camera = camera
         self._normals_dirty = self.frames  # frame slots [0, n) whose normals are stale
+        self._streams = []  # CUDA streams of the refits (_refit)
         self._ray_setup = None  # (camera key, K^-1, R^T, camera origin) of the last render
 
     def set_albedo(self, albedo: Sequence | None) -> None:
@@ -345,7 +353,7 @@ class Renderer:
             for mesh in meshes:
                 mesh.refit()
             return
-        if len(getattr(self, "_streams", ())) < count:
+        if len(self._streams) < count:
             self._streams = [wp.Stream(self.device) for _ in range(count)]
         main = wp.get_stream(self.device)
         for k, stream in enumerate(self._streams[:count]):
@@ -401,6 +409,8 @@ class Renderer:
         if vertices is not None:
             self.update(vertices)
         camera = self.camera if camera is None else camera
+        if camera is not self.camera:
+            check_camera(camera)
         if out is None:
             out = self._buffers_for(camera.width, camera.height)
         H, W = int(camera.height), int(camera.width)

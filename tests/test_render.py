@@ -353,3 +353,17 @@ def test_render_into_given_buffers(device):
     assert (mask.numpy()[0] != mask.numpy()[2]).any(), "the frames show the sphere at different places"
     with pytest.raises(ShapeError, match="out buffers"):
         r.render(out=RenderOutput(rgb[0], depth[0], mask[0]), camera=axis_camera(1.0, size=32, f=40.0))
+
+
+def test_refit_streams_setting_from_the_environment(monkeypatch):
+    """DECAFSIM_REFIT_STREAMS: a whole number >= 1 (default 4); anything else is refused with its name."""
+    from decafsim import render
+
+    monkeypatch.delenv("DECAFSIM_REFIT_STREAMS", raising=False)
+    assert render._env_count("DECAFSIM_REFIT_STREAMS", 4) == 4
+    monkeypatch.setenv("DECAFSIM_REFIT_STREAMS", "2")
+    assert render._env_count("DECAFSIM_REFIT_STREAMS", 4) == 2
+    for bad in ("0", "-1", "two", ""):
+        monkeypatch.setenv("DECAFSIM_REFIT_STREAMS", bad)
+        with pytest.raises(SceneError, match="DECAFSIM_REFIT_STREAMS"):
+            render._env_count("DECAFSIM_REFIT_STREAMS", 4)
