@@ -26,6 +26,7 @@ Examples::
 
 import argparse
 import json
+import os
 import platform
 import shutil
 import sys
@@ -73,7 +74,7 @@ def run_generate(args, workers, substeps, iterations):
     return {"case": "generate", "device": args.device, "device_name": _device_name(args.device), "workers": workers,
             "batch": args.batch, "episodes": args.episodes, "resolution": args.resolution, "frames": r.frames,
             "substeps": substeps, "iterations": iterations, "compress": not args.no_compress, "deflater": _deflater(),
-            "refit_streams": _refit_streams(args.device), "seconds": round(r.seconds, 3), "frames_per_s": round(r.frames_per_s, 2)}
+            "refit_streams": _refit_streams(args.device), "cuda_sync": os.environ.get("DECAFSIM_CUDA_SYNC", "spin"), "seconds": round(r.seconds, 3), "frames_per_s": round(r.frames_per_s, 2)}
 
 
 def _gpu_activity(fn, frames):
@@ -158,8 +159,12 @@ def main(argv=None):
     parser.add_argument("--solver", nargs="+", default=["10x10", "5x5"], help="substeps x iterations settings")
     parser.add_argument("--stages", action="store_true", help="also time the stages of one batch")
     parser.add_argument("--no-compress", action="store_true")
+    parser.add_argument("--cuda-sync", choices=("spin", "blocking"), default=None,
+                        help="how worker processes wait for the GPU (sets DECAFSIM_CUDA_SYNC; default: the environment's)")
     parser.add_argument("--json", default=None, help="write the records to this JSON file")
     args = parser.parse_args(argv)
+    if args.cuda_sync is not None:  # read by the worker processes generate() spawns
+        os.environ["DECAFSIM_CUDA_SYNC"] = args.cuda_sync
     import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING

@@ -185,6 +185,15 @@ def _worker_env():
             os.environ.pop(k, None)
 
 
+def _worker_init():
+    """Start of a worker process: before Warp creates its CUDA contexts, let them sleep instead of spin
+    while waiting for the GPU when ``DECAFSIM_CUDA_SYNC=blocking`` (:mod:`decafsim._cuda_sync`)."""
+    from . import _cuda_sync
+
+    if _cuda_sync.requested():
+        _cuda_sync.set_blocking_sync()
+
+
 def _pool_task(args):
     job, out, options = args
     return write_episodes(out, *job, **options)
@@ -276,12 +285,15 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
                 for job in jobs:
                     writer.add_episodes(write_episodes(out, *job, **options, on_written=lambda e: published([e["id"]])))
             else:  # the workers write their episode folders; this process registers them
+                from . import _cuda_sync
+
+                _cuda_sync.requested()  # a bad DECAFSIM_CUDA_SYNC fails here, not in every worker's initializer
                 note = idle_workers_note(int(workers), len(jobs), int(batch_size))
                 if note:
                     warnings.warn(note, stacklevel=2)
                 ctx = mp.get_context("spawn")
                 options = {"compress": compress, "contact_sheet": contact_sheet}
-                with _worker_env(), ctx.Pool(processes=min(int(workers), len(jobs))) as pool:
+                with _worker_env(), ctx.Pool(processes=min(int(workers), len(jobs)), initializer=_worker_init) as pool:
                     for entries in pool.imap_unordered(_pool_task, [(job, out, options) for job in jobs]):
                         writer.add_episodes(entries)
                         published([e["id"] for e in entries])

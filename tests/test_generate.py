@@ -304,6 +304,18 @@ def test_simulate_equals_the_per_frame_set_hand_loop(runner):
         runner.simulate(bad)
 
 
+def test_bad_cuda_sync_setting_fails_before_workers_start(tmp_path, monkeypatch):
+    """DECAFSIM_CUDA_SYNC is checked in the driver process (a failing Pool initializer would respawn
+    workers forever); the error names the variable and nothing is written."""
+    from decafsim.generate import generate
+
+    monkeypatch.setenv("DECAFSIM_CUDA_SYNC", "sometimes")
+    with pytest.raises(SceneError, match="DECAFSIM_CUDA_SYNC"):
+        generate(tmp_path / "ds", episodes=2, seed=SEED, config=CFG, workers=2, device="cpu", progress=False,
+                 contact_sheet=False)
+    assert not list((tmp_path / "ds").glob("episodes/ep_*")), "no episode should have been written"
+
+
 def test_idle_workers_note():
     """Fewer batches than workers: the note names the counts and a batch size that keeps every worker busy."""
     from decafsim.generate import batches, idle_workers_note
