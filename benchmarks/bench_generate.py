@@ -56,9 +56,7 @@ def _refit_streams(device):
 
 def run_generate(args, workers, substeps, iterations):
     from decafsim.episode import SimConfig
-    from decafsim.generate import generate
-
-    from decafsim.generate import batches, idle_workers_note
+    from decafsim.generate import batches, generate, idle_workers_note
 
     note = idle_workers_note(workers, len(batches(range(args.episodes), args.batch)), args.batch)
     if note:  # generate() warns too; the rate below is then that of fewer workers
@@ -74,7 +72,8 @@ def run_generate(args, workers, substeps, iterations):
     return {"case": "generate", "device": args.device, "device_name": _device_name(args.device), "workers": workers,
             "batch": args.batch, "episodes": args.episodes, "resolution": args.resolution, "frames": r.frames,
             "substeps": substeps, "iterations": iterations, "compress": not args.no_compress, "deflater": _deflater(),
-            "refit_streams": _refit_streams(args.device), "cuda_sync": os.environ.get("DECAFSIM_CUDA_SYNC", "spin"), "seconds": round(r.seconds, 3), "frames_per_s": round(r.frames_per_s, 2)}
+            "refit_streams": _refit_streams(args.device), "cuda_sync": os.environ.get("DECAFSIM_CUDA_SYNC", "spin"),
+            "seconds": round(r.seconds, 3), "frames_per_s": round(r.frames_per_s, 2)}
 
 
 def _gpu_activity(fn, frames):
