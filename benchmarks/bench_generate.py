@@ -143,7 +143,8 @@ def run_stages(args, substeps, iterations):
             "batch": args.batch, "resolution": args.resolution, "frames": frames, "substeps": substeps,
             "iterations": iterations, "reference_s": round(t1 - t0, 3), "simulate_s": round(t2 - t1, 3),
             "label_render_s": round(t3 - t2 - write_s, 3), "write_s": round(write_s, 3), "compress": not args.no_compress,
-            "deflater": _deflater(), "refit_streams": _refit_streams(args.device), "simulate_frames_per_s": round(frames / (t2 - t1), 1), "frames_per_s": round(frames / (t3 - t0), 2),
+            "deflater": _deflater(), "refit_streams": _refit_streams(args.device),
+            "simulate_frames_per_s": round(frames / (t2 - t1), 1), "frames_per_s": round(frames / (t3 - t0), 2),
             "host_top": host_top, **gpu}
 
 

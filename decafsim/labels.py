@@ -342,7 +342,7 @@ class FrameLabeller:
                                  background_color=background_color, device=device, support_winding_number=True,
                                  frames=frames)
         self.device = self.renderer.device
-        nh, nk = (p.shape[0] for p in self.renderer._points)
+        nh, nk = (p.shape[1] for p in self.renderer.frame_points)
         self.head_vertex_count, self.hand_vertex_count = nh, nk
         if face_landmark_indices is not None:
             idx = np.asarray(face_landmark_indices)

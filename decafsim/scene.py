@@ -31,7 +31,7 @@ __all__ = ["SceneBuilder", "Model", "State", "Control"]
 
 COLOUR_LANES = 256
 """Element colours are balanced for this many threads side by side (:func:`~decafsim.coloring.balance_colours`):
-the CUDA block kernel's threads per scene (``decafsim.solver.CUDA_BLOCK_DIM``); multiples of it fill
+the CUDA block kernel's threads per scene (``decafsim.solver.CUDA_BLOCK_DIM`` is this value); multiples of it fill
 128-thread blocks as well. Default head: 73 -> 59 rounds of 256 elements per iteration."""
 
 PARKED = 1.0e3  # [m] where capsules sit until the first set_hand: far from every head

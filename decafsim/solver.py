@@ -24,6 +24,7 @@ import numpy as np
 import warp as wp
 
 from .errors import SolverError
+from .scene import COLOUR_LANES
 from .kernels import xpbd_block as kb
 from .kernels import xpbd_integrate as ki
 from .kernels import xpbd_misc as km
@@ -35,9 +36,10 @@ __all__ = ["SolverXPBD", "hand_distance"]
 
 _METHODS = ("gauss_seidel", "jacobi")
 
-CUDA_BLOCK_DIM = 256
-"""Threads per scene of the one-block-per-scene Gauss-Seidel kernel that CUDA uses by default
-(``block_dim=None``) for models of at least :data:`CUDA_BLOCK_MIN_SCENES` scenes. Checked on an
+CUDA_BLOCK_DIM = COLOUR_LANES
+"""Threads per scene (256) of the one-block-per-scene Gauss-Seidel kernel that CUDA uses by default
+(``block_dim=None``) for models of at least :data:`CUDA_BLOCK_MIN_SCENES` scenes: the lanes the
+model's colours are balanced for (``decafsim.scene.COLOUR_LANES``), so the two cannot drift apart. Checked on an
 H200 (benchmarks/gpu/check_solver.py): equal to the CPU sequential kernel within 3.7e-9 m and
 deterministic; 1024 threads do not launch there (the kernel's registers)."""
 
