@@ -11,7 +11,9 @@ Cases:
   (cProfile), ms per frame. On CUDA also ``gpu_ms_per_frame``: the GPU's busy time (kernels,
   Warp's built-in kernels such as BVH refits, copies; CUDA activity timing) per labelled frame of the
   solve and of the labelling of up to 8 episodes, with the largest activities in ``gpu_top``. Worker
-  processes time-slice one GPU, so their GPU busy times add up.
+  processes time-slice one GPU, so their GPU busy times add up; by default (``--cuda-mps auto``)
+  several CUDA workers share it through a private MPS daemon instead, and their kernels overlap
+  (``cuda_mps`` in the record: whether they did).
 
 Runs with warp + numpy only (tqdm and pillow are optional: no contact sheets are written). On a
 machine without trimesh / libigl, copy the built assets first: ``DECAFSIM_CACHE=DIR`` with
@@ -22,6 +24,8 @@ Examples::
     python benchmarks/bench_generate.py --json benchmarks/results/bench_generate_cpu.json
     python benchmarks/bench_generate.py --device cuda --batch 64 --episodes 128 --workers 1 --stages \\
         --json bench_generate_h100.json
+    python benchmarks/bench_generate.py --device cuda --batch 128 --episodes 2048 --workers 16 --solver 10x10 \
+        --cuda-mps on --json bench_generate_h100_w16_mps.json
 """
 
 import argparse
@@ -65,15 +69,25 @@ def run_generate(args, workers, substeps, iterations):
                     substeps=substeps, iterations=iterations)
     tmp = Path(tempfile.mkdtemp(prefix="bench_generate_"))
     try:
+        mps = args.cuda_mps if args.device.startswith("cuda") and workers > 1 else "off"
         r = generate(tmp / "ds", episodes=args.episodes, seed=0, config=cfg, workers=workers, device=args.device,
-                     batch_size=args.batch, progress=False, contact_sheet=False, compress=not args.no_compress)
+                     batch_size=args.batch, progress=False, contact_sheet=False, compress=not args.no_compress,
+                     cuda_mps=mps)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return {"case": "generate", "device": args.device, "device_name": _device_name(args.device), "workers": workers,
             "batch": args.batch, "episodes": args.episodes, "resolution": args.resolution, "frames": r.frames,
             "substeps": substeps, "iterations": iterations, "compress": not args.no_compress, "deflater": _deflater(),
-            "refit_streams": _refit_streams(args.device), "cuda_sync": os.environ.get("DECAFSIM_CUDA_SYNC", "spin"),
-            "seconds": round(r.seconds, 3), "frames_per_s": round(r.frames_per_s, 2)}
+            "refit_streams": _refit_streams(args.device), "cuda_sync": _cuda_sync(workers),
+            "cuda_mps": r.cuda_mps, "seconds": round(r.seconds, 3), "frames_per_s": round(r.frames_per_s, 2)}
+
+
+def _cuda_sync(workers):
+    """How the run's CUDA contexts waited: the workers' setting (DECAFSIM_CUDA_SYNC, blocking by default);
+    one worker is this process, whose contexts keep the driver's default (spin)."""
+    from decafsim import _cuda_sync
+
+    return ("blocking" if _cuda_sync.requested() else "spin") if workers > 1 else "spin"
 
 
 def _gpu_activity(fn, frames):
@@ -160,7 +174,10 @@ def main(argv=None):
     parser.add_argument("--stages", action="store_true", help="also time the stages of one batch")
     parser.add_argument("--no-compress", action="store_true")
     parser.add_argument("--cuda-sync", choices=("spin", "blocking"), default=None,
-                        help="how worker processes wait for the GPU (sets DECAFSIM_CUDA_SYNC; default: the environment's)")
+                        help="how worker processes wait for the GPU (sets DECAFSIM_CUDA_SYNC; default: the environment's, "
+                             "else blocking)")
+    parser.add_argument("--cuda-mps", choices=("auto", "on", "off"), default="auto",
+                        help="several workers on CUDA share the GPU through a private MPS daemon (generate's cuda_mps)")
     parser.add_argument("--json", default=None, help="write the records to this JSON file")
     args = parser.parse_args(argv)
     if args.cuda_sync is not None:  # read by the worker processes generate() spawns

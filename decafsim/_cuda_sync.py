@@ -7,7 +7,9 @@ contexts are time-sliced, so they wait often and long; spinning, 16 of them keep
 doing nothing. :func:`set_blocking_sync` asks the driver to put the waiting thread to sleep instead
 (``CU_CTX_SCHED_BLOCKING_SYNC`` on every device's primary context, the one Warp uses). It must run
 before the process creates its contexts (before ``wp.init()``); it changes nothing outside the
-process. The generate workers apply it when ``DECAFSIM_CUDA_SYNC=blocking`` (:data:`ENV`).
+process. The generate workers on a CUDA device apply it unless ``DECAFSIM_CUDA_SYNC=spin``
+(:data:`ENV`): on an H200 with 16 workers it halved the CPU time (80 -> 39 % user) and raised the
+rate 1,046 -> 1,105 labelled frames/s, under MPS 1,125 -> 1,240 (benchmarks/README.md, ninth session).
 """
 
 import ctypes
@@ -16,14 +18,14 @@ import os
 __all__ = ["ENV", "set_blocking_sync", "requested"]
 
 ENV = "DECAFSIM_CUDA_SYNC"
-"""Environment variable: ``blocking`` (sleep while waiting) or ``spin`` / unset (the driver's default)."""
+"""Environment variable: ``blocking`` / unset (sleep while waiting, the default) or ``spin`` (the driver's own default)."""
 
 CU_CTX_SCHED_BLOCKING_SYNC = 0x04
 
 
 def requested() -> bool:
-    """Whether :data:`ENV` asks for blocking waits (``blocking``); other values but ``spin`` and unset are errors."""
-    value = os.environ.get(ENV, "spin").strip().lower()
+    """Whether :data:`ENV` asks for blocking waits (``blocking`` or unset); values but those and ``spin`` are errors."""
+    value = os.environ.get(ENV, "blocking").strip().lower()
     if value not in ("spin", "blocking"):
         from .errors import SceneError
 

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import _cuda_mps
 from .actions import sample_episode
 from .episode import EpisodeRunner, SimConfig
 from .errors import DatasetError, SceneError
@@ -45,7 +46,8 @@ class GenerateResult:
     Attributes:
         root: dataset folder; episodes: episodes requested; written: episodes computed now;
         skipped: episodes already complete (resume); frames: frames written now;
-        seconds: wall time [s]; frames_per_s: frames written now per second of wall time.
+        seconds: wall time [s]; frames_per_s: frames written now per second of wall time;
+        cuda_mps: whether the workers ran under a private CUDA MPS daemon.
     """
 
     root: str
@@ -55,6 +57,7 @@ class GenerateResult:
     frames: int
     seconds: float
     frames_per_s: float
+    cuda_mps: bool = False
 
 
 def generator_params(seed: int, config: SimConfig, *, hand_side: str = "right") -> dict:
@@ -185,12 +188,12 @@ def _worker_env():
             os.environ.pop(k, None)
 
 
-def _worker_init():
+def _worker_init(device):
     """Start of a worker process: before Warp creates its CUDA contexts, let them sleep instead of spin
-    while waiting for the GPU when ``DECAFSIM_CUDA_SYNC=blocking`` (:mod:`decafsim._cuda_sync`)."""
+    while waiting for the GPU (``DECAFSIM_CUDA_SYNC``, blocking by default: :mod:`decafsim._cuda_sync`)."""
     from . import _cuda_sync
 
-    if _cuda_sync.requested():
+    if str(device).startswith("cuda") and _cuda_sync.requested():
         _cuda_sync.set_blocking_sync()
 
 
@@ -218,7 +221,8 @@ def _progress(total, enabled):
 
 def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = None, workers: int = 1,
              ray: str | None = None, resume: bool = False, device=None, batch_size: int = 1, hand_side: str = "right",
-             progress: bool = True, contact_sheet: bool = True, compress: bool = True, usd: bool = False) -> GenerateResult:
+             progress: bool = True, contact_sheet: bool = True, compress: bool = True, usd: bool = False,
+             cuda_mps: str = "auto") -> GenerateResult:
     """Generate episodes ``0 .. episodes-1`` into the dataset folder ``out``.
 
     Args:
@@ -233,11 +237,16 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
         progress: show a progress bar (frames, rate, ETA).
         contact_sheet, compress: passed to :class:`decafsim.dataset.EpisodeWriter`.
         usd: also write ``usd/ep_XXXXXX.usda`` per episode (:func:`export_episode_usd`).
+        cuda_mps: worker processes (``workers`` > 1) on a CUDA ``device`` run under a private CUDA MPS
+            daemon, so their kernels share the GPU instead of time-slicing it: ``auto`` where one
+            starts and serves a context (else a warning), ``on`` (required), ``off``
+            (:mod:`decafsim._cuda_mps`). Ignored on the CPU, with one worker and on Ray.
 
     Raises:
         DatasetError: ``out`` holds a dataset and ``resume`` is False, or it holds a run with other
             generator parameters.
-        SceneError: bad counts or settings.
+        SceneError: bad counts or settings; ``cuda_mps="on"`` without a CUDA device and worker
+            processes, or where no MPS daemon starts.
     """
     from .dataset import EpisodeWriter
     from .dataset import format as fmt
@@ -246,6 +255,12 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
     if int(episodes) < 1 or int(seed) < 0 or int(workers) < 1 or int(batch_size) < 1:
         raise SceneError(f"generate: episodes {episodes} >= 1, seed {seed} >= 0, workers {workers} >= 1 and "
                          f"batch_size {batch_size} >= 1 are required")
+    if cuda_mps not in _cuda_mps.SETTINGS:
+        raise SceneError(f"generate: cuda_mps {cuda_mps!r} must be one of {_cuda_mps.SETTINGS}")
+    cuda_workers = str(device).startswith("cuda") and int(workers) > 1 and ray is None
+    if cuda_mps == "on" and not cuda_workers:
+        raise SceneError(f"cuda_mps='on' (--cuda-mps on) shares one GPU among worker processes: it needs a CUDA device and "
+                         f"workers > 1 without Ray (got device {device!r}, workers {workers}, ray {ray!r})")
     out = os.fspath(out)
     if not resume and os.path.exists(os.path.join(out, fmt.MANIFEST_FILE)):
         raise DatasetError(f"{out} already holds a dataset; pass --resume to finish it or choose a new folder")
@@ -253,6 +268,7 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
     writer = EpisodeWriter(out, generator_params=generator_params(seed, config, hand_side=hand_side),
                            contact_sheet=contact_sheet, compress=compress)
     written = frames = 0
+    used_mps = False
     try:
         todo = [i for i in range(int(episodes)) if not writer.has_episode(i)]
         skipped = int(episodes) - len(todo)
@@ -293,7 +309,10 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
                     warnings.warn(note, stacklevel=2)
                 ctx = mp.get_context("spawn")
                 options = {"compress": compress, "contact_sheet": contact_sheet}
-                with _worker_env(), ctx.Pool(processes=min(int(workers), len(jobs)), initializer=_worker_init) as pool:
+                mps = _cuda_mps.for_workers(cuda_mps if cuda_workers else "off", os.path.join(out, fmt.MPS_RECORD_FILE))
+                with mps as mps_pipe_dir, _worker_env(), ctx.Pool(processes=min(int(workers), len(jobs)),
+                                                                  initializer=_worker_init, initargs=(device,)) as pool:
+                    used_mps = mps_pipe_dir is not None
                     for entries in pool.imap_unordered(_pool_task, [(job, out, options) for job in jobs]):
                         writer.add_episodes(entries)
                         published([e["id"] for e in entries])
@@ -303,7 +322,7 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
         writer.close()
     seconds = time.perf_counter() - t0
     return GenerateResult(root=out, episodes=int(episodes), written=written, skipped=skipped, frames=frames,
-                          seconds=seconds, frames_per_s=frames / seconds if seconds > 0 else 0.0)
+                          seconds=seconds, frames_per_s=frames / seconds if seconds > 0 else 0.0, cuda_mps=used_mps)
 
 
 def _run_ray(jobs, address, publish):

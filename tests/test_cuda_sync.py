@@ -46,7 +46,7 @@ def test_blocking_sync_sets_every_primary_context(monkeypatch):
 
 def test_requested_reads_the_environment(monkeypatch):
     monkeypatch.delenv(_cuda_sync.ENV, raising=False)
-    assert _cuda_sync.requested() is False
+    assert _cuda_sync.requested() is True, "blocking waits are the default"
     monkeypatch.setenv(_cuda_sync.ENV, "Blocking")
     assert _cuda_sync.requested() is True
     monkeypatch.setenv(_cuda_sync.ENV, "spin")

@@ -34,6 +34,10 @@ def add_arguments(parser):
                              "an H100, 64 cost 0.43); give every worker a batch: episodes >= workers x batch")
     parser.add_argument("--resume", action="store_true", help="finish an interrupted run in --out")
     parser.add_argument("--device", default="cpu", help="Warp device of the workers: cpu or cuda (default cpu)")
+    parser.add_argument("--cuda-mps", choices=("auto", "on", "off"), default="auto",
+                        help="with --device cuda and --workers > 1: run the workers under a private CUDA MPS daemon, so "
+                             "their kernels share the GPU instead of time-slicing it; auto (default): where "
+                             "nvidia-cuda-mps-control starts one that serves a context, on: required, off: never")
     parser.add_argument("--hand", default="right", choices=("right", "left"), help="hand side (default right)")
     parser.add_argument("--usd", action="store_true", help="also write usd/ep_XXXXXX.usda per episode")
     parser.add_argument("--no-contact-sheet", action="store_true", help="skip the per-episode preview PNG")
@@ -64,7 +68,7 @@ def run(args) -> int:
     result = generate(args.out, episodes=args.episodes, seed=args.seed, config=config, workers=args.workers, ray=args.ray,
                       resume=args.resume, device=args.device, batch_size=default_batch(args.batch, args.device), hand_side=args.hand,
                       progress=not quiet, contact_sheet=not args.no_contact_sheet, compress=not args.no_compress,
-                      usd=args.usd)
+                      usd=args.usd, cuda_mps=args.cuda_mps)
     if not quiet:
         print(f"{result.root}: wrote {result.written} episodes ({result.frames} frames, {result.frames_per_s:.1f} frames/s), "
               f"{result.skipped} already complete")

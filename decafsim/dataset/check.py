@@ -13,7 +13,7 @@ from .writer import sha256_file
 
 __all__ = ["check_dataset"]
 
-_IGNORED_ROOT = {fmt.MANIFEST_FILE, fmt.EPISODES_DIR, ".writer.lock"}
+_IGNORED_ROOT = {fmt.MANIFEST_FILE, fmt.EPISODES_DIR, fmt.LOCK_FILE, fmt.MPS_RECORD_FILE}
 
 
 def _npz(path, rel, problems):

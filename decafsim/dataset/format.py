@@ -28,6 +28,8 @@ __all__ = [
     "LABELS_FILE",
     "IMAGES_FILE",
     "META_FILE",
+    "LOCK_FILE",
+    "MPS_RECORD_FILE",
     "SHEET_FILE",
     "FRAME_LABELS",
     "STATIC_LABELS",
@@ -50,6 +52,8 @@ IMAGES_FILE = "images.npz"
 META_FILE = "episode.json"
 SHEET_FILE = "contact_sheet.png"
 PARTIAL_SUFFIX = ".partial"
+LOCK_FILE = ".writer.lock"  # advisory lock of the one writer
+MPS_RECORD_FILE = ".cuda-mps"  # pipe folder of a running generate's private CUDA MPS daemon (decafsim._cuda_mps)
 
 # name -> (dtype, shape); every per-frame array starts with T
 FRAME_LABELS = {

@@ -244,7 +244,7 @@ class EpisodeWriter:
             import fcntl
         except ImportError:  # not POSIX: no lock
             return None
-        f = builtins.open(os.path.join(self.root, ".writer.lock"), "w")
+        f = builtins.open(os.path.join(self.root, fmt.LOCK_FILE), "w")
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:

@@ -1,0 +1,191 @@
+"""A private CUDA MPS daemon for the worker processes of one ``decafsim generate`` run.
+
+Without MPS the CUDA contexts of K processes on one GPU are *time-sliced*: a kernel of one worker
+never runs beside a kernel of another, and the small, latency-bound launches of the labelling leave
+most SMs idle. Under the Multi-Process Service the workers' kernels share one context on the GPU
+and run side by side (benchmarks/README.md, ninth session: 16 workers on an H200 made 1,105
+labelled frames/s time-sliced, 1,240 under MPS).
+
+:func:`private_mps` starts ``nvidia-cuda-mps-control -d`` with its own pipe and log folder (a new
+temporary folder, so no other process on the machine is moved onto it), points the processes
+spawned inside the ``with`` block at it (``CUDA_MPS_PIPE_DIRECTORY``, ``CUDA_MPS_LOG_DIRECTORY``)
+and sends it ``quit`` at the end, also after Ctrl-C or an error. A run killed with SIGKILL cannot
+stop its daemon; the folder it ran in is recorded in a file (``generate``: ``DIR/.cuda-mps``) and
+the next run with MPS on the same dataset (``--resume``) stops that daemon first. The GPU's compute
+mode is not changed. Before the workers start, a short child process creates a CUDA context through
+the daemon (:func:`probe`): where MPS cannot serve clients (a container without the permissions, a
+GPU in a mode MPS refuses) the daemon is stopped again and :func:`for_workers` in ``auto`` mode
+goes on without it, with a warning. A user who runs MPS already (``CUDA_MPS_PIPE_DIRECTORY`` set, or
+the system daemon's ``/tmp/nvidia-mps``) keeps theirs.
+"""
+
+import contextlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import warnings
+
+__all__ = ["CONTROL", "SETTINGS", "available", "for_workers", "private_mps", "probe", "stop_daemon", "user_mps"]
+
+CONTROL = "nvidia-cuda-mps-control"
+"""The MPS control program (the NVIDIA driver installs it beside nvidia-smi)."""
+
+_ENV = ("CUDA_MPS_PIPE_DIRECTORY", "CUDA_MPS_LOG_DIRECTORY")
+_PREFIX = "decafsim-mps-"
+_TIMEOUT_S = 30.0
+_SYSTEM_PIPE_DIR = "/tmp/nvidia-mps"  # the system daemon's default pipe folder
+
+SETTINGS = ("auto", "on", "off")
+"""``generate(cuda_mps=...)`` / ``--cuda-mps``: ``auto`` (the default) runs CUDA worker processes under a
+private daemon where one starts and serves a context, ``on`` requires it, ``off`` never starts one."""
+
+# A CUDA context on device 0 through whatever MPS daemon the environment names: exit 0 when it was made.
+_PROBE = """import ctypes, sys
+try:
+    cuda = ctypes.CDLL("libcuda.so.1")
+except OSError as exc:
+    sys.exit(f"no CUDA driver: {exc}")
+d, ctx = ctypes.c_int(0), ctypes.c_void_p()
+for step, rc in (("cuInit", lambda: cuda.cuInit(0)), ("cuDeviceGet", lambda: cuda.cuDeviceGet(ctypes.byref(d), 0)),
+                 ("cuDevicePrimaryCtxRetain", lambda: cuda.cuDevicePrimaryCtxRetain(ctypes.byref(ctx), d))):
+    if rc() != 0:
+        sys.exit(f"{step} failed with CUDA error {rc()}")
+"""
+
+
+def available() -> bool:
+    """Whether the MPS control program is on ``PATH``."""
+    return shutil.which(CONTROL) is not None
+
+
+def user_mps() -> bool:
+    """Whether this environment already points CUDA at an MPS daemon: ``CUDA_MPS_PIPE_DIRECTORY`` is
+    set, or the system daemon's pipe folder exists."""
+    return bool(os.environ.get(_ENV[0])) or os.path.exists(os.path.join(_SYSTEM_PIPE_DIR, "control"))
+
+
+def _env(pipe_dir):
+    return {**os.environ, _ENV[0]: pipe_dir, _ENV[1]: os.path.join(pipe_dir, "log")}
+
+
+def probe(pipe_dir) -> str | None:
+    """Create a CUDA context in a child process through the daemon of ``pipe_dir`` -> None if it
+    worked, else what failed (the child's message)."""
+    try:
+        done = subprocess.run([sys.executable, "-c", _PROBE], env=_env(pipe_dir), capture_output=True, text=True,
+                              timeout=_TIMEOUT_S)
+    except (OSError, subprocess.SubprocessError) as exc:
+        return f"the probe did not run: {exc}"
+    return None if done.returncode == 0 else (done.stderr.strip().splitlines() or [f"exit {done.returncode}"])[-1]
+
+
+def _control(pipe_dir, *args, stdin=None):
+    return subprocess.run([shutil.which(CONTROL) or CONTROL, *args], input=stdin, env=_env(pipe_dir), capture_output=True,
+                          text=True, timeout=_TIMEOUT_S)
+
+
+def stop_daemon(pipe_dir) -> bool:
+    """Send ``quit`` to the MPS daemon listening in ``pipe_dir`` and delete the folder -> True if a
+    daemon answered. A folder without a daemon (it already stopped) is deleted as well; a folder
+    :func:`private_mps` did not make (another name) is left alone."""
+    answered = False
+    if not os.path.basename(os.path.normpath(pipe_dir)).startswith(_PREFIX):
+        return False
+    if os.path.isdir(pipe_dir) and available():
+        try:
+            answered = _control(pipe_dir, stdin="quit\n").returncode == 0
+        except (OSError, subprocess.SubprocessError):
+            answered = False
+    shutil.rmtree(pipe_dir, ignore_errors=True)
+    return answered
+
+
+@contextlib.contextmanager
+def private_mps(record, *, check: bool = True):
+    """Run the ``with`` block with a private MPS daemon for the processes it spawns.
+
+    Args:
+        record: path of a file that names the daemon's pipe folder while it runs; a record left by
+            a killed run is acted on first (its daemon stopped).
+        check: make a CUDA context through the daemon before the block runs (:func:`probe`).
+
+    Yields:
+        The pipe folder (short, under the system's temporary folder: its sockets' paths must stay
+        below the 108-byte limit of Unix socket names).
+
+    Raises:
+        SceneError: the control program is not on ``PATH``, the daemon did not start, or (``check``)
+            it did not serve a CUDA context; the daemon is stopped then.
+    """
+    from .errors import SceneError
+
+    if not available():
+        raise SceneError(f"CUDA MPS requested but {CONTROL} is not on PATH (it comes with the NVIDIA driver); "
+                         "run without --cuda-mps")
+    record = os.fspath(record)
+    if os.path.isfile(record):
+        with open(record) as f:
+            stop_daemon(f.read().strip())
+        os.remove(record)
+    pipe_dir = tempfile.mkdtemp(prefix=_PREFIX)
+    os.makedirs(os.path.join(pipe_dir, "log"))
+    try:
+        started = _control(pipe_dir, "-d")
+    except (OSError, subprocess.SubprocessError) as exc:
+        shutil.rmtree(pipe_dir, ignore_errors=True)
+        raise SceneError(f"could not start the CUDA MPS daemon ({CONTROL} -d): {exc}") from exc
+    if started.returncode != 0:
+        shutil.rmtree(pipe_dir, ignore_errors=True)
+        raise SceneError(f"{CONTROL} -d failed (exit {started.returncode}): {(started.stderr or started.stdout).strip()}")
+    failed = probe(pipe_dir) if check else None
+    if failed:
+        stop_daemon(pipe_dir)
+        raise SceneError(f"the CUDA MPS daemon started but served no CUDA context ({failed})")
+    with open(record, "w") as f:
+        f.write(pipe_dir + "\n")
+    saved = {k: os.environ.get(k) for k in _ENV}
+    os.environ[_ENV[0]], os.environ[_ENV[1]] = pipe_dir, os.path.join(pipe_dir, "log")
+    try:
+        yield pipe_dir
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        stop_daemon(pipe_dir)
+        with contextlib.suppress(OSError):
+            os.remove(record)
+
+
+def for_workers(setting: str, record):
+    """The context to spawn CUDA worker processes in, for ``setting`` (:data:`SETTINGS`).
+
+    ``off``, or ``auto`` where the user runs MPS already (:func:`user_mps`) or the control program is
+    missing: nothing. ``on``: :func:`private_mps` (its errors raise). ``auto``: :func:`private_mps`,
+    or, when it fails, nothing and a warning that says why.
+    """
+    from .errors import SceneError
+
+    if setting not in SETTINGS:
+        raise SceneError(f"cuda_mps {setting!r} must be one of {SETTINGS}")
+    if setting == "off" or (setting == "auto" and (user_mps() or not available())):
+        return contextlib.nullcontext()
+    if setting == "on":
+        return private_mps(record)
+    return _private_or_nothing(record)
+
+
+@contextlib.contextmanager
+def _private_or_nothing(record):
+    from .errors import SceneError
+
+    with contextlib.ExitStack() as stack:
+        try:
+            pipe_dir = stack.enter_context(private_mps(record))
+        except SceneError as exc:
+            warnings.warn(f"generate: the CUDA workers run without MPS (time-sliced, slower): {exc}", stacklevel=4)
+            pipe_dir = None
+        yield pipe_dir
