@@ -150,3 +150,19 @@ def test_workers_block_while_waiting_on_cuda_only(monkeypatch):
     monkeypatch.setenv(_cuda_sync.ENV, "spin")
     gen._worker_init("cuda")
     assert calls == [1]
+
+
+def test_dataset_check_ignores_the_daemon_record_but_not_other_files(tmp_path, small_dataset):
+    """A SIGKILLed run leaves DIR/.cuda-mps: the dataset is still valid; any other stray file is reported."""
+    import shutil
+
+    from decafsim.dataset import format as fmt
+    from decafsim.dataset.check import check_dataset
+
+    ds = tmp_path / "ds"
+    shutil.copytree(small_dataset(), ds)
+    (ds / fmt.MPS_RECORD_FILE).write_text("/tmp/decafsim-mps-x\n")
+    assert check_dataset(ds) == [], check_dataset(ds)
+    (ds / "stray.txt").write_text("x")
+    problems = check_dataset(ds)
+    assert [p.file for p in problems] == ["stray.txt"], problems
