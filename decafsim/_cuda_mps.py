@@ -123,7 +123,7 @@ def private_mps(record, *, check: bool = True):
 
     if not available():
         raise SceneError(f"CUDA MPS requested but {CONTROL} is not on PATH (it comes with the NVIDIA driver); "
-                         "run without --cuda-mps")
+                         "pass --cuda-mps off (cuda_mps='off')")
     record = os.fspath(record)
     if os.path.isfile(record):
         with open(record) as f:
@@ -163,15 +163,15 @@ def private_mps(record, *, check: bool = True):
 def for_workers(setting: str, record):
     """The context to spawn CUDA worker processes in, for ``setting`` (:data:`SETTINGS`).
 
-    ``off``, or ``auto`` where the user runs MPS already (:func:`user_mps`) or the control program is
-    missing: nothing. ``on``: :func:`private_mps` (its errors raise). ``auto``: :func:`private_mps`,
-    or, when it fails, nothing and a warning that says why.
+    ``off``, or ``auto`` where the user runs MPS already (:func:`user_mps`): nothing. ``on``:
+    :func:`private_mps` (its errors raise). ``auto``: :func:`private_mps`, or, when the control
+    program is missing or the daemon fails, nothing and a warning that says why.
     """
     from .errors import SceneError
 
     if setting not in SETTINGS:
         raise SceneError(f"cuda_mps {setting!r} must be one of {SETTINGS}")
-    if setting == "off" or (setting == "auto" and (user_mps() or not available())):
+    if setting == "off" or (setting == "auto" and user_mps()):
         return contextlib.nullcontext()
     if setting == "on":
         return private_mps(record)

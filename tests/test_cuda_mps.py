@@ -89,8 +89,11 @@ def test_missing_program_or_failed_start_is_a_clear_error(tmp_path, fake_control
     monkeypatch.setenv("PATH", str(tmp_path / "empty"))
     assert _cuda_mps.available() is False
     with pytest.raises(SceneError, match="nvidia-cuda-mps-control is not on PATH"):
-        with _cuda_mps.private_mps(tmp_path / ".cuda-mps"):
+        with _cuda_mps.for_workers("on", tmp_path / ".cuda-mps"):
             pass
+    with pytest.warns(UserWarning, match="without MPS.*not on PATH"):
+        with _cuda_mps.for_workers("auto", tmp_path / ".cuda-mps") as pipe_dir:
+            assert pipe_dir is None
 
 
 def test_a_daemon_that_serves_no_context_is_stopped(tmp_path, fake_control, monkeypatch):
