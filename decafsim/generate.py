@@ -78,6 +78,23 @@ def idle_workers_note(workers: int, jobs: int, batch_size: int) -> str | None:
             f"{max(1, jobs * batch_size // workers)} (--batch) or more episodes to use them all")
 
 
+GPU_WORKERS_PER_CORE = 1.5
+"""Worker processes per CPU core that :func:`single_gpu_worker_note` suggests on CUDA: under MPS a
+worker's host work fills another's wait for its kernels (H100, 16 cores: 16 workers 1,101-1,249
+labelled frames/s, 24 workers 1,336-1,415; benchmarks/README.md, ninth session)."""
+
+
+def single_gpu_worker_note(device, workers: int, jobs: int, cores: int | None = None) -> str | None:
+    """The hint :func:`generate` gives when one process would drive a GPU through several batches
+    (one worker kept an H100 ~10 % busy: ~150 labelled frames/s), else None."""
+    if not str(device).startswith("cuda") or int(workers) != 1 or jobs < 2:
+        return None
+    suggested = max(2, min(jobs, round(GPU_WORKERS_PER_CORE * (cores or os.cpu_count() or 1))))
+    return (f"generate: one worker drives the GPU through {jobs} batches and leaves it mostly idle (~150 labelled "
+            f"frames/s on an H100); --workers {suggested} (~{GPU_WORKERS_PER_CORE:g} x the CPU cores, one batch each at "
+            f"least) made ~1,300 there")
+
+
 def batches(ids, size: int) -> list:
     """Consecutive groups of at most ``size`` episode ids."""
     ids = list(ids)
@@ -297,6 +314,9 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
             elif ray is not None:
                 _run_ray(jobs, ray, publish)
             elif int(workers) == 1:  # computed here, written by a background thread while the next is computed
+                note = single_gpu_worker_note(device, 1, len(jobs))
+                if note:
+                    warnings.warn(note, stacklevel=2)
                 options = {"compress": compress, "contact_sheet": contact_sheet}
                 for job in jobs:
                     writer.add_episodes(write_episodes(out, *job, **options, on_written=lambda e: published([e["id"]])))

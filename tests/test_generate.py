@@ -327,6 +327,19 @@ def test_idle_workers_note():
     assert len(batches(range(512), 64)) == 8, "the suggested batch size gives each of the 8 workers a batch"
 
 
+def test_single_gpu_worker_note():
+    """One CUDA worker with several batches: a hint naming ~1.5 x the cores, never more workers than batches;
+    nothing on the CPU, with workers, or with one batch."""
+    from decafsim.generate import single_gpu_worker_note
+
+    note = single_gpu_worker_note("cuda", 1, 40, cores=16)
+    assert "--workers 24" in note and "40 batches" in note, note
+    assert "--workers 3 " in single_gpu_worker_note("cuda:0", 1, 3, cores=16)
+    assert "--workers 2 " in single_gpu_worker_note("cuda", 1, 2, cores=1)
+    for args in (("cpu", 1, 40), ("cuda", 2, 40), ("cuda", 1, 1)):
+        assert single_gpu_worker_note(*args, cores=16) is None, args
+
+
 def test_default_batch_is_one_on_cpu_and_in_the_block_kernel_range_on_cuda():
     """--batch defaults to 1 episode per solve on CPU and to CUDA_BATCH (128) scenes on CUDA, within the
     block kernel's range (>= CUDA_BLOCK_MIN_SCENES); an explicit value wins."""
