@@ -24,7 +24,7 @@ Examples::
     python benchmarks/bench_generate.py --json benchmarks/results/bench_generate_cpu.json
     python benchmarks/bench_generate.py --device cuda --batch 64 --episodes 128 --workers 1 --stages \\
         --json bench_generate_h100.json
-    python benchmarks/bench_generate.py --device cuda --batch 128 --episodes 2048 --workers 16 --solver 10x10 \
+    python benchmarks/bench_generate.py --device cuda --batch 128 --episodes 2048 --workers 16 --solver 10x10 \\
         --cuda-mps on --json bench_generate_h100_w16_mps.json
 """
 
