@@ -78,11 +78,11 @@ def run_generate(args, workers, substeps, iterations):
     return {"case": "generate", "device": args.device, "device_name": _device_name(args.device), "workers": workers,
             "batch": args.batch, "episodes": args.episodes, "resolution": args.resolution, "frames": r.frames,
             "substeps": substeps, "iterations": iterations, "compress": not args.no_compress, "deflater": _deflater(),
-            "refit_streams": _refit_streams(args.device), "cuda_sync": _cuda_sync(workers),
+            "refit_streams": _refit_streams(args.device), "cuda_sync": _cuda_wait(workers),
             "cuda_mps": r.cuda_mps, "seconds": round(r.seconds, 3), "frames_per_s": round(r.frames_per_s, 2)}
 
 
-def _cuda_sync(workers):
+def _cuda_wait(workers):
     """How the run's CUDA contexts waited: the workers' setting (DECAFSIM_CUDA_SYNC, blocking by default);
     one worker is this process, whose contexts keep the driver's default (spin)."""
     from decafsim import _cuda_sync

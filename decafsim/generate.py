@@ -314,7 +314,7 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
             elif ray is not None:
                 _run_ray(jobs, ray, publish)
             elif int(workers) == 1:  # computed here, written by a background thread while the next is computed
-                note = single_gpu_worker_note(device, 1, len(jobs))
+                note = single_gpu_worker_note(device, int(workers), len(jobs))
                 if note:
                     warnings.warn(note, stacklevel=2)
                 options = {"compress": compress, "contact_sheet": contact_sheet}

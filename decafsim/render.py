@@ -219,7 +219,8 @@ class Renderer:
     Attributes:
         meshes: slot 0's wp.Mesh per mesh; frame_meshes: per mesh its wp.Mesh per slot;
         frame_points: per mesh the slots' points, wp.array of vec3 [frames, vertex_count_m];
-        frame_mesh_ids: uint64 [meshes, frames], the slots' mesh ids (for queries of one mesh per slot).
+        frame_mesh_ids: uint64 [meshes, frames], the slots' mesh ids (the ray cast reads a column per
+        frame, the contact and normal launches a row per mesh).
     """
 
     def __init__(self, camera: Camera, *, vertices: Sequence, faces: Sequence, segment_ids: Sequence[int] | None = None,
@@ -265,7 +266,6 @@ class Renderer:
         self._points = [p[0] for p in self.frame_points]
         ids = np.array([[mesh.id for mesh in ms] for ms in self.frame_meshes], np.uint64)  # [meshes, frames]
         self.frame_mesh_ids = wp.array(ids, dtype=wp.uint64, device=self.device)
-        self._mesh_ids = wp.array(np.ascontiguousarray(ids.T), dtype=wp.uint64, device=self.device)  # [frames, meshes]
         self._segment_ids = wp.array(np.array(segment_ids, np.int32), dtype=wp.int32, device=self.device)
         self._offsets = wp.array(np.array(self.vertex_offsets, np.int32), dtype=wp.int32, device=self.device)
         self._albedo = wp.zeros(offsets[-1], dtype=wp.vec3, device=self.device)
@@ -373,7 +373,7 @@ class Renderer:
         normals.zero_()
         for m in range(self.mesh_count):
             wp.launch(raycast.accumulate_vertex_normals, dim=(n, self.face_counts[m]),
-                      inputs=[self._mesh_ids[:n], m, self.vertex_offsets[m]], outputs=[normals], device=self.device)
+                      inputs=[self.frame_mesh_ids[m, :n], self.vertex_offsets[m]], outputs=[normals], device=self.device)
         wp.launch(raycast.normalize_vectors, dim=normals.shape, outputs=[normals], device=self.device)
         self._normals_dirty = 0
 
@@ -462,7 +462,7 @@ class Renderer:
             raycast.render_rays,
             dim=(count, H, W),
             inputs=[
-                self._mesh_ids[first:first + count], self._segment_ids, self._offsets, self._albedo,
+                self.frame_mesh_ids[:, first:first + count], self._segment_ids, self._offsets, self._albedo,
                 self._normals[first:first + count], int(self.smooth_normals),
                 int(self.shadows), self.shadow_offset, *self._ray_setup[1:],
                 self.depth_far,

@@ -13,9 +13,10 @@ Conventions (shared with the host code):
 - Barycentrics as ``wp.mesh_eval_position``: p = u p0 + v p1 + (1 - u - v) p2.
 
 Batched frames: every kernel runs over a leading frame index ``f`` (launch dim ``(T, ...)``), with
-one BVH per frame and mesh (``mesh_ids[f, m]``), so that T frames of an episode are one launch of
-T times the threads: a single frame's rays and contact queries occupy only a small part of a GPU
-while each thread's BVH traversal is latency-bound. One frame is T = 1.
+one BVH per frame and mesh (``mesh_ids[m, f]``: the renderer's ``frame_mesh_ids``), so that T
+frames of an episode are one launch of T times the threads: a single frame's rays and contact
+queries occupy only a small part of a GPU while each thread's BVH traversal is latency-bound.
+One frame is T = 1.
 
 Kernels only; all buffers are allocated by :class:`decafsim.render.Renderer`.
 """
@@ -26,17 +27,17 @@ import warp as wp
 @wp.kernel
 def accumulate_vertex_normals(
     # Model:
-    mesh_ids: wp.array2d[wp.uint64],
-    mesh_index: int,
+    mesh_ids: wp.array[wp.uint64],
     vertex_offset: int,
     # State out:
     normal_out: wp.array2d[wp.vec3],
 ):
     """Add each face's area-weighted normal (cross product, winding order) to its three vertices.
 
-    Launch dim (T, face_count of mesh ``mesh_index``); normal_out [T, total vertex count]."""
+    Launch dim (T, face_count of the mesh); frame ``fr`` reads the mesh ``mesh_ids[fr]``;
+    normal_out [T, total vertex count]."""
     fr, f = wp.tid()
-    mesh = mesh_ids[fr, mesh_index]
+    mesh = mesh_ids[fr]
     i0 = wp.mesh_get_index(mesh, f * 3 + 0)
     i1 = wp.mesh_get_index(mesh, f * 3 + 1)
     i2 = wp.mesh_get_index(mesh, f * 3 + 2)
@@ -89,7 +90,7 @@ def render_rays(
     mask_out: wp.array3d[wp.uint8],
 ):
     """One ray per pixel of each frame (launch dim (T, H, W), frame ``f`` sees the meshes
-    ``mesh_ids[f]``); nearest hit over all meshes wins (z-buffer).
+    ``mesh_ids[:, f]``, mesh_ids [meshes, T]); nearest hit over all meshes wins (z-buffer).
 
     With ``shadows`` a second ray from the hit point (lifted ``shadow_offset`` [m] off the surface)
     towards the light drops the directional term where any mesh blocks it (hard shadows).
@@ -108,8 +109,8 @@ def render_rays(
     best_u = float(0.0)
     best_v = float(0.0)
     best_normal = wp.vec3(0.0, 0.0, 0.0)
-    for m in range(mesh_ids.shape[1]):
-        q = wp.mesh_query_ray(mesh_ids[f, m], camera_origin, direction, best_t)
+    for m in range(mesh_ids.shape[0]):
+        q = wp.mesh_query_ray(mesh_ids[m, f], camera_origin, direction, best_t)
         if q.result:
             if q.t > 0.0 and q.t < best_t:
                 best_t = q.t
@@ -126,7 +127,7 @@ def render_rays(
             rgb_out[f, j, i, c] = wp.uint8(int(wp.clamp(background_color[c], 0.0, 1.0) * 255.0 + 0.5))
         return
 
-    mesh = mesh_ids[f, best_mesh]
+    mesh = mesh_ids[best_mesh, f]
     offset = vertex_offsets[best_mesh]
     i0 = offset + wp.mesh_get_index(mesh, best_face * 3 + 0)
     i1 = offset + wp.mesh_get_index(mesh, best_face * 3 + 1)
@@ -146,8 +147,8 @@ def render_rays(
     if shadows != 0 and lambert > 0.0:
         # shadow ray from just above the surface (geometric normal side) towards the light
         p = camera_origin + best_t * direction + (side * shadow_offset) * best_normal
-        for m in range(mesh_ids.shape[1]):
-            if wp.mesh_query_ray_anyhit(mesh_ids[f, m], p, light_direction, depth_far, -1):
+        for m in range(mesh_ids.shape[0]):
+            if wp.mesh_query_ray_anyhit(mesh_ids[m, f], p, light_direction, depth_far, -1):
                 lambert = 0.0
     shade = ambient_color + lambert * light_color
     depth_out[f, j, i] = best_t
