@@ -211,10 +211,19 @@ def parse_method(spec):
     one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene ("blockNrM": at most
     M registers per thread; a trailing "s": the scene's positions and masses in shared memory, ``block_shared``;
     "s3": positions only, ``block_shared="xyz"``);
-    "jacobi_persistent" Jacobi in one launch per frame with grid barriers.
+    "jacobi_persistent" Jacobi in one launch per frame with grid barriers; "jacobi_gatherL" the same with
+    L threads gathering each vertex's corrections (one barrier per iteration; "jacobi_gatherLtN": N threads
+    per block).
     """
     if spec == "colours":
         return dict(method="gauss_seidel", block_dim=0)
+    if spec.startswith("jacobi_gather"):
+        lanes, _, threads = spec[13:].partition("t")
+        try:
+            return dict(method="jacobi", persistent=int(threads) if threads else True, persistent_lanes=int(lanes))
+        except ValueError:
+            raise SystemExit(f"--method {spec!r}: jacobi_gatherL[tN] needs a lane count, e.g. jacobi_gather8 or "
+                             f"jacobi_gather16t512") from None
     if spec.startswith("jacobi_persistent"):  # "jacobi_persistent" or "jacobi_persistentN" (N threads per block)
         try:
             return dict(method="jacobi", persistent=int(spec[17:]) if spec[17:] else True)
@@ -496,6 +505,8 @@ def _commit():
 def _gs_kind(case):
     """Case-name suffix of the Gauss-Seidel path: "" (CPU sequential), "_blockN" or "_colours"."""
     s = case.solver
+    if s.persistent_lanes:
+        return f"_gather{s.persistent_lanes}" + ("" if s._grid[1] == 256 or not case.device.is_cuda else f"t{s._grid[1]}")
     if s.persistent:
         return "_persistent" if s._grid[1] == 256 or not case.device.is_cuda else f"_persistent{s._grid[1]}"
     if s.method != "gauss_seidel" or not case.device.is_cuda:
@@ -529,6 +540,8 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         "warp_version": wp.__version__, "method": case.solver.method, "block_dim": case.solver.block_dim,
         "block_registers": case.solver.block_registers,
         "block_shared": case.solver.block_shared, "persistent": case.solver.persistent,
+        "persistent_lanes": case.solver.persistent_lanes, "grid": list(case.solver._grid),
+        "gather_registers": case.solver._gather_regs,
         "decafsim_commit": _commit(),
         "scenes": B, "vertices": V1, "edges": E1, "bends": B1, "colours": m.colour_count,
         "capsules": m.scene_capsule_count, "substeps": S, "iterations": I, "fps": 1.0 / case.dt,

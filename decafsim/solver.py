@@ -28,6 +28,7 @@ from .scene import COLOUR_LANES
 from .kernels import xpbd_block as kb
 from .kernels import xpbd_integrate as ki
 from .kernels import xpbd_misc as km
+from .kernels import xpbd_gather as kg
 from .kernels import xpbd_persistent as kp
 from .kernels import xpbd_sequential as ks
 from .kernels import xpbd_solve as kv
@@ -66,6 +67,42 @@ def persistent_grid(persistent, *, sm_count: int, work: int):
     if isinstance(persistent, bool) and not persistent or not 32 <= threads <= 1024:
         raise SolverError(f"persistent: threads per block must be True or in [32, 1024], got {persistent!r}")
     return min(int(sm_count), -(-int(work) // threads)), threads
+
+
+def vertex_incidences(elem_idx: np.ndarray, vertex_count: int):
+    """The elements at each vertex, for the vertex-gathered Jacobi kernel (kernels/xpbd_gather.py).
+
+    ``elem_idx`` [M, 4] int (-1: no hinge). Returns (start [N + 1], code [incidences]) with vertex
+    i's incidences at code[start[i]:start[i + 1]], each element index * 4 + the vertex's slot in the
+    element (0..3), in element order (the order in which the Jacobi atomics add them on CPU).
+    """
+    e = np.asarray(elem_idx, np.int64).reshape(-1, 4)
+    c, r = np.nonzero(e >= 0)  # row-major: element order, then slot
+    v = e[c, r]
+    order = np.argsort(v, kind="stable")
+    start = np.zeros(int(vertex_count) + 1, np.int64)
+    np.add.at(start, v + 1, 1)
+    return np.cumsum(start).astype(np.int32), (c * 4 + r)[order].astype(np.int32)
+
+
+def gather_grid(lanes, *, sm_count: int, vertices: int, threads: int = 256):
+    """(blocks, threads per block, register cap or None) of the vertex-gathered kernel on CUDA.
+
+    ``lanes`` threads per vertex (a power of two <= 32). Every vertex gets its own group when the
+    blocks that needs fit the SMs at most 8 per SM; more than one block per SM needs a register cap
+    (65,536 registers per SM) so that all are resident for the grid barrier. Past 8 per SM
+    (or a cap below 64) the grid stays at that size and groups stride over the vertices.
+    """
+    if lanes not in (1, 2, 4, 8, 16, 32):
+        raise SolverError(f"persistent_lanes must be a power of two in [1, 32], got {lanes!r}")
+    if not 32 <= int(threads) <= 1024 or int(threads) % lanes:
+        raise SolverError(f"persistent: threads per block must be in [32, 1024] and a multiple of the lanes, got {threads!r}")
+    need = -(-int(vertices) * lanes // threads)
+    per_sm = max(1, -(-need // int(sm_count)))
+    while per_sm > 1 and (per_sm > 8 or per_sm * threads > 2048 or 65536 // (per_sm * threads) < 64):
+        per_sm -= 1
+    cap = None if per_sm == 1 else min(255, 65536 // (per_sm * threads) // 8 * 8)
+    return min(need, per_sm * int(sm_count)), int(threads), cap
 
 
 class SolverXPBD:
@@ -125,7 +162,7 @@ class SolverXPBD:
     def __init__(self, model, *, substeps=10, iterations=10, method="gauss_seidel", damping=0.0,
                  record_residual=False, jacobi_averaging=True, check_finite=True, tape_frames=1,
                  cpu_sequential=True, block_dim=None, persistent=False, block_registers=None,
-                 block_shared=None):
+                 block_shared=None, persistent_lanes=0):
         if method not in _METHODS:
             raise SolverError(f"method must be one of {_METHODS}, got {method!r}")
         if int(substeps) < 1 or int(iterations) < 1:
@@ -165,6 +202,28 @@ class SolverXPBD:
                                          work=max(model.element_count, model.vertex_count, 1))
         elif self.persistent:
             persistent_grid(persistent, sm_count=1, work=1)  # validates the thread count on CPU too
+        if persistent_lanes and not self.persistent:
+            raise SolverError(f"persistent_lanes needs persistent=True, got persistent={persistent!r}")
+        self.persistent_lanes = int(persistent_lanes or 0)
+        self._gather_regs = None
+        if self.persistent_lanes:
+            lanes = self.persistent_lanes
+            bd = 256 if persistent is True else int(persistent)
+            if model.device.is_cuda:
+                blocks, bd, self._gather_regs = gather_grid(lanes, sm_count=model.device.sm_count,
+                                                            vertices=max(model.vertex_count, 1), threads=bd)
+                self._grid = (blocks, bd)
+            else:
+                gather_grid(lanes, sm_count=1, vertices=1, threads=max(bd, lanes))  # validates on CPU too
+                lanes = 1  # one thread walks every lane
+            start, code = vertex_incidences(model.elem_idx_host, model.vertex_count)
+            self._gather_lanes = lanes
+            self._gather_slots = max(1, -(-int(np.diff(start).max(initial=1)) // lanes))
+            self._inc_start = wp.array(start, dtype=wp.int32, device=model.device)
+            self._inc_code = wp.array(code if len(code) else np.zeros(1, np.int32), dtype=wp.int32, device=model.device)
+            self._q_alt = wp.zeros(model.vertex_count, dtype=wp.vec3, device=model.device)
+            self._lam_pair = wp.zeros(max(len(code), 1), dtype=wp.vec2, device=model.device)
+            self._capsule_now2 = wp.zeros(2 * 3 * max(model.capsule_count, 1), dtype=wp.vec4, device=model.device)
         dev, N, M = model.device, model.vertex_count, max(model.element_count, 1)
         H = max(model.hand_count, 1)
         z = lambda n, dt=float, rg=False: wp.zeros(n, dtype=dt, device=dev, requires_grad=rg)  # noqa: E731
@@ -356,6 +415,21 @@ class SolverXPBD:
         self._frame_setup(control, self._compliance, self._lo, self._hi)
         if diagnose:
             diagnose("setup", -1, -1, None)
+        if self.persistent_lanes and not diagnose:
+            blocks, bd = self._grid
+            self._sync.zero_()
+            wp.launch(kg.gather_kernel(self._gather_regs), dim=blocks * bd, block_dim=bd, device=dev,
+                      inputs=[blocks * bd, blocks, self._gather_lanes, self._gather_slots, S, I, h,
+                              max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned,
+                              m.hand_mu_static, m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
+                              m.element_count, N, m.elem_idx, m.elem_rest, self._compliance, self._inc_start, self._inc_code,
+                              m.inv_count if self.jacobi_averaging else self._ones]
+                      + self._vertex_model(inv_h2, 1.0)[:-1] + [int(self.record_residual), m.hand_count,
+                                                                 m.capsule_count, control.pin_target0, control.pin_target1]
+                      + self._vertex_control(control, self._lo, self._hi),
+                      outputs=[q, qd, state_out.contact, self._q_alt, self._x_prev, self._lam_pair, self._acc, self._src,
+                               self._lam_track, self._residual, self._capsule_now2, self._sync])
+            return
         if self.persistent and not diagnose:
             blocks, bd = self._grid
             self._sync.zero_()

@@ -316,6 +316,50 @@ def test_persistent_jacobi_equals_launch_per_pass_jacobi_on_cpu():
         persistent_grid(False, sm_count=132, work=10)
 
 
+@pytest.mark.parametrize("substeps,iterations", [(4, 4), (3, 3)])
+def test_vertex_gathered_jacobi_equals_launch_per_pass_jacobi_on_cpu(substeps, iterations):
+    """The one-barrier-per-iteration Jacobi kernel (each vertex gathers its elements' corrections;
+    kernels/xpbd_gather.py), run on CPU with one thread and one lane, equals the launch-per-pass
+    Jacobi path bitwise, also when an odd number of iterations leaves the frame in the second
+    position buffer."""
+    m, _ = press_model(scenes=2)
+    runs = []
+    for kw in (dict(), dict(persistent=True, persistent_lanes=8)):
+        solver = SolverXPBD(m, substeps=substeps, iterations=iterations, method="jacobi", record_residual=True, **kw)
+        state, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
+        runs.append((state.q.numpy(), state.qd.numpy(), state.contact.numpy(), solver.residual))
+    (qa, va, ca, ra), (qb, vb, cb, rb) = runs
+    assert ca.sum() > 0, "the press should touch the sheet"
+    assert np.array_equal(qa, qb), f"q differs by {np.abs(qa - qb).max():.3e} m"
+    assert np.array_equal(va, vb), f"qd differs by {np.abs(va - vb).max():.3e} m/s"
+    assert np.array_equal(ca, cb), f"contacts differ at {np.flatnonzero(ca != cb)[:5]}"
+    assert np.array_equal(ra, rb), f"residuals differ by {np.abs(ra - rb).max():.3e}"
+
+
+def test_vertex_incidences_and_gather_grid():
+    """Each vertex lists the elements at it in element order (a numpy oracle); the CUDA grid gives
+    every vertex its group while the blocks fit with a register cap of >= 64, and bad settings raise."""
+    from decafsim.solver import gather_grid, vertex_incidences
+
+    m, _ = press_model(scenes=2)
+    e = m.elem_idx_host
+    start, code = vertex_incidences(e, m.vertex_count)
+    for i in (0, 5, 40, m.vertex_count - 1):
+        want = [c * 4 + r for c in range(len(e)) for r in range(4) if e[c, r] == i]
+        got = code[start[i]:start[i + 1]].tolist()
+        assert got == want, f"vertex {i}: {got} != {want}"
+    assert len(code) == int((e >= 0).sum()), f"{len(code)} incidences for {(e >= 0).sum()} element slots"
+    assert np.allclose(1.0 / np.maximum(np.diff(start), 1), m.inv_count.numpy()), "the Jacobi average counts the same incidences"
+    got = [gather_grid(8, sm_count=132, vertices=4980), gather_grid(16, sm_count=132, vertices=4980),
+           gather_grid(32, sm_count=132, vertices=4980), gather_grid(8, sm_count=132, vertices=81)]
+    assert got == [(156, 256, 128), (312, 256, 80), (528, 256, 64), (3, 256, None)], got
+    for lanes, threads in ((3, 256), (0, 256), (8, 20), (64, 256)):
+        with pytest.raises(SolverError, match="lanes|threads per block"):
+            gather_grid(lanes, sm_count=132, vertices=100, threads=threads)
+    with pytest.raises(SolverError, match="persistent_lanes needs persistent"):
+        SolverXPBD(m, method="jacobi", persistent_lanes=8)
+
+
 def test_simd_sequential_path_equals_coloured_launches_on_degenerate_elements():
     """The CPU fast path (8 elements per SIMD call) is bitwise equal to the per-colour launches
     on a mesh with a zero-length edge's neighbours, zero-area triangles, pinned vertices and

@@ -36,7 +36,7 @@ def finger(depth, x=0.02, z=0.02):
 
 
 def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_dim=None, persistent=False, registers=None,
-          shared=False, scenes=1):
+          shared=False, scenes=1, lanes=0):
     """``scenes`` > 1: replicas with stiffness scales 1, 0.2, 5, ... and the finger 3 mm further along x per scene."""
     V, F = grid(9, 9, 0.005)
     ij = np.arange(len(V))
@@ -51,7 +51,7 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
     # on CPU (the reference) block_dim None: the sequential kernel, same order as the block kernel
     s = SolverXPBD(m, substeps=5, iterations=5, method=method, block_dim=block_dim if device != "cpu" else None,
                    persistent=persistent and device != "cpu", block_registers=registers if device != "cpu" else None,
-                   block_shared=shared if device != "cpu" else False)
+                   block_shared=shared if device != "cpu" else False, persistent_lanes=lanes if device != "cpu" else 0)
     sa, sb, c = m.state(), m.state(), m.control()
     for f in range(frames):
         for k in range(scenes):
@@ -66,12 +66,16 @@ def checks():
     for method, bd, pers, regs, sh in (("gauss_seidel", 256, False, None, True), ("gauss_seidel", 256, False, 80, "xyz"),
                                        ("gauss_seidel", 256, False, None, False), ("gauss_seidel", 512, False, None, False),
                                        ("gauss_seidel", 128, False, 64, False), ("gauss_seidel", 0, False, None, False),
-                                       ("jacobi", None, False, None, False), ("jacobi", None, True, None, False)):
-        tag = f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{('s3' if sh == 'xyz' else 's') if sh else ''}"
+                                       ("jacobi", None, False, None, False), ("jacobi", None, True, None, False),
+                                       *(("jacobi", None, True, None, lanes) for lanes in (2, 8, 16, 32))):
+        lanes = sh if method == "jacobi" and sh else 0  # the vertex-gathered persistent kernel, that many lanes
+        sh = sh if not lanes else False
+        tag = (f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{('s3' if sh == 'xyz' else 's') if sh else ''}"
+               f"{f'_gather{lanes}' if lanes else ''}")
         try:
             qc, _ = press("cpu", method)
-            qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh)
-            qg2, _ = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh)
+            qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes)
+            qg2, _ = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes)
         except Exception as e:  # noqa: BLE001  (report it, check the other paths)
             R[f"{tag}_error"] = repr(e)[:300]
             continue

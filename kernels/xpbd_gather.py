@@ -1,0 +1,446 @@
+"""Persistent Jacobi frame, vertex-gathered: one grid barrier per iteration (Sec. 4.3, Eq. 17-20).
+
+:mod:`~decafsim.kernels.xpbd_persistent` scatters: a thread per element adds its corrections
+to its vertices (atomics), a barrier, a thread per vertex applies them, a barrier: two dependent
+phases per iteration. Here a *group* of ``lanes`` threads owns one vertex and gathers: each lane
+evaluates some of the elements that touch the vertex (the vertex's incidences, listed in
+``inc_code``), keeps only the vertex's own correction, and the group sums them with warp
+shuffles (:func:`group_sum3`); every lane then applies the average, tracking (Eq. 20) and
+contact (Eq. 19) to the same numbers and lane 0 stores the vertex in the *other* position
+buffer. An iteration reads one buffer and writes the other, so it needs one barrier, not two.
+
+Each element is evaluated once per incidence (up to 4 times) and each copy of its XPBD
+multiplier lives with its incidence (``lam_pair``): the copies see the same positions and do the
+same arithmetic, so they stay equal. The hand contact is split across the group too: each lane
+takes every ``lanes``-th capsule, runs the one-pass soft minimum of
+:func:`~decafsim.kernels.xpbd_contact.hand_sdf_now` on them, and the group merges the partial
+(minimum, weight, gradient) sums.
+
+Phases of substep ``sub`` (``i`` over vertices, grid-strided by groups)::
+
+    predict (i), clear the incidence multipliers, this substep's capsules  | barrier
+    per iteration: gather, average, tracking, contact: buffer A -> B (i)    | barrier (not after the last)
+    friction and velocity (i), in place in the buffer the last iteration wrote
+
+This substep's capsules go to slot ``sub % 2`` of ``capsule_now``, so a fast block writing the
+next substep's capsules never changes those a slow block still reads. On CPU the kernel runs with
+one thread and one lane (the barrier and shuffles are no-ops) and sums each vertex's corrections
+in element order, as the atomics of the launch-per-pass Jacobi path do: the two are equal
+bitwise (tested). Forward only.
+"""
+
+import warp as wp
+
+from decafsim.kernels.capsule_sdf import tapered_capsule_sdf
+from decafsim.kernels.xpbd_contact import (
+    CULL_SLACK, NOW_STRIDE, SKIP, SOURCE_NONE, capsule_at, contact_mesh, inside_box, push_out,
+)
+from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
+from decafsim.kernels.xpbd_persistent import grid_barrier
+from decafsim.kernels.xpbd_solve import element_correction
+from decafsim.kernels.xpbd_track import track_correction
+
+wp.set_module_options({"enable_backward": False})
+
+_GROUP_MASK = """
+    const unsigned lane_id = threadIdx.x & 31u;
+    const unsigned mask = lanes >= 32 ? 0xffffffffu : (((1u << lanes) - 1u) << (lane_id & ~(unsigned)(lanes - 1)));
+"""
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+""" + _GROUP_MASK + """
+    for (int o = lanes >> 1; o > 0; o >>= 1) {
+        v.c[0] += __shfl_xor_sync(mask, v.c[0], o, lanes);
+        v.c[1] += __shfl_xor_sync(mask, v.c[1], o, lanes);
+        v.c[2] += __shfl_xor_sync(mask, v.c[2], o, lanes);
+    }
+#endif
+return v;
+""")
+def group_sum3(v: wp.vec3, lanes: int) -> wp.vec3:
+    """Sum of ``v`` over the ``lanes`` (a power of two <= 32) aligned threads of a group; every
+    lane gets the same bits (a butterfly: each step adds two equal partial sums in either order)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+""" + _GROUP_MASK + """
+    for (int o = lanes >> 1; o > 0; o >>= 1) x += __shfl_xor_sync(mask, x, o, lanes);
+#endif
+return x;
+""")
+def group_sum(x: float, lanes: int) -> float:
+    """Sum of ``x`` over the group (see :func:`group_sum3`)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+""" + _GROUP_MASK + """
+    for (int o = lanes >> 1; o > 0; o >>= 1) x = fminf(x, __shfl_xor_sync(mask, x, o, lanes));
+#endif
+return x;
+""")
+def group_min(x: float, lanes: int) -> float:
+    """Minimum of ``x`` over the group (see :func:`group_sum3`)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+""" + _GROUP_MASK + """
+    return (__ballot_sync(mask, x != 0) & mask) != 0u ? 1 : 0;
+#endif
+return x != 0 ? 1 : 0;
+""")
+def group_any(x: int, lanes: int) -> int:
+    """1 when ``x`` != 0 on any lane of the group, else 0."""
+    ...
+
+
+@wp.func
+def capsules_now_slot(
+    hh: int,
+    base: int,
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    s: float,
+    capsule_now: wp.array[wp.vec4],
+):
+    """:func:`~decafsim.kernels.xpbd_contact.hand_capsules_now` into ``capsule_now[base + ...]``."""
+    cnt = hand_capsule_count[hh]
+    reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(cnt)) * 1.001 + CULL_SLACK
+    for k in range(cnt):
+        ci = hand_capsule_start[hh] + k
+        ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
+        m = (ca + cb) * 0.5
+        j = base + NOW_STRIDE * ci
+        capsule_now[j] = wp.vec4(m[0], m[1], m[2], wp.length(cb - ca) * 0.5 + wp.max(ra, rb) + reach)
+        capsule_now[j + 1] = wp.vec4(ca[0], ca[1], ca[2], ra)
+        capsule_now[j + 2] = wp.vec4(cb[0], cb[1], cb[2], rb)
+
+
+@wp.func
+def group_hand_contact(
+    p: wp.vec3,
+    src: int,
+    scene: int,
+    lane: int,
+    lanes: int,
+    base: int,
+    # Model:
+    scene_hand_start: wp.array[wp.int32],
+    scene_hand_count: wp.array[wp.int32],
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    # Control:
+    hand_lo: wp.array[wp.vec3],
+    hand_hi: wp.array[wp.vec3],
+    capsule_now: wp.array[wp.vec4],
+):
+    """Eq. 19 against the hands of ``scene``, the capsules split over the group's lanes.
+
+    The cull (outside the hand's box or every capsule's cull sphere: C > 0 exactly) and the
+    one-pass soft minimum are those of :func:`~decafsim.kernels.xpbd_contact.near_hands` and
+    :func:`~decafsim.kernels.xpbd_contact.hand_sdf_now`, lane by lane; the group then merges the
+    lanes' (minimum m, weight sum, gradient sum) by rescaling to the common minimum. With one
+    lane the rescaling multiplies by exp(0) = 1 and the result is hand_sdf_now's bits.
+    Call with every lane of the group (shuffles inside). Returns (dp, removed penetration, src).
+    """
+    dp = wp.vec3(0.0, 0.0, 0.0)
+    dacc = float(0.0)
+    src_new = src
+    h0 = scene_hand_start[scene]
+    for hk in range(scene_hand_count[scene]):
+        h = h0 + hk
+        if inside_box(p, hand_lo[h], hand_hi[h]):  # the same p on every lane: a uniform branch
+            start = hand_capsule_start[h]
+            count = hand_capsule_count[h]
+            near = int(0)
+            for k in range(lane, count, lanes):
+                c = capsule_now[base + NOW_STRIDE * (start + k)]
+                off = p - wp.vec3(c[0], c[1], c[2])
+                if not (wp.dot(off, off) >= c[3] * c[3]):
+                    near = 1
+            if group_any(near, lanes) != 0:
+                smooth = hand_smooth[h]
+                m = float(1.0e10)
+                wsum = float(0.0)
+                gsum = wp.vec3(0.0, 0.0, 0.0)
+                for k in range(lane, count, lanes):
+                    j = base + NOW_STRIDE * (start + k)
+                    c = capsule_now[j]
+                    lower = wp.length(p - wp.vec3(c[0], c[1], c[2])) - c[3]
+                    if not (lower - m >= SKIP * smooth):
+                        ca = capsule_now[j + 1]
+                        cb = capsule_now[j + 2]
+                        d, g = tapered_capsule_sdf(p, wp.vec3(ca[0], ca[1], ca[2]), wp.vec3(cb[0], cb[1], cb[2]), ca[3], cb[3])
+                        if d < m:
+                            scale = wp.exp((d - m) / smooth)
+                            wsum = wsum * scale + 1.0
+                            gsum = gsum * scale + g
+                            m = d
+                        else:
+                            w = wp.exp(-(d - m) / smooth)
+                            wsum += w
+                            gsum += g * w
+                mm = group_min(m, lanes)
+                rescale = float(0.0)
+                if wsum > 0.0:  # a lane without capsules (m = 1e10) adds nothing
+                    rescale = wp.exp((mm - m) / smooth)
+                wsum = group_sum(wsum * rescale, lanes)
+                gsum = group_sum3(gsum * rescale, lanes)
+                phi = mm - smooth * wp.log(wsum)
+                ddp, removed = push_out(phi, gsum / wsum, hand_thickness[h])
+                if removed != 0.0:
+                    dp += ddp
+                    dacc += removed
+                    src_new = h
+    return dp, dacc, src_new
+
+
+def _solve_frame_gather(
+    # Model:
+    threads: int,
+    blocks: int,
+    lanes: int,
+    slots: int,
+    substeps: int,
+    iterations: int,
+    h: float,
+    damping_factor: float,
+    gravity: wp.vec3,
+    pinned: wp.array[wp.int32],
+    hand_mu_static: wp.array[float],
+    hand_mu_kinetic: wp.array[float],
+    mesh_mu_static: float,
+    mesh_mu_kinetic: float,
+    element_count: int,
+    vertex_count: int,
+    elem_idx: wp.array[wp.vec4i],
+    elem_rest: wp.array[wp.vec2],
+    elem_compliance: wp.array[wp.vec2],
+    inc_start: wp.array[wp.int32],
+    inc_code: wp.array[wp.int32],
+    inv_count: wp.array[float],
+    inv_mass: wp.array[float],
+    vertex_scene: wp.array[wp.int32],
+    track_compliance: wp.array[float],
+    scene_hand_start: wp.array[wp.int32],
+    scene_hand_count: wp.array[wp.int32],
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    mesh: wp.uint64,
+    mesh_thickness: float,
+    mesh_max_dist: float,
+    mesh_rest: wp.array[wp.vec3],
+    mesh_clearance: wp.array[float],
+    inv_h2: float,
+    record: int,
+    hand_count: int,
+    capsule_count: int,
+    # Control:
+    pin_target0: wp.array[wp.vec3],
+    pin_target1: wp.array[wp.vec3],
+    track_weight: wp.array[wp.float32],
+    track_target: wp.array[wp.vec3],
+    hand_lo: wp.array[wp.vec3],
+    hand_hi: wp.array[wp.vec3],
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    # State out (in place) and scratch:
+    q: wp.array[wp.vec3],
+    qd: wp.array[wp.vec3],
+    contact: wp.array[float],
+    q_alt: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    lam_pair: wp.array[wp.vec2],
+    acc: wp.array[float],
+    src: wp.array[wp.int32],
+    lam_track: wp.array[float],
+    residual_out: wp.array[float],
+    capsule_now: wp.array[wp.vec4],
+    sync: wp.array[wp.int32],
+):
+    """One whole frame of every scene, Jacobi with averaging (Eq. 17-20), one barrier per iteration.
+
+    ``inc_start`` [N + 1] / ``inc_code`` [incidences]: vertex i's incidences, element index * 4 +
+    the vertex's slot in the element (0..3), in element order; ``slots`` = ceil(largest count /
+    ``lanes``). ``capsule_now`` holds two substeps' capsules (2 x NOW_STRIDE x ``capsule_count``).
+    ``q_alt`` is the second position buffer; the frame ends in ``q``.
+    """
+    tid = wp.tid()
+    lane = tid % lanes
+    group = tid // lanes
+    groups = threads // lanes
+    arrivals = int(0)
+    parity = int(0)  # 0: the latest positions are in q, 1: in q_alt
+    for sub in range(substeps):
+        s0 = float(sub) / float(substeps)
+        s = float(sub + 1) / float(substeps)
+        base = (sub % 2) * NOW_STRIDE * capsule_count
+        for i in range(group, vertex_count, groups):
+            if lane == 0:
+                x = q[i]
+                if parity == 1:
+                    x = q_alt[i]
+                x_prev[i] = x
+                p = predict_vertex(i, x, qd[i], inv_mass, pinned, gravity, h, s, pin_target0, pin_target1)
+                if parity == 1:
+                    q_alt[i] = p
+                else:
+                    q[i] = p
+                acc[i] = 0.0
+                src[i] = SOURCE_NONE
+                lam_track[i] = 0.0
+            for k in range(inc_start[i] + lane, inc_start[i + 1], lanes):
+                lam_pair[k] = wp.vec2(0.0, 0.0)
+        for hh in range(tid, hand_count, threads):
+            capsules_now_slot(hh, base, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+                              a0, b0, a1, b1, r0, r1, s, capsule_now)
+        arrivals += blocks
+        grid_barrier(sync, arrivals)
+        for it in range(iterations):
+            for i in range(group, vertex_count, groups):
+                k0 = inc_start[i]
+                k1 = inc_start[i + 1]
+                dsum = wp.vec3(0.0, 0.0, 0.0)
+                for slot in range(slots):
+                    k = k0 + slot * lanes + lane
+                    if k < k1:
+                        code = inc_code[k]
+                        c = code >> 2
+                        role = code & 3
+                        e = elem_idx[c]
+                        i1 = e[0]
+                        i2 = e[1]
+                        i3 = wp.max(e[2], 0)
+                        i4 = wp.max(e[3], 0)
+                        x1 = q[i1]
+                        x2 = q[i2]
+                        x3 = q[i3]
+                        x4 = q[i4]
+                        if parity == 1:
+                            x1 = q_alt[i1]
+                            x2 = q_alt[i2]
+                            x3 = q_alt[i3]
+                            x4 = q_alt[i4]
+                        lam = lam_pair[k]
+                        d1, d2, d3, d4, dl = element_correction(
+                            e, x1, x2, x3, x4, inv_mass[i1], inv_mass[i2], inv_mass[i3], inv_mass[i4],
+                            elem_rest[c], elem_compliance[c] * inv_h2, lam,
+                        )
+                        dv = d1
+                        if role == 1:
+                            dv = d2
+                        elif role == 2:
+                            dv = d3
+                        elif role == 3:
+                            dv = d4
+                        dsum = dsum + dv
+                        lam_pair[k] = lam + dl
+                dsum = group_sum3(dsum, lanes)
+                x = q[i]
+                if parity == 1:
+                    x = q_alt[i]
+                p = x + dsum * inv_count[i]
+                ac = acc[i]
+                sr = src[i]
+                lt = lam_track[i]
+                w = inv_mass[i]
+                if w > 0.0:  # as vertex_correction: tracking (Eq. 20), hand, mesh (Eq. 19)
+                    p, lt = track_correction(p, w, track_target[i], track_weight[i], track_compliance[i], inv_h2, lt)
+                    dp, dacc, sr = group_hand_contact(
+                        p, sr, vertex_scene[i], lane, lanes, base, scene_hand_start, scene_hand_count,
+                        hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
+                        capsule_now,
+                    )
+                    p = p + dp
+                    ac = ac + dacc
+                    if mesh != wp.uint64(0) and wp.length(p - mesh_rest[i]) > mesh_clearance[i]:
+                        p, ac, sr = contact_mesh(p, ac, sr, mesh, mesh_thickness, mesh_max_dist)
+                if lane == 0:
+                    if parity == 1:
+                        q[i] = p
+                    else:
+                        q_alt[i] = p
+                    acc[i] = ac
+                    src[i] = sr
+                    lam_track[i] = lt
+            parity = 1 - parity
+            if it < iterations - 1 or record != 0:
+                arrivals += blocks
+                grid_barrier(sync, arrivals)
+            if record != 0:
+                r = float(0.0)
+                for c in range(tid, element_count, threads):
+                    e = elem_idx[c]
+                    l0 = elem_rest[c][0]
+                    if l0 > 0.0:
+                        y1 = q[e[0]]
+                        y2 = q[e[1]]
+                        if parity == 1:
+                            y1 = q_alt[e[0]]
+                            y2 = q_alt[e[1]]
+                        r = wp.max(r, wp.abs(wp.length(y1 - y2) - l0) / l0)
+                wp.atomic_max(residual_out, sub * iterations + it, r)
+                if it == iterations - 1:
+                    arrivals += blocks
+                    grid_barrier(sync, arrivals)
+        for i in range(group, vertex_count, groups):
+            if lane == 0:
+                x = x_prev[i]
+                ac = acc[i]
+                y = q[i]
+                if parity == 1:
+                    y = q_alt[i]
+                p = finish_vertex(
+                    i, x, y, ac, src[i], hand_capsule_start, hand_capsule_count, hand_smooth, hand_mu_static,
+                    hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic,
+                    a0, b0, a1, b1, r0, r1, s0, s,
+                )
+                if parity == 1:
+                    q_alt[i] = p
+                else:
+                    q[i] = p
+                qd[i] = (p - x) * (damping_factor / h)
+                if ac > 0.0:
+                    contact[i] = 1.0
+    if parity == 1:
+        for i in range(group, vertex_count, groups):
+            if lane == 0:
+                q[i] = q_alt[i]
+
+
+solve_frame_gather = wp.kernel(_solve_frame_gather, name="solve_frame_gather", enable_backward=False)
+_KERNELS = {None: solve_frame_gather}
+
+
+def gather_kernel(max_registers=None):
+    """:data:`solve_frame_gather`, or the same code compiled with at most ``max_registers`` registers
+    per thread (CUDA ``__maxnreg__``; its own small module, compiled when first used): the grid
+    barrier needs every block resident at once, and a cap lets more than one block share an SM."""
+    key = None if max_registers is None else int(max_registers)
+    if key not in _KERNELS:
+        _KERNELS[key] = wp.kernel(_solve_frame_gather, name=f"solve_frame_gather_r{key}", module="unique",
+                                  enable_backward=False, cuda_max_registers=key)
+    return _KERNELS[key]
