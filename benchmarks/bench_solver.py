@@ -506,7 +506,7 @@ def _gs_kind(case):
     """Case-name suffix of the Gauss-Seidel path: "" (CPU sequential), "_blockN" or "_colours"."""
     s = case.solver
     if s.persistent_lanes:
-        return f"_gather{s.persistent_lanes}" + ("" if s._grid[1] == 256 or not case.device.is_cuda else f"t{s._grid[1]}")
+        return f"_gather{s.persistent_lanes}" + (f"t{s._persistent_threads}" if s._persistent_threads else "")
     if s.persistent:
         return "_persistent" if s._grid[1] == 256 or not case.device.is_cuda else f"_persistent{s._grid[1]}"
     if s.method != "gauss_seidel" or not case.device.is_cuda:

@@ -85,24 +85,30 @@ def vertex_incidences(elem_idx: np.ndarray, vertex_count: int):
     return np.cumsum(start).astype(np.int32), (c * 4 + r)[order].astype(np.int32)
 
 
-def gather_grid(lanes, *, sm_count: int, vertices: int, threads: int = 256):
+def gather_grid(lanes, *, sm_count: int, vertices: int, threads=None):
     """(blocks, threads per block, register cap or None) of the vertex-gathered kernel on CUDA.
 
-    ``lanes`` threads per vertex (a power of two <= 32). Every vertex gets its own group when the
-    blocks that needs fit the SMs at most 8 per SM; more than one block per SM needs a register cap
-    (65,536 registers per SM) so that all are resident for the grid barrier. Past 8 per SM
-    (or a cap below 64) the grid stays at that size and groups stride over the vertices.
+    ``lanes`` threads per vertex (a power of two <= 32). ``threads`` None: one block per SM, as
+    small as gives every vertex its group (a multiple of 32, <= 1024), so every SM does the same
+    work; else that many threads per block and as many blocks as give every vertex its group, up
+    to 8 per SM. All blocks must be resident at once for the grid barrier: the kernel is capped at
+    65,536 registers per SM over the threads an SM holds (at least 64; fewer blocks then, and
+    groups stride over the vertices). The cap is None where it would be >= 255.
     """
     if lanes not in (1, 2, 4, 8, 16, 32):
         raise SolverError(f"persistent_lanes must be a power of two in [1, 32], got {lanes!r}")
+    work = int(vertices) * lanes
+    if threads is None:
+        threads = min(1024, max(32, -(-(-(-work // int(sm_count))) // 32) * 32))
     if not 32 <= int(threads) <= 1024 or int(threads) % lanes:
         raise SolverError(f"persistent: threads per block must be in [32, 1024] and a multiple of the lanes, got {threads!r}")
-    need = -(-int(vertices) * lanes // threads)
+    threads = int(threads)
+    need = -(-work // threads)
     per_sm = max(1, -(-need // int(sm_count)))
     while per_sm > 1 and (per_sm > 8 or per_sm * threads > 2048 or 65536 // (per_sm * threads) < 64):
         per_sm -= 1
-    cap = None if per_sm == 1 else min(255, 65536 // (per_sm * threads) // 8 * 8)
-    return min(need, per_sm * int(sm_count)), int(threads), cap
+    cap = 65536 // (per_sm * threads) // 8 * 8
+    return min(need, per_sm * int(sm_count)), threads, None if cap >= 255 else cap
 
 
 class SolverXPBD:
@@ -195,6 +201,7 @@ class SolverXPBD:
         if persistent and (method != "jacobi" or model.requires_grad):
             raise SolverError("persistent=True needs method='jacobi' and a model without requires_grad")
         self.persistent = bool(persistent)
+        self._persistent_threads = None if persistent is True or not persistent else int(persistent)
         self._sync = wp.zeros(2, dtype=wp.int32, device=model.device)  # grid barrier: arrivals, timed-out flag
         self._grid = (1, 1)  # CPU: one thread
         if self.persistent and model.device.is_cuda:
@@ -208,13 +215,13 @@ class SolverXPBD:
         self._gather_regs = None
         if self.persistent_lanes:
             lanes = self.persistent_lanes
-            bd = 256 if persistent is True else int(persistent)
+            bd = None if persistent is True else int(persistent)
             if model.device.is_cuda:
                 blocks, bd, self._gather_regs = gather_grid(lanes, sm_count=model.device.sm_count,
                                                             vertices=max(model.vertex_count, 1), threads=bd)
                 self._grid = (blocks, bd)
             else:
-                gather_grid(lanes, sm_count=1, vertices=1, threads=max(bd, lanes))  # validates on CPU too
+                gather_grid(lanes, sm_count=1, vertices=1, threads=bd)  # validates on CPU too
                 lanes = 1  # one thread walks every lane
             start, code = vertex_incidences(model.elem_idx_host, model.vertex_count)
             self._gather_lanes = lanes

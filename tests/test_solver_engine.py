@@ -350,8 +350,13 @@ def test_vertex_incidences_and_gather_grid():
         assert got == want, f"vertex {i}: {got} != {want}"
     assert len(code) == int((e >= 0).sum()), f"{len(code)} incidences for {(e >= 0).sum()} element slots"
     assert np.allclose(1.0 / np.maximum(np.diff(start), 1), m.inv_count.numpy()), "the Jacobi average counts the same incidences"
+    # one block per SM: 4,980 vertices x 8 lanes in 125 blocks of 320 threads (<= 204 registers each)
     got = [gather_grid(8, sm_count=132, vertices=4980), gather_grid(16, sm_count=132, vertices=4980),
            gather_grid(32, sm_count=132, vertices=4980), gather_grid(8, sm_count=132, vertices=81)]
+    assert got == [(125, 320, 200), (132, 608, 104), (132, 1024, 64), (21, 32, None)], got
+    # given threads per block: up to 8 blocks per SM, >= 64 registers each
+    got = [gather_grid(8, sm_count=132, vertices=4980, threads=256), gather_grid(16, sm_count=132, vertices=4980, threads=256),
+           gather_grid(32, sm_count=132, vertices=4980, threads=256), gather_grid(8, sm_count=132, vertices=81, threads=256)]
     assert got == [(156, 256, 128), (312, 256, 80), (528, 256, 64), (3, 256, None)], got
     for lanes, threads in ((3, 256), (0, 256), (8, 20), (64, 256)):
         with pytest.raises(SolverError, match="lanes|threads per block"):
