@@ -228,6 +228,8 @@ class SolverXPBD:
             self._gather_slots = max(1, -(-int(np.diff(start).max(initial=1)) // lanes))
             self._inc_start = wp.array(start, dtype=wp.int32, device=model.device)
             self._inc_code = wp.array(code if len(code) else np.zeros(1, np.int32), dtype=wp.int32, device=model.device)
+            self._inc_elem = wp.array(model.elem_idx_host[code >> 2] if len(code) else np.zeros((1, 4), np.int32),
+                                      dtype=wp.vec4i, device=model.device)
             self._q_alt = wp.zeros(model.vertex_count, dtype=wp.vec3, device=model.device)
             self._lam_pair = wp.zeros(max(len(code), 1), dtype=wp.vec2, device=model.device)
             self._capsule_now2 = wp.zeros(2 * 3 * max(model.capsule_count, 1), dtype=wp.vec4, device=model.device)
@@ -430,6 +432,7 @@ class SolverXPBD:
                               max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned,
                               m.hand_mu_static, m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
                               m.element_count, N, m.elem_idx, m.elem_rest, self._compliance, self._inc_start, self._inc_code,
+                              self._inc_elem,
                               m.inv_count if self.jacobi_averaging else self._ones]
                       + self._vertex_model(inv_h2, 1.0)[:-1] + [int(self.record_residual), m.hand_count,
                                                                  m.capsule_count, control.pin_target0, control.pin_target1]

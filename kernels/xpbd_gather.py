@@ -235,6 +235,7 @@ def _solve_frame_gather(
     elem_compliance: wp.array[wp.vec2],
     inc_start: wp.array[wp.int32],
     inc_code: wp.array[wp.int32],
+    inc_elem: wp.array[wp.vec4i],
     inv_count: wp.array[float],
     inv_mass: wp.array[float],
     vertex_scene: wp.array[wp.int32],
@@ -284,7 +285,8 @@ def _solve_frame_gather(
     """One whole frame of every scene, Jacobi with averaging (Eq. 17-20), one barrier per iteration.
 
     ``inc_start`` [N + 1] / ``inc_code`` [incidences]: vertex i's incidences, element index * 4 +
-    the vertex's slot in the element (0..3), in element order; ``slots`` = ceil(largest count /
+    the vertex's slot in the element (0..3), in element order, and ``inc_elem`` that element's vertices
+    (``elem_idx`` per incidence); ``slots`` = ceil(largest count /
     ``lanes``). ``capsule_now`` holds two substeps' capsules (2 x NOW_STRIDE x ``capsule_count``).
     ``q_alt`` is the second position buffer; the frame ends in ``q``.
     """
@@ -328,9 +330,9 @@ def _solve_frame_gather(
                     k = k0 + slot * lanes + lane
                     if k < k1:
                         code = inc_code[k]
+                        e = inc_elem[k]  # elem_idx[c], read beside the code: one dependent load less
                         c = code >> 2
                         role = code & 3
-                        e = elem_idx[c]
                         i1 = e[0]
                         i2 = e[1]
                         i3 = wp.max(e[2], 0)
