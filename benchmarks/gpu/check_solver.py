@@ -72,6 +72,8 @@ def checks():
         sh = sh if not lanes else False
         tag = (f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{('s3' if sh == 'xyz' else 's') if sh else ''}"
                f"{f'_gather{lanes}' if lanes else ''}")
+        if os.environ.get("CHECK_ONLY", "") not in tag:  # e.g. CHECK_ONLY=jacobi: those paths only
+            continue
         try:
             qc, _ = press("cpu", method)
             qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes)
@@ -83,7 +85,7 @@ def checks():
         R[f"cuda_deterministic_{tag}"] = bool(np.array_equal(qg, qg2))
         R[f"cuda_min_hand_distance_{tag}_m"] = float(pen)
     # three scenes of different stiffness: every block reads the one scene's element list
-    for bd, regs, sh in ((256, 80, "xyz"), (256, None, False)):
+    for bd, regs, sh in ((256, 80, "xyz"), (256, None, False)) if not os.environ.get("CHECK_ONLY") else ():
         tag = f"gauss_seidel_{bd}{f'r{regs}' if regs else ''}{'s3' if sh else ''}_x3"
         try:
             qc, _ = press("cpu", scenes=3)
