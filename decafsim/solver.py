@@ -153,6 +153,12 @@ class SolverXPBD:
             meets at grid barriers between dependent passes, instead of ~2 launches per
             iteration; on CPU one thread, bitwise the launch-per-pass Jacobi path (tests). Off by
             default (see docs/solver.md for the H200 numbers).
+        persistent_lanes: with ``persistent``, 0 (default) the kernel above; L (a power of two
+            <= 32) the vertex-gathered one (kernels/xpbd_gather.py): L threads per vertex sum the
+            corrections of the elements at it (no atomics: deterministic on CUDA too) and write a
+            second position buffer, so an iteration needs one grid barrier instead of two. On CUDA
+            ``persistent=True`` then sizes one block per SM (:func:`gather_grid`); on CPU one
+            thread and one lane, bitwise the launch-per-pass Jacobi path (tests).
     """
 
     def __new__(cls, model, **kwargs):
