@@ -20,7 +20,7 @@ Phases of substep ``sub`` (``i`` over vertices, grid-strided by groups)::
 
     predict (i), clear the incidence multipliers, this substep's capsules  | barrier
     per iteration: gather, average, tracking, contact: buffer A -> B (i)    | barrier (not after the last)
-    friction and velocity (i), in place in the buffer the last iteration wrote
+    friction and velocity (i, the capsules split over the lanes), in place in the buffer the last iteration wrote
 
 This substep's capsules go to slot ``sub % 2`` of ``capsule_now``, so a fast block writing the
 next substep's capsules never changes those a slow block still reads. On CPU the kernel runs with
@@ -33,9 +33,10 @@ import warp as wp
 
 from decafsim.kernels.capsule_sdf import tapered_capsule_sdf
 from decafsim.kernels.xpbd_contact import (
-    CULL_SLACK, NOW_STRIDE, SKIP, SOURCE_NONE, capsule_at, contact_mesh, inside_box, push_out,
+    CULL_SLACK, NOW_STRIDE, SKIP, SOURCE_MESH, SOURCE_NONE, capsule_at, capsule_lower_bound, contact_mesh,
+    coulomb_friction, inside_box, push_out,
 )
-from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
+from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.xpbd_persistent import grid_barrier
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
@@ -210,6 +211,85 @@ def group_hand_contact(
                     dacc += removed
                     src_new = h
     return dp, dacc, src_new
+
+
+@wp.func
+def group_friction(
+    p: wp.vec3,
+    x: wp.vec3,
+    acc: float,
+    src: int,
+    lane: int,
+    lanes: int,
+    # Model:
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_mu_static: wp.array[float],
+    hand_mu_kinetic: wp.array[float],
+    mesh: wp.uint64,
+    mesh_thickness: float,
+    mesh_max_dist: float,
+    mesh_mu_static: float,
+    mesh_mu_kinetic: float,
+    # Control:
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    s0: float,
+    s1: float,
+):
+    """:func:`~decafsim.kernels.xpbd_integrate.finish_vertex` (friction, then the mesh colliders once
+    more), the hand's capsules split over the group's lanes: the hard minimum (exact in any order),
+    then one pass for the soft-min weights, gradient and surface motion (the serial form's two
+    passes add the same weights in the same order, so with one lane the result is its bits).
+    Call with every lane of the group (shuffles inside)."""
+    if acc > 0.0:
+        if src >= 0:
+            start = hand_capsule_start[src]
+            count = hand_capsule_count[src]
+            smooth = hand_smooth[src]
+            dmin = float(1.0e10)
+            for k in range(lane, count, lanes):
+                a, b, ra, rb = capsule_at(start + k, a0, b0, a1, b1, r0, r1, s1)
+                if not (capsule_lower_bound(p, a, b, ra, rb) >= dmin):  # NaN capsules are evaluated
+                    d, g = tapered_capsule_sdf(p, a, b, ra, rb)
+                    dmin = wp.min(dmin, d)
+            dmin = group_min(dmin, lanes)
+            wsum = float(0.0)
+            gsum = wp.vec3(0.0, 0.0, 0.0)
+            disp = wp.vec3(0.0, 0.0, 0.0)
+            for k in range(lane, count, lanes):
+                ci = start + k
+                a, b, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s1)
+                if not (capsule_lower_bound(p, a, b, ra, rb) - dmin >= SKIP * smooth):
+                    d, g = tapered_capsule_sdf(p, a, b, ra, rb)
+                    w = wp.exp(-(d - dmin) / smooth)
+                    wsum += w
+                    gsum += g * w
+                    ab = b - a
+                    t = wp.clamp(wp.dot(p - a, ab) / wp.max(wp.dot(ab, ab), 1.0e-20), 0.0, 1.0)
+                    da = (a1[ci] - a0[ci]) * (s1 - s0)
+                    db = (b1[ci] - b0[ci]) * (s1 - s0)
+                    disp += (da * (1.0 - t) + db * t) * w
+            wsum = group_sum(wsum, lanes)
+            gsum = group_sum3(gsum, lanes)
+            disp = group_sum3(disp, lanes)
+            grad = gsum / wsum
+            gl = wp.length(grad)
+            if gl > 1.0e-6:
+                p = coulomb_friction(p, x, disp / wsum, grad / gl, acc, hand_mu_static[src], hand_mu_kinetic[src])
+        elif src == SOURCE_MESH:
+            q = wp.mesh_query_point_sign_normal(mesh, p, mesh_max_dist)
+            if q.result:
+                n = wp.mesh_eval_face_normal(mesh, q.face)
+                p = coulomb_friction(p, x, wp.vec3(0.0, 0.0, 0.0), n, acc, mesh_mu_static, mesh_mu_kinetic)
+        if mesh != wp.uint64(0):
+            p, _acc, _src = contact_mesh(p, acc, src, mesh, mesh_thickness, mesh_max_dist)
+    return p
 
 
 def _solve_frame_gather(
@@ -409,17 +489,17 @@ def _solve_frame_gather(
                     arrivals += blocks
                     grid_barrier(sync, arrivals)
         for i in range(group, vertex_count, groups):
+            x = x_prev[i]
+            ac = acc[i]
+            y = q[i]
+            if parity == 1:
+                y = q_alt[i]
+            p = group_friction(
+                y, x, ac, src[i], lane, lanes, hand_capsule_start, hand_capsule_count, hand_smooth, hand_mu_static,
+                hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic,
+                a0, b0, a1, b1, r0, r1, s0, s,
+            )
             if lane == 0:
-                x = x_prev[i]
-                ac = acc[i]
-                y = q[i]
-                if parity == 1:
-                    y = q_alt[i]
-                p = finish_vertex(
-                    i, x, y, ac, src[i], hand_capsule_start, hand_capsule_count, hand_smooth, hand_mu_static,
-                    hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic,
-                    a0, b0, a1, b1, r0, r1, s0, s,
-                )
                 if parity == 1:
                     q_alt[i] = p
                 else:
