@@ -376,6 +376,13 @@ def _solve_frame_gather(
     groups = threads // lanes
     arrivals = int(0)
     parity = int(0)  # 0: the latest positions are in q, 1: in q_alt
+    # a group that owns one vertex for the whole frame keeps its incidence range in registers
+    # (the barrier makes every load after it go to L2 again)
+    own_k0 = int(0)
+    own_k1 = int(0)
+    if group < vertex_count:
+        own_k0 = inc_start[group]
+        own_k1 = inc_start[group + 1]
     for sub in range(substeps):
         s0 = float(sub) / float(substeps)
         s = float(sub + 1) / float(substeps)
@@ -403,8 +410,11 @@ def _solve_frame_gather(
         grid_barrier(sync, arrivals)
         for it in range(iterations):
             for i in range(group, vertex_count, groups):
-                k0 = inc_start[i]
-                k1 = inc_start[i + 1]
+                k0 = own_k0
+                k1 = own_k1
+                if groups < vertex_count:  # groups stride over the vertices
+                    k0 = inc_start[i]
+                    k1 = inc_start[i + 1]
                 dsum = wp.vec3(0.0, 0.0, 0.0)
                 for slot in range(slots):
                     k = k0 + slot * lanes + lane
