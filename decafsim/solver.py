@@ -220,25 +220,7 @@ class SolverXPBD:
         self.persistent_lanes = int(persistent_lanes or 0)
         self._gather_regs = None
         if self.persistent_lanes:
-            lanes = self.persistent_lanes
-            bd = None if persistent is True else int(persistent)
-            if model.device.is_cuda:
-                blocks, bd, self._gather_regs = gather_grid(lanes, sm_count=model.device.sm_count,
-                                                            vertices=max(model.vertex_count, 1), threads=bd)
-                self._grid = (blocks, bd)
-            else:
-                gather_grid(lanes, sm_count=1, vertices=1, threads=bd)  # validates on CPU too
-                lanes = 1  # one thread walks every lane
-            start, code = vertex_incidences(model.elem_idx_host, model.vertex_count)
-            self._gather_lanes = lanes
-            self._gather_slots = max(1, -(-int(np.diff(start).max(initial=1)) // lanes))
-            self._inc_start = wp.array(start, dtype=wp.int32, device=model.device)
-            self._inc_code = wp.array(code if len(code) else np.zeros(1, np.int32), dtype=wp.int32, device=model.device)
-            self._inc_elem = wp.array(model.elem_idx_host[code >> 2] if len(code) else np.zeros((1, 4), np.int32),
-                                      dtype=wp.vec4i, device=model.device)
-            self._q_alt = wp.zeros(model.vertex_count, dtype=wp.vec3, device=model.device)
-            self._lam_pair = wp.zeros(max(len(code), 1), dtype=wp.vec2, device=model.device)
-            self._capsule_now2 = wp.zeros(2 * 3 * max(model.capsule_count, 1), dtype=wp.vec4, device=model.device)
+            self._gather_setup(None if persistent is True else int(persistent))
         dev, N, M = model.device, model.vertex_count, max(model.element_count, 1)
         H = max(model.hand_count, 1)
         z = lambda n, dt=float, rg=False: wp.zeros(n, dtype=dt, device=dev, requires_grad=rg)  # noqa: E731
@@ -257,6 +239,27 @@ class SolverXPBD:
         self._slots = []
         if model.requires_grad:
             self._alloc_tape(int(tape_frames))
+
+    def _gather_setup(self, bd):
+        """Grid, incidence lists and scratch of the vertex-gathered kernel (``bd`` threads per block or None)."""
+        model, lanes = self.model, self.persistent_lanes
+        if model.device.is_cuda:
+            blocks, bd, self._gather_regs = gather_grid(lanes, sm_count=model.device.sm_count,
+                                                        vertices=max(model.vertex_count, 1), threads=bd)
+            self._grid = (blocks, bd)
+        else:
+            gather_grid(lanes, sm_count=1, vertices=1, threads=bd)  # validates on CPU too
+            lanes = 1  # one thread walks every lane
+        start, code = vertex_incidences(model.elem_idx_host, model.vertex_count)
+        self._gather_lanes = lanes
+        self._gather_slots = max(1, -(-int(np.diff(start).max(initial=1)) // lanes))
+        self._inc_start = wp.array(start, dtype=wp.int32, device=model.device)
+        self._inc_code = wp.array(code if len(code) else np.zeros(1, np.int32), dtype=wp.int32, device=model.device)
+        self._inc_elem = wp.array(model.elem_idx_host[code >> 2] if len(code) else np.zeros((1, 4), np.int32),
+                                  dtype=wp.vec4i, device=model.device)
+        self._q_alt = wp.zeros(model.vertex_count, dtype=wp.vec3, device=model.device)
+        self._lam_pair = wp.zeros(max(len(code), 1), dtype=wp.vec2, device=model.device)
+        self._capsule_now2 = wp.zeros(2 * 3 * max(model.capsule_count, 1), dtype=wp.vec4, device=model.device)
 
     def _shared_layout(self, block_shared, block_registers):
         """(vertices per block in the block kernel's shared tile, whether it holds inverse masses too,
