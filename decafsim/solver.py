@@ -100,8 +100,9 @@ def gather_grid(lanes, *, sm_count: int, vertices: int, threads=None):
     work = int(vertices) * lanes
     if threads is None:
         threads = min(1024, max(32, -(-(-(-work // int(sm_count))) // 32) * 32))
-    if not 32 <= int(threads) <= 1024 or int(threads) % lanes:
-        raise SolverError(f"persistent: threads per block must be in [32, 1024] and a multiple of the lanes, got {threads!r}")
+    if not 32 <= int(threads) <= 1024 or int(threads) % 32:
+        raise SolverError(f"persistent: threads per block must be a multiple of 32 in [32, 1024] (whole warps: the "
+                          f"register cap counts them), got {threads!r}")
     threads = int(threads)
     need = -(-work // threads)
     per_sm = max(1, -(-need // int(sm_count)))

@@ -358,7 +358,7 @@ def test_vertex_incidences_and_gather_grid():
     got = [gather_grid(8, sm_count=132, vertices=4980, threads=256), gather_grid(16, sm_count=132, vertices=4980, threads=256),
            gather_grid(32, sm_count=132, vertices=4980, threads=256), gather_grid(8, sm_count=132, vertices=81, threads=256)]
     assert got == [(156, 256, 128), (312, 256, 80), (528, 256, 64), (3, 256, None)], got
-    for lanes, threads in ((3, 256), (0, 256), (8, 20), (64, 256)):
+    for lanes, threads in ((3, 256), (0, 256), (8, 20), (64, 256), (16, 48), (8, 1056)):
         with pytest.raises(SolverError, match="lanes|threads per block"):
             gather_grid(lanes, sm_count=132, vertices=100, threads=threads)
     with pytest.raises(SolverError, match="persistent_lanes needs persistent"):

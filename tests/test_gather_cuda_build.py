@@ -1,0 +1,43 @@
+"""The vertex-gathered Jacobi kernel's CUDA build (warp shuffles, grid barrier), without a GPU.
+
+Warp's NVRTC compiles the module for sm_90 on this driverless machine; the cubin's register
+count says whether the grid that :func:`decafsim.solver.gather_grid` picks for the default head is
+all resident at once, which the grid barrier needs (a block left waiting would time out).
+"""
+
+import os
+import sys
+import tempfile
+
+import warp as wp
+
+from decafsim.solver import gather_grid
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "gpu"))
+from kernel_registers import blocks_per_sm, register_counts  # noqa: E402
+
+
+def _cubin_registers(module_name):
+    import glob
+
+    with tempfile.TemporaryDirectory() as out:
+        wp.compile_aot_module(module_name, arch=90, module_dir=out, use_ptx=False)  # the wheel ships NVRTC
+        counts = {}
+        for f in glob.glob(os.path.join(out, "*.cubin")):
+            counts.update(register_counts(f))
+    return counts
+
+
+def test_gather_kernel_compiles_for_sm90_and_its_default_grid_is_resident():
+    import decafsim.kernels.xpbd_gather  # noqa: F401
+
+    counts = {k: v for k, v in _cubin_registers("decafsim.kernels.xpbd_gather").items()
+              if k.startswith("solve_frame_gather") and k.endswith("_cuda_kernel_forward")}
+    assert counts, f"no solve_frame_gather kernel in the cubin: {sorted(counts)}"
+    regs = max(counts.values())
+    # the default head on an H100 (132 SMs), 8 lanes: one block per SM, registers capped at the SM's share
+    blocks, threads, cap = gather_grid(8, sm_count=132, vertices=4980)
+    used = regs if cap is None else min(regs, cap)
+    assert blocks <= 132 and blocks_per_sm(used, threads) >= 1, (
+        f"{blocks} blocks of {threads} threads at {used} registers: {blocks_per_sm(used, threads)} per SM")
+    assert regs <= 255, f"{regs} registers per thread"
