@@ -450,14 +450,17 @@ def _solve_frame_gather(
                             dv = d4
                         dsum = dsum + dv
                         lam_pair[k] = lam + dl
-                dsum = group_sum3(dsum, lanes)
+                # every lane reads the vertex's state before the shuffle, which no lane passes until all
+                # arrive: lane 0 stores it afterwards, so no lane can read a value already updated
+                # (the lanes must agree on p: the contact's shuffles depend on it)
                 x = q[i]
                 if parity == 1:
                     x = q_alt[i]
-                p = x + dsum * inv_count[i]
                 ac = acc[i]
                 sr = src[i]
                 lt = lam_track[i]
+                dsum = group_sum3(dsum, lanes)
+                p = x + dsum * inv_count[i]
                 w = inv_mass[i]
                 if w > 0.0:  # as vertex_correction: tracking (Eq. 20), hand, mesh (Eq. 19)
                     p, lt = track_correction(p, w, track_target[i], track_weight[i], track_compliance[i], inv_h2, lt)
