@@ -291,6 +291,42 @@ NOW_STRIDE = wp.constant(3)
 
 
 @wp.func
+def hand_capsules_at(
+    hh: int,
+    base: int,
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    s: float,
+    capsule_now: wp.array[wp.vec4],
+):
+    """Write hand ``hh``'s capsules at frame fraction ``s`` into ``capsule_now[base + ...]`` (NOW_STRIDE
+    vec4 each): the cull sphere (centre m, radius |ab| / 2 + max(ra, rb) + reach), then (a, ra) and
+    (b, rb), the values :func:`capsule_at` gives. The capsule's distance is at least |p - m| minus that
+    radius plus reach (as :func:`capsule_lower_bound`); reach = thickness + smooth * log(count) (with
+    slack) bounds how far below the hard minimum the soft one lies, so outside every sphere the hand's
+    constraint C = phi - thickness is > 0. The per-vertex passes then read 2 vec4 per capsule instead
+    of 6 arrays."""
+    cnt = hand_capsule_count[hh]
+    reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(cnt)) * 1.001 + CULL_SLACK
+    for k in range(cnt):
+        ci = hand_capsule_start[hh] + k
+        ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
+        m = (ca + cb) * 0.5
+        j = base + NOW_STRIDE * ci
+        capsule_now[j] = wp.vec4(m[0], m[1], m[2], wp.length(cb - ca) * 0.5 + wp.max(ra, rb) + reach)
+        capsule_now[j + 1] = wp.vec4(ca[0], ca[1], ca[2], ra)
+        capsule_now[j + 2] = wp.vec4(cb[0], cb[1], cb[2], rb)
+
+
+@wp.func
 def hand_capsules_now(
     hh: int,
     hand_capsule_start: wp.array[wp.int32],
@@ -306,22 +342,9 @@ def hand_capsules_now(
     s: float,
     capsule_now: wp.array[wp.vec4],
 ):
-    """Write hand ``hh``'s capsules at frame fraction ``s`` into ``capsule_now`` (NOW_STRIDE vec4 each):
-    the cull sphere (centre m, radius |ab| / 2 + max(ra, rb) + reach), then (a, ra) and (b, rb), the
-    values :func:`capsule_at` gives. The capsule's distance is at least |p - m| minus that radius
-    plus reach (as :func:`capsule_lower_bound`); reach = thickness + smooth * log(count) (with slack)
-    bounds how far below the hard minimum the soft one lies, so outside every sphere the hand's
-    constraint C = phi - thickness is > 0. The per-vertex passes then read 2 vec4 per capsule instead
-    of 6 arrays."""
-    cnt = hand_capsule_count[hh]
-    reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(cnt)) * 1.001 + CULL_SLACK
-    for k in range(cnt):
-        ci = hand_capsule_start[hh] + k
-        ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
-        m = (ca + cb) * 0.5
-        capsule_now[NOW_STRIDE * ci] = wp.vec4(m[0], m[1], m[2], wp.length(cb - ca) * 0.5 + wp.max(ra, rb) + reach)
-        capsule_now[NOW_STRIDE * ci + 1] = wp.vec4(ca[0], ca[1], ca[2], ra)
-        capsule_now[NOW_STRIDE * ci + 2] = wp.vec4(cb[0], cb[1], cb[2], rb)
+    """:func:`hand_capsules_at` from the start of ``capsule_now``."""
+    hand_capsules_at(hh, 0, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1,
+                     s, capsule_now)
 
 
 @wp.func

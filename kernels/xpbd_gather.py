@@ -33,8 +33,8 @@ import warp as wp
 
 from decafsim.kernels.capsule_sdf import tapered_capsule_sdf
 from decafsim.kernels.xpbd_contact import (
-    CULL_SLACK, NOW_STRIDE, SKIP, SOURCE_MESH, SOURCE_NONE, capsule_at, capsule_lower_bound, contact_mesh,
-    coulomb_friction, inside_box, push_out,
+    NOW_STRIDE, SKIP, SOURCE_MESH, SOURCE_NONE, capsule_at, capsule_lower_bound, contact_mesh, coulomb_friction,
+    hand_capsules_at, inside_box, push_out,
 )
 from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.xpbd_persistent import grid_barrier
@@ -100,36 +100,6 @@ return x != 0 ? 1 : 0;
 def group_any(x: int, lanes: int) -> int:
     """1 when ``x`` != 0 on any lane of the group, else 0."""
     ...
-
-
-@wp.func
-def capsules_now_slot(
-    hh: int,
-    base: int,
-    hand_capsule_start: wp.array[wp.int32],
-    hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_thickness: wp.array[float],
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s: float,
-    capsule_now: wp.array[wp.vec4],
-):
-    """:func:`~decafsim.kernels.xpbd_contact.hand_capsules_now` into ``capsule_now[base + ...]``."""
-    cnt = hand_capsule_count[hh]
-    reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(cnt)) * 1.001 + CULL_SLACK
-    for k in range(cnt):
-        ci = hand_capsule_start[hh] + k
-        ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
-        m = (ca + cb) * 0.5
-        j = base + NOW_STRIDE * ci
-        capsule_now[j] = wp.vec4(m[0], m[1], m[2], wp.length(cb - ca) * 0.5 + wp.max(ra, rb) + reach)
-        capsule_now[j + 1] = wp.vec4(ca[0], ca[1], ca[2], ra)
-        capsule_now[j + 2] = wp.vec4(cb[0], cb[1], cb[2], rb)
 
 
 @wp.func
@@ -404,7 +374,7 @@ def _solve_frame_gather(
             for k in range(inc_start[i] + lane, inc_start[i + 1], lanes):
                 lam_pair[k] = wp.vec2(0.0, 0.0)
         for hh in range(tid, hand_count, threads):
-            capsules_now_slot(hh, base, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+            hand_capsules_at(hh, base, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
                               a0, b0, a1, b1, r0, r1, s, capsule_now)
         arrivals += blocks
         grid_barrier(sync, arrivals)
