@@ -63,13 +63,13 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
 
 def checks():
     # block_dim 1024 does not launch on an H200 ("too many resources requested": the kernel's registers)
-    for method, bd, pers, regs, sh in (("gauss_seidel", 256, False, None, True), ("gauss_seidel", 256, False, 80, "xyz"),
-                                       ("gauss_seidel", 256, False, None, False), ("gauss_seidel", 512, False, None, False),
-                                       ("gauss_seidel", 128, False, 64, False), ("gauss_seidel", 0, False, None, False),
-                                       ("jacobi", None, False, None, False), ("jacobi", None, True, None, False),
-                                       *(("jacobi", None, True, None, lanes) for lanes in (2, 8, 16, 32))):
-        lanes = sh if method == "jacobi" and sh else 0  # the vertex-gathered persistent kernel, that many lanes
-        sh = sh if not lanes else False
+    paths = [("gauss_seidel", 256, False, None, True), ("gauss_seidel", 256, False, 80, "xyz"),
+             ("gauss_seidel", 256, False, None, False), ("gauss_seidel", 512, False, None, False),
+             ("gauss_seidel", 128, False, 64, False), ("gauss_seidel", 0, False, None, False),
+             ("jacobi", None, False, None, False), ("jacobi", None, True, None, False)]
+    # (..., lanes): the vertex-gathered persistent kernel with that many lanes per vertex
+    paths = [p + (0,) for p in paths] + [("jacobi", None, True, None, False, lanes) for lanes in (2, 8, 16, 32)]
+    for method, bd, pers, regs, sh, lanes in paths:
         tag = (f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{('s3' if sh == 'xyz' else 's') if sh else ''}"
                f"{f'_gather{lanes}' if lanes else ''}")
         if os.environ.get("CHECK_ONLY", "") not in tag:  # e.g. CHECK_ONLY=jacobi: those paths only
