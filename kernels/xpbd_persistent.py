@@ -9,6 +9,8 @@ Phases of substep ``sub`` (``i`` over vertices and ``c`` over elements, grid-str
 owns the same vertices in every vertex phase, so vertex phases that follow each other need
 no barrier):
 
+    (from the second substep on, with hands: barrier, as the capsules below overwrite those the last
+    vertex phase read)
     predict (i), clear multipliers (c), capsule cull spheres (hands) | barrier
     per iteration: elements, atomic deltas (c)              | barrier
                    apply delta / count + tracking + contact (i) | barrier (not after the last)
@@ -130,6 +132,11 @@ def solve_frame_jacobi(
     for sub in range(substeps):
         s0 = float(sub) / float(substeps)
         s = float(sub + 1) / float(substeps)
+        if sub > 0 and hand_count > 0 and record == 0:
+            # the last vertex phase read capsule_now and ended without a barrier: wait for every block
+            # before this substep's capsules overwrite it
+            arrivals += blocks
+            grid_barrier(sync, arrivals)
         for i in range(tid, vertex_count, threads):
             x = q[i]
             x_prev[i] = x
