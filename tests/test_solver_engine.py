@@ -336,6 +336,36 @@ def test_vertex_gathered_jacobi_equals_launch_per_pass_jacobi_on_cpu(substeps, i
     assert np.array_equal(ra, rb), f"residuals differ by {np.abs(ra - rb).max():.3e}"
 
 
+def test_vertex_gathered_jacobi_with_a_mesh_collider_equals_jacobi_on_cpu():
+    """A sheet thrown onto a box mesh (wp.Mesh contact and its friction in both kernels): the gather
+    kernel equals the Jacobi launches bitwise and the sheet lands on the box top, not inside."""
+    V, F = grid(5, 5, 0.004)
+    V = V + [0.002, 0.003, 0.002]
+    bx = np.array([[x, y, z] for x in (0.0, 0.02) for y in (-0.02, 0.0) for z in (0.0, 0.02)])
+    bf = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                   [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    b = SceneBuilder()
+    b.add_head(V, F, stiffness=1.0)
+    b.add_mesh_collider(bx, bf, thickness=2e-4)
+    m = b.finalize("cpu")
+    runs = []
+    for kw in (dict(), dict(persistent=True, persistent_lanes=4)):
+        sa, sb, c = m.state(), m.state(), m.control()
+        sa.qd.assign(np.tile(np.float32([0.05, -0.4, 0.0]), (len(V), 1)))  # sliding: friction acts
+        solver = SolverXPBD(m, method="jacobi", **kw)
+        touched = []
+        for _ in range(3):
+            solver.step(sa, sb, c, 1.0 / FPS)
+            sa, sb = sb, sa
+            touched.append(sa.contact.numpy().copy())  # numpy() is a view on CPU
+        runs.append((sa.q.numpy(), np.array(touched)))
+    (qa, ca), (qb, cb) = runs
+    assert ca.sum() > 0, "the sheet should touch the box"
+    assert qa[:, 1].min() > 0.0, f"lowest vertex at y = {qa[:, 1].min() * 1e3:.4f} mm, inside the box"
+    assert np.array_equal(qa, qb), f"q differs by {np.abs(qa - qb).max():.3e} m"
+    assert np.array_equal(ca, cb), f"contacts differ at {np.flatnonzero(ca != cb)[:5]}"
+
+
 def test_vertex_incidences_and_gather_grid():
     """Each vertex lists the elements at it in element order (a numpy oracle); the CUDA grid gives
     every vertex its group while the blocks fit with a register cap of >= 64, and bad settings raise."""
