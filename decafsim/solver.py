@@ -99,7 +99,8 @@ def gather_grid(lanes, *, sm_count: int, vertices: int, threads=None):
         raise SolverError(f"persistent_lanes must be a power of two in [1, 32], got {lanes!r}")
     work = int(vertices) * lanes
     if threads is None:
-        threads = min(1024, max(32, -(-(-(-work // int(sm_count))) // 32) * 32))
+        per_sm = -(-work // int(sm_count))
+        threads = min(1024, max(32, -(-per_sm // 32) * 32))
     if not 32 <= int(threads) <= 1024 or int(threads) % 32:
         raise SolverError(f"persistent: threads per block must be a multiple of 32 in [32, 1024] (whole warps: the "
                           f"register cap counts them), got {threads!r}")
@@ -211,17 +212,17 @@ class SolverXPBD:
         self._persistent_threads = None if persistent is True or not persistent else int(persistent)
         self._sync = wp.zeros(2, dtype=wp.int32, device=model.device)  # grid barrier: arrivals, timed-out flag
         self._grid = (1, 1)  # CPU: one thread
-        if self.persistent and model.device.is_cuda:
-            self._grid = persistent_grid(persistent, sm_count=model.device.sm_count,
-                                         work=max(model.element_count, model.vertex_count, 1))
-        elif self.persistent:
-            persistent_grid(persistent, sm_count=1, work=1)  # validates the thread count on CPU too
         if persistent_lanes and not self.persistent:
             raise SolverError(f"persistent_lanes needs persistent=True, got persistent={persistent!r}")
         self.persistent_lanes = int(persistent_lanes or 0)
         self._gather_regs = None
         if self.persistent_lanes:
-            self._gather_setup(None if persistent is True else int(persistent))
+            self._gather_setup(self._persistent_threads)
+        elif self.persistent and model.device.is_cuda:
+            self._grid = persistent_grid(persistent, sm_count=model.device.sm_count,
+                                         work=max(model.element_count, model.vertex_count, 1))
+        elif self.persistent:
+            persistent_grid(persistent, sm_count=1, work=1)  # validates the thread count on CPU too
         dev, N, M = model.device, model.vertex_count, max(model.element_count, 1)
         H = max(model.hand_count, 1)
         z = lambda n, dt=float, rg=False: wp.zeros(n, dtype=dt, device=dev, requires_grad=rg)  # noqa: E731

@@ -183,7 +183,7 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
                 for c in range(c0 + lane, c0 + n, block_dim):
                     lam[c] = wp.vec2(0.0, 0.0)
             for hk in range(lane, scene_hand_count[b], block_dim):
-                hand_capsules_now(scene_hand_start[b] + hk, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+                hand_capsules_now(scene_hand_start[b] + hk, 0, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
                                   a0, b0, a1, b1, r0, r1, s, capsule_now)
             block_sync()
             for it in range(iterations):

@@ -135,6 +135,28 @@ def hand_soft_min_sums_lerp(
 
 
 @wp.func
+def axis_point_motion(
+    p: wp.vec3,
+    a: wp.vec3,
+    b: wp.vec3,
+    i: int,
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    s0: float,
+    s1: float,
+):
+    """Displacement [m] from fraction s0 to s1 of capsule ``i``'s axis point nearest ``p`` (axis a-b at s1):
+    (a(s1) - a(s0)) (1 - t) + (b(s1) - b(s0)) t."""
+    ab = b - a
+    t = wp.clamp(wp.dot(p - a, ab) / wp.max(wp.dot(ab, ab), 1.0e-20), 0.0, 1.0)
+    da = (a1[i] - a0[i]) * (s1 - s0)
+    db = (b1[i] - b0[i]) * (s1 - s0)
+    return da * (1.0 - t) + db * t
+
+
+@wp.func
 def surface_motion_sums(
     p: wp.vec3,
     a0: wp.array[wp.vec3],
@@ -158,13 +180,9 @@ def surface_motion_sums(
         a, b, ra, rb = capsule_at(i, a0, b0, a1, b1, r0, r1, s1)
         if not (capsule_lower_bound(p, a, b, ra, rb) - dmin >= SKIP * smooth):
             d, g = tapered_capsule_sdf(p, a, b, ra, rb)
-            ab = b - a
-            t = wp.clamp(wp.dot(p - a, ab) / wp.max(wp.dot(ab, ab), 1.0e-20), 0.0, 1.0)
-            da = (a1[i] - a0[i]) * (s1 - s0)
-            db = (b1[i] - b0[i]) * (s1 - s0)
             w = wp.exp(-(d - dmin) / smooth)
             wsum += w
-            disp += (da * (1.0 - t) + db * t) * w
+            disp += axis_point_motion(p, a, b, i, a0, b0, a1, b1, s0, s1) * w
     return wsum, disp
 
 
@@ -291,7 +309,7 @@ NOW_STRIDE = wp.constant(3)
 
 
 @wp.func
-def hand_capsules_at(
+def hand_capsules_now(
     hh: int,
     base: int,
     hand_capsule_start: wp.array[wp.int32],
@@ -327,32 +345,13 @@ def hand_capsules_at(
 
 
 @wp.func
-def hand_capsules_now(
-    hh: int,
-    hand_capsule_start: wp.array[wp.int32],
-    hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_thickness: wp.array[float],
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s: float,
-    capsule_now: wp.array[wp.vec4],
-):
-    """:func:`hand_capsules_at` from the start of ``capsule_now``."""
-    hand_capsules_at(hh, 0, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1,
-                     s, capsule_now)
-
-
-@wp.func
-def near_capsules(p: wp.vec3, capsule_now: wp.array[wp.vec4], start: int, count: int):
-    """False only when ``p`` lies outside every cull sphere [start, start + count) (NaN: True)."""
+def near_capsules(p: wp.vec3, capsule_now: wp.array[wp.vec4], base: int, start: int, first: int, count: int, step: int):
+    """False only when ``p`` lies outside the cull spheres of capsules first, first + step, ... < count
+    of [start, start + count) in ``capsule_now[base + ...]`` (NaN: True). ``first, step`` = 0, 1: all;
+    a lane of a group takes its own (kernels/xpbd_gather.py)."""
     near = bool(False)
-    for k in range(count):
-        c = capsule_now[NOW_STRIDE * (start + k)]
+    for k in range(first, count, step):
+        c = capsule_now[base + NOW_STRIDE * (start + k)]
         d = p - wp.vec3(c[0], c[1], c[2])
         if not (wp.dot(d, d) >= c[3] * c[3]):
             near = True
@@ -377,27 +376,27 @@ def near_hands(
     for hk in range(scene_hand_count[scene]):
         hh = scene_hand_start[scene] + hk
         if inside_box(p, hand_lo[hh], hand_hi[hh]):
-            if near_capsules(p, capsule_now, hand_capsule_start[hh], hand_capsule_count[hh]):
+            if near_capsules(p, capsule_now, 0, hand_capsule_start[hh], 0, hand_capsule_count[hh], 1):
                 near = True
     return near
 
 
 @wp.func
-def hand_sdf_now(p: wp.vec3, capsule_now: wp.array[wp.vec4], start: int, count: int, smooth: float):
-    """:func:`hand_sdf_lerp` at this substep's fraction from the ``capsule_now`` buffer, in one pass.
+def soft_min_sums_now(p: wp.vec3, capsule_now: wp.array[wp.vec4], base: int, start: int, first: int, count: int,
+                      step: int, smooth: float):
+    """One-pass soft-minimum sums over capsules first, first + step, ... of [start, start + count) in
+    ``capsule_now[base + ...]``: (m, sum_i w_i, sum_i w_i grad d_i), w_i = exp(-(d_i - m) / smooth).
 
     An online log-sum-exp: the shift m is the running minimum, and the sums are rescaled by
-    exp(-(m_old - m_new) / smooth) when it drops, so every capsule's distance is evaluated once
-    (the two-pass form evaluates most twice and reads 6 arrays per capsule). Capsules whose lower
-    bound |p - m| - (cull radius) (loose by the hand's reach, still a bound) exceeds the running
-    minimum by SKIP * smooth (weight < e^-30) are skipped. Equal to the
-    two-pass form to float rounding; forward only (its adjoint would have to replay the rescaling).
+    exp(-(m_old - m_new) / smooth) when it drops, so every capsule's distance is evaluated once.
+    Capsules whose lower bound |p - m| - (cull radius) (loose by the hand's reach, still a bound)
+    exceeds the running minimum by SKIP * smooth (weight < e^-30) are skipped.
     """
     m = float(1.0e10)
     wsum = float(0.0)
     gsum = wp.vec3(0.0, 0.0, 0.0)
-    for k in range(count):
-        j = NOW_STRIDE * (start + k)
+    for k in range(first, count, step):
+        j = base + NOW_STRIDE * (start + k)
         c = capsule_now[j]
         lower = wp.length(p - wp.vec3(c[0], c[1], c[2])) - c[3]
         if not (lower - m >= SKIP * smooth):  # NaN capsules are evaluated (and reported)
@@ -413,6 +412,17 @@ def hand_sdf_now(p: wp.vec3, capsule_now: wp.array[wp.vec4], start: int, count: 
                 w = wp.exp(-(d - m) / smooth)
                 wsum += w
                 gsum += g * w
+    return m, wsum, gsum
+
+
+@wp.func
+def hand_sdf_now(p: wp.vec3, capsule_now: wp.array[wp.vec4], start: int, count: int, smooth: float):
+    """:func:`hand_sdf_lerp` at this substep's fraction from the ``capsule_now`` buffer, in one pass
+    (:func:`soft_min_sums_now`; the two-pass form evaluates most capsules twice and reads 6 arrays per
+    capsule). Equal to the two-pass form to float rounding; forward only (its adjoint would have to
+    replay the rescaling).
+    """
+    m, wsum, gsum = soft_min_sums_now(p, capsule_now, 0, start, 0, count, 1, smooth)
     return m - smooth * wp.log(wsum), gsum / wsum
 
 
@@ -489,6 +499,16 @@ def coulomb_friction(p: wp.vec3, x: wp.vec3, disp: wp.vec3, n: wp.vec3, acc: flo
 
 
 @wp.func
+def mesh_friction(p: wp.vec3, x: wp.vec3, acc: float, mesh: wp.uint64, max_dist: float, mu_s: float, mu_k: float):
+    """Friction against the static mesh colliders, along the normal of the face nearest ``p``."""
+    q = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
+    if q.result:
+        n = wp.mesh_eval_face_normal(mesh, q.face)
+        p = coulomb_friction(p, x, wp.vec3(0.0, 0.0, 0.0), n, acc, mu_s, mu_k)
+    return p
+
+
+@wp.func
 def friction_vertex(
     p: wp.vec3,
     x: wp.vec3,
@@ -525,8 +545,5 @@ def friction_vertex(
             disp = hand_surface_motion(p, a0, b0, a1, b1, r0, r1, s0, s1, start, count, smooth)
             p = coulomb_friction(p, x, disp, grad / g, acc, hand_mu_static[src], hand_mu_kinetic[src])
     elif acc > 0.0 and src == SOURCE_MESH:
-        q = wp.mesh_query_point_sign_normal(mesh, p, mesh_max_dist)
-        if q.result:
-            n = wp.mesh_eval_face_normal(mesh, q.face)
-            p = coulomb_friction(p, x, wp.vec3(0.0, 0.0, 0.0), n, acc, mesh_mu_static, mesh_mu_kinetic)
+        p = mesh_friction(p, x, acc, mesh, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic)
     return p

@@ -33,8 +33,8 @@ import warp as wp
 
 from decafsim.kernels.capsule_sdf import tapered_capsule_sdf
 from decafsim.kernels.xpbd_contact import (
-    NOW_STRIDE, SKIP, SOURCE_MESH, SOURCE_NONE, capsule_at, capsule_lower_bound, contact_mesh, coulomb_friction,
-    hand_capsules_at, inside_box, push_out,
+    NOW_STRIDE, SKIP, SOURCE_MESH, SOURCE_NONE, axis_point_motion, capsule_at, capsule_lower_bound, contact_mesh,
+    coulomb_friction, hand_capsules_now, inside_box, mesh_friction, near_capsules, push_out, soft_min_sums_now,
 )
 from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.xpbd_persistent import grid_barrier
@@ -124,9 +124,9 @@ def group_hand_contact(
 ):
     """Eq. 19 against the hands of ``scene``, the capsules split over the group's lanes.
 
-    The cull (outside the hand's box or every capsule's cull sphere: C > 0 exactly) and the
-    one-pass soft minimum are those of :func:`~decafsim.kernels.xpbd_contact.near_hands` and
-    :func:`~decafsim.kernels.xpbd_contact.hand_sdf_now`, lane by lane; the group then merges the
+    Each lane runs the cull (outside the hand's box or every capsule's cull sphere: C > 0 exactly,
+    :func:`~decafsim.kernels.xpbd_contact.near_capsules`) and the one-pass soft-minimum sums
+    (:func:`~decafsim.kernels.xpbd_contact.soft_min_sums_now`) on its own capsules; the group then merges the
     lanes' (minimum m, weight sum, gradient sum) by rescaling to the common minimum. With one
     lane the rescaling multiplies by exp(0) = 1 and the result is hand_sdf_now's bits.
     Call with every lane of the group (shuffles inside). Returns (dp, removed penetration, src).
@@ -141,33 +141,11 @@ def group_hand_contact(
             start = hand_capsule_start[h]
             count = hand_capsule_count[h]
             near = int(0)
-            for k in range(lane, count, lanes):
-                c = capsule_now[base + NOW_STRIDE * (start + k)]
-                off = p - wp.vec3(c[0], c[1], c[2])
-                if not (wp.dot(off, off) >= c[3] * c[3]):
-                    near = 1
+            if near_capsules(p, capsule_now, base, start, lane, count, lanes):
+                near = 1
             if group_any(near, lanes) != 0:
                 smooth = hand_smooth[h]
-                m = float(1.0e10)
-                wsum = float(0.0)
-                gsum = wp.vec3(0.0, 0.0, 0.0)
-                for k in range(lane, count, lanes):
-                    j = base + NOW_STRIDE * (start + k)
-                    c = capsule_now[j]
-                    lower = wp.length(p - wp.vec3(c[0], c[1], c[2])) - c[3]
-                    if not (lower - m >= SKIP * smooth):
-                        ca = capsule_now[j + 1]
-                        cb = capsule_now[j + 2]
-                        d, g = tapered_capsule_sdf(p, wp.vec3(ca[0], ca[1], ca[2]), wp.vec3(cb[0], cb[1], cb[2]), ca[3], cb[3])
-                        if d < m:
-                            scale = wp.exp((d - m) / smooth)
-                            wsum = wsum * scale + 1.0
-                            gsum = gsum * scale + g
-                            m = d
-                        else:
-                            w = wp.exp(-(d - m) / smooth)
-                            wsum += w
-                            gsum += g * w
+                m, wsum, gsum = soft_min_sums_now(p, capsule_now, base, start, lane, count, lanes, smooth)
                 mm = group_min(m, lanes)
                 rescale = float(0.0)
                 if wsum > 0.0:  # a lane without capsules (m = 1e10) adds nothing
@@ -240,11 +218,7 @@ def group_friction(
                     w = wp.exp(-(d - dmin) / smooth)
                     wsum += w
                     gsum += g * w
-                    ab = b - a
-                    t = wp.clamp(wp.dot(p - a, ab) / wp.max(wp.dot(ab, ab), 1.0e-20), 0.0, 1.0)
-                    da = (a1[ci] - a0[ci]) * (s1 - s0)
-                    db = (b1[ci] - b0[ci]) * (s1 - s0)
-                    disp += (da * (1.0 - t) + db * t) * w
+                    disp += axis_point_motion(p, a, b, ci, a0, b0, a1, b1, s0, s1) * w
             wsum = group_sum(wsum, lanes)
             gsum = group_sum3(gsum, lanes)
             disp = group_sum3(disp, lanes)
@@ -253,10 +227,7 @@ def group_friction(
             if gl > 1.0e-6:
                 p = coulomb_friction(p, x, disp / wsum, grad / gl, acc, hand_mu_static[src], hand_mu_kinetic[src])
         elif src == SOURCE_MESH:
-            q = wp.mesh_query_point_sign_normal(mesh, p, mesh_max_dist)
-            if q.result:
-                n = wp.mesh_eval_face_normal(mesh, q.face)
-                p = coulomb_friction(p, x, wp.vec3(0.0, 0.0, 0.0), n, acc, mesh_mu_static, mesh_mu_kinetic)
+            p = mesh_friction(p, x, acc, mesh, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic)
         if mesh != wp.uint64(0):
             p, _acc, _src = contact_mesh(p, acc, src, mesh, mesh_thickness, mesh_max_dist)
     return p
@@ -374,7 +345,7 @@ def _solve_frame_gather(
             for k in range(inc_start[i] + lane, inc_start[i + 1], lanes):
                 lam_pair[k] = wp.vec2(0.0, 0.0)
         for hh in range(tid, hand_count, threads):
-            hand_capsules_at(hh, base, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+            hand_capsules_now(hh, base, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
                               a0, b0, a1, b1, r0, r1, s, capsule_now)
         arrivals += blocks
         grid_barrier(sync, arrivals)

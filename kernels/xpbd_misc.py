@@ -166,7 +166,7 @@ def capsules_now(
 ):
     """Every capsule of hand h at frame fraction ``s``: cull sphere, (a, ra), (b, rb) [m] (one thread per hand;
     :func:`~decafsim.kernels.xpbd_contact.hand_capsules_now`)."""
-    hand_capsules_now(wp.tid(), hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s, capsule_now_out)
+    hand_capsules_now(wp.tid(), 0, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s, capsule_now_out)
 
 
 @wp.kernel(enable_backward=False)

@@ -149,7 +149,7 @@ def solve_frame_jacobi(
         for c in range(tid, element_count, threads):
             lam[c] = wp.vec2(0.0, 0.0)
         for hh in range(tid, hand_count, threads):
-            hand_capsules_now(hh, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+            hand_capsules_now(hh, 0, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
                               a0, b0, a1, b1, r0, r1, s, capsule_now)
         arrivals += blocks
         grid_barrier(sync, arrivals)

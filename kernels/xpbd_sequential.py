@@ -268,7 +268,7 @@ def solve_scene_sequential(
             src[i] = SOURCE_NONE
             lam_track[i] = 0.0
         for hk in range(scene_hand_count[b]):
-            hand_capsules_now(scene_hand_start[b] + hk, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+            hand_capsules_now(scene_hand_start[b] + hk, 0, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
                               a0, b0, a1, b1, r0, r1, s, capsule_now)
         for k in range(colour_count):
             for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
@@ -318,7 +318,7 @@ def solve_scene_sequential(
                 for hk in range(scene_hand_count[b]):
                     hh = scene_hand_start[b] + hk
                     if inside_box(p, hand_lo[hh], hand_hi[hh]):
-                        if near_capsules(p, capsule_now, hand_capsule_start[hh], hand_capsule_count[hh]):
+                        if near_capsules(p, capsule_now, 0, hand_capsule_start[hh], 0, hand_capsule_count[hh], 1):
                             near = True
                 if near:
                     dp, dacc, sr = contact_hands_now(
