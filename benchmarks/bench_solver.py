@@ -213,14 +213,17 @@ def parse_method(spec):
     "s3": positions only, ``block_shared="xyz"``);
     "jacobi_persistent" Jacobi in one launch per frame with grid barriers; "jacobi_gatherL" the same with
     L threads gathering each vertex's corrections (one barrier per iteration; "jacobi_gatherLtN": N threads
-    per block).
+    per block; a trailing "m": each vertex's state in global memory between iterations, not in
+    registers, kernels/xpbd_gather.py instead of kernels/xpbd_gather_resident.py).
     """
     if spec == "colours":
         return dict(method="gauss_seidel", block_dim=0)
     if spec.startswith("jacobi_gather"):
-        lanes, _, threads = spec[13:].partition("t")
+        memory = spec.endswith("m")
+        lanes, _, threads = spec[13:len(spec) - memory].partition("t")
         try:
-            return dict(method="jacobi", persistent=int(threads) if threads else True, persistent_lanes=int(lanes))
+            kw = dict(method="jacobi", persistent=int(threads) if threads else True, persistent_lanes=int(lanes))
+            return {**kw, "_memory": True} if memory else kw
         except ValueError:
             raise SystemExit(f"--method {spec!r}: jacobi_gatherL[tN] needs a lane count, e.g. jacobi_gather8 or "
                              f"jacobi_gather16t512") from None
@@ -282,7 +285,11 @@ class DecafCase:
         self.scenes, self.cycle, self.dt = scenes, (T if full else 2), 1.0 / fps
         self.s0, self.s1 = model.state(), model.state()
         self.ctrl = model.control()
-        self.solver = SolverXPBD(model, substeps=substeps, iterations=iterations, **self.solver_kw)
+        kw = dict(self.solver_kw)
+        memory = kw.pop("_memory", False)
+        self.solver = SolverXPBD(model, substeps=substeps, iterations=iterations, **kw)
+        if memory:  # the vertex state in global memory (kernels/xpbd_gather.py), for comparison
+            self.solver._gather_resident = False
         t0 = time.perf_counter()
         if full:
             self.ctrl.set_hand(cyc_a[0], cyc_b[0], radius, teleport=True)
@@ -365,7 +372,8 @@ class DecafCase:
         from decafsim.solver import SolverXPBD
 
         solver = SolverXPBD(self.model, substeps=self.solver.substeps, iterations=self.solver.iterations,
-                            record_residual=True, **self.solver_kw)
+                            record_residual=True, **{k: v for k, v in self.solver_kw.items() if k != "_memory"})
+        solver._gather_resident = self.solver._gather_resident
         s0, s1 = self.model.state(), self.model.state()
         s0.assign(self.s0)
         solver.step(s0, s1, self.ctrl, self.dt)
@@ -506,7 +514,8 @@ def _gs_kind(case):
     """Case-name suffix of the Gauss-Seidel path: "" (CPU sequential), "_blockN" or "_colours"."""
     s = case.solver
     if s.persistent_lanes:
-        return f"_gather{s.persistent_lanes}" + (f"t{s._persistent_threads}" if s._persistent_threads else "")
+        return (f"_gather{s.persistent_lanes}" + (f"t{s._persistent_threads}" if s._persistent_threads else "")
+                + ("" if s._gather_resident or not case.device.is_cuda else "m"))
     if s.persistent:
         return "_persistent" if s._grid[1] == 256 or not case.device.is_cuda else f"_persistent{s._grid[1]}"
     if s.method != "gauss_seidel" or not case.device.is_cuda:
@@ -542,6 +551,7 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         "block_shared": case.solver.block_shared, "persistent": case.solver.persistent,
         "persistent_lanes": case.solver.persistent_lanes, "grid": list(case.solver._grid),
         "gather_registers": case.solver._gather_regs,
+        "gather_resident": case.solver._gather_resident if case.solver.persistent_lanes else None,
         "decafsim_commit": _commit(),
         "scenes": B, "vertices": V1, "edges": E1, "bends": B1, "colours": m.colour_count,
         "capsules": m.scene_capsule_count, "substeps": S, "iterations": I, "fps": 1.0 / case.dt,

@@ -29,6 +29,7 @@ from .kernels import xpbd_block as kb
 from .kernels import xpbd_integrate as ki
 from .kernels import xpbd_misc as km
 from .kernels import xpbd_gather as kg
+from .kernels import xpbd_gather_resident as kgr
 from .kernels import xpbd_persistent as kp
 from .kernels import xpbd_sequential as ks
 from .kernels import xpbd_solve as kv
@@ -85,6 +86,19 @@ def vertex_incidences(elem_idx: np.ndarray, vertex_count: int):
     return np.cumsum(start).astype(np.int32), (c * 4 + r)[order].astype(np.int32)
 
 
+def register_cap(threads_per_sm: int) -> int:
+    """Most registers per thread at which ``threads_per_sm`` threads fit one H100 / H200 SM.
+
+    An SM's 65,536 registers sit in 4 sub-partitions of 16,384, each holding whole warps, and a warp
+    takes its registers in units of 256 (8 per thread): a warp of R registers takes
+    ceil(32 R / 256) * 256 of them, and ceil(warps / 4) warps share a sub-partition. This is what the
+    driver enforces (measured on an H100: a 104-register cap launches at most 512 threads per block,
+    96 at most 640, 64 at most 1,024); 65,536 / threads alone overestimates it.
+    """
+    per_partition = -(-(-(-int(threads_per_sm) // 32)) // 4)
+    return 16384 // per_partition // 256 * 256 // 32
+
+
 def gather_grid(lanes, *, sm_count: int, vertices: int, threads=None):
     """(blocks, threads per block, register cap or None) of the vertex-gathered kernel on CUDA.
 
@@ -92,8 +106,8 @@ def gather_grid(lanes, *, sm_count: int, vertices: int, threads=None):
     small as gives every vertex its group (a multiple of 32, <= 1024), so every SM does the same
     work; else that many threads per block and as many blocks as give every vertex its group, up
     to 8 per SM. All blocks must be resident at once for the grid barrier: the kernel is capped at
-    65,536 registers per SM over the threads an SM holds (at least 64; fewer blocks then, and
-    groups stride over the vertices). The cap is None where it would be >= 255.
+    :func:`register_cap` of the threads an SM holds (at least 64; fewer blocks then, and groups
+    stride over the vertices). The cap is None where it would be >= 255.
     """
     if lanes not in (1, 2, 4, 8, 16, 32):
         raise SolverError(f"persistent_lanes must be a power of two in [1, 32], got {lanes!r}")
@@ -107,9 +121,9 @@ def gather_grid(lanes, *, sm_count: int, vertices: int, threads=None):
     threads = int(threads)
     need = -(-work // threads)
     per_sm = max(1, -(-need // int(sm_count)))
-    while per_sm > 1 and (per_sm > 8 or per_sm * threads > 2048 or 65536 // (per_sm * threads) < 64):
+    while per_sm > 1 and (per_sm > 8 or per_sm * threads > 2048 or register_cap(per_sm * threads) < 64):
         per_sm -= 1
-    cap = 65536 // (per_sm * threads) // 8 * 8
+    cap = register_cap(per_sm * threads)
     return min(need, per_sm * int(sm_count)), threads, None if cap >= 255 else cap
 
 
@@ -255,6 +269,9 @@ class SolverXPBD:
         start, code = vertex_incidences(model.elem_idx_host, model.vertex_count)
         self._gather_lanes = lanes
         self._gather_slots = max(1, -(-int(np.diff(start).max(initial=1)) // lanes))
+        # every vertex has its group for the frame: its state can stay in registers (kernels/xpbd_gather_resident.py)
+        self._gather_resident = (model.device.is_cuda and self._grid[0] * self._grid[1] // lanes >= model.vertex_count
+                                 and self._gather_slots <= kgr.MAX_SLOTS)
         self._inc_start = wp.array(start, dtype=wp.int32, device=model.device)
         self._inc_code = wp.array(code if len(code) else np.zeros(1, np.int32), dtype=wp.int32, device=model.device)
         self._inc_elem = wp.array(model.elem_idx_host[code >> 2] if len(code) else np.zeros((1, 4), np.int32),
@@ -438,7 +455,9 @@ class SolverXPBD:
         if self.persistent_lanes and not diagnose:
             blocks, bd = self._grid
             self._sync.zero_()
-            wp.launch(kg.gather_kernel(self._gather_regs), dim=blocks * bd, block_dim=bd, device=dev,
+            kernel = (kgr.resident_kernel(self._gather_slots, self._gather_regs) if self._gather_resident
+                      else kg.gather_kernel(self._gather_regs))
+            wp.launch(kernel, dim=blocks * bd, block_dim=bd, device=dev,
                       inputs=[blocks * bd, blocks, self._gather_lanes, self._gather_slots, S, I, h,
                               max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned,
                               m.hand_mu_static, m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),

@@ -17,11 +17,11 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "benchmark
 from kernel_registers import blocks_per_sm, register_counts  # noqa: E402
 
 
-def _cubin_registers(module_name):
+def _cubin_registers(module):
     import glob
 
     with tempfile.TemporaryDirectory() as out:
-        wp.compile_aot_module(module_name, arch=90, module_dir=out, use_ptx=False)  # the wheel ships NVRTC
+        wp.compile_aot_module(module, arch=90, module_dir=out, use_ptx=False)  # the wheel ships NVRTC
         counts = {}
         for f in glob.glob(os.path.join(out, "*.cubin")):
             counts.update(register_counts(f))
@@ -41,3 +41,24 @@ def test_gather_kernel_compiles_for_sm90_and_its_default_grid_is_resident():
     assert blocks <= 132 and blocks_per_sm(used, threads) >= 1, (
         f"{blocks} blocks of {threads} threads at {used} registers: {blocks_per_sm(used, threads)} per SM")
     assert regs <= 255, f"{regs} registers per thread"
+
+
+def test_blocks_per_sm_follows_the_drivers_limits():
+    # measured on an H100 (cuFuncGetAttribute MAX_THREADS_PER_BLOCK): 104 registers -> 512 threads, 96 -> 640, 64 -> 1,024
+    got = [blocks_per_sm(104, 512), blocks_per_sm(104, 608), blocks_per_sm(96, 640), blocks_per_sm(64, 1024)]
+    assert got == [1, 0, 1, 1], got
+
+
+def test_resident_kernel_compiles_for_sm90_within_the_default_grids_cap():
+    """kernels/xpbd_gather_resident.py for the default head on an H100: 8 lanes, 3 slots (up to 22
+    incidences per vertex), the cap gather_grid picks; its registers must let the block launch."""
+    from decafsim.kernels.xpbd_gather_resident import resident_kernel
+
+    blocks, threads, cap = gather_grid(8, sm_count=132, vertices=4980)
+    kernel = resident_kernel(3, cap)
+    counts = {k: v for k, v in _cubin_registers(kernel.module).items() if k.endswith("_cuda_kernel_forward")}
+    assert len(counts) == 1 and next(iter(counts)).startswith("solve_frame_resident_s3"), sorted(counts)
+    regs = next(iter(counts.values()))
+    assert cap is not None and regs <= cap, f"{regs} registers per thread over the cap {cap}"
+    assert blocks <= 132 and blocks_per_sm(regs, threads) >= 1, (
+        f"{blocks} blocks of {threads} threads at {regs} registers: {blocks_per_sm(regs, threads)} per SM")

@@ -369,7 +369,7 @@ def test_vertex_gathered_jacobi_with_a_mesh_collider_equals_jacobi_on_cpu():
 def test_vertex_incidences_and_gather_grid():
     """Each vertex lists the elements at it in element order (a numpy oracle); the CUDA grid gives
     every vertex its group while the blocks fit with a register cap of >= 64, and bad settings raise."""
-    from decafsim.solver import gather_grid, vertex_incidences
+    from decafsim.solver import gather_grid, register_cap, vertex_incidences
 
     m, _ = press_model(scenes=2)
     e = m.elem_idx_host
@@ -380,10 +380,15 @@ def test_vertex_incidences_and_gather_grid():
         assert got == want, f"vertex {i}: {got} != {want}"
     assert len(code) == int((e >= 0).sum()), f"{len(code)} incidences for {(e >= 0).sum()} element slots"
     assert np.allclose(1.0 / np.maximum(np.diff(start), 1), m.inv_count.numpy()), "the Jacobi average counts the same incidences"
-    # one block per SM: 4,980 vertices x 8 lanes in 125 blocks of 320 threads (<= 204 registers each)
+    # the register cap the CUDA driver enforces (measured on an H100 with cuFuncGetAttribute: a 104-register
+    # kernel launches at most 512 threads per block, 96 registers 640, 64 registers 1,024)
+    caps = {t: register_cap(t) for t in (512, 544, 608, 640, 1024, 320, 256)}
+    assert caps[512] >= 104 > caps[544] and caps[640] >= 96 and caps[1024] == 64, caps
+    assert caps == {512: 128, 544: 96, 608: 96, 640: 96, 1024: 64, 320: 168, 256: 256}, caps
+    # one block per SM: 4,980 vertices x 8 lanes in 125 blocks of 320 threads (<= 168 registers each)
     got = [gather_grid(8, sm_count=132, vertices=4980), gather_grid(16, sm_count=132, vertices=4980),
            gather_grid(32, sm_count=132, vertices=4980), gather_grid(8, sm_count=132, vertices=81)]
-    assert got == [(125, 320, 200), (132, 608, 104), (132, 1024, 64), (21, 32, None)], got
+    assert got == [(125, 320, 168), (132, 608, 96), (132, 1024, 64), (21, 32, None)], got
     # given threads per block: up to 8 blocks per SM, >= 64 registers each
     got = [gather_grid(8, sm_count=132, vertices=4980, threads=256), gather_grid(16, sm_count=132, vertices=4980, threads=256),
            gather_grid(32, sm_count=132, vertices=4980, threads=256), gather_grid(8, sm_count=132, vertices=81, threads=256)]

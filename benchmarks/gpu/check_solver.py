@@ -36,7 +36,7 @@ def finger(depth, x=0.02, z=0.02):
 
 
 def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_dim=None, persistent=False, registers=None,
-          shared=False, scenes=1, lanes=0):
+          shared=False, scenes=1, lanes=0, resident=True):
     """``scenes`` > 1: replicas with stiffness scales 1, 0.2, 5, ... and the finger 3 mm further along x per scene."""
     V, F = grid(9, 9, 0.005)
     ij = np.arange(len(V))
@@ -52,6 +52,9 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
     s = SolverXPBD(m, substeps=5, iterations=5, method=method, block_dim=block_dim if device != "cpu" else None,
                    persistent=persistent and device != "cpu", block_registers=registers if device != "cpu" else None,
                    block_shared=shared if device != "cpu" else False, persistent_lanes=lanes if device != "cpu" else 0)
+    if lanes and device != "cpu":
+        assert s._gather_resident == (s._gather_slots <= 4), (s._gather_resident, s._gather_slots)  # 81 vertices: a group each
+        s._gather_resident = resident and s._gather_resident  # False: kernels/xpbd_gather.py (state in memory)
     sa, sb, c = m.state(), m.state(), m.control()
     for f in range(frames):
         for k in range(scenes):
@@ -68,16 +71,18 @@ def checks():
              ("gauss_seidel", 128, False, 64, False), ("gauss_seidel", 0, False, None, False),
              ("jacobi", None, False, None, False), ("jacobi", None, True, None, False)]
     # (..., lanes): the vertex-gathered persistent kernel with that many lanes per vertex
-    paths = [p + (0,) for p in paths] + [("jacobi", None, True, None, False, lanes) for lanes in (2, 8, 16, 32)]
-    for method, bd, pers, regs, sh, lanes in paths:
+    # (the vertex state in registers, kernels/xpbd_gather_resident.py, where it fits; "m": in memory, kernels/xpbd_gather.py)
+    paths = [p + (0, True) for p in paths] + [("jacobi", None, True, None, False, lanes, res)
+                                              for lanes in (2, 8, 16, 32) for res in (True, False)]
+    for method, bd, pers, regs, sh, lanes, res in paths:
         tag = (f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{('s3' if sh == 'xyz' else 's') if sh else ''}"
-               f"{f'_gather{lanes}' if lanes else ''}")
+               f"{f'_gather{lanes}' if lanes else ''}{'' if res else 'm'}")
         if os.environ.get("CHECK_ONLY", "") not in tag:  # e.g. CHECK_ONLY=jacobi: those paths only
             continue
         try:
             qc, _ = press("cpu", method)
-            qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes)
-            qg2, _ = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes)
+            qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes, resident=res)
+            qg2, _ = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes, resident=res)
         except Exception as e:  # noqa: BLE001  (report it, check the other paths)
             R[f"{tag}_error"] = repr(e)[:300]
             continue

@@ -66,9 +66,11 @@ def register_counts(cubin_path):
 
 
 def blocks_per_sm(regs, block_dim):
+    """Resident blocks per SM: the registers sit in 4 sub-partitions of 16,384, each holding whole
+    warps (see decafsim.solver.register_cap; measured on an H100)."""
     per_warp = -(-regs * 32 // REGISTER_GRANULE) * REGISTER_GRANULE
     warps = -(-block_dim // 32)
-    return min(REGISTERS_PER_SM // (per_warp * warps), THREADS_PER_SM // block_dim, BLOCKS_PER_SM)
+    return min(4 * (REGISTERS_PER_SM // 4 // per_warp) // warps, THREADS_PER_SM // block_dim, BLOCKS_PER_SM)
 
 
 def main(argv=None):
