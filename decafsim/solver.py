@@ -230,6 +230,7 @@ class SolverXPBD:
             raise SolverError(f"persistent_lanes needs persistent=True, got persistent={persistent!r}")
         self.persistent_lanes = int(persistent_lanes or 0)
         self._gather_regs = None
+        self._gather_resident = False
         if self.persistent_lanes:
             self._gather_setup(self._persistent_threads)
         elif self.persistent and model.device.is_cuda:
