@@ -211,10 +211,11 @@ def parse_method(spec):
     one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene ("blockNrM": at most
     M registers per thread; a trailing "s": the scene's positions and masses in shared memory, ``block_shared``;
     "s3": positions only, ``block_shared="xyz"``);
-    "jacobi_persistent" Jacobi in one launch per frame with grid barriers; "jacobi_gatherL" the same with
-    L threads gathering each vertex's corrections (one barrier per iteration; "jacobi_gatherLtN": N threads
-    per block; a trailing "m": each vertex's state in global memory between iterations, not in
-    registers, kernels/xpbd_gather.py instead of kernels/xpbd_gather_resident.py).
+    "jacobi_persistent" Jacobi in one launch per frame with a grid barrier per iteration, 8 threads
+    gathering each vertex's corrections ("jacobi_persistentN": N threads per block); "jacobi_gatherL" the
+    same with L threads per vertex ("jacobi_gatherLtN": N threads per block; a trailing "m": each vertex's
+    state in global memory between iterations, kernels/xpbd_gather.py, instead of in registers,
+    kernels/xpbd_gather_resident.py, where it fits).
     """
     if spec == "colours":
         return dict(method="gauss_seidel", block_dim=0)
@@ -516,8 +517,6 @@ def _gs_kind(case):
     if s.persistent_lanes:
         return (f"_gather{s.persistent_lanes}" + (f"t{s._persistent_threads}" if s._persistent_threads else "")
                 + ("" if s._gather_resident or not case.device.is_cuda else "m"))
-    if s.persistent:
-        return "_persistent" if s._grid[1] == 256 or not case.device.is_cuda else f"_persistent{s._grid[1]}"
     if s.method != "gauss_seidel" or not case.device.is_cuda:
         return ""
     if not s.block_dim:

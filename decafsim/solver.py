@@ -30,7 +30,6 @@ from .kernels import xpbd_integrate as ki
 from .kernels import xpbd_misc as km
 from .kernels import xpbd_gather as kg
 from .kernels import xpbd_gather_resident as kgr
-from .kernels import xpbd_persistent as kp
 from .kernels import xpbd_sequential as ks
 from .kernels import xpbd_solve as kv
 
@@ -55,19 +54,6 @@ CUDA_SHARED_BLOCK_REGISTERS = 80
 than two scenes per SM: 3 blocks of 256 threads then fit an SM (registers and 3 x 60 KB of shared
 memory for a 5k head) instead of 2. H100, 1,024 heads, 10 x 10, full: 91.5 ms per frame capped vs
 100.3 uncapped (benchmarks/README.md); with fewer scenes the cap would only add spills."""
-
-
-def persistent_grid(persistent, *, sm_count: int, work: int):
-    """(blocks, threads per block) of the persistent Jacobi kernel on CUDA.
-
-    ``persistent``: True (256 threads per block) or a thread count in [32, 1024]; at most one block
-    per SM (``sm_count``) so that all are resident for the grid barrier, and no more blocks than
-    ``work`` (max of elements and vertices) needs at one item per thread.
-    """
-    threads = 256 if persistent is True else int(persistent)
-    if isinstance(persistent, bool) and not persistent or not 32 <= threads <= 1024:
-        raise SolverError(f"persistent: threads per block must be True or in [32, 1024], got {persistent!r}")
-    return min(int(sm_count), -(-int(work) // threads)), threads
 
 
 def vertex_incidences(elem_idx: np.ndarray, vertex_count: int):
@@ -164,17 +150,17 @@ class SolverXPBD:
             ``block_registers`` is given); True or "xyz": always (an error if it does not fit).
             After construction ``block_shared`` is the tile's vertex capacity (0: global memory),
             ``block_shared_masses`` whether it holds the inverse masses, ``block_registers`` the cap.
-        persistent: Jacobi, not differentiable: one launch per frame (kernels/xpbd_persistent.py):
-            on CUDA at most one block per SM (True: 256 threads per block, or that many threads)
-            meets at grid barriers between dependent passes, instead of ~2 launches per
-            iteration; on CPU one thread, bitwise the launch-per-pass Jacobi path (tests). Off by
-            default (see docs/solver.md for the H200 numbers).
-        persistent_lanes: with ``persistent``, 0 (default) the kernel above; L (a power of two
-            <= 32) the vertex-gathered one (kernels/xpbd_gather.py): L threads per vertex sum the
-            corrections of the elements at it (no atomics: deterministic on CUDA too) and write a
-            second position buffer, so an iteration needs one grid barrier instead of two. On CUDA
-            ``persistent=True`` then sizes one block per SM (:func:`gather_grid`); on CPU one
-            thread and one lane, bitwise the launch-per-pass Jacobi path (tests).
+        persistent: Jacobi, not differentiable: one launch per frame (kernels/xpbd_gather.py) instead
+            of ~2 per iteration. A group of ``persistent_lanes`` threads owns each vertex, sums the
+            corrections of the elements at it (no atomics: deterministic on CUDA too) and writes a
+            second position buffer, so an iteration needs one software grid barrier. On CUDA True
+            sizes one block per SM (:func:`gather_grid`), N: N threads per block (a multiple of 32);
+            when every vertex has its group, its state stays in registers for the frame
+            (kernels/xpbd_gather_resident.py, the same bits). On CPU one thread and one lane,
+            bitwise the launch-per-pass Jacobi path (tests). Off by default (docs/solver.md has the
+            H100 numbers: one head 1.20 ms per frame vs Newton's 1.78).
+        persistent_lanes: threads per vertex of the persistent kernel, a power of two <= 32
+            (default 8: the fastest on an H100 for the default head).
     """
 
     def __new__(cls, model, **kwargs):
@@ -190,7 +176,7 @@ class SolverXPBD:
     def __init__(self, model, *, substeps=10, iterations=10, method="gauss_seidel", damping=0.0,
                  record_residual=False, jacobi_averaging=True, check_finite=True, tape_frames=1,
                  cpu_sequential=True, block_dim=None, persistent=False, block_registers=None,
-                 block_shared=None, persistent_lanes=0):
+                 block_shared=None, persistent_lanes=None):
         if method not in _METHODS:
             raise SolverError(f"method must be one of {_METHODS}, got {method!r}")
         if int(substeps) < 1 or int(iterations) < 1:
@@ -226,18 +212,15 @@ class SolverXPBD:
         self._persistent_threads = None if persistent is True or not persistent else int(persistent)
         self._sync = wp.zeros(2, dtype=wp.int32, device=model.device)  # grid barrier: arrivals, timed-out flag
         self._grid = (1, 1)  # CPU: one thread
-        if persistent_lanes and not self.persistent:
+        if persistent_lanes is not None and not self.persistent:
             raise SolverError(f"persistent_lanes needs persistent=True, got persistent={persistent!r}")
-        self.persistent_lanes = int(persistent_lanes or 0)
+        self.persistent_lanes = 8 if persistent_lanes is None else persistent_lanes
         self._gather_regs = None
         self._gather_resident = False
-        if self.persistent_lanes:
+        if self.persistent:
             self._gather_setup(self._persistent_threads)
-        elif self.persistent and model.device.is_cuda:
-            self._grid = persistent_grid(persistent, sm_count=model.device.sm_count,
-                                         work=max(model.element_count, model.vertex_count, 1))
-        elif self.persistent:
-            persistent_grid(persistent, sm_count=1, work=1)  # validates the thread count on CPU too
+        else:
+            self.persistent_lanes = 0
         dev, N, M = model.device, model.vertex_count, max(model.element_count, 1)
         H = max(model.hand_count, 1)
         z = lambda n, dt=float, rg=False: wp.zeros(n, dtype=dt, device=dev, requires_grad=rg)  # noqa: E731
@@ -453,7 +436,7 @@ class SolverXPBD:
         self._frame_setup(control, self._compliance, self._lo, self._hi)
         if diagnose:
             diagnose("setup", -1, -1, None)
-        if self.persistent_lanes and not diagnose:
+        if self.persistent and not diagnose:
             blocks, bd = self._grid
             self._sync.zero_()
             kernel = (kgr.resident_kernel(self._gather_slots, self._gather_regs) if self._gather_resident
@@ -470,20 +453,6 @@ class SolverXPBD:
                       + self._vertex_control(control, self._lo, self._hi),
                       outputs=[q, qd, state_out.contact, self._q_alt, self._x_prev, self._lam_pair, self._acc, self._src,
                                self._lam_track, self._residual, self._capsule_now2, self._sync])
-            return
-        if self.persistent and not diagnose:
-            blocks, bd = self._grid
-            self._sync.zero_()
-            wp.launch(kp.solve_frame_jacobi, dim=blocks * bd, block_dim=bd, device=dev,
-                      inputs=[blocks * bd, blocks, S, I, h, max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned,
-                              m.hand_mu_static, m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
-                              m.element_count, N, m.elem_idx, m.elem_rest, self._compliance,
-                              m.inv_count if self.jacobi_averaging else self._ones]
-                      + self._vertex_model(inv_h2, 1.0)[:-1] + [int(self.record_residual), m.hand_count, control.pin_target0,
-                                                                 control.pin_target1]
-                      + self._vertex_control(control, self._lo, self._hi),
-                      outputs=[q, qd, state_out.contact, self._x_prev, self._lam, self._delta, self._acc, self._src,
-                               self._lam_track, self._residual, self._capsule_now, self._sync])
             return
         if (self.sequential or self.block_dim) and not diagnose:
             mm = self._vertex_model(inv_h2, 1.0)

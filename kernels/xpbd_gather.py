@@ -1,8 +1,9 @@
 """Persistent Jacobi frame, vertex-gathered: one grid barrier per iteration (Sec. 4.3, Eq. 17-20).
 
-:mod:`~decafsim.kernels.xpbd_persistent` scatters: a thread per element adds its corrections
-to its vertices (atomics), a barrier, a thread per vertex applies them, a barrier: two dependent
-phases per iteration. Here a *group* of ``lanes`` threads owns one vertex and gathers: each lane
+The persistent kernel of the eighth to tenth sessions scattered: a thread per element added its
+corrections to its vertices (atomics), a barrier, a thread per vertex applied them, a barrier: two
+dependent phases per iteration (2.30 ms per frame for the default head on an H100, eleventh session,
+where this kernel takes 1.28 and its register-resident form 1.20). Here a *group* of ``lanes`` threads owns one vertex and gathers: each lane
 evaluates some of the elements that touch the vertex (the vertex's incidences, listed in
 ``inc_code``), keeps only the vertex's own correction, and the group sums them with warp
 shuffles (:func:`group_sum3`); every lane then applies the average, tracking (Eq. 20) and
@@ -37,7 +38,7 @@ from decafsim.kernels.xpbd_contact import (
     coulomb_friction, hand_capsules_now, inside_box, mesh_friction, near_capsules, push_out, soft_min_sums_now,
 )
 from decafsim.kernels.xpbd_integrate import predict_vertex
-from decafsim.kernels.xpbd_persistent import grid_barrier
+from decafsim.kernels.grid_barrier import grid_barrier
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 

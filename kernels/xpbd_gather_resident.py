@@ -28,7 +28,7 @@ import warp as wp
 from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, contact_mesh, hand_capsules_now
 from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, group_sum3
 from decafsim.kernels.xpbd_integrate import predict_vertex
-from decafsim.kernels.xpbd_persistent import grid_barrier
+from decafsim.kernels.grid_barrier import grid_barrier
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 

@@ -287,33 +287,19 @@ def test_register_capped_block_kernel_is_the_same_kernel():
             SolverXPBD(m, **kw)
 
 
-def test_persistent_jacobi_equals_launch_per_pass_jacobi_on_cpu():
-    """The one-launch-per-frame Jacobi kernel (grid barriers on CUDA), run on CPU with one thread,
-    equals the launch-per-pass Jacobi path bitwise: positions, velocities, contacts, residuals."""
-    m, _ = press_model(scenes=2)
-    runs = []
-    for persistent in (False, True):
-        solver = SolverXPBD(m, substeps=4, iterations=4, method="jacobi", record_residual=True, persistent=persistent)
-        state, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
-        runs.append((state.q.numpy(), state.qd.numpy(), state.contact.numpy(), solver.residual))
-    (qa, va, ca, ra), (qb, vb, cb, rb) = runs
-    assert ca.sum() > 0, "the press should touch the sheet"
-    assert np.array_equal(qa, qb), f"q differs by {np.abs(qa - qb).max():.3e} m"
-    assert np.array_equal(va, vb), f"qd differs by {np.abs(va - vb).max():.3e} m/s"
-    assert np.array_equal(ca, cb), f"contacts differ at {np.flatnonzero(ca != cb)[:5]}"
-    assert np.array_equal(ra, rb), f"residuals differ by {np.abs(ra - rb).max():.3e}"
-    with pytest.raises(SolverError, match="persistent"):
-        SolverXPBD(m, method="gauss_seidel", persistent=True)
-    with pytest.raises(SolverError, match="threads per block"):
-        SolverXPBD(m, method="jacobi", persistent=8)
-    # the CUDA grid: <= one block per SM, no more blocks than one item per thread needs
-    from decafsim.solver import persistent_grid
-
-    got = [persistent_grid(True, sm_count=132, work=14934), persistent_grid(512, sm_count=132, work=14934),
-           persistent_grid(True, sm_count=132, work=15_000_000), persistent_grid(128, sm_count=132, work=10)]
-    assert got == [(59, 256), (30, 512), (132, 256), (1, 128)], got
-    with pytest.raises(SolverError, match="threads per block"):
-        persistent_grid(False, sm_count=132, work=10)
+def test_persistent_settings_raise_clear_errors():
+    """The persistent kernel (kernels/xpbd_gather.py; its results: the tests below) needs Jacobi,
+    whole warps per block and a power-of-two lane count; lanes without persistent=True is an error."""
+    m, _ = press_model(scenes=1)
+    assert SolverXPBD(m, method="jacobi", persistent=True).persistent_lanes == 8, "8 lanes by default"
+    assert SolverXPBD(m, method="jacobi").persistent_lanes == 0
+    for kw, match in ((dict(method="gauss_seidel", persistent=True), "needs method='jacobi'"),
+                      (dict(method="jacobi", persistent=8), "threads per block"),
+                      (dict(method="jacobi", persistent=True, persistent_lanes=3), "power of two"),
+                      (dict(method="jacobi", persistent=True, persistent_lanes=0), "power of two"),
+                      (dict(method="jacobi", persistent_lanes=8), "persistent_lanes needs persistent")):
+        with pytest.raises(SolverError, match=match):
+            SolverXPBD(m, **kw)
 
 
 @pytest.mark.parametrize("substeps,iterations", [(4, 4), (3, 3)])

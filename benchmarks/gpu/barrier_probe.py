@@ -1,7 +1,7 @@
 """What one software grid barrier costs on this GPU, by grid size (the persistent kernels' floor).
 
 A kernel of ``blocks`` x ``threads`` meets ``barriers`` times at
-:func:`decafsim.kernels.xpbd_persistent.grid_barrier` with nothing in between (and, with
+:func:`decafsim.kernels.grid_barrier.grid_barrier` with nothing in between (and, with
 ``--work``, after one dependent load + store per thread, as a Jacobi phase has); the time per
 barrier is the kernel's GPU time over the barrier count. One head at 3,000 frames/s leaves
 3.3 us per iteration for everything.
@@ -16,7 +16,7 @@ import time
 import numpy as np
 import warp as wp
 
-from decafsim.kernels.xpbd_persistent import grid_barrier
+from decafsim.kernels.grid_barrier import grid_barrier
 
 
 @wp.kernel

@@ -51,7 +51,8 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
     # on CPU (the reference) block_dim None: the sequential kernel, same order as the block kernel
     s = SolverXPBD(m, substeps=5, iterations=5, method=method, block_dim=block_dim if device != "cpu" else None,
                    persistent=persistent and device != "cpu", block_registers=registers if device != "cpu" else None,
-                   block_shared=shared if device != "cpu" else False, persistent_lanes=lanes if device != "cpu" else 0)
+                   block_shared=shared if device != "cpu" else False,
+                   persistent_lanes=lanes if device != "cpu" and persistent else None)
     if lanes and device != "cpu":
         assert s._gather_resident == (s._gather_slots <= 4), (s._gather_resident, s._gather_slots)  # 81 vertices: a group each
         s._gather_resident = resident and s._gather_resident  # False: kernels/xpbd_gather.py (state in memory)
@@ -69,7 +70,7 @@ def checks():
     paths = [("gauss_seidel", 256, False, None, True), ("gauss_seidel", 256, False, 80, "xyz"),
              ("gauss_seidel", 256, False, None, False), ("gauss_seidel", 512, False, None, False),
              ("gauss_seidel", 128, False, 64, False), ("gauss_seidel", 0, False, None, False),
-             ("jacobi", None, False, None, False), ("jacobi", None, True, None, False)]
+             ("jacobi", None, False, None, False)]
     # (..., lanes): the vertex-gathered persistent kernel with that many lanes per vertex
     # (the vertex state in registers, kernels/xpbd_gather_resident.py, where it fits; "m": in memory, kernels/xpbd_gather.py)
     paths = [p + (0, True) for p in paths] + [("jacobi", None, True, None, False, lanes, res)

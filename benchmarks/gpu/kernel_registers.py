@@ -75,7 +75,7 @@ def blocks_per_sm(regs, block_dim):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--modules", nargs="+", default=["decafsim.kernels.xpbd_block", "decafsim.kernels.xpbd_persistent"])
+    ap.add_argument("--modules", nargs="+", default=["decafsim.kernels.xpbd_block", "decafsim.kernels.xpbd_gather"])
     ap.add_argument("--block-dim", type=int, default=256)
     args = ap.parse_args(argv)
     wp.config.quiet = True

@@ -1,0 +1,37 @@
+"""A software grid barrier for the persistent frame kernels (:mod:`~decafsim.kernels.xpbd_gather`).
+
+CUDA has no barrier across the blocks of an ordinary launch; these kernels launch at most as many
+blocks as are resident at once (:func:`decafsim.solver.gather_grid`) and count arrivals in
+``sync[0]``. Measured on an H100 (``benchmarks/gpu/barrier_probe.py``, eleventh session): 0.9 us
+for one block, 1.3 us for 132 blocks of 256 threads, 1.7 us with one dependent load per thread
+after each barrier. The fences make every block's stores before the barrier visible to every
+block after it (and invalidate L1: loads after a barrier go to L2).
+
+If a block waits longer than ~1 s (blocks not co-resident), it sets ``sync[1] = 1`` and goes
+on; the solver turns that flag into a SolverError instead of hanging the GPU.
+"""
+
+import warp as wp
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+__syncthreads();
+if (threadIdx.x == 0) {
+    __threadfence();
+    atomicAdd(&sync.data[0], 1);
+    volatile int* arrived = (volatile int*)sync.data;
+    long long spins = 0;
+    while (arrived[0] < target) {  // spin on L2; back off only after a while (a short wait costs no sleep quantum)
+        if (++spins > 256) __nanosleep(64);
+        if (spins > 20000000LL) { atomicExch(&sync.data[1], 1); break; }
+    }
+    __threadfence();
+}
+__syncthreads();
+#endif
+return 0;
+""")
+def grid_barrier(sync: wp.array[wp.int32], target: int) -> int:
+    """Wait until ``sync[0]`` (arrivals, one per block) reaches ``target``; a no-op on CPU."""
+    ...
