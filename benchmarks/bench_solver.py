@@ -214,17 +214,18 @@ def parse_method(spec):
     "jacobi_persistent" Jacobi in one launch per frame with a grid barrier per iteration, 8 threads
     gathering each vertex's corrections ("jacobi_persistentN": N threads per block); "jacobi_gatherL" the
     same with L threads per vertex ("jacobi_gatherLtN": N threads per block; a trailing "m": each vertex's
-    state in global memory between iterations, kernels/xpbd_gather.py, instead of in registers,
-    kernels/xpbd_gather_resident.py, where it fits).
+    state in global memory between iterations, kernels/xpbd_gather.py; "r": in registers,
+    kernels/xpbd_gather_resident.py; neither: the solver's choice, kernels/xpbd_gather_shared.py where
+    its blocks fit).
     """
     if spec == "colours":
         return dict(method="gauss_seidel", block_dim=0)
     if spec.startswith("jacobi_gather"):
-        memory = spec.endswith("m")
-        lanes, _, threads = spec[13:len(spec) - memory].partition("t")
+        kind = {"m": "memory", "r": "resident"}.get(spec[-1])
+        lanes, _, threads = spec[13:len(spec) - bool(kind)].partition("t")
         try:
             kw = dict(method="jacobi", persistent=int(threads) if threads else True, persistent_lanes=int(lanes))
-            return {**kw, "_memory": True} if memory else kw
+            return {**kw, "_kind": kind} if kind else kw
         except ValueError:
             raise SystemExit(f"--method {spec!r}: jacobi_gatherL[tN] needs a lane count, e.g. jacobi_gather8 or "
                              f"jacobi_gather16t512") from None
@@ -287,10 +288,10 @@ class DecafCase:
         self.s0, self.s1 = model.state(), model.state()
         self.ctrl = model.control()
         kw = dict(self.solver_kw)
-        memory = kw.pop("_memory", False)
+        kind = kw.pop("_kind", None)
         self.solver = SolverXPBD(model, substeps=substeps, iterations=iterations, **kw)
-        if memory:  # the vertex state in global memory (kernels/xpbd_gather.py), for comparison
-            self.solver._gather_resident = False
+        if kind and self.device.is_cuda:  # another persistent kernel than the solver's choice, for comparison
+            self.solver._gather_kind = kind
         t0 = time.perf_counter()
         if full:
             self.ctrl.set_hand(cyc_a[0], cyc_b[0], radius, teleport=True)
@@ -373,8 +374,8 @@ class DecafCase:
         from decafsim.solver import SolverXPBD
 
         solver = SolverXPBD(self.model, substeps=self.solver.substeps, iterations=self.solver.iterations,
-                            record_residual=True, **{k: v for k, v in self.solver_kw.items() if k != "_memory"})
-        solver._gather_resident = self.solver._gather_resident
+                            record_residual=True, **{k: v for k, v in self.solver_kw.items() if k != "_kind"})
+        solver._gather_kind = self.solver._gather_kind
         s0, s1 = self.model.state(), self.model.state()
         s0.assign(self.s0)
         solver.step(s0, s1, self.ctrl, self.dt)
@@ -516,7 +517,7 @@ def _gs_kind(case):
     s = case.solver
     if s.persistent_lanes:
         return (f"_gather{s.persistent_lanes}" + (f"t{s._persistent_threads}" if s._persistent_threads else "")
-                + ("" if s._gather_resident or not case.device.is_cuda else "m"))
+                + {"memory": "m", "resident": "r"}.get(s._gather_kind, ""))
     if s.method != "gauss_seidel" or not case.device.is_cuda:
         return ""
     if not s.block_dim:
@@ -550,7 +551,9 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         "block_shared": case.solver.block_shared, "persistent": case.solver.persistent,
         "persistent_lanes": case.solver.persistent_lanes, "grid": list(case.solver._grid),
         "gather_registers": case.solver._gather_regs,
-        "gather_resident": case.solver._gather_resident if case.solver.persistent_lanes else None,
+        "gather_kind": case.solver._gather_kind,
+        "gather_shared_grid": list(case.solver._gather_shared[0]) if case.solver._gather_kind == "shared" else None,
+        "gather_shared_registers": case.solver._gather_shared[1] if case.solver._gather_kind == "shared" else None,
         "decafsim_commit": _commit(),
         "scenes": B, "vertices": V1, "edges": E1, "bends": B1, "colours": m.colour_count,
         "capsules": m.scene_capsule_count, "substeps": S, "iterations": I, "fps": 1.0 / case.dt,

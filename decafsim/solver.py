@@ -30,6 +30,7 @@ from .kernels import xpbd_integrate as ki
 from .kernels import xpbd_misc as km
 from .kernels import xpbd_gather as kg
 from .kernels import xpbd_gather_resident as kgr
+from .kernels import xpbd_gather_shared as kgs
 from .kernels import xpbd_sequential as ks
 from .kernels import xpbd_solve as kv
 
@@ -113,6 +114,36 @@ def gather_grid(lanes, *, sm_count: int, vertices: int, threads=None):
     return min(need, per_sm * int(sm_count)), threads, None if cap >= 255 else cap
 
 
+def incidence_blocks(inc_start, lanes: int, *, sm_count: int, threads=None):
+    """Blocks of the shared-memory persistent kernel (kernels/xpbd_gather_shared.py) on CUDA, or None.
+
+    ``inc_start`` [N + 1]: the vertices' incidence ranges (:func:`vertex_incidences`). Each block
+    takes consecutive vertices while their incidences fit its threads (one each) and their groups
+    of ``lanes`` threads fit too. ``threads`` None: the smallest multiple of 32 (>= 64) whose blocks
+    number at most ``sm_count`` (one per SM: they must all be resident for the grid barrier).
+    Returns (threads per block, block_vertex [blocks + 1] int32: block b owns vertices
+    block_vertex[b]:block_vertex[b + 1]), or None where no block size <= 1,024 gives that few
+    blocks (or one vertex alone has more incidences than the block has threads).
+    """
+    start = np.asarray(inc_start, np.int64)
+    counts = np.diff(start)
+    sizes = [int(threads)] if threads else range(max(64, -(-int(counts.max(initial=1)) // 32) * 32), 1025, 32)
+    for T in sizes:
+        if counts.max(initial=0) > T or T % lanes:
+            continue
+        cuts, v0, n = [0], 0, len(counts)
+        while v0 < n:  # the longest run of vertices from v0 whose incidences and lanes fit T threads
+            v1 = int(np.searchsorted(start, start[v0] + T, side="right")) - 1
+            v1 = max(v0 + 1, min(v1, v0 + T // lanes, n))
+            cuts.append(v1)
+            v0 = v1
+            if len(cuts) - 1 > sm_count:
+                break
+        if len(cuts) - 1 <= sm_count:
+            return T, np.asarray(cuts, np.int32)
+    return None
+
+
 class SolverXPBD:
     """XPBD solver for a :class:`decafsim.scene.Model`.
 
@@ -160,7 +191,10 @@ class SolverXPBD:
             bitwise the launch-per-pass Jacobi path (tests). Off by default (docs/solver.md has the
             H100 numbers: one head 1.20 ms per frame vs Newton's 1.78).
         persistent_lanes: threads per vertex of the persistent kernel, a power of two <= 32
-            (default 8: the fastest on an H100 for the default head).
+            (default 8: the fastest on an H100 for the default head). Where the mesh's vertices and
+            their element incidences fit one block per SM (:func:`incidence_blocks`), each block
+            evaluates one incidence per thread and sums them per vertex in shared memory
+            (kernels/xpbd_gather_shared.py, the same bits).
     """
 
     def __new__(cls, model, **kwargs):
@@ -216,7 +250,7 @@ class SolverXPBD:
             raise SolverError(f"persistent_lanes needs persistent=True, got persistent={persistent!r}")
         self.persistent_lanes = 8 if persistent_lanes is None else persistent_lanes
         self._gather_regs = None
-        self._gather_resident = False
+        self._gather_kind = None
         if self.persistent:
             self._gather_setup(self._persistent_threads)
         else:
@@ -253,9 +287,19 @@ class SolverXPBD:
         start, code = vertex_incidences(model.elem_idx_host, model.vertex_count)
         self._gather_lanes = lanes
         self._gather_slots = max(1, -(-int(np.diff(start).max(initial=1)) // lanes))
-        # every vertex has its group for the frame: its state can stay in registers (kernels/xpbd_gather_resident.py)
-        self._gather_resident = (model.device.is_cuda and self._grid[0] * self._grid[1] // lanes >= model.vertex_count
-                                 and self._gather_slots <= kgr.MAX_SLOTS)
+        # which CUDA kernel: one thread per incidence, summed in shared memory (kernels/xpbd_gather_shared.py)
+        # where its blocks are all resident; else each vertex's state in registers where every vertex has
+        # its group (kernels/xpbd_gather_resident.py); else in global memory (kernels/xpbd_gather.py)
+        self._gather_kind = "memory"
+        if model.device.is_cuda:
+            blocks = incidence_blocks(start, lanes, sm_count=model.device.sm_count, threads=bd)
+            if blocks is not None:
+                T, block_vertex = blocks
+                self._gather_kind = "shared"
+                self._gather_shared = ((len(block_vertex) - 1, T), register_cap(T) if register_cap(T) < 255 else None,
+                                       wp.array(block_vertex, dtype=wp.int32, device=model.device))
+            elif self._grid[0] * self._grid[1] // lanes >= model.vertex_count and self._gather_slots <= kgr.MAX_SLOTS:
+                self._gather_kind = "resident"
         self._inc_start = wp.array(start, dtype=wp.int32, device=model.device)
         self._inc_code = wp.array(code if len(code) else np.zeros(1, np.int32), dtype=wp.int32, device=model.device)
         self._inc_elem = wp.array(model.elem_idx_host[code >> 2] if len(code) else np.zeros((1, 4), np.int32),
@@ -437,16 +481,21 @@ class SolverXPBD:
         if diagnose:
             diagnose("setup", -1, -1, None)
         if self.persistent and not diagnose:
-            blocks, bd = self._grid
+            (blocks, bd), extra = self._grid, []
             self._sync.zero_()
-            kernel = (kgr.resident_kernel(self._gather_slots, self._gather_regs) if self._gather_resident
-                      else kg.gather_kernel(self._gather_regs))
+            if self._gather_kind == "shared":
+                (blocks, bd), regs, block_vertex = self._gather_shared
+                kernel, extra = kgs.shared_kernel(bd, regs), [block_vertex]
+            elif self._gather_kind == "resident":
+                kernel = kgr.resident_kernel(self._gather_slots, self._gather_regs)
+            else:
+                kernel = kg.gather_kernel(self._gather_regs)
             wp.launch(kernel, dim=blocks * bd, block_dim=bd, device=dev,
                       inputs=[blocks * bd, blocks, self._gather_lanes, self._gather_slots, S, I, h,
                               max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned,
                               m.hand_mu_static, m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
                               m.element_count, N, m.elem_idx, m.elem_rest, self._compliance, self._inc_start, self._inc_code,
-                              self._inc_elem,
+                              self._inc_elem] + extra + [
                               m.inv_count if self.jacobi_averaging else self._ones]
                       + self._vertex_model(inv_h2, 1.0)[:-1] + [int(self.record_residual), m.hand_count,
                                                                  m.capsule_count, control.pin_target0, control.pin_target1]
@@ -573,7 +622,7 @@ class SolverXPBD:
                       record_tape=False)
         if self.persistent and int(self._sync.numpy()[1]):
             raise SolverError(f"frame {self.frame - 1}: the persistent Jacobi kernel's grid barrier timed out (its "
-                              f"{self._grid[0]} blocks were not all resident at once; the frame is wrong): use persistent=False")
+                              f"blocks were not all resident at once; the frame is wrong): use persistent=False")
         if int(self._flag.numpy()[0]) == 0:
             return
         raise SolverError(self._diagnose(state_in, state_out, control, dt))

@@ -62,3 +62,16 @@ def test_resident_kernel_compiles_for_sm90_within_the_default_grids_cap():
     assert cap is not None and regs <= cap, f"{regs} registers per thread over the cap {cap}"
     assert blocks <= 132 and blocks_per_sm(regs, threads) >= 1, (
         f"{blocks} blocks of {threads} threads at {regs} registers: {blocks_per_sm(regs, threads)} per SM")
+
+
+def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap():
+    """kernels/xpbd_gather_shared.py at 480 threads per block (the default head on an H100: 126 blocks)
+    and the cap register_cap gives for them (128); its registers must let the block launch."""
+    from decafsim.kernels.xpbd_gather_shared import shared_kernel
+    from decafsim.solver import register_cap
+
+    cap = register_cap(480)
+    counts = {k: v for k, v in _cubin_registers(shared_kernel(480, cap).module).items() if k.endswith("_cuda_kernel_forward")}
+    assert len(counts) == 1 and next(iter(counts)).startswith("solve_frame_shared_t480"), sorted(counts)
+    regs = next(iter(counts.values()))
+    assert regs <= cap and blocks_per_sm(regs, 480) >= 1, f"{regs} registers (cap {cap}): {blocks_per_sm(regs, 480)} blocks per SM"

@@ -531,3 +531,26 @@ def test_cuda_default_shared_layout_logic():
     with pytest.raises(SolverError, match="block_shared"):
         layout(20000, 1024, block_shared="xyz")
     assert layout(4980, 1024, block_shared=False) == (0, True, None)
+
+
+def test_incidence_blocks_cover_the_vertices_in_runs_that_fit_their_threads():
+    """Blocks of the shared-memory persistent kernel: consecutive vertex runs covering the mesh, each
+    with at most T incidences (one per thread) and T / lanes vertices, at most one block per SM;
+    None where no block size fits."""
+    from decafsim.solver import incidence_blocks, vertex_incidences
+
+    m, _ = press_model(scenes=2)
+    start, _code = vertex_incidences(m.elem_idx_host, m.vertex_count)
+    for lanes, sm_count in ((8, 132), (8, 4), (32, 132), (2, 3)):
+        got = incidence_blocks(start, lanes, sm_count=sm_count)
+        assert got is not None, (lanes, sm_count)
+        T, bv = got
+        inc, nv = np.diff(start[bv]), np.diff(bv)
+        assert bv[0] == 0 and bv[-1] == m.vertex_count and (nv > 0).all(), bv
+        assert T % 32 == 0 and T % lanes == 0 and inc.max() <= T and nv.max() <= T // lanes, (T, inc.max(), nv.max())
+        assert len(bv) - 1 <= sm_count, f"{len(bv) - 1} blocks on {sm_count} SMs"
+        if T > 64:  # the smallest size that fits: 32 threads fewer gives more blocks than SMs
+            smaller = incidence_blocks(start, lanes, sm_count=sm_count, threads=T - 32)
+            assert smaller is None, (T, lanes, sm_count)
+    total = int(start[-1])
+    assert incidence_blocks(start, 8, sm_count=max(1, total // 1024 - 1)) is None, "more incidences than 1,024 per SM"

@@ -36,7 +36,7 @@ def finger(depth, x=0.02, z=0.02):
 
 
 def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_dim=None, persistent=False, registers=None,
-          shared=False, scenes=1, lanes=0, resident=True):
+          shared=False, scenes=1, lanes=0, kind=None):
     """``scenes`` > 1: replicas with stiffness scales 1, 0.2, 5, ... and the finger 3 mm further along x per scene."""
     V, F = grid(9, 9, 0.005)
     ij = np.arange(len(V))
@@ -54,8 +54,10 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
                    block_shared=shared if device != "cpu" else False,
                    persistent_lanes=lanes if device != "cpu" and persistent else None)
     if lanes and device != "cpu":
-        assert s._gather_resident == (s._gather_slots <= 4), (s._gather_resident, s._gather_slots)  # 81 vertices: a group each
-        s._gather_resident = resident and s._gather_resident  # False: kernels/xpbd_gather.py (state in memory)
+        assert s._gather_kind == "shared", s._gather_kind  # 81 vertices: the incidences fit a few blocks
+        if kind == "resident":
+            assert s._gather_slots <= 4, s._gather_slots
+        s._gather_kind = kind or s._gather_kind  # "resident": kernels/xpbd_gather_resident.py, "memory": xpbd_gather.py
     sa, sb, c = m.state(), m.state(), m.control()
     for f in range(frames):
         for k in range(scenes):
@@ -72,18 +74,20 @@ def checks():
              ("gauss_seidel", 128, False, 64, False), ("gauss_seidel", 0, False, None, False),
              ("jacobi", None, False, None, False)]
     # (..., lanes): the vertex-gathered persistent kernel with that many lanes per vertex
-    # (the vertex state in registers, kernels/xpbd_gather_resident.py, where it fits; "m": in memory, kernels/xpbd_gather.py)
-    paths = [p + (0, True) for p in paths] + [("jacobi", None, True, None, False, lanes, res)
-                                              for lanes in (2, 8, 16, 32) for res in (True, False)]
-    for method, bd, pers, regs, sh, lanes, res in paths:
+    # (the solver's choice, kernels/xpbd_gather_shared.py; "r": the vertex state in registers,
+    # kernels/xpbd_gather_resident.py, where it fits; "m": in memory, kernels/xpbd_gather.py)
+    paths = [p + (0, None) for p in paths] + [("jacobi", None, True, None, False, lanes, kind)
+                                              for lanes in (2, 8, 16, 32) for kind in (None, "resident", "memory")
+                                              if kind != "resident" or lanes >= 8]
+    for method, bd, pers, regs, sh, lanes, kind in paths:
         tag = (f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{('s3' if sh == 'xyz' else 's') if sh else ''}"
-               f"{f'_gather{lanes}' if lanes else ''}{'' if res else 'm'}")
+               f"{f'_gather{lanes}' if lanes else ''}{ {'resident': 'r', 'memory': 'm'}.get(kind, '')}")
         if os.environ.get("CHECK_ONLY", "") not in tag:  # e.g. CHECK_ONLY=jacobi: those paths only
             continue
         try:
             qc, _ = press("cpu", method)
-            qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes, resident=res)
-            qg2, _ = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes, resident=res)
+            qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes, kind=kind)
+            qg2, _ = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes, kind=kind)
         except Exception as e:  # noqa: BLE001  (report it, check the other paths)
             R[f"{tag}_error"] = repr(e)[:300]
             continue

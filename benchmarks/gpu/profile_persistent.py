@@ -30,7 +30,7 @@ def main(argv=None):
         case._step()
     wp.synchronize()
     print(f"{a.frames} frames of {a.method} ({a.variant}), grid {case.solver._grid}, "
-          f"registers {case.solver._gather_regs}, resident {case.solver._gather_resident}")
+          f"registers {case.solver._gather_regs}, kernel {case.solver._gather_kind}")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,314 @@
+"""The persistent Jacobi frame with one thread per element incidence, summed per vertex in shared memory
+(Sec. 4.3, Eq. 17-20).
+
+:mod:`~decafsim.kernels.xpbd_gather_resident` gives each vertex a group of ``lanes`` threads, and each
+lane evaluates up to ``slots`` (3 for the default head) of the vertex's elements one after the other.
+Profiled on an H100 (``benchmarks/gpu/profile_persistent.py`` under ncu, eleventh session) it issues
+an instruction every 4.7-6.8 cycles per scheduler with 2.5 warps each: the iteration is the latency
+of each warp's ~1,000 serial instructions (3 fused stretch + hinge corrections), not memory.
+
+Here block b owns the vertices ``block_vertex[b]:block_vertex[b + 1]`` and their incidences, which
+are contiguous (``inc_start``), one incidence per thread. An iteration:
+
+1. every thread evaluates its incidence's element (Eq. 17, 18) from the positions of the last
+   iteration and writes the correction of the incidence's vertex to the block's shared tile;
+2. the block waits (``__syncthreads``);
+3. lane l of vertex g's group (``lanes`` threads, as in :mod:`~decafsim.kernels.xpbd_gather`) adds
+   the tile's entries g's incidences at l, l + lanes, ... in order, the group sums the lanes with a
+   butterfly, and every lane applies the average, tracking (Eq. 20) and contact (Eq. 19); lane 0
+   stores the position in the other buffer;
+4. the grid waits (one software grid barrier).
+
+The sums are those of the gather kernels, added in the same order, so the result is their bits.
+Each vertex's state and each incidence's XPBD multiplier stay in registers for the frame, as in
+the register-resident kernel. Compiled per block size (the tile's capacity) and register cap;
+CUDA only, for meshes whose blocks (:func:`decafsim.solver.incidence_blocks`) are all resident at
+once. Forward only.
+"""
+
+import warp as wp
+
+from decafsim.kernels.grid_barrier import grid_barrier
+from decafsim.kernels.xpbd_block import block_sync
+from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, contact_mesh, hand_capsules_now
+from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, group_sum3
+from decafsim.kernels.xpbd_integrate import predict_vertex
+from decafsim.kernels.xpbd_solve import element_correction
+from decafsim.kernels.xpbd_track import track_correction
+
+wp.set_module_options({"enable_backward": False})
+
+
+def _make_shared_kernel(block_threads: int, max_registers):
+    T = int(block_threads)
+    tile_type = wp.tile(dtype=wp.vec3, shape=(T,), storage="shared")
+
+    # element access without the barrier that Warp's tile element assignment adds
+    @wp.func_native("auto& e = t.data.ptr[i];\ne[0] = v[0];\ne[1] = v[1];\ne[2] = v[2];\n")
+    def tile_store(t: tile_type, i: int, v: wp.vec3): ...
+
+    @wp.func_native("return t.data.ptr[i];\n")
+    def tile_load(t: tile_type, i: int) -> wp.vec3: ...
+
+    def solve_frame_shared(
+        # Model:
+        threads: int,
+        blocks: int,
+        lanes: int,
+        slots: int,
+        substeps: int,
+        iterations: int,
+        h: float,
+        damping_factor: float,
+        gravity: wp.vec3,
+        pinned: wp.array[wp.int32],
+        hand_mu_static: wp.array[float],
+        hand_mu_kinetic: wp.array[float],
+        mesh_mu_static: float,
+        mesh_mu_kinetic: float,
+        element_count: int,
+        vertex_count: int,
+        elem_idx: wp.array[wp.vec4i],
+        elem_rest: wp.array[wp.vec2],
+        elem_compliance: wp.array[wp.vec2],
+        inc_start: wp.array[wp.int32],
+        inc_code: wp.array[wp.int32],
+        inc_elem: wp.array[wp.vec4i],
+        block_vertex: wp.array[wp.int32],
+        inv_count: wp.array[float],
+        inv_mass: wp.array[float],
+        vertex_scene: wp.array[wp.int32],
+        track_compliance: wp.array[float],
+        scene_hand_start: wp.array[wp.int32],
+        scene_hand_count: wp.array[wp.int32],
+        hand_capsule_start: wp.array[wp.int32],
+        hand_capsule_count: wp.array[wp.int32],
+        hand_smooth: wp.array[float],
+        hand_thickness: wp.array[float],
+        mesh: wp.uint64,
+        mesh_thickness: float,
+        mesh_max_dist: float,
+        mesh_rest: wp.array[wp.vec3],
+        mesh_clearance: wp.array[float],
+        inv_h2: float,
+        record: int,
+        hand_count: int,
+        capsule_count: int,
+        # Control:
+        pin_target0: wp.array[wp.vec3],
+        pin_target1: wp.array[wp.vec3],
+        track_weight: wp.array[wp.float32],
+        track_target: wp.array[wp.vec3],
+        hand_lo: wp.array[wp.vec3],
+        hand_hi: wp.array[wp.vec3],
+        a0: wp.array[wp.vec3],
+        b0: wp.array[wp.vec3],
+        a1: wp.array[wp.vec3],
+        b1: wp.array[wp.vec3],
+        r0: wp.array[wp.vec2],
+        r1: wp.array[wp.vec2],
+        # State out (in place) and scratch:
+        q: wp.array[wp.vec3],
+        qd: wp.array[wp.vec3],
+        contact: wp.array[float],
+        q_alt: wp.array[wp.vec3],
+        x_prev: wp.array[wp.vec3],
+        lam_pair: wp.array[wp.vec2],
+        acc: wp.array[float],
+        src: wp.array[wp.int32],
+        lam_track: wp.array[float],
+        residual_out: wp.array[float],
+        capsule_now: wp.array[wp.vec4],
+        sync: wp.array[wp.int32],
+    ):
+        """One whole frame, as :func:`~decafsim.kernels.xpbd_gather.solve_frame_gather` (the same arguments
+        and ``block_vertex`` [blocks + 1], the vertices of each block; ``threads`` = blocks x the compiled
+        block size; ``slots`` unused). ``x_prev`` and ``lam_pair`` are not used; ``acc``, ``src`` and
+        ``lam_track`` get the last substep's values at the end."""
+        tid = wp.tid()
+        b = tid // T
+        t = tid - b * T
+        v0 = block_vertex[b]
+        v1 = block_vertex[b + 1]
+        kb0 = inc_start[v0]
+        sh = wp.tile_zeros(shape=T, dtype=wp.vec3, storage="shared")
+        # this thread's incidence (an empty one points at the block's first vertex and adds nothing)
+        k = kb0 + t
+        has_inc = k < inc_start[v1]
+        code = int(-1)
+        e = wp.vec4i(v0, v0, -1, -1)
+        if has_inc:
+            code = inc_code[k]
+            e = inc_elem[k]
+        c = wp.max(code, 0) >> 2
+        role = code & 3
+        i1 = e[0]
+        i2 = e[1]
+        i3 = wp.max(e[2], 0)
+        i4 = wp.max(e[3], 0)
+        w1 = inv_mass[i1]
+        w2 = inv_mass[i2]
+        w3 = inv_mass[i3]
+        w4 = inv_mass[i4]
+        rest = elem_rest[c]
+        # this thread's vertex lane: group g of the block owns vertex v0 + g for the frame
+        lane = t % lanes
+        i = v0 + t // lanes
+        active = i < v1
+        vi = wp.min(i, vertex_count - 1)  # an idle group's loads stay in bounds; it stores nothing
+        j0 = inc_start[vi] - kb0
+        j1 = inc_start[vi + 1] - kb0
+        if not active:
+            j1 = j0
+        p = q[vi]
+        v = qd[vi]
+        x = p
+        w = inv_mass[vi]
+        ic = inv_count[vi]
+        tt = track_target[vi]
+        tw = track_weight[vi]
+        tc = track_compliance[vi]
+        scene = vertex_scene[vi]
+        lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)
+        hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
+        h0 = scene_hand_start[scene]
+        for hk in range(scene_hand_count[scene]):
+            bl = hand_lo[h0 + hk]
+            bh = hand_hi[h0 + hk]
+            if bl == bl and bh == bh:
+                lo = wp.min(lo, bl)
+                hi = wp.max(hi, bh)
+            else:  # NaN bounds: every vertex goes through the contact, which reports them
+                lo = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
+                hi = wp.vec3(1.0e30, 1.0e30, 1.0e30)
+        ac = float(0.0)
+        sr = int(SOURCE_NONE)
+        lt = float(0.0)
+        lam = wp.vec2(0.0, 0.0)
+        touched = float(0.0)
+        arrivals = int(0)
+        parity = int(0)  # 0: the latest positions are in q, 1: in q_alt
+        for sub in range(substeps):
+            s0 = float(sub) / float(substeps)
+            s = float(sub + 1) / float(substeps)
+            base = (sub % 2) * NOW_STRIDE * capsule_count
+            x = p
+            p = predict_vertex(vi, x, v, inv_mass, pinned, gravity, h, s, pin_target0, pin_target1)
+            if active and lane == 0:
+                if parity == 1:
+                    q_alt[vi] = p
+                else:
+                    q[vi] = p
+            ac = float(0.0)
+            sr = int(SOURCE_NONE)
+            lt = float(0.0)
+            lam = wp.vec2(0.0, 0.0)
+            alpha = elem_compliance[c] * inv_h2
+            for hh in range(tid, hand_count, threads):
+                hand_capsules_now(hh, base, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+                                  a0, b0, a1, b1, r0, r1, s, capsule_now)
+            arrivals += blocks
+            grid_barrier(sync, arrivals)
+            for it in range(iterations):
+                buf = q
+                out = q_alt
+                if parity == 1:
+                    buf = q_alt
+                    out = q
+                x1 = buf[i1]
+                x2 = buf[i2]
+                x3 = buf[i3]
+                x4 = buf[i4]
+                dv = wp.vec3(0.0, 0.0, 0.0)
+                if has_inc:
+                    d1, d2, d3, d4, dl = element_correction(e, x1, x2, x3, x4, w1, w2, w3, w4, rest, alpha, lam)
+                    dv = d1
+                    if role == 1:
+                        dv = d2
+                    elif role == 2:
+                        dv = d3
+                    elif role == 3:
+                        dv = d4
+                    lam = lam + dl
+                tile_store(sh, t, dv)
+                block_sync()
+                dsum = wp.vec3(0.0, 0.0, 0.0)
+                for j in range(j0 + lane, j1, lanes):
+                    dsum = dsum + tile_load(sh, j)
+                dsum = group_sum3(dsum, lanes)
+                p = p + dsum * ic
+                if w > 0.0:  # as vertex_correction: tracking (Eq. 20), hand, mesh (Eq. 19)
+                    p, lt = track_correction(p, w, tt, tw, tc, inv_h2, lt)
+                    if active and not (p[0] < lo[0] or p[1] < lo[1] or p[2] < lo[2] or p[0] > hi[0]
+                                       or p[1] > hi[1] or p[2] > hi[2]):
+                        dp, dacc, sr = group_hand_contact(
+                            p, sr, scene, lane, lanes, base, scene_hand_start, scene_hand_count, hand_capsule_start,
+                            hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now,
+                        )
+                        p = p + dp
+                        ac = ac + dacc
+                    if mesh != wp.uint64(0) and wp.length(p - mesh_rest[vi]) > mesh_clearance[vi]:
+                        p, ac, sr = contact_mesh(p, ac, sr, mesh, mesh_thickness, mesh_max_dist)
+                if active and lane == 0:
+                    out[vi] = p
+                parity = 1 - parity
+                # the grid barrier starts with __syncthreads: no thread overwrites the tile before every
+                # lane of the block has read it (after the last iteration, the next write follows the
+                # next substep's barrier)
+                if it < iterations - 1 or record != 0:
+                    arrivals += blocks
+                    grid_barrier(sync, arrivals)
+                if record != 0:
+                    r = float(0.0)
+                    for ce in range(tid, element_count, threads):
+                        ee = elem_idx[ce]
+                        l0 = elem_rest[ce][0]
+                        if l0 > 0.0:
+                            y1 = q[ee[0]]
+                            y2 = q[ee[1]]
+                            if parity == 1:
+                                y1 = q_alt[ee[0]]
+                                y2 = q_alt[ee[1]]
+                            r = wp.max(r, wp.abs(wp.length(y1 - y2) - l0) / l0)
+                    wp.atomic_max(residual_out, sub * iterations + it, r)
+                    if it == iterations - 1:
+                        arrivals += blocks
+                        grid_barrier(sync, arrivals)
+            # friction and velocity; the next substep's predict starts from p
+            if active:
+                p = group_friction(
+                    p, x, ac, sr, lane, lanes, hand_capsule_start, hand_capsule_count, hand_smooth, hand_mu_static,
+                    hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic,
+                    a0, b0, a1, b1, r0, r1, s0, s,
+                )
+                v = (p - x) * (damping_factor / h)
+                if ac > 0.0:
+                    touched = 1.0
+        if active and lane == 0:
+            q[vi] = p
+            qd[vi] = v
+            if touched > 0.0:
+                contact[vi] = 1.0
+            acc[vi] = ac
+            src[vi] = sr
+            lam_track[vi] = lt
+
+    suffix = f"_t{T}" + (f"_r{int(max_registers)}" if max_registers else "")
+    options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False}
+    if max_registers:
+        options["cuda_max_registers"] = int(max_registers)
+    return wp.kernel(solve_frame_shared, **options)
+
+
+_KERNELS = {}
+
+
+def shared_kernel(block_threads: int, max_registers=None):
+    """The shared-memory incidence kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024])
+    threads, compiled with at most ``max_registers`` registers per thread (its own module, compiled when first used)."""
+    if not 32 <= int(block_threads) <= 1024 or int(block_threads) % 32:
+        raise ValueError(f"shared kernel: block_threads must be a multiple of 32 in [32, 1024], got {block_threads!r}")
+    key = (int(block_threads), None if max_registers is None else int(max_registers))
+    if key not in _KERNELS:
+        _KERNELS[key] = _make_shared_kernel(*key)
+    return _KERNELS[key]
