@@ -144,6 +144,28 @@ def incidence_blocks(inc_start, lanes: int, *, sm_count: int, threads=None):
     return None
 
 
+def persistent_kernel(inc_start, lanes: int, *, sm_count: int, threads, grid):
+    """Which CUDA persistent kernel runs a mesh: ("shared", ((blocks, threads per block), block_vertex)),
+    ("resident", None) or ("memory", None).
+
+    "shared" (kernels/xpbd_gather_shared.py: one thread per incidence, summed per vertex in shared
+    memory) where :func:`incidence_blocks` finds blocks for ``threads`` (the user's ``persistent=N``,
+    or None: any size); else "resident" (kernels/xpbd_gather_resident.py) where the vertex-gathered
+    ``grid`` (:func:`gather_grid`) gives every vertex its group and each lane at most
+    ``xpbd_gather_resident.MAX_SLOTS`` incidences; else "memory" (kernels/xpbd_gather.py). All three
+    give the same bits.
+    """
+    blocks = incidence_blocks(inc_start, lanes, sm_count=sm_count, threads=threads)
+    if blocks is not None:
+        T, block_vertex = blocks
+        return "shared", ((len(block_vertex) - 1, T), block_vertex)
+    counts = np.diff(np.asarray(inc_start))
+    slots = max(1, -(-int(counts.max(initial=1)) // lanes))
+    if grid[0] * grid[1] // lanes >= len(counts) and slots <= kgr.MAX_SLOTS:
+        return "resident", None
+    return "memory", None
+
+
 class SolverXPBD:
     """XPBD solver for a :class:`decafsim.scene.Model`.
 
@@ -287,19 +309,14 @@ class SolverXPBD:
         start, code = vertex_incidences(model.elem_idx_host, model.vertex_count)
         self._gather_lanes = lanes
         self._gather_slots = max(1, -(-int(np.diff(start).max(initial=1)) // lanes))
-        # which CUDA kernel: one thread per incidence, summed in shared memory (kernels/xpbd_gather_shared.py)
-        # where its blocks are all resident; else each vertex's state in registers where every vertex has
-        # its group (kernels/xpbd_gather_resident.py); else in global memory (kernels/xpbd_gather.py)
         self._gather_kind = "memory"
         if model.device.is_cuda:
-            blocks = incidence_blocks(start, lanes, sm_count=model.device.sm_count, threads=bd)
-            if blocks is not None:
-                T, block_vertex = blocks
-                self._gather_kind = "shared"
-                self._gather_shared = ((len(block_vertex) - 1, T), register_cap(T) if register_cap(T) < 255 else None,
+            self._gather_kind, shared = persistent_kernel(start, lanes, sm_count=model.device.sm_count,
+                                                          threads=self._persistent_threads, grid=self._grid)
+            if shared is not None:
+                (blocks, T), block_vertex = shared
+                self._gather_shared = ((blocks, T), register_cap(T) if register_cap(T) < 255 else None,
                                        wp.array(block_vertex, dtype=wp.int32, device=model.device))
-            elif self._grid[0] * self._grid[1] // lanes >= model.vertex_count and self._gather_slots <= kgr.MAX_SLOTS:
-                self._gather_kind = "resident"
         self._inc_start = wp.array(start, dtype=wp.int32, device=model.device)
         self._inc_code = wp.array(code if len(code) else np.zeros(1, np.int32), dtype=wp.int32, device=model.device)
         self._inc_elem = wp.array(model.elem_idx_host[code >> 2] if len(code) else np.zeros((1, 4), np.int32),

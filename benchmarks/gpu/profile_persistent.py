@@ -29,8 +29,9 @@ def main(argv=None):
     for _ in range(a.frames):
         case._step()
     wp.synchronize()
-    print(f"{a.frames} frames of {a.method} ({a.variant}), grid {case.solver._grid}, "
-          f"registers {case.solver._gather_regs}, kernel {case.solver._gather_kind}")
+    s = case.solver
+    grid, regs = (s._gather_shared[:2] if s._gather_kind == "shared" else (s._grid, s._gather_regs))
+    print(f"{a.frames} frames of {a.method} ({a.variant}): {s._gather_kind} kernel, grid {grid}, register cap {regs}")
 
 
 if __name__ == "__main__":
