@@ -213,15 +213,14 @@ def parse_method(spec):
     "s3": positions only, ``block_shared="xyz"``);
     "jacobi_persistent" Jacobi in one launch per frame with a grid barrier per iteration, 8 threads
     gathering each vertex's corrections ("jacobi_persistentN": N threads per block); "jacobi_gatherL" the
-    same with L threads per vertex ("jacobi_gatherLtN": N threads per block; a trailing "m": each vertex's
-    state in global memory between iterations, kernels/xpbd_gather.py; "r": in registers,
-    kernels/xpbd_gather_resident.py; neither: the solver's choice, kernels/xpbd_gather_shared.py where
-    its blocks fit).
+    same with L threads per vertex ("jacobi_gatherLtN": N threads per block; a trailing "m": the
+    vertex-gathered kernel, kernels/xpbd_gather.py, state in global memory, instead of the solver's
+    choice, kernels/xpbd_gather_shared.py where its blocks fit).
     """
     if spec == "colours":
         return dict(method="gauss_seidel", block_dim=0)
     if spec.startswith("jacobi_gather"):
-        kind = {"m": "memory", "r": "resident"}.get(spec[-1])
+        kind = {"m": "memory"}.get(spec[-1])
         lanes, _, threads = spec[13:len(spec) - bool(kind)].partition("t")
         try:
             kw = dict(method="jacobi", persistent=int(threads) if threads else True, persistent_lanes=int(lanes))
@@ -517,7 +516,7 @@ def _gs_kind(case):
     s = case.solver
     if s.persistent_lanes:
         return (f"_gather{s.persistent_lanes}" + (f"t{s._persistent_threads}" if s._persistent_threads else "")
-                + {"memory": "m", "resident": "r"}.get(s._gather_kind, ""))
+                + ("m" if s._gather_kind == "memory" and case.device.is_cuda else ""))
     if s.method != "gauss_seidel" or not case.device.is_cuda:
         return ""
     if not s.block_dim:

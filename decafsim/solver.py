@@ -29,7 +29,6 @@ from .kernels import xpbd_block as kb
 from .kernels import xpbd_integrate as ki
 from .kernels import xpbd_misc as km
 from .kernels import xpbd_gather as kg
-from .kernels import xpbd_gather_resident as kgr
 from .kernels import xpbd_gather_shared as kgs
 from .kernels import xpbd_sequential as ks
 from .kernels import xpbd_solve as kv
@@ -144,26 +143,21 @@ def incidence_blocks(inc_start, lanes: int, *, sm_count: int, threads=None):
     return None
 
 
-def persistent_kernel(inc_start, lanes: int, *, sm_count: int, threads, grid):
-    """Which CUDA persistent kernel runs a mesh: ("shared", ((blocks, threads per block), block_vertex)),
-    ("resident", None) or ("memory", None).
+def persistent_kernel(inc_start, lanes: int, *, sm_count: int, threads):
+    """Which CUDA persistent kernel runs a mesh: ("shared", ((blocks, threads per block), block_vertex))
+    or ("memory", None).
 
     "shared" (kernels/xpbd_gather_shared.py: one thread per incidence, summed per vertex in shared
-    memory) where :func:`incidence_blocks` finds blocks for ``threads`` (the user's ``persistent=N``,
-    or None: any size); else "resident" (kernels/xpbd_gather_resident.py) where the vertex-gathered
-    ``grid`` (:func:`gather_grid`) gives every vertex its group and each lane at most
-    ``xpbd_gather_resident.MAX_SLOTS`` incidences; else "memory" (kernels/xpbd_gather.py). All three
-    give the same bits.
+    memory, each vertex's state in registers) where :func:`incidence_blocks` finds blocks for
+    ``threads`` (the user's ``persistent=N``, or None: any size); else "memory"
+    (kernels/xpbd_gather.py: groups of ``lanes`` threads stride over the vertices, the state in
+    global memory, on the :func:`gather_grid`). Both give the same bits.
     """
     blocks = incidence_blocks(inc_start, lanes, sm_count=sm_count, threads=threads)
-    if blocks is not None:
-        T, block_vertex = blocks
-        return "shared", ((len(block_vertex) - 1, T), block_vertex)
-    counts = np.diff(np.asarray(inc_start))
-    slots = max(1, -(-int(counts.max(initial=1)) // lanes))
-    if grid[0] * grid[1] // lanes >= len(counts) and slots <= kgr.MAX_SLOTS:
-        return "resident", None
-    return "memory", None
+    if blocks is None:
+        return "memory", None
+    T, block_vertex = blocks
+    return "shared", ((len(block_vertex) - 1, T), block_vertex)
 
 
 class SolverXPBD:
@@ -203,20 +197,18 @@ class SolverXPBD:
             ``block_registers`` is given); True or "xyz": always (an error if it does not fit).
             After construction ``block_shared`` is the tile's vertex capacity (0: global memory),
             ``block_shared_masses`` whether it holds the inverse masses, ``block_registers`` the cap.
-        persistent: Jacobi, not differentiable: one launch per frame (kernels/xpbd_gather.py) instead
-            of ~2 per iteration. A group of ``persistent_lanes`` threads owns each vertex, sums the
-            corrections of the elements at it (no atomics: deterministic on CUDA too) and writes a
-            second position buffer, so an iteration needs one software grid barrier. On CUDA True
-            sizes one block per SM (:func:`gather_grid`), N: N threads per block (a multiple of 32);
-            when every vertex has its group, its state stays in registers for the frame
-            (kernels/xpbd_gather_resident.py, the same bits). On CPU one thread and one lane,
-            bitwise the launch-per-pass Jacobi path (tests). Off by default (docs/solver.md has the
-            H100 numbers: one head 1.20 ms per frame vs Newton's 1.78).
-        persistent_lanes: threads per vertex of the persistent kernel, a power of two <= 32
-            (default 8: the fastest on an H100 for the default head). Where the mesh's vertices and
-            their element incidences fit one block per SM (:func:`incidence_blocks`), each block
-            evaluates one incidence per thread and sums them per vertex in shared memory
-            (kernels/xpbd_gather_shared.py, the same bits).
+        persistent: Jacobi, not differentiable: one launch per frame instead of ~2 per iteration,
+            one software grid barrier per iteration (:func:`persistent_kernel`). On CUDA, where the
+            mesh's vertices and element incidences fit one block per SM (:func:`incidence_blocks`;
+            a head of ~11,000 vertices on 132 SMs), each block evaluates one incidence per thread
+            and sums them per vertex in shared memory (kernels/xpbd_gather_shared.py); else groups
+            of ``persistent_lanes`` threads gather each vertex's corrections (kernels/xpbd_gather.py,
+            the :func:`gather_grid`). True: the block size is chosen, N: N threads per block (a
+            multiple of 32). No atomics: deterministic on CUDA too. On CPU one thread and one lane,
+            bitwise the launch-per-pass Jacobi path (tests). Off by default (docs/solver.md: one head
+            on an H100 1.03 ms per frame with hand and tracking vs Newton's 1.73).
+        persistent_lanes: threads per vertex for the contact, friction and sums of the persistent
+            kernel, a power of two <= 32 (default 8: the fastest on an H100 for the default head).
     """
 
     def __new__(cls, model, **kwargs):
@@ -312,7 +304,7 @@ class SolverXPBD:
         self._gather_kind = "memory"
         if model.device.is_cuda:
             self._gather_kind, shared = persistent_kernel(start, lanes, sm_count=model.device.sm_count,
-                                                          threads=self._persistent_threads, grid=self._grid)
+                                                          threads=self._persistent_threads)
             if shared is not None:
                 (blocks, T), block_vertex = shared
                 self._gather_shared = ((blocks, T), register_cap(T) if register_cap(T) < 255 else None,
@@ -503,8 +495,6 @@ class SolverXPBD:
             if self._gather_kind == "shared":
                 (blocks, bd), regs, block_vertex = self._gather_shared
                 kernel, extra = kgs.shared_kernel(bd, regs), [block_vertex]
-            elif self._gather_kind == "resident":
-                kernel = kgr.resident_kernel(self._gather_slots, self._gather_regs)
             else:
                 kernel = kg.gather_kernel(self._gather_regs)
             wp.launch(kernel, dim=blocks * bd, block_dim=bd, device=dev,

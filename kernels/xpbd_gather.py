@@ -3,7 +3,8 @@
 The persistent kernel of the eighth to tenth sessions scattered: a thread per element added its
 corrections to its vertices (atomics), a barrier, a thread per vertex applied them, a barrier: two
 dependent phases per iteration (2.30 ms per frame for the default head on an H100, eleventh session,
-where this kernel takes 1.28 and its register-resident form 1.20). Here a *group* of ``lanes`` threads owns one vertex and gathers: each lane
+where this kernel takes 1.28 and :mod:`~decafsim.kernels.xpbd_gather_shared`, which the solver runs
+where it fits, 1.03). Here a *group* of ``lanes`` threads owns one vertex and gathers: each lane
 evaluates some of the elements that touch the vertex (the vertex's incidences, listed in
 ``inc_code``), keeps only the vertex's own correction, and the group sums them with warp
 shuffles (:func:`group_sum3`); every lane then applies the average, tracking (Eq. 20) and

@@ -1,11 +1,12 @@
 """The persistent Jacobi frame with one thread per element incidence, summed per vertex in shared memory
 (Sec. 4.3, Eq. 17-20).
 
-:mod:`~decafsim.kernels.xpbd_gather_resident` gives each vertex a group of ``lanes`` threads, and each
-lane evaluates up to ``slots`` (3 for the default head) of the vertex's elements one after the other.
-Profiled on an H100 (``benchmarks/gpu/profile_persistent.py`` under ncu, eleventh session) it issues
-an instruction every 4.7-6.8 cycles per scheduler with 2.5 warps each: the iteration is the latency
-of each warp's ~1,000 serial instructions (3 fused stretch + hinge corrections), not memory.
+:mod:`~decafsim.kernels.xpbd_gather` gives each vertex a group of ``lanes`` threads, and each lane
+evaluates up to ``slots`` (3 for the default head) of the vertex's elements one after the other. A
+form of it that kept each vertex's state in registers (eleventh session, since removed: this kernel
+does the same and more) was profiled on an H100 (``benchmarks/gpu/profile_persistent.py`` under ncu):
+it issued an instruction every 4.7-6.8 cycles per scheduler with 2.5 warps each, so the iteration was
+the latency of each warp's ~1,000 serial instructions (3 fused stretch + hinge corrections), not memory.
 
 Here block b owns the vertices ``block_vertex[b]:block_vertex[b + 1]`` and their incidences, which
 are contiguous (``inc_start``), one incidence per thread. An iteration:
@@ -20,8 +21,9 @@ are contiguous (``inc_start``), one incidence per thread. An iteration:
 4. the grid waits (one software grid barrier).
 
 The sums are those of the gather kernels, added in the same order, so the result is their bits.
-Each vertex's state and each incidence's XPBD multiplier stay in registers for the frame, as in
-the register-resident kernel. Compiled per block size (the tile's capacity) and register cap;
+Each vertex's state (position, velocity, contact accumulator, tracking multiplier, constants, the
+box around its scene's hands) and each incidence's XPBD multiplier stay in registers for the frame.
+Compiled per block size (the tile's capacity) and register cap;
 CUDA only, for meshes whose blocks (:func:`decafsim.solver.incidence_blocks`) are all resident at
 once. Forward only.
 """

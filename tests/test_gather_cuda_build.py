@@ -49,21 +49,6 @@ def test_blocks_per_sm_follows_the_drivers_limits():
     assert got == [1, 0, 1, 1], got
 
 
-def test_resident_kernel_compiles_for_sm90_within_the_default_grids_cap():
-    """kernels/xpbd_gather_resident.py for the default head on an H100: 8 lanes, 3 slots (up to 22
-    incidences per vertex), the cap gather_grid picks; its registers must let the block launch."""
-    from decafsim.kernels.xpbd_gather_resident import resident_kernel
-
-    blocks, threads, cap = gather_grid(8, sm_count=132, vertices=4980)
-    kernel = resident_kernel(3, cap)
-    counts = {k: v for k, v in _cubin_registers(kernel.module).items() if k.endswith("_cuda_kernel_forward")}
-    assert len(counts) == 1 and next(iter(counts)).startswith("solve_frame_resident_s3"), sorted(counts)
-    regs = next(iter(counts.values()))
-    assert cap is not None and regs <= cap, f"{regs} registers per thread over the cap {cap}"
-    assert blocks <= 132 and blocks_per_sm(regs, threads) >= 1, (
-        f"{blocks} blocks of {threads} threads at {regs} registers: {blocks_per_sm(regs, threads)} per SM")
-
-
 def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap():
     """kernels/xpbd_gather_shared.py at 480 threads per block (the default head on an H100: 126 blocks)
     and the cap register_cap gives for them (128); its registers must let the block launch."""

@@ -558,20 +558,20 @@ def test_incidence_blocks_cover_the_vertices_in_runs_that_fit_their_threads():
 
 def test_persistent_kernel_choice_for_a_head_sized_mesh():
     """The default head's incidence counts on an H100 (132 SMs), 8 lanes: the shared-memory kernel in
-    126 blocks of 480 threads; given the vertex-gathered grid's 320 threads per block instead (the first
-    version passed those), its incidences need 187 blocks and it falls back to the resident kernel."""
+    <= 132 blocks of <= 512 threads; given the vertex-gathered grid's 320 threads per block instead (the
+    first version passed those), its incidences need more blocks than SMs and the vertex-gathered
+    kernel runs; so does a mesh too large for 1,024 threads per SM."""
     from decafsim.solver import gather_grid, persistent_kernel
 
     rng = np.random.default_rng(3)
     counts = np.clip(np.round(rng.normal(12.0, 2.5, 4980)), 6, 22).astype(np.int64)
     counts[:20] = 22
     start = np.concatenate([[0], np.cumsum(counts)])
-    blocks, bd, _cap = gather_grid(8, sm_count=132, vertices=4980)
-    kind, shared = persistent_kernel(start, 8, sm_count=132, threads=None, grid=(blocks, bd))
+    kind, shared = persistent_kernel(start, 8, sm_count=132, threads=None)
     assert kind == "shared", kind
     (nb, T), bv = shared
     assert nb <= 132 and T <= 512 and np.diff(start[bv]).max() <= T, (nb, T)
-    kind, shared = persistent_kernel(start, 8, sm_count=132, threads=bd, grid=(blocks, bd))
-    assert (kind, shared) == ("resident", None), (kind, bd)
-    kind, _ = persistent_kernel(start, 8, sm_count=132, threads=bd, grid=(blocks // 2, bd))
-    assert kind == "memory", "groups stride over the vertices: the state cannot stay in registers"
+    _blocks, bd, _cap = gather_grid(8, sm_count=132, vertices=4980)
+    assert persistent_kernel(start, 8, sm_count=132, threads=bd) == ("memory", None), bd
+    big = np.concatenate([[0], np.cumsum(np.tile(counts, 3))])  # 14,940 vertices, ~180,000 incidences
+    assert persistent_kernel(big, 8, sm_count=132, threads=None) == ("memory", None)

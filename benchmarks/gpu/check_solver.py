@@ -55,9 +55,7 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
                    persistent_lanes=lanes if device != "cpu" and persistent else None)
     if lanes and device != "cpu":
         assert s._gather_kind == "shared", s._gather_kind  # 81 vertices: the incidences fit a few blocks
-        if kind == "resident":
-            assert s._gather_slots <= 4, s._gather_slots
-        s._gather_kind = kind or s._gather_kind  # "resident": kernels/xpbd_gather_resident.py, "memory": xpbd_gather.py
+        s._gather_kind = kind or s._gather_kind  # "memory": kernels/xpbd_gather.py
     sa, sb, c = m.state(), m.state(), m.control()
     for f in range(frames):
         for k in range(scenes):
@@ -74,14 +72,12 @@ def checks():
              ("gauss_seidel", 128, False, 64, False), ("gauss_seidel", 0, False, None, False),
              ("jacobi", None, False, None, False)]
     # (..., lanes): the vertex-gathered persistent kernel with that many lanes per vertex
-    # (the solver's choice, kernels/xpbd_gather_shared.py; "r": the vertex state in registers,
-    # kernels/xpbd_gather_resident.py, where it fits; "m": in memory, kernels/xpbd_gather.py)
+    # (the solver's choice, kernels/xpbd_gather_shared.py; "m": kernels/xpbd_gather.py, the state in memory)
     paths = [p + (0, None) for p in paths] + [("jacobi", None, True, None, False, lanes, kind)
-                                              for lanes in (2, 8, 16, 32) for kind in (None, "resident", "memory")
-                                              if kind != "resident" or lanes >= 8]
+                                              for lanes in (2, 8, 16, 32) for kind in (None, "memory")]
     for method, bd, pers, regs, sh, lanes, kind in paths:
         tag = (f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{('s3' if sh == 'xyz' else 's') if sh else ''}"
-               f"{f'_gather{lanes}' if lanes else ''}{ {'resident': 'r', 'memory': 'm'}.get(kind, '')}")
+               f"{f'_gather{lanes}' if lanes else ''}{'m' if kind == 'memory' else ''}")
         if os.environ.get("CHECK_ONLY", "") not in tag:  # e.g. CHECK_ONLY=jacobi: those paths only
             continue
         try:
