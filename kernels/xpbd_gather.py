@@ -235,6 +235,33 @@ def group_friction(
     return p
 
 
+@wp.func
+def strided_stretch_residual(
+    tid: int,
+    threads: int,
+    element_count: int,
+    elem_idx: wp.array[wp.vec4i],
+    elem_rest: wp.array[wp.vec2],
+    q: wp.array[wp.vec3],
+    q_alt: wp.array[wp.vec3],
+    parity: int,
+):
+    """max |C| / l0 (Eq. 17) of the stretch constraints this thread strides over (elements tid, tid + threads,
+    ...), positions from ``q`` (parity 0) or ``q_alt`` (1)."""
+    r = float(0.0)
+    for c in range(tid, element_count, threads):
+        e = elem_idx[c]
+        l0 = elem_rest[c][0]
+        if l0 > 0.0:
+            y1 = q[e[0]]
+            y2 = q[e[1]]
+            if parity == 1:
+                y1 = q_alt[e[0]]
+                y2 = q_alt[e[1]]
+            r = wp.max(r, wp.abs(wp.length(y1 - y2) - l0) / l0)
+    return r
+
+
 def _solve_frame_gather(
     # Model:
     threads: int,
@@ -429,17 +456,7 @@ def _solve_frame_gather(
                 arrivals += blocks
                 grid_barrier(sync, arrivals)
             if record != 0:
-                r = float(0.0)
-                for c in range(tid, element_count, threads):
-                    e = elem_idx[c]
-                    l0 = elem_rest[c][0]
-                    if l0 > 0.0:
-                        y1 = q[e[0]]
-                        y2 = q[e[1]]
-                        if parity == 1:
-                            y1 = q_alt[e[0]]
-                            y2 = q_alt[e[1]]
-                        r = wp.max(r, wp.abs(wp.length(y1 - y2) - l0) / l0)
+                r = strided_stretch_residual(tid, threads, element_count, elem_idx, elem_rest, q, q_alt, parity)
                 wp.atomic_max(residual_out, sub * iterations + it, r)
                 if it == iterations - 1:
                     arrivals += blocks

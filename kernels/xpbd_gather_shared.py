@@ -33,7 +33,7 @@ import warp as wp
 from decafsim.kernels.grid_barrier import grid_barrier
 from decafsim.kernels.xpbd_block import block_sync
 from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, contact_mesh, hand_capsules_now
-from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, group_sum3
+from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, group_sum3, strided_stretch_residual
 from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
@@ -261,17 +261,7 @@ def _make_shared_kernel(block_threads: int, max_registers):
                     arrivals += blocks
                     grid_barrier(sync, arrivals)
                 if record != 0:
-                    r = float(0.0)
-                    for ce in range(tid, element_count, threads):
-                        ee = elem_idx[ce]
-                        l0 = elem_rest[ce][0]
-                        if l0 > 0.0:
-                            y1 = q[ee[0]]
-                            y2 = q[ee[1]]
-                            if parity == 1:
-                                y1 = q_alt[ee[0]]
-                                y2 = q_alt[ee[1]]
-                            r = wp.max(r, wp.abs(wp.length(y1 - y2) - l0) / l0)
+                    r = strided_stretch_residual(tid, threads, element_count, elem_idx, elem_rest, q, q_alt, parity)
                     wp.atomic_max(residual_out, sub * iterations + it, r)
                     if it == iterations - 1:
                         arrivals += blocks
