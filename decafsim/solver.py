@@ -204,9 +204,11 @@ class SolverXPBD:
             and sums them per vertex in shared memory (kernels/xpbd_gather_shared.py); else groups
             of ``persistent_lanes`` threads gather each vertex's corrections (kernels/xpbd_gather.py,
             the :func:`gather_grid`). True: the block size is chosen, N: N threads per block (a
-            multiple of 32). No atomics: deterministic on CUDA too. On CPU one thread and one lane,
-            bitwise the launch-per-pass Jacobi path (tests). Off by default (docs/solver.md: one head
-            on an H100 1.03 ms per frame with hand and tracking vs Newton's 1.73).
+            multiple of 32). No atomics: deterministic on CUDA too. On CPU the Jacobi launches run
+            instead: the gather kernel there (one thread and one lane; bitwise the launches, tested)
+            took 292 ms per frame for the default head, the launches 78. Off by default
+            (docs/solver.md: one head on an H100 1.03 ms per frame with hand and tracking vs
+            Newton's 1.73).
         persistent_lanes: threads per vertex for the contact, friction and sums of the persistent
             kernel, a power of two <= 32 (default 8: the fastest on an H100 for the default head).
     """
@@ -301,7 +303,10 @@ class SolverXPBD:
         start, code = vertex_incidences(model.elem_idx_host, model.vertex_count)
         self._gather_lanes = lanes
         self._gather_slots = max(1, -(-int(np.diff(start).max(initial=1)) // lanes))
-        self._gather_kind = "memory"
+        # on CPU the gather kernel (one thread, each element evaluated at each of its vertices) is ~4x
+        # slower than the Jacobi launches and gives their bits: run those ("launches"; the tests set
+        # "memory" to check the kernel's logic on CPU)
+        self._gather_kind = "launches"
         if model.device.is_cuda:
             self._gather_kind, shared = persistent_kernel(start, lanes, sm_count=model.device.sm_count,
                                                           threads=self._persistent_threads)
@@ -489,7 +494,7 @@ class SolverXPBD:
         self._frame_setup(control, self._compliance, self._lo, self._hi)
         if diagnose:
             diagnose("setup", -1, -1, None)
-        if self.persistent and not diagnose:
+        if self.persistent and self._gather_kind != "launches" and not diagnose:
             (blocks, bd), extra = self._grid, []
             self._sync.zero_()
             if self._gather_kind == "shared":

@@ -312,6 +312,9 @@ def test_vertex_gathered_jacobi_equals_launch_per_pass_jacobi_on_cpu(substeps, i
     runs = []
     for kw in (dict(), dict(persistent=True, persistent_lanes=8)):
         solver = SolverXPBD(m, substeps=substeps, iterations=iterations, method="jacobi", record_residual=True, **kw)
+        if kw:
+            assert solver._gather_kind == "launches", "on CPU persistent=True runs the (faster, equal) launches"
+            solver._gather_kind = "memory"  # the gather kernel itself, with one thread and one lane
         state, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
         runs.append((state.q.numpy(), state.qd.numpy(), state.contact.numpy(), solver.residual))
     (qa, va, ca, ra), (qb, vb, cb, rb) = runs
@@ -339,6 +342,8 @@ def test_vertex_gathered_jacobi_with_a_mesh_collider_equals_jacobi_on_cpu():
         sa, sb, c = m.state(), m.state(), m.control()
         sa.qd.assign(np.tile(np.float32([0.05, -0.4, 0.0]), (len(V), 1)))  # sliding: friction acts
         solver = SolverXPBD(m, method="jacobi", **kw)
+        if kw:
+            solver._gather_kind = "memory"  # the gather kernel on CPU (persistent=True alone runs the launches)
         touched = []
         for _ in range(3):
             solver.step(sa, sb, c, 1.0 / FPS)
