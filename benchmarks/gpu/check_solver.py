@@ -36,12 +36,13 @@ def finger(depth, x=0.02, z=0.02):
 
 
 def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_dim=None, persistent=False, registers=None,
-          shared=False, scenes=1, lanes=0, kind=None):
-    """``scenes`` > 1: replicas with stiffness scales 1, 0.2, 5, ... and the finger 3 mm further along x per scene."""
-    V, F = grid(9, 9, 0.005)
+          shared=False, scenes=1, lanes=0, kind=None, n=9):
+    """``scenes`` > 1: replicas with stiffness scales 1, 0.2, 5, ... and the finger 3 mm further along x per scene.
+    ``n``: an n x n sheet, 5 mm spacing (72: 5,184 vertices, as many as a head)."""
+    V, F = grid(n, n, 0.005)
     ij = np.arange(len(V))
     b = SceneBuilder(gravity=(0, -9.81, 0))
-    b.add_head(V, F, stiffness=0.4, pinned=(ij // 9 == 0) | (ij // 9 == 8), track_weight=0.05)
+    b.add_head(V, F, stiffness=0.4, pinned=(ij // n == 0) | (ij // n == n - 1), track_weight=0.05)
     b.add_hand(2)
     if scenes > 1:
         b.replicate(scenes)
@@ -54,7 +55,7 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
                    block_shared=shared if device != "cpu" else False,
                    persistent_lanes=lanes if device != "cpu" and persistent else None)
     if lanes and device != "cpu":
-        assert s._gather_kind == "shared", s._gather_kind  # 81 vertices: the incidences fit a few blocks
+        assert s._gather_kind == "shared", s._gather_kind  # the incidences fit one block per SM
         s._gather_kind = kind or s._gather_kind  # "memory": kernels/xpbd_gather.py
     sa, sb, c = m.state(), m.state(), m.control()
     for f in range(frames):
@@ -73,17 +74,19 @@ def checks():
              ("jacobi", None, False, None, False)]
     # (..., lanes): the vertex-gathered persistent kernel with that many lanes per vertex
     # (the solver's choice, kernels/xpbd_gather_shared.py; "m": kernels/xpbd_gather.py, the state in memory)
-    paths = [p + (0, None) for p in paths] + [("jacobi", None, True, None, False, lanes, kind)
-                                              for lanes in (2, 8, 16, 32) for kind in (None, "memory")]
-    for method, bd, pers, regs, sh, lanes, kind in paths:
+    # (..., n): the sheet's side; 72 (5,184 vertices) gives the shared kernel head-sized blocks (~480 threads)
+    paths = [p + (0, None, 9) for p in paths] + [("jacobi", None, True, None, False, lanes, kind, 9)
+                                                 for lanes in (2, 8, 16, 32) for kind in (None, "memory")]
+    paths += [("jacobi", None, True, None, False, 8, None, 72)]
+    for method, bd, pers, regs, sh, lanes, kind, n in paths:
         tag = (f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{('s3' if sh == 'xyz' else 's') if sh else ''}"
-               f"{f'_gather{lanes}' if lanes else ''}{'m' if kind == 'memory' else ''}")
+               f"{f'_gather{lanes}' if lanes else ''}{'m' if kind == 'memory' else ''}{'_head' if n != 9 else ''}")
         if os.environ.get("CHECK_ONLY", "") not in tag:  # e.g. CHECK_ONLY=jacobi: those paths only
             continue
         try:
-            qc, _ = press("cpu", method)
-            qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes, kind=kind)
-            qg2, _ = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes, kind=kind)
+            qc, _ = press("cpu", method, n=n)
+            qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes, kind=kind, n=n)
+            qg2, _ = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes, kind=kind, n=n)
         except Exception as e:  # noqa: BLE001  (report it, check the other paths)
             R[f"{tag}_error"] = repr(e)[:300]
             continue
