@@ -312,7 +312,8 @@ class SolverXPBD:
                                                           threads=self._persistent_threads)
             if shared is not None:
                 (blocks, T), block_vertex = shared
-                self._gather_shared = ((blocks, T), register_cap(T) if register_cap(T) < 255 else None,
+                cap = register_cap(T)
+                self._gather_shared = ((blocks, T), cap if cap < 255 else None,
                                        wp.array(block_vertex, dtype=wp.int32, device=model.device))
         self._inc_start = wp.array(start, dtype=wp.int32, device=model.device)
         self._inc_code = wp.array(code if len(code) else np.zeros(1, np.int32), dtype=wp.int32, device=model.device)

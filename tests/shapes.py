@@ -1,6 +1,6 @@
 """Small meshes that the solver tests and the GPU check scripts share (numpy only).
 
-``grid``: a flat triangle sheet; ``tet_block``: a structured tetrahedral tissue block on a
+``grid``: a flat triangle sheet; ``box``: a closed box mesh; ``tet_block``: a structured tetrahedral tissue block on a
 rigid base; ``colour_conflicts``: checks a constraint colouring. Imported as
 ``from shapes import ...`` (pytest puts tests/ on sys.path; the scripts in benchmarks/gpu
 insert it).
@@ -19,6 +19,14 @@ def grid(nx, ny, d):
             a, b = i * ny + j, (i + 1) * ny + j
             F += [[a, a + 1, b], [b, a + 1, b + 1]]
     return V, np.array(F)
+
+
+def box(lo, hi):
+    """Closed axis-aligned box from corner ``lo`` to ``hi`` [m]: 8 vertices, 12 outward-facing triangles."""
+    V = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])], float)
+    F = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    return V, F
 
 
 def tet_block(nx, ny, nz, length, width, thickness):

@@ -7,7 +7,7 @@ import warp as wp
 from decafsim.errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
 from decafsim.scene import SceneBuilder
 from decafsim.solver import SolverXPBD, hand_distance
-from shapes import colour_conflicts, grid
+from shapes import box, colour_conflicts, grid
 
 FPS = 50.0
 
@@ -330,9 +330,7 @@ def test_vertex_gathered_jacobi_with_a_mesh_collider_equals_jacobi_on_cpu():
     kernel equals the Jacobi launches bitwise and the sheet lands on the box top, not inside."""
     V, F = grid(5, 5, 0.004)
     V = V + [0.002, 0.003, 0.002]
-    bx = np.array([[x, y, z] for x in (0.0, 0.02) for y in (-0.02, 0.0) for z in (0.0, 0.02)])
-    bf = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                   [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    bx, bf = box((0.0, -0.02, 0.0), (0.02, 0.0, 0.02))
     b = SceneBuilder()
     b.add_head(V, F, stiffness=1.0)
     b.add_mesh_collider(bx, bf, thickness=2e-4)

@@ -5,7 +5,7 @@ import pytest
 
 from decafsim.scene import SceneBuilder, _dihedral_np
 from decafsim.solver import SolverXPBD, hand_distance
-from shapes import grid
+from shapes import box, grid
 
 FPS = 50.0
 
@@ -212,9 +212,7 @@ def test_mesh_collider_stops_falling_sheet():
     pytest.importorskip("warp")
     V, F = grid(5, 5, 0.004)
     V = V + [0.002, 0.003, 0.002]
-    bx = np.array([[x, y, z] for x in (0.0, 0.02) for y in (-0.02, 0.0) for z in (0.0, 0.02)])
-    bf = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                   [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    bx, bf = box((0.0, -0.02, 0.0), (0.02, 0.0, 0.02))
     b = SceneBuilder()
     b.add_head(V, F, stiffness=1.0)
     b.add_mesh_collider(bx, bf)
@@ -235,9 +233,7 @@ def test_mesh_collider_cull_is_exact(method):
     """Skipping collider queries for vertices within their rest clearance changes nothing (bitwise)."""
     V, F = grid(5, 5, 0.004)
     V = V + [0.002, 0.006, 0.002]  # 6 mm above the box: clearance ~6 mm
-    bx = np.array([[x, y, z] for x in (0.0, 0.02) for y in (-0.02, 0.0) for z in (0.0, 0.02)])
-    bf = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-                   [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    bx, bf = box((0.0, -0.02, 0.0), (0.02, 0.0, 0.02))
     runs = []
     for cull in (True, False):
         b = SceneBuilder()
