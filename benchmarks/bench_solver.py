@@ -215,16 +215,21 @@ def parse_method(spec):
     gathering each vertex's corrections ("jacobi_persistentN": N threads per block); "jacobi_gatherL" the
     same with L threads per vertex ("jacobi_gatherLtN": N threads per block; a trailing "m": the
     vertex-gathered kernel, kernels/xpbd_gather.py, state in global memory, instead of the solver's
-    choice, kernels/xpbd_gather_shared.py where its blocks fit).
+    choice, kernels/xpbd_gather_shared.py where its blocks fit; "c": that kernel with each substep's
+    capsules copied to shared memory; "s": with one thread per hand writing a substep's capsules, the
+    eleventh session's form; letters combine, e.g. "jacobi_gather8cs").
     """
     if spec == "colours":
         return dict(method="gauss_seidel", block_dim=0)
     if spec.startswith("jacobi_gather"):
-        kind = {"m": "memory"}.get(spec[-1])
-        lanes, _, threads = spec[13:len(spec) - bool(kind)].partition("t")
+        body = spec[13:].rstrip("mcs")
+        flags = set(spec[13 + len(body):])
+        lanes, _, threads = body.partition("t")
         try:
             kw = dict(method="jacobi", persistent=int(threads) if threads else True, persistent_lanes=int(lanes))
-            return {**kw, "_kind": kind} if kind else kw
+            private = {"_gather_kind": "memory" if "m" in flags else None, "_shared_capsules": "c" in flags,
+                       "_serial_capsules": "s" in flags}
+            return {**kw, "_private": private} if flags else kw
         except ValueError:
             raise SystemExit(f"--method {spec!r}: jacobi_gatherL[tN] needs a lane count, e.g. jacobi_gather8 or "
                              f"jacobi_gather16t512") from None
@@ -248,6 +253,15 @@ def parse_method(spec):
     if spec not in ("gauss_seidel", "jacobi"):
         raise SystemExit(f"--method {spec!r}: expected gauss_seidel, jacobi, jacobi_persistent, colours or blockN")
     return dict(method=spec, block_dim=None)
+
+
+def _set_private(solver, private, device):
+    """The benchmark's kernel variants (:func:`parse_method`) on a solver: another persistent kernel
+    than its choice ("_gather_kind", CUDA only) and the shared kernel's capsule options."""
+    if private.get("_gather_kind") and device.is_cuda:
+        solver._gather_kind = private["_gather_kind"]
+    solver._shared_capsules = bool(private.get("_shared_capsules"))
+    solver._serial_capsules = bool(private.get("_serial_capsules"))
 
 
 class DecafCase:
@@ -287,10 +301,9 @@ class DecafCase:
         self.s0, self.s1 = model.state(), model.state()
         self.ctrl = model.control()
         kw = dict(self.solver_kw)
-        kind = kw.pop("_kind", None)
+        private = kw.pop("_private", {})
         self.solver = SolverXPBD(model, substeps=substeps, iterations=iterations, **kw)
-        if kind and self.device.is_cuda:  # another persistent kernel than the solver's choice, for comparison
-            self.solver._gather_kind = kind
+        _set_private(self.solver, private, self.device)
         t0 = time.perf_counter()
         if full:
             self.ctrl.set_hand(cyc_a[0], cyc_b[0], radius, teleport=True)
@@ -373,8 +386,9 @@ class DecafCase:
         from decafsim.solver import SolverXPBD
 
         solver = SolverXPBD(self.model, substeps=self.solver.substeps, iterations=self.solver.iterations,
-                            record_residual=True, **{k: v for k, v in self.solver_kw.items() if k != "_kind"})
-        solver._gather_kind = self.solver._gather_kind
+                            record_residual=True, **{k: v for k, v in self.solver_kw.items() if k != "_private"})
+        for k in ("_gather_kind", "_shared_capsules", "_serial_capsules"):
+            setattr(solver, k, getattr(self.solver, k))
         s0, s1 = self.model.state(), self.model.state()
         s0.assign(self.s0)
         solver.step(s0, s1, self.ctrl, self.dt)
@@ -516,7 +530,8 @@ def _gs_kind(case):
     s = case.solver
     if s.persistent_lanes:
         return (f"_gather{s.persistent_lanes}" + (f"t{s._persistent_threads}" if s._persistent_threads else "")
-                + ("m" if s._gather_kind == "memory" and case.device.is_cuda else ""))
+                + ("m" if s._gather_kind == "memory" and case.device.is_cuda else "")
+                + ("c" if s._shared_capsules else "") + ("s" if s._serial_capsules else ""))
     if s.method != "gauss_seidel" or not case.device.is_cuda:
         return ""
     if not s.block_dim:
@@ -551,6 +566,7 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         "persistent_lanes": case.solver.persistent_lanes, "grid": list(case.solver._grid),
         "gather_registers": case.solver._gather_regs,
         "gather_kind": case.solver._gather_kind,
+        "shared_capsules": case.solver._shared_capsules, "serial_capsules": case.solver._serial_capsules,
         "gather_shared_grid": list(case.solver._gather_shared[0]) if case.solver._gather_kind == "shared" else None,
         "gather_shared_registers": case.solver._gather_shared[1] if case.solver._gather_kind == "shared" else None,
         "decafsim_commit": _commit(),

@@ -267,6 +267,10 @@ class SolverXPBD:
         self.persistent_lanes = 8 if persistent_lanes is None else persistent_lanes
         self._gather_regs = None
         self._gather_kind = None
+        # the shared kernel's variants (kernels/xpbd_gather_shared.py), for the benchmarks: each substep's
+        # capsules copied to shared memory; one thread per hand writing a substep's capsules (the old form)
+        self._shared_capsules = False
+        self._serial_capsules = False
         if self.persistent:
             self._gather_setup(self._persistent_threads)
         else:
@@ -500,7 +504,8 @@ class SolverXPBD:
             self._sync.zero_()
             if self._gather_kind == "shared":
                 (blocks, bd), regs, block_vertex = self._gather_shared
-                kernel, extra = kgs.shared_kernel(bd, regs), [block_vertex]
+                caps = m.capsule_count if self._shared_capsules and m.capsule_count <= kgs.MAX_SHARED_CAPSULES else 0
+                kernel, extra = kgs.shared_kernel(bd, regs, caps, self._serial_capsules), [block_vertex]
             else:
                 kernel = kg.gather_kernel(self._gather_regs)
             wp.launch(kernel, dim=blocks * bd, block_dim=bd, device=dev,

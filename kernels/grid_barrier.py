@@ -35,3 +35,30 @@ return 0;
 def grid_barrier(sync: wp.array[wp.int32], target: int) -> int:
     """Wait until ``sync[0]`` (arrivals, one per block) reaches ``target``; a no-op on CPU."""
     ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+__syncthreads();
+if (threadIdx.x == 0) {
+    int* s = sync.data;
+    asm volatile("red.release.gpu.global.add.s32 [%0], 1;" :: "l"(s) : "memory");
+    long long spins = 0;
+    int seen;
+    while (true) {  // the acquiring load orders this block's later loads after every block's release
+        asm volatile("ld.acquire.gpu.global.s32 %0, [%1];" : "=r"(seen) : "l"(s) : "memory");
+        if (seen >= target) break;
+        if (++spins > 256) __nanosleep(64);
+        if (spins > 20000000LL) { atomicExch(&s[1], 1); break; }
+    }
+}
+__syncthreads();
+#endif
+return 0;
+""")
+def grid_barrier_acq_rel(sync: wp.array[wp.int32], target: int) -> int:
+    """:func:`grid_barrier` with a releasing add and acquiring loads (PTX ``red.release.gpu``,
+    ``ld.acquire.gpu``) instead of two sequentially consistent fences (``__threadfence``); measured
+    beside it by ``benchmarks/gpu/barrier_probe.py``, not used by the solver yet."""
+    ...
+

@@ -309,6 +309,38 @@ NOW_STRIDE = wp.constant(3)
 
 
 @wp.func
+def capsule_now_one(
+    hh: int,
+    ci: int,
+    base: int,
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    s: float,
+    capsule_now: wp.array[wp.vec4],
+):
+    """Write capsule ``ci`` (of hand ``hh``) at frame fraction ``s`` into ``capsule_now[base + NOW_STRIDE ci ...]``:
+    the cull sphere (centre m, radius |ab| / 2 + max(ra, rb) + reach), then (a, ra) and (b, rb), the values
+    :func:`capsule_at` gives. The capsule's distance is at least |p - m| minus that radius plus reach (as
+    :func:`capsule_lower_bound`); reach = thickness + smooth * log(count) (with slack) bounds how far below
+    the hard minimum the soft one lies, so outside every sphere the hand's constraint C = phi - thickness
+    is > 0. The per-vertex passes then read 2 vec4 per capsule instead of 6 arrays."""
+    reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(hand_capsule_count[hh])) * 1.001 + CULL_SLACK
+    ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
+    m = (ca + cb) * 0.5
+    j = base + NOW_STRIDE * ci
+    capsule_now[j] = wp.vec4(m[0], m[1], m[2], wp.length(cb - ca) * 0.5 + wp.max(ra, rb) + reach)
+    capsule_now[j + 1] = wp.vec4(ca[0], ca[1], ca[2], ra)
+    capsule_now[j + 2] = wp.vec4(cb[0], cb[1], cb[2], rb)
+
+
+@wp.func
 def hand_capsules_now(
     hh: int,
     base: int,
@@ -325,23 +357,41 @@ def hand_capsules_now(
     s: float,
     capsule_now: wp.array[wp.vec4],
 ):
-    """Write hand ``hh``'s capsules at frame fraction ``s`` into ``capsule_now[base + ...]`` (NOW_STRIDE
-    vec4 each): the cull sphere (centre m, radius |ab| / 2 + max(ra, rb) + reach), then (a, ra) and
-    (b, rb), the values :func:`capsule_at` gives. The capsule's distance is at least |p - m| minus that
-    radius plus reach (as :func:`capsule_lower_bound`); reach = thickness + smooth * log(count) (with
-    slack) bounds how far below the hard minimum the soft one lies, so outside every sphere the hand's
-    constraint C = phi - thickness is > 0. The per-vertex passes then read 2 vec4 per capsule instead
-    of 6 arrays."""
-    cnt = hand_capsule_count[hh]
-    reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(cnt)) * 1.001 + CULL_SLACK
-    for k in range(cnt):
-        ci = hand_capsule_start[hh] + k
-        ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
-        m = (ca + cb) * 0.5
-        j = base + NOW_STRIDE * ci
-        capsule_now[j] = wp.vec4(m[0], m[1], m[2], wp.length(cb - ca) * 0.5 + wp.max(ra, rb) + reach)
-        capsule_now[j + 1] = wp.vec4(ca[0], ca[1], ca[2], ra)
-        capsule_now[j + 2] = wp.vec4(cb[0], cb[1], cb[2], rb)
+    """:func:`capsule_now_one` for every capsule of hand ``hh``, one after the other."""
+    for k in range(hand_capsule_count[hh]):
+        capsule_now_one(hh, hand_capsule_start[hh] + k, base, hand_capsule_count, hand_smooth, hand_thickness,
+                        a0, b0, a1, b1, r0, r1, s, capsule_now)
+
+
+@wp.func
+def capsules_now_strided(
+    first: int,
+    step: int,
+    base: int,
+    hand_count: int,
+    capsule_count: int,
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    s: float,
+    capsule_now: wp.array[wp.vec4],
+):
+    """:func:`capsule_now_one` for capsules first, first + step, ... < ``capsule_count``: the threads of a
+    persistent kernel write one capsule each (the hands' capsule ranges are consecutive and ascending,
+    so a capsule's hand is the last whose start is <= it; a walk over the ``hand_count`` starts)."""
+    hh = int(0)
+    for ci in range(first, capsule_count, step):
+        while hh + 1 < hand_count and hand_capsule_start[hh + 1] <= ci:
+            hh += 1
+        capsule_now_one(hh, ci, base, hand_capsule_count, hand_smooth, hand_thickness,
+                        a0, b0, a1, b1, r0, r1, s, capsule_now)
 
 
 @wp.func

@@ -36,7 +36,7 @@ import warp as wp
 from decafsim.kernels.capsule_sdf import tapered_capsule_sdf
 from decafsim.kernels.xpbd_contact import (
     NOW_STRIDE, SKIP, SOURCE_MESH, SOURCE_NONE, axis_point_motion, capsule_at, capsule_lower_bound, contact_mesh,
-    coulomb_friction, hand_capsules_now, inside_box, mesh_friction, near_capsules, push_out, soft_min_sums_now,
+    coulomb_friction, capsules_now_strided, inside_box, mesh_friction, near_capsules, push_out, soft_min_sums_now,
 )
 from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.grid_barrier import grid_barrier
@@ -373,9 +373,8 @@ def _solve_frame_gather(
                 lam_track[i] = 0.0
             for k in range(inc_start[i] + lane, inc_start[i + 1], lanes):
                 lam_pair[k] = wp.vec2(0.0, 0.0)
-        for hh in range(tid, hand_count, threads):
-            hand_capsules_now(hh, base, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
-                              a0, b0, a1, b1, r0, r1, s, capsule_now)
+        capsules_now_strided(tid, threads, base, hand_count, capsule_count, hand_capsule_start, hand_capsule_count,
+                             hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s, capsule_now)
         arrivals += blocks
         grid_barrier(sync, arrivals)
         for it in range(iterations):

@@ -32,7 +32,7 @@ import warp as wp
 
 from decafsim.kernels.grid_barrier import grid_barrier
 from decafsim.kernels.xpbd_block import block_sync
-from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, contact_mesh, hand_capsules_now
+from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, capsules_now_strided, contact_mesh, hand_capsules_now
 from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, group_sum3, strided_stretch_residual
 from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.xpbd_solve import element_correction
@@ -41,9 +41,21 @@ from decafsim.kernels.xpbd_track import track_correction
 wp.set_module_options({"enable_backward": False})
 
 
-def _make_shared_kernel(block_threads: int, max_registers):
+def _make_shared_kernel(block_threads: int, max_registers, capsule_capacity: int, serial_capsules: bool):
     T = int(block_threads)
+    CAPSULES = int(capsule_capacity)  # vec4 entries of a substep's capsules kept in shared memory (0: none)
+    CAPSULE_TILE = max(CAPSULES, 1)
+    SERIAL = bool(serial_capsules)
     tile_type = wp.tile(dtype=wp.vec3, shape=(T,), storage="shared")
+    capsule_tile = wp.tile(dtype=wp.vec4, shape=(CAPSULE_TILE,), storage="shared")
+
+    @wp.func_native("t.data.ptr[i] = v;\n")
+    def capsule_store(t: capsule_tile, i: int, v: wp.vec4): ...
+
+    @wp.func_native("return wp::array_t<wp::vec4>(t.data.ptr, n);\n")
+    def capsule_view(t: capsule_tile, n: int) -> wp.array(dtype=wp.vec4):
+        """The first ``n`` entries of the shared tile as an array (what the contact functions take)."""
+        ...
 
     # element access without the barrier that Warp's tile element assignment adds
     @wp.func_native("auto& e = t.data.ptr[i];\ne[0] = v[0];\ne[1] = v[1];\ne[2] = v[2];\n")
@@ -134,6 +146,7 @@ def _make_shared_kernel(block_threads: int, max_registers):
         v1 = block_vertex[b + 1]
         kb0 = inc_start[v0]
         sh = wp.tile_zeros(shape=T, dtype=wp.vec3, storage="shared")
+        csh = wp.tile_zeros(shape=CAPSULE_TILE, dtype=wp.vec4, storage="shared")
         # this thread's incidence (an empty one points at the block's first vertex and adds nothing)
         k = kb0 + t
         has_inc = k < inc_start[v1]
@@ -206,11 +219,27 @@ def _make_shared_kernel(block_threads: int, max_registers):
             lt = float(0.0)
             lam = wp.vec2(0.0, 0.0)
             alpha = elem_compliance[c] * inv_h2
-            for hh in range(tid, hand_count, threads):
-                hand_capsules_now(hh, base, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
-                                  a0, b0, a1, b1, r0, r1, s, capsule_now)
+            if wp.static(SERIAL):  # one thread per hand (the eleventh session's form, for comparison)
+                for hh in range(tid, hand_count, threads):
+                    hand_capsules_now(hh, base, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+                                      a0, b0, a1, b1, r0, r1, s, capsule_now)
+            else:  # one thread per capsule
+                capsules_now_strided(tid, threads, base, hand_count, capsule_count, hand_capsule_start,
+                                     hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s,
+                                     capsule_now)
             arrivals += blocks
             grid_barrier(sync, arrivals)
+            # this substep's capsules: from the block's shared tile (copied once per substep; the last
+            # reads of the previous substep's were before the barrier above) or from L2 after every barrier
+            caps = capsule_now
+            cbase = base
+            if wp.static(CAPSULES > 0):
+                n_caps = NOW_STRIDE * capsule_count
+                for j in range(t, n_caps, T):
+                    capsule_store(csh, j, capsule_now[base + j])
+                block_sync()
+                caps = capsule_view(csh, n_caps)
+                cbase = 0
             for it in range(iterations):
                 buf = q
                 out = q_alt
@@ -244,8 +273,8 @@ def _make_shared_kernel(block_threads: int, max_registers):
                     if active and not (p[0] < lo[0] or p[1] < lo[1] or p[2] < lo[2] or p[0] > hi[0]
                                        or p[1] > hi[1] or p[2] > hi[2]):
                         dp, dacc, sr = group_hand_contact(
-                            p, sr, scene, lane, lanes, base, scene_hand_start, scene_hand_count, hand_capsule_start,
-                            hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now,
+                            p, sr, scene, lane, lanes, cbase, scene_hand_start, scene_hand_count, hand_capsule_start,
+                            hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, caps,
                         )
                         p = p + dp
                         ac = ac + dacc
@@ -285,7 +314,8 @@ def _make_shared_kernel(block_threads: int, max_registers):
             src[vi] = sr
             lam_track[vi] = lt
 
-    suffix = f"_t{T}" + (f"_r{int(max_registers)}" if max_registers else "")
+    suffix = (f"_t{T}" + (f"_c{CAPSULES}" if CAPSULES else "") + ("_serial" if SERIAL else "")
+              + (f"_r{int(max_registers)}" if max_registers else ""))
     options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False}
     if max_registers:
         options["cuda_max_registers"] = int(max_registers)
@@ -295,12 +325,23 @@ def _make_shared_kernel(block_threads: int, max_registers):
 _KERNELS = {}
 
 
-def shared_kernel(block_threads: int, max_registers=None):
+MAX_SHARED_CAPSULES = 64
+"""Most capsules (all hands of a model) whose substep positions the kernel can keep in shared memory
+(NOW_STRIDE vec4 each: 3 KB)."""
+
+
+def shared_kernel(block_threads: int, max_registers=None, capsule_count: int = 0, serial_capsules: bool = False):
     """The shared-memory incidence kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024])
-    threads, compiled with at most ``max_registers`` registers per thread (its own module, compiled when first used)."""
+    threads, compiled with at most ``max_registers`` registers per thread (its own module, compiled when
+    first used). ``capsule_count`` in [1, :data:`MAX_SHARED_CAPSULES`]: each substep's capsules are copied
+    to shared memory for the contact (0: read from global memory). ``serial_capsules``: one thread per hand
+    writes a substep's capsules (the eleventh session's form, kept to measure against; else one per capsule)."""
     if not 32 <= int(block_threads) <= 1024 or int(block_threads) % 32:
         raise ValueError(f"shared kernel: block_threads must be a multiple of 32 in [32, 1024], got {block_threads!r}")
-    key = (int(block_threads), None if max_registers is None else int(max_registers))
+    if not 0 <= int(capsule_count) <= MAX_SHARED_CAPSULES:
+        raise ValueError(f"shared kernel: capsule_count must be in [0, {MAX_SHARED_CAPSULES}], got {capsule_count!r}")
+    key = (int(block_threads), None if max_registers is None else int(max_registers),
+           int(capsule_count) * int(NOW_STRIDE), bool(serial_capsules))
     if key not in _KERNELS:
         _KERNELS[key] = _make_shared_kernel(*key)
     return _KERNELS[key]

@@ -7,6 +7,7 @@ import warp as wp
 from decafsim.errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
 from decafsim.scene import SceneBuilder
 from decafsim.solver import SolverXPBD, hand_distance
+from decafsim.kernels.xpbd_contact import capsules_now_strided
 from shapes import box, colour_conflicts, grid
 
 FPS = 50.0
@@ -353,6 +354,50 @@ def test_vertex_gathered_jacobi_with_a_mesh_collider_equals_jacobi_on_cpu():
     assert qa[:, 1].min() > 0.0, f"lowest vertex at y = {qa[:, 1].min() * 1e3:.4f} mm, inside the box"
     assert np.array_equal(qa, qb), f"q differs by {np.abs(qa - qb).max():.3e} m"
     assert np.array_equal(ca, cb), f"contacts differ at {np.flatnonzero(ca != cb)[:5]}"
+
+
+@wp.kernel(enable_backward=False)
+def _capsules_strided(step: int, hand_count: int, capsule_count: int, base: int, start: wp.array[wp.int32],
+                      count: wp.array[wp.int32], smooth: wp.array[float], thickness: wp.array[float], a0: wp.array[wp.vec3],
+                      b0: wp.array[wp.vec3], a1: wp.array[wp.vec3], b1: wp.array[wp.vec3], r0: wp.array[wp.vec2],
+                      r1: wp.array[wp.vec2], s: float, out: wp.array[wp.vec4]):
+    capsules_now_strided(wp.tid(), step, base, hand_count, capsule_count, start, count, smooth, thickness,
+                         a0, b0, a1, b1, r0, r1, s, out)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 5, 64])
+def test_capsules_written_one_per_thread_equal_one_thread_per_hand(threads):
+    """The persistent kernels write a substep's capsules one per thread (capsules_now_strided: each finds
+    its hand); the launch paths one hand per thread (kernels/xpbd_misc.capsules_now). Three hands of 3, 1 and
+    5 capsules with different smoothing and thickness: the same bits for any thread count, and the cull
+    radius is |ab| / 2 + max(ra, rb) + thickness + smooth log(count) 1.001 + 1e-6 (numpy)."""
+    from decafsim.kernels import xpbd_misc
+
+    rng = np.random.default_rng(3)
+    counts = np.array([3, 1, 5], np.int32)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+    smooth, thick = np.array([1e-3, 2e-3, 5e-4], np.float32), np.array([0.0, 1e-3, 2e-4], np.float32)
+    C, s, base = int(counts.sum()), 0.3, 2 * 3 * int(counts.sum())  # the second half of a double buffer
+    ends = [rng.normal(size=(C, 3)).astype(np.float32) * 0.05 for _ in range(4)]
+    radii = [rng.uniform(0.005, 0.01, (C, 2)).astype(np.float32) for _ in range(2)]
+    arr = lambda x, t: wp.array(x, dtype=t, device="cpu")  # noqa: E731
+    hands = [arr(starts, wp.int32), arr(counts, wp.int32), arr(smooth, float), arr(thick, float)]
+    caps = [arr(e, wp.vec3) for e in ends] + [arr(r, wp.vec2) for r in radii]
+    ref = wp.zeros(3 * C, dtype=wp.vec4, device="cpu")
+    wp.launch(xpbd_misc.capsules_now, dim=len(counts), inputs=hands + [s] + caps, outputs=[ref], device="cpu")
+    got = wp.zeros(base + 3 * C, dtype=wp.vec4, device="cpu")
+    wp.launch(_capsules_strided, dim=threads, inputs=[threads, len(counts), C, base] + hands + caps + [s],
+              outputs=[got], device="cpu")
+    ref, got = ref.numpy(), got.numpy()
+    assert np.array_equal(got[base:], ref) and not got[:base].any(), (
+        f"{threads} threads: max difference {np.abs(got[base:] - ref).max():.3g}")
+    hand = np.repeat(np.arange(len(counts)), counts)
+    a, b = ends[0] * (1 - s) + ends[2] * s, ends[1] * (1 - s) + ends[3] * s
+    r = radii[0] * (1 - s) + radii[1] * s
+    cull = (np.linalg.norm(b - a, axis=1) / 2 + r.max(1) + thick[hand] + smooth[hand] * np.log(counts[hand]) * 1.001
+            + 1e-6)
+    np.testing.assert_allclose(ref[0::3, 3], cull, rtol=1e-5, err_msg="cull radius")
+    np.testing.assert_allclose(ref[1::3, :3], a, rtol=1e-5, atol=1e-8, err_msg="end a")
 
 
 def test_vertex_incidences_and_gather_grid():

@@ -16,23 +16,28 @@ import time
 import numpy as np
 import warp as wp
 
-from decafsim.kernels.grid_barrier import grid_barrier
+from decafsim.kernels.grid_barrier import grid_barrier, grid_barrier_acq_rel
 
 
-@wp.kernel
-def barriers_only(blocks: int, barriers: int, work: int, data: wp.array[float], sync: wp.array[wp.int32]):
-    tid = wp.tid()
-    n = data.shape[0]
-    arrivals = int(0)
-    for k in range(barriers):
-        if work != 0:
-            j = (tid * 7 + k * 131) % n  # another block's element: through L2
-            data[tid % n] = data[j] + 1.0
-        arrivals += blocks
-        grid_barrier(sync, arrivals)
+def _probe_kernel(barrier, name):
+    def barriers_only(blocks: int, barriers: int, work: int, data: wp.array[float], sync: wp.array[wp.int32]):
+        tid = wp.tid()
+        n = data.shape[0]
+        arrivals = int(0)
+        for k in range(barriers):
+            if work != 0:
+                j = (tid * 7 + k * 131) % n  # another block's element: through L2
+                data[tid % n] = data[j] + 1.0
+            arrivals += blocks
+            barrier(sync, arrivals)
+
+    return wp.kernel(barriers_only, name=f"barriers_only_{name}", module="unique", enable_backward=False)
 
 
-def time_barrier(blocks, threads, barriers, work, device):
+KERNELS = {"fence": _probe_kernel(grid_barrier, "fence"), "acq_rel": _probe_kernel(grid_barrier_acq_rel, "acq_rel")}
+
+
+def time_barrier(blocks, threads, barriers, work, device, variant="fence"):
     data = wp.zeros(blocks * threads, dtype=float, device=device)
     sync = wp.zeros(2, dtype=wp.int32, device=device)
     best = float("inf")
@@ -40,7 +45,7 @@ def time_barrier(blocks, threads, barriers, work, device):
         sync.zero_()
         wp.synchronize_device(device)
         t0 = time.perf_counter()
-        wp.launch(barriers_only, dim=blocks * threads, block_dim=threads, inputs=[blocks, barriers, work, data, sync],
+        wp.launch(KERNELS[variant], dim=blocks * threads, block_dim=threads, inputs=[blocks, barriers, work, data, sync],
                   device=device)
         wp.synchronize_device(device)
         best = min(best, time.perf_counter() - t0)
@@ -55,6 +60,7 @@ def main(argv=None):
     ap.add_argument("--barriers", type=int, default=20000)
     ap.add_argument("--blocks", default="1,16,59,78,132,156,264")
     ap.add_argument("--threads", default="256")
+    ap.add_argument("--variants", default="fence,acq_rel", help="fence (the solver's) and/or acq_rel")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     wp.init()
@@ -63,9 +69,11 @@ def main(argv=None):
     for threads in map(int, a.threads.split(",")):
         for blocks in map(int, a.blocks.split(",")):
             for work in (0, 1):
-                us = time_barrier(blocks, threads, a.barriers, work, dev)
-                rows.append({"blocks": blocks, "threads": threads, "work": work, "us_per_barrier": us})
-                print(f"{blocks:5d} x {threads:4d} work={work}: {us:7.3f} us per barrier", flush=True)
+                for variant in a.variants.split(","):
+                    us = time_barrier(blocks, threads, a.barriers, work, dev, variant)
+                    rows.append({"blocks": blocks, "threads": threads, "work": work, "variant": variant,
+                                 "us_per_barrier": us})
+                    print(f"{blocks:5d} x {threads:4d} work={work} {variant:8s}: {us:7.3f} us per barrier", flush=True)
     out = {"device_name": dev.name, "sm_count": getattr(dev, "sm_count", None), "barriers": a.barriers, "rows": rows,
            "note": "launch wall time / barriers, best of 5 (the launch itself adds ~10 us over 20,000 barriers)"}
     if a.json:

@@ -4,7 +4,8 @@
         --section SchedulerStats python3 benchmarks/gpu/profile_persistent.py --mesh head.npz
 
 ``--method`` takes bench_solver.py's specs (default ``jacobi_persistent``); ``--variant stretch_bend``
-drops the hand and tracking.
+drops the hand and tracking; ``--lineinfo`` compiles with source line information, for ncu's
+per-instruction stall samples (``--section SourceCounters``, ``benchmarks/gpu/device_profile.sh``).
 """
 
 import argparse
@@ -23,7 +24,10 @@ def main(argv=None):
     ap.add_argument("--method", default="jacobi_persistent")
     ap.add_argument("--variant", default="full", choices=("full", "stretch_bend"))
     ap.add_argument("--frames", type=int, default=6)
+    ap.add_argument("--lineinfo", action="store_true")
     a = ap.parse_args(argv)
+    if a.lineinfo:
+        wp.config.lineinfo = True
     case = DecafCase(load_inputs(a.mesh), scenes=1, device="cuda:0", substeps=10, iterations=10, fps=50.0,
                      method=a.method, variant=a.variant)
     for _ in range(a.frames):
