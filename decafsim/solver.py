@@ -25,6 +25,7 @@ import warp as wp
 
 from .errors import SolverError
 from .scene import COLOUR_LANES
+from .shared_layout import element_layout, incidence_layout
 from .kernels import xpbd_block as kb
 from .kernels import xpbd_integrate as ki
 from .kernels import xpbd_misc as km
@@ -267,6 +268,7 @@ class SolverXPBD:
         self.persistent_lanes = 8 if persistent_lanes is None else persistent_lanes
         self._gather_regs = None
         self._gather_kind = None
+        self._shared_layout_kind = None
         # the shared kernel's variants (kernels/xpbd_gather_shared.py), for the benchmarks: each substep's
         # capsules copied to shared memory; one thread per hand writing a substep's capsules (the old form)
         self._shared_capsules = False
@@ -316,9 +318,7 @@ class SolverXPBD:
                                                           threads=self._persistent_threads)
             if shared is not None:
                 (blocks, T), block_vertex = shared
-                cap = register_cap(T)
-                self._gather_shared = ((blocks, T), cap if cap < 255 else None,
-                                       wp.array(block_vertex, dtype=wp.int32, device=model.device))
+                self._set_shared_layout(incidence_layout(start, code, T, block_vertex))
         self._inc_start = wp.array(start, dtype=wp.int32, device=model.device)
         self._inc_code = wp.array(code if len(code) else np.zeros(1, np.int32), dtype=wp.int32, device=model.device)
         self._inc_elem = wp.array(model.elem_idx_host[code >> 2] if len(code) else np.zeros((1, 4), np.int32),
@@ -326,6 +326,29 @@ class SolverXPBD:
         self._q_alt = wp.zeros(model.vertex_count, dtype=wp.vec3, device=model.device)
         self._lam_pair = wp.zeros(max(len(code), 1), dtype=wp.vec2, device=model.device)
         self._capsule_now2 = wp.zeros(2 * 3 * max(model.capsule_count, 1), dtype=wp.vec4, device=model.device)
+
+    def _set_shared_layout(self, layout):
+        """Run the shared kernel with this :class:`decafsim.shared_layout.SharedLayout` (device arrays,
+        allocated here, never in a step)."""
+        cap = register_cap(layout.threads)
+        arr = lambda x, t=wp.int32: wp.array(x, dtype=t, device=self.model.device)  # noqa: E731
+        self._gather_shared = ((layout.blocks, layout.threads), cap if cap < 255 else None, layout.tile,
+                               [arr(layout.elem_start), arr(layout.elem), arr(layout.elem_slot, wp.vec4i),
+                                arr(layout.vertex_start), arr(layout.vertex), arr(layout.vertex_slot)])
+        self._shared_layout_kind = layout.kind
+
+    def _use_element_layout(self):
+        """Switch the shared kernel to :func:`decafsim.shared_layout.element_layout` (one thread per element
+        of a compact patch; for the benchmarks while it is being measured). False where it does not fit."""
+        m = self.model
+        start, code = vertex_incidences(m.elem_idx_host, m.vertex_count)
+        layout = element_layout(m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(),
+                                self._gather_lanes, sm_count=m.device.sm_count, threads=self._persistent_threads)
+        if layout is None or not m.device.is_cuda:
+            return False
+        self._set_shared_layout(layout)
+        self._gather_kind = "shared"
+        return True
 
     def _shared_layout(self, block_shared, block_registers):
         """(vertices per block in the block kernel's shared tile, whether it holds inverse masses too,
@@ -503,9 +526,9 @@ class SolverXPBD:
             (blocks, bd), extra = self._grid, []
             self._sync.zero_()
             if self._gather_kind == "shared":
-                (blocks, bd), regs, block_vertex = self._gather_shared
+                (blocks, bd), regs, tile, extra = self._gather_shared
                 caps = m.capsule_count if self._shared_capsules and m.capsule_count <= kgs.MAX_SHARED_CAPSULES else 0
-                kernel, extra = kgs.shared_kernel(bd, regs, caps, self._serial_capsules), [block_vertex]
+                kernel = kgs.shared_kernel(bd, tile, regs, caps, self._serial_capsules)
             else:
                 kernel = kg.gather_kernel(self._gather_regs)
             wp.launch(kernel, dim=blocks * bd, block_dim=bd, device=dev,

@@ -1,5 +1,5 @@
-"""The persistent Jacobi frame with one thread per element incidence, summed per vertex in shared memory
-(Sec. 4.3, Eq. 17-20).
+"""The persistent Jacobi frame with one thread per element (or element incidence), summed per vertex in
+shared memory (Sec. 4.3, Eq. 17-20).
 
 :mod:`~decafsim.kernels.xpbd_gather` gives each vertex a group of ``lanes`` threads, and each lane
 evaluates up to ``slots`` (3 for the default head) of the vertex's elements one after the other. A
@@ -8,11 +8,12 @@ does the same and more) was profiled on an H100 (``benchmarks/gpu/profile_persis
 it issued an instruction every 4.7-6.8 cycles per scheduler with 2.5 warps each, so the iteration was
 the latency of each warp's ~1,000 serial instructions (3 fused stretch + hinge corrections), not memory.
 
-Here block b owns the vertices ``block_vertex[b]:block_vertex[b + 1]`` and their incidences, which
-are contiguous (``inc_start``), one incidence per thread. An iteration:
+Here block b owns the vertices and the elements of its layout (:mod:`decafsim.shared_layout`: one
+thread per incidence of consecutive vertices, or one per element of a compact patch). An iteration:
 
-1. every thread evaluates its incidence's element (Eq. 17, 18) from the positions of the last
-   iteration and writes the correction of the incidence's vertex to the block's shared tile;
+1. every thread evaluates its element (Eq. 17, 18) from the positions of the last iteration and
+   writes its correction of each of the element's vertices that the block owns to that incidence's
+   slot of the block's shared tile (every slot has one writer);
 2. the block waits (``__syncthreads``);
 3. lane l of vertex g's group (``lanes`` threads, as in :mod:`~decafsim.kernels.xpbd_gather`) adds
    the tile's entries g's incidences at l, l + lanes, ... in order, the group sums the lanes with a
@@ -22,10 +23,9 @@ are contiguous (``inc_start``), one incidence per thread. An iteration:
 
 The sums are those of the gather kernels, added in the same order, so the result is their bits.
 Each vertex's state (position, velocity, contact accumulator, tracking multiplier, constants, the
-box around its scene's hands) and each incidence's XPBD multiplier stay in registers for the frame.
-Compiled per block size (the tile's capacity) and register cap;
-CUDA only, for meshes whose blocks (:func:`decafsim.solver.incidence_blocks`) are all resident at
-once. Forward only.
+box around its scene's hands) and each thread's element's XPBD multipliers stay in registers for the
+frame. Compiled per block size, tile capacity, register cap and capsule options;
+CUDA only, for meshes whose blocks are all resident at once. Forward only.
 """
 
 import warp as wp
@@ -41,12 +41,13 @@ from decafsim.kernels.xpbd_track import track_correction
 wp.set_module_options({"enable_backward": False})
 
 
-def _make_shared_kernel(block_threads: int, max_registers, capsule_capacity: int, serial_capsules: bool):
+def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, capsule_capacity: int, serial_capsules: bool):
     T = int(block_threads)
+    TILE = int(tile_entries)
     CAPSULES = int(capsule_capacity)  # vec4 entries of a substep's capsules kept in shared memory (0: none)
     CAPSULE_TILE = max(CAPSULES, 1)
     SERIAL = bool(serial_capsules)
-    tile_type = wp.tile(dtype=wp.vec3, shape=(T,), storage="shared")
+    tile_type = wp.tile(dtype=wp.vec3, shape=(TILE,), storage="shared")
     capsule_tile = wp.tile(dtype=wp.vec4, shape=(CAPSULE_TILE,), storage="shared")
 
     @wp.func_native("t.data.ptr[i] = v;\n")
@@ -88,7 +89,12 @@ def _make_shared_kernel(block_threads: int, max_registers, capsule_capacity: int
         inc_start: wp.array[wp.int32],
         inc_code: wp.array[wp.int32],
         inc_elem: wp.array[wp.vec4i],
-        block_vertex: wp.array[wp.int32],
+        blk_elem_start: wp.array[wp.int32],
+        blk_elem: wp.array[wp.int32],
+        blk_elem_slot: wp.array[wp.vec4i],
+        blk_vertex_start: wp.array[wp.int32],
+        blk_vertex: wp.array[wp.int32],
+        blk_vertex_slot: wp.array[wp.int32],
         inv_count: wp.array[float],
         inv_mass: wp.array[float],
         vertex_scene: wp.array[wp.int32],
@@ -135,28 +141,26 @@ def _make_shared_kernel(block_threads: int, max_registers, capsule_capacity: int
         capsule_now: wp.array[wp.vec4],
         sync: wp.array[wp.int32],
     ):
-        """One whole frame, as :func:`~decafsim.kernels.xpbd_gather.solve_frame_gather` (the same arguments
-        and ``block_vertex`` [blocks + 1], the vertices of each block; ``threads`` = blocks x the compiled
-        block size; ``slots`` unused). ``x_prev`` and ``lam_pair`` are not used; ``acc``, ``src`` and
+        """One whole frame, as :func:`~decafsim.kernels.xpbd_gather.solve_frame_gather` (the same arguments,
+        of which ``inc_*`` and ``slots`` are unused, and the ``blk_*`` arrays of a
+        :class:`decafsim.shared_layout.SharedLayout`; ``threads`` = blocks x the compiled block size). ``x_prev`` and ``lam_pair`` are not used; ``acc``, ``src`` and
         ``lam_track`` get the last substep's values at the end."""
         tid = wp.tid()
         b = tid // T
         t = tid - b * T
-        v0 = block_vertex[b]
-        v1 = block_vertex[b + 1]
-        kb0 = inc_start[v0]
-        sh = wp.tile_zeros(shape=T, dtype=wp.vec3, storage="shared")
+        sh = wp.tile_zeros(shape=TILE, dtype=wp.vec3, storage="shared")
         csh = wp.tile_zeros(shape=CAPSULE_TILE, dtype=wp.vec4, storage="shared")
-        # this thread's incidence (an empty one points at the block's first vertex and adds nothing)
-        k = kb0 + t
-        has_inc = k < inc_start[v1]
-        code = int(-1)
-        e = wp.vec4i(v0, v0, -1, -1)
-        if has_inc:
-            code = inc_code[k]
-            e = inc_elem[k]
-        c = wp.max(code, 0) >> 2
-        role = code & 3
+        # this thread's element and the tile slots of its vertices in this block (-1: another block's);
+        # a thread past the block's elements evaluates none
+        k = blk_elem_start[b] + t
+        has_el = k < blk_elem_start[b + 1]
+        c = int(0)
+        e = wp.vec4i(0, 0, -1, -1)
+        slot = wp.vec4i(-1, -1, -1, -1)
+        if has_el:
+            c = blk_elem[k]
+            e = elem_idx[c]
+            slot = blk_elem_slot[k]
         i1 = e[0]
         i2 = e[1]
         i3 = wp.max(e[2], 0)
@@ -166,13 +170,16 @@ def _make_shared_kernel(block_threads: int, max_registers, capsule_capacity: int
         w3 = inv_mass[i3]
         w4 = inv_mass[i4]
         rest = elem_rest[c]
-        # this thread's vertex lane: group g of the block owns vertex v0 + g for the frame
+        # this thread's vertex lane: group g of the block owns vertex blk_vertex[blk_vertex_start[b] + g]
         lane = t % lanes
-        i = v0 + t // lanes
-        active = i < v1
-        vi = wp.min(i, vertex_count - 1)  # an idle group's loads stay in bounds; it stores nothing
-        j0 = inc_start[vi] - kb0
-        j1 = inc_start[vi + 1] - kb0
+        g = t // lanes
+        kv0 = blk_vertex_start[b]
+        kv1 = blk_vertex_start[b + 1]
+        active = kv0 + g < kv1
+        kv = wp.min(kv0 + g, kv1 - 1)  # an idle group's loads stay in bounds; it stores nothing
+        vi = blk_vertex[kv]
+        j0 = blk_vertex_slot[kv + b]
+        j1 = blk_vertex_slot[kv + b + 1]
         if not active:
             j1 = j0
         p = q[vi]
@@ -250,18 +257,17 @@ def _make_shared_kernel(block_threads: int, max_registers, capsule_capacity: int
                 x2 = buf[i2]
                 x3 = buf[i3]
                 x4 = buf[i4]
-                dv = wp.vec3(0.0, 0.0, 0.0)
-                if has_inc:
+                if has_el:
                     d1, d2, d3, d4, dl = element_correction(e, x1, x2, x3, x4, w1, w2, w3, w4, rest, alpha, lam)
-                    dv = d1
-                    if role == 1:
-                        dv = d2
-                    elif role == 2:
-                        dv = d3
-                    elif role == 3:
-                        dv = d4
                     lam = lam + dl
-                tile_store(sh, t, dv)
+                    if slot[0] >= 0:
+                        tile_store(sh, slot[0], d1)
+                    if slot[1] >= 0:
+                        tile_store(sh, slot[1], d2)
+                    if slot[2] >= 0:
+                        tile_store(sh, slot[2], d3)
+                    if slot[3] >= 0:
+                        tile_store(sh, slot[3], d4)
                 block_sync()
                 dsum = wp.vec3(0.0, 0.0, 0.0)
                 for j in range(j0 + lane, j1, lanes):
@@ -314,7 +320,7 @@ def _make_shared_kernel(block_threads: int, max_registers, capsule_capacity: int
             src[vi] = sr
             lam_track[vi] = lt
 
-    suffix = (f"_t{T}" + (f"_c{CAPSULES}" if CAPSULES else "") + ("_serial" if SERIAL else "")
+    suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + (f"_c{CAPSULES}" if CAPSULES else "") + ("_serial" if SERIAL else "")
               + (f"_r{int(max_registers)}" if max_registers else ""))
     options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False}
     if max_registers:
@@ -330,7 +336,8 @@ MAX_SHARED_CAPSULES = 64
 (NOW_STRIDE vec4 each: 3 KB)."""
 
 
-def shared_kernel(block_threads: int, max_registers=None, capsule_count: int = 0, serial_capsules: bool = False):
+def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, capsule_count: int = 0,
+                  serial_capsules: bool = False):
     """The shared-memory incidence kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024])
     threads, compiled with at most ``max_registers`` registers per thread (its own module, compiled when
     first used). ``capsule_count`` in [1, :data:`MAX_SHARED_CAPSULES`]: each substep's capsules are copied
@@ -340,7 +347,9 @@ def shared_kernel(block_threads: int, max_registers=None, capsule_count: int = 0
         raise ValueError(f"shared kernel: block_threads must be a multiple of 32 in [32, 1024], got {block_threads!r}")
     if not 0 <= int(capsule_count) <= MAX_SHARED_CAPSULES:
         raise ValueError(f"shared kernel: capsule_count must be in [0, {MAX_SHARED_CAPSULES}], got {capsule_count!r}")
-    key = (int(block_threads), None if max_registers is None else int(max_registers),
+    if not 1 <= int(tile_entries) <= 4096:
+        raise ValueError(f"shared kernel: tile_entries must be in [1, 4096], got {tile_entries!r}")
+    key = (int(block_threads), int(tile_entries), None if max_registers is None else int(max_registers),
            int(capsule_count) * int(NOW_STRIDE), bool(serial_capsules))
     if key not in _KERNELS:
         _KERNELS[key] = _make_shared_kernel(*key)

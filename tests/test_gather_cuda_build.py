@@ -50,18 +50,21 @@ def test_blocks_per_sm_follows_the_drivers_limits():
     assert got == [1, 0, 1, 1], got
 
 
-@pytest.mark.parametrize("capsules, serial, name", [(0, False, "solve_frame_shared_t480_r"),
-                                                    (21, False, "solve_frame_shared_t480_c63_r")])
-def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(capsules, serial, name):
-    """kernels/xpbd_gather_shared.py at 480 threads per block (the default head on an H100: 126 blocks)
-    and the cap register_cap gives for them (128), with the capsules in global memory and (21, the
-    default hand's) in shared memory; its registers must let the block launch."""
+@pytest.mark.parametrize("threads, tile, capsules, name", [(480, 480, 0, "solve_frame_shared_t480_r"),
+                                                          (480, 480, 21, "solve_frame_shared_t480_c63_r"),
+                                                          (320, 512, 0, "solve_frame_shared_t320_s512_r")])
+def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, capsules, name):
+    """kernels/xpbd_gather_shared.py for the default head on an H100: the incidence layout's 126 blocks of
+    480 threads at register_cap's 128 (capsules in global memory; the hand's 21 in shared memory) and the
+    element layout's 125 blocks of 320 threads (a tile of 512 incidences) at 168; its registers must let
+    the block launch."""
     from decafsim.kernels.xpbd_gather_shared import shared_kernel
     from decafsim.solver import register_cap
 
-    cap = register_cap(480)
-    counts = {k: v for k, v in _cubin_registers(shared_kernel(480, cap, capsules, serial).module).items()
+    cap = register_cap(threads)
+    counts = {k: v for k, v in _cubin_registers(shared_kernel(threads, tile, cap, capsules).module).items()
               if k.endswith("_cuda_kernel_forward")}
     assert len(counts) == 1 and next(iter(counts)).startswith(name), sorted(counts)
     regs = next(iter(counts.values()))
-    assert regs <= cap and blocks_per_sm(regs, 480) >= 1, f"{regs} registers (cap {cap}): {blocks_per_sm(regs, 480)} blocks per SM"
+    assert regs <= cap and blocks_per_sm(regs, threads) >= 1, (
+        f"{regs} registers (cap {cap}): {blocks_per_sm(regs, threads)} blocks per SM")
