@@ -270,7 +270,8 @@ class SolverXPBD:
         self._gather_kind = None
         self._shared_layout_kind = None
         # the shared kernel's variants (kernels/xpbd_gather_shared.py), for the benchmarks: each substep's
-        # capsules copied to shared memory; one thread per hand writing a substep's capsules (the old form)
+        # capsules and the hand tables copied to shared memory; one thread per hand writing a substep's
+        # capsules (the old form)
         self._shared_capsules = False
         self._serial_capsules = False
         if self.persistent:
@@ -527,8 +528,9 @@ class SolverXPBD:
             self._sync.zero_()
             if self._gather_kind == "shared":
                 (blocks, bd), regs, tile, extra = self._gather_shared
-                caps = m.capsule_count if self._shared_capsules and m.capsule_count <= kgs.MAX_SHARED_CAPSULES else 0
-                kernel = kgs.shared_kernel(bd, tile, regs, caps, self._serial_capsules)
+                contact = self._shared_capsules and (m.capsule_count <= kgs.MAX_SHARED_CAPSULES and m.hand_count
+                                                     <= kgs.MAX_SHARED_HANDS and m.scene_count <= kgs.MAX_SHARED_HANDS)
+                kernel = kgs.shared_kernel(bd, tile, regs, contact, self._serial_capsules)
             else:
                 kernel = kg.gather_kernel(self._gather_regs)
             wp.launch(kernel, dim=blocks * bd, block_dim=bd, device=dev,

@@ -41,22 +41,44 @@ from decafsim.kernels.xpbd_track import track_correction
 wp.set_module_options({"enable_backward": False})
 
 
-def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, capsule_capacity: int, serial_capsules: bool):
+def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, shared_contact: bool, serial_capsules: bool):
     T = int(block_threads)
     TILE = int(tile_entries)
-    CAPSULES = int(capsule_capacity)  # vec4 entries of a substep's capsules kept in shared memory (0: none)
-    CAPSULE_TILE = max(CAPSULES, 1)
+    CONTACT = bool(shared_contact)  # the contact's capsules and hand tables in shared memory
+    CAPSULE_TILE = int(NOW_STRIDE) * MAX_SHARED_CAPSULES if CONTACT else 1
+    HAND_TILE = MAX_SHARED_HANDS if CONTACT else 1
+    BOX_TILE, INT_TILE, FLOAT_TILE = 2 * HAND_TILE, 4 * HAND_TILE, 2 * HAND_TILE
     SERIAL = bool(serial_capsules)
     tile_type = wp.tile(dtype=wp.vec3, shape=(TILE,), storage="shared")
     capsule_tile = wp.tile(dtype=wp.vec4, shape=(CAPSULE_TILE,), storage="shared")
+    box_tile = wp.tile(dtype=wp.vec3, shape=(BOX_TILE,), storage="shared")  # hand_lo, then hand_hi
+    int_tile = wp.tile(dtype=wp.int32, shape=(INT_TILE,), storage="shared")  # capsule start, count; scene's hand start, count
+    float_tile = wp.tile(dtype=float, shape=(FLOAT_TILE,), storage="shared")  # smooth, thickness
 
+    # stores into and array views of the shared tiles, without the barrier of Warp's tile assignment
     @wp.func_native("t.data.ptr[i] = v;\n")
     def capsule_store(t: capsule_tile, i: int, v: wp.vec4): ...
 
     @wp.func_native("return wp::array_t<wp::vec4>(t.data.ptr, n);\n")
-    def capsule_view(t: capsule_tile, n: int) -> wp.array(dtype=wp.vec4):
-        """The first ``n`` entries of the shared tile as an array (what the contact functions take)."""
-        ...
+    def capsule_view(t: capsule_tile, n: int) -> wp.array(dtype=wp.vec4): ...
+
+    @wp.func_native("t.data.ptr[i] = v;\n")
+    def box_store(t: box_tile, i: int, v: wp.vec3): ...
+
+    @wp.func_native("return wp::array_t<wp::vec3>(t.data.ptr + offset, n);\n")
+    def box_view(t: box_tile, offset: int, n: int) -> wp.array(dtype=wp.vec3): ...
+
+    @wp.func_native("t.data.ptr[i] = v;\n")
+    def int_store(t: int_tile, i: int, v: int): ...
+
+    @wp.func_native("return wp::array_t<int>(t.data.ptr + offset, n);\n")
+    def int_view(t: int_tile, offset: int, n: int) -> wp.array(dtype=wp.int32): ...
+
+    @wp.func_native("t.data.ptr[i] = v;\n")
+    def float_store(t: float_tile, i: int, v: float): ...
+
+    @wp.func_native("return wp::array_t<float>(t.data.ptr + offset, n);\n")
+    def float_view(t: float_tile, offset: int, n: int) -> wp.array(dtype=float): ...
 
     # element access without the barrier that Warp's tile element assignment adds
     @wp.func_native("auto& e = t.data.ptr[i];\ne[0] = v[0];\ne[1] = v[1];\ne[2] = v[2];\n")
@@ -150,6 +172,39 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, ca
         t = tid - b * T
         sh = wp.tile_zeros(shape=TILE, dtype=wp.vec3, storage="shared")
         csh = wp.tile_zeros(shape=CAPSULE_TILE, dtype=wp.vec4, storage="shared")
+        bsh = wp.tile_zeros(shape=BOX_TILE, dtype=wp.vec3, storage="shared")
+        ish = wp.tile_zeros(shape=INT_TILE, dtype=wp.int32, storage="shared")
+        fsh = wp.tile_zeros(shape=FLOAT_TILE, dtype=float, storage="shared")
+        # the hand tables the contact reads after every barrier: constant over the frame, copied to
+        # shared memory once (read before the first substep's grid barrier, which starts with __syncthreads)
+        s_hand_start = scene_hand_start
+        s_hand_count = scene_hand_count
+        h_cap_start = hand_capsule_start
+        h_cap_count = hand_capsule_count
+        h_smooth = hand_smooth
+        h_thick = hand_thickness
+        h_lo = hand_lo
+        h_hi = hand_hi
+        if wp.static(CONTACT):
+            n_scenes = scene_hand_start.shape[0]
+            for j in range(t, hand_count, T):
+                box_store(bsh, j, hand_lo[j])
+                box_store(bsh, HAND_TILE + j, hand_hi[j])
+                int_store(ish, j, hand_capsule_start[j])
+                int_store(ish, HAND_TILE + j, hand_capsule_count[j])
+                float_store(fsh, j, hand_smooth[j])
+                float_store(fsh, HAND_TILE + j, hand_thickness[j])
+            for j in range(t, n_scenes, T):
+                int_store(ish, 2 * HAND_TILE + j, scene_hand_start[j])
+                int_store(ish, 3 * HAND_TILE + j, scene_hand_count[j])
+            h_lo = box_view(bsh, 0, hand_count)
+            h_hi = box_view(bsh, HAND_TILE, hand_count)
+            h_cap_start = int_view(ish, 0, hand_count)
+            h_cap_count = int_view(ish, HAND_TILE, hand_count)
+            s_hand_start = int_view(ish, 2 * HAND_TILE, n_scenes)
+            s_hand_count = int_view(ish, 3 * HAND_TILE, n_scenes)
+            h_smooth = float_view(fsh, 0, hand_count)
+            h_thick = float_view(fsh, HAND_TILE, hand_count)
         # this thread's element and the tile slots of its vertices in this block (-1: another block's);
         # a thread past the block's elements evaluates none
         k = blk_elem_start[b] + t
@@ -240,7 +295,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, ca
             # reads of the previous substep's were before the barrier above) or from L2 after every barrier
             caps = capsule_now
             cbase = base
-            if wp.static(CAPSULES > 0):
+            if wp.static(CONTACT):
                 n_caps = NOW_STRIDE * capsule_count
                 for j in range(t, n_caps, T):
                     capsule_store(csh, j, capsule_now[base + j])
@@ -279,8 +334,8 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, ca
                     if active and not (p[0] < lo[0] or p[1] < lo[1] or p[2] < lo[2] or p[0] > hi[0]
                                        or p[1] > hi[1] or p[2] > hi[2]):
                         dp, dacc, sr = group_hand_contact(
-                            p, sr, scene, lane, lanes, cbase, scene_hand_start, scene_hand_count, hand_capsule_start,
-                            hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, caps,
+                            p, sr, scene, lane, lanes, cbase, s_hand_start, s_hand_count, h_cap_start,
+                            h_cap_count, h_smooth, h_thick, h_lo, h_hi, caps,
                         )
                         p = p + dp
                         ac = ac + dacc
@@ -320,7 +375,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, ca
             src[vi] = sr
             lam_track[vi] = lt
 
-    suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + (f"_c{CAPSULES}" if CAPSULES else "") + ("_serial" if SERIAL else "")
+    suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + ("_c" if CONTACT else "") + ("_serial" if SERIAL else "")
               + (f"_r{int(max_registers)}" if max_registers else ""))
     options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False}
     if max_registers:
@@ -330,27 +385,27 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, ca
 
 _KERNELS = {}
 
-
 MAX_SHARED_CAPSULES = 64
 """Most capsules (all hands of a model) whose substep positions the kernel can keep in shared memory
-(NOW_STRIDE vec4 each: 3 KB)."""
+(NOW_STRIDE vec4 each: 3 KB); :data:`MAX_SHARED_HANDS` hands and as many scenes for the hand tables."""
+MAX_SHARED_HANDS = 16
 
 
-def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, capsule_count: int = 0,
+def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, shared_contact: bool = False,
                   serial_capsules: bool = False):
-    """The shared-memory incidence kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024])
-    threads, compiled with at most ``max_registers`` registers per thread (its own module, compiled when
-    first used). ``capsule_count`` in [1, :data:`MAX_SHARED_CAPSULES`]: each substep's capsules are copied
-    to shared memory for the contact (0: read from global memory). ``serial_capsules``: one thread per hand
-    writes a substep's capsules (the eleventh session's form, kept to measure against; else one per capsule)."""
+    """The shared-memory kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024]) threads
+    and a tile of ``tile_entries`` incidences, compiled with at most ``max_registers`` registers per thread
+    (its own module, compiled when first used). ``shared_contact``: each substep's capsules and the hand
+    tables are copied to shared memory for the contact (models of at most :data:`MAX_SHARED_CAPSULES`
+    capsules, :data:`MAX_SHARED_HANDS` hands and as many scenes; else they are read from global memory
+    after every barrier). ``serial_capsules``: one thread per hand writes a substep's capsules (the
+    eleventh session's form, kept to measure against; else one per capsule)."""
     if not 32 <= int(block_threads) <= 1024 or int(block_threads) % 32:
         raise ValueError(f"shared kernel: block_threads must be a multiple of 32 in [32, 1024], got {block_threads!r}")
-    if not 0 <= int(capsule_count) <= MAX_SHARED_CAPSULES:
-        raise ValueError(f"shared kernel: capsule_count must be in [0, {MAX_SHARED_CAPSULES}], got {capsule_count!r}")
     if not 1 <= int(tile_entries) <= 4096:
         raise ValueError(f"shared kernel: tile_entries must be in [1, 4096], got {tile_entries!r}")
     key = (int(block_threads), int(tile_entries), None if max_registers is None else int(max_registers),
-           int(capsule_count) * int(NOW_STRIDE), bool(serial_capsules))
+           bool(shared_contact), bool(serial_capsules))
     if key not in _KERNELS:
         _KERNELS[key] = _make_shared_kernel(*key)
     return _KERNELS[key]

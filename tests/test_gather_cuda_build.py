@@ -50,19 +50,20 @@ def test_blocks_per_sm_follows_the_drivers_limits():
     assert got == [1, 0, 1, 1], got
 
 
-@pytest.mark.parametrize("threads, tile, capsules, name", [(480, 480, 0, "solve_frame_shared_t480_r"),
-                                                          (480, 480, 21, "solve_frame_shared_t480_c63_r"),
-                                                          (320, 512, 0, "solve_frame_shared_t320_s512_r")])
-def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, capsules, name):
+@pytest.mark.parametrize("threads, tile, contact, name", [(480, 480, False, "solve_frame_shared_t480_r"),
+                                                         (480, 480, True, "solve_frame_shared_t480_c_r"),
+                                                         (320, 512, False, "solve_frame_shared_t320_s512_r"),
+                                                         (320, 512, True, "solve_frame_shared_t320_s512_c_r")])
+def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, contact, name):
     """kernels/xpbd_gather_shared.py for the default head on an H100: the incidence layout's 126 blocks of
-    480 threads at register_cap's 128 (capsules in global memory; the hand's 21 in shared memory) and the
-    element layout's 125 blocks of 320 threads (a tile of 512 incidences) at 168; its registers must let
-    the block launch."""
+    480 threads at register_cap's 128 and the element layout's 125 blocks of 320 threads (a tile of 512
+    incidences) at 168, each with the contact's capsules and hand tables in global and in shared memory;
+    its registers must let the block launch."""
     from decafsim.kernels.xpbd_gather_shared import shared_kernel
     from decafsim.solver import register_cap
 
     cap = register_cap(threads)
-    counts = {k: v for k, v in _cubin_registers(shared_kernel(threads, tile, cap, capsules).module).items()
+    counts = {k: v for k, v in _cubin_registers(shared_kernel(threads, tile, cap, contact).module).items()
               if k.endswith("_cuda_kernel_forward")}
     assert len(counts) == 1 and next(iter(counts)).startswith(name), sorted(counts)
     regs = next(iter(counts.values()))
