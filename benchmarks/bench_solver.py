@@ -218,18 +218,20 @@ def parse_method(spec):
     choice, kernels/xpbd_gather_shared.py where its blocks fit; "c": that kernel with each substep's
     capsules copied to shared memory; "s": with one thread per hand writing a substep's capsules, the
     eleventh session's form; "e": that kernel with one thread per element of compact vertex patches,
-    decafsim.shared_layout.element_layout; letters combine, e.g. "jacobi_gather8ec").
+    decafsim.shared_layout.element_layout; "a": with the acquire / release grid barrier; letters combine,
+    e.g. "jacobi_gather8ec").
     """
     if spec == "colours":
         return dict(method="gauss_seidel", block_dim=0)
     if spec.startswith("jacobi_gather"):
-        body = spec[13:].rstrip("mcse")
+        body = spec[13:].rstrip("mcsea")
         flags = set(spec[13 + len(body):])
         lanes, _, threads = body.partition("t")
         try:
             kw = dict(method="jacobi", persistent=int(threads) if threads else True, persistent_lanes=int(lanes))
             private = {"_gather_kind": "memory" if "m" in flags else None, "_shared_capsules": "c" in flags,
-                       "_serial_capsules": "s" in flags, "_element_layout": "e" in flags}
+                       "_serial_capsules": "s" in flags, "_element_layout": "e" in flags,
+                       "_acq_rel_barrier": "a" in flags}
             return {**kw, "_private": private} if flags else kw
         except ValueError:
             raise SystemExit(f"--method {spec!r}: jacobi_gatherL[tN] needs a lane count, e.g. jacobi_gather8 or "
@@ -263,6 +265,7 @@ def _set_private(solver, private, device):
         solver._gather_kind = private["_gather_kind"]
     solver._shared_capsules = bool(private.get("_shared_capsules"))
     solver._serial_capsules = bool(private.get("_serial_capsules"))
+    solver._acq_rel_barrier = bool(private.get("_acq_rel_barrier"))
     if private.get("_element_layout") and device.is_cuda and not solver._use_element_layout():
         raise SystemExit("the element layout does not fit this GPU's SMs")
 
@@ -390,7 +393,8 @@ class DecafCase:
 
         solver = SolverXPBD(self.model, substeps=self.solver.substeps, iterations=self.solver.iterations,
                             record_residual=True, **{k: v for k, v in self.solver_kw.items() if k != "_private"})
-        for k in ("_gather_kind", "_shared_capsules", "_serial_capsules", "_gather_shared", "_shared_layout_kind"):
+        for k in ("_gather_kind", "_shared_capsules", "_serial_capsules", "_gather_shared", "_shared_layout_kind",
+                  "_acq_rel_barrier"):
             if hasattr(self.solver, k):
                 setattr(solver, k, getattr(self.solver, k))
         s0, s1 = self.model.state(), self.model.state()
@@ -536,7 +540,8 @@ def _gs_kind(case):
         return (f"_gather{s.persistent_lanes}" + (f"t{s._persistent_threads}" if s._persistent_threads else "")
                 + ("m" if s._gather_kind == "memory" and case.device.is_cuda else "")
                 + ("e" if s._shared_layout_kind == "element" else "")
-                + ("c" if s._shared_capsules else "") + ("s" if s._serial_capsules else ""))
+                + ("c" if s._shared_capsules else "") + ("s" if s._serial_capsules else "")
+                + ("a" if s._acq_rel_barrier else ""))
     if s.method != "gauss_seidel" or not case.device.is_cuda:
         return ""
     if not s.block_dim:
@@ -574,6 +579,7 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         "shared_layout": case.solver._shared_layout_kind, "gather_shared_tile": (
             case.solver._gather_shared[2] if case.solver._gather_kind == "shared" else None),
         "shared_capsules": case.solver._shared_capsules, "serial_capsules": case.solver._serial_capsules,
+        "acq_rel_barrier": case.solver._acq_rel_barrier,
         "gather_shared_grid": list(case.solver._gather_shared[0]) if case.solver._gather_kind == "shared" else None,
         "gather_shared_registers": case.solver._gather_shared[1] if case.solver._gather_kind == "shared" else None,
         "decafsim_commit": _commit(),

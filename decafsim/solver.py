@@ -274,6 +274,7 @@ class SolverXPBD:
         # capsules (the old form)
         self._shared_capsules = False
         self._serial_capsules = False
+        self._acq_rel_barrier = False  # its grid barrier with release / acquire instead of fences
         if self.persistent:
             self._gather_setup(self._persistent_threads)
         else:
@@ -530,7 +531,7 @@ class SolverXPBD:
                 (blocks, bd), regs, tile, extra = self._gather_shared
                 contact = self._shared_capsules and (m.capsule_count <= kgs.MAX_SHARED_CAPSULES and m.hand_count
                                                      <= kgs.MAX_SHARED_HANDS and m.scene_count <= kgs.MAX_SHARED_HANDS)
-                kernel = kgs.shared_kernel(bd, tile, regs, contact, self._serial_capsules)
+                kernel = kgs.shared_kernel(bd, tile, regs, contact, self._serial_capsules, self._acq_rel_barrier)
             else:
                 kernel = kg.gather_kernel(self._gather_regs)
             wp.launch(kernel, dim=blocks * bd, block_dim=bd, device=dev,

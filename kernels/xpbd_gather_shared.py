@@ -30,7 +30,7 @@ CUDA only, for meshes whose blocks are all resident at once. Forward only.
 
 import warp as wp
 
-from decafsim.kernels.grid_barrier import grid_barrier
+from decafsim.kernels.grid_barrier import grid_barrier, grid_barrier_acq_rel
 from decafsim.kernels.xpbd_block import block_sync
 from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, capsules_now_strided, contact_mesh, hand_capsules_now
 from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, group_sum3, strided_stretch_residual
@@ -41,7 +41,8 @@ from decafsim.kernels.xpbd_track import track_correction
 wp.set_module_options({"enable_backward": False})
 
 
-def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, shared_contact: bool, serial_capsules: bool):
+def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, shared_contact: bool, serial_capsules: bool,
+                        acq_rel_barrier: bool):
     T = int(block_threads)
     TILE = int(tile_entries)
     CONTACT = bool(shared_contact)  # the contact's capsules and hand tables in shared memory
@@ -49,6 +50,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
     HAND_TILE = MAX_SHARED_HANDS if CONTACT else 1
     BOX_TILE, INT_TILE, FLOAT_TILE = 2 * HAND_TILE, 4 * HAND_TILE, 2 * HAND_TILE
     SERIAL = bool(serial_capsules)
+    barrier = grid_barrier_acq_rel if acq_rel_barrier else grid_barrier
     tile_type = wp.tile(dtype=wp.vec3, shape=(TILE,), storage="shared")
     capsule_tile = wp.tile(dtype=wp.vec4, shape=(CAPSULE_TILE,), storage="shared")
     box_tile = wp.tile(dtype=wp.vec3, shape=(BOX_TILE,), storage="shared")  # hand_lo, then hand_hi
@@ -290,7 +292,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                                      hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s,
                                      capsule_now)
             arrivals += blocks
-            grid_barrier(sync, arrivals)
+            barrier(sync, arrivals)
             # this substep's capsules: from the block's shared tile (copied once per substep; the last
             # reads of the previous substep's were before the barrier above) or from L2 after every barrier
             caps = capsule_now
@@ -349,13 +351,13 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 # next substep's barrier)
                 if it < iterations - 1 or record != 0:
                     arrivals += blocks
-                    grid_barrier(sync, arrivals)
+                    barrier(sync, arrivals)
                 if record != 0:
                     r = strided_stretch_residual(tid, threads, element_count, elem_idx, elem_rest, q, q_alt, parity)
                     wp.atomic_max(residual_out, sub * iterations + it, r)
                     if it == iterations - 1:
                         arrivals += blocks
-                        grid_barrier(sync, arrivals)
+                        barrier(sync, arrivals)
             # friction and velocity; the next substep's predict starts from p
             if active:
                 p = group_friction(
@@ -375,7 +377,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             src[vi] = sr
             lam_track[vi] = lt
 
-    suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + ("_c" if CONTACT else "") + ("_serial" if SERIAL else "")
+    suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + ("_c" if CONTACT else "") + ("_serial" if SERIAL else "") + ("_acqrel" if acq_rel_barrier else "")
               + (f"_r{int(max_registers)}" if max_registers else ""))
     options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False}
     if max_registers:
@@ -392,20 +394,22 @@ MAX_SHARED_HANDS = 16
 
 
 def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, shared_contact: bool = False,
-                  serial_capsules: bool = False):
+                  serial_capsules: bool = False, acq_rel_barrier: bool = False):
     """The shared-memory kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024]) threads
     and a tile of ``tile_entries`` incidences, compiled with at most ``max_registers`` registers per thread
     (its own module, compiled when first used). ``shared_contact``: each substep's capsules and the hand
     tables are copied to shared memory for the contact (models of at most :data:`MAX_SHARED_CAPSULES`
     capsules, :data:`MAX_SHARED_HANDS` hands and as many scenes; else they are read from global memory
     after every barrier). ``serial_capsules``: one thread per hand writes a substep's capsules (the
-    eleventh session's form, kept to measure against; else one per capsule)."""
+    eleventh session's form, kept to measure against; else one per capsule). ``acq_rel_barrier``: the grid
+    barrier :func:`~decafsim.kernels.grid_barrier.grid_barrier_acq_rel` (being measured) instead of
+    :func:`~decafsim.kernels.grid_barrier.grid_barrier`."""
     if not 32 <= int(block_threads) <= 1024 or int(block_threads) % 32:
         raise ValueError(f"shared kernel: block_threads must be a multiple of 32 in [32, 1024], got {block_threads!r}")
     if not 1 <= int(tile_entries) <= 4096:
         raise ValueError(f"shared kernel: tile_entries must be in [1, 4096], got {tile_entries!r}")
     key = (int(block_threads), int(tile_entries), None if max_registers is None else int(max_registers),
-           bool(shared_contact), bool(serial_capsules))
+           bool(shared_contact), bool(serial_capsules), bool(acq_rel_barrier))
     if key not in _KERNELS:
         _KERNELS[key] = _make_shared_kernel(*key)
     return _KERNELS[key]
