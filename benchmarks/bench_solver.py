@@ -213,25 +213,25 @@ def parse_method(spec):
     "s3": positions only, ``block_shared="xyz"``);
     "jacobi_persistent" Jacobi in one launch per frame with a grid barrier per iteration, 8 threads
     gathering each vertex's corrections ("jacobi_persistentN": N threads per block); "jacobi_gatherL" the
-    same with L threads per vertex ("jacobi_gatherLtN": N threads per block; a trailing "m": the
-    vertex-gathered kernel, kernels/xpbd_gather.py, state in global memory, instead of the solver's
-    choice, kernels/xpbd_gather_shared.py where its blocks fit; "c": that kernel with each substep's
-    capsules copied to shared memory; "s": with one thread per hand writing a substep's capsules, the
-    eleventh session's form; "e": that kernel with one thread per element of compact vertex patches,
-    decafsim.shared_layout.element_layout; "a": with the acquire / release grid barrier; letters combine,
-    e.g. "jacobi_gather8ec").
+    same with L threads per vertex ("jacobi_gatherLtN": N threads per block). Trailing letters leave the
+    solver's choice for comparison: "m" the vertex-gathered kernel, kernels/xpbd_gather.py, state in
+    global memory, instead of kernels/xpbd_gather_shared.py; for the latter "i" its incidence layout
+    (one thread per incidence, decafsim.shared_layout.incidence_layout) instead of the element layout,
+    "g" the contact's capsules and hand tables read from global memory instead of shared memory, "f"
+    the fence grid barrier instead of acquire / release, "s" one thread per hand writing a substep's
+    capsules; letters combine: "jacobi_gather8igfs" is the eleventh session's kernel.
     """
     if spec == "colours":
         return dict(method="gauss_seidel", block_dim=0)
     if spec.startswith("jacobi_gather"):
-        body = spec[13:].rstrip("mcsea")
+        body = spec[13:].rstrip("migfs")
         flags = set(spec[13 + len(body):])
         lanes, _, threads = body.partition("t")
         try:
             kw = dict(method="jacobi", persistent=int(threads) if threads else True, persistent_lanes=int(lanes))
-            private = {"_gather_kind": "memory" if "m" in flags else None, "_shared_capsules": "c" in flags,
-                       "_serial_capsules": "s" in flags, "_element_layout": "e" in flags,
-                       "_acq_rel_barrier": "a" in flags}
+            private = {"_gather_kind": "memory" if "m" in flags else None, "_incidence_layout": "i" in flags,
+                       "_shared_capsules": "g" not in flags, "_acq_rel_barrier": "f" not in flags,
+                       "_serial_capsules": "s" in flags}
             return {**kw, "_private": private} if flags else kw
         except ValueError:
             raise SystemExit(f"--method {spec!r}: jacobi_gatherL[tN] needs a lane count, e.g. jacobi_gather8 or "
@@ -263,11 +263,11 @@ def _set_private(solver, private, device):
     than its choice ("_gather_kind", CUDA only) and the shared kernel's capsule options."""
     if private.get("_gather_kind") and device.is_cuda:
         solver._gather_kind = private["_gather_kind"]
-    solver._shared_capsules = bool(private.get("_shared_capsules"))
+    solver._shared_capsules = bool(private.get("_shared_capsules", True))
+    solver._acq_rel_barrier = bool(private.get("_acq_rel_barrier", True))
     solver._serial_capsules = bool(private.get("_serial_capsules"))
-    solver._acq_rel_barrier = bool(private.get("_acq_rel_barrier"))
-    if private.get("_element_layout") and device.is_cuda and not solver._use_element_layout():
-        raise SystemExit("the element layout does not fit this GPU's SMs")
+    if private.get("_incidence_layout") and device.is_cuda and not solver._use_incidence_layout():
+        raise SystemExit("the incidence layout does not fit this GPU's SMs")
 
 
 class DecafCase:
@@ -539,9 +539,9 @@ def _gs_kind(case):
     if s.persistent_lanes:
         return (f"_gather{s.persistent_lanes}" + (f"t{s._persistent_threads}" if s._persistent_threads else "")
                 + ("m" if s._gather_kind == "memory" and case.device.is_cuda else "")
-                + ("e" if s._shared_layout_kind == "element" else "")
-                + ("c" if s._shared_capsules else "") + ("s" if s._serial_capsules else "")
-                + ("a" if s._acq_rel_barrier else ""))
+                + ("i" if s._shared_layout_kind == "incidence" and s._gather_kind == "shared" else "")
+                + ("g" if not s._shared_capsules else "") + ("f" if not s._acq_rel_barrier else "")
+                + ("s" if s._serial_capsules else ""))
     if s.method != "gauss_seidel" or not case.device.is_cuda:
         return ""
     if not s.block_dim:

@@ -144,21 +144,23 @@ def incidence_blocks(inc_start, lanes: int, *, sm_count: int, threads=None):
     return None
 
 
-def persistent_kernel(inc_start, lanes: int, *, sm_count: int, threads):
-    """Which CUDA persistent kernel runs a mesh: ("shared", ((blocks, threads per block), block_vertex))
-    or ("memory", None).
+def persistent_layout(elem_idx, inc_start, inc_code, points, scene_vertex_start, lanes: int, *, sm_count: int,
+                      threads):
+    """The block layout of the CUDA shared-memory persistent kernel (kernels/xpbd_gather_shared.py), or None.
 
-    "shared" (kernels/xpbd_gather_shared.py: one thread per incidence, summed per vertex in shared
-    memory, each vertex's state in registers) where :func:`incidence_blocks` finds blocks for
-    ``threads`` (the user's ``persistent=N``, or None: any size); else "memory"
-    (kernels/xpbd_gather.py: groups of ``lanes`` threads stride over the vertices, the state in
-    global memory, on the :func:`gather_grid`). Both give the same bits.
+    :func:`decafsim.shared_layout.element_layout` (one thread per element of compact vertex patches)
+    where it fits one block per SM, else :func:`decafsim.shared_layout.incidence_layout` (one thread per
+    incidence of consecutive vertices, :func:`incidence_blocks`); None: neither fits and the
+    vertex-gathered kernel runs (kernels/xpbd_gather.py: groups of ``lanes`` threads stride over the
+    vertices, the state in global memory, on the :func:`gather_grid`). All give the same sums in the
+    same order. ``threads``: the user's ``persistent=N``, or None (any size).
     """
-    blocks = incidence_blocks(inc_start, lanes, sm_count=sm_count, threads=threads)
-    if blocks is None:
-        return "memory", None
-    T, block_vertex = blocks
-    return "shared", ((len(block_vertex) - 1, T), block_vertex)
+    layout = element_layout(elem_idx, inc_start, inc_code, points, scene_vertex_start, lanes, sm_count=sm_count,
+                            threads=threads)
+    if layout is None:
+        blocks = incidence_blocks(inc_start, lanes, sm_count=sm_count, threads=threads)
+        layout = None if blocks is None else incidence_layout(inc_start, inc_code, *blocks)
+    return layout
 
 
 class SolverXPBD:
@@ -199,17 +201,16 @@ class SolverXPBD:
             After construction ``block_shared`` is the tile's vertex capacity (0: global memory),
             ``block_shared_masses`` whether it holds the inverse masses, ``block_registers`` the cap.
         persistent: Jacobi, not differentiable: one launch per frame instead of ~2 per iteration,
-            one software grid barrier per iteration (:func:`persistent_kernel`). On CUDA, where the
-            mesh's vertices and element incidences fit one block per SM (:func:`incidence_blocks`;
-            a head of ~11,000 vertices on 132 SMs), each block evaluates one incidence per thread
-            and sums them per vertex in shared memory (kernels/xpbd_gather_shared.py); else groups
-            of ``persistent_lanes`` threads gather each vertex's corrections (kernels/xpbd_gather.py,
-            the :func:`gather_grid`). True: the block size is chosen, N: N threads per block (a
-            multiple of 32). No atomics: deterministic on CUDA too. On CPU the Jacobi launches run
-            instead: the gather kernel there (one thread and one lane; bitwise the launches, tested)
-            took 292 ms per frame for the default head, the launches 78. Off by default
-            (docs/solver.md: one head on an H100 1.03 ms per frame with hand and tracking vs
-            Newton's 1.73).
+            one software grid barrier per iteration. On CUDA, where the mesh fits one block per SM
+            (:func:`persistent_layout`; the default head in 125 blocks of 320 threads on 132 SMs), each
+            block evaluates one element of a compact vertex patch per thread and sums each vertex's
+            corrections in shared memory (kernels/xpbd_gather_shared.py); else groups of
+            ``persistent_lanes`` threads gather each vertex's corrections (kernels/xpbd_gather.py, the
+            :func:`gather_grid`). True: the block size is chosen, N: N threads per block (a multiple of
+            32). No atomics: deterministic on CUDA too. On CPU the Jacobi launches run instead: the
+            gather kernel there (one thread and one lane; bitwise the launches, tested) took 292 ms per
+            frame for the default head, the launches 78. Off by default (benchmarks/README.md: one head
+            on an H100 0.76 ms per frame with hand and tracking vs Newton's 1.72).
         persistent_lanes: threads per vertex for the contact, friction and sums of the persistent
             kernel, a power of two <= 32 (default 8: the fastest on an H100 for the default head).
     """
@@ -269,12 +270,12 @@ class SolverXPBD:
         self._gather_regs = None
         self._gather_kind = None
         self._shared_layout_kind = None
-        # the shared kernel's variants (kernels/xpbd_gather_shared.py), for the benchmarks: each substep's
-        # capsules and the hand tables copied to shared memory; one thread per hand writing a substep's
-        # capsules (the old form)
-        self._shared_capsules = False
+        # the shared kernel's options (kernels/xpbd_gather_shared.py; the benchmarks turn them off to compare):
+        # each substep's capsules and the hand tables in shared memory, the acquire / release grid barrier;
+        # and one thread per hand writing a substep's capsules (the eleventh session's form; off)
+        self._shared_capsules = True
+        self._acq_rel_barrier = True
         self._serial_capsules = False
-        self._acq_rel_barrier = False  # its grid barrier with release / acquire instead of fences
         if self.persistent:
             self._gather_setup(self._persistent_threads)
         else:
@@ -316,11 +317,12 @@ class SolverXPBD:
         # "memory" to check the kernel's logic on CPU)
         self._gather_kind = "launches"
         if model.device.is_cuda:
-            self._gather_kind, shared = persistent_kernel(start, lanes, sm_count=model.device.sm_count,
-                                                          threads=self._persistent_threads)
-            if shared is not None:
-                (blocks, T), block_vertex = shared
-                self._set_shared_layout(incidence_layout(start, code, T, block_vertex))
+            layout = persistent_layout(model.elem_idx_host, start, code, model.rest_q.numpy(),
+                                       model.scene_vertex_start.numpy(), lanes, sm_count=model.device.sm_count,
+                                       threads=self._persistent_threads)
+            self._gather_kind = "memory"
+            if layout is not None:
+                self._set_shared_layout(layout)
         self._inc_start = wp.array(start, dtype=wp.int32, device=model.device)
         self._inc_code = wp.array(code if len(code) else np.zeros(1, np.int32), dtype=wp.int32, device=model.device)
         self._inc_elem = wp.array(model.elem_idx_host[code >> 2] if len(code) else np.zeros((1, 4), np.int32),
@@ -338,18 +340,17 @@ class SolverXPBD:
                                [arr(layout.elem_start), arr(layout.elem), arr(layout.elem_slot, wp.vec4i),
                                 arr(layout.vertex_start), arr(layout.vertex), arr(layout.vertex_slot)])
         self._shared_layout_kind = layout.kind
+        self._gather_kind = "shared"
 
-    def _use_element_layout(self):
-        """Switch the shared kernel to :func:`decafsim.shared_layout.element_layout` (one thread per element
-        of a compact patch; for the benchmarks while it is being measured). False where it does not fit."""
+    def _use_incidence_layout(self):
+        """Run the shared kernel with the eleventh session's :func:`decafsim.shared_layout.incidence_layout`
+        (for the benchmarks); False where it does not fit or not on CUDA."""
         m = self.model
         start, code = vertex_incidences(m.elem_idx_host, m.vertex_count)
-        layout = element_layout(m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(),
-                                self._gather_lanes, sm_count=m.device.sm_count, threads=self._persistent_threads)
-        if layout is None or not m.device.is_cuda:
+        blocks = incidence_blocks(start, self._gather_lanes, sm_count=m.device.sm_count, threads=self._persistent_threads)
+        if blocks is None or not m.device.is_cuda:
             return False
-        self._set_shared_layout(layout)
-        self._gather_kind = "shared"
+        self._set_shared_layout(incidence_layout(start, code, *blocks))
         return True
 
     def _shared_layout(self, block_shared, block_registers):

@@ -604,22 +604,25 @@ def test_incidence_blocks_cover_the_vertices_in_runs_that_fit_their_threads():
     assert incidence_blocks(start, 8, sm_count=max(1, total // 1024 - 1)) is None, "more incidences than 1,024 per SM"
 
 
-def test_persistent_kernel_choice_for_a_head_sized_mesh():
-    """The default head's incidence counts on an H100 (132 SMs), 8 lanes: the shared-memory kernel in
-    <= 132 blocks of <= 512 threads; given the vertex-gathered grid's 320 threads per block instead (the
-    first version passed those), its incidences need more blocks than SMs and the vertex-gathered
-    kernel runs; so does a mesh too large for 1,024 threads per SM."""
-    from decafsim.solver import gather_grid, persistent_kernel
+def test_persistent_layout_choice_for_a_head_sized_mesh():
+    """A 72 x 72 sheet (5,184 vertices, as many as the default head) on an H100 (132 SMs), 8 lanes: the
+    shared kernel's element layout in <= 132 blocks of <= 320 threads, evaluating less than half the
+    incidence layout's entries; on 4 SMs neither layout fits and the vertex-gathered kernel runs (None);
+    a user's block size larger than needed is kept."""
+    from decafsim.shared_layout import incidence_layout
+    from decafsim.solver import incidence_blocks, persistent_layout, vertex_incidences
 
-    rng = np.random.default_rng(3)
-    counts = np.clip(np.round(rng.normal(12.0, 2.5, 4980)), 6, 22).astype(np.int64)
-    counts[:20] = 22
-    start = np.concatenate([[0], np.cumsum(counts)])
-    kind, shared = persistent_kernel(start, 8, sm_count=132, threads=None)
-    assert kind == "shared", kind
-    (nb, T), bv = shared
-    assert nb <= 132 and T <= 512 and np.diff(start[bv]).max() <= T, (nb, T)
-    _blocks, bd, _cap = gather_grid(8, sm_count=132, vertices=4980)
-    assert persistent_kernel(start, 8, sm_count=132, threads=bd) == ("memory", None), bd
-    big = np.concatenate([[0], np.cumsum(np.tile(counts, 3))])  # 14,940 vertices, ~180,000 incidences
-    assert persistent_kernel(big, 8, sm_count=132, threads=None) == ("memory", None)
+    V, F = grid(72, 72, 0.005)
+    b = SceneBuilder()
+    b.add_head(V, F, stiffness=0.4)
+    m = b.finalize("cpu")
+    start, code = vertex_incidences(m.elem_idx_host, m.vertex_count)
+    args = (m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(), 8)
+    lay = persistent_layout(*args, sm_count=132, threads=None)
+    assert lay is not None and lay.kind == "element", lay and lay.kind
+    assert lay.blocks <= 132 and lay.threads <= 320, (lay.blocks, lay.threads)
+    inc = incidence_layout(start, code, *incidence_blocks(start, 8, sm_count=132))
+    assert len(lay.elem) < 0.5 * len(inc.elem), (len(lay.elem), len(inc.elem))
+    assert persistent_layout(*args, sm_count=4, threads=None) is None
+    big = persistent_layout(*args, sm_count=132, threads=512)
+    assert big is not None and big.threads == 512 and big.kind == "element", big and (big.kind, big.threads)
