@@ -79,7 +79,7 @@ _PROJECT_LANES_SRC = r"""#if defined(__CUDA_ARCH__)
     const fv inv_len = 1.0f / SEL(ok, length, 1.0f);
     const fv den_s = wsum + als;
     const iv live = ok & (den_s > 0.0f);
-    const fv dls = SEL(live, (-(length - l0) - als * las) / SEL(live, den_s, 1.0f), 0.0f);
+    const fv dls = SEL(live, (-(length - l0) - als * las) * (1.0f / SEL(live, den_s, 1.0f)), 0.0f);
     const fv cs = dls * inv_len;
     // hinge (Eq. 18)
     const fv ex = x2 - x1, ey = y2 - y1, ez = z2 - z1;
@@ -128,7 +128,7 @@ _PROJECT_LANES_SRC = r"""#if defined(__CUDA_ARCH__)
     fv dth = theta - th0;
     dth = SEL(dth > pi, dth - 2.0f * pi, dth);
     dth = SEL(dth <= -pi, dth + 2.0f * pi, dth);
-    const fv dlb = SEL(mb, (-dth - alb * lab) / SEL(mb, denom, 1.0f), 0.0f);
+    const fv dlb = SEL(mb, (-dth - alb * lab) * (1.0f / SEL(mb, denom, 1.0f)), 0.0f);
     const fv k3 = -length * inv_na2 * dlb;
     const fv k4 = -length * inv_nb2 * dlb;
     const fv a1 = k3 * u3, b1 = k4 * u4, a2 = k3 * t3, b2 = k4 * t4;

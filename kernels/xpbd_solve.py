@@ -55,7 +55,10 @@ def element_correction(
     inv_len = 1.0 / length
     dls = float(0.0)
     if wsum + alpha_t[0] > 0.0:
-        dls = (-(length - rest[0]) - alpha_t[0] * lam[0]) / (wsum + alpha_t[0])
+        # times the reciprocal, not a division: CUDA's IEEE division takes a slow subroutine when its
+        # quick check (FCHK) fails, which it did for 81 % of the default head's stretch divisions (ncu,
+        # twelfth session: a zero dividend, an element at rest); 1 / x has no such path
+        dls = (-(length - rest[0]) - alpha_t[0] * lam[0]) * (1.0 / (wsum + alpha_t[0]))
     cs = dls * inv_len
     if e[2] < 0:
         return (d * cs) * w1, (d * cs) * (-w2), zero, zero, wp.vec2(dls, 0.0)
@@ -86,7 +89,7 @@ def element_correction(
     denom = w1 * g1sq + w2 * g2sq + w3 * ga + w4 * gb + alpha_t[1]
     if denom <= 1.0e-30:
         return (d * cs) * w1, (d * cs) * (-w2), zero, zero, wp.vec2(dls, 0.0)
-    dlb = (-wrap_angle(theta - rest[1]) - alpha_t[1] * lam[1]) / denom
+    dlb = (-wrap_angle(theta - rest[1]) - alpha_t[1] * lam[1]) * (1.0 / denom)
     k3 = -length * inv_na2 * dlb
     k4 = -length * inv_nb2 * dlb
     d1 = (na * (k3 * u3) + nb * (k4 * u4) + d * cs) * w1

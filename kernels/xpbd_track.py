@@ -12,10 +12,13 @@ def track_correction(p: wp.vec3, w: float, target: wp.vec3, weight: float, compl
     """Pull ``p`` toward ``target`` (Eq. 20): returns (p, lambda)."""
     if w > 0.0 and weight > 0.0:
         d = p - target
-        c = wp.length(d)
-        if not (c <= 1.0e-12):  # NaN targets propagate (and are reported), never skipped
-            at = compliance / weight * inv_h2
-            dlam = (-c - at * lam) / (w + at)
-            p = p + d * (w * dlam / c)
+        c2 = wp.dot(d, d)
+        # on target (most vertices, most of the time) neither the square root of 0 nor the divisions run:
+        # on CUDA both take slow subroutines for such operands (see kernels/xpbd_solve.element_correction)
+        if not (c2 <= 1.0e-24):  # |d| > 1e-12 m; NaN targets propagate (and are reported), never skipped
+            c = wp.sqrt(c2)
+            at = compliance * (1.0 / weight) * inv_h2
+            dlam = (-c - at * lam) * (1.0 / (w + at))
+            p = p + d * (w * dlam * (1.0 / c))
             lam = lam + dlam
     return p, lam
