@@ -24,8 +24,11 @@ thread per incidence of consecutive vertices, or one per element of a compact pa
 The sums are those of the gather kernels, added in the same order, so the result is their bits.
 Each vertex's state (position, velocity, contact accumulator, tracking multiplier, constants, the
 box around its scene's hands) and each thread's element's XPBD multipliers stay in registers for the
-frame. Compiled per block size, tile capacity, register cap and capsule options;
-CUDA only, for meshes whose blocks are all resident at once. Forward only.
+frame. Every grid barrier invalidates L1, so the contact's capsules (each substep's) and hand tables
+are copied to shared memory (``shared_contact``), and the barrier releases and acquires instead of
+fencing (``acq_rel_barrier``): measured on an H100, benchmarks/README.md. Compiled per block size,
+tile capacity, register cap and these options; CUDA only, for meshes whose blocks are all resident
+at once. Forward only.
 """
 
 import warp as wp
@@ -166,9 +169,9 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         sync: wp.array[wp.int32],
     ):
         """One whole frame, as :func:`~decafsim.kernels.xpbd_gather.solve_frame_gather` (the same arguments,
-        of which ``inc_*`` and ``slots`` are unused, and the ``blk_*`` arrays of a
-        :class:`decafsim.shared_layout.SharedLayout`; ``threads`` = blocks x the compiled block size). ``x_prev`` and ``lam_pair`` are not used; ``acc``, ``src`` and
-        ``lam_track`` get the last substep's values at the end."""
+        of which ``inc_*``, ``slots``, ``x_prev`` and ``lam_pair`` are unused, and the ``blk_*`` arrays of a
+        :class:`decafsim.shared_layout.SharedLayout`; ``threads`` = blocks x the compiled block size).
+        ``acc``, ``src`` and ``lam_track`` get the last substep's values at the end."""
         tid = wp.tid()
         b = tid // T
         t = tid - b * T
