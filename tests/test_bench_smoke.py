@@ -5,6 +5,7 @@ cycle, decafsim and Newton side by side, and checks the JSON records' fields and
 every number is finite and consistent. Never asserts speed.
 """
 
+import csv
 import importlib.util
 import json
 import math
@@ -146,3 +147,31 @@ def test_generate_gpu_activity_sums_per_frame(monkeypatch):
     total, top = bg._gpu_activity(lambda: None, 2)
     assert total == 2.65, f"GPU busy time per frame {total} ms, expected (1.5 + 0.5 + 0.3 + 3.0) / 2 = 2.65"
     assert top == [("solve_scene_block_shared5120xyz_r80", 1.5), ("raycast", 1.0), ("memcpy DtoH", 0.15)], top
+
+
+def test_ncu_regions_splits_samples_at_block_barriers_and_lists_calls_that_ran(tmp_path):
+    """benchmarks/gpu/ncu_regions.py on a hand-made source page: the samples between barriers add up per
+    region (10 + 30 | 60 of 100), the top instruction is the barrier wait, only the CALL that ran is listed."""
+    spec = importlib.util.spec_from_file_location("ncu_regions", os.path.join(BENCH, "gpu", "ncu_regions.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    header = ["Address", "Source", "Warp Stall Sampling (All Samples)", "Instructions Executed",
+              "Thread Instructions Executed", "stall_barrier", "stall_long_sb"]
+    rows = [["0x0", "FADD R1, R2, R3", "10", "5", "160", "0", "10"],
+            ["0x10", "CALL.REL.NOINC 0x80", "30", "4", "100", "0", "30"],
+            ["0x20", "BAR.SYNC.DEFER_BLOCKING 0x0", "0", "5", "160", "0", "0"],
+            ["0x30", "@!P0 BRA 0x0", "60", "5", "160", "60", "0"],
+            ["0x40", "CALL.REL.NOINC 0x90", "0", "0", "0", "0", "0"]]
+    path = tmp_path / "page.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["Kernel Name", "k"])
+        w.writerow(header)
+        w.writerows(rows)
+    h, r = mod.load(str(path))
+    lines = mod.summarise(h, r, top=1)
+    assert lines[0] == "5 instructions, 100 stall samples", lines
+    regions = [x for x in lines if x.startswith("  instructions")]
+    assert len(regions) == 2 and "40 samples" in regions[0] and "60 samples" in regions[1], regions
+    assert "barrier 60" in lines[lines.index("top 1 instructions:") + 1], lines
+    assert lines[-2] == "CALL sites that ran: 1" and "threads        100" in lines[-1], lines
