@@ -270,12 +270,17 @@ def _set_private(solver, private, device):
         raise SystemExit("the incidence layout does not fit this GPU's SMs")
 
 
+VARIANTS = ("full", "stretch_bend", "tracking")
+
+
 class DecafCase:
     """decafsim SolverXPBD on ``scenes`` copies of the inputs, one cycle of frames captured as a graph.
 
     ``variant="full"``: stretch + bending + collision + tracking; per frame of the hand cycle
     the graph copies the hand's frame-end capsules to the frame start and the next cycle pose
     to the frame end (device-to-device), then calls ``solver.step``.
+    ``variant="tracking"``: stretch_bend's problem with the tracking constraint on (no hand): with the
+    other two it attributes a frame's time to tracking and to the hand.
     ``variant="stretch_bend"``: no hand, no tracking, and the peer's seeded random initial
     velocity field (:func:`peer_newton.initial_velocity`): the same problem Newton solves.
     """
@@ -291,13 +296,15 @@ class DecafCase:
             self.solver_kw.pop("block_registers", None)
             self.solver_kw.pop("block_shared", None)
         self.variant = variant
+        if variant not in VARIANTS:
+            raise SystemExit(f"variant {variant!r}: expected one of {', '.join(VARIANTS)}")
         full = variant == "full"
         t0 = time.perf_counter()
         cyc_a, cyc_b, radius = (inputs[k] for k in CAPSULE_KEYS)
         T, C = cyc_a.shape[:2]
         b = SceneBuilder()
         b.add_head(inputs["V"], inputs["F"], stiffness=stiffness_map(inputs), pinned=inputs["pinned"],
-                   track_weight=TRACK_WEIGHT if full else None)
+                   track_weight=TRACK_WEIGHT if variant in ("full", "tracking") else None)
         if full:
             b.add_hand(capsule_count=C)
         b.replicate(scenes)
@@ -558,16 +565,18 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
     S, I = case.solver.substeps, case.solver.iterations
     V1, E1, B1 = m.scene_vertex_count, m.edge_count // B, m.bend_count // B
     full = case.variant == "full"
+    track = case.variant in ("full", "tracking")
     ms = _median(d_ms)
     elem_proj = S * I * B * (E1 + B1)
-    all_proj = S * I * B * (E1 + B1 + (2 * V1 if full else 0))
+    all_proj = S * I * B * (E1 + B1 + (V1 if full else 0) + (V1 if track else 0))
     contact, pen = case.contact_stats() if full else (0, 0.0)
     r_max, r_p99 = case.stretch_residual()
     rec = {
-        "case": (f"{'head' if 'default' in inputs['name'] else 'mesh'}{'' if full else '_stretch_bend'}"
+        "case": (f"{'head' if 'default' in inputs['name'] else 'mesh'}{'' if full else '_' + case.variant}"
                  f"{'' if case.solver.method == 'gauss_seidel' else '_' + case.solver.method}"
                  f"{_gs_kind(case)}_x{B}"),
-        "variant": case.variant, "constraints": "stretch+bending+collision+tracking" if full else "stretch+bending",
+        "variant": case.variant, "constraints": {"full": "stretch+bending+collision+tracking",
+                                                 "tracking": "stretch+bending+tracking"}.get(case.variant, "stretch+bending"),
         "mesh": inputs["name"], "hand": inputs["hand"] if full else "none (seeded random initial velocity)",
         "device": str(dev), "device_name": dev.name, "host": platform.node(),
         "warp_version": wp.__version__, "method": case.solver.method, "block_dim": case.solver.block_dim,
@@ -616,7 +625,7 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
                       f"{k} x{v['per_frame']:.0f} {v.get('gpu_ms_per_frame', 0.0):.3f} ms" for k, v in top), flush=True)
     rl = roofline(edges=E1, bends=B1, vertices=V1, substeps=S, iterations=I, scenes=B,
                   bandwidth=bandwidth or 3.35e12, launches_per_frame=rec.get("launches_per_frame"),
-                  seconds_per_launch=launch_s, contact=full, track=full)
+                  seconds_per_launch=launch_s, contact=full, track=track)
     rec["roofline"] = rl
     rec["fraction_of_streamed_roofline"] = rl["streamed"]["ms_per_frame"] / ms
     return rec
@@ -688,7 +697,8 @@ def main(argv=None):
     p.add_argument("--method", default="gauss_seidel", help="comma list of gauss_seidel, jacobi, colours (GS, a launch per colour), blockN (CUDA GS, "
                    "one block of N threads per scene)")
     p.add_argument("--variants", default="full,stretch_bend",
-                   help="full (stretch+bending+collision+tracking, hand cycle) and/or stretch_bend (Newton's problem)")
+                   help="full (stretch+bending+collision+tracking, hand cycle), stretch_bend (Newton's problem) and/or "
+                        "tracking (stretch_bend with the tracking constraint)")
     p.add_argument("--no-newton", action="store_true")
     p.add_argument("--no-profile", action="store_true")
     p.add_argument("--probe", action="store_true", help="measure copy bandwidth and graph launch time first")

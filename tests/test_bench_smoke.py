@@ -175,3 +175,24 @@ def test_ncu_regions_splits_samples_at_block_barriers_and_lists_calls_that_ran(t
     assert len(regions) == 2 and "40 samples" in regions[0] and "60 samples" in regions[1], regions
     assert "barrier 60" in lines[lines.index("top 1 instructions:") + 1], lines
     assert lines[-2] == "CALL sites that ran: 1" and "threads        100" in lines[-1], lines
+
+
+@pytest.mark.parametrize("variant, tracked, hand", [("tracking", True, False), ("stretch_bend", False, False),
+                                                    ("full", True, True)])
+def test_bench_variants_switch_tracking_and_the_hand(variant, tracked, hand):
+    """bench_solver's variants on CPU (Jacobi, 2 x 2): tracking only in full and tracking, the hand's capsules
+    only in full; two frames stay finite; an unknown variant is refused."""
+    bench = _load("bench_solver")
+    inputs = bench.synthetic_inputs(subdivisions=1)
+    case = bench.DecafCase(inputs, scenes=1, device="cpu", substeps=2, iterations=2, fps=50.0, method="jacobi",
+                           variant=variant)
+    m = case.model
+    weights = m.default_track_weight
+    assert (weights.max() > 0) == tracked, (variant, weights.max())
+    assert m.capsule_count == (inputs["capsule_a"].shape[1] if hand else 0), (variant, m.capsule_count)
+    case.run(2)
+    q = case.s0.q.numpy()
+    assert np.isfinite(q).all(), variant
+    with pytest.raises(SystemExit, match="variant"):
+        bench.DecafCase(inputs, scenes=1, device="cpu", substeps=2, iterations=2, fps=50.0, method="jacobi",
+                        variant="tracked")

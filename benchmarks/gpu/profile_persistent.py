@@ -22,7 +22,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mesh", required=True)
     ap.add_argument("--method", default="jacobi_persistent")
-    ap.add_argument("--variant", default="full", choices=("full", "stretch_bend"))
+    ap.add_argument("--variant", default="full", choices=("full", "stretch_bend", "tracking"))
     ap.add_argument("--frames", type=int, default=6)
     ap.add_argument("--lineinfo", action="store_true")
     a = ap.parse_args(argv)
