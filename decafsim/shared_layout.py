@@ -16,7 +16,7 @@ Two layouts:
 * :func:`element_layout`: vertices ordered by recursive coordinate bisection of their rest
   positions (compact patches), one thread per element of the block: an element is evaluated once
   per block it touches. On the default head (4,980 vertices, 14,934 elements), 8 lanes: 125 blocks
-  of 320 threads with at most 252 elements each, against 126 blocks of 480 threads (59,736
+  of 320 threads with at most 233 elements each, against 126 blocks of 480 threads (59,736
   incidences) for the incidence layout; 320 threads per SM leave 168 registers per thread, not 128.
 """
 
