@@ -111,6 +111,13 @@ def test_plot_batched_reads_the_results_file(tmp_path):
     plot.plot(records, out)
     with open(out, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n", "not a PNG"
+    # the twelfth session's one-head file: the shared kernel's bars say what ran, whatever the case names
+    with open(os.path.join(BENCH, "results", "bench_solver_h100_x1_variants_s12.json")) as f:
+        one = json.load(f)
+    labels = [label for label, _, _ in plot.bars(one)[0]]
+    assert labels[0] == "full: incidence, contact global, fence, 8 lanes", labels[0]
+    assert labels[-1] == "stretch_bend: element, contact shared, acq/rel, 8 lanes", labels[-1]
+    plot.plot(one, out, target_ms=1e3 / 3000)
 
 
 def test_plot_generate_counts_the_workers_that_had_a_batch(tmp_path):
