@@ -126,16 +126,16 @@ def element_layout(elem_idx, inc_start, inc_code, points, scene_vertex_start, la
             continue
         mark = np.full(len(e), -1, np.int64)
         cuts, used, nv = [0], 0, 0
-        for k, elems in enumerate(per_vertex):
-            new = elems[mark[elems] != len(cuts)]
-            if nv and (used + len(np.unique(new)) > T or (nv + 1) * lanes > T):
+        for k, elems in enumerate(per_vertex):  # a vertex's elements are distinct
+            new = elems[mark[elems] != len(cuts)]  # those not yet in the current block
+            if nv and (used + len(new) > T or (nv + 1) * lanes > T):
                 cuts.append(k)
                 if len(cuts) - 1 >= sm_count:
                     break
                 used, nv = 0, 0
                 new = elems
             mark[new] = len(cuts)
-            used += len(np.unique(new))
+            used += len(new)
             nv += 1
         else:
             cuts.append(len(order))

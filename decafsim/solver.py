@@ -271,11 +271,9 @@ class SolverXPBD:
         self._gather_kind = None
         self._shared_layout_kind = None
         # the shared kernel's options (kernels/xpbd_gather_shared.py; the benchmarks turn them off to compare):
-        # each substep's capsules and the hand tables in shared memory, the acquire / release grid barrier;
-        # and one thread per hand writing a substep's capsules (the eleventh session's form; off)
+        # each substep's capsules and the hand tables in shared memory, the acquire / release grid barrier
         self._shared_capsules = True
         self._acq_rel_barrier = True
-        self._serial_capsules = False
         if self.persistent:
             self._gather_setup(self._persistent_threads)
         else:
@@ -532,7 +530,7 @@ class SolverXPBD:
                 (blocks, bd), regs, tile, extra = self._gather_shared
                 contact = self._shared_capsules and (m.capsule_count <= kgs.MAX_SHARED_CAPSULES and m.hand_count
                                                      <= kgs.MAX_SHARED_HANDS and m.scene_count <= kgs.MAX_SHARED_HANDS)
-                kernel = kgs.shared_kernel(bd, tile, regs, contact, self._serial_capsules, self._acq_rel_barrier)
+                kernel = kgs.shared_kernel(bd, tile, regs, contact, self._acq_rel_barrier)
             else:
                 kernel = kg.gather_kernel(self._gather_regs)
             wp.launch(kernel, dim=blocks * bd, block_dim=bd, device=dev,

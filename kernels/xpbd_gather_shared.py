@@ -35,7 +35,7 @@ import warp as wp
 
 from decafsim.kernels.grid_barrier import grid_barrier, grid_barrier_acq_rel
 from decafsim.kernels.xpbd_block import block_sync
-from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, capsules_now_strided, contact_mesh, hand_capsules_now
+from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, capsules_now_strided, contact_mesh
 from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, group_sum3, strided_stretch_residual
 from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.xpbd_solve import element_correction
@@ -44,7 +44,7 @@ from decafsim.kernels.xpbd_track import track_correction
 wp.set_module_options({"enable_backward": False})
 
 
-def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, shared_contact: bool, serial_capsules: bool,
+def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, shared_contact: bool,
                         acq_rel_barrier: bool):
     T = int(block_threads)
     TILE = int(tile_entries)
@@ -52,7 +52,6 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
     CAPSULE_TILE = int(NOW_STRIDE) * MAX_SHARED_CAPSULES if CONTACT else 1
     HAND_TILE = MAX_SHARED_HANDS if CONTACT else 1
     BOX_TILE, INT_TILE, FLOAT_TILE = 2 * HAND_TILE, 4 * HAND_TILE, 2 * HAND_TILE
-    SERIAL = bool(serial_capsules)
     barrier = grid_barrier_acq_rel if acq_rel_barrier else grid_barrier
     tile_type = wp.tile(dtype=wp.vec3, shape=(TILE,), storage="shared")
     capsule_tile = wp.tile(dtype=wp.vec4, shape=(CAPSULE_TILE,), storage="shared")
@@ -286,14 +285,9 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             lt = float(0.0)
             lam = wp.vec2(0.0, 0.0)
             alpha = elem_compliance[c] * inv_h2
-            if wp.static(SERIAL):  # one thread per hand (the eleventh session's form, for comparison)
-                for hh in range(tid, hand_count, threads):
-                    hand_capsules_now(hh, base, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
-                                      a0, b0, a1, b1, r0, r1, s, capsule_now)
-            else:  # one thread per capsule
-                capsules_now_strided(tid, threads, base, hand_count, capsule_count, hand_capsule_start,
-                                     hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s,
-                                     capsule_now)
+            capsules_now_strided(tid, threads, base, hand_count, capsule_count, hand_capsule_start,  # one per thread
+                                 hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s,
+                                 capsule_now)
             arrivals += blocks
             barrier(sync, arrivals)
             # this substep's capsules: from the block's shared tile (copied once per substep; the last
@@ -380,7 +374,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             src[vi] = sr
             lam_track[vi] = lt
 
-    suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + ("_c" if CONTACT else "") + ("_serial" if SERIAL else "") + ("_acqrel" if acq_rel_barrier else "")
+    suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + ("_c" if CONTACT else "") + ("_acqrel" if acq_rel_barrier else "")
               + (f"_r{int(max_registers)}" if max_registers else ""))
     options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False}
     if max_registers:
@@ -397,14 +391,13 @@ MAX_SHARED_HANDS = 16
 
 
 def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, shared_contact: bool = False,
-                  serial_capsules: bool = False, acq_rel_barrier: bool = False):
+                  acq_rel_barrier: bool = False):
     """The shared-memory kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024]) threads
     and a tile of ``tile_entries`` incidences, compiled with at most ``max_registers`` registers per thread
     (its own module, compiled when first used). ``shared_contact``: each substep's capsules and the hand
     tables are copied to shared memory for the contact (models of at most :data:`MAX_SHARED_CAPSULES`
     capsules, :data:`MAX_SHARED_HANDS` hands and as many scenes; else they are read from global memory
-    after every barrier). ``serial_capsules``: one thread per hand writes a substep's capsules (the
-    eleventh session's form, kept to measure against; else one per capsule). ``acq_rel_barrier``: the grid
+    after every barrier). ``acq_rel_barrier``: the grid
     barrier :func:`~decafsim.kernels.grid_barrier.grid_barrier_acq_rel` (being measured) instead of
     :func:`~decafsim.kernels.grid_barrier.grid_barrier`."""
     if not 32 <= int(block_threads) <= 1024 or int(block_threads) % 32:
@@ -412,7 +405,7 @@ def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, sha
     if not 1 <= int(tile_entries) <= 4096:
         raise ValueError(f"shared kernel: tile_entries must be in [1, 4096], got {tile_entries!r}")
     key = (int(block_threads), int(tile_entries), None if max_registers is None else int(max_registers),
-           bool(shared_contact), bool(serial_capsules), bool(acq_rel_barrier))
+           bool(shared_contact), bool(acq_rel_barrier))
     if key not in _KERNELS:
         _KERNELS[key] = _make_shared_kernel(*key)
     return _KERNELS[key]

@@ -63,7 +63,7 @@ def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, co
     from decafsim.solver import register_cap
 
     cap = register_cap(threads)
-    counts = {k: v for k, v in _cubin_registers(shared_kernel(threads, tile, cap, contact, False, acq_rel).module).items()
+    counts = {k: v for k, v in _cubin_registers(shared_kernel(threads, tile, cap, contact, acq_rel).module).items()
               if k.endswith("_cuda_kernel_forward")}
     assert len(counts) == 1 and next(iter(counts)).startswith(name), sorted(counts)
     regs = next(iter(counts.values()))

@@ -56,9 +56,9 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
                    persistent_lanes=lanes if device != "cpu" and persistent else None)
     if lanes and device != "cpu":
         assert s._gather_kind == "shared", s._gather_kind  # the incidences fit one block per SM
-        kind = kind or ""  # bench_solver.py's letters: "m" kernels/xpbd_gather.py; "i", "g", "f", "s" the shared kernel's
+        kind = kind or ""  # bench_solver.py's letters: "m" kernels/xpbd_gather.py; "i", "g", "f" the shared kernel's
         s._gather_kind = "memory" if "m" in kind else s._gather_kind
-        s._shared_capsules, s._acq_rel_barrier, s._serial_capsules = "g" not in kind, "f" not in kind, "s" in kind
+        s._shared_capsules, s._acq_rel_barrier = "g" not in kind, "f" not in kind
         if "i" in kind:
             assert s._use_incidence_layout(), "the incidence layout fits"
     sa, sb, c = m.state(), m.state(), m.control()
@@ -79,11 +79,11 @@ def checks():
     # (..., lanes): the vertex-gathered persistent kernel with that many lanes per vertex
     # (the solver's choice, kernels/xpbd_gather_shared.py; "m": kernels/xpbd_gather.py, the state in memory;
     # the shared kernel with "i": its incidence layout, "g": the contact tables in global memory, "f": the
-    # fence barrier, "s": one thread per hand writing the capsules; bench_solver.parse_method's letters)
+    # fence barrier; bench_solver.parse_method's letters)
     # (..., n): the sheet's side; 72 (5,184 vertices) gives the shared kernel head-sized blocks (~480 threads)
     paths = [p + (0, None, 9) for p in paths] + [("jacobi", None, True, None, False, lanes, kind, 9)
                                                  for lanes in (2, 8, 16, 32) for kind in (None, "m", "i")]
-    paths += [("jacobi", None, True, None, False, 8, kind, 9) for kind in ("g", "f", "igfs")]
+    paths += [("jacobi", None, True, None, False, 8, kind, 9) for kind in ("g", "f", "igf")]
     paths += [("jacobi", None, True, None, False, 8, kind, 72) for kind in (None, "i", "igf")]
     for method, bd, pers, regs, sh, lanes, kind, n in paths:
         tag = (f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{('s3' if sh == 'xyz' else 's') if sh else ''}"
