@@ -44,8 +44,20 @@ from decafsim.kernels.xpbd_track import track_correction
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return (long long)clock64();
+#else
+return 0;
+#endif
+""")
+def cycle_clock() -> wp.int64:
+    """The SM's cycle counter (0 on CPU): differences within a warp time a kernel's phases."""
+    ...
+
+
 def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, shared_contact: bool,
-                        acq_rel_barrier: bool):
+                        acq_rel_barrier: bool, profile: bool = False):
     T = int(block_threads)
     TILE = int(tile_entries)
     CONTACT = bool(shared_contact)  # the contact's capsules and hand tables in shared memory
@@ -53,6 +65,8 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
     HAND_TILE = MAX_SHARED_HANDS if CONTACT else 1
     BOX_TILE, INT_TILE, FLOAT_TILE = 2 * HAND_TILE, 4 * HAND_TILE, 2 * HAND_TILE
     barrier = grid_barrier_acq_rel if acq_rel_barrier else grid_barrier
+    PROFILE = bool(profile)  # per-warp cycles of each phase into residual_out (benchmarks/gpu/phase_profile.py)
+    WARPS = (T + 31) // 32
     tile_type = wp.tile(dtype=wp.vec3, shape=(TILE,), storage="shared")
     capsule_tile = wp.tile(dtype=wp.vec4, shape=(CAPSULE_TILE,), storage="shared")
     box_tile = wp.tile(dtype=wp.vec3, shape=(BOX_TILE,), storage="shared")  # hand_lo, then hand_hi
@@ -269,7 +283,23 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         touched = float(0.0)
         arrivals = int(0)
         parity = int(0)  # 0: the latest positions are in q, 1: in q_alt
+        # profile: cycles in the element phase, the gather, tracking, the hand contact, the iteration's
+        # store and barrier, each substep's start (predict, capsules, barrier, copy), friction, the frame
+        c_el = wp.int64(0)
+        c_ga = wp.int64(0)
+        c_tr = wp.int64(0)
+        c_co = wp.int64(0)
+        c_ba = wp.int64(0)
+        c_su = wp.int64(0)
+        c_fr = wp.int64(0)
+        t_frame = wp.int64(0)
+        if wp.static(PROFILE):
+            t_frame = cycle_clock()
+        t_a = t_frame
+        t_b = t_frame
         for sub in range(substeps):
+            if wp.static(PROFILE):
+                t_a = cycle_clock()
             s0 = float(sub) / float(substeps)
             s = float(sub + 1) / float(substeps)
             base = (sub % 2) * NOW_STRIDE * capsule_count
@@ -301,6 +331,10 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 block_sync()
                 caps = capsule_view(csh, n_caps)
                 cbase = 0
+            if wp.static(PROFILE):
+                t_b = cycle_clock()
+                c_su += t_b - t_a
+                t_a = t_b
             for it in range(iterations):
                 buf = q
                 out = q_alt
@@ -323,13 +357,26 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                     if slot[3] >= 0:
                         tile_store(sh, slot[3], d4)
                 block_sync()
+                if wp.static(PROFILE):
+                    t_b = cycle_clock()
+                    c_el += t_b - t_a
+                    t_a = t_b
                 dsum = wp.vec3(0.0, 0.0, 0.0)
                 for j in range(j0 + lane, j1, lanes):
                     dsum = dsum + tile_load(sh, j)
                 dsum = group_sum3(dsum, lanes)
                 p = p + dsum * ic
+                if wp.static(PROFILE):
+                    t_b = cycle_clock()
+                    c_ga += t_b - t_a
+                    t_a = t_b
                 if w > 0.0:  # as vertex_correction: tracking (Eq. 20), hand, mesh (Eq. 19)
                     p, lt = track_correction(p, w, tt, tw, tc, inv_h2, lt)
+                if wp.static(PROFILE):
+                    t_b = cycle_clock()
+                    c_tr += t_b - t_a
+                    t_a = t_b
+                if w > 0.0:
                     if active and not (p[0] < lo[0] or p[1] < lo[1] or p[2] < lo[2] or p[0] > hi[0]
                                        or p[1] > hi[1] or p[2] > hi[2]):
                         dp, dacc, sr = group_hand_contact(
@@ -340,6 +387,10 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                         ac = ac + dacc
                     if mesh != wp.uint64(0) and wp.length(p - mesh_rest[vi]) > mesh_clearance[vi]:
                         p, ac, sr = contact_mesh(p, ac, sr, mesh, mesh_thickness, mesh_max_dist)
+                if wp.static(PROFILE):
+                    t_b = cycle_clock()
+                    c_co += t_b - t_a
+                    t_a = t_b
                 if active and lane == 0:
                     out[vi] = p
                 parity = 1 - parity
@@ -355,6 +406,10 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                     if it == iterations - 1:
                         arrivals += blocks
                         barrier(sync, arrivals)
+                if wp.static(PROFILE):
+                    t_b = cycle_clock()
+                    c_ba += t_b - t_a
+                    t_a = t_b
             # friction and velocity; the next substep's predict starts from p
             if active:
                 p = group_friction(
@@ -365,6 +420,19 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 v = (p - x) * (damping_factor / h)
                 if ac > 0.0:
                     touched = 1.0
+            if wp.static(PROFILE):
+                c_fr += cycle_clock() - t_a
+        if wp.static(PROFILE):
+            if t % 32 == 0:
+                o = (b * WARPS + t // 32) * PROFILE_SLOTS
+                residual_out[o + 0] = float(c_el)
+                residual_out[o + 1] = float(c_ga)
+                residual_out[o + 2] = float(c_tr)
+                residual_out[o + 3] = float(c_co)
+                residual_out[o + 4] = float(c_ba)
+                residual_out[o + 5] = float(c_su)
+                residual_out[o + 6] = float(c_fr)
+                residual_out[o + 7] = float(cycle_clock() - t_frame)
         if active and lane == 0:
             q[vi] = p
             qd[vi] = v
@@ -375,6 +443,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             lam_track[vi] = lt
 
     suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + ("_c" if CONTACT else "") + ("_acqrel" if acq_rel_barrier else "")
+              + ("_profile" if PROFILE else "")
               + (f"_r{int(max_registers)}" if max_registers else ""))
     options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False}
     if max_registers:
@@ -384,6 +453,10 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
 
 _KERNELS = {}
 
+PROFILE_SLOTS = 8
+"""Per-warp cycle sums a ``profile`` kernel writes (``residual_out[(block * warps + warp) * 8 + k]``): element
+phase, gather, tracking, hand contact, the iteration's store and barrier, each substep's start, friction, frame."""
+
 MAX_SHARED_CAPSULES = 64
 """Most capsules (all hands of a model) whose substep positions the kernel can keep in shared memory
 (NOW_STRIDE vec4 each: 3 KB); :data:`MAX_SHARED_HANDS` hands and as many scenes for the hand tables."""
@@ -391,7 +464,7 @@ MAX_SHARED_HANDS = 16
 
 
 def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, shared_contact: bool = False,
-                  acq_rel_barrier: bool = False):
+                  acq_rel_barrier: bool = False, profile: bool = False):
     """The shared-memory kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024]) threads
     and a tile of ``tile_entries`` incidences, compiled with at most ``max_registers`` registers per thread
     (its own module, compiled when first used). ``shared_contact``: each substep's capsules and the hand
@@ -399,13 +472,15 @@ def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, sha
     capsules, :data:`MAX_SHARED_HANDS` hands and as many scenes; else they are read from global memory
     after every barrier). ``acq_rel_barrier``: the grid
     barrier :func:`~decafsim.kernels.grid_barrier.grid_barrier_acq_rel` (being measured) instead of
-    :func:`~decafsim.kernels.grid_barrier.grid_barrier`."""
+    :func:`~decafsim.kernels.grid_barrier.grid_barrier`. ``profile``: each warp's lane 0 writes its cycles per
+    phase (:data:`PROFILE_SLOTS`) to ``residual_out`` instead of residuals (``record`` 0; CUDA; for
+    ``benchmarks/gpu/phase_profile.py``)."""
     if not 32 <= int(block_threads) <= 1024 or int(block_threads) % 32:
         raise ValueError(f"shared kernel: block_threads must be a multiple of 32 in [32, 1024], got {block_threads!r}")
     if not 1 <= int(tile_entries) <= 4096:
         raise ValueError(f"shared kernel: tile_entries must be in [1, 4096], got {tile_entries!r}")
     key = (int(block_threads), int(tile_entries), None if max_registers is None else int(max_registers),
-           bool(shared_contact), bool(acq_rel_barrier))
+           bool(shared_contact), bool(acq_rel_barrier), bool(profile))
     if key not in _KERNELS:
         _KERNELS[key] = _make_shared_kernel(*key)
     return _KERNELS[key]
