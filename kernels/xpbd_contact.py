@@ -395,6 +395,15 @@ def capsules_now_strided(
 
 
 @wp.func
+def capsule_now_ends(capsule_now: wp.array[wp.vec4], j: int):
+    """(a, b, ra, rb) of the capsule at ``capsule_now[j]`` (its cull sphere; :func:`capsule_now_one`):
+    the values :func:`capsule_at` gave for it."""
+    ca = capsule_now[j + 1]
+    cb = capsule_now[j + 2]
+    return wp.vec3(ca[0], ca[1], ca[2]), wp.vec3(cb[0], cb[1], cb[2]), ca[3], cb[3]
+
+
+@wp.func
 def near_capsules(p: wp.vec3, capsule_now: wp.array[wp.vec4], base: int, start: int, first: int, count: int, step: int):
     """False only when ``p`` lies outside the cull spheres of capsules first, first + step, ... < count
     of [start, start + count) in ``capsule_now[base + ...]`` (NaN: True). ``first, step`` = 0, 1: all;

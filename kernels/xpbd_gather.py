@@ -35,7 +35,7 @@ import warp as wp
 
 from decafsim.kernels.capsule_sdf import tapered_capsule_sdf
 from decafsim.kernels.xpbd_contact import (
-    NOW_STRIDE, SKIP, SOURCE_MESH, SOURCE_NONE, axis_point_motion, capsule_at, capsule_lower_bound, contact_mesh,
+    NOW_STRIDE, SKIP, SOURCE_MESH, SOURCE_NONE, axis_point_motion, capsule_lower_bound, capsule_now_ends, contact_mesh,
     coulomb_friction, capsules_now_strided, inside_box, mesh_friction, near_capsules, push_out, soft_min_sums_now,
 )
 from decafsim.kernels.xpbd_integrate import predict_vertex
@@ -187,8 +187,8 @@ def group_friction(
     b0: wp.array[wp.vec3],
     a1: wp.array[wp.vec3],
     b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
+    capsule_now: wp.array[wp.vec4],
+    base: int,
     s0: float,
     s1: float,
 ):
@@ -196,6 +196,8 @@ def group_friction(
     more), the hand's capsules split over the group's lanes: the hard minimum (exact in any order),
     then one pass for the soft-min weights, gradient and surface motion (the serial form's two
     passes add the same weights in the same order, so with one lane the result is its bits).
+    The capsules at ``s1`` come from this substep's ``capsule_now[base + ...]`` (shared memory in
+    kernels/xpbd_gather_shared.py), their motion from the frame's ends ``a0`` ... ``b1``.
     Call with every lane of the group (shuffles inside)."""
     if acc > 0.0:
         if src >= 0:
@@ -204,7 +206,7 @@ def group_friction(
             smooth = hand_smooth[src]
             dmin = float(1.0e10)
             for k in range(lane, count, lanes):
-                a, b, ra, rb = capsule_at(start + k, a0, b0, a1, b1, r0, r1, s1)
+                a, b, ra, rb = capsule_now_ends(capsule_now, base + NOW_STRIDE * (start + k))
                 if not (capsule_lower_bound(p, a, b, ra, rb) >= dmin):  # NaN capsules are evaluated
                     d, g = tapered_capsule_sdf(p, a, b, ra, rb)
                     dmin = wp.min(dmin, d)
@@ -214,7 +216,7 @@ def group_friction(
             disp = wp.vec3(0.0, 0.0, 0.0)
             for k in range(lane, count, lanes):
                 ci = start + k
-                a, b, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s1)
+                a, b, ra, rb = capsule_now_ends(capsule_now, base + NOW_STRIDE * ci)
                 if not (capsule_lower_bound(p, a, b, ra, rb) - dmin >= SKIP * smooth):
                     d, g = tapered_capsule_sdf(p, a, b, ra, rb)
                     w = wp.exp(-(d - dmin) / smooth)
@@ -469,7 +471,7 @@ def _solve_frame_gather(
             p = group_friction(
                 y, x, ac, src[i], lane, lanes, hand_capsule_start, hand_capsule_count, hand_smooth, hand_mu_static,
                 hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic,
-                a0, b0, a1, b1, r0, r1, s0, s,
+                a0, b0, a1, b1, capsule_now, base, s0, s,
             )
             if lane == 0:
                 if parity == 1:

@@ -413,9 +413,9 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             # friction and velocity; the next substep's predict starts from p
             if active:
                 p = group_friction(
-                    p, x, ac, sr, lane, lanes, hand_capsule_start, hand_capsule_count, hand_smooth, hand_mu_static,
+                    p, x, ac, sr, lane, lanes, h_cap_start, h_cap_count, h_smooth, hand_mu_static,
                     hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic,
-                    a0, b0, a1, b1, r0, r1, s0, s,
+                    a0, b0, a1, b1, caps, cbase, s0, s,
                 )
                 v = (p - x) * (damping_factor / h)
                 if ac > 0.0:
