@@ -29,6 +29,7 @@ from .shared_layout import element_layout, incidence_layout
 from .kernels import xpbd_block as kb
 from .kernels import xpbd_integrate as ki
 from .kernels import xpbd_misc as km
+from .kernels import xpbd_planes as kp
 from .kernels import xpbd_gather as kg
 from .kernels import xpbd_gather_shared as kgs
 from .kernels import xpbd_sequential as ks
@@ -285,6 +286,7 @@ class SolverXPBD:
         self._acc, self._lam_track, self._src = z(N), z(N), z(N, wp.int32)
         self._lam, self._compliance = z(M, wp.vec2), z(M, wp.vec2)
         self._lo, self._hi = z(H, wp.vec3), z(H, wp.vec3)
+        self._plane, self._plane_mode = z(N, wp.vec4), z(N, wp.int32)  # each substep's contact planes (kernels/xpbd_planes.py)
         self._capsule_now = z(3 * max(model.capsule_count, 1), wp.vec4)  # kernels.xpbd_contact.NOW_STRIDE
         if self.sequential:  # scratch of the CPU frame kernel: (q, inv_mass) and (rest, compliance / h^2)
             self._qw, self._elem_k = z(N, wp.vec4), z(M, wp.vec4)
@@ -394,7 +396,8 @@ class SolverXPBD:
             slot = dict(compliance=f2(M), lo=wp.zeros(H, dtype=wp.vec3, device=dev), hi=wp.zeros(H, dtype=wp.vec3, device=dev), sub=[])
             for _ in range(self.substeps):
                 sub = dict(x_prev=v3(), q0=v3(), acc0=f1(N), src0=wp.zeros(N, dtype=wp.int32, device=dev), lt0=f1(N),
-                           q_end=v3(), qd_end=v3(), it=[])
+                           q_end=v3(), qd_end=v3(), it=[], plane=wp.zeros(N, dtype=wp.vec4, device=dev, requires_grad=True),
+                           mode=wp.zeros(N, dtype=wp.int32, device=dev))
                 for _ in range(self.iterations):
                     sub["it"].append(dict(
                         q_col=[v3() for _ in self._colours] if gs else [],
@@ -452,7 +455,7 @@ class SolverXPBD:
                   outputs=[q_out, lam_out])
 
     def _jacobi(self, control, lo, hi, inv_h2, s, compliance, q_in, lam_in, delta, lam_out, clear,
-                acc_in, src_in, lt_in, q_out, acc_out, src_out, lt_out, cull=False):
+                acc_in, src_in, lt_in, q_out, acc_out, src_out, lt_out, planes, cull=False):
         """One Jacobi iteration: all elements (atomic deltas), then apply + per-vertex constraints.
 
         ``cull``: this substep's capsules are in ``_capsule_now`` (:meth:`_capsules_now`)."""
@@ -462,15 +465,24 @@ class SolverXPBD:
                       inputs=[m.elem_idx, m.elem_rest, compliance, m.inv_mass, inv_h2, q_in, lam_in], outputs=[delta, lam_out])
         wp.launch(kv.solve_vertices_jacobi, dim=m.vertex_count, device=m.device,
                   inputs=[m.inv_count if self.jacobi_averaging else self._ones, int(clear)] + self._vertex_model(inv_h2, s)
-                  + [int(cull), self._capsule_now] + self._vertex_control(control, lo, hi) + [q_in, delta, acc_in, src_in, lt_in],
-                  outputs=[q_out, acc_out, src_out, lt_out])
+                  + [int(cull), self._capsule_now] + self._vertex_control(control, lo, hi) + [q_in, delta, acc_in, src_in, lt_in]
+                  + list(planes), outputs=[q_out, acc_out, src_out, lt_out])
 
-    def _vertices(self, control, lo, hi, inv_h2, s, q_in, acc_in, src_in, lt_in, q_out, acc_out, src_out, lt_out, track_weight=None,
-                  cull=False):
+    def _vertices(self, control, lo, hi, inv_h2, s, q_in, acc_in, src_in, lt_in, q_out, acc_out, src_out, lt_out, planes,
+                  track_weight=None, cull=False):
         m = self.model
         wp.launch(kv.solve_vertices, dim=m.vertex_count, device=m.device,
                   inputs=self._vertex_model(inv_h2, s) + [int(cull), self._capsule_now] + self._vertex_control(control, lo, hi, track_weight)
-                  + [q_in, acc_in, src_in, lt_in], outputs=[q_out, acc_out, src_out, lt_out])
+                  + [q_in, acc_in, src_in, lt_in] + list(planes), outputs=[q_out, acc_out, src_out, lt_out])
+
+    def _planes(self, control, lo, hi, s, q, plane, mode, cull=False):
+        """Each vertex's contact plane for the substep at fraction ``s`` from the predicted positions ``q``
+        (kernels/xpbd_planes.py); ``cull``: from ``_capsule_now`` (:meth:`_capsules_now`, untaped)."""
+        m = self.model
+        wp.launch(kp.contact_planes, dim=m.vertex_count, device=m.device,
+                  inputs=[int(cull), m.inv_mass, m.vertex_scene, m.scene_hand_start, m.scene_hand_count, m.hand_capsule_start,
+                          m.hand_capsule_count, m.hand_smooth, m.hand_thickness, self._capsule_now, lo, hi]
+                  + self._capsules(control) + [s, q], outputs=[plane, mode])
 
     def _capsules_now(self, control, s):
         """The capsules at frame fraction ``s`` and their cull spheres into ``_capsule_now`` (untaped passes)."""
@@ -544,18 +556,18 @@ class SolverXPBD:
                                                                  m.capsule_count, control.pin_target0, control.pin_target1]
                       + self._vertex_control(control, self._lo, self._hi),
                       outputs=[q, qd, state_out.contact, self._q_alt, self._x_prev, self._lam_pair, self._acc, self._src,
-                               self._lam_track, self._residual, self._capsule_now2, self._sync])
+                               self._lam_track, self._residual, self._capsule_now2, self._sync, self._plane, self._plane_mode])
             return
         if (self.sequential or self.block_dim) and not diagnose:
             mm = self._vertex_model(inv_h2, 1.0)
             bd = self.block_dim
             if bd:
                 kernel = kb.block_kernel(self.block_shared, self.block_registers, self.block_shared_masses)
-                dim, extra, scratch = m.scene_count * bd, [bd], [self._capsule_now]
+                dim, extra, scratch = m.scene_count * bd, [bd], [self._capsule_now, self._plane, self._plane_mode]
                 elements = [m.colour_start, m.scene_elem_idx, m.scene_elem_rest]
             else:
                 kernel, dim, extra = ks.solve_scene_sequential, m.scene_count, []
-                scratch = [self._capsule_now, self._qw, self._elem_k]
+                scratch = [self._capsule_now, self._qw, self._elem_k, self._plane, self._plane_mode]
                 elements = [m.seg_start, m.elem_idx, m.elem_rest]
             wp.launch(kernel, dim=dim, device=dev, block_dim=max(bd, 1) if bd else 256,
                       inputs=extra + [S, I, h, max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned, m.hand_mu_static,
@@ -577,13 +589,15 @@ class SolverXPBD:
             if self.method == "jacobi" and s == 0:
                 wp.launch(km.fill_vec3, dim=N, outputs=[self._delta], device=dev)
             self._capsules_now(control, s1)
+            self._planes(control, self._lo, self._hi, s1, q, self._plane, self._plane_mode, cull=True)
+            planes = (self._plane, self._plane_mode)
             for it in range(I):
                 if self.method == "gauss_seidel":
                     for k in range(m.colour_count):
                         self._elements(k, inv_h2, self._compliance, q, self._lam, q, self._lam)
                         if diagnose:
                             diagnose("elements", s, it, k)
-                    self._vertices(control, self._lo, self._hi, inv_h2, s1, *vtx, cull=True)
+                    self._vertices(control, self._lo, self._hi, inv_h2, s1, *vtx, planes, cull=True)
                 elif diagnose:  # unfused, to tell element from vertex failures
                     if m.element_count:
                         wp.launch(kv.solve_elements_jacobi, dim=m.element_count, device=dev,
@@ -593,10 +607,10 @@ class SolverXPBD:
                               q, self._delta], outputs=[q])
                     wp.launch(km.fill_vec3, dim=N, outputs=[self._delta], device=dev)
                     diagnose("elements", s, it, None)
-                    self._vertices(control, self._lo, self._hi, inv_h2, s1, *vtx, cull=True)
+                    self._vertices(control, self._lo, self._hi, inv_h2, s1, *vtx, planes, cull=True)
                 else:
                     self._jacobi(control, self._lo, self._hi, inv_h2, s1, self._compliance, q, self._lam, self._delta,
-                                 self._lam, True, *vtx[1:], cull=True)
+                                 self._lam, True, *vtx[1:], planes, cull=True)
                 if diagnose:
                     diagnose("vertices", s, it, None)
                 self._record(s * I + it, q)
@@ -618,6 +632,8 @@ class SolverXPBD:
             b = slot["sub"][s]
             self._predict(control, h, s1, q, qd, b["x_prev"], b["q0"], b["acc0"], b["src0"], b["lt0"])
             q, lam, acc, src, lt = b["q0"], self._lam_zero, b["acc0"], b["src0"], b["lt0"]
+            self._planes(control, lo, hi, s1, q, b["plane"], b["mode"])
+            planes = (b["plane"], b["mode"])
             for it in range(I):
                 r = b["it"][it]
                 if self.method == "gauss_seidel":
@@ -627,11 +643,11 @@ class SolverXPBD:
                                   inputs=[self._touched[k], q], outputs=[q_next])
                         self._elements(k, inv_h2, comp, q, lam, q_next, r["lam"])
                         q = q_next
-                    self._vertices(control, lo, hi, inv_h2, s1, q, acc, src, lt, r["q_v"], r["acc"], r["src"], r["lt"])
+                    self._vertices(control, lo, hi, inv_h2, s1, q, acc, src, lt, r["q_v"], r["acc"], r["src"], r["lt"], planes)
                 else:
                     r["delta"].zero_()
                     self._jacobi(control, lo, hi, inv_h2, s1, comp, q, lam, r["delta"], r["lam"], False,
-                                 acc, src, lt, r["q_v"], r["acc"], r["src"], r["lt"])
+                                 acc, src, lt, r["q_v"], r["acc"], r["src"], r["lt"], planes)
                 lam = r["lam"]
                 q, acc, src, lt = r["q_v"], r["acc"], r["src"], r["lt"]
                 self._record(s * I + it, q)
@@ -719,7 +735,8 @@ class SolverXPBD:
                 wp.copy(state_out.q, self._diag_q)
                 wp.copy(self._acc, self._diag_acc)
                 self._vertices(control, self._lo, self._hi, 1.0 / (dt / self.substeps) ** 2, (s + 1) / self.substeps,
-                               *((state_out.q, self._acc, self._src, self._lam_track) * 2), track_weight=zero_w)
+                               *((state_out.q, self._acc, self._src, self._lam_track) * 2), (self._plane, self._plane_mode),
+                               track_weight=zero_w)
                 still = not np.isfinite(state_out.q.numpy()).all()
                 kind = "contact" if still else "tracking"
             else:

@@ -27,6 +27,7 @@ import warp as wp
 
 from decafsim.kernels.xpbd_contact import SOURCE_NONE, hand_capsules_now
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
+from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums_now
 from decafsim.kernels.xpbd_solve import element_correction, vertex_correction
 
 wp.set_module_options({"enable_backward": False})
@@ -154,6 +155,8 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
         lam_track: wp.array[float],
         residual_out: wp.array[float],
         capsule_now: wp.array[wp.vec4],
+        plane: wp.array[wp.vec4],
+        plane_mode: wp.array[wp.int32],
     ):
         """One whole frame of one scene per thread block (Eq. 17-20), in place, barriers between passes."""
         tid = wp.tid()
@@ -186,6 +189,13 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
                 hand_capsules_now(scene_hand_start[b] + hk, 0, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
                                   a0, b0, a1, b1, r0, r1, s, capsule_now)
             block_sync()
+            for i in range(v0 + lane, v1, block_dim):  # the substep's contact planes (kernels/xpbd_planes.py)
+                p0 = vload(q, sh, i - v0, v0)
+                ps, n, md = hand_plane_sums_now(p0, b, scene_hand_start, scene_hand_count, hand_capsule_start,
+                                                hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now)
+                pl, mode = contact_plane(p0, inv_mass[i], ps, n, md)
+                plane[i] = pl
+                plane_mode[i] = mode
             for it in range(iterations):
                 for k in range(colour_count):
                     t0 = colour_start[k]
@@ -215,7 +225,7 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
                 for i in range(v0 + lane, v1, block_dim):
                     # tracking, hand (culled by the capsule spheres: exact), mesh: as the per-colour path
                     p, ac, sr, lt = vertex_correction(
-                        i, vload(q, sh, i - v0, v0), acc[i], src[i], lam_track[i],
+                        i, vload(q, sh, i - v0, v0), acc[i], src[i], lam_track[i], plane[i], plane_mode[i],
                         inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
                         hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
                         mesh_clearance, inv_h2, s, 1, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,

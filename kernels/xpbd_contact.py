@@ -5,11 +5,13 @@ capsule swept linearly from its frame-start pose (a0, b0, r0) to its frame-end p
 (a1, b1, r1); ``s`` in [0, 1] is the fraction of the frame. At ``s = 1`` :func:`hand_sdf_lerp`
 equals :func:`~decafsim.kernels.capsule_sdf.hand_sdf` exactly.
 
-Collision (Eq. 19 with the plane n^T p = h taken as the tangent plane of the SDF at p):
-C(p) = phi(p) - thickness >= 0, projected only when violated, as a hard (alpha = 0)
-XPBD step dp = -C grad / |grad|^2 (the hand has zero inverse mass). ``acc`` accumulates
-the penetration removed (-C) over the iterations of a substep: it is the position-level
-normal multiplier that friction uses.
+Collision (Eq. 19 with the plane n^T p = h taken as the tangent plane of the SDF): the solver
+iterations project onto each vertex's plane of the substep (:mod:`~decafsim.kernels.xpbd_planes`);
+the functions here evaluate C(p) = phi(p) - thickness >= 0 exactly at p, projected only when
+violated, as a hard (alpha = 0) XPBD step dp = -C grad / |grad|^2 (the hand has zero inverse
+mass), for the planes and for the vertices an iteration must evaluate exactly. ``acc`` accumulates
+the depth removed (-C) over the iterations of a substep: it is the position-level normal
+multiplier that friction uses.
 
 Friction (Mueller et al. 2007; Macklin et al. 2014), once per substep after the iterations,
 with d = (p - x) - (motion of the hand surface point under p during the substep) and its

@@ -39,6 +39,10 @@ from decafsim.kernels.xpbd_contact import (
     coulomb_friction, capsules_now_strided, inside_box, mesh_friction, near_capsules, push_out, soft_min_sums_now,
 )
 from decafsim.kernels.xpbd_integrate import predict_vertex
+from decafsim.kernels.xpbd_planes import (
+    PLANE_MARGIN, PLANE_NONE, contact_plane, inside_box_within, near_capsules_within, needs_exact_contact, plane_of_hand,
+    plane_push,
+)
 from decafsim.kernels.grid_barrier import grid_barrier
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
@@ -105,6 +109,24 @@ def group_any(x: int, lanes: int) -> int:
 
 
 @wp.func
+def group_hand_sdf(p: wp.vec3, lane: int, lanes: int, base: int, start: int, count: int, smooth: float,
+                   capsule_now: wp.array[wp.vec4]):
+    """The hand's (phi, grad) at ``p``, the capsules [start, start + count) of ``capsule_now[base + ...]`` split
+    over the group's lanes: each lane runs the one-pass soft-minimum sums
+    (:func:`~decafsim.kernels.xpbd_contact.soft_min_sums_now`) on its own capsules, and the group merges the
+    lanes' (minimum m, weight sum, gradient sum) by rescaling to the common minimum. With one lane the
+    rescaling multiplies by exp(0) = 1 and the result is hand_sdf_now's bits. Call with every lane of the group."""
+    m, wsum, gsum = soft_min_sums_now(p, capsule_now, base, start, lane, count, lanes, smooth)
+    mm = group_min(m, lanes)
+    rescale = float(0.0)
+    if wsum > 0.0:  # a lane without capsules (m = 1e10) adds nothing
+        rescale = wp.exp((mm - m) / smooth)
+    wsum = group_sum(wsum * rescale, lanes)
+    gsum = group_sum3(gsum * rescale, lanes)
+    return mm - smooth * wp.log(wsum), gsum / wsum
+
+
+@wp.func
 def group_hand_contact(
     p: wp.vec3,
     src: int,
@@ -124,13 +146,10 @@ def group_hand_contact(
     hand_hi: wp.array[wp.vec3],
     capsule_now: wp.array[wp.vec4],
 ):
-    """Eq. 19 against the hands of ``scene``, the capsules split over the group's lanes.
+    """Eq. 19 against the hands of ``scene``, exactly at ``p``, the capsules split over the group's lanes.
 
     Each lane runs the cull (outside the hand's box or every capsule's cull sphere: C > 0 exactly,
-    :func:`~decafsim.kernels.xpbd_contact.near_capsules`) and the one-pass soft-minimum sums
-    (:func:`~decafsim.kernels.xpbd_contact.soft_min_sums_now`) on its own capsules; the group then merges the
-    lanes' (minimum m, weight sum, gradient sum) by rescaling to the common minimum. With one
-    lane the rescaling multiplies by exp(0) = 1 and the result is hand_sdf_now's bits.
+    :func:`~decafsim.kernels.xpbd_contact.near_capsules`) on its own capsules, then :func:`group_hand_sdf`.
     Call with every lane of the group (shuffles inside). Returns (dp, removed penetration, src).
     """
     dp = wp.vec3(0.0, 0.0, 0.0)
@@ -146,21 +165,57 @@ def group_hand_contact(
             if near_capsules(p, capsule_now, base, start, lane, count, lanes):
                 near = 1
             if group_any(near, lanes) != 0:
-                smooth = hand_smooth[h]
-                m, wsum, gsum = soft_min_sums_now(p, capsule_now, base, start, lane, count, lanes, smooth)
-                mm = group_min(m, lanes)
-                rescale = float(0.0)
-                if wsum > 0.0:  # a lane without capsules (m = 1e10) adds nothing
-                    rescale = wp.exp((mm - m) / smooth)
-                wsum = group_sum(wsum * rescale, lanes)
-                gsum = group_sum3(gsum * rescale, lanes)
-                phi = mm - smooth * wp.log(wsum)
-                ddp, removed = push_out(phi, gsum / wsum, hand_thickness[h])
+                phi, grad = group_hand_sdf(p, lane, lanes, base, start, count, hand_smooth[h], capsule_now)
+                ddp, removed = push_out(phi, grad, hand_thickness[h])
                 if removed != 0.0:
                     dp += ddp
                     dacc += removed
                     src_new = h
     return dp, dacc, src_new
+
+
+@wp.func
+def group_hand_plane_sums(
+    p0: wp.vec3,
+    scene: int,
+    lane: int,
+    lanes: int,
+    base: int,
+    # Model:
+    scene_hand_start: wp.array[wp.int32],
+    scene_hand_count: wp.array[wp.int32],
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    # Control:
+    hand_lo: wp.array[wp.vec3],
+    hand_hi: wp.array[wp.vec3],
+    capsule_now: wp.array[wp.vec4],
+):
+    """:func:`~decafsim.kernels.xpbd_planes.hand_plane_sums_now`, the capsules split over the group's lanes
+    (:func:`group_hand_sdf`; the same bits on every lane, and with one lane the serial form's).
+    Call with every lane of the group."""
+    plane = wp.vec4(0.0, 0.0, 0.0, 0.0)
+    count = int(0)
+    mode = int(PLANE_NONE)
+    h0 = scene_hand_start[scene]
+    for hk in range(scene_hand_count[scene]):
+        h = h0 + hk
+        if inside_box_within(p0, hand_lo[h], hand_hi[h], PLANE_MARGIN):
+            start = hand_capsule_start[h]
+            n_caps = hand_capsule_count[h]
+            near = int(0)
+            if near_capsules_within(p0, capsule_now, base, start, lane, n_caps, lanes, PLANE_MARGIN):
+                near = 1
+            if group_any(near, lanes) != 0:
+                phi, grad = group_hand_sdf(p0, lane, lanes, base, start, n_caps, hand_smooth[h], capsule_now)
+                pl, n, md = plane_of_hand(p0, phi, grad, hand_thickness[h], h)
+                if n > 0:
+                    plane += pl
+                    count += n
+                    mode = md
+    return plane, count, mode
 
 
 @wp.func
@@ -333,6 +388,8 @@ def _solve_frame_gather(
     residual_out: wp.array[float],
     capsule_now: wp.array[wp.vec4],
     sync: wp.array[wp.int32],
+    plane: wp.array[wp.vec4],
+    plane_mode: wp.array[wp.int32],
 ):
     """One whole frame of every scene, Jacobi with averaging (Eq. 17-20), one barrier per iteration.
 
@@ -379,6 +436,17 @@ def _solve_frame_gather(
                              hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s, capsule_now)
         arrivals += blocks
         grid_barrier(sync, arrivals)
+        for i in range(group, vertex_count, groups):  # the substep's contact planes (kernels/xpbd_planes.py)
+            p0 = q[i]
+            if parity == 1:
+                p0 = q_alt[i]
+            ps, n, md = group_hand_plane_sums(
+                p0, vertex_scene[i], lane, lanes, base, scene_hand_start, scene_hand_count, hand_capsule_start,
+                hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now,
+            )
+            pl, mode = contact_plane(p0, inv_mass[i], ps, n, md)
+            plane[i] = pl  # every lane stores the same bits and reads them back below
+            plane_mode[i] = mode
         for it in range(iterations):
             for i in range(group, vertex_count, groups):
                 k0 = own_k0
@@ -435,13 +503,22 @@ def _solve_frame_gather(
                 w = inv_mass[i]
                 if w > 0.0:  # as vertex_correction: tracking (Eq. 20), hand, mesh (Eq. 19)
                     p, lt = track_correction(p, w, track_target[i], track_weight[i], track_compliance[i], inv_h2, lt)
-                    dp, dacc, sr = group_hand_contact(
-                        p, sr, vertex_scene[i], lane, lanes, base, scene_hand_start, scene_hand_count,
-                        hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
-                        capsule_now,
-                    )
-                    p = p + dp
-                    ac = ac + dacc
+                    mode = plane_mode[i]
+                    pl = plane[i]
+                    if mode >= 0:
+                        dp, removed = plane_push(p, pl)
+                        if removed != 0.0:
+                            p = p + dp
+                            ac = ac + removed
+                            sr = mode
+                    elif needs_exact_contact(p, pl, mode):  # the same on every lane of the group
+                        dp, dacc, sr = group_hand_contact(
+                            p, sr, vertex_scene[i], lane, lanes, base, scene_hand_start, scene_hand_count,
+                            hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
+                            capsule_now,
+                        )
+                        p = p + dp
+                        ac = ac + dacc
                     if mesh != wp.uint64(0) and wp.length(p - mesh_rest[i]) > mesh_clearance[i]:
                         p, ac, sr = contact_mesh(p, ac, sr, mesh, mesh_thickness, mesh_max_dist)
                 if lane == 0:

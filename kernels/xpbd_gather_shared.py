@@ -36,7 +36,10 @@ import warp as wp
 from decafsim.kernels.grid_barrier import grid_barrier, grid_barrier_acq_rel
 from decafsim.kernels.xpbd_block import block_sync
 from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, capsules_now_strided, contact_mesh
-from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, group_sum3, strided_stretch_residual
+from decafsim.kernels.xpbd_gather import (
+    group_friction, group_hand_contact, group_hand_plane_sums, group_sum3, strided_stretch_residual,
+)
+from decafsim.kernels.xpbd_planes import contact_plane, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
@@ -72,6 +75,9 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
     box_tile = wp.tile(dtype=wp.vec3, shape=(BOX_TILE,), storage="shared")  # hand_lo, then hand_hi
     int_tile = wp.tile(dtype=wp.int32, shape=(INT_TILE,), storage="shared")  # capsule start, count; scene's hand start, count
     float_tile = wp.tile(dtype=float, shape=(FLOAT_TILE,), storage="shared")  # smooth, thickness
+    plane_tile = wp.tile(dtype=wp.vec4, shape=(T,), storage="shared")  # each thread's copy of its vertex's plane
+    mode_tile = wp.tile(dtype=wp.int32, shape=(T,), storage="shared")
+    slot_tile = wp.tile(dtype=float, shape=(T,), storage="shared")
 
     # stores into and array views of the shared tiles, without the barrier of Warp's tile assignment
     @wp.func_native("t.data.ptr[i] = v;\n")
@@ -97,6 +103,26 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
 
     @wp.func_native("return wp::array_t<float>(t.data.ptr + offset, n);\n")
     def float_view(t: float_tile, offset: int, n: int) -> wp.array(dtype=float): ...
+
+    # each thread's own slot of the plane tiles (it reads back only what it wrote: no barrier); the planes live in
+    # shared memory, not registers, which the kernel's cap already spills
+    @wp.func_native("t.data.ptr[i] = v;\n")
+    def plane_store(t: plane_tile, i: int, v: wp.vec4): ...
+
+    @wp.func_native("return t.data.ptr[i];\n")
+    def plane_load(t: plane_tile, i: int) -> wp.vec4: ...
+
+    @wp.func_native("t.data.ptr[i] = v;\n")
+    def mode_store(t: mode_tile, i: int, v: int): ...
+
+    @wp.func_native("t.data.ptr[i] = v;\n")
+    def float_slot_store(t: slot_tile, i: int, v: float): ...
+
+    @wp.func_native("return t.data.ptr[i];\n")
+    def float_slot_load(t: slot_tile, i: int) -> float: ...
+
+    @wp.func_native("return t.data.ptr[i];\n")
+    def mode_load(t: mode_tile, i: int) -> int: ...
 
     # element access without the barrier that Warp's tile element assignment adds
     @wp.func_native("auto& e = t.data.ptr[i];\ne[0] = v[0];\ne[1] = v[1];\ne[2] = v[2];\n")
@@ -180,9 +206,12 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         residual_out: wp.array[float],
         capsule_now: wp.array[wp.vec4],
         sync: wp.array[wp.int32],
+        plane: wp.array[wp.vec4],
+        plane_mode: wp.array[wp.int32],
     ):
         """One whole frame, as :func:`~decafsim.kernels.xpbd_gather.solve_frame_gather` (the same arguments,
-        of which ``inc_*``, ``slots``, ``x_prev`` and ``lam_pair`` are unused, and the ``blk_*`` arrays of a
+        of which ``inc_*``, ``slots``, ``x_prev``, ``lam_pair`` and ``plane*`` are unused (each vertex's contact plane
+        stays in its group's registers), and the ``blk_*`` arrays of a
         :class:`decafsim.shared_layout.SharedLayout`; ``threads`` = blocks x the compiled block size).
         ``acc``, ``src`` and ``lam_track`` get the last substep's values at the end."""
         tid = wp.tid()
@@ -193,6 +222,10 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         bsh = wp.tile_zeros(shape=BOX_TILE, dtype=wp.vec3, storage="shared")
         ish = wp.tile_zeros(shape=INT_TILE, dtype=wp.int32, storage="shared")
         fsh = wp.tile_zeros(shape=FLOAT_TILE, dtype=float, storage="shared")
+        psh = wp.tile_zeros(shape=T, dtype=wp.vec4, storage="shared")
+        tsh = wp.tile_zeros(shape=T, dtype=wp.vec4, storage="shared")
+        csh_t = wp.tile_zeros(shape=T, dtype=float, storage="shared")
+        msh = wp.tile_zeros(shape=T, dtype=wp.int32, storage="shared")
         # the hand tables the contact reads after every barrier: constant over the frame, copied to
         # shared memory once (read before the first substep's grid barrier, which starts with __syncthreads)
         s_hand_start = scene_hand_start
@@ -260,22 +293,12 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         x = p
         w = inv_mass[vi]
         ic = inv_count[vi]
+        # the tracking target and weight, the plane, its mode: in this thread's slots of shared tiles, not in
+        # registers (the kernel's register cap spills; a thread reads back only what it wrote, no barrier)
         tt = track_target[vi]
-        tw = track_weight[vi]
-        tc = track_compliance[vi]
+        plane_store(tsh, t, wp.vec4(tt[0], tt[1], tt[2], track_weight[vi]))
+        float_slot_store(csh_t, t, track_compliance[vi])
         scene = vertex_scene[vi]
-        lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)
-        hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
-        h0 = scene_hand_start[scene]
-        for hk in range(scene_hand_count[scene]):
-            bl = hand_lo[h0 + hk]
-            bh = hand_hi[h0 + hk]
-            if bl == bl and bh == bh:
-                lo = wp.min(lo, bl)
-                hi = wp.max(hi, bh)
-            else:  # NaN bounds: every vertex goes through the contact, which reports them
-                lo = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
-                hi = wp.vec3(1.0e30, 1.0e30, 1.0e30)
         ac = float(0.0)
         sr = int(SOURCE_NONE)
         lt = float(0.0)
@@ -331,6 +354,12 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 block_sync()
                 caps = capsule_view(csh, n_caps)
                 cbase = 0
+            # the substep's contact plane of this group's vertex (kernels/xpbd_planes.py), from the predicted p
+            ps, n_in, md = group_hand_plane_sums(p, scene, lane, lanes, cbase, s_hand_start, s_hand_count, h_cap_start,
+                                                 h_cap_count, h_smooth, h_thick, h_lo, h_hi, caps)
+            pl0, pmode0 = contact_plane(p, w, ps, n_in, md)
+            plane_store(psh, t, pl0)
+            mode_store(msh, t, pmode0)
             if wp.static(PROFILE):
                 t_b = cycle_clock()
                 c_su += t_b - t_a
@@ -371,14 +400,22 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                     c_ga += t_b - t_a
                     t_a = t_b
                 if w > 0.0:  # as vertex_correction: tracking (Eq. 20), hand, mesh (Eq. 19)
-                    p, lt = track_correction(p, w, tt, tw, tc, inv_h2, lt)
+                    tr = plane_load(tsh, t)
+                    p, lt = track_correction(p, w, wp.vec3(tr[0], tr[1], tr[2]), tr[3], float_slot_load(csh_t, t), inv_h2, lt)
                 if wp.static(PROFILE):
                     t_b = cycle_clock()
                     c_tr += t_b - t_a
                     t_a = t_b
                 if w > 0.0:
-                    if active and not (p[0] < lo[0] or p[1] < lo[1] or p[2] < lo[2] or p[0] > hi[0]
-                                       or p[1] > hi[1] or p[2] > hi[2]):
+                    pl = plane_load(psh, t)
+                    pmode = mode_load(msh, t)
+                    if pmode >= 0:
+                        dp, removed = plane_push(p, pl)
+                        if removed != 0.0:
+                            p = p + dp
+                            ac = ac + removed
+                            sr = pmode
+                    elif active and needs_exact_contact(p, pl, pmode):  # rare: the hands' boxes from shared memory
                         dp, dacc, sr = group_hand_contact(
                             p, sr, scene, lane, lanes, cbase, s_hand_start, s_hand_count, h_cap_start,
                             h_cap_count, h_smooth, h_thick, h_lo, h_hi, caps,

@@ -21,6 +21,7 @@ from decafsim.kernels.xpbd_contact import (
     SOURCE_NONE, contact_hands_now, contact_mesh, hand_capsules_now, inside_box, near_capsules,
 )
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
+from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums_now, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
@@ -236,6 +237,8 @@ def solve_scene_sequential(
     capsule_now: wp.array[wp.vec4],
     qw: wp.array[wp.vec4],
     elem_k: wp.array[wp.vec4],
+    plane: wp.array[wp.vec4],
+    plane_mode: wp.array[wp.int32],
 ):
     """One whole frame (all substeps and iterations, Eq. 17-20) of scene ``tid``, in place.
 
@@ -270,6 +273,14 @@ def solve_scene_sequential(
         for hk in range(scene_hand_count[b]):
             hand_capsules_now(scene_hand_start[b] + hk, 0, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
                               a0, b0, a1, b1, r0, r1, s, capsule_now)
+        for i in range(v0, v1):  # the substep's contact planes (kernels/xpbd_planes.py)
+            xw = qw[i]
+            p0 = wp.vec3(xw[0], xw[1], xw[2])
+            ps, n, md = hand_plane_sums_now(p0, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+                                            hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now)
+            pl, mode = contact_plane(p0, xw[3], ps, n, md)
+            plane[i] = pl
+            plane_mode[i] = mode
         for k in range(colour_count):
             for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
                 lam[c] = wp.vec2(0.0, 0.0)
@@ -314,12 +325,20 @@ def solve_scene_sequential(
                 if tw > 0.0:
                     p, lt = track_correction(p, w, track_target[i], tw, track_compliance[i], inv_h2, lam_track[i])
                     lam_track[i] = lt
+                mode = plane_mode[i]
                 near = bool(False)
-                for hk in range(scene_hand_count[b]):
-                    hh = scene_hand_start[b] + hk
-                    if inside_box(p, hand_lo[hh], hand_hi[hh]):
-                        if near_capsules(p, capsule_now, 0, hand_capsule_start[hh], 0, hand_capsule_count[hh], 1):
-                            near = True
+                if mode >= 0:
+                    dp, removed = plane_push(p, plane[i])
+                    if removed != 0.0:
+                        p = p + dp
+                        acc[i] = acc[i] + removed
+                        src[i] = mode
+                elif needs_exact_contact(p, plane[i], mode):
+                    for hk in range(scene_hand_count[b]):
+                        hh = scene_hand_start[b] + hk
+                        if inside_box(p, hand_lo[hh], hand_hi[hh]):
+                            if near_capsules(p, capsule_now, 0, hand_capsule_start[hh], 0, hand_capsule_count[hh], 1):
+                                near = True
                 if near:
                     dp, dacc, sr = contact_hands_now(
                         p, src[i], b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,

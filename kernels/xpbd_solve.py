@@ -15,6 +15,7 @@ import warp as wp
 
 from decafsim.kernels.xpbd_bend import fast_atan2, wrap_angle
 from decafsim.kernels.xpbd_contact import contact_hands, contact_hands_now, contact_mesh, near_hands
+from decafsim.kernels.xpbd_planes import needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_track import track_correction
 
 MIN_AREA2 = wp.constant(1.0e-20)
@@ -205,6 +206,8 @@ def vertex_correction(
     acc: float,
     src: int,
     lam_t: float,
+    plane: wp.vec4,
+    plane_mode: int,
     # Model:
     inv_mass: wp.array[float],
     vertex_scene: wp.array[wp.int32],
@@ -238,6 +241,9 @@ def vertex_correction(
 ):
     """Per-vertex constraints of one iteration: tracking (Eq. 20), then collisions (Eq. 19).
 
+    The hand: the substep's plane of :mod:`~decafsim.kernels.xpbd_planes` (``plane``, ``plane_mode``) where the
+    vertex has one, else the exact contact below where :func:`~decafsim.kernels.xpbd_planes.needs_exact_contact`.
+
     With ``cull`` != 0 (the forward-only passes) the hand contact reads this substep's capsules from
     ``capsule_now`` (:func:`~decafsim.kernels.xpbd_contact.hand_capsules_now`), runs only for vertices
     inside a capsule's cull sphere (exact: elsewhere C > 0) and takes the one-pass soft
@@ -249,21 +255,28 @@ def vertex_correction(
     if w > 0.0:
         p, lam_t = track_correction(p, w, track_target[i], track_weight[i], track_compliance[i], inv_h2, lam_t)
         b = vertex_scene[i]
-        if cull == 0:
-            dp, dacc, src = contact_hands(
-                p, src, b, scene_hand_start, scene_hand_count, hand_capsule_start,
-                hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,
-            )
-            p = p + dp
-            acc = acc + dacc
-        elif near_hands(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
-                        hand_lo, hand_hi, capsule_now):
-            dp, dacc, src = contact_hands_now(
-                p, src, b, scene_hand_start, scene_hand_count, hand_capsule_start,
-                hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now,
-            )
-            p = p + dp
-            acc = acc + dacc
+        if plane_mode >= 0:  # the substep's contact plane (kernels/xpbd_planes.py)
+            dp, removed = plane_push(p, plane)
+            if removed != 0.0:
+                p = p + dp
+                acc = acc + removed
+                src = plane_mode
+        elif needs_exact_contact(p, plane, plane_mode):
+            if cull == 0:
+                dp, dacc, src = contact_hands(
+                    p, src, b, scene_hand_start, scene_hand_count, hand_capsule_start,
+                    hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,
+                )
+                p = p + dp
+                acc = acc + dacc
+            elif near_hands(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+                            hand_lo, hand_hi, capsule_now):
+                dp, dacc, src = contact_hands_now(
+                    p, src, b, scene_hand_start, scene_hand_count, hand_capsule_start,
+                    hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now,
+                )
+                p = p + dp
+                acc = acc + dacc
         # cull: a vertex closer to its rest position than that position's clearance cannot touch
         if mesh != wp.uint64(0) and wp.length(p - mesh_rest[i]) > mesh_clearance[i]:
             p, acc, src = contact_mesh(p, acc, src, mesh, mesh_thickness, mesh_max_dist)
@@ -307,6 +320,8 @@ def solve_vertices(
     acc_in: wp.array[float],
     src_in: wp.array[wp.int32],
     lam_track_in: wp.array[float],
+    plane: wp.array[wp.vec4],
+    plane_mode: wp.array[wp.int32],
     # State out:
     q_out: wp.array[wp.vec3],
     acc_out: wp.array[float],
@@ -316,7 +331,7 @@ def solve_vertices(
     """One iteration of the per-vertex constraints (tracking Eq. 20, collision Eq. 19)."""
     i = wp.tid()
     p, acc, src, lam_t = vertex_correction(
-        i, q_in[i], acc_in[i], src_in[i], lam_track_in[i],
+        i, q_in[i], acc_in[i], src_in[i], lam_track_in[i], plane[i], plane_mode[i],
         inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
         hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest, mesh_clearance, inv_h2, s,
         cull, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
@@ -387,6 +402,8 @@ def solve_vertices_jacobi(
     acc_in: wp.array[float],
     src_in: wp.array[wp.int32],
     lam_track_in: wp.array[float],
+    plane: wp.array[wp.vec4],
+    plane_mode: wp.array[wp.int32],
     # State out:
     q_out: wp.array[wp.vec3],
     acc_out: wp.array[float],
@@ -403,7 +420,7 @@ def solve_vertices_jacobi(
     if clear_delta != 0:
         delta_in[i] = wp.vec3(0.0, 0.0, 0.0)
     p, acc, src, lam_t = vertex_correction(
-        i, p, acc_in[i], src_in[i], lam_track_in[i],
+        i, p, acc_in[i], src_in[i], lam_track_in[i], plane[i], plane_mode[i],
         inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
         hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest, mesh_clearance, inv_h2, s,
         cull, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,

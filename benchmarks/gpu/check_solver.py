@@ -90,6 +90,8 @@ def checks():
                f"{f'_gather{lanes}' if lanes else ''}{kind or ''}{'_head' if n != 9 else ''}")
         if os.environ.get("CHECK_ONLY", "") not in tag:  # e.g. CHECK_ONLY=jacobi: those paths only
             continue
+        if os.environ.get("CHECK_TAGS") and tag not in os.environ["CHECK_TAGS"].split(","):  # exactly these paths
+            continue
         try:
             qc, _ = press("cpu", method, n=n)
             qg, pen = press(GPU, method, block_dim=bd, persistent=pers, registers=regs, shared=sh, lanes=lanes, kind=kind, n=n)

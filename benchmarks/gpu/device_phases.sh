@@ -7,6 +7,9 @@ CHECK=0 bash /root/w/gpu/device_solver.sh || exit 1
 [ -d .device/base ] && rm -rf /root/w/base && cp -r .device/base /root/w/base
 source /root/w/gpu/device_env.sh
 left() { echo $(( ${LIMIT:-575} - ($(date +%s) - T0) )); }
+# CUDA vs CPU on the press scene for the persistent kernels (CHECK_TAGS: check_solver.py's path tags)
+CHECK_ONLY=jacobi CHECK_TAGS=${CHECK_TAGS:-jacobi_persistent_gather8,jacobi_persistent_gather8m,jacobi_persistent_gather8_head} \
+  SKIP_GRAD=1 timeout 150 python3 benchmarks/gpu/check_solver.py 2>&1 | grep -v Warning | tail -20
 for M in $(echo ${METHODS:-jacobi_persistent} | tr , ' '); do
   timeout $(( $(left) > 240 ? 240 : $(left) )) python3 benchmarks/gpu/phase_profile.py --mesh /root/w/gpu/head.npz \
     --method $M --variants ${VARIANTS:-full,tracking,stretch_bend} --json $OUT/phase_profile_$M.json 2>&1 | grep -v Warning
