@@ -9,11 +9,7 @@ source /root/w/gpu/device_env.sh
 left() { echo $(( ${LIMIT:-575} - ($(date +%s) - T0) )); }
 # CUDA vs CPU on the press scene for the persistent kernels (CHECK_TAGS: check_solver.py's path tags)
 CHECK_ONLY=jacobi CHECK_TAGS=${CHECK_TAGS:-jacobi_persistent_gather8,jacobi_persistent_gather8m,jacobi_persistent_gather8_head} \
-  SKIP_GRAD=1 timeout 150 python3 benchmarks/gpu/check_solver.py 2>&1 | grep -v Warning | tail -20
-for M in $(echo ${METHODS:-jacobi_persistent} | tr , ' '); do
-  timeout $(( $(left) > 240 ? 240 : $(left) )) python3 benchmarks/gpu/phase_profile.py --mesh /root/w/gpu/head.npz \
-    --method $M --variants ${VARIANTS:-full,tracking,stretch_bend} --json $OUT/phase_profile_$M.json 2>&1 | grep -v Warning
-done
+  SKIP_GRAD=1 timeout 120 python3 benchmarks/gpu/check_solver.py 2>&1 | grep -v Warning | tail -20
 bench() {  # $1: label, $2: the package directory
   PYTHONPATH=/tmp/site:$2 timeout $(left) python3 benchmarks/bench_solver.py --mesh /root/w/gpu/head.npz \
     --device cuda:0 --scenes 1 --method ${METHODS:-jacobi_persistent} --frames 10 --rounds ${ROUNDS:-2} \
@@ -23,6 +19,10 @@ if [ "${BENCH:-1}" != 0 ]; then
   if [ -d /root/w/base ]; then
     echo "base $(cat /root/w/base/COMMIT)"; bench base_a /root/w/base/pkg
     echo "head $DECAFSIM_COMMIT"; bench head_a /root/w/gpu/pkg
+    for M in $(echo ${METHODS:-jacobi_persistent} | tr , ' '); do
+      timeout $(( $(left) > 240 ? 240 : $(left) )) python3 benchmarks/gpu/phase_profile.py --mesh /root/w/gpu/head.npz \
+        --method $M --variants ${VARIANTS:-full,tracking,stretch_bend} --json $OUT/phase_profile_$M.json 2>&1 | grep -v Warning
+    done
     if [ $(left) -gt 200 ]; then echo "base again"; bench base_b /root/w/base/pkg; echo "head again"; bench head_b /root/w/gpu/pkg; fi
   else
     bench head /root/w/gpu/pkg
