@@ -15,18 +15,16 @@ thread per incidence of consecutive vertices, or one per element of a compact pa
    writes its correction of each of the element's vertices that the block owns to that incidence's
    slot of the block's shared tile (every slot has one writer);
 2. the block waits (``__syncthreads``);
-3. each lane of vertex g's group (``lanes`` threads, as in :mod:`~decafsim.kernels.xpbd_gather`) adds
-   all of the tile's entries of g's incidences, in order (the same bits on every lane, without
-   shuffles), and every lane applies the average, tracking (Eq. 20) and the contact plane of the
-   substep (Eq. 19, :mod:`~decafsim.kernels.xpbd_planes`, made by the group at the substep's start);
-   lane 0 stores the position in the other buffer;
+3. lane l of vertex g's group (``lanes`` threads, as in :mod:`~decafsim.kernels.xpbd_gather`) adds
+   the tile's entries g's incidences at l, l + lanes, ... in order, the group sums the lanes with a
+   butterfly, and every lane applies the average, tracking (Eq. 20) and contact (Eq. 19); lane 0
+   stores the position in the other buffer;
 4. the grid waits (one software grid barrier).
 
-The sums are added in the order of the Jacobi launches' atomics on CPU, so they are their bits.
-Each vertex's state (position, velocity, contact accumulator, tracking multiplier, constants) and
-each thread's element's XPBD multipliers stay in registers for the frame; the tracking target and
-weight and the substep's contact plane sit in the thread's slots of shared tiles (the register cap
-spills). Every grid barrier invalidates L1, so the contact's capsules (each substep's) and hand tables
+The sums are those of the gather kernels, added in the same order, so the result is their bits.
+Each vertex's state (position, velocity, contact accumulator, tracking multiplier, constants, the
+box around its scene's hands) and each thread's element's XPBD multipliers stay in registers for the
+frame. Every grid barrier invalidates L1, so the contact's capsules (each substep's) and hand tables
 are copied to shared memory (``shared_contact``), and the barrier releases and acquires instead of
 fencing (``acq_rel_barrier``): measured on an H100, benchmarks/README.md. Compiled per block size,
 tile capacity, register cap and these options; CUDA only, for meshes whose blocks are all resident
@@ -39,7 +37,7 @@ from decafsim.kernels.grid_barrier import grid_barrier, grid_barrier_acq_rel
 from decafsim.kernels.xpbd_block import block_sync
 from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, capsules_now_strided, contact_mesh
 from decafsim.kernels.xpbd_gather import (
-    group_friction, group_hand_contact, group_hand_plane_sums, strided_stretch_residual,
+    group_friction, group_hand_contact, group_hand_plane_sums, group_sum3, strided_stretch_residual,
 )
 from decafsim.kernels.xpbd_planes import contact_plane, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_integrate import predict_vertex
@@ -392,11 +390,10 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                     t_b = cycle_clock()
                     c_el += t_b - t_a
                     t_a = t_b
-                # every lane adds all of the vertex's entries, in slot (element) order: the same bits on every
-                # lane and those of the CPU's Jacobi atomics, without the group's shuffles
                 dsum = wp.vec3(0.0, 0.0, 0.0)
-                for j in range(j0, j1):
+                for j in range(j0 + lane, j1, lanes):
                     dsum = dsum + tile_load(sh, j)
+                dsum = group_sum3(dsum, lanes)
                 p = p + dsum * ic
                 if wp.static(PROFILE):
                     t_b = cycle_clock()
