@@ -211,8 +211,8 @@ def parse_method(spec):
     one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene ("blockNrM": at most
     M registers per thread; a trailing "s": the scene's positions and masses in shared memory, ``block_shared``;
     "s3": positions only, ``block_shared="xyz"``);
-    "jacobi_persistent" Jacobi in one launch per frame with a grid barrier per iteration, 8 threads
-    gathering each vertex's corrections ("jacobi_persistentN": N threads per block); "jacobi_gatherL" the
+    "jacobi_persistent" Jacobi in one launch per frame with a grid barrier per iteration, the solver's
+    default of threads (4) gathering each vertex's corrections ("jacobi_persistentN": N threads per block); "jacobi_gatherL" the
     same with L threads per vertex ("jacobi_gatherLtN": N threads per block). Trailing letters leave the
     solver's choice for comparison: "m" the vertex-gathered kernel, kernels/xpbd_gather.py, state in
     global memory, instead of kernels/xpbd_gather_shared.py; for the latter "i" its incidence layout

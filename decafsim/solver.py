@@ -203,7 +203,7 @@ class SolverXPBD:
             ``block_shared_masses`` whether it holds the inverse masses, ``block_registers`` the cap.
         persistent: Jacobi, not differentiable: one launch per frame instead of ~2 per iteration,
             one software grid barrier per iteration. On CUDA, where the mesh fits one block per SM
-            (:func:`persistent_layout`; the default head in 125 blocks of 320 threads on 132 SMs), each
+            (:func:`persistent_layout`; the default head in 128 blocks of 192 threads on 132 SMs), each
             block evaluates one element of a compact vertex patch per thread and sums each vertex's
             corrections in shared memory (kernels/xpbd_gather_shared.py); else groups of
             ``persistent_lanes`` threads gather each vertex's corrections (kernels/xpbd_gather.py, the
@@ -211,9 +211,10 @@ class SolverXPBD:
             32). No atomics: deterministic on CUDA too. On CPU the Jacobi launches run instead: the
             gather kernel there (one thread and one lane; bitwise the launches, tested) took 292 ms per
             frame for the default head, the launches 78. Off by default (benchmarks/README.md: one head
-            on an H100 0.76 ms per frame with hand and tracking vs Newton's 1.72).
+            on an H100 0.45 ms per frame with hand and tracking vs Newton's 1.71).
         persistent_lanes: threads per vertex for the contact, friction and sums of the persistent
-            kernel, a power of two <= 32 (default 8: the fastest on an H100 for the default head).
+            kernel, a power of two <= 32 (default 4: with the contact planes the fastest measured on an H100
+            for the default head, 0.45 ms per frame against 0.48 for 8 lanes; 2 lanes 0.46).
     """
 
     def __new__(cls, model, **kwargs):
@@ -267,7 +268,7 @@ class SolverXPBD:
         self._grid = (1, 1)  # CPU: one thread
         if persistent_lanes is not None and not self.persistent:
             raise SolverError(f"persistent_lanes needs persistent=True, got persistent={persistent!r}")
-        self.persistent_lanes = 8 if persistent_lanes is None else persistent_lanes
+        self.persistent_lanes = 4 if persistent_lanes is None else persistent_lanes
         self._gather_regs = None
         self._gather_kind = None
         self._shared_layout_kind = None

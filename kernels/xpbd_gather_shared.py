@@ -17,14 +17,18 @@ thread per incidence of consecutive vertices, or one per element of a compact pa
 2. the block waits (``__syncthreads``);
 3. lane l of vertex g's group (``lanes`` threads, as in :mod:`~decafsim.kernels.xpbd_gather`) adds
    the tile's entries g's incidences at l, l + lanes, ... in order, the group sums the lanes with a
-   butterfly, and every lane applies the average, tracking (Eq. 20) and contact (Eq. 19); lane 0
-   stores the position in the other buffer;
+   butterfly, and every lane applies the average, tracking (Eq. 20) and the contact plane of the
+   substep (Eq. 19, :mod:`~decafsim.kernels.xpbd_planes`, made by the group at the substep's start);
+   lane 0 stores the position in the other buffer;
 4. the grid waits (one software grid barrier).
 
-The sums are those of the gather kernels, added in the same order, so the result is their bits.
-Each vertex's state (position, velocity, contact accumulator, tracking multiplier, constants, the
-box around its scene's hands) and each thread's element's XPBD multipliers stay in registers for the
-frame. Every grid barrier invalidates L1, so the contact's capsules (each substep's) and hand tables
+The sums are those of the gather kernels, added in the same order, so the result is their bits (a
+serial sum on every lane instead of the butterfly measured slower: 0.54 against 0.48 ms per frame
+with 8 lanes on an H100, benchmarks/README.md).
+Each vertex's state (position, velocity, contact accumulator, tracking multiplier, constants) and
+each thread's element's XPBD multipliers stay in registers for the frame; the tracking target and
+weight and the substep's contact plane sit in the thread's slots of shared tiles (the register cap
+spills). Every grid barrier invalidates L1, so the contact's capsules (each substep's) and hand tables
 are copied to shared memory (``shared_contact``), and the barrier releases and acquires instead of
 fencing (``acq_rel_barrier``): measured on an H100, benchmarks/README.md. Compiled per block size,
 tile capacity, register cap and these options; CUDA only, for meshes whose blocks are all resident

@@ -292,7 +292,7 @@ def test_persistent_settings_raise_clear_errors():
     """The persistent kernel (kernels/xpbd_gather.py; its results: the tests below) needs Jacobi,
     whole warps per block and a power-of-two lane count; lanes without persistent=True is an error."""
     m, _ = press_model(scenes=1)
-    assert SolverXPBD(m, method="jacobi", persistent=True).persistent_lanes == 8, "8 lanes by default"
+    assert SolverXPBD(m, method="jacobi", persistent=True).persistent_lanes == 4, "4 lanes by default"
     assert SolverXPBD(m, method="jacobi").persistent_lanes == 0
     for kw, match in ((dict(method="gauss_seidel", persistent=True), "needs method='jacobi'"),
                       (dict(method="jacobi", persistent=8), "threads per block"),

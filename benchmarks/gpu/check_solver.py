@@ -82,7 +82,7 @@ def checks():
     # fence barrier; bench_solver.parse_method's letters)
     # (..., n): the sheet's side; 72 (5,184 vertices) gives the shared kernel head-sized blocks (~480 threads)
     paths = [p + (0, None, 9) for p in paths] + [("jacobi", None, True, None, False, lanes, kind, 9)
-                                                 for lanes in (2, 8, 16, 32) for kind in (None, "m", "i")]
+                                                 for lanes in (2, 4, 8, 16, 32) for kind in (None, "m", "i")]
     paths += [("jacobi", None, True, None, False, 8, kind, 9) for kind in ("g", "f", "igf")]
     paths += [("jacobi", None, True, None, False, 8, kind, 72) for kind in (None, "i", "igf")]
     for method, bd, pers, regs, sh, lanes, kind, n in paths:
