@@ -85,6 +85,7 @@ def checks():
                                                  for lanes in (2, 4, 8, 16, 32) for kind in (None, "m", "i")]
     paths += [("jacobi", None, True, None, False, 8, kind, 9) for kind in ("g", "f", "igf")]
     paths += [("jacobi", None, True, None, False, 8, kind, 72) for kind in (None, "i", "igf")]
+    paths += [("jacobi", None, True, None, False, 4, None, 72)]  # the default lanes, head-sized blocks
     for method, bd, pers, regs, sh, lanes, kind, n in paths:
         tag = (f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{('s3' if sh == 'xyz' else 's') if sh else ''}"
                f"{f'_gather{lanes}' if lanes else ''}{kind or ''}{'_head' if n != 9 else ''}")
