@@ -203,3 +203,35 @@ def test_bench_variants_switch_tracking_and_the_hand(variant, tracked, hand):
     with pytest.raises(SystemExit, match="variant"):
         bench.DecafCase(inputs, scenes=1, device="cpu", substeps=2, iterations=2, fps=50.0, method="jacobi",
                         variant="tracked")
+
+
+def test_phase_profile_report_names_the_slowest_block_and_its_contact_vertices(monkeypatch):
+    """benchmarks/gpu/phase_profile.py's table from known per-warp cycles (the CUDA counters replaced): the block
+    with the largest element + gather + tracking + contact cycles heads the list, every block is as slow as its
+    slowest warp, and the hand-box counts equal numpy's on the latest positions."""
+    bench = _load("bench_solver")
+    sys.path.insert(0, os.path.join(BENCH, "gpu"))
+    import phase_profile as pp
+    from decafsim.solver import persistent_layout, vertex_incidences
+
+    inputs = bench.synthetic_inputs(subdivisions=1)
+    case = bench.DecafCase(inputs, scenes=1, device="cpu", substeps=2, iterations=2, fps=50.0,
+                           method="jacobi_persistent", variant="full")
+    m, s = case.model, case.solver
+    start, code = vertex_incidences(m.elem_idx_host, m.vertex_count)
+    s._set_shared_layout(persistent_layout(m.elem_idx_host, start, code, m.rest_q.numpy(),
+                                           m.scene_vertex_start.numpy(), s.persistent_lanes, sm_count=8, threads=None))
+    (blocks, bd), *_ = s._gather_shared
+    warps = (bd + 31) // 32
+    cycles = np.ones((blocks, warps, 8)) * 100.0
+    cycles[blocks - 1, warps - 1, 3] = 5000.0  # one warp of the last block spends long in the contact
+    monkeypatch.setattr(pp, "profiled_frame", lambda c: cycles)
+    text, rec = pp.report(case, 2, 0.5)
+    lines = text.splitlines()
+    header = next(k for k, line in enumerate(lines) if line.split()[:2] == ["block", "busy"])
+    assert int(lines[header + 1].split()[0]) == blocks - 1, text
+    assert rec["block_max_cycles"][blocks - 1][3] == 5000.0 and rec["block_max_cycles"][0][3] == 100.0, rec["block_max_cycles"]
+    q = case.positions()
+    lo, hi = s._lo.numpy()[0], s._hi.numpy()[0]
+    inside = int(np.all((q >= lo) & (q <= hi), axis=1).sum())
+    assert sum(rec["in_box"]) == inside and sum(rec["vertices"]) == m.vertex_count, (rec["in_box"], inside)

@@ -72,3 +72,16 @@ def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, co
     regs = next(iter(counts.values()))
     assert regs <= cap and blocks_per_sm(regs, threads) >= 1, (
         f"{regs} registers (cap {cap}): {blocks_per_sm(regs, threads)} blocks per SM")
+
+
+def test_profiling_shared_kernel_compiles_for_sm90_within_the_cap():
+    """The shared kernel with per-warp cycle counters (benchmarks/gpu/phase_profile.py) builds for the default
+    head's 4-lane blocks and the 8-lane blocks' 168-register cap."""
+    from decafsim.kernels.xpbd_gather_shared import shared_kernel
+
+    for threads, tile, cap in ((192, 544, None), (320, 512, 168)):
+        counts = {k: v for k, v in _cubin_registers(shared_kernel(threads, tile, cap, True, True, profile=True).module).items()
+                  if k.endswith("_cuda_kernel_forward")}
+        assert len(counts) == 1 and "_profile" in next(iter(counts)), sorted(counts)
+        regs = next(iter(counts.values()))
+        assert regs <= (cap or 255) and blocks_per_sm(regs, threads) >= 1, f"{threads} threads: {regs} registers"
