@@ -215,7 +215,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
     ):
         """One whole frame, as :func:`~decafsim.kernels.xpbd_gather.solve_frame_gather` (the same arguments,
         of which ``inc_*``, ``slots``, ``x_prev``, ``lam_pair`` and ``plane*`` are unused (each vertex's contact plane
-        stays in its group's registers), and the ``blk_*`` arrays of a
+        sits in its threads' slots of a shared tile), and the ``blk_*`` arrays of a
         :class:`decafsim.shared_layout.SharedLayout`; ``threads`` = blocks x the compiled block size).
         ``acc``, ``src`` and ``lam_track`` get the last substep's values at the end."""
         tid = wp.tid()
