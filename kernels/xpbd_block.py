@@ -27,7 +27,7 @@ import warp as wp
 
 from decafsim.kernels.xpbd_contact import SOURCE_NONE, hand_capsules_now
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
-from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums_now
+from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums
 from decafsim.kernels.xpbd_solve import element_correction, vertex_correction
 
 wp.set_module_options({"enable_backward": False})
@@ -191,8 +191,8 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
             block_sync()
             for i in range(v0 + lane, v1, block_dim):  # the substep's contact planes (kernels/xpbd_planes.py)
                 p0 = vload(q, sh, i - v0, v0)
-                ps, n, md = hand_plane_sums_now(p0, b, scene_hand_start, scene_hand_count, hand_capsule_start,
-                                                hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now)
+                ps, n, md = hand_plane_sums(p0, b, 0, 1, 0, scene_hand_start, scene_hand_count, hand_capsule_start,
+                                            hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now)
                 pl, mode = contact_plane(p0, inv_mass[i], ps, n, md)
                 plane[i] = pl
                 plane_mode[i] = mode

@@ -7,7 +7,7 @@ where this kernel takes 1.28 and :mod:`~decafsim.kernels.xpbd_gather_shared`, wh
 where it fits, 1.03). Here a *group* of ``lanes`` threads owns one vertex and gathers: each lane
 evaluates some of the elements that touch the vertex (the vertex's incidences, listed in
 ``inc_code``), keeps only the vertex's own correction, and the group sums them with warp
-shuffles (:func:`group_sum3`); every lane then applies the average, tracking (Eq. 20) and
+shuffles (:func:`~decafsim.kernels.xpbd_lanes.group_sum3`); every lane then applies the average, tracking (Eq. 20) and
 contact (Eq. 19) to the same numbers and lane 0 stores the vertex in the *other* position
 buffer. An iteration reads one buffer and writes the other, so it needs one barrier, not two.
 
@@ -36,95 +36,16 @@ import warp as wp
 from decafsim.kernels.capsule_sdf import tapered_capsule_sdf
 from decafsim.kernels.xpbd_contact import (
     NOW_STRIDE, SKIP, SOURCE_MESH, SOURCE_NONE, axis_point_motion, capsule_lower_bound, capsule_now_ends, contact_mesh,
-    coulomb_friction, capsules_now_strided, inside_box, mesh_friction, near_capsules, push_out, soft_min_sums_now,
+    coulomb_friction, capsules_now_strided, inside_box, mesh_friction, near_capsules, push_out,
 )
 from decafsim.kernels.xpbd_integrate import predict_vertex
-from decafsim.kernels.xpbd_planes import (
-    PLANE_MARGIN, PLANE_NONE, contact_plane, inside_box_within, near_capsules_within, needs_exact_contact, plane_of_hand,
-    plane_push,
-)
+from decafsim.kernels.xpbd_lanes import group_any, group_hand_sdf, group_min, group_sum, group_sum3
+from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.grid_barrier import grid_barrier
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
 wp.set_module_options({"enable_backward": False})
-
-_GROUP_MASK = """
-    const unsigned lane_id = threadIdx.x & 31u;
-    const unsigned mask = lanes >= 32 ? 0xffffffffu : (((1u << lanes) - 1u) << (lane_id & ~(unsigned)(lanes - 1)));
-"""
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-""" + _GROUP_MASK + """
-    for (int o = lanes >> 1; o > 0; o >>= 1) {
-        v.c[0] += __shfl_xor_sync(mask, v.c[0], o, lanes);
-        v.c[1] += __shfl_xor_sync(mask, v.c[1], o, lanes);
-        v.c[2] += __shfl_xor_sync(mask, v.c[2], o, lanes);
-    }
-#endif
-return v;
-""")
-def group_sum3(v: wp.vec3, lanes: int) -> wp.vec3:
-    """Sum of ``v`` over the ``lanes`` (a power of two <= 32) aligned threads of a group; every
-    lane gets the same bits (a butterfly: each step adds two equal partial sums in either order)."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-""" + _GROUP_MASK + """
-    for (int o = lanes >> 1; o > 0; o >>= 1) x += __shfl_xor_sync(mask, x, o, lanes);
-#endif
-return x;
-""")
-def group_sum(x: float, lanes: int) -> float:
-    """Sum of ``x`` over the group (see :func:`group_sum3`)."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-""" + _GROUP_MASK + """
-    for (int o = lanes >> 1; o > 0; o >>= 1) x = fminf(x, __shfl_xor_sync(mask, x, o, lanes));
-#endif
-return x;
-""")
-def group_min(x: float, lanes: int) -> float:
-    """Minimum of ``x`` over the group (see :func:`group_sum3`)."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-""" + _GROUP_MASK + """
-    return (__ballot_sync(mask, x != 0) & mask) != 0u ? 1 : 0;
-#endif
-return x != 0 ? 1 : 0;
-""")
-def group_any(x: int, lanes: int) -> int:
-    """1 when ``x`` != 0 on any lane of the group, else 0."""
-    ...
-
-
-@wp.func
-def group_hand_sdf(p: wp.vec3, lane: int, lanes: int, base: int, start: int, count: int, smooth: float,
-                   capsule_now: wp.array[wp.vec4]):
-    """The hand's (phi, grad) at ``p``, the capsules [start, start + count) of ``capsule_now[base + ...]`` split
-    over the group's lanes: each lane runs the one-pass soft-minimum sums
-    (:func:`~decafsim.kernels.xpbd_contact.soft_min_sums_now`) on its own capsules, and the group merges the
-    lanes' (minimum m, weight sum, gradient sum) by rescaling to the common minimum. With one lane the
-    rescaling multiplies by exp(0) = 1 and the result is hand_sdf_now's bits. Call with every lane of the group."""
-    m, wsum, gsum = soft_min_sums_now(p, capsule_now, base, start, lane, count, lanes, smooth)
-    mm = group_min(m, lanes)
-    rescale = float(0.0)
-    if wsum > 0.0:  # a lane without capsules (m = 1e10) adds nothing
-        rescale = wp.exp((mm - m) / smooth)
-    wsum = group_sum(wsum * rescale, lanes)
-    gsum = group_sum3(gsum * rescale, lanes)
-    return mm - smooth * wp.log(wsum), gsum / wsum
-
 
 @wp.func
 def group_hand_contact(
@@ -149,7 +70,8 @@ def group_hand_contact(
     """Eq. 19 against the hands of ``scene``, exactly at ``p``, the capsules split over the group's lanes.
 
     Each lane runs the cull (outside the hand's box or every capsule's cull sphere: C > 0 exactly,
-    :func:`~decafsim.kernels.xpbd_contact.near_capsules`) on its own capsules, then :func:`group_hand_sdf`.
+    :func:`~decafsim.kernels.xpbd_contact.near_capsules`) on its own capsules, then
+    :func:`~decafsim.kernels.xpbd_lanes.group_hand_sdf`.
     Call with every lane of the group (shuffles inside). Returns (dp, removed penetration, src).
     """
     dp = wp.vec3(0.0, 0.0, 0.0)
@@ -172,50 +94,6 @@ def group_hand_contact(
                     dacc += removed
                     src_new = h
     return dp, dacc, src_new
-
-
-@wp.func
-def group_hand_plane_sums(
-    p0: wp.vec3,
-    scene: int,
-    lane: int,
-    lanes: int,
-    base: int,
-    # Model:
-    scene_hand_start: wp.array[wp.int32],
-    scene_hand_count: wp.array[wp.int32],
-    hand_capsule_start: wp.array[wp.int32],
-    hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_thickness: wp.array[float],
-    # Control:
-    hand_lo: wp.array[wp.vec3],
-    hand_hi: wp.array[wp.vec3],
-    capsule_now: wp.array[wp.vec4],
-):
-    """:func:`~decafsim.kernels.xpbd_planes.hand_plane_sums_now`, the capsules split over the group's lanes
-    (:func:`group_hand_sdf`; the same bits on every lane, and with one lane the serial form's).
-    Call with every lane of the group."""
-    plane = wp.vec4(0.0, 0.0, 0.0, 0.0)
-    count = int(0)
-    mode = int(PLANE_NONE)
-    h0 = scene_hand_start[scene]
-    for hk in range(scene_hand_count[scene]):
-        h = h0 + hk
-        if inside_box_within(p0, hand_lo[h], hand_hi[h], PLANE_MARGIN):
-            start = hand_capsule_start[h]
-            n_caps = hand_capsule_count[h]
-            near = int(0)
-            if near_capsules_within(p0, capsule_now, base, start, lane, n_caps, lanes, PLANE_MARGIN):
-                near = 1
-            if group_any(near, lanes) != 0:
-                phi, grad = group_hand_sdf(p0, lane, lanes, base, start, n_caps, hand_smooth[h], capsule_now)
-                pl, n, md = plane_of_hand(p0, phi, grad, hand_thickness[h], h)
-                if n > 0:
-                    plane += pl
-                    count += n
-                    mode = md
-    return plane, count, mode
 
 
 @wp.func
@@ -440,7 +318,7 @@ def _solve_frame_gather(
             p0 = q[i]
             if parity == 1:
                 p0 = q_alt[i]
-            ps, n, md = group_hand_plane_sums(
+            ps, n, md = hand_plane_sums(
                 p0, vertex_scene[i], lane, lanes, base, scene_hand_start, scene_hand_count, hand_capsule_start,
                 hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now,
             )

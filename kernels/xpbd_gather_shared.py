@@ -40,10 +40,9 @@ import warp as wp
 from decafsim.kernels.grid_barrier import grid_barrier, grid_barrier_acq_rel
 from decafsim.kernels.xpbd_block import block_sync
 from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, capsules_now_strided, contact_mesh
-from decafsim.kernels.xpbd_gather import (
-    group_friction, group_hand_contact, group_hand_plane_sums, group_sum3, strided_stretch_residual,
-)
-from decafsim.kernels.xpbd_planes import contact_plane, needs_exact_contact, plane_push
+from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, strided_stretch_residual
+from decafsim.kernels.xpbd_lanes import group_sum3
+from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
@@ -359,8 +358,8 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 caps = capsule_view(csh, n_caps)
                 cbase = 0
             # the substep's contact plane of this group's vertex (kernels/xpbd_planes.py), from the predicted p
-            ps, n_in, md = group_hand_plane_sums(p, scene, lane, lanes, cbase, s_hand_start, s_hand_count, h_cap_start,
-                                                 h_cap_count, h_smooth, h_thick, h_lo, h_hi, caps)
+            ps, n_in, md = hand_plane_sums(p, scene, lane, lanes, cbase, s_hand_start, s_hand_count, h_cap_start,
+                                           h_cap_count, h_smooth, h_thick, h_lo, h_hi, caps)
             pl0, pmode0 = contact_plane(p, w, ps, n_in, md)
             plane_store(psh, t, pl0)
             mode_store(msh, t, pmode0)

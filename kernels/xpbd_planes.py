@@ -22,7 +22,8 @@ instead of once per iteration. Every solver path uses these functions, so their 
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import hand_sdf_lerp, hand_sdf_now, inside_box
+from decafsim.kernels.xpbd_contact import hand_sdf_lerp, inside_box
+from decafsim.kernels.xpbd_lanes import group_any, group_hand_sdf
 
 PLANE_MARGIN = wp.constant(2.0e-3)
 """Clearance [m] below which a vertex gets its hand's plane for the substep."""
@@ -73,9 +74,12 @@ def inside_box_within(p: wp.vec3, lo: wp.vec3, hi: wp.vec3, margin: float):
 
 
 @wp.func
-def hand_plane_sums_now(
+def hand_plane_sums(
     p0: wp.vec3,
     scene: int,
+    lane: int,
+    lanes: int,
+    base: int,
     # Model:
     scene_hand_start: wp.array[wp.int32],
     scene_hand_count: wp.array[wp.int32],
@@ -88,17 +92,25 @@ def hand_plane_sums_now(
     hand_hi: wp.array[wp.vec3],
     capsule_now: wp.array[wp.vec4],
 ):
-    """The planes of the hands within the margin of ``p0`` (this substep's ``capsule_now``): (sum of planes,
-    how many, the last one's mode); :func:`contact_plane` makes the vertex's plane of them."""
+    """The planes of the hands within the margin of ``p0`` from this substep's capsules
+    (``capsule_now[base + ...]``), each hand's capsules split over the ``lanes`` of a group
+    (:func:`~decafsim.kernels.xpbd_lanes.group_hand_sdf`; ``lane, lanes`` = 0, 1: one thread, the serial
+    soft minimum): (sum of planes, how many, the last one's mode); :func:`contact_plane` makes the vertex's
+    plane of them. Call with every lane of the group (the same bits on every lane)."""
     plane = wp.vec4(0.0, 0.0, 0.0, 0.0)
     count = int(0)
     mode = int(PLANE_NONE)
     h0 = scene_hand_start[scene]
-    for k in range(scene_hand_count[scene]):
-        h = h0 + k
+    for hk in range(scene_hand_count[scene]):
+        h = h0 + hk
         if inside_box_within(p0, hand_lo[h], hand_hi[h], PLANE_MARGIN):
-            if near_capsules_within(p0, capsule_now, 0, hand_capsule_start[h], 0, hand_capsule_count[h], 1, PLANE_MARGIN):
-                phi, grad = hand_sdf_now(p0, capsule_now, hand_capsule_start[h], hand_capsule_count[h], hand_smooth[h])
+            start = hand_capsule_start[h]
+            n_caps = hand_capsule_count[h]
+            near = int(0)
+            if near_capsules_within(p0, capsule_now, base, start, lane, n_caps, lanes, PLANE_MARGIN):
+                near = 1
+            if group_any(near, lanes) != 0:
+                phi, grad = group_hand_sdf(p0, lane, lanes, base, start, n_caps, hand_smooth[h], capsule_now)
                 pl, n, md = plane_of_hand(p0, phi, grad, hand_thickness[h], h)
                 if n > 0:
                     plane += pl
@@ -129,7 +141,7 @@ def hand_plane_sums_lerp(
     r1: wp.array[wp.vec2],
     s: float,
 ):
-    """:func:`hand_plane_sums_now` from the frame's capsule ends at fraction ``s`` (the differentiable form,
+    """:func:`hand_plane_sums` from the frame's capsule ends at fraction ``s`` (the differentiable form,
     :func:`~decafsim.kernels.xpbd_contact.hand_sdf_lerp`: a pure accumulation, so Warp's adjoint is exact)."""
     plane = wp.vec4(0.0, 0.0, 0.0, 0.0)
     count = int(0)
@@ -150,7 +162,7 @@ def hand_plane_sums_lerp(
 
 @wp.func
 def contact_plane(p0: wp.vec3, w: float, plane_sum: wp.vec4, count: int, mode: int):
-    """The vertex's (plane, mode) for the substep from :func:`hand_plane_sums_now` / ``_lerp``: one hand's plane,
+    """The vertex's (plane, mode) for the substep from :func:`hand_plane_sums` / :func:`hand_plane_sums_lerp`: one hand's plane,
     none (p0 kept in xyz) or PLANE_EXACT (two or more hands within the margin). Pinned vertices (w = 0) get none."""
     if w > 0.0 and count == 1:
         return plane_sum, mode
@@ -217,8 +229,8 @@ def contact_planes(
     p0 = q_in[i]
     sc = vertex_scene[i]
     if cull != 0:
-        ps, n, md = hand_plane_sums_now(p0, sc, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
-                                        hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now)
+        ps, n, md = hand_plane_sums(p0, sc, 0, 1, 0, scene_hand_start, scene_hand_count, hand_capsule_start,
+                                    hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now)
     else:
         ps, n, md = hand_plane_sums_lerp(p0, sc, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
                                          hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s)

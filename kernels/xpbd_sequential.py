@@ -21,7 +21,7 @@ from decafsim.kernels.xpbd_contact import (
     SOURCE_NONE, contact_hands_now, contact_mesh, hand_capsules_now, inside_box, near_capsules,
 )
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
-from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums_now, needs_exact_contact, plane_push
+from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
@@ -276,8 +276,8 @@ def solve_scene_sequential(
         for i in range(v0, v1):  # the substep's contact planes (kernels/xpbd_planes.py)
             xw = qw[i]
             p0 = wp.vec3(xw[0], xw[1], xw[2])
-            ps, n, md = hand_plane_sums_now(p0, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
-                                            hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now)
+            ps, n, md = hand_plane_sums(p0, b, 0, 1, 0, scene_hand_start, scene_hand_count, hand_capsule_start,
+                                        hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now)
             pl, mode = contact_plane(p0, xw[3], ps, n, md)
             plane[i] = pl
             plane_mode[i] = mode
