@@ -4,8 +4,8 @@ The paper's collision constraint is a plane, as in position-based dynamics (Muel
 Sec. 3.4): collision constraints are generated once per (sub)step, after the prediction, and the
 solver iterations project onto them. Here each head vertex gets, from its predicted position p0,
 
-- a plane of the hand h nearest it when its clearance c0 = phi_h(p0) - thickness_h is below
-  :data:`PLANE_MARGIN`: the tangent plane of the SDF at p0, n = grad / |grad|,
+- the plane of hand h when its clearance c0 = phi_h(p0) - thickness_h is below :data:`PLANE_MARGIN`
+  (and no other hand's is): the tangent plane of the SDF at p0, n = grad / |grad|,
   C(p) = n . (p - p0) + c0 / |grad| (the plane of :func:`~decafsim.kernels.xpbd_contact.push_out`'s
   step: the same first projection), stored as (n, c0 / |grad| - n . p0) with ``mode`` = h;
 - no plane (``mode`` = :data:`PLANE_NONE`, p0 stored in the plane's xyz) when every hand is farther
@@ -162,8 +162,9 @@ def hand_plane_sums_lerp(
 
 @wp.func
 def contact_plane(p0: wp.vec3, w: float, plane_sum: wp.vec4, count: int, mode: int):
-    """The vertex's (plane, mode) for the substep from :func:`hand_plane_sums` / :func:`hand_plane_sums_lerp`: one hand's plane,
-    none (p0 kept in xyz) or PLANE_EXACT (two or more hands within the margin). Pinned vertices (w = 0) get none."""
+    """The vertex's (plane, mode) for the substep from :func:`hand_plane_sums` / :func:`hand_plane_sums_lerp`: one
+    hand's plane, none (p0 kept in xyz) or PLANE_EXACT (two or more hands within the margin, or no gradient).
+    Pinned vertices (w = 0) get none."""
     if w > 0.0 and count == 1:
         return plane_sum, mode
     if w > 0.0 and count > 1:
