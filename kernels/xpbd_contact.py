@@ -406,15 +406,18 @@ def capsule_now_ends(capsule_now: wp.array[wp.vec4], j: int):
 
 
 @wp.func
-def near_capsules(p: wp.vec3, capsule_now: wp.array[wp.vec4], base: int, start: int, first: int, count: int, step: int):
-    """False only when ``p`` lies outside the cull spheres of capsules first, first + step, ... < count
-    of [start, start + count) in ``capsule_now[base + ...]`` (NaN: True). ``first, step`` = 0, 1: all;
-    a lane of a group takes its own (kernels/xpbd_gather.py)."""
+def near_capsules(p: wp.vec3, capsule_now: wp.array[wp.vec4], base: int, start: int, first: int, count: int, step: int,
+                  margin: float):
+    """False only when ``p`` lies farther than ``margin`` [m] outside the cull spheres of capsules first,
+    first + step, ... < count of [start, start + count) in ``capsule_now[base + ...]`` (there C > margin;
+    NaN: True). ``first, step`` = 0, 1: all; a lane of a group takes its own (kernels/xpbd_gather.py).
+    Margin 0 for the contact itself, the planes' margin for kernels/xpbd_planes.py."""
     near = bool(False)
     for k in range(first, count, step):
         c = capsule_now[base + NOW_STRIDE * (start + k)]
         d = p - wp.vec3(c[0], c[1], c[2])
-        if not (wp.dot(d, d) >= c[3] * c[3]):
+        r = c[3] + margin
+        if not (wp.dot(d, d) >= r * r):
             near = True
     return near
 
@@ -437,7 +440,7 @@ def near_hands(
     for hk in range(scene_hand_count[scene]):
         hh = scene_hand_start[scene] + hk
         if inside_box(p, hand_lo[hh], hand_hi[hh]):
-            if near_capsules(p, capsule_now, 0, hand_capsule_start[hh], 0, hand_capsule_count[hh], 1):
+            if near_capsules(p, capsule_now, 0, hand_capsule_start[hh], 0, hand_capsule_count[hh], 1, 0.0):
                 near = True
     return near
 

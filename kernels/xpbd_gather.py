@@ -84,7 +84,7 @@ def group_hand_contact(
             start = hand_capsule_start[h]
             count = hand_capsule_count[h]
             near = int(0)
-            if near_capsules(p, capsule_now, base, start, lane, count, lanes):
+            if near_capsules(p, capsule_now, base, start, lane, count, lanes, 0.0):
                 near = 1
             if group_any(near, lanes) != 0:
                 phi, grad = group_hand_sdf(p, lane, lanes, base, start, count, hand_smooth[h], capsule_now)

@@ -22,7 +22,7 @@ instead of once per iteration. Every solver path uses these functions, so their 
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import hand_sdf_lerp, inside_box
+from decafsim.kernels.xpbd_contact import hand_sdf_lerp, inside_box, near_capsules
 from decafsim.kernels.xpbd_lanes import group_any, group_hand_sdf
 
 PLANE_MARGIN = wp.constant(2.0e-3)
@@ -49,21 +49,6 @@ def plane_of_hand(p0: wp.vec3, phi: float, grad: wp.vec3, thickness: float, h: i
     if wp.dot(grad, grad) <= 1.0e-12:  # no direction (NaN passes on and is reported)
         return wp.vec4(0.0, 0.0, 0.0, 0.0), 1, PLANE_EXACT
     return tangent_plane(p0, phi, grad, thickness), 1, h
-
-
-@wp.func
-def near_capsules_within(p: wp.vec3, capsule_now: wp.array[wp.vec4], base: int, start: int, first: int, count: int,
-                         step: int, margin: float):
-    """False only when ``p`` lies farther than ``margin`` outside the cull spheres of capsules first, first + step,
-    ... < count of [start, start + count) (:func:`~decafsim.kernels.xpbd_contact.near_capsules`; there C > margin)."""
-    near = bool(False)
-    for k in range(first, count, step):
-        c = capsule_now[base + 3 * (start + k)]
-        d = p - wp.vec3(c[0], c[1], c[2])
-        r = c[3] + margin
-        if not (wp.dot(d, d) >= r * r):
-            near = True
-    return near
 
 
 @wp.func
@@ -107,7 +92,7 @@ def hand_plane_sums(
             start = hand_capsule_start[h]
             n_caps = hand_capsule_count[h]
             near = int(0)
-            if near_capsules_within(p0, capsule_now, base, start, lane, n_caps, lanes, PLANE_MARGIN):
+            if near_capsules(p0, capsule_now, base, start, lane, n_caps, lanes, PLANE_MARGIN):
                 near = 1
             if group_any(near, lanes) != 0:
                 phi, grad = group_hand_sdf(p0, lane, lanes, base, start, n_caps, hand_smooth[h], capsule_now)

@@ -337,7 +337,8 @@ def solve_scene_sequential(
                     for hk in range(scene_hand_count[b]):
                         hh = scene_hand_start[b] + hk
                         if inside_box(p, hand_lo[hh], hand_hi[hh]):
-                            if near_capsules(p, capsule_now, 0, hand_capsule_start[hh], 0, hand_capsule_count[hh], 1):
+                            if near_capsules(p, capsule_now, 0, hand_capsule_start[hh], 0, hand_capsule_count[hh], 1,
+                                             0.0):
                                 near = True
                 if near:
                     dp, dacc, sr = contact_hands_now(

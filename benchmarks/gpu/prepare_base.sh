@@ -1,8 +1,8 @@
 #!/bin/bash
-# Here (repository root): stage the decafsim package of commit $1 (default: main's last measured kernel) under
+# Here (repository root): stage the decafsim package of commit $1 (e.g. the last measured one) under
 # .device/base/pkg (git-ignored), for device_phases.sh to bench it beside the staged HEAD in the same call.
 set -euo pipefail
-REV=${1:-20e33ae}
+REV=${1:?usage: prepare_base.sh COMMIT (the base to bench beside HEAD)}
 B=.device/base
 rm -rf $B && mkdir -p $B/src $B/pkg
 git archive "$REV" decafsim kernels | tar x -C $B/src
