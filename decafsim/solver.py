@@ -273,9 +273,11 @@ class SolverXPBD:
         self._gather_kind = None
         self._shared_layout_kind = None
         # the shared kernel's options (kernels/xpbd_gather_shared.py; the benchmarks turn them off to compare):
-        # each substep's capsules and the hand tables in shared memory, the acquire / release grid barrier
+        # each substep's capsules and the hand tables in shared memory, the acquire / release grid barrier, the
+        # blocks exchanging tagged positions instead of meeting at grid barriers (kernels/tagged_positions.py)
         self._shared_capsules = True
         self._acq_rel_barrier = True
+        self._dataflow = True
         if self.persistent:
             self._gather_setup(self._persistent_threads)
         else:
@@ -340,6 +342,10 @@ class SolverXPBD:
         self._gather_shared = ((layout.blocks, layout.threads), cap if cap < 255 else None, layout.tile,
                                [arr(layout.elem_start), arr(layout.elem), arr(layout.elem_slot, wp.vec4i),
                                 arr(layout.vertex_start), arr(layout.vertex), arr(layout.vertex_slot)])
+        # the dataflow form's positions, two versions of (x, y, z) words with their version, and each block's
+        # last version (kernels/tagged_positions.py): zero, i.e. consistent, until the first frame
+        self._tagged = wp.zeros(8 * max(self.model.vertex_count, 1), dtype=wp.uint64, device=self.model.device)
+        self._block_version = wp.zeros(layout.blocks, dtype=wp.int32, device=self.model.device)
         self._shared_layout_kind = layout.kind
         self._gather_kind = "shared"
 
@@ -537,13 +543,14 @@ class SolverXPBD:
         if diagnose:
             diagnose("setup", -1, -1, None)
         if self.persistent and self._gather_kind != "launches" and not diagnose:
-            (blocks, bd), extra = self._grid, []
+            (blocks, bd), extra, tagged = self._grid, [], []
             self._sync.zero_()
             if self._gather_kind == "shared":
                 (blocks, bd), regs, tile, extra = self._gather_shared
                 contact = self._shared_capsules and (m.capsule_count <= kgs.MAX_SHARED_CAPSULES and m.hand_count
                                                      <= kgs.MAX_SHARED_HANDS and m.scene_count <= kgs.MAX_SHARED_HANDS)
-                kernel = kgs.shared_kernel(bd, tile, regs, contact, self._acq_rel_barrier)
+                kernel = kgs.shared_kernel(bd, tile, regs, contact, self._acq_rel_barrier, dataflow=self._dataflow)
+                tagged = [self._tagged, self._block_version]
             else:
                 kernel = kg.gather_kernel(self._gather_regs)
             wp.launch(kernel, dim=blocks * bd, block_dim=bd, device=dev,
@@ -557,7 +564,8 @@ class SolverXPBD:
                                                                  m.capsule_count, control.pin_target0, control.pin_target1]
                       + self._vertex_control(control, self._lo, self._hi),
                       outputs=[q, qd, state_out.contact, self._q_alt, self._x_prev, self._lam_pair, self._acc, self._src,
-                               self._lam_track, self._residual, self._capsule_now2, self._sync, self._plane, self._plane_mode])
+                               self._lam_track, self._residual, self._capsule_now2, self._sync, self._plane, self._plane_mode]
+                      + tagged)
             return
         if (self.sequential or self.block_dim) and not diagnose:
             mm = self._vertex_model(inv_h2, 1.0)

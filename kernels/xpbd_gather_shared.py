@@ -44,6 +44,7 @@ from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, str
 from decafsim.kernels.xpbd_lanes import group_sum3
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_integrate import predict_vertex
+from decafsim.kernels.tagged_positions import tagged_element_positions, tagged_store
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
@@ -63,17 +64,22 @@ def cycle_clock() -> wp.int64:
 
 
 def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, shared_contact: bool,
-                        acq_rel_barrier: bool, profile: bool = False):
+                        acq_rel_barrier: bool, profile: bool = False, dataflow: bool = False):
     T = int(block_threads)
     TILE = int(tile_entries)
     CONTACT = bool(shared_contact)  # the contact's capsules and hand tables in shared memory
-    CAPSULE_TILE = int(NOW_STRIDE) * MAX_SHARED_CAPSULES if CONTACT else 1
+    # blocks exchange tagged positions instead of meeting at grid barriers (kernels/tagged_positions.py); each
+    # block makes the substep's capsules itself, so it needs them in shared memory
+    DATAFLOW = bool(dataflow) and CONTACT
+    BUFFERS = 2 if DATAFLOW else 1  # the tile and the capsules double-buffered: no __syncthreads before a rewrite
+    TILE_ALL = BUFFERS * TILE
+    CAPSULE_TILE = BUFFERS * int(NOW_STRIDE) * MAX_SHARED_CAPSULES if CONTACT else 1
     HAND_TILE = MAX_SHARED_HANDS if CONTACT else 1
     BOX_TILE, INT_TILE, FLOAT_TILE = 2 * HAND_TILE, 4 * HAND_TILE, 2 * HAND_TILE
     barrier = grid_barrier_acq_rel if acq_rel_barrier else grid_barrier
     PROFILE = bool(profile)  # per-warp cycles of each phase into residual_out (benchmarks/gpu/phase_profile.py)
     WARPS = (T + 31) // 32
-    tile_type = wp.tile(dtype=wp.vec3, shape=(TILE,), storage="shared")
+    tile_type = wp.tile(dtype=wp.vec3, shape=(TILE_ALL,), storage="shared")
     capsule_tile = wp.tile(dtype=wp.vec4, shape=(CAPSULE_TILE,), storage="shared")
     box_tile = wp.tile(dtype=wp.vec3, shape=(BOX_TILE,), storage="shared")  # hand_lo, then hand_hi
     int_tile = wp.tile(dtype=wp.int32, shape=(INT_TILE,), storage="shared")  # capsule start, count; scene's hand start, count
@@ -211,16 +217,21 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         sync: wp.array[wp.int32],
         plane: wp.array[wp.vec4],
         plane_mode: wp.array[wp.int32],
+        tagged: wp.array[wp.uint64],
+        block_version: wp.array[wp.int32],
     ):
         """One whole frame, as :func:`~decafsim.kernels.xpbd_gather.solve_frame_gather` (the same arguments,
         of which ``inc_*``, ``slots``, ``x_prev``, ``lam_pair`` and ``plane*`` are unused (each vertex's contact plane
         sits in its threads' slots of a shared tile), and the ``blk_*`` arrays of a
         :class:`decafsim.shared_layout.SharedLayout`; ``threads`` = blocks x the compiled block size).
-        ``acc``, ``src`` and ``lam_track`` get the last substep's values at the end."""
+        ``acc``, ``src`` and ``lam_track`` get the last substep's values at the end. With ``dataflow`` the blocks
+        exchange positions through ``tagged`` ([8 N] words, kernels/tagged_positions.py) and ``block_version[b]``
+        ([blocks], zero at first) holds the last version block b wrote (the next frame goes on from it), else
+        both are unused."""
         tid = wp.tid()
         b = tid // T
         t = tid - b * T
-        sh = wp.tile_zeros(shape=TILE, dtype=wp.vec3, storage="shared")
+        sh = wp.tile_zeros(shape=TILE_ALL, dtype=wp.vec3, storage="shared")
         csh = wp.tile_zeros(shape=CAPSULE_TILE, dtype=wp.vec4, storage="shared")
         bsh = wp.tile_zeros(shape=BOX_TILE, dtype=wp.vec3, storage="shared")
         ish = wp.tile_zeros(shape=INT_TILE, dtype=wp.int32, storage="shared")
@@ -309,6 +320,10 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         touched = float(0.0)
         arrivals = int(0)
         parity = int(0)  # 0: the latest positions are in q, 1: in q_alt
+        ver = int(0)  # dataflow: the version of the positions this iteration reads
+        toff = int(0)  # dataflow: the offset of this iteration's half of the tile
+        if wp.static(DATAFLOW):
+            ver = block_version[b]
         # profile: cycles in the element phase, the gather, tracking, the hand contact, the iteration's
         # store and barrier, each substep's start (predict, capsules, barrier, copy), friction, the frame
         c_el = wp.int64(0)
@@ -331,7 +346,11 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             base = (sub % 2) * NOW_STRIDE * capsule_count
             x = p
             p = predict_vertex(vi, x, v, inv_mass, pinned, gravity, h, s, pin_target0, pin_target1)
-            if active and lane == 0:
+            if wp.static(DATAFLOW):
+                ver += 1
+                if active and lane == 0:
+                    tagged_store(tagged, vertex_count, vi, ver, p)
+            elif active and lane == 0:
                 if parity == 1:
                     q_alt[vi] = p
                 else:
@@ -341,16 +360,24 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             lt = float(0.0)
             lam = wp.vec2(0.0, 0.0)
             alpha = elem_compliance[c] * inv_h2
-            capsules_now_strided(tid, threads, base, hand_count, capsule_count, hand_capsule_start,  # one per thread
-                                 hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s,
-                                 capsule_now)
-            arrivals += blocks
-            barrier(sync, arrivals)
-            # this substep's capsules: from the block's shared tile (copied once per substep; the last
-            # reads of the previous substep's were before the barrier above) or from L2 after every barrier
             caps = capsule_now
             cbase = base
-            if wp.static(CONTACT):
+            if wp.static(DATAFLOW):
+                # every block makes the substep's capsules in its own shared tile, into the half the previous
+                # substep did not read (its last reads were before the block barrier below in that substep)
+                caps = capsule_view(csh, 2 * NOW_STRIDE * capsule_count)
+                capsules_now_strided(t, T, base, hand_count, capsule_count, hand_capsule_start, hand_capsule_count,
+                                     hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s, caps)
+                block_sync()
+            else:
+                capsules_now_strided(tid, threads, base, hand_count, capsule_count, hand_capsule_start,  # one per thread
+                                     hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s,
+                                     capsule_now)
+                arrivals += blocks
+                barrier(sync, arrivals)
+            # this substep's capsules: from the block's shared tile (copied once per substep; the last
+            # reads of the previous substep's were before the barrier above) or from L2 after every barrier
+            if wp.static(CONTACT and not DATAFLOW):
                 n_caps = NOW_STRIDE * capsule_count
                 for j in range(t, n_caps, T):
                     capsule_store(csh, j, capsule_now[base + j])
@@ -373,21 +400,29 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 if parity == 1:
                     buf = q_alt
                     out = q
-                x1 = buf[i1]
-                x2 = buf[i2]
-                x3 = buf[i3]
-                x4 = buf[i4]
+                x1 = wp.vec3(0.0, 0.0, 0.0)
+                x2 = x1
+                x3 = x1
+                x4 = x1
+                if wp.static(DATAFLOW):
+                    if has_el:  # waits for the neighbours' positions of version ver
+                        x1, x2, x3, x4 = tagged_element_positions(tagged, vertex_count, e, ver, sync)
+                else:
+                    x1 = buf[i1]
+                    x2 = buf[i2]
+                    x3 = buf[i3]
+                    x4 = buf[i4]
                 if has_el:
                     d1, d2, d3, d4, dl = element_correction(e, x1, x2, x3, x4, w1, w2, w3, w4, rest, alpha, lam)
                     lam = lam + dl
                     if slot[0] >= 0:
-                        tile_store(sh, slot[0], d1)
+                        tile_store(sh, toff + slot[0], d1)
                     if slot[1] >= 0:
-                        tile_store(sh, slot[1], d2)
+                        tile_store(sh, toff + slot[1], d2)
                     if slot[2] >= 0:
-                        tile_store(sh, slot[2], d3)
+                        tile_store(sh, toff + slot[2], d3)
                     if slot[3] >= 0:
-                        tile_store(sh, slot[3], d4)
+                        tile_store(sh, toff + slot[3], d4)
                 block_sync()
                 if wp.static(PROFILE):
                     t_b = cycle_clock()
@@ -395,7 +430,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                     t_a = t_b
                 dsum = wp.vec3(0.0, 0.0, 0.0)
                 for j in range(j0 + lane, j1, lanes):
-                    dsum = dsum + tile_load(sh, j)
+                    dsum = dsum + tile_load(sh, toff + j)
                 dsum = group_sum3(dsum, lanes)
                 p = p + dsum * ic
                 if wp.static(PROFILE):
@@ -431,13 +466,23 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                     t_b = cycle_clock()
                     c_co += t_b - t_a
                     t_a = t_b
-                if active and lane == 0:
+                if wp.static(DATAFLOW):
+                    # the next iteration's element phase writes the other half of the tile: this half is rewritten
+                    # only after the block barrier that ends it, which every lane passes after this gather
+                    toff = TILE - toff
+                    if it < iterations - 1:  # the last iteration's positions go on in registers to the predict
+                        ver += 1
+                        if active and lane == 0:
+                            tagged_store(tagged, vertex_count, vi, ver, p)
+                    if active and lane == 0 and record != 0:
+                        out[vi] = p
+                elif active and lane == 0:
                     out[vi] = p
                 parity = 1 - parity
                 # the grid barrier starts with __syncthreads: no thread overwrites the tile before every
                 # lane of the block has read it (after the last iteration, the next write follows the
                 # next substep's barrier)
-                if it < iterations - 1 or record != 0:
+                if (it < iterations - 1 and not wp.static(DATAFLOW)) or record != 0:
                     arrivals += blocks
                     barrier(sync, arrivals)
                 if record != 0:
@@ -473,6 +518,9 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 residual_out[o + 5] = float(c_su)
                 residual_out[o + 6] = float(c_fr)
                 residual_out[o + 7] = float(cycle_clock() - t_frame)
+        if wp.static(DATAFLOW):
+            if t == 0:
+                block_version[b] = ver
         if active and lane == 0:
             q[vi] = p
             qd[vi] = v
@@ -483,7 +531,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             lam_track[vi] = lt
 
     suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + ("_c" if CONTACT else "") + ("_acqrel" if acq_rel_barrier else "")
-              + ("_profile" if PROFILE else "")
+              + ("_profile" if PROFILE else "") + ("_dataflow" if DATAFLOW else "")
               + (f"_r{int(max_registers)}" if max_registers else ""))
     options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False}
     if max_registers:
@@ -504,7 +552,7 @@ MAX_SHARED_HANDS = 16
 
 
 def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, shared_contact: bool = False,
-                  acq_rel_barrier: bool = False, profile: bool = False):
+                  acq_rel_barrier: bool = False, profile: bool = False, dataflow: bool = False):
     """The shared-memory kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024]) threads
     and a tile of ``tile_entries`` incidences, compiled with at most ``max_registers`` registers per thread
     (its own module, compiled when first used). ``shared_contact``: each substep's capsules and the hand
@@ -514,13 +562,14 @@ def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, sha
     barrier :func:`~decafsim.kernels.grid_barrier.grid_barrier_acq_rel` (being measured) instead of
     :func:`~decafsim.kernels.grid_barrier.grid_barrier`. ``profile``: each warp's lane 0 writes its cycles per
     phase (:data:`PROFILE_SLOTS`) to ``residual_out`` instead of residuals (``record`` 0; CUDA; for
-    ``benchmarks/gpu/phase_profile.py``)."""
+    ``benchmarks/gpu/phase_profile.py``). ``dataflow`` (with ``shared_contact``): no grid barrier but where the
+    residual is recorded; the blocks exchange tagged positions (:mod:`~decafsim.kernels.tagged_positions`)."""
     if not 32 <= int(block_threads) <= 1024 or int(block_threads) % 32:
         raise ValueError(f"shared kernel: block_threads must be a multiple of 32 in [32, 1024], got {block_threads!r}")
     if not 1 <= int(tile_entries) <= 4096:
         raise ValueError(f"shared kernel: tile_entries must be in [1, 4096], got {tile_entries!r}")
     key = (int(block_threads), int(tile_entries), None if max_registers is None else int(max_registers),
-           bool(shared_contact), bool(acq_rel_barrier), bool(profile))
+           bool(shared_contact), bool(acq_rel_barrier), bool(profile), bool(dataflow) and bool(shared_contact))
     if key not in _KERNELS:
         _KERNELS[key] = _make_shared_kernel(*key)
     return _KERNELS[key]

@@ -58,7 +58,7 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
         assert s._gather_kind == "shared", s._gather_kind  # the incidences fit one block per SM
         kind = kind or ""  # bench_solver.py's letters: "m" kernels/xpbd_gather.py; "i", "g", "f" the shared kernel's
         s._gather_kind = "memory" if "m" in kind else s._gather_kind
-        s._shared_capsules, s._acq_rel_barrier = "g" not in kind, "f" not in kind
+        s._shared_capsules, s._acq_rel_barrier, s._dataflow = "g" not in kind, "f" not in kind, "b" not in kind
         if "i" in kind:
             assert s._use_incidence_layout(), "the incidence layout fits"
     sa, sb, c = m.state(), m.state(), m.control()
@@ -79,13 +79,14 @@ def checks():
     # (..., lanes): the vertex-gathered persistent kernel with that many lanes per vertex
     # (the solver's choice, kernels/xpbd_gather_shared.py; "m": kernels/xpbd_gather.py, the state in memory;
     # the shared kernel with "i": its incidence layout, "g": the contact tables in global memory, "f": the
-    # fence barrier; bench_solver.parse_method's letters)
+    # fence barrier, "b": grid barriers instead of tagged positions; bench_solver.parse_method's letters)
     # (..., n): the sheet's side; 72 (5,184 vertices) gives the shared kernel head-sized blocks (~480 threads)
     paths = [p + (0, None, 9) for p in paths] + [("jacobi", None, True, None, False, lanes, kind, 9)
                                                  for lanes in (2, 4, 8, 16, 32) for kind in (None, "m", "i")]
     paths += [("jacobi", None, True, None, False, 8, kind, 9) for kind in ("g", "f", "igf")]
     paths += [("jacobi", None, True, None, False, 8, kind, 72) for kind in (None, "i", "igf")]
-    paths += [("jacobi", None, True, None, False, 4, None, 72)]  # the default lanes, head-sized blocks
+    paths += [("jacobi", None, True, None, False, 4, kind, 72) for kind in (None, "b")]  # the default lanes, head-sized blocks
+    paths += [("jacobi", None, True, None, False, lanes, "b", 9) for lanes in (4, 8)]
     for method, bd, pers, regs, sh, lanes, kind, n in paths:
         tag = (f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{('s3' if sh == 'xyz' else 's') if sh else ''}"
                f"{f'_gather{lanes}' if lanes else ''}{kind or ''}{'_head' if n != 9 else ''}")
@@ -120,24 +121,26 @@ def checks():
     b.add_head(V, F, stiffness=0.4, pinned=np.arange(81) < 9)
     b.add_hand(2)
     m = b.finalize(GPU)
-    s = SolverXPBD(m, substeps=4, iterations=4)
-    c = m.control()
-    c.set_hand(*finger(0.003))
-    ea, eb = m.state(), m.state()
-    s.step(ea, eb, c, 0.02)
-    ea, eb = m.state(), m.state()
-    for _ in range(6):
+    # the default Gauss-Seidel and the persistent Jacobi kernel (its blocks' versions go on across the graph's replays)
+    for key, kw in (("", {}), ("_persistent", dict(method="jacobi", persistent=True))):
+        s = SolverXPBD(m, substeps=4, iterations=4, **kw)
+        c = m.control()
+        c.set_hand(*finger(0.003))
+        ea, eb = m.state(), m.state()
         s.step(ea, eb, c, 0.02)
-        ea, eb = eb, ea
-    sa, sb = m.state(), m.state()
-    with wp.ScopedCapture(device=GPU) as cap:
-        s.step(sa, sb, c, 0.02)
-        s.step(sb, sa, c, 0.02)
-    sa.q.assign(m.rest_q)
-    sa.qd.zero_()
-    for _ in range(3):
-        wp.capture_launch(cap.graph)
-    R["cuda_capture_vs_eager_max_m"] = float(np.abs(sa.q.numpy() - ea.q.numpy()).max())
+        ea, eb = m.state(), m.state()
+        for _ in range(6):
+            s.step(ea, eb, c, 0.02)
+            ea, eb = eb, ea
+        sa, sb = m.state(), m.state()
+        with wp.ScopedCapture(device=GPU) as cap:
+            s.step(sa, sb, c, 0.02)
+            s.step(sb, sa, c, 0.02)
+        sa.q.assign(m.rest_q)
+        sa.qd.zero_()
+        for _ in range(3):
+            wp.capture_launch(cap.graph)
+        R[f"cuda_capture_vs_eager{key}_max_m"] = float(np.abs(sa.q.numpy() - ea.q.numpy()).max())
 
 
 def grad_checks():

@@ -1,7 +1,8 @@
-# Call 2 in one (after call 1): unpack warp + newton, then where the shared kernel's frame goes, block by block
-# (phase_profile.py: per-warp cycle counters for each of METHODS and VARIANTS), then one head beside Newton
-# (bench_solver.py) for the same methods; where call 2 also carried .device/base (prepare_base.sh), the
-# base commit's package is benched too, before and after HEAD's (two processes each), inside one call's limit.
+# Call 2 in one (after call 1): unpack warp + newton, check CHECK_TAGS against the CPU, one head beside Newton
+# (bench_solver.py) for METHODS, where the shared kernel's frame goes, block by block (phase_profile.py: per-warp
+# cycle counters for PROFILE_METHODS and VARIANTS; PROFILE=0: none), and the bench again if time is left; where
+# call 2 also carried .device/base (prepare_base.sh), the base commit's package is benched too, before and after
+# HEAD's (two processes each), inside one call's limit.
 T0=$(date +%s)
 CHECK=0 bash /root/w/gpu/device_solver.sh || exit 1
 [ -d .device/base ] && rm -rf /root/w/base && cp -r .device/base /root/w/base
@@ -15,17 +16,22 @@ bench() {  # $1: label, $2: the package directory
     --device cuda:0 --scenes 1 --method ${METHODS:-jacobi_persistent} --frames 10 --rounds ${ROUNDS:-2} \
     --variants ${BENCH_VARIANTS:-full,stretch_bend} --json $OUT/bench_solver_gpu_x1_$1.json 2>&1 | grep -v Warning
 }
+profile() {  # PROFILE_METHODS (default METHODS), VARIANTS
+  for M in $(echo ${PROFILE_METHODS:-${METHODS:-jacobi_persistent}} | tr , ' '); do
+    timeout $(( $(left) > 240 ? 240 : $(left) )) python3 benchmarks/gpu/phase_profile.py --mesh /root/w/gpu/head.npz \
+      --method $M --variants ${VARIANTS:-full,tracking,stretch_bend} --json $OUT/phase_profile_$M.json 2>&1 | grep -v Warning
+  done
+}
 if [ "${BENCH:-1}" != 0 ]; then
   if [ -d /root/w/base ]; then
     echo "base $(cat /root/w/base/COMMIT)"; bench base_a /root/w/base/pkg
     echo "head $DECAFSIM_COMMIT"; bench head_a /root/w/gpu/pkg
-    for M in $(echo ${METHODS:-jacobi_persistent} | tr , ' '); do
-      timeout $(( $(left) > 240 ? 240 : $(left) )) python3 benchmarks/gpu/phase_profile.py --mesh /root/w/gpu/head.npz \
-        --method $M --variants ${VARIANTS:-full,tracking,stretch_bend} --json $OUT/phase_profile_$M.json 2>&1 | grep -v Warning
-    done
+    [ "${PROFILE:-1}" != 0 ] && profile
     if [ $(left) -gt 200 ]; then echo "base again"; bench base_b /root/w/base/pkg; echo "head again"; bench head_b /root/w/gpu/pkg; fi
   else
-    bench head /root/w/gpu/pkg
+    bench head_a /root/w/gpu/pkg
+    [ "${PROFILE:-1}" != 0 ] && profile
+    if [ $(left) -gt 150 ]; then echo "head again"; bench head_b /root/w/gpu/pkg; fi
   fi
 fi
 echo "rc $? after $(( $(date +%s) - T0 )) s"
