@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SharedLayout", "incidence_layout", "element_layout", "rcb_order"]
+__all__ = ["SharedLayout", "incidence_layout", "element_layout", "rcb_order", "block_neighbours"]
 
 
 @dataclass(frozen=True)
@@ -142,3 +142,22 @@ def element_layout(elem_idx, inc_start, inc_code, points, scene_vertex_start, la
             if len(cuts) - 1 <= sm_count:
                 return _layout(order, np.asarray(cuts), start, code, T, False)
     return None
+
+
+def block_neighbours(layout: SharedLayout, elem_idx):
+    """(start [blocks + 1], neighbour [...]) int32: the other blocks owning a vertex of block b's elements,
+    ascending, at ``neighbour[start[b]:start[b + 1]]``. Symmetric, as a block holds every element its vertices
+    touch; the dataflow kernel waits for exactly these (kernels/tagged_positions.py)."""
+    e = np.asarray(elem_idx, np.int64).reshape(-1, 4)
+    owner = np.full(len(layout.vertex), -1, np.int64)
+    for b in range(layout.blocks):
+        owner[layout.vertex[layout.vertex_start[b]:layout.vertex_start[b + 1]]] = b
+    start, nbrs = [0], []
+    for b in range(layout.blocks):
+        v = e[layout.elem[layout.elem_start[b]:layout.elem_start[b + 1]]].ravel()
+        o = np.unique(owner[v[v >= 0]])
+        o = o[o != b]
+        nbrs.append(o)
+        start.append(start[-1] + len(o))
+    i32 = lambda x: np.ascontiguousarray(x, dtype=np.int32)  # noqa: E731
+    return i32(start), i32(np.concatenate(nbrs) if nbrs else np.zeros(0))

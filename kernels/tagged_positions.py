@@ -20,7 +20,7 @@ compares for equality and only v - 1 (two writes back) or v can be in the slot.
 
 import warp as wp
 
-__all__ = ["SPIN_LIMIT", "tagged_store", "tagged_load", "tagged_element_positions"]
+__all__ = ["SPIN_LIMIT", "tagged_store", "tagged_load", "tagged_element_positions", "publish_version", "wait_version"]
 
 SPIN_LIMIT = wp.constant(1 << 22)
 """Reads of a stale position (each an L2 round trip, ~0.3-0.5 us) before a reader gives up: it sets
@@ -63,6 +63,40 @@ return wp::vec4(x.f[0], x.f[1], x.f[2], ok);
 def tagged_load(buf: wp.array[wp.uint64], n: int, i: int, version: int) -> wp.vec4:
     """(x, y, z, ok) of vertex ``i`` at ``version``: ok = 1 if all three words hold that version, else 0
     (read again)."""
+    ...
+
+
+@wp.func_native("""
+int* f = (int*)flags.data + i;
+#if defined(__CUDA_ARCH__)
+asm volatile("st.relaxed.gpu.global.s32 [%0], %1;" :: "l"(f), "r"(version) : "memory");
+#else
+*f = version;
+#endif
+""")
+def publish_version(flags: wp.array[wp.int32], i: int, version: int):
+    """Block ``i`` has stored its positions of ``version`` (``flags[i] = version``; relaxed: the positions'
+    own versions, not this flag, make their reads correct, so it needs no fence)."""
+    ...
+
+
+@wp.func_native("""
+const int* f = (const int*)flags.data + i;
+long long spins = 0;
+while (true) {
+    int seen;
+#if defined(__CUDA_ARCH__)
+    asm volatile("ld.relaxed.gpu.global.s32 %0, [%1];" : "=r"(seen) : "l"(f) : "memory");
+#else
+    seen = *(volatile const int*)f;
+#endif
+    if ((unsigned)seen - (unsigned)version <= 1u) break;  // version or the next one
+    if (++spins > limit) { sync.data[1] = 1; break; }
+}
+""")
+def wait_version(flags: wp.array[wp.int32], i: int, version: int, limit: int, sync: wp.array[wp.int32]):
+    """Wait until block ``i`` has published ``version`` (or the next one, which it may reach first); after
+    ``limit`` reads set ``sync[1]`` and go on."""
     ...
 
 

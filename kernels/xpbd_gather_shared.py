@@ -44,7 +44,8 @@ from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, str
 from decafsim.kernels.xpbd_lanes import group_sum3
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_integrate import predict_vertex
-from decafsim.kernels.tagged_positions import tagged_element_positions, tagged_store
+from decafsim.kernels.tagged_positions import (SPIN_LIMIT, publish_version, tagged_element_positions, tagged_store,
+                                               wait_version)
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
@@ -170,6 +171,8 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         blk_vertex_start: wp.array[wp.int32],
         blk_vertex: wp.array[wp.int32],
         blk_vertex_slot: wp.array[wp.int32],
+        blk_nbr_start: wp.array[wp.int32],
+        blk_nbr: wp.array[wp.int32],
         inv_count: wp.array[float],
         inv_mass: wp.array[float],
         vertex_scene: wp.array[wp.int32],
@@ -322,6 +325,8 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         parity = int(0)  # 0: the latest positions are in q, 1: in q_alt
         ver = int(0)  # dataflow: the version of the positions this iteration reads
         toff = int(0)  # dataflow: the offset of this iteration's half of the tile
+        nb0 = blk_nbr_start[b]
+        nb1 = blk_nbr_start[b + 1]
         if wp.static(DATAFLOW):
             ver = block_version[b]
         # profile: cycles in the element phase, the gather, tracking, the hand contact, the iteration's
@@ -350,6 +355,9 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 ver += 1
                 if active and lane == 0:
                     tagged_store(tagged, vertex_count, vi, ver, p)
+                block_sync()  # every position of the block stored (not yet visible: the versions check that)
+                if t == 0:
+                    publish_version(block_version, b, ver)
             elif active and lane == 0:
                 if parity == 1:
                     q_alt[vi] = p
@@ -405,7 +413,12 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 x3 = x1
                 x4 = x1
                 if wp.static(DATAFLOW):
-                    if has_el:  # waits for the neighbours' positions of version ver
+                    # wait for the neighbours' flags (a few threads), then read the positions of version ver
+                    # once: each word's version is checked, and read again in the rare case it is not there yet
+                    for kn in range(nb0 + t, nb1, T):
+                        wait_version(block_version, blk_nbr[kn], ver, SPIN_LIMIT, sync)
+                    block_sync()
+                    if has_el:
                         x1, x2, x3, x4 = tagged_element_positions(tagged, vertex_count, e, ver, sync)
                 else:
                     x1 = buf[i1]
@@ -474,6 +487,9 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                         ver += 1
                         if active and lane == 0:
                             tagged_store(tagged, vertex_count, vi, ver, p)
+                        block_sync()
+                        if t == 0:
+                            publish_version(block_version, b, ver)
                     if active and lane == 0 and record != 0:
                         out[vi] = p
                 elif active and lane == 0:
@@ -518,9 +534,6 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 residual_out[o + 5] = float(c_su)
                 residual_out[o + 6] = float(c_fr)
                 residual_out[o + 7] = float(cycle_clock() - t_frame)
-        if wp.static(DATAFLOW):
-            if t == 0:
-                block_version[b] = ver
         if active and lane == 0:
             q[vi] = p
             qd[vi] = v

@@ -5,7 +5,8 @@ dataflow shared kernel against the CPU)."""
 import numpy as np
 import warp as wp
 
-from decafsim.kernels.tagged_positions import SPIN_LIMIT, tagged_element_positions, tagged_load, tagged_store
+from decafsim.kernels.tagged_positions import (SPIN_LIMIT, publish_version, tagged_element_positions, tagged_load,
+                                               tagged_store, wait_version)
 
 wp.init()
 
@@ -106,3 +107,28 @@ def test_a_version_that_never_comes_sets_the_flag_instead_of_hanging():
     _run_store(buf, n, [0, 1], [5, 3], np.ones((2, 3), np.float32))  # vertex 1 is stale at version 5
     wp.launch(_element, dim=1, inputs=[buf, n, wp.vec4i(0, 1, -1, -1), 5, sync, out], device="cpu")
     assert sync.numpy()[1] == 1, f"after {SPIN_LIMIT} stale reads the flag is {sync.numpy()[1]}"
+
+
+@wp.kernel
+def _wait(flags: wp.array[wp.int32], i: int, ver: int, limit: int, sync: wp.array[wp.int32]):
+    wait_version(flags, i, ver, limit, sync)
+
+
+@wp.kernel
+def _publish(flags: wp.array[wp.int32], i: int, ver: int):
+    publish_version(flags, i, ver)
+
+
+def test_a_block_waits_for_its_neighbours_version_or_the_next_one():
+    flags = wp.zeros(3, dtype=wp.int32, device="cpu")
+    sync = wp.zeros(2, dtype=wp.int32, device="cpu")
+    wp.launch(_publish, dim=1, inputs=[flags, 1, 8], device="cpu")
+    assert list(flags.numpy()) == [0, 8, 0], flags.numpy()
+    for ver, late in ((8, 0), (7, 0), (9, 1), (6, 1)):  # 8 is ver or ver + 1 only for 8 and 7
+        sync.zero_()
+        wp.launch(_wait, dim=1, inputs=[flags, 1, ver, 1000, sync], device="cpu")
+        assert sync.numpy()[1] == late, f"flag 8, waiting for {ver}: timed-out flag {sync.numpy()[1]}, expected {late}"
+    wp.launch(_publish, dim=1, inputs=[flags, 2, np.iinfo(np.int32).min], device="cpu")
+    sync.zero_()
+    wp.launch(_wait, dim=1, inputs=[flags, 2, np.iinfo(np.int32).max, 1000, sync], device="cpu")  # across the wrap
+    assert sync.numpy()[1] == 0, sync.numpy()
