@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SharedLayout", "incidence_layout", "element_layout", "rcb_order", "block_neighbours"]
+__all__ = ["SharedLayout", "BlockHalo", "incidence_layout", "element_layout", "rcb_order", "block_halo"]
 
 
 @dataclass(frozen=True)
@@ -144,20 +144,42 @@ def element_layout(elem_idx, inc_start, inc_code, points, scene_vertex_start, la
     return None
 
 
-def block_neighbours(layout: SharedLayout, elem_idx):
-    """(start [blocks + 1], neighbour [...]) int32: the other blocks owning a vertex of block b's elements,
-    ascending, at ``neighbour[start[b]:start[b + 1]]``. Symmetric, as a block holds every element its vertices
-    touch; the dataflow kernel waits for exactly these (kernels/tagged_positions.py)."""
+
+@dataclass(frozen=True)
+class BlockHalo:
+    """Where the dataflow kernel's blocks keep their elements' positions (kernels/tagged_positions.py): block b's
+    own vertices (``layout.vertex[vertex_start[b]:vertex_start[b + 1]]``) at local slots 0, 1, ..., then its halo,
+    the other blocks' vertices its elements touch (``halo[halo_start[b]:halo_start[b + 1]]``, ascending). int32."""
+
+    halo_start: np.ndarray  # [blocks + 1]
+    halo: np.ndarray  # [entries] vertex index
+    elem_local: np.ndarray  # [layout entries, 4] the local slot of each element vertex, -1 where the element has none
+    capacity: int  # the most own + halo vertices of a block, a multiple of 32
+
+
+def block_halo(layout: SharedLayout, elem_idx) -> BlockHalo:
+    """The :class:`BlockHalo` of ``layout``. A block holds every element its vertices touch, so block a's halo holds
+    one of b's vertices exactly when b's holds one of a's: the blocks that read a vertex are the ones its block
+    reads from (what lets two versions of each position suffice)."""
     e = np.asarray(elem_idx, np.int64).reshape(-1, 4)
     owner = np.full(len(layout.vertex), -1, np.int64)
+    local = np.full(len(layout.vertex), -1, np.int64)
     for b in range(layout.blocks):
-        owner[layout.vertex[layout.vertex_start[b]:layout.vertex_start[b + 1]]] = b
-    start, nbrs = [0], []
+        own = layout.vertex[layout.vertex_start[b]:layout.vertex_start[b + 1]]
+        owner[own] = b
+        local[own] = np.arange(len(own))
+    start, halos, rows, widest = [0], [], [], 32
     for b in range(layout.blocks):
-        v = e[layout.elem[layout.elem_start[b]:layout.elem_start[b + 1]]].ravel()
-        o = np.unique(owner[v[v >= 0]])
-        o = o[o != b]
-        nbrs.append(o)
-        start.append(start[-1] + len(o))
+        ev = e[layout.elem[layout.elem_start[b]:layout.elem_start[b + 1]]]
+        v = ev[ev >= 0]
+        halo = np.unique(v[owner[v] != b])
+        n_own = int(layout.vertex_start[b + 1] - layout.vertex_start[b])
+        slot = np.where(owner[np.maximum(ev, 0)] == b, local[np.maximum(ev, 0)], n_own + np.searchsorted(halo, ev))
+        rows.append(np.where(ev >= 0, slot, -1))
+        halos.append(halo)
+        start.append(start[-1] + len(halo))
+        widest = max(widest, n_own + len(halo))
     i32 = lambda x: np.ascontiguousarray(x, dtype=np.int32)  # noqa: E731
-    return i32(start), i32(np.concatenate(nbrs) if nbrs else np.zeros(0))
+    return BlockHalo(halo_start=i32(start), halo=i32(np.concatenate(halos) if halos else np.zeros(0)),
+                     elem_local=i32(np.concatenate(rows) if rows else np.zeros((0, 4))).reshape(-1, 4),
+                     capacity=int(-(-widest // 32) * 32))

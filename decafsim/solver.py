@@ -25,7 +25,7 @@ import warp as wp
 
 from .errors import SolverError
 from .scene import COLOUR_LANES
-from .shared_layout import block_neighbours, element_layout, incidence_layout
+from .shared_layout import block_halo, element_layout, incidence_layout
 from .kernels import xpbd_block as kb
 from .kernels import xpbd_integrate as ki
 from .kernels import xpbd_misc as km
@@ -339,11 +339,13 @@ class SolverXPBD:
         allocated here, never in a step)."""
         cap = register_cap(layout.threads)
         arr = lambda x, t=wp.int32: wp.array(x, dtype=t, device=self.model.device)  # noqa: E731
-        nbr_start, nbr = block_neighbours(layout, self.model.elem_idx_host)
+        halo = block_halo(layout, self.model.elem_idx_host)
         self._gather_shared = ((layout.blocks, layout.threads), cap if cap < 255 else None, layout.tile,
                                [arr(layout.elem_start), arr(layout.elem), arr(layout.elem_slot, wp.vec4i),
                                 arr(layout.vertex_start), arr(layout.vertex), arr(layout.vertex_slot),
-                                arr(nbr_start), arr(nbr if len(nbr) else np.zeros(1, np.int32))])
+                                arr(halo.halo_start), arr(halo.halo if len(halo.halo) else np.zeros(1, np.int32)),
+                                arr(halo.elem_local, wp.vec4i)])
+        self._halo_capacity = halo.capacity
         # the dataflow form's positions, two versions of (x, y, z) words with their version, and each block's
         # last version (kernels/tagged_positions.py): zero, i.e. consistent, until the first frame
         self._tagged = wp.zeros(8 * max(self.model.vertex_count, 1), dtype=wp.uint64, device=self.model.device)
@@ -551,7 +553,8 @@ class SolverXPBD:
                 (blocks, bd), regs, tile, extra = self._gather_shared
                 contact = self._shared_capsules and (m.capsule_count <= kgs.MAX_SHARED_CAPSULES and m.hand_count
                                                      <= kgs.MAX_SHARED_HANDS and m.scene_count <= kgs.MAX_SHARED_HANDS)
-                kernel = kgs.shared_kernel(bd, tile, regs, contact, self._acq_rel_barrier, dataflow=self._dataflow)
+                kernel = kgs.shared_kernel(bd, tile, regs, contact, self._acq_rel_barrier,
+                                           dataflow=self._halo_capacity if self._dataflow else 0)
                 tagged = [self._tagged, self._block_version]
             else:
                 kernel = kg.gather_kernel(self._gather_regs)

@@ -20,7 +20,7 @@ compares for equality and only v - 1 (two writes back) or v can be in the slot.
 
 import warp as wp
 
-__all__ = ["SPIN_LIMIT", "tagged_store", "tagged_load", "tagged_element_positions", "publish_version", "wait_version"]
+__all__ = ["SPIN_LIMIT", "tagged_store", "tagged_load", "tagged_wait"]
 
 SPIN_LIMIT = wp.constant(1 << 22)
 """Reads of a stale position (each an L2 round trip, ~0.3-0.5 us) before a reader gives up: it sets
@@ -66,73 +66,16 @@ def tagged_load(buf: wp.array[wp.uint64], n: int, i: int, version: int) -> wp.ve
     ...
 
 
-@wp.func_native("""
-int* f = (int*)flags.data + i;
-#if defined(__CUDA_ARCH__)
-asm volatile("st.relaxed.gpu.global.s32 [%0], %1;" :: "l"(f), "r"(version) : "memory");
-#else
-*f = version;
-#endif
-""")
-def publish_version(flags: wp.array[wp.int32], i: int, version: int):
-    """Block ``i`` has stored its positions of ``version`` (``flags[i] = version``; relaxed: the positions'
-    own versions, not this flag, make their reads correct, so it needs no fence)."""
-    ...
-
-
-@wp.func_native("""
-const int* f = (const int*)flags.data + i;
-long long spins = 0;
-while (true) {
-    int seen;
-#if defined(__CUDA_ARCH__)
-    asm volatile("ld.relaxed.gpu.global.s32 %0, [%1];" : "=r"(seen) : "l"(f) : "memory");
-#else
-    seen = *(volatile const int*)f;
-#endif
-    if ((unsigned)seen - (unsigned)version <= 1u) break;  // version or the next one
-    if (++spins > limit) { sync.data[1] = 1; break; }
-}
-""")
-def wait_version(flags: wp.array[wp.int32], i: int, version: int, limit: int, sync: wp.array[wp.int32]):
-    """Wait until block ``i`` has published ``version`` (or the next one, which it may reach first); after
-    ``limit`` reads set ``sync[1]`` and go on."""
-    ...
-
-
 @wp.func
-def _xyz(r: wp.vec4):
-    return wp.vec3(r[0], r[1], r[2])
-
-
-@wp.func
-def tagged_element_positions(buf: wp.array[wp.uint64], n: int, e: wp.vec4i, version: int, sync: wp.array[wp.int32]):
-    """Positions [m] of element ``e``'s vertices at ``version``, waiting until its writers have stored them
-    (e[2], e[3] < 0: a stretch-only element, whose third and fourth are returned as zero and never read:
-    they belong to no neighbour). The four reads are issued together; after :data:`SPIN_LIMIT` stale
-    reads ``sync[1]`` is set and the stale values are returned."""
-    hinge3 = e[2] >= 0
-    hinge4 = e[3] >= 0
-    r1 = tagged_load(buf, n, e[0], version)
-    r2 = tagged_load(buf, n, e[1], version)
-    r3 = wp.vec4(0.0, 0.0, 0.0, 1.0)
-    r4 = wp.vec4(0.0, 0.0, 0.0, 1.0)
-    if hinge3:
-        r3 = tagged_load(buf, n, e[2], version)
-    if hinge4:
-        r4 = tagged_load(buf, n, e[3], version)
+def tagged_wait(buf: wp.array[wp.uint64], n: int, i: int, version: int, sync: wp.array[wp.int32]):
+    """Position [m] of vertex ``i`` at ``version``, read until its writer's store has arrived; after
+    :data:`SPIN_LIMIT` stale reads ``sync[1]`` is set and the stale value returned."""
+    r = tagged_load(buf, n, i, version)
     spins = int(0)
-    while r1[3] * r2[3] * r3[3] * r4[3] == 0.0:
+    while r[3] == 0.0:
         spins += 1
         if spins > SPIN_LIMIT:
             sync[1] = 1
             break
-        if r1[3] == 0.0:
-            r1 = tagged_load(buf, n, e[0], version)
-        if r2[3] == 0.0:
-            r2 = tagged_load(buf, n, e[1], version)
-        if r3[3] == 0.0:
-            r3 = tagged_load(buf, n, e[2], version)
-        if r4[3] == 0.0:
-            r4 = tagged_load(buf, n, e[3], version)
-    return _xyz(r1), _xyz(r2), _xyz(r3), _xyz(r4)
+        r = tagged_load(buf, n, i, version)
+    return wp.vec3(r[0], r[1], r[2])

@@ -44,8 +44,7 @@ from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, str
 from decafsim.kernels.xpbd_lanes import group_sum3
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_integrate import predict_vertex
-from decafsim.kernels.tagged_positions import (SPIN_LIMIT, publish_version, tagged_element_positions, tagged_store,
-                                               wait_version)
+from decafsim.kernels.tagged_positions import tagged_store, tagged_wait
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
@@ -65,13 +64,14 @@ def cycle_clock() -> wp.int64:
 
 
 def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, shared_contact: bool,
-                        acq_rel_barrier: bool, profile: bool = False, dataflow: bool = False):
+                        acq_rel_barrier: bool, profile: bool = False, dataflow: int = 0):
     T = int(block_threads)
     TILE = int(tile_entries)
     CONTACT = bool(shared_contact)  # the contact's capsules and hand tables in shared memory
     # blocks exchange tagged positions instead of meeting at grid barriers (kernels/tagged_positions.py); each
     # block makes the substep's capsules itself, so it needs them in shared memory
     DATAFLOW = bool(dataflow) and CONTACT
+    POS_TILE = int(dataflow) if DATAFLOW else 1  # the block's own and halo positions (decafsim.shared_layout.BlockHalo)
     BUFFERS = 2 if DATAFLOW else 1  # the tile and the capsules double-buffered: no __syncthreads before a rewrite
     TILE_ALL = BUFFERS * TILE
     CAPSULE_TILE = BUFFERS * int(NOW_STRIDE) * MAX_SHARED_CAPSULES if CONTACT else 1
@@ -88,6 +88,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
     plane_tile = wp.tile(dtype=wp.vec4, shape=(T,), storage="shared")  # each thread's copy of its vertex's plane
     mode_tile = wp.tile(dtype=wp.int32, shape=(T,), storage="shared")
     slot_tile = wp.tile(dtype=float, shape=(T,), storage="shared")
+    pos_tile = wp.tile(dtype=wp.vec3, shape=(POS_TILE,), storage="shared")
 
     # stores into and array views of the shared tiles, without the barrier of Warp's tile assignment
     @wp.func_native("t.data.ptr[i] = v;\n")
@@ -141,6 +142,18 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
     @wp.func_native("return t.data.ptr[i];\n")
     def tile_load(t: tile_type, i: int) -> wp.vec3: ...
 
+    @wp.func_native("auto& e = t.data.ptr[i];\ne[0] = v[0];\ne[1] = v[1];\ne[2] = v[2];\n")
+    def pos_store(t: pos_tile, i: int, v: wp.vec3): ...
+
+    @wp.func_native("return t.data.ptr[i];\n")
+    def pos_load(t: pos_tile, i: int) -> wp.vec3: ...
+
+    @wp.func
+    def pos_at(t: pos_tile, i: int):
+        if i < 0:
+            return wp.vec3(0.0, 0.0, 0.0)
+        return pos_load(t, i)
+
     def solve_frame_shared(
         # Model:
         threads: int,
@@ -171,8 +184,9 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         blk_vertex_start: wp.array[wp.int32],
         blk_vertex: wp.array[wp.int32],
         blk_vertex_slot: wp.array[wp.int32],
-        blk_nbr_start: wp.array[wp.int32],
-        blk_nbr: wp.array[wp.int32],
+        blk_halo_start: wp.array[wp.int32],
+        blk_halo: wp.array[wp.int32],
+        blk_elem_local: wp.array[wp.vec4i],
         inv_count: wp.array[float],
         inv_mass: wp.array[float],
         vertex_scene: wp.array[wp.int32],
@@ -243,6 +257,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         tsh = wp.tile_zeros(shape=T, dtype=wp.vec4, storage="shared")
         csh_t = wp.tile_zeros(shape=T, dtype=float, storage="shared")
         msh = wp.tile_zeros(shape=T, dtype=wp.int32, storage="shared")
+        xsh = wp.tile_zeros(shape=POS_TILE, dtype=wp.vec3, storage="shared")
         # the hand tables the contact reads after every barrier: constant over the frame, copied to
         # shared memory once (read before the first substep's grid barrier, which starts with __syncthreads)
         s_hand_start = scene_hand_start
@@ -325,10 +340,14 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         parity = int(0)  # 0: the latest positions are in q, 1: in q_alt
         ver = int(0)  # dataflow: the version of the positions this iteration reads
         toff = int(0)  # dataflow: the offset of this iteration's half of the tile
-        nb0 = blk_nbr_start[b]
-        nb1 = blk_nbr_start[b + 1]
+        loc = wp.vec4i(-1, -1, -1, -1)  # dataflow: the local slots of the element's vertices
         if wp.static(DATAFLOW):
             ver = block_version[b]
+            if has_el:
+                loc = blk_elem_local[k]
+        hv0 = blk_halo_start[b]
+        hv1 = blk_halo_start[b + 1]
+        n_own = kv1 - kv0
         # profile: cycles in the element phase, the gather, tracking, the hand contact, the iteration's
         # store and barrier, each substep's start (predict, capsules, barrier, copy), friction, the frame
         c_el = wp.int64(0)
@@ -355,9 +374,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 ver += 1
                 if active and lane == 0:
                     tagged_store(tagged, vertex_count, vi, ver, p)
-                block_sync()  # every position of the block stored (not yet visible: the versions check that)
-                if t == 0:
-                    publish_version(block_version, b, ver)
+                    pos_store(xsh, g, p)
             elif active and lane == 0:
                 if parity == 1:
                     q_alt[vi] = p
@@ -413,13 +430,17 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 x3 = x1
                 x4 = x1
                 if wp.static(DATAFLOW):
-                    # wait for the neighbours' flags (a few threads), then read the positions of version ver
-                    # once: each word's version is checked, and read again in the rare case it is not there yet
-                    for kn in range(nb0 + t, nb1, T):
-                        wait_version(block_version, blk_nbr[kn], ver, SPIN_LIMIT, sync)
+                    # one thread per halo vertex reads its version ver, read again until the neighbour's store is
+                    # there; then the elements take every position from shared memory (the block's own were put
+                    # there by the gather, before the barrier below)
+                    for kh in range(hv0 + t, hv1, T):
+                        pos_store(xsh, n_own + kh - hv0, tagged_wait(tagged, vertex_count, blk_halo[kh], ver, sync))
                     block_sync()
                     if has_el:
-                        x1, x2, x3, x4 = tagged_element_positions(tagged, vertex_count, e, ver, sync)
+                        x1 = pos_at(xsh, loc[0])
+                        x2 = pos_at(xsh, loc[1])
+                        x3 = pos_at(xsh, loc[2])
+                        x4 = pos_at(xsh, loc[3])
                 else:
                     x1 = buf[i1]
                     x2 = buf[i2]
@@ -487,9 +508,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                         ver += 1
                         if active and lane == 0:
                             tagged_store(tagged, vertex_count, vi, ver, p)
-                        block_sync()
-                        if t == 0:
-                            publish_version(block_version, b, ver)
+                            pos_store(xsh, g, p)
                     if active and lane == 0 and record != 0:
                         out[vi] = p
                 elif active and lane == 0:
@@ -534,6 +553,9 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 residual_out[o + 5] = float(c_su)
                 residual_out[o + 6] = float(c_fr)
                 residual_out[o + 7] = float(cycle_clock() - t_frame)
+        if wp.static(DATAFLOW):
+            if t == 0:
+                block_version[b] = ver  # the next frame's versions go on from here
         if active and lane == 0:
             q[vi] = p
             qd[vi] = v
@@ -544,7 +566,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             lam_track[vi] = lt
 
     suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + ("_c" if CONTACT else "") + ("_acqrel" if acq_rel_barrier else "")
-              + ("_profile" if PROFILE else "") + ("_dataflow" if DATAFLOW else "")
+              + ("_profile" if PROFILE else "") + (f"_dataflow{POS_TILE}" if DATAFLOW else "")
               + (f"_r{int(max_registers)}" if max_registers else ""))
     options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False}
     if max_registers:
@@ -565,7 +587,7 @@ MAX_SHARED_HANDS = 16
 
 
 def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, shared_contact: bool = False,
-                  acq_rel_barrier: bool = False, profile: bool = False, dataflow: bool = False):
+                  acq_rel_barrier: bool = False, profile: bool = False, dataflow: int = 0):
     """The shared-memory kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024]) threads
     and a tile of ``tile_entries`` incidences, compiled with at most ``max_registers`` registers per thread
     (its own module, compiled when first used). ``shared_contact``: each substep's capsules and the hand
@@ -582,7 +604,7 @@ def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, sha
     if not 1 <= int(tile_entries) <= 4096:
         raise ValueError(f"shared kernel: tile_entries must be in [1, 4096], got {tile_entries!r}")
     key = (int(block_threads), int(tile_entries), None if max_registers is None else int(max_registers),
-           bool(shared_contact), bool(acq_rel_barrier), bool(profile), bool(dataflow) and bool(shared_contact))
+           bool(shared_contact), bool(acq_rel_barrier), bool(profile), int(dataflow) if shared_contact else 0)
     if key not in _KERNELS:
         _KERNELS[key] = _make_shared_kernel(*key)
     return _KERNELS[key]

@@ -55,8 +55,8 @@ def test_blocks_per_sm_follows_the_drivers_limits():
     (320, 512, False, False, "solve_frame_shared_t320_s512_r"),
     (320, 512, True, True, "solve_frame_shared_t320_s512_c_acqrel_r"),
     (192, 544, True, True, "solve_frame_shared_t192_s544_c_acqrel"),
-    (192, 544, True, True, "solve_frame_shared_t192_s544_c_acqrel_dataflow"),
-    (320, 512, True, True, "solve_frame_shared_t320_s512_c_acqrel_dataflow_r")])
+    (192, 544, True, True, "solve_frame_shared_t192_s544_c_acqrel_dataflow128"),
+    (320, 512, True, True, "solve_frame_shared_t320_s512_c_acqrel_dataflow128_r")])
 def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, contact, acq_rel, name):
     """kernels/xpbd_gather_shared.py for the default head on an H100: the incidence layout's 126 blocks of
     480 threads at register_cap's 128, the element layout's 125 blocks of 320 threads (a tile of 512
@@ -69,7 +69,7 @@ def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, co
 
     cap = register_cap(threads)
     counts = {k: v for k, v in _cubin_registers(shared_kernel(threads, tile, cap if cap < 255 else None, contact,
-                                                              acq_rel, dataflow="dataflow" in name).module).items()
+                                                              acq_rel, dataflow=128 if "dataflow" in name else 0).module).items()
               if k.endswith("_cuda_kernel_forward")}
     assert len(counts) == 1 and next(iter(counts)).startswith(name), sorted(counts)
     regs = next(iter(counts.values()))

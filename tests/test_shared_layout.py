@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from decafsim.scene import SceneBuilder
-from decafsim.shared_layout import element_layout, incidence_layout, rcb_order
+from decafsim.shared_layout import block_halo, element_layout, incidence_layout, rcb_order
 from decafsim.solver import incidence_blocks, vertex_incidences
 from shapes import grid
 
@@ -106,3 +106,32 @@ def test_rcb_order_is_a_permutation_of_compact_runs():
     ext = np.ptp(V[o].reshape(-1, 16, 3), axis=1).max(1)
     assert ext.max() <= 0.015 + 1e-9, f"largest leaf extent {ext.max() * 1e3:.1f} mm"
     assert np.ptp(V[:16], axis=0).max() > 0.07, "consecutive indices of the grid form a strip"
+
+
+@pytest.mark.parametrize("n, scenes", [(12, 1), (9, 3)])
+def test_block_halo_slots_give_each_elements_vertices_and_the_halos_are_symmetric(n, scenes):
+    """decafsim.shared_layout.block_halo (the dataflow kernel): own vertices then halo at the local slots, the
+    element's vertices found there, halo = exactly the other blocks' vertices the block's elements touch, and
+    a touches b's vertices iff b touches a's (what makes two versions of each position enough)."""
+    m, start, code = _model(n, scenes)
+    L = element_layout(m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(), 4, sm_count=8)
+    H = block_halo(L, m.elem_idx_host)
+    E = m.elem_idx_host
+    owner = np.empty(m.vertex_count, np.int64)
+    reads = np.zeros((L.blocks, L.blocks), bool)
+    for b in range(L.blocks):
+        own = L.vertex[L.vertex_start[b]:L.vertex_start[b + 1]]
+        owner[own] = b
+    for b in range(L.blocks):
+        own = L.vertex[L.vertex_start[b]:L.vertex_start[b + 1]]
+        halo = H.halo[H.halo_start[b]:H.halo_start[b + 1]]
+        assert len(own) + len(halo) <= H.capacity and H.capacity % 32 == 0, (b, len(own), len(halo), H.capacity)
+        table = np.concatenate([own, halo])
+        ev = E[L.elem[L.elem_start[b]:L.elem_start[b + 1]]]
+        loc = H.elem_local[L.elem_start[b]:L.elem_start[b + 1]]
+        assert np.array_equal(loc < 0, ev < 0), b
+        assert np.array_equal(table[loc[loc >= 0]], ev[ev >= 0]), f"block {b}: local slots do not give the elements' vertices"
+        touched = np.unique(ev[ev >= 0])
+        assert np.array_equal(halo, touched[owner[touched] != b]), f"block {b}: halo {halo} is not the foreign vertices touched"
+        reads[b, owner[halo]] = True
+    assert reads.any() and np.array_equal(reads, reads.T), "the blocks' halos are not symmetric"

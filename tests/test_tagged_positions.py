@@ -5,8 +5,7 @@ dataflow shared kernel against the CPU)."""
 import numpy as np
 import warp as wp
 
-from decafsim.kernels.tagged_positions import (SPIN_LIMIT, publish_version, tagged_element_positions, tagged_load,
-                                               tagged_store, wait_version)
+from decafsim.kernels.tagged_positions import SPIN_LIMIT, tagged_load, tagged_store, tagged_wait
 
 wp.init()
 
@@ -24,12 +23,8 @@ def _load(buf: wp.array[wp.uint64], n: int, idx: wp.array[wp.int32], ver: wp.arr
 
 
 @wp.kernel
-def _element(buf: wp.array[wp.uint64], n: int, e: wp.vec4i, ver: int, sync: wp.array[wp.int32], out: wp.array[wp.vec3]):
-    x1, x2, x3, x4 = tagged_element_positions(buf, n, e, ver, sync)
-    out[0] = x1
-    out[1] = x2
-    out[2] = x3
-    out[3] = x4
+def _wait(buf: wp.array[wp.uint64], n: int, i: int, ver: int, sync: wp.array[wp.int32], out: wp.array[wp.vec3]):
+    out[0] = tagged_wait(buf, n, i, ver, sync)
 
 
 def _arr(x, dt):
@@ -85,50 +80,23 @@ def test_versions_wrap_around_32_bits():
     assert list(r[:, 3]) == [1.0, 1.0] and list(r[:, 0]) == [1.0, 2.0], r
 
 
-def test_element_positions_wait_only_for_the_vertices_the_element_has():
+def test_wait_returns_the_position_of_its_version():
     n = 6
     buf = wp.zeros(8 * n, dtype=wp.uint64, device="cpu")
     sync = wp.zeros(2, dtype=wp.int32, device="cpu")
-    out = wp.zeros(4, dtype=wp.vec3, device="cpu")
-    p = np.arange(18, dtype=np.float32).reshape(6, 3) * 0.01
-    _run_store(buf, n, [1, 4, 2, 5], [3, 3, 3, 3], p[[1, 4, 2, 5]])
-    _run_store(buf, n, [0], [1], p[[0]])  # vertex 0 (a stretch element's placeholder index) two versions behind
-    wp.launch(_element, dim=1, inputs=[buf, n, wp.vec4i(1, 4, -1, -1), 3, sync, out], device="cpu")
-    assert np.array_equal(out.numpy(), np.vstack([p[1], p[4], np.zeros((2, 3))])) and sync.numpy()[1] == 0, out.numpy()
-    wp.launch(_element, dim=1, inputs=[buf, n, wp.vec4i(1, 4, 2, 5), 3, sync, out], device="cpu")
-    assert np.array_equal(out.numpy(), p[[1, 4, 2, 5]]) and sync.numpy()[1] == 0, out.numpy()
+    out = wp.zeros(1, dtype=wp.vec3, device="cpu")
+    p = np.array([[0.25, -0.5, 1e-3], [7.0, 8.0, 9.0]], np.float32)
+    _run_store(buf, n, [4, 4], [3, 4], p)
+    for ver, row in ((3, 0), (4, 1)):
+        wp.launch(_wait, dim=1, inputs=[buf, n, 4, ver, sync, out], device="cpu")
+        assert np.array_equal(out.numpy()[0], p[row]) and sync.numpy()[1] == 0, (ver, out.numpy(), sync.numpy())
 
 
 def test_a_version_that_never_comes_sets_the_flag_instead_of_hanging():
     n = 3
     buf = wp.zeros(8 * n, dtype=wp.uint64, device="cpu")
     sync = wp.zeros(2, dtype=wp.int32, device="cpu")
-    out = wp.zeros(4, dtype=wp.vec3, device="cpu")
-    _run_store(buf, n, [0, 1], [5, 3], np.ones((2, 3), np.float32))  # vertex 1 is stale at version 5
-    wp.launch(_element, dim=1, inputs=[buf, n, wp.vec4i(0, 1, -1, -1), 5, sync, out], device="cpu")
+    out = wp.zeros(1, dtype=wp.vec3, device="cpu")
+    _run_store(buf, n, [1], [3], np.ones((1, 3), np.float32))  # vertex 1 is stale at version 5
+    wp.launch(_wait, dim=1, inputs=[buf, n, 1, 5, sync, out], device="cpu")
     assert sync.numpy()[1] == 1, f"after {SPIN_LIMIT} stale reads the flag is {sync.numpy()[1]}"
-
-
-@wp.kernel
-def _wait(flags: wp.array[wp.int32], i: int, ver: int, limit: int, sync: wp.array[wp.int32]):
-    wait_version(flags, i, ver, limit, sync)
-
-
-@wp.kernel
-def _publish(flags: wp.array[wp.int32], i: int, ver: int):
-    publish_version(flags, i, ver)
-
-
-def test_a_block_waits_for_its_neighbours_version_or_the_next_one():
-    flags = wp.zeros(3, dtype=wp.int32, device="cpu")
-    sync = wp.zeros(2, dtype=wp.int32, device="cpu")
-    wp.launch(_publish, dim=1, inputs=[flags, 1, 8], device="cpu")
-    assert list(flags.numpy()) == [0, 8, 0], flags.numpy()
-    for ver, late in ((8, 0), (7, 0), (9, 1), (6, 1)):  # 8 is ver or ver + 1 only for 8 and 7
-        sync.zero_()
-        wp.launch(_wait, dim=1, inputs=[flags, 1, ver, 1000, sync], device="cpu")
-        assert sync.numpy()[1] == late, f"flag 8, waiting for {ver}: timed-out flag {sync.numpy()[1]}, expected {late}"
-    wp.launch(_publish, dim=1, inputs=[flags, 2, np.iinfo(np.int32).min], device="cpu")
-    sync.zero_()
-    wp.launch(_wait, dim=1, inputs=[flags, 2, np.iinfo(np.int32).max, 1000, sync], device="cpu")  # across the wrap
-    assert sync.numpy()[1] == 0, sync.numpy()
