@@ -694,7 +694,7 @@ class SolverXPBD:
             wp.launch(km.flag_nonfinite_vec3, dim=m.vertex_count, inputs=[x], outputs=[self._flag], device=m.device,
                       record_tape=False)
         if self.persistent and int(self._sync.numpy()[1]):
-            raise SolverError(f"frame {self.frame - 1}: the persistent Jacobi kernel's grid barrier timed out (its "
+            raise SolverError(f"frame {self.frame - 1}: the persistent Jacobi kernel timed out waiting for another block (its "
                               f"blocks were not all resident at once; the frame is wrong): use persistent=False")
         if int(self._flag.numpy()[0]) == 0:
             return
