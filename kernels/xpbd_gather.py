@@ -39,8 +39,7 @@ from decafsim.kernels.xpbd_contact import (
     coulomb_friction, capsules_now_strided, inside_box, mesh_friction, near_capsules, push_out,
 )
 from decafsim.kernels.xpbd_integrate import predict_vertex
-from decafsim.kernels.xpbd_lanes import (WARP_SERIAL_MAX, group_any, group_hand_sdf, group_min, group_sum, group_sum3,
-                                         lane_count, lowest_lane,
+from decafsim.kernels.xpbd_lanes import (group_any, group_hand_sdf, group_min, group_sum, group_sum3, lowest_lane,
                                          warp_ballot, warp_broadcast, warp_broadcast3, warp_broadcast_int, warp_lane,
                                          warp_width)
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
@@ -180,7 +179,6 @@ def warp_friction(
     acc: float,
     src: int,
     need: int,
-    lane: int,
     lanes: int,
     # Model:
     hand_capsule_start: wp.array[wp.int32],
@@ -203,20 +201,14 @@ def warp_friction(
     s0: float,
     s1: float,
 ):
-    """:func:`group_friction` of each vertex whose group's ``need`` lane asked (one lane per group of ``lanes``,
-    this one ``lane`` of it: a vertex in contact), as :func:`~decafsim.kernels.xpbd_lanes.warp_hand_sdf`: up to
-    WARP_SERIAL_MAX such vertices, the whole warp serves one after the other with one capsule per lane, else each
-    group its own; the other lanes keep ``p``. Call with the whole warp."""
+    """:func:`group_friction` of each vertex whose group's ``need`` lane asked (one lane per group of ``lanes``:
+    a vertex in contact), the whole warp serving one vertex after the other with one capsule per lane
+    (kernels/xpbd_lanes.py, :func:`~decafsim.kernels.xpbd_lanes.warp_hand_sdf`); the other lanes keep ``p``.
+    Call with the whole warp."""
     mask = warp_ballot(need)
     me = warp_lane()
     width = warp_width()
     out = p
-    if lane_count(mask) > WARP_SERIAL_MAX:
-        if group_any(need, lanes) != 0:
-            out = group_friction(p, x, acc, src, lane, lanes, hand_capsule_start, hand_capsule_count, hand_smooth,
-                                 hand_mu_static, hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static,
-                                 mesh_mu_kinetic, a0, b0, a1, b1, capsule_now, base, s0, s1)
-        mask = 0
     while mask != 0:
         k = lowest_lane(mask)
         mask = mask & (mask - 1)

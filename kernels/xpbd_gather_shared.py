@@ -545,7 +545,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 if active and lane == 0 and ac > 0.0:
                     need = 1
                 p = warp_friction(
-                    p, x, ac, sr, need, lane, lanes, h_cap_start, h_cap_count, h_smooth, hand_mu_static,
+                    p, x, ac, sr, need, lanes, h_cap_start, h_cap_count, h_smooth, hand_mu_static,
                     hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic,
                     a0, b0, a1, b1, caps, cbase, s0, s,
                 )

@@ -124,26 +124,6 @@ def warp_ballot(x: int) -> int:
     ...
 
 
-WARP_SERIAL_MAX = wp.constant(4)
-"""The most vertices of a warp whose SDF :func:`warp_hand_sdf` evaluates with the whole warp, one after the other
-(~1,500 cycles each on an H100); with more, each group evaluates its own (5-6 capsules per lane of 4, ~8,000
-cycles for all of them at once): benchmarks/README.md, fourteenth session."""
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-return __popc(mask);
-#else
-int n = 0;
-for (int l = 0; l < 32; ++l) n += (mask >> l) & 1;
-return n;
-#endif
-""")
-def lane_count(mask: int) -> int:
-    """Set bits of ``mask``."""
-    ...
-
-
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
 return __ffs(mask) - 1;
@@ -207,22 +187,16 @@ def warp_max_count(x: int) -> int:
 
 
 @wp.func
-def warp_hand_sdf(p: wp.vec3, need: int, h: int, lane: int, lanes: int, base: int, hand_capsule_start: wp.array[wp.int32],
+def warp_hand_sdf(p: wp.vec3, need: int, h: int, lanes: int, base: int, hand_capsule_start: wp.array[wp.int32],
                   hand_capsule_count: wp.array[wp.int32], hand_smooth: wp.array[float], capsule_now: wp.array[wp.vec4]):
     """(phi [m], grad) of hand ``h`` at ``p`` for every lane whose group's ``need`` lane asked (one lane per group of
-    ``lanes``, this one ``lane`` of it), capsules of ``capsule_now[base + ...]``; (1e10, 0) on the other lanes. Up to
-    :data:`WARP_SERIAL_MAX` such vertices in the warp: the whole warp evaluates one after the other
-    (:func:`group_hand_sdf` over the warp); more: each group its own. Call with the whole warp."""
+    ``lanes``), the whole warp evaluating one vertex after the other (:func:`group_hand_sdf` over the warp, capsules of
+    ``capsule_now[base + ...]``); (1e10, 0) on the other lanes. Call with the whole warp."""
     mask = warp_ballot(need)
     me = warp_lane()
     width = warp_width()
     phi = float(1.0e10)
     grad = wp.vec3(0.0, 0.0, 0.0)
-    if lane_count(mask) > WARP_SERIAL_MAX:
-        if group_any(need, lanes) != 0:
-            phi, grad = group_hand_sdf(p, lane, lanes, base, hand_capsule_start[h], hand_capsule_count[h],
-                                       hand_smooth[h], capsule_now)
-        mask = 0
     while mask != 0:
         src = lowest_lane(mask)
         mask = mask & (mask - 1)

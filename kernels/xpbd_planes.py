@@ -142,7 +142,7 @@ def warp_plane_sums(
         need = int(0)
         if near != 0 and lane == 0:
             need = 1
-        phi, grad = warp_hand_sdf(p0, need, h, lane, lanes, base, hand_capsule_start, hand_capsule_count, hand_smooth,
+        phi, grad = warp_hand_sdf(p0, need, h, lanes, base, hand_capsule_start, hand_capsule_count, hand_smooth,
                                   capsule_now)
         if near != 0:
             pl, n, md = plane_of_hand(p0, phi, grad, hand_thickness[h], h)

@@ -32,7 +32,7 @@ def _forms(p: wp.array[wp.vec3], x: wp.array[wp.vec3], caps: wp.array[wp.vec4], 
     q = p[i]
     phi, g = hand_sdf_now(q, caps, hand_start[0], hand_count[0], smooth[0])
     serial[i] = wp.vec4(g[0], g[1], g[2], phi)
-    phw, gw = warp_hand_sdf(q, 1, 0, 0, 1, 0, hand_start, hand_count, smooth, caps)
+    phw, gw = warp_hand_sdf(q, 1, 0, 1, 0, hand_start, hand_count, smooth, caps)
     warp[i] = wp.vec4(gw[0], gw[1], gw[2], phw)
     ps, n, md = hand_plane_sums(q, 0, 0, 1, 0, scene_start, scene_count, hand_start, hand_count, smooth, thickness,
                                 lo, hi, caps)
@@ -43,7 +43,7 @@ def _forms(p: wp.array[wp.vec3], x: wp.array[wp.vec3], caps: wp.array[wp.vec4], 
     acc = 0.001
     fric_s[i] = group_friction(q, x[i], acc, 0, 0, 1, hand_start, hand_count, smooth, mu_s, mu_k, wp.uint64(0), 0.0,
                                0.0, 0.0, 0.0, a0, b0, a1, b1, caps, 0, 0.0, 1.0)
-    fric_w[i] = warp_friction(q, x[i], acc, 0, 1, 0, 1, hand_start, hand_count, smooth, mu_s, mu_k, wp.uint64(0), 0.0,
+    fric_w[i] = warp_friction(q, x[i], acc, 0, 1, 1, hand_start, hand_count, smooth, mu_s, mu_k, wp.uint64(0), 0.0,
                               0.0, 0.0, 0.0, a0, b0, a1, b1, caps, 0, 0.0, 1.0)
 
 
