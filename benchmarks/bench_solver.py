@@ -219,22 +219,21 @@ def parse_method(spec):
     (one thread per incidence, decafsim.shared_layout.incidence_layout) instead of the element layout,
     "g" the contact's capsules and hand tables read from global memory instead of shared memory, "f"
     the fence grid barrier instead of acquire / release, "b" a grid barrier per iteration instead of the
-    tagged positions (kernels/tagged_positions.py; "g" implies it), "w" a substep's planes and friction on the
-    vertex's own lanes instead of the whole warp (kernels/xpbd_lanes.warp_hand_sdf); letters combine: "jacobi_gather8igf" is the
+    tagged positions (kernels/tagged_positions.py; "g" implies it); letters combine: "jacobi_gather8igf" is the
     eleventh session's kernel but for its one thread per hand writing a substep's capsules (the
     twelfth session's "s", measured no different and removed).
     """
     if spec == "colours":
         return dict(method="gauss_seidel", block_dim=0)
     if spec.startswith("jacobi_gather"):
-        body = spec[13:].rstrip("migfbw")
+        body = spec[13:].rstrip("migfb")
         flags = set(spec[13 + len(body):])
         lanes, _, threads = body.partition("t")
         try:
             kw = dict(method="jacobi", persistent=int(threads) if threads else True, persistent_lanes=int(lanes))
             private = {"_gather_kind": "memory" if "m" in flags else None, "_incidence_layout": "i" in flags,
                        "_shared_capsules": "g" not in flags, "_acq_rel_barrier": "f" not in flags,
-                       "_dataflow": "b" not in flags, "_warp_sdf": "w" not in flags}
+                       "_dataflow": "b" not in flags}
             return {**kw, "_private": private} if flags else kw
         except ValueError:
             raise SystemExit(f"--method {spec!r}: jacobi_gatherL[tN] needs a lane count, e.g. jacobi_gather8 or "
@@ -269,7 +268,6 @@ def _set_private(solver, private, device):
     solver._shared_capsules = bool(private.get("_shared_capsules", True))
     solver._acq_rel_barrier = bool(private.get("_acq_rel_barrier", True))
     solver._dataflow = bool(private.get("_dataflow", True))
-    solver._warp_sdf = bool(private.get("_warp_sdf", True))
     if private.get("_incidence_layout") and device.is_cuda and not solver._use_incidence_layout():
         raise SystemExit("the incidence layout does not fit this GPU's SMs")
 
@@ -406,7 +404,7 @@ class DecafCase:
                             record_residual=True, **{k: v for k, v in self.solver_kw.items() if k != "_private"})
         # (the tagged positions and the blocks' versions go together: kernels/tagged_positions.py)
         for k in ("_gather_kind", "_shared_capsules", "_gather_shared", "_shared_layout_kind",
-                  "_acq_rel_barrier", "_dataflow", "_warp_sdf", "_tagged", "_block_version"):
+                  "_acq_rel_barrier", "_dataflow", "_tagged", "_block_version"):
             if hasattr(self.solver, k):
                 setattr(solver, k, getattr(self.solver, k))
         s0, s1 = self.model.state(), self.model.state()
@@ -553,7 +551,7 @@ def _gs_kind(case):
                 + ("m" if s._gather_kind == "memory" and case.device.is_cuda else "")
                 + ("i" if s._shared_layout_kind == "incidence" and s._gather_kind == "shared" else "")
                 + ("g" if not s._shared_capsules else "") + ("f" if not s._acq_rel_barrier else "")
-                + ("b" if not s._dataflow and s._shared_capsules else "") + ("w" if not s._warp_sdf else ""))
+                + ("b" if not s._dataflow and s._shared_capsules else ""))
     if s.method != "gauss_seidel" or not case.device.is_cuda:
         return ""
     if not s.block_dim:
@@ -595,7 +593,6 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         "shared_capsules": case.solver._shared_capsules,
         "acq_rel_barrier": case.solver._acq_rel_barrier,
         "dataflow": case.solver._dataflow and case.solver._shared_capsules,
-        "warp_sdf": case.solver._warp_sdf,
         "gather_shared_grid": list(case.solver._gather_shared[0]) if case.solver._gather_kind == "shared" else None,
         "gather_shared_registers": case.solver._gather_shared[1] if case.solver._gather_kind == "shared" else None,
         "decafsim_commit": _commit(),

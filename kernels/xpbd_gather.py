@@ -39,9 +39,7 @@ from decafsim.kernels.xpbd_contact import (
     coulomb_friction, capsules_now_strided, inside_box, mesh_friction, near_capsules, push_out,
 )
 from decafsim.kernels.xpbd_integrate import predict_vertex
-from decafsim.kernels.xpbd_lanes import (group_any, group_hand_sdf, group_min, group_sum, group_sum3, lowest_lane,
-                                         warp_ballot, warp_broadcast, warp_broadcast3, warp_broadcast_int, warp_lane,
-                                         warp_width)
+from decafsim.kernels.xpbd_lanes import group_any, group_hand_sdf, group_min, group_sum, group_sum3
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.grid_barrier import grid_barrier
 from decafsim.kernels.xpbd_solve import element_correction
@@ -170,55 +168,6 @@ def group_friction(
         if mesh != wp.uint64(0):
             p, _acc, _src = contact_mesh(p, acc, src, mesh, mesh_thickness, mesh_max_dist)
     return p
-
-
-@wp.func
-def warp_friction(
-    p: wp.vec3,
-    x: wp.vec3,
-    acc: float,
-    src: int,
-    need: int,
-    lanes: int,
-    # Model:
-    hand_capsule_start: wp.array[wp.int32],
-    hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_mu_static: wp.array[float],
-    hand_mu_kinetic: wp.array[float],
-    mesh: wp.uint64,
-    mesh_thickness: float,
-    mesh_max_dist: float,
-    mesh_mu_static: float,
-    mesh_mu_kinetic: float,
-    # Control:
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    capsule_now: wp.array[wp.vec4],
-    base: int,
-    s0: float,
-    s1: float,
-):
-    """:func:`group_friction` of each vertex whose group's ``need`` lane asked (one lane per group of ``lanes``:
-    a vertex in contact), the whole warp serving one vertex after the other with one capsule per lane
-    (kernels/xpbd_lanes.py, :func:`~decafsim.kernels.xpbd_lanes.warp_hand_sdf`); the other lanes keep ``p``.
-    Call with the whole warp."""
-    mask = warp_ballot(need)
-    me = warp_lane()
-    width = warp_width()
-    out = p
-    while mask != 0:
-        k = lowest_lane(mask)
-        mask = mask & (mask - 1)
-        r = group_friction(warp_broadcast3(p, k), warp_broadcast3(x, k), warp_broadcast(acc, k),
-                           warp_broadcast_int(src, k), me, width, hand_capsule_start, hand_capsule_count, hand_smooth,
-                           hand_mu_static, hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static,
-                           mesh_mu_kinetic, a0, b0, a1, b1, capsule_now, base, s0, s1)
-        if me // lanes == k // lanes:
-            out = r
-    return out
 
 
 @wp.func

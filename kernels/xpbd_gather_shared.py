@@ -40,10 +40,9 @@ import warp as wp
 from decafsim.kernels.grid_barrier import grid_barrier, grid_barrier_acq_rel
 from decafsim.kernels.xpbd_block import block_sync
 from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, capsules_now_strided, contact_mesh
-from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, strided_stretch_residual, warp_friction
+from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, strided_stretch_residual
 from decafsim.kernels.xpbd_lanes import group_sum3
-from decafsim.kernels.xpbd_planes import (contact_plane, hand_plane_sums, needs_exact_contact, plane_push,
-                                          warp_plane_sums)
+from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.tagged_positions import tagged_store, tagged_wait
 from decafsim.kernels.xpbd_solve import element_correction
@@ -65,14 +64,13 @@ def cycle_clock() -> wp.int64:
 
 
 def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, shared_contact: bool,
-                        acq_rel_barrier: bool, profile: bool = False, dataflow: int = 0, warp_sdf: bool = False):
+                        acq_rel_barrier: bool, profile: bool = False, dataflow: int = 0):
     T = int(block_threads)
     TILE = int(tile_entries)
     CONTACT = bool(shared_contact)  # the contact's capsules and hand tables in shared memory
     # blocks exchange tagged positions instead of meeting at grid barriers (kernels/tagged_positions.py); each
     # block makes the substep's capsules itself, so it needs them in shared memory
     DATAFLOW = bool(dataflow) and CONTACT
-    WARP_SDF = bool(warp_sdf)  # the planes' and friction's SDF by the whole warp, one vertex after the other
     POS_TILE = int(dataflow) if DATAFLOW else 1  # the block's own and halo positions (decafsim.shared_layout.BlockHalo)
     BUFFERS = 2 if DATAFLOW else 1  # the tile and the capsules double-buffered: no __syncthreads before a rewrite
     TILE_ALL = BUFFERS * TILE
@@ -412,15 +410,8 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 caps = capsule_view(csh, n_caps)
                 cbase = 0
             # the substep's contact plane of this group's vertex (kernels/xpbd_planes.py), from the predicted p
-            ps = wp.vec4(0.0, 0.0, 0.0, 0.0)
-            n_in = int(0)
-            md = int(0)
-            if wp.static(WARP_SDF):
-                ps, n_in, md = warp_plane_sums(p, scene, lane, lanes, int(active), cbase, s_hand_start, s_hand_count,
-                                               h_cap_start, h_cap_count, h_smooth, h_thick, h_lo, h_hi, caps)
-            else:
-                ps, n_in, md = hand_plane_sums(p, scene, lane, lanes, cbase, s_hand_start, s_hand_count, h_cap_start,
-                                               h_cap_count, h_smooth, h_thick, h_lo, h_hi, caps)
+            ps, n_in, md = hand_plane_sums(p, scene, lane, lanes, cbase, s_hand_start, s_hand_count, h_cap_start,
+                                           h_cap_count, h_smooth, h_thick, h_lo, h_hi, caps)
             pl0, pmode0 = contact_plane(p, w, ps, n_in, md)
             plane_store(psh, t, pl0)
             mode_store(msh, t, pmode0)
@@ -540,22 +531,12 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                     c_ba += t_b - t_a
                     t_a = t_b
             # friction and velocity; the next substep's predict starts from p
-            if wp.static(WARP_SDF):
-                need = int(0)
-                if active and lane == 0 and ac > 0.0:
-                    need = 1
-                p = warp_friction(
-                    p, x, ac, sr, need, lanes, h_cap_start, h_cap_count, h_smooth, hand_mu_static,
+            if active:
+                p = group_friction(
+                    p, x, ac, sr, lane, lanes, h_cap_start, h_cap_count, h_smooth, hand_mu_static,
                     hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic,
                     a0, b0, a1, b1, caps, cbase, s0, s,
                 )
-            if active:
-                if not wp.static(WARP_SDF):
-                    p = group_friction(
-                        p, x, ac, sr, lane, lanes, h_cap_start, h_cap_count, h_smooth, hand_mu_static,
-                        hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic,
-                        a0, b0, a1, b1, caps, cbase, s0, s,
-                    )
                 v = (p - x) * (damping_factor / h)
                 if ac > 0.0:
                     touched = 1.0
@@ -585,7 +566,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             lam_track[vi] = lt
 
     suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + ("_c" if CONTACT else "") + ("_acqrel" if acq_rel_barrier else "")
-              + ("_profile" if PROFILE else "") + (f"_dataflow{POS_TILE}" if DATAFLOW else "") + ("_wsdf" if WARP_SDF else "")
+              + ("_profile" if PROFILE else "") + (f"_dataflow{POS_TILE}" if DATAFLOW else "")
               + (f"_r{int(max_registers)}" if max_registers else ""))
     options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False}
     if max_registers:
@@ -606,7 +587,7 @@ MAX_SHARED_HANDS = 16
 
 
 def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, shared_contact: bool = False,
-                  acq_rel_barrier: bool = False, profile: bool = False, dataflow: int = 0, warp_sdf: bool = False):
+                  acq_rel_barrier: bool = False, profile: bool = False, dataflow: int = 0):
     """The shared-memory kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024]) threads
     and a tile of ``tile_entries`` incidences, compiled with at most ``max_registers`` registers per thread
     (its own module, compiled when first used). ``shared_contact``: each substep's capsules and the hand
@@ -623,8 +604,7 @@ def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, sha
     if not 1 <= int(tile_entries) <= 4096:
         raise ValueError(f"shared kernel: tile_entries must be in [1, 4096], got {tile_entries!r}")
     key = (int(block_threads), int(tile_entries), None if max_registers is None else int(max_registers),
-           bool(shared_contact), bool(acq_rel_barrier), bool(profile), int(dataflow) if shared_contact else 0,
-           bool(warp_sdf))
+           bool(shared_contact), bool(acq_rel_barrier), bool(profile), int(dataflow) if shared_contact else 0)
     if key not in _KERNELS:
         _KERNELS[key] = _make_shared_kernel(*key)
     return _KERNELS[key]

@@ -23,7 +23,7 @@ instead of once per iteration. Every solver path uses these functions, so their 
 import warp as wp
 
 from decafsim.kernels.xpbd_contact import hand_sdf_lerp, inside_box, near_capsules
-from decafsim.kernels.xpbd_lanes import group_any, group_hand_sdf, warp_hand_sdf, warp_max_count
+from decafsim.kernels.xpbd_lanes import group_any, group_hand_sdf
 
 PLANE_MARGIN = wp.constant(2.0e-3)
 """Clearance [m] below which a vertex gets its hand's plane for the substep."""
@@ -101,55 +101,6 @@ def hand_plane_sums(
                     plane += pl
                     count += n
                     mode = md
-    return plane, count, mode
-
-
-@wp.func
-def warp_plane_sums(
-    p0: wp.vec3,
-    scene: int,
-    lane: int,
-    lanes: int,
-    active: int,
-    base: int,
-    # Model:
-    scene_hand_start: wp.array[wp.int32],
-    scene_hand_count: wp.array[wp.int32],
-    hand_capsule_start: wp.array[wp.int32],
-    hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_thickness: wp.array[float],
-    # Control:
-    hand_lo: wp.array[wp.vec3],
-    hand_hi: wp.array[wp.vec3],
-    capsule_now: wp.array[wp.vec4],
-):
-    """:func:`hand_plane_sums` with the SDF of each vertex that needs one evaluated by the whole warp
-    (:func:`~decafsim.kernels.xpbd_lanes.warp_hand_sdf`: one capsule per lane) instead of by its group; groups
-    with ``active`` 0 ask for none. Call with the whole warp."""
-    plane = wp.vec4(0.0, 0.0, 0.0, 0.0)
-    count = int(0)
-    mode = int(PLANE_NONE)
-    h0 = scene_hand_start[scene]
-    nh = scene_hand_count[scene]
-    for hk in range(warp_max_count(nh)):
-        h = h0 + wp.min(hk, wp.max(nh - 1, 0))
-        near = int(0)
-        if hk < nh and active != 0 and inside_box_within(p0, hand_lo[h], hand_hi[h], PLANE_MARGIN):
-            if near_capsules(p0, capsule_now, base, hand_capsule_start[h], lane, hand_capsule_count[h], lanes, PLANE_MARGIN):
-                near = 1
-        near = group_any(near, lanes)
-        need = int(0)
-        if near != 0 and lane == 0:
-            need = 1
-        phi, grad = warp_hand_sdf(p0, need, h, lanes, base, hand_capsule_start, hand_capsule_count, hand_smooth,
-                                  capsule_now)
-        if near != 0:
-            pl, n, md = plane_of_hand(p0, phi, grad, hand_thickness[h], h)
-            if n > 0:
-                plane += pl
-                count += n
-                mode = md
     return plane, count, mode
 
 

@@ -59,7 +59,6 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
         kind = kind or ""  # bench_solver.py's letters: "m" kernels/xpbd_gather.py; "i", "g", "f" the shared kernel's
         s._gather_kind = "memory" if "m" in kind else s._gather_kind
         s._shared_capsules, s._acq_rel_barrier, s._dataflow = "g" not in kind, "f" not in kind, "b" not in kind
-        s._warp_sdf = "w" not in kind
         if "i" in kind:
             assert s._use_incidence_layout(), "the incidence layout fits"
     sa, sb, c = m.state(), m.state(), m.control()
@@ -80,8 +79,7 @@ def checks():
     # (..., lanes): the vertex-gathered persistent kernel with that many lanes per vertex
     # (the solver's choice, kernels/xpbd_gather_shared.py; "m": kernels/xpbd_gather.py, the state in memory;
     # the shared kernel with "i": its incidence layout, "g": the contact tables in global memory, "f": the
-    # fence barrier, "b": grid barriers instead of tagged positions, "w": the planes' and friction's SDF on the
-    # vertex's lanes; bench_solver.parse_method's letters)
+    # fence barrier, "b": grid barriers instead of tagged positions; bench_solver.parse_method's letters)
     # (..., n): the sheet's side; 72 (5,184 vertices) gives the shared kernel head-sized blocks (~480 threads)
     paths = [p + (0, None, 9) for p in paths] + [("jacobi", None, True, None, False, lanes, kind, 9)
                                                  for lanes in (2, 4, 8, 16, 32) for kind in (None, "m", "i")]
