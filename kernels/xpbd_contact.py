@@ -57,11 +57,8 @@ def capsule_lower_bound(p: wp.vec3, a: wp.vec3, b: wp.vec3, ra: float, rb: float
     return wp.length(p - (a + b) * 0.5) - wp.length(b - a) * 0.5 - wp.max(ra, rb)
 
 
-# capsules whose weight exp(-(d - dmin) / smooth) is below exp(-SKIP) are skipped: e^-17 = 4.1e-8 is below half a
-# float32 ulp of 1 (2^-24 = 6.0e-8), and the weight sum is >= 1 (the nearest capsule's weight), so a skipped
-# capsule would not change the sum's bits (30 until the fourteenth session: with the hand's 2.5 mm smoothing a
-# 75 mm window that kept nearly all 21 capsules; 17 gives 42 mm)
-SKIP = wp.constant(17.0)
+# capsules whose weight exp(-(d - dmin) / smooth) is below exp(-SKIP) ~ 1e-13 are skipped
+SKIP = wp.constant(30.0)
 
 
 @wp.func
@@ -457,7 +454,7 @@ def soft_min_sums_now(p: wp.vec3, capsule_now: wp.array[wp.vec4], base: int, sta
     An online log-sum-exp: the shift m is the running minimum, and the sums are rescaled by
     exp(-(m_old - m_new) / smooth) when it drops, so every capsule's distance is evaluated once.
     Capsules whose lower bound |p - m| - (cull radius) (loose by the hand's reach, still a bound)
-    exceeds the running minimum by SKIP * smooth (weight < e^-17) are skipped.
+    exceeds the running minimum by SKIP * smooth (weight < e^-30) are skipped.
     """
     m = float(1.0e10)
     wsum = float(0.0)

@@ -97,70 +97,6 @@ def group_hand_contact(
 
 
 @wp.func
-def group_friction_one_pass(
-    p: wp.vec3,
-    x: wp.vec3,
-    acc: float,
-    src: int,
-    lane: int,
-    lanes: int,
-    hand_capsule_start: wp.array[wp.int32],
-    hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_mu_static: wp.array[float],
-    hand_mu_kinetic: wp.array[float],
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    capsule_now: wp.array[wp.vec4],
-    base: int,
-    s0: float,
-    s1: float,
-):
-    """The hand friction of :func:`group_friction` for several lanes in one pass over each lane's capsules: the
-    soft-min weights, gradient and surface motion summed online (shifted by the lane's running minimum, rescaled
-    when it drops, as :func:`~decafsim.kernels.xpbd_contact.soft_min_sums_now`), the lanes merged by rescaling to
-    the group's minimum. The same sums as the two passes (hard minimum, then weights) to float rounding."""
-    start = hand_capsule_start[src]
-    count = hand_capsule_count[src]
-    smooth = hand_smooth[src]
-    m = float(1.0e10)
-    wsum = float(0.0)
-    gsum = wp.vec3(0.0, 0.0, 0.0)
-    disp = wp.vec3(0.0, 0.0, 0.0)
-    for k in range(lane, count, lanes):
-        ci = start + k
-        a, b, ra, rb = capsule_now_ends(capsule_now, base + NOW_STRIDE * ci)
-        if not (capsule_lower_bound(p, a, b, ra, rb) - m >= SKIP * smooth):  # NaN capsules are evaluated
-            d, g = tapered_capsule_sdf(p, a, b, ra, rb)
-            mo = axis_point_motion(p, a, b, ci, a0, b0, a1, b1, s0, s1)
-            if d < m:
-                scale = wp.exp((d - m) / smooth)
-                wsum = wsum * scale + 1.0
-                gsum = gsum * scale + g
-                disp = disp * scale + mo
-                m = d
-            else:
-                w = wp.exp(-(d - m) / smooth)
-                wsum += w
-                gsum += g * w
-                disp += mo * w
-    mm = group_min(m, lanes)
-    rescale = float(0.0)
-    if wsum > 0.0:  # a lane without capsules adds nothing
-        rescale = wp.exp((mm - m) / smooth)
-    wsum = group_sum(wsum * rescale, lanes)
-    gsum = group_sum3(gsum * rescale, lanes)
-    disp = group_sum3(disp * rescale, lanes)
-    grad = gsum / wsum
-    gl = wp.length(grad)
-    if gl > 1.0e-6:
-        p = coulomb_friction(p, x, disp / wsum, grad / gl, acc, hand_mu_static[src], hand_mu_kinetic[src])
-    return p
-
-
-@wp.func
 def group_friction(
     p: wp.vec3,
     x: wp.vec3,
@@ -190,18 +126,14 @@ def group_friction(
     s1: float,
 ):
     """:func:`~decafsim.kernels.xpbd_integrate.finish_vertex` (friction, then the mesh colliders once
-    more), the hand's capsules split over the group's lanes: with one lane the hard minimum, then one
-    pass for the soft-min weights, gradient and surface motion (the serial form's two passes add the
-    same weights in the same order, so the result is its bits); with several, one online pass
-    (:func:`group_friction_one_pass`).
+    more), the hand's capsules split over the group's lanes: the hard minimum (exact in any order),
+    then one pass for the soft-min weights, gradient and surface motion (the serial form's two
+    passes add the same weights in the same order, so with one lane the result is its bits).
     The capsules at ``s1`` come from this substep's ``capsule_now[base + ...]`` (shared memory in
     kernels/xpbd_gather_shared.py), their motion from the frame's ends ``a0`` ... ``b1``.
     Call with every lane of the group (shuffles inside)."""
     if acc > 0.0:
-        if src >= 0 and lanes > 1:
-            p = group_friction_one_pass(p, x, acc, src, lane, lanes, hand_capsule_start, hand_capsule_count, hand_smooth,
-                                        hand_mu_static, hand_mu_kinetic, a0, b0, a1, b1, capsule_now, base, s0, s1)
-        elif src >= 0:
+        if src >= 0:
             start = hand_capsule_start[src]
             count = hand_capsule_count[src]
             smooth = hand_smooth[src]
