@@ -57,6 +57,21 @@ than two scenes per SM: 3 blocks of 256 threads then fit an SM (registers and 3 
 memory for a 5k head) instead of 2. H100, 1,024 heads, 10 x 10, full: 91.5 ms per frame capped vs
 100.3 uncapped (benchmarks/README.md); with fewer scenes the cap would only add spills."""
 
+CUDA_SHARED_BLOCK_REGISTERS_TWO = 128
+"""The block kernel's cap for one to two scenes per SM: 2 blocks of 256 threads per SM. Uncapped, the kernel
+takes 153 registers since the contact planes (thirteenth session), one block per SM, so 256 heads ran in
+two waves: 31.3 ms per frame on an H100 against 20.2 in the seventh session (benchmarks/README.md)."""
+
+
+def block_register_cap(scene_count: int, sm_count: int):
+    """The default block kernel's register cap for ``scene_count`` scenes on ``sm_count`` SMs: None up to one
+    scene per SM, :data:`CUDA_SHARED_BLOCK_REGISTERS_TWO` up to two, :data:`CUDA_SHARED_BLOCK_REGISTERS` above."""
+    if scene_count > 2 * sm_count:
+        return CUDA_SHARED_BLOCK_REGISTERS
+    if scene_count > sm_count:
+        return CUDA_SHARED_BLOCK_REGISTERS_TWO
+    return None
+
 
 def vertex_incidences(elem_idx: np.ndarray, vertex_count: int):
     """The elements at each vertex, for the vertex-gathered Jacobi kernel (kernels/xpbd_gather.py).
@@ -197,7 +212,7 @@ class SolverXPBD:
             block's shared memory for the whole frame (16 B per vertex, up to the device's shared
             memory per block: ~14,000 vertices on an H100); "xyz": positions only (12 B per vertex);
             the same result bitwise. None (default): "xyz" on CUDA whenever the largest scene fits,
-            capped at :data:`CUDA_SHARED_BLOCK_REGISTERS` registers above two scenes per SM (unless
+            capped by :func:`block_register_cap` above one scene per SM (unless
             ``block_registers`` is given); True or "xyz": always (an error if it does not fit).
             After construction ``block_shared`` is the tile's vertex capacity (0: global memory),
             ``block_shared_masses`` whether it holds the inverse masses, ``block_registers`` the cap.
@@ -385,8 +400,8 @@ class SolverXPBD:
                               f"device allows {limit} B")
         if not fits:
             return 0, True, block_registers
-        if not explicit and block_registers is None and m.scene_count > 2 * m.device.sm_count:
-            block_registers = CUDA_SHARED_BLOCK_REGISTERS  # 3 blocks per SM instead of 2
+        if not explicit and block_registers is None:
+            block_registers = block_register_cap(m.scene_count, m.device.sm_count)
         return capacity, masses, block_registers
 
     # ------------------------------------------------------------------ buffers

@@ -88,3 +88,18 @@ def test_profiling_shared_kernel_compiles_for_sm90_within_the_cap():
         assert len(counts) == 1 and "_profile" in next(iter(counts)), sorted(counts)
         regs = next(iter(counts.values()))
         assert regs <= (cap or 255) and blocks_per_sm(regs, threads) >= 1, f"{threads} threads: {regs} registers"
+
+
+def test_block_kernel_caps_fit_the_blocks_per_sm_they_are_chosen_for():
+    """decafsim.solver.block_register_cap: the default block kernel (positions in shared memory) uncapped fits one
+    block of 256 threads per SM (so above one scene per SM it is capped), the two caps 2 and 3 (sm_90 build)."""
+    from decafsim.kernels import xpbd_block as kb
+    from decafsim.solver import block_register_cap
+
+    got = {}
+    for scenes in (132, 264, 1024):
+        cap = block_register_cap(scenes, 132)
+        counts = {k: v for k, v in _cubin_registers(kb.block_kernel(kb.shared_capacity_for(4980), cap, False).module).items()
+                  if k.endswith("_cuda_kernel_forward")}
+        got[scenes] = blocks_per_sm(next(iter(counts.values())), 256)
+    assert got[264] >= 2 and got[1024] >= 3 and got[132] >= 1, f"blocks of 256 threads per SM by scene count: {got}"

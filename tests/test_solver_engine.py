@@ -557,7 +557,7 @@ def test_block_kernel_defaults():
 
 def test_cuda_default_shared_layout_logic():
     """The CUDA default's choice, on a stand-in for a CUDA model (no GPU here): positions only in shared
-    memory when the scene fits, the register cap only above two scenes per SM, global memory when the
+    memory when the scene fits, a register cap above one scene per SM (2 blocks) and two (3 blocks), global memory when the
     scene does not fit (an error only when block_shared is asked for)."""
     from types import SimpleNamespace
 
@@ -572,7 +572,9 @@ def test_cuda_default_shared_layout_logic():
 
     cap = solver_module.CUDA_SHARED_BLOCK_REGISTERS
     assert layout(4980, 1024) == (5120, False, cap), layout(4980, 1024)
-    assert layout(4980, 264) == (5120, False, None), "two scenes per SM or fewer: no cap"
+    assert layout(4980, 264) == (5120, False, solver_module.CUDA_SHARED_BLOCK_REGISTERS_TWO), "two scenes per SM: 2 blocks"
+    assert layout(4980, 133) == (5120, False, solver_module.CUDA_SHARED_BLOCK_REGISTERS_TWO), "above one per SM: 2 blocks"
+    assert layout(4980, 132) == (5120, False, None), "one scene per SM or fewer: no cap"
     assert layout(4980, 1024, block_registers=96) == (5120, False, 96), "an explicit register count wins"
     assert layout(4980, 1024, block_shared=True) == (5120, True, None), "explicit layouts keep the compiler's registers"
     assert layout(20000, 1024) == (0, True, None), "a scene that does not fit stays in global memory"
