@@ -16,6 +16,10 @@ it has read version v of every vertex its elements touch, so every neighbour (wh
 vertices exactly when this block reads some of its, the elements being shared) has written v, hence
 finished reading v - 1, the version v + 1 overwrites. Versions are 32-bit counters that wrap; a reader
 compares for equality and only v - 1 (two writes back) or v can be in the slot.
+
+Who reads: one thread per halo vertex of a block (:func:`tagged_wait`, into the block's shared memory),
+not every element thread: 24,000 threads each polling its element's four positions flooded L2 (0.51 ms
+per frame against 0.43 with the grid barrier; the halo form 0.36-0.39, benchmarks/README.md).
 """
 
 import warp as wp

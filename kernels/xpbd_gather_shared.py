@@ -22,6 +22,16 @@ thread per incidence of consecutive vertices, or one per element of a compact pa
    lane 0 stores the position in the other buffer;
 4. the grid waits (one software grid barrier).
 
+The **dataflow** form (``dataflow`` > 0, the solver's default; fourteenth session) has no grid barrier
+but where the residual is recorded: lane 0 stores the position tagged with its version
+(:mod:`~decafsim.kernels.tagged_positions`) and into the block's shared position tile; the next
+iteration starts with one thread per halo vertex (:class:`decafsim.shared_layout.BlockHalo`, the other
+blocks' vertices of the block's elements) reading its tagged position until the version is there, a
+block barrier, and every element reading its positions from the shared tile. Each block makes the
+substep's capsules in its own shared memory; the correction tile and the capsules are double-buffered
+so that no block barrier guards their rewrite. On an H100 0.36-0.39 ms per frame for the default head with
+hand and tracking instead of 0.44-0.46 (benchmarks/README.md).
+
 The sums are those of the gather kernels, added in the same order, so the result is their bits (a
 serial sum on every lane instead of the butterfly measured slower: 0.54 against 0.48 ms per frame
 with 8 lanes on an H100, benchmarks/README.md).
@@ -597,8 +607,9 @@ def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, sha
     barrier :func:`~decafsim.kernels.grid_barrier.grid_barrier_acq_rel` (being measured) instead of
     :func:`~decafsim.kernels.grid_barrier.grid_barrier`. ``profile``: each warp's lane 0 writes its cycles per
     phase (:data:`PROFILE_SLOTS`) to ``residual_out`` instead of residuals (``record`` 0; CUDA; for
-    ``benchmarks/gpu/phase_profile.py``). ``dataflow`` (with ``shared_contact``): no grid barrier but where the
-    residual is recorded; the blocks exchange tagged positions (:mod:`~decafsim.kernels.tagged_positions`)."""
+    ``benchmarks/gpu/phase_profile.py``). ``dataflow`` > 0 (with ``shared_contact``): the shared position tile's
+    entries (:attr:`decafsim.shared_layout.BlockHalo.capacity`); no grid barrier but where the residual is
+    recorded, the blocks exchange tagged positions (:mod:`~decafsim.kernels.tagged_positions`); 0: grid barriers."""
     if not 32 <= int(block_threads) <= 1024 or int(block_threads) % 32:
         raise ValueError(f"shared kernel: block_threads must be a multiple of 32 in [32, 1024], got {block_threads!r}")
     if not 1 <= int(tile_entries) <= 4096:
