@@ -402,9 +402,9 @@ class DecafCase:
 
         solver = SolverXPBD(self.model, substeps=self.solver.substeps, iterations=self.solver.iterations,
                             record_residual=True, **{k: v for k, v in self.solver_kw.items() if k != "_private"})
-        # (the tagged positions and the blocks' versions go together: kernels/tagged_positions.py)
+        # (the layout, its halo capacity, the tagged positions and the blocks' versions go together)
         for k in ("_gather_kind", "_shared_capsules", "_gather_shared", "_shared_layout_kind",
-                  "_acq_rel_barrier", "_dataflow", "_tagged", "_block_version"):
+                  "_acq_rel_barrier", "_dataflow", "_halo_capacity", "_tagged", "_block_version"):
             if hasattr(self.solver, k):
                 setattr(solver, k, getattr(self.solver, k))
         s0, s1 = self.model.state(), self.model.state()
