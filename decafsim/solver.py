@@ -216,11 +216,12 @@ class SolverXPBD:
             ``block_registers`` is given); True or "xyz": always (an error if it does not fit).
             After construction ``block_shared`` is the tile's vertex capacity (0: global memory),
             ``block_shared_masses`` whether it holds the inverse masses, ``block_registers`` the cap.
-        persistent: Jacobi, not differentiable: one launch per frame instead of ~2 per iteration,
-            one software grid barrier per iteration. On CUDA, where the mesh fits one block per SM
-            (:func:`persistent_layout`; the default head in 128 blocks of 192 threads on 132 SMs), each
-            block evaluates one element of a compact vertex patch per thread and sums each vertex's
-            corrections in shared memory (kernels/xpbd_gather_shared.py); else groups of
+        persistent: Jacobi, not differentiable: one launch per frame instead of ~2 per iteration.
+            On CUDA, where the mesh fits one block per SM (:func:`persistent_layout`; the default head in
+            128 blocks of 192 threads on 132 SMs), each block evaluates one element of a compact vertex
+            patch per thread, sums each vertex's corrections in shared memory and waits only for its
+            neighbours' version-tagged positions, no grid barrier (kernels/xpbd_gather_shared.py,
+            kernels/tagged_positions.py); else, with one software grid barrier per iteration, groups of
             ``persistent_lanes`` threads gather each vertex's corrections (kernels/xpbd_gather.py, the
             :func:`gather_grid`). True: the block size is chosen, N: N threads per block (a multiple of
             32). No atomics: deterministic on CUDA too. On CPU the Jacobi launches run instead: the
