@@ -226,14 +226,14 @@ def parse_method(spec):
     if spec == "colours":
         return dict(method="gauss_seidel", block_dim=0)
     if spec.startswith("jacobi_gather"):
-        body = spec[13:].rstrip("migfb")
+        body = spec[13:].rstrip("migfbx")
         flags = set(spec[13 + len(body):])
         lanes, _, threads = body.partition("t")
         try:
             kw = dict(method="jacobi", persistent=int(threads) if threads else True, persistent_lanes=int(lanes))
             private = {"_gather_kind": "memory" if "m" in flags else None, "_incidence_layout": "i" in flags,
                        "_shared_capsules": "g" not in flags, "_acq_rel_barrier": "f" not in flags,
-                       "_dataflow": "b" not in flags}
+                       "_dataflow": "b" not in flags, "_fast_math": "x" in flags}
             return {**kw, "_private": private} if flags else kw
         except ValueError:
             raise SystemExit(f"--method {spec!r}: jacobi_gatherL[tN] needs a lane count, e.g. jacobi_gather8 or "
@@ -268,6 +268,7 @@ def _set_private(solver, private, device):
     solver._shared_capsules = bool(private.get("_shared_capsules", True))
     solver._acq_rel_barrier = bool(private.get("_acq_rel_barrier", True))
     solver._dataflow = bool(private.get("_dataflow", True))
+    solver._fast_math = bool(private.get("_fast_math", False))
     if private.get("_incidence_layout") and device.is_cuda and not solver._use_incidence_layout():
         raise SystemExit("the incidence layout does not fit this GPU's SMs")
 
@@ -404,7 +405,7 @@ class DecafCase:
                             record_residual=True, **{k: v for k, v in self.solver_kw.items() if k != "_private"})
         # (the layout, its halo capacity, the tagged positions and the blocks' versions go together)
         for k in ("_gather_kind", "_shared_capsules", "_gather_shared", "_shared_layout_kind",
-                  "_acq_rel_barrier", "_dataflow", "_halo_capacity", "_tagged", "_block_version"):
+                  "_acq_rel_barrier", "_dataflow", "_fast_math", "_halo_capacity", "_tagged", "_block_version"):
             if hasattr(self.solver, k):
                 setattr(solver, k, getattr(self.solver, k))
         s0, s1 = self.model.state(), self.model.state()
@@ -551,7 +552,7 @@ def _gs_kind(case):
                 + ("m" if s._gather_kind == "memory" and case.device.is_cuda else "")
                 + ("i" if s._shared_layout_kind == "incidence" and s._gather_kind == "shared" else "")
                 + ("g" if not s._shared_capsules else "") + ("f" if not s._acq_rel_barrier else "")
-                + ("b" if not s._dataflow and s._shared_capsules else ""))
+                + ("b" if not s._dataflow and s._shared_capsules else "") + ("x" if s._fast_math else ""))
     if s.method != "gauss_seidel" or not case.device.is_cuda:
         return ""
     if not s.block_dim:

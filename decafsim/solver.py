@@ -294,6 +294,7 @@ class SolverXPBD:
         self._shared_capsules = True
         self._acq_rel_barrier = True
         self._dataflow = True
+        self._fast_math = False
         if self.persistent:
             self._gather_setup(self._persistent_threads)
         else:
@@ -570,7 +571,8 @@ class SolverXPBD:
                 contact = self._shared_capsules and (m.capsule_count <= kgs.MAX_SHARED_CAPSULES and m.hand_count
                                                      <= kgs.MAX_SHARED_HANDS and m.scene_count <= kgs.MAX_SHARED_HANDS)
                 kernel = kgs.shared_kernel(bd, tile, regs, contact, self._acq_rel_barrier,
-                                           dataflow=self._halo_capacity if self._dataflow else 0)
+                                           dataflow=self._halo_capacity if self._dataflow else 0,
+                                           fast_math=self._fast_math)
                 tagged = [self._tagged, self._block_version]
             else:
                 kernel = kg.gather_kernel(self._gather_regs)

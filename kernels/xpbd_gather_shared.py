@@ -74,7 +74,7 @@ def cycle_clock() -> wp.int64:
 
 
 def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, shared_contact: bool,
-                        acq_rel_barrier: bool, profile: bool = False, dataflow: int = 0):
+                        acq_rel_barrier: bool, profile: bool = False, dataflow: int = 0, fast_math: bool = False):
     T = int(block_threads)
     TILE = int(tile_entries)
     CONTACT = bool(shared_contact)  # the contact's capsules and hand tables in shared memory
@@ -577,8 +577,10 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
 
     suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + ("_c" if CONTACT else "") + ("_acqrel" if acq_rel_barrier else "")
               + ("_profile" if PROFILE else "") + (f"_dataflow{POS_TILE}" if DATAFLOW else "")
-              + (f"_r{int(max_registers)}" if max_registers else ""))
+              + (f"_r{int(max_registers)}" if max_registers else "") + ("_fastmath" if fast_math else ""))
     options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False}
+    if fast_math:
+        options["module_options"] = {"fast_math": True}
     if max_registers:
         options["cuda_max_registers"] = int(max_registers)
     return wp.kernel(solve_frame_shared, **options)
@@ -597,7 +599,7 @@ MAX_SHARED_HANDS = 16
 
 
 def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, shared_contact: bool = False,
-                  acq_rel_barrier: bool = False, profile: bool = False, dataflow: int = 0):
+                  acq_rel_barrier: bool = False, profile: bool = False, dataflow: int = 0, fast_math: bool = False):
     """The shared-memory kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024]) threads
     and a tile of ``tile_entries`` incidences, compiled with at most ``max_registers`` registers per thread
     (its own module, compiled when first used). ``shared_contact``: each substep's capsules and the hand
@@ -615,7 +617,8 @@ def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, sha
     if not 1 <= int(tile_entries) <= 4096:
         raise ValueError(f"shared kernel: tile_entries must be in [1, 4096], got {tile_entries!r}")
     key = (int(block_threads), int(tile_entries), None if max_registers is None else int(max_registers),
-           bool(shared_contact), bool(acq_rel_barrier), bool(profile), int(dataflow) if shared_contact else 0)
+           bool(shared_contact), bool(acq_rel_barrier), bool(profile), int(dataflow) if shared_contact else 0,
+           bool(fast_math))
     if key not in _KERNELS:
         _KERNELS[key] = _make_shared_kernel(*key)
     return _KERNELS[key]
