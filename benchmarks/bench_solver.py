@@ -210,7 +210,8 @@ def parse_method(spec):
     ``decafsim.solver.CUDA_BLOCK_MIN_SCENES`` scenes on, else a launch per colour); "colours" is Gauss-Seidel with
     one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene ("blockNrM": at most
     M registers per thread; a trailing "s": the scene's positions and masses in shared memory, ``block_shared``;
-    "s3": positions only, ``block_shared="xyz"``);
+    "s3": positions only, ``block_shared="xyz"``; a last "p": IEEE division, square root and exp instead of
+    CUDA's fast math, the solver's choice for its CUDA frame kernels);
     "jacobi_persistent" Jacobi in one launch per frame with a grid barrier per iteration, the solver's
     default of threads (4) gathering each vertex's corrections ("jacobi_persistentN": N threads per block); "jacobi_gatherL" the
     same with L threads per vertex ("jacobi_gatherLtN": N threads per block). Trailing letters leave the
@@ -219,21 +220,22 @@ def parse_method(spec):
     (one thread per incidence, decafsim.shared_layout.incidence_layout) instead of the element layout,
     "g" the contact's capsules and hand tables read from global memory instead of shared memory, "f"
     the fence grid barrier instead of acquire / release, "b" a grid barrier per iteration instead of the
-    tagged positions (kernels/tagged_positions.py; "g" implies it); letters combine: "jacobi_gather8igf" is the
+    tagged positions (kernels/tagged_positions.py; "g" implies it), "p" IEEE division, square root and exp
+    instead of CUDA's fast math; letters combine: "jacobi_gather8igf" is the
     eleventh session's kernel but for its one thread per hand writing a substep's capsules (the
     twelfth session's "s", measured no different and removed).
     """
     if spec == "colours":
         return dict(method="gauss_seidel", block_dim=0)
     if spec.startswith("jacobi_gather"):
-        body = spec[13:].rstrip("migfbx")
+        body = spec[13:].rstrip("migfbp")
         flags = set(spec[13 + len(body):])
         lanes, _, threads = body.partition("t")
         try:
             kw = dict(method="jacobi", persistent=int(threads) if threads else True, persistent_lanes=int(lanes))
             private = {"_gather_kind": "memory" if "m" in flags else None, "_incidence_layout": "i" in flags,
                        "_shared_capsules": "g" not in flags, "_acq_rel_barrier": "f" not in flags,
-                       "_dataflow": "b" not in flags, "_fast_math": "x" in flags}
+                       "_dataflow": "b" not in flags, "_fast_math": "p" not in flags}
             return {**kw, "_private": private} if flags else kw
         except ValueError:
             raise SystemExit(f"--method {spec!r}: jacobi_gatherL[tN] needs a lane count, e.g. jacobi_gather8 or "
@@ -244,6 +246,8 @@ def parse_method(spec):
         except ValueError:
             raise SystemExit(f"--method {spec!r}: jacobi_persistentN needs a thread count, e.g. jacobi_persistent512") from None
     if spec.startswith("block"):
+        precise = spec.endswith("p")  # "p": IEEE division, square root and exp instead of CUDA's fast math
+        spec = spec[:-1] if precise else spec
         shared = "xyz" if spec.endswith("s3") else spec.endswith("s")
         threads, _, registers = spec[5:len(spec) - (2 if shared == "xyz" else bool(shared))].partition("r")
         try:
@@ -251,7 +255,7 @@ def parse_method(spec):
             if registers:
                 kw["block_registers"] = int(registers)
             kw["block_shared"] = shared  # "blockN": positions in global memory, whatever the solver's default
-            return kw
+            return {**kw, "_private": {"_fast_math": False}} if precise else kw
         except ValueError:
             raise SystemExit(f"--method {spec!r}: blockN[rM][s|s3] needs a thread count, e.g. block256, block128r64 or "
                              f"block256s") from None
@@ -268,7 +272,7 @@ def _set_private(solver, private, device):
     solver._shared_capsules = bool(private.get("_shared_capsules", True))
     solver._acq_rel_barrier = bool(private.get("_acq_rel_barrier", True))
     solver._dataflow = bool(private.get("_dataflow", True))
-    solver._fast_math = bool(private.get("_fast_math", False))
+    solver._fast_math = bool(private.get("_fast_math", True))
     if private.get("_incidence_layout") and device.is_cuda and not solver._use_incidence_layout():
         raise SystemExit("the incidence layout does not fit this GPU's SMs")
 
@@ -552,12 +556,13 @@ def _gs_kind(case):
                 + ("m" if s._gather_kind == "memory" and case.device.is_cuda else "")
                 + ("i" if s._shared_layout_kind == "incidence" and s._gather_kind == "shared" else "")
                 + ("g" if not s._shared_capsules else "") + ("f" if not s._acq_rel_barrier else "")
-                + ("b" if not s._dataflow and s._shared_capsules else "") + ("x" if s._fast_math else ""))
+                + ("b" if not s._dataflow and s._shared_capsules else "") + ("p" if not s._fast_math else ""))
     if s.method != "gauss_seidel" or not case.device.is_cuda:
         return ""
     if not s.block_dim:
         return "_colours"
-    return f"_block{s.block_dim}" + (f"r{s.block_registers}" if s.block_registers else "") + (("s" if s.block_shared_masses else "s3") if s.block_shared else "")
+    return (f"_block{s.block_dim}" + (f"r{s.block_registers}" if s.block_registers else "")
+            + (("s" if s.block_shared_masses else "s3") if s.block_shared else "") + ("p" if not s._fast_math else ""))
 
 
 def _median(x):

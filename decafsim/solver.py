@@ -290,11 +290,12 @@ class SolverXPBD:
         self._shared_layout_kind = None
         # the shared kernel's options (kernels/xpbd_gather_shared.py; the benchmarks turn them off to compare):
         # each substep's capsules and the hand tables in shared memory, the acquire / release grid barrier, the
-        # blocks exchanging tagged positions instead of meeting at grid barriers (kernels/tagged_positions.py)
+        # blocks exchanging tagged positions instead of meeting at grid barriers (kernels/tagged_positions.py);
+        # this kernel and the block kernel built with CUDA's fast math (approximate division, square root, exp)
         self._shared_capsules = True
         self._acq_rel_barrier = True
         self._dataflow = True
-        self._fast_math = False
+        self._fast_math = True
         if self.persistent:
             self._gather_setup(self._persistent_threads)
         else:
@@ -594,7 +595,8 @@ class SolverXPBD:
             mm = self._vertex_model(inv_h2, 1.0)
             bd = self.block_dim
             if bd:
-                kernel = kb.block_kernel(self.block_shared, self.block_registers, self.block_shared_masses)
+                kernel = kb.block_kernel(self.block_shared, self.block_registers, self.block_shared_masses,
+                                         fast_math=self._fast_math and dev.is_cuda)
                 dim, extra, scratch = m.scene_count * bd, [bd], [self._capsule_now, self._plane, self._plane_mode]
                 elements = [m.colour_start, m.scene_elem_idx, m.scene_elem_rest]
             else:

@@ -88,7 +88,7 @@ def _vertex_access(shared: bool, capacity: int, masses: bool):
     return vfill, vload, wload, vstore
 
 
-def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module):
+def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module, fast_math: bool = False):
     """Build one variant of the block kernel (see :func:`block_kernel`); the body is the same for all."""
     SHARED = shared_capacity > 0
     CAPACITY = max(int(shared_capacity), 1)
@@ -263,15 +263,19 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
             for i in range(v0 + lane, v1, block_dim):
                 q[i] = vload(q, sh, i - v0, v0)
 
-    suffix = (f"_shared{shared_capacity}" + ("" if masses else "xyz") if SHARED else "") + (f"_r{max_registers}" if max_registers else "")
+    suffix = ((f"_shared{shared_capacity}" + ("" if masses else "xyz") if SHARED else "") + (f"_r{max_registers}" if max_registers else "")
+              + ("_fastmath" if fast_math else ""))
     options = {"module": module, "enable_backward": False}
+    if fast_math:  # a module option: the kernel's own module
+        options["module"] = "unique"
+        options["module_options"] = {"fast_math": True}
     if max_registers:
         options["cuda_max_registers"] = int(max_registers)
     return wp.kernel(_solve_scene_block, name="solve_scene_block" + suffix, **options)
 
 
 solve_scene_block = _make_block_kernel(0, None, True, module=None)
-_KERNELS = {(0, None, True): solve_scene_block}
+_KERNELS = {(0, None, True, False): solve_scene_block}
 
 SHARED_GRANULE = 512
 """Shared capacities are rounded up to a multiple of this many vertices (one compiled kernel each)."""
@@ -282,12 +286,13 @@ def shared_capacity_for(max_scene_vertices: int) -> int:
     return -(-max(int(max_scene_vertices), 1) // SHARED_GRANULE) * SHARED_GRANULE
 
 
-def block_kernel(shared_capacity: int = 0, max_registers=None, masses: bool = True):
+def block_kernel(shared_capacity: int = 0, max_registers=None, masses: bool = True, fast_math: bool = False):
     """The block kernel: positions in global memory (``shared_capacity`` 0, :data:`solve_scene_block`)
     or in a shared tile of that many vertices (at least the largest scene's vertex count; see
     :func:`shared_capacity_for`) holding positions and inverse masses (``masses``, 16 B per vertex) or
     positions only (12 B), compiled with at most ``max_registers`` registers per thread (CUDA
-    ``__maxnreg__``; None: the compiler's choice).
+    ``__maxnreg__``; None: the compiler's choice), with CUDA's fast math (``fast_math``: approximate division,
+    square root and exponential, denormals flushed to zero; CUDA builds only, Warp's CPU builds ignore it).
 
     Resident blocks (scenes) per SM are bounded by registers (65,536 per SM: the kernel's ~120 per
     thread allow 2 blocks of 256 threads, a cap of 80 allows 3) and by shared memory (228 KB per
@@ -295,7 +300,7 @@ def block_kernel(shared_capacity: int = 0, max_registers=None, masses: bool = Tr
     local memory (benchmarks/gpu/kernel_registers.py). Every variant is the same code with the same
     result; each is its own small module, compiled when first used.
     """
-    key = (int(shared_capacity), None if max_registers is None else int(max_registers), bool(masses))
+    key = (int(shared_capacity), None if max_registers is None else int(max_registers), bool(masses), bool(fast_math))
     if key not in _KERNELS:
-        _KERNELS[key] = _make_block_kernel(key[0], key[1], key[2], module="unique")
+        _KERNELS[key] = _make_block_kernel(key[0], key[1], key[2], module="unique", fast_math=key[3])
     return _KERNELS[key]

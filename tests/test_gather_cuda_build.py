@@ -56,20 +56,22 @@ def test_blocks_per_sm_follows_the_drivers_limits():
     (320, 512, True, True, "solve_frame_shared_t320_s512_c_acqrel_r"),
     (192, 544, True, True, "solve_frame_shared_t192_s544_c_acqrel"),
     (192, 544, True, True, "solve_frame_shared_t192_s544_c_acqrel_dataflow128"),
-    (320, 512, True, True, "solve_frame_shared_t320_s512_c_acqrel_dataflow128_r")])
+    (320, 512, True, True, "solve_frame_shared_t320_s512_c_acqrel_dataflow128_r"),
+    (192, 544, True, True, "solve_frame_shared_t192_s544_c_acqrel_dataflow128_fastmath")])
 def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, contact, acq_rel, name):
     """kernels/xpbd_gather_shared.py for the default head on an H100: the incidence layout's 126 blocks of
     480 threads at register_cap's 128, the element layout's 125 blocks of 320 threads (a tile of 512
     incidences, 8 lanes) at 168 and its 128 blocks of 192 threads (544 incidences, the default 4 lanes)
     uncapped, with the contact's capsules and hand tables in global and in shared memory (and
-    the acquire / release grid barrier), and the dataflow form (tagged positions, kernels/tagged_positions.py,
-    the solver's default); its registers must let the block launch."""
+    the acquire / release grid barrier), and the dataflow form (tagged positions, kernels/tagged_positions.py),
+    also with CUDA's fast math (the solver's default); its registers must let the block launch."""
     from decafsim.kernels.xpbd_gather_shared import shared_kernel
     from decafsim.solver import register_cap
 
     cap = register_cap(threads)
     counts = {k: v for k, v in _cubin_registers(shared_kernel(threads, tile, cap if cap < 255 else None, contact,
-                                                              acq_rel, dataflow=128 if "dataflow" in name else 0).module).items()
+                                                              acq_rel, dataflow=128 if "dataflow" in name else 0,
+                                                              fast_math="fastmath" in name).module).items()
               if k.endswith("_cuda_kernel_forward")}
     assert len(counts) == 1 and next(iter(counts)).startswith(name), sorted(counts)
     regs = next(iter(counts.values()))
@@ -92,14 +94,18 @@ def test_profiling_shared_kernel_compiles_for_sm90_within_the_cap():
 
 def test_block_kernel_caps_fit_the_blocks_per_sm_they_are_chosen_for():
     """decafsim.solver.block_register_cap: the default block kernel (positions in shared memory) uncapped fits one
-    block of 256 threads per SM (so above one scene per SM it is capped), the two caps 2 and 3 (sm_90 build)."""
+    block of 256 threads per SM (so above one scene per SM it is capped), the two caps 2 and 3 (sm_90 build, with
+    CUDA's fast math as the solver builds it on CUDA, and without)."""
     from decafsim.kernels import xpbd_block as kb
     from decafsim.solver import block_register_cap
 
-    got = {}
-    for scenes in (132, 264, 1024):
-        cap = block_register_cap(scenes, 132)
-        counts = {k: v for k, v in _cubin_registers(kb.block_kernel(kb.shared_capacity_for(4980), cap, False).module).items()
-                  if k.endswith("_cuda_kernel_forward")}
-        got[scenes] = blocks_per_sm(next(iter(counts.values())), 256)
-    assert got[264] >= 2 and got[1024] >= 3 and got[132] >= 1, f"blocks of 256 threads per SM by scene count: {got}"
+    for fast_math in (True, False):
+        got = {}
+        for scenes in (132, 264, 1024):
+            cap = block_register_cap(scenes, 132)
+            kernel = kb.block_kernel(kb.shared_capacity_for(4980), cap, False, fast_math=fast_math)
+            counts = {k: v for k, v in _cubin_registers(kernel.module).items() if k.endswith("_cuda_kernel_forward")}
+            assert len(counts) == 1 and ("_fastmath" in next(iter(counts))) == fast_math, sorted(counts)
+            got[scenes] = blocks_per_sm(next(iter(counts.values())), 256)
+        assert got[264] >= 2 and got[1024] >= 3 and got[132] >= 1, (
+            f"blocks of 256 threads per SM by scene count (fast math {fast_math}): {got}")

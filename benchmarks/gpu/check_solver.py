@@ -59,7 +59,7 @@ def press(device, method="gauss_seidel", frames=6, requires_grad=False, block_di
         kind = kind or ""  # bench_solver.py's letters: "m" kernels/xpbd_gather.py; "i", "g", "f" the shared kernel's
         s._gather_kind = "memory" if "m" in kind else s._gather_kind
         s._shared_capsules, s._acq_rel_barrier, s._dataflow = "g" not in kind, "f" not in kind, "b" not in kind
-        s._fast_math = "x" in kind
+        s._fast_math = "p" not in kind
         if "i" in kind:
             assert s._use_incidence_layout(), "the incidence layout fits"
     sa, sb, c = m.state(), m.state(), m.control()
@@ -88,7 +88,7 @@ def checks():
     paths += [("jacobi", None, True, None, False, 8, kind, 72) for kind in (None, "i", "igf")]
     paths += [("jacobi", None, True, None, False, 4, kind, 72) for kind in (None, "b")]  # the default lanes, head-sized blocks
     paths += [("jacobi", None, True, None, False, lanes, "b", 9) for lanes in (4, 8)]
-    paths += [("jacobi", None, True, None, False, 4, "x", n) for n in (9, 72)]  # fast math (approximate div, sqrt, exp)
+    paths += [("jacobi", None, True, None, False, 4, "p", n) for n in (9, 72)]  # IEEE div, sqrt, exp (no fast math)
     for method, bd, pers, regs, sh, lanes, kind, n in paths:
         tag = (f"{method}_{'persistent' if pers else bd}{f'r{regs}' if regs else ''}{('s3' if sh == 'xyz' else 's') if sh else ''}"
                f"{f'_gather{lanes}' if lanes else ''}{kind or ''}{'_head' if n != 9 else ''}")
