@@ -73,6 +73,19 @@ def block_register_cap(scene_count: int, sm_count: int):
     return None
 
 
+def block_launch_registers(block_dim: int, registers):
+    """The block kernel's register cap for blocks of ``block_dim`` threads: ``registers`` (None: uncapped), lowered
+    to :func:`register_cap` of ``block_dim`` where a block would not launch otherwise (the uncapped kernel takes
+    ~140-150 registers, too many for 512 threads per SM). An explicit cap above that raises :class:`SolverError`."""
+    cap = register_cap(block_dim)
+    if cap >= 255 or (registers is not None and registers <= cap):
+        return registers
+    if registers is not None:
+        raise SolverError(f"block_registers {registers} with block_dim {block_dim}: a block launches with at most "
+                          f"{cap} registers per thread")
+    return cap
+
+
 def vertex_incidences(elem_idx: np.ndarray, vertex_count: int):
     """The elements at each vertex, for the vertex-gathered Jacobi kernel (kernels/xpbd_gather.py).
 
@@ -203,9 +216,12 @@ class SolverXPBD:
             that runs a whole frame in one launch (kernels/xpbd_block.py, the same order and
             result as the CPU sequential kernel), e.g. 256; 0 the per-colour launches; None
             (default) is :data:`CUDA_BLOCK_DIM` for models of at least :data:`CUDA_BLOCK_MIN_SCENES`
-            scenes, else 0. On CPU only 0 and 1 are valid (1: tests).
+            scenes, else 0. On CPU only 0 and 1 are valid (1: tests). Built with CUDA's fast math
+            (approximate division, square root and exponential, denormals flushed: 1.9e-9 m from the CPU
+            on the press check; 6 % faster for 1,024 heads on an H200, benchmarks/README.md).
         block_registers: with the block kernel, at most this many registers per thread (CUDA
-            ``__maxnreg__``, 32 to 255; None: the compiler's 119). Fewer registers fit more
+            ``__maxnreg__``, 32 to 255; None: the compiler's ~140, or the most at which one block of
+            ``block_dim`` threads launches, :func:`block_launch_registers`: 128 at 512). Fewer registers fit more
             scenes per SM (at 256 threads: 2 uncapped, 4 at 64) at the cost of spills; the same
             result. On an H200 64 registers made 1,024 heads 13-19 % slower (benchmarks/README.md).
         block_shared: with the block kernel, keep each scene's positions and inverse masses in the
@@ -227,7 +243,9 @@ class SolverXPBD:
             32). No atomics: deterministic on CUDA too. On CPU the Jacobi launches run instead: the
             gather kernel there (one thread and one lane; bitwise the launches, tested) took 292 ms per
             frame for the default head, the launches 78. Off by default (benchmarks/README.md: one head
-            on an H100 0.45 ms per frame with hand and tracking vs Newton's 1.71).
+            on an H100 0.31 ms per frame, 3,200 frames/s, with hand and tracking vs Newton's 1.71). The
+            CUDA kernel is built with fast math (approximate division, square root and exponential: 3.7e-9 m
+            from the CPU on the press check, 3.0e-8 m on a head-sized sheet, deterministic; IEEE: 0.39 ms).
         persistent_lanes: threads per vertex for the contact, friction and sums of the persistent
             kernel, a power of two <= 32 (default 4: with the contact planes the fastest measured on an H100
             for the default head, 0.45 ms per frame against 0.48 for 8 lanes; 2 lanes 0.46).
@@ -276,6 +294,8 @@ class SolverXPBD:
         if block_shared not in (None, True, False, "xyz"):
             raise SolverError(f"block_shared must be None, True, False or 'xyz', got {block_shared!r}")
         self.block_shared, self.block_shared_masses, self.block_registers = self._shared_layout(block_shared, self.block_registers)
+        if self.block_dim and model.device.is_cuda:
+            self.block_registers = block_launch_registers(self.block_dim, self.block_registers)
         if persistent and (method != "jacobi" or model.requires_grad):
             raise SolverError("persistent=True needs method='jacobi' and a model without requires_grad")
         self.persistent = bool(persistent)

@@ -32,6 +32,13 @@ substep's capsules in its own shared memory; the correction tile and the capsule
 so that no block barrier guards their rewrite. On an H100 0.36-0.39 ms per frame for the default head with
 hand and tracking instead of 0.44-0.46 (benchmarks/README.md).
 
+Built with CUDA's fast math (``fast_math``, the solver's choice; fifteenth session) the frame takes 0.31 ms
+(0.39 IEEE, same call): the IEEE forms' division and square root each check their operands and branch to
+a slow path (118 FCHK, 176 CALLs and 346 convergence barriers in the sm_90 SASS against 0 / 1 / 139), and in
+this latency-bound kernel (one block per SM, ~1.5 warps per scheduler) every instruction on a chain
+counts: the element phase and the block that evaluates the hand's soft-min SDF (planes, friction) both got
+faster. The positions stay within 3.7e-9 m of the CPU on the press check.
+
 The sums are those of the gather kernels, added in the same order, so the result is their bits (a
 serial sum on every lane instead of the butterfly measured slower: 0.54 against 0.48 ms per frame
 with 8 lanes on an H100, benchmarks/README.md).
@@ -611,7 +618,9 @@ def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, sha
     phase (:data:`PROFILE_SLOTS`) to ``residual_out`` instead of residuals (``record`` 0; CUDA; for
     ``benchmarks/gpu/phase_profile.py``). ``dataflow`` > 0 (with ``shared_contact``): the shared position tile's
     entries (:attr:`decafsim.shared_layout.BlockHalo.capacity`); no grid barrier but where the residual is
-    recorded, the blocks exchange tagged positions (:mod:`~decafsim.kernels.tagged_positions`); 0: grid barriers."""
+    recorded, the blocks exchange tagged positions (:mod:`~decafsim.kernels.tagged_positions`); 0: grid barriers.
+    ``fast_math``: CUDA's approximate division, square root and exponential, denormals flushed (Warp's module
+    option; the module docstring says what it buys)."""
     if not 32 <= int(block_threads) <= 1024 or int(block_threads) % 32:
         raise ValueError(f"shared kernel: block_threads must be a multiple of 32 in [32, 1024], got {block_threads!r}")
     if not 1 <= int(tile_entries) <= 4096:

@@ -109,3 +109,26 @@ def test_block_kernel_caps_fit_the_blocks_per_sm_they_are_chosen_for():
             got[scenes] = blocks_per_sm(next(iter(counts.values())), 256)
         assert got[264] >= 2 and got[1024] >= 3 and got[132] >= 1, (
             f"blocks of 256 threads per SM by scene count (fast math {fast_math}): {got}")
+
+
+def test_block_kernel_of_512_threads_is_capped_to_launch():
+    """decafsim.solver.block_launch_registers: uncapped the block kernel (fast math, as on CUDA) takes too many
+    registers for a block of 512 threads (a CUDA launch error, seen on an H200); the cap it picks launches, 256
+    threads stay uncapped, and an explicit cap above the limit is refused."""
+    from decafsim.errors import SolverError
+    from decafsim.kernels import xpbd_block as kb
+    from decafsim.solver import block_launch_registers
+
+    assert block_launch_registers(256, None) is None and block_launch_registers(256, 80) == 80
+    assert block_launch_registers(512, None) == 128 and block_launch_registers(1024, None) == 64
+    assert block_launch_registers(512, 96) == 96
+    with pytest.raises(SolverError, match="at most 128"):
+        block_launch_registers(512, 160)
+    regs = {}
+    for cap in (None, block_launch_registers(512, None)):
+        counts = {k: v for k, v in _cubin_registers(kb.block_kernel(0, cap, True, fast_math=True).module).items()
+                  if k.endswith("_cuda_kernel_forward")}
+        regs[cap] = next(iter(counts.values()))
+    assert blocks_per_sm(regs[None], 512) == 0 and blocks_per_sm(regs[128], 512) >= 1, (
+        f"registers uncapped / capped at 128: {regs}; blocks of 512 per SM: {blocks_per_sm(regs[None], 512)} / "
+        f"{blocks_per_sm(regs[128], 512)}")
