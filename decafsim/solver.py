@@ -470,9 +470,10 @@ class SolverXPBD:
     def _capsules(self, c):
         return [c.capsule_a0, c.capsule_b0, c.capsule_a1, c.capsule_b1, c.capsule_radius0, c.capsule_radius1]
 
-    def _frame_setup(self, control, compliance, lo, hi):
+    def _frame_setup(self, control, compliance, lo, hi, elements=True):
+        """The frame's element compliances (``elements``) and the hands' boxes over the frame."""
         m, dev = self.model, self.model.device
-        if m.element_count:
+        if m.element_count and elements:
             wp.launch(km.element_compliance, dim=m.element_count, device=dev,
                       inputs=[m.elem_idx, m.elem_scene, m.vertex_stiffness, m.stiffness_scale, m.elem_log_alpha],
                       outputs=[compliance])
@@ -580,21 +581,26 @@ class SolverXPBD:
         inv_h2 = 1.0 / (h * h)
         N = m.vertex_count
         q, qd = state_out.q, state_out.qd
-        wp.launch(km.begin_frame, dim=N, device=dev, inputs=[state_in.q, state_in.qd], outputs=[q, qd, state_out.contact])
-        self._frame_setup(control, self._compliance, self._lo, self._hi)
+        persistent = self.persistent and self._gather_kind != "launches" and not diagnose
+        shared = persistent and self._gather_kind == "shared"
+        contact = shared and self._shared_capsules and (m.capsule_count <= kgs.MAX_SHARED_CAPSULES and m.hand_count
+                                                        <= kgs.MAX_SHARED_HANDS and m.scene_count <= kgs.MAX_SHARED_HANDS)
+        if not shared:  # the shared kernel starts the frame itself: one launch per frame
+            wp.launch(km.begin_frame, dim=N, device=dev, inputs=[state_in.q, state_in.qd], outputs=[q, qd, state_out.contact])
+        if not contact:
+            self._frame_setup(control, self._compliance, self._lo, self._hi, elements=not shared)
         if diagnose:
             diagnose("setup", -1, -1, None)
-        if self.persistent and self._gather_kind != "launches" and not diagnose:
+        if persistent:
             (blocks, bd), extra, tagged = self._grid, [], []
             self._sync.zero_()
-            if self._gather_kind == "shared":
+            if shared:
                 (blocks, bd), regs, tile, extra = self._gather_shared
-                contact = self._shared_capsules and (m.capsule_count <= kgs.MAX_SHARED_CAPSULES and m.hand_count
-                                                     <= kgs.MAX_SHARED_HANDS and m.scene_count <= kgs.MAX_SHARED_HANDS)
                 kernel = kgs.shared_kernel(bd, tile, regs, contact, self._acq_rel_barrier,
                                            dataflow=self._halo_capacity if self._dataflow else 0,
                                            fast_math=self._fast_math)
-                tagged = [self._tagged, self._block_version]
+                tagged = [self._tagged, self._block_version, state_in.q, state_in.qd, m.elem_scene, m.vertex_stiffness,
+                          m.stiffness_scale, m.elem_log_alpha]
             else:
                 kernel = kg.gather_kernel(self._gather_regs)
             wp.launch(kernel, dim=blocks * bd, block_dim=bd, device=dev,

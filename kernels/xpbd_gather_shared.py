@@ -61,6 +61,7 @@ from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, str
 from decafsim.kernels.xpbd_lanes import group_sum3
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_integrate import predict_vertex
+from decafsim.kernels.xpbd_misc import capsule_sweep_box, element_alpha, hand_box_pad
 from decafsim.kernels.tagged_positions import tagged_store, tagged_wait
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
@@ -253,10 +254,21 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         plane_mode: wp.array[wp.int32],
         tagged: wp.array[wp.uint64],
         block_version: wp.array[wp.int32],
+        # The frame's start (this kernel does begin_frame, element_compliance and, with the contact tables in
+        # shared memory, hand_bounds of kernels/xpbd_misc.py itself):
+        q_in: wp.array[wp.vec3],
+        qd_in: wp.array[wp.vec3],
+        elem_scene: wp.array[wp.int32],
+        vertex_stiffness: wp.array[float],
+        stiffness_scale: wp.array[float],
+        elem_log_alpha: wp.array[wp.vec4],
     ):
         """One whole frame, as :func:`~decafsim.kernels.xpbd_gather.solve_frame_gather` (the same arguments,
         of which ``inc_*``, ``slots``, ``x_prev``, ``lam_pair`` and ``plane*`` are unused (each vertex's contact plane
-        sits in its threads' slots of a shared tile), and the ``blk_*`` arrays of a
+        sits in its threads' slots of a shared tile), so is ``elem_compliance`` (each thread computes its element's
+        from the stiffness at the frame's start) and with ``shared_contact`` ``hand_lo`` / ``hand_hi`` (each block
+        makes the boxes); ``q_in``, ``qd_in``: the frame's input state (``q``, ``qd`` and ``contact`` are written
+        whole: no begin_frame before it); and the ``blk_*`` arrays of a
         :class:`decafsim.shared_layout.SharedLayout`; ``threads`` = blocks x the compiled block size).
         ``acc``, ``src`` and ``lam_track`` get the last substep's values at the end. With ``dataflow`` the blocks
         exchange positions through ``tagged`` ([8 N] words, kernels/tagged_positions.py) and ``block_version[b]``
@@ -287,9 +299,28 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         h_hi = hand_hi
         if wp.static(CONTACT):
             n_scenes = scene_hand_start.shape[0]
+            # each hand's box over the frame (hand_bounds' bits: min and max are exact in any order): every capsule's
+            # box into the capsule tile's last half, which the first substep does not write, then one thread per hand
+            scratch = (BUFFERS - 1) * NOW_STRIDE * capsule_count
+            cap_tile = capsule_view(csh, CAPSULE_TILE)
+            for j in range(t, capsule_count, T):
+                clo, chi, cr = capsule_sweep_box(j, a0, b0, a1, b1, r0, r1)
+                capsule_store(csh, scratch + 2 * j, wp.vec4(clo[0], clo[1], clo[2], cr))
+                capsule_store(csh, scratch + 2 * j + 1, wp.vec4(chi[0], chi[1], chi[2], 0.0))
+            block_sync()
             for j in range(t, hand_count, T):
-                box_store(bsh, j, hand_lo[j])
-                box_store(bsh, HAND_TILE + j, hand_hi[j])
+                lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)
+                hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
+                rmax = float(0.0)
+                for kc in range(hand_capsule_start[j], hand_capsule_start[j] + hand_capsule_count[j]):
+                    bl = cap_tile[scratch + 2 * kc]
+                    bh = cap_tile[scratch + 2 * kc + 1]
+                    lo = wp.min(lo, wp.vec3(bl[0], bl[1], bl[2]))
+                    hi = wp.max(hi, wp.vec3(bh[0], bh[1], bh[2]))
+                    rmax = wp.max(rmax, bl[3])
+                pad = hand_box_pad(rmax, hand_thickness[j], hand_smooth[j], hand_capsule_count[j])
+                box_store(bsh, j, lo - wp.vec3(pad, pad, pad))
+                box_store(bsh, HAND_TILE + j, hi + wp.vec3(pad, pad, pad))
                 int_store(ish, j, hand_capsule_start[j])
                 int_store(ish, HAND_TILE + j, hand_capsule_count[j])
                 float_store(fsh, j, hand_smooth[j])
@@ -325,6 +356,9 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         w3 = inv_mass[i3]
         w4 = inv_mass[i4]
         rest = elem_rest[c]
+        comp = wp.vec2(0.0, 0.0)  # the element's compliance (element_compliance's bits)
+        if has_el:
+            comp = element_alpha(c, elem_idx, elem_scene, vertex_stiffness, stiffness_scale, elem_log_alpha)
         # this thread's vertex lane: group g of the block owns vertex blk_vertex[blk_vertex_start[b] + g]
         lane = t % lanes
         g = t // lanes
@@ -337,8 +371,8 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         j1 = blk_vertex_slot[kv + b + 1]
         if not active:
             j1 = j0
-        p = q[vi]
-        v = qd[vi]
+        p = q_in[vi]
+        v = qd_in[vi]
         x = p
         w = inv_mass[vi]
         ic = inv_count[vi]
@@ -401,7 +435,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             sr = int(SOURCE_NONE)
             lt = float(0.0)
             lam = wp.vec2(0.0, 0.0)
-            alpha = elem_compliance[c] * inv_h2
+            alpha = comp * inv_h2
             caps = capsule_now
             cbase = base
             if wp.static(DATAFLOW):
@@ -576,8 +610,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         if active and lane == 0:
             q[vi] = p
             qd[vi] = v
-            if touched > 0.0:
-                contact[vi] = 1.0
+            contact[vi] = touched
             acc[vi] = ac
             src[vi] = sr
             lam_track[vi] = lt

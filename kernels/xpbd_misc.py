@@ -5,6 +5,33 @@ import warp as wp
 from decafsim.kernels.xpbd_contact import capsule_at, hand_capsules_now, hand_sdf_lerp, hand_sdf_now  # noqa: F401
 
 
+@wp.func
+def element_alpha(
+    c: int,
+    # Model:
+    elem_idx: wp.array[wp.vec4i],
+    elem_scene: wp.array[wp.int32],
+    vertex_stiffness: wp.array[float],
+    stiffness_scale: wp.array[float],
+    elem_log_alpha: wp.array[wp.vec4],
+):
+    """XPBD compliance (stretch, bend) of element ``c`` from the SSD stiffness (Sec. 4.2 -> 4.3).
+
+    s = mean vertex stiffness (2 edge vertices for stretch, 4 hinge vertices for bending),
+    alpha = exp((1 - s) log alpha_soft + s log alpha_stiff) / scale, with the element's
+    (log alpha_stiff, log alpha_soft) pairs [stretch, bend] and the scene's scale (> 0).
+    """
+    e = elem_idx[c]
+    la = elem_log_alpha[c]
+    inv_scale = 1.0 / stiffness_scale[elem_scene[c]]
+    s2 = (vertex_stiffness[e[0]] + vertex_stiffness[e[1]]) * 0.5
+    bend = float(0.0)
+    if e[2] >= 0:
+        s4 = (vertex_stiffness[e[0]] + vertex_stiffness[e[1]] + vertex_stiffness[e[2]] + vertex_stiffness[e[3]]) * 0.25
+        bend = wp.exp(la[3] + (la[2] - la[3]) * s4) * inv_scale
+    return wp.vec2(wp.exp(la[1] + (la[0] - la[1]) * s2) * inv_scale, bend)
+
+
 @wp.kernel
 def element_compliance(
     # Model:
@@ -16,22 +43,9 @@ def element_compliance(
     # State out:
     compliance_out: wp.array[wp.vec2],
 ):
-    """XPBD compliance (stretch, bend) of each element from the SSD stiffness (Sec. 4.2 -> 4.3).
-
-    s = mean vertex stiffness (2 edge vertices for stretch, 4 hinge vertices for bending),
-    alpha = exp((1 - s) log alpha_soft + s log alpha_stiff) / scale, with the element's
-    (log alpha_stiff, log alpha_soft) pairs [stretch, bend] and the scene's scale (> 0).
-    """
+    """Each element's :func:`element_alpha` (the persistent CUDA kernel computes its elements' itself)."""
     c = wp.tid()
-    e = elem_idx[c]
-    la = elem_log_alpha[c]
-    inv_scale = 1.0 / stiffness_scale[elem_scene[c]]
-    s2 = (vertex_stiffness[e[0]] + vertex_stiffness[e[1]]) * 0.5
-    bend = float(0.0)
-    if e[2] >= 0:
-        s4 = (vertex_stiffness[e[0]] + vertex_stiffness[e[1]] + vertex_stiffness[e[2]] + vertex_stiffness[e[3]]) * 0.25
-        bend = wp.exp(la[3] + (la[2] - la[3]) * s4) * inv_scale
-    compliance_out[c] = wp.vec2(wp.exp(la[1] + (la[0] - la[1]) * s2) * inv_scale, bend)
+    compliance_out[c] = element_alpha(c, elem_idx, elem_scene, vertex_stiffness, stiffness_scale, elem_log_alpha)
 
 
 @wp.kernel(enable_backward=False)
@@ -106,6 +120,30 @@ def fill_vec3(
     x_out[wp.tid()] = wp.vec3(0.0, 0.0, 0.0)
 
 
+@wp.func
+def capsule_sweep_box(
+    i: int,
+    # Control:
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+):
+    """(lo, hi [m], largest radius [m]) of capsule ``i``'s four ends over the frame."""
+    lo = wp.min(a0[i], wp.min(wp.min(b0[i], a1[i]), b1[i]))
+    hi = wp.max(a0[i], wp.max(wp.max(b0[i], a1[i]), b1[i]))
+    return lo, hi, wp.max(wp.max(r0[i][0], r0[i][1]), wp.max(r1[i][0], r1[i][1]))
+
+
+@wp.func
+def hand_box_pad(rmax: float, thickness: float, smooth: float, count: int):
+    """Margin [m] by which a hand's box of capsule ends grows so that C > 0 outside it: the largest radius, the
+    thickness, and smooth * log(count), by which the soft minimum lies at most below the hard one."""
+    return rmax + wp.max(thickness, 0.0) + smooth * wp.log(float(wp.max(count, 1))) + 1.0e-4
+
+
 @wp.kernel(enable_backward=False)
 def hand_bounds(
     # Model:
@@ -124,11 +162,9 @@ def hand_bounds(
     lo_out: wp.array[wp.vec3],
     hi_out: wp.array[wp.vec3],
 ):
-    """Box of hand h over the whole frame's sweep, inflated so that C > 0 outside it.
-
-    Every capsule point lies within max radius of the hull of its four endpoints; the
-    soft minimum lies at most smooth * log(count) below the hard one.
-    """
+    """Box of hand h over the whole frame's sweep, inflated so that C > 0 outside it (:func:`hand_box_pad`):
+    every capsule point lies within its largest radius of the hull of its four ends (:func:`capsule_sweep_box`).
+    The min / max are exact in any order, so the persistent CUDA kernel's own boxes are these bits."""
     h = wp.tid()
     start = hand_capsule_start[h]
     count = hand_capsule_count[h]
@@ -136,11 +172,11 @@ def hand_bounds(
     hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
     rmax = float(0.0)
     for k in range(count):
-        i = start + k
-        lo = wp.min(wp.min(lo, a0[i]), wp.min(wp.min(b0[i], a1[i]), b1[i]))
-        hi = wp.max(wp.max(hi, a0[i]), wp.max(wp.max(b0[i], a1[i]), b1[i]))
-        rmax = wp.max(rmax, wp.max(wp.max(r0[i][0], r0[i][1]), wp.max(r1[i][0], r1[i][1])))
-    m = rmax + wp.max(hand_thickness[h], 0.0) + hand_smooth[h] * wp.log(float(wp.max(count, 1))) + 1.0e-4
+        clo, chi, cr = capsule_sweep_box(start + k, a0, b0, a1, b1, r0, r1)
+        lo = wp.min(lo, clo)
+        hi = wp.max(hi, chi)
+        rmax = wp.max(rmax, cr)
+    m = hand_box_pad(rmax, hand_thickness[h], hand_smooth[h], count)
     pad = wp.vec3(m, m, m)
     lo_out[h] = lo - pad
     hi_out[h] = hi + pad
