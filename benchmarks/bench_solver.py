@@ -599,6 +599,7 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         "shared_capsules": case.solver._shared_capsules,
         "acq_rel_barrier": case.solver._acq_rel_barrier,
         "dataflow": case.solver._dataflow and case.solver._shared_capsules,
+        "fast_math": case.solver._fast_math and dev.is_cuda,
         "gather_shared_grid": list(case.solver._gather_shared[0]) if case.solver._gather_kind == "shared" else None,
         "gather_shared_registers": case.solver._gather_shared[1] if case.solver._gather_kind == "shared" else None,
         "decafsim_commit": _commit(),

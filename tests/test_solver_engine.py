@@ -628,3 +628,50 @@ def test_persistent_layout_choice_for_a_head_sized_mesh():
     assert persistent_layout(*args, sm_count=4, threads=None) is None
     big = persistent_layout(*args, sm_count=132, threads=512)
     assert big is not None and big.threads == 512 and big.kind == "element", big and (big.kind, big.threads)
+
+
+def test_hand_boxes_and_element_compliance_match_numpy():
+    """kernels/xpbd_misc.py hand_bounds and element_compliance (their funcs also run inside the persistent CUDA
+    kernel, which starts the frame itself) against numpy: the hull of each capsule's four ends grown by its
+    largest radius, the thickness, smooth * log(count) and 1e-4 m; alpha = exp(lerp of log alpha by the mean
+    vertex stiffness) / scale."""
+    from decafsim.kernels import xpbd_misc as km
+
+    rng = np.random.default_rng(3)
+    C, starts, counts = 9, np.array([0, 4], np.int32), np.array([4, 5], np.int32)
+    ends = [rng.normal(size=(C, 3)).astype(np.float32) * 0.05 for _ in range(4)]
+    radii = [rng.uniform(0.003, 0.012, size=(C, 2)).astype(np.float32) for _ in range(2)]
+    smooth, thick = np.array([1e-3, 2e-3], np.float32), np.array([0.0, 5e-4], np.float32)
+    arr = lambda x, t=wp.vec3: wp.array(x, dtype=t, device="cpu")  # noqa: E731
+    lo, hi = wp.zeros(2, dtype=wp.vec3, device="cpu"), wp.zeros(2, dtype=wp.vec3, device="cpu")
+    wp.launch(km.hand_bounds, dim=2, device="cpu", inputs=[arr(starts, wp.int32), arr(counts, wp.int32),
+              arr(smooth, float), arr(thick, float)] + [arr(e) for e in ends] + [arr(r, wp.vec2) for r in radii],
+              outputs=[lo, hi])
+    for h in range(2):
+        sl = slice(starts[h], starts[h] + counts[h])
+        pts = np.concatenate([e[sl] for e in ends])
+        pad = max(r[sl].max() for r in radii) + max(thick[h], 0) + smooth[h] * np.log(counts[h]) + 1e-4
+        for got, want in ((lo.numpy()[h], pts.min(0) - pad), (hi.numpy()[h], pts.max(0) + pad)):
+            assert np.allclose(got, want, atol=1e-7), f"hand {h}: box {got} vs numpy {want}"
+
+    V, F = grid(5, 5, 0.01)
+    b = SceneBuilder()
+    b.add_head(V, F, stiffness=np.linspace(0.0, 1.0, len(V)))
+    b.replicate(2)
+    m = b.finalize("cpu")
+    m.stiffness_scale.assign(np.array([1.0, 4.0], np.float32))
+    out = wp.zeros(m.element_count, dtype=wp.vec2, device="cpu")
+    wp.launch(km.element_compliance, dim=m.element_count, device="cpu", inputs=[m.elem_idx, m.elem_scene,
+              m.vertex_stiffness, m.stiffness_scale, m.elem_log_alpha], outputs=[out])
+    e, la, k = m.elem_idx.numpy(), m.elem_log_alpha.numpy().astype(np.float64), m.vertex_stiffness.numpy()
+    scale = m.stiffness_scale.numpy()[m.elem_scene.numpy()]
+    s2 = k[e[:, :2]].mean(1)
+    want_s = np.exp(la[:, 1] + (la[:, 0] - la[:, 1]) * s2) / scale
+    hinge = e[:, 2] >= 0
+    s4 = k[np.where(e >= 0, e, 0)].mean(1)
+    want_b = np.where(hinge, np.exp(la[:, 3] + (la[:, 2] - la[:, 3]) * s4) / scale, 0.0)
+    got = out.numpy()
+    assert np.allclose(got[:, 0], want_s, rtol=1e-5) and np.allclose(got[:, 1], want_b, rtol=1e-5), (
+        f"compliance: max rel err stretch {np.abs(got[:, 0] / want_s - 1).max():.2e}, bend "
+        f"{np.abs(got[hinge, 1] / want_b[hinge] - 1).max():.2e}")
+    assert hinge.any() and not hinge.all() and np.ptp(got[:, 0]) > 0, "the grid has edges and hinges of varied stiffness"
