@@ -361,10 +361,7 @@ class DecafCase:
             if self.variant != "full":
                 self._step()
                 continue
-            wp.copy(c.capsule_a0, c.capsule_a1)
-            wp.copy(c.capsule_b0, c.capsule_b1)
-            wp.copy(c.capsule_a1, self.cyc_a[k * self.bc:(k + 1) * self.bc])
-            wp.copy(c.capsule_b1, self.cyc_b[k * self.bc:(k + 1) * self.bc])
+            c.advance_hand(self.cyc_a[k * self.bc:(k + 1) * self.bc], self.cyc_b[k * self.bc:(k + 1) * self.bc])
             self._step()
 
     def run(self, frames):

@@ -532,6 +532,27 @@ class Control:
             self.capsule_radius0.assign(self.capsule_radius1.numpy())
         self._hand_set[scenes] = True
 
+    def advance_hand(self, capsule_a, capsule_b):
+        """Start a new frame of hand motion on the device, capturable: the frame-end capsule ends become the
+        frame-start ones and ``capsule_a``, ``capsule_b`` (wp.array of vec3 [m], [scene_count * capsules_per_scene],
+        on the model's device) the new end, in one launch (:meth:`set_hand`'s sweep without its host copies;
+        radii kept). For replaying a trajectory in a CUDA graph. After a first :meth:`set_hand` of every scene
+        (which places the hand); forward only (it overwrites ``capsule_a1`` in place: not for taped rollouts)."""
+        C = self.model.capsule_count
+        if C == 0:
+            raise SceneError("advance_hand: the scene has no hand; call SceneBuilder.add_hand first")
+        if self.model.requires_grad:
+            raise SceneError("advance_hand overwrites capsule_a1 / capsule_b1 in place, which a wp.Tape cannot replay: "
+                             "use set_hand (or write fresh arrays) in a differentiable rollout")
+        if not self._hand_set.all():
+            raise SceneError("advance_hand: call set_hand once for every scene first (it places the hand)")
+        for name, x in (("capsule_a", capsule_a), ("capsule_b", capsule_b)):
+            if not isinstance(x, wp.array) or x.dtype != wp.vec3 or x.shape != (C,) or x.device != self.model.device:
+                got = f"{x.dtype.__name__} {x.shape} on {x.device}" if isinstance(x, wp.array) else type(x).__name__
+                raise ShapeError(f"advance_hand: {name} must be a wp.array of vec3 [{C}] on {self.model.device}, got {got}")
+        wp.launch(xpbd_misc.advance_hand, dim=C, device=self.model.device, inputs=[capsule_a, capsule_b],
+                  outputs=[self.capsule_a0, self.capsule_a1, self.capsule_b0, self.capsule_b1], record_tape=False)
+
     def set_pin_targets(self, targets, *, scene=None, teleport=False):
         """New frame-end targets [m] of pinned vertices ([n, 3] per scene or [N, 3]); old end -> start."""
         n = self.model.scene_vertex_count

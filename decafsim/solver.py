@@ -593,7 +593,8 @@ class SolverXPBD:
             diagnose("setup", -1, -1, None)
         if persistent:
             (blocks, bd), extra, tagged = self._grid, [], []
-            self._sync.zero_()
+            if not (contact and self._dataflow and not self.record_residual):  # else no grid barrier counts arrivals
+                self._sync.zero_()  # (the timed-out flag is cleared by check() when it reports it)
             if shared:
                 (blocks, bd), regs, tile, extra = self._gather_shared
                 kernel = kgs.shared_kernel(bd, tile, regs, contact, self._acq_rel_barrier,
@@ -740,6 +741,7 @@ class SolverXPBD:
             wp.launch(km.flag_nonfinite_vec3, dim=m.vertex_count, inputs=[x], outputs=[self._flag], device=m.device,
                       record_tape=False)
         if self.persistent and int(self._sync.numpy()[1]):
+            self._sync.zero_()  # reported once; the dataflow kernel does not clear it per frame
             raise SolverError(f"frame {self.frame - 1}: the persistent Jacobi kernel timed out waiting for another block (its "
                               f"blocks were not all resident at once; the frame is wrong): use persistent=False")
         if int(self._flag.numpy()[0]) == 0:

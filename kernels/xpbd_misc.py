@@ -1,4 +1,4 @@
-"""Solver utilities: stiffness-to-compliance mapping and the non-finite check."""
+"""Solver utilities: stiffness-to-compliance mapping, the hands' boxes and per-frame advance, the non-finite check."""
 
 import warp as wp
 
@@ -118,6 +118,25 @@ def fill_vec3(
 ):
     """x_out[i] = 0."""
     x_out[wp.tid()] = wp.vec3(0.0, 0.0, 0.0)
+
+
+@wp.kernel(enable_backward=False)
+def advance_hand(
+    # Control in:
+    a_new: wp.array[wp.vec3],
+    b_new: wp.array[wp.vec3],
+    # Control (in place):
+    a0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+):
+    """A new frame of hand motion (decafsim.scene.Control.advance_hand): frame end -> start, the new end [m]."""
+    i = wp.tid()
+    a0[i] = a1[i]
+    a1[i] = a_new[i]
+    b0[i] = b1[i]
+    b1[i] = b_new[i]
 
 
 @wp.func

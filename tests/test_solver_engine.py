@@ -675,3 +675,43 @@ def test_hand_boxes_and_element_compliance_match_numpy():
         f"compliance: max rel err stretch {np.abs(got[:, 0] / want_s - 1).max():.2e}, bend "
         f"{np.abs(got[hinge, 1] / want_b[hinge] - 1).max():.2e}")
     assert hinge.any() and not hinge.all() and np.ptp(got[:, 0]) > 0, "the grid has edges and hinges of varied stiffness"
+
+
+def test_advance_hand_equals_set_hand_and_replays_in_a_graph():
+    """Control.advance_hand (device arrays, one launch) moves the hand as set_hand does (frame end -> start, the new
+    end) and captures: replaying a graph of advance_hand + step equals the eager frames bitwise; it refuses
+    misuse with clear errors."""
+    from decafsim.errors import ShapeError
+
+    m, V = press_model()
+    poses = [finger(0.001 * k) for k in range(1, 5)]
+    ca, cb = m.control(), m.control()
+    s1, s2 = SolverXPBD(m, substeps=3, iterations=3), SolverXPBD(m, substeps=3, iterations=3)
+    with pytest.raises(SceneError, match="set_hand once"):
+        cb.advance_hand(wp.array(poses[0][0], dtype=wp.vec3), wp.array(poses[0][1], dtype=wp.vec3))
+    ca.set_hand(*poses[0])
+    cb.set_hand(*poses[0])
+    xa, ya, xb, yb = m.state(), m.state(), m.state(), m.state()
+    dev = [(wp.array(a, dtype=wp.vec3), wp.array(b, dtype=wp.vec3)) for a, b, _ in poses]
+    for k in range(1, 3):  # eager: set_hand vs advance_hand
+        ca.set_hand(poses[k][0], poses[k][1])
+        cb.advance_hand(*dev[k])
+        for x, y in ((ca.capsule_a0, cb.capsule_a0), (ca.capsule_a1, cb.capsule_a1), (ca.capsule_b1, cb.capsule_b1)):
+            assert np.array_equal(x.numpy(), y.numpy()), f"frame {k}: {x.numpy()} vs {y.numpy()}"
+        s1.step(xa, ya, ca, 1.0 / FPS)
+        s2.step(xb, yb, cb, 1.0 / FPS)
+        xa, ya, xb, yb = ya, xa, yb, xb
+    assert np.array_equal(xa.q.numpy(), xb.q.numpy())
+    q0, a1 = xb.q.numpy().copy(), cb.capsule_a1.numpy().copy()
+    with wp.ScopedCapture(device="cpu") as cap:
+        cb.advance_hand(*dev[3])
+        s2.step(xb, yb, cb, 1.0 / FPS)
+    ca.set_hand(poses[3][0], poses[3][1])
+    s1.step(xa, ya, ca, 1.0 / FPS)
+    xb.q.assign(q0)  # start the frame again from the same inputs, whether or not capturing ran it
+    cb.capsule_a1.assign(a1)
+    cb.capsule_b1.assign(ca.capsule_b0)
+    wp.capture_launch(cap.graph)
+    assert np.array_equal(ya.q.numpy(), yb.q.numpy()), f"graph vs eager: {np.abs(ya.q.numpy() - yb.q.numpy()).max():.3e} m"
+    with pytest.raises(ShapeError, match="vec3"):
+        cb.advance_hand(wp.array(poses[0][0][:1], dtype=wp.vec3), dev[0][1])
