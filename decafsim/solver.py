@@ -243,9 +243,10 @@ class SolverXPBD:
             32). No atomics: deterministic on CUDA too. On CPU the Jacobi launches run instead: the
             gather kernel there (one thread and one lane; bitwise the launches, tested) took 292 ms per
             frame for the default head, the launches 78. Off by default (benchmarks/README.md: one head
-            on an H100 0.31 ms per frame, 3,200 frames/s, with hand and tracking vs Newton's 1.71). The
+            on an H100 0.28 ms per frame, 3,600 frames/s, with hand and tracking vs Newton's 1.58). The
             CUDA kernel is built with fast math (approximate division, square root and exponential: 3.7e-9 m
-            from the CPU on the press check, 3.0e-8 m on a head-sized sheet, deterministic; IEEE: 0.39 ms).
+            from the CPU on the press check, 3.0e-8 m on a head-sized sheet, deterministic; IEEE: 0.34 ms)
+            and starts the frame itself (input state, compliances, hand boxes: one launch per frame).
         persistent_lanes: threads per vertex for the contact, friction and sums of the persistent
             kernel, a power of two <= 32 (default 4: with the contact planes the fastest measured on an H100
             for the default head, 0.45 ms per frame against 0.48 for 8 lanes; 2 lanes 0.46).

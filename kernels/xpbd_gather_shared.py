@@ -32,8 +32,8 @@ substep's capsules in its own shared memory; the correction tile and the capsule
 so that no block barrier guards their rewrite. On an H100 0.36-0.39 ms per frame for the default head with
 hand and tracking instead of 0.44-0.46 (benchmarks/README.md).
 
-Built with CUDA's fast math (``fast_math``, the solver's choice; fifteenth session) the frame takes 0.31 ms
-(0.39 IEEE, same call): the IEEE forms' division and square root each check their operands and branch to
+Built with CUDA's fast math (``fast_math``, the solver's choice; fifteenth session) the frame took 0.31 ms
+(0.39 IEEE, same call; 0.28 and 0.34 since the kernel starts the frame itself, 5 rounds): the IEEE forms' division and square root each check their operands and branch to
 a slow path (118 FCHK, 176 CALLs and 346 convergence barriers in the sm_90 SASS against 0 / 1 / 139), and in
 this latency-bound kernel (one block per SM, ~1.5 warps per scheduler) every instruction on a chain
 counts: the element phase and the block that evaluates the hand's soft-min SDF (planes, friction) both got

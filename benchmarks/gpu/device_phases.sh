@@ -13,7 +13,7 @@ CHECK_ONLY=jacobi CHECK_TAGS=${CHECK_TAGS:-jacobi_persistent_gather8,jacobi_pers
   SKIP_GRAD=1 timeout 120 python3 benchmarks/gpu/check_solver.py 2>&1 | grep -v Warning | tail -20
 bench() {  # $1: label, $2: the package directory
   PYTHONPATH=/tmp/site:$2 timeout $(left) python3 benchmarks/bench_solver.py --mesh /root/w/gpu/head.npz \
-    --device cuda:0 --scenes 1 --method ${METHODS:-jacobi_persistent} --frames 10 --rounds ${ROUNDS:-2} \
+    --device cuda:0 --scenes 1 --method ${METHODS:-jacobi_persistent} --frames 10 --rounds ${ROUNDS:-5} \
     --variants ${BENCH_VARIANTS:-full,stretch_bend} --json $OUT/bench_solver_gpu_x1_$1.json 2>&1 | grep -v Warning
 }
 profile() {  # PROFILE_METHODS (default METHODS), VARIANTS

@@ -8,5 +8,5 @@ CHECK_ONLY=${CHECK_ONLY:-gather} SKIP_GRAD=1 timeout 200 python3 benchmarks/gpu/
 timeout 45 python3 benchmarks/gpu/barrier_probe.py --blocks 1,125,132 --json $OUT/barrier_probe.json 2>&1 | grep -v Warning
 timeout $(( 575 - ($(date +%s) - T0) )) python3 benchmarks/bench_solver.py --mesh /root/w/gpu/head.npz --device cuda:0 \
   --scenes 1 --method ${METHODS:-jacobi_persistent,jacobi_gather8igf,jacobi_gather4} \
-  --frames 10 --rounds ${ROUNDS:-2} --variants ${VARIANTS:-full,stretch_bend,tracking} --json $OUT/bench_solver_gpu_x1_variants.json 2>&1 | grep -v Warning
+  --frames 10 --rounds ${ROUNDS:-5} --variants ${VARIANTS:-full,stretch_bend,tracking} --json $OUT/bench_solver_gpu_x1_variants.json 2>&1 | grep -v Warning
 echo "rc $? after $(( $(date +%s) - T0 )) s"
