@@ -218,7 +218,7 @@ class SolverXPBD:
             (default) is :data:`CUDA_BLOCK_DIM` for models of at least :data:`CUDA_BLOCK_MIN_SCENES`
             scenes, else 0. On CPU only 0 and 1 are valid (1: tests). Built with CUDA's fast math
             (approximate division, square root and exponential, denormals flushed: 1.9e-9 m from the CPU
-            on the press check; 6 % faster for 1,024 heads on an H200, benchmarks/README.md).
+            on the press check; 1,024 heads 4-6 % faster on an H100 / H200, benchmarks/README.md).
         block_registers: with the block kernel, at most this many registers per thread (CUDA
             ``__maxnreg__``, 32 to 255; None: the compiler's ~140, or the most at which one block of
             ``block_dim`` threads launches, :func:`block_launch_registers`: 128 at 512). Fewer registers fit more

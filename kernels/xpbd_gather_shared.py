@@ -33,11 +33,12 @@ so that no block barrier guards their rewrite. On an H100 0.36-0.39 ms per frame
 hand and tracking instead of 0.44-0.46 (benchmarks/README.md).
 
 Built with CUDA's fast math (``fast_math``, the solver's choice; fifteenth session) the frame took 0.31 ms
-(0.39 IEEE, same call; 0.28 and 0.34 since the kernel starts the frame itself, 5 rounds): the IEEE forms' division and square root each check their operands and branch to
-a slow path (118 FCHK, 176 CALLs and 346 convergence barriers in the sm_90 SASS against 0 / 1 / 139), and in
-this latency-bound kernel (one block per SM, ~1.5 warps per scheduler) every instruction on a chain
-counts: the element phase and the block that evaluates the hand's soft-min SDF (planes, friction) both got
-faster. The positions stay within 3.7e-9 m of the CPU on the press check.
+(0.39 IEEE, same call; 0.28 and 0.34 since the kernel also starts the frame, 5 rounds): the IEEE forms'
+division and square root each check their operands and branch to a slow path (118 FCHK, 176 CALLs and
+346 convergence barriers in the sm_90 SASS against 0 / 1 / 139), and in this latency-bound kernel (one
+block per SM, ~1.5 warps per scheduler) every instruction on a chain counts: the element phase and the
+block that evaluates the hand's soft-min SDF (planes, friction) both got faster. The positions stay
+within 3.7e-9 m of the CPU on the press check.
 
 The sums are those of the gather kernels, added in the same order, so the result is their bits (a
 serial sum on every lane instead of the butterfly measured slower: 0.54 against 0.48 ms per frame
@@ -299,8 +300,9 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         h_hi = hand_hi
         if wp.static(CONTACT):
             n_scenes = scene_hand_start.shape[0]
-            # each hand's box over the frame (hand_bounds' bits: min and max are exact in any order): every capsule's
-            # box into the capsule tile's last half, which the first substep does not write, then one thread per hand
+            # each hand's box over the frame (hand_bounds': min and max are exact in any order, the pad's log is fast
+            # math's): every capsule's box into the capsule tile's last half, which the first substep does not write,
+            # then one thread per hand
             scratch = (BUFFERS - 1) * NOW_STRIDE * capsule_count
             cap_tile = capsule_view(csh, CAPSULE_TILE)
             for j in range(t, capsule_count, T):
@@ -356,7 +358,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         w3 = inv_mass[i3]
         w4 = inv_mass[i4]
         rest = elem_rest[c]
-        comp = wp.vec2(0.0, 0.0)  # the element's compliance (element_compliance's bits)
+        comp = wp.vec2(0.0, 0.0)  # the element's compliance (element_compliance's, with fast math's exp)
         if has_el:
             comp = element_alpha(c, elem_idx, elem_scene, vertex_stiffness, stiffness_scale, elem_log_alpha)
         # this thread's vertex lane: group g of the block owns vertex blk_vertex[blk_vertex_start[b] + g]

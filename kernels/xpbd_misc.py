@@ -183,7 +183,8 @@ def hand_bounds(
 ):
     """Box of hand h over the whole frame's sweep, inflated so that C > 0 outside it (:func:`hand_box_pad`):
     every capsule point lies within its largest radius of the hull of its four ends (:func:`capsule_sweep_box`).
-    The min / max are exact in any order, so the persistent CUDA kernel's own boxes are these bits."""
+    The min / max are exact in any order: the persistent CUDA kernel's own boxes are these (but for its pad's
+    fast-math log)."""
     h = wp.tid()
     start = hand_capsule_start[h]
     count = hand_capsule_count[h]
