@@ -173,16 +173,19 @@ def test_hand_distance_matches_capsule_sdf():
     np.testing.assert_allclose(d, phi.numpy(), atol=1e-7)
 
 
-def _nan_case(what):
-    m, V = press_model()
-    solver = SolverXPBD(m, substeps=3, iterations=3)
+def _nan_case(what, device="cpu", **solver_kw):
+    """The press with a NaN (inf for "input") injected where ``what`` says; benchmarks/gpu/check_solver.py runs it on
+    CUDA for every frame kernel (``solver_kw``)."""
+    m, V = press_model(device=device)
+    solver = SolverXPBD(m, substeps=3, iterations=3, **solver_kw)
     sa, sb, c = m.state(), m.state(), m.control()
     c.set_hand(*finger(0.003))
-    if what == "stretch":
-        rest = m.elem_rest.numpy()
+    if what == "stretch":  # one scene: model element k is element k of scene_elem_rest, which the block kernel reads
         edge = int(np.flatnonzero(m.elem_idx_host[:, 2] < 0)[5])
-        rest[edge] = np.nan
-        m.elem_rest.assign(rest)
+        for arr in (m.elem_rest, m.scene_elem_rest):
+            rest = arr.numpy()
+            rest[edge] = np.nan
+            arr.assign(rest)
     elif what == "tracking":
         t = c.track_target.numpy()
         t[40] = np.nan

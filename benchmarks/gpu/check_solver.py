@@ -151,35 +151,13 @@ def nan_checks():
     """A NaN in a tracking target, a capsule end or a rest length raises SolverError naming frame 0 and the
     kind on the CUDA frame kernels too (built with fast math, whose approximate operations keep NaN)."""
     from decafsim.errors import SolverError
+    from test_solver_engine import _nan_case
 
-    on_cpu = GPU == "cpu"
-    paths = (("persistent", dict(method="jacobi", persistent=True)), ("block", dict(block_dim=1 if on_cpu else 256)),
-             ("colours", dict(block_dim=0)))
+    paths = (("persistent", dict(method="jacobi", persistent=True)),
+             ("block", dict(block_dim=1 if GPU == "cpu" else 256)), ("colours", dict(block_dim=0)))
     for label, kw in paths:
         for what in ("tracking", "contact", "stretch"):
-            V, F = grid(9, 9, 0.005)
-            ij = np.arange(len(V))
-            b = SceneBuilder(gravity=(0, -9.81, 0))
-            b.add_head(V, F, stiffness=0.4, pinned=(ij // 9 == 0) | (ij // 9 == 8), track_weight=0.05)
-            b.add_hand(2)
-            m = b.finalize(GPU)
-            s = SolverXPBD(m, substeps=3, iterations=3, **kw)
-            sa, sb, c = m.state(), m.state(), m.control()
-            c.set_hand(*finger(0.003))
-            if what == "tracking":
-                t = c.track_target.numpy()
-                t[40] = np.nan
-                c.track_target.assign(t)
-            elif what == "contact":
-                a = c.capsule_a1.numpy()
-                a[0, 0] = np.nan
-                c.capsule_a1.assign(a)
-            else:  # one scene: element k of the model is element k of scene_elem_rest, which the block kernel reads
-                edge = int(np.flatnonzero(m.elem_idx_host[:, 2] < 0)[5])
-                for arr in (m.elem_rest, m.scene_elem_rest):
-                    rest = arr.numpy()
-                    rest[edge] = np.nan
-                    arr.assign(rest)
+            s, sa, sb, c = _nan_case(what, GPU, **kw)
             try:
                 s.step(sa, sb, c, 0.02)
                 R[f"nan_{label}_{what}"] = "no error raised"
