@@ -62,7 +62,7 @@ from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, str
 from decafsim.kernels.xpbd_lanes import group_sum3
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_integrate import predict_vertex
-from decafsim.kernels.xpbd_misc import capsule_sweep_box, element_alpha, hand_box_pad
+from decafsim.kernels.xpbd_misc import capsule_sweep_box, element_alpha, padded_hand_box
 from decafsim.kernels.tagged_positions import tagged_store, tagged_wait
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
@@ -320,9 +320,9 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                     lo = wp.min(lo, wp.vec3(bl[0], bl[1], bl[2]))
                     hi = wp.max(hi, wp.vec3(bh[0], bh[1], bh[2]))
                     rmax = wp.max(rmax, bl[3])
-                pad = hand_box_pad(rmax, hand_thickness[j], hand_smooth[j], hand_capsule_count[j])
-                box_store(bsh, j, lo - wp.vec3(pad, pad, pad))
-                box_store(bsh, HAND_TILE + j, hi + wp.vec3(pad, pad, pad))
+                lo, hi = padded_hand_box(lo, hi, rmax, hand_thickness[j], hand_smooth[j], hand_capsule_count[j])
+                box_store(bsh, j, lo)
+                box_store(bsh, HAND_TILE + j, hi)
                 int_store(ish, j, hand_capsule_start[j])
                 int_store(ish, HAND_TILE + j, hand_capsule_count[j])
                 float_store(fsh, j, hand_smooth[j])

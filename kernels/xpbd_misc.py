@@ -157,10 +157,12 @@ def capsule_sweep_box(
 
 
 @wp.func
-def hand_box_pad(rmax: float, thickness: float, smooth: float, count: int):
-    """Margin [m] by which a hand's box of capsule ends grows so that C > 0 outside it: the largest radius, the
+def padded_hand_box(lo: wp.vec3, hi: wp.vec3, rmax: float, thickness: float, smooth: float, count: int):
+    """(lo, hi) [m] of a hand's box of capsule ends grown so that C > 0 outside it: by the largest radius, the
     thickness, and smooth * log(count), by which the soft minimum lies at most below the hard one."""
-    return rmax + wp.max(thickness, 0.0) + smooth * wp.log(float(wp.max(count, 1))) + 1.0e-4
+    m = rmax + wp.max(thickness, 0.0) + smooth * wp.log(float(wp.max(count, 1))) + 1.0e-4
+    pad = wp.vec3(m, m, m)
+    return lo - pad, hi + pad
 
 
 @wp.kernel(enable_backward=False)
@@ -181,7 +183,7 @@ def hand_bounds(
     lo_out: wp.array[wp.vec3],
     hi_out: wp.array[wp.vec3],
 ):
-    """Box of hand h over the whole frame's sweep, inflated so that C > 0 outside it (:func:`hand_box_pad`):
+    """Box of hand h over the whole frame's sweep, inflated so that C > 0 outside it (:func:`padded_hand_box`):
     every capsule point lies within its largest radius of the hull of its four ends (:func:`capsule_sweep_box`).
     The min / max are exact in any order: the persistent CUDA kernel's own boxes are these (but for its pad's
     fast-math log)."""
@@ -196,10 +198,9 @@ def hand_bounds(
         lo = wp.min(lo, clo)
         hi = wp.max(hi, chi)
         rmax = wp.max(rmax, cr)
-    m = hand_box_pad(rmax, hand_thickness[h], hand_smooth[h], count)
-    pad = wp.vec3(m, m, m)
-    lo_out[h] = lo - pad
-    hi_out[h] = hi + pad
+    lo, hi = padded_hand_box(lo, hi, rmax, hand_thickness[h], hand_smooth[h], count)
+    lo_out[h] = lo
+    hi_out[h] = hi
 
 
 @wp.kernel(enable_backward=False)

@@ -705,15 +705,14 @@ def test_advance_hand_equals_set_hand_and_replays_in_a_graph():
         s2.step(xb, yb, cb, 1.0 / FPS)
         xa, ya, xb, yb = ya, xa, yb, xb
     assert np.array_equal(xa.q.numpy(), xb.q.numpy())
-    q0, a1 = xb.q.numpy().copy(), cb.capsule_a1.numpy().copy()
+    a1, b1 = cb.capsule_a1.numpy().copy(), cb.capsule_b1.numpy().copy()
     with wp.ScopedCapture(device="cpu") as cap:
         cb.advance_hand(*dev[3])
         s2.step(xb, yb, cb, 1.0 / FPS)
     ca.set_hand(poses[3][0], poses[3][1])
     s1.step(xa, ya, ca, 1.0 / FPS)
-    xb.q.assign(q0)  # start the frame again from the same inputs, whether or not capturing ran it
-    cb.capsule_a1.assign(a1)
-    cb.capsule_b1.assign(ca.capsule_b0)
+    cb.capsule_a1.assign(a1)  # the hand's inputs again, whether or not capturing ran the frame (step leaves xb)
+    cb.capsule_b1.assign(b1)
     wp.capture_launch(cap.graph)
     assert np.array_equal(ya.q.numpy(), yb.q.numpy()), f"graph vs eager: {np.abs(ya.q.numpy() - yb.q.numpy()).max():.3e} m"
     with pytest.raises(ShapeError, match="vec3"):
