@@ -374,6 +374,8 @@ class Model:
         self.vertex_stiffness = wp.array(np.tile(cat("stiffness"), B).astype(np.float32), dtype=float, device=dev, requires_grad=rg)
         self.stiffness_scale = wp.array(np.ones(B, np.float32), dtype=float, device=dev, requires_grad=rg)
         self.inv_count = f32(1.0 / np.maximum(count, 1.0))
+        # Jacobi's element passes (mass splitting): w_i times the elements at vertex i
+        self.split_inv_mass = f32(np.tile(inv_mass1, B) * np.maximum(count, 1.0))
         self.elem_idx = wp.array(elem_idx, dtype=wp.vec4i, device=dev)
         self.elem_rest = wp.array(np.concatenate(g_rest).astype(np.float32) if m1 else np.zeros((0, 2), np.float32), dtype=wp.vec2, device=dev)
         self.elem_log_alpha = wp.array(np.concatenate(g_logs).astype(np.float32) if m1 else np.zeros((0, 4), np.float32), dtype=wp.vec4, device=dev)

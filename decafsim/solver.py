@@ -202,8 +202,10 @@ class SolverXPBD:
         damping: velocity damping [1/s]: v *= max(0, 1 - damping h) each substep.
         record_residual: keep max|C|/l0 of the stretch constraints after every iteration
             (see :attr:`residual`).
-        jacobi_averaging: divide each vertex's summed Jacobi correction by the number of
-            elements at it (True, stable); False is plain atomic-add Jacobi (for comparison).
+        jacobi_averaging: Jacobi as mass splitting (True, stable): each element projects with
+            its vertices' inverse masses times their element counts and each vertex's summed
+            correction is divided by its count, which reaches the same XPBD equilibrium as
+            Gauss-Seidel (compliance exact); False is plain atomic-add Jacobi (for comparison).
         check_finite: after each step read one flag and raise :class:`SolverError` on NaN/inf
             (skipped while capturing; call :meth:`check` after a replay).
         tape_frames: differentiable models only: steps one wp.Tape may hold. Buffers for that
@@ -279,6 +281,10 @@ class SolverXPBD:
         self.damping = float(damping)
         self.record_residual = bool(record_residual)
         self.jacobi_averaging = bool(jacobi_averaging)
+        # Jacobi with averaging is mass splitting (Tonge et al. 2012): each element sees w_i n_i
+        # (n_i elements at vertex i) and the vertex's summed correction is divided by n_i, so
+        # multipliers and positions reach the XPBD solution of GS (compliance exact)
+        self._elem_inv_mass = model.split_inv_mass if method == "jacobi" and self.jacobi_averaging else model.inv_mass
         self.check_finite = bool(check_finite)
         self.frame = 0
         fast_gs = not model.requires_grad and method == "gauss_seidel"
@@ -513,7 +519,7 @@ class SolverXPBD:
         m = self.model
         if m.element_count:
             wp.launch(kv.solve_elements_jacobi, dim=m.element_count, device=m.device,
-                      inputs=[m.elem_idx, m.elem_rest, compliance, m.inv_mass, inv_h2, q_in, lam_in], outputs=[delta, lam_out])
+                      inputs=[m.elem_idx, m.elem_rest, compliance, self._elem_inv_mass, inv_h2, q_in, lam_in], outputs=[delta, lam_out])
         wp.launch(kv.solve_vertices_jacobi, dim=m.vertex_count, device=m.device,
                   inputs=[m.inv_count if self.jacobi_averaging else self._ones, int(clear)] + self._vertex_model(inv_h2, s)
                   + [int(cull), self._capsule_now] + self._vertex_control(control, lo, hi) + [q_in, delta, acc_in, src_in, lt_in]
@@ -611,7 +617,7 @@ class SolverXPBD:
                               m.hand_mu_static, m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
                               m.element_count, N, m.elem_idx, m.elem_rest, self._compliance, self._inc_start, self._inc_code,
                               self._inc_elem] + extra + [
-                              m.inv_count if self.jacobi_averaging else self._ones]
+                              m.inv_count if self.jacobi_averaging else self._ones, self._elem_inv_mass]
                       + self._vertex_model(inv_h2, 1.0)[:-1] + [int(self.record_residual), m.hand_count,
                                                                  m.capsule_count, control.pin_target0, control.pin_target1]
                       + self._vertex_control(control, self._lo, self._hi),
@@ -663,7 +669,7 @@ class SolverXPBD:
                 elif diagnose:  # unfused, to tell element from vertex failures
                     if m.element_count:
                         wp.launch(kv.solve_elements_jacobi, dim=m.element_count, device=dev,
-                                  inputs=[m.elem_idx, m.elem_rest, self._compliance, m.inv_mass, inv_h2, q, self._lam],
+                                  inputs=[m.elem_idx, m.elem_rest, self._compliance, self._elem_inv_mass, inv_h2, q, self._lam],
                                   outputs=[self._delta, self._lam])
                     wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[m.inv_count if self.jacobi_averaging else self._ones,
                               q, self._delta], outputs=[q])

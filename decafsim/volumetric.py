@@ -435,6 +435,10 @@ class ModelVolumetric:
         i32 = lambda a: wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=dev)  # noqa: E731
         self.rest_q = wp.array(np.tile(head.nodes, (B, 1)).astype(np.float32), dtype=wp.vec3, device=dev)
         self.inv_mass = f32(np.tile(inv_mass1, B))
+        # Jacobi's tet passes (mass splitting, as SolverXPBD's Jacobi): w_k times the tets at node k,
+        # the count apply_delta divides by, so the multipliers reach the coloured solver's equilibrium
+        tets_at = np.bincount(tets1.ravel(), minlength=n).astype(np.float64)
+        self.split_inv_mass = f32(np.tile(inv_mass1 * np.maximum(tets_at, 1.0), B))
         self.kinematic = i32(np.tile(head.kinematic, B))
         self.pinned = self.kinematic
         self.default_track_weight = np.zeros(B * n, np.float32)  # Control API; tracking is not used here

@@ -81,6 +81,8 @@ class SolverVolumetric:
         self.model = model
         self.substeps, self.iterations = int(substeps), int(iterations)
         self.method = method
+        # Jacobi tets are mass splitting (each tet sees w_k times the tets at node k; apply_delta divides by them)
+        self._tet_inv_mass = model.split_inv_mass if method == "jacobi" else model.inv_mass
         self.damping = float(damping)
         self.check_finite = bool(check_finite)
         self.sequential = (bool(cpu_sequential) and model.device.is_cpu and method == "gauss_seidel"
@@ -186,7 +188,7 @@ class SolverVolumetric:
                       outputs=[self._x_prev, q])
             wp.launch(kv.clear_skin, dim=SK, device=dev, outputs=[self._acc, self._src])
             wp.launch(kv.clear_tets, dim=T, device=dev, outputs=[self._lam])
-            tet_model = [m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.inv_mass, inv_h2]
+            tet_model = [m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, self._tet_inv_mass, inv_h2]
             contact = [m.skin_scene, m.skin_nodes, m.skin_weights, m.inv_mass] + self._hand_model() + [self._lo, self._hi] + caps + [s1]
             if self.sequential:
                 wp.launch(kv.iterate_scene_sequential, dim=m.scene_count, device=dev,
@@ -246,7 +248,7 @@ class SolverVolumetric:
             wp.launch(km.fill_float, dim=N, device=dev, inputs=[0.0], outputs=[p["count"]], record_tape=False)
 
         damp = max(0.0, 1.0 - self.damping * h)
-        tet_model = [m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.inv_mass, inv_h2]
+        tet_model = [m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, self._tet_inv_mass, inv_h2]
         q, qd = state_in.q, state_in.qd
         for sub in range(S):
             s0, s1 = sub / S, (sub + 1) / S

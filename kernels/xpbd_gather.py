@@ -222,6 +222,7 @@ def _solve_frame_gather(
     inc_code: wp.array[wp.int32],
     inc_elem: wp.array[wp.vec4i],
     inv_count: wp.array[float],
+    elem_inv_mass: wp.array[float],
     inv_mass: wp.array[float],
     vertex_scene: wp.array[wp.int32],
     track_compliance: wp.array[float],
@@ -355,7 +356,7 @@ def _solve_frame_gather(
                             x4 = q_alt[i4]
                         lam = lam_pair[k]
                         d1, d2, d3, d4, dl = element_correction(
-                            e, x1, x2, x3, x4, inv_mass[i1], inv_mass[i2], inv_mass[i3], inv_mass[i4],
+                            e, x1, x2, x3, x4, elem_inv_mass[i1], elem_inv_mass[i2], elem_inv_mass[i3], elem_inv_mass[i4],
                             elem_rest[c], elem_compliance[c] * inv_h2, lam,
                         )
                         dv = d1

@@ -207,6 +207,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         blk_halo: wp.array[wp.int32],
         blk_elem_local: wp.array[wp.vec4i],
         inv_count: wp.array[float],
+        elem_inv_mass: wp.array[float],
         inv_mass: wp.array[float],
         vertex_scene: wp.array[wp.int32],
         track_compliance: wp.array[float],
@@ -353,10 +354,10 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         i2 = e[1]
         i3 = wp.max(e[2], 0)
         i4 = wp.max(e[3], 0)
-        w1 = inv_mass[i1]
-        w2 = inv_mass[i2]
-        w3 = inv_mass[i3]
-        w4 = inv_mass[i4]
+        w1 = elem_inv_mass[i1]  # split masses (SolverXPBD._elem_inv_mass)
+        w2 = elem_inv_mass[i2]
+        w3 = elem_inv_mass[i3]
+        w4 = elem_inv_mass[i4]
         rest = elem_rest[c]
         comp = wp.vec2(0.0, 0.0)  # the element's compliance (element_compliance's, with fast math's exp)
         if has_el:

@@ -67,6 +67,46 @@ def test_hinge_returns_to_rest_angle():
     assert abs(th - theta0) < 5e-3, f"dihedral {th:.5f} rad vs rest {theta0:.5f} (start {th_start:.5f})"
 
 
+def _hanging_drop(alpha, a=0.01, b=0.01, m=1.0e-4, g=9.81):
+    """Static drop [m] of a mass m [kg] hanging from two pinned points (-a, 0), (a, 0) [m] on two
+    springs of rest length hypot(a, b) and compliance alpha [m/N]: Newton on
+    2 (l - l0) / alpha * (b + d) / l = m g."""
+    l0, d = np.hypot(a, b), 0.0
+    for _ in range(50):
+        y = b + d
+        l = np.hypot(a, y)
+        f = 2.0 * (l - l0) / alpha * y / l - m * g
+        df = 2.0 / alpha * (y * y / (l * l) + (l - l0) * a * a / l ** 3)
+        d -= f / df
+    return d
+
+
+@pytest.mark.parametrize("method", ["gauss_seidel", "jacobi", "jacobi_gather"])
+def test_stretch_compliance_gives_the_static_elongation(method):
+    """XPBD's compliance is a true inverse stiffness (Eq. 17): a 0.1 g vertex hanging from two pinned
+    vertices settles where 2 (l - l0) / alpha cos(theta) = m g, alpha = exp((1 - s) log alpha_soft +
+    s log alpha_stiff) / stiffness_scale, for every solver path. (Jacobi's averaging is mass
+    splitting: with the multipliers accumulated in full and the moves averaged, it settled 80 %
+    lower, as if alpha were ~2x larger.)"""
+    a, b, m, g = 0.01, 0.01, 1.0e-4, 9.81
+    V = np.array([[-a, 0.0, 0.0], [a, 0.0, 0.0], [0.0, -b, 0.0]])
+    for s, scale in ((1.0, 1.0), (0.5, 1.0), (0.0, 1.0), (0.0, 4.0)):
+        bld = SceneBuilder(gravity=(0.0, -g, 0.0))
+        bld.add_head(V, np.array([[0, 2, 1]]), stiffness=s, pinned=np.array([True, True, False]), mass=m,
+                     stretch_compliance_range=(2.0, 20.0))
+        model = bld.finalize("cpu")
+        model.stiffness_scale.assign(np.float32([scale]))
+        kw = dict(method="jacobi", persistent=True) if method == "jacobi_gather" else dict(method=method)
+        solver = SolverXPBD(model, damping=20.0, **kw)
+        if method == "jacobi_gather":
+            solver._gather_kind = "memory"  # the vertex-gathered CUDA kernel, run on CPU with one thread
+        state, _ = run(model, model.control(), 100, solver=solver)
+        alpha = np.exp(np.log(20.0) + (np.log(2.0) - np.log(20.0)) * s) / scale
+        drop, want = -(state.q.numpy()[2, 1] - V[2, 1]), _hanging_drop(alpha, a, b, m, g)
+        assert abs(drop / want - 1.0) < 3e-3, (f"{method}, s {s}, scale {scale} (alpha {alpha:.3f} m/N): drop "
+                                               f"{drop * 1e3:.4f} mm, closed form {want * 1e3:.4f} mm")
+
+
 def _press_scene(*, stiffness=0.5, hands=1):
     V, F = grid(9, 9, 0.005)
     pin = np.zeros(len(V), bool)
@@ -122,8 +162,8 @@ def _friction_scene(mu_s, mu_k):
     return b.finalize("cpu"), V
 
 
-def _slide(accel, frames, mu=0.5, substeps=10):
-    m, V = _friction_scene(mu, mu)
+def _slide(accel, frames, mu=0.5, substeps=10, *, mu_s=None, mu_k=None):
+    m, V = _friction_scene(mu if mu_s is None else mu_s, mu if mu_k is None else mu_k)
     c = m.control()
     dt = 1.0 / FPS
 
@@ -157,6 +197,61 @@ def test_kinetic_friction_slides_by_expected_amount():
     expected = mu * g * h * h * n * (n + 1) / 2
     assert moved < 0.5 * hand, f"the triangle should slip: moved {moved:.4f} m, hand {hand:.4f} m"
     assert abs(moved - expected) < 0.01 * expected, f"slid {moved * 1e3:.3f} mm, expected {expected * 1e3:.3f} mm"
+
+
+def test_static_and_kinetic_coefficients_act_separately():
+    """mu_s decides stick or slip, mu_k how far a slipping vertex slides.
+
+    Stick: the hand's velocity jumps by a T once per frame (T = 1/50 s), a tangential offset of
+    a T h per substep against a normal correction g h^2, so the triangle sticks while
+    a < mu_s g / S (S substeps): 0.3 m/s^2 sticks with mu_s = 0.6 (bound 0.59) and slips with
+    mu_s = 0.1 (bound 0.098), whatever mu_k. Slide: at 20 m/s^2 the distance follows mu_k
+    (the closed form of the kinetic test), not mu_s.
+    """
+    stuck, hand = _slide(0.3, 25, mu_s=0.6, mu_k=0.1)
+    assert abs(stuck - hand) < 1e-3 * hand, f"mu_s 0.6, mu_k 0.1: moved {stuck * 1e3:.4f} mm, hand {hand * 1e3:.4f} mm (should stick)"
+    slipped, _ = _slide(0.3, 25, mu_s=0.1, mu_k=0.1)
+    assert hand - slipped > 5e-3 * hand, f"mu_s 0.1: moved {slipped * 1e3:.4f} mm of the hand's {hand * 1e3:.4f} mm (should slip)"
+    frames, S, g = 20, 10, 9.81
+    h = 1.0 / FPS / S
+    n = (frames - 1) * S
+    for mu_s, mu_k in ((0.9, 0.2), (0.2, 0.15)):
+        moved, hand = _slide(20.0, frames, mu_s=mu_s, mu_k=mu_k, substeps=S)
+        expected = mu_k * g * h * h * n * (n + 1) / 2
+        assert abs(moved - expected) < 0.01 * expected, \
+            f"mu_s {mu_s}, mu_k {mu_k}: slid {moved * 1e3:.3f} mm, expected {expected * 1e3:.3f} mm (mu_k g T^2 / 2)"
+
+
+def test_tracking_weights_are_per_vertex():
+    """Eq. 20 per vertex: weight-0 vertices ignore their targets, weighted ones reach them.
+
+    Two unconnected 5 x 5 sheets (no pins, no gravity), targets 3 mm above rest for all: with
+    weight 1 on the first sheet and 0 on the second, the first reaches its targets and the
+    second does not move (beyond float32 rounding of its rest state, < 10 nm); with weights 0
+    everywhere nothing moves.
+    """
+    G, Fg = grid(5, 5, 0.005)
+    V = np.concatenate([G, G + [0.05, 0.0, 0.0]])
+    F = np.concatenate([Fg, Fg + len(G)])
+    lift = np.array([0.0, 0.003, 0.0])
+
+    def settle(weights):
+        b = SceneBuilder()
+        b.add_head(V, F, stiffness=0.5, track_weight=0.0)
+        m = b.finalize("cpu")
+        c = m.control()
+        c.set_track_targets(V + lift, weights)
+        s, _ = run(m, c, 30, damping=10.0)
+        return s.q.numpy() - V
+
+    first = np.arange(len(V)) < len(G)
+    d = settle(first.astype(float))
+    err = np.abs(d[first] - lift).max()
+    assert err < 1e-4, f"tracked sheet {err * 1e3:.4f} mm from its targets"
+    moved = np.abs(d[~first]).max()
+    assert moved < 1e-8, f"weight-0 sheet moved {moved * 1e9:.2f} nm"
+    moved = np.abs(settle(np.zeros(len(V)))).max()
+    assert moved < 1e-8, f"weights 0 everywhere: the sheets moved {moved * 1e9:.2f} nm"
 
 
 def test_tracking_converges_to_target():

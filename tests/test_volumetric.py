@@ -122,6 +122,32 @@ def test_paths_agree_and_jacobi_resolves_the_press(stepped):
     assert phi.min() > -2e-4, f"Jacobi leaves the skin {-phi.min() * 1e3:.3f} mm inside the sphere"
 
 
+def test_jacobi_tets_reach_the_coloured_solvers_static_sag():
+    """A 40 x 10 x 10 mm cantilever (E 20 kPa) clamped at x = 0 sags under gravity to the same
+    equilibrium with Jacobi tets as with coloured Gauss-Seidel, given iterations enough to converge
+    (100): mass splitting keeps the multipliers consistent with the averaged moves. (Averaging the
+    moves while accumulating the multipliers in full sagged 4.3x as far: 48 mm against 11 mm.)"""
+    P, T, _, top = block(8, 2, 2, 0.04, 0.01, 0.01)
+    head = VolumetricHead.from_tets(P, T, kinematic=P[:, 0] < 1e-9, skin_V=P[top], skin_F=np.zeros((0, 3), np.int64),
+                                    youngs_modulus=2e4, poisson_ratio=0.3)
+    sag = {}
+    for method in ("gauss_seidel", "jacobi"):
+        b = VolumetricBuilder(gravity=(0.0, 0.0, -9.81))
+        b.add_head(head)
+        m = b.finalize("cpu")
+        solver = SolverVolumetric(m, substeps=10, iterations=100, damping=10.0, method=method)
+        sa, sb, c = m.state(), m.state(), m.control()
+        for _ in range(60):
+            solver.step(sa, sb, c, 0.02)
+            sa, sb = sb, sa
+        sag[method] = sa.q.numpy() - P
+    gs, jac = sag["gauss_seidel"], sag["jacobi"]
+    tip = -gs[:, 2].min()
+    assert 5e-3 < tip < 2e-2, f"setup: the tip should sag ~11 mm, sagged {tip * 1e3:.2f} mm"
+    err = np.abs(jac - gs).max()
+    assert err < 0.05 * tip, f"Jacobi's sag differs from GS's by {err * 1e3:.3f} mm (GS tip {tip * 1e3:.3f} mm, Jacobi {-jac[:, 2].min() * 1e3:.3f})"
+
+
 def test_rest_stays_at_rest_and_follows_the_head_transform():
     """No hand: the tissue stays at rest; moving the kinematic base rigidly carries the block along."""
     P, T, kin, top = block(4, 4, 2, 0.02, 0.02, lambda x: 0.01)

@@ -110,10 +110,14 @@ def taped(request):
     return tape_grads(request.param)
 
 
-def check(name, grad, fd, tol=0.02):
-    assert abs(fd) > 1e-8, f"{name}: finite difference {fd:.3e} too small to test"
-    rel = abs(grad - fd) / abs(fd)
-    assert rel < tol, f"{name}: tape {grad:.6e} vs central FD {fd:.6e} (rel {rel:.3%})"
+def check(name, grad, fd, tol=0.02, *, bound=0.0):
+    """|tape - FD| < tol |FD|; with ``bound`` (the largest directional derivative for a step of this size,
+    |gradient| |u|) a component that cancels to under 10 % of it is held to tol of that 10 % instead: a
+    float32 FD of a near-cancelled derivative scatters by more than 2 % of itself."""
+    assert abs(fd) > 1e-8 or bound > 1e-7, f"{name}: finite difference {fd:.3e} too small to test"
+    scale = max(abs(fd), 0.1 * bound)
+    rel = abs(grad - fd) / scale
+    assert rel < tol, f"{name}: tape {grad:.6e} vs central FD {fd:.6e} (error {rel:.3%} of {scale:.3e})"
 
 
 def test_forward_with_requires_grad_equals_the_fast_path(taped):
@@ -156,13 +160,19 @@ def test_grad_youngs_modulus(taped):
 
 @pytest.mark.parametrize("which", ["mu", "lam"])
 def test_grad_lame_arrays(taped, which):
-    """tet_mu.grad and tet_lambda.grad separately (one array perturbed, the other held) vs central FD."""
+    """tet_mu.grad and tet_lambda.grad separately (one array perturbed, the other held) vs central FD.
+
+    Along the random direction Jacobi's lam derivative cancels to ~3 % of |gradient| |u| (FD
+    -2.4e-7 at this step, -8e-7 at 0.003, -4e-7 at 0.03: float32 noise), so ``check`` holds it to
+    2 % of 10 % of that bound; along its own gradient direction it matches to 0.3 %.
+    """
     u = np.random.default_rng(8 if which == "mu" else 9).normal(size=len(T))
     base = taped[f"{which}0"].astype(np.float64)
     eps = 0.01
     kw = lambda x: {"mu_lame" if which == "mu" else "lam_lame": base * (1 + x * u), "method": taped["method"]}  # noqa: E731
     fd = (forward(**kw(eps)) - forward(**kw(-eps))) / (2 * eps)
-    check(f"{which} ({taped['method']})", float(taped[which] @ (base * u)), fd)
+    g = taped[which] * base  # dL/dlog(parameter)
+    check(f"{which} ({taped['method']})", float(g @ u), fd, bound=float(np.linalg.norm(g) * np.linalg.norm(u)))
 
 
 @pytest.mark.parametrize("axis", [0, 1, 2])
@@ -172,7 +182,8 @@ def test_grad_capsule_translation(taped, axis):
     d = np.zeros(3)
     d[axis] = eps
     fd = (forward(shift=d, method=taped["method"]) - forward(shift=-d, method=taped["method"])) / (2 * eps)
-    check(f"translation[{axis}] ({taped['method']})", float(taped["translation"][axis]), fd)
+    check(f"translation[{axis}] ({taped['method']})", float(taped["translation"][axis]), fd,
+          bound=float(np.linalg.norm(taped["translation"])))
 
 
 def test_grad_pin_targets(taped):
