@@ -2,8 +2,9 @@
 
 Rollout: K frames of a finger pressed into a soft sheet pinned on two sides, with tracking and
 gravity; loss L = sum_i w_i . q_i(final) with fixed random w. Parameters: per-vertex
-stiffness, the per-scene stiffness scale, the hand's translation (all capsule end points)
-and the tracking targets. Friction is off except in one test (its stick/slip switch is a kink). FD
+stiffness, the per-scene stiffness scale, the hand's translation (all capsule end points),
+each capsule end point on its own, the tracking targets, and (on a second scene) the
+embedded hand's articulated pose, global rotation and translation through HandKinematics. Friction is off except in one test (its stick/slip switch is a kink). FD
 rollouts use the non-differentiable CPU path, which gives the same forward bitwise.
 """
 
@@ -39,13 +40,15 @@ def build(requires_grad, mu=0.0):
     return b.finalize("cpu", requires_grad=requires_grad)
 
 
-def forward(*, stiffness=S0, scale=1.0, shift=(0.0, 0.0, 0.0), target=TARGET, contact=False, method="gauss_seidel", mu=0.0):
-    """Loss of a rollout on the fast (non-differentiable) path (and the contact flags)."""
+def forward(*, stiffness=S0, scale=1.0, shift=(0.0, 0.0, 0.0), da=0.0, db=0.0, target=TARGET, contact=False,
+            method="gauss_seidel", mu=0.0):
+    """Loss of a rollout on the fast (non-differentiable) path (and the contact flags); da, db
+    move the capsules' a and b end points one by one [m]."""
     m = build(False, mu)
     m.vertex_stiffness.assign(np.float32(stiffness))
     m.stiffness_scale.assign(np.float32([scale]))
     c = m.control()
-    c.set_hand(CA + shift, CB + shift, CR)
+    c.set_hand(CA + shift + da, CB + shift + db, CR)
     c.set_track_targets(target)
     solver = SolverXPBD(m, substeps=S, iterations=I, method=method)
     sa, sb = m.state(), m.state()
@@ -74,10 +77,10 @@ def tape_grads(method="gauss_seidel", mu=0.0):
         for k in range(K):
             solver.step(states[k], states[k + 1], c, 1.0 / FPS)
     tape.backward(grads={states[K].q: wp.array(W, dtype=wp.vec3)})
-    cap = sum(a.grad.numpy() for a in (c.capsule_a0, c.capsule_b0, c.capsule_a1, c.capsule_b1))
+    ga, gb = (c.capsule_a0.grad.numpy() + c.capsule_a1.grad.numpy(), c.capsule_b0.grad.numpy() + c.capsule_b1.grad.numpy())
     loss = float(np.sum(states[K].q.numpy().astype(np.float64) * W))
     return dict(method=method, loss=loss, stiffness=m.vertex_stiffness.grad.numpy().copy(), scale=float(m.stiffness_scale.grad.numpy()[0]),
-                translation=cap.sum(axis=0), target=c.track_target.grad.numpy().copy())
+                translation=(ga + gb).sum(axis=0), capsule_a=ga, capsule_b=gb, target=c.track_target.grad.numpy().copy())
 
 
 def check(name, grad, fd, tol=0.02):
@@ -110,7 +113,7 @@ def test_grad_stiffness_scale(taped):
     check("stiffness_scale", taped["scale"], fd)
 
 
-@pytest.mark.parametrize("axis", [0, 1])
+@pytest.mark.parametrize("axis", [0, 1, 2])
 def test_grad_hand_translation(taped, axis):
     """dL/d(hand translation) (all capsule end points moved together) vs central FD."""
     eps = 1e-4
@@ -118,6 +121,17 @@ def test_grad_hand_translation(taped, axis):
     d[axis] = eps
     fd = (forward(shift=d, method=taped["method"]) - forward(shift=-d, method=taped["method"])) / (2 * eps)
     check(f"translation[{axis}]", float(taped["translation"][axis]), fd)
+
+
+def test_grad_capsule_end_points(taped):
+    """dL/d(every capsule end point on its own): the hand's pose in the solver's terms (any
+    articulation or rotation moves the end points), along a random direction vs central FD."""
+    rng = np.random.default_rng(13)
+    ua, ub = rng.normal(size=CA.shape), rng.normal(size=CB.shape)
+    eps = 1e-4
+    fd = (forward(da=eps * ua, db=eps * ub, method=taped["method"])
+          - forward(da=-eps * ua, db=-eps * ub, method=taped["method"])) / (2 * eps)
+    check("capsule end points", float(np.sum(taped["capsule_a"] * ua) + np.sum(taped["capsule_b"] * ub)), fd)
 
 
 def test_grad_tracking_targets(taped):
@@ -151,6 +165,83 @@ def test_grad_hand_translation_with_friction():
         fd = (forward(shift=d, mu=0.5) - forward(shift=-d, mu=0.5)) / (2 * eps)
         check(f"translation[{axis}] with friction", float(g["translation"][axis]), fd)
 
+
+
+# The embedded hand, its index finger pressed 2 mm into a pinned 4 x 4 cm sheet: pose -> capsules
+# (HandKinematics, taped) -> SolverXPBD (taped). FD rollouts pose the hand with the float64 NumPy model.
+HAND_SHEET_V, HAND_SHEET_F = grid(9, 9, 0.005)
+_ij = np.arange(len(HAND_SHEET_V))
+HAND_SHEET_PIN = (_ij // 9 == 0) | (_ij // 9 == 8) | (_ij % 9 == 0) | (_ij % 9 == 8)
+HAND_W = np.random.default_rng(17).normal(size=HAND_SHEET_V.shape).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def posed_hand():
+    from decafsim.assets.hand import align_fingertip, default_hand, pointing_pose
+
+    hand = default_hand()
+    pose = pointing_pose()
+    rot, trans = align_fingertip(hand, pose, target=HAND_SHEET_V.mean(axis=0) - [0.0, 0.002, 0.0], direction=[0.0, -1.0, 0.0])
+    return hand, pose, rot, trans
+
+
+def _hand_sheet(hand, requires_grad):
+    b = SceneBuilder()
+    b.add_head(HAND_SHEET_V, HAND_SHEET_F, stiffness=0.5, pinned=HAND_SHEET_PIN)
+    b.add_hand(hand.capsule_count, smooth=hand.sdf_smooth)
+    return b.finalize("cpu", requires_grad=requires_grad)
+
+
+def _hand_sheet_loss(hand, pose, rot, trans):
+    m = _hand_sheet(hand, False)
+    c = m.control()
+    _, _, a, bb, r = hand.forward64(pose, None, rot, trans)
+    c.set_hand(a, bb, r)
+    solver = SolverXPBD(m, substeps=S, iterations=I)
+    sa, sb = m.state(), m.state()
+    for _ in range(K):
+        solver.step(sa, sb, c, 1.0 / FPS)
+        sa, sb = sb, sa
+    return float(np.sum(sa.q.numpy().astype(np.float64) * HAND_W)), int(sa.contact.numpy().sum())
+
+
+def test_grad_hand_pose_through_kinematics(posed_hand):
+    """dL/d(MANO-style pose, global rotation, translation) of the embedded hand, taped through
+    HandKinematics.update and wp.copy into the control's capsule arrays, vs central FD."""
+    from decafsim.hand_kinematics import HandKinematics
+
+    hand, pose, rot, trans = posed_hand
+    m = _hand_sheet(hand, True)
+    c = m.control()
+    kin = HandKinematics(hand, device="cpu", requires_grad=True)
+    kin.set_parameters(pose, None, rot, trans)
+    solver = SolverXPBD(m, substeps=S, iterations=I, tape_frames=K)
+    states = [m.state() for _ in range(K + 1)]
+    tape = wp.Tape()
+    with tape:
+        kin.update()
+        for dst, src in ((c.capsule_a0, kin.capsule_a), (c.capsule_a1, kin.capsule_a), (c.capsule_b0, kin.capsule_b),
+                         (c.capsule_b1, kin.capsule_b), (c.capsule_radius0, kin.capsule_radius),
+                         (c.capsule_radius1, kin.capsule_radius)):
+            wp.copy(dst, src)
+        for k in range(K):
+            solver.step(states[k], states[k + 1], c, 1.0 / FPS)
+    tape.backward(grads={states[K].q: wp.array(HAND_W, dtype=wp.vec3)})
+    loss, touching = _hand_sheet_loss(hand, pose, rot, trans)
+    assert touching >= 1, "setup: the fingertip should touch the sheet"
+    taped_loss = float(np.sum(states[K].q.numpy().astype(np.float64) * HAND_W))
+    assert abs(taped_loss - loss) < 1e-5 * abs(loss), f"taped forward {taped_loss:.9f} vs fast path {loss:.9f}"
+
+    u = np.random.default_rng(19).normal(size=45)
+    eps = 1e-3
+    fd = (_hand_sheet_loss(hand, pose + eps * u, rot, trans)[0] - _hand_sheet_loss(hand, pose - eps * u, rot, trans)[0]) / (2 * eps)
+    check("hand pose (random direction)", float(kin.pose.grad.numpy()[0] @ u), fd)
+    for axis in range(3):
+        e = np.eye(3)[axis]
+        fd = (_hand_sheet_loss(hand, pose, rot + eps * e, trans)[0] - _hand_sheet_loss(hand, pose, rot - eps * e, trans)[0]) / (2 * eps)
+        check(f"hand rotation[{axis}]", float(kin.rotation.grad.numpy()[0][axis]), fd)
+        fd = (_hand_sheet_loss(hand, pose, rot, trans + 1e-4 * e)[0] - _hand_sheet_loss(hand, pose, rot, trans - 1e-4 * e)[0]) / 2e-4
+        check(f"hand translation[{axis}] via kinematics", float(kin.translation.grad.numpy()[0][axis]), fd)
 
 
 def test_tape_records_only_differentiable_kernels():
