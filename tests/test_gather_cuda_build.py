@@ -9,6 +9,7 @@ import os
 import sys
 import tempfile
 
+import numpy as np
 import pytest
 import warp as wp
 
@@ -132,3 +133,59 @@ def test_block_kernel_of_512_threads_is_capped_to_launch():
     assert blocks_per_sm(regs[None], 512) == 0 and blocks_per_sm(regs[128], 512) >= 1, (
         f"registers uncapped / capped at 128: {regs}; blocks of 512 per SM: {blocks_per_sm(regs[None], 512)} / "
         f"{blocks_per_sm(regs[128], 512)}")
+
+
+def _arg_matches(arg_type, value):
+    """Whether ``value`` is what a kernel parameter of ``arg_type`` takes (the checks Warp's launch makes)."""
+    if wp.types.is_array(arg_type):
+        return isinstance(value, wp.array) and value.dtype == arg_type.dtype and value.ndim == arg_type.ndim
+    if isinstance(arg_type, type) and isinstance(value, arg_type):
+        return True
+    if arg_type in (int, wp.int32, wp.uint64):
+        return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    if arg_type in (float, wp.float32):
+        return isinstance(value, (int, float, np.integer, np.floating))
+    length = getattr(arg_type, "_length_", None)
+    return length is not None and len(value) == length
+
+
+@pytest.mark.parametrize("record_residual", [False, True])
+def test_shared_kernel_launch_arguments_match_its_signature(monkeypatch, record_residual):
+    """The solver's launch of the shared-memory persistent kernel passes, in order, one value of the
+    right type per parameter (a mismatch is an error only at launch, on a GPU). The step runs on CPU
+    with the kernel layout an H100 would get and ``wp.launch`` recorded instead of executed."""
+    from decafsim.scene import SceneBuilder
+    from decafsim.solver import SolverXPBD, persistent_layout, vertex_incidences
+    from shapes import grid
+
+    V, F = grid(24, 24, 0.002)
+    b = SceneBuilder()
+    b.add_head(V, F, stiffness=0.5, pinned=np.arange(len(V)) < 24, track_weight=0.1)
+    b.add_hand(2)
+    m = b.finalize("cpu")
+    solver = SolverXPBD(m, method="jacobi", persistent=True, record_residual=record_residual)
+    start, code = vertex_incidences(m.elem_idx_host, m.vertex_count)
+    layout = persistent_layout(m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(),
+                               solver.persistent_lanes, sm_count=132, threads=None)
+    assert layout is not None, "setup: the sheet should fit the shared kernel's layout"
+    solver._gather_lanes = solver.persistent_lanes
+    solver._set_shared_layout(layout)
+    launches = []
+    monkeypatch.setattr(wp, "launch", lambda kernel, dim=None, inputs=(), outputs=(), **kw: launches.append(
+        (kernel, list(inputs) + list(outputs))))
+    c = m.control()
+    c.set_hand([[0.02, 0.01, 0.02], [0.02, 0.02, 0.02]], [[0.02, 0.02, 0.02], [0.02, 0.03, 0.02]], [[0.005, 0.005]] * 2)
+    solver.check_finite = False
+    solver.step(m.state(), m.state(), c, 0.02)
+    shared = [(k, v) for k, v in launches if k.key.startswith("solve_frame_shared")]
+    assert len(shared) == 1, f"one shared-kernel launch per frame, got {[k.key for k, _ in launches]}"
+    kernel, values = shared[0]
+    args = kernel.adj.args
+    assert len(values) == len(args), f"{len(values)} values for {len(args)} parameters of {kernel.key}"
+    bad = [(a.label, a.type, type(v).__name__ if not isinstance(v, wp.array) else f"array {v.dtype.__name__}")
+           for a, v in zip(args, values) if not _arg_matches(a.type, v)]
+    assert not bad, f"{kernel.key}: mismatched parameters {bad[:6]}"
+    names = [a.label for a in args]
+    got = dict(zip(names, values))
+    assert got["elem_inv_mass"] is m.split_inv_mass and got["inv_mass"] is m.inv_mass, \
+        "the elements take the split inverse masses, the vertices their own"
