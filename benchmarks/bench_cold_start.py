@@ -5,7 +5,8 @@ CPU. Each path runs in its own interpreter with its own empty ``WARP_CACHE_PATH`
 asset cache stays warm: building the head and the hand is not kernel compilation), on the
 default head with SSD stiffness, the bench hand on the cheek and tracking: imports, inputs
 (head, stiffness, hand), ``finalize`` + solver, the first ``step`` (its kernels compile),
-then a second step from the warm in-process modules, which is what the cold cache cost on top.
+then a second step from the warm in-process modules. Each child runs again on the cache it filled:
+the difference in time to the first frame is what the cold kernel cache costs.
 
     python benchmarks/bench_cold_start.py --json benchmarks/results/bench_cold_start_cpu.json
 """
@@ -57,14 +58,20 @@ PATHS = {"gauss_seidel": ("gauss_seidel", False), "jacobi": ("jacobi", False),
 
 
 def run(path):
+    """The child once with an empty kernel cache, then again with the cache it filled: the difference in
+    time to the first frame is what the cold cache cost."""
     method, grad = PATHS[path]
     bench = os.path.dirname(os.path.abspath(__file__))
+    code = CHILD.format(bench=bench, method=method, grad=grad)
+    runs = []
     with tempfile.TemporaryDirectory(prefix="decafsim-coldwarp-") as cache:
         env = dict(os.environ, WARP_CACHE_PATH=cache)
-        out = subprocess.run([sys.executable, "-c", CHILD.format(bench=bench, method=method, grad=grad)], env=env,
-                             check=True, capture_output=True, text=True).stdout
-    rec = json.loads(out.strip().splitlines()[-1])
-    rec.update(case="cold_kernel_cache_to_first_frame", path=path)
+        for _ in range(2):
+            out = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True).stdout
+            runs.append(json.loads(out.strip().splitlines()[-1]))
+    cold, warm = runs
+    rec = dict(cold, case="cold_kernel_cache_to_first_frame", path=path, warm=warm,
+               cold_cache_cost_s=cold["to_first_frame_s"] - warm["to_first_frame_s"])
     return rec
 
 
@@ -79,7 +86,8 @@ def main(argv=None):
             raise SystemExit(f"--paths: unknown path {path!r}; expected one of {', '.join(PATHS)}")
         rec = run(path)
         records.append(rec)
-        print(f"{path:<28} first frame after {rec['to_first_frame_s']:5.1f} s (imports {rec['imports_s']:.1f}, inputs "
+        print(f"{path:<28} cold cache costs {rec['cold_cache_cost_s']:5.1f} s (warm: first frame after "
+              f"{rec['warm']['to_first_frame_s']:.1f} s); cold: first frame after {rec['to_first_frame_s']:5.1f} s (imports {rec['imports_s']:.1f}, inputs "
               f"{rec['inputs_s']:.1f}, build {rec['build_s']:.1f}, first step {rec['first_step_s']:.1f}, warm step "
               f"{rec['second_step_s']:.2f} s)", flush=True)
     if args.json:

@@ -23,6 +23,7 @@ import numpy as np
 import warp as wp
 
 from .coloring import balance_colours, color_constraints, color_order
+from .kernels import mesh_clearance as kmc
 from .kernels import xpbd_misc
 from .errors import MeshError, SceneError, ShapeError, StiffnessError
 from .topology import bend_quads, unique_edges
@@ -427,11 +428,11 @@ class Model:
             self.mesh_mu_static = first["mu_s"]
             self.mesh_mu_kinetic = first["mu_k"]
         # per-vertex clearance of the rest pose: the solver skips collider queries for vertices
-        # that have moved less than it (see kernels.xpbd_misc.mesh_clearance)
+        # that have moved less than it (see kernels.mesh_clearance)
         self.mesh_rest = wp.clone(self.rest_q, requires_grad=False)
         self.mesh_clearance = wp.zeros(self.vertex_count, dtype=float, device=dev)
         if self.mesh is not None:
-            wp.launch(xpbd_misc.mesh_clearance, dim=self.vertex_count, device=dev,
+            wp.launch(kmc.mesh_clearance, dim=self.vertex_count, device=dev,
                       inputs=[self.mesh_id, self.mesh_rest, float(self.mesh_thickness)], outputs=[self.mesh_clearance])
 
     def state(self) -> "State":

@@ -28,6 +28,7 @@ from .scene import COLOUR_LANES
 from .shared_layout import block_halo, element_layout, incidence_layout
 from .kernels import xpbd_block as kb
 from .kernels import xpbd_integrate as ki
+from .kernels import xpbd_frame as kf
 from .kernels import xpbd_misc as km
 from .kernels import xpbd_planes as kp
 from .kernels import xpbd_gather as kg
@@ -481,11 +482,11 @@ class SolverXPBD:
         """The frame's element compliances (``elements``) and the hands' boxes over the frame."""
         m, dev = self.model, self.model.device
         if m.element_count and elements:
-            wp.launch(km.element_compliance, dim=m.element_count, device=dev,
+            wp.launch(kf.element_compliance, dim=m.element_count, device=dev,
                       inputs=[m.elem_idx, m.elem_scene, m.vertex_stiffness, m.stiffness_scale, m.elem_log_alpha],
                       outputs=[compliance])
         if m.hand_count:
-            wp.launch(km.hand_bounds, dim=m.hand_count, device=dev,
+            wp.launch(kf.hand_bounds, dim=m.hand_count, device=dev,
                       inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness] + self._capsules(control),
                       outputs=[lo, hi], record_tape=False)  # culling boxes: no adjoint needed
 
@@ -593,7 +594,7 @@ class SolverXPBD:
         contact = shared and self._shared_capsules and (m.capsule_count <= kgs.MAX_SHARED_CAPSULES and m.hand_count
                                                         <= kgs.MAX_SHARED_HANDS and m.scene_count <= kgs.MAX_SHARED_HANDS)
         if not shared:  # the shared kernel starts the frame itself: one launch per frame
-            wp.launch(km.begin_frame, dim=N, device=dev, inputs=[state_in.q, state_in.qd], outputs=[q, qd, state_out.contact])
+            wp.launch(kf.begin_frame, dim=N, device=dev, inputs=[state_in.q, state_in.qd], outputs=[q, qd, state_out.contact])
         if not contact:
             self._frame_setup(control, self._compliance, self._lo, self._hi, elements=not shared)
         if diagnose:
@@ -745,7 +746,7 @@ class SolverXPBD:
         m = self.model
         self._flag.zero_()
         for x in (state_out.q, state_out.qd):
-            wp.launch(km.flag_nonfinite_vec3, dim=m.vertex_count, inputs=[x], outputs=[self._flag], device=m.device,
+            wp.launch(kf.flag_nonfinite_vec3, dim=m.vertex_count, inputs=[x], outputs=[self._flag], device=m.device,
                       record_tape=False)
         if self.persistent and int(self._sync.numpy()[1]):
             self._sync.zero_()  # reported once; the dataflow kernel does not clear it per frame

@@ -164,6 +164,7 @@ class SolverVolumetric:
             self.check(state_out)
 
     def _step_fast(self, state_in, state_out, control, dt):
+        from .kernels import xpbd_frame as kf
         from .kernels import xpbd_misc as km
         from .kernels import xpbd_volumetric as kv
 
@@ -177,7 +178,7 @@ class SolverVolumetric:
         wp.launch(km.fill_float, dim=SK, device=dev, inputs=[0.0], outputs=[state_out.contact])
         caps = self._capsules(control)
         if m.hand_count:
-            wp.launch(km.hand_bounds, dim=m.hand_count, device=dev,
+            wp.launch(kf.hand_bounds, dim=m.hand_count, device=dev,
                       inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness] + caps,
                       outputs=[self._lo, self._hi])
         damp = max(0.0, 1.0 - self.damping * h)
@@ -224,6 +225,7 @@ class SolverVolumetric:
 
     def _step_tape(self, state_in, state_out, control, dt):
         """The fast path's passes out of place: every launch writes a buffer of this frame's slot."""
+        from .kernels import xpbd_frame as kf
         from .kernels import xpbd_misc as km
         from .kernels import xpbd_solve as ksolve
         from .kernels import xpbd_volumetric as kv
@@ -239,7 +241,7 @@ class SolverVolumetric:
         # not differentiated: contact flags, the hand's bounding boxes (C > 0 outside them), zeroing
         wp.launch(km.fill_float, dim=SK, device=dev, inputs=[0.0], outputs=[state_out.contact], record_tape=False)
         if m.hand_count:
-            wp.launch(km.hand_bounds, dim=m.hand_count, device=dev, record_tape=False,
+            wp.launch(kf.hand_bounds, dim=m.hand_count, device=dev, record_tape=False,
                       inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness] + caps,
                       outputs=[lo, hi])
 
@@ -303,10 +305,10 @@ class SolverVolumetric:
 
     def check(self, state):
         """Raise :class:`SolverError` if any node position of ``state`` is NaN/inf (naming the first node)."""
-        from .kernels import xpbd_misc as km
+        from .kernels import xpbd_frame as kf
 
         self._flag.zero_()
-        wp.launch(km.flag_nonfinite_vec3, dim=self.model.node_count, device=self.model.device, inputs=[state.q],
+        wp.launch(kf.flag_nonfinite_vec3, dim=self.model.node_count, device=self.model.device, inputs=[state.q],
                   outputs=[self._flag], record_tape=False)
         if int(self._flag.numpy()[0]):
             q = state.q.numpy()

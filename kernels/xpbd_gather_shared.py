@@ -62,7 +62,7 @@ from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, str
 from decafsim.kernels.xpbd_lanes import group_sum3
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_integrate import predict_vertex
-from decafsim.kernels.xpbd_misc import capsule_sweep_box, element_alpha, padded_hand_box
+from decafsim.kernels.xpbd_frame import capsule_sweep_box, element_alpha, padded_hand_box
 from decafsim.kernels.tagged_positions import tagged_store, tagged_wait
 from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
@@ -257,7 +257,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         tagged: wp.array[wp.uint64],
         block_version: wp.array[wp.int32],
         # The frame's start (this kernel does begin_frame, element_compliance and, with the contact tables in
-        # shared memory, hand_bounds of kernels/xpbd_misc.py itself):
+        # shared memory, hand_bounds of kernels/xpbd_frame.py itself):
         q_in: wp.array[wp.vec3],
         qd_in: wp.array[wp.vec3],
         elem_scene: wp.array[wp.int32],

@@ -634,11 +634,11 @@ def test_persistent_layout_choice_for_a_head_sized_mesh():
 
 
 def test_hand_boxes_and_element_compliance_match_numpy():
-    """kernels/xpbd_misc.py hand_bounds and element_compliance (their funcs also run inside the persistent CUDA
+    """kernels/xpbd_frame.py hand_bounds and element_compliance (their funcs also run inside the persistent CUDA
     kernel, which starts the frame itself) against numpy: the hull of each capsule's four ends grown by its
     largest radius, the thickness, smooth * log(count) and 1e-4 m; alpha = exp(lerp of log alpha by the mean
     vertex stiffness) / scale."""
-    from decafsim.kernels import xpbd_misc as km
+    from decafsim.kernels import xpbd_frame as km
 
     rng = np.random.default_rng(3)
     C, starts, counts = 9, np.array([0, 4], np.int32), np.array([4, 5], np.int32)
