@@ -92,6 +92,19 @@ def test_no_skin_vertex_is_pushed_into_the_skull(forehead, head):
     assert S.min() > 0.0, f"{int((S <= 0).sum())} skin vertices inside the skull, deepest {-S.min() * 1e3:.2f} mm (vertex {int(np.argmin(S))})"
 
 
+def test_jacobi_dents_the_cheek_like_gauss_seidel(cheek, head):
+    """The same poke with method="jacobi" (10 x 10) gives Gauss-Seidel's dent to within 1.2 mm and at least
+    60 % of its area moved by > 1 mm (measured 0.74 mm and 75 %). Before Jacobi became mass splitting it
+    was too soft: 4.6 mm off and a dent of 30 % of the area."""
+    jac = _poke(head, "left_cheek", 0.012, extra={"solver": {"method": "jacobi"}})
+    dg, dj = cheek.recording.displacement()[-1], jac.recording.displacement()[-1]
+    err = np.linalg.norm(dj - dg, axis=1).max()
+    area_g, area_j = int((np.linalg.norm(dg, axis=1) > 1e-3).sum()), int((np.linalg.norm(dj, axis=1) > 1e-3).sum())
+    assert err < 1.2e-3, f"Jacobi's dent differs from GS's by up to {err * 1e3:.2f} mm"
+    assert area_j >= 0.6 * area_g, f"Jacobi moved {area_j} vertices by > 1 mm, GS {area_g}"
+    assert jac.metrics["max_penetration_after_mm"] <= 0.1, f"Jacobi leaves {jac.metrics['max_penetration_after_mm']:.3f} mm"
+
+
 def test_head_returns_to_rest_after_the_hand_leaves(head):
     r = _poke(head, "left_cheek", 0.01, frames=30, extra={"hand": {"target": "left_cheek",
                                                                       "keyframes": [[0, -0.01], [8, 0.01], [14, -0.02]]}})
