@@ -198,21 +198,39 @@ def _nan_case(what, device="cpu", **solver_kw):
         q = sa.q.numpy()
         q[40] = np.inf
         sa.q.assign(q)
+    elif what == "bend":  # a hinge's rest angle
+        hinge = int(np.flatnonzero(m.elem_idx_host[:, 2] >= 0)[5])
+        for arr in (m.elem_rest, m.scene_elem_rest):
+            rest = arr.numpy()
+            rest[hinge, 1] = np.nan
+            arr.assign(rest)
+    elif what == "integration":  # a pinned vertex's frame-end target
+        t = c.pin_target1.numpy()
+        t[int(np.flatnonzero(m.pinned.numpy())[3])] = np.nan
+        c.pin_target1.assign(t)
+    elif what == "compliance":  # a vertex's stiffness, which sets its elements' compliance
+        s = m.vertex_stiffness.numpy()
+        s[40] = np.nan
+        m.vertex_stiffness.assign(s)
     return solver, sa, sb, c
 
 
-@pytest.mark.parametrize("what", ["stretch", "tracking", "contact", "input"])
-def test_nan_injection_raises_solver_error(what):
-    """A NaN in a rest length / target / capsule / input raises SolverError naming frame, substep, kind."""
-    solver, sa, sb, c = _nan_case(what)
+@pytest.mark.parametrize("what", ["stretch", "bend", "tracking", "contact", "integration", "compliance", "input"])
+@pytest.mark.parametrize("method", ["gauss_seidel", "jacobi"])
+def test_nan_injection_raises_solver_error(what, method):
+    """A NaN in a rest length or angle / target / capsule / pin target / stiffness / input raises SolverError naming the frame, the substep and the constraint kind (compliance: at the
+    frame's setup, before any substep)."""
+    solver, sa, sb, c = _nan_case(what, method=method)
     with pytest.raises(SolverError) as err:
         solver.step(sa, sb, c, 1.0 / FPS)
     msg = str(err.value)
     assert "frame 0" in msg, msg
-    if what != "input":
-        assert "substep 0" in msg and f"'{what}" in msg, msg
-    else:
+    if what == "input":
         assert "input state" in msg, msg
+    elif what == "compliance":
+        assert "compliance (vertex_stiffness or stiffness_scale)" in msg, msg
+    else:
+        assert "substep 0" in msg and f"'{what}" in msg, msg
 
 
 def test_errors_are_raised_with_messages():
