@@ -735,3 +735,59 @@ def test_advance_hand_equals_set_hand_and_replays_in_a_graph():
     assert np.array_equal(ya.q.numpy(), yb.q.numpy()), f"graph vs eager: {np.abs(ya.q.numpy() - yb.q.numpy()).max():.3e} m"
     with pytest.raises(ShapeError, match="vec3"):
         cb.advance_hand(wp.array(poses[0][0][:1], dtype=wp.vec3), dev[0][1])
+
+
+@pytest.mark.parametrize("kw", [dict(), dict(method="jacobi"), dict(method="jacobi", persistent=True),
+                                dict(cpu_sequential=False), dict(record_residual=True), dict(requires_grad=True)],
+                         ids=["sequential", "jacobi", "persistent", "colours", "residual", "taped"])
+def test_steps_allocate_no_warp_array(monkeypatch, kw):
+    """Every buffer exists before step(): no wp.array is constructed during two steps (eager; the taped path
+    under a wp.Tape), from the first step on, with the hand, tracking and the finite check."""
+    kw = dict(kw)
+    grad = kw.pop("requires_grad", False)
+    m, _ = press_model(requires_grad=grad)
+    solver = SolverXPBD(m, substeps=2, iterations=2, tape_frames=2 if grad else 1, **kw)
+    states = [m.state() for _ in range(3)]
+    c = m.control()
+    c.set_hand(*finger(0.003))
+    made = []
+    init = wp.array.__init__
+
+    def counting(self, *args, **kwargs):
+        made.append(1)
+        init(self, *args, **kwargs)
+
+    monkeypatch.setattr(wp.array, "__init__", counting)
+    wp.zeros(1, dtype=float)  # the counter sees allocations
+    assert len(made) == 1
+    tape = wp.Tape() if grad else None
+    if tape:
+        tape.__enter__()
+    try:
+        solver.step(states[0], states[1], c, 1.0 / FPS)
+        solver.step(states[1], states[2], c, 1.0 / FPS)
+    finally:
+        if tape:
+            tape.__exit__(None, None, None)
+    assert len(made) == 1, f"{len(made) - 1} wp.arrays constructed during two steps ({kw}, requires_grad={grad})"
+    assert np.isfinite(states[2].q.numpy()).all()
+
+
+def test_damping_scales_the_velocity_per_substep():
+    """damping d [1/s]: v *= 1 - d h each substep (h = dt / S). A free triangle translating rigidly at v0 (no
+    gravity, so no constraint acts) ends a frame at v0 (1 - d h)^S, having moved h v0 sum_k (1 - d h)^k."""
+    V = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0]])
+    b = SceneBuilder()
+    b.add_head(V, np.array([[0, 1, 2]]))
+    m = b.finalize("cpu")
+    S, d, dt = 10, 5.0, 1.0 / FPS
+    v0 = np.array([0.1, -0.05, 0.02])
+    sa, sb = m.state(), m.state()
+    sa.qd.assign(np.tile(v0, (3, 1)).astype(np.float32))
+    SolverXPBD(m, substeps=S, iterations=2, damping=d).step(sa, sb, m.control(), dt)
+    h = dt / S
+    f = 1.0 - d * h
+    v_want, x_want = v0 * f ** S, h * v0 * sum(f ** k for k in range(S))
+    v_err = np.abs(sb.qd.numpy() - v_want).max()
+    x_err = np.abs(sb.q.numpy() - V - x_want).max()
+    assert v_err < 1e-6 and x_err < 1e-8, f"velocity off by {v_err:.2e} m/s, position by {x_err:.2e} m (want v {v_want}, dx {x_want})"
