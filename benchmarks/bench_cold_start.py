@@ -6,7 +6,8 @@ asset cache stays warm: building the head and the hand is not kernel compilation
 default head with SSD stiffness, the bench hand on the cheek and tracking: imports, inputs
 (head, stiffness, hand), ``finalize`` + solver, the first ``step`` (its kernels compile),
 then a second step from the warm in-process modules. Each child runs again on the cache it filled:
-the difference in time to the first frame is what the cold kernel cache costs.
+the difference in time to the first frame is what the cold kernel cache costs (the median of ``--repeat``
+such pairs: the machine is shared and a pair's cost scatters by ~1 s).
 
     python benchmarks/bench_cold_start.py --json benchmarks/results/bench_cold_start_cpu.json
 """
@@ -78,15 +79,18 @@ def run(path):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--paths", default=",".join(PATHS), help=f"comma-separated: {', '.join(PATHS)}")
+    parser.add_argument("--repeat", type=int, default=3, help="cold / warm pairs per path (the median is reported)")
     parser.add_argument("--json", help="write the records here")
     args = parser.parse_args(argv)
     records = []
     for path in args.paths.split(","):
         if path not in PATHS:
             raise SystemExit(f"--paths: unknown path {path!r}; expected one of {', '.join(PATHS)}")
-        rec = run(path)
+        runs = sorted((run(path) for _ in range(max(1, args.repeat))), key=lambda r: r["cold_cache_cost_s"])
+        rec = dict(runs[len(runs) // 2], repeats=len(runs), cold_cache_costs_s=[r["cold_cache_cost_s"] for r in runs])
         records.append(rec)
-        print(f"{path:<28} cold cache costs {rec['cold_cache_cost_s']:5.1f} s (warm: first frame after "
+        print(f"{path:<28} cold cache costs {rec['cold_cache_cost_s']:5.1f} s (median of "
+              f"{', '.join(f'{c:.1f}' for c in rec['cold_cache_costs_s'])}; warm: first frame after "
               f"{rec['warm']['to_first_frame_s']:.1f} s); cold: first frame after {rec['to_first_frame_s']:5.1f} s (imports {rec['imports_s']:.1f}, inputs "
               f"{rec['inputs_s']:.1f}, build {rec['build_s']:.1f}, first step {rec['first_step_s']:.1f}, warm step "
               f"{rec['second_step_s']:.2f} s)", flush=True)

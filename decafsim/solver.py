@@ -286,6 +286,9 @@ class SolverXPBD:
         # (n_i elements at vertex i) and the vertex's summed correction is divided by n_i, so
         # multipliers and positions reach the XPBD solution of GS (compliance exact)
         self._elem_inv_mass = model.split_inv_mass if method == "jacobi" and self.jacobi_averaging else model.inv_mass
+        # the pass kernels: with adjoints for a taped model, else their forward-only copies (a cold compile of a
+        # third of the time; kernels.forward_only)
+        self._kv, self._ki, self._kp = (kv, ki, kp) if model.requires_grad else (kv.FORWARD, ki.FORWARD, kp.FORWARD)
         self.check_finite = bool(check_finite)
         self.frame = 0
         fast_gs = not model.requires_grad and method == "gauss_seidel"
@@ -492,14 +495,14 @@ class SolverXPBD:
 
     def _predict(self, control, h, s1, q_in, qd_in, x_prev, q_out, acc, src, lt):
         m = self.model
-        wp.launch(ki.predict, dim=m.vertex_count, device=m.device,
+        wp.launch(self._ki.predict, dim=m.vertex_count, device=m.device,
                   inputs=[m.inv_mass, m.pinned, m.gravity, h, s1, control.pin_target0, control.pin_target1, q_in, qd_in],
                   outputs=[x_prev, q_out, acc, src, lt])
 
     def _finish(self, control, h, s0, s1, x_prev, q_in, acc, src, q_out, qd_out, contact):
         m = self.model
         damp = max(0.0, 1.0 - self.damping * h)
-        wp.launch(ki.finish, dim=m.vertex_count, device=m.device,
+        wp.launch(self._ki.finish, dim=m.vertex_count, device=m.device,
                   inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_mu_static, m.hand_mu_kinetic,
                           m.mesh_id, float(m.mesh_thickness), float(m.mesh_max_dist), float(m.mesh_mu_static),
                           float(m.mesh_mu_kinetic), h, damp, s0, s1] + self._capsules(control) + [x_prev, q_in, acc, src],
@@ -508,7 +511,7 @@ class SolverXPBD:
     def _elements(self, k, inv_h2, compliance, q_in, lam_in, q_out, lam_out):
         m = self.model
         off, cnt = self._colours[k]
-        wp.launch(kv.solve_elements, dim=cnt, device=m.device,
+        wp.launch(self._kv.solve_elements, dim=cnt, device=m.device,
                   inputs=[off, m.elem_idx, m.elem_rest, compliance, m.inv_mass, inv_h2, q_in, lam_in],
                   outputs=[q_out, lam_out])
 
@@ -519,9 +522,9 @@ class SolverXPBD:
         ``cull``: this substep's capsules are in ``_capsule_now`` (:meth:`_capsules_now`)."""
         m = self.model
         if m.element_count:
-            wp.launch(kv.solve_elements_jacobi, dim=m.element_count, device=m.device,
+            wp.launch(self._kv.solve_elements_jacobi, dim=m.element_count, device=m.device,
                       inputs=[m.elem_idx, m.elem_rest, compliance, self._elem_inv_mass, inv_h2, q_in, lam_in], outputs=[delta, lam_out])
-        wp.launch(kv.solve_vertices_jacobi, dim=m.vertex_count, device=m.device,
+        wp.launch(self._kv.solve_vertices_jacobi, dim=m.vertex_count, device=m.device,
                   inputs=[m.inv_count if self.jacobi_averaging else self._ones, int(clear)] + self._vertex_model(inv_h2, s)
                   + [int(cull), self._capsule_now] + self._vertex_control(control, lo, hi) + [q_in, delta, acc_in, src_in, lt_in]
                   + list(planes), outputs=[q_out, acc_out, src_out, lt_out])
@@ -529,7 +532,7 @@ class SolverXPBD:
     def _vertices(self, control, lo, hi, inv_h2, s, q_in, acc_in, src_in, lt_in, q_out, acc_out, src_out, lt_out, planes,
                   track_weight=None, cull=False):
         m = self.model
-        wp.launch(kv.solve_vertices, dim=m.vertex_count, device=m.device,
+        wp.launch(self._kv.solve_vertices, dim=m.vertex_count, device=m.device,
                   inputs=self._vertex_model(inv_h2, s) + [int(cull), self._capsule_now] + self._vertex_control(control, lo, hi, track_weight)
                   + [q_in, acc_in, src_in, lt_in] + list(planes), outputs=[q_out, acc_out, src_out, lt_out])
 
@@ -537,7 +540,7 @@ class SolverXPBD:
         """Each vertex's contact plane for the substep at fraction ``s`` from the predicted positions ``q``
         (kernels/xpbd_planes.py); ``cull``: from ``_capsule_now`` (:meth:`_capsules_now`, untaped)."""
         m = self.model
-        wp.launch(kp.contact_planes, dim=m.vertex_count, device=m.device,
+        wp.launch(self._kp.contact_planes, dim=m.vertex_count, device=m.device,
                   inputs=[int(cull), m.inv_mass, m.vertex_scene, m.scene_hand_start, m.scene_hand_count, m.hand_capsule_start,
                           m.hand_capsule_count, m.hand_smooth, m.hand_thickness, self._capsule_now, lo, hi]
                   + self._capsules(control) + [s, q], outputs=[plane, mode])
@@ -553,7 +556,7 @@ class SolverXPBD:
     def _record(self, slot, q):
         m = self.model
         if self.record_residual and m.element_count:
-            wp.launch(kv.stretch_residual, dim=m.element_count, device=m.device,
+            wp.launch(self._kv.stretch_residual, dim=m.element_count, device=m.device,
                       inputs=[m.elem_idx, m.elem_rest, slot, q], outputs=[self._residual])
 
     # ------------------------------------------------------------------ stepping
@@ -669,10 +672,10 @@ class SolverXPBD:
                     self._vertices(control, self._lo, self._hi, inv_h2, s1, *vtx, planes, cull=True)
                 elif diagnose:  # unfused, to tell element from vertex failures
                     if m.element_count:
-                        wp.launch(kv.solve_elements_jacobi, dim=m.element_count, device=dev,
+                        wp.launch(self._kv.solve_elements_jacobi, dim=m.element_count, device=dev,
                                   inputs=[m.elem_idx, m.elem_rest, self._compliance, self._elem_inv_mass, inv_h2, q, self._lam],
                                   outputs=[self._delta, self._lam])
-                    wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[m.inv_count if self.jacobi_averaging else self._ones,
+                    wp.launch(self._kv.apply_delta, dim=N, device=dev, inputs=[m.inv_count if self.jacobi_averaging else self._ones,
                               q, self._delta], outputs=[q])
                     wp.launch(km.fill_vec3, dim=N, outputs=[self._delta], device=dev)
                     diagnose("elements", s, it, None)
@@ -708,7 +711,7 @@ class SolverXPBD:
                 if self.method == "gauss_seidel":
                     for k in range(m.colour_count):
                         q_next = r["q_col"][k]
-                        wp.launch(kv.copy_untouched, dim=m.vertex_count, device=m.device,
+                        wp.launch(self._kv.copy_untouched, dim=m.vertex_count, device=m.device,
                                   inputs=[self._touched[k], q], outputs=[q_next])
                         self._elements(k, inv_h2, comp, q, lam, q_next, r["lam"])
                         q = q_next

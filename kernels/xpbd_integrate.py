@@ -8,6 +8,7 @@ In and out arrays may alias in every kernel here.
 
 import warp as wp
 
+from decafsim.kernels import forward_only
 from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_mesh, friction_vertex
 
 
@@ -163,3 +164,7 @@ def finish(
     qd_out[i] = (p - x) * (damping_factor / h)
     if acc > 0.0:
         contact_out[i] = 1.0
+
+
+# for models without requires_grad (kernels.forward_only: the adjoints would triple this module's cold compile)
+FORWARD = forward_only(__name__ + "_forward", predict, finish)

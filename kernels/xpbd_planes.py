@@ -22,6 +22,7 @@ instead of once per iteration. Every solver path uses these functions, so their 
 
 import warp as wp
 
+from decafsim.kernels import forward_only
 from decafsim.kernels.xpbd_contact import hand_sdf_lerp, inside_box, near_capsules
 from decafsim.kernels.xpbd_lanes import group_any, group_hand_sdf
 
@@ -223,3 +224,7 @@ def contact_planes(
     pl, mode = contact_plane(p0, inv_mass[i], ps, n, md)
     plane_out[i] = pl
     mode_out[i] = mode
+
+
+# for models without requires_grad (kernels.forward_only: the adjoints would triple this module's cold compile)
+FORWARD = forward_only(__name__ + "_forward", contact_planes)

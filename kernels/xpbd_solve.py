@@ -13,6 +13,7 @@ not move). In and out arrays may alias in every kernel here.
 
 import warp as wp
 
+from decafsim.kernels import forward_only
 from decafsim.kernels.xpbd_bend import fast_atan2, wrap_angle
 from decafsim.kernels.xpbd_contact import contact_hands, contact_hands_now, contact_mesh, near_hands
 from decafsim.kernels.xpbd_planes import needs_exact_contact, plane_push
@@ -429,3 +430,8 @@ def solve_vertices_jacobi(
     acc_out[i] = acc
     src_out[i] = src
     lam_track_out[i] = lam_t
+
+
+# for models without requires_grad (kernels.forward_only: the adjoints would triple this module's cold compile)
+FORWARD = forward_only(__name__ + "_forward", solve_elements, solve_elements_jacobi, apply_delta, solve_vertices,
+                       stretch_residual, solve_vertices_jacobi)

@@ -189,3 +189,18 @@ def test_shared_kernel_launch_arguments_match_its_signature(monkeypatch, record_
     got = dict(zip(names, values))
     assert got["elem_inv_mass"] is m.split_inv_mass and got["inv_mass"] is m.inv_mass, \
         "the elements take the split inverse masses, the vertices their own"
+
+
+def test_forward_only_pass_kernels_build_for_sm90_without_adjoints():
+    """The forward-only copies the solver launches for models without requires_grad (kernels.forward_only)
+    compile for sm_90 with NVRTC, and only their forward entry points exist."""
+    from decafsim.kernels import xpbd_integrate, xpbd_planes, xpbd_solve
+
+    for ns in (xpbd_solve.FORWARD, xpbd_integrate.FORWARD, xpbd_planes.FORWARD):
+        kernels = vars(ns)
+        module = next(iter(kernels.values())).module
+        assert all(k.module is module for k in kernels.values()), "one module per forward namespace"
+        names = set(_cubin_registers(module))
+        for name in kernels:
+            assert any(n.startswith(name) and n.endswith("_cuda_kernel_forward") for n in names), (name, sorted(names))
+        assert not any(n.endswith("_cuda_kernel_backward") for n in names), sorted(names)
