@@ -48,3 +48,21 @@ def small_dataset(tmp_path_factory):
         return made[key]
 
     return make
+
+
+@pytest.fixture
+def warp_arrays_made(monkeypatch):
+    """A function returning how many wp.arrays were constructed since the fixture began (counts
+    ``wp.array.__init__``; checked to see one allocation before it is handed over)."""
+    made = []
+    init = wp.array.__init__
+
+    def counting(self, *args, **kwargs):
+        made.append(1)
+        init(self, *args, **kwargs)
+
+    monkeypatch.setattr(wp.array, "__init__", counting)
+    wp.zeros(1, dtype=float)
+    assert len(made) == 1, "the counter should see an allocation"
+    made.clear()
+    return lambda: len(made)

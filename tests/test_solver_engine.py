@@ -740,7 +740,7 @@ def test_advance_hand_equals_set_hand_and_replays_in_a_graph():
 @pytest.mark.parametrize("kw", [dict(), dict(method="jacobi"), dict(method="jacobi", persistent=True),
                                 dict(cpu_sequential=False), dict(record_residual=True), dict(requires_grad=True)],
                          ids=["sequential", "jacobi", "persistent", "colours", "residual", "taped"])
-def test_steps_allocate_no_warp_array(monkeypatch, kw):
+def test_steps_allocate_no_warp_array(warp_arrays_made, kw):
     """Every buffer exists before step(): no wp.array is constructed during two steps (eager; the taped path
     under a wp.Tape), from the first step on, with the hand, tracking and the finite check."""
     kw = dict(kw)
@@ -750,16 +750,7 @@ def test_steps_allocate_no_warp_array(monkeypatch, kw):
     states = [m.state() for _ in range(3)]
     c = m.control()
     c.set_hand(*finger(0.003))
-    made = []
-    init = wp.array.__init__
-
-    def counting(self, *args, **kwargs):
-        made.append(1)
-        init(self, *args, **kwargs)
-
-    monkeypatch.setattr(wp.array, "__init__", counting)
-    wp.zeros(1, dtype=float)  # the counter sees allocations
-    assert len(made) == 1
+    before = warp_arrays_made()
     tape = wp.Tape() if grad else None
     if tape:
         tape.__enter__()
@@ -769,7 +760,8 @@ def test_steps_allocate_no_warp_array(monkeypatch, kw):
     finally:
         if tape:
             tape.__exit__(None, None, None)
-    assert len(made) == 1, f"{len(made) - 1} wp.arrays constructed during two steps ({kw}, requires_grad={grad})"
+    made = warp_arrays_made() - before
+    assert made == 0, f"{made} wp.arrays constructed during two steps ({kw}, requires_grad={grad})"
     assert np.isfinite(states[2].q.numpy()).all()
 
 

@@ -255,27 +255,19 @@ def test_batched_taped_scenes_give_each_scene_its_gradient():
 
 
 @pytest.mark.parametrize("method", ["gauss_seidel", "jacobi"])
-def test_taped_steps_allocate_nothing(method, monkeypatch):
+def test_taped_steps_allocate_nothing(method, warp_arrays_made):
     """Every buffer of the taped path exists before step(): no wp.array is constructed during taped steps."""
     m = build(True)
     c = m.control()
     c.set_hand(*hand_at(0, np.zeros(3)), RADII)
     solver = SolverVolumetric(m, substeps=2, iterations=2, method=method, tape_frames=2)
     states = [m.state() for _ in range(3)]
-    made = []
-    init = wp.array.__init__
-
-    def counting(self, *args, **kwargs):
-        made.append(1)
-        init(self, *args, **kwargs)
-
-    monkeypatch.setattr(wp.array, "__init__", counting)
-    wp.zeros(1, dtype=float)  # the counter sees allocations
-    assert len(made) == 1
+    before = warp_arrays_made()
     with wp.Tape():
         solver.step(states[0], states[1], c, DT)
         solver.step(states[1], states[2], c, DT)
-    assert len(made) == 1, f"{len(made) - 1} wp.arrays constructed during two taped steps ({method})"
+    made = warp_arrays_made() - before
+    assert made == 0, f"{made} wp.arrays constructed during two taped steps ({method})"
     assert solver.tape_bytes > 0
 
 
