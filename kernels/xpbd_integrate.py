@@ -166,5 +166,5 @@ def finish(
         contact_out[i] = 1.0
 
 
-# for models without requires_grad (kernels.forward_only: the adjoints would triple this module's cold compile)
+# for models without requires_grad (kernels.forward_only: with adjoints this module compiles ~4x longer cold)
 FORWARD = forward_only(__name__ + "_forward", predict, finish)

@@ -226,5 +226,5 @@ def contact_planes(
     mode_out[i] = mode
 
 
-# for models without requires_grad (kernels.forward_only: the adjoints would triple this module's cold compile)
+# for models without requires_grad (kernels.forward_only: with adjoints this module compiles ~4x longer cold)
 FORWARD = forward_only(__name__ + "_forward", contact_planes)

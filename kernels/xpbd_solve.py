@@ -432,6 +432,6 @@ def solve_vertices_jacobi(
     lam_track_out[i] = lam_t
 
 
-# for models without requires_grad (kernels.forward_only: the adjoints would triple this module's cold compile)
+# for models without requires_grad (kernels.forward_only: with adjoints this module compiles ~4x longer cold)
 FORWARD = forward_only(__name__ + "_forward", solve_elements, solve_elements_jacobi, apply_delta, solve_vertices,
                        stretch_residual, solve_vertices_jacobi)
