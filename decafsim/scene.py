@@ -3,8 +3,8 @@
 Newton-shaped (builder -> static model -> double-buffered states + control)::
 
     builder = SceneBuilder()
-    builder.add_head(V, F, stiffness=smap, pinned=neck_mask)
-    builder.add_hand(capsule_count=C)
+    builder.add_head(head, stiffness=smap, pinned=head.regions["neck"])   # or add_head(V, F, ...)
+    builder.add_hand(hand)                # a hand model, or add_hand(capsule_count=C, smooth=...)
     builder.replicate(64)                 # 64 independent copies (batched scenes)
     model = builder.finalize(device="cuda:0")
     state_a, state_b, control = model.state(), model.state(), model.control()
@@ -95,7 +95,7 @@ class SceneBuilder:
     def add_head(
         self,
         V,
-        F,
+        F=None,
         *,
         stiffness=None,
         pinned=None,
@@ -112,7 +112,10 @@ class SceneBuilder:
         """Add a soft head (any triangle mesh) to the scene; returns its index.
 
         Args:
-            V: rest vertices [m], float [n, 3]. F: triangles, int [f, 3] (counter-clockwise).
+            V: rest vertices [m], float [n, 3], or a head asset (anything with ``V`` and ``F``, e.g.
+                :func:`decafsim.assets.default_head`; F is then left out and, with ``volumetric``, its
+                ``skull_V`` / ``skull_F`` are the skull unless given). F: triangles, int [f, 3]
+                (counter-clockwise).
             stiffness: None (uniform s = 1), a :class:`decafsim.stiffness.StiffnessMap` of this
                 mesh, or per-vertex s [n] in [0, 1]. Edges and hinges take the mean of their
                 vertices (as the map defines edge_stiffness / bend_stiffness).
@@ -132,6 +135,13 @@ class SceneBuilder:
                 density [kg/m^3], edge_length [m], ...). Tracking and mesh colliders do not apply.
         """
         self._check_open("add_head")
+        if F is None:
+            if not (hasattr(V, "V") and hasattr(V, "F")):
+                raise ShapeError(f"add_head: F is missing; pass (V, F) or a head asset with V and F, got {type(V).__name__}")
+            head = V
+            V, F = head.V, head.F
+            if skull_V is None and skull_F is None and volumetric:
+                skull_V, skull_F = getattr(head, "skull_V", None), getattr(head, "skull_F", None)
         if volumetric:
             return self._add_volumetric_head(V, F, skull_V, skull_F, stiffness=stiffness, pinned=pinned,
                                              options=volumetric_options or {})
@@ -207,16 +217,29 @@ class SceneBuilder:
                                                        **options)
         return 0
 
-    def add_hand(self, capsule_count: int, *, friction_static=0.5, friction_kinetic=0.5, smooth=1.0e-3, thickness=0.0) -> int:
+    def add_hand(self, capsule_count, *, friction_static=0.5, friction_kinetic=0.5, smooth=None, thickness=0.0) -> int:
         """Add a kinematic hand of ``capsule_count`` tapered capsules (analytic SDF); returns its index.
 
         Args:
-            capsule_count: number of capsules (bones), their poses come from ``Control.set_hand``.
+            capsule_count: number of capsules (bones), their poses come from ``Control.set_hand``; or a
+                hand model (anything with ``capsule_count`` and ``sdf_smooth``, e.g.
+                :func:`decafsim.assets.default_hand`), whose count and soft-minimum width are used.
             friction_static, friction_kinetic: Coulomb coefficients mu_s, mu_k >= 0 (paper: 0.5, 0.5).
-            smooth: soft-min width k [m] of the capsule union (> 0), as the hand model uses.
+            smooth: soft-min width k [m] of the capsule union (> 0); None: the hand model's
+                ``sdf_smooth``, or 1 mm for a bare count.
             thickness: extra contact offset [m] (C = phi - thickness).
         """
         self._check_open("add_hand")
+        if hasattr(capsule_count, "capsule_count"):
+            hand = capsule_count
+            capsule_count = hand.capsule_count
+            if smooth is None:
+                smooth = float(getattr(hand, "sdf_smooth", 1.0e-3))
+        if smooth is None:
+            smooth = 1.0e-3
+        if isinstance(capsule_count, bool) or not isinstance(capsule_count, (int, np.integer)):
+            raise ShapeError(f"add_hand: capsule_count must be an int or a hand model with capsule_count, "
+                             f"got {type(capsule_count).__name__}")
         if int(capsule_count) < 1:
             raise SceneError(f"capsule_count must be >= 1, got {capsule_count}")
         if friction_static < 0.0 or friction_kinetic < 0.0:

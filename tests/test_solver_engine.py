@@ -783,3 +783,29 @@ def test_damping_scales_the_velocity_per_substep():
     v_err = np.abs(sb.qd.numpy() - v_want).max()
     x_err = np.abs(sb.q.numpy() - V - x_want).max()
     assert v_err < 1e-6 and x_err < 1e-8, f"velocity off by {v_err:.2e} m/s, position by {x_err:.2e} m (want v {v_want}, dx {x_want})"
+
+
+def test_add_head_and_add_hand_take_the_asset_objects():
+    """add_head(head) and add_hand(hand) read the asset's mesh and the hand model's capsule count and soft-minimum
+    width: the same model as add_head(head.V, head.F) and add_hand(hand.capsule_count, smooth=hand.sdf_smooth)."""
+    from decafsim.assets import default_hand, default_head
+
+    head, hand = default_head(), default_hand()
+    models = []
+    for objects in (True, False):
+        b = SceneBuilder()
+        if objects:
+            b.add_head(head, pinned=head.regions["neck"])
+            b.add_hand(hand)
+        else:
+            b.add_head(head.V, head.F, pinned=head.regions["neck"])
+            b.add_hand(hand.capsule_count, smooth=hand.sdf_smooth)
+        models.append(b.finalize("cpu"))
+    a, b = models
+    for name in ("rest_q", "elem_idx", "elem_rest", "inv_mass", "pinned", "hand_capsule_count", "hand_smooth"):
+        assert np.array_equal(getattr(a, name).numpy(), getattr(b, name).numpy()), f"{name} differs"
+    assert a.capsule_count == hand.capsule_count and abs(float(a.hand_smooth.numpy()[0]) - hand.sdf_smooth) < 1e-9
+    with pytest.raises(ShapeError, match="F is missing"):
+        SceneBuilder().add_head(head.V)
+    with pytest.raises(ShapeError, match="capsule_count must be an int"):
+        SceneBuilder().add_hand(2.5)
