@@ -70,6 +70,29 @@ def _log_range(rng, name):
     return math.log(stiff), math.log(soft)
 
 
+def _hand_spec(capsule_count, friction_static, friction_kinetic, smooth, thickness, *, start):
+    """A checked hand entry of ``SceneBuilder.add_hand`` (and the volumetric builder's): ``capsule_count`` is a
+    count or a hand model (its ``capsule_count``, and its ``sdf_smooth`` where ``smooth`` is None)."""
+    if hasattr(capsule_count, "capsule_count"):
+        hand = capsule_count
+        capsule_count = hand.capsule_count
+        if smooth is None:
+            smooth = float(getattr(hand, "sdf_smooth", 1.0e-3))
+    if smooth is None:
+        smooth = 1.0e-3
+    if isinstance(capsule_count, bool) or not isinstance(capsule_count, (int, np.integer)):
+        raise ShapeError(f"add_hand: capsule_count must be an int or a hand model with capsule_count, "
+                         f"got {type(capsule_count).__name__}")
+    if int(capsule_count) < 1:
+        raise SceneError(f"capsule_count must be >= 1, got {capsule_count}")
+    if friction_static < 0.0 or friction_kinetic < 0.0:
+        raise SceneError(f"friction coefficients must be >= 0, got {friction_static}, {friction_kinetic}")
+    if not smooth > 0.0:
+        raise SceneError(f"smooth must be > 0 [m], got {smooth}")
+    return dict(start=int(start), count=int(capsule_count), mu_s=float(friction_static), mu_k=float(friction_kinetic),
+                smooth=float(smooth), thickness=float(thickness))
+
+
 class SceneBuilder:
     """Collects heads, hands and mesh colliders of one scene, then replicates and finalizes it.
 
@@ -230,27 +253,9 @@ class SceneBuilder:
             thickness: extra contact offset [m] (C = phi - thickness).
         """
         self._check_open("add_hand")
-        if hasattr(capsule_count, "capsule_count"):
-            hand = capsule_count
-            capsule_count = hand.capsule_count
-            if smooth is None:
-                smooth = float(getattr(hand, "sdf_smooth", 1.0e-3))
-        if smooth is None:
-            smooth = 1.0e-3
-        if isinstance(capsule_count, bool) or not isinstance(capsule_count, (int, np.integer)):
-            raise ShapeError(f"add_hand: capsule_count must be an int or a hand model with capsule_count, "
-                             f"got {type(capsule_count).__name__}")
-        if int(capsule_count) < 1:
-            raise SceneError(f"capsule_count must be >= 1, got {capsule_count}")
-        if friction_static < 0.0 or friction_kinetic < 0.0:
-            raise SceneError(f"friction coefficients must be >= 0, got {friction_static}, {friction_kinetic}")
-        if not smooth > 0.0:
-            raise SceneError(f"smooth must be > 0 [m], got {smooth}")
-        self._hands.append(
-            dict(start=self._capsule_count, count=int(capsule_count), mu_s=float(friction_static),
-                 mu_k=float(friction_kinetic), smooth=float(smooth), thickness=float(thickness))
-        )
-        self._capsule_count += int(capsule_count)
+        hand = _hand_spec(capsule_count, friction_static, friction_kinetic, smooth, thickness, start=self._capsule_count)
+        self._hands.append(hand)
+        self._capsule_count += hand["count"]
         return len(self._hands) - 1
 
     def add_mesh_collider(self, V, F, *, thickness=0.0, friction_static=0.5, friction_kinetic=0.5, max_distance=1.0e-2):

@@ -45,6 +45,7 @@ import warp as wp
 from ._optional import require
 from .coloring import color_constraints, color_order
 from .errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
+from .scene import _hand_spec
 
 __all__ = [
     "DEFAULT_YOUNGS_MODULUS", "DEFAULT_POISSON_RATIO", "DEFAULT_DENSITY", "lame_parameters",
@@ -337,19 +338,13 @@ class VolumetricBuilder:
         self._head = head
         return 0
 
-    def add_hand(self, capsule_count: int, *, friction_static=0.5, friction_kinetic=0.5, smooth=1.0e-3, thickness=0.0) -> int:
-        """Kinematic hand of ``capsule_count`` tapered capsules (as ``SceneBuilder.add_hand``)."""
+    def add_hand(self, capsule_count, *, friction_static=0.5, friction_kinetic=0.5, smooth=None, thickness=0.0) -> int:
+        """Kinematic hand of ``capsule_count`` tapered capsules, or a hand model (as ``SceneBuilder.add_hand``)."""
         if self._replicas is not None:
             raise SceneError("add_hand after replicate(): add everything of one scene first, then replicate")
-        if int(capsule_count) < 1:
-            raise SceneError(f"capsule_count must be >= 1, got {capsule_count}")
-        if friction_static < 0.0 or friction_kinetic < 0.0:
-            raise SceneError(f"friction coefficients must be >= 0, got {friction_static}, {friction_kinetic}")
-        if not smooth > 0.0:
-            raise SceneError(f"smooth must be > 0 [m], got {smooth}")
-        self._hands.append(dict(start=self._capsule_count, count=int(capsule_count), mu_s=float(friction_static),
-                                mu_k=float(friction_kinetic), smooth=float(smooth), thickness=float(thickness)))
-        self._capsule_count += int(capsule_count)
+        hand = _hand_spec(capsule_count, friction_static, friction_kinetic, smooth, thickness, start=self._capsule_count)
+        self._hands.append(hand)
+        self._capsule_count += hand["count"]
         return len(self._hands) - 1
 
     def replicate(self, count: int):
