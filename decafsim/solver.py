@@ -2,7 +2,9 @@
 
 XPBD: Macklin, Mueller, Chentanez 2016, "XPBD: Position-Based Simulation of Compliant
 Constrained Dynamics" (MIG); PBD and friction: Mueller et al. 2007 (JVCIR 18(2)); Jacobi
-averaging: Macklin et al. 2014 ("Unified particle physics", TOG 33(4)).
+averaging: Macklin et al. 2014 ("Unified particle physics", TOG 33(4)), done as mass splitting
+(Tonge, Benevolenski, Voroshilov 2012, "Mass splitting for jitter-free parallel rigid body
+simulation", TOG 31(4)) so that the multipliers stay consistent with the averaged moves.
 
 Per frame of length dt the solver runs ``substeps`` substeps of h = dt / substeps; each
 predicts positions (pinned vertices go to their kinematic targets), runs ``iterations``
@@ -13,7 +15,7 @@ every substep. Paths (same wp.func projections, same physics):
 * CPU, Gauss-Seidel, not differentiable: one thread per scene walks every constraint in
   colour order (kernels/xpbd_sequential.py): one launch per frame.
 * CUDA, or differentiable: one launch per colour (graph-coloured Gauss-Seidel), or Jacobi
-  (one launch for all elements, then averaging). With ``model.requires_grad`` every pass
+  (one launch for all elements with split masses, then averaging). With ``model.requires_grad`` every pass
   writes a fresh pre-allocated buffer (ping-pong), so a wp.Tape sees pure kernels.
 
 Limitations: the hand is kinematic (no reaction on it); the mesh collider is static; no

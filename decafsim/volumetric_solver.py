@@ -30,7 +30,7 @@ class SolverVolumetric:
 
     Per frame ``substeps`` substeps of h = dt / substeps; each predicts the nodes (kinematic
     ones go to their targets), resets the multipliers, runs ``iterations`` times [all tets
-    (coloured Gauss-Seidel, or Jacobi with averaging), then the embedded skin contacts
+    (coloured Gauss-Seidel, or Jacobi with averaging as mass splitting), then the embedded skin contacts
     (Jacobi with averaging)], applies friction once, then one more contact pass (friction slides
     skin points along the finger, where it curves some back inside), and sets
     v = (x - x_prev) / h (times max(0, 1 - damping h)). References: Macklin, Mueller, Chentanez 2016 (XPBD); Macklin &

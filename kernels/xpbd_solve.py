@@ -165,7 +165,9 @@ def solve_elements_jacobi(
     delta_out: wp.array[wp.vec3],
     lambda_out: wp.array[wp.vec2],
 ):
-    """Jacobi pass over all elements: corrections are atomically summed into ``delta_out``."""
+    """Jacobi pass over all elements: corrections are atomically summed into ``delta_out``. ``inv_mass``: the
+    split inverse masses (``Model.split_inv_mass``, w_i times the elements at vertex i) for mass splitting, the
+    plain ones for atomic-add Jacobi."""
     c = wp.tid()
     e = elem_idx[c]
     i1 = e[0]
@@ -195,7 +197,8 @@ def apply_delta(
     # State out:
     q_out: wp.array[wp.vec3],
 ):
-    """q_out = q_in + delta * inv_count: 1/(elements at the vertex) averages (Macklin et al. 2014), 1 is plain Jacobi."""
+    """q_out = q_in + delta * inv_count: 1/(elements at the vertex) averages (Macklin et al. 2014; with the elements
+    projected on split masses, SolverXPBD's mass splitting), 1 is plain Jacobi."""
     i = wp.tid()
     q_out[i] = q_in[i] + delta_in[i] * inv_count[i]
 
