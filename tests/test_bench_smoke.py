@@ -235,3 +235,19 @@ def test_phase_profile_report_names_the_slowest_block_and_its_contact_vertices(m
     lo, hi = s._lo.numpy()[0], s._hi.numpy()[0]
     inside = int(np.all((q >= lo) & (q <= hi), axis=1).sum())
     assert sum(rec["in_box"]) == inside and sum(rec["vertices"]) == m.vertex_count, (rec["in_box"], inside)
+
+
+def test_bench_grad_tiny_run_writes_finite_records(tmp_path):
+    """benchmarks/bench_grad.py on the gradient tests' sheet (1 frame, 2 x 2, 1 round): one record per method
+    with finite positive timings and the ratio of backward to taped forward they give."""
+    bg = _load("bench_grad")
+    out = tmp_path / "grad.json"
+    bg.main(["--cases", "sheet", "--frames", "1", "--substeps", "2", "--iterations", "2", "--rounds", "1",
+             "--json", str(out)])
+    records = json.loads(out.read_text())
+    assert [r["method"] for r in records] == ["gauss_seidel", "jacobi"], records
+    for r in records:
+        for key in ("taped_forward_ms", "backward_ms", "fast_forward_ms"):
+            assert math.isfinite(r[key]) and r[key] > 0.0, (key, r)
+        assert abs(r["backward_over_forward"] - r["backward_ms"] / r["taped_forward_ms"]) < 1e-9, r
+        assert r["vertices"] == 36 and r["frames"] == 1, r
