@@ -284,12 +284,8 @@ class SolverXPBD:
         self.damping = float(damping)
         self.record_residual = bool(record_residual)
         self.jacobi_averaging = bool(jacobi_averaging)
-        # Jacobi with averaging is mass splitting (Tonge et al. 2012): each element sees w_i n_i
-        # (n_i elements at vertex i) and the vertex's summed correction is divided by n_i, so
-        # multipliers and positions reach the XPBD solution of GS (compliance exact)
-        self._elem_inv_mass = model.split_inv_mass if method == "jacobi" and self.jacobi_averaging else model.inv_mass
         # the pass kernels: with adjoints for a taped model, else their forward-only copies (a cold compile of a
-        # third of the time; kernels.forward_only)
+        # quarter of the time; kernels.forward_only)
         self._kv, self._ki, self._kp = (kv, ki, kp) if model.requires_grad else (kv.FORWARD, ki.FORWARD, kp.FORWARD)
         self.check_finite = bool(check_finite)
         self.frame = 0
@@ -346,7 +342,12 @@ class SolverXPBD:
             self._qw, self._elem_k = z(N, wp.vec4), z(M, wp.vec4)
         self._residual = z(self.substeps * self.iterations)
         self._flag = z(1, wp.int32)
-        self._ones = wp.array(np.ones(N, np.float32), dtype=float, device=dev)
+        # Jacobi with averaging is mass splitting (Tonge et al. 2012): each element sees w_i n_i (n_i elements at
+        # vertex i) and the vertex's summed correction is divided by n_i, so multipliers and positions reach the
+        # XPBD solution of GS (compliance exact); plain atomic-add Jacobi: w_i and 1
+        split = method == "jacobi" and self.jacobi_averaging
+        self._elem_inv_mass = model.split_inv_mass if split else model.inv_mass
+        self._vertex_inv_count = model.inv_count if split else wp.array(np.ones(N, np.float32), dtype=float, device=dev)
         self._colours = [(model.colour_offsets[k], model.colour_offsets[k + 1] - model.colour_offsets[k])
                          for k in range(model.colour_count)]
         self._slots = []
@@ -527,7 +528,7 @@ class SolverXPBD:
             wp.launch(self._kv.solve_elements_jacobi, dim=m.element_count, device=m.device,
                       inputs=[m.elem_idx, m.elem_rest, compliance, self._elem_inv_mass, inv_h2, q_in, lam_in], outputs=[delta, lam_out])
         wp.launch(self._kv.solve_vertices_jacobi, dim=m.vertex_count, device=m.device,
-                  inputs=[m.inv_count if self.jacobi_averaging else self._ones, int(clear)] + self._vertex_model(inv_h2, s)
+                  inputs=[self._vertex_inv_count, int(clear)] + self._vertex_model(inv_h2, s)
                   + [int(cull), self._capsule_now] + self._vertex_control(control, lo, hi) + [q_in, delta, acc_in, src_in, lt_in]
                   + list(planes), outputs=[q_out, acc_out, src_out, lt_out])
 
@@ -623,7 +624,7 @@ class SolverXPBD:
                               m.hand_mu_static, m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
                               m.element_count, N, m.elem_idx, m.elem_rest, self._compliance, self._inc_start, self._inc_code,
                               self._inc_elem] + extra + [
-                              m.inv_count if self.jacobi_averaging else self._ones, self._elem_inv_mass]
+                              self._vertex_inv_count, self._elem_inv_mass]
                       + self._vertex_model(inv_h2, 1.0)[:-1] + [int(self.record_residual), m.hand_count,
                                                                  m.capsule_count, control.pin_target0, control.pin_target1]
                       + self._vertex_control(control, self._lo, self._hi),
@@ -677,7 +678,7 @@ class SolverXPBD:
                         wp.launch(self._kv.solve_elements_jacobi, dim=m.element_count, device=dev,
                                   inputs=[m.elem_idx, m.elem_rest, self._compliance, self._elem_inv_mass, inv_h2, q, self._lam],
                                   outputs=[self._delta, self._lam])
-                    wp.launch(self._kv.apply_delta, dim=N, device=dev, inputs=[m.inv_count if self.jacobi_averaging else self._ones,
+                    wp.launch(self._kv.apply_delta, dim=N, device=dev, inputs=[self._vertex_inv_count,
                               q, self._delta], outputs=[q])
                     wp.launch(km.fill_vec3, dim=N, outputs=[self._delta], device=dev)
                     diagnose("elements", s, it, None)
