@@ -53,7 +53,7 @@ def rest_run(P, head, *, material, method, substeps, iterations, frames, damping
     return out[-tail:]
 
 
-def main():
+def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--materials", default="corotated,neohookean")
     ap.add_argument("--methods", default="gauss_seidel,jacobi")
@@ -63,7 +63,7 @@ def main():
     ap.add_argument("--tail", type=int, default=10)
     ap.add_argument("--damping", type=float, default=0.0)
     ap.add_argument("--json", default=None)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
     P, head = block_head()

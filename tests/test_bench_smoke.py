@@ -251,3 +251,21 @@ def test_bench_grad_tiny_run_writes_finite_records(tmp_path):
             assert math.isfinite(r[key]) and r[key] > 0.0, (key, r)
         assert abs(r["backward_over_forward"] - r["backward_ms"] / r["taped_forward_ms"]) < 1e-9, r
         assert r["vertices"] == 36 and r["frames"] == 1, r
+
+
+def test_probe_volumetric_rest_holds_the_corotated_block_at_its_static_sag(tmp_path):
+    """benchmarks/probe_volumetric_rest.py, corotated Gauss-Seidel, 10 substeps: the block under gravity holds
+    still (the last 3 frames within 1e-3 mm) at a sag between the closed forms of a column of its height on a
+    rigid base, rho g H^2 / (2 M) laterally confined with the stiffest tets' P-wave modulus M and
+    rho g H^2 / (2 E) laterally free with the softest E."""
+    pr = _load("probe_volumetric_rest")
+    out = tmp_path / "rest.json"
+    pr.main(["--materials", "corotated", "--methods", "gauss_seidel", "--substeps", "10", "--frames", "10",
+             "--tail", "3", "--json", str(out)])
+    (r,) = json.loads(out.read_text())["records"]
+    rho, g, H, nu = 1050.0, 9.81, 0.012, 0.45
+    e_min, e_max = 4e3, 12e3
+    m_max = e_max * (1 - nu) / ((1 + nu) * (1 - 2 * nu))
+    lo, hi = 1e3 * rho * g * H * H / (2 * m_max), 1e3 * rho * g * H * H / (2 * e_min)
+    assert r["max_mm"] - r["min_mm"] < 1e-3, f"the block does not hold still: {r['min_mm']:.4f}-{r['max_mm']:.4f} mm"
+    assert lo <= r["min_mm"] <= r["max_mm"] <= hi, f"sag {r['min_mm']:.4f}-{r['max_mm']:.4f} mm outside [{lo:.4f}, {hi:.4f}]"
