@@ -4,7 +4,8 @@ Run on the GPU machine from the repository root (benchmarks/gpu/README.md); writ
 ``$OUT/check_volumetric_gpu.json``. Scene: a 40 x 30 x 12 mm tissue block of 864 tets on a
 rigid base, a sphere (capsule with a = b) pressed 3 mm into its top over 6 frames. Per path
 (Gauss-Seidel colour launches, Jacobi) and material the largest |q_cuda - q_cpu| [m] (CPU:
-the colour launches, the order CUDA runs) and whether two CUDA runs are bitwise equal; a
+the colour launches, the order CUDA runs) beside the CPU's own change for a 1e-9 m shift of the
+sphere (what the press amplifies rounding to), and whether two CUDA runs are bitwise equal; a
 3-scene batch on CUDA vs each scene alone; a captured frame vs eager; the Tape gradients
 d loss / d E (per tet) and d loss / d capsule translation, CUDA vs CPU. Timings belong to
 bench_volumetric.py. ``CHECK_DEVICE=cpu`` runs the script's logic here.
@@ -28,6 +29,10 @@ from shapes import tet_block  # noqa: E402  (tests/shapes.py)
 OUT = os.environ.get("OUT", "/tmp")
 GPU = os.environ.get("CHECK_DEVICE", "cuda:0")
 RADIUS = 0.005  # sphere radius [m]
+# The stable Neo-Hookean pair holds still on this block only at 1 ms steps or less (docs/volumetric.md,
+# benchmarks/probe_volumetric_rest.py): at 5 substeps a 1e-9 m shift of the sphere changes the CPU result
+# by 0.7 mm (Gauss-Seidel) to 3 mm (Jacobi), at 20 by 3e-8 m, so only there does CUDA vs CPU mean anything.
+STABLE_SUBSTEPS = {"corotated": 5, "neohookean": 20}
 DT = 0.02
 
 
@@ -44,7 +49,7 @@ def sphere_at(centres, f, frames, shift=np.zeros(3)):
     return a, a, np.full((len(a), 2), RADIUS, np.float32)
 
 
-def press(device, centres, *, method="gauss_seidel", material="corotated", frames=6, capture=False):
+def press(device, centres, *, method="gauss_seidel", material="corotated", frames=6, capture=False, substeps=5):
     """Final node positions [B * N, 3] and skin positions [B, S, 3] after the press."""
     b = VolumetricBuilder(gravity=(0.0, 0.0, -9.81))
     b.add_head(HEAD)
@@ -53,7 +58,7 @@ def press(device, centres, *, method="gauss_seidel", material="corotated", frame
         b.replicate(len(centres))
     m = b.finalize(device)
     sa, sb, c = m.state(), m.state(), m.control()
-    solver = SolverVolumetric(m, substeps=5, iterations=5, method=method, material=material, damping=5.0,
+    solver = SolverVolumetric(m, substeps=substeps, iterations=5, method=method, material=material, damping=5.0,
                               cpu_sequential=False)
     for f in range(frames):
         c.set_hand(*sphere_at(centres, f, frames))
@@ -102,11 +107,14 @@ def main():
     R = {"device": wp.get_device(GPU).name, "tets": int(len(T)), "nodes": int(len(P)), "paths": {}}
     for method in ("gauss_seidel", "jacobi"):
         for material in ("corotated", "neohookean"):
-            cpu, skin_cpu = press("cpu", CENTRES[:1], method=method, material=material)
-            gpu, skin_gpu = press(GPU, CENTRES[:1], method=method, material=material)
-            again, _ = press(GPU, CENTRES[:1], method=method, material=material)
+            n = STABLE_SUBSTEPS[material]
+            cpu, skin_cpu = press("cpu", CENTRES[:1], method=method, material=material, substeps=n)
+            shifted, _ = press("cpu", CENTRES[:1] + 1e-9, method=method, material=material, substeps=n)
+            gpu, skin_gpu = press(GPU, CENTRES[:1], method=method, material=material, substeps=n)
+            again, _ = press(GPU, CENTRES[:1], method=method, material=material, substeps=n)
             phi = np.linalg.norm(skin_gpu[0] - sphere_at(CENTRES[:1], 5, 6)[0][0], axis=1) - RADIUS
             R["paths"][f"{method}/{material}"] = {
+                "substeps": n, "cpu_change_for_1e-9_m_sphere_shift_m": float(np.abs(shifted - cpu).max()),
                 "max_abs_diff_m": float(np.abs(gpu - cpu).max()), "bitwise_deterministic": bool(np.array_equal(gpu, again)),
                 "max_displacement_m": float(np.abs(skin_gpu[0] - P[TOP]).max()), "min_sphere_distance_m": float(phi.min())}
             print(method, material, R["paths"][f"{method}/{material}"], flush=True)
