@@ -572,7 +572,7 @@ def mesh_friction(p: wp.vec3, x: wp.vec3, acc: float, mesh: wp.uint64, max_dist:
     return p
 
 
-@wp.func
+@wp.func(inline=True)
 def friction_vertex(
     p: wp.vec3,
     x: wp.vec3,

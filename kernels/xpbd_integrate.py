@@ -12,7 +12,7 @@ from decafsim.kernels import forward_only
 from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_mesh, friction_vertex
 
 
-@wp.func
+@wp.func(inline=True)
 def predict_vertex(
     i: int,
     x: wp.vec3,
@@ -70,7 +70,7 @@ def predict(
     lam_track_out[i] = 0.0
 
 
-@wp.func
+@wp.func(inline=True)
 def finish_vertex(
     i: int,
     x: wp.vec3,

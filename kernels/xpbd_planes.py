@@ -59,7 +59,7 @@ def inside_box_within(p: wp.vec3, lo: wp.vec3, hi: wp.vec3, margin: float):
     return inside_box(p, lo - m, hi + m)
 
 
-@wp.func
+@wp.func(inline=True)
 def hand_plane_sums(
     p0: wp.vec3,
     scene: int,
@@ -105,7 +105,7 @@ def hand_plane_sums(
     return plane, count, mode
 
 
-@wp.func
+@wp.func(inline=True)
 def hand_plane_sums_lerp(
     p0: wp.vec3,
     scene: int,
@@ -146,7 +146,7 @@ def hand_plane_sums_lerp(
     return plane, count, mode
 
 
-@wp.func
+@wp.func(inline=True)
 def contact_plane(p0: wp.vec3, w: float, plane_sum: wp.vec4, count: int, mode: int):
     """The vertex's (plane, mode) for the substep from :func:`hand_plane_sums` / :func:`hand_plane_sums_lerp`: one
     hand's plane, none (p0 kept in xyz) or PLANE_EXACT (two or more hands within the margin, or no gradient).

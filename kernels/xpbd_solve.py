@@ -22,7 +22,7 @@ from decafsim.kernels.xpbd_track import track_correction
 MIN_AREA2 = wp.constant(1.0e-20)
 
 
-@wp.func
+@wp.func(inline=True)
 def element_correction(
     e: wp.vec4i,
     q1: wp.vec3,
@@ -203,7 +203,7 @@ def apply_delta(
     q_out[i] = q_in[i] + delta_in[i] * inv_count[i]
 
 
-@wp.func
+@wp.func(inline=True)
 def vertex_correction(
     i: int,
     p: wp.vec3,
