@@ -4,6 +4,8 @@ The model, its states and the tissue mesh live in :mod:`decafsim.volumetric` (wh
 this class); the kernels in ``kernels/xpbd_volumetric.py`` and ``kernels/xpbd_tet.py``.
 """
 
+import warnings
+
 import numpy as np
 import warp as wp
 
@@ -23,6 +25,15 @@ def _bytes(x):
 
 _METHODS = ("gauss_seidel", "jacobi")
 _MATERIALS = {"corotated": 0, "neohookean": 1}  # kernels/xpbd_volumetric.py MATERIAL_*
+
+NEOHOOKEAN_STEP_LIMIT = 2.0
+"""Largest stability number, max over tets t and their nodes k of mu_t V_t^(1/3) h^2 w_k (w_k: the inverse mass the
+tet projects with, the split one for Jacobi), at which SolverVolumetric does not warn for material='neohookean'. The
+stable Neo-Hookean pair's multipliers hold its rest prestress and the position update multiplies it by the change of
+the gradients, an explicit term (docs/volumetric.md). Measured on the 864-tet block of benchmarks/probe_volumetric_rest.py
+under gravity: Gauss-Seidel held still at its 0.08 mm sag at 1.15 and 1.80 and settled 0.75 mm off it at 4.6; Jacobi
+held at 0.60 and settled 0.3-0.4 mm off at 2.4 and 3.8. A 20 x 20 x 10 mm block grew a rest perturbation at 5.2 and
+held at 0.35."""
 
 
 class SolverVolumetric:
@@ -105,6 +116,13 @@ class SolverVolumetric:
         self.tape_bytes = 0
         if model.requires_grad:
             self._alloc_tape(int(tape_frames))
+        self._warned_h = None
+        if material == "neohookean":
+            # max over tets t and their nodes k of mu_t V_t^(1/3) w_k [1/s^2] with the inverse masses the tets project
+            # with (Jacobi: split); times h^2: NEOHOOKEAN_STEP_LIMIT's number
+            per_tet = model.tet_mu.numpy().astype(np.float64) * np.cbrt(model.rest_volume.numpy().astype(np.float64))
+            w = self._tet_inv_mass.numpy().astype(np.float64)
+            self._neohookean_rate = float((per_tet[:, None] * w[model.tets.numpy()]).max(initial=0.0))
 
     def _alloc_tape(self, frames):
         """Buffers of the differentiable path: per frame slot, substep, iteration (and colour)."""
@@ -155,6 +173,8 @@ class SolverVolumetric:
             raise SolverError(f"dt must be > 0 [s], got {dt}")
         if state_in is state_out or state_in.q.ptr == state_out.q.ptr:
             raise SolverError("step needs two distinct states (double buffering): step(state_a, state_b, ...)")
+        if self.material == "neohookean" and dt != self._warned_h:
+            self._warn_neohookean_step(float(dt))
         if self.model.requires_grad:
             self._step_tape(state_in, state_out, control, float(dt))
         else:
@@ -162,6 +182,18 @@ class SolverVolumetric:
         self.frame += 1
         if self.check_finite and not self.model.device.is_capturing:
             self.check(state_out)
+
+    def _warn_neohookean_step(self, dt):
+        """Warn (once per frame length) where the substep is past the stable Neo-Hookean pair's step limit."""
+        self._warned_h = dt
+        h = dt / self.substeps
+        number = self._neohookean_rate * h * h
+        if number > NEOHOOKEAN_STEP_LIMIT:
+            need = int(np.ceil(dt * np.sqrt(self._neohookean_rate / NEOHOOKEAN_STEP_LIMIT)))
+            warnings.warn(f"SolverVolumetric: material='neohookean' at a {1e3 * h:.2f} ms substep: its stability number "
+                          f"max mu V^(1/3) h^2 / m_node{' (split)' if self.method == 'jacobi' else ''} is {number:.2f} > {NEOHOOKEAN_STEP_LIMIT} (the lightest nodes may "
+                          f"jitter or settle off rest, docs/volumetric.md); use substeps >= {need} for dt = {dt} s, "
+                          f"or material='corotated'", stacklevel=3)
 
     def _step_fast(self, state_in, state_out, control, dt):
         from .kernels import xpbd_frame as kf

@@ -345,3 +345,51 @@ def test_scene_builder_and_scene_files_reach_the_volumetric_head():
     assert result.recording.params["volumetric"] is True
     assert m["max_penetration_before_mm"] > 3.0 and m["max_penetration_after_mm"] < 1.0, m
     assert 5.0 < m["max_displacement_mm"] < 20.0, m
+
+
+def _gravity_block():
+    """benchmarks/probe_volumetric_rest.py's block (864 tets of 5 mm cells, E 4-12 kPa) under gravity: nodes, model."""
+    P, T, kin, top = block(8, 6, 3, 0.04, 0.03, 0.012)
+    head = VolumetricHead.from_tets(P, T, kinematic=kin, skin_V=P[top], skin_F=np.zeros((0, 3), np.int64),
+                                    youngs_modulus=(4e3, 12e3), tet_stiffness=np.random.default_rng(3).random(len(T)))
+    b = VolumetricBuilder(gravity=(0.0, 0.0, -9.81))
+    b.add_head(head)
+    return P, b.finalize("cpu")
+
+
+def test_neohookean_warns_past_its_step_limit_and_the_suggested_substeps_hold_still():
+    """The stable Neo-Hookean pair is conditionally stable (docs/volumetric.md): at 5 substeps of a 50 fps frame the
+    block's stability number is past NEOHOOKEAN_STEP_LIMIT and step warns, naming the substeps it needs; corotated
+    never warns; at the suggested substeps it does not warn, and Gauss-Seidel holds the block still at its static sag
+    (the last 3 of 12 frames within 1e-3 mm of each other, below 0.15 mm) where 5 substeps leave it jittering."""
+    import re
+    import warnings
+
+    from decafsim.volumetric_solver import NEOHOOKEAN_STEP_LIMIT
+
+    P, m = _gravity_block()
+
+    def run(substeps, material, frames):
+        sa, sb, c = m.state(), m.state(), m.control()
+        solver = SolverVolumetric(m, substeps=substeps, iterations=10, material=material)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            out = []
+            for _ in range(frames):
+                solver.step(sa, sb, c, 0.02)
+                sa, sb = sb, sa
+                out.append(1e3 * float(np.linalg.norm(sa.q.numpy() - P, axis=1).max()))
+        notes = [str(w.message) for w in caught if "neohookean" in str(w.message)]
+        return out, notes
+
+    coarse, notes = run(5, "neohookean", 12)
+    assert len(notes) == 1, f"expected one warning at 5 substeps (once per frame length), got {notes}"
+    number, need = re.search(r"is ([0-9.]+) > .* substeps >= ([0-9]+)", notes[0]).groups()
+    assert float(number) > NEOHOOKEAN_STEP_LIMIT and int(need) > 5, notes[0]
+    assert max(coarse[-3:]) - min(coarse[-3:]) > 0.05, f"5 substeps did not jitter: {coarse[-3:]} mm (warning not needed?)"
+    _, notes = run(5, "corotated", 1)
+    assert not notes, notes
+    fine, notes = run(int(need), "neohookean", 12)
+    assert not notes, f"{need} substeps still warn: {notes}"
+    tail = fine[-3:]
+    assert max(tail) - min(tail) < 1e-3 and max(tail) < 0.15, f"{need} substeps: largest displacement {tail} mm"
