@@ -22,6 +22,9 @@ Limitations: the hand is kinematic (no reaction on it); the mesh collider is sta
 velocity clamp; tracking targets are constant over a frame.
 """
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import warp as wp
 
@@ -353,6 +356,26 @@ class SolverXPBD:
         self._slots = []
         if model.requires_grad:
             self._alloc_tape(int(tape_frames))
+        self._compile_modules()
+
+    def _compile_modules(self):
+        """For a taped model on CPU, compile (or load from the kernel cache) the pass modules on two cores at once.
+
+        Warp otherwise compiles each module at its first launch, one after the other. Each thread builds its own
+        precompiled header (~2.4 s here), so a second thread pays only where the modules are large: the taped
+        path's adjoints (xpbd_solve ~9.5 s alone, the others ~8 s together; benchmarks/bench_cold_start.py). This
+        thread compiles xpbd_solve, a worker the rest; a module left out compiles at its first launch as before.
+        """
+        m = self.model
+        if not (m.requires_grad and m.device.is_cpu and (os.cpu_count() or 1) > 1):
+            return
+        rest = [kf.begin_frame.module, km.fill_float.module, self._ki.predict.module]
+        if m.hand_count:
+            rest.append(self._kp.contact_planes.module)
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            others = pool.submit(wp.force_load, device=m.device, modules=rest, max_workers=0)
+            wp.force_load(device=m.device, modules=[self._kv.solve_elements.module], max_workers=0)
+            others.result()
 
     def _gather_setup(self, bd):
         """Grid, incidence lists and scratch of the vertex-gathered kernel (``bd`` threads per block or None)."""
