@@ -116,7 +116,7 @@ class SolverVolumetric:
         self.tape_bytes = 0
         if model.requires_grad:
             self._alloc_tape(int(tape_frames))
-        self._warned_h = None
+        self._checked_dt = None
         if material == "neohookean":
             # max over tets t and their nodes k of mu_t V_t^(1/3) w_k [1/s^2] with the inverse masses the tets project
             # with (Jacobi: split); times h^2: NEOHOOKEAN_STEP_LIMIT's number
@@ -173,7 +173,7 @@ class SolverVolumetric:
             raise SolverError(f"dt must be > 0 [s], got {dt}")
         if state_in is state_out or state_in.q.ptr == state_out.q.ptr:
             raise SolverError("step needs two distinct states (double buffering): step(state_a, state_b, ...)")
-        if self.material == "neohookean" and dt != self._warned_h:
+        if self.material == "neohookean" and dt != self._checked_dt:
             self._warn_neohookean_step(float(dt))
         if self.model.requires_grad:
             self._step_tape(state_in, state_out, control, float(dt))
@@ -185,14 +185,15 @@ class SolverVolumetric:
 
     def _warn_neohookean_step(self, dt):
         """Warn (once per frame length) where the substep is past the stable Neo-Hookean pair's step limit."""
-        self._warned_h = dt
+        self._checked_dt = dt
         h = dt / self.substeps
         number = self._neohookean_rate * h * h
         if number > NEOHOOKEAN_STEP_LIMIT:
             need = int(np.ceil(dt * np.sqrt(self._neohookean_rate / NEOHOOKEAN_STEP_LIMIT)))
+            mass = "m_node (split)" if self.method == "jacobi" else "m_node"
             warnings.warn(f"SolverVolumetric: material='neohookean' at a {1e3 * h:.2f} ms substep: its stability number "
-                          f"max mu V^(1/3) h^2 / m_node{' (split)' if self.method == 'jacobi' else ''} is {number:.2f} > {NEOHOOKEAN_STEP_LIMIT} (the lightest nodes may "
-                          f"jitter or settle off rest, docs/volumetric.md); use substeps >= {need} for dt = {dt} s, "
+                          f"max mu V^(1/3) h^2 / {mass} is {number:.2f} > {NEOHOOKEAN_STEP_LIMIT} (the lightest nodes "
+                          f"may jitter or settle off rest, docs/volumetric.md); use substeps >= {need} for dt = {dt} s, "
                           f"or material='corotated'", stacklevel=3)
 
     def _step_fast(self, state_in, state_out, control, dt):

@@ -8,7 +8,6 @@ and the plane modes for two hands.
 import numpy as np
 import warp as wp
 
-from decafsim.kernels import xpbd_misc as km
 from decafsim.kernels import xpbd_planes as kp
 from decafsim.scene import SceneBuilder
 from decafsim.solver import SolverXPBD, hand_distance
