@@ -22,7 +22,7 @@ import numpy as np
 import warp as wp
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-from shapes import tet_block  # noqa: E402  (tests/shapes.py)
+from shapes import CHECK_BLOCK_YOUNGS, check_block  # noqa: E402  (tests/shapes.py)
 
 from decafsim.volumetric import SolverVolumetric, VolumetricBuilder, VolumetricHead  # noqa: E402
 
@@ -30,10 +30,10 @@ DT = 0.02  # 50 fps [s]
 
 
 def block_head():
-    """The check_volumetric block: nodes [N, 3] m, and its VolumetricHead."""
-    P, T, base, top = tet_block(8, 6, 3, 0.04, 0.03, 0.012)
+    """tests/shapes.check_block as a VolumetricHead: nodes [N, 3] m, and the head."""
+    P, T, base, top, stiffness = check_block()
     head = VolumetricHead.from_tets(P, T, kinematic=base, skin_V=P[top], skin_F=np.zeros((0, 3), np.int64),
-                                    youngs_modulus=(4e3, 12e3), tet_stiffness=np.random.default_rng(3).random(len(T)))
+                                    youngs_modulus=CHECK_BLOCK_YOUNGS, tet_stiffness=stiffness)
     return P, head
 
 

@@ -1,7 +1,7 @@
 """Small meshes that the solver tests and the GPU check scripts share (numpy only).
 
 ``grid``: a flat triangle sheet; ``box``: a closed box mesh; ``tet_block``: a structured tetrahedral tissue block on a
-rigid base; ``colour_conflicts``: checks a constraint colouring. Imported as
+rigid base; ``check_block``: the one block the volumetric checks share; ``colour_conflicts``: checks a constraint colouring. Imported as
 ``from shapes import ...`` (pytest puts tests/ on sys.path; the scripts in benchmarks/gpu
 insert it).
 """
@@ -50,6 +50,18 @@ def tet_block(nx, ny, nz, length, width, thickness):
                     T.append([c[0], c[a], c[b], c[6]])
     top = np.flatnonzero(np.isclose(P[:, 2], [top_of(x) for x in P[:, 0]]))
     return P, np.array(T), P[:, 2] < 1e-9, top
+
+
+CHECK_BLOCK_YOUNGS = (4e3, 12e3)
+"""Young's modulus [Pa] of :func:`check_block`'s tets at stiffness 0 and 1."""
+
+
+def check_block():
+    """The 40 x 30 x 12 mm block of 864 tets (5 mm cells) that benchmarks/gpu/check_volumetric.py presses,
+    benchmarks/probe_volumetric_rest.py leaves under gravity and tests/test_volumetric.py's Neo-Hookean step test
+    uses: :func:`tet_block`'s (nodes, tets, base, top) and a seeded stiffness in [0, 1) per tet."""
+    P, T, base, top = tet_block(8, 6, 3, 0.04, 0.03, 0.012)
+    return P, T, base, top, np.random.default_rng(3).random(len(T))
 
 
 def colour_conflicts(idx, colours):

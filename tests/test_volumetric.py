@@ -8,6 +8,7 @@ import warp as wp
 
 from decafsim.errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
 from decafsim.volumetric import SolverVolumetric, VolumetricBuilder, VolumetricHead, lame_parameters
+from shapes import CHECK_BLOCK_YOUNGS, check_block
 from shapes import tet_block as block
 
 wp.config.log_level = wp.LOG_WARNING
@@ -348,10 +349,10 @@ def test_scene_builder_and_scene_files_reach_the_volumetric_head():
 
 
 def _gravity_block():
-    """benchmarks/probe_volumetric_rest.py's block (864 tets of 5 mm cells, E 4-12 kPa) under gravity: nodes, model."""
-    P, T, kin, top = block(8, 6, 3, 0.04, 0.03, 0.012)
+    """tests/shapes.check_block (864 tets of 5 mm cells, E 4-12 kPa) under gravity: nodes, model."""
+    P, T, kin, top, stiffness = check_block()
     head = VolumetricHead.from_tets(P, T, kinematic=kin, skin_V=P[top], skin_F=np.zeros((0, 3), np.int64),
-                                    youngs_modulus=(4e3, 12e3), tet_stiffness=np.random.default_rng(3).random(len(T)))
+                                    youngs_modulus=CHECK_BLOCK_YOUNGS, tet_stiffness=stiffness)
     b = VolumetricBuilder(gravity=(0.0, 0.0, -9.81))
     b.add_head(head)
     return P, b.finalize("cpu")

@@ -24,7 +24,7 @@ wp.config.log_level = wp.LOG_WARNING
 from decafsim.volumetric import SolverVolumetric, VolumetricBuilder, VolumetricHead  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "tests"))
-from shapes import tet_block  # noqa: E402  (tests/shapes.py)
+from shapes import CHECK_BLOCK_YOUNGS, check_block  # noqa: E402  (tests/shapes.py)
 
 OUT = os.environ.get("OUT", "/tmp")
 GPU = os.environ.get("CHECK_DEVICE", "cuda:0")
@@ -36,9 +36,9 @@ STABLE_SUBSTEPS = {"corotated": 5, "neohookean": 20}
 DT = 0.02
 
 
-P, T, BASE, TOP = tet_block(8, 6, 3, 0.04, 0.03, 0.012)
+P, T, BASE, TOP, STIFFNESS = check_block()
 HEAD = VolumetricHead.from_tets(P, T, kinematic=BASE, skin_V=P[TOP], skin_F=np.zeros((0, 3), np.int64),
-                                youngs_modulus=(4e3, 12e3), tet_stiffness=np.random.default_rng(3).random(len(T)))
+                                youngs_modulus=CHECK_BLOCK_YOUNGS, tet_stiffness=STIFFNESS)
 CENTRES = np.array([[0.02, 0.015, 0.012 + RADIUS], [0.012, 0.01, 0.012 + RADIUS], [0.028, 0.02, 0.012 + RADIUS]])
 W = np.random.default_rng(4).normal(size=(len(TOP), 3)).astype(np.float32)
 
