@@ -11,6 +11,9 @@ with t_k = (p_k - p1) . e / |e|^2 (verified against finite differences in the te
 
 import warp as wp
 
+MIN_AREA2 = wp.constant(1.0e-20)
+"""|n|^2 [m^4] (squared doubled triangle area) below which the element passes skip a hinge (no direction)."""
+
 
 @wp.func
 def fast_atan2(y: float, x: float):

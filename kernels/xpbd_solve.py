@@ -14,12 +14,11 @@ not move). In and out arrays may alias in every kernel here.
 import warp as wp
 
 from decafsim.kernels import forward_only
-from decafsim.kernels.xpbd_bend import fast_atan2, wrap_angle
+from decafsim.kernels.xpbd_bend import MIN_AREA2, fast_atan2, wrap_angle
 from decafsim.kernels.xpbd_contact import contact_hands, contact_hands_now, contact_mesh, near_hands
+from decafsim.kernels.xpbd_element_adjoint import element_correction_adjoint
 from decafsim.kernels.xpbd_planes import needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_track import track_correction
-
-MIN_AREA2 = wp.constant(1.0e-20)
 
 
 @wp.func(inline=True)
@@ -97,6 +96,38 @@ def element_correction(
     d1 = (na * (k3 * u3) + nb * (k4 * u4) + d * cs) * w1
     d2 = (na * (k3 * t3) + nb * (k4 * t4) + d * cs) * (-w2)
     return d1, d2, na * (k3 * w3), nb * (k4 * w4), wp.vec2(dls, dlb)
+
+
+@wp.func_grad(element_correction)
+def adj_element_correction(
+    e: wp.vec4i,
+    q1: wp.vec3,
+    q2: wp.vec3,
+    q3: wp.vec3,
+    q4: wp.vec3,
+    w1: float,
+    w2: float,
+    w3: float,
+    w4: float,
+    rest: wp.vec2,
+    alpha_t: wp.vec2,
+    lam: wp.vec2,
+    adj_d1: wp.vec3,
+    adj_d2: wp.vec3,
+    adj_d3: wp.vec3,
+    adj_d4: wp.vec3,
+    adj_dl: wp.vec2,
+):
+    """Adjoint of :func:`element_correction`: the hand-written reverse of kernels/xpbd_element_adjoint.py."""
+    g1, g2, g3, g4, ga, gl = element_correction_adjoint(
+        e, q1, q2, q3, q4, w1, w2, w3, w4, rest, alpha_t, lam, adj_d1, adj_d2, adj_d3, adj_d4, adj_dl
+    )
+    wp.adjoint[q1] += g1
+    wp.adjoint[q2] += g2
+    wp.adjoint[q3] += g3
+    wp.adjoint[q4] += g4
+    wp.adjoint[alpha_t] += ga
+    wp.adjoint[lam] += gl
 
 
 @wp.kernel
