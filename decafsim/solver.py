@@ -287,9 +287,13 @@ class SolverXPBD:
         self.damping = float(damping)
         self.record_residual = bool(record_residual)
         self.jacobi_averaging = bool(jacobi_averaging)
-        # the pass kernels: with adjoints for a taped model, else their forward-only copies (a cold compile of a
-        # quarter of the time; kernels.forward_only)
-        self._kv, self._ki, self._kp = (kv, ki, kp) if model.requires_grad else (kv.FORWARD, ki.FORWARD, kp.FORWARD)
+        # the pass kernels: with adjoints for a taped model (only this method's passes, mesh colliders only if the
+        # model has some: kernels.xpbd_solve.taped), else their forward-only copies (kernels.forward_only)
+        if model.requires_grad:
+            meshes = model.mesh is not None
+            self._kv, self._ki, self._kp = kv.taped(method, meshes), ki.taped(meshes), kp.TAPED
+        else:
+            self._kv, self._ki, self._kp = kv.FORWARD, ki.FORWARD, kp.FORWARD
         self.check_finite = bool(check_finite)
         self.frame = 0
         fast_gs = not model.requires_grad and method == "gauss_seidel"
@@ -362,19 +366,19 @@ class SolverXPBD:
         """For a taped model on CPU, compile (or load from the kernel cache) the pass modules on two cores at once.
 
         Warp otherwise compiles each module at its first launch, one after the other. Each thread builds its own
-        precompiled header (~2.4 s here), so a second thread pays only where the modules are large: the taped
-        path's adjoints (xpbd_solve ~9.5 s alone, the others ~8 s together; benchmarks/bench_cold_start.py). This
-        thread compiles xpbd_solve, a worker the rest; a module left out compiles at its first launch as before.
+        precompiled header (~2.5 s here), so the worker gets the smaller share. Cold, on the 2-core CPU
+        (benchmarks/bench_cold_start.py): this thread the taped solve passes (~4.1 s), the frame's start (~0.7 s)
+        and the contact planes (~1.9 s); the worker its header, the integration (~2.8 s) and the utilities (~0.9 s).
+        A module left out compiles at its first launch as before.
         """
         m = self.model
         if not (m.requires_grad and m.device.is_cpu and (os.cpu_count() or 1) > 1):
             return
-        rest = [kf.begin_frame.module, km.fill_float.module, self._ki.predict.module]
-        if m.hand_count:
-            rest.append(self._kp.contact_planes.module)
+        mine = [self._kv.stretch_residual.module, kf.begin_frame.module] + ([self._kp.contact_planes.module] if m.hand_count else [])
+        worker = [self._ki.predict.module, km.fill_float.module]
         with ThreadPoolExecutor(max_workers=1) as pool:
-            others = pool.submit(wp.force_load, device=m.device, modules=rest, max_workers=0)
-            wp.force_load(device=m.device, modules=[self._kv.solve_elements.module], max_workers=0)
+            others = pool.submit(wp.force_load, device=m.device, modules=worker, max_workers=0)
+            wp.force_load(device=m.device, modules=mine, max_workers=0)
             others.result()
 
     def _gather_setup(self, bd):
@@ -583,7 +587,7 @@ class SolverXPBD:
         m = self.model
         if self.record_residual and m.element_count:
             wp.launch(self._kv.stretch_residual, dim=m.element_count, device=m.device,
-                      inputs=[m.elem_idx, m.elem_rest, slot, q], outputs=[self._residual])
+                      inputs=[m.elem_idx, m.elem_rest, slot, q], outputs=[self._residual], record_tape=False)
 
     # ------------------------------------------------------------------ stepping
     def step(self, state_in, state_out, control, dt):
@@ -737,7 +741,7 @@ class SolverXPBD:
                 if self.method == "gauss_seidel":
                     for k in range(m.colour_count):
                         q_next = r["q_col"][k]
-                        wp.launch(self._kv.copy_untouched, dim=m.vertex_count, device=m.device,
+                        wp.launch(km.copy_untouched, dim=m.vertex_count, device=m.device,
                                   inputs=[self._touched[k], q], outputs=[q_next])
                         self._elements(k, inv_h2, comp, q, lam, q_next, r["lam"])
                         q = q_next

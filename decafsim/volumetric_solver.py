@@ -260,7 +260,6 @@ class SolverVolumetric:
         """The fast path's passes out of place: every launch writes a buffer of this frame's slot."""
         from .kernels import xpbd_frame as kf
         from .kernels import xpbd_misc as km
-        from .kernels import xpbd_solve as ksolve
         from .kernels import xpbd_volumetric as kv
 
         m, dev = self.model, self.model.device
@@ -298,7 +297,7 @@ class SolverVolumetric:
                 if self.method == "gauss_seidel":
                     for k, (off, cnt) in enumerate(self._colours):
                         q_next = r["q_col"][k]
-                        wp.launch(ksolve.copy_untouched, dim=N, device=dev, inputs=[self._touched[k], q], outputs=[q_next])
+                        wp.launch(km.copy_untouched, dim=N, device=dev, inputs=[self._touched[k], q], outputs=[q_next])
                         wp.launch(kv.solve_tets_colour, dim=cnt, device=dev, inputs=[off, self._material] + tet_model + [q, lam],
                                   outputs=[q_next, r["lam"]])
                         q = q_next

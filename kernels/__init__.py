@@ -1,7 +1,7 @@
 """Warp kernels and functions of decafsim, installed as ``decafsim.kernels``.
 
-Only ``@wp.kernel`` and ``@wp.func`` live here (and :func:`forward_only`, which registers
-kernel copies): no allocation, no host logic and no imports of pxr, torch, trimesh or libigl. One small module per concern keeps cold
+Only ``@wp.kernel`` and ``@wp.func`` live here (and :func:`forward_only` and :func:`local_kernel`, which register
+kernel copies and variants): no allocation, no host logic and no imports of pxr, torch, trimesh or libigl. One small module per concern keeps cold
 compiles short. Signatures group parameters as ``# Model:``, ``# State in:``,
 ``# State out:`` with ``_in`` / ``_out`` suffixes on state arrays.
 """
@@ -22,3 +22,17 @@ def forward_only(module_name: str, *kernels) -> types.SimpleNamespace:
     wp.set_module_options({"enable_backward": False}, module=module_name)
     return types.SimpleNamespace(**{k.func.__name__: wp.kernel(k.func, module=module_name, enable_backward=False)
                                     for k in kernels})
+
+
+def local_kernel(module: str, *, enable_backward: bool):
+    """``wp.kernel`` for a kernel defined inside a function that builds variants (``wp.static`` features).
+
+    Registers it in Warp module ``module`` under its own name, as a module-level kernel would be, instead of
+    ``builder.<locals>.name``: profiles, generated code and the tests that read them see one name per kernel.
+    """
+
+    def register(f):
+        f.__qualname__ = f.__name__
+        return wp.kernel(f, module=module, enable_backward=enable_backward)
+
+    return register

@@ -23,6 +23,8 @@ so sliding decelerates by mu_k g_n and sticking holds while the surface accelera
 less than mu_s g_n.
 """
 
+import functools
+
 import warp as wp
 
 from decafsim.kernels.capsule_sdf import tapered_capsule_sdf
@@ -572,42 +574,53 @@ def mesh_friction(p: wp.vec3, x: wp.vec3, acc: float, mesh: wp.uint64, max_dist:
     return p
 
 
-@wp.func(inline=True)
-def friction_vertex(
-    p: wp.vec3,
-    x: wp.vec3,
-    acc: float,
-    src: int,
-    # Model:
-    hand_capsule_start: wp.array[wp.int32],
-    hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_mu_static: wp.array[float],
-    hand_mu_kinetic: wp.array[float],
-    mesh: wp.uint64,
-    mesh_max_dist: float,
-    mesh_mu_static: float,
-    mesh_mu_kinetic: float,
-    # Control:
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s0: float,
-    s1: float,
-):
-    """Friction against the collider ``src`` the vertex touched in this substep."""
-    if acc > 0.0 and src >= 0:
-        start = hand_capsule_start[src]
-        count = hand_capsule_count[src]
-        smooth = hand_smooth[src]
-        phi, grad = hand_sdf_lerp(p, a0, b0, a1, b1, r0, r1, s1, start, count, smooth)
-        g = wp.length(grad)
-        if g > 1.0e-6:
-            disp = hand_surface_motion(p, a0, b0, a1, b1, r0, r1, s0, s1, start, count, smooth)
-            p = coulomb_friction(p, x, disp, grad / g, acc, hand_mu_static[src], hand_mu_kinetic[src])
-    elif acc > 0.0 and src == SOURCE_MESH:
-        p = mesh_friction(p, x, acc, mesh, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic)
-    return p
+@functools.cache
+def friction_function(mesh_colliders: bool):
+    """``friction_vertex`` with the mesh colliders' friction compiled in (``mesh_colliders``) or left out (``wp.static``:
+    a vertex whose source is a mesh then keeps its position; the taped path of a model without meshes)."""
+
+    @wp.func(inline=True)
+    def friction_vertex(
+        p: wp.vec3,
+        x: wp.vec3,
+        acc: float,
+        src: int,
+        # Model:
+        hand_capsule_start: wp.array[wp.int32],
+        hand_capsule_count: wp.array[wp.int32],
+        hand_smooth: wp.array[float],
+        hand_mu_static: wp.array[float],
+        hand_mu_kinetic: wp.array[float],
+        mesh: wp.uint64,
+        mesh_max_dist: float,
+        mesh_mu_static: float,
+        mesh_mu_kinetic: float,
+        # Control:
+        a0: wp.array[wp.vec3],
+        b0: wp.array[wp.vec3],
+        a1: wp.array[wp.vec3],
+        b1: wp.array[wp.vec3],
+        r0: wp.array[wp.vec2],
+        r1: wp.array[wp.vec2],
+        s0: float,
+        s1: float,
+    ):
+        """Friction against the collider ``src`` the vertex touched in this substep."""
+        if acc > 0.0 and src >= 0:
+            start = hand_capsule_start[src]
+            count = hand_capsule_count[src]
+            smooth = hand_smooth[src]
+            phi, grad = hand_sdf_lerp(p, a0, b0, a1, b1, r0, r1, s1, start, count, smooth)
+            g = wp.length(grad)
+            if g > 1.0e-6:
+                disp = hand_surface_motion(p, a0, b0, a1, b1, r0, r1, s0, s1, start, count, smooth)
+                p = coulomb_friction(p, x, disp, grad / g, acc, hand_mu_static[src], hand_mu_kinetic[src])
+        elif wp.static(mesh_colliders):
+            if acc > 0.0 and src == SOURCE_MESH:
+                p = mesh_friction(p, x, acc, mesh, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic)
+        return p
+
+    return friction_vertex
+
+
+friction_vertex = friction_function(True)

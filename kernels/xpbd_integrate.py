@@ -6,10 +6,13 @@ velocities are recovered from the change of position, v = (p - x) / h. No veloci
 In and out arrays may alias in every kernel here.
 """
 
+import functools
+import types
+
 import warp as wp
 
-from decafsim.kernels import forward_only
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_mesh, friction_vertex
+from decafsim.kernels import forward_only, local_kernel
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_mesh, friction_function
 
 
 @wp.func(inline=True)
@@ -70,101 +73,121 @@ def predict(
     lam_track_out[i] = 0.0
 
 
-@wp.func(inline=True)
-def finish_vertex(
-    i: int,
-    x: wp.vec3,
-    p: wp.vec3,
-    acc: float,
-    src: int,
-    # Model:
-    hand_capsule_start: wp.array[wp.int32],
-    hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_mu_static: wp.array[float],
-    hand_mu_kinetic: wp.array[float],
-    mesh: wp.uint64,
-    mesh_thickness: float,
-    mesh_max_dist: float,
-    mesh_mu_static: float,
-    mesh_mu_kinetic: float,
-    # Control:
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s0: float,
-    s1: float,
-):
-    """Friction of one vertex, returns the corrected position.
+def finish_pass(module: str, *, mesh_colliders: bool, enable_backward: bool) -> types.SimpleNamespace:
+    """``finish_vertex`` and the kernel ``finish`` in Warp module ``module``, with the mesh colliders' friction and
+    projection compiled in (``mesh_colliders``) or left out (``wp.static``; the ``mesh`` argument is then ignored)."""
 
-    Friction moves a vertex tangentially to the surface it touched; a vertex squeezed between
-    the hand and a mesh collider (skin between a finger and the skull) could be dragged into
-    the collider that way, so mesh colliders are projected once more afterwards: bone wins.
-    """
-    if acc > 0.0:
-        p = friction_vertex(
-            p, x, acc, src, hand_capsule_start, hand_capsule_count, hand_smooth, hand_mu_static,
-            hand_mu_kinetic, mesh, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic, a0, b0, a1, b1, r0, r1, s0, s1,
+    @wp.func(inline=True)
+    def finish_vertex(
+        i: int,
+        x: wp.vec3,
+        p: wp.vec3,
+        acc: float,
+        src: int,
+        # Model:
+        hand_capsule_start: wp.array[wp.int32],
+        hand_capsule_count: wp.array[wp.int32],
+        hand_smooth: wp.array[float],
+        hand_mu_static: wp.array[float],
+        hand_mu_kinetic: wp.array[float],
+        mesh: wp.uint64,
+        mesh_thickness: float,
+        mesh_max_dist: float,
+        mesh_mu_static: float,
+        mesh_mu_kinetic: float,
+        # Control:
+        a0: wp.array[wp.vec3],
+        b0: wp.array[wp.vec3],
+        a1: wp.array[wp.vec3],
+        b1: wp.array[wp.vec3],
+        r0: wp.array[wp.vec2],
+        r1: wp.array[wp.vec2],
+        s0: float,
+        s1: float,
+    ):
+        """Friction of one vertex, returns the corrected position.
+
+        Friction moves a vertex tangentially to the surface it touched; a vertex squeezed between
+        the hand and a mesh collider (skin between a finger and the skull) could be dragged into
+        the collider that way, so mesh colliders are projected once more afterwards: bone wins.
+        """
+        if acc > 0.0:
+            p = wp.static(friction_function(mesh_colliders))(
+                p, x, acc, src, hand_capsule_start, hand_capsule_count, hand_smooth, hand_mu_static,
+                hand_mu_kinetic, mesh, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic, a0, b0, a1, b1, r0, r1, s0, s1,
+            )
+            if wp.static(mesh_colliders):
+                if mesh != wp.uint64(0):
+                    p, _acc, _src = contact_mesh(p, acc, src, mesh, mesh_thickness, mesh_max_dist)
+        return p
+
+
+    @local_kernel(module, enable_backward=enable_backward)
+    def finish(
+        # Model:
+        hand_capsule_start: wp.array[wp.int32],
+        hand_capsule_count: wp.array[wp.int32],
+        hand_smooth: wp.array[float],
+        hand_mu_static: wp.array[float],
+        hand_mu_kinetic: wp.array[float],
+        mesh: wp.uint64,
+        mesh_thickness: float,
+        mesh_max_dist: float,
+        mesh_mu_static: float,
+        mesh_mu_kinetic: float,
+        h: float,
+        damping_factor: float,
+        s0: float,
+        s1: float,
+        # Control:
+        a0: wp.array[wp.vec3],
+        b0: wp.array[wp.vec3],
+        a1: wp.array[wp.vec3],
+        b1: wp.array[wp.vec3],
+        r0: wp.array[wp.vec2],
+        r1: wp.array[wp.vec2],
+        # State in:
+        x_prev_in: wp.array[wp.vec3],
+        q_in: wp.array[wp.vec3],
+        acc_in: wp.array[float],
+        src_in: wp.array[wp.int32],
+        # State out:
+        q_out: wp.array[wp.vec3],
+        qd_out: wp.array[wp.vec3],
+        contact_out: wp.array[float],
+    ):
+        """Friction, then v = (p - x) / h * damping_factor (damping_factor = max(0, 1 - damping h)).
+
+        ``contact_out[i]`` is set to 1 when the vertex touched a collider in this substep (never cleared here).
+        """
+        i = wp.tid()
+        x = x_prev_in[i]
+        acc = acc_in[i]
+        p = finish_vertex(
+            i, x, q_in[i], acc, src_in[i], hand_capsule_start, hand_capsule_count, hand_smooth, hand_mu_static,
+            hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic, a0, b0, a1, b1, r0, r1,
+            s0, s1,
         )
-        if mesh != wp.uint64(0):
-            p, _acc, _src = contact_mesh(p, acc, src, mesh, mesh_thickness, mesh_max_dist)
-    return p
+        q_out[i] = p
+        qd_out[i] = (p - x) * (damping_factor / h)
+        if acc > 0.0:
+            contact_out[i] = 1.0
 
-
-@wp.kernel
-def finish(
-    # Model:
-    hand_capsule_start: wp.array[wp.int32],
-    hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_mu_static: wp.array[float],
-    hand_mu_kinetic: wp.array[float],
-    mesh: wp.uint64,
-    mesh_thickness: float,
-    mesh_max_dist: float,
-    mesh_mu_static: float,
-    mesh_mu_kinetic: float,
-    h: float,
-    damping_factor: float,
-    s0: float,
-    s1: float,
-    # Control:
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    # State in:
-    x_prev_in: wp.array[wp.vec3],
-    q_in: wp.array[wp.vec3],
-    acc_in: wp.array[float],
-    src_in: wp.array[wp.int32],
-    # State out:
-    q_out: wp.array[wp.vec3],
-    qd_out: wp.array[wp.vec3],
-    contact_out: wp.array[float],
-):
-    """Friction, then v = (p - x) / h * damping_factor (damping_factor = max(0, 1 - damping h)).
-
-    ``contact_out[i]`` is set to 1 when the vertex touched a collider in this substep (never cleared here).
-    """
-    i = wp.tid()
-    x = x_prev_in[i]
-    acc = acc_in[i]
-    p = finish_vertex(
-        i, x, q_in[i], acc, src_in[i], hand_capsule_start, hand_capsule_count, hand_smooth, hand_mu_static,
-        hand_mu_kinetic, mesh, mesh_thickness, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic, a0, b0, a1, b1, r0, r1,
-        s0, s1,
-    )
-    q_out[i] = p
-    qd_out[i] = (p - x) * (damping_factor / h)
-    if acc > 0.0:
-        contact_out[i] = 1.0
+    return types.SimpleNamespace(finish_vertex=finish_vertex, finish=finish)
 
 
 # for models without requires_grad (kernels.forward_only: with adjoints this module compiles ~4x longer cold)
-FORWARD = forward_only(__name__ + "_forward", predict, finish)
+_FORWARD_FINISH = finish_pass(__name__ + "_forward", mesh_colliders=True, enable_backward=False)
+finish_vertex = _FORWARD_FINISH.finish_vertex  # with mesh colliders (kernels/xpbd_sequential.py calls it)
+FORWARD = forward_only(__name__ + "_forward", predict)
+FORWARD.finish = _FORWARD_FINISH.finish
+
+
+@functools.cache
+def taped(mesh_colliders: bool) -> types.SimpleNamespace:
+    """``predict`` and ``finish`` with adjoints for the differentiable path, in a Warp module per ``mesh_colliders``
+    (the mesh colliders' friction and projection only for a model that has some)."""
+    name = f"{__name__}_taped{'_mesh' if mesh_colliders else ''}"
+    ns = types.SimpleNamespace(predict=wp.kernel(predict.func, module=name))
+    ns.finish = finish_pass(name, mesh_colliders=mesh_colliders, enable_backward=True).finish
+    return ns

@@ -1,9 +1,25 @@
-"""Solver utilities: fills, the hand's per-frame advance and its substep capsules, and hand distances
-(the frame's start is kernels/xpbd_frame.py, the colliders' rest clearance kernels/mesh_clearance.py)."""
+"""Solver utilities: fills, the differentiable Gauss-Seidel colours' copy of the vertices they do not move, the hand's
+per-frame advance and its substep capsules, and hand distances (the frame's start is kernels/xpbd_frame.py, the
+colliders' rest clearance kernels/mesh_clearance.py)."""
 
 import warp as wp
 
 from decafsim.kernels.xpbd_contact import capsule_at, hand_capsules_now, hand_sdf_lerp, hand_sdf_now  # noqa: F401
+
+
+@wp.kernel
+def copy_untouched(
+    # Model:
+    touched: wp.array[wp.int32],
+    # State in:
+    q_in: wp.array[wp.vec3],
+    # State out:
+    q_out: wp.array[wp.vec3],
+):
+    """q_out[i] = q_in[i] for the vertices one colour does not move (touched[i] == 0)."""
+    i = wp.tid()
+    if touched[i] == 0:
+        q_out[i] = q_in[i]
 
 
 @wp.kernel(enable_backward=False)

@@ -20,9 +20,11 @@ approximation, corrected at the next substep. The SDF is evaluated once per vert
 instead of once per iteration. Every solver path uses these functions, so their results agree.
 """
 
+import types
+
 import warp as wp
 
-from decafsim.kernels import forward_only
+from decafsim.kernels import local_kernel
 from decafsim.kernels.xpbd_contact import hand_sdf_lerp, inside_box, near_capsules
 from decafsim.kernels.xpbd_lanes import group_any, group_hand_sdf
 
@@ -181,50 +183,61 @@ def needs_exact_contact(p: wp.vec3, plane: wp.vec4, mode: int):
     return False
 
 
-@wp.kernel
-def contact_planes(
-    cull: int,
-    # Model:
-    inv_mass: wp.array[float],
-    vertex_scene: wp.array[wp.int32],
-    scene_hand_start: wp.array[wp.int32],
-    scene_hand_count: wp.array[wp.int32],
-    hand_capsule_start: wp.array[wp.int32],
-    hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_thickness: wp.array[float],
-    capsule_now: wp.array[wp.vec4],
-    # Control:
-    hand_lo: wp.array[wp.vec3],
-    hand_hi: wp.array[wp.vec3],
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s: float,
-    # State in: the predicted positions [m]
-    q_in: wp.array[wp.vec3],
-    # State out:
-    plane_out: wp.array[wp.vec4],
-    mode_out: wp.array[wp.int32],
-):
-    """Each vertex's contact plane for the substep at frame fraction ``s`` (:func:`contact_plane`), from this
-    substep's ``capsule_now`` (``cull`` != 0, forward only) or the capsule ends (the taped path)."""
-    i = wp.tid()
-    p0 = q_in[i]
-    sc = vertex_scene[i]
-    if cull != 0:
-        ps, n, md = hand_plane_sums(p0, sc, 0, 1, 0, scene_hand_start, scene_hand_count, hand_capsule_start,
-                                    hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now)
-    else:
-        ps, n, md = hand_plane_sums_lerp(p0, sc, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
-                                         hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s)
-    pl, mode = contact_plane(p0, inv_mass[i], ps, n, md)
-    plane_out[i] = pl
-    mode_out[i] = mode
+def planes_kernel(module: str, *, culled_planes: bool, enable_backward: bool):
+    """The kernel ``contact_planes`` in Warp module ``module``; ``culled_planes`` compiles the planes from this
+    substep's culled capsules (chosen at run time by its ``cull`` argument, else ignored: ``wp.static``)."""
+
+    @local_kernel(module, enable_backward=enable_backward)
+    def contact_planes(
+        cull: int,
+        # Model:
+        inv_mass: wp.array[float],
+        vertex_scene: wp.array[wp.int32],
+        scene_hand_start: wp.array[wp.int32],
+        scene_hand_count: wp.array[wp.int32],
+        hand_capsule_start: wp.array[wp.int32],
+        hand_capsule_count: wp.array[wp.int32],
+        hand_smooth: wp.array[float],
+        hand_thickness: wp.array[float],
+        capsule_now: wp.array[wp.vec4],
+        # Control:
+        hand_lo: wp.array[wp.vec3],
+        hand_hi: wp.array[wp.vec3],
+        a0: wp.array[wp.vec3],
+        b0: wp.array[wp.vec3],
+        a1: wp.array[wp.vec3],
+        b1: wp.array[wp.vec3],
+        r0: wp.array[wp.vec2],
+        r1: wp.array[wp.vec2],
+        s: float,
+        # State in: the predicted positions [m]
+        q_in: wp.array[wp.vec3],
+        # State out:
+        plane_out: wp.array[wp.vec4],
+        mode_out: wp.array[wp.int32],
+    ):
+        """Each vertex's contact plane for the substep at frame fraction ``s`` (:func:`contact_plane`), from this
+        substep's ``capsule_now`` (``cull`` != 0, forward only) or the capsule ends (the taped path)."""
+        i = wp.tid()
+        p0 = q_in[i]
+        sc = vertex_scene[i]
+        culled = False
+        if wp.static(culled_planes):
+            culled = cull != 0
+        if culled:
+            ps, n, md = hand_plane_sums(p0, sc, 0, 1, 0, scene_hand_start, scene_hand_count, hand_capsule_start,
+                                        hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now)
+        else:
+            ps, n, md = hand_plane_sums_lerp(p0, sc, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+                                             hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s)
+        pl, mode = contact_plane(p0, inv_mass[i], ps, n, md)
+        plane_out[i] = pl
+        mode_out[i] = mode
+
+    return contact_planes
 
 
 # for models without requires_grad (kernels.forward_only: with adjoints this module compiles ~4x longer cold)
-FORWARD = forward_only(__name__ + "_forward", contact_planes)
+FORWARD = types.SimpleNamespace(contact_planes=planes_kernel(__name__ + "_forward", culled_planes=True, enable_backward=False))
+# the differentiable path: the planes of the interpolated capsules, with adjoints
+TAPED = types.SimpleNamespace(contact_planes=planes_kernel(__name__ + "_taped", culled_planes=False, enable_backward=True))

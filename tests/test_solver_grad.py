@@ -257,3 +257,38 @@ def test_tape_records_only_differentiable_kernels():
     off = sorted({k.key for k, *_ in (x for x in tape.launches if not callable(x))
                   if k.options.get("enable_backward", k.module.options.get("enable_backward")) is False})
     assert not off, f"kernels without an adjoint recorded on the tape: {off}"
+
+
+@pytest.mark.parametrize("method", ["gauss_seidel", "jacobi"])
+def test_taped_path_with_a_mesh_collider_matches_the_fast_path(method):
+    """A taped model with a mesh collider gets the passes built with mesh contact (kernels.xpbd_solve.taped): a
+    sheet thrown onto a box lands on its top as on the fast path, and the stiffness gradient is finite."""
+    from shapes import box
+
+    Vs, Fs = grid(5, 5, 0.004)
+    Vs = Vs + [0.002, 0.003, 0.002]
+    bx, bf = box((0.0, -0.02, 0.0), (0.02, 0.0, 0.02))
+    runs = []
+    for rg in (False, True):
+        b = SceneBuilder()
+        b.add_head(Vs, Fs, stiffness=1.0)
+        b.add_mesh_collider(bx, bf, thickness=2e-4)
+        m = b.finalize("cpu", requires_grad=rg)
+        states = [m.state() for _ in range(K + 1)]
+        states[0].qd.assign(np.tile(np.float32([0.05, -0.4, 0.0]), (len(Vs), 1)))  # sliding: the mesh friction acts
+        solver = SolverXPBD(m, substeps=S, iterations=I, method=method, tape_frames=K)
+        tape = wp.Tape()
+        with tape:
+            for k in range(K):
+                solver.step(states[k], states[k + 1], m.control(), 1.0 / FPS)
+        q = states[K].q.numpy()
+        touched = sum(float(st.contact.numpy().sum()) for st in states[1:])
+        assert touched > 0, f"requires_grad={rg}: the sheet should touch the box"
+        assert q[:, 1].min() > 0.0, f"requires_grad={rg}: lowest vertex at y = {q[:, 1].min() * 1e3:.4f} mm, inside the box"
+        if rg:
+            tape.backward(grads={states[K].q: wp.array(np.ones((len(Vs), 3), np.float32), dtype=wp.vec3)})
+            g = m.vertex_stiffness.grad.numpy()
+            assert np.isfinite(g).all() and np.abs(g).max() > 0, f"stiffness gradient {g[:4]}"
+        runs.append(q)
+    err = np.abs(runs[0] - runs[1]).max()
+    assert err < 1e-7, f"taped and fast paths differ by {err:.3e} m on the box"

@@ -167,16 +167,10 @@ def nan_checks():
 
 
 def grad_checks():
-    # gradients on CUDA vs CPU (tape)
+    # gradients on CUDA vs CPU (tape), both methods: Jacobi's atomic sums make its CUDA result order-dependent
     import test_solver_grad as G
 
-    def grads(device):
-        G_build = G.build
-
-        def build(rg):
-            m = G_build(rg)
-            return m
-
+    def grads(device, method):
         bb = SceneBuilder(gravity=(0.0, -9.81, 0.0))
         bb.add_head(G.V, G.F, stiffness=G.S0, pinned=G.PIN, track_weight=0.1, stretch_compliance_range=(3e-3, 3e-1),
                     bend_compliance_range=(1e2, 1e4))
@@ -185,7 +179,7 @@ def grad_checks():
         c = m.control()
         c.set_hand(G.CA, G.CB, G.CR)
         c.set_track_targets(G.TARGET)
-        solver = SolverXPBD(m, substeps=G.S, iterations=G.I, tape_frames=G.K)
+        solver = SolverXPBD(m, substeps=G.S, iterations=G.I, tape_frames=G.K, method=method)
         states = [m.state() for _ in range(G.K + 1)]
         tape = wp.Tape()
         with tape:
@@ -194,8 +188,9 @@ def grad_checks():
         tape.backward(grads={states[G.K].q: wp.array(G.W, dtype=wp.vec3, device=device)})
         return m.vertex_stiffness.grad.numpy(), c.track_target.grad.numpy(), c.capsule_a1.grad.numpy()
 
-    gc, gg = grads("cpu"), grads(GPU)
-    R["grad_cpu_vs_cuda_rel"] = [float(np.abs(a - b).max() / max(np.abs(a).max(), 1e-12)) for a, b in zip(gc, gg)]
+    for method, key in (("jacobi", "grad_cpu_vs_cuda_rel_jacobi"), ("gauss_seidel", "grad_cpu_vs_cuda_rel")):
+        gc, gg = grads("cpu", method), grads(GPU, method)
+        R[key] = [float(np.abs(a - b).max() / max(np.abs(a).max(), 1e-12)) for a, b in zip(gc, gg)]
 
 
 def main():
