@@ -55,7 +55,7 @@ print(json.dumps(dict(imports_s=t1 - t0, inputs_s=t2 - t1, build_s=t3 - t2, firs
 """
 
 PATHS = {"gauss_seidel": ("gauss_seidel", False), "jacobi": ("jacobi", False),
-         "differentiable_gauss_seidel": ("gauss_seidel", True)}
+         "differentiable_gauss_seidel": ("gauss_seidel", True), "differentiable_jacobi": ("jacobi", True)}
 
 
 def run(path):

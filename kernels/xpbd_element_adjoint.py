@@ -9,7 +9,8 @@ kernels/xpbd_solve.py, recomputes the forward once and reverses it by hand, shar
 derivative is the exact one, x/(x^2+y^2) and -y/(x^2+y^2), where the forward uses
 :func:`~decafsim.kernels.xpbd_bend.fast_atan2` (whose derivative is within 1e-6 relative of it).
 Inverse masses and rest values are constants of the model: no adjoint is formed for them.
-Tested against Warp's generated adjoint and central differences (tests/test_element_adjoint.py).
+Tested against Warp's generated reverse (tests/test_element_adjoint.py), and whole taped rollouts against central
+differences (tests/test_solver_grad.py).
 """
 
 import warp as wp
@@ -61,15 +62,14 @@ def element_correction_adjoint(
         n_s = -(length - rest[0]) - alpha_t[0] * lam[0]
         dls = n_s * r_s
     cs = dls * inv_len
-    # adjoints of the shared edge quantities, filled by both constraints
-    adj_d = zero  # of d = q1 - q2 (and ev = -d)
-    adj_len = float(0.0)
-    adj_e2 = float(0.0)
-    # stretch outputs: d1 += w1 cs d, d2 -= w2 cs d
+    # adjoints of the shared edge quantities (d = q1 - q2 = -ev, |e|, |e|^2), filled by both constraints; first the
+    # stretch outputs d1 += w1 cs d, d2 -= w2 cs d
     bw1 = adj_d1 * w1
     bw2 = adj_d2 * w2
     adj_cs = wp.dot(bw1 - bw2, d)
     adj_d = (bw1 - bw2) * cs
+    adj_len = float(0.0)
+    adj_e2 = float(0.0)
     if e[2] >= 0:
         ev = q2 - q1
         p3 = q3 - q1

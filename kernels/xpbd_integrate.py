@@ -121,7 +121,6 @@ def finish_pass(module: str, *, mesh_colliders: bool, enable_backward: bool) -> 
                     p, _acc, _src = contact_mesh(p, acc, src, mesh, mesh_thickness, mesh_max_dist)
         return p
 
-
     @local_kernel(module, enable_backward=enable_backward)
     def finish(
         # Model:

@@ -346,7 +346,6 @@ def vertex_pass(module: str, *, culled_contact: bool, mesh_colliders: bool, enab
                     p, acc, src = contact_mesh(p, acc, src, mesh, mesh_thickness, mesh_max_dist)
         return p, acc, src, lam_t
 
-
     passes = types.SimpleNamespace(vertex_correction=vertex_correction)
     if "gauss_seidel" in methods:
 
@@ -498,7 +497,7 @@ def taped(method: str, mesh_colliders: bool) -> types.SimpleNamespace:
     One Warp module per (method, mesh_colliders), holding only what that path launches: its element and vertex
     passes (the vertex pass without the culled contact, and with the mesh colliders only for a model that has
     some; :func:`vertex_pass`) and ``stretch_residual`` (forward only). The same namespace attributes as
-    :data:`FORWARD`; a cold kernel cache compiles ~3.5 s here instead of ~10 s for every pass with every feature.
+    :data:`FORWARD`; a cold kernel cache compiles ~4 s here instead of ~10 s for every pass with every feature.
     """
     jacobi = method == "jacobi"
     name = f"{__name__}_taped_{'jacobi' if jacobi else 'gs'}{'_mesh' if mesh_colliders else ''}"
