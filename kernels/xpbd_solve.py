@@ -496,8 +496,8 @@ def taped(method: str, mesh_colliders: bool) -> types.SimpleNamespace:
 
     One Warp module per (method, mesh_colliders), holding only what that path launches: its element and vertex
     passes (the vertex pass without the culled contact, and with the mesh colliders only for a model that has
-    some; :func:`vertex_pass`) and ``stretch_residual`` (forward only). The same namespace attributes as
-    :data:`FORWARD`; a cold kernel cache compiles ~4 s here instead of ~10 s for every pass with every feature.
+    some; :func:`vertex_pass`) and ``stretch_residual`` (forward only), under the names :data:`FORWARD` gives them.
+    A cold kernel cache compiles ~4 s here instead of ~10 s for every pass with every feature.
     """
     jacobi = method == "jacobi"
     name = f"{__name__}_taped_{'jacobi' if jacobi else 'gs'}{'_mesh' if mesh_colliders else ''}"
