@@ -2,10 +2,10 @@
 
 The default head's tissue tetrahedralised (decafsim.volumetric, fTetWild, cached), a pointing
 finger pressing the left cheek in a cycle of frames; 50 fps, 10 substeps x 10 iterations.
-Peers in the same process, same machine, interleaved: decafsim's surface SolverXPBD on the
-skin mesh, and Newton 1.8's SolverXPBD on the *same tet mesh* (add_soft_mesh, same Lame
-parameters per tet, same masses, kinematic nodes with mass 0, no hand: Newton has no capsule
-SDF) captured as one graph per frame as Newton's examples do. On CUDA decafsim's two solvers
+Each of ``--methods`` of the volumetric solver (coloured Gauss-Seidel, Jacobi) and, in the same process, same
+machine, interleaved, the peers: decafsim's surface SolverXPBD on the skin mesh, and Newton 1.8's SolverXPBD on
+the *same tet mesh* (add_soft_mesh, same Lame parameters per tet, same masses, kinematic nodes with mass 0, no
+hand: Newton has no capsule SDF) captured as one graph per frame as Newton's examples do. On CUDA decafsim's two solvers
 replay captured graphs too (one per state parity; the hand's per-frame update stays a host copy).
 
     python benchmarks/bench_volumetric.py --export .device/bench/vol_head.npz     # needs pytetwild etc.
@@ -79,7 +79,7 @@ def _graphed(step, states, control_update, device):
     return lambda f: (control_update(f), wp.capture_launch(graphs[f % 2]))
 
 
-def run(mesh, *, device, frames, substeps, iterations, material, newton_peer=True):
+def run(mesh, *, device, frames, substeps, iterations, material, methods=("gauss_seidel",), newton_peer=True):
     from decafsim.scene import SceneBuilder
     from decafsim.solver import SolverXPBD
     from decafsim.volumetric import SolverVolumetric, VolumetricBuilder, VolumetricHead, lame_parameters
@@ -103,16 +103,20 @@ def run(mesh, *, device, frames, substeps, iterations, material, newton_peer=Tru
     m = b.finalize(dev)
     st = [m.state(), m.state()]
     ctl = m.control()
-    solver = SolverVolumetric(m, substeps=substeps, iterations=iterations, material=material, check_finite=False)
 
     def vhand(f):
         k = f % CYCLE
         ctl.set_hand(ca[k], cb[k], cr[k])
 
-    vhand(0)
-    solver.step(st[0], st[1], ctl, dt)  # compile
-    vstep = _graphed(lambda a, b: solver.step(a, b, ctl, dt), st, vhand, dev)
-    rec["volumetric_ms_per_frame"] = _time_frames(vstep, frames, dev)
+    for method in methods:  # "volumetric_ms_per_frame" is Gauss-Seidel's (the default), as in earlier results
+        st[0].assign(m.state())
+        solver = SolverVolumetric(m, substeps=substeps, iterations=iterations, method=method, material=material,
+                                  check_finite=False)
+        vhand(0)
+        solver.step(st[0], st[1], ctl, dt)  # compile
+        vstep = _graphed(lambda a, b: solver.step(a, b, ctl, dt), st, vhand, dev)
+        key = "volumetric_ms_per_frame" if method == "gauss_seidel" else f"volumetric_{method}_ms_per_frame"
+        rec[key] = _time_frames(vstep, frames, dev)
     rec["graph_replay"] = bool(dev.is_cuda)
     rec["volumetric_colours"] = m.colour_count
 
@@ -184,6 +188,8 @@ def main(argv=None):
     ap.add_argument("--substeps", type=int, default=10)
     ap.add_argument("--iterations", type=int, default=10)
     ap.add_argument("--material", default="corotated", choices=["corotated", "neohookean"])
+    ap.add_argument("--methods", default="gauss_seidel,jacobi",
+                    help="comma list of the volumetric solver's methods to time (gauss_seidel: coloured; jacobi)")
     ap.add_argument("--no-newton", action="store_true")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
@@ -196,7 +202,7 @@ def main(argv=None):
         mesh = os.path.join(os.environ.get("TMPDIR", "/tmp"), "decafsim-bench-vol-head.npz")
         export(mesh, edge_length=args.edge_length)
     rec = run(mesh, device=args.device, frames=args.frames, substeps=args.substeps, iterations=args.iterations,
-              material=args.material, newton_peer=not args.no_newton)
+              material=args.material, methods=tuple(args.methods.split(",")), newton_peer=not args.no_newton)
     for k, v in rec.items():
         print(f"{k:>26}: {v}")
     if args.json:
