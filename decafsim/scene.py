@@ -70,6 +70,15 @@ def _log_range(rng, name):
     return math.log(stiff), math.log(soft)
 
 
+def _check_contact(where, friction_static, friction_kinetic, thickness):
+    """Collider parameters: Coulomb coefficients finite and >= 0, thickness [m] finite and >= 0 (NaN fails every
+    comparison, so it is named here rather than left to give full friction or no contact)."""
+    for name, value in (("friction_static", friction_static), ("friction_kinetic", friction_kinetic),
+                        ("thickness", thickness)):
+        if not (np.isfinite(value) and value >= 0.0):
+            raise SceneError(f"{where}: {name} must be finite and >= 0, got {value}")
+
+
 def _hand_spec(capsule_count, friction_static, friction_kinetic, smooth, thickness, *, start):
     """A checked hand entry of ``SceneBuilder.add_hand`` (and the volumetric builder's): ``capsule_count`` is a
     count or a hand model (its ``capsule_count``, and its ``sdf_smooth`` where ``smooth`` is None)."""
@@ -85,10 +94,9 @@ def _hand_spec(capsule_count, friction_static, friction_kinetic, smooth, thickne
                          f"got {type(capsule_count).__name__}")
     if int(capsule_count) < 1:
         raise SceneError(f"capsule_count must be >= 1, got {capsule_count}")
-    if friction_static < 0.0 or friction_kinetic < 0.0:
-        raise SceneError(f"friction coefficients must be >= 0, got {friction_static}, {friction_kinetic}")
-    if not smooth > 0.0:
-        raise SceneError(f"smooth must be > 0 [m], got {smooth}")
+    _check_contact("add_hand", friction_static, friction_kinetic, thickness)
+    if not (smooth > 0.0 and np.isfinite(smooth)):
+        raise SceneError(f"smooth must be finite and > 0 [m], got {smooth}")
     return dict(start=int(start), count=int(capsule_count), mu_s=float(friction_static), mu_k=float(friction_kinetic),
                 smooth=float(smooth), thickness=float(thickness))
 
@@ -250,7 +258,9 @@ class SceneBuilder:
             friction_static, friction_kinetic: Coulomb coefficients mu_s, mu_k >= 0 (paper: 0.5, 0.5).
             smooth: soft-min width k [m] of the capsule union (> 0); None: the hand model's
                 ``sdf_smooth``, or 1 mm for a bare count.
-            thickness: extra contact offset [m] (C = phi - thickness).
+            thickness: extra contact offset [m] (C = phi - thickness), >= 0.
+
+        Raises :class:`~decafsim.errors.SceneError` for a number out of its range or not finite.
         """
         self._check_open("add_hand")
         hand = _hand_spec(capsule_count, friction_static, friction_kinetic, smooth, thickness, start=self._capsule_count)
@@ -263,6 +273,7 @@ class SceneBuilder:
 
         All mesh colliders are merged into one wp.Mesh in world space, shared by every
         replicated scene. Vertices deeper than ``max_distance`` [m] inside are not found.
+        ``thickness`` [m] and the Coulomb coefficients must be finite and >= 0, ``max_distance`` > 0.
         """
         self._check_open("add_mesh_collider")
         V = np.asarray(V, dtype=np.float64)
@@ -271,6 +282,11 @@ class SceneBuilder:
             raise ShapeError(f"mesh collider needs V [n, 3] and F [f, 3], got {V.shape} and {F.shape}")
         if F.min() < 0 or F.max() >= len(V):
             raise MeshError(f"mesh collider F indexes outside [0, {len(V)})")
+        if not np.isfinite(V).all():
+            raise MeshError("mesh collider V holds non-finite values")
+        _check_contact("add_mesh_collider", friction_static, friction_kinetic, thickness)
+        if not (np.isfinite(max_distance) and max_distance > 0.0):
+            raise SceneError(f"add_mesh_collider: max_distance must be finite and > 0 [m], got {max_distance}")
         self._meshes.append(dict(V=V, F=F.astype(np.int64), thickness=float(thickness), mu_s=float(friction_static),
                                  mu_k=float(friction_kinetic), max_dist=float(max_distance)))
 

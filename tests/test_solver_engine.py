@@ -258,6 +258,19 @@ def test_errors_are_raised_with_messages():
         SceneBuilder().add_head(V, F, track_weight=-1.0)
     with pytest.raises(SceneError, match="capsule_count"):
         SceneBuilder().add_hand(0)
+    for kw in (dict(friction_static=np.nan), dict(friction_kinetic=-0.1), dict(friction_static=np.inf), dict(thickness=np.nan)):
+        with pytest.raises(SceneError, match=f"add_hand: {next(iter(kw))} must be finite and >= 0"):
+            SceneBuilder().add_hand(2, **kw)
+    with pytest.raises(SceneError, match="smooth must be finite"):
+        SceneBuilder().add_hand(2, smooth=np.nan)
+    bx, bf = box((0.0, 0.0, 0.0), (0.01, 0.01, 0.01))
+    for kw in (dict(friction_kinetic=np.nan), dict(friction_static=-1.0), dict(thickness=-1e-3)):
+        with pytest.raises(SceneError, match=f"add_mesh_collider: {next(iter(kw))} must be finite and >= 0"):
+            SceneBuilder().add_mesh_collider(bx, bf, **kw)
+    with pytest.raises(SceneError, match="max_distance"):
+        SceneBuilder().add_mesh_collider(bx, bf, max_distance=0.0)
+    with pytest.raises(MeshError, match="non-finite"):
+        SceneBuilder().add_mesh_collider(np.where(np.arange(8)[:, None] == 3, np.nan, bx), bf)
     with pytest.raises(SceneError, match="no head"):
         SceneBuilder().finalize("cpu")
     b = SceneBuilder()
