@@ -374,7 +374,9 @@ class SolverXPBD:
         m = self.model
         if not (m.requires_grad and m.device.is_cpu and (os.cpu_count() or 1) > 1):
             return
-        mine = [self._kv.stretch_residual.module, kf.begin_frame.module] + ([self._kp.contact_planes.module] if m.hand_count else [])
+        mine = [self._kv.stretch_residual.module, kf.begin_frame.module]
+        if m.hand_count:
+            mine.append(self._kp.contact_planes.module)
         worker = [self._ki.predict.module, km.fill_float.module]
         with ThreadPoolExecutor(max_workers=1) as pool:
             others = pool.submit(wp.force_load, device=m.device, modules=worker, max_workers=0)
