@@ -26,9 +26,10 @@ heads on an H100 (3.5x Newton's XPBD in the same call; benchmarks/README.md).
 import warp as wp
 
 from decafsim.kernels.xpbd_contact import SOURCE_NONE, hand_capsules_now
+from decafsim.kernels.xpbd_element import element_correction
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums
-from decafsim.kernels.xpbd_solve import element_correction, vertex_correction
+from decafsim.kernels.xpbd_solve import vertex_correction
 
 wp.set_module_options({"enable_backward": False})
 

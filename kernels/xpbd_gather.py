@@ -42,7 +42,7 @@ from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.xpbd_lanes import group_any, group_hand_sdf, group_min, group_sum, group_sum3
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.grid_barrier import grid_barrier
-from decafsim.kernels.xpbd_solve import element_correction
+from decafsim.kernels.xpbd_element import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
 wp.set_module_options({"enable_backward": False})

@@ -64,7 +64,7 @@ from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_e
 from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.xpbd_frame import capsule_sweep_box, element_alpha, padded_hand_box
 from decafsim.kernels.tagged_positions import tagged_store, tagged_wait
-from decafsim.kernels.xpbd_solve import element_correction
+from decafsim.kernels.xpbd_element import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
 wp.set_module_options({"enable_backward": False})

@@ -9,7 +9,7 @@ only (in place): the differentiable path uses the pure coloured passes instead.
 
 Speed (measured on the default head, see benchmarks/README.md): the elements of one colour
 share no vertex, so they are projected LANES at a time with SIMD (:func:`project_lanes`,
-bitwise equal to the scalar :func:`~decafsim.kernels.xpbd_solve.element_correction`); during
+bitwise equal to the scalar :func:`~decafsim.kernels.xpbd_element.element_correction`); during
 the frame positions and inverse masses live together in ``qw`` (vec4) and per-element rest
 values with compliance / h^2 in ``elem_k``; the hand contact runs only for vertices inside a
 capsule's cull sphere.
@@ -20,9 +20,9 @@ import warp as wp
 from decafsim.kernels.xpbd_contact import (
     SOURCE_NONE, contact_hands_now, contact_mesh, hand_capsules_now, inside_box, near_capsules,
 )
+from decafsim.kernels.xpbd_element import element_correction
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
-from decafsim.kernels.xpbd_solve import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
 wp.set_module_options({"enable_backward": False})
@@ -30,7 +30,7 @@ wp.set_module_options({"enable_backward": False})
 # ---------------------------------------------------------------------------------------------
 # Several elements at once (CPU SIMD). One colour's elements share no vertex, so LANES
 # consecutive ones are independent: project_lanes gathers them, evaluates
-# :func:`~decafsim.kernels.xpbd_solve.element_correction` lane by lane with clang vector
+# :func:`~decafsim.kernels.xpbd_element.element_correction` lane by lane with clang vector
 # types (one SIMD instruction per operation for all lanes) and scatters the corrections.
 # Every lane performs exactly the scalar function's IEEE operations in the same order
 # (FMA contraction off, as in the scalar code; degenerate cases by exact selects instead

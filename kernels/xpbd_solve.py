@@ -5,7 +5,8 @@ edge (p1, p2) with its stretch constraint (Eq. 17) and, for an interior edge, th
 constraint (Eq. 18) of the two triangles that share it, (p1, p2, p3, p4): both projected by
 one thread from the same positions, which halves the element count and the colours. ``elem_idx[c]``
 is (p1, p2, p3, p4), or (p1, p2, -1, -1) for a boundary edge; rest, compliance and lambda
-are vec2 (stretch, bend). One colour shares no vertex, so a launch over one colour's range is race-free
+are vec2 (stretch, bend); one element's correction and its adjoint are kernels/xpbd_element.py. One colour
+shares no vertex, so a launch over one colour's range is race-free
 Gauss-Seidel; the same kernel is pure (out-of-place) when ``q_in``/``q_out`` differ, which
 is what the differentiable path uses (:func:`~decafsim.kernels.xpbd_misc.copy_untouched` fills the vertices
 the colour does not move). In and out arrays may alias in every kernel here.
@@ -20,120 +21,10 @@ import types
 import warp as wp
 
 from decafsim.kernels import forward_only, local_kernel
-from decafsim.kernels.xpbd_bend import MIN_AREA2, fast_atan2, wrap_angle
 from decafsim.kernels.xpbd_contact import contact_hands, contact_hands_now, contact_mesh, near_hands
-from decafsim.kernels.xpbd_element_adjoint import element_correction_adjoint
+from decafsim.kernels.xpbd_element import element_correction
 from decafsim.kernels.xpbd_planes import needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_track import track_correction
-
-
-@wp.func(inline=True)
-def element_correction(
-    e: wp.vec4i,
-    q1: wp.vec3,
-    q2: wp.vec3,
-    q3: wp.vec3,
-    q4: wp.vec3,
-    w1: float,
-    w2: float,
-    w3: float,
-    w4: float,
-    rest: wp.vec2,
-    alpha_t: wp.vec2,
-    lam: wp.vec2,
-):
-    """Corrections of one element: stretch of (p1, p2) plus the hinge if e[2] >= 0: (dp1..dp4, dlambda).
-
-    The stretch part is :func:`~decafsim.kernels.xpbd_stretch.stretch_correction` (Eq. 17),
-    the hinge part :func:`~decafsim.kernels.xpbd_bend.bend_correction` (Eq. 18), fused: the
-    edge vector, its length and 1 / length are shared, the hinge's gradient norms are
-    formed from scalars (|g3|^2 = |e|^2 / |nA|^2, |g4|^2 = |e|^2 / |nB|^2,
-    g3 . g4 = |e|^2 nA . nB / (|nA|^2 |nB|^2)) and atan2(y / |e|, x) is taken as
-    atan2(y, x |e|), so one element costs 6 divisions and 1 square root instead of 11.
-    """
-    zero = wp.vec3(0.0, 0.0, 0.0)
-    d = q1 - q2
-    e2 = wp.dot(d, d)
-    length = wp.sqrt(e2)
-    wsum = w1 + w2
-    if length < 1.0e-12:
-        # degenerate edge: neither constraint has a direction (both passes return zero)
-        return zero, zero, zero, zero, wp.vec2(0.0, 0.0)
-    inv_len = 1.0 / length
-    dls = float(0.0)
-    if wsum + alpha_t[0] > 0.0:
-        # times the reciprocal, not a division: CUDA's IEEE division takes a slow subroutine when its
-        # quick check (FCHK) fails, which it did for 81 % of the default head's stretch divisions (ncu,
-        # twelfth session; most likely the zero dividend of an element at rest); 1 / x has no such path
-        dls = (-(length - rest[0]) - alpha_t[0] * lam[0]) * (1.0 / (wsum + alpha_t[0]))
-    cs = dls * inv_len
-    if e[2] < 0:
-        return (d * cs) * w1, (d * cs) * (-w2), zero, zero, wp.vec2(dls, 0.0)
-    # both from the same positions (independent, so the CPU overlaps them): the stretch
-    # gradient lies along the edge and the hinge gradient at p1, p2 across it, so the sum is
-    # (to first order) what projecting one after the other gives
-    ev = q2 - q1
-    na = wp.cross(ev, q3 - q1)
-    nb = wp.cross(d, q4 - q2)
-    na2 = wp.dot(na, na)
-    nb2 = wp.dot(nb, nb)
-    if na2 < MIN_AREA2 or nb2 < MIN_AREA2 or e2 < 1.0e-24:
-        return (d * cs) * w1, (d * cs) * (-w2), zero, zero, wp.vec2(dls, 0.0)
-    cosn = wp.dot(na, nb)
-    theta = fast_atan2(wp.dot(wp.cross(na, nb), ev), cosn * length)
-    inv_na2 = 1.0 / na2
-    inv_nb2 = 1.0 / nb2
-    inv_e2 = inv_len * inv_len
-    t3 = wp.dot(q3 - q1, ev) * inv_e2
-    t4 = wp.dot(q4 - q1, ev) * inv_e2
-    u3 = t3 - 1.0
-    u4 = t4 - 1.0
-    ga = e2 * inv_na2
-    gb = e2 * inv_nb2
-    gx = cosn * ga * inv_nb2
-    g1sq = u3 * u3 * ga + u4 * u4 * gb + 2.0 * u3 * u4 * gx
-    g2sq = t3 * t3 * ga + t4 * t4 * gb + 2.0 * t3 * t4 * gx
-    denom = w1 * g1sq + w2 * g2sq + w3 * ga + w4 * gb + alpha_t[1]
-    if denom <= 1.0e-30:
-        return (d * cs) * w1, (d * cs) * (-w2), zero, zero, wp.vec2(dls, 0.0)
-    dlb = (-wrap_angle(theta - rest[1]) - alpha_t[1] * lam[1]) * (1.0 / denom)
-    k3 = -length * inv_na2 * dlb
-    k4 = -length * inv_nb2 * dlb
-    d1 = (na * (k3 * u3) + nb * (k4 * u4) + d * cs) * w1
-    d2 = (na * (k3 * t3) + nb * (k4 * t4) + d * cs) * (-w2)
-    return d1, d2, na * (k3 * w3), nb * (k4 * w4), wp.vec2(dls, dlb)
-
-
-@wp.func_grad(element_correction)
-def adj_element_correction(
-    e: wp.vec4i,
-    q1: wp.vec3,
-    q2: wp.vec3,
-    q3: wp.vec3,
-    q4: wp.vec3,
-    w1: float,
-    w2: float,
-    w3: float,
-    w4: float,
-    rest: wp.vec2,
-    alpha_t: wp.vec2,
-    lam: wp.vec2,
-    adj_d1: wp.vec3,
-    adj_d2: wp.vec3,
-    adj_d3: wp.vec3,
-    adj_d4: wp.vec3,
-    adj_dl: wp.vec2,
-):
-    """Adjoint of :func:`element_correction`: the hand-written reverse of kernels/xpbd_element_adjoint.py."""
-    g1, g2, g3, g4, ga, gl = element_correction_adjoint(
-        e, q1, q2, q3, q4, w1, w2, w3, w4, rest, alpha_t, lam, adj_d1, adj_d2, adj_d3, adj_d4, adj_dl
-    )
-    wp.adjoint[q1] += g1
-    wp.adjoint[q2] += g2
-    wp.adjoint[q3] += g3
-    wp.adjoint[q4] += g4
-    wp.adjoint[alpha_t] += ga
-    wp.adjoint[lam] += gl
 
 
 @wp.kernel

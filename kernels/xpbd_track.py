@@ -15,7 +15,7 @@ def track_correction(p: wp.vec3, w: float, target: wp.vec3, weight: float, compl
         c2 = wp.dot(d, d)
         # on target (most vertices, most of the time) neither the square root of 0 nor the divisions run:
         # on CUDA such operands send them down slow subroutines (ncu saw one taken by 78 % of the shared
-        # kernel's vertex lanes before this guard; see kernels/xpbd_solve.element_correction)
+        # kernel's vertex lanes before this guard; see kernels/xpbd_element.element_correction)
         if not (c2 <= 1.0e-24):  # |d| > 1e-12 m; NaN targets propagate (and are reported), never skipped
             c = wp.sqrt(c2)
             at = compliance * (1.0 / weight) * inv_h2

@@ -1,6 +1,6 @@
 """Small meshes that the solver tests and the GPU check scripts share (numpy only).
 
-``grid``: a flat triangle sheet; ``box``: a closed box mesh; ``tet_block``: a structured tetrahedral tissue block on a
+``grid``: a flat triangle sheet; ``box``: a closed box mesh; ``sheet_over_box``: a sheet above a box collider; ``tet_block``: a structured tetrahedral tissue block on a
 rigid base; ``check_block``: the one block the volumetric checks share; ``colour_conflicts``: checks a constraint colouring. Imported as
 ``from shapes import ...`` (pytest puts tests/ on sys.path; the scripts in benchmarks/gpu
 insert it).
@@ -27,6 +27,14 @@ def box(lo, hi):
     F = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
                   [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
     return V, F
+
+
+def sheet_over_box(lift):
+    """A 5 x 5 sheet (4 mm spacing, 16 mm square) ``lift`` [m] above the top (y = 0) of a 20 mm box mesh collider
+    (x, z in [0, 20] mm, y in [-20, 0] mm), inset 2 mm from its sides: (V, F, box V, box F)."""
+    V, F = grid(5, 5, 0.004)
+    bx, bf = box((0.0, -0.02, 0.0), (0.02, 0.0, 0.02))
+    return V + [0.002, lift, 0.002], F, bx, bf
 
 
 def tet_block(nx, ny, nz, length, width, thickness):

@@ -1,4 +1,4 @@
-"""The hand-written adjoint of the element correction (kernels/xpbd_element_adjoint.py) against Warp's own.
+"""The hand-written adjoint of the element correction (kernels/xpbd_element.py) against Warp's own.
 
 The oracle is Warp's generated reverse of the same forward function: a copy of
 ``element_correction`` registered without the custom gradient. Both are launched as kernel adjoints
@@ -11,10 +11,10 @@ import numpy as np
 import warp as wp
 from shapes import grid
 
-from decafsim.kernels import xpbd_solve
+from decafsim.kernels import xpbd_element
 from decafsim.scene import SceneBuilder
 
-generated_correction = wp.func(xpbd_solve.element_correction.func, name="generated_element_correction", module=__name__)
+generated_correction = wp.func(xpbd_element.element_correction.func, name="generated_element_correction", module=__name__)
 
 
 def _kernel(correction):
@@ -46,7 +46,7 @@ def _kernel(correction):
 
 
 GENERATED = _kernel(generated_correction)
-HAND_WRITTEN = _kernel(xpbd_solve.element_correction)
+HAND_WRITTEN = _kernel(xpbd_element.element_correction)
 
 
 def _elements(rng):

@@ -8,7 +8,7 @@ from decafsim.errors import MeshError, SceneError, ShapeError, SolverError, Stif
 from decafsim.scene import SceneBuilder
 from decafsim.solver import SolverXPBD, hand_distance
 from decafsim.kernels.xpbd_contact import capsules_now_strided
-from shapes import box, colour_conflicts, grid
+from shapes import box, colour_conflicts, grid, sheet_over_box
 
 FPS = 50.0
 
@@ -363,9 +363,7 @@ def test_vertex_gathered_jacobi_equals_launch_per_pass_jacobi_on_cpu(substeps, i
 def test_vertex_gathered_jacobi_with_a_mesh_collider_equals_jacobi_on_cpu():
     """A sheet thrown onto a box mesh (wp.Mesh contact and its friction in both kernels): the gather
     kernel equals the Jacobi launches bitwise and the sheet lands on the box top, not inside."""
-    V, F = grid(5, 5, 0.004)
-    V = V + [0.002, 0.003, 0.002]
-    bx, bf = box((0.0, -0.02, 0.0), (0.02, 0.0, 0.02))
+    V, F, bx, bf = sheet_over_box(0.003)
     b = SceneBuilder()
     b.add_head(V, F, stiffness=1.0)
     b.add_mesh_collider(bx, bf, thickness=2e-4)

@@ -263,11 +263,9 @@ def test_tape_records_only_differentiable_kernels():
 def test_taped_path_with_a_mesh_collider_matches_the_fast_path(method):
     """A taped model with a mesh collider gets the passes built with mesh contact (kernels.xpbd_solve.taped): a
     sheet thrown onto a box lands on its top as on the fast path, and the stiffness gradient is finite."""
-    from shapes import box
+    from shapes import sheet_over_box
 
-    Vs, Fs = grid(5, 5, 0.004)
-    Vs = Vs + [0.002, 0.003, 0.002]
-    bx, bf = box((0.0, -0.02, 0.0), (0.02, 0.0, 0.02))
+    Vs, Fs, bx, bf = sheet_over_box(0.003)
     runs = []
     for rg in (False, True):
         b = SceneBuilder()

@@ -5,7 +5,7 @@ import pytest
 
 from decafsim.scene import SceneBuilder, _dihedral_np
 from decafsim.solver import SolverXPBD, hand_distance
-from shapes import box, grid
+from shapes import grid, sheet_over_box
 
 FPS = 50.0
 
@@ -305,9 +305,7 @@ def test_stiffer_tissue_deforms_less():
 def test_mesh_collider_stops_falling_sheet():
     """A sheet thrown onto a static box mesh (wp.Mesh queries) ends on its top face, not inside."""
     pytest.importorskip("warp")
-    V, F = grid(5, 5, 0.004)
-    V = V + [0.002, 0.003, 0.002]
-    bx, bf = box((0.0, -0.02, 0.0), (0.02, 0.0, 0.02))
+    V, F, bx, bf = sheet_over_box(0.003)
     b = SceneBuilder()
     b.add_head(V, F, stiffness=1.0)
     b.add_mesh_collider(bx, bf)
@@ -326,9 +324,7 @@ def test_mesh_collider_stops_falling_sheet():
 @pytest.mark.parametrize("method", ["gauss_seidel", "jacobi"])
 def test_mesh_collider_cull_is_exact(method):
     """Skipping collider queries for vertices within their rest clearance changes nothing (bitwise)."""
-    V, F = grid(5, 5, 0.004)
-    V = V + [0.002, 0.006, 0.002]  # 6 mm above the box: clearance ~6 mm
-    bx, bf = box((0.0, -0.02, 0.0), (0.02, 0.0, 0.02))
+    V, F, bx, bf = sheet_over_box(0.006)  # 6 mm above the box: clearance ~6 mm
     runs = []
     for cull in (True, False):
         b = SceneBuilder()
