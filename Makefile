@@ -7,7 +7,7 @@ PIP    := $(PY) -m pip --disable-pip-version-check -q
 STAMP  := $(VENV)/.decafsim-installed
 OUT    ?= decafsim-demo
 
-.PHONY: install test demo bench clean-venv
+.PHONY: install test test-fresh demo bench clean-venv
 
 install: $(STAMP)
 
@@ -23,6 +23,16 @@ $(STAMP): setup.py Makefile
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
+
+# What CI and a new user see: a fresh clone of HEAD (committed work only) in a temporary folder, its own .venv,
+# empty decafsim and Warp kernel caches, then `make test` there. pip's download cache is kept (it only saves
+# downloads). `make test-fresh` prints the folder it used; it is removed when the run passes.
+test-fresh:
+	@set -e; tmp=$$(mktemp -d -t decafsim-fresh-XXXXXX); echo "decafsim: fresh clone in $$tmp"; \
+	git clone -q "$(CURDIR)" "$$tmp/decafsim"; mkdir -p "$$tmp/cache/decafsim" "$$tmp/cache/warp"; \
+	cd "$$tmp/decafsim" && DECAFSIM_CACHE="$$tmp/cache/decafsim" WARP_CACHE_PATH="$$tmp/cache/warp" \
+		$(MAKE) --no-print-directory test PYTHON=$(PYTHON); \
+	rm -rf "$$tmp"
 
 demo: $(STAMP)
 	$(VENV)/bin/decafsim demo --out $(OUT)

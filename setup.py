@@ -40,6 +40,7 @@ setup(
         "decafsim.usd": "usd",
         "decafsim.learning": "learning",
     },
+    package_data={"decafsim": ["assets/data/*.npz"]},
     install_requires=["warp-lang>=1.19,<1.20", "numpy>=1.24", "tqdm>=4.60"],
     extras_require=EXTRAS,
     entry_points={"console_scripts": ["decafsim=decafsim.cli:main"]},

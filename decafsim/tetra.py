@@ -16,7 +16,11 @@ see DESIGN.md); quality numbers: tet count, minimum dihedral angle [deg], minimu
 total volume [m^3].
 """
 
+import hashlib
+import json
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -204,3 +208,75 @@ def tetrahedralize_tissue(skin_V, skin_F, skull_V, skull_F, *, edge_length: floa
         skin_weights=w32,
         quality=quality,
     )
+
+
+# --- the default head's tissue, shipped as package data -------------------------------------------------------------
+# fTetWild is not deterministic (the tet count of the default head varies by ~0.5 % between runs and machines), so the
+# default head's tet mesh is built once and shipped: every machine simulates the same volumetric head. A user's own
+# head still goes through :func:`tetrahedralize_tissue`.
+
+DEFAULT_TISSUE_VERSION = 1
+DEFAULT_TISSUE_PATH = Path(__file__).parent / "assets" / "data" / f"default_head_tissue_v{DEFAULT_TISSUE_VERSION}.npz"
+DEFAULT_TISSUE_SHA256 = "7f260cc3c319b16b512a42ee88f61bf335179f81d28750a9de44ef5fd05ca81a"
+DEFAULT_TISSUE_OPTIONS = {"edge_length": 0.010, "epsilon": 3.0e-3, "optimize": True}
+"""The options of ``VolumetricHead.from_surface`` that the shipped mesh was built with (its defaults)."""
+_MATCH_TOLERANCE = 1e-6  # [m]: a default head rebuilt on another machine may differ by float round-off
+
+
+def _file_sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def packaged_tissue(skin_V, skin_F, skull_V, skull_F, *, edge_length, epsilon, optimize) -> "TissueMesh | None":
+    """The shipped tet mesh when the inputs are the default head's and the options its build's, else None.
+
+    Matching: the same skin and skull faces, vertices within 1e-6 m, and ``DEFAULT_TISSUE_OPTIONS``.
+
+    Raises:
+        MeshError: the shipped file is missing or its sha256 is not ``DEFAULT_TISSUE_SHA256`` (a broken install).
+    """
+    options = {"edge_length": float(edge_length), "epsilon": float(epsilon), "optimize": bool(optimize)}
+    if any(not np.isclose(options[k], DEFAULT_TISSUE_OPTIONS[k], rtol=1e-9, atol=0.0) for k in options):
+        return None
+    if not DEFAULT_TISSUE_PATH.exists():
+        raise MeshError(f"the default head's tet mesh {DEFAULT_TISSUE_PATH} is missing: reinstall decafsim")
+    digest = _file_sha256(DEFAULT_TISSUE_PATH)
+    if digest != DEFAULT_TISSUE_SHA256:
+        raise MeshError(f"{DEFAULT_TISSUE_PATH} has sha256 {digest[:12]}..., expected {DEFAULT_TISSUE_SHA256[:12]}...: "
+                        "the package data is damaged, reinstall decafsim")
+    with np.load(DEFAULT_TISSUE_PATH) as z:
+        for name, given in (("skin_F", skin_F), ("skull_F", skull_F)):
+            if np.shape(given) != z[name].shape or not np.array_equal(np.asarray(given), z[name]):
+                return None
+        for name, given in (("skin_V", skin_V), ("skull_V", skull_V)):
+            given = np.asarray(given, np.float64)
+            if given.shape != z[name].shape or np.abs(given - z[name]).max() > _MATCH_TOLERANCE:
+                return None
+        return TissueMesh(nodes=z["nodes"], tets=z["tets"], skull_nodes=z["skull_nodes"], skin_tet=z["skin_tet"],
+                          skin_weights=z["skin_weights"], quality=json.loads(str(z["quality_json"])))
+
+
+def write_default_tissue(path=DEFAULT_TISSUE_PATH) -> str:
+    """Rebuild the shipped tet mesh from the default head with fTetWild and write it; returns its sha256.
+
+    Run it only when the default head or the tet options change, then set ``DEFAULT_TISSUE_SHA256`` and raise
+    ``DEFAULT_TISSUE_VERSION``: ``python -c "from decafsim.tetra import write_default_tissue as w; print(w())"``.
+    """
+    from .assets import default_head
+
+    head = default_head()
+    tissue = tetrahedralize_tissue(head.V, head.F, head.skull_V, head.skull_F, **DEFAULT_TISSUE_OPTIONS)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez_compressed(
+        tmp, nodes=tissue.nodes, tets=tissue.tets, skull_nodes=tissue.skull_nodes, skin_tet=tissue.skin_tet,
+        skin_weights=tissue.skin_weights, quality_json=np.array(json.dumps(tissue.quality)),
+        skin_V=np.asarray(head.V, np.float32), skin_F=np.asarray(head.F), skull_V=np.asarray(head.skull_V, np.float32),
+        skull_F=np.asarray(head.skull_F), options_json=np.array(json.dumps(DEFAULT_TISSUE_OPTIONS)))
+    os.replace(tmp, path)
+    return _file_sha256(path)

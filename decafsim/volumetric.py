@@ -77,9 +77,13 @@ def _cache_root() -> Path:
 
 
 def _tissue_cached(V, F, skull_V, skull_F, *, edge_length, epsilon, optimize, cache):
-    """tetrahedralize_tissue, memoised on disk by a hash of the inputs (fTetWild takes 10-60 s)."""
-    from .tetra import TissueMesh, tetrahedralize_tissue
+    """The shipped mesh for the default head (:func:`decafsim.tetra.packaged_tissue`), else tetrahedralize_tissue,
+    memoised on disk by a hash of the inputs (fTetWild takes 10-60 s)."""
+    from .tetra import TissueMesh, packaged_tissue, tetrahedralize_tissue
 
+    shipped = packaged_tissue(V, F, skull_V, skull_F, edge_length=edge_length, epsilon=epsilon, optimize=optimize)
+    if shipped is not None:
+        return shipped
     h = hashlib.sha1()
     for a in (np.asarray(V, np.float32), np.asarray(F, np.int32), np.asarray(skull_V, np.float32),
               np.asarray(skull_F, np.int32)):
@@ -235,7 +239,9 @@ class VolumetricHead:
             edge_length: target tet edge [m]; epsilon: fTetWild envelope (relative to the
                 bounding-box diagonal; 3e-3 is ~1 mm on the default head, coarser and 3x faster
                 than tetra.py's default). cache: memoise the tet mesh under
-                ``$DECAFSIM_CACHE/tetra`` (fTetWild takes 10-60 s on 2 cores).
+                ``$DECAFSIM_CACHE/tetra`` (fTetWild takes 10-60 s on 2 cores). The default head
+                at the default edge_length, epsilon and optimize takes the tet mesh shipped with
+                decafsim instead (:func:`decafsim.tetra.packaged_tissue`): the same on every machine.
 
         Raises:
             MeshError (skull not inside the skin), StiffnessError, ShapeError, SceneError.

@@ -77,3 +77,50 @@ def test_ftetwild_leaves_no_file_in_the_working_directory(shell, tmp_path, monke
     monkeypatch.chdir(tmp_path)
     tetrahedralize_tissue(outer.vertices, outer.faces, inner.vertices, inner.faces, edge_length=0.02, optimize=False)
     assert list(tmp_path.iterdir()) == [], f"files left in cwd: {list(tmp_path.iterdir())}"
+
+
+def test_default_head_takes_the_shipped_tet_mesh_without_ftetwild(monkeypatch):
+    """The default head at the default options gets the versioned package mesh, checked by its sha256, without
+    running fTetWild; the mesh is sound (positive volumes, skull nodes on the skull, the skin embedded as stored)."""
+    import hashlib
+
+    import igl
+
+    from decafsim import tetra
+    from decafsim.assets import default_head
+    from decafsim.volumetric import VolumetricHead
+
+    digest = hashlib.sha256(tetra.DEFAULT_TISSUE_PATH.read_bytes()).hexdigest()
+    assert digest == tetra.DEFAULT_TISSUE_SHA256, f"shipped tet mesh sha256 {digest}, expected {tetra.DEFAULT_TISSUE_SHA256}"
+
+    def no_ftetwild(*args, **kwargs):
+        raise AssertionError("fTetWild ran for the default head")
+
+    monkeypatch.setattr(tetra, "tetrahedralize_tissue", no_ftetwild)
+    head = default_head()
+    vh = VolumetricHead.from_surface(head.V, head.F, head.skull_V, head.skull_F, cache=False)
+    with np.load(tetra.DEFAULT_TISSUE_PATH) as z:
+        nodes, tets, skull_nodes = z["nodes"], z["tets"], z["skull_nodes"]
+    assert vh.tet_count == len(tets) == 26177 and vh.node_count == len(nodes) == 6637, (vh.tet_count, vh.node_count)
+    vol = tet_volumes(nodes.astype(np.float64), tets)
+    assert vol.min() > 0.0, f"{int(np.sum(vol <= 0))} tets with volume <= 0 (min {vol.min():.3e} m^3)"
+    d = np.sqrt(igl.point_mesh_squared_distance(nodes.astype(np.float64), head.skull_V.astype(np.float64),
+                                                head.skull_F.astype(np.int64))[0])
+    assert d[skull_nodes].max() <= 0.0025 + 1e-6, f"a skull node lies {d[skull_nodes].max() * 1e3:.3f} mm off the skull"
+    assert d[~skull_nodes].min() > 0.0025 - 1e-6, f"a free node lies {d[~skull_nodes].min() * 1e3:.3f} mm from the skull"
+    skin = np.einsum("nk,nkd->nd", vh.skin_weights.astype(np.float64), vh.nodes.astype(np.float64)[vh.tets[vh.skin_tet]])
+    err = float(np.linalg.norm(skin - head.V, axis=1).max())
+    assert err < 1e-6, f"the embedded skin is {err:.3e} m off the default head's skin at rest"
+
+
+def test_another_head_or_option_does_not_take_the_shipped_mesh():
+    """packaged_tissue answers None for a moved skin or a different edge length (those go through fTetWild)."""
+    from decafsim.assets import default_head
+    from decafsim.tetra import DEFAULT_TISSUE_OPTIONS, packaged_tissue
+
+    head = default_head()
+    args = (head.V, head.F, head.skull_V, head.skull_F)
+    assert packaged_tissue(*args, **DEFAULT_TISSUE_OPTIONS) is not None
+    assert packaged_tissue(*args, **{**DEFAULT_TISSUE_OPTIONS, "edge_length": 0.008}) is None
+    moved = head.V + np.float32(1e-5)
+    assert packaged_tissue(moved, *args[1:], **DEFAULT_TISSUE_OPTIONS) is None

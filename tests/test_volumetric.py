@@ -289,9 +289,9 @@ def test_demo_poke_on_the_volumetric_head_matches_the_surface_model():
     corr = float(np.corrcoef(dv, ds)[0, 1])
     msg = (f"volumetric max {dv.max() * 1e3:.2f} mm, surface max {ds.max() * 1e3:.2f} mm, correlation {corr:.3f} "
            f"({vh.tet_count} tets, {vh.node_count} nodes)")
-    # fTetWild's mesh differs between runs (even single-threaded), and the nearly incompressible
-    # tets push the cheek aside rather than in: measured 0.57-0.78 of the shell's maximum over
-    # tet meshes; the skin must still clear the finger (checked below: >= the reference's depth)
+    # the nearly incompressible tets push the cheek aside rather than in: measured 0.57-0.78 of the
+    # shell's maximum over fTetWild meshes of the default head (the shipped one among them); the skin
+    # must still clear the finger (checked below: >= the reference's depth)
     assert 0.45 * ds.max() < dv.max() < 1.4 * ds.max(), msg
     assert dv.max() >= surface.metrics["max_penetration_before_mm"] * 1e-3, msg
     assert corr > 0.7, msg
@@ -360,15 +360,28 @@ def _gravity_block():
 
 def test_neohookean_warns_past_its_step_limit_and_the_suggested_substeps_hold_still():
     """The stable Neo-Hookean pair is conditionally stable (docs/volumetric.md): at 5 substeps of a 50 fps frame the
-    block's stability number is past NEOHOOKEAN_STEP_LIMIT and step warns, naming the substeps it needs; corotated
-    never warns; at the suggested substeps it does not warn, and Gauss-Seidel holds the block still at its static sag
-    (the last 3 of 12 frames within 1e-3 mm of each other, below 0.15 mm) where 5 substeps leave it jittering."""
+    block's stability number max_t,k mu_t V_t^(1/3) h^2 / m_k is past NEOHOOKEAN_STEP_LIMIT, and step warns once with
+    that number and the fewest substeps that satisfy the limit, both checked against the closed form computed here
+    from the block's host data (Lame mu from E and nu, lumped masses rho V / 4); corotated never warns; at the
+    suggested substeps Gauss-Seidel holds the block still at its static sag (the last 3 of 12 frames within 1e-3 mm of
+    each other, below 0.15 mm). How visibly an unstable setting misbehaves depends on float32 detail, so it is not
+    asserted."""
     import re
     import warnings
 
     from decafsim.volumetric_solver import NEOHOOKEAN_STEP_LIMIT
 
     P, m = _gravity_block()
+    _, T, kin, _, stiffness = check_block()
+    E = np.exp(np.log(CHECK_BLOCK_YOUNGS[0]) + stiffness * np.log(CHECK_BLOCK_YOUNGS[1] / CHECK_BLOCK_YOUNGS[0]))
+    mu, _ = lame_parameters(E, 0.45)
+    corners = P.astype(np.float64)[T]
+    V = np.einsum("ij,ij->i", np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]),
+                  corners[:, 3] - corners[:, 0]) / 6.0
+    mass = np.zeros(len(P))
+    np.add.at(mass, T.reshape(-1), np.repeat(1050.0 * V / 4.0, 4))
+    inv_mass = np.where(kin, 0.0, 1.0 / mass)
+    rate = float(((mu * np.cbrt(V))[:, None] * inv_mass[T]).max())  # [1/s^2]
 
     def run(substeps, material, frames):
         sa, sb, c = m.state(), m.state(), m.control()
@@ -383,11 +396,14 @@ def test_neohookean_warns_past_its_step_limit_and_the_suggested_substeps_hold_st
         notes = [str(w.message) for w in caught if "neohookean" in str(w.message)]
         return out, notes
 
-    coarse, notes = run(5, "neohookean", 12)
+    _, notes = run(5, "neohookean", 3)
     assert len(notes) == 1, f"expected one warning at 5 substeps (once per frame length), got {notes}"
     number, need = re.search(r"is ([0-9.]+) > .* substeps >= ([0-9]+)", notes[0]).groups()
-    assert float(number) > NEOHOOKEAN_STEP_LIMIT and int(need) > 5, notes[0]
-    assert max(coarse[-3:]) - min(coarse[-3:]) > 0.05, f"5 substeps did not jitter: {coarse[-3:]} mm (warning not needed?)"
+    expected = rate * (0.02 / 5) ** 2
+    assert expected > NEOHOOKEAN_STEP_LIMIT and abs(float(number) - expected) <= 0.005 + 1e-5 * expected, (
+        f"warned stability number {number}, closed form {expected:.4f} (limit {NEOHOOKEAN_STEP_LIMIT})")
+    fewest = next(s for s in range(1, 1000) if rate * (0.02 / s) ** 2 <= NEOHOOKEAN_STEP_LIMIT)
+    assert int(need) == fewest, f"suggested substeps {need}, the fewest within the limit {fewest}: {notes[0]}"
     _, notes = run(5, "corotated", 1)
     assert not notes, notes
     fine, notes = run(int(need), "neohookean", 12)

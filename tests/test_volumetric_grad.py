@@ -158,21 +158,40 @@ def test_grad_youngs_modulus(taped):
         check(f"E, {name} ({taped['method']})", float(rel @ u), fd)
 
 
+def fd_slope(loss, eps=0.03, points=9):
+    """Least-squares slope of ``loss(x)`` at x = 0 from a quadratic fit on ``points`` steps in [-eps, eps], and its
+    standard error from the fit's residuals: the float32 round-off of a rollout scatters the loss by ~5e-9 (about
+    1e-5 of it), and the residuals measure that scatter on this machine instead of assuming it."""
+    xs = np.linspace(-eps, eps, points)
+    L = np.array([loss(x) for x in xs])
+    design = np.stack([np.ones_like(xs), xs, xs**2], axis=1)
+    coef, *_ = np.linalg.lstsq(design, L, rcond=None)
+    resid = L - design @ coef
+    sigma = float(np.sqrt(resid @ resid / (points - 3)))
+    return float(coef[1]), sigma / float(np.sqrt(np.sum(xs**2)))
+
+
 @pytest.mark.parametrize("which", ["mu", "lam"])
 def test_grad_lame_arrays(taped, which):
-    """tet_mu.grad and tet_lambda.grad separately (one array perturbed, the other held) vs central FD.
+    """tet_mu.grad and tet_lambda.grad separately (one array perturbed, the other held) vs finite differences.
 
-    Along the random direction Jacobi's lam derivative cancels to ~3 % of |gradient| |u| (FD
-    -2.4e-7 at this step, -8e-7 at 0.003, -4e-7 at 0.03: float32 noise), so ``check`` holds it to
-    2 % of 10 % of that bound; along its own gradient direction it matches to 0.3 %.
+    Directions without cancellation, so the derivative is well above the rollout's float32 scatter: the gradient
+    itself and the gradient restricted to two random halves of the tets (g.u = sum of g_i^2 > 0 in each). A random
+    direction is ill-conditioned here: at nu = 0.45 the Jacobi lambda derivative along one cancels to ~1 % of
+    |g| |u|, about the size of the scatter. The slope comes from a fit over 9 steps; the bound is 2 % plus four
+    standard errors of that fit, and the fit itself must resolve the slope to 2 %.
     """
-    u = np.random.default_rng(8 if which == "mu" else 9).normal(size=len(T))
     base = taped[f"{which}0"].astype(np.float64)
-    eps = 0.01
-    kw = lambda x: {"mu_lame" if which == "mu" else "lam_lame": base * (1 + x * u), "method": taped["method"]}  # noqa: E731
-    fd = (forward(**kw(eps)) - forward(**kw(-eps))) / (2 * eps)
     g = taped[which] * base  # dL/dlog(parameter)
-    check(f"{which} ({taped['method']})", float(g @ u), fd, bound=float(np.linalg.norm(g) * np.linalg.norm(u)))
+    halves = np.random.default_rng(8 if which == "mu" else 9).random((2, len(T))) < 0.5
+    for name, u in [("gradient", g), ("first half", g * halves[0]), ("second half", g * halves[1])]:
+        u = u / np.abs(u).max()
+        key = "mu_lame" if which == "mu" else "lam_lame"
+        slope, err = fd_slope(lambda x: forward(**{key: base * (1 + x * u)}, method=taped["method"]))  # noqa: B023
+        label = f"{which} ({taped['method']}, {name})"
+        assert err < 0.02 * abs(slope), f"{label}: FD slope {slope:.4e} +- {err:.1e}: not resolved above round-off"
+        assert abs(float(g @ u) - slope) < 0.02 * abs(slope) + 4 * err, (
+            f"{label}: tape {float(g @ u):.6e} vs FD {slope:.6e} +- {err:.1e}")
 
 
 @pytest.mark.parametrize("axis", [0, 1, 2])
