@@ -10,7 +10,9 @@ from setuptools import find_packages, setup
 VERSION = "0.1.0"
 
 EXTRAS = {
-    "usd": ["usd-core>=26.5,<27"],
+    # omniverse-asset-validator: NVIDIA's validator for `decafsim usd-check` (Apache-2.0, pure Python, no
+    # dependencies); 1.18.0 declares Requires-Python <3.13, so newer Pythons get usd-check without it
+    "usd": ["usd-core>=26.5,<27", 'omniverse-asset-validator==1.18.0; python_version < "3.13"'],
     "mesh": ["trimesh>=4", "libigl>=2.6,<2.7", "scipy", "fast-simplification>=0.1", "rtree"],
     "tetra": ["pytetwild>=0.4,<0.5", "pyvista>=0.44"],  # pytetwild imports pyvista without declaring it
     "viz": ["matplotlib>=3.8", "pillow"],

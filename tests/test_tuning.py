@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from decafsim.errors import DatasetError, DecafsimError, SceneError, ShapeError, SolverError, StiffnessError
+from decafsim.errors import DatasetError, SceneError, ShapeError, SolverError, StiffnessError
 from decafsim.tuning import params as tp
 from decafsim.tuning.fit import Rollout, _loss, fit_stiffness, identifiability, load_observed, observation_weights
 from decafsim.tuning.sweep import TuneProblem, parse_param, run_metrics, run_sweep, simulate_batch
@@ -356,8 +356,9 @@ def test_tune_command_errors(scene_run):
         _cli(base + ["--start", "uniform", "--start-value", "2"])
     with pytest.raises(SceneError, match="at least one --param"):
         _cli(["sweep", str(d / "scene.json"), "--out", str(d / "bad")])
-    with pytest.raises(DecafsimError, match="sub-command"):
+    with pytest.raises(SystemExit) as exit_info:  # argparse: the sub-command is required, a usage error
         _cli([])
+    assert exit_info.value.code == 2, exit_info.value.code
 
 
 @pytest.mark.parametrize("kind", ["exponent", "vertex"])

@@ -2,13 +2,15 @@
 
 import argparse
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from decafsim.commands import usd_check
-from decafsim.errors import UsdError
-from decafsim.usd import check_stage, write_recording
+from decafsim.errors import MissingDependencyError, UsdError
+from decafsim.usd import _asset_validator, check_stage, write_recording
 from decafsim.usd._synthetic import synthetic_recording
 
 pytest.importorskip("pxr")
@@ -21,7 +23,11 @@ def _run(argv):
     return usd_check.run(parser.parse_args(argv))
 
 
-def _single(tmp_path, name="s.usda", **kwargs):
+needs_asset_validator = pytest.mark.skipif(
+    _asset_validator.load() is None, reason=_asset_validator.unavailable_reason() or "installed")
+
+
+def _single(tmp_path, name="s.usdc", **kwargs):
     rec = synthetic_recording(frame_count=4, **kwargs)
     (path,) = write_recording(rec, tmp_path / name, layout="single")
     return path, rec
@@ -31,11 +37,17 @@ def _errors(path, check=None, **kwargs):
     return [i for i in check_stage(path, **kwargs) if i.severity == "error" and (check is None or i.check == check)]
 
 
+def _by_design(issues):
+    """The infos NVIDIA's IndexedPrimvarChecker gives for the primvars decafsim writes unindexed on purpose."""
+    return [i for i in issues if i.severity == "info" and i.check.startswith("assetValidator:IndexedPrimvarChecker")
+            and i.where.split(":", 1)[1] in _asset_validator.UNINDEXED_BY_DESIGN]
+
+
 @pytest.mark.parametrize(
     "name,layout,options",
     [
         ("a.usda", "split", {}),
-        ("b.usda", "single", {"color_by": "stiffness", "normals": False}),
+        ("b.usdc", "single", {"color_by": "stiffness"}),
         ("c.usdc", "single", {"color_by": "contact"}),
         ("d.usdz", "single", {}),
         ("e.usd", "single", {"start_frame": 1001}),
@@ -45,10 +57,113 @@ def test_written_files_pass(tmp_path, name, layout, options, capsys):
     """Pass every layout and option set decafsim writes, with no error and no warning."""
     rec = synthetic_recording(frame_count=3, start_frame=1, moving_rest=layout == "split")
     paths = write_recording(rec, tmp_path / name, layout=layout, **options)
-    assert check_stage(paths[0]) == []
+    issues = check_stage(paths[0])
+    assert issues == _by_design(issues), "\n".join(map(str, issues))
     assert _run(["--strict", str(paths[0])]) == 0
     out = capsys.readouterr().out
-    assert "ok (0 errors, 0 warnings, 0 infos)" in out, out
+    assert f"ok (0 errors, 0 warnings, {len(issues)} infos)" in out, out
+
+
+# what each decafsim command hands write_recording (decafsim/commands/_outputs.py, generate.py, commands/tune.py)
+STAGE_KINDS = {
+    "demo": ({"start_frame": 1}, {"params": {"scenario": {"frames": 4}, "stiffness_kind": "ssd", "volumetric": False}}),
+    "simulate": ({"start_frame": 1, "with_camera": False}, {"color_by": "stiffness", "params": {"stiffness_kind": "ssd"}}),
+    "simulate-volumetric": ({"start_frame": 1, "with_camera": False}, {"params": {"volumetric": True}}),
+    "generate-episode": ({"start_frame": 1, "moving_rest": True, "with_skull": False},
+                         {"params": {"episode": 3, "action": "poke", "expression": None, "seed": 7}}),
+    "tune-fitted": ({}, {"color_by": "stiffness"}),
+    "single-usdc-contact": ({"frame_count": 6}, {"layout": "single", "color_by": "contact"}),
+    "single-usdz": ({}, {"layout": "single"}),
+}
+
+
+@needs_asset_validator
+@pytest.mark.parametrize("kind", sorted(STAGE_KINDS))
+def test_nvidia_asset_validator_passes_every_stage_kind(tmp_path, kind):
+    """Run NVIDIA's asset validator on each kind of stage decafsim writes: no error, no warning."""
+    rec_options, write_options = STAGE_KINDS[kind]
+    rec = synthetic_recording(**{"frame_count": 4, **rec_options})
+    if kind == "generate-episode":
+        rec.stiffness[:] = 0.0  # decafsim.usd.write_episode's fallback when the head is not the embedded one
+    suffix = {"single-usdc-contact": ".usdc", "single-usdz": ".usdz"}.get(kind, ".usda")
+    paths = write_recording(rec, tmp_path / f"{kind}{suffix}", **write_options)
+    issues = [i for i in check_stage(paths[0], asset_validator=True) if i.check.startswith("assetValidator:")]
+    listing = "\n".join(map(str, issues))
+    assert not [i for i in issues if i.severity in ("error", "warning")], f"{kind}:\n{listing}"
+    assert issues == _by_design(issues), f"{kind}: unexpected infos:\n{listing}"
+
+
+@needs_asset_validator
+def test_nvidia_asset_validator_catches_points_only_time_sampled(tmp_path):
+    """Report NormalsValidChecker errors for a mesh whose points have no default-time value (the old writer's stage)."""
+    path, rec = _single(tmp_path)
+    stage = Usd.Stage.Open(str(path))
+    for prim in ("/World/Head", "/World/Hand"):
+        UsdGeom.Mesh(stage.GetPrimAtPath(prim)).GetPointsAttr().ClearDefault()
+    stage.Save()
+    errs = [e for e in _errors(path) if e.check.startswith("assetValidator:NormalsValidChecker")]
+    assert {e.where.split(":")[-1] for e in errs} == {"/World/Head", "/World/Hand"}, errs
+    assert f"normals have {rec.vertex_count} elements but expected 0" in errs[0].message, errs[0]
+    assert _errors(path, asset_validator=False) == [], "decafsim's own checks accept points sampled only"
+
+
+@needs_asset_validator
+@pytest.mark.parametrize("name,options,rule", [("t.usda", {}, "UsdAsciiPerformanceChecker"),
+                                                ("n.usdc", {"normals": False}, "NormalsExistChecker")])
+def test_documented_nvidia_failures(tmp_path, name, options, rule):
+    """Fail only the documented NVIDIA rule for a single text .usda (debugging layout) and for normals=False."""
+    rec = synthetic_recording(frame_count=5)
+    (path,) = write_recording(rec, tmp_path / name, layout="single", **options)
+    errs = _errors(path)
+    assert errs and {e.check.split("(")[0] for e in errs} == {f"assetValidator:{rule}"}, "\n".join(map(str, errs))
+    assert _errors(path, asset_validator=False) == []
+
+
+@needs_asset_validator
+def test_indexing_hint_stays_a_warning_on_foreign_stages(tmp_path):
+    """Keep NVIDIA's IndexedPrimvarChecker warnings as warnings on a stage decafsim did not write."""
+    path, _ = _single(tmp_path)
+    stage = Usd.Stage.Open(str(path))
+    stage.GetPrimAtPath("/World").RemoveProperty("decafsim:version")
+    stage.Save()
+    hints = [i for i in check_stage(path) if i.check.startswith("assetValidator:IndexedPrimvarChecker")]
+    assert hints and all(i.severity == "warning" for i in hints), hints
+    assert not any("on purpose" in i.message for i in hints), hints
+
+
+def test_without_the_nvidia_validator(tmp_path, monkeypatch, capsys):
+    """Say in one stderr line that NVIDIA's validator was not run and how to install it; still check the file."""
+    path, _ = _single(tmp_path)
+    monkeypatch.setitem(_asset_validator._STATE, "tried", True)
+    monkeypatch.setitem(_asset_validator._STATE, "module", None)
+    monkeypatch.setitem(_asset_validator._STATE, "reason", "it is not installed")
+    assert _run([str(path), str(path)]) == 0
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert len(lines) == 1 and "NVIDIA's asset validator was not run" in lines[0], captured.err
+    assert "pip install 'omniverse-asset-validator==1.18.0'" in lines[0], lines[0]
+    assert captured.out.count("ok (0 errors, 0 warnings, 0 infos)") == 2, captured.out
+    assert _run(["--no-validators", str(path)]) == 0 and capsys.readouterr().err == ""
+    assert not [i for i in check_stage(path) if i.check.startswith("assetValidator:")]
+    with pytest.raises(MissingDependencyError, match="omniverse-asset-validator"):
+        check_stage(path, asset_validator=True)
+
+
+@needs_asset_validator
+def test_nvidia_validator_import_is_quiet(tmp_path):
+    """Print nothing while importing NVIDIA's validator, and leave the root logger as it was."""
+    path, _ = _single(tmp_path)
+    probe = ("import logging\nfrom decafsim.usd import _asset_validator\nassert _asset_validator.load() is not None\n"
+             "logging.getLogger('probe').info('probe-info')\nroot = logging.getLogger()\n"
+             "print('root', len(root.handlers), logging.getLevelName(root.level))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert (out.stdout, out.stderr) == ("root 0 WARNING\n", ""), (out.stdout, out.stderr)
+    cli = subprocess.run([sys.executable, "-m", "decafsim.cli", "usd-check", str(path)], capture_output=True, text=True,
+                         timeout=120)
+    assert cli.returncode == 0, cli.stdout + cli.stderr
+    assert "INFO" not in cli.stdout + cli.stderr and cli.stderr == "", (cli.stdout, cli.stderr)
+    assert cli.stdout.splitlines()[-1].endswith("ok (0 errors, 0 warnings, 2 infos)"), cli.stdout
 
 
 def test_topology_error(tmp_path, capsys):
@@ -163,7 +278,7 @@ def test_samples_outside_range_warn_and_strict_fails(tmp_path):
     layer = Sdf.Layer.FindOrOpen(str(path))
     layer.endTimeCode = 2.0
     layer.Save()
-    issues = check_stage(path)
+    issues = [i for i in check_stage(path) if i.severity != "info"]
     assert issues and all(i.severity == "warning" and i.check == "integer-time-codes" for i in issues), issues
     assert _run([str(path)]) == 0
     assert _run(["--strict", str(path)]) == 1

@@ -10,7 +10,7 @@ from decafsim.usd import read_head, read_meshes, read_primvars, read_recording, 
 from decafsim.usd._synthetic import icosphere, synthetic_recording
 
 pytest.importorskip("pxr")
-from pxr import Gf, Sdf, Usd, UsdGeom  # noqa: E402
+from pxr import Gf, Sdf, Usd, UsdGeom, Vt  # noqa: E402
 
 ARRAYS = ["head_vertices", "head_rest", "head_contact", "stiffness", "head_faces",
           "hand_vertices", "hand_faces", "skull_vertices", "skull_faces"]  # fmt: skip
@@ -35,6 +35,38 @@ def test_recording_round_trip(tmp_path, name, layout, moving_rest):
     assert np.array_equal(pv["displacement"], rec.displacement()), "displacement primvar"
     assert pv["displacement"].dtype == np.float32 and pv["contact"].shape == (4, rec.vertex_count)
     assert np.array_equal(pv["stiffness"], rec.stiffness)
+    assert pv["displayColor"].shape == (4, rec.vertex_count, 3), "displayColor should come back flattened"
+
+
+def _index(pv, times):
+    """Re-author a primvar as indexed (unique values + indices) at ``times``, keeping its flattened values."""
+    flats = {t: np.asarray(pv.ComputeFlattened(t)) for t in times}  # all before any indices exist
+    for t, flat in flats.items():
+        values, indices = np.unique(flat.reshape(len(flat), -1), axis=0, return_inverse=True)
+        values = values.reshape((-1,) + flat.shape[1:]).astype(flat.dtype)
+        pv.Set(type(pv.Get(t)).FromNumpy(values), t)
+        pv.SetIndices(Vt.IntArray.FromNumpy(indices.ravel().astype(np.int32)), t)
+
+
+def test_indexed_primvars_round_trip(tmp_path):
+    """Read contact, stiffness and rest back exactly after another tool re-authored them as indexed primvars."""
+    rec = synthetic_recording(frame_count=3, moving_rest=True)
+    rec.stiffness[::2] = 1.0  # repeated values, as an SSD map clipped at 1 has
+    (path,) = write_recording(rec, tmp_path / "i.usdc", layout="single")
+    stage = Usd.Stage.Open(str(path))
+    api = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Head"))
+    frames = [Usd.TimeCode(float(t)) for t in range(3)] + [Usd.TimeCode.Default()]
+    _index(api.GetPrimvar("contact"), frames)
+    _index(api.GetPrimvar("rest"), frames)
+    _index(api.GetPrimvar("stiffness"), [Usd.TimeCode.Default()])
+    assert all(api.GetPrimvar(k).IsIndexed() for k in ("contact", "rest", "stiffness"))
+    assert len(api.GetPrimvar("contact").Get(1)) == 2, "contact should now hold only 0 and 1"
+    stage.Save()
+    back = read_recording(path)
+    for key in ("head_contact", "stiffness", "head_rest", "head_vertices"):
+        assert np.array_equal(getattr(back, key), getattr(rec, key)), key
+    pv = read_primvars(path)
+    assert pv["contact"].shape == (3, rec.vertex_count) and pv["stiffness"].shape == (rec.vertex_count,)
 
 
 @pytest.mark.parametrize("name,layout", [("o.usda", "split"), ("o.usdc", "single")])

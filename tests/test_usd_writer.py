@@ -6,6 +6,7 @@ import pytest
 from decafsim.errors import UsdError
 from decafsim.recording import Camera
 from decafsim.usd import WriterUSD, camera_to_usd, colormap, write_recording
+from decafsim.usd.colors import COLOR_LEVELS, indexed_colormap
 from decafsim.usd._synthetic import icosphere, synthetic_recording
 
 pxr = pytest.importorskip("pxr")
@@ -92,8 +93,14 @@ def test_primvars_static_and_per_frame(tmp_path):
     assert np.abs(rec.displacement()).max() > 1e-4, "the synthetic recording should deform"
 
 
+def _flat_colors(color, time):
+    """displayColor at ``time`` as Blender, Houdini and Hydra read it: flattened through its indices."""
+    assert color.IsIndexed(), "displayColor should be an indexed primvar"
+    return np.asarray(color.ComputeFlattened(time))
+
+
 def test_display_color_by_displacement_and_stiffness(tmp_path):
-    """Colour displayColor by |displacement| (scaled to the maximum over frames) or by stiffness."""
+    """Colour displayColor by |displacement| (scaled to the maximum over frames) or by stiffness, indexed."""
     rec = synthetic_recording(frame_count=3)
     write_recording(rec, tmp_path / "d.usda", color_by="displacement")
     write_recording(rec, tmp_path / "s.usda", color_by="stiffness", color_map="magma")
@@ -101,12 +108,73 @@ def test_display_color_by_displacement_and_stiffness(tmp_path):
     stage_d = Usd.Stage.Open(str(tmp_path / "d.usda"))
     color = UsdGeom.PrimvarsAPI(stage_d.GetPrimAtPath("/World/Head")).GetPrimvar("displayColor")
     assert color.GetAttr().GetTimeSamples() == [0.0, 1.0, 2.0]
+    assert color.GetIndicesAttr().GetTimeSamples() == [0.0, 1.0, 2.0]
     for i in range(3):
-        np.testing.assert_allclose(np.asarray(color.Get(i)), colormap(d[i], vmin=0.0, vmax=d.max()), atol=1e-7)
+        palette, indices = indexed_colormap(d[i], vmin=0.0, vmax=d.max())
+        np.testing.assert_array_equal(np.asarray(color.Get(i)), palette)
+        np.testing.assert_array_equal(np.asarray(color.GetIndices(i)), indices)
+        flat = _flat_colors(color, i)
+        assert flat.shape == (rec.vertex_count, 3) and len(palette) <= COLOR_LEVELS
+        err = np.abs(flat - colormap(d[i], vmin=0.0, vmax=d.max())).max()
+        assert err < 0.5 / 255, f"frame {i}: quantised colours differ from the colour map by {err}"
     stage_s = Usd.Stage.Open(str(tmp_path / "s.usda"))
     color = UsdGeom.PrimvarsAPI(stage_s.GetPrimAtPath("/World/Head")).GetPrimvar("displayColor")
-    assert color.GetAttr().GetNumTimeSamples() == 0
-    np.testing.assert_allclose(np.asarray(color.Get()), colormap(rec.stiffness, name="magma", vmin=0, vmax=1), atol=1e-7)
+    assert color.GetAttr().GetNumTimeSamples() == 0 and color.GetIndicesAttr().GetNumTimeSamples() == 0
+    err = np.abs(_flat_colors(color, Usd.TimeCode.Default()) - colormap(rec.stiffness, name="magma", vmin=0, vmax=1)).max()
+    assert err < 0.5 / 255, err
+
+
+def test_display_color_by_contact_has_two_colors(tmp_path):
+    """Store a contact-coloured displayColor as a two-entry palette and one index per vertex."""
+    rec = synthetic_recording(frame_count=2)
+    (path,) = write_recording(rec, tmp_path / "c.usdc", layout="single", color_by="contact")
+    stage = Usd.Stage.Open(str(path))
+    color = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Head")).GetPrimvar("displayColor")
+    for i in range(2):
+        assert len(color.Get(i)) == 2, color.Get(i)
+        expected = colormap(rec.head_contact[i].astype(np.float32), vmin=0.0, vmax=1.0)
+        np.testing.assert_array_equal(_flat_colors(color, i), expected)
+
+
+def test_indexed_colormap():
+    """Quantise to at most 256 levels, keep only the levels used, and reject bad input."""
+    x = np.linspace(-0.5, 1.5, 5000)
+    palette, indices = indexed_colormap(x, name="magma", vmin=0.0, vmax=1.0)
+    assert palette.dtype == np.float32 and indices.dtype == np.int32 and len(palette) == COLOR_LEVELS
+    exact = colormap(x, name="magma", vmin=0.0, vmax=1.0)
+    assert np.abs(palette[indices] - exact).max() < 0.5 / 255  # a third of an 8-bit display step
+    palette, indices = indexed_colormap([0.2, 0.2, 0.9], vmin=0.0, vmax=1.0, levels=4)
+    assert len(palette) == 2 and indices.tolist() == [0, 0, 1], (palette, indices)
+    palette, indices = indexed_colormap([3.0, 4.0], vmin=1.0, vmax=1.0)  # empty range: the first colour
+    np.testing.assert_array_equal(palette[indices], colormap([0.0, 0.0], vmin=0.0, vmax=1.0))
+    with pytest.raises(UsdError, match="finite"):
+        indexed_colormap([0.0, np.inf], vmin=0.0, vmax=1.0)
+    with pytest.raises(UsdError, match="at least 2"):
+        indexed_colormap([0.0], vmin=0.0, vmax=1.0, levels=1)
+
+
+def test_default_time_holds_frame_zero(tmp_path):
+    """Author frame 0 of every time-sampled attribute at the default time too, and no extra sample."""
+    rec = synthetic_recording(frame_count=3, start_frame=5, moving_rest=True)
+    write_recording(rec, tmp_path / "z.usda", color_by="contact")
+    stage = Usd.Stage.Open(str(tmp_path / "z.usda"))
+    default = Usd.TimeCode.Default()
+    checked = []
+    for path in ("/World/Head", "/World/Hand"):
+        prim = stage.GetPrimAtPath(path)
+        attrs = [a for a in prim.GetAttributes() if a.GetNumTimeSamples()]
+        assert len(attrs) >= 3, [a.GetName() for a in attrs]
+        for attr in attrs:
+            assert attr.GetTimeSamples() == [5.0, 6.0, 7.0], (attr.GetPath(), attr.GetTimeSamples())
+            at_default, at_first = attr.Get(default), attr.Get(5.0)
+            assert at_default is not None, f"{attr.GetPath()} has no default-time value"
+            np.testing.assert_array_equal(np.asarray(at_default), np.asarray(at_first), err_msg=str(attr.GetPath()))
+            checked.append(attr.GetName())
+    expected = {"points", "extent", "normals", "primvars:contact", "primvars:displacement", "primvars:rest",
+                "primvars:displayColor", "primvars:displayColor:indices"}
+    assert expected <= set(checked), sorted(checked)
+    head = UsdGeom.Mesh(stage.GetPrimAtPath("/World/Head"))
+    np.testing.assert_array_equal(np.asarray(head.GetPointsAttr().Get(default)), rec.head_vertices[0])
 
 
 @pytest.mark.parametrize("name", ["viridis", "magma"])

@@ -3,7 +3,8 @@
 Export a :class:`decafsim.recording.Recording` with :func:`write_recording` (or stream frames
 with :class:`WriterUSD`), read any stage's meshes with :func:`read_meshes` / :func:`read_head`,
 read decafsim's own stages back with :func:`read_recording` / :func:`read_primvars`, and
-validate with :func:`check_stage` (the ``decafsim usd-check`` command). Layout and DCC notes:
+validate with :func:`check_stage` (the ``decafsim usd-check`` command: OpenUSD's validators,
+NVIDIA's asset validator when installed, and decafsim's checks). Layout and DCC notes:
 docs/usd.md.
 
 Importing this package does not import pxr; the submodules import it on first use and raise
@@ -15,6 +16,7 @@ import importlib
 __all__ = [
     "WriterUSD",
     "write_recording",
+    "write_episode",
     "camera_to_usd",
     "read_meshes",
     "read_head",
@@ -28,6 +30,7 @@ __all__ = [
 _WHERE = {
     "WriterUSD": "writer",
     "write_recording": "writer",
+    "write_episode": "episode",
     "camera_to_usd": "writer",
     "read_meshes": "reader",
     "read_head": "reader",

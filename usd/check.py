@@ -1,12 +1,15 @@
-"""Validate a USD stage: OpenUSD's validators plus the checks they miss (usd.md section 9).
+"""Validate a USD stage: OpenUSD's validators, NVIDIA's asset validator, and the checks they miss (usd.md section 9).
 
-:func:`check_stage` runs every validator registered with ``pxr.UsdValidation`` and then
-decafsim's own checks, which walk every time sample:
+:func:`check_stage` runs every validator registered with ``pxr.UsdValidation``, then NVIDIA's
+Omniverse asset validator when ``omniverse-asset-validator`` is installed (its default rules;
+see :mod:`decafsim.usd._asset_validator`), and then decafsim's own checks, which walk every
+time sample (and the default-time value where one is authored beside samples):
 
 - ``topology``: ``UsdGeom.Mesh.ValidateTopology`` of every Mesh at every topology/points sample;
 - ``primvar-length``: each primvar (and ``normals``) of a point-based prim has as many
   elements as its interpolation asks (vertex/varying: points, uniform: faces, faceVarying:
-  face corners, constant: 1, times ``elementSize``) at every sample of it or of the points;
+  face corners, constant: 1, times ``elementSize``) at every sample of it or of the points,
+  and an indexed primvar's indices point into its values;
   for curves and other non-mesh point-based prims only vertex and constant are checked;
 - ``extent``: a point-based prim authors ``extent`` and it contains the (finite) points at
   every points sample;
@@ -21,11 +24,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._optional import require
+from . import _asset_validator
 from ._stage import open_stage, pxr
 
-__all__ = ["Issue", "check_stage", "CHECKS"]
+__all__ = ["Issue", "check_stage", "asset_validator_unavailable", "CHECKS"]
 
-CHECKS = ("validator", "composition", "topology", "primvar-length", "extent", "time-codes-per-second", "integer-time-codes")
+CHECKS = ("validator", "assetValidator", "composition", "topology", "primvar-length", "extent", "time-codes-per-second",
+          "integer-time-codes")
 EXTENT_TOLERANCE = 1e-6  # relative to the extent's size, plus the same absolute [stage units]
 
 
@@ -36,7 +41,8 @@ class Issue:
     Attributes:
         severity: ``"error"``, ``"warning"`` or ``"info"``.
         check: which check found it (one of :data:`CHECKS`; validator issues carry the
-            validator's name, e.g. ``"usdGeomValidators:StageMetadataChecker.MissingUpAxisMetadata"``).
+            validator's name, e.g. ``"usdGeomValidators:StageMetadataChecker.MissingUpAxisMetadata"``;
+            NVIDIA's carry ``assetValidator:`` and the rule, e.g. ``"assetValidator:NormalsValidChecker(VG.028)"``).
         where: file, prim or attribute path and time code.
         message: what is wrong and what to do.
     """
@@ -79,10 +85,15 @@ def _validator_issues(stage, path):
 
 
 def _times(*attrs):
-    """Union of the time samples of ``attrs``, or [Default] when none is time-sampled."""
+    """Union of the time samples of ``attrs``, plus Default when one of them authors a default
+    value beside its samples (what a reader at the default time sees); [Default] when none is sampled."""
     p = pxr()
-    times = sorted({t for a in attrs if a and a.HasAuthoredValue() for t in a.GetTimeSamples()})
-    return [p.Usd.TimeCode(t) for t in times] or [p.Usd.TimeCode.Default()]
+    attrs = [a for a in attrs if a and a.HasAuthoredValue()]
+    times = [p.Usd.TimeCode(t) for t in sorted({t for a in attrs for t in a.GetTimeSamples()})]
+    default = p.Usd.TimeCode.Default()
+    if not times or any(a.GetResolveInfo(default).GetSource() == p.Usd.ResolveInfoSourceDefault for a in attrs):
+        times.insert(0, default)
+    return times
 
 
 def _tc(t) -> str:
@@ -112,6 +123,15 @@ def _geometry_issues(stage, path):
         counts_attr = mesh.GetFaceVertexCountsAttr() if is_mesh else None
         indices_attr = mesh.GetFaceVertexIndicesAttr() if is_mesh else None
 
+        # the default time is compared only where the points have a value there: points that are
+        # only time-sampled (usual in DCC exports) leave nothing at the default time to compare with
+        default = p.Usd.TimeCode.Default()
+        points_sampled_only = bool(points_attr.GetNumTimeSamples()) and (
+            points_attr.GetResolveInfo(default).GetSource() != p.Usd.ResolveInfoSourceDefault)
+
+        def times(*attrs):
+            return [t for t in _times(points_attr, *attrs) if not (t.IsDefault() and points_sampled_only)]
+
         def sizes(t):
             pts = points_attr.Get(t)
             n = 0 if pts is None else len(pts)
@@ -122,7 +142,7 @@ def _geometry_issues(stage, path):
 
         # topology ------------------------------------------------------------------
         if is_mesh:
-            for t in _times(points_attr, counts_attr, indices_attr):
+            for t in times(counts_attr, indices_attr):
                 pts, counts, indices = points_attr.Get(t), counts_attr.Get(t), indices_attr.Get(t)
                 if counts is None or indices is None:
                     continue
@@ -141,10 +161,23 @@ def _geometry_issues(stage, path):
             if not is_mesh and interp not in checked_interps:
                 continue  # e.g. a curve's uniform/varying counts depend on its curve topology
             indices_attr_pv = pv.GetIndicesAttr() if pv is not None and pv.IsIndexed() else None
-            for t in _times(attr, points_attr, indices_attr_pv):
-                value = pv.GetIndices(t) if indices_attr_pv is not None else attr.Get(t)
+            for t in times(attr, indices_attr_pv):
+                # the indices attribute itself: Primvar.GetIndices gives [] where it has no value
+                value = indices_attr_pv.Get(t) if indices_attr_pv is not None else attr.Get(t)
                 if value is None or not hasattr(value, "__len__"):
                     continue
+                if indices_attr_pv is not None and len(value):
+                    values = attr.Get(t)
+                    count = 0 if values is None else len(values) // max(int(element_size), 1)
+                    idx = np.asarray(value)
+                    if idx.min() < 0 or idx.max() >= count:
+                        bad = int(np.flatnonzero((idx < 0) | (idx >= count))[0])
+                        out.append(Issue(
+                            "error", "primvar-length", f"{path}:{attr.GetPath()} at time {_tc(t)}",
+                            f"{name} index {bad} is {int(idx[bad])} but there are {count} values; "
+                            "author the values and indices of each sample together",
+                        ))
+                        break
                 n, nf, nc = sizes(t)
                 expected = _expected_length(interp, n, nf, nc)
                 if expected is None:
@@ -249,25 +282,40 @@ def _time_issues(stage, path):
     return out
 
 
-def check_stage(path, *, validators: bool = True) -> list:
+def asset_validator_unavailable() -> str | None:
+    """Why NVIDIA's asset validator cannot run here (one line naming the install command), or None when it can."""
+    return _asset_validator.unavailable_reason()
+
+
+def check_stage(path, *, validators: bool = True, asset_validator: bool | None = None) -> list:
     """Check a USD file; returns the issues found (empty when clean).
 
     Args:
         path: a ``.usda``, ``.usdc``, ``.usd`` or ``.usdz`` file.
         validators: also run every ``pxr.UsdValidation`` validator (composition errors,
-            stage metadata, usdz packaging, ...). Without them, composition errors are
-            reported by decafsim's own ``composition`` check.
+            stage metadata, usdz packaging, ...) and NVIDIA's asset validator. Without them,
+            composition errors are reported by decafsim's own ``composition`` check.
+        asset_validator: NVIDIA's asset validator (``omniverse-asset-validator``): None runs it
+            when it is installed (see :func:`asset_validator_unavailable`), True requires it,
+            False skips it. Ignored when ``validators`` is False.
 
     Returns:
         list of :class:`Issue`, errors first.
 
     Raises:
         UsdError: the file is missing, a folder, unreadable or not valid USD.
+        MissingDependencyError: ``asset_validator=True`` and the validator cannot be imported.
     """
+    if validators and asset_validator and _asset_validator.load() is None:
+        from ..errors import MissingDependencyError
+
+        raise MissingDependencyError(asset_validator_unavailable())
     stage = open_stage(path, require_composition=False)
     issues = []
     if validators:
         issues += _validator_issues(stage, path)
+        if asset_validator is not False and _asset_validator.load() is not None:
+            issues += [Issue(*found) for found in _asset_validator.asset_validator_issues(stage, path)]
     else:
         issues += [Issue("error", "composition", str(path), " ".join(str(e).split())) for e in stage.GetCompositionErrors()]
     issues += _geometry_issues(stage, path)

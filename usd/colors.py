@@ -2,13 +2,17 @@
 
 The tables are matplotlib's viridis and magma sampled at 33 evenly spaced points (rounded to
 4 decimals); linear interpolation between them stays within 0.011 (per channel) of matplotlib's 256-entry maps.
+:func:`indexed_colormap` gives the same colours quantised to :data:`COLOR_LEVELS` levels as a
+palette plus one index per value: what the writer stores as an indexed ``displayColor``.
 """
 
 import numpy as np
 
 from ..errors import UsdError
 
-__all__ = ["colormap", "COLORMAPS"]
+__all__ = ["colormap", "indexed_colormap", "COLORMAPS", "COLOR_LEVELS"]
+
+COLOR_LEVELS = 1024  # quantisation error below half a step of an 8-bit display (see indexed_colormap)
 
 _VIRIDIS = np.array(
     [
@@ -124,3 +128,44 @@ def colormap(values, *, name: str = "viridis", vmin: float | None = None, vmax: 
     i = np.minimum(x.astype(np.int64), len(table) - 2)
     w = (x - i)[..., None]
     return ((1.0 - w) * table[i] + w * table[i + 1]).astype(np.float32)
+
+
+def indexed_colormap(values, *, name: str = "viridis", vmin: float, vmax: float, levels: int = COLOR_LEVELS):
+    """Map scalars to a palette of at most ``levels`` colours and one palette index per value.
+
+    Each value is clamped to [vmin, vmax], scaled to [0, 1] and rounded to the nearest of
+    ``levels`` evenly spaced levels, which are coloured with :func:`colormap`; the palette holds
+    only the levels that occur, in increasing order. ``palette[indices]`` differs from
+    ``colormap(values, ...)`` by at most half a level times the map's steepest slope (2.7 per
+    channel for viridis, 2.4 for magma): 0.0013 for the default 1024 levels, a third of an
+    8-bit display step.
+
+    Args:
+        values: scalars, float [n]; non-finite values raise.
+        name: ``"viridis"`` or ``"magma"``.
+        vmin, vmax: the values mapped to the first and last colour; ``vmin >= vmax`` maps
+            everything to the first colour (as :func:`colormap` does).
+        levels: number of quantisation levels, at least 2.
+
+    Returns:
+        (palette float32 [k, 3] with k <= levels, indices int32 [n] into the palette).
+
+    Raises:
+        UsdError: unknown ``name``, non-finite ``values`` or ``levels`` < 2.
+    """
+    if int(levels) < 2:
+        raise UsdError(f"indexed_colormap: levels={levels} must be at least 2")
+    v = np.asarray(values, np.float64).ravel()
+    colormap(v[:1], name=name)  # validates the name
+    if v.size and not np.all(np.isfinite(v)):
+        bad = int(np.flatnonzero(~np.isfinite(v))[0])
+        raise UsdError(f"indexed_colormap: value {bad} is {v[bad]}; colours need finite values")
+    lo, hi = float(vmin), float(vmax)
+    span = hi - lo
+    u = np.zeros_like(v) if span <= 0 else np.clip((v - lo) / span, 0.0, 1.0)
+    level = np.rint(u * (levels - 1)).astype(np.int64)
+    present = np.flatnonzero(np.bincount(level, minlength=levels))
+    remap = np.zeros(levels, np.int32)
+    remap[present] = np.arange(present.size, dtype=np.int32)
+    palette = colormap(present / (levels - 1), name=name, vmin=0.0, vmax=1.0)
+    return palette, remap[level]

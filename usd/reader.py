@@ -13,6 +13,8 @@ decafsim stages (:func:`read_recording`, :func:`read_primvars`): the layout writ
 parameters of their authored types).
 """
 
+import functools
+
 import numpy as np
 
 from ..errors import UsdError
@@ -27,6 +29,16 @@ _Z_TO_Y = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # colu
 def _time(time):
     p = pxr()
     return p.Usd.TimeCode.EarliestTime() if time is None else p.Usd.TimeCode(float(time))
+
+
+def _primvar_value(pv, time):
+    """A primvar's value at ``time``, flattened through its indices when it is indexed (None: no value)."""
+    return pv.ComputeFlattened(time) if pv.IsIndexed() else pv.Get(time)
+
+
+def _primvar_is_sampled(pv) -> bool:
+    """Whether a primvar's values or (when indexed) its indices are time-sampled."""
+    return bool(pv.GetAttr().GetNumTimeSamples() or (pv.IsIndexed() and pv.GetIndicesAttr().GetNumTimeSamples()))
 
 
 def _stage_to_decafsim(stage) -> np.ndarray:
@@ -53,7 +65,7 @@ def _read_mesh(path, prim, time, xf_cache, to_decafsim, *, prefer_rest=False):
     if prefer_rest:
         rest = p.UsdGeom.PrimvarsAPI(mesh).GetPrimvar("rest")
         if rest and rest.HasAuthoredValue():
-            points = rest.Get(time)
+            points = _primvar_value(rest, time)
     if points is None:
         points = mesh.GetPointsAttr().Get(time)
     counts = mesh.GetFaceVertexCountsAttr().Get(time)
@@ -216,10 +228,11 @@ def _frame_times(path, stage, attr):
     return times
 
 
-def _stack(attr, times, dtype, where):
+def _stack(get, times, dtype, where):
+    """``get(time)`` (an attribute's ``Get``, or a primvar flattened) at every time, stacked into one array."""
     values = []
     for t in times:
-        v = attr.Get(t)
+        v = get(t)
         if v is None:
             raise UsdError(f"{where}: no value at time {t}")
         values.append(np.asarray(v, dtype))
@@ -246,7 +259,8 @@ def read_primvars(path, *, prim: str = "/World/Head") -> dict:
 
     Returns:
         dict primvar name -> numpy array: time-sampled ones [frame_count, ...] (one entry per
-        frame from startTimeCode to endTimeCode), static ones [...] at default time. Float
+        frame from startTimeCode to endTimeCode), static ones [...] at default time. Indexed
+        primvars (``displayColor``) come back flattened, one value per element. Float
         types come back as float32 (e.g. ``displacement`` [frame_count, vertex_count, 3] [m],
         ``contact`` [frame_count, vertex_count] in {0, 1}, ``stiffness`` [vertex_count]).
 
@@ -265,10 +279,10 @@ def read_primvars(path, *, prim: str = "/World/Head") -> dict:
         if not attr.HasAuthoredValue():
             continue
         where = f"{path}:{attr.GetPath()}"
-        if attr.GetNumTimeSamples():
-            out[pv.GetPrimvarName()] = _stack(attr, times, None, where)
+        if _primvar_is_sampled(pv):
+            out[pv.GetPrimvarName()] = _stack(functools.partial(_primvar_value, pv), times, None, where)
         else:
-            out[pv.GetPrimvarName()] = np.asarray(attr.Get())
+            out[pv.GetPrimvarName()] = np.asarray(_primvar_value(pv, p.Usd.TimeCode.Default()))
     return out
 
 
@@ -304,7 +318,7 @@ def read_recording(path):
     points = head.GetPointsAttr()
     times = _frame_times(path, stage, points)
     where = f"{path}:/World/Head"
-    V = _stack(points, times, np.float32, where + ".points")
+    V = _stack(points.Get, times, np.float32, where + ".points")
     n = V.shape[1]
     F = _faces(path, head)
     pvs = p.UsdGeom.PrimvarsAPI(head)
@@ -312,17 +326,17 @@ def read_recording(path):
     for name, pv in (("contact", contact_pv), ("stiffness", stiff_pv), ("rest", rest_pv)):
         if not pv or not pv.HasAuthoredValue():
             raise UsdError(f"{where}: primvars:{name} is missing; the decafsim stage is incomplete")
-    contact = _stack(contact_pv.GetAttr(), times, np.float32, where + ".primvars:contact") > 0.5
-    stiffness = np.asarray(stiff_pv.Get(), np.float32)
-    if rest_pv.GetAttr().GetNumTimeSamples():
-        rest = _stack(rest_pv.GetAttr(), times, np.float32, where + ".primvars:rest")
+    contact = _stack(functools.partial(_primvar_value, contact_pv), times, np.float32, where + ".primvars:contact") > 0.5
+    stiffness = np.asarray(_primvar_value(stiff_pv, p.Usd.TimeCode.Default()), np.float32)
+    if _primvar_is_sampled(rest_pv):
+        rest = _stack(functools.partial(_primvar_value, rest_pv), times, np.float32, where + ".primvars:rest")
     else:
-        rest = np.asarray(rest_pv.Get(), np.float32)
+        rest = np.asarray(_primvar_value(rest_pv, p.Usd.TimeCode.Default()), np.float32)
     kwargs = {}
     hand = stage.GetPrimAtPath("/World/Hand")
     if hand:
         hand_mesh = p.UsdGeom.Mesh(hand)
-        kwargs["hand_vertices"] = _stack(hand_mesh.GetPointsAttr(), times, np.float32, f"{path}:/World/Hand.points")
+        kwargs["hand_vertices"] = _stack(hand_mesh.GetPointsAttr().Get, times, np.float32, f"{path}:/World/Hand.points")
         kwargs["hand_faces"] = _faces(path, hand_mesh)
     skull = stage.GetPrimAtPath("/World/Skull")
     if skull:

@@ -7,9 +7,14 @@ Conventions (see docs/usd.md and /work/shared/reference/usd.md):
 - time codes are ``start_frame + frame`` from an integer frame counter (never float time);
 - ``/World/Head`` (Mesh): topology once at default time, subdivisionScheme none, per frame
   points, extent, vertex normals and the vertex primvars ``contact`` (float 0/1),
-  ``displacement`` (vector3f, simulated minus undeformed [m]) and ``displayColor``;
+  ``displacement`` (vector3f, simulated minus undeformed [m]) and ``displayColor`` (indexed:
+  a palette of at most 1024 colour-map levels plus one index per vertex);
   static primvars ``stiffness`` (float) and ``rest`` (point3f, the undeformed pose; Houdini's
   ``rest`` attribute; time-sampled when the reference moves);
+- every time-sampled attribute (points, extent, normals, the per-frame primvars and their
+  indices) also holds frame 0's value at the default time, so a reader that evaluates the
+  default time (NVIDIA's asset validator, tools that ignore time) sees frame 0 whole rather
+  than topology and normals without points;
 - ``/World/Skull`` static Mesh, ``/World/Hand`` time-sampled Mesh (points, not UsdSkel);
 - ``/World/Camera`` from pinhole intrinsics (usd.md section 6) with the raw K, image size and
   OpenCV extrinsics as ``decafsim:*`` attributes;
@@ -34,7 +39,7 @@ from .._optional import require
 from ..errors import UsdError
 from . import _geometry as geo
 from ._stage import VERSION_ATTR, USER_NS, author_layer_metadata, params_to_prim, pxr
-from .colors import colormap
+from .colors import colormap, indexed_colormap
 
 __all__ = ["WriterUSD", "write_recording", "camera_to_usd"]
 
@@ -140,7 +145,6 @@ class WriterUSD:
         self._head = None  # dict of head state once set_head ran
         self._hand = self._hand_faces = None
         self._disp_norms = []  # per-frame |displacement| for automatic colour scaling
-        self._contacts = []
 
         data_format = ".usdc" if layout == "split" or suffix in (".usdc", ".usd", ".usdz") else ".usda"
         self._data_layer = p.Sdf.Layer.CreateAnonymous("decafsim_data" + data_format)
@@ -179,14 +183,41 @@ class WriterUSD:
         pxr_ = pxr()
         return pxr_.UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(name, type_name, pxr_.UsdGeom.Tokens.vertex)
 
-    def _set_points(self, mesh, V: np.ndarray, F: np.ndarray, time):
+    def _set_points(self, mesh, V: np.ndarray, F: np.ndarray, times):
+        """Author points, extent and (``normals``) vertex normals of ``V`` at each of ``times``."""
         p = pxr()
         V = np.ascontiguousarray(V, np.float32)
-        mesh.GetPointsAttr().Set(p.Vt.Vec3fArray.FromNumpy(V), time)
-        ext = np.stack([V.min(axis=0), V.max(axis=0)])
-        mesh.GetExtentAttr().Set(p.Vt.Vec3fArray.FromNumpy(ext), time)
-        if self.normals:
-            mesh.GetNormalsAttr().Set(p.Vt.Vec3fArray.FromNumpy(geo.vertex_normals(V, F)), time)
+        points = p.Vt.Vec3fArray.FromNumpy(V)
+        extent = p.Vt.Vec3fArray.FromNumpy(np.stack([V.min(axis=0), V.max(axis=0)]))
+        normals = p.Vt.Vec3fArray.FromNumpy(geo.vertex_normals(V, F)) if self.normals else None
+        for time in times:
+            mesh.GetPointsAttr().Set(points, time)
+            mesh.GetExtentAttr().Set(extent, time)
+            if normals is not None:
+                mesh.GetNormalsAttr().Set(normals, time)
+
+    def _times(self, frame: int) -> list:
+        """Time codes a value of ``frame`` is authored at: ``start_frame + frame``, and for frame 0
+        also the default time, so that a reader at the default time (NVIDIA's asset validator,
+        tools that ignore time) sees frame 0 whole: points with their normals, extent and primvars."""
+        p = pxr()
+        t = p.Usd.TimeCode(float(self.start_frame + frame))
+        return [t, p.Usd.TimeCode.Default()] if frame == 0 else [t]
+
+    @staticmethod
+    def _set(primvar, value, times):
+        for time in times:
+            primvar.Set(value, time)
+
+    def _set_color(self, values, lo: float, hi: float, times):
+        """Author displayColor as an indexed primvar: the colour-map palette and one index per vertex."""
+        p = pxr()
+        palette, indices = indexed_colormap(values, name=self.color_map, vmin=lo, vmax=hi)
+        palette, indices = p.Vt.Vec3fArray.FromNumpy(palette), p.Vt.IntArray.FromNumpy(indices)
+        color = self._head["color"]
+        for time in times:
+            color.Set(palette, time)
+            color.SetIndices(indices, time)
 
     def set_head(self, *, faces: np.ndarray, stiffness: np.ndarray, rest: np.ndarray | None = None):
         """Author /World/Head's topology and static primvars.
@@ -215,18 +246,18 @@ class WriterUSD:
         self._primvar(mesh, "contact", T.FloatArray)
         self._primvar(mesh, "displacement", T.Vector3fArray)
         color = mesh.CreateDisplayColorPrimvar(p.UsdGeom.Tokens.vertex)
-        if self.color_by == "stiffness":
-            lo, hi = self.color_range or (0.0, 1.0)
-            color.Set(p.Vt.Vec3fArray.FromNumpy(colormap(stiffness, name=self.color_map, vmin=lo, vmax=hi)))
         mesh.GetPrim().CreateAttribute("decafsim:colorBy", T.Token, custom=True).Set(self.color_by)
         self._head = {"mesh": mesh, "faces": faces, "n": n, "rest": rest, "color": color}
+        if self.color_by == "stiffness":
+            lo, hi = self.color_range or (0.0, 1.0)
+            self._set_color(stiffness, lo, hi, [p.Usd.TimeCode.Default()])
 
     def set_skull(self, *, vertices: np.ndarray, faces: np.ndarray):
         """Author the static /World/Skull mesh: vertices [m] [skull_vertex_count, 3], faces int [skull_face_count, 3]."""
         self._check_open()
         V = self._check_vertices("skull vertices", vertices, None)
         F = geo.check_faces("skull faces", faces, V.shape[0])
-        self._set_points(self._define_mesh("/World/Skull", F), V, F, pxr().Usd.TimeCode.Default())
+        self._set_points(self._define_mesh("/World/Skull", F), V, F, [pxr().Usd.TimeCode.Default()])
 
     def set_hand(self, *, faces: np.ndarray, vertex_count: int):
         """Author /World/Hand's topology; its points come with each :meth:`write_frame`.
@@ -305,7 +336,7 @@ class WriterUSD:
             raise UsdError(f"write_frame: got frame {frame}, expected {self.frame_count} (frames are consecutive from 0)")
         h = self._head
         n = h["n"]
-        t = p.Usd.TimeCode(float(self.start_frame + frame))
+        times = self._times(frame)
         V = self._check_vertices("head vertices", head_vertices, n, frame)
         contact = np.asarray(head_contact)
         if contact.shape != (n,):
@@ -316,7 +347,7 @@ class WriterUSD:
         pv = p.UsdGeom.PrimvarsAPI(mesh)
         if head_rest is not None:
             rest = self._check_vertices("head rest", head_rest, n, frame)
-            pv.GetPrimvar("rest").Set(p.Vt.Vec3fArray.FromNumpy(rest), t)
+            self._set(pv.GetPrimvar("rest"), p.Vt.Vec3fArray.FromNumpy(rest), times)
         elif h["rest"] is not None:
             rest = h["rest"]
         else:
@@ -325,29 +356,26 @@ class WriterUSD:
             if hand_vertices is None:
                 raise UsdError(f"write_frame {frame}: set_hand ran, so hand_vertices are required")
             H = self._check_vertices("hand vertices", hand_vertices, self._hand_n, frame)
-        self._set_points(mesh, V, h["faces"], t)
+        self._set_points(mesh, V, h["faces"], times)
         disp = V - rest
-        pv.GetPrimvar("contact").Set(p.Vt.FloatArray.FromNumpy(contact), t)
-        pv.GetPrimvar("displacement").Set(p.Vt.Vec3fArray.FromNumpy(disp), t)
+        self._set(pv.GetPrimvar("contact"), p.Vt.FloatArray.FromNumpy(contact), times)
+        self._set(pv.GetPrimvar("displacement"), p.Vt.Vec3fArray.FromNumpy(disp), times)
         if self.color_by == "displacement":
             self._disp_norms.append(np.linalg.norm(disp, axis=1))
         elif self.color_by == "contact":
-            h["color"].Set(p.Vt.Vec3fArray.FromNumpy(colormap(contact, name=self.color_map, vmin=0.0, vmax=1.0)), t)
+            self._set_color(contact, 0.0, 1.0, times)
         if self._hand_faces is not None:
-            self._set_points(self._hand, H, self._hand_faces, t)
+            self._set_points(self._hand, H, self._hand_faces, times)
         self.frame_count += 1
 
     # ------------------------------------------------------------------ finish
 
     def _finish_colors(self):
-        p = pxr()
         if self.color_by != "displacement" or not self._disp_norms:
             return
         lo, hi = self.color_range or (0.0, max(float(max(d.max() for d in self._disp_norms)), 1e-12))
-        color = self._head["color"]
         for frame, d in enumerate(self._disp_norms):
-            c = colormap(d, name=self.color_map, vmin=lo, vmax=hi)
-            color.Set(p.Vt.Vec3fArray.FromNumpy(c), p.Usd.TimeCode(float(self.start_frame + frame)))
+            self._set_color(d, lo, hi, self._times(frame))
 
     def close(self) -> list[Path]:
         """Finish the stage and move the file(s) into place; returns the paths written (root first)."""

@@ -22,8 +22,8 @@ HELP = "tune tissue stiffness: parameter sweeps (batched) and calibration agains
 
 
 def add_arguments(parser):
-    """Sub-commands ``sweep`` and ``fit`` (``--quiet`` comes from the cli)."""
-    sub = parser.add_subparsers(dest="tune_command", metavar="{sweep,fit}")
+    """Sub-commands ``sweep`` and ``fit`` (the cli adds ``--quiet`` to both, and to ``tune`` itself)."""
+    sub = parser.add_subparsers(dest="tune_command", metavar="{sweep,fit}", required=True)
     sw = sub.add_parser("sweep", help="run every combination of parameter values as batched scenes")
     sw.add_argument("scene", help="scene file (.yaml/.json)")
     sw.add_argument("--param", action="append", default=[], metavar="NAME=V1,V2",
@@ -216,12 +216,8 @@ def run_fit_command(args) -> int:
 
 
 def run(args) -> int:
-    """Dispatch ``tune sweep`` / ``tune fit``; returns 0. Raises DecafsimError subclasses."""
-    from decafsim.errors import DecafsimError
-
+    """Dispatch ``tune sweep`` / ``tune fit`` (argparse requires one); returns 0. Raises DecafsimError subclasses."""
     args.quiet = getattr(args, "quiet", False)
-    if getattr(args, "tune_command", None) == "sweep":
+    if args.tune_command == "sweep":
         return run_sweep_command(args)
-    if getattr(args, "tune_command", None) == "fit":
-        return run_fit_command(args)
-    raise DecafsimError("tune needs a sub-command: decafsim tune sweep SCENE ... or decafsim tune fit SCENE ...")
+    return run_fit_command(args)

@@ -1,4 +1,4 @@
-"""check_dataset: verify a dataset folder's manifest, checksums, schema and frame counts."""
+"""check_dataset: verify a dataset folder's manifest, checksums, own digests, schema and frame counts."""
 
 import builtins
 import json
@@ -8,8 +8,8 @@ import numpy as np
 from ..errors import DatasetError
 from . import format as fmt
 from .format import Problem
-from .reader import read_manifest
-from .writer import sha256_file
+from .integrity import content_digest, meta_digest, recorded_content_digest, sha256_file
+from .reader import manifest_json, read_manifest, repair_hint
 
 __all__ = ["check_dataset"]
 
@@ -31,15 +31,18 @@ def check_dataset(path, *, checksums: bool = True) -> list:
     (file relative to ``path``, what is wrong, how to fix it); an empty list means the dataset is sound.
 
     Checks: manifest format/version; per episode the listed files exist with the recorded size and
-    sha256 (``checksums=False`` skips hashing), episode.json frame count equals the manifest's, every
-    array matches the schema (names, dtypes, shapes, shared T / vertex counts / image size, finite
-    values); stray ``.partial`` or unlisted episode folders.
+    sha256 (``checksums=False`` skips hashing), episode.json matches its own ``meta_sha256``, its id
+    and frame count those of the manifest, the arrays their ``content_sha256`` (skipped with
+    ``checksums=False``), every array matches the schema (names, dtypes, shapes, shared T / vertex
+    counts / image size, finite values); stray ``.partial`` or unlisted episode folders.
     """
     root = os.fspath(path)
     try:
         manifest = read_manifest(root)
     except DatasetError as exc:
-        return [Problem(fmt.MANIFEST_FILE, str(exc), "regenerate the dataset or point to the right folder")]
+        lost = manifest_json(root)[1] is not None and os.path.isdir(os.path.join(root, fmt.EPISODES_DIR))
+        return [Problem(fmt.MANIFEST_FILE, str(exc), repair_hint(root) if lost else
+                        "regenerate the dataset or point to the right folder")]
     problems = []
     listed = set()
     ids = [e.get("id") for e in manifest["episodes"]]
@@ -54,7 +57,7 @@ def check_dataset(path, *, checksums: bool = True) -> list:
             continue
         total += frames
         listed.add(os.path.basename(folder))
-        problems += _check_episode(root, eid, folder, frames, files, checksums)
+        problems += _check_episode(root, eid, folder, frames, files, checksums, manifest.get("generator", {}))
     if "frame_count" in manifest and manifest["frame_count"] != total:
         problems.append(Problem(fmt.MANIFEST_FILE, f"frame_count is {manifest['frame_count']} but the episodes sum to {total}",
                                 "resume the writer on the folder to rewrite the manifest"))
@@ -68,14 +71,15 @@ def check_dataset(path, *, checksums: bool = True) -> list:
         elif name not in listed:
             what = "complete episode folder not listed in the manifest" if fmt.parse_episode_folder(name) is not None \
                 else "unexpected entry in the episodes folder"
-            problems.append(Problem(rel, what, "resume the writer to register it, or delete it"))
+            problems.append(Problem(rel, what, "resume the writer: it registers the folder if its arrays and episode.json "
+                                    "match their own digests and regenerates it otherwise; or delete it"))
     for name in sorted(os.listdir(root)):
         if name not in _IGNORED_ROOT and not name.endswith(".tmp"):
             problems.append(Problem(name, "unexpected file in the dataset folder", "move it elsewhere"))
     return problems
 
 
-def _check_episode(root, eid, folder, frames, files, checksums):
+def _check_episode(root, eid, folder, frames, files, checksums, generator):
     problems = []
     ep_dir = os.path.join(root, folder)
     if folder != f"{fmt.EPISODES_DIR}/{fmt.episode_folder(eid)}":
@@ -103,15 +107,34 @@ def _check_episode(root, eid, folder, frames, files, checksums):
         if name not in files:
             problems.append(Problem(f"{folder}/{name}", "file not listed in the manifest", "delete it or regenerate the episode"))
     meta_path = os.path.join(ep_dir, fmt.META_FILE)
+    meta = None
     if os.path.isfile(meta_path):
+        meta_rel = f"{folder}/{fmt.META_FILE}"
         try:
             with builtins.open(meta_path) as f:
                 meta = json.load(f)
-            if int(meta.get("frames", -1)) != frames:
-                problems.append(Problem(f"{folder}/{fmt.META_FILE}", f"frames is {meta.get('frames')}, the manifest says {frames}",
-                                        "regenerate the episode"))
+            if not isinstance(meta, dict):
+                raise ValueError(f"a JSON {type(meta).__name__}, not an object")
         except (OSError, ValueError) as exc:
-            problems.append(Problem(f"{folder}/{fmt.META_FILE}", f"unreadable ({exc})", "regenerate the episode"))
+            problems.append(Problem(meta_rel, f"unreadable ({exc})", "regenerate the episode"))
+            meta = None
+    if meta is not None:
+        stored = meta.get("meta_sha256")
+        if stored is not None and stored != meta_digest(meta):
+            problems.append(Problem(meta_rel, f"does not match its own meta_sha256 (stored {str(stored)[:12]}..., computed "
+                                    f"{meta_digest(meta)[:12]}...): a value in it changed", "regenerate the episode"))
+        if meta.get("generator") is not None and meta["generator"] != generator:
+            problems.append(Problem(meta_rel, f"written with generator parameters {meta['generator']}, the manifest's are "
+                                    f"{generator} (another run's episode)", "move it out or regenerate the episode"))
+        if "id" in meta and meta["id"] != eid:
+            problems.append(Problem(meta_rel, f"id is {meta['id']!r}, the manifest says {eid}", "regenerate the episode"))
+        try:
+            meta_frames = int(meta.get("frames", -1))
+        except (TypeError, ValueError):
+            meta_frames = None
+        if meta_frames != frames:
+            problems.append(Problem(meta_rel, f"frames is {meta.get('frames')}, the manifest says {frames}",
+                                    "regenerate the episode"))
     labels_path, images_path = os.path.join(ep_dir, fmt.LABELS_FILE), os.path.join(ep_dir, fmt.IMAGES_FILE)
     if os.path.isfile(labels_path) and os.path.isfile(images_path):
         labels = _npz(labels_path, f"{folder}/{fmt.LABELS_FILE}", problems)
@@ -119,4 +142,10 @@ def _check_episode(root, eid, folder, frames, files, checksums):
         if labels is not None and images is not None:
             problems += fmt.schema_problems(labels, images, frame_count=frames, labels_where=f"{folder}/{fmt.LABELS_FILE}",
                                             images_where=f"{folder}/{fmt.IMAGES_FILE}")
+            want = recorded_content_digest(meta) if meta is not None else None
+            got = content_digest(labels, images) if checksums and want is not None else want
+            if got != want:
+                problems.append(Problem(f"{folder}/{fmt.LABELS_FILE}", f"the arrays of {fmt.LABELS_FILE} and {fmt.IMAGES_FILE} "
+                                        f"have content sha256 {got[:12]}..., {fmt.META_FILE} records {want[:12]}...",
+                                        "regenerate the episode"))
     return problems

@@ -3,7 +3,8 @@
 Only complete episodes listed in the manifest are visible. Arrays load lazily: ``episode.labels``
 reads labels.npz once; ``episode.images(kind)`` reads one image stack (deflated npz members are
 decompressed whole, so a stack is read once per Episode object and cached there).
-Checksums are verified by :func:`decafsim.dataset.check_dataset`, not on every read.
+Checksums are verified by :func:`decafsim.dataset.check_dataset`, not on every read; a lost or
+truncated manifest is rebuilt by :func:`decafsim.dataset.repair_manifest`.
 """
 
 import builtins
@@ -19,20 +20,38 @@ from . import format as fmt
 
 _READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
 
-__all__ = ["open_dataset", "read_manifest", "Dataset", "Episode"]
+__all__ = ["open_dataset", "read_manifest", "manifest_json", "repair_hint", "Dataset", "Episode"]
+
+
+def repair_hint(root) -> str:
+    """The advice for a lost or unreadable manifest: the command that rebuilds it."""
+    return f"rebuild it from the episode folders with `decafsim dataset-check --repair {os.fspath(root)}`"
+
+
+def manifest_json(root):
+    """(parsed manifest.json or None, None or why it cannot be parsed): "missing" or the read/JSON error."""
+    path = os.path.join(os.fspath(root), fmt.MANIFEST_FILE)
+    try:
+        with builtins.open(path) as f:
+            return json.load(f), None
+    except FileNotFoundError:
+        return None, "missing"
+    except (OSError, ValueError) as exc:
+        return None, f"{type(exc).__name__}: {exc}"
 
 
 def read_manifest(root) -> dict:
     """The parsed manifest of the dataset folder ``root``; DatasetError if it is missing, corrupt or
-    of an unknown format or version."""
+    of an unknown format or version (one line; for a lost or truncated manifest it names
+    ``decafsim dataset-check --repair``)."""
     path = os.path.join(os.fspath(root), fmt.MANIFEST_FILE)
-    try:
-        with builtins.open(path) as f:
-            manifest = json.load(f)
-    except FileNotFoundError as exc:
-        raise DatasetError(f"{path}: no manifest; {root} is not a decafsim dataset (write one with EpisodeWriter)") from exc
-    except (OSError, ValueError) as exc:
-        raise DatasetError(f"{path}: unreadable manifest ({exc}); restore it or regenerate the dataset") from exc
+    manifest, why = manifest_json(root)
+    if why == "missing":
+        if os.path.isdir(os.path.join(os.fspath(root), fmt.EPISODES_DIR)):
+            raise DatasetError(f"{path}: no manifest beside the {fmt.EPISODES_DIR}/ folder; {repair_hint(root)}")
+        raise DatasetError(f"{path}: no manifest; {root} is not a decafsim dataset (write one with EpisodeWriter)")
+    if why is not None:
+        raise DatasetError(f"{path}: unreadable manifest ({why}); {repair_hint(root)}")
     if not isinstance(manifest, dict) or manifest.get("format") != fmt.FORMAT_NAME:
         found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
         raise DatasetError(f"{path}: format is {found!r}, expected {fmt.FORMAT_NAME!r}; this is not a decafsim dataset")
@@ -42,7 +61,7 @@ def read_manifest(root) -> dict:
             f"{path}: format version {version!r} is not supported by this decafsim (it reads version "
             f"{fmt.FORMAT_VERSION}); use the decafsim release that wrote it or regenerate the dataset")
     if not isinstance(manifest.get("episodes"), list):
-        raise DatasetError(f"{path}: 'episodes' is missing or not a list; regenerate the dataset")
+        raise DatasetError(f"{path}: 'episodes' is missing or not a list; {repair_hint(root)}")
     return manifest
 
 

@@ -3,8 +3,11 @@
 Each episode is written into ``episodes/ep_000123.partial/`` and renamed to ``ep_000123`` with
 one ``os.replace`` once every file is on disk, so a reader never sees half an episode; the
 manifest is then rewritten atomically (temporary file + ``os.replace``). Opening a writer on an
-existing folder resumes it: complete episodes are kept (and registered if a crash happened
-between the rename and the manifest update), stray ``.partial`` folders are deleted.
+existing folder resumes it: stray ``.partial`` folders are deleted; the episodes the manifest lists
+are kept if every file still has its recorded sha256, a complete folder that a crash left out of
+the manifest (between the rename and the manifest update) is registered if its arrays and its
+episode.json match their own digests (:mod:`decafsim.dataset.integrity`); an episode that fails is
+deleted, reported in one line, and written again by the caller (``has_episode`` is False).
 
 One writer per folder at a time (an advisory ``flock`` on ``DIR/.writer.lock`` enforces it on
 POSIX). Parallel workers either hand their arrays to that writer or write complete episode folders
@@ -14,27 +17,24 @@ writer only the manifest entries it returns (:meth:`EpisodeWriter.add_episodes`)
 
 import builtins
 import datetime
-import hashlib
 import json
 import os
 import shutil
+import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from .. import __version__, _deflate
 from ..errors import DatasetError
 from . import format as fmt
+from .integrity import content_digest, listed_episode_problem, meta_digest, sha256_file, unlisted_episode_problem
 
-__all__ = ["EpisodeWriter", "EpisodeBuilder", "sha256_file", "write_episode_folder"]
+__all__ = ["EpisodeWriter", "EpisodeBuilder", "sha256_file", "write_episode_folder", "VERIFY_THREADS"]
 
-
-def sha256_file(path, *, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with builtins.open(path, "rb") as f:
-        for block in iter(lambda: f.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()
+VERIFY_THREADS = 4
+"""Threads that re-hash the listed episodes' files when a writer opens an existing folder (hashlib
+and file reads release the GIL): each file is read once, several at a time."""
 
 
 def _jsonable(obj, where):
@@ -53,6 +53,7 @@ def _json_default(obj):
 
 
 def _write_json(path, obj):
+    """Write ``obj`` as JSON to ``path`` atomically: a flushed, fsynced ``.tmp`` file, then ``os.replace``."""
     tmp = path + ".tmp"
     with builtins.open(tmp, "w") as f:
         json.dump(obj, f, indent=1, sort_keys=True)
@@ -135,12 +136,15 @@ def _folder_entry(eid, path):
 
 
 def write_episode_folder(episodes_dir, episode_id: int, *, labels: dict, images: dict, meta: dict | None = None,
-                         compress: bool = True, contact_sheet: bool = True) -> dict:
+                         compress: bool = True, contact_sheet: bool = True, generator: dict | None = None,
+                         content_sha256: str | None = None) -> dict:
     """Validate and write one complete episode folder under ``episodes_dir`` -> its manifest entry.
 
     The folder is written under a ``.partial`` name and renamed when every file is on disk (a
     reader never sees half an episode). Arguments as :meth:`EpisodeWriter.write_episode`; the
     entry goes to :meth:`EpisodeWriter.add_episodes` (workers that write their own episodes).
+    ``generator``: the run's generator parameters, recorded in episode.json (so a lost manifest
+    can be rebuilt, and a resume can tell another run's folder; None records none).
 
     Raises:
         DatasetError: a bad id, arrays that do not match the schema (all problems listed), or a
@@ -161,6 +165,8 @@ def write_episode_folder(episodes_dir, episode_id: int, *, labels: dict, images:
     final = os.path.join(episodes_dir, folder)
     if os.path.isdir(final):
         raise DatasetError(f"{final} is already a complete episode; resume skips it (EpisodeWriter.has_episode)")
+    if content_sha256 is None:
+        content_sha256 = content_digest(labels, images)
     tmp = final + fmt.PARTIAL_SUFFIX
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
@@ -170,7 +176,10 @@ def write_episode_folder(episodes_dir, episode_id: int, *, labels: dict, images:
         H, W = images["rgb"].shape[1:3]
         meta_out = {"id": eid, "frames": frames, "image_size": [int(W), int(H)],
                     "crop_size": int(images["face_crop"].shape[1]),
-                    "params": _jsonable(meta or {}, f"episode {eid} meta")}
+                    "params": _jsonable(meta or {}, f"episode {eid} meta"), "content_sha256": str(content_sha256)}
+        if generator is not None:
+            meta_out["generator"] = _jsonable(generator, "generator parameters")
+        meta_out["meta_sha256"] = meta_digest(meta_out)
         _write_json(os.path.join(tmp, fmt.META_FILE), meta_out)
         if contact_sheet:
             from ..render import contact_sheet as draw_contact_sheet
@@ -191,6 +200,44 @@ def _now():
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
+def _lock_folder(root):
+    """An exclusive advisory ``flock`` on ``root/.writer.lock`` (the open file), None where there is no fcntl.
+
+    Raises:
+        DatasetError: another process holds it.
+    """
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock
+        return None
+    f = builtins.open(os.path.join(root, fmt.LOCK_FILE), "w")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        f.close()
+        raise DatasetError(f"{root}: another EpisodeWriter holds this folder ({exc}); "
+                           "use one writer per dataset folder") from exc
+    return f
+
+
+def _discard_folder(path):
+    """Delete an episode folder so that no crash leaves it half-deleted under its complete name:
+    renamed to ``.partial`` first (which the next writer deletes), then removed."""
+    tmp = path + fmt.PARTIAL_SUFFIX
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.replace(path, tmp)
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _manifest_update(manifest: dict, entries: dict) -> dict:
+    """``manifest`` with the episode list ``entries`` (id -> entry), counts, version and time stamp."""
+    episodes = [entries[k] for k in sorted(entries)]
+    manifest.update({"format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "updated": _now(),
+                     "decafsim_version": __version__, "episodes": episodes,
+                     "episode_count": len(episodes), "frame_count": sum(e["frames"] for e in episodes)})
+    return manifest
+
+
 class EpisodeWriter:
     """Writer of one dataset folder (see docs/dataset.md for the layout).
 
@@ -201,6 +248,16 @@ class EpisodeWriter:
         contact_sheet: write ``contact_sheet.png`` per episode (needs pillow).
         compress: deflate the npz members that shrink (images, depth, masks, distances, integers;
             float coordinates are stored): ~2.3x smaller than stored, see docs/dataset.md.
+        verify: on an existing folder, re-hash every file of the episodes the manifest lists and
+            drop (delete) those whose sha256 or size changed, so that they are written again. Folders
+            the manifest does not list are always checked against their own digests before they are
+            registered (:func:`decafsim.dataset.integrity.unlisted_episode_problem`).
+        report: called with one line per episode dropped on opening (None: printed to stderr);
+            :attr:`discarded` lists them too.
+
+    Attributes:
+        discarded: (episode id, what was wrong) of the episodes found on disk and deleted on opening,
+            in id order; the caller writes them again.
 
     Example::
 
@@ -213,53 +270,51 @@ class EpisodeWriter:
                         ep.add_frame(*labeller.label(...))
     """
 
-    def __init__(self, root, *, generator_params: dict | None = None, contact_sheet: bool = True, compress: bool = True):
+    def __init__(self, root, *, generator_params: dict | None = None, contact_sheet: bool = True, compress: bool = True,
+                 verify: bool = True, report=None):
         self.root = os.fspath(root)
         self.episodes_dir = os.path.join(self.root, fmt.EPISODES_DIR)
         os.makedirs(self.episodes_dir, exist_ok=True)
         self.contact_sheet = bool(contact_sheet)
         self.compress = bool(compress)
-        self._lock_file = self._lock()
-        params = _jsonable(generator_params or {}, "generator_params")
-        manifest_path = os.path.join(self.root, fmt.MANIFEST_FILE)
-        if os.path.exists(manifest_path):
-            from .reader import read_manifest
+        self.discarded = []
+        self._report = report if report is not None else (lambda line: print(line, file=sys.stderr, flush=True))
+        self._lock_file = _lock_folder(self.root)
+        try:
+            params = _jsonable(generator_params or {}, "generator_params")
+            manifest_path = os.path.join(self.root, fmt.MANIFEST_FILE)
+            if os.path.exists(manifest_path):
+                from .reader import read_manifest
 
-            manifest = read_manifest(self.root)
-            if generator_params is not None and manifest.get("generator", {}) != params:
-                raise DatasetError(
-                    f"{manifest_path}: the folder was written with generator parameters {manifest.get('generator')}, "
-                    f"not {params}; resume with the same parameters or write to a new folder")
-        else:
-            manifest = {"format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "created": _now(),
-                        "generator": params, "episodes": []}
-        self.manifest = manifest
-        self._entries = {int(e["id"]): e for e in manifest.get("episodes", [])}
-        self._dirty = False
-        self._recover()
+                manifest = read_manifest(self.root)
+                if generator_params is not None and manifest.get("generator", {}) != params:
+                    raise DatasetError(
+                        f"{manifest_path}: the folder was written with generator parameters {manifest.get('generator')}, "
+                        f"not {params}; resume with the same parameters or write to a new folder")
+                expected = manifest.get("generator", {})
+            else:
+                manifest = {"format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "created": _now(),
+                            "generator": params, "episodes": []}
+                expected = params if generator_params is not None else None
+            self.manifest = manifest
+            self._entries = {int(e["id"]): e for e in manifest.get("episodes", [])}
+            self._dirty = False
+            self._recover(bool(verify), expected)
+        except BaseException:
+            self._release()
+            raise
 
     # ------------------------------------------------------------------ bookkeeping
-    def _lock(self):
-        try:
-            import fcntl
-        except ImportError:  # not POSIX: no lock
-            return None
-        f = builtins.open(os.path.join(self.root, fmt.LOCK_FILE), "w")
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
-            f.close()
-            raise DatasetError(f"{self.root}: another EpisodeWriter holds this folder ({exc}); "
-                               "use one writer per dataset folder") from exc
-        return f
+    def _release(self):
+        if self._lock_file is not None:
+            self._lock_file.close()
+            self._lock_file = None
 
     def close(self) -> None:
         """Rewrite the manifest if episodes were written without it, and release the folder lock."""
         if self._dirty:
             self._write_manifest()
-        if self._lock_file is not None:
-            self._lock_file.close()
-            self._lock_file = None
+        self._release()
 
     def __enter__(self):
         return self
@@ -267,31 +322,56 @@ class EpisodeWriter:
     def __exit__(self, *exc):
         self.close()
 
-    def _recover(self):
+    def _recover(self, verify, expected_generator):
+        """Resume: delete ``.partial`` folders, drop listed episodes whose folder is gone, re-hash the
+        listed ones (``verify``), check unlisted complete folders against their own digests, register
+        those that pass and delete the ones that fail (each reported in one line)."""
         changed = False
         for name in sorted(os.listdir(self.episodes_dir)):
-            path = os.path.join(self.episodes_dir, name)
             if name.endswith(fmt.PARTIAL_SUFFIX):
-                shutil.rmtree(path, ignore_errors=True)  # an interrupted episode: start it again
-                continue
+                shutil.rmtree(os.path.join(self.episodes_dir, name), ignore_errors=True)  # interrupted: start it again
+        for eid in [e for e in self._entries if not os.path.isdir(os.path.join(self.episodes_dir, fmt.episode_folder(e)))]:
+            del self._entries[eid]  # listed but deleted by hand
+            changed = True
+        if verify and self._entries:
+            ids = sorted(self._entries)
+            check = lambda eid: listed_episode_problem(self.root, self._entries[eid])  # noqa: E731
+            with ThreadPoolExecutor(max_workers=max(1, min(int(VERIFY_THREADS), len(ids))),
+                                    thread_name_prefix="decafsim-verify") as pool:
+                problems = list(pool.map(check, ids))
+            for eid, problem in zip(ids, problems):
+                if problem is not None:
+                    self._discard(eid, problem)
+                    del self._entries[eid]
+                    changed = True
+        for name in sorted(os.listdir(self.episodes_dir)):
+            path = os.path.join(self.episodes_dir, name)
             eid = fmt.parse_episode_folder(name)
             if eid is None or eid in self._entries or not os.path.isdir(path):
                 continue
-            # renamed but not yet in the manifest (crash in between): the folder is complete
+            # renamed but not in the manifest (a crash in between): registered only if it matches its own digests
+            meta, problem = unlisted_episode_problem(path, eid)
+            recorded = meta.get("generator") if problem is None else None
+            if expected_generator is not None and recorded is not None and recorded != expected_generator:
+                raise DatasetError(f"{path}: written with generator parameters {recorded}, not {expected_generator} "
+                                   "(another run's episode); move it out or write to a new folder")
+            if problem is not None:
+                self._discard(eid, f"not in the manifest and {problem}")
+                changed = True
+                continue
             self._entries[eid] = _folder_entry(eid, path)
-            changed = True
-        for eid in [e for e in self._entries if not os.path.isdir(os.path.join(self.episodes_dir, fmt.episode_folder(e)))]:
-            del self._entries[eid]  # listed but deleted by hand
             changed = True
         if changed or not os.path.exists(os.path.join(self.root, fmt.MANIFEST_FILE)):
             self._write_manifest()
 
+    def _discard(self, eid, problem):
+        folder = f"{fmt.EPISODES_DIR}/{fmt.episode_folder(eid)}"
+        _discard_folder(os.path.join(self.root, folder))
+        self.discarded.append((int(eid), problem))
+        self._report(f"{self.root}: episode {eid} fails verification ({problem}); deleted {folder}, it is written again")
+
     def _write_manifest(self):
-        episodes = [self._entries[k] for k in sorted(self._entries)]
-        self.manifest.update({"format": fmt.FORMAT_NAME, "version": fmt.FORMAT_VERSION, "updated": _now(),
-                              "decafsim_version": __version__, "episodes": episodes,
-                              "episode_count": len(episodes), "frame_count": sum(e["frames"] for e in episodes)})
-        _write_json(os.path.join(self.root, fmt.MANIFEST_FILE), self.manifest)
+        _write_json(os.path.join(self.root, fmt.MANIFEST_FILE), _manifest_update(self.manifest, self._entries))
         self._dirty = False
 
     # ------------------------------------------------------------------ public API
@@ -309,7 +389,7 @@ class EpisodeWriter:
         return EpisodeBuilder(self, episode_id, static=static, meta=meta)
 
     def write_episode(self, episode_id: int, *, labels: dict, images: dict, meta: dict | None = None,
-                      manifest: bool = True) -> str:
+                      manifest: bool = True, content_sha256: str | None = None) -> str:
         """Validate and write one complete episode; returns its folder.
 
         Args:
@@ -320,6 +400,8 @@ class EpisodeWriter:
             meta: episode parameters (JSON-able: seed, action, ...), stored in episode.json.
             manifest: rewrite the manifest now (False: at the next :meth:`flush`; a crash before it
                 loses nothing, the next writer registers the complete folder).
+            content_sha256: :func:`decafsim.dataset.content_digest` of exactly these arrays (cast to
+                the schema dtypes) when the caller computed it already; None computes it here.
 
         Raises:
             DatasetError: the episode exists already, or the arrays do not match the schema (all
@@ -329,7 +411,8 @@ class EpisodeWriter:
         if eid in self._entries:
             raise DatasetError(f"{self.root}: episode {eid} is already complete; check has_episode() before writing it")
         entry = write_episode_folder(self.episodes_dir, eid, labels=labels, images=images, meta=meta,
-                                     compress=self.compress, contact_sheet=self.contact_sheet)
+                                     compress=self.compress, contact_sheet=self.contact_sheet,
+                                     generator=self.manifest.get("generator"), content_sha256=content_sha256)
         self._entries[eid] = entry
         self._dirty = True
         if manifest:
