@@ -28,7 +28,7 @@ import warp as wp
 wp.config.quiet = True
 import decafsim
 from decafsim.scene import SceneBuilder
-from decafsim.solver import SolverXPBD
+from decafsim.solvers import SolverXPBD
 sys.path.insert(0, {bench!r})
 from bench_solver import TRACK_WEIGHT, default_inputs, stiffness_map
 t1 = time.perf_counter()
@@ -40,7 +40,7 @@ b.add_hand(len(inputs["capsule_a"][0]))
 model = b.finalize("cpu", requires_grad={grad})
 control = model.control()
 control.set_hand(inputs["capsule_a"][0], inputs["capsule_b"][0], inputs["capsule_radius"])
-solver = SolverXPBD(model, method={method!r}, **({{"tape_frames": 2}} if {grad} else {{}}))
+solver = SolverXPBD(model, schedule={schedule!r}, **({{"tape_frames": 2}} if {grad} else {{}}))
 states = [model.state() for _ in range(3)]
 t3 = time.perf_counter()
 solver.step(states[0], states[1], control, 0.02)
@@ -54,16 +54,17 @@ print(json.dumps(dict(imports_s=t1 - t0, inputs_s=t2 - t1, build_s=t3 - t2, firs
                       to_first_frame_s=t4 - t0)))
 """
 
-PATHS = {"gauss_seidel": ("gauss_seidel", False), "jacobi": ("jacobi", False),
-         "differentiable_gauss_seidel": ("gauss_seidel", True), "differentiable_jacobi": ("jacobi", True)}
+PATHS = {"gauss_seidel": ("auto", False), "jacobi": ("jacobi", False),
+         "differentiable_gauss_seidel": ("auto", True), "differentiable_jacobi": ("jacobi", True)}
+"""Path name -> (schedule, requires_grad). AUTO on the CPU is SEQUENTIAL, for a differentiable model COLOURED."""
 
 
 def run(path):
     """The child once with an empty kernel cache, then again with the cache it filled: the difference in
     time to the first frame is what the cold cache cost."""
-    method, grad = PATHS[path]
+    schedule, grad = PATHS[path]
     bench = os.path.dirname(os.path.abspath(__file__))
-    code = CHILD.format(bench=bench, method=method, grad=grad)
+    code = CHILD.format(bench=bench, schedule=schedule, grad=grad)
     runs = []
     with tempfile.TemporaryDirectory(prefix="decafsim-coldwarp-") as cache:
         env = dict(os.environ, WARP_CACHE_PATH=cache)

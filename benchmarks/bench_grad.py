@@ -1,11 +1,12 @@
 """Cost of SolverXPBD's gradients: a taped K-frame rollout's backward against its forward.
 
-The issue's bound: the backward pass costs at most 3x the forward. Two problems, each with
-Gauss-Seidel and Jacobi: the 6 x 6 sheet of tests/test_solver_grad.py (a finger pressed into
+The issue's bound: the backward pass costs at most 3x the forward. Two problems, each with the two
+differentiable schedules (``--schedules``: coloured Gauss-Seidel and Jacobi): the 6 x 6 sheet of tests/test_solver_grad.py (a finger pressed into
 it, tracking, gravity) and the default head (~5k vertices, SSD stiffness, the bench hand on
 the cheek, tracking on every vertex). Per case: the taped forward (the differentiable path,
 which writes every pass into a fresh buffer), ``tape.backward`` of a loss on the final
-positions, their ratio, and the fast (non-differentiable) forward of the same frames.
+positions, their ratio, and the fast (non-differentiable) forward of the same frames and iteration
+(:func:`fast_schedule`: Gauss-Seidel sequential on the CPU, coloured on CUDA; Jacobi's launches).
 Medians over rounds; the first (compiling) round is not timed.
 
     python benchmarks/bench_grad.py --json benchmarks/results/bench_grad_cpu.json
@@ -68,18 +69,26 @@ def _model(problem, device, requires_grad):
     return model, control
 
 
-def bench(problem, *, method, frames, substeps, iterations, rounds, device):
+def fast_schedule(schedule, device):
+    """The non-differentiable schedule of the same iteration as the taped ``schedule``: JACOBI for Jacobi; for
+    Gauss-Seidel the CPU's SEQUENTIAL, CUDA's COLOURED (a launch per colour, as one scene ran before AUTO)."""
+    if schedule == "jacobi":
+        return "jacobi"
+    return "coloured" if wp.get_device(device).is_cuda else "sequential"
+
+
+def bench(problem, *, schedule, frames, substeps, iterations, rounds, device):
     """Medians [s] of the taped forward, its backward and the fast forward over ``rounds``."""
-    from decafsim.solver import SolverXPBD
+    from decafsim.solvers import SolverXPBD
 
     dt = 1.0 / 50.0
     model, control = _model(problem, device, True)
-    solver = SolverXPBD(model, substeps=substeps, iterations=iterations, method=method, tape_frames=frames)
+    solver = SolverXPBD(model, substeps=substeps, iterations=iterations, schedule=schedule, tape_frames=frames)
     states = [model.state() for _ in range(frames + 1)]
     weights = wp.array(np.random.default_rng(0).normal(size=(model.vertex_count, 3)).astype(np.float32),
                        dtype=wp.vec3, device=device)
     fast_model, fast_control = _model(problem, device, False)
-    fast = SolverXPBD(fast_model, substeps=substeps, iterations=iterations, method=method)
+    fast = SolverXPBD(fast_model, substeps=substeps, iterations=iterations, schedule=fast_schedule(schedule, device))
     fa, fb = fast_model.state(), fast_model.state()
     fwd, bwd, fst = [], [], []
     for r in range(rounds + 1):
@@ -96,7 +105,7 @@ def bench(problem, *, method, frames, substeps, iterations, rounds, device):
         t2 = time.perf_counter()
         grad = model.vertex_stiffness.grad.numpy()
         if not np.isfinite(grad).all() or not np.abs(grad).max() > 0.0:
-            raise SystemExit(f"{problem['name']} {method}: stiffness gradient is {'non-finite' if not np.isfinite(grad).all() else 'zero'}")
+            raise SystemExit(f"{problem['name']} {schedule}: stiffness gradient is {'non-finite' if not np.isfinite(grad).all() else 'zero'}")
         tape.zero()
         fa.assign(fast_model.state())
         t3 = time.perf_counter()
@@ -110,7 +119,8 @@ def bench(problem, *, method, frames, substeps, iterations, rounds, device):
             bwd.append(t2 - t1)
             fst.append(t4 - t3)
     f, b, s = (statistics.median(x) for x in (fwd, bwd, fst))
-    return {"case": problem["name"], "method": method, "device": str(device), "vertices": model.vertex_count,
+    return {"case": problem["name"], "schedule": solver.schedule.value, "method": solver.method,
+            "fast_schedule": fast.schedule.value, "device": str(device), "vertices": model.vertex_count,
             "frames": frames, "substeps": substeps, "iterations": iterations, "rounds": rounds,
             "taped_forward_ms": 1e3 * f, "backward_ms": 1e3 * b, "backward_over_forward": b / f,
             "fast_forward_ms": 1e3 * s, "taped_over_fast": f / s, "machine": platform.processor() or platform.machine()}
@@ -119,7 +129,7 @@ def bench(problem, *, method, frames, substeps, iterations, rounds, device):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cases", default="sheet,head", help="comma-separated: sheet, head")
-    parser.add_argument("--methods", default="gauss_seidel,jacobi")
+    parser.add_argument("--schedules", default="coloured,jacobi", help="comma list of the differentiable schedules")
     parser.add_argument("--frames", type=int, default=3)
     parser.add_argument("--substeps", type=int, default=10)
     parser.add_argument("--iterations", type=int, default=10)
@@ -137,11 +147,11 @@ def main(argv=None):
         if case not in makers:
             raise SystemExit(f"--cases: unknown case {case!r}; expected sheet or head")
         problem = makers[case]()
-        for method in args.methods.split(","):
-            rec = bench(problem, method=method, frames=args.frames, substeps=args.substeps, iterations=args.iterations,
+        for schedule in args.schedules.split(","):
+            rec = bench(problem, schedule=schedule, frames=args.frames, substeps=args.substeps, iterations=args.iterations,
                         rounds=args.rounds, device=device)
             records.append(rec)
-            print(f"{rec['case']:<24} {method:<13} {rec['vertices']:>6} vertices  taped forward {rec['taped_forward_ms']:9.1f} ms"
+            print(f"{rec['case']:<24} {schedule:<13} {rec['vertices']:>6} vertices  taped forward {rec['taped_forward_ms']:9.1f} ms"
                   f"  backward {rec['backward_ms']:9.1f} ms  ({rec['backward_over_forward']:.2f}x)  fast forward "
                   f"{rec['fast_forward_ms']:8.1f} ms", flush=True)
     if args.json:

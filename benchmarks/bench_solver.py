@@ -14,9 +14,11 @@ may be shared: never compare numbers from different runs).
         --scenes 1,64,256,1024 --json out.json                           # warp + numpy only
 
 ``--mesh`` reads everything from an npz (V, F, stiffness map, pinned mask, capsule cycle),
-so that path needs no trimesh / pxr / scipy. Each JSON record has: case, device,
-device_name, scenes, vertices, substeps, iterations, ms_per_frame, newton_ms_per_frame,
-ratio (newton / decafsim) and more (see :func:`bench_case`).
+so that path needs no trimesh / pxr / scipy. ``--schedule`` takes a comma list of the solver's
+schedules (``decafsim.solvers.Schedule``: auto, sequential, coloured, block, jacobi, persistent),
+each timed beside Newton. Each JSON record has: case, device, device_name, scenes, vertices,
+substeps, iterations, schedule, ms_per_frame, newton_ms_per_frame, ratio (newton / decafsim) and
+more (see :func:`bench_case`).
 """
 
 import argparse
@@ -203,78 +205,33 @@ TRACK_WEIGHT = 0.1
 """Tracking weight (Eq. 20) of every free vertex, targets at rest: the tracking constraint is live."""
 
 
-def parse_method(spec):
-    """"gauss_seidel" | "jacobi" | "jacobi_persistent" | "colours" | "blockN" -> SolverXPBD keywords.
+def parse_schedules(spec):
+    """A comma list (or a list) of ``decafsim.solvers.Schedule`` names -> [Schedule]; SystemExit naming the valid
+    ones for anything else. "auto" is the solver's own choice for the device, the batch and the features."""
+    from decafsim.errors import SolverError
+    from decafsim.solvers.schedule import parse_schedule
 
-    "gauss_seidel" is the solver's default (on CUDA the block kernel from
-    ``decafsim.solver.CUDA_BLOCK_MIN_SCENES`` scenes on, else a launch per colour); "colours" is Gauss-Seidel with
-    one launch per colour; "blockN" the one-block-per-scene kernel with N threads per scene ("blockNrM": at most
-    M registers per thread; a trailing "s": the scene's positions and masses in shared memory, ``block_shared``;
-    "s3": positions only, ``block_shared="xyz"``; a last "p": IEEE division, square root and exp instead of
-    CUDA's fast math, the solver's choice for its CUDA frame kernels);
-    "jacobi_persistent" Jacobi in one launch per frame with a grid barrier per iteration, the solver's
-    default of threads (4) gathering each vertex's corrections ("jacobi_persistentN": N threads per block); "jacobi_gatherL" the
-    same with L threads per vertex ("jacobi_gatherLtN": N threads per block). Trailing letters leave the
-    solver's choice for comparison: "m" the vertex-gathered kernel, kernels/xpbd_gather.py, state in
-    global memory, instead of kernels/xpbd_gather_shared.py; for the latter "i" its incidence layout
-    (one thread per incidence, decafsim.shared_layout.incidence_layout) instead of the element layout,
-    "g" the contact's capsules and hand tables read from global memory instead of shared memory, "f"
-    the fence grid barrier instead of acquire / release, "b" a grid barrier per iteration instead of the
-    tagged positions (kernels/tagged_positions.py; "g" implies it), "p" IEEE division, square root and exp
-    instead of CUDA's fast math; letters combine: "jacobi_gather8igf" is the
-    eleventh session's kernel but for its one thread per hand writing a substep's capsules (the
-    twelfth session's "s", measured no different and removed).
-    """
-    if spec == "colours":
-        return dict(method="gauss_seidel", block_dim=0)
-    if spec.startswith("jacobi_gather"):
-        body = spec[13:].rstrip("migfbp")
-        flags = set(spec[13 + len(body):])
-        lanes, _, threads = body.partition("t")
+    out = []
+    for name in spec.split(",") if isinstance(spec, str) else spec:
         try:
-            kw = dict(method="jacobi", persistent=int(threads) if threads else True, persistent_lanes=int(lanes))
-            private = {"_gather_kind": "memory" if "m" in flags else None, "_incidence_layout": "i" in flags,
-                       "_shared_capsules": "g" not in flags, "_acq_rel_barrier": "f" not in flags,
-                       "_dataflow": "b" not in flags, "_fast_math": "p" not in flags}
-            return {**kw, "_private": private} if flags else kw
-        except ValueError:
-            raise SystemExit(f"--method {spec!r}: jacobi_gatherL[tN] needs a lane count, e.g. jacobi_gather8 or "
-                             f"jacobi_gather16t512") from None
-    if spec.startswith("jacobi_persistent"):  # "jacobi_persistent" or "jacobi_persistentN" (N threads per block)
-        try:
-            return dict(method="jacobi", persistent=int(spec[17:]) if spec[17:] else True)
-        except ValueError:
-            raise SystemExit(f"--method {spec!r}: jacobi_persistentN needs a thread count, e.g. jacobi_persistent512") from None
-    if spec.startswith("block"):
-        precise = spec.endswith("p")  # "p": IEEE division, square root and exp instead of CUDA's fast math
-        spec = spec[:-1] if precise else spec
-        shared = "xyz" if spec.endswith("s3") else spec.endswith("s")
-        threads, _, registers = spec[5:len(spec) - (2 if shared == "xyz" else bool(shared))].partition("r")
-        try:
-            kw = dict(method="gauss_seidel", block_dim=int(threads))
-            if registers:
-                kw["block_registers"] = int(registers)
-            kw["block_shared"] = shared  # "blockN": positions in global memory, whatever the solver's default
-            return {**kw, "_private": {"_fast_math": False}} if precise else kw
-        except ValueError:
-            raise SystemExit(f"--method {spec!r}: blockN[rM][s|s3] needs a thread count, e.g. block256, block128r64 or "
-                             f"block256s") from None
-    if spec not in ("gauss_seidel", "jacobi"):
-        raise SystemExit(f"--method {spec!r}: expected gauss_seidel, jacobi, jacobi_persistent, colours or blockN")
-    return dict(method=spec, block_dim=None)
+            out.append(parse_schedule(name))
+        except SolverError as exc:
+            raise SystemExit(f"--schedule: {exc}") from None
+    return out
 
 
-def _set_private(solver, private, device):
-    """The benchmark's kernel variants (:func:`parse_method`) on a solver: another persistent kernel
-    than its choice ("_gather_kind", CUDA only) and the shared kernel's capsule options."""
-    if private.get("_gather_kind") and device.is_cuda:
-        solver._gather_kind = private["_gather_kind"]
-    solver._shared_capsules = bool(private.get("_shared_capsules", True))
-    solver._acq_rel_barrier = bool(private.get("_acq_rel_barrier", True))
-    solver._dataflow = bool(private.get("_dataflow", True))
-    solver._fast_math = bool(private.get("_fast_math", True))
-    if private.get("_incidence_layout") and device.is_cuda and not solver._use_incidence_layout():
-        raise SystemExit("the incidence layout does not fit this GPU's SMs")
+def persistent_options(solver):
+    """What the PERSISTENT kernel runs with on ``solver`` (the solver's own rule in ``_step_persistent``): the
+    contact's capsules and hand tables in shared memory where they fit, and then the dataflow form (tagged positions)
+    unless the residual is recorded. None for the other schedules."""
+    if not solver.persistent:
+        return None
+    from decafsim.kernels import xpbd_gather_shared as kgs
+
+    m = solver.model
+    shared = (m.capsule_count <= kgs.MAX_SHARED_CAPSULES and m.hand_count <= kgs.MAX_SHARED_HANDS
+              and m.scene_count <= kgs.MAX_SHARED_HANDS)
+    return {"shared_capsules": shared, "dataflow": shared and not solver.record_residual}
 
 
 VARIANTS = ("full", "stretch_bend", "tracking")
@@ -292,16 +249,13 @@ class DecafCase:
     velocity field (:func:`peer_newton.initial_velocity`): the same problem Newton solves.
     """
 
-    def __init__(self, inputs, *, scenes, device, substeps, iterations, fps, method, variant="full"):
+    def __init__(self, inputs, *, scenes, device, substeps, iterations, fps, schedule="auto", variant="full"):
+        from decafsim.errors import SolverError
         from decafsim.scene import SceneBuilder
-        from decafsim.solver import SolverXPBD
+        from decafsim.solvers import SolverXPBD
 
         self.device = wp.get_device(device)
-        self.solver_kw = parse_method(method)
-        if self.device.is_cpu and "block_dim" in self.solver_kw:  # the CPU runs its sequential kernel (the block kernel's reference)
-            self.solver_kw["block_dim"] = None
-            self.solver_kw.pop("block_registers", None)
-            self.solver_kw.pop("block_shared", None)
+        (self.requested,) = parse_schedules([schedule])
         self.variant = variant
         if variant not in VARIANTS:
             raise SystemExit(f"variant {variant!r}: expected one of {', '.join(VARIANTS)}")
@@ -320,10 +274,10 @@ class DecafCase:
         self.scenes, self.cycle, self.dt = scenes, (T if full else 2), 1.0 / fps
         self.s0, self.s1 = model.state(), model.state()
         self.ctrl = model.control()
-        kw = dict(self.solver_kw)
-        private = kw.pop("_private", {})
-        self.solver = SolverXPBD(model, substeps=substeps, iterations=iterations, **kw)
-        _set_private(self.solver, private, self.device)
+        try:
+            self.solver = SolverXPBD(model, schedule=self.requested, substeps=substeps, iterations=iterations)
+        except SolverError as exc:  # e.g. persistent on the CPU, sequential on CUDA
+            raise SystemExit(f"--schedule {self.requested.value}: {exc}") from None
         t0 = time.perf_counter()
         if full:
             self.ctrl.set_hand(cyc_a[0], cyc_b[0], radius, teleport=True)
@@ -390,7 +344,7 @@ class DecafCase:
         """Vertices in contact during the last step and the deepest penetration [m] into the hand."""
         contact = int(np.count_nonzero(self.s0.contact.numpy() > 0.0))
         try:
-            from decafsim.solver import hand_distance
+            from decafsim.solvers import hand_distance
 
             d = hand_distance(self.model, self.ctrl, self.positions())
             pen = float(max(0.0, -np.min(d)))
@@ -399,16 +353,12 @@ class DecafCase:
         return contact, pen
 
     def residual_trace(self):
-        """Per-iteration stretch residual max|C|/l0 of one eager frame (a second solver, not timed)."""
-        from decafsim.solver import SolverXPBD
+        """Per-iteration stretch residual max|C|/l0 of one eager frame (a second solver of the schedule that runs, not
+        timed; PERSISTENT records it with a grid barrier per iteration instead of the tagged positions)."""
+        from decafsim.solvers import SolverXPBD
 
-        solver = SolverXPBD(self.model, substeps=self.solver.substeps, iterations=self.solver.iterations,
-                            record_residual=True, **{k: v for k, v in self.solver_kw.items() if k != "_private"})
-        # (the layout, its halo capacity, the tagged positions and the blocks' versions go together)
-        for k in ("_gather_kind", "_shared_capsules", "_gather_shared", "_shared_layout_kind",
-                  "_acq_rel_barrier", "_dataflow", "_fast_math", "_halo_capacity", "_tagged", "_block_version"):
-            if hasattr(self.solver, k):
-                setattr(solver, k, getattr(self.solver, k))
+        solver = SolverXPBD(self.model, schedule=self.solver.schedule, substeps=self.solver.substeps,
+                            iterations=self.solver.iterations, record_residual=True)
         s0, s1 = self.model.state(), self.model.state()
         s0.assign(self.s0)
         solver.step(s0, s1, self.ctrl, self.dt)
@@ -516,20 +466,24 @@ def device_probes(device, *, copy_mib=1024, launches=2000):
     return {"copy_bytes_per_s": bw, "seconds_per_graph_launch": (time.perf_counter() - t0) / launches}
 
 
-def device_consistency(inputs, device, *, substeps=10, iterations=10, fps=50.0, method="gauss_seidel"):
-    """Same full scene (1 scene, warm-up + 2 hand cycles) on CPU (sequential GS) and ``device``.
+def device_consistency(inputs, device, *, substeps=10, iterations=10, fps=50.0, schedule="auto"):
+    """Same full scene (1 scene, warm-up + 2 hand cycles) with ``schedule`` on ``device`` and on the CPU with the
+    CPU's path of the same iteration (SEQUENTIAL for Gauss-Seidel, JACOBI for Jacobi).
 
     Returns max |q_cpu - q_device| [m] and the largest displacement from rest [m] for scale.
     """
+    gpu = DecafCase(inputs, scenes=1, device=device, substeps=substeps, iterations=iterations, fps=fps, schedule=schedule)
+    reference = "jacobi" if gpu.solver.method == "jacobi" else "sequential"
+    cpu = DecafCase(inputs, scenes=1, device="cpu", substeps=substeps, iterations=iterations, fps=fps, schedule=reference)
     qs = {}
-    for d in ("cpu", str(device)):
-        case = DecafCase(inputs, scenes=1, device=d, substeps=substeps, iterations=iterations, fps=fps, method=method)
+    for case in (cpu, gpu):
         case.run(case.cycle)
-        qs[d] = case.positions().astype(np.float64)
-        rest = case.model.rest_q.numpy().astype(np.float64)
-    diff = np.abs(qs["cpu"] - qs[str(device)]).max()
-    return {"case": f"consistency_cpu_vs_{device}", "frames": 6 + 2 * case.cycle, "max_abs_diff_m": float(diff),
-            "max_displacement_m": float(np.linalg.norm(qs["cpu"] - rest, axis=1).max())}
+        qs[case.device.is_cpu] = case.positions().astype(np.float64)
+    rest = cpu.model.rest_q.numpy().astype(np.float64)
+    diff = np.abs(qs[True] - qs[False]).max()
+    return {"case": f"consistency_cpu_vs_{device}", "frames": 6 + 2 * cpu.cycle, "max_abs_diff_m": float(diff),
+            "schedule": gpu.solver.schedule.value, "cpu_schedule": reference,
+            "max_displacement_m": float(np.linalg.norm(qs[True] - rest, axis=1).max())}
 
 
 def _commit():
@@ -545,21 +499,19 @@ def _commit():
         return "unknown"
 
 
-def _gs_kind(case):
-    """Case-name suffix of the Gauss-Seidel path: "" (CPU sequential), "_blockN" or "_colours"."""
+def _schedule_suffix(case):
+    """Case-name suffix of the schedule that ran (the earlier sessions' names for the same paths): "" SEQUENTIAL,
+    "_colours" COLOURED, "_blockN[rM][s3]" BLOCK (N threads per scene, M registers, positions in shared memory),
+    "_jacobi" JACOBI, "_jacobi_gatherL" PERSISTENT (L threads per vertex)."""
+    from decafsim.solvers import Schedule
+    from decafsim.solvers.xpbd.launch import PERSISTENT_LANES
+
     s = case.solver
-    if s.persistent_lanes:
-        return (f"_gather{s.persistent_lanes}" + (f"t{s._persistent_threads}" if s._persistent_threads else "")
-                + ("m" if s._gather_kind == "memory" and case.device.is_cuda else "")
-                + ("i" if s._shared_layout_kind == "incidence" and s._gather_kind == "shared" else "")
-                + ("g" if not s._shared_capsules else "") + ("f" if not s._acq_rel_barrier else "")
-                + ("b" if not s._dataflow and s._shared_capsules else "") + ("p" if not s._fast_math else ""))
-    if s.method != "gauss_seidel" or not case.device.is_cuda:
-        return ""
-    if not s.block_dim:
-        return "_colours"
-    return (f"_block{s.block_dim}" + (f"r{s.block_registers}" if s.block_registers else "")
-            + (("s" if s.block_shared_masses else "s3") if s.block_shared else "") + ("p" if not s._fast_math else ""))
+    if s.schedule is Schedule.BLOCK:
+        return (f"_block{s.block_dim}" + (f"r{s.block_registers}" if s.block_registers else "")
+                + ("s3" if s.block_shared else ""))
+    return {Schedule.SEQUENTIAL: "", Schedule.COLOURED: "_colours", Schedule.JACOBI: "_jacobi",
+            Schedule.PERSISTENT: f"_jacobi_gather{PERSISTENT_LANES}"}[s.schedule]
 
 
 def _median(x):
@@ -567,6 +519,9 @@ def _median(x):
 
 
 def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s):
+    from decafsim.solvers import Schedule
+    from decafsim.solvers.xpbd.launch import PERSISTENT_LANES
+
     m, dev, B = case.model, case.device, case.scenes
     S, I = case.solver.substeps, case.solver.iterations
     V1, E1, B1 = m.scene_vertex_count, m.edge_count // B, m.bend_count // B
@@ -577,28 +532,27 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
     all_proj = S * I * B * (E1 + B1 + (V1 if full else 0) + (V1 if track else 0))
     contact, pen = case.contact_stats() if full else (0, 0.0)
     r_max, r_p99 = case.stretch_residual()
+    s = case.solver
+    persistent = persistent_options(s)
     rec = {
         "case": (f"{'head' if 'default' in inputs['name'] else 'mesh'}{'' if full else '_' + case.variant}"
-                 f"{'' if case.solver.method == 'gauss_seidel' else '_' + case.solver.method}"
-                 f"{_gs_kind(case)}_x{B}"),
+                 f"{_schedule_suffix(case)}_x{B}"),
         "variant": case.variant, "constraints": {"full": "stretch+bending+collision+tracking",
                                                  "tracking": "stretch+bending+tracking"}.get(case.variant, "stretch+bending"),
         "mesh": inputs["name"], "hand": inputs["hand"] if full else "none (seeded random initial velocity)",
         "device": str(dev), "device_name": dev.name, "host": platform.node(),
-        "warp_version": wp.__version__, "method": case.solver.method, "block_dim": case.solver.block_dim,
-        "block_registers": case.solver.block_registers,
-        "block_shared": case.solver.block_shared, "persistent": case.solver.persistent,
-        "persistent_lanes": case.solver.persistent_lanes, "grid": list(case.solver._grid),
-        "gather_registers": case.solver._gather_regs,
-        "gather_kind": case.solver._gather_kind,
-        "shared_layout": case.solver._shared_layout_kind, "gather_shared_tile": (
-            case.solver._gather_shared[2] if case.solver._gather_kind == "shared" else None),
-        "shared_capsules": case.solver._shared_capsules,
-        "acq_rel_barrier": case.solver._acq_rel_barrier,
-        "dataflow": case.solver._dataflow and case.solver._shared_capsules,
-        "fast_math": case.solver._fast_math and dev.is_cuda,
-        "gather_shared_grid": list(case.solver._gather_shared[0]) if case.solver._gather_kind == "shared" else None,
-        "gather_shared_registers": case.solver._gather_shared[1] if case.solver._gather_kind == "shared" else None,
+        "warp_version": wp.__version__, "schedule": s.schedule.value, "schedule_requested": case.requested.value,
+        "schedule_reason": s.schedule_reason, "method": s.method, "block_dim": s.block_dim,
+        "block_registers": s.block_registers, "block_shared": s.block_shared, "persistent": s.persistent,
+        "persistent_lanes": PERSISTENT_LANES if persistent else 0,
+        "gather_kind": "shared" if persistent else None, "shared_layout": "element" if persistent else None,
+        "gather_shared_tile": s._gather_shared[2] if persistent else None,
+        "shared_capsules": persistent["shared_capsules"] if persistent else None,
+        "acq_rel_barrier": True if persistent else None,
+        "dataflow": persistent["dataflow"] if persistent else None,
+        "fast_math": dev.is_cuda and s.schedule in (Schedule.BLOCK, Schedule.PERSISTENT),
+        "gather_shared_grid": list(s._gather_shared[0]) if persistent else None,
+        "gather_shared_registers": s._gather_shared[1] if persistent else None,
         "decafsim_commit": _commit(),
         "scenes": B, "vertices": V1, "edges": E1, "bends": B1, "colours": m.colour_count,
         "capsules": m.scene_capsule_count, "substeps": S, "iterations": I, "fps": 1.0 / case.dt,
@@ -640,17 +594,17 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
 
 
 def bench_case(inputs, *, scenes, device, substeps=10, iterations=10, fps=50.0, frames=10, rounds=5,
-               method="gauss_seidel", newton=True, profile=True, bandwidth=None, launch_s=None,
+               schedule="auto", newton=True, profile=True, bandwidth=None, launch_s=None,
                variants=("full", "stretch_bend")):
-    """One scene count: each decafsim method x variant and Newton, interleaved ``rounds`` times.
+    """One scene count: each decafsim schedule (a comma list or a list) x variant and Newton, interleaved ``rounds``
+    times.
 
     Returns one JSON record per variant (ms are medians over rounds; ``*_samples`` hold
     every round); each carries the same Newton timing and its ratio newton / decafsim.
     """
     dev = wp.get_device(device)
-    methods = method.split(",") if isinstance(method, str) else list(method)
     cases = [DecafCase(inputs, scenes=scenes, device=dev, substeps=substeps, iterations=iterations, fps=fps,
-                       method=mth, variant=v) for mth in methods for v in variants]
+                       schedule=sch, variant=v) for sch in parse_schedules(schedule) for v in variants]
     peer = newton_peer(inputs, scenes=scenes, device=dev, substeps=substeps, iterations=iterations,
                        fps=fps) if newton else None
     d_ms, n_ms = [[] for _ in cases], []
@@ -702,8 +656,10 @@ def main(argv=None):
     p.add_argument("--fps", type=float, default=50.0)
     p.add_argument("--frames", type=int, default=10, help="frames per timed round (whole hand cycles)")
     p.add_argument("--rounds", type=int, default=5, help="interleaved decafsim / Newton rounds")
-    p.add_argument("--method", default="gauss_seidel", help="comma list of gauss_seidel, jacobi, colours (GS, a launch per colour), blockN (CUDA GS, "
-                   "one block of N threads per scene)")
+    p.add_argument("--schedule", default="auto",
+                   help="comma list of the solver's schedules (decafsim.solvers.Schedule): auto (the solver's choice), "
+                        "sequential (CPU Gauss-Seidel), coloured (a launch per colour), block (CUDA: one block per scene), "
+                        "jacobi (two launches per iteration), persistent (CUDA: Jacobi in one launch per frame)")
     p.add_argument("--variants", default="full,stretch_bend",
                    help="full (stretch+bending+collision+tracking, hand cycle), stretch_bend (Newton's problem) and/or "
                         "tracking (stretch_bend with the tracking constraint)")
@@ -736,7 +692,7 @@ def main(argv=None):
     records = []
     for B in scenes:
         for rec in bench_case(inputs, scenes=B, device=dev, substeps=a.substeps, iterations=a.iterations, fps=a.fps,
-                              frames=a.frames, rounds=a.rounds, method=a.method, newton=not a.no_newton,
+                              frames=a.frames, rounds=a.rounds, schedule=a.schedule, newton=not a.no_newton,
                               profile=not a.no_profile, launch_s=probes.get("seconds_per_graph_launch"),
                               variants=a.variants.split(",")):
             rec.update({f"probe_{k}": v for k, v in probes.items()})
@@ -748,8 +704,8 @@ def main(argv=None):
                 json.dump(records, f, indent=1)
     if a.check_cpu and dev.is_cuda:
         check = device_consistency(inputs, dev, substeps=a.substeps, iterations=a.iterations, fps=a.fps,
-                                   method=a.method.split(",")[0])
-        print(f"CPU sequential GS vs {dev} coloured GS after {check['frames']} frames: max |dq| "
+                                   schedule=a.schedule.split(",")[0])
+        print(f"CPU {check['cpu_schedule']} vs {dev} {check['schedule']} after {check['frames']} frames: max |dq| "
               f"{check['max_abs_diff_m']:.3e} m (largest displacement {check['max_displacement_m']:.3e} m)")
         with open(a.check_cpu, "w") as f:
             json.dump(check, f, indent=1)

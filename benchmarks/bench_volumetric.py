@@ -2,7 +2,7 @@
 
 The default head's tissue tetrahedralised (decafsim.volumetric, fTetWild, cached), a pointing
 finger pressing the left cheek in a cycle of frames; 50 fps, 10 substeps x 10 iterations.
-Each of ``--methods`` of the volumetric solver (coloured Gauss-Seidel, Jacobi) and, in the same process, same
+Each of ``--schedules`` of the volumetric solver (Gauss-Seidel: sequential on the CPU, coloured; Jacobi) and, in the same process, same
 machine, interleaved, the peers: decafsim's surface SolverXPBD on the skin mesh, and Newton 1.8's SolverXPBD on
 the *same tet mesh* (add_soft_mesh, same Lame parameters per tet, same masses, kinematic nodes with mass 0, no
 hand: Newton has no capsule SDF) captured as one graph per frame as Newton's examples do. On CUDA decafsim's two solvers
@@ -79,10 +79,18 @@ def _graphed(step, states, control_update, device):
     return lambda f: (control_update(f), wp.capture_launch(graphs[f % 2]))
 
 
-def run(mesh, *, device, frames, substeps, iterations, material, methods=("gauss_seidel",), newton_peer=True):
+def default_schedules(device):
+    """The Gauss-Seidel path of the device (SEQUENTIAL on the CPU, COLOURED on CUDA) and JACOBI (CUDA's AUTO)."""
+    return ("coloured" if wp.get_device(device).is_cuda else "sequential", "jacobi")
+
+
+def run(mesh, *, device, frames, substeps, iterations, material, schedules=None, newton_peer=True):
+    """``schedules``: SolverVolumetric's to time (default :func:`default_schedules`). The record's
+    ``volumetric_ms_per_frame`` is the device's Gauss-Seidel path (SEQUENTIAL on the CPU, COLOURED on CUDA), as in
+    earlier results; every other schedule S gives ``volumetric_S_ms_per_frame``."""
     from decafsim.scene import SceneBuilder
-    from decafsim.solver import SolverXPBD
-    from decafsim.volumetric import SolverVolumetric, VolumetricBuilder, VolumetricHead, lame_parameters
+    from decafsim.solvers import SolverVolumetric, SolverXPBD
+    from decafsim.volumetric import VolumetricBuilder, VolumetricHead, lame_parameters
 
     z = np.load(mesh)
     dev = wp.get_device(device)
@@ -108,15 +116,19 @@ def run(mesh, *, device, frames, substeps, iterations, material, methods=("gauss
         k = f % CYCLE
         ctl.set_hand(ca[k], cb[k], cr[k])
 
-    for method in methods:  # "volumetric_ms_per_frame" is Gauss-Seidel's (the default), as in earlier results
+    gauss_seidel = default_schedules(dev)[0]
+    rec["volumetric_schedules"] = {}
+    for schedule in schedules or default_schedules(dev):
         st[0].assign(m.state())
-        solver = SolverVolumetric(m, substeps=substeps, iterations=iterations, method=method, material=material,
+        solver = SolverVolumetric(m, substeps=substeps, iterations=iterations, schedule=schedule, material=material,
                                   check_finite=False)
         vhand(0)
         solver.step(st[0], st[1], ctl, dt)  # compile
         vstep = _graphed(lambda a, b: solver.step(a, b, ctl, dt), st, vhand, dev)
-        key = "volumetric_ms_per_frame" if method == "gauss_seidel" else f"volumetric_{method}_ms_per_frame"
+        ran = solver.schedule.value
+        key = "volumetric_ms_per_frame" if ran == gauss_seidel else f"volumetric_{ran}_ms_per_frame"
         rec[key] = _time_frames(vstep, frames, dev)
+        rec["volumetric_schedules"][schedule] = f"{ran}: {solver.schedule_reason}"
     rec["graph_replay"] = bool(dev.is_cuda)
     rec["volumetric_colours"] = m.colour_count
 
@@ -188,8 +200,9 @@ def main(argv=None):
     ap.add_argument("--substeps", type=int, default=10)
     ap.add_argument("--iterations", type=int, default=10)
     ap.add_argument("--material", default="corotated", choices=["corotated", "neohookean"])
-    ap.add_argument("--methods", default="gauss_seidel,jacobi",
-                    help="comma list of the volumetric solver's methods to time (gauss_seidel: coloured; jacobi)")
+    ap.add_argument("--schedules", default=None,
+                    help="comma list of SolverVolumetric's schedules to time (default: sequential on the CPU / coloured "
+                         "on CUDA, and jacobi)")
     ap.add_argument("--no-newton", action="store_true")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
@@ -202,7 +215,8 @@ def main(argv=None):
         mesh = os.path.join(os.environ.get("TMPDIR", "/tmp"), "decafsim-bench-vol-head.npz")
         export(mesh, edge_length=args.edge_length)
     rec = run(mesh, device=args.device, frames=args.frames, substeps=args.substeps, iterations=args.iterations,
-              material=args.material, methods=tuple(args.methods.split(",")), newton_peer=not args.no_newton)
+              material=args.material, schedules=tuple(args.schedules.split(",")) if args.schedules else None,
+              newton_peer=not args.no_newton)
     for k, v in rec.items():
         print(f"{k:>26}: {v}")
     if args.json:

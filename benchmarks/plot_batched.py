@@ -1,14 +1,11 @@
 """Bar chart of bench_solver results files: ms per frame per method, Newton's time and 3x Newton
 (the batched target) or, with ``--target-ms``, another target line (one head: 0.333 ms = 3,000 frames/s).
 
-    python benchmarks/plot_batched.py benchmarks/results/bench_solver_h100_x1024_s6.json \
-        benchmarks/results/bench_solver_h100_x1024_s7.json --out benchmarks/results/bench_solver_h100_x1024_s7.png
-    python benchmarks/plot_batched.py benchmarks/results/bench_solver_h100_x1_variants_s12.json \
-        benchmarks/results/bench_solver_h100_x1_reciprocal_s12.json --target-ms 0.3333 \
-        --out benchmarks/results/bench_solver_h100_x1_s12.png
+    python benchmarks/plot_batched.py benchmarks/results/bench_solver_h200_x1024.json --out x1024.png
+    python benchmarks/plot_batched.py benchmarks/results/bench_solver_h200_x1.json --target-ms 0.3333 --out x1.png
 
-Reads the records ``bench_solver.py --json`` writes (one list, or several concatenated as in the
-sixth session's file, each record possibly tagged with a ``machine``); every record with a Newton
+Reads the records ``bench_solver.py --json`` writes (one list, or several concatenated, each
+record possibly tagged with a ``machine``); every record with a Newton
 number draws that number as a reference line.
 """
 

@@ -1,9 +1,9 @@
 """Labelled frames per second against worker processes, one line per group of bench_generate results files.
 
     python benchmarks/plot_generate.py \
-        --group "seventh session (2bd3892)" benchmarks/results/bench_generate_h100_s7_w*.json \
-        --group "eighth session (8ff4d84)" benchmarks/results/bench_generate_h100_s8b_w*.json \
-        --target 1000 --out benchmarks/results/bench_generate_h100_s8.png
+        --group "time-sliced, spin-waits" benchmarks/results/bench_generate_h100_w16_mps-off_spin.json \
+        --group "MPS, blocking waits (the defaults)" benchmarks/results/bench_generate_h100_w*_mps-auto_blocking.json \
+        --target 1000 --out workers.png
 
 Reads the ``generate`` records ``bench_generate.py --json`` writes (the ``stages`` records are skipped);
 a record counts the workers that had a batch of episodes (``min(workers, ceil(episodes / batch))``);

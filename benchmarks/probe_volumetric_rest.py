@@ -1,9 +1,10 @@
 """Rest stability of SolverVolumetric's materials: a tissue block left under gravity alone.
 
-Not a speed benchmark: it measures where each material and tet method holds still. The
+Not a speed benchmark: it measures where each material and tet schedule holds still. The
 block of benchmarks/gpu/check_volumetric.py (40 x 30 x 12 mm, 864 tets of 5 mm cells,
 E 4-12 kPa, nu 0.45, on a rigid base) starts at rest under gravity, no hand, and runs
-``--frames`` frames at 50 fps. Per material x method x substeps: the largest node
+``--frames`` frames at 50 fps. Per material x schedule (coloured: Gauss-Seidel colour launches; jacobi) x
+substeps: the largest node
 displacement [mm] over the last ``--tail`` frames, min and max. A step that holds still
 settles at the static sag (~0.1 mm, rho g H^2 / (2 E)) with min = max; one past the stable
 Neo-Hookean's step limit (docs/volumetric.md) jitters by up to millimetres.
@@ -24,7 +25,8 @@ import warp as wp
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
 from shapes import CHECK_BLOCK_YOUNGS, check_block  # noqa: E402  (tests/shapes.py)
 
-from decafsim.volumetric import SolverVolumetric, VolumetricBuilder, VolumetricHead  # noqa: E402
+from decafsim.solvers import SolverVolumetric  # noqa: E402
+from decafsim.volumetric import VolumetricBuilder, VolumetricHead  # noqa: E402
 
 DT = 0.02  # 50 fps [s]
 
@@ -37,26 +39,26 @@ def block_head():
     return P, head
 
 
-def rest_run(P, head, *, material, method, substeps, iterations, frames, damping, tail):
-    """Largest node displacement [m] of each of the last ``tail`` frames."""
+def rest_run(P, head, *, material, schedule, substeps, iterations, frames, damping, tail):
+    """Largest node displacement [m] of each of the last ``tail`` frames, and the schedule's method."""
     b = VolumetricBuilder(gravity=(0.0, 0.0, -9.81))
     b.add_head(head)
     m = b.finalize("cpu")
     sa, sb, c = m.state(), m.state(), m.control()
-    solver = SolverVolumetric(m, substeps=substeps, iterations=iterations, method=method, material=material,
-                              damping=damping, cpu_sequential=False)
+    solver = SolverVolumetric(m, substeps=substeps, iterations=iterations, schedule=schedule, material=material,
+                              damping=damping)
     out = []
     for _ in range(frames):
         solver.step(sa, sb, c, DT)
         sa, sb = sb, sa
         out.append(float(np.linalg.norm(sa.q.numpy() - P, axis=1).max()))
-    return out[-tail:]
+    return out[-tail:], solver.method
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--materials", default="corotated,neohookean")
-    ap.add_argument("--methods", default="gauss_seidel,jacobi")
+    ap.add_argument("--schedules", default="coloured,jacobi", help="comma list of SolverVolumetric's schedules")
     ap.add_argument("--substeps", default="5,10,20")
     ap.add_argument("--iterations", type=int, default=10)
     ap.add_argument("--frames", type=int, default=25)
@@ -69,14 +71,14 @@ def main(argv=None):
     P, head = block_head()
     records = []
     for material in a.materials.split(","):
-        for method in a.methods.split(","):
+        for schedule in a.schedules.split(","):
             for n in (int(s) for s in a.substeps.split(",")):
-                d = rest_run(P, head, material=material, method=method, substeps=n, iterations=a.iterations,
+                d, method = rest_run(P, head, material=material, schedule=schedule, substeps=n, iterations=a.iterations,
                              frames=a.frames, damping=a.damping, tail=a.tail)
-                r = {"material": material, "method": method, "substeps": n, "iterations": a.iterations,
+                r = {"material": material, "schedule": schedule, "method": method, "substeps": n, "iterations": a.iterations,
                      "frames": a.frames, "damping": a.damping, "min_mm": 1e3 * min(d), "max_mm": 1e3 * max(d)}
                 records.append(r)
-                print(f"{material:>10} {method:>12} {n:>3} substeps x {a.iterations}: largest node displacement "
+                print(f"{material:>10} {schedule:>12} {n:>3} substeps x {a.iterations}: largest node displacement "
                       f"{r['min_mm']:.3f}-{r['max_mm']:.3f} mm over the last {a.tail} of {a.frames} frames", flush=True)
     if a.json:
         with open(a.json, "w") as f:

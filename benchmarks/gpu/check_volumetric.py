@@ -2,9 +2,9 @@
 
 Run on the GPU machine from the repository root (benchmarks/gpu/README.md); writes
 ``$OUT/check_volumetric_gpu.json``. Scene: a 40 x 30 x 12 mm tissue block of 864 tets on a
-rigid base, a sphere (capsule with a = b) pressed 3 mm into its top over 6 frames. Per path
-(Gauss-Seidel colour launches, Jacobi) and material the largest |q_cuda - q_cpu| [m] (CPU:
-the colour launches, the order CUDA runs) beside the CPU's own change for a 1e-9 m shift of the
+rigid base, a sphere (capsule with a = b) pressed 3 mm into its top over 6 frames. Per schedule
+(COLOURED: Gauss-Seidel colour launches; JACOBI, CUDA's AUTO choice) and material the largest
+|q_cuda - q_cpu| [m] (CPU: the same schedule) beside the CPU's own change for a 1e-9 m shift of the
 sphere (what the press amplifies rounding to), and whether two CUDA runs are bitwise equal; a
 3-scene batch on CUDA vs each scene alone; a captured frame vs eager; the Tape gradients
 d loss / d E (per tet) and d loss / d capsule translation, CUDA vs CPU. Timings belong to
@@ -21,7 +21,8 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
-from decafsim.volumetric import SolverVolumetric, VolumetricBuilder, VolumetricHead  # noqa: E402
+from decafsim.solvers import SolverVolumetric  # noqa: E402
+from decafsim.volumetric import VolumetricBuilder, VolumetricHead  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "tests"))
 from shapes import CHECK_BLOCK_YOUNGS, check_block  # noqa: E402  (tests/shapes.py)
@@ -49,7 +50,7 @@ def sphere_at(centres, f, frames, shift=np.zeros(3)):
     return a, a, np.full((len(a), 2), RADIUS, np.float32)
 
 
-def press(device, centres, *, method="gauss_seidel", material="corotated", frames=6, capture=False, substeps=5):
+def press(device, centres, *, schedule="coloured", material="corotated", frames=6, capture=False, substeps=5):
     """Final node positions [B * N, 3] and skin positions [B, S, 3] after the press."""
     b = VolumetricBuilder(gravity=(0.0, 0.0, -9.81))
     b.add_head(HEAD)
@@ -58,8 +59,7 @@ def press(device, centres, *, method="gauss_seidel", material="corotated", frame
         b.replicate(len(centres))
     m = b.finalize(device)
     sa, sb, c = m.state(), m.state(), m.control()
-    solver = SolverVolumetric(m, substeps=substeps, iterations=5, method=method, material=material, damping=5.0,
-                              cpu_sequential=False)
+    solver = SolverVolumetric(m, substeps=substeps, iterations=5, schedule=schedule, material=material, damping=5.0)
     for f in range(frames):
         c.set_hand(*sphere_at(centres, f, frames))
         if capture and f == frames - 1:
@@ -105,19 +105,19 @@ def main():
     t0 = time.perf_counter()
     wp.init()
     R = {"device": wp.get_device(GPU).name, "tets": int(len(T)), "nodes": int(len(P)), "paths": {}}
-    for method in ("gauss_seidel", "jacobi"):
+    for schedule in ("coloured", "jacobi"):
         for material in ("corotated", "neohookean"):
             n = STABLE_SUBSTEPS[material]
-            cpu, skin_cpu = press("cpu", CENTRES[:1], method=method, material=material, substeps=n)
-            shifted, _ = press("cpu", CENTRES[:1] + 1e-9, method=method, material=material, substeps=n)
-            gpu, skin_gpu = press(GPU, CENTRES[:1], method=method, material=material, substeps=n)
-            again, _ = press(GPU, CENTRES[:1], method=method, material=material, substeps=n)
+            cpu, skin_cpu = press("cpu", CENTRES[:1], schedule=schedule, material=material, substeps=n)
+            shifted, _ = press("cpu", CENTRES[:1] + 1e-9, schedule=schedule, material=material, substeps=n)
+            gpu, skin_gpu = press(GPU, CENTRES[:1], schedule=schedule, material=material, substeps=n)
+            again, _ = press(GPU, CENTRES[:1], schedule=schedule, material=material, substeps=n)
             phi = np.linalg.norm(skin_gpu[0] - sphere_at(CENTRES[:1], 5, 6)[0][0], axis=1) - RADIUS
-            R["paths"][f"{method}/{material}"] = {
+            R["paths"][f"{schedule}/{material}"] = {
                 "substeps": n, "cpu_change_for_1e-9_m_sphere_shift_m": float(np.abs(shifted - cpu).max()),
                 "max_abs_diff_m": float(np.abs(gpu - cpu).max()), "bitwise_deterministic": bool(np.array_equal(gpu, again)),
                 "max_displacement_m": float(np.abs(skin_gpu[0] - P[TOP]).max()), "min_sphere_distance_m": float(phi.min())}
-            print(method, material, R["paths"][f"{method}/{material}"], flush=True)
+            print(schedule, material, R["paths"][f"{schedule}/{material}"], flush=True)
     _, batch = press(GPU, CENTRES)
     R["batch_vs_alone_m"] = max(float(np.abs(batch[k] - press(GPU, CENTRES[k:k + 1])[1][0]).max()) for k in range(3))
     eager, _ = press(GPU, CENTRES[:1])

@@ -67,7 +67,7 @@ def register_counts(cubin_path):
 
 def blocks_per_sm(regs, block_dim):
     """Resident blocks per SM: the registers sit in 4 sub-partitions of 16,384, each holding whole
-    warps (see decafsim.solver.register_cap; measured on an H100)."""
+    warps (see decafsim.solvers.xpbd.launch.register_cap; measured on an H100)."""
     per_warp = -(-regs * 32 // REGISTER_GRANULE) * REGISTER_GRANULE
     warps = -(-block_dim // 32)
     return min(4 * (REGISTERS_PER_SM // 4 // per_warp) // warps, THREADS_PER_SM // block_dim, BLOCKS_PER_SM)
@@ -75,7 +75,9 @@ def blocks_per_sm(regs, block_dim):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--modules", nargs="+", default=["decafsim.kernels.xpbd_block", "decafsim.kernels.xpbd_gather"])
+    ap.add_argument("--modules", nargs="+", default=["decafsim.kernels.xpbd_block"],
+                    help="Warp modules to compile (the persistent kernel's are built per layout: "
+                         "tests/test_gather_cuda_build.py compiles them)")
     ap.add_argument("--block-dim", type=int, default=256)
     args = ap.parse_args(argv)
     wp.config.quiet = True

@@ -1,4 +1,4 @@
-"""Summarise ncu's per-instruction source page of a persistent kernel (what `device_profile.sh` brings back).
+"""Summarise ncu's per-instruction source page of a persistent kernel (what `run.sh STAGE OUT profile` brings back).
 
     python benchmarks/gpu/ncu_regions.py ncu_sass_jacobi_persistent_full.csv
 

@@ -30,8 +30,9 @@ def profiled_frame(case):
     from decafsim.kernels import xpbd_gather_shared as kgs
 
     s = case.solver
-    if s._gather_kind != "shared":
-        raise SystemExit(f"the solver runs the {s._gather_kind!r} kernel, not the shared one")
+    if not s.persistent:
+        raise SystemExit(f"the solver runs the {s.schedule.value!r} schedule, not the persistent kernel "
+                         f"({s.schedule_reason})")
     (blocks, bd), _regs, _tile, _extra = s._gather_shared
     warps = (bd + 31) // 32
     keep_shared, keep_residual = kgs.shared_kernel, s._residual
@@ -103,7 +104,7 @@ def report(case, frames, ms_per_frame):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mesh", required=True)
-    ap.add_argument("--method", default="jacobi_persistent")
+    ap.add_argument("--schedule", default="persistent", help="a decafsim.solvers.Schedule name (auto: the solver's choice)")
     ap.add_argument("--variants", default="full,tracking,stretch_bend")
     ap.add_argument("--frames", type=int, default=20, help="timed frames (graph replays) before the profiled one")
     ap.add_argument("--json")
@@ -112,13 +113,13 @@ def main(argv=None):
     for variant in a.variants.split(","):
         try:
             case = DecafCase(load_inputs(a.mesh), scenes=1, device="cuda:0", substeps=10, iterations=10, fps=50.0,
-                             method=a.method, variant=variant)
+                             schedule=a.schedule, variant=variant)
             ms = case.run(a.frames)
             text, rec = report(case, a.frames, ms)
         except Exception:  # one variant's failure leaves the others' numbers (a GPU call is costly)
             traceback.print_exc()
             continue
-        rec["method"] = a.method
+        rec["schedule"] = case.solver.schedule.value
         print(text, flush=True)
         records.append(rec)
     if a.json:
