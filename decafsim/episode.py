@@ -7,7 +7,7 @@ frames the dataset stores (:meth:`EpisodeRunner.run_batch`):
 1. reference: :func:`decafsim.reference.build_reference` (head from the HeadModel with the
    episode's identity and expression, rigid head motion, hand on the action's trajectory);
 2. solve (paper Sec. 4.3, Eq. 17-20): B episodes are B scenes of one Model
-   (``SceneBuilder.replicate``) solved together by :class:`decafsim.solver.SolverXPBD`.
+   (``SceneBuilder.replicate``) solved together by :class:`decafsim.solvers.SolverXPBD`.
    Each scene gets its episode's rest shape (identity + expression: rest lengths and rest
    angles of Eq. 17-18 recomputed), SSD stiffness of the default head (paper Sec. 4.2; the map
    is carried by vertex correspondence, as the paper carries it to FLAME), the pinned neck,
@@ -32,12 +32,12 @@ episode gives bitwise the same frames alone or in any batch (tested on CPU). Jac
 atomic adds and is not bitwise reproducible on CUDA.
 """
 
-import hashlib
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from .actions import EpisodeParams
+from .dataset.integrity import content_digest  # sha256 of the arrays (names, dtypes, shapes, bytes); re-exported here
 from .reference import Reference, build_reference
 from .errors import SceneError
 
@@ -95,20 +95,6 @@ class EpisodeResult:
     labels: dict
     images: dict
     meta: dict
-
-
-def content_digest(labels: dict, images: dict) -> str:
-    """sha256 over the names, dtypes, shapes and bytes of every array (sorted by name).
-
-    Independent of file containers and timestamps: equal digests mean equal episodes.
-    """
-    h = hashlib.sha256()
-    for group in (labels, images):
-        for name in sorted(group):
-            a = np.ascontiguousarray(group[name])
-            h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-            h.update(a.reshape(-1).view(np.uint8))  # the array's bytes, without the copy tobytes() makes
-    return h.hexdigest()
 
 
 def episode_camera(params: EpisodeParams, ref: Reference, *, resolution: int):
@@ -197,15 +183,16 @@ class EpisodeRunner:
     def __init__(self, config: SimConfig, *, batch_size: int = 1, device=None, head=None, hand_side: str = "right"):
         import warp as wp
 
+        from ._warp_runtime import init_warp
         from .assets import default_hand, default_head
         from .scene import SceneBuilder
         from .simulation import skull_backing_weights
-        from .solver import SolverXPBD
+        from .solvers import SolverXPBD
         from .stiffness import ssd_stiffness
 
         if int(batch_size) < 1:
             raise SceneError(f"EpisodeRunner: batch_size {batch_size} must be >= 1")
-        wp.init()
+        init_warp()  # wp.init(); in a `decafsim generate` worker without the CUDA-driver warning (decafsim._warp_runtime)
         self.config = config
         self.device = wp.get_device(device)
         self.batch_size = int(batch_size)

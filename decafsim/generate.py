@@ -13,30 +13,32 @@ is the same whatever the worker count, batch size or order of completion.
 
 Resume: an episode is published with one atomic rename; the manifest is rewritten after each
 batch of episodes; an interrupted run (Ctrl-C, kill -9) leaves only complete episodes plus a
-``.partial`` folder that the next writer deletes. ``resume=True`` skips the complete episodes
-and computes the rest; the generator parameters must match the stored ones.
+``.partial`` folder that the next writer deletes. ``resume=True`` keeps the complete episodes that
+still verify (listed ones: every file's sha256 as the manifest records it; a folder the manifest
+missed: its arrays and episode.json against their own digests), deletes and recomputes the ones
+that do not (one line each on stderr), and computes the rest; the generator parameters must match
+the stored ones. The episode files are the same bytes whatever was interrupted.
 
-Checksums: each episode's ``episode.json`` carries ``content_sha256`` (:func:`decafsim.episode.content_digest`,
-over the array bytes); :func:`dataset_digest` combines them, so two runs can be compared
-even though the container files carry write timestamps.
+Checksums: each episode's ``episode.json`` carries ``content_sha256``
+(:func:`decafsim.dataset.content_digest`, over the array bytes); :func:`dataset_digest` hashes the
+arrays themselves as they load, so it compares two runs (or a copy) by content, independently of
+the npz containers and of any stored checksum.
 """
 
 import contextlib
-import hashlib
 import multiprocessing as mp
 import os
 import time
 import warnings
 from dataclasses import dataclass
 
-import numpy as np
 
 from . import _cuda_mps
 from .actions import sample_episode
 from .episode import EpisodeRunner, SimConfig
 from .errors import DatasetError, SceneError
 
-__all__ = ["GenerateResult", "generate", "generator_params", "dataset_digest", "export_episode_usd", "batches"]
+__all__ = ["GenerateResult", "generate", "generator_params", "dataset_digest", "batches"]
 
 
 @dataclass
@@ -47,7 +49,9 @@ class GenerateResult:
         root: dataset folder; episodes: episodes requested; written: episodes computed now;
         skipped: episodes already complete (resume); frames: frames written now;
         seconds: wall time [s]; frames_per_s: frames written now per second of wall time;
-        cuda_mps: whether the workers ran under a private CUDA MPS daemon.
+        cuda_mps: whether the workers ran under a private CUDA MPS daemon;
+        regenerated: ids of episodes found on disk that failed verification on resume, deleted and
+            computed again (counted in ``written``).
     """
 
     root: str
@@ -58,6 +62,7 @@ class GenerateResult:
     seconds: float
     frames_per_s: float
     cuda_mps: bool = False
+    regenerated: tuple = ()
 
 
 def generator_params(seed: int, config: SimConfig, *, hand_side: str = "right") -> dict:
@@ -135,14 +140,15 @@ WRITE_THREADS = 1
 
 def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str, *,
                    compress: bool = True, contact_sheet: bool = True, write_threads: int | None = None,
-                   on_written=None) -> list:
+                   on_written=None, generator: dict | None = None) -> list:
     """Compute the episodes ``ids`` and write each as a complete folder of the dataset ``out`` once it
     is labelled (the driver's EpisodeWriter owns the folder and registers the entries) -> their
     manifest entries, in the order of ``ids``.
 
     ``write_threads`` (None: :data:`WRITE_THREADS`) > 0 writes in that many background threads, at most 2 episodes per thread
     waiting, so the next episode is computed meanwhile; ``on_written(entry)`` is called in order as
-    each episode is complete on disk.
+    each episode is complete on disk. ``generator``: the parameters recorded in each episode.json
+    (the driver's manifest ones; None: :func:`generator_params` of this run).
     """
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
@@ -152,10 +158,13 @@ def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, devi
 
     episodes_dir = os.path.join(os.fspath(out), fmt.EPISODES_DIR)
     entries = []
+    if generator is None:
+        generator = generator_params(seed, config, hand_side=hand_side)
 
     def write(r):
         return write_episode_folder(episodes_dir, r.index, labels=r.labels, images=r.images, meta=r.meta,
-                                    compress=compress, contact_sheet=contact_sheet)
+                                    compress=compress, contact_sheet=contact_sheet, generator=generator,
+                                    content_sha256=r.meta.get("content_sha256"))
 
     def done(entry):
         entries.append(entry)
@@ -238,7 +247,7 @@ def _progress(total, enabled):
 
 def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = None, workers: int = 1,
              ray: str | None = None, resume: bool = False, device=None, batch_size: int = 1, hand_side: str = "right",
-             progress: bool = True, contact_sheet: bool = True, compress: bool = True, usd: bool = False,
+             progress: bool = True, contact_sheet: bool = True, compress: bool = True, after_episode=None,
              cuda_mps: str = "auto") -> GenerateResult:
     """Generate episodes ``0 .. episodes-1`` into the dataset folder ``out``.
 
@@ -248,20 +257,24 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
         config: frames, fps, resolution, crop size, solver settings (:class:`SimConfig`).
         workers: worker processes (1 = this process). ray: None, "auto" (connect to a running
             cluster, or start a local one) or a cluster address; uses Ray tasks instead of processes.
-        resume: keep complete episodes and compute the rest.
+        resume: keep the complete episodes that verify, recompute those that fail (one line each on
+            stderr) and compute the rest.
         device: Warp device of the workers ("cpu", "cuda", ...).
         batch_size: episodes solved as scenes of one Model per worker call.
         progress: show a progress bar (frames, rate, ETA).
         contact_sheet, compress: passed to :class:`decafsim.dataset.EpisodeWriter`.
-        usd: also write ``usd/ep_XXXXXX.usda`` per episode (:func:`export_episode_usd`).
+        after_episode: None, or called with (``out``, episode id) after each episode is written in this
+            process (``decafsim generate --usd`` writes the episode's USD stage there,
+            :func:`decafsim.usd.write_episode`).
         cuda_mps: worker processes (``workers`` > 1) on a CUDA ``device`` run under a private CUDA MPS
             daemon, so their kernels share the GPU instead of time-slicing it: ``auto`` where one
             starts and serves a context (else a warning), ``on`` (required), ``off``
             (:mod:`decafsim._cuda_mps`). Ignored on the CPU, with one worker and on Ray.
 
     Raises:
-        DatasetError: ``out`` holds a dataset and ``resume`` is False, or it holds a run with other
-            generator parameters.
+        DatasetError: ``out`` holds a dataset and ``resume`` is False, it holds a run with other
+            generator parameters, or its manifest is unreadable (the message names
+            ``decafsim dataset-check --repair``).
         SceneError: bad counts or settings; ``cuda_mps="on"`` without a CUDA device and worker
             processes, or where no MPS daemon starts.
     """
@@ -295,8 +308,8 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
         def published(ids):
             nonlocal written, frames
             for i in ids:
-                if usd:
-                    export_episode_usd(out, i, os.path.join(out, "usd", f"{fmt.episode_folder(i)}.usda"))
+                if after_episode is not None:
+                    after_episode(out, i)
                 written += 1
                 frames += config.frames
                 bar.update(config.frames)
@@ -304,7 +317,8 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
         def publish(results):  # arrays computed here or returned by Ray tasks
             for r in results:
                 if not writer.has_episode(r.index):
-                    writer.write_episode(r.index, labels=r.labels, images=r.images, meta=r.meta, manifest=False)
+                    writer.write_episode(r.index, labels=r.labels, images=r.images, meta=r.meta, manifest=False,
+                                         content_sha256=r.meta.get("content_sha256"))
                     published([r.index])
             writer.flush()
 
@@ -317,7 +331,7 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
                 note = single_gpu_worker_note(device, int(workers), len(jobs))
                 if note:
                     warnings.warn(note, stacklevel=2)
-                options = {"compress": compress, "contact_sheet": contact_sheet}
+                options = {"compress": compress, "contact_sheet": contact_sheet, "generator": writer.manifest["generator"]}
                 for job in jobs:
                     writer.add_episodes(write_episodes(out, *job, **options, on_written=lambda e: published([e["id"]])))
             else:  # the workers write their episode folders; this process registers them
@@ -328,7 +342,7 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
                 if note:
                     warnings.warn(note, stacklevel=2)
                 ctx = mp.get_context("spawn")
-                options = {"compress": compress, "contact_sheet": contact_sheet}
+                options = {"compress": compress, "contact_sheet": contact_sheet, "generator": writer.manifest["generator"]}
                 mps = _cuda_mps.for_workers(cuda_mps if cuda_workers else "off", os.path.join(out, fmt.MPS_RECORD_FILE))
                 with mps as mps_pipe_dir, _worker_env(), ctx.Pool(processes=min(int(workers), len(jobs)),
                                                                   initializer=_worker_init, initargs=(device,)) as pool:
@@ -342,7 +356,8 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
         writer.close()
     seconds = time.perf_counter() - t0
     return GenerateResult(root=out, episodes=int(episodes), written=written, skipped=skipped, frames=frames,
-                          seconds=seconds, frames_per_s=frames / seconds if seconds > 0 else 0.0, cuda_mps=used_mps)
+                          seconds=seconds, frames_per_s=frames / seconds if seconds > 0 else 0.0, cuda_mps=used_mps,
+                          regenerated=tuple(eid for eid, _ in writer.discarded if eid < int(episodes)))
 
 
 def _run_ray(jobs, address, publish):
@@ -366,59 +381,9 @@ def _run_ray(jobs, address, publish):
 
 
 def dataset_digest(root) -> str:
-    """sha256 over the sorted (episode id, content_sha256) pairs of a generated dataset: equal
-    digests mean the same episodes with the same arrays (file timestamps excluded)."""
-    from .dataset import open as open_dataset
+    """sha256 of a dataset's episode ids and arrays as loaded (:func:`decafsim.dataset.dataset_digest`):
+    equal digests mean the same episodes with the same arrays; a corrupted copy differs or raises
+    DatasetError naming the file that cannot be decoded."""
+    from .dataset import dataset_digest as digest
 
-    ds = open_dataset(root)
-    h = hashlib.sha256()
-    for i in range(len(ds)):
-        ep = ds.episode(i)
-        digest = ep.meta.get("params", {}).get("content_sha256")
-        if digest is None:
-            raise DatasetError(f"{ep.path}: episode.json has no content_sha256; it was not written by decafsim generate")
-        h.update(f"{ep.id}:{digest};".encode())
-    return h.hexdigest()
-
-
-def export_episode_usd(dataset, index: int, path, *, by_id: bool = True) -> list:
-    """Write one generated episode as USD (head, hand, contacts; :func:`decafsim.usd.write_recording`).
-
-    Args:
-        dataset: dataset folder or an opened :class:`decafsim.dataset.Dataset`.
-        index: episode id (``by_id``) or position in id order.
-        path: ``.usda`` path (a ``.usdc`` with the frames is written beside it).
-
-    Returns:
-        the paths written.
-    """
-    from .dataset import open as open_dataset
-    from .recording import Camera, Recording
-    from .usd import write_recording
-
-    ds = open_dataset(dataset) if isinstance(dataset, (str, os.PathLike)) else dataset
-    ep = ds.episode_by_id(index) if by_id else ds.episode(index)
-    L = ep.labels
-    params = ep.meta.get("params", {})
-    sim = params.get("sim", {})
-    stiffness = np.zeros(L["head_vertices"].shape[1], np.float32)
-    try:
-        from .assets import default_head
-
-        head = default_head()
-        if head.vertex_count == len(stiffness):
-            from .stiffness import ssd_stiffness
-
-            stiffness = np.asarray(ssd_stiffness(head.V, head.F, head.skull_V, head.skull_F).stiffness, np.float32)
-    except Exception:  # noqa: BLE001 - stiffness is only a colour option of the stage
-        pass
-    images = ep.images("rgb")
-    camera = Camera(K=L["camera_K"][0], world_to_camera=L["camera_world_to_camera"][0], width=int(images.shape[2]),
-                    height=int(images.shape[1]))
-    rec = Recording(fps=float(sim.get("fps", 30.0)), head_faces=L["head_faces"], head_rest=L["head_rest"],
-                    head_vertices=L["head_vertices"], head_contact=L["head_contact"], stiffness=stiffness,
-                    hand_faces=L["hand_faces"], hand_vertices=L["hand_vertices"], camera=camera, start_frame=1,
-                    params={"episode": int(ep.id), "action": params.get("action"), "expression": params.get("expression"),
-                            "seed": params.get("params", {}).get("seed")})
-    os.makedirs(os.path.dirname(os.path.abspath(os.fspath(path))), exist_ok=True)
-    return write_recording(rec, path)
+    return digest(root)

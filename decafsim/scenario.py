@@ -17,7 +17,7 @@ to a default). Example (``examples/poke_cheek.yaml``)::
       finger: index
       target: left_cheek        # a named point of the head, or a vertex index
       keyframes: [[0, -0.02], [25, 0.015], [49, -0.02]]   # [frame, depth [m]]; > 0 = into the skin
-    solver: {substeps: 10, iterations: 10, method: gauss_seidel, track_scale: 0.01}
+    solver: {substeps: 10, iterations: 10, schedule: auto, track_scale: 0.01}
     output: {usd: true, color_by: displacement, start_frame: 1}
 
 ``solver.track_scale`` scales the skull-backing tracking weights (paper Eq. 20, see
@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import SceneError
+from .solvers.schedule import Schedule
 
 __all__ = ["Scenario", "DEMO_SCENARIO", "load_scenario", "depth_profile"]
 
@@ -54,7 +55,7 @@ DEMO_SCENARIO = {
         # 20 mm in front of the cheek -> 15 mm deep at frame 25 -> back out by frame 49
         "keyframes": [[0, -0.02], [25, 0.015], [49, -0.02]],
     },
-    "solver": {"substeps": 10, "iterations": 10, "method": "gauss_seidel", "damping": 0.0, "track_scale": 0.01},
+    "solver": {"substeps": 10, "iterations": 10, "schedule": "auto", "damping": 0.0, "track_scale": 0.01},
     "output": {"usd": True, "color_by": "displacement", "start_frame": 1},
 }
 """The main job: the index finger pokes the left cheek 15 mm deep and withdraws, 50 frames at 50 fps."""
@@ -66,7 +67,7 @@ _SECTIONS = {
     "head": {"skin", "skull", "skull_collision", "volumetric"},
     "stiffness": {"kind", "exponent", "max_distance", "value", "path"},
     "hand": {"side", "pose", "finger", "target", "keyframes"},
-    "solver": {"substeps", "iterations", "method", "damping", "track_scale"},
+    "solver": {"substeps", "iterations", "schedule", "damping", "track_scale"},
     "output": {"usd", "color_by", "start_frame"},
 }
 
@@ -152,6 +153,9 @@ def _merge(defaults: dict, given: dict, where: str) -> dict:
         if not isinstance(value, dict):
             raise SceneError(f"{where}: '{key}' must be a mapping, got {type(value).__name__}")
         unknown = set(value) - allowed
+        if key == "solver" and "method" in unknown:
+            raise SceneError(f"{where}: solver.method is now solver.schedule: one of {', '.join(x.value for x in Schedule)} "
+                             "(default auto; gauss_seidel ran as sequential / coloured / block, jacobi as jacobi / persistent)")
         if unknown:
             raise SceneError(f"{where}: unknown key(s) {sorted(unknown)} in '{key}'; expected some of {sorted(allowed)}")
         section = dict(out.get(key) or {})
@@ -209,8 +213,10 @@ def scenario_from_dict(data: dict, *, where: str = "<scene>", base_dir=None) -> 
     solver["iterations"] = _number(solver, "iterations", where, kind=int, low=1, high=1000)
     solver["damping"] = _number(solver, "damping", where, low=0.0)
     solver["track_scale"] = _number(solver, "track_scale", where, low=0.0)
-    if solver.get("method") not in ("gauss_seidel", "jacobi"):
-        raise SceneError(f"{where}: solver.method must be gauss_seidel or jacobi, got {solver.get('method')!r}")
+    schedules = [s.value for s in Schedule]
+    if str(solver.get("schedule")).lower() not in schedules:
+        raise SceneError(f"{where}: solver.schedule must be one of {', '.join(schedules)}, got {solver.get('schedule')!r}")
+    solver["schedule"] = str(solver["schedule"]).lower()
     out = d["output"]
     if out.get("color_by") not in ("displacement", "stiffness"):
         raise SceneError(f"{where}: output.color_by must be displacement or stiffness, got {out.get('color_by')!r}")

@@ -7,7 +7,8 @@ and follow the head's rigid transform; every tet carries the stable Neo-Hookean 
 Macklin & Mueller 2021 (``kernels/xpbd_tet.py``) with Young's modulus E [Pa] and Poisson
 ratio nu; the visible skin (the head mesh users, USD and labels see) is embedded in the tets
 by barycentric coordinates, and the hand's capsule SDF acts on those embedded points, so it
-is the visible skin that is pushed out. Same API shape as the surface solver::
+is the visible skin that is pushed out. Same API shape as the surface solver
+(the solver is :class:`decafsim.solvers.SolverVolumetric`)::
 
     head = VolumetricHead.from_surface(V, F, skull_V, skull_F, stiffness=smap, pinned=neck)
     builder = VolumetricBuilder()
@@ -45,11 +46,11 @@ import warp as wp
 from ._optional import require
 from .coloring import color_constraints, color_order
 from .errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
-from .scene import _hand_spec
+from .control import hand_spec
 
 __all__ = [
     "DEFAULT_YOUNGS_MODULUS", "DEFAULT_POISSON_RATIO", "DEFAULT_DENSITY", "lame_parameters",
-    "VolumetricHead", "VolumetricBuilder", "ModelVolumetric", "StateVolumetric", "SolverVolumetric",
+    "VolumetricHead", "VolumetricBuilder", "ModelVolumetric", "StateVolumetric",
 ]
 
 DEFAULT_YOUNGS_MODULUS = (3.0e3, 15.0e3)
@@ -348,7 +349,7 @@ class VolumetricBuilder:
         """Kinematic hand of ``capsule_count`` tapered capsules, or a hand model (as ``SceneBuilder.add_hand``)."""
         if self._replicas is not None:
             raise SceneError("add_hand after replicate(): add everything of one scene first, then replicate")
-        hand = _hand_spec(capsule_count, friction_static, friction_kinetic, smooth, thickness, start=self._capsule_count)
+        hand = hand_spec(capsule_count, friction_static, friction_kinetic, smooth, thickness, start=self._capsule_count)
         self._hands.append(hand)
         self._capsule_count += hand["count"]
         return len(self._hands) - 1
@@ -530,7 +531,7 @@ class ModelVolumetric:
 
     def control(self):
         """A new :class:`decafsim.scene.Control` (hands parked, kinematic nodes at rest)."""
-        from .scene import Control
+        from .control import Control
 
         return Control(self)
 
@@ -565,5 +566,3 @@ class StateVolumetric:
         wp.copy(self.qd, other.qd)
         wp.copy(self.contact, other.contact)
 
-
-from .volumetric_solver import SolverVolumetric  # noqa: E402  (the solver lives in its own file)

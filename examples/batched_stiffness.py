@@ -16,7 +16,7 @@ import numpy as np
 from decafsim.assets import align_fingertip, default_hand, default_head, pointing_pose
 from decafsim.scene import SceneBuilder
 from decafsim.simulation import skull_backing_weights
-from decafsim.solver import SolverXPBD
+from decafsim.solvers import SolverXPBD
 from decafsim.stiffness import ssd_stiffness
 from decafsim.topology import vertex_normals
 

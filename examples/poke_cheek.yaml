@@ -10,5 +10,5 @@ hand:
   finger: index
   target: left_cheek
   keyframes: [[0, -0.02], [25, 0.015], [49, -0.02]]   # [frame, depth [m]], > 0 into the skin
-solver: {substeps: 10, iterations: 10, method: gauss_seidel, track_scale: 0.01}
+solver: {substeps: 10, iterations: 10, schedule: auto, track_scale: 0.01}
 output: {usd: true, color_by: displacement, start_frame: 1}

@@ -1,9 +1,4 @@
-"""Head-vertex collision with the kinematic hand (paper Eq. 19), mesh colliders, and friction.
-
-Hand: the smooth union of tapered capsules of :mod:`decafsim.kernels.capsule_sdf`, with each
-capsule swept linearly from its frame-start pose (a0, b0, r0) to its frame-end pose
-(a1, b1, r1); ``s`` in [0, 1] is the fraction of the frame. At ``s = 1`` :func:`hand_sdf_lerp`
-equals :func:`~decafsim.kernels.capsule_sdf.hand_sdf` exactly.
+"""Head-vertex collision (paper Eq. 19) with the kinematic hands and the mesh colliders.
 
 Collision (Eq. 19 with the plane n^T p = h taken as the tangent plane of the SDF): the solver
 iterations project onto each vertex's plane of the substep (:mod:`~decafsim.kernels.xpbd_planes`);
@@ -11,236 +6,25 @@ the functions here evaluate C(p) = phi(p) - thickness >= 0 exactly at p, project
 violated, as a hard (alpha = 0) XPBD step dp = -C grad / |grad|^2 (the hand has zero inverse
 mass), for the planes and for the vertices an iteration must evaluate exactly. ``acc`` accumulates
 the depth removed (-C) over the iterations of a substep: it is the position-level normal
-multiplier that friction uses.
+multiplier that friction uses (:mod:`~decafsim.kernels.xpbd_friction`).
 
-Friction (Mueller et al. 2007; Macklin et al. 2014), once per substep after the iterations,
-with d = (p - x) - (motion of the hand surface point under p during the substep) and its
-tangential part d_t = d - (d.n) n:
-    |d_t| <  mu_s acc  ->  p -= d_t                          (static: stick to the hand)
-    else               ->  p -= d_t min(mu_k acc / |d_t|, 1)  (kinetic: slide, slowed)
-On a flat support under gravity g this gives the Coulomb laws: acc = g_n h^2 per substep,
-so sliding decelerates by mu_k g_n and sticking holds while the surface accelerates by
-less than mu_s g_n.
+Inside: the per-vertex contact source codes; :func:`push_out` (the projection of one hand);
+:func:`contact_hands` on the hand SDF swept over the frame (:mod:`~decafsim.kernels.capsule_sweep`,
+the differentiable path); this substep's capsule buffer ``capsule_now`` (:func:`capsule_now_one`
+and its per-hand and strided fills, its cull spheres :func:`near_capsules` / :func:`near_hands`)
+and the one-pass soft minimum on it (:func:`soft_min_sums_now`, :func:`hand_sdf_now`), which the
+forward-only passes use through :func:`contact_hands_now`; and :func:`contact_mesh` for closed
+triangle-mesh colliders.
 """
-
-import functools
 
 import warp as wp
 
 from decafsim.kernels.capsule_sdf import tapered_capsule_sdf
+from decafsim.kernels.capsule_sweep import SKIP, capsule_at, hand_sdf_lerp, inside_box
 
 # contact source codes stored per vertex (>= 0: hand index)
 SOURCE_NONE = wp.constant(-1)
 SOURCE_MESH = wp.constant(-2)
-
-
-@wp.func
-def capsule_at(
-    i: int,
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s: float,
-):
-    """Capsule ``i`` at frame fraction ``s``: (a, b, ra, rb)."""
-    u = 1.0 - s
-    a = a0[i] * u + a1[i] * s
-    b = b0[i] * u + b1[i] * s
-    r = r0[i] * u + r1[i] * s
-    return a, b, r[0], r[1]
-
-
-@wp.func
-def capsule_lower_bound(p: wp.vec3, a: wp.vec3, b: wp.vec3, ra: float, rb: float):
-    """Cheap lower bound [m] of the tapered-capsule distance: |p - mid| - |ab| / 2 - max(ra, rb)."""
-    return wp.length(p - (a + b) * 0.5) - wp.length(b - a) * 0.5 - wp.max(ra, rb)
-
-
-# capsules whose weight exp(-(d - dmin) / smooth) is below exp(-SKIP) ~ 1e-13 are skipped
-SKIP = wp.constant(30.0)
-
-
-@wp.func
-def hand_min_distance_lerp(
-    p: wp.vec3,
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s: float,
-    start: int,
-    count: int,
-):
-    """Hard minimum [m] of the capsule distances: only the shift of a stable log-sum-exp."""
-    dmin = float(1.0e10)
-    for k in range(count):
-        a, b, ra, rb = capsule_at(start + k, a0, b0, a1, b1, r0, r1, s)
-        if not (capsule_lower_bound(p, a, b, ra, rb) >= dmin):  # NaN capsules are evaluated
-            d, g = tapered_capsule_sdf(p, a, b, ra, rb)
-            dmin = wp.min(dmin, d)
-    return dmin
-
-
-@wp.func_grad(hand_min_distance_lerp)
-def adj_hand_min_distance_lerp(
-    p: wp.vec3,
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s: float,
-    start: int,
-    count: int,
-    adj_ret: float,
-):
-    # The soft minimum and its weights do not depend on the shift (d phi / d dmin = 0), so a
-    # zero adjoint is exact; Warp 1.19's automatic adjoint of wp.min in a dynamic loop is NaN.
-    pass
-
-
-@wp.func
-def hand_soft_min_sums_lerp(
-    p: wp.vec3,
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s: float,
-    start: int,
-    count: int,
-    smooth: float,
-    dmin: float,
-):
-    """sum_i w_i and sum_i w_i grad d_i, w_i = exp(-(d_i - dmin) / smooth).
-
-    Every dynamic loop of this module lives alone in a function that only accumulates and
-    returns its sums: Warp 1.19's adjoint does not replay a dynamic loop before the code
-    after it in the same function, so nonlinear uses of loop results must sit in the caller.
-    """
-    wsum = float(0.0)
-    gsum = wp.vec3(0.0, 0.0, 0.0)
-    for k in range(count):
-        a, b, ra, rb = capsule_at(start + k, a0, b0, a1, b1, r0, r1, s)
-        if not (capsule_lower_bound(p, a, b, ra, rb) - dmin >= SKIP * smooth):
-            d, g = tapered_capsule_sdf(p, a, b, ra, rb)
-            w = wp.exp(-(d - dmin) / smooth)
-            wsum += w
-            gsum += g * w
-    return wsum, gsum
-
-
-@wp.func
-def axis_point_motion(
-    p: wp.vec3,
-    a: wp.vec3,
-    b: wp.vec3,
-    i: int,
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    s0: float,
-    s1: float,
-):
-    """Displacement [m] from fraction s0 to s1 of capsule ``i``'s axis point nearest ``p`` (axis a-b at s1):
-    (a(s1) - a(s0)) (1 - t) + (b(s1) - b(s0)) t."""
-    ab = b - a
-    t = wp.clamp(wp.dot(p - a, ab) / wp.max(wp.dot(ab, ab), 1.0e-20), 0.0, 1.0)
-    da = (a1[i] - a0[i]) * (s1 - s0)
-    db = (b1[i] - b0[i]) * (s1 - s0)
-    return da * (1.0 - t) + db * t
-
-
-@wp.func
-def surface_motion_sums(
-    p: wp.vec3,
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s0: float,
-    s1: float,
-    start: int,
-    count: int,
-    smooth: float,
-    dmin: float,
-):
-    """sum_i w_i and sum_i w_i (displacement of capsule i's axis point nearest p) from s0 to s1."""
-    wsum = float(0.0)
-    disp = wp.vec3(0.0, 0.0, 0.0)
-    for k in range(count):
-        i = start + k
-        a, b, ra, rb = capsule_at(i, a0, b0, a1, b1, r0, r1, s1)
-        if not (capsule_lower_bound(p, a, b, ra, rb) - dmin >= SKIP * smooth):
-            d, g = tapered_capsule_sdf(p, a, b, ra, rb)
-            w = wp.exp(-(d - dmin) / smooth)
-            wsum += w
-            disp += axis_point_motion(p, a, b, i, a0, b0, a1, b1, s0, s1) * w
-    return wsum, disp
-
-
-@wp.func
-def hand_sdf_lerp(
-    p: wp.vec3,
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s: float,
-    start: int,
-    count: int,
-    smooth: float,
-):
-    """Signed distance [m] and gradient of the hand's capsules [start, start+count) at fraction s."""
-    dmin = hand_min_distance_lerp(p, a0, b0, a1, b1, r0, r1, s, start, count)
-    wsum, gsum = hand_soft_min_sums_lerp(p, a0, b0, a1, b1, r0, r1, s, start, count, smooth, dmin)
-    phi = dmin - smooth * wp.log(wsum)
-    return phi, gsum / wsum
-
-
-@wp.func
-def hand_surface_motion(
-    p: wp.vec3,
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s0: float,
-    s1: float,
-    start: int,
-    count: int,
-    smooth: float,
-):
-    """Displacement [m] of the hand surface near ``p`` from fraction s0 to s1.
-
-    Each capsule moves its axis point c(t) nearest ``p`` by (a(s1)-a(s0))(1-t) + (b(s1)-b(s0)) t;
-    capsules are blended with the SDF's soft-min weights at s1.
-    """
-    dmin = hand_min_distance_lerp(p, a0, b0, a1, b1, r0, r1, s1, start, count)
-    wsum, disp = surface_motion_sums(p, a0, b0, a1, b1, r0, r1, s0, s1, start, count, smooth, dmin)
-    return disp / wsum
-
-
-@wp.func
-def inside_box(p: wp.vec3, lo: wp.vec3, hi: wp.vec3):
-    """True when ``p`` lies in the axis-aligned box [lo, hi] (also for NaN bounds, so bad capsules are reported)."""
-    out = p[0] < lo[0] or p[1] < lo[1] or p[2] < lo[2] or p[0] > hi[0] or p[1] > hi[1] or p[2] > hi[2]
-    return not out
 
 
 @wp.func
@@ -331,10 +115,11 @@ def capsule_now_one(
 ):
     """Write capsule ``ci`` (of hand ``hh``) at frame fraction ``s`` into ``capsule_now[base + NOW_STRIDE ci ...]``:
     the cull sphere (centre m, radius |ab| / 2 + max(ra, rb) + reach), then (a, ra) and (b, rb), the values
-    :func:`capsule_at` gives. The capsule's distance is at least |p - m| minus that radius plus reach (as
-    :func:`capsule_lower_bound`); reach = thickness + smooth * log(count) (with slack) bounds how far below
-    the hard minimum the soft one lies, so outside every sphere the hand's constraint C = phi - thickness
-    is > 0. The per-vertex passes then read 2 vec4 per capsule instead of 6 arrays."""
+    :func:`~decafsim.kernels.capsule_sweep.capsule_at` gives. The capsule's distance is at least |p - m| minus
+    that radius plus reach (as :func:`~decafsim.kernels.capsule_sweep.capsule_lower_bound`); reach = thickness
+    + smooth * log(count) (with slack) bounds how far below the hard minimum the soft one lies, so outside
+    every sphere the hand's constraint C = phi - thickness is > 0. The per-vertex passes then read 2 vec4 per
+    capsule instead of 6 arrays."""
     reach = hand_thickness[hh] + hand_smooth[hh] * wp.log(float(hand_capsule_count[hh])) * 1.001 + CULL_SLACK
     ca, cb, ra, rb = capsule_at(ci, a0, b0, a1, b1, r0, r1, s)
     m = (ca + cb) * 0.5
@@ -401,7 +186,7 @@ def capsules_now_strided(
 @wp.func
 def capsule_now_ends(capsule_now: wp.array[wp.vec4], j: int):
     """(a, b, ra, rb) of the capsule at ``capsule_now[j]`` (its cull sphere; :func:`capsule_now_one`):
-    the values :func:`capsule_at` gave for it."""
+    the values :func:`~decafsim.kernels.capsule_sweep.capsule_at` gave for it."""
     ca = capsule_now[j + 1]
     cb = capsule_now[j + 2]
     return wp.vec3(ca[0], ca[1], ca[2]), wp.vec3(cb[0], cb[1], cb[2]), ca[3], cb[3]
@@ -412,7 +197,7 @@ def near_capsules(p: wp.vec3, capsule_now: wp.array[wp.vec4], base: int, start: 
                   margin: float):
     """False only when ``p`` lies farther than ``margin`` [m] outside the cull spheres of capsules first,
     first + step, ... < count of [start, start + count) in ``capsule_now[base + ...]`` (there C > margin;
-    NaN: True). ``first, step`` = 0, 1: all; a lane of a group takes its own (kernels/xpbd_gather.py).
+    NaN: True). ``first, step`` = 0, 1: all; a lane of a group takes its own (kernels/xpbd_group.py).
     Margin 0 for the contact itself, the planes' margin for kernels/xpbd_planes.py."""
     near = bool(False)
     for k in range(first, count, step):
@@ -483,9 +268,9 @@ def soft_min_sums_now(p: wp.vec3, capsule_now: wp.array[wp.vec4], base: int, sta
 
 @wp.func
 def hand_sdf_now(p: wp.vec3, capsule_now: wp.array[wp.vec4], start: int, count: int, smooth: float):
-    """:func:`hand_sdf_lerp` at this substep's fraction from the ``capsule_now`` buffer, in one pass
-    (:func:`soft_min_sums_now`; the two-pass form evaluates most capsules twice and reads 6 arrays per
-    capsule). Equal to the two-pass form to float rounding; forward only (its adjoint would have to
+    """:func:`~decafsim.kernels.capsule_sweep.hand_sdf_lerp` at this substep's fraction from the ``capsule_now``
+    buffer, in one pass (:func:`soft_min_sums_now`; the two-pass form evaluates most capsules twice and reads 6
+    arrays per capsule). Equal to the two-pass form to float rounding; forward only (its adjoint would have to
     replay the rescaling).
     """
     m, wsum, gsum = soft_min_sums_now(p, capsule_now, 0, start, 0, count, 1, smooth)
@@ -549,78 +334,3 @@ def contact_mesh(p: wp.vec3, acc: float, src: int, mesh: wp.uint64, thickness: f
             acc = acc + (thickness - phi)
             src = SOURCE_MESH
     return p, acc, src
-
-
-@wp.func
-def coulomb_friction(p: wp.vec3, x: wp.vec3, disp: wp.vec3, n: wp.vec3, acc: float, mu_s: float, mu_k: float):
-    """Position-level static / kinetic friction (module docstring): returns the corrected p."""
-    d = (p - x) - disp
-    dt = d - n * wp.dot(d, n)
-    lt = wp.length(dt)
-    if lt < mu_s * acc:
-        p = p - dt
-    elif lt > 1.0e-12:
-        p = p - dt * wp.min(mu_k * acc / lt, 1.0)
-    return p
-
-
-@wp.func
-def mesh_friction(p: wp.vec3, x: wp.vec3, acc: float, mesh: wp.uint64, max_dist: float, mu_s: float, mu_k: float):
-    """Friction against the static mesh colliders, along the normal of the face nearest ``p``."""
-    q = wp.mesh_query_point_sign_normal(mesh, p, max_dist)
-    if q.result:
-        n = wp.mesh_eval_face_normal(mesh, q.face)
-        p = coulomb_friction(p, x, wp.vec3(0.0, 0.0, 0.0), n, acc, mu_s, mu_k)
-    return p
-
-
-@functools.cache
-def friction_function(mesh_colliders: bool):
-    """``friction_vertex`` with the mesh colliders' friction compiled in (``mesh_colliders``) or left out (``wp.static``:
-    a vertex whose source is a mesh then keeps its position; the taped path of a model without meshes)."""
-
-    @wp.func(inline=True)
-    def friction_vertex(
-        p: wp.vec3,
-        x: wp.vec3,
-        acc: float,
-        src: int,
-        # Model:
-        hand_capsule_start: wp.array[wp.int32],
-        hand_capsule_count: wp.array[wp.int32],
-        hand_smooth: wp.array[float],
-        hand_mu_static: wp.array[float],
-        hand_mu_kinetic: wp.array[float],
-        mesh: wp.uint64,
-        mesh_max_dist: float,
-        mesh_mu_static: float,
-        mesh_mu_kinetic: float,
-        # Control:
-        a0: wp.array[wp.vec3],
-        b0: wp.array[wp.vec3],
-        a1: wp.array[wp.vec3],
-        b1: wp.array[wp.vec3],
-        r0: wp.array[wp.vec2],
-        r1: wp.array[wp.vec2],
-        s0: float,
-        s1: float,
-    ):
-        """Friction against the collider ``src`` the vertex touched in this substep."""
-        if acc > 0.0 and src >= 0:
-            start = hand_capsule_start[src]
-            count = hand_capsule_count[src]
-            smooth = hand_smooth[src]
-            phi, grad = hand_sdf_lerp(p, a0, b0, a1, b1, r0, r1, s1, start, count, smooth)
-            g = wp.length(grad)
-            if g > 1.0e-6:
-                disp = hand_surface_motion(p, a0, b0, a1, b1, r0, r1, s0, s1, start, count, smooth)
-                p = coulomb_friction(p, x, disp, grad / g, acc, hand_mu_static[src], hand_mu_kinetic[src])
-        elif wp.static(mesh_colliders):
-            if acc > 0.0 and src == SOURCE_MESH:
-                p = mesh_friction(p, x, acc, mesh, mesh_max_dist, mesh_mu_static, mesh_mu_kinetic)
-        return p
-
-    return friction_vertex
-
-
-friction_vertex = friction_function(True)

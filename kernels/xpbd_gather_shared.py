@@ -1,21 +1,22 @@
 """The persistent Jacobi frame with one thread per element (or element incidence), summed per vertex in
 shared memory (Sec. 4.3, Eq. 17-20).
 
-:mod:`~decafsim.kernels.xpbd_gather` gives each vertex a group of ``lanes`` threads, and each lane
-evaluates up to ``slots`` (3 for the default head) of the vertex's elements one after the other. A
+The vertex-gathered kernel this one replaced (``kernels/xpbd_gather.py``, since removed; its per-vertex group
+functions are :mod:`~decafsim.kernels.xpbd_group`) gave each vertex a group of ``lanes`` threads, and each lane
+evaluated up to ``slots`` (3 for the default head) of the vertex's elements one after the other. A
 form of it that kept each vertex's state in registers (eleventh session, since removed: this kernel
 does the same and more) was profiled on an H100 (``benchmarks/gpu/profile_persistent.py`` under ncu):
 it issued an instruction every 4.7-6.8 cycles per scheduler with 2.5 warps each, so the iteration was
 the latency of each warp's ~1,000 serial instructions (3 fused stretch + hinge corrections), not memory.
 
-Here block b owns the vertices and the elements of its layout (:mod:`decafsim.shared_layout`: one
-thread per incidence of consecutive vertices, or one per element of a compact patch). An iteration:
+Here block b owns the vertices and the elements of its layout (:mod:`decafsim.solvers.xpbd.shared_layout`: one
+thread per element of a compact patch of vertices). An iteration:
 
 1. every thread evaluates its element (Eq. 17, 18) from the positions of the last iteration and
    writes its correction of each of the element's vertices that the block owns to that incidence's
    slot of the block's shared tile (every slot has one writer);
 2. the block waits (``__syncthreads``);
-3. lane l of vertex g's group (``lanes`` threads, as in :mod:`~decafsim.kernels.xpbd_gather`) adds
+3. lane l of vertex g's group (``lanes`` threads, :mod:`~decafsim.kernels.xpbd_group`) adds
    the tile's entries g's incidences at l, l + lanes, ... in order, the group sums the lanes with a
    butterfly, and every lane applies the average, tracking (Eq. 20) and the contact plane of the
    substep (Eq. 19, :mod:`~decafsim.kernels.xpbd_planes`, made by the group at the substep's start);
@@ -25,7 +26,7 @@ thread per incidence of consecutive vertices, or one per element of a compact pa
 The **dataflow** form (``dataflow`` > 0, the solver's default; fourteenth session) has no grid barrier
 but where the residual is recorded: lane 0 stores the position tagged with its version
 (:mod:`~decafsim.kernels.tagged_positions`) and into the block's shared position tile; the next
-iteration starts with one thread per halo vertex (:class:`decafsim.shared_layout.BlockHalo`, the other
+iteration starts with one thread per halo vertex (:class:`decafsim.solvers.xpbd.shared_layout.BlockHalo`, the other
 blocks' vertices of the block's elements) reading its tagged position until the version is there, a
 block barrier, and every element reading its positions from the shared tile. Each block makes the
 substep's capsules in its own shared memory; the correction tile and the capsules are double-buffered
@@ -58,7 +59,7 @@ import warp as wp
 from decafsim.kernels.grid_barrier import grid_barrier, grid_barrier_acq_rel
 from decafsim.kernels.xpbd_block import block_sync
 from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, capsules_now_strided, contact_mesh
-from decafsim.kernels.xpbd_gather import group_friction, group_hand_contact, strided_stretch_residual
+from decafsim.kernels.xpbd_group import group_friction, group_hand_contact, strided_stretch_residual
 from decafsim.kernels.xpbd_lanes import group_sum3
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_integrate import predict_vertex
@@ -90,7 +91,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
     # blocks exchange tagged positions instead of meeting at grid barriers (kernels/tagged_positions.py); each
     # block makes the substep's capsules itself, so it needs them in shared memory
     DATAFLOW = bool(dataflow) and CONTACT
-    POS_TILE = int(dataflow) if DATAFLOW else 1  # the block's own and halo positions (decafsim.shared_layout.BlockHalo)
+    POS_TILE = int(dataflow) if DATAFLOW else 1  # the block's own and halo positions (decafsim.solvers.xpbd.shared_layout.BlockHalo)
     BUFFERS = 2 if DATAFLOW else 1  # the tile and the capsules double-buffered: no __syncthreads before a rewrite
     TILE_ALL = BUFFERS * TILE
     CAPSULE_TILE = BUFFERS * int(NOW_STRIDE) * MAX_SHARED_CAPSULES if CONTACT else 1
@@ -265,13 +266,13 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         stiffness_scale: wp.array[float],
         elem_log_alpha: wp.array[wp.vec4],
     ):
-        """One whole frame, as :func:`~decafsim.kernels.xpbd_gather.solve_frame_gather` (the same arguments,
+        """One whole frame, with the arguments of the vertex-gathered kernel it replaced (``solve_frame_gather``,
         of which ``inc_*``, ``slots``, ``x_prev``, ``lam_pair`` and ``plane*`` are unused (each vertex's contact plane
         sits in its threads' slots of a shared tile), so is ``elem_compliance`` (each thread computes its element's
         from the stiffness at the frame's start) and with ``shared_contact`` ``hand_lo`` / ``hand_hi`` (each block
         makes the boxes); ``q_in``, ``qd_in``: the frame's input state (``q``, ``qd`` and ``contact`` are written
         whole: no begin_frame before it); and the ``blk_*`` arrays of a
-        :class:`decafsim.shared_layout.SharedLayout`; ``threads`` = blocks x the compiled block size).
+        :class:`decafsim.solvers.xpbd.shared_layout.SharedLayout`; ``threads`` = blocks x the compiled block size).
         ``acc``, ``src`` and ``lam_track`` get the last substep's values at the end. With ``dataflow`` the blocks
         exchange positions through ``tagged`` ([8 N] words, kernels/tagged_positions.py) and ``block_version[b]``
         ([blocks], zero at first) holds the last version block b wrote (the next frame goes on from it), else
@@ -653,7 +654,7 @@ def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, sha
     :func:`~decafsim.kernels.grid_barrier.grid_barrier`. ``profile``: each warp's lane 0 writes its cycles per
     phase (:data:`PROFILE_SLOTS`) to ``residual_out`` instead of residuals (``record`` 0; CUDA; for
     ``benchmarks/gpu/phase_profile.py``). ``dataflow`` > 0 (with ``shared_contact``): the shared position tile's
-    entries (:attr:`decafsim.shared_layout.BlockHalo.capacity`); no grid barrier but where the residual is
+    entries (:attr:`decafsim.solvers.xpbd.shared_layout.BlockHalo.capacity`); no grid barrier but where the residual is
     recorded, the blocks exchange tagged positions (:mod:`~decafsim.kernels.tagged_positions`); 0: grid barriers.
     ``fast_math``: CUDA's approximate division, square root and exponential, denormals flushed (Warp's module
     option; the module docstring says what it buys)."""

@@ -12,7 +12,8 @@ import types
 import warp as wp
 
 from decafsim.kernels import forward_only, local_kernel
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_mesh, friction_function
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_mesh
+from decafsim.kernels.xpbd_friction import friction_function
 
 
 @wp.func(inline=True)

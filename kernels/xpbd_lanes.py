@@ -1,5 +1,5 @@
 """Groups of ``lanes`` threads of a warp that work on one vertex together (the persistent kernels,
-kernels/xpbd_gather.py and kernels/xpbd_gather_shared.py): sums, minimum and vote over the group by warp
+kernels/xpbd_group.py and kernels/xpbd_gather_shared.py): sums, minimum and vote over the group by warp
 shuffles, and the hand's soft-min SDF with its capsules split over the lanes. With one lane (and on
 CPU, where the shuffles are no-ops) each function is its serial form, bit for bit."""
 

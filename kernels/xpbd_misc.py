@@ -4,7 +4,8 @@ colliders' rest clearance kernels/mesh_clearance.py)."""
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import capsule_at, hand_capsules_now, hand_sdf_lerp, hand_sdf_now  # noqa: F401
+from decafsim.kernels.capsule_sweep import hand_sdf_lerp
+from decafsim.kernels.xpbd_contact import hand_capsules_now, hand_sdf_now
 
 
 @wp.kernel

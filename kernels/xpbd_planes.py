@@ -25,7 +25,8 @@ import types
 import warp as wp
 
 from decafsim.kernels import local_kernel
-from decafsim.kernels.xpbd_contact import hand_sdf_lerp, inside_box, near_capsules
+from decafsim.kernels.capsule_sweep import hand_sdf_lerp, inside_box
+from decafsim.kernels.xpbd_contact import near_capsules
 from decafsim.kernels.xpbd_lanes import group_any, group_hand_sdf
 
 PLANE_MARGIN = wp.constant(2.0e-3)
@@ -56,7 +57,7 @@ def plane_of_hand(p0: wp.vec3, phi: float, grad: wp.vec3, thickness: float, h: i
 
 @wp.func
 def inside_box_within(p: wp.vec3, lo: wp.vec3, hi: wp.vec3, margin: float):
-    """:func:`~decafsim.kernels.xpbd_contact.inside_box` of the box grown by ``margin`` [m] on every side."""
+    """:func:`~decafsim.kernels.capsule_sweep.inside_box` of the box grown by ``margin`` [m] on every side."""
     m = wp.vec3(margin, margin, margin)
     return inside_box(p, lo - m, hi + m)
 
@@ -130,7 +131,7 @@ def hand_plane_sums_lerp(
     s: float,
 ):
     """:func:`hand_plane_sums` from the frame's capsule ends at fraction ``s`` (the differentiable form,
-    :func:`~decafsim.kernels.xpbd_contact.hand_sdf_lerp`: a pure accumulation, so Warp's adjoint is exact)."""
+    :func:`~decafsim.kernels.capsule_sweep.hand_sdf_lerp`: a pure accumulation, so Warp's adjoint is exact)."""
     plane = wp.vec4(0.0, 0.0, 0.0, 0.0)
     count = int(0)
     mode = int(PLANE_NONE)

@@ -17,9 +17,8 @@ capsule's cull sphere.
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import (
-    SOURCE_NONE, contact_hands_now, contact_mesh, hand_capsules_now, inside_box, near_capsules,
-)
+from decafsim.kernels.capsule_sweep import inside_box
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_hands_now, contact_mesh, hand_capsules_now, near_capsules
 from decafsim.kernels.xpbd_element import element_correction
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push

@@ -1,4 +1,4 @@
-"""Tetrahedral XPBD constraints: stable Neo-Hookean (Macklin & Mueller 2021) for volumetric tissue.
+"""Tetrahedral XPBD constraints of volumetric tissue: stable Neo-Hookean (Macklin & Mueller 2021) and corotated.
 
 "A Constraint-based Formulation of Stable Neo-Hookean Materials" (MIG 2021) splits the
 stable Neo-Hookean energy (Smith, de Goes, Kim 2018)
@@ -14,9 +14,12 @@ grad_F C_D = F / C_D and grad_F C_H = cof(F) = [f1 x f2, f2 x f0, f0 x f1] (colu
 the node gradients are the columns of grad_F C Dm^-T for nodes 1..3, and minus their sum
 for node 0. The pair is solved coupled in one 2x2 XPBD solve per tet (see :func:`tet_neohookean_correction`).
 
-Also the rotation extraction of the corotated pair (kernels/xpbd_volumetric.py):
-:func:`polar_rotation` (scaled Newton polar iteration, SVD fallback for inverted tets) and the
-``wp.svd3`` reference :func:`svd_rotation`.
+Also the rest-free corotated pair C_D = ||F - R||_F, C_H = det F - 1 (:func:`tet_corotated_correction`,
+the same coupled solve), its rotation extraction :func:`polar_rotation` (scaled Newton polar iteration,
+SVD fallback for inverted tets) and the ``wp.svd3`` reference :func:`svd_rotation`;
+:func:`tet_correction` picks the pair of a ``material`` (``MATERIAL_COROTATED``,
+``MATERIAL_NEOHOOKEAN``) with its compliances, and :func:`tet_project` projects one tet of the
+volumetric solver's arrays (the kernels of kernels/xpbd_volumetric.py).
 """
 
 import warp as wp
@@ -168,3 +171,106 @@ def polar_rotation(f: wp.mat33):
         if wp.ddot(dx, dx) < 9.0e-8:
             return x
     return svd_rotation(f)
+
+
+MATERIAL_COROTATED = wp.constant(0)
+MATERIAL_NEOHOOKEAN = wp.constant(1)
+
+
+@wp.func
+def tet_corotated_correction(
+    x0: wp.vec3, x1: wp.vec3, x2: wp.vec3, x3: wp.vec3,
+    w0: float, w1: float, w2: float, w3: float,
+    dm_inv: wp.mat33, alpha_h_t: float, alpha_d_t: float, lam_h: float, lam_d: float,
+):
+    """Rest-free pair C_D = ||F - R||_F (R the rotation of F's polar decomposition, scaled
+    Newton :func:`polar_rotation`; inverted tets: the closest rotation from ``wp.svd3``) and
+    C_H = det F - 1, solved coupled (2x2 XPBD) like :func:`tet_neohookean_correction`.
+
+    Energy mu ||F - R||^2 + lambda/2 (J - 1)^2 (alpha_D = 1 / (2 mu V0), alpha_H = 1 / (lambda V0))
+    is linear elasticity (E, nu) for small strain; both constraints vanish at rest, so the
+    multipliers carry no prestress (the stable Neo-Hookean pair does, which makes it only
+    conditionally stable across substeps, see docs/volumetric.md). grad_F C_D = (F - R) / C_D
+    (the ARAP gradient; R's variation does not contribute), grad_F C_H = cof F.
+    Returns (dx0, dx1, dx2, dx3, dlambda_h, dlambda_d).
+    """
+    f = tet_deformation_gradient(x0, x1, x2, x3, dm_inv)
+    r = polar_rotation(f)
+    f0 = wp.vec3(f[0, 0], f[1, 0], f[2, 0])
+    f1 = wp.vec3(f[0, 1], f[1, 1], f[2, 1])
+    f2 = wp.vec3(f[0, 2], f[1, 2], f[2, 2])
+    cof = wp.matrix_from_cols(wp.cross(f1, f2), wp.cross(f2, f0), wp.cross(f0, f1))
+    c_h = wp.determinant(f) - 1.0
+    dev = f - r
+    # max(., 1e-30): same value wherever c_d is used, and a finite adjoint of sqrt at F == R
+    c_d = wp.sqrt(wp.max(wp.ddot(dev, dev), 1.0e-30))
+    zero = wp.vec3(0.0, 0.0, 0.0)
+    h0, h1, h2, h3 = _node_gradients(cof, dm_inv)
+    a = w0 * wp.dot(h0, h0) + w1 * wp.dot(h1, h1) + w2 * wp.dot(h2, h2) + w3 * wp.dot(h3, h3) + alpha_h_t
+    r_h = -c_h - alpha_h_t * lam_h
+    if c_d < 1.0e-7:
+        # deviatoric constraint satisfied (its direction undefined): volume alone
+        if a < 1.0e-30:
+            return zero, zero, zero, zero, 0.0, 0.0
+        dl = r_h / a
+        return h0 * (dl * w0), h1 * (dl * w1), h2 * (dl * w2), h3 * (dl * w3), dl, 0.0
+    d0, d1, d2, d3 = _node_gradients(dev / c_d, dm_inv)
+    b = w0 * wp.dot(h0, d0) + w1 * wp.dot(h1, d1) + w2 * wp.dot(h2, d2) + w3 * wp.dot(h3, d3)
+    d = w0 * wp.dot(d0, d0) + w1 * wp.dot(d1, d1) + w2 * wp.dot(d2, d2) + w3 * wp.dot(d3, d3) + alpha_d_t
+    det = a * d - b * b
+    if wp.abs(det) < 1.0e-30:
+        return zero, zero, zero, zero, 0.0, 0.0
+    r_d = -c_d - alpha_d_t * lam_d
+    dl_h = (d * r_h - b * r_d) / det
+    dl_d = (a * r_d - b * r_h) / det
+    return (
+        (h0 * dl_h + d0 * dl_d) * w0,
+        (h1 * dl_h + d1 * dl_d) * w1,
+        (h2 * dl_h + d2 * dl_d) * w2,
+        (h3 * dl_h + d3 * dl_d) * w3,
+        dl_h,
+        dl_d,
+    )
+
+
+@wp.func
+def tet_correction(
+    material: int,
+    x0: wp.vec3, x1: wp.vec3, x2: wp.vec3, x3: wp.vec3,
+    w0: float, w1: float, w2: float, w3: float,
+    dm_inv: wp.mat33, mu: float, la: float, v0: float, inv_h2: float, lam_h: float, lam_d: float,
+):
+    """The tet pair of ``material`` (MATERIAL_COROTATED or MATERIAL_NEOHOOKEAN) with its compliances."""
+    if material == MATERIAL_NEOHOOKEAN:
+        return tet_neohookean_correction(x0, x1, x2, x3, w0, w1, w2, w3, dm_inv, 1.0 + mu / la,
+                                         inv_h2 / (la * v0), inv_h2 / (mu * v0), lam_h, lam_d)
+    return tet_corotated_correction(x0, x1, x2, x3, w0, w1, w2, w3, dm_inv, inv_h2 / (la * v0),
+                                    inv_h2 / (2.0 * mu * v0), lam_h, lam_d)
+
+
+@wp.func
+def tet_project(material: int, t: int, tets: wp.array[wp.vec4i], dm_inv: wp.array[wp.mat33], rest_volume: wp.array[float],
+                tet_mu: wp.array[float], tet_lambda: wp.array[float], inv_mass: wp.array[float], inv_h2: float,
+                q_in: wp.array[wp.vec3], lam_in: wp.array[wp.vec2], q_out: wp.array[wp.vec3], lam_out: wp.array[wp.vec2]):
+    """Project tet ``t`` (coupled pair of ``material``) and update its multipliers.
+
+    In and out may alias (in place, fast path); distinct arrays make it pure (the tape path).
+    """
+    e = tets[t]
+    v0 = rest_volume[t]
+    mu = tet_mu[t]
+    la = tet_lambda[t]
+    l = lam_in[t]
+    x0 = q_in[e[0]]
+    x1 = q_in[e[1]]
+    x2 = q_in[e[2]]
+    x3 = q_in[e[3]]
+    d0, d1, d2, d3, dlh, dld = tet_correction(
+        material, x0, x1, x2, x3,
+        inv_mass[e[0]], inv_mass[e[1]], inv_mass[e[2]], inv_mass[e[3]],
+        dm_inv[t], mu, la, v0, inv_h2, l[0], l[1])
+    q_out[e[0]] = x0 + d0
+    q_out[e[1]] = x1 + d1
+    q_out[e[2]] = x2 + d2
+    q_out[e[3]] = x3 + d3
+    lam_out[t] = wp.vec2(l[0] + dlh, l[1] + dld)

@@ -11,6 +11,7 @@ The only part of decafsim that imports torch. ``import decafsim`` does not impor
   :func:`write_evaluation`, :func:`plot_deformation`, :func:`plot_hand_joints`.
 - :mod:`.fitting`: the global fitting of Sec. 3.3 (Eq. 4-11, 13): :func:`fit_sequence`, :class:`FitConfig`,
   :class:`FitInputs`, :class:`FitResult`; its geometric terms run in Warp kernels on wp.Tape (:mod:`.fitting_terms`).
+- :mod:`.inference`: :func:`defconnet_predictions` for an episode, :func:`set_torch_threads` (what the commands need).
 
 See docs/learning.md.
 """
@@ -23,6 +24,7 @@ from .train import (Checkpoint, CheckpointError, TrainingError, TrainConfig, Tra
                     load_checkpoint, plot_loss_curve, save_checkpoint, train)
 from .evaluation import evaluate_checkpoint, plot_deformation, plot_hand_joints, write_evaluation
 from .fitting import DepthPriorSamples, FitConfig, FitInputs, FitParams, FitResult, fit_metrics, fit_sequence
+from .inference import defconnet_predictions, set_torch_threads
 
 __all__ = [
     "FrameDataset", "EpisodeBlockSampler", "split_episodes", "conditioning_vector", "canonical_hand_joints",
@@ -33,4 +35,5 @@ __all__ = [
     "train", "save_checkpoint", "load_checkpoint", "plot_loss_curve",
     "evaluate_checkpoint", "write_evaluation", "plot_deformation", "plot_hand_joints",
     "FitConfig", "FitInputs", "FitParams", "FitResult", "DepthPriorSamples", "fit_sequence", "fit_metrics",
+    "set_torch_threads", "defconnet_predictions",
 ]

@@ -381,7 +381,7 @@ def default_init(inputs, model, hand_model, *, ik_iterations: int = 150):
     from decafsim.assets.hand import matrix_to_axis_angle
     from decafsim.assets.head_model import axis_angle_to_matrix
 
-    from .fitting import FitParams
+    from .fit_params import FitParams
 
     T = inputs.frame_count
     p = FitParams(head_shape=np.zeros(model.shape_count), head_expression=np.zeros((T, model.expression_count)),

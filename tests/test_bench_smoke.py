@@ -27,8 +27,8 @@ def _load(name):
     return module
 
 
-REQUIRED = ("case", "device", "device_name", "scenes", "vertices", "substeps", "iterations",
-            "ms_per_frame", "newton_ms_per_frame", "ratio")
+REQUIRED = ("case", "device", "device_name", "scenes", "vertices", "substeps", "iterations", "schedule",
+            "schedule_reason", "method", "ms_per_frame", "newton_ms_per_frame", "ratio")
 FINITE = ("ms_per_frame", "newton_ms_per_frame", "ratio", "projections_per_s", "constraint_evals_per_s",
           "stretch_residual_end", "newton_stretch_residual_end", "residual_trace_last", "frames_per_s",
           "scene_frames_per_s", "newton_projections_per_s", "fraction_of_streamed_roofline")
@@ -64,17 +64,20 @@ def test_inputs_npz_round_trip(tmp_path):
 
 
 def test_bench_solver_tiny_run_writes_finite_records(tmp_path):
-    """bench_solver --mesh on 162 vertices, scenes 1 and 2, both variants, one cycle: fields, finite, consistent."""
+    """bench_solver --mesh on 162 vertices, scenes 1 and 2, both variants, one cycle, the default schedule (AUTO:
+    SEQUENTIAL on the CPU) and JACOBI: fields, finite, consistent."""
     pytest.importorskip("newton")
     bench = _load("bench_solver")
     mesh = tmp_path / "head.npz"
     bench.save_inputs(str(mesh), bench.synthetic_inputs(subdivisions=2))
     out = tmp_path / "bench.json"
     bench.main(["--mesh", str(mesh), "--device", "cpu", "--scenes", "1,2", "--frames", "1", "--rounds", "1",
-                "--json", str(out)])
+                "--schedule", "auto,jacobi", "--json", str(out)])
     records = json.loads(out.read_text())
-    assert [(r["scenes"], r["variant"]) for r in records] == [
-        (1, "full"), (1, "stretch_bend"), (2, "full"), (2, "stretch_bend")], records
+    assert [(r["scenes"], r["schedule"], r["variant"]) for r in records] == [
+        (B, s, v) for B in (1, 2) for s in ("sequential", "jacobi") for v in ("full", "stretch_bend")], records
+    assert [r["case"] for r in records[:4]] == ["mesh_x1", "mesh_stretch_bend_x1", "mesh_jacobi_x1",
+                                                "mesh_stretch_bend_jacobi_x1"], [r["case"] for r in records]
     for r in records:
         missing = [k for k in REQUIRED if k not in r]
         assert not missing, f"missing fields {missing}"
@@ -95,43 +98,56 @@ def test_bench_solver_tiny_run_writes_finite_records(tmp_path):
         else:
             assert r["contact_vertices"] == 0 and r["capsules"] == 0, (r["contact_vertices"], r["capsules"])
         assert math.isclose(r["ratio_min"], r["newton_ms_per_frame_min"] / r["ms_per_frame_min"], rel_tol=1e-12), r
+        assert r["method"] == ("jacobi" if r["schedule"] == "jacobi" else "gauss_seidel") and r["schedule_reason"], r
+        assert not r["persistent"] and r["gather_kind"] is None and not r["fast_math"], r
 
 
-def test_plot_batched_reads_the_results_file(tmp_path):
-    """plot_batched: one bar per record of the sixth session's H100 file, Newton's mean from the records
-    that have one (NaN elsewhere), and a PNG."""
+def test_plot_batched_reads_the_results_files(tmp_path):
+    """plot_batched on every bench_solver results file: one bar per record, labelled by its case name without the head
+    and scene count, or for the shared persistent kernel by what it ran (layout, where the contact read its tables,
+    barrier, lanes); Newton's mean from the records that have one; and a PNG."""
+    import glob
+
     plot = _load("plot_batched")
-    with open(os.path.join(BENCH, "results", "bench_solver_h100_x1024_s6.json")) as f:
-        records = json.load(f)
-    rows, newton = plot.bars(records)
-    assert len(rows) == len(records) and len(newton) == 3, (len(rows), newton)
-    assert rows[1] == ("block256", records[1]["ms_per_frame"], records[1]["machine"]), rows[1]
-    assert all(200.0 < n < 300.0 for n in newton), newton
+    files = sorted(glob.glob(os.path.join(BENCH, "results", "bench_solver_*.json")))
+    assert files, "no bench_solver results files"
+    for path in files:
+        with open(path) as f:
+            records = json.load(f)
+        rows, newton = plot.bars(records)
+        assert len(rows) == len(records), (path, len(rows), len(records))
+        for (label, ms, _), r in zip(rows, records):
+            assert ms == r["ms_per_frame"], (path, label)
+            if r.get("gather_kind") == "shared" and r.get("shared_layout"):
+                assert label.startswith(f"{r['variant']}: {r['shared_layout']}, contact ") and label.endswith(
+                    f", {r['persistent_lanes']} lanes"), (path, label)
+            else:
+                assert label == r["case"].replace("head_", "").replace(f"_x{r['scenes']}", ""), (path, label)
+        assert all(math.isfinite(n) and n > 0 for n in newton), (path, newton)
     out = tmp_path / "bars.png"
-    plot.plot(records, out)
+    plot.plot(records, out, target_ms=1e3 / 3000)
     with open(out, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n", "not a PNG"
-    # the twelfth session's one-head file: the shared kernel's bars say what ran, whatever the case names
-    with open(os.path.join(BENCH, "results", "bench_solver_h100_x1_variants_s12.json")) as f:
-        one = json.load(f)
-    labels = [label for label, _, _ in plot.bars(one)[0]]
-    assert labels[0] == "full: incidence, contact global, fence, 8 lanes", labels[0]
-    assert labels[-1] == "stretch_bend: element, contact shared, acq/rel, 8 lanes", labels[-1]
-    plot.plot(one, out, target_ms=1e3 / 3000)
 
 
 def test_plot_generate_counts_the_workers_that_had_a_batch(tmp_path):
-    """plot_generate: the eighth session's H100 files give (busy workers, frames/s) - 512 episodes in
-    batches of 128 keep 4 of 8 workers busy, 1,344 keep 11 of 14 - and a PNG."""
+    """plot_generate: the H100 generate files give (busy workers, frames/s), a worker counting only if it had a
+    batch of episodes (min(workers, ceil(episodes / batch))), sorted; and a PNG."""
     import glob
 
     plot = _load("plot_generate")
-    files = sorted(glob.glob(os.path.join(BENCH, "results", "bench_generate_h100_s8b_w*.json")))
+    files = sorted(glob.glob(os.path.join(BENCH, "results", "bench_generate_h100_w*.json")))
     pts = plot.points(files)
-    assert [w for w, _ in pts] == [1, 4, 11, 16, 16], pts
+    want = []
+    for path in files:
+        with open(path) as f:
+            doc = json.load(f)
+        want += [(min(int(r["workers"]), -(-int(r["episodes"]) // int(r.get("batch", 1)))), float(r["frames_per_s"]))
+                 for r in (doc["records"] if isinstance(doc, dict) else doc) if r.get("case") == "generate"]
+    assert pts and pts == sorted(want), pts
     assert all(fps > 100.0 for _, fps in pts), pts
     out = tmp_path / "workers.png"
-    plot.plot([("eighth", pts)], out, target=1000)
+    plot.plot([("H100", pts)], out, target=1000)
     with open(out, "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n", "not a PNG"
 
@@ -188,10 +204,10 @@ def test_ncu_regions_splits_samples_at_block_barriers_and_lists_calls_that_ran(t
                                                     ("full", True, True)])
 def test_bench_variants_switch_tracking_and_the_hand(variant, tracked, hand):
     """bench_solver's variants on CPU (Jacobi, 2 x 2): tracking only in full and tracking, the hand's capsules
-    only in full; two frames stay finite; an unknown variant is refused."""
+    only in full; two frames stay finite; an unknown variant, an unknown schedule and a CUDA-only one are refused."""
     bench = _load("bench_solver")
     inputs = bench.synthetic_inputs(subdivisions=1)
-    case = bench.DecafCase(inputs, scenes=1, device="cpu", substeps=2, iterations=2, fps=50.0, method="jacobi",
+    case = bench.DecafCase(inputs, scenes=1, device="cpu", substeps=2, iterations=2, fps=50.0, schedule="jacobi",
                            variant=variant)
     m = case.model
     weights = m.default_track_weight
@@ -201,8 +217,13 @@ def test_bench_variants_switch_tracking_and_the_hand(variant, tracked, hand):
     q = case.s0.q.numpy()
     assert np.isfinite(q).all(), variant
     with pytest.raises(SystemExit, match="variant"):
-        bench.DecafCase(inputs, scenes=1, device="cpu", substeps=2, iterations=2, fps=50.0, method="jacobi",
+        bench.DecafCase(inputs, scenes=1, device="cpu", substeps=2, iterations=2, fps=50.0, schedule="jacobi",
                         variant="tracked")
+    with pytest.raises(SystemExit, match="schedule must be one of"):
+        bench.parse_schedules("jacobi,jacobi_gather8")
+    with pytest.raises(SystemExit, match="persistent.*CUDA"):
+        bench.DecafCase(inputs, scenes=1, device="cpu", substeps=2, iterations=2, fps=50.0, schedule="persistent",
+                        variant=variant)
 
 
 def test_phase_profile_report_names_the_slowest_block_and_its_contact_vertices(monkeypatch):
@@ -212,15 +233,17 @@ def test_phase_profile_report_names_the_slowest_block_and_its_contact_vertices(m
     bench = _load("bench_solver")
     sys.path.insert(0, os.path.join(BENCH, "gpu"))
     import phase_profile as pp
-    from decafsim.solver import persistent_layout, vertex_incidences
+    from decafsim.solvers.xpbd.launch import persistent_layout, vertex_incidences
 
     inputs = bench.synthetic_inputs(subdivisions=1)
-    case = bench.DecafCase(inputs, scenes=1, device="cpu", substeps=2, iterations=2, fps=50.0,
-                           method="jacobi_persistent", variant="full")
+    case = bench.DecafCase(inputs, scenes=1, device="cpu", substeps=2, iterations=2, fps=50.0, schedule="jacobi",
+                           variant="full")
     m, s = case.model, case.solver
     start, code = vertex_incidences(m.elem_idx_host, m.vertex_count)
-    s._set_shared_layout(persistent_layout(m.elem_idx_host, start, code, m.rest_q.numpy(),
-                                           m.scene_vertex_start.numpy(), s.persistent_lanes, sm_count=8, threads=None))
+    # the persistent kernel's layout and buffers as on an 8-SM GPU (PERSISTENT is CUDA only; the frame is stubbed)
+    s._layout = persistent_layout(m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(),
+                                  sm_count=8)
+    s._persistent_setup()
     (blocks, bd), *_ = s._gather_shared
     warps = (bd + 31) // 32
     cycles = np.ones((blocks, warps, 8)) * 100.0
@@ -238,14 +261,15 @@ def test_phase_profile_report_names_the_slowest_block_and_its_contact_vertices(m
 
 
 def test_bench_grad_tiny_run_writes_finite_records(tmp_path):
-    """benchmarks/bench_grad.py on the gradient tests' sheet (1 frame, 2 x 2, 1 round): one record per method
-    with finite positive timings and the ratio of backward to taped forward they give."""
+    """benchmarks/bench_grad.py on the gradient tests' sheet (1 frame, 2 x 2, 1 round): one record per differentiable
+    schedule with finite positive timings and the ratio of backward to taped forward they give."""
     bg = _load("bench_grad")
     out = tmp_path / "grad.json"
     bg.main(["--cases", "sheet", "--frames", "1", "--substeps", "2", "--iterations", "2", "--rounds", "1",
              "--json", str(out)])
     records = json.loads(out.read_text())
-    assert [r["method"] for r in records] == ["gauss_seidel", "jacobi"], records
+    assert [(r["schedule"], r["method"], r["fast_schedule"]) for r in records] == [
+        ("coloured", "gauss_seidel", "sequential"), ("jacobi", "jacobi", "jacobi")], records
     for r in records:
         for key in ("taped_forward_ms", "backward_ms", "fast_forward_ms"):
             assert math.isfinite(r[key]) and r[key] > 0.0, (key, r)
@@ -254,15 +278,16 @@ def test_bench_grad_tiny_run_writes_finite_records(tmp_path):
 
 
 def test_probe_volumetric_rest_holds_the_corotated_block_at_its_static_sag(tmp_path):
-    """benchmarks/probe_volumetric_rest.py, corotated Gauss-Seidel, 10 substeps: the block under gravity holds
+    """benchmarks/probe_volumetric_rest.py, corotated Gauss-Seidel (COLOURED), 10 substeps: the block under gravity holds
     still (the last 3 frames within 1e-3 mm) at a sag between the closed forms of a column of its height on a
     rigid base, rho g H^2 / (2 M) laterally confined with the stiffest tets' P-wave modulus M and
     rho g H^2 / (2 E) laterally free with the softest E."""
     pr = _load("probe_volumetric_rest")
     out = tmp_path / "rest.json"
-    pr.main(["--materials", "corotated", "--methods", "gauss_seidel", "--substeps", "10", "--frames", "10",
+    pr.main(["--materials", "corotated", "--schedules", "coloured", "--substeps", "10", "--frames", "10",
              "--tail", "3", "--json", str(out)])
     (r,) = json.loads(out.read_text())["records"]
+    assert (r["schedule"], r["method"]) == ("coloured", "gauss_seidel"), r
     rho, g, H, nu = 1050.0, 9.81, 0.012, 0.45
     e_min, e_max = 4e3, 12e3
     m_max = e_max * (1 - nu) / ((1 + nu) * (1 - 2 * nu))

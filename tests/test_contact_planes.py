@@ -10,7 +10,7 @@ import warp as wp
 
 from decafsim.kernels import xpbd_planes as kp
 from decafsim.scene import SceneBuilder
-from decafsim.solver import SolverXPBD, hand_distance
+from decafsim.solvers import SolverXPBD, hand_distance
 from shapes import grid
 
 MARGIN = float(kp.PLANE_MARGIN)
@@ -108,14 +108,14 @@ def test_vertex_without_a_plane_pulled_into_the_hand_is_pushed_out():
     c.set_hand(a, bb, np.array([[R, R]]), teleport=True)
     target = V - np.array([0.0, 0.006, 0.0])  # 3 mm inside the finger's top
     c.track_target.assign(target.astype(np.float32))
-    for method in ("gauss_seidel", "jacobi"):
-        s = SolverXPBD(m, method=method, substeps=1, iterations=20)
+    for schedule in ("sequential", "coloured", "block", "jacobi"):  # every schedule the CPU runs
+        s = SolverXPBD(m, schedule=schedule, substeps=1, iterations=20)
         sa, sb = m.state(), m.state()
         s.step(sa, sb, c, 1.0 / 50.0)
         d = hand_distance(m, c, sb.q)
         over = (np.abs(V[:, 2] - 0.008) < 0.008) & (V[:, 0] > -0.005) & (V[:, 0] < 0.025)  # above the finger
         assert over.sum() >= 4, "setup: vertices above the finger"
-        assert d[over].min() >= -1e-4, (f"{method}: penetration {-d[over].min() * 1e3:.4f} mm > 0.1 mm "
+        assert d[over].min() >= -1e-4, (f"{schedule}: penetration {-d[over].min() * 1e3:.4f} mm > 0.1 mm "
                                         f"(moved {np.linalg.norm(sb.q.numpy() - V, axis=1).max() * 1e3:.2f} mm)")
         moved = np.linalg.norm(sb.q.numpy()[over] - V[over], axis=1).max()
-        assert moved > 0.5 * MARGIN, f"{method}: the vertices should move past half the margin, moved {moved * 1e3:.3f} mm"
+        assert moved > 0.5 * MARGIN, f"{schedule}: the vertices should move past half the margin, moved {moved * 1e3:.3f} mm"

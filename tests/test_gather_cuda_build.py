@@ -1,8 +1,10 @@
-"""The vertex-gathered Jacobi kernel's CUDA build (warp shuffles, grid barrier), without a GPU.
+"""The CUDA builds of the persistent Jacobi kernel (warp shuffles, grid barrier, tagged positions) and the block
+kernel, without a GPU.
 
-Warp's NVRTC compiles the module for sm_90 on this driverless machine; the cubin's register
-count says whether the grid that :func:`decafsim.solver.gather_grid` picks for the default head is
-all resident at once, which the grid barrier needs (a block left waiting would time out).
+Warp's NVRTC compiles the modules for sm_90 on this driverless machine; the cubin's register count says whether
+the blocks that :func:`decafsim.solvers.xpbd.launch.persistent_layout` lays out for the default head are all
+resident at once, which the persistent kernel needs (a block left waiting would time out), and whether the block
+kernel's register caps give the blocks per SM they are chosen for.
 """
 
 import os
@@ -12,8 +14,6 @@ import tempfile
 import numpy as np
 import pytest
 import warp as wp
-
-from decafsim.solver import gather_grid
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "gpu"))
 from kernel_registers import blocks_per_sm, register_counts  # noqa: E402
@@ -30,75 +30,44 @@ def _cubin_registers(module):
     return counts
 
 
-def test_gather_kernel_compiles_for_sm90_and_its_default_grid_is_resident():
-    import decafsim.kernels.xpbd_gather  # noqa: F401
-
-    counts = {k: v for k, v in _cubin_registers("decafsim.kernels.xpbd_gather").items()
-              if k.startswith("solve_frame_gather") and k.endswith("_cuda_kernel_forward")}
-    assert counts, f"no solve_frame_gather kernel in the cubin: {sorted(counts)}"
-    regs = max(counts.values())
-    # the default head on an H100 (132 SMs), 8 lanes: one block per SM, registers capped at the SM's share
-    blocks, threads, cap = gather_grid(8, sm_count=132, vertices=4980)
-    used = regs if cap is None else min(regs, cap)
-    assert blocks <= 132 and blocks_per_sm(used, threads) >= 1, (
-        f"{blocks} blocks of {threads} threads at {used} registers: {blocks_per_sm(used, threads)} per SM")
-    assert regs <= 255, f"{regs} registers per thread"
-
-
 def test_blocks_per_sm_follows_the_drivers_limits():
     # measured on an H100 (cuFuncGetAttribute MAX_THREADS_PER_BLOCK): 104 registers -> 512 threads, 96 -> 640, 64 -> 1,024
     got = [blocks_per_sm(104, 512), blocks_per_sm(104, 608), blocks_per_sm(96, 640), blocks_per_sm(64, 1024)]
     assert got == [1, 0, 1, 1], got
 
 
-@pytest.mark.parametrize("threads, tile, contact, acq_rel, name", [
-    (480, 480, False, False, "solve_frame_shared_t480_r"), (480, 480, True, False, "solve_frame_shared_t480_c_r"),
-    (320, 512, False, False, "solve_frame_shared_t320_s512_r"),
-    (320, 512, True, True, "solve_frame_shared_t320_s512_c_acqrel_r"),
-    (192, 544, True, True, "solve_frame_shared_t192_s544_c_acqrel"),
-    (192, 544, True, True, "solve_frame_shared_t192_s544_c_acqrel_dataflow128"),
-    (320, 512, True, True, "solve_frame_shared_t320_s512_c_acqrel_dataflow128_r"),
-    (192, 544, True, True, "solve_frame_shared_t192_s544_c_acqrel_dataflow128_fastmath")])
-def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, contact, acq_rel, name):
-    """kernels/xpbd_gather_shared.py for the default head on an H100: the incidence layout's 126 blocks of
-    480 threads at register_cap's 128, the element layout's 125 blocks of 320 threads (a tile of 512
-    incidences, 8 lanes) at 168 and its 128 blocks of 192 threads (544 incidences, the default 4 lanes)
-    uncapped, with the contact's capsules and hand tables in global and in shared memory (and
-    the acquire / release grid barrier), and the dataflow form (tagged positions, kernels/tagged_positions.py),
-    also with CUDA's fast math (the solver's default); its registers must let the block launch."""
+@pytest.mark.parametrize("threads, tile, contact, dataflow, profile, name", [
+    (192, 544, True, 128, False, "solve_frame_shared_t192_s544_c_acqrel_dataflow128_fastmath"),
+    (192, 544, True, 0, False, "solve_frame_shared_t192_s544_c_acqrel_fastmath"),
+    (192, 544, False, 0, False, "solve_frame_shared_t192_s544_acqrel_fastmath"),
+    (192, 544, True, 128, True, "solve_frame_shared_t192_s544_c_acqrel_profile_dataflow128_fastmath")])
+def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, contact, dataflow, profile, name):
+    """kernels/xpbd_gather_shared.py as the solver builds it for the default head on an H100 (the element layout's
+    128 blocks of 192 threads, a tile of 544 incidences, 4 lanes, uncapped at register_cap's share; the acquire /
+    release grid barrier and CUDA's fast math): the dataflow form (tagged positions, kernels/tagged_positions.py)
+    with the contact's capsules and hand tables in shared memory, the grid-barrier form the solver runs while it
+    records the residual, the form reading the contact tables from global memory (a model with more capsules,
+    hands or scenes), and the dataflow form with per-warp cycle counters (benchmarks/gpu/phase_profile.py); its
+    registers must let the block launch."""
     from decafsim.kernels.xpbd_gather_shared import shared_kernel
-    from decafsim.solver import register_cap
+    from decafsim.solvers.xpbd.launch import register_cap
 
     cap = register_cap(threads)
-    counts = {k: v for k, v in _cubin_registers(shared_kernel(threads, tile, cap if cap < 255 else None, contact,
-                                                              acq_rel, dataflow=128 if "dataflow" in name else 0,
-                                                              fast_math="fastmath" in name).module).items()
-              if k.endswith("_cuda_kernel_forward")}
+    kernel = shared_kernel(threads, tile, cap if cap < 255 else None, contact, True, profile=profile, dataflow=dataflow,
+                           fast_math=True)
+    counts = {k: v for k, v in _cubin_registers(kernel.module).items() if k.endswith("_cuda_kernel_forward")}
     assert len(counts) == 1 and next(iter(counts)).startswith(name), sorted(counts)
     regs = next(iter(counts.values()))
     assert regs <= cap and blocks_per_sm(regs, threads) >= 1, (
         f"{regs} registers (cap {cap}): {blocks_per_sm(regs, threads)} blocks per SM")
 
 
-def test_profiling_shared_kernel_compiles_for_sm90_within_the_cap():
-    """The shared kernel with per-warp cycle counters (benchmarks/gpu/phase_profile.py) builds for the default
-    head's 4-lane blocks and the 8-lane blocks' 168-register cap."""
-    from decafsim.kernels.xpbd_gather_shared import shared_kernel
-
-    for threads, tile, cap in ((192, 544, None), (320, 512, 168)):
-        counts = {k: v for k, v in _cubin_registers(shared_kernel(threads, tile, cap, True, True, profile=True).module).items()
-                  if k.endswith("_cuda_kernel_forward")}
-        assert len(counts) == 1 and "_profile" in next(iter(counts)), sorted(counts)
-        regs = next(iter(counts.values()))
-        assert regs <= (cap or 255) and blocks_per_sm(regs, threads) >= 1, f"{threads} threads: {regs} registers"
-
-
 def test_block_kernel_caps_fit_the_blocks_per_sm_they_are_chosen_for():
-    """decafsim.solver.block_register_cap: the default block kernel (positions in shared memory) uncapped fits one
+    """decafsim.solvers.xpbd.launch.block_register_cap: the default block kernel (positions in shared memory) uncapped fits one
     block of 256 threads per SM (so above one scene per SM it is capped), the two caps 2 and 3 (sm_90 build, with
     CUDA's fast math as the solver builds it on CUDA, and without)."""
     from decafsim.kernels import xpbd_block as kb
-    from decafsim.solver import block_register_cap
+    from decafsim.solvers.xpbd.launch import block_register_cap
 
     for fast_math in (True, False):
         got = {}
@@ -110,29 +79,6 @@ def test_block_kernel_caps_fit_the_blocks_per_sm_they_are_chosen_for():
             got[scenes] = blocks_per_sm(next(iter(counts.values())), 256)
         assert got[264] >= 2 and got[1024] >= 3 and got[132] >= 1, (
             f"blocks of 256 threads per SM by scene count (fast math {fast_math}): {got}")
-
-
-def test_block_kernel_of_512_threads_is_capped_to_launch():
-    """decafsim.solver.block_launch_registers: uncapped the block kernel (fast math, as on CUDA) takes too many
-    registers for a block of 512 threads (a CUDA launch error, seen on an H200); the cap it picks launches, 256
-    threads stay uncapped, and an explicit cap above the limit is refused."""
-    from decafsim.errors import SolverError
-    from decafsim.kernels import xpbd_block as kb
-    from decafsim.solver import block_launch_registers
-
-    assert block_launch_registers(256, None) is None and block_launch_registers(256, 80) == 80
-    assert block_launch_registers(512, None) == 128 and block_launch_registers(1024, None) == 64
-    assert block_launch_registers(512, 96) == 96
-    with pytest.raises(SolverError, match="at most 128"):
-        block_launch_registers(512, 160)
-    regs = {}
-    for cap in (None, block_launch_registers(512, None)):
-        counts = {k: v for k, v in _cubin_registers(kb.block_kernel(0, cap, True, fast_math=True).module).items()
-                  if k.endswith("_cuda_kernel_forward")}
-        regs[cap] = next(iter(counts.values()))
-    assert blocks_per_sm(regs[None], 512) == 0 and blocks_per_sm(regs[128], 512) >= 1, (
-        f"registers uncapped / capped at 128: {regs}; blocks of 512 per SM: {blocks_per_sm(regs[None], 512)} / "
-        f"{blocks_per_sm(regs[128], 512)}")
 
 
 def _arg_matches(arg_type, value):
@@ -153,9 +99,11 @@ def _arg_matches(arg_type, value):
 def test_shared_kernel_launch_arguments_match_its_signature(monkeypatch, record_residual):
     """The solver's launch of the shared-memory persistent kernel passes, in order, one value of the
     right type per parameter (a mismatch is an error only at launch, on a GPU). The step runs on CPU
-    with the kernel layout an H100 would get and ``wp.launch`` recorded instead of executed."""
+    with the kernel layout an H100 would get (the solver set up as PERSISTENT would be on CUDA) and
+    ``wp.launch`` recorded instead of executed."""
     from decafsim.scene import SceneBuilder
-    from decafsim.solver import SolverXPBD, persistent_layout, vertex_incidences
+    from decafsim.solvers import SolverXPBD
+    from decafsim.solvers.xpbd.launch import persistent_layout, vertex_incidences
     from shapes import grid
 
     V, F = grid(24, 24, 0.002)
@@ -163,13 +111,13 @@ def test_shared_kernel_launch_arguments_match_its_signature(monkeypatch, record_
     b.add_head(V, F, stiffness=0.5, pinned=np.arange(len(V)) < 24, track_weight=0.1)
     b.add_hand(2)
     m = b.finalize("cpu")
-    solver = SolverXPBD(m, method="jacobi", persistent=True, record_residual=record_residual)
+    solver = SolverXPBD(m, schedule="jacobi", record_residual=record_residual)  # PERSISTENT is CUDA only
     start, code = vertex_incidences(m.elem_idx_host, m.vertex_count)
-    layout = persistent_layout(m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(),
-                               solver.persistent_lanes, sm_count=132, threads=None)
-    assert layout is not None, "setup: the sheet should fit the shared kernel's layout"
-    solver._gather_lanes = solver.persistent_lanes
-    solver._set_shared_layout(layout)
+    solver._layout = persistent_layout(m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(),
+                                       sm_count=132)
+    assert solver._layout is not None, "setup: the sheet should fit the shared kernel's layout"
+    solver._persistent_setup()
+    solver.persistent = True
     launches = []
     monkeypatch.setattr(wp, "launch", lambda kernel, dim=None, inputs=(), outputs=(), **kw: launches.append(
         (kernel, list(inputs) + list(outputs))))

@@ -250,14 +250,14 @@ def test_existing_folder_needs_resume_and_same_parameters(reference_run):
         SimConfig(frames=0)
 
 
-def test_export_episode_usd_round_trip(reference_run, tmp_path):
-    """export_episode_usd writes a stage whose frames read back equal the dataset's head vertices."""
+def test_write_episode_usd_round_trip(reference_run, tmp_path):
+    """decafsim.usd.write_episode writes a stage whose frames read back equal the dataset's head vertices."""
     pytest.importorskip("pxr")
     from decafsim.dataset import open as open_dataset
-    from decafsim.generate import export_episode_usd
+    from decafsim.usd import write_episode
     from decafsim.usd import read_recording
 
-    paths = export_episode_usd(reference_run, 1, tmp_path / "ep1.usda")
+    paths = write_episode(reference_run, 1, tmp_path / "ep1.usda")
     rec = read_recording(paths[0])
     want = open_dataset(reference_run).episode_by_id(1).labels["head_vertices"]
     assert rec.head_vertices.shape == want.shape and np.array_equal(rec.head_vertices, want)
@@ -342,10 +342,10 @@ def test_single_gpu_worker_note():
 
 def test_default_batch_is_one_on_cpu_and_in_the_block_kernel_range_on_cuda():
     """--batch defaults to 1 episode per solve on CPU and to CUDA_BATCH (128) scenes on CUDA, within the
-    block kernel's range (>= CUDA_BLOCK_MIN_SCENES); an explicit value wins."""
+    block kernel's range (>= BLOCK_MIN_SCENES, where AUTO picks BLOCK); an explicit value wins."""
     from decafsim.commands.generate import CUDA_BATCH, default_batch
-    from decafsim.solver import CUDA_BLOCK_MIN_SCENES
+    from decafsim.solvers.schedule import BLOCK_MIN_SCENES
 
     got = (default_batch(None, "cpu"), default_batch(None, "cuda"), default_batch(None, "cuda:1"), default_batch(3, "cuda"))
     assert got == (1, 128, 128, 3) and CUDA_BATCH == 128, got
-    assert CUDA_BATCH >= CUDA_BLOCK_MIN_SCENES > 1, (CUDA_BATCH, CUDA_BLOCK_MIN_SCENES)
+    assert CUDA_BATCH >= BLOCK_MIN_SCENES > 1, (CUDA_BATCH, BLOCK_MIN_SCENES)

@@ -102,7 +102,7 @@ def _split_near_end(V, F, a, b, t):
 def test_refine_removes_needles_and_caps():
     """refine() on a sphere with needles (0.02 mm edges): short edges collapsed, slivers gone, still closed."""
     trimesh = pytest.importorskip("trimesh")
-    from decafsim.assets.head_build import check_closed_manifold, refine
+    from decafsim.assets.head_meshing import check_closed_manifold, refine
     from decafsim.topology import unique_edges
 
     fine = trimesh.creation.icosphere(subdivisions=5, radius=40.0)  # reference, edges ~2.5 mm
@@ -258,7 +258,7 @@ def test_corrupt_cache_raises_asset_error(head, tmp_path, monkeypatch):
 def test_mesh_checks_raise():
     """An open or inward-wound mesh is rejected with MeshError; bad landmarks with ShapeError."""
     from decafsim.assets.head import HeadAsset
-    from decafsim.assets.head_build import check_closed_manifold
+    from decafsim.assets.head_meshing import check_closed_manifold
 
     V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float64)
     F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])

@@ -59,7 +59,7 @@ def test_poke_dents_the_cheek_by_the_poke_depth(cheek, head):
 
 
 def test_contact_labels_follow_the_rule(cheek):
-    from decafsim.solver import hand_distance  # noqa: F401  (the rule uses the solver's distance)
+    from decafsim.solvers import hand_distance  # noqa: F401  (the rule uses the solver's distance)
 
     rec = cheek.recording
     assert rec.head_contact[0].sum() == 0, "contact before the finger arrives"
@@ -93,10 +93,10 @@ def test_no_skin_vertex_is_pushed_into_the_skull(forehead, head):
 
 
 def test_jacobi_dents_the_cheek_like_gauss_seidel(cheek, head):
-    """The same poke with method="jacobi" (10 x 10) gives Gauss-Seidel's dent to within 1.2 mm and at least
+    """The same poke with schedule="jacobi" (10 x 10) gives Gauss-Seidel's dent to within 1.2 mm and at least
     60 % of its area moved by > 1 mm (measured 0.74 mm and 75 %). Before Jacobi became mass splitting it
     was too soft: 4.6 mm off and a dent of 30 % of the area."""
-    jac = _poke(head, "left_cheek", 0.012, extra={"solver": {"method": "jacobi"}})
+    jac = _poke(head, "left_cheek", 0.012, extra={"solver": {"schedule": "jacobi"}})
     dg, dj = cheek.recording.displacement()[-1], jac.recording.displacement()[-1]
     err = np.linalg.norm(dj - dg, axis=1).max()
     area_g, area_j = int((np.linalg.norm(dg, axis=1) > 1e-3).sum()), int((np.linalg.norm(dj, axis=1) > 1e-3).sum())

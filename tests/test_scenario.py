@@ -35,7 +35,7 @@ def test_demo_defaults_are_the_main_job():
     assert (s.fps, s.frames) == (50.0, 50)
     assert s.hand["target"] == "left_cheek" and s.hand["finger"] == "index"
     assert s.depths().max() == pytest.approx(0.015), s.depths().max()
-    assert (s.solver["substeps"], s.solver["iterations"]) == (10, 10)
+    assert (s.solver["substeps"], s.solver["iterations"], s.solver["schedule"]) == (10, 10, "auto")
     assert s.dt == pytest.approx(0.02)
 
 
@@ -44,7 +44,9 @@ def test_demo_defaults_are_the_main_job():
     [
         ({"fsp": 50}, "unknown key 'fsp'"),
         ({"solver": {"substep": 3}}, "unknown key(s) ['substep']"),
-        ({"solver": {"method": "newton"}}, "solver.method"),
+        ({"solver": {"method": "jacobi"}}, "solver.method is now solver.schedule"),
+        ({"solver": {"schedule": "newton"}}, "solver.schedule must be one of auto, sequential"),
+        ({"solver": {"schedule": 3}}, "solver.schedule must be one of"),
         ({"stiffness": {"kind": "soft"}}, "stiffness.kind"),
         ({"stiffness": {"kind": "file"}}, "stiffness.path"),
         ({"hand": {"keyframes": [[0, 15.0]]}}, "metres, not millimetres"),
@@ -59,6 +61,12 @@ def test_bad_scene_is_a_scene_error(data, needle):
     with pytest.raises(SceneError) as err:
         scenario_from_dict(data, where="bad.yaml")
     assert needle in str(err.value) and "bad.yaml" in str(err.value), str(err.value)
+
+
+@pytest.mark.parametrize("given, want", [("jacobi", "jacobi"), ("Block", "block"), ("AUTO", "auto")])
+def test_solver_schedule_is_a_schedule_name_in_any_case(given, want):
+    """solver.schedule takes a decafsim.solvers.Schedule name in any case and keeps it lower-case."""
+    assert scenario_from_dict({"solver": {"schedule": given}}, where="t").solver["schedule"] == want
 
 
 def test_load_yaml_and_json(tmp_path):

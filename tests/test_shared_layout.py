@@ -1,4 +1,4 @@
-"""Block layouts of the shared-memory persistent kernel (decafsim/shared_layout.py), checked on the host.
+"""Block layouts of the shared-memory persistent kernel (decafsim/solvers/xpbd/shared_layout.py), checked on the host.
 
 The kernel itself runs only on CUDA (benchmarks/gpu/check_solver.py compares it with the CPU); what it
 sums is fixed here: every tile slot has exactly one writer, and a vertex's slots hold its incidences'
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from decafsim.scene import SceneBuilder
-from decafsim.shared_layout import block_halo, element_layout, incidence_layout, rcb_order
-from decafsim.solver import incidence_blocks, vertex_incidences
+from decafsim.solvers.xpbd.launch import vertex_incidences
+from decafsim.solvers.xpbd.shared_layout import block_halo, element_layout, rcb_order
 from shapes import grid
 
 
@@ -38,8 +38,7 @@ def _check(layout, m, start, code, lanes, sm_count):
     for b in range(L.blocks):
         e0, e1, v0, v1 = L.elem_start[b], L.elem_start[b + 1], L.vertex_start[b], L.vertex_start[b + 1]
         assert e1 - e0 <= L.threads and (v1 - v0) * lanes <= L.threads, (b, e1 - e0, v1 - v0, L.threads)
-        if L.kind == "element":
-            assert len(set(L.elem[e0:e1].tolist())) == e1 - e0, f"block {b} evaluates an element twice"
+        assert len(set(L.elem[e0:e1].tolist())) == e1 - e0, f"block {b} evaluates an element twice"
         end = L.vertex_slot[v1 + b]
         assert end <= L.tile, (b, end, L.tile)
         writer = np.full(end, -1, np.int64)  # element * 4 + role of each slot's writer
@@ -70,27 +69,23 @@ def _check(layout, m, start, code, lanes, sm_count):
 
 @pytest.mark.parametrize("n, scenes, lanes, sm_count", [(9, 1, 8, 132), (9, 3, 2, 4), (30, 1, 8, 132), (30, 2, 4, 32)])
 def test_layouts_give_every_slot_one_writer_in_incidence_order(n, scenes, lanes, sm_count):
+    """The element layout: every tile slot has one writer and each vertex's slots hold its incidences in order."""
     m, start, code = _model(n, scenes)
-    inc = incidence_blocks(start, lanes, sm_count=sm_count)
-    assert inc is not None
-    _check(incidence_layout(start, code, *inc), m, start, code, lanes, sm_count)
     el = element_layout(m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(), lanes,
                         sm_count=sm_count)
-    assert el is not None and el.kind == "element"
+    assert el is not None
     _check(el, m, start, code, lanes, sm_count)
 
 
-def test_element_layout_evaluates_fewer_elements_in_smaller_blocks():
+def test_element_layout_evaluates_each_element_in_few_blocks_of_the_smallest_size():
     """A 72 x 72 sheet (5,184 vertices, as many as the default head) on 132 SMs, 8 lanes: compact patches
-    evaluate each element in 1.5 blocks, where the incidence layout evaluates it at each of its 4.0
-    vertices; so the blocks are smaller (more registers per thread), and the smallest size fits."""
+    evaluate each element in about 1.5 blocks, less than half of evaluating it at each of its vertices (what
+    one thread per incidence did: 4.0 per element here); the block size is the smallest that fits, and on 4 SMs
+    none does."""
     m, start, code = _model(72)
-    T, bv = incidence_blocks(start, 8, sm_count=132)
-    inc = incidence_layout(start, code, T, bv)
     el = element_layout(m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(), 8, sm_count=132)
-    per_elem_inc, per_elem_el = len(inc.elem) / m.element_count, len(el.elem) / m.element_count
-    assert per_elem_el < 0.5 * per_elem_inc, f"evaluations per element: element {per_elem_el:.2f}, incidence {per_elem_inc:.2f}"
-    assert el.threads < inc.threads, (el.threads, inc.threads)
+    per_elem_inc, per_elem_el = len(code) / m.element_count, len(el.elem) / m.element_count
+    assert per_elem_el < 0.5 * per_elem_inc, f"evaluations per element: element {per_elem_el:.2f}, per incidence {per_elem_inc:.2f}"
     assert element_layout(m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(), 8,
                           sm_count=132, threads=el.threads - 32) is None, "the smallest block size that fits"
     assert element_layout(m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(), 8,
@@ -110,7 +105,7 @@ def test_rcb_order_is_a_permutation_of_compact_runs():
 
 @pytest.mark.parametrize("n, scenes", [(12, 1), (9, 3)])
 def test_block_halo_slots_give_each_elements_vertices_and_the_halos_are_symmetric(n, scenes):
-    """decafsim.shared_layout.block_halo (the dataflow kernel): own vertices then halo at the local slots, the
+    """decafsim.solvers.xpbd.shared_layout.block_halo (the dataflow kernel): own vertices then halo at the local slots, the
     element's vertices found there, halo = exactly the other blocks' vertices the block's elements touch, and
     a touches b's vertices iff b touches a's (what makes two versions of each position enough)."""
     m, start, code = _model(n, scenes)

@@ -6,9 +6,9 @@ import warp as wp
 
 from decafsim.errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
 from decafsim.scene import SceneBuilder
-from decafsim.solver import SolverXPBD, hand_distance
+from decafsim.solvers import Schedule, SolverXPBD, hand_distance
 from decafsim.kernels.xpbd_contact import capsules_now_strided
-from shapes import box, colour_conflicts, grid, sheet_over_box
+from shapes import box, colour_conflicts, grid
 
 FPS = 50.0
 
@@ -47,7 +47,7 @@ def rollout(model, solver, frames, *, depths=None, scene_offsets=None):
     return sa, c
 
 
-def perturbed_grid_model(method, **kw):
+def perturbed_grid_model(schedule, **kw):
     V, F = grid(8, 8, 0.005)
     b = SceneBuilder()
     b.add_head(V, F, stiffness=1.0)
@@ -55,13 +55,14 @@ def perturbed_grid_model(method, **kw):
     sa, sb, c = m.state(), m.state(), m.control()
     rng = np.random.default_rng(0)
     sa.q.assign((V + rng.normal(size=V.shape) * 5e-4).astype(np.float32))
-    return m, sa, sb, c, SolverXPBD(m, method=method, record_residual=True, **kw)
+    return m, sa, sb, c, SolverXPBD(m, schedule=schedule, record_residual=True, **kw)
 
 
-@pytest.mark.parametrize("method", ["gauss_seidel", "jacobi"])
-def test_gs_and_jacobi_converge_on_stiff_material(method):
-    """Stiff skin (s = 1) at 50 fps / 10 substeps / 10 iterations: finite, and the stretch residual drops."""
-    m, sa, sb, c, solver = perturbed_grid_model(method)
+@pytest.mark.parametrize("schedule", ["sequential", "coloured", "block", "jacobi"])
+def test_gs_and_jacobi_converge_on_stiff_material(schedule):
+    """Stiff skin (s = 1) at 50 fps / 10 substeps / 10 iterations: finite, and the stretch residual drops (every
+    schedule the CPU runs)."""
+    m, sa, sb, c, solver = perturbed_grid_model(schedule)
     first = None
     for f in range(5):
         solver.step(sa, sb, c, 1.0 / FPS)
@@ -71,53 +72,46 @@ def test_gs_and_jacobi_converge_on_stiff_material(method):
     assert np.isfinite(sa.q.numpy()).all()
     last = solver.residual[-1, -1]
     assert first > 0.05, f"setup: initial strain {first:.3f}"
-    assert last < 0.1 * first and last < 0.01, f"{method}: residual {first:.3e} -> {last:.3e}"
-
-
-def test_plain_atomic_add_jacobi_diverges():
-    """Without averaging (plain atomic-add Jacobi) the same stiff scene blows up within a frame."""
-    m, sa, sb, c, solver = perturbed_grid_model("jacobi", jacobi_averaging=False)
-    with pytest.raises(SolverError, match="stretch|bend") as err:
-        for _ in range(5):
-            solver.step(sa, sb, c, 1.0 / FPS)
-            sa, sb = sb, sa
-    assert "frame" in str(err.value) and "substep" in str(err.value)
+    assert last < 0.1 * first and last < 0.01, f"{schedule}: residual {first:.3e} -> {last:.3e}"
 
 
 def test_gs_residual_decreases_over_iterations():
     """Within the first substep of a perturbed stiff grid, GS reduces max|C|/l0 iteration by iteration."""
-    m, sa, sb, c, solver = perturbed_grid_model("gauss_seidel")
+    m, sa, sb, c, solver = perturbed_grid_model("sequential")
     solver.step(sa, sb, c, 1.0 / FPS)
     r = solver.residual[0]
     assert r[-1] < 0.2 * r[0], f"residual per iteration {np.round(r, 5)}"
 
 
-@pytest.mark.parametrize("sequential", [True, False])
-def test_determinism_bitwise(sequential):
+@pytest.mark.parametrize("schedule", ["sequential", "coloured", "block", "jacobi"])
+def test_determinism_bitwise(schedule):
     """Two identical runs with contact, tracking and gravity give bitwise equal positions."""
     outs = []
     for _ in range(2):
         m, _ = press_model()
-        s, _ = rollout(m, SolverXPBD(m, substeps=5, iterations=5, cpu_sequential=sequential), 4)
+        s, _ = rollout(m, SolverXPBD(m, substeps=5, iterations=5, schedule=schedule), 4)
         outs.append(s.q.numpy().tobytes() + s.qd.numpy().tobytes())
     assert outs[0] == outs[1], "two runs differ"
 
 
 def test_sequential_cpu_path_equals_coloured_launches():
-    """The one-thread-per-scene CPU kernel and the per-colour launches (GPU path) agree."""
+    """The one-thread-per-scene CPU kernel (SEQUENTIAL, the CPU's AUTO choice) and the per-colour launches
+    (COLOURED, the GPU's path for a few scenes) agree."""
     m, _ = press_model()
-    a, _ = rollout(m, SolverXPBD(m, substeps=5, iterations=5), 4)
-    b, _ = rollout(m, SolverXPBD(m, substeps=5, iterations=5, cpu_sequential=False), 4)
+    seq = SolverXPBD(m, substeps=5, iterations=5)
+    assert seq.schedule is Schedule.SEQUENTIAL, seq.schedule
+    a, _ = rollout(m, seq, 4)
+    b, _ = rollout(m, SolverXPBD(m, substeps=5, iterations=5, schedule=Schedule.COLOURED), 4)
     diff = np.abs(a.q.numpy() - b.q.numpy()).max()
     assert diff < 1e-7, f"paths differ by {diff:.3e} m"
     assert a.contact.numpy().sum() > 0
 
 
-@pytest.mark.parametrize("sequential", [True, False])
-def test_capture_replay_equals_eager(sequential):
+@pytest.mark.parametrize("schedule", ["sequential", "coloured", "block", "jacobi"])
+def test_capture_replay_equals_eager(schedule):
     """Two frames captured with wp.ScopedCapture and replayed match eager stepping."""
     m, _ = press_model()
-    solver = SolverXPBD(m, substeps=4, iterations=4, cpu_sequential=sequential)
+    solver = SolverXPBD(m, substeps=4, iterations=4, schedule=schedule)
     c = m.control()
     c.set_hand(*finger(0.003))
     sa, sb = m.state(), m.state()
@@ -175,7 +169,7 @@ def test_hand_distance_matches_capsule_sdf():
 
 def _nan_case(what, device="cpu", **solver_kw):
     """The press with a NaN (inf for "input") injected where ``what`` says; benchmarks/gpu/check_solver.py runs it on
-    CUDA for every frame kernel (``solver_kw``)."""
+    CUDA for every schedule (``solver_kw``: ``schedule=...``)."""
     m, V = press_model(device=device)
     solver = SolverXPBD(m, substeps=3, iterations=3, **solver_kw)
     sa, sb, c = m.state(), m.state(), m.control()
@@ -216,11 +210,11 @@ def _nan_case(what, device="cpu", **solver_kw):
 
 
 @pytest.mark.parametrize("what", ["stretch", "bend", "tracking", "contact", "integration", "compliance", "input"])
-@pytest.mark.parametrize("method", ["gauss_seidel", "jacobi"])
-def test_nan_injection_raises_solver_error(what, method):
+@pytest.mark.parametrize("schedule", ["sequential", "coloured", "block", "jacobi"])
+def test_nan_injection_raises_solver_error(what, schedule):
     """A NaN in a rest length or angle / target / capsule / pin target / stiffness / input raises SolverError naming the frame, the substep and the constraint kind (compliance: at the
     frame's setup, before any substep)."""
-    solver, sa, sb, c = _nan_case(what, method=method)
+    solver, sa, sb, c = _nan_case(what, schedule=schedule)
     with pytest.raises(SolverError) as err:
         solver.step(sa, sb, c, 1.0 / FPS)
     msg = str(err.value)
@@ -286,8 +280,8 @@ def test_errors_are_raised_with_messages():
         c.set_track_targets(np.zeros((5, 3)))
     with pytest.raises(SceneError, match="scene 7"):
         c.set_track_targets(V, scene=7)
-    with pytest.raises(SolverError, match="method"):
-        SolverXPBD(m, method="newton")
+    with pytest.raises(SolverError, match="schedule must be one of"):
+        SolverXPBD(m, schedule="newton")
     solver = SolverXPBD(m)
     s = m.state()
     with pytest.raises(SolverError, match="distinct"):
@@ -296,96 +290,32 @@ def test_errors_are_raised_with_messages():
         solver.step(s, m.state(), c, 0.0)
     with pytest.raises(SolverError, match="record_residual"):
         solver.residual
+    with pytest.raises(ShapeError, match=r"positions must have shape \[18, 3\]"):
+        hand_distance(m, c, np.zeros((3, 3)))
 
 
 def test_block_kernel_equals_sequential_on_cpu():
-    """The CUDA one-block-per-scene kernel, run on CPU with one thread per block, equals the sequential path."""
+    """BLOCK (the CUDA one-block-per-scene kernel), run on CPU with one thread per block, equals SEQUENTIAL bitwise;
+    on CPU it keeps the positions in global memory and the compiler's registers."""
     m, _ = press_model(scenes=2)
     a, _ = rollout(m, SolverXPBD(m, substeps=4, iterations=4), 3, scene_offsets=[0.0, 0.003])
-    b, _ = rollout(m, SolverXPBD(m, substeps=4, iterations=4, block_dim=1), 3, scene_offsets=[0.0, 0.003])
+    solver = SolverXPBD(m, substeps=4, iterations=4, schedule="block")
+    assert solver.block_dim == 1 and (solver.block_shared, solver.block_registers) == (0, None), (
+        solver.block_dim, solver.block_shared, solver.block_registers)
+    b, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
     assert np.array_equal(a.q.numpy(), b.q.numpy()), f"differ by {np.abs(a.q.numpy() - b.q.numpy()).max():.3e} m"
-    with pytest.raises(SolverError, match="block_dim"):
-        SolverXPBD(m, block_dim=64)
 
 
 def test_register_capped_block_kernel_is_the_same_kernel():
-    """block_registers compiles the block kernel with __maxnreg__ (CUDA only): the same code, so on CPU
-    it equals the sequential path bitwise; it needs the block kernel and a count in [32, 255]."""
+    """The block kernel compiled with a register cap (CUDA ``__maxnreg__``; the cap the solver picks on CUDA where
+    scenes share an SM, :func:`decafsim.solvers.xpbd.launch.block_register_cap`) is the same code: on CPU, where the
+    cap is ignored, it equals SEQUENTIAL bitwise. The cap is set on the solver here, as CUDA's choice would."""
     m, _ = press_model(scenes=2)
     a, _ = rollout(m, SolverXPBD(m, substeps=4, iterations=4), 3, scene_offsets=[0.0, 0.003])
-    solver = SolverXPBD(m, substeps=4, iterations=4, block_dim=1, block_registers=64)
+    solver = SolverXPBD(m, substeps=4, iterations=4, schedule="block")
+    solver.block_registers = 64  # its own kernel module, as on CUDA
     b, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
     assert np.array_equal(a.q.numpy(), b.q.numpy()), f"differ by {np.abs(a.q.numpy() - b.q.numpy()).max():.3e} m"
-    for kw in (dict(block_registers=64), dict(block_dim=1, block_registers=16), dict(block_dim=1, block_registers=300),
-               dict(block_dim=1, block_registers=64, method="jacobi")):
-        with pytest.raises(SolverError, match="block_registers"):
-            SolverXPBD(m, **kw)
-
-
-def test_persistent_settings_raise_clear_errors():
-    """The persistent kernel (kernels/xpbd_gather.py; its results: the tests below) needs Jacobi,
-    whole warps per block and a power-of-two lane count; lanes without persistent=True is an error."""
-    m, _ = press_model(scenes=1)
-    assert SolverXPBD(m, method="jacobi", persistent=True).persistent_lanes == 4, "4 lanes by default"
-    assert SolverXPBD(m, method="jacobi").persistent_lanes == 0
-    for kw, match in ((dict(method="gauss_seidel", persistent=True), "needs method='jacobi'"),
-                      (dict(method="jacobi", persistent=8), "threads per block"),
-                      (dict(method="jacobi", persistent=True, persistent_lanes=3), "power of two"),
-                      (dict(method="jacobi", persistent=True, persistent_lanes=0), "power of two"),
-                      (dict(method="jacobi", persistent_lanes=8), "persistent_lanes needs persistent")):
-        with pytest.raises(SolverError, match=match):
-            SolverXPBD(m, **kw)
-
-
-@pytest.mark.parametrize("substeps,iterations", [(4, 4), (3, 3)])
-def test_vertex_gathered_jacobi_equals_launch_per_pass_jacobi_on_cpu(substeps, iterations):
-    """The one-barrier-per-iteration Jacobi kernel (each vertex gathers its elements' corrections;
-    kernels/xpbd_gather.py), run on CPU with one thread and one lane, equals the launch-per-pass
-    Jacobi path bitwise, also when an odd number of iterations leaves the frame in the second
-    position buffer."""
-    m, _ = press_model(scenes=2)
-    runs = []
-    for kw in (dict(), dict(persistent=True, persistent_lanes=8)):
-        solver = SolverXPBD(m, substeps=substeps, iterations=iterations, method="jacobi", record_residual=True, **kw)
-        if kw:
-            assert solver._gather_kind == "launches", "on CPU persistent=True runs the (faster, equal) launches"
-            solver._gather_kind = "memory"  # the gather kernel itself, with one thread and one lane
-        state, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
-        runs.append((state.q.numpy(), state.qd.numpy(), state.contact.numpy(), solver.residual))
-    (qa, va, ca, ra), (qb, vb, cb, rb) = runs
-    assert ca.sum() > 0, "the press should touch the sheet"
-    assert np.array_equal(qa, qb), f"q differs by {np.abs(qa - qb).max():.3e} m"
-    assert np.array_equal(va, vb), f"qd differs by {np.abs(va - vb).max():.3e} m/s"
-    assert np.array_equal(ca, cb), f"contacts differ at {np.flatnonzero(ca != cb)[:5]}"
-    assert np.array_equal(ra, rb), f"residuals differ by {np.abs(ra - rb).max():.3e}"
-
-
-def test_vertex_gathered_jacobi_with_a_mesh_collider_equals_jacobi_on_cpu():
-    """A sheet thrown onto a box mesh (wp.Mesh contact and its friction in both kernels): the gather
-    kernel equals the Jacobi launches bitwise and the sheet lands on the box top, not inside."""
-    V, F, bx, bf = sheet_over_box(0.003)
-    b = SceneBuilder()
-    b.add_head(V, F, stiffness=1.0)
-    b.add_mesh_collider(bx, bf, thickness=2e-4)
-    m = b.finalize("cpu")
-    runs = []
-    for kw in (dict(), dict(persistent=True, persistent_lanes=4)):
-        sa, sb, c = m.state(), m.state(), m.control()
-        sa.qd.assign(np.tile(np.float32([0.05, -0.4, 0.0]), (len(V), 1)))  # sliding: friction acts
-        solver = SolverXPBD(m, method="jacobi", **kw)
-        if kw:
-            solver._gather_kind = "memory"  # the gather kernel on CPU (persistent=True alone runs the launches)
-        touched = []
-        for _ in range(3):
-            solver.step(sa, sb, c, 1.0 / FPS)
-            sa, sb = sb, sa
-            touched.append(sa.contact.numpy().copy())  # numpy() is a view on CPU
-        runs.append((sa.q.numpy(), np.array(touched)))
-    (qa, ca), (qb, cb) = runs
-    assert ca.sum() > 0, "the sheet should touch the box"
-    assert qa[:, 1].min() > 0.0, f"lowest vertex at y = {qa[:, 1].min() * 1e3:.4f} mm, inside the box"
-    assert np.array_equal(qa, qb), f"q differs by {np.abs(qa - qb).max():.3e} m"
-    assert np.array_equal(ca, cb), f"contacts differ at {np.flatnonzero(ca != cb)[:5]}"
 
 
 @wp.kernel(enable_backward=False)
@@ -432,10 +362,10 @@ def test_capsules_written_one_per_thread_equal_one_thread_per_hand(threads):
     np.testing.assert_allclose(ref[1::3, :3], a, rtol=1e-5, atol=1e-8, err_msg="end a")
 
 
-def test_vertex_incidences_and_gather_grid():
-    """Each vertex lists the elements at it in element order (a numpy oracle); the CUDA grid gives
-    every vertex its group while the blocks fit with a register cap of >= 64, and bad settings raise."""
-    from decafsim.solver import gather_grid, register_cap, vertex_incidences
+def test_vertex_incidences_and_register_cap():
+    """Each vertex lists the elements at it in element order (a numpy oracle), which the Jacobi average counts; the
+    persistent kernel's register cap is what the CUDA driver enforces for its block size."""
+    from decafsim.solvers.xpbd.launch import register_cap, vertex_incidences
 
     m, _ = press_model(scenes=2)
     e = m.elem_idx_host
@@ -451,19 +381,6 @@ def test_vertex_incidences_and_gather_grid():
     caps = {t: register_cap(t) for t in (512, 544, 608, 640, 1024, 320, 256)}
     assert caps[512] >= 104 > caps[544] and caps[640] >= 96 and caps[1024] == 64, caps
     assert caps == {512: 128, 544: 96, 608: 96, 640: 96, 1024: 64, 320: 168, 256: 256}, caps
-    # one block per SM: 4,980 vertices x 8 lanes in 125 blocks of 320 threads (<= 168 registers each)
-    got = [gather_grid(8, sm_count=132, vertices=4980), gather_grid(16, sm_count=132, vertices=4980),
-           gather_grid(32, sm_count=132, vertices=4980), gather_grid(8, sm_count=132, vertices=81)]
-    assert got == [(125, 320, 168), (132, 608, 96), (132, 1024, 64), (21, 32, None)], got
-    # given threads per block: up to 8 blocks per SM, >= 64 registers each
-    got = [gather_grid(8, sm_count=132, vertices=4980, threads=256), gather_grid(16, sm_count=132, vertices=4980, threads=256),
-           gather_grid(32, sm_count=132, vertices=4980, threads=256), gather_grid(8, sm_count=132, vertices=81, threads=256)]
-    assert got == [(156, 256, 128), (312, 256, 80), (528, 256, 64), (3, 256, None)], got
-    for lanes, threads in ((3, 256), (0, 256), (8, 20), (64, 256), (16, 48), (8, 1056)):
-        with pytest.raises(SolverError, match="lanes|threads per block"):
-            gather_grid(lanes, sm_count=132, vertices=100, threads=threads)
-    with pytest.raises(SolverError, match="persistent_lanes needs persistent"):
-        SolverXPBD(m, method="jacobi", persistent_lanes=8)
 
 
 def test_simd_sequential_path_equals_coloured_launches_on_degenerate_elements():
@@ -481,7 +398,7 @@ def test_simd_sequential_path_equals_coloured_launches_on_degenerate_elements():
     rng = np.random.default_rng(4)
     start = (V + rng.normal(size=V.shape) * 3e-4).astype(np.float32)
     out = []
-    for sequential in (True, False):
+    for schedule in ("sequential", "coloured"):
         b = SceneBuilder(gravity=(0.0, -9.81, 0.0))
         b.add_head(V, F, stiffness=np.linspace(0.0, 1.0, len(V)), pinned=pin, track_weight=0.05)
         b.add_hand(2)
@@ -489,7 +406,7 @@ def test_simd_sequential_path_equals_coloured_launches_on_degenerate_elements():
         counts = np.diff(np.asarray(m.colour_offsets)) if hasattr(m, "colour_offsets") else None
         sa, sb, c = m.state(), m.state(), m.control()
         sa.q.assign(start)
-        solver = SolverXPBD(m, substeps=4, iterations=4, cpu_sequential=sequential)
+        solver = SolverXPBD(m, substeps=4, iterations=4, schedule=schedule)
         for f in range(3):
             c.set_hand(*finger(0.003 * (f + 1), x=0.022, z=0.022))
             solver.step(sa, sb, c, 1.0 / FPS)
@@ -502,30 +419,30 @@ def test_simd_sequential_path_equals_coloured_launches_on_degenerate_elements():
 
 
 def test_shared_memory_block_kernel_equals_sequential_on_cpu():
-    """block_shared keeps each scene's positions and inverse masses in the block's shared tile: the same
-    operations in the same order as the sequential path, so the same result bitwise (CPU, one thread per
-    block); it needs the block kernel and a scene that fits."""
+    """The BLOCK kernel CUDA runs when a scene fits a shared-memory tile keeps each scene's positions in the block's
+    shared tile: the same operations in the same order as SEQUENTIAL, so the same result bitwise (CPU, one thread
+    per block; the tile's capacity is set on the solver here as CUDA's choice would)."""
+    from decafsim.kernels import xpbd_block as kb
+
     m, _ = press_model(scenes=2)
     a, _ = rollout(m, SolverXPBD(m, substeps=4, iterations=4), 3, scene_offsets=[0.0, 0.003])
     moved = np.abs(a.q.numpy() - m.state().q.numpy()).max()
     assert moved > 1e-4, f"the press moved the head by {moved:.2e} m only: the comparison is empty"
     per_scene = m.vertex_count // m.scene_count
-    for layout in (True, "xyz"):  # positions and inverse masses, positions only
-        solver = SolverXPBD(m, substeps=4, iterations=4, block_dim=1, block_shared=layout)
-        assert solver.block_shared >= per_scene and solver.block_shared % 512 == 0, (solver.block_shared, per_scene)
-        b, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
-        assert np.array_equal(a.q.numpy(), b.q.numpy()), \
-            f"{layout}: differ by {np.abs(a.q.numpy() - b.q.numpy()).max():.3e} m"
-    with pytest.raises(SolverError, match="block_shared"):
-        SolverXPBD(m, block_shared=True)
-    with pytest.raises(SolverError, match="block_shared"):
-        SolverXPBD(m, block_dim=1, block_shared="xyzw")
+    solver = SolverXPBD(m, substeps=4, iterations=4, schedule="block")
+    solver.block_shared = kb.shared_capacity_for(per_scene)
+    assert solver.block_shared >= per_scene and solver.block_shared % kb.SHARED_GRANULE == 0, (solver.block_shared, per_scene)
+    b, _ = rollout(m, solver, 3, scene_offsets=[0.0, 0.003])
+    assert np.array_equal(a.q.numpy(), b.q.numpy()), f"differ by {np.abs(a.q.numpy() - b.q.numpy()).max():.3e} m"
 
 
 def test_block_kernel_reads_one_scenes_elements_for_every_scene():
     """The block kernel reads the elements of one scene (scene-local vertex indices, shared by all
     replicas) and each scene's own compliance and multipliers at the documented model index: with
-    three scenes of different stiffness it equals the sequential path bitwise, in both memory layouts."""
+    three scenes of different stiffness it equals the sequential path bitwise, positions in global memory and in
+    the shared tile."""
+    from decafsim.kernels import xpbd_block as kb
+
     m, _ = press_model(scenes=3)
     m.stiffness_scale.assign(np.array([1.0, 0.2, 5.0], np.float32))
     B, n = m.scene_count, m.scene_vertex_count
@@ -544,10 +461,12 @@ def test_block_kernel_reads_one_scenes_elements_for_every_scene():
     q = a.q.numpy().reshape(B, n, 3)
     spread = np.abs(q[1] - q[2]).max()
     assert spread > 1e-4, f"scenes 1 and 2 differ by {spread:.2e} m only: the comparison cannot see a mix-up"
-    for layout in (False, "xyz"):
-        b, _ = rollout(m, SolverXPBD(m, substeps=4, iterations=4, block_dim=1, block_shared=layout), 3, scene_offsets=offsets)
+    for tile in (0, kb.shared_capacity_for(n)):
+        solver = SolverXPBD(m, substeps=4, iterations=4, schedule="block")
+        solver.block_shared = tile
+        b, _ = rollout(m, solver, 3, scene_offsets=offsets)
         assert np.array_equal(a.q.numpy(), b.q.numpy()), \
-            f"{layout}: differ by {np.abs(a.q.numpy() - b.q.numpy()).max():.3e} m"
+            f"tile {tile}: differ by {np.abs(a.q.numpy() - b.q.numpy()).max():.3e} m"
 
 
 def test_model_colours_fill_the_block_kernels_rounds():
@@ -573,93 +492,42 @@ def test_model_colours_fill_the_block_kernels_rounds():
 
 
 def test_block_kernel_defaults():
-    """On CPU the defaults never pick the shared-memory block kernel, and an explicit "xyz" keeps the
-    compiler's registers. The CUDA default (positions only, 80 registers above two scenes per SM) runs
-    only on a GPU: its kernel is benchmarks/gpu/check_solver.py's 256r80s3 case, and the H100 bench of
-    the default path picked it (benchmarks/README.md)."""
-    import decafsim.solver as solver_module
+    """The BLOCK kernel's register caps fit the blocks per SM they are chosen for: 80 registers let 3 blocks of 256
+    threads share an SM, 128 two. The CUDA default (positions only in shared memory, the cap above one scene per SM)
+    runs only on a GPU: its kernel is benchmarks/gpu/check_solver.py's block case."""
+    from decafsim.solvers.xpbd import launch
 
-    m, _ = press_model(scenes=2)
-    s = SolverXPBD(m, block_dim=1)
-    assert (s.block_shared, s.block_registers) == (0, None), (s.block_shared, s.block_registers)
-    s = SolverXPBD(m, block_dim=1, block_shared="xyz")
-    assert s.block_shared == 512 and not s.block_shared_masses and s.block_registers is None, (s.block_shared, s.block_registers)
-    assert solver_module.CUDA_SHARED_BLOCK_REGISTERS * 256 * 3 <= 65536, "the cap must fit 3 blocks of 256 threads per SM"
+    assert launch.CUDA_SHARED_BLOCK_REGISTERS * 256 * 3 <= 65536, "the cap must fit 3 blocks of 256 threads per SM"
+    assert launch.CUDA_SHARED_BLOCK_REGISTERS_TWO * 256 * 2 <= 65536, "the cap must fit 2 blocks of 256 threads per SM"
+    assert launch.CUDA_BLOCK_DIM == 256
+    caps = [launch.block_register_cap(n, 132) for n in (1, 132, 133, 264, 265, 1024)]
+    assert caps == [None, None, 128, 128, 80, 80], caps
 
 
-def test_cuda_default_shared_layout_logic():
-    """The CUDA default's choice, on a stand-in for a CUDA model (no GPU here): positions only in shared
-    memory when the scene fits, a register cap above one scene per SM (2 blocks) and two (3 blocks), global memory when the
-    scene does not fit (an error only when block_shared is asked for)."""
+def test_cuda_default_block_tile_logic():
+    """The BLOCK kernel's tile on CUDA, on a stand-in for a CUDA model (no GPU here): positions in shared memory when
+    the largest scene fits, a register cap above one scene per SM (2 blocks) and two (3 blocks), global memory and the
+    compiler's registers when the scene does not fit; nothing of this for the other schedules or the CPU."""
     from types import SimpleNamespace
 
-    import decafsim.solver as solver_module
+    from decafsim.solvers.xpbd import launch
 
-    def layout(vertices, scenes, block_shared=None, block_registers=None, smem=227 * 1024):
-        device = SimpleNamespace(is_cuda=True, sm_count=132, max_shared_memory_per_block=smem)
+    def tile(vertices, scenes, smem=227 * 1024, cuda=True, block_dim=256):
+        device = SimpleNamespace(is_cuda=cuda, sm_count=132, max_shared_memory_per_block=smem)
         start = SimpleNamespace(numpy=lambda: np.arange(scenes + 1) * vertices)
         fake = SimpleNamespace(model=SimpleNamespace(device=device, scene_vertex_start=start, scene_count=scenes),
-                               block_dim=256)
-        return SolverXPBD._shared_layout(fake, block_shared, block_registers)
+                               block_dim=block_dim)
+        return SolverXPBD._block_tile(fake)
 
-    cap = solver_module.CUDA_SHARED_BLOCK_REGISTERS
-    assert layout(4980, 1024) == (5120, False, cap), layout(4980, 1024)
-    assert layout(4980, 264) == (5120, False, solver_module.CUDA_SHARED_BLOCK_REGISTERS_TWO), "two scenes per SM: 2 blocks"
-    assert layout(4980, 133) == (5120, False, solver_module.CUDA_SHARED_BLOCK_REGISTERS_TWO), "above one per SM: 2 blocks"
-    assert layout(4980, 132) == (5120, False, None), "one scene per SM or fewer: no cap"
-    assert layout(4980, 1024, block_registers=96) == (5120, False, 96), "an explicit register count wins"
-    assert layout(4980, 1024, block_shared=True) == (5120, True, None), "explicit layouts keep the compiler's registers"
-    assert layout(20000, 1024) == (0, True, None), "a scene that does not fit stays in global memory"
-    with pytest.raises(SolverError, match="block_shared"):
-        layout(20000, 1024, block_shared="xyz")
-    assert layout(4980, 1024, block_shared=False) == (0, True, None)
-
-
-def test_incidence_blocks_cover_the_vertices_in_runs_that_fit_their_threads():
-    """Blocks of the shared-memory persistent kernel: consecutive vertex runs covering the mesh, each
-    with at most T incidences (one per thread) and T / lanes vertices, at most one block per SM;
-    None where no block size fits."""
-    from decafsim.solver import incidence_blocks, vertex_incidences
-
-    m, _ = press_model(scenes=2)
-    start, _code = vertex_incidences(m.elem_idx_host, m.vertex_count)
-    for lanes, sm_count in ((8, 132), (8, 4), (32, 132), (2, 3)):
-        got = incidence_blocks(start, lanes, sm_count=sm_count)
-        assert got is not None, (lanes, sm_count)
-        T, bv = got
-        inc, nv = np.diff(start[bv]), np.diff(bv)
-        assert bv[0] == 0 and bv[-1] == m.vertex_count and (nv > 0).all(), bv
-        assert T % 32 == 0 and T % lanes == 0 and inc.max() <= T and nv.max() <= T // lanes, (T, inc.max(), nv.max())
-        assert len(bv) - 1 <= sm_count, f"{len(bv) - 1} blocks on {sm_count} SMs"
-        if T > 64:  # the smallest size that fits: 32 threads fewer gives more blocks than SMs
-            smaller = incidence_blocks(start, lanes, sm_count=sm_count, threads=T - 32)
-            assert smaller is None, (T, lanes, sm_count)
-    total = int(start[-1])
-    assert incidence_blocks(start, 8, sm_count=max(1, total // 1024 - 1)) is None, "more incidences than 1,024 per SM"
-
-
-def test_persistent_layout_choice_for_a_head_sized_mesh():
-    """A 72 x 72 sheet (5,184 vertices, as many as the default head) on an H100 (132 SMs), 8 lanes: the
-    shared kernel's element layout in <= 132 blocks of <= 320 threads, evaluating less than half the
-    incidence layout's entries; on 4 SMs neither layout fits and the vertex-gathered kernel runs (None);
-    a user's block size larger than needed is kept."""
-    from decafsim.shared_layout import incidence_layout
-    from decafsim.solver import incidence_blocks, persistent_layout, vertex_incidences
-
-    V, F = grid(72, 72, 0.005)
-    b = SceneBuilder()
-    b.add_head(V, F, stiffness=0.4)
-    m = b.finalize("cpu")
-    start, code = vertex_incidences(m.elem_idx_host, m.vertex_count)
-    args = (m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(), 8)
-    lay = persistent_layout(*args, sm_count=132, threads=None)
-    assert lay is not None and lay.kind == "element", lay and lay.kind
-    assert lay.blocks <= 132 and lay.threads <= 320, (lay.blocks, lay.threads)
-    inc = incidence_layout(start, code, *incidence_blocks(start, 8, sm_count=132))
-    assert len(lay.elem) < 0.5 * len(inc.elem), (len(lay.elem), len(inc.elem))
-    assert persistent_layout(*args, sm_count=4, threads=None) is None
-    big = persistent_layout(*args, sm_count=132, threads=512)
-    assert big is not None and big.threads == 512 and big.kind == "element", big and (big.kind, big.threads)
+    cap = launch.CUDA_SHARED_BLOCK_REGISTERS
+    assert tile(4980, 1024) == (5120, cap), tile(4980, 1024)
+    assert tile(4980, 264) == (5120, launch.CUDA_SHARED_BLOCK_REGISTERS_TWO), "two scenes per SM: 2 blocks"
+    assert tile(4980, 133) == (5120, launch.CUDA_SHARED_BLOCK_REGISTERS_TWO), "above one per SM: 2 blocks"
+    assert tile(4980, 132) == (5120, None), "one scene per SM or fewer: no cap"
+    assert tile(20000, 1024) == (0, None), "a scene that does not fit stays in global memory"
+    assert tile(4980, 1024, smem=48 * 1024) == (0, None), "nor where the device's shared memory is smaller"
+    assert tile(4980, 1024, block_dim=0) == (0, None), "not the block kernel"
+    assert tile(4980, 1024, cuda=False, block_dim=1) == (0, None), "the CPU's block kernel"
 
 
 def test_hand_boxes_and_element_compliance_match_numpy():
@@ -748,9 +616,10 @@ def test_advance_hand_equals_set_hand_and_replays_in_a_graph():
         cb.advance_hand(wp.array(poses[0][0][:1], dtype=wp.vec3), dev[0][1])
 
 
-@pytest.mark.parametrize("kw", [dict(), dict(method="jacobi"), dict(method="jacobi", persistent=True),
-                                dict(cpu_sequential=False), dict(record_residual=True), dict(requires_grad=True)],
-                         ids=["sequential", "jacobi", "persistent", "colours", "residual", "taped"])
+@pytest.mark.parametrize("kw", [dict(), dict(schedule="coloured"), dict(schedule="block"), dict(schedule="jacobi"),
+                                dict(record_residual=True), dict(requires_grad=True),
+                                dict(requires_grad=True, schedule="jacobi")],
+                         ids=["sequential", "coloured", "block", "jacobi", "residual", "taped", "taped_jacobi"])
 def test_steps_allocate_no_warp_array(warp_arrays_made, kw):
     """Every buffer exists before step(): no wp.array is constructed during two steps (eager; the taped path
     under a wp.Tape), from the first step on, with the hand, tracking and the finite check."""

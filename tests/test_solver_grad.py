@@ -4,8 +4,9 @@ Rollout: K frames of a finger pressed into a soft sheet pinned on two sides, wit
 gravity; loss L = sum_i w_i . q_i(final) with fixed random w. Parameters: per-vertex
 stiffness, the per-scene stiffness scale, the hand's translation (all capsule end points),
 each capsule end point on its own, the tracking targets, and (on a second scene) the
-embedded hand's articulated pose, global rotation and translation through HandKinematics. Friction is off except in one test (its stick/slip switch is a kink). FD
-rollouts use the non-differentiable CPU path, which gives the same forward bitwise.
+embedded hand's articulated pose, global rotation and translation through HandKinematics. Friction is off except in one test (its stick/slip switch is a kink). The
+tape runs the differentiable schedules (COLOURED, JACOBI); FD rollouts the non-differentiable CPU path of the same
+iteration (SEQUENTIAL, JACOBI: :data:`FAST`), which gives the same forward.
 """
 
 import numpy as np
@@ -13,11 +14,13 @@ import pytest
 import warp as wp
 
 from decafsim.scene import SceneBuilder
-from decafsim.solver import SolverXPBD
+from decafsim.solvers import SolverXPBD
 from shapes import grid
 
 FPS = 50.0
 K, S, I = 3, 4, 4
+FAST = {"coloured": "sequential", "jacobi": "jacobi"}
+"""The fast CPU schedule whose forward each differentiable schedule reproduces."""
 
 
 V, F = grid(6, 6, 0.005)
@@ -41,7 +44,7 @@ def build(requires_grad, mu=0.0):
 
 
 def forward(*, stiffness=S0, scale=1.0, shift=(0.0, 0.0, 0.0), da=0.0, db=0.0, target=TARGET, contact=False,
-            method="gauss_seidel", mu=0.0):
+            schedule="sequential", mu=0.0):
     """Loss of a rollout on the fast (non-differentiable) path (and the contact flags); da, db
     move the capsules' a and b end points one by one [m]."""
     m = build(False, mu)
@@ -50,7 +53,7 @@ def forward(*, stiffness=S0, scale=1.0, shift=(0.0, 0.0, 0.0), da=0.0, db=0.0, t
     c = m.control()
     c.set_hand(CA + shift + da, CB + shift + db, CR)
     c.set_track_targets(target)
-    solver = SolverXPBD(m, substeps=S, iterations=I, method=method)
+    solver = SolverXPBD(m, substeps=S, iterations=I, schedule=schedule)
     sa, sb = m.state(), m.state()
     for _ in range(K):
         solver.step(sa, sb, c, 1.0 / FPS)
@@ -59,18 +62,18 @@ def forward(*, stiffness=S0, scale=1.0, shift=(0.0, 0.0, 0.0), da=0.0, db=0.0, t
     return (loss, sa.contact.numpy() > 0) if contact else loss
 
 
-@pytest.fixture(scope="module", params=["gauss_seidel", "jacobi"])
+@pytest.fixture(scope="module", params=["coloured", "jacobi"])
 def taped(request):
-    """Gradients of the loss from one taped rollout (per method), and the loss itself."""
+    """Gradients of the loss from one taped rollout (per differentiable schedule), and the loss itself."""
     return tape_grads(request.param)
 
 
-def tape_grads(method="gauss_seidel", mu=0.0):
+def tape_grads(schedule="coloured", mu=0.0):
     m = build(True, mu)
     c = m.control()
     c.set_hand(CA, CB, CR)
     c.set_track_targets(TARGET)
-    solver = SolverXPBD(m, substeps=S, iterations=I, tape_frames=K, method=method)
+    solver = SolverXPBD(m, substeps=S, iterations=I, tape_frames=K, schedule=schedule)
     states = [m.state() for _ in range(K + 1)]
     tape = wp.Tape()
     with tape:
@@ -79,7 +82,7 @@ def tape_grads(method="gauss_seidel", mu=0.0):
     tape.backward(grads={states[K].q: wp.array(W, dtype=wp.vec3)})
     ga, gb = (c.capsule_a0.grad.numpy() + c.capsule_a1.grad.numpy(), c.capsule_b0.grad.numpy() + c.capsule_b1.grad.numpy())
     loss = float(np.sum(states[K].q.numpy().astype(np.float64) * W))
-    return dict(method=method, loss=loss, stiffness=m.vertex_stiffness.grad.numpy().copy(), scale=float(m.stiffness_scale.grad.numpy()[0]),
+    return dict(schedule=schedule, fast=FAST[schedule], loss=loss, stiffness=m.vertex_stiffness.grad.numpy().copy(), scale=float(m.stiffness_scale.grad.numpy()[0]),
                 translation=(ga + gb).sum(axis=0), capsule_a=ga, capsule_b=gb, target=c.track_target.grad.numpy().copy())
 
 
@@ -90,8 +93,8 @@ def check(name, grad, fd, tol=0.02):
 
 
 def test_forward_matches_fast_path(taped):
-    """The differentiable (ping-pong) forward equals the fast CPU forward."""
-    fast = forward(method=taped["method"])
+    """The differentiable (ping-pong) forward equals the fast CPU forward of the same iteration."""
+    fast = forward(schedule=taped["fast"])
     assert abs(taped["loss"] - fast) < 1e-6 * max(1.0, abs(fast)), f"{taped['loss']} vs {fast}"
 
 
@@ -99,17 +102,17 @@ def test_grad_vertex_stiffness(taped):
     """dL/ds (per-vertex stiffness) along a random direction vs central FD."""
     u = np.random.default_rng(7).normal(size=len(V)) * ~PIN
     eps = 0.05
-    fd = (forward(stiffness=S0 + eps * u, method=taped["method"]) - forward(stiffness=S0 - eps * u, method=taped["method"])) / (2 * eps)
+    fd = (forward(stiffness=S0 + eps * u, schedule=taped["fast"]) - forward(stiffness=S0 - eps * u, schedule=taped["fast"])) / (2 * eps)
     check("stiffness", float(taped["stiffness"] @ u), fd)
 
 
 def test_grad_stiffness_scale(taped):
     """dL/d(stiffness_scale) vs central FD (Gauss-Seidel; with Jacobi this loss moves by ~1e-7
     per unit scale, below what a float32 FD resolves to 2 %)."""
-    if taped["method"] == "jacobi":
+    if taped["schedule"] == "jacobi":
         pytest.skip("loss too insensitive to the scale under Jacobi for a float32 FD check")
     eps = 0.05
-    fd = (forward(scale=1 + eps, method=taped["method"]) - forward(scale=1 - eps, method=taped["method"])) / (2 * eps)
+    fd = (forward(scale=1 + eps, schedule=taped["fast"]) - forward(scale=1 - eps, schedule=taped["fast"])) / (2 * eps)
     check("stiffness_scale", taped["scale"], fd)
 
 
@@ -119,7 +122,7 @@ def test_grad_hand_translation(taped, axis):
     eps = 1e-4
     d = np.zeros(3)
     d[axis] = eps
-    fd = (forward(shift=d, method=taped["method"]) - forward(shift=-d, method=taped["method"])) / (2 * eps)
+    fd = (forward(shift=d, schedule=taped["fast"]) - forward(shift=-d, schedule=taped["fast"])) / (2 * eps)
     check(f"translation[{axis}]", float(taped["translation"][axis]), fd)
 
 
@@ -129,8 +132,8 @@ def test_grad_capsule_end_points(taped):
     rng = np.random.default_rng(13)
     ua, ub = rng.normal(size=CA.shape), rng.normal(size=CB.shape)
     eps = 1e-4
-    fd = (forward(da=eps * ua, db=eps * ub, method=taped["method"])
-          - forward(da=-eps * ua, db=-eps * ub, method=taped["method"])) / (2 * eps)
+    fd = (forward(da=eps * ua, db=eps * ub, schedule=taped["fast"])
+          - forward(da=-eps * ua, db=-eps * ub, schedule=taped["fast"])) / (2 * eps)
     check("capsule end points", float(np.sum(taped["capsule_a"] * ua) + np.sum(taped["capsule_b"] * ub)), fd)
 
 
@@ -142,11 +145,11 @@ def test_grad_tracking_targets(taped):
     curves on the scale of |p - t| (~1 mm here), so the step is 1e-5 m: at 1e-4 the central
     difference itself is off by ~1 %.
     """
-    _, touching = forward(contact=True, method=taped["method"])
+    _, touching = forward(contact=True, schedule=taped["fast"])
     assert touching.sum() >= 2, "setup: the finger should touch the sheet"
     u = np.random.default_rng(11).normal(size=V.shape) * ~touching[:, None]
     eps = 1e-5
-    fd = (forward(target=TARGET + eps * u, method=taped["method"]) - forward(target=TARGET - eps * u, method=taped["method"])) / (2 * eps)
+    fd = (forward(target=TARGET + eps * u, schedule=taped["fast"]) - forward(target=TARGET - eps * u, schedule=taped["fast"])) / (2 * eps)
     check("track_target", float(np.sum(taped["target"] * u)), fd)
 
 
@@ -157,7 +160,7 @@ def test_grad_hand_translation_with_friction():
     The stick/slip switch is a kink; here the contacts stay in one regime under the small
     step (3e-5 m), so the derivative exists and the tape reproduces it.
     """
-    g = tape_grads("gauss_seidel", mu=0.5)
+    g = tape_grads("coloured", mu=0.5)
     eps = 3e-5
     for axis in (0, 1):
         d = np.zeros(3)
@@ -259,8 +262,8 @@ def test_tape_records_only_differentiable_kernels():
     assert not off, f"kernels without an adjoint recorded on the tape: {off}"
 
 
-@pytest.mark.parametrize("method", ["gauss_seidel", "jacobi"])
-def test_taped_path_with_a_mesh_collider_matches_the_fast_path(method):
+@pytest.mark.parametrize("schedule", ["coloured", "jacobi"])
+def test_taped_path_with_a_mesh_collider_matches_the_fast_path(schedule):
     """A taped model with a mesh collider gets the passes built with mesh contact (kernels.xpbd_solve.taped): a
     sheet thrown onto a box lands on its top as on the fast path, and the stiffness gradient is finite."""
     from shapes import sheet_over_box
@@ -274,7 +277,7 @@ def test_taped_path_with_a_mesh_collider_matches_the_fast_path(method):
         m = b.finalize("cpu", requires_grad=rg)
         states = [m.state() for _ in range(K + 1)]
         states[0].qd.assign(np.tile(np.float32([0.05, -0.4, 0.0]), (len(Vs), 1)))  # sliding: the mesh friction acts
-        solver = SolverXPBD(m, substeps=S, iterations=I, method=method, tape_frames=K)
+        solver = SolverXPBD(m, substeps=S, iterations=I, schedule=schedule, tape_frames=K)
         tape = wp.Tape()
         with tape:
             for k in range(K):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from decafsim.scene import SceneBuilder, _dihedral_np
-from decafsim.solver import SolverXPBD, hand_distance
+from decafsim.solvers import SolverXPBD, hand_distance
 from shapes import grid, sheet_over_box
 
 FPS = 50.0
@@ -81,11 +81,11 @@ def _hanging_drop(alpha, a=0.01, b=0.01, m=1.0e-4, g=9.81):
     return d
 
 
-@pytest.mark.parametrize("method", ["gauss_seidel", "jacobi", "jacobi_gather"])
-def test_stretch_compliance_gives_the_static_elongation(method):
+@pytest.mark.parametrize("schedule", ["sequential", "coloured", "block", "jacobi"])
+def test_stretch_compliance_gives_the_static_elongation(schedule):
     """XPBD's compliance is a true inverse stiffness (Eq. 17): a 0.1 g vertex hanging from two pinned
     vertices settles where 2 (l - l0) / alpha cos(theta) = m g, alpha = exp((1 - s) log alpha_soft +
-    s log alpha_stiff) / stiffness_scale, for every solver path. (Jacobi's averaging is mass
+    s log alpha_stiff) / stiffness_scale, for every schedule the CPU runs. (Jacobi's averaging is mass
     splitting: with the multipliers accumulated in full and the moves averaged, it settled 80 %
     lower, as if alpha were ~2x larger.)"""
     a, b, m, g = 0.01, 0.01, 1.0e-4, 9.81
@@ -96,14 +96,11 @@ def test_stretch_compliance_gives_the_static_elongation(method):
                      stretch_compliance_range=(2.0, 20.0))
         model = bld.finalize("cpu")
         model.stiffness_scale.assign(np.float32([scale]))
-        kw = dict(method="jacobi", persistent=True) if method == "jacobi_gather" else dict(method=method)
-        solver = SolverXPBD(model, damping=20.0, **kw)
-        if method == "jacobi_gather":
-            solver._gather_kind = "memory"  # the vertex-gathered CUDA kernel, run on CPU with one thread
+        solver = SolverXPBD(model, damping=20.0, schedule=schedule)
         state, _ = run(model, model.control(), 100, solver=solver)
         alpha = np.exp(np.log(20.0) + (np.log(2.0) - np.log(20.0)) * s) / scale
         drop, want = -(state.q.numpy()[2, 1] - V[2, 1]), _hanging_drop(alpha, a, b, m, g)
-        assert abs(drop / want - 1.0) < 3e-3, (f"{method}, s {s}, scale {scale} (alpha {alpha:.3f} m/N): drop "
+        assert abs(drop / want - 1.0) < 3e-3, (f"{schedule}, s {s}, scale {scale} (alpha {alpha:.3f} m/N): drop "
                                                f"{drop * 1e3:.4f} mm, closed form {want * 1e3:.4f} mm")
 
 
@@ -302,8 +299,10 @@ def test_stiffer_tissue_deforms_less():
     assert stiff < 0.5 * soft, f"sag stiff {stiff * 1e3:.4f} mm vs soft {soft * 1e3:.4f} mm"
 
 
-def test_mesh_collider_stops_falling_sheet():
-    """A sheet thrown onto a static box mesh (wp.Mesh queries) ends on its top face, not inside."""
+@pytest.mark.parametrize("schedule", ["sequential", "coloured", "block", "jacobi"])
+def test_mesh_collider_stops_falling_sheet(schedule):
+    """A sheet thrown onto a static box mesh (wp.Mesh queries) ends on its top face, not inside (every schedule the
+    CPU runs)."""
     pytest.importorskip("warp")
     V, F, bx, bf = sheet_over_box(0.003)
     b = SceneBuilder()
@@ -312,7 +311,7 @@ def test_mesh_collider_stops_falling_sheet():
     m = b.finalize("cpu")
     sa, sb, c = m.state(), m.state(), m.control()
     sa.qd.assign(np.tile(np.float32([0, -0.4, 0]), (len(V), 1)))
-    solver = SolverXPBD(m)
+    solver = SolverXPBD(m, schedule=schedule)
     for _ in range(3):
         solver.step(sa, sb, c, 1.0 / FPS)
         sa, sb = sb, sa
@@ -321,8 +320,8 @@ def test_mesh_collider_stops_falling_sheet():
     assert y.max() < 1e-3, f"sheet should have landed on the box top, highest y = {y.max() * 1e3:.3f} mm"
 
 
-@pytest.mark.parametrize("method", ["gauss_seidel", "jacobi"])
-def test_mesh_collider_cull_is_exact(method):
+@pytest.mark.parametrize("schedule", ["sequential", "jacobi"])
+def test_mesh_collider_cull_is_exact(schedule):
     """Skipping collider queries for vertices within their rest clearance changes nothing (bitwise)."""
     V, F, bx, bf = sheet_over_box(0.006)  # 6 mm above the box: clearance ~6 mm
     runs = []
@@ -338,7 +337,7 @@ def test_mesh_collider_cull_is_exact(method):
             m.mesh_clearance.zero_()  # query every vertex every iteration
         sa, sb, c = m.state(), m.state(), m.control()
         sa.qd.assign(np.tile(np.float32([0, -0.5, 0]), (len(V), 1)))
-        solver = SolverXPBD(m, method=method)
+        solver = SolverXPBD(m, schedule=schedule)
         for _ in range(4):
             solver.step(sa, sb, c, 1.0 / FPS)
             sa, sb = sb, sa

@@ -7,7 +7,8 @@ import pytest
 import warp as wp
 
 from decafsim.errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
-from decafsim.volumetric import SolverVolumetric, VolumetricBuilder, VolumetricHead, lame_parameters
+from decafsim.solvers import SolverVolumetric
+from decafsim.volumetric import VolumetricBuilder, VolumetricHead, lame_parameters
 from shapes import CHECK_BLOCK_YOUNGS, check_block
 from shapes import tet_block as block
 
@@ -113,12 +114,13 @@ def test_batched_scene_equals_the_scene_alone(stepped, pressed):
 
 
 def test_paths_agree_and_jacobi_resolves_the_press(stepped):
-    """CPU sequential GS == coloured per-launch GS (same order); Jacobi tets also keep the skin out."""
+    """SEQUENTIAL GS (the CPU's AUTO choice) == COLOURED per-launch GS (same order); JACOBI tets also keep the skin
+    out."""
     seq = _press(stepped, [PRESS[0]], frames=6)[2]
-    col = _press(stepped, [PRESS[0]], frames=6, cpu_sequential=False)[2]
+    col = _press(stepped, [PRESS[0]], frames=6, schedule="coloured")[2]
     err = np.abs(seq - col).max()
     assert err < 1e-6, f"sequential vs coloured GS differ by {err:.2e} m"
-    jac = _press(stepped, [PRESS[0]], frames=6, method="jacobi")[2][0]
+    jac = _press(stepped, [PRESS[0]], frames=6, schedule="jacobi")[2][0]
     phi = np.linalg.norm(jac - (PRESS[0] - [0, 0, 0.6 * 0.003]), axis=1) - R_SPHERE
     assert phi.min() > -2e-4, f"Jacobi leaves the skin {-phi.min() * 1e3:.3f} mm inside the sphere"
 
@@ -136,7 +138,9 @@ def test_jacobi_tets_reach_the_coloured_solvers_static_sag():
         b = VolumetricBuilder(gravity=(0.0, 0.0, -9.81))
         b.add_head(head)
         m = b.finalize("cpu")
-        solver = SolverVolumetric(m, substeps=10, iterations=100, damping=10.0, method=method)
+        solver = SolverVolumetric(m, substeps=10, iterations=100, damping=10.0,
+                                  schedule="sequential" if method == "gauss_seidel" else "jacobi")
+        assert solver.method == method
         sa, sb, c = m.state(), m.state(), m.control()
         for _ in range(60):
             solver.step(sa, sb, c, 0.02)
@@ -231,8 +235,8 @@ def test_builder_and_solver_errors():
     mg = b.finalize("cpu", requires_grad=True)  # differentiable: tests/test_volumetric_grad.py
     assert mg.requires_grad and mg.tet_mu.requires_grad and mg.state().q.requires_grad and mg.control().capsule_a1.requires_grad
     m = b.finalize("cpu")
-    with pytest.raises(SolverError, match="method"):
-        SolverVolumetric(m, method="newton")
+    with pytest.raises(SolverError, match="schedule must be one of"):
+        SolverVolumetric(m, schedule="newton")
     solver = SolverVolumetric(m)
     s = m.state()
     with pytest.raises(SolverError, match="distinct"):
@@ -313,13 +317,14 @@ def test_demo_poke_on_the_volumetric_head_matches_the_surface_model():
 
 
 def test_scene_builder_and_scene_files_reach_the_volumetric_head():
-    """add_head(volumetric=True) + SolverXPBD(model) and `head: {volumetric: true}` use the tet model."""
+    """add_head(volumetric=True) + SolverVolumetric(model) and `head: {volumetric: true}` use the tet model (SolverXPBD
+    refuses it, naming SolverVolumetric)."""
     pytest.importorskip("pytetwild")
     from decafsim.errors import SceneError
     from decafsim.scenario import scenario_from_dict
     from decafsim.scene import SceneBuilder
     from decafsim.simulation import load_scene_head, run_scenario
-    from decafsim.solver import SolverXPBD
+    from decafsim.solvers import Schedule, SolverXPBD
     from decafsim.volumetric import ModelVolumetric
 
     sc = scenario_from_dict({"frames": 6, "head": {"volumetric": True},
@@ -331,7 +336,9 @@ def test_scene_builder_and_scene_files_reach_the_volumetric_head():
     b.add_hand(21)
     model = b.finalize("cpu")
     assert isinstance(model, ModelVolumetric) and model.skin_count == len(head.V)
-    assert isinstance(SolverXPBD(model, substeps=2, iterations=2), SolverVolumetric)
+    assert SolverVolumetric(model, substeps=2, iterations=2).schedule is Schedule.SEQUENTIAL
+    with pytest.raises(SolverError, match="SolverVolumetric"):
+        SolverXPBD(model, substeps=2, iterations=2)
     with pytest.raises(SceneError, match="skull_V"):
         SceneBuilder().add_head(head.V, head.F, volumetric=True)
     bad = SceneBuilder()
@@ -369,7 +376,7 @@ def test_neohookean_warns_past_its_step_limit_and_the_suggested_substeps_hold_st
     import re
     import warnings
 
-    from decafsim.volumetric_solver import NEOHOOKEAN_STEP_LIMIT
+    from decafsim.solvers.volumetric import NEOHOOKEAN_STEP_LIMIT
 
     P, m = _gravity_block()
     _, T, kin, _, stiffness = check_block()

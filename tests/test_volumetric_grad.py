@@ -18,7 +18,8 @@ import pytest
 import warp as wp
 
 from decafsim.errors import SceneError, ShapeError, SolverError
-from decafsim.volumetric import SolverVolumetric, VolumetricBuilder, VolumetricHead
+from decafsim.solvers import SolverVolumetric
+from decafsim.volumetric import VolumetricBuilder, VolumetricHead
 from shapes import tet_block as block
 
 wp.config.log_level = wp.LOG_WARNING
@@ -57,8 +58,8 @@ def loss_of(skin):
     return float(np.sum((np.asarray(skin, np.float64) - P[TOP]) * W))
 
 
-def forward(*, E=E0, mu_lame=None, lam_lame=None, shift=np.zeros(3), pin=None, method="gauss_seidel",
-            material="corotated", friction=0.0, cpu_sequential=False, final_state=False):
+def forward(*, E=E0, mu_lame=None, lam_lame=None, shift=np.zeros(3), pin=None, schedule="coloured",
+            material="corotated", friction=0.0, final_state=False):
     """Loss of a rollout on the fast path (optionally the final state too)."""
     m = build(False, friction)
     m.set_youngs_modulus(E)
@@ -69,7 +70,7 @@ def forward(*, E=E0, mu_lame=None, lam_lame=None, shift=np.zeros(3), pin=None, m
     c = m.control()
     if pin is not None:
         c.set_pin_targets(pin, teleport=True)
-    solver = SolverVolumetric(m, substeps=S, iterations=I, method=method, material=material, cpu_sequential=cpu_sequential)
+    solver = SolverVolumetric(m, substeps=S, iterations=I, schedule=schedule, material=material)
     sa, sb = m.state(), m.state()
     for k in range(K):
         c.set_hand(*hand_at(k, shift), RADII)
@@ -79,7 +80,7 @@ def forward(*, E=E0, mu_lame=None, lam_lame=None, shift=np.zeros(3), pin=None, m
     return (loss, sa) if final_state else loss
 
 
-def tape_grads(method="gauss_seidel", material="corotated", friction=0.0, E=E0):
+def tape_grads(schedule="coloured", material="corotated", friction=0.0, E=E0):
     """One taped rollout: the loss, its gradients and the final node positions."""
     m = build(True, friction)
     m.set_youngs_modulus(E)
@@ -87,7 +88,7 @@ def tape_grads(method="gauss_seidel", material="corotated", friction=0.0, E=E0):
     for k, c in enumerate(controls):
         c.set_hand(*hand_at(k - 1, np.zeros(3)), RADII, teleport=True)
         c.set_hand(*hand_at(k, np.zeros(3)), RADII)
-    solver = SolverVolumetric(m, substeps=S, iterations=I, method=method, material=material, tape_frames=K)
+    solver = SolverVolumetric(m, substeps=S, iterations=I, schedule=schedule, material=material, tape_frames=K)
     states = [m.state() for _ in range(K + 1)]
     skin = wp.zeros(m.skin_count, dtype=wp.vec3, requires_grad=True)
     tape = wp.Tape()
@@ -99,13 +100,13 @@ def tape_grads(method="gauss_seidel", material="corotated", friction=0.0, E=E0):
     caps = [a.grad.numpy() for c in controls for a in (c.capsule_a0, c.capsule_b0, c.capsule_a1, c.capsule_b1)]
     pins = sum(c.pin_target0.grad.numpy() + c.pin_target1.grad.numpy() for c in controls)
     radii = [a.grad.numpy() for c in controls for a in (c.capsule_radius0, c.capsule_radius1)]
-    return dict(method=method, material=material, loss=loss_of(skin.numpy()), q=states[K].q.numpy().copy(),
+    return dict(schedule=schedule, material=material, loss=loss_of(skin.numpy()), q=states[K].q.numpy().copy(),
                 E=m.youngs_modulus_grad()[0], mu=m.tet_mu.grad.numpy().copy(), lam=m.tet_lambda.grad.numpy().copy(),
                 order=m.tet_source.copy(), mu0=m.tet_mu.numpy().copy(), lam0=m.tet_lambda.numpy().copy(),
                 translation=sum(caps).sum(axis=0), pin=pins, radii=radii, q0=states[0].q.grad.numpy().copy())
 
 
-@pytest.fixture(scope="module", params=["gauss_seidel", "jacobi"])
+@pytest.fixture(scope="module", params=["coloured", "jacobi"])
 def taped(request):
     return tape_grads(request.param)
 
@@ -121,12 +122,12 @@ def check(name, grad, fd, tol=0.02, *, bound=0.0):
 
 
 def test_forward_with_requires_grad_equals_the_fast_path(taped):
-    """The ping-pong forward gives the fast path's positions (per-colour launches and the CPU sequential kernel)."""
-    loss, state = forward(method=taped["method"], final_state=True)
+    """The ping-pong forward gives the fast path's positions (COLOURED / JACOBI, and for Gauss-Seidel SEQUENTIAL)."""
+    loss, state = forward(schedule=taped["schedule"], final_state=True)
     dq = float(np.abs(taped["q"] - state.q.numpy()).max())
     assert dq <= 1e-7 and abs(taped["loss"] - loss) <= 1e-6 * abs(loss), f"max |dq| {dq:.3e} m, loss {taped['loss']} vs {loss}"
-    if taped["method"] == "gauss_seidel":
-        _, seq = forward(cpu_sequential=True, final_state=True)
+    if taped["schedule"] == "coloured":
+        _, seq = forward(schedule="sequential", final_state=True)
         dq = float(np.abs(taped["q"] - seq.q.numpy()).max())
         assert dq <= 1e-7, f"taped vs CPU sequential: max |dq| {dq:.3e} m"
     assert float(np.abs(taped["q"] - P).max()) > 1e-3, "setup: the press should deform the block"
@@ -154,8 +155,8 @@ def test_grad_youngs_modulus(taped):
     for t in np.argsort(-np.abs(rel))[:3]:
         directions.append((f"tet {t}", np.eye(len(T))[t]))
     for name, u in directions:
-        fd = (forward(E=E0 * (1 + eps * u), method=taped["method"]) - forward(E=E0 * (1 - eps * u), method=taped["method"])) / (2 * eps)
-        check(f"E, {name} ({taped['method']})", float(rel @ u), fd)
+        fd = (forward(E=E0 * (1 + eps * u), schedule=taped["schedule"]) - forward(E=E0 * (1 - eps * u), schedule=taped["schedule"])) / (2 * eps)
+        check(f"E, {name} ({taped['schedule']})", float(rel @ u), fd)
 
 
 def fd_slope(loss, eps=0.03, points=9):
@@ -187,8 +188,8 @@ def test_grad_lame_arrays(taped, which):
     for name, u in [("gradient", g), ("first half", g * halves[0]), ("second half", g * halves[1])]:
         u = u / np.abs(u).max()
         key = "mu_lame" if which == "mu" else "lam_lame"
-        slope, err = fd_slope(lambda x: forward(**{key: base * (1 + x * u)}, method=taped["method"]))  # noqa: B023
-        label = f"{which} ({taped['method']}, {name})"
+        slope, err = fd_slope(lambda x: forward(**{key: base * (1 + x * u)}, schedule=taped["schedule"]))  # noqa: B023
+        label = f"{which} ({taped['schedule']}, {name})"
         assert err < 0.02 * abs(slope), f"{label}: FD slope {slope:.4e} +- {err:.1e}: not resolved above round-off"
         assert abs(float(g @ u) - slope) < 0.02 * abs(slope) + 4 * err, (
             f"{label}: tape {float(g @ u):.6e} vs FD {slope:.6e} +- {err:.1e}")
@@ -200,8 +201,8 @@ def test_grad_capsule_translation(taped, axis):
     eps = 5e-5
     d = np.zeros(3)
     d[axis] = eps
-    fd = (forward(shift=d, method=taped["method"]) - forward(shift=-d, method=taped["method"])) / (2 * eps)
-    check(f"translation[{axis}] ({taped['method']})", float(taped["translation"][axis]), fd,
+    fd = (forward(shift=d, schedule=taped["schedule"]) - forward(shift=-d, schedule=taped["schedule"])) / (2 * eps)
+    check(f"translation[{axis}] ({taped['schedule']})", float(taped["translation"][axis]), fd,
           bound=float(np.linalg.norm(taped["translation"])))
 
 
@@ -214,8 +215,8 @@ def test_grad_pin_targets(taped):
     """
     v = np.where(BASE[:, None], [0.3, -0.5, 0.8], 0.0)
     eps = 3e-5
-    fd = (forward(pin=P + eps * v, method=taped["method"]) - forward(pin=P - eps * v, method=taped["method"])) / (2 * eps)
-    check(f"pin targets ({taped['method']})", float(np.sum(taped["pin"] * v)), fd)
+    fd = (forward(pin=P + eps * v, schedule=taped["schedule"]) - forward(pin=P - eps * v, schedule=taped["schedule"])) / (2 * eps)
+    check(f"pin targets ({taped['schedule']})", float(np.sum(taped["pin"] * v)), fd)
 
 
 def test_grad_stable_neohookean_material():
@@ -273,20 +274,20 @@ def test_batched_taped_scenes_give_each_scene_its_gradient():
     assert dq <= 1e-7 and d0 <= 1e-5 and d1 <= 1e-5, f"max |dq| {dq:.2e} m, dL/dE rel. error scene 0 {d0:.2e}, scene 1 {d1:.2e}"
 
 
-@pytest.mark.parametrize("method", ["gauss_seidel", "jacobi"])
-def test_taped_steps_allocate_nothing(method, warp_arrays_made):
+@pytest.mark.parametrize("schedule", ["coloured", "jacobi"])
+def test_taped_steps_allocate_nothing(schedule, warp_arrays_made):
     """Every buffer of the taped path exists before step(): no wp.array is constructed during taped steps."""
     m = build(True)
     c = m.control()
     c.set_hand(*hand_at(0, np.zeros(3)), RADII)
-    solver = SolverVolumetric(m, substeps=2, iterations=2, method=method, tape_frames=2)
+    solver = SolverVolumetric(m, substeps=2, iterations=2, schedule=schedule, tape_frames=2)
     states = [m.state() for _ in range(3)]
     before = warp_arrays_made()
     with wp.Tape():
         solver.step(states[0], states[1], c, DT)
         solver.step(states[1], states[2], c, DT)
     made = warp_arrays_made() - before
-    assert made == 0, f"{made} wp.arrays constructed during two taped steps ({method})"
+    assert made == 0, f"{made} wp.arrays constructed during two taped steps ({schedule})"
     assert solver.tape_bytes > 0
 
 
@@ -304,9 +305,12 @@ def test_gradient_api_errors():
         SolverVolumetric(build(True), tape_frames=0)
 
 
-def test_solver_xpbd_passes_tape_frames_to_the_volumetric_solver():
-    # SceneBuilder.add_head(volumetric=True) users construct SolverXPBD: a K-frame tape needs K slots
-    from decafsim.solver import SolverXPBD
+def test_volumetric_solver_keeps_tape_frames_slots_and_the_surface_solver_refuses_the_model():
+    """A K-frame tape needs K slots: SolverVolumetric(tape_frames=3) allocates 3; SolverXPBD, which
+    SceneBuilder.add_head(volumetric=True) users might reach for, refuses the model naming SolverVolumetric."""
+    from decafsim.solvers import SolverXPBD
 
-    s = SolverXPBD(build(True), substeps=2, iterations=2, tape_frames=3)
-    assert isinstance(s, SolverVolumetric) and len(s._slots) == 3, (type(s).__name__, len(getattr(s, "_slots", [])))
+    s = SolverVolumetric(build(True), substeps=2, iterations=2, tape_frames=3)
+    assert len(s._slots) == 3, len(s._slots)
+    with pytest.raises(SolverError, match="SolverVolumetric"):
+        SolverXPBD(build(True), substeps=2, iterations=2, tape_frames=3)

@@ -4,8 +4,13 @@ import numpy as np
 import pytest
 import warp as wp
 
-from decafsim.kernels.xpbd_tet import polar_rotation, solve_tets_sequential, svd_rotation, tet_neohookean_correction
-from decafsim.kernels.xpbd_volumetric import tet_corotated_correction
+from decafsim.kernels.xpbd_tet import (
+    polar_rotation,
+    solve_tets_sequential,
+    svd_rotation,
+    tet_corotated_correction,
+    tet_neohookean_correction,
+)
 
 REST = np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01]], np.float64)
 E, NU, RHO = 15e3, 0.45, 1000.0  # Pa, -, kg/m^3 (facial soft tissue scale)

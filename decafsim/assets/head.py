@@ -1,7 +1,7 @@
 """The embedded default head: skin, skull, iBUG-68 landmarks, regions and a parametric model.
 
-No download: the head is sculpted procedurally (:mod:`.head_features`, :mod:`.head_build`)
-on first use (4-14 s on a 2-core CPU), stored as ``head-<hash>.npz`` under
+No download: the head is sculpted procedurally (:mod:`.head_features`, :mod:`.head_build`,
+:mod:`.head_meshing`) on first use (4-14 s on a 2-core CPU), stored as ``head-<hash>.npz`` under
 ``$DECAFSIM_CACHE/assets`` (default ``~/.cache/decafsim/assets``) and memoised in-process.
 The hash covers the construction's source, so a changed recipe rebuilds. The build is
 deterministic: same arrays every time.
@@ -100,10 +100,10 @@ class HeadAsset:
 
 
 def _build_hash() -> str:
-    from . import head_build, head_features
+    from . import head_build, head_features, head_meshing
 
     h = hashlib.sha256(head_build.BUILD_VERSION.encode())
-    for mod in (head_features, head_build):
+    for mod in (head_features, head_meshing, head_build):
         h.update(Path(mod.__file__).read_bytes())
     return h.hexdigest()[:16]
 

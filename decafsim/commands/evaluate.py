@@ -32,12 +32,9 @@ def run(args) -> int:
         if v is not None and v < 1:
             print(f"decafsim evaluate: error: --{name} {v} must be >= 1", file=sys.stderr)
             return 2
-    import torch
+    from ..learning import evaluate_checkpoint, set_torch_threads, write_evaluation
 
-    from ..learning import evaluate_checkpoint, write_evaluation
-
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    set_torch_threads(args.threads)
     result = evaluate_checkpoint(args.checkpoint, args.data, episodes=args.episodes, batch=args.batch)
     paths = write_evaluation(result, args.out, plot=not args.no_plot)
     if not getattr(args, "quiet", False):

@@ -79,24 +79,11 @@ def resolve_episode(path, episode_id=None):
 
 
 def defconnet_predictions(checkpoint, root, episode, frames=None) -> dict:
-    """DefConNet's displacement [T, V, 3] [m] and contact probabilities (sigmoid of the logits) for an episode."""
-    import torch
+    """DefConNet's displacement [T, V, 3] [m] and contact probabilities for an episode
+    (:func:`decafsim.learning.defconnet_predictions`)."""
+    from decafsim.learning import defconnet_predictions as predict
 
-    from decafsim.errors import CheckpointError
-    from decafsim.learning import FrameDataset, load_checkpoint
-
-    ck = load_checkpoint(checkpoint, dataset=root)
-    if ck.network != "defconnet":
-        raise CheckpointError(f"{checkpoint}: a {ck.network} checkpoint, --defconnet needs a DefConNet")
-    ds = FrameDataset(root, episodes=[_episode_index(root, episode.id)], image_size=ck.dataset.get("image_size") or ck.config.image_size,
-                      sequence_length=ck.model.sequence_length)  # T > 1: windows of T frames ending at each frame
-    sel = range(len(ds)) if frames is None else frames
-    items = [ds[int(i)] for i in sel]
-    with torch.no_grad():
-        out = ck.model(torch.stack([it["face_image"] for it in items]), torch.stack([it["hand_image"] for it in items]))
-    return {"displacement": out["displacement"].double().numpy(),
-            "face_contact": torch.sigmoid(out["face_contact_logits"]).double().numpy(),
-            "hand_contact": torch.sigmoid(out["hand_contact_logits"]).double().numpy()}
+    return predict(checkpoint, root, _episode_index(root, episode.id), frames)
 
 
 def _episode_index(root, episode_id):
@@ -120,10 +107,7 @@ def _along_camera_ray(inputs, distance):
 def plot_fit(result, inputs, path, *, initial=None, dpi=110):
     """``path`` PNG: loss terms per iteration (log scale) and, at the frame with the most face contacts, the image with
     the observed keypoints (white), the fitted projections (red) and the starting ones (blue)."""
-    import torch
-
     from decafsim._optional import require
-    from decafsim.learning.fitting_terms import project_points
 
     plt = require("matplotlib.pyplot")
     fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4.6))
@@ -138,13 +122,14 @@ def plot_fit(result, inputs, path, *, initial=None, dpi=110):
     t = int(np.argmax(np.asarray(inputs.face_contact).sum(1)))
     if inputs.rgb is not None:
         a1.imshow(inputs.rgb[t])
-    K, E = (torch.from_numpy(np.asarray(x, np.float64)[t:t + 1]) for x in (inputs.camera_K, inputs.world_to_camera))
+    K, E = (np.asarray(x, np.float64)[t] for x in (inputs.camera_K, inputs.world_to_camera))
     lmk = np.asarray(inputs.face_landmark_indices)
     for r, colour, label in ((initial, "tab:blue", "start"), (result, "tab:red", "fit")):
         if r is None:
             continue
         for pts in (r.head_vertices[t][lmk], r.hand_joints[t]):
-            uv = project_points(torch.from_numpy(pts[None].astype(np.float64)), K, E)[0][0].numpy()
+            uvw = (np.asarray(pts, np.float64) @ E[:3, :3].T + E[:3, 3]) @ K.T  # OpenCV pinhole (docs/dataset.md)
+            uv = uvw[:, :2] / uvw[:, 2:3]
             a1.plot(uv[:, 0], uv[:, 1], "o", ms=2.5, color=colour, label=label)
             label = None
     for kp in (inputs.face_keypoints2d[t], inputs.hand_keypoints2d[t]):
@@ -196,13 +181,11 @@ def run(args) -> int:
         if v is not None and v < (0 if name == "iterations" else 1):
             print(f"decafsim fit: error: --{name} {v} must be >= {0 if name == 'iterations' else 1}", file=sys.stderr)
             return 2
-    import torch
-
     from decafsim.assets import default_hand, default_head
+    from decafsim.learning import set_torch_threads
     from decafsim.learning.fitting import FitConfig, FitInputs, fit_metrics, fit_sequence
 
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    set_torch_threads(args.threads)
     quiet = getattr(args, "quiet", False)
     root, episode = resolve_episode(args.path, args.episode)
     pred = defconnet_predictions(args.defconnet, root, episode, args.frames) if args.defconnet else None

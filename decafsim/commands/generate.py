@@ -47,7 +47,7 @@ def add_arguments(parser):
 
 
 CUDA_BATCH = 128
-"""Default ``--batch`` on CUDA: episodes per solve. The block kernel needs >= ``decafsim.solver.CUDA_BLOCK_MIN_SCENES``
+"""Default ``--batch`` on CUDA: episodes per solve. The block kernel needs >= ``decafsim.solvers.schedule.BLOCK_MIN_SCENES``
 (64) scenes; on an H100 a solve of 128 kept the GPU 0.25 ms per labelled frame, one of 64 0.43
 (benchmarks/README.md, eighth session; same solver)."""
 
@@ -70,28 +70,41 @@ def run(args) -> int:
     result = generate(args.out, episodes=args.episodes, seed=args.seed, config=config, workers=args.workers, ray=args.ray,
                       resume=args.resume, device=args.device, batch_size=default_batch(args.batch, args.device), hand_side=args.hand,
                       progress=not quiet, contact_sheet=not args.no_contact_sheet, compress=not args.no_compress,
-                      usd=args.usd, cuda_mps=args.cuda_mps)
+                      after_episode=write_usd_stage if args.usd else None, cuda_mps=args.cuda_mps)
     if not quiet:
         print(f"{result.root}: wrote {result.written} episodes ({result.frames} frames, {result.frames_per_s:.1f} frames/s), "
               f"{result.skipped} already complete")
     return 0
 
 
+def write_usd_stage(out, episode_id) -> None:
+    """``--usd``: the episode's stage as ``OUT/usd/ep_XXXXXX.usda`` (:func:`decafsim.usd.write_episode`)."""
+    import os
+
+    from decafsim.dataset import format as fmt
+    from decafsim.usd import write_episode
+
+    write_episode(out, episode_id, os.path.join(out, "usd", f"{fmt.episode_folder(episode_id)}.usda"))
+
+
 def main(argv=None) -> int:
     """Entry point of ``python -m decafsim.commands.generate`` (same behaviour as ``decafsim generate``)."""
     import argparse
 
-    import warp as wp
-
+    from decafsim._warp_runtime import hide_in_spawned_processes
+    from decafsim.cli import GLOBAL_FLAGS, start_warp
     from decafsim.errors import DecafsimError
 
-    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
     parser = argparse.ArgumentParser(prog="decafsim generate", description=HELP)
-    parser.add_argument("--quiet", action="store_true", help="no progress bars or status lines")
+    for flag, help_text in GLOBAL_FLAGS.items():
+        parser.add_argument(flag, action="store_true", help=help_text)
     add_arguments(parser)
     args = parser.parse_args(argv)
     try:
-        return run(args)
+        with hide_in_spawned_processes():
+            if not start_warp("decafsim generate", args.device):
+                return 1
+            return run(args)
     except DecafsimError as exc:
         print(f"decafsim generate: error: {exc}", file=sys.stderr)
         return 1

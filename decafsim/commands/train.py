@@ -47,9 +47,9 @@ def run(args) -> int:
         if args.threads < 1:
             print(f"decafsim train: error: --threads {args.threads} must be >= 1", file=sys.stderr)
             return 2
-        import torch
+        from ..learning import set_torch_threads
 
-        torch.set_num_threads(args.threads)
+        set_torch_threads(args.threads)
     quiet = getattr(args, "quiet", False)
     result = train(args.data, args.out, config, progress=not quiet, plot=not args.no_plot,
                    log=None if quiet else print)

@@ -48,7 +48,7 @@ class TuneProblem:
         hand_a, hand_b: capsule end points [m] float32 [P, T, C, 3]; hand_r: radii [m] [P, T, C, 2].
         hand_smooth: capsule union width [m]. skull_V, skull_F: skull collider or None.
         track_scale: skull-backing weight scale (0: no tracking). fps [1/s], substeps,
-        iterations, method, damping: as the scene file's solver section.
+        iterations, schedule, damping: as the scene file's solver section.
         hand_faces / hand_vertices [P, T, h, 3]: the hand mesh for recordings (optional).
         params: JSON-able provenance (scene dict).
     """
@@ -71,7 +71,7 @@ class TuneProblem:
     fps: float = 50.0
     substeps: int = 10
     iterations: int = 10
-    method: str = "gauss_seidel"
+    schedule: str = "auto"
     damping: float = 0.0
     hand_faces: np.ndarray | None = None
     hand_vertices: np.ndarray | None = None
@@ -136,7 +136,7 @@ class TuneProblem:
             skull_F=head.skull_F if scenario.head.get("skull_collision", True) else None,
             skull_clearance=SKULL_CLEARANCE, track_scale=scenario.solver["track_scale"], fps=scenario.fps,
             substeps=scenario.solver["substeps"], iterations=scenario.solver["iterations"],
-            method=scenario.solver["method"], damping=scenario.solver["damping"],
+            schedule=scenario.solver["schedule"], damping=scenario.solver["damping"],
             hand_faces=hand_model.faces, hand_vertices=np.stack([p.vertices for p in poses])[None],
             params={"scenario": scenario.to_dict(), "source": scenario.source},
         )
@@ -176,9 +176,9 @@ def set_frame(control, problem: TuneProblem, frame: int, pokes) -> None:
 
 
 def _solver(problem, model, **kw):
-    from ..solver import SolverXPBD
+    from ..solvers import SolverXPBD
 
-    return SolverXPBD(model, substeps=problem.substeps, iterations=problem.iterations, method=problem.method,
+    return SolverXPBD(model, schedule=problem.schedule, substeps=problem.substeps, iterations=problem.iterations,
                       damping=problem.damping, **kw)
 
 
@@ -197,7 +197,7 @@ def simulate_batch(problem: TuneProblem, stiffness, *, scales=None, track_scales
     import warp as wp
 
     from ..simulation import CONTACT_DISTANCE
-    from ..solver import hand_distance
+    from ..solvers import hand_distance
 
     S = np.atleast_2d(np.asarray(stiffness, np.float64))
     B, n = S.shape

@@ -1,7 +1,8 @@
 """XPBD solver of the volumetric head (:class:`SolverVolumetric`): tets + contact on the embedded skin.
 
-The model, its states and the tissue mesh live in :mod:`decafsim.volumetric` (which re-exports
-this class); the kernels in ``kernels/xpbd_volumetric.py`` and ``kernels/xpbd_tet.py``.
+The model, its states and the tissue mesh live in :mod:`decafsim.volumetric`; the kernels in
+``kernels/xpbd_volumetric.py`` (launches), ``kernels/xpbd_tet.py`` (tet constraints) and
+``kernels/xpbd_embedded.py`` (the embedded skin's contact and friction).
 """
 
 import warnings
@@ -9,7 +10,10 @@ import warnings
 import numpy as np
 import warp as wp
 
-from .errors import SolverError
+from ...errors import SolverError
+from ...volumetric import ModelVolumetric
+from ..base import SolverBase
+from ..schedule import Schedule, choose_volumetric
 
 
 def _bytes(x):
@@ -23,8 +27,7 @@ def _bytes(x):
     return 0
 
 
-_METHODS = ("gauss_seidel", "jacobi")
-_MATERIALS = {"corotated": 0, "neohookean": 1}  # kernels/xpbd_volumetric.py MATERIAL_*
+_MATERIALS = {"corotated": 0, "neohookean": 1}  # kernels/xpbd_tet.py MATERIAL_*
 
 NEOHOOKEAN_STEP_LIMIT = 2.0
 """Largest stability number, max over tets t and their nodes k of mu_t V_t^(1/3) h^2 w_k (w_k: the inverse mass the
@@ -36,7 +39,7 @@ held at 0.60 and settled 0.3-0.4 mm off at 2.4 and 3.8. A 20 x 20 x 10 mm block 
 held at 0.35."""
 
 
-class SolverVolumetric:
+class SolverVolumetric(SolverBase):
     """XPBD for a :class:`ModelVolumetric`: stable Neo-Hookean tets + hand contact on the embedded skin.
 
     Per frame ``substeps`` substeps of h = dt / substeps; each predicts the nodes (kinematic
@@ -48,21 +51,20 @@ class SolverVolumetric:
     Mueller 2021 (stable Neo-Hookean constraints); Mueller et al. 2007 (friction).
 
     Args:
-        model: the finalized scene. substeps, iterations: >= 1.
-        method: "gauss_seidel" (default) or "jacobi" (tets; the contacts are always Jacobi).
+        model: the finalized :class:`~decafsim.volumetric.ModelVolumetric`.
+        schedule: :class:`~decafsim.solvers.schedule.Schedule` or its name: AUTO (default) is SEQUENTIAL
+            on the CPU (one thread per scene walks the tets in colour order; Gauss-Seidel), JACOBI on
+            CUDA (all tets at once, mass splitting; the contacts are always Jacobi) and COLOURED (one
+            launch per colour) for a differentiable model. ``solver.schedule`` says which runs.
+        substeps, iterations, damping, check_finite: :class:`~decafsim.solvers.base.SolverBase`.
         material: "corotated" (default: C_D = ||F - R||, C_H = det F - 1, linear elasticity for
             small strain, unconditionally rest-stable) or "neohookean" (the stable Neo-Hookean
             pair of Macklin & Mueller 2021; its multipliers carry the rest prestress, which makes
             it stable only while roughly mu h^2 / (rho l^2) is small: soft tissue, coarse tets or
             small substeps; docs/volumetric.md gives the measured limit).
-        damping: velocity damping [1/s] >= 0.
-        check_finite: after each step (not while capturing) raise SolverError on NaN/inf.
-        cpu_sequential: on CPU with Gauss-Seidel run each substep's iterations in one launch
-            (one thread per scene), same order as the coloured launches (not differentiable:
-            ignored with requires_grad).
         tape_frames: differentiable models (``finalize(requires_grad=True)``) only: frames one
             wp.Tape may hold. Every pass of every substep of that many frames writes its own
-            pre-allocated buffer (ping-pong, as :class:`decafsim.solver.SolverXPBD`); frame k
+            pre-allocated buffer (ping-pong, as :class:`decafsim.solvers.SolverXPBD`); frame k
             uses slot k % tape_frames, so a taped rollout must not exceed it. ``tape_bytes``:
             what these buffers and their gradients hold.
 
@@ -75,30 +77,19 @@ class SolverVolumetric:
     holds the tissue); the hand is kinematic.
     """
 
-    def __init__(self, model, *, substeps=10, iterations=10, method="gauss_seidel", material="corotated", damping=0.0,
-                 check_finite=True, cpu_sequential=True, tape_frames=1):
+    model_kind = ModelVolumetric
+
+    def __init__(self, model, *, schedule=Schedule.AUTO, substeps=10, iterations=10, material="corotated", damping=0.0,
+                 check_finite=True, tape_frames=1):
         if material not in _MATERIALS:
             raise SolverError(f"material must be one of {tuple(_MATERIALS)}, got {material!r}")
+        super().__init__(model, schedule=schedule, substeps=substeps, iterations=iterations, damping=damping,
+                         check_finite=check_finite, tape_frames=tape_frames)
         self.material = material
         self._material = _MATERIALS[material]
-        if method not in _METHODS:
-            raise SolverError(f"method must be one of {_METHODS}, got {method!r}")
-        if int(substeps) < 1 or int(iterations) < 1:
-            raise SolverError(f"substeps and iterations must be >= 1, got {substeps}, {iterations}")
-        if not damping >= 0.0:
-            raise SolverError(f"damping must be >= 0 [1/s], got {damping}")
-        if int(tape_frames) < 1:
-            raise SolverError(f"tape_frames must be >= 1, got {tape_frames}")
-        self.model = model
-        self.substeps, self.iterations = int(substeps), int(iterations)
-        self.method = method
         # Jacobi tets are mass splitting (each tet sees w_k times the tets at node k; apply_delta divides by them)
-        self._tet_inv_mass = model.split_inv_mass if method == "jacobi" else model.inv_mass
-        self.damping = float(damping)
-        self.check_finite = bool(check_finite)
-        self.sequential = (bool(cpu_sequential) and model.device.is_cpu and method == "gauss_seidel"
-                           and not model.requires_grad)
-        self.frame = 0
+        self._tet_inv_mass = model.split_inv_mass if self.method == "jacobi" else model.inv_mass
+        self.sequential = self.schedule is Schedule.SEQUENTIAL
         dev, N, S = model.device, model.node_count, model.skin_count
         self._x_prev = wp.zeros(N, dtype=wp.vec3, device=dev)
         self._delta = wp.zeros(N, dtype=wp.vec3, device=dev)
@@ -123,6 +114,10 @@ class SolverVolumetric:
             per_tet = model.tet_mu.numpy().astype(np.float64) * np.cbrt(model.rest_volume.numpy().astype(np.float64))
             w = self._tet_inv_mass.numpy().astype(np.float64)
             self._neohookean_rate = float((per_tet[:, None] * w[model.tets.numpy()]).max(initial=0.0))
+
+    def _choose_schedule(self, requested):
+        return choose_volumetric(requested, device_is_cuda=self.model.device.is_cuda,
+                                 requires_grad=self.model.requires_grad)
 
     def _alloc_tape(self, frames):
         """Buffers of the differentiable path: per frame slot, substep, iteration (and colour)."""
@@ -169,16 +164,13 @@ class SolverVolumetric:
         Raises :class:`SolverError` for dt <= 0, aliased states, or (``check_finite``) a
         non-finite node position after the frame.
         """
-        if not dt > 0.0:
-            raise SolverError(f"dt must be > 0 [s], got {dt}")
-        if state_in is state_out or state_in.q.ptr == state_out.q.ptr:
-            raise SolverError("step needs two distinct states (double buffering): step(state_a, state_b, ...)")
+        dt = self._check_step(state_in, state_out, dt)
         if self.material == "neohookean" and dt != self._checked_dt:
-            self._warn_neohookean_step(float(dt))
+            self._warn_neohookean_step(dt)
         if self.model.requires_grad:
-            self._step_tape(state_in, state_out, control, float(dt))
+            self._step_tape(state_in, state_out, control, dt)
         else:
-            self._step_fast(state_in, state_out, control, float(dt))
+            self._step_fast(state_in, state_out, control, dt)
         self.frame += 1
         if self.check_finite and not self.model.device.is_capturing:
             self.check(state_out)
@@ -197,9 +189,9 @@ class SolverVolumetric:
                           f"or material='corotated'", stacklevel=3)
 
     def _step_fast(self, state_in, state_out, control, dt):
-        from .kernels import xpbd_frame as kf
-        from .kernels import xpbd_misc as km
-        from .kernels import xpbd_volumetric as kv
+        from ...kernels import xpbd_frame as kf
+        from ...kernels import xpbd_misc as km
+        from ...kernels import xpbd_volumetric as kv
 
         m, dev = self.model, self.model.device
         S, I = self.substeps, self.iterations
@@ -258,9 +250,9 @@ class SolverVolumetric:
 
     def _step_tape(self, state_in, state_out, control, dt):
         """The fast path's passes out of place: every launch writes a buffer of this frame's slot."""
-        from .kernels import xpbd_frame as kf
-        from .kernels import xpbd_misc as km
-        from .kernels import xpbd_volumetric as kv
+        from ...kernels import xpbd_frame as kf
+        from ...kernels import xpbd_misc as km
+        from ...kernels import xpbd_volumetric as kv
 
         m, dev = self.model, self.model.device
         S, I = self.substeps, self.iterations
@@ -337,7 +329,7 @@ class SolverVolumetric:
 
     def check(self, state):
         """Raise :class:`SolverError` if any node position of ``state`` is NaN/inf (naming the first node)."""
-        from .kernels import xpbd_frame as kf
+        from ...kernels import xpbd_frame as kf
 
         self._flag.zero_()
         wp.launch(kf.flag_nonfinite_vec3, dim=self.model.node_count, device=self.model.device, inputs=[state.q],

@@ -4,27 +4,24 @@ element, and where each vertex finds its corrections: the kernel's block layout,
 Block b owns some vertices (``vertex[vertex_start[b]:vertex_start[b + 1]]``, one group of ``lanes``
 threads each) and a tile of shared memory holding one correction per incidence of those vertices
 (vertex g's at ``vertex_slot[vertex_start[b] + b + g]`` up to the next vertex's start, in the order of
-:func:`decafsim.solver.vertex_incidences`, which is the order the Jacobi atomics add them on CPU).
+:func:`decafsim.solvers.xpbd.launch.vertex_incidences`, which is the order the Jacobi atomics add them on CPU).
 Thread t of the block evaluates element ``elem[elem_start[b] + t]`` and writes its correction of the
 element's vertex r into the tile at ``elem_slot[...][r]`` (-1: that vertex belongs to another block).
 Every tile slot has exactly one writer, so the sums and their order are those of the other Jacobi paths.
 
-Two layouts:
-
-* :func:`incidence_layout` (the eleventh session's): consecutive vertices, one thread per incidence:
-  an element is evaluated once at each of its vertices (up to 4 times; its copies stay equal).
-* :func:`element_layout`: vertices ordered by recursive coordinate bisection of their rest
-  positions (compact patches), one thread per element of the block: an element is evaluated once
-  per block it touches. On the default head (4,980 vertices, 14,934 elements), 8 lanes: 125 blocks
-  of 320 threads with at most 233 elements each, against 126 blocks of 480 threads (59,736
-  incidences) for the incidence layout; 320 threads per SM leave 168 registers per thread, not 128.
+The layout (:func:`element_layout`): vertices ordered by recursive coordinate bisection of their rest
+positions (compact patches), one thread per element of the block: an element is evaluated once per block
+it touches. On the default head (4,980 vertices, 14,934 elements), 8 lanes: 125 blocks of 320 threads with
+at most 233 elements each; one thread per incidence instead (each element evaluated at each of its
+vertices) needed 126 blocks of 480 threads (59,736 incidences) and fewer registers per thread
+(docs/design/solver.md).
 """
 
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SharedLayout", "BlockHalo", "incidence_layout", "element_layout", "rcb_order", "block_halo"]
+__all__ = ["SharedLayout", "BlockHalo", "element_layout", "rcb_order", "block_halo"]
 
 
 @dataclass(frozen=True)
@@ -32,7 +29,6 @@ class SharedLayout:
     """Host arrays of a shared-kernel layout (int32). ``threads`` per block; ``tile``: the tile's entries
     (the most incidences of any block, rounded up to a multiple of 32)."""
 
-    kind: str  # "incidence" or "element"
     threads: int
     tile: int
     elem_start: np.ndarray  # [blocks + 1]
@@ -47,9 +43,9 @@ class SharedLayout:
         return len(self.elem_start) - 1
 
 
-def _layout(order, cuts, inc_start, inc_code, threads, per_incidence: bool):
-    """The layout of blocks ``order[cuts[b]:cuts[b + 1]]``: one entry per incidence of the block's vertices
-    (``per_incidence``) or per element they touch, in ascending element order."""
+def _layout(order, cuts, inc_start, inc_code, threads):
+    """The layout of blocks ``order[cuts[b]:cuts[b + 1]]``: one entry per element their vertices touch, in ascending
+    element order."""
     start = np.asarray(inc_start, np.int64)
     code = np.asarray(inc_code, np.int64)
     elem_start, elems, slots, vslot = [0], [], [], []
@@ -60,10 +56,7 @@ def _layout(order, cuts, inc_start, inc_code, threads, per_incidence: bool):
         vslot.append(vstart)
         k = np.concatenate([np.arange(start[v], start[v + 1]) for v in verts])  # the block's incidences, slot order
         c, r = code[k] >> 2, code[k] & 3
-        if per_incidence:
-            uniq, row = c, np.arange(len(c))
-        else:
-            uniq, row = np.unique(c, return_inverse=True)
+        uniq, row = np.unique(c, return_inverse=True)
         s = np.full((len(uniq), 4), -1, np.int64)
         s[row, r] = np.arange(len(c))
         elems.append(uniq)
@@ -72,16 +65,9 @@ def _layout(order, cuts, inc_start, inc_code, threads, per_incidence: bool):
     tile = max(32, -(-max(int(v[-1]) for v in vslot) // 32) * 32)
     i32 = lambda x: np.ascontiguousarray(x, dtype=np.int32)  # noqa: E731
     return SharedLayout(
-        kind="incidence" if per_incidence else "element", threads=int(threads), tile=int(tile), elem_start=i32(elem_start), elem=i32(np.concatenate(elems)),
+        threads=int(threads), tile=int(tile), elem_start=i32(elem_start), elem=i32(np.concatenate(elems)),
         elem_slot=i32(np.concatenate(slots)).reshape(-1, 4), vertex_start=i32(cuts), vertex=i32(order),
         vertex_slot=i32(np.concatenate(vslot)))
-
-
-def incidence_layout(inc_start, inc_code, threads, block_vertex) -> SharedLayout:
-    """One thread per incidence, blocks of consecutive vertices ``block_vertex`` [blocks + 1]
-    (:func:`decafsim.solver.incidence_blocks`, which chose ``threads``)."""
-    n = len(inc_start) - 1
-    return _layout(np.arange(n), np.asarray(block_vertex, np.int64), inc_start, inc_code, threads, True)
 
 
 def rcb_order(points, leaf: int = 16) -> np.ndarray:
@@ -140,7 +126,7 @@ def element_layout(elem_idx, inc_start, inc_code, points, scene_vertex_start, la
         else:
             cuts.append(len(order))
             if len(cuts) - 1 <= sm_count:
-                return _layout(order, np.asarray(cuts), start, code, T, False)
+                return _layout(order, np.asarray(cuts), start, code, T)
     return None
 
 

@@ -1,0 +1,16 @@
+"""decafsim's solvers, one folder each on one base (:class:`SolverBase`):
+
+- :mod:`decafsim.solvers.xpbd`: :class:`SolverXPBD`, the surface head (stretch, bending, contact, friction,
+  tracking; paper Sec. 4.3);
+- :mod:`decafsim.solvers.volumetric`: :class:`SolverVolumetric`, the tetrahedral skull-backed head.
+
+Both take ``schedule=`` (:class:`Schedule`, AUTO by default: docs/solver.md) and step with
+``step(state_in, state_out, control, dt)``.
+"""
+
+from .base import SolverBase
+from .schedule import Schedule
+from .volumetric import SolverVolumetric
+from .xpbd import SolverXPBD, hand_distance
+
+__all__ = ["Schedule", "SolverBase", "SolverVolumetric", "SolverXPBD", "hand_distance"]

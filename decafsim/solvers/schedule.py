@@ -1,0 +1,125 @@
+"""Which kernels a solver runs: the :class:`Schedule` and the AUTO choice (docs/solver.md, "Schedules").
+
+Every schedule computes the same XPBD physics with the same per-constraint functions; they differ in
+how the constraints are ordered (Gauss-Seidel in colour order, or Jacobi with mass splitting) and in
+how the work is launched. AUTO takes the fastest path measured for the device, the batch and the
+model's features (benchmarks/README.md, docs/design/solver.md), and falls back, with a reason, where
+a path's limits (a shared-memory tile, one block per SM) do not hold.
+"""
+
+import enum
+
+from ..errors import SolverError
+
+__all__ = ["Schedule", "parse_schedule", "choose_xpbd", "choose_volumetric", "BLOCK_MIN_SCENES"]
+
+
+class Schedule(str, enum.Enum):
+    """The solver paths. Gauss-Seidel: SEQUENTIAL, COLOURED, BLOCK; Jacobi (mass splitting): JACOBI, PERSISTENT."""
+
+    AUTO = "auto"
+    """The fastest verified path for the device, batch size and features (the table in docs/solver.md)."""
+    SEQUENTIAL = "sequential"
+    """Gauss-Seidel, one CPU thread per scene walks every constraint in colour order: one launch per frame."""
+    COLOURED = "coloured"
+    """Gauss-Seidel, one launch per colour of constraints (any device; the differentiable path)."""
+    BLOCK = "block"
+    """Gauss-Seidel, one CUDA block of 256 threads per scene runs the whole frame in one launch (batches)."""
+    JACOBI = "jacobi"
+    """Jacobi with mass splitting, two launches per iteration (any device; differentiable)."""
+    PERSISTENT = "persistent"
+    """Jacobi with mass splitting, one persistent CUDA launch per frame (the mesh in shared-memory tiles)."""
+
+    @property
+    def method(self) -> str:
+        """"gauss_seidel" or "jacobi" (AUTO: undecided until a solver resolves it)."""
+        if self is Schedule.AUTO:
+            raise SolverError("Schedule.AUTO has no method until a solver resolves it (solver.schedule)")
+        return "jacobi" if self in (Schedule.JACOBI, Schedule.PERSISTENT) else "gauss_seidel"
+
+
+BLOCK_MIN_SCENES = 64
+"""From this many scenes on, AUTO runs BLOCK on CUDA: fewer cannot hide one block's latency (H200, default
+head, 10 x 10: one scene 32.9 ms per frame in BLOCK vs 22.0 COLOURED; 64 scenes 37.9 vs 39.1; 256 55.9 vs 93.4)."""
+
+
+def parse_schedule(value) -> Schedule:
+    """A :class:`Schedule` from itself or its name (case-insensitive); SolverError naming the valid ones."""
+    if isinstance(value, Schedule):
+        return value
+    if isinstance(value, str):
+        try:
+            return Schedule(value.strip().lower())
+        except ValueError:
+            pass
+    names = ", ".join(s.value for s in Schedule)
+    raise SolverError(f"schedule must be one of {names} (or a decafsim.solvers.Schedule), got {value!r}")
+
+
+def choose_xpbd(requested: Schedule, *, device_is_cuda: bool, scene_count: int, requires_grad: bool,
+                persistent_fit) -> tuple[Schedule, str]:
+    """The surface solver's schedule and the reason for it.
+
+    Args:
+        requested: the user's schedule (AUTO or a path).
+        persistent_fit: callable -> (fits: bool, why: str), whether the mesh fits the persistent kernel's
+            shared-memory blocks on this device (called only where PERSISTENT is considered).
+
+    Raises:
+        SolverError: an explicit schedule the model or device cannot run, with the reason.
+    """
+    if requires_grad:
+        if requested is Schedule.AUTO:
+            return Schedule.COLOURED, "differentiable model: the taped Gauss-Seidel colour launches"
+        if requested not in (Schedule.COLOURED, Schedule.JACOBI):
+            raise SolverError(f"schedule {requested.value!r} is not differentiable: a model with requires_grad runs "
+                              "'coloured' or 'jacobi'")
+        return requested, "requested (differentiable)"
+    if not device_is_cuda:
+        if requested is Schedule.AUTO:
+            return Schedule.SEQUENTIAL, "CPU: one thread per scene, one launch per frame"
+        if requested is Schedule.PERSISTENT:
+            raise SolverError("schedule 'persistent' is a CUDA kernel; on the CPU 'jacobi' gives the same Jacobi iteration")
+        return requested, "requested"
+    if requested is Schedule.SEQUENTIAL:
+        raise SolverError("schedule 'sequential' runs one thread per scene and is meant for the CPU; on CUDA use 'block' "
+                          "(the same order and result) or 'auto'")
+    if requested is Schedule.PERSISTENT:
+        fits, why = persistent_fit()
+        if not fits:
+            raise SolverError(f"schedule 'persistent' does not fit this model: {why}")
+        return requested, "requested"
+    if requested is not Schedule.AUTO:
+        return requested, "requested"
+    if scene_count >= BLOCK_MIN_SCENES:
+        return Schedule.BLOCK, f"CUDA, {scene_count} scenes >= {BLOCK_MIN_SCENES}: one block per scene"
+    fits, why = persistent_fit()
+    if fits:
+        return Schedule.PERSISTENT, f"CUDA, {scene_count} scene(s): one persistent launch per frame ({why})"
+    return Schedule.COLOURED, f"CUDA, {scene_count} scene(s); the persistent kernel does not fit ({why})"
+
+
+def choose_volumetric(requested: Schedule, *, device_is_cuda: bool, requires_grad: bool) -> tuple[Schedule, str]:
+    """The volumetric solver's schedule (SEQUENTIAL, COLOURED or JACOBI) and the reason for it.
+
+    AUTO: the CPU walks the tets in colour order in one thread per scene; CUDA runs Jacobi (H100, default head,
+    10 x 10: 5.9 ms per frame against 47.8 for the colour launches); a differentiable model the colour launches.
+    """
+    allowed = (Schedule.AUTO, Schedule.SEQUENTIAL, Schedule.COLOURED, Schedule.JACOBI)
+    if requested not in allowed:
+        raise SolverError(f"SolverVolumetric runs the schedules {', '.join(s.value for s in allowed)}, got "
+                          f"{requested.value!r}")
+    if requires_grad:
+        if requested is Schedule.SEQUENTIAL:
+            raise SolverError("schedule 'sequential' is not differentiable: a model with requires_grad runs 'coloured' "
+                              "or 'jacobi'")
+        if requested is Schedule.AUTO:
+            return Schedule.COLOURED, "differentiable model: the taped Gauss-Seidel colour launches"
+        return requested, "requested (differentiable)"
+    if requested is Schedule.SEQUENTIAL and device_is_cuda:
+        raise SolverError("schedule 'sequential' is meant for the CPU; on CUDA use 'jacobi' or 'coloured'")
+    if requested is not Schedule.AUTO:
+        return requested, "requested"
+    if device_is_cuda:
+        return Schedule.JACOBI, "CUDA: Jacobi over all tets, two launches per iteration"
+    return Schedule.SEQUENTIAL, "CPU: one thread per scene walks the tets in colour order"
