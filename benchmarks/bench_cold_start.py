@@ -27,7 +27,7 @@ import numpy as np
 import warp as wp
 wp.config.quiet = True
 import decafsim
-from decafsim.scene import SceneBuilder
+from decafsim.sim.scene import SceneBuilder
 from decafsim.solvers import SolverXPBD
 sys.path.insert(0, {bench!r})
 from bench_solver import TRACK_WEIGHT, default_inputs, stiffness_map

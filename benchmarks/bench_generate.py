@@ -2,7 +2,7 @@
 
 Cases:
 
-- ``generate``: the whole driver (``decafsim.generate.generate``) into a temporary folder, once per
+- ``generate``: the whole driver (``decafsim.data.generate.generate``) into a temporary folder, once per
   ``--workers`` value (CPU) or with ``--batch`` scenes per solve (CUDA); frames_per_s is frames
   written / wall time including worker start-up (kernels come from Warp's cache).
 - ``stages`` (``--stages``): one in-process EpisodeRunner batch, timed per stage (reference on
@@ -59,8 +59,8 @@ def _refit_streams(device):
 
 
 def run_generate(args, workers, substeps, iterations):
-    from decafsim.episode import SimConfig
-    from decafsim.generate import batches, generate, idle_workers_note
+    from decafsim.data.episode import SimConfig
+    from decafsim.data.generate import batches, generate, idle_workers_note
 
     note = idle_workers_note(workers, len(batches(range(args.episodes), args.batch)), args.batch)
     if note:  # generate() warns too; the rate below is then that of fewer workers
@@ -107,8 +107,8 @@ def _gpu_activity(fn, frames):
 def run_stages(args, substeps, iterations):
     import warp as wp
 
-    from decafsim.actions import sample_episode
-    from decafsim.episode import EpisodeRunner, SimConfig
+    from decafsim.data.actions import sample_episode
+    from decafsim.data.episode import EpisodeRunner, SimConfig
 
     cfg = SimConfig(frames=args.frames, resolution=args.resolution, crop_size=min(args.resolution, 224),
                     substeps=substeps, iterations=iterations)
@@ -124,7 +124,7 @@ def run_stages(args, substeps, iterations):
     import cProfile
     import pstats
 
-    from decafsim.dataset.writer import write_episode_folder
+    from decafsim.data.dataset.writer import write_episode_folder
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_generate_stages_"))
     profile = cProfile.Profile()

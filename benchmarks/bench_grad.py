@@ -56,7 +56,7 @@ def head_problem(mesh=None):
 
 
 def _model(problem, device, requires_grad):
-    from decafsim.scene import SceneBuilder
+    from decafsim.sim.scene import SceneBuilder
 
     b = SceneBuilder(gravity=problem["gravity"])
     b.add_head(problem["V"], problem["F"], stiffness=problem["stiffness"], pinned=problem["pinned"],

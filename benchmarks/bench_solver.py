@@ -77,7 +77,7 @@ def hand_cycle(V, F, cheek_index, cycle):
     Uses decafsim.assets.hand (default_hand, pointing_pose, align_fingertip) when present,
     else three capsules of a straight finger. Returns dict capsule_a/b [T,C,3], radius [C,2], hand.
     """
-    from decafsim.topology import vertex_normals
+    from decafsim.geometry.topology import vertex_normals
 
     p = V[cheek_index].astype(np.float64)
     n = vertex_normals(V, F)[cheek_index]
@@ -251,7 +251,7 @@ class DecafCase:
 
     def __init__(self, inputs, *, scenes, device, substeps, iterations, fps, schedule="auto", variant="full"):
         from decafsim.errors import SolverError
-        from decafsim.scene import SceneBuilder
+        from decafsim.sim.scene import SceneBuilder
         from decafsim.solvers import SolverXPBD
 
         self.device = wp.get_device(device)
@@ -335,7 +335,7 @@ class DecafCase:
     def stretch_residual(self):
         """(max, 99th percentile) over edges of |len - l0| / l0 on the latest positions (as the peer)."""
         if not hasattr(self, "_edges"):
-            from decafsim.topology import unique_edges
+            from decafsim.geometry.topology import unique_edges
 
             self._edges = unique_edges(self.model.faces)  # the stretch constraints of Eq. 17
         return stretch_residuals(self.positions(), self.model.rest_q.numpy(), self._edges)
@@ -410,7 +410,7 @@ class DecafCase:
 
 
 def _compliance(s, log_range):
-    """alpha = alpha_stiff^s alpha_soft^(1 - s) (decafsim.scene's log-linear SSD map)."""
+    """alpha = alpha_stiff^s alpha_soft^(1 - s) (decafsim.sim.scene's log-linear SSD map)."""
     lo, hi = np.log(log_range[0]), np.log(log_range[1])
     return float(np.exp(lo * s + hi * (1.0 - s)))
 

@@ -1,6 +1,6 @@
 """Volumetric head vs surface head vs Newton's tet XPBD: ms per frame, JSON out.
 
-The default head's tissue tetrahedralised (decafsim.volumetric, fTetWild, cached), a pointing
+The default head's tissue tetrahedralised (decafsim.sim.volumetric, fTetWild, cached), a pointing
 finger pressing the left cheek in a cycle of frames; 50 fps, 10 substeps x 10 iterations.
 Each of ``--schedules`` of the volumetric solver (Gauss-Seidel: sequential on the CPU, coloured; Jacobi) and, in the same process, same
 machine, interleaved, the peers: decafsim's surface SolverXPBD on the skin mesh, and Newton 1.8's SolverXPBD on
@@ -34,9 +34,9 @@ CYCLE = 16
 def export(path, *, edge_length):
     """Build the default head's tissue + the finger cycle and write everything the benchmark needs."""
     from decafsim.assets import default_hand
-    from decafsim.scenario import scenario_from_dict
-    from decafsim.simulation import hand_trajectory, load_scene_head, scene_stiffness
-    from decafsim.volumetric import VolumetricHead
+    from decafsim.sim.scenario import scenario_from_dict
+    from decafsim.sim.simulation import hand_trajectory, load_scene_head, scene_stiffness
+    from decafsim.sim.volumetric import VolumetricHead
 
     sc = scenario_from_dict({"frames": CYCLE, "hand": {"keyframes": [[0, 0.004], [CYCLE // 2, 0.012], [CYCLE - 1, 0.004]]}})
     head = load_scene_head(sc)
@@ -88,9 +88,9 @@ def run(mesh, *, device, frames, substeps, iterations, material, schedules=None,
     """``schedules``: SolverVolumetric's to time (default :func:`default_schedules`). The record's
     ``volumetric_ms_per_frame`` is the device's Gauss-Seidel path (SEQUENTIAL on the CPU, COLOURED on CUDA), as in
     earlier results; every other schedule S gives ``volumetric_S_ms_per_frame``."""
-    from decafsim.scene import SceneBuilder
+    from decafsim.sim.scene import SceneBuilder
     from decafsim.solvers import SolverVolumetric, SolverXPBD
-    from decafsim.volumetric import VolumetricBuilder, VolumetricHead, lame_parameters
+    from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead, lame_parameters
 
     z = np.load(mesh)
     dev = wp.get_device(device)

@@ -26,7 +26,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from shapes import CHECK_BLOCK_YOUNGS, check_block  # noqa: E402  (tests/shapes.py)
 
 from decafsim.solvers import SolverVolumetric  # noqa: E402
-from decafsim.volumetric import VolumetricBuilder, VolumetricHead  # noqa: E402
+from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead  # noqa: E402
 
 DT = 0.02  # 50 fps [s]
 

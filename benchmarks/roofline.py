@@ -1,6 +1,6 @@
 """Memory-bandwidth roofline of one XPBD frame from the bytes an iteration must move.
 
-Byte counts follow decafsim.scene's layout (structure of arrays, float32 / int32):
+Byte counts follow decafsim.sim.scene's layout (structure of arrays, float32 / int32):
 
 - element (stretch edge or bending hinge, one fused kernel per colour): index vec4i 16 B,
   rest value 4 B, log-compliance pair vec2 8 B, scene id 4 B, multiplier read + write 8 B

@@ -15,7 +15,7 @@ except that one line, in the same order. Other warnings and errors printed durin
 initialisation still reach the user.
 
 The command line sets :data:`ENV` to ``1`` so that processes it spawns (the ``decafsim generate``
-workers, which start Warp through :class:`decafsim.episode.EpisodeRunner`) drop the line too.
+workers, which start Warp through :class:`decafsim.data.episode.EpisodeRunner`) drop the line too.
 Library code that calls :func:`init_warp` without that variable gets Warp's plain ``wp.init()``.
 """
 

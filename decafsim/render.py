@@ -8,7 +8,7 @@ A renderer with ``frames=T`` holds T copies of every mesh and renders T frames i
 Runs on CPU and CUDA with only warp + numpy.
 
 Image conventions (also in docs/dataset.md):
-- Camera: :class:`decafsim.recording.Camera`, OpenCV pinhole (x right, y down, z forward),
+- Camera: :class:`decafsim.sim.recording.Camera`, OpenCV pinhole (x right, y down, z forward),
   ``K`` [px] 3x3 and ``world_to_camera`` 4x4; integer pixel coordinates are pixel centres.
 - ``rgb``: uint8 [H, W, 3], linear Lambert + ambient shading of per-vertex albedo (no gamma),
   hard shadows from one shadow ray per lit pixel (``shadows=True``).
@@ -31,7 +31,7 @@ import numpy as np
 import warp as wp
 
 from .errors import MeshError, SceneError, ShapeError
-from .recording import Camera
+from .sim.recording import Camera
 
 __all__ = [
     "SEGMENT_BACKGROUND",
@@ -197,7 +197,7 @@ class Renderer:
     """Ray-casts a fixed set of triangle meshes whose vertices move every frame.
 
     Args:
-        camera: default :class:`decafsim.recording.Camera` (each :meth:`render` may pass another).
+        camera: default :class:`decafsim.sim.recording.Camera` (each :meth:`render` may pass another).
         vertices: initial vertices [m] per mesh, float32 [vertex_count_m, 3] each (head first, hand second);
             they fix the vertex counts and the BVH topology that every later frame refits.
         faces: triangles per mesh, int32 [face_count_m, 3].
@@ -210,7 +210,7 @@ class Renderer:
         depth_far: farthest depth considered [m].
         device: Warp device (default: Warp's default device).
         support_winding_number: build meshes able to answer winding-number sign queries (the contact
-            labels in ``decafsim.labels`` reuse these refit meshes).
+            labels in ``decafsim.data.labels`` reuse these refit meshes).
         frames: frame slots: every mesh has this many copies (BVHs), so that :meth:`render_frames`
             renders up to ``frames`` frames in one launch (one ray per pixel of every frame; on a GPU
             one frame's rays are too few to hide the BVH traversals' latency). Slot 0 is the one
@@ -394,7 +394,7 @@ class Renderer:
         Args:
             vertices: new positions per mesh of slot 0 (see :meth:`update`), or None to render the current ones.
             camera: camera for this image (default: the renderer's), e.g. a crop camera from
-                :func:`decafsim.labels.crop_camera`; buffers are allocated once per image size.
+                :func:`decafsim.data.labels.crop_camera`; buffers are allocated once per image size.
             light: :class:`Light` (default ``Light()``).
             out: buffers to render into instead of the renderer's own (on this device, the camera's
                 size), e.g. one frame's views of [T, H, W(, 3)] arrays, so frames need no copy.
@@ -545,12 +545,12 @@ def contact_sheet(path, rgb: np.ndarray, *, mask: np.ndarray | None = None, dept
 
 def _encode_png(rgb: np.ndarray) -> bytes:
     """PNG bytes of an 8-bit RGB image uint8 [H, W, 3]: every row with the Up filter (difference to the
-    row above), one IDAT chunk deflated by :mod:`decafsim._deflate` (ISA-L when installed). A 6-frame
+    row above), one IDAT chunk deflated by :mod:`decafsim.data._deflate` (ISA-L when installed). A 6-frame
     224 px contact sheet (1344 x 1120): 4.8 ms at 378 kB, where PIL at zlib level 1 takes 38 ms for 387 kB."""
     import struct
     import zlib
 
-    from . import _deflate
+    from .data import _deflate
 
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:

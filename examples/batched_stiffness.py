@@ -3,7 +3,7 @@
 Run:  .venv/bin/python examples/batched_stiffness.py [--frames 30] [--device cpu|cuda]
 
 Every scene is a copy of the embedded head with its SSD stiffness map, scaled per scene by
-``model.stiffness_scale`` (compliance / scale, see decafsim.scene); the same finger presses
+``model.stiffness_scale`` (compliance / scale, see decafsim.sim.scene); the same finger presses
 each left cheek 10 mm deep. One ``solver.step`` advances all four. It prints, per scene, how
 many vertices moved more than 1 mm at the deepest frame: stiffer tissue spreads the dent
 wider, softer tissue keeps it local.
@@ -14,11 +14,11 @@ import argparse
 import numpy as np
 
 from decafsim.assets import align_fingertip, default_hand, default_head, pointing_pose
-from decafsim.scene import SceneBuilder
-from decafsim.simulation import skull_backing_weights
+from decafsim.sim.scene import SceneBuilder
+from decafsim.sim.simulation import skull_backing_weights
 from decafsim.solvers import SolverXPBD
 from decafsim.stiffness import ssd_stiffness
-from decafsim.topology import vertex_normals
+from decafsim.geometry.topology import vertex_normals
 
 SCALES = [0.25, 1.0, 4.0, 16.0]
 

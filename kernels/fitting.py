@@ -242,7 +242,7 @@ def dihedral_energy(
 ):
     """Bending term of L_regDef, Eq. 11: ``sum_i s_bend^i (phi_i - phi0_i)^2`` [rad^2]; one thread per (frame, quad).
 
-    ``bends`` rows are (p1, p2, p3, p4) of :func:`decafsim.topology.bend_quads` (p1-p2 the shared
+    ``bends`` rows are (p1, p2, p3, p4) of :func:`decafsim.geometry.topology.bend_quads` (p1-p2 the shared
     edge); phi of the deformed head, phi0 of the undeformed head of the same frame.
     """
     tid = wp.tid()

@@ -1,6 +1,6 @@
-"""Square crops of rendered image stacks, resampled on the device (``decafsim.labels``, Sec. 3.1 inputs).
+"""Square crops of rendered image stacks, resampled on the device (``decafsim.data.labels``, Sec. 3.1 inputs).
 
-The device twin of ``decafsim.labels.crop_image(..., interpolation="bilinear")``: crop pixel (row
+The device twin of ``decafsim.data.labels.crop_image(..., interpolation="bilinear")``: crop pixel (row
 r, column c) of frame t shows image point u = (c + 0.5) / s_x + x1, v = (r + 0.5) / s_y + y1 of
 that frame's box [x1, y1, x2, y2] (s = size / box side, float64 as the host); bilinear weights in
 float32, a + (b - a) w per row then between the rows, rounded half up to uint8; pixels whose

@@ -1,4 +1,4 @@
-"""Ray-cast rendering and mesh distance queries for synthetic data (``decafsim.render``, ``decafsim.labels``).
+"""Ray-cast rendering and mesh distance queries for synthetic data (``decafsim.render``, ``decafsim.data.labels``).
 
 One camera ray per pixel against every scene ``wp.Mesh`` (BVH, ``wp.mesh_query_ray``); the
 nearest hit gives depth, the segment id of its mesh and a shaded colour (per-vertex albedo

@@ -18,7 +18,7 @@ sphere, as in the sequential kernel (an exact test), with this substep's packed 
 Every scene of a model is a replica of one scene, so all blocks read the same element list (scene-local
 vertex indices and rest values, ``Model.scene_elem_idx`` / ``scene_elem_rest``: ~360 KB for a 5k head,
 resident in L2) and only each scene's compliance and multipliers stream (24 of the 48 B per element
-and iteration). The model's colours are balanced for 256 threads (``decafsim.scene.COLOUR_LANES``):
+and iteration). The model's colours are balanced for 256 threads (``decafsim.sim.scene.COLOUR_LANES``):
 fewer rounds of a block's threads per colour. Both together: 92.4 -> 76.8 ms per frame for 1,024
 heads on an H100 (3.5x Newton's XPBD in the same call; benchmarks/README.md).
 """

@@ -62,7 +62,7 @@ def advance_hand(
     b0: wp.array[wp.vec3],
     b1: wp.array[wp.vec3],
 ):
-    """A new frame of hand motion (decafsim.scene.Control.advance_hand): frame end -> start, the new end [m]."""
+    """A new frame of hand motion (decafsim.sim.scene.Control.advance_hand): frame end -> start, the new end [m]."""
     i = wp.tid()
     a0[i] = a1[i]
     a1[i] = a_new[i]

@@ -13,7 +13,7 @@ Jacobi passes: every point adds its node corrections to ``delta`` and ``count`` 
 both. The CPU sequential kernel runs the same passes in one thread per scene (the tets then in
 the coloured order, so both paths compute the same tets).
 
-Differentiable path (decafsim.volumetric, ``requires_grad``): the per-substep kernels below take
+Differentiable path (decafsim.sim.volumetric, ``requires_grad``): the per-substep kernels below take
 separate in / out arrays that the fast path aliases (in place) and the taped path keeps
 distinct (pure launches, Warp backward enabled); :func:`~decafsim.kernels.xpbd_embedded.apply_node_to`
 then does not clear delta / count, which the backward pass reads again. The CPU sequential kernel

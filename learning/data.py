@@ -1,6 +1,6 @@
 """Torch datasets over a decafsim dataset folder (docs/dataset.md) for DefConNet and DePriNet.
 
-:class:`FrameDataset` gives one item per frame, read through ``decafsim.dataset.open(path)``:
+:class:`FrameDataset` gives one item per frame, read through ``decafsim.data.dataset.open(path)``:
 
 ``network="defconnet"`` (Sec. 3.2)::
 
@@ -144,7 +144,7 @@ def conditioning_vector(face_keypoints2d, face_visible, hand_keypoints2d, hand_v
 def manifest_digest(root) -> str:
     """sha256 (hex) of a dataset's identity: format, version, generator parameters and the episode list
     with every file's checksum, from manifest.json (its timestamps are left out)."""
-    from decafsim.dataset import read_manifest
+    from decafsim.data.dataset import read_manifest
 
     m = read_manifest(root)
     key = {k: m.get(k) for k in ("format", "version", "generator", "episodes")}
@@ -191,7 +191,7 @@ class FrameDataset(torch.utils.data.Dataset):
 
     def __init__(self, root, *, network: str = "defconnet", episodes=None, image_size: int | None = None,
                  cache_episodes: int = 8, sequence_length: int = 1):
-        import decafsim.dataset
+        import decafsim.data.dataset
 
         if network not in NETWORKS:
             raise ValueError(f"network {network!r} must be one of {NETWORKS}")
@@ -200,7 +200,7 @@ class FrameDataset(torch.utils.data.Dataset):
             raise ValueError(f"FrameDataset: sequence_length {self.sequence_length} is for DefConNet; {network} reads "
                              "one frame per item (sequence_length=1)")
         self.root, self.network = os.fspath(root), network
-        self._ds = decafsim.dataset.open(self.root)
+        self._ds = decafsim.data.dataset.open(self.root)
         n = len(self._ds)
         chosen = list(range(n)) if episodes is None else [int(i) for i in episodes]
         if not chosen:

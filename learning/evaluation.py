@@ -50,9 +50,9 @@ HAND_PARENTS = (-1, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14, 15, 0, 17, 
 
 def _choose_episodes(ck, data, episodes, path):
     """(episode ids, where they came from)."""
-    import decafsim.dataset
+    import decafsim.data.dataset
 
-    ids = decafsim.dataset.open(data).episode_ids
+    ids = decafsim.data.dataset.open(data).episode_ids
     if episodes is not None:
         chosen = [int(e) for e in episodes]
         bad = [e for e in chosen if e not in ids]
@@ -154,9 +154,9 @@ def evaluate_checkpoint(checkpoint, data, *, episodes=None, batch: int = 8) -> d
     path = os.fspath(checkpoint)
     ck = load_checkpoint(path)
     ids, source = _choose_episodes(ck, data, episodes, path)
-    import decafsim.dataset
+    import decafsim.data.dataset
 
-    all_ids = decafsim.dataset.open(data).episode_ids
+    all_ids = decafsim.data.dataset.open(data).episode_ids
     size = ck.dataset.get("image_size") or ck.config.image_size
     ds = FrameDataset(data, network=ck.network, episodes=[all_ids.index(e) for e in ids], image_size=size,
                       cache_episodes=ck.config.cache_episodes, sequence_length=_sequence_length(ck))
@@ -192,13 +192,13 @@ def evaluate_checkpoint(checkpoint, data, *, episodes=None, batch: int = 8) -> d
 
 def _item(ds, episode_id, frame):
     """(FrameDataset item, reader Episode) of (episode id, frame); DatasetError when the frame is not there."""
-    import decafsim.dataset
+    import decafsim.data.dataset
 
     k = ds.episode_ids.index(int(episode_id))
     hit = np.flatnonzero((ds.index[:, 0] == k) & (ds.index[:, 1] == int(frame)))
     if hit.size == 0:
         raise DatasetError(f"{ds.root}: episode {episode_id} has no frame {frame}")
-    return ds[int(hit[0])], decafsim.dataset.open(ds.root).episode_by_id(int(episode_id))
+    return ds[int(hit[0])], decafsim.data.dataset.open(ds.root).episode_by_id(int(episode_id))
 
 
 def _canonical(points, ep, t):
@@ -237,9 +237,9 @@ def plot_deformation(checkpoint, data, episode: int, frame: int, path, *, dpi: i
     ck = load_checkpoint(checkpoint)
     if ck.network != "defconnet":
         raise CheckpointError(f"{checkpoint}: a {ck.network} checkpoint; plot_deformation draws DefConNet's output")
-    import decafsim.dataset
+    import decafsim.data.dataset
 
-    ids = decafsim.dataset.open(data).episode_ids
+    ids = decafsim.data.dataset.open(data).episode_ids
     if int(episode) not in ids:
         raise DatasetError(f"{data}: no episode with id {episode} (ids {ids[:20]})")
     size = ck.dataset.get("image_size") or ck.config.image_size
@@ -298,9 +298,9 @@ def plot_hand_joints(checkpoint, data, frames, path, *, dpi: int = 110) -> str:
     frames = [(int(e), int(t)) for e, t in frames]
     if not frames:
         raise ValueError("plot_hand_joints: no frames to draw")
-    import decafsim.dataset
+    import decafsim.data.dataset
 
-    ids = decafsim.dataset.open(data).episode_ids
+    ids = decafsim.data.dataset.open(data).episode_ids
     want = sorted({e for e, _ in frames})
     bad = [e for e in want if e not in ids]
     if bad:

@@ -12,7 +12,7 @@ L_opt = L_face + L_hand with
 over the head (rotation, translation, shape beta_f, expression Psi, jaw) and hand (pose, rotation,
 translation, shape beta_h) parameters of every frame and the refined deformation p, with torch's
 Adam. The head model runs in torch (:class:`~decafsim.learning.fitting_terms.TorchHeadModel`);
-the hand (:class:`~decafsim.hand_kinematics.HandKinematics`) and Eq. 9-11 run in Warp kernels
+the hand (:class:`~decafsim.assets.hand_kinematics.HandKinematics`) and Eq. 9-11 run in Warp kernels
 recorded on ``wp.Tape`` and bridged into autograd (:mod:`decafsim.learning.fitting_terms`).
 
 Choices the paper leaves open (docs/learning.md, "Global fitting"): L_2D is measured in image
@@ -32,7 +32,7 @@ import torch
 from decafsim.errors import DecafsimError, ShapeError, TrainingError
 
 from .fit_params import FitParams
-from .fitting_terms import (TERM_SLOTS, GeometryTerms, HandFK, TorchHeadModel, axis_angle_to_matrix_torch, default_init,
+from .fitting_terms import (GeometryTerms, HandFK, TorchHeadModel, axis_angle_to_matrix_torch, default_init,
                             fit_metrics, project_points)
 
 __all__ = ["FitConfig", "FitInputs", "FitParams", "FitResult", "DepthPriorSamples", "fit_sequence", "fit_metrics",
@@ -203,7 +203,7 @@ class FitInputs:
     def from_episode(cls, episode, *, frames=None, keypoint_noise_px: float = 0.0, displacement_scale: float = 1.0,
                      predictions: dict | None = None, occluded_confidence: float = 0.0,
                      keypoints3d_noise_m: float | None = None, seed: int = 0) -> "FitInputs":
-        """Observations from a :class:`decafsim.dataset.Episode`: its 2D keypoints with the visibility as the
+        """Observations from a :class:`decafsim.data.dataset.Episode`: its 2D keypoints with the visibility as the
         confidence, camera K and extrinsics, and its contacts and displacement standing in for DefConNet's.
 
         Args:
@@ -369,7 +369,7 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
     from_net = samples is not None and not isinstance(depth_prior, DepthPriorSamples)
     resample = int(config.depth_resample_every) if from_net else 0
 
-    from decafsim.hand_kinematics import HandKinematics
+    from decafsim.assets.hand_kinematics import HandKinematics
 
     f64 = torch.float64
     th = TorchHeadModel(model)

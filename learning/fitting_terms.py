@@ -2,7 +2,7 @@
 
 - :class:`TorchHeadModel`: :class:`decafsim.assets.head_model.HeadModel` (linear blendshapes + LBS)
   written in torch, batched over frames, float64 (equal to the NumPy model to float32 rounding).
-- :class:`HandFK`: ``torch.autograd.Function`` around :class:`decafsim.hand_kinematics.HandKinematics`
+- :class:`HandFK`: ``torch.autograd.Function`` around :class:`decafsim.assets.hand_kinematics.HandKinematics`
   (Warp FK + LBS recorded on a ``wp.Tape``; the backward runs ``tape.backward``).
 - :class:`GeometryTerms`: owns the Warp buffers, the per-frame head meshes and the contact sets, and
   evaluates Eq. 9 (touch), Eq. 10 (collision) and Eq. 11 (regDef) with :mod:`decafsim.kernels.fitting`;
@@ -125,7 +125,7 @@ class TorchHeadModel:
 
 
 class HandFK(torch.autograd.Function):
-    """Hand vertices and keypoints from MANO-layout parameters by :class:`~decafsim.hand_kinematics.HandKinematics`.
+    """Hand vertices and keypoints from MANO-layout parameters by :class:`~decafsim.assets.hand_kinematics.HandKinematics`.
 
     ``HandFK.apply(kin, pose [T, 45], shape [T, S' <= S], rotation [T, 3], translation [T, 3])`` ->
     (vertices [T, Vh, 3], keypoints [T, 21, 3]) [m], float32 tensors; ``kin`` is a HandKinematics
@@ -192,8 +192,8 @@ class GeometryTerms:
         frame_count: T.
         head_faces: int [F, 3]; head_vertex_count: V.
         hand_vertex_count: Vh.
-        edges: int [E, 2] (:func:`decafsim.topology.unique_edges`); edge_stiffness: [E] (s_edge).
-        bends: int [B, 4] (:func:`decafsim.topology.bend_quads`); bend_stiffness: [B] (s_bend).
+        edges: int [E, 2] (:func:`decafsim.geometry.topology.unique_edges`); edge_stiffness: [E] (s_edge).
+        bends: int [B, 4] (:func:`decafsim.geometry.topology.bend_quads`); bend_stiffness: [B] (s_bend).
         face_contact: bool [T, V] effective face contacts C_f (c_f > 0.5).
         hand_contact: bool [T, Vh] effective hand contacts C_h (c_h > 0.5).
         displacement0: p0 [T, V, 3] [m] (canonical head frame, DefConNet's estimate).
@@ -428,7 +428,7 @@ def default_init(inputs, model, hand_model, *, ik_iterations: int = 150):
 
 def _hand_ik(hand_model, keypoints3d, iterations):
     """Pose [T, 45] and rotation [T, 3] whose wrist-relative keypoints match ``keypoints3d`` [T, 21, 3] (Adam, HandFK)."""
-    from decafsim.hand_kinematics import HandKinematics
+    from decafsim.assets.hand_kinematics import HandKinematics
 
     T = len(keypoints3d)
     if keypoints3d.shape != (T, 21, 3):
@@ -455,7 +455,7 @@ def fit_metrics(result, inputs) -> dict:
     DefE (mean |p - p_hat| over vertices and frames, canonical), penetration (winding-number signed distance of
     the hand vertices to the fitted deformed head: deepest, and DICE's Col. Dist. = sum of depths / Vh, mean
     over frames) and the Eq. 9 contact-set distance (RMS of the nearest distances of both sets)."""
-    from decafsim.labels import mesh_signed_distance
+    from decafsim.data.labels import mesh_signed_distance
 
     K, E = (torch.from_numpy(np.asarray(x, np.float64)) for x in (inputs.camera_K, inputs.world_to_camera))
     m = {}

@@ -346,9 +346,9 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
         DatasetError: missing / foreign dataset, mixed topologies, fewer than 2 training frames.
     """
     config = config or TrainConfig()
-    import decafsim.dataset
+    import decafsim.data.dataset
 
-    episode_count = len(decafsim.dataset.open(data))
+    episode_count = len(decafsim.data.dataset.open(data))
     train_eps, val_eps = split_episodes(episode_count, val_fraction=config.val_fraction, seed=config.seed)
     kw = {"network": config.network, "image_size": config.image_size, "cache_episodes": config.cache_episodes,
           "sequence_length": config.sequence_length}

@@ -28,7 +28,7 @@ def torch_one_thread():
 
 @pytest.fixture(scope="session")
 def small_dataset(tmp_path_factory):
-    """``make(episodes=3, frames=4, seed=3, resolution=64)`` -> a dataset folder that ``decafsim.generate``
+    """``make(episodes=3, frames=4, seed=3, resolution=64)`` -> a dataset folder that ``decafsim.data.generate``
     wrote on the CPU (32 px crops, a 2 x 2 solver, ~0.5 s per episode), once per setting for the
     session: tests only read it (copy it before damaging it)."""
     made = {}
@@ -36,8 +36,8 @@ def small_dataset(tmp_path_factory):
     def make(*, episodes=3, frames=4, seed=3, resolution=64):
         key = (episodes, frames, seed, resolution)
         if key not in made:
-            from decafsim.episode import SimConfig
-            from decafsim.generate import generate
+            from decafsim.data.episode import SimConfig
+            from decafsim.data.generate import generate
 
             out = tmp_path_factory.mktemp("dataset") / "ds"
             cfg = SimConfig(frames=frames, fps=30.0, resolution=resolution, crop_size=32, substeps=2, iterations=2)

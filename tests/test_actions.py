@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from decafsim.actions import (
+from decafsim.data.actions import (
     ACTIONS,
     EXPRESSIONS,
     EpisodeParams,
@@ -12,7 +12,7 @@ from decafsim.actions import (
     matrix_to_axis_angle,
     sample_episode,
 )
-from decafsim.reference import build_reference, capsule_distance
+from decafsim.data.reference import build_reference, capsule_distance
 from decafsim.assets.head_model import axis_angle_to_matrix
 from decafsim.errors import SceneError, ShapeError
 
@@ -299,8 +299,8 @@ def test_posed_heads_are_bitwise_the_per_frame_head_model(assets):
 def test_pruned_depth_calibration_equals_the_full_bisection(assets):
     """_calibrate_depth skips vertices that cannot be the deepest (Lipschitz bound); the offset is bitwise that
     of the bisection over all vertices, and capsule_distance of a subset is the subset of capsule_distance."""
-    from decafsim.reference import _calibrate_depth, _frame, _place, _rest_rig
-    from decafsim.topology import vertex_normals
+    from decafsim.data.reference import _calibrate_depth, _frame, _place, _rest_rig
+    from decafsim.geometry.topology import vertex_normals
 
     head, hand = assets
     Vc = head.V.astype(np.float64)

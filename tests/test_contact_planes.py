@@ -9,7 +9,7 @@ import numpy as np
 import warp as wp
 
 from decafsim.kernels import xpbd_planes as kp
-from decafsim.scene import SceneBuilder
+from decafsim.sim.scene import SceneBuilder
 from decafsim.solvers import SolverXPBD, hand_distance
 from shapes import grid
 

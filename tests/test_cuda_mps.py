@@ -1,4 +1,4 @@
-"""decafsim._cuda_mps: the private MPS daemon of a generate run, against a stand-in control program."""
+"""decafsim.data._cuda_mps: the private MPS daemon of a generate run, against a stand-in control program."""
 
 import multiprocessing as mp
 import os
@@ -159,8 +159,8 @@ def test_dataset_check_ignores_the_daemon_record_but_not_other_files(tmp_path, s
     """A SIGKILLed run leaves DIR/.cuda-mps: the dataset is still valid; any other stray file is reported."""
     import shutil
 
-    from decafsim.dataset import format as fmt
-    from decafsim.dataset.check import check_dataset
+    from decafsim.data.dataset import format as fmt
+    from decafsim.data.dataset.check import check_dataset
 
     ds = tmp_path / "ds"
     shutil.copytree(small_dataset(), ds)

@@ -1,4 +1,4 @@
-"""decafsim._cuda_sync: the generate workers' CUDA wait mode, against a stand-in driver (no GPU here)."""
+"""decafsim.data._cuda_sync: the generate workers' CUDA wait mode, against a stand-in driver (no GPU here)."""
 
 import ctypes
 

@@ -7,9 +7,9 @@ import os
 import numpy as np
 import pytest
 
-import decafsim.dataset as dataset
+import decafsim.data.dataset as dataset
 from decafsim.commands import dataset_check
-from decafsim.dataset import EpisodeWriter, check_dataset, format as fmt
+from decafsim.data.dataset import EpisodeWriter, check_dataset, format as fmt
 from decafsim.errors import DatasetError
 
 SIZES = {"Vh": 12, "Fh": 8, "Vk": 7, "Fk": 5, "Kf": 68, "Kh": 21, "H": 16, "W": 20, "S": 8}
@@ -247,7 +247,7 @@ def test_rendered_episode_end_to_end(tmp_path, device):
     """FrameLabeller frames -> EpisodeWriter (with contact sheet) -> check_dataset clean -> identical arrays read back."""
     trimesh = pytest.importorskip("trimesh")
     pytest.importorskip("PIL")
-    from decafsim.labels import FrameLabeller
+    from decafsim.data.labels import FrameLabeller
     from decafsim.render import look_at, random_light
 
     head = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
@@ -281,7 +281,7 @@ def test_rendered_episode_end_to_end(tmp_path, device):
 def test_worker_written_folders_and_deferred_manifest(tmp_path):
     """Workers write complete folders (write_episode_folder) and the writer registers their entries;
     manifest=False defers the manifest to flush()/close(); conflicts are errors."""
-    from decafsim.dataset.writer import write_episode_folder
+    from decafsim.data.dataset.writer import write_episode_folder
 
     with EpisodeWriter(tmp_path, generator_params={"seed": 7}, contact_sheet=False) as w:
         entries = [write_episode_folder(w.episodes_dir, i, labels=make_episode(3, seed=i)[0], images=make_episode(3, seed=i)[1],

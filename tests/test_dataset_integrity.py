@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from decafsim.commands import dataset_check
-from decafsim.dataset import EpisodeWriter, check_dataset, dataset_digest, open_dataset, repair_manifest
-from decafsim.dataset import integrity
-from decafsim.dataset.writer import _folder_entry, _savez
+from decafsim.data.dataset import EpisodeWriter, check_dataset, dataset_digest, open_dataset, repair_manifest
+from decafsim.data.dataset import integrity
+from decafsim.data.dataset.writer import _folder_entry, _savez
 from decafsim.errors import DatasetError
 from test_dataset import make_episode, write
 
@@ -79,8 +79,8 @@ def _assert_same_files(a, b):
 
 def _resume(root, generator):
     """`generate --resume` on ``root`` with the run's generator parameters (from its original manifest)."""
-    from decafsim.episode import SimConfig
-    from decafsim.generate import generate
+    from decafsim.data.episode import SimConfig
+    from decafsim.data.generate import generate
 
     return generate(root, episodes=generator["episodes"], seed=generator["seed"], config=SimConfig(**generator["sim"]), resume=True,
                     device="cpu", hand_side=generator["hand_side"], progress=False, contact_sheet=False)

@@ -12,7 +12,7 @@ import warp as wp
 from shapes import grid
 
 from decafsim.kernels import xpbd_element
-from decafsim.scene import SceneBuilder
+from decafsim.sim.scene import SceneBuilder
 
 generated_correction = wp.func(xpbd_element.element_correction.func, name="generated_element_correction", module=__name__)
 

@@ -29,10 +29,10 @@ def assets():
 @pytest.fixture(scope="module")
 def episode(small_dataset):
     """One 4-frame episode at 256 px (seed 3: a cheek poke, contacts in frames 1-2), about 1 s."""
-    import decafsim.dataset
+    import decafsim.data.dataset
 
     out = small_dataset(episodes=1, frames=4, seed=3, resolution=256)
-    return out, decafsim.dataset.open(out).episode(0)
+    return out, decafsim.data.dataset.open(out).episode(0)
 
 
 # ------------------------------------------------------------------------------------------------ NumPy oracles
@@ -70,7 +70,7 @@ def sphere_case():
     """Two frames of an icosphere head (162 vertices, r = 5 cm) and 24 hand points (6 clearly inside)."""
     import trimesh
 
-    from decafsim.topology import bend_quads, unique_edges
+    from decafsim.geometry.topology import bend_quads, unique_edges
 
     rng = np.random.default_rng(7)
     m = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
@@ -173,7 +173,7 @@ def test_torch_head_equals_numpy_head_model(assets):
 def test_hand_bridge_gradient_matches_finite_differences(assets):
     """HandFK (Warp FK + LBS on a tape) vs central differences of HandModel.forward64 (float64), within 2 %."""
     from decafsim.assets.hand import pointing_pose
-    from decafsim.hand_kinematics import HandKinematics
+    from decafsim.assets.hand_kinematics import HandKinematics
 
     hand = assets[1]
     rng = np.random.default_rng(1)

@@ -101,7 +101,7 @@ def test_shared_kernel_launch_arguments_match_its_signature(monkeypatch, record_
     right type per parameter (a mismatch is an error only at launch, on a GPU). The step runs on CPU
     with the kernel layout an H100 would get (the solver set up as PERSISTENT would be on CUDA) and
     ``wp.launch`` recorded instead of executed."""
-    from decafsim.scene import SceneBuilder
+    from decafsim.sim.scene import SceneBuilder
     from decafsim.solvers import SolverXPBD
     from decafsim.solvers.xpbd.launch import persistent_layout, vertex_incidences
     from shapes import grid

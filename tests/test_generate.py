@@ -6,13 +6,12 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from decafsim.actions import sample_episode
-from decafsim.episode import EpisodeRunner, SimConfig, content_digest, set_scene_rest
+from decafsim.data.actions import sample_episode
+from decafsim.data.episode import EpisodeRunner, SimConfig, content_digest, set_scene_rest
 from decafsim.errors import DatasetError, SceneError
 
 # tiny settings: few frames, small images, a cheap solver
@@ -28,7 +27,7 @@ def runner():
 @pytest.fixture(scope="module")
 def reference_run(tmp_path_factory):
     """One uninterrupted single-process run, the oracle of the worker, Ray and resume tests."""
-    from decafsim.generate import generate
+    from decafsim.data.generate import generate
 
     out = tmp_path_factory.mktemp("gen") / "single"
     result = generate(out, episodes=EPISODES, seed=SEED, config=CFG, workers=1, device="cpu", progress=False,
@@ -38,7 +37,7 @@ def reference_run(tmp_path_factory):
 
 
 def _arrays(root):
-    from decafsim.dataset import open as open_dataset
+    from decafsim.data.dataset import open as open_dataset
 
     out = {}
     for ep in open_dataset(root):
@@ -47,7 +46,7 @@ def _arrays(root):
 
 
 def _assert_same_dataset(a, b):
-    from decafsim.generate import dataset_digest
+    from decafsim.data.generate import dataset_digest
 
     A, B = _arrays(a), _arrays(b)
     assert sorted(A) == sorted(B), f"episode ids {sorted(A)} vs {sorted(B)}"
@@ -63,7 +62,7 @@ def _assert_same_dataset(a, b):
 
 def test_set_scene_rest_matches_a_model_built_on_that_shape(runner):
     """Rest lengths (Eq. 17) and angles (Eq. 18) written per scene equal those of a model built from that shape."""
-    from decafsim.scene import SceneBuilder
+    from decafsim.sim.scene import SceneBuilder
 
     refs = runner.references([sample_episode(SEED, 0), sample_episode(SEED, 1)])
     set_scene_rest(runner.model, np.stack([r.head_canonical for r in refs]))
@@ -94,7 +93,7 @@ def test_batch_result_equals_single_episode(runner):
 def test_solve_deforms_only_under_the_hand(runner):
     """No contact -> the head stays at the reference (zero displacement); contact -> the skin yields and the
     hand's penetration of the reference (several mm) is resolved to below 1 mm."""
-    from decafsim.reference import capsule_distance
+    from decafsim.data.reference import capsule_distance
 
     cfg = SimConfig(frames=8, fps=30.0, resolution=32, crop_size=16, substeps=4, iterations=4)
     r = EpisodeRunner(cfg, batch_size=1, device="cpu")
@@ -120,7 +119,7 @@ def test_solve_deforms_only_under_the_hand(runner):
 
 def test_label_shapes_and_digest(runner):
     """An episode's labels pass the dataset schema; the digest changes when one value changes."""
-    from decafsim.dataset.format import schema_problems
+    from decafsim.data.dataset.format import schema_problems
 
     p = sample_episode(SEED, 2)
     res = runner.run_batch([p])[0]
@@ -141,8 +140,8 @@ def test_label_shapes_and_digest(runner):
 def test_writing_in_the_computing_thread_gives_the_same_dataset(reference_run, tmp_path, monkeypatch):
     """The reference run writes in a background thread (WRITE_THREADS = 1); writing in the computing
     thread (0) gives the same dataset, and the manifest lists every episode with a valid checksum."""
-    import decafsim.generate as g
-    from decafsim.dataset.check import check_dataset
+    import decafsim.data.generate as g
+    from decafsim.data.dataset.check import check_dataset
 
     assert g.WRITE_THREADS >= 1, "the reference run should exercise the background writer"
     monkeypatch.setattr(g, "WRITE_THREADS", 0)
@@ -155,7 +154,7 @@ def test_writing_in_the_computing_thread_gives_the_same_dataset(reference_run, t
 
 def test_two_workers_give_the_single_process_dataset(reference_run, tmp_path):
     """--workers 2 (spawned processes, batches of 2) writes the same dataset as one process."""
-    from decafsim.generate import generate
+    from decafsim.data.generate import generate
 
     out = tmp_path / "two"
     generate(out, episodes=EPISODES, seed=SEED, config=CFG, workers=2, batch_size=2, device="cpu", progress=False,
@@ -185,7 +184,7 @@ def test_worker_processes_start_with_one_blas_thread(monkeypatch):
 def test_ray_local_cluster_gives_the_single_process_dataset(reference_run, tmp_path):
     """A local Ray cluster with 2 workers writes the same dataset (digests of the manifest episodes equal)."""
     ray = pytest.importorskip("ray")
-    from decafsim.generate import generate
+    from decafsim.data.generate import generate
 
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
@@ -199,7 +198,7 @@ def test_ray_local_cluster_gives_the_single_process_dataset(reference_run, tmp_p
 
 def test_kill9_then_resume_equals_uninterrupted(reference_run, tmp_path):
     """kill -9 of a running `generate` after its first episode, then --resume: same dataset as one clean run."""
-    from decafsim.generate import generate
+    from decafsim.data.generate import generate
 
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "decafsim.commands.generate", "--out", str(out), "--episodes", str(EPISODES),
@@ -229,14 +228,14 @@ def test_kill9_then_resume_equals_uninterrupted(reference_run, tmp_path):
     assert result.skipped == before and result.written == EPISODES - before, result
     assert not [p for p in (out / "episodes").iterdir() if p.name.endswith(".partial")]
     _assert_same_dataset(reference_run, out)
-    from decafsim.dataset import check_dataset
+    from decafsim.data.dataset import check_dataset
 
     assert check_dataset(out) == [], check_dataset(out)
 
 
 def test_existing_folder_needs_resume_and_same_parameters(reference_run):
     """Rerunning into a dataset needs --resume; a resume with another seed is refused."""
-    from decafsim.generate import generate
+    from decafsim.data.generate import generate
 
     with pytest.raises(DatasetError, match="--resume"):
         generate(reference_run, episodes=EPISODES, seed=SEED, config=CFG, progress=False)
@@ -253,7 +252,7 @@ def test_existing_folder_needs_resume_and_same_parameters(reference_run):
 def test_write_episode_usd_round_trip(reference_run, tmp_path):
     """decafsim.usd.write_episode writes a stage whose frames read back equal the dataset's head vertices."""
     pytest.importorskip("pxr")
-    from decafsim.dataset import open as open_dataset
+    from decafsim.data.dataset import open as open_dataset
     from decafsim.usd import write_episode
     from decafsim.usd import read_recording
 
@@ -307,7 +306,7 @@ def test_simulate_equals_the_per_frame_set_hand_loop(runner):
 def test_bad_cuda_sync_setting_fails_before_workers_start(tmp_path, monkeypatch):
     """DECAFSIM_CUDA_SYNC is checked in the driver process (a failing Pool initializer would respawn
     workers forever); the error names the variable and nothing is written."""
-    from decafsim.generate import generate
+    from decafsim.data.generate import generate
 
     monkeypatch.setenv("DECAFSIM_CUDA_SYNC", "sometimes")
     with pytest.raises(SceneError, match="DECAFSIM_CUDA_SYNC"):
@@ -318,7 +317,7 @@ def test_bad_cuda_sync_setting_fails_before_workers_start(tmp_path, monkeypatch)
 
 def test_idle_workers_note():
     """Fewer batches than workers: the note names the counts and a batch size that keeps every worker busy."""
-    from decafsim.generate import batches, idle_workers_note
+    from decafsim.data.generate import batches, idle_workers_note
 
     jobs = len(batches(range(512), 128))
     note = idle_workers_note(8, jobs, 128)
@@ -330,7 +329,7 @@ def test_idle_workers_note():
 def test_single_gpu_worker_note():
     """One CUDA worker with several batches: a hint naming ~1.5 x the cores, never more workers than batches;
     nothing on the CPU, with workers, or with one batch."""
-    from decafsim.generate import single_gpu_worker_note
+    from decafsim.data.generate import single_gpu_worker_note
 
     note = single_gpu_worker_note("cuda", 1, 40, cores=16)
     assert "--workers 24" in note and "40 batches" in note, note

@@ -8,7 +8,7 @@ from decafsim.assets import hand_build
 from decafsim.assets.hand import (HandModel, align_fingertip, default_hand, fist_pose, mirror_pose, open_pose,
                                   pointing_pose)
 from decafsim.errors import ShapeError
-from decafsim.hand_kinematics import HandKinematics
+from decafsim.assets.hand_kinematics import HandKinematics
 from decafsim.kernels.capsule_sdf import eval_hand_sdf
 
 

@@ -24,7 +24,7 @@ def head(tmp_path_factory):
 
 
 def _topology_report(V, F, name):
-    from decafsim.topology import edge_face_incidence
+    from decafsim.geometry.topology import edge_face_incidence
 
     edges, _, counts = edge_face_incidence(F)
     half = np.stack([F, np.roll(F, -1, axis=1)], axis=2).reshape(-1, 2).astype(np.int64)
@@ -51,7 +51,7 @@ def test_skin_and_skull_closed_manifold_outward(head):
 
 def _edge_and_angle_extremes(V, F):
     """(shortest edge, longest edge) [m] and (smallest, largest) triangle angle [deg]."""
-    from decafsim.topology import unique_edges
+    from decafsim.geometry.topology import unique_edges
 
     V = V.astype(np.float64)
     E = unique_edges(F)
@@ -103,7 +103,7 @@ def test_refine_removes_needles_and_caps():
     """refine() on a sphere with needles (0.02 mm edges): short edges collapsed, slivers gone, still closed."""
     trimesh = pytest.importorskip("trimesh")
     from decafsim.assets.head_meshing import check_closed_manifold, refine
-    from decafsim.topology import unique_edges
+    from decafsim.geometry.topology import unique_edges
 
     fine = trimesh.creation.icosphere(subdivisions=5, radius=40.0)  # reference, edges ~2.5 mm
     coarse = trimesh.creation.icosphere(subdivisions=3, radius=40.0)  # edges ~5 mm
@@ -185,7 +185,7 @@ def test_landmarks_ibug68(head):
     P = head.V[lm] / MM
     # the decimated mesh is not exactly symmetric and a landmark is the vertex nearest its
     # target, so a pair may be off its mirror image by up to about 1.5 face edge lengths
-    from decafsim.topology import unique_edges
+    from decafsim.geometry.topology import unique_edges
 
     E = unique_edges(head.F)
     face_edges = E[(head.V[E[:, 0], 2] > 0.05)]

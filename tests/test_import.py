@@ -15,12 +15,12 @@ def _probe(code: str) -> dict:
 def test_import_pulls_in_no_heavy_package():
     """Import decafsim and its lazy namespaces and check sys.modules for heavy packages."""
     code = (
-        "import json, sys, decafsim, decafsim.assets, decafsim.cli, decafsim.io, decafsim.usd, decafsim.dataset, "
-        "decafsim.render, decafsim.labels, decafsim.scenario, decafsim.simulation, decafsim.scene, decafsim.solvers, "
+        "import json, sys, decafsim, decafsim.assets, decafsim.cli, decafsim.io, decafsim.usd, decafsim.data.dataset, "
+        "decafsim.render, decafsim.data.labels, decafsim.sim.scenario, decafsim.sim.simulation, decafsim.sim.scene, decafsim.solvers, "
         "decafsim.solvers.xpbd, decafsim.solvers.volumetric, decafsim.solvers.schedule, decafsim.solvers.xpbd.launch, "
         "decafsim.solvers.xpbd.diagnose, decafsim.solvers.xpbd.shared_layout, "
-        "decafsim.stiffness, decafsim.recording, decafsim.tetra, decafsim.volumetric, "
-        "decafsim.episode, decafsim.generate, decafsim.commands.train, decafsim.commands.fit; "
+        "decafsim.stiffness, decafsim.sim.recording, decafsim.geometry.tetra, decafsim.sim.volumetric, "
+        "decafsim.data.episode, decafsim.data.generate, decafsim.commands.train, decafsim.commands.fit; "
         f"print(json.dumps([m for m in {HEAVY!r} if m in sys.modules]))"
     )
     loaded = _probe(code)

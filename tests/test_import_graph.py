@@ -131,4 +131,4 @@ def test_the_graph_reader_sees_imports():
     assert ("decafsim.errors", 1) not in graph["decafsim.errors"]
     assert any(t.startswith("pxr.") for t, _ in graph["decafsim.usd._stage"]), "usd._stage requires pxr.Usd"
     assert any(t == "torch" for t, _ in graph["decafsim.learning.networks"]), "learning.networks imports torch"
-    assert any(_owner(t, modules) == "decafsim.errors" for t, _ in graph["decafsim.scenario"]), "scenario imports errors"
+    assert any(_owner(t, modules) == "decafsim.errors" for t, _ in graph["decafsim.sim.scenario"]), "scenario imports errors"

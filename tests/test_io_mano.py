@@ -9,7 +9,7 @@ import pytest
 
 from decafsim.assets.hand import default_hand
 from decafsim.errors import AssetError, ShapeError
-from decafsim.hand_kinematics import HandKinematics
+from decafsim.assets.hand_kinematics import HandKinematics
 from decafsim.io.mano import load_mano
 
 

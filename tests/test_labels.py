@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from decafsim.assets.head_model import axis_angle_to_matrix
-from decafsim.dataset.format import schema_problems
+from decafsim.data.dataset.format import schema_problems
 from decafsim.errors import SceneError, ShapeError
-from decafsim.labels import (
+from decafsim.data.labels import (
     FrameLabeller,
     bounding_box,
     canonical_displacement,
@@ -20,7 +20,7 @@ from decafsim.labels import (
     to_crop,
     visibility,
 )
-from decafsim.recording import Camera
+from decafsim.sim.recording import Camera
 from decafsim.render import Renderer, look_at
 
 trimesh = pytest.importorskip("trimesh")
@@ -338,7 +338,7 @@ def _visibility_oracle(uv, z, depth, tol):
 def test_batched_boxes_and_visibility_equal_the_per_frame_oracles():
     """bounding_box, square_crop_box and visibility (one frame through the batched helpers) equal the old
     per-frame code bit for bit: points behind the camera, boxes off the image, occluded and background keypoints."""
-    from decafsim.labels import _boxes, _square_boxes, _visible
+    from decafsim.data.labels import _boxes, _square_boxes, _visible
 
     rng = np.random.default_rng(12)
     W, H, T = 60, 40, 40

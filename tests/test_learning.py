@@ -126,10 +126,10 @@ def test_deprinet_shapes_and_sampling():
 # ------------------------------------------------------------------------------------------------ data
 def test_defconnet_items_match_the_reader(data):
     """Items have the documented shapes and dtypes and equal the reader's arrays."""
-    import decafsim.dataset
+    import decafsim.data.dataset
 
     ds = FrameDataset(data)
-    ep = decafsim.dataset.open(data).episode(1)
+    ep = decafsim.data.dataset.open(data).episode(1)
     assert len(ds) == 12 and (ds.face_vertex_count, ds.hand_vertex_count, ds.crop_size) == (
         ep.labels["head_contact"].shape[1], ep.labels["hand_contact"].shape[1], 32)
     item = ds[4 + 2]  # episode 1, frame 2
@@ -150,10 +150,10 @@ def test_defconnet_items_match_the_reader(data):
 def test_deprinet_items_canonical_frame_and_condition(data):
     """J* = R^T (J - c) is head-fixed (the canonical rest head it implies is the same in every frame) and maps back
     to the world joints; Theta holds face-root relative keypoints / (W, H), visibility and the 6D camera rotation."""
-    import decafsim.dataset
+    import decafsim.data.dataset
     from decafsim.assets.head_model import axis_angle_to_matrix
 
-    ep = decafsim.dataset.open(data).episode(2)
+    ep = decafsim.data.dataset.open(data).episode(2)
     L = ep.labels
     rot = L["head_param_rotation"]
     R = axis_angle_to_matrix(rot)
@@ -299,8 +299,8 @@ def test_checkpoint_round_trip_and_errors(data, tmp_path):
 
 def test_training_errors(data, tmp_path):
     """Too few frames -> DatasetError; a diverging run -> TrainingError; bad settings -> ValueError."""
-    from decafsim.episode import SimConfig
-    from decafsim.generate import generate
+    from decafsim.data.episode import SimConfig
+    from decafsim.data.generate import generate
 
     one = tmp_path / "one"
     generate(one, episodes=1, seed=0, config=SimConfig(frames=1, resolution=32, crop_size=32, substeps=1, iterations=1),

@@ -38,9 +38,9 @@ def runs(data, tmp_path_factory):
 
 
 def _positions(data, ids):
-    import decafsim.dataset
+    import decafsim.data.dataset
 
-    all_ids = decafsim.dataset.open(data).episode_ids
+    all_ids = decafsim.data.dataset.open(data).episode_ids
     return [all_ids.index(e) for e in ids]
 
 
@@ -64,7 +64,7 @@ def _close(got, want, where, rel=1e-5):
 def test_totals_and_per_episode_match_train_evaluate(runs, data, network):
     """Totals == train.evaluate on the same episodes and batch size (DePriNet: the same CVAE noise); each
     episode == train.evaluate on that episode alone; additive metrics: frame-weighted mean of episodes == total."""
-    import decafsim.dataset
+    import decafsim.data.dataset
 
     ckpt = runs[network]
     ck = load_checkpoint(ckpt)
@@ -72,7 +72,7 @@ def test_totals_and_per_episode_match_train_evaluate(runs, data, network):
     assert res["episodes_from"] == "validation" and res["episode_ids"] == ck.dataset["val_episode_ids"], res["episode_ids"]
     assert res["trained_on_this_dataset"] and res["frames"] == 4 * len(res["episode_ids"])
     _close(res["metrics"], _oracle(ckpt, data, res["episode_ids"], 3), f"{network} validation")
-    ids = decafsim.dataset.open(data).episode_ids
+    ids = decafsim.data.dataset.open(data).episode_ids
     full = evaluate_checkpoint(ckpt, data, episodes=ids, batch=3)  # 12 frames: batches cross episode boundaries
     assert full["episodes_from"] == "given" and full["frames"] == 12 and len(full["per_frame"]) == 12
     _close(full["metrics"], _oracle(ckpt, data, ids, 3), f"{network} all episodes")
@@ -91,7 +91,7 @@ def test_totals_and_per_episode_match_train_evaluate(runs, data, network):
     if network == "defconnet":
         ld = full["largest_deformation"]
         worst = max(full["per_frame"], key=lambda f: f["gt_max_mm"])
-        ep = decafsim.dataset.open(data).episode_by_id(ld["episode"])
+        ep = decafsim.data.dataset.open(data).episode_by_id(ld["episode"])
         true_max = float(np.linalg.norm(ep.labels["head_displacement"][ld["frame"]], axis=-1).max()) * 1e3
         assert (ld["episode"], ld["frame"]) == (worst["episode"], worst["frame"]) and abs(true_max - ld["gt_max_mm"]) < 1e-3, (
             ld, true_max)
@@ -183,7 +183,7 @@ def test_errors(runs, data, tmp_path, capsys):
 
 def test_default_episodes_on_another_dataset_are_all(runs, data, tmp_path):
     """The validation split means nothing on another dataset (other manifest digest): every episode is evaluated."""
-    import decafsim.dataset
+    import decafsim.data.dataset
 
     other = tmp_path / "other"
     shutil.copytree(data, other)
@@ -192,6 +192,6 @@ def test_default_episodes_on_another_dataset_are_all(runs, data, tmp_path):
     (other / "manifest.json").write_text(json.dumps(m))
     res = evaluate_checkpoint(runs["defconnet"], other)
     assert res["episodes_from"] == "all (not the training dataset)" and not res["trained_on_this_dataset"]
-    assert res["episode_ids"] == decafsim.dataset.open(other).episode_ids and res["frames"] == 12
+    assert res["episode_ids"] == decafsim.data.dataset.open(other).episode_ids and res["frames"] == 12
     paths = write_evaluation(res, tmp_path / "w", plot=False)
     assert json.loads(open(paths["metrics"]).read())["frames"] == 12

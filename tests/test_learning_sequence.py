@@ -236,9 +236,9 @@ def test_t5_checkpoint_round_trip_evaluation_and_cli(data, tmp_path, capsys):
         assert torch.equal(want[k], have[k]), f"{k}: max |diff| {float((want[k] - have[k]).abs().max())}"
     ev = evaluate_checkpoint(res.checkpoint, data, batch=3)
     assert ev["sequence_length"] == T5 and ev["frames"] == 6 * len(ev["episode_ids"]), (ev["sequence_length"], ev["frames"])
-    import decafsim.dataset
+    import decafsim.data.dataset
 
-    ids = decafsim.dataset.open(data).episode_ids
+    ids = decafsim.data.dataset.open(data).episode_ids
     val = FrameDataset(data, episodes=[ids.index(e) for e in ev["episode_ids"]], image_size=32, sequence_length=T5)
     oracle = evaluate(ck.model, val, _small(sequence_length=T5, batch_size=3))
     for k, w in oracle.items():

@@ -9,8 +9,8 @@ simulated head does not; thin tissue over bone (forehead) yields less than thick
 import numpy as np
 import pytest
 
-from decafsim.scenario import scenario_from_dict
-from decafsim.simulation import CONTACT_DISTANCE, load_scene_head, run_scenario
+from decafsim.sim.scenario import scenario_from_dict
+from decafsim.sim.simulation import CONTACT_DISTANCE, load_scene_head, run_scenario
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +69,7 @@ def test_contact_labels_follow_the_rule(cheek):
 
 def _inward_depth(result, head, name):
     """How far the named skin point moved along its inward normal [m] at the last frame."""
-    from decafsim.topology import vertex_normals
+    from decafsim.geometry.topology import vertex_normals
 
     vid = head.named_points[name]
     n = vertex_normals(head.V, head.F)[vid]

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from decafsim.errors import DatasetError, ShapeError
-from decafsim.recording import Camera, Recording
+from decafsim.sim.recording import Camera, Recording
 
 
 def _recording(T=4, n=5, with_hand=True):

@@ -5,7 +5,7 @@ import pytest
 import warp as wp
 
 from decafsim.errors import MeshError, SceneError, ShapeError
-from decafsim.recording import Camera
+from decafsim.sim.recording import Camera
 from decafsim.render import SEGMENT_FACE, SEGMENT_HAND, Light, Renderer, check_camera, contact_sheet, look_at, random_light
 
 trimesh = pytest.importorskip("trimesh")

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from decafsim.errors import SceneError
-from decafsim.scenario import DEMO_SCENARIO, depth_profile, load_scenario, scenario_from_dict
+from decafsim.sim.scenario import DEMO_SCENARIO, depth_profile, load_scenario, scenario_from_dict
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from decafsim.errors import SolverError
-from decafsim.scene import SceneBuilder
+from decafsim.sim.scene import SceneBuilder
 from decafsim.solvers import Schedule, SolverBase, SolverVolumetric, SolverXPBD
 from decafsim.solvers.schedule import BLOCK_MIN_SCENES, choose_volumetric, choose_xpbd, parse_schedule
 from shapes import box, grid, tet_block
@@ -214,7 +214,7 @@ def _surface(*, requires_grad=False, hand=False, mesh=False, track=False, scenes
 
 
 def _volumetric(requires_grad=False):
-    from decafsim.volumetric import VolumetricBuilder, VolumetricHead
+    from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead
 
     P, T, base, top = tet_block(2, 2, 1, 0.01, 0.01, 0.005)
     head = VolumetricHead.from_tets(P, T, kinematic=base, skin_V=P[top], skin_F=np.zeros((0, 3), np.int64))

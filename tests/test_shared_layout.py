@@ -9,7 +9,7 @@ summing in incidence order.
 import numpy as np
 import pytest
 
-from decafsim.scene import SceneBuilder
+from decafsim.sim.scene import SceneBuilder
 from decafsim.solvers.xpbd.launch import vertex_incidences
 from decafsim.solvers.xpbd.shared_layout import block_halo, element_layout, rcb_order
 from shapes import grid

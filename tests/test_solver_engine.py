@@ -5,7 +5,7 @@ import pytest
 import warp as wp
 
 from decafsim.errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
-from decafsim.scene import SceneBuilder
+from decafsim.sim.scene import SceneBuilder
 from decafsim.solvers import Schedule, SolverXPBD, hand_distance
 from decafsim.kernels.xpbd_contact import capsules_now_strided
 from shapes import box, colour_conflicts, grid
@@ -470,11 +470,11 @@ def test_block_kernel_reads_one_scenes_elements_for_every_scene():
 
 
 def test_model_colours_fill_the_block_kernels_rounds():
-    """The model's element colours are balanced for decafsim.scene.COLOUR_LANES threads: on a 50 x 50 grid
+    """The model's element colours are balanced for decafsim.sim.scene.COLOUR_LANES threads: on a 50 x 50 grid
     the rounds of 256 elements per iteration are within 10 % of ceil(elements / 256), with as many
     colours as the greedy colouring, and the colouring is valid (no vertex twice in a colour)."""
-    from decafsim.coloring import color_constraints
-    from decafsim.scene import COLOUR_LANES
+    from decafsim.geometry.coloring import color_constraints
+    from decafsim.sim.scene import COLOUR_LANES
 
     V, F = grid(50, 50, 0.005)
     b = SceneBuilder()

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from decafsim.scene import SceneBuilder
+from decafsim.sim.scene import SceneBuilder
 from decafsim.solvers import SolverXPBD
 from shapes import grid
 
@@ -211,7 +211,7 @@ def _hand_sheet_loss(hand, pose, rot, trans):
 def test_grad_hand_pose_through_kinematics(posed_hand):
     """dL/d(MANO-style pose, global rotation, translation) of the embedded hand, taped through
     HandKinematics.update and wp.copy into the control's capsule arrays, vs central FD."""
-    from decafsim.hand_kinematics import HandKinematics
+    from decafsim.assets.hand_kinematics import HandKinematics
 
     hand, pose, rot, trans = posed_hand
     m = _hand_sheet(hand, True)

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from decafsim.scene import SceneBuilder, _dihedral_np
+from decafsim.sim.scene import SceneBuilder, _dihedral_np
 from decafsim.solvers import SolverXPBD, hand_distance
 from shapes import grid, sheet_over_box
 

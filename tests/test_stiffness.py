@@ -19,7 +19,7 @@ from decafsim.stiffness import (
     transfer_stiffness,
     uniform_stiffness,
 )
-from decafsim.topology import bend_quads, unique_edges
+from decafsim.geometry.topology import bend_quads, unique_edges
 
 trimesh = pytest.importorskip("trimesh")
 igl = pytest.importorskip("igl")

@@ -6,7 +6,7 @@ import pytest
 trimesh = pytest.importorskip("trimesh")
 pytest.importorskip("pytetwild")
 
-from decafsim.tetra import tet_min_dihedral_deg, tet_volumes, tetrahedralize_tissue  # noqa: E402
+from decafsim.geometry.tetra import tet_min_dihedral_deg, tet_volumes, tetrahedralize_tissue  # noqa: E402
 
 R_OUT, R_IN = 0.08, 0.06
 
@@ -88,7 +88,7 @@ def test_default_head_takes_the_shipped_tet_mesh_without_ftetwild(monkeypatch):
 
     from decafsim import tetra
     from decafsim.assets import default_head
-    from decafsim.volumetric import VolumetricHead
+    from decafsim.sim.volumetric import VolumetricHead
 
     digest = hashlib.sha256(tetra.DEFAULT_TISSUE_PATH.read_bytes()).hexdigest()
     assert digest == tetra.DEFAULT_TISSUE_SHA256, f"shipped tet mesh sha256 {digest}, expected {tetra.DEFAULT_TISSUE_SHA256}"
@@ -116,7 +116,7 @@ def test_default_head_takes_the_shipped_tet_mesh_without_ftetwild(monkeypatch):
 def test_another_head_or_option_does_not_take_the_shipped_mesh():
     """packaged_tissue answers None for a moved skin or a different edge length (those go through fTetWild)."""
     from decafsim.assets import default_head
-    from decafsim.tetra import DEFAULT_TISSUE_OPTIONS, packaged_tissue
+    from decafsim.geometry.tetra import DEFAULT_TISSUE_OPTIONS, packaged_tissue
 
     head = default_head()
     args = (head.V, head.F, head.skull_V, head.skull_F)

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from decafsim.topology import bend_quads, unique_edges, vertex_normals
+from decafsim.geometry.topology import bend_quads, unique_edges, vertex_normals
 from shapes import colour_conflicts
 
 # a regular octahedron, faces counter-clockwise seen from outside
@@ -30,7 +30,7 @@ def test_balanced_colours_fill_the_rounds_of_a_block():
     """balance_colours keeps a valid colouring of the same colours and brings the rounds of 256 (and 128)
     lanes within 10 % of the bound ceil(total / lanes) on a grid's edge + hinge elements (greedy 50 and
     92 rounds, balanced 45 and 84, bounds 42 and 83)."""
-    from decafsim.coloring import balance_colours, color_constraints
+    from decafsim.geometry.coloring import balance_colours, color_constraints
 
     n = 60
     ij = np.arange(n * n).reshape(n, n)

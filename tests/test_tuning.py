@@ -57,7 +57,7 @@ def sphere():
 
 def test_log_ratio_matches_the_scene_defaults():
     """A factor c is the shift log(c) / L only if L matches add_head's compliance ranges."""
-    from decafsim.scene import SceneBuilder
+    from decafsim.sim.scene import SceneBuilder
 
     sig = inspect.signature(SceneBuilder.add_head).parameters
     for key in ("stretch_compliance_range", "bend_compliance_range"):
@@ -282,8 +282,8 @@ def _cli(argv):
 @pytest.fixture(scope="module")
 def scene_run(tmp_path_factory):
     """A 4-frame default-head poke written as `decafsim simulate` writes it."""
-    from decafsim.scenario import load_scenario
-    from decafsim.simulation import run_scenario
+    from decafsim.sim.scenario import load_scenario
+    from decafsim.sim.simulation import run_scenario
 
     d = tmp_path_factory.mktemp("tune")
     (d / "scene.json").write_text(json.dumps(SCENE))
@@ -294,7 +294,7 @@ def scene_run(tmp_path_factory):
 
 def test_problem_from_scenario_reproduces_simulate(scene_run):
     """TuneProblem.from_scenario + Rollout give run_scenario's frames: the observed run has loss 0."""
-    from decafsim.scenario import load_scenario
+    from decafsim.sim.scenario import load_scenario
 
     d, result = scene_run
     pr = TuneProblem.from_scenario(load_scenario(d / "scene.json"))

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from decafsim.errors import UsdError
-from decafsim.recording import Camera
+from decafsim.sim.recording import Camera
 from decafsim.usd import WriterUSD, camera_to_usd, colormap, write_recording
 from decafsim.usd.colors import COLOR_LEVELS, indexed_colormap
 from decafsim.usd._synthetic import icosphere, synthetic_recording

@@ -1,10 +1,10 @@
-"""decafsim.validate: every documented error, with the index and name in its message; closed-form distances."""
+"""decafsim.geometry.validate: every documented error, with the index and name in its message; closed-form distances."""
 
 import numpy as np
 import pytest
 
 from decafsim.errors import DecafsimError, MeshError, ShapeError, StiffnessError
-from decafsim.validate import validate_array, validate_mesh, validate_skull_inside, validate_stiffness
+from decafsim.geometry.validate import validate_array, validate_mesh, validate_skull_inside, validate_stiffness
 
 
 def _sphere(radius, level=2):

@@ -1,4 +1,4 @@
-"""Volumetric skull-backed head (decafsim.volumetric): embedded-skin contact, thin vs thick
+"""Volumetric skull-backed head (decafsim.sim.volumetric): embedded-skin contact, thin vs thick
 tissue under a press, rest stability, rigid head motion, batching, capture, paths, errors,
 and the demo poke against the surface model."""
 
@@ -8,7 +8,7 @@ import warp as wp
 
 from decafsim.errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
 from decafsim.solvers import SolverVolumetric
-from decafsim.volumetric import VolumetricBuilder, VolumetricHead, lame_parameters
+from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead, lame_parameters
 from shapes import CHECK_BLOCK_YOUNGS, check_block
 from shapes import tet_block as block
 
@@ -263,8 +263,8 @@ def test_demo_poke_on_the_volumetric_head_matches_the_surface_model():
     pytest.importorskip("pytetwild")
     igl = pytest.importorskip("igl")
     from decafsim.assets import default_hand
-    from decafsim.scenario import scenario_from_dict
-    from decafsim.simulation import hand_trajectory, load_scene_head, run_scenario, scene_stiffness
+    from decafsim.sim.scenario import scenario_from_dict
+    from decafsim.sim.simulation import hand_trajectory, load_scene_head, run_scenario, scene_stiffness
 
     sc = scenario_from_dict({"frames": 8, "hand": {"keyframes": [[0, -0.004], [7, 0.015]]}})
     surface = run_scenario(sc, device="cpu", progress=False)
@@ -321,11 +321,11 @@ def test_scene_builder_and_scene_files_reach_the_volumetric_head():
     refuses it, naming SolverVolumetric)."""
     pytest.importorskip("pytetwild")
     from decafsim.errors import SceneError
-    from decafsim.scenario import scenario_from_dict
-    from decafsim.scene import SceneBuilder
-    from decafsim.simulation import load_scene_head, run_scenario
+    from decafsim.sim.scenario import scenario_from_dict
+    from decafsim.sim.scene import SceneBuilder
+    from decafsim.sim.simulation import load_scene_head, run_scenario
     from decafsim.solvers import Schedule, SolverXPBD
-    from decafsim.volumetric import ModelVolumetric
+    from decafsim.sim.volumetric import ModelVolumetric
 
     sc = scenario_from_dict({"frames": 6, "head": {"volumetric": True},
                              "hand": {"keyframes": [[0, -0.004], [5, 0.012]]}}, where="test")

@@ -19,7 +19,7 @@ import warp as wp
 
 from decafsim.errors import SceneError, ShapeError, SolverError
 from decafsim.solvers import SolverVolumetric
-from decafsim.volumetric import VolumetricBuilder, VolumetricHead
+from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead
 from shapes import tet_block as block
 
 wp.config.log_level = wp.LOG_WARNING

@@ -1,6 +1,6 @@
 """decafsim.usd: USD scene exchange (the only part of decafsim that imports pxr).
 
-Export a :class:`decafsim.recording.Recording` with :func:`write_recording` (or stream frames
+Export a :class:`decafsim.sim.recording.Recording` with :func:`write_recording` (or stream frames
 with :class:`WriterUSD`), read any stage's meshes with :func:`read_meshes` / :func:`read_head`,
 read decafsim's own stages back with :func:`read_recording` / :func:`read_primvars`, and
 validate with :func:`check_stage` (the ``decafsim usd-check`` command: OpenUSD's validators,

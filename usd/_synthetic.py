@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from ..recording import Camera, Recording
+from ..sim.recording import Camera, Recording
 
 __all__ = ["icosphere", "synthetic_recording"]
 

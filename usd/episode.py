@@ -13,15 +13,15 @@ def write_episode(dataset, index: int, path, *, by_id: bool = True) -> list:
     """Write one generated episode as USD (head, hand, contacts; :func:`decafsim.usd.write_recording`).
 
     Args:
-        dataset: dataset folder or an opened :class:`decafsim.dataset.Dataset`.
+        dataset: dataset folder or an opened :class:`decafsim.data.dataset.Dataset`.
         index: episode id (``by_id``) or position in id order.
         path: ``.usda`` path (a ``.usdc`` with the frames is written beside it).
 
     Returns:
         the paths written.
     """
-    from decafsim.dataset import open as open_dataset
-    from decafsim.recording import Camera, Recording
+    from decafsim.data.dataset import open as open_dataset
+    from decafsim.sim.recording import Camera, Recording
 
     ds = open_dataset(dataset) if isinstance(dataset, (str, os.PathLike)) else dataset
     ep = ds.episode_by_id(index) if by_id else ds.episode(index)

@@ -287,7 +287,7 @@ def read_primvars(path, *, prim: str = "/World/Head") -> dict:
 
 
 def _read_camera(prim):
-    from ..recording import Camera
+    from ..sim.recording import Camera
 
     K = np.array(prim.GetAttribute("decafsim:intrinsics").Get(), np.float64)
     E = np.array(prim.GetAttribute("decafsim:worldToCamera").Get(), np.float64)
@@ -303,7 +303,7 @@ def read_recording(path):
         path: the root file written (``demo.usda`` of a split layout, or the single file).
 
     Returns:
-        :class:`decafsim.recording.Recording` with the frames, contact labels, stiffness,
+        :class:`decafsim.sim.recording.Recording` with the frames, contact labels, stiffness,
         undeformed pose, hand, skull, camera (K and OpenCV extrinsics exactly as written),
         ``start_frame``, ``fps`` and ``params`` of the writer; float32 arrays equal bit for
         bit to what was written.
@@ -311,7 +311,7 @@ def read_recording(path):
     Raises:
         UsdError: missing or corrupt file, a stage decafsim did not write, or missing frames.
     """
-    from ..recording import Recording
+    from ..sim.recording import Recording
 
     p = pxr()
     stage, world, head = _decafsim_stage(path)

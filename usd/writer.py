@@ -273,7 +273,7 @@ class WriterUSD:
         self._hand_n = int(vertex_count)
 
     def set_camera(self, camera):
-        """Author /World/Camera from a :class:`decafsim.recording.Camera` (OpenCV pinhole)."""
+        """Author /World/Camera from a :class:`decafsim.sim.recording.Camera` (OpenCV pinhole)."""
         p = pxr()
         T = p.Sdf.ValueTypeNames
         self._check_open()
@@ -456,7 +456,7 @@ def write_recording(
     color_range: tuple[float, float] | None = None,
     normals: bool = True,
 ) -> list[Path]:
-    """Write a :class:`decafsim.recording.Recording` to USD in one call.
+    """Write a :class:`decafsim.sim.recording.Recording` to USD in one call.
 
     Args:
         recording: the frames, meshes, camera and parameters to write.

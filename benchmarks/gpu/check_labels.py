@@ -19,9 +19,9 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING
 sys.path.insert(0, "benchmarks")
 
-from decafsim.actions import sample_episode  # noqa: E402
-from decafsim.episode import EpisodeRunner, SimConfig, episode_camera, episode_light  # noqa: E402
-from decafsim.labels import FrameLabeller  # noqa: E402
+from decafsim.data.actions import sample_episode  # noqa: E402
+from decafsim.data.episode import EpisodeRunner, SimConfig, episode_camera, episode_light  # noqa: E402
+from decafsim.data.labels import FrameLabeller  # noqa: E402
 
 OUT = os.environ.get("OUT", "/tmp")
 GPU = os.environ.get("CHECK_DEVICE", "cuda:0")

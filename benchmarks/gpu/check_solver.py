@@ -24,7 +24,7 @@ wp.config.log_level = wp.LOG_WARNING
 sys.path.insert(0, "benchmarks")
 sys.path.insert(0, "tests")
 
-from decafsim.scene import SceneBuilder  # noqa: E402
+from decafsim.sim.scene import SceneBuilder  # noqa: E402
 from decafsim.solvers import SolverXPBD, hand_distance  # noqa: E402
 from shapes import grid  # noqa: E402  (tests/shapes.py)
 

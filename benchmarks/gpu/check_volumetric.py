@@ -22,7 +22,7 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING
 
 from decafsim.solvers import SolverVolumetric  # noqa: E402
-from decafsim.volumetric import VolumetricBuilder, VolumetricHead  # noqa: E402
+from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "tests"))
 from shapes import CHECK_BLOCK_YOUNGS, check_block  # noqa: E402  (tests/shapes.py)

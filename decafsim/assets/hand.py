@@ -1,7 +1,7 @@
 """A MANO-like parametric hand: 16-joint skeleton, linear blend skinning and a capsule SDF.
 
 ``HandModel.forward(pose, shape, rotation, translation) -> HandPose`` is the NumPy
-reference (float64 inside); :class:`decafsim.hand_kinematics.HandKinematics` evaluates the
+reference (float64 inside); :class:`decafsim.assets.hand_kinematics.HandKinematics` evaluates the
 same model with Warp kernels, batched and differentiable. The same class holds the
 embedded default hand (:func:`default_hand`) and MANO model files
 (:func:`decafsim.io.mano.load_mano`).

@@ -253,7 +253,7 @@ def _relax(V, F, ref, *, weight, iterations, below_deg):
     Each step is projected back onto the reference surface; vertices of good triangles stay
     where the decimation put them (it placed them on features: lips, eyelids, nostrils).
     """
-    from ..topology import unique_edges
+    from ..geometry.topology import unique_edges
 
     E = unique_edges(F)
     n = len(V)
@@ -360,7 +360,7 @@ def decimate(V, F, target_vertices):
 
 def check_closed_manifold(V, F, name):
     """Raise :class:`MeshError` unless (V, F) is one closed, manifold, outward-wound surface."""
-    from ..topology import edge_face_incidence
+    from ..geometry.topology import edge_face_incidence
 
     F = np.asarray(F, np.int64)
     edges, inverse, counts = edge_face_incidence(F)

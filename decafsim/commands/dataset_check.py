@@ -1,6 +1,6 @@
 """``decafsim dataset-check DIR [--repair]``: verify a dataset's manifest, checksums, digests and schema;
 exit 1 on any problem. ``--repair`` first rebuilds a lost or truncated manifest from the intact
-episode folders (:func:`decafsim.dataset.repair_manifest`)."""
+episode folders (:func:`decafsim.data.dataset.repair_manifest`)."""
 
 import sys
 
@@ -19,7 +19,7 @@ def add_arguments(parser):
 
 
 def run(args) -> int:
-    from ..dataset import check_dataset, open_dataset, read_manifest, repair_manifest
+    from ..data.dataset import check_dataset, open_dataset, read_manifest, repair_manifest
     from ..errors import DatasetError
 
     quiet = getattr(args, "quiet", False)

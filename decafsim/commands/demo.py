@@ -28,8 +28,8 @@ def add_arguments(parser):
 
 def run(args) -> int:
     from decafsim.plotting import render_head_comparison, render_head_scalar
-    from decafsim.scenario import DEMO_SCENARIO, scenario_from_dict
-    from decafsim.simulation import load_scene_head, run_scenario, scene_stiffness
+    from decafsim.sim.scenario import DEMO_SCENARIO, scenario_from_dict
+    from decafsim.sim.simulation import load_scene_head, run_scenario, scene_stiffness
 
     from ._outputs import deepest_displacement_mm, demo_camera, render_frames, write_run, write_summary
 

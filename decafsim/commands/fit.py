@@ -50,7 +50,7 @@ def add_arguments(parser):
 
 def resolve_episode(path, episode_id=None):
     """(dataset root, Episode) for a dataset folder (+ optional id) or an episode folder. Raises DatasetError."""
-    import decafsim.dataset
+    import decafsim.data.dataset
     from decafsim.errors import DatasetError
 
     p = Path(path)
@@ -65,7 +65,7 @@ def resolve_episode(path, episode_id=None):
         episode_id = eid
     else:
         root = p
-    ds = decafsim.dataset.open(root)
+    ds = decafsim.data.dataset.open(root)
     if len(ds) == 0:
         raise DatasetError(f"{root}: the dataset has no episodes")
     if episode_id is None:
@@ -87,9 +87,9 @@ def defconnet_predictions(checkpoint, root, episode, frames=None) -> dict:
 
 
 def _episode_index(root, episode_id):
-    import decafsim.dataset
+    import decafsim.data.dataset
 
-    ds = decafsim.dataset.open(root)
+    ds = decafsim.data.dataset.open(root)
     for i in range(len(ds)):
         if ds.episode(i).id == episode_id:
             return i

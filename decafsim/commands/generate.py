@@ -60,8 +60,8 @@ def default_batch(batch, device) -> int:
 
 
 def run(args) -> int:
-    from decafsim.episode import SimConfig
-    from decafsim.generate import generate
+    from decafsim.data.episode import SimConfig
+    from decafsim.data.generate import generate
 
     config = SimConfig(frames=args.frames, fps=args.fps, resolution=args.resolution,
                        crop_size=args.crop_size if args.crop_size is not None else min(args.resolution, 224),
@@ -81,7 +81,7 @@ def write_usd_stage(out, episode_id) -> None:
     """``--usd``: the episode's stage as ``OUT/usd/ep_XXXXXX.usda`` (:func:`decafsim.usd.write_episode`)."""
     import os
 
-    from decafsim.dataset import format as fmt
+    from decafsim.data.dataset import format as fmt
     from decafsim.usd import write_episode
 
     write_episode(out, episode_id, os.path.join(out, "usd", f"{fmt.episode_folder(episode_id)}.usda"))

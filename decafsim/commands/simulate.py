@@ -2,7 +2,7 @@
 
 Writes the same outputs as the demo for that one stiffness kind: ``<name>_frames.npz``,
 ``displacement.png`` (|displacement| at the deepest frame), ``<name>.usda`` (+ ``.usdc``) and
-``summary.json``. See ``decafsim.scenario`` for the file format and ``examples/`` for files.
+``summary.json``. See ``decafsim.sim.scenario`` for the file format and ``examples/`` for files.
 """
 
 from pathlib import Path
@@ -20,8 +20,8 @@ def add_arguments(parser):
 
 def run(args) -> int:
     from decafsim.plotting import render_head_scalar
-    from decafsim.scenario import load_scenario
-    from decafsim.simulation import run_scenario
+    from decafsim.sim.scenario import load_scenario
+    from decafsim.sim.simulation import run_scenario
 
     from ._outputs import deepest_displacement_mm, write_run, write_summary
 

@@ -35,7 +35,7 @@ def write_vtu(tissue, path: Path) -> None:
 
 def run(args) -> int:
     from decafsim.errors import SceneError
-    from decafsim.tetra import tetrahedralize_tissue
+    from decafsim.geometry.tetra import tetrahedralize_tissue
 
     if (args.head is None) != (args.skull is None):
         raise SceneError("decafsim tetra: give both --head and --skull, or neither (the embedded head)")

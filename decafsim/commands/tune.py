@@ -54,7 +54,7 @@ def add_arguments(parser):
 
 def _problem(args):
     from decafsim.errors import SceneError
-    from decafsim.scenario import load_scenario
+    from decafsim.sim.scenario import load_scenario
     from decafsim.tuning.sweep import TuneProblem
 
     scenario = load_scenario(args.scene)

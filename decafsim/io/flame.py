@@ -21,7 +21,7 @@ import numpy as np
 
 from ..assets.head_model import HeadModel
 from ..errors import AssetError
-from ..validate import validate_mesh
+from ..geometry.validate import validate_mesh
 from ._pickle import ChumpyStub, SparseStub, load_pickle, to_numpy
 
 __all__ = [
@@ -161,7 +161,7 @@ def load_flame(path, *, shape_count: int = 10, expression_count: int = 10,
 
     The result is the same kind of object as the embedded default head's model, so fitting
     and simulation code treat both alike. The mesh is checked with
-    :func:`decafsim.validate.validate_mesh` (FLAME is open at the neck and eyes, so
+    :func:`decafsim.geometry.validate.validate_mesh` (FLAME is open at the neck and eyes, so
     boundaries are allowed).
 
     Args:

@@ -19,7 +19,7 @@ ICP; :func:`decafsim.stiffness.align_similarity`), and then
 - ``landmarks``, when none are given: the same nearest-vertex transfer of the default's
   iBUG-68 landmarks (approximate; pass the skin's own for fitting work);
 - **no skull given**: the default skull, moved by the same similarity. It must lie strictly
-  inside the user's skin (:func:`decafsim.validate.validate_skull_inside`); if it does not,
+  inside the user's skin (:func:`decafsim.geometry.validate.validate_skull_inside`); if it does not,
   :class:`AssetError` says where it pokes out and asks for a skull file. A transferred skull
   is an approximation: for stiffness work on a specific subject, pass its skull.
 """
@@ -30,7 +30,7 @@ import numpy as np
 
 from .._optional import require
 from ..errors import AssetError, MeshError
-from ..validate import validate_array, validate_mesh, validate_skull_inside
+from ..geometry.validate import validate_array, validate_mesh, validate_skull_inside
 
 __all__ = ["load_head", "LANDMARK_COUNT"]
 

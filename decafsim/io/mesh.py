@@ -2,7 +2,7 @@
 
 ``V, F = load_mesh("head.obj")`` gives Warp-ready arrays: positions [m] float32
 [vertex_count, 3] and triangles int32 [face_count, 3], checked by
-:func:`decafsim.validate.validate_mesh` (errors name the file and the element index).
+:func:`decafsim.geometry.validate.validate_mesh` (errors name the file and the element index).
 
 How each format is read:
 
@@ -26,8 +26,8 @@ import numpy as np
 
 from .._optional import require
 from ..errors import AssetError, MeshError
-from ..topology import edge_face_incidence
-from ..validate import validate_mesh
+from ..geometry.topology import edge_face_incidence
+from ..geometry.validate import validate_mesh
 
 __all__ = ["load_mesh", "weld_vertices", "read_obj"]
 

@@ -311,9 +311,9 @@ def fitted_map(problem: TuneProblem, result: FitResult):
 
 
 def fitted_recording(problem: TuneProblem, result: FitResult, *, frames=None, device=None):
-    """A :class:`decafsim.recording.Recording` of the fitted run (poke 0), stiffness = the clipped fit."""
+    """A :class:`decafsim.sim.recording.Recording` of the fitted run (poke 0), stiffness = the clipped fit."""
     from .. import __version__
-    from ..recording import Recording
+    from ..sim.recording import Recording
     from .sweep import simulate_batch
 
     out = simulate_batch(problem, result.stiffness[None], scales=[result.scale], frames=frames, device=device)

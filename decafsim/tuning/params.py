@@ -1,7 +1,7 @@
 """Stiffness parameterisations for sweeps and calibration (issue #7).
 
 The solver maps a per-vertex stiffness s to XPBD compliance log-linearly
-(``decafsim.scene``): ``alpha = alpha_stiff^s alpha_soft^(1 - s) / stiffness_scale``, so the
+(``decafsim.sim.scene``): ``alpha = alpha_stiff^s alpha_soft^(1 - s) / stiffness_scale``, so the
 stiffness k = 1 / alpha of an element is ``k(s) = k_soft exp(s L)`` with
 ``L = log(alpha_soft / alpha_stiff)`` (log 1000 for the default ranges). A stiffness factor
 c on a vertex is therefore the shift ``s -> s + log(c) / L``: exact, linear in log(c), with

@@ -2,7 +2,7 @@
 
 :class:`TuneProblem` is one scene file's data path (head, pinned neck, skull collider,
 skull-backing tracking, hand trajectory, solver settings) as plain arrays, following
-:func:`decafsim.simulation.run_scenario` step by step, so a batched or differentiable
+:func:`decafsim.sim.simulation.run_scenario` step by step, so a batched or differentiable
 rollout here reproduces ``decafsim simulate`` (same model, same frames). It holds P
 "pokes" (hand trajectories) that share the head; the CLI has P = 1.
 
@@ -33,7 +33,7 @@ from .params import LOG_RATIO, disjoint_regions, normalised_distance
 __all__ = ["TuneProblem", "build_model", "set_frame", "track_weights", "simulate_batch", "run_metrics",
            "parse_param", "run_sweep", "write_sweep"]
 
-TRACK_WEIGHT_MIN = 0.05  # as decafsim.simulation.TRACK_WEIGHT_MIN
+TRACK_WEIGHT_MIN = 0.05  # as decafsim.sim.simulation.TRACK_WEIGHT_MIN
 
 
 @dataclass
@@ -115,9 +115,9 @@ class TuneProblem:
 
     @classmethod
     def from_scenario(cls, scenario, *, device=None, head=None) -> "TuneProblem":
-        """The data path of :func:`decafsim.simulation.run_scenario` for ``scenario``, as arrays."""
+        """The data path of :func:`decafsim.sim.simulation.run_scenario` for ``scenario``, as arrays."""
         from ..assets import default_hand
-        from ..simulation import SKULL_CLEARANCE, hand_trajectory, load_scene_head, scene_stiffness
+        from ..sim.simulation import SKULL_CLEARANCE, hand_trajectory, load_scene_head, scene_stiffness
 
         head = head if head is not None else load_scene_head(scenario)
         smap = scene_stiffness(scenario, head, device=device)
@@ -143,13 +143,13 @@ class TuneProblem:
 
 
 def track_weights(s, track_scale) -> np.ndarray:
-    """Skull-backing weights of :func:`decafsim.simulation.skull_backing_weights` for per-vertex s."""
+    """Skull-backing weights of :func:`decafsim.sim.simulation.skull_backing_weights` for per-vertex s."""
     return float(track_scale) * np.maximum(np.asarray(s, np.float64), TRACK_WEIGHT_MIN)
 
 
 def build_model(problem: TuneProblem, scene_count: int, *, device=None, requires_grad=False):
     """A Model of ``scene_count`` copies of the problem's scene (as run_scenario builds one)."""
-    from ..scene import SceneBuilder
+    from ..sim.scene import SceneBuilder
 
     b = SceneBuilder()
     b.add_head(problem.V, problem.F, stiffness=np.clip(problem.base_stiffness, 0.0, 1.0), pinned=problem.pinned)
@@ -196,7 +196,7 @@ def simulate_batch(problem: TuneProblem, stiffness, *, scales=None, track_scales
     """
     import warp as wp
 
-    from ..simulation import CONTACT_DISTANCE
+    from ..sim.simulation import CONTACT_DISTANCE
     from ..solvers import hand_distance
 
     S = np.atleast_2d(np.asarray(stiffness, np.float64))
@@ -240,7 +240,7 @@ def run_metrics(problem: TuneProblem, q, phi_min) -> dict:
     frame), and per region r: ``<r>_max_mm`` (over frames and vertices) and ``<r>_mean_mm``
     (mean over the region at the deepest frame).
     """
-    from ..topology import unique_edges
+    from ..geometry.topology import unique_edges
 
     rest = problem.V.astype(np.float32)
     d = np.linalg.norm(q - rest[None], axis=2)

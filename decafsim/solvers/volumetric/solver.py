@@ -1,6 +1,6 @@
 """XPBD solver of the volumetric head (:class:`SolverVolumetric`): tets + contact on the embedded skin.
 
-The model, its states and the tissue mesh live in :mod:`decafsim.volumetric`; the kernels in
+The model, its states and the tissue mesh live in :mod:`decafsim.sim.volumetric`; the kernels in
 ``kernels/xpbd_volumetric.py`` (launches), ``kernels/xpbd_tet.py`` (tet constraints) and
 ``kernels/xpbd_embedded.py`` (the embedded skin's contact and friction).
 """
@@ -11,7 +11,7 @@ import numpy as np
 import warp as wp
 
 from ...errors import SolverError
-from ...volumetric import ModelVolumetric
+from ...sim.volumetric import ModelVolumetric
 from ..base import SolverBase
 from ..schedule import Schedule, choose_volumetric
 
@@ -51,7 +51,7 @@ class SolverVolumetric(SolverBase):
     Mueller 2021 (stable Neo-Hookean constraints); Mueller et al. 2007 (friction).
 
     Args:
-        model: the finalized :class:`~decafsim.volumetric.ModelVolumetric`.
+        model: the finalized :class:`~decafsim.sim.volumetric.ModelVolumetric`.
         schedule: :class:`~decafsim.solvers.schedule.Schedule` or its name: AUTO (default) is SEQUENTIAL
             on the CPU (one thread per scene walks the tets in colour order; Gauss-Seidel), JACOBI on
             CUDA (all tets at once, mass splitting; the contacts are always Jacobi) and COLOURED (one

@@ -6,7 +6,7 @@ Pure host arithmetic on the model's arrays and the device's SM count, so every r
 
 import numpy as np
 
-from ...scene import COLOUR_LANES
+from ...sim.scene import COLOUR_LANES
 from .shared_layout import element_layout
 
 __all__ = ["CUDA_BLOCK_DIM", "PERSISTENT_LANES", "block_register_cap", "register_cap",
@@ -15,7 +15,7 @@ __all__ = ["CUDA_BLOCK_DIM", "PERSISTENT_LANES", "block_register_cap", "register
 CUDA_BLOCK_DIM = COLOUR_LANES
 """Threads per scene (256) of the one-block-per-scene Gauss-Seidel kernel that CUDA uses by default
 (``Schedule.BLOCK``; AUTO from :data:`decafsim.solvers.schedule.BLOCK_MIN_SCENES` scenes on): the lanes the
-model's colours are balanced for (``decafsim.scene.COLOUR_LANES``), so the two cannot drift apart. Checked on an
+model's colours are balanced for (``decafsim.sim.scene.COLOUR_LANES``), so the two cannot drift apart. Checked on an
 H200 (benchmarks/gpu/check_solver.py): equal to the CPU sequential kernel within 3.7e-9 m and
 deterministic; 1024 threads do not launch there (the kernel's registers)."""
 

@@ -27,7 +27,7 @@ import numpy as np
 import warp as wp
 
 from ...errors import SolverError
-from ...scene import Model
+from ...sim.scene import Model
 from .shared_layout import block_halo
 from ...kernels import xpbd_block as kb
 from ...kernels import xpbd_integrate as ki
@@ -46,7 +46,7 @@ __all__ = ["SolverXPBD", "hand_distance"]
 
 
 class SolverXPBD(SolverBase):
-    """XPBD solver for a surface :class:`decafsim.scene.Model` (a volumetric head: :class:`SolverVolumetric`).
+    """XPBD solver for a surface :class:`decafsim.sim.scene.Model` (a volumetric head: :class:`SolverVolumetric`).
 
     Args:
         model: the finalized scene.
@@ -532,7 +532,7 @@ def hand_distance(model, control, positions) -> np.ndarray:
     solver; vertices of scenes without a hand get +inf. ``positions``: vec3 [N] wp.array or
     numpy [N, 3] [m]. Mesh colliders are not included.
     """
-    volumetric = hasattr(model, "skin_scene")  # decafsim.volumetric.ModelVolumetric: distances of the skin
+    volumetric = hasattr(model, "skin_scene")  # decafsim.sim.volumetric.ModelVolumetric: distances of the skin
     N = model.skin_count if volumetric else model.vertex_count
     vertex_scene = model.skin_scene if volumetric else model.vertex_scene
     if isinstance(positions, wp.array):

@@ -5,7 +5,7 @@ boxes, and learn per-vertex face displacements and face/hand contact labels; the
 68 face landmarks and 21 hand keypoints in the image.
 
 Conventions:
-- Camera: :class:`decafsim.recording.Camera` (OpenCV: x right, y down, z forward; ``K`` 3x3 [px],
+- Camera: :class:`decafsim.sim.recording.Camera` (OpenCV: x right, y down, z forward; ``K`` 3x3 [px],
   ``world_to_camera`` 4x4). Integer pixel coordinates are pixel centres; a point is *in the image*
   when its nearest pixel exists: -0.5 <= u < W - 0.5 and -0.5 <= v < H - 0.5, and z > 0.
 - Visibility of a keypoint: in the image and not occluded, i.e. the rendered depth at its nearest
@@ -29,8 +29,8 @@ Conventions:
 import numpy as np
 import warp as wp
 
-from .errors import SceneError, ShapeError
-from .recording import Camera
+from ..errors import SceneError, ShapeError
+from ..sim.recording import Camera
 
 __all__ = [
     "to_camera",
@@ -269,7 +269,7 @@ def mesh_signed_distance(points, vertices, faces, *, search_radius: float = 0.05
     Negative inside (winding number), +inf farther than ``search_radius`` [m]. Allocates; for
     per-frame use see :class:`FrameLabeller`, which reuses the renderer's refit meshes.
     """
-    from .kernels import raycast
+    from ..kernels import raycast
 
     device = wp.get_device(device)
     P = wp.array(np.asarray(points, np.float32).reshape(-1, 3), dtype=wp.vec3, device=device)
@@ -291,7 +291,7 @@ def canonical_displacement(deformed, rest, rotation) -> np.ndarray:
         rotation: the head's global rotation, axis-angle [3] (radians) or a matrix [3, 3]
             (T frames: [T, 3] or [T, 3, 3]).
     """
-    from .assets.head_model import axis_angle_to_matrix
+    from ..assets.head_model import axis_angle_to_matrix
 
     D = np.asarray(deformed, np.float64) - np.asarray(rest, np.float64)
     lead = D.shape[:-2]
@@ -333,7 +333,7 @@ class FrameLabeller:
                  contact_threshold: float = 0.005, search_radius: float = 0.05, face_tolerance: float = 0.01,
                  hand_tolerance: float = 0.02, head_albedo=None, hand_albedo=None, background_color=(0.0, 0.0, 0.0),
                  device=None, frames: int = 1):
-        from .render import SEGMENT_FACE, SEGMENT_HAND, Renderer
+        from ..render import SEGMENT_FACE, SEGMENT_HAND, Renderer
 
         if crop_mode not in ("render", "resample"):
             raise SceneError(f"FrameLabeller: crop_mode {crop_mode!r} is not 'render' or 'resample'")
@@ -388,7 +388,7 @@ class FrameLabeller:
     def _contacts(self, count, head_out, hand_out):
         """Signed distances [m] of frame slots 0 .. count-1 (head vertices to the hand, hand vertices to the
         head) into wp arrays [count, Vh], [count, Vk]: one launch each."""
-        from .kernels import raycast
+        from ..kernels import raycast
 
         r = self.renderer
         head_pts, hand_pts = (r.frame_points[m][:count] for m in (0, 1))
@@ -415,7 +415,7 @@ class FrameLabeller:
         Returns:
             (labels, images): dicts of numpy arrays of this frame, keys and shapes as in docs/dataset.md.
         """
-        from .assets.head_model import axis_angle_to_matrix
+        from ..assets.head_model import axis_angle_to_matrix
 
         R = np.asarray(head_rotation, np.float64)
         R = axis_angle_to_matrix(R.reshape(3)) if R.shape != (3, 3) else R
@@ -447,7 +447,7 @@ class FrameLabeller:
             ShapeError: arrays without the same leading frame count T >= 1 or with the wrong vertex counts.
             SceneError: no landmarks (see :meth:`label`), a parameter name without ``head_`` / ``hand_``.
         """
-        from .render import Light, RenderOutput, _as_vertices
+        from ..render import Light, RenderOutput, _as_vertices
 
         camera = self.camera if camera is None else camera
         light = Light() if light is None else light
@@ -512,7 +512,7 @@ class FrameLabeller:
                         images[f"{part}_crop"][f] = r.render(camera=cam, light=light, frame=f - start).numpy(copy=False)[0]
         device_out = dict(zip(("rgb", "depth", "mask", "head_signed_distance", "hand_signed_distance"), img + dist))
         if self.crop_mode == "resample":  # on the device, from the rendered stack (equal to crop_image on CPU)
-            from .kernels.image_crop import crop_bilinear_rgb
+            from ..kernels.image_crop import crop_bilinear_rgb
 
             for part, *_ in parts:
                 boxes = wp.array(labels[f"{part}_crop_box"].astype(np.float64), dtype=wp.float64, device=dev)

@@ -15,8 +15,8 @@ runs on a 5k-vertex head in milliseconds. Each function raises a subclass of
 
 import numpy as np
 
-from ._optional import require
-from .errors import MeshError, ShapeError, StiffnessError
+from .._optional import require
+from ..errors import MeshError, ShapeError, StiffnessError
 from .topology import edge_face_incidence
 
 __all__ = [

@@ -6,7 +6,7 @@ manifest is then rewritten atomically (temporary file + ``os.replace``). Opening
 existing folder resumes it: stray ``.partial`` folders are deleted; the episodes the manifest lists
 are kept if every file still has its recorded sha256, a complete folder that a crash left out of
 the manifest (between the rename and the manifest update) is registered if its arrays and its
-episode.json match their own digests (:mod:`decafsim.dataset.integrity`); an episode that fails is
+episode.json match their own digests (:mod:`decafsim.data.dataset.integrity`); an episode that fails is
 deleted, reported in one line, and written again by the caller (``has_episode`` is False).
 
 One writer per folder at a time (an advisory ``flock`` on ``DIR/.writer.lock`` enforces it on
@@ -25,8 +25,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from .. import __version__, _deflate
-from ..errors import DatasetError
+from ... import __version__
+from .. import _deflate
+from ...errors import DatasetError
 from . import format as fmt
 from .integrity import content_digest, listed_episode_problem, meta_digest, sha256_file, unlisted_episode_problem
 
@@ -66,7 +67,7 @@ _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)  # fixed entry time: the same arrays give the
 
 
 DEFLATE_LEVEL = _deflate.LEVEL
-"""Deflate level of compressed members (ISA-L when installed, else zlib: :mod:`decafsim._deflate`)."""
+"""Deflate level of compressed members (ISA-L when installed, else zlib: :mod:`decafsim.data._deflate`)."""
 
 
 def _deflates(array, fast: bool) -> bool:
@@ -182,7 +183,7 @@ def write_episode_folder(episodes_dir, episode_id: int, *, labels: dict, images:
         meta_out["meta_sha256"] = meta_digest(meta_out)
         _write_json(os.path.join(tmp, fmt.META_FILE), meta_out)
         if contact_sheet:
-            from ..render import contact_sheet as draw_contact_sheet
+            from ...render import contact_sheet as draw_contact_sheet
 
             draw_contact_sheet(os.path.join(tmp, fmt.SHEET_FILE), images["rgb"], mask=images["mask"], depth=images["depth"],
                                keypoints=[(labels["face_keypoints2d"], labels["face_keypoints_visible"], (60, 230, 60)),
@@ -251,7 +252,7 @@ class EpisodeWriter:
         verify: on an existing folder, re-hash every file of the episodes the manifest lists and
             drop (delete) those whose sha256 or size changed, so that they are written again. Folders
             the manifest does not list are always checked against their own digests before they are
-            registered (:func:`decafsim.dataset.integrity.unlisted_episode_problem`).
+            registered (:func:`decafsim.data.dataset.integrity.unlisted_episode_problem`).
         report: called with one line per episode dropped on opening (None: printed to stderr);
             :attr:`discarded` lists them too.
 
@@ -400,7 +401,7 @@ class EpisodeWriter:
             meta: episode parameters (JSON-able: seed, action, ...), stored in episode.json.
             manifest: rewrite the manifest now (False: at the next :meth:`flush`; a crash before it
                 loses nothing, the next writer registers the complete folder).
-            content_sha256: :func:`decafsim.dataset.content_digest` of exactly these arrays (cast to
+            content_sha256: :func:`decafsim.data.dataset.content_digest` of exactly these arrays (cast to
                 the schema dtypes) when the caller computed it already; None computes it here.
 
         Raises:
@@ -444,7 +445,7 @@ class EpisodeBuilder:
     """Collects the frames of one episode (from :meth:`EpisodeWriter.episode`) and writes them on a clean exit.
 
     ``add_frame(labels, images)`` takes one frame's dicts (no T axis), e.g. the pair returned by
-    :meth:`decafsim.labels.FrameLabeller.label`; ``static`` holds the arrays without a T axis.
+    :meth:`decafsim.data.labels.FrameLabeller.label`; ``static`` holds the arrays without a T axis.
     If the ``with`` block raises, nothing is written.
     """
 

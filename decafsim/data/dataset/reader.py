@@ -1,10 +1,10 @@
-"""Reading a decafsim dataset: ``decafsim.dataset.open(path)`` -> :class:`Dataset` -> :class:`Episode`.
+"""Reading a decafsim dataset: ``decafsim.data.dataset.open(path)`` -> :class:`Dataset` -> :class:`Episode`.
 
 Only complete episodes listed in the manifest are visible. Arrays load lazily: ``episode.labels``
 reads labels.npz once; ``episode.images(kind)`` reads one image stack (deflated npz members are
 decompressed whole, so a stack is read once per Episode object and cached there).
-Checksums are verified by :func:`decafsim.dataset.check_dataset`, not on every read; a lost or
-truncated manifest is rebuilt by :func:`decafsim.dataset.repair_manifest`.
+Checksums are verified by :func:`decafsim.data.dataset.check_dataset`, not on every read; a lost or
+truncated manifest is rebuilt by :func:`decafsim.data.dataset.repair_manifest`.
 """
 
 import builtins
@@ -15,7 +15,7 @@ import zlib
 
 import numpy as np
 
-from ..errors import DatasetError
+from ...errors import DatasetError
 from . import format as fmt
 
 _READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)

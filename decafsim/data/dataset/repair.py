@@ -2,7 +2,7 @@
 
 ``decafsim dataset-check --repair DIR`` runs it. An episode folder is intact when its episode.json
 matches its own ``meta_sha256`` and the arrays numpy loads from its labels.npz and images.npz match
-its ``content_sha256`` (:func:`decafsim.dataset.integrity.unlisted_episode_problem`); its manifest
+its ``content_sha256`` (:func:`decafsim.data.dataset.integrity.unlisted_episode_problem`); its manifest
 entry (files, sizes, sha256, frame count) is then recomputed from the files, exactly as the writer
 makes it. Folders that fail are left on disk and out of the manifest, one line each says why
 (``decafsim generate --resume`` deletes and regenerates them). The generator parameters come from
@@ -13,7 +13,7 @@ import json
 import os
 import shutil
 
-from ..errors import DatasetError
+from ...errors import DatasetError
 from . import format as fmt
 from .integrity import unlisted_episode_problem
 from .reader import manifest_json, read_manifest

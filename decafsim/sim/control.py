@@ -4,8 +4,8 @@ entries that the surface and the volumetric scene builders share (:func:`hand_sp
 import numpy as np
 import warp as wp
 
-from .errors import SceneError, ShapeError
-from .kernels import xpbd_misc
+from ..errors import SceneError, ShapeError
+from ..kernels import xpbd_misc
 
 __all__ = ["Control", "PARKED", "check_contact", "hand_spec"]
 

@@ -53,7 +53,7 @@ META_FILE = "episode.json"
 SHEET_FILE = "contact_sheet.png"
 PARTIAL_SUFFIX = ".partial"
 LOCK_FILE = ".writer.lock"  # advisory lock of the one writer
-MPS_RECORD_FILE = ".cuda-mps"  # pipe folder of a running generate's private CUDA MPS daemon (decafsim._cuda_mps)
+MPS_RECORD_FILE = ".cuda-mps"  # pipe folder of a running generate's private CUDA MPS daemon (decafsim.data._cuda_mps)
 
 # name -> (dtype, shape); every per-frame array starts with T
 FRAME_LABELS = {
@@ -105,7 +105,7 @@ INF_ALLOWED = {"head_signed_distance", "hand_signed_distance"}
 
 
 class Problem(NamedTuple):
-    """One finding of :func:`decafsim.dataset.check_dataset`: the file (relative to the dataset
+    """One finding of :func:`decafsim.data.dataset.check_dataset`: the file (relative to the dataset
     folder), what is wrong, and what to do."""
 
     file: str

@@ -8,11 +8,11 @@ of ``decafsim.kernels.ssd``. It is built by :func:`decafsim.stiffness.ssd_stiffn
 :meth:`StiffnessMap.save` / :meth:`StiffnessMap.load` write and read it. Import it from
 ``decafsim.stiffness``.
 
-Element order: ``StiffnessMap.edges`` is ``decafsim.topology.unique_edges(F)`` (rows i < j,
-sorted lexicographically) and ``StiffnessMap.bends`` is ``decafsim.topology.bend_quads(F)``
+Element order: ``StiffnessMap.edges`` is ``decafsim.geometry.topology.unique_edges(F)`` (rows i < j,
+sorted lexicographically) and ``StiffnessMap.bends`` is ``decafsim.geometry.topology.bend_quads(F)``
 (rows p1, p2, p3, p4 with p1-p2 the shared edge); ``edge_stiffness[k]`` and
 ``bend_stiffness[k]`` belong to row k. A solver that reorders its constraints (e.g. by graph
-colouring, ``decafsim.coloring.color_order``) must gather these values with the same
+colouring, ``decafsim.geometry.coloring.color_order``) must gather these values with the same
 permutation; :meth:`StiffnessMap.validate` with ``F`` checks a map against a head.
 
 Also the input checks that the stiffness modules share (``_as_points``, ``_as_faces``,
@@ -27,8 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .errors import MeshError, ShapeError, StiffnessError
-from .topology import bend_quads, unique_edges
+from ..errors import MeshError, ShapeError, StiffnessError
+from ..geometry.topology import bend_quads, unique_edges
 
 __all__ = ["StiffnessMap"]
 
@@ -96,8 +96,8 @@ class StiffnessMap:
         stiffness: per-vertex stiffness s (Eq. 15), float32 [vertex_count], in [0, 1].
         edge_stiffness: mean of s over the two vertices of each edge, float32 [edge_count].
         bend_stiffness: mean of s over the four vertices of each bending quad, float32 [bend_count].
-        edges: int32 [edge_count, 2], ``decafsim.topology.unique_edges(F)``.
-        bends: int32 [bend_count, 4], ``decafsim.topology.bend_quads(F)``.
+        edges: int32 [edge_count, 2], ``decafsim.geometry.topology.unique_edges(F)``.
+        bends: int32 [bend_count, 4], ``decafsim.geometry.topology.bend_quads(F)``.
         distance: raw (unclamped) skin-skull distance [m], float32 [vertex_count]; empty
             ([0]) for maps not computed from a skull (uniform, transferred).
         exponent: b of Eq. 15; 0.0 for a uniform map (b = 0 gives s = 1).
@@ -254,7 +254,7 @@ class StiffnessMap:
 
 
 def _element_mean(elements: np.ndarray, s_wp, device) -> np.ndarray:
-    from .kernels.ssd import element_mean
+    from ..kernels.ssd import element_mean
 
     if len(elements) == 0:
         return np.zeros(0, np.float32)

@@ -119,7 +119,7 @@ def private_mps(record, *, check: bool = True):
         SceneError: the control program is not on ``PATH``, the daemon did not start, or (``check``)
             it did not serve a CUDA context; the daemon is stopped then.
     """
-    from .errors import SceneError
+    from ..errors import SceneError
 
     if not available():
         raise SceneError(f"CUDA MPS requested but {CONTROL} is not on PATH (it comes with the NVIDIA driver); "
@@ -167,7 +167,7 @@ def for_workers(setting: str, record):
     :func:`private_mps` (its errors raise). ``auto``: :func:`private_mps`, or, when the control
     program is missing or the daemon fails, nothing and a warning that says why.
     """
-    from .errors import SceneError
+    from ..errors import SceneError
 
     if setting not in SETTINGS:
         raise SceneError(f"cuda_mps {setting!r} must be one of {SETTINGS}")
@@ -180,7 +180,7 @@ def for_workers(setting: str, record):
 
 @contextlib.contextmanager
 def _private_or_nothing(record):
-    from .errors import SceneError
+    from ..errors import SceneError
 
     with contextlib.ExitStack() as stack:
         try:

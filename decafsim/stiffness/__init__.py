@@ -19,9 +19,9 @@ towards s = 1. Pass ``max_distance=math.inf`` for the paper's unclamped Eq. 16. 
 is absolute [m], so Eq. 16 stays scale invariant only if it is scaled with the head.
 
 This module is the public face of the stiffness maps: it also exports the map container
-:class:`StiffnessMap` (its element order and ``.npz`` file: :mod:`decafsim.stiffness_map`) and
+:class:`StiffnessMap` (its element order and ``.npz`` file: :mod:`decafsim.stiffness.map`) and
 the transfer to other heads and topologies, :func:`transfer_stiffness` with its similarity
-alignment :func:`align_similarity` / :func:`fit_similarity` (:mod:`decafsim.stiffness_transfer`),
+alignment :func:`align_similarity` / :func:`fit_similarity` (:mod:`decafsim.stiffness.transfer`),
 as the paper transfers its map from the Achenbach et al. skin to FLAME.
 """
 
@@ -30,9 +30,9 @@ import math
 import numpy as np
 import warp as wp
 
-from .errors import MeshError, StiffnessError
-from .stiffness_map import StiffnessMap, _as_faces, _as_points
-from .stiffness_transfer import align_similarity, fit_similarity, transfer_stiffness
+from ..errors import MeshError, StiffnessError
+from .map import StiffnessMap, _as_faces, _as_points
+from .transfer import align_similarity, fit_similarity, transfer_stiffness
 
 __all__ = [
     "DEFAULT_EXPONENT",
@@ -110,7 +110,7 @@ def ssd_stiffness(
             f"{size_skull / max(size_head, 1e-300):.3g}. Give both meshes in metres (e.g. divide millimetres by 1000)"
         )
 
-    from .kernels.ssd import distance_range, skin_skull_distance, ssd_vertex_stiffness
+    from ..kernels.ssd import distance_range, skin_skull_distance, ssd_vertex_stiffness
 
     device = wp.get_device(device)
     n = len(head_V)

@@ -21,7 +21,7 @@ to a default). Example (``examples/poke_cheek.yaml``)::
     output: {usd: true, color_by: displacement, start_frame: 1}
 
 ``solver.track_scale`` scales the skull-backing tracking weights (paper Eq. 20, see
-:func:`decafsim.simulation.skull_backing_weights`); 0 turns tracking off.
+:func:`decafsim.sim.simulation.skull_backing_weights`); 0 turns tracking off.
 
 Depth is measured along the inward skin normal at the target: the fingertip's skin point
 sits ``depth`` metres below the undeformed surface (negative: in front of it). Between
@@ -36,8 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SceneError
-from .solvers.schedule import Schedule
+from ..errors import SceneError
+from ..solvers.schedule import Schedule
 
 __all__ = ["Scenario", "DEMO_SCENARIO", "load_scenario", "depth_profile"]
 
@@ -244,7 +244,7 @@ def load_scenario(path) -> Scenario:
     text = path.read_text()
     try:
         if path.suffix.lower() in (".yaml", ".yml"):
-            from ._optional import require
+            from .._optional import require
 
             data = require("yaml").safe_load(text)
         elif path.suffix.lower() == ".json":

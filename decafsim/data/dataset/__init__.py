@@ -1,6 +1,6 @@
 """Versioned on-disk datasets of synthetic hand-face interaction (docs/dataset.md).
 
-``decafsim.dataset.open(path)`` -> :class:`Dataset` (``len``, ``episode_ids``, ``episode(i)``) ->
+``decafsim.data.dataset.open(path)`` -> :class:`Dataset` (``len``, ``episode_ids``, ``episode(i)``) ->
 :class:`Episode` (``frames``, ``labels``, ``images(kind)``, ``frame(t)``);
 :class:`EpisodeWriter` writes episodes atomically and resumably (and re-verifies what it keeps);
 :func:`check_dataset` verifies checksums, digests and the schema; :func:`repair_manifest` rebuilds
@@ -15,7 +15,7 @@ from .reader import Dataset, Episode, open_dataset, read_manifest
 from .repair import repair_manifest
 from .writer import EpisodeBuilder, EpisodeWriter
 
-open = open_dataset  # noqa: A001  (the documented entry point: decafsim.dataset.open(path))
+open = open_dataset  # noqa: A001  (the documented entry point: decafsim.data.dataset.open(path))
 
 __all__ = [
     "open",

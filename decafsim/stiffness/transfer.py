@@ -11,8 +11,8 @@ interpolation at the closest point of the aligned source surface (Warp kernel
 import numpy as np
 import warp as wp
 
-from .errors import MeshError, ShapeError
-from .stiffness_map import _as_faces, _as_points, _as_scalar, _first
+from ..errors import MeshError, ShapeError
+from .map import _as_faces, _as_points, _as_scalar, _first
 
 __all__ = ["fit_similarity", "align_similarity", "transfer_stiffness"]
 
@@ -166,7 +166,7 @@ class _IcpSets:
 
 
 def _ckdtree():
-    from ._optional import require
+    from .._optional import require
 
     return require("scipy.spatial").cKDTree
 
@@ -230,7 +230,7 @@ def transfer_stiffness(
         _, nearest = _ckdtree()(aligned).query(tgt.astype(np.float64))
         return s[nearest].astype(np.float32)
 
-    from .kernels.ssd import interpolate_at_closest
+    from ..kernels.ssd import interpolate_at_closest
 
     device = wp.get_device(device)
     both = np.concatenate([aligned, tgt])

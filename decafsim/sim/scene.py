@@ -22,16 +22,16 @@ import math
 import numpy as np
 import warp as wp
 
-from .coloring import balance_colours, color_constraints, color_order
-from .kernels import mesh_clearance as kmc
-from .errors import MeshError, SceneError, ShapeError, StiffnessError
-from .topology import bend_quads, unique_edges
+from ..geometry.coloring import balance_colours, color_constraints, color_order
+from ..kernels import mesh_clearance as kmc
+from ..errors import MeshError, SceneError, ShapeError, StiffnessError
+from ..geometry.topology import bend_quads, unique_edges
 from .control import Control, check_contact, hand_spec
 
 __all__ = ["SceneBuilder", "Model", "State", "Control"]
 
 COLOUR_LANES = 256
-"""Element colours are balanced for this many threads side by side (:func:`~decafsim.coloring.balance_colours`):
+"""Element colours are balanced for this many threads side by side (:func:`~decafsim.geometry.coloring.balance_colours`):
 the CUDA block kernel's threads per scene (``decafsim.solvers.xpbd.launch.CUDA_BLOCK_DIM`` is this value); multiples of it fill
 128-thread blocks as well. Default head: 73 -> 59 rounds of 256 elements per iteration."""
 
@@ -126,10 +126,10 @@ class SceneBuilder:
             track_weight: default tracking weight (Eq. 20) per vertex, None (off), scalar or [n] >= 0.
             track_compliance: tracking compliance [m/N] at weight 1 (alpha = track_compliance / weight).
             volumetric: simulate the tissue between this skin and the skull (``skull_V``,
-                ``skull_F``) as tetrahedra instead of a shell (:mod:`decafsim.volumetric`): the
+                ``skull_F``) as tetrahedra instead of a shell (:mod:`decafsim.sim.volumetric`): the
                 scene then holds this one head and its hands, ``finalize`` returns a
-                :class:`decafsim.volumetric.ModelVolumetric` and :class:`SolverXPBD` builds a
-                :class:`decafsim.volumetric.SolverVolumetric` for it. ``volumetric_options``:
+                :class:`decafsim.sim.volumetric.ModelVolumetric` and :class:`SolverXPBD` builds a
+                :class:`decafsim.sim.volumetric.SolverVolumetric` for it. ``volumetric_options``:
                 keywords of ``VolumetricHead.from_surface`` (youngs_modulus [Pa], poisson_ratio,
                 density [kg/m^3], edge_length [m], ...). Tracking and mesh colliders do not apply.
         """

@@ -23,7 +23,7 @@ import zlib
 
 import numpy as np
 
-from ..errors import DatasetError
+from ...errors import DatasetError
 from . import format as fmt
 
 __all__ = ["sha256_file", "content_digest", "meta_digest", "episode_content_digest", "recorded_content_digest",

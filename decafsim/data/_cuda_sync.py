@@ -2,7 +2,7 @@
 
 With ``CU_CTX_SCHED_AUTO`` (the default) a process with fewer contexts than logical CPUs *spins*
 while it waits for the GPU (a synchronous copy, a stream or device synchronisation). Worker
-processes of :func:`decafsim.generate.generate` each hold one context on a shared GPU whose
+processes of :func:`decafsim.data.generate.generate` each hold one context on a shared GPU whose
 contexts are time-sliced, so they wait often and long; spinning, 16 of them keep 16 cores busy
 doing nothing. :func:`set_blocking_sync` asks the driver to put the waiting thread to sleep instead
 (``CU_CTX_SCHED_BLOCKING_SYNC`` on every device's primary context, the one Warp uses). It must run
@@ -27,7 +27,7 @@ def requested() -> bool:
     """Whether :data:`ENV` asks for blocking waits (``blocking`` or unset); values but those and ``spin`` are errors."""
     value = os.environ.get(ENV, "blocking").strip().lower()
     if value not in ("spin", "blocking"):
-        from .errors import SceneError
+        from ..errors import SceneError
 
         raise SceneError(f"environment variable {ENV}={value!r} must be 'spin' or 'blocking'")
     return value == "blocking"

@@ -1,8 +1,8 @@
 """Optional volumetric, skull-backed head: tet tissue between skin and skull, XPBD stable Neo-Hookean.
 
-The surface head (``decafsim.scene``) is a shell held by tracking springs that stand in for
+The surface head (``decafsim.sim.scene``) is a shell held by tracking springs that stand in for
 the skull. Here the tissue between the skin and the skull is tetrahedralised
-(:func:`decafsim.tetra.tetrahedralize_tissue`, fTetWild); nodes on the skull are kinematic
+(:func:`decafsim.geometry.tetra.tetrahedralize_tissue`, fTetWild); nodes on the skull are kinematic
 and follow the head's rigid transform; every tet carries the stable Neo-Hookean material of
 Macklin & Mueller 2021 (``kernels/xpbd_tet.py``) with Young's modulus E [Pa] and Poisson
 ratio nu; the visible skin (the head mesh users, USD and labels see) is embedded in the tets
@@ -43,9 +43,9 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from ._optional import require
-from .coloring import color_constraints, color_order
-from .errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
+from .._optional import require
+from ..geometry.coloring import color_constraints, color_order
+from ..errors import MeshError, SceneError, ShapeError, SolverError, StiffnessError
 from .control import hand_spec
 
 __all__ = [
@@ -78,9 +78,9 @@ def _cache_root() -> Path:
 
 
 def _tissue_cached(V, F, skull_V, skull_F, *, edge_length, epsilon, optimize, cache):
-    """The shipped mesh for the default head (:func:`decafsim.tetra.packaged_tissue`), else tetrahedralize_tissue,
+    """The shipped mesh for the default head (:func:`decafsim.geometry.tetra.packaged_tissue`), else tetrahedralize_tissue,
     memoised on disk by a hash of the inputs (fTetWild takes 10-60 s)."""
-    from .tetra import TissueMesh, packaged_tissue, tetrahedralize_tissue
+    from ..geometry.tetra import TissueMesh, packaged_tissue, tetrahedralize_tissue
 
     shipped = packaged_tissue(V, F, skull_V, skull_F, edge_length=edge_length, epsilon=epsilon, optimize=optimize)
     if shipped is not None:
@@ -199,7 +199,7 @@ class VolumetricHead:
         if skin_V.ndim != 2 or skin_V.shape[1] != 3 or skin_F.ndim != 2 or skin_F.shape[1] != 3:
             raise ShapeError(f"skin needs V [n, 3] and F [f, 3], got {skin_V.shape} and {skin_F.shape}")
         if skin_tet is None or skin_weights is None:
-            from .tetra import _embed_points
+            from ..geometry.tetra import _embed_points
 
             skin_tet, skin_weights, _ = _embed_points(skin_V, nodes, tets)
         skin_tet = np.asarray(skin_tet, np.int64)
@@ -242,7 +242,7 @@ class VolumetricHead:
                 than tetra.py's default). cache: memoise the tet mesh under
                 ``$DECAFSIM_CACHE/tetra`` (fTetWild takes 10-60 s on 2 cores). The default head
                 at the default edge_length, epsilon and optimize takes the tet mesh shipped with
-                decafsim instead (:func:`decafsim.tetra.packaged_tissue`): the same on every machine.
+                decafsim instead (:func:`decafsim.geometry.tetra.packaged_tissue`): the same on every machine.
 
         Raises:
             MeshError (skull not inside the skin), StiffnessError, ShapeError, SceneError.
@@ -262,7 +262,7 @@ class VolumetricHead:
     @classmethod
     def from_tissue(cls, tissue, V, F, *, stiffness=None, pinned=None, youngs_modulus=DEFAULT_YOUNGS_MODULUS,
                     poisson_ratio=DEFAULT_POISSON_RATIO, density=DEFAULT_DENSITY) -> "VolumetricHead":
-        """As :meth:`from_surface` from an existing :class:`decafsim.tetra.TissueMesh` of (V, F)."""
+        """As :meth:`from_surface` from an existing :class:`decafsim.geometry.tetra.TissueMesh` of (V, F)."""
         V = np.asarray(V, np.float64)
         n = len(V)
         if tissue.skin_tet.shape != (n,):
@@ -323,7 +323,7 @@ def _youngs_per_tet(youngs_modulus, tet_stiffness, count):
 
 
 class VolumetricBuilder:
-    """One volumetric head plus kinematic hands per scene, replicated; mirrors :class:`decafsim.scene.SceneBuilder`.
+    """One volumetric head plus kinematic hands per scene, replicated; mirrors :class:`decafsim.sim.scene.SceneBuilder`.
 
     Args:
         gravity: acceleration [m/s^2] (default zero, as the surface builder).
@@ -380,7 +380,7 @@ class VolumetricBuilder:
 class ModelVolumetric:
     """Static arrays of a batched volumetric scene (built by :meth:`VolumetricBuilder.finalize`).
 
-    Attribute names follow :class:`decafsim.scene.Model` so that :class:`decafsim.scene.Control`
+    Attribute names follow :class:`decafsim.sim.scene.Model` so that :class:`decafsim.sim.scene.Control`
     works unchanged: its "vertices" are the tet nodes (N = vertex_count = node_count =
     scene_count * scene_node_count).
 
@@ -460,7 +460,7 @@ class ModelVolumetric:
         self.skin_weights = wp.array(np.tile(head.skin_weights, (B, 1)).astype(np.float32), dtype=wp.vec4, device=dev)
         self.skin_scene = i32(np.repeat(np.arange(B), S1))
         self.faces = np.concatenate([head.skin_F + b * S1 for b in range(B)]).astype(np.int32)
-        # hands (as decafsim.scene.Model)
+        # hands (as decafsim.sim.scene.Model)
         H1 = len(builder._hands)
         cps = builder._capsule_count
         hs = builder._hands
@@ -530,7 +530,7 @@ class ModelVolumetric:
         return StateVolumetric(self)
 
     def control(self):
-        """A new :class:`decafsim.scene.Control` (hands parked, kinematic nodes at rest)."""
+        """A new :class:`decafsim.sim.scene.Control` (hands parked, kinematic nodes at rest)."""
         from .control import Control
 
         return Control(self)
@@ -542,7 +542,7 @@ class ModelVolumetric:
         written there by a kernel (capturable, no host copy) and ``out`` is returned; under a
         ``wp.Tape`` with ``out.requires_grad`` this launch is differentiable (a loss on the skin).
         """
-        from .kernels import xpbd_volumetric as kv
+        from ..kernels import xpbd_volumetric as kv
 
         dst = self._skin_buffer if out is None else out
         wp.launch(kv.embed_skin, dim=self.skin_count, device=self.device,

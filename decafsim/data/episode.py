@@ -1,23 +1,23 @@
 """One synthetic episode: kinematic reference -> XPBD solve -> labels -> images.
 
 ``EpisodeRunner`` owns the per-worker state (head, hand, SSD stiffness, one batched Model and
-its solver) and turns episode parameters (:func:`decafsim.actions.sample_episode`) into the
+its solver) and turns episode parameters (:func:`decafsim.data.actions.sample_episode`) into the
 frames the dataset stores (:meth:`EpisodeRunner.run_batch`):
 
-1. reference: :func:`decafsim.reference.build_reference` (head from the HeadModel with the
+1. reference: :func:`decafsim.data.reference.build_reference` (head from the HeadModel with the
    episode's identity and expression, rigid head motion, hand on the action's trajectory);
 2. solve (paper Sec. 4.3, Eq. 17-20): B episodes are B scenes of one Model
    (``SceneBuilder.replicate``) solved together by :class:`decafsim.solvers.SolverXPBD`.
    Each scene gets its episode's rest shape (identity + expression: rest lengths and rest
    angles of Eq. 17-18 recomputed), SSD stiffness of the default head (paper Sec. 4.2; the map
    is carried by vertex correspondence, as the paper carries it to FLAME), the pinned neck,
-   skull-backing tracking (Eq. 20, :func:`decafsim.simulation.skull_backing_weights`) and the
+   skull-backing tracking (Eq. 20, :func:`decafsim.sim.simulation.skull_backing_weights`) and the
    hand capsules with collision and friction (Eq. 19, mu = 0.5);
-3. labels and images: one :class:`decafsim.labels.FrameLabeller` per runner, built once from the
+3. labels and images: one :class:`decafsim.data.labels.FrameLabeller` per runner, built once from the
    canonical head and the hand template (the BVH topology every frame refits, so an episode's labels
    do not depend on the episodes labelled before it), with :data:`LABEL_FRAMES` frame slots (up to
    that many frames per ray-cast and contact launch); per episode its camera, light and albedo;
-   written by the caller through :class:`decafsim.dataset.EpisodeWriter`.
+   written by the caller through :class:`decafsim.data.dataset.EpisodeWriter`.
 
 Frame of the solve (a design choice, see docs/generate.md): the head moves rigidly, so the
 solve runs in the head's canonical frame, where the reference is the static rest shape (track
@@ -39,7 +39,7 @@ import numpy as np
 from .actions import EpisodeParams
 from .dataset.integrity import content_digest  # sha256 of the arrays (names, dtypes, shapes, bytes); re-exported here
 from .reference import Reference, build_reference
-from .errors import SceneError
+from ..errors import SceneError
 
 __all__ = ["SimConfig", "EpisodeRunner", "EpisodeResult", "episode_camera", "episode_light", "content_digest",
            "set_scene_rest", "LABEL_FRAMES"]
@@ -84,7 +84,7 @@ class SimConfig:
 
 @dataclass
 class EpisodeResult:
-    """One finished episode: what :meth:`decafsim.dataset.EpisodeWriter.write_episode` takes.
+    """One finished episode: what :meth:`decafsim.data.dataset.EpisodeWriter.write_episode` takes.
 
     Attributes:
         index: episode id; labels, images: name -> array [T, ...] (docs/dataset.md);
@@ -101,7 +101,7 @@ def episode_camera(params: EpisodeParams, ref: Reference, *, resolution: int):
     """The episode's camera: looks at the head centre from ``camera_distance`` [m] at the sampled
     azimuth / elevation (0, 0 = in front of the face, +Z), focal length ``camera_focal_scale *
     resolution`` [px]; fixed over the episode."""
-    from .render import look_at
+    from ..render import look_at
 
     centre = ref.head_vertices[0].astype(np.float64).mean(axis=0) + np.asarray(params.camera_target_jitter)
     az, el = params.camera_azimuth, params.camera_elevation
@@ -112,7 +112,7 @@ def episode_camera(params: EpisodeParams, ref: Reference, *, resolution: int):
 
 def episode_light(params: EpisodeParams, camera):
     """The episode's light: :func:`decafsim.render.random_light` in a cone around the camera side."""
-    from .render import random_light
+    from ..render import random_light
 
     E = np.asarray(camera.world_to_camera, np.float64)
     towards_camera = -E[2, :3]  # camera z axis in the world, reversed
@@ -126,7 +126,7 @@ def set_scene_rest(model, rests) -> None:
     ``model.elem_rest``; states and controls made afterwards start from these shapes.
 
     Args:
-        model: :class:`decafsim.scene.Model` with ``scene_count`` scenes of one head each.
+        model: :class:`decafsim.sim.scene.Model` with ``scene_count`` scenes of one head each.
         rests: rest vertices [m], float [scene_count, scene_vertex_count, 3].
 
     Raises:
@@ -134,7 +134,7 @@ def set_scene_rest(model, rests) -> None:
     """
     import warp as wp
 
-    from .scene import _dihedral_np
+    from ..sim.scene import _dihedral_np
 
     R = np.asarray(rests, np.float64)
     B, n = model.scene_count, model.scene_vertex_count
@@ -183,12 +183,12 @@ class EpisodeRunner:
     def __init__(self, config: SimConfig, *, batch_size: int = 1, device=None, head=None, hand_side: str = "right"):
         import warp as wp
 
-        from ._warp_runtime import init_warp
-        from .assets import default_hand, default_head
-        from .scene import SceneBuilder
-        from .simulation import skull_backing_weights
-        from .solvers import SolverXPBD
-        from .stiffness import ssd_stiffness
+        from .._warp_runtime import init_warp
+        from ..assets import default_hand, default_head
+        from ..sim.scene import SceneBuilder
+        from ..sim.simulation import skull_backing_weights
+        from ..solvers import SolverXPBD
+        from ..stiffness import ssd_stiffness
 
         if int(batch_size) < 1:
             raise SceneError(f"EpisodeRunner: batch_size {batch_size} must be >= 1")
@@ -213,7 +213,7 @@ class EpisodeRunner:
 
     # ------------------------------------------------------------------ simulation
     def references(self, params_list) -> list:
-        """Kinematic references of the episodes (host NumPy, see :func:`decafsim.reference.build_reference`)."""
+        """Kinematic references of the episodes (host NumPy, see :func:`decafsim.data.reference.build_reference`)."""
         c = self.config
         return [build_reference(p, self.head, self.hand, frames=c.frames, fps=c.fps) for p in params_list]
 

@@ -1,7 +1,7 @@
 """A simulated sequence as plain numpy arrays: what the solver hands to USD, datasets and plots.
 
 ``Recording`` is the single exchange type between the simulation and its writers
-(``decafsim.usd``, ``decafsim.dataset``, pictures): every writer takes one and nothing
+(``decafsim.usd``, ``decafsim.data.dataset``, pictures): every writer takes one and nothing
 else, so a new output format never reaches into the solver.
 """
 
@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import DatasetError, ShapeError
+from ..errors import DatasetError, ShapeError
 
 __all__ = ["Recording", "Camera"]
 

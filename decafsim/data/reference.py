@@ -1,12 +1,12 @@
 """Kinematic references of the Decaf actions (paper Table 1, Sec. 4): head and hand per frame.
 
-:func:`build_reference` turns an :class:`~decafsim.actions.EpisodeParams` (drawn by
-:func:`decafsim.actions.sample_episode`) into the kinematic reference of ``frames`` frames
+:func:`build_reference` turns an :class:`~decafsim.data.actions.EpisodeParams` (drawn by
+:func:`decafsim.data.actions.sample_episode`) into the kinematic reference of ``frames`` frames
 (:class:`Reference`): the head from the HeadModel (identity + constant expression, rigid head
 motion), the hand from the HandModel. The hand is placed in the head's canonical frame (the
 contact follows the head) and its contact point goes ``depth`` metres below the undeformed skin,
-so the reference interpenetrates; XPBD resolves it (:mod:`decafsim.episode`). The contact rig is
-described in :mod:`decafsim.actions`. Pure NumPy.
+so the reference interpenetrates; XPBD resolves it (:mod:`decafsim.data.episode`). The contact rig is
+described in :mod:`decafsim.data.actions`. Pure NumPy.
 
 Frame and units: FLAME's (metres, Y up, face along +Z, subject's left = +X); times in
 seconds; angles in radians.
@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .actions import EpisodeParams, contact_profile
-from .assets.hand import matrix_to_axis_angle
-from .assets.head_model import axis_angle_to_matrix
-from .errors import SceneError, ShapeError
-from .topology import vertex_normals
+from ..assets.hand import matrix_to_axis_angle
+from ..assets.head_model import axis_angle_to_matrix
+from ..errors import SceneError, ShapeError
+from ..geometry.topology import vertex_normals
 
 __all__ = ["Reference", "build_reference", "capsule_distance"]
 
@@ -73,7 +73,7 @@ class Reference:
 
 # ----------------------------------------------------------------------------- hand poses per action
 def _pose(name):
-    from .assets import hand as hm
+    from ..assets import hand as hm
 
     if name == "pointing":
         return hm.pointing_pose().astype(np.float64)
@@ -134,7 +134,7 @@ def _rest_rig(hand_model, action, shape, hand_side):
     pose = _pose(pose_name)
     mirror = np.array([-1.0, 1.0, 1.0]) if hand_side == "left" else np.ones(3)
     if hand_side == "left":
-        from .assets.hand import mirror_pose
+        from ..assets.hand import mirror_pose
 
         pose = mirror_pose(pose).astype(np.float64)
     rest = hand_model.forward64(pose, shape)
@@ -362,7 +362,7 @@ def _pinch(params, hand_model, hshape, Vc, N, head, b, poses, rots, transl):
     width = float(np.linalg.norm(B - A))
     p0, p1 = _pose("pinch_open"), _pose("pinch_closed")
     if params.hand_side == "left":
-        from .assets.hand import mirror_pose
+        from ..assets.hand import mirror_pose
 
         p0, p1 = mirror_pose(p0).astype(np.float64), mirror_pose(p1).astype(np.float64)
     blend = np.linspace(0.0, 1.0, 21)

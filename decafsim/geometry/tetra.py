@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._optional import require
-from .errors import MeshError
+from .._optional import require
+from ..errors import MeshError
 
 __all__ = ["TissueMesh", "tetrahedralize_tissue", "tet_volumes", "tet_min_dihedral_deg"]
 
@@ -216,7 +216,7 @@ def tetrahedralize_tissue(skin_V, skin_F, skull_V, skull_F, *, edge_length: floa
 # head still goes through :func:`tetrahedralize_tissue`.
 
 DEFAULT_TISSUE_VERSION = 1
-DEFAULT_TISSUE_PATH = Path(__file__).parent / "assets" / "data" / f"default_head_tissue_v{DEFAULT_TISSUE_VERSION}.npz"
+DEFAULT_TISSUE_PATH = Path(__file__).parents[1] / "assets" / "data" / f"default_head_tissue_v{DEFAULT_TISSUE_VERSION}.npz"
 DEFAULT_TISSUE_SHA256 = "7f260cc3c319b16b512a42ee88f61bf335179f81d28750a9de44ef5fd05ca81a"
 DEFAULT_TISSUE_OPTIONS = {"edge_length": 0.010, "epsilon": 3.0e-3, "optimize": True}
 """The options of ``VolumetricHead.from_surface`` that the shipped mesh was built with (its defaults)."""
@@ -264,9 +264,9 @@ def write_default_tissue(path=DEFAULT_TISSUE_PATH) -> str:
     """Rebuild the shipped tet mesh from the default head with fTetWild and write it; returns its sha256.
 
     Run it only when the default head or the tet options change, then set ``DEFAULT_TISSUE_SHA256`` and raise
-    ``DEFAULT_TISSUE_VERSION``: ``python -c "from decafsim.tetra import write_default_tissue as w; print(w())"``.
+    ``DEFAULT_TISSUE_VERSION``: ``python -c "from decafsim.geometry.tetra import write_default_tissue as w; print(w())"``.
     """
-    from .assets import default_head
+    from ..assets import default_head
 
     head = default_head()
     tissue = tetrahedralize_tissue(head.V, head.F, head.skull_V, head.skull_F, **DEFAULT_TISSUE_OPTIONS)

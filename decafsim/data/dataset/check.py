@@ -5,7 +5,7 @@ import json
 import os
 import numpy as np
 
-from ..errors import DatasetError
+from ...errors import DatasetError
 from . import format as fmt
 from .format import Problem
 from .integrity import content_digest, meta_digest, recorded_content_digest, sha256_file
@@ -27,7 +27,7 @@ def _npz(path, rel, problems):
 
 
 def check_dataset(path, *, checksums: bool = True) -> list:
-    """Every problem found in the dataset folder ``path``, as :class:`decafsim.dataset.format.Problem`
+    """Every problem found in the dataset folder ``path``, as :class:`decafsim.data.dataset.format.Problem`
     (file relative to ``path``, what is wrong, how to fix it); an empty list means the dataset is sound.
 
     Checks: manifest format/version; per episode the listed files exist with the recorded size and

@@ -1,14 +1,14 @@
 """Synthetic dataset generation at scale: per-episode seeds, worker processes or Ray, resume.
 
 ``generate(out, episodes=N, seed=S, ...)`` writes episodes ``0 .. N-1`` of the run seeded
-``S`` into a dataset folder (docs/dataset.md) that one :class:`decafsim.dataset.EpisodeWriter`
+``S`` into a dataset folder (docs/dataset.md) that one :class:`decafsim.data.dataset.EpisodeWriter`
 in this process owns (lock, manifest); the episodes themselves are computed by
-:class:`decafsim.episode.EpisodeRunner` in this process (``workers=1``), in ``workers`` spawned
+:class:`decafsim.data.episode.EpisodeRunner` in this process (``workers=1``), in ``workers`` spawned
 processes, which write their episode folders themselves
-(:func:`decafsim.dataset.writer.write_episode_folder`) and return only the manifest entries, or
+(:func:`decafsim.data.dataset.writer.write_episode_folder`) and return only the manifest entries, or
 as Ray tasks (``ray="auto"`` or a cluster address), which return the arrays to this process
 (a cluster need not share a file system). Episode ``i`` depends only on ``(S, i)`` and the
-:class:`~decafsim.episode.SimConfig` (:func:`decafsim.actions.episode_seed`), so the dataset
+:class:`~decafsim.data.episode.SimConfig` (:func:`decafsim.data.actions.episode_seed`), so the dataset
 is the same whatever the worker count, batch size or order of completion.
 
 Resume: an episode is published with one atomic rename; the manifest is rewritten after each
@@ -20,7 +20,7 @@ that do not (one line each on stderr), and computes the rest; the generator para
 the stored ones. The episode files are the same bytes whatever was interrupted.
 
 Checksums: each episode's ``episode.json`` carries ``content_sha256``
-(:func:`decafsim.dataset.content_digest`, over the array bytes); :func:`dataset_digest` hashes the
+(:func:`decafsim.data.dataset.content_digest`, over the array bytes); :func:`dataset_digest` hashes the
 arrays themselves as they load, so it compares two runs (or a copy) by content, independently of
 the npz containers and of any stored checksum.
 """
@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from . import _cuda_mps
 from .actions import sample_episode
 from .episode import EpisodeRunner, SimConfig
-from .errors import DatasetError, SceneError
+from ..errors import DatasetError, SceneError
 
 __all__ = ["GenerateResult", "generate", "generator_params", "dataset_digest", "batches"]
 
@@ -67,9 +67,9 @@ class GenerateResult:
 
 def generator_params(seed: int, config: SimConfig, *, hand_side: str = "right") -> dict:
     """The manifest's generator parameters: everything that decides an episode's content."""
-    from . import __version__
+    from .. import __version__
 
-    return {"generator": "decafsim.generate", "seed": int(seed), "hand_side": hand_side, "sim": config.to_dict(),
+    return {"generator": "decafsim.data.generate", "seed": int(seed), "hand_side": hand_side, "sim": config.to_dict(),
             "decafsim_version": __version__}
 
 
@@ -123,7 +123,7 @@ def _runner(config: SimConfig, batch_size: int, device, hand_side: str) -> Episo
 
 def iter_episodes(seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str):
     """The episodes ``ids`` of the run seeded ``seed``, computed in the calling process, one
-    :class:`~decafsim.episode.EpisodeResult` at a time as each is labelled."""
+    :class:`~decafsim.data.episode.EpisodeResult` at a time as each is labelled."""
     runner = _runner(config, batch_size, device, hand_side)
     return runner.iter_batch([sample_episode(seed, i, hand_side=hand_side) for i in ids])
 
@@ -216,7 +216,7 @@ def _worker_env():
 
 def _worker_init(device):
     """Start of a worker process: before Warp creates its CUDA contexts, let them sleep instead of spin
-    while waiting for the GPU (``DECAFSIM_CUDA_SYNC``, blocking by default: :mod:`decafsim._cuda_sync`)."""
+    while waiting for the GPU (``DECAFSIM_CUDA_SYNC``, blocking by default: :mod:`decafsim.data._cuda_sync`)."""
     from . import _cuda_sync
 
     if str(device).startswith("cuda") and _cuda_sync.requested():
@@ -262,14 +262,14 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
         device: Warp device of the workers ("cpu", "cuda", ...).
         batch_size: episodes solved as scenes of one Model per worker call.
         progress: show a progress bar (frames, rate, ETA).
-        contact_sheet, compress: passed to :class:`decafsim.dataset.EpisodeWriter`.
+        contact_sheet, compress: passed to :class:`decafsim.data.dataset.EpisodeWriter`.
         after_episode: None, or called with (``out``, episode id) after each episode is written in this
             process (``decafsim generate --usd`` writes the episode's USD stage there,
             :func:`decafsim.usd.write_episode`).
         cuda_mps: worker processes (``workers`` > 1) on a CUDA ``device`` run under a private CUDA MPS
             daemon, so their kernels share the GPU instead of time-slicing it: ``auto`` where one
             starts and serves a context (else a warning), ``on`` (required), ``off``
-            (:mod:`decafsim._cuda_mps`). Ignored on the CPU, with one worker and on Ray.
+            (:mod:`decafsim.data._cuda_mps`). Ignored on the CPU, with one worker and on Ray.
 
     Raises:
         DatasetError: ``out`` holds a dataset and ``resume`` is False, it holds a run with other
@@ -361,7 +361,7 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
 
 
 def _run_ray(jobs, address, publish):
-    from ._optional import require
+    from .._optional import require
 
     ray = require("ray")
     if not ray.is_initialized():
@@ -381,7 +381,7 @@ def _run_ray(jobs, address, publish):
 
 
 def dataset_digest(root) -> str:
-    """sha256 of a dataset's episode ids and arrays as loaded (:func:`decafsim.dataset.dataset_digest`):
+    """sha256 of a dataset's episode ids and arrays as loaded (:func:`decafsim.data.dataset.dataset_digest`):
     equal digests mean the same episodes with the same arrays; a corrupted copy differs or raises
     DatasetError naming the file that cannot be decoded."""
     from .dataset import dataset_digest as digest

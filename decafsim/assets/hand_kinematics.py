@@ -13,9 +13,9 @@ Outputs are flat and contiguous per hand (hand ``b`` owns ``[b*n, (b+1)*n)`` of
 import numpy as np
 import warp as wp
 
-from .errors import ShapeError
-from .kernels import hand_fk
-from .assets.hand import KEYPOINT_SOURCE, HandModel
+from ..errors import ShapeError
+from ..kernels import hand_fk
+from .hand import KEYPOINT_SOURCE, HandModel
 
 __all__ = ["HandKinematics"]
 
@@ -156,7 +156,7 @@ class HandKinematics:
 
     def numpy(self, b: int = 0):
         """Hand ``b``'s outputs as a :class:`~decafsim.assets.hand.HandPose` (host copy, float32)."""
-        from .assets.hand import HandPose
+        from .hand import HandPose
 
         n, C = self.vertex_count, self.capsule_count
         return HandPose(

@@ -13,10 +13,10 @@ Two steps, both pure NumPy over :class:`~decafsim.assets.head_model.HeadModel` a
    identity, expression strength, head motion, hand shape, contact location, depth, speed,
    camera, light and skin albedo. By default action and expression cycle with the index
    (``ACTIONS[i % 8]``, ``EXPRESSIONS[(i // 8) % 3]``) so every 24 episodes cover Table 1.
-2. :func:`decafsim.reference.build_reference` (module :mod:`decafsim.reference`) turns them
+2. :func:`decafsim.data.reference.build_reference` (module :mod:`decafsim.data.reference`) turns them
    into the kinematic reference of ``frames`` frames: the head from the HeadModel, the hand from
    the HandModel, placed so that the reference interpenetrates; XPBD resolves it
-   (:mod:`decafsim.episode`).
+   (:mod:`decafsim.data.episode`).
 
 Contact rig: every action names a hand pose, a contact point on the hand (the hand vertex
 farthest along the approach direction: the fingertip of a poke, the knuckles of a punch, the
@@ -36,8 +36,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .assets.hand import matrix_to_axis_angle  # noqa: F401  (re-exported: part of this module's API)
-from .errors import SceneError
+from ..assets.hand import matrix_to_axis_angle  # noqa: F401  (re-exported: part of this module's API)
+from ..errors import SceneError
 
 __all__ = [
     "ACTIONS",

@@ -6,7 +6,7 @@ projected by one kernel launch without races, which keeps Gauss-Seidel determini
 
 import numpy as np
 
-from .errors import SceneError
+from ..errors import SceneError
 
 __all__ = ["color_constraints", "color_order", "balance_colours"]
 

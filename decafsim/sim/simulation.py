@@ -1,4 +1,4 @@
-"""Run a :class:`~decafsim.scenario.Scenario`: assets -> stiffness -> model -> solver -> Recording.
+"""Run a :class:`~decafsim.sim.scenario.Scenario`: assets -> stiffness -> model -> solver -> Recording.
 
 This is the whole data path of the main job in one readable function; ``decafsim demo``,
 ``decafsim simulate`` and the examples call it. The kinematic reference (the undeformed
@@ -15,10 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import SceneError
+from ..errors import SceneError
 from .recording import Recording
 from .scenario import Scenario
-from .topology import vertex_normals
+from ..geometry.topology import vertex_normals
 
 __all__ = ["CONTACT_DISTANCE", "TRACK_WEIGHT_MIN", "skull_backing_weights", "SimulationResult", "load_scene_head", "scene_stiffness", "run_scenario"]
 
@@ -71,17 +71,17 @@ def load_scene_head(scenario: Scenario):
     if skin is None:
         if skull is not None:
             raise SceneError(f"{scenario.source}: head.skull is given but head.skin is the default; give both or neither")
-        from .assets import default_head
+        from ..assets import default_head
 
         return default_head()
-    from .io import load_head
+    from ..io import load_head
 
     return load_head(skin, skull)
 
 
 def scene_stiffness(scenario: Scenario, head, *, kind: str | None = None, device=None):
     """Stiffness map of ``head`` as the scenario asks (``kind`` overrides: "ssd" | "uniform" | "file")."""
-    from . import stiffness as st
+    from .. import stiffness as st
 
     kind = kind or scenario.stiffness["kind"]
     if kind == "file":
@@ -121,9 +121,9 @@ def hand_trajectory(scenario: Scenario, head, hand_model):
     """Per-frame hand poses of the scenario: a list of HandPose, one per frame.
 
     The finger's distal bone points along the inward normal at the target; its skin tip
-    sits ``depth`` below the undeformed surface (see :func:`decafsim.scenario.depth_profile`).
+    sits ``depth`` below the undeformed surface (see :func:`decafsim.sim.scenario.depth_profile`).
     """
-    from .assets import hand as hand_mod
+    from ..assets import hand as hand_mod
 
     poses = {"pointing": hand_mod.pointing_pose, "open": hand_mod.open_pose, "fist": hand_mod.fist_pose}
     pose = poses[scenario.hand["pose"]]()
@@ -159,9 +159,9 @@ def run_scenario(scenario: Scenario, *, stiffness_kind: str | None = None, devic
     import warp as wp
     from tqdm import tqdm
 
-    from .assets import default_hand
+    from ..assets import default_hand
     from .scene import SceneBuilder
-    from .solvers import SolverVolumetric, SolverXPBD, hand_distance
+    from ..solvers import SolverVolumetric, SolverXPBD, hand_distance
 
     wp.init()
     device = wp.get_device(device)
@@ -230,7 +230,7 @@ def run_scenario(scenario: Scenario, *, stiffness_kind: str | None = None, devic
         "ssd_exponent": float(getattr(smap, "exponent", scenario.stiffness["exponent"])),
         "device": str(device),
     }
-    from . import __version__
+    from .. import __version__
 
     params["decafsim_version"] = __version__
     recording = Recording(
