@@ -47,7 +47,7 @@ def _device_name(device):
 
 
 def _deflater():
-    from decafsim import _deflate
+    from decafsim.data import _deflate
 
     return "isal" if _deflate.ISAL is not None else "zlib"
 
@@ -85,7 +85,7 @@ def run_generate(args, workers, substeps, iterations):
 def _cuda_wait(workers):
     """How the run's CUDA contexts waited: the workers' setting (DECAFSIM_CUDA_SYNC, blocking by default);
     one worker is this process, whose contexts keep the driver's default (spin)."""
-    from decafsim import _cuda_sync
+    from decafsim.data import _cuda_sync
 
     return ("blocking" if _cuda_sync.requested() else "spin") if workers > 1 else "spin"
 

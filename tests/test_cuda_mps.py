@@ -6,7 +6,7 @@ import stat
 
 import pytest
 
-from decafsim import _cuda_mps, _cuda_sync, generate as gen
+from decafsim.data import _cuda_mps, _cuda_sync, generate as gen
 from decafsim.errors import SceneError
 
 # Stand-in for nvidia-cuda-mps-control: "-d" starts (a file "running" in the pipe folder), "quit" on

@@ -4,7 +4,7 @@ import ctypes
 
 import pytest
 
-from decafsim import _cuda_sync
+from decafsim.data import _cuda_sync
 from decafsim.errors import SceneError
 
 

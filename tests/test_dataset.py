@@ -308,7 +308,7 @@ def test_compressed_members_deflate_only_where_it_pays(tmp_path, monkeypatch, de
     ISA-L, stored with zlib (too slow for their ~8 %); all read back exactly with numpy alone."""
     import zipfile
 
-    from decafsim import _deflate
+    from decafsim.data import _deflate
 
     if deflater == "zlib":
         monkeypatch.setattr(_deflate, "ISAL", None)
@@ -343,7 +343,7 @@ def test_members_are_the_chosen_deflate_stream(tmp_path, monkeypatch, deflater):
 
     from isal import isal_zlib
 
-    from decafsim import _deflate
+    from decafsim.data import _deflate
 
     if deflater == "zlib":
         monkeypatch.setattr(_deflate, "ISAL", None)

@@ -167,7 +167,7 @@ def test_worker_processes_start_with_one_blas_thread(monkeypatch):
     user set is kept); the parent's environment is restored afterwards."""
     import multiprocessing as mp
 
-    from decafsim import generate as gen
+    from decafsim.data import generate as gen
 
     for k in gen._BLAS_ENV:
         monkeypatch.delenv(k, raising=False)

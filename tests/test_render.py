@@ -261,7 +261,7 @@ def test_png_encoder_round_trips(monkeypatch, deflater):
     rows whose differences wrap around 256; bad input is refused."""
     import io
 
-    from decafsim import _deflate
+    from decafsim.data import _deflate
     from decafsim.render import _encode_png
 
     Image = pytest.importorskip("PIL.Image")

@@ -86,7 +86,7 @@ def test_default_head_takes_the_shipped_tet_mesh_without_ftetwild(monkeypatch):
 
     import igl
 
-    from decafsim import tetra
+    from decafsim.geometry import tetra
     from decafsim.assets import default_head
     from decafsim.sim.volumetric import VolumetricHead
 
