@@ -548,7 +548,6 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         "gather_kind": "shared" if persistent else None, "shared_layout": "element" if persistent else None,
         "gather_shared_tile": s._gather_shared[2] if persistent else None,
         "shared_capsules": persistent["shared_capsules"] if persistent else None,
-        "acq_rel_barrier": True if persistent else None,
         "dataflow": persistent["dataflow"] if persistent else None,
         "fast_math": dev.is_cuda and s.schedule in (Schedule.BLOCK, Schedule.PERSISTENT),
         "gather_shared_grid": list(s._gather_shared[0]) if persistent else None,

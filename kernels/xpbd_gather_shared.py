@@ -1,62 +1,29 @@
-"""The persistent Jacobi frame with one thread per element (or element incidence), summed per vertex in
-shared memory (Sec. 4.3, Eq. 17-20).
+"""The persistent Jacobi frame (``Schedule.PERSISTENT``): one thread per element of a compact vertex patch, each
+vertex's corrections summed in shared memory (Sec. 4.3, Eq. 17-20).
 
-The vertex-gathered kernel this one replaced (``kernels/xpbd_gather.py``, since removed; its per-vertex group
-functions are :mod:`~decafsim.kernels.xpbd_group`) gave each vertex a group of ``lanes`` threads, and each lane
-evaluated up to ``slots`` (3 for the default head) of the vertex's elements one after the other. A
-form of it that kept each vertex's state in registers (eleventh session, since removed: this kernel
-does the same and more) was profiled on an H100 (``benchmarks/gpu/profile_persistent.py`` under ncu):
-it issued an instruction every 4.7-6.8 cycles per scheduler with 2.5 warps each, so the iteration was
-the latency of each warp's ~1,000 serial instructions (3 fused stretch + hinge corrections), not memory.
-
-Here block b owns the vertices and the elements of its layout (:mod:`decafsim.solvers.xpbd.shared_layout`: one
-thread per element of a compact patch of vertices). An iteration:
-
-1. every thread evaluates its element (Eq. 17, 18) from the positions of the last iteration and
-   writes its correction of each of the element's vertices that the block owns to that incidence's
-   slot of the block's shared tile (every slot has one writer);
-2. the block waits (``__syncthreads``);
-3. lane l of vertex g's group (``lanes`` threads, :mod:`~decafsim.kernels.xpbd_group`) adds
-   the tile's entries g's incidences at l, l + lanes, ... in order, the group sums the lanes with a
-   butterfly, and every lane applies the average, tracking (Eq. 20) and the contact plane of the
-   substep (Eq. 19, :mod:`~decafsim.kernels.xpbd_planes`, made by the group at the substep's start);
-   lane 0 stores the position in the other buffer;
-4. the grid waits (one software grid barrier).
-
-The **dataflow** form (``dataflow`` > 0, the solver's default; fourteenth session) has no grid barrier
-but where the residual is recorded: lane 0 stores the position tagged with its version
-(:mod:`~decafsim.kernels.tagged_positions`) and into the block's shared position tile; the next
-iteration starts with one thread per halo vertex (:class:`decafsim.solvers.xpbd.shared_layout.BlockHalo`, the other
-blocks' vertices of the block's elements) reading its tagged position until the version is there, a
-block barrier, and every element reading its positions from the shared tile. Each block makes the
-substep's capsules in its own shared memory; the correction tile and the capsules are double-buffered
-so that no block barrier guards their rewrite. On an H100 0.36-0.39 ms per frame for the default head with
-hand and tracking instead of 0.44-0.46 (benchmarks/README.md).
-
-Built with CUDA's fast math (``fast_math``, the solver's choice; fifteenth session) the frame took 0.31 ms
-(0.39 IEEE, same call; 0.28 and 0.34 since the kernel also starts the frame, 5 rounds): the IEEE forms'
-division and square root each check their operands and branch to a slow path (118 FCHK, 176 CALLs and
-346 convergence barriers in the sm_90 SASS against 0 / 1 / 139), and in this latency-bound kernel (one
-block per SM, ~1.5 warps per scheduler) every instruction on a chain counts: the element phase and the
-block that evaluates the hand's soft-min SDF (planes, friction) both got faster. The positions stay
-within 3.7e-9 m of the CPU on the press check.
-
-The sums are those of the gather kernels, added in the same order, so the result is their bits (a
-serial sum on every lane instead of the butterfly measured slower: 0.54 against 0.48 ms per frame
-with 8 lanes on an H100, benchmarks/README.md).
-Each vertex's state (position, velocity, contact accumulator, tracking multiplier, constants) and
-each thread's element's XPBD multipliers stay in registers for the frame; the tracking target and
-weight and the substep's contact plane sit in the thread's slots of shared tiles (the register cap
-spills). Every grid barrier invalidates L1, so the contact's capsules (each substep's) and hand tables
-are copied to shared memory (``shared_contact``), and the barrier releases and acquires instead of
-fencing (``acq_rel_barrier``): measured on an H100, benchmarks/README.md. Compiled per block size,
-tile capacity, register cap and these options; CUDA only, for meshes whose blocks are all resident
-at once. Forward only.
+Block b owns the vertices and the elements of its layout (:mod:`decafsim.solvers.xpbd.shared_layout`). An
+iteration: every thread evaluates its element (Eq. 17, 18) from the last iteration's positions and writes its
+correction of each vertex the block owns into that incidence's slot of the block's shared tile (one writer per
+slot); the block waits; lane l of vertex g's group (``lanes`` threads, :mod:`~decafsim.kernels.xpbd_group`) adds
+g's entries l, l + lanes, ... in order, the group sums the lanes with a butterfly, and every lane applies the
+average, tracking (Eq. 20) and the substep's contact plane (Eq. 19, :mod:`~decafsim.kernels.xpbd_planes`); lane 0
+stores the position tagged with its version (:mod:`~decafsim.kernels.tagged_positions`) and into the block's
+position tile. The next iteration starts with one thread per halo vertex (the other blocks' vertices of the
+block's elements, :class:`decafsim.solvers.xpbd.shared_layout.BlockHalo`) waiting for its version: no grid
+barrier (``dataflow``), but where the residual is recorded or the contact's capsules and hand tables do not fit
+shared memory (``shared_contact``), where one acquire / release grid barrier per iteration
+(:func:`~decafsim.kernels.grid_barrier.grid_barrier_acq_rel`) takes its place. The sums are those of the Jacobi
+launches in the same order. Each vertex's state and each element's XPBD multipliers stay in registers for the
+frame; the tracking target and weight and the substep's contact plane sit in shared tiles. Built with CUDA's fast
+math (approximate division, square root and exponential: 3.7e-9 m from the CPU on the press check; the IEEE forms
+branch to slow paths in this latency-bound kernel). Compiled per block size, tile capacity, register cap and
+these options; CUDA only, for meshes whose blocks are all resident at once. Forward only. What was tried and
+measured on the way (the vertex-gathered form, the incidence layout, barrier forms, lanes): docs/design/solver.md.
 """
 
 import warp as wp
 
-from decafsim.kernels.grid_barrier import grid_barrier, grid_barrier_acq_rel
+from decafsim.kernels.grid_barrier import grid_barrier_acq_rel
 from decafsim.kernels.xpbd_block import block_sync
 from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, capsules_now_strided, contact_mesh
 from decafsim.kernels.xpbd_group import group_friction, group_hand_contact, strided_stretch_residual
@@ -84,7 +51,7 @@ def cycle_clock() -> wp.int64:
 
 
 def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, shared_contact: bool,
-                        acq_rel_barrier: bool, profile: bool = False, dataflow: int = 0, fast_math: bool = False):
+                        profile: bool = False, dataflow: int = 0):
     T = int(block_threads)
     TILE = int(tile_entries)
     CONTACT = bool(shared_contact)  # the contact's capsules and hand tables in shared memory
@@ -97,7 +64,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
     CAPSULE_TILE = BUFFERS * int(NOW_STRIDE) * MAX_SHARED_CAPSULES if CONTACT else 1
     HAND_TILE = MAX_SHARED_HANDS if CONTACT else 1
     BOX_TILE, INT_TILE, FLOAT_TILE = 2 * HAND_TILE, 4 * HAND_TILE, 2 * HAND_TILE
-    barrier = grid_barrier_acq_rel if acq_rel_barrier else grid_barrier
+    barrier = grid_barrier_acq_rel
     PROFILE = bool(profile)  # per-warp cycles of each phase into residual_out (benchmarks/gpu/phase_profile.py)
     WARPS = (T + 31) // 32
     tile_type = wp.tile(dtype=wp.vec3, shape=(TILE_ALL,), storage="shared")
@@ -194,10 +161,6 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         vertex_count: int,
         elem_idx: wp.array[wp.vec4i],
         elem_rest: wp.array[wp.vec2],
-        elem_compliance: wp.array[wp.vec2],
-        inc_start: wp.array[wp.int32],
-        inc_code: wp.array[wp.int32],
-        inc_elem: wp.array[wp.vec4i],
         blk_elem_start: wp.array[wp.int32],
         blk_elem: wp.array[wp.int32],
         blk_elem_slot: wp.array[wp.vec4i],
@@ -245,8 +208,6 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         qd: wp.array[wp.vec3],
         contact: wp.array[float],
         q_alt: wp.array[wp.vec3],
-        x_prev: wp.array[wp.vec3],
-        lam_pair: wp.array[wp.vec2],
         acc: wp.array[float],
         src: wp.array[wp.int32],
         lam_track: wp.array[float],
@@ -254,7 +215,6 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         capsule_now: wp.array[wp.vec4],
         sync: wp.array[wp.int32],
         plane: wp.array[wp.vec4],
-        plane_mode: wp.array[wp.int32],
         tagged: wp.array[wp.uint64],
         block_version: wp.array[wp.int32],
         # The frame's start (this kernel does begin_frame, element_compliance and, with the contact tables in
@@ -266,17 +226,13 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         stiffness_scale: wp.array[float],
         elem_log_alpha: wp.array[wp.vec4],
     ):
-        """One whole frame, with the arguments of the vertex-gathered kernel it replaced (``solve_frame_gather``,
-        of which ``inc_*``, ``slots``, ``x_prev``, ``lam_pair`` and ``plane*`` are unused (each vertex's contact plane
-        sits in its threads' slots of a shared tile), so is ``elem_compliance`` (each thread computes its element's
-        from the stiffness at the frame's start) and with ``shared_contact`` ``hand_lo`` / ``hand_hi`` (each block
-        makes the boxes); ``q_in``, ``qd_in``: the frame's input state (``q``, ``qd`` and ``contact`` are written
-        whole: no begin_frame before it); and the ``blk_*`` arrays of a
-        :class:`decafsim.solvers.xpbd.shared_layout.SharedLayout`; ``threads`` = blocks x the compiled block size).
-        ``acc``, ``src`` and ``lam_track`` get the last substep's values at the end. With ``dataflow`` the blocks
-        exchange positions through ``tagged`` ([8 N] words, kernels/tagged_positions.py) and ``block_version[b]``
-        ([blocks], zero at first) holds the last version block b wrote (the next frame goes on from it), else
-        both are unused."""
+        """One whole frame from ``q_in``, ``qd_in`` (``q``, ``qd`` and ``contact`` are written whole: no begin_frame
+        before it), each thread's element compliance from the stiffness at the frame's start, the ``blk_*`` arrays of a
+        :class:`decafsim.solvers.xpbd.shared_layout.SharedLayout` (``threads`` = blocks x the compiled block size);
+        with ``shared_contact`` each block makes the hands' boxes (else ``hand_lo`` / ``hand_hi``). ``acc``, ``src``
+        and ``lam_track`` get the last substep's values. With ``dataflow`` the blocks exchange positions through
+        ``tagged`` ([8 N] words, kernels/tagged_positions.py) and ``block_version[b]`` ([blocks], zero at first)
+        holds the last version block b wrote (the next frame goes on from it)."""
         tid = wp.tid()
         b = tid // T
         t = tid - b * T
@@ -619,12 +575,10 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             src[vi] = sr
             lam_track[vi] = lt
 
-    suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + ("_c" if CONTACT else "") + ("_acqrel" if acq_rel_barrier else "")
-              + ("_profile" if PROFILE else "") + (f"_dataflow{POS_TILE}" if DATAFLOW else "")
-              + (f"_r{int(max_registers)}" if max_registers else "") + ("_fastmath" if fast_math else ""))
-    options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False}
-    if fast_math:
-        options["module_options"] = {"fast_math": True}
+    suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + ("_c" if CONTACT else "") + ("_profile" if PROFILE else "")
+              + (f"_dataflow{POS_TILE}" if DATAFLOW else "") + (f"_r{int(max_registers)}" if max_registers else ""))
+    options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False,
+               "module_options": {"fast_math": True}}
     if max_registers:
         options["cuda_max_registers"] = int(max_registers)
     return wp.kernel(solve_frame_shared, **options)
@@ -643,28 +597,22 @@ MAX_SHARED_HANDS = 16
 
 
 def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, shared_contact: bool = False,
-                  acq_rel_barrier: bool = False, profile: bool = False, dataflow: int = 0, fast_math: bool = False):
-    """The shared-memory kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024]) threads
-    and a tile of ``tile_entries`` incidences, compiled with at most ``max_registers`` registers per thread
-    (its own module, compiled when first used). ``shared_contact``: each substep's capsules and the hand
-    tables are copied to shared memory for the contact (models of at most :data:`MAX_SHARED_CAPSULES`
-    capsules, :data:`MAX_SHARED_HANDS` hands and as many scenes; else they are read from global memory
-    after every barrier). ``acq_rel_barrier``: the grid
-    barrier :func:`~decafsim.kernels.grid_barrier.grid_barrier_acq_rel` (being measured) instead of
-    :func:`~decafsim.kernels.grid_barrier.grid_barrier`. ``profile``: each warp's lane 0 writes its cycles per
-    phase (:data:`PROFILE_SLOTS`) to ``residual_out`` instead of residuals (``record`` 0; CUDA; for
+                  profile: bool = False, dataflow: int = 0):
+    """The persistent kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024]) threads and a tile of
+    ``tile_entries`` incidences, compiled with at most ``max_registers`` registers per thread (its own module,
+    compiled when first used). ``shared_contact``: each substep's capsules and the hand tables in shared memory
+    (at most :data:`MAX_SHARED_CAPSULES` capsules, :data:`MAX_SHARED_HANDS` hands and as many scenes; else read
+    from global memory after every barrier). ``profile``: each warp's lane 0 writes its cycles per phase
+    (:data:`PROFILE_SLOTS`) to ``residual_out`` instead of residuals (``record`` 0; for
     ``benchmarks/gpu/phase_profile.py``). ``dataflow`` > 0 (with ``shared_contact``): the shared position tile's
-    entries (:attr:`decafsim.solvers.xpbd.shared_layout.BlockHalo.capacity`); no grid barrier but where the residual is
-    recorded, the blocks exchange tagged positions (:mod:`~decafsim.kernels.tagged_positions`); 0: grid barriers.
-    ``fast_math``: CUDA's approximate division, square root and exponential, denormals flushed (Warp's module
-    option; the module docstring says what it buys)."""
+    entries (:attr:`decafsim.solvers.xpbd.shared_layout.BlockHalo.capacity`) and tagged positions instead of grid
+    barriers; 0: a grid barrier per iteration."""
     if not 32 <= int(block_threads) <= 1024 or int(block_threads) % 32:
         raise ValueError(f"shared kernel: block_threads must be a multiple of 32 in [32, 1024], got {block_threads!r}")
     if not 1 <= int(tile_entries) <= 4096:
         raise ValueError(f"shared kernel: tile_entries must be in [1, 4096], got {tile_entries!r}")
     key = (int(block_threads), int(tile_entries), None if max_registers is None else int(max_registers),
-           bool(shared_contact), bool(acq_rel_barrier), bool(profile), int(dataflow) if shared_contact else 0,
-           bool(fast_math))
+           bool(shared_contact), bool(profile), int(dataflow) if shared_contact else 0)
     if key not in _KERNELS:
         _KERNELS[key] = _make_shared_kernel(*key)
     return _KERNELS[key]

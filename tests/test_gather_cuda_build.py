@@ -37,10 +37,10 @@ def test_blocks_per_sm_follows_the_drivers_limits():
 
 
 @pytest.mark.parametrize("threads, tile, contact, dataflow, profile, name", [
-    (192, 544, True, 128, False, "solve_frame_shared_t192_s544_c_acqrel_dataflow128_fastmath"),
-    (192, 544, True, 0, False, "solve_frame_shared_t192_s544_c_acqrel_fastmath"),
-    (192, 544, False, 0, False, "solve_frame_shared_t192_s544_acqrel_fastmath"),
-    (192, 544, True, 128, True, "solve_frame_shared_t192_s544_c_acqrel_profile_dataflow128_fastmath")])
+    (192, 544, True, 128, False, "solve_frame_shared_t192_s544_c_dataflow128"),
+    (192, 544, True, 0, False, "solve_frame_shared_t192_s544_c"),
+    (192, 544, False, 0, False, "solve_frame_shared_t192_s544"),
+    (192, 544, True, 128, True, "solve_frame_shared_t192_s544_c_profile_dataflow128")])
 def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, contact, dataflow, profile, name):
     """kernels/xpbd_gather_shared.py as the solver builds it for the default head on an H100 (the element layout's
     128 blocks of 192 threads, a tile of 544 incidences, 4 lanes, uncapped at register_cap's share; the acquire /
@@ -53,8 +53,7 @@ def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, co
     from decafsim.solvers.xpbd.launch import register_cap
 
     cap = register_cap(threads)
-    kernel = shared_kernel(threads, tile, cap if cap < 255 else None, contact, True, profile=profile, dataflow=dataflow,
-                           fast_math=True)
+    kernel = shared_kernel(threads, tile, cap if cap < 255 else None, contact, profile=profile, dataflow=dataflow)
     counts = {k: v for k, v in _cubin_registers(kernel.module).items() if k.endswith("_cuda_kernel_forward")}
     assert len(counts) == 1 and next(iter(counts)).startswith(name), sorted(counts)
     regs = next(iter(counts.values()))

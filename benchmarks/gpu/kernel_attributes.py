@@ -42,7 +42,7 @@ def kernel_for(name, cap):
         return kb.block_kernel(kb.shared_capacity_for(4980), cap, False, fast_math=True)
     from decafsim.kernels import xpbd_gather_shared as kgs
 
-    return kgs.shared_kernel(192, 544, cap, True, True, dataflow=128, fast_math=True)
+    return kgs.shared_kernel(192, 544, cap, True, dataflow=128)
 
 
 def main(argv=None):

@@ -177,12 +177,7 @@ class SolverXPBD(SolverBase):
         # last version (kernels/tagged_positions.py): zero, i.e. consistent, until the first frame
         self._tagged = wp.zeros(8 * max(m.vertex_count, 1), dtype=wp.uint64, device=m.device)
         self._block_version = wp.zeros(layout.blocks, dtype=wp.int32, device=m.device)
-        self._inc_start = arr(start)
-        self._inc_code = arr(code if len(code) else np.zeros(1, np.int32))
-        self._inc_elem = wp.array(m.elem_idx_host[code >> 2] if len(code) else np.zeros((1, 4), np.int32),
-                                  dtype=wp.vec4i, device=m.device)
         self._q_alt = wp.zeros(m.vertex_count, dtype=wp.vec3, device=m.device)
-        self._lam_pair = wp.zeros(max(len(code), 1), dtype=wp.vec2, device=m.device)
         self._capsule_now2 = wp.zeros(2 * 3 * max(m.capsule_count, 1), dtype=wp.vec4, device=m.device)
 
     def _block_tile(self):
@@ -354,22 +349,19 @@ class SolverXPBD(SolverBase):
         if not dataflow:
             self._sync.zero_()  # (the timed-out flag is cleared by check() when it reports it)
         (blocks, bd), regs, tile, extra = self._gather_shared
-        kernel = kgs.shared_kernel(bd, tile, regs, contact, True, dataflow=self._halo_capacity if dataflow else 0,
-                                   fast_math=True)
+        kernel = kgs.shared_kernel(bd, tile, regs, contact, dataflow=self._halo_capacity if dataflow else 0)
         tagged = [self._tagged, self._block_version, state_in.q, state_in.qd, m.elem_scene, m.vertex_stiffness,
                   m.stiffness_scale, m.elem_log_alpha]
         wp.launch(kernel, dim=blocks * bd, block_dim=bd, device=dev,
                   inputs=[blocks * bd, blocks, PERSISTENT_LANES, self._gather_slots, S, I, h,
                           max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned,
                           m.hand_mu_static, m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
-                          m.element_count, N, m.elem_idx, m.elem_rest, self._compliance, self._inc_start, self._inc_code,
-                          self._inc_elem] + extra + [self._vertex_inv_count, self._elem_inv_mass]
+                          m.element_count, N, m.elem_idx, m.elem_rest] + extra + [self._vertex_inv_count, self._elem_inv_mass]
                   + self._vertex_model(1.0 / (h * h), 1.0)[:-1] + [int(self.record_residual), m.hand_count,
                                                                     m.capsule_count, control.pin_target0, control.pin_target1]
                   + self._vertex_control(control, self._lo, self._hi),
-                  outputs=[state_out.q, state_out.qd, state_out.contact, self._q_alt, self._x_prev, self._lam_pair, self._acc,
-                           self._src, self._lam_track, self._residual, self._capsule_now2, self._sync, self._plane,
-                           self._plane_mode] + tagged)
+                  outputs=[state_out.q, state_out.qd, state_out.contact, self._q_alt, self._acc, self._src, self._lam_track,
+                           self._residual, self._capsule_now2, self._sync, self._plane] + tagged)
 
     def _step_one_launch(self, state_in, state_out, control, dt):
         """SEQUENTIAL (one thread per scene) or BLOCK (one block per scene): the frame in one launch."""
