@@ -32,7 +32,6 @@ import time
 import warnings
 from dataclasses import dataclass
 
-
 from . import _cuda_mps
 from .actions import sample_episode
 from .episode import EpisodeRunner, SimConfig
