@@ -107,13 +107,21 @@ def test_grad_vertex_stiffness(taped):
 
 
 def test_grad_stiffness_scale(taped):
-    """dL/d(stiffness_scale) vs central FD (Gauss-Seidel; with Jacobi this loss moves by ~1e-7
-    per unit scale, below what a float32 FD resolves to 2 %)."""
-    if taped["schedule"] == "jacobi":
-        pytest.skip("loss too insensitive to the scale under Jacobi for a float32 FD check")
-    eps = 0.05
-    fd = (forward(scale=1 + eps, schedule=taped["fast"]) - forward(scale=1 - eps, schedule=taped["fast"])) / (2 * eps)
-    check("stiffness_scale", taped["scale"], fd)
+    """dL/dlog(stiffness_scale) vs a least-squares slope over 9 steps of log(scale) in [-0.3, 0.3].
+
+    The scale moves this loss little (Jacobi: ~2e-6 per unit of log scale, ~1e-7 for a central difference at
+    eps 0.05, within a few float32 scatters of the rollout), so the slope comes from a quadratic fit whose residuals
+    measure that scatter (~4e-9): the bound is 2 % plus four standard errors, and the fit must resolve 2 %."""
+    xs = np.linspace(-0.3, 0.3, 9)
+    L = np.array([forward(scale=float(np.exp(x)), schedule=taped["fast"]) for x in xs])
+    design = np.stack([np.ones_like(xs), xs, xs**2], axis=1)
+    coef, *_ = np.linalg.lstsq(design, L, rcond=None)
+    resid = L - design @ coef
+    slope, err = float(coef[1]), float(np.sqrt(resid @ resid / (len(xs) - 3)) / np.sqrt(np.sum(xs**2)))
+    assert err < 0.02 * abs(slope), f"stiffness_scale ({taped['schedule']}): FD slope {slope:.4e} +- {err:.1e} not resolved"
+    grad = taped["scale"] * 1.0  # dL/dlog(scale) at scale 1
+    assert abs(grad - slope) < 0.02 * abs(slope) + 4 * err, (
+        f"stiffness_scale ({taped['schedule']}): tape {grad:.6e} vs FD slope {slope:.6e} +- {err:.1e}")
 
 
 @pytest.mark.parametrize("axis", [0, 1, 2])
