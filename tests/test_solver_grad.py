@@ -12,6 +12,7 @@ iteration (SEQUENTIAL, JACOBI: :data:`FAST`), which gives the same forward.
 import numpy as np
 import pytest
 import warp as wp
+from finite_difference import fd_slope
 
 from decafsim.sim.scene import SceneBuilder
 from decafsim.solvers import SolverXPBD
@@ -110,16 +111,12 @@ def test_grad_stiffness_scale(taped):
     """dL/dlog(stiffness_scale) vs a least-squares slope over 9 steps of log(scale) in [-0.3, 0.3].
 
     The scale moves this loss little (Jacobi: ~2e-6 per unit of log scale, ~1e-7 for a central difference at
-    eps 0.05, within a few float32 scatters of the rollout), so the slope comes from a quadratic fit whose residuals
-    measure that scatter (~4e-9): the bound is 2 % plus four standard errors, and the fit must resolve 2 %."""
-    xs = np.linspace(-0.3, 0.3, 9)
-    L = np.array([forward(scale=float(np.exp(x)), schedule=taped["fast"]) for x in xs])
-    design = np.stack([np.ones_like(xs), xs, xs**2], axis=1)
-    coef, *_ = np.linalg.lstsq(design, L, rcond=None)
-    resid = L - design @ coef
-    slope, err = float(coef[1]), float(np.sqrt(resid @ resid / (len(xs) - 3)) / np.sqrt(np.sum(xs**2)))
+    eps 0.05, within a few float32 scatters of the rollout), so the slope comes from a cubic fit whose residuals
+    measure that scatter (tests/finite_difference.py): the bound is 2 % plus four standard errors, and the fit
+    must resolve 2 %."""
+    slope, err = fd_slope(lambda x: forward(scale=float(np.exp(x)), schedule=taped["fast"]), eps=0.3)
     assert err < 0.02 * abs(slope), f"stiffness_scale ({taped['schedule']}): FD slope {slope:.4e} +- {err:.1e} not resolved"
-    grad = taped["scale"] * 1.0  # dL/dlog(scale) at scale 1
+    grad = taped["scale"]  # dL/dscale at scale 1 = dL/dlog(scale)
     assert abs(grad - slope) < 0.02 * abs(slope) + 4 * err, (
         f"stiffness_scale ({taped['schedule']}): tape {grad:.6e} vs FD slope {slope:.6e} +- {err:.1e}")
 

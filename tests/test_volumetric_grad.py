@@ -20,6 +20,7 @@ import warp as wp
 from decafsim.errors import SceneError, ShapeError, SolverError
 from decafsim.solvers import SolverVolumetric
 from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead
+from finite_difference import fd_slope
 from shapes import tet_block as block
 
 wp.config.log_level = wp.LOG_WARNING
@@ -159,19 +160,6 @@ def test_grad_youngs_modulus(taped):
         check(f"E, {name} ({taped['schedule']})", float(rel @ u), fd)
 
 
-def fd_slope(loss, eps=0.03, points=9):
-    """Least-squares slope of ``loss(x)`` at x = 0 from a quadratic fit on ``points`` steps in [-eps, eps], and its
-    standard error from the fit's residuals: the float32 round-off of a rollout scatters the loss by ~5e-9 (about
-    1e-5 of it), and the residuals measure that scatter on this machine instead of assuming it."""
-    xs = np.linspace(-eps, eps, points)
-    L = np.array([loss(x) for x in xs])
-    design = np.stack([np.ones_like(xs), xs, xs**2], axis=1)
-    coef, *_ = np.linalg.lstsq(design, L, rcond=None)
-    resid = L - design @ coef
-    sigma = float(np.sqrt(resid @ resid / (points - 3)))
-    return float(coef[1]), sigma / float(np.sqrt(np.sum(xs**2)))
-
-
 @pytest.mark.parametrize("which", ["mu", "lam"])
 def test_grad_lame_arrays(taped, which):
     """tet_mu.grad and tet_lambda.grad separately (one array perturbed, the other held) vs finite differences.
@@ -179,8 +167,8 @@ def test_grad_lame_arrays(taped, which):
     Directions without cancellation, so the derivative is well above the rollout's float32 scatter: the gradient
     itself and the gradient restricted to two random halves of the tets (g.u = sum of g_i^2 > 0 in each). A random
     direction is ill-conditioned here: at nu = 0.45 the Jacobi lambda derivative along one cancels to ~1 % of
-    |g| |u|, about the size of the scatter. The slope comes from a fit over 9 steps; the bound is 2 % plus four
-    standard errors of that fit, and the fit itself must resolve the slope to 2 %.
+    |g| |u|, about the size of the scatter. The slope comes from a fit over 9 steps of up to 25 %; the bound is 2 % plus four
+    standard errors of that fit (tests/finite_difference.py), and the fit itself must resolve the slope to 2 %.
     """
     base = taped[f"{which}0"].astype(np.float64)
     g = taped[which] * base  # dL/dlog(parameter)
@@ -188,7 +176,7 @@ def test_grad_lame_arrays(taped, which):
     for name, u in [("gradient", g), ("first half", g * halves[0]), ("second half", g * halves[1])]:
         u = u / np.abs(u).max()
         key = "mu_lame" if which == "mu" else "lam_lame"
-        slope, err = fd_slope(lambda x: forward(**{key: base * (1 + x * u)}, schedule=taped["schedule"]))  # noqa: B023
+        slope, err = fd_slope(lambda x: forward(**{key: base * (1 + x * u)}, schedule=taped["schedule"]), eps=0.25)  # noqa: B023
         label = f"{which} ({taped['schedule']}, {name})"
         assert err < 0.02 * abs(slope), f"{label}: FD slope {slope:.4e} +- {err:.1e}: not resolved above round-off"
         assert abs(float(g @ u) - slope) < 0.02 * abs(slope) + 4 * err, (
