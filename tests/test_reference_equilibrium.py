@@ -3,11 +3,11 @@ forms, and one converged XPBD rest state against it (CPU, small meshes)."""
 
 import numpy as np
 import pytest
+from shapes import grid
 
 from decafsim.sim.scene import SceneBuilder
 from decafsim.solvers import SolverXPBD, hand_distance
 from decafsim.solvers import reference as ref
-from shapes import grid
 
 EPS = np.finfo(np.float64).eps
 
@@ -163,7 +163,7 @@ def test_sphere_pressed_into_sheet_contacts_lie_on_the_sphere():
     """A 30 mm sphere pressed 4 mm into a pinned 11 x 11 sheet (stiff bending): several vertices touch, each
     active contact lies on the sphere (|d - r| < 1e-9 m), none inside; the KKT residual is small beside the
     contact forces; the reference's float64 SDF equals the solver's hand_distance (float32)."""
-    model, V, pin = _press_model(k_stretch=200.0, k_bend=0.05)
+    model, _, pin = _press_model(k_stretch=200.0, k_bend=0.05)
     control = model.control()
     a, b, r = _sphere((0.015, 0.015), 0.03, 0.004)
     control.set_hand(a, b, r)
@@ -189,7 +189,7 @@ def test_converged_xpbd_rest_state_matches_the_reference():
     <= 1e-6 m over the last 50, float32 jitter at this substep count is ~3e-7): at rest within 1 % of the peak
     displacement of the reference (max over vertices; measured 0.55 %). The rest state's bias is set by the
     substep, not the iterations: 6.4 % at 10 x 10, 3.7 % at 10 x 100, 1.6 % at 40 x 10 and at 40 x 40."""
-    model, V, pin = _press_model(k_stretch=50.0, k_bend=1.0e-3)
+    model, V, _ = _press_model(k_stretch=50.0, k_bend=1.0e-3)
     control = model.control()
     depth, ramp, frames = 0.003, 10, 100
     solver = SolverXPBD(model, substeps=100, iterations=10, damping=100.0, schedule="sequential")

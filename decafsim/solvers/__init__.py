@@ -10,7 +10,8 @@ Both take ``schedule=`` (:class:`Schedule`, AUTO by default: docs/solver.md) and
 
 from .base import SolverBase
 from .schedule import Schedule
+from .static import SolverStatic
 from .volumetric import SolverVolumetric
 from .xpbd import SolverXPBD, hand_distance
 
-__all__ = ["Schedule", "SolverBase", "SolverVolumetric", "SolverXPBD", "hand_distance"]
+__all__ = ["Schedule", "SolverBase", "SolverStatic", "SolverVolumetric", "SolverXPBD", "hand_distance"]

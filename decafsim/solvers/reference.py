@@ -12,26 +12,36 @@ area below ``MIN_AREA2`` has no bending term, as there), compliances ``alpha`` o
 stiffness, ``stiffness_scale``), pinned vertices fixed at their frame-end targets, and subject to the contacts:
 every free vertex at least each hand's thickness outside its smooth union of tapered capsules (kernels/
 capsule_sdf.py's definition, reimplemented here in NumPy) and the mesh collider's thickness outside it (libigl's
-signed distance). No friction (the static friction cone only adds rest states; the frictionless one is unique).
+signed distance). No friction: with friction any state inside the friction cone is at rest.
 
-:func:`equilibrium` finds the constrained minimiser in float64: an augmented Lagrangian (Powell-Hestenes-
-Rockafellar) per contact constraint, its inner problems by Newton's method on a sparse Hessian (stretch and
-contact blocks exact, the hinge blocks from central differences of the exact gradient), factorised by SuperLU,
-with a backtracking line search and, where the exact Hessian is not positive definite, the per-element
-projected one (Teran et al. 2005). It reads the Model's host arrays and Control's pose only: no solver kernel
-runs. ``energy`` and ``energy_gradient`` evaluate the same energy; all take a :class:`Problem` instead of a
-Model for plain arrays (:meth:`Problem.from_mesh`).
+:func:`equilibrium` finds the constrained minimiser in float64 (decafsim/solvers/reference_solve.py): an augmented
+Lagrangian per contact constraint, Newton's method on a sparse Hessian for its inner problems, and a step off any
+saddle it ends on. It reads the Model's host arrays and the Control's pose only: no solver kernel runs. ``energy``
+and ``energy_gradient`` evaluate the same energy; all take a :class:`Problem` instead of a Model for plain arrays
+(:meth:`Problem.from_mesh`). Where the energy has several minima (a buckling shell) the reference is the one its
+path reaches (``hand_path``), checked to be a minimum (``Equilibrium.negative_pivots``).
 """
 
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-__all__ = ["Equilibrium", "Hand", "MeshCollider", "Problem", "energy", "energy_gradient", "equilibrium",
-           "hand_sdf", "problem"]
+from .reference_solve import MIN_AREA2, _elastic, dihedral
 
-MIN_AREA2 = 1.0e-20
-"""|n|^2 [m^4] below which a hinge has no bending term (kernels/xpbd_bend.py's guard)."""
+__all__ = [
+    "MIN_AREA2",
+    "Equilibrium",
+    "Hand",
+    "MeshCollider",
+    "Problem",
+    "dihedral",
+    "energy",
+    "energy_gradient",
+    "equilibrium",
+    "hand_sdf",
+    "problem",
+]
+
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -151,7 +161,6 @@ def problem(model, control=None) -> Problem:
         control = model.control()
     f64 = lambda a: np.asarray(a.numpy(), np.float64)  # noqa: E731
     rest = f64(model.rest_q)
-    n = len(rest)
     inv_mass = f64(model.inv_mass)
     free = (model.pinned.numpy() == 0) & (inv_mass > 0.0)
     idx = np.asarray(model.elem_idx.numpy(), np.int64).reshape(-1, 4)
@@ -222,43 +231,8 @@ def hand_sdf(P, a, b, radius, smooth):
     return dmin - smooth * np.log(wsum), np.einsum("nc,ncj->nj", w, grad) / wsum[:, None]
 
 
-def dihedral(x, hinges):
-    """Signed dihedral angles [rad] of hinges [H, 4] at positions x [N, 3], their gradients [H, 4, 3] and the mask of
-    hinges with both |n|^2 >= MIN_AREA2 (kernels/xpbd_bend.py; gradient of Bridson et al. 2003)."""
-    p1, p2, p3, p4 = (x[hinges[:, k]] for k in range(4))
-    return _dihedral(p1, p2, p3, p4)
-
-
-def _dihedral(p1, p2, p3, p4):
-    e = p2 - p1
-    na = np.cross(e, p3 - p1)
-    nb = np.cross(p1 - p2, p4 - p2)
-    e2 = np.einsum("ij,ij->i", e, e)
-    na2 = np.einsum("ij,ij->i", na, na)
-    nb2 = np.einsum("ij,ij->i", nb, nb)
-    ok = (na2 >= MIN_AREA2) & (nb2 >= MIN_AREA2) & (e2 >= 1.0e-24)
-    el = np.sqrt(np.maximum(e2, 1.0e-30))
-    theta = np.arctan2(np.einsum("ij,ij->i", np.cross(na, nb), e) / el, np.einsum("ij,ij->i", na, nb))
-    safe = lambda v: np.where(ok, v, 1.0)  # noqa: E731
-    g3 = na * (-el / safe(na2))[:, None]
-    g4 = nb * (-el / safe(nb2))[:, None]
-    t3 = np.einsum("ij,ij->i", p3 - p1, e) / safe(e2)
-    t4 = np.einsum("ij,ij->i", p4 - p1, e) / safe(e2)
-    g1 = g3 * (t3 - 1.0)[:, None] + g4 * (t4 - 1.0)[:, None]
-    g2 = g3 * (-t3)[:, None] + g4 * (-t4)[:, None]
-    grad = np.stack([g1, g2, g3, g4], axis=1) * ok[:, None, None]
-    return theta, grad, ok
-
-
-def _wrap(a):
-    """Wrap angles [rad] to (-pi, pi] as kernels/xpbd_bend.py's wrap_angle."""
-    pi = 3.14159265358979
-    a = np.where(a > pi, a - 2.0 * pi, a)
-    return np.where(a <= -pi, a + 2.0 * pi, a)
-
-
 # ---------------------------------------------------------------------------------------------------------------
-# energy, gradient, Hessian
+# energy and gradient
 
 
 def _full(prob, x):
@@ -268,35 +242,6 @@ def _full(prob, x):
 
         raise ShapeError(f"x must have shape {prob.rest.shape}, got {x.shape}")
     return np.where(prob.free[:, None], x, prob.fixed)
-
-
-def _elastic(prob, x, *, grad=True):
-    """(E [J], gradient [N, 3] or None) of the elastic, tracking and gravity terms at x (pins imposed)."""
-    i, j = prob.edges[:, 0], prob.edges[:, 1]
-    d = x[i] - x[j]
-    length = np.linalg.norm(d, axis=1)
-    ok_s = length >= 1.0e-12
-    cs = np.where(ok_s, length - prob.l0, 0.0)
-    E = 0.5 * np.sum(prob.k_stretch * cs * cs)
-    dt = x - prob.target
-    E += 0.5 * np.sum(prob.k_track * np.einsum("ij,ij->i", dt, dt)) - np.sum(prob.force * x)
-    G = None
-    if grad:
-        G = -prob.force + prob.k_track[:, None] * dt
-        fs = (prob.k_stretch * cs / np.where(ok_s, length, 1.0))[:, None] * d
-        np.add.at(G, i, fs)
-        np.add.at(G, j, -fs)
-    if len(prob.hinges):
-        theta, gth, ok = dihedral(x, prob.hinges)
-        cb = np.where(ok, _wrap(theta - prob.theta0), 0.0)
-        E += 0.5 * np.sum(prob.k_bend * cb * cb)
-        if grad:
-            gb = (prob.k_bend * cb)[:, None, None] * gth
-            for k in range(4):
-                np.add.at(G, prob.hinges[:, k], gb[:, k])
-    if grad:
-        G[~prob.free] = 0.0
-    return E, G
 
 
 def energy(model, control=None, x=None) -> float:
@@ -310,91 +255,6 @@ def energy_gradient(model, control=None, x=None) -> np.ndarray:
     """dE/dx [N] [N, 3] of :func:`energy` (zero rows at pinned vertices)."""
     prob = problem(model, control)
     return _elastic(prob, _full(prob, prob.rest if x is None else x))[1]
-
-
-def _hinge_hessians(x, hinges, k_bend, theta0):
-    """Per-hinge 12 x 12 Hessians of k/2 wrap(theta - theta0)^2: k (g g^T + C d2theta), d2theta by central
-    differences of the exact gradient (step 1e-6 of the hinge's edge length)."""
-    P = [x[hinges[:, k]] for k in range(4)]
-    theta, g, ok = _dihedral(*P)
-    c = np.where(ok, _wrap(theta - theta0), 0.0)
-    gf = g.reshape(-1, 12)
-    h = 1.0e-6 * np.linalg.norm(P[1] - P[0], axis=1)
-    D = np.empty((len(hinges), 12, 12))
-    for col in range(12):
-        v, comp = divmod(col, 3)
-        Pp = [p.copy() for p in P]
-        Pm = [p.copy() for p in P]
-        Pp[v][:, comp] += h
-        Pm[v][:, comp] -= h
-        D[:, :, col] = (_dihedral(*Pp)[1].reshape(-1, 12) - _dihedral(*Pm)[1].reshape(-1, 12)) / (2.0 * h)[:, None]
-    D = 0.5 * (D + D.transpose(0, 2, 1))
-    Hb = k_bend[:, None, None] * (gf[:, :, None] * gf[:, None, :] + c[:, None, None] * D)
-    return Hb * ok[:, None, None]
-
-
-def _psd(blocks):
-    """Blocks [m, k, k] with their negative eigenvalues clamped to zero."""
-    w, Q = np.linalg.eigh(blocks)
-    return np.einsum("mij,mj,mkj->mik", Q, np.maximum(w, 0.0), Q)
-
-
-class _Assembler:
-    """Sparse Hessians over the free degrees of freedom (3 per free vertex), indices computed once."""
-
-    def __init__(self, prob):
-        import scipy.sparse as sp
-
-        self.sp = sp
-        self.prob = prob
-        n = prob.vertex_count
-        self.dof = -np.ones(3 * n, np.int64)
-        free_dof = np.repeat(prob.free, 3)
-        self.dof[free_dof] = np.arange(free_dof.sum())
-        self.m = int(free_dof.sum())
-        self.free_dof = free_dof
-        self._s = self._pattern(prob.edges)
-        self._b = self._pattern(prob.hinges) if len(prob.hinges) else None
-
-    def _pattern(self, elems):
-        k = elems.shape[1] * 3
-        d = self.dof[(3 * elems[:, :, None] + np.arange(3)).reshape(-1, k)]
-        rows = np.broadcast_to(d[:, :, None], (len(d), k, k))
-        cols = np.broadcast_to(d[:, None, :], (len(d), k, k))
-        keep = (rows >= 0) & (cols >= 0)
-        return rows[keep], cols[keep], keep
-
-    def hessian(self, x, project, extra_rows=(), extra_cols=(), extra_vals=()):
-        prob = self.prob
-        i, j = prob.edges[:, 0], prob.edges[:, 1]
-        d = x[i] - x[j]
-        length = np.maximum(np.linalg.norm(d, axis=1), 1.0e-12)
-        n = d / length[:, None]
-        nn = n[:, :, None] * n[:, None, :]
-        tang = 1.0 - prob.l0 / length
-        if project:
-            tang = np.maximum(tang, 0.0)
-        K = prob.k_stretch[:, None, None] * (nn + tang[:, None, None] * (np.eye(3) - nn))
-        Hs = np.block([[K, -K], [-K, K]])
-        vals, rows, cols = [Hs[self._s[2]]], [self._s[0]], [self._s[1]]
-        if self._b is not None:
-            Hb = _hinge_hessians(x, prob.hinges, prob.k_bend, prob.theta0)
-            if project:
-                Hb = _psd(Hb)
-            vals.append(Hb[self._b[2]])
-            rows.append(self._b[0])
-            cols.append(self._b[1])
-        tr = np.repeat(prob.k_track, 3)[self.free_dof]
-        vals.append(tr)
-        rows.append(np.arange(self.m))
-        cols.append(np.arange(self.m))
-        for r, c, v in zip(extra_rows, extra_cols, extra_vals):
-            rows.append(r)
-            cols.append(c)
-            vals.append(v)
-        H = self.sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                               shape=(self.m, self.m)).tocsc()
-        return H
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -415,6 +275,8 @@ class Equilibrium:
         active_contacts: indices of the vertices with a positive contact multiplier, int [k].
         contact_force: each vertex's summed contact multipliers mu [N] [N] (0 where free of contact).
         iterations: Newton iterations (all stages); outer: multiplier updates; converged: tolerances met.
+        negative_pivots: negative eigenvalues of the Hessian (E plus the AL terms) at x, 0 for a strict local
+            minimum (-1: not determined); escapes: steps taken off saddles.
     """
 
     x: np.ndarray
@@ -428,146 +290,12 @@ class Equilibrium:
     iterations: int
     outer: int
     converged: bool
+    negative_pivots: int = -1
+    escapes: int = 0
 
 
-class _Contacts:
-    """Every contact constraint g = phi(x_v) - thickness >= 0 of every collider, with its AL multiplier and penalty."""
-
-    def __init__(self, prob, rho):
-        self.prob = prob
-        self.items = [(c, np.asarray(c.vertices, np.int64)) for c in list(prob.hands) + list(prob.meshes)]
-        self.lam = [np.zeros(len(v)) for _, v in self.items]
-        self.rho = [rho[v] for _, v in self.items]
-
-    def evaluate(self, x):
-        """[(g, grad g)] per collider at x."""
-        out = []
-        for c, v in self.items:
-            phi, grad = c.sdf(x[v])
-            out.append((phi - c.thickness, grad))
-        return out
-
-    def merit(self, x, evals=None):
-        evals = evals or self.evaluate(x)
-        total = 0.0
-        for (g, _), lam, rho in zip(evals, self.lam, self.rho):
-            mu = np.maximum(0.0, lam - rho * g)
-            total += np.sum((mu * mu - lam * lam) / (2.0 * rho))
-        return total, evals
-
-    def gradient(self, G, evals):
-        for (g, grad), lam, rho, (_, v) in zip(evals, self.lam, self.rho, self.items):
-            mu = np.maximum(0.0, lam - rho * g)
-            np.add.at(G, v, -mu[:, None] * grad)
-
-    def hessian_terms(self, x, evals, dof, project):
-        rows, cols, vals = [], [], []
-        for (g, grad), lam, rho, (c, v) in zip(evals, self.lam, self.rho, self.items):
-            mu = np.maximum(0.0, lam - rho * g)
-            act = mu > 0.0
-            if not act.any():
-                continue
-            va, ga, ma, ra = v[act], grad[act], mu[act], rho[act]
-            B = ra[:, None, None] * ga[:, :, None] * ga[:, None, :]
-            if not project:
-                B = B - ma[:, None, None] * self._sdf_hessian(c, x[va])
-            d = dof[(3 * va[:, None] + np.arange(3))]
-            rows.append(np.repeat(d, 3, axis=1).reshape(-1))
-            cols.append(np.tile(d, (1, 3)).reshape(-1))
-            vals.append(B.reshape(-1))
-        return rows, cols, vals
-
-    @staticmethod
-    def _sdf_hessian(c, P):
-        h = 1.0e-7
-        D = np.empty((len(P), 3, 3))
-        for k in range(3):
-            dp = np.zeros(3)
-            dp[k] = h
-            D[:, :, k] = (c.sdf(P + dp)[1] - c.sdf(P - dp)[1]) / (2.0 * h)
-        return 0.5 * (D + D.transpose(0, 2, 1))
-
-    def update(self, evals):
-        change = 0.0
-        for k, ((g, _), rho) in enumerate(zip(evals, self.rho)):
-            mu = np.maximum(0.0, self.lam[k] - rho * g)
-            if len(mu):
-                change = max(change, float(np.max(np.abs(mu - self.lam[k]) / rho)))
-            self.lam[k] = mu
-        return change
-
-
-def _project_out(prob, x):
-    """Move free vertices inside a collider onto its surface (+ thickness): the start is feasible."""
-    for c in list(prob.hands) + list(prob.meshes):
-        v = np.asarray(c.vertices, np.int64)
-        for _ in range(8):
-            phi, grad = c.sdf(x[v])
-            g = phi - c.thickness
-            bad = g < 0.0
-            if not bad.any():
-                break
-            g2 = np.maximum(np.einsum("ij,ij->i", grad[bad], grad[bad]), 1.0e-12)
-            x[v[bad]] -= grad[bad] * (g[bad] / g2)[:, None] * 1.000001
-    return x
-
-
-def _newton(prob, asm, contacts, x, tol, max_iter, stats, cap):
-    """Minimise E + the contacts' AL terms from x (fixed multipliers): Newton with a line search and steps of at most
-    ``cap`` [m] per vertex. The per-element projected Hessian while the exact one gives no full step, then the exact
-    one (quadratic convergence at the end). Returns x and the last full step's size [m]."""
-    from scipy.sparse.linalg import splu
-
-    free = prob.free
-    step = np.inf
-    exact = False
-    for _ in range(max_iter):
-        E, G = _elastic(prob, x)
-        P, evals = contacts.merit(x)
-        contacts.gradient(G, evals)
-        G[~free] = 0.0
-        L = E + P
-        rhs = -G.reshape(-1)[asm.free_dof]
-        d = None
-        for project in ((False, True) if exact else (True,)):
-            rows, cols, vals = contacts.hessian_terms(x, evals, asm.dof, project)
-            H = asm.hessian(x, project, rows, cols, vals)
-            if project:
-                H = H + asm.sp.identity(asm.m, format="csc") * (1.0e-12 * float(H.diagonal().max()))
-            try:
-                cand = splu(H).solve(rhs)
-            except RuntimeError:
-                continue
-            if np.all(np.isfinite(cand)) and float(cand @ rhs) > 0.0:
-                d = cand
-                exact = exact and not project
-                break
-        if d is None:
-            d = rhs / max(float(asm.hessian(x, True).diagonal().max()), 1.0e-30)
-            exact = False
-        stats["iterations"] += 1
-        D = np.zeros_like(x)
-        D.reshape(-1)[asm.free_dof] = d
-        step = float(np.linalg.norm(D, axis=1).max())
-        t = min(1.0, cap / step) if step > 0.0 else 1.0
-        slope = -float(d @ rhs)
-        if -slope > 1.0e-13 * (abs(E) + abs(P) + 1.0e-30):
-            for _ in range(60):
-                xt = x + t * D
-                Lt = _elastic(prob, xt, grad=False)[0] + contacts.merit(xt)[0]
-                if Lt <= L + 1.0e-4 * t * slope:
-                    break
-                t *= 0.5
-        x = x + t * D
-        full = t == 1.0
-        if full and step < tol:
-            return x, step
-        exact = full  # a full projected step: near the minimum, where the exact Hessian converges quadratically
-    return x, step
-
-
-def equilibrium(model, control=None, *, x0=None, tol=1.0e-10, max_iter=200, hand_path=None, rho_scale=1.0e2,
-                max_outer=30) -> Equilibrium:
+def equilibrium(model, control=None, *, x0=None, tol=1.0e-10, max_iter=200, hand_path=None, rho_scale=1.0e3,
+                max_outer=30, escapes=5, verbose=False) -> Equilibrium:
     """The constrained minimiser of E (module docstring) in float64: XPBD's converged rest state.
 
     Args:
@@ -575,52 +303,34 @@ def equilibrium(model, control=None, *, x0=None, tol=1.0e-10, max_iter=200, hand
         control: its Control (hand pose, pin targets, tracking); None: the model's default control.
         x0: start positions [m] [N, 3] (default: rest, pins at their targets); vertices inside a collider are
             first moved onto its surface.
-        tol: tolerance [m] on the last Newton step and the penetration.
+        tol: tolerance [m] on the last Newton step, the penetration and the multipliers' last change / rho.
         max_iter: Newton iterations per multiplier update.
         hand_path: intermediate hand poses [(a [C, 3], b [C, 3], radius [C, 2]), ...] (all capsules of the model,
             as ``Control.capsule_a1``) solved first, in order, each from the previous rest state: a deep press
             must approach as the simulation does, or vertices start on the wrong side of the finger.
-        rho_scale: the AL penalty per contact, in units of the largest stiffness at its vertex.
+        rho_scale: the AL penalty per contact, in units of the summed stiffness at its vertex [N/m].
         max_outer: multiplier updates per stage.
+        escapes: at most this many steps off a saddle: where the final stationary point has negative curvature (a
+            symmetric press of a soft shell buckles), a step along it and the solve again; ``negative_pivots`` of
+            the result says whether it is a minimum.
+        verbose: print each Newton iteration.
     """
+    from .reference_solve import _solve
+
     prob = problem(model, control)
     x = _full(prob, prob.rest if x0 is None else x0).copy()
-    stats = {"iterations": 0, "outer": 0}
+    stats = {"iterations": 0, "outer": 0, "verbose": verbose}
+    lam = None
     for pose in list(hand_path or []):
         a, b, r = (np.asarray(p, np.float64) for p in pose)
+        r = r.reshape(-1, 2)
         hands = [replace(h, a=a[h.capsule_start:h.capsule_start + len(h.a)], b=b[h.capsule_start:h.capsule_start + len(h.a)],
-                         radius=r.reshape(-1, 2)[h.capsule_start:h.capsule_start + len(h.a)]) for h in prob.hands]
-        x = _solve(replace(prob, hands=hands), x, max(tol, 1.0e-7), max_iter, rho_scale, max_outer, stats)[0]
-    x, step, contacts, evals = _solve(prob, x, tol, max_iter, rho_scale, max_outer, stats)
+                         radius=r[h.capsule_start:h.capsule_start + len(h.a)]) for h in prob.hands]
+        x, _, contacts, _ = _solve(replace(prob, hands=hands), x, max(tol, 1.0e-8), max_iter, rho_scale, max_outer,
+                                   stats, lam)
+        lam = contacts.lam
+    x, step, contacts, evals = _solve(prob, x, tol, max_iter, rho_scale, max_outer, stats, lam, escapes=escapes)
     return _report(prob, x, step, contacts, evals, stats, tol)
-
-
-def _stiffness_per_vertex(prob):
-    k = prob.k_track.copy()
-    np.add.at(k, prob.edges[:, 0], prob.k_stretch)
-    np.add.at(k, prob.edges[:, 1], prob.k_stretch)
-    if len(prob.hinges):
-        l2 = np.sum((prob.rest[prob.hinges[:, 0]] - prob.rest[prob.hinges[:, 1]]) ** 2, axis=1)
-        for c in range(4):
-            np.add.at(k, prob.hinges[:, c], prob.k_bend / np.maximum(l2, 1.0e-30))
-    return np.maximum(k, 1.0e-12)
-
-
-def _solve(prob, x, tol, max_iter, rho_scale, max_outer, stats):
-    asm = _Assembler(prob)
-    cap = 0.5 * float(np.median(prob.l0)) if len(prob.l0) else 1.0e-3
-    contacts = _Contacts(prob, rho_scale * _stiffness_per_vertex(prob))
-    x = _project_out(prob, x)
-    step = np.inf
-    for _ in range(max_outer):
-        x, step = _newton(prob, asm, contacts, x, tol, max_iter, stats, cap)
-        evals = contacts.evaluate(x)
-        change = contacts.update(evals)
-        stats["outer"] += 1
-        if change < tol and step < tol:
-            break
-    evals = contacts.evaluate(x)
-    return x, step, contacts, evals
 
 
 def _report(prob, x, step, contacts, evals, stats, tol):
@@ -638,4 +348,5 @@ def _report(prob, x, step, contacts, evals, stats, tol):
     err = max(step, violation)
     return Equilibrium(x=x, energy=float(E), kkt_residual=kkt, violation=violation, complementarity=comp,
                        error_estimate=err, active_contacts=np.flatnonzero(force > 0.0), contact_force=force,
-                       iterations=stats["iterations"], outer=stats["outer"], converged=bool(err <= 10.0 * tol))
+                       iterations=stats["iterations"], outer=stats["outer"], converged=bool(err <= 10.0 * tol),
+                       negative_pivots=int(stats.get("negative_pivots", -1)), escapes=int(stats.get("escapes", 0)))

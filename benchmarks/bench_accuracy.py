@@ -1,0 +1,275 @@
+"""How close SolverXPBD's rest state is to the static equilibrium it should reach, per solver setting.
+
+Each case presses a sphere (a capsule with equal end points) or the default hand into a soft mesh, frictionless,
+ramps it in over ``RAMP`` frames and holds it while damping brings the mesh to rest: until the largest change of a
+vertex over 100 frames is <= 2e-7 m ("rest"), that change stops shrinking ("floor": float32 jitter at many substeps
+stays above 2e-7 m) or the frame cap ("cap"). The rest state is compared vertex by vertex with the float64 minimiser of the same discrete energy
+with the contacts as constraints (:mod:`decafsim.solvers.reference`, independent of the solver's kernels). Per
+case and setting (substeps x iterations, schedule): the max and RMS vertex error as % of the reference's peak
+displacement, the energy ratio E(x_xpbd) / E(x_ref) (>= 1 for a feasible x), frames to rest, ms per frame (the
+steps only, after the first).
+
+Cases (``--cases``): ``shell_soft`` / ``shell_stiff``: a 642-vertex icosphere shell (radius 40 mm, bottom cap
+pinned), a 20 mm sphere pressed 6 mm into its top, k_e 50 N/m, k_b 1e-3 N m / k_e 5000, k_b 0.05;
+``sheet_soft`` / ``sheet_stiff``: a 31 x 31 sheet of 3 mm edges, border pinned, a 12 mm sphere pressed 8 mm into
+its centre, the same stiffnesses; ``head_ssd`` / ``head_stiff``: the default head as the main job builds it (neck
+pinned, skull-backing tracking, the skull a 1 mm mesh collider) with the default hand's index finger 15 mm into the
+left cheek (the demo's deepest pose), SSD stiffness (the demo's map) / s = 1 everywhere (the stiffest tissue the SSD
+map produces: alpha 1e-4 m/N stretch, 10 / (N m) bending).
+
+    python benchmarks/bench_accuracy.py --quick                        # < 2 minutes on a 2-core CPU
+    python benchmarks/tables.py --record python benchmarks/bench_accuracy.py --json benchmarks/results/bench_accuracy_cpu.json
+    python benchmarks/bench_accuracy.py --cases sheet_soft --settings 10x10:sequential,100x10:sequential
+"""
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+RAMP = 10
+"""Frames over which the sphere or hand moves in."""
+
+STILL = 2.0e-7
+"""Rest: the largest vertex change over 100 frames [m] at most this."""
+
+FLOOR_FRAMES = 200
+"""A run also stops ("floor") when the change over 100 frames has not fallen below 0.9 of its smallest value for this
+many frames: float32 rounding then moves vertices by more than STILL from frame to frame (at 100 substeps ~1e-6 m)."""
+
+SETTINGS = ("10x10:sequential", "40x10:sequential", "100x10:sequential", "10x100:sequential",
+            "10x10:jacobi", "40x10:jacobi", "100x10:jacobi", "10x100:jacobi")
+QUICK_SETTINGS = ("10x10:sequential", "40x10:sequential", "10x10:jacobi")
+CASES = ("shell_soft", "shell_stiff", "sheet_soft", "sheet_stiff", "head_ssd", "head_stiff")
+QUICK_CASES = ("shell_soft", "shell_stiff", "sheet_soft", "sheet_stiff")
+SOFT, STIFF = (50.0, 1.0e-3), (5000.0, 0.05)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# cases: a model, its rest positions and the hand poses of the ramp (a list of (a, b, radius), the last held)
+
+
+def _sphere_poses(bottom, direction, radius, depth):
+    """Poses of a sphere of ``radius`` moving along ``direction`` until its far point is ``depth`` past ``bottom``."""
+    d = np.asarray(direction, np.float64) / np.linalg.norm(direction)
+    poses = []
+    for f in range(1, RAMP + 1):
+        c = np.asarray(bottom, np.float64) - d * (radius - depth * f / RAMP)
+        poses.append((c[None], c[None].copy(), np.array([[radius, radius]])))
+    return poses
+
+
+def _uniform_model(V, F, pinned, k):
+    from decafsim.sim.scene import SceneBuilder
+
+    b = SceneBuilder()
+    b.add_head(V, F, pinned=pinned, stretch_compliance_range=(1.0 / k[0],) * 2, bend_compliance_range=(1.0 / k[1],) * 2)
+    b.add_hand(1, smooth=1.0e-3, friction_static=0.0, friction_kinetic=0.0)
+    return b.finalize("cpu")
+
+
+def shell_case(k):
+    from bench_solver import icosphere
+
+    U, F = icosphere(3)
+    V = U * 0.04
+    top = int(np.argmax(V[:, 1]))
+    return _uniform_model(V, F, U[:, 1] < -0.6, k), V, _sphere_poses(V[top], (0.0, -1.0, 0.0), 0.02, 0.006)
+
+
+def sheet_case(k):
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+    from shapes import grid
+
+    n = 31
+    V, F = grid(n, n, 0.003)
+    ij = np.arange(len(V))
+    border = (ij // n == 0) | (ij // n == n - 1) | (ij % n == 0) | (ij % n == n - 1)
+    return _uniform_model(V, F, border, k), V, _sphere_poses(V[(n // 2) * n + n // 2], (0.0, -1.0, 0.0), 0.012, 0.008)
+
+
+def head_case(stiffest, depth=0.015):
+    """The main job's head, skull and hand (decafsim.sim.simulation), friction off; the index finger's path from
+    20 mm in front of the left cheek to ``depth`` [m] deep over RAMP frames."""
+    from decafsim.assets import default_hand, default_head
+    from decafsim.sim.scenario import scenario_from_dict
+    from decafsim.sim.scene import SceneBuilder
+    from decafsim.sim.simulation import (
+        SKULL_CLEARANCE,
+        hand_trajectory,
+        skull_backing_weights,
+    )
+    from decafsim.stiffness import ssd_stiffness
+
+    head, hand = default_head(), default_hand()
+    scen = scenario_from_dict({"frames": RAMP + 1, "hand": {"keyframes": [[0, -0.02], [RAMP, depth]]}})
+    s = np.ones(len(head.V)) if stiffest else ssd_stiffness(head.V, head.F, head.skull_V, head.skull_F,
+                                                              exponent=scen.stiffness["exponent"])
+    poses = [(p.capsule_a, p.capsule_b, p.capsule_radius) for p in hand_trajectory(scen, head, hand)][1:]
+    b = SceneBuilder()
+    b.add_head(head.V, head.F, stiffness=s, pinned=head.regions["neck"],
+               track_weight=skull_backing_weights(s, scale=scen.solver["track_scale"]))
+    b.add_mesh_collider(head.skull_V, head.skull_F, thickness=SKULL_CLEARANCE, friction_static=0.0, friction_kinetic=0.0)
+    b.add_hand(poses[0][0].shape[0], smooth=hand.sdf_smooth, friction_static=0.0, friction_kinetic=0.0)
+    return b.finalize("cpu"), head.V, poses
+
+
+MAKERS = {"shell_soft": lambda: shell_case(SOFT), "shell_stiff": lambda: shell_case(STIFF),
+          "sheet_soft": lambda: sheet_case(SOFT), "sheet_stiff": lambda: sheet_case(STIFF),
+          "head_ssd": lambda: head_case(False), "head_stiff": lambda: head_case(True)}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the reference and the solver's rest state
+
+
+def reference(model, poses, *, tol):
+    """The float64 reference at the held pose, approached along the ramp's second half."""
+    from decafsim.solvers import reference as ref
+
+    control = model.control()
+    control.set_hand(*poses[-1])
+    t0 = time.perf_counter()
+    eq = ref.equilibrium(model, control, hand_path=poses[RAMP // 2:-1], tol=tol)
+    return eq, control, time.perf_counter() - t0
+
+
+def run_to_rest(model, poses, *, substeps, iterations, schedule, damping, frame_cap, fps=50.0):
+    """Step SolverXPBD with the ramp, then the held pose, until rest, the jitter floor or the cap: (positions float64
+    [N, 3], frames, "rest" | "floor" | "cap", last change over 100 frames [m], ms per step, the schedule that ran)."""
+    from decafsim.solvers import SolverXPBD
+
+    solver = SolverXPBD(model, substeps=substeps, iterations=iterations, damping=damping, schedule=schedule)
+    control = model.control()
+    sa, sb = model.state(), model.state()
+    ring, step_s = [], []
+    change, status, f = np.inf, "cap", 0
+    best, best_frame = np.inf, 0
+    for f in range(1, frame_cap + 1):
+        control.set_hand(*poses[min(f, len(poses)) - 1])
+        t0 = time.perf_counter()
+        solver.step(sa, sb, control, 1.0 / fps)
+        wp.synchronize_device(model.device)
+        if f > 1:
+            step_s.append(time.perf_counter() - t0)
+        sa, sb = sb, sa
+        ring.append(sa.q.numpy().astype(np.float64))
+        if len(ring) > 101:
+            ring.pop(0)
+        if f >= RAMP + 100:
+            change = float(np.abs(ring[-1] - ring[0]).max())
+            if change <= STILL:
+                status = "rest"
+                break
+            if change < 0.9 * best:
+                best, best_frame = change, f
+            elif f - best_frame >= FLOOR_FRAMES:
+                status = "floor"  # the change has stopped shrinking: float32 jitter, not motion
+                break
+    return ring[-1], f, status, change, 1e3 * float(np.median(step_s)), solver.schedule.value
+
+
+def compare(model, control, eq, x, V):
+    """Errors of x against the reference as % of its peak displacement, the energy ratio and the penetration."""
+    from decafsim.solvers import hand_distance
+    from decafsim.solvers import reference as ref
+
+    peak = float(np.linalg.norm(eq.x - V, axis=1).max())
+    err = np.linalg.norm(x - eq.x, axis=1)
+    pen = -min(0.0, float(hand_distance(model, control, x.astype(np.float32)).min()))
+    return dict(peak_mm=1e3 * peak, max_error_pct=100.0 * float(err.max()) / peak,
+                rms_error_pct=100.0 * float(np.sqrt(np.mean(err ** 2))) / peak,
+                max_error_mm=1e3 * float(err.max()), energy_ratio=ref.energy(model, control, x) / eq.energy,
+                penetration_mm=1e3 * pen,
+                peak_xpbd_mm=1e3 * float(np.linalg.norm(x - V, axis=1).max()))
+
+
+def _commit():
+    from bench_solver import _commit as commit
+
+    return commit()
+
+
+def parse_settings(spec):
+    """"10x10:sequential,40x10" -> [(10, 10, "sequential"), (40, 10, "sequential")] (schedule default sequential)."""
+    out = []
+    for item in filter(None, (s.strip() for s in spec.split(","))):
+        size, _, schedule = item.partition(":")
+        try:
+            S, I = (int(v) for v in size.lower().split("x"))
+        except ValueError:
+            raise SystemExit(f"--settings: {item!r} is not SUBSTEPSxITERATIONS[:SCHEDULE]") from None
+        out.append((S, I, schedule or "sequential"))
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--cases", help=f"comma list of {', '.join(CASES)} (default all; --quick: the small ones)")
+    parser.add_argument("--settings", help="comma list of SUBSTEPSxITERATIONS:SCHEDULE (default: 10x10, 40x10, "
+                                           "100x10, 10x100, each sequential and jacobi; --quick: "
+                                           f"{', '.join(QUICK_SETTINGS)})")
+    parser.add_argument("--quick", action="store_true", help="the small cases, three settings, frame cap 400")
+    parser.add_argument("--damping", type=float, default=100.0, help="SolverXPBD damping [1/s] (default 100)")
+    parser.add_argument("--frame-cap", type=int, help="frames at most per run (default 3000; --quick 400)")
+    parser.add_argument("--tol", type=float, default=1.0e-10, help="the reference's tolerance [m]")
+    parser.add_argument("--json", help="write the results here")
+    args = parser.parse_args(argv)
+    wp.config.quiet = True
+    wp.init()
+    cases = args.cases.split(",") if args.cases else list(QUICK_CASES if args.quick else CASES)
+    for c in cases:
+        if c not in MAKERS:
+            raise SystemExit(f"--cases: unknown case {c!r}; expected some of {', '.join(CASES)}")
+    settings = parse_settings(args.settings or ",".join(QUICK_SETTINGS if args.quick else SETTINGS))
+    frame_cap = args.frame_cap or (400 if args.quick else 3000)
+    device = wp.get_device("cpu")
+    records, refs = [], []
+    t_start = time.perf_counter()
+    print(f"{'case':<12} {'setting':<18} {'max %':>8} {'RMS %':>8} {'E ratio':>8} {'frames':>7} {'rest':>5} "
+          f"{'change m':>9} {'ms/frame':>9}", flush=True)
+    for case in cases:
+        model, V, poses = MAKERS[case]()
+        V = model.rest_q.numpy().astype(np.float64)
+        eq, control, ref_s = reference(model, poses, tol=args.tol)
+        peak = float(np.linalg.norm(eq.x - V, axis=1).max())
+        refs.append(dict(case=case, vertices=model.vertex_count, elements=model.element_count, peak_mm=1e3 * peak,
+                         energy_J=eq.energy, kkt_residual_N=eq.kkt_residual, violation_m=eq.violation,
+                         error_estimate_m=eq.error_estimate, error_estimate_pct=100.0 * eq.error_estimate / peak,
+                         active_contacts=len(eq.active_contacts), newton_iterations=eq.iterations,
+                         converged=eq.converged, seconds=ref_s))
+        print(f"{case:<12} reference: peak {1e3 * peak:.3f} mm, E {eq.energy:.4e} J, {len(eq.active_contacts)} "
+              f"contacts, error estimate {eq.error_estimate:.1e} m, KKT {eq.kkt_residual:.1e} N, {eq.iterations} "
+              f"Newton iterations, {ref_s:.1f} s", flush=True)
+        for S, I, schedule in settings:
+            x, frames, status, change, ms, ran = run_to_rest(model, poses, substeps=S, iterations=I, schedule=schedule,
+                                                             damping=args.damping, frame_cap=frame_cap)
+            rec = dict(case=case, substeps=S, iterations=I, schedule=ran, setting=f"{S}x{I}:{ran}",
+                       vertices=model.vertex_count, frames=frames, rest=status, change_per_100_frames_m=change,
+                       ms_per_frame=ms, damping=args.damping, **compare(model, control, eq, x, V))
+            rec["below_reference"] = bool(rec["energy_ratio"] < 1.0 - 1.0e-6 and rec["penetration_mm"] < 1e-3)
+            if rec["below_reference"]:
+                print("  warning: the solver's rest state has less energy than the reference (another minimum)")
+            records.append(rec)
+            print(f"{case:<12} {rec['setting']:<18} {rec['max_error_pct']:8.3f} {rec['rms_error_pct']:8.3f} "
+                  f"{rec['energy_ratio']:8.4f} {frames:7d} {status:>5} {change:9.1e} {ms:9.2f}", flush=True)
+    print(f"total {time.perf_counter() - t_start:.0f} s")
+    if args.json:
+        doc = dict(benchmark="bench_accuracy", command=" ".join(["python", "benchmarks/bench_accuracy.py"] + list(
+                   sys.argv[1:] if argv is None else argv)), commit=_commit(), device=str(device),
+                   device_name=device.name, host=platform.node(), warp_version=wp.__version__, still_m=STILL,
+                   ramp_frames=RAMP, frame_cap=frame_cap, references=refs, records=records)
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(doc, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,329 @@
+"""The quasi-static solver: the equilibrium of the energy the XPBD constraints define (paper Sec. 4.3, Eq. 17-20),
+the contacts (Eq. 19) as inequality constraints, in Warp, on CPU and CUDA, batched over the model's scenes.
+
+The energy, its gradient and Hessian are kernels/static_energy.py's; the methods kernels/static_newton.py (inexact
+Newton with block-Jacobi conjugate gradients, the default) and kernels/static_vbd.py (vertex block descent, Chen et
+al. 2024, kept for comparison). The minimiser it approaches is decafsim.solvers.reference's (float64, SciPy).
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from ...errors import SolverError
+from ...sim.scene import Model
+from ...kernels import static_check as kc
+from ...kernels import static_newton as kn
+from ...kernels import static_types as kt
+from ...kernels import static_vbd as kv
+from ..base import SolverBase
+from ..schedule import Schedule
+from .layout import scene_layout
+
+__all__ = ["SolverStatic", "StaticStats", "METHODS"]
+
+METHODS = ("newton", "vbd")
+"""The solve methods: "newton" (the default, measured fastest: this package's docstring) and "vbd"."""
+
+CUDA_BLOCK_DIM = 256
+"""CUDA threads per scene (one block each)."""
+
+_BAD_NAMES = {kt.BAD_STATE: "state.q", kt.BAD_PIN: "control.pin_target0/pin_target1",
+              kt.BAD_TRACK_TARGET: "control.track_target", kt.BAD_TRACK_WEIGHT: "control.track_weight",
+              kt.BAD_HAND: "the hand capsules (control.capsule_a0/b0/a1/b1, radius0/1)",
+              kt.BAD_STIFFNESS: "model.vertex_stiffness / stiffness_scale", kt.BAD_RESULT: "the result"}
+_BAD_WHAT = {kt.BAD_STATE: "is not finite at vertex", kt.BAD_PIN: "is not finite at pinned vertex",
+             kt.BAD_TRACK_TARGET: "is not finite at vertex", kt.BAD_TRACK_WEIGHT: "is negative or not finite at vertex",
+             kt.BAD_HAND: "is not finite (or a radius <= 0) at capsule", kt.BAD_STIFFNESS: "is outside [0, 1] (or the "
+             "scale <= 0) at vertex", kt.BAD_RESULT: "is not finite at vertex"}
+
+
+@dataclass
+class StaticStats:
+    """Per-scene statistics of one solve (numpy, [scene_count]).
+
+    Attributes:
+        iterations: Newton iterations (VBD: sweeps) over all increments and stages.
+        inner: conjugate-gradient iterations (VBD: 0). stages: augmented-Lagrangian stages.
+        step: the last accepted step [m] (VBD: the last sweep's largest move). violation: the deepest penetration
+            of a collider [m]. gradient: max |dE/dx| of a free vertex at the last evaluation [N].
+        converged: bool, both below their tolerances within max_iterations.
+    """
+
+    iterations: np.ndarray
+    inner: np.ndarray
+    stages: np.ndarray
+    step: np.ndarray
+    violation: np.ndarray
+    gradient: np.ndarray
+    converged: np.ndarray
+
+    @property
+    def all_converged(self) -> bool:
+        return bool(np.all(self.converged))
+
+
+class SolverStatic(SolverBase):
+    """Quasi-static solver for a surface :class:`decafsim.sim.scene.Model`: each solve minimises
+
+    E(x) = sum_e C_s^2 / (2 alpha_s) + C_b^2 / (2 alpha_b) + sum_i w_i / (2 c_i) |x_i - t_i|^2 - m_i g . x_i
+
+    (stretch Eq. 17, bending Eq. 18, tracking Eq. 20, gravity; the XPBD solver's constraints and compliances)
+    over the free vertices, the pinned ones at ``control.pin_target1``, subject to every free vertex lying at
+    least each hand's thickness outside its smooth capsule union and the mesh collider's thickness outside it
+    (Eq. 19; no friction: a static solve has no slip history). Contacts are augmented-Lagrangian constraints
+    (multipliers per vertex and collider, kept between solves as a warm start; :meth:`reset` clears them).
+
+    Args:
+        model: the finalized scene (any scene count: scene b is solved by its own thread block).
+        method: "newton" (default) or "vbd" (:data:`METHODS`).
+        tol, rtol: an iteration has converged when its step is at most max(tol [m], rtol x the largest
+            displacement from the rest pose) (Newton: the accepted full step of a stage; VBD: the largest move of a
+            sweep).
+        tol_contact: the same for the contacts: a stage ends when the multiplier update moves no contact by more
+            than max(tol_contact [m], rtol x the largest displacement) (default: ``tol``).
+        max_iterations: Newton iterations (VBD: sweeps) per solve, all increments and stages together.
+        increments: load increments per solve: the hand (capsules swept from the frame-start to the frame-end pose,
+            as the XPBD substeps do) and the pins at fractions 1 / increments, ..., 1; a deep press solved from
+            the rest pose needs several (else vertices start on the wrong side of a finger).
+        max_stages: augmented-Lagrangian stages per increment. cg_max: conjugate-gradient iterations per Newton
+            step. eta_max: their largest relative residual. line_search: halvings of a step.
+        rho_scale: the contact penalty per vertex in units of its stiffness (k_track + sum k_s + sum k_b / l0^2).
+        sweep_omega: VBD only: Chebyshev's spectral radius estimate (0: no acceleration).
+        strict: raise :class:`SolverError` when a scene does not converge within ``max_iterations``.
+        check_finite: raise :class:`SolverError` on non-finite inputs or results (naming them).
+        block_dim: CUDA threads per scene (a multiple of 32; the CPU runs one thread per scene).
+
+    ``solve`` and ``step`` allocate no ``wp.array`` (all buffers are made here); the solve is one launch (plus
+    the input checks), so it captures into a CUDA graph (with ``check=False``).
+
+    Measured (2-core CPU shared with other work, the default head as ``decafsim.sim.simulation.run_scenario`` builds
+    it: SSD stiffness, skull collider, tracking; the demo's finger into the left cheek, 15 mm at its deepest): one
+    solve of a frame's press step (the finger ~1.4-5 mm deeper than at the last equilibrium) 15 Newton iterations,
+    ~300 CG, ~100-150 ms; the whole press from 1.5 mm in front of the skin in ``increments=4``: 57 iterations,
+    1,225 CG, 1.0-1.7 s while an XPBD frame took 70-98 ms (27.8 ms on a quiet machine: ~0.3-0.5 s there),
+    within 0.05 % of the reference's peak. On CUDA the kernels compile (NVRTC, sm_90; the Newton kernel takes 255
+    registers: one block of 256 threads per SM) but were not run in the session that wrote them.
+
+    Limitations: forward only (no tape); quasi-static (no inertia, damping or friction); a vertex deeper than the
+    mesh collider's ``max_distance`` inside it is not found; the energy is not convex, so a deep press from rest
+    needs ``increments`` (or a path of solves) to reach the minimum the simulation reaches; float32 positions
+    bound the accuracy (the merit's decrease becomes unresolvable near ~1e-8 m steps: the solve then stops).
+    """
+
+    model_kind = Model
+
+    def __init__(self, model, *, method="newton", tol=1.0e-7, rtol=1.0e-3, tol_contact=None, max_iterations=200,
+                 increments=1, max_stages=10, cg_max=100, eta_max=0.1, line_search=20, rho_scale=10.0,
+                 sweep_omega=0.0, strict=False, check_finite=True, block_dim=None):
+        if method not in METHODS:
+            raise SolverError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+        if not (np.isfinite(rtol) and rtol >= 0.0):
+            raise SolverError(f"rtol must be finite and >= 0, got {rtol}")
+        for name, value in (("tol", tol), ("rho_scale", rho_scale)):
+            if not (np.isfinite(value) and value > 0.0):
+                raise SolverError(f"{name} must be finite and > 0, got {value}")
+        if not 0.0 < eta_max < 1.0 or not 0.0 <= sweep_omega < 1.0:
+            raise SolverError(f"eta_max must lie in (0, 1) and sweep_omega in [0, 1), got {eta_max}, {sweep_omega}")
+        for name, value in (("max_stages", max_stages), ("cg_max", cg_max), ("line_search", line_search)):
+            if int(value) < 1:
+                raise SolverError(f"{name} must be >= 1, got {value}")
+        super().__init__(model, substeps=increments, iterations=max_iterations, check_finite=check_finite)
+        self._method = method
+        self.tol, self.rtol = float(tol), float(rtol)
+        self.tol_contact = float(tol if tol_contact is None else tol_contact)
+        self.max_iterations, self.increments = self.iterations, self.substeps
+        self.max_stages, self.cg_max, self.line_search = int(max_stages), int(cg_max), int(line_search)
+        self.eta_max, self.rho_scale, self.sweep_omega = float(eta_max), float(rho_scale), float(sweep_omega)
+        self.strict = bool(strict)
+        dev = model.device
+        bd = int(block_dim or CUDA_BLOCK_DIM) if dev.is_cuda else 1
+        if dev.is_cuda and (bd < 32 or bd % 32):
+            raise SolverError(f"block_dim must be a positive multiple of 32 on CUDA, got {block_dim}")
+        self.block_dim = bd
+        self.layout = scene_layout(model)
+        self._sm = self._model_struct()
+        self._sc = kt.StaticControl()
+        self._wk = self._work_struct()
+        bad_init = np.full((model.scene_count, 1 + kt.BAD_KINDS), np.iinfo(np.int32).max, np.int32)
+        bad_init[:, 0] = 0
+        self._bad_init = wp.array(bad_init, dtype=wp.int32, device=dev)
+        pinned = dev.is_cuda  # host copies read back without a temporary array per solve
+        self._bad_host = wp.empty(bad_init.shape, dtype=wp.int32, device="cpu", pinned=pinned)
+        self._stat_host = wp.empty((model.scene_count, kt.STAT_COUNT), dtype=float, device="cpu", pinned=pinned)
+        self._energy = wp.zeros(model.scene_count, dtype=wp.float64, device=dev)
+        self._energy_host = wp.empty(model.scene_count, dtype=wp.float64, device="cpu", pinned=pinned)
+        self.last_stats = None
+
+    # ------------------------------------------------------------------ construction
+    def _choose_schedule(self, requested):
+        if requested not in (Schedule.AUTO, Schedule.SEQUENTIAL, Schedule.BLOCK):
+            raise SolverError(f"SolverStatic runs one scene per thread (CPU) or block (CUDA); schedule "
+                              f"{requested.value!r} does not apply")
+        if self.model.device.is_cuda:
+            return Schedule.BLOCK, "CUDA: one block per scene runs the whole solve, one launch"
+        return Schedule.SEQUENTIAL, "CPU: one thread per scene runs the whole solve, one launch"
+
+    @property
+    def method(self) -> str:
+        """The solve method: "newton" or "vbd"."""
+        return self._method
+
+    def _model_struct(self):
+        m, lay, dev = self.model, self.layout, self.model.device
+        i32 = lambda a: wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=dev)  # noqa: E731
+        sm = kt.StaticModel()
+        sm.scene_vertex_count = m.scene_vertex_count
+        sm.scene_element_count = len(lay.elem_base)
+        sm.hands_per_scene = max(m.hand_count // m.scene_count, 1)
+        sm.gravity = m.gravity
+        sm.rest = m.rest_q
+        for name in ("elem_idx", "elem_rest", "elem_scene", "elem_log_alpha", "vertex_stiffness", "stiffness_scale",
+                     "inv_mass", "pinned", "track_compliance", "scene_hand_start", "scene_hand_count",
+                     "hand_capsule_start", "hand_capsule_count", "hand_smooth", "hand_thickness", "mesh_rest",
+                     "mesh_clearance"):
+            setattr(sm, name, getattr(m, name))
+        if m.element_count == 0:  # structs need arrays: one harmless dummy element
+            sm.elem_idx = wp.array(np.zeros((1, 4), np.int32), dtype=wp.vec4i, device=dev)
+        for name in ("elem_base", "elem_stride", "inc_start", "inc_code", "vcolour_start", "vcolour_vertex"):
+            setattr(sm, name, i32(getattr(lay, name)))
+        one = np.zeros((1, 4), np.int32)  # (a model without elements: structs need arrays)
+        sm.elem_v = wp.array(lay.elem_v if len(lay.elem_v) else one, dtype=wp.vec4i, device=dev)
+        sm.elem_r = wp.array(lay.elem_r if len(lay.elem_r) else one[:, :2].astype(np.float32), dtype=wp.vec2,
+                             device=dev)
+        sm.has_mesh = int(m.mesh is not None)
+        sm.mesh = m.mesh_id
+        sm.mesh_thickness = float(m.mesh_thickness)
+        sm.mesh_max_dist = float(m.mesh_max_dist)
+        return sm
+
+    def _work_struct(self):
+        m, dev = self.model, self.model.device
+        N, M, B = m.vertex_count, max(m.element_count, 1), m.scene_count
+        wk = kt.StaticWork()
+        for name in ("x_base", "x_prev", "d", "r", "z", "p", "ap", "grad"):
+            setattr(wk, name, wp.zeros(N, dtype=wp.vec3, device=dev))
+        wk.v_hess = wp.zeros(N, dtype=wp.mat33, device=dev)
+        wk.m_inv = wp.zeros(N, dtype=wp.mat33, device=dev)
+        for name in ("rho", "v_al", "lam_mesh"):
+            setattr(wk, name, wp.zeros(N, dtype=float, device=dev))
+        wk.lam = wp.zeros(N * self._sm.hands_per_scene, dtype=float, device=dev)
+        wk.elem_k = wp.zeros(M, dtype=wp.vec2, device=dev)
+        wk.elem_e64 = wp.zeros(M, dtype=wp.float64, device=dev)
+        wk.elem_k3 = wp.zeros(M, dtype=wp.mat33, device=dev)
+        wk.elem_f = wp.zeros(4 * M, dtype=wp.vec3, device=dev)
+        wk.elem_u = wp.zeros(4 * M, dtype=wp.vec3, device=dev)
+        wk.elem_hv = wp.zeros(M, dtype=wp.vec4, device=dev)
+        wk.hand_lo = wp.zeros(max(m.hand_count, 1), dtype=wp.vec3, device=dev)
+        wk.hand_hi = wp.zeros(max(m.hand_count, 1), dtype=wp.vec3, device=dev)
+        wk.hand_lip = wp.zeros(max(m.hand_count, 1), dtype=float, device=dev)
+        wk.hand_ref = wp.zeros(N * self._sm.hands_per_scene, dtype=wp.vec4, device=dev)
+        wk.stat = wp.zeros((B, kt.STAT_COUNT), dtype=float, device=dev)
+        wk.trace = wp.zeros((self.iterations, 6), dtype=float, device=dev)
+        wk.bad = wp.zeros((B, 1 + kt.BAD_KINDS), dtype=wp.int32, device=dev)
+        return wk
+
+    # ------------------------------------------------------------------ solving
+    def reset(self):
+        """Clear the contact multipliers kept from the last solve (the next solve starts without a warm start)."""
+        self._wk.lam.zero_()
+        self._wk.lam_mesh.zero_()
+
+    def _bind_control(self, control):
+        sc = self._sc
+        sc.a0, sc.b0, sc.a1, sc.b1 = control.capsule_a0, control.capsule_b0, control.capsule_a1, control.capsule_b1
+        sc.r0, sc.r1 = control.capsule_radius0, control.capsule_radius1
+        sc.pin_target0, sc.pin_target1 = control.pin_target0, control.pin_target1
+        sc.track_target, sc.track_weight = control.track_target, control.track_weight
+        return sc
+
+    def solve(self, state, control, *, check=True) -> StaticStats | None:
+        """The equilibrium for ``control`` into ``state.q`` [m] (in place: ``state.q`` is the start; ``qd`` is
+        zeroed), every scene at once. Returns the :class:`StaticStats` (``check`` False, or while capturing:
+        None, nothing read back). Raises :class:`SolverError` for non-finite inputs or results (with
+        ``check_finite``) and, with ``strict``, for a scene that did not converge."""
+        m, dev = self.model, self.model.device
+        sm, sc, wk = self._sm, self._bind_control(control), self._wk
+        wp.copy(wk.bad, self._bad_init)
+        wk.stat.zero_()
+        state.qd.zero_()
+        wp.launch(kc.flag_vertex_inputs, dim=m.vertex_count, inputs=[sm, sc, state.q], outputs=[wk.bad], device=dev)
+        if m.capsule_count:
+            wp.launch(kc.flag_capsule_inputs, dim=m.capsule_count, inputs=[sc, m.scene_capsule_count],
+                      outputs=[wk.bad], device=dev)
+        common = [sm, sc, wk, self.block_dim, self.increments, self.max_iterations]
+        if self._method == "newton":
+            wp.launch(kn.solve_newton, dim=m.scene_count * self.block_dim, block_dim=max(self.block_dim, 1), device=dev,
+                      inputs=common + [self.max_stages, self.cg_max, self.line_search, self.tol, self.rtol,
+                                       self.tol_contact, self.eta_max, self.layout.cap, self.rho_scale],
+                      outputs=[state.q])
+        else:
+            wp.launch(kv.solve_vbd, dim=m.scene_count * self.block_dim, block_dim=max(self.block_dim, 1), device=dev,
+                      inputs=common + [self.max_stages, self.tol, self.rtol, self.tol_contact, self.sweep_omega,
+                                       self.layout.cap, self.rho_scale], outputs=[state.q])
+        wp.launch(kc.flag_result, dim=m.vertex_count, inputs=[m.scene_vertex_count, state.q], outputs=[wk.bad],
+                  device=dev)
+        wp.launch(kc.contact_flags, dim=m.vertex_count, inputs=[sm, wk], outputs=[state.contact], device=dev)
+        if not check or dev.is_capturing:
+            return None
+        return self.read_stats()
+
+    def read_stats(self) -> StaticStats:
+        """The last solve's :class:`StaticStats` (reads them back), raising as :meth:`solve` describes."""
+        wp.copy(self._bad_host, self._wk.bad)
+        wp.copy(self._stat_host, self._wk.stat)
+        wp.synchronize_device(self.model.device)
+        bad = self._bad_host.numpy()
+        if self.check_finite and bad[:, 0].any():
+            b = int(np.flatnonzero(bad[:, 0])[0])
+            kind = next(k for k in range(kt.BAD_KINDS) if bad[b, 0] >> k & 1)
+            where = int(bad[b, 1 + kind])
+            at = f" {where}" if where != np.iinfo(np.int32).max else " (a non-finite gradient)"
+            raise SolverError(f"SolverStatic.solve: {_BAD_NAMES[kind]} {_BAD_WHAT[kind]}{at} of scene {b}; "
+                              f"fix the input (no solve ran for that scene)")
+        st = self._stat_host.numpy()
+        col = lambda k, t=np.float64: st[:, k].astype(t)  # noqa: E731
+        stats = StaticStats(iterations=col(kt.STAT_ITERATIONS, np.int64), inner=col(kt.STAT_INNER, np.int64),
+                            stages=col(kt.STAT_OUTER, np.int64), step=col(kt.STAT_STEP),
+                            violation=col(kt.STAT_VIOLATION), gradient=col(kt.STAT_GRADIENT),
+                            converged=st[:, kt.STAT_CONVERGED] > 0.5)
+        self.last_stats = stats
+        if self.strict and not stats.all_converged:
+            b = int(np.flatnonzero(~stats.converged)[0])
+            raise SolverError(f"SolverStatic.solve: scene {b} did not converge in {self.max_iterations} iterations "
+                              f"({self._method}: last step {stats.step[b]:.2e} m, tol {self.tol:.1e} m; penetration "
+                              f"{stats.violation[b]:.2e} m, tol {self.tol_contact:.1e} m): raise max_iterations or "
+                              f"increments")
+        return stats
+
+    @property
+    def trace(self) -> np.ndarray:
+        """Scene 0's Newton iterations of the last solve, float [iterations, 6]: max |gradient| [N], conjugate-gradient
+        iterations, accepted step [m], line-search result (1 full step, 0 shortened, -1 none), elastic energy [J],
+        augmented-Lagrangian stage (for tuning; the VBD method records none)."""
+        n = int(self.last_stats.iterations[0]) if self.last_stats is not None else 0
+        return self._wk.trace.numpy()[:min(n, self.max_iterations)].copy()
+
+    def energy(self, state, control) -> np.ndarray:
+        """E(state.q) [J] per scene, float64 [scene_count]: stretch, bending, tracking and gravity (no contact: the
+        contacts are constraints) from the float32 terms the solve differentiates, each scene's sum in float64."""
+        m, dev = self.model, self.model.device
+        sc = self._bind_control(control)
+        self._energy.zero_()
+        if m.element_count:
+            wp.launch(kc.energy_elements, dim=m.element_count, inputs=[self._sm, state.q], outputs=[self._energy],
+                      device=dev)
+        wp.launch(kc.energy_vertices, dim=m.vertex_count, inputs=[self._sm, sc, state.q], outputs=[self._energy],
+                  device=dev)
+        wp.copy(self._energy_host, self._energy)
+        wp.synchronize_device(dev)
+        return self._energy_host.numpy().astype(np.float64)
+
+    def step(self, state_in, state_out, control, dt):
+        """The equilibrium for this frame's control (``dt`` is not used; the hand at its frame-end pose, reached in
+        ``increments`` from its frame-start pose), from ``state_in`` into ``state_out`` (distinct States)."""
+        self._check_step(state_in, state_out, dt)
+        wp.copy(state_out.q, state_in.q)
+        self.solve(state_out, control, check=self.check_finite or self.strict)
+        self.frame += 1
