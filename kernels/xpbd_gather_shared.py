@@ -1,24 +1,17 @@
 """The persistent Jacobi frame (``Schedule.PERSISTENT``): one thread per element of a compact vertex patch, each
 vertex's corrections summed in shared memory (Sec. 4.3, Eq. 17-20).
 
-Block b owns the vertices and the elements of its layout (:mod:`decafsim.solvers.xpbd.shared_layout`). An
-iteration: every thread evaluates its element (Eq. 17, 18) from the last iteration's positions and writes its
-correction of each vertex the block owns into that incidence's slot of the block's shared tile (one writer per
-slot); the block waits; lane l of vertex g's group (``lanes`` threads, :mod:`~decafsim.kernels.xpbd_group`) adds
-g's entries l, l + lanes, ... in order, the group sums the lanes with a butterfly, and every lane applies the
-average, tracking (Eq. 20) and the substep's contact plane (Eq. 19, :mod:`~decafsim.kernels.xpbd_planes`); lane 0
-stores the position tagged with its version (:mod:`~decafsim.kernels.tagged_positions`) and into the block's
-position tile. The next iteration starts with one thread per halo vertex (the other blocks' vertices of the
-block's elements, :class:`decafsim.solvers.xpbd.shared_layout.BlockHalo`) waiting for its version: no grid
-barrier (``dataflow``), but where the residual is recorded or the contact's capsules and hand tables do not fit
-shared memory (``shared_contact``), where one acquire / release grid barrier per iteration
-(:func:`~decafsim.kernels.grid_barrier.grid_barrier_acq_rel`) takes its place. The sums are those of the Jacobi
-launches in the same order. Each vertex's state and each element's XPBD multipliers stay in registers for the
-frame; the tracking target and weight and the substep's contact plane sit in shared tiles. Built with CUDA's fast
-math (approximate division, square root and exponential: 3.7e-9 m from the CPU on the press check; the IEEE forms
-branch to slow paths in this latency-bound kernel). Compiled per block size, tile capacity, register cap and
-these options; CUDA only, for meshes whose blocks are all resident at once. Forward only. What was tried and
-measured on the way (the vertex-gathered form, the incidence layout, barrier forms, lanes): docs/design/solver.md.
+Block b owns the vertices and elements of its layout (:mod:`decafsim.solvers.xpbd.shared_layout`). Per iteration
+every thread writes its element's (Eq. 17, 18) corrections of the block's vertices into their slots of a shared
+tile; lane l of vertex g's group (:mod:`~decafsim.kernels.xpbd_group`) adds g's entries l, l + lanes, ..., the
+group sums the lanes and applies the average, tracking (Eq. 20) and the substep's contact plane (Eq. 19); lane 0
+stores the position tagged with its version (:mod:`~decafsim.kernels.tagged_positions`). The next iteration's halo
+vertices (:class:`decafsim.solvers.xpbd.shared_layout.BlockHalo`) wait for their version, no grid barrier
+(``dataflow``); where the residual is recorded or the capsules and hand tables do not fit shared memory
+(``shared_contact``), an acquire / release grid barrier per iteration takes its place. The sums are the Jacobi
+launches' in their order; each vertex's state and each element's multipliers stay in registers. Built with CUDA's
+fast math (3.7e-9 m from the CPU on the press check). CUDA only, forward only, for meshes whose blocks are all
+resident at once; what was tried and measured on the way: docs/design/solver.md.
 """
 
 import warp as wp
@@ -27,7 +20,7 @@ from decafsim.kernels.grid_barrier import grid_barrier_acq_rel
 from decafsim.kernels.xpbd_block import block_sync
 from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, capsules_now_strided, contact_mesh
 from decafsim.kernels.xpbd_group import group_friction, group_hand_contact, strided_stretch_residual
-from decafsim.kernels.xpbd_lanes import group_sum3
+from decafsim.kernels.xpbd_lanes import cycle_clock, group_sum3
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.xpbd_frame import capsule_sweep_box, element_alpha, padded_hand_box
@@ -36,18 +29,6 @@ from decafsim.kernels.xpbd_element import element_correction
 from decafsim.kernels.xpbd_track import track_correction
 
 wp.set_module_options({"enable_backward": False})
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-return (long long)clock64();
-#else
-return 0;
-#endif
-""")
-def cycle_clock() -> wp.int64:
-    """The SM's cycle counter (0 on CPU): differences within a warp time a kernel's phases."""
-    ...
 
 
 def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, shared_contact: bool,

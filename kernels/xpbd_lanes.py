@@ -82,3 +82,15 @@ def group_hand_sdf(p: wp.vec3, lane: int, lanes: int, base: int, start: int, cou
     wsum = group_sum(wsum * rescale, lanes)
     gsum = group_sum3(gsum * rescale, lanes)
     return mm - smooth * wp.log(wsum), gsum / wsum
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return (long long)clock64();
+#else
+return 0;
+#endif
+""")
+def cycle_clock() -> wp.int64:
+    """The SM's cycle counter (0 on CPU): differences within a warp time a kernel's phases."""
+    ...
