@@ -500,7 +500,7 @@ def _commit():
 
 
 def _schedule_suffix(case):
-    """Case-name suffix of the schedule that ran (the earlier sessions' names for the same paths): "" SEQUENTIAL,
+    """Case-name suffix of the schedule that ran (the names earlier records use for the same paths): "" SEQUENTIAL,
     "_colours" COLOURED, "_blockN[rM][s3]" BLOCK (N threads per scene, M registers, positions in shared memory),
     "_jacobi" JACOBI, "_jacobi_gatherL" PERSISTENT (L threads per vertex)."""
     from decafsim.solvers import Schedule

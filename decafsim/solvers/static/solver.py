@@ -104,7 +104,7 @@ class SolverStatic(SolverBase):
     ~300 CG, ~100-150 ms; the whole press from 1.5 mm in front of the skin in ``increments=4``: 57 iterations,
     1,225 CG, 1.0-1.7 s while an XPBD frame took 70-98 ms (27.8 ms on a quiet machine: ~0.3-0.5 s there),
     within 0.05 % of the reference's peak. On CUDA the kernels compile (NVRTC, sm_90; the Newton kernel takes 255
-    registers: one block of 256 threads per SM) but were not run in the session that wrote them.
+    registers: one block of 256 threads per SM) but have not run on a GPU yet.
 
     Limitations: forward only (no tape); quasi-static (no inertia, damping or friction); a vertex deeper than the
     mesh collider's ``max_distance`` inside it is not found; the energy is not convex, so a deep press from rest
