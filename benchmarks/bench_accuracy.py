@@ -177,18 +177,24 @@ def run_to_rest(model, poses, *, substeps, iterations, schedule, damping, frame_
 
 
 def compare(model, control, eq, x, V):
-    """Errors of x against the reference as % of its peak displacement, the energy ratio and the penetration."""
+    """Errors of x against the reference as % of its peak displacement, the energy ratio, the deepest penetration of
+    a hand (the solver's ``hand_distance``) and of the skull (the reference's float64 signed distance) [mm]."""
     from decafsim.solvers import hand_distance
     from decafsim.solvers import reference as ref
 
     peak = float(np.linalg.norm(eq.x - V, axis=1).max())
     err = np.linalg.norm(x - eq.x, axis=1)
     pen = -min(0.0, float(hand_distance(model, control, x.astype(np.float32)).min()))
-    return dict(peak_mm=1e3 * peak, max_error_pct=100.0 * float(err.max()) / peak,
-                rms_error_pct=100.0 * float(np.sqrt(np.mean(err ** 2))) / peak,
-                max_error_mm=1e3 * float(err.max()), energy_ratio=ref.energy(model, control, x) / eq.energy,
-                penetration_mm=1e3 * pen,
-                peak_xpbd_mm=1e3 * float(np.linalg.norm(x - V, axis=1).max()))
+    prob = ref.problem(model, control)
+    skull = 0.0
+    for mesh in prob.meshes:
+        v = np.asarray(mesh.vertices)
+        skull = max(skull, -min(0.0, float((mesh.sdf(x[v])[0] - mesh.thickness).min())))
+    return {"peak_mm": 1e3 * peak, "max_error_pct": 100.0 * float(err.max()) / peak,
+            "rms_error_pct": 100.0 * float(np.sqrt(np.mean(err ** 2))) / peak, "max_error_mm": 1e3 * float(err.max()),
+            "worst_vertex": int(np.argmax(err)), "energy_ratio": ref.energy(model, control, x) / eq.energy,
+            "penetration_mm": 1e3 * pen, "skull_penetration_mm": 1e3 * skull,
+            "peak_xpbd_mm": 1e3 * float(np.linalg.norm(x - V, axis=1).max())}
 
 
 def _commit():
@@ -247,14 +253,15 @@ def main(argv=None):
                          converged=eq.converged, seconds=ref_s))
         print(f"{case:<12} reference: peak {1e3 * peak:.3f} mm, E {eq.energy:.4e} J, {len(eq.active_contacts)} "
               f"contacts, error estimate {eq.error_estimate:.1e} m, KKT {eq.kkt_residual:.1e} N, {eq.iterations} "
-              f"Newton iterations, {ref_s:.1f} s", flush=True)
+              f"Newton iterations, {eq.negative_pivots} negative pivots, {ref_s:.1f} s", flush=True)
         for S, I, schedule in settings:
             x, frames, status, change, ms, ran = run_to_rest(model, poses, substeps=S, iterations=I, schedule=schedule,
                                                              damping=args.damping, frame_cap=frame_cap)
             rec = dict(case=case, substeps=S, iterations=I, schedule=ran, setting=f"{S}x{I}:{ran}",
                        vertices=model.vertex_count, frames=frames, rest=status, change_per_100_frames_m=change,
                        ms_per_frame=ms, damping=args.damping, **compare(model, control, eq, x, V))
-            rec["below_reference"] = bool(rec["energy_ratio"] < 1.0 - 1.0e-6 and rec["penetration_mm"] < 1e-3)
+            rec["below_reference"] = bool(rec["energy_ratio"] < 1.0 - 1.0e-6 and rec["penetration_mm"] < 1e-3
+                                          and rec["skull_penetration_mm"] < 1e-3)
             if rec["below_reference"]:
                 print("  warning: the solver's rest state has less energy than the reference (another minimum)")
             records.append(rec)
