@@ -12,7 +12,8 @@
 
 ``network="deprinet"`` (Sec. 3.3, Eq. 12)::
 
-    condition      float32 [273]      Theta, :func:`conditioning_vector`
+    condition      float32 [273]      Theta, :func:`conditioning_vector` of the detector's keypoints and
+                                      confidences (:class:`~decafsim.learning.detector.DetectorModel`)
     hand_joints    float32 [21, 3]    hand joints in the canonical face frame [m], :func:`canonical_hand_joints`
 
 and ``episode`` (episode id) and ``frame`` (t) as int64 in both. P is the stored crop size S unless
@@ -111,19 +112,20 @@ def canonical_hand_joints(hand_joints3d, head_rest, head_rotation) -> np.ndarray
     return np.einsum("tji,tkj->tki", R, J).astype(np.float32)
 
 
-def conditioning_vector(face_keypoints2d, face_visible, hand_keypoints2d, hand_visible, image_size,
+def conditioning_vector(face_keypoints2d, face_confidence, hand_keypoints2d, hand_confidence, image_size,
                         head_rotation_camera, *, root_index: int = FACE_ROOT_INDEX) -> np.ndarray:
     """DePriNet's conditioning vector Theta (Sec. 3.3), float32 [T, 273].
 
     Layout: 68 face then 21 hand keypoints as (u, v, confidence), u and v relative to the face root
     (landmark ``root_index``, the nose tip) and divided by the image width and height; then the
-    head rotation in the camera frame in the 6D representation (:func:`rotation_6d`). The synthetic
-    data has no detector confidences: the stored visibility (0 / 1) stands in for them. A keypoint
-    without a pixel (NaN: behind the camera) is written as (0, 0, 0).
+    head rotation in the camera frame in the 6D representation (:func:`rotation_6d`). The
+    confidences are a detector's (:class:`decafsim.learning.detector.DetectorModel`, the same in
+    training and at fitting time); a keypoint without a pixel (NaN: not reported) is written as (0, 0, 0).
 
     Args:
-        face_keypoints2d: [T, 68, 2] px; face_visible: bool [T, 68]; hand_keypoints2d: [T, 21, 2] px;
-        hand_visible: bool [T, 21]; image_size: (W, H) px; head_rotation_camera: [T, 3, 3].
+        face_keypoints2d: [T, 68, 2] px; face_confidence: [T, 68] in [0, 1] (bool visibility works too);
+        hand_keypoints2d: [T, 21, 2] px; hand_confidence: [T, 21]; image_size: (W, H) px;
+        head_rotation_camera: [T, 3, 3].
     """
     W, H = (float(s) for s in image_size)
     scale = np.array([W, H])
@@ -131,10 +133,10 @@ def conditioning_vector(face_keypoints2d, face_visible, hand_keypoints2d, hand_v
     hk = np.asarray(hand_keypoints2d, np.float64)
     root = np.nan_to_num(fk[:, root_index : root_index + 1, :], nan=0.0)
     parts = []
-    for kp, vis in ((fk, face_visible), (hk, hand_visible)):
+    for kp, c in ((fk, face_confidence), (hk, hand_confidence)):
         rel = (kp - root) / scale
         ok = np.isfinite(rel).all(axis=-1)
-        conf = (np.asarray(vis, bool) & ok).astype(np.float64)
+        conf = np.where(ok, np.clip(np.asarray(c, np.float64), 0.0, 1.0), 0.0)
         rel = np.where(ok[..., None], rel, 0.0)
         parts.append(np.concatenate([rel, conf[..., None]], axis=-1).reshape(len(kp), -1))
     parts.append(rotation_6d(np.asarray(head_rotation_camera, np.float64)))
@@ -176,6 +178,8 @@ class FrameDataset(torch.utils.data.Dataset):
             use :class:`EpisodeBlockSampler` so that shuffling stays within cached episodes.
         sequence_length: frames T per DefConNet item (1): the causal window t-T+1 .. t of frame t's
             episode, images [T, 3, P, P], frames before the start repeat frame 0 (module docstring).
+        detector: the :class:`~decafsim.learning.detector.DetectorModel` whose keypoints and confidences
+            make DePriNet's Theta (None: the default model, the one the fit uses); seeded per episode id.
 
     Attributes:
         face_vertex_count V, hand_vertex_count Vh, crop_size S, image_size P, manifest_sha256,
@@ -190,8 +194,10 @@ class FrameDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, root, *, network: str = "defconnet", episodes=None, image_size: int | None = None,
-                 cache_episodes: int = 8, sequence_length: int = 1):
+                 cache_episodes: int = 8, sequence_length: int = 1, detector=None):
         import decafsim.data.dataset
+
+        from .detector import DetectorModel
 
         if network not in NETWORKS:
             raise ValueError(f"network {network!r} must be one of {NETWORKS}")
@@ -200,6 +206,7 @@ class FrameDataset(torch.utils.data.Dataset):
             raise ValueError(f"FrameDataset: sequence_length {self.sequence_length} is for DefConNet; {network} reads "
                              "one frame per item (sequence_length=1)")
         self.root, self.network = os.fspath(root), network
+        self.detector = detector if detector is not None else DetectorModel()
         self._ds = decafsim.data.dataset.open(self.root)
         n = len(self._ds)
         chosen = list(range(n)) if episodes is None else [int(i) for i in episodes]
@@ -258,8 +265,10 @@ class FrameDataset(torch.utils.data.Dataset):
             if not W or not H:
                 raise DatasetError(f"{ep.path}/episode.json: no image_size [W, H]; run `decafsim dataset-check`")
             rot_cam = head_rotation_in_camera(L["head_param_rotation"], L["camera_world_to_camera"])
-            arrays = {"condition": conditioning_vector(L["face_keypoints2d"], L["face_keypoints_visible"],
-                                                       L["hand_keypoints2d"], L["hand_keypoints_visible"], (W, H), rot_cam),
+            det = self.detector.detect(L["face_keypoints2d"], L["face_keypoints_visible"], L["hand_keypoints2d"],
+                                       L["hand_keypoints_visible"], (W, H), key=(ep.id,))
+            arrays = {"condition": conditioning_vector(det.face_keypoints2d, det.face_confidence, det.hand_keypoints2d,
+                                                       det.hand_confidence, (W, H), rot_cam),
                       "hand_joints": canonical_hand_joints(L["hand_joints3d"], L["head_rest"], L["head_param_rotation"])}
         arrays["_counts"], arrays["_crop"] = counts, crop
         self._cache[k] = arrays

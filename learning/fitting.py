@@ -32,8 +32,8 @@ import torch
 from decafsim.errors import DecafsimError, ShapeError, TrainingError
 
 from .fit_params import FitParams
-from .fitting_terms import (GeometryTerms, HandFK, TorchHeadModel, axis_angle_to_matrix_torch, default_init,
-                            fit_metrics, project_points)
+from .fitting_terms import (TERM_SLOTS, GeometryTerms, HandFK, TorchHeadModel, axis_angle_to_matrix_torch,
+                            default_init, fit_metrics, project_points)
 
 __all__ = ["FitConfig", "FitInputs", "FitParams", "FitResult", "DepthPriorSamples", "fit_sequence", "fit_metrics",
            "LOSS_TERMS"]
@@ -67,6 +67,11 @@ class FitConfig:
         fit_head_shape, fit_expression, fit_jaw, fit_hand_shape: which optional groups are optimised.
         winding_number: Eq. 10's inside test by the winding number (slow) instead of face normals.
         leak_distance: Eq. 10 ignores hand points farther than this from the head surface [m] (5 cm).
+        refine_displacement: optimise p (False: p = p0, DefConNet's deformation used as it is, with
+            L_col still pushing the hand out: the ``ours_without_refinement`` ablation).
+        warmup_iterations: Adam steps before the ``iterations`` ones with Eq. 9-11 off and p fixed: the
+            2D, regularisation and depth terms align head and hand first without the Warp geometry (the
+            cost of a fit step is mostly Eq. 10-11: ~10x a warm-up step).
     """
 
     iterations: int = 200
@@ -102,9 +107,12 @@ class FitConfig:
     fit_hand_shape: bool = True
     winding_number: bool = False
     leak_distance: float = 0.05
+    refine_displacement: bool = True
+    warmup_iterations: int = 0
 
     def __post_init__(self):
-        if int(self.iterations) < 0 or int(self.depth_samples) < 1 or int(self.depth_resample_every) < 0:
+        if (int(self.iterations) < 0 or int(self.depth_samples) < 1 or int(self.depth_resample_every) < 0
+                or int(self.warmup_iterations) < 0):
             raise ValueError(f"FitConfig: iterations {self.iterations} and depth_resample_every "
                              f"{self.depth_resample_every} must be >= 0, depth_samples {self.depth_samples} >= 1")
         for f in dataclasses.fields(self):
@@ -202,7 +210,7 @@ class FitInputs:
     @classmethod
     def from_episode(cls, episode, *, frames=None, keypoint_noise_px: float = 0.0, displacement_scale: float = 1.0,
                      predictions: dict | None = None, occluded_confidence: float = 0.0,
-                     keypoints3d_noise_m: float | None = None, seed: int = 0) -> "FitInputs":
+                     keypoints3d_noise_m: float | None = None, seed: int = 0, detector=None) -> "FitInputs":
         """Observations from a :class:`decafsim.data.dataset.Episode`: its 2D keypoints with the visibility as the
         confidence, camera K and extrinsics, and its contacts and displacement standing in for DefConNet's.
 
@@ -217,6 +225,10 @@ class FitInputs:
             keypoints3d_noise_m: when given, ``hand_keypoints3d`` = the true wrist-relative hand keypoints plus
                 Gaussian noise of this standard deviation [m] (a stand-in for MediaPipe's 3D keypoints).
             seed: seed of the keypoint noise.
+            detector: a :class:`~decafsim.learning.detector.DetectorModel`: keypoints and confidences are its
+                output (seeded with the episode id; replaces ``keypoint_noise_px`` and ``occluded_confidence``),
+                the convention DePriNet trains with. For a fit that reads no ground truth at all see
+                :func:`decafsim.learning.observe.observe_episode`.
         """
         L = episode.labels
         T_all = int(episode.frames)
@@ -256,8 +268,13 @@ class FitInputs:
         except Exception:  # noqa: BLE001  images are optional for the fit (only the picture uses them)
             rgb = None
         conf = lambda vis, kp: np.where(g(vis), 1.0, np.where(np.isfinite(kp).all(-1), float(occluded_confidence), 0.0))  # noqa: E731
-        return cls(face_keypoints2d=fk, face_confidence=conf("face_keypoints_visible", fk),
-                   hand_keypoints2d=hk, hand_confidence=conf("hand_keypoints_visible", hk),
+        fc, hc = conf("face_keypoints_visible", fk), conf("hand_keypoints_visible", hk)
+        if detector is not None:
+            det = detector.detect(L["face_keypoints2d"], L["face_keypoints_visible"], L["hand_keypoints2d"],
+                                  L["hand_keypoints_visible"], episode.meta.get("image_size", (0, 0)), key=(episode.id,))
+            fk, fc, hk, hc = (np.asarray(a, np.float64)[sel] for a in (det.face_keypoints2d, det.face_confidence,
+                                                                       det.hand_keypoints2d, det.hand_confidence))
+        return cls(face_keypoints2d=fk, face_confidence=fc, hand_keypoints2d=hk, hand_confidence=hc,
                    camera_K=g("camera_K").astype(np.float64), world_to_camera=g("camera_world_to_camera").astype(np.float64),
                    image_size=tuple(int(s) for s in episode.meta.get("image_size", (0, 0))),
                    face_landmark_indices=np.asarray(L["face_landmark_indices"], np.int64),
@@ -318,11 +335,10 @@ def _depth_samples(depth_prior, inputs, head_rotation, config, generator):
         from .data import conditioning_vector, head_rotation_in_camera
         from .networks import sample_weights
 
+        # Theta from the observed keypoints and confidences: the convention DePriNet trained with (detector.py)
         Rc = head_rotation_in_camera(head_rotation, inputs.world_to_camera)
-        vis = lambda c, k: (np.asarray(c) > 0.5) & np.isfinite(k).all(-1)  # noqa: E731
-        cond = conditioning_vector(inputs.face_keypoints2d, vis(inputs.face_confidence, inputs.face_keypoints2d),
-                                   inputs.hand_keypoints2d, vis(inputs.hand_confidence, inputs.hand_keypoints2d),
-                                   inputs.image_size, Rc)
+        cond = conditioning_vector(inputs.face_keypoints2d, inputs.face_confidence, inputs.hand_keypoints2d,
+                                   inputs.hand_confidence, inputs.image_size, Rc)
         with torch.no_grad():
             joints, z = depth_prior.sample(torch.from_numpy(cond), int(config.depth_samples), generator=generator)
             s = DepthPriorSamples(joints.double().numpy(), sample_weights(z).double().numpy())
@@ -397,7 +413,7 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
 
     # parameters
     P = lambda x, grad=True, dt=f64: torch.tensor(x, dtype=dt, requires_grad=grad)  # noqa: E731
-    fit_p = bool(config.use_collision)
+    fit_p = bool(config.use_collision and config.refine_displacement)
     prm = {
         "head_rotation": P(init.head_rotation), "head_translation": P(init.head_translation),
         "head_shape": P(init.head_shape, config.fit_head_shape), "head_expression": P(init.head_expression, config.fit_expression),
@@ -427,7 +443,10 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
         uv, _ = project_points(points, K, E)
         return (w * ((uv - kp) / scale).pow(2).sum(-1)).mean()
 
-    def evaluate():
+    geometric = bool(config.use_touch or config.use_collision)
+    warm = int(config.warmup_iterations)
+
+    def evaluate(with_geometry):
         c = config
         rest = th.vertices(prm["head_shape"], prm["head_expression"], prm["head_jaw"], prm["head_rotation"],
                            prm["head_translation"])
@@ -438,7 +457,10 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
         hv, hj = hv.double(), hj.double()
         rest_c = rest.detach()  # Eq. 11 regularises the update of p: Phi_f is a constant there
         reg_head = rest_c + prm["displacement"].double() @ R.detach().transpose(1, 2)
-        terms = geom.apply(head.float(), reg_head.float(), rest_c.float(), prm["displacement"], hv.float()).double()
+        if with_geometry:
+            terms = geom.apply(head.float(), reg_head.float(), rest_c.float(), prm["displacement"], hv.float()).double()
+        else:  # Eq. 9-11 not evaluated (warm-up, or off): NaN in the history, 0 in the objective
+            terms = head.new_full((len(TERM_SLOTS),), math.nan)
         fv, fa = smooth(rest)
         hvv, hva = smooth(hv)
         val = {
@@ -463,14 +485,14 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
         else:
             val["depth"] = head.new_zeros(())
         total = (val["face_2d"] + val["face_reg"] + val["hand_2d"] + val["hand_reg"]
-                 + (c.touch_weight * val["touch"] if c.use_touch else 0.0)
-                 + (c.collision_weight * (val["collision"] + val["regdef"]) if c.use_collision else 0.0)
+                 + (c.touch_weight * val["touch"] if c.use_touch and with_geometry else 0.0)
+                 + (c.collision_weight * (val["collision"] + val["regdef"]) if c.use_collision and with_geometry else 0.0)
                  + (c.depth_weight * val["depth"] if samples is not None else 0.0))
         val["total"] = total
         return total, val, (head, rest, hv, hj)
 
     history = {k: [] for k in LOSS_TERMS}
-    n = int(config.iterations)
+    n = warm + int(config.iterations)
     for it in range(n + 1):
         if resample and it and it % resample == 0:  # Theta with the head rotation being optimised (Sec. 3.3)
             s2 = _depth_samples(depth_prior, inputs, prm["head_rotation"].detach().numpy(), config, gen)
@@ -478,7 +500,8 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
         if opt is not None and it < n:
             opt.zero_grad(set_to_none=True)
         with torch.set_grad_enabled(it < n and opt is not None):
-            total, val, out = evaluate()
+            # the Warp geometry only where it is in the objective, and once at the end for the record
+            total, val, out = evaluate(it == n or (geometric and it >= warm))
         if not math.isfinite(total.item()):
             raise TrainingError(f"fit_sequence ({inputs.source}): non-finite loss at iteration {it} "
                                 f"({ {k: float(torch.as_tensor(v).detach()) for k, v in val.items()} }); lower the learning rates or give a better init")
@@ -487,6 +510,8 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
         if it == n or opt is None:
             break
         total.backward()
+        if it < warm:
+            prm["displacement"].grad = None  # p stays fixed in the warm-up (Adam skips it)
         opt.step()
         if progress and n >= 10 and (it + 1) % max(n // 10, 1) == 0:
             v = {k: history[k][-1] for k in LOSS_TERMS}

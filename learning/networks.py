@@ -29,7 +29,8 @@ from .data import check_sequence_length
 torch = require("torch")
 nn = torch.nn
 
-__all__ = ["BasicBlock", "ResNet18Encoder", "MLPDecoder", "DefConNet", "DePriNet", "sample_weights"]
+__all__ = ["BasicBlock", "ResNet18Encoder", "MLPDecoder", "DefConNet", "DePriNet", "sample_weights",
+           "load_encoder_weights"]
 
 
 class BasicBlock(nn.Module):
@@ -257,3 +258,40 @@ def sample_weights(z):
     span = hi - lo
     return torch.where(span > 0, 1.0 - (eta - lo) / torch.where(span > 0, span, torch.ones_like(span)),
                        torch.ones_like(eta))
+
+
+def load_encoder_weights(model, path) -> int:
+    """Load a local ResNet-18 state dict (torchvision's ``resnet18`` layout, e.g. its ImageNet weights saved with
+    ``torch.save(resnet18(weights=...).state_dict(), path)``) into both encoders of a :class:`DefConNet`.
+
+    The classifier (``fc.*``) is ignored; every other tensor must match. Nothing is downloaded: pretrained
+    weights are not shipped and cannot be fetched here. Returns the number of tensors loaded per encoder.
+
+    Raises:
+        CheckpointError: no such file, not a state dict, or tensors that do not fit ResNet-18.
+    """
+    import os
+
+    from decafsim.errors import CheckpointError
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{path}: no such weights file; pass a local ResNet-18 state dict (--weights FILE)")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises RuntimeError, pickle / zip errors, EOFError ...
+        raise CheckpointError(f"{path}: unreadable weights ({type(exc).__name__}: {exc}); save them with "
+                              "torch.save(model.state_dict(), path)") from exc
+    if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
+        state = state["state_dict"]
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: holds a {type(state).__name__}, expected a ResNet-18 state dict")
+    state = {k: v for k, v in state.items() if not k.startswith("fc.")}
+    for name in ("face_encoder", "hand_encoder"):
+        enc = getattr(model, name)
+        try:
+            enc.load_state_dict(state, strict=True)
+        except RuntimeError as exc:
+            first = str(exc).splitlines()[0]
+            raise CheckpointError(f"{path}: not a ResNet-18 state dict ({first}); use torchvision's resnet18 layout") from exc
+    return len(state)

@@ -35,7 +35,8 @@ from decafsim.errors import CheckpointError, DatasetError, TrainingError
 from . import losses as L
 from .data import (CONDITION_DIM, NETWORKS, EpisodeBlockSampler, FrameDataset, check_sequence_length, manifest_digest,
                    split_episodes)
-from .networks import DefConNet, DePriNet
+from .detector import DetectorModel
+from .networks import DefConNet, DePriNet, load_encoder_weights
 
 torch = require("torch")
 
@@ -66,6 +67,11 @@ class TrainConfig:
         cache_episodes: episodes kept decompressed in memory (and shuffled together).
         sequence_length: DefConNet's frames per prediction T (1; 5 in the paper, Sec. 3.1): the causal
             window t-T+1 .. t of :class:`~decafsim.learning.data.FrameDataset`; DePriNet takes 1 only.
+        detector_noise: DePriNet: ``scale`` of the :class:`~decafsim.learning.detector.DetectorModel` whose
+            keypoints and confidences make Theta (1: published detector errors; the fit uses the same model).
+        encoder_weights: DefConNet: a local ResNet-18 state dict (torchvision layout, e.g. ImageNet
+            weights) loaded into both encoders before training (None: random initialisation; nothing is
+            downloaded).
     """
 
     network: str = "defconnet"
@@ -86,6 +92,8 @@ class TrainConfig:
     rest_tolerance: float = L.REST_TOLERANCE
     cache_episodes: int = 8
     sequence_length: int = 1
+    detector_noise: float = 1.0
+    encoder_weights: str | None = None
 
     def __post_init__(self):
         if self.network not in NETWORKS:
@@ -153,7 +161,10 @@ def _make(network: str, args: dict):
 def build_network(config: TrainConfig, *, face_vertex_count: int, hand_vertex_count: int):
     """The network ``config.network`` for V head and Vh hand vertices, initialised from ``config.seed``."""
     torch.manual_seed(int(config.seed))
-    return _make(config.network, _network_args(config, face_vertex_count, hand_vertex_count))
+    model = _make(config.network, _network_args(config, face_vertex_count, hand_vertex_count))
+    if config.network == "defconnet" and config.encoder_weights:
+        load_encoder_weights(model, config.encoder_weights)
+    return model
 
 
 def compute_loss(model, batch: dict, config: TrainConfig, *, generator=None):
@@ -333,7 +344,7 @@ def plot_loss_curve(history: list, step_losses: list, path):
 
 
 def train(data, out=None, config: TrainConfig | None = None, *, progress: bool = True, plot: bool = True,
-          log=None) -> TrainResult:
+          log=None, episodes=None) -> TrainResult:
     """Train ``config.network`` on the dataset folder ``data``.
 
     Args:
@@ -341,6 +352,8 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
             ``best.pt`` (lowest validation loss), ``metrics.json`` and ``loss_curve.png``; None writes nothing.
         config: :class:`TrainConfig`; progress: tqdm bar (when tqdm is installed);
         plot: write the loss-curve PNG (needs matplotlib); log: callable(str) for one line per epoch.
+        episodes: episode indices (positions in id order) to train and validate on (None: all); the
+            validation split is drawn from these.
 
     Raises:
         DatasetError: missing / foreign dataset, mixed topologies, fewer than 2 training frames.
@@ -348,10 +361,11 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
     config = config or TrainConfig()
     import decafsim.data.dataset
 
-    episode_count = len(decafsim.data.dataset.open(data))
-    train_eps, val_eps = split_episodes(episode_count, val_fraction=config.val_fraction, seed=config.seed)
+    pool = list(range(len(decafsim.data.dataset.open(data)))) if episodes is None else [int(i) for i in episodes]
+    train_eps, val_eps = split_episodes(len(pool), val_fraction=config.val_fraction, seed=config.seed)
+    train_eps, val_eps = [pool[i] for i in train_eps], [pool[i] for i in val_eps]
     kw = {"network": config.network, "image_size": config.image_size, "cache_episodes": config.cache_episodes,
-          "sequence_length": config.sequence_length}
+          "sequence_length": config.sequence_length, "detector": DetectorModel(scale=config.detector_noise)}
     train_ds = FrameDataset(data, episodes=train_eps, **kw) if train_eps else None
     if train_ds is None or len(train_ds) < 2:
         raise DatasetError(f"{data}: {0 if train_ds is None else len(train_ds)} training frames; batch norm needs at "

@@ -1,6 +1,6 @@
 """``decafsim fit EPISODE_OR_DATASET --out DIR``: Decaf's global fitting (paper Sec. 3.3) on a dataset episode.
 
-Observations come from the episode (2D keypoints with visibility as confidence, the camera); contacts and the
+Observations come from the episode (2D keypoints through the detector model, the camera); contacts and the
 displacement p0 are the episode's ground truth unless ``--defconnet`` gives a checkpoint whose predictions
 replace them; ``--deprinet`` adds the depth prior (Eq. 13). Writes ``OUT/fit.json`` (per-term losses, 2D
 reprojection error [px], 3D errors against the ground truth [mm], the fitted parameters) and ``OUT/fit.png``
@@ -40,9 +40,10 @@ def add_arguments(parser):
                         help="--init keypoints: noise [m] on the true wrist-relative 3D hand keypoints standing in for "
                              "MediaPipe's (default 0.005; negative: no 3D keypoints, the flat hand)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the perturbation, keypoint noise and DePriNet samples")
-    parser.add_argument("--keypoint-noise", type=float, default=0.0, metavar="PX", help="Gaussian 2D keypoint noise [px]")
-    parser.add_argument("--occluded-confidence", type=float, default=1.0,
-                        help="confidence of occluded keypoints (default 1: a detector reports all of them)")
+    parser.add_argument("--detector-noise", type=float, default=1.0, metavar="S",
+                        help="scale of the detector model's noise, drops and misses (decafsim.learning.detector; "
+                             "default 1: published MediaPipe / face-landmark errors; 0: exact keypoints); its "
+                             "confidences are the ones DePriNet trains with")
     parser.add_argument("--naive", action="store_true", help="2D-only fit: no touch, collision or depth terms (Fig. 3)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--no-plot", action="store_true", help="write fit.json only (no matplotlib needed)")
@@ -176,13 +177,15 @@ def run(args) -> int:
     import dataclasses
     import sys
 
-    for name in ("iterations", "threads"):
+    for name in ("iterations", "threads", "detector_noise"):
         v = getattr(args, name)
-        if v is not None and v < (0 if name == "iterations" else 1):
-            print(f"decafsim fit: error: --{name} {v} must be >= {0 if name == 'iterations' else 1}", file=sys.stderr)
+        if v is not None and not v >= (1 if name == "threads" else 0):
+            flag = name.replace("_", "-")
+            print(f"decafsim fit: error: --{flag} {v} must be >= {1 if name == 'threads' else 0}", file=sys.stderr)
             return 2
     from decafsim.assets import default_hand, default_head
     from decafsim.learning import set_torch_threads
+    from decafsim.learning.detector import DetectorModel
     from decafsim.learning.fitting import FitConfig, FitInputs, fit_metrics, fit_sequence
 
     set_torch_threads(args.threads)
@@ -190,8 +193,9 @@ def run(args) -> int:
     root, episode = resolve_episode(args.path, args.episode)
     pred = defconnet_predictions(args.defconnet, root, episode, args.frames) if args.defconnet else None
     k3 = args.keypoints3d_noise if args.init == "keypoints" and args.keypoints3d_noise >= 0 else None
-    inputs = FitInputs.from_episode(episode, frames=args.frames, keypoint_noise_px=args.keypoint_noise, predictions=pred,
-                                    occluded_confidence=args.occluded_confidence, keypoints3d_noise_m=k3, seed=args.seed)
+    detector = DetectorModel(scale=args.detector_noise, seed=args.seed)
+    inputs = FitInputs.from_episode(episode, frames=args.frames, predictions=pred, keypoints3d_noise_m=k3, seed=args.seed,
+                                    detector=detector)
     prior = None
     if args.deprinet:
         from decafsim.errors import CheckpointError
@@ -231,6 +235,7 @@ def run(args) -> int:
     doc = {"format": "decafsim-fit", "version": 1, "dataset": str(root), "episode": int(episode.id),
            "frames": list(range(inputs.frame_count)) if args.frames is None else list(args.frames),
            "source": inputs.source, "init": args.init, "defconnet": args.defconnet, "deprinet": args.deprinet,
+           "detector": detector.to_dict(),
            "config": dataclasses.asdict(config), "seconds": seconds, "metrics": metrics, "metrics_start": metrics0,
            "final_terms": result.final, "start_terms": start.final, "history": result.history,
            "collision_count": result.collision_count.tolist(), "params": result.params.to_dict(), "outputs": paths}
