@@ -179,7 +179,9 @@ class FrameDataset(torch.utils.data.Dataset):
         sequence_length: frames T per DefConNet item (1): the causal window t-T+1 .. t of frame t's
             episode, images [T, 3, P, P], frames before the start repeat frame 0 (module docstring).
         detector: the :class:`~decafsim.learning.detector.DetectorModel` whose keypoints and confidences
-            make DePriNet's Theta (None: the default model, the one the fit uses); seeded per episode id.
+            make DePriNet's Theta, seeded per episode id (:func:`~decafsim.learning.train.train` passes
+            ``DetectorModel(scale=config.detector_noise)``, the model the fit uses); None: the stored exact
+            keypoints with the visibility (0 / 1) as confidence, the raw labels.
 
     Attributes:
         face_vertex_count V, hand_vertex_count Vh, crop_size S, image_size P, manifest_sha256,
@@ -197,7 +199,6 @@ class FrameDataset(torch.utils.data.Dataset):
                  cache_episodes: int = 8, sequence_length: int = 1, detector=None):
         import decafsim.data.dataset
 
-        from .detector import DetectorModel
 
         if network not in NETWORKS:
             raise ValueError(f"network {network!r} must be one of {NETWORKS}")
@@ -206,7 +207,7 @@ class FrameDataset(torch.utils.data.Dataset):
             raise ValueError(f"FrameDataset: sequence_length {self.sequence_length} is for DefConNet; {network} reads "
                              "one frame per item (sequence_length=1)")
         self.root, self.network = os.fspath(root), network
-        self.detector = detector if detector is not None else DetectorModel()
+        self.detector = detector
         self._ds = decafsim.data.dataset.open(self.root)
         n = len(self._ds)
         chosen = list(range(n)) if episodes is None else [int(i) for i in episodes]
@@ -265,10 +266,11 @@ class FrameDataset(torch.utils.data.Dataset):
             if not W or not H:
                 raise DatasetError(f"{ep.path}/episode.json: no image_size [W, H]; run `decafsim dataset-check`")
             rot_cam = head_rotation_in_camera(L["head_param_rotation"], L["camera_world_to_camera"])
-            det = self.detector.detect(L["face_keypoints2d"], L["face_keypoints_visible"], L["hand_keypoints2d"],
-                                       L["hand_keypoints_visible"], (W, H), key=(ep.id,))
-            arrays = {"condition": conditioning_vector(det.face_keypoints2d, det.face_confidence, det.hand_keypoints2d,
-                                                       det.hand_confidence, (W, H), rot_cam),
+            obs = (L["face_keypoints2d"], L["face_keypoints_visible"], L["hand_keypoints2d"], L["hand_keypoints_visible"])
+            if self.detector is not None:
+                d = self.detector.detect(*obs, (W, H), key=(ep.id,))
+                obs = (d.face_keypoints2d, d.face_confidence, d.hand_keypoints2d, d.hand_confidence)
+            arrays = {"condition": conditioning_vector(*obs, (W, H), rot_cam),
                       "hand_joints": canonical_hand_joints(L["hand_joints3d"], L["head_rest"], L["head_param_rotation"])}
         arrays["_counts"], arrays["_crop"] = counts, crop
         self._cache[k] = arrays
