@@ -4,7 +4,7 @@ Each episode is one of the paper's actions (Table 1) with a sampled identity, ex
 head and hand motion, camera and light, simulated with XPBD and written with labels and
 images (docs/generate.md, docs/dataset.md). A progress bar shows frames, rate and ETA; an
 interrupted run finishes with ``--resume``; the same seed gives the same dataset for any
-``--workers`` / ``--ray`` / ``--batch``.
+``--workers`` / ``--gpus`` / ``--ray`` / ``--batch``.
 
 Also runnable without the CLI registry: ``python -m decafsim.commands.generate ...``.
 """
@@ -29,13 +29,23 @@ def add_arguments(parser):
     group.add_argument("--workers", type=int, default=1,
                        help="worker processes on this machine (default 1); with --device cuda ~1.5 x the cores (24 workers "
                             "on a 16-core H100 machine made ~1,300 labelled frames/s, 1 worker ~150)")
-    group.add_argument("--ray", default=None, metavar="ADDRESS", help="run on Ray: 'auto' or a cluster address")
+    group.add_argument("--ray", default=None, metavar="ADDRESS",
+                       help="run on Ray: 'auto' or a cluster address; every task writes its episodes into --out, which "
+                            "must be a path every node mounts at the same place (docs/generate.md)")
+    parser.add_argument("--gpus", default=None, metavar="LIST",
+                        help="with --device cuda: the GPUs to use, e.g. 0,2 (default: every visible GPU); the workers go "
+                             "round robin over them, one MPS daemon per GPU")
+    parser.add_argument("--ray-tasks-per-gpu", type=int, default=1, metavar="K",
+                        help="with --ray and --device cuda: K tasks share each GPU (each asks for 1/K of one; default 1)")
+    parser.add_argument("--ray-cpus-per-task", type=float, default=1.0, metavar="C",
+                        help="with --ray: CPUs each task asks for (default 1)")
     parser.add_argument("--batch", type=int, default=None,
                         help="episodes solved together as scenes of one model (default 1 on CPU, 128 on CUDA: the GPU "
                              "solver runs one thread block per scene, and 128 scenes cost ~0.25 ms per labelled frame on "
                              "an H100, 64 cost 0.43); give every worker a batch: episodes >= workers x batch")
     parser.add_argument("--resume", action="store_true", help="finish an interrupted run in --out")
-    parser.add_argument("--device", default="cpu", help="Warp device of the workers: cpu or cuda (default cpu)")
+    parser.add_argument("--device", default="cpu",
+                        help="Warp device of the workers: cpu, cuda (every visible GPU, or --gpus) or cuda:K (default cpu)")
     parser.add_argument("--cuda-mps", choices=("auto", "on", "off"), default="auto",
                         help="with --device cuda and --workers > 1: run the workers under a private CUDA MPS daemon, so "
                              "their kernels share the GPU instead of time-slicing it; auto (default): where "
@@ -70,10 +80,13 @@ def run(args) -> int:
     result = generate(args.out, episodes=args.episodes, seed=args.seed, config=config, workers=args.workers, ray=args.ray,
                       resume=args.resume, device=args.device, batch_size=default_batch(args.batch, args.device), hand_side=args.hand,
                       progress=not quiet, contact_sheet=not args.no_contact_sheet, compress=not args.no_compress,
-                      after_episode=write_usd_stage if args.usd else None, cuda_mps=args.cuda_mps)
+                      after_episode=write_usd_stage if args.usd else None, cuda_mps=args.cuda_mps, gpus=args.gpus,
+                      ray_tasks_per_gpu=args.ray_tasks_per_gpu, ray_cpus_per_task=args.ray_cpus_per_task)
     if not quiet:
-        print(f"{result.root}: wrote {result.written} episodes ({result.frames} frames, {result.frames_per_s:.1f} frames/s), "
-              f"{result.skipped} already complete")
+        where = (f" on GPU {','.join(map(str, result.gpus))}" if result.gpus else
+                 f" on {len(result.nodes)} Ray node{'s' if len(result.nodes) != 1 else ''}" if result.nodes else "")
+        print(f"{result.root}: wrote {result.written} episodes ({result.frames} frames, {result.frames_per_s:.1f} frames/s)"
+              f"{where}, {result.skipped} already complete")
     return 0
 
 

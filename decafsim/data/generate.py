@@ -6,10 +6,12 @@ in this process owns (lock, manifest); the episodes themselves are computed by
 :class:`decafsim.data.episode.EpisodeRunner` in this process (``workers=1``), in ``workers`` spawned
 processes, which write their episode folders themselves
 (:func:`decafsim.data.dataset.writer.write_episode_folder`) and return only the manifest entries, or
-as Ray tasks (``ray="auto"`` or a cluster address), which return the arrays to this process
-(a cluster need not share a file system). Episode ``i`` depends only on ``(S, i)`` and the
-:class:`~decafsim.data.episode.SimConfig` (:func:`decafsim.data.actions.episode_seed`), so the dataset
-is the same whatever the worker count, batch size or order of completion.
+as Ray tasks (``ray="auto"`` or a cluster address, :mod:`decafsim.data.ray_tasks`), which write
+their episodes into the dataset folder (a path every node shares) and return only the entries as
+well. On CUDA the worker processes spread over every visible GPU, or over ``gpus``, round robin,
+with one MPS daemon per GPU (:mod:`decafsim.data.placement`). Episode ``i`` depends only on
+``(S, i)`` and the :class:`~decafsim.data.episode.SimConfig` (:func:`decafsim.data.actions.episode_seed`),
+so the dataset is the same whatever the worker count, GPUs, nodes, batch size or order of completion.
 
 Resume: an episode is published with one atomic rename; the manifest is rewritten after each
 batch of episodes; an interrupted run (Ctrl-C, kill -9) leaves only complete episodes plus a
@@ -32,7 +34,7 @@ import time
 import warnings
 from dataclasses import dataclass
 
-from . import _cuda_mps
+from . import _cuda_mps, placement
 from .actions import sample_episode
 from .episode import EpisodeRunner, SimConfig
 from ..errors import DatasetError, SceneError
@@ -48,9 +50,11 @@ class GenerateResult:
         root: dataset folder; episodes: episodes requested; written: episodes computed now;
         skipped: episodes already complete (resume); frames: frames written now;
         seconds: wall time [s]; frames_per_s: frames written now per second of wall time;
-        cuda_mps: whether the workers ran under a private CUDA MPS daemon;
+        cuda_mps: whether the workers ran under private CUDA MPS daemons (one per GPU);
         regenerated: ids of episodes found on disk that failed verification on resume, deleted and
-            computed again (counted in ``written``).
+            computed again (counted in ``written``);
+        gpus: indices of the GPUs the workers ran on (visible to this process; empty on the CPU and on Ray);
+        nodes: Ray node ids that computed episodes now (empty without Ray).
     """
 
     root: str
@@ -62,6 +66,8 @@ class GenerateResult:
     frames_per_s: float
     cuda_mps: bool = False
     regenerated: tuple = ()
+    gpus: tuple = ()
+    nodes: tuple = ()
 
 
 def generator_params(seed: int, config: SimConfig, *, hand_side: str = "right") -> dict:
@@ -125,11 +131,6 @@ def iter_episodes(seed: int, ids, config: SimConfig, batch_size: int, device, ha
     :class:`~decafsim.data.episode.EpisodeResult` at a time as each is labelled."""
     runner = _runner(config, batch_size, device, hand_side)
     return runner.iter_batch([sample_episode(seed, i, hand_side=hand_side) for i in ids])
-
-
-def run_episodes(seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str) -> list:
-    """:func:`iter_episodes` as a list (what a Ray task returns) -> [EpisodeResult]."""
-    return list(iter_episodes(seed, ids, config, batch_size, device, hand_side))
 
 
 WRITE_THREADS = 1
@@ -213,18 +214,52 @@ def _worker_env():
             os.environ.pop(k, None)
 
 
-def _worker_init(device):
-    """Start of a worker process: before Warp creates its CUDA contexts, let them sleep instead of spin
-    while waiting for the GPU (``DECAFSIM_CUDA_SYNC``, blocking by default: :mod:`decafsim.data._cuda_sync`)."""
+_WORKER = {}  # the placement of this worker process (worker side)
+
+
+def _worker_init(device, placements=None, counter=None):
+    """Start of a worker process, before Warp creates its CUDA contexts: take the next placement
+    (``placements[k % len]`` for the k-th worker started, ``counter`` a shared integer), set its
+    environment (GPU, MPS daemon) and device; then let the contexts sleep instead of spin while
+    waiting for the GPU (``DECAFSIM_CUDA_SYNC``, blocking by default: :mod:`decafsim.data._cuda_sync`)."""
     from . import _cuda_sync
 
+    if placements:
+        with counter.get_lock():
+            k = counter.value
+            counter.value += 1
+        here = placements[k % len(placements)]
+        for key, value in here.env.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+        device = here.device
+        _WORKER["device"] = device
     if str(device).startswith("cuda") and _cuda_sync.requested():
         _cuda_sync.set_blocking_sync()
 
 
 def _pool_task(args):
     job, out, options = args
+    if "device" in _WORKER:  # this worker's own GPU
+        job = (*job[:4], _WORKER["device"], *job[5:])
     return write_episodes(out, *job, **options)
+
+
+def _visible_gpus() -> int:
+    import warp as wp
+
+    return int(wp.get_cuda_device_count())
+
+
+def gpu_note(gpus, workers: int) -> str | None:
+    """The warning :func:`generate` gives when fewer workers than GPUs run, else None."""
+    if gpus is None or len(gpus) <= int(workers):
+        return None
+    used = ", ".join(map(str, gpus[:int(workers)]))
+    return (f"generate: {workers} worker{'s' if int(workers) != 1 else ''} for {len(gpus)} GPUs: only GPU {used} "
+            f"computes; use --workers >= {len(gpus)} (and episodes >= workers x batch) to use them all")
 
 
 # ---------------------------------------------------------------------------------- driver
@@ -247,7 +282,7 @@ def _progress(total, enabled):
 def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = None, workers: int = 1,
              ray: str | None = None, resume: bool = False, device=None, batch_size: int = 1, hand_side: str = "right",
              progress: bool = True, contact_sheet: bool = True, compress: bool = True, after_episode=None,
-             cuda_mps: str = "auto") -> GenerateResult:
+             cuda_mps: str = "auto", gpus=None, ray_tasks_per_gpu: int = 1, ray_cpus_per_task: float = 1.0) -> GenerateResult:
     """Generate episodes ``0 .. episodes-1`` into the dataset folder ``out``.
 
     Args:
@@ -255,10 +290,16 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
         episodes: number of episodes N >= 1; seed: run seed >= 0.
         config: frames, fps, resolution, crop size, solver settings (:class:`SimConfig`).
         workers: worker processes (1 = this process). ray: None, "auto" (connect to a running
-            cluster, or start a local one) or a cluster address; uses Ray tasks instead of processes.
+            cluster, or start a local one) or a cluster address; uses Ray tasks instead of processes,
+            which write into ``out``: a path every node of the cluster shares.
         resume: keep the complete episodes that verify, recompute those that fail (one line each on
             stderr) and compute the rest.
-        device: Warp device of the workers ("cpu", "cuda", ...).
+        device: Warp device of the workers: "cpu", "cuda" (every visible GPU, or ``gpus``) or "cuda:K".
+        gpus: None, or the indices of the GPUs to use ("0,2" or a sequence; among those visible here):
+            the worker processes go round robin over them, one MPS daemon per GPU
+            (:mod:`decafsim.data.placement`); one worker runs on the first.
+        ray_tasks_per_gpu, ray_cpus_per_task: with ``ray`` on CUDA each task asks for
+            1 / ``ray_tasks_per_gpu`` of a GPU (so that many share one) and ``ray_cpus_per_task`` CPUs.
         batch_size: episodes solved as scenes of one Model per worker call.
         progress: show a progress bar (frames, rate, ETA).
         contact_sheet, compress: passed to :class:`decafsim.data.dataset.EpisodeWriter`.
@@ -268,14 +309,16 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
         cuda_mps: worker processes (``workers`` > 1) on a CUDA ``device`` run under a private CUDA MPS
             daemon, so their kernels share the GPU instead of time-slicing it: ``auto`` where one
             starts and serves a context (else a warning), ``on`` (required), ``off``
-            (:mod:`decafsim.data._cuda_mps`). Ignored on the CPU, with one worker and on Ray.
+            (:mod:`decafsim.data._cuda_mps`); one daemon per GPU. Ignored on the CPU, with one worker
+            and on Ray (a node runs its own MPS daemon, if any).
 
     Raises:
         DatasetError: ``out`` holds a dataset and ``resume`` is False, it holds a run with other
             generator parameters, or its manifest is unreadable (the message names
             ``decafsim dataset-check --repair``).
-        SceneError: bad counts or settings; ``cuda_mps="on"`` without a CUDA device and worker
-            processes, or where no MPS daemon starts.
+        SceneError: bad counts or settings; ``gpus`` with a CPU device, with Ray, naming a GPU that is
+            not visible or one twice; ``cuda_mps="on"`` without a CUDA device and worker processes, or
+            where no MPS daemon starts.
     """
     from .dataset import EpisodeWriter
     from .dataset import format as fmt
@@ -290,6 +333,14 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
     if cuda_mps == "on" and not cuda_workers:
         raise SceneError(f"cuda_mps='on' (--cuda-mps on) shares one GPU among worker processes: it needs a CUDA device and "
                          f"workers > 1 without Ray (got device {device!r}, workers {workers}, ray {ray!r})")
+    if ray is not None:
+        if gpus is not None:
+            raise SceneError("--gpus does not apply to --ray: Ray assigns each task its GPU (--ray-tasks-per-gpu sets the share)")
+        resources = placement.ray_task_resources(device, tasks_per_gpu=ray_tasks_per_gpu, cpus_per_task=ray_cpus_per_task)
+        gpu_list = None
+    else:
+        cuda = str(device).startswith("cuda")
+        gpu_list = placement.select_gpus(device, gpus, _visible_gpus() if cuda else 0)
     out = os.fspath(out)
     if not resume and os.path.exists(os.path.join(out, fmt.MANIFEST_FILE)):
         raise DatasetError(f"{out} already holds a dataset; pass --resume to finish it or choose a new folder")
@@ -298,6 +349,8 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
                            contact_sheet=contact_sheet, compress=compress)
     written = frames = 0
     used_mps = False
+    nodes = set()
+    gpus_used = ()
     try:
         todo = [i for i in range(int(episodes)) if not writer.has_episode(i)]
         skipped = int(episodes) - len(todo)
@@ -313,42 +366,50 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
                 frames += config.frames
                 bar.update(config.frames)
 
-        def publish(results):  # arrays computed here or returned by Ray tasks
-            for r in results:
-                if not writer.has_episode(r.index):
-                    writer.write_episode(r.index, labels=r.labels, images=r.images, meta=r.meta, manifest=False,
-                                         content_sha256=r.meta.get("content_sha256"))
-                    published([r.index])
-            writer.flush()
+        def registered(result):  # a Ray task's entries: its episodes are on disk
+            writer.add_episodes(result["entries"])
+            nodes.add(result["node"])
+            published([e["id"] for e in result["entries"]])
 
+        options = {"compress": compress, "contact_sheet": contact_sheet, "generator": writer.manifest["generator"]}
         try:
             if not jobs:
                 pass
             elif ray is not None:
-                _run_ray(jobs, ray, publish)
+                from .ray_tasks import run_on_ray
+
+                run_on_ray(jobs, ray, out, options, resources, registered)
             elif int(workers) == 1:  # computed here, written by a background thread while the next is computed
-                note = single_gpu_worker_note(device, int(workers), len(jobs))
+                note = single_gpu_worker_note(device, int(workers), len(jobs)) or gpu_note(gpu_list, 1)
                 if note:
                     warnings.warn(note, stacklevel=2)
-                options = {"compress": compress, "contact_sheet": contact_sheet, "generator": writer.manifest["generator"]}
+                if gpu_list is not None:
+                    gpus_used = gpu_list[:1]
+                    jobs = [(*job[:4], f"cuda:{gpu_list[0]}", *job[5:]) for job in jobs]
                 for job in jobs:
                     writer.add_episodes(write_episodes(out, *job, **options, on_written=lambda e: published([e["id"]])))
             else:  # the workers write their episode folders; this process registers them
                 from . import _cuda_sync
 
                 _cuda_sync.requested()  # a bad DECAFSIM_CUDA_SYNC fails here, not in every worker's initializer
-                note = idle_workers_note(int(workers), len(jobs), int(batch_size))
-                if note:
-                    warnings.warn(note, stacklevel=2)
+                processes = min(int(workers), len(jobs))
+                for note in (idle_workers_note(int(workers), len(jobs), int(batch_size)), gpu_note(gpu_list, processes)):
+                    if note:
+                        warnings.warn(note, stacklevel=2)
                 ctx = mp.get_context("spawn")
-                options = {"compress": compress, "contact_sheet": contact_sheet, "generator": writer.manifest["generator"]}
-                mps = _cuda_mps.for_workers(cuda_mps if cuda_workers else "off", os.path.join(out, fmt.MPS_RECORD_FILE))
-                with mps as mps_pipe_dir, _worker_env(), ctx.Pool(processes=min(int(workers), len(jobs)),
-                                                                  initializer=_worker_init, initargs=(device,)) as pool:
-                    used_mps = mps_pipe_dir is not None
-                    for entries in pool.imap_unordered(_pool_task, [(job, out, options) for job in jobs]):
-                        writer.add_episodes(entries)
-                        published([e["id"] for e in entries])
+                used = gpu_list[:processes] if gpu_list is not None else None
+                daemons = placement.mps_daemons(used, os.environ.get("CUDA_VISIBLE_DEVICES")) if used else {}
+                mps = _cuda_mps.for_gpus(cuda_mps if cuda_workers else "off", os.path.join(out, fmt.MPS_RECORD_FILE), daemons)
+                with mps as pipes:
+                    used_mps = isinstance(pipes, dict)
+                    places = placement.place_workers(used, processes, mps=placement.MPS_USER if pipes == "user" else pipes,
+                                                     cuda_visible_devices=os.environ.get("CUDA_VISIBLE_DEVICES"))
+                    gpus_used = tuple(used or ())
+                    with _worker_env(), ctx.Pool(processes=processes, initializer=_worker_init,
+                                                 initargs=(device, places, ctx.Value("i", 0))) as pool:
+                        for entries in pool.imap_unordered(_pool_task, [(job, out, options) for job in jobs]):
+                            writer.add_episodes(entries)
+                            published([e["id"] for e in entries])
         finally:
             bar.close()
     finally:
@@ -356,27 +417,8 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
     seconds = time.perf_counter() - t0
     return GenerateResult(root=out, episodes=int(episodes), written=written, skipped=skipped, frames=frames,
                           seconds=seconds, frames_per_s=frames / seconds if seconds > 0 else 0.0, cuda_mps=used_mps,
-                          regenerated=tuple(eid for eid, _ in writer.discarded if eid < int(episodes)))
-
-
-def _run_ray(jobs, address, publish):
-    from .._optional import require
-
-    ray = require("ray")
-    if not ray.is_initialized():
-        if address == "auto":
-            try:
-                ray.init(address="auto", include_dashboard=False, log_to_driver=False)
-            except ConnectionError:
-                ray.init(include_dashboard=False, log_to_driver=False)
-        else:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False)
-    task = ray.remote(run_episodes)
-    pending = [task.remote(*job) for job in jobs]
-    while pending:
-        done, pending = ray.wait(pending, num_returns=1)
-        for ref in done:
-            publish(ray.get(ref))
+                          regenerated=tuple(eid for eid, _ in writer.discarded if eid < int(episodes)), gpus=tuple(gpus_used),
+                          nodes=tuple(sorted(nodes)))
 
 
 def dataset_digest(root) -> str:
