@@ -275,6 +275,8 @@ def test_bad_shapes_give_one_line_shape_errors_naming_the_key(bench):
         P.write_prediction(bench, "ours", 1, **{**good, "frames": good["frames"] + 1})
     with pytest.raises(ShapeError, match="'face_mask'"):
         P.write_ground_truth(bench, 9, **{**_ground_truth(FRAMES_MM, []), "face_mask": np.ones(7, bool)})
+    with pytest.raises(ShapeError, match="'face_mask' scores no vertex"):
+        P.write_ground_truth(bench, 9, **{**_ground_truth(FRAMES_MM, []), "face_mask": np.zeros(8, bool)})
     with pytest.raises(ShapeError, match="'hand_contact' is NaN only in part"):
         hc = good["hand_contact"].copy()
         hc[0, 0] = np.nan

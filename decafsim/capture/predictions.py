@@ -139,6 +139,8 @@ def _validate(arrays, schema, where, sizes=None) -> dict:
     for key, count in (("face_faces", "V"), ("hand_faces", "Vh")):
         if key in out and ((out[key] < 0) | (out[key] >= sizes[count])).any():
             raise ShapeError(f"{where}: '{key}' refers to vertices outside [0, {sizes[count]})")
+    if "face_mask" in out and not out["face_mask"].any():
+        raise ShapeError(f"{where}: 'face_mask' scores no vertex; set True on the face vertices to score")
     for key in ("face_contact", "hand_contact"):
         if key in out and out[key].dtype == np.float32:
             p = out[key]
