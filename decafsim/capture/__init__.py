@@ -3,6 +3,7 @@ the benchmark writes and reads (:mod:`.predictions`), the tables (:mod:`.table`)
 
 from .predictions import (read_ground_truth, read_index, read_prediction, write_ground_truth, write_index,
                           write_prediction)
+from .table import rescore, score_directory, write_tables
 
 __all__ = ["write_ground_truth", "write_prediction", "read_ground_truth", "read_prediction", "write_index",
-           "read_index"]
+           "read_index", "score_directory", "write_tables", "rescore"]
