@@ -18,6 +18,7 @@ EXTRAS = {
     "viz": ["matplotlib>=3.8", "pillow"],
     "learning": ["torch==2.13.0"],  # the CPU build on this machine; any other pin pulls a CUDA build
     "data": ["pyyaml>=6", "ray==2.60.0", "isal>=1.7"],  # isal: ISA-L deflate for the dataset writer
+    "decaf": ["av>=12"],  # PyAV: decodes the Decaf release's videos (decafsim.io.decaf)
     "dev": ["pytest>=8"],
 }
 EXTRAS["all"] = sorted({req for reqs in EXTRAS.values() for req in reqs})

@@ -147,7 +147,10 @@ def manifest_digest(root) -> str:
     """sha256 (hex) of a dataset's identity: format, version, generator parameters and the episode list
     with every file's checksum, from manifest.json (its timestamps are left out)."""
     from decafsim.data.dataset import read_manifest
+    from decafsim.io.decaf import is_decaf_release, open_release
 
+    if is_decaf_release(root):  # a Decaf release: its episode list and file sizes
+        return open_release(root, check_videos=False).digest()
     m = read_manifest(root)
     key = {k: m.get(k) for k in ("format", "version", "generator", "episodes")}
     return hashlib.sha256(json.dumps(key, sort_keys=True, separators=(",", ":")).encode()).hexdigest()

@@ -1,5 +1,5 @@
-"""``decafsim dataset-check DIR [--repair]``: verify a dataset's manifest, checksums, digests and schema;
-exit 1 on any problem. ``--repair`` first rebuilds a lost or truncated manifest from the intact
+"""``decafsim dataset-check DIR [--repair]``: verify a dataset's manifest, checksums, digests and schema (or a
+Decaf release folder's files, shapes and frame counts); exit 1 on any problem. ``--repair`` first rebuilds a lost or truncated manifest from the intact
 episode folders (:func:`decafsim.data.dataset.repair_manifest`)."""
 
 import sys
@@ -9,7 +9,8 @@ HELP = "verify a decafsim dataset folder (manifest, sha256 checksums, array dige
 
 
 def add_arguments(parser):
-    parser.add_argument("path", help="dataset folder (the one holding manifest.json)")
+    parser.add_argument("path", help="dataset folder (the one holding manifest.json), or a Decaf release folder or its "
+                                     "train/ or test/ folder")
     parser.add_argument("--no-checksums", action="store_true", help="skip hashing the files and arrays (faster)")
     parser.add_argument("--json", action="store_true", help="print the problems as a JSON list")
     parser.add_argument("--repair", action="store_true",
@@ -21,14 +22,19 @@ def add_arguments(parser):
 def run(args) -> int:
     from ..data.dataset import check_dataset, open_dataset, read_manifest, repair_manifest
     from ..errors import DatasetError
+    from ..io.decaf import is_decaf_release
 
     quiet = getattr(args, "quiet", False)
+    decaf = is_decaf_release(args.path)
+    if decaf and args.repair:
+        print(f"decafsim {NAME}: error: {args.path} is a Decaf release folder; it has no manifest to repair", file=sys.stderr)
+        return 1
     if args.repair:
         lines = repair_manifest(args.path)
         if not args.json and not quiet:
             for line in lines:
                 print(line)
-    if not args.json:
+    if not args.json and not decaf:
         try:
             read_manifest(args.path)
         except DatasetError as exc:  # nothing else can be checked: one line, naming --repair where it helps

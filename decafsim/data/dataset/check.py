@@ -37,6 +37,11 @@ def check_dataset(path, *, checksums: bool = True) -> list:
     counts / image size, finite values); stray ``.partial`` or unlisted episode folders.
     """
     root = os.fspath(path)
+    if not os.path.isfile(os.path.join(root, fmt.MANIFEST_FILE)):
+        from ...io.decaf import check_release, is_decaf_release
+
+        if is_decaf_release(root):  # a Decaf release folder (docs/dataset.md, "Real captures")
+            return check_release(root)
     try:
         manifest = read_manifest(root)
     except DatasetError as exc:

@@ -66,7 +66,14 @@ def read_manifest(root) -> dict:
 
 
 def open_dataset(path) -> "Dataset":
-    """Open the dataset folder ``path`` (see docs/dataset.md); raises DatasetError on a bad manifest."""
+    """Open the dataset folder ``path`` (see docs/dataset.md); raises DatasetError on a bad manifest. A Decaf
+    release folder (or its train/ or test/ folder) opens as a :class:`decafsim.io.decaf.DecafRelease`."""
+    from ...io.decaf.layout import is_decaf_release
+
+    if is_decaf_release(path):
+        from ...io.decaf import open_release
+
+        return open_release(path)
     return Dataset(path)
 
 
