@@ -1,0 +1,85 @@
+"""``decafsim benchmark capture --out DIR``: the capture benchmark, paper Tables 2-4 on held-out episodes.
+
+Examples::
+
+    decafsim benchmark capture --out bench --preset smoke              # minutes on a CPU, every row
+    decafsim benchmark capture --out bench --preset paper --resume     # the real settings; resumable
+    decafsim benchmark capture --out bench --data out/ds --detector-noise 0   # an existing dataset, exact keypoints
+    decafsim benchmark capture --rescore bench                         # table.json / table.md from the npz files
+
+Generates (or splits) the data, trains DefConNet (T = 5) and DePriNet, fits every test episode for every
+row from observations only, and writes DIR/predictions/, DIR/table.json, DIR/table.md, DIR/fig12*.png and
+DIR/fig13_reconstructions.png (:mod:`decafsim.learning.benchmark`; docs/learning.md, "Capture benchmark").
+torch is imported only when the command runs.
+"""
+
+NAME = "benchmark"
+HELP = "benchmarks: `capture` runs DefConNet -> DePriNet -> global fitting on held-out episodes (paper Tables 2-4)"
+
+
+def add_arguments(parser):
+    """Sub-command ``capture`` (the cli adds ``--quiet`` to it)."""
+    sub = parser.add_subparsers(dest="benchmark_command", metavar="{capture}", required=True)
+    cap = sub.add_parser("capture", help="the capture benchmark: train, fit every row, score (table.json, table.md)")
+    cap.add_argument("--out", default=None, help="benchmark folder (created); required unless --rescore")
+    cap.add_argument("--preset", choices=("smoke", "paper"), default="smoke",
+                     help="smoke: minutes on a CPU, tiny data; paper: the paper's settings (default smoke)")
+    cap.add_argument("--data", default=None, metavar="DATASET",
+                     help="split this existing dataset (by episode, no shared subject) instead of generating one")
+    cap.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                     help="Warp device of the data generation (training and fitting run on the CPU; default cpu)")
+    cap.add_argument("--resume", action="store_true", help="finish a benchmark in --out: finished stages are skipped")
+    cap.add_argument("--rescore", default=None, metavar="DIR",
+                     help="recompute DIR/table.json and table.md from DIR/predictions/ alone, nothing else")
+    cap.add_argument("--detector-noise", type=float, default=1.0, metavar="S",
+                     help="scale of the detector model's noise and drops (1: published MediaPipe / face-landmark "
+                          "errors; 0: exact keypoints, the ceiling)")
+    cap.add_argument("--weights", default=None, metavar="FILE",
+                     help="local ResNet-18 state dict (torchvision layout) for DefConNet's encoders; nothing is downloaded")
+    cap.add_argument("--unseen-action", default=None, metavar="ACTION",
+                     help="train a second DefConNet without this action: row ours_unseen_action (paper Fig. 11)")
+    cap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+
+
+def run(args) -> int:
+    import shlex
+    import sys
+
+    quiet = getattr(args, "quiet", False)
+    err = lambda m: print(f"decafsim benchmark capture: error: {m}", file=sys.stderr) or 2  # noqa: E731
+    if args.rescore is None and args.out is None:
+        return err("give --out DIR (or --rescore DIR)")
+    if not args.detector_noise >= 0:
+        return err(f"--detector-noise {args.detector_noise} must be >= 0")
+    if args.threads is not None and args.threads < 1:
+        return err(f"--threads {args.threads} must be >= 1")
+    if args.rescore is not None:
+        from ..capture.table import rescore
+
+        res = rescore(args.rescore, progress=not quiet)
+        if not quiet:
+            print(f"benchmark: rescored {len(res['rows'])} rows; wrote {res['json']}, {res['md']}")
+        return 0
+    from ..cli import start_warp
+
+    if not start_warp("decafsim benchmark capture", args.device):
+        return 2
+    from ..data.actions import ACTIONS
+
+    if args.unseen_action is not None and args.unseen_action not in ACTIONS:
+        return err(f"--unseen-action {args.unseen_action!r} is not one of {', '.join(ACTIONS)}")
+    from ..learning import set_torch_threads
+    from ..learning.benchmark import run_capture_benchmark
+
+    set_torch_threads(args.threads)
+    command = "decafsim " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
+    res = run_capture_benchmark(args.out, preset=args.preset, data=args.data, device=args.device, resume=args.resume,
+                                detector_noise=args.detector_noise, weights=args.weights, unseen_action=args.unseen_action,
+                                progress=not quiet, command=command, log=None if quiet else print)
+    if not quiet:
+        for r in res["rows"]:
+            f = lambda k: "-" if r.get(k) is None else f"{r[k]:.3g}"  # noqa: E731
+            print(f"  {r['row']:<26} PVE {f('pve_mm')} mm, PVE† {f('pve_rel_mm')} mm, F-Score {f('f_score_pct')} %, "
+                  f"+DefE {f('defe_plus_mm')} mm, fit {f('fit_s_per_frame')} s/frame")
+        print(f"benchmark: wrote {res['json']}, {res['md']}, {res['fig13']}")
+    return 0

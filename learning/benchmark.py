@@ -1,0 +1,410 @@
+"""The capture benchmark (paper Sec. 5, Tables 2-4): DefConNet -> DePriNet -> global fitting on held-out episodes.
+
+:func:`run_capture_benchmark` (``decafsim benchmark capture --out DIR``) runs five stages, each finished
+with an atomic marker ``DIR/stages/<stage>.json`` (its wall time) so that ``resume=True`` skips it:
+
+1. ``split``: a training and a test dataset sharing no subject and no episode seed
+   (:func:`~decafsim.learning.benchmark_data.make_split`), or a split of ``data``.
+2. ``train_defconnet``, ``train_deprinet`` (and ``train_defconnet_unseen`` with ``unseen_action``):
+   :func:`~decafsim.learning.train.train` on the training episodes into ``DIR/train/<network>/``
+   (checkpoints, metrics.json, loss_curve.png: the training curves).
+3. ``ground_truth``: ``DIR/predictions/ground_truth/ep_XXXXXX.npz`` per test episode.
+4. ``fit``: every row (:data:`ROWS`) on every test episode from observations only
+   (:func:`~decafsim.learning.observe.observe_episode`: detector keypoints, DefConNet's contacts and
+   deformation, DePriNet's depth prior inside the fit, a start from the keypoints) into
+   ``DIR/predictions/<row>/ep_XXXXXX.npz``; a file already there is kept on resume. The ``oracle`` row
+   alone replaces the contacts and p0 by the ground truth (an upper bound, labelled so).
+5. ``score``: ``DIR/predictions/index.json``, then :func:`decafsim.capture.table.rescore` (table.json,
+   table.md, Fig. 12 from the npz files alone) and Fig. 13 (:func:`write_fig13`).
+
+Rows: ``ours`` (every term), ``ours_without_touch`` / ``_collision`` / ``_depth`` (one term off),
+``ours_without_refinement`` (p = DefConNet's p0, not optimised; L_col still on), ``benchmark`` (keypoints
+only: no contacts, no deformation, no depth prior: the paper's MediaPipe + FLAME baseline), ``oracle``,
+and ``ours_unseen_action`` (a DefConNet trained without one action, on every test episode).
+"""
+
+import dataclasses
+import json
+import os
+import subprocess
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from decafsim.errors import DatasetError
+
+from .benchmark_data import ground_truth_arrays, make_split, read_split, to_camera
+
+__all__ = ["Preset", "PRESETS", "ROWS", "run_capture_benchmark", "fit_row", "row_config", "write_fig13", "STAGES"]
+
+ROWS = ("ours", "ours_without_touch", "ours_without_collision", "ours_without_depth", "ours_without_refinement",
+        "benchmark", "oracle")
+STAGES = ("split", "train_defconnet", "train_deprinet", "train_defconnet_unseen", "ground_truth", "fit", "score")
+SETTINGS_FILE = "benchmark.json"
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Every setting of a benchmark run (stored in DIR/benchmark.json; ``--resume`` requires the same).
+
+    Data: ``train_episodes`` / ``test_episodes`` generated with seeds ``train_seed`` / ``test_seed``;
+    ``full_coverage`` generates test episodes in steps of 24 (up to ``max_test_episodes``) until every
+    action x expression x side is present; ``frames``, ``resolution``, ``crop_size`` [px] and the XPBD
+    ``sim_substeps`` x ``sim_iterations`` of the generator. Networks: DefConNet (T = ``sequence_length``,
+    ``defconnet_*`` epochs, batch, crop side fed [px], decoder width), DePriNet (``deprinet_*``), Adam ``lr``.
+    Fit: ``fit_warmup`` + ``fit_iterations`` Adam steps (:class:`~decafsim.learning.fitting.FitConfig`),
+    ``depth_samples`` u of Eq. 13, ``fit_frames`` frames per test episode (None: all).
+    """
+
+    name: str
+    train_episodes: int
+    test_episodes: int
+    max_test_episodes: int
+    full_coverage: bool
+    frames: int
+    resolution: int
+    crop_size: int
+    sim_substeps: int
+    sim_iterations: int
+    train_seed: int
+    test_seed: int
+    sequence_length: int
+    defconnet_epochs: int
+    defconnet_batch: int
+    defconnet_image_size: int
+    defconnet_hidden: int
+    deprinet_epochs: int
+    deprinet_batch: int
+    deprinet_hidden: int
+    lr: float
+    val_fraction: float
+    fit_iterations: int
+    fit_warmup: int
+    depth_samples: int
+    fit_frames: int | None = None
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+PRESETS = {
+    # a few minutes on a 2-core CPU: tiny images, 4 frames, one epoch; every row and table key is produced
+    "smoke": Preset(name="smoke", train_episodes=4, test_episodes=2, max_test_episodes=2, full_coverage=False, frames=4,
+                    resolution=64, crop_size=32, sim_substeps=2, sim_iterations=2, train_seed=101, test_seed=202,
+                    sequence_length=5, defconnet_epochs=1, defconnet_batch=4, defconnet_image_size=32,
+                    defconnet_hidden=32, deprinet_epochs=2, deprinet_batch=8, deprinet_hidden=32, lr=3e-4,
+                    val_fraction=0.25, fit_iterations=8, fit_warmup=12, depth_samples=8),
+    # the paper's settings: 224 px crops, T = 5, Adam 3e-4 (Sec. 5.1), decoder 1024, CVAE 128 / 50,
+    # 10 DefConNet epochs (batch 8) and 50 DePriNet epochs (batch 64) as docs/learning.md, u = 100 (Eq. 13)
+    "paper": Preset(name="paper", train_episodes=240, test_episodes=48, max_test_episodes=192, full_coverage=True,
+                    frames=30, resolution=224, crop_size=224, sim_substeps=10, sim_iterations=10, train_seed=1001,
+                    test_seed=2002, sequence_length=5, defconnet_epochs=10, defconnet_batch=8, defconnet_image_size=224,
+                    defconnet_hidden=1024, deprinet_epochs=50, deprinet_batch=64, deprinet_hidden=128, lr=3e-4,
+                    val_fraction=0.1, fit_iterations=50, fit_warmup=150, depth_samples=100),
+}
+
+
+def row_config(row: str, preset: Preset):
+    """The :class:`~decafsim.learning.fitting.FitConfig` of a row (the paper's weights; the ablation switched off)."""
+    from .fitting import FitConfig
+
+    base = FitConfig(iterations=preset.fit_iterations, warmup_iterations=preset.fit_warmup,
+                     depth_samples=preset.depth_samples)
+    return {"ours_without_touch": dataclasses.replace(base, use_touch=False),
+            "ours_without_collision": dataclasses.replace(base, use_collision=False),
+            "ours_without_depth": dataclasses.replace(base, use_depth=False),
+            "ours_without_refinement": dataclasses.replace(base, refine_displacement=False),
+            "benchmark": base.naive()}.get(row, base)
+
+
+def _atomic_json(path, doc):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(doc, f, indent=1)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def _stage_path(out, stage):
+    return os.path.join(os.fspath(out), "stages", f"{stage}.json")
+
+
+def _commit():
+    try:
+        here = os.path.dirname(os.path.abspath(__file__))
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)
+        return r.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _check_settings(out, settings, resume):
+    path = os.path.join(os.fspath(out), SETTINGS_FILE)
+    if os.path.exists(path):
+        if not resume:
+            raise DatasetError(f"{out} already holds a capture benchmark; pass --resume to finish it, --rescore to "
+                               "score it again, or choose a new --out folder")
+        with open(path) as f:
+            old = json.load(f)
+        if old != settings:
+            diff = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+            raise DatasetError(f"{out}: --resume with other settings than the stored ones ({', '.join(diff)} differ); "
+                               "rerun with the same preset and flags or choose a new --out folder")
+    _atomic_json(path, settings)
+
+
+def _camera_prediction(result, inputs, contacts, seconds, network_seconds, frames):
+    E = inputs.world_to_camera
+    return {"face_vertices": to_camera(result.head_vertices, E), "hand_vertices": to_camera(result.hand_vertices, E),
+            "face_contact": contacts[0], "hand_contact": contacts[1], "displacement": result.params.displacement,
+            "frames": np.asarray(frames, np.int64), "fit_seconds": float(seconds), "network_seconds": float(network_seconds)}
+
+
+def _deprinet_seconds(deprinet, inputs, samples):
+    """Wall time of one DePriNet pass (u samples per frame) on this episode's Theta."""
+    import torch
+
+    from .data import conditioning_vector
+
+    cond = conditioning_vector(inputs.face_keypoints2d, inputs.face_confidence, inputs.hand_keypoints2d,
+                               inputs.hand_confidence, inputs.image_size, np.tile(np.eye(3), (inputs.frame_count, 1, 1)))
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        deprinet.sample(torch.from_numpy(cond), int(samples), generator=torch.Generator().manual_seed(0))
+    return time.perf_counter() - t0
+
+
+def fit_row(episode, row, *, preset, detector, models, head, hand, neck_mask, frames=None, observed=None) -> dict:
+    """One row's prediction for one test episode (the arrays of ``DIR/predictions/<row>/``).
+
+    ``models``: {"defconnet", "defconnet_unseen", "deprinet", "image_size"}. Every row but ``oracle`` reads the
+    episode through :func:`~decafsim.learning.observe.observe_episode` only. ``observed`` caches
+    {network name: (inputs, network seconds)} between the rows of one episode.
+    """
+    from .fitting import fit_sequence
+    from .observe import observe_episode
+
+    observed = {} if observed is None else observed
+    net = {"benchmark": None, "ours_unseen_action": "defconnet_unseen"}.get(row, "defconnet")
+    if net not in observed:
+        observed[net] = observe_episode(episode, detector=detector, vertex_counts=(head.model.vertex_count, hand.vertex_count),
+                                        defconnet=models.get(net) if net else None, defconnet_image_size=models.get("image_size"),
+                                        frames=frames, neck_mask=neck_mask)
+    inputs, net_s = observed[net]
+    config = row_config(row, preset)
+    if row == "oracle":  # the upper bound: the ground truth's contacts and deformation replace DefConNet's
+        L = episode.labels
+        sel = np.arange(episode.frames) if frames is None else np.asarray(frames, np.int64)
+        inputs = dataclasses.replace(inputs, face_contact=np.asarray(L["head_contact"], np.float64)[sel],
+                                     hand_contact=np.asarray(L["hand_contact"], np.float64)[sel],
+                                     displacement0=np.asarray(L["head_displacement"], np.float64)[sel],
+                                     source=inputs.source.replace("observations only", "oracle contacts and deformation"))
+    prior = models.get("deprinet") if config.use_depth else None
+    if prior is not None:
+        net_s = net_s + _deprinet_seconds(prior, inputs, config.depth_samples)
+    t0 = time.perf_counter()
+    result = fit_sequence(inputs, config, head_model=head, hand_model=hand, init=None, depth_prior=prior, progress=False)
+    seconds = time.perf_counter() - t0
+    if row == "benchmark":
+        nan = lambda a: np.full(np.shape(a), np.nan)  # noqa: E731
+        contacts = (nan(inputs.face_contact), nan(inputs.hand_contact))
+    else:
+        contacts = (inputs.face_contact, inputs.hand_contact)
+    frames_out = np.arange(episode.frames) if frames is None else np.asarray(frames, np.int64)
+    pred = _camera_prediction(result, inputs, contacts, seconds, net_s, frames_out)
+    if row == "benchmark":
+        pred["displacement"] = np.zeros_like(pred["displacement"])
+    return pred
+
+
+def _train(out, name, data, episodes, preset, network, *, weights, progress, log):
+    from .train import TrainConfig, train
+
+    if network == "defconnet":
+        cfg = TrainConfig(network="defconnet", epochs=preset.defconnet_epochs, batch_size=preset.defconnet_batch,
+                          lr=preset.lr, image_size=preset.defconnet_image_size, decoder_hidden=preset.defconnet_hidden,
+                          sequence_length=preset.sequence_length, val_fraction=preset.val_fraction, encoder_weights=weights)
+    else:
+        cfg = TrainConfig(network="deprinet", epochs=preset.deprinet_epochs, batch_size=preset.deprinet_batch, lr=preset.lr,
+                          cvae_hidden=preset.deprinet_hidden, val_fraction=preset.val_fraction,
+                          detector_noise=preset_detector_noise(out))
+    folder = os.path.join(os.fspath(out), "train", name)
+    r = train(data, folder, cfg, progress=progress, log=None, episodes=episodes)
+    last = r.history[-1]
+    if log:
+        log(f"benchmark: {name}: {len(r.history)} epochs, train loss {last['train_loss']:.4g}; {folder}/loss_curve.png")
+    return {"checkpoint": r.best, "curve": os.path.join(folder, "loss_curve.png"), "epochs": r.history}
+
+
+def preset_detector_noise(out) -> float:
+    with open(os.path.join(os.fspath(out), SETTINGS_FILE)) as f:
+        return float(json.load(f)["detector_noise"])
+
+
+def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resume=False, detector_noise=1.0,
+                          weights=None, unseen_action=None, progress=True, command=None, log=print) -> dict:
+    """Run (or resume) the capture benchmark into ``out`` (module docstring); returns {"json", "md", "fig12", "fig13", "rows"}.
+
+    Args:
+        preset: "smoke" / "paper" or a :class:`Preset`; data: an existing dataset to split instead of generating;
+        device: Warp device of the generator (training and fitting run on the CPU); resume: skip finished stages;
+        detector_noise: the detector model's ``scale`` (0: exact keypoints, the ceiling);
+        weights: a local ResNet-18 state dict for DefConNet's encoders; unseen_action: an action
+        (:data:`decafsim.data.actions.ACTIONS`) held out of a second DefConNet's training (row ``ours_unseen_action``);
+        progress: bars; command: the command line recorded in index.json; log: callable(str) or None.
+
+    Raises:
+        DatasetError: ``out`` holds a benchmark and not ``resume``, or other settings on resume; too few episodes.
+    """
+    import decafsim.data.dataset
+    from decafsim.assets import default_hand, default_head
+    from decafsim.capture import write_ground_truth, write_index, write_prediction
+    from decafsim.capture.predictions import prediction_path, read_prediction
+    from decafsim.capture.table import rescore
+    from decafsim.data.actions import ACTIONS
+
+    from .detector import DetectorModel
+    from .train import load_checkpoint
+
+    P = PRESETS[preset] if isinstance(preset, str) else preset
+    if unseen_action is not None and unseen_action not in ACTIONS:
+        raise ValueError(f"unseen_action {unseen_action!r} must be one of {ACTIONS}")
+    settings = {"preset": P.to_dict(), "detector_noise": float(detector_noise), "data": None if data is None else os.path.abspath(data),
+                "weights": weights, "unseen_action": unseen_action, "device": str(device)}
+    _check_settings(out, settings, resume)
+    say = log or (lambda s: None)
+
+    def stage(name, work):
+        path = _stage_path(out, name)
+        if resume and os.path.exists(path):
+            with open(path) as f:
+                doc = json.load(f)
+            say(f"benchmark: stage {name} done ({doc['seconds']:.1f} s), skipped")
+            return doc
+        t0 = time.perf_counter()
+        doc = work() or {}
+        doc["seconds"] = time.perf_counter() - t0
+        _atomic_json(path, doc)
+        return doc
+
+    stage("split", lambda: make_split(out, P, data=data, device=device, resume=resume, progress=progress).to_dict())
+    split = read_split(out)
+    trained = {"defconnet": stage("train_defconnet", lambda: _train(out, "defconnet", split.train_root, split.train_episodes, P,
+                                                                   "defconnet", weights=weights, progress=progress, log=log)),
+               "deprinet": stage("train_deprinet", lambda: _train(out, "deprinet", split.train_root, split.train_episodes, P,
+                                                                 "deprinet", weights=None, progress=progress, log=log))}
+    train_ds, test_ds = decafsim.data.dataset.open(split.train_root), decafsim.data.dataset.open(split.test_root)
+    if unseen_action is not None:
+        seen = [i for i in split.train_episodes if train_ds.episode(i).meta.get("params", {}).get("action") != unseen_action]
+        trained["defconnet_unseen"] = stage("train_defconnet_unseen", lambda: _train(
+            out, "defconnet_unseen", split.train_root, seen, P, "defconnet", weights=weights, progress=progress, log=log))
+    head = default_head()
+    neck = np.asarray(head.regions.get("neck", np.zeros(head.vertex_count, bool)), bool)
+    test_eps = [test_ds.episode(i) for i in split.test_episodes]
+    side = test_eps[0].meta.get("params", {}).get("params", {}).get("hand_side", "right")
+    hand = default_hand(side)
+    frames = (lambda ep: None if P.fit_frames is None else np.arange(min(P.fit_frames, ep.frames)))
+
+    def write_truth():
+        for ep in test_eps:
+            sel = np.arange(ep.frames) if frames(ep) is None else frames(ep)
+            write_ground_truth(out, ep.id, **ground_truth_arrays(ep, sel, ~neck))
+        return {"episodes": [ep.id for ep in test_eps]}
+
+    stage("ground_truth", write_truth)
+    rows = list(ROWS) + (["ours_unseen_action"] if unseen_action is not None else [])
+    detector = DetectorModel(scale=float(detector_noise))
+
+    def fit_all():
+        from tqdm import tqdm
+
+        ck = {k: load_checkpoint(v["checkpoint"]) for k, v in trained.items()}
+        models = {k: c.model for k, c in ck.items()}
+        models["image_size"] = ck["defconnet"].dataset.get("image_size") or P.defconnet_image_size
+        bar = tqdm(total=len(rows) * len(test_eps), desc="fit", unit="fit", disable=not progress, dynamic_ncols=True)
+        fitted = 0
+        for ep in test_eps:
+            observed = {}
+            for row in rows:
+                if resume and os.path.exists(prediction_path(out, row, ep.id)):
+                    try:
+                        read_prediction(out, row, ep.id)
+                        bar.update(1)
+                        continue
+                    except Exception:  # noqa: BLE001  a damaged file is fitted again
+                        pass
+                pred = fit_row(ep, row, preset=P, detector=detector, models=models, head=head, hand=hand,
+                               neck_mask=neck, frames=frames(ep), observed=observed)
+                write_prediction(out, row, ep.id, **pred)
+                fitted += 1
+                bar.set_postfix(row=row, episode=ep.id, s_per_frame=f"{pred['fit_seconds'] / len(pred['frames']):.2f}")
+                bar.update(1)
+        bar.close()
+        return {"fits": fitted}
+
+    stage("fit", fit_all)
+    wall = 0.0
+    for name in STAGES:
+        if name != "score" and os.path.exists(_stage_path(out, name)):
+            with open(_stage_path(out, name)) as f:
+                wall += float(json.load(f)["seconds"])
+    t0 = time.perf_counter()
+    write_index(out, rows=rows, episodes=[ep.id for ep in test_eps], contact_threshold=0.5, command=command,
+                commit=_commit(), preset=P.name, device=str(device), wall_time_s=wall, detector=detector.to_dict(),
+                split={"train_episodes": len(split.train_episodes), "test_episodes": len(split.test_episodes),
+                       "coverage": split.coverage, "subjects_dropped": split.subjects_dropped},
+                training_curves={k: os.path.relpath(v["curve"], out) for k, v in trained.items()})
+    res = rescore(out, progress=progress)
+    res["fig13"] = write_fig13(out, test_ds, [ep.id for ep in test_eps])
+    _atomic_json(_stage_path(out, "score"), {"seconds": time.perf_counter() - t0, "wall_time_s": wall})
+    return res
+
+
+def write_fig13(out, dataset, episode_ids, *, rows=("ours", "benchmark"), count: int = 3, dpi: int = 100):
+    """DIR/fig13_reconstructions.png (paper Fig. 13 style): for up to ``count`` test episodes, the input image and
+    the reconstructions of ``rows`` and the ground truth projected over it (face vertices blue, hand red); the frame
+    shown is the one where ``ours`` predicts the most face contact. None without matplotlib."""
+    from decafsim._optional import require
+    from decafsim.capture.predictions import read_ground_truth, read_prediction
+    from decafsim.errors import MissingDependencyError
+
+    try:
+        plt = require("matplotlib.pyplot")
+    except MissingDependencyError:
+        return None
+    ids = list(episode_ids)[:count]
+    cols = ["input"] + list(rows) + ["ground truth"]
+    fig, axes = plt.subplots(len(ids), len(cols), figsize=(2.6 * len(cols), 2.6 * len(ids)), squeeze=False)
+    for r, eid in enumerate(ids):
+        ep = dataset.episode_by_id(int(eid))
+        preds = {row: read_prediction(out, row, eid) for row in rows}
+        preds["ground truth"] = read_ground_truth(out, eid)
+        c = preds[rows[0]]["face_contact"]
+        k = int(np.nanargmax(np.nan_to_num(c, nan=0.0).sum(1))) if np.isfinite(c).any() else 0
+        t = int(preds[rows[0]]["frames"][k])
+        img = ep.images("rgb")[t]
+        K = np.asarray(ep.labels["camera_K"][t], np.float64)
+        for j, col in enumerate(cols):
+            ax = axes[r, j]
+            ax.imshow(img)
+            if col != "input":
+                for key, colour, step in (("face_vertices", "tab:blue", 7), ("hand_vertices", "tab:red", 3)):
+                    X = np.asarray(preds[col][key][k], np.float64)[::step]
+                    uvw = X @ K.T
+                    ax.plot(uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2], ".", ms=0.8, color=colour, alpha=0.6)
+            ax.set_xlim(-0.5, img.shape[1] - 0.5)
+            ax.set_ylim(img.shape[0] - 0.5, -0.5)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(col, fontsize=8)
+        axes[r, 0].set_ylabel(f"episode {eid}, frame {t}", fontsize=7)
+    fig.tight_layout()
+    path = os.path.join(os.fspath(out), "fig13_reconstructions.png")
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,183 @@
+"""The capture benchmark's data: a held-out test split and its ground-truth files (:mod:`.benchmark`).
+
+- :func:`make_split`: generates a training and a test dataset with different run seeds (no episode
+  seed in common: episode i of run S is ``SeedSequence(S, spawn_key=(i,))``), or splits an existing
+  dataset (``--data``) by episode, and in both cases drops any training episode whose subject (head
+  shape or hand shape vector) appears in the test split. With ``full_coverage`` the test split holds
+  every action x expression x cheek side (8 x 3 x 2, :mod:`decafsim.data.actions`): the generator draws
+  the side at random per episode, so more test episodes are generated (resume) until each of the 48
+  combinations has one, then one episode per combination is kept.
+- :func:`ground_truth_arrays`: one test episode's ground truth in the layout of
+  :data:`decafsim.capture.predictions.GROUND_TRUTH` (camera frame, the neck unscored).
+"""
+
+import json
+import os
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from decafsim.data.actions import ACTIONS, EXPRESSIONS
+from decafsim.errors import DatasetError
+
+__all__ = ["Split", "episode_facts", "make_split", "read_split", "ground_truth_arrays", "to_camera",
+           "SPLIT_FILE", "COVERAGE_STEP"]
+
+SPLIT_FILE = "split.json"
+COVERAGE_STEP = len(ACTIONS) * len(EXPRESSIONS)  # episodes the generator needs to cycle once through Table 1
+SIDES = (-1, 1)
+
+
+@dataclass
+class Split:
+    """Training and test episodes: dataset folders and episode indices (positions in id order) in each.
+
+    Attributes also record the test episodes' ids, the actions held out of training for the unseen-action
+    row, and the coverage of (action, expression, side) in the test split.
+    """
+
+    train_root: str
+    train_episodes: list
+    test_root: str
+    test_episodes: list
+    test_ids: list
+    coverage: dict
+    subjects_dropped: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def episode_facts(episode) -> dict:
+    """What the split needs of an episode's generator parameters: action, expression, cheek side, subject vectors."""
+    p = episode.meta.get("params", {})
+    q = p.get("params", {})
+    return {"id": int(episode.id), "action": p.get("action", q.get("action")),
+            "expression": p.get("expression", q.get("expression")), "side": int(q.get("side", 0)),
+            "head_shape": tuple(np.round(np.asarray(q.get("head_shape", []), np.float64), 9)),
+            "hand_shape": tuple(np.round(np.asarray(q.get("hand_shape", []), np.float64), 9)),
+            "hand_side": q.get("hand_side", "right")}
+
+
+def _facts(root):
+    import decafsim.data.dataset
+
+    ds = decafsim.data.dataset.open(root)
+    return [episode_facts(ds.episode(i)) for i in range(len(ds))]
+
+
+def _coverage(facts) -> dict:
+    combos = {(a, e, s) for a in ACTIONS for e in EXPRESSIONS for s in SIDES}
+    have = {(f["action"], f["expression"], f["side"]) for f in facts}
+    missing = sorted(combos - have)
+    return {"combinations": len(combos), "covered": len(combos & have),
+            "missing": [f"{a}/{e}/{'left' if s > 0 else 'right'}" for a, e, s in missing]}
+
+
+def _pick_covering(facts, count):
+    """Indices: one episode per (action, expression, side) first, then the rest in order, up to ``count``."""
+    first, seen = [], set()
+    for i, f in enumerate(facts):
+        key = (f["action"], f["expression"], f["side"])
+        if key not in seen:
+            seen.add(key)
+            first.append(i)
+    rest = [i for i in range(len(facts)) if i not in set(first)]
+    return sorted((first + rest)[: max(int(count), 0)]) if count else sorted(first)
+
+
+def _disjoint_subjects(train_idx, train_facts, test_facts):
+    """Training indices whose head and hand shapes appear in no test episode, and how many were dropped."""
+    heads = {f["head_shape"] for f in test_facts}
+    hands = {f["hand_shape"] for f in test_facts}
+    keep = [i for i in train_idx if train_facts[i]["head_shape"] not in heads and train_facts[i]["hand_shape"] not in hands]
+    return keep, len(train_idx) - len(keep)
+
+
+def make_split(out, preset, *, data=None, device=None, resume=False, progress=True) -> Split:
+    """Generate (or split ``data``) into the benchmark's training and test episodes; writes ``out/split.json``.
+
+    Args:
+        out: the benchmark folder (datasets go to ``out/data/train`` and ``out/data/test``).
+        preset: a :class:`~decafsim.learning.benchmark.Preset` (counts, seeds, simulation settings).
+        data: an existing dataset folder to split instead of generating.
+        device: Warp device of the generator; resume: finish interrupted generation.
+
+    Raises:
+        DatasetError: too few episodes for a training and a test split.
+    """
+    from decafsim.data.episode import SimConfig
+    from decafsim.data.generate import generate
+
+    if data is not None:
+        facts = _facts(data)
+        if len(facts) < 2:
+            raise DatasetError(f"{data}: {len(facts)} episode(s); the benchmark needs at least one to train and one to test")
+        n_test = max(1, min(len(facts) - 1, int(preset.test_episodes)))
+        test_idx = _pick_covering(facts, n_test)[: len(facts) - 1]
+        train_idx = [i for i in range(len(facts)) if i not in set(test_idx)]
+        train_idx, dropped = _disjoint_subjects(train_idx, facts, [facts[i] for i in test_idx])
+        split = Split(train_root=os.path.abspath(data), train_episodes=train_idx, test_root=os.path.abspath(data),
+                      test_episodes=test_idx, test_ids=[facts[i]["id"] for i in test_idx],
+                      coverage=_coverage([facts[i] for i in test_idx]), subjects_dropped=dropped)
+    else:
+        cfg = SimConfig(frames=preset.frames, fps=30.0, resolution=preset.resolution, crop_size=preset.crop_size,
+                        substeps=preset.sim_substeps, iterations=preset.sim_iterations)
+        roots = {k: os.path.join(os.fspath(out), "data", k) for k in ("train", "test")}
+        common = dict(config=cfg, workers=1, device=device, progress=progress, contact_sheet=False)
+        generate(roots["train"], episodes=preset.train_episodes, seed=preset.train_seed, resume=resume, **common)
+        n = int(preset.test_episodes)
+        resume_test = resume
+        while True:
+            generate(roots["test"], episodes=n, seed=preset.test_seed, resume=resume_test, **common)
+            facts = _facts(roots["test"])
+            cov = _coverage(facts)
+            if not preset.full_coverage or not cov["missing"] or n >= preset.max_test_episodes:
+                break
+            n, resume_test = min(n + COVERAGE_STEP, preset.max_test_episodes), True
+        test_idx = _pick_covering(facts, 0 if preset.full_coverage else n)
+        train_facts = _facts(roots["train"])
+        train_idx, dropped = _disjoint_subjects(list(range(len(train_facts))), train_facts, [facts[i] for i in test_idx])
+        split = Split(train_root=roots["train"], train_episodes=train_idx, test_root=roots["test"], test_episodes=test_idx,
+                      test_ids=[facts[i]["id"] for i in test_idx], coverage=_coverage([facts[i] for i in test_idx]),
+                      subjects_dropped=dropped)
+    if not split.train_episodes or not split.test_episodes:
+        raise DatasetError(f"benchmark split: {len(split.train_episodes)} training and {len(split.test_episodes)} test "
+                           "episodes; both must be at least 1 (generate more episodes or give a larger --data)")
+    path = os.path.join(os.fspath(out), SPLIT_FILE)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(split.to_dict(), f, indent=1)
+    os.replace(tmp, path)
+    return split
+
+
+def read_split(out) -> Split:
+    """``out/split.json`` written by :func:`make_split`."""
+    path = os.path.join(os.fspath(out), SPLIT_FILE)
+    try:
+        with open(path) as f:
+            return Split(**json.load(f))
+    except (OSError, ValueError, TypeError) as exc:
+        raise DatasetError(f"{path}: missing or unreadable ({exc}); rerun without --resume") from exc
+
+
+def to_camera(points, world_to_camera) -> np.ndarray:
+    """World points [T, N, 3] [m] -> camera frame with the per-frame extrinsics [T, 4, 4]: R X + t."""
+    E = np.asarray(world_to_camera, np.float64)
+    return np.asarray(points, np.float64) @ np.swapaxes(E[:, :3, :3], 1, 2) + E[:, None, :3, 3]
+
+
+def ground_truth_arrays(episode, frames, face_mask) -> dict:
+    """One test episode's ground truth for ``DIR/predictions/ground_truth/`` (frames ``frames``; ``face_mask`` [V]
+    False on the vertices not scored, the neck)."""
+    L = episode.labels
+    sel = np.asarray(frames, np.int64)
+    E = np.asarray(L["camera_world_to_camera"])[sel]
+    return {"face_vertices": to_camera(L["head_vertices"][sel], E), "hand_vertices": to_camera(L["hand_vertices"][sel], E),
+            "face_contact": np.asarray(L["head_contact"])[sel] > 0.5, "hand_contact": np.asarray(L["hand_contact"])[sel] > 0.5,
+            "displacement": np.asarray(L["head_displacement"])[sel], "face_faces": np.asarray(L["head_faces"]),
+            "hand_faces": np.asarray(L["hand_faces"]), "frames": sel,
+            "face_occlusion": 1.0 - np.asarray(L["face_keypoints_visible"])[sel].mean(1),
+            "hand_occlusion": 1.0 - np.asarray(L["hand_keypoints_visible"])[sel].mean(1),
+            "face_mask": np.asarray(face_mask, bool)}

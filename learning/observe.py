@@ -1,0 +1,153 @@
+"""Fit inputs from observations only: what a monocular capture system sees of an episode (paper Sec. 3).
+
+:func:`observe_episode` builds :class:`~decafsim.learning.fitting.FitInputs` from
+
+- the images: the RGB frames (pictures) and the face and hand crops DefConNet reads;
+- the 2D keypoints a detector reports (:class:`~decafsim.learning.detector.DetectorModel` applied to
+  the stored projections and visibility: the stand-in for running MediaPipe / a face-landmark
+  detector on the image);
+- the calibrated camera (K and extrinsics) and the head model's landmark vertices;
+- DefConNet's predicted deformation p0 and contact probabilities c_f, c_h (:func:`defconnet_on_crops`,
+  windows of the network's T frames ending at each fitted frame, the neck masked).
+
+DePriNet's depth prior is drawn inside the fit from these keypoints (the same confidences, Theta);
+the start comes from the keypoints alone (``fit_sequence(init=None)``,
+:func:`~decafsim.learning.fitting_terms.default_init`, with the flat hand: no 3D keypoints).
+
+Nothing else of the episode is read: :data:`OBSERVED_LABELS` and :data:`OBSERVED_IMAGES` are the only
+arrays :func:`observe_episode` touches, and ``FitInputs.ground_truth`` is None. The ground truth
+(vertices, parameters, displacement, contacts, 3D joints) cannot reach the fit from here; the
+capture benchmark's tests corrupt all of it and check that the fit's output is bitwise unchanged.
+"""
+
+import time
+
+import numpy as np
+import torch
+
+from decafsim.errors import DecafsimError, ShapeError
+
+from .data import window_frames
+from .fitting import FitInputs
+
+__all__ = ["OBSERVED_LABELS", "OBSERVED_IMAGES", "observe_episode", "defconnet_on_crops"]
+
+#: The label arrays a capture system has: the keypoints (the detector's input), the camera, the landmark vertices.
+OBSERVED_LABELS = ("face_keypoints2d", "face_keypoints_visible", "hand_keypoints2d", "hand_keypoints_visible",
+                   "camera_K", "camera_world_to_camera", "face_landmark_indices")
+#: The image stacks it reads.
+OBSERVED_IMAGES = ("rgb", "face_crop", "hand_crop")
+
+
+def _crops_tensor(crops, size):
+    """uint8 [N, S, S, 3] -> float [N, 3, size, size] in [0, 1] (the resampling of FrameDataset)."""
+    x = torch.from_numpy(np.ascontiguousarray(crops)).permute(0, 3, 1, 2).to(torch.float32) / 255.0
+    if size != x.shape[-1]:
+        x = torch.nn.functional.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
+    return x
+
+
+@torch.no_grad()
+def defconnet_on_crops(model, face_crops, hand_crops, frames, *, image_size: int, neck_mask=None, batch: int = 8) -> dict:
+    """DefConNet's outputs for the given frames of one episode, from its crops alone.
+
+    Args:
+        model: a :class:`~decafsim.learning.networks.DefConNet` (evaluation mode is set here).
+        face_crops, hand_crops: uint8 [T_all, S, S, 3], every frame of the episode.
+        frames: int [T] frames to predict; the window of the network's T frames ends at each (frames before
+            the start repeat frame 0, as in training).
+        image_size: crop side P [px] the network was trained on.
+        neck_mask: optional bool [V]: vertices whose deformation and contact are set to 0 (the neck, as Decaf
+            zeroes FLAME's neck).
+        batch: windows per forward pass.
+
+    Returns:
+        dict ``displacement`` float64 [T, V, 3] [m] (canonical head frame), ``face_contact`` [T, V] and
+        ``hand_contact`` [T, Vh] probabilities, ``seconds`` (wall time of the network).
+    """
+    model.eval()
+    T_net = int(model.sequence_length)
+    frames = np.asarray(frames, np.int64).reshape(-1)
+    t0 = time.perf_counter()
+    face = _crops_tensor(face_crops, image_size)
+    hand = _crops_tensor(hand_crops, image_size)
+    outs = {"displacement": [], "face_contact": [], "hand_contact": []}
+    for s in range(0, len(frames), max(int(batch), 1)):
+        w = np.stack([window_frames(int(t), T_net) for t in frames[s : s + batch]])  # [B, T_net]
+        fi, hi = face[torch.from_numpy(w)], hand[torch.from_numpy(w)]  # [B, T_net, 3, P, P]
+        if T_net == 1:
+            fi, hi = fi[:, 0], hi[:, 0]
+        o = model(fi, hi)
+        outs["displacement"].append(o["displacement"].double())
+        outs["face_contact"].append(torch.sigmoid(o["face_contact_logits"]).double())
+        outs["hand_contact"].append(torch.sigmoid(o["hand_contact_logits"]).double())
+    res = {k: torch.cat(v).numpy() for k, v in outs.items()}
+    if neck_mask is not None:
+        m = np.asarray(neck_mask, bool)
+        if m.shape != (res["face_contact"].shape[1],):
+            raise ShapeError(f"defconnet_on_crops: neck_mask has shape {list(m.shape)}, the network predicts "
+                             f"{res['face_contact'].shape[1]} head vertices")
+        res["displacement"][:, m] = 0.0
+        res["face_contact"][:, m] = 0.0
+    res["seconds"] = time.perf_counter() - t0
+    return res
+
+
+def observe_episode(episode, *, detector, vertex_counts, defconnet=None, defconnet_image_size=None, frames=None,
+                    neck_mask=None, pictures: bool = True):
+    """:class:`~decafsim.learning.fitting.FitInputs` of an episode from observations only (module docstring).
+
+    Args:
+        episode: a :class:`decafsim.data.dataset.Episode` (only :data:`OBSERVED_LABELS`, :data:`OBSERVED_IMAGES`,
+            its id and ``meta["image_size"]`` are read).
+        detector: the :class:`~decafsim.learning.detector.DetectorModel` (seeded with the episode id).
+        vertex_counts: (V, Vh) of the head and hand models the fit uses.
+        defconnet: a DefConNet, or None: no contacts (all 0) and no deformation (p0 = 0), the keypoint-only
+            benchmark's inputs.
+        defconnet_image_size: crop side the network reads [px] (None: the stored crop size).
+        frames: frame indices to fit (None: all).
+        neck_mask: bool [V], vertices DefConNet's outputs are zeroed on.
+        pictures: also keep the RGB frames (``FitInputs.rgb``, pictures only).
+
+    Returns:
+        (inputs, network_seconds): the FitInputs (``ground_truth`` None) and DefConNet's wall time [s] (0 without it).
+
+    Raises:
+        DecafsimError: an episode without the observed arrays; ShapeError: frames out of range.
+    """
+    labels = episode.labels
+    missing = [k for k in OBSERVED_LABELS if k not in labels]
+    if missing:
+        raise DecafsimError(f"episode {episode.id}: no {missing} in its labels; the observation needs them "
+                            "(regenerate with `decafsim generate`)")
+    L = {k: np.asarray(labels[k]) for k in OBSERVED_LABELS}
+    T_all = len(L["face_keypoints2d"])
+    sel = np.arange(T_all) if frames is None else np.asarray(frames, np.int64).reshape(-1)
+    if len(sel) == 0 or sel.min() < 0 or sel.max() >= T_all:
+        raise ShapeError(f"observe_episode (episode {episode.id}): frames {sel.tolist()} outside 0..{T_all - 1}")
+    W, H = (int(s) for s in episode.meta.get("image_size", (0, 0)))
+    det = detector.detect(L["face_keypoints2d"], L["face_keypoints_visible"], L["hand_keypoints2d"],
+                          L["hand_keypoints_visible"], (W, H), key=(episode.id,))
+    V, Vh = (int(n) for n in vertex_counts)
+    seconds = 0.0
+    if defconnet is not None:
+        fc = episode.images("face_crop")
+        size = int(defconnet_image_size or fc.shape[1])
+        pred = defconnet_on_crops(defconnet, fc, episode.images("hand_crop"), sel, image_size=size, neck_mask=neck_mask)
+        seconds = pred.pop("seconds")
+        disp, c_f, c_h = pred["displacement"], pred["face_contact"], pred["hand_contact"]
+    else:
+        disp, c_f, c_h = np.zeros((len(sel), V, 3)), np.zeros((len(sel), V)), np.zeros((len(sel), Vh))
+    pick = lambda a: np.asarray(a, np.float64)[sel]  # noqa: E731
+    inputs = FitInputs(face_keypoints2d=pick(det.face_keypoints2d), face_confidence=pick(det.face_confidence),
+                       hand_keypoints2d=pick(det.hand_keypoints2d), hand_confidence=pick(det.hand_confidence),
+                       camera_K=pick(L["camera_K"]), world_to_camera=pick(L["camera_world_to_camera"]),
+                       image_size=(W, H), face_landmark_indices=np.asarray(L["face_landmark_indices"], np.int64),
+                       face_contact=c_f, hand_contact=c_h, displacement0=disp, ground_truth=None,
+                       source=f"{getattr(episode, 'path', '')} episode {episode.id} (observations only)",
+                       hand_keypoints3d=None, rgb=episode.images("rgb")[sel] if pictures else None)
+    if disp.shape[1:] != (V, 3) or c_h.shape[1] != Vh:
+        raise ShapeError(f"observe_episode (episode {episode.id}): DefConNet predicts {disp.shape[1]} head / {c_h.shape[1]} "
+                         f"hand vertices, the models have {V} / {Vh}; use a network trained on this topology")
+    return inputs, seconds
+
