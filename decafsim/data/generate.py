@@ -378,7 +378,7 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
             elif ray is not None:
                 from .ray_tasks import run_on_ray
 
-                run_on_ray(jobs, ray, out, options, resources, registered)
+                run_on_ray(jobs, ray, out, options, resources, registered, write_episodes)
             elif int(workers) == 1:  # computed here, written by a background thread while the next is computed
                 note = single_gpu_worker_note(device, int(workers), len(jobs)) or gpu_note(gpu_list, 1)
                 if note:

@@ -29,22 +29,26 @@ import uuid
 
 from ..errors import DatasetError, DecafsimError
 
-__all__ = ["MAX_RETRIES", "connect", "run_on_ray", "write_batch"]
+__all__ = ["MAX_RETRIES", "STAGING_PREFIX", "connect", "run_on_ray", "write_batch", "remove_staging"]
 
 MAX_RETRIES = 3
 """Times Ray runs a task again after its worker process died or its node left (Ray's ``max_retries``);
 an error the task raises itself (a bad setting, a folder the node cannot see) is not retried."""
+
+STAGING_PREFIX = ".ray-"
+"""Name start of a task attempt's staging folder in ``episodes/`` (it ends in ``.partial``)."""
 
 _PREPARED = set()
 
 
 def _prepare_process(device):
     """Once per Ray worker process, before Warp makes its CUDA contexts: blocking waits on CUDA
-    (as :func:`decafsim.data.generate._worker_init` does for worker processes)."""
+    (``DECAFSIM_CUDA_SYNC``), as the worker processes of :func:`decafsim.data.generate.generate` wait."""
     if str(device) not in _PREPARED:
-        from .generate import _worker_init
+        from . import _cuda_sync
 
-        _worker_init(device)
+        if str(device).startswith("cuda") and _cuda_sync.requested():
+            _cuda_sync.set_blocking_sync()
         _PREPARED.add(str(device))
 
 
@@ -88,7 +92,7 @@ def _publish(staging_episodes, episodes_dir, entry, generator):
         raise DatasetError(f"{final}: could not publish episode {entry['id']} ({exc})") from exc
 
 
-def write_batch(out, job, options) -> dict:
+def write_batch(out, job, options, write) -> dict:
     """A Ray task: compute the episodes of ``job`` and write each into the dataset folder ``out``.
 
     Args:
@@ -96,6 +100,8 @@ def write_batch(out, job, options) -> dict:
         job: (seed, episode ids, SimConfig, batch size, device, hand side), as
             :func:`decafsim.data.generate.write_episodes` takes them.
         options: ``compress``, ``contact_sheet`` and ``generator`` (the manifest's generator parameters).
+        write: :func:`decafsim.data.generate.write_episodes` (passed by reference: computes and
+            writes the episodes, calling ``on_written(entry)`` as each is on disk).
 
     Returns:
         {"entries": manifest entries in the order of the ids, "computed": episodes computed now,
@@ -106,7 +112,6 @@ def write_batch(out, job, options) -> dict:
         DatasetError: ``out`` is not visible on this node, or an episode cannot be published.
     """
     from .dataset import format as fmt
-    from .generate import write_episodes
 
     t0 = time.perf_counter()
     seed, ids, config, batch_size, device, hand_side = job
@@ -125,18 +130,30 @@ def write_batch(out, job, options) -> dict:
             todo.append(int(eid))
     if todo:
         _prepare_process(device)
-        staging = os.path.join(episodes_dir, f".ray-{uuid.uuid4().hex[:16]}{fmt.PARTIAL_SUFFIX}")
+        staging = os.path.join(episodes_dir, f"{STAGING_PREFIX}{uuid.uuid4().hex[:16]}{fmt.PARTIAL_SUFFIX}")
         staging_episodes = os.path.join(staging, fmt.EPISODES_DIR)
         os.makedirs(staging_episodes)
         try:
             def published(entry):
                 entries[int(entry["id"])] = _publish(staging_episodes, episodes_dir, entry, generator)
 
-            write_episodes(staging, seed, todo, config, batch_size, device, hand_side, on_written=published, **options)
+            write(staging, seed, todo, config, batch_size, device, hand_side, on_written=published, **options)
         finally:
             shutil.rmtree(staging, ignore_errors=True)
     return {"entries": [entries[int(eid)] for eid in ids], "computed": len(todo), "kept": len(ids) - len(todo),
             "node": _node(), "seconds": round(time.perf_counter() - t0, 3)}
+
+
+def remove_staging(out) -> int:
+    """Delete the staging folders of task attempts that were killed (their node left) -> how many.
+    Call it only when no task of the run is left (:func:`run_on_ray` does at its end)."""
+    from .dataset import format as fmt
+
+    episodes_dir = os.path.join(os.fspath(out), fmt.EPISODES_DIR)
+    names = [n for n in os.listdir(episodes_dir) if n.startswith(STAGING_PREFIX) and n.endswith(fmt.PARTIAL_SUFFIX)]
+    for name in names:
+        shutil.rmtree(os.path.join(episodes_dir, name), ignore_errors=True)
+    return len(names)
 
 
 def connect(address):
@@ -157,14 +174,14 @@ def connect(address):
     return ray
 
 
-def run_on_ray(jobs, address, out, options: dict, resources: dict, on_result, *, max_retries: int = MAX_RETRIES):
+def run_on_ray(jobs, address, out, options: dict, resources: dict, on_result, write, *, max_retries: int = MAX_RETRIES):
     """Run one :func:`write_batch` task per job on the Ray cluster at ``address`` and hand each
     task's result to ``on_result`` as it completes (the driver registers the entries).
 
     Args:
         jobs: [(seed, ids, config, batch size, device, hand side)]. out: the shared dataset folder.
         options: :func:`write_batch`'s. resources: ``num_cpus`` / ``num_gpus`` of each task
-            (:func:`decafsim.data.placement.ray_task_resources`).
+            (:func:`decafsim.data.placement.ray_task_resources`). write: :func:`write_batch`'s.
 
     Raises:
         The task's own DecafsimError (one line, as raised on the node); DatasetError when a task
@@ -173,7 +190,7 @@ def run_on_ray(jobs, address, out, options: dict, resources: dict, on_result, *,
     ray = connect(address)
     task = ray.remote(write_batch).options(**resources, max_retries=int(max_retries), retry_exceptions=False)
     out = os.path.abspath(os.fspath(out))
-    pending = {task.remote(out, job, options): job for job in jobs}
+    pending = {task.remote(out, job, options, write): job for job in jobs}
     while pending:
         done, _ = ray.wait(list(pending), num_returns=1)
         for ref in done:
@@ -190,3 +207,4 @@ def run_on_ray(jobs, address, out, options: dict, resources: dict, on_result, *,
                 raise DatasetError(f"the Ray task of episodes {ids[0]}..{ids[-1]} failed after {max_retries} retries "
                                    f"({type(exc).__name__}); the episodes written are kept: rerun with --resume") from exc
             on_result(result)
+    remove_staging(out)
