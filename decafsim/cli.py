@@ -34,6 +34,8 @@ COMMANDS = {
     "train": "train",
     "evaluate": "evaluate",
     "fit": "fit",
+    "view": "view",
+    "benchmark": "benchmark",
 }
 
 

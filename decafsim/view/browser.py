@@ -14,7 +14,7 @@ import numpy as np
 
 from .server import ViewerError
 
-__all__ = ["INSTALL_HINT", "chromium_path", "HeadlessPage", "image_of"]
+__all__ = ["INSTALL_HINT", "chromium_path", "HeadlessPage", "image_of", "scene_region", "head_drawn"]
 
 INSTALL_HINT = ("the browser view needs Debian's chromium and playwright: `apt-get install -y chromium` and "
                 "`pip install 'decafsim[view]'` (or `make install`)")
@@ -47,6 +47,24 @@ def image_of(png: bytes) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
 
 
+def scene_region(rgb: np.ndarray) -> np.ndarray:
+    """The part of a page picture where viser draws the scene and no panel lies over it: the left 62 %
+    of the width below the top 20 % (the control panel is on the right, notifications at the top left)."""
+    H, W = rgb.shape[:2]
+    return rgb[int(0.2 * H):, : int(0.62 * W)]
+
+
+def head_drawn(rgb: np.ndarray, *, min_fraction: float = 0.03) -> bool:
+    """Whether the scene region of a page picture (uint8 RGB [H, W, 3]) shows a coloured object: at least
+    ``min_fraction`` of its pixels differ from the background (its top-left pixel) by more than 40 of 255 in
+    some channel and have a saturation (max - min channel) above 40."""
+    region = scene_region(rgb).astype(np.int16)
+    background = region[0, 0]
+    differs = np.abs(region - background).max(axis=2) > 40
+    saturated = (region.max(axis=2) - region.min(axis=2)) > 40
+    return float((differs & saturated).mean()) >= min_fraction
+
+
 class HeadlessPage:
     """The page at ``url`` in headless Chromium, ``width`` x ``height`` CSS pixels (a context manager).
 
@@ -68,6 +86,14 @@ class HeadlessPage:
             self.close()
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise ViewerError(f"headless Chromium ({executable}) could not open {url}: {first}") from None
+
+    def goto(self, url: str, *, timeout_s: float = 60.0):
+        """Open another page in the same browser."""
+        self.page.goto(url, timeout=timeout_s * 1e3)
+
+    def hide_notifications(self):
+        """Hide viser's notifications (e.g. "Software WebGL rendering detected") from the pictures."""
+        self.page.add_style_tag(content='[class*="Notification"], [class*="notification"] { display: none !important; }')
 
     def screenshot(self, path=None) -> bytes:
         return self.page.screenshot(path=None if path is None else os.fspath(path))

@@ -12,8 +12,6 @@ import struct
 
 import numpy as np
 
-from ..geometry.topology import vertex_normals
-
 __all__ = ["mesh_glb", "colormap_rgb", "colorbar_image"]
 
 _GLB_MAGIC, _JSON_CHUNK, _BIN_CHUNK = 0x46546C67, 0x4E4F534A, 0x004E4942
@@ -29,6 +27,15 @@ def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
+def _normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals, float32 [n, 3] (the sums of decafsim.geometry.topology.vertex_normals
+    by bincount, a few times faster than its np.add.at for a picture per frame)."""
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    idx = F.ravel()
+    n = np.stack([np.bincount(idx, np.repeat(fn[:, k], 3), minlength=len(V)) for k in range(3)], axis=1)
+    return (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)).astype(np.float32)
+
+
 def mesh_glb(vertices, faces, colors, *, roughness: float = 0.75, double_sided: bool = True) -> bytes:
     """GLB bytes of one mesh.
 
@@ -41,7 +48,7 @@ def mesh_glb(vertices, faces, colors, *, roughness: float = 0.75, double_sided: 
     V = np.ascontiguousarray(vertices, np.float32)
     F = np.asarray(faces)
     n = len(V)
-    N = np.ascontiguousarray(vertex_normals(V.astype(np.float64), F), np.float32)
+    N = _normals(V, F)
     rgb = np.broadcast_to(np.asarray(colors, np.float64), (n, 3))
     rgba = np.empty((n, 4), np.uint8)
     rgba[:, :3] = np.round(np.clip(_srgb_to_linear(np.clip(rgb, 0.0, 1.0)), 0.0, 1.0) * 255.0)
@@ -100,7 +107,7 @@ def colorbar_image(*, vmin: float, vmax: float, label: str, cmap: str = "viridis
 
     fig = Figure(figsize=(width / 100.0, 0.56), dpi=100)
     canvas = FigureCanvasAgg(fig)
-    ax = fig.add_axes((0.04, 0.55, 0.92, 0.4))
+    ax = fig.add_axes((0.08, 0.55, 0.84, 0.4))
     ax.imshow(np.linspace(0.0, 1.0, 256)[None, :], aspect="auto", cmap=cmap, extent=(vmin, vmax, 0, 1))
     ax.set_yticks([])
     ax.set_xticks([vmin, vmax])

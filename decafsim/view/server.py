@@ -9,6 +9,8 @@ Python handles. The scene is in decafsim's frame (metres, Y up, face along +Z).
 the colour choice, the episode camera and images, and the vertex information on click.
 """
 
+import contextlib
+import io
 import socket
 import threading
 import time
@@ -19,12 +21,14 @@ from ..errors import DecafsimError
 from .glb import colorbar_image, colormap_rgb, mesh_glb
 from .loaders import COLOR_FIELDS, ViewData
 
-__all__ = ["ViewerError", "HeadScene", "RecordingViewer", "start_server", "camera_pose", "pick_vertex"]
+__all__ = ["ViewerError", "HeadScene", "RecordingViewer", "start_server", "stop_server", "camera_pose", "place_camera", "pick_vertex"]
 
 SKIN_RGB = np.array([0.86, 0.67, 0.55])
 CONTACT_RGB = np.array([0.85, 0.12, 0.10])
 HAND_RGB = (205, 150, 120)
 SKULL_RGB = (235, 228, 210)
+SKIN_BELOW_MM = 0.5
+"""Coloured by |displacement|, vertices that moved less than this [mm] blend into skin colour."""
 
 
 class ViewerError(DecafsimError):
@@ -46,12 +50,19 @@ def start_server(host: str, port: int, *, quiet: bool = True):
                 probe.bind((host if host not in ("", "0.0.0.0") else "0.0.0.0", int(port)))
             except OSError as exc:
                 raise ViewerError(f"port {port} on {host} is in use ({exc.strerror}); pick another with --port") from None
-    server = viser.ViserServer(host=host, port=int(port), verbose=not quiet)
+    with contextlib.redirect_stdout(io.StringIO()):  # viser prints its address table whatever `verbose` says
+        server = viser.ViserServer(host=host, port=int(port), verbose=not quiet)
     if port and server.get_port() != int(port):
-        server.stop()
+        stop_server(server)
         raise ViewerError(f"port {port} on {host} is in use; pick another with --port")
     server.scene.set_up_direction("+y")
     return server
+
+
+def stop_server(server) -> None:
+    """Stop a server of :func:`start_server` (without viser's "Server stopped" line)."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        server.stop()
 
 
 def camera_pose(camera):
@@ -62,6 +73,16 @@ def camera_pose(camera):
     forward, up = R.T @ np.array([0.0, 0.0, 1.0]), -(R.T @ np.array([0.0, 1.0, 0.0]))
     fov = 2.0 * np.arctan(0.5 * camera.height / float(camera.K[1, 1]))
     return centre, centre + 0.5 * forward, up, float(fov)
+
+
+def place_camera(server, head_vertices, eye=None, *, distance: float = 0.6, fov_deg: float = 35.0):
+    """Point the page's camera at the head's centre from ``distance`` [m] along the direction of ``eye``
+    [m] (a recorded camera's centre), or from the front-left of the face; vertical field of view ``fov_deg``."""
+    centre = np.asarray(head_vertices, np.float64).mean(axis=0)
+    direction = np.array([0.45, 0.1, 0.89]) if eye is None else np.asarray(eye, np.float64) - centre
+    direction = direction / max(np.linalg.norm(direction), 1e-12)
+    cam = server.initial_camera
+    cam.position, cam.look_at, cam.up, cam.fov = centre + distance * direction, centre, (0.0, 1.0, 0.0), np.radians(fov_deg)
 
 
 def pick_vertex(vertices, faces, origin, direction):
@@ -124,7 +145,11 @@ class HeadScene:
         if field == "contact":
             return np.where(values.astype(bool)[:, None], CONTACT_RGB, SKIN_RGB)
         vmax = self.range(field)[1]
-        return colormap_rgb(values, vmin=0.0, vmax=vmax)
+        rgb = colormap_rgb(values, vmin=0.0, vmax=vmax)
+        if field == "displacement":  # skin where the tissue has not moved, as the demo's scene.png
+            weight = np.clip(values / SKIN_BELOW_MM, 0.0, 1.0)[:, None]
+            rgb = (1.0 - weight) * SKIN_RGB + weight * rgb
+        return rgb
 
     def range(self, field: str):
         return (0.0, self.displacement_max_mm) if field == "displacement" else (0.0, 1.0)
@@ -142,7 +167,7 @@ class HeadScene:
             image[:, :128], image[:, 128:] = (SKIN_RGB * 255).astype(np.uint8), (CONTACT_RGB * 255).astype(np.uint8)
             label = "skin | in contact (within 5 mm of the hand)"
         else:
-            label = "|displacement| [mm]" if field == "displacement" else "SSD stiffness s"
+            label = f"|displacement| [mm] (skin below {SKIN_BELOW_MM} mm)" if field == "displacement" else "SSD stiffness s"
             image = colorbar_image(vmin=key[1][0], vmax=key[1][1], label=label)
         if self._bar is None:
             self._bar = gui.add_image(image, label=None, format="png")
@@ -152,20 +177,28 @@ class HeadScene:
             self._bar_text.content = f"*{label}*" if field == "contact" else ""
         self._bar_key = key
 
-    def show(self, vertices, colors, hand_vertices=None):
-        """Draw the head at ``vertices`` [n, 3] [m] with sRGB ``colors`` [n, 3], and the hand."""
+    def show(self, vertices, colors, hand_vertices=None, *, hand_pose=None):
+        """Draw the head at ``vertices`` [n, 3] [m] with sRGB ``colors`` [n, 3], and the hand: its vertices
+        [k, 3] [m] (a recording), or ``hand_pose`` = (rotation [3, 3], translation [3] [m]) of the hand
+        ``hand_vertices`` given once (the live mode moves a rigid hand: only its pose travels)."""
         data = mesh_glb(vertices, self.faces, colors)
         with self.server.atomic():
             if self.head is None:
                 self.head = self.server.scene.add_glb("/head", data)
             else:
                 self.head.glb_data = data
-            if hand_vertices is not None and self.hand_faces is not None:
+            if hand_vertices is not None and self.hand_faces is not None and (self.hand is None or hand_pose is None):
                 hv = np.asarray(hand_vertices, np.float32)
                 if self.hand is None:
                     self.hand = self.server.scene.add_mesh_simple("/hand", hv, self.hand_faces, color=HAND_RGB)
                 else:
                     self.hand.vertices = hv
+            if hand_pose is not None and self.hand is not None:
+                from .._optional import require
+
+                R, t = hand_pose
+                self.hand.wxyz = require("viser.transforms").SO3.from_matrix(np.asarray(R, np.float64)).wxyz
+                self.hand.position = np.asarray(t, np.float64)
         self.updates += 1
 
 
@@ -234,28 +267,23 @@ class RecordingViewer:
     def _place_camera(self):
         view = self.view
         camera = view.camera(0)
-        rest = view.rest(0)
-        if camera is not None:
-            position, look_at, up, fov = camera_pose(camera)
-            look_at = rest.mean(axis=0)
-        else:  # in front of the face, a little to its left, at 0.6 m
-            look_at = rest.mean(axis=0)
-            position = look_at + 0.6 * np.array([0.45, 0.1, 0.89])
-            up, fov = np.array([0.0, 1.0, 0.0]), np.radians(35.0)
-        cam = self.server.initial_camera
-        cam.position, cam.look_at, cam.up, cam.fov = position, look_at, up, fov
+        place_camera(self.server, view.rest(0), None if camera is None else camera_pose(camera)[0])
         self._frustum = None
         if view.cameras:
-            from .._optional import require
-
-            tf = require("viser.transforms")
             c = view.cameras[0]
-            p, _, _, fov0 = camera_pose(c)
-            R = np.asarray(c.world_to_camera)[:3, :3].T
+            wxyz, position = self._camera_node(c)
             image = view.images.get("rgb")
             self._frustum = self.server.scene.add_camera_frustum(
-                "/camera", fov=fov0, aspect=c.width / c.height, scale=0.08, color=(60, 60, 60),
-                image=None if image is None else image[0], wxyz=tf.SO3.from_matrix(R).wxyz, position=p)
+                "/camera", fov=camera_pose(c)[3], aspect=c.width / c.height, scale=0.08, color=(60, 60, 60),
+                image=None if image is None else image[0], wxyz=wxyz, position=position)
+
+    @staticmethod
+    def _camera_node(camera):
+        """(wxyz, position [m]) of a camera's frustum node: camera-to-world, OpenCV axes as viser's frustums."""
+        from .._optional import require
+
+        E = np.asarray(camera.world_to_camera, np.float64)
+        return require("viser.transforms").SO3.from_matrix(E[:3, :3].T).wxyz, -E[:3, :3].T @ E[:3, 3]
 
     def set_field(self, field: str):
         """Colour the head by ``field`` (one of :meth:`fields`) and redraw."""
@@ -287,7 +315,8 @@ class RecordingViewer:
                 f"max |displacement| {self._disp_mm[frame].max():.2f} mm · {int(rec.head_contact[frame].sum())} vertices in contact")
             for kind, handle in self._images.items():
                 handle.image = view.images[kind][frame]
-            if self._frustum is not None and view.cameras:
+            if self._frustum is not None:
+                self._frustum.wxyz, self._frustum.position = self._camera_node(view.cameras[frame])
                 if "rgb" in view.images:
                     self._frustum.image = view.images["rgb"][frame]
 
