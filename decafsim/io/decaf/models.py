@@ -25,6 +25,7 @@ TIP_FACTOR = 0.7
 #: MediaPipe indices of the five fingertips (thumb, index, middle, ring, pinky); each one's parent is the index before.
 TIP_KEYPOINTS = (4, 8, 12, 16, 20)
 SHAPE_COUNT, EXPRESSION_COUNT, IDENTITY_BASIS = 100, 50, 300
+_CHUNK = 128  # frames per pass of FlameLayer.canonical
 
 
 class FlameLayer:
@@ -73,9 +74,12 @@ class FlameLayer:
         """
         shape, expression, pose = (np.atleast_2d(np.asarray(x, np.float64)) for x in (shape, expression, pose))
         T, n = len(pose), self.vertex_count
+        if T > _CHUNK:  # bounded temporaries: [chunk, V, 3, 3] at a time
+            return np.concatenate([self.canonical(shape[i:i + _CHUNK], expression[i:i + _CHUNK], pose[i:i + _CHUNK])
+                                   for i in range(0, T, _CHUNK)])
         betas = np.concatenate([shape, expression], axis=1)
         v = self.v_template[None] + (self.dirs.reshape(n * 3, -1) @ betas.T).T.reshape(T, n, 3)
-        joints = np.einsum("jv,tvc->tjc", self.J_regressor, v)
+        joints = self.J_regressor @ v
         full = np.zeros((T, 5, 3))
         full[:, 0], full[:, 2] = pose[:, :3], pose[:, 3:6]
         R = axis_angle_to_matrix(full)
@@ -90,8 +94,11 @@ class FlameLayer:
                 G[:, j] = G[:, p] @ R[:, j]
                 t[:, j] = t[:, p] + np.einsum("tab,tb->ta", G[:, p], joints[:, j] - joints[:, p])
         offset = t - np.einsum("tjab,tjb->tja", G, joints)
-        M = np.einsum("vj,tjab->tvab", self.weights, G)
-        return np.einsum("tvab,tvb->tva", M, v) + np.einsum("vj,tja->tva", self.weights, offset)
+        M = (self.weights @ G.reshape(T, 5, 9)).reshape(T, n, 3, 3)  # blended rotation per vertex
+        out = self.weights @ offset
+        for b in range(3):
+            out += M[..., b] * v[..., b : b + 1]
+        return out
 
     def root_joint(self, shape, expression) -> np.ndarray:
         """FLAME's root joint J_regressor[0] @ (shaped template) [m], float64 [T, 3] (the joint the root pose turns about)."""
