@@ -10,8 +10,6 @@ segments, a failed detection, the tip-shortened hand keypoints; and the malforme
 
 import pickle
 import shutil
-import sys
-import types
 
 import numpy as np
 import pytest
@@ -24,6 +22,7 @@ from decafsim.errors import DatasetError  # noqa: E402
 from decafsim.io.decaf import DecafRelease, check_release, open_release, segments_from_cuts  # noqa: E402
 from decafsim.io.decaf import video as decaf_video  # noqa: E402
 from decafsim.io.mano import load_mano  # noqa: E402
+from test_io_mano import _Ch, _dump as _dump_chumpy  # noqa: E402  pickles _Ch as chumpy.ch.Ch, as FLAME / MANO files are
 
 W, H = 32, 24
 CAMS = ("084", "100")
@@ -32,28 +31,6 @@ SPLIT = {"S1": "test", "S2": "train"}
 CUTS = {"S1": [(2, 3), (5, 6)], "S2": []}
 NECK_DEFORM, NECK_CONTACT = [0, 1], [2, 3]
 N_HEAD = 30
-
-
-class _Ch:
-    """Pickles like ``chumpy.ch.Ch`` (NEWOBJ of the class, then BUILD with {"x": array})."""
-
-    def __init__(self, x):
-        self.x = x
-        self._dirty_vars = set()
-
-
-def _dump_chumpy(path, data):
-    chumpy, ch = types.ModuleType("chumpy"), types.ModuleType("chumpy.ch")
-    chumpy.ch, ch.Ch = ch, _Ch
-    old = _Ch.__module__, _Ch.__qualname__
-    _Ch.__module__, _Ch.__qualname__ = "chumpy.ch", "Ch"
-    sys.modules["chumpy"], sys.modules["chumpy.ch"] = chumpy, ch
-    try:
-        with open(path, "wb") as fh:
-            pickle.dump(data, fh, protocol=2)
-    finally:
-        _Ch.__module__, _Ch.__qualname__ = old
-        del sys.modules["chumpy"], sys.modules["chumpy.ch"]
 
 
 def _flame_arrays(rng):
