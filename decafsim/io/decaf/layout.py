@@ -205,7 +205,7 @@ def _camera_matrices(cams, rel, problems):
         except (KeyError, TypeError, ValueError) as exc:
             _problem(problems, rel, f"camera {key!r} has no 3x3 'intrinsic' and 4x4 'extrinsic' ({type(exc).__name__}: {exc})")
             continue
-        out[str(key)] = {"K": K, "E": E}
+        out[f"{key:03d}" if isinstance(key, (int, np.integer)) else str(key)] = {"K": K, "E": E}  # ids are "084", ...
     return out
 
 
