@@ -15,6 +15,16 @@ Cases:
   several CUDA workers share it through a private MPS daemon instead, and their kernels overlap
   (``cuda_mps`` in the record: whether they did).
 
+Every ``generate`` record also says how busy the machine was and how fast the dataset grew:
+``cpu_util`` (all cores of this host from ``/proc/stat`` over the run: busy, user and system
+fractions, and the CPU seconds of this process and its reaped worker processes), ``gpu_util``
+(per GPU, the mean of nvidia-smi's utilisation sampled every 200 ms; only on CUDA where nvidia-smi
+runs) and ``bytes_written`` / ``bytes_per_s`` (the finished dataset folder's size over the wall
+time). ``--gpus 0,2`` spreads the workers over those GPUs (``generate(gpus=...)``; default: every
+visible GPU); ``--ray ADDRESS`` (``auto``: a running cluster, else a local one) runs Ray tasks
+instead of worker processes (``--workers`` then ignored; ``workers`` in the record is the cluster's
+task slots). One configuration per results file: name it by device and configuration.
+
 Runs with warp + numpy only (tqdm and pillow are optional: no contact sheets are written). On a
 machine without trimesh / libigl, copy the built assets first: ``DECAFSIM_CACHE=DIR`` with
 ``DIR/assets/head-*.npz`` and ``hand-*.npz`` from ``~/.cache/decafsim/assets``.
@@ -26,6 +36,10 @@ Examples::
         --json bench_generate_h100.json
     python benchmarks/bench_generate.py --device cuda --batch 128 --episodes 2048 --workers 16 --solver 10x10 \\
         --cuda-mps on --json bench_generate_h100_w16_mps.json
+    python benchmarks/bench_generate.py --device cuda --gpus 0,1 --batch 128 --episodes 6144 --workers 48 --solver 10x10 \\
+        --json bench_generate_h100x2_w48.json
+    python benchmarks/bench_generate.py --ray auto --workers 1 --episodes 4 --frames 30 --resolution 224 --solver 10x10 \\
+        --json benchmarks/results/bench_generate_cpu_ray.json
 """
 
 import argparse
@@ -33,6 +47,7 @@ import json
 import os
 import platform
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -58,28 +73,94 @@ def _refit_streams(device):
     return render.REFIT_STREAMS if str(device).startswith("cuda") else 1
 
 
+def _cpu_times():
+    """(busy, user, system) jiffies of all cores since boot (/proc/stat), None where it cannot be read."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    user, system, idle = v[0] + v[1], v[2] + v[5] + v[6], v[3] + v[4]  # user + nice; system + irq + softirq; idle + iowait
+    return sum(v[:8]) - idle, user, system, sum(v[:8])
+
+
+class Usage:
+    """CPU utilisation of the host and GPU utilisation (nvidia-smi, every 200 ms) over a ``with`` block."""
+
+    def __init__(self, gpu: bool):
+        self.gpu = gpu and shutil.which("nvidia-smi") is not None
+        self.record = {}
+
+    def __enter__(self):
+        self._cpu0, self._proc0 = _cpu_times(), os.times()
+        self._smi = None
+        if self.gpu:
+            self._smi = subprocess.Popen(["nvidia-smi", "--query-gpu=index,utilization.gpu", "--format=csv,noheader,nounits",
+                                          "-lms", "200"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        return self
+
+    def __exit__(self, *exc):
+        cpu1, proc1 = _cpu_times(), os.times()
+        p0, p1 = self._proc0, proc1
+        process_s = sum(getattr(p1, k) - getattr(p0, k) for k in ("user", "system", "children_user", "children_system"))
+        cpu = {"cores": os.cpu_count(), "process_cpu_s": round(process_s, 2)}
+        if self._cpu0 and cpu1 and cpu1[3] > self._cpu0[3]:
+            total = cpu1[3] - self._cpu0[3]
+            cpu.update({k: round((cpu1[i] - self._cpu0[i]) / total, 3) for i, k in enumerate(("busy", "user", "system"))})
+        self.record["cpu_util"] = cpu
+        if self._smi is not None:
+            self._smi.terminate()
+            lines, _ = self._smi.communicate()
+            per = {}
+            for line in lines.splitlines():
+                try:
+                    index, util = (int(x) for x in line.split(","))
+                except ValueError:
+                    continue
+                per.setdefault(index, []).append(util)
+            self.record["gpu_util"] = {str(k): round(sum(v) / len(v) / 100, 3) for k, v in sorted(per.items())}
+        return False
+
+
+def _folder_bytes(root):
+    return sum(os.path.getsize(os.path.join(d, f)) for d, _, files in os.walk(root) for f in files)
+
+
+def _ray_slots(cpus_per_task):
+    import ray
+
+    return int(ray.cluster_resources().get("CPU", 0) // cpus_per_task)
+
+
 def run_generate(args, workers, substeps, iterations):
     from decafsim.data.episode import SimConfig
     from decafsim.data.generate import batches, generate, idle_workers_note
 
     note = idle_workers_note(workers, len(batches(range(args.episodes), args.batch)), args.batch)
-    if note:  # generate() warns too; the rate below is then that of fewer workers
+    if note and not args.ray:  # generate() warns too; the rate below is then that of fewer workers
         print(f"bench_generate: {note}; or --episodes {workers * args.batch}", file=sys.stderr)
     cfg = SimConfig(frames=args.frames, resolution=args.resolution, crop_size=min(args.resolution, 224),
                     substeps=substeps, iterations=iterations)
     tmp = Path(tempfile.mkdtemp(prefix="bench_generate_"))
+    usage = Usage(args.device.startswith("cuda"))
     try:
-        mps = args.cuda_mps if args.device.startswith("cuda") and workers > 1 else "off"
-        r = generate(tmp / "ds", episodes=args.episodes, seed=0, config=cfg, workers=workers, device=args.device,
-                     batch_size=args.batch, progress=False, contact_sheet=False, compress=not args.no_compress,
-                     cuda_mps=mps)
+        mps = args.cuda_mps if args.device.startswith("cuda") and workers > 1 and not args.ray else "off"
+        with usage:
+            r = generate(tmp / "ds", episodes=args.episodes, seed=0, config=cfg, workers=workers, device=args.device,
+                         batch_size=args.batch, progress=False, contact_sheet=False, compress=not args.no_compress,
+                         cuda_mps=mps, gpus=args.gpus, ray=args.ray, ray_tasks_per_gpu=args.ray_tasks_per_gpu)
+        written = _folder_bytes(tmp / "ds")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    if args.ray:
+        workers = _ray_slots(1.0)
     return {"case": "generate", "device": args.device, "device_name": _device_name(args.device), "workers": workers,
             "batch": args.batch, "episodes": args.episodes, "resolution": args.resolution, "frames": r.frames,
             "substeps": substeps, "iterations": iterations, "compress": not args.no_compress, "deflater": _deflater(),
             "refit_streams": _refit_streams(args.device), "cuda_sync": _cuda_wait(workers),
-            "cuda_mps": r.cuda_mps, "seconds": round(r.seconds, 3), "frames_per_s": round(r.frames_per_s, 2)}
+            "cuda_mps": r.cuda_mps, "gpus": list(r.gpus), "ray": args.ray, "ray_nodes": len(r.nodes),
+            "seconds": round(r.seconds, 3), "frames_per_s": round(r.frames_per_s, 2), "bytes_written": written,
+            "bytes_per_s": round(written / r.seconds) if r.seconds > 0 else 0, **usage.record}
 
 
 def _cuda_wait(workers):
@@ -178,6 +259,11 @@ def main(argv=None):
                              "else blocking)")
     parser.add_argument("--cuda-mps", choices=("auto", "on", "off"), default="auto",
                         help="several workers on CUDA share the GPU through a private MPS daemon (generate's cuda_mps)")
+    parser.add_argument("--gpus", default=None, help="with --device cuda: GPUs to spread the workers over, e.g. 0,2 "
+                                                     "(default: every visible GPU)")
+    parser.add_argument("--ray", default=None, metavar="ADDRESS",
+                        help="run Ray tasks ('auto': a running cluster, else a local one) instead of --workers processes")
+    parser.add_argument("--ray-tasks-per-gpu", type=int, default=1, help="with --ray on CUDA: tasks sharing each GPU")
     parser.add_argument("--json", default=None, help="write the records to this JSON file")
     args = parser.parse_args(argv)
     if args.cuda_sync is not None:  # read by the worker processes generate() spawns
@@ -189,7 +275,7 @@ def main(argv=None):
     records = []
     for setting in args.solver:
         s, i = (int(x) for x in setting.lower().split("x"))
-        for w in args.workers:
+        for w in (args.workers[:1] if args.ray else args.workers):
             records.append(run_generate(args, w, s, i))
             print(json.dumps(records[-1]), flush=True)
         if args.stages:
