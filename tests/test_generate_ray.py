@@ -15,12 +15,12 @@ import pytest
 
 ray = pytest.importorskip("ray", reason="ray (the 'data' extra) is needed for the Ray tests")
 
-from decafsim.data import generate as gen  # noqa: E402
-from decafsim.data import ray_tasks  # noqa: E402
-from decafsim.data.dataset import check_dataset  # noqa: E402
-from decafsim.data.dataset import format as fmt  # noqa: E402
-from decafsim.data.episode import SimConfig  # noqa: E402
-from decafsim.errors import DatasetError  # noqa: E402
+from decafsim.data import generate as gen
+from decafsim.data import ray_tasks
+from decafsim.data.dataset import check_dataset
+from decafsim.data.dataset import format as fmt
+from decafsim.data.episode import SimConfig
+from decafsim.errors import DatasetError
 
 # the smallest episodes the generator takes: 2 frames, 16 px images, one substep and iteration
 CFG = SimConfig(frames=2, fps=30.0, resolution=16, crop_size=8, substeps=1, iterations=1)

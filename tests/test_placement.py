@@ -175,14 +175,14 @@ def test_a_gpu_whose_daemon_fails_stops_the_others_and_a_killed_runs_daemons_go_
     log, _ = fake_control
     record = tmp_path / ".cuda-mps"
     monkeypatch.setenv("FAIL_ON_GPU", "1")
-    with pytest.raises(SceneError, match="GPU 1: .*cannot start on this GPU"):
-        with _cuda_mps.for_gpus("on", record, placement.mps_daemons((0, 1), None)):
-            pass
+    with pytest.raises(SceneError, match="GPU 1: .*cannot start on this GPU"), \
+            _cuda_mps.for_gpus("on", record, placement.mps_daemons((0, 1), None)):
+        pass
     first = log()[0].split()[0]
     assert log() == [f"{first} start 0", f"{first} quit"] and not record.exists(), log()
-    with pytest.warns(UserWarning, match="without MPS.*GPU 1"):
-        with _cuda_mps.for_gpus("auto", record, placement.mps_daemons((0, 1), None)) as pipes:
-            assert pipes is None
+    with pytest.warns(UserWarning, match="without MPS.*GPU 1"), \
+            _cuda_mps.for_gpus("auto", record, placement.mps_daemons((0, 1), None)) as pipes:
+        assert pipes is None
     monkeypatch.delenv("FAIL_ON_GPU")
     stale = [tmp_path / "decafsim-mps-k1", tmp_path / "decafsim-mps-k2"]  # a SIGKILLed two-GPU run's daemons
     for folder in stale:

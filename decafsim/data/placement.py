@@ -25,8 +25,18 @@ from dataclasses import dataclass, field
 
 from ..errors import SceneError
 
-__all__ = ["WorkerPlacement", "parse_gpus", "select_gpus", "gpu_tokens", "mps_daemons", "place_workers",
-           "workers_per_gpu", "ray_task_resources", "RAY_RESOURCE_UNIT", "MAX_TASKS_PER_GPU"]
+__all__ = [
+    "MAX_TASKS_PER_GPU",
+    "RAY_RESOURCE_UNIT",
+    "WorkerPlacement",
+    "gpu_tokens",
+    "mps_daemons",
+    "parse_gpus",
+    "place_workers",
+    "ray_task_resources",
+    "select_gpus",
+    "workers_per_gpu",
+]
 
 MPS_USER = "user"
 """``place_workers(mps=...)``: the workers are clients of an MPS daemon the user runs (environment unchanged)."""
@@ -201,5 +211,5 @@ def ray_task_resources(device, *, tasks_per_gpu: int = 1, cpus_per_task: float =
         raise SceneError(f"--device {device} with --ray: Ray assigns each task its GPU; pass --device cuda")
     if not device.startswith("cuda"):
         return {"num_cpus": float(cpus_per_task), "num_gpus": 0}
-    units = int(round(1 / RAY_RESOURCE_UNIT)) // int(tasks_per_gpu)
+    units = round(1 / RAY_RESOURCE_UNIT) // int(tasks_per_gpu)
     return {"num_cpus": float(cpus_per_task), "num_gpus": round(units * RAY_RESOURCE_UNIT, 4)}

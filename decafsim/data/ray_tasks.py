@@ -29,7 +29,7 @@ import uuid
 
 from ..errors import DatasetError, DecafsimError
 
-__all__ = ["MAX_RETRIES", "STAGING_PREFIX", "connect", "run_on_ray", "write_batch", "remove_staging"]
+__all__ = ["MAX_RETRIES", "STAGING_PREFIX", "connect", "remove_staging", "run_on_ray", "write_batch"]
 
 MAX_RETRIES = 3
 """Times Ray runs a task again after its worker process died or its node left (Ray's ``max_retries``);
@@ -53,12 +53,12 @@ def _prepare_process(device):
 
 
 def _node():
+    """The Ray node id of this worker (the host name outside Ray: a direct call)."""
     try:
         import ray
-
-        return ray.get_runtime_context().get_node_id()
-    except Exception:  # noqa: BLE001 - outside Ray (a direct call): the host name says enough
+    except ImportError:
         return socket.gethostname()
+    return ray.get_runtime_context().get_node_id() if ray.is_initialized() else socket.gethostname()
 
 
 def _kept_entry(final, eid, generator):
