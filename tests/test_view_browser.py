@@ -22,14 +22,14 @@ def _changed_fraction(a, b, *, threshold=40):
 
 def _boxes(rgb):
     """(the box at the page centre, left of the control panel, where the face is drawn; a box at the left edge,
-    where only background is): uint8 RGB crops. The camera looks at the head's centre from 0.6 m."""
+    where only background is): uint8 RGB crops. The camera looks at the head from 0.6 m, panned 6 cm right."""
     H, W = rgb.shape[:2]
-    return rgb[int(0.36 * H):int(0.64 * H), int(0.38 * W):int(0.56 * W)], rgb[int(0.2 * H):int(0.45 * H), int(0.02 * W):int(0.2 * W)]
+    return rgb[int(0.38 * H):int(0.62 * H), int(0.3 * W):int(0.4 * W)], rgb[int(0.2 * H):int(0.45 * H), int(0.01 * W):int(0.08 * W)]
 
 
 def _differs(box, rgb):
-    """Pixels of ``box`` more than 40 of 255 away from the page's background (its pixel at 25 % height, 1 % width)."""
-    background = rgb[rgb.shape[0] // 4, rgb.shape[1] // 100].astype(np.int16)
+    """Pixels of ``box`` more than 40 of 255 away from the page's background (its pixel at 25 % height, 0.5 % width)."""
+    background = rgb[rgb.shape[0] // 4, rgb.shape[1] // 200].astype(np.int16)
     return np.abs(box.astype(np.int16) - background).max(axis=2) > 40
 
 
@@ -42,7 +42,7 @@ def page():
         pytest.fail(INSTALL_HINT, pytrace=False)
     server = start_server("127.0.0.1", 0)  # a blank page to start the browser on
     try:
-        with HeadlessPage(f"http://127.0.0.1:{server.get_port()}", width=1000, height=700) as p:
+        with HeadlessPage(f"http://127.0.0.1:{server.get_port()}", width=800, height=560) as p:
             yield p
     finally:
         stop_server(server)
@@ -67,7 +67,6 @@ def test_recording_page_draws_the_coloured_head_and_follows_the_timeline(page, d
         page.goto(f"http://127.0.0.1:{server.get_port()}")
         page.hide_notifications()
         first = page.wait_until(head_drawn, what="the head of frame 0")
-        page.screenshot(tmp_path / "frame0.png")
         face, background = _boxes(first)
         face_fraction, background_fraction = _differs(face, first).mean(), _differs(background, first).mean()
         assert face_fraction > 0.9, f"only {face_fraction:.1%} of the box at the page centre (the face) is drawn"

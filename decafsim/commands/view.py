@@ -25,6 +25,7 @@ def add_arguments(parser):
     parser.add_argument("--port", type=int, default=8080, help="port of the page (default 8080; 0: any free one)")
     parser.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1; 0.0.0.0: every interface)")
     parser.add_argument("--episode", type=int, default=None, help="episode id of a dataset (default: its first)")
+    parser.add_argument("--frame", type=int, default=0, help="frame to show first (default 0; -1: the last)")
     parser.add_argument("--screenshot", default=None, metavar="OUT.png",
                         help="render the page in headless Chromium, write OUT.png and exit")
     parser.add_argument("--live", nargs="?", const="default", default=None, metavar="SCENE",
@@ -114,6 +115,7 @@ def run(args) -> int:
         view = load_view(args.path, read_usd=read_usd if wants_usd else None, episode=args.episode)
         server = start_server(args.host, args.port, quiet=True)
         viewer = RecordingViewer(server, view)
+        viewer.slider.value = args.frame % view.frame_count if args.frame < 0 else min(args.frame, view.frame_count - 1)
     try:
         if args.screenshot:
             _screenshot(server, Path(args.screenshot), size, head_drawn, say)

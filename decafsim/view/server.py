@@ -75,14 +75,19 @@ def camera_pose(camera):
     return centre, centre + 0.5 * forward, up, float(fov)
 
 
-def place_camera(server, head_vertices, eye=None, *, distance: float = 0.6, fov_deg: float = 35.0):
+def place_camera(server, head_vertices, eye=None, *, distance: float = 0.6, fov_deg: float = 35.0, pan: float = 0.06):
     """Point the page's camera at the head's centre from ``distance`` [m] along the direction of ``eye``
-    [m] (a recorded camera's centre), or from the front-left of the face; vertical field of view ``fov_deg``."""
+    [m] (a recorded camera's centre), or from the front-left of the face; vertical field of view ``fov_deg``.
+    The view is panned ``pan`` [m] to the right, so the head sits left of the control panel."""
     centre = np.asarray(head_vertices, np.float64).mean(axis=0)
     direction = np.array([0.45, 0.1, 0.89]) if eye is None else np.asarray(eye, np.float64) - centre
     direction = direction / max(np.linalg.norm(direction), 1e-12)
+    up = np.array([0.0, 1.0, 0.0])
+    right = np.cross(-direction, up)
+    right = right / max(np.linalg.norm(right), 1e-12)
+    target = centre + pan * right
     cam = server.initial_camera
-    cam.position, cam.look_at, cam.up, cam.fov = centre + distance * direction, centre, (0.0, 1.0, 0.0), np.radians(fov_deg)
+    cam.position, cam.look_at, cam.up, cam.fov = target + distance * direction, target, up, np.radians(fov_deg)
 
 
 def pick_vertex(vertices, faces, origin, direction):
