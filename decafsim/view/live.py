@@ -35,15 +35,15 @@ class LiveSettings:
         exponent: SSD exponent b of Eq. 15. max_distance: SSD distance clamp [m].
         stiffness_scale: multiplies all stiffness (``Model.stiffness_scale``).
         stretch_compliance: (alpha at s = 1, alpha at s = 0) [m/N] of Eq. 17.
-        substeps, iterations: solver settings. fps: frames per second of wall time (dt = 1 / fps).
+        substeps, iterations: solver settings (4 x 4: over 20 frames/s on two CPU cores, benchmarks/bench_view.py). fps: frames per second of wall time (dt = 1 / fps).
     """
 
     exponent: float = 4.0
     max_distance: float = 0.025
     stiffness_scale: float = 1.0
     stretch_compliance: tuple = (1.0e-4, 1.0e-1)
-    substeps: int = 5
-    iterations: int = 5
+    substeps: int = 4
+    iterations: int = 4
     fps: float = 50.0
 
 
