@@ -24,6 +24,18 @@ $(STAMP): setup.py Makefile
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
+# `decafsim view`'s browser tests drive Debian's chromium through playwright (never playwright's own
+# browser downloads): installed from apt when missing, quiet when it is there.
+.PHONY: browser
+install test: browser
+browser:
+	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || { \
+	if command -v apt-get >/dev/null 2>&1; then \
+		sudo=$$([ "$$(id -u)" = 0 ] || echo sudo); echo "decafsim: installing Debian's chromium for the view tests"; \
+		{ $$sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$sudo apt-get install -y -qq chromium >/dev/null; } \
+			|| { echo "decafsim: could not install chromium; run: sudo apt-get install -y chromium"; exit 1; }; \
+	else echo "decafsim: the view tests need Chromium: install your system's chromium package (Debian: apt-get install -y chromium)"; fi; }
+
 # What CI and a new user see: a fresh clone of HEAD (committed work only) in a temporary folder, its own .venv,
 # empty decafsim and Warp kernel caches, then `make test` there. pip's download cache is kept (it only saves
 # downloads). `make test-fresh` prints the folder it used; it is removed when the run passes.

@@ -20,6 +20,7 @@ EXTRAS = {
     "data": ["pyyaml>=6", "ray==2.60.0", "isal>=1.7"],  # isal: ISA-L deflate for the dataset writer
     "decaf": ["av>=12"],  # PyAV: decodes the Decaf release's videos (decafsim.io.decaf)
     "dev": ["pytest>=8"],
+    "view": ["viser==1.1.1", "playwright==1.65.2", "matplotlib>=3.8", "pillow"],  # decafsim view (+ Debian's chromium)
 }
 EXTRAS["all"] = sorted({req for reqs in EXTRAS.values() for req in reqs})
 # peers for side-by-side benchmarks (not part of "all")
