@@ -411,7 +411,7 @@ class LiveViewer:
         return float(np.abs(frame.head - last.head).max()) > 1.0e-6 or not np.array_equal(frame.contact, last.contact)
 
     def _display_loop(self):
-        shown_at, last = [], None
+        shown_at, last, status_at = [], None, 0.0
         while not self._stop.is_set():
             start = time.perf_counter()
             self._from_handle()  # the handle as the page (a drag) or the server API last set it
@@ -423,6 +423,10 @@ class LiveViewer:
                 shown_at = [t for t in shown_at if t > start - 1.0] + [start]
                 span = min(1.0, time.perf_counter() - shown_at[0])
                 self.display_rate = len(shown_at) / span if len(shown_at) > 1 and span > 0 else 0.0
+            if frame is not None and start - status_at > 0.5:  # the numbers twice a second, also while at rest
+                status_at = start
+                if not shown_at or shown_at[-1] < start - 1.0:
+                    self.display_rate = 0.0
                 disp = np.linalg.norm(frame.head - self.solver.head.V, axis=1).max() * 1e3
                 self.status.content = (f"solver **{self.solver.step_rate:.0f}** frames/s ({frame.step_s * 1e3:.1f} ms/step) · "
                                        f"page **{self.display_rate:.0f}** frames/s  \nmax |displacement| {disp:.2f} mm · "
