@@ -6,6 +6,7 @@ times one for benchmarks (the float64 oracle is :mod:`decafsim.solvers.reference
 solver = SolverStatic(model)                     # method="newton"; increments=K for a deep press from rest
 stats = solver.solve(state, control)             # state.q <- the equilibrium for control (from state.q)
 result = solve_equilibrium(model, control, hand_path=poses)   # x float64 [N, 3], seconds, stats per pose
+grad = equilibrium_vjp(model, control, state.q.numpy(), dL_dx)  # dL/d(stiffness, scale, targets, capsules)
 ```
 
 Which method (measured on this 2-core CPU beside other work, one process per row, so ratios count; 1 % = max over
@@ -31,7 +32,9 @@ finger's side and the tissue finds another minimum, 85 % off): ``increments`` in
 of poses, each ~4-5 mm of the finger's advance (10 mm steps failed), reaches the reference's minimum.
 """
 
+from .adjoint import EquilibriumGradient, equilibrium_vjp
 from .equilibrium import StaticEquilibrium, solve_equilibrium
 from .solver import METHODS, SolverStatic, StaticStats
 
-__all__ = ["METHODS", "SolverStatic", "StaticEquilibrium", "StaticStats", "solve_equilibrium"]
+__all__ = ["METHODS", "EquilibriumGradient", "SolverStatic", "StaticEquilibrium", "StaticStats", "equilibrium_vjp",
+           "solve_equilibrium"]
