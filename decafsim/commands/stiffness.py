@@ -4,6 +4,13 @@ Examples::
 
     decafsim stiffness --out map.npz --png map.png            # the default head
     decafsim stiffness --head skin.obj --skull skull.obj --exponent 4 --max-distance 0.025 --out map.npz
+    decafsim stiffness --head-model generic_model.pkl --out flame_map.npz  # the default head's map on FLAME
+    decafsim stiffness --head-model generic_model.pkl --skull skull.obj --out flame_map.npz
+
+``--head-model`` maps a FLAME model's topology (one value per FLAME vertex): Eq. 15-16 of its
+template against ``--skull`` when given, else the default head's map carried onto the template
+(similarity alignment, then the value at the closest point of the aligned default surface;
+:func:`decafsim.stiffness.transfer_default_stiffness`). ``decafsim generate --head-model`` uses the same map.
 
 The ``.npz`` holds ``stiffness`` [vertex_count], ``edge_stiffness`` [edge_count],
 ``bend_stiffness`` [bend_count], ``distance`` [m] [vertex_count], ``edges`` [edge_count, 2],
@@ -20,7 +27,10 @@ HELP = "compute the skull-skin distance (SSD) stiffness map of a head (paper Eq.
 def add_arguments(parser):
     """Add the options of ``decafsim stiffness`` to an ``argparse`` parser (``--quiet`` comes from the cli)."""
     parser.add_argument("--head", metavar="H", help="skin mesh file in metres (OBJ/PLY/STL/...); default: the built-in head")
-    parser.add_argument("--skull", metavar="S", help="skull mesh file in metres; required with --head")
+    parser.add_argument("--skull", metavar="S", help="skull mesh file in metres; required with --head, optional with --head-model")
+    parser.add_argument("--head-model", metavar="FLAME.pkl",
+                        help="FLAME model file (generic_model.pkl / .npz): the map on its topology; without --skull the "
+                             "default head's map is carried onto the FLAME template")
     parser.add_argument("--exponent", metavar="B", type=float, default=4.0, help="b of Eq. 15, s = (1 - d_hat)^b (default 4)")
     parser.add_argument(
         "--max-distance",
@@ -39,6 +49,10 @@ def _load_inputs(args):
     """(V, F, skull_V, skull_F, regions or None, source description) from the options."""
     from ..errors import AssetError
 
+    if getattr(args, "head_model", None) is not None:
+        if args.head is not None:
+            raise AssetError("give --head (a skin mesh) or --head-model (a FLAME model file), not both")
+        return None
     if (args.head is None) != (args.skull is None):
         raise AssetError("give both --head and --skull (skin and skull meshes in metres), or neither for the default head")
     if args.head is None:
@@ -86,8 +100,17 @@ def run(args) -> int:
         raise StiffnessError(f"--out must name a .npz file, got '{args.out}'")
     max_distance = DEFAULT_MAX_DISTANCE if args.max_distance is None else float(args.max_distance)
     device = _device(args.device)
-    V, F, SV, SF, regions, source = _load_inputs(args)
-    smap = ssd_stiffness(V, F, SV, SF, exponent=args.exponent, max_distance=max_distance, device=device)
+    inputs = _load_inputs(args)
+    if inputs is None:  # --head-model: the FLAME topology
+        from ..io import flame_stiffness, load_flame
+
+        model = load_flame(args.head_model, shape_count=0, expression_count=0)
+        V, F, regions = model.v_template, model.faces, None
+        source = f"{args.head_model} + {args.skull}" if args.skull else f"{args.head_model} (default head's map carried over)"
+        smap = flame_stiffness(args.head_model, args.skull, exponent=args.exponent, max_distance=max_distance, device=device)
+    else:
+        V, F, SV, SF, regions, source = inputs
+        smap = ssd_stiffness(V, F, SV, SF, exponent=args.exponent, max_distance=max_distance, device=device)
     smap.save(args.out)
     if args.png:
         from ..plotting import render_head_scalar

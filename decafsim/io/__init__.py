@@ -9,6 +9,9 @@ Names load lazily, so ``import decafsim.io`` pulls in neither trimesh nor libigl
 - ``load_head(skin, skull=None, *, landmarks=None)`` -> :class:`~decafsim.assets.head.HeadAsset`
   (:mod:`decafsim.io.head`)
 - ``load_mano(...)`` -> the hand model (:mod:`decafsim.io.mano`)
+- ``UserModels(head_model, hand_model, skull)``, ``flame_stiffness(path, skull=None)``: a user's FLAME
+  head (and its SSD stiffness) and MANO hand for synthetic data in their topologies
+  (:mod:`decafsim.io.user_models`)
 """
 
 import importlib
@@ -21,6 +24,8 @@ _LAZY = {
     "read_flame": "flame",
     "load_head": "head",
     "load_mano": "mano",
+    "UserModels": "user_models",
+    "flame_stiffness": "user_models",
 }
 
 __all__ = sorted(_LAZY)

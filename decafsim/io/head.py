@@ -101,7 +101,8 @@ def _align_default(default, V, landmarks):
     return scale, R, t, moved
 
 
-def load_head(skin, skull=None, *, landmarks=None, scale: float = 1.0):
+def load_head(skin, skull=None, *, landmarks=None, scale: float = 1.0, shape_count: int = 10,
+              expression_count: int = 10):
     """Load a user's head: skin mesh or FLAME model, skull mesh, landmarks.
 
     Args:
@@ -114,6 +115,8 @@ def load_head(skin, skull=None, *, landmarks=None, scale: float = 1.0):
             Given landmarks also drive the alignment of the default head (regions, skull).
         scale: factor applied to mesh files' positions (``0.001`` for millimetres); a FLAME
             model is already in metres and is not scaled.
+        shape_count, expression_count: identity / expression components kept of a FLAME model
+            (:func:`~decafsim.io.flame.load_flame`); ignored for a mesh file.
 
     Returns:
         HeadAsset with ``V`` [m] float32 [n, 3], ``F`` int32 [f, 3], ``skull_V`` [m] float32
@@ -134,7 +137,7 @@ def load_head(skin, skull=None, *, landmarks=None, scale: float = 1.0):
     if skin_path.suffix.lower() in _FLAME_SUFFIXES:
         from .flame import load_flame
 
-        model = load_flame(skin_path)
+        model = load_flame(skin_path, shape_count=shape_count, expression_count=expression_count)
         V, F = validate_mesh(model.v_template, model.faces, name=str(skin_path), require_closed=False)
     else:
         V, F = load_mesh(skin_path, scale=scale)

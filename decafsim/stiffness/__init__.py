@@ -20,7 +20,8 @@ is absolute [m], so Eq. 16 stays scale invariant only if it is scaled with the h
 
 This module is the public face of the stiffness maps: it also exports the map container
 :class:`StiffnessMap` (its element order and ``.npz`` file: :mod:`decafsim.stiffness.map`) and
-the transfer to other heads and topologies, :func:`transfer_stiffness` with its similarity
+the transfer to other heads and topologies, :func:`transfer_stiffness` (and
+:func:`transfer_default_stiffness`, the default head's map on a user's mesh) with its similarity
 alignment :func:`align_similarity` / :func:`fit_similarity` (:mod:`decafsim.stiffness.transfer`),
 as the paper transfers its map from the Achenbach et al. skin to FLAME.
 """
@@ -32,7 +33,7 @@ import warp as wp
 
 from ..errors import MeshError, StiffnessError
 from .map import StiffnessMap, _as_faces, _as_points
-from .transfer import align_similarity, fit_similarity, transfer_stiffness
+from .transfer import align_similarity, fit_similarity, transfer_default_stiffness, transfer_stiffness
 
 __all__ = [
     "DEFAULT_EXPONENT",
@@ -41,6 +42,7 @@ __all__ = [
     "ssd_stiffness",
     "uniform_stiffness",
     "transfer_stiffness",
+    "transfer_default_stiffness",
     "fit_similarity",
     "align_similarity",
 ]

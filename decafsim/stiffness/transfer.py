@@ -5,7 +5,10 @@ aligns the source head onto the target by a similarity (Umeyama's fit, :func:`fi
 to corresponding landmarks, or scaled ICP without them); :func:`transfer_stiffness` then gives
 each target vertex the stiffness of its nearest aligned source vertex, or the barycentric
 interpolation at the closest point of the aligned source surface (Warp kernel
-``interpolate_at_closest`` of ``decafsim.kernels.ssd``). Import these from ``decafsim.stiffness``.
+``interpolate_at_closest`` of ``decafsim.kernels.ssd``). :func:`transfer_default_stiffness` does
+both for decafsim's own head: its SSD map carried onto a user's mesh (a FLAME template, another
+topology), as a :class:`~decafsim.stiffness.StiffnessMap` of that mesh. Import these from
+``decafsim.stiffness``.
 """
 
 import numpy as np
@@ -14,7 +17,7 @@ import warp as wp
 from ..errors import MeshError, ShapeError
 from .map import _as_faces, _as_points, _as_scalar, _first
 
-__all__ = ["fit_similarity", "align_similarity", "transfer_stiffness"]
+__all__ = ["fit_similarity", "align_similarity", "transfer_stiffness", "transfer_default_stiffness"]
 
 
 def fit_similarity(source_points, target_points):
@@ -247,3 +250,52 @@ def transfer_stiffness(
         device=device,
     )
     return np.clip(values.numpy(), float(s.min()), float(s.max())).astype(np.float32)
+
+
+def transfer_default_stiffness(target_V, target_F, *, target_landmarks=None, similarity=None, exponent: float = 4.0,
+                               max_distance: float | None = None, device=None):
+    """The SSD stiffness map of decafsim's default head carried onto another head mesh (paper Sec. 4.2).
+
+    The default head's map is :func:`decafsim.stiffness.ssd_stiffness` of its skin and skull
+    (``exponent``, ``max_distance``); the default skin is aligned onto ``target_V`` by
+    :func:`align_similarity` (Umeyama on the iBUG-68 landmarks, refined by ICP, when
+    ``target_landmarks`` are given; else scaled ICP) and each target vertex takes the barycentric
+    interpolation of the map at the closest point of the aligned default surface
+    (:func:`transfer_stiffness` with ``source_F``). The skin-skull distance is carried the same
+    way and scaled by the similarity's scale. Use it when the target has no skull of its own
+    (a FLAME template); with a skull, :func:`decafsim.stiffness.ssd_stiffness` of the target
+    itself is the map.
+
+    Args:
+        target_V: target skin vertices [m], shape [n, 3] (FLAME frame: Y up, face along +Z).
+        target_F: target triangles, int [face_count, 3].
+        target_landmarks: the target's iBUG-68 landmarks, vertex indices [68] or points [68, 3] [m].
+        similarity: a known ``(scale, R, t)`` taking the default skin onto the target; skips the alignment.
+        exponent, max_distance: b of Eq. 15 and the distance clamp [m] of the default head's map.
+        device: Warp device.
+
+    Returns:
+        :class:`~decafsim.stiffness.StiffnessMap` of the target mesh (``stiffness`` float32 [n],
+        edge / bend means over ``target_F``, ``distance`` [m] [n] the carried skin-skull distance).
+
+    Raises:
+        ShapeError, MeshError: malformed target mesh or landmarks.
+    """
+    from ..assets import default_head
+    from . import StiffnessMap, ssd_stiffness
+
+    tgt = _as_points(target_V, "target_V", min_count=3)
+    target_F = _as_faces(target_F, len(tgt), "target_F")
+    head = default_head()
+    source = ssd_stiffness(head.V, head.F, head.skull_V, head.skull_F, exponent=exponent, max_distance=max_distance,
+                           device=device)
+    if similarity is None:
+        kwargs = {}
+        if target_landmarks is not None:
+            kwargs = {"source_landmarks": head.landmarks, "target_landmarks": target_landmarks, "refine": True}
+        similarity, _ = align_similarity(head.V, tgt, **kwargs)
+    values = transfer_stiffness(head.V, source.stiffness, tgt, source_F=head.F, similarity=similarity, device=device)
+    distance = transfer_stiffness(head.V, source.distance, tgt, source_F=head.F, similarity=similarity, device=device)
+    return StiffnessMap.from_vertex_stiffness(values, target_F, exponent=source.exponent,
+                                              distance=distance * np.float32(similarity[0]),
+                                              max_distance=source.max_distance, device=device)
