@@ -173,29 +173,51 @@ def polar_rotation(f: wp.mat33):
     return svd_rotation(f)
 
 
+@wp.func
+def polar_rotation_warm(f: wp.mat33, start: wp.quat):
+    """Polar rotation R of F from a nearby rotation ``start`` (unit quaternion): returns (R [3x3], R as a quaternion).
+
+    Newton on the rotation: with M = R_k^T F and its symmetric part S, the small rotation w that makes
+    exp(-[w]) M symmetric solves (tr S I - S) w = vee(M - M^T) (first order, S positive definite near
+    a polar factor); R_{k+1} = R_k exp([w]), taken as the quaternion product q_k (w/2, 1), normalised.
+    Quadratic, so from the rotation of the previous projection of the same tet (the CPU frame kernel's
+    warm start) one step usually leaves |w| < 3e-4 rad and stops (next error ~1e-7, as
+    :func:`polar_rotation`'s test). Inverted / flat tets (det F <= 1e-6 ||F||^3), an indefinite
+    tr S I - S (start far from R) or 6 steps without converging fall back to :func:`polar_rotation`.
+    """
+    n2 = wp.ddot(f, f)
+    q = start
+    if wp.determinant(f) > 1.0e-6 * n2 * wp.sqrt(n2):
+        for _ in range(6):
+            m = wp.transpose(wp.quat_to_matrix(q)) * f
+            tr = m[0, 0] + m[1, 1] + m[2, 2]
+            s01 = 0.5 * (m[0, 1] + m[1, 0])
+            s02 = 0.5 * (m[0, 2] + m[2, 0])
+            s12 = 0.5 * (m[1, 2] + m[2, 1])
+            a = wp.mat33(tr - m[0, 0], -s01, -s02, -s01, tr - m[1, 1], -s12, -s02, -s12, tr - m[2, 2])
+            det = wp.determinant(a)
+            if tr <= 0.0 or det <= 1.0e-3 * tr * tr * tr:
+                break
+            w = (wp.inverse(a) * wp.vec3(m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1])) * 0.5
+            q = wp.normalize(q * wp.quat(w[0], w[1], w[2], 1.0))
+            if wp.dot(w, w) < 2.25e-8:
+                return wp.quat_to_matrix(q), q
+    r = polar_rotation(f)
+    return r, wp.quat_from_matrix(r)
+
+
 MATERIAL_COROTATED = wp.constant(0)
 MATERIAL_NEOHOOKEAN = wp.constant(1)
 
 
 @wp.func
-def tet_corotated_correction(
-    x0: wp.vec3, x1: wp.vec3, x2: wp.vec3, x3: wp.vec3,
+def tet_corotated_from_f(
+    f: wp.mat33, r: wp.mat33,
     w0: float, w1: float, w2: float, w3: float,
     dm_inv: wp.mat33, alpha_h_t: float, alpha_d_t: float, lam_h: float, lam_d: float,
 ):
-    """Rest-free pair C_D = ||F - R||_F (R the rotation of F's polar decomposition, scaled
-    Newton :func:`polar_rotation`; inverted tets: the closest rotation from ``wp.svd3``) and
-    C_H = det F - 1, solved coupled (2x2 XPBD) like :func:`tet_neohookean_correction`.
-
-    Energy mu ||F - R||^2 + lambda/2 (J - 1)^2 (alpha_D = 1 / (2 mu V0), alpha_H = 1 / (lambda V0))
-    is linear elasticity (E, nu) for small strain; both constraints vanish at rest, so the
-    multipliers carry no prestress (the stable Neo-Hookean pair does, which makes it only
-    conditionally stable across substeps, see docs/volumetric.md). grad_F C_D = (F - R) / C_D
-    (the ARAP gradient; R's variation does not contribute), grad_F C_H = cof F.
-    Returns (dx0, dx1, dx2, dx3, dlambda_h, dlambda_d).
-    """
-    f = tet_deformation_gradient(x0, x1, x2, x3, dm_inv)
-    r = polar_rotation(f)
+    """:func:`tet_corotated_correction` from the tet's deformation gradient ``f`` and its polar rotation ``r``
+    (the CPU frame kernel passes a warm-started rotation, kernels/xpbd_tet_sequential.py)."""
     f0 = wp.vec3(f[0, 0], f[1, 0], f[2, 0])
     f1 = wp.vec3(f[0, 1], f[1, 1], f[2, 1])
     f2 = wp.vec3(f[0, 2], f[1, 2], f[2, 2])
@@ -231,6 +253,27 @@ def tet_corotated_correction(
         dl_h,
         dl_d,
     )
+
+
+@wp.func
+def tet_corotated_correction(
+    x0: wp.vec3, x1: wp.vec3, x2: wp.vec3, x3: wp.vec3,
+    w0: float, w1: float, w2: float, w3: float,
+    dm_inv: wp.mat33, alpha_h_t: float, alpha_d_t: float, lam_h: float, lam_d: float,
+):
+    """Rest-free pair C_D = ||F - R||_F (R the rotation of F's polar decomposition, scaled
+    Newton :func:`polar_rotation`; inverted tets: the closest rotation from ``wp.svd3``) and
+    C_H = det F - 1, solved coupled (2x2 XPBD) like :func:`tet_neohookean_correction`.
+
+    Energy mu ||F - R||^2 + lambda/2 (J - 1)^2 (alpha_D = 1 / (2 mu V0), alpha_H = 1 / (lambda V0))
+    is linear elasticity (E, nu) for small strain; both constraints vanish at rest, so the
+    multipliers carry no prestress (the stable Neo-Hookean pair does, which makes it only
+    conditionally stable across substeps, see docs/volumetric.md). grad_F C_D = (F - R) / C_D
+    (the ARAP gradient; R's variation does not contribute), grad_F C_H = cof F.
+    Returns (dx0, dx1, dx2, dx3, dlambda_h, dlambda_d).
+    """
+    f = tet_deformation_gradient(x0, x1, x2, x3, dm_inv)
+    return tet_corotated_from_f(f, polar_rotation(f), w0, w1, w2, w3, dm_inv, alpha_h_t, alpha_d_t, lam_h, lam_d)
 
 
 @wp.func

@@ -90,6 +90,7 @@ class SolverVolumetric(SolverBase):
         # Jacobi tets are mass splitting (each tet sees w_k times the tets at node k; apply_delta divides by them)
         self._tet_inv_mass = model.split_inv_mass if self.method == "jacobi" else model.inv_mass
         self.sequential = self.schedule is Schedule.SEQUENTIAL
+        self._frame_kernel = True  # SEQUENTIAL: the frame kernel (False: one launch per substep, for comparison)
         dev, N, S = model.device, model.node_count, model.skin_count
         self._x_prev = wp.zeros(N, dtype=wp.vec3, device=dev)
         self._delta = wp.zeros(N, dtype=wp.vec3, device=dev)
@@ -103,6 +104,8 @@ class SolverVolumetric(SolverBase):
         self._flag = wp.zeros(1, dtype=wp.int32, device=dev)
         self._colours = [(model.colour_offsets[k], model.colour_offsets[k + 1] - model.colour_offsets[k])
                          for k in range(model.colour_count)]
+        if self.sequential:
+            self._alloc_sequential()
         self._slots = []
         self.tape_bytes = 0
         if model.requires_grad:
@@ -118,6 +121,43 @@ class SolverVolumetric(SolverBase):
     def _choose_schedule(self, requested):
         return choose_volumetric(requested, device_is_cuda=self.model.device.is_cuda,
                                  requires_grad=self.model.requires_grad)
+
+    def _alloc_sequential(self):
+        """The CPU frame kernel's tet order (the colour order without the tets of four static nodes) and scratch."""
+        m, dev = self.model, self.model.device
+        moving = (m.inv_mass.numpy()[m.tets_host] > 0.0).any(axis=1)
+        order = np.flatnonzero(moving).astype(np.int32)  # segments are contiguous: the colour order is kept
+        seg = np.concatenate([[0], np.cumsum(moving)])[m.seg_start.numpy()].astype(np.int32)
+        self.moving_tet_count = D = len(order)
+        self._order = wp.array(order, dtype=wp.int32, device=dev)
+        self._seq_seg = wp.array(seg, dtype=wp.int32, device=dev)
+        self._pk = [wp.zeros(D, dtype=dt, device=dev) for dt in (wp.vec4i, wp.vec4, wp.mat33, wp.vec4, wp.vec2, wp.quat)]
+        self._pk.append(wp.zeros(1, dtype=wp.int32, device=dev))
+        self._lanes = 1  # corotated tets LANES at a time (SIMD); 0: one by one
+
+    def _step_sequential(self, state_in, state_out, control, dt):
+        """The CPU frame kernel (kernels/xpbd_tet_sequential.py): one launch for all substeps of all scenes."""
+        from ...kernels import xpbd_frame as kf
+        from ...kernels import xpbd_tet_sequential as ks
+        from ...kernels import xpbd_volumetric as kv
+
+        m, dev = self.model, self.model.device
+        h = dt / self.substeps
+        caps = self._capsules(control)
+        wp.launch(kv.begin_nodes, dim=m.node_count, device=dev, inputs=[state_in.q, state_in.qd],
+                  outputs=[state_out.q, state_out.qd])
+        if m.hand_count:
+            wp.launch(kf.hand_bounds, dim=m.hand_count, device=dev,
+                      inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness] + caps,
+                      outputs=[self._lo, self._hi])
+        wp.launch(ks.solve_volumetric_frame, dim=m.scene_count, device=dev,
+                  inputs=[self._material, self.substeps, self.iterations, h, 1.0 / (h * h), max(0.0, 1.0 - self.damping * h), m.gravity,
+                          m.scene_count, m.colour_count, self._seq_seg, self._order, m.tets, m.dm_inv, m.rest_volume,
+                          m.tet_mu, m.tet_lambda, m.inv_mass, m.kinematic, m.scene_node_start, m.scene_skin_start,
+                          m.skin_nodes, m.skin_weights] + self._hand_model() + [m.hand_mu_static, m.hand_mu_kinetic,
+                          control.pin_target0, control.pin_target1, self._lo, self._hi] + caps,
+                  outputs=[state_out.q, state_out.qd, state_out.contact, self._x_prev, self._acc, self._src, self._delta,
+                           self._count] + self._pk + [self._lanes])
 
     def _alloc_tape(self, frames):
         """Buffers of the differentiable path: per frame slot, substep, iteration (and colour)."""
@@ -169,6 +209,8 @@ class SolverVolumetric(SolverBase):
             self._warn_neohookean_step(dt)
         if self.model.requires_grad:
             self._step_tape(state_in, state_out, control, dt)
+        elif self.sequential and self._frame_kernel:
+            self._step_sequential(state_in, state_out, control, dt)
         else:
             self._step_fast(state_in, state_out, control, dt)
         self.frame += 1

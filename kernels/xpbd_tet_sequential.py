@@ -1,0 +1,384 @@
+"""CPU frame kernel of the volumetric solver (``Schedule.SEQUENTIAL``): one launch per frame.
+
+Warp runs a CPU kernel on one thread, so a launch of ``dim = scene_count`` that loops over the
+substeps, the iterations and the tets is Gauss-Seidel (as kernels/xpbd_sequential.py does for the
+surface head): no per-colour or per-substep launch, no atomics (the skin's Jacobi passes add into
+``delta`` / ``count`` from one thread). The tets run in the coloured order of the COLOURED path
+(``order``: colour by colour, scene by scene), so both paths compute the same Gauss-Seidel sweep,
+but only the tets with a moving node: a tet whose four nodes are kinematic moves nothing, and its
+multipliers never reach a position.
+
+Per frame the kernel packs what every projection of a tet reads into arrays in that order (nodes,
+their inverse masses, Dm^-1, compliance / h^2; a sequential stream instead of gathers through
+``order``), and starts each tet's polar rotation from the rotation of F at the frame's start.
+Every projection then warm-starts :func:`~decafsim.kernels.xpbd_tet.polar_rotation_warm` from the
+tet's previous rotation (usually one Newton step) instead of the cold scaled-Newton iteration. The
+frame stays a function of the input state alone (no rotation carried between frames), so a
+captured frame replays bitwise like an eager one. Forward only (the differentiable path is the
+COLOURED / JACOBI launches).
+"""
+
+import warp as wp
+
+from decafsim.kernels.xpbd_contact import SOURCE_NONE
+from decafsim.kernels.xpbd_embedded import apply_node, apply_node_to, skin_contact, skin_friction
+from decafsim.kernels.xpbd_tet import (
+    MATERIAL_NEOHOOKEAN,
+    polar_rotation,
+    polar_rotation_warm,
+    tet_corotated_from_f,
+    tet_deformation_gradient,
+    tet_neohookean_correction,
+)
+
+wp.set_module_options({"enable_backward": False})
+
+
+# ---------------------------------------------------------------------------------------------
+# Several corotated tets at once (CPU SIMD), as project_lanes of kernels/xpbd_sequential.py does for the
+# surface: one colour's tets share no node, so LANES consecutive ones are independent. corotated_lanes
+# gathers them, runs the warm-started polar Newton steps of polar_rotation_warm and the coupled 2x2 solve of
+# tet_corotated_from_f lane by lane in clang vector types, and scatters. Lanes that polar_rotation_warm would
+# send to its fallback (inverted / flat tet, indefinite step, 6 steps without converging) make the whole
+# group return untouched with ``bad[0] = 1``; the kernel then projects those tets one by one. CPU only.
+
+LANES = 8
+LANES_C = wp.constant(LANES)
+
+_COROTATED_LANES_SRC = r"""#if defined(__CUDA_ARCH__)
+    __trap();  // CPU only
+#elif !defined(__clang__)
+#error "corotated_lanes needs clang vector extensions (Warp's CPU compiler is clang)"
+#else
+    {
+    typedef float fv __attribute__((ext_vector_type(LANES)));
+    typedef int iv __attribute__((ext_vector_type(LANES)));
+#define SEL(m, a, b) ((fv)((((iv)(fv)(a)) & (m)) | (((iv)(fv)(b)) & ~(m))))
+#define ANY(m) __builtin_reduce_or(m)
+    const int* E = (const int*)pk_tet.data + 4 * c;
+    const float* W = (const float*)pk_w.data + 4 * c;
+    const float* DM = (const float*)pk_dm.data + 9 * c;
+    const float* K = (const float*)pk_k.data + 4 * c;
+    float* LM = (float*)pk_lam.data + 2 * c;
+    float* QR = (float*)pk_rot.data + 4 * c;
+    float* X = (float*)q.data;
+    fv p[4][3], w[4], dm[9], ah, ad, lh, ld, qx, qy, qz, qw;
+    for (int j = 0; j < LANES; ++j) {
+        for (int k = 0; k < 4; ++k) {
+            const float* x = X + 3 * E[4 * j + k];
+            p[k][0][j] = x[0]; p[k][1][j] = x[1]; p[k][2][j] = x[2];
+            w[k][j] = W[4 * j + k];
+        }
+        for (int k = 0; k < 9; ++k) dm[k][j] = DM[9 * j + k];
+        ah[j] = K[4 * j]; ad[j] = K[4 * j + 1];
+        lh[j] = LM[2 * j]; ld[j] = LM[2 * j + 1];
+        qx[j] = QR[4 * j]; qy[j] = QR[4 * j + 1]; qz[j] = QR[4 * j + 2]; qw[j] = QR[4 * j + 3];
+    }
+    // F = [x1-x0, x2-x0, x3-x0] Dm^-1, f[i][j] = F_ij
+    fv ds[3][3], f[3][3];
+    for (int i = 0; i < 3; ++i)
+        for (int k = 0; k < 3; ++k) ds[i][k] = p[k + 1][i] - p[0][i];
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) f[i][j] = ds[i][0] * dm[j] + ds[i][1] * dm[3 + j] + ds[i][2] * dm[6 + j];
+    // cofactor columns c_j (cof F = [f1 x f2, f2 x f0, f0 x f1], f_j the columns of F), det F
+    fv cf[3][3];
+    for (int j = 0; j < 3; ++j) {
+        const int a = (j + 1) % 3, b = (j + 2) % 3;
+        cf[0][j] = f[1][a] * f[2][b] - f[2][a] * f[1][b];
+        cf[1][j] = f[2][a] * f[0][b] - f[0][a] * f[2][b];
+        cf[2][j] = f[0][a] * f[1][b] - f[1][a] * f[0][b];
+    }
+    const fv detf = f[0][0] * cf[0][0] + f[1][0] * cf[1][0] + f[2][0] * cf[2][0];
+    fv n2 = 0.0f;
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) n2 += f[i][j] * f[i][j];
+    iv bad = ~(detf > 1.0e-6f * n2 * __builtin_elementwise_sqrt(n2));
+    // polar_rotation_warm: Newton steps on the rotation from the stored quaternion
+    fv r[3][3];
+    iv done = bad;
+    for (int step = 0; step < 6; ++step) {
+        const fv xx = qx * qx, yy = qy * qy, zz = qz * qz, xy = qx * qy, xz = qx * qz, yz = qy * qz;
+        const fv wx = qw * qx, wy = qw * qy, wz = qw * qz;
+        r[0][0] = 1.0f - 2.0f * (yy + zz); r[0][1] = 2.0f * (xy - wz); r[0][2] = 2.0f * (xz + wy);
+        r[1][0] = 2.0f * (xy + wz); r[1][1] = 1.0f - 2.0f * (xx + zz); r[1][2] = 2.0f * (yz - wx);
+        r[2][0] = 2.0f * (xz - wy); r[2][1] = 2.0f * (yz + wx); r[2][2] = 1.0f - 2.0f * (xx + yy);
+        if (!ANY(~done)) break;
+        fv m[3][3];
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j) m[i][j] = r[0][i] * f[0][j] + r[1][i] * f[1][j] + r[2][i] * f[2][j];
+        const fv tr = m[0][0] + m[1][1] + m[2][2];
+        const fv a00 = tr - m[0][0], a11 = tr - m[1][1], a22 = tr - m[2][2];
+        const fv a01 = -0.5f * (m[0][1] + m[1][0]), a02 = -0.5f * (m[0][2] + m[2][0]), a12 = -0.5f * (m[1][2] + m[2][1]);
+        const fv j00 = a11 * a22 - a12 * a12, j01 = a02 * a12 - a01 * a22, j02 = a01 * a12 - a02 * a11;
+        const fv j11 = a00 * a22 - a02 * a02, j12 = a01 * a02 - a00 * a12, j22 = a00 * a11 - a01 * a01;
+        const fv deta = a00 * j00 + a01 * j01 + a02 * j02;
+        const iv ok = (tr > 0.0f) & (deta > 1.0e-3f * tr * tr * tr);
+        bad |= ~done & ~ok;
+        const fv go = SEL(~done & ok, 0.5f / SEL(ok, deta, 1.0f), 0.0f);
+        const fv v0 = m[2][1] - m[1][2], v1 = m[0][2] - m[2][0], v2 = m[1][0] - m[0][1];
+        const fv w0 = (j00 * v0 + j01 * v1 + j02 * v2) * go;
+        const fv w1 = (j01 * v0 + j11 * v1 + j12 * v2) * go;
+        const fv w2 = (j02 * v0 + j12 * v1 + j22 * v2) * go;
+        // q (w, 1), Hamilton product, normalised (lanes done: w = 0, q unchanged up to rounding: keep them)
+        const fv nx = qw * w0 + qx + qy * w2 - qz * w1;
+        const fv ny = qw * w1 - qx * w2 + qy + qz * w0;
+        const fv nz = qw * w2 + qx * w1 - qy * w0 + qz;
+        const fv nw = qw - qx * w0 - qy * w1 - qz * w2;
+        const fv inv = 1.0f / __builtin_elementwise_sqrt(nx * nx + ny * ny + nz * nz + nw * nw);
+        const iv upd = ~done;
+        qx = SEL(upd, nx * inv, qx); qy = SEL(upd, ny * inv, qy); qz = SEL(upd, nz * inv, qz); qw = SEL(upd, nw * inv, qw);
+        done |= (w0 * w0 + w1 * w1 + w2 * w2) < 2.25e-8f;
+        if (step == 5) bad |= ~done;
+    }
+    if (ANY(bad)) {
+        bad_out[0] = 1;
+    } else {
+    bad_out[0] = 0;
+    // tet_corotated_from_f: node gradients of C_H (cof F Dm^-T) and C_D ((F - R) / c_d Dm^-T)
+    fv dv[3][3];
+    fv cd2 = 0.0f;
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) { dv[i][j] = f[i][j] - r[i][j]; cd2 += dv[i][j] * dv[i][j]; }
+    const fv cdv = __builtin_elementwise_sqrt(__builtin_elementwise_max(cd2, (fv)1.0e-30f));
+    const iv live_d = ~(cdv < 1.0e-7f);
+    const fv inv_cd = 1.0f / cdv;
+    fv gh[4][3], gd[4][3];
+    for (int i = 0; i < 3; ++i) {
+        gh[0][i] = 0.0f; gd[0][i] = 0.0f;
+        for (int k = 0; k < 3; ++k) {
+            gh[k + 1][i] = cf[i][0] * dm[3 * k] + cf[i][1] * dm[3 * k + 1] + cf[i][2] * dm[3 * k + 2];
+            gd[k + 1][i] = (dv[i][0] * dm[3 * k] + dv[i][1] * dm[3 * k + 1] + dv[i][2] * dm[3 * k + 2]) * inv_cd;
+            gh[0][i] -= gh[k + 1][i];
+            gd[0][i] -= gd[k + 1][i];
+        }
+    }
+    fv sa = ah, sb = 0.0f, sd = ad;
+    for (int k = 0; k < 4; ++k) {
+        const fv hh = gh[k][0] * gh[k][0] + gh[k][1] * gh[k][1] + gh[k][2] * gh[k][2];
+        const fv hd = gh[k][0] * gd[k][0] + gh[k][1] * gd[k][1] + gh[k][2] * gd[k][2];
+        const fv dd = gd[k][0] * gd[k][0] + gd[k][1] * gd[k][1] + gd[k][2] * gd[k][2];
+        sa += w[k] * hh; sb += w[k] * hd; sd += w[k] * dd;
+    }
+    const fv rh = -(detf - 1.0f) - ah * lh;
+    const fv rd = -cdv - ad * ld;
+    const fv det2 = sa * sd - sb * sb;
+    const iv live2 = live_d & ~(__builtin_elementwise_abs(det2) < 1.0e-30f);
+    const iv live1 = ~live_d & ~(sa < 1.0e-30f);
+    const fv inv2 = 1.0f / SEL(live2, det2, 1.0f);
+    const fv dlh = SEL(live2, (sd * rh - sb * rd) * inv2, SEL(live1, rh / SEL(live1, sa, 1.0f), 0.0f));
+    const fv dld = SEL(live2, (sa * rd - sb * rh) * inv2, 0.0f);
+    for (int j = 0; j < LANES; ++j) {
+        for (int k = 0; k < 4; ++k) {
+            float* x = X + 3 * E[4 * j + k];
+            for (int i = 0; i < 3; ++i) x[i] += (gh[k][i][j] * dlh[j] + gd[k][i][j] * dld[j]) * w[k][j];
+        }
+        LM[2 * j] += dlh[j]; LM[2 * j + 1] += dld[j];
+        QR[4 * j] = qx[j]; QR[4 * j + 1] = qy[j]; QR[4 * j + 2] = qz[j]; QR[4 * j + 3] = qw[j];
+    }
+    }
+#undef ANY
+#undef SEL
+    }
+#endif"""
+_COROTATED_LANES = _COROTATED_LANES_SRC.replace("LANES", str(LANES)) + "\n"
+
+
+@wp.func_native(_COROTATED_LANES)
+def corotated_lanes(
+    c: int,
+    pk_tet: wp.array[wp.vec4i],
+    pk_w: wp.array[wp.vec4],
+    pk_dm: wp.array[wp.mat33],
+    pk_k: wp.array[wp.vec4],
+    pk_lam: wp.array[wp.vec2],
+    pk_rot: wp.array[wp.quat],
+    q: wp.array[wp.vec3],
+    bad_out: wp.array[wp.int32],
+):
+    """Project corotated tets [c, c + LANES) of one colour in place (arrays contiguous); ``bad_out[0]`` = 1 when
+    it left them for the scalar path."""
+    ...
+
+
+@wp.func
+def project_one(material: int, c: int, pk_tet: wp.array[wp.vec4i], pk_w: wp.array[wp.vec4], pk_dm: wp.array[wp.mat33],
+                pk_k: wp.array[wp.vec4], pk_lam: wp.array[wp.vec2], pk_rot: wp.array[wp.quat], q: wp.array[wp.vec3]):
+    """Project packed tet ``c`` in place (scalar)."""
+    e = pk_tet[c]
+    w = pk_w[c]
+    kk = pk_k[c]
+    l = pk_lam[c]
+    dm = pk_dm[c]
+    x0 = q[e[0]]
+    x1 = q[e[1]]
+    x2 = q[e[2]]
+    x3 = q[e[3]]
+    d0 = wp.vec3()
+    d1 = wp.vec3()
+    d2 = wp.vec3()
+    d3 = wp.vec3()
+    dlh = float(0.0)
+    dld = float(0.0)
+    if material == MATERIAL_NEOHOOKEAN:
+        d0, d1, d2, d3, dlh, dld = tet_neohookean_correction(
+            x0, x1, x2, x3, w[0], w[1], w[2], w[3], dm, kk[2], kk[0], kk[1], l[0], l[1])
+    else:
+        f = tet_deformation_gradient(x0, x1, x2, x3, dm)
+        r, rq = polar_rotation_warm(f, pk_rot[c])
+        pk_rot[c] = rq
+        d0, d1, d2, d3, dlh, dld = tet_corotated_from_f(f, r, w[0], w[1], w[2], w[3], dm, kk[0], kk[1], l[0], l[1])
+    q[e[0]] = x0 + d0
+    q[e[1]] = x1 + d1
+    q[e[2]] = x2 + d2
+    q[e[3]] = x3 + d3
+    pk_lam[c] = wp.vec2(l[0] + dlh, l[1] + dld)
+
+
+
+@wp.kernel
+def solve_volumetric_frame(
+    material: int,
+    substeps: int,
+    iterations: int,
+    h: float,
+    inv_h2: float,
+    damping_factor: float,
+    gravity: wp.vec3,
+    scene_count: int,
+    colour_count: int,
+    # Model:
+    seg_start: wp.array[wp.int32],
+    order: wp.array[wp.int32],
+    tets: wp.array[wp.vec4i],
+    dm_inv: wp.array[wp.mat33],
+    rest_volume: wp.array[float],
+    tet_mu: wp.array[float],
+    tet_lambda: wp.array[float],
+    inv_mass: wp.array[float],
+    kinematic: wp.array[wp.int32],
+    scene_node_start: wp.array[wp.int32],
+    scene_skin_start: wp.array[wp.int32],
+    skin_nodes: wp.array[wp.vec4i],
+    skin_weights: wp.array[wp.vec4],
+    scene_hand_start: wp.array[wp.int32],
+    scene_hand_count: wp.array[wp.int32],
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    hand_mu_static: wp.array[float],
+    hand_mu_kinetic: wp.array[float],
+    # Control:
+    pin_target0: wp.array[wp.vec3],
+    pin_target1: wp.array[wp.vec3],
+    hand_lo: wp.array[wp.vec3],
+    hand_hi: wp.array[wp.vec3],
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    # State (in place: q, qd hold the input state):
+    q: wp.array[wp.vec3],
+    qd: wp.array[wp.vec3],
+    contact: wp.array[float],
+    # Scratch:
+    x_prev: wp.array[wp.vec3],
+    acc: wp.array[float],
+    src: wp.array[wp.int32],
+    delta: wp.array[wp.vec3],
+    count: wp.array[float],
+    pk_tet: wp.array[wp.vec4i],
+    pk_w: wp.array[wp.vec4],
+    pk_dm: wp.array[wp.mat33],
+    pk_k: wp.array[wp.vec4],
+    pk_lam: wp.array[wp.vec2],
+    pk_rot: wp.array[wp.quat],
+    bad: wp.array[wp.int32],
+    lanes: int,
+):
+    """One whole frame of scene ``tid``: the passes of SolverVolumetric's launches, in place.
+
+    ``seg_start`` [colour_count * scene_count + 1] delimits, per colour and scene, the entries of
+    ``order`` (global tet indices, tets with a moving node); the ``pk_*`` scratch arrays are indexed
+    like ``order``: nodes, inverse masses, Dm^-1, (alpha_H / h^2, alpha_D / h^2, gamma, 0), the
+    multipliers and the rotation (quaternion) of the tet's last projection.
+    """
+    b = wp.tid()
+    n0 = scene_node_start[b]
+    n1 = scene_node_start[b + 1]
+    j0 = scene_skin_start[b]
+    j1 = scene_skin_start[b + 1]
+    hands = scene_hand_count[b] > 0
+    for j in range(j0, j1):
+        contact[j] = 0.0
+    for k in range(colour_count):
+        for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
+            t = order[c]
+            e = tets[t]
+            pk_tet[c] = e
+            pk_w[c] = wp.vec4(inv_mass[e[0]], inv_mass[e[1]], inv_mass[e[2]], inv_mass[e[3]])
+            dm = dm_inv[t]
+            pk_dm[c] = dm
+            v0 = rest_volume[t]
+            mu = tet_mu[t]
+            la = tet_lambda[t]
+            if material == MATERIAL_NEOHOOKEAN:
+                pk_k[c] = wp.vec4(inv_h2 / (la * v0), inv_h2 / (mu * v0), 1.0 + mu / la, 0.0)
+            else:
+                pk_k[c] = wp.vec4(inv_h2 / (la * v0), inv_h2 / (2.0 * mu * v0), 1.0, 0.0)
+                pk_rot[c] = wp.quat_from_matrix(polar_rotation(tet_deformation_gradient(q[e[0]], q[e[1]], q[e[2]], q[e[3]], dm)))
+    for sub in range(substeps):
+        s0 = float(sub) / float(substeps)
+        s1 = float(sub + 1) / float(substeps)
+        for i in range(n0, n1):  # predict_nodes
+            x = q[i]
+            x_prev[i] = x
+            p = x
+            if kinematic[i] != 0:
+                p = pin_target0[i] * (1.0 - s1) + pin_target1[i] * s1
+            elif inv_mass[i] > 0.0:
+                p = x + (qd[i] + gravity * h) * h
+            q[i] = p
+        for j in range(j0, j1):
+            acc[j] = 0.0
+            src[j] = SOURCE_NONE
+        for k in range(colour_count):
+            for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
+                pk_lam[c] = wp.vec2(0.0, 0.0)
+        for it in range(iterations):
+            for k in range(colour_count):
+                c = seg_start[k * scene_count + b]
+                c_end = seg_start[k * scene_count + b + 1]
+                if lanes != 0 and material != MATERIAL_NEOHOOKEAN:
+                    while c + (LANES_C - 1) < c_end:
+                        corotated_lanes(c, pk_tet, pk_w, pk_dm, pk_k, pk_lam, pk_rot, q, bad)
+                        if bad[0] != 0:
+                            for cc in range(c, c + LANES_C):
+                                project_one(material, cc, pk_tet, pk_w, pk_dm, pk_k, pk_lam, pk_rot, q)
+                        c += LANES_C
+                while c < c_end:
+                    project_one(material, c, pk_tet, pk_w, pk_dm, pk_k, pk_lam, pk_rot, q)
+                    c += 1
+            if hands:  # contact_skin + apply_delta
+                for j in range(j0, j1):
+                    skin_contact(j, b, skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
+                                 hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
+                                 a0, b0, a1, b1, r0, r1, s1, q, acc, src, delta, count, acc, src)
+                for i in range(n0, n1):
+                    apply_node(i, q, delta, count)
+        if hands:  # friction_skin + apply_delta, then the contact pass after friction
+            for j in range(j0, j1):
+                skin_friction(j, skin_nodes, skin_weights, inv_mass, hand_capsule_start, hand_capsule_count, hand_smooth,
+                              hand_mu_static, hand_mu_kinetic, a0, b0, a1, b1, r0, r1, s0, s1, x_prev, q, acc, src, delta,
+                              count, contact)
+            for i in range(n0, n1):
+                apply_node(i, q, delta, count)
+            for j in range(j0, j1):
+                skin_contact(j, b, skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
+                             hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
+                             a0, b0, a1, b1, r0, r1, s1, q, acc, src, delta, count, acc, src)
+        for i in range(n0, n1):  # finish_nodes
+            p = apply_node_to(i, q, delta, count, 1, q)
+            qd[i] = (p - x_prev[i]) * (damping_factor / h)
