@@ -1,0 +1,153 @@
+"""The quasi-static solve (decafsim.solvers.static.SolverStatic) of the default head pressed by the default hand: ms per
+solve on one head and per head of a batch, CPU or CUDA, JSON out.
+
+The head with its SSD stiffness, neck pinned, live tracking (bench_solver's inputs), frictionless; the pointing hand's
+press cycle into the left cheek (bench_solver's ``hand_cycle``: in to its deepest frame and back out). Two timings:
+
+* ``step``: each frame of the cycle solved from the last frame's equilibrium (what ``SolverStatic.step`` does in a
+  quasi-static simulation), the mean over the frames that touch the skin and the deepest frame's;
+* ``press``: the deepest pose solved from the rest pose in ``--increments`` load increments (one call, no history).
+
+``--scenes B`` replicates the head B times in one model (every scene the same press): one launch solves them all,
+and the per-head cost is the batch's time / B. The solve is timed after an untimed warm-up (kernel compilation).
+
+    python benchmarks/bench_static.py --device cpu --json benchmarks/results/bench_static_cpu.json
+    python benchmarks/bench_static.py --mesh .device/gpu/head.npz --device cuda --scenes 1,1024 --json out.json
+"""
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def build(inputs, scenes, device):
+    """(model, poses [(a, b, r)] per cycle frame) of the inputs replicated ``scenes`` times."""
+    from bench_solver import TRACK_WEIGHT, stiffness_map
+
+    from decafsim.sim.scene import SceneBuilder
+
+    b = SceneBuilder()
+    b.add_head(inputs["V"], inputs["F"], stiffness=stiffness_map(inputs), pinned=inputs["pinned"],
+               track_weight=np.where(inputs["pinned"], 0.0, TRACK_WEIGHT))
+    b.add_hand(inputs["capsule_a"].shape[1], smooth=1.0e-3, friction_static=0.0, friction_kinetic=0.0)
+    if scenes > 1:
+        b.replicate(scenes)
+    model = b.finalize(device)
+    poses = [(inputs["capsule_a"][k], inputs["capsule_b"][k], inputs["capsule_radius"])
+             for k in range(len(inputs["capsule_a"]))]
+    return model, poses
+
+
+def _set(control, pose, *, teleport=True):
+    """Every scene's hand at ``pose`` (frame end; with ``teleport`` the frame start too)."""
+    control.set_hand(*pose, teleport=teleport)
+
+
+def time_solves(model, poses, *, increments, rounds):
+    """{"step_ms": per frame [frames], "press_ms": [rounds], iterations...} on ``model``."""
+    from decafsim.solvers import SolverStatic
+
+    dev = model.device
+    step_solver = SolverStatic(model)
+    press_solver = SolverStatic(model, increments=increments)
+    control, state = model.control(), model.state()
+    rest = wp.clone(model.rest_q)
+    deepest = int(np.argmax([float(np.abs(p[0] - poses[0][0]).max()) for p in poses]))
+
+    def cycle():
+        wp.copy(state.q, rest)
+        step_solver.reset()
+        out, its = [], []
+        for pose in poses:
+            _set(control, pose)
+            wp.synchronize_device(dev)
+            t0 = time.perf_counter()
+            stats = step_solver.solve(state, control)
+            wp.synchronize_device(dev)
+            out.append(1e3 * (time.perf_counter() - t0))
+            its.append(int(stats.iterations.max()))
+        return out, its
+
+    def press():
+        wp.copy(state.q, rest)
+        press_solver.reset()
+        _set(control, poses[0])
+        _set(control, poses[deepest], teleport=False)  # swept from the first pose to the deepest in the increments
+        wp.synchronize_device(dev)
+        t0 = time.perf_counter()
+        stats = press_solver.solve(state, control)
+        wp.synchronize_device(dev)
+        return 1e3 * (time.perf_counter() - t0), stats
+
+    cycle()
+    press()
+    steps, step_its = [], None
+    for _ in range(rounds):
+        ms, step_its = cycle()
+        steps.append(ms)
+    steps = np.min(np.array(steps), axis=0)  # best of rounds per frame
+    presses, stats = [], None
+    for _ in range(rounds):
+        ms, stats = press()
+        presses.append(ms)
+    depth = float(np.abs(state.q.numpy() - model.rest_q.numpy()).max())
+    return {"frames": len(poses), "deepest_frame": deepest, "step_ms": steps.tolist(), "step_iterations": step_its,
+            "step_ms_deepest": float(steps[deepest]), "step_ms_mean": float(np.mean(steps)),
+            "press_ms": presses, "press_ms_best": float(min(presses)), "press_iterations": int(stats.iterations.max()),
+            "press_cg": int(stats.inner.max()), "press_converged": bool(stats.all_converged),
+            "press_peak_displacement_mm": 1e3 * depth}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--mesh", help="bench_solver.py --export's npz (warp + numpy only); default: build the head")
+    parser.add_argument("--scenes", default="1", help="comma list of batch sizes (default 1)")
+    parser.add_argument("--increments", type=int, default=4, help="load increments of the press from rest (4)")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--json", help="write the record here")
+    args = parser.parse_args(argv)
+    from bench_solver import default_inputs, load_inputs
+
+    from decafsim._warp_runtime import init_warp
+
+    init_warp(hide_cuda_driver_warning=True)
+    inputs = load_inputs(args.mesh) if args.mesh else default_inputs()
+    device = wp.get_device(args.device)
+    record = {"benchmark": "bench_static", "device": str(device), "device_name": device.name,
+              "platform": platform.platform(), "warp": wp.config.version, "head": inputs["name"],
+              "vertices": int(len(inputs["V"])), "increments": args.increments, "runs": []}
+    for scenes in (int(s) for s in args.scenes.split(",")):
+        model, poses = build(inputs, scenes, device)
+        r = time_solves(model, poses, increments=args.increments, rounds=args.rounds)
+        r["scenes"] = scenes
+        r["step_ms_per_head_deepest"] = r["step_ms_deepest"] / scenes
+        r["press_ms_per_head"] = r["press_ms_best"] / scenes
+        record["runs"].append(r)
+        print(f"{device} B={scenes:5d}: step {r['step_ms_mean']:.2f} ms mean, {r['step_ms_deepest']:.2f} ms at the "
+              f"deepest frame ({r['step_ms_per_head_deepest']:.3f} ms/head); press from rest {r['press_ms_best']:.1f} ms "
+              f"({r['press_ms_per_head']:.3f} ms/head, {r['press_iterations']} its, {r['press_cg']} CG, peak "
+              f"{r['press_peak_displacement_mm']:.2f} mm, converged {r['press_converged']})", flush=True)
+    if len(record["runs"]) > 1:
+        one = record["runs"][0]
+        for r in record["runs"][1:]:
+            r["per_head_speedup_step"] = one["step_ms_per_head_deepest"] / r["step_ms_per_head_deepest"]
+            r["per_head_speedup_press"] = one["press_ms_per_head"] / r["press_ms_per_head"]
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(record, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
