@@ -6,6 +6,12 @@ images (docs/generate.md, docs/dataset.md). A progress bar shows frames, rate an
 interrupted run finishes with ``--resume``; the same seed gives the same dataset for any
 ``--workers`` / ``--gpus`` / ``--ray`` / ``--batch``.
 
+``--head-model FLAME.pkl`` / ``--hand-model MANO_RIGHT.pkl`` write the episodes in the topologies
+of those models (head and hand vertices, faces, landmarks and contacts; the SSD stiffness on the
+FLAME template: against ``--skull`` when given, else the default head's map carried over, as
+``decafsim stiffness --head-model`` computes it), so networks trained on them run on the Decaf
+release's FLAME / MANO labels. Nothing of FLAME or MANO ships with decafsim (docs/dataset.md).
+
 Also runnable without the CLI registry: ``python -m decafsim.commands.generate ...``.
 """
 
@@ -51,6 +57,13 @@ def add_arguments(parser):
                              "their kernels share the GPU instead of time-slicing it; auto (default): where "
                              "nvidia-cuda-mps-control starts one that serves a context, on: required, off: never")
     parser.add_argument("--hand", default="right", choices=("right", "left"), help="hand side (default right)")
+    parser.add_argument("--head-model", metavar="FLAME.pkl", default=None,
+                        help="FLAME model file (generic_model.pkl / .npz): episodes in its topology (default: decafsim's head)")
+    parser.add_argument("--hand-model", metavar="MANO.pkl", default=None,
+                        help="MANO model file of the --hand side (MANO_RIGHT.pkl / .npz): episodes in its topology")
+    parser.add_argument("--skull", metavar="SKULL", default=None,
+                        help="with --head-model: the subject's skull mesh [m] inside the FLAME template, for the SSD "
+                             "stiffness (default: the default head's map carried over)")
     parser.add_argument("--usd", action="store_true", help="also write usd/ep_XXXXXX.usda per episode")
     parser.add_argument("--no-contact-sheet", action="store_true", help="skip the per-episode preview PNG")
     parser.add_argument("--no-compress", action="store_true", help="store the npz files uncompressed (faster)")
@@ -72,6 +85,7 @@ def default_batch(batch, device) -> int:
 def run(args) -> int:
     from decafsim.data.episode import SimConfig
     from decafsim.data.generate import generate
+    from decafsim.io import UserModels
 
     config = SimConfig(frames=args.frames, fps=args.fps, resolution=args.resolution,
                        crop_size=args.crop_size if args.crop_size is not None else min(args.resolution, 224),
@@ -81,7 +95,9 @@ def run(args) -> int:
                       resume=args.resume, device=args.device, batch_size=default_batch(args.batch, args.device), hand_side=args.hand,
                       progress=not quiet, contact_sheet=not args.no_contact_sheet, compress=not args.no_compress,
                       after_episode=write_usd_stage if args.usd else None, cuda_mps=args.cuda_mps, gpus=args.gpus,
-                      ray_tasks_per_gpu=args.ray_tasks_per_gpu, ray_cpus_per_task=args.ray_cpus_per_task)
+                      ray_tasks_per_gpu=args.ray_tasks_per_gpu, ray_cpus_per_task=args.ray_cpus_per_task,
+                      models=UserModels.from_paths(getattr(args, "head_model", None), getattr(args, "hand_model", None),
+                                                   getattr(args, "skull", None)))
     if not quiet:
         where = (f" on GPU {','.join(map(str, result.gpus))}" if result.gpus else
                  f" on {len(result.nodes)} Ray node{'s' if len(result.nodes) != 1 else ''}" if result.nodes else "")

@@ -178,9 +178,12 @@ class EpisodeRunner:
         device: Warp device ("cpu", "cuda:0", ...).
         head: :class:`decafsim.assets.head.HeadAsset` (default: the embedded head).
         hand_side: "right" (the Decaf capture) or "left".
+        hand: :class:`decafsim.assets.hand.HandModel` of ``hand_side`` (default: the embedded hand), e.g. MANO.
+        stiffness: :class:`decafsim.stiffness.StiffnessMap` of ``head`` (default: its SSD map against its skull).
     """
 
-    def __init__(self, config: SimConfig, *, batch_size: int = 1, device=None, head=None, hand_side: str = "right"):
+    def __init__(self, config: SimConfig, *, batch_size: int = 1, device=None, head=None, hand_side: str = "right",
+                 hand=None, stiffness=None):
         import warp as wp
 
         from .._warp_runtime import init_warp
@@ -197,10 +200,10 @@ class EpisodeRunner:
         self.device = wp.get_device(device)
         self.batch_size = int(batch_size)
         self.head = head if head is not None else default_head()
-        self.hand = default_hand(hand_side)
+        self.hand = hand if hand is not None else default_hand(hand_side)
         self.hand_side = hand_side
         h = self.head
-        self.stiffness = ssd_stiffness(h.V, h.F, h.skull_V, h.skull_F, device=self.device)
+        self.stiffness = stiffness if stiffness is not None else ssd_stiffness(h.V, h.F, h.skull_V, h.skull_F, device=self.device)
         builder = SceneBuilder()
         builder.add_head(h.V, h.F, stiffness=self.stiffness, pinned=h.regions["neck"],
                          track_weight=skull_backing_weights(self.stiffness, scale=config.track_scale))

@@ -70,12 +70,16 @@ class GenerateResult:
     nodes: tuple = ()
 
 
-def generator_params(seed: int, config: SimConfig, *, hand_side: str = "right") -> dict:
-    """The manifest's generator parameters: everything that decides an episode's content."""
+def generator_params(seed: int, config: SimConfig, *, hand_side: str = "right", models=None) -> dict:
+    """The manifest's generator parameters: everything that decides an episode's content (with ``models``,
+    a :class:`decafsim.io.UserModels`, the FLAME / MANO / skull files' paths and sha256)."""
     from .. import __version__
 
-    return {"generator": "decafsim.data.generate", "seed": int(seed), "hand_side": hand_side, "sim": config.to_dict(),
-            "decafsim_version": __version__}
+    params = {"generator": "decafsim.data.generate", "seed": int(seed), "hand_side": hand_side, "sim": config.to_dict(),
+              "decafsim_version": __version__}
+    if models is not None:
+        params["models"] = models.describe()
+    return params
 
 
 def idle_workers_note(workers: int, jobs: int, batch_size: int) -> str | None:
@@ -115,21 +119,27 @@ def batches(ids, size: int) -> list:
 _RUNNER = {}
 
 
-def _runner(config: SimConfig, batch_size: int, device, hand_side: str) -> EpisodeRunner:
-    key = (config, batch_size, str(device), hand_side)
+def _runner(config: SimConfig, batch_size: int, device, hand_side: str, models=None) -> EpisodeRunner:
+    key = (config, batch_size, str(device), hand_side, models)
     if key not in _RUNNER:
         import warp as wp
 
         wp.config.log_level = wp.LOG_WARNING
         _RUNNER.clear()
-        _RUNNER[key] = EpisodeRunner(config, batch_size=batch_size, device=device, hand_side=hand_side)
+        if models is None:
+            _RUNNER[key] = EpisodeRunner(config, batch_size=batch_size, device=device, hand_side=hand_side)
+        else:  # the user's FLAME head (its SSD map: decafsim.io.user_models) and MANO hand
+            head = models.head()
+            _RUNNER[key] = EpisodeRunner(config, batch_size=batch_size, device=device, head=head, hand_side=hand_side,
+                                         hand=models.hand(hand_side), stiffness=models.stiffness(head, device=device))
     return _RUNNER[key]
 
 
-def iter_episodes(seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str):
+def iter_episodes(seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str, models=None):
     """The episodes ``ids`` of the run seeded ``seed``, computed in the calling process, one
-    :class:`~decafsim.data.episode.EpisodeResult` at a time as each is labelled."""
-    runner = _runner(config, batch_size, device, hand_side)
+    :class:`~decafsim.data.episode.EpisodeResult` at a time as each is labelled (``models``: None, or the
+    :class:`decafsim.io.UserModels` whose FLAME head / MANO hand replace decafsim's own)."""
+    runner = _runner(config, batch_size, device, hand_side, models)
     return runner.iter_batch([sample_episode(seed, i, hand_side=hand_side) for i in ids])
 
 
@@ -140,7 +150,7 @@ WRITE_THREADS = 1
 
 def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str, *,
                    compress: bool = True, contact_sheet: bool = True, write_threads: int | None = None,
-                   on_written=None, generator: dict | None = None) -> list:
+                   on_written=None, generator: dict | None = None, models=None) -> list:
     """Compute the episodes ``ids`` and write each as a complete folder of the dataset ``out`` once it
     is labelled (the driver's EpisodeWriter owns the folder and registers the entries) -> their
     manifest entries, in the order of ``ids``.
@@ -148,7 +158,7 @@ def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, devi
     ``write_threads`` (None: :data:`WRITE_THREADS`) > 0 writes in that many background threads, at most 2 episodes per thread
     waiting, so the next episode is computed meanwhile; ``on_written(entry)`` is called in order as
     each episode is complete on disk. ``generator``: the parameters recorded in each episode.json
-    (the driver's manifest ones; None: :func:`generator_params` of this run).
+    (the driver's manifest ones; None: :func:`generator_params` of this run). ``models``: as :func:`iter_episodes`.
     """
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
@@ -159,7 +169,7 @@ def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, devi
     episodes_dir = os.path.join(os.fspath(out), fmt.EPISODES_DIR)
     entries = []
     if generator is None:
-        generator = generator_params(seed, config, hand_side=hand_side)
+        generator = generator_params(seed, config, hand_side=hand_side, models=models)
 
     def write(r):
         return write_episode_folder(episodes_dir, r.index, labels=r.labels, images=r.images, meta=r.meta,
@@ -171,7 +181,7 @@ def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, devi
         if on_written is not None:
             on_written(entry)
 
-    episodes = iter_episodes(seed, ids, config, batch_size, device, hand_side)
+    episodes = iter_episodes(seed, ids, config, batch_size, device, hand_side, models)
     write_threads = WRITE_THREADS if write_threads is None else int(write_threads)
     if write_threads <= 0:
         for r in episodes:
@@ -282,7 +292,8 @@ def _progress(total, enabled):
 def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = None, workers: int = 1,
              ray: str | None = None, resume: bool = False, device=None, batch_size: int = 1, hand_side: str = "right",
              progress: bool = True, contact_sheet: bool = True, compress: bool = True, after_episode=None,
-             cuda_mps: str = "auto", gpus=None, ray_tasks_per_gpu: int = 1, ray_cpus_per_task: float = 1.0) -> GenerateResult:
+             cuda_mps: str = "auto", gpus=None, ray_tasks_per_gpu: int = 1, ray_cpus_per_task: float = 1.0,
+             models=None) -> GenerateResult:
     """Generate episodes ``0 .. episodes-1`` into the dataset folder ``out``.
 
     Args:
@@ -311,6 +322,9 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
             starts and serves a context (else a warning), ``on`` (required), ``off``
             (:mod:`decafsim.data._cuda_mps`); one daemon per GPU. Ignored on the CPU, with one worker
             and on Ray (a node runs its own MPS daemon, if any).
+        models: None (decafsim's head and hand), or a :class:`decafsim.io.UserModels`: episodes in the
+            topologies of the user's FLAME head and / or MANO hand (every worker loads the files; on
+            Ray they must be at the same path on every node). Recorded in the generator parameters.
 
     Raises:
         DatasetError: ``out`` holds a dataset and ``resume`` is False, it holds a run with other
@@ -345,7 +359,7 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
     if not resume and os.path.exists(os.path.join(out, fmt.MANIFEST_FILE)):
         raise DatasetError(f"{out} already holds a dataset; pass --resume to finish it or choose a new folder")
     t0 = time.perf_counter()
-    writer = EpisodeWriter(out, generator_params=generator_params(seed, config, hand_side=hand_side),
+    writer = EpisodeWriter(out, generator_params=generator_params(seed, config, hand_side=hand_side, models=models),
                            contact_sheet=contact_sheet, compress=compress)
     written = frames = 0
     used_mps = False
@@ -372,6 +386,8 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
             published([e["id"] for e in result["entries"]])
 
         options = {"compress": compress, "contact_sheet": contact_sheet, "generator": writer.manifest["generator"]}
+        if models is not None:
+            options["models"] = models
         try:
             if not jobs:
                 pass

@@ -1,0 +1,156 @@
+"""decafsim generate --head-model FLAME.pkl --hand-model MANO_RIGHT.pkl: synthetic episodes in the user's topologies.
+
+The model files are written here in FLAME's and MANO's pickle formats (chumpy-like arrays) on decimated copies of
+decafsim's head (~2,000 vertices, 300 + 100 random smooth bases) and hand (~750 vertices): other topologies than
+decafsim's own. Checked: the dataset's vertex counts and faces are the files', dataset-check passes, the stiffness
+the episodes use is step 1's map of the FLAME file, the manifest records the files, and the undeformed head of a
+neutral episode is R (v - J0) + J0 + t of the file's template and first 12 identity bases, computed here by hand.
+"""
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from decafsim.assets import default_hand, default_head
+from decafsim.data.episode import SimConfig
+from test_flame_stiffness import write_flame
+from test_io_mano import _Ch, _dump as _dump_chumpy
+
+fast_simplification = pytest.importorskip("fast_simplification", reason="decimates the fake FLAME / MANO meshes")
+
+CFG = SimConfig(frames=3, fps=30.0, resolution=32, crop_size=16, substeps=2, iterations=2)
+ARGS = ["--episodes", "2", "--seed", "5", "--frames", "3", "--resolution", "32", "--crop-size", "16", "--substeps", "2",
+        "--iterations", "2", "--no-contact-sheet", "--quiet"]
+
+
+def _decimate(V, F, reduction):
+    V2, F2 = fast_simplification.simplify(np.asarray(V, np.float32), np.asarray(F), target_reduction=reduction)
+    return V2.astype(np.float64), F2.astype(np.int64)
+
+
+def _nearest(V, W):
+    return np.argmin(((V[:, None] - W[None]) ** 2).sum(2), axis=1)
+
+
+def _mano_arrays(V, F):
+    """MANO's keys for a hand mesh: weights and shape bases of the nearest embedded-hand vertex, a 6-vertex joint
+    regressor, zero pose correctives (the tests read the rest hand's topology, not MANO's correctives)."""
+    hand = default_hand()
+    near = _nearest(V, hand.v_template.astype(np.float64))
+    J = np.zeros((16, len(V)))
+    for j in range(16):
+        J[j, np.argsort(np.linalg.norm(V - hand.joints_rest[j], axis=1))[:6]] = 1 / 6
+    kintree = np.stack([np.where(hand.parents < 0, 2**32 - 1, hand.parents), np.arange(16)]).astype(np.int64)
+    return {"v_template": V, "f": F.astype(np.uint32), "weights": hand.weights[near].astype(np.float64),
+            "kintree_table": kintree, "J_regressor": J, "shapedirs": _Ch(hand.shapedirs[near].astype(np.float64)),
+            "posedirs": np.zeros((len(V), 3, 135)), "hands_components": np.eye(45), "hands_mean": np.zeros(45)}
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("models")
+    head, hand = default_head(), default_hand()
+    V, F = _decimate(head.V, head.F, 0.6)
+    flame = write_flame(folder / "generic_model.pkl", V, F, seed=3, components=(300, 100))
+    Vk, Fk = _decimate(hand.v_template, hand.faces, 0.5)
+    mano = folder / "MANO_RIGHT.pkl"
+    _dump_chumpy(mano, _mano_arrays(Vk, Fk))
+    return flame, mano
+
+
+@pytest.fixture(scope="module")
+def dataset(models, tmp_path_factory):
+    from decafsim.commands.generate import main
+
+    flame, mano = models
+    out = tmp_path_factory.mktemp("gen") / "flame"
+    assert main(["--out", str(out), *ARGS, "--head-model", str(flame), "--hand-model", str(mano)]) == 0
+    return out
+
+
+def test_episodes_are_in_the_topologies_of_the_model_files(models, dataset):
+    """Head and hand vertex counts, faces, landmarks and contacts follow the FLAME and MANO files."""
+    from decafsim.data.dataset import open as open_dataset
+    from decafsim.io.flame import read_flame
+    from decafsim.io.mano import read_mano
+
+    flame, mano = (read_flame(p) for p in models)
+    nh, nk = len(flame["v_template"]), len(mano["v_template"])
+    assert nh != default_head().vertex_count and nk != default_hand().vertex_count, "fakes must differ from decafsim's own"
+    episodes = list(open_dataset(dataset))
+    assert len(episodes) == 2
+    touched = 0
+    for ep in episodes:
+        L = ep.labels
+        assert np.array_equal(L["head_faces"], flame["f"].astype(np.int32)), f"episode {ep.id}: head faces are not FLAME's"
+        assert np.array_equal(L["hand_faces"], mano["f"].astype(np.int32)), f"episode {ep.id}: hand faces are not MANO's"
+        for name, count in (("head_vertices", nh), ("head_rest", nh), ("head_contact", nh), ("head_signed_distance", nh),
+                            ("hand_vertices", nk), ("hand_contact", nk), ("hand_signed_distance", nk)):
+            assert L[name].shape[:2] == (CFG.frames, count), f"episode {ep.id}: {name} {L[name].shape}, want {count} vertices"
+        lm = L["face_landmark_indices"]
+        assert lm.shape == (68,) and 0 <= lm.min() and lm.max() < nh
+        face = np.abs(L["face_joints3d"] - L["head_vertices"][:, lm]).max()
+        assert face < 1e-6, f"episode {ep.id}: face joints are {face:.3g} m off the FLAME vertices they name"
+        touched += int(L["head_contact"].any())
+    assert touched >= 1, "no episode has a head contact"
+
+
+def test_dataset_check_passes_and_the_manifest_names_the_files(models, dataset, capsys):
+    from decafsim import cli
+
+    rc = cli.main(["dataset-check", str(dataset)])
+    out = capsys.readouterr()
+    assert rc == 0, f"dataset-check exit {rc}: {out.out} {out.err}"
+    generator = json.loads((dataset / "manifest.json").read_text())["generator"]
+    for key, path in zip(("head_model", "hand_model"), models):
+        want = hashlib.sha256(path.read_bytes()).hexdigest()
+        assert generator["models"][key] == {"path": str(path), "sha256": want}, generator
+
+
+def test_the_episodes_use_the_flame_stiffness_of_step_1(models, dataset):
+    """The runner's map is decafsim stiffness --head-model's map of the same file."""
+    import decafsim.data.generate as g
+    from decafsim.io import UserModels, flame_stiffness
+
+    flame, mano = models
+    runner = g._runner(CFG, 1, "cpu", "right", UserModels.from_paths(flame, mano))  # memoised by the generate run
+    want = flame_stiffness(flame, device="cpu")
+    assert np.array_equal(runner.stiffness.stiffness, want.stiffness)
+    assert np.array_equal(runner.stiffness.edge_stiffness, want.edge_stiffness)
+
+
+def test_the_undeformed_head_is_the_flame_template_posed_by_hand(models, dataset):
+    """Episode 0 (neutral, jaw closed): head_rest[t] = R(r_t) (v - J0) + J0 + t_t with v = template + the first 12
+    identity bases x the episode's coefficients and J0 = the file's root joint regressor x template."""
+    from decafsim.data.dataset import open as open_dataset
+    from decafsim.io.flame import read_flame
+    from decafsim.assets.head_model import axis_angle_to_matrix
+
+    data = read_flame(models[0])
+    ep = next(e for e in open_dataset(dataset) if e.id == 0)
+    L = ep.labels
+    assert np.all(L["head_param_jaw"] == 0.0) and np.all(L["head_param_expression"] == 0.0), "episode 0 should be neutral"
+    beta = L["head_param_shape"][0].astype(np.float64)
+    assert beta.shape == (12,) and np.abs(beta).max() > 0.1
+    v = data["v_template"] + np.einsum("vck,k->vc", np.asarray(data["shapedirs"], np.float64)[:, :, :12], beta)
+    J0 = data["J_regressor"][0] @ data["v_template"]
+    for t in range(CFG.frames):
+        R = axis_angle_to_matrix(L["head_param_rotation"][t])
+        want = (v - J0) @ R.T + J0 + L["head_param_translation"][t]
+        err = np.abs(L["head_rest"][t] - want).max()
+        assert err < 2e-6, f"frame {t}: head_rest is {err:.3g} m from the FLAME template posed by hand"
+
+
+def test_errors_say_what_to_do(models, tmp_path, capsys):
+    """A left --hand with a right MANO file, and --skull without --head-model, fail with one line."""
+    from decafsim.commands.generate import main
+
+    flame, mano = models
+    assert main(["--out", str(tmp_path / "a"), *ARGS, "--hand", "left", "--hand-model", str(mano)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "right MANO hand" in err and "--hand right" in err and len(err.splitlines()) == 1, err
+    assert main(["--out", str(tmp_path / "b"), *ARGS, "--skull", str(flame)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "--head-model" in err and len(err.splitlines()) == 1, err
