@@ -1,4 +1,5 @@
-"""decafsim generate --head-model FLAME.pkl --hand-model MANO_RIGHT.pkl: synthetic episodes in the user's topologies.
+"""decafsim generate --head-model FLAME.pkl --hand-model MANO_RIGHT.pkl: synthetic episodes in the user's topologies;
+decafsim fit on a Decaf release with its FLAME and MANO files.
 
 The model files are written here in FLAME's and MANO's pickle formats (chumpy-like arrays) on decimated copies of
 decafsim's head (~2,000 vertices, 300 + 100 random smooth bases) and hand (~750 vertices): other topologies than
@@ -154,3 +155,30 @@ def test_errors_say_what_to_do(models, tmp_path, capsys):
     assert main(["--out", str(tmp_path / "b"), *ARGS, "--skull", str(flame)]) == 1
     err = capsys.readouterr().err.strip()
     assert "--head-model" in err and len(err.splitlines()) == 1, err
+
+
+def test_fit_on_a_release_uses_its_flame_and_mano(tmp_path_factory, tmp_path):
+    """decafsim fit on a Decaf release folder (test_decaf_reader's replica) fits the release's FLAME (identity
+    components 0..99, expression 300..349) and MANO, not decafsim's head."""
+    reader = pytest.importorskip("test_decaf_reader", reason="the release replica needs PyAV (decafsim[decaf])")
+    from decafsim import cli
+    from decafsim.commands.fit import fit_models
+    from decafsim.io.decaf import open_release
+
+    root, written = reader.replica.__wrapped__(tmp_path_factory)  # the fixture function itself
+    out = tmp_path / "fit"
+    assert cli.main(["--quiet", "fit", str(root / "test"), "--out", str(out), "--iterations", "2", "--no-plot",
+                     "--init", "keypoints"]) == 0
+    doc = json.loads((out / "fit.json").read_text())
+    assert np.shape(doc["params"]["head_shape"]) == (100,), np.shape(doc["params"]["head_shape"])
+    assert np.shape(doc["params"]["head_expression"])[1:] == (50,), np.shape(doc["params"]["head_expression"])
+    episode = open_release(root / "test", cache_dir=tmp_path / "crops", progress=False).episode(0)
+    head, hand = fit_models(episode, "right")
+    flame = written["flame"]
+    dirs = np.asarray(flame["shapedirs"].x, np.float64)
+    rng = np.random.default_rng(1)
+    beta, psi = rng.normal(size=100), rng.normal(size=50)
+    want = flame["v_template"] + dirs[:, :, :100] @ beta + dirs[:, :, 300:350] @ psi
+    err = np.abs(head(beta, psi) - want).max()
+    assert err < 1e-6, f"the fit's FLAME at rest is {err:.3g} m from v_template + identity 0..99 + expression 300..349"
+    assert hand.vertex_count == len(reader._mano_arrays(np.random.default_rng(0))["v_template"])
