@@ -19,9 +19,15 @@ COLOURED / JACOBI launches).
 """
 
 import warp as wp
-
+from decafsim.kernels.capsule_sweep import inside_box
 from decafsim.kernels.xpbd_contact import SOURCE_NONE
-from decafsim.kernels.xpbd_embedded import apply_node, apply_node_to, skin_contact, skin_friction
+from decafsim.kernels.xpbd_embedded import (
+    apply_node,
+    apply_node_to,
+    embed,
+    skin_contact,
+    skin_friction,
+)
 from decafsim.kernels.xpbd_tet import (
     MATERIAL_NEOHOOKEAN,
     polar_rotation,
@@ -311,6 +317,13 @@ def solve_volumetric_frame(
     j0 = scene_skin_start[b]
     j1 = scene_skin_start[b + 1]
     hands = scene_hand_count[b] > 0
+    # the union of the scene's hand boxes: a skin point outside it touches no hand (skin_contact leaves it as is),
+    # so only the points inside it make the array-heavy contact call
+    box_lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)
+    box_hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
+    for hk in range(scene_hand_count[b]):
+        box_lo = wp.min(box_lo, hand_lo[scene_hand_start[b] + hk])
+        box_hi = wp.max(box_hi, hand_hi[scene_hand_start[b] + hk])
     for j in range(j0, j1):
         contact[j] = 0.0
     for k in range(colour_count):
@@ -363,9 +376,10 @@ def solve_volumetric_frame(
                     c += 1
             if hands:  # contact_skin + apply_delta
                 for j in range(j0, j1):
-                    skin_contact(j, b, skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
-                                 hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
-                                 a0, b0, a1, b1, r0, r1, s1, q, acc, src, delta, count, acc, src)
+                    if inside_box(embed(skin_nodes[j], skin_weights[j], q), box_lo, box_hi):
+                        skin_contact(j, b, skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
+                                     hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
+                                     a0, b0, a1, b1, r0, r1, s1, q, acc, src, delta, count, acc, src)
                 for i in range(n0, n1):
                     apply_node(i, q, delta, count)
         if hands:  # friction_skin + apply_delta, then the contact pass after friction
@@ -376,9 +390,10 @@ def solve_volumetric_frame(
             for i in range(n0, n1):
                 apply_node(i, q, delta, count)
             for j in range(j0, j1):
-                skin_contact(j, b, skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
-                             hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
-                             a0, b0, a1, b1, r0, r1, s1, q, acc, src, delta, count, acc, src)
+                if inside_box(embed(skin_nodes[j], skin_weights[j], q), box_lo, box_hi):
+                    skin_contact(j, b, skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
+                                 hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
+                                 a0, b0, a1, b1, r0, r1, s1, q, acc, src, delta, count, acc, src)
         for i in range(n0, n1):  # finish_nodes
             p = apply_node_to(i, q, delta, count, 1, q)
             qd[i] = (p - x_prev[i]) * (damping_factor / h)

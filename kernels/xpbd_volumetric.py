@@ -10,22 +10,24 @@ Skin: contact (the paper's Eq. 19 on the embedded points) and friction of
 :mod:`decafsim.kernels.xpbd_embedded`. Skin points share nodes, so contact and friction are
 Jacobi passes: every point adds its node corrections to ``delta`` and ``count`` (atomics), then
 :func:`apply_delta` moves each node by delta / count (averaging, Macklin et al. 2014) and clears
-both. The CPU sequential kernel runs the same passes in one thread per scene (the tets then in
-the coloured order, so both paths compute the same tets).
+both. The CPU frame kernel (kernels/xpbd_tet_sequential.py) runs the same passes in one thread per
+scene (the tets in the coloured order, so both paths compute the same tets).
 
 Differentiable path (decafsim.sim.volumetric, ``requires_grad``): the per-substep kernels below take
 separate in / out arrays that the fast path aliases (in place) and the taped path keeps
 distinct (pure launches, Warp backward enabled); :func:`~decafsim.kernels.xpbd_embedded.apply_node_to`
-then does not clear delta / count, which the backward pass reads again. The CPU sequential kernel
-is forward only.
+then does not clear delta / count, which the backward pass reads again.
 """
 
 import warp as wp
-
 from decafsim.kernels.xpbd_contact import SOURCE_NONE
-from decafsim.kernels.xpbd_embedded import apply_node, apply_node_to, embed, skin_contact, skin_friction
+from decafsim.kernels.xpbd_embedded import (
+    apply_node_to,
+    embed,
+    skin_contact,
+    skin_friction,
+)
 from decafsim.kernels.xpbd_tet import tet_correction, tet_project
-
 
 # ---------------------------------------------------------------------------------------------
 # kernels, launched per substep. "In" and "out" arrays may alias: the fast path passes the
@@ -254,67 +256,6 @@ def finish_nodes(
     i = wp.tid()
     p = apply_node_to(i, q_in, delta, count, clear, q_out)
     qd[i] = (p - x_prev[i]) * (damping_factor / h)
-
-
-@wp.kernel(enable_backward=False)
-def iterate_scene_sequential(
-    material: int,
-    iterations: int,
-    colour_count: int,
-    scene_count: int,
-    # Model:
-    seg_start: wp.array[wp.int32],
-    scene_node_start: wp.array[wp.int32],
-    scene_skin_start: wp.array[wp.int32],
-    tets: wp.array[wp.vec4i],
-    dm_inv: wp.array[wp.mat33],
-    rest_volume: wp.array[float],
-    tet_mu: wp.array[float],
-    tet_lambda: wp.array[float],
-    inv_mass: wp.array[float],
-    inv_h2: float,
-    skin_nodes: wp.array[wp.vec4i],
-    skin_weights: wp.array[wp.vec4],
-    scene_hand_start: wp.array[wp.int32],
-    scene_hand_count: wp.array[wp.int32],
-    hand_capsule_start: wp.array[wp.int32],
-    hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_thickness: wp.array[float],
-    # Control:
-    hand_lo: wp.array[wp.vec3],
-    hand_hi: wp.array[wp.vec3],
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s: float,
-    # State (in place):
-    q: wp.array[wp.vec3],
-    lam: wp.array[wp.vec2],
-    acc: wp.array[float],
-    src: wp.array[wp.int32],
-    delta: wp.array[wp.vec3],
-    count: wp.array[float],
-):
-    """All iterations of one substep for scene ``tid`` (CPU: one thread per scene, one launch).
-
-    Tets in the coloured order of :func:`solve_tets_colour`, then the skin contacts and their
-    averaged application exactly as :func:`contact_skin` + :func:`apply_delta`.
-    """
-    b = wp.tid()
-    for it in range(iterations):
-        for k in range(colour_count):
-            for t in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
-                tet_project(material, t, tets, dm_inv, rest_volume, tet_mu, tet_lambda, inv_mass, inv_h2, q, lam, q, lam)
-        for j in range(scene_skin_start[b], scene_skin_start[b + 1]):
-            skin_contact(j, b, skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
-                         hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
-                         a0, b0, a1, b1, r0, r1, s, q, acc, src, delta, count, acc, src)
-        for i in range(scene_node_start[b], scene_node_start[b + 1]):
-            apply_node(i, q, delta, count)
 
 
 @wp.kernel

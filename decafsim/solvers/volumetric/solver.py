@@ -90,7 +90,6 @@ class SolverVolumetric(SolverBase):
         # Jacobi tets are mass splitting (each tet sees w_k times the tets at node k; apply_delta divides by them)
         self._tet_inv_mass = model.split_inv_mass if self.method == "jacobi" else model.inv_mass
         self.sequential = self.schedule is Schedule.SEQUENTIAL
-        self._frame_kernel = True  # SEQUENTIAL: the frame kernel (False: one launch per substep, for comparison)
         dev, N, S = model.device, model.node_count, model.skin_count
         self._x_prev = wp.zeros(N, dtype=wp.vec3, device=dev)
         self._delta = wp.zeros(N, dtype=wp.vec3, device=dev)
@@ -209,7 +208,7 @@ class SolverVolumetric(SolverBase):
             self._warn_neohookean_step(dt)
         if self.model.requires_grad:
             self._step_tape(state_in, state_out, control, dt)
-        elif self.sequential and self._frame_kernel:
+        elif self.sequential:
             self._step_sequential(state_in, state_out, control, dt)
         else:
             self._step_fast(state_in, state_out, control, dt)
@@ -258,25 +257,19 @@ class SolverVolumetric(SolverBase):
             wp.launch(kv.clear_tets, dim=T, device=dev, outputs=[self._lam])
             tet_model = [m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, self._tet_inv_mass, inv_h2]
             contact = [m.skin_scene, m.skin_nodes, m.skin_weights, m.inv_mass] + self._hand_model() + [self._lo, self._hi] + caps + [s1]
-            if self.sequential:
-                wp.launch(kv.iterate_scene_sequential, dim=m.scene_count, device=dev,
-                          inputs=[self._material, I, m.colour_count, m.scene_count, m.seg_start, m.scene_node_start, m.scene_skin_start]
-                          + tet_model + [m.skin_nodes, m.skin_weights] + self._hand_model() + [self._lo, self._hi] + caps + [s1],
-                          outputs=[q, self._lam, self._acc, self._src, self._delta, self._count])
-            else:
-                for _ in range(I):
-                    if self.method == "gauss_seidel":
-                        for off, cnt in self._colours:
-                            wp.launch(kv.solve_tets_colour, dim=cnt, device=dev, inputs=[off, self._material] + tet_model
-                                      + [q, self._lam], outputs=[q, self._lam])
-                    else:
-                        wp.launch(kv.solve_tets_jacobi, dim=T, device=dev, inputs=[self._material] + tet_model + [q, self._lam],
-                                  outputs=[self._lam, self._delta, self._count])
-                        wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[1, q, self._delta, self._count], outputs=[q])
-                    if m.hand_count:
-                        wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, self._acc, self._src],
-                                  outputs=[self._delta, self._count, self._acc, self._src])
-                        wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[1, q, self._delta, self._count], outputs=[q])
+            for _ in range(I):
+                if self.method == "gauss_seidel":
+                    for off, cnt in self._colours:
+                        wp.launch(kv.solve_tets_colour, dim=cnt, device=dev, inputs=[off, self._material] + tet_model
+                                  + [q, self._lam], outputs=[q, self._lam])
+                else:
+                    wp.launch(kv.solve_tets_jacobi, dim=T, device=dev, inputs=[self._material] + tet_model + [q, self._lam],
+                              outputs=[self._lam, self._delta, self._count])
+                    wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[1, q, self._delta, self._count], outputs=[q])
+                if m.hand_count:
+                    wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, self._acc, self._src],
+                              outputs=[self._delta, self._count, self._acc, self._src])
+                    wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[1, q, self._delta, self._count], outputs=[q])
             if m.hand_count:
                 wp.launch(kv.friction_skin, dim=SK, device=dev,
                           inputs=[m.skin_nodes, m.skin_weights, m.inv_mass, m.hand_capsule_start, m.hand_capsule_count,

@@ -1,0 +1,125 @@
+"""The CPU frame kernel of SolverVolumetric (Schedule.SEQUENTIAL, kernels/xpbd_tet_sequential.py): a column's
+sag under gravity against linear elasticity, its rest state against the coloured Gauss-Seidel launches on the
+check block, skipped static tets, and the warm-started polar rotation."""
+
+import numpy as np
+import warp as wp
+from decafsim.kernels.xpbd_tet import polar_rotation_warm
+from shapes import CHECK_BLOCK_YOUNGS, check_block
+from shapes import tet_block as block
+
+from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead
+from decafsim.solvers import Schedule, SolverVolumetric
+
+wp.config.log_level = wp.LOG_WARNING
+G = 9.81
+
+
+def _settle(head, *, schedule, frames, substeps=10, iterations=10, damping=10.0):
+    b = VolumetricBuilder(gravity=(0.0, 0.0, -G))
+    b.add_head(head)
+    m = b.finalize("cpu")
+    solver = SolverVolumetric(m, substeps=substeps, iterations=iterations, damping=damping, schedule=schedule)
+    sa, sb, c = m.state(), m.state(), m.control()
+    for _ in range(frames):
+        solver.step(sa, sb, c, 0.02)
+        sa, sb = sb, sa
+    return solver, sa.q.numpy().astype(np.float64)
+
+
+def test_column_sags_under_gravity_as_linear_elasticity():
+    """A 10 x 10 x 40 mm column on a clamped base, nu = 0.05 (nearly no Poisson coupling, so the clamp hardly
+    matters): at rest under gravity u_z(z) = -rho g (H z - z^2 / 2) / E (uniaxial stress). Compared per layer of
+    nodes (mean): the Kuhn split of a 2 x 2 cross-section is not symmetric and leans the column, +-10 % across a
+    layer; the layer means come out 2.5-5.4 % above the closed form (converged: 80 frames or 100 iterations give
+    the same), the discretisation's and the clamp's share."""
+    H, E, rho = 0.04, 4e4, 1000.0
+    P, T, kin, _ = block(2, 2, 8, 0.01, 0.01, H)
+    head = VolumetricHead.from_tets(P, T, kinematic=kin, skin_V=P[:1], skin_F=np.zeros((0, 3), np.int64),
+                                    skin_tet=[0], skin_weights=[[1.0, 0.0, 0.0, 0.0]], youngs_modulus=E,
+                                    poisson_ratio=0.05, density=rho)
+    solver, x = _settle(head, schedule="sequential", frames=40, iterations=50)
+    assert solver.schedule is Schedule.SEQUENTIAL
+    z = P[:, 2]
+    uz = x[:, 2] - z
+    for level in np.unique(z)[1:]:
+        layer = np.isclose(z, level)
+        expected = -rho * G * (H * level - level * level / 2) / E
+        sag = uz[layer].mean()
+        assert abs(sag - expected) < 0.06 * abs(expected), (
+            f"layer z = {level * 1e3:.0f} mm sags {sag * 1e6:.2f} um, linear elasticity {expected * 1e6:.2f} um")
+
+
+def test_rest_state_equals_the_coloured_launches_on_the_check_block():
+    """The 864-tet check block (E 4-12 kPa per tet) on its two lowest node layers under gravity: the frame kernel
+    (SIMD lanes, warm-started rotations, the bottom cell layer's static tets skipped) settles where the coloured
+    Gauss-Seidel launches do, within float32."""
+    P, T, _, top, s = check_block()
+    base = P[:, 2] < 0.0041  # 4 mm cells: the two lowest node layers
+    E0, E1 = CHECK_BLOCK_YOUNGS
+    head = VolumetricHead.from_tets(P, T, kinematic=base, skin_V=P[top], skin_F=np.zeros((0, 3), np.int64),
+                                    youngs_modulus=E0 ** (1 - s) * E1 ** s, poisson_ratio=0.45)
+    seq_solver, seq = _settle(head, schedule="sequential", frames=25)
+    _, col = _settle(head, schedule="coloured", frames=25)
+    sag = np.abs(col - P).max()
+    assert 2e-5 < sag < 2e-4, f"setup: the block should sag ~0.04 mm, sagged {sag * 1e3:.4f} mm"
+    err = np.abs(seq - col).max()
+    assert err < 1e-3 * sag, f"sequential vs coloured rest state differ by {err * 1e9:.2f} nm (sag {sag * 1e6:.2f} um)"
+    moving = ~base[T].all(axis=1)
+    assert seq_solver.moving_tet_count == moving.sum() < len(T), (
+        f"{seq_solver.moving_tet_count} tets swept, {moving.sum()} of {len(T)} have a moving node")
+
+
+@wp.kernel
+def _polar_warm(f: wp.array[wp.mat33], start: wp.array[wp.quat], r_out: wp.array[wp.mat33], q_out: wp.array[wp.quat]):
+    i = wp.tid()
+    r, q = polar_rotation_warm(f[i], start[i])
+    r_out[i] = r
+    q_out[i] = q
+
+
+def test_warm_polar_rotation_matches_the_polar_rotation_from_near_and_far_starts():
+    """From a start 0.05 rad off (Newton steps) or 2.5 rad off (the cold fallback), and for inverted F, the
+    rotation equals the float64 closest rotation U diag(1, 1, det U V^T) V^T, and the quaternion is R's."""
+    rng = np.random.default_rng(11)
+    n = 1000
+    qb = rng.normal(size=(n, 4))
+    qb /= np.linalg.norm(qb, axis=1, keepdims=True)
+    f = _quat_matrix(qb) @ (np.eye(3) + rng.normal(scale=0.05, size=(n, 3, 3)))
+    f[-50:, :, 2] *= -1.0  # inverted
+    u, _, vt = np.linalg.svd(f)
+    d = np.ones((n, 3))
+    d[:, 2] = np.sign(np.linalg.det(u @ vt))
+    ref = (u * d[:, None, :]) @ vt
+    for angle in (0.05, 2.5):
+        axis = rng.normal(size=(n, 3))
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        q_off = np.concatenate([axis * np.sin(angle / 2), np.full((n, 1), np.cos(angle / 2))], axis=1)
+        start = np.array([_qmul(qb[i], q_off[i]) for i in range(n)])
+        fa = wp.array(f.astype(np.float32), dtype=wp.mat33, device="cpu")
+        qa = wp.array(start.astype(np.float32), dtype=wp.quat, device="cpu")
+        r_out = wp.zeros(n, dtype=wp.mat33, device="cpu")
+        q_out = wp.zeros(n, dtype=wp.quat, device="cpu")
+        wp.launch(_polar_warm, dim=n, inputs=[fa, qa], outputs=[r_out, q_out], device="cpu")
+        r = r_out.numpy().astype(np.float64)
+        err = np.abs(r - ref).max(axis=(1, 2))
+        assert err[:-50].max() < 5e-6, f"start {angle} rad off: max |R - R_ref| {err[:-50].max():.2e} (F #{err.argmax()})"
+        # inverted F: the closest rotation from wp.svd3 (3e-5 near rest, tests/test_xpbd_tet.py)
+        assert err[-50:].max() < 1e-4, f"inverted F, start {angle} rad off: max |R - R_ref| {err[-50:].max():.2e}"
+        rq = _quat_matrix(q_out.numpy().astype(np.float64))
+        assert np.abs(rq - r).max() < 1e-5, f"start {angle} rad off: quaternion and R differ by {np.abs(rq - r).max():.2e}"
+
+
+def _qmul(a, b):
+    x1, y1, z1, w1 = a
+    x2, y2, z2, w2 = b
+    return np.array([w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2, w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2, w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2])
+
+
+def _quat_matrix(q):
+    x, y, z, w = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1)], axis=1)
