@@ -3,8 +3,8 @@
 The default head's tissue tetrahedralised (decafsim.sim.volumetric, fTetWild, cached), a pointing
 finger pressing the left cheek in a cycle of frames; 50 fps, 10 substeps x 10 iterations.
 Each of ``--schedules`` of the volumetric solver (Gauss-Seidel: sequential on the CPU, coloured; Jacobi) and, in the same process, same
-machine, interleaved, the peers: decafsim's surface SolverXPBD on the skin mesh, and Newton 1.8's SolverXPBD on
-the *same tet mesh* (add_soft_mesh, same Lame parameters per tet, same masses, kinematic nodes with mass 0, no
+machine, interleaved, the peers: decafsim's surface SolverXPBD on the skin mesh, and Newton 1.8's SolverXPBD and
+SolverVBD (vertex block descent, Newton's soft-body solver; the particles coloured) on the *same tet mesh* (add_soft_mesh, same Lame parameters per tet, same masses, kinematic nodes with mass 0, no
 hand: Newton has no capsule SDF) captured as one graph per frame as Newton's examples do. On CUDA decafsim's two solvers
 replay captured graphs too (one per state parity; the hand's per-frame update stays a host copy).
 
@@ -165,28 +165,36 @@ def run(mesh, *, device, frames, substeps, iterations, material, schedules=None,
                                  density=vh.density, k_mu=mu, k_lambda=lam, k_damp=0.0, particle_radius=0.0)
                 for i in np.flatnonzero(vh.kinematic):
                     nb.particle_mass[int(i)] = 0.0
-                nm = nb.finalize()
-                ns = newton.solvers.SolverXPBD(nm, iterations=iterations)
-                n0, n1 = nm.state(), nm.state()
-                nc = nm.control()
+                nm_xpbd = nb.finalize()
+                nb.color()  # SolverVBD solves the particles colour by colour
+                nm_vbd = nb.finalize()
                 h = dt / substeps
+                for name, nm, make in (("newton", nm_xpbd, lambda m: newton.solvers.SolverXPBD(m, iterations=iterations)),
+                                       ("newton_vbd", nm_vbd, lambda m: newton.solvers.SolverVBD(m, iterations=iterations))):
+                    ns = make(nm)
+                    n0, n1 = nm.state(), nm.state()
+                    nc = nm.control()
 
-                def nframe():
-                    nonlocal n0, n1
-                    for _ in range(substeps):
-                        n0.clear_forces()
-                        ns.step(n0, n1, nc, None, h)
-                        n0, n1 = n1, n0
+                    def nframe():
+                        nonlocal n0, n1
+                        for _ in range(substeps):
+                            n0.clear_forces()
+                            ns.step(n0, n1, nc, None, h)
+                            n0, n1 = n1, n0
 
-                nframe()  # compile
-                graph = None
-                if dev.is_cuda:
-                    with wp.ScopedCapture() as cap:
-                        nframe()
-                    graph = cap.graph
-                rec["newton_ms_per_frame"] = _time_frames(lambda f: wp.capture_launch(graph) if graph else nframe(), frames, dev)
+                    nframe()  # compile
+                    graph = None
+                    if dev.is_cuda:
+                        with wp.ScopedCapture() as cap:
+                            nframe()
+                        graph = cap.graph
+                    rec[f"{name}_ms_per_frame"] = _time_frames(lambda f: wp.capture_launch(graph) if graph else nframe(),
+                                                              frames, dev)
+                    q = n0.particle_q.numpy()
+                    rec[f"{name}_finite"] = bool(np.isfinite(q).all())
                 rec["newton_version"] = newton.__version__
-                rec["newton_note"] = "SolverXPBD tets (k_mu, k_lambda per tet), same masses/kinematic nodes, no hand contact"
+                rec["newton_note"] = ("SolverXPBD and SolverVBD tets (k_mu, k_lambda per tet), same masses/kinematic nodes, "
+                                      "no hand contact")
     return rec
 
 
