@@ -48,6 +48,9 @@ def add_arguments(parser):
     ft.add_argument("--probes", type=int, default=8, help="random probes of the identifiability estimate (0: skip)")
     ft.add_argument("--noise-mm", type=float, default=0.1, help="observation noise [mm] for the identifiability report")
     ft.add_argument("--no-usd", action="store_true", help="do not write the USD of the fitted run")
+    ft.add_argument("--solver", choices=("dynamic", "static"), default="dynamic",
+                    help="dynamic: the scene's XPBD rollout (taped); static: each frame's equilibrium (SolverStatic, "
+                         "adjoint gradients: the fit does not depend on substeps; for observations at rest)")
     ft.add_argument("--device", default=None, help="Warp device: cpu or cuda")
     ft.add_argument("--out", required=True, help="output folder")
 
@@ -159,9 +162,14 @@ def run_fit_command(args) -> int:
     observed = load_observed(args.observed, problem)
     params = _params(args, problem)
     frames = min(problem.frames, observed.shape[0])
+    rollout = None
+    if args.solver == "static":
+        from decafsim.tuning.static_fit import StaticRollout
+
+        rollout = StaticRollout(problem, frames=frames, device=args.device)
     result = fit_stiffness(problem, observed, params, iterations=args.iterations, lr=args.lr, lr_final=args.lr / 10.0,
                            frames=frames, device=args.device, progress=not args.quiet, probes=args.probes,
-                           noise_mm=args.noise_mm)
+                           noise_mm=args.noise_mm, rollout=rollout)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     smap, clipped = fitted_map(problem, result)
@@ -182,7 +190,8 @@ def run_fit_command(args) -> int:
         usd = [str(p) for p in write_recording(rec, out / "fitted.usda", color_by="stiffness")]
     small = len(result.names) <= 64
     summary = {
-        "scene": str(args.scene), "observed": str(args.observed), "params": args.params, "frames": frames,
+        "scene": str(args.scene), "observed": str(args.observed), "params": args.params, "solver": args.solver,
+        "frames": frames,
         "values": result.values if small else None, "scale": result.scale, "loss_mm2": result.loss,
         "loss_history_mm2": [h["loss"] for h in result.history], "iterations": args.iterations,
         "clipped_vertices": clipped, "seconds": result.seconds, "forward_s": result.forward_s,
