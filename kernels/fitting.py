@@ -4,7 +4,7 @@ Layout: T frames are stacked. Head vertex ``i`` of frame ``t`` is ``head[t * V +
 ``j`` of frame ``t`` is ``hand[t * Vh + j]`` (``V``, ``Vh`` the per-frame vertex counts); positions
 in metres, all in one frame (the world frame: Eq. 9-11 are invariant to a common rigid motion).
 
-Each term is two kinds of kernels:
+Eq. 9 and the first term of Eq. 10 are two kinds of kernels each:
 
 - a *search* kernel (``nearest_in_set``, ``collision_detect``) that picks, per query point, the
   index of the point its ``min`` selects. It is launched with ``record_tape=False``: an index is
@@ -14,13 +14,22 @@ Each term is two kinds of kernels:
   gradient at the minimiser (exact wherever the minimiser is unique), which is what the value
   kernel's adjoint gives.
 
+The two L_regDef energies (``edge_length_energy``, ``dihedral_energy``) are *fused* instead: one
+kernel accumulates the energy and, on request, its analytic gradient with respect to the deformed and
+the undeformed points into gradient buffers (the caller scales them by the loss slot's upstream
+gradient); they are launched outside the tape. Their energies are the largest of the fit (tens of
+thousands of hinges per frame), and a taped kernel's adjoint replays the forward and differentiates
+both angles of every hinge, ~3x the cost of the hand-written gradient.
+
+Search and fused kernels are compiled without adjoints (``enable_backward=False``).
+
 On CPU the atomic sums run in thread order, so values and gradients are bitwise reproducible.
 """
 
 import warp as wp
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def nearest_in_set(
     # Model:
     query_index: wp.array[int],
@@ -99,7 +108,7 @@ def penetration_depth(mesh: wp.uint64, p: wp.vec3, leak_distance: float, use_win
     return 0.0
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def collision_detect(
     # Model:
     head_meshes: wp.array[wp.uint64],
@@ -110,6 +119,8 @@ def collision_detect(
     winding_accuracy: float,
     winding_threshold: float,
     # State in:
+    head_lower_in: wp.array[wp.vec3],
+    head_upper_in: wp.array[wp.vec3],
     head_points_in: wp.array[wp.vec3],
     hand_points_in: wp.array[wp.vec3],
     # State out:
@@ -118,20 +129,26 @@ def collision_detect(
 ):
     """Eq. 10 search: hand vertices inside the face mesh, and each one's nearest head vertex.
 
-    One thread per (frame, hand vertex). Inside = negative sign of the closest-point query on frame
-    t's head mesh: with ``use_winding_number`` 1 the generalised winding number
-    (``wp.mesh_query_point_sign_winding_number``, robust on the open neck, what the dataset labels
-    use; ~25 us per point on CPU), with 0 the normal of the closest face
-    (``wp.mesh_query_point_sign_normal``, ~1 us, the same answer for points near a smooth surface).
-    Points farther than ``leak_distance`` [m] from the surface are not counted (DICE suppresses
-    signed distances beyond 5 cm the same way). Writes the global index of the nearest head vertex
-    (brute force over the frame's V vertices) or -1, and the penetration depth [m] (0 outside).
+    One thread per (frame, hand vertex). A point outside frame t's head bounding box
+    ``[head_lower_in[t], head_upper_in[t]]`` is outside the mesh and skips the mesh query (most of
+    the hand, most of the time: the cull that makes the test cheap). Inside = negative sign of the
+    closest-point query on frame t's head mesh: with ``use_winding_number`` 1 the generalised winding
+    number (``wp.mesh_query_point_sign_winding_number``, robust on the open neck, what the dataset
+    labels use; ~25 us per point on CPU, the mesh must support it), with 0 the normal of the closest
+    face (``wp.mesh_query_point_sign_normal``, ~1 us, the same answer for points near a smooth
+    surface). Points farther than ``leak_distance`` [m] from the surface are not counted (DICE
+    suppresses signed distances beyond 5 cm the same way). Writes the global index of the nearest
+    head vertex (brute force over the frame's V vertices) or -1, and the penetration depth [m] (0 outside).
     """
     tid = wp.tid()
     t = tid // hand_vertex_count
     p = hand_points_in[tid]
     nearest_out[tid] = -1
     penetration_out[tid] = 0.0
+    lo = head_lower_in[t]
+    hi = head_upper_in[t]
+    if p[0] < lo[0] or p[1] < lo[1] or p[2] < lo[2] or p[0] > hi[0] or p[1] > hi[1] or p[2] > hi[2]:
+        return
     depth = penetration_depth(head_meshes[t], p, leak_distance, use_winding_number, winding_accuracy, winding_threshold)
     if depth > 0.0:
         penetration_out[tid] = depth
@@ -171,7 +188,7 @@ def collision_penalty(
         wp.atomic_add(loss_out, slot, frame_weight * wp.dot(d, d))
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def edge_length_energy(
     # Model:
     edges: wp.array2d[int],
@@ -180,16 +197,23 @@ def edge_length_energy(
     vertex_count: int,
     frame_weight: float,
     slot: int,
+    points_gradient: int,
+    rest_gradient: int,
     # State in:
     points_in: wp.array[wp.vec3],
     rest_points_in: wp.array[wp.vec3],
     # State out:
     loss_out: wp.array[float],
+    points_grad_out: wp.array[wp.vec3],
+    rest_grad_out: wp.array[wp.vec3],
 ):
     """Edge term of L_regDef, Eq. 11: ``sum_i s_edge^i (l_i - l0_i)^2`` [m^2]; one thread per (frame, edge).
 
     l_i = edge length of the deformed head, l0_i of the undeformed head of the same frame (the
-    fitted model F(Phi_f) without p), so shape and expression changes are not penalised.
+    fitted model F(Phi_f) without p), so shape and expression changes are not penalised. Fused:
+    with ``points_gradient`` / ``rest_gradient`` 1 also accumulates d(loss_out[slot]) / d(points_in)
+    into ``points_grad_out`` and d / d(rest_points_in) into ``rest_grad_out`` [m]
+    (dl/dx_j = (x_j - x_i) / l, the zero-length edge contributing no gradient).
     """
     tid = wp.tid()
     t = tid // edge_count
@@ -197,35 +221,86 @@ def edge_length_energy(
     base = t * vertex_count
     i = base + edges[e, 0]
     j = base + edges[e, 1]
-    l = wp.length(points_in[j] - points_in[i])
-    l0 = wp.length(rest_points_in[j] - rest_points_in[i])
-    wp.atomic_add(loss_out, slot, frame_weight * edge_stiffness[e] * (l - l0) * (l - l0))
+    d = points_in[j] - points_in[i]
+    d0 = rest_points_in[j] - rest_points_in[i]
+    l = wp.length(d)
+    l0 = wp.length(d0)
+    c = frame_weight * edge_stiffness[e]
+    wp.atomic_add(loss_out, slot, c * (l - l0) * (l - l0))
+    if points_gradient != 0 and l > 0.0:
+        g = (2.0 * c * (l - l0) / l) * d
+        wp.atomic_add(points_grad_out, j, g)
+        wp.atomic_sub(points_grad_out, i, g)
+    if rest_gradient != 0 and l0 > 0.0:
+        g0 = (-2.0 * c * (l - l0) / l0) * d0
+        wp.atomic_add(rest_grad_out, j, g0)
+        wp.atomic_sub(rest_grad_out, i, g0)
 
 
 @wp.func
-def hinge_angle(p1: wp.vec3, p2: wp.vec3, p3: wp.vec3, p4: wp.vec3):
-    """Signed dihedral angle [rad] of the hinge p1-p2 between triangles (p1, p2, p3) and (p2, p1, p4).
+def angle_difference(s: float, c: float, s0: float, c0: float):
+    """phi - phi0 [rad] wrapped to (-pi, pi], from unnormalised (sin, cos) pairs (s, c) of phi and (s0, c0) of phi0.
 
-    The convention of :mod:`decafsim.kernels.xpbd_bend` (Eq. 18): nA = e x (p3 - p1),
-    nB = (p1 - p2) x (p4 - p2), angle = atan2((nA x nB) . e / |e|, nA . nB), 0 for a flat hinge.
-    Returns (angle, ok) with ok = 0 for a degenerate hinge (zero-area triangle), whose angle is 0.
+    atan2(s c0 - c s0, c c0 + s s0) (one atan2 for two angles); when the difference is below 0.1 rad
+    (y < 0.1 x, nearly every hinge of a regularised head) the series z - z^3/3 + z^5/5 - z^7/7 of
+    atan(z), z = y / x, whose first omitted term (z^9 / 9 < 1.2e-10) is below float32 rounding:
+    Warp's CPU atan2 costs ~35 ns, most of the bending kernel otherwise.
+    """
+    y = s * c0 - c * s0
+    x = c * c0 + s * s0
+    if x > 0.0 and wp.abs(y) < 0.1 * x:
+        z = y / x
+        z2 = z * z
+        return z * (1.0 - z2 * (1.0 / 3.0 - z2 * (0.2 - z2 * (1.0 / 7.0))))
+    return wp.atan2(y, x)
+
+
+@wp.func
+def add_hinge_angle_gradient(grad: wp.array[wp.vec3], i1: int, i2: int, i3: int, i4: int, p1: wp.vec3, p2: wp.vec3,
+                             p3: wp.vec3, p4: wp.vec3, scale: float):
+    """grad[i_k] += scale * d(angle) / d(p_k) for a non-degenerate hinge (Bridson et al. 2003).
+
+    With e = p2 - p1, nA, nB as :func:`hinge_sin_cos`: d/dp3 = -|e| nA / |nA|^2, d/dp4 = -|e| nB / |nB|^2,
+    and for the hinge's own vertices, with t_k = (p_k - p1) . e / |e|^2 the position of wing k along e,
+    d/dp1 = -(1 - t3) d/dp3 - (1 - t4) d/dp4, d/dp2 = -t3 d/dp3 - t4 d/dp4 (a rigid motion leaves the
+    angle unchanged).
+    """
+    e = p2 - p1
+    na = wp.cross(e, p3 - p1)
+    nb = wp.cross(p1 - p2, p4 - p2)
+    e2 = wp.dot(e, e)
+    elen = wp.sqrt(e2)
+    g3 = (-elen / wp.dot(na, na)) * na
+    g4 = (-elen / wp.dot(nb, nb)) * nb
+    t3 = wp.dot(p3 - p1, e) / e2
+    t4 = wp.dot(p4 - p1, e) / e2
+    wp.atomic_add(grad, i1, scale * (-(1.0 - t3) * g3 - (1.0 - t4) * g4))
+    wp.atomic_add(grad, i2, scale * (-t3 * g3 - t4 * g4))
+    wp.atomic_add(grad, i3, scale * g3)
+    wp.atomic_add(grad, i4, scale * g4)
+
+
+@wp.func
+def hinge_sin_cos(p1: wp.vec3, p2: wp.vec3, p3: wp.vec3, p4: wp.vec3):
+    """The dihedral angle of the hinge p1-p2 between triangles (p1, p2, p3) and (p2, p1, p4), as (sin, cos) times |nA| |nB|.
+
+    The convention of :mod:`decafsim.kernels.xpbd_bend` (Eq. 18): nA = e x (p3 - p1), nB = (p1 - p2) x (p4 - p2),
+    angle = atan2((nA x nB) . e / |e|, nA . nB), 0 for a flat hinge. (0, 0) for a degenerate hinge (a zero-area
+    triangle or edge).
     """
     e = p2 - p1
     na = wp.cross(e, p3 - p1)
     nb = wp.cross(p1 - p2, p4 - p2)
     elen = wp.length(e)
-    angle = float(0.0)
-    ok = float(0.0)
+    s = float(0.0)
+    c = float(0.0)
     if elen > 0.0:
         s = wp.dot(wp.cross(na, nb), e) / elen
         c = wp.dot(na, nb)
-        if s * s + c * c > 0.0:
-            angle = wp.atan2(s, c)
-            ok = 1.0
-    return angle, ok
+    return s, c
 
 
-@wp.kernel
+@wp.kernel(enable_backward=False)
 def dihedral_energy(
     # Model:
     bends: wp.array2d[int],
@@ -234,16 +309,23 @@ def dihedral_energy(
     vertex_count: int,
     frame_weight: float,
     slot: int,
+    points_gradient: int,
+    rest_gradient: int,
     # State in:
     points_in: wp.array[wp.vec3],
     rest_points_in: wp.array[wp.vec3],
     # State out:
     loss_out: wp.array[float],
+    points_grad_out: wp.array[wp.vec3],
+    rest_grad_out: wp.array[wp.vec3],
 ):
     """Bending term of L_regDef, Eq. 11: ``sum_i s_bend^i (phi_i - phi0_i)^2`` [rad^2]; one thread per (frame, quad).
 
     ``bends`` rows are (p1, p2, p3, p4) of :func:`decafsim.geometry.topology.bend_quads` (p1-p2 the shared
-    edge); phi of the deformed head, phi0 of the undeformed head of the same frame.
+    edge); phi of the deformed head, phi0 of the undeformed head of the same frame (the difference wrapped to
+    (-pi, pi], :func:`angle_difference`); a hinge degenerate in either adds nothing. Fused: with ``points_gradient`` / ``rest_gradient`` 1 also accumulates the
+    analytic d(loss_out[slot]) / d(points_in) into ``points_grad_out`` and d / d(rest_points_in) into
+    ``rest_grad_out`` [rad^2 / m] (:func:`add_hinge_angle_gradient`).
     """
     tid = wp.tid()
     t = tid // bend_count
@@ -253,11 +335,25 @@ def dihedral_energy(
     i2 = base + bends[b, 1]
     i3 = base + bends[b, 2]
     i4 = base + bends[b, 3]
-    phi, ok = hinge_angle(points_in[i1], points_in[i2], points_in[i3], points_in[i4])
-    phi0, ok0 = hinge_angle(rest_points_in[i1], rest_points_in[i2], rest_points_in[i3], rest_points_in[i4])
-    if ok * ok0 > 0.0:
-        d = phi - phi0
-        wp.atomic_add(loss_out, slot, frame_weight * bend_stiffness[b] * d * d)
+    p1 = points_in[i1]
+    p2 = points_in[i2]
+    p3 = points_in[i3]
+    p4 = points_in[i4]
+    r1 = rest_points_in[i1]
+    r2 = rest_points_in[i2]
+    r3 = rest_points_in[i3]
+    r4 = rest_points_in[i4]
+    s, c = hinge_sin_cos(p1, p2, p3, p4)
+    s0, c0 = hinge_sin_cos(r1, r2, r3, r4)
+    # (not a product of squares: |nA| |nB| of millimetre triangles is ~1e-12, its fourth power underflows float32)
+    if (s != 0.0 or c != 0.0) and (s0 != 0.0 or c0 != 0.0):
+        k = frame_weight * bend_stiffness[b]
+        d = angle_difference(s, c, s0, c0)
+        wp.atomic_add(loss_out, slot, k * d * d)
+        if points_gradient != 0:
+            add_hinge_angle_gradient(points_grad_out, i1, i2, i3, i4, p1, p2, p3, p4, 2.0 * k * d)
+        if rest_gradient != 0:
+            add_hinge_angle_gradient(rest_grad_out, i1, i2, i3, i4, r1, r2, r3, r4, -2.0 * k * d)
 
 
 @wp.kernel

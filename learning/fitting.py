@@ -32,8 +32,8 @@ import torch
 from decafsim.errors import DecafsimError, ShapeError, TrainingError
 
 from .fit_params import FitParams
-from .fitting_terms import (TERM_SLOTS, GeometryTerms, HandFK, TorchHeadModel, axis_angle_to_matrix_torch,
-                            default_init, fit_metrics, project_points)
+from .fitting_terms import (TERM_SLOTS, GeometryTerms, HandFK, TemporalSmoothness, TorchHeadModel,
+                            axis_angle_to_matrix_torch, default_init, fit_metrics, project_points)
 
 __all__ = ["FitConfig", "FitInputs", "FitParams", "FitResult", "DepthPriorSamples", "fit_sequence", "fit_metrics",
            "LOSS_TERMS"]
@@ -388,7 +388,7 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
     from decafsim.assets.hand_kinematics import HandKinematics
 
     f64 = torch.float64
-    th = TorchHeadModel(model)
+    th = TorchHeadModel(model, dtype=torch.float32)  # float32 as the Warp terms: half the memory traffic
     kin = HandKinematics(hand_model, batch_size=T, device="cpu", requires_grad=True)
     edges, s_edge, bends, s_bend = _head_stiffness(asset, model.faces)
     thr = float(config.contact_threshold)
@@ -421,7 +421,9 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
         "hand_pose": P(init.hand_pose, dt=torch.float32), "hand_rotation": P(init.hand_rotation, dt=torch.float32),
         "hand_translation": P(init.hand_translation, dt=torch.float32),
         "hand_shape": P(init.hand_shape, config.fit_hand_shape, torch.float32),
-        "displacement": P(init.displacement if fit_p else inputs.displacement0, fit_p, torch.float32),
+        # p coordinate-major [T, 3, V], as the head model's vertices (TorchHeadModel)
+        "displacement": P(np.ascontiguousarray(np.swapaxes(init.displacement if fit_p else inputs.displacement0, 1, 2)),
+                          fit_p, torch.float32),
     }
     lr = {"head_rotation": config.lr_rotation, "hand_rotation": config.lr_rotation,
           "head_translation": config.lr_translation, "hand_translation": config.lr_translation,
@@ -433,10 +435,9 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
     if samples is not None:
         prior["joints"], prior["weights"] = torch.from_numpy(samples.joints), torch.from_numpy(samples.weights)
 
-    def smooth(x):  # velocity and acceleration terms of Eq. 7: |V_t+1 - V_t|^2, |V_t+1 - 2 V_t + V_t-1|^2
-        v = (x[1:] - x[:-1]).pow(2).sum((1, 2)).mean() if len(x) > 1 else x.new_zeros(())
-        a = (x[2:] - 2 * x[1:-1] + x[:-2]).pow(2).sum((1, 2)).mean() if len(x) > 2 else x.new_zeros(())
-        return v, a
+    # velocity and acceleration terms of Eq. 7: lambda_V' |V_t+1 - V_t|^2 + lambda_V'' |V_t+1 - 2 V_t + V_t-1|^2
+    face_smooth = TemporalSmoothness(T, config.face_velocity_weight, config.face_acceleration_weight)
+    hand_smooth = TemporalSmoothness(T, config.hand_velocity_weight, config.hand_acceleration_weight)
 
     def reproj(points, side):  # Eq. 6 in normalised image coordinates, mean over keypoints and frames
         kp, w = obs[side]
@@ -448,48 +449,52 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
 
     def evaluate(with_geometry):
         c = config
+        # the head coordinate-major [T, 3, V] (TorchHeadModel), float32 as the Warp terms: half the memory traffic
         rest = th.vertices(prm["head_shape"], prm["head_expression"], prm["head_jaw"], prm["head_rotation"],
-                           prm["head_translation"])
+                           prm["head_translation"], channels_first=True)
         R = axis_angle_to_matrix_torch(prm["head_rotation"])
-        head = rest + prm["displacement"].double() @ R.transpose(1, 2)
+        Rf, p = R.float(), prm["displacement"]
         hshape = prm["hand_shape"][None].expand(T, -1)
         hv, hj = HandFK.apply(kin, prm["hand_pose"], hshape, prm["hand_rotation"], prm["hand_translation"])
-        hv, hj = hv.double(), hj.double()
-        rest_c = rest.detach()  # Eq. 11 regularises the update of p: Phi_f is a constant there
-        reg_head = rest_c + prm["displacement"].double() @ R.detach().transpose(1, 2)
         if with_geometry:
-            terms = geom.apply(head.float(), reg_head.float(), rest_c.float(), prm["displacement"], hv.float()).double()
-        else:  # Eq. 9-11 not evaluated (warm-up, or off): NaN in the history, 0 in the objective
-            terms = head.new_full((len(TERM_SLOTS),), math.nan)
-        fv, fa = smooth(rest)
-        hvv, hva = smooth(hv)
+            head = torch.baddbmm(rest, Rf, p)  # F(Phi_f) + R p
+            landmarks = head[:, :, lmk]
+            rest_c = rest.detach()  # Eq. 11 regularises the update of p: Phi_f is a constant there
+            reg_head = torch.baddbmm(rest_c, Rf.detach(), p)
+            terms = geom.apply(head.transpose(1, 2), reg_head.transpose(1, 2), rest_c.transpose(1, 2), p.transpose(1, 2),
+                               hv).double()
+        else:  # Eq. 9-11 not evaluated (warm-up, or off): NaN in the history, 0 in the objective; the deformed
+            # head is needed at the landmarks only
+            head = None
+            landmarks = torch.baddbmm(rest[:, :, lmk], Rf, p[:, :, lmk])
+            terms = R.new_full((len(TERM_SLOTS),), math.nan)
+        landmarks, hj = landmarks.transpose(1, 2).double(), hj.double()
         val = {
-            "face_2d": reproj(head[:, lmk], "face"),
+            "face_2d": reproj(landmarks, "face"),
             "face_reg": (c.face_shape_weight * prm["head_shape"].pow(2).sum()
                          + c.face_expression_weight * prm["head_expression"].pow(2).sum(-1).mean()
-                         + c.face_velocity_weight * fv + c.face_acceleration_weight * fa),
+                         + face_smooth(rest).double()),
             "hand_2d": reproj(hj, "hand"),
-            "hand_reg": (c.hand_shape_weight * prm["hand_shape"].double().pow(2).sum() + c.hand_velocity_weight * hvv
-                         + c.hand_acceleration_weight * hva),
+            "hand_reg": c.hand_shape_weight * prm["hand_shape"].double().pow(2).sum() + hand_smooth(hv).double(),
             "touch": terms[0] + terms[1],
             "collision": terms[2],
             "regdef": c.regdef_edge_weight * terms[3] + c.regdef_bend_weight * terms[4]
                       + c.regdef_displacement_weight * terms[5],
         }
         if samples is not None:  # Eq. 13: camera depth of the hand joints vs T(J*_i) = R J* + c
-            cen = rest.mean(1)
+            cen = rest.mean(2).double()
             cand = torch.einsum("tab,tukb->tuka", R, prior["joints"]) + cen[:, None, None, :]
             zc = cand @ E[:, None, :3, :3].transpose(-1, -2) + E[:, None, None, :3, 3]
             _, zh = project_points(hj, K, E)
             val["depth"] = (prior["weights"] * (zh[:, None, :] - zc[..., 2]).pow(2).sum(-1)).sum(-1).mean()
         else:
-            val["depth"] = head.new_zeros(())
+            val["depth"] = R.new_zeros(())
         total = (val["face_2d"] + val["face_reg"] + val["hand_2d"] + val["hand_reg"]
                  + (c.touch_weight * val["touch"] if c.use_touch and with_geometry else 0.0)
                  + (c.collision_weight * (val["collision"] + val["regdef"]) if c.use_collision and with_geometry else 0.0)
                  + (c.depth_weight * val["depth"] if samples is not None else 0.0))
         val["total"] = total
-        return total, val, (head, rest, hv, hj)
+        return total, val, (None if head is None else head.transpose(1, 2), rest.transpose(1, 2), hv, hj)
 
     history = {k: [] for k in LOSS_TERMS}
     n = warm + int(config.iterations)
@@ -501,7 +506,7 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
             opt.zero_grad(set_to_none=True)
         with torch.set_grad_enabled(it < n and opt is not None):
             # the Warp geometry only where it is in the objective, and once at the end for the record
-            total, val, out = evaluate(it == n or (geometric and it >= warm))
+            total, val, out = evaluate(it == n or opt is None or (geometric and it >= warm))
         if not math.isfinite(total.item()):
             raise TrainingError(f"fit_sequence ({inputs.source}): non-finite loss at iteration {it} "
                                 f"({ {k: float(torch.as_tensor(v).detach()) for k, v in val.items()} }); lower the learning rates or give a better init")
@@ -518,7 +523,8 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
             print(f"fit: iteration {it + 1}/{n}, loss {v['total']:.6g}, 2D face {v['face_2d']:.3g} hand {v['hand_2d']:.3g}, "
                   f"touch {v['touch']:.3g}, col {v['collision']:.3g}")
     head, rest, hv, hj = (x.detach().numpy() for x in out)
-    fitted = FitParams(**{k: prm[k].detach().double().numpy().copy() for k in prm})
+    fitted = FitParams(**{k: prm[k].detach().double().numpy().copy() for k in prm if k != "displacement"},
+                       displacement=np.ascontiguousarray(np.swapaxes(prm["displacement"].detach().double().numpy(), 1, 2)))
     return FitResult(params=fitted, initial=init, head_vertices=head.astype(np.float32), head_rest=rest.astype(np.float32),
                      hand_vertices=hv.astype(np.float32), hand_joints=hj.astype(np.float32), history=history,
                      final={k: v[-1] for k, v in history.items()}, config=config, collision_count=geom.collision_count,

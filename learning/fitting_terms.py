@@ -23,7 +23,7 @@ from decafsim.errors import DecafsimError, ShapeError
 from decafsim.kernels import fitting as kf
 
 __all__ = ["TorchHeadModel", "axis_angle_to_matrix_torch", "project_points", "HandFK", "GeometryTerms",
-           "TERM_SLOTS", "default_init", "fit_metrics"]
+           "TemporalSmoothness", "TERM_SLOTS", "default_init", "fit_metrics"]
 
 #: Slots of the loss array :class:`GeometryTerms` returns.
 TERM_SLOTS = ("touch_face_to_hand", "touch_hand_to_face", "collision", "regdef_edge", "regdef_bend",
@@ -57,71 +57,134 @@ def project_points(points, K, world_to_camera):
     return uvw[..., :2] / uvw[..., 2:3], xc[..., 2]
 
 
+class _QuadraticForm(torch.autograd.Function):
+    """0.5 x^T Q x summed over the columns of x [T, N] for a symmetric Q [T, T]; the backward is the cached Q x."""
+
+    @staticmethod
+    def forward(ctx, x, Q):
+        y = Q @ x
+        ctx.save_for_backward(y)
+        return 0.5 * (x * y).sum()
+
+    @staticmethod
+    def backward(ctx, grad):
+        (y,) = ctx.saved_tensors
+        return grad * y, None
+
+
+class TemporalSmoothness:
+    """The velocity and acceleration terms of Eq. 7 for T frames of N points, as one quadratic form.
+
+    ``smoothness(x)`` for x [T, N, 3] [m] = ``velocity_weight`` mean_t sum |x_t+1 - x_t|^2 + ``acceleration_weight``
+    mean_t sum |x_t+1 - 2 x_t + x_t-1|^2 [m^2] (a term with fewer than 2 / 3 frames is 0), computed as 0.5 x^T Q x
+    with the banded Q = 2 (w_v / (T-1) D1^T D1 + w_a / (T-2) D2^T D2) (D1, D2 the difference operators along
+    the frames): one [T, T] x [T, 3N] product forward, its cached result as the gradient (the slices of the
+    direct form cost a zero-filled full-size gradient each).
+    """
+
+    def __init__(self, frame_count: int, velocity_weight: float, acceleration_weight: float, dtype=torch.float64):
+        T = int(frame_count)
+        Q = np.zeros((T, T))
+        for order, weight in ((1, float(velocity_weight)), (2, float(acceleration_weight))):
+            if T > order and weight != 0.0:
+                D = np.diff(np.eye(T), n=order, axis=0)  # [T - order, T]
+                Q += 2.0 * weight / (T - order) * (D.T @ D)
+        self.Q = torch.tensor(Q, dtype=dtype)
+        self.active = bool(np.any(Q))
+
+    def __call__(self, x):
+        if not self.active:
+            return x.new_zeros(())
+        return _QuadraticForm.apply(x.reshape(x.shape[0], -1), self.Q.to(x.dtype))
+
+
 class TorchHeadModel:
-    """The decafsim head model's forward pass in torch (float64), batched over T frames.
+    """The decafsim head model's forward pass in torch, batched over T frames (float64, or ``dtype``).
 
     ``vertices(shape [S'], expression [T, E'], jaw [T, 3], rotation [T, 3], translation [T, 3])`` ->
     [T, V, 3] [m], the same as ``HeadModel.__call__`` per frame (S' <= shape_count, E' <=
-    expression_count coefficients; the rest are zero). Also gives ``rest_joints`` and ``faces``.
+    expression_count coefficients; the rest are zero); ``channels_first=True`` gives the same
+    vertices as [T, 3, V] (contiguous; what the fit works in). ``shaped`` gives the rest mesh and
+    joints before posing.
+
+    The vertices are computed coordinate-major ([T, 3, V]): blendshapes as one [T, K] x [K, 3V]
+    product each, linear blend skinning sum_j w_vj (R_j v + t_j) as one [3, 3] x [3, V] product per
+    joint and frame. Products with a trailing dimension of 3 ([V, 3] x [3, 3]) run ~10x slower in
+    torch on a CPU, and the per-vertex blended matrices of the textbook form cost [T, V, 3, 3].
     """
 
-    def __init__(self, model):
-        f64 = torch.float64
+    def __init__(self, model, dtype=torch.float64):
+        self.dtype = dtype
         self.model = model
-        self.template = torch.tensor(model.v_template, dtype=f64)
-        self.shapedirs = torch.tensor(model.shapedirs, dtype=f64)
-        self.exprdirs = torch.tensor(model.exprdirs, dtype=f64)
-        self.joints = torch.tensor(model.joints, dtype=f64)
-        self.weights = torch.tensor(model.weights, dtype=f64)
+        V = model.vertex_count
+        as_t = lambda a: torch.tensor(np.asarray(a), dtype=dtype)  # noqa: E731
+        self.template = as_t(model.v_template)
+        self.shapedirs = as_t(model.shapedirs)
+        self.exprdirs = as_t(model.exprdirs)
+        self.joints = as_t(model.joints)
+        self.weights = as_t(model.weights)
         self.wsum = self.weights.sum(0).clamp_min(1e-12)
         self.parents = [int(p) for p in model.parents]
         self.jaw_joint = int(model.jaw_joint)
-        self.vertex_count = model.vertex_count
+        self.vertex_count = V
+        # coordinate-major blendshapes [3V, K], and the joint regressor applied to them [3J, K]
+        self._template_cm = self.template.T.contiguous()  # [3, V]
+        self._shape_matrix = self.shapedirs.permute(1, 0, 2).reshape(3 * V, -1)
+        self._expr_matrix = self.exprdirs.permute(1, 0, 2).reshape(3 * V, -1)
+        regress = lambda d: torch.einsum("vj,vck->jck", self.weights, d) / self.wsum[:, None, None]  # noqa: E731
+        self._shape_joints = regress(self.shapedirs).reshape(-1, self.shapedirs.shape[2])
+        self._expr_joints = regress(self.exprdirs).reshape(-1, self.exprdirs.shape[2])
+        self._skin_weights = self.weights.T.contiguous()  # [J, V]
 
-    def shaped(self, shape, expression):
-        """Blendshaped rest vertices [T, V, 3] and their joints [T, J, 3] (before posing)."""
-        v = self.template
+    def _blend(self, shape, expression):
+        """Coordinate-major rest vertices [T, 3, V] and joints [T, J, 3] from shape and expression."""
+        V, J, T = self.vertex_count, len(self.parents), expression.shape[0]
+        dv = self._template_cm.reshape(1, 3 * V)
+        dj = self.joints.reshape(1, 3 * J)
         if shape is not None and shape.numel():
             if shape.shape[-1] > self.shapedirs.shape[2]:
                 raise ShapeError(f"TorchHeadModel: {shape.shape[-1]} shape coefficients, the model has {self.shapedirs.shape[2]}")
-            v = v + torch.einsum("vck,k->vc", self.shapedirs[:, :, : shape.shape[-1]], shape)
-        v = v.expand(expression.shape[0], -1, -1)
+            k = shape.shape[-1]
+            dv = dv + (self._shape_matrix[:, :k] @ shape)[None]
+            dj = dj + (self._shape_joints[:, :k] @ shape)[None]
         if expression.shape[-1]:
             if expression.shape[-1] > self.exprdirs.shape[2]:
                 raise ShapeError(f"TorchHeadModel: {expression.shape[-1]} expression coefficients, the model has "
                                  f"{self.exprdirs.shape[2]}")
-            v = v + torch.einsum("vck,tk->tvc", self.exprdirs[:, :, : expression.shape[-1]], expression)
-        joints = self.joints + torch.einsum("vj,tvc->tjc", self.weights, v - self.template) / self.wsum[:, None]
-        return v, joints
+            k = expression.shape[-1]
+            dv = torch.addmm(dv, expression, self._expr_matrix[:, :k].T)
+            dj = torch.addmm(dj, expression, self._expr_joints[:, :k].T)
+        return dv.reshape(-1, 3, V).expand(T, 3, V), dj.reshape(-1, J, 3).expand(T, J, 3)
 
-    def vertices(self, shape, expression, jaw, rotation, translation):
-        """Posed vertices [T, V, 3] [m] (float64); arguments as the class docstring."""
-        v, joints = self.shaped(shape, expression)
+    def shaped(self, shape, expression):
+        """Blendshaped rest vertices [T, V, 3] and their joints [T, J, 3] (before posing)."""
+        v, joints = self._blend(None if shape is None else shape.to(self.dtype), expression.to(self.dtype))
+        return v.transpose(1, 2), joints
+
+    def vertices(self, shape, expression, jaw, rotation, translation, *, channels_first: bool = False):
+        """Posed vertices [T, V, 3] [m] ([T, 3, V] with ``channels_first``); arguments as the class docstring."""
+        shape, expression, jaw, rotation, translation = (None if x is None else x.to(self.dtype) for x in (
+            shape, expression, jaw, rotation, translation))
+        v, joints = self._blend(shape, expression)
         T, J = expression.shape[0], len(self.parents)
-        eye = torch.eye(3, dtype=v.dtype).expand(T, 3, 3)
         Rg, tg = [], []
         for j in range(J):
-            if j == 0:
-                Rl = axis_angle_to_matrix_torch(rotation)
-            elif j == self.jaw_joint:
-                Rl = axis_angle_to_matrix_torch(jaw)
-            else:
-                Rl = eye
             p = self.parents[j]
             off = joints[:, j] - (joints[:, p] if p >= 0 else 0.0)
+            Rl = (axis_angle_to_matrix_torch(rotation) if j == 0 else
+                  axis_angle_to_matrix_torch(jaw) if j == self.jaw_joint else None)  # None: the identity
             if p < 0:
-                Rg.append(Rl)
+                Rg.append(Rl if Rl is not None else torch.eye(3, dtype=v.dtype).expand(T, 3, 3))
                 tg.append(off)
             else:
-                Rg.append(Rg[p] @ Rl)
+                Rg.append(Rg[p] @ Rl if Rl is not None else Rg[p])
                 tg.append(tg[p] + (Rg[p] @ off[..., None])[..., 0])
-        R = torch.stack(Rg, 1)  # [T, J, 3, 3]
-        # G_j x = R_j (x - J_j) + t_j (the rest pose removed)
-        tj = torch.stack(tg, 1) - (R @ joints[..., None])[..., 0]
-        Rv = torch.einsum("vj,tjab->tvab", self.weights, R)
-        tv = torch.einsum("vj,tja->tva", self.weights, tj)
-        out = (Rv @ v[..., None])[..., 0] + tv
-        return out + translation[:, None, :]
+        out = translation[:, :, None]
+        for j in range(J):  # G_j x = R_j (x - J_j) + t_j (the rest pose removed)
+            tj = tg[j] - (Rg[j] @ joints[:, j, :, None])[..., 0]
+            posed = torch.baddbmm(tj[:, :, None].expand(T, 3, self.vertex_count), Rg[j], v)
+            out = torch.addcmul(out, posed, self._skin_weights[j])
+        return out if channels_first else out.transpose(1, 2)
 
 
 class HandFK(torch.autograd.Function):
@@ -176,7 +239,7 @@ class HandFK(torch.autograd.Function):
 class _GeometryFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, geom, head, regdef_head, regdef_rest, displacement, hand):
-        loss = geom._forward(head, regdef_head, regdef_rest, displacement, hand)
+        loss = geom._forward(head, regdef_head, regdef_rest, displacement, hand, needs_grad=ctx.needs_input_grad[1:])
         ctx.geom, ctx.generation = geom, geom._generation
         return loss
 
@@ -236,10 +299,21 @@ class GeometryTerms:
 
         g = dict(dtype=wp.vec3, device=d, requires_grad=True)
         self.head = wp.zeros(T * V, **g)
-        self.regdef_head = wp.zeros(T * V, **g)
-        self.head_rest = wp.zeros(T * V, **g)
         self.displacement = wp.zeros(T * V, **g)
         self.hand = wp.zeros(T * Vh, **g)
+        # Eq. 11 is fused (energy and analytic gradient in one kernel, off the tape): no Warp gradients here,
+        # but one gradient buffer per slot (edge, bending) and per input (deformed, undeformed)
+        self.regdef_head = wp.zeros(T * V, dtype=wp.vec3, device=d)
+        self.head_rest = wp.zeros(T * V, dtype=wp.vec3, device=d)
+        self._regdef_grad = {(slot, arg): wp.zeros(T * V, dtype=wp.vec3, device=d)
+                             for slot in (3, 4) for arg in ("regdef_head", "regdef_rest")}
+        self._head_lower = wp.zeros(T, dtype=wp.vec3, device=d)
+        self._head_upper = wp.zeros(T, dtype=wp.vec3, device=d)
+        # torch views of the Warp buffers (the same memory): inputs are copied in, gradients out, in one pass each
+        self._view = {name: wp.to_torch(a, requires_grad=False) for name, a in (
+            ("head", self.head), ("regdef_head", self.regdef_head), ("regdef_rest", self.head_rest),
+            ("displacement", self.displacement), ("hand", self.hand), ("lower", self._head_lower),
+            ("upper", self._head_upper))}
         self.displacement0 = wp.array(np.ascontiguousarray(np.asarray(displacement0, np.float32).reshape(-1, 3)),
                                       dtype=wp.vec3, device=d)
         if self.displacement0.shape[0] != T * V:
@@ -268,11 +342,12 @@ class GeometryTerms:
         self.face_contact_count = face_contact.sum(1)
         self.hand_contact_count = hand_contact.sum(1)
 
-        # collision (Eq. 10): one mesh per frame over its own points buffer, refit per evaluation
-        indices = np.ascontiguousarray(np.asarray(head_faces, np.int32).reshape(-1))
-        self._mesh_points = [wp.zeros(V, dtype=wp.vec3, device=d) for _ in range(T)]
-        self._meshes = [wp.Mesh(points=p, indices=wp.array(indices, dtype=wp.int32, device=d),
-                                support_winding_number=True) for p in self._mesh_points]
+        # collision (Eq. 10): one mesh per frame over its slice of the head buffer (no copy), refit per evaluation;
+        # the winding-number data only when that inside test is used (it makes a refit ~10x dearer)
+        indices = wp.array(np.ascontiguousarray(np.asarray(head_faces, np.int32).reshape(-1)), dtype=wp.int32, device=d)
+        self._mesh_points = [self.head[t * V:(t + 1) * V] for t in range(T)]
+        self._meshes = [wp.Mesh(points=p, indices=indices, support_winding_number=self.winding_number)
+                        for p in self._mesh_points]
         self._mesh_ids = wp.array(np.array([m.id for m in self._meshes], np.uint64), dtype=wp.uint64, device=d)
         self._col_nearest = wp.full(T * Vh, -1, dtype=int, device=d)
         self._penetration = wp.zeros(T * Vh, dtype=float, device=d)
@@ -301,23 +376,21 @@ class GeometryTerms:
         """Hand vertices inside the head per frame at the last evaluation, int [T]."""
         return (self._col_nearest.numpy().reshape(self.T, self.Vh) >= 0).sum(1)
 
-    def _assign(self, arr, x, name, rows):
-        a = np.ascontiguousarray(x.detach().numpy(), np.float32)
-        if a.shape != (self.T, rows, 3):
-            raise ShapeError(f"GeometryTerms: {name} has shape {list(a.shape)}, expected [{self.T}, {rows}, 3]")
-        arr.assign(a.reshape(-1, 3))
-        return a
+    def _assign(self, name, x, rows):
+        if tuple(x.shape) != (self.T, rows, 3):
+            raise ShapeError(f"GeometryTerms: {name} has shape {list(x.shape)}, expected [{self.T}, {rows}, 3]")
+        self._view[name].view(self.T, rows, 3).copy_(x.detach())  # one pass, any strides and float dtype
 
-    def _forward(self, head, regdef_head, regdef_rest, displacement, hand):
+    def _forward(self, head, regdef_head, regdef_rest, displacement, hand, needs_grad=(True,) * 5):
         d, T, V, Vh = self.device, self.T, self.V, self.Vh
-        head_np = self._assign(self.head, head, "head", V)
-        self._assign(self.regdef_head, regdef_head, "regdef_head", V)
-        self._assign(self.head_rest, regdef_rest, "regdef_rest", V)
-        self._assign(self.displacement, displacement, "displacement", V)
-        self._assign(self.hand, hand, "hand", Vh)
-        for t in range(T):
-            self._mesh_points[t].assign(head_np[t])
-            self._meshes[t].refit()
+        for name, x, rows in (("head", head, V), ("regdef_head", regdef_head, V), ("regdef_rest", regdef_rest, V),
+                              ("displacement", displacement, V), ("hand", hand, Vh)):
+            self._assign(name, x, rows)
+        h = self._view["head"].view(T, V, 3)
+        torch.amin(h, 1, out=self._view["lower"])  # the bounding boxes of the inside test's cull
+        torch.amax(h, 1, out=self._view["upper"])
+        for mesh in self._meshes:
+            mesh.refit()
         # searches: piecewise-constant indices, not on the tape
         for k, (qp, tp) in enumerate(((self.head, self.hand), (self.hand, self.head))):
             s = self._touch[k]
@@ -326,11 +399,23 @@ class GeometryTerms:
                           inputs=[s["q_idx"], s["q_frame"], s["t_idx"], s["t_start"], s["t_count"], qp, tp],
                           outputs=[s["nearest"]])
         wp.launch(kf.collision_detect, T * Vh, device=d,
-                  inputs=[self._mesh_ids, V, Vh, self.leak_distance, int(self.winding_number), 2.0, 0.5, self.head, self.hand],
+                  inputs=[self._mesh_ids, V, Vh, self.leak_distance, int(self.winding_number), 2.0, 0.5,
+                          self._head_lower, self._head_upper, self.head, self.hand],
                   outputs=[self._col_nearest, self._penetration])
         self.loss.zero_()
-        tape = wp.Tape()
         w = self.frame_weight
+        # Eq. 11, fused: energies into their slots, gradients (only those asked for) into the per-slot buffers
+        want_head, want_rest = int(bool(needs_grad[1])), int(bool(needs_grad[2]))
+        for slot, kernel, n, topo, stiff in ((3, kf.edge_length_energy, self.edge_count, self._edges, self._s_edge),
+                                             (4, kf.dihedral_energy, self.bend_count, self._bends, self._s_bend)):
+            gh, gr = self._regdef_grad[(slot, "regdef_head")], self._regdef_grad[(slot, "regdef_rest")]
+            if want_head:
+                gh.zero_()
+            if want_rest:
+                gr.zero_()
+            wp.launch(kernel, T * n, device=d, inputs=[topo, stiff, n, V, w, slot, want_head, want_rest, self.regdef_head,
+                                                     self.head_rest], outputs=[self.loss, gh, gr])
+        tape = wp.Tape()
         with tape:
             for k, (qp, tp) in enumerate(((self.head, self.hand), (self.hand, self.head))):
                 s = self._touch[k]
@@ -339,17 +424,12 @@ class GeometryTerms:
                               outputs=[self.loss])
             wp.launch(kf.collision_penalty, T * Vh, device=d, inputs=[w, 2, self.hand, self.head, self._col_nearest],
                       outputs=[self.loss])
-            wp.launch(kf.edge_length_energy, T * self.edge_count, device=d,
-                      inputs=[self._edges, self._s_edge, self.edge_count, V, w, 3, self.regdef_head, self.head_rest],
-                      outputs=[self.loss])
-            wp.launch(kf.dihedral_energy, T * self.bend_count, device=d,
-                      inputs=[self._bends, self._s_bend, self.bend_count, V, w, 4, self.regdef_head, self.head_rest],
-                      outputs=[self.loss])
             wp.launch(kf.displacement_energy, T * V, device=d, inputs=[w, 5, self.displacement, self.displacement0],
                       outputs=[self.loss])
         self._tape = tape
         self._generation += 1
-        return torch.from_numpy(self.loss.numpy().copy())
+        self._needs_grad = (want_head, want_rest)
+        return wp.to_torch(self.loss, requires_grad=False).clone()
 
     def _backward(self, grad_loss, generation):
         if generation != self._generation or self._tape is None:
@@ -357,11 +437,19 @@ class GeometryTerms:
                                 "backward once per evaluation (one optimiser step)")
         tape = self._tape
         tape.zero()
-        self.loss.grad.assign(np.ascontiguousarray(grad_loss.numpy(), np.float32))
+        wp.to_torch(self.loss.grad, requires_grad=False).copy_(grad_loss)
         tape.backward()
         T, V, Vh = self.T, self.V, self.Vh
-        g = lambda a, n: torch.from_numpy(a.grad.numpy().reshape(T, n, 3).copy())  # noqa: E731
-        out = (g(self.head, V), g(self.regdef_head, V), g(self.head_rest, V), g(self.displacement, V), g(self.hand, Vh))
+        g = lambda a, n: wp.to_torch(a.grad, requires_grad=False).view(T, n, 3).clone()  # noqa: E731
+        regdef = []
+        for arg, wanted in zip(("regdef_head", "regdef_rest"), self._needs_grad):
+            if not wanted:
+                regdef.append(None)
+                continue
+            gsum = sum(grad_loss[slot].float() * wp.to_torch(self._regdef_grad[(slot, arg)], requires_grad=False)
+                       for slot in (3, 4))
+            regdef.append(gsum.view(T, V, 3))
+        out = (g(self.head, V), regdef[0], regdef[1], g(self.displacement, V), g(self.hand, Vh))
         tape.reset()
         self._tape = None
         return out
