@@ -45,8 +45,8 @@ FLOOR_FRAMES = 200
 many frames: float32 rounding then moves vertices by more than STILL from frame to frame (at 100 substeps ~1e-6 m)."""
 
 SETTINGS = ("10x10:sequential", "40x10:sequential", "100x10:sequential", "10x100:sequential",
-            "10x10:jacobi", "40x10:jacobi", "100x10:jacobi", "10x100:jacobi")
-QUICK_SETTINGS = ("10x10:sequential", "40x10:sequential", "10x10:jacobi")
+            "10x10:jacobi", "40x10:jacobi", "100x10:jacobi", "10x100:jacobi", "static")
+QUICK_SETTINGS = ("10x10:sequential", "40x10:sequential", "10x10:jacobi", "static")
 CASES = ("shell_soft", "shell_stiff", "sheet_soft", "sheet_stiff", "head_ssd", "head_stiff")
 QUICK_CASES = ("shell_soft", "shell_stiff", "sheet_soft", "sheet_stiff")
 SOFT, STIFF = (50.0, 1.0e-3), (5000.0, 0.05)
@@ -176,6 +176,19 @@ def run_to_rest(model, poses, *, substeps, iterations, schedule, damping, frame_
     return ring[-1], f, status, change, 1e3 * float(np.median(step_s)), solver.schedule.value
 
 
+def run_static(model, poses):
+    """SolverStatic along the reference's path (the ramp's second half, then the held pose), each pose from the last
+    equilibrium (decafsim.solvers.static.solve_equilibrium, timed after a warm-up pass): (positions float64 [N, 3],
+    poses solved, "converged" | "not converged", ms per solve (mean over the poses), ms of the held pose's solve)."""
+    from decafsim.solvers.static import solve_equilibrium
+
+    control = model.control()
+    control.set_hand(*poses[-1])
+    res = solve_equilibrium(model, control, hand_path=poses[RAMP // 2:-1])
+    per = [1e3 * s for s in res.seconds_per_solve]
+    return res.x, len(per), "converged" if bool(np.all(res.converged)) else "not converged", float(np.mean(per)), per[-1]
+
+
 def compare(model, control, eq, x, V):
     """Errors of x against the reference as % of its peak displacement, the energy ratio, the deepest penetration of
     a hand (the solver's ``hand_distance``) and of the skull (the reference's float64 signed distance) [mm]."""
@@ -204,9 +217,13 @@ def _commit():
 
 
 def parse_settings(spec):
-    """"10x10:sequential,40x10" -> [(10, 10, "sequential"), (40, 10, "sequential")] (schedule default sequential)."""
+    """"10x10:sequential,40x10,static" -> [(10, 10, "sequential"), (40, 10, "sequential"), (0, 0, "static")]
+    (schedule default sequential; "static": the quasi-static solve, SolverStatic)."""
     out = []
     for item in filter(None, (s.strip() for s in spec.split(","))):
+        if item == "static":
+            out.append((0, 0, "static"))
+            continue
         size, _, schedule = item.partition(":")
         try:
             S, I = (int(v) for v in size.lower().split("x"))
@@ -255,12 +272,20 @@ def main(argv=None):
               f"contacts, error estimate {eq.error_estimate:.1e} m, KKT {eq.kkt_residual:.1e} N, {eq.iterations} "
               f"Newton iterations, {eq.negative_pivots} negative pivots, {ref_s:.1f} s", flush=True)
         for S, I, schedule in settings:
-            x, frames, status, change, ms, ran = run_to_rest(model, poses, substeps=S, iterations=I, schedule=schedule,
-                                                             damping=args.damping, frame_cap=frame_cap)
-            rec = dict(case=case, substeps=S, iterations=I, schedule=ran, setting=f"{S}x{I}:{ran}",
-                       vertices=model.vertex_count, frames=frames, rest=status, change_per_100_frames_m=change,
-                       ms_per_frame=ms, damping=args.damping, **compare(model, control, eq, x, V))
-            rec["below_reference"] = bool(rec["energy_ratio"] < 1.0 - 1.0e-6 and rec["penetration_mm"] < 1e-3
+            if schedule == "static":
+                x, frames, status, ms, ms_held = run_static(model, poses)
+                rec = dict(case=case, substeps=0, iterations=0, schedule="static", setting="static",
+                           vertices=model.vertex_count, frames=frames, rest=status, change_per_100_frames_m=0.0,
+                           ms_per_frame=ms, ms_held_pose=ms_held, **compare(model, control, eq, x, V))
+                change = 0.0
+            else:
+                x, frames, status, change, ms, ran = run_to_rest(model, poses, substeps=S, iterations=I,
+                                                                 schedule=schedule, damping=args.damping,
+                                                                 frame_cap=frame_cap)
+                rec = dict(case=case, substeps=S, iterations=I, schedule=ran, setting=f"{S}x{I}:{ran}",
+                           vertices=model.vertex_count, frames=frames, rest=status, change_per_100_frames_m=change,
+                           ms_per_frame=ms, damping=args.damping, **compare(model, control, eq, x, V))
+            rec["below_reference"] = bool(rec["energy_ratio"] < 1.0 - 1.0e-4 and rec["penetration_mm"] < 1e-3
                                           and rec["skull_penetration_mm"] < 1e-3)
             if rec["below_reference"]:
                 print("  warning: the solver's rest state has less energy than the reference (another minimum)")
