@@ -446,7 +446,29 @@ def results_index(res, filt=None):
     return table(["file", "device", "commit", ">records", "command"], rows) if rows else nothing("")
 
 
+def bench_capture(res, filt=None):
+    """bench_capture.py: the capture fit's seconds per frame (with its errors) and the networks' inference."""
+    rows = []
+    for _, r in select(res, "bench_capture_", filt):
+        e = r.get("errors") or {}
+        if r.get("case") == "fit":
+            what = (f"fit, row `{r['row']}`: {r['warmup_iterations']} warm-up + {r['iterations']} full steps, "
+                    f"u = {r['depth_samples']}")
+            s = r["fit_s_per_frame"]
+        elif r.get("case") == "defconnet":
+            what = f"DefConNet inference: {r['image_size']} px, T = {r['sequence_length']}, decoder {r['decoder_hidden']}"
+            s = r["s_per_frame"]
+        else:
+            what, s = f"DePriNet inference: u = {r.get('samples')} samples", r["s_per_frame"]
+        rows.append([device(r), what, count(r.get("frames")), f"{s:.4f}" if s < 0.1 else f"{s:.3f}",
+                     f"{e['pve_mm']:.1f}" if "pve_mm" in e else "-", f"{e['pve_rel_mm']:.1f}" if "pve_rel_mm" in e else "-",
+                     f"{r['load_average_1min']:.1f}", f"`{commit(r)}`"])
+    header = ["device", "stage", ">frames", ">s/frame", ">PVE mm", ">PVE† mm", ">load average", "commit"]
+    return table(header, rows) if rows else nothing("bench_capture")
+
+
 TABLES = {
+    "bench_capture": bench_capture,
     "results": results_index, "bench_solver": bench_solver, "solver_paths": solver_paths, "roofline": roofline,
     "bench_volumetric": bench_volumetric, "bench_generate": bench_generate,
     "bench_generate_stages": bench_generate_stages, "bench_grad": bench_grad, "bench_cold_start": bench_cold_start,

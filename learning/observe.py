@@ -69,18 +69,25 @@ def defconnet_on_crops(model, face_crops, hand_crops, frames, *, image_size: int
     T_net = int(model.sequence_length)
     frames = np.asarray(frames, np.int64).reshape(-1)
     t0 = time.perf_counter()
-    face = _crops_tensor(face_crops, image_size)
-    hand = _crops_tensor(hand_crops, image_size)
+    windows = np.stack([window_frames(int(t), T_net) for t in frames])  # [T, T_net]
+    # every frame of the windows is encoded once (consecutive windows share T_net - 1 frames: T_net x fewer encoder
+    # passes than DefConNet.forward on each window; in evaluation mode an encoder's output for a frame does not
+    # depend on the rest of its batch), then the windows' features, frame-major as DefConNet.forward, are decoded
+    needed = np.unique(windows)
+    chunk = max(int(batch), 1) * T_net  # the frames one batch of windows encodes
+    feats = []
+    for s in range(0, len(needed), chunk):
+        idx = needed[s : s + chunk]
+        feats.append(torch.cat([model.face_encoder(_crops_tensor(face_crops[idx], image_size)),
+                                model.hand_encoder(_crops_tensor(hand_crops[idx], image_size))], dim=1))
+    features = torch.cat(feats)[torch.from_numpy(np.searchsorted(needed, windows))].reshape(len(frames), -1)
     outs = {"displacement": [], "face_contact": [], "hand_contact": []}
     for s in range(0, len(frames), max(int(batch), 1)):
-        w = np.stack([window_frames(int(t), T_net) for t in frames[s : s + batch]])  # [B, T_net]
-        fi, hi = face[torch.from_numpy(w)], hand[torch.from_numpy(w)]  # [B, T_net, 3, P, P]
-        if T_net == 1:
-            fi, hi = fi[:, 0], hi[:, 0]
-        o = model(fi, hi)
-        outs["displacement"].append(o["displacement"].double())
-        outs["face_contact"].append(torch.sigmoid(o["face_contact_logits"]).double())
-        outs["hand_contact"].append(torch.sigmoid(o["hand_contact_logits"]).double())
+        f = features[s : s + max(int(batch), 1)]
+        disp = model.deformation_decoder(f).view(-1, model.face_vertex_count, 3) * model.displacement_unit
+        outs["displacement"].append(disp.double())
+        outs["face_contact"].append(torch.sigmoid(model.face_contact_decoder(f)).double())
+        outs["hand_contact"].append(torch.sigmoid(model.hand_contact_decoder(f)).double())
     res = {k: torch.cat(v).numpy() for k, v in outs.items()}
     if neck_mask is not None:
         m = np.asarray(neck_mask, bool)
