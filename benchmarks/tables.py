@@ -467,8 +467,29 @@ def bench_capture(res, filt=None):
     return table(header, rows) if rows else nothing("bench_capture")
 
 
+ACCURACY_CASES = ("shell_soft", "shell_stiff", "sheet_soft", "sheet_stiff", "head_ssd", "head_stiff")
+
+
+def bench_accuracy(res, filt=None):
+    """bench_accuracy.py: per device and setting, each case's rest-state max / RMS error [% of the reference's peak]
+    (the energy ratio E / E_min), and ms per frame (XPBD) or per solved pose (static), over the cases."""
+    recs = select(res, "bench_accuracy_", filt)
+    cases = [c for c in ACCURACY_CASES if any(r["case"] == c for _, r in recs)]
+    groups = {}
+    for _, r in recs:
+        groups.setdefault((device(r), r["setting"], commit(r)), {})[r["case"]] = r
+    rows = []
+    for (dev, setting, com), by in groups.items():
+        cells = [f"{by[c]['max_error_pct']:.3g} / {by[c]['rms_error_pct']:.2g} ({by[c]['energy_ratio']:.2f})"
+                 if c in by else "—" for c in cases]
+        msf = [r["ms_per_frame"] for r in by.values()]
+        rows.append([dev, f"`{setting}`", *cells, f"{min(msf):.1f}–{max(msf):.1f}", f"`{com}`"])
+    header = ["device", "setting", *[f">{c.replace('_', ' ')}" for c in cases], ">ms", "commit"]
+    return table(header, rows) if rows else nothing("bench_accuracy")
+
+
 TABLES = {
-    "bench_capture": bench_capture,
+    "bench_capture": bench_capture, "bench_accuracy": bench_accuracy,
     "results": results_index, "bench_solver": bench_solver, "solver_paths": solver_paths, "roofline": roofline,
     "bench_volumetric": bench_volumetric, "bench_generate": bench_generate,
     "bench_generate_stages": bench_generate_stages, "bench_grad": bench_grad, "bench_cold_start": bench_cold_start,
