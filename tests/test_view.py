@@ -79,6 +79,22 @@ def test_bad_paths_are_one_line_errors(tmp_path):
     assert seen == [stage] and view.kind == "usd" and view.frame_count == 2
 
 
+def test_a_usd_stage_written_by_decafsim_loads_its_frames(tmp_path):
+    """The command's USD path end to end (decafsim.usd's writer and reader, no stand-in): the frames, faces and fps
+    of a recording come back from its stage."""
+    from decafsim.usd import read_recording, write_recording
+
+    rec = _recording(3)
+    write_recording(rec, tmp_path / "rec.usda")
+    view = load_view(tmp_path / "rec.usda", read_usd=read_recording)
+    assert view.kind == "usd" and view.frame_count == 3
+    got = view.recording
+    assert np.allclose(got.head_vertices, rec.head_vertices, atol=1e-7), (
+        f"vertex 2 over frames: {got.head_vertices[:, 2, 2]} vs {rec.head_vertices[:, 2, 2]}")
+    assert np.array_equal(got.head_faces, rec.head_faces), f"faces {got.head_faces.tolist()}"
+    assert got.fps == pytest.approx(rec.fps)
+
+
 def test_command_prints_one_line_for_a_folder_that_is_nothing(tmp_path, capsys):
     assert cli.main(["--quiet", "view", str(tmp_path), "--port", "0"]) == 1
     err = capsys.readouterr().err.strip()
