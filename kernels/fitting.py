@@ -118,9 +118,10 @@ def collision_detect(
     use_winding_number: int,
     winding_accuracy: float,
     winding_threshold: float,
+    cull_directions: wp.array[wp.vec3],
     # State in:
-    head_lower_in: wp.array[wp.vec3],
-    head_upper_in: wp.array[wp.vec3],
+    head_lower_in: wp.array2d[float],
+    head_upper_in: wp.array2d[float],
     head_points_in: wp.array[wp.vec3],
     hand_points_in: wp.array[wp.vec3],
     # State out:
@@ -129,9 +130,11 @@ def collision_detect(
 ):
     """Eq. 10 search: hand vertices inside the face mesh, and each one's nearest head vertex.
 
-    One thread per (frame, hand vertex). A point outside frame t's head bounding box
-    ``[head_lower_in[t], head_upper_in[t]]`` is outside the mesh and skips the mesh query (most of
-    the hand, most of the time: the cull that makes the test cheap). Inside = negative sign of the
+    One thread per (frame, hand vertex). A point outside frame t's head bounding volume, the slabs
+    ``head_lower_in[t, k] <= p . cull_directions[k] <= head_upper_in[t, k]`` (the extent of the head's
+    vertices along each direction: with the 13 axis, face- and body-diagonal directions a 26-DOP, a
+    convex volume around the mesh), is outside the mesh and skips the mesh query (most of the hand,
+    most of the time: the cull that makes the test cheap). Inside = negative sign of the
     closest-point query on frame t's head mesh: with ``use_winding_number`` 1 the generalised winding
     number (``wp.mesh_query_point_sign_winding_number``, robust on the open neck, what the dataset
     labels use; ~25 us per point on CPU, the mesh must support it), with 0 the normal of the closest
@@ -145,10 +148,10 @@ def collision_detect(
     p = hand_points_in[tid]
     nearest_out[tid] = -1
     penetration_out[tid] = 0.0
-    lo = head_lower_in[t]
-    hi = head_upper_in[t]
-    if p[0] < lo[0] or p[1] < lo[1] or p[2] < lo[2] or p[0] > hi[0] or p[1] > hi[1] or p[2] > hi[2]:
-        return
+    for k in range(cull_directions.shape[0]):
+        s = wp.dot(p, cull_directions[k])
+        if s < head_lower_in[t, k] or s > head_upper_in[t, k]:
+            return
     depth = penetration_depth(head_meshes[t], p, leak_distance, use_winding_number, winding_accuracy, winding_threshold)
     if depth > 0.0:
         penetration_out[tid] = depth

@@ -482,11 +482,14 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
                       + c.regdef_displacement_weight * terms[5],
         }
         if samples is not None:  # Eq. 13: camera depth of the hand joints vs T(J*_i) = R J* + c
+            # z of the candidates only: e_z . (R J* + c) + t_z = (R^T e_z) . J* + e_z . c + t_z, e_z the camera's
+            # third row (a [T, u, 21] contraction instead of rotating and projecting [T, u, 21, 3] points)
             cen = rest.mean(2).double()
-            cand = torch.einsum("tab,tukb->tuka", R, prior["joints"]) + cen[:, None, None, :]
-            zc = cand @ E[:, None, :3, :3].transpose(-1, -2) + E[:, None, None, :3, 3]
+            ez = E[:, 2, :3]
+            zc = torch.einsum("tukc,tc->tuk", prior["joints"], (R.transpose(1, 2) @ ez[:, :, None])[..., 0]) + (
+                (ez * cen).sum(-1) + E[:, 2, 3])[:, None, None]
             _, zh = project_points(hj, K, E)
-            val["depth"] = (prior["weights"] * (zh[:, None, :] - zc[..., 2]).pow(2).sum(-1)).sum(-1).mean()
+            val["depth"] = (prior["weights"] * (zh[:, None, :] - zc).pow(2).sum(-1)).sum(-1).mean()
         else:
             val["depth"] = R.new_zeros(())
         total = (val["face_2d"] + val["face_reg"] + val["hand_2d"] + val["hand_reg"]

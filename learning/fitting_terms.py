@@ -307,8 +307,14 @@ class GeometryTerms:
         self.head_rest = wp.zeros(T * V, dtype=wp.vec3, device=d)
         self._regdef_grad = {(slot, arg): wp.zeros(T * V, dtype=wp.vec3, device=d)
                              for slot in (3, 4) for arg in ("regdef_head", "regdef_rest")}
-        self._head_lower = wp.zeros(T, dtype=wp.vec3, device=d)
-        self._head_upper = wp.zeros(T, dtype=wp.vec3, device=d)
+        # the inside test's cull: the head's extent along the 13 directions of a 26-DOP, per frame
+        dirs = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0], [1, 0, 1], [1, 0, -1], [0, 1, 1],
+                         [0, 1, -1], [1, 1, 1], [1, 1, -1], [1, -1, 1], [-1, 1, 1]], np.float32)
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        self._cull_directions = wp.array(dirs, dtype=wp.vec3, device=d)
+        self._cull_matrix = torch.from_numpy(dirs)  # [13, 3]
+        self._head_lower = wp.zeros((T, len(dirs)), dtype=float, device=d)
+        self._head_upper = wp.zeros((T, len(dirs)), dtype=float, device=d)
         # torch views of the Warp buffers (the same memory): inputs are copied in, gradients out, in one pass each
         self._view = {name: wp.to_torch(a, requires_grad=False) for name, a in (
             ("head", self.head), ("regdef_head", self.regdef_head), ("regdef_rest", self.head_rest),
@@ -386,9 +392,10 @@ class GeometryTerms:
         for name, x, rows in (("head", head, V), ("regdef_head", regdef_head, V), ("regdef_rest", regdef_rest, V),
                               ("displacement", displacement, V), ("hand", hand, Vh)):
             self._assign(name, x, rows)
-        h = self._view["head"].view(T, V, 3)
-        torch.amin(h, 1, out=self._view["lower"])  # the bounding boxes of the inside test's cull
-        torch.amax(h, 1, out=self._view["upper"])
+        # the bounding volumes of the inside test's cull; [13, 3] x [3, V] per frame, reduced along V (contiguous)
+        extent = self._cull_matrix @ self._view["head"].view(T, V, 3).transpose(1, 2)
+        torch.amin(extent, -1, out=self._view["lower"])
+        torch.amax(extent, -1, out=self._view["upper"])
         for mesh in self._meshes:
             mesh.refit()
         # searches: piecewise-constant indices, not on the tape
@@ -400,7 +407,7 @@ class GeometryTerms:
                           outputs=[s["nearest"]])
         wp.launch(kf.collision_detect, T * Vh, device=d,
                   inputs=[self._mesh_ids, V, Vh, self.leak_distance, int(self.winding_number), 2.0, 0.5,
-                          self._head_lower, self._head_upper, self.head, self.hand],
+                          self._cull_directions, self._head_lower, self._head_upper, self.head, self.hand],
                   outputs=[self._col_nearest, self._penetration])
         self.loss.zero_()
         w = self.frame_weight
