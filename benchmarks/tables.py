@@ -488,8 +488,23 @@ def bench_accuracy(res, filt=None):
     return table(header, rows) if rows else nothing("bench_accuracy")
 
 
+def bench_static(res, filt=None):
+    """bench_static.py: the quasi-static solve of the pressed default head, one head and per head of a batch."""
+    rows = []
+    for _, r in select(res, "bench_static_", filt):
+        for run in r.get("runs", []):
+            B = run["scenes"]
+            rows.append([device(r), count(B), f"{run['step_ms_mean']:.1f}", f"{run['step_ms_per_head_deepest']:.3g}",
+                         f"{run['press_ms_best']:.1f}", f"{run['press_ms_per_head']:.3g}",
+                         ratio(run.get("per_head_speedup_press")) if B > 1 else "-",
+                         f"{run['press_iterations']} / {run['press_cg']}", f"`{commit(r)}`"])
+    header = ["device", ">heads", ">step ms (mean over the cycle)", ">step ms per head (deepest frame)",
+              ">press from rest ms", ">press ms per head", ">per-head speed-up", "Newton / CG iterations", "commit"]
+    return table(header, rows) if rows else nothing("bench_static")
+
+
 TABLES = {
-    "bench_capture": bench_capture, "bench_accuracy": bench_accuracy,
+    "bench_capture": bench_capture, "bench_accuracy": bench_accuracy, "bench_static": bench_static,
     "results": results_index, "bench_solver": bench_solver, "solver_paths": solver_paths, "roofline": roofline,
     "bench_volumetric": bench_volumetric, "bench_generate": bench_generate,
     "bench_generate_stages": bench_generate_stages, "bench_grad": bench_grad, "bench_cold_start": bench_cold_start,
