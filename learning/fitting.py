@@ -70,8 +70,12 @@ class FitConfig:
         refine_displacement: optimise p (False: p = p0, DefConNet's deformation used as it is, with
             L_col still pushing the hand out: the ``ours_without_refinement`` ablation).
         warmup_iterations: Adam steps before the ``iterations`` ones with Eq. 9-11 off and p fixed: the
-            2D, regularisation and depth terms align head and hand first without the Warp geometry (the
-            cost of a fit step is mostly Eq. 10-11: ~10x a warm-up step).
+            2D, regularisation and depth terms align head and hand first without the Warp geometry (a full
+            step costs ~2.5x a warm-up step).
+        threads: torch's CPU threads while the fit runs (restored after it; None: leave torch's setting).
+            1 by default: the fit's tensors ([T, 3, V], V ~ 5,000) are too small to share out, and on a
+            shared CPU a second OpenMP thread mostly waits for a core (2.3 s/frame with 2 threads against
+            0.35 s/frame with 1 on the 2-core machine of docs/learning.md, another job running).
     """
 
     iterations: int = 200
@@ -109,12 +113,15 @@ class FitConfig:
     leak_distance: float = 0.05
     refine_displacement: bool = True
     warmup_iterations: int = 0
+    threads: int | None = 1
 
     def __post_init__(self):
         if (int(self.iterations) < 0 or int(self.depth_samples) < 1 or int(self.depth_resample_every) < 0
                 or int(self.warmup_iterations) < 0):
             raise ValueError(f"FitConfig: iterations {self.iterations} and depth_resample_every "
                              f"{self.depth_resample_every} must be >= 0, depth_samples {self.depth_samples} >= 1")
+        if self.threads is not None and int(self.threads) < 1:
+            raise ValueError(f"FitConfig: threads {self.threads} must be >= 1 or None (torch's setting)")
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if isinstance(v, float) and not (math.isfinite(v) and v >= 0.0):
@@ -366,6 +373,17 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
         ShapeError: inputs or init of the wrong shape, no frames. TrainingError: a non-finite loss.
     """
     config = config or FitConfig()
+    previous = torch.get_num_threads()
+    if config.threads is not None:
+        torch.set_num_threads(int(config.threads))
+    try:
+        return _fit(inputs, config, head_model=head_model, hand_model=hand_model, init=init, depth_prior=depth_prior,
+                    progress=progress)
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress):
     asset = head_model
     model = getattr(head_model, "model", head_model)
     T, V, Vh = inputs.frame_count, model.vertex_count, hand_model.vertex_count
