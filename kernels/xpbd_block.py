@@ -8,8 +8,8 @@ no vertex) with a block barrier (``__syncthreads``) after every colour and pass,
 result equals the CPU sequential path. One launch per frame; forward only; CUDA only (on CPU one
 thread per block, for tests).
 
-With ``shared_capacity`` > 0 the block keeps its scene's positions (and optionally inverse masses)
-in shared memory for the whole frame (vec3 or vec4 per vertex, :func:`block_kernel`): the element
+With ``shared_capacity`` > 0 the block keeps its scene's positions in shared memory for the whole
+frame (a vec3 per vertex, :func:`block_kernel`; the inverse masses stay in global memory): the element
 passes' gathers and scatters then cost shared-memory latency instead of L2 / DRAM latency (H100,
 1,024 heads: 221.7 -> 91.5 ms per frame with 3 blocks per SM). Same operations in the same order,
 so the same result bitwise. The hand contact runs only for vertices inside a capsule's cull
@@ -40,12 +40,11 @@ def block_sync():
     ...
 
 
-def _vertex_access(shared: bool, capacity: int, masses: bool):
+def _vertex_access(shared: bool, capacity: int):
     """Loads and stores of a scene's positions [m] and inverse masses [1/kg] by scene-local vertex index j
-    (global index v0 + j): from the global arrays, or (``shared``) from the block's shared tile of
-    ``capacity`` entries at j: vec4
-    (x, y, z, w) with ``masses``, else vec3 positions (12 B per vertex; masses from the global array)."""
-    dtype = wp.vec4 if masses else wp.vec3
+    (global index v0 + j): from the global arrays, or (``shared``) positions from the block's shared tile of
+    ``capacity`` vec3 entries at j (12 B per vertex; masses always from the global array)."""
+    dtype = wp.vec3
     tile_type = wp.tile(dtype=dtype, shape=(capacity,), storage="shared")
 
     # element access without the barrier that Warp's tile element assignment adds (the passes below
@@ -56,20 +55,14 @@ def _vertex_access(shared: bool, capacity: int, masses: bool):
     @wp.func_native("return t.data.ptr[i];\n")
     def sh_load(t: tile_type, i: int) -> dtype: ...
 
-    @wp.func_native("t.data.ptr[i][3] = w;\n")
-    def sh_store_w(t: tile_type, i: int, w: float): ...
-
     @wp.func
     def vload(q: wp.array[wp.vec3], sh: tile_type, j: int, v0: int):
         if wp.static(shared):
-            c = sh_load(sh, j)
-            return wp.vec3(c[0], c[1], c[2])
+            return sh_load(sh, j)
         return q[v0 + j]
 
     @wp.func
     def wload(inv_mass: wp.array[float], sh: tile_type, j: int, v0: int):
-        if wp.static(shared and masses):
-            return sh_load(sh, j)[3]
         return inv_mass[v0 + j]
 
     @wp.func
@@ -83,18 +76,16 @@ def _vertex_access(shared: bool, capacity: int, masses: bool):
     def vfill(q: wp.array[wp.vec3], inv_mass: wp.array[float], sh: tile_type, j: int, v0: int):
         """Copy vertex v0 + j into the shared tile (frame start)."""
         sh_store_xyz(sh, j, q[v0 + j])
-        if wp.static(masses):
-            sh_store_w(sh, j, inv_mass[v0 + j])
 
     return vfill, vload, wload, vstore
 
 
-def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module, fast_math: bool = False):
+def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: bool = False):
     """Build one variant of the block kernel (see :func:`block_kernel`); the body is the same for all."""
     SHARED = shared_capacity > 0
     CAPACITY = max(int(shared_capacity), 1)
-    vfill, vload, wload, vstore = _vertex_access(SHARED, CAPACITY, masses)
-    TILE_DTYPE = wp.vec4 if masses else wp.vec3
+    vfill, vload, wload, vstore = _vertex_access(SHARED, CAPACITY)
+    TILE_DTYPE = wp.vec3
 
     def _solve_scene_block(
         # Model:
@@ -264,7 +255,7 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
             for i in range(v0 + lane, v1, block_dim):
                 q[i] = vload(q, sh, i - v0, v0)
 
-    suffix = ((f"_shared{shared_capacity}" + ("" if masses else "xyz") if SHARED else "") + (f"_r{max_registers}" if max_registers else "")
+    suffix = ((f"_shared{shared_capacity}" if SHARED else "") + (f"_r{max_registers}" if max_registers else "")
               + ("_fastmath" if fast_math else ""))
     options = {"module": module, "enable_backward": False}
     if fast_math:  # a module option: the kernel's own module
@@ -275,8 +266,8 @@ def _make_block_kernel(shared_capacity: int, max_registers, masses: bool, module
     return wp.kernel(_solve_scene_block, name="solve_scene_block" + suffix, **options)
 
 
-solve_scene_block = _make_block_kernel(0, None, True, module=None)
-_KERNELS = {(0, None, True, False): solve_scene_block}
+solve_scene_block = _make_block_kernel(0, None, module=None)
+_KERNELS = {(0, None, False): solve_scene_block}
 
 SHARED_GRANULE = 512
 """Shared capacities are rounded up to a multiple of this many vertices (one compiled kernel each)."""
@@ -287,11 +278,10 @@ def shared_capacity_for(max_scene_vertices: int) -> int:
     return -(-max(int(max_scene_vertices), 1) // SHARED_GRANULE) * SHARED_GRANULE
 
 
-def block_kernel(shared_capacity: int = 0, max_registers=None, masses: bool = True, fast_math: bool = False):
+def block_kernel(shared_capacity: int = 0, max_registers=None, fast_math: bool = False):
     """The block kernel: positions in global memory (``shared_capacity`` 0, :data:`solve_scene_block`)
     or in a shared tile of that many vertices (at least the largest scene's vertex count; see
-    :func:`shared_capacity_for`) holding positions and inverse masses (``masses``, 16 B per vertex) or
-    positions only (12 B), compiled with at most ``max_registers`` registers per thread (CUDA
+    :func:`shared_capacity_for`) holding the positions (12 B per vertex), compiled with at most ``max_registers`` registers per thread (CUDA
     ``__maxnreg__``; None: the compiler's choice), with CUDA's fast math (``fast_math``: approximate division,
     square root and exponential, denormals flushed to zero; CUDA builds only, Warp's CPU builds ignore it).
 
@@ -301,7 +291,7 @@ def block_kernel(shared_capacity: int = 0, max_registers=None, masses: bool = Tr
     local memory (benchmarks/gpu/kernel_registers.py). Every variant is the same code with the same
     result; each is its own small module, compiled when first used.
     """
-    key = (int(shared_capacity), None if max_registers is None else int(max_registers), bool(masses), bool(fast_math))
+    key = (int(shared_capacity), None if max_registers is None else int(max_registers), bool(fast_math))
     if key not in _KERNELS:
-        _KERNELS[key] = _make_block_kernel(key[0], key[1], key[2], module="unique", fast_math=key[3])
+        _KERNELS[key] = _make_block_kernel(key[0], key[1], module="unique", fast_math=key[2])
     return _KERNELS[key]

@@ -72,7 +72,7 @@ def test_block_kernel_caps_fit_the_blocks_per_sm_they_are_chosen_for():
         got = {}
         for scenes in (132, 264, 1024):
             cap = block_register_cap(scenes, 132)
-            kernel = kb.block_kernel(kb.shared_capacity_for(4980), cap, False, fast_math=fast_math)
+            kernel = kb.block_kernel(kb.shared_capacity_for(4980), cap, fast_math=fast_math)
             counts = {k: v for k, v in _cubin_registers(kernel.module).items() if k.endswith("_cuda_kernel_forward")}
             assert len(counts) == 1 and ("_fastmath" in next(iter(counts))) == fast_math, sorted(counts)
             got[scenes] = blocks_per_sm(next(iter(counts.values())), 256)

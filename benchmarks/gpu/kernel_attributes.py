@@ -39,7 +39,7 @@ def kernel_for(name, cap):
     if name == "block":
         from decafsim.kernels import xpbd_block as kb
 
-        return kb.block_kernel(kb.shared_capacity_for(4980), cap, False, fast_math=True)
+        return kb.block_kernel(kb.shared_capacity_for(4980), cap, fast_math=True)
     from decafsim.kernels import xpbd_gather_shared as kgs
 
     return kgs.shared_kernel(192, 544, cap, True, dataflow=128)

@@ -374,8 +374,7 @@ class SolverXPBD(SolverBase):
         mm = self._vertex_model(1.0 / (h * h), 1.0)
         bd = self.block_dim
         if bd:
-            kernel = kb.block_kernel(self.block_shared, self.block_registers, not self.block_shared,
-                                     fast_math=dev.is_cuda)
+            kernel = kb.block_kernel(self.block_shared, self.block_registers, fast_math=dev.is_cuda)
             dim, extra, scratch = m.scene_count * bd, [bd], [self._capsule_now, self._plane, self._plane_mode]
             elements = [m.colour_start, m.scene_elem_idx, m.scene_elem_rest]
         else:
