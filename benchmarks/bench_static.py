@@ -5,7 +5,7 @@ The head with its SSD stiffness, neck pinned, live tracking (bench_solver's inpu
 press cycle into the left cheek (bench_solver's ``hand_cycle``: in to its deepest frame and back out). Two timings:
 
 * ``step``: each frame of the cycle solved from the last frame's equilibrium (what ``SolverStatic.step`` does in a
-  quasi-static simulation), the mean over the frames that touch the skin and the deepest frame's;
+  quasi-static simulation), the mean over the frames and the deepest frame's, and which frames converged;
 * ``press``: the deepest pose solved from the rest pose in ``--increments`` load increments (one call, no history).
 
 ``--scenes B`` replicates the head B times in one model (every scene the same press): one launch solves them all,
@@ -66,7 +66,7 @@ def time_solves(model, poses, *, increments, rounds):
     def cycle():
         wp.copy(state.q, rest)
         step_solver.reset()
-        out, its = [], []
+        out, its, conv = [], [], []
         for pose in poses:
             _set(control, pose)
             wp.synchronize_device(dev)
@@ -75,7 +75,8 @@ def time_solves(model, poses, *, increments, rounds):
             wp.synchronize_device(dev)
             out.append(1e3 * (time.perf_counter() - t0))
             its.append(int(stats.iterations.max()))
-        return out, its
+            conv.append(bool(stats.all_converged))
+        return out, its, conv
 
     def press():
         wp.copy(state.q, rest)
@@ -90,9 +91,9 @@ def time_solves(model, poses, *, increments, rounds):
 
     cycle()
     press()
-    steps, step_its = [], None
+    steps, step_its, step_conv = [], None, None
     for _ in range(rounds):
-        ms, step_its = cycle()
+        ms, step_its, step_conv = cycle()
         steps.append(ms)
     steps = np.min(np.array(steps), axis=0)  # best of rounds per frame
     presses, stats = [], None
@@ -101,6 +102,7 @@ def time_solves(model, poses, *, increments, rounds):
         presses.append(ms)
     depth = float(np.abs(state.q.numpy() - model.rest_q.numpy()).max())
     return {"frames": len(poses), "deepest_frame": deepest, "step_ms": steps.tolist(), "step_iterations": step_its,
+            "step_converged": step_conv,
             "step_ms_deepest": float(steps[deepest]), "step_ms_mean": float(np.mean(steps)),
             "press_ms": presses, "press_ms_best": float(min(presses)), "press_iterations": int(stats.iterations.max()),
             "press_cg": int(stats.inner.max()), "press_converged": bool(stats.all_converged),
