@@ -17,7 +17,7 @@ $(STAMP): setup.py Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@$(PIP) install torch==2.13.0 2>&1 | grep -v "is ignored" || true
 	@$(PIP) install -e ".[all]" 2>&1 | grep -v "is ignored" || true
-	@$(PY) -c "import decafsim, warp, pxr, torch, trimesh, igl, pytetwild, pyvista, matplotlib, isal, importlib.util as u; assert u.find_spec('omni.asset_validator')" \
+	@$(PY) -c "import decafsim, warp, pxr, torch, trimesh, igl, pytetwild, pyvista, matplotlib, isal, viser, playwright, av, importlib.util as u; assert u.find_spec('omni.asset_validator')" \
 		|| { echo "decafsim: install incomplete, see the pip output above"; exit 1; }
 	@touch $(STAMP)
 
