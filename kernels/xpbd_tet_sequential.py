@@ -20,12 +20,14 @@ COLOURED / JACOBI launches).
 
 import warp as wp
 from decafsim.kernels.capsule_sweep import inside_box
-from decafsim.kernels.xpbd_contact import SOURCE_NONE
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_hands_now, hand_capsules_now
+from decafsim.kernels.xpbd_contact import near_hands as near_hands_now
 from decafsim.kernels.xpbd_embedded import (
     apply_node,
     apply_node_to,
     embed,
-    skin_contact,
+    embedded_inverse_mass,
+    scatter,
     skin_friction,
 )
 from decafsim.kernels.xpbd_tet import (
@@ -241,6 +243,68 @@ def project_one(material: int, c: int, pk_tet: wp.array[wp.vec4i], pk_w: wp.arra
 
 
 
+@wp.func
+def contact_pass(
+    b: int,
+    j0: int,
+    j1: int,
+    box_lo: wp.vec3,
+    box_hi: wp.vec3,
+    skin_nodes: wp.array[wp.vec4i],
+    skin_weights: wp.array[wp.vec4],
+    inv_mass: wp.array[float],
+    scene_hand_start: wp.array[wp.int32],
+    scene_hand_count: wp.array[wp.int32],
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    hand_lo: wp.array[wp.vec3],
+    hand_hi: wp.array[wp.vec3],
+    capsule_now: wp.array[wp.vec4],
+    q: wp.array[wp.vec3],
+    acc: wp.array[float],
+    src: wp.array[wp.int32],
+    delta: wp.array[wp.vec3],
+    count: wp.array[float],
+    hits: wp.array[wp.int32],
+):
+    """The skin contact pass of scene ``b`` (skin points [j0, j1)) with this substep's ``capsule_now``: adds the
+    corrections to ``delta`` / ``count`` and lists the skin points that scattered any in ``hits``; returns their
+    number. Points outside the union box ``box_lo, box_hi`` or every capsule's cull sphere touch no hand."""
+    nh = int(0)
+    for j in range(j0, j1):
+        nodes = skin_nodes[j]
+        w = skin_weights[j]
+        p = embed(nodes, w, q)
+        if inside_box(p, box_lo, box_hi):
+            if near_hands_now(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+                              hand_lo, hand_hi, capsule_now):
+                big_w = embedded_inverse_mass(nodes, w, inv_mass)
+                if big_w > 0.0:
+                    dp, dacc, sr = contact_hands_now(p, src[j], b, scene_hand_start, scene_hand_count, hand_capsule_start,
+                                                     hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
+                                                     capsule_now)
+                    if dacc > 0.0:
+                        scatter(nodes, w, inv_mass, big_w, dp, delta, count)
+                        acc[j] = acc[j] + dacc
+                        src[j] = sr
+                        hits[nh] = j
+                        nh += 1
+    return nh
+
+
+@wp.func
+def apply_hits(nh: int, hits: wp.array[wp.int32], skin_nodes: wp.array[wp.vec4i], q: wp.array[wp.vec3],
+               delta: wp.array[wp.vec3], count: wp.array[float]):
+    """:func:`apply_node` on the nodes of skin points ``hits[:nh]``: the only nodes a contact pass gave a correction
+    (a node applied twice is cleared the first time)."""
+    for n in range(nh):
+        nodes = skin_nodes[hits[n]]
+        for k in range(4):
+            apply_node(nodes[k], q, delta, count)
+
+
 @wp.kernel
 def solve_volumetric_frame(
     material: int,
@@ -302,6 +366,8 @@ def solve_volumetric_frame(
     pk_lam: wp.array[wp.vec2],
     pk_rot: wp.array[wp.quat],
     bad: wp.array[wp.int32],
+    capsule_now: wp.array[wp.vec4],
+    hits: wp.array[wp.int32],
     lanes: int,
 ):
     """One whole frame of scene ``tid``: the passes of SolverVolumetric's launches, in place.
@@ -357,6 +423,9 @@ def solve_volumetric_frame(
         for j in range(j0, j1):
             acc[j] = 0.0
             src[j] = SOURCE_NONE
+        for hk in range(scene_hand_count[b]):
+            hand_capsules_now(scene_hand_start[b] + hk, 0, hand_capsule_start, hand_capsule_count, hand_smooth,
+                              hand_thickness, a0, b0, a1, b1, r0, r1, s1, capsule_now)
         for k in range(colour_count):
             for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
                 pk_lam[c] = wp.vec2(0.0, 0.0)
@@ -374,26 +443,24 @@ def solve_volumetric_frame(
                 while c < c_end:
                     project_one(material, c, pk_tet, pk_w, pk_dm, pk_k, pk_lam, pk_rot, q)
                     c += 1
-            if hands:  # contact_skin + apply_delta
-                for j in range(j0, j1):
-                    if inside_box(embed(skin_nodes[j], skin_weights[j], q), box_lo, box_hi):
-                        skin_contact(j, b, skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
-                                     hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
-                                     a0, b0, a1, b1, r0, r1, s1, q, acc, src, delta, count, acc, src)
-                for i in range(n0, n1):
-                    apply_node(i, q, delta, count)
+            if hands:  # contact_skin + apply_delta (of the nodes it moved)
+                nh = contact_pass(b, j0, j1, box_lo, box_hi, skin_nodes, skin_weights, inv_mass, scene_hand_start,
+                                  scene_hand_count, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+                                  hand_lo, hand_hi, capsule_now, q, acc, src, delta, count, hits)
+                apply_hits(nh, hits, skin_nodes, q, delta, count)
         if hands:  # friction_skin + apply_delta, then the contact pass after friction
             for j in range(j0, j1):
                 skin_friction(j, skin_nodes, skin_weights, inv_mass, hand_capsule_start, hand_capsule_count, hand_smooth,
                               hand_mu_static, hand_mu_kinetic, a0, b0, a1, b1, r0, r1, s0, s1, x_prev, q, acc, src, delta,
                               count, contact)
-            for i in range(n0, n1):
-                apply_node(i, q, delta, count)
-            for j in range(j0, j1):
-                if inside_box(embed(skin_nodes[j], skin_weights[j], q), box_lo, box_hi):
-                    skin_contact(j, b, skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
-                                 hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
-                                 a0, b0, a1, b1, r0, r1, s1, q, acc, src, delta, count, acc, src)
+            for j in range(j0, j1):  # apply_delta: the points with a contact are the ones friction moved
+                if acc[j] > 0.0:
+                    nodes = skin_nodes[j]
+                    for k in range(4):
+                        apply_node(nodes[k], q, delta, count)
+            contact_pass(b, j0, j1, box_lo, box_hi, skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
+                         hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now,
+                         q, acc, src, delta, count, hits)
         for i in range(n0, n1):  # finish_nodes
             p = apply_node_to(i, q, delta, count, 1, q)
             qd[i] = (p - x_prev[i]) * (damping_factor / h)

@@ -132,6 +132,8 @@ class SolverVolumetric(SolverBase):
         self._seq_seg = wp.array(seg, dtype=wp.int32, device=dev)
         self._pk = [wp.zeros(D, dtype=dt, device=dev) for dt in (wp.vec4i, wp.vec4, wp.mat33, wp.vec4, wp.vec2, wp.quat)]
         self._pk.append(wp.zeros(1, dtype=wp.int32, device=dev))
+        self._pk.append(wp.zeros(3 * max(m.capsule_count, 1), dtype=wp.vec4, device=dev))  # kernels.xpbd_contact.NOW_STRIDE
+        self._pk.append(wp.zeros(max(m.skin_count, 1), dtype=wp.int32, device=dev))  # a contact pass's skin points
         self._lanes = 1  # corotated tets LANES at a time (SIMD); 0: one by one
 
     def _step_sequential(self, state_in, state_out, control, dt):
