@@ -155,6 +155,104 @@ def test_backward_after_a_new_evaluation_is_refused(sphere_case):
     second.sum().backward()
 
 
+def _one_hinge_energy(points, rest, gradient=True):
+    """dihedral_energy on one hinge (p1, p2, p3, p4) with stiffness 1: (energy, d energy / d points [4, 3])."""
+    import warp as wp
+
+    from decafsim.kernels import fitting as kf
+
+    P, R = (wp.array(np.asarray(x, np.float32), dtype=wp.vec3) for x in (points, rest))
+    loss, g, gr = wp.zeros(6, dtype=float), wp.zeros(4, dtype=wp.vec3), wp.zeros(4, dtype=wp.vec3)
+    wp.launch(kf.dihedral_energy, 1, inputs=[wp.array(np.array([[0, 1, 2, 3]], np.int32), dtype=int),
+                                             wp.array(np.ones(1, np.float32), dtype=float), 1, 4, 1.0, 4, int(gradient), 0,
+                                             P, R], outputs=[loss, g, gr])
+    return float(loss.numpy()[4]), g.numpy().astype(np.float64)
+
+
+def _hinge(phi):
+    """A unit hinge on the x axis whose wings make the signed dihedral angle phi [rad] (hinge convention of Eq. 11)."""
+    p3 = np.array([0.5, 1.0, 0.0])
+    p4 = np.array([0.5, -np.cos(phi), -np.sin(phi)])  # phi = 0: flat, the two wings on opposite sides
+    return np.stack([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], p3, p4])
+
+
+def test_bending_energy_wraps_and_its_series_branch_is_exact():
+    """Eq. 11's bending term: (phi - phi0)^2 with the difference taken on the circle, the same value on both sides
+    of the small-angle series' 0.1 rad switch, and an analytic gradient equal to central differences."""
+    angle = lambda P: float(_dihedral(np.asarray(P, np.float64)[None], np.array([[0, 1, 2, 3]]))[0, 0])  # noqa: E731
+    for phi in (0.3, -1.2, 2.9):
+        assert abs(angle(_hinge(phi)) - phi) < 1e-12, (phi, angle(_hinge(phi)))
+    # across +-pi: 3.1 and -3.1 rad are 2 pi - 6.2 = 0.0832 rad apart, not 6.2
+    e, _ = _one_hinge_energy(_hinge(-3.1), _hinge(3.1))
+    want = (2 * np.pi - 6.2) ** 2
+    assert abs(e - want) < 1e-5 * want + 1e-9, (e, want)
+    # the series below 0.1 rad and atan2 above it agree with the float64 difference of the float32 points, to
+    # float32 rounding of the angles (~1e-7 rad)
+    for d in (1e-4, 0.0999, 0.1001, 0.5):
+        P, R = _hinge(0.4 + d), _hinge(0.4)
+        e, _ = _one_hinge_energy(P, R)
+        want = abs(angle(P.astype(np.float32)) - angle(R.astype(np.float32)))
+        assert abs(np.sqrt(e) - want) < 3e-7 + 1e-6 * want, (d, np.sqrt(e), want)
+    # gradient of (phi - phi0)^2 w.r.t. the 4 deformed points against central differences in float64
+    rng = np.random.default_rng(1)
+    P, R = _hinge(0.7) + rng.normal(0, 0.05, (4, 3)), _hinge(0.5)
+    _, g = _one_hinge_energy(P, R)
+    h, fd = 1e-6, np.zeros((4, 3))
+    for i in range(4):
+        for c in range(3):
+            Q1, Q2 = P.copy(), P.copy()
+            Q1[i, c] += h
+            Q2[i, c] -= h
+            fd[i, c] = ((angle(Q1) - angle(R)) ** 2 - (angle(Q2) - angle(R)) ** 2) / (2 * h)
+    err = np.abs(g - fd).max() / np.abs(fd).max()
+    assert err < 1e-4, f"analytic gradient {g.round(5).tolist()} vs differences {fd.round(5).tolist()}: relative {err:.2e}"
+
+
+def test_temporal_smoothness_equals_the_differences():
+    """Eq. 7's velocity and acceleration terms as one quadratic form equal the direct sums, and so does its gradient."""
+    from decafsim.learning.fitting_terms import TemporalSmoothness
+
+    rng = np.random.default_rng(2)
+    for T in (1, 2, 3, 6):
+        x = torch.tensor(rng.normal(size=(T, 7, 3)), requires_grad=True)
+        v = (x[1:] - x[:-1]).pow(2).sum((1, 2)).mean() if T > 1 else x.new_zeros(())
+        a = (x[2:] - 2 * x[1:-1] + x[:-2]).pow(2).sum((1, 2)).mean() if T > 2 else x.new_zeros(())
+        want = 3e-4 * v + 5e-2 * a
+        (gw,) = torch.autograd.grad(want, x) if T > 1 else (torch.zeros_like(x),)
+        got = TemporalSmoothness(T, 3e-4, 5e-2)(x)
+        (gg,) = torch.autograd.grad(got, x) if T > 1 else (torch.zeros_like(x),)
+        got_v, want_v = float(got.detach()), float(want.detach())
+        assert abs(got_v - want_v) <= 1e-12 * max(1.0, abs(want_v)), (T, got_v, want_v)
+        assert torch.allclose(gg, gw, rtol=1e-10, atol=1e-14), (T, (gg - gw).abs().max())
+
+
+def test_fit_runs_on_its_threads_and_restores_torch_s(episode, assets):
+    """FitConfig.threads sets torch's threads during the fit only; 0 is refused."""
+    _, ep = episode
+    head, hand = assets
+    inputs = FitInputs.from_episode(ep)
+    torch.set_num_threads(2)
+    try:
+        seen = []
+        orig = TorchHeadModel.vertices
+
+        def spy(self, *a, **k):
+            seen.append(torch.get_num_threads())
+            return orig(self, *a, **k)
+
+        TorchHeadModel.vertices = spy
+        try:
+            fit_sequence(inputs, FitConfig(iterations=1), head_model=head, hand_model=hand,
+                         init=inputs.ground_truth["params"], progress=False)
+        finally:
+            TorchHeadModel.vertices = orig
+        assert seen and set(seen) == {1} and torch.get_num_threads() == 2, (seen, torch.get_num_threads())
+    finally:
+        torch.set_num_threads(1)
+    with pytest.raises(ValueError, match="threads 0 must be >= 1"):
+        FitConfig(threads=0)
+
+
 # ------------------------------------------------------------------------------------------------ models
 def test_torch_head_equals_numpy_head_model(assets):
     """TorchHeadModel = HeadModel.__call__ per frame to 1e-6 m with random shape, expression, jaw and pose."""
