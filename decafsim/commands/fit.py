@@ -48,7 +48,7 @@ def add_arguments(parser):
                              "default 1: published MediaPipe / face-landmark errors; 0: exact keypoints); its "
                              "confidences are the ones DePriNet trains with")
     parser.add_argument("--naive", action="store_true", help="2D-only fit: no touch, collision or depth terms (Fig. 3)")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads of the fit (default 1: on a shared CPU a second thread mostly waits)")
     parser.add_argument("--no-plot", action="store_true", help="write fit.json only (no matplotlib needed)")
 
 
@@ -242,7 +242,7 @@ def run(args) -> int:
         init.displacement = np.asarray(inputs.displacement0, np.float64).copy()
     else:
         init = None
-    config = FitConfig(iterations=args.iterations, seed=args.seed)
+    config = FitConfig(iterations=args.iterations, seed=args.seed, threads=args.threads or 1)
     if args.naive:
         config = config.naive()
     t0 = time.perf_counter()
