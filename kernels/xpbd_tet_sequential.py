@@ -10,12 +10,18 @@ multipliers never reach a position.
 
 Per frame the kernel packs what every projection of a tet reads into arrays in that order (nodes,
 their inverse masses, Dm^-1, compliance / h^2; a sequential stream instead of gathers through
-``order``), and starts each tet's polar rotation from the rotation of F at the frame's start.
+``order``), copies each full run of LANES tets of a colour into a structure-of-arrays group (the SIMD
+lanes load every field as one vector), and starts each tet's polar rotation from the rotation of F at
+the frame's start.
 Every projection then warm-starts :func:`~decafsim.kernels.xpbd_tet.polar_rotation_warm` from the
 tet's previous rotation (usually one Newton step) instead of the cold scaled-Newton iteration. The
 frame stays a function of the input state alone (no rotation carried between frames), so a
 captured frame replays bitwise like an eager one. Forward only (the differentiable path is the
 COLOURED / JACOBI launches).
+
+The skin contact passes read the hand's capsules at the substep's time from one buffer with a cull
+sphere per capsule (:func:`~decafsim.kernels.xpbd_contact.hand_capsules_now`, as the surface frame
+kernel), and apply the averaged corrections only to the nodes of the skin points that made one.
 """
 
 import warp as wp
@@ -44,44 +50,44 @@ wp.set_module_options({"enable_backward": False})
 
 # ---------------------------------------------------------------------------------------------
 # Several corotated tets at once (CPU SIMD), as project_lanes of kernels/xpbd_sequential.py does for the
-# surface: one colour's tets share no node, so LANES consecutive ones are independent. corotated_lanes
-# gathers them, runs the warm-started polar Newton steps of polar_rotation_warm and the coupled 2x2 solve of
-# tet_corotated_from_f lane by lane in clang vector types, and scatters. Lanes that polar_rotation_warm would
-# send to its fallback (inverted / flat tet, indefinite step, 6 steps without converging) make the whole
-# group return untouched with ``bad[0] = 1``; the kernel then projects those tets one by one. CPU only.
+# surface: one colour's tets share no node, so LANES consecutive ones are independent. The kernel copies the
+# per-tet data of every full run of LANES tets into one group of a structure of arrays (field f of lane j at
+# grp[GROUP_FIELDS * LANES * g + LANES * f + j]), so corotated_group loads each field as one vector (only the
+# node positions are gathered), runs the warm-started polar Newton steps of polar_rotation_warm and the coupled
+# 2x2 solve of tet_corotated_from_f lane by lane in clang vector types, and scatters. Lanes that
+# polar_rotation_warm would send to its fallback (inverted / flat tet, indefinite step, 6 steps without
+# converging) make the whole group return untouched with ``bad[0] = 1``; the kernel then projects those tets
+# one by one. CPU only.
 
 LANES = 8
 LANES_C = wp.constant(LANES)
+GROUP_FIELDS = 21  # w 0-3, Dm^-1 4-12 (row major), alpha_H / h^2 13, alpha_D / h^2 14, lambda 15-16, quaternion 17-20
+GROUP_FIELDS_C = wp.constant(GROUP_FIELDS)
 
-_COROTATED_LANES_SRC = r"""#if defined(__CUDA_ARCH__)
+_COROTATED_GROUP_SRC = r"""#if defined(__CUDA_ARCH__)
     __trap();  // CPU only
 #elif !defined(__clang__)
-#error "corotated_lanes needs clang vector extensions (Warp's CPU compiler is clang)"
+#error "corotated_group needs clang vector extensions (Warp's CPU compiler is clang)"
 #else
     {
     typedef float fv __attribute__((ext_vector_type(LANES)));
     typedef int iv __attribute__((ext_vector_type(LANES)));
 #define SEL(m, a, b) ((fv)((((iv)(fv)(a)) & (m)) | (((iv)(fv)(b)) & ~(m))))
 #define ANY(m) __builtin_reduce_or(m)
-    const int* E = (const int*)pk_tet.data + 4 * c;
-    const float* W = (const float*)pk_w.data + 4 * c;
-    const float* DM = (const float*)pk_dm.data + 9 * c;
-    const float* K = (const float*)pk_k.data + 4 * c;
-    float* LM = (float*)pk_lam.data + 2 * c;
-    float* QR = (float*)pk_rot.data + 4 * c;
+    const int* E = (const int*)grp_e.data + 4 * LANES * g;
+    float* G = (float*)grp.data + GROUP_FIELDS * LANES * g;
     float* X = (float*)q.data;
+#define LD(v, fld) __builtin_memcpy(&(v), G + LANES * (fld), sizeof(fv))
+#define ST(v, fld) __builtin_memcpy(G + LANES * (fld), &(v), sizeof(fv))
     fv p[4][3], w[4], dm[9], ah, ad, lh, ld, qx, qy, qz, qw;
-    for (int j = 0; j < LANES; ++j) {
-        for (int k = 0; k < 4; ++k) {
-            const float* x = X + 3 * E[4 * j + k];
+    for (int k = 0; k < 4; ++k) LD(w[k], k);
+    for (int k = 0; k < 9; ++k) LD(dm[k], 4 + k);
+    LD(ah, 13); LD(ad, 14); LD(lh, 15); LD(ld, 16); LD(qx, 17); LD(qy, 18); LD(qz, 19); LD(qw, 20);
+    for (int k = 0; k < 4; ++k)
+        for (int j = 0; j < LANES; ++j) {
+            const float* x = X + 3 * E[LANES * k + j];
             p[k][0][j] = x[0]; p[k][1][j] = x[1]; p[k][2][j] = x[2];
-            w[k][j] = W[4 * j + k];
         }
-        for (int k = 0; k < 9; ++k) dm[k][j] = DM[9 * j + k];
-        ah[j] = K[4 * j]; ad[j] = K[4 * j + 1];
-        lh[j] = LM[2 * j]; ld[j] = LM[2 * j + 1];
-        qx[j] = QR[4 * j]; qy[j] = QR[4 * j + 1]; qz[j] = QR[4 * j + 2]; qw[j] = QR[4 * j + 3];
-    }
     // F = [x1-x0, x2-x0, x3-x0] Dm^-1, f[i][j] = F_ij
     fv ds[3][3], f[3][3];
     for (int i = 0; i < 3; ++i)
@@ -175,37 +181,70 @@ _COROTATED_LANES_SRC = r"""#if defined(__CUDA_ARCH__)
     const fv inv2 = 1.0f / SEL(live2, det2, 1.0f);
     const fv dlh = SEL(live2, (sd * rh - sb * rd) * inv2, SEL(live1, rh / SEL(live1, sa, 1.0f), 0.0f));
     const fv dld = SEL(live2, (sa * rd - sb * rh) * inv2, 0.0f);
-    for (int j = 0; j < LANES; ++j) {
+    for (int j = 0; j < LANES; ++j)
         for (int k = 0; k < 4; ++k) {
-            float* x = X + 3 * E[4 * j + k];
+            float* x = X + 3 * E[LANES * k + j];
             for (int i = 0; i < 3; ++i) x[i] += (gh[k][i][j] * dlh[j] + gd[k][i][j] * dld[j]) * w[k][j];
         }
-        LM[2 * j] += dlh[j]; LM[2 * j + 1] += dld[j];
-        QR[4 * j] = qx[j]; QR[4 * j + 1] = qy[j]; QR[4 * j + 2] = qz[j]; QR[4 * j + 3] = qw[j];
+    lh += dlh; ld += dld;
+    ST(lh, 15); ST(ld, 16); ST(qx, 17); ST(qy, 18); ST(qz, 19); ST(qw, 20);
     }
-    }
+#undef LD
+#undef ST
 #undef ANY
 #undef SEL
     }
 #endif"""
-_COROTATED_LANES = _COROTATED_LANES_SRC.replace("LANES", str(LANES)) + "\n"
+_COROTATED_GROUP = _COROTATED_GROUP_SRC.replace("GROUP_FIELDS", str(GROUP_FIELDS)).replace("LANES", str(LANES)) + "\n"
 
 
-@wp.func_native(_COROTATED_LANES)
-def corotated_lanes(
-    c: int,
-    pk_tet: wp.array[wp.vec4i],
-    pk_w: wp.array[wp.vec4],
-    pk_dm: wp.array[wp.mat33],
-    pk_k: wp.array[wp.vec4],
-    pk_lam: wp.array[wp.vec2],
-    pk_rot: wp.array[wp.quat],
-    q: wp.array[wp.vec3],
-    bad_out: wp.array[wp.int32],
-):
-    """Project corotated tets [c, c + LANES) of one colour in place (arrays contiguous); ``bad_out[0]`` = 1 when
-    it left them for the scalar path."""
+@wp.func_native(_COROTATED_GROUP)
+def corotated_group(g: int, grp: wp.array[float], grp_e: wp.array[wp.int32], q: wp.array[wp.vec3],
+                    bad_out: wp.array[wp.int32]):
+    """Project the corotated tets of group ``g`` in place (the structure-of-arrays copy (``grp`` [G * GROUP_FIELDS * LANES],
+    ``grp_e`` [G * 4 * LANES]: node k of lane j at 4 LANES g + LANES k + j); ``bad_out[0]`` = 1 when it left them
+    for the scalar path."""
     ...
+
+
+@wp.func
+def group_to_packed(g: int, c: int, grp: wp.array[float], pk_lam: wp.array[wp.vec2], pk_rot: wp.array[wp.quat]):
+    """Copy the multipliers and rotations of group ``g`` to packed tets [c, c + LANES)."""
+    base = GROUP_FIELDS_C * LANES_C * g
+    for j in range(LANES_C):
+        pk_lam[c + j] = wp.vec2(grp[base + LANES_C * 15 + j], grp[base + LANES_C * 16 + j])
+        pk_rot[c + j] = wp.quat(grp[base + LANES_C * 17 + j], grp[base + LANES_C * 18 + j], grp[base + LANES_C * 19 + j],
+                                grp[base + LANES_C * 20 + j])
+
+
+@wp.func
+def packed_to_group(g: int, c: int, full: int, pk_tet: wp.array[wp.vec4i], pk_w: wp.array[wp.vec4],
+                    pk_dm: wp.array[wp.mat33], pk_k: wp.array[wp.vec4], pk_lam: wp.array[wp.vec2],
+                    pk_rot: wp.array[wp.quat], grp: wp.array[float], grp_e: wp.array[wp.int32]):
+    """Copy packed tets [c, c + LANES) into group ``g``: all fields (``full``) or the multipliers and rotations."""
+    base = GROUP_FIELDS_C * LANES_C * g
+    for j in range(LANES_C):
+        cc = c + j
+        if full != 0:
+            e = pk_tet[cc]
+            w = pk_w[cc]
+            dm = pk_dm[cc]
+            kk = pk_k[cc]
+            for k in range(4):
+                grp_e[4 * LANES_C * g + LANES_C * k + j] = e[k]
+                grp[base + LANES_C * k + j] = w[k]
+            for r in range(3):
+                for k in range(3):
+                    grp[base + LANES_C * (4 + 3 * r + k) + j] = dm[r, k]
+            grp[base + LANES_C * 13 + j] = kk[0]
+            grp[base + LANES_C * 14 + j] = kk[1]
+        l = pk_lam[cc]
+        rq = pk_rot[cc]
+        grp[base + LANES_C * 15 + j] = l[0]
+        grp[base + LANES_C * 16 + j] = l[1]
+        for k in range(4):
+            grp[base + LANES_C * (17 + k) + j] = rq[k]
+
 
 
 @wp.func
@@ -368,6 +407,8 @@ def solve_volumetric_frame(
     bad: wp.array[wp.int32],
     capsule_now: wp.array[wp.vec4],
     hits: wp.array[wp.int32],
+    grp: wp.array[float],
+    grp_e: wp.array[wp.int32],
     lanes: int,
 ):
     """One whole frame of scene ``tid``: the passes of SolverVolumetric's launches, in place.
@@ -375,7 +416,10 @@ def solve_volumetric_frame(
     ``seg_start`` [colour_count * scene_count + 1] delimits, per colour and scene, the entries of
     ``order`` (global tet indices, tets with a moving node); the ``pk_*`` scratch arrays are indexed
     like ``order``: nodes, inverse masses, Dm^-1, (alpha_H / h^2, alpha_D / h^2, gamma, 0), the
-    multipliers and the rotation (quaternion) of the tet's last projection.
+    multipliers and the rotation (quaternion) of the tet's last projection. ``grp`` / ``grp_e`` hold the
+    same data of every full run of LANES tets of a colour and scene as structure-of-arrays groups (corotated
+    only), ``capsule_now`` [3 * capsule_count] the substep's capsules, ``hits`` [skin_count] a contact pass's
+    skin points; ``lanes`` 0 projects every tet one by one.
     """
     b = wp.tid()
     n0 = scene_node_start[b]
@@ -408,6 +452,18 @@ def solve_volumetric_frame(
             else:
                 pk_k[c] = wp.vec4(inv_h2 / (la * v0), inv_h2 / (2.0 * mu * v0), 1.0, 0.0)
                 pk_rot[c] = wp.quat_from_matrix(polar_rotation(tet_deformation_gradient(q[e[0]], q[e[1]], q[e[2]], q[e[3]], dm)))
+    groups = lanes != 0 and material != MATERIAL_NEOHOOKEAN
+    g_first = int(0)  # the scene's first group: the groups of the scenes before it (all colours)
+    if groups:
+        for bb in range(b):
+            for k in range(colour_count):
+                g_first += (seg_start[k * scene_count + bb + 1] - seg_start[k * scene_count + bb]) // LANES_C
+        g = g_first
+        for k in range(colour_count):
+            c0 = seg_start[k * scene_count + b]
+            for gc in range((seg_start[k * scene_count + b + 1] - c0) // LANES_C):
+                packed_to_group(g, c0 + LANES_C * gc, 1, pk_tet, pk_w, pk_dm, pk_k, pk_lam, pk_rot, grp, grp_e)
+                g += 1
     for sub in range(substeps):
         s0 = float(sub) / float(substeps)
         s1 = float(sub + 1) / float(substeps)
@@ -429,17 +485,28 @@ def solve_volumetric_frame(
         for k in range(colour_count):
             for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
                 pk_lam[c] = wp.vec2(0.0, 0.0)
+        if groups:
+            g = g_first
+            for k in range(colour_count):
+                for gc in range((seg_start[k * scene_count + b + 1] - seg_start[k * scene_count + b]) // LANES_C):
+                    for j in range(2 * LANES_C):
+                        grp[GROUP_FIELDS_C * LANES_C * g + LANES_C * 15 + j] = 0.0
+                    g += 1
         for it in range(iterations):
+            g = g_first
             for k in range(colour_count):
                 c = seg_start[k * scene_count + b]
                 c_end = seg_start[k * scene_count + b + 1]
-                if lanes != 0 and material != MATERIAL_NEOHOOKEAN:
+                if groups:
                     while c + (LANES_C - 1) < c_end:
-                        corotated_lanes(c, pk_tet, pk_w, pk_dm, pk_k, pk_lam, pk_rot, q, bad)
+                        corotated_group(g, grp, grp_e, q, bad)
                         if bad[0] != 0:
+                            group_to_packed(g, c, grp, pk_lam, pk_rot)
                             for cc in range(c, c + LANES_C):
                                 project_one(material, cc, pk_tet, pk_w, pk_dm, pk_k, pk_lam, pk_rot, q)
+                            packed_to_group(g, c, 0, pk_tet, pk_w, pk_dm, pk_k, pk_lam, pk_rot, grp, grp_e)
                         c += LANES_C
+                        g += 1
                 while c < c_end:
                     project_one(material, c, pk_tet, pk_w, pk_dm, pk_k, pk_lam, pk_rot, q)
                     c += 1

@@ -134,7 +134,13 @@ class SolverVolumetric(SolverBase):
         self._pk.append(wp.zeros(1, dtype=wp.int32, device=dev))
         self._pk.append(wp.zeros(3 * max(m.capsule_count, 1), dtype=wp.vec4, device=dev))  # kernels.xpbd_contact.NOW_STRIDE
         self._pk.append(wp.zeros(max(m.skin_count, 1), dtype=wp.int32, device=dev))  # a contact pass's skin points
-        self._lanes = 1  # corotated tets LANES at a time (SIMD); 0: one by one
+        from ...kernels.xpbd_tet_sequential import GROUP_FIELDS, LANES
+
+        sizes = np.diff(seg)
+        groups = max(int((sizes // LANES).sum()), 1)
+        self._pk.append(wp.zeros(groups * GROUP_FIELDS * LANES, dtype=float, device=dev))
+        self._pk.append(wp.zeros(groups * 4 * LANES, dtype=wp.int32, device=dev))
+        self._lanes = 1  # corotated tets LANES at a time (SIMD groups); 0: one by one
 
     def _step_sequential(self, state_in, state_out, control, dt):
         """The CPU frame kernel (kernels/xpbd_tet_sequential.py): one launch for all substeps of all scenes."""
