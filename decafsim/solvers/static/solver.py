@@ -103,10 +103,12 @@ class SolverStatic(SolverBase):
     solve of a frame's press step (the finger ~1.4-5 mm deeper than at the last equilibrium) 15 Newton iterations,
     ~300 CG, ~100-150 ms; the whole press from 1.5 mm in front of the skin in ``increments=4``: 57 iterations,
     1,225 CG, 1.0-1.7 s while an XPBD frame took 70-98 ms (27.8 ms on a quiet machine: ~0.3-0.5 s there),
-    within 0.05 % of the reference's peak. On CUDA the kernels compile (NVRTC, sm_90; the Newton kernel takes 255
-    registers: one block of 256 threads per SM) but have not run on a GPU yet.
+    within 0.05 % of the reference's peak. On CUDA (H200, benchmarks/bench_static.py; the Newton kernel takes 255
+    registers: one block of 256 threads per SM) one head's press from rest takes 78 ms (latency-bound: one block),
+    1,024 heads 1.05 ms per head.
 
-    Limitations: forward only (no tape); quasi-static (no inertia, damping or friction); a vertex deeper than the
+    Limitations: no tape (gradients of the equilibrium by its adjoint: :func:`decafsim.solvers.static.equilibrium_vjp`);
+    at the onset of a contact a frame's step may end its stages unconverged (docs/solver.md); quasi-static (no inertia, damping or friction); a vertex deeper than the
     mesh collider's ``max_distance`` inside it is not found; the energy is not convex, so a deep press from rest
     needs ``increments`` (or a path of solves) to reach the minimum the simulation reaches; float32 positions
     bound the accuracy (the merit's decrease becomes unresolvable near ~1e-8 m steps: the solve then stops).
