@@ -26,7 +26,11 @@ kernel), and apply the averaged corrections only to the nodes of the skin points
 
 import warp as wp
 from decafsim.kernels.capsule_sweep import inside_box
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_hands_now, hand_capsules_now
+from decafsim.kernels.xpbd_contact import (
+    SOURCE_NONE,
+    contact_hands_now,
+    hand_capsules_now,
+)
 from decafsim.kernels.xpbd_contact import near_hands as near_hands_now
 from decafsim.kernels.xpbd_embedded import (
     apply_node,
