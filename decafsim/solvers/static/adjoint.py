@@ -34,8 +34,9 @@ the vertex's contacts), is positive beyond ``1e-6`` of the largest. Valid where 
 under the perturbation (strict complementarity) and the equilibrium is a strict local minimum (K positive definite
 on J's null space); non-smooth points (a vertex exactly on a capsule's end cap seam) are out of scope.
 
-Cost (host, SciPy): one assembly of the exact Hessian and one sparse LU per call; the default head (4,980 vertices)
-in well under a second on this 2-core machine (benchmarks/bench_accuracy.py --gradients reports it).
+Cost (host, SciPy): one assembly of the exact Hessian (the hinge blocks by differences of the exact gradient) and
+one sparse LU per call: ~0.2 s for an 11 x 11 sheet and 1.2-1.9 s for the default head (4,980 vertices, 6 active
+contacts) on this 2-core machine under load; the solve itself is a fraction of that, the assembly the rest.
 """
 
 from dataclasses import dataclass
