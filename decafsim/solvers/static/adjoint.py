@@ -36,7 +36,7 @@ on J's null space); non-smooth points (a vertex exactly on a capsule's end cap s
 
 Cost (host, SciPy): one assembly of the exact Hessian (the hinge blocks by differences of the exact gradient) and
 one sparse LU per call: ~0.2 s for an 11 x 11 sheet and 1.2-1.9 s for the default head (4,980 vertices, 6 active
-contacts) on this 2-core machine under load; the solve itself is a fraction of that, the assembly the rest.
+contacts) on this 2-core machine under load.
 """
 
 from dataclasses import dataclass
