@@ -7,7 +7,8 @@ stays above 2e-7 m) or the frame cap ("cap"). The rest state is compared vertex 
 with the contacts as constraints (:mod:`decafsim.solvers.reference`, independent of the solver's kernels). Per
 case and setting (substeps x iterations, schedule): the max and RMS vertex error as % of the reference's peak
 displacement, the energy ratio E(x_xpbd) / E(x_ref) (>= 1 for a feasible x), frames to rest, ms per frame (the
-steps only, after the first).
+steps only, after the first). The setting ``static`` is the quasi-static solve (SolverStatic) along the reference's
+path instead: the same errors, ms per solved pose.
 
 Cases (``--cases``): ``shell_soft`` / ``shell_stiff``: a 642-vertex icosphere shell (radius 40 mm, bottom cap
 pinned), a 20 mm sphere pressed 6 mm into its top, k_e 50 N/m, k_b 1e-3 N m / k_e 5000, k_b 0.05;
