@@ -84,3 +84,8 @@ def test_tune_fit_command_with_the_static_solver(tmp_path):
     assert summary["solver"] == "static", summary
     assert summary["loss_mm2"] < 1e-9, f"the fit from the observing map should have loss 0, got {summary['loss_mm2']}"
     assert summary["values"] == {"left_cheek": 1.0, "forehead": 1.0}, summary["values"]
+    from decafsim.sim.recording import Recording
+
+    fitted = Recording.load(out / "fitted_frames.npz")  # the static fit's own equilibria, not a dynamic run
+    diff = float(np.abs(fitted.head_vertices - q).max())
+    assert diff < 1e-7, f"fitted_frames.npz differs from the static equilibria by {diff:.3e} m"

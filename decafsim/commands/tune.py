@@ -181,7 +181,7 @@ def run_fit_command(args) -> int:
     _loss_plot(result, out / "loss.png", result.names)
     render_head_scalar(problem.V, problem.F, np.clip(result.stiffness, 0.0, 1.0), out / "stiffness.png",
                        title=f"fitted ({args.params})", label="stiffness s", vmin=0.0, vmax=1.0)
-    rec = fitted_recording(problem, result, frames=frames, device=args.device)
+    rec = fitted_recording(problem, result, frames=frames, device=args.device, rollout=rollout)
     rec.save(out / "fitted_frames.npz")
     usd = []
     if not args.no_usd:

@@ -310,13 +310,20 @@ def fitted_map(problem: TuneProblem, result: FitResult):
     return StiffnessMap.from_vertex_stiffness(np.clip(s, 0.0, 1.0).astype(np.float32), problem.F, exponent=exponent), clipped
 
 
-def fitted_recording(problem: TuneProblem, result: FitResult, *, frames=None, device=None):
-    """A :class:`decafsim.sim.recording.Recording` of the fitted run (poke 0), stiffness = the clipped fit."""
+def fitted_recording(problem: TuneProblem, result: FitResult, *, frames=None, device=None, rollout=None):
+    """A :class:`decafsim.sim.recording.Recording` of the fitted run (poke 0), stiffness = the clipped fit: the dynamic
+    XPBD run, or with a :class:`~decafsim.tuning.static_fit.StaticRollout` as ``rollout`` its equilibria (the model
+    the fit used)."""
     from .. import __version__
     from ..sim.recording import Recording
+    from .static_fit import StaticRollout
     from .sweep import simulate_batch
 
-    out = simulate_batch(problem, result.stiffness[None], scales=[result.scale], frames=frames, device=device)
+    if isinstance(rollout, StaticRollout):
+        q = rollout.forward(result.stiffness, result.scale)
+        out = {"q": q[:, :frames] if frames else q, "contact": rollout.contact[:, :frames] if frames else rollout.contact}
+    else:
+        out = simulate_batch(problem, result.stiffness[None], scales=[result.scale], frames=frames, device=device)
     T = out["q"].shape[1]
     hv = None if problem.hand_vertices is None else np.asarray(problem.hand_vertices)[0, :T]
     return Recording(

@@ -50,9 +50,11 @@ class StaticRollout:
         self.forward_s = 0.0
         self.backward_s = 0.0
         self._q = None
+        self.contact = None
 
     def forward(self, stiffness, scale=1.0) -> np.ndarray:
-        """Equilibria with per-vertex s [n] and stiffness scale; positions [m] float32 [P, T, n, 3]."""
+        """Equilibria with per-vertex s [n] and stiffness scale; positions [m] float32 [P, T, n, 3] (and
+        ``self.contact``: bool [P, T, n], the vertices each solve left in contact)."""
         import warp as wp
 
         pr, m = self.problem, self.model
@@ -66,11 +68,13 @@ class StaticRollout:
         wp.copy(self.state.q, m.rest_q)
         self.solver.reset()
         q = np.empty((P, self.frames, n, 3), np.float32)
+        contact = np.empty((P, self.frames, n), bool)
         for f in range(self.frames):
             set_frame(self.control, pr, f, self.pokes)
             self.solver.solve(self.state, self.control)
             q[:, f] = self.state.q.numpy().reshape(P, n, 3)
-        self._q = q
+            contact[:, f] = self.state.contact.numpy().reshape(P, n) > 0.0
+        self._q, self.contact = q, contact
         self.forward_s += time.perf_counter() - t0
         return q
 
