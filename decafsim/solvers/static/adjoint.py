@@ -100,9 +100,9 @@ def _active_contacts(prob, x, G, gap_tol):
     vertex over the contacts it has (stationarity: grad_v E = sum_c mu_c grad g_c)."""
     from scipy.optimize import nnls
 
-    items = _Contacts(prob, np.ones(prob.vertex_count)).items
     cand = []
-    for c, v in items:
+    for c in list(prob.hands) + list(prob.meshes):
+        v = np.asarray(c.vertices, np.int64)
         if len(v) == 0:
             continue
         phi, grad = c.sdf(x[v])
