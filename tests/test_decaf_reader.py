@@ -1,4 +1,4 @@
-"""The Decaf release reader on a tiny replica written here in exactly the release's layout.
+"""The Decaf release reader on a tiny replica in exactly the release's layout (tests/decaf_replica.py).
 
 The replica: subjects S1 (test split, 8 frames, cut into 3 segments) and S2 (train split, 6 frames, no cut), cameras
 084 and 100, 32 x 24 videos encoded losslessly with PyAV (libx264rgb, crf 0), a FLAME-format model (protocol-2
@@ -8,7 +8,6 @@ checked against values computed here by hand: the rotation about the vertex cent
 segments, a failed detection, the tip-shortened hand keypoints; and the malformed folders' one-line errors.
 """
 
-import pickle
 import shutil
 
 import numpy as np
@@ -22,136 +21,13 @@ from decafsim.errors import DatasetError  # noqa: E402
 from decafsim.io.decaf import DecafRelease, check_release, open_release, segments_from_cuts  # noqa: E402
 from decafsim.io.decaf import video as decaf_video  # noqa: E402
 from decafsim.io.mano import load_mano  # noqa: E402
-from test_io_mano import _Ch, _dump as _dump_chumpy  # noqa: E402  pickles _Ch as chumpy.ch.Ch, as FLAME / MANO files are
-
-W, H = 32, 24
-CAMS = ("084", "100")
-FRAMES = {"S1": 8, "S2": 6}
-SPLIT = {"S1": "test", "S2": "train"}
-CUTS = {"S1": [(2, 3), (5, 6)], "S2": []}
-NECK_DEFORM, NECK_CONTACT = [0, 1], [2, 3]
-N_HEAD = 30
-
-
-def _flame_arrays(rng):
-    V = rng.normal(0, 0.05, (N_HEAD, 3)) + np.array([0.0, 0.02, 0.01])
-    F = np.array([rng.choice(N_HEAD, 3, replace=False) for _ in range(40)], np.uint32)
-    J = np.zeros((5, N_HEAD))
-    for j in range(5):
-        idx = rng.choice(N_HEAD, 4, replace=False)
-        J[j, idx] = 0.25
-    Wt = rng.random((N_HEAD, 5))
-    return {"v_template": V, "f": F, "shapedirs": _Ch(rng.normal(0, 1e-3, (N_HEAD, 3, 400))),
-            "posedirs": rng.normal(0, 1e-3, (N_HEAD, 3, 36)), "J_regressor": J, "weights": Wt / Wt.sum(1, keepdims=True),
-            "kintree_table": np.array([[2**32 - 1, 0, 1, 1, 1], [0, 1, 2, 3, 4]], np.int64), "bs_style": "lbs"}
-
-
-def _mano_arrays(rng):
-    from decafsim.assets.hand import default_hand
-
-    hand = default_hand()
-    V = hand.v_template.astype(np.float64)
-    J = np.zeros((16, len(V)))
-    for j in range(16):
-        J[j, np.argsort(np.linalg.norm(V - hand.joints_rest[j], axis=1))[:6]] = 1 / 6
-    kintree = np.stack([np.where(hand.parents < 0, 2**32 - 1, hand.parents), np.arange(16)]).astype(np.int64)
-    return {"v_template": V, "f": hand.faces.astype(np.uint32), "weights": hand.weights.astype(np.float64),
-            "kintree_table": kintree, "J_regressor": J, "shapedirs": _Ch(hand.shapedirs.astype(np.float64)),
-            "posedirs": rng.normal(0, 1e-4, (len(V), 3, 135)), "hands_components": np.eye(45), "hands_mean": np.zeros(45)}
-
-
-def _write_video(path, frames):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with av.open(str(path), "w") as c:
-        s = c.add_stream("libx264rgb", rate=30)
-        s.width, s.height, s.pix_fmt, s.options = W, H, "rgb24", {"crf": "0", "preset": "ultrafast"}
-        for f in frames:
-            for p in s.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
-                c.mux(p)
-        for p in s.encode():
-            c.mux(p)
-
-
-def _save(path, obj):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".npy":
-        np.save(path, obj)
-    else:
-        with open(path, "wb") as fh:
-            pickle.dump(obj, fh, protocol=4)
-
-
-def _params(rng, F):
-    out = {}
-    for f in range(F):
-        out[f] = {"head": {"transl": rng.normal(0, 0.01, 3), "global_orient": rng.normal(0, 0.2, 3),
-                           "shape_params": rng.normal(0, 1, 100), "pose_params": np.r_[np.zeros(3), rng.normal(0, 0.1, 3)],
-                           "expression_params": rng.normal(0, 1, 50)},
-                  "right_hand": {"betas": np.full(10, 0.3), "global_orient": rng.normal(0, 0.3, 3),
-                                 "hand_pose": rng.normal(0, 0.2, 45), "transl": np.array([0.05, 0.0, 0.1]) + rng.normal(0, 0.01, 3)}}
-    return out
+from decaf_replica import CAMS, H, N_HEAD, NECK_CONTACT, NECK_DEFORM, W, write_replica, write_video  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def replica(tmp_path_factory):
     """(release folder, dict of what was written) — tests only read it (copy before damaging)."""
-    import torch  # DECA's landmark file holds torch tensors
-
-    rng = np.random.default_rng(0)
-    root = tmp_path_factory.mktemp("decaf") / "DecafDataset"
-    assets = root / "assets"
-    assets.mkdir(parents=True)
-    flame = _flame_arrays(rng)
-    _dump_chumpy(assets / "generic_model.pkl", flame)
-    (assets / "mano_v1_2" / "models").mkdir(parents=True)
-    _dump_chumpy(assets / "mano_v1_2" / "models" / "MANO_RIGHT.pkl", _mano_arrays(rng))
-    np.save(assets / "FLAME_neck_idx.npy", np.array(NECK_DEFORM))
-    np.save(assets / "neck_idx.npy", np.array(NECK_CONTACT))
-    lmk_faces, lmk_bary = rng.integers(0, 40, (1, 68)), rng.dirichlet(np.ones(3), (1, 68))
-    np.save(assets / "landmark_embedding.npy", {"full_lmk_faces_idx": lmk_faces, "full_lmk_bary_coords": lmk_bary,
-                                                "static_lmk_faces_idx": lmk_faces[0, 17:],
-                                                "dynamic_lmk_faces_idx": torch.zeros(79, 17, dtype=torch.long),
-                                                "dynamic_lmk_bary_coords": torch.ones(79, 17, 3)}, allow_pickle=True)
-    written = {"flame": flame, "lmk_faces": lmk_faces[0], "lmk_bary": lmk_bary[0], "images": {}, "params": {}}
-    K = np.array([[40.0, 0, 16], [0, 40.0, 12], [0, 0, 1]])
-    for subject, F in FRAMES.items():
-        mode = SPLIT[subject]
-        params = _params(rng, F)
-        if subject == "S1":  # frame 1: a quarter turn about z, zero shape / expression / jaw; frame 2: about x
-            params[1]["head"].update(global_orient=np.array([0, 0, np.pi / 2]), transl=np.array([0.01, -0.02, 0.5]),
-                                     shape_params=np.zeros(100), expression_params=np.zeros(50), pose_params=np.zeros(6))
-            params[2]["head"].update(global_orient=np.array([np.pi / 2, 0, 0]))
-        written["params"][subject] = params
-        _save(root / mode / "params" / subject / "params_smoothed.pkl", params)
-        _save(root / mode / "cutIDs" / f"{subject}.pkl", CUTS[subject])
-        deforms = rng.normal(0, 1e-3, (F, N_HEAD, 3)).astype(np.float32)
-        if subject == "S1":
-            deforms[2] = 0.0
-            deforms[2, 5] = (0.0, 0.0, 0.002)
-            deforms[2, 0] = (0.003, 0.0, 0.0)  # a neck vertex: forced to zero
-        written[f"deforms_{subject}"] = deforms
-        _save(root / mode / "deformations" / subject / "deforms.npy", deforms)
-        _save(root / mode / "contacts" / subject / "contacts_head.npy", np.ones((F, N_HEAD), np.float32))
-        _save(root / mode / "contacts" / subject / "contacts_rh.npy", (rng.random((F, 1500)) < 0.1).astype(np.float32))
-        cams = {}
-        for c, cam in enumerate(CAMS):
-            E = np.eye(4)
-            E[:3, 3] = (0.01 * c, 0.0, 0.4)
-            cams[cam] = {"intrinsic": K, "extrinsic": E, "distortion": np.zeros(5)}
-            frames = rng.integers(0, 256, (F, H, W, 3), dtype=np.uint8)
-            written["images"][(subject, cam)] = frames
-            _write_video(root / mode / "videos" / subject / f"{cam}.mp4", frames)
-            keys = np.concatenate([rng.uniform(0, W, (F, 68, 1)), rng.uniform(0, H, (F, 68, 1)), rng.uniform(0.5, 1, (F, 68, 1))], -1)
-            hand = np.concatenate([rng.uniform(0, W, (F, 21, 1)), rng.uniform(0, H, (F, 21, 1)), rng.uniform(0.5, 1, (F, 21, 1))], -1)
-            boxes = np.tile([4.0, 3.0, 20.0, 18.0], (F, 1)) + rng.uniform(0, 2, (F, 4))
-            hboxes = np.tile([10.0, 8.0, 26.0, 22.0], (F, 1))
-            if (subject, cam) == ("S1", "084"):
-                boxes[4] = -1.0  # the face detector failed at stream frame 4
-            written[("boxes", subject, cam)] = boxes
-            for name, a in (("head_keys", keys), ("right_hand_keys", hand), ("head_bbs", boxes), ("right_hand_bbs", hboxes)):
-                _save(root / mode / name / subject / f"{cam}.npy", a.astype(np.float32))
-        _save(root / mode / "cameras" / subject / "cameras.pkl", cams)
-    return root, written
+    return write_replica(tmp_path_factory.mktemp("decaf") / "DecafDataset")
 
 
 @pytest.fixture(scope="module")
@@ -299,7 +175,7 @@ def test_a_malformed_folder_gets_a_one_line_error_naming_the_file(replica, tmp_p
     msg = _broken(replica, tmp_path / "a", lambda r: (r / "test/head_keys/S1/100.npy").unlink())
     assert "test/head_keys/S1/100.npy" in msg and "missing" in msg, msg
     short = replica[1]["images"][("S2", "084")][:5]
-    msg = _broken(replica, tmp_path / "b", lambda r: _write_video(r / "train/videos/S2/084.mp4", short))
+    msg = _broken(replica, tmp_path / "b", lambda r: write_video(r / "train/videos/S2/084.mp4", short))
     assert "train/videos/S2/084.mp4" in msg and "5 frames" in msg and "6" in msg, msg
     msg = _broken(replica, tmp_path / "c", lambda r: (r / "train/params/S2/params_smoothed.pkl").write_bytes(b"\x80\x04\x95garbage"))
     assert "train/params/S2/params_smoothed.pkl" in msg and "pickle" in msg, msg

@@ -158,14 +158,16 @@ def test_errors_say_what_to_do(models, tmp_path, capsys):
 
 
 def test_fit_on_a_release_uses_its_flame_and_mano(tmp_path_factory, tmp_path):
-    """decafsim fit on a Decaf release folder (test_decaf_reader's replica) fits the release's FLAME (identity
+    """decafsim fit on a Decaf release folder (tests/decaf_replica.py) fits the release's FLAME (identity
     components 0..99, expression 300..349) and MANO, not decafsim's head."""
-    reader = pytest.importorskip("test_decaf_reader", reason="the release replica needs PyAV (decafsim[decaf])")
+    pytest.importorskip("av", reason="the release replica needs PyAV (decafsim[decaf])")
+    from decaf_replica import mano_arrays, write_replica
+
     from decafsim import cli
     from decafsim.commands.fit import fit_models
     from decafsim.io.decaf import open_release
 
-    root, written = reader.replica.__wrapped__(tmp_path_factory)  # the fixture function itself
+    root, written = write_replica(tmp_path_factory.mktemp("decaf") / "DecafDataset")
     out = tmp_path / "fit"
     assert cli.main(["--quiet", "fit", str(root / "test"), "--out", str(out), "--iterations", "2", "--no-plot",
                      "--init", "keypoints"]) == 0
@@ -181,4 +183,4 @@ def test_fit_on_a_release_uses_its_flame_and_mano(tmp_path_factory, tmp_path):
     want = flame["v_template"] + dirs[:, :, :100] @ beta + dirs[:, :, 300:350] @ psi
     err = np.abs(head(beta, psi) - want).max()
     assert err < 1e-6, f"the fit's FLAME at rest is {err:.3g} m from v_template + identity 0..99 + expression 300..349"
-    assert hand.vertex_count == len(reader._mano_arrays(np.random.default_rng(0))["v_template"])
+    assert hand.vertex_count == len(mano_arrays(np.random.default_rng(0))["v_template"])
