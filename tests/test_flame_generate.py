@@ -164,8 +164,7 @@ def test_fit_on_a_release_uses_its_flame_and_mano(tmp_path_factory, tmp_path):
     from decaf_replica import mano_arrays, write_replica
 
     from decafsim import cli
-    from decafsim.commands.fit import fit_models
-    from decafsim.io.decaf import open_release
+    from decafsim.io.decaf import episode_models, open_release
 
     root, written = write_replica(tmp_path_factory.mktemp("decaf") / "DecafDataset")
     out = tmp_path / "fit"
@@ -175,7 +174,9 @@ def test_fit_on_a_release_uses_its_flame_and_mano(tmp_path_factory, tmp_path):
     assert np.shape(doc["params"]["head_shape"]) == (100,), np.shape(doc["params"]["head_shape"])
     assert np.shape(doc["params"]["head_expression"])[1:] == (50,), np.shape(doc["params"]["head_expression"])
     episode = open_release(root / "test", cache_dir=tmp_path / "crops", progress=False).episode(0)
-    head, hand = fit_models(episode, "right")
+    models = episode_models(episode, "right")
+    head, hand = models.head, models.hand
+    assert models.topology == "flame" and models.scored.all() and models.no_deformation.sum() == 2, models
     flame = written["flame"]
     dirs = np.asarray(flame["shapedirs"].x, np.float64)
     rng = np.random.default_rng(1)

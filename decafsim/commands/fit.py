@@ -7,8 +7,8 @@ reprojection error [px], 3D errors against the ground truth [mm], the fitted par
 (loss curves and the fitted keypoints over the image). See docs/learning.md. torch is imported only when
 the command runs.
 
-On a Decaf release folder (docs/dataset.md, "Real captures") the fit uses the release's own FLAME and MANO files
-(:func:`fit_models`), whose topologies its labels have; elsewhere decafsim's head and hand.
+On a Decaf release folder (docs/dataset.md, "Real captures") the fit uses the release's own FLAME and MANO files,
+whose topologies its labels have; elsewhere decafsim's head and hand (:func:`decafsim.io.decaf.episode_models`).
 """
 
 import json
@@ -23,7 +23,7 @@ NAME = "fit"
 HELP = "fit head and hand models to an episode's 2D keypoints with contacts and deformations (paper Sec. 3.3; torch + Warp, CPU)"
 
 __all__ = ["NAME", "HELP", "add_arguments", "run", "resolve_episode", "defconnet_predictions", "plot_fit",
-           "write_fit", "fit_models"]
+           "write_fit"]
 
 
 def add_arguments(parser):
@@ -80,28 +80,6 @@ def resolve_episode(path, episode_id=None):
         raise
     except (KeyError, IndexError) as exc:
         raise DatasetError(f"{root}: no episode with id {episode_id} ({exc})") from exc
-
-
-def fit_models(episode, side: str):
-    """(head, hand) models the fit uses for ``episode``: for an episode of a Decaf release
-    (:mod:`decafsim.io.decaf`), the release's FLAME as a :class:`~decafsim.assets.head_model.HeadModel` with its
-    100 identity and 50 expression components (those of the release's parameters; no pose correctives, and uniform
-    stiffness in Eq. 11: there is no skull) and its MANO hand; else decafsim's default head (with its skull) and
-    hand of ``side``."""
-    release = getattr(episode, "release", None)
-    if getattr(release, "layout", None) is None:
-        from decafsim.assets import default_hand, default_head
-
-        return default_head(), default_hand(side)
-    from decafsim.assets.head_model import HeadModel
-    from decafsim.io.decaf.models import SHAPE_COUNT
-    from decafsim.io.flame import FLAME_JAW_JOINT
-
-    flame = release.flame  # FlameLayer: identity then expression components in ``dirs``
-    head = HeadModel(v_template=flame.v_template, faces=flame.faces, shapedirs=flame.dirs[:, :, :SHAPE_COUNT],
-                     exprdirs=flame.dirs[:, :, SHAPE_COUNT:], joints=flame.J_regressor @ flame.v_template,
-                     parents=flame.parents, weights=flame.weights, jaw_joint=FLAME_JAW_JOINT, source=flame.source)
-    return head, release.mano
 
 
 def defconnet_predictions(checkpoint, root, episode, frames=None) -> dict:
@@ -229,8 +207,10 @@ def run(args) -> int:
         if ck.network != "deprinet":
             raise CheckpointError(f"{args.deprinet}: a {ck.network} checkpoint, --deprinet needs a DePriNet")
         prior = ck.model
-    side = episode.meta.get("hand_side") or episode.meta.get("params", {}).get("params", {}).get("hand_side", "right")
-    head, hand = fit_models(episode, side)
+    from decafsim.io.decaf import episode_models
+
+    chosen = episode_models(episode)
+    head, hand = chosen.head, chosen.hand
     gt = (inputs.ground_truth or {}).get("params")
     if args.init == "perturbed":
         if gt is None:

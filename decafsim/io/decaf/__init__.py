@@ -4,14 +4,16 @@
 (``frames``, ``labels``, ``images(kind)``, ``frame(t)``, ``meta``): the interface of
 ``decafsim.data.dataset.open(path)``, which opens a release folder through this module. :func:`check_release`
 lists a folder's problems (missing files, frame counts that differ, unreadable pickles). Nothing of the release,
-FLAME or MANO ships with decafsim. Video decoding needs PyAV (``pip install 'decafsim[decaf]'``).
+FLAME or MANO ships with decafsim. :func:`episode_models` gives the head and hand models (and neck masks) that fit
+an episode, of a release or not. Video decoding needs PyAV (``pip install 'decafsim[decaf]'``).
 """
 
 from .layout import CAMERAS, OFFICIAL_SPLIT, find_release, is_decaf_release, segments_from_cuts
-from .release import DecafEpisode, DecafRelease, open_release
+from .models import EpisodeModels, episode_models
+from .release import DecafEpisode, DecafRelease, is_release_episode, open_release
 
 __all__ = ["open_release", "check_release", "is_decaf_release", "find_release", "segments_from_cuts", "DecafRelease",
-           "DecafEpisode", "OFFICIAL_SPLIT", "CAMERAS"]
+           "DecafEpisode", "EpisodeModels", "episode_models", "is_release_episode", "OFFICIAL_SPLIT", "CAMERAS"]
 
 
 def check_release(path, *, videos: bool = True) -> list:

@@ -33,7 +33,7 @@ from ...errors import DatasetError
 from . import layout as lay
 from .models import FlameLayer, centroid_pose, read_landmark_embedding, shorten_tips
 
-__all__ = ["DecafRelease", "DecafEpisode", "open_release", "IMAGE_KINDS"]
+__all__ = ["DecafRelease", "DecafEpisode", "open_release", "is_release_episode", "IMAGE_KINDS"]
 
 IMAGE_KINDS = ("rgb", "face_crop", "hand_crop", "segmentation")
 FORMAT_NAME = "decaf-release"
@@ -43,6 +43,11 @@ def open_release(path, **kwargs) -> "DecafRelease":
     """Open a Decaf release folder, or one of its ``train/`` / ``test/`` folders for that split only
     (keyword arguments: see :class:`DecafRelease`). DatasetError naming the file when it is malformed."""
     return DecafRelease(path, **kwargs)
+
+
+def is_release_episode(episode) -> bool:
+    """True when ``episode`` is a :class:`DecafEpisode` (an episode of a Decaf release), not a decafsim dataset's."""
+    return isinstance(episode, DecafEpisode)
 
 
 class DecafRelease:
@@ -86,7 +91,7 @@ class DecafRelease:
         self.manifest = {"format": FORMAT_NAME, "version": 1, "generator": self.generator,
                          "episodes": [{"id": e[0], "subject": e[1].name, "split": e[1].mode, "camera": e[2], "segment": e[3],
                                        "first_frame": e[4], "frames": e[5] - e[4]} for e in self._entries]}
-        self._flame = self._mano = self._landmarks = None
+        self._flame = self._head_model = self._mano = self._landmarks = None
         self._neck = None
         self._geometry = OrderedDict()
 
@@ -137,6 +142,13 @@ class DecafRelease:
         if self._flame is None:
             self._flame = FlameLayer(self.layout.flame_path)
         return self._flame
+
+    @property
+    def head_model(self):
+        """The release's FLAME as a :class:`~decafsim.assets.head_model.HeadModel` (:meth:`FlameLayer.head_model`)."""
+        if self._head_model is None:
+            self._head_model = self.flame.head_model()
+        return self._head_model
 
     @property
     def mano(self):
