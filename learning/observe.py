@@ -48,7 +48,8 @@ def _crops_tensor(crops, size):
 
 
 @torch.no_grad()
-def defconnet_on_crops(model, face_crops, hand_crops, frames, *, image_size: int, neck_mask=None, batch: int = 8) -> dict:
+def defconnet_on_crops(model, face_crops, hand_crops, frames, *, image_size: int, neck_mask=None, contact_mask=None,
+                       batch: int = 8) -> dict:
     """DefConNet's outputs for the given frames of one episode, from its crops alone.
 
     Args:
@@ -57,8 +58,10 @@ def defconnet_on_crops(model, face_crops, hand_crops, frames, *, image_size: int
         frames: int [T] frames to predict; the window of the network's T frames ends at each (frames before
             the start repeat frame 0, as in training).
         image_size: crop side P [px] the network was trained on.
-        neck_mask: optional bool [V]: vertices whose deformation and contact are set to 0 (the neck, as Decaf
-            zeroes FLAME's neck).
+        neck_mask: optional bool [V]: vertices whose deformation is set to 0, and their contact too unless
+            ``contact_mask`` is given (the neck, as Decaf zeroes FLAME's neck).
+        contact_mask: optional bool [V]: vertices whose contact is set to 0 (a Decaf release zeroes its head
+            contacts on ``neck_idx``, other vertices than the deformation's ``FLAME_neck_idx``).
         batch: windows per forward pass.
 
     Returns:
@@ -89,19 +92,21 @@ def defconnet_on_crops(model, face_crops, hand_crops, frames, *, image_size: int
         outs["face_contact"].append(torch.sigmoid(model.face_contact_decoder(f)).double())
         outs["hand_contact"].append(torch.sigmoid(model.hand_contact_decoder(f)).double())
     res = {k: torch.cat(v).numpy() for k, v in outs.items()}
-    if neck_mask is not None:
-        m = np.asarray(neck_mask, bool)
+    contact_mask = neck_mask if contact_mask is None else contact_mask
+    for name, mask, key in (("neck_mask", neck_mask, "displacement"), ("contact_mask", contact_mask, "face_contact")):
+        if mask is None:
+            continue
+        m = np.asarray(mask, bool)
         if m.shape != (res["face_contact"].shape[1],):
-            raise ShapeError(f"defconnet_on_crops: neck_mask has shape {list(m.shape)}, the network predicts "
+            raise ShapeError(f"defconnet_on_crops: {name} has shape {list(m.shape)}, the network predicts "
                              f"{res['face_contact'].shape[1]} head vertices")
-        res["displacement"][:, m] = 0.0
-        res["face_contact"][:, m] = 0.0
+        res[key][:, m] = 0.0
     res["seconds"] = time.perf_counter() - t0
     return res
 
 
 def observe_episode(episode, *, detector, vertex_counts, defconnet=None, defconnet_image_size=None, frames=None,
-                    neck_mask=None, pictures: bool = True):
+                    neck_mask=None, contact_mask=None, pictures: bool = True):
     """:class:`~decafsim.learning.fitting.FitInputs` of an episode from observations only (module docstring).
 
     Args:
@@ -113,7 +118,8 @@ def observe_episode(episode, *, detector, vertex_counts, defconnet=None, defconn
             benchmark's inputs.
         defconnet_image_size: crop side the network reads [px] (None: the stored crop size).
         frames: frame indices to fit (None: all).
-        neck_mask: bool [V], vertices DefConNet's outputs are zeroed on.
+        neck_mask: bool [V], vertices DefConNet's deformation (and, without ``contact_mask``, contact) is zeroed on.
+        contact_mask: bool [V], vertices DefConNet's head contact is zeroed on (None: ``neck_mask``).
         pictures: also keep the RGB frames (``FitInputs.rgb``, pictures only).
 
     Returns:
@@ -140,7 +146,8 @@ def observe_episode(episode, *, detector, vertex_counts, defconnet=None, defconn
     if defconnet is not None:
         fc = episode.images("face_crop")
         size = int(defconnet_image_size or fc.shape[1])
-        pred = defconnet_on_crops(defconnet, fc, episode.images("hand_crop"), sel, image_size=size, neck_mask=neck_mask)
+        pred = defconnet_on_crops(defconnet, fc, episode.images("hand_crop"), sel, image_size=size, neck_mask=neck_mask,
+                                  contact_mask=contact_mask)
         seconds = pred.pop("seconds")
         disp, c_f, c_h = pred["displacement"], pred["face_contact"], pred["hand_contact"]
     else:
