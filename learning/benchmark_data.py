@@ -7,13 +7,20 @@
   every action x expression x cheek side (8 x 3 x 2, :mod:`decafsim.data.actions`): the generator draws
   the side at random per episode, so more test episodes are generated (resume) until each of the 48
   combinations has one, then one episode per combination is kept.
+- A Decaf release (``--data DecafDataset``, :mod:`decafsim.io.decaf`) is split by its own folders: training
+  episodes from ``train/`` (subjects S2, S4, S5, S7, S8), test episodes from ``test/`` (S1, S3, S6), the paper's
+  split of 5 training and 3 unseen test subjects; the subject id is the subject key, so a subject found in both
+  folders is dropped from training. The preset's ``train_episodes`` / ``test_episodes`` cap how many episodes
+  are taken, spread evenly over each split's subjects and, within a subject, over its cameras and segments.
+  The release labels no action, expression or cheek side per episode: its coverage is recorded as not
+  applicable.
 - :func:`ground_truth_arrays`: one test episode's ground truth in the layout of
   :data:`decafsim.capture.predictions.GROUND_TRUTH` (camera frame, the neck unscored).
 """
 
 import json
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -32,8 +39,10 @@ SIDES = (-1, 1)
 class Split:
     """Training and test episodes: dataset folders and episode indices (positions in id order) in each.
 
-    Attributes also record the test episodes' ids, the actions held out of training for the unseen-action
-    row, and the coverage of (action, expression, side) in the test split.
+    Attributes also record the test episodes' ids, the coverage of (action, expression, side) in the test split
+    (``{"applicable": False, ...}`` on a Decaf release), the training episodes dropped for a shared subject, the
+    source (``"decaf-release"`` or ``"dataset"``) and, on a release, the subject ids of each side
+    (``{"train": [...], "test": [...]}``).
     """
 
     train_root: str
@@ -43,20 +52,32 @@ class Split:
     test_ids: list
     coverage: dict
     subjects_dropped: int = 0
+    source: str = "dataset"
+    subjects: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 def episode_facts(episode) -> dict:
-    """What the split needs of an episode's generator parameters: action, expression, cheek side, subject vectors."""
+    """What the split needs of an episode: id, action, expression, cheek side, subject vectors, hand side, subject.
+
+    A generated episode's facts come from its generator parameters (``subject`` None: its head and hand shape
+    vectors identify the subject). A Decaf release episode has no generator parameters: ``subject`` is its subject
+    id (e.g. ``"S1"``), action, expression and side are None and the shape vectors empty.
+    """
+    from decafsim.io.decaf import is_release_episode
+
+    if is_release_episode(episode):
+        return {"id": int(episode.id), "action": None, "expression": None, "side": None, "head_shape": (),
+                "hand_shape": (), "hand_side": episode.meta.get("hand_side", "right"), "subject": str(episode.subject)}
     p = episode.meta.get("params", {})
     q = p.get("params", {})
     return {"id": int(episode.id), "action": p.get("action", q.get("action")),
             "expression": p.get("expression", q.get("expression")), "side": int(q.get("side", 0)),
             "head_shape": tuple(np.round(np.asarray(q.get("head_shape", []), np.float64), 9)),
             "hand_shape": tuple(np.round(np.asarray(q.get("hand_shape", []), np.float64), 9)),
-            "hand_side": q.get("hand_side", "right")}
+            "hand_side": q.get("hand_side", "right"), "subject": None}
 
 
 def _facts(root):
@@ -86,12 +107,58 @@ def _pick_covering(facts, count):
     return sorted((first + rest)[: max(int(count), 0)]) if count else sorted(first)
 
 
+def _subject_keys(facts) -> set:
+    """The keys that identify an episode's subject: its subject id, else its head and its hand shape vectors."""
+    if facts.get("subject") is not None:
+        return {("subject", facts["subject"])}
+    return {("head", facts["head_shape"]), ("hand", facts["hand_shape"])}
+
+
 def _disjoint_subjects(train_idx, train_facts, test_facts):
-    """Training indices whose head and hand shapes appear in no test episode, and how many were dropped."""
-    heads = {f["head_shape"] for f in test_facts}
-    hands = {f["hand_shape"] for f in test_facts}
-    keep = [i for i in train_idx if train_facts[i]["head_shape"] not in heads and train_facts[i]["hand_shape"] not in hands]
+    """Training indices sharing no subject key (:func:`_subject_keys`) with a test episode; how many were dropped."""
+    test_keys = set().union(*(_subject_keys(f) for f in test_facts))
+    keep = [i for i in train_idx if not _subject_keys(train_facts[i]) & test_keys]
     return keep, len(train_idx) - len(keep)
+
+
+def _spread(facts, count) -> list:
+    """Up to ``count`` indices (all when 0 or more than there are), shared round-robin between the subjects and, within
+    a subject, evenly spaced over its episodes in id order (camera-major: over its cameras and segments)."""
+    groups = {}
+    for i, f in enumerate(facts):
+        groups.setdefault(f["subject"], []).append(i)
+    n = len(facts) if not count or count >= len(facts) else int(count)
+    quota, names, k = dict.fromkeys(groups, 0), list(groups), 0
+    while sum(quota.values()) < n:
+        name = names[k % len(names)]
+        if quota[name] < len(groups[name]):
+            quota[name] += 1
+        k += 1
+    picked = []
+    for name, idx in groups.items():
+        if quota[name]:
+            picked += [idx[j] for j in np.round(np.linspace(0, len(idx) - 1, quota[name])).astype(int)]
+    return sorted(picked)
+
+
+def _release_split(data, preset) -> "Split":
+    """The split of a Decaf release folder by its train/ and test/ folders (module docstring)."""
+    from decafsim.io.decaf import find_release
+
+    root, modes = find_release(data)
+    if sorted(modes) != ["test", "train"]:
+        raise DatasetError(f"{data}: the {modes[0]}/ folder of a Decaf release; the benchmark trains on the release's "
+                           f"train/ subjects and tests on its test/ subjects: give the release folder {root}")
+    roots = {m: os.path.join(root, m) for m in ("train", "test")}
+    train_facts, test_facts = _facts(roots["train"]), _facts(roots["test"])
+    test_idx = _spread(test_facts, preset.test_episodes)
+    train_idx, dropped = _disjoint_subjects(_spread(train_facts, preset.train_episodes), train_facts, test_facts)
+    subjects = {"train": sorted({train_facts[i]["subject"] for i in train_idx}),
+                "test": sorted({test_facts[i]["subject"] for i in test_idx})}
+    coverage = {"applicable": False, "reason": "a Decaf release labels no action, expression or cheek side per episode"}
+    return Split(train_root=roots["train"], train_episodes=train_idx, test_root=roots["test"], test_episodes=test_idx,
+                 test_ids=[test_facts[i]["id"] for i in test_idx], coverage=coverage, subjects_dropped=dropped,
+                 source="decaf-release", subjects=subjects)
 
 
 def make_split(out, preset, *, data=None, device=None, resume=False, progress=True) -> Split:
@@ -100,16 +167,20 @@ def make_split(out, preset, *, data=None, device=None, resume=False, progress=Tr
     Args:
         out: the benchmark folder (datasets go to ``out/data/train`` and ``out/data/test``).
         preset: a :class:`~decafsim.learning.benchmark.Preset` (counts, seeds, simulation settings).
-        data: an existing dataset folder to split instead of generating.
+        data: an existing dataset folder to split instead of generating, or a Decaf release folder (split by its
+            train/ and test/ folders, module docstring).
         device: Warp device of the generator; resume: finish interrupted generation.
 
     Raises:
-        DatasetError: too few episodes for a training and a test split.
+        DatasetError: too few episodes for a training and a test split; one split folder of a release.
     """
     from decafsim.data.episode import SimConfig
     from decafsim.data.generate import generate
+    from decafsim.io.decaf import is_decaf_release
 
-    if data is not None:
+    if data is not None and is_decaf_release(data):
+        split = _release_split(data, preset)
+    elif data is not None:
         facts = _facts(data)
         if len(facts) < 2:
             raise DatasetError(f"{data}: {len(facts)} episode(s); the benchmark needs at least one to train and one to test")
@@ -140,7 +211,7 @@ def make_split(out, preset, *, data=None, device=None, resume=False, progress=Tr
         train_idx, dropped = _disjoint_subjects(list(range(len(train_facts))), train_facts, [facts[i] for i in test_idx])
         split = Split(train_root=roots["train"], train_episodes=train_idx, test_root=roots["test"], test_episodes=test_idx,
                       test_ids=[facts[i]["id"] for i in test_idx], coverage=_coverage([facts[i] for i in test_idx]),
-                      subjects_dropped=dropped)
+                      subjects_dropped=dropped, source="generated")
     if not split.train_episodes or not split.test_episodes:
         raise DatasetError(f"benchmark split: {len(split.train_episodes)} training and {len(split.test_episodes)} test "
                            "episodes; both must be at least 1 (generate more episodes or give a larger --data)")
