@@ -4,7 +4,8 @@
 with an atomic marker ``DIR/stages/<stage>.json`` (its wall time) so that ``resume=True`` skips it:
 
 1. ``split``: a training and a test dataset sharing no subject and no episode seed
-   (:func:`~decafsim.learning.benchmark_data.make_split`), or a split of ``data``.
+   (:func:`~decafsim.learning.benchmark_data.make_split`), or a split of ``data``; a Decaf release is split by its
+   own train/ and test/ subjects.
 2. ``train_defconnet``, ``train_deprinet`` (and ``train_defconnet_unseen`` with ``unseen_action``):
    :func:`~decafsim.learning.train.train` on the training episodes into ``DIR/train/<network>/``
    (checkpoints, metrics.json, loss_curve.png: the training curves).
@@ -16,6 +17,12 @@ with an atomic marker ``DIR/stages/<stage>.json`` (its wall time) so that ``resu
    alone replaces the contacts and p0 by the ground truth (an upper bound, labelled so).
 5. ``score``: ``DIR/predictions/index.json``, then :func:`decafsim.capture.table.rescore` (table.json,
    table.md, Fig. 12 from the npz files alone) and Fig. 13 (:func:`write_fig13`).
+
+Models: per test episode, :func:`decafsim.io.decaf.episode_models`: on a Decaf release the release's FLAME and
+MANO (the labels' topologies), with DefConNet's deformation zeroed on ``FLAME_neck_idx``, its contacts on
+``neck_idx``, and every FLAME vertex scored (the paper's PVE is over the whole face mesh; FLAME has no neck region
+to leave out); elsewhere decafsim's head and hand, whose ``neck`` region is zeroed and not scored. On a release the
+detector model defaults to ``scale`` 0: the release's keypoints already are a detector's output.
 
 Rows: ``ours`` (every term), ``ours_without_touch`` / ``_collision`` / ``_depth`` (one term off),
 ``ours_without_refinement`` (p = DefConNet's p0, not optimised; L_col still on), ``benchmark`` (keypoints
@@ -162,6 +169,14 @@ def _camera_prediction(result, inputs, contacts, seconds, network_seconds, frame
             "frames": np.asarray(frames, np.int64), "fit_seconds": float(seconds), "network_seconds": float(network_seconds)}
 
 
+def _model_sources(chosen) -> dict:
+    """index.json's ``models``: the topologies and the head / hand model files (``source``) the test episodes used."""
+    chosen = list(chosen)
+    return {"topology": sorted({m.topology for m in chosen}),
+            "head": sorted({str(getattr(m.head, "source", "")) for m in chosen}),
+            "hand": sorted({str(getattr(m.hand, "source", "")) for m in chosen})}
+
+
 def _deprinet_seconds(deprinet, inputs, samples):
     """Wall time of one DePriNet pass (u samples per frame) on this episode's Theta."""
     import torch
@@ -176,11 +191,14 @@ def _deprinet_seconds(deprinet, inputs, samples):
     return time.perf_counter() - t0
 
 
-def fit_row(episode, row, *, preset, detector, models, head, hand, neck_mask, frames=None, observed=None) -> dict:
+def fit_row(episode, row, *, preset, detector, models, head, hand, neck_mask, contact_mask=None, frames=None,
+            observed=None) -> dict:
     """One row's prediction for one test episode (the arrays of ``DIR/predictions/<row>/``).
 
-    ``models``: {"defconnet", "defconnet_unseen", "deprinet", "image_size"}. Every row but ``oracle`` reads the
-    episode through :func:`~decafsim.learning.observe.observe_episode` only. ``observed`` caches
+    ``models``: {"defconnet", "defconnet_unseen", "deprinet", "image_size"}. ``head`` / ``hand``: the episode's
+    models (:func:`decafsim.io.decaf.episode_models`); ``neck_mask`` bool [V]: head vertices DefConNet's
+    deformation (and contact, unless ``contact_mask`` bool [V] is given) is zeroed on. Every row but ``oracle``
+    reads the episode through :func:`~decafsim.learning.observe.observe_episode` only. ``observed`` caches
     {network name: (inputs, network seconds)} between the rows of one episode.
     """
     from .fitting import fit_sequence
@@ -189,9 +207,10 @@ def fit_row(episode, row, *, preset, detector, models, head, hand, neck_mask, fr
     observed = {} if observed is None else observed
     net = {"benchmark": None, "ours_unseen_action": "defconnet_unseen"}.get(row, "defconnet")
     if net not in observed:
-        observed[net] = observe_episode(episode, detector=detector, vertex_counts=(head.model.vertex_count, hand.vertex_count),
+        V = getattr(head, "model", head).vertex_count
+        observed[net] = observe_episode(episode, detector=detector, vertex_counts=(V, hand.vertex_count),
                                         defconnet=models.get(net) if net else None, defconnet_image_size=models.get("image_size"),
-                                        frames=frames, neck_mask=neck_mask)
+                                        frames=frames, neck_mask=neck_mask, contact_mask=contact_mask)
     inputs, net_s = observed[net]
     config = row_config(row, preset)
     if row == "oracle":  # the upper bound: the ground truth's contacts and deformation replace DefConNet's
@@ -243,27 +262,30 @@ def preset_detector_noise(out) -> float:
         return float(json.load(f)["detector_noise"])
 
 
-def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resume=False, detector_noise=1.0,
+def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resume=False, detector_noise=None,
                           weights=None, unseen_action=None, progress=True, command=None, log=print) -> dict:
     """Run (or resume) the capture benchmark into ``out`` (module docstring); returns {"json", "md", "fig12", "fig13", "rows"}.
 
     Args:
-        preset: "smoke" / "paper" or a :class:`Preset`; data: an existing dataset to split instead of generating;
+        preset: "smoke" / "paper" or a :class:`Preset`; data: an existing dataset to split instead of generating,
+            or a Decaf release folder (its train/ and test/ subjects; the release's FLAME and MANO are fitted);
         device: Warp device of the generator (training and fitting run on the CPU); resume: skip finished stages;
-        detector_noise: the detector model's ``scale`` (0: exact keypoints, the ceiling);
+        detector_noise: the detector model's ``scale`` (0: exact keypoints, the ceiling; None: 1, or 0 on a Decaf
+            release, whose keypoints are the detectors' output already);
         weights: a local ResNet-18 state dict for DefConNet's encoders; unseen_action: an action
         (:data:`decafsim.data.actions.ACTIONS`) held out of a second DefConNet's training (row ``ours_unseen_action``);
         progress: bars; command: the command line recorded in index.json; log: callable(str) or None.
 
     Raises:
-        DatasetError: ``out`` holds a benchmark and not ``resume``, or other settings on resume; too few episodes.
+        DatasetError: ``out`` holds a benchmark and not ``resume``, or other settings on resume; too few episodes;
+            ``unseen_action`` on a Decaf release (it labels no action).
     """
     import decafsim.data.dataset
-    from decafsim.assets import default_hand, default_head
     from decafsim.capture import write_ground_truth, write_index, write_prediction
     from decafsim.capture.predictions import prediction_path, read_prediction
     from decafsim.capture.table import rescore
     from decafsim.data.actions import ACTIONS
+    from decafsim.io.decaf import episode_models, is_decaf_release
 
     from .detector import DetectorModel
     from .train import load_checkpoint
@@ -271,6 +293,12 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
     P = PRESETS[preset] if isinstance(preset, str) else preset
     if unseen_action is not None and unseen_action not in ACTIONS:
         raise ValueError(f"unseen_action {unseen_action!r} must be one of {ACTIONS}")
+    release = data is not None and is_decaf_release(data)
+    if release and unseen_action is not None:
+        raise DatasetError(f"{data}: --unseen-action needs episodes labelled with their action; a Decaf release labels "
+                           "none (run without --unseen-action)")
+    if detector_noise is None:
+        detector_noise = 0.0 if release else 1.0
     settings = {"preset": P.to_dict(), "detector_noise": float(detector_noise), "data": None if data is None else os.path.abspath(data),
                 "weights": weights, "unseen_action": unseen_action, "device": str(device)}
     _check_settings(out, settings, resume)
@@ -300,17 +328,14 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
         seen = [i for i in split.train_episodes if train_ds.episode(i).meta.get("params", {}).get("action") != unseen_action]
         trained["defconnet_unseen"] = stage("train_defconnet_unseen", lambda: _train(
             out, "defconnet_unseen", split.train_root, seen, P, "defconnet", weights=weights, progress=progress, log=log))
-    head = default_head()
-    neck = np.asarray(head.regions.get("neck", np.zeros(head.vertex_count, bool)), bool)
     test_eps = [test_ds.episode(i) for i in split.test_episodes]
-    side = test_eps[0].meta.get("params", {}).get("params", {}).get("hand_side", "right")
-    hand = default_hand(side)
+    chosen = {ep.id: episode_models(ep) for ep in test_eps}  # FLAME / MANO on a release, decafsim's head / hand else
     frames = (lambda ep: None if P.fit_frames is None else np.arange(min(P.fit_frames, ep.frames)))
 
     def write_truth():
         for ep in test_eps:
             sel = np.arange(ep.frames) if frames(ep) is None else frames(ep)
-            write_ground_truth(out, ep.id, **ground_truth_arrays(ep, sel, ~neck))
+            write_ground_truth(out, ep.id, **ground_truth_arrays(ep, sel, chosen[ep.id].scored))
         return {"episodes": [ep.id for ep in test_eps]}
 
     stage("ground_truth", write_truth)
@@ -335,8 +360,10 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
                         continue
                     except Exception:  # noqa: BLE001  a damaged file is fitted again
                         pass
-                pred = fit_row(ep, row, preset=P, detector=detector, models=models, head=head, hand=hand,
-                               neck_mask=neck, frames=frames(ep), observed=observed)
+                m = chosen[ep.id]
+                pred = fit_row(ep, row, preset=P, detector=detector, models=models, head=m.head, hand=m.hand,
+                               neck_mask=m.no_deformation, contact_mask=m.no_contact, frames=frames(ep),
+                               observed=observed)
                 write_prediction(out, row, ep.id, **pred)
                 fitted += 1
                 bar.set_postfix(row=row, episode=ep.id, s_per_frame=f"{pred['fit_seconds'] / len(pred['frames']):.2f}")
@@ -354,7 +381,9 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
     write_index(out, rows=rows, episodes=[ep.id for ep in test_eps], contact_threshold=0.5, command=command,
                 commit=_commit(), preset=P.name, device=str(device), wall_time_s=wall, detector=detector.to_dict(),
                 split={"train_episodes": len(split.train_episodes), "test_episodes": len(split.test_episodes),
-                       "coverage": split.coverage, "subjects_dropped": split.subjects_dropped},
+                       "coverage": split.coverage, "subjects_dropped": split.subjects_dropped, "source": split.source,
+                       "subjects": split.subjects},
+                models=_model_sources(chosen.values()),
                 training_curves={k: os.path.relpath(v["curve"], out) for k, v in trained.items()})
     res = rescore(out, progress=progress)
     res["fig13"] = write_fig13(out, test_ds, [ep.id for ep in test_eps])

@@ -5,6 +5,7 @@ Examples::
     decafsim benchmark capture --out bench --preset smoke              # minutes on a CPU, every row
     decafsim benchmark capture --out bench --preset paper --resume     # the real settings; resumable
     decafsim benchmark capture --out bench --data out/ds --detector-noise 0   # an existing dataset, exact keypoints
+    decafsim benchmark capture --out bench --data DecafDataset         # the Decaf release: FLAME / MANO, its split
     decafsim benchmark capture --rescore bench                         # table.json / table.md from the npz files
 
 Generates (or splits) the data, trains DefConNet (T = 5) and DePriNet, fits every test episode for every
@@ -25,15 +26,17 @@ def add_arguments(parser):
     cap.add_argument("--preset", choices=("smoke", "paper"), default="smoke",
                      help="smoke: minutes on a CPU, tiny data; paper: the paper's settings (default smoke)")
     cap.add_argument("--data", default=None, metavar="DATASET",
-                     help="split this existing dataset (by episode, no shared subject) instead of generating one")
+                     help="split this existing dataset (by episode, no shared subject) instead of generating one; a Decaf "
+                          "release folder is split by its train/ and test/ subjects and fitted with its FLAME and MANO")
     cap.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                      help="Warp device of the data generation (training and fitting run on the CPU; default cpu)")
     cap.add_argument("--resume", action="store_true", help="finish a benchmark in --out: finished stages are skipped")
     cap.add_argument("--rescore", default=None, metavar="DIR",
                      help="recompute DIR/table.json and table.md from DIR/predictions/ alone, nothing else")
-    cap.add_argument("--detector-noise", type=float, default=1.0, metavar="S",
+    cap.add_argument("--detector-noise", type=float, default=None, metavar="S",
                      help="scale of the detector model's noise and drops (1: published MediaPipe / face-landmark "
-                          "errors; 0: exact keypoints, the ceiling)")
+                          "errors; 0: exact keypoints, the ceiling; default 1, 0 on a Decaf release, whose keypoints "
+                          "are detections already)")
     cap.add_argument("--weights", default=None, metavar="FILE",
                      help="local ResNet-18 state dict (torchvision layout) for DefConNet's encoders; nothing is downloaded")
     cap.add_argument("--unseen-action", default=None, metavar="ACTION",
@@ -49,7 +52,7 @@ def run(args) -> int:
     err = lambda m: print(f"decafsim benchmark capture: error: {m}", file=sys.stderr) or 2  # noqa: E731
     if args.rescore is None and args.out is None:
         return err("give --out DIR (or --rescore DIR)")
-    if not args.detector_noise >= 0:
+    if args.detector_noise is not None and not args.detector_noise >= 0:
         return err(f"--detector-noise {args.detector_noise} must be >= 0")
     if args.threads is not None and args.threads < 1:
         return err(f"--threads {args.threads} must be >= 1")
