@@ -5,7 +5,8 @@ pools the episodes frame-weighted (per-frame values: the mean over all frames of
 summed frame counts; +DefE: summed (frame, vertex) pairs; contacts: summed confusion counts; fit time:
 summed seconds over summed frames). :func:`write_tables` writes ``DIR/table.json`` and ``DIR/table.md``,
 the latter in the paper's layout with the paper's published numbers (Decaf, Tables 2, 3 and 4: real
-captures, not the same data) in their own columns. :func:`rescore` does both and draws Fig. 12.
+captures; not the same data unless the benchmark ran on the Decaf release, index.json's ``split.source``
+``"decaf-release"``) in their own columns. :func:`rescore` does both and draws Fig. 12.
 """
 
 import json
@@ -52,6 +53,7 @@ PAPER_TABLE2_OTHERS = {"PIXIE (hand+face)": (41.6, 26.3, 7.04, 75.9, 75.1, 75.5)
 PAPER_TABLE3 = {"ours": ("0.08", "2.28"), "ours_without_refinement": ("0.09", "2.35"), "benchmark": ("0.13*", "7.28*")}
 PAPER_TABLE4 = {"face": (0.57, 0.69, 0.49, 0.99), "hand": (0.47, 0.62, 0.39, 0.98)}
 _PAPER = "paper (real captures, not the same data)"
+_PAPER_RELEASE = "paper (the same captures: the Decaf release's test subjects)"
 _P = " (paper)"
 
 
@@ -176,6 +178,25 @@ def _table(header, body):
     return [_line(header), _line(["---"] * len(header)), *(_line(r) for r in body), ""]
 
 
+def _data_lines(meta):
+    """(list lines on the data, the sentence on what the paper's columns compare with, the (paper) column label)."""
+    split, models = meta.get("split") or {}, meta.get("models") or {}
+    lines = []
+    if split.get("subjects"):
+        order = {"train": 0, "test": 1}
+        sides = sorted(split["subjects"].items(), key=lambda kv: order.get(kv[0], 2))
+        lines.append("- subjects: " + "; ".join(f"{k} {', '.join(v)}" for k, v in sides))
+    if models.get("head"):
+        lines.append(f"- models: {', '.join(models.get('topology', []))} topology; head `{'`, `'.join(models['head'])}`, "
+                     f"hand `{'`, `'.join(models.get('hand', []))}`")
+    if split.get("source") == "decaf-release":
+        return lines, ("decafsim's numbers are on test subjects of the Decaf release, the captures the paper evaluates "
+                       "on, fitted with the release's FLAME and MANO; the paper's networks were trained to convergence on "
+                       "all training subjects and scored on all test subjects, decafsim's follow the preset (episodes, "
+                       "frames, epochs). Compare values knowing that."), _PAPER_RELEASE
+    return lines, "decafsim's numbers are on its synthetic test split. Compare orderings, not values.", _PAPER
+
+
 def _markdown(rows, meta, details):
     details = details or {}
     label = {r["row"]: LABELS.get(r["row"], r["row"]) for r in rows}
@@ -184,13 +205,15 @@ def _markdown(rows, meta, details):
         out.append(f"- {key}: `{meta.get(key)}`" if meta.get(key) is not None else f"- {key}: —")
     wall = meta.get("wall_time_s")
     out.append(f"- wall time: {_fmt(wall, 1)} s" if wall is not None else "- wall time: —")
+    data_lines, where, paper_label = _data_lines(meta)
+    out += data_lines
     out += [f"- frames scored per row: {rows[0]['frames'] if rows else 0}", "",
             "Columns marked (paper) are the numbers the Decaf paper publishes (Tables 2, 3 and 4) for its "
-            "real studio captures; decafsim's numbers are on its synthetic test split. Compare orderings, not values. "
+            f"real studio captures; {where} "
             "`oracle` fits with the ground-truth contacts and deformations: an upper bound, not a method. "
             "— marks a value that is undefined (e.g. no contact predicted, no frame with ground-truth contact).", ""]
     out += ["## Table 2: 3D error and plausibility", "",
-            f"Columns marked (paper) = {_PAPER}: the Decaf paper, Table 2.", ""]
+            f"Columns marked (paper) = {paper_label}: the Decaf paper, Table 2.", ""]
     names = ["PVE [mm]↓", "PVE† [mm]↓", "Col. Dist. [mm]↓", "Non. Col. [%]↑", "Touchness [%]↑", "F-Score [%]↑"]
     keys = ["pve_mm", "pve_rel_mm", "col_dist_mm", "non_col_pct", "touchness_pct", "f_score_pct"]
     digits = [2, 2, 2, 1, 1, 1]
@@ -203,7 +226,8 @@ def _markdown(rows, meta, details):
     out += ["Paper rows without a decafsim counterpart (Table 2): " + "; ".join(
         f"{k}: " + ", ".join(f"{n.split(' [')[0]} {v:g}" for n, v in zip(names, vals))
         for k, vals in PAPER_TABLE2_OTHERS.items()) + ".", ""]
-    out += ["## Table 3: deformation error", "", f"Columns marked (paper) = {_PAPER}: the Decaf paper, Table 3.", ""]
+    out += ["## Table 3: deformation error", "",
+            f"Columns marked (paper) = {paper_label}: the Decaf paper, Table 3.", ""]
     body = [[label[r["row"]], _fmt(r["defe_mm"], 3), _fmt(r["defe_plus_mm"], 2),
              *PAPER_TABLE3.get(r["row"], ("—", "—"))] for r in rows]
     out += _table(["Row", "DefE [mm]↓", "+DefE [mm]↓ (true deformation > 5 mm)", "DefE" + _P, "+DefE" + _P], body)
@@ -211,7 +235,7 @@ def _markdown(rows, meta, details):
             "`benchmark` row also predicts zeros.", ""]
     threshold = meta.get("contact_threshold", M.CONTACT_THRESHOLD)
     out += [f"## Table 4: contact estimation (probability > {threshold:g})", "",
-            f"Columns marked (paper) = {_PAPER}: the Decaf paper, Table 4 (its method only).", ""]
+            f"Columns marked (paper) = {paper_label}: the Decaf paper, Table 4 (its method only).", ""]
     body = []
     for r in rows:
         for part in ("face", "hand"):
@@ -240,9 +264,10 @@ def _atomic_text(path, text):
 def write_tables(dir, rows, meta, *, details=None) -> tuple:
     """Write ``DIR/table.json`` and ``DIR/table.md``; returns (json_path, md_path).
 
-    table.json: {"command", "commit", "preset", "device", "wall_time_s", "contact_threshold",
+    table.json: {"command", "commit", "preset", "device", "wall_time_s", "data" (the split's source: "generated",
+    "dataset" or "decaf-release"), "models" (topologies and model files), "contact_threshold",
     "network_s_per_frame": {row: s}, "rows": [rows with exactly :data:`TABLE_KEYS`]}, undefined values as null.
-    ``meta`` gives command, commit, preset, device, wall_time_s (missing: null); ``details`` is
+    ``meta`` gives command, commit, preset, device, wall_time_s, split, models (missing: null); ``details`` is
     :func:`score_directory`'s second value (adds the network time and per-part PVE to table.md).
     """
     for r in rows:
@@ -250,6 +275,7 @@ def write_tables(dir, rows, meta, *, details=None) -> tuple:
             raise DatasetError(f"table row {r.get('row')!r} has keys {sorted(r)}; a row has exactly {TABLE_KEYS}")
     meta = dict(meta or {})
     doc = {k: meta.get(k) for k in ("command", "commit", "preset", "device", "wall_time_s")}
+    doc["data"], doc["models"] = (meta.get("split") or {}).get("source"), meta.get("models")
     doc["contact_threshold"] = meta.get("contact_threshold", M.CONTACT_THRESHOLD)
     doc["network_s_per_frame"] = {r: d.get("network_s_per_frame") for r, d in (details or {}).items()}
     doc["rows"] = [dict(r) for r in rows]
