@@ -139,6 +139,30 @@ def element_energy64(e: wp.vec4i, q1: wp.vec3, q2: wp.vec3, q3: wp.vec3, q4: wp.
     return en + wp.float64(0.5) * wp.float64(k[1]) * cb * cb
 
 
+BLOCK_FLOOR = wp.constant(1.0e-7)
+"""Floor of a vertex block's eigenvalues in units of its trace (:func:`block_inverse`)."""
+
+
+@wp.func
+def block_inverse(D: wp.mat33):
+    """(D + BLOCK_FLOOR tr(D) I)^-1 of a positive semi-definite 3 x 3 block (a vertex's diagonal block), inverted
+    in float64: positive definite however ill-conditioned D is. A sliver triangle's hinge term sqrt(k_b) grad theta
+    makes a block of eigenvalues ~1e2 and ~1e9 N/m (3.8e9 at a fingertip on the pressed default head); its float32
+    sum carries ~1e2 N/m of rounding and a float32 cofactor inverse of it came out indefinite, so the conjugate
+    gradients broke down at once (r . M^-1 r < 0: no step, the stage ended as if converged). The floor lies just
+    above float32's rounding of the trace (1e-7 x tr against 6e-8) and bounds the condition of the float32 result
+    by 1e7; the inverse itself is taken in float64."""
+    Dd = wp.mat33d(wp.float64(D[0, 0]), wp.float64(D[0, 1]), wp.float64(D[0, 2]),
+                   wp.float64(D[1, 0]), wp.float64(D[1, 1]), wp.float64(D[1, 2]),
+                   wp.float64(D[2, 0]), wp.float64(D[2, 1]), wp.float64(D[2, 2]))
+    floor = wp.float64(BLOCK_FLOOR) * (Dd[0, 0] + Dd[1, 1] + Dd[2, 2]) + wp.float64(1.0e-30)
+    for k in range(3):
+        Dd[k, k] = Dd[k, k] + floor
+    Id = wp.inverse(Dd)
+    return wp.mat33(float(Id[0, 0]), float(Id[0, 1]), float(Id[0, 2]), float(Id[1, 0]), float(Id[1, 1]),
+                    float(Id[1, 2]), float(Id[2, 0]), float(Id[2, 1]), float(Id[2, 2]))
+
+
 @wp.func(inline=True)
 def track_stiffness(i: int, free: int, weight: wp.array[float], compliance: wp.array[float]):
     """Tracking stiffness w_i / c_i [N/m] of Eq. 20 (0: off, or a pinned vertex)."""

@@ -27,7 +27,8 @@ the stages end when the update moved no contact by more than max(tol_contact, rt
 
 import warp as wp
 
-from decafsim.kernels.static_energy import element_energy64, hinge_terms, stretch_terms, track_stiffness
+from decafsim.kernels.static_energy import (block_inverse, element_energy64, hinge_terms, stretch_terms,
+                                           track_stiffness)
 from decafsim.kernels.static_types import (BAD_RESULT, STAT_CONVERGED, STAT_GRADIENT, STAT_INNER, STAT_ITERATIONS,
                                            STAT_OUTER, STAT_STEP, STAT_VIOLATION, StaticControl, StaticModel,
                                            StaticWork, block_max, block_sum, block_sync)
@@ -142,8 +143,7 @@ def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.arra
         wk.grad[i] = G
         wk.v_hess[i] = H
         wk.v_al[i] = P
-        tr = D[0, 0] + D[1, 1] + D[2, 2]
-        wk.m_inv[i] = wp.inverse(D + eye * (1.0e-9 * tr + 1.0e-30))
+        wk.m_inv[i] = block_inverse(D)
         gl = wp.length(G)
         gmax = wp.max(gmax, gl)
         if not wp.isfinite(gl):

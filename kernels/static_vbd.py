@@ -13,7 +13,7 @@ than the contact tolerance.
 
 import warp as wp
 
-from decafsim.kernels.static_energy import hinge_terms, stretch_terms
+from decafsim.kernels.static_energy import block_inverse, hinge_terms, stretch_terms
 from decafsim.kernels.static_vertex import (is_free, setup_pass, start_increment, update_multipliers, vertex_contact,
                                             vertex_terms)
 from decafsim.kernels.static_types import (STAT_CONVERGED, STAT_ITERATIONS, STAT_OUTER, STAT_STEP, STAT_VIOLATION,
@@ -76,8 +76,7 @@ def sweep(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[wp.vec
                                    sm.elem_r[code / 4], wk.elem_k[c])
                 G += g
                 H += he
-            tr = H[0, 0] + H[1, 1] + H[2, 2]
-            dx = -(wp.inverse(H + eye * (1.0e-9 * tr + 1.0e-30)) * G)
+            dx = -(block_inverse(H) * G)
             dl = wp.length(dx)
             if dl > cap:
                 dx = dx * (cap / dl)

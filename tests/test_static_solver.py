@@ -229,3 +229,38 @@ def test_vbd_and_the_equilibrium_helper_agree_with_newton():
     err = np.abs(state.q.numpy() - result.x).max()
     assert result.converged.all() and result.seconds > 0.0 and sag > 1e-4, result
     assert err < 0.01 * sag, f"VBD vs Newton: {err:.2e} m of a {sag:.2e} m sag ({stats})"
+
+
+def test_block_inverse_stays_positive_definite_on_a_sliver_triangles_block():
+    """A vertex of a sliver triangle: the hinge's sqrt(k_b) grad theta gives its block eigenvalues 157, 2347 and
+    3.8e9 N/m (measured on the pressed default head). The float32 cofactor inverse of that block is indefinite,
+    which broke the conjugate gradients down (r . M^-1 r < 0: no step; here its least eigenvalue is -1.2e-5).
+    block_inverse must give a positive definite inverse of D + floor tr(D) I, within 1e-5 of its largest entry
+    (Warp's float64 cofactor inverse keeps ~1e-10 x the condition number, 7e6 here; a preconditioner needs
+    definiteness more than digits)."""
+    import warp as wp
+
+    from decafsim.kernels.static_energy import BLOCK_FLOOR, block_inverse
+
+    @wp.kernel
+    def invert(D: wp.array[wp.mat33], out: wp.array[wp.mat33]):
+        i = wp.tid()
+        out[i] = block_inverse(D[i])
+
+    rng = np.random.default_rng(3)
+    blocks = []
+    for eig in ((157.0, 2347.0, 3.8e9), (1.0, 1.0, 1.0), (0.0, 50.0, 1.0e8), (1e-3, 2e-3, 4e3)):
+        Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+        blocks.append((Q * np.asarray(eig)) @ Q.T)
+    D32 = np.asarray(blocks, np.float32)
+    out = wp.zeros(len(blocks), dtype=wp.mat33, device="cpu")
+    wp.launch(invert, dim=len(blocks), inputs=[wp.array(D32, dtype=wp.mat33, device="cpu")], outputs=[out],
+              device="cpu")
+    M = out.numpy().astype(np.float64)
+    for k, Dk in enumerate(D32.astype(np.float64)):
+        Dreg = Dk + (float(BLOCK_FLOOR) * np.trace(Dk) + 1e-30) * np.eye(3)
+        want = np.linalg.inv(Dreg)
+        least = np.linalg.eigvalsh(0.5 * (M[k] + M[k].T)).min()
+        assert least > 0.0, f"block {k}: inverse not positive definite, least eigenvalue {least:.3e}"
+        err = np.abs(M[k] - want).max() / np.abs(want).max()
+        assert err < 1e-5, f"block {k}: inverse off by {err:.2e} of its largest entry (condition {np.linalg.cond(Dreg):.1e})"
