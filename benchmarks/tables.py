@@ -498,11 +498,12 @@ def bench_static(res, filt=None):
                          f"{run['press_ms_best']:.1f}", f"{run['press_ms_per_head']:.3g}",
                          ratio(run.get("per_head_speedup_press")) if B > 1 else "-",
                          f"{run['press_iterations']} / {run['press_cg']}",
+                         {True: "yes", False: "no"}.get(run.get("press_converged"), "-"),
                          f"{sum(run['step_converged'])} / {len(run['step_converged'])}" if "step_converged" in run else "-",
                          f"`{commit(r)}`"])
     header = ["device", ">heads", ">step ms (mean over the cycle)", ">step ms per head (deepest frame)",
               ">press from rest ms", ">press ms per head", ">per-head speed-up", "press Newton / CG iterations",
-              ">steps converged", "commit"]
+              "press converged", ">steps converged", "commit"]
     return table(header, rows) if rows else nothing("bench_static")
 
 
