@@ -1,11 +1,12 @@
 """decafsim generate --head-model FLAME.pkl --hand-model MANO_RIGHT.pkl: synthetic episodes in the user's topologies;
 decafsim fit on a Decaf release with its FLAME and MANO files.
 
-The model files are written here in FLAME's and MANO's pickle formats (chumpy-like arrays) on decimated copies of
-decafsim's head (~2,000 vertices, 300 + 100 random smooth bases) and hand (~750 vertices): other topologies than
-decafsim's own. Checked: the dataset's vertex counts and faces are the files', dataset-check passes, the stiffness
-the episodes use is step 1's map of the FLAME file, the manifest records the files, and the undeformed head of a
-neutral episode is R (v - J0) + J0 + t of the file's template and first 12 identity bases, computed here by hand.
+The model files are written in FLAME's and MANO's pickle formats (chumpy-like arrays) on decimated copies of
+decafsim's head (~2,000 vertices, 300 + 100 random smooth bases) and hand (~750 vertices), other topologies than
+decafsim's own (tests/flame_models.py). Checked: the dataset's vertex counts and faces are the files',
+dataset-check passes, the stiffness the episodes use is step 1's map of the FLAME file, the manifest records the
+files, and the undeformed head of a neutral episode is R (v - J0) + J0 + t of the file's template and first 12
+identity bases, computed here by hand.
 """
 
 import hashlib
@@ -16,49 +17,18 @@ import pytest
 
 from decafsim.assets import default_hand, default_head
 from decafsim.data.episode import SimConfig
-from test_flame_stiffness import write_flame
-from test_io_mano import _Ch, _dump as _dump_chumpy
+from flame_models import write_models
 
-fast_simplification = pytest.importorskip("fast_simplification", reason="decimates the fake FLAME / MANO meshes")
+pytest.importorskip("fast_simplification", reason="decimates the fake FLAME / MANO meshes")
 
 CFG = SimConfig(frames=3, fps=30.0, resolution=32, crop_size=16, substeps=2, iterations=2)
 ARGS = ["--episodes", "2", "--seed", "5", "--frames", "3", "--resolution", "32", "--crop-size", "16", "--substeps", "2",
         "--iterations", "2", "--no-contact-sheet", "--quiet"]
 
 
-def _decimate(V, F, reduction):
-    V2, F2 = fast_simplification.simplify(np.asarray(V, np.float32), np.asarray(F), target_reduction=reduction)
-    return V2.astype(np.float64), F2.astype(np.int64)
-
-
-def _nearest(V, W):
-    return np.argmin(((V[:, None] - W[None]) ** 2).sum(2), axis=1)
-
-
-def _mano_arrays(V, F):
-    """MANO's keys for a hand mesh: weights and shape bases of the nearest embedded-hand vertex, a 6-vertex joint
-    regressor, zero pose correctives (the tests read the rest hand's topology, not MANO's correctives)."""
-    hand = default_hand()
-    near = _nearest(V, hand.v_template.astype(np.float64))
-    J = np.zeros((16, len(V)))
-    for j in range(16):
-        J[j, np.argsort(np.linalg.norm(V - hand.joints_rest[j], axis=1))[:6]] = 1 / 6
-    kintree = np.stack([np.where(hand.parents < 0, 2**32 - 1, hand.parents), np.arange(16)]).astype(np.int64)
-    return {"v_template": V, "f": F.astype(np.uint32), "weights": hand.weights[near].astype(np.float64),
-            "kintree_table": kintree, "J_regressor": J, "shapedirs": _Ch(hand.shapedirs[near].astype(np.float64)),
-            "posedirs": np.zeros((len(V), 3, 135)), "hands_components": np.eye(45), "hands_mean": np.zeros(45)}
-
-
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("models")
-    head, hand = default_head(), default_hand()
-    V, F = _decimate(head.V, head.F, 0.6)
-    flame = write_flame(folder / "generic_model.pkl", V, F, seed=3, components=(300, 100))
-    Vk, Fk = _decimate(hand.v_template, hand.faces, 0.5)
-    mano = folder / "MANO_RIGHT.pkl"
-    _dump_chumpy(mano, _mano_arrays(Vk, Fk))
-    return flame, mano
+    return write_models(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture(scope="module")
