@@ -9,11 +9,11 @@ an episode, of a release or not. Video decoding needs PyAV (``pip install 'decaf
 """
 
 from .layout import CAMERAS, OFFICIAL_SPLIT, find_release, is_decaf_release, segments_from_cuts
-from .models import EpisodeModels, episode_models
 from .release import DecafEpisode, DecafRelease, is_release_episode, open_release
+from .topology import EpisodeModels, episode_models, user_models
 
 __all__ = ["open_release", "check_release", "is_decaf_release", "find_release", "segments_from_cuts", "DecafRelease",
-           "DecafEpisode", "EpisodeModels", "episode_models", "is_release_episode", "OFFICIAL_SPLIT", "CAMERAS"]
+           "DecafEpisode", "EpisodeModels", "episode_models", "user_models", "is_release_episode", "OFFICIAL_SPLIT", "CAMERAS"]
 
 
 def check_release(path, *, videos: bool = True) -> list:

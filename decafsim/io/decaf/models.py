@@ -7,14 +7,11 @@ Hand: MANO (axis-angle pose of 15 joints, flat hand mean, no PCA) through :func:
 21 keypoints in MediaPipe order with each fingertip pulled toward its parent joint to 0.7 of the bone
 (``mano_tip_shortner``), the points the release's 2D hand keypoints correspond to.
 
-:func:`episode_models` says which head and hand models fit an episode (the release's FLAME and MANO for a release
-episode, decafsim's head and hand otherwise) and which head vertices a prediction zeroes and a score skips;
-``decafsim fit`` and the capture benchmark both take their models from it.
+The episode-model choice (:func:`decafsim.io.decaf.episode_models`) is in :mod:`decafsim.io.decaf.topology`.
 """
 
 import io
 import os
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -23,8 +20,7 @@ from ...errors import AssetError, DatasetError
 from .._pickle import RestrictedUnpickler
 from ..flame import check_faces, model_array, parents_from_kintree, read_flame
 
-__all__ = ["FlameLayer", "EpisodeModels", "episode_models", "centroid_pose", "shorten_tips", "read_landmark_embedding",
-           "TIP_FACTOR", "TIP_KEYPOINTS"]
+__all__ = ["FlameLayer", "centroid_pose", "shorten_tips", "read_landmark_embedding", "TIP_FACTOR", "TIP_KEYPOINTS"]
 
 #: Fingertips are moved to parent + TIP_FACTOR * (tip - parent).
 TIP_FACTOR = 0.7
@@ -124,76 +120,6 @@ class FlameLayer:
         n = self.vertex_count
         v = self.v_template[None] + (self.dirs.reshape(n * 3, -1) @ betas.T).T.reshape(len(betas), n, 3)
         return np.einsum("v,tvc->tc", self.J_regressor[0], v)
-
-
-@dataclass(frozen=True)
-class EpisodeModels:
-    """The head and hand models that fit an episode and the head vertex masks that go with them.
-
-    Attributes:
-        head: a :class:`~decafsim.assets.head.HeadAsset` (decafsim's head, with its skull) or a
-            :class:`~decafsim.assets.head_model.HeadModel` (a release's FLAME); ``fit_sequence`` takes either.
-        hand: a :class:`~decafsim.assets.hand.HandModel` (decafsim's hand or the release's MANO).
-        no_deformation: bool [V], head vertices whose predicted deformation is set to 0.
-        no_contact: bool [V], head vertices whose predicted contact is set to 0.
-        scored: bool [V], head vertices PVE, PVE† and DefE average over (:mod:`decafsim.capture.metrics`).
-        topology: ``"flame"`` (a release episode) or ``"decafsim"``.
-    """
-
-    head: object
-    hand: object
-    no_deformation: np.ndarray
-    no_contact: np.ndarray
-    scored: np.ndarray
-    topology: str
-
-    @property
-    def head_vertex_count(self) -> int:
-        """V, the vertex count of the head model."""
-        return int(getattr(self.head, "model", self.head).vertex_count)
-
-
-def episode_models(episode, side=None) -> EpisodeModels:
-    """:class:`EpisodeModels` of ``episode``: the models whose topologies its labels have.
-
-    - An episode of a Decaf release (:class:`~decafsim.io.decaf.DecafEpisode`): the release's FLAME as a HeadModel
-      (:meth:`FlameLayer.head_model`: 100 identity and 50 expression components, no pose correctives; the fit then
-      uses uniform stiffness in Eq. 11, the release has no skull) and its right MANO hand. Deformation is zeroed on
-      ``assets/FLAME_neck_idx.npy`` and contact on ``assets/neck_idx.npy``, where the release zeroes its labels.
-      FLAME has no neck region to leave out of the scores: every vertex is scored, as the paper's PVE averages over
-      all vertices of the reconstructed face mesh (Sec. 5.3) and DICE's public evaluator takes all 5023.
-    - Any other episode: decafsim's default head (with its skull, for SSD stiffness) and hand of ``side`` (None: the
-      episode's ``hand_side``, else right); its ``neck`` region is zeroed (deformation and contact) and not scored.
-
-    Models are cached (the release keeps its FLAME HeadModel and MANO; decafsim's assets are cached), so calling this
-    once per episode costs nothing after the first.
-
-    Raises:
-        DatasetError: a left hand asked of a release, which has right-hand captures only.
-    """
-    from .release import is_release_episode
-
-    if not is_release_episode(episode):
-        from ...assets import default_hand, default_head
-
-        if side is None:
-            meta = getattr(episode, "meta", {}) or {}
-            side = meta.get("hand_side") or meta.get("params", {}).get("params", {}).get("hand_side", "right")
-        head = default_head()
-        neck = np.asarray(head.regions.get("neck", np.zeros(head.vertex_count, bool)), bool)
-        return EpisodeModels(head=head, hand=default_hand(side), no_deformation=neck, no_contact=neck, scored=~neck,
-                             topology="decafsim")
-    release = episode.release
-    if side not in (None, "right"):
-        raise DatasetError(f"{release.layout.mano_path}: the Decaf release captures the right hand only, "
-                           f"{side!r} was asked; fit its episodes with the right hand")
-    head = release.head_model
-    V = head.vertex_count
-    no_deformation, no_contact = (np.zeros(V, bool) for _ in range(2))
-    no_deformation[release.neck[0]] = True
-    no_contact[release.neck[1]] = True
-    return EpisodeModels(head=head, hand=release.mano, no_deformation=no_deformation, no_contact=no_contact,
-                         scored=np.ones(V, bool), topology="flame")
 
 
 def centroid_pose(vertices, rotation, translation) -> np.ndarray:
