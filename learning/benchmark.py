@@ -21,7 +21,9 @@ with an atomic marker ``DIR/stages/<stage>.json`` (its wall time) so that ``resu
 Models: per test episode, :func:`decafsim.io.decaf.episode_models`: on a Decaf release the release's FLAME and
 MANO (the labels' topologies), with DefConNet's deformation zeroed on ``FLAME_neck_idx``, its contacts on
 ``neck_idx``, and every FLAME vertex scored (the paper's PVE is over the whole face mesh; FLAME has no neck region
-to leave out); elsewhere decafsim's head and hand, whose ``neck`` region is zeroed and not scored. On a release the
+to leave out); on episodes generated with a user's FLAME / MANO files (``models``, or a ``data`` folder whose
+generator parameters name them) those files' head and hand, the generator's pinned neck zeroed and not scored;
+elsewhere decafsim's head and hand, whose ``neck`` region is zeroed and not scored. On a release the
 detector model defaults to ``scale`` 0: the release's keypoints already are a detector's output.
 
 Rows: ``ours`` (every term), ``ours_without_touch`` / ``_collision`` / ``_depth`` (one term off),
@@ -263,7 +265,7 @@ def preset_detector_noise(out) -> float:
 
 
 def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resume=False, detector_noise=None,
-                          weights=None, unseen_action=None, progress=True, command=None, log=print) -> dict:
+                          weights=None, unseen_action=None, models=None, progress=True, command=None, log=print) -> dict:
     """Run (or resume) the capture benchmark into ``out`` (module docstring); returns {"json", "md", "fig12", "fig13", "rows"}.
 
     Args:
@@ -274,11 +276,16 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
             release, whose keypoints are the detectors' output already);
         weights: a local ResNet-18 state dict for DefConNet's encoders; unseen_action: an action
         (:data:`decafsim.data.actions.ACTIONS`) held out of a second DefConNet's training (row ``ours_unseen_action``);
+        models: None, or a :class:`decafsim.io.UserModels`: without ``data`` the episodes are generated in its FLAME /
+            MANO topologies; with ``data`` its files replace the ones the dataset records (same sha256,
+            :func:`decafsim.io.decaf.user_models`); a dataset generated with user models is fitted with its recorded
+            files without it;
         progress: bars; command: the command line recorded in index.json; log: callable(str) or None.
 
     Raises:
         DatasetError: ``out`` holds a benchmark and not ``resume``, or other settings on resume; too few episodes;
-            ``unseen_action`` on a Decaf release (it labels no action).
+            ``unseen_action`` or ``models`` on a Decaf release (it labels no action and has its own FLAME and MANO);
+            a model file of the dataset missing or changed, or labels in another topology than the models'.
     """
     import decafsim.data.dataset
     from decafsim.capture import write_ground_truth, write_index, write_prediction
@@ -297,10 +304,15 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
     if release and unseen_action is not None:
         raise DatasetError(f"{data}: --unseen-action needs episodes labelled with their action; a Decaf release labels "
                            "none (run without --unseen-action)")
+    if release and models is not None:
+        raise DatasetError(f"{data}: a Decaf release is fitted with its own FLAME and MANO files; drop --head-model / "
+                           "--hand-model / --skull")
     if detector_noise is None:
         detector_noise = 0.0 if release else 1.0
     settings = {"preset": P.to_dict(), "detector_noise": float(detector_noise), "data": None if data is None else os.path.abspath(data),
                 "weights": weights, "unseen_action": unseen_action, "device": str(device)}
+    if models is not None:
+        settings["models"] = models.describe()
     _check_settings(out, settings, resume)
     say = log or (lambda s: None)
 
@@ -317,7 +329,8 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
         _atomic_json(path, doc)
         return doc
 
-    stage("split", lambda: make_split(out, P, data=data, device=device, resume=resume, progress=progress).to_dict())
+    stage("split", lambda: make_split(out, P, data=data, device=device, resume=resume, progress=progress,
+                                      models=None if data is not None else models).to_dict())
     split = read_split(out)
     trained = {"defconnet": stage("train_defconnet", lambda: _train(out, "defconnet", split.train_root, split.train_episodes, P,
                                                                    "defconnet", weights=weights, progress=progress, log=log)),
@@ -329,7 +342,8 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
         trained["defconnet_unseen"] = stage("train_defconnet_unseen", lambda: _train(
             out, "defconnet_unseen", split.train_root, seen, P, "defconnet", weights=weights, progress=progress, log=log))
     test_eps = [test_ds.episode(i) for i in split.test_episodes]
-    chosen = {ep.id: episode_models(ep) for ep in test_eps}  # FLAME / MANO on a release, decafsim's head / hand else
+    # the release's FLAME / MANO, a generated dataset's recorded FLAME / MANO files (sha256 checked), or decafsim's own
+    chosen = {ep.id: episode_models(ep, models=models if data is not None else None) for ep in test_eps}
     frames = (lambda ep: None if P.fit_frames is None else np.arange(min(P.fit_frames, ep.frames)))
 
     def write_truth():

@@ -161,7 +161,7 @@ def _release_split(data, preset) -> "Split":
                  source="decaf-release", subjects=subjects)
 
 
-def make_split(out, preset, *, data=None, device=None, resume=False, progress=True) -> Split:
+def make_split(out, preset, *, data=None, device=None, resume=False, progress=True, models=None) -> Split:
     """Generate (or split ``data``) into the benchmark's training and test episodes; writes ``out/split.json``.
 
     Args:
@@ -170,6 +170,8 @@ def make_split(out, preset, *, data=None, device=None, resume=False, progress=Tr
         data: an existing dataset folder to split instead of generating, or a Decaf release folder (split by its
             train/ and test/ folders, module docstring).
         device: Warp device of the generator; resume: finish interrupted generation.
+        models: None, or a :class:`decafsim.io.UserModels` whose FLAME / MANO topologies the generated episodes take
+            (ignored with ``data``).
 
     Raises:
         DatasetError: too few episodes for a training and a test split; one split folder of a release.
@@ -195,7 +197,7 @@ def make_split(out, preset, *, data=None, device=None, resume=False, progress=Tr
         cfg = SimConfig(frames=preset.frames, fps=30.0, resolution=preset.resolution, crop_size=preset.crop_size,
                         substeps=preset.sim_substeps, iterations=preset.sim_iterations)
         roots = {k: os.path.join(os.fspath(out), "data", k) for k in ("train", "test")}
-        common = dict(config=cfg, workers=1, device=device, progress=progress, contact_sheet=False)
+        common = dict(config=cfg, workers=1, device=device, progress=progress, contact_sheet=False, models=models)
         generate(roots["train"], episodes=preset.train_episodes, seed=preset.train_seed, resume=resume, **common)
         n = int(preset.test_episodes)
         resume_test = resume

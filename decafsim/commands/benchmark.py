@@ -6,6 +6,8 @@ Examples::
     decafsim benchmark capture --out bench --preset paper --resume     # the real settings; resumable
     decafsim benchmark capture --out bench --data out/ds --detector-noise 0   # an existing dataset, exact keypoints
     decafsim benchmark capture --out bench --data DecafDataset         # the Decaf release: FLAME / MANO, its split
+    decafsim benchmark capture --out bench --data synth-flame          # generated with --head-model / --hand-model
+    decafsim benchmark capture --out bench --head-model generic_model.pkl --hand-model MANO_RIGHT.pkl  # generates them
     decafsim benchmark capture --rescore bench                         # table.json / table.md from the npz files
 
 Generates (or splits) the data, trains DefConNet (T = 5) and DePriNet, fits every test episode for every
@@ -42,6 +44,11 @@ def add_arguments(parser):
     cap.add_argument("--unseen-action", default=None, metavar="ACTION",
                      help="train a second DefConNet without this action: row ours_unseen_action (paper Fig. 11)")
     cap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    cap.add_argument("--head-model", metavar="FLAME.pkl", default=None,
+                     help="without --data: generate the episodes in this FLAME file's topology; with --data: the FLAME "
+                          "file the dataset was generated with, at another path than the one it records (same sha256)")
+    cap.add_argument("--hand-model", metavar="MANO.pkl", default=None, help="the MANO file, as --head-model")
+    cap.add_argument("--skull", metavar="SKULL", default=None, help="with --head-model: the skull mesh, as --head-model")
 
 
 def run(args) -> int:
@@ -73,12 +80,13 @@ def run(args) -> int:
         return err(f"--unseen-action {args.unseen_action!r} is not one of {', '.join(ACTIONS)}")
     from ..learning import set_torch_threads
     from ..learning.benchmark import run_capture_benchmark
+    from .fit import user_models_arg
 
     set_torch_threads(args.threads)
     command = "decafsim " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
     res = run_capture_benchmark(args.out, preset=args.preset, data=args.data, device=args.device, resume=args.resume,
                                 detector_noise=args.detector_noise, weights=args.weights, unseen_action=args.unseen_action,
-                                progress=not quiet, command=command, log=None if quiet else print)
+                                models=user_models_arg(args), progress=not quiet, command=command, log=None if quiet else print)
     if not quiet:
         for r in res["rows"]:
             f = lambda k: "-" if r.get(k) is None else f"{r[k]:.3g}"  # noqa: E731

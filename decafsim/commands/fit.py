@@ -8,7 +8,9 @@ reprojection error [px], 3D errors against the ground truth [mm], the fitted par
 the command runs.
 
 On a Decaf release folder (docs/dataset.md, "Real captures") the fit uses the release's own FLAME and MANO files,
-whose topologies its labels have; elsewhere decafsim's head and hand (:func:`decafsim.io.decaf.episode_models`).
+whose topologies its labels have; on a dataset generated with ``--head-model`` / ``--hand-model`` the files it
+records (checked by sha256; ``--head-model`` / ``--hand-model`` / ``--skull`` here give them at another path);
+elsewhere decafsim's head and hand (:func:`decafsim.io.decaf.episode_models`).
 """
 
 import json
@@ -22,8 +24,8 @@ import numpy as np
 NAME = "fit"
 HELP = "fit head and hand models to an episode's 2D keypoints with contacts and deformations (paper Sec. 3.3; torch + Warp, CPU)"
 
-__all__ = ["NAME", "HELP", "add_arguments", "run", "resolve_episode", "defconnet_predictions", "plot_fit",
-           "write_fit"]
+__all__ = ["NAME", "HELP", "add_arguments", "add_model_arguments", "user_models_arg", "run", "resolve_episode",
+           "defconnet_predictions", "plot_fit", "write_fit"]
 
 
 def add_arguments(parser):
@@ -50,6 +52,27 @@ def add_arguments(parser):
     parser.add_argument("--naive", action="store_true", help="2D-only fit: no touch, collision or depth terms (Fig. 3)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads of the fit (default 1: on a shared CPU a second thread mostly waits)")
     parser.add_argument("--no-plot", action="store_true", help="write fit.json only (no matplotlib needed)")
+    add_model_arguments(parser)
+
+
+def add_model_arguments(parser):
+    """``--head-model`` / ``--hand-model`` / ``--skull``: the files a dataset was generated with, at another path
+    than the recorded one (the episodes record the paths and sha256 of ``decafsim generate``'s files and use those
+    by default; :func:`decafsim.io.decaf.user_models`)."""
+    parser.add_argument("--head-model", metavar="FLAME.pkl", default=None,
+                        help="the FLAME file the episodes were generated with, at another path than the one they record "
+                             "(its sha256 must match the recorded one), or for a dataset that records none")
+    parser.add_argument("--hand-model", metavar="MANO.pkl", default=None,
+                        help="the MANO file the episodes were generated with, as --head-model")
+    parser.add_argument("--skull", metavar="SKULL", default=None, help="the skull mesh the episodes were generated with")
+
+
+def user_models_arg(args):
+    """The :class:`decafsim.io.UserModels` of :func:`add_model_arguments`' flags (None when none is given)."""
+    from decafsim.io import UserModels
+
+    return UserModels.from_paths(getattr(args, "head_model", None), getattr(args, "hand_model", None),
+                                 getattr(args, "skull", None))
 
 
 def resolve_episode(path, episode_id=None):
@@ -209,7 +232,7 @@ def run(args) -> int:
         prior = ck.model
     from decafsim.io.decaf import episode_models
 
-    chosen = episode_models(episode)
+    chosen = episode_models(episode, models=user_models_arg(args))
     head, hand = chosen.head, chosen.hand
     gt = (inputs.ground_truth or {}).get("params")
     if args.init == "perturbed":
