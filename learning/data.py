@@ -16,7 +16,13 @@
                                       confidences (:class:`~decafsim.learning.detector.DetectorModel`)
     hand_joints    float32 [21, 3]    hand joints in the canonical face frame [m], :func:`canonical_hand_joints`
 
-and ``episode`` (episode id) and ``frame`` (t) as int64 in both. P is the stored crop size S unless
+and ``episode`` (episode id) and ``frame`` (t) as int64 in both; DefConNet items also carry ``flipped`` (bool).
+
+Left hands (paper Sec. 5.1, :mod:`decafsim.learning.flip`): DefConNet is a right-hand network. A left-hand
+episode's DefConNet items are mirrored into the right-hand frame (``flip_left=True``, the default): both crops
+flipped horizontally, ``displacement`` and ``face_contact`` carried through the head's mirror map
+(:func:`~decafsim.learning.flip.flip_prediction`), ``hand_contact`` through the hand's (the identity), and
+``flipped`` True. DePriNet's items are never flipped. P is the stored crop size S unless
 ``image_size`` asks for another (bilinear resampling with antialiasing, ``torch.nn.functional.interpolate``).
 
 Frame windows (Sec. 3.1: DefConNet reads T = 5 successive frames): with ``sequence_length=T > 1`` the
@@ -43,6 +49,8 @@ import numpy as np
 
 from decafsim._optional import require
 from decafsim.errors import DatasetError
+
+from .flip import episode_hand_side, episode_mirror, flip_image, flip_prediction
 
 torch = require("torch")
 
@@ -185,11 +193,13 @@ class FrameDataset(torch.utils.data.Dataset):
             make DePriNet's Theta, seeded per episode id (:func:`~decafsim.learning.train.train` passes
             ``DetectorModel(scale=config.detector_noise)``, the model the fit uses); None: the stored exact
             keypoints with the visibility (0 / 1) as confidence, the raw labels.
+        flip_left: mirror left-hand episodes' DefConNet items into the right-hand frame (module docstring);
+            False gives them as stored.
 
     Attributes:
         face_vertex_count V, hand_vertex_count Vh, crop_size S, image_size P, manifest_sha256,
         episode_ids (ids of the chosen episodes), index (int64 [N, 2]: episode position, frame),
-        sequence_length T.
+        sequence_length T, hand_sides ("right" / "left" per chosen episode), flip_left.
 
     Raises:
         DatasetError: no dataset at ``root`` (or a foreign / unsupported one), no episode chosen,
@@ -199,7 +209,7 @@ class FrameDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, root, *, network: str = "defconnet", episodes=None, image_size: int | None = None,
-                 cache_episodes: int = 8, sequence_length: int = 1, detector=None):
+                 cache_episodes: int = 8, sequence_length: int = 1, detector=None, flip_left: bool = True):
         import decafsim.data.dataset
 
 
@@ -223,6 +233,8 @@ class FrameDataset(torch.utils.data.Dataset):
         self.episodes = chosen
         self._entries = [self._ds.episode(i) for i in chosen]
         self.episode_ids = [e.id for e in self._entries]
+        self.hand_sides = [episode_hand_side(e) for e in self._entries]
+        self.flip_left = bool(flip_left)
         self.manifest_sha256 = manifest_digest(self.root)
         self.index = np.array([(k, t) for k, e in enumerate(self._entries) for t in range(e.frames)], np.int64)
         if len(self.index) == 0:
@@ -260,6 +272,10 @@ class FrameDataset(torch.utils.data.Dataset):
             arrays = {"face_crop": ep.images("face_crop"), "hand_crop": ep.images("hand_crop"),
                       "displacement": L["head_displacement"], "face_contact": L["head_contact"],
                       "hand_contact": L["hand_contact"]}
+            if self.flipped(k):
+                m = episode_mirror(ep, *counts)
+                arrays.update(flip_prediction(arrays, m), face_crop=flip_image(arrays["face_crop"]),
+                              hand_crop=flip_image(arrays["hand_crop"]))
         else:
             if "head_param_rotation" not in L:
                 raise DatasetError(f"{ep.path}/labels.npz: no 'head_param_rotation' (the head's axis-angle rotation); "
@@ -280,6 +296,15 @@ class FrameDataset(torch.utils.data.Dataset):
         while len(self._cache) > self.cache_episodes:
             self._cache.popitem(last=False)
         return arrays
+
+    def flipped(self, k: int) -> bool:
+        """Whether the DefConNet items of chosen episode ``k`` (a position in ``episode_ids``) are mirrored."""
+        return self.network == "defconnet" and self.flip_left and self.hand_sides[int(k)] == "left"
+
+    def mirror(self, k: int):
+        """The :class:`~decafsim.learning.flip.MirrorMap` of chosen episode ``k``: maps its mirrored items' labels
+        and a network's predictions on them back to the episode (:func:`~decafsim.learning.flip.flip_prediction`)."""
+        return episode_mirror(self._entries[int(k)], self.face_vertex_count, self.hand_vertex_count)
 
     def _image(self, crop):
         x = torch.from_numpy(np.ascontiguousarray(crop)).permute(2, 0, 1).to(torch.float32) / 255.0
@@ -304,6 +329,7 @@ class FrameDataset(torch.utils.data.Dataset):
             out["displacement"] = torch.from_numpy(np.array(a["displacement"][t], np.float32))
             out["face_contact"] = torch.from_numpy(a["face_contact"][t].astype(np.float32))
             out["hand_contact"] = torch.from_numpy(a["hand_contact"][t].astype(np.float32))
+            out["flipped"] = torch.tensor(self.flipped(k))
         else:
             out["condition"] = torch.from_numpy(a["condition"][t].copy())
             out["hand_joints"] = torch.from_numpy(a["hand_joints"][t].copy())

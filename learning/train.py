@@ -18,7 +18,8 @@ A checkpoint (``torch.save`` of plain types) holds: format ``decafsim-checkpoint
 network name and its constructor arguments, the :class:`TrainConfig`, the ``state_dict``, the epoch
 and its metrics, and the dataset: folder, manifest digest
 (:func:`decafsim.learning.data.manifest_digest`), vertex counts, crop and image size, sequence length
-T, the train and validation episode ids. :func:`load_checkpoint` restores the network in evaluation
+T, the train and validation episode ids, the ids of the left-hand ones (a DefConNet learns them flipped into the
+right-hand frame, :mod:`decafsim.learning.flip`). :func:`load_checkpoint` restores the network in evaluation
 mode. DefConNet's T (``sequence_length``) is in the network arguments and the config; a checkpoint
 written before T existed loads as T = 1 (single frames).
 """
@@ -378,7 +379,9 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
     info = {"root": os.path.abspath(os.fspath(data)), "manifest_sha256": manifest_digest(data),
             "face_vertex_count": train_ds.face_vertex_count, "hand_vertex_count": train_ds.hand_vertex_count,
             "crop_size": train_ds.crop_size, "image_size": train_ds.image_size,
-            "sequence_length": train_ds.sequence_length, "train_episode_ids": train_ds.episode_ids, "val_episode_ids": [] if val_ds is None else val_ds.episode_ids}
+            "sequence_length": train_ds.sequence_length, "train_episode_ids": train_ds.episode_ids, "val_episode_ids": [] if val_ds is None else val_ds.episode_ids,
+            "left_hand_episode_ids": sorted(e for d in (train_ds, val_ds) if d is not None
+                                            for e, side in zip(d.episode_ids, d.hand_sides) if side == "left")}
     prev_det = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(True)
     try:
