@@ -32,6 +32,7 @@ from decafsim.errors import CheckpointError, DatasetError
 
 from . import losses as L
 from .data import EpisodeBlockSampler, FrameDataset, canonical_hand_joints, manifest_digest
+from .flip import flip_prediction
 from .train import _atomic, _batches, _write_text, compute_loss, load_checkpoint
 
 torch = require("torch")
@@ -247,15 +248,20 @@ def plot_deformation(checkpoint, data, episode: int, frame: int, path, *, dpi: i
     ck = load_checkpoint(checkpoint, dataset=ds)
     item, ep = _item(ds, episode, frame)
     out = ck.model(item["face_image"][None], item["hand_image"][None])
-    pred_mm = torch.linalg.vector_norm(out["displacement"][0], dim=-1).numpy().astype(np.float64) * 1e3
-    true_mm = torch.linalg.vector_norm(item["displacement"], dim=-1).numpy().astype(np.float64) * 1e3
-    prob = torch.sigmoid(out["face_contact_logits"][0]).numpy().astype(np.float64)
-    true_c = item["face_contact"].numpy().astype(np.float64)
+    pred = {"displacement": out["displacement"][0].double().numpy(), "face_contact":
+            out["face_contact_logits"][0].double().numpy(), "hand_contact": out["hand_contact_logits"][0].double().numpy()}
+    if ds.flipped(0):  # a left hand: the network saw the mirrored frame; draw on the episode's own head
+        pred = flip_prediction(pred, ds.mirror(0))
+    true_d = np.asarray(ep.labels["head_displacement"][int(frame)], np.float64)
+    true_c = np.asarray(ep.labels["head_contact"][int(frame)], np.float64)
+    pred_mm = np.linalg.norm(pred["displacement"], axis=-1) * 1e3
+    true_mm = np.linalg.norm(true_d, axis=-1) * 1e3
+    prob = torch.sigmoid(torch.from_numpy(pred["face_contact"])).numpy()
     F = ep.labels["head_faces"]
     V = _canonical(ep.labels["head_rest"][int(frame)], ep, int(frame))
-    tp, fp, fn = L.contact_counts(out["face_contact_logits"], item["face_contact"][None])
+    tp, fp, fn = L.contact_counts(torch.from_numpy(pred["face_contact"])[None], torch.from_numpy(true_c)[None])
     f1, _ = L.f1_iou(tp, fp, fn)
-    defe = float(np.mean(torch.linalg.vector_norm(out["displacement"][0] - item["displacement"], dim=-1).numpy())) * 1e3
+    defe = float(np.mean(np.linalg.norm(pred["displacement"] - true_d, axis=-1))) * 1e3
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)

@@ -14,6 +14,9 @@ def set_torch_threads(threads) -> None:
 def defconnet_predictions(checkpoint, root, episode_index: int, frames=None) -> dict:
     """DefConNet's displacement [T, V, 3] [m] and contact probabilities (sigmoid of the logits) for one episode.
 
+    A left-hand episode is seen mirrored (:class:`~decafsim.learning.data.FrameDataset` flips its crops) and the
+    predictions are mapped back to the episode's own frame (:func:`~decafsim.learning.flip.flip_prediction`).
+
     Args:
         checkpoint: a DefConNet checkpoint path. root: the dataset folder. episode_index: the episode's position in
             the dataset (id order). frames: frame indices (None: all); windows of the network's T frames end at each.
@@ -24,6 +27,7 @@ def defconnet_predictions(checkpoint, root, episode_index: int, frames=None) -> 
     from decafsim.errors import CheckpointError
 
     from .data import FrameDataset
+    from .flip import flip_prediction
     from .train import load_checkpoint
 
     ck = load_checkpoint(checkpoint, dataset=root)
@@ -35,6 +39,7 @@ def defconnet_predictions(checkpoint, root, episode_index: int, frames=None) -> 
     items = [ds[int(i)] for i in sel]
     with torch.no_grad():
         out = ck.model(torch.stack([it["face_image"] for it in items]), torch.stack([it["hand_image"] for it in items]))
-    return {"displacement": out["displacement"].double().numpy(),
+    pred = {"displacement": out["displacement"].double().numpy(),
             "face_contact": torch.sigmoid(out["face_contact_logits"]).double().numpy(),
             "hand_contact": torch.sigmoid(out["hand_contact_logits"]).double().numpy()}
+    return flip_prediction(pred, ds.mirror(0)) if ds.flipped(0) else pred

@@ -8,7 +8,9 @@
   detector on the image);
 - the calibrated camera (K and extrinsics) and the head model's landmark vertices;
 - DefConNet's predicted deformation p0 and contact probabilities c_f, c_h (:func:`defconnet_on_crops`,
-  windows of the network's T frames ending at each fitted frame, the neck masked).
+  windows of the network's T frames ending at each fitted frame, the neck masked). DefConNet is a right-hand
+  network: a left-hand episode's crops are flipped, predicted and the predictions mapped back
+  (:mod:`decafsim.learning.flip`); :func:`defconnet_on_hands` predicts once per hand and takes their union.
 
 DePriNet's depth prior is drawn inside the fit from these keypoints (the same confidences, Theta);
 the start comes from the keypoints alone (``fit_sequence(init=None)``,
@@ -29,8 +31,9 @@ from decafsim.errors import DecafsimError, ShapeError
 
 from .data import window_frames
 from .fitting import FitInputs
+from .flip import episode_hand_side, episode_mirror, flip_image, flip_prediction, union_of_hands
 
-__all__ = ["OBSERVED_LABELS", "OBSERVED_IMAGES", "observe_episode", "defconnet_on_crops"]
+__all__ = ["OBSERVED_LABELS", "OBSERVED_IMAGES", "observe_episode", "defconnet_on_crops", "defconnet_on_hands"]
 
 #: The label arrays a capture system has: the keypoints (the detector's input), the camera, the landmark vertices.
 OBSERVED_LABELS = ("face_keypoints2d", "face_keypoints_visible", "hand_keypoints2d", "hand_keypoints_visible",
@@ -49,7 +52,7 @@ def _crops_tensor(crops, size):
 
 @torch.no_grad()
 def defconnet_on_crops(model, face_crops, hand_crops, frames, *, image_size: int, neck_mask=None, contact_mask=None,
-                       batch: int = 8) -> dict:
+                       batch: int = 8, hand_side: str = "right", mirror=None) -> dict:
     """DefConNet's outputs for the given frames of one episode, from its crops alone.
 
     Args:
@@ -63,16 +66,27 @@ def defconnet_on_crops(model, face_crops, hand_crops, frames, *, image_size: int
         contact_mask: optional bool [V]: vertices whose contact is set to 0 (a Decaf release zeroes its head
             contacts on ``neck_idx``, other vertices than the deformation's ``FLAME_neck_idx``).
         batch: windows per forward pass.
+        hand_side: "right", or "left": the crops are flipped horizontally before the network and its predictions
+            mapped back through ``mirror`` (a :class:`~decafsim.learning.flip.MirrorMap`) before the masks.
 
     Returns:
         dict ``displacement`` float64 [T, V, 3] [m] (canonical head frame), ``face_contact`` [T, V] and
-        ``hand_contact`` [T, Vh] probabilities, ``seconds`` (wall time of the network).
+        ``hand_contact`` [T, Vh] probabilities, ``seconds`` (wall time of the network, flips included).
+
+    Raises:
+        ShapeError: a mask of another length than the network's head, a ``hand_side`` other than right / left, or
+            a left hand without ``mirror``.
     """
     model.eval()
+    if hand_side not in ("right", "left") or (hand_side == "left" and mirror is None):
+        raise ShapeError(f"defconnet_on_crops: hand_side {hand_side!r} with mirror {type(mirror).__name__}; pass 'right', "
+                         "or 'left' with the head's MirrorMap (decafsim.learning.flip.episode_mirror)")
     T_net = int(model.sequence_length)
     frames = np.asarray(frames, np.int64).reshape(-1)
     t0 = time.perf_counter()
     windows = np.stack([window_frames(int(t), T_net) for t in frames])  # [T, T_net]
+    if hand_side == "left":  # into the right-hand frame the network was trained in
+        face_crops, hand_crops = flip_image(face_crops), flip_image(hand_crops)
     # every frame of the windows is encoded once (consecutive windows share T_net - 1 frames: T_net x fewer encoder
     # passes than DefConNet.forward on each window; in evaluation mode an encoder's output for a frame does not
     # depend on the rest of its batch), then the windows' features, frame-major as DefConNet.forward, are decoded
@@ -92,6 +106,8 @@ def defconnet_on_crops(model, face_crops, hand_crops, frames, *, image_size: int
         outs["face_contact"].append(torch.sigmoid(model.face_contact_decoder(f)).double())
         outs["hand_contact"].append(torch.sigmoid(model.hand_contact_decoder(f)).double())
     res = {k: torch.cat(v).numpy() for k, v in outs.items()}
+    if hand_side == "left":  # the predictions of the mirrored world, back in the episode's
+        res = flip_prediction(res, mirror)
     contact_mask = neck_mask if contact_mask is None else contact_mask
     for name, mask, key in (("neck_mask", neck_mask, "displacement"), ("contact_mask", contact_mask, "face_contact")):
         if mask is None:
@@ -105,13 +121,35 @@ def defconnet_on_crops(model, face_crops, hand_crops, frames, *, image_size: int
     return res
 
 
+def defconnet_on_hands(model, face_crops, hands, frames, *, image_size: int, mirror=None, neck_mask=None,
+                       contact_mask=None, batch: int = 8) -> dict:
+    """DefConNet once per hand on the same face crops, and their union (paper Fig. 2: "one prediction per hand").
+
+    Args:
+        model, face_crops, frames, image_size, neck_mask, contact_mask, batch: as :func:`defconnet_on_crops`.
+        hands: list of (side, hand_crops uint8 [T_all, S, S, 3]), side "right" or "left".
+        mirror: the head's :class:`~decafsim.learning.flip.MirrorMap` (needed when a hand is left).
+
+    Returns:
+        dict ``displacement`` [T, V, 3] [m] and ``face_contact`` [T, V]: the union of the hands'
+        (:func:`~decafsim.learning.flip.union_of_hands`); ``hand_contact``: list of [T, Vh], one per hand;
+        ``hands``: the per-hand dicts of :func:`defconnet_on_crops`; ``seconds``: their total.
+    """
+    per = [defconnet_on_crops(model, face_crops, crops, frames, image_size=image_size, neck_mask=neck_mask,
+                              contact_mask=contact_mask, batch=batch, hand_side=side, mirror=mirror) for side, crops in hands]
+    out = union_of_hands(per)
+    out["hands"], out["seconds"] = per, float(sum(p["seconds"] for p in per))
+    return out
+
+
 def observe_episode(episode, *, detector, vertex_counts, defconnet=None, defconnet_image_size=None, frames=None,
                     neck_mask=None, contact_mask=None, pictures: bool = True):
     """:class:`~decafsim.learning.fitting.FitInputs` of an episode from observations only (module docstring).
 
     Args:
         episode: a :class:`decafsim.data.dataset.Episode` (only :data:`OBSERVED_LABELS`, :data:`OBSERVED_IMAGES`,
-            its id and ``meta["image_size"]`` are read).
+            its id, ``meta["image_size"]`` and the side of its hand, ``hand_side``, are read; a left hand goes
+            through DefConNet flipped, with the mirror map of the episode's head model).
         detector: the :class:`~decafsim.learning.detector.DetectorModel` (seeded with the episode id).
         vertex_counts: (V, Vh) of the head and hand models the fit uses.
         defconnet: a DefConNet, or None: no contacts (all 0) and no deformation (p0 = 0), the keypoint-only
@@ -146,8 +184,10 @@ def observe_episode(episode, *, detector, vertex_counts, defconnet=None, defconn
     if defconnet is not None:
         fc = episode.images("face_crop")
         size = int(defconnet_image_size or fc.shape[1])
+        side = episode_hand_side(episode)
+        mirror = episode_mirror(episode, V, Vh) if side == "left" else None
         pred = defconnet_on_crops(defconnet, fc, episode.images("hand_crop"), sel, image_size=size, neck_mask=neck_mask,
-                                  contact_mask=contact_mask)
+                                  contact_mask=contact_mask, hand_side=side, mirror=mirror)
         seconds = pred.pop("seconds")
         disp, c_f, c_h = pred["displacement"], pred["face_contact"], pred["hand_contact"]
     else:
