@@ -12,6 +12,7 @@ The only part of decafsim that imports torch. ``import decafsim`` does not impor
 - :mod:`.fitting`: the global fitting of Sec. 3.3 (Eq. 4-11, 13): :func:`fit_sequence`, :class:`FitConfig`,
   :class:`FitInputs`, :class:`FitResult`; its geometric terms run in Warp kernels on wp.Tape (:mod:`.fitting_terms`).
 - :mod:`.inference`: :func:`defconnet_predictions` for an episode, :func:`set_torch_threads` (what the commands need).
+- :mod:`.flip`: left hands through the right-hand DefConNet by mirroring (paper Sec. 5.1), NumPy only.
 
 See docs/learning.md.
 """
