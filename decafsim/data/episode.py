@@ -58,8 +58,10 @@ class SimConfig:
         frames: frames per episode; fps: frame rate [1/s].
         resolution: image width = height [px]; crop_size: face / hand crop side [px].
         substeps, iterations: XPBD substeps per frame and passes per substep.
-        track_scale: skull-backing tracking weight scale (see skull_backing_weights).
+        track_scale: skull-backing tracking weight scale (see skull_backing_weights; the surface head only).
         damping: velocity damping [1/s].
+        volumetric: simulate the skull-backed tet head (:mod:`decafsim.data.volumetric_episode`) instead of
+            the surface head; recorded in the generator parameters only when on, so surface runs keep theirs.
     """
 
     frames: int = 30
@@ -70,6 +72,7 @@ class SimConfig:
     iterations: int = 10
     track_scale: float = 0.01
     damping: float = 0.0
+    volumetric: bool = False
 
     def __post_init__(self):
         if int(self.frames) < 1 or not self.fps > 0 or int(self.resolution) < 8 or int(self.crop_size) < 8:
@@ -77,9 +80,17 @@ class SimConfig:
                              f"and crop_size {self.crop_size} >= 8 px are required")
         if int(self.substeps) < 1 or int(self.iterations) < 1:
             raise SceneError(f"SimConfig: substeps {self.substeps} and iterations {self.iterations} must be >= 1")
+        if not isinstance(self.volumetric, (bool, np.bool_)):
+            raise SceneError(f"SimConfig: volumetric must be True or False, got {self.volumetric!r}")
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The settings as a JSON-able dict (``volumetric`` only when True)."""
+        out = asdict(self)
+        if not out["volumetric"]:
+            del out["volumetric"]
+        else:
+            out["volumetric"] = True
+        return out
 
 
 @dataclass
@@ -157,6 +168,23 @@ def set_scene_rest(model, rests) -> None:
     wp.synchronize_device(model.device)
 
 
+def hand_ends(control) -> list:
+    """The Control's (frame-start, frame-end) capsule arrays: [(a0, a1), (b0, b1), (radius0, radius1)]."""
+    return [(control.capsule_a0, control.capsule_a1), (control.capsule_b0, control.capsule_b1),
+            (control.capsule_radius0, control.capsule_radius1)]
+
+
+def set_frame_hand(ends, hand, f: int) -> None:
+    """Frame ``f``'s hand on the device: the previous frame-end pose becomes the frame-start pose (frame 0 starts
+    where it ends), frame ``f``'s capsules the frame-end pose (``ends``: :func:`hand_ends`; ``hand``: the uploaded
+    [T, B * C] arrays of :meth:`EpisodeRunner._hand_frames`). Copies only: nothing is allocated."""
+    import warp as wp
+
+    for (start, end), frames in zip(ends, hand):
+        wp.copy(start, frames[f] if f == 0 else end)
+        wp.copy(end, frames[f])
+
+
 def _schema_cast(name, value):
     """Cast to the dataset schema's dtype (as the writer does) so the digest covers the stored bytes."""
     from .dataset import format as fmt
@@ -188,9 +216,6 @@ class EpisodeRunner:
 
         from .._warp_runtime import init_warp
         from ..assets import default_hand, default_head
-        from ..sim.scene import SceneBuilder
-        from ..sim.simulation import skull_backing_weights
-        from ..solvers import SolverXPBD
         from ..stiffness import ssd_stiffness
 
         if int(batch_size) < 1:
@@ -204,6 +229,16 @@ class EpisodeRunner:
         self.hand_side = hand_side
         h = self.head
         self.stiffness = stiffness if stiffness is not None else ssd_stiffness(h.V, h.F, h.skull_V, h.skull_F, device=self.device)
+        self._labeller = None  # FrameLabeller, built by the first label()
+        self._build_scene()
+
+    def _build_scene(self):
+        """The batched surface Model (``batch_size`` scenes) and its SolverXPBD."""
+        from ..sim.scene import SceneBuilder
+        from ..sim.simulation import skull_backing_weights
+        from ..solvers import SolverXPBD
+
+        h, config = self.head, self.config
         builder = SceneBuilder()
         builder.add_head(h.V, h.F, stiffness=self.stiffness, pinned=h.regions["neck"],
                          track_weight=skull_backing_weights(self.stiffness, scale=config.track_scale))
@@ -212,7 +247,6 @@ class EpisodeRunner:
             builder.replicate(self.batch_size)
         self.model = builder.finalize(device=self.device)
         self.solver = SolverXPBD(self.model, substeps=config.substeps, iterations=config.iterations, damping=config.damping)
-        self._labeller = None  # FrameLabeller, built by the first label()
 
     # ------------------------------------------------------------------ simulation
     def references(self, params_list) -> list:
@@ -229,43 +263,53 @@ class EpisodeRunner:
         import warp as wp
 
         B, m = self.batch_size, self.model
-        if not 1 <= len(refs) <= B:
-            raise SceneError(f"EpisodeRunner.simulate: got {len(refs)} episodes for a batch of {B}")
-        T = refs[0].frame_count
-        if any(r.frame_count != T for r in refs):
-            raise SceneError("EpisodeRunner.simulate: the episodes of one batch must have the same frame count")
-        padded = list(refs) + [refs[0]] * (B - len(refs))
+        padded, T = self._padded(refs)
         set_scene_rest(m, np.stack([r.head_canonical for r in padded]))
         state_in, state_out = m.state(), m.state()
         control = m.control()
-        C = self.hand.capsule_count
-        # hand capsules in each episode's canonical frame: R^T (x - t)
-        Rs = np.stack([r.head_to_world_R for r in padded])  # [B, T, 3, 3]
-        ts = np.stack([r.head_to_world_t for r in padded])  # [B, T, 3]
-        ca = np.einsum("btji,btcj->btci", Rs, np.stack([r.capsule_a for r in padded]) - ts[:, :, None])
-        cb = np.einsum("btji,btcj->btci", Rs, np.stack([r.capsule_b for r in padded]) - ts[:, :, None])
-        cr = np.stack([r.capsule_radius for r in padded])
-        if not np.all(cr > 0.0):  # what Control.set_hand checks
-            raise SceneError("EpisodeRunner.simulate: capsule_radius must be > 0 [m]; the hand shape gives "
-                             f"{float(cr.min()):.4g} m (episode {int(np.argmin(cr.min(axis=(1, 2, 3))))} of the batch)")
-        # Control.set_hand on the device: all frames uploaded once; per frame the frame-end pose becomes the
-        # frame-start pose (the first frame starts where it ends) and the solved q is copied to a frame slot,
-        # so the loop has no host sync (CUDA) and nothing is copied through numpy per frame
-        hand = [wp.array(np.ascontiguousarray(x.transpose(1, 0, 2, 3).reshape(T, B * C, x.shape[-1]), np.float32),
-                         dtype=dtype, device=m.device) for x, dtype in ((ca, wp.vec3), (cb, wp.vec3), (cr, wp.vec2))]
-        ends = [(control.capsule_a0, control.capsule_a1), (control.capsule_b0, control.capsule_b1),
-                (control.capsule_radius0, control.capsule_radius1)]
+        hand, ends = self._hand_frames(padded), hand_ends(control)
         q = wp.empty((T, state_in.q.shape[0]), dtype=wp.vec3, device=m.device)
         dt = 1.0 / self.config.fps
         for f in range(T):
-            for (start, end), frames in zip(ends, hand):
-                wp.copy(start, frames[f] if f == 0 else end)
-                wp.copy(end, frames[f])
+            set_frame_hand(ends, hand, f)
             self.solver.step(state_in, state_out, control, dt)
             state_in, state_out = state_out, state_in
             wp.copy(q[f], state_in.q)
         out = q.numpy().reshape(T, B, m.scene_vertex_count, 3)
         return np.ascontiguousarray(out[:, : len(refs)].transpose(1, 0, 2, 3))
+
+    def _padded(self, refs):
+        """(the batch padded to ``batch_size`` with copies of its first episode, the frame count T)."""
+        B = self.batch_size
+        if not 1 <= len(refs) <= B:
+            raise SceneError(f"{type(self).__name__}.simulate: got {len(refs)} episodes for a batch of {B}")
+        T = refs[0].frame_count
+        if any(r.frame_count != T for r in refs):
+            raise SceneError(f"{type(self).__name__}.simulate: the episodes of one batch must have the same frame count")
+        return list(refs) + [refs[0]] * (B - len(refs)), T
+
+    def _hand_frames(self, padded) -> list:
+        """The capsules of every frame in each episode's canonical frame, ``R^T (x - t)``, uploaded once:
+        [a, b (vec3), radius (vec2)] wp.arrays [T, B * C] [m] (Control.set_hand on the device: per frame the
+        frame-end pose becomes the frame-start pose, the first frame starts where it ends, so the loop has no
+        host sync on CUDA and nothing is copied through numpy per frame).
+
+        Raises:
+            SceneError: a capsule radius <= 0 (what Control.set_hand refuses).
+        """
+        import warp as wp
+
+        B, T, C = len(padded), padded[0].frame_count, self.hand.capsule_count
+        Rs = np.stack([r.head_to_world_R for r in padded])  # [B, T, 3, 3]
+        ts = np.stack([r.head_to_world_t for r in padded])  # [B, T, 3]
+        ca = np.einsum("btji,btcj->btci", Rs, np.stack([r.capsule_a for r in padded]) - ts[:, :, None])
+        cb = np.einsum("btji,btcj->btci", Rs, np.stack([r.capsule_b for r in padded]) - ts[:, :, None])
+        cr = np.stack([r.capsule_radius for r in padded])
+        if not np.all(cr > 0.0):
+            raise SceneError(f"{type(self).__name__}.simulate: capsule_radius must be > 0 [m]; the hand shape gives "
+                             f"{float(cr.min()):.4g} m (episode {int(np.argmin(cr.min(axis=(1, 2, 3))))} of the batch)")
+        return [wp.array(np.ascontiguousarray(x.transpose(1, 0, 2, 3).reshape(T, B * C, x.shape[-1]), np.float32),
+                         dtype=dtype, device=self.model.device) for x, dtype in ((ca, wp.vec3), (cb, wp.vec3), (cr, wp.vec2))]
 
     # ------------------------------------------------------------------ labels and images
     def label(self, params: EpisodeParams, ref: Reference, deformed_canonical: np.ndarray, *, meta: dict | None = None) -> EpisodeResult:
@@ -321,5 +365,9 @@ class EpisodeRunner:
             chunk = list(params_list[start:start + self.batch_size])
             refs = self.references(chunk)
             deformed = self.simulate(refs)
-            for p, r, d in zip(chunk, refs, deformed):
-                yield self.label(p, r, d)
+            for k, (p, r, d) in enumerate(zip(chunk, refs, deformed)):
+                yield self.label(p, r, d, meta=self._solve_meta(k))
+
+    def _solve_meta(self, k: int):
+        """What the last :meth:`simulate` adds to the meta of its ``k``-th episode (None: nothing)."""
+        return None
