@@ -12,6 +12,10 @@ FLAME template: against ``--skull`` when given, else the default head's map carr
 ``decafsim stiffness --head-model`` computes it), so networks trained on them run on the Decaf
 release's FLAME / MANO labels. Nothing of FLAME or MANO ships with decafsim (docs/dataset.md).
 
+``--volumetric`` simulates the skull-backed tet head (:mod:`decafsim.data.volumetric_episode`) instead of the
+surface shell: the same episodes, labels and images, the skin pushed by the hand through the tissue; it takes
+decafsim's own head only (not ``--head-model``).
+
 Also runnable without the CLI registry: ``python -m decafsim.commands.generate ...``.
 """
 
@@ -31,6 +35,9 @@ def add_arguments(parser):
     parser.add_argument("--crop-size", type=int, default=None, help="face / hand crop side [px] (default: resolution)")
     parser.add_argument("--substeps", type=int, default=10, help="XPBD substeps per frame (default 10)")
     parser.add_argument("--iterations", type=int, default=10, help="XPBD iterations per substep (default 10)")
+    parser.add_argument("--volumetric", action="store_true",
+                        help="simulate the skull-backed volumetric head (tets between skin and skull, the skull nodes "
+                             "kinematic) instead of the surface head; same episodes and file schema (docs/generate.md)")
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--workers", type=int, default=1,
                        help="worker processes on this machine (default 1); with --device cuda ~1.5 x the cores (24 workers "
@@ -89,7 +96,7 @@ def run(args) -> int:
 
     config = SimConfig(frames=args.frames, fps=args.fps, resolution=args.resolution,
                        crop_size=args.crop_size if args.crop_size is not None else min(args.resolution, 224),
-                       substeps=args.substeps, iterations=args.iterations)
+                       substeps=args.substeps, iterations=args.iterations, volumetric=bool(getattr(args, "volumetric", False)))
     quiet = getattr(args, "quiet", False)
     result = generate(args.out, episodes=args.episodes, seed=args.seed, config=config, workers=args.workers, ray=args.ray,
                       resume=args.resume, device=args.device, batch_size=default_batch(args.batch, args.device), hand_side=args.hand,

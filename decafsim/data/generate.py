@@ -126,12 +126,16 @@ def _runner(config: SimConfig, batch_size: int, device, hand_side: str, models=N
 
         wp.config.log_level = wp.LOG_WARNING
         _RUNNER.clear()
+        if config.volumetric:  # the skull-backed tet head (decafsim.data.volumetric_episode)
+            from .volumetric_episode import VolumetricEpisodeRunner as cls
+        else:
+            cls = EpisodeRunner
         if models is None:
-            _RUNNER[key] = EpisodeRunner(config, batch_size=batch_size, device=device, hand_side=hand_side)
+            _RUNNER[key] = cls(config, batch_size=batch_size, device=device, hand_side=hand_side)
         else:  # the user's FLAME head (its SSD map: decafsim.io.user_models) and MANO hand
             head = models.head()
-            _RUNNER[key] = EpisodeRunner(config, batch_size=batch_size, device=device, head=head, hand_side=hand_side,
-                                         hand=models.hand(hand_side), stiffness=models.stiffness(head, device=device))
+            _RUNNER[key] = cls(config, batch_size=batch_size, device=device, head=head, hand_side=hand_side,
+                               hand=models.hand(hand_side), stiffness=models.stiffness(head, device=device))
     return _RUNNER[key]
 
 
@@ -281,12 +285,13 @@ class _NoBar:
         pass
 
 
-def _progress(total, enabled):
+def _progress(total, enabled, volumetric=False):
     try:
         from tqdm import tqdm
     except ImportError:  # the GPU machines may have only warp + numpy
         return _NoBar()
-    return tqdm(total=total, unit="frame", desc="generate", disable=not enabled, smoothing=0.1, dynamic_ncols=True)
+    return tqdm(total=total, unit="frame", desc="generate volumetric" if volumetric else "generate", disable=not enabled,
+                smoothing=0.1, dynamic_ncols=True)
 
 
 def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = None, workers: int = 1,
@@ -325,14 +330,16 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
         models: None (decafsim's head and hand), or a :class:`decafsim.io.UserModels`: episodes in the
             topologies of the user's FLAME head and / or MANO hand (every worker loads the files; on
             Ray they must be at the same path on every node). Recorded in the generator parameters.
+            With ``config.volumetric`` (the skull-backed tet head, :mod:`decafsim.data.volumetric_episode`)
+            only a MANO hand applies.
 
     Raises:
         DatasetError: ``out`` holds a dataset and ``resume`` is False, it holds a run with other
             generator parameters, or its manifest is unreadable (the message names
             ``decafsim dataset-check --repair``).
-        SceneError: bad counts or settings; ``gpus`` with a CPU device, with Ray, naming a GPU that is
-            not visible or one twice; ``cuda_mps="on"`` without a CUDA device and worker processes, or
-            where no MPS daemon starts.
+        SceneError: bad counts or settings; ``config.volumetric`` with a FLAME head; ``gpus`` with a CPU
+            device, with Ray, naming a GPU that is not visible or one twice; ``cuda_mps="on"`` without a CUDA
+            device and worker processes, or where no MPS daemon starts.
     """
     from .dataset import EpisodeWriter
     from .dataset import format as fmt
@@ -341,6 +348,9 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
     if int(episodes) < 1 or int(seed) < 0 or int(workers) < 1 or int(batch_size) < 1:
         raise SceneError(f"generate: episodes {episodes} >= 1, seed {seed} >= 0, workers {workers} >= 1 and "
                          f"batch_size {batch_size} >= 1 are required")
+    if config.volumetric and models is not None and models.head_model is not None:
+        raise SceneError("generate: --volumetric simulates decafsim's own head (its shipped tet mesh between skin and "
+                         "skull) and does not take --head-model / --skull; drop one of them")
     if cuda_mps not in _cuda_mps.SETTINGS:
         raise SceneError(f"generate: cuda_mps {cuda_mps!r} must be one of {_cuda_mps.SETTINGS}")
     cuda_workers = str(device).startswith("cuda") and int(workers) > 1 and ray is None
@@ -369,7 +379,11 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
         todo = [i for i in range(int(episodes)) if not writer.has_episode(i)]
         skipped = int(episodes) - len(todo)
         jobs = [(int(seed), ids, config, int(batch_size), device, hand_side) for ids in batches(todo, batch_size)]
-        bar = _progress(len(todo) * config.frames, progress and bool(todo))
+        if config.volumetric and todo and (ray is not None or int(workers) > 1):
+            from .volumetric_episode import prepare_volumetric
+
+            prepare_volumetric()  # the rest-shape operators' cache, once here rather than in every worker at once
+        bar = _progress(len(todo) * config.frames, progress and bool(todo), volumetric=config.volumetric)
 
         def published(ids):
             nonlocal written, frames
