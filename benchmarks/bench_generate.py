@@ -5,6 +5,9 @@ Cases:
 - ``generate``: the whole driver (``decafsim.data.generate.generate``) into a temporary folder, once per
   ``--workers`` value (CPU) or with ``--batch`` scenes per solve (CUDA); frames_per_s is frames
   written / wall time including worker start-up (kernels come from Warp's cache).
+- ``--volumetric``: both cases with the skull-backed volumetric head (``decafsim generate --volumetric``,
+  :mod:`decafsim.data.volumetric_episode`) instead of the surface head; ``head`` in every record says which.
+  Run the same settings with and without it to compare labelled frames/s.
 - ``stages`` (``--stages``): one in-process EpisodeRunner batch, timed per stage (reference on
   the host, XPBD solve, labels + images, writing the episode folders), to show where the time
   goes; ``host_top`` lists the functions with the most own time in the label + write stages
@@ -40,6 +43,8 @@ Examples::
         --json bench_generate_h100x2_w48.json
     python benchmarks/bench_generate.py --ray auto --workers 1 --episodes 4 --frames 30 --resolution 224 --solver 10x10 \\
         --json benchmarks/results/bench_generate_cpu_ray.json
+    python benchmarks/bench_generate.py --volumetric --workers 1 --episodes 2 --frames 30 --solver 10x10 \\
+        --json benchmarks/results/bench_generate_cpu_volumetric.json
 """
 
 import argparse
@@ -140,7 +145,7 @@ def run_generate(args, workers, substeps, iterations):
     if note and not args.ray:  # generate() warns too; the rate below is then that of fewer workers
         print(f"bench_generate: {note}; or --episodes {workers * args.batch}", file=sys.stderr)
     cfg = SimConfig(frames=args.frames, resolution=args.resolution, crop_size=min(args.resolution, 224),
-                    substeps=substeps, iterations=iterations)
+                    substeps=substeps, iterations=iterations, volumetric=args.volumetric)
     tmp = Path(tempfile.mkdtemp(prefix="bench_generate_"))
     usage = Usage(args.device.startswith("cuda"))
     try:
@@ -154,13 +159,18 @@ def run_generate(args, workers, substeps, iterations):
         shutil.rmtree(tmp, ignore_errors=True)
     if args.ray:
         workers = _ray_slots(1.0)
-    return {"case": "generate", "device": args.device, "device_name": _device_name(args.device), "workers": workers,
+    return {"case": "generate", "head": _head(args), "device": args.device, "device_name": _device_name(args.device), "workers": workers,
             "batch": args.batch, "episodes": args.episodes, "resolution": args.resolution, "frames": r.frames,
             "substeps": substeps, "iterations": iterations, "compress": not args.no_compress, "deflater": _deflater(),
             "refit_streams": _refit_streams(args.device), "cuda_sync": _cuda_wait(workers),
             "cuda_mps": r.cuda_mps, "gpus": list(r.gpus), "ray": args.ray, "ray_nodes": len(r.nodes),
             "seconds": round(r.seconds, 3), "frames_per_s": round(r.frames_per_s, 2), "bytes_written": written,
             "bytes_per_s": round(written / r.seconds) if r.seconds > 0 else 0, **usage.record}
+
+
+def _head(args):
+    """Which head the run simulates: "volumetric" (``--volumetric``) or "surface"."""
+    return "volumetric" if args.volumetric else "surface"
 
 
 def _cuda_wait(workers):
@@ -190,10 +200,11 @@ def run_stages(args, substeps, iterations):
 
     from decafsim.data.actions import sample_episode
     from decafsim.data.episode import EpisodeRunner, SimConfig
+    from decafsim.data.volumetric_episode import VolumetricEpisodeRunner
 
     cfg = SimConfig(frames=args.frames, resolution=args.resolution, crop_size=min(args.resolution, 224),
-                    substeps=substeps, iterations=iterations)
-    runner = EpisodeRunner(cfg, batch_size=args.batch, device=args.device)
+                    substeps=substeps, iterations=iterations, volumetric=args.volumetric)
+    runner = (VolumetricEpisodeRunner if args.volumetric else EpisodeRunner)(cfg, batch_size=args.batch, device=args.device)
     params = [sample_episode(0, i) for i in range(args.batch)]
     runner.simulate(runner.references(params[:1]))  # compile / load kernels
     t0 = time.perf_counter()
@@ -234,7 +245,7 @@ def run_stages(args, substeps, iterations):
     top = sorted(stats.items(), key=lambda kv: -kv[1][2])[:15]
     host_top = [{"function": f"{Path(k[0]).name}:{k[1]}({k[2]})", "calls": v[0], "own_ms_per_frame": round(v[2] * 1e3 / frames, 3)}
                 for k, v in top]
-    return {"case": "stages", "device": args.device, "device_name": _device_name(args.device), "workers": 1,
+    return {"case": "stages", "head": _head(args), "device": args.device, "device_name": _device_name(args.device), "workers": 1,
             "batch": args.batch, "resolution": args.resolution, "frames": frames, "substeps": substeps,
             "iterations": iterations, "reference_s": round(t1 - t0, 3), "simulate_s": round(t2 - t1, 3),
             "label_render_s": round(t3 - t2 - write_s, 3), "write_s": round(write_s, 3), "compress": not args.no_compress,
@@ -253,6 +264,8 @@ def main(argv=None):
     parser.add_argument("--resolution", type=int, default=224)
     parser.add_argument("--solver", nargs="+", default=["10x10", "5x5"], help="substeps x iterations settings")
     parser.add_argument("--stages", action="store_true", help="also time the stages of one batch")
+    parser.add_argument("--volumetric", action="store_true",
+                        help="the skull-backed volumetric head (decafsim generate --volumetric) instead of the surface head")
     parser.add_argument("--no-compress", action="store_true")
     parser.add_argument("--cuda-sync", choices=("spin", "blocking"), default=None,
                         help="how worker processes wait for the GPU (sets DECAFSIM_CUDA_SYNC; default: the environment's, "
@@ -281,9 +294,9 @@ def main(argv=None):
         if args.stages:
             records.append(run_stages(args, s, i))
             print(json.dumps(records[-1]), flush=True)
-    print(f"\n{'case':8} {'device':10} {'workers':>7} {'batch':>5} {'solver':>7} {'frames':>6} {'frames/s':>9}")
+    print(f"\n{'case':8} {'head':10} {'device':10} {'workers':>7} {'batch':>5} {'solver':>7} {'frames':>6} {'frames/s':>9}")
     for r in records:
-        print(f"{r['case']:8} {r['device']:10} {r['workers']:>7} {r['batch']:>5} {r['substeps']}x{r['iterations']:<5} "
+        print(f"{r['case']:8} {r['head']:10} {r['device']:10} {r['workers']:>7} {r['batch']:>5} {r['substeps']}x{r['iterations']:<5} "
               f"{r['frames']:>6} {r['frames_per_s']:>9.2f}")
     if args.json:
         out = {"benchmark": "bench_generate", "python": sys.version.split()[0], "warp": wp.__version__,

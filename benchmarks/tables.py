@@ -423,10 +423,11 @@ def targets(res, filt=None):
     v, n = _first(res, "bench_cold_start_cpu", "cold_cache_cost_s")
     row("CPU: a cold kernel cache costs <= 10 s before the first frame", v, n, f"{v:.1f} s (worst path)" if v else "",
         v is not None and v <= 10)
-    v, n = _first(res, "bench_generate_cpu", "frames_per_s", where=lambda r: r.get("workers") == 2)
+    surface = lambda r: r.get("head", "surface") == "surface"  # noqa: E731  bench_generate --volumetric records aside
+    v, n = _first(res, "bench_generate_cpu", "frames_per_s", where=lambda r: r.get("workers") == 2 and surface(r))
     row("CPU: >= 10 labelled frames/s with 2 workers", v, n, f"{v:,.1f} frames/s" if v else "",
         v is not None and v >= 10)
-    v, n = _first(res, "bench_generate_h100_w16_mps-auto", "frames_per_s", min)
+    v, n = _first(res, "bench_generate_h100_w16_mps-auto", "frames_per_s", min, where=surface)
     row("H100: >= 1,000 labelled frames/s (generate's defaults, 16 workers; slowest run)", v, n,
         f"{v:,.1f} frames/s" if v else "", v is not None and v >= 1000)
     return table(["target", "measured", "file", "met"], rows) if rows else nothing("target")

@@ -292,15 +292,16 @@ case "$WHAT" in
   data)  # 1 worker with the per-stage split (W1=0: skip), then WORKERS (12) processes sharing the GPU, BATCH (128)
          # episodes per solve, EPISODES (WORKERS x BATCH), compressed (COMPRESS=0: stored npz, ~0.94 MB per frame);
          # SYNC spin|blocking and MPS auto|on|off (bench_generate --cuda-sync / --cuda-mps); TMPDIR=/dev/shm writes
-         # the episodes to memory
+         # the episodes to memory; VOLUMETRIC=1: the volumetric head (bench_generate --volumetric, files *_volumetric)
     B=${BATCH:-128}; W=${WORKERS:-12}; C=""; [ "${COMPRESS:-1}" = 0 ] && C=--no-compress
+    V=""; H=""; [ "${VOLUMETRIC:-0}" = 1 ] && { V=--volumetric; H=_volumetric; }
     if [ "${W1:-1}" != 0 ]; then
-      generate w1 "$(cap 150)" --workers 1 --batch "$B" --episodes "$B" --frames 30 --solver 10x10 --stages $C \
-        --json "$OUT/bench_generate_${GPU}_w1.json"
+      generate w1 "$(cap 150)" --workers 1 --batch "$B" --episodes "$B" --frames 30 --solver 10x10 --stages $C $V \
+        --json "$OUT/bench_generate_${GPU}_w1$H.json"
     fi
-    generate "w$W" "$(left)" --workers "$W" --batch "$B" --episodes "${EPISODES:-$(( W * B ))}" --frames 30 --solver 10x10 $C \
+    generate "w$W" "$(left)" --workers "$W" --batch "$B" --episodes "${EPISODES:-$(( W * B ))}" --frames 30 --solver 10x10 $C $V \
       ${SYNC:+--cuda-sync $SYNC} ${MPS:+--cuda-mps $MPS} \
-      --json "$OUT/bench_generate_${GPU}_w${W}_mps-${MPS:-auto}_${SYNC:-blocking}${C:+_stored}.json"; rc=$?
+      --json "$OUT/bench_generate_${GPU}_w${W}_mps-${MPS:-auto}_${SYNC:-blocking}${C:+_stored}$H.json"; rc=$?
     pack_samples ;;
 
   data-matrix)  # what bounds many workers on one GPU: a 1-worker run fills the kernel cache, then WORKERS (16) under
