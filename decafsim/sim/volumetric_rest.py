@@ -340,22 +340,33 @@ def set_volumetric_rest(model, shapes) -> None:
     if len(shapes) != B or any(s.nodes.shape != (n, 3) for s in shapes):
         raise SceneError(f"set_volumetric_rest: {len(shapes)} rest shapes for {B} scenes of {n} nodes each")
     tets1 = head.tets.astype(np.int64)
-    X = np.stack([s.nodes for s in shapes]).astype(np.float32)  # what rest_q holds: Dm from the same numbers
-    X64 = X.astype(np.float64)
-    Dm = np.stack([X64[:, tets1[:, i]] - X64[:, tets1[:, 0]] for i in (1, 2, 3)], axis=3)  # [B, T1, 3, 3] columns
-    vol = np.linalg.det(Dm) / 6.0
-    if not np.all(vol > 0.0):
-        b, t = np.unravel_index(int(np.argmin(vol)), vol.shape)
-        raise SceneError(f"set_volumetric_rest: scene {b} tet {t} has volume {vol[b, t]:.3e} m^3 <= 0")
-    mass = np.stack([np.bincount(tets1.ravel(), np.repeat(head.density * v / 4.0, 4), n) for v in vol])
-    inv_mass = np.where(head.kinematic[None], 0.0, 1.0 / np.maximum(mass, 1e-30))
     tets_at = np.maximum(np.bincount(tets1.ravel(), minlength=n), 1).astype(np.float64)
     src, scene = model.tet_source, model.tet_scene
-    model.rest_q.assign(X.reshape(B * n, 3))
-    model.inv_mass.assign(inv_mass.reshape(-1).astype(np.float32))
-    model.split_inv_mass.assign((inv_mass * tets_at[None]).reshape(-1).astype(np.float32))
-    model.dm_inv.assign(np.linalg.inv(Dm)[scene, src].astype(np.float32))
-    model.rest_volume.assign(vol[scene, src].astype(np.float32))
+    T = len(src)
+    dm_inv = np.empty((T, 3, 3), np.float32)  # host staging of the global (colour-sorted) arrays, scene by scene
+    volume = np.empty(T, np.float32)
+    inv_mass = np.empty((B, n), np.float32)
+    split = np.empty((B, n), np.float32)
+    by_scene = np.argsort(scene, kind="stable")
+    starts = np.searchsorted(scene[by_scene], np.arange(B + 1))
+    for b, shape in enumerate(shapes):
+        X = shape.nodes.astype(np.float32).astype(np.float64)  # what rest_q holds: Dm from the same numbers
+        Dm = np.stack([X[tets1[:, i]] - X[tets1[:, 0]] for i in (1, 2, 3)], axis=2)  # [T1, 3, 3] columns
+        vol = np.linalg.det(Dm) / 6.0
+        if not np.all(vol > 0.0):
+            t = int(np.argmin(vol))
+            raise SceneError(f"set_volumetric_rest: scene {b} tet {t} has volume {vol[t]:.3e} m^3 <= 0")
+        mass = np.bincount(tets1.ravel(), np.repeat(head.density * vol / 4.0, 4), n)
+        w = np.where(head.kinematic, 0.0, 1.0 / np.maximum(mass, 1e-30))
+        inv_mass[b], split[b] = w, w * tets_at
+        rows = by_scene[starts[b]:starts[b + 1]]
+        dm_inv[rows] = np.linalg.inv(Dm)[src[rows]]
+        volume[rows] = vol[src[rows]]
+    model.rest_q.assign(np.concatenate([s.nodes for s in shapes]).astype(np.float32))
+    model.inv_mass.assign(inv_mass.reshape(-1))
+    model.split_inv_mass.assign(split.reshape(-1))
+    model.dm_inv.assign(dm_inv)
+    model.rest_volume.assign(volume)
     model.skin_nodes.assign(np.concatenate([tets1[s.skin_tet] + b * n for b, s in enumerate(shapes)]).astype(np.int32))
     model.skin_weights.assign(np.concatenate([s.skin_weights for s in shapes]).astype(np.float32))
     wp.synchronize_device(model.device)
