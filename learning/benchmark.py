@@ -240,7 +240,7 @@ def fit_row(episode, row, *, preset, detector, models, head, hand, neck_mask, co
     return pred
 
 
-def _train(out, name, data, episodes, preset, network, *, weights, progress, log):
+def _train(out, name, data, episodes, preset, network, *, weights, progress, log, device=None):
     from .train import TrainConfig, train
 
     if network == "defconnet":
@@ -252,7 +252,7 @@ def _train(out, name, data, episodes, preset, network, *, weights, progress, log
                           cvae_hidden=preset.deprinet_hidden, val_fraction=preset.val_fraction,
                           detector_noise=preset_detector_noise(out))
     folder = os.path.join(os.fspath(out), "train", name)
-    r = train(data, folder, cfg, progress=progress, log=None, episodes=episodes)
+    r = train(data, folder, cfg, progress=progress, log=None, episodes=episodes, device=device)
     last = r.history[-1]
     if log:
         log(f"benchmark: {name}: {len(r.history)} epochs, train loss {last['train_loss']:.4g}; {folder}/loss_curve.png")
@@ -271,7 +271,8 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
     Args:
         preset: "smoke" / "paper" or a :class:`Preset`; data: an existing dataset to split instead of generating,
             or a Decaf release folder (its train/ and test/ subjects; the release's FLAME and MANO are fitted);
-        device: Warp device of the generator (training and fitting run on the CPU); resume: skip finished stages;
+        device: Warp device of the generator and torch device of the training ("cuda": both on the GPU; the
+            fit runs on the CPU); resume: skip finished stages;
         detector_noise: the detector model's ``scale`` (0: exact keypoints, the ceiling; None: 1, or 0 on a Decaf
             release, whose keypoints are the detectors' output already);
         weights: a local ResNet-18 state dict for DefConNet's encoders; unseen_action: an action
@@ -329,18 +330,20 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
         _atomic_json(path, doc)
         return doc
 
+    train_device = str(device) if str(device).startswith("cuda") else "cpu"
     stage("split", lambda: make_split(out, P, data=data, device=device, resume=resume, progress=progress,
                                       models=None if data is not None else models).to_dict())
     split = read_split(out)
+    common = {"progress": progress, "log": log, "device": train_device}
     trained = {"defconnet": stage("train_defconnet", lambda: _train(out, "defconnet", split.train_root, split.train_episodes, P,
-                                                                   "defconnet", weights=weights, progress=progress, log=log)),
+                                                                   "defconnet", weights=weights, **common)),
                "deprinet": stage("train_deprinet", lambda: _train(out, "deprinet", split.train_root, split.train_episodes, P,
-                                                                 "deprinet", weights=None, progress=progress, log=log))}
+                                                                 "deprinet", weights=None, **common))}
     train_ds, test_ds = decafsim.data.dataset.open(split.train_root), decafsim.data.dataset.open(split.test_root)
     if unseen_action is not None:
         seen = [i for i in split.train_episodes if train_ds.episode(i).meta.get("params", {}).get("action") != unseen_action]
         trained["defconnet_unseen"] = stage("train_defconnet_unseen", lambda: _train(
-            out, "defconnet_unseen", split.train_root, seen, P, "defconnet", weights=weights, progress=progress, log=log))
+            out, "defconnet_unseen", split.train_root, seen, P, "defconnet", weights=weights, **common))
     test_eps = [test_ds.episode(i) for i in split.test_episodes]
     # the release's FLAME / MANO, a generated dataset's recorded FLAME / MANO files (sha256 checked), or decafsim's own
     chosen = {ep.id: episode_models(ep, models=models if data is not None else None) for ep in test_eps}

@@ -28,7 +28,8 @@ def contact_loss(face_logits, face_labels, hand_logits, hand_labels, *, pos_weig
             (the paper) weighs both classes 1.
     Returns: scalar tensor.
     """
-    pw = None if pos_weight is None else torch.as_tensor(float(pos_weight), dtype=face_logits.dtype)
+    pw = None if pos_weight is None else torch.as_tensor(float(pos_weight), dtype=face_logits.dtype,
+                                                    device=face_logits.device)
     return (F.binary_cross_entropy_with_logits(face_logits, face_labels.to(face_logits.dtype), pos_weight=pw)
             + F.binary_cross_entropy_with_logits(hand_logits, hand_labels.to(hand_logits.dtype), pos_weight=pw))
 

@@ -42,6 +42,7 @@ from .networks import DefConNet, DePriNet, load_encoder_weights
 torch = require("torch")
 
 __all__ = ["TrainConfig", "TrainResult", "Checkpoint", "CheckpointError", "TrainingError", "build_network", "compute_loss",
+           "training_device",
            "evaluate", "train", "save_checkpoint", "load_checkpoint", "plot_loss_curve",
            "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION"]
 
@@ -185,13 +186,38 @@ def compute_loss(model, batch: dict, config: TrainConfig, *, generator=None):
     return total, {"reconstruction": recon.item(), "kl": kl.item()}, out
 
 
-def _batches(dataset, indices, batch_size, *, drop_single):
+def _batches(dataset, indices, batch_size, *, drop_single, device=None):
     idx = list(indices)
     for s in range(0, len(idx), batch_size):
         chunk = idx[s : s + batch_size]
         if drop_single and len(chunk) < 2:
             continue  # batch norm cannot train on one sample
-        yield torch.utils.data.default_collate([dataset[i] for i in chunk])
+        batch = torch.utils.data.default_collate([dataset[i] for i in chunk])
+        if device is not None and device.type != "cpu":
+            batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+        yield batch
+
+
+def training_device(device=None):
+    """The ``torch.device`` to train on: None or "cpu" (the default), "cuda" / "cuda:N".
+
+    On CUDA, deterministic algorithms (which :func:`train` turns on) need cuBLAS's fixed workspace: the
+    ``CUBLAS_WORKSPACE_CONFIG`` environment variable is set to ":4096:8" unless the user set it.
+
+    Raises:
+        TrainingError: an unknown device string, or CUDA asked for where torch sees no GPU.
+    """
+    try:
+        dev = torch.device("cpu" if device is None else device)
+    except (RuntimeError, TypeError) as exc:
+        raise TrainingError(f"device {device!r}: not a torch device ({exc}); use cpu or cuda[:N]") from exc
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise TrainingError(f"device {device!r}: torch {torch.__version__} sees no CUDA GPU here; train on cpu")
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    elif dev.type != "cpu":
+        raise TrainingError(f"device {device!r}: training runs on cpu or cuda[:N]")
+    return dev
 
 
 @torch.no_grad()
@@ -199,14 +225,15 @@ def evaluate(model, dataset, config: TrainConfig) -> dict:
     """Loss and metrics (module docstring) of ``model`` over every frame of ``dataset``, in evaluation mode."""
     was = model.training
     model.eval()
-    gen = torch.Generator().manual_seed(int(config.seed) + 7)
+    dev = next(model.parameters()).device
+    gen = torch.Generator(device=dev).manual_seed(int(config.seed) + 7)
     sums, frames = {}, 0
     cnt = {"face": [0, 0, 0], "hand": [0, 0, 0]}
     de = [0.0, 0, 0.0, 0]
     jerr = {"recon": 0.0, "prior": 0.0, "n": 0}
     try:
         sampler = EpisodeBlockSampler(dataset, block_episodes=config.cache_episodes, shuffle=False)
-        for batch in _batches(dataset, sampler, config.batch_size, drop_single=False):
+        for batch in _batches(dataset, sampler, config.batch_size, drop_single=False, device=dev):
             b = len(batch["episode"])
             loss, parts, out = compute_loss(model, batch, config, generator=gen)
             for k, v in {"loss": loss.item(), **parts}.items():
@@ -261,7 +288,8 @@ def save_checkpoint(path, model, config: TrainConfig, dataset_info: dict, *, epo
     """Write a checkpoint (module docstring) to ``path`` atomically (temporary file + rename)."""
     net_args = _network_args(config, dataset_info["face_vertex_count"], dataset_info["hand_vertex_count"])
     blob = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "network": config.network,
-            "network_args": net_args, "config": config.to_dict(), "state_dict": model.state_dict(),
+            "network_args": net_args, "config": config.to_dict(),
+            "state_dict": {k: v.detach().to("cpu") for k, v in model.state_dict().items()},
             "epoch": int(epoch), "metrics": metrics, "dataset": dataset_info, "torch_version": str(torch.__version__),
             "torch_threads": torch.get_num_threads()}
     _atomic(os.fspath(path), lambda p: torch.save(blob, p))
@@ -345,7 +373,7 @@ def plot_loss_curve(history: list, step_losses: list, path):
 
 
 def train(data, out=None, config: TrainConfig | None = None, *, progress: bool = True, plot: bool = True,
-          log=None, episodes=None) -> TrainResult:
+          log=None, episodes=None, device=None) -> TrainResult:
     """Train ``config.network`` on the dataset folder ``data``.
 
     Args:
@@ -355,11 +383,14 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
         plot: write the loss-curve PNG (needs matplotlib); log: callable(str) for one line per epoch.
         episodes: episode indices (positions in id order) to train and validate on (None: all); the
             validation split is drawn from these.
+        device: where the network trains (:func:`training_device`: None / "cpu", "cuda[:N]"); the crops are read
+            and batched on the host, checkpoints hold CPU tensors and the returned model is on the CPU.
 
     Raises:
         DatasetError: missing / foreign dataset, mixed topologies, fewer than 2 training frames.
     """
     config = config or TrainConfig()
+    dev = training_device(device)
     import decafsim.data.dataset
 
     pool = list(range(len(decafsim.data.dataset.open(data)))) if episodes is None else [int(i) for i in episodes]
@@ -387,9 +418,10 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
     try:
         model = build_network(config, face_vertex_count=train_ds.face_vertex_count,
                               hand_vertex_count=train_ds.hand_vertex_count)
+        model.to(dev)
         model.train()
         opt = torch.optim.Adam(model.parameters(), lr=float(config.lr))
-        gen = torch.Generator().manual_seed(int(config.seed) + 1)
+        gen = torch.Generator(device=dev).manual_seed(int(config.seed) + 1)
         sampler = EpisodeBlockSampler(train_ds, block_episodes=config.cache_episodes, seed=config.seed)
         per_epoch = sum(1 for _ in range(0, len(train_ds), config.batch_size))
         bar = _progress(per_epoch * int(config.epochs), progress)
@@ -402,7 +434,7 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
             for epoch in range(1, int(config.epochs) + 1):
                 sampler.set_epoch(epoch)
                 tot, n = 0.0, 0
-                for batch in _batches(train_ds, sampler, config.batch_size, drop_single=True):
+                for batch in _batches(train_ds, sampler, config.batch_size, drop_single=True, device=dev):
                     loss, _, _ = compute_loss(model, batch, config, generator=gen)
                     lv = loss.item()
                     if not math.isfinite(lv):
@@ -435,6 +467,7 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
                         save_checkpoint(paths["best"], model, config, info, epoch=epoch, metrics=rec)
                     doc = {"network": config.network, "config": config.to_dict(), "dataset": info,
                            "torch_version": str(torch.__version__), "torch_threads": torch.get_num_threads(),
+                           "device": str(dev),
                            "epochs": history, "step_losses": step_losses}
                     _atomic(paths["metrics"], lambda p: _write_text(p, json.dumps(doc, indent=1)))
         finally:
@@ -444,6 +477,7 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
             plot_loss_curve(history, step_losses, paths["curve"])
     finally:
         torch.use_deterministic_algorithms(prev_det)
+    model.to("cpu")
     model.eval()
     return TrainResult(model=model, history=history, step_losses=step_losses, checkpoint=paths["last"],
                        best=paths["best"], metrics_path=paths["metrics"])

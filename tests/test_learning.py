@@ -315,6 +315,27 @@ def test_training_errors(data, tmp_path):
         TrainConfig(val_fraction=1.0)
 
 
+def test_training_device_cpu_is_the_default_and_bad_devices_are_refused(data, tmp_path):
+    """device="cpu" trains bitwise the default run, metrics.json names the device, checkpoints hold CPU tensors;
+    an unknown device, a non-cpu/cuda one and CUDA where torch sees no GPU are one-line TrainingErrors."""
+    from decafsim.learning.train import training_device
+
+    a = train(data, None, _small(), progress=False).model.state_dict()
+    res = train(data, tmp_path / "cpu", _small(), progress=False, plot=False, device="cpu")
+    b = res.model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])][:5]
+    assert json.loads((tmp_path / "cpu" / "metrics.json").read_text())["device"] == "cpu"
+    blob = torch.load(res.checkpoint, weights_only=True)
+    assert {v.device.type for v in blob["state_dict"].values()} == {"cpu"}
+    bad = [("tpu:3", "not a torch device|cpu or cuda"), ("meta", "cpu or cuda"), ("banana", "not a torch device")]
+    if not torch.cuda.is_available():
+        bad.append(("cuda", "sees no CUDA GPU"))
+    for device, match in bad:
+        with pytest.raises(TrainingError, match=match) as info:
+            training_device(device)
+        assert "\n" not in str(info.value), str(info.value)
+
+
 # ------------------------------------------------------------------------------------------------ CLI
 def test_cli_train_writes_its_files(data, tmp_path, capsys):
     from decafsim import cli
@@ -334,6 +355,12 @@ def test_cli_train_writes_its_files(data, tmp_path, capsys):
     rc = cli.main(["train", "deprinet", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "x"), "--quiet"])
     err = capsys.readouterr().err
     assert rc == 1 and "no manifest" in err, err
+    if not torch.cuda.is_available():
+        rc = cli.main(["train", "deprinet", "--data", str(data), "--out", str(tmp_path / "y"), "--device", "cuda",
+                       "--quiet"])
+        err = capsys.readouterr().err
+        assert rc == 1 and "cuda" in err and "not available" in err and len(err.strip().splitlines()) == 1, err
+        assert not (tmp_path / "y").exists(), "a refused run left its output folder"
 
 
 def test_train_command_does_not_import_torch():

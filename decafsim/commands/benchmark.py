@@ -31,7 +31,7 @@ def add_arguments(parser):
                      help="split this existing dataset (by episode, no shared subject) instead of generating one; a Decaf "
                           "release folder is split by its train/ and test/ subjects and fitted with its FLAME and MANO")
     cap.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
-                     help="Warp device of the data generation (training and fitting run on the CPU; default cpu)")
+                     help="device of the data generation and the training (the fit runs on the CPU; default cpu)")
     cap.add_argument("--resume", action="store_true", help="finish a benchmark in --out: finished stages are skipped")
     cap.add_argument("--rescore", default=None, metavar="DIR",
                      help="recompute DIR/table.json and table.md from DIR/predictions/ alone, nothing else")

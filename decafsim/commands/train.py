@@ -26,6 +26,8 @@ def add_arguments(parser):
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: torch's choice; results are bitwise reproducible per thread count)")
     parser.add_argument("--no-plot", action="store_true", help="do not write loss_curve.png (no matplotlib needed)")
+    parser.add_argument("--device", default="cpu",
+                        help="torch device of the network: cpu (default) or cuda[:N]; crops are read on the host")
 
 
 def run(args) -> int:
@@ -52,7 +54,7 @@ def run(args) -> int:
         set_torch_threads(args.threads)
     quiet = getattr(args, "quiet", False)
     result = train(args.data, args.out, config, progress=not quiet, plot=not args.no_plot,
-                   log=None if quiet else print)
+                   log=None if quiet else print, device=args.device)
     if not quiet:
         last = result.history[-1]
         print(f"{args.network}: {len(result.history)} epochs, train loss {last['train_loss']:.4g}"
