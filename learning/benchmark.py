@@ -240,6 +240,71 @@ def fit_row(episode, row, *, preset, detector, models, head, hand, neck_mask, co
     return pred
 
 
+@dataclasses.dataclass(frozen=True)
+class FitTask:
+    """One test episode's fits of every row (picklable: a worker process runs it, :func:`fit_episode`)."""
+
+    out: str
+    test_root: str
+    episode_index: int
+    rows: tuple
+    preset: "Preset"
+    detector: object
+    checkpoints: dict
+    resume: bool = False
+    user_models: object = None
+
+
+_CHECKPOINTS = {}  # per process: (checkpoint path, mtime, size) -> the loaded checkpoint
+
+
+def _fit_worker_start():
+    """A fit worker: one torch thread (the fits are run one per process, side by side)."""
+    from .inference import set_torch_threads
+
+    set_torch_threads(1)
+
+
+def fit_episode(task: FitTask) -> dict:
+    """Fit every row of ``task``'s episode and write its predictions (rows already written are kept with
+    ``resume``); returns {"episode": id, "rows": [(row, fit seconds per frame, or None where kept)]}. The same in
+    the benchmark's process and in a worker: each fit is one-threaded and reads only its episode."""
+    import decafsim.data.dataset
+    from decafsim.capture import write_prediction
+    from decafsim.capture.predictions import prediction_path, read_prediction
+    from decafsim.io.decaf import episode_models
+
+    from .train import load_checkpoint
+
+    P = task.preset
+    ck = {}
+    for name, path in task.checkpoints.items():
+        st = os.stat(path)
+        key = (os.path.abspath(path), st.st_mtime_ns, st.st_size)
+        if key not in _CHECKPOINTS:
+            _CHECKPOINTS[key] = load_checkpoint(path)
+        ck[name] = _CHECKPOINTS[key]
+    nets = {k: c.model for k, c in ck.items()}
+    nets["image_size"] = ck["defconnet"].dataset.get("image_size") or P.defconnet_image_size
+    ep = decafsim.data.dataset.open(task.test_root).episode(task.episode_index)
+    m = episode_models(ep, models=task.user_models)
+    frames = None if P.fit_frames is None else np.arange(min(P.fit_frames, ep.frames))
+    observed, out = {}, []
+    for row in task.rows:
+        if task.resume and os.path.exists(prediction_path(task.out, row, ep.id)):
+            try:
+                read_prediction(task.out, row, ep.id)
+                out.append((row, None))
+                continue
+            except Exception:  # noqa: BLE001  a damaged file is fitted again
+                pass
+        pred = fit_row(ep, row, preset=P, detector=task.detector, models=nets, head=m.head, hand=m.hand,
+                       neck_mask=m.no_deformation, contact_mask=m.no_contact, frames=frames, observed=observed)
+        write_prediction(task.out, row, ep.id, **pred)
+        out.append((row, pred["fit_seconds"] / len(pred["frames"])))
+    return {"episode": int(ep.id), "rows": out}
+
+
 def _train(out, name, data, episodes, preset, network, *, weights, progress, log, device=None):
     from .train import TrainConfig, train
 
@@ -265,7 +330,8 @@ def preset_detector_noise(out) -> float:
 
 
 def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resume=False, detector_noise=None,
-                          weights=None, unseen_action=None, models=None, progress=True, command=None, log=print) -> dict:
+                          weights=None, unseen_action=None, models=None, workers=1, progress=True, command=None,
+                          log=print) -> dict:
     """Run (or resume) the capture benchmark into ``out`` (module docstring); returns {"json", "md", "fig12", "fig13", "rows"}.
 
     Args:
@@ -281,7 +347,9 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
             MANO topologies; with ``data`` its files replace the ones the dataset records (same sha256,
             :func:`decafsim.io.decaf.user_models`); a dataset generated with user models is fitted with its recorded
             files without it;
-        progress: bars; command: the command line recorded in index.json; log: callable(str) or None.
+        workers: test episodes fitted side by side in that many processes (one torch thread each: the same
+            predictions as one process, bitwise); progress: bars; command: the command line recorded in index.json;
+            log: callable(str) or None.
 
     Raises:
         DatasetError: ``out`` holds a benchmark and not ``resume``, or other settings on resume; too few episodes;
@@ -289,16 +357,16 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
             a model file of the dataset missing or changed, or labels in another topology than the models'.
     """
     import decafsim.data.dataset
-    from decafsim.capture import write_ground_truth, write_index, write_prediction
-    from decafsim.capture.predictions import prediction_path, read_prediction
+    from decafsim.capture import write_ground_truth, write_index
     from decafsim.capture.table import rescore
     from decafsim.data.actions import ACTIONS
     from decafsim.io.decaf import episode_models, is_decaf_release
 
     from .detector import DetectorModel
-    from .train import load_checkpoint
 
     P = PRESETS[preset] if isinstance(preset, str) else preset
+    if int(workers) < 1:
+        raise ValueError(f"workers {workers} must be >= 1")
     if unseen_action is not None and unseen_action not in ACTIONS:
         raise ValueError(f"unseen_action {unseen_action!r} must be one of {ACTIONS}")
     release = data is not None and is_decaf_release(data)
@@ -362,31 +430,34 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
     def fit_all():
         from tqdm import tqdm
 
-        ck = {k: load_checkpoint(v["checkpoint"]) for k, v in trained.items()}
-        models = {k: c.model for k, c in ck.items()}
-        models["image_size"] = ck["defconnet"].dataset.get("image_size") or P.defconnet_image_size
-        bar = tqdm(total=len(rows) * len(test_eps), desc="fit", unit="fit", disable=not progress, dynamic_ncols=True)
+        checkpoints = {k: v["checkpoint"] for k, v in trained.items()}
+        tasks = [FitTask(out=os.fspath(out), test_root=split.test_root, episode_index=int(i), rows=tuple(rows),
+                         preset=P, detector=detector, checkpoints=checkpoints, resume=bool(resume),
+                         user_models=models if data is not None else None) for i in split.test_episodes]
+        bar = tqdm(total=len(rows) * len(tasks), desc="fit", unit="fit", disable=not progress, dynamic_ncols=True)
         fitted = 0
-        for ep in test_eps:
-            observed = {}
-            for row in rows:
-                if resume and os.path.exists(prediction_path(out, row, ep.id)):
-                    try:
-                        read_prediction(out, row, ep.id)
-                        bar.update(1)
-                        continue
-                    except Exception:  # noqa: BLE001  a damaged file is fitted again
-                        pass
-                m = chosen[ep.id]
-                pred = fit_row(ep, row, preset=P, detector=detector, models=models, head=m.head, hand=m.hand,
-                               neck_mask=m.no_deformation, contact_mask=m.no_contact, frames=frames(ep),
-                               observed=observed)
-                write_prediction(out, row, ep.id, **pred)
-                fitted += 1
-                bar.set_postfix(row=row, episode=ep.id, s_per_frame=f"{pred['fit_seconds'] / len(pred['frames']):.2f}")
+
+        def done(result):
+            nonlocal fitted
+            for row, s_per_frame in result["rows"]:
+                fitted += s_per_frame is not None
+                if s_per_frame is not None:
+                    bar.set_postfix(row=row, episode=result["episode"], s_per_frame=f"{s_per_frame:.2f}")
                 bar.update(1)
+
+        if int(workers) <= 1:
+            for task in tasks:
+                done(fit_episode(task))
+        else:
+            import concurrent.futures as cf
+            import multiprocessing as mp
+
+            with cf.ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn"),
+                                        initializer=_fit_worker_start) as pool:
+                for fut in cf.as_completed([pool.submit(fit_episode, t) for t in tasks]):
+                    done(fut.result())
         bar.close()
-        return {"fits": fitted}
+        return {"fits": fitted, "workers": int(workers)}
 
     stage("fit", fit_all)
     wall = 0.0

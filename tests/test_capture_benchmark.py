@@ -183,6 +183,28 @@ def test_resume_does_not_redo_finished_stages(bench):
         run_capture_benchmark(out, preset="smoke", resume=True, detector_noise=0.5, progress=False, log=None)
 
 
+def test_fit_workers_give_the_one_process_predictions(bench, tmp_path):
+    """The fit stage with 2 worker processes (one torch thread each) on a copy of the benchmark whose predictions
+    were deleted: every prediction bitwise as the single process wrote it (the timings aside)."""
+    out, _ = bench
+    copy = tmp_path / "bench"
+    shutil.copytree(out, copy)
+    before = {p.relative_to(copy): dict(np.load(p)) for p in _prediction_files(copy) if p.parent.name != "ground_truth"}
+    assert before, "no predictions to compare"
+    for p in before:
+        (copy / p).unlink()
+    (copy / "stages" / "fit.json").unlink()
+    run_capture_benchmark(copy, preset="smoke", resume=True, workers=2, progress=False, log=None, command="pytest smoke")
+    assert json.loads((copy / "stages" / "fit.json").read_text())["workers"] == 2
+    for p, old in before.items():
+        new = dict(np.load(copy / p))
+        for k in old:
+            if k not in ("fit_seconds", "network_seconds"):
+                assert np.array_equal(old[k], new[k], equal_nan=True), f"{p}: {k} differs with 2 workers"
+    with pytest.raises(ValueError, match="workers"):
+        run_capture_benchmark(copy, preset="smoke", resume=True, workers=0, progress=False, log=None)
+
+
 def test_fit_reads_no_ground_truth(bench):
     """Every ground-truth field of a test episode corrupted (vertices, parameters, displacement, contacts, 3D joints):
     the observation-only rows give bitwise the stored predictions; the oracle row, which reads them, changes."""

@@ -44,6 +44,8 @@ def add_arguments(parser):
     cap.add_argument("--unseen-action", default=None, metavar="ACTION",
                      help="train a second DefConNet without this action: row ours_unseen_action (paper Fig. 11)")
     cap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    cap.add_argument("--workers", type=int, default=1, metavar="N",
+                     help="fit N test episodes side by side, one process and torch thread each (default 1)")
     cap.add_argument("--head-model", metavar="FLAME.pkl", default=None,
                      help="without --data: generate the episodes in this FLAME file's topology; with --data: the FLAME "
                           "file the dataset was generated with, at another path than the one it records (same sha256)")
@@ -63,6 +65,8 @@ def run(args) -> int:
         return err(f"--detector-noise {args.detector_noise} must be >= 0")
     if args.threads is not None and args.threads < 1:
         return err(f"--threads {args.threads} must be >= 1")
+    if args.workers < 1:
+        return err(f"--workers {args.workers} must be >= 1")
     if args.rescore is not None:
         from ..capture.table import rescore
 
@@ -86,7 +90,8 @@ def run(args) -> int:
     command = "decafsim " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
     res = run_capture_benchmark(args.out, preset=args.preset, data=args.data, device=args.device, resume=args.resume,
                                 detector_noise=args.detector_noise, weights=args.weights, unseen_action=args.unseen_action,
-                                models=user_models_arg(args), progress=not quiet, command=command, log=None if quiet else print)
+                                models=user_models_arg(args), workers=args.workers, progress=not quiet, command=command,
+                                log=None if quiet else print)
     if not quiet:
         for r in res["rows"]:
             f = lambda k: "-" if r.get(k) is None else f"{r[k]:.3g}"  # noqa: E731
