@@ -58,9 +58,11 @@ prepare() {  # [REV]: here, with the venv active (runs from the repository root)
   ls "$OUT"/wheels/isal-*-cp312-*.whl >/dev/null 2>&1 || $py -m pip download -q --no-deps --only-binary=:all: \
     --python-version 3.12 --platform manylinux2014_x86_64 -d "$OUT/wheels" "isal>=1.7" || return 1
   rm -rf "$G/src" "$G/pkg" "$G/cache" && mkdir -p "$G/src" "$G/pkg" "$G/cache/assets" || return 1
-  git archive "$rev" decafsim kernels benchmarks tests | tar x -C "$G/src" || return 1
-  cp -r "$G/src/decafsim" "$G/pkg/" && cp -r "$G/src/kernels" "$G/pkg/decafsim/kernels"  # setup.py's package_dir
-  ln -s ../kernels "$G/src/decafsim/kernels"  # scripts that put src/ first on sys.path import the same package
+  git archive "$rev" decafsim kernels learning benchmarks tests | tar x -C "$G/src" || return 1
+  cp -r "$G/src/decafsim" "$G/pkg/" && cp -r "$G/src/kernels" "$G/pkg/decafsim/kernels" \
+    && cp -r "$G/src/learning" "$G/pkg/decafsim/learning"  # setup.py's package_dir
+  # scripts that put src/ first on sys.path import the same package
+  ln -s ../kernels "$G/src/decafsim/kernels" && ln -s ../learning "$G/src/decafsim/learning"
   git rev-parse --short "$rev" > "$G/COMMIT"
   $py - "$G/cache/assets" <<'PY' || return 1
 import shutil, sys
@@ -73,7 +75,7 @@ shutil.copy(head_cache_path(), sys.argv[1])
 shutil.copy(_cache_dir() / f"hand-{build_hash()}.npz", sys.argv[1])
 PY
   $py benchmarks/bench_solver.py --export "$G/head.npz" && $py benchmarks/bench_volumetric.py --export "$G/vol_head.npz" || return 1
-  du -cb "$OUT/warp.part.aa" "$G" | tail -1 | awk '{printf "the first call carries %.1f MB (limit 67.1)\n", $1 / 1e6}'
+  du -cb "$OUT/warp.part.ab" "$G" | tail -1 | awk '{printf "the staging call carries %.1f MB with the tracked tree (limit 67.1)\n", $1 / 1e6}'
 }
 
 prepare_package() {  # REV: only the package, to bench beside the staged HEAD (`phases BASE_STAGE`)
@@ -350,6 +352,23 @@ case "$WHAT" in
         "$OUT/demo_cuda_$GPU.json"
     fi
     rm -f "$OUT"/demo_cuda/*.npz ;;
+
+  capture)  # decafsim benchmark capture on CUDA (generation and training there, the fit on WORKERS processes, all
+    # cores by default) into STAGE/capture_PRESET, resumed from where an earlier call stopped (each call is bounded by
+    # LIMIT: call again until it prints 'capture done'); table.json / table.md, the figures and the stage markers to OUT
+    P=${PRESET:-smoke}; DIR="$STAGE/capture_$P"
+    CMD=(python3 -c "import sys; from decafsim.cli import main; sys.exit(main(sys.argv[1:]))" --quiet benchmark capture
+         --out "$DIR" --preset "$P" --device "${DEV%%:*}" --workers "${WORKERS:-$(nproc)}" "$@")
+    [ -f "$DIR/benchmark.json" ] && CMD+=(--resume)
+    CMD[0]=$PY
+    echo "$(shown "${CMD[@]}")"
+    timeout "$(cap 560)" "${CMD[@]}" 2>&1 | grep -v Warning | tail -40; rc=${PIPESTATUS[0]}
+    mkdir -p "$OUT/capture_$P" && cp -r "$DIR/stages" "$OUT/capture_$P/" 2>/dev/null
+    for f in table.json table.md fig12_occlusion_deformation.png fig13_reconstructions.png train/defconnet/metrics.json \
+             train/deprinet/metrics.json train/defconnet/loss_curve.png train/deprinet/loss_curve.png; do
+      [ -f "$DIR/$f" ] && mkdir -p "$(dirname "$OUT/capture_$P/$f")" && cp "$DIR/$f" "$OUT/capture_$P/$f"
+    done
+    [ -f "$DIR/stages/score.json" ] && echo "capture done" ;;
 
   grad)
     measure "$(left)" $PY benchmarks/bench_grad.py --mesh "$STAGE/head.npz" --device "$DEV" \
