@@ -75,7 +75,7 @@ shutil.copy(head_cache_path(), sys.argv[1])
 shutil.copy(_cache_dir() / f"hand-{build_hash()}.npz", sys.argv[1])
 PY
   $py benchmarks/bench_solver.py --export "$G/head.npz" && $py benchmarks/bench_volumetric.py --export "$G/vol_head.npz" || return 1
-  du -cb "$OUT/warp.part.ab" "$G" | tail -1 | awk '{printf "the staging call carries %.1f MB with the tracked tree (limit 67.1)\n", $1 / 1e6}'
+  du -cb "$OUT/warp.part.ab" "$G" | tail -1 | awk '{printf "the staging call carries %.1f MB and the tracked tree (together at most 67.1)\n", $1 / 1e6}'
 }
 
 prepare_package() {  # REV: only the package, to bench beside the staged HEAD (`phases BASE_STAGE`)
