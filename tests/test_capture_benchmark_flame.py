@@ -132,6 +132,7 @@ def test_fit_on_the_flame_dataset(dataset, tmp_path):
                      "--no-plot"]) == 0
     doc = json.loads((out / "fit.json").read_text())
     assert doc["episode"] == 1 and np.shape(doc["params"]["head_shape"]) == (12,), doc["params"]["head_shape"]
+    assert doc["detector"]["scale"] == 1.0, doc["detector"]  # generated data: the detector model by default
     for k in ("head_vertex_error_mm", "hand_vertex_error_mm", "face_reprojection_px"):
         v = doc["metrics"][k]
         assert v is not None and np.isfinite(v), (k, v)

@@ -216,3 +216,15 @@ def test_a_split_folder_and_an_unseen_action_are_refused_in_one_line(run, tmp_pa
     with pytest.raises(DatasetError) as info:
         run_capture_benchmark(tmp_path / "b", data=root, unseen_action=ACTIONS[0], progress=False, log=None)
     assert "\n" not in str(info.value) and "labels none" in str(info.value), info.value
+
+
+def test_fit_on_a_release_takes_its_keypoints_as_detections(run, tmp_path):
+    """`decafsim fit RELEASE/test` adds no simulated detector noise by default (the release's keypoints are a
+    detector's output, as in the benchmark), and `--detector-noise 1` brings the detector model back."""
+    root, _, _ = run
+    for extra, scale in (([], 0.0), (["--detector-noise", "1"], 1.0)):
+        out = tmp_path / f"fit{scale:g}"
+        assert cli.main(["--quiet", "fit", str(root / "test"), "--episode", "10840000", "--out", str(out),
+                         "--iterations", "1", "--no-plot", *extra]) == 0
+        doc = json.loads((out / "fit.json").read_text())
+        assert doc["detector"]["scale"] == scale, (extra, doc["detector"])

@@ -45,10 +45,11 @@ def add_arguments(parser):
                         help="--init keypoints: noise [m] on the true wrist-relative 3D hand keypoints standing in for "
                              "MediaPipe's (default 0.005; negative: no 3D keypoints, the flat hand)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the perturbation, keypoint noise and DePriNet samples")
-    parser.add_argument("--detector-noise", type=float, default=1.0, metavar="S",
+    parser.add_argument("--detector-noise", type=float, default=None, metavar="S",
                         help="scale of the detector model's noise, drops and misses (decafsim.learning.detector; "
-                             "default 1: published MediaPipe / face-landmark errors; 0: exact keypoints); its "
-                             "confidences are the ones DePriNet trains with")
+                             "default 1: published MediaPipe / face-landmark errors, 0 on a Decaf release, whose "
+                             "keypoints are detections already; 0: exact keypoints); its confidences are the ones "
+                             "DePriNet trains with")
     parser.add_argument("--naive", action="store_true", help="2D-only fit: no touch, collision or depth terms (Fig. 3)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads of the fit (default 1: on a shared CPU a second thread mostly waits)")
     parser.add_argument("--no-plot", action="store_true", help="write fit.json only (no matplotlib needed)")
@@ -218,6 +219,10 @@ def run(args) -> int:
     root, episode = resolve_episode(args.path, args.episode)
     pred = defconnet_predictions(args.defconnet, root, episode, args.frames) if args.defconnet else None
     k3 = args.keypoints3d_noise if args.init == "keypoints" and args.keypoints3d_noise >= 0 else None
+    if args.detector_noise is None:  # as benchmark capture: no simulated detector on top of a release's detections
+        from decafsim.io.decaf.release import is_release_episode
+
+        args.detector_noise = 0.0 if is_release_episode(episode) else 1.0
     detector = DetectorModel(scale=args.detector_noise, seed=args.seed)
     inputs = FitInputs.from_episode(episode, frames=args.frames, predictions=pred, keypoints3d_noise_m=k3, seed=args.seed,
                                     detector=detector)
