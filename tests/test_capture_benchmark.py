@@ -3,7 +3,6 @@ smoke preset end to end (every row and table key), --rescore, --resume, and the 
 
 import argparse
 import json
-import os
 import shutil
 
 import numpy as np
@@ -11,9 +10,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from decafsim.capture.table import TABLE_KEYS  # noqa: E402
+from capture_checks import check_fit_ignores_ground_truth, check_rows, prediction_differences  # noqa: E402
 from decafsim.errors import DatasetError  # noqa: E402
-from decafsim.learning.benchmark import PRESETS, ROWS, STAGES, fit_row, run_capture_benchmark  # noqa: E402
+from decafsim.learning.benchmark import PRESETS, ROWS, STAGES, run_capture_benchmark  # noqa: E402
 from decafsim.learning.detector import DetectorModel  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
@@ -100,15 +99,9 @@ def test_every_row_and_key_with_finite_values(bench):
     for k in ("command", "commit", "preset", "device", "wall_time_s"):
         assert doc.get(k) is not None, (k, doc.get(k))
     assert doc["preset"] == "smoke" and doc["command"] == "pytest smoke" and doc["wall_time_s"] > 0
-    frames = PRESETS["smoke"].test_episodes * PRESETS["smoke"].frames
-    always = ("pve_mm", "pve_rel_mm", "col_dist_mm", "non_col_pct", "defe_mm", "fit_s_per_frame")
+    rows = check_rows(doc, PRESETS["smoke"].test_episodes * PRESETS["smoke"].frames)
     for r in doc["rows"]:
-        assert tuple(r) == TABLE_KEYS, (r["row"], sorted(r))
-        assert r["frames"] == frames, (r["row"], r["frames"], frames)
-        for k in always:
-            assert r[k] is not None and np.isfinite(r[k]) and r[k] >= 0, (r["row"], k, r[k])
         assert 0 < r["pve_rel_mm"] < 500 and r["pve_mm"] < 2000, r
-    rows = {r["row"]: r for r in doc["rows"]}
     assert rows["benchmark"]["face_contact_f1"] is None and rows["benchmark"]["hand_contact_accuracy"] is None, rows["benchmark"]
     for row in ("ours", "oracle"):
         assert rows[row]["face_contact_accuracy"] is not None and 0 <= rows[row]["face_contact_accuracy"] <= 100, rows[row]
@@ -173,10 +166,8 @@ def test_resume_does_not_redo_finished_stages(bench):
         assert (out / "stages" / f"{s}.json").read_text() == markers[s], f"stage {s} was redone"
     changed = [p.relative_to(out) for p in _prediction_files(out) if p != lost and p.stat().st_mtime_ns != before[p]]
     assert not changed, f"resume rewrote {changed}"
-    new = dict(np.load(lost))
-    for k in old:
-        if k not in ("fit_seconds", "network_seconds"):
-            assert np.array_equal(old[k], new[k], equal_nan=True), f"refit of {lost.name}: {k} differs"
+    diff = prediction_differences(old, dict(np.load(lost)))
+    assert not diff, f"refit of {lost.name}: {diff} differ"
     with pytest.raises(DatasetError, match="already holds"):
         run_capture_benchmark(out, preset="smoke", progress=False, log=None)
     with pytest.raises(DatasetError, match="other settings"):
@@ -197,10 +188,8 @@ def test_fit_workers_give_the_one_process_predictions(bench, tmp_path):
     run_capture_benchmark(copy, preset="smoke", resume=True, workers=2, progress=False, log=None, command="pytest smoke")
     assert json.loads((copy / "stages" / "fit.json").read_text())["workers"] == 2
     for p, old in before.items():
-        new = dict(np.load(copy / p))
-        for k in old:
-            if k not in ("fit_seconds", "network_seconds"):
-                assert np.array_equal(old[k], new[k], equal_nan=True), f"{p}: {k} differs with 2 workers"
+        diff = prediction_differences(old, dict(np.load(copy / p)))
+        assert not diff, f"{p}: {diff} differ with 2 workers"
     with pytest.raises(ValueError, match="workers"):
         run_capture_benchmark(copy, preset="smoke", resume=True, workers=0, progress=False, log=None)
 
@@ -228,15 +217,5 @@ def test_fit_reads_no_ground_truth(bench):
     models = {k: c.model for k, c in ck.items()}
     models["image_size"] = ck["defconnet"].dataset["image_size"]
     head = default_head()
-    kw = dict(preset=PRESETS["smoke"], detector=DetectorModel(), models=models, head=head, hand=default_hand("right"),
-              neck_mask=np.asarray(head.regions["neck"], bool))
-    observed = {}
-    for row in ("ours", "benchmark", "oracle"):
-        got = fit_row(ep, row, observed=observed, **kw)
-        stored = dict(np.load(out / "predictions" / row / f"ep_{ep.id:06d}.npz"))
-        same = all(np.array_equal(np.asarray(got[k], stored[k].dtype), stored[k], equal_nan=True)
-                   for k in stored if k not in ("fit_seconds", "network_seconds"))
-        if row == "oracle":
-            assert not same, "the oracle reads the ground truth: corrupting it must change its fit"
-        else:
-            assert same, f"row {row}: the fit changed when the ground truth was corrupted"
+    check_fit_ignores_ground_truth(ep, out, preset=PRESETS["smoke"], detector=DetectorModel(), models=models, head=head,
+                                   hand=default_hand("right"), neck_mask=np.asarray(head.regions["neck"], bool))

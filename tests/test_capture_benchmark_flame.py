@@ -18,11 +18,11 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("fast_simplification", reason="decimates the fake FLAME / MANO meshes")
 
+from capture_checks import check_rows  # noqa: E402
 from flame_models import write_models  # noqa: E402
 
 import decafsim.data.dataset  # noqa: E402
 from decafsim import cli  # noqa: E402
-from decafsim.capture.table import TABLE_KEYS  # noqa: E402
 from decafsim.errors import DatasetError  # noqa: E402
 from decafsim.io import UserModels  # noqa: E402
 from decafsim.io.decaf import episode_models  # noqa: E402
@@ -75,19 +75,9 @@ def _one_line_error(info, *needles):
 def test_every_row_and_key_with_finite_values(run):
     out, seconds = run
     doc = json.loads((out / "table.json").read_text())
-    assert [r["row"] for r in doc["rows"]] == list(ROWS), [r["row"] for r in doc["rows"]]
     split = read_split(out)
     assert len(split.test_episodes) == 2 and len(split.train_episodes) == 2, split
-    frames = sum(decafsim.data.dataset.open(split.test_root).episode(i).frames for i in split.test_episodes)
-    always = ("pve_mm", "pve_rel_mm", "col_dist_mm", "non_col_pct", "defe_mm", "fit_s_per_frame")
-    for r in doc["rows"]:
-        assert tuple(r) == TABLE_KEYS, (r["row"], sorted(r))
-        assert r["frames"] == frames, (r["row"], r["frames"], frames)
-        for k in always:
-            assert r[k] is not None and np.isfinite(r[k]) and r[k] >= 0, (r["row"], k, r[k])
-        for k in TABLE_KEYS[1:]:
-            assert r[k] is None or np.isfinite(r[k]), (r["row"], k, r[k])  # finite where defined
-    rows = {r["row"]: r for r in doc["rows"]}
+    rows = check_rows(doc, sum(decafsim.data.dataset.open(split.test_root).episode(i).frames for i in split.test_episodes))
     assert rows["benchmark"]["face_contact_f1"] is None, rows["benchmark"]
     assert "flame topology" in (out / "table.md").read_text()
     assert seconds < 60, f"the smoke benchmark on the FLAME dataset took {seconds:.1f} s"

@@ -16,11 +16,11 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("av", reason="PyAV (pip install 'decafsim[decaf]') encodes the replica's videos")
 
+from capture_checks import check_fit_ignores_ground_truth, check_rows  # noqa: E402
 from decaf_replica import N_HEAD, NECK_CONTACT, NECK_DEFORM, write_replica  # noqa: E402
 
 import decafsim.data.dataset  # noqa: E402
 from decafsim import cli  # noqa: E402
-from decafsim.capture.table import TABLE_KEYS  # noqa: E402
 from decafsim.errors import DatasetError  # noqa: E402
 from decafsim.io.decaf import OFFICIAL_SPLIT, episode_models, open_release  # noqa: E402
 from decafsim.learning.benchmark import PRESETS, ROWS, fit_row, run_capture_benchmark  # noqa: E402
@@ -71,19 +71,9 @@ def _networks(out):
 def test_every_row_and_key_with_finite_values(run):
     root, out, seconds = run
     doc = _table(out)
-    assert [r["row"] for r in doc["rows"]] == list(ROWS), [r["row"] for r in doc["rows"]]
     assert doc["preset"] == "smoke" and doc["data"] == "decaf-release" and doc["wall_time_s"] > 0, doc
     split = read_split(out)
-    frames = sum(decafsim.data.dataset.open(split.test_root).episode(i).frames for i in split.test_episodes)
-    always = ("pve_mm", "pve_rel_mm", "col_dist_mm", "non_col_pct", "defe_mm", "fit_s_per_frame")
-    for r in doc["rows"]:
-        assert tuple(r) == TABLE_KEYS, (r["row"], sorted(r))
-        assert r["frames"] == frames, (r["row"], r["frames"], frames)
-        for k in always:
-            assert r[k] is not None and np.isfinite(r[k]) and r[k] >= 0, (r["row"], k, r[k])
-        for k in TABLE_KEYS[1:]:
-            assert r[k] is None or np.isfinite(r[k]), (r["row"], k, r[k])  # finite where defined
-    rows = {r["row"]: r for r in doc["rows"]}
+    rows = check_rows(doc, sum(decafsim.data.dataset.open(split.test_root).episode(i).frames for i in split.test_episodes))
     assert rows["benchmark"]["face_contact_f1"] is None and rows["oracle"]["face_contact_f1"] == 1.0, rows["oracle"]
     assert rows["oracle"]["defe_mm"] < rows["ours"]["defe_mm"], (rows["oracle"]["defe_mm"], rows["ours"]["defe_mm"])
     md = (out / "table.md").read_text()
@@ -171,18 +161,8 @@ def test_fit_reads_no_ground_truth(run):
     m = episode_models(ep)
     noise = json.loads((out / "benchmark.json").read_text())["detector_noise"]
     assert noise == 0.0, "on a release the detector model defaults to scale 0: its keypoints are detections already"
-    kw = dict(preset=PRESETS["smoke"], detector=DetectorModel(scale=noise), models=models, head=m.head, hand=m.hand,
-              neck_mask=m.no_deformation, contact_mask=m.no_contact)
-    observed = {}
-    for row in ("ours", "benchmark", "oracle"):
-        got = fit_row(ep, row, observed=observed, **kw)
-        stored = dict(np.load(out / "predictions" / row / f"ep_{ep.id:06d}.npz"))
-        same = all(np.array_equal(np.asarray(got[k], stored[k].dtype), stored[k], equal_nan=True)
-                   for k in stored if k not in ("fit_seconds", "network_seconds"))
-        if row == "oracle":
-            assert not same, "the oracle reads the ground truth: corrupting it must change its fit"
-        else:
-            assert same, f"row {row}: the fit changed when the ground truth was corrupted"
+    check_fit_ignores_ground_truth(ep, out, preset=PRESETS["smoke"], detector=DetectorModel(scale=noise), models=models,
+                                   head=m.head, hand=m.hand, neck_mask=m.no_deformation, contact_mask=m.no_contact)
 
 
 def test_a_failed_detection_is_fitted_with_finite_results(run):
