@@ -99,7 +99,7 @@ class TetProblem:
                    force=np.zeros((n, 3)) if force is None else np.asarray(force, np.float64), hands=list(hands))
 
 
-def problem_tet(model, control=None, *, material="corotated") -> TetProblem:
+def problem_tet(model, control=None, *, material=None) -> TetProblem:
     """The :class:`TetProblem` of a :class:`decafsim.sim.volumetric.ModelVolumetric` and its Control, in float64.
 
     From the host copies: tets (``tets_host``), the rest geometry from ``rest_q`` (Dm^-1 and V recomputed in
@@ -108,6 +108,7 @@ def problem_tet(model, control=None, *, material="corotated") -> TetProblem:
     """
     if isinstance(model, TetProblem):
         return model if material is None or material == model.material else replace(model, material=material)
+    material = "corotated" if material is None else material
     if material not in MATERIALS:
         raise SolverError(f"material must be one of {MATERIALS}, got {material!r}")
     if control is None:
@@ -251,14 +252,15 @@ def _full(prob, x):
     return np.where(prob.free[:, None], x, prob.fixed)
 
 
-def energy_tet(model, control=None, x=None, *, material="corotated") -> float:
+def energy_tet(model, control=None, x=None, *, material=None) -> float:
     """E(x) [J] of the tet problem (a ModelVolumetric + Control, or a :class:`TetProblem`) at node positions x [m]
-    [N, 3] (default: rest); kinematic nodes are taken at their targets. Contacts are constraints, not energy."""
+    [N, 3] (default: rest); kinematic nodes are taken at their targets. Contacts are constraints, not energy.
+    ``material``: as :func:`problem_tet`."""
     prob = problem_tet(model, control, material=material)
     return _elastic(prob, _full(prob, prob.rest if x is None else x), grad=False)[0]
 
 
-def energy_gradient_tet(model, control=None, x=None, *, material="corotated") -> np.ndarray:
+def energy_gradient_tet(model, control=None, x=None, *, material=None) -> np.ndarray:
     """dE/dx [N] [N, 3] of :func:`energy_tet` (zero rows at kinematic nodes)."""
     prob = problem_tet(model, control, material=material)
     G = _elastic(prob, _full(prob, prob.rest if x is None else x))[1]
@@ -371,7 +373,7 @@ def _direction(prob, x, lam, rho, fdof, n3, *, project):
     return d, gf
 
 
-def equilibrium_tet(model, control=None, *, material="corotated", hand_path=None, tol=1.0e-10, x0=None, max_iter=60,
+def equilibrium_tet(model, control=None, *, material=None, hand_path=None, tol=1.0e-10, x0=None, max_iter=60,
                     rho_scale=1.0e3, max_outer=30, verbose=False) -> TetEquilibrium:
     """The constrained minimiser of E (module docstring) in float64.
 
