@@ -423,7 +423,7 @@ def targets(res, filt=None):
     v, n = _first(res, "bench_cold_start_cpu", "cold_cache_cost_s")
     row("CPU: a cold kernel cache costs <= 10 s before the first frame", v, n, f"{v:.1f} s (worst path)" if v else "",
         v is not None and v <= 10)
-    surface = lambda r: r.get("head", "surface") == "surface"  # noqa: E731  bench_generate --volumetric records aside
+    surface = lambda r: r.get("head", "surface") == "surface"
     v, n = _first(res, "bench_generate_cpu", "frames_per_s", where=lambda r: r.get("workers") == 2 and surface(r))
     row("CPU: >= 10 labelled frames/s with 2 workers", v, n, f"{v:,.1f} frames/s" if v else "",
         v is not None and v >= 10)
@@ -474,7 +474,7 @@ ACCURACY_CASES = ("shell_soft", "shell_stiff", "sheet_soft", "sheet_stiff", "hea
 def bench_accuracy(res, filt=None):
     """bench_accuracy.py: per device and setting, each case's rest-state max / RMS error [% of the reference's peak]
     (the energy ratio E / E_min), and ms per frame (XPBD) or per solved pose (static), over the cases."""
-    recs = select(res, "bench_accuracy_", filt)
+    recs = [(n, r) for n, r in select(res, "bench_accuracy_", filt) if r.get("case") in ACCURACY_CASES]
     cases = [c for c in ACCURACY_CASES if any(r["case"] == c for _, r in recs)]
     groups = {}
     for _, r in recs:
@@ -487,6 +487,23 @@ def bench_accuracy(res, filt=None):
         rows.append([dev, f"`{setting}`", *cells, f"{min(msf):.1f}–{max(msf):.1f}", f"`{com}`"])
     header = ["device", "setting", *[f">{c.replace('_', ' ')}" for c in cases], ">ms", "commit"]
     return table(header, rows) if rows else nothing("bench_accuracy")
+
+
+def bench_accuracy_volumetric(res, filt=None):
+    """bench_accuracy.py's volumetric cases: per case, solver and setting, the rest state's max / RMS node error [% of
+    the corotated reference's peak] (energy ratio), the same against the reference of the solver's own energy,
+    frames to rest and ms per frame."""
+    rows = []
+    for _, r in select(res, "bench_accuracy_", filt):
+        if not str(r.get("case", "")).startswith("vol_"):
+            continue
+        own = (f"{r['own_max_error_pct']:.3g} / {r['own_rms_error_pct']:.2g}" if "own_max_error_pct" in r else "—")
+        rows.append([device(r), f"`{r['case']}`", r.get("solver", ""), f"`{r['setting']}`",
+                     f"{r['max_error_pct']:.3g} / {r['rms_error_pct']:.2g} ({r['energy_ratio']:.3g})", own,
+                     f"{r['frames']} ({r['rest']})", f"{r['ms_per_frame']:.1f}", f"`{commit(r)}`"])
+    header = ["device", "case", "solver", "setting", ">max / RMS % (E ratio), corotated reference",
+              ">max / RMS %, own energy's reference", ">frames", ">ms per frame", "commit"]
+    return table(header, rows) if rows else nothing("bench_accuracy_volumetric")
 
 
 def bench_static(res, filt=None):
@@ -510,6 +527,7 @@ def bench_static(res, filt=None):
 
 TABLES = {
     "bench_capture": bench_capture, "bench_accuracy": bench_accuracy, "bench_static": bench_static,
+    "bench_accuracy_volumetric": bench_accuracy_volumetric,
     "results": results_index, "bench_solver": bench_solver, "solver_paths": solver_paths, "roofline": roofline,
     "bench_volumetric": bench_volumetric, "bench_generate": bench_generate,
     "bench_generate_stages": bench_generate_stages, "bench_grad": bench_grad, "bench_cold_start": bench_cold_start,
