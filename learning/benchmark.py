@@ -15,8 +15,14 @@ with an atomic marker ``DIR/stages/<stage>.json`` (its wall time) so that ``resu
    deformation, DePriNet's depth prior inside the fit, a start from the keypoints) into
    ``DIR/predictions/<row>/ep_XXXXXX.npz``; a file already there is kept on resume. The ``oracle`` row
    alone replaces the contacts and p0 by the ground truth (an upper bound, labelled so).
-5. ``score``: ``DIR/predictions/index.json``, then :func:`decafsim.capture.table.rescore` (table.json,
-   table.md, Fig. 12 from the npz files alone) and Fig. 13 (:func:`write_fig13`).
+5. ``score``: ``DIR/predictions/index.json`` (with each test episode's ``hand_sides`` and the fitted frames per
+   side, ``frames_left`` / ``frames_right``, which table.json repeats), then :func:`decafsim.capture.table.rescore`
+   (table.json, table.md, Fig. 12 from the npz files alone) and Fig. 13 (:func:`write_fig13`).
+
+Left hands (``Preset.left_hand_share``, :mod:`.benchmark_data`): a left-hand test episode is fitted with the left
+hand model (:func:`decafsim.io.decaf.episode_models` takes the episode's side), and DefConNet, a right-hand network
+trained on flipped left-hand items, reads its crops flipped and its predictions are mapped back
+(:func:`~decafsim.learning.observe.observe_episode`, :mod:`decafsim.learning.flip`); the rows score it as a right one.
 
 Models: per test episode, :func:`decafsim.io.decaf.episode_models`: on a Decaf release the release's FLAME and
 MANO (the labels' topologies), with DefConNet's deformation zeroed on ``FLAME_neck_idx``, its contacts on
@@ -63,7 +69,8 @@ class Preset:
     ``sim_substeps`` x ``sim_iterations`` of the generator. Networks: DefConNet (T = ``sequence_length``,
     ``defconnet_*`` epochs, batch, crop side fed [px], decoder width), DePriNet (``deprinet_*``), Adam ``lr``.
     Fit: ``fit_warmup`` + ``fit_iterations`` Adam steps (:class:`~decafsim.learning.fitting.FitConfig`),
-    ``depth_samples`` u of Eq. 13, ``fit_frames`` frames per test episode (None: all).
+    ``depth_samples`` u of Eq. 13, ``fit_frames`` frames per test episode (None: all). ``left_hand_share``: the
+    share of generated episodes with a left hand, in training and test (:func:`~.benchmark_data.is_left_hand`).
     """
 
     name: str
@@ -92,6 +99,7 @@ class Preset:
     fit_warmup: int
     depth_samples: int
     fit_frames: int | None = None
+    left_hand_share: float = 0.5
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -363,6 +371,7 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
     from decafsim.io.decaf import episode_models, is_decaf_release
 
     from .detector import DetectorModel
+    from .flip import episode_hand_side
 
     P = PRESETS[preset] if isinstance(preset, str) else preset
     if int(workers) < 1:
@@ -466,7 +475,12 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
             with open(_stage_path(out, name)) as f:
                 wall += float(json.load(f)["seconds"])
     t0 = time.perf_counter()
+    sides = {ep.id: episode_hand_side(ep) for ep in test_eps}
+    per_side = {s: sum(len(np.arange(ep.frames) if frames(ep) is None else frames(ep)) for ep in test_eps
+                       if sides[ep.id] == s) for s in ("left", "right")}
     write_index(out, rows=rows, episodes=[ep.id for ep in test_eps], contact_threshold=0.5, command=command,
+                hand_sides={str(k): v for k, v in sides.items()}, frames_left=per_side["left"],
+                frames_right=per_side["right"],
                 commit=_commit(), preset=P.name, device=str(device), wall_time_s=wall, detector=detector.to_dict(),
                 split={"train_episodes": len(split.train_episodes), "test_episodes": len(split.test_episodes),
                        "coverage": split.coverage, "subjects_dropped": split.subjects_dropped, "source": split.source,

@@ -7,6 +7,14 @@
   every action x expression x cheek side (8 x 3 x 2, :mod:`decafsim.data.actions`): the generator draws
   the side at random per episode, so more test episodes are generated (resume) until each of the 48
   combinations has one, then one episode per combination is kept.
+- Hand sides (paper Sec. 5.1: left hands through the right-hand DefConNet by flipping, :mod:`.flip`): a generated
+  episode i has a left hand where :func:`is_left_hand` says so for the preset's ``left_hand_share`` s, an evenly
+  spaced rule on j = i + floor(i / 8): episode i is left iff floor((j + 1) s) > floor(j s). The shift by one per
+  cycle of the 8 actions gives each action both sides (at s = 0.5 the odd episodes of even cycles and the even
+  ones of odd cycles are left). Training and test split follow the same rule on their own indices, so both hold
+  left hands; episodes generated with a user's MANO file keep the file's side (s ignored: a MANO file is one hand).
+  A dataset given with ``--data`` keeps its own sides. The coverage counts the test split's hand sides
+  (``hand_sides``) and the training split's (``train_hand_sides``).
 - A Decaf release (``--data DecafDataset``, :mod:`decafsim.io.decaf`) is split by its own folders: training
   episodes from ``train/`` (subjects S2, S4, S5, S7, S8), test episodes from ``test/`` (S1, S3, S6), the paper's
   split of 5 training and 3 unseen test subjects; the subject id is the subject key, so a subject found in both
@@ -27,7 +35,7 @@ import numpy as np
 from decafsim.data.actions import ACTIONS, EXPRESSIONS
 from decafsim.errors import DatasetError
 
-__all__ = ["Split", "episode_facts", "make_split", "read_split", "ground_truth_arrays", "to_camera",
+__all__ = ["Split", "episode_facts", "is_left_hand", "hand_side_counts", "make_split", "read_split", "ground_truth_arrays", "to_camera",
            "SPLIT_FILE", "COVERAGE_STEP"]
 
 SPLIT_FILE = "split.json"
@@ -40,7 +48,8 @@ class Split:
     """Training and test episodes: dataset folders and episode indices (positions in id order) in each.
 
     Attributes also record the test episodes' ids, the coverage of (action, expression, side) in the test split
-    (``{"applicable": False, ...}`` on a Decaf release), the training episodes dropped for a shared subject, the
+    (``{"applicable": False, ...}`` on a Decaf release) with the hand sides of both splits (``hand_sides``,
+    ``train_hand_sides``: {"right": n, "left": m}), the training episodes dropped for a shared subject, the
     source (``"decaf-release"`` or ``"dataset"``) and, on a release, the subject ids of each side
     (``{"train": [...], "test": [...]}``).
     """
@@ -80,6 +89,47 @@ def episode_facts(episode) -> dict:
             "hand_side": q.get("hand_side", "right"), "subject": None}
 
 
+def is_left_hand(index: int, share: float) -> bool:
+    """Whether generated episode ``index`` has a left hand at left-hand share ``share`` in [0, 1] (module docstring:
+    j = index + floor(index / 8), left iff floor((j + 1) share) > floor(j share); exact for share 0, 0.5 and 1)."""
+    s = float(share)
+    if not 0.0 <= s <= 1.0:
+        raise ValueError(f"left_hand_share {share} must lie in [0, 1]")
+    j = int(index) + int(index) // len(ACTIONS)
+    return int(np.floor((j + 1) * s + 1e-9)) > int(np.floor(j * s + 1e-9))
+
+
+def hand_side_counts(facts) -> dict:
+    """{"right": n, "left": m}: the hand sides of episodes' :func:`episode_facts`."""
+    sides = [f.get("hand_side") or "right" for f in facts]
+    return {"right": sides.count("right"), "left": sides.count("left")}
+
+
+def _generate_sides(root, *, episodes, seed, share, config, device, progress, models, resume):
+    """Episodes 0 .. episodes-1 of run ``seed`` into ``root``, the left-hand ones (:func:`is_left_hand`) first, then
+    the rest (right hands) by :func:`decafsim.data.generate.generate`; complete episodes on disk are kept."""
+    from decafsim.data.dataset.writer import EpisodeWriter
+    from decafsim.data.generate import generate, generator_params, write_episodes
+
+    left = [i for i in range(int(episodes)) if is_left_hand(i, share)] if models is None else []
+    if left:
+        from tqdm import tqdm
+
+        with EpisodeWriter(root, generator_params=generator_params(seed, config, models=models),
+                           contact_sheet=False) as writer:
+            todo = [i for i in left if not writer.has_episode(i)]
+            bar = tqdm(total=len(todo) * config.frames, unit="frame", desc="generate left hands",
+                       disable=not (progress and todo), dynamic_ncols=True)
+            if todo:
+                writer.add_episodes(write_episodes(root, int(seed), todo, config, 1, device, "left", contact_sheet=False,
+                                                   generator=writer.manifest["generator"], models=models,
+                                                   on_written=lambda e: bar.update(config.frames)))
+            bar.close()
+        resume = True  # the folder holds the left-hand episodes: generate() completes it
+    generate(root, episodes=int(episodes), seed=int(seed), config=config, workers=1, device=device, progress=progress,
+             contact_sheet=False, models=models, resume=resume)
+
+
 def _facts(root):
     import decafsim.data.dataset
 
@@ -92,7 +142,8 @@ def _coverage(facts) -> dict:
     have = {(f["action"], f["expression"], f["side"]) for f in facts}
     missing = sorted(combos - have)
     return {"combinations": len(combos), "covered": len(combos & have),
-            "missing": [f"{a}/{e}/{'left' if s > 0 else 'right'}" for a, e, s in missing]}
+            "missing": [f"{a}/{e}/{'left' if s > 0 else 'right'}" for a, e, s in missing],
+            "hand_sides": hand_side_counts(facts)}
 
 
 def _pick_covering(facts, count):
@@ -155,7 +206,9 @@ def _release_split(data, preset) -> "Split":
     train_idx, dropped = _disjoint_subjects(_spread(train_facts, preset.train_episodes), train_facts, test_facts)
     subjects = {"train": sorted({train_facts[i]["subject"] for i in train_idx}),
                 "test": sorted({test_facts[i]["subject"] for i in test_idx})}
-    coverage = {"applicable": False, "reason": "a Decaf release labels no action, expression or cheek side per episode"}
+    coverage = {"applicable": False, "reason": "a Decaf release labels no action, expression or cheek side per episode",
+                "hand_sides": hand_side_counts([test_facts[i] for i in test_idx]),
+                "train_hand_sides": hand_side_counts([train_facts[i] for i in train_idx])}
     return Split(train_root=roots["train"], train_episodes=train_idx, test_root=roots["test"], test_episodes=test_idx,
                  test_ids=[test_facts[i]["id"] for i in test_idx], coverage=coverage, subjects_dropped=dropped,
                  source="decaf-release", subjects=subjects)
@@ -177,7 +230,6 @@ def make_split(out, preset, *, data=None, device=None, resume=False, progress=Tr
         DatasetError: too few episodes for a training and a test split; one split folder of a release.
     """
     from decafsim.data.episode import SimConfig
-    from decafsim.data.generate import generate
     from decafsim.io.decaf import is_decaf_release
 
     if data is not None and is_decaf_release(data):
@@ -190,19 +242,22 @@ def make_split(out, preset, *, data=None, device=None, resume=False, progress=Tr
         test_idx = _pick_covering(facts, n_test)[: len(facts) - 1]
         train_idx = [i for i in range(len(facts)) if i not in set(test_idx)]
         train_idx, dropped = _disjoint_subjects(train_idx, facts, [facts[i] for i in test_idx])
+        coverage = _coverage([facts[i] for i in test_idx])
+        coverage["train_hand_sides"] = hand_side_counts([facts[i] for i in train_idx])
         split = Split(train_root=os.path.abspath(data), train_episodes=train_idx, test_root=os.path.abspath(data),
-                      test_episodes=test_idx, test_ids=[facts[i]["id"] for i in test_idx],
-                      coverage=_coverage([facts[i] for i in test_idx]), subjects_dropped=dropped)
+                      test_episodes=test_idx, test_ids=[facts[i]["id"] for i in test_idx], coverage=coverage,
+                      subjects_dropped=dropped)
     else:
         cfg = SimConfig(frames=preset.frames, fps=30.0, resolution=preset.resolution, crop_size=preset.crop_size,
                         substeps=preset.sim_substeps, iterations=preset.sim_iterations)
         roots = {k: os.path.join(os.fspath(out), "data", k) for k in ("train", "test")}
-        common = dict(config=cfg, workers=1, device=device, progress=progress, contact_sheet=False, models=models)
-        generate(roots["train"], episodes=preset.train_episodes, seed=preset.train_seed, resume=resume, **common)
+        share = float(getattr(preset, "left_hand_share", 0.0))
+        common = dict(config=cfg, device=device, progress=progress, models=models, share=share)
+        _generate_sides(roots["train"], episodes=preset.train_episodes, seed=preset.train_seed, resume=resume, **common)
         n = int(preset.test_episodes)
         resume_test = resume
         while True:
-            generate(roots["test"], episodes=n, seed=preset.test_seed, resume=resume_test, **common)
+            _generate_sides(roots["test"], episodes=n, seed=preset.test_seed, resume=resume_test, **common)
             facts = _facts(roots["test"])
             cov = _coverage(facts)
             if not preset.full_coverage or not cov["missing"] or n >= preset.max_test_episodes:
@@ -211,9 +266,11 @@ def make_split(out, preset, *, data=None, device=None, resume=False, progress=Tr
         test_idx = _pick_covering(facts, 0 if preset.full_coverage else n)
         train_facts = _facts(roots["train"])
         train_idx, dropped = _disjoint_subjects(list(range(len(train_facts))), train_facts, [facts[i] for i in test_idx])
+        coverage = _coverage([facts[i] for i in test_idx])
+        coverage["train_hand_sides"] = hand_side_counts([train_facts[i] for i in train_idx])
         split = Split(train_root=roots["train"], train_episodes=train_idx, test_root=roots["test"], test_episodes=test_idx,
-                      test_ids=[facts[i]["id"] for i in test_idx], coverage=_coverage([facts[i] for i in test_idx]),
-                      subjects_dropped=dropped, source="generated")
+                      test_ids=[facts[i]["id"] for i in test_idx], coverage=coverage, subjects_dropped=dropped,
+                      source="generated")
     if not split.train_episodes or not split.test_episodes:
         raise DatasetError(f"benchmark split: {len(split.train_episodes)} training and {len(split.test_episodes)} test "
                            "episodes; both must be at least 1 (generate more episodes or give a larger --data)")
