@@ -266,7 +266,8 @@ def write_tables(dir, rows, meta, *, details=None) -> tuple:
 
     table.json: {"command", "commit", "preset", "device", "wall_time_s", "data" (the split's source: "generated",
     "dataset" or "decaf-release"), "models" (topologies and model files), "contact_threshold",
-    "network_s_per_frame": {row: s}, "rows": [rows with exactly :data:`TABLE_KEYS`]}, undefined values as null.
+    "network_s_per_frame": {row: s}, "rows": [rows with exactly :data:`TABLE_KEYS`]}, undefined values as null;
+    also "frames_left" / "frames_right" (the test frames of left- and right-hand episodes) where ``meta`` has them.
     ``meta`` gives command, commit, preset, device, wall_time_s, split, models (missing: null); ``details`` is
     :func:`score_directory`'s second value (adds the network time and per-part PVE to table.md).
     """
@@ -277,6 +278,7 @@ def write_tables(dir, rows, meta, *, details=None) -> tuple:
     doc = {k: meta.get(k) for k in ("command", "commit", "preset", "device", "wall_time_s")}
     doc["data"], doc["models"] = (meta.get("split") or {}).get("source"), meta.get("models")
     doc["contact_threshold"] = meta.get("contact_threshold", M.CONTACT_THRESHOLD)
+    doc.update({k: meta[k] for k in ("frames_left", "frames_right") if meta.get(k) is not None})
     doc["network_s_per_frame"] = {r: d.get("network_s_per_frame") for r, d in (details or {}).items()}
     doc["rows"] = [dict(r) for r in rows]
     os.makedirs(os.fspath(dir), exist_ok=True)
