@@ -38,6 +38,9 @@ def add_arguments(parser):
     parser.add_argument("--volumetric", action="store_true",
                         help="simulate the skull-backed volumetric head (tets between skin and skull, the skull nodes "
                              "kinematic) instead of the surface head; same episodes and file schema (docs/generate.md)")
+    parser.add_argument("--cheek-sides", choices=("random", "alternate"), default="random",
+                        help="the cheek side of each episode's target: random (default) or alternate (per 24 episodes: "
+                             "any 48 from a multiple of 24 hold every action x expression x side once)")
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--workers", type=int, default=1,
                        help="worker processes on this machine (default 1); with --device cuda ~1.5 x the cores (24 workers "
@@ -96,7 +99,8 @@ def run(args) -> int:
 
     config = SimConfig(frames=args.frames, fps=args.fps, resolution=args.resolution,
                        crop_size=args.crop_size if args.crop_size is not None else min(args.resolution, 224),
-                       substeps=args.substeps, iterations=args.iterations, volumetric=bool(getattr(args, "volumetric", False)))
+                       substeps=args.substeps, iterations=args.iterations, volumetric=bool(getattr(args, "volumetric", False)),
+                       cheek_sides=getattr(args, "cheek_sides", "random"))
     quiet = getattr(args, "quiet", False)
     result = generate(args.out, episodes=args.episodes, seed=args.seed, config=config, workers=args.workers, ray=args.ray,
                       resume=args.resume, device=args.device, batch_size=default_batch(args.batch, args.device), hand_side=args.hand,

@@ -12,7 +12,9 @@ Two steps, both pure NumPy over :class:`~decafsim.assets.head_model.HeadModel` a
    same whatever the worker count or order) into a JSON-able :class:`EpisodeParams`:
    identity, expression strength, head motion, hand shape, contact location, depth, speed,
    camera, light and skin albedo. By default action and expression cycle with the index
-   (``ACTIONS[i % 8]``, ``EXPRESSIONS[(i // 8) % 3]``) so every 24 episodes cover Table 1.
+   (``ACTIONS[i % 8]``, ``EXPRESSIONS[(i // 8) % 3]``) so every 24 episodes cover Table 1; the cheek side is
+   drawn, or with ``SimConfig(cheek_sides="alternate")`` alternates per 24 (:func:`alternate_side`), so 48
+   episodes cover every action x expression x side.
 2. :func:`decafsim.data.reference.build_reference` (module :mod:`decafsim.data.reference`) turns them
    into the kinematic reference of ``frames`` frames: the head from the HeadModel, the hand from
    the HandModel, placed so that the reference interpenetrates; XPBD resolves it
@@ -45,6 +47,7 @@ __all__ = [
     "EpisodeParams",
     "episode_seed",
     "sample_episode",
+    "alternate_side",
     "contact_profile",
     "matrix_to_axis_angle",
 ]
@@ -172,8 +175,21 @@ _SKIN_TONES = np.array([
 ])
 
 
+def _drawn_or(drawn, forced):
+    """``forced`` if given, else ``drawn`` (the draw is made either way, so later draws do not shift)."""
+    return drawn if forced is None else int(forced)
+
+
+def alternate_side(index: int) -> int:
+    """The cheek side of episode ``index`` under ``SimConfig(cheek_sides="alternate")``: +1 (subject's left) for the
+    first cycle of the 8 actions x 3 expressions (:func:`sample_episode`'s order), -1 for the next, and so on, so any
+    48 consecutive episodes from a multiple of 24 hold every action x expression x side once."""
+    return 1 if (int(index) // (len(ACTIONS) * len(EXPRESSIONS))) % 2 == 0 else -1
+
+
 def sample_episode(seed: int, index: int, *, action: str | None = None, expression: str | None = None,
-                   shape_count: int = 12, hand_shape_count: int = 10, hand_side: str = "right") -> EpisodeParams:
+                   shape_count: int = 12, hand_shape_count: int = 10, hand_side: str = "right",
+                   side: int | None = None) -> EpisodeParams:
     """Draw the parameters of episode ``index`` of a run seeded ``seed`` (deterministic).
 
     Args:
@@ -181,9 +197,11 @@ def sample_episode(seed: int, index: int, *, action: str | None = None, expressi
         action, expression: force one; default cycles with the index (see the module docstring).
         shape_count, hand_shape_count: lengths of the identity / hand shape vectors.
         hand_side: "right" or "left".
+        side: force the cheek side (+1 subject's left, -1 right); default drawn. The draw is made either way, so
+            every other parameter is the same.
 
     Raises:
-        SceneError: unknown action, expression or hand side.
+        SceneError: unknown action, expression, hand side or cheek side.
     """
     if action is None:
         action = ACTIONS[int(index) % len(ACTIONS)]
@@ -195,6 +213,8 @@ def sample_episode(seed: int, index: int, *, action: str | None = None, expressi
         raise SceneError(f"unknown expression {expression!r}; choose one of {EXPRESSIONS}")
     if hand_side not in ("right", "left"):
         raise SceneError(f"hand_side is {hand_side!r}, expected 'right' or 'left'")
+    if side is not None and side not in (-1, 1):
+        raise SceneError(f"side is {side!r}, expected +1 (subject's left) or -1 (right)")
     rng = np.random.default_rng(episode_seed(seed, index))
     u = rng.uniform
     strength = 0.0 if expression == "neutral" else float(u(0.5, 1.2))
@@ -222,7 +242,7 @@ def sample_episode(seed: int, index: int, *, action: str | None = None, expressi
         head_motion_phase=f(u(0, 2 * np.pi, 6)),
         hand_side=hand_side,
         hand_shape=f(np.clip(rng.normal(0.0, 0.7, hand_shape_count), -2.0, 2.0)),
-        side=int(rng.choice([-1, 1])),
+        side=_drawn_or(int(rng.choice([-1, 1])), side),
         target_offset=f(rng.uniform(-1, 1, 2) * (0.010 if "cheek" in action else 0.002)),
         depth=float(u(*_DEPTH[action])),
         approach=float(u(0.015, 0.035)),

@@ -50,6 +50,9 @@ many per launch (one BVH per slot and mesh). On an H100 one frame per launch lef
 labelled frame, mostly waiting on the latency of few contact queries (benchmarks/README.md)."""
 
 
+CHEEK_SIDES = ("random", "alternate")
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """Settings shared by every episode of a run (they are part of the dataset's generator parameters).
@@ -62,6 +65,9 @@ class SimConfig:
         damping: velocity damping [1/s].
         volumetric: simulate the skull-backed tet head (:mod:`decafsim.data.volumetric_episode`) instead of
             the surface head; recorded in the generator parameters only when on, so surface runs keep theirs.
+        cheek_sides: "random" (each episode draws the cheek side of its target) or "alternate" (episode i takes
+            :func:`decafsim.data.actions.alternate_side`: the first 48 episodes hold every action x expression x
+            side once); recorded only when not "random".
     """
 
     frames: int = 30
@@ -73,6 +79,7 @@ class SimConfig:
     track_scale: float = 0.01
     damping: float = 0.0
     volumetric: bool = False
+    cheek_sides: str = "random"
 
     def __post_init__(self):
         if int(self.frames) < 1 or not self.fps > 0 or int(self.resolution) < 8 or int(self.crop_size) < 8:
@@ -82,10 +89,14 @@ class SimConfig:
             raise SceneError(f"SimConfig: substeps {self.substeps} and iterations {self.iterations} must be >= 1")
         if not isinstance(self.volumetric, (bool, np.bool_)):
             raise SceneError(f"SimConfig: volumetric must be True or False, got {self.volumetric!r}")
+        if self.cheek_sides not in CHEEK_SIDES:
+            raise SceneError(f"SimConfig: cheek_sides must be one of {CHEEK_SIDES}, got {self.cheek_sides!r}")
 
     def to_dict(self) -> dict:
-        """The settings as a JSON-able dict (``volumetric`` only when True)."""
+        """The settings as a JSON-able dict (``volumetric`` only when True, ``cheek_sides`` only when not "random")."""
         out = asdict(self)
+        if out["cheek_sides"] == "random":
+            del out["cheek_sides"]
         if not out["volumetric"]:
             del out["volumetric"]
         else:

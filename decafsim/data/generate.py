@@ -35,7 +35,7 @@ import warnings
 from dataclasses import dataclass
 
 from . import _cuda_mps, placement
-from .actions import sample_episode
+from .actions import alternate_side, sample_episode
 from .episode import EpisodeRunner, SimConfig
 from ..errors import DatasetError, SceneError
 
@@ -144,7 +144,8 @@ def iter_episodes(seed: int, ids, config: SimConfig, batch_size: int, device, ha
     :class:`~decafsim.data.episode.EpisodeResult` at a time as each is labelled (``models``: None, or the
     :class:`decafsim.io.UserModels` whose FLAME head / MANO hand replace decafsim's own)."""
     runner = _runner(config, batch_size, device, hand_side, models)
-    return runner.iter_batch([sample_episode(seed, i, hand_side=hand_side) for i in ids])
+    side = alternate_side if config.cheek_sides == "alternate" else (lambda i: None)
+    return runner.iter_batch([sample_episode(seed, i, hand_side=hand_side, side=side(i)) for i in ids])
 
 
 WRITE_THREADS = 1
