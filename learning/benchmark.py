@@ -8,7 +8,8 @@ with an atomic marker ``DIR/stages/<stage>.json`` (its wall time) so that ``resu
    own train/ and test/ subjects.
 2. ``train_defconnet``, ``train_deprinet`` (and ``train_defconnet_unseen`` with ``unseen_action``):
    :func:`~decafsim.learning.train.train` on the training episodes into ``DIR/train/<network>/``
-   (checkpoints, metrics.json, loss_curve.png: the training curves).
+   (checkpoints, metrics.json, loss_curve.png: the training curves); on resume an interrupted training continues
+   after its last finished epoch (``resume.pt``).
 3. ``ground_truth``: ``DIR/predictions/ground_truth/ep_XXXXXX.npz`` per test episode.
 4. ``fit``: every row (:data:`ROWS`) on every test episode from observations only
    (:func:`~decafsim.learning.observe.observe_episode`: detector keypoints, DefConNet's contacts and
@@ -64,8 +65,8 @@ class Preset:
     """Every setting of a benchmark run (stored in DIR/benchmark.json; ``--resume`` requires the same).
 
     Data: ``train_episodes`` / ``test_episodes`` generated with seeds ``train_seed`` / ``test_seed``;
-    ``full_coverage`` generates test episodes in steps of 24 (up to ``max_test_episodes``) until every
-    action x expression x side is present; ``frames``, ``resolution``, ``crop_size`` [px] and the XPBD
+    ``full_coverage`` generates the test episodes with alternating cheek sides, so 48 hold every action x
+    expression x side (more, in steps of 24 up to ``max_test_episodes``, only while one is missing); ``frames``, ``resolution``, ``crop_size`` [px] and the XPBD
     ``sim_substeps`` x ``sim_iterations`` of the generator. Networks: DefConNet (T = ``sequence_length``,
     ``defconnet_*`` epochs, batch, crop side fed [px], decoder width), DePriNet (``deprinet_*``), Adam ``lr``.
     Fit: ``fit_warmup`` + ``fit_iterations`` Adam steps (:class:`~decafsim.learning.fitting.FitConfig`),
@@ -313,7 +314,7 @@ def fit_episode(task: FitTask) -> dict:
     return {"episode": int(ep.id), "rows": out}
 
 
-def _train(out, name, data, episodes, preset, network, *, weights, progress, log, device=None):
+def _train(out, name, data, episodes, preset, network, *, weights, progress, log, device=None, resume=False):
     from .train import TrainConfig, train
 
     if network == "defconnet":
@@ -325,7 +326,7 @@ def _train(out, name, data, episodes, preset, network, *, weights, progress, log
                           cvae_hidden=preset.deprinet_hidden, val_fraction=preset.val_fraction,
                           detector_noise=preset_detector_noise(out))
     folder = os.path.join(os.fspath(out), "train", name)
-    r = train(data, folder, cfg, progress=progress, log=None, episodes=episodes, device=device)
+    r = train(data, folder, cfg, progress=progress, log=None, episodes=episodes, device=device, resume=resume)
     last = r.history[-1]
     if log:
         log(f"benchmark: {name}: {len(r.history)} epochs, train loss {last['train_loss']:.4g}; {folder}/loss_curve.png")
@@ -411,7 +412,7 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
     stage("split", lambda: make_split(out, P, data=data, device=device, resume=resume, progress=progress,
                                       models=None if data is not None else models).to_dict())
     split = read_split(out)
-    common = {"progress": progress, "log": log, "device": train_device}
+    common = {"progress": progress, "log": log, "device": train_device, "resume": bool(resume)}
     trained = {"defconnet": stage("train_defconnet", lambda: _train(out, "defconnet", split.train_root, split.train_episodes, P,
                                                                    "defconnet", weights=weights, **common)),
                "deprinet": stage("train_deprinet", lambda: _train(out, "deprinet", split.train_root, split.train_episodes, P,

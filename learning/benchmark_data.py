@@ -4,9 +4,10 @@
   seed in common: episode i of run S is ``SeedSequence(S, spawn_key=(i,))``), or splits an existing
   dataset (``--data``) by episode, and in both cases drops any training episode whose subject (head
   shape or hand shape vector) appears in the test split. With ``full_coverage`` the test split holds
-  every action x expression x cheek side (8 x 3 x 2, :mod:`decafsim.data.actions`): the generator draws
-  the side at random per episode, so more test episodes are generated (resume) until each of the 48
-  combinations has one, then one episode per combination is kept.
+  every action x expression x cheek side (8 x 3 x 2, :mod:`decafsim.data.actions`): the test episodes are
+  generated with alternating cheek sides (``SimConfig(cheek_sides="alternate")``), so 48 hold each of the 48
+  combinations once; more are generated (resume) only while one is missing (a dataset of fewer episodes),
+  then one episode per combination is kept.
 - Hand sides (paper Sec. 5.1: left hands through the right-hand DefConNet by flipping, :mod:`.flip`): a generated
   episode i has a left hand where :func:`is_left_hand` says so for the preset's ``left_hand_share`` s, an evenly
   spaced rule on j = i + floor(i / 8): episode i is left iff floor((j + 1) s) > floor(j s). The shift by one per
@@ -26,6 +27,7 @@
   :data:`decafsim.capture.predictions.GROUND_TRUTH` (camera frame, the neck unscored).
 """
 
+import dataclasses
 import json
 import os
 from dataclasses import asdict, dataclass, field
@@ -254,6 +256,8 @@ def make_split(out, preset, *, data=None, device=None, resume=False, progress=Tr
         share = float(getattr(preset, "left_hand_share", 0.0))
         common = dict(config=cfg, device=device, progress=progress, models=models, share=share)
         _generate_sides(roots["train"], episodes=preset.train_episodes, seed=preset.train_seed, resume=resume, **common)
+        if preset.full_coverage:  # cheek sides alternate per 24 episodes: the first 48 hold every combination once
+            common["config"] = dataclasses.replace(cfg, cheek_sides="alternate")
         n = int(preset.test_episodes)
         resume_test = resume
         while True:

@@ -49,6 +49,8 @@ __all__ = ["TrainConfig", "TrainResult", "Checkpoint", "CheckpointError", "Train
 CHECKPOINT_FORMAT = "decafsim-checkpoint"
 CHECKPOINT_VERSION = 1
 CHECKPOINT_FILE, BEST_FILE, METRICS_FILE, CURVE_FILE = "checkpoint.pt", "best.pt", "metrics.json", "loss_curve.png"
+RESUME_FILE = "resume.pt"
+"""After every epoch: the network, Adam's state, the random generator, the history so far (``train(resume=True)``)."""
 
 
 @dataclass
@@ -373,7 +375,7 @@ def plot_loss_curve(history: list, step_losses: list, path):
 
 
 def train(data, out=None, config: TrainConfig | None = None, *, progress: bool = True, plot: bool = True,
-          log=None, episodes=None, device=None) -> TrainResult:
+          log=None, episodes=None, device=None, resume: bool = False) -> TrainResult:
     """Train ``config.network`` on the dataset folder ``data``.
 
     Args:
@@ -385,6 +387,9 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
             validation split is drawn from these.
         device: where the network trains (:func:`training_device`: None / "cpu", "cuda[:N]"); the crops are read
             and batched on the host, checkpoints hold CPU tensors and the returned model is on the CPU.
+        resume: continue after the last finished epoch in ``out/resume.pt`` (:data:`RESUME_FILE`, written after
+            every epoch) when it was written with the same config, dataset and episodes: the same network as an
+            uninterrupted run, bitwise on the CPU. Without the file it starts from epoch 1.
 
     Raises:
         DatasetError: missing / foreign dataset, mixed topologies, fewer than 2 training frames.
@@ -429,9 +434,22 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
             os.makedirs(out, exist_ok=True)
         history, step_losses, best_loss = [], [], math.inf
         paths = {k: (None if out is None else os.path.join(out, f)) for k, f in
-                 (("last", CHECKPOINT_FILE), ("best", BEST_FILE), ("metrics", METRICS_FILE), ("curve", CURVE_FILE))}
+                 (("last", CHECKPOINT_FILE), ("best", BEST_FILE), ("metrics", METRICS_FILE), ("curve", CURVE_FILE),
+                  ("resume", RESUME_FILE))}
+        key_of_run = {"config": config.to_dict(), "dataset": info}
+        first = 1
+        if resume and out is not None and os.path.isfile(paths["resume"]):
+            state = torch.load(paths["resume"], map_location="cpu", weights_only=False)
+            if state.get("run") == key_of_run:
+                model.load_state_dict(state["model"])
+                opt.load_state_dict(state["optimizer"])
+                gen.set_state(state["generator"])
+                history, step_losses, best_loss = state["history"], state["step_losses"], float(state["best_loss"])
+                first = int(state["epoch"]) + 1
+                if bar is not None:
+                    bar.update(per_epoch * (first - 1))
         try:
-            for epoch in range(1, int(config.epochs) + 1):
+            for epoch in range(first, int(config.epochs) + 1):
                 sampler.set_epoch(epoch)
                 tot, n = 0.0, 0
                 for batch in _batches(train_ds, sampler, config.batch_size, drop_single=True, device=dev):
@@ -470,6 +488,11 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
                            "device": str(dev),
                            "epochs": history, "step_losses": step_losses}
                     _atomic(paths["metrics"], lambda p: _write_text(p, json.dumps(doc, indent=1)))
+                    state = {"run": key_of_run, "epoch": epoch, "model": {k: v.detach().to("cpu") for k, v in
+                                                                          model.state_dict().items()},
+                             "optimizer": opt.state_dict(), "generator": gen.get_state(), "history": history,
+                             "step_losses": step_losses, "best_loss": best_loss}
+                    _atomic(paths["resume"], lambda p: torch.save(state, p))
         finally:
             if bar is not None:
                 bar.close()

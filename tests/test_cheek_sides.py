@@ -70,3 +70,16 @@ def test_cli_passes_cheek_sides():
 
     args = build_parser().parse_args(["generate", "--out", "x", "--episodes", "1", "--cheek-sides", "alternate"])
     assert args.cheek_sides == "alternate"
+
+
+def test_paper_style_split_covers_table_1_with_48_test_episodes(tmp_path):
+    from decafsim.learning.benchmark import PRESETS
+    from decafsim.learning.benchmark_data import make_split
+
+    preset = dataclasses.replace(PRESETS["smoke"], name="coverage", full_coverage=True, train_episodes=1, test_episodes=48,
+                                 max_test_episodes=48, frames=1, resolution=32, crop_size=16, sim_substeps=1,
+                                 sim_iterations=1)
+    split = make_split(tmp_path / "bench", preset, progress=False)
+    cov = split.coverage
+    assert cov["covered"] == cov["combinations"] == 48 and not cov["missing"], cov
+    assert len(split.test_episodes) == 48, f"{len(split.test_episodes)} test episodes"
