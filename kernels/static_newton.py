@@ -54,7 +54,7 @@ def predict_increment(sm: StaticModel, wk: StaticWork, x: wp.array[wp.vec3], b: 
 
 @wp.func
 def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[wp.vec3], b: int, lane: int,
-                  bd: int, s: float, touch: float, curvature: int):
+                  bd: int, s: float, touch: float, curvature: int, reuse: int):
     """Energy, gradient and PSD Hessian at ``x``: per element its energy, gradient per slot, stretch block and
     sqrt(k_b) grad theta; per vertex the gradient, the vertex block (tracking + contacts) and the inverse
     diagonal block. With ``touch`` > 0 (a stage's first pass) every contact within ``touch`` [m] of its collider
@@ -62,7 +62,8 @@ def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.arra
     the KKT estimate; vertices just moved onto a collider then start active). ``curvature`` 1 adds the colliders'
     curvature to the contact blocks (:func:`contact_curvature`: the exact Hessian, used once a full Newton step
     was accepted, near the minimum, as the reference does; farther away it can make the Hessian indefinite and
-    the Gauss-Newton blocks globalise better). Returns (max |gradient| over free
+    the Gauss-Newton blocks globalise better). ``reuse`` 1: ``x`` is the last line search's last trial point, whose
+    float64 element energies ``elem_e64_trial`` holds (copied, not evaluated again). Returns (max |gradient| over free
     vertices [N], elastic energy [J], 1 if a value is not finite)."""
     zero = wp.vec3(0.0, 0.0, 0.0)
     e_sum = wp.float64(0.0)
@@ -97,7 +98,10 @@ def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.arra
             u2 = g2 * sk
             u3 = g3 * sk
             u4 = g4 * sk
-        wk.elem_e64[c] = element_energy64(ei, q1, q2, x[wp.max(ei[2], 0)], x[wp.max(ei[3], 0)], rest, kk)
+        if reuse != 0:
+            wk.elem_e64[c] = wk.elem_e64_trial[c]
+        else:
+            wk.elem_e64[c] = element_energy64(ei, q1, q2, x[wp.max(ei[2], 0)], x[wp.max(ei[3], 0)], rest, kk)
         wk.elem_f[4 * c] = f1
         wk.elem_f[4 * c + 1] = f2
         wk.elem_f[4 * c + 2] = f3
@@ -268,7 +272,8 @@ def conjugate_gradients(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: 
 @wp.func
 def merit_change(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[wp.vec3], b: int, lane: int,
                  bd: int, s: float):
-    """E(x) - E(x_base) of the merit function [J] (float64; per element and vertex from the stored terms)."""
+    """E(x) - E(x_base) of the merit function [J] (float64; per element and vertex from the stored terms); each
+    element's energy at ``x`` is kept in ``elem_e64_trial`` (:func:`assemble_pass`'s ``reuse``)."""
     de = wp.float64(0.0)
     m1 = sm.scene_element_count
     for e in range(lane, m1, bd):
@@ -276,7 +281,9 @@ def merit_change(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array
         ei = sm.elem_v[c]
         q3 = x[wp.max(ei[2], 0)]
         q4 = x[wp.max(ei[3], 0)]
-        de += element_energy64(ei, x[ei[0]], x[ei[1]], q3, q4, sm.elem_r[e], wk.elem_k[c]) - wk.elem_e64[c]
+        en = element_energy64(ei, x[ei[0]], x[ei[1]], q3, q4, sm.elem_r[e], wk.elem_k[c])
+        wk.elem_e64_trial[c] = en
+        de += en - wk.elem_e64[c]
     n = sm.scene_vertex_count
     for il in range(lane, n, bd):
         i = b * n + il
@@ -386,6 +393,7 @@ def solve_newton(
         s = float(k + 1) / float(increments)
         predict_increment(sm, wk, x, b, lane, bd, k)
         start_increment(sm, sc, wk, x, b, lane, bd, s)
+        trial = int(0)  # 1 while x is the last line search's last trial point (its element energies are kept)
         stage_ok = int(0)
         o = int(0)
         while o < max_outer and stage_ok == 0 and bad == 0.0:
@@ -394,7 +402,7 @@ def solve_newton(
             done = int(0)
             near = int(0)
             while done == 0 and total < max_iterations:
-                gmax, e_el, bad = assemble_pass(sm, sc, wk, x, b, lane, bd, s, float(first) * touch, near)
+                gmax, e_el, bad = assemble_pass(sm, sc, wk, x, b, lane, bd, s, float(first) * touch, near, trial)
                 if bad != 0.0:
                     break
                 if first != 0:
@@ -408,6 +416,7 @@ def solve_newton(
                 its = conjugate_gradients(sm, wk, b, lane, bd, eta, cg_max, scatter)
                 inner += its
                 step, full, peak = line_search(sm, sc, wk, x, b, lane, bd, s, cap, float(e_el), ls_max)
+                trial = 1
                 tol_step = wp.max(tol, rtol * peak)
                 near = int(full == 1)
                 if b == 0 and lane == 0 and total < wk.trace.shape[0]:

@@ -102,8 +102,8 @@ class StaticWork:
     r, z, p, ap (conjugate gradients), grad [N], v_hess (tracking + contact block), m_inv (block-Jacobi
     preconditioner), rho (contact penalty [N/m]), v_al (the vertex's augmented-Lagrangian energy [J]), lam
     (hand multipliers [N], N x hands_per_scene), lam_mesh; per element [M]: elem_k (k_s, k_b), elem_e64 (energy,
-    float64),
-    elem_k3 (PSD stretch block), elem_f / elem_u [4 M] (gradient, sqrt(k_b) grad theta per slot), elem_hv
+    float64, at the line search's start), elem_e64_trial (the same at its last trial point: the next assembly at
+    that point copies it instead of evaluating it again), elem_k3 (PSD stretch block), elem_f / elem_u [4 M] (gradient, sqrt(k_b) grad theta per slot), elem_hv
     (Hessian-vector scratch); hand boxes and Lipschitz constants [hands], each vertex's last exact hand distance
     (x, g) [N x hands_per_scene] (kernels/static_vertex.py); per scene [B]: ``stat`` [B, STAT_COUNT] (STAT_*
     columns) and ``bad`` [B, 1 + BAD_KINDS]
@@ -125,6 +125,7 @@ class StaticWork:
     lam_mesh: wp.array[float]
     elem_k: wp.array[wp.vec2]
     elem_e64: wp.array[wp.float64]
+    elem_e64_trial: wp.array[wp.float64]
     elem_k3: wp.array[wp.mat33]
     elem_f: wp.array[wp.vec3]
     elem_u: wp.array[wp.vec3]

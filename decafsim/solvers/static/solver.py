@@ -214,6 +214,7 @@ class SolverStatic(SolverBase):
         wk.lam = wp.zeros(N * self._sm.hands_per_scene, dtype=float, device=dev)
         wk.elem_k = wp.zeros(M, dtype=wp.vec2, device=dev)
         wk.elem_e64 = wp.zeros(M, dtype=wp.float64, device=dev)
+        wk.elem_e64_trial = wp.zeros(M, dtype=wp.float64, device=dev)
         wk.elem_k3 = wp.zeros(M, dtype=wp.mat33, device=dev)
         wk.elem_f = wp.zeros(4 * M, dtype=wp.vec3, device=dev)
         wk.elem_u = wp.zeros(4 * M, dtype=wp.vec3, device=dev)
