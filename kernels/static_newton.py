@@ -63,7 +63,8 @@ def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.arra
     curvature to the contact blocks (:func:`contact_curvature`: the exact Hessian, used once a full Newton step
     was accepted, near the minimum, as the reference does; farther away it can make the Hessian indefinite and
     the Gauss-Newton blocks globalise better). ``reuse`` 1: ``x`` is the last line search's last trial point, whose
-    float64 element energies ``elem_e64_trial`` holds (copied, not evaluated again). Returns (max |gradient| over free
+    float64 element energies ``elem_e64_trial`` holds (copied, not evaluated again); 2: ``elem_e64`` already holds
+    them (the line search stayed at its start). Returns (max |gradient| over free
     vertices [N], elastic energy [J], 1 if a value is not finite)."""
     zero = wp.vec3(0.0, 0.0, 0.0)
     e_sum = wp.float64(0.0)
@@ -98,9 +99,9 @@ def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.arra
             u2 = g2 * sk
             u3 = g3 * sk
             u4 = g4 * sk
-        if reuse != 0:
+        if reuse == 1:
             wk.elem_e64[c] = wk.elem_e64_trial[c]
-        else:
+        elif reuse == 0:
             wk.elem_e64[c] = element_energy64(ei, q1, q2, x[wp.max(ei[2], 0)], x[wp.max(ei[3], 0)], rest, kk)
         wk.elem_f[4 * c] = f1
         wk.elem_f[4 * c + 1] = f2
@@ -302,10 +303,13 @@ def merit_change(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array
 @wp.func
 def line_search(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[wp.vec3], b: int, lane: int,
                 bd: int, s: float, cap: float, e_el: float, ls_max: int):
-    """x = x_base + t d with the largest t = t0 / 2^k, t0 = min(1, cap / max|d|), that satisfies Armijo's rule
-    (or, after ``ls_max`` halvings, the last one); returns (t max|d| [m], 1 if the first step was accepted, 0 if a
-    shorter one, -1 if none decreased the merit: near the minimum, where float32 positions and contact distances
-    can no longer resolve the decrease the float32 gradient promises; the largest displacement from rest [m])."""
+    """x = x_base + t d with the largest t = t0 / 2^k, t0 = min(1, cap / max|d|), that satisfies Armijo's rule,
+    halving at most ``ls_max`` times and not below a few float32 ulps of the positions (x stays at x_base if none
+    does); returns (t max|d| [m], 1 if the first step was accepted, 0 if a shorter one, -1 if none decreased the
+    merit (or only a step of float32's resolution did): near the minimum, where float32 positions and contact
+    distances can no longer resolve the decrease the float32 gradient promises; the largest displacement from
+    rest [m]; 1 if x is the last trial point (``elem_e64_trial`` holds its element energies), 2 if it is x_base
+    (``elem_e64`` does))."""
     n = sm.scene_vertex_count
     slope_l = wp.float64(0.0)
     dmax = float(0.0)
@@ -326,9 +330,10 @@ def line_search(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[
     if dmax > cap:
         t = cap / dmax
     slack = wp.float64(1.0e-12 * e_el + 1.0e-30)  # the rounding of the float64 sums
+    floor = 4.8e-7 * xmax  # a few float32 ulps of the positions: a step this short resolves no decrease
     ok = int(0)
     tries = int(0)
-    while tries <= ls_max and ok == 0:
+    while tries <= ls_max and ok == 0 and (tries == 0 or t * dmax > floor):
         for il in range(lane, n, bd):
             i = b * n + il
             x[i] = wk.x_base[i] + wk.d[i] * t
@@ -339,14 +344,20 @@ def line_search(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[
         else:
             t *= 0.5
             tries += 1
-    if ok == 0:
-        t *= 2.0  # the last step tried
+    moved = int(1)
+    if ok == 0:  # no decrease down to float32's resolution: stay at x_base
+        for il in range(lane, n, bd):
+            i = b * n + il
+            x[i] = wk.x_base[i]
+        block_sync()
+        t = 0.0
+        moved = 2
     result = int(0)  # 0: shortened, 1: the first step, -1: no decrease found (the merit's float32 floor)
-    if ok == 0 or t * dmax <= 4.8e-7 * xmax:  # no step, or one of a few float32 ulps of the positions
+    if ok == 0 or t * dmax <= floor:  # no step, or one of a few float32 ulps of the positions
         result = -1
     elif tries == 0:
         result = 1
-    return t * dmax, result, peak
+    return t * dmax, result, peak, moved
 
 
 @wp.kernel
@@ -393,7 +404,7 @@ def solve_newton(
         s = float(k + 1) / float(increments)
         predict_increment(sm, wk, x, b, lane, bd, k)
         start_increment(sm, sc, wk, x, b, lane, bd, s)
-        trial = int(0)  # 1 while x is the last line search's last trial point (its element energies are kept)
+        trial = int(0)  # 0: x moved since the last line search; else where its element energies are (line_search)
         stage_ok = int(0)
         o = int(0)
         while o < max_outer and stage_ok == 0 and bad == 0.0:
@@ -415,8 +426,7 @@ def solve_newton(
                 eta = wp.min(eta_max, wp.sqrt(gmax / g0))
                 its = conjugate_gradients(sm, wk, b, lane, bd, eta, cg_max, scatter)
                 inner += its
-                step, full, peak = line_search(sm, sc, wk, x, b, lane, bd, s, cap, float(e_el), ls_max)
-                trial = 1
+                step, full, peak, trial = line_search(sm, sc, wk, x, b, lane, bd, s, cap, float(e_el), ls_max)
                 tol_step = wp.max(tol, rtol * peak)
                 near = int(full == 1)
                 if b == 0 and lane == 0 and total < wk.trace.shape[0]:
