@@ -6,7 +6,11 @@ press cycle into the left cheek (bench_solver's ``hand_cycle``: in to its deepes
 
 * ``step``: each frame of the cycle solved from the last frame's equilibrium (what ``SolverStatic.step`` does in a
   quasi-static simulation), the mean over the frames and the deepest frame's, and which frames converged;
-* ``press``: the deepest pose solved from the rest pose in ``--increments`` load increments (one call, no history).
+* ``press``: the deepest pose solved from the rest pose in ``--increments`` load increments (one call, no history);
+  ``press_sweep`` the same press to ``--fractions`` of the way from the first pose to the deepest, with the
+  fingertip's depth, the peak displacement and the shortest edge (as a fraction of its rest length) of each: the
+  frictionless fingertip pushes the pressed vertex sideways once it is deep enough (docs/design/solver.md, "The
+  frictionless press buckles"), and the sweep shows where.
 
 ``--scenes B`` replicates the head B times in one model (every scene the same press): one launch solves them all,
 and the per-head cost is the batch's time / B. The solve is timed after an untimed warm-up (kernel compilation).
@@ -52,7 +56,7 @@ def _set(control, pose, *, teleport=True):
     control.set_hand(*pose, teleport=teleport)
 
 
-def time_solves(model, poses, *, increments, rounds):
+def time_solves(model, poses, *, increments, rounds, fractions=()):
     """{"step_ms": per frame [frames], "press_ms": [rounds], iterations...} on ``model``."""
     from decafsim.solvers import SolverStatic
 
@@ -78,11 +82,11 @@ def time_solves(model, poses, *, increments, rounds):
             conv.append(bool(stats.all_converged))
         return out, its, conv
 
-    def press():
+    def press(target=poses[deepest]):
         wp.copy(state.q, rest)
         press_solver.reset()
         _set(control, poses[0])
-        _set(control, poses[deepest], teleport=False)  # swept from the first pose to the deepest in the increments
+        _set(control, target, teleport=False)  # swept from the first pose to the target in the increments
         wp.synchronize_device(dev)
         t0 = time.perf_counter()
         stats = press_solver.solve(state, control)
@@ -101,12 +105,46 @@ def time_solves(model, poses, *, increments, rounds):
         ms, stats = press()
         presses.append(ms)
     depth = float(np.abs(state.q.numpy() - model.rest_q.numpy()).max())
+    sweep = []
+    for f in fractions:
+        target = _between(poses[0], poses[deepest], f)
+        best, stats = min((press(target) for _ in range(rounds)), key=lambda p: p[0])
+        x = state.q.numpy()[:model.scene_vertex_count]
+        sweep.append({"fraction": f, "fingertip_depth_mm": 1e3 * _fingertip_depth(poses, deepest, f),
+                      "ms": best, "iterations": int(stats.iterations.max()), "cg": int(stats.inner.max()),
+                      "converged": bool(stats.all_converged),
+                      "peak_displacement_mm": 1e3 * float(np.linalg.norm(
+                          x - model.rest_q.numpy()[:model.scene_vertex_count], axis=1).max()),
+                      "shortest_edge_ratio": _shortest_edge_ratio(model, x)})
     return {"frames": len(poses), "deepest_frame": deepest, "step_ms": steps.tolist(), "step_iterations": step_its,
             "step_converged": step_conv,
             "step_ms_deepest": float(steps[deepest]), "step_ms_mean": float(np.mean(steps)),
             "press_ms": presses, "press_ms_best": float(min(presses)), "press_iterations": int(stats.iterations.max()),
             "press_cg": int(stats.inner.max()), "press_converged": bool(stats.all_converged),
-            "press_peak_displacement_mm": 1e3 * depth}
+            "press_peak_displacement_mm": 1e3 * depth, "press_sweep": sweep}
+
+
+def _between(first, last, f):
+    """The hand's pose a fraction ``f`` of the way from ``first`` to ``last`` (capsule end points; the radii of
+    ``first``): the pose the press's increments sweep through."""
+    return first[0] + (last[0] - first[0]) * f, first[1] + (last[1] - first[1]) * f, first[2]
+
+
+def _fingertip_depth(poses, deepest, f):
+    """The fingertip's depth below the rest skin [m] at fraction ``f`` of the press (bench_solver.poke_depths)."""
+    from bench_solver import poke_depths
+
+    d = poke_depths(len(poses))
+    return float(d[0] + (d[deepest] - d[0]) * f)
+
+
+def _shortest_edge_ratio(model, x):
+    """min over scene 0's edges of |x_i - x_j| / rest length: near 0 where an edge has collapsed."""
+    idx = model.elem_idx.numpy()[:, :2]
+    idx = idx[(idx < model.scene_vertex_count).all(axis=1)]
+    rest = model.rest_q.numpy()
+    r0 = np.linalg.norm(rest[idx[:, 0]] - rest[idx[:, 1]], axis=1)
+    return float((np.linalg.norm(x[idx[:, 0]] - x[idx[:, 1]], axis=1) / np.maximum(r0, 1e-12)).min())
 
 
 def main(argv=None):
@@ -116,6 +154,9 @@ def main(argv=None):
     parser.add_argument("--scenes", default="1", help="comma list of batch sizes (default 1)")
     parser.add_argument("--increments", type=int, default=4, help="load increments of the press from rest (4)")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--fractions", default="0.25,0.5,0.75,1",
+                        help="the press from rest also to these fractions of the way from the first pose to the "
+                             "deepest (comma list; default 0.25,0.5,0.75,1; '' for none)")
     parser.add_argument("--json", help="write the record here")
     args = parser.parse_args(argv)
     from bench_solver import default_inputs, load_inputs
@@ -130,7 +171,8 @@ def main(argv=None):
               "vertices": int(len(inputs["V"])), "increments": args.increments, "runs": []}
     for scenes in (int(s) for s in args.scenes.split(",")):
         model, poses = build(inputs, scenes, device)
-        r = time_solves(model, poses, increments=args.increments, rounds=args.rounds)
+        fractions = [float(f) for f in args.fractions.split(",") if f.strip()]
+        r = time_solves(model, poses, increments=args.increments, rounds=args.rounds, fractions=fractions)
         r["scenes"] = scenes
         r["step_ms_per_head_deepest"] = r["step_ms_deepest"] / scenes
         r["press_ms_per_head"] = r["press_ms_best"] / scenes
@@ -139,6 +181,10 @@ def main(argv=None):
               f"deepest frame ({r['step_ms_per_head_deepest']:.3f} ms/head); press from rest {r['press_ms_best']:.1f} ms "
               f"({r['press_ms_per_head']:.3f} ms/head, {r['press_iterations']} its, {r['press_cg']} CG, peak "
               f"{r['press_peak_displacement_mm']:.2f} mm, converged {r['press_converged']})", flush=True)
+        for w in r["press_sweep"]:
+            print(f"  press to {w['fraction']:.2f} of the way (fingertip {w['fingertip_depth_mm']:.1f} mm deep): "
+                  f"{w['ms']:.1f} ms, {w['iterations']} its, {w['cg']} CG, peak {w['peak_displacement_mm']:.2f} mm, "
+                  f"shortest edge {w['shortest_edge_ratio']:.3f} of its rest, converged {w['converged']}", flush=True)
     if len(record["runs"]) > 1:
         one = record["runs"][0]
         for r in record["runs"][1:]:

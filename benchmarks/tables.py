@@ -525,8 +525,25 @@ def bench_static(res, filt=None):
     return table(header, rows) if rows else nothing("bench_static")
 
 
+def bench_static_sweep(res, filt=None):
+    """bench_static.py's press from rest to fractions of the deepest pose (``press_sweep``), one head."""
+    rows = []
+    for _, r in select(res, "bench_static_", filt):
+        for run in r.get("runs", []):
+            if run["scenes"] != 1:
+                continue
+            for w in run.get("press_sweep", []):
+                rows.append([device(r), f"{w['fraction']:.2f}", f"{w['fingertip_depth_mm']:.1f}",
+                             f"{w['peak_displacement_mm']:.2f}", f"{w['shortest_edge_ratio']:.3f}", f"{w['ms']:.1f}",
+                             f"{w['iterations']} / {w['cg']}", "yes" if w["converged"] else "no", f"`{commit(r)}`"])
+    header = ["device", ">fraction of the press", ">fingertip depth mm", ">peak displacement mm",
+              ">shortest edge / rest", ">press from rest ms", "Newton / CG iterations", "converged", "commit"]
+    return table(header, rows) if rows else nothing("bench_static press_sweep")
+
+
 TABLES = {
     "bench_capture": bench_capture, "bench_accuracy": bench_accuracy, "bench_static": bench_static,
+    "bench_static_sweep": bench_static_sweep,
     "bench_accuracy_volumetric": bench_accuracy_volumetric,
     "results": results_index, "bench_solver": bench_solver, "solver_paths": solver_paths, "roofline": roofline,
     "bench_volumetric": bench_volumetric, "bench_generate": bench_generate,
