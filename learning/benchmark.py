@@ -357,7 +357,8 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
             :func:`decafsim.io.decaf.user_models`); a dataset generated with user models is fitted with its recorded
             files without it;
         workers: test episodes fitted side by side in that many processes (one torch thread each: the same
-            predictions as one process, bitwise); progress: bars; command: the command line recorded in index.json;
+            predictions as one process, bitwise), and the (row, episode) pairs scored in as many (the same
+            table); progress: bars; command: the command line recorded in index.json;
             log: callable(str) or None.
 
     Raises:
@@ -488,7 +489,7 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
                        "subjects": split.subjects},
                 models=_model_sources(chosen.values()),
                 training_curves={k: os.path.relpath(v["curve"], out) for k, v in trained.items()})
-    res = rescore(out, progress=progress)
+    res = rescore(out, progress=progress, device=device, workers=workers)
     res["fig13"] = write_fig13(out, test_ds, [ep.id for ep in test_eps])
     _atomic_json(_stage_path(out, "score"), {"seconds": time.perf_counter() - t0, "wall_time_s": wall})
     return res

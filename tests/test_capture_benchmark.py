@@ -144,6 +144,37 @@ def test_rescore_reproduces_table_json(bench, tmp_path):
     assert cmd.run(p.parse_args(["--quiet", "capture", "--out", str(tmp_path / "x"), "--detector-noise", "-1"])) == 2
 
 
+def test_rescore_in_worker_processes_gives_the_same_table(bench, tmp_path, monkeypatch):
+    """score_directory(workers=2): every (row, episode) pair scored in spawned processes (a pool of 2 is made and
+    runs every pair), pooled in the same order: table.json equal to the one-process table, value for value."""
+    import concurrent.futures as cf
+
+    from decafsim.capture.table import rescore
+
+    pools = []
+
+    class Counted(cf.ProcessPoolExecutor):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.tasks = 0
+            pools.append(self)
+
+        def submit(self, *a, **kw):
+            self.tasks += 1
+            return super().submit(*a, **kw)
+
+    monkeypatch.setattr(cf, "ProcessPoolExecutor", Counted)
+    out, _ = bench
+    copy = tmp_path / "copy"
+    shutil.copytree(out / "predictions", copy / "predictions")
+    rescore(copy, progress=False, figure=False, workers=2)
+    index = json.loads((out / "predictions" / "index.json").read_text())
+    assert [(p._max_workers, p.tasks) for p in pools] == [(2, len(index["rows"]) * len(index["episodes"]))], pools
+    assert _table(copy) == _table(out)
+    with pytest.raises(ValueError, match="workers 0 must be >= 1"):
+        rescore(copy, progress=False, figure=False, workers=0)
+
+
 def _prediction_files(out):
     return sorted((out / "predictions").rglob("*.npz"))
 

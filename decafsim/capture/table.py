@@ -135,34 +135,55 @@ def _ordered(rows):
     return known + [r for r in rows if r not in ROWS]
 
 
-def score_directory(dir, *, progress: bool = False, details: bool = False, device=None):
+def _score_pair(dir, row, ep, threshold, device):
+    """:func:`score_episode` of one (row, episode) from the files (a worker process's task)."""
+    return score_episode(read_ground_truth(dir, ep), read_prediction(dir, row, ep), contact_threshold=threshold,
+                         device=device)
+
+
+def score_directory(dir, *, progress: bool = False, details: bool = False, device=None, workers: int = 1):
     """Every row of ``DIR/predictions/index.json`` scored on every test episode, from the npz files alone.
 
     Returns the table.json rows (a list of dicts with exactly :data:`TABLE_KEYS`, in :data:`ROWS` order);
     with ``details=True`` the pair (rows, {row: details}) (see :func:`aggregate`). ``progress`` shows a bar
-    over the (row, episode) pairs.
+    over the (row, episode) pairs; ``workers`` > 1 scores them in that many processes (each reads its own
+    files; the pooling is the same, so the table is too).
     """
     from tqdm import tqdm
 
+    if int(workers) < 1:
+        raise ValueError(f"workers {workers} must be >= 1")
     index = read_index(dir)
     rows, episodes = _ordered(index["rows"]), list(index["episodes"])
     if not rows or not episodes:
         raise DatasetError(f"{dir}: index.json lists no rows or no episodes; nothing to score")
     threshold = float(index["contact_threshold"])
-    truths = {}
-    scored, extra = [], {}
-    bar = tqdm(total=len(rows) * len(episodes), desc="score", unit="episode", disable=not progress, leave=False)
-    for row in rows:
-        parts = []
-        for ep in episodes:
+    pairs = [(row, ep) for row in rows for ep in episodes]
+    bar = tqdm(total=len(pairs), desc="score", unit="episode", disable=not progress, leave=False)
+    parts = {}
+    if int(workers) == 1:
+        truths = {}
+        for row, ep in pairs:
             if ep not in truths:
                 truths[ep] = read_ground_truth(dir, ep)
-            parts.append(score_episode(truths[ep], read_prediction(dir, row, ep), contact_threshold=threshold,
-                                       device=device))
+            parts[row, ep] = score_episode(truths[ep], read_prediction(dir, row, ep), contact_threshold=threshold,
+                                           device=device)
             bar.update(1)
-        table_row, extra[row] = aggregate(row, parts)
-        scored.append(table_row)
+    else:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        with cf.ProcessPoolExecutor(max_workers=min(int(workers), len(pairs)),
+                                    mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(_score_pair, str(dir), row, ep, threshold, device): (row, ep) for row, ep in pairs}
+            for fut in cf.as_completed(futures):
+                parts[futures[fut]] = fut.result()
+                bar.update(1)
     bar.close()
+    scored, extra = [], {}
+    for row in rows:
+        table_row, extra[row] = aggregate(row, [parts[row, ep] for ep in episodes])
+        scored.append(table_row)
     return (scored, extra) if details else scored
 
 
@@ -289,14 +310,15 @@ def write_tables(dir, rows, meta, *, details=None) -> tuple:
     return json_path, md_path
 
 
-def rescore(dir, *, progress: bool = True, figure: bool = True, device=None) -> dict:
-    """Recompute DIR/table.json, DIR/table.md (and Fig. 12) from ``DIR/predictions/`` alone.
+def rescore(dir, *, progress: bool = True, figure: bool = True, device=None, workers: int = 1) -> dict:
+    """Recompute DIR/table.json, DIR/table.md (and Fig. 12) from ``DIR/predictions/`` alone (``workers``:
+    :func:`score_directory`'s).
 
     The metadata (command, commit, preset, device, wall_time_s) come from index.json. Returns
     {"json", "md", "fig12" (None without matplotlib or with ``figure=False``), "rows"}.
     """
     index = read_index(dir)
-    rows, details = score_directory(dir, progress=progress, details=True, device=device)
+    rows, details = score_directory(dir, progress=progress, details=True, device=device, workers=workers)
     json_path, md_path = write_tables(dir, rows, index, details=details)
     fig = None
     if figure:

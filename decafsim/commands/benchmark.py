@@ -45,7 +45,8 @@ def add_arguments(parser):
                      help="train a second DefConNet without this action: row ours_unseen_action (paper Fig. 11)")
     cap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     cap.add_argument("--workers", type=int, default=1, metavar="N",
-                     help="fit N test episodes side by side, one process and torch thread each (default 1)")
+                     help="fit N test episodes side by side, one process and torch thread each, and score (row, "
+                          "episode) pairs in N processes, with --rescore too (default 1)")
     cap.add_argument("--head-model", metavar="FLAME.pkl", default=None,
                      help="without --data: generate the episodes in this FLAME file's topology; with --data: the FLAME "
                           "file the dataset was generated with, at another path than the one it records (same sha256)")
@@ -70,7 +71,7 @@ def run(args) -> int:
     if args.rescore is not None:
         from ..capture.table import rescore
 
-        res = rescore(args.rescore, progress=not quiet)
+        res = rescore(args.rescore, progress=not quiet, workers=args.workers)
         if not quiet:
             print(f"benchmark: rescored {len(res['rows'])} rows; wrote {res['json']}, {res['md']}")
         return 0
