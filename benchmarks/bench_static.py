@@ -109,13 +109,13 @@ def time_solves(model, poses, *, increments, rounds, fractions=()):
     for f in fractions:
         target = _between(poses[0], poses[deepest], f)
         best, stats = min((press(target) for _ in range(rounds)), key=lambda p: p[0])
-        x = state.q.numpy()[:model.scene_vertex_count]
+        x = state.q.numpy()[:model.scene_vertex_count]  # scene 0 (every scene solves the same press)
         sweep.append({"fraction": f, "fingertip_depth_mm": 1e3 * _fingertip_depth(poses, deepest, f),
                       "ms": best, "iterations": int(stats.iterations.max()), "cg": int(stats.inner.max()),
                       "converged": bool(stats.all_converged),
                       "peak_displacement_mm": 1e3 * float(np.linalg.norm(
                           x - model.rest_q.numpy()[:model.scene_vertex_count], axis=1).max()),
-                      "shortest_edge_ratio": _shortest_edge_ratio(model, x)})
+                      "shortest_edge_ratio": float(stats.shortest_edge[0])})
     return {"frames": len(poses), "deepest_frame": deepest, "step_ms": steps.tolist(), "step_iterations": step_its,
             "step_converged": step_conv,
             "step_ms_deepest": float(steps[deepest]), "step_ms_mean": float(np.mean(steps)),
@@ -136,15 +136,6 @@ def _fingertip_depth(poses, deepest, f):
 
     d = poke_depths(len(poses))
     return float(d[0] + (d[deepest] - d[0]) * f)
-
-
-def _shortest_edge_ratio(model, x):
-    """min over scene 0's edges of |x_i - x_j| / rest length: near 0 where an edge has collapsed."""
-    idx = model.elem_idx.numpy()[:, :2]
-    idx = idx[(idx < model.scene_vertex_count).all(axis=1)]
-    rest = model.rest_q.numpy()
-    r0 = np.linalg.norm(rest[idx[:, 0]] - rest[idx[:, 1]], axis=1)
-    return float((np.linalg.norm(x[idx[:, 0]] - x[idx[:, 1]], axis=1) / np.maximum(r0, 1e-12)).min())
 
 
 def main(argv=None):

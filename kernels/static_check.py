@@ -1,7 +1,7 @@
 """Checks and diagnostics of the quasi-static solve (``decafsim.solvers.static``): non-finite or out-of-range
 inputs and results are flagged per scene (bit ``kind`` of ``bad[scene, 0]``, the first index in
 ``bad[scene, 1 + kind]``, kernels/static_types.py's BAD_* kinds) so that the solver names them instead of returning
-NaN; the contact labels; the energy of Eq. 17, 18 and 20 per scene (the float32 terms the solve uses)."""
+NaN; each scene's shortest edge relative to its rest length; the contact labels; the energy of Eq. 17, 18 and 20 per scene (the float32 terms the solve uses)."""
 
 import warp as wp
 
@@ -82,6 +82,17 @@ def flag_result(
     b = i / scene_vertex_count
     if not finite3(x[i]):
         flag(bad, b, BAD_RESULT, i - b * scene_vertex_count)
+
+
+@wp.kernel
+def shortest_edge(sm: StaticModel, x: wp.array[wp.vec3], ratio: wp.array[float]):
+    """Per element: its edge's length over its rest length, the smallest of each scene kept in ``ratio[scene]``
+    (atomic minimum; set it large first). Near 0 where a press has squeezed an edge shut (docs/solver.md)."""
+    e = wp.tid()
+    l0 = sm.elem_rest[e][0]
+    if l0 > 0.0:
+        ei = sm.elem_idx[e]
+        wp.atomic_min(ratio, sm.elem_scene[e], wp.length(x[ei[0]] - x[ei[1]]) / l0)
 
 
 @wp.kernel

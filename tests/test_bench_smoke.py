@@ -299,7 +299,8 @@ def test_probe_volumetric_rest_holds_the_corotated_block_at_its_static_sag(tmp_p
 def test_bench_static_tiny_run_sweeps_the_press(tmp_path):
     """bench_static --mesh on 162 vertices with --fractions 0.5,1: one sweep entry per fraction, the fingertip's depth
     interpolated between the first and the deepest pose's (bench_solver.poke_depths), the full fraction the same
-    solve as the press itself (same iterations), and the shortest-edge ratio 1 at rest and 0 for a collapsed edge."""
+    solve as the press itself (same iterations), the shortest edge a ratio in (0, 1] (StaticStats.shortest_edge,
+    whose oracle is tests/test_static_solver.py's)."""
     bench_solver = _load("bench_solver")
     bench = _load("bench_static")
     mesh = tmp_path / "head.npz"
@@ -315,14 +316,7 @@ def test_bench_static_tiny_run_sweeps_the_press(tmp_path):
         want = 1e3 * (d[0] + (d[run["deepest_frame"]] - d[0]) * w["fraction"])
         assert math.isclose(w["fingertip_depth_mm"], want, rel_tol=1e-12), (w["fingertip_depth_mm"], want)
         assert math.isfinite(w["ms"]) and w["ms"] > 0 and w["peak_displacement_mm"] > 0, w
+        assert 0.0 < w["shortest_edge_ratio"] <= 1.0 + 1e-6, w
     full = sweep[-1]
     assert (full["iterations"], full["cg"], full["converged"]) == (run["press_iterations"], run["press_cg"],
                                                                    run["press_converged"]), (full, run)
-    inputs = bench_solver.load_inputs(str(mesh))
-    model, _ = bench.build(inputs, 1, "cpu")
-    rest = model.rest_q.numpy()
-    assert abs(bench._shortest_edge_ratio(model, rest) - 1.0) < 1e-6
-    i, j = model.elem_idx.numpy()[0, :2]
-    x = rest.copy()
-    x[i] = x[j]
-    assert bench._shortest_edge_ratio(model, x) == 0.0

@@ -112,6 +112,37 @@ def test_pinned_flat_sheet_stays_flat():
     assert moved <= 4.0 * EPS32 * 0.03, f"the rest sheet moved by {moved:.2e} m ({stats})"
     assert np.abs(state.q.numpy()[:, 1]).max() <= 1e-9, "the sheet left its plane"
     assert stats.all_converged
+    assert abs(stats.shortest_edge[0] - 1.0) <= 8.0 * EPS32, f"shortest edge {stats.shortest_edge[0]!r} of its rest, at rest"
+
+
+def _edge_ratios(model, x):
+    """numpy: every edge's length over its rest length."""
+    idx, rest = model.elem_idx.numpy()[:, :2], model.elem_rest.numpy()[:, 0].astype(np.float64)
+    return np.linalg.norm(x[idx[:, 0]] - x[idx[:, 1]], axis=1) / rest
+
+
+def test_shortest_edge_is_the_results_and_names_a_collapsed_edge():
+    """StaticStats.shortest_edge is the result's smallest edge over its rest length (the numpy oracle, within float32
+    rounding) on a press; an edge squeezed shut (two pinned border vertices put on one point) reads 0, and a strict
+    solve that does not converge says so instead of asking for more iterations."""
+    model, V = _press_model(k_stretch=300.0, k_bend=0.01)
+    control = model.control()
+    control.set_hand(*_sphere((0.015, 0.015), 0.03, 0.004))
+    state = model.state()
+    stats = SolverStatic(model).solve(state, control)
+    want = _edge_ratios(model, state.q.numpy().astype(np.float64)).min()
+    assert abs(stats.shortest_edge[0] - want) <= 4.0 * EPS32 * want + 1e-12, (stats.shortest_edge[0], want)
+    assert want < 1.0 - 1e-3, f"the press should shorten some edge ({want})"
+    # border vertices 0 and 1 are pinned neighbours: put vertex 0 on vertex 1
+    targets = model.rest_q.numpy().copy()
+    targets[0] = targets[1]
+    control.set_pin_targets(targets, teleport=True)
+    state = model.state()
+    solver = SolverStatic(model, max_iterations=1)
+    stats = solver.solve(state, control)
+    assert stats.shortest_edge[0] == 0.0 and not stats.all_converged, stats
+    with pytest.raises(SolverError, match=r"squeezed to 0\.000 of its rest length"):
+        SolverStatic(model, max_iterations=1, strict=True).solve(model.state(), control)
 
 
 @pytest.mark.parametrize("k_stretch, k_bend", [(200.0, 0.05), (1.0e4, 0.1)], ids=["soft", "stiffest"])

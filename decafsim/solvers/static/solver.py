@@ -26,6 +26,9 @@ __all__ = ["SolverStatic", "StaticStats", "METHODS"]
 METHODS = ("newton", "vbd")
 """The solve methods: "newton" (the default, measured fastest: this package's docstring) and "vbd"."""
 
+COLLAPSED_EDGE = 0.05
+"""An edge shorter than this fraction of its rest length counts as squeezed shut (:attr:`StaticStats.shortest_edge`)."""
+
 CUDA_BLOCK_DIM = 256
 """CUDA threads per scene (one block each)."""
 
@@ -49,6 +52,8 @@ class StaticStats:
         step: the last accepted step [m] (VBD: the last sweep's largest move). violation: the deepest penetration
             of a collider [m]. gradient: max |dE/dx| of a free vertex at the last evaluation [N].
         converged: bool, both below their tolerances within max_iterations.
+        shortest_edge: the scene's smallest edge length over its rest length at the result (inf without edges):
+            near 0 where the press squeezed an edge shut, which no smooth minimiser resolves (docs/solver.md).
     """
 
     iterations: np.ndarray
@@ -58,6 +63,7 @@ class StaticStats:
     violation: np.ndarray
     gradient: np.ndarray
     converged: np.ndarray
+    shortest_edge: np.ndarray
 
     @property
     def all_converged(self) -> bool:
@@ -157,6 +163,8 @@ class SolverStatic(SolverBase):
         self._stat_host = wp.empty((model.scene_count, kt.STAT_COUNT), dtype=float, device="cpu", pinned=pinned)
         self._energy = wp.zeros(model.scene_count, dtype=wp.float64, device=dev)
         self._energy_host = wp.empty(model.scene_count, dtype=wp.float64, device="cpu", pinned=pinned)
+        self._edge = wp.zeros(model.scene_count, dtype=float, device=dev)
+        self._edge_host = wp.empty(model.scene_count, dtype=float, device="cpu", pinned=pinned)
         self.last_stats = None
 
     # ------------------------------------------------------------------ construction
@@ -269,6 +277,9 @@ class SolverStatic(SolverBase):
         wp.launch(kc.flag_result, dim=m.vertex_count, inputs=[m.scene_vertex_count, state.q], outputs=[wk.bad],
                   device=dev)
         wp.launch(kc.contact_flags, dim=m.vertex_count, inputs=[sm, wk], outputs=[state.contact], device=dev)
+        self._edge.fill_(np.inf)
+        if m.element_count:
+            wp.launch(kc.shortest_edge, dim=m.element_count, inputs=[sm, state.q], outputs=[self._edge], device=dev)
         if not check or dev.is_capturing:
             return None
         return self.read_stats()
@@ -277,6 +288,7 @@ class SolverStatic(SolverBase):
         """The last solve's :class:`StaticStats` (reads them back), raising as :meth:`solve` describes."""
         wp.copy(self._bad_host, self._wk.bad)
         wp.copy(self._stat_host, self._wk.stat)
+        wp.copy(self._edge_host, self._edge)
         wp.synchronize_device(self.model.device)
         bad = self._bad_host.numpy()
         if self.check_finite and bad[:, 0].any():
@@ -291,14 +303,19 @@ class SolverStatic(SolverBase):
         stats = StaticStats(iterations=col(kt.STAT_ITERATIONS, np.int64), inner=col(kt.STAT_INNER, np.int64),
                             stages=col(kt.STAT_OUTER, np.int64), step=col(kt.STAT_STEP),
                             violation=col(kt.STAT_VIOLATION), gradient=col(kt.STAT_GRADIENT),
-                            converged=st[:, kt.STAT_CONVERGED] > 0.5)
+                            converged=st[:, kt.STAT_CONVERGED] > 0.5,
+                            shortest_edge=self._edge_host.numpy().astype(np.float64))
         self.last_stats = stats
         if self.strict and not stats.all_converged:
             b = int(np.flatnonzero(~stats.converged)[0])
+            edge = float(stats.shortest_edge[b])
+            hint = "raise max_iterations or increments"
+            if edge < COLLAPSED_EDGE:
+                hint = (f"an edge is squeezed to {edge:.3f} of its rest length: the press has collapsed the mesh "
+                        f"there, which no setting resolves (docs/solver.md, the static press sweep)")
             raise SolverError(f"SolverStatic.solve: scene {b} did not converge in {self.max_iterations} iterations "
                               f"({self._method}: last step {stats.step[b]:.2e} m, tol {self.tol:.1e} m; penetration "
-                              f"{stats.violation[b]:.2e} m, tol {self.tol_contact:.1e} m): raise max_iterations or "
-                              f"increments")
+                              f"{stats.violation[b]:.2e} m, tol {self.tol_contact:.1e} m): {hint}")
         return stats
 
     @property
