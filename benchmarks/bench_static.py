@@ -33,8 +33,9 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
-def build(inputs, scenes, device):
-    """(model, poses [(a, b, r)] per cycle frame) of the inputs replicated ``scenes`` times."""
+def build(inputs, scenes, device, friction=0.0):
+    """(model, poses [(a, b, r)] per cycle frame) of the inputs replicated ``scenes`` times (the hand's Coulomb
+    coefficient ``friction``)."""
     from bench_solver import TRACK_WEIGHT, stiffness_map
 
     from decafsim.sim.scene import SceneBuilder
@@ -42,7 +43,7 @@ def build(inputs, scenes, device):
     b = SceneBuilder()
     b.add_head(inputs["V"], inputs["F"], stiffness=stiffness_map(inputs), pinned=inputs["pinned"],
                track_weight=np.where(inputs["pinned"], 0.0, TRACK_WEIGHT))
-    b.add_hand(inputs["capsule_a"].shape[1], smooth=1.0e-3, friction_static=0.0, friction_kinetic=0.0)
+    b.add_hand(inputs["capsule_a"].shape[1], smooth=1.0e-3, friction_static=friction, friction_kinetic=friction)
     if scenes > 1:
         b.replicate(scenes)
     model = b.finalize(device)
@@ -56,13 +57,13 @@ def _set(control, pose, *, teleport=True):
     control.set_hand(*pose, teleport=teleport)
 
 
-def time_solves(model, poses, *, increments, rounds, fractions=()):
+def time_solves(model, poses, *, increments, rounds, fractions=(), friction=False):
     """{"step_ms": per frame [frames], "press_ms": [rounds], iterations...} on ``model``."""
     from decafsim.solvers import SolverStatic
 
     dev = model.device
-    step_solver = SolverStatic(model)
-    press_solver = SolverStatic(model, increments=increments)
+    step_solver = SolverStatic(model, friction=friction)
+    press_solver = SolverStatic(model, increments=increments, friction=friction)
     control, state = model.control(), model.state()
     rest = wp.clone(model.rest_q)
     deepest = int(np.argmax([float(np.abs(p[0] - poses[0][0]).max()) for p in poses]))
@@ -145,6 +146,9 @@ def main(argv=None):
     parser.add_argument("--scenes", default="1", help="comma list of batch sizes (default 1)")
     parser.add_argument("--increments", type=int, default=4, help="load increments of the press from rest (4)")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--friction", type=float, default=0.0,
+                        help="the hand's Coulomb coefficient, solved by SolverStatic(friction=True) (default 0: "
+                             "frictionless; the default hand of a scene has 0.5)")
     parser.add_argument("--fractions", default="0.25,0.5,0.75,1",
                         help="the press from rest also to these fractions of the way from the first pose to the "
                              "deepest (comma list; default 0.25,0.5,0.75,1; '' for none)")
@@ -159,11 +163,12 @@ def main(argv=None):
     device = wp.get_device(args.device)
     record = {"benchmark": "bench_static", "device": str(device), "device_name": device.name,
               "platform": platform.platform(), "warp": wp.config.version, "head": inputs["name"],
-              "vertices": int(len(inputs["V"])), "increments": args.increments, "runs": []}
+              "vertices": int(len(inputs["V"])), "increments": args.increments, "friction": args.friction, "runs": []}
     for scenes in (int(s) for s in args.scenes.split(",")):
-        model, poses = build(inputs, scenes, device)
+        model, poses = build(inputs, scenes, device, friction=args.friction)
         fractions = [float(f) for f in args.fractions.split(",") if f.strip()]
-        r = time_solves(model, poses, increments=args.increments, rounds=args.rounds, fractions=fractions)
+        r = time_solves(model, poses, increments=args.increments, rounds=args.rounds, fractions=fractions,
+                        friction=args.friction > 0.0)
         r["scenes"] = scenes
         r["step_ms_per_head_deepest"] = r["step_ms_deepest"] / scenes
         r["press_ms_per_head"] = r["press_ms_best"] / scenes

@@ -512,14 +512,15 @@ def bench_static(res, filt=None):
     for _, r in select(res, "bench_static_", filt):
         for run in r.get("runs", []):
             B = run["scenes"]
-            rows.append([device(r), count(B), f"{run['step_ms_mean']:.1f}", f"{run['step_ms_per_head_deepest']:.3g}",
+            rows.append([device(r), f"{r.get('friction', 0.0):g}", count(B), f"{run['step_ms_mean']:.1f}",
+                         f"{run['step_ms_per_head_deepest']:.3g}",
                          f"{run['press_ms_best']:.1f}", f"{run['press_ms_per_head']:.3g}",
                          ratio(run.get("per_head_speedup_press")) if B > 1 else "-",
                          f"{run['press_iterations']} / {run['press_cg']}",
                          {True: "yes", False: "no"}.get(run.get("press_converged"), "-"),
                          f"{sum(run['step_converged'])} / {len(run['step_converged'])}" if "step_converged" in run else "-",
                          f"`{commit(r)}`"])
-    header = ["device", ">heads", ">step ms (mean over the cycle)", ">step ms per head (deepest frame)",
+    header = ["device", ">hand friction", ">heads", ">step ms (mean over the cycle)", ">step ms per head (deepest frame)",
               ">press from rest ms", ">press ms per head", ">per-head speed-up", "press Newton / CG iterations",
               "press converged", ">steps converged", "commit"]
     return table(header, rows) if rows else nothing("bench_static")
@@ -533,10 +534,10 @@ def bench_static_sweep(res, filt=None):
             if run["scenes"] != 1:
                 continue
             for w in run.get("press_sweep", []):
-                rows.append([device(r), f"{w['fraction']:.2f}", f"{w['fingertip_depth_mm']:.1f}",
+                rows.append([device(r), f"{r.get('friction', 0.0):g}", f"{w['fraction']:.2f}", f"{w['fingertip_depth_mm']:.1f}",
                              f"{w['peak_displacement_mm']:.2f}", f"{w['shortest_edge_ratio']:.3f}", f"{w['ms']:.1f}",
                              f"{w['iterations']} / {w['cg']}", "yes" if w["converged"] else "no", f"`{commit(r)}`"])
-    header = ["device", ">fraction of the press", ">fingertip depth mm", ">peak displacement mm",
+    header = ["device", ">hand friction", ">fraction of the press", ">fingertip depth mm", ">peak displacement mm",
               ">shortest edge / rest", ">press from rest ms", "Newton / CG iterations", "converged", "commit"]
     return table(header, rows) if rows else nothing("bench_static press_sweep")
 

@@ -187,6 +187,31 @@ def al_term(g: float, grad: wp.vec3, lam: float, rho: float):
 
 
 @wp.func(inline=True)
+def friction_term(u: wp.vec3, n: wp.vec3, mu_force: float, eps: float):
+    """Lagged smoothed Coulomb friction of one contact (Li et al. 2020, IPC, Sec. 5): (energy [J], gradient [N],
+    PSD block [N/m]) of D = mu_force f0(|P u|), P = I - n n^T, u the vertex's move relative to the collider's surface
+    since the load increment began [m], mu_force = mu x the normal force [N] and n both from the stage's start.
+
+    f0(y) = y^2 / eps - y^3 / (3 eps^2) + eps / 3 below the slip ``eps`` [m] (sticking: a stiffness ~2 mu_force /
+    eps), y above (sliding: the force mu_force along the slip); C1 at eps. The block is D's exact Hessian, which is
+    positive semi-definite for this f0.
+    """
+    ut = u - n * wp.dot(n, u)
+    y = wp.length(ut)
+    P = wp.identity(n=3, dtype=float) - wp.outer(n, n)
+    if y < eps:
+        e = mu_force * (y * y / eps - y * y * y / (3.0 * eps * eps) + eps / 3.0)
+        f1y = 2.0 / eps - y / (eps * eps)  # f0'(y) / y
+        H = P * (mu_force * f1y)
+        if y > 0.0:
+            t = ut / y
+            H -= wp.outer(t, t) * (mu_force * y / (eps * eps))
+        return e, ut * (mu_force * f1y), H
+    t = ut / y
+    return mu_force * y, t * mu_force, (P - wp.outer(t, t)) * (mu_force / y)
+
+
+@wp.func(inline=True)
 def hand_constraint(
     p: wp.vec3,
     h: int,

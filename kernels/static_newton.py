@@ -32,7 +32,7 @@ from decafsim.kernels.static_energy import (block_inverse, element_energy64, hin
 from decafsim.kernels.static_types import (BAD_RESULT, STAT_CONVERGED, STAT_GRADIENT, STAT_INNER, STAT_ITERATIONS,
                                            STAT_OUTER, STAT_STEP, STAT_VIOLATION, StaticControl, StaticModel,
                                            StaticWork, block_max, block_sum, block_sync)
-from decafsim.kernels.static_vertex import (contact_curvature, estimate_multipliers, is_free, setup_pass,
+from decafsim.kernels.static_vertex import (contact_curvature, estimate_multipliers, is_free, lag_friction, setup_pass,
                                             start_increment, update_multipliers, vertex_contact, vertex_terms)
 
 wp.set_module_options({"enable_backward": False})
@@ -54,12 +54,14 @@ def predict_increment(sm: StaticModel, wk: StaticWork, x: wp.array[wp.vec3], b: 
 
 @wp.func
 def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[wp.vec3], b: int, lane: int,
-                  bd: int, s: float, touch: float, curvature: int, reuse: int):
+                  bd: int, s0: float, s: float, touch: float, curvature: int, reuse: int):
     """Energy, gradient and PSD Hessian at ``x``: per element its energy, gradient per slot, stretch block and
     sqrt(k_b) grad theta; per vertex the gradient, the vertex block (tracking + contacts) and the inverse
     diagonal block. With ``touch`` > 0 (a stage's first pass) every contact within ``touch`` [m] of its collider
     first takes the multiplier estimate max(lambda, n . dE/dx) (the force with which the tissue presses on it:
-    the KKT estimate; vertices just moved onto a collider then start active). ``curvature`` 1 adds the colliders'
+    the KKT estimate; vertices just moved onto a collider then start active) and, with friction, the stage's
+    lagged friction terms from there (:func:`~decafsim.kernels.static_vertex.lag_friction`, the hand's move from
+    load fraction ``s0`` to ``s``). ``curvature`` 1 adds the colliders'
     curvature to the contact blocks (:func:`contact_curvature`: the exact Hessian, used once a full Newton step
     was accepted, near the minimum, as the reference does; farther away it can make the Hessian indefinite and
     the Gauss-Newton blocks globalise better). ``reuse`` 1: ``x`` is the last line search's last trial point, whose
@@ -139,6 +141,8 @@ def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.arra
                 D += wk.elem_k3[c]
         if touch > 0.0:
             estimate_multipliers(sm, sc, wk, i, b, p, s, G, touch)
+            if sm.friction != 0:
+                lag_friction(sm, sc, wk, i, b, p, s0, s)
         P, Gc, Hc, deep, change = vertex_contact(sm, sc, wk, i, b, p, s, 0)
         G += Gc
         H = eye * kt + Hc
@@ -401,6 +405,7 @@ def solve_newton(
     converged = int(1)
     touch = 10.0 * tol_contact
     for k in range(increments):
+        s0 = float(k) / float(increments)
         s = float(k + 1) / float(increments)
         predict_increment(sm, wk, x, b, lane, bd, k)
         start_increment(sm, sc, wk, x, b, lane, bd, s)
@@ -413,7 +418,8 @@ def solve_newton(
             done = int(0)
             near = int(0)
             while done == 0 and total < max_iterations:
-                gmax, e_el, bad = assemble_pass(sm, sc, wk, x, b, lane, bd, s, float(first) * touch, near, trial)
+                gmax, e_el, bad = assemble_pass(sm, sc, wk, x, b, lane, bd, s0, s, float(first) * touch, near,
+                                                trial)
                 if bad != 0.0:
                     break
                 if first != 0:

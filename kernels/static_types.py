@@ -77,6 +77,9 @@ class StaticModel:
     mesh_max_dist: float
     mesh_rest: wp.array[wp.vec3]
     mesh_clearance: wp.array[float]
+    friction: int
+    friction_slip: float
+    hand_mu: wp.array[float]
 
 
 @wp.struct
@@ -105,7 +108,9 @@ class StaticWork:
     float64, at the line search's start), elem_e64_trial (the same at its last trial point: the next assembly at
     that point copies it instead of evaluating it again), elem_k3 (PSD stretch block), elem_f / elem_u [4 M] (gradient, sqrt(k_b) grad theta per slot), elem_hv
     (Hessian-vector scratch); hand boxes and Lipschitz constants [hands], each vertex's last exact hand distance
-    (x, g) [N x hands_per_scene] (kernels/static_vertex.py); per scene [B]: ``stat`` [B, STAT_COUNT] (STAT_*
+    (x, g) [N x hands_per_scene] (kernels/static_vertex.py); the friction's lagged terms per contact
+    [N x hands_per_scene]: fric_nl (normal, mu x normal force [N]) and fric_m (the hand surface's move over the load
+    increment [m]); per scene [B]: ``stat`` [B, STAT_COUNT] (STAT_*
     columns) and ``bad`` [B, 1 + BAD_KINDS]
     (the input flags' bits, then the first flagged index of each kind)."""
 
@@ -134,6 +139,8 @@ class StaticWork:
     hand_hi: wp.array[wp.vec3]
     hand_lip: wp.array[float]
     hand_ref: wp.array[wp.vec4]
+    fric_nl: wp.array[wp.vec4]
+    fric_m: wp.array[wp.vec3]
     stat: wp.array2d[float]
     trace: wp.array2d[float]
     bad: wp.array2d[wp.int32]

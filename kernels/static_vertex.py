@@ -12,7 +12,8 @@ multiplier estimate's ``touch``), the exact value is not needed: the bound gives
 
 import warp as wp
 
-from decafsim.kernels.static_energy import (NOT_FOUND, al_term, hand_box, hand_constraint, hand_hessian,
+from decafsim.kernels.capsule_sweep import hand_surface_motion
+from decafsim.kernels.static_energy import (NOT_FOUND, al_term, friction_term, hand_box, hand_constraint, hand_hessian,
                                             mesh_constraint, mesh_hessian, project_out, track_stiffness)
 from decafsim.kernels.static_types import StaticControl, StaticModel, StaticWork, block_max, block_sync, elem_global
 from decafsim.kernels.xpbd_frame import element_alpha
@@ -60,9 +61,10 @@ def vertex_terms(sm: StaticModel, sc: StaticControl, i: int, p: wp.vec3):
 @wp.func(inline=True)
 def vertex_contact(sm: StaticModel, sc: StaticControl, wk: StaticWork, i: int, b: int, p: wp.vec3, s: float,
                    update: int):
-    """The augmented-Lagrangian terms of every contact of free vertex ``i`` at ``p`` (:func:`al_term`): (energy,
-    gradient, PSD block, deepest penetration max(0, -g) [m], largest multiplier change |mu - lambda| / rho [m]);
-    ``update`` 1 stores the new multipliers."""
+    """The augmented-Lagrangian terms of every contact of free vertex ``i`` at ``p`` (:func:`al_term`) and, with
+    ``sm.friction``, the hands' lagged friction (:func:`friction_term`, :func:`lag_friction`): (energy, gradient, PSD
+    block, deepest penetration max(0, -g) [m], largest multiplier change |mu - lambda| / rho [m]); ``update`` 1
+    stores the new multipliers."""
     P = float(0.0)
     G = wp.vec3(0.0, 0.0, 0.0)
     H = wp.mat33(0.0)
@@ -82,6 +84,14 @@ def vertex_contact(sm: StaticModel, sc: StaticControl, wk: StaticWork, i: int, b
         if update != 0:
             change = wp.max(change, wp.abs(mu - wk.lam[li]) / rho)
             wk.lam[li] = mu
+        if sm.friction != 0:
+            nl = wk.fric_nl[li]
+            if nl[3] > 0.0:
+                ef, ff, hf = friction_term(p - wk.x_prev[i] - wk.fric_m[li], wp.vec3(nl[0], nl[1], nl[2]), nl[3],
+                                           sm.friction_slip)
+                P += ef
+                G += ff
+                H += hf
     if sm.has_mesh != 0:
         g, n = mesh_constraint(p, i, sm.mesh, sm.mesh_thickness, sm.mesh_max_dist, sm.mesh_rest, sm.mesh_clearance)
         e, f, hh, mu = al_term(g, n, wk.lam_mesh[i], rho)
@@ -116,6 +126,30 @@ def contact_curvature(sm: StaticModel, sc: StaticControl, wk: StaticWork, i: int
         if mu > 0.0:
             H -= mesh_hessian(p, sm.mesh, sm.mesh_thickness, sm.mesh_max_dist) * mu
     return H
+
+
+@wp.func
+def lag_friction(sm: StaticModel, sc: StaticControl, wk: StaticWork, i: int, b: int, p: wp.vec3, s0: float, s: float):
+    """The friction terms of vertex ``i``'s hand contacts for the stage that starts at ``p``: per contact with a
+    multiplier lambda > 0 the collider's normal there, mu lambda (mu: the hand's kinetic coefficient) and the hand
+    surface's move near p from load fraction ``s0`` to ``s`` (:func:`~decafsim.kernels.capsule_sweep.hand_surface_motion`);
+    none where lambda = 0. Held fixed through the stage, so the merit is a function of x alone (IPC's lagging)."""
+    h0 = sm.scene_hand_start[b]
+    for hk in range(sm.scene_hand_count[b]):
+        h = h0 + hk
+        li = i * sm.hands_per_scene + hk
+        lam = wk.lam[li]
+        if lam > 0.0:
+            g, n = hand_constraint(p, h, s, sm.hand_capsule_start, sm.hand_capsule_count, sm.hand_smooth,
+                                   sm.hand_thickness, wk.hand_lo, wk.hand_hi, sc.a0, sc.b0, sc.a1, sc.b1, sc.r0, sc.r1)
+            nn = wp.length(n)
+            if g < NOT_FOUND and nn > 1.0e-6:
+                n = n / nn
+                wk.fric_nl[li] = wp.vec4(n[0], n[1], n[2], sm.hand_mu[h] * lam)
+                wk.fric_m[li] = hand_surface_motion(p, sc.a0, sc.b0, sc.a1, sc.b1, sc.r0, sc.r1, s0, s,
+                                                    sm.hand_capsule_start[h], sm.hand_capsule_count[h], sm.hand_smooth[h])
+                continue
+        wk.fric_nl[li] = wp.vec4(0.0, 0.0, 0.0, 0.0)
 
 
 @wp.func(inline=True)

@@ -78,7 +78,8 @@ class SolverStatic(SolverBase):
     (stretch Eq. 17, bending Eq. 18, tracking Eq. 20, gravity; the XPBD solver's constraints and compliances)
     over the free vertices, the pinned ones at ``control.pin_target1``, subject to every free vertex lying at
     least each hand's thickness outside its smooth capsule union and the mesh collider's thickness outside it
-    (Eq. 19; no friction: a static solve has no slip history). Contacts are augmented-Lagrangian constraints
+    (Eq. 19; frictionless unless ``friction``: then the hands' lagged Coulomb friction over each load increment).
+    Contacts are augmented-Lagrangian constraints
     (multipliers per vertex and collider, kept between solves as a warm start; :meth:`reset` clears them).
 
     Args:
@@ -97,6 +98,12 @@ class SolverStatic(SolverBase):
             step. eta_max: their largest relative residual. line_search: halvings of a step.
         rho_scale: the contact penalty per vertex in units of its stiffness (k_track + sum k_s + sum k_b / l0^2).
         sweep_omega: VBD only: Chebyshev's spectral radius estimate (0: no acceleration).
+        friction: Newton only: the hands' Coulomb friction (the model's kinetic coefficient of each hand), lagged per
+            augmented-Lagrangian stage and smoothed below the slip ``friction_slip`` [m] as IPC's (Li et al. 2020):
+            a contact vertex moves with the finger's surface over each load increment until the tangential force
+            reaches mu x its normal force, then slides (kernels/static_energy.py's ``friction_term``). The mesh
+            collider stays frictionless. The equilibrium then depends on the path (``increments``, the frame-start
+            pose); :func:`decafsim.solvers.static.equilibrium_vjp` differentiates the frictionless one.
         strict: raise :class:`SolverError` when a scene does not converge within ``max_iterations``.
         check_finite: raise :class:`SolverError` on non-finite inputs or results (naming them).
         block_dim: CUDA threads per scene (a multiple of 32; the CPU runs one thread per scene).
@@ -115,8 +122,8 @@ class SolverStatic(SolverBase):
 
     Limitations: no tape (gradients of the equilibrium by its adjoint: :func:`decafsim.solvers.static.equilibrium_vjp`);
     at the onset of a contact a frame's step may end its stages unconverged where the fingertip collapses a
-    triangle (a zero-area triangle has no hinge term: docs/solver.md); quasi-static (no inertia, damping or
-    friction); a vertex deeper than the mesh collider's ``max_distance`` inside it is not found; the energy is not convex, so a deep press from rest
+    triangle (a zero-area triangle has no hinge term: docs/solver.md); quasi-static (no inertia or damping; no
+    friction on the mesh collider, the hands' only with ``friction``); a vertex deeper than the mesh collider's ``max_distance`` inside it is not found; the energy is not convex, so a deep press from rest
     needs ``increments`` (or a path of solves) to reach the minimum the simulation reaches; float32 positions
     bound the accuracy (the merit's decrease becomes unresolvable near ~1e-8 m steps: the solve then stops).
     """
@@ -125,9 +132,14 @@ class SolverStatic(SolverBase):
 
     def __init__(self, model, *, method="newton", tol=1.0e-7, rtol=1.0e-3, tol_contact=None, max_iterations=200,
                  increments=1, max_stages=10, cg_max=100, eta_max=0.1, line_search=20, rho_scale=10.0,
-                 sweep_omega=0.0, strict=False, check_finite=True, block_dim=None):
+                 sweep_omega=0.0, friction=False, friction_slip=1.0e-5, strict=False, check_finite=True,
+                 block_dim=None):
         if method not in METHODS:
             raise SolverError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+        if friction and method != "newton":
+            raise SolverError(f"friction is solved by the newton method only, got method {method!r}")
+        if not (np.isfinite(friction_slip) and friction_slip > 0.0):
+            raise SolverError(f"friction_slip must be finite and > 0 [m], got {friction_slip}")
         if not (np.isfinite(rtol) and rtol >= 0.0):
             raise SolverError(f"rtol must be finite and >= 0, got {rtol}")
         for name, value in (("tol", tol), ("rho_scale", rho_scale)):
@@ -146,6 +158,7 @@ class SolverStatic(SolverBase):
         self.max_stages, self.cg_max, self.line_search = int(max_stages), int(cg_max), int(line_search)
         self.eta_max, self.rho_scale, self.sweep_omega = float(eta_max), float(rho_scale), float(sweep_omega)
         self.strict = bool(strict)
+        self.friction, self.friction_slip = bool(friction), float(friction_slip)
         dev = model.device
         bd = int(block_dim or CUDA_BLOCK_DIM) if dev.is_cuda else 1
         if dev.is_cuda and (bd < 32 or bd % 32):
@@ -207,6 +220,9 @@ class SolverStatic(SolverBase):
         sm.mesh = m.mesh_id
         sm.mesh_thickness = float(m.mesh_thickness)
         sm.mesh_max_dist = float(m.mesh_max_dist)
+        sm.friction = int(self.friction)
+        sm.friction_slip = self.friction_slip
+        sm.hand_mu = m.hand_mu_kinetic
         return sm
 
     def _work_struct(self):
@@ -231,6 +247,9 @@ class SolverStatic(SolverBase):
         wk.hand_hi = wp.zeros(max(m.hand_count, 1), dtype=wp.vec3, device=dev)
         wk.hand_lip = wp.zeros(max(m.hand_count, 1), dtype=float, device=dev)
         wk.hand_ref = wp.zeros(N * self._sm.hands_per_scene, dtype=wp.vec4, device=dev)
+        nf = N * self._sm.hands_per_scene if self.friction else 1
+        wk.fric_nl = wp.zeros(nf, dtype=wp.vec4, device=dev)
+        wk.fric_m = wp.zeros(nf, dtype=wp.vec3, device=dev)
         wk.stat = wp.zeros((B, kt.STAT_COUNT), dtype=float, device=dev)
         wk.trace = wp.zeros((self.iterations, 6), dtype=float, device=dev)
         wk.bad = wp.zeros((B, 1 + kt.BAD_KINDS), dtype=wp.int32, device=dev)
@@ -241,6 +260,7 @@ class SolverStatic(SolverBase):
         """Clear the contact multipliers kept from the last solve (the next solve starts without a warm start)."""
         self._wk.lam.zero_()
         self._wk.lam_mesh.zero_()
+        self._wk.fric_nl.zero_()
 
     def _bind_control(self, control):
         sc = self._sc
