@@ -1,7 +1,8 @@
 """Checks and diagnostics of the quasi-static solve (``decafsim.solvers.static``): non-finite or out-of-range
 inputs and results are flagged per scene (bit ``kind`` of ``bad[scene, 0]``, the first index in
 ``bad[scene, 1 + kind]``, kernels/static_types.py's BAD_* kinds) so that the solver names them instead of returning
-NaN; each scene's shortest edge relative to its rest length; the contact labels; the energy of Eq. 17, 18 and 20 per scene (the float32 terms the solve uses)."""
+NaN; each scene's shortest edge relative to its rest length; the contact labels; the energy of Eq. 17, 18 and 20
+per scene (the float32 terms the solve uses)."""
 
 import warp as wp
 

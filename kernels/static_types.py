@@ -106,13 +106,12 @@ class StaticWork:
     preconditioner), rho (contact penalty [N/m]), v_al (the vertex's augmented-Lagrangian energy [J]), lam
     (hand multipliers [N], N x hands_per_scene), lam_mesh; per element [M]: elem_k (k_s, k_b), elem_e64 (energy,
     float64, at the line search's start), elem_e64_trial (the same at its last trial point: the next assembly at
-    that point copies it instead of evaluating it again), elem_k3 (PSD stretch block), elem_f / elem_u [4 M] (gradient, sqrt(k_b) grad theta per slot), elem_hv
-    (Hessian-vector scratch); hand boxes and Lipschitz constants [hands], each vertex's last exact hand distance
-    (x, g) [N x hands_per_scene] (kernels/static_vertex.py); the friction's lagged terms per contact
-    [N x hands_per_scene]: fric_nl (normal, mu x normal force [N]) and fric_m (the hand surface's move over the load
-    increment [m]); per scene [B]: ``stat`` [B, STAT_COUNT] (STAT_*
-    columns) and ``bad`` [B, 1 + BAD_KINDS]
-    (the input flags' bits, then the first flagged index of each kind)."""
+    that point copies it instead of evaluating it again), elem_k3 (PSD stretch block), elem_f / elem_u [4 M]
+    (gradient, sqrt(k_b) grad theta per slot), elem_hv (Hessian-vector scratch); hand boxes and Lipschitz
+    constants [hands], each vertex's last exact hand distance (x, g) [N x hands_per_scene] (kernels/static_vertex.py);
+    the friction's lagged terms per contact [N x hands_per_scene]: fric_nl (normal, mu x normal force [N]) and fric_m
+    (the hand surface's move over the load increment [m]); per scene [B]: ``stat`` [B, STAT_COUNT] (STAT_* columns)
+    and ``bad`` [B, 1 + BAD_KINDS] (the input flags' bits, then the first flagged index of each kind)."""
 
     x_base: wp.array[wp.vec3]
     x_prev: wp.array[wp.vec3]

@@ -132,8 +132,9 @@ def contact_curvature(sm: StaticModel, sc: StaticControl, wk: StaticWork, i: int
 def lag_friction(sm: StaticModel, sc: StaticControl, wk: StaticWork, i: int, b: int, p: wp.vec3, s0: float, s: float):
     """The friction terms of vertex ``i``'s hand contacts for the stage that starts at ``p``: per contact with a
     multiplier lambda > 0 the collider's normal there, mu lambda (mu: the hand's kinetic coefficient) and the hand
-    surface's move near p from load fraction ``s0`` to ``s`` (:func:`~decafsim.kernels.capsule_sweep.hand_surface_motion`);
-    none where lambda = 0. Held fixed through the stage, so the merit is a function of x alone (IPC's lagging)."""
+    surface's move near p from load fraction ``s0`` to ``s``
+    (:func:`~decafsim.kernels.capsule_sweep.hand_surface_motion`); none where lambda = 0. Held fixed through the
+    stage, so the merit is a function of x alone (IPC's lagging)."""
     h0 = sm.scene_hand_start[b]
     for hk in range(sm.scene_hand_count[b]):
         h = h0 + hk
@@ -147,7 +148,8 @@ def lag_friction(sm: StaticModel, sc: StaticControl, wk: StaticWork, i: int, b: 
                 n = n / nn
                 wk.fric_nl[li] = wp.vec4(n[0], n[1], n[2], sm.hand_mu[h] * lam)
                 wk.fric_m[li] = hand_surface_motion(p, sc.a0, sc.b0, sc.a1, sc.b1, sc.r0, sc.r1, s0, s,
-                                                    sm.hand_capsule_start[h], sm.hand_capsule_count[h], sm.hand_smooth[h])
+                                                    sm.hand_capsule_start[h], sm.hand_capsule_count[h],
+                                                    sm.hand_smooth[h])
                 continue
         wk.fric_nl[li] = wp.vec4(0.0, 0.0, 0.0, 0.0)
 

@@ -121,10 +121,12 @@ class SolverStatic(SolverBase):
     1,024 heads 1.05 ms per head.
 
     Limitations: no tape (gradients of the equilibrium by its adjoint: :func:`decafsim.solvers.static.equilibrium_vjp`);
-    at the onset of a contact a frame's step may end its stages unconverged where the fingertip collapses a
-    triangle (a zero-area triangle has no hinge term: docs/solver.md); quasi-static (no inertia or damping; no
-    friction on the mesh collider, the hands' only with ``friction``); a vertex deeper than the mesh collider's ``max_distance`` inside it is not found; the energy is not convex, so a deep press from rest
-    needs ``increments`` (or a path of solves) to reach the minimum the simulation reaches; float32 positions
+    without friction a deep press centred on a vertex buckles (the vertex slides off the fingertip and collapses an
+    edge; a zero-area triangle has no hinge term: docs/solver.md) and the solve ends unconverged there
+    (``StaticStats.shortest_edge`` shows it; ``friction=True`` holds the vertex); quasi-static (no inertia or
+    damping; no friction on the mesh collider, the hands' only with ``friction``); a vertex deeper than the mesh
+    collider's ``max_distance`` inside it is not found; the energy is not convex, so a deep press from rest needs
+    ``increments`` (or a path of solves) to reach the minimum the simulation reaches; float32 positions
     bound the accuracy (the merit's decrease becomes unresolvable near ~1e-8 m steps: the solve then stops).
     """
 
