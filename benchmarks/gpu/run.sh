@@ -23,14 +23,15 @@
 #               data-matrix              16 workers: spin vs blocking waits x /tmp vs /dev/shm, time-sliced
 #               data-mps                 workers under generate's MPS defaults and without (RUNS, WARM)
 #               volumetric               check_volumetric, then bench_volumetric beside Newton's tet XPBD
+#               static                   bench_static, frictionless and with the hand's friction
 #               demo | grad | check-labels
 #               python SCRIPT [ARGS...]  any script of the staged sources (paths relative to STAGE/src)
-# ARGS after head, batched, volumetric, grad and check-solver go to that script. LIMIT (570 s) bounds one call;
+# ARGS after head, batched, volumetric, static, grad and check-solver go to that script. LIMIT (570 s) bounds one call;
 # PYTHON picks the interpreter (python3 there, python here); DEVICE (cuda:0) the bench_solver / bench_grad device.
 set -o pipefail
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 TABLES=$HERE/../tables.py; SELF=$HERE/$(basename "${BASH_SOURCE[0]}")
-[ $# -ge 3 ] || { sed -n '2,29p' "$SELF"; exit 2; }
+[ $# -ge 3 ] || { sed -n '2,30p' "$SELF"; exit 2; }
 [ "$2" = - ] && set -- "$1" "$1" "${@:3}"  # prepare-package needs no OUT
 mkdir -p "$1" "$2" || exit 2
 STAGE=$(cd "$1" && pwd); OUT=$(cd "$2" && pwd); WHAT=$3; shift 3
@@ -370,6 +371,14 @@ case "$WHAT" in
     done
     [ -f "$DIR/stages/score.json" ] && echo "capture done" ;;
 
+  static)  # bench_static.py (SolverStatic) on the staged head, SCENES (1,1024) heads, frictionless and with the hand's
+    # friction (FRICTION, 0.5): bench_static_GPU.json, bench_static_GPU_friction.json
+    measure "$(cap 280)" $PY benchmarks/bench_static.py --mesh "$STAGE/head.npz" --device "$DEV" \
+      --scenes "${SCENES:-1,1024}" --rounds 2 --json "$OUT/bench_static_$GPU.json" "$@"; rc=$?
+    measure "$(left)" $PY benchmarks/bench_static.py --mesh "$STAGE/head.npz" --device "$DEV" \
+      --scenes "${SCENES:-1,1024}" --rounds 2 --friction "${FRICTION:-0.5}" \
+      --json "$OUT/bench_static_${GPU}_friction.json" "$@"; rc=$((rc > 0 ? rc : $?)) ;;
+
   grad)
     measure "$(left)" $PY benchmarks/bench_grad.py --mesh "$STAGE/head.npz" --device "$DEV" \
       --json "$OUT/bench_grad_$GPU.json" "$@"; rc=$? ;;
@@ -382,7 +391,7 @@ case "$WHAT" in
     [ $# -ge 1 ] || { echo "python needs a script"; exit 2; }
     measure "$(left)" $PY "$@"; rc=$? ;;
 
-  *) echo "unknown BENCH $WHAT"; sed -n '2,29p' "$SELF"; exit 2 ;;
+  *) echo "unknown BENCH $WHAT"; sed -n '2,30p' "$SELF"; exit 2 ;;
 esac
 say_rc "$rc"
 exit "$rc"
