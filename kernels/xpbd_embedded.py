@@ -57,6 +57,18 @@ def scatter(nodes: wp.vec4i, w: wp.vec4, inv_mass: wp.array[float], big_w: float
 
 
 @wp.func
+def move_embedded(nodes: wp.vec4i, w: wp.vec4, inv_mass: wp.array[float], big_w: float, dp: wp.vec3,
+                  q: wp.array[wp.vec3]):
+    """q_k += (w_k / (m_k W)) dp for the nodes of an embedded point: its correction applied at once, as a
+    Gauss-Seidel pass over the skin points does (the CPU frame kernel, kernels/xpbd_tet_sequential.py)."""
+    for k in range(4):
+        n = nodes[k]
+        wk = inv_mass[n]
+        if wk > 0.0 and w[k] != 0.0:
+            q[n] = q[n] + dp * (w[k] * wk / big_w)
+
+
+@wp.func
 def near_hands(p: wp.vec3, scene: int, scene_hand_start: wp.array[wp.int32], scene_hand_count: wp.array[wp.int32],
                hand_lo: wp.array[wp.vec3], hand_hi: wp.array[wp.vec3]):
     """True when ``p`` lies in the swept box of one of its scene's hands.

@@ -2,9 +2,9 @@
 
 Warp runs a CPU kernel on one thread, so a launch of ``dim = scene_count`` that loops over the
 substeps, the iterations and the tets is Gauss-Seidel (as kernels/xpbd_sequential.py does for the
-surface head): no per-colour or per-substep launch, no atomics (the skin's Jacobi passes add into
+surface head): no per-colour or per-substep launch, no atomics (the skin friction's Jacobi pass adds into
 ``delta`` / ``count`` from one thread). The tets run in the coloured order of the COLOURED path
-(``order``: colour by colour, scene by scene), so both paths compute the same Gauss-Seidel sweep,
+(``order``: colour by colour, scene by scene), so both paths compute the same Gauss-Seidel sweep of the tets,
 but only the tets with a moving node: a tet whose four nodes are kinematic moves nothing, and its
 multipliers never reach a position.
 
@@ -21,7 +21,10 @@ COLOURED / JACOBI launches).
 
 The skin contact passes read the hand's capsules at the substep's time from one buffer with a cull
 sphere per capsule (:func:`~decafsim.kernels.xpbd_contact.hand_capsules_now`, as the surface frame
-kernel), and apply the averaged corrections only to the nodes of the skin points that made one.
+kernel), and are Gauss-Seidel over the skin points: each point's correction moves its nodes at once.
+The launches' contact pass is Jacobi (corrections averaged over the points that share a node), so the
+two paths agree exactly only where no two touching skin points share a node; where they do, averaging
+biases the rest state whatever the substeps (docs/volumetric.md) and this pass does not.
 """
 
 import warp as wp
@@ -37,7 +40,7 @@ from decafsim.kernels.xpbd_embedded import (
     apply_node_to,
     embed,
     embedded_inverse_mass,
-    scatter,
+    move_embedded,
     skin_friction,
 )
 from decafsim.kernels.xpbd_tet import (
@@ -308,14 +311,13 @@ def contact_pass(
     q: wp.array[wp.vec3],
     acc: wp.array[float],
     src: wp.array[wp.int32],
-    delta: wp.array[wp.vec3],
-    count: wp.array[float],
-    hits: wp.array[wp.int32],
 ):
-    """The skin contact pass of scene ``b`` (skin points [j0, j1)) with this substep's ``capsule_now``: adds the
-    corrections to ``delta`` / ``count`` and lists the skin points that scattered any in ``hits``; returns their
-    number. Points outside the union box ``box_lo, box_hi`` or every capsule's cull sphere touch no hand."""
-    nh = int(0)
+    """The skin contact pass of scene ``b`` (skin points [j0, j1)) with this substep's ``capsule_now``, Gauss-Seidel:
+    each skin point's correction moves its nodes at once (:func:`~decafsim.kernels.xpbd_embedded.move_embedded`), so
+    the next point sees them. Averaging the corrections of the points that share a node (the launches' Jacobi pass)
+    leaves a rest state that is no equilibrium where embedded skin points share nodes, whatever the substeps
+    (docs/volumetric.md). Points outside the union box ``box_lo, box_hi`` or every capsule's cull sphere touch no
+    hand."""
     for j in range(j0, j1):
         nodes = skin_nodes[j]
         w = skin_weights[j]
@@ -329,23 +331,9 @@ def contact_pass(
                                                      hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
                                                      capsule_now)
                     if dacc > 0.0:
-                        scatter(nodes, w, inv_mass, big_w, dp, delta, count)
+                        move_embedded(nodes, w, inv_mass, big_w, dp, q)
                         acc[j] = acc[j] + dacc
                         src[j] = sr
-                        hits[nh] = j
-                        nh += 1
-    return nh
-
-
-@wp.func
-def apply_hits(nh: int, hits: wp.array[wp.int32], skin_nodes: wp.array[wp.vec4i], q: wp.array[wp.vec3],
-               delta: wp.array[wp.vec3], count: wp.array[float]):
-    """:func:`apply_node` on the nodes of skin points ``hits[:nh]``: the only nodes a contact pass gave a correction
-    (a node applied twice is cleared the first time)."""
-    for n in range(nh):
-        nodes = skin_nodes[hits[n]]
-        for k in range(4):
-            apply_node(nodes[k], q, delta, count)
 
 
 @wp.kernel
@@ -410,7 +398,6 @@ def solve_volumetric_frame(
     pk_rot: wp.array[wp.quat],
     bad: wp.array[wp.int32],
     capsule_now: wp.array[wp.vec4],
-    hits: wp.array[wp.int32],
     grp: wp.array[float],
     grp_e: wp.array[wp.int32],
     lanes: int,
@@ -422,8 +409,7 @@ def solve_volumetric_frame(
     like ``order``: nodes, inverse masses, Dm^-1, (alpha_H / h^2, alpha_D / h^2, gamma, 0), the
     multipliers and the rotation (quaternion) of the tet's last projection. ``grp`` / ``grp_e`` hold the
     same data of every full run of LANES tets of a colour and scene as structure-of-arrays groups (corotated
-    only), ``capsule_now`` [3 * capsule_count] the substep's capsules, ``hits`` [skin_count] a contact pass's
-    skin points; ``lanes`` 0 projects every tet one by one.
+    only), ``capsule_now`` [3 * capsule_count] the substep's capsules; ``lanes`` 0 projects every tet one by one.
     """
     b = wp.tid()
     n0 = scene_node_start[b]
@@ -514,11 +500,10 @@ def solve_volumetric_frame(
                 while c < c_end:
                     project_one(material, c, pk_tet, pk_w, pk_dm, pk_k, pk_lam, pk_rot, q)
                     c += 1
-            if hands:  # contact_skin + apply_delta (of the nodes it moved)
-                nh = contact_pass(b, j0, j1, box_lo, box_hi, skin_nodes, skin_weights, inv_mass, scene_hand_start,
-                                  scene_hand_count, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
-                                  hand_lo, hand_hi, capsule_now, q, acc, src, delta, count, hits)
-                apply_hits(nh, hits, skin_nodes, q, delta, count)
+            if hands:  # the skin contact, Gauss-Seidel
+                contact_pass(b, j0, j1, box_lo, box_hi, skin_nodes, skin_weights, inv_mass, scene_hand_start,
+                             scene_hand_count, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+                             hand_lo, hand_hi, capsule_now, q, acc, src)
         if hands:  # friction_skin + apply_delta, then the contact pass after friction
             for j in range(j0, j1):
                 skin_friction(j, skin_nodes, skin_weights, inv_mass, hand_capsule_start, hand_capsule_count, hand_smooth,
@@ -531,7 +516,7 @@ def solve_volumetric_frame(
                         apply_node(nodes[k], q, delta, count)
             contact_pass(b, j0, j1, box_lo, box_hi, skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
                          hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now,
-                         q, acc, src, delta, count, hits)
+                         q, acc, src)
         for i in range(n0, n1):  # finish_nodes
             p = apply_node_to(i, q, delta, count, 1, q)
             qd[i] = (p - x_prev[i]) * (damping_factor / h)

@@ -171,3 +171,46 @@ def test_finger_press_equals_the_coloured_launches_in_a_batch():
         f"{moved * 1e3} mm, {contact.sum(axis=1)} in contact")
     err = np.abs(seq - col).max()
     assert err < 1e-6, f"sequential vs coloured finger press differ by {err * 1e9:.1f} nm (moved {moved * 1e3} mm)"
+
+
+def test_embedded_skin_press_converges_to_the_float64_minimiser_with_substeps():
+    """A skin of 176 points embedded 0.2 mm under the check block's top (they share 82 nodes) pressed 3 mm by a
+    frictionless 6 mm sphere: the frame kernel's Gauss-Seidel skin contact comes to rest within 5 % of the float64
+    minimiser (decafsim.solvers.reference_tet) at 100 x 10 and closer at every finer substep (measured 30.6, 13.4,
+    2.5 % at 10, 40, 100 substeps). The launches' Jacobi pass, which averages the corrections of points that share a
+    node, rests 25, 19, 24 % away: a fixed point that is no equilibrium (docs/volumetric.md)."""
+    from decafsim.solvers import reference_tet as rt
+
+    P, T, kin, top = block(8, 6, 3, 0.04, 0.03, lambda x: 0.012)
+    gx, gy = np.meshgrid(np.linspace(0.005, 0.035, 16), np.linspace(0.005, 0.025, 11), indexing="ij")
+    skin = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, 0.012 - 2e-4)], 1)
+    head = VolumetricHead.from_tets(P, T, kinematic=kin, skin_V=skin, skin_F=np.zeros((0, 3), np.int64),
+                                    youngs_modulus=1.0e4, poisson_ratio=0.45)
+    b = VolumetricBuilder()
+    b.add_head(head)
+    b.add_hand(1, smooth=1.0e-4, friction_static=0.0, friction_kinetic=0.0)
+    model = b.finalize("cpu")
+    assert len(np.unique(model.skin_nodes.numpy())) < model.skin_count, "setup: skin points should share nodes"
+    radius, ramp = 0.006, 10
+
+    def sphere(f):  # the sphere's lowest point 3 mm below the top's centre at frame `ramp`
+        c = np.array([[0.02, 0.015, 0.012 + radius - 0.003 * min(f, ramp) / ramp]], np.float32)
+        return c, c.copy(), np.array([[radius, radius]], np.float32)
+
+    control = model.control()
+    control.set_hand(*sphere(ramp))
+    eq = rt.equilibrium_tet(model, control, hand_path=[sphere(f) for f in range(ramp // 2, ramp)], tol=1e-10)
+    rest = model.rest_q.numpy().astype(np.float64)
+    peak = float(np.linalg.norm(eq.x - rest, axis=1).max())
+    errors = []
+    for substeps in (10, 40, 100):
+        solver = SolverVolumetric(model, substeps=substeps, iterations=10, damping=100.0, schedule="sequential")
+        sa, sb, c = model.state(), model.state(), model.control()
+        for f in range(1, 41):
+            c.set_hand(*sphere(f))
+            solver.step(sa, sb, c, 0.02)
+            sa, sb = sb, sa
+        errors.append(100.0 * float(np.linalg.norm(sa.q.numpy() - eq.x, axis=1).max()) / peak)
+    assert errors[2] < 5.0 and errors[0] > errors[1] > errors[2], (
+        f"rest state vs the float64 minimiser at 10 / 40 / 100 substeps: {[round(e, 2) for e in errors]} % of the "
+        f"{peak * 1e3:.3f} mm peak")

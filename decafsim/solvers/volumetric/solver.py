@@ -133,7 +133,6 @@ class SolverVolumetric(SolverBase):
         self._pk = [wp.zeros(D, dtype=dt, device=dev) for dt in (wp.vec4i, wp.vec4, wp.mat33, wp.vec4, wp.vec2, wp.quat)]
         self._pk.append(wp.zeros(1, dtype=wp.int32, device=dev))
         self._pk.append(wp.zeros(3 * max(m.capsule_count, 1), dtype=wp.vec4, device=dev))  # kernels.xpbd_contact.NOW_STRIDE
-        self._pk.append(wp.zeros(max(m.skin_count, 1), dtype=wp.int32, device=dev))  # a contact pass's skin points
         from ...kernels.xpbd_tet_sequential import GROUP_FIELDS, LANES
 
         sizes = np.diff(seg)
