@@ -23,7 +23,7 @@
 #               data-matrix              16 workers: spin vs blocking waits x /tmp vs /dev/shm, time-sliced
 #               data-mps                 workers under generate's MPS defaults and without (RUNS, WARM)
 #               volumetric               check_volumetric, then bench_volumetric beside Newton's tet XPBD
-#               static                   bench_static, frictionless and with the hand's friction
+#               static | check-static    bench_static (frictionless and with friction); CUDA vs CPU static solve
 #               demo | grad | check-labels
 #               python SCRIPT [ARGS...]  any script of the staged sources (paths relative to STAGE/src)
 # ARGS after head, batched, volumetric, static, grad and check-solver go to that script. LIMIT (570 s) bounds one call;
@@ -378,6 +378,11 @@ case "$WHAT" in
     measure "$(left)" $PY benchmarks/bench_static.py --mesh "$STAGE/head.npz" --device "$DEV" \
       --scenes "${SCENES:-1,1024}" --rounds 2 --friction "${FRICTION:-0.5}" \
       --json "$OUT/bench_static_${GPU}_friction.json" "$@"; rc=$((rc > 0 ? rc : $?)) ;;
+
+  check-static)  # check_static.py: SolverStatic's friction on CUDA (Coulomb's law) and the staged head's press, CUDA
+    # against the CPU, frictionless and with friction: check_static_GPU.json
+    measure "$(cap 240)" env MESH="$STAGE/head.npz" CHECK_DEVICE="$DEV" $PY benchmarks/gpu/check_static.py; rc=$?
+    rename check_static_gpu.json "check_static_$GPU.json" ;;
 
   grad)
     measure "$(left)" $PY benchmarks/bench_grad.py --mesh "$STAGE/head.npz" --device "$DEV" \

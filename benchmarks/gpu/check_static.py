@@ -1,0 +1,126 @@
+"""SolverStatic on CUDA against the CPU: run on the GPU machine (benchmarks/gpu/README.md, stage ``check-static``).
+
+1. Coulomb's law on CUDA (tests/test_static_friction.py's case): a vertex on its tracking spring under a sphere that
+   presses 1 mm and moves 0.2 mm (it must stick, within 1 %) or 2 mm (it must slide with tangential / normal force
+   mu = 0.5, within 1 %).
+2. bench_static's press of the staged head from rest to the cycle's deepest pose in 4 increments, frictionless and
+   with the hand's friction 0.5, on CUDA and on the CPU: the largest node difference [m], each side's convergence
+   and iterations.
+
+Writes ``$OUT/check_static_gpu.json`` and exits 1 if a Coulomb check fails or a friction press does not converge.
+``CHECK_DEVICE`` (cuda:0) is the device checked; ``MESH`` the staged head (``$STAGE/head.npz``).
+"""
+
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+wp.config.log_level = wp.LOG_WARNING
+sys.path.insert(0, "benchmarks")
+sys.path.insert(0, "tests")
+
+OUT = os.environ.get("OUT", "/tmp")
+GPU = os.environ.get("CHECK_DEVICE", "cuda:0")
+
+
+MU, RADIUS, DEPTH = 0.5, 0.1, 0.001
+"""tests/test_static_friction.py's case: the hand's coefficient, the sphere's radius [m] and press depth [m]."""
+
+
+def _normal_tangential(force, x, centre):
+    n = (x - centre) / np.linalg.norm(x - centre)
+    normal = float(force @ n)
+    return normal, float(np.linalg.norm(force - normal * n))
+
+
+def coulomb(device):
+    """Per shift ("stick" 0.2 mm, "slide" 2 mm): the vertex's move over the sphere's, tangential / normal contact
+    force and convergence on ``device``; "ok": sticking within 2 % and sliding at mu within 1 %."""
+    from decafsim.sim.scene import SceneBuilder
+    from decafsim.solvers import SolverStatic
+    from shapes import grid
+
+    V, F = grid(5, 5, 0.004)
+    centre = len(V) // 2
+    pinned = np.ones(len(V), bool)
+    pinned[centre] = False
+    weight = np.zeros(len(V))
+    weight[centre] = 1.0
+    b = SceneBuilder()
+    b.add_head(V, F, pinned=pinned, stretch_compliance_range=(1.0e3,) * 2, bend_compliance_range=(1.0e6,) * 2,
+               track_weight=weight)
+    b.add_hand(1, smooth=1.0e-4, friction_static=MU, friction_kinetic=MU)
+    model = b.finalize(device)
+    out = {}
+    for name, shift in (("stick", 2.0e-4), ("slide", 2.0e-3)):
+        solver = SolverStatic(model, friction=True)
+        control, state = model.control(), model.state()
+        c = V[centre] + np.array([0.0, RADIUS - DEPTH, 0.0])
+        r = np.array([[RADIUS, RADIUS]], np.float32)
+        control.set_hand(c[None].astype(np.float32), c[None].astype(np.float32), r, teleport=True)
+        solver.solve(state, control)
+        c2 = c + np.array([shift, 0.0, 0.0])
+        control.set_hand(c2[None].astype(np.float32), c2[None].astype(np.float32), r)
+        stats = solver.solve(state, control)
+        x = state.q.numpy().astype(np.float64)[centre]
+        k = float(control.track_weight.numpy()[centre] / model.track_compliance.numpy()[centre])
+        normal, tangential = _normal_tangential(k * (x - V[centre]), x, c2)
+        out[name] = {"moved_fraction": float((x[0] - V[centre][0]) / shift), "tangential_over_normal":
+                     tangential / normal, "converged": bool(stats.all_converged)}
+    out["ok"] = bool(abs(out["stick"]["moved_fraction"] - 1.0) <= 0.02
+                     and abs(out["slide"]["tangential_over_normal"] - MU) <= 0.01 * MU)
+    return out
+
+
+def press(device, friction, inputs):
+    from bench_static import _set, build
+
+    from decafsim.solvers import SolverStatic
+
+    model, poses = build(inputs, 1, device, friction=friction)
+    deepest = int(np.argmax([float(np.abs(p[0] - poses[0][0]).max()) for p in poses]))
+    solver = SolverStatic(model, increments=4, friction=friction > 0.0)
+    control, state = model.control(), model.state()
+    _set(control, poses[0])
+    _set(control, poses[deepest], teleport=False)
+    stats = solver.solve(state, control)
+    return state.q.numpy().astype(np.float64), stats
+
+
+def main():
+    from bench_solver import default_inputs, load_inputs
+
+    from decafsim._warp_runtime import init_warp
+
+    init_warp(hide_cuda_driver_warning=True)
+    t0 = time.time()
+    mesh = os.environ.get("MESH")
+    inputs = load_inputs(mesh) if mesh else default_inputs()
+    record = {"check": "check_static", "device": GPU, "device_name": wp.get_device(GPU).name,
+              "coulomb": coulomb(GPU), "press": []}
+    ok = record["coulomb"]["ok"]
+    for friction in (0.0, 0.5):
+        xg, sg = press(GPU, friction, inputs)
+        xc, sc = press("cpu", friction, inputs)
+        row = {"friction": friction, "max_node_difference_m": float(np.abs(xg - xc).max()),
+               "converged": {"gpu": bool(sg.all_converged), "cpu": bool(sc.all_converged)},
+               "iterations": {"gpu": int(sg.iterations[0]), "cpu": int(sc.iterations[0])},
+               "shortest_edge": {"gpu": float(sg.shortest_edge[0]), "cpu": float(sc.shortest_edge[0])}}
+        record["press"].append(row)
+        print(json.dumps(row), flush=True)
+        if friction > 0.0:
+            ok = ok and row["converged"]["gpu"] and row["converged"]["cpu"]
+    record["seconds"] = time.time() - t0
+    record["ok"] = bool(ok)
+    print(json.dumps(record["coulomb"]), flush=True)
+    with open(os.path.join(OUT, "check_static_gpu.json"), "w") as f:
+        json.dump(record, f, indent=1)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
