@@ -13,10 +13,12 @@ as the surface solver, :func:`~decafsim.kernels.xpbd_friction.friction_vertex`) 
 the Coulomb displacement relative to the hand surface and distributes it over the 4 nodes the
 same way (:func:`skin_friction`).
 
-Skin points share nodes, so both are Jacobi passes: :func:`scatter` adds a point's node
-corrections to ``delta`` and ``count`` (atomics), and :func:`apply_node` / :func:`apply_node_to`
-move a node by delta / count (averaging, Macklin et al. 2014); the Jacobi tet pass of
-kernels/xpbd_volumetric.py applies its sums the same way.
+Skin points share nodes. The contact is Gauss-Seidel in the CPU frame kernel (:func:`move_embedded`, point by
+point) and the COLOURED launches (kernels/xpbd_volumetric.py's ``contact_skin_colour``, colour by colour); JACOBI's
+:func:`skin_contact` and the friction are Jacobi passes: :func:`scatter` adds a point's node corrections to
+``delta`` and ``count`` (atomics), and :func:`apply_node` / :func:`apply_node_to` move a node by delta / count
+(averaging, Macklin et al. 2014; with shared nodes the averaged contact rests off the equilibrium,
+docs/volumetric.md); the Jacobi tet pass of kernels/xpbd_volumetric.py applies its sums the same way.
 """
 
 import warp as wp

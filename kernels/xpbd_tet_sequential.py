@@ -22,9 +22,10 @@ COLOURED / JACOBI launches).
 The skin contact passes read the hand's capsules at the substep's time from one buffer with a cull
 sphere per capsule (:func:`~decafsim.kernels.xpbd_contact.hand_capsules_now`, as the surface frame
 kernel), and are Gauss-Seidel over the skin points: each point's correction moves its nodes at once.
-The launches' contact pass is Jacobi (corrections averaged over the points that share a node), so the
-two paths agree exactly only where no two touching skin points share a node; where they do, averaging
-biases the rest state whatever the substeps (docs/volumetric.md) and this pass does not.
+The COLOURED launches visit the skin points by colour (kernels/xpbd_volumetric.py's ``contact_skin_colour``), so
+the two paths agree exactly where no two touching skin points share a node and otherwise differ by the order of
+their Gauss-Seidel sweeps; JACOBI averages the corrections of the points that share a node, which biases the rest
+state whatever the substeps (docs/volumetric.md).
 """
 
 import warp as wp

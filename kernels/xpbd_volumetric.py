@@ -20,10 +20,12 @@ then does not clear delta / count, which the backward pass reads again.
 """
 
 import warp as wp
-from decafsim.kernels.xpbd_contact import SOURCE_NONE
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_hands
 from decafsim.kernels.xpbd_embedded import (
     apply_node_to,
     embed,
+    embedded_inverse_mass,
+    near_hands,
     skin_contact,
     skin_friction,
 )
@@ -201,6 +203,75 @@ def contact_skin(
     skin_contact(j, skin_scene[j], skin_nodes, skin_weights, inv_mass, scene_hand_start, scene_hand_count,
                  hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
                  a0, b0, a1, b1, r0, r1, s, q, acc_in, src_in, delta, count, acc_out, src_out)
+
+
+@wp.kernel
+def contact_skin_colour(
+    offset: int,
+    skin_order: wp.array[wp.int32],
+    # Model:
+    skin_scene: wp.array[wp.int32],
+    skin_nodes: wp.array[wp.vec4i],
+    skin_weights: wp.array[wp.vec4],
+    inv_mass: wp.array[float],
+    scene_hand_start: wp.array[wp.int32],
+    scene_hand_count: wp.array[wp.int32],
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    # Control:
+    hand_lo: wp.array[wp.vec3],
+    hand_hi: wp.array[wp.vec3],
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    s: float,
+    # State in:
+    q_in: wp.array[wp.vec3],
+    acc_in: wp.array[float],
+    src_in: wp.array[wp.int32],
+    # State out:
+    q_out: wp.array[wp.vec3],
+    acc_out: wp.array[float],
+    src_out: wp.array[wp.int32],
+):
+    """Hand collision of one colour of skin points (``skin_order[offset + tid]``: no two share a node of nonzero
+    weight), Gauss-Seidel: each point's correction (w_k / (m_k W)) dp moves its nodes at once. Every node of
+    nonzero weight of the point is written to ``q_out`` (unmoved ones as in ``q_in``; the arrays may alias), so
+    ``copy_untouched`` of the colour's nodes completes an out-of-place pass."""
+    j = skin_order[offset + wp.tid()]
+    nodes = skin_nodes[j]
+    w = skin_weights[j]
+    p = embed(nodes, w, q_in)
+    ac = acc_in[j]
+    sr = src_in[j]
+    scene = skin_scene[j]
+    dp = wp.vec3(0.0, 0.0, 0.0)
+    big_w = float(0.0)
+    if near_hands(p, scene, scene_hand_start, scene_hand_count, hand_lo, hand_hi):
+        big_w = embedded_inverse_mass(nodes, w, inv_mass)
+        if big_w > 0.0:
+            d, dacc, sr_new = contact_hands(p, sr, scene, scene_hand_start, scene_hand_count, hand_capsule_start,
+                                            hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
+                                            a0, b0, a1, b1, r0, r1, s)
+            if dacc > 0.0:
+                dp = d
+                ac = ac + dacc
+                sr = sr_new
+    for k in range(4):
+        if w[k] != 0.0:
+            n = nodes[k]
+            x = q_in[n]
+            wk = inv_mass[n]
+            if wk > 0.0 and big_w > 0.0:
+                x = x + dp * (w[k] * wk / big_w)
+            q_out[n] = x
+    acc_out[j] = ac
+    src_out[j] = sr
 
 
 @wp.kernel

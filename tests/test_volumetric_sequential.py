@@ -1,9 +1,11 @@
 """The CPU frame kernel of SolverVolumetric (Schedule.SEQUENTIAL, kernels/xpbd_tet_sequential.py): a column's
 sag under gravity against linear elasticity, its rest state against the coloured Gauss-Seidel launches on the
-check block, skipped static tets, the warm-started polar rotation, and a batched finger press against the
-coloured launches."""
+check block, skipped static tets, the warm-started polar rotation, a batched finger press against the coloured
+launches, and an embedded skin whose points share nodes pressed against the float64 minimiser (the kernel's
+Gauss-Seidel skin contact, and the coloured launches' contact by skin colour)."""
 
 import numpy as np
+import pytest
 import warp as wp
 from decafsim.kernels.xpbd_tet import polar_rotation_warm
 from shapes import CHECK_BLOCK_YOUNGS, check_block
@@ -173,12 +175,10 @@ def test_finger_press_equals_the_coloured_launches_in_a_batch():
     assert err < 1e-6, f"sequential vs coloured finger press differ by {err * 1e9:.1f} nm (moved {moved * 1e3} mm)"
 
 
-def test_embedded_skin_press_converges_to_the_float64_minimiser_with_substeps():
-    """A skin of 176 points embedded 0.2 mm under the check block's top (they share 82 nodes) pressed 3 mm by a
-    frictionless 6 mm sphere: the frame kernel's Gauss-Seidel skin contact comes to rest within 5 % of the float64
-    minimiser (decafsim.solvers.reference_tet) at 100 x 10 and closer at every finer substep (measured 30.6, 13.4,
-    2.5 % at 10, 40, 100 substeps). The launches' Jacobi pass, which averages the corrections of points that share a
-    node, rests 25, 19, 24 % away: a fixed point that is no equilibrium (docs/volumetric.md)."""
+@pytest.fixture(scope="module")
+def embedded_press():
+    """176 skin points embedded 0.2 mm under the check block's top (sharing 82 nodes), a frictionless 6 mm sphere
+    pressed 3 mm into the top's centre over 10 frames: (model, sphere pose of frame f, float64 minimiser, peak [m])."""
     from decafsim.solvers import reference_tet as rt
 
     P, T, kin, top = block(8, 6, 3, 0.04, 0.03, lambda x: 0.012)
@@ -200,17 +200,43 @@ def test_embedded_skin_press_converges_to_the_float64_minimiser_with_substeps():
     control = model.control()
     control.set_hand(*sphere(ramp))
     eq = rt.equilibrium_tet(model, control, hand_path=[sphere(f) for f in range(ramp // 2, ramp)], tol=1e-10)
-    rest = model.rest_q.numpy().astype(np.float64)
-    peak = float(np.linalg.norm(eq.x - rest, axis=1).max())
-    errors = []
-    for substeps in (10, 40, 100):
-        solver = SolverVolumetric(model, substeps=substeps, iterations=10, damping=100.0, schedule="sequential")
-        sa, sb, c = model.state(), model.state(), model.control()
-        for f in range(1, 41):
-            c.set_hand(*sphere(f))
-            solver.step(sa, sb, c, 0.02)
-            sa, sb = sb, sa
-        errors.append(100.0 * float(np.linalg.norm(sa.q.numpy() - eq.x, axis=1).max()) / peak)
+    peak = float(np.linalg.norm(eq.x - model.rest_q.numpy(), axis=1).max())
+    return model, sphere, eq.x, peak
+
+
+def _press_error(embedded_press, schedule, substeps, frames):
+    """Max node distance from the minimiser after ``frames`` frames, in % of the peak."""
+    model, sphere, x_ref, peak = embedded_press
+    solver = SolverVolumetric(model, substeps=substeps, iterations=10, damping=100.0, schedule=schedule)
+    sa, sb, c = model.state(), model.state(), model.control()
+    for f in range(1, frames + 1):
+        c.set_hand(*sphere(f))
+        solver.step(sa, sb, c, 0.02)
+        sa, sb = sb, sa
+    return 100.0 * float(np.linalg.norm(sa.q.numpy() - x_ref, axis=1).max()) / peak
+
+
+def test_embedded_skin_press_converges_to_the_float64_minimiser_with_substeps(embedded_press):
+    """The frame kernel's Gauss-Seidel skin contact comes to rest within 5 % of the float64 minimiser
+    (decafsim.solvers.reference_tet) at 100 x 10 and closer at every finer substep (measured 30.6, 13.4, 2.5 % at 10,
+    40, 100 substeps). A pass that averages the corrections of points that share a node (JACOBI's) rests 25, 19, 24 %
+    away: a fixed point that is no equilibrium (docs/volumetric.md)."""
+    errors = [_press_error(embedded_press, "sequential", substeps, 40) for substeps in (10, 40, 100)]
     assert errors[2] < 5.0 and errors[0] > errors[1] > errors[2], (
         f"rest state vs the float64 minimiser at 10 / 40 / 100 substeps: {[round(e, 2) for e in errors]} % of the "
-        f"{peak * 1e3:.3f} mm peak")
+        f"{embedded_press[3] * 1e3:.3f} mm peak")
+
+
+def test_coloured_launches_resolve_the_embedded_skin_by_colour(embedded_press):
+    """COLOURED runs the skin contact colour by colour (no two points of a colour share a node): at 40 x 10 it rests
+    within 12 % of the minimiser (measured 9.0 %; the averaged pass 19.2 %), and its skin colours really share no
+    node of nonzero weight."""
+    model = embedded_press[0]
+    solver = SolverVolumetric(model, substeps=40, iterations=10, schedule="coloured")
+    nodes, w, order = model.skin_nodes.numpy(), model.skin_weights.numpy(), solver._skin_order.numpy()
+    for off, cnt in solver._skin_colours:
+        sel = order[off:off + cnt]
+        used = nodes[sel][w[sel] != 0.0]
+        assert len(np.unique(used)) == len(used), f"skin colour at {off} shares a node"
+    err = _press_error(embedded_press, "coloured", 40, 25)
+    assert err < 12.0, f"COLOURED rest state {err:.2f} % of the peak from the minimiser at 40 x 10"

@@ -105,6 +105,10 @@ class SolverVolumetric(SolverBase):
                          for k in range(model.colour_count)]
         if self.sequential:
             self._alloc_sequential()
+        # the launches' Gauss-Seidel skin contact: the skin points in colours that share no node
+        self._skin_gs = self.method == "gauss_seidel" and not self.sequential and model.hand_count > 0
+        if self._skin_gs:
+            self._alloc_skin_colours()
         self._slots = []
         self.tape_bytes = 0
         if model.requires_grad:
@@ -140,6 +144,46 @@ class SolverVolumetric(SolverBase):
         self._pk.append(wp.zeros(groups * GROUP_FIELDS * LANES, dtype=float, device=dev))
         self._pk.append(wp.zeros(groups * 4 * LANES, dtype=wp.int32, device=dev))
         self._lanes = 1  # corotated tets LANES at a time (SIMD groups); 0: one by one
+
+    def _alloc_skin_colours(self):
+        """Skin points coloured so that no two of a colour share a node of nonzero weight (greedy, all scenes at
+        once: replicas colour alike), their colour-major order, and per colour the nodes it writes."""
+        from ...geometry.coloring import color_constraints, color_order
+
+        m, dev = self.model, self.model.device
+        nodes, w = m.skin_nodes.numpy(), m.skin_weights.numpy()
+        lead = nodes[np.arange(len(nodes)), np.argmax(np.abs(w), axis=1)]
+        idx = np.where(w != 0.0, nodes, lead[:, None])  # a zero weight's node moves with no point: no conflict
+        order, offsets = color_order(color_constraints(idx, m.node_count))
+        self._skin_order = wp.array(order.astype(np.int32), dtype=wp.int32, device=dev)
+        self._skin_colours = [(int(offsets[k]), int(offsets[k + 1] - offsets[k])) for k in range(len(offsets) - 1)]
+        self._skin_touched = []
+        for off, cnt in self._skin_colours:
+            t = np.zeros(m.node_count, np.int32)
+            sel = order[off:off + cnt]
+            t[idx[sel].ravel()] = 1
+            self._skin_touched.append(wp.array(t, dtype=wp.int32, device=dev))
+
+    def _skin_pass(self, contact, q, acc, src, buffers=None):
+        """COLOURED's skin contact on ``q``, Gauss-Seidel by skin colour (kernels/xpbd_volumetric.py's
+        ``contact_skin_colour``): in place, or on the tape out of place into ``buffers`` (``q_col``: the nodes
+        after each colour; ``acc`` / ``src``). Returns the pass's (q, acc, src). JACOBI keeps the averaged Jacobi
+        pass (``contact_skin``)."""
+        from ...kernels import xpbd_misc as km
+        from ...kernels import xpbd_volumetric as kv
+
+        dev = self.model.device
+        # every point is in one colour and reads only its own acc / src: all colours read the pass's input arrays
+        acc_out, src_out = (acc, src) if buffers is None else (buffers["acc"], buffers["src"])
+        for k, (off, cnt) in enumerate(self._skin_colours):
+            q_out = q if buffers is None else buffers["q_col"][k]
+            if buffers is not None:
+                wp.launch(km.copy_untouched, dim=self.model.node_count, device=dev, inputs=[self._skin_touched[k], q],
+                          outputs=[q_out])
+            wp.launch(kv.contact_skin_colour, dim=cnt, device=dev, inputs=[off, self._skin_order] + contact
+                      + [q, acc, src], outputs=[q_out, acc_out, src_out])
+            q = q_out
+        return q, acc_out, src_out
 
     def _step_sequential(self, state_in, state_out, control, dt):
         """The CPU frame kernel (kernels/xpbd_tet_sequential.py): one launch for all substeps of all scenes."""
@@ -179,16 +223,19 @@ class SolverVolumetric(SolverBase):
         gs, hands = self.method == "gauss_seidel", m.hand_count > 0
         # nodes / skin points of one Jacobi or contact pass: summed corrections and their counts
         jac = lambda n, rows: dict(delta=z(n), count=z(n, float, False), q=z(n), **rows)  # noqa: E731
+        # a contact pass's skin arrays, and with Gauss-Seidel skin colours (COLOURED) its nodes after each colour
+        skin_rows = lambda: dict(acc=z(S, float), src=z(S, wp.int32, False),  # noqa: E731
+                                 q_col=[z(N) for _ in self._skin_colours] if self._skin_gs else [])
         for _ in range(frames):
             slot = dict(lo=z(H, rg=False), hi=z(H, rg=False), sub=[])
             for _ in range(self.substeps):
                 sub = dict(x_prev=z(N), q0=z(N), q_end=z(N), qd_end=z(N), fric=jac(N, {}), it=[],
-                           post=jac(N, dict(acc=z(S, float), src=z(S, wp.int32, False))) if hands else None)
+                           post=jac(N, skin_rows()) if hands else None)
                 for _ in range(self.iterations):
                     sub["it"].append(dict(
                         lam=z(T, wp.vec2), q_col=[z(N) for _ in self._colours] if gs else [],
                         jacobi=None if gs else jac(N, {}),
-                        contact=jac(N, dict(acc=z(S, float), src=z(S, wp.int32, False))) if hands else None))
+                        contact=jac(N, skin_rows()) if hands else None))
                 slot["sub"].append(sub)
             self._slots.append(slot)
         self.tape_bytes = _bytes(self._slots)
@@ -273,7 +320,9 @@ class SolverVolumetric(SolverBase):
                     wp.launch(kv.solve_tets_jacobi, dim=T, device=dev, inputs=[self._material] + tet_model + [q, self._lam],
                               outputs=[self._lam, self._delta, self._count])
                     wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[1, q, self._delta, self._count], outputs=[q])
-                if m.hand_count:
+                if self._skin_gs:
+                    self._skin_pass(contact, q, self._acc, self._src)
+                elif m.hand_count:
                     wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, self._acc, self._src],
                               outputs=[self._delta, self._count, self._acc, self._src])
                     wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[1, q, self._delta, self._count], outputs=[q])
@@ -285,8 +334,11 @@ class SolverVolumetric(SolverBase):
                 # friction moves skin points along the finger, where it curves some back inside: one more
                 # contact pass after it (applied by finish_nodes) leaves the skin outside the hand
                 wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[1, q, self._delta, self._count], outputs=[q])
-                wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, self._acc, self._src],
-                          outputs=[self._delta, self._count, self._acc, self._src])
+                if self._skin_gs:
+                    self._skin_pass(contact, q, self._acc, self._src)
+                else:
+                    wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, self._acc, self._src],
+                              outputs=[self._delta, self._count, self._acc, self._src])
             wp.launch(kv.finish_nodes, dim=N, device=dev, inputs=[h, damp, 1, self._x_prev, q, self._delta, self._count],
                       outputs=[q, qd])
 
@@ -343,7 +395,9 @@ class SolverVolumetric(SolverBase):
                     wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[0, q, p["delta"], p["count"]], outputs=[p["q"]])
                     q = p["q"]
                 lam = r["lam"]
-                if m.hand_count:
+                if self._skin_gs:
+                    q, acc, src = self._skin_pass(contact, q, acc, src, buffers=r["contact"])
+                elif m.hand_count:
                     p = r["contact"]
                     zero(p)
                     wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, acc, src],
@@ -363,8 +417,11 @@ class SolverVolumetric(SolverBase):
                 wp.launch(kv.apply_delta, dim=N, device=dev, inputs=[0, q, f["delta"], f["count"]], outputs=[f["q"]])
                 q, f = f["q"], b["post"]
                 zero(f)
-                wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, acc, src],
-                          outputs=[f["delta"], f["count"], f["acc"], f["src"]])
+                if self._skin_gs:  # in colours into f's node buffers; f's delta / count stay zero for finish_nodes
+                    q, acc, src = self._skin_pass(contact, q, acc, src, buffers=f)
+                else:
+                    wp.launch(kv.contact_skin, dim=SK, device=dev, inputs=contact + [q, acc, src],
+                              outputs=[f["delta"], f["count"], f["acc"], f["src"]])
             wp.launch(kv.finish_nodes, dim=N, device=dev, inputs=[h, damp, 0, b["x_prev"], q, f["delta"], f["count"]],
                       outputs=[q_end, qd_end])
             q, qd = q_end, qd_end
