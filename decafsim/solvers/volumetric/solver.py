@@ -235,7 +235,7 @@ class SolverVolumetric(SolverBase):
                     sub["it"].append(dict(
                         lam=z(T, wp.vec2), q_col=[z(N) for _ in self._colours] if gs else [],
                         jacobi=None if gs else jac(N, {}),
-                        contact=jac(N, skin_rows()) if hands else None))
+                        contact=(skin_rows() if self._skin_gs else jac(N, skin_rows())) if hands else None))
                 slot["sub"].append(sub)
             self._slots.append(slot)
         self.tape_bytes = _bytes(self._slots)
