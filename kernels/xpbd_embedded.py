@@ -87,6 +87,55 @@ def near_hands(p: wp.vec3, scene: int, scene_hand_start: wp.array[wp.int32], sce
 
 
 @wp.func
+def skin_contact_correction(
+    nodes: wp.vec4i,
+    w: wp.vec4,
+    scene: int,
+    inv_mass: wp.array[float],
+    scene_hand_start: wp.array[wp.int32],
+    scene_hand_count: wp.array[wp.int32],
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    hand_lo: wp.array[wp.vec3],
+    hand_hi: wp.array[wp.vec3],
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    s: float,
+    q: wp.array[wp.vec3],
+    acc: float,
+    src: int,
+):
+    """The hand collision of one embedded skin point (Eq. 19): (dp [m], W [1/kg], acc + removed penetration, source,
+    1 if the point touches a hand else 0); its nodes move by (w_k / (m_k W)) dp (:func:`scatter` for a Jacobi
+    pass, directly for a Gauss-Seidel one)."""
+    p = embed(nodes, w, q)
+    dp = wp.vec3(0.0, 0.0, 0.0)
+    big_w = float(0.0)
+    hit = int(0)
+    ac = acc
+    sr = src
+    if near_hands(p, scene, scene_hand_start, scene_hand_count, hand_lo, hand_hi):
+        big_w = embedded_inverse_mass(nodes, w, inv_mass)
+        if big_w > 0.0:
+            d, dacc, sr_new = contact_hands(
+                p, sr, scene, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+                hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,
+            )
+            if dacc > 0.0:
+                dp = d
+                ac = ac + dacc
+                sr = sr_new
+                hit = 1
+    return dp, big_w, ac, sr, hit
+
+
+@wp.func
 def skin_contact(
     j: int,
     scene: int,
@@ -126,20 +175,11 @@ def skin_contact(
     """
     nodes = skin_nodes[j]
     w = skin_weights[j]
-    p = embed(nodes, w, q)
-    ac = acc_in[j]
-    sr = src_in[j]
-    if near_hands(p, scene, scene_hand_start, scene_hand_count, hand_lo, hand_hi):
-        big_w = embedded_inverse_mass(nodes, w, inv_mass)
-        if big_w > 0.0:
-            dp, dacc, sr_new = contact_hands(
-                p, sr, scene, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
-                hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s,
-            )
-            if dacc > 0.0:
-                scatter(nodes, w, inv_mass, big_w, dp, delta, count)
-                ac = ac + dacc
-                sr = sr_new
+    dp, big_w, ac, sr, hit = skin_contact_correction(
+        nodes, w, scene, inv_mass, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+        hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s, q, acc_in[j], src_in[j])
+    if hit != 0:
+        scatter(nodes, w, inv_mass, big_w, dp, delta, count)
     acc_out[j] = ac
     src_out[j] = sr
 

@@ -20,13 +20,12 @@ then does not clear delta / count, which the backward pass reads again.
 """
 
 import warp as wp
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_hands
+from decafsim.kernels.xpbd_contact import SOURCE_NONE
 from decafsim.kernels.xpbd_embedded import (
     apply_node_to,
     embed,
-    embedded_inverse_mass,
-    near_hands,
     skin_contact,
+    skin_contact_correction,
     skin_friction,
 )
 from decafsim.kernels.xpbd_tet import tet_correction, tet_project
@@ -246,28 +245,15 @@ def contact_skin_colour(
     j = skin_order[offset + wp.tid()]
     nodes = skin_nodes[j]
     w = skin_weights[j]
-    p = embed(nodes, w, q_in)
-    ac = acc_in[j]
-    sr = src_in[j]
-    scene = skin_scene[j]
-    dp = wp.vec3(0.0, 0.0, 0.0)
-    big_w = float(0.0)
-    if near_hands(p, scene, scene_hand_start, scene_hand_count, hand_lo, hand_hi):
-        big_w = embedded_inverse_mass(nodes, w, inv_mass)
-        if big_w > 0.0:
-            d, dacc, sr_new = contact_hands(p, sr, scene, scene_hand_start, scene_hand_count, hand_capsule_start,
-                                            hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
-                                            a0, b0, a1, b1, r0, r1, s)
-            if dacc > 0.0:
-                dp = d
-                ac = ac + dacc
-                sr = sr_new
+    dp, big_w, ac, sr, hit = skin_contact_correction(
+        nodes, w, skin_scene[j], inv_mass, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+        hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1, s, q_in, acc_in[j], src_in[j])
     for k in range(4):
         if w[k] != 0.0:
             n = nodes[k]
             x = q_in[n]
             wk = inv_mass[n]
-            if wk > 0.0 and big_w > 0.0:
+            if hit != 0 and wk > 0.0:
                 x = x + dp * (w[k] * wk / big_w)
             q_out[n] = x
     acc_out[j] = ac

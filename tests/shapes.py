@@ -1,7 +1,8 @@
 """Small meshes that the solver tests and the GPU check scripts share (numpy only).
 
 ``grid``: a flat triangle sheet; ``box``: a closed box mesh; ``sheet_over_box``: a sheet above a box collider; ``tet_block``: a structured tetrahedral tissue block on a
-rigid base; ``check_block``: the one block the volumetric checks share; ``colour_conflicts``: checks a constraint colouring. Imported as
+rigid base; ``check_block``: the one block the volumetric checks share; ``colour_conflicts``: checks a constraint colouring;
+``tracked_vertex_sheet`` / ``normal_tangential``: the static friction checks' one free vertex and its contact force. Imported as
 ``from shapes import ...`` (pytest puts tests/ on sys.path; the scripts in benchmarks/gpu
 insert it).
 """
@@ -79,3 +80,22 @@ def colour_conflicts(idx, colours):
         v = np.concatenate([np.unique(r) for r in idx[colours == k]])
         bad += len(v) - len(np.unique(v))
     return bad
+
+
+def tracked_vertex_sheet():
+    """A 5 x 5 sheet of 4 mm edges pinned but for its centre vertex, which only its tracking spring holds (the static
+    friction checks): (V, F, centre index, pinned bool [N], track weight [N])."""
+    V, F = grid(5, 5, 0.004)
+    centre = len(V) // 2
+    pinned = np.ones(len(V), bool)
+    pinned[centre] = False
+    weight = np.zeros(len(V))
+    weight[centre] = 1.0
+    return V, F, centre, pinned, weight
+
+
+def normal_tangential(force, x, centre):
+    """(normal, tangential) parts [N] of a contact ``force`` on a point ``x`` of a sphere centred at ``centre``."""
+    n = (x - centre) / np.linalg.norm(x - centre)
+    normal = float(force @ n)
+    return normal, float(np.linalg.norm(force - normal * n))

@@ -9,7 +9,7 @@ import pytest
 from decafsim.errors import SolverError
 from decafsim.sim.scene import SceneBuilder
 from decafsim.solvers import SolverStatic
-from shapes import grid
+from shapes import normal_tangential, tracked_vertex_sheet
 
 MU = 0.5
 RADIUS = 0.1
@@ -20,12 +20,7 @@ def _one_vertex(mu):
     """A 5 x 5 sheet (4 mm edges) pinned but for its centre vertex, which only its tracking spring holds (1,000 N/m;
     the edges' 1e-3 N/m and hinges' 1e-6 N m are ~1e-6 of the contact force), and one hand of Coulomb
     coefficient ``mu``: (model, centre index, rest positions)."""
-    V, F = grid(5, 5, 0.004)
-    centre = len(V) // 2
-    pinned = np.ones(len(V), bool)
-    pinned[centre] = False
-    weight = np.zeros(len(V))
-    weight[centre] = 1.0
+    V, F, centre, pinned, weight = tracked_vertex_sheet()
     b = SceneBuilder()
     b.add_head(V, F, pinned=pinned, stretch_compliance_range=(1.0e3,) * 2, bend_compliance_range=(1.0e6,) * 2,
                track_weight=weight)
@@ -51,12 +46,6 @@ def _press_then_shift(model, centre, V, shift, **options):
     return x, k * (x - V[centre]), c2, (first, second)
 
 
-def _normal_tangential(force, x, centre_of_sphere):
-    n = (x - centre_of_sphere) / np.linalg.norm(x - centre_of_sphere)
-    normal = float(force @ n)
-    return normal, float(np.linalg.norm(force - normal * n))
-
-
 def test_a_small_shift_sticks_the_vertex_to_the_sphere():
     """Shifted 0.2 mm (the spring's 0.2 N against mu N = 0.5 N): the vertex moves with the sphere, within the 1 % the
     slip regularisation allows (stiffness 2 mu N / eps = 1e5 N/m against the spring's 1e3), and stays on it."""
@@ -66,7 +55,7 @@ def test_a_small_shift_sticks_the_vertex_to_the_sphere():
     assert all(s.all_converged for s in stats), stats
     moved = x[0] - V[centre][0]
     assert abs(moved - shift) <= 0.02 * shift, f"the sticking vertex moved {moved * 1e3:.4f} mm of the {shift * 1e3} mm"
-    normal, tangential = _normal_tangential(force, x, c)
+    normal, tangential = normal_tangential(force, x, c)
     assert tangential < MU * normal, (tangential, normal)
     assert abs(np.linalg.norm(x - c) - RADIUS) < 1e-6, "the vertex left the sphere's surface"
 
@@ -78,7 +67,7 @@ def test_a_large_shift_slides_with_the_tangential_force_mu_n():
     shift = 2.0e-3
     x, force, c, stats = _press_then_shift(model, centre, V, shift, friction=True)
     assert all(s.all_converged for s in stats), stats
-    normal, tangential = _normal_tangential(force, x, c)
+    normal, tangential = normal_tangential(force, x, c)
     assert normal > 0.9, f"normal force {normal:.4f} N, expected ~1 N (1,000 N/m x 1 mm)"
     assert abs(tangential / normal - MU) <= 0.01 * MU, f"tangential / normal force {tangential / normal:.5f}, mu {MU}"
     assert 0.0 < x[0] - V[centre][0] < 0.5 * shift, f"the sliding vertex moved {(x[0] - V[centre][0]) * 1e3:.4f} mm"
@@ -89,7 +78,7 @@ def test_without_friction_the_contact_force_is_normal():
     the normal force) however far the sphere moves."""
     model, centre, V = _one_vertex(MU)
     x, force, c, stats = _press_then_shift(model, centre, V, 2.0e-3, friction=False)
-    normal, tangential = _normal_tangential(force, x, c)
+    normal, tangential = normal_tangential(force, x, c)
     assert tangential <= 1e-3 * normal, (tangential, normal)
 
 

@@ -31,25 +31,14 @@ MU, RADIUS, DEPTH = 0.5, 0.1, 0.001
 """tests/test_static_friction.py's case: the hand's coefficient, the sphere's radius [m] and press depth [m]."""
 
 
-def _normal_tangential(force, x, centre):
-    n = (x - centre) / np.linalg.norm(x - centre)
-    normal = float(force @ n)
-    return normal, float(np.linalg.norm(force - normal * n))
-
-
 def coulomb(device):
     """Per shift ("stick" 0.2 mm, "slide" 2 mm): the vertex's move over the sphere's, tangential / normal contact
     force and convergence on ``device``; "ok": sticking within 2 % and sliding at mu within 1 %."""
     from decafsim.sim.scene import SceneBuilder
     from decafsim.solvers import SolverStatic
-    from shapes import grid
+    from shapes import normal_tangential, tracked_vertex_sheet
 
-    V, F = grid(5, 5, 0.004)
-    centre = len(V) // 2
-    pinned = np.ones(len(V), bool)
-    pinned[centre] = False
-    weight = np.zeros(len(V))
-    weight[centre] = 1.0
+    V, F, centre, pinned, weight = tracked_vertex_sheet()
     b = SceneBuilder()
     b.add_head(V, F, pinned=pinned, stretch_compliance_range=(1.0e3,) * 2, bend_compliance_range=(1.0e6,) * 2,
                track_weight=weight)
@@ -68,7 +57,7 @@ def coulomb(device):
         stats = solver.solve(state, control)
         x = state.q.numpy().astype(np.float64)[centre]
         k = float(control.track_weight.numpy()[centre] / model.track_compliance.numpy()[centre])
-        normal, tangential = _normal_tangential(k * (x - V[centre]), x, c2)
+        normal, tangential = normal_tangential(k * (x - V[centre]), x, c2)
         out[name] = {"moved_fraction": float((x[0] - V[centre][0]) / shift), "tangential_over_normal":
                      tangential / normal, "converged": bool(stats.all_converged)}
     out["ok"] = bool(abs(out["stick"]["moved_fraction"] - 1.0) <= 0.02
