@@ -1,6 +1,9 @@
-"""Capture cost per frame on the CPU: the global fit (paper Sec. 3.3) and DefConNet / DePriNet inference.
+"""Capture cost per frame: the global fit (paper Sec. 3.3) and DefConNet / DePriNet inference.
 
-The issue's bound: fitting costs at most 1 s per frame on the 2-core CPU. One generated episode
+The bounds: fitting costs at most 1 s per frame on the 2-core CPU, and at least 20 frames/s on an H100 with
+``--device cuda`` (the fit's torch tensors and Warp kernels on the GPU; the start and the DePriNet draws stay on
+the CPU). On CUDA each row is also fitted once on the CPU, and the record keeps how far apart the two fits
+end (``cpu_agreement``: largest vertex distance [mm], PVE difference [mm], final loss ratio). One generated episode
 (``--frames`` 30 at 128 px, seed 5, XPBD 2 x 2; generation is not timed; ``--data`` reuses a dataset) is
 fitted the way the capture benchmark's ``ours`` row fits it under the ``paper`` preset
 (``learning.benchmark.row_config``: 150 warm-up + 50 full steps, u = 100 DePriNet candidates re-drawn
@@ -18,6 +21,7 @@ frame of the episode (windows of 5, batches of 8), and one DePriNet draw of u = 
 
     python benchmarks/tables.py --record python benchmarks/bench_capture.py --json benchmarks/results/bench_capture_cpu.json
     python benchmarks/bench_capture.py --frames 8 --repeat 1                 # a quick look
+    python benchmarks/bench_capture.py --device cuda --json OUT/bench_capture_h100.json   # benchmarks/gpu: fit
 """
 
 import argparse
@@ -77,6 +81,8 @@ def main(argv=None):
     parser.add_argument("--repeat", type=int, default=2, help="timed fits per configuration")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the capture benchmark's --threads)")
     parser.add_argument("--deprinet", help="a DePriNet checkpoint (default: the preset's size, seeded random weights)")
+    parser.add_argument("--device", default="cpu", help="where the fits run: cpu, cuda or cuda:K (default cpu)")
+    parser.add_argument("--no-inference", action="store_true", help="time the fits only (no DefConNet / DePriNet rows)")
     parser.add_argument("--json", help="write the records here")
     args = parser.parse_args(argv)
 
@@ -89,11 +95,13 @@ def main(argv=None):
     from decafsim.assets import default_hand, default_head
     from decafsim.learning.benchmark import PRESETS, row_config
     from decafsim.learning.detector import DetectorModel
-    from decafsim.learning.fitting import FitInputs, fit_sequence
+    from decafsim.learning.fitting import FitInputs, fit_devices, fit_sequence
     from decafsim.learning.networks import DefConNet, DePriNet
     from decafsim.learning.observe import defconnet_on_crops
     from decafsim.learning.train import load_checkpoint
 
+    device = args.device
+    wdev = fit_devices(device)[1]  # refused before any work
     preset = PRESETS[args.preset]
     root = episode_dataset(args.data, args.frames, args.seed, args.resolution)
     episode = decafsim.data.dataset.open(root).episode(args.episode)
@@ -104,27 +112,38 @@ def main(argv=None):
     torch.manual_seed(0)
     deprinet = (load_checkpoint(args.deprinet).model if args.deprinet else DePriNet(hidden=preset.deprinet_hidden)).eval()
     common = {"frames": T, "episode": int(episode.id), "data": os.path.abspath(root), "preset": preset.name,
-              "torch_threads": int(args.threads), "device_name": "CPU", "machine": platform.processor() or platform.machine(),
-              "cpu_count": os.cpu_count()}
+              "torch_threads": int(args.threads), "device": str(device),
+              "device_name": torch.cuda.get_device_name(wdev.ordinal) if wdev.is_cuda else "CPU",
+              "machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count()}
     records = []
 
     fit_sequence(inputs, row_config("ours", preset), head_model=head, hand_model=hand, depth_prior=deprinet,
-                 progress=False)  # compiles the kernels
+                 progress=False, device=device)  # compiles the kernels
     for name, prior in (("ours", deprinet), ("ours_without_depth", None)):
         config = row_config(name, preset)
         load, times = os.getloadavg()[0], []
         for _ in range(max(int(args.repeat), 1)):
             t0 = time.perf_counter()
-            result = fit_sequence(inputs, config, head_model=head, hand_model=hand, depth_prior=prior, progress=False)
+            result = fit_sequence(inputs, config, head_model=head, hand_model=hand, depth_prior=prior, progress=False,
+                                  device=device)
+            if wdev.is_cuda:
+                torch.cuda.synchronize(wdev.ordinal)
             times.append(time.perf_counter() - t0)
         s = statistics.median(times)
+        extra = {}
+        if wdev.is_cuda:  # the same fit on the CPU: how far the two devices' fits end apart
+            ref = fit_sequence(inputs, config, head_model=head, hand_model=hand, depth_prior=prior, progress=False)
+            extra["cpu_agreement"] = agreement(result, ref, inputs, episode, face_mask)
         rec = {"case": "fit", "row": name, "warmup_iterations": config.warmup_iterations, "iterations": config.iterations,
                "depth_samples": config.depth_samples if prior is not None else 0, "fit_s": s, "fit_s_per_frame": s / T,
-               "fit_s_each": times, "load_average_1min": load, "errors": fit_errors(result, inputs, episode, face_mask),
-               **common}
+               "fit_s_each": times, "frames_per_s": T / s, "load_average_1min": load,
+               "errors": fit_errors(result, inputs, episode, face_mask), **extra, **common}
         records.append(rec)
         print(f"fit {name:<20} {T} frames: {s:7.2f} s = {s / T:.3f} s/frame (each {', '.join(f'{x:.2f}' for x in times)} s; "
-              f"load {load:.1f}); PVE {rec['errors']['pve_mm']:.2f} mm, PVE-rel {rec['errors']['pve_rel_mm']:.2f} mm", flush=True)
+              f"load {load:.1f}); PVE {rec['errors']['pve_mm']:.2f} mm, PVE-rel {rec['errors']['pve_rel_mm']:.2f} mm"
+              + (f"; against the CPU {extra['cpu_agreement']}" if extra else ""), flush=True)
+    if args.no_inference:
+        return write(records, args.json)
 
     defconnet = DefConNet(head.vertex_count, hand.vertex_count, hidden=preset.defconnet_hidden,
                           sequence_length=preset.sequence_length)
@@ -154,12 +173,27 @@ def main(argv=None):
     records.append({"case": "deprinet", "samples": preset.depth_samples, "hidden": preset.deprinet_hidden, "s": s,
                     "s_per_frame": s / T, "s_each": times[1:], "load_average_1min": os.getloadavg()[0], **common})
     print(f"DePriNet (u = {preset.depth_samples}): {s / T * 1e3:.2f} ms/frame", flush=True)
-    if args.json:
-        tmp = args.json + ".tmp"
+    write(records, args.json)
+
+
+def agreement(result, ref, inputs, episode, face_mask) -> dict:
+    """How far a device's fit ends from the CPU's fit of the same inputs: the largest head / hand vertex distance
+    [mm], the PVE difference [mm] and the final loss ratio."""
+    mm = 1e3
+    head = float(np.abs(result.head_vertices - ref.head_vertices).max() * mm)
+    hand = float(np.abs(result.hand_vertices - ref.hand_vertices).max() * mm)
+    pve = fit_errors(result, inputs, episode, face_mask)["pve_mm"] - fit_errors(ref, inputs, episode, face_mask)["pve_mm"]
+    return {"head_max_mm": head, "hand_max_mm": hand, "pve_difference_mm": float(pve),
+            "final_loss_ratio": float(result.final["total"] / ref.final["total"])}
+
+
+def write(records, path):
+    if path:
+        tmp = path + ".tmp"
         with open(tmp, "w") as f:
             json.dump(records, f, indent=2)
             f.write("\n")
-        os.replace(tmp, args.json)
+        os.replace(tmp, path)
 
 
 if __name__ == "__main__":

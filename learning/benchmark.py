@@ -203,14 +203,15 @@ def _deprinet_seconds(deprinet, inputs, samples):
 
 
 def fit_row(episode, row, *, preset, detector, models, head, hand, neck_mask, contact_mask=None, frames=None,
-            observed=None) -> dict:
+            observed=None, device="cpu") -> dict:
     """One row's prediction for one test episode (the arrays of ``DIR/predictions/<row>/``).
 
     ``models``: {"defconnet", "defconnet_unseen", "deprinet", "image_size"}. ``head`` / ``hand``: the episode's
     models (:func:`decafsim.io.decaf.episode_models`); ``neck_mask`` bool [V]: head vertices DefConNet's
     deformation (and contact, unless ``contact_mask`` bool [V] is given) is zeroed on. Every row but ``oracle``
     reads the episode through :func:`~decafsim.learning.observe.observe_episode` only. ``observed`` caches
-    {network name: (inputs, network seconds)} between the rows of one episode.
+    {network name: (inputs, network seconds)} between the rows of one episode. ``device``: where the fit runs
+    (:func:`~decafsim.learning.fitting.fit_sequence`).
     """
     from .fitting import fit_sequence
     from .observe import observe_episode
@@ -235,7 +236,8 @@ def fit_row(episode, row, *, preset, detector, models, head, hand, neck_mask, co
     if prior is not None:
         net_s = net_s + _deprinet_seconds(prior, inputs, config.depth_samples)
     t0 = time.perf_counter()
-    result = fit_sequence(inputs, config, head_model=head, hand_model=hand, init=None, depth_prior=prior, progress=False)
+    result = fit_sequence(inputs, config, head_model=head, hand_model=hand, init=None, depth_prior=prior, progress=False,
+                          device=device)
     seconds = time.perf_counter() - t0
     if row == "benchmark":
         nan = lambda a: np.full(np.shape(a), np.nan)  # noqa: E731
@@ -262,6 +264,7 @@ class FitTask:
     checkpoints: dict
     resume: bool = False
     user_models: object = None
+    device: str = "cpu"
 
 
 _CHECKPOINTS = {}  # per process: (checkpoint path, mtime, size) -> the loaded checkpoint
@@ -308,7 +311,8 @@ def fit_episode(task: FitTask) -> dict:
             except Exception:  # noqa: BLE001  a damaged file is fitted again
                 pass
         pred = fit_row(ep, row, preset=P, detector=task.detector, models=nets, head=m.head, hand=m.hand,
-                       neck_mask=m.no_deformation, contact_mask=m.no_contact, frames=frames, observed=observed)
+                       neck_mask=m.no_deformation, contact_mask=m.no_contact, frames=frames, observed=observed,
+                       device=task.device)
         write_prediction(task.out, row, ep.id, **pred)
         out.append((row, pred["fit_seconds"] / len(pred["frames"])))
     return {"episode": int(ep.id), "rows": out}
@@ -339,15 +343,15 @@ def preset_detector_noise(out) -> float:
 
 
 def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resume=False, detector_noise=None,
-                          weights=None, unseen_action=None, models=None, workers=1, progress=True, command=None,
-                          log=print) -> dict:
+                          weights=None, unseen_action=None, models=None, workers=1, fit_device="cpu", progress=True,
+                          command=None, log=print) -> dict:
     """Run (or resume) the capture benchmark into ``out`` (module docstring); returns {"json", "md", "fig12", "fig13", "rows"}.
 
     Args:
         preset: "smoke" / "paper" or a :class:`Preset`; data: an existing dataset to split instead of generating,
             or a Decaf release folder (its train/ and test/ subjects; the release's FLAME and MANO are fitted);
-        device: Warp device of the generator and torch device of the training ("cuda": both on the GPU; the
-            fit runs on the CPU); resume: skip finished stages;
+        device: Warp device of the generator and torch device of the training ("cuda": both on the GPU);
+            resume: skip finished stages;
         detector_noise: the detector model's ``scale`` (0: exact keypoints, the ceiling; None: 1, or 0 on a Decaf
             release, whose keypoints are the detectors' output already);
         weights: a local ResNet-18 state dict for DefConNet's encoders; unseen_action: an action
@@ -358,7 +362,8 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
             files without it;
         workers: test episodes fitted side by side in that many processes (one torch thread each: the same
             predictions as one process, bitwise), and the (row, episode) pairs scored in as many (the same
-            table); progress: bars; command: the command line recorded in index.json;
+            table); fit_device: where the fits run (:func:`~decafsim.learning.fitting.fit_sequence`; not a setting
+            ``resume`` compares: the devices' fits agree to float32 rounding), recorded in the fit stage; progress: bars; command: the command line recorded in index.json;
             log: callable(str) or None.
 
     Raises:
@@ -444,7 +449,8 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
         checkpoints = {k: v["checkpoint"] for k, v in trained.items()}
         tasks = [FitTask(out=os.fspath(out), test_root=split.test_root, episode_index=int(i), rows=tuple(rows),
                          preset=P, detector=detector, checkpoints=checkpoints, resume=bool(resume),
-                         user_models=models if data is not None else None) for i in split.test_episodes]
+                         user_models=models if data is not None else None, device=str(fit_device))
+                 for i in split.test_episodes]
         bar = tqdm(total=len(rows) * len(tasks), desc="fit", unit="fit", disable=not progress, dynamic_ncols=True)
         fitted = 0
 
@@ -468,7 +474,7 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
                 for fut in cf.as_completed([pool.submit(fit_episode, t) for t in tasks]):
                     done(fut.result())
         bar.close()
-        return {"fits": fitted, "workers": int(workers)}
+        return {"fits": fitted, "workers": int(workers), "device": str(fit_device)}
 
     stage("fit", fit_all)
     wall = 0.0

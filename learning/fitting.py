@@ -22,12 +22,14 @@ frames of a sequence, everything else is per frame; the final head is V_f* = F(P
 in the canonical head frame (the dataset's ``head_displacement``).
 """
 
+import contextlib
 import dataclasses
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import warp as wp
 
 from decafsim.errors import DecafsimError, ShapeError, TrainingError
 
@@ -35,8 +37,8 @@ from .fit_params import FitParams
 from .fitting_terms import (TERM_SLOTS, GeometryTerms, HandFK, TemporalSmoothness, TorchHeadModel,
                             axis_angle_to_matrix_torch, default_init, fit_metrics, project_points)
 
-__all__ = ["FitConfig", "FitInputs", "FitParams", "FitResult", "DepthPriorSamples", "fit_sequence", "fit_metrics",
-           "LOSS_TERMS"]
+__all__ = ["FitConfig", "FitInputs", "FitParams", "FitResult", "DepthPriorSamples", "fit_sequence", "fit_devices",
+           "fit_metrics", "LOSS_TERMS"]
 
 #: Names of the per-term loss history (unweighted values; the weights are in :class:`FitConfig`).
 LOSS_TERMS = ("face_2d", "face_reg", "hand_2d", "hand_reg", "touch", "collision", "regdef", "depth", "total")
@@ -361,7 +363,7 @@ def _depth_samples(depth_prior, inputs, head_rotation, config, generator):
 
 
 def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_model, hand_model, init=None,
-                 depth_prior=None, progress: bool = True) -> FitResult:
+                 depth_prior=None, progress: bool = True, device="cpu") -> FitResult:
     """Solve Eq. 4 for T frames (see the module docstring).
 
     Args:
@@ -374,11 +376,17 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
             starts from :func:`~decafsim.learning.fitting_terms.default_init` (the observations alone).
         depth_prior: a DePriNet (``decafsim.learning.DePriNet``), :class:`DepthPriorSamples` or None (no Eq. 13).
         progress: print a line every 10 % of the iterations.
+        device: where the optimisation runs: "cpu", "cuda" or "cuda:K" (torch's tensors and Warp's kernels
+            alike; the start, DePriNet's draws and the quasi-static deformation stay on the CPU). A CUDA fit
+            equals the CPU's to float32 rounding, amplified by Adam's normalised steps (``benchmarks/gpu``'s
+            ``fit`` stage measures the difference).
 
     Raises:
         ShapeError: inputs or init of the wrong shape, no frames. TrainingError: a non-finite loss.
+        DecafsimError: an unknown device, or CUDA that torch or Warp cannot reach.
     """
     config = config or FitConfig()
+    devices = fit_devices(device)
     if config.deformation == "static":  # refused before any work: the solve needs the skull and the neck
         from .fit_static import check_head
 
@@ -387,8 +395,9 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
     if config.threads is not None:
         torch.set_num_threads(int(config.threads))
     try:
-        result = _fit(inputs, config, head_model=head_model, hand_model=hand_model, init=init, depth_prior=depth_prior,
-                      progress=progress)
+        with wp.ScopedStream(wp.stream_from_torch(devices[0])) if devices[0].type == "cuda" else contextlib.nullcontext():
+            result = _fit(inputs, config, head_model=head_model, hand_model=hand_model, init=init,
+                          depth_prior=depth_prior, progress=progress, devices=devices)
     finally:
         torch.set_num_threads(previous)
     if config.deformation == "static":
@@ -398,7 +407,25 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
     return result
 
 
-def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress):
+def fit_devices(device):
+    """(torch.device, Warp device) of a fit on ``device`` ("cpu", "cuda", "cuda:K"); one-line DecafsimError when
+    the name is not a device or CUDA is out of reach of torch or Warp."""
+    name = str(device)
+    if name != "cpu" and not (name == "cuda" or (name.startswith("cuda:") and name[5:].isdigit())):
+        raise DecafsimError(f"fit: device {name!r} is not 'cpu', 'cuda' or 'cuda:K'")
+    if name == "cpu":
+        return torch.device("cpu"), wp.get_device("cpu")
+    if not torch.cuda.is_available():
+        raise DecafsimError(f"fit: device {name!r} asked for, but torch sees no CUDA device (a CPU build of torch?)")
+    t = torch.device(name)
+    index = torch.cuda.current_device() if t.index is None else t.index
+    if index >= torch.cuda.device_count() or not wp.is_cuda_available() or index >= wp.get_cuda_device_count():
+        raise DecafsimError(f"fit: device {name!r} asked for; torch sees {torch.cuda.device_count()} CUDA devices, "
+                            f"Warp {wp.get_cuda_device_count() if wp.is_cuda_available() else 0}")
+    return torch.device("cuda", index), wp.get_device(f"cuda:{index}")
+
+
+def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress, devices):
     asset = head_model
     model = getattr(head_model, "model", head_model)
     T, V, Vh = inputs.frame_count, model.vertex_count, hand_model.vertex_count
@@ -420,32 +447,33 @@ def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress)
 
     from decafsim.assets.hand_kinematics import HandKinematics
 
-    f64 = torch.float64
-    th = TorchHeadModel(model, dtype=torch.float32)  # float32 as the Warp terms: half the memory traffic
-    kin = HandKinematics(hand_model, batch_size=T, device="cpu", requires_grad=True)
+    f64, (dev, wdev) = torch.float64, devices
+    th = TorchHeadModel(model, dtype=torch.float32, device=dev)  # float32 as the Warp terms: half the memory traffic
+    kin = HandKinematics(hand_model, batch_size=T, device=wdev, requires_grad=True)
     edges, s_edge, bends, s_bend = _head_stiffness(asset, model.faces)
     thr = float(config.contact_threshold)
     geom = GeometryTerms(frame_count=T, head_faces=model.faces, head_vertex_count=V, hand_vertex_count=Vh,
                          edges=edges, edge_stiffness=s_edge, bends=bends, bend_stiffness=s_bend,
                          face_contact=np.asarray(inputs.face_contact) > thr, hand_contact=np.asarray(inputs.hand_contact) > thr,
                          displacement0=inputs.displacement0, leak_distance=config.leak_distance,
-                         winding_number=config.winding_number)
+                         winding_number=config.winding_number, device=wdev)
 
     # observations (torch, float64)
     W, H = (float(s) for s in inputs.image_size)
-    scale = torch.tensor([W, H], dtype=f64)
+    scale = torch.tensor([W, H], dtype=f64, device=dev)
     obs = {}
     for side, kp, conf in (("face", inputs.face_keypoints2d, inputs.face_confidence),
                            ("hand", inputs.hand_keypoints2d, inputs.hand_confidence)):
         kp = np.asarray(kp, np.float64)
         ok = np.isfinite(kp).all(-1)
-        obs[side] = (torch.from_numpy(np.where(ok[..., None], kp, 0.0)), torch.from_numpy(np.where(ok, conf, 0.0)))
-    K = torch.from_numpy(np.asarray(inputs.camera_K, np.float64))
-    E = torch.from_numpy(np.asarray(inputs.world_to_camera, np.float64))
-    lmk = torch.from_numpy(np.asarray(inputs.face_landmark_indices, np.int64))
+        obs[side] = (torch.from_numpy(np.where(ok[..., None], kp, 0.0)).to(dev),
+                     torch.from_numpy(np.where(ok, conf, 0.0)).to(dev))
+    K = torch.from_numpy(np.asarray(inputs.camera_K, np.float64)).to(dev)
+    E = torch.from_numpy(np.asarray(inputs.world_to_camera, np.float64)).to(dev)
+    lmk = torch.from_numpy(np.asarray(inputs.face_landmark_indices, np.int64)).to(dev)
 
     # parameters
-    P = lambda x, grad=True, dt=f64: torch.tensor(x, dtype=dt, requires_grad=grad)  # noqa: E731
+    P = lambda x, grad=True, dt=f64: torch.tensor(x, dtype=dt, requires_grad=grad, device=dev)  # noqa: E731
     fit_p = bool(config.use_collision and config.refine_displacement)
     prm = {
         "head_rotation": P(init.head_rotation), "head_translation": P(init.head_translation),
@@ -466,11 +494,11 @@ def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress)
     opt = torch.optim.Adam(groups) if groups else None
     prior = {}
     if samples is not None:
-        prior["joints"], prior["weights"] = torch.from_numpy(samples.joints), torch.from_numpy(samples.weights)
+        prior["joints"], prior["weights"] = torch.from_numpy(samples.joints).to(dev), torch.from_numpy(samples.weights).to(dev)
 
     # velocity and acceleration terms of Eq. 7: lambda_V' |V_t+1 - V_t|^2 + lambda_V'' |V_t+1 - 2 V_t + V_t-1|^2
-    face_smooth = TemporalSmoothness(T, config.face_velocity_weight, config.face_acceleration_weight)
-    hand_smooth = TemporalSmoothness(T, config.hand_velocity_weight, config.hand_acceleration_weight)
+    face_smooth = TemporalSmoothness(T, config.face_velocity_weight, config.face_acceleration_weight, device=dev)
+    hand_smooth = TemporalSmoothness(T, config.hand_velocity_weight, config.hand_acceleration_weight, device=dev)
 
     def reproj(points, side):  # Eq. 6 in normalised image coordinates, mean over keypoints and frames
         kp, w = obs[side]
@@ -536,18 +564,20 @@ def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress)
     n = warm + int(config.iterations)
     for it in range(n + 1):
         if resample and it and it % resample == 0:  # Theta with the head rotation being optimised (Sec. 3.3)
-            s2 = _depth_samples(depth_prior, inputs, prm["head_rotation"].detach().numpy(), config, gen)
-            prior["joints"], prior["weights"] = torch.from_numpy(s2.joints), torch.from_numpy(s2.weights)
+            s2 = _depth_samples(depth_prior, inputs, prm["head_rotation"].detach().cpu().numpy(), config, gen)
+            prior["joints"], prior["weights"] = torch.from_numpy(s2.joints).to(dev), torch.from_numpy(s2.weights).to(dev)
         if opt is not None and it < n:
             opt.zero_grad(set_to_none=True)
         with torch.set_grad_enabled(it < n and opt is not None):
             # the Warp geometry only where it is in the objective, and once at the end for the record
             total, val, out = evaluate(it == n or opt is None or (geometric and it >= warm))
-        if not math.isfinite(total.item()):
-            raise TrainingError(f"fit_sequence ({inputs.source}): non-finite loss at iteration {it} "
-                                f"({ {k: float(torch.as_tensor(v).detach()) for k, v in val.items()} }); lower the learning rates or give a better init")
+        # every term in one transfer (one synchronisation per step on a GPU)
+        values = dict(zip(LOSS_TERMS, torch.stack([val[k].detach().double() for k in LOSS_TERMS]).tolist()))
+        if not math.isfinite(values["total"]):
+            raise TrainingError(f"fit_sequence ({inputs.source}): non-finite loss at iteration {it} ({values}); lower "
+                                f"the learning rates or give a better init")
         for k in LOSS_TERMS:
-            history[k].append(float(val[k].detach()) if torch.is_tensor(val[k]) else float(val[k]))
+            history[k].append(values[k])
         if it == n or opt is None:
             break
         total.backward()
@@ -558,9 +588,10 @@ def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress)
             v = {k: history[k][-1] for k in LOSS_TERMS}
             print(f"fit: iteration {it + 1}/{n}, loss {v['total']:.6g}, 2D face {v['face_2d']:.3g} hand {v['hand_2d']:.3g}, "
                   f"touch {v['touch']:.3g}, col {v['collision']:.3g}")
-    head, rest, hv, hj = (x.detach().numpy() for x in out)
-    fitted = FitParams(**{k: prm[k].detach().double().numpy().copy() for k in prm if k != "displacement"},
-                       displacement=np.ascontiguousarray(np.swapaxes(prm["displacement"].detach().double().numpy(), 1, 2)))
+    head, rest, hv, hj = (x.detach().cpu().numpy() for x in out)
+    host = lambda x: x.detach().double().cpu().numpy()  # noqa: E731
+    fitted = FitParams(**{k: host(prm[k]).copy() for k in prm if k != "displacement"},
+                       displacement=np.ascontiguousarray(np.swapaxes(host(prm["displacement"]), 1, 2)))
     return FitResult(params=fitted, initial=init, head_vertices=head.astype(np.float32), head_rest=rest.astype(np.float32),
                      hand_vertices=hv.astype(np.float32), hand_joints=hj.astype(np.float32), history=history,
                      final={k: v[-1] for k, v in history.items()}, config=config, collision_count=geom.collision_count,

@@ -10,8 +10,10 @@
   backward runs ``tape.backward``).
 - :func:`default_init` (a start from the keypoints alone) and :func:`fit_metrics` (errors of a fit).
 
-Tensors cross the boundary as float32 copies through NumPy (CPU). Buffers are allocated once per
-fit; one evaluation records one tape, and its backward must run before the next evaluation
+Tensors cross the boundary as float32 copies into torch views of the Warp buffers (``wp.to_torch``, the same
+memory), on the CPU or a CUDA device; on CUDA the caller runs Warp on torch's stream
+(:func:`decafsim.learning.fitting.fit_sequence` does), so the copies and the launches stay in order. Buffers are
+allocated once per fit; one evaluation records one tape, and its backward must run before the next evaluation
 (what one optimiser step does).
 """
 
@@ -41,7 +43,7 @@ def axis_angle_to_matrix_torch(r):
     zero = torch.zeros_like(r[..., 0])
     K = torch.stack([zero, -r[..., 2], r[..., 1], r[..., 2], zero, -r[..., 0], -r[..., 1], r[..., 0], zero],
                     dim=-1).reshape(r.shape[:-1] + (3, 3))
-    eye = torch.eye(3, dtype=r.dtype).expand(K.shape)
+    eye = torch.eye(3, dtype=r.dtype, device=r.device).expand(K.shape)
     return eye + a * K + b * (K @ K)
 
 
@@ -82,24 +84,25 @@ class TemporalSmoothness:
     direct form cost a zero-filled full-size gradient each).
     """
 
-    def __init__(self, frame_count: int, velocity_weight: float, acceleration_weight: float, dtype=torch.float64):
+    def __init__(self, frame_count: int, velocity_weight: float, acceleration_weight: float, dtype=torch.float64,
+                 device=None):
         T = int(frame_count)
         Q = np.zeros((T, T))
         for order, weight in ((1, float(velocity_weight)), (2, float(acceleration_weight))):
             if T > order and weight != 0.0:
                 D = np.diff(np.eye(T), n=order, axis=0)  # [T - order, T]
                 Q += 2.0 * weight / (T - order) * (D.T @ D)
-        self.Q = torch.tensor(Q, dtype=dtype)
+        self.Q = torch.tensor(Q, dtype=dtype, device=device)
         self.active = bool(np.any(Q))
 
     def __call__(self, x):
         if not self.active:
             return x.new_zeros(())
-        return _QuadraticForm.apply(x.reshape(x.shape[0], -1), self.Q.to(x.dtype))
+        return _QuadraticForm.apply(x.reshape(x.shape[0], -1), self.Q.to(x))
 
 
 class TorchHeadModel:
-    """The decafsim head model's forward pass in torch, batched over T frames (float64, or ``dtype``).
+    """The decafsim head model's forward pass in torch, batched over T frames (float64, or ``dtype``; on ``device``).
 
     ``vertices(shape [S'], expression [T, E'], jaw [T, 3], rotation [T, 3], translation [T, 3])`` ->
     [T, V, 3] [m], the same as ``HeadModel.__call__`` per frame (S' <= shape_count, E' <=
@@ -113,11 +116,11 @@ class TorchHeadModel:
     torch on a CPU, and the per-vertex blended matrices of the textbook form cost [T, V, 3, 3].
     """
 
-    def __init__(self, model, dtype=torch.float64):
+    def __init__(self, model, dtype=torch.float64, device=None):
         self.dtype = dtype
         self.model = model
         V = model.vertex_count
-        as_t = lambda a: torch.tensor(np.asarray(a), dtype=dtype)  # noqa: E731
+        as_t = lambda a: torch.tensor(np.asarray(a), dtype=dtype, device=device)  # noqa: E731
         self.template = as_t(model.v_template)
         self.shapedirs = as_t(model.shapedirs)
         self.exprdirs = as_t(model.exprdirs)
@@ -174,7 +177,7 @@ class TorchHeadModel:
             Rl = (axis_angle_to_matrix_torch(rotation) if j == 0 else
                   axis_angle_to_matrix_torch(jaw) if j == self.jaw_joint else None)  # None: the identity
             if p < 0:
-                Rg.append(Rl if Rl is not None else torch.eye(3, dtype=v.dtype).expand(T, 3, 3))
+                Rg.append(Rl if Rl is not None else torch.eye(3, dtype=v.dtype, device=v.device).expand(T, 3, 3))
                 tg.append(off)
             else:
                 Rg.append(Rg[p] @ Rl if Rl is not None else Rg[p])
@@ -192,31 +195,28 @@ class HandFK(torch.autograd.Function):
 
     ``HandFK.apply(kin, pose [T, 45], shape [T, S' <= S], rotation [T, 3], translation [T, 3])`` ->
     (vertices [T, Vh, 3], keypoints [T, 21, 3]) [m], float32 tensors; ``kin`` is a HandKinematics
-    built with ``batch_size=T, requires_grad=True``. Forward records ``kin.update()`` on a tape;
-    backward seeds ``kin.vertices.grad`` / ``kin.joints.grad`` and runs ``tape.backward``.
+    built with ``batch_size=T, requires_grad=True`` on the tensors' device. Forward records ``kin.update()`` on a
+    tape; backward seeds ``kin.vertices.grad`` / ``kin.joints.grad`` and runs ``tape.backward``.
     """
 
     @staticmethod
     def forward(ctx, kin, pose, shape, rotation, translation):
         T = kin.batch_size
-        f32 = lambda x: np.ascontiguousarray(x.detach().numpy(), np.float32)  # noqa: E731
-        kin.pose.assign(f32(pose))
         if shape.shape[1] > kin.shape_count:
             raise ShapeError(f"HandFK: {shape.shape[1]} shape coefficients, the hand model has {kin.shape_count}")
-        beta = np.zeros(kin.shape.shape, np.float32)
-        beta[:, : shape.shape[1]] = f32(shape)
-        kin.shape.assign(beta)
-        kin.rotation.assign(f32(rotation))
-        kin.translation.assign(f32(translation))
+        _view(kin.pose).copy_(pose.detach())
+        beta = _view(kin.shape)
+        beta.zero_()
+        beta[:, : shape.shape[1]] = shape.detach()
+        _view(kin.rotation).copy_(rotation.detach())
+        _view(kin.translation).copy_(translation.detach())
         tape = wp.Tape()
         with tape:
             kin.update()
         ctx.kin, ctx.tape, ctx.shape_width = kin, tape, shape.shape[1]
         kin._fit_generation = getattr(kin, "_fit_generation", 0) + 1
         ctx.generation = kin._fit_generation
-        V = torch.from_numpy(kin.vertices.numpy().reshape(T, kin.vertex_count, 3).copy())
-        J = torch.from_numpy(kin.joints.numpy().reshape(T, 21, 3).copy())
-        return V, J
+        return _view(kin.vertices).view(T, kin.vertex_count, 3).clone(), _view(kin.joints).view(T, 21, 3).clone()
 
     @staticmethod
     def backward(ctx, grad_vertices, grad_joints):
@@ -225,15 +225,19 @@ class HandFK(torch.autograd.Function):
             raise DecafsimError("HandFK.backward: the hand was evaluated again before this backward; run backward "
                                 "once per forward (one optimiser step)")
         tape.zero()
-        z = lambda g, shape: np.zeros(shape, np.float32) if g is None else np.ascontiguousarray(g.numpy(), np.float32)  # noqa: E731
-        kin.vertices.grad.assign(z(grad_vertices, (kin.vertices.shape[0], 3)).reshape(-1, 3))
-        kin.joints.grad.assign(z(grad_joints, (kin.joints.shape[0], 3)).reshape(-1, 3))
+        for a, g in ((kin.vertices, grad_vertices), (kin.joints, grad_joints)):
+            _view(a.grad).copy_(g.reshape(-1, 3)) if g is not None else a.grad.zero_()
         tape.backward()
-        g = lambda a: torch.from_numpy(a.grad.numpy().copy())  # noqa: E731
+        g = lambda a: _view(a.grad).clone()  # noqa: E731
         gshape = g(kin.shape)[:, : ctx.shape_width]
         out = (None, g(kin.pose), gshape, g(kin.rotation), g(kin.translation))
         tape.reset()
         return out
+
+
+def _view(a):
+    """A torch view of a Warp array (the same memory, no autograd link)."""
+    return wp.to_torch(a, requires_grad=False)
 
 
 class _GeometryFunction(torch.autograd.Function):
@@ -264,7 +268,7 @@ class GeometryTerms:
         winding_number: inside test of Eq. 10 by the generalised winding number (as the dataset's
             labels; ~150 ms per evaluation for 4 x 1500 hand vertices on this CPU) instead of the
             closest face's normal (default; a few ms, the same answer near a smooth surface).
-        device: Warp device (CPU).
+        device: Warp device (the CPU, or the CUDA device of the fit's tensors).
 
     :meth:`apply` (differentiable) returns the loss slots :data:`TERM_SLOTS`, each the mean over frames
     of its per-frame value: the two directed Chamfer sums of Eq. 9 [m^2] (frames where C_f or C_h
@@ -312,7 +316,7 @@ class GeometryTerms:
                          [0, 1, -1], [1, 1, 1], [1, 1, -1], [1, -1, 1], [-1, 1, 1]], np.float32)
         dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
         self._cull_directions = wp.array(dirs, dtype=wp.vec3, device=d)
-        self._cull_matrix = torch.from_numpy(dirs)  # [13, 3]
+        self._cull_matrix = torch.from_numpy(dirs).to(wp.device_to_torch(d))  # [13, 3]
         self._head_lower = wp.zeros((T, len(dirs)), dtype=float, device=d)
         self._head_upper = wp.zeros((T, len(dirs)), dtype=float, device=d)
         # torch views of the Warp buffers (the same memory): inputs are copied in, gradients out, in one pass each

@@ -458,6 +458,31 @@ def test_fit_command_writes_json_and_png(episode, tmp_path):
     assert cmd.run(p.parse_args([str(root), "--out", str(out), "--iterations", "-1", "--quiet"])) == 2
     with pytest.raises(DatasetError, match="no episode with id 7"):
         cmd.run(p.parse_args([str(root), "--episode", "7", "--out", str(out), "--quiet"]))
+    assert doc["device"] == "cpu", doc["device"]
+    bad = tmp_path / "bad_device"
+    with pytest.raises(DecafsimError, match=r"^fit: device 'gpu' is not 'cpu', 'cuda' or 'cuda:K'$"):
+        cmd.run(p.parse_args([str(ep.path), "--out", str(bad), "--device", "gpu", "--quiet"]))
+    assert not bad.exists(), "a refused device left files behind"
+
+
+def test_fit_devices_refuse_what_is_not_there():
+    """fit_devices names the torch and Warp devices of a fit, and refuses in one line a name that is not a device and
+    CUDA that torch or Warp cannot reach (on a machine without a GPU)."""
+    import warp as wp
+
+    from decafsim.learning.fitting import fit_devices
+
+    t, w = fit_devices("cpu")
+    assert t == torch.device("cpu") and w == wp.get_device("cpu"), (t, w)
+    for name in ("gpu", "cuda:x", "cuda0", ""):
+        with pytest.raises(DecafsimError, match="is not 'cpu', 'cuda' or 'cuda:K'"):
+            fit_devices(name)
+    if not torch.cuda.is_available():
+        with pytest.raises(DecafsimError, match="torch sees no CUDA device"):
+            fit_devices("cuda")
+    else:
+        with pytest.raises(DecafsimError, match="CUDA devices"):
+            fit_devices(f"cuda:{torch.cuda.device_count()}")
 
 
 def test_fit_command_with_network_checkpoints(episode, tmp_path):

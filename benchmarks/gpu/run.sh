@@ -359,7 +359,8 @@ case "$WHAT" in
     # LIMIT: call again until it prints 'capture done'); table.json / table.md, the figures and the stage markers to OUT
     P=${PRESET:-smoke}; DIR="$STAGE/capture_$P"
     CMD=(python3 -c "import sys; from decafsim.cli import main; sys.exit(main(sys.argv[1:]))" --quiet benchmark capture
-         --out "$DIR" --preset "$P" --device "${DEV%%:*}" --workers "${WORKERS:-$(nproc)}" "$@")
+         --out "$DIR" --preset "$P" --device "${DEV%%:*}" --fit-device "${FIT_DEVICE:-cpu}" --workers "${WORKERS:-$(nproc)}"
+         "$@")
     [ -f "$DIR/benchmark.json" ] && CMD+=(--resume)
     CMD[0]=$PY
     echo "$(shown "${CMD[@]}")"
@@ -383,6 +384,11 @@ case "$WHAT" in
     # against the CPU, frictionless and with friction: check_static_GPU.json
     measure "$(cap 240)" env MESH="$STAGE/head.npz" CHECK_DEVICE="$DEV" $PY benchmarks/gpu/check_static.py; rc=$?
     rename check_static_gpu.json "check_static_$GPU.json" ;;
+
+  fit)  # bench_capture.py with --device DEV: the paper preset's fits of one generated 30-frame episode on the GPU
+    # (frames/s), each also once on the CPU (cpu_agreement); no DefConNet / DePriNet rows: bench_capture_GPU.json
+    measure "$(cap 300)" $PY benchmarks/bench_capture.py --device "$DEV" --no-inference \
+      --json "$OUT/bench_capture_$GPU.json" "$@"; rc=$? ;;
 
   grad)
     measure "$(left)" $PY benchmarks/bench_grad.py --mesh "$STAGE/head.npz" --device "$DEV" \

@@ -31,7 +31,10 @@ def add_arguments(parser):
                      help="split this existing dataset (by episode, no shared subject) instead of generating one; a Decaf "
                           "release folder is split by its train/ and test/ subjects and fitted with its FLAME and MANO")
     cap.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
-                     help="device of the data generation and the training (the fit runs on the CPU; default cpu)")
+                     help="device of the data generation and the training (default cpu)")
+    cap.add_argument("--fit-device", default="cpu", metavar="DEVICE",
+                     help="where the fits run: cpu (default; --workers processes), cuda or cuda:K (torch and Warp on the "
+                          "GPU, --workers processes sharing it); the predictions agree with the CPU's to float32 rounding")
     cap.add_argument("--resume", action="store_true", help="finish a benchmark in --out: finished stages are skipped")
     cap.add_argument("--rescore", default=None, metavar="DIR",
                      help="recompute DIR/table.json and table.md from DIR/predictions/ alone, nothing else")
@@ -79,6 +82,9 @@ def run(args) -> int:
 
     if not start_warp("decafsim benchmark capture", args.device):
         return 2
+    from ..learning.fitting import fit_devices
+
+    fit_devices(args.fit_device)  # an unknown or unreachable device is refused before any work
     from ..data.actions import ACTIONS
 
     if args.unseen_action is not None and args.unseen_action not in ACTIONS:
@@ -91,7 +97,8 @@ def run(args) -> int:
     command = "decafsim " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
     res = run_capture_benchmark(args.out, preset=args.preset, data=args.data, device=args.device, resume=args.resume,
                                 detector_noise=args.detector_noise, weights=args.weights, unseen_action=args.unseen_action,
-                                models=user_models_arg(args), workers=args.workers, progress=not quiet, command=command,
+                                models=user_models_arg(args), workers=args.workers, fit_device=args.fit_device,
+                                progress=not quiet, command=command,
                                 log=None if quiet else print)
     if not quiet:
         for r in res["rows"]:

@@ -55,6 +55,8 @@ def add_arguments(parser):
                         help="refine: p optimised under Eq. 10-11 (the paper's, default); static: p becomes each frame's "
                              "quasi-static equilibrium under the fitted hand after the optimisation (docs/learning.md)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads of the fit (default 1: on a shared CPU a second thread mostly waits)")
+    parser.add_argument("--device", default="cpu", metavar="DEVICE",
+                        help="where the optimisation runs: cpu (default), cuda or cuda:K (torch and Warp alike)")
     parser.add_argument("--no-plot", action="store_true", help="write fit.json only (no matplotlib needed)")
     add_model_arguments(parser)
 
@@ -215,8 +217,10 @@ def run(args) -> int:
             return 2
     from decafsim.learning import set_torch_threads
     from decafsim.learning.detector import DetectorModel
-    from decafsim.learning.fitting import FitConfig, FitInputs, fit_metrics, fit_sequence
+    from decafsim.learning.fitting import FitConfig, FitInputs, fit_devices, fit_metrics, fit_sequence
 
+    device = getattr(args, "device", "cpu")
+    fit_devices(device)  # an unknown or unreachable device is refused before any work
     set_torch_threads(args.threads)
     quiet = getattr(args, "quiet", False)
     root, episode = resolve_episode(args.path, args.episode)
@@ -259,9 +263,9 @@ def run(args) -> int:
         config = config.naive()
     t0 = time.perf_counter()
     start = fit_sequence(inputs, dataclasses.replace(config, iterations=0, deformation="refine"), head_model=head,
-                         hand_model=hand, init=init, depth_prior=prior, progress=False)
+                         hand_model=hand, init=init, depth_prior=prior, progress=False, device=device)
     result = fit_sequence(inputs, config, head_model=head, hand_model=hand, init=start.initial, depth_prior=prior,
-                          progress=not quiet)
+                          progress=not quiet, device=device)
     seconds = time.perf_counter() - t0
     metrics, metrics0 = fit_metrics(result, inputs), fit_metrics(start, inputs)
     paths = {"json": os.path.join(args.out, "fit.json")}
@@ -271,7 +275,7 @@ def run(args) -> int:
     doc = {"format": "decafsim-fit", "version": 1, "dataset": str(root), "episode": int(episode.id),
            "frames": list(range(inputs.frame_count)) if args.frames is None else list(args.frames),
            "source": inputs.source, "init": args.init, "defconnet": args.defconnet, "deprinet": args.deprinet,
-           "detector": detector.to_dict(),
+           "detector": detector.to_dict(), "device": str(device),
            "config": dataclasses.asdict(config), "seconds": seconds, "metrics": metrics, "metrics_start": metrics0,
            "final_terms": result.final, "start_terms": start.final, "history": result.history,
            "collision_count": result.collision_count.tolist(), "params": result.params.to_dict(), "outputs": paths}
