@@ -332,7 +332,7 @@ def _consistency(r):
 
 
 def _demo(r):
-    return (f"`decafsim demo --device cuda`: {r['frames']} frames, largest displacement "
+    return (f"`decafsim demo --device {str(r.get('device', 'cuda')).split(':')[0]}`: {r['frames']} frames, largest displacement "
             f"{r['max_displacement_mm']:.2f} mm, penetration {r['max_penetration_before_mm']:.2f} -> "
             f"{r['max_penetration_after_mm']:.3f} mm, "
             f"{r['ms_per_frame']:.3g} ms/frame (eager, with host work: not a speed number)")
@@ -354,7 +354,7 @@ def _check_static(r):
 
 
 CHECKS = (("check_solver_", _check_solver), ("check_volumetric_", _check_volumetric), ("check_labels_", _check_labels),
-          ("consistency_cpu_cuda_", _consistency), ("demo_cuda_", _demo), ("check_static_", _check_static))
+          ("consistency_cpu_cuda_", _consistency), ("demo_", _demo), ("check_static_", _check_static))
 
 
 def checks(res, filt=None):
@@ -426,13 +426,20 @@ def targets(res, filt=None):
             rows.append([target, text, f"`{name}`", "**yes**" if ok else "no"])
 
     v, n = _first(res, "bench_solver_cpu", "ratio", min)
-    row("CPU: >= 2x Newton's frame rate, same problem and settings", v, n, f"{ratio(v)} (worst variant)",
-        v is not None and v >= 2)
+    row("CPU: >= 3x Newton's frame rate, same problem and settings", v, n, f"{ratio(v)} (worst variant)",
+        v is not None and v >= 3)
+    cpu = res.get("demo_cpu.json")
+    for name, r in select(res, "demo_cuda_"):
+        if cpu is not None and device(r) == "H100":
+            x, gap = cpu["ms_per_frame"] / r["ms_per_frame"], abs(cpu["max_displacement_mm"] - r["max_displacement_mm"])
+            row("H100: `decafsim demo --device cuda` >= 10x the 2-core CPU's demo per frame, peak within 0.1 mm", x, name,
+                f"{ratio(x)} ({r['ms_per_frame']:.3g} vs {cpu['ms_per_frame']:.3g} ms/frame), peaks {gap:.3f} mm apart "
+                f"(`demo_cpu.json`)", x >= 10 and gap <= 0.1)
     v, n = _first(res, "bench_solver_h100_x1.", "frames_per_s", where=lambda r: r.get("variant") == "full")
     row("H100: one head >= 3,000 frames/s with collision + tracking", v, n, f"{count(v)} frames/s",
         v is not None and v >= 3000)
     v, n = _first(res, "bench_solver_h100_x1024", "ratio")
-    row("H100: 1,024 heads >= 3x Newton's throughput", v, n, ratio(v), v is not None and v >= 3)
+    row("H100: 1,024 heads >= 4x Newton's throughput", v, n, ratio(v), v is not None and v >= 4)
     v, n = _first(res, "bench_grad_cpu", "backward_over_forward")
     row("CPU: backward <= 3x the taped forward", v, n, f"{ratio(v)} (worst case)", v is not None and v <= 3)
     v, n = _first(res, "bench_cold_start_cpu", "cold_cache_cost_s")
@@ -453,6 +460,19 @@ def targets(res, filt=None):
             row(f"CPU: `{setting}` at rest within 1 % of the float64 minimiser on every case (stiffest head too)",
                 worst["max_error_pct"], name, f"{worst['max_error_pct']:.3g} % (worst: {worst['case']})",
                 worst["max_error_pct"] <= 1.0)
+    fits = {}
+    for name, r in select(res, "bench_capture_"):
+        if r.get("case") == "fit":
+            fits.setdefault(name, []).append(r)
+    for name, recs in fits.items():
+        worst = max(recs, key=lambda x: x["fit_s_per_frame"])
+        if device(worst) == "CPU":
+            row("CPU: the paper preset's fit <= 1 s per frame (slowest row)", worst["fit_s_per_frame"], name,
+                f"{worst['fit_s_per_frame']:.3g} s/frame (`{worst['row']}`)", worst["fit_s_per_frame"] <= 1.0)
+        else:
+            fps = 1.0 / worst["fit_s_per_frame"]
+            row(f"{device(worst)}: the paper preset's fit >= 20 frames/s with `--device cuda` (slowest row)", fps, name,
+                f"{fps:.3g} frames/s (`{worst['row']}`)", fps >= 20)
     for name, r in select(res, "bench_static_"):
         one = next((run for run in r.get("runs", []) if run["scenes"] == 1), None)
         if one is None:
