@@ -352,13 +352,15 @@ class GeometryTerms:
         self.face_contact_count = face_contact.sum(1)
         self.hand_contact_count = hand_contact.sum(1)
 
-        # collision (Eq. 10): one mesh per frame over its slice of the head buffer (no copy), refit per evaluation;
-        # the winding-number data only when that inside test is used (it makes a refit ~10x dearer)
-        indices = wp.array(np.ascontiguousarray(np.asarray(head_faces, np.int32).reshape(-1)), dtype=wp.int32, device=d)
+        # collision (Eq. 10): one mesh per frame over its slice of the head buffer (no copy), built at the first
+        # evaluation from the head it is given and refit at the next ones (a BVH built over the zero-filled buffer is
+        # degenerate: on CUDA its bottom-up refit then walks one chain, 11.7 ms a refit of the default head on an H100
+        # against 0.04 ms); the winding-number data only when that inside test is used (a refit ~10x dearer)
+        self._indices = wp.array(np.ascontiguousarray(np.asarray(head_faces, np.int32).reshape(-1)), dtype=wp.int32,
+                                 device=d)
         self._mesh_points = [self.head[t * V:(t + 1) * V] for t in range(T)]
-        self._meshes = [wp.Mesh(points=p, indices=indices, support_winding_number=self.winding_number)
-                        for p in self._mesh_points]
-        self._mesh_ids = wp.array(np.array([m.id for m in self._meshes], np.uint64), dtype=wp.uint64, device=d)
+        self._meshes = []
+        self._mesh_ids = wp.zeros(T, dtype=wp.uint64, device=d)
         self._col_nearest = wp.full(T * Vh, -1, dtype=int, device=d)
         self._penetration = wp.zeros(T * Vh, dtype=float, device=d)
         self._tape = None
@@ -400,8 +402,13 @@ class GeometryTerms:
         extent = self._cull_matrix @ self._view["head"].view(T, V, 3).transpose(1, 2)
         torch.amin(extent, -1, out=self._view["lower"])
         torch.amax(extent, -1, out=self._view["upper"])
-        for mesh in self._meshes:
-            mesh.refit()
+        if not self._meshes:
+            self._meshes = [wp.Mesh(points=p, indices=self._indices, support_winding_number=self.winding_number)
+                            for p in self._mesh_points]
+            self._mesh_ids.assign(np.array([m.id for m in self._meshes], np.uint64))
+        else:
+            for mesh in self._meshes:
+                mesh.refit()
         # searches: piecewise-constant indices, not on the tape
         for k, (qp, tp) in enumerate(((self.head, self.hand), (self.hand, self.head))):
             s = self._touch[k]

@@ -113,6 +113,28 @@ def test_geometry_terms_match_numpy_oracle(sphere_case):
     assert np.allclose(pen[:, :6], 0.05 - np.linalg.norm(a["hand"][:, :6], axis=-1), atol=1.5e-3) and (pen[:, 6:] == 0).all(), pen
 
 
+def test_geometry_meshes_are_built_from_the_first_evaluations_head(sphere_case):
+    """The per-frame collision meshes are built at the first evaluation, from the head it is given, never over the
+    zero-filled buffer (a BVH built over coincident points is one chain: on CUDA its refit then costs 11.7 ms per
+    default head instead of 0.04 ms), and refit in place afterwards; the inside test stays right when the head and the
+    hand move 10 cm between evaluations."""
+    geom, a, _ = sphere_case
+    fresh = GeometryTerms(frame_count=geom.T, head_faces=geom._indices.numpy().reshape(-1, 3), head_vertex_count=geom.V,
+                          hand_vertex_count=geom.Vh, edges=geom._edges.numpy(), edge_stiffness=geom._s_edge.numpy(),
+                          bends=geom._bends.numpy(), bend_stiffness=geom._s_bend.numpy(),
+                          face_contact=np.zeros((geom.T, geom.V), bool), hand_contact=np.zeros((geom.T, geom.Vh), bool),
+                          displacement0=np.zeros((geom.T, geom.V, 3)))
+    assert fresh._meshes == [], "a mesh was built before any head was given"
+    _eval(fresh, a)
+    ids = [m.id for m in fresh._meshes]
+    assert len(ids) == fresh.T and fresh._mesh_ids.numpy().tolist() == ids, (ids, fresh._mesh_ids.numpy())
+    assert np.array_equal(fresh._meshes[0].points.numpy(), np.asarray(a["head"][0], np.float32)), "built from another head"
+    moved = {**a, "head": a["head"] + [0.1, 0.0, 0.0], "hand": a["hand"] + [0.1, 0.0, 0.0]}
+    _eval(fresh, moved)
+    assert [m.id for m in fresh._meshes] == ids, "the meshes were rebuilt instead of refit"
+    assert fresh.collision_count.tolist() == [6, 6], f"inside hand points per frame after the move {fresh.collision_count}"
+
+
 @pytest.mark.parametrize("slot", range(len(TERM_SLOTS)))
 def test_geometry_term_gradients_match_finite_differences(sphere_case, slot):
     """d(slot)/d(inputs) from tape.backward within 2 % (relative norm) of central differences of the float64 oracle."""
