@@ -217,7 +217,8 @@ def test_fit_workers_give_the_one_process_predictions(bench, tmp_path):
         (copy / p).unlink()
     (copy / "stages" / "fit.json").unlink()
     run_capture_benchmark(copy, preset="smoke", resume=True, workers=2, progress=False, log=None, command="pytest smoke")
-    assert json.loads((copy / "stages" / "fit.json").read_text())["workers"] == 2
+    stage = json.loads((copy / "stages" / "fit.json").read_text())
+    assert stage["workers"] == 2 and stage["device"] == "cpu", stage
     for p, old in before.items():
         diff = prediction_differences(old, dict(np.load(copy / p)))
         assert not diff, f"{p}: {diff} differ with 2 workers"
@@ -250,3 +251,14 @@ def test_fit_reads_no_ground_truth(bench):
     head = default_head()
     check_fit_ignores_ground_truth(ep, out, preset=PRESETS["smoke"], detector=DetectorModel(), models=models, head=head,
                                    hand=default_hand("right"), neck_mask=np.asarray(head.regions["neck"], bool))
+
+
+def test_fit_device_is_refused_before_any_work(tmp_path, capsys):
+    """`benchmark capture --fit-device` names a device that is not there: one line, exit 1, no folder written."""
+    from decafsim.cli import main
+
+    out = tmp_path / "bench"
+    assert main(["benchmark", "capture", "--out", str(out), "--fit-device", "tpu"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["decafsim benchmark: error: fit: device 'tpu' is not 'cpu', 'cuda' or 'cuda:K'"], err
+    assert not out.exists(), "a refused run left files behind"
