@@ -3,7 +3,10 @@
 The bounds: fitting costs at most 1 s per frame on the 2-core CPU, and at least 20 frames/s on an H100 with
 ``--device cuda`` (the fit's torch tensors and Warp kernels on the GPU; the start and the DePriNet draws stay on
 the CPU). On CUDA each row is also fitted once on the CPU, and the record keeps how far apart the two fits
-end (``cpu_agreement``: largest vertex distance [mm], PVE difference [mm], final loss ratio). One generated episode
+end (``cpu_agreement``: largest vertex distance [mm], PVE difference [mm], final loss ratio). ``--batch B`` fits B
+sequences in one optimisation (``fit_sequences``: the episode as B detector seeds see it), the launches of a step
+shared by the batch; ``fit_s`` is then the batch's time over B (per sequence), ``fit_s_each`` the batch's times,
+and the errors and the CPU agreement are those of the first sequence. One generated episode
 (``--frames`` 30 at 128 px, seed 5, XPBD 2 x 2; generation is not timed; ``--data`` reuses a dataset) is
 fitted the way the capture benchmark's ``ours`` row fits it under the ``paper`` preset
 (``learning.benchmark.row_config``: 150 warm-up + 50 full steps, u = 100 DePriNet candidates re-drawn
@@ -82,6 +85,9 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the capture benchmark's --threads)")
     parser.add_argument("--deprinet", help="a DePriNet checkpoint (default: the preset's size, seeded random weights)")
     parser.add_argument("--device", default="cpu", help="where the fits run: cpu, cuda or cuda:K (default cpu)")
+    parser.add_argument("--batch", type=int, default=1, metavar="B",
+                        help="fit B sequences in one optimisation (fit_sequences): the episode seen by B detector "
+                             "seeds; s/frame is over all B x frames (default 1)")
     parser.add_argument("--no-inference", action="store_true", help="time the fits only (no DefConNet / DePriNet rows)")
     parser.add_argument("--json", help="write the records here")
     args = parser.parse_args(argv)
@@ -95,13 +101,15 @@ def main(argv=None):
     from decafsim.assets import default_hand, default_head
     from decafsim.learning.benchmark import PRESETS, row_config
     from decafsim.learning.detector import DetectorModel
-    from decafsim.learning.fitting import FitInputs, fit_devices, fit_sequence
+    from decafsim.learning.fitting import FitInputs, fit_devices, fit_sequence, fit_sequences
     from decafsim.learning.networks import DefConNet, DePriNet
     from decafsim.learning.observe import defconnet_on_crops
     from decafsim.learning.train import load_checkpoint
 
     device = args.device
     wdev = fit_devices(device)[1]  # refused before any work
+    if args.batch < 1:
+        parser.error(f"--batch {args.batch} must be >= 1")
     preset = PRESETS[args.preset]
     root = episode_dataset(args.data, args.frames, args.seed, args.resolution)
     episode = decafsim.data.dataset.open(root).episode(args.episode)
@@ -109,27 +117,28 @@ def main(argv=None):
     head, hand = default_head(), default_hand("right")
     face_mask = ~np.asarray(head.regions.get("neck", np.zeros(head.vertex_count, bool)), bool)
     inputs = FitInputs.from_episode(episode, detector=DetectorModel())
+    batch = [inputs] + [FitInputs.from_episode(episode, detector=DetectorModel(seed=k)) for k in range(1, args.batch)]
     torch.manual_seed(0)
     deprinet = (load_checkpoint(args.deprinet).model if args.deprinet else DePriNet(hidden=preset.deprinet_hidden)).eval()
-    common = {"frames": T, "episode": int(episode.id), "data": os.path.abspath(root), "preset": preset.name,
+    common = {"frames": T, "batch": int(args.batch), "episode": int(episode.id), "data": os.path.abspath(root), "preset": preset.name,
               "torch_threads": int(args.threads), "device": str(device),
               "device_name": torch.cuda.get_device_name(wdev.ordinal) if wdev.is_cuda else "CPU",
               "machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count()}
     records = []
 
-    fit_sequence(inputs, row_config("ours", preset), head_model=head, hand_model=hand, depth_prior=deprinet,
-                 progress=False, device=device)  # compiles the kernels
+    fit_sequences(batch, row_config("ours", preset), head_model=head, hand_model=hand, depth_prior=deprinet,
+                  progress=False, device=device)  # compiles the kernels
     for name, prior in (("ours", deprinet), ("ours_without_depth", None)):
         config = row_config(name, preset)
         load, times = os.getloadavg()[0], []
         for _ in range(max(int(args.repeat), 1)):
             t0 = time.perf_counter()
-            result = fit_sequence(inputs, config, head_model=head, hand_model=hand, depth_prior=prior, progress=False,
-                                  device=device)
+            result = fit_sequences(batch, config, head_model=head, hand_model=hand, depth_prior=prior, progress=False,
+                                   device=device)[0]
             if wdev.is_cuda:
                 torch.cuda.synchronize(wdev.ordinal)
             times.append(time.perf_counter() - t0)
-        s = statistics.median(times)
+        s = statistics.median(times) / len(batch)  # per sequence of T frames
         extra = {}
         if wdev.is_cuda:  # the same fit on the CPU: how far the two devices' fits end apart
             ref = fit_sequence(inputs, config, head_model=head, hand_model=hand, depth_prior=prior, progress=False)
@@ -139,7 +148,7 @@ def main(argv=None):
                "fit_s_each": times, "frames_per_s": T / s, "load_average_1min": load,
                "errors": fit_errors(result, inputs, episode, face_mask), **extra, **common}
         records.append(rec)
-        print(f"fit {name:<20} {T} frames: {s:7.2f} s = {s / T:.3f} s/frame (each {', '.join(f'{x:.2f}' for x in times)} s; "
+        print(f"fit {name:<20} {len(batch)} x {T} frames: {s:7.2f} s a sequence = {s / T:.3f} s/frame (each {', '.join(f'{x:.2f}' for x in times)} s; "
               f"load {load:.1f}); PVE {rec['errors']['pve_mm']:.2f} mm, PVE-rel {rec['errors']['pve_rel_mm']:.2f} mm"
               + (f"; against the CPU {extra['cpu_agreement']}" if extra else ""), flush=True)
     if args.no_inference:

@@ -506,7 +506,7 @@ def bench_capture(res, filt=None):
         e = r.get("errors") or {}
         if r.get("case") == "fit":
             what = (f"fit, row `{r['row']}`: {r['warmup_iterations']} warm-up + {r['iterations']} full steps, "
-                    f"u = {r['depth_samples']}")
+                    f"u = {r['depth_samples']}" + (f", {r['batch']} sequences in one batch" if r.get("batch", 1) > 1 else ""))
             s = r["fit_s_per_frame"]
         elif r.get("case") == "defconnet":
             what = f"DefConNet inference: {r['image_size']} px, T = {r['sequence_length']}, decoder {r['decoder_hidden']}"

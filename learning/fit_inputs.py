@@ -49,7 +49,7 @@ class FitInputs:
             ``hand_joints`` [T, 21, 3], ``displacement`` [T, V, 3] [m].
         source: where the observations came from (text).
         hand_keypoints3d: optional wrist-relative 3D hand keypoints [T, 21, 3] [m] (world axes), for the
-            inverse-kinematics start of :func:`~decafsim.learning.fitting_terms.default_init`.
+            inverse-kinematics start of :func:`~decafsim.learning.fit_init.default_init`.
         rgb: optional images [T, H, W, 3] uint8 (pictures only).
     """
 

@@ -20,6 +20,9 @@ coordinates divided by the image width and height (as the Decaf code normalises 
 in metres, angles in radians; every per-frame term is averaged over frames; shape is shared by the
 frames of a sequence, everything else is per frame; the final head is V_f* = F(Phi_f) + R p with p
 in the canonical head frame (the dataset's ``head_displacement``).
+
+``fit_sequences`` solves B sequences of one length in one optimisation (:mod:`.fit_batch`), on the CPU or a
+CUDA device (``device``).
 """
 
 import contextlib
@@ -33,13 +36,15 @@ import warp as wp
 
 from decafsim.errors import DecafsimError, ShapeError, TrainingError
 
+from .fit_batch import split_params, stack_inputs, stack_params
+from .fit_init import default_init
 from .fit_inputs import DepthPriorSamples, FitInputs
 from .fit_params import FitParams
 from .fitting_terms import (TERM_SLOTS, GeometryTerms, HandFK, TemporalSmoothness, TorchHeadModel,
-                            axis_angle_to_matrix_torch, default_init, fit_metrics, project_points)
+                            axis_angle_to_matrix_torch, fit_metrics, project_points)
 
-__all__ = ["FitConfig", "FitInputs", "FitParams", "FitResult", "DepthPriorSamples", "fit_sequence", "fit_devices",
-           "fit_metrics", "LOSS_TERMS"]
+__all__ = ["FitConfig", "FitInputs", "FitParams", "FitResult", "DepthPriorSamples", "fit_sequence", "fit_sequences",
+           "fit_devices", "fit_metrics", "LOSS_TERMS"]
 
 #: Names of the per-term loss history (unweighted values; the weights are in :class:`FitConfig`).
 LOSS_TERMS = ("face_2d", "face_reg", "hand_2d", "hand_reg", "touch", "collision", "regdef", "depth", "total")
@@ -215,7 +220,7 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
             otherwise s_edge = s_bend = 1).
         hand_model: :class:`decafsim.assets.hand.HandModel` (the side of the observed hand).
         init: :class:`FitParams` to start from (e.g. ``inputs.ground_truth["params"].perturbed(...)``); None
-            starts from :func:`~decafsim.learning.fitting_terms.default_init` (the observations alone).
+            starts from :func:`~decafsim.learning.fit_init.default_init` (the observations alone).
         depth_prior: a DePriNet (``decafsim.learning.DePriNet``), :class:`DepthPriorSamples` or None (no Eq. 13).
         progress: print a line every 10 % of the iterations.
         device: where the optimisation runs: "cpu", "cuda" or "cuda:K" (torch's tensors and Warp's kernels
@@ -227,8 +232,37 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
         ShapeError: inputs or init of the wrong shape, no frames. TrainingError: a non-finite loss.
         DecafsimError: an unknown device, or CUDA that torch or Warp cannot reach.
     """
+    return fit_sequences([inputs], config, head_model=head_model, hand_model=hand_model, inits=[init],
+                         depth_prior=depth_prior, progress=progress, device=device)[0]
+
+
+def fit_sequences(sequences: list, config: FitConfig | None = None, *, head_model, hand_model, inits=None,
+                  depth_prior=None, progress: bool = True, device="cpu") -> list:
+    """Solve Eq. 4 for B sequences of T frames each in one optimisation, as :func:`fit_sequence` solves one.
+
+    The objective is the sum of the sequences' objectives and they share no parameter (:mod:`.fit_batch`), so each
+    sequence ends where its own fit ends, up to float rounding; one optimiser step's launches are paid once for the
+    batch, which is what a GPU needs (``bench_capture.py --batch``). The head and hand models are the same for every
+    sequence. Returns one :class:`FitResult` per sequence; with B > 1 their ``history`` and ``final`` are the
+    batch's, summed over the sequences.
+
+    Args:
+        sequences: B :class:`FitInputs` of the same frame count, image size and landmark vertices. inits: None, or
+            B :class:`FitParams` / None (None: :func:`~decafsim.learning.fit_init.default_init`). depth_prior: a
+            DePriNet (each sequence draws its candidates with its own generator, seeded ``config.seed``) or None;
+            :class:`DepthPriorSamples` only for one sequence. The rest as :func:`fit_sequence`.
+
+    Raises:
+        ShapeError: as :func:`fit_sequence`, or sequences that cannot share a batch.
+    """
     config = config or FitConfig()
     devices = fit_devices(device)
+    sequences = list(sequences)
+    inits = [None] * len(sequences) if inits is None else list(inits)
+    if len(inits) != len(sequences):
+        raise ShapeError(f"fit_sequences: {len(inits)} inits for {len(sequences)} sequences")
+    if len(sequences) > 1 and isinstance(depth_prior, DepthPriorSamples):
+        raise ShapeError("fit_sequences: DepthPriorSamples hold one sequence's candidates; give a DePriNet for a batch")
     if config.deformation == "static":  # refused before any work: the solve needs the skull and the neck
         from .fit_static import check_head
 
@@ -238,15 +272,15 @@ def fit_sequence(inputs: FitInputs, config: FitConfig | None = None, *, head_mod
         torch.set_num_threads(int(config.threads))
     try:
         with wp.ScopedStream(wp.stream_from_torch(devices[0])) if devices[0].type == "cuda" else contextlib.nullcontext():
-            result = _fit(inputs, config, head_model=head_model, hand_model=hand_model, init=init,
-                          depth_prior=depth_prior, progress=progress, devices=devices)
+            results = _fit(sequences, config, head_model=head_model, hand_model=hand_model, inits=inits,
+                           depth_prior=depth_prior, progress=progress, devices=devices)
     finally:
         torch.set_num_threads(previous)
     if config.deformation == "static":
         from .fit_static import static_deformation
 
-        result = static_deformation(result, head_model, hand_model, progress=progress)
-    return result
+        results = [static_deformation(r, head_model, hand_model, progress=progress) for r in results]
+    return results
 
 
 def fit_devices(device):
@@ -267,12 +301,7 @@ def fit_devices(device):
     return torch.device("cuda", index), wp.get_device(f"cuda:{index}")
 
 
-def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress, devices):
-    asset = head_model
-    model = getattr(head_model, "model", head_model)
-    T, V, Vh = inputs.frame_count, model.vertex_count, hand_model.vertex_count
-    inputs.validate(head_vertex_count=V, hand_vertex_count=Vh)
-    init = (init if init is not None else default_init(inputs, model, hand_model)).copy()
+def _check_init(init, T, V, model, hand_model):
     if init.frame_count != T or init.displacement.shape != (T, V, 3):
         raise ShapeError(f"fit_sequence: init has {init.frame_count} frames and displacement {list(init.displacement.shape)}, "
                          f"the inputs {T} frames of a {V}-vertex head")
@@ -282,8 +311,29 @@ def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress,
     if init.hand_shape.shape[0] > max(hand_model.shape_count, 0):
         raise ShapeError(f"fit_sequence: init has {init.hand_shape.shape[0]} hand shape coefficients, the hand model "
                          f"{hand_model.shape_count}")
-    gen = torch.Generator().manual_seed(int(config.seed))
-    samples = _depth_samples(depth_prior, inputs, init.head_rotation, config, gen) if config.use_depth else None
+
+
+def _fit(sequences, config, *, head_model, hand_model, inits, depth_prior, progress, devices):
+    asset = head_model
+    model = getattr(head_model, "model", head_model)
+    V, Vh = model.vertex_count, hand_model.vertex_count
+    for x in sequences:
+        x.validate(head_vertex_count=V, hand_vertex_count=Vh)
+    inputs = stack_inputs(sequences)  # B sequences of T frames: N = B T frames, sequence b at rows b T .. b T + T - 1
+    B, T = len(sequences), sequences[0].frame_count
+    N = B * T
+    inits = [(i if i is not None else default_init(x, model, hand_model)).copy() for x, i in zip(sequences, inits)]
+    for i in inits:
+        _check_init(i, T, V, model, hand_model)
+    init = stack_params(inits)
+    gens = [torch.Generator().manual_seed(int(config.seed)) for _ in sequences]
+
+    def draw(rotation):  # Eq. 13 candidates of every sequence, with its own generator, for head rotations [N, 3]
+        s = [_depth_samples(depth_prior, x, rotation[b * T:(b + 1) * T], config, gens[b]) for b, x in enumerate(sequences)]
+        return s[0] if B == 1 else DepthPriorSamples(np.concatenate([x.joints for x in s]),
+                                                     np.concatenate([x.weights for x in s]))
+
+    samples = draw(init["head_rotation"]) if config.use_depth and depth_prior is not None else None
     from_net = samples is not None and not isinstance(depth_prior, DepthPriorSamples)
     resample = int(config.depth_resample_every) if from_net else 0
 
@@ -291,10 +341,10 @@ def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress,
 
     f64, (dev, wdev) = torch.float64, devices
     th = TorchHeadModel(model, dtype=torch.float32, device=dev)  # float32 as the Warp terms: half the memory traffic
-    kin = HandKinematics(hand_model, batch_size=T, device=wdev, requires_grad=True)
+    kin = HandKinematics(hand_model, batch_size=N, device=wdev, requires_grad=True)
     edges, s_edge, bends, s_bend = _head_stiffness(asset, model.faces)
     thr = float(config.contact_threshold)
-    geom = GeometryTerms(frame_count=T, head_faces=model.faces, head_vertex_count=V, hand_vertex_count=Vh,
+    geom = GeometryTerms(frame_count=N, frame_weight=1.0 / T, head_faces=model.faces, head_vertex_count=V, hand_vertex_count=Vh,
                          edges=edges, edge_stiffness=s_edge, bends=bends, bend_stiffness=s_bend,
                          face_contact=np.asarray(inputs.face_contact) > thr, hand_contact=np.asarray(inputs.hand_contact) > thr,
                          displacement0=inputs.displacement0, leak_distance=config.leak_distance,
@@ -317,17 +367,20 @@ def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress,
     # parameters
     P = lambda x, grad=True, dt=f64: torch.tensor(x, dtype=dt, requires_grad=grad, device=dev)  # noqa: E731
     fit_p = bool(config.use_collision and config.refine_displacement)
-    prm = {
-        "head_rotation": P(init.head_rotation), "head_translation": P(init.head_translation),
-        "head_shape": P(init.head_shape, config.fit_head_shape), "head_expression": P(init.head_expression, config.fit_expression),
-        "head_jaw": P(init.head_jaw, config.fit_jaw),
-        "hand_pose": P(init.hand_pose, dt=torch.float32), "hand_rotation": P(init.hand_rotation, dt=torch.float32),
-        "hand_translation": P(init.hand_translation, dt=torch.float32),
-        "hand_shape": P(init.hand_shape, config.fit_hand_shape, torch.float32),
-        # p coordinate-major [T, 3, V], as the head model's vertices (TorchHeadModel)
-        "displacement": P(np.ascontiguousarray(np.swapaxes(init.displacement if fit_p else inputs.displacement0, 1, 2)),
+    prm = {  # shapes [S] for one sequence, [B, S] for several; the rest one row per frame [N, ...]
+        "head_rotation": P(init["head_rotation"]), "head_translation": P(init["head_translation"]),
+        "head_shape": P(init["head_shape"], config.fit_head_shape),
+        "head_expression": P(init["head_expression"], config.fit_expression), "head_jaw": P(init["head_jaw"], config.fit_jaw),
+        "hand_pose": P(init["hand_pose"], dt=torch.float32), "hand_rotation": P(init["hand_rotation"], dt=torch.float32),
+        "hand_translation": P(init["hand_translation"], dt=torch.float32),
+        "hand_shape": P(init["hand_shape"], config.fit_hand_shape, torch.float32),
+        # p coordinate-major [N, 3, V], as the head model's vertices (TorchHeadModel)
+        "displacement": P(np.ascontiguousarray(np.swapaxes(init["displacement"] if fit_p else inputs.displacement0, 1, 2)),
                           fit_p, torch.float32),
     }
+    per_frame = lambda shared: shared if B == 1 else shared.repeat_interleave(T, 0)  # noqa: E731  [B, S] -> [N, S]
+    # a mean over the N frames is 1 / B of the sum of the sequences' means over their own T frames
+    seq_sum = (lambda x: x) if B == 1 else (lambda x: B * x)  # noqa: E731
     lr = {"head_rotation": config.lr_rotation, "hand_rotation": config.lr_rotation,
           "head_translation": config.lr_translation, "hand_translation": config.lr_translation,
           "head_shape": config.lr_shape, "hand_shape": config.lr_shape, "head_expression": config.lr_expression,
@@ -339,13 +392,15 @@ def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress,
         prior["joints"], prior["weights"] = torch.from_numpy(samples.joints).to(dev), torch.from_numpy(samples.weights).to(dev)
 
     # velocity and acceleration terms of Eq. 7: lambda_V' |V_t+1 - V_t|^2 + lambda_V'' |V_t+1 - 2 V_t + V_t-1|^2
-    face_smooth = TemporalSmoothness(T, config.face_velocity_weight, config.face_acceleration_weight, device=dev)
-    hand_smooth = TemporalSmoothness(T, config.hand_velocity_weight, config.hand_acceleration_weight, device=dev)
+    face_smooth = TemporalSmoothness(T, config.face_velocity_weight, config.face_acceleration_weight, device=dev,
+                                     sequences=B)
+    hand_smooth = TemporalSmoothness(T, config.hand_velocity_weight, config.hand_acceleration_weight, device=dev,
+                                     sequences=B)
 
     def reproj(points, side):  # Eq. 6 in normalised image coordinates, mean over keypoints and frames
         kp, w = obs[side]
         uv, _ = project_points(points, K, E)
-        return (w * ((uv - kp) / scale).pow(2).sum(-1)).mean()
+        return seq_sum((w * ((uv - kp) / scale).pow(2).sum(-1)).mean())
 
     geometric = bool(config.use_touch or config.use_collision)
     warm = int(config.warmup_iterations)
@@ -353,11 +408,11 @@ def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress,
     def evaluate(with_geometry):
         c = config
         # the head coordinate-major [T, 3, V] (TorchHeadModel), float32 as the Warp terms: half the memory traffic
-        rest = th.vertices(prm["head_shape"], prm["head_expression"], prm["head_jaw"], prm["head_rotation"],
+        rest = th.vertices(per_frame(prm["head_shape"]), prm["head_expression"], prm["head_jaw"], prm["head_rotation"],
                            prm["head_translation"], channels_first=True)
         R = axis_angle_to_matrix_torch(prm["head_rotation"])
         Rf, p = R.float(), prm["displacement"]
-        hshape = prm["hand_shape"][None].expand(T, -1)
+        hshape = prm["hand_shape"][None].expand(N, -1) if B == 1 else per_frame(prm["hand_shape"])
         hv, hj = HandFK.apply(kin, prm["hand_pose"], hshape, prm["hand_rotation"], prm["hand_translation"])
         if with_geometry:
             head = torch.baddbmm(rest, Rf, p)  # F(Phi_f) + R p
@@ -375,7 +430,7 @@ def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress,
         val = {
             "face_2d": reproj(landmarks, "face"),
             "face_reg": (c.face_shape_weight * prm["head_shape"].pow(2).sum()
-                         + c.face_expression_weight * prm["head_expression"].pow(2).sum(-1).mean()
+                         + c.face_expression_weight * seq_sum(prm["head_expression"].pow(2).sum(-1).mean())
                          + face_smooth(rest).double()),
             "hand_2d": reproj(hj, "hand"),
             "hand_reg": c.hand_shape_weight * prm["hand_shape"].double().pow(2).sum() + hand_smooth(hv).double(),
@@ -392,7 +447,7 @@ def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress,
             zc = torch.einsum("tukc,tc->tuk", prior["joints"], (R.transpose(1, 2) @ ez[:, :, None])[..., 0]) + (
                 (ez * cen).sum(-1) + E[:, 2, 3])[:, None, None]
             _, zh = project_points(hj, K, E)
-            val["depth"] = (prior["weights"] * (zh[:, None, :] - zc).pow(2).sum(-1)).sum(-1).mean()
+            val["depth"] = seq_sum((prior["weights"] * (zh[:, None, :] - zc).pow(2).sum(-1)).sum(-1).mean())
         else:
             val["depth"] = R.new_zeros(())
         total = (val["face_2d"] + val["face_reg"] + val["hand_2d"] + val["hand_reg"]
@@ -406,7 +461,7 @@ def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress,
     n = warm + int(config.iterations)
     for it in range(n + 1):
         if resample and it and it % resample == 0:  # Theta with the head rotation being optimised (Sec. 3.3)
-            s2 = _depth_samples(depth_prior, inputs, prm["head_rotation"].detach().cpu().numpy(), config, gen)
+            s2 = draw(prm["head_rotation"].detach().cpu().numpy())
             prior["joints"], prior["weights"] = torch.from_numpy(s2.joints).to(dev), torch.from_numpy(s2.weights).to(dev)
         if opt is not None and it < n:
             opt.zero_grad(set_to_none=True)
@@ -430,11 +485,13 @@ def _fit(inputs, config, *, head_model, hand_model, init, depth_prior, progress,
             v = {k: history[k][-1] for k in LOSS_TERMS}
             print(f"fit: iteration {it + 1}/{n}, loss {v['total']:.6g}, 2D face {v['face_2d']:.3g} hand {v['hand_2d']:.3g}, "
                   f"touch {v['touch']:.3g}, col {v['collision']:.3g}")
-    head, rest, hv, hj = (x.detach().cpu().numpy() for x in out)
+    head, rest, hv, hj = (x.detach().cpu().numpy().astype(np.float32) for x in out)
     host = lambda x: x.detach().double().cpu().numpy()  # noqa: E731
-    fitted = FitParams(**{k: host(prm[k]).copy() for k in prm if k != "displacement"},
-                       displacement=np.ascontiguousarray(np.swapaxes(host(prm["displacement"]), 1, 2)))
-    return FitResult(params=fitted, initial=init, head_vertices=head.astype(np.float32), head_rest=rest.astype(np.float32),
-                     hand_vertices=hv.astype(np.float32), hand_joints=hj.astype(np.float32), history=history,
-                     final={k: v[-1] for k, v in history.items()}, config=config, collision_count=geom.collision_count,
-                     head_faces=np.asarray(model.faces))
+    fitted = split_params({**{k: host(prm[k]).copy() for k in prm if k != "displacement"},
+                           "displacement": np.ascontiguousarray(np.swapaxes(host(prm["displacement"]), 1, 2))}, B, T)
+    collisions = geom.collision_count
+    rows = lambda a, b: a[b * T:(b + 1) * T]  # noqa: E731
+    return [FitResult(params=fitted[b], initial=inits[b], head_vertices=rows(head, b), head_rest=rows(rest, b),
+                      hand_vertices=rows(hv, b), hand_joints=rows(hj, b), history={k: list(v) for k, v in history.items()},
+                      final={k: v[-1] for k, v in history.items()}, config=config, collision_count=rows(collisions, b),
+                      head_faces=np.asarray(model.faces)) for b in range(B)]

@@ -8,7 +8,7 @@
   evaluates Eq. 9 (touch), Eq. 10 (collision) and Eq. 11 (regDef) with :mod:`decafsim.kernels.fitting`;
   :meth:`GeometryTerms.apply` is the autograd entry point (a ``torch.autograd.Function`` whose
   backward runs ``tape.backward``).
-- :func:`default_init` (a start from the keypoints alone) and :func:`fit_metrics` (errors of a fit).
+- :func:`fit_metrics` (errors of a fit); the start from the keypoints alone is :mod:`.fit_init`.
 
 Tensors cross the boundary as float32 copies into torch views of the Warp buffers (``wp.to_torch``, the same
 memory), on the CPU or a CUDA device; on CUDA the caller runs Warp on torch's stream
@@ -25,7 +25,7 @@ from decafsim.errors import DecafsimError, ShapeError
 from decafsim.kernels import fitting as kf
 
 __all__ = ["TorchHeadModel", "axis_angle_to_matrix_torch", "project_points", "HandFK", "GeometryTerms",
-           "TemporalSmoothness", "TERM_SLOTS", "default_init", "fit_metrics"]
+           "TemporalSmoothness", "TERM_SLOTS", "fit_metrics"]
 
 #: Slots of the loss array :class:`GeometryTerms` returns.
 TERM_SLOTS = ("touch_face_to_hand", "touch_hand_to_face", "collision", "regdef_edge", "regdef_bend",
@@ -85,8 +85,9 @@ class TemporalSmoothness:
     """
 
     def __init__(self, frame_count: int, velocity_weight: float, acceleration_weight: float, dtype=torch.float64,
-                 device=None):
+                 device=None, sequences: int = 1):
         T = int(frame_count)
+        self.sequences = int(sequences)  # x holds this many sequences of T frames, one after the other
         Q = np.zeros((T, T))
         for order, weight in ((1, float(velocity_weight)), (2, float(acceleration_weight))):
             if T > order and weight != 0.0:
@@ -98,6 +99,8 @@ class TemporalSmoothness:
     def __call__(self, x):
         if not self.active:
             return x.new_zeros(())
+        if self.sequences > 1:  # the sum over the sequences, each its own quadratic form (Q broadcast over them)
+            return _QuadraticForm.apply(x.reshape(self.sequences, x.shape[0] // self.sequences, -1), self.Q.to(x))
         return _QuadraticForm.apply(x.reshape(x.shape[0], -1), self.Q.to(x))
 
 
@@ -148,8 +151,12 @@ class TorchHeadModel:
             if shape.shape[-1] > self.shapedirs.shape[2]:
                 raise ShapeError(f"TorchHeadModel: {shape.shape[-1]} shape coefficients, the model has {self.shapedirs.shape[2]}")
             k = shape.shape[-1]
-            dv = dv + (self._shape_matrix[:, :k] @ shape)[None]
-            dj = dj + (self._shape_joints[:, :k] @ shape)[None]
+            if shape.dim() == 2:  # one shape per frame [T, S'] (several sequences in one fit)
+                dv = dv + shape @ self._shape_matrix[:, :k].T
+                dj = dj + shape @ self._shape_joints[:, :k].T
+            else:
+                dv = dv + (self._shape_matrix[:, :k] @ shape)[None]
+                dj = dj + (self._shape_joints[:, :k] @ shape)[None]
         if expression.shape[-1]:
             if expression.shape[-1] > self.exprdirs.shape[2]:
                 raise ShapeError(f"TorchHeadModel: {expression.shape[-1]} expression coefficients, the model has "
@@ -269,6 +276,8 @@ class GeometryTerms:
             labels; ~150 ms per evaluation for 4 x 1500 hand vertices on this CPU) instead of the
             closest face's normal (default; a few ms, the same answer near a smooth surface).
         device: Warp device (the CPU, or the CUDA device of the fit's tensors).
+        frame_weight: each frame's weight in the slots (1 / T: means over the frames; 1 / T for B sequences of T
+            frames in one buffer: the sum of the sequences' means).
 
     :meth:`apply` (differentiable) returns the loss slots :data:`TERM_SLOTS`, each the mean over frames
     of its per-frame value: the two directed Chamfer sums of Eq. 9 [m^2] (frames where C_f or C_h
@@ -278,7 +287,8 @@ class GeometryTerms:
     """
 
     def __init__(self, *, frame_count, head_faces, head_vertex_count, hand_vertex_count, edges, edge_stiffness,
-                 bends, bend_stiffness, face_contact, hand_contact, displacement0, leak_distance=0.05, winding_number=False, device="cpu"):
+                 bends, bend_stiffness, face_contact, hand_contact, displacement0, leak_distance=0.05, winding_number=False, device="cpu",
+                 frame_weight=None):
         T, V, Vh = int(frame_count), int(head_vertex_count), int(hand_vertex_count)
         self.T, self.V, self.Vh = T, V, Vh
         d = self.device = wp.get_device(device)
@@ -294,7 +304,7 @@ class GeometryTerms:
         if face_contact.shape != (T, V) or hand_contact.shape != (T, Vh):
             raise ShapeError(f"GeometryTerms: face_contact {face_contact.shape} / hand_contact {hand_contact.shape}, "
                              f"expected ({T}, {V}) / ({T}, {Vh})")
-        self.frame_weight = 1.0 / T
+        self.frame_weight = 1.0 / T if frame_weight is None else float(frame_weight)
         self._edges = wp.array(edges, dtype=int, device=d)
         self._bends = wp.array(bends, dtype=int, device=d)
         self._s_edge = wp.array(np.asarray(edge_stiffness, np.float32), dtype=float, device=d)
@@ -471,88 +481,6 @@ class GeometryTerms:
         tape.reset()
         self._tape = None
         return out
-
-
-def default_init(inputs, model, hand_model, *, ik_iterations: int = 150):
-    """A start for :func:`~decafsim.learning.fitting.fit_sequence` from the observations alone.
-
-    Head: zero shape and expression, rotated to face the camera (its +Z towards the camera, +Y up in
-    the image), its landmark centroid on the ray through the observed landmarks' mean at the depth
-    where the template's landmark spread [m] projects to the observed spread [px] (z = f s_3D / s_2D).
-    Hand: zero shape; with ``inputs.hand_keypoints3d`` (wrist-relative 3D keypoints, MediaPipe's
-    world landmarks in the paper) pose and rotation by inverse kinematics (``ik_iterations`` Adam steps
-    on :class:`HandFK`, as the paper's optional step), else the flat rest hand; its keypoint centroid
-    on the ray through the observed hand keypoints' mean, at the face's depth (the hand touches it).
-    """
-    from decafsim.assets.hand import matrix_to_axis_angle
-    from decafsim.assets.head_model import axis_angle_to_matrix
-
-    from .fit_params import FitParams
-
-    T = inputs.frame_count
-    p = FitParams(head_shape=np.zeros(model.shape_count), head_expression=np.zeros((T, model.expression_count)),
-                  head_jaw=np.zeros((T, 3)), head_rotation=np.zeros((T, 3)), head_translation=np.zeros((T, 3)),
-                  hand_pose=np.zeros((T, 45)), hand_shape=np.zeros(hand_model.shape_count), hand_rotation=np.zeros((T, 3)),
-                  hand_translation=np.zeros((T, 3)), displacement=np.asarray(inputs.displacement0, np.float64))
-    lms = model.v_template[np.asarray(inputs.face_landmark_indices)].astype(np.float64)
-    lm, J0 = lms.mean(0), model.joints[0].astype(np.float64)
-    if getattr(inputs, "hand_keypoints3d", None) is not None:
-        p.hand_pose, p.hand_rotation = _hand_ik(hand_model, np.asarray(inputs.hand_keypoints3d, np.float64), ik_iterations)
-    for t in range(T):
-        Rwc, twc = inputs.world_to_camera[t][:3, :3], inputs.world_to_camera[t][:3, 3]
-        fwd, up = Rwc.T @ [0.0, 0.0, 1.0], Rwc.T @ [0.0, -1.0, 0.0]
-        z = -fwd
-        y = up - z * (up @ z)
-        y /= np.linalg.norm(y)
-        p.head_rotation[t] = matrix_to_axis_angle(np.stack([np.cross(y, z), y, z], axis=1))
-        Kinv, f = np.linalg.inv(inputs.camera_K[t]), float(inputs.camera_K[t][0, 0])
-
-        def seen(kp, conf):
-            ok = (np.asarray(conf) > 0) & np.isfinite(kp).all(-1)
-            return ok if ok.sum() >= 2 else None
-
-        def point_at(uv, depth):
-            return Rwc.T @ (depth * (Kinv @ np.array([uv[0], uv[1], 1.0])) - twc)
-
-        fk, ok = inputs.face_keypoints2d[t], seen(inputs.face_keypoints2d[t], inputs.face_confidence[t])
-        depth = 0.6
-        centre = np.array([inputs.image_size[0] / 2, inputs.image_size[1] / 2], np.float64)
-        if ok is not None:
-            s2 = np.sqrt(((fk[ok] - fk[ok].mean(0)) ** 2).sum(-1).mean())
-            s3 = np.sqrt((((lms[ok] - lms[ok].mean(0))[:, :2]) ** 2).sum(-1).mean())  # the face seen from the front
-            depth = float(np.clip(f * s3 / max(s2, 1e-6), 0.1, 10.0))
-            centre = fk[ok].mean(0)
-        lm_ok = lms[ok].mean(0) if ok is not None else lm
-        p.head_translation[t] = point_at(centre, depth) - axis_angle_to_matrix(p.head_rotation[t]) @ (lm_ok - J0) - J0
-        hk, okh = inputs.hand_keypoints2d[t], seen(inputs.hand_keypoints2d[t], inputs.hand_confidence[t])
-        J = hand_model.forward64(p.hand_pose[t], None, p.hand_rotation[t], None)[1]
-        sel = okh if okh is not None else np.ones(21, bool)
-        uv = hk[sel].mean(0) if okh is not None else centre
-        p.hand_translation[t] = point_at(uv, depth) - J[sel].mean(0)
-    return p
-
-
-def _hand_ik(hand_model, keypoints3d, iterations):
-    """Pose [T, 45] and rotation [T, 3] whose wrist-relative keypoints match ``keypoints3d`` [T, 21, 3] (Adam, HandFK)."""
-    from decafsim.assets.hand_kinematics import HandKinematics
-
-    T = len(keypoints3d)
-    if keypoints3d.shape != (T, 21, 3):
-        raise ShapeError(f"default_init: hand_keypoints3d has shape {list(keypoints3d.shape)}, expected [T, 21, 3]")
-    kin = HandKinematics(hand_model, batch_size=T, device="cpu", requires_grad=True)
-    target = torch.from_numpy((keypoints3d - keypoints3d[:, :1]).astype(np.float32))
-    pose = torch.zeros(T, 45, requires_grad=True)
-    rot = torch.zeros(T, 3, requires_grad=True)
-    shape = torch.zeros(T, max(hand_model.shape_count, 0))
-    zero = torch.zeros(T, 3)
-    opt = torch.optim.Adam([{"params": [rot], "lr": 0.05}, {"params": [pose], "lr": 0.02}])
-    for it in range(int(iterations)):
-        opt.zero_grad(set_to_none=True)
-        _, J = HandFK.apply(kin, pose, shape, rot, zero)
-        loss = ((J - J[:, :1]) - target).pow(2).sum(-1).mean() + 1e-4 * pose.pow(2).mean()
-        loss.backward()
-        opt.step()
-    return pose.detach().double().numpy(), rot.detach().double().numpy()
 
 
 def fit_metrics(result, inputs) -> dict:

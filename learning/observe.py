@@ -14,7 +14,7 @@
 
 DePriNet's depth prior is drawn inside the fit from these keypoints (the same confidences, Theta);
 the start comes from the keypoints alone (``fit_sequence(init=None)``,
-:func:`~decafsim.learning.fitting_terms.default_init`, with the flat hand: no 3D keypoints).
+:func:`~decafsim.learning.fit_init.default_init`, with the flat hand: no 3D keypoints).
 
 Nothing else of the episode is read: :data:`OBSERVED_LABELS` and :data:`OBSERVED_IMAGES` are the only
 arrays :func:`observe_episode` touches, and ``FitInputs.ground_truth`` is None. The ground truth

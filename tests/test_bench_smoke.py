@@ -342,20 +342,21 @@ def test_plot_accuracy_draws_every_surface_record(tmp_path):
 
 
 def test_bench_capture_times_the_fits_on_the_device_it_is_given(tmp_path, small_dataset):
-    """bench_capture's fit rows on a 4-frame episode with the smoke preset's schedule, fits only: both rows, the
-    device recorded, frames/s the inverse of the median seconds per frame, finite errors; a device that is not
-    there is refused before any work."""
+    """bench_capture's fit rows on a 4-frame episode with the smoke preset's schedule, fits only, two sequences in one
+    batch: both rows, the device and the batch recorded, the seconds per sequence the batch's over 2, frames/s their
+    inverse per frame, finite errors; a device that is not there is refused before any work."""
     pytest.importorskip("torch")
     from decafsim.errors import DecafsimError
 
     bc = _load("bench_capture")
     root = small_dataset(episodes=1, frames=4, seed=3, resolution=64)
     out = tmp_path / "capture.json"
-    bc.main(["--data", str(root), "--preset", "smoke", "--repeat", "1", "--no-inference", "--json", str(out)])
+    bc.main(["--data", str(root), "--preset", "smoke", "--repeat", "1", "--batch", "2", "--no-inference", "--json", str(out)])
     records = json.loads(out.read_text())
     assert [r["row"] for r in records] == ["ours", "ours_without_depth"], records
     for r in records:
         assert r["case"] == "fit" and r["device"] == "cpu" and r["device_name"] == "CPU" and r["frames"] == 4, r
+        assert r["batch"] == 2 and math.isclose(r["fit_s"], r["fit_s_each"][0] / 2, rel_tol=1e-9), r
         assert math.isclose(r["frames_per_s"], 1.0 / r["fit_s_per_frame"], rel_tol=1e-9), r
         assert all(math.isfinite(v) for v in r["errors"].values() if v is not None), r["errors"]
         assert "cpu_agreement" not in r, r

@@ -556,7 +556,7 @@ def test_fit_command_with_network_checkpoints(episode, tmp_path):
 def test_default_init_from_keypoints(episode, assets):
     """Without an init: the head depth from the landmark spread and the hand pose by IK on wrist-relative 3D
     keypoints (the paper's optional MediaPipe step) start near the truth; then the fit reduces the 2D error."""
-    from decafsim.learning.fitting_terms import default_init
+    from decafsim.learning.fit_init import default_init
 
     _, ep = episode
     head, hand = assets
@@ -611,3 +611,49 @@ def test_static_deformation_is_the_fitted_hands_equilibrium(episode, assets):
                      hand_model=hand, progress=False)
     with pytest.raises(ValueError, match="deformation must be 'refine' or 'static'"):
         FitConfig(deformation="physics")
+
+
+def test_a_batch_of_sequences_fits_each_as_it_fits_alone(episode, assets):
+    """fit_sequences: two sequences (the episode's keypoints as detected, and with 2 px of noise) in one batch.
+
+    - Its objective at the start is the sum of the two fits' objectives (within 1e-6: float64 sums of float32 terms).
+    - After 20 warm-up steps every vertex is where its own fit puts it within 1e-3 mm (rounding: ~5e-5 mm measured).
+    - Full steps also move p, and Adam moves each coordinate by ~lr_displacement whatever its gradient's size, so a
+      coordinate whose gradient is at rounding level takes a step of either sign in the two fits: the head may then
+      differ by 2 lr_displacement per full step (0.2 mm for 10; 0.06 mm measured), its undeformed part F(Phi) and the
+      hand stay within 0.01 mm (2e-3 mm measured). With a DePriNet (each sequence draws its own candidates) within
+      0.1 mm: with the depth term this fit moves 0.06 mm when its keypoints move 1e-4 px (0.014 mm measured).
+    - Sequences that cannot share a batch are refused."""
+    from decafsim.learning.fitting import fit_sequences
+    from decafsim.learning.networks import DePriNet
+
+    _, ep = episode
+    head, hand = assets
+    seqs = [FitInputs.from_episode(ep), FitInputs.from_episode(ep, keypoint_noise_px=2.0, seed=1)]
+    torch.manual_seed(0)
+    prior = DePriNet(hidden=32).eval()
+    for depth_prior, full in ((None, 0), (None, 10), (prior, 10)):
+        cfg = FitConfig(iterations=full, warmup_iterations=20, depth_samples=8, use_depth=depth_prior is not None)
+        alone = [fit_sequence(s, cfg, head_model=head, hand_model=hand, depth_prior=depth_prior, progress=False)
+                 for s in seqs]
+        batch = fit_sequences(seqs, cfg, head_model=head, hand_model=hand, depth_prior=depth_prior, progress=False)
+        start = sum(r.history["total"][0] for r in alone)
+        assert abs(batch[0].history["total"][0] / start - 1) < 1e-6, (batch[0].history["total"][0], start)
+        rest = 0.01 if depth_prior is None else 0.1
+        bound = {"head_vertices": 1e-3 + 2 * cfg.lr_displacement * 1e3 * full + (rest if full else 0.0),
+                 "head_rest": rest, "hand_vertices": rest}
+        for b, (one, many) in enumerate(zip(alone, batch)):
+            for name, limit in bound.items():
+                gap = np.abs(getattr(one, name) - getattr(many, name)).max() * 1e3
+                assert gap < limit, (f"prior {depth_prior is not None}, {full} full steps, sequence {b}: {name} "
+                                     f"{gap:.4f} mm from its own fit (bound {limit:.4f} mm)")
+            assert np.array_equal(one.collision_count, many.collision_count), (one.collision_count, many.collision_count)
+    assert np.abs(batch[0].params.hand_translation - batch[1].params.hand_translation).max() > 1e-4, "the sequences merged"
+    short = FitInputs.from_episode(ep, frames=[0, 1])
+    with pytest.raises(ShapeError, match="sequence 1 .* has 2 frames, sequence 0 4"):
+        fit_sequences([seqs[0], short], FitConfig(iterations=1), head_model=head, hand_model=hand, progress=False)
+    with pytest.raises(ShapeError, match="DepthPriorSamples hold one sequence"):
+        fit_sequences(seqs, FitConfig(iterations=1), head_model=head, hand_model=hand, progress=False,
+                      depth_prior=DepthPriorSamples(np.zeros((4, 2, 21, 3)), np.ones((4, 2))))
+    with pytest.raises(ShapeError, match="1 inits for 2 sequences"):
+        fit_sequences(seqs, FitConfig(iterations=1), head_model=head, hand_model=hand, inits=[None], progress=False)
