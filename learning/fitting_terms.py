@@ -233,7 +233,10 @@ class HandFK(torch.autograd.Function):
                                 "once per forward (one optimiser step)")
         tape.zero()
         for a, g in ((kin.vertices, grad_vertices), (kin.joints, grad_joints)):
-            _view(a.grad).copy_(g.reshape(-1, 3)) if g is not None else a.grad.zero_()
+            if g is None:
+                a.grad.zero_()
+            else:
+                _view(a.grad).copy_(g.reshape(-1, 3))
         tape.backward()
         g = lambda a: _view(a.grad).clone()  # noqa: E731
         gshape = g(kin.shape)[:, : ctx.shape_width]
@@ -276,8 +279,8 @@ class GeometryTerms:
             labels; ~150 ms per evaluation for 4 x 1500 hand vertices on this CPU) instead of the
             closest face's normal (default; a few ms, the same answer near a smooth surface).
         device: Warp device (the CPU, or the CUDA device of the fit's tensors).
-        frame_weight: each frame's weight in the slots (1 / T: means over the frames; 1 / T for B sequences of T
-            frames in one buffer: the sum of the sequences' means).
+        frame_weight: each frame's weight in the slots (None: 1 / frame_count, means over the frames; 1 / T for B
+            sequences of T frames in one buffer: the sum of the sequences' means).
 
     :meth:`apply` (differentiable) returns the loss slots :data:`TERM_SLOTS`, each the mean over frames
     of its per-frame value: the two directed Chamfer sums of Eq. 9 [m^2] (frames where C_f or C_h
