@@ -15,7 +15,8 @@ with an atomic marker ``DIR/stages/<stage>.json`` (its wall time) so that ``resu
    (:func:`~decafsim.learning.observe.observe_episode`: detector keypoints, DefConNet's contacts and
    deformation, DePriNet's depth prior inside the fit, a start from the keypoints) into
    ``DIR/predictions/<row>/ep_XXXXXX.npz``; a file already there is kept on resume. The ``oracle`` row
-   alone replaces the contacts and p0 by the ground truth (an upper bound, labelled so).
+   alone replaces the contacts and p0 by the ground truth (an upper bound, labelled so). The stage runs in
+   :mod:`.benchmark_fit`, ``fit_batch`` episodes to a fit where they share a length and models.
 5. ``score``: ``DIR/predictions/index.json`` (with each test episode's ``hand_sides`` and the fitted frames per
    side, ``frames_left`` / ``frames_right``, which table.json repeats), then :func:`decafsim.capture.table.rescore`
    (table.json, table.md, Fig. 12 from the npz files alone) and Fig. 13 (:func:`write_fig13`).
@@ -50,7 +51,8 @@ import numpy as np
 
 from decafsim.errors import DatasetError
 
-from .benchmark_data import ground_truth_arrays, make_split, read_split, to_camera
+from .benchmark_data import ground_truth_arrays, make_split, read_split
+from .benchmark_fit import FitTask, fit_episodes, fit_row, fit_worker_start, row_config
 
 __all__ = ["Preset", "PRESETS", "ROWS", "run_capture_benchmark", "fit_row", "row_config", "write_fig13", "STAGES"]
 
@@ -123,19 +125,6 @@ PRESETS = {
 }
 
 
-def row_config(row: str, preset: Preset):
-    """The :class:`~decafsim.learning.fitting.FitConfig` of a row (the paper's weights; the ablation switched off)."""
-    from .fitting import FitConfig
-
-    base = FitConfig(iterations=preset.fit_iterations, warmup_iterations=preset.fit_warmup,
-                     depth_samples=preset.depth_samples)
-    return {"ours_without_touch": dataclasses.replace(base, use_touch=False),
-            "ours_without_collision": dataclasses.replace(base, use_collision=False),
-            "ours_without_depth": dataclasses.replace(base, use_depth=False),
-            "ours_without_refinement": dataclasses.replace(base, refine_displacement=False),
-            "benchmark": base.naive()}.get(row, base)
-
-
 def _atomic_json(path, doc):
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = path + ".tmp"
@@ -173,149 +162,12 @@ def _check_settings(out, settings, resume):
     _atomic_json(path, settings)
 
 
-def _camera_prediction(result, inputs, contacts, seconds, network_seconds, frames):
-    E = inputs.world_to_camera
-    return {"face_vertices": to_camera(result.head_vertices, E), "hand_vertices": to_camera(result.hand_vertices, E),
-            "face_contact": contacts[0], "hand_contact": contacts[1], "displacement": result.params.displacement,
-            "frames": np.asarray(frames, np.int64), "fit_seconds": float(seconds), "network_seconds": float(network_seconds)}
-
-
 def _model_sources(chosen) -> dict:
     """index.json's ``models``: the topologies and the head / hand model files (``source``) the test episodes used."""
     chosen = list(chosen)
     return {"topology": sorted({m.topology for m in chosen}),
             "head": sorted({str(getattr(m.head, "source", "")) for m in chosen}),
             "hand": sorted({str(getattr(m.hand, "source", "")) for m in chosen})}
-
-
-def _deprinet_seconds(deprinet, inputs, samples):
-    """Wall time of one DePriNet pass (u samples per frame) on this episode's Theta."""
-    import torch
-
-    from .data import conditioning_vector
-
-    cond = conditioning_vector(inputs.face_keypoints2d, inputs.face_confidence, inputs.hand_keypoints2d,
-                               inputs.hand_confidence, inputs.image_size, np.tile(np.eye(3), (inputs.frame_count, 1, 1)))
-    t0 = time.perf_counter()
-    with torch.no_grad():
-        deprinet.sample(torch.from_numpy(cond), int(samples), generator=torch.Generator().manual_seed(0))
-    return time.perf_counter() - t0
-
-
-def fit_row(episode, row, *, preset, detector, models, head, hand, neck_mask, contact_mask=None, frames=None,
-            observed=None, device="cpu") -> dict:
-    """One row's prediction for one test episode (the arrays of ``DIR/predictions/<row>/``).
-
-    ``models``: {"defconnet", "defconnet_unseen", "deprinet", "image_size"}. ``head`` / ``hand``: the episode's
-    models (:func:`decafsim.io.decaf.episode_models`); ``neck_mask`` bool [V]: head vertices DefConNet's
-    deformation (and contact, unless ``contact_mask`` bool [V] is given) is zeroed on. Every row but ``oracle``
-    reads the episode through :func:`~decafsim.learning.observe.observe_episode` only. ``observed`` caches
-    {network name: (inputs, network seconds)} between the rows of one episode. ``device``: where the fit runs
-    (:func:`~decafsim.learning.fitting.fit_sequence`).
-    """
-    from .fitting import fit_sequence
-    from .observe import observe_episode
-
-    observed = {} if observed is None else observed
-    net = {"benchmark": None, "ours_unseen_action": "defconnet_unseen"}.get(row, "defconnet")
-    if net not in observed:
-        V = getattr(head, "model", head).vertex_count
-        observed[net] = observe_episode(episode, detector=detector, vertex_counts=(V, hand.vertex_count),
-                                        defconnet=models.get(net) if net else None, defconnet_image_size=models.get("image_size"),
-                                        frames=frames, neck_mask=neck_mask, contact_mask=contact_mask)
-    inputs, net_s = observed[net]
-    config = row_config(row, preset)
-    if row == "oracle":  # the upper bound: the ground truth's contacts and deformation replace DefConNet's
-        L = episode.labels
-        sel = np.arange(episode.frames) if frames is None else np.asarray(frames, np.int64)
-        inputs = dataclasses.replace(inputs, face_contact=np.asarray(L["head_contact"], np.float64)[sel],
-                                     hand_contact=np.asarray(L["hand_contact"], np.float64)[sel],
-                                     displacement0=np.asarray(L["head_displacement"], np.float64)[sel],
-                                     source=inputs.source.replace("observations only", "oracle contacts and deformation"))
-    prior = models.get("deprinet") if config.use_depth else None
-    if prior is not None:
-        net_s = net_s + _deprinet_seconds(prior, inputs, config.depth_samples)
-    t0 = time.perf_counter()
-    result = fit_sequence(inputs, config, head_model=head, hand_model=hand, init=None, depth_prior=prior, progress=False,
-                          device=device)
-    seconds = time.perf_counter() - t0
-    if row == "benchmark":
-        nan = lambda a: np.full(np.shape(a), np.nan)  # noqa: E731
-        contacts = (nan(inputs.face_contact), nan(inputs.hand_contact))
-    else:
-        contacts = (inputs.face_contact, inputs.hand_contact)
-    frames_out = np.arange(episode.frames) if frames is None else np.asarray(frames, np.int64)
-    pred = _camera_prediction(result, inputs, contacts, seconds, net_s, frames_out)
-    if row == "benchmark":
-        pred["displacement"] = np.zeros_like(pred["displacement"])
-    return pred
-
-
-@dataclasses.dataclass(frozen=True)
-class FitTask:
-    """One test episode's fits of every row (picklable: a worker process runs it, :func:`fit_episode`)."""
-
-    out: str
-    test_root: str
-    episode_index: int
-    rows: tuple
-    preset: "Preset"
-    detector: object
-    checkpoints: dict
-    resume: bool = False
-    user_models: object = None
-    device: str = "cpu"
-
-
-_CHECKPOINTS = {}  # per process: (checkpoint path, mtime, size) -> the loaded checkpoint
-
-
-def _fit_worker_start():
-    """A fit worker: one torch thread (the fits are run one per process, side by side)."""
-    from .inference import set_torch_threads
-
-    set_torch_threads(1)
-
-
-def fit_episode(task: FitTask) -> dict:
-    """Fit every row of ``task``'s episode and write its predictions (rows already written are kept with
-    ``resume``); returns {"episode": id, "rows": [(row, fit seconds per frame, or None where kept)]}. The same in
-    the benchmark's process and in a worker: each fit is one-threaded and reads only its episode."""
-    import decafsim.data.dataset
-    from decafsim.capture import write_prediction
-    from decafsim.capture.predictions import prediction_path, read_prediction
-    from decafsim.io.decaf import episode_models
-
-    from .train import load_checkpoint
-
-    P = task.preset
-    ck = {}
-    for name, path in task.checkpoints.items():
-        st = os.stat(path)
-        key = (os.path.abspath(path), st.st_mtime_ns, st.st_size)
-        if key not in _CHECKPOINTS:
-            _CHECKPOINTS[key] = load_checkpoint(path)
-        ck[name] = _CHECKPOINTS[key]
-    nets = {k: c.model for k, c in ck.items()}
-    nets["image_size"] = ck["defconnet"].dataset.get("image_size") or P.defconnet_image_size
-    ep = decafsim.data.dataset.open(task.test_root).episode(task.episode_index)
-    m = episode_models(ep, models=task.user_models)
-    frames = None if P.fit_frames is None else np.arange(min(P.fit_frames, ep.frames))
-    observed, out = {}, []
-    for row in task.rows:
-        if task.resume and os.path.exists(prediction_path(task.out, row, ep.id)):
-            try:
-                read_prediction(task.out, row, ep.id)
-                out.append((row, None))
-                continue
-            except Exception:  # noqa: BLE001  a damaged file is fitted again
-                pass
-        pred = fit_row(ep, row, preset=P, detector=task.detector, models=nets, head=m.head, hand=m.hand,
-                       neck_mask=m.no_deformation, contact_mask=m.no_contact, frames=frames, observed=observed,
-                       device=task.device)
-        write_prediction(task.out, row, ep.id, **pred)
-        out.append((row, pred["fit_seconds"] / len(pred["frames"])))
-    return {"episode": int(ep.id), "rows": out}
 
 
 def _train(out, name, data, episodes, preset, network, *, weights, progress, log, device=None, resume=False):
@@ -343,8 +195,8 @@ def preset_detector_noise(out) -> float:
 
 
 def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resume=False, detector_noise=None,
-                          weights=None, unseen_action=None, models=None, workers=1, fit_device="cpu", progress=True,
-                          command=None, log=print) -> dict:
+                          weights=None, unseen_action=None, models=None, workers=1, fit_device="cpu", fit_batch=1,
+                          progress=True, command=None, log=print) -> dict:
     """Run (or resume) the capture benchmark into ``out`` (module docstring); returns {"json", "md", "fig12", "fig13", "rows"}.
 
     Args:
@@ -363,7 +215,10 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
         workers: test episodes fitted side by side in that many processes (one torch thread each: the same
             predictions as one process, bitwise), and the (row, episode) pairs scored in as many (the same
             table); fit_device: where the fits run (:func:`~decafsim.learning.fitting.fit_sequence`; not a setting
-            ``resume`` compares: the devices' fits agree to float32 rounding), recorded in the fit stage; progress: bars; command: the command line recorded in index.json;
+            ``resume`` compares: the devices' fits agree to float32 rounding), recorded in the fit stage; fit_batch:
+            test episodes of one length and the same models fitted row by row in one batch (:mod:`.benchmark_fit`;
+            1: each alone, bitwise the single-process predictions), recorded in the fit stage too; progress: bars;
+            command: the command line recorded in index.json;
             log: callable(str) or None.
 
     Raises:
@@ -381,8 +236,8 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
     from .flip import episode_hand_side
 
     P = PRESETS[preset] if isinstance(preset, str) else preset
-    if int(workers) < 1:
-        raise ValueError(f"workers {workers} must be >= 1")
+    if int(workers) < 1 or int(fit_batch) < 1:
+        raise ValueError(f"workers {workers} and fit_batch {fit_batch} must be >= 1")
     if unseen_action is not None and unseen_action not in ACTIONS:
         raise ValueError(f"unseen_action {unseen_action!r} must be one of {ACTIONS}")
     release = data is not None and is_decaf_release(data)
@@ -447,34 +302,36 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
         from tqdm import tqdm
 
         checkpoints = {k: v["checkpoint"] for k, v in trained.items()}
-        tasks = [FitTask(out=os.fspath(out), test_root=split.test_root, episode_index=int(i), rows=tuple(rows),
+        ids = [int(i) for i in split.test_episodes]
+        chunks = [tuple(ids[k:k + int(fit_batch)]) for k in range(0, len(ids), int(fit_batch))]
+        tasks = [FitTask(out=os.fspath(out), test_root=split.test_root, episode_indices=c, rows=tuple(rows),
                          preset=P, detector=detector, checkpoints=checkpoints, resume=bool(resume),
-                         user_models=models if data is not None else None, device=str(fit_device))
-                 for i in split.test_episodes]
-        bar = tqdm(total=len(rows) * len(tasks), desc="fit", unit="fit", disable=not progress, dynamic_ncols=True)
+                         user_models=models if data is not None else None, device=str(fit_device)) for c in chunks]
+        bar = tqdm(total=len(rows) * len(ids), desc="fit", unit="fit", disable=not progress, dynamic_ncols=True)
         fitted = 0
 
-        def done(result):
+        def done(results):
             nonlocal fitted
-            for row, s_per_frame in result["rows"]:
-                fitted += s_per_frame is not None
-                if s_per_frame is not None:
-                    bar.set_postfix(row=row, episode=result["episode"], s_per_frame=f"{s_per_frame:.2f}")
-                bar.update(1)
+            for result in results:
+                for row, s_per_frame in result["rows"]:
+                    fitted += s_per_frame is not None
+                    if s_per_frame is not None:
+                        bar.set_postfix(row=row, episode=result["episode"], s_per_frame=f"{s_per_frame:.2f}")
+                    bar.update(1)
 
         if int(workers) <= 1:
             for task in tasks:
-                done(fit_episode(task))
+                done(fit_episodes(task))
         else:
             import concurrent.futures as cf
             import multiprocessing as mp
 
             with cf.ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn"),
-                                        initializer=_fit_worker_start) as pool:
-                for fut in cf.as_completed([pool.submit(fit_episode, t) for t in tasks]):
+                                        initializer=fit_worker_start) as pool:
+                for fut in cf.as_completed([pool.submit(fit_episodes, t) for t in tasks]):
                     done(fut.result())
         bar.close()
-        return {"fits": fitted, "workers": int(workers), "device": str(fit_device)}
+        return {"fits": fitted, "workers": int(workers), "device": str(fit_device), "batch": int(fit_batch)}
 
     stage("fit", fit_all)
     wall = 0.0

@@ -226,6 +226,46 @@ def test_fit_workers_give_the_one_process_predictions(bench, tmp_path):
         run_capture_benchmark(copy, preset="smoke", resume=True, workers=0, progress=False, log=None)
 
 
+def test_fit_batch_fits_episodes_of_one_length_and_hand_together(tmp_path, monkeypatch):
+    """The smoke benchmark with right hands only, then its fit stage again with fit_batch=2 on a copy whose predictions
+    were deleted: the two test episodes (one length, one hand model) go into one fit per row (counted at
+    fit_sequences), and every prediction stays within the batched fit's bound of the unbatched one
+    (tests/test_fitting.py: 2 lr_displacement per full step for p, 0.1 mm for the rest); the stage records the batch
+    size. (The shared smoke benchmark has a right and a left hand: nothing to batch there.)"""
+    import dataclasses
+    import decafsim.data.dataset
+    import decafsim.learning.fitting as fitting
+    from decafsim.learning.benchmark_data import read_split
+    from decafsim.learning.fitting import FitConfig
+    from decafsim.learning.flip import episode_hand_side
+
+    right = dataclasses.replace(PRESETS["smoke"], left_hand_share=0.0)
+    out = tmp_path / "right"
+    run_capture_benchmark(out, preset=right, progress=False, log=None, command="pytest")
+    copy = tmp_path / "bench"
+    shutil.copytree(out, copy)
+    before = {p.relative_to(copy): dict(np.load(p)) for p in _prediction_files(copy) if p.parent.name != "ground_truth"}
+    for p in before:
+        (copy / p).unlink()
+    (copy / "stages" / "fit.json").unlink()
+    sizes, real = [], fitting.fit_sequences
+    monkeypatch.setattr(fitting, "fit_sequences", lambda seqs, *a, **k: sizes.append(len(seqs)) or real(seqs, *a, **k))
+    run_capture_benchmark(copy, preset=right, resume=True, fit_batch=2, progress=False, log=None, command="pytest")
+    assert json.loads((copy / "stages" / "fit.json").read_text())["batch"] == 2
+    split = read_split(copy)
+    test = decafsim.data.dataset.open(split.test_root)
+    eps = [test.episode(i) for i in split.test_episodes]
+    assert len(eps) == 2, split.test_episodes
+    assert {(episode_hand_side(ep), ep.frames) for ep in eps} == {("right", right.frames)}, split.test_episodes
+    assert sizes == [2] * len(ROWS), sizes
+    limit_mm = 2 * FitConfig().lr_displacement * 1e3 * PRESETS["smoke"].fit_iterations + 0.1
+    for p, old in before.items():
+        new = dict(np.load(copy / p))
+        for key in ("face_vertices", "hand_vertices"):
+            gap = np.abs(old[key] - new[key]).max() * 1e3
+            assert gap < limit_mm, f"{p}: {key} {gap:.3f} mm from the unbatched fit (bound {limit_mm:.3f} mm)"
+
+
 def test_fit_reads_no_ground_truth(bench):
     """Every ground-truth field of a test episode corrupted (vertices, parameters, displacement, contacts, 3D joints):
     the observation-only rows give bitwise the stored predictions; the oracle row, which reads them, changes."""

@@ -359,8 +359,8 @@ case "$WHAT" in
     # LIMIT: call again until it prints 'capture done'); table.json / table.md, the figures and the stage markers to OUT
     P=${PRESET:-smoke}; DIR="$STAGE/capture_$P"
     CMD=(python3 -c "import sys; from decafsim.cli import main; sys.exit(main(sys.argv[1:]))" --quiet benchmark capture
-         --out "$DIR" --preset "$P" --device "${DEV%%:*}" --fit-device "${FIT_DEVICE:-cpu}" --workers "${WORKERS:-$(nproc)}"
-         "$@")
+         --out "$DIR" --preset "$P" --device "${DEV%%:*}" --fit-device "${FIT_DEVICE:-cpu}" --fit-batch "${FIT_BATCH:-1}"
+         --workers "${WORKERS:-$(nproc)}" "$@")
     [ -f "$DIR/benchmark.json" ] && CMD+=(--resume)
     CMD[0]=$PY
     echo "$(shown "${CMD[@]}")"

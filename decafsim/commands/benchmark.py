@@ -32,6 +32,9 @@ def add_arguments(parser):
                           "release folder is split by its train/ and test/ subjects and fitted with its FLAME and MANO")
     cap.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
                      help="device of the data generation and the training (default cpu)")
+    cap.add_argument("--fit-batch", type=int, default=1, metavar="B",
+                     help="fit B test episodes of one length and the same models in one optimisation per row (what a "
+                          "GPU needs: a step's launches are paid once; default 1, each alone)")
     cap.add_argument("--fit-device", default="cpu", metavar="DEVICE",
                      help="where the fits run: cpu (default; --workers processes), cuda or cuda:K (torch and Warp on the "
                           "GPU, --workers processes sharing it); the predictions agree with the CPU's to float32 rounding")
@@ -71,6 +74,8 @@ def run(args) -> int:
         return err(f"--threads {args.threads} must be >= 1")
     if args.workers < 1:
         return err(f"--workers {args.workers} must be >= 1")
+    if args.fit_batch < 1:
+        return err(f"--fit-batch {args.fit_batch} must be >= 1")
     if args.rescore is not None:
         from ..capture.table import rescore
 
@@ -98,6 +103,7 @@ def run(args) -> int:
     res = run_capture_benchmark(args.out, preset=args.preset, data=args.data, device=args.device, resume=args.resume,
                                 detector_noise=args.detector_noise, weights=args.weights, unseen_action=args.unseen_action,
                                 models=user_models_arg(args), workers=args.workers, fit_device=args.fit_device,
+                                fit_batch=args.fit_batch,
                                 progress=not quiet, command=command,
                                 log=None if quiet else print)
     if not quiet:
