@@ -38,7 +38,7 @@ def _capsules(hand_model, params):
             kin.capsule_radius.numpy().reshape(T, C, 2))
 
 
-def static_deformation(result, asset, hand_model, *, friction=0.5, progress=False):
+def static_deformation(result, asset, hand_model, *, friction=0.5, stiffness=None, progress=False):
     """``result`` (a :class:`~decafsim.learning.fitting.FitResult`) with p and the deformed head replaced by each
     frame's quasi-static equilibrium under the fitted hand: head_vertices = x_f, p_f = R_f^T (x_f - F(Phi_f)).
     ``history``, ``final`` and ``collision_count`` stay the optimisation's (before the replacement).
@@ -46,6 +46,7 @@ def static_deformation(result, asset, hand_model, *, friction=0.5, progress=Fals
     Args:
         asset: the fit's head, a :class:`decafsim.assets.head.HeadAsset` (its skull gives the SSD stiffness, its
             neck region the pins). hand_model: the fit's hand. friction: the hand's Coulomb coefficient.
+        stiffness: the head's SSD map when the caller has it (None: computed from the asset).
 
     Raises:
         ShapeError: a head without a skull or a neck region (no stiffness map or pins to solve with).
@@ -55,7 +56,8 @@ def static_deformation(result, asset, hand_model, *, friction=0.5, progress=Fals
     from decafsim.stiffness import ssd_stiffness
 
     check_head(asset)
-    smap = ssd_stiffness(asset.V, asset.F, asset.skull_V, asset.skull_F, device="cpu")
+    smap = stiffness if stiffness is not None else ssd_stiffness(asset.V, asset.F, asset.skull_V, asset.skull_F,
+                                                                 device="cpu")
     a, b, r = _capsules(hand_model, result.params)
     rest = np.asarray(result.head_rest, np.float64)
     eq = frame_equilibria(rest, result.head_faces, a, b, r, stiffness=smap, pinned=asset.regions["neck"],

@@ -175,16 +175,15 @@ class FitResult:
     head_faces: np.ndarray
 
 
-def _head_stiffness(head_model, head_faces):
-    """(edges, s_edge, bends, s_bend) of Eq. 11: SSD stiffness (Sec. 4.2) when the head comes with a skull
-    (a :class:`decafsim.assets.head.HeadAsset`), else uniform 1."""
+def _head_stiffness(head_model):
+    """The stiffness map of Eq. 11 (and of the quasi-static deformation): SSD stiffness (Sec. 4.2) when the head comes
+    with a skull (a :class:`decafsim.assets.head.HeadAsset`), else uniform 1."""
     from decafsim.stiffness import ssd_stiffness, uniform_stiffness
 
     if hasattr(head_model, "skull_V"):
-        s = ssd_stiffness(head_model.V, head_model.F, head_model.skull_V, head_model.skull_F, device="cpu")
-    else:
-        s = uniform_stiffness(head_faces, len(head_model.v_template), device="cpu")
-    return s.edges, s.edge_stiffness, s.bends, s.bend_stiffness
+        return ssd_stiffness(head_model.V, head_model.F, head_model.skull_V, head_model.skull_F, device="cpu")
+    model = getattr(head_model, "model", head_model)
+    return uniform_stiffness(model.faces, len(model.v_template), device="cpu")
 
 
 def _depth_samples(depth_prior, inputs, head_rotation, config, generator):
@@ -270,16 +269,18 @@ def fit_sequences(sequences: list, config: FitConfig | None = None, *, head_mode
     previous = torch.get_num_threads()
     if config.threads is not None:
         torch.set_num_threads(int(config.threads))
+    stiffness = _head_stiffness(head_model)  # once per call: Eq. 11 and the quasi-static deformation read it
     try:
         with wp.ScopedStream(wp.stream_from_torch(devices[0])) if devices[0].type == "cuda" else contextlib.nullcontext():
             results = _fit(sequences, config, head_model=head_model, hand_model=hand_model, inits=inits,
-                           depth_prior=depth_prior, progress=progress, devices=devices)
+                           depth_prior=depth_prior, progress=progress, devices=devices, stiffness=stiffness)
     finally:
         torch.set_num_threads(previous)
     if config.deformation == "static":
         from .fit_static import static_deformation
 
-        results = [static_deformation(r, head_model, hand_model, progress=progress) for r in results]
+        results = [static_deformation(r, head_model, hand_model, stiffness=stiffness, progress=progress)
+                   for r in results]
     return results
 
 
@@ -313,8 +314,7 @@ def _check_init(init, T, V, model, hand_model):
                          f"{hand_model.shape_count}")
 
 
-def _fit(sequences, config, *, head_model, hand_model, inits, depth_prior, progress, devices):
-    asset = head_model
+def _fit(sequences, config, *, head_model, hand_model, inits, depth_prior, progress, devices, stiffness):
     model = getattr(head_model, "model", head_model)
     V, Vh = model.vertex_count, hand_model.vertex_count
     for x in sequences:
@@ -342,7 +342,7 @@ def _fit(sequences, config, *, head_model, hand_model, inits, depth_prior, progr
     f64, (dev, wdev) = torch.float64, devices
     th = TorchHeadModel(model, dtype=torch.float32, device=dev)  # float32 as the Warp terms: half the memory traffic
     kin = HandKinematics(hand_model, batch_size=N, device=wdev, requires_grad=True)
-    edges, s_edge, bends, s_bend = _head_stiffness(asset, model.faces)
+    edges, s_edge, bends, s_bend = stiffness.edges, stiffness.edge_stiffness, stiffness.bends, stiffness.bend_stiffness
     thr = float(config.contact_threshold)
     geom = GeometryTerms(frame_count=N, frame_weight=1.0 / T, head_faces=model.faces, head_vertex_count=V, hand_vertex_count=Vh,
                          edges=edges, edge_stiffness=s_edge, bends=bends, bend_stiffness=s_bend,

@@ -40,6 +40,7 @@ class SolverImplicit(SolverStatic):
         super().__init__(model, method=method, **options)
         self.damping = float(damping)
         self._x_tilde = wp.zeros(model.vertex_count, dtype=wp.vec3, device=model.device)
+        self._sc.inertia_target = self._x_tilde  # read only while a step sets the inertia
 
     def step(self, state_in, state_out, control, dt):
         """One backward-Euler step of ``dt`` [s] from ``state_in`` into ``state_out`` (distinct States): the hand from
@@ -51,12 +52,11 @@ class SolverImplicit(SolverStatic):
         wp.launch(ki.predict_positions, dim=m.vertex_count, inputs=[state_in.q, state_in.qd, h],
                   outputs=[self._x_tilde], device=dev)
         wp.copy(state_out.q, state_in.q)
-        sc = self._sc
-        sc.inertia, sc.inertia_target = 1.0 / (h * h), self._x_tilde
+        self._sc.inertia = 1.0 / (h * h)
         try:
             self.solve(state_out, control, check=self.check_finite or self.strict)
         finally:
-            sc.inertia = 0.0
+            self._sc.inertia = 0.0
         scale = max(0.0, 1.0 - self.damping * h) / h
         wp.launch(ki.implicit_velocity, dim=m.vertex_count, inputs=[state_in.q, state_out.q, scale],
                   outputs=[state_out.qd], device=dev)

@@ -18,7 +18,6 @@ class SceneLayout:
     Attributes:
         elem_v: int32 [scene_count * M1, 4]: the solve's element order, scene-major (element e of scene b at
             b * M1 + e; within a scene sorted by vertex, for locality), with the model's vertex indices (-1: no hinge).
-        elem_r: float32 [M1, 2]: their rest values (l0 [m], theta0 [rad]).
         elem_base, elem_stride: int32 [M1]: scene b's element e is the model's element
             ``elem_base[e] + b * elem_stride[e]`` (the Model orders elements by colour, then scene).
         inc_start: int32 [n + 1], inc_code: int32 [incidences]: vertex i's elements and slots,
@@ -29,7 +28,6 @@ class SceneLayout:
     """
 
     elem_v: np.ndarray
-    elem_r: np.ndarray
     elem_base: np.ndarray
     elem_stride: np.ndarray
     inc_start: np.ndarray
@@ -59,7 +57,7 @@ def scene_layout(model) -> SceneLayout:
     B, n = model.scene_count, model.scene_vertex_count
     cs = np.asarray(model.colour_start.numpy(), np.int64)
     colour_major = np.asarray(model.scene_elem_idx.numpy(), np.int64).reshape(-1, 4)
-    rest = np.asarray(model.scene_elem_rest.numpy(), np.float32).reshape(-1, 2)
+    rest = np.asarray(model.scene_elem_rest.numpy(), np.float32).reshape(-1, 2)  # for the step cap only
     M1 = len(colour_major)
     perm = np.lexsort((colour_major[:, 1], colour_major[:, 0])) if M1 else np.zeros(0, np.int64)
     local = colour_major[perm]
@@ -71,5 +69,5 @@ def scene_layout(model) -> SceneLayout:
     colours = vertex_colours(local, n, inc_start, inc_code)
     order, offsets = color_order(colours)
     cap = 0.5 * float(np.median(rest[:, 0])) if M1 else 1.0e-3
-    return SceneLayout(elem_v.astype(np.int32), rest[perm], base, stride, inc_start.astype(np.int32),
+    return SceneLayout(elem_v.astype(np.int32), base, stride, inc_start.astype(np.int32),
                        inc_code.astype(np.int32), offsets.astype(np.int32), order.astype(np.int32), cap)
