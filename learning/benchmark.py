@@ -103,6 +103,7 @@ class Preset:
     depth_samples: int
     fit_frames: int | None = None
     left_hand_share: float = 0.5
+    known_shapes: bool = True  # the paper's protocol: the subject's identity is known (Sec. 3), the fit holds it
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -249,6 +250,8 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
                            "--hand-model / --skull")
     if detector_noise is None:
         detector_noise = 0.0 if release else 1.0
+    if release and P.known_shapes:  # the release's labels hold a per-frame FLAME fit, not one calibrated identity
+        P = dataclasses.replace(P, known_shapes=False)
     settings = {"preset": P.to_dict(), "detector_noise": float(detector_noise), "data": None if data is None else os.path.abspath(data),
                 "weights": weights, "unseen_action": unseen_action, "device": str(device)}
     if models is not None:

@@ -51,6 +51,9 @@ class FitInputs:
         hand_keypoints3d: optional wrist-relative 3D hand keypoints [T, 21, 3] [m] (world axes), for the
             inverse-kinematics start of :func:`~decafsim.learning.fit_init.default_init`.
         rgb: optional images [T, H, W, 3] uint8 (pictures only).
+        head_shape [S], hand_shape [Sh]: the subject's identity coefficients when known (the paper assumes "the
+            face identity and hand shape parameters are known", Sec. 3: a per-subject calibration, not a
+            per-frame observation); the fit then starts from them and holds them fixed. None: fitted.
     """
 
     face_keypoints2d: np.ndarray
@@ -68,6 +71,8 @@ class FitInputs:
     source: str = ""
     hand_keypoints3d: np.ndarray | None = None
     rgb: np.ndarray | None = field(default=None, repr=False)
+    head_shape: np.ndarray | None = None
+    hand_shape: np.ndarray | None = None
 
     @property
     def frame_count(self) -> int:

@@ -323,6 +323,15 @@ def _fit(sequences, config, *, head_model, hand_model, inits, depth_prior, progr
     B, T = len(sequences), sequences[0].frame_count
     N = B * T
     inits = [(i if i is not None else default_init(x, model, hand_model)).copy() for x, i in zip(sequences, inits)]
+    known = {}  # "head_shape" / "hand_shape" -> True where every sequence gives the subject's identity (held fixed)
+    for name in ("head_shape", "hand_shape"):
+        given = [getattr(x, name) is not None for x in sequences]
+        if any(given) and not all(given):
+            raise ShapeError(f"fit_sequences: {sum(given)} of {len(given)} sequences give a known {name}; give it for all or none")
+        known[name] = all(given)
+        for i, x in zip(inits, sequences):
+            if known[name]:
+                setattr(i, name, np.asarray(getattr(x, name), np.float64).copy())
     for i in inits:
         _check_init(i, T, V, model, hand_model)
     init = stack_params(inits)
@@ -369,11 +378,11 @@ def _fit(sequences, config, *, head_model, hand_model, inits, depth_prior, progr
     fit_p = bool(config.use_collision and config.refine_displacement)
     prm = {  # shapes [S] for one sequence, [B, S] for several; the rest one row per frame [N, ...]
         "head_rotation": P(init["head_rotation"]), "head_translation": P(init["head_translation"]),
-        "head_shape": P(init["head_shape"], config.fit_head_shape),
+        "head_shape": P(init["head_shape"], config.fit_head_shape and not known["head_shape"]),
         "head_expression": P(init["head_expression"], config.fit_expression), "head_jaw": P(init["head_jaw"], config.fit_jaw),
         "hand_pose": P(init["hand_pose"], dt=torch.float32), "hand_rotation": P(init["hand_rotation"], dt=torch.float32),
         "hand_translation": P(init["hand_translation"], dt=torch.float32),
-        "hand_shape": P(init["hand_shape"], config.fit_hand_shape, torch.float32),
+        "hand_shape": P(init["hand_shape"], config.fit_hand_shape and not known["hand_shape"], torch.float32),
         # p coordinate-major [N, 3, V], as the head model's vertices (TorchHeadModel)
         "displacement": P(np.ascontiguousarray(np.swapaxes(init["displacement"] if fit_p else inputs.displacement0, 1, 2)),
                           fit_p, torch.float32),

@@ -16,7 +16,8 @@ DePriNet's depth prior is drawn inside the fit from these keypoints (the same co
 the start comes from the keypoints alone (``fit_sequence(init=None)``,
 :func:`~decafsim.learning.fit_init.default_init`, with the flat hand: no 3D keypoints).
 
-Nothing else of the episode is read: :data:`OBSERVED_LABELS` and :data:`OBSERVED_IMAGES` are the only
+Nothing else of the episode is read: :data:`OBSERVED_LABELS` and :data:`OBSERVED_IMAGES` (and, with
+``known_shapes``, the subject's identity, :data:`CALIBRATION_LABELS`) are the only
 arrays :func:`observe_episode` touches, and ``FitInputs.ground_truth`` is None. The ground truth
 (vertices, parameters, displacement, contacts, 3D joints) cannot reach the fit from here; the
 capture benchmark's tests corrupt all of it and check that the fit's output is bitwise unchanged.
@@ -33,13 +34,16 @@ from .data import window_frames
 from .fitting import FitInputs
 from .flip import episode_hand_side, episode_mirror, flip_image, flip_prediction, union_of_hands
 
-__all__ = ["OBSERVED_LABELS", "OBSERVED_IMAGES", "observe_episode", "defconnet_on_crops", "defconnet_on_hands"]
+__all__ = ["OBSERVED_LABELS", "OBSERVED_IMAGES", "CALIBRATION_LABELS", "observe_episode", "defconnet_on_crops", "defconnet_on_hands"]
 
 #: The label arrays a capture system has: the keypoints (the detector's input), the camera, the landmark vertices.
 OBSERVED_LABELS = ("face_keypoints2d", "face_keypoints_visible", "hand_keypoints2d", "hand_keypoints_visible",
                    "camera_K", "camera_world_to_camera", "face_landmark_indices")
 #: The image stacks it reads.
 OBSERVED_IMAGES = ("rgb", "face_crop", "hand_crop")
+#: The subject's identity, read only with ``known_shapes``: the paper assumes "the face identity and hand shape
+#: parameters are known" (Sec. 3), a per-subject calibration rather than a per-frame observation.
+CALIBRATION_LABELS = ("head_param_shape", "hand_param_shape")
 
 
 def _crops_tensor(crops, size):
@@ -143,7 +147,7 @@ def defconnet_on_hands(model, face_crops, hands, frames, *, image_size: int, mir
 
 
 def observe_episode(episode, *, detector, vertex_counts, defconnet=None, defconnet_image_size=None, frames=None,
-                    neck_mask=None, contact_mask=None, pictures: bool = True):
+                    neck_mask=None, contact_mask=None, pictures: bool = True, known_shapes: bool = False):
     """:class:`~decafsim.learning.fitting.FitInputs` of an episode from observations only (module docstring).
 
     Args:
@@ -159,6 +163,8 @@ def observe_episode(episode, *, detector, vertex_counts, defconnet=None, defconn
         neck_mask: bool [V], vertices DefConNet's deformation (and, without ``contact_mask``, contact) is zeroed on.
         contact_mask: bool [V], vertices DefConNet's head contact is zeroed on (None: ``neck_mask``).
         pictures: also keep the RGB frames (``FitInputs.rgb``, pictures only).
+        known_shapes: also read :data:`CALIBRATION_LABELS`, the subject's identity, into ``FitInputs.head_shape`` /
+            ``hand_shape`` (the paper's protocol; the fit then holds them fixed).
 
     Returns:
         (inputs, network_seconds): the FitInputs (``ground_truth`` None) and DefConNet's wall time [s] (0 without it).
@@ -200,6 +206,15 @@ def observe_episode(episode, *, detector, vertex_counts, defconnet=None, defconn
                        face_contact=c_f, hand_contact=c_h, displacement0=disp, ground_truth=None,
                        source=f"{getattr(episode, 'path', '')} episode {episode.id} (observations only)",
                        hand_keypoints3d=None, rgb=episode.images("rgb")[sel] if pictures else None)
+    if known_shapes:
+        missing = [k for k in CALIBRATION_LABELS if k not in labels]
+        if missing:
+            raise DecafsimError(f"episode {episode.id}: no {missing} in its labels; known shapes need them")
+        shapes = [np.atleast_2d(np.asarray(labels[k], np.float64)) for k in CALIBRATION_LABELS]  # [S] or [T, S]
+        if any(np.ptp(a, axis=0).max(initial=0.0) > 0 for a in shapes):
+            raise DecafsimError(f"episode {episode.id}: its identity changes over the episode; known shapes need one "
+                                "(fit them instead: --fitted-shapes)")
+        inputs.head_shape, inputs.hand_shape = shapes[0][0].copy(), shapes[1][0].copy()
     if disp.shape[1:] != (V, 3) or c_h.shape[1] != Vh:
         raise ShapeError(f"observe_episode (episode {episode.id}): DefConNet predicts {disp.shape[1]} head / {c_h.shape[1]} "
                          f"hand vertices, the models have {V} / {Vh}; use a network trained on this topology")

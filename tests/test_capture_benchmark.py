@@ -267,7 +267,8 @@ def test_fit_batch_fits_episodes_of_one_length_and_hand_together(tmp_path, monke
 
 
 def test_fit_reads_no_ground_truth(bench):
-    """Every ground-truth field of a test episode corrupted (vertices, parameters, displacement, contacts, 3D joints):
+    """Every ground-truth field of a test episode but the subject's identity corrupted (vertices, parameters,
+    displacement, contacts, 3D joints):
     the observation-only rows give bitwise the stored predictions; the oracle row, which reads them, changes."""
     import decafsim.data.dataset
     from decafsim.assets import default_hand, default_head
@@ -281,7 +282,13 @@ def test_fit_reads_no_ground_truth(bench):
     labels = dict(ep.labels)
     missing = [k for k in GROUND_TRUTH_FIELDS if k not in labels]
     assert not missing, missing
+    from decafsim.learning.observe import CALIBRATION_LABELS
+
+    # the one ground truth the fit reads: the subject's identity, known in the paper's protocol (Sec. 3)
+    assert CALIBRATION_LABELS == ("head_param_shape", "hand_param_shape"), CALIBRATION_LABELS
     for k in GROUND_TRUTH_FIELDS:
+        if k in CALIBRATION_LABELS:
+            continue
         a = np.asarray(labels[k])
         labels[k] = (~a if a.dtype == bool else (rng.normal(0.0, 1.0, a.shape) * 0.3 + 1.0).astype(a.dtype))
     ep._labels = labels

@@ -189,7 +189,7 @@ def test_defconnet_reads_the_left_episode_mirrored(bench, episodes):
 
 
 def test_the_left_fit_reads_no_ground_truth(bench, episodes):
-    """Every ground-truth field of the left-hand test episode corrupted: ``ours`` and ``benchmark`` give bitwise the
+    """Every ground-truth field of the left-hand test episode but the subject's identity corrupted: ``ours`` and ``benchmark`` give bitwise the
     stored predictions (with the left hand model), the oracle changes."""
     from decafsim.io.decaf import episode_models
 
@@ -199,7 +199,13 @@ def test_the_left_fit_reads_no_ground_truth(bench, episodes):
     labels = dict(ep.labels)
     missing = [k for k in GROUND_TRUTH_FIELDS if k not in labels]
     assert not missing, missing
+    from decafsim.learning.observe import CALIBRATION_LABELS
+
+    # the one ground truth the fit reads: the subject's identity, known in the paper's protocol (Sec. 3)
+    assert CALIBRATION_LABELS == ("head_param_shape", "hand_param_shape"), CALIBRATION_LABELS
     for k in GROUND_TRUTH_FIELDS:
+        if k in CALIBRATION_LABELS:
+            continue
         a = np.asarray(labels[k])
         labels[k] = (~a if a.dtype == bool else (rng.normal(0.0, 1.0, a.shape) * 0.3 + 1.0).astype(a.dtype))
     ep._labels = labels

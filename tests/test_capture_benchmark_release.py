@@ -6,6 +6,7 @@ release's own subject split, DefConNet and DePriNet trained on the release's cro
 the fit, a failed detection fitted, ``--rescore`` and the one-line refusals.
 """
 
+import dataclasses
 import json
 import shutil
 import time
@@ -38,6 +39,11 @@ RELEASE_GROUND_TRUTH = ("head_rest", "head_vertices", "head_displacement", "head
                         "hand_param_translation")
 MANO_VERTICES = 1500  # the replica's MANO file has the embedded hand's mesh
 FAILED_DETECTION = 10840001  # S1, camera 084, segment 1: the face detector failed at its frame 1
+
+
+#: the smoke preset as the benchmark runs it on a release: the identity fitted (the release's labels hold a per-frame
+#: FLAME fit, not one calibrated identity)
+RELEASE_PRESET = dataclasses.replace(PRESETS["smoke"], known_shapes=False)
 
 
 @pytest.fixture(scope="module")
@@ -161,7 +167,7 @@ def test_fit_reads_no_ground_truth(run):
     m = episode_models(ep)
     noise = json.loads((out / "benchmark.json").read_text())["detector_noise"]
     assert noise == 0.0, "on a release the detector model defaults to scale 0: its keypoints are detections already"
-    check_fit_ignores_ground_truth(ep, out, preset=PRESETS["smoke"], detector=DetectorModel(scale=noise), models=models,
+    check_fit_ignores_ground_truth(ep, out, preset=RELEASE_PRESET, detector=DetectorModel(scale=noise), models=models,
                                    head=m.head, hand=m.hand, neck_mask=m.no_deformation, contact_mask=m.no_contact)
 
 
@@ -171,7 +177,7 @@ def test_a_failed_detection_is_fitted_with_finite_results(run):
     assert np.isnan(ep.labels["face_keypoints2d"][1]).all(), "the replica's failed face detection moved"
     _, models = _networks(out)
     m = episode_models(ep)
-    pred = fit_row(ep, "ours", preset=PRESETS["smoke"], detector=DetectorModel(scale=0.0), models=models, head=m.head,
+    pred = fit_row(ep, "ours", preset=RELEASE_PRESET, detector=DetectorModel(scale=0.0), models=models, head=m.head,
                    hand=m.hand, neck_mask=m.no_deformation, contact_mask=m.no_contact)
     for k in ("face_vertices", "hand_vertices", "displacement", "face_contact", "hand_contact"):
         assert np.isfinite(pred[k]).all(), k

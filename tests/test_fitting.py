@@ -575,7 +575,12 @@ def test_default_init_from_keypoints(episode, assets):
     assert err < 8.0, f"IK: wrist-relative keypoint error {err:.2f} mm"
     res = fit_sequence(inputs, FitConfig(iterations=60, **_NO_SMOOTH), head_model=head, hand_model=hand, progress=False)
     h = res.history
-    assert h["face_2d"][-1] < 0.5 * h["face_2d"][0] and h["hand_2d"][-1] < 0.5 * h["hand_2d"][0], (
+    coarse = fit_sequence(inputs, FitConfig(iterations=0, **_NO_SMOOTH), head_model=head, hand_model=hand, progress=False,
+                          init=default_init(inputs, head.model, hand, pose_iterations=0)).history
+    # the head's pose is solved from the landmarks: its 2D error starts at the optimum the fit would reach from a
+    # head facing the camera (and the fit keeps it there), the hand's falls
+    assert h["face_2d"][0] < 0.2 * coarse["face_2d"][0], (h["face_2d"][0], coarse["face_2d"][0])
+    assert h["face_2d"][-1] < 1.5 * h["face_2d"][0] and h["hand_2d"][-1] < 0.5 * h["hand_2d"][0], (
         h["face_2d"][::10], h["hand_2d"][::10])
 
 
@@ -602,7 +607,7 @@ def test_static_deformation_is_the_fitted_hands_equilibrium(episode, assets):
     reach = [float(capsule_distance(res.head_rest[f], a[f], b[f], r[f]).min()) for f in range(len(a))]
     peak = np.linalg.norm(res.params.displacement, axis=2).max(axis=1)
     far = [f for f in range(len(a)) if reach[f] > 0.005]
-    near = [f for f in range(len(a)) if reach[f] < -2e-4]
+    near = [f for f in range(len(a)) if reach[f] < -5e-5]  # 50 um into the rest head: far above float rounding
     assert far and near, f"the episode should have frames with and without contact: {np.round(reach, 4)}"
     assert peak[far].max() < 1e-5, f"deformation without contact: {peak[far]} m"
     assert (peak[near] > 0.5 * -np.array(reach)[near]).all(), (peak[near], reach)

@@ -112,11 +112,8 @@ class HeadModel:
             pose[0] = np.asarray(rotation, np.float64).reshape(3)
         if jaw is not None:
             pose[self.jaw_joint] = np.asarray(jaw, np.float64).reshape(3)
-        # joints follow the identity: shift each joint with the mean offset of the vertices it drives
-        offset = v - self.v_template
+        joints = self._joints(v)
         w = self.weights.astype(np.float64)
-        wsum = np.maximum(w.sum(axis=0), 1e-12)
-        joints = self.joints.astype(np.float64) + (w.T @ offset) / wsum[:, None]
         G = self._forward_kinematics(joints, pose)
         vh = np.concatenate([v, np.ones((len(v), 1))], axis=1)
         T = np.einsum("vj,jab->vab", w, G)
@@ -124,6 +121,18 @@ class HeadModel:
         if translation is not None:
             out = out + np.asarray(translation, np.float64).reshape(1, 3)
         return out.astype(np.float32)
+
+    def rest_joints(self, shape=None, expression=None) -> np.ndarray:
+        """The joints [m], float64 [joint_count, 3], of the unposed head with this identity and expression (the
+        pivots :meth:`__call__` rotates about: ``rotation`` turns the head rigidly about joint 0)."""
+        v = self.v_template.astype(np.float64)
+        return self._joints(v + self._blend(self.shapedirs, shape, "shape") + self._blend(self.exprdirs, expression, "expression"))
+
+    def _joints(self, v):
+        """Joints that follow the identity: each template joint moved by the mean offset of the vertices it drives."""
+        w = self.weights.astype(np.float64)
+        wsum = np.maximum(w.sum(axis=0), 1e-12)
+        return self.joints.astype(np.float64) + (w.T @ (v - self.v_template)) / wsum[:, None]
 
     def pose_frames(self, shape=None, expression=None, jaw=None, rotations=None, translations=None) -> np.ndarray:
         """``self(shape, expression, jaw, rotations[t], translations[t])`` for T frames, float32 [T, vertex_count, 3].

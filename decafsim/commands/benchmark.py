@@ -49,6 +49,9 @@ def add_arguments(parser):
                      help="local ResNet-18 state dict (torchvision layout) for DefConNet's encoders; nothing is downloaded")
     cap.add_argument("--unseen-action", default=None, metavar="ACTION",
                      help="train a second DefConNet without this action: row ours_unseen_action (paper Fig. 11)")
+    cap.add_argument("--fitted-shapes", action="store_true",
+                     help="fit the subject's head identity and hand shape too (default: known and held, the paper's "
+                          "protocol: 'the face identity and hand shape parameters are known')")
     cap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     cap.add_argument("--workers", type=int, default=1, metavar="N",
                      help="fit N test episodes side by side, one process and torch thread each, and score (row, "
@@ -100,7 +103,13 @@ def run(args) -> int:
 
     set_torch_threads(args.threads)
     command = "decafsim " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
-    res = run_capture_benchmark(args.out, preset=args.preset, data=args.data, device=args.device, resume=args.resume,
+    preset = args.preset
+    if args.fitted_shapes:
+        import dataclasses
+
+        from ..learning.benchmark import PRESETS
+        preset = dataclasses.replace(PRESETS[args.preset], known_shapes=False)
+    res = run_capture_benchmark(args.out, preset=preset, data=args.data, device=args.device, resume=args.resume,
                                 detector_noise=args.detector_noise, weights=args.weights, unseen_action=args.unseen_action,
                                 models=user_models_arg(args), workers=args.workers, fit_device=args.fit_device,
                                 fit_batch=args.fit_batch,

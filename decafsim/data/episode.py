@@ -132,17 +132,40 @@ class EpisodeResult:
     meta: dict
 
 
+FRAME_MARGIN = 0.05
+"""Share of the image width kept free on every side when :func:`episode_camera` frames the head and hand."""
+
+
 def episode_camera(params: EpisodeParams, ref: Reference, *, resolution: int):
-    """The episode's camera: looks at the head centre from ``camera_distance`` [m] at the sampled
-    azimuth / elevation (0, 0 = in front of the face, +Z), focal length ``camera_focal_scale *
-    resolution`` [px]; fixed over the episode."""
+    """The episode's camera, fixed over the episode: it frames the head and the whole hand.
+
+    It looks at the centre of the box around the head and the hand over all frames (plus
+    ``camera_target_jitter``) from ``camera_distance`` [m] at the sampled azimuth / elevation (0, 0 = in front
+    of the face, +Z). The focal length is ``camera_focal_scale * resolution`` [px], shortened where needed so
+    that every head and hand vertex of every frame projects at least ``FRAME_MARGIN`` of the width inside the
+    image: the monocular setting of the paper, where the detector sees all 21 hand keypoints and the
+    face (a camera aimed at the face alone leaves the wrist, and most of the hand, outside the picture).
+    """
     from ..render import look_at
 
-    centre = ref.head_vertices[0].astype(np.float64).mean(axis=0) + np.asarray(params.camera_target_jitter)
+    points = np.concatenate([ref.head_vertices.reshape(-1, 3), ref.hand_vertices.reshape(-1, 3)]).astype(np.float64)
+    centre = 0.5 * (points.min(axis=0) + points.max(axis=0)) + np.asarray(params.camera_target_jitter)
     az, el = params.camera_azimuth, params.camera_elevation
     eye = centre + params.camera_distance * np.array([np.sin(az) * np.cos(el), np.sin(el), np.cos(az) * np.cos(el)])
-    return look_at(eye, centre, width=int(resolution), height=int(resolution),
-                   focal_length_px=params.camera_focal_scale * int(resolution))
+    n = int(resolution)
+    focal = params.camera_focal_scale * n
+    camera = look_at(eye, centre, width=n, height=n, focal_length_px=focal)
+    E = camera.world_to_camera
+    xc = points @ E[:3, :3].T + E[:3, 3]
+    if np.min(xc[:, 2]) <= 1e-3:
+        raise SceneError(f"episode_camera: the camera at {params.camera_distance:.3f} m is inside the head or hand "
+                         f"(nearest point {np.min(xc[:, 2]):.4f} m in front of it); sample a larger camera_distance")
+    # u - cx = f x / z must stay within (1/2 - margin) n: the largest f that keeps the farthest point inside
+    half = (0.5 - FRAME_MARGIN) * (n - 1)
+    reach = np.max(np.abs(xc[:, :2]) / xc[:, 2:3])
+    if reach * focal > half:
+        camera = look_at(eye, centre, width=n, height=n, focal_length_px=half / reach)
+    return camera
 
 
 def episode_light(params: EpisodeParams, camera):

@@ -1,0 +1,121 @@
+"""Where the capture fit's error comes from: face and hand PVE split into the depth offset and the rest.
+
+Generates ``--episodes`` test episodes the way the capture benchmark's ``paper`` preset does (seed 2002, 30
+frames, 224 px, XPBD 10 x 10; generation is not timed) and fits each with ``--rows`` under the paper preset's
+schedule (``learning.benchmark.row_config``), once with the subject's identity known (the paper's protocol,
+``Preset.known_shapes``) and once fitted (``--fitted-shapes``), from the detector model's keypoints at
+``--detector-noise``. No DefConNet or DePriNet: ``benchmark`` needs neither; ``oracle`` takes the true contacts and
+deformation and fits without a depth prior. For every fit it records, in the camera frame: the face's and the
+hand's PVE [mm] (paper Sec. 5; every head vertex but the neck), the mean offset of their centroids along the
+viewing axis (depth, z) and across it (x, y) [mm], and how many of the 21 hand keypoints lie in the image.
+
+    python benchmarks/tables.py --record python benchmarks/probe_capture_start.py --json benchmarks/results/probe_capture_start_cpu.json
+    python benchmarks/probe_capture_start.py --episodes 2 --rows benchmark     # a quick look
+"""
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def test_split(episodes, seed):
+    """``episodes`` episodes generated with the paper preset's test settings into a temporary folder."""
+    from decafsim.data.episode import SimConfig
+    from decafsim.data.generate import generate
+    from decafsim.learning.benchmark import PRESETS
+
+    P = PRESETS["paper"]
+    root = os.path.join(tempfile.mkdtemp(prefix="probe_capture_start_"), "ds")
+    cfg = SimConfig(frames=P.frames, resolution=P.resolution, crop_size=P.crop_size, substeps=P.sim_substeps,
+                    iterations=P.sim_iterations)
+    generate(root, episodes=int(episodes), seed=int(seed), config=cfg, workers=1, device="cpu", progress=False,
+             contact_sheet=False)
+    return root
+
+
+def split_error(pred, gt, mask=None):
+    """(PVE [mm], |centroid offset| across the view, x and y [mm], centroid offset along it, z [mm]), frame means."""
+    if mask is not None:
+        pred, gt = pred[:, mask], gt[:, mask]
+    off = (pred.mean(1) - gt.mean(1)) * 1e3
+    return (float(np.linalg.norm(pred - gt, axis=-1).mean() * 1e3), float(np.linalg.norm(off[:, :2], axis=-1).mean()),
+            float(off[:, 2].mean()))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--episodes", type=int, default=4)
+    ap.add_argument("--seed", type=int, default=2002, help="the generator's run seed (the paper preset's test seed)")
+    ap.add_argument("--rows", default="benchmark,oracle")
+    ap.add_argument("--detector-noise", type=float, default=1.0)
+    ap.add_argument("--data", default=None, help="an existing dataset instead of generating")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+
+    import torch
+    import warp as wp
+
+    wp.config.quiet = True
+    torch.set_num_threads(1)
+    import decafsim.data.dataset
+    from decafsim.io.decaf import episode_models
+    from decafsim.learning.benchmark import PRESETS
+    from decafsim.learning.benchmark_data import ground_truth_arrays
+    from decafsim.learning.benchmark_fit import fit_row
+    from decafsim.learning.detector import DetectorModel
+
+    root = args.data or test_split(args.episodes, args.seed)
+    ds = decafsim.data.dataset.open(root)
+    records = []
+    for i in range(len(ds)):
+        ep = ds.episode(i)
+        m = episode_models(ep)
+        face_mask = ~np.asarray(m.no_deformation, bool)
+        gt = ground_truth_arrays(ep, np.arange(ep.frames), face_mask)
+        kp = np.asarray(ep.labels["hand_keypoints2d"])
+        W, H = ep.meta["image_size"]
+        in_image = float(((kp[..., 0] >= 0) & (kp[..., 0] <= W - 1) & (kp[..., 1] >= 0) & (kp[..., 1] <= H - 1)).sum(1).mean())
+        for row in args.rows.split(","):
+            for known in (True, False):
+                P = dataclasses.replace(PRESETS["paper"], known_shapes=known)
+                t0 = time.perf_counter()
+                pred = fit_row(ep, row, preset=P, detector=DetectorModel(scale=args.detector_noise), models={},
+                               head=m.head, hand=m.hand, neck_mask=m.no_deformation, contact_mask=m.no_contact)
+                face = split_error(pred["face_vertices"], gt["face_vertices"], face_mask)
+                hand = split_error(pred["hand_vertices"], gt["hand_vertices"])
+                records.append({"episode": i, "row": row, "shapes": "known" if known else "fitted",
+                                "detector_noise": args.detector_noise, "hand_keypoints_in_image": in_image,
+                                "face_pve_mm": face[0], "face_offset_xy_mm": face[1], "face_offset_z_mm": face[2],
+                                "hand_pve_mm": hand[0], "hand_offset_xy_mm": hand[1], "hand_offset_z_mm": hand[2],
+                                "seconds": time.perf_counter() - t0})
+                r = records[-1]
+                print(f"episode {i} {row:<9} shapes {r['shapes']:<6}: face {r['face_pve_mm']:6.1f} mm (z {r['face_offset_z_mm']:+6.1f}), "
+                      f"hand {r['hand_pve_mm']:6.1f} mm (z {r['hand_offset_z_mm']:+6.1f}); {in_image:.1f} of 21 hand keypoints "
+                      "in the image", flush=True)
+    summary = {}
+    for row in args.rows.split(","):
+        for shapes in ("known", "fitted"):
+            rs = [r for r in records if r["row"] == row and r["shapes"] == shapes]
+            summary[f"{row}/{shapes}"] = {k: float(np.mean([r[k] for r in rs])) for k in
+                                          ("face_pve_mm", "hand_pve_mm", "face_offset_z_mm", "hand_offset_z_mm")}
+            summary[f"{row}/{shapes}"]["abs_hand_offset_z_mm"] = float(np.mean([abs(r["hand_offset_z_mm"]) for r in rs]))
+            print(f"{row}/{shapes}: mean face PVE {summary[f'{row}/{shapes}']['face_pve_mm']:.1f} mm, hand "
+                  f"{summary[f'{row}/{shapes}']['hand_pve_mm']:.1f} mm")
+    doc = {"benchmark": "probe_capture_start", "device": "cpu", "episodes": len(ds), "seed": args.seed,
+           "data": None if args.data is None else os.path.abspath(args.data), "summary": summary, "records": records}
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(doc, f, indent=1)
+            f.write("\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""The fit's start and what the camera sees: the generator frames the head and the whole hand, the start solves the
+head's pose from its landmarks (perspective-n-point), and a known identity is held fixed through the fit."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from decafsim.errors import ShapeError
+
+
+@pytest.fixture(scope="module")
+def assets():
+    from decafsim.assets import default_hand, default_head
+
+    return default_head(), default_hand("right")
+
+
+@pytest.fixture(scope="module")
+def episode(small_dataset):
+    import decafsim.data.dataset
+
+    out = small_dataset(episodes=1, frames=4, seed=3, resolution=256)
+    return decafsim.data.dataset.open(out).episode(0)
+
+
+def test_camera_frames_the_head_and_the_whole_hand():
+    """Every head and hand vertex of every frame projects FRAME_MARGIN of the width inside the image, for episodes
+    whose sampled focal length would cut the hand; and where it fits, the sampled focal length is kept."""
+    from decafsim.data.actions import sample_episode
+    from decafsim.data.episode import FRAME_MARGIN, EpisodeRunner, SimConfig, episode_camera
+    from decafsim.data.labels import project
+
+    n = 224
+    runner = EpisodeRunner(SimConfig(frames=6, resolution=n, crop_size=n, substeps=2, iterations=2), device="cpu")
+    shortened = kept = 0
+    for i in range(6):
+        p = sample_episode(2002, i)
+        ref = runner.references([p])[0]
+        cam = episode_camera(p, ref, resolution=n)
+        points = np.concatenate([ref.head_vertices.reshape(-1, 3), ref.hand_vertices.reshape(-1, 3)])
+        uv, z = project(points, cam)
+        assert np.all(z > 0), f"episode {i}: a point behind the camera (min z {z.min():.3f} m)"
+        lo, hi = FRAME_MARGIN * (n - 1) - 1e-6, (1 - FRAME_MARGIN) * (n - 1) + 1e-6
+        assert uv.min() >= lo and uv.max() <= hi, f"episode {i}: projections span {uv.min():.2f}..{uv.max():.2f} px, " \
+                                                  f"the framed image {lo:.2f}..{hi:.2f}"
+        f = cam.K[0, 0]
+        if f < p.camera_focal_scale * n - 1e-9:
+            shortened += 1
+            assert max(-uv.min() + lo, uv.max() - hi) > -1e-3, f"episode {i}: focal {f:.1f} px shortened more than needed"
+        else:
+            kept += 1
+    assert shortened > 0, "no sampled camera needed a shorter focal length: the test checks nothing"
+
+
+def _template_landmarks(head, rotation, translation, K, E):
+    """(landmarks in the world [68, 3], their exact projections [68, 2] px) of the zero-shape head at a pose."""
+    from decafsim.data.labels import Camera, project
+
+    X = head.model(rotation=rotation, translation=translation)[np.asarray(head.landmarks)].astype(np.float64)
+    uv, _ = project(X, Camera(K=K, world_to_camera=E, width=256, height=256))
+    return X, uv
+
+
+def test_head_pose_from_exact_landmarks(assets):
+    """Exact projections of the head's 68 landmarks at a turned pose (0.55 rad about Y, 0.2 about X): the start's
+    Levenberg-Marquardt recovers rotation and translation to 1e-6 (the data are exact), while the coarse start
+    alone (pose_iterations = 0) is centimetres off: the valley the fit used to creep along."""
+    from decafsim.assets.head_model import axis_angle_to_matrix
+    from decafsim.learning.fit_init import default_init
+    from decafsim.learning.fit_inputs import FitInputs
+    from decafsim.render import look_at
+
+    head, hand = assets
+    cam = look_at((0.0, 0.02, 0.55), (0.0, 0.0, 0.0), width=256, height=256, focal_length_px=420.0)
+    r_true, t_true = np.array([0.2, 0.55, -0.05]), np.array([0.01, -0.015, 0.02])
+    _, uv = _template_landmarks(head, r_true, t_true, cam.K, cam.world_to_camera)
+    V, Vh = head.model.vertex_count, hand.vertex_count
+    inputs = FitInputs(face_keypoints2d=uv[None], face_confidence=np.ones((1, 68)),
+                       hand_keypoints2d=np.full((1, 21, 2), np.nan), hand_confidence=np.zeros((1, 21)),
+                       camera_K=cam.K[None], world_to_camera=cam.world_to_camera[None], image_size=(256, 256),
+                       face_landmark_indices=np.asarray(head.landmarks), face_contact=np.zeros((1, V)),
+                       hand_contact=np.zeros((1, Vh)), displacement0=np.zeros((1, V, 3)))
+    p = default_init(inputs, head.model, hand)
+    R_err = axis_angle_to_matrix(p.head_rotation[0]) @ axis_angle_to_matrix(r_true).T
+    angle = np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1))
+    t_err = np.abs(p.head_translation[0] - t_true).max()
+    assert angle < 1e-6 and t_err < 1e-6, f"pose from exact landmarks: {angle:.2e} rad, {t_err:.2e} m off"
+    coarse = default_init(inputs, head.model, hand, pose_iterations=0)
+    off = np.abs(coarse.head_translation[0] - t_true).max()
+    assert off > 0.01, f"the coarse start is only {off * 1e3:.2f} mm off: the test's pose is too easy"
+
+
+def test_known_identity_is_held_and_read_from_the_calibration(episode, assets):
+    """observe_episode(known_shapes=True) reads the subject's identity (and nothing of it without); the fit starts
+    from it and returns it unchanged; a batch where only some sequences give it is refused in one line."""
+    from decafsim.learning.detector import DetectorModel
+    from decafsim.learning.fitting import FitConfig, fit_sequence, fit_sequences
+    from decafsim.learning.observe import observe_episode
+
+    head, hand = assets
+    counts = (head.model.vertex_count, hand.vertex_count)
+    known, _ = observe_episode(episode, detector=DetectorModel(), vertex_counts=counts, known_shapes=True, pictures=False)
+    plain, _ = observe_episode(episode, detector=DetectorModel(), vertex_counts=counts, pictures=False)
+    assert plain.head_shape is None and plain.hand_shape is None
+    L = episode.labels
+    np.testing.assert_array_equal(known.head_shape, np.asarray(L["head_param_shape"], np.float64)[0])
+    np.testing.assert_array_equal(known.hand_shape, np.asarray(L["hand_param_shape"], np.float64)[0])
+    assert np.abs(known.head_shape).max() > 0, "the episode's subject has the mean identity: the test checks nothing"
+    cfg = FitConfig(iterations=3, warmup_iterations=3, use_touch=False, use_collision=False, use_depth=False)
+    res = fit_sequence(known, cfg, head_model=head, hand_model=hand, progress=False)
+    np.testing.assert_array_equal(res.params.head_shape, known.head_shape)
+    np.testing.assert_allclose(res.params.hand_shape, known.hand_shape, rtol=0, atol=1e-6)  # float32 parameters
+    free = fit_sequence(plain, cfg, head_model=head, hand_model=hand, progress=False)
+    assert np.abs(free.params.head_shape).max() > 0, "without a known identity the shape is fitted"
+    with pytest.raises(ShapeError, match="give it for all or none"):
+        fit_sequences([known, dataclasses.replace(known, head_shape=None)], cfg, head_model=head, hand_model=hand,
+                      progress=False)
