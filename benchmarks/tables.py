@@ -23,132 +23,24 @@ Standard library only: the GPU runner (benchmarks/gpu/run.sh) stamps with it on 
 import argparse
 import glob
 import json
-import math
 import os
 import re
 import statistics
 import subprocess
 import sys
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # its helpers, beside it
+
+from table_format import (  # noqa: E402
+    DEVICE_ORDER, RESULTS, commit, count, device, load, ms, nothing, num, problems, ratio, records, sci, select, table)
+from tables_accuracy import (  # noqa: E402
+    ACCURACY_CASES, bench_accuracy, bench_accuracy_volumetric, bench_capture, bench_static, bench_static_sweep,
+    capture_paper, probe_capture_start)
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
-RESULTS = os.path.join(HERE, "results")
 MARK = re.compile(r"<!-- tables:begin ([\w-]+)(?::([\w.-]+))? -->\n(.*?)<!-- tables:end \1(?::\2)? -->", re.DOTALL)
 BEGIN = re.compile(r"<!-- tables:begin ([^ ]+) -->")
-REQUIRED = ("commit", "device_name", "command")
-RUN_SUFFIX = re.compile(r"_(s\d+[a-z]?|run\d+|r\d+|final|rerun|again)(?=[_.])")
-DEVICE_ORDER = {"CPU": 0, "H100": 1, "H200": 2}
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# results files and their records
-
-def load(results=RESULTS):
-    """{file name: parsed JSON} of every ``*.json`` in ``results``, by name."""
-    out = {}
-    for path in sorted(glob.glob(os.path.join(results, "*.json"))):
-        with open(path) as f:
-            out[os.path.basename(path)] = json.load(f)
-    return out
-
-
-def records(doc):
-    """The records of one results file: a list's dicts, a wrapper's ``records`` (each inheriting the wrapper's
-    other keys, e.g. its commit and command), or the file's one dict."""
-    if isinstance(doc, list):
-        return [r for r in doc if isinstance(r, dict)]
-    if isinstance(doc, dict) and isinstance(doc.get("records"), list):
-        top = {k: v for k, v in doc.items() if k != "records"}
-        return [{**top, **r} for r in doc["records"] if isinstance(r, dict)]
-    return [doc] if isinstance(doc, dict) else []
-
-
-def commit(r):
-    """The decafsim commit a record measured, short."""
-    c = r.get("commit") or r.get("decafsim_commit") or ""
-    return str(c)[:7]
-
-
-def device(r):
-    """Short device name: H100, H200, CPU (a host name like x86_64 is a CPU)."""
-    name = str(r.get("device_name") or r.get("device") or "")
-    m = re.search(r"\b([A-Z]\d{3,4}[A-Z]?)\b", name)
-    if m:
-        return m.group(1)
-    return "CPU" if name in ("CPU", "cpu", "x86_64", "aarch64", "") or "cpu" in name.lower() else name
-
-
-def select(res, prefix, filt=None):
-    """[(file name, record)] of the files named ``prefix*`` (and containing ``filt``), CPU first, then by GPU."""
-    out = []
-    for name, doc in res.items():
-        if name.startswith(prefix) and (not filt or filt in name):
-            out.extend((name, r) for r in records(doc))
-    out.sort(key=lambda nr: (DEVICE_ORDER.get(device(nr[1]), 9), device(nr[1])))
-    return out
-
-
-def problems(res):
-    """What a results directory breaks of its rules: records without commit / device name / command, file names
-    with a numbered-run suffix (one current file per benchmark, device and configuration)."""
-    out = []
-    for name, doc in res.items():
-        if RUN_SUFFIX.search(name):
-            out.append(f"{name}: a run suffix in the name; name files by benchmark, device and configuration")
-        for i, r in enumerate(records(doc)):
-            have = {"commit": commit(r), "device_name": r.get("device_name"), "command": r.get("command")}
-            missing = [k for k in REQUIRED if not have[k]]
-            if missing:
-                out.append(f"{name}: record {i} has no {', '.join(missing)} (python benchmarks/tables.py --stamp)")
-    return out
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# formatting
-
-def num(x):
-    """A finite float or None."""
-    try:
-        x = float(x)
-    except (TypeError, ValueError):
-        return None
-    return x if math.isfinite(x) else None
-
-
-def ms(x):
-    """Milliseconds with about three significant digits."""
-    x = num(x)
-    if x is None:
-        return "-"
-    return f"{x:.3f}" if x < 1 else f"{x:.2f}" if x < 10 else f"{x:.1f}" if x < 1000 else f"{x:,.0f}"
-
-
-def count(x):
-    x = num(x)
-    return "-" if x is None else f"{x:,.0f}"
-
-
-def ratio(x):
-    x = num(x)
-    return "-" if x is None else f"{x:.2f}x"
-
-
-def sci(x):
-    x = num(x)
-    return "-" if x is None else "0" if x == 0 else f"{x:.1e}"
-
-
-def table(header, rows):
-    """A Markdown table; columns whose header starts with '>' are right-aligned (the '>' is dropped)."""
-    names = [h.lstrip(">") for h in header]
-    rule = ["---:" if h.startswith(">") else "---" for h in header]
-    lines = ["| " + " | ".join(names) + " |", "| " + " | ".join(rule) + " |"]
-    lines += ["| " + " | ".join(str(c).replace("|", "\\|") for c in row) + " |" for row in rows]
-    return lines or ["(no results)"]
-
-
-def nothing(what):
-    return [f"(no {what} results in benchmarks/results)"]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -473,6 +365,21 @@ def targets(res, filt=None):
             fps = 1.0 / worst["fit_s_per_frame"]
             row(f"{device(worst)}: the paper preset's fit >= 20 frames/s with `--device cuda` (slowest row)", fps, name,
                 f"{fps:.3g} frames/s (`{worst['row']}`)", fps >= 20)
+    for name, r in select(res, "capture_paper_"):
+        rows_by = {x["row"]: x for x in r.get("rows", [])}
+        ours, dev = rows_by.get("ours"), device(r)
+        if ours is None:
+            continue
+        for key, label, bound, below in (("pve_mm", "PVE", 11.9, True), ("pve_rel_mm", "PVE†", 9.65, True),
+                                         ("f_score_pct", "F-Score", 89.6, False), ("defe_plus_mm", "+DefE", 2.28, True)):
+            v = ours.get(key)
+            unit = "%" if key.endswith("pct") else "mm"
+            row(f"paper preset ({dev}): `ours` {label} {'<=' if below else '>='} {bound:g} {unit} (paper Tables 2, 3)", v,
+                name, f"{v:.3g} {unit}" if v is not None else "", v is not None and (v <= bound if below else v >= bound))
+        slow = max((x for x in r["rows"] if x.get("fit_s_per_frame")), key=lambda x: x["fit_s_per_frame"])
+        fps = 1.0 / slow["fit_s_per_frame"]
+        row(f"{dev}: the paper preset's fits >= 20 frames/s (table.json, slowest row)", fps, name,
+            f"{fps:.3g} frames/s (`{slow['row']}`)", fps >= 20)
     for name, r in select(res, "bench_static_"):
         one = next((run for run in r.get("runs", []) if run["scenes"] == 1), None)
         if one is None:
@@ -499,111 +406,8 @@ def results_index(res, filt=None):
     return table(["file", "device", "commit", ">records", "command"], rows) if rows else nothing("")
 
 
-def bench_capture(res, filt=None):
-    """bench_capture.py: the capture fit's seconds per frame (with its errors) and the networks' inference."""
-    rows = []
-    for _, r in select(res, "bench_capture_", filt):
-        e = r.get("errors") or {}
-        if r.get("case") == "fit":
-            what = (f"fit, row `{r['row']}`: {r['warmup_iterations']} warm-up + {r['iterations']} full steps, "
-                    f"u = {r['depth_samples']}" + (f", {r['batch']} sequences in one batch" if r.get("batch", 1) > 1 else ""))
-            s = r["fit_s_per_frame"]
-        elif r.get("case") == "defconnet":
-            what = f"DefConNet inference: {r['image_size']} px, T = {r['sequence_length']}, decoder {r['decoder_hidden']}"
-            s = r["s_per_frame"]
-        else:
-            what, s = f"DePriNet inference: u = {r.get('samples')} samples", r["s_per_frame"]
-        rows.append([device(r), what, count(r.get("frames")), f"{s:.4f}" if s < 0.1 else f"{s:.3f}",
-                     f"{e['pve_mm']:.1f}" if "pve_mm" in e else "-", f"{e['pve_rel_mm']:.1f}" if "pve_rel_mm" in e else "-",
-                     f"{r['load_average_1min']:.1f}", f"`{commit(r)}`"])
-    header = ["device", "stage", ">frames", ">s/frame", ">PVE mm", ">PVE† mm", ">load average", "commit"]
-    return table(header, rows) if rows else nothing("bench_capture")
-
-
-ACCURACY_CASES = ("shell_soft", "shell_stiff", "sheet_soft", "sheet_stiff", "head_ssd", "head_stiff")
-
-
-def bench_accuracy(res, filt=None):
-    """bench_accuracy.py: per device and setting, each case's rest-state max / RMS error [% of the reference's peak]
-    (the energy ratio E / E_min), and ms per frame (XPBD, implicit: the median step, and the mean step of the ramp,
-    where the hand moves) or per solved pose (static), over the cases."""
-    recs = [(n, r) for n, r in select(res, "bench_accuracy_", filt) if r.get("case") in ACCURACY_CASES]
-    cases = [c for c in ACCURACY_CASES if any(r["case"] == c for _, r in recs)]
-    groups = {}
-    for _, r in recs:
-        groups.setdefault((device(r), r["setting"], commit(r)), {})[r["case"]] = r
-    rows = []
-    for (dev, setting, com), by in groups.items():
-        cells = [f"{by[c]['max_error_pct']:.3g} / {by[c]['rms_error_pct']:.2g} ({by[c]['energy_ratio']:.2f})"
-                 if c in by else "—" for c in cases]
-        msf = [r["ms_per_frame"] for r in by.values()]
-        ramp = [r["ms_per_frame_ramp"] for r in by.values() if "ms_per_frame_ramp" in r]
-        rows.append([dev, f"`{setting}`", *cells, f"{min(msf):.1f}–{max(msf):.1f}",
-                     f"{min(ramp):.1f}–{max(ramp):.1f}" if ramp else "—", f"`{com}`"])
-    header = ["device", "setting", *[f">{c.replace('_', ' ')}" for c in cases], ">ms", ">ms ramp", "commit"]
-    return table(header, rows) if rows else nothing("bench_accuracy")
-
-
-def bench_accuracy_volumetric(res, filt=None):
-    """bench_accuracy.py's volumetric cases: per case, solver and setting, the rest state's max / RMS node error [% of
-    the corotated reference's peak] (energy ratio), the same against the reference of the solver's own energy,
-    frames to rest and ms per frame."""
-    rows = []
-    for _, r in select(res, "bench_accuracy_", filt):
-        if not str(r.get("case", "")).startswith("vol_"):
-            continue
-        own = (f"{r['own_max_error_pct']:.3g} / {r['own_rms_error_pct']:.2g}" if "own_max_error_pct" in r else "—")
-        rows.append([device(r), f"`{r['case']}`", r.get("solver", ""), f"`{r['setting']}`",
-                     f"{r['max_error_pct']:.3g} / {r['rms_error_pct']:.2g} ({r['energy_ratio']:.3g})", own,
-                     f"{r['frames']} ({r['rest']})", f"{r['ms_per_frame']:.1f}", f"`{commit(r)}`"])
-    header = ["device", "case", "solver", "setting", ">max / RMS % (E ratio), corotated reference",
-              ">max / RMS %, own energy's reference", ">frames", ">ms per frame", "commit"]
-    return table(header, rows) if rows else nothing("bench_accuracy_volumetric")
-
-
-def bench_static(res, filt=None):
-    """bench_static.py: the quasi-static solve of the pressed default head, one head and per head of a batch, and
-    SolverImplicit's step through the same cycle."""
-    rows = []
-    for _, r in select(res, "bench_static_", filt):
-        for run in r.get("runs", []):
-            B = run["scenes"]
-            rows.append([device(r), f"{r.get('friction', 0.0):g}", count(B), f"{run['step_ms_mean']:.1f}",
-                         f"{run['step_ms_per_head_deepest']:.3g}",
-                         f"{run['press_ms_best']:.1f}", f"{run['press_ms_per_head']:.3g}",
-                         ratio(run.get("per_head_speedup_press")) if B > 1 else "-",
-                         f"{run['press_iterations']} / {run['press_cg']}",
-                         {True: "yes", False: "no"}.get(run.get("press_converged"), "-"),
-                         f"{sum(run['step_converged'])} / {len(run['step_converged'])}" if "step_converged" in run else "-",
-                         f"{run['implicit_ms_mean']:.1f} / {run['implicit_ms_max']:.1f}" if "implicit_ms" in run else "-",
-                         f"{sum(run['implicit_converged'])} / {len(run['implicit_converged'])}"
-                         if "implicit_converged" in run else "-",
-                         f"`{commit(r)}`"])
-    header = ["device", ">hand friction", ">heads", ">step ms (mean over the cycle)", ">step ms per head (deepest frame)",
-              ">press from rest ms", ">press ms per head", ">per-head speed-up", "press Newton / CG iterations",
-              "press converged", ">steps converged", ">implicit step ms (mean / max)", ">implicit steps converged",
-              "commit"]
-    return table(header, rows) if rows else nothing("bench_static")
-
-
-def bench_static_sweep(res, filt=None):
-    """bench_static.py's press from rest to fractions of the deepest pose (``press_sweep``), one head."""
-    rows = []
-    for _, r in select(res, "bench_static_", filt):
-        for run in r.get("runs", []):
-            if run["scenes"] != 1:
-                continue
-            for w in run.get("press_sweep", []):
-                rows.append([device(r), f"{r.get('friction', 0.0):g}", f"{w['fraction']:.2f}", f"{w['fingertip_depth_mm']:.1f}",
-                             f"{w['peak_displacement_mm']:.2f}", f"{w['shortest_edge_ratio']:.3f}", f"{w['ms']:.1f}",
-                             f"{w['iterations']} / {w['cg']}", "yes" if w["converged"] else "no", f"`{commit(r)}`"])
-    header = ["device", ">hand friction", ">fraction of the press", ">fingertip depth mm", ">peak displacement mm",
-              ">shortest edge / rest", ">press from rest ms", "Newton / CG iterations", "converged", "commit"]
-    return table(header, rows) if rows else nothing("bench_static press_sweep")
-
-
 TABLES = {
-    "bench_capture": bench_capture, "bench_accuracy": bench_accuracy, "bench_static": bench_static,
+    "bench_capture": bench_capture, "capture_paper": capture_paper, "probe_capture_start": probe_capture_start, "bench_accuracy": bench_accuracy, "bench_static": bench_static,
     "bench_static_sweep": bench_static_sweep,
     "bench_accuracy_volumetric": bench_accuracy_volumetric,
     "results": results_index, "bench_solver": bench_solver, "solver_paths": solver_paths, "roofline": roofline,
