@@ -9,7 +9,8 @@ deformation and fits without a depth prior. For every fit it records, in the cam
 hand's PVE [mm] (paper Sec. 5; every head vertex but the neck), the mean offset of their centroids along the
 viewing axis (depth, z) and across it (x, y) [mm], and how many of the 21 hand keypoints lie in the image.
 
-    python benchmarks/tables.py --record python benchmarks/probe_capture_start.py --json benchmarks/results/probe_capture_start_cpu.json
+    python benchmarks/tables.py --record python benchmarks/probe_capture_start.py \
+        --json benchmarks/results/probe_capture_start_cpu.json
     python benchmarks/probe_capture_start.py --episodes 2 --rows benchmark     # a quick look
 """
 
@@ -80,7 +81,8 @@ def main(argv=None):
         gt = ground_truth_arrays(ep, np.arange(ep.frames), face_mask)
         kp = np.asarray(ep.labels["hand_keypoints2d"])
         W, H = ep.meta["image_size"]
-        in_image = float(((kp[..., 0] >= 0) & (kp[..., 0] <= W - 1) & (kp[..., 1] >= 0) & (kp[..., 1] <= H - 1)).sum(1).mean())
+        inside = (kp[..., 0] >= 0) & (kp[..., 0] <= W - 1) & (kp[..., 1] >= 0) & (kp[..., 1] <= H - 1)
+        in_image = float(inside.sum(1).mean())
         for row in args.rows.split(","):
             for known in (True, False):
                 P = dataclasses.replace(PRESETS["paper"], known_shapes=known)
@@ -95,18 +97,18 @@ def main(argv=None):
                                 "hand_pve_mm": hand[0], "hand_offset_xy_mm": hand[1], "hand_offset_z_mm": hand[2],
                                 "seconds": time.perf_counter() - t0})
                 r = records[-1]
-                print(f"episode {i} {row:<9} shapes {r['shapes']:<6}: face {r['face_pve_mm']:6.1f} mm (z {r['face_offset_z_mm']:+6.1f}), "
-                      f"hand {r['hand_pve_mm']:6.1f} mm (z {r['hand_offset_z_mm']:+6.1f}); {in_image:.1f} of 21 hand keypoints "
-                      "in the image", flush=True)
+                print(f"episode {i} {row:<9} shapes {r['shapes']:<6}: face {r['face_pve_mm']:6.1f} mm "
+                      f"(z {r['face_offset_z_mm']:+6.1f}), hand {r['hand_pve_mm']:6.1f} mm (z {r['hand_offset_z_mm']:+6.1f}); "
+                      f"{in_image:.1f} of 21 hand keypoints in the image", flush=True)
     summary = {}
     for row in args.rows.split(","):
         for shapes in ("known", "fitted"):
             rs = [r for r in records if r["row"] == row and r["shapes"] == shapes]
-            summary[f"{row}/{shapes}"] = {k: float(np.mean([r[k] for r in rs])) for k in
-                                          ("face_pve_mm", "hand_pve_mm", "face_offset_z_mm", "hand_offset_z_mm")}
-            summary[f"{row}/{shapes}"]["abs_hand_offset_z_mm"] = float(np.mean([abs(r["hand_offset_z_mm"]) for r in rs]))
-            print(f"{row}/{shapes}: mean face PVE {summary[f'{row}/{shapes}']['face_pve_mm']:.1f} mm, hand "
-                  f"{summary[f'{row}/{shapes}']['hand_pve_mm']:.1f} mm")
+            s = {k: float(np.mean([r[k] for r in rs])) for k in
+                 ("face_pve_mm", "hand_pve_mm", "face_offset_z_mm", "hand_offset_z_mm")}
+            s["abs_hand_offset_z_mm"] = float(np.mean([abs(r["hand_offset_z_mm"]) for r in rs]))
+            summary[f"{row}/{shapes}"] = s
+            print(f"{row}/{shapes}: mean face PVE {s['face_pve_mm']:.1f} mm, hand {s['hand_pve_mm']:.1f} mm")
     doc = {"benchmark": "probe_capture_start", "device": "cpu", "episodes": len(ds), "seed": args.seed,
            "data": None if args.data is None else os.path.abspath(args.data), "summary": summary, "records": records}
     if args.json:

@@ -371,11 +371,13 @@ def targets(res, filt=None):
         if ours is None:
             continue
         for key, label, bound, below in (("pve_mm", "PVE", 11.9, True), ("pve_rel_mm", "PVE†", 9.65, True),
-                                         ("f_score_pct", "F-Score", 89.6, False), ("defe_plus_mm", "+DefE", 2.28, True)):
+                                         ("f_score_pct", "F-Score", 89.6, False),
+                                         ("defe_plus_mm", "+DefE", 2.28, True)):
             v = ours.get(key)
             unit = "%" if key.endswith("pct") else "mm"
-            row(f"paper preset ({dev}): `ours` {label} {'<=' if below else '>='} {bound:g} {unit} (paper Tables 2, 3)", v,
-                name, f"{v:.3g} {unit}" if v is not None else "", v is not None and (v <= bound if below else v >= bound))
+            ok = v is not None and (v <= bound if below else v >= bound)
+            row(f"paper preset ({dev}): `ours` {label} {'<=' if below else '>='} {bound:g} {unit} (paper Tables 2, 3)",
+                v, name, f"{v:.3g} {unit}" if v is not None else "", ok)
         slow = max((x for x in r["rows"] if x.get("fit_s_per_frame")), key=lambda x: x["fit_s_per_frame"])
         fps = 1.0 / slow["fit_s_per_frame"]
         row(f"{dev}: the paper preset's fits >= 20 frames/s (table.json, slowest row)", fps, name,
@@ -407,7 +409,8 @@ def results_index(res, filt=None):
 
 
 TABLES = {
-    "bench_capture": bench_capture, "capture_paper": capture_paper, "probe_capture_start": probe_capture_start, "bench_accuracy": bench_accuracy, "bench_static": bench_static,
+    "bench_capture": bench_capture, "capture_paper": capture_paper, "probe_capture_start": probe_capture_start,
+    "bench_accuracy": bench_accuracy, "bench_static": bench_static,
     "bench_static_sweep": bench_static_sweep,
     "bench_accuracy_volumetric": bench_accuracy_volumetric,
     "results": results_index, "bench_solver": bench_solver, "solver_paths": solver_paths, "roofline": roofline,

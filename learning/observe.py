@@ -34,7 +34,8 @@ from .data import window_frames
 from .fitting import FitInputs
 from .flip import episode_hand_side, episode_mirror, flip_image, flip_prediction, union_of_hands
 
-__all__ = ["OBSERVED_LABELS", "OBSERVED_IMAGES", "CALIBRATION_LABELS", "observe_episode", "defconnet_on_crops", "defconnet_on_hands"]
+__all__ = ["OBSERVED_LABELS", "OBSERVED_IMAGES", "CALIBRATION_LABELS", "observe_episode", "defconnet_on_crops",
+           "defconnet_on_hands"]
 
 #: The label arrays a capture system has: the keypoints (the detector's input), the camera, the landmark vertices.
 OBSERVED_LABELS = ("face_keypoints2d", "face_keypoints_visible", "hand_keypoints2d", "hand_keypoints_visible",
