@@ -140,6 +140,10 @@ def _stage_path(out, stage):
 
 
 def _commit():
+    """The decafsim commit measured: ``$DECAFSIM_COMMIT`` (the GPU runner stages a tree without .git and sets it),
+    else ``git rev-parse HEAD`` of this checkout, else None."""
+    if os.environ.get("DECAFSIM_COMMIT"):
+        return os.environ["DECAFSIM_COMMIT"]
     try:
         here = os.path.dirname(os.path.abspath(__file__))
         r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)

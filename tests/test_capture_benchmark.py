@@ -92,6 +92,20 @@ def _table(out):
     return json.loads((out / "table.json").read_text())
 
 
+def test_the_table_records_the_commit_the_gpu_runner_gives(monkeypatch):
+    """table.json's commit: $DECAFSIM_COMMIT where set (the GPU runner's staged tree has no .git), else this
+    checkout's HEAD."""
+    import re
+
+    from decafsim.learning.benchmark import _commit
+
+    monkeypatch.setenv("DECAFSIM_COMMIT", "2e1cd65")
+    assert _commit() == "2e1cd65"
+    monkeypatch.delenv("DECAFSIM_COMMIT")
+    head = _commit()
+    assert head is None or re.fullmatch(r"[0-9a-f]{40}", head), head
+
+
 def test_every_row_and_key_with_finite_values(bench):
     out, res = bench
     doc = _table(out)
