@@ -5,13 +5,17 @@ frames, 224 px, XPBD 10 x 10; generation is not timed) and fits each with ``--ro
 schedule (``learning.benchmark.row_config``), once with the subject's identity known (the paper's protocol,
 ``Preset.known_shapes``) and once fitted (``--fitted-shapes``), from the detector model's keypoints at
 ``--detector-noise``. No DefConNet or DePriNet: ``benchmark`` needs neither; ``oracle`` takes the true contacts and
-deformation and fits without a depth prior. For every fit it records, in the camera frame: the face's and the
+deformation and fits without a depth prior. With ``--hand-world-error E`` each row is also fitted with the identity
+known and the detector's 3D hand keypoints of mean error E [m] (``DetectorModel.hand_world_error_m``: the paper's
+inverse-kinematics start of the hand from MediaPipe's world landmarks), variant ``known+3d``. For every fit it
+records, in the camera frame: the face's and the
 hand's PVE [mm] (paper Sec. 5; every head vertex but the neck), the mean offset of their centroids along the
 viewing axis (depth, z) and across it (x, y) [mm], and how many of the 21 hand keypoints lie in the image.
 
-    python benchmarks/tables.py --record python benchmarks/probe_capture_start.py \
+    python benchmarks/tables.py --record python benchmarks/probe_capture_start.py --hand-world-error 0.01 \
         --json benchmarks/results/probe_capture_start_cpu.json
     python benchmarks/probe_capture_start.py --episodes 2 --rows benchmark     # a quick look
+    python benchmarks/probe_capture_start.py --hand-world-error 0.01           # and with 3D hand keypoints
 """
 
 import argparse
@@ -25,7 +29,11 @@ import time
 import numpy as np
 
 
-def test_split(episodes, seed):
+VARIANTS = ("known", "fitted", "known+3d")
+"""The identity known (the paper's protocol) or fitted; known with the detector's 3D hand keypoints."""
+
+
+def paper_test_episodes(episodes, seed):
     """``episodes`` episodes generated with the paper preset's test settings into a temporary folder."""
     from decafsim.data.episode import SimConfig
     from decafsim.data.generate import generate
@@ -55,6 +63,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=2002, help="the generator's run seed (the paper preset's test seed)")
     ap.add_argument("--rows", default="benchmark,oracle")
     ap.add_argument("--detector-noise", type=float, default=1.0)
+    ap.add_argument("--hand-world-error", type=float, default=None, metavar="M",
+                    help="also fit with the detector's 3D hand keypoints of this mean error [m] (variant known+3d)")
     ap.add_argument("--data", default=None, help="an existing dataset instead of generating")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -71,7 +81,7 @@ def main(argv=None):
     from decafsim.learning.benchmark_fit import fit_row
     from decafsim.learning.detector import DetectorModel
 
-    root = args.data or test_split(args.episodes, args.seed)
+    root = args.data or paper_test_episodes(args.episodes, args.seed)
     ds = decafsim.data.dataset.open(root)
     records = []
     for i in range(len(ds)):
@@ -84,32 +94,37 @@ def main(argv=None):
         inside = (kp[..., 0] >= 0) & (kp[..., 0] <= W - 1) & (kp[..., 1] >= 0) & (kp[..., 1] <= H - 1)
         in_image = float(inside.sum(1).mean())
         for row in args.rows.split(","):
-            for known in (True, False):
-                P = dataclasses.replace(PRESETS["paper"], known_shapes=known)
+            for variant in VARIANTS[:3 if args.hand_world_error is not None else 2]:
+                P = dataclasses.replace(PRESETS["paper"], known_shapes=variant != "fitted")
+                world = args.hand_world_error if variant == "known+3d" else None
+                detector = DetectorModel(scale=args.detector_noise, hand_world_error_m=world)
                 t0 = time.perf_counter()
-                pred = fit_row(ep, row, preset=P, detector=DetectorModel(scale=args.detector_noise), models={},
-                               head=m.head, hand=m.hand, neck_mask=m.no_deformation, contact_mask=m.no_contact)
+                pred = fit_row(ep, row, preset=P, detector=detector, models={}, head=m.head, hand=m.hand,
+                               neck_mask=m.no_deformation, contact_mask=m.no_contact)
                 face = split_error(pred["face_vertices"], gt["face_vertices"], face_mask)
                 hand = split_error(pred["hand_vertices"], gt["hand_vertices"])
-                records.append({"episode": i, "row": row, "shapes": "known" if known else "fitted",
+                records.append({"episode": i, "row": row, "shapes": variant, "hand_world_error_m": world,
                                 "detector_noise": args.detector_noise, "hand_keypoints_in_image": in_image,
                                 "face_pve_mm": face[0], "face_offset_xy_mm": face[1], "face_offset_z_mm": face[2],
                                 "hand_pve_mm": hand[0], "hand_offset_xy_mm": hand[1], "hand_offset_z_mm": hand[2],
                                 "seconds": time.perf_counter() - t0})
                 r = records[-1]
-                print(f"episode {i} {row:<9} shapes {r['shapes']:<6}: face {r['face_pve_mm']:6.1f} mm "
+                print(f"episode {i} {row:<9} {r['shapes']:<8}: face {r['face_pve_mm']:6.1f} mm "
                       f"(z {r['face_offset_z_mm']:+6.1f}), hand {r['hand_pve_mm']:6.1f} mm (z {r['hand_offset_z_mm']:+6.1f}); "
                       f"{in_image:.1f} of 21 hand keypoints in the image", flush=True)
     summary = {}
     for row in args.rows.split(","):
-        for shapes in ("known", "fitted"):
+        for shapes in VARIANTS:
             rs = [r for r in records if r["row"] == row and r["shapes"] == shapes]
+            if not rs:
+                continue
             s = {k: float(np.mean([r[k] for r in rs])) for k in
                  ("face_pve_mm", "hand_pve_mm", "face_offset_z_mm", "hand_offset_z_mm")}
             s["abs_hand_offset_z_mm"] = float(np.mean([abs(r["hand_offset_z_mm"]) for r in rs]))
             summary[f"{row}/{shapes}"] = s
             print(f"{row}/{shapes}: mean face PVE {s['face_pve_mm']:.1f} mm, hand {s['hand_pve_mm']:.1f} mm")
     doc = {"benchmark": "probe_capture_start", "device": "cpu", "episodes": len(ds), "seed": args.seed,
+           "hand_world_error_m": args.hand_world_error,
            "data": None if args.data is None else os.path.abspath(args.data), "summary": summary, "records": records}
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)

@@ -133,7 +133,8 @@ def probe_capture_start(res, filt=None):
             row, shapes = key.split("/")
             mine = [x for x in recs if x["row"] == row and x["shapes"] == shapes]
             mean = lambda k: sum(abs(x[k]) for x in mine) / max(len(mine), 1)  # noqa: E731
-            rows.append([device(r), f"`{row}`", shapes, count(len(mine)), f"{s['face_pve_mm']:.1f}",
+            label = shapes if shapes != "known+3d" else f"known, 3D hand keypoints ({r['hand_world_error_m'] * 1e3:g} mm)"
+            rows.append([device(r), f"`{row}`", label, count(len(mine)), f"{s['face_pve_mm']:.1f}",
                          f"{mean('face_offset_z_mm'):.1f}", f"{s['hand_pve_mm']:.1f}", f"{mean('hand_offset_z_mm'):.1f}",
                          f"{mean('hand_keypoints_in_image'):.1f}", f"`{commit(r)}`"])
     header = ["device", "row", "identity", ">episodes", ">face PVE mm", ">face depth error mm", ">hand PVE mm",

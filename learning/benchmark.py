@@ -201,7 +201,7 @@ def preset_detector_noise(out) -> float:
 
 def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resume=False, detector_noise=None,
                           weights=None, unseen_action=None, models=None, workers=1, fit_device="cpu", fit_batch=1,
-                          progress=True, command=None, log=print) -> dict:
+                          hand_world_error_m=None, progress=True, command=None, log=print) -> dict:
     """Run (or resume) the capture benchmark into ``out`` (module docstring); returns {"json", "md", "fig12", "fig13", "rows"}.
 
     Args:
@@ -211,6 +211,8 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
             resume: skip finished stages;
         detector_noise: the detector model's ``scale`` (0: exact keypoints, the ceiling; None: 1, or 0 on a Decaf
             release, whose keypoints are the detectors' output already);
+        hand_world_error_m: the detector model's 3D hand keypoints (MediaPipe's world landmarks, the paper's
+            inverse-kinematics start of the hand) with this mean error [m], scaled by ``detector_noise``; None: none;
         weights: a local ResNet-18 state dict for DefConNet's encoders; unseen_action: an action
         (:data:`decafsim.data.actions.ACTIONS`) held out of a second DefConNet's training (row ``ours_unseen_action``);
         models: None, or a :class:`decafsim.io.UserModels`: without ``data`` the episodes are generated in its FLAME /
@@ -256,8 +258,12 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
         detector_noise = 0.0 if release else 1.0
     if release and P.known_shapes:  # the release's labels hold a per-frame FLAME fit, not one calibrated identity
         P = dataclasses.replace(P, known_shapes=False)
+    if hand_world_error_m is not None and not float(hand_world_error_m) >= 0:
+        raise ValueError(f"hand_world_error_m {hand_world_error_m} must be >= 0 [m]")
     settings = {"preset": P.to_dict(), "detector_noise": float(detector_noise), "data": None if data is None else os.path.abspath(data),
                 "weights": weights, "unseen_action": unseen_action, "device": str(device)}
+    if hand_world_error_m is not None:  # recorded only when set: settings of earlier runs resume unchanged
+        settings["hand_world_error_m"] = float(hand_world_error_m)
     if models is not None:
         settings["models"] = models.describe()
     _check_settings(out, settings, resume)
@@ -303,7 +309,7 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
 
     stage("ground_truth", write_truth)
     rows = list(ROWS) + (["ours_unseen_action"] if unseen_action is not None else [])
-    detector = DetectorModel(scale=float(detector_noise))
+    detector = DetectorModel(scale=float(detector_noise), hand_world_error_m=hand_world_error_m)
 
     def fit_all():
         from tqdm import tqdm

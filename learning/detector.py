@@ -29,6 +29,12 @@ exact keypoints, the ceiling of the benchmark):
 - missed detections: with probability ``hand_miss_rate`` / ``face_miss_rate`` a frame has no hand /
   face at all (every keypoint NaN, confidence 0).
 - keypoints outside the image or behind the camera: not reported (NaN, confidence 0).
+- optionally, MediaPipe's 3D "world landmarks" (the paper starts the hand's pose from them by inverse
+  kinematics, Sec. 5.1): with ``hand_world_error_m`` set, :meth:`detect` given the true 3D joints also
+  reports wrist-relative 3D keypoints with isotropic Gaussian noise of that mean 3D error (sigma = e /
+  (2 sqrt(2 / pi)), the mean of a Maxwell distribution), NaN in frames where the hand is missed. Off by
+  default: no published error figure for MediaPipe's world landmarks was found to set it from; set it to
+  the error measured for the detector one has in mind.
 
 Confidences: ``visible_confidence`` (1) for visible keypoints, ``occluded_confidence`` (0.5) for
 reported occluded ones, 0 for keypoints not reported. These are the numbers both DePriNet's Theta
@@ -51,12 +57,14 @@ _RAYLEIGH_MEAN = math.sqrt(math.pi / 2.0)
 
 @dataclass(frozen=True)
 class Detections:
-    """A detector's output for T frames: keypoints [T, K, 2] px (NaN where not reported) and confidences [T, K] in [0, 1]."""
+    """A detector's output for T frames: keypoints [T, K, 2] px (NaN where not reported) and confidences [T, K] in [0, 1];
+    optionally wrist-relative 3D hand keypoints [T, 21, 3] [m] (``DetectorModel.hand_world_error_m``)."""
 
     face_keypoints2d: np.ndarray
     face_confidence: np.ndarray
     hand_keypoints2d: np.ndarray
     hand_confidence: np.ndarray
+    hand_keypoints3d: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -72,6 +80,8 @@ class DetectorModel:
         face_miss_rate, hand_miss_rate: per-frame probability that the face / hand is not detected (0.01, 0.02).
         visible_confidence, occluded_confidence: confidences reported (1, 0.5).
         seed: base seed; :meth:`detect` mixes it with the caller's key (e.g. the episode id).
+        hand_world_error_m: mean error [m] of reported wrist-relative 3D hand keypoints (module docstring);
+            None (default): none are reported.
     """
 
     scale: float = 1.0
@@ -84,9 +94,12 @@ class DetectorModel:
     visible_confidence: float = 1.0
     occluded_confidence: float = 0.5
     seed: int = 0
+    hand_world_error_m: float | None = None
 
     def __post_init__(self):
         for name, v in asdict(self).items():
+            if name == "hand_world_error_m" and v is None:
+                continue
             if name != "seed" and not (math.isfinite(float(v)) and float(v) >= 0.0):
                 raise ValueError(f"DetectorModel: {name} = {v} must be finite and >= 0")
         for name in ("occluded_drop_rate", "face_miss_rate", "hand_miss_rate", "visible_confidence",
@@ -98,7 +111,7 @@ class DetectorModel:
         return asdict(self)
 
     def detect(self, face_keypoints2d, face_visible, hand_keypoints2d, hand_visible, image_size, *,
-               key=()) -> Detections:
+               key=(), hand_joints3d=None) -> Detections:
         """Detector output for T frames from the exact projections and their visibility.
 
         Args:
@@ -106,10 +119,15 @@ class DetectorModel:
             hand_keypoints2d: [T, 21, 2] px; hand_visible: bool [T, 21].
             image_size: (W, H) px.
             key: ints mixed into the seed (e.g. (episode id,)): the same key gives the same detections.
+            hand_joints3d: the true 3D hand joints [T, 21, 3] [m], read only with ``hand_world_error_m`` set.
+        Returns:
+            :class:`Detections`; its ``hand_keypoints3d`` [T, 21, 3] [m] (wrist-relative, world axes) is None
+            unless ``hand_world_error_m`` is set and ``hand_joints3d`` given. The 2D detections do not depend
+            on either (their random numbers are drawn first).
         """
         W, H = (float(s) for s in image_size)
         rng = np.random.default_rng([int(self.seed), *(int(k) for k in np.atleast_1d(key))])
-        out = []
+        out, missed = [], []
         for kp, vis, rel, ref, miss in (
                 (face_keypoints2d, face_visible, self.face_error_iod, FACE_EYE_CORNERS, self.face_miss_rate),
                 (hand_keypoints2d, hand_visible, self.hand_error_palm, HAND_PALM_POINTS, self.hand_miss_rate)):
@@ -134,4 +152,14 @@ class DetectorModel:
             reported &= ~(miss_u < min(1.0, self.scale * miss))[:, None]
             conf = np.where(reported, np.where(occluded, self.occluded_confidence, self.visible_confidence), 0.0)
             out += [np.where(reported[..., None], noisy, np.nan), conf]
-        return Detections(*out)
+            missed.append(miss_u < min(1.0, self.scale * miss))
+        k3, hand_missed = None, missed[1]
+        if self.hand_world_error_m is not None and hand_joints3d is not None:
+            J = np.asarray(hand_joints3d, np.float64)
+            if J.shape != (len(hand_missed), 21, 3):
+                raise ShapeError(f"DetectorModel.detect: hand_joints3d {list(J.shape)} must be [T, 21, 3] "
+                                 f"(T = {len(hand_missed)})")
+            sigma3 = self.scale * float(self.hand_world_error_m) / (2.0 * math.sqrt(2.0 / math.pi))
+            k3 = J - J[:, :1] + rng.standard_normal(J.shape) * sigma3
+            k3[hand_missed] = np.nan
+        return Detections(*out, hand_keypoints3d=k3)

@@ -44,7 +44,8 @@ def default_init(inputs, model, hand_model, *, ik_iterations: int = 150, pose_it
     lms = model(shape=head_shape)[np.asarray(inputs.face_landmark_indices)].astype(np.float64)
     lm, J0 = lms.mean(0), model.rest_joints(head_shape)[0]
     if getattr(inputs, "hand_keypoints3d", None) is not None:
-        p.hand_pose, p.hand_rotation = _hand_ik(hand_model, np.asarray(inputs.hand_keypoints3d, np.float64), ik_iterations)
+        p.hand_pose, p.hand_rotation = _hand_ik(hand_model, np.asarray(inputs.hand_keypoints3d, np.float64), ik_iterations,
+                                                hand_shape)
     for t in range(T):
         E, K = inputs.world_to_camera[t], inputs.camera_K[t]
         Rwc, twc = E[:3, :3], E[:3, 3]
@@ -141,24 +142,27 @@ def _head_pose_lm(offsets, J0, K, world_to_camera, keypoints, weights, rotation,
     return matrix_to_axis_angle(R), t
 
 
-def _hand_ik(hand_model, keypoints3d, iterations):
-    """Pose [T, 45] and rotation [T, 3] whose wrist-relative keypoints match ``keypoints3d`` [T, 21, 3] (Adam, HandFK)."""
+def _hand_ik(hand_model, keypoints3d, iterations, shape=None):
+    """Pose [T, 45] and rotation [T, 3] whose wrist-relative keypoints match ``keypoints3d`` [T, 21, 3] (Adam, HandFK);
+    frames without them (NaN: the hand not detected) keep the flat rest hand."""
     from decafsim.assets.hand_kinematics import HandKinematics
 
     T = len(keypoints3d)
     if keypoints3d.shape != (T, 21, 3):
         raise ShapeError(f"default_init: hand_keypoints3d has shape {list(keypoints3d.shape)}, expected [T, 21, 3]")
     kin = HandKinematics(hand_model, batch_size=T, device="cpu", requires_grad=True)
-    target = torch.from_numpy((keypoints3d - keypoints3d[:, :1]).astype(np.float32))
+    seen = torch.from_numpy(np.isfinite(keypoints3d).all(axis=(1, 2)))  # frames the detector reported the hand in
+    target = torch.from_numpy(np.nan_to_num(keypoints3d - keypoints3d[:, :1]).astype(np.float32))
     pose = torch.zeros(T, 45, requires_grad=True)
     rot = torch.zeros(T, 3, requires_grad=True)
-    shape = torch.zeros(T, max(hand_model.shape_count, 0))
+    beta = np.zeros(max(hand_model.shape_count, 0)) if shape is None else np.asarray(shape, np.float64)
+    shape = torch.from_numpy(np.tile(beta.astype(np.float32), (T, 1)))
     zero = torch.zeros(T, 3)
     opt = torch.optim.Adam([{"params": [rot], "lr": 0.05}, {"params": [pose], "lr": 0.02}])
     for it in range(int(iterations)):
         opt.zero_grad(set_to_none=True)
         _, J = HandFK.apply(kin, pose, shape, rot, zero)
-        loss = ((J - J[:, :1]) - target).pow(2).sum(-1).mean() + 1e-4 * pose.pow(2).mean()
+        loss = (((J - J[:, :1]) - target).pow(2).sum(-1).mean(-1) * seen).mean() + 1e-4 * pose.pow(2).mean()
         loss.backward()
         opt.step()
     return pose.detach().double().numpy(), rot.detach().double().numpy()

@@ -17,7 +17,8 @@ the start comes from the keypoints alone (``fit_sequence(init=None)``,
 :func:`~decafsim.learning.fit_init.default_init`, with the flat hand: no 3D keypoints).
 
 Nothing else of the episode is read: :data:`OBSERVED_LABELS` and :data:`OBSERVED_IMAGES` (and, with
-``known_shapes``, the subject's identity, :data:`CALIBRATION_LABELS`) are the only
+``known_shapes``, the subject's identity, :data:`CALIBRATION_LABELS`; with a detector that reports 3D hand
+keypoints, :data:`DETECTOR_3D_LABELS` through its noise) are the only
 arrays :func:`observe_episode` touches, and ``FitInputs.ground_truth`` is None. The ground truth
 (vertices, parameters, displacement, contacts, 3D joints) cannot reach the fit from here; the
 capture benchmark's tests corrupt all of it and check that the fit's output is bitwise unchanged.
@@ -34,7 +35,7 @@ from .data import window_frames
 from .fitting import FitInputs
 from .flip import episode_hand_side, episode_mirror, flip_image, flip_prediction, union_of_hands
 
-__all__ = ["OBSERVED_LABELS", "OBSERVED_IMAGES", "CALIBRATION_LABELS", "observe_episode", "defconnet_on_crops",
+__all__ = ["OBSERVED_LABELS", "OBSERVED_IMAGES", "CALIBRATION_LABELS", "DETECTOR_3D_LABELS", "observe_episode", "defconnet_on_crops",
            "defconnet_on_hands"]
 
 #: The label arrays a capture system has: the keypoints (the detector's input), the camera, the landmark vertices.
@@ -45,6 +46,9 @@ OBSERVED_IMAGES = ("rgb", "face_crop", "hand_crop")
 #: The subject's identity, read only with ``known_shapes``: the paper assumes "the face identity and hand shape
 #: parameters are known" (Sec. 3), a per-subject calibration rather than a per-frame observation.
 CALIBRATION_LABELS = ("head_param_shape", "hand_param_shape")
+#: What the detector model turns into 3D hand keypoints, read only when it reports them
+#: (``DetectorModel.hand_world_error_m``: MediaPipe's world landmarks, the paper's optional hand start).
+DETECTOR_3D_LABELS = ("hand_joints3d",)
 
 
 def _crops_tensor(crops, size):
@@ -184,8 +188,14 @@ def observe_episode(episode, *, detector, vertex_counts, defconnet=None, defconn
     if len(sel) == 0 or sel.min() < 0 or sel.max() >= T_all:
         raise ShapeError(f"observe_episode (episode {episode.id}): frames {sel.tolist()} outside 0..{T_all - 1}")
     W, H = (int(s) for s in episode.meta.get("image_size", (0, 0)))
+    joints3d = None
+    if getattr(detector, "hand_world_error_m", None) is not None:  # the detector reports 3D hand keypoints
+        if DETECTOR_3D_LABELS[0] not in labels:
+            raise DecafsimError(f"episode {episode.id}: no {DETECTOR_3D_LABELS[0]} in its labels; the detector's 3D "
+                                "hand keypoints need them")
+        joints3d = np.asarray(labels[DETECTOR_3D_LABELS[0]], np.float64)
     det = detector.detect(L["face_keypoints2d"], L["face_keypoints_visible"], L["hand_keypoints2d"],
-                          L["hand_keypoints_visible"], (W, H), key=(episode.id,))
+                          L["hand_keypoints_visible"], (W, H), key=(episode.id,), hand_joints3d=joints3d)
     V, Vh = (int(n) for n in vertex_counts)
     seconds = 0.0
     if defconnet is not None:
@@ -206,7 +216,8 @@ def observe_episode(episode, *, detector, vertex_counts, defconnet=None, defconn
                        image_size=(W, H), face_landmark_indices=np.asarray(L["face_landmark_indices"], np.int64),
                        face_contact=c_f, hand_contact=c_h, displacement0=disp, ground_truth=None,
                        source=f"{getattr(episode, 'path', '')} episode {episode.id} (observations only)",
-                       hand_keypoints3d=None, rgb=episode.images("rgb")[sel] if pictures else None)
+                       hand_keypoints3d=None if det.hand_keypoints3d is None else pick(det.hand_keypoints3d),
+                       rgb=episode.images("rgb")[sel] if pictures else None)
     if known_shapes:
         missing = [k for k in CALIBRATION_LABELS if k not in labels]
         if missing:

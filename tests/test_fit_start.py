@@ -116,3 +116,57 @@ def test_known_identity_is_held_and_read_from_the_calibration(episode, assets):
     with pytest.raises(ShapeError, match="give it for all or none"):
         fit_sequences([known, dataclasses.replace(known, head_shape=None)], cfg, head_model=head, hand_model=hand,
                       progress=False)
+
+
+def test_detector_3d_hand_keypoints_have_the_set_mean_error():
+    """DetectorModel(hand_world_error_m=e): wrist-relative 3D hand keypoints whose mean error is e (Maxwell), NaN in
+    the frames whose hand is missed, exact at scale 0, none by default; the 2D detections are the same either way."""
+    from decafsim.learning.detector import DetectorModel
+
+    T, rng = 3000, np.random.default_rng(2)
+    face = 320 + rng.uniform(-50, 50, (T, 68, 2))
+    hand = 200 + rng.uniform(-30, 30, (T, 21, 2))
+    joints = rng.normal(0.0, 0.05, (T, 21, 3))
+    vis_f, vis_h = np.ones((T, 68), bool), np.ones((T, 21), bool)
+    plain = DetectorModel().detect(face, vis_f, hand, vis_h, (640, 640), key=(3,), hand_joints3d=joints)
+    assert plain.hand_keypoints3d is None
+    det = DetectorModel(hand_world_error_m=0.01).detect(face, vis_f, hand, vis_h, (640, 640), key=(3,), hand_joints3d=joints)
+    np.testing.assert_array_equal(det.hand_keypoints2d, plain.hand_keypoints2d)
+    truth = joints - joints[:, :1]
+    missed = ~np.isfinite(det.hand_keypoints2d).any(axis=(1, 2))
+    assert np.isnan(det.hand_keypoints3d[missed]).all() and np.isfinite(det.hand_keypoints3d[~missed]).all()
+    assert 0.005 < missed.mean() < 0.04, f"hand miss rate {missed.mean():.4f}, expected 0.02"
+    err = np.linalg.norm(det.hand_keypoints3d[~missed] - truth[~missed], axis=-1)
+    # the wrist-relative keypoints carry the noise as drawn: the sample mean of ~60,000 errors is within 1 %
+    assert abs(err.mean() / 0.01 - 1) < 0.01, f"mean 3D error {err.mean() * 1e3:.3f} mm, expected 10 mm"
+    exact = DetectorModel(scale=0.0, hand_world_error_m=0.01).detect(face, vis_f, hand, vis_h, (640, 640), key=(3,),
+                                                                    hand_joints3d=joints)
+    np.testing.assert_array_equal(exact.hand_keypoints3d, truth)
+    with pytest.raises(ValueError, match="hand_world_error_m"):
+        DetectorModel(hand_world_error_m=-0.01)
+
+
+def test_hand_start_from_3d_keypoints_skips_frames_without_them(assets):
+    """The inverse-kinematics start on exact 3D keypoints of posed hands recovers their wrist-relative keypoints to a
+    mean of 8 mm (the bound of test_fitting's start from a generated episode: Adam on 45 joint angles from the flat
+    hand); a frame the detector missed (NaN) keeps the flat rest hand, and the others do not depend on it."""
+    from decafsim.learning.fit_init import _hand_ik
+
+    _, hand = assets
+    rng = np.random.default_rng(4)
+    pose = rng.normal(0.0, 0.25, (3, 45))
+    rot = rng.normal(0.0, 0.5, (3, 3))
+    J = np.stack([hand.forward64(pose[t], None, rot[t], None)[1] for t in range(3)])
+    k3 = J - J[:, :1]
+    k3[1] = np.nan
+    p, r = _hand_ik(hand, k3, 150)
+    for t in (0, 2):
+        Jt = hand.forward64(p[t], None, r[t], None)[1]
+        err = np.linalg.norm((Jt - Jt[0]) - k3[t], axis=-1).mean() * 1e3
+        assert err < 8.0, f"frame {t}: IK keypoints {err:.2f} mm from the targets on average"
+    assert np.abs(p[1]).max() < 1e-6 and np.abs(r[1]).max() < 1e-9, "the missed frame moved"
+    seen = k3.copy()
+    seen[1] = (J - J[:, :1])[1]
+    p_all, r_all = _hand_ik(hand, seen, 150)  # the same frames with frame 1 reported: frames 0 and 2 bitwise unchanged
+    np.testing.assert_array_equal(p_all[[0, 2]], p[[0, 2]])
+    np.testing.assert_array_equal(r_all[[0, 2]], r[[0, 2]])

@@ -49,6 +49,10 @@ def add_arguments(parser):
                      help="local ResNet-18 state dict (torchvision layout) for DefConNet's encoders; nothing is downloaded")
     cap.add_argument("--unseen-action", default=None, metavar="ACTION",
                      help="train a second DefConNet without this action: row ours_unseen_action (paper Fig. 11)")
+    cap.add_argument("--hand-world-error", type=float, default=None, metavar="M",
+                     help="the detector also reports wrist-relative 3D hand keypoints (MediaPipe's world landmarks) "
+                          "with this mean error [m], and the fit starts the hand from them by inverse kinematics, as "
+                          "the paper does (default: none; no published error figure to default to)")
     cap.add_argument("--fitted-shapes", action="store_true",
                      help="fit the subject's head identity and hand shape too (default: known and held, the paper's "
                           "protocol: 'the face identity and hand shape parameters are known')")
@@ -73,6 +77,8 @@ def run(args) -> int:
         return err("give --out DIR (or --rescore DIR)")
     if args.detector_noise is not None and not args.detector_noise >= 0:
         return err(f"--detector-noise {args.detector_noise} must be >= 0")
+    if args.hand_world_error is not None and not args.hand_world_error >= 0:
+        return err(f"--hand-world-error {args.hand_world_error} must be >= 0 [m]")
     if args.threads is not None and args.threads < 1:
         return err(f"--threads {args.threads} must be >= 1")
     if args.workers < 1:
@@ -112,7 +118,7 @@ def run(args) -> int:
     res = run_capture_benchmark(args.out, preset=preset, data=args.data, device=args.device, resume=args.resume,
                                 detector_noise=args.detector_noise, weights=args.weights, unseen_action=args.unseen_action,
                                 models=user_models_arg(args), workers=args.workers, fit_device=args.fit_device,
-                                fit_batch=args.fit_batch,
+                                fit_batch=args.fit_batch, hand_world_error_m=args.hand_world_error,
                                 progress=not quiet, command=command,
                                 log=None if quiet else print)
     if not quiet:
