@@ -189,8 +189,8 @@ def test_defconnet_reads_the_left_episode_mirrored(bench, episodes):
 
 
 def test_the_left_fit_reads_no_ground_truth(bench, episodes):
-    """Every ground-truth field of the left-hand test episode but the subject's identity corrupted: ``ours`` and ``benchmark`` give bitwise the
-    stored predictions (with the left hand model), the oracle changes."""
+    """Every ground-truth field of the left-hand test episode but the subject's identity corrupted: ``ours`` and
+    ``benchmark`` give bitwise the stored predictions (with the left hand model), the oracle changes."""
     from decafsim.io.decaf import episode_models
 
     ep = episodes[0]["left"]

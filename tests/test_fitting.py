@@ -577,8 +577,8 @@ def test_default_init_from_keypoints(episode, assets):
     h = res.history
     coarse = fit_sequence(inputs, FitConfig(iterations=0, **_NO_SMOOTH), head_model=head, hand_model=hand, progress=False,
                           init=default_init(inputs, head.model, hand, pose_iterations=0)).history
-    # the head's pose is solved from the landmarks: its 2D error starts at the optimum the fit would reach from a
-    # head facing the camera (and the fit keeps it there), the hand's falls
+    # the head's pose is solved from the landmarks: its 2D error starts below a fifth of the coarse start's (a head
+    # facing the camera) and the fit keeps it there; the hand's falls
     assert h["face_2d"][0] < 0.2 * coarse["face_2d"][0], (h["face_2d"][0], coarse["face_2d"][0])
     assert h["face_2d"][-1] < 1.5 * h["face_2d"][0] and h["hand_2d"][-1] < 0.5 * h["hand_2d"][0], (
         h["face_2d"][::10], h["hand_2d"][::10])
