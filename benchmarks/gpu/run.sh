@@ -365,11 +365,18 @@ case "$WHAT" in
     CMD[0]=$PY
     echo "$(shown "${CMD[@]}")"
     timeout "$(cap 560)" "${CMD[@]}" 2>&1 | grep -v Warning | tail -40; rc=${PIPESTATUS[0]}
-    mkdir -p "$OUT/capture_$P" && cp -r "$DIR/stages" "$OUT/capture_$P/" 2>/dev/null
-    for f in table.json table.md fig12_occlusion_deformation.png fig13_reconstructions.png train/defconnet/metrics.json \
-             train/deprinet/metrics.json train/defconnet/loss_curve.png train/deprinet/loss_curve.png; do
-      [ -f "$DIR/$f" ] && mkdir -p "$(dirname "$OUT/capture_$P/$f")" && cp "$DIR/$f" "$OUT/capture_$P/$f"
+    # flat: OUT/capture_PRESET/ holds table.*, the figures, NAME_metrics.json / NAME_loss_curve.png of each network
+    # and stage_STAGE.json of each finished stage (what comes back from the machine keeps its folders shallow)
+    mkdir -p "$OUT/capture_$P"
+    for f in table.json table.md fig12_occlusion_deformation.png fig13_reconstructions.png; do
+      [ -f "$DIR/$f" ] && cp "$DIR/$f" "$OUT/capture_$P/$f"
     done
+    for n in defconnet deprinet defconnet_unseen; do
+      for f in metrics.json loss_curve.png; do
+        [ -f "$DIR/train/$n/$f" ] && cp "$DIR/train/$n/$f" "$OUT/capture_$P/${n}_$f"
+      done
+    done
+    for f in "$DIR"/stages/*.json; do [ -f "$f" ] && cp "$f" "$OUT/capture_$P/stage_$(basename "$f")"; done
     [ -f "$DIR/stages/score.json" ] && echo "capture done" ;;
 
   static)  # bench_static.py (SolverStatic) on the staged head, SCENES (1,1024) heads, frictionless and with the hand's
