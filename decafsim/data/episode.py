@@ -144,7 +144,7 @@ def episode_camera(params: EpisodeParams, ref: Reference, *, resolution: int):
     of the face, +Z). The focal length is ``camera_focal_scale * resolution`` [px], shortened where needed so
     that every head and hand vertex of every frame projects at least ``FRAME_MARGIN`` of the width inside the
     image: the monocular setting of the paper, where the detector sees all 21 hand keypoints and the
-    face (a camera aimed at the face alone leaves the wrist, and most of the hand, outside the picture).
+    face (a camera aimed at the face alone can leave the wrist, and most of the hand, outside the picture).
     """
     from ..render import look_at
 
