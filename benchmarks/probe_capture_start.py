@@ -5,7 +5,8 @@ frames, 224 px, XPBD 10 x 10; generation is not timed) and fits each with ``--ro
 schedule (``learning.benchmark.row_config``), once with the subject's identity known (the paper's protocol,
 ``Preset.known_shapes``) and once fitted (``--fitted-shapes``), from the detector model's keypoints at
 ``--detector-noise``. No DefConNet or DePriNet: ``benchmark`` needs neither; ``oracle`` takes the true contacts and
-deformation and fits without a depth prior. With ``--hand-world-error E`` each row is also fitted with the identity
+deformation and fits without a depth prior unless ``--deprinet CKPT`` gives one (a ``decafsim train deprinet``
+checkpoint: then every row but ``benchmark`` adds the paper's L_depth). With ``--hand-world-error E`` each row is also fitted with the identity
 known and the detector's 3D hand keypoints of mean error E [m] (``DetectorModel.hand_world_error_m``: the paper's
 inverse-kinematics start of the hand from MediaPipe's world landmarks), variant ``known+3d``. For every fit it
 records, in the camera frame: the face's and the
@@ -65,6 +66,8 @@ def main(argv=None):
     ap.add_argument("--detector-noise", type=float, default=1.0)
     ap.add_argument("--hand-world-error", type=float, default=None, metavar="M",
                     help="also fit with the detector's 3D hand keypoints of this mean error [m] (variant known+3d)")
+    ap.add_argument("--deprinet", default=None, metavar="CKPT",
+                    help="a DePriNet checkpoint (decafsim train deprinet): the rows other than benchmark add L_depth")
     ap.add_argument("--data", default=None, help="an existing dataset instead of generating")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -81,6 +84,11 @@ def main(argv=None):
     from decafsim.learning.benchmark_fit import fit_row
     from decafsim.learning.detector import DetectorModel
 
+    models = {}
+    if args.deprinet:
+        from decafsim.learning.train import load_checkpoint
+
+        models["deprinet"] = load_checkpoint(args.deprinet).model
     root = args.data or paper_test_episodes(args.episodes, args.seed)
     ds = decafsim.data.dataset.open(root)
     records = []
@@ -99,7 +107,7 @@ def main(argv=None):
                 world = args.hand_world_error if variant == "known+3d" else None
                 detector = DetectorModel(scale=args.detector_noise, hand_world_error_m=world)
                 t0 = time.perf_counter()
-                pred = fit_row(ep, row, preset=P, detector=detector, models={}, head=m.head, hand=m.hand,
+                pred = fit_row(ep, row, preset=P, detector=detector, models=models, head=m.head, hand=m.hand,
                                neck_mask=m.no_deformation, contact_mask=m.no_contact)
                 face = split_error(pred["face_vertices"], gt["face_vertices"], face_mask)
                 hand = split_error(pred["hand_vertices"], gt["hand_vertices"])
@@ -124,7 +132,7 @@ def main(argv=None):
             summary[f"{row}/{shapes}"] = s
             print(f"{row}/{shapes}: mean face PVE {s['face_pve_mm']:.1f} mm, hand {s['hand_pve_mm']:.1f} mm")
     doc = {"benchmark": "probe_capture_start", "device": "cpu", "episodes": len(ds), "seed": args.seed,
-           "hand_world_error_m": args.hand_world_error,
+           "hand_world_error_m": args.hand_world_error, "deprinet": args.deprinet,
            "data": None if args.data is None else os.path.abspath(args.data), "summary": summary, "records": records}
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
