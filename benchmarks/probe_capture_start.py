@@ -1,22 +1,23 @@
 """Where the capture fit's error comes from: face and hand PVE split into the depth offset and the rest.
 
-Generates ``--episodes`` test episodes the way the capture benchmark's ``paper`` preset does (seed 2002, 30
-frames, 224 px, XPBD 10 x 10; generation is not timed) and fits each with ``--rows`` under the paper preset's
-schedule (``learning.benchmark.row_config``), once with the subject's identity known (the paper's protocol,
+Generates ``--episodes`` test episodes the way the capture benchmark's ``paper`` preset does (seed 2002, 30 frames,
+224 px, XPBD 10 x 10; generation is not timed) and fits each with ``--rows`` under the paper preset's schedule
+(``learning.benchmark.row_config``), once with the subject's identity known (the paper's protocol,
 ``Preset.known_shapes``) and once fitted (``--fitted-shapes``), from the detector model's keypoints at
-``--detector-noise``. No DefConNet or DePriNet: ``benchmark`` needs neither; ``oracle`` takes the true contacts and
-deformation and fits without a depth prior unless ``--deprinet CKPT`` gives one (a ``decafsim train deprinet``
-checkpoint: then every row but ``benchmark`` adds the paper's L_depth). With ``--hand-world-error E`` each row is also fitted with the identity
-known and the detector's 3D hand keypoints of mean error E [m] (``DetectorModel.hand_world_error_m``: the paper's
-inverse-kinematics start of the hand from MediaPipe's world landmarks), variant ``known+3d``. For every fit it
-records, in the camera frame: the face's and the
-hand's PVE [mm] (paper Sec. 5; every head vertex but the neck), the mean offset of their centroids along the
-viewing axis (depth, z) and across it (x, y) [mm], and how many of the 21 hand keypoints lie in the image.
+``--detector-noise``. No DefConNet: ``benchmark`` needs no network; ``oracle`` takes the true contacts and deformation
+and fits without a depth prior unless ``--deprinet CKPT`` gives one (a ``decafsim train deprinet`` checkpoint: then
+every row but ``benchmark`` adds the paper's L_depth). With ``--hand-world-error E`` each row is also fitted with
+the identity known and the detector's 3D hand keypoints of mean error E [m] (``DetectorModel.hand_world_error_m``:
+the paper's inverse-kinematics start of the hand from MediaPipe's world landmarks), variant ``known+3d``. For every
+fit it records, in the camera frame: the face's and the hand's PVE [mm] (paper Sec. 5; every head vertex but the
+neck), the mean offset of their centroids along the viewing axis (depth, z) and across it (x, y) [mm], and how many
+of the 21 hand keypoints lie in the image.
 
     python benchmarks/tables.py --record python benchmarks/probe_capture_start.py --hand-world-error 0.01 \
         --json benchmarks/results/probe_capture_start_cpu.json
     python benchmarks/probe_capture_start.py --episodes 2 --rows benchmark     # a quick look
     python benchmarks/probe_capture_start.py --hand-world-error 0.01           # and with 3D hand keypoints
+    python benchmarks/probe_capture_start.py --rows oracle --deprinet DIR/best.pt   # with a trained depth prior
 """
 
 import argparse
