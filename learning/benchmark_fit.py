@@ -54,7 +54,7 @@ def _row_inputs(episode, row, *, preset, detector, models, head, hand, neck_mask
         observed[net] = observe_episode(episode, detector=detector, vertex_counts=(V, hand.vertex_count),
                                         defconnet=models.get(net) if net else None, defconnet_image_size=models.get("image_size"),
                                         frames=frames, neck_mask=neck_mask, contact_mask=contact_mask,
-                                        known_shapes=getattr(preset, "known_shapes", False))
+                                        known_shapes=preset.known_shapes)
     inputs, net_s = observed[net]
     config = row_config(row, preset)
     if row == "oracle":  # the upper bound: the ground truth's contacts and deformation replace DefConNet's

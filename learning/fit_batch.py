@@ -47,7 +47,8 @@ def stack_inputs(inputs: list) -> FitInputs:
             raise ShapeError(f"fit_sequences: sequence {k} has other face landmark vertices than sequence 0")
     cat = {name: np.concatenate([np.asarray(getattr(x, name)) for x in inputs]) for name in _PER_FRAME_INPUTS}
     k3 = [x.hand_keypoints3d for x in inputs]
-    return dataclasses.replace(first, **cat, ground_truth=None, rgb=None,
+    # a known identity stays with its sequence (fit_sequences reads each sequence's own)
+    return dataclasses.replace(first, **cat, ground_truth=None, rgb=None, head_shape=None, hand_shape=None,
                                hand_keypoints3d=None if any(k is None for k in k3) else np.concatenate(k3),
                                source=f"{len(inputs)} sequences: " + "; ".join(x.source for x in inputs))
 

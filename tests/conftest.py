@@ -50,6 +50,23 @@ def small_dataset(tmp_path_factory):
     return make
 
 
+@pytest.fixture(scope="module")
+def assets():
+    """(the default head asset, the default right hand model)."""
+    from decafsim.assets import default_hand, default_head
+
+    return default_head(), default_hand("right")
+
+
+@pytest.fixture(scope="module")
+def episode(small_dataset):
+    """(dataset folder, its one 4-frame episode at 256 px): seed 3, a cheek poke with contacts in frames 1-2, ~1 s."""
+    import decafsim.data.dataset
+
+    out = small_dataset(episodes=1, frames=4, seed=3, resolution=256)
+    return out, decafsim.data.dataset.open(out).episode(0)
+
+
 @pytest.fixture
 def warp_arrays_made(monkeypatch):
     """A function returning how many wp.arrays were constructed since the fixture began (counts

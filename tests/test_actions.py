@@ -20,13 +20,6 @@ FRAMES, FPS = 12, 30.0
 
 
 @pytest.fixture(scope="module")
-def assets():
-    from decafsim.assets import default_hand, default_head
-
-    return default_head(), default_hand("right")
-
-
-@pytest.fixture(scope="module")
 def references(assets):
     head, hand = assets
     return {a: build_reference(sample_episode(3, i), head, hand, frames=FRAMES, fps=FPS) for i, a in enumerate(ACTIONS)}

@@ -9,19 +9,7 @@ import pytest
 from decafsim.errors import ShapeError
 
 
-@pytest.fixture(scope="module")
-def assets():
-    from decafsim.assets import default_hand, default_head
-
-    return default_head(), default_hand("right")
-
-
-@pytest.fixture(scope="module")
-def episode(small_dataset):
-    import decafsim.data.dataset
-
-    out = small_dataset(episodes=1, frames=4, seed=3, resolution=256)
-    return decafsim.data.dataset.open(out).episode(0)
+# ``assets`` and ``episode``: tests/conftest.py
 
 
 def test_camera_frames_the_head_and_the_whole_hand():
@@ -98,6 +86,7 @@ def test_known_identity_is_held_and_read_from_the_calibration(episode, assets):
     from decafsim.learning.fitting import FitConfig, fit_sequence, fit_sequences
     from decafsim.learning.observe import observe_episode
 
+    _, episode = episode
     head, hand = assets
     counts = (head.model.vertex_count, hand.vertex_count)
     known, _ = observe_episode(episode, detector=DetectorModel(), vertex_counts=counts, known_shapes=True, pictures=False)

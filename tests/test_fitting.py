@@ -19,20 +19,7 @@ from decafsim.learning.fitting_terms import TERM_SLOTS, GeometryTerms, HandFK, T
 pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
-@pytest.fixture(scope="module")
-def assets():
-    from decafsim.assets import default_hand, default_head
-
-    return default_head(), default_hand("right")
-
-
-@pytest.fixture(scope="module")
-def episode(small_dataset):
-    """One 4-frame episode at 256 px (seed 3: a cheek poke, contacts in frames 1-2), about 1 s."""
-    import decafsim.data.dataset
-
-    out = small_dataset(episodes=1, frames=4, seed=3, resolution=256)
-    return out, decafsim.data.dataset.open(out).episode(0)
+# ``assets`` and ``episode``: tests/conftest.py
 
 
 # ------------------------------------------------------------------------------------------------ NumPy oracles
