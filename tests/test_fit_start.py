@@ -1,5 +1,6 @@
 """The fit's start and what the camera sees: the generator frames the head and the whole hand, the start solves the
-head's pose from its landmarks (perspective-n-point), and a known identity is held fixed through the fit."""
+head's pose from its landmarks and the hand's from its palm keypoints (perspective-n-point), and a known identity is
+held fixed through the fit."""
 
 import dataclasses
 
@@ -77,6 +78,47 @@ def test_head_pose_from_exact_landmarks(assets):
     coarse = default_init(inputs, head.model, hand, pose_iterations=0)
     off = np.abs(coarse.head_translation[0] - t_true).max()
     assert off > 0.01, f"the coarse start is only {off * 1e3:.2f} mm off: the test's pose is too easy"
+
+
+def test_hand_pose_from_exact_palm_keypoints(assets):
+    """Exact projections of 20 hands in random poses, turns (up to ~3.5 rad) and places, without 3D keypoints: the
+    start's perspective-n-point solve on the six palm keypoints (which the finger pose does not move) recovers the
+    hand's rotation and translation to 1e-6, whatever the fingers do; from the one start facing the camera alone,
+    some of the same hands land in a wrong valley (the reason for the several starts)."""
+    from decafsim.assets.head_model import axis_angle_to_matrix
+    from decafsim.data.labels import Camera, project
+    from decafsim.learning.fit_init import PALM_KEYPOINTS, _hand_pose, default_init
+    from decafsim.learning.fit_inputs import FitInputs
+    from decafsim.render import look_at
+
+    head, hand = assets
+    cam = look_at((0.0, 0.02, 0.55), (0.0, 0.0, 0.0), width=256, height=256, focal_length_px=420.0)
+    camera = Camera(K=cam.K, world_to_camera=cam.world_to_camera, width=256, height=256)
+    rng = np.random.default_rng(0)
+    T = 20
+    pose, rot, trans = rng.normal(0.0, 0.3, (T, 45)), rng.normal(0.0, 1.2, (T, 3)), rng.normal(0.0, 0.03, (T, 3))
+    uv = np.stack([project(hand.forward64(pose[t], None, rot[t], trans[t])[1], camera)[0] for t in range(T)])
+    V, Vh = head.model.vertex_count, hand.vertex_count
+    inputs = FitInputs(face_keypoints2d=np.full((T, 68, 2), np.nan), face_confidence=np.zeros((T, 68)),
+                       hand_keypoints2d=uv, hand_confidence=np.ones((T, 21)), camera_K=np.repeat(cam.K[None], T, 0),
+                       world_to_camera=np.repeat(cam.world_to_camera[None], T, 0), image_size=(256, 256),
+                       face_landmark_indices=np.asarray(head.landmarks), face_contact=np.zeros((T, V)),
+                       hand_contact=np.zeros((T, Vh)), displacement0=np.zeros((T, V, 3)))
+    p = default_init(inputs, head.model, hand)
+
+    def angle(r, r_true):
+        R = axis_angle_to_matrix(r) @ axis_angle_to_matrix(r_true).T
+        return float(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+
+    worst = max(angle(p.hand_rotation[t], rot[t]) for t in range(T))
+    t_err = np.abs(p.hand_translation - trans).max()
+    assert worst < 1e-6 and t_err < 1e-6, f"hand pose from exact palm keypoints: {worst:.2e} rad, {t_err:.2e} m off"
+    assert np.abs(p.hand_pose).max() == 0, "without 3D keypoints the start keeps the flat hand's pose"
+    J0 = hand.forward64(np.zeros(45), None, None, None)[1]
+    w = np.isin(np.arange(21), PALM_KEYPOINTS).astype(np.float64)
+    single = [angle(_hand_pose(J0 - J0[0], J0[0], cam.K, cam.world_to_camera, uv[t], w, [np.zeros(3)],
+                               J0[PALM_KEYPOINTS, :].mean(0) + trans[t], 30)[0], rot[t]) for t in range(T)]
+    assert max(single) > 0.1, f"one start recovers every turn (worst {max(single):.2e} rad): the test checks nothing"
 
 
 def test_known_identity_is_held_and_read_from_the_calibration(episode, assets):

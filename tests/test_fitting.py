@@ -542,7 +542,7 @@ def test_fit_command_with_network_checkpoints(episode, tmp_path):
 
 def test_default_init_from_keypoints(episode, assets):
     """Without an init: the head depth from the landmark spread and the hand pose by IK on wrist-relative 3D
-    keypoints (the paper's optional MediaPipe step) start near the truth; then the fit reduces the 2D error."""
+    keypoints (the paper's optional MediaPipe step) start near the truth; then the 2D fit reduces the 2D error."""
     from decafsim.learning.fit_init import default_init
 
     _, ep = episode
@@ -560,7 +560,9 @@ def test_default_init_from_keypoints(episode, assets):
     Jt = gt["hand_joints"].astype(np.float64)
     err = np.linalg.norm((J - J[:, :1]) - (Jt - Jt[:, :1]), axis=-1).mean() * 1e3
     assert err < 8.0, f"IK: wrist-relative keypoint error {err:.2f} mm"
-    res = fit_sequence(inputs, FitConfig(iterations=60, **_NO_SMOOTH), head_model=head, hand_model=hand, progress=False)
+    # the 2D terms alone: with the episode's contacts L_touch would trade the face's 2D error against the hand's depth
+    res = fit_sequence(inputs, FitConfig(iterations=60, **_NO_SMOOTH).naive(), head_model=head, hand_model=hand,
+                       progress=False)
     h = res.history
     coarse = fit_sequence(inputs, FitConfig(iterations=0, **_NO_SMOOTH), head_model=head, hand_model=hand, progress=False,
                           init=default_init(inputs, head.model, hand, pose_iterations=0)).history
