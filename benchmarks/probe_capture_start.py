@@ -8,13 +8,14 @@ Generates ``--episodes`` test episodes the way the capture benchmark's ``paper``
 and fits without a depth prior unless ``--deprinet CKPT`` gives one (a ``decafsim train deprinet`` checkpoint: then
 every row but ``benchmark`` adds the paper's L_depth). With ``--hand-world-error E`` each row is also fitted with
 the identity known and the detector's 3D hand keypoints of mean error E [m] (``DetectorModel.hand_world_error_m``:
-the paper's inverse-kinematics start of the hand from MediaPipe's world landmarks), variant ``known+3d``. For every
+the paper's inverse-kinematics start of the hand from MediaPipe's world landmarks), variant ``known+3d``, and with
+``--hand-pose-weight W`` once more with ``FitConfig.hand_pose_weight`` W, variant ``known+3d+pose``. For every
 fit it records, in the camera frame: the face's and the hand's PVE [mm] (paper Sec. 5; every head vertex but the
 neck), the mean offset of their centroids along the viewing axis (depth, z) and across it (x, y) [mm], and how many
 of the 21 hand keypoints lie in the image.
 
     python benchmarks/tables.py --record python benchmarks/probe_capture_start.py --hand-world-error 0.01 \
-        --json benchmarks/results/probe_capture_start_cpu.json
+        --hand-pose-weight 0.01 --json benchmarks/results/probe_capture_start_cpu.json
     python benchmarks/probe_capture_start.py --episodes 2 --rows benchmark     # a quick look
     python benchmarks/probe_capture_start.py --hand-world-error 0.01           # and with 3D hand keypoints
     python benchmarks/probe_capture_start.py --rows oracle --deprinet DIR/best.pt   # with a trained depth prior
@@ -31,8 +32,9 @@ import time
 import numpy as np
 
 
-VARIANTS = ("known", "fitted", "known+3d")
-"""The identity known (the paper's protocol) or fitted; known with the detector's 3D hand keypoints."""
+VARIANTS = ("known", "fitted", "known+3d", "known+3d+pose")
+"""The identity known (the paper's protocol) or fitted; known with the detector's 3D hand keypoints; and with those
+and the hand pose term (``FitConfig.hand_pose_weight``)."""
 
 
 def paper_test_episodes(episodes, seed):
@@ -67,6 +69,8 @@ def main(argv=None):
     ap.add_argument("--detector-noise", type=float, default=1.0)
     ap.add_argument("--hand-world-error", type=float, default=None, metavar="M",
                     help="also fit with the detector's 3D hand keypoints of this mean error [m] (variant known+3d)")
+    ap.add_argument("--hand-pose-weight", type=float, default=None, metavar="W",
+                    help="with --hand-world-error, also fit with FitConfig.hand_pose_weight W (variant known+3d+pose)")
     ap.add_argument("--deprinet", default=None, metavar="CKPT",
                     help="a DePriNet checkpoint (decafsim train deprinet): the rows other than benchmark add L_depth")
     ap.add_argument("--data", default=None, help="an existing dataset instead of generating")
@@ -90,6 +94,9 @@ def main(argv=None):
         from decafsim.learning.train import load_checkpoint
 
         models["deprinet"] = load_checkpoint(args.deprinet).model
+    if args.hand_pose_weight is not None and (args.hand_world_error is None or not args.hand_pose_weight >= 0):
+        ap.error("--hand-pose-weight needs --hand-world-error and a value >= 0")
+    variants = VARIANTS[:2 + (args.hand_world_error is not None) + (args.hand_pose_weight is not None)]
     root = args.data or paper_test_episodes(args.episodes, args.seed)
     ds = decafsim.data.dataset.open(root)
     records = []
@@ -103,9 +110,10 @@ def main(argv=None):
         inside = (kp[..., 0] >= 0) & (kp[..., 0] <= W - 1) & (kp[..., 1] >= 0) & (kp[..., 1] <= H - 1)
         in_image = float(inside.sum(1).mean())
         for row in args.rows.split(","):
-            for variant in VARIANTS[:3 if args.hand_world_error is not None else 2]:
-                P = dataclasses.replace(PRESETS["paper"], known_shapes=variant != "fitted")
-                world = args.hand_world_error if variant == "known+3d" else None
+            for variant in variants:
+                P = dataclasses.replace(PRESETS["paper"], known_shapes=variant != "fitted",
+                                        hand_pose_weight=args.hand_pose_weight if variant.endswith("+pose") else 0.0)
+                world = args.hand_world_error if "+3d" in variant else None
                 detector = DetectorModel(scale=args.detector_noise, hand_world_error_m=world)
                 t0 = time.perf_counter()
                 pred = fit_row(ep, row, preset=P, detector=detector, models=models, head=m.head, hand=m.hand,
@@ -118,7 +126,7 @@ def main(argv=None):
                                 "hand_pve_mm": hand[0], "hand_offset_xy_mm": hand[1], "hand_offset_z_mm": hand[2],
                                 "seconds": time.perf_counter() - t0})
                 r = records[-1]
-                print(f"episode {i} {row:<9} {r['shapes']:<8}: face {r['face_pve_mm']:6.1f} mm "
+                print(f"episode {i} {row:<9} {r['shapes']:<13}: face {r['face_pve_mm']:6.1f} mm "
                       f"(z {r['face_offset_z_mm']:+6.1f}), hand {r['hand_pve_mm']:6.1f} mm (z {r['hand_offset_z_mm']:+6.1f}); "
                       f"{in_image:.1f} of 21 hand keypoints in the image", flush=True)
     summary = {}
@@ -133,7 +141,7 @@ def main(argv=None):
             summary[f"{row}/{shapes}"] = s
             print(f"{row}/{shapes}: mean face PVE {s['face_pve_mm']:.1f} mm, hand {s['hand_pve_mm']:.1f} mm")
     doc = {"benchmark": "probe_capture_start", "device": "cpu", "episodes": len(ds), "seed": args.seed,
-           "hand_world_error_m": args.hand_world_error, "deprinet": args.deprinet,
+           "hand_world_error_m": args.hand_world_error, "hand_pose_weight": args.hand_pose_weight, "deprinet": args.deprinet,
            "data": None if args.data is None else os.path.abspath(args.data), "summary": summary, "records": records}
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)

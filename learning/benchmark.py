@@ -104,6 +104,7 @@ class Preset:
     fit_frames: int | None = None
     left_hand_share: float = 0.5
     known_shapes: bool = True  # the paper's protocol: the subject's identity is known (Sec. 3), the fit holds it
+    hand_pose_weight: float = 0.0  # FitConfig.hand_pose_weight of every row (0: the paper's objective)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -22,7 +22,7 @@ def row_config(row: str, preset):
     from .fitting import FitConfig
 
     base = FitConfig(iterations=preset.fit_iterations, warmup_iterations=preset.fit_warmup,
-                     depth_samples=preset.depth_samples)
+                     depth_samples=preset.depth_samples, hand_pose_weight=preset.hand_pose_weight)
     return {"ours_without_touch": dataclasses.replace(base, use_touch=False),
             "ours_without_collision": dataclasses.replace(base, use_collision=False),
             "ours_without_depth": dataclasses.replace(base, use_depth=False),

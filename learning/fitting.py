@@ -59,6 +59,11 @@ class FitConfig:
         face_shape_weight, face_expression_weight, face_velocity_weight, face_acceleration_weight:
             lambda_beta, lambda_Psi, lambda_V', lambda_V'' of Eq. 7 for the face (1e-5, 1e-3, 3e-4, 3e-4).
         hand_shape_weight, hand_velocity_weight, hand_acceleration_weight: Eq. 7 for the hand (Eq. 8).
+        hand_pose_weight: lambda_theta of a term the paper does not have, lambda_theta |theta_h - theta_h^0|^2 [rad^2]
+            averaged over frames, theta_h^0 the start's hand pose (the inverse kinematics' on 3D keypoints, else the
+            flat hand): 0 (off) by default. 45 joint angles and 6 rigid parameters per frame outnumber the 42
+            coordinates of 21 keypoints, so the 2D fit alone bends the fingers to the detector's noise and moves
+            the hand in depth to match (docs/learning.md).
         touch_weight, collision_weight, depth_weight: lambda_touch 0.1, lambda_col 1.0, lambda_depth 3e-3 (Eq. 8).
         regdef_edge_weight, regdef_bend_weight, regdef_displacement_weight: factors on the three terms
             of Eq. 11 (1: the paper's sum).
@@ -98,6 +103,7 @@ class FitConfig:
     hand_shape_weight: float = 1e-5
     hand_velocity_weight: float = 3e-4
     hand_acceleration_weight: float = 3e-4
+    hand_pose_weight: float = 0.0
     touch_weight: float = 0.1
     collision_weight: float = 1.0
     depth_weight: float = 3e-3
@@ -387,6 +393,7 @@ def _fit(sequences, config, *, head_model, hand_model, inits, depth_prior, progr
         "displacement": P(np.ascontiguousarray(np.swapaxes(init["displacement"] if fit_p else inputs.displacement0, 1, 2)),
                           fit_p, torch.float32),
     }
+    pose0 = prm["hand_pose"].detach().clone()  # theta_h^0 of hand_pose_weight
     per_frame = lambda shared: shared if B == 1 else shared.repeat_interleave(T, 0)  # noqa: E731  [B, S] -> [N, S]
     # a mean over the N frames is 1 / B of the sum of the sequences' means over their own T frames
     seq_sum = (lambda x: x) if B == 1 else (lambda x: B * x)  # noqa: E731
@@ -442,7 +449,9 @@ def _fit(sequences, config, *, head_model, hand_model, inits, depth_prior, progr
                          + c.face_expression_weight * seq_sum(prm["head_expression"].pow(2).sum(-1).mean())
                          + face_smooth(rest).double()),
             "hand_2d": reproj(hj, "hand"),
-            "hand_reg": c.hand_shape_weight * prm["hand_shape"].double().pow(2).sum() + hand_smooth(hv).double(),
+            "hand_reg": (c.hand_shape_weight * prm["hand_shape"].double().pow(2).sum() + hand_smooth(hv).double()
+                         + (c.hand_pose_weight * seq_sum((prm["hand_pose"] - pose0).double().pow(2).sum(-1).mean())
+                            if c.hand_pose_weight else 0.0)),
             "touch": terms[0] + terms[1],
             "collision": terms[2],
             "regdef": c.regdef_edge_weight * terms[3] + c.regdef_bend_weight * terms[4]

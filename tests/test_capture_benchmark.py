@@ -156,6 +156,8 @@ def test_rescore_reproduces_table_json(bench, tmp_path):
     assert _table(copy) == _table(out)
     assert cmd.run(p.parse_args(["--quiet", "capture"])) == 2
     assert cmd.run(p.parse_args(["--quiet", "capture", "--out", str(tmp_path / "x"), "--detector-noise", "-1"])) == 2
+    assert cmd.run(p.parse_args(["--quiet", "capture", "--out", str(tmp_path / "x"), "--hand-pose-weight", "nan"])) == 2
+    assert not (tmp_path / "x").exists(), "a refused command wrote its output folder"
 
 
 def test_rescore_in_worker_processes_gives_the_same_table(bench, tmp_path, monkeypatch):

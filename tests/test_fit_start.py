@@ -201,3 +201,25 @@ def test_hand_start_from_3d_keypoints_skips_frames_without_them(assets):
     p_all, r_all = _hand_ik(hand, seen, 150)  # the same frames with frame 1 reported: frames 0 and 2 bitwise unchanged
     np.testing.assert_array_equal(p_all[[0, 2]], p[[0, 2]])
     np.testing.assert_array_equal(r_all[[0, 2]], r[[0, 2]])
+
+
+def test_hand_pose_weight_holds_the_start_pose(episode, assets):
+    """FitConfig.hand_pose_weight: off (the paper's objective), the 2D fit bends the fingers away from the start's
+    pose; at 1e3 the same fit keeps them within a hundredth of that, and the returned pose is otherwise fitted."""
+    from decafsim.learning.detector import DetectorModel
+    from decafsim.learning.fit_init import default_init
+    from decafsim.learning.fitting import FitConfig, fit_sequence
+    from decafsim.learning.observe import observe_episode
+
+    _, episode = episode
+    head, hand = assets
+    inputs, _ = observe_episode(episode, detector=DetectorModel(), vertex_counts=(head.model.vertex_count,
+                                                                                  hand.vertex_count), pictures=False)
+    start = default_init(inputs, head.model, hand)
+    moved = {}
+    for w in (0.0, 1e3):
+        cfg = FitConfig(iterations=40, hand_pose_weight=w).naive()
+        res = fit_sequence(inputs, cfg, head_model=head, hand_model=hand, progress=False, init=start.copy())
+        moved[w] = float(np.abs(res.params.hand_pose - start.hand_pose).max())
+    assert moved[0.0] > 0.1, f"without the term the pose moved only {moved[0.0]:.3f} rad: the test checks nothing"
+    assert moved[1e3] < 0.01 * moved[0.0], f"hand_pose_weight 1e3 let the pose move {moved[1e3]:.4f} rad ({moved})"

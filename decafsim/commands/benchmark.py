@@ -56,6 +56,9 @@ def add_arguments(parser):
     cap.add_argument("--fitted-shapes", action="store_true",
                      help="fit the subject's head identity and hand shape too (default: known and held, the paper's "
                           "protocol: 'the face identity and hand shape parameters are known')")
+    cap.add_argument("--hand-pose-weight", type=float, default=0.0, metavar="W",
+                     help="every row's fit adds W |theta_h - theta_h^0|^2, holding the hand's joint angles near the "
+                          "start's (default 0: the paper's objective; see docs/learning.md)")
     cap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     cap.add_argument("--workers", type=int, default=1, metavar="N",
                      help="fit N test episodes side by side, one process and torch thread each, and score (row, "
@@ -68,6 +71,7 @@ def add_arguments(parser):
 
 
 def run(args) -> int:
+    import math
     import shlex
     import sys
 
@@ -79,6 +83,8 @@ def run(args) -> int:
         return err(f"--detector-noise {args.detector_noise} must be >= 0")
     if args.hand_world_error is not None and not args.hand_world_error >= 0:
         return err(f"--hand-world-error {args.hand_world_error} must be >= 0 [m]")
+    if not (math.isfinite(args.hand_pose_weight) and args.hand_pose_weight >= 0):
+        return err(f"--hand-pose-weight {args.hand_pose_weight} must be finite and >= 0")
     if args.threads is not None and args.threads < 1:
         return err(f"--threads {args.threads} must be >= 1")
     if args.workers < 1:
@@ -110,11 +116,12 @@ def run(args) -> int:
     set_torch_threads(args.threads)
     command = "decafsim " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
     preset = args.preset
-    if args.fitted_shapes:
+    if args.fitted_shapes or args.hand_pose_weight:
         import dataclasses
 
         from ..learning.benchmark import PRESETS
-        preset = dataclasses.replace(PRESETS[args.preset], known_shapes=False)
+        preset = dataclasses.replace(PRESETS[args.preset], known_shapes=not args.fitted_shapes,
+                                     hand_pose_weight=float(args.hand_pose_weight))
     res = run_capture_benchmark(args.out, preset=preset, data=args.data, device=args.device, resume=args.resume,
                                 detector_noise=args.detector_noise, weights=args.weights, unseen_action=args.unseen_action,
                                 models=user_models_arg(args), workers=args.workers, fit_device=args.fit_device,
