@@ -133,7 +133,9 @@ def probe_capture_start(res, filt=None):
             row, shapes = key.split("/")
             mine = [x for x in recs if x["row"] == row and x["shapes"] == shapes]
             mean = lambda k: sum(abs(x[k]) for x in mine) / max(len(mine), 1)  # noqa: E731
-            label = shapes if shapes != "known+3d" else f"known, 3D hand keypoints ({r['hand_world_error_m'] * 1e3:g} mm)"
+            label = shapes if "+3d" not in shapes else f"known, 3D hand keypoints ({r['hand_world_error_m'] * 1e3:g} mm)"
+            if shapes.endswith("+pose"):
+                label += f", hand pose term {r['hand_pose_weight']:g}"
             rows.append([device(r), f"`{row}`", label, count(len(mine)), f"{s['face_pve_mm']:.1f}",
                          f"{mean('face_offset_z_mm'):.1f}", f"{s['hand_pve_mm']:.1f}", f"{mean('hand_offset_z_mm'):.1f}",
                          f"{mean('hand_keypoints_in_image'):.1f}", f"`{commit(r)}`"])

@@ -17,7 +17,9 @@ recorded on ``wp.Tape`` and bridged into autograd (:mod:`decafsim.learning.fitti
 
 Choices the paper leaves open (docs/learning.md, "Global fitting"): L_2D is measured in image
 coordinates divided by the image width and height (as the Decaf code normalises keypoints), 3D terms
-in metres, angles in radians; every per-frame term is averaged over frames; shape is shared by the
+in metres, angles in radians; L_hand's terms are functions of Phi_h and p as Eq. 8 writes them, so the head's
+Phi_f is a constant in L_touch, L_col and L_depth and only L_face moves the head (the face, seen through 68
+landmarks, is not dragged toward a hand at the wrong depth); every per-frame term is averaged over frames; shape is shared by the
 frames of a sequence, everything else is per frame; the final head is V_f* = F(Phi_f) + R p with p
 in the canonical head frame (the dataset's ``head_displacement``).
 
@@ -433,10 +435,11 @@ def _fit(sequences, config, *, head_model, hand_model, inits, depth_prior, progr
         if with_geometry:
             head = torch.baddbmm(rest, Rf, p)  # F(Phi_f) + R p
             landmarks = head[:, :, lmk]
-            rest_c = rest.detach()  # Eq. 11 regularises the update of p: Phi_f is a constant there
-            reg_head = torch.baddbmm(rest_c, Rf.detach(), p)
-            terms = geom.apply(head.transpose(1, 2), reg_head.transpose(1, 2), rest_c.transpose(1, 2), p.transpose(1, 2),
-                               hv).double()
+            # L_hand(Phi_h, p) (Eq. 8) holds the face's Phi_f constant: Eq. 9-11 move the hand and p, not the head
+            # (L_face, Eq. 5, alone does); Eq. 11 regularises the update of p
+            rest_c = rest.detach()
+            hand_side = torch.baddbmm(rest_c, Rf.detach(), p).transpose(1, 2)
+            terms = geom.apply(hand_side, hand_side, rest_c.transpose(1, 2), p.transpose(1, 2), hv).double()
         else:  # Eq. 9-11 not evaluated (warm-up, or off): NaN in the history, 0 in the objective; the deformed
             # head is needed at the landmarks only
             head = None
@@ -460,9 +463,9 @@ def _fit(sequences, config, *, head_model, hand_model, inits, depth_prior, progr
         if samples is not None:  # Eq. 13: camera depth of the hand joints vs T(J*_i) = R J* + c
             # z of the candidates only: e_z . (R J* + c) + t_z = (R^T e_z) . J* + e_z . c + t_z, e_z the camera's
             # third row (a [T, u, 21] contraction instead of rotating and projecting [T, u, 21, 3] points)
-            cen = rest.mean(2).double()
+            cen, Rc = rest.detach().mean(2).double(), R.detach()  # the face frame: a constant of L_hand (Eq. 8)
             ez = E[:, 2, :3]
-            zc = torch.einsum("tukc,tc->tuk", prior["joints"], (R.transpose(1, 2) @ ez[:, :, None])[..., 0]) + (
+            zc = torch.einsum("tukc,tc->tuk", prior["joints"], (Rc.transpose(1, 2) @ ez[:, :, None])[..., 0]) + (
                 (ez * cen).sum(-1) + E[:, 2, 3])[:, None, None]
             _, zh = project_points(hj, K, E)
             val["depth"] = seq_sum((prior["weights"] * (zh[:, None, :] - zc).pow(2).sum(-1)).sum(-1).mean())

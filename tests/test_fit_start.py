@@ -223,3 +223,26 @@ def test_hand_pose_weight_holds_the_start_pose(episode, assets):
         moved[w] = float(np.abs(res.params.hand_pose - start.hand_pose).max())
     assert moved[0.0] > 0.1, f"without the term the pose moved only {moved[0.0]:.3f} rad: the test checks nothing"
     assert moved[1e3] < 0.01 * moved[0.0], f"hand_pose_weight 1e3 let the pose move {moved[1e3]:.4f} rad ({moved})"
+
+
+def test_hand_terms_do_not_move_the_head(episode, assets):
+    """L_hand(Phi_h, p) (paper Eq. 8) holds the face's parameters constant: with the episode's true contacts and the
+    hand started 5 cm off along its ray, the head's fitted pose and expression are bitwise the same at lambda_touch
+    0.1 and 10 (only L_face moves them), while the hand's translation is not."""
+    from decafsim.learning.fit_inputs import FitInputs
+    from decafsim.learning.fitting import FitConfig, fit_sequence
+
+    _, episode = episode
+    head, hand = assets
+    inputs = FitInputs.from_episode(episode, occluded_confidence=1.0)
+    start = inputs.ground_truth["params"].copy()
+    start.hand_translation = start.hand_translation + np.array([0.0, 0.0, 0.05])
+    assert (np.asarray(inputs.face_contact) > 0.5).any(), "no contact in the episode: the test checks nothing"
+    res = {}
+    for w in (0.1, 10.0):
+        cfg = FitConfig(iterations=15, touch_weight=w, use_collision=False, use_depth=False)
+        res[w] = fit_sequence(inputs, cfg, head_model=head, hand_model=hand, progress=False, init=start.copy()).params
+    for name in ("head_rotation", "head_translation", "head_expression", "head_jaw"):
+        np.testing.assert_array_equal(getattr(res[0.1], name), getattr(res[10.0], name), err_msg=name)
+    moved = np.abs(res[10.0].hand_translation - res[0.1].hand_translation).max()
+    assert moved > 1e-4, f"lambda_touch 0.1 and 10 moved the hand alike ({moved:.2e} m): the test checks nothing"
