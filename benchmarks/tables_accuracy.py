@@ -136,6 +136,8 @@ def probe_capture_start(res, filt=None):
             label = shapes if "+3d" not in shapes else f"known, 3D hand keypoints ({r['hand_world_error_m'] * 1e3:g} mm)"
             if shapes.endswith("+pose"):
                 label += f", hand pose term {r['hand_pose_weight']:g}"
+            if r.get("deprinet") and row != "benchmark":
+                label += ", DePriNet"
             rows.append([device(r), f"`{row}`", label, count(len(mine)), f"{s['face_pve_mm']:.1f}",
                          f"{mean('face_offset_z_mm'):.1f}", f"{s['hand_pve_mm']:.1f}", f"{mean('hand_offset_z_mm'):.1f}",
                          f"{mean('hand_keypoints_in_image'):.1f}", f"`{commit(r)}`"])
