@@ -107,6 +107,9 @@ class TrainConfig:
                              f"and lr {self.lr} > 0 are required")
         if not 0.0 <= float(self.val_fraction) < 1.0:
             raise ValueError(f"TrainConfig: val_fraction {self.val_fraction} must be in [0, 1)")
+        if self.contact_pos_weight is not None and not (math.isfinite(float(self.contact_pos_weight))
+                                                        and float(self.contact_pos_weight) > 0):
+            raise ValueError(f"TrainConfig: contact_pos_weight {self.contact_pos_weight} must be finite and > 0 (or None)")
         if self.image_size is not None and int(self.image_size) < 32:
             raise ValueError(f"TrainConfig: image_size {self.image_size} px must be >= 32")
         self.sequence_length = check_sequence_length(self.sequence_length, where="TrainConfig")

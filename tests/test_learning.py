@@ -340,7 +340,8 @@ def test_training_device_cpu_is_the_default_and_bad_devices_are_refused(data, tm
 def test_cli_train_writes_its_files(data, tmp_path, capsys):
     from decafsim import cli
 
-    for network, extra in (("defconnet", ["--image-size", "32", "--hidden", "32"]), ("deprinet", [])):
+    for network, extra in (("defconnet", ["--image-size", "32", "--hidden", "32", "--contact-pos-weight", "20"]),
+                           ("deprinet", [])):
         out = tmp_path / network
         rc = cli.main(["train", network, "--data", str(data), "--out", str(out), "--epochs", "2", "--batch", "4",
                        "--seed", "3", "--threads", "1", "--quiet", *extra])
@@ -349,12 +350,18 @@ def test_cli_train_writes_its_files(data, tmp_path, capsys):
             assert (out / name).is_file(), f"{network}: {name} missing in {sorted(os.listdir(out))}"
         doc = json.loads((out / "metrics.json").read_text())
         assert doc["network"] == network and len(doc["epochs"]) == 2 and doc["config"]["seed"] == 3
+        assert doc["config"]["contact_pos_weight"] == (20.0 if network == "defconnet" else None), doc["config"]
         assert doc["dataset"]["manifest_sha256"] == manifest_digest(data)
         assert (out / "loss_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert load_checkpoint(out / "checkpoint.pt").network == network
     rc = cli.main(["train", "deprinet", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "x"), "--quiet"])
     err = capsys.readouterr().err
     assert rc == 1 and "no manifest" in err, err
+    rc = cli.main(["train", "defconnet", "--data", str(data), "--out", str(tmp_path / "w"), "--contact-pos-weight", "0",
+                   "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "contact_pos_weight 0.0 must be finite and > 0" in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "w").exists(), "a refused run left its output folder"
     if not torch.cuda.is_available():
         rc = cli.main(["train", "deprinet", "--data", str(data), "--out", str(tmp_path / "y"), "--device", "cuda",
                        "--quiet"])

@@ -23,6 +23,9 @@ def add_arguments(parser):
     parser.add_argument("--val-fraction", type=float, default=0.2, help="share of episodes for validation (0.2)")
     parser.add_argument("--hidden", type=int, default=None,
                         help="decoder hidden width (default: 1024 for DefConNet, 128 for DePriNet, the paper's)")
+    parser.add_argument("--contact-pos-weight", type=float, default=None, metavar="W",
+                        help="DefConNet: weight of the contact class in Eq. 1's BCE (default: none, both classes 1, the "
+                             "paper's; contacts are ~1 %% of the head's vertices)")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: torch's choice; results are bitwise reproducible per thread count)")
     parser.add_argument("--no-plot", action="store_true", help="do not write loss_curve.png (no matplotlib needed)")
@@ -41,7 +44,7 @@ def run(args) -> int:
     try:
         config = TrainConfig(network=args.network, epochs=args.epochs, batch_size=args.batch, seed=args.seed,
                              image_size=args.image_size, lr=args.lr, val_fraction=args.val_fraction,
-                             sequence_length=args.sequence_length, **kw)
+                             sequence_length=args.sequence_length, contact_pos_weight=args.contact_pos_weight, **kw)
     except ValueError as exc:
         print(f"decafsim train: error: {exc}", file=sys.stderr)
         return 2
