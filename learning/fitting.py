@@ -19,9 +19,9 @@ Choices the paper leaves open (docs/learning.md, "Global fitting"): L_2D is meas
 coordinates divided by the image width and height (as the Decaf code normalises keypoints), 3D terms
 in metres, angles in radians; L_hand's terms are functions of Phi_h and p as Eq. 8 writes them, so the head's
 Phi_f is a constant in L_touch, L_col and L_depth and only L_face moves the head (the face, seen through 68
-landmarks, is not dragged toward a hand at the wrong depth); every per-frame term is averaged over frames; shape is shared by the
-frames of a sequence, everything else is per frame; the final head is V_f* = F(Phi_f) + R p with p
-in the canonical head frame (the dataset's ``head_displacement``).
+landmarks, is not dragged toward a hand at the wrong depth); every per-frame term is averaged over frames;
+shape is shared by the frames of a sequence, everything else is per frame; the final head is
+V_f* = F(Phi_f) + R p with p in the canonical head frame (the dataset's ``head_displacement``).
 
 ``fit_sequences`` solves B sequences of one length in one optimisation (:mod:`.fit_batch`), on the CPU or a
 CUDA device (``device``).
