@@ -561,7 +561,8 @@ def test_default_init_from_keypoints(episode, assets):
     Jt = gt["hand_joints"].astype(np.float64)
     err = np.linalg.norm((J - J[:, :1]) - (Jt - Jt[:, :1]), axis=-1).mean() * 1e3
     assert err < 8.0, f"IK: wrist-relative keypoint error {err:.2f} mm"
-    # the 2D terms alone: with the episode's contacts L_touch would trade the face's 2D error against the hand's depth
+    # the 2D terms alone: with the episode's contacts L_touch trades the hand's 2D error against contact, and the p
+    # that L_col refines moves the face's landmarks
     res = fit_sequence(inputs, FitConfig(iterations=60, **_NO_SMOOTH).naive(), head_model=head, hand_model=hand,
                        progress=False)
     h = res.history
