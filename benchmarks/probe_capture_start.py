@@ -5,8 +5,9 @@ Generates ``--episodes`` test episodes the way the capture benchmark's ``paper``
 (``learning.benchmark.row_config``), once with the subject's identity known (the paper's protocol,
 ``Preset.known_shapes``) and once fitted (``--fitted-shapes``), from the detector model's keypoints at
 ``--detector-noise``. No DefConNet: ``benchmark`` needs no network; ``oracle`` takes the true contacts and deformation
-and fits without a depth prior unless ``--deprinet CKPT`` gives one (a ``decafsim train deprinet`` checkpoint: then
-every row but ``benchmark`` adds the paper's L_depth). With ``--hand-world-error E`` each row is also fitted with
+and fits without a depth prior unless ``--deprinet CKPT`` gives one (a ``decafsim train deprinet`` checkpoint) or
+``--train-deprinet N`` trains one first (the paper preset's settings, N episodes of its training seed): then every
+row but ``benchmark`` adds the paper's L_depth. With ``--hand-world-error E`` each row is also fitted with
 the identity known and the detector's 3D hand keypoints of mean error E [m] (``DetectorModel.hand_world_error_m``:
 the paper's inverse-kinematics start of the hand from MediaPipe's world landmarks), variant ``known+3d``, and with
 ``--hand-pose-weight W`` once more with ``FitConfig.hand_pose_weight`` W, variant ``known+3d+pose``. For every
@@ -19,6 +20,7 @@ of the 21 hand keypoints lie in the image.
     python benchmarks/probe_capture_start.py --episodes 2 --rows benchmark     # a quick look
     python benchmarks/probe_capture_start.py --hand-world-error 0.01           # and with 3D hand keypoints
     python benchmarks/probe_capture_start.py --rows oracle --deprinet DIR/best.pt   # with a trained depth prior
+    python benchmarks/probe_capture_start.py --rows oracle --train-deprinet 240 --workers 2   # trains one first
 """
 
 import argparse
@@ -37,7 +39,7 @@ VARIANTS = ("known", "fitted", "known+3d", "known+3d+pose")
 and the hand pose term (``FitConfig.hand_pose_weight``)."""
 
 
-def paper_test_episodes(episodes, seed):
+def paper_test_episodes(episodes, seed, workers=1):
     """``episodes`` episodes generated with the paper preset's test settings into a temporary folder."""
     from decafsim.data.episode import SimConfig
     from decafsim.data.generate import generate
@@ -47,9 +49,23 @@ def paper_test_episodes(episodes, seed):
     root = os.path.join(tempfile.mkdtemp(prefix="probe_capture_start_"), "ds")
     cfg = SimConfig(frames=P.frames, resolution=P.resolution, crop_size=P.crop_size, substeps=P.sim_substeps,
                     iterations=P.sim_iterations)
-    generate(root, episodes=int(episodes), seed=int(seed), config=cfg, workers=1, device="cpu", progress=False,
-             contact_sheet=False)
+    generate(root, episodes=int(episodes), seed=int(seed), config=cfg, workers=int(workers), device="cpu",
+             progress=False, contact_sheet=False)
     return root
+
+
+def trained_deprinet(episodes, workers):
+    """A DePriNet trained with the paper preset's settings (50 epochs, batch 64, CVAE 128 / 50, Adam 3e-4, 10 %
+    validation) on ``episodes`` episodes generated with its training seed: (the network, its last epoch's metrics)."""
+    from decafsim.learning.benchmark import PRESETS
+    from decafsim.learning.train import TrainConfig, train
+
+    P = PRESETS["paper"]
+    root = paper_test_episodes(episodes, P.train_seed, workers)
+    cfg = TrainConfig(network="deprinet", epochs=P.deprinet_epochs, batch_size=P.deprinet_batch,
+                      cvae_hidden=P.deprinet_hidden, lr=P.lr, val_fraction=P.val_fraction)
+    res = train(root, None, cfg, progress=False, plot=False)
+    return res.model, res.history[-1]
 
 
 def split_error(pred, gt, mask=None):
@@ -73,6 +89,10 @@ def main(argv=None):
                     help="with --hand-world-error, also fit with FitConfig.hand_pose_weight W (variant known+3d+pose)")
     ap.add_argument("--deprinet", default=None, metavar="CKPT",
                     help="a DePriNet checkpoint (decafsim train deprinet): the rows other than benchmark add L_depth")
+    ap.add_argument("--train-deprinet", type=int, default=None, metavar="N",
+                    help="instead of --deprinet: train one with the paper preset's settings on N episodes of its "
+                         "training seed (240 in the preset)")
+    ap.add_argument("--workers", type=int, default=1, help="generator worker processes")
     ap.add_argument("--data", default=None, help="an existing dataset instead of generating")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -89,15 +109,19 @@ def main(argv=None):
     from decafsim.learning.benchmark_fit import fit_row
     from decafsim.learning.detector import DetectorModel
 
-    models = {}
+    models, deprinet_metrics = {}, None
+    if args.deprinet and args.train_deprinet:
+        ap.error("give --deprinet or --train-deprinet, not both")
     if args.deprinet:
         from decafsim.learning.train import load_checkpoint
 
         models["deprinet"] = load_checkpoint(args.deprinet).model
+    elif args.train_deprinet:
+        models["deprinet"], deprinet_metrics = trained_deprinet(args.train_deprinet, args.workers)
     if args.hand_pose_weight is not None and (args.hand_world_error is None or not args.hand_pose_weight >= 0):
         ap.error("--hand-pose-weight needs --hand-world-error and a value >= 0")
     variants = VARIANTS[:2 + (args.hand_world_error is not None) + (args.hand_pose_weight is not None)]
-    root = args.data or paper_test_episodes(args.episodes, args.seed)
+    root = args.data or paper_test_episodes(args.episodes, args.seed, args.workers)
     ds = decafsim.data.dataset.open(root)
     records = []
     for i in range(len(ds)):
@@ -141,7 +165,9 @@ def main(argv=None):
             summary[f"{row}/{shapes}"] = s
             print(f"{row}/{shapes}: mean face PVE {s['face_pve_mm']:.1f} mm, hand {s['hand_pve_mm']:.1f} mm")
     doc = {"benchmark": "probe_capture_start", "device": "cpu", "episodes": len(ds), "seed": args.seed,
-           "hand_world_error_m": args.hand_world_error, "hand_pose_weight": args.hand_pose_weight, "deprinet": args.deprinet,
+           "hand_world_error_m": args.hand_world_error, "hand_pose_weight": args.hand_pose_weight,
+           "deprinet": args.deprinet or (f"trained on {args.train_deprinet} episodes" if args.train_deprinet else None),
+           "deprinet_metrics": deprinet_metrics,
            "data": None if args.data is None else os.path.abspath(args.data), "summary": summary, "records": records}
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
