@@ -80,11 +80,12 @@ def test_head_pose_from_exact_landmarks(assets):
     assert off > 0.01, f"the coarse start is only {off * 1e3:.2f} mm off: the test's pose is too easy"
 
 
-def test_hand_pose_from_exact_palm_keypoints(assets):
-    """Exact projections of 20 hands in random poses, turns (up to ~3.5 rad) and places, without 3D keypoints: the
-    start's perspective-n-point solve on the six palm keypoints (which the finger pose does not move) recovers the
-    hand's rotation and translation to 1e-6, whatever the fingers do; from the one start facing the camera alone,
-    some of the same hands land in a wrong valley (the reason for the several starts)."""
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_hand_pose_from_exact_palm_keypoints(assets, side):
+    """Exact projections of 20 hands in random poses, turns (up to ~3.5 rad) and places, without 3D keypoints, right
+    and left: the start's perspective-n-point solve on the six palm keypoints (which the finger pose does not move)
+    recovers the hand's rotation and translation to 1e-6, whatever the fingers do; from the one start facing the
+    camera alone, some of the same hands land in a wrong valley (the reason for the several starts)."""
     from decafsim.assets.head_model import axis_angle_to_matrix
     from decafsim.data.labels import Camera, project
     from decafsim.learning.fit_init import PALM_KEYPOINTS, _hand_pose, default_init
@@ -92,6 +93,7 @@ def test_hand_pose_from_exact_palm_keypoints(assets):
     from decafsim.render import look_at
 
     head, hand = assets
+    hand = hand if side == "right" else hand.mirrored()
     cam = look_at((0.0, 0.02, 0.55), (0.0, 0.0, 0.0), width=256, height=256, focal_length_px=420.0)
     camera = Camera(K=cam.K, world_to_camera=cam.world_to_camera, width=256, height=256)
     rng = np.random.default_rng(0)
