@@ -39,8 +39,8 @@ VARIANTS = ("known", "fitted", "known+3d", "known+3d+pose")
 and the hand pose term (``FitConfig.hand_pose_weight``)."""
 
 
-def paper_test_episodes(episodes, seed, workers=1):
-    """``episodes`` episodes generated with the paper preset's test settings into a temporary folder."""
+def paper_episodes(episodes, seed, workers=1):
+    """``episodes`` episodes of run seed ``seed`` generated with the paper preset's settings into a temporary folder."""
     from decafsim.data.episode import SimConfig
     from decafsim.data.generate import generate
     from decafsim.learning.benchmark import PRESETS
@@ -61,7 +61,7 @@ def trained_deprinet(episodes, workers):
     from decafsim.learning.train import TrainConfig, train
 
     P = PRESETS["paper"]
-    root = paper_test_episodes(episodes, P.train_seed, workers)
+    root = paper_episodes(episodes, P.train_seed, workers)
     cfg = TrainConfig(network="deprinet", epochs=P.deprinet_epochs, batch_size=P.deprinet_batch,
                       cvae_hidden=P.deprinet_hidden, lr=P.lr, val_fraction=P.val_fraction)
     res = train(root, None, cfg, progress=False, plot=False)
@@ -121,7 +121,7 @@ def main(argv=None):
     if args.hand_pose_weight is not None and (args.hand_world_error is None or not args.hand_pose_weight >= 0):
         ap.error("--hand-pose-weight needs --hand-world-error and a value >= 0")
     variants = VARIANTS[:2 + (args.hand_world_error is not None) + (args.hand_pose_weight is not None)]
-    root = args.data or paper_test_episodes(args.episodes, args.seed, args.workers)
+    root = args.data or paper_episodes(args.episodes, args.seed, args.workers)
     ds = decafsim.data.dataset.open(root)
     records = []
     for i in range(len(ds)):

@@ -149,10 +149,10 @@ class DetectorModel:
             factor = np.where(occluded, self.occluded_noise_factor, 1.0)
             noisy = kp + gauss * (sigma[:, None] * factor)[..., None]
             reported = inside & ~(occluded & (drop_u < self.scale * self.occluded_drop_rate))
-            reported &= ~(miss_u < min(1.0, self.scale * miss))[:, None]
+            missed.append(miss_u < min(1.0, self.scale * miss))  # [T] frames without this detection
+            reported &= ~missed[-1][:, None]
             conf = np.where(reported, np.where(occluded, self.occluded_confidence, self.visible_confidence), 0.0)
             out += [np.where(reported[..., None], noisy, np.nan), conf]
-            missed.append(miss_u < min(1.0, self.scale * miss))
         k3, hand_missed = None, missed[1]
         if self.hand_world_error_m is not None and hand_joints3d is not None:
             J = np.asarray(hand_joints3d, np.float64)

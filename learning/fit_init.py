@@ -53,6 +53,7 @@ def default_init(inputs, model, hand_model, *, ik_iterations: int = 150, pose_it
         k3 = np.asarray(inputs.hand_keypoints3d, np.float64)
         p.hand_pose, p.hand_rotation = _hand_ik(hand_model, k3, ik_iterations, hand_shape)
         ik = np.isfinite(k3).all(axis=(1, 2))
+    rest_hand = hand_model.forward64_batch(p.hand_pose, hand_shape)[1]  # [T, 21, 3], each frame's pose unrotated
     for t in range(T):
         E, K = inputs.world_to_camera[t], inputs.camera_K[t]
         Rwc, twc = E[:3, :3], E[:3, 3]
@@ -89,14 +90,14 @@ def default_init(inputs, model, hand_model, *, ik_iterations: int = 150, pose_it
             p.head_rotation[t] = matrix_to_axis_angle(R)
             depth = float(np.mean(((lms[ok] - J0) @ R.T + J0 + p.head_translation[t]) @ Rwc.T + twc, axis=0)[2])
         hk, okh = inputs.hand_keypoints2d[t], seen(inputs.hand_keypoints2d[t], inputs.hand_confidence[t])
-        J = hand_model.forward64(p.hand_pose[t], hand_shape, p.hand_rotation[t], None)[1]
+        Jr = rest_hand[t]  # the hand turns rigidly about its wrist Jr[0]
+        J = (Jr - Jr[0]) @ axis_angle_to_matrix(p.hand_rotation[t]).T + Jr[0]
         sel = okh if okh is not None else np.ones(21, bool)
         uv = hk[sel].mean(0) if okh is not None else centre
         p.hand_translation[t] = point_at(uv, depth) - J[sel].mean(0)
         known = np.ones(21, bool) if ik[t] else np.isin(np.arange(21), PALM_KEYPOINTS)
         w = np.asarray(inputs.hand_confidence[t], np.float64) * (okh if okh is not None else False) * known
         if np.count_nonzero(w) >= 4 and pose_iterations > 0:
-            Jr = hand_model.forward64(p.hand_pose[t], hand_shape, None, None)[1]
             starts = [p.hand_rotation[t]] if ik[t] else [*_ROTATION_STARTS] + ([p.hand_rotation[t - 1]] if t else [])
             p.hand_rotation[t], p.hand_translation[t] = _hand_pose(Jr - Jr[0], Jr[0], K, E, hk, w, starts,
                                                                    p.hand_translation[t] + J[sel].mean(0),
