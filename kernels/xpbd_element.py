@@ -96,6 +96,84 @@ def element_correction(
     return d1, d2, na * (k3 * w3), nb * (k4 * w4), wp.vec2(dls, dlb)
 
 
+@wp.func(inline=True)
+def element_force(
+    e: wp.vec4i,
+    q1: wp.vec3,
+    q2: wp.vec3,
+    q3: wp.vec3,
+    q4: wp.vec3,
+    w1: float,
+    w2: float,
+    w3: float,
+    w4: float,
+    lam: wp.vec2,
+):
+    """Displacements w_k grad_k C lambda of one element's multipliers at the given positions (dp1..dp4)."""
+    zero = wp.vec3(0.0, 0.0, 0.0)
+    d = q1 - q2
+    e2 = wp.dot(d, d)
+    length = wp.sqrt(e2)
+    if length < 1.0e-12:
+        return zero, zero, zero, zero
+    inv_len = 1.0 / length
+    cs = lam[0] * inv_len
+    if e[2] < 0 or lam[1] == 0.0:
+        return (d * cs) * w1, (d * cs) * (-w2), zero, zero
+    ev = q2 - q1
+    na = wp.cross(ev, q3 - q1)
+    nb = wp.cross(d, q4 - q2)
+    na2 = wp.dot(na, na)
+    nb2 = wp.dot(nb, nb)
+    if na2 < MIN_AREA2 or nb2 < MIN_AREA2 or e2 < 1.0e-24:
+        return (d * cs) * w1, (d * cs) * (-w2), zero, zero
+    inv_na2 = 1.0 / na2
+    inv_nb2 = 1.0 / nb2
+    inv_e2 = inv_len * inv_len
+    t3 = wp.dot(q3 - q1, ev) * inv_e2
+    t4 = wp.dot(q4 - q1, ev) * inv_e2
+    u3 = t3 - 1.0
+    u4 = t4 - 1.0
+    k3 = -length * inv_na2 * lam[1]
+    k4 = -length * inv_nb2 * lam[1]
+    d1 = (na * (k3 * u3) + nb * (k4 * u4) + d * cs) * w1
+    d2 = (na * (k3 * t3) + nb * (k4 * t4) + d * cs) * (-w2)
+    return d1, d2, na * (k3 * w3), nb * (k4 * w4)
+
+
+@wp.func
+def element_stiffness_diag(e: wp.vec4i, q1: wp.vec3, q2: wp.vec3, q3: wp.vec3, q4: wp.vec3, alpha_t: wp.vec2):
+    """sum_c |grad_k C|^2 / alpha_t of the element's constraints at each of its vertices k (vec4)."""
+    out = wp.vec4(0.0, 0.0, 0.0, 0.0)
+    if alpha_t[0] > 0.0:
+        out = wp.vec4(1.0 / alpha_t[0], 1.0 / alpha_t[0], 0.0, 0.0)
+    if e[2] < 0 or alpha_t[1] <= 0.0:
+        return out
+    d = q1 - q2
+    e2 = wp.dot(d, d)
+    ev = q2 - q1
+    na = wp.cross(ev, q3 - q1)
+    nb = wp.cross(d, q4 - q2)
+    na2 = wp.dot(na, na)
+    nb2 = wp.dot(nb, nb)
+    if na2 < MIN_AREA2 or nb2 < MIN_AREA2 or e2 < 1.0e-24:
+        return out
+    inv_na2 = 1.0 / na2
+    inv_nb2 = 1.0 / nb2
+    inv_e2 = 1.0 / e2
+    t3 = wp.dot(q3 - q1, ev) * inv_e2
+    t4 = wp.dot(q4 - q1, ev) * inv_e2
+    u3 = t3 - 1.0
+    u4 = t4 - 1.0
+    ga = e2 * inv_na2
+    gb = e2 * inv_nb2
+    gx = wp.dot(na, nb) * ga * inv_nb2
+    g1sq = u3 * u3 * ga + u4 * u4 * gb + 2.0 * u3 * u4 * gx
+    g2sq = t3 * t3 * ga + t4 * t4 * gb + 2.0 * t3 * t4 * gx
+    ib = 1.0 / alpha_t[1]
+    return out + wp.vec4(g1sq * ib, g2sq * ib, ga * ib, gb * ib)
+
+
 @wp.func_grad(element_correction)
 def adj_element_correction(
     e: wp.vec4i,

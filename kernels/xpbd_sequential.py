@@ -19,7 +19,7 @@ import warp as wp
 
 from decafsim.kernels.capsule_sweep import inside_box
 from decafsim.kernels.xpbd_contact import SOURCE_NONE, contact_hands_now, contact_mesh, hand_capsules_now, near_capsules
-from decafsim.kernels.xpbd_element import element_correction
+from decafsim.kernels.xpbd_element import element_correction, element_force, element_stiffness_diag
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_track import track_correction
@@ -209,6 +209,8 @@ def solve_scene_sequential(
     mesh_clearance: wp.array[float],
     inv_h2: float,
     record: int,
+    warm: int,
+    warm_gain: float,
     # Control:
     pin_target0: wp.array[wp.vec3],
     pin_target1: wp.array[wp.vec3],
@@ -238,6 +240,8 @@ def solve_scene_sequential(
     elem_k: wp.array[wp.vec4],
     plane: wp.array[wp.vec4],
     plane_mode: wp.array[wp.int32],
+    warm_move: wp.array[wp.vec3],
+    warm_scale: wp.array[float],
 ):
     """One whole frame (all substeps and iterations, Eq. 17-20) of scene ``tid``, in place.
 
@@ -249,6 +253,17 @@ def solve_scene_sequential(
     ``qw`` [N] (position, inverse mass) and ``elem_k`` [elements] (rest values, compliance / h^2)
     are scratch: during the frame the positions live in ``qw`` so one element gathers a vertex
     with one aligned 16-byte load (same values, same arithmetic as with q and inv_mass).
+
+    ``warm`` != 0 warm-starts the multipliers (``lam``, ``lam_track``: the previous substep's, the
+    frame's first substep from the input state's): they are not reset; after the prediction each
+    free vertex moves by s_i (sum_c w_i grad_i C_c lambda_c + h^2 g) - h^2 g (the multipliers'
+    forces at the substep's start, summed before any is applied: ``warm_move``, with the
+    prediction's gravity scaled alike), s_i = 1 / (1 + w_i D_i /
+    ``warm_gain``), D_i = sum_c |grad_i C_c|^2 / alpha~_c at the frame's start (``warm_scale``),
+    and one vertex pass (tracking, contacts) runs before the first element sweep. At rest that
+    move is zero exactly where sum_c grad C_c lambda_c + m g = 0 and C_c + alpha~_c lambda_c = 0, i.e.
+    where the energy is stationary, so the rest state is the equilibrium at any substep count;
+    from zero multipliers every substep (``warm`` 0) it is not (docs/solver.md).
     """
     b = wp.tid()
     v0 = scene_vertex_start[b]
@@ -258,6 +273,25 @@ def solve_scene_sequential(
             r2 = elem_rest[c]
             a2 = elem_compliance[c] * inv_h2
             elem_k[c] = wp.vec4(r2[0], r2[1], a2[0], a2[1])
+    if warm != 0:
+        for i in range(v0, v1):
+            dg = float(0.0)
+            tw = track_weight[i]
+            if tw > 0.0:
+                dg = tw / (track_compliance[i] * inv_h2)
+            warm_scale[i] = dg
+        for k in range(colour_count):
+            for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
+                e = elem_idx[c]
+                ek = elem_k[c]
+                g = element_stiffness_diag(e, q[e[0]], q[e[1]], q[wp.max(e[2], 0)], q[wp.max(e[3], 0)], wp.vec2(ek[2], ek[3]))
+                warm_scale[e[0]] = warm_scale[e[0]] + g[0]
+                warm_scale[e[1]] = warm_scale[e[1]] + g[1]
+                if e[2] >= 0:
+                    warm_scale[e[2]] = warm_scale[e[2]] + g[2]
+                    warm_scale[e[3]] = warm_scale[e[3]] + g[3]
+        for i in range(v0, v1):
+            warm_scale[i] = 1.0 / (1.0 + inv_mass[i] * warm_scale[i] / warm_gain)
     for sub in range(substeps):
         s0 = float(sub) / float(substeps)
         s = float(sub + 1) / float(substeps)
@@ -268,7 +302,8 @@ def solve_scene_sequential(
             qw[i] = wp.vec4(pp[0], pp[1], pp[2], inv_mass[i])
             acc[i] = 0.0
             src[i] = SOURCE_NONE
-            lam_track[i] = 0.0
+            if warm == 0:
+                lam_track[i] = 0.0
         for hk in range(scene_hand_count[b]):
             hand_capsules_now(scene_hand_start[b] + hk, 0, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
                               a0, b0, a1, b1, r0, r1, s, capsule_now)
@@ -280,11 +315,46 @@ def solve_scene_sequential(
             pl, mode = contact_plane(p0, xw[3], ps, n, md)
             plane[i] = pl
             plane_mode[i] = mode
-        for k in range(colour_count):
-            for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
-                lam[c] = wp.vec2(0.0, 0.0)
-        for it in range(iterations):
+        if warm != 0:
+            for i in range(v0, v1):
+                warm_move[i] = wp.vec3(0.0, 0.0, 0.0)
             for k in range(colour_count):
+                for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
+                    e = elem_idx[c]
+                    e3 = wp.max(e[2], 0)
+                    e4 = wp.max(e[3], 0)
+                    f1, f2, f3, f4 = element_force(
+                        e, x_prev[e[0]], x_prev[e[1]], x_prev[e3], x_prev[e4],
+                        qw[e[0]][3], qw[e[1]][3], qw[e3][3], qw[e4][3], lam[c])
+                    warm_move[e[0]] = warm_move[e[0]] + f1
+                    warm_move[e[1]] = warm_move[e[1]] + f2
+                    if e[2] >= 0:
+                        warm_move[e[2]] = warm_move[e[2]] + f3
+                        warm_move[e[3]] = warm_move[e[3]] + f4
+            for i in range(v0, v1):
+                xw = qw[i]
+                f = warm_move[i]
+                tw = track_weight[i]
+                lt = lam_track[i]
+                if tw > 0.0 and lt != 0.0 and xw[3] > 0.0:
+                    dd = x_prev[i] - track_target[i]
+                    cc = wp.length(dd)
+                    if cc > 1.0e-12:
+                        f = f + dd * (xw[3] * lt / cc)
+                if xw[3] > 0.0:  # the scaled move includes the prediction's gravity, so at rest it is zero
+                    sc = warm_scale[i]
+                    f = f * sc - gravity * ((1.0 - sc) * h * h)
+                qw[i] = wp.vec4(xw[0] + f[0], xw[1] + f[1], xw[2] + f[2], xw[3])
+        if warm == 0:
+            for k in range(colour_count):
+                for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
+                    lam[c] = wp.vec2(0.0, 0.0)
+        wx = int(0)
+        if warm != 0:
+            wx = 1
+        for it0 in range(iterations + wx):
+            it = it0 - wx
+            for k in range(colour_count * int(it >= 0)):
                 c = seg_start[k * scene_count + b]
                 c_end = seg_start[k * scene_count + b + 1]
                 # LANES elements per call (SIMD, see project_lanes), then one by one
@@ -352,7 +422,7 @@ def solve_scene_sequential(
                     acc[i] = ac
                     src[i] = sr
                 qw[i] = wp.vec4(p[0], p[1], p[2], w)
-            if record != 0:
+            if record != 0 and it >= 0:
                 r = float(0.0)
                 for k in range(colour_count):
                     for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):

@@ -458,16 +458,23 @@ class Model:
 
 class State:
     """Time-varying arrays: q positions [m] vec3 [N], qd velocities [m/s] vec3 [N],
-    contact [N] float (1 where a vertex touched a collider during the last step, else 0)."""
+    contact [N] float (1 where a vertex touched a collider during the last step, else 0);
+    multipliers vec2 [elements] (stretch, bend) and track_multipliers [N]: the XPBD multipliers at
+    the end of the last step, kept only by a warm-starting solver (``SolverXPBD(warm_start=True)``),
+    else zero."""
 
     def __init__(self, model: Model):
         rg = model.requires_grad
         self.q = wp.clone(model.rest_q, requires_grad=rg)
         self.qd = wp.zeros(model.vertex_count, dtype=wp.vec3, device=model.device, requires_grad=rg)
         self.contact = wp.zeros(model.vertex_count, dtype=float, device=model.device)
+        self.multipliers = wp.zeros(max(model.element_count, 1), dtype=wp.vec2, device=model.device)
+        self.track_multipliers = wp.zeros(model.vertex_count, dtype=float, device=model.device)
 
     def assign(self, other: "State"):
-        """Copy q, qd and contact from ``other`` (no allocation)."""
+        """Copy q, qd, contact and the multipliers from ``other`` (no allocation)."""
         wp.copy(self.q, other.q)
         wp.copy(self.qd, other.qd)
         wp.copy(self.contact, other.contact)
+        wp.copy(self.multipliers, other.multipliers)
+        wp.copy(self.track_multipliers, other.track_multipliers)

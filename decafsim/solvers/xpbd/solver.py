@@ -44,6 +44,11 @@ from .launch import CUDA_BLOCK_DIM, PERSISTENT_LANES, block_register_cap, persis
 
 __all__ = ["SolverXPBD", "hand_distance"]
 
+WARM_START_GAIN = 16.0
+"""``warm_start_gain`` by default: how much of the multipliers' forces the warm start applies at a vertex, s = 1 / (1 +
+w D / gain) with D the vertex's sum of |grad C|^2 / alpha~ (1 when D is small; the full move, gain infinite, is
+backward Euler's own start and diverged at 10 x 10 on stiff tissue; measured in docs/solver.md)."""
+
 
 class SolverXPBD(SolverBase):
     """XPBD solver for a surface :class:`decafsim.sim.scene.Model` (a volumetric head: :class:`SolverVolumetric`).
@@ -57,6 +62,9 @@ class SolverXPBD(SolverBase):
         substeps, iterations, damping, check_finite, tape_frames: :class:`~decafsim.solvers.base.SolverBase`.
             tape_frames: buffers for that many frames are allocated up front and reused round-robin
             (frame k uses slot k % tape_frames), so a taped rollout must not exceed it.
+        warm_start: keep the multipliers from substep to substep and frame to frame (in the State) instead of
+            restarting them at zero, so the rest state is the energy's equilibrium at any substep count
+            (SEQUENTIAL only; kernels/xpbd_sequential.py says how). warm_start_gain: :data:`WARM_START_GAIN`.
         record_residual: keep max|C|/l0 of the stretch constraints after every iteration
             (see :attr:`residual`).
 
@@ -73,10 +81,17 @@ class SolverXPBD(SolverBase):
     model_kind = Model
 
     def __init__(self, model, *, schedule=Schedule.AUTO, substeps=10, iterations=10, damping=0.0,
-                 record_residual=False, check_finite=True, tape_frames=1):
+                 record_residual=False, check_finite=True, tape_frames=1, warm_start=False,
+                 warm_start_gain=WARM_START_GAIN):
         self._layout = None  # the persistent kernel's block layout, computed once where PERSISTENT is considered
         super().__init__(model, schedule=schedule, substeps=substeps, iterations=iterations, damping=damping,
                          check_finite=check_finite, tape_frames=tape_frames)
+        self.warm_start, self.warm_start_gain = bool(warm_start), float(warm_start_gain)
+        if self.warm_start and self.schedule is not Schedule.SEQUENTIAL:
+            raise SolverError(f"warm_start runs on the SEQUENTIAL schedule (CPU, not differentiable) only; this model "
+                              f"runs {self.schedule.value}")
+        if not (self.warm_start_gain > 0.0 and np.isfinite(self.warm_start_gain)):
+            raise SolverError(f"warm_start_gain must be finite and > 0, got {warm_start_gain}")
         self.record_residual = bool(record_residual)
         # the pass kernels: with adjoints for a taped model (only this method's passes, mesh colliders only if the
         # model has some: kernels.xpbd_solve.taped), else their forward-only copies (kernels.forward_only)
@@ -105,6 +120,7 @@ class SolverXPBD(SolverBase):
         self._capsule_now = z(3 * max(model.capsule_count, 1), wp.vec4)  # kernels.xpbd_contact.NOW_STRIDE
         if self.sequential:  # scratch of the CPU frame kernel: (q, inv_mass) and (rest, compliance / h^2)
             self._qw, self._elem_k = z(N, wp.vec4), z(M, wp.vec4)
+            self._warm_scale = z(N)  # warm start: each vertex's scale of the multipliers' move
         self._residual = z(self.substeps * self.iterations)
         self._flag = z(1, wp.int32)
         # Jacobi is mass splitting (Tonge et al. 2012): each element sees w_i n_i (n_i elements at vertex i) and the
@@ -370,6 +386,11 @@ class SolverXPBD(SolverBase):
         h = dt / S
         wp.launch(kf.begin_frame, dim=m.vertex_count, device=dev, inputs=[state_in.q, state_in.qd],
                   outputs=[state_out.q, state_out.qd, state_out.contact])
+        lam, lam_track = self._lam, self._lam_track
+        if self.warm_start:  # the input state's multipliers, updated in place in the output state's
+            lam, lam_track = state_out.multipliers, state_out.track_multipliers
+            wp.copy(lam, state_in.multipliers)
+            wp.copy(lam_track, state_in.track_multipliers)
         self._frame_setup(control, self._compliance, self._lo, self._hi)
         mm = self._vertex_model(1.0 / (h * h), 1.0)
         bd = self.block_dim
@@ -379,16 +400,18 @@ class SolverXPBD(SolverBase):
             elements = [m.colour_start, m.scene_elem_idx, m.scene_elem_rest]
         else:
             kernel, dim, extra = ks.solve_scene_sequential, m.scene_count, []
-            scratch = [self._capsule_now, self._qw, self._elem_k, self._plane, self._plane_mode]
+            scratch = [self._capsule_now, self._qw, self._elem_k, self._plane, self._plane_mode, self._delta,
+                       self._warm_scale]
             elements = [m.seg_start, m.elem_idx, m.elem_rest]
         wp.launch(kernel, dim=dim, device=dev, block_dim=bd if bd else 256,
                   inputs=extra + [S, I, h, max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned, m.hand_mu_static,
                                   m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
                                   m.colour_count, m.scene_count] + elements + [self._compliance, m.scene_vertex_start]
-                  + mm[:-1] + [int(self.record_residual), control.pin_target0, control.pin_target1]
+                  + mm[:-1] + [int(self.record_residual)] + ([] if bd else [int(self.warm_start), self.warm_start_gain])
+                  + [control.pin_target0, control.pin_target1]
                   + self._vertex_control(control, self._lo, self._hi),
-                  outputs=[state_out.q, state_out.qd, state_out.contact, self._x_prev, self._lam, self._acc, self._src,
-                           self._lam_track, self._residual] + scratch)
+                  outputs=[state_out.q, state_out.qd, state_out.contact, self._x_prev, lam, self._acc, self._src,
+                           lam_track, self._residual] + scratch)
 
     def _step_fast(self, state_in, state_out, control, dt, diagnose=None):
         """The forward paths; ``diagnose`` (the NaN search of :meth:`check`): the per-pass launches with a callback."""

@@ -1,0 +1,121 @@
+"""SolverXPBD(warm_start=True) on the CPU: multipliers kept from substep to substep (kernels/xpbd_sequential.py), so
+the rest state is the energy's equilibrium and not the substep's bias: against the float64 static minimiser and a
+closed form, the frame a function of its input State, bad settings refused."""
+
+import numpy as np
+import pytest
+
+from decafsim.errors import SolverError
+from decafsim.sim.scene import SceneBuilder
+from decafsim.solvers import SolverXPBD
+from decafsim.solvers import reference as ref
+from shapes import grid
+
+FPS = 50.0
+
+
+def _sheet(k_stretch, k_bend, n=11, d=0.003):
+    """An n x n sheet of d [m] spacing under gravity, border pinned, uniform stiffness, one frictionless hand."""
+    V, F = grid(n, n, d)
+    ij = np.arange(n * n)
+    r, c = ij // n, ij % n
+    border = (r == 0) | (r == n - 1) | (c == 0) | (c == n - 1)
+    bld = SceneBuilder(gravity=(0.0, -9.81, 0.0))
+    bld.add_head(V, F, pinned=border, stretch_compliance_range=(1.0 / k_stretch,) * 2,
+                 bend_compliance_range=(1.0 / k_bend,) * 2, mass=2.0e-4)
+    bld.add_hand(1, smooth=1.0e-3, friction_static=0.0, friction_kinetic=0.0)
+    return bld.finalize("cpu"), V
+
+
+def _sphere(depth):
+    """A 30 mm sphere (a capsule with equal end points) whose lowest point is ``depth`` [m] below the sheet's plane."""
+    c = np.array([[0.015, 0.03 - depth, 0.015]], np.float32)
+    return c, c.copy(), np.array([[0.03, 0.03]], np.float32)
+
+
+def _press(solver, model, depth, frames, ramp=5):
+    """The sphere lowered from 1 mm above the sheet to ``depth`` over ``ramp`` frames, then held: positions [N, 3]."""
+    control = model.control()
+    sa, sb = model.state(), model.state()
+    for f in range(frames):
+        control.set_hand(*_sphere(-1.0e-3 + (depth + 1.0e-3) * min(1.0, (f + 1) / ramp)))
+        solver.step(sa, sb, control, 1.0 / FPS)
+        sa, sb = sb, sa
+    return sa.q.numpy().astype(np.float64)
+
+
+@pytest.mark.parametrize("k", [(300.0, 3.0e-3), (3000.0, 3.0e-2)])
+def test_warm_start_rests_at_the_static_equilibrium(k):
+    """A 30 mm sphere 3 mm into the sheet under gravity, held with damping 100 1/s: at 10 x 10 the warm-started state
+    after 240 frames is the float64 minimiser of the same energy within 0.1 % of the peak displacement (measured 0.008
+    and 0.055 %; the stiffer sheet still converging), while the multipliers restarted every substep (the default) rest
+    more than 1 % away (measured 5.1 and 6.3 %)."""
+    model, V = _sheet(*k)
+    control = model.control()
+    control.set_hand(*_sphere(0.003))
+    eq = ref.equilibrium(model, control, tol=1e-10)
+    peak = float(np.linalg.norm(eq.x - V, axis=1).max())
+    x = _press(SolverXPBD(model, damping=100.0, warm_start=True), model, 0.003, 240)
+    err = float(np.linalg.norm(x - eq.x, axis=1).max())
+    assert err <= 1.0e-3 * peak, (f"k {k}: warm-started rest vs the static minimiser {err * 1e6:.3f} um = "
+                                  f"{100 * err / peak:.4f} % of the {peak * 1e3:.3f} mm peak")
+    cold = _press(SolverXPBD(model, damping=100.0), model, 0.003, 60)
+    err_cold = float(np.linalg.norm(cold - eq.x, axis=1).max())
+    assert err_cold > 0.01 * peak, (f"k {k}: the cold start rests {100 * err_cold / peak:.3f} % from the minimiser: "
+                                    f"this case no longer shows the bias the warm start removes")
+
+
+def test_warm_start_hangs_at_the_closed_form():
+    """A 0.1 g vertex hanging from two pinned vertices (alpha 2 m/N per edge) settles where 2 (l - l0) / alpha cos(theta)
+    = m g: within 1e-5 relative warm-started (float32 positions; the cold start's error here is ~1e-3)."""
+    a, b, m, g, alpha = 0.01, 0.01, 1.0e-4, 9.81, 2.0
+    V = np.array([[-a, 0.0, 0.0], [a, 0.0, 0.0], [0.0, -b, 0.0]])
+    bld = SceneBuilder(gravity=(0.0, -g, 0.0))
+    bld.add_head(V, np.array([[0, 2, 1]]), stiffness=1.0, pinned=np.array([True, True, False]), mass=m,
+                 stretch_compliance_range=(alpha, alpha))
+    model = bld.finalize("cpu")
+    l0 = np.hypot(a, b)
+    d = 0.0  # the drop: 2 (sqrt(a^2 + (b + d)^2) - l0) / alpha * (b + d) / sqrt(...) = m g, by Newton's method
+    for _ in range(60):
+        L = np.hypot(a, b + d)
+        f = 2.0 * (L - l0) / alpha * (b + d) / L - m * g
+        df = 2.0 / alpha * ((b + d) ** 2 / L ** 2 + (L - l0) / L * (1.0 - (b + d) ** 2 / L ** 2))
+        d -= f / df
+    solver = SolverXPBD(model, damping=20.0, warm_start=True)
+    sa, sb, control = model.state(), model.state(), model.control()
+    for _ in range(150):
+        solver.step(sa, sb, control, 1.0 / FPS)
+        sa, sb = sb, sa
+    drop = -(float(sa.q.numpy()[2, 1]) - V[2, 1])
+    assert abs(drop / d - 1.0) < 1.0e-5, f"drop {drop * 1e3:.6f} mm, closed form {d * 1e3:.6f} mm"
+
+
+def test_a_warm_frame_is_a_function_of_its_input_state():
+    """The multipliers travel in the State: stepping a copy of a loaded state gives bitwise the same frame, multipliers
+    included, and a fresh solver continues a run exactly where the first left it."""
+    model, _ = _sheet(3000.0, 3.0e-2)
+    control = model.control()
+    control.set_hand(*_sphere(0.002))
+    solver = SolverXPBD(model, damping=100.0, warm_start=True)
+    sa, sb = model.state(), model.state()
+    for _ in range(4):
+        solver.step(sa, sb, control, 1.0 / FPS)
+        sa, sb = sb, sa
+    assert np.abs(sa.multipliers.numpy()).max() > 0.0, "a loaded sheet should carry non-zero multipliers"
+    copy, out1, out2 = model.state(), model.state(), model.state()
+    copy.assign(sa)
+    solver.step(sa, out1, control, 1.0 / FPS)
+    SolverXPBD(model, damping=100.0, warm_start=True).step(copy, out2, control, 1.0 / FPS)
+    for name in ("q", "qd", "multipliers", "track_multipliers"):
+        x1, x2 = getattr(out1, name).numpy(), getattr(out2, name).numpy()
+        assert np.array_equal(x1, x2), f"{name}: the two frames differ by {np.abs(x1 - x2).max():.3e}"
+
+
+def test_warm_start_settings_are_checked():
+    model, _ = _sheet(300.0, 3.0e-3)
+    for schedule in ("jacobi", "coloured", "block"):
+        with pytest.raises(SolverError, match="warm_start runs on the SEQUENTIAL schedule"):
+            SolverXPBD(model, schedule=schedule, warm_start=True)
+    for gain in (0.0, -1.0, float("inf"), float("nan")):
+        with pytest.raises(SolverError, match="warm_start_gain must be finite and > 0"):
+            SolverXPBD(model, warm_start=True, warm_start_gain=gain)
