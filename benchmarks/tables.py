@@ -344,8 +344,9 @@ def targets(res, filt=None):
     v, n = _first(res, "bench_generate_h100_w16_mps-auto", "frames_per_s", min, where=surface)
     row("H100: >= 1,000 labelled frames/s (generate's defaults, 16 workers; slowest run)", v, n,
         f"{v:,.1f} frames/s" if v else "", v is not None and v >= 1000)
-    for setting in ("implicit", "static"):
-        recs = [(name, r) for name, r in select(res, "bench_accuracy_cpu") if r.get("setting") == setting
+    for setting, record in (("implicit", "bench_accuracy_cpu"), ("static", "bench_accuracy_cpu"),
+                            ("10x10:warm", "bench_accuracy_warm_cpu")):
+        recs = [(name, r) for name, r in select(res, record) if r.get("setting") == setting
                 and r.get("case") in ACCURACY_CASES]
         if recs:
             name, worst = max(recs, key=lambda nr: nr[1]["max_error_pct"])
