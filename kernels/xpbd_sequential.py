@@ -260,7 +260,8 @@ def solve_scene_sequential(
     forces at the substep's start, summed before any is applied: ``warm_move``, with the
     prediction's gravity scaled alike), s_i = 1 / (1 + w_i D_i /
     ``warm_gain``), D_i = sum_c |grad_i C_c|^2 / alpha~_c at the frame's start (``warm_scale``),
-    and one vertex pass (tracking, contacts) runs before the first element sweep. At rest that
+    and one contact pass runs before the first element sweep (tracking there would pull a pushed
+    contact vertex along its target, and the plane keeps only the normal part). At rest that
     move is zero exactly where sum_c grad C_c lambda_c + m g = 0 and C_c + alpha~_c lambda_c = 0, i.e.
     where the energy is stationary, so the rest state is the equilibrium at any substep count;
     from zero multipliers every substep (``warm`` 0) it is not (docs/solver.md).
@@ -391,7 +392,7 @@ def solve_scene_sequential(
                     continue
                 p = wp.vec3(xw[0], xw[1], xw[2])
                 tw = track_weight[i]
-                if tw > 0.0:
+                if tw > 0.0 and it >= 0:  # the warm start's pass before the sweeps resolves the contacts only
                     p, lt = track_correction(p, w, track_target[i], tw, track_compliance[i], inv_h2, lam_track[i])
                     lam_track[i] = lt
                 mode = plane_mode[i]

@@ -44,10 +44,11 @@ from .launch import CUDA_BLOCK_DIM, PERSISTENT_LANES, block_register_cap, persis
 
 __all__ = ["SolverXPBD", "hand_distance"]
 
-WARM_START_GAIN = 16.0
+WARM_START_GAIN = 64.0
 """``warm_start_gain`` by default: how much of the multipliers' forces the warm start applies at a vertex, s = 1 / (1 +
 w D / gain) with D the vertex's sum of |grad C|^2 / alpha~ (1 when D is small; the full move, gain infinite, is
-backward Euler's own start and diverged at 10 x 10 on stiff tissue; measured in docs/solver.md)."""
+backward Euler's own start and diverged at 10 x 10 on stiff tissue; 256 diverged on the stiffest head, 1,024 on the
+stiff shell: docs/solver.md)."""
 
 
 class SolverXPBD(SolverBase):
