@@ -259,7 +259,9 @@ def solve_scene_sequential(
     free vertex moves by s_i (sum_c w_i grad_i C_c lambda_c + h^2 g) - h^2 g (the multipliers'
     forces at the substep's start, summed before any is applied: ``warm_move``, with the
     prediction's gravity scaled alike), s_i = 1 / (1 + w_i D_i /
-    ``warm_gain``), D_i = sum_c |grad_i C_c|^2 / alpha~_c at the frame's start (``warm_scale``),
+    ``warm_gain``), D_i = sum_c |grad_i C_c|^2 / alpha~_c at the frame's start (``warm_scale``; the
+    tracking term counted ``warm_gain`` times, i.e. at gain 1: its push alone is the exact local
+    implicit step of the spring, where at the elements' gain a stiff tracking pull diverged),
     and one contact pass runs before the first element sweep (tracking there would pull a pushed
     contact vertex along its target, and the plane keeps only the normal part). At rest that
     move is zero exactly where sum_c grad C_c lambda_c + m g = 0 and C_c + alpha~_c lambda_c = 0, i.e.
@@ -279,7 +281,7 @@ def solve_scene_sequential(
             dg = float(0.0)
             tw = track_weight[i]
             if tw > 0.0:
-                dg = tw / (track_compliance[i] * inv_h2)
+                dg = tw / (track_compliance[i] * inv_h2) * warm_gain  # tracking at gain 1 (see docstring)
             warm_scale[i] = dg
         for k in range(colour_count):
             for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):

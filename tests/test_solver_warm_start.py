@@ -90,6 +90,31 @@ def test_warm_start_hangs_at_the_closed_form():
     assert abs(drop / d - 1.0) < 1.0e-5, f"drop {drop * 1e3:.6f} mm, closed form {d * 1e3:.6f} mm"
 
 
+def test_stiff_tracking_stays_stable_when_warm_started():
+    """A free sheet pulled by stiff tracking (weight 1: h^2 k / m = 40 per vertex) to rigidly moved targets: the tracking
+    part of each vertex's scale is taken at gain 1, so the warm start stays finite and approaches the targets (the
+    tracking counted at the elements' gain 64 diverged by frame 7, at 16 by frame 29). It is slow there: 0.38 mm away
+    after 30 frames, where the restart is on the targets (1e-9 m)."""
+    V, F = grid(5, 5, 0.005)
+    bld = SceneBuilder()
+    bld.add_head(V, F, stiffness=0.5, track_weight=1.0)
+    model = bld.finalize("cpu")
+    control = model.control()
+    R = np.array([[np.cos(0.3), 0.0, np.sin(0.3)], [0.0, 1.0, 0.0], [-np.sin(0.3), 0.0, np.cos(0.3)]])
+    target = V @ R.T + [0.001, 0.003, -0.002]
+    control.set_track_targets(target)
+    solver = SolverXPBD(model, damping=10.0, warm_start=True)
+    sa, sb = model.state(), model.state()
+    errors = []
+    for _ in range(30):
+        solver.step(sa, sb, control, 1.0 / FPS)
+        sa, sb = sb, sa
+        errors.append(float(np.linalg.norm(sa.q.numpy() - target, axis=1).max()))
+    assert errors[-1] < 1.0e-3 and errors[-1] < errors[0], (
+        f"distance to the targets [mm] at frames 1, 10, 30: {1e3 * errors[0]:.4f}, {1e3 * errors[9]:.4f}, "
+        f"{1e3 * errors[-1]:.4f}")
+
+
 def test_a_warm_frame_is_a_function_of_its_input_state():
     """The multipliers travel in the State: stepping a copy of a loaded state gives bitwise the same frame, multipliers
     included, and a fresh solver continues a run exactly where the first left it."""
