@@ -242,6 +242,7 @@ def solve_scene_sequential(
     plane_mode: wp.array[wp.int32],
     warm_move: wp.array[wp.vec3],
     warm_scale: wp.array[float],
+    warm_held: wp.array[float],
 ):
     """One whole frame (all substeps and iterations, Eq. 17-20) of scene ``tid``, in place.
 
@@ -261,7 +262,9 @@ def solve_scene_sequential(
     prediction's gravity scaled alike), s_i = 1 / (1 + w_i D_i /
     ``warm_gain``), D_i = sum_c |grad_i C_c|^2 / alpha~_c at the frame's start (``warm_scale``; the
     tracking term counted ``warm_gain`` times, i.e. at gain 1: its push alone is the exact local
-    implicit step of the spring, where at the elements' gain a stiff tracking pull diverged),
+    implicit step of the spring, where at the elements' gain a stiff tracking pull diverged;
+    ``warm_held``: the normal part of the move the scale holds back, added to a touching vertex's
+    removed depth so that the friction cone sees the whole normal force, as without the scale),
     and one contact pass runs before the first element sweep (tracking there would pull a pushed
     contact vertex along its target, and the plane keeps only the normal part). At rest that
     move is zero exactly where sum_c grad C_c lambda_c + m g = 0 and C_c + alpha~_c lambda_c = 0, i.e.
@@ -344,9 +347,15 @@ def solve_scene_sequential(
                     cc = wp.length(dd)
                     if cc > 1.0e-12:
                         f = f + dd * (xw[3] * lt / cc)
+                held = float(0.0)
                 if xw[3] > 0.0:  # the scaled move includes the prediction's gravity, so at rest it is zero
                     sc = warm_scale[i]
+                    mode = plane_mode[i]
+                    if mode >= 0:  # the normal push the scale holds back, for the friction cone (below)
+                        pl = plane[i]
+                        held = (1.0 - sc) * wp.max(0.0, -wp.dot(wp.vec3(pl[0], pl[1], pl[2]), f + gravity * (h * h)))
                     f = f * sc - gravity * ((1.0 - sc) * h * h)
+                warm_held[i] = held
                 qw[i] = wp.vec4(xw[0] + f[0], xw[1] + f[1], xw[2] + f[2], xw[3])
         if warm == 0:
             for k in range(colour_count):
@@ -405,6 +414,8 @@ def solve_scene_sequential(
                         p = p + dp
                         acc[i] = acc[i] + removed
                         src[i] = mode
+                        if it < 0:  # in contact: the friction cone counts the whole normal force
+                            acc[i] = acc[i] + warm_held[i]
                 elif needs_exact_contact(p, plane[i], mode):
                     for hk in range(scene_hand_count[b]):
                         hh = scene_hand_start[b] + hk

@@ -159,7 +159,7 @@ def _friction_scene(mu_s, mu_k):
     return b.finalize("cpu"), V
 
 
-def _slide(accel, frames, mu=0.5, substeps=10, *, mu_s=None, mu_k=None):
+def _slide(accel, frames, mu=0.5, substeps=10, *, mu_s=None, mu_k=None, warm_start=False):
     m, V = _friction_scene(mu if mu_s is None else mu_s, mu if mu_k is None else mu_k)
     c = m.control()
     dt = 1.0 / FPS
@@ -168,18 +168,21 @@ def _slide(accel, frames, mu=0.5, substeps=10, *, mu_s=None, mu_k=None):
         x = 0.5 * accel * (f * dt) ** 2
         ctl.set_hand([[x - 5.0, 0.0, 0.0]], [[x + 5.0, 0.0, 0.0]], [[1.0, 1.0]])
 
-    s, _ = run(m, c, frames, drive=drive, substeps=substeps, iterations=5)
+    s, _ = run(m, c, frames, drive=drive, substeps=substeps, iterations=5, warm_start=warm_start)
     return (s.q.numpy()[:, 0] - V[:, 0]).mean(), 0.5 * accel * ((frames - 1) * dt) ** 2
 
 
-def test_static_friction_holds_on_slowly_moving_surface():
-    """Hand accelerating at 0.2 m/s^2 < mu_s g / substeps: the resting triangle sticks and moves with it."""
-    moved, hand = _slide(0.2, 25)
+@pytest.mark.parametrize("warm_start", [False, True])
+def test_static_friction_holds_on_slowly_moving_surface(warm_start):
+    """Hand accelerating at 0.2 m/s^2 < mu_s g / substeps: the resting triangle sticks and moves with it (with the
+    multipliers warm-started too: the normal push their scale holds back still counts in the friction cone)."""
+    moved, hand = _slide(0.2, 25, warm_start=warm_start)
     assert hand > 0.02, hand
     assert abs(moved - hand) < 1e-3 * hand, f"stuck triangle moved {moved * 1e3:.4f} mm, hand {hand * 1e3:.4f} mm"
 
 
-def test_kinetic_friction_slides_by_expected_amount():
+@pytest.mark.parametrize("warm_start", [False, True])
+def test_kinetic_friction_slides_by_expected_amount(warm_start):
     """Hand accelerating at 20 m/s^2 >> mu g: the triangle slides, pulled at mu_k g.
 
     Derivation: at rest on the support, each substep predicts a normal penetration g h^2,
@@ -188,7 +191,7 @@ def test_kinetic_friction_slides_by_expected_amount():
     substeps of sliding x = mu_k g h^2 n (n + 1) / 2 (-> mu_k g T^2 / 2).
     """
     frames, S, mu, g = 20, 10, 0.5, 9.81
-    moved, hand = _slide(20.0, frames, mu=mu, substeps=S)
+    moved, hand = _slide(20.0, frames, mu=mu, substeps=S, warm_start=warm_start)
     h = 1.0 / FPS / S
     n = (frames - 1) * S  # the hand teleports in frame 0 and moves from frame 1 on
     expected = mu * g * h * h * n * (n + 1) / 2
@@ -196,7 +199,8 @@ def test_kinetic_friction_slides_by_expected_amount():
     assert abs(moved - expected) < 0.01 * expected, f"slid {moved * 1e3:.3f} mm, expected {expected * 1e3:.3f} mm"
 
 
-def test_static_and_kinetic_coefficients_act_separately():
+@pytest.mark.parametrize("warm_start", [False, True])
+def test_static_and_kinetic_coefficients_act_separately(warm_start):
     """mu_s decides stick or slip, mu_k how far a slipping vertex slides.
 
     Stick: the hand's velocity jumps by a T once per frame (T = 1/50 s), a tangential offset of
@@ -205,15 +209,15 @@ def test_static_and_kinetic_coefficients_act_separately():
     mu_s = 0.1 (bound 0.098), whatever mu_k. Slide: at 20 m/s^2 the distance follows mu_k
     (the closed form of the kinetic test), not mu_s.
     """
-    stuck, hand = _slide(0.3, 25, mu_s=0.6, mu_k=0.1)
+    stuck, hand = _slide(0.3, 25, mu_s=0.6, mu_k=0.1, warm_start=warm_start)
     assert abs(stuck - hand) < 1e-3 * hand, f"mu_s 0.6, mu_k 0.1: moved {stuck * 1e3:.4f} mm, hand {hand * 1e3:.4f} mm (should stick)"
-    slipped, _ = _slide(0.3, 25, mu_s=0.1, mu_k=0.1)
+    slipped, _ = _slide(0.3, 25, mu_s=0.1, mu_k=0.1, warm_start=warm_start)
     assert hand - slipped > 5e-3 * hand, f"mu_s 0.1: moved {slipped * 1e3:.4f} mm of the hand's {hand * 1e3:.4f} mm (should slip)"
     frames, S, g = 20, 10, 9.81
     h = 1.0 / FPS / S
     n = (frames - 1) * S
     for mu_s, mu_k in ((0.9, 0.2), (0.2, 0.15)):
-        moved, hand = _slide(20.0, frames, mu_s=mu_s, mu_k=mu_k, substeps=S)
+        moved, hand = _slide(20.0, frames, mu_s=mu_s, mu_k=mu_k, substeps=S, warm_start=warm_start)
         expected = mu_k * g * h * h * n * (n + 1) / 2
         assert abs(moved - expected) < 0.01 * expected, \
             f"mu_s {mu_s}, mu_k {mu_k}: slid {moved * 1e3:.3f} mm, expected {expected * 1e3:.3f} mm (mu_k g T^2 / 2)"

@@ -121,7 +121,7 @@ class SolverXPBD(SolverBase):
         self._capsule_now = z(3 * max(model.capsule_count, 1), wp.vec4)  # kernels.xpbd_contact.NOW_STRIDE
         if self.sequential:  # scratch of the CPU frame kernel: (q, inv_mass) and (rest, compliance / h^2)
             self._qw, self._elem_k = z(N, wp.vec4), z(M, wp.vec4)
-            self._warm_scale = z(N)  # warm start: each vertex's scale of the multipliers' move
+            self._warm_scale, self._warm_held = z(N), z(N)  # warm start: each vertex's scale of the move, held push
         self._residual = z(self.substeps * self.iterations)
         self._flag = z(1, wp.int32)
         # Jacobi is mass splitting (Tonge et al. 2012): each element sees w_i n_i (n_i elements at vertex i) and the
@@ -402,7 +402,7 @@ class SolverXPBD(SolverBase):
         else:
             kernel, dim, extra = ks.solve_scene_sequential, m.scene_count, []
             scratch = [self._capsule_now, self._qw, self._elem_k, self._plane, self._plane_mode, self._delta,
-                       self._warm_scale]
+                       self._warm_scale, self._warm_held]
             elements = [m.seg_start, m.elem_idx, m.elem_rest]
         wp.launch(kernel, dim=dim, device=dev, block_dim=bd if bd else 256,
                   inputs=extra + [S, I, h, max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned, m.hand_mu_static,
