@@ -115,6 +115,36 @@ def test_stiff_tracking_stays_stable_when_warm_started():
         f"{1e3 * errors[-1]:.4f}")
 
 
+def test_the_scaled_move_is_stable_where_the_full_move_diverges():
+    """A 15 x 15 sheet (3 mm, border pinned, k 5000 N/m and 0.05 N m, no gravity) with a 12 mm sphere pressed 4 mm over
+    10 frames: at the default gain the warm start stays finite; with the move almost unscaled (gain 1e9: backward
+    Euler's own start) it diverges by frame 9, and the error names the warm start and its gain instead of the input."""
+    n = 15
+    V, F = grid(n, n, 0.003)
+    ij = np.arange(n * n)
+    border = (ij // n == 0) | (ij // n == n - 1) | (ij % n == 0) | (ij % n == n - 1)
+    bld = SceneBuilder()
+    bld.add_head(V, F, pinned=border, stretch_compliance_range=(1.0 / 5000.0,) * 2, bend_compliance_range=(20.0, 20.0))
+    bld.add_hand(1, smooth=1.0e-3, friction_static=0.0, friction_kinetic=0.0)
+    model = bld.finalize("cpu")
+    centre = V[(n // 2) * n + n // 2]
+
+    def press(solver, frames=30):
+        control = model.control()
+        sa, sb = model.state(), model.state()
+        for f in range(frames):
+            c = (centre - [0.0, 0.012 - 0.004 * min(1.0, (f + 1) / 10), 0.0])[None]
+            control.set_hand(c, c.copy(), np.array([[0.012, 0.012]]))
+            solver.step(sa, sb, control, 1.0 / FPS)
+            sa, sb = sb, sa
+        return sa.q.numpy()
+
+    q = press(SolverXPBD(model, damping=100.0, warm_start=True))
+    assert np.isfinite(q).all() and np.abs(q - V).max() < 0.01, f"largest displacement {np.abs(q - V).max():.3e} m"
+    with pytest.raises(SolverError, match="warm-started multipliers .* lower warm_start_gain"):
+        press(SolverXPBD(model, damping=100.0, warm_start=True, warm_start_gain=1.0e9))
+
+
 def test_a_warm_frame_is_a_function_of_its_input_state():
     """The multipliers travel in the State: stepping a copy of a loaded state gives bitwise the same frame, multipliers
     included, and a fresh solver continues a run exactly where the first left it."""

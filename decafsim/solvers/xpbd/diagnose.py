@@ -79,6 +79,10 @@ def diagnose_nonfinite(solver, state_in, state_out, control, dt) -> str:
     solver._diag_acc = wp.zeros_like(solver._acc, requires_grad=False)
     solver._step_fast(state_in, state_out, control, dt, diagnose=snap)
     if not found:
+        if getattr(solver, "warm_start", False):
+            return (f"non-finite values at frame {frame} with warm-started multipliers (the diagnostic re-run, which "
+                    f"restarts them, stayed finite): lower warm_start_gain ({solver.warm_start_gain:g}) or use "
+                    f"warm_start=False")
         return f"non-finite values at frame {frame}, but a diagnostic re-run stayed finite (non-deterministic input?)"
     where = f"frame {frame}, substep {found['s']}" + (f", iteration {found['it']}" if found["it"] >= 0 else "")
     return (f"non-finite position at {where}, constraint kind '{found['kind']}' (vertex {found['v']}); "
