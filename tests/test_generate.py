@@ -103,7 +103,7 @@ def test_implicit_batch_result_equals_single_episode():
     assert np.array_equal(both[1], alone[0]), f"max |diff| {np.abs(both[1] - alone[0]).max()} m"
 
 
-@pytest.mark.parametrize("dynamics", ["xpbd", "implicit"])
+@pytest.mark.parametrize("dynamics", ["xpbd", "xpbd_warm", "implicit"])
 def test_solve_deforms_only_under_the_hand(dynamics):
     """No contact -> the head stays at the reference (zero displacement); contact -> the skin yields and the
     hand's penetration of the reference (several mm) is resolved to below 1 mm; with either dynamics."""
@@ -113,6 +113,7 @@ def test_solve_deforms_only_under_the_hand(dynamics):
     cfg = SimConfig(frames=8, fps=30.0, resolution=32, crop_size=16, substeps=4, iterations=4, dynamics=dynamics)
     r = EpisodeRunner(cfg, batch_size=1, device="cpu")
     assert isinstance(r.solver, SolverImplicit if dynamics == "implicit" else SolverXPBD), type(r.solver)
+    assert getattr(r.solver, "warm_start", False) == (dynamics == "xpbd_warm"), dynamics
     ref = r.references([sample_episode(SEED, 1)])[0]
     q = r.simulate([ref])[0]
     disp = np.linalg.norm(q - ref.head_canonical[None], axis=2)
@@ -265,13 +266,25 @@ def test_existing_folder_needs_resume_and_same_parameters(reference_run):
         SimConfig(frames=0)
 
 
-def test_sim_config_dynamics_is_checked_and_recorded_only_when_implicit():
-    with pytest.raises(SceneError, match="dynamics must be one of xpbd, implicit"):
+def test_sim_config_dynamics_is_checked_and_recorded_only_when_not_xpbd():
+    with pytest.raises(SceneError, match="dynamics must be one of xpbd, xpbd_warm, implicit"):
         SimConfig(dynamics="euler")
-    with pytest.raises(SceneError, match="surface head only"):
-        SimConfig(dynamics="implicit", volumetric=True)
+    for dynamics in ("implicit", "xpbd_warm"):
+        with pytest.raises(SceneError, match="surface head only"):
+            SimConfig(dynamics=dynamics, volumetric=True)
+        assert SimConfig(dynamics=dynamics).to_dict()["dynamics"] == dynamics
     assert "dynamics" not in SimConfig().to_dict(), "the default must serialise as before (dataset digests)"
-    assert SimConfig(dynamics="implicit").to_dict()["dynamics"] == "implicit"
+
+
+def test_warm_dynamics_on_cuda_is_refused_before_anything_is_written(tmp_path):
+    """--dynamics xpbd_warm has no CUDA path: generate says so in one line and leaves no folder behind."""
+    from decafsim.data.generate import generate
+
+    out = tmp_path / "warm_cuda"
+    with pytest.raises(SceneError, match="xpbd_warm runs on the CPU only"):
+        generate(out, episodes=1, seed=0, config=SimConfig(frames=2, resolution=16, crop_size=8, dynamics="xpbd_warm"),
+                 device="cuda", progress=False)
+    assert not out.exists()
 
 
 def test_write_episode_usd_round_trip(reference_run, tmp_path):

@@ -38,9 +38,11 @@ def add_arguments(parser):
     parser.add_argument("--volumetric", action="store_true",
                         help="simulate the skull-backed volumetric head (tets between skin and skull, the skull nodes "
                              "kinematic) instead of the surface head; same episodes and file schema (docs/generate.md)")
-    parser.add_argument("--dynamics", choices=("xpbd", "implicit"), default="xpbd",
-                        help="the surface head's time stepping: xpbd (default, --substeps x --iterations) or implicit "
-                             "(backward Euler: rests at the material's equilibrium, docs/solver.md; slower)")
+    parser.add_argument("--dynamics", choices=("xpbd", "xpbd_warm", "implicit"), default="xpbd",
+                        help="the surface head's time stepping: xpbd (default, --substeps x --iterations), xpbd_warm "
+                             "(the same with warm-started multipliers: rests at the material's equilibrium; --device "
+                             "cpu) or implicit (backward Euler: rests at the material's equilibrium; slower); "
+                             "docs/solver.md")
     parser.add_argument("--cheek-sides", choices=("random", "alternate"), default="random",
                         help="the cheek side of each episode's target: random (default) or alternate (per 24 episodes: "
                              "any 48 from a multiple of 24 hold every action x expression x side once)")

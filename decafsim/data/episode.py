@@ -62,9 +62,10 @@ class SimConfig:
         frames: frames per episode; fps: frame rate [1/s].
         resolution: image width = height [px]; crop_size: face / hand crop side [px].
         substeps, iterations: XPBD substeps per frame and passes per substep.
-        dynamics: "xpbd" (SolverXPBD at substeps x iterations) or "implicit" (SolverImplicit: backward Euler,
-            the hand's friction on, resting at the material's equilibrium; substeps and iterations unused; the
-            surface head only); recorded in the generator parameters only when "implicit".
+        dynamics: "xpbd" (SolverXPBD at substeps x iterations), "xpbd_warm" (the same, multipliers warm-started:
+            resting at the material's equilibrium; CPU) or "implicit" (SolverImplicit: backward Euler, the hand's
+            friction on, resting at the material's equilibrium; substeps and iterations unused); both the surface
+            head only; recorded in the generator parameters only when not "xpbd".
         track_scale: skull-backing tracking weight scale (see skull_backing_weights; the surface head only).
         damping: velocity damping [1/s].
         volumetric: simulate the skull-backed tet head (:mod:`decafsim.data.volumetric_episode`) instead of
@@ -98,9 +99,9 @@ class SimConfig:
             raise SceneError(f"SimConfig: cheek_sides must be one of {CHEEK_SIDES}, got {self.cheek_sides!r}")
         if self.dynamics not in DYNAMICS:
             raise SceneError(f"SimConfig: dynamics must be one of {', '.join(DYNAMICS)}, got {self.dynamics!r}")
-        if self.dynamics == "implicit" and self.volumetric:
-            raise SceneError("SimConfig: dynamics 'implicit' steps the surface head only; the volumetric head runs "
-                             "with SolverVolumetric")
+        if self.dynamics != "xpbd" and self.volumetric:
+            raise SceneError(f"SimConfig: dynamics {self.dynamics!r} steps the surface head only; the volumetric head "
+                             "runs with SolverVolumetric")
 
     def to_dict(self) -> dict:
         """The settings as a JSON-able dict (``volumetric`` only when True, ``cheek_sides`` only when not "random",
@@ -297,7 +298,7 @@ class EpisodeRunner:
             self.solver = SolverImplicit(self.model, damping=config.damping, friction=True)
         else:
             self.solver = SolverXPBD(self.model, substeps=config.substeps, iterations=config.iterations,
-                                     damping=config.damping)
+                                     damping=config.damping, warm_start=config.dynamics == "xpbd_warm")
 
     # ------------------------------------------------------------------ simulation
     def references(self, params_list) -> list:

@@ -23,8 +23,9 @@ to a default). Example (``examples/poke_cheek.yaml``)::
 ``solver.track_scale`` scales the skull-backing tracking weights (paper Eq. 20, see
 :func:`decafsim.sim.simulation.skull_backing_weights`); 0 turns tracking off. ``solver.dynamics``
 (optional) picks the time stepping: ``xpbd`` (the default, SolverXPBD at ``substeps`` x
-``iterations`` on ``schedule``) or ``implicit`` (SolverImplicit: backward Euler, rests at the
-material's equilibrium; the hand's friction on; substeps, iterations and schedule unused).
+``iterations`` on ``schedule``), ``xpbd_warm`` (the same with its multipliers warm-started: rests at the
+material's equilibrium at any substep count; CPU, surface head) or ``implicit`` (SolverImplicit: backward
+Euler, rests at the material's equilibrium; the hand's friction on; substeps, iterations and schedule unused).
 
 Depth is measured along the inward skin normal at the target: the fingertip's skin point
 sits ``depth`` metres below the undeformed surface (negative: in front of it). Between
@@ -63,7 +64,7 @@ DEMO_SCENARIO = {
 }
 """The main job: the index finger pokes the left cheek 15 mm deep and withdraws, 50 frames at 50 fps."""
 
-DYNAMICS = ("xpbd", "implicit")
+DYNAMICS = ("xpbd", "xpbd_warm", "implicit")
 """``solver.dynamics``: SolverXPBD (the default) or SolverImplicit (docs/solver.md, "Which to use")."""
 
 _SECTIONS = {
@@ -227,8 +228,8 @@ def scenario_from_dict(data: dict, *, where: str = "<scene>", base_dir=None) -> 
         dynamics = str(solver["dynamics"]).lower()
         if dynamics not in DYNAMICS:
             raise SceneError(f"{where}: solver.dynamics must be one of {', '.join(DYNAMICS)}, got {solver['dynamics']!r}")
-        if dynamics == "implicit" and d["head"].get("volumetric", False):
-            raise SceneError(f"{where}: solver.dynamics implicit steps the surface head only; a volumetric head runs "
+        if dynamics != "xpbd" and d["head"].get("volumetric", False):
+            raise SceneError(f"{where}: solver.dynamics {dynamics} steps the surface head only; a volumetric head runs "
                              "with SolverVolumetric (drop solver.dynamics or head.volumetric)")
         solver["dynamics"] = dynamics
     out = d["output"]

@@ -190,8 +190,9 @@ def run_scenario(scenario: Scenario, *, stiffness_kind: str | None = None, devic
         solver = SolverImplicit(model, damping=scenario.solver["damping"], friction=True)
     else:
         solver_class = SolverVolumetric if volumetric else SolverXPBD
+        warm = {"warm_start": True} if scenario.solver.get("dynamics") == "xpbd_warm" else {}
         solver = solver_class(model, schedule=scenario.solver["schedule"], substeps=scenario.solver["substeps"],
-                              iterations=scenario.solver["iterations"], damping=scenario.solver["damping"])
+                              iterations=scenario.solver["iterations"], damping=scenario.solver["damping"], **warm)
 
     T, n = scenario.frames, head.V.shape[0]
     rest = np.asarray(head.V, np.float32)
