@@ -17,6 +17,7 @@ rollouts against central differences (tests/test_solver_grad.py).
 import warp as wp
 
 from decafsim.kernels.xpbd_bend import MIN_AREA2, fast_atan2, wrap_angle
+from decafsim.kernels.static_energy import hinge_terms
 
 
 @wp.func(inline=True)
@@ -109,36 +110,25 @@ def element_force(
     w4: float,
     lam: wp.vec2,
 ):
-    """Displacements w_k grad_k C lambda of one element's multipliers at the given positions (dp1..dp4)."""
+    """Displacements w_k grad_k C lambda of one element's multipliers at the given positions (dp1..dp4); the hinge's
+    gradient is :func:`~decafsim.kernels.static_energy.hinge_terms`' (zero on a degenerate triangle)."""
     zero = wp.vec3(0.0, 0.0, 0.0)
     d = q1 - q2
-    e2 = wp.dot(d, d)
-    length = wp.sqrt(e2)
+    length = wp.length(d)
     if length < 1.0e-12:
         return zero, zero, zero, zero
-    inv_len = 1.0 / length
-    cs = lam[0] * inv_len
-    if e[2] < 0 or lam[1] == 0.0:
-        return (d * cs) * w1, (d * cs) * (-w2), zero, zero
-    ev = q2 - q1
-    na = wp.cross(ev, q3 - q1)
-    nb = wp.cross(d, q4 - q2)
-    na2 = wp.dot(na, na)
-    nb2 = wp.dot(nb, nb)
-    if na2 < MIN_AREA2 or nb2 < MIN_AREA2 or e2 < 1.0e-24:
-        return (d * cs) * w1, (d * cs) * (-w2), zero, zero
-    inv_na2 = 1.0 / na2
-    inv_nb2 = 1.0 / nb2
-    inv_e2 = inv_len * inv_len
-    t3 = wp.dot(q3 - q1, ev) * inv_e2
-    t4 = wp.dot(q4 - q1, ev) * inv_e2
-    u3 = t3 - 1.0
-    u4 = t4 - 1.0
-    k3 = -length * inv_na2 * lam[1]
-    k4 = -length * inv_nb2 * lam[1]
-    d1 = (na * (k3 * u3) + nb * (k4 * u4) + d * cs) * w1
-    d2 = (na * (k3 * t3) + nb * (k4 * t4) + d * cs) * (-w2)
-    return d1, d2, na * (k3 * w3), nb * (k4 * w4)
+    gs = d * (lam[0] / length)
+    d1 = gs * w1
+    d2 = gs * (-w2)
+    d3 = zero
+    d4 = zero
+    if e[2] >= 0 and lam[1] != 0.0:
+        _energy, _kc, g1, g2, g3, g4 = hinge_terms(q1, q2, q3, q4, 0.0, 0.0)
+        d1 = d1 + g1 * (lam[1] * w1)
+        d2 = d2 + g2 * (lam[1] * w2)
+        d3 = g3 * (lam[1] * w3)
+        d4 = g4 * (lam[1] * w4)
+    return d1, d2, d3, d4
 
 
 @wp.func
@@ -147,31 +137,11 @@ def element_stiffness_diag(e: wp.vec4i, q1: wp.vec3, q2: wp.vec3, q3: wp.vec3, q
     out = wp.vec4(0.0, 0.0, 0.0, 0.0)
     if alpha_t[0] > 0.0:
         out = wp.vec4(1.0 / alpha_t[0], 1.0 / alpha_t[0], 0.0, 0.0)
-    if e[2] < 0 or alpha_t[1] <= 0.0:
-        return out
-    d = q1 - q2
-    e2 = wp.dot(d, d)
-    ev = q2 - q1
-    na = wp.cross(ev, q3 - q1)
-    nb = wp.cross(d, q4 - q2)
-    na2 = wp.dot(na, na)
-    nb2 = wp.dot(nb, nb)
-    if na2 < MIN_AREA2 or nb2 < MIN_AREA2 or e2 < 1.0e-24:
-        return out
-    inv_na2 = 1.0 / na2
-    inv_nb2 = 1.0 / nb2
-    inv_e2 = 1.0 / e2
-    t3 = wp.dot(q3 - q1, ev) * inv_e2
-    t4 = wp.dot(q4 - q1, ev) * inv_e2
-    u3 = t3 - 1.0
-    u4 = t4 - 1.0
-    ga = e2 * inv_na2
-    gb = e2 * inv_nb2
-    gx = wp.dot(na, nb) * ga * inv_nb2
-    g1sq = u3 * u3 * ga + u4 * u4 * gb + 2.0 * u3 * u4 * gx
-    g2sq = t3 * t3 * ga + t4 * t4 * gb + 2.0 * t3 * t4 * gx
-    ib = 1.0 / alpha_t[1]
-    return out + wp.vec4(g1sq * ib, g2sq * ib, ga * ib, gb * ib)
+    if e[2] >= 0 and alpha_t[1] > 0.0:
+        _energy, _kc, g1, g2, g3, g4 = hinge_terms(q1, q2, q3, q4, 0.0, 0.0)
+        ib = 1.0 / alpha_t[1]
+        out = out + wp.vec4(wp.dot(g1, g1) * ib, wp.dot(g2, g2) * ib, wp.dot(g3, g3) * ib, wp.dot(g4, g4) * ib)
+    return out
 
 
 @wp.func_grad(element_correction)

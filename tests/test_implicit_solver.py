@@ -18,7 +18,7 @@ EPS32 = float(np.finfo(np.float32).eps)
 H = 0.02  # s: one frame at 50 fps
 
 
-def _sheet(k_stretch, k_bend, n=11, d=0.003):
+def gravity_sheet(k_stretch, k_bend, n=11, d=0.003):
     """An n x n sheet of d [m] spacing under gravity, border pinned, uniform stiffness, one frictionless hand."""
     V, F = grid(n, n, d)
     ij = np.arange(n * n)
@@ -52,7 +52,7 @@ def test_one_step_is_the_minimiser_of_the_incremental_potential():
     """From a perturbed, moving sheet with a sphere 2 mm into it: one step's positions equal the float64 minimiser of
     the incremental potential (within 0.2 % of the step's largest move: the solve's tolerance), and its velocity is
     (x_{n+1} - x_n) / h x (1 - damping h) to float32 rounding."""
-    model, V = _sheet(300.0, 0.01)
+    model, V = gravity_sheet(300.0, 0.01)
     rng = np.random.default_rng(3)
     free = ~model.pinned.numpy().astype(bool)
     x0 = (V + np.where(free[:, None], rng.normal(scale=2.0e-4, size=V.shape), 0.0)).astype(np.float32)
@@ -102,7 +102,7 @@ def test_stiffest_tissue_comes_to_rest_at_the_static_equilibrium():
     """The stiffest tissue the SSD map gives (k 1e4 N/m, 0.1 N m), a 30 mm sphere lowered 4 mm into the sheet and held:
     SolverImplicit's rest state is the float64 static minimiser within 0.1 % of the peak displacement (the issue's
     bar is 1 %), while SolverXPBD at its default 10 x 10 (same frames, damping 100 1/s) rests more than 1 % away."""
-    model, V = _sheet(1.0e4, 0.1)
+    model, V = gravity_sheet(1.0e4, 0.1)
     x, frames, rested = _press_to_rest(SolverImplicit(model), model, 0.004)
     assert rested, f"SolverImplicit did not come to rest in {frames} frames"
     control = model.control()
@@ -121,7 +121,7 @@ def test_stiffest_tissue_comes_to_rest_at_the_static_equilibrium():
 def test_solve_without_inertia_is_the_static_solve():
     """SolverImplicit.solve is SolverStatic's (no inertia), bit for bit, after a step has run (and ``reset`` has
     cleared the contact multipliers the step kept)."""
-    model, V = _sheet(300.0, 0.01, n=7)
+    model, V = gravity_sheet(300.0, 0.01, n=7)
     control = model.control()
     control.set_hand(*_sphere(0.009, 0.02, 0.002), teleport=True)
     implicit = SolverImplicit(model)
@@ -135,7 +135,7 @@ def test_solve_without_inertia_is_the_static_solve():
 
 
 def test_bad_settings_are_refused():
-    model, _ = _sheet(300.0, 0.01, n=5)
+    model, _ = gravity_sheet(300.0, 0.01, n=5)
     with pytest.raises(SolverError, match="newton method only"):
         SolverImplicit(model, method="vbd")
     with pytest.raises(SolverError, match="damping must be finite and >= 0"):
@@ -147,7 +147,7 @@ def test_bad_settings_are_refused():
 
 def test_step_allocates_no_warp_array(warp_arrays_made):
     """After construction and a first step (which compiles), a step constructs no wp.array."""
-    model, _ = _sheet(300.0, 0.01, n=6)
+    model, _ = gravity_sheet(300.0, 0.01, n=6)
     control = model.control()
     control.set_hand(*_sphere(0.0075, 0.02, 0.001))
     solver = SolverImplicit(model)

@@ -113,27 +113,16 @@ def test_head_returns_to_rest_after_the_hand_leaves(head):
     assert d[-1].max() < 0.5e-3, f"{d[-1].max() * 1e3:.3f} mm left 16 frames after the hand left"
 
 
-def test_warm_xpbd_dynamics_pokes_the_cheek(head, cheek):
-    """solver.dynamics xpbd_warm (SolverXPBD with warm-started multipliers): the same poke resolves the collision and
-    dents the cheek point by the poke depth, within 1 mm of the restarting XPBD's dent."""
-    poke = _poke(head, "left_cheek", 0.012, extra={"solver": {"dynamics": "xpbd_warm"}})
+@pytest.mark.parametrize("dynamics", ["xpbd_warm", "implicit"])
+def test_resting_dynamics_poke_the_cheek_as_xpbd_does(head, cheek, dynamics):
+    """solver.dynamics xpbd_warm (SolverXPBD with warm-started multipliers) and implicit (SolverImplicit, the hand's
+    friction on): the same poke resolves the collision and dents the cheek point by the poke depth, within 1 mm of
+    the restarting XPBD's dent (the difference is its rest bias)."""
+    poke = _poke(head, "left_cheek", 0.012, extra={"solver": {"dynamics": dynamics}})
     m = poke.metrics
-    assert m["max_penetration_after_mm"] <= 0.1, f"xpbd_warm: the head penetrates the hand by {m['max_penetration_after_mm']:.3f} mm"
+    assert m["max_penetration_after_mm"] <= 0.1, f"{dynamics}: the head penetrates the hand by {m['max_penetration_after_mm']:.3f} mm"
     vid = head.named_points["left_cheek"]
     d = np.linalg.norm(poke.recording.displacement()[-1], axis=1)[vid]
     d_xpbd = np.linalg.norm(cheek.recording.displacement()[-1], axis=1)[vid]
-    assert 0.009 < d < 0.015, f"xpbd_warm: cheek point moved {d * 1e3:.2f} mm under a 12 mm poke"
-    assert abs(d - d_xpbd) < 1.0e-3, f"xpbd_warm dent {d * 1e3:.3f} mm against the restart's {d_xpbd * 1e3:.3f} mm"
-
-
-def test_implicit_dynamics_pokes_the_cheek_as_xpbd_does(head, cheek):
-    """solver.dynamics implicit (SolverImplicit, the hand's friction on): the same poke resolves the collision and
-    dents the cheek point by the poke depth, within 1 mm of XPBD's dent (the difference is XPBD's rest bias)."""
-    poke = _poke(head, "left_cheek", 0.012, extra={"solver": {"dynamics": "implicit"}})
-    m = poke.metrics
-    assert m["max_penetration_after_mm"] <= 0.1, f"implicit: the head penetrates the hand by {m['max_penetration_after_mm']:.3f} mm"
-    vid = head.named_points["left_cheek"]
-    d = np.linalg.norm(poke.recording.displacement()[-1], axis=1)[vid]
-    d_xpbd = np.linalg.norm(cheek.recording.displacement()[-1], axis=1)[vid]
-    assert 0.009 < d < 0.015, f"implicit: cheek point moved {d * 1e3:.2f} mm under a 12 mm poke"
-    assert abs(d - d_xpbd) < 1.0e-3, f"implicit dent {d * 1e3:.3f} mm against XPBD's {d_xpbd * 1e3:.3f} mm"
+    assert 0.009 < d < 0.015, f"{dynamics}: cheek point moved {d * 1e3:.2f} mm under a 12 mm poke"
+    assert abs(d - d_xpbd) < 1.0e-3, f"{dynamics} dent {d * 1e3:.3f} mm against XPBD's {d_xpbd * 1e3:.3f} mm"

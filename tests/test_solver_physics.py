@@ -255,8 +255,9 @@ def test_tracking_weights_are_per_vertex():
     assert moved < 1e-8, f"weights 0 everywhere: the sheets moved {moved * 1e9:.2f} nm"
 
 
-def test_tracking_converges_to_target():
-    """Tracking (Eq. 20) pulls a free sheet to rigidly moved targets."""
+def rotated_track_sheet():
+    """A free 5 x 5 sheet (5 mm edges) tracked at weight 1 to its rest shape turned 0.3 rad and moved a few mm:
+    (model, control with the targets set, targets [25, 3])."""
     V, F = grid(5, 5, 0.005)
     b = SceneBuilder()
     b.add_head(V, F, stiffness=0.5, track_weight=1.0)
@@ -265,6 +266,12 @@ def test_tracking_converges_to_target():
     R = np.array([[np.cos(0.3), 0, np.sin(0.3)], [0, 1, 0], [-np.sin(0.3), 0, np.cos(0.3)]])
     target = V @ R.T + [0.001, 0.003, -0.002]
     c.set_track_targets(target)
+    return m, c, target
+
+
+def test_tracking_converges_to_target():
+    """Tracking (Eq. 20) pulls a free sheet to rigidly moved targets."""
+    m, c, target = rotated_track_sheet()
     s, _ = run(m, c, 30, damping=10.0)
     err = np.linalg.norm(s.q.numpy() - target, axis=1).max()
     assert err < 1e-4, f"max distance to target {err * 1e3:.4f} mm"

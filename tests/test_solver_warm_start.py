@@ -10,21 +10,10 @@ from decafsim.sim.scene import SceneBuilder
 from decafsim.solvers import SolverXPBD
 from decafsim.solvers import reference as ref
 from shapes import grid
+from test_implicit_solver import gravity_sheet
+from test_solver_physics import rotated_track_sheet
 
 FPS = 50.0
-
-
-def _sheet(k_stretch, k_bend, n=11, d=0.003):
-    """An n x n sheet of d [m] spacing under gravity, border pinned, uniform stiffness, one frictionless hand."""
-    V, F = grid(n, n, d)
-    ij = np.arange(n * n)
-    r, c = ij // n, ij % n
-    border = (r == 0) | (r == n - 1) | (c == 0) | (c == n - 1)
-    bld = SceneBuilder(gravity=(0.0, -9.81, 0.0))
-    bld.add_head(V, F, pinned=border, stretch_compliance_range=(1.0 / k_stretch,) * 2,
-                 bend_compliance_range=(1.0 / k_bend,) * 2, mass=2.0e-4)
-    bld.add_hand(1, smooth=1.0e-3, friction_static=0.0, friction_kinetic=0.0)
-    return bld.finalize("cpu"), V
 
 
 def _sphere(depth):
@@ -50,7 +39,7 @@ def test_warm_start_rests_at_the_static_equilibrium(k):
     after 240 frames is the float64 minimiser of the same energy within 0.1 % of the peak displacement (measured 0.008
     and 0.055 %; the stiffer sheet still converging), while the multipliers restarted every substep (the default) rest
     more than 1 % away (measured 5.1 and 6.3 %)."""
-    model, V = _sheet(*k)
+    model, V = gravity_sheet(*k)
     control = model.control()
     control.set_hand(*_sphere(0.003))
     eq = ref.equilibrium(model, control, tol=1e-10)
@@ -95,14 +84,7 @@ def test_stiff_tracking_stays_stable_when_warm_started():
     part of each vertex's scale is taken at gain 1, so the warm start stays finite and approaches the targets (the
     tracking counted at the elements' gain 64 diverged by frame 7, at 16 by frame 29). It is slow there: 0.38 mm away
     after 30 frames, where the restart is on the targets (1e-9 m)."""
-    V, F = grid(5, 5, 0.005)
-    bld = SceneBuilder()
-    bld.add_head(V, F, stiffness=0.5, track_weight=1.0)
-    model = bld.finalize("cpu")
-    control = model.control()
-    R = np.array([[np.cos(0.3), 0.0, np.sin(0.3)], [0.0, 1.0, 0.0], [-np.sin(0.3), 0.0, np.cos(0.3)]])
-    target = V @ R.T + [0.001, 0.003, -0.002]
-    control.set_track_targets(target)
+    model, control, target = rotated_track_sheet()
     solver = SolverXPBD(model, damping=10.0, warm_start=True)
     sa, sb = model.state(), model.state()
     errors = []
@@ -148,7 +130,7 @@ def test_the_scaled_move_is_stable_where_the_full_move_diverges():
 def test_a_warm_frame_is_a_function_of_its_input_state():
     """The multipliers travel in the State: stepping a copy of a loaded state gives bitwise the same frame, multipliers
     included, and a fresh solver continues a run exactly where the first left it."""
-    model, _ = _sheet(3000.0, 3.0e-2)
+    model, _ = gravity_sheet(3000.0, 3.0e-2)
     control = model.control()
     control.set_hand(*_sphere(0.002))
     solver = SolverXPBD(model, damping=100.0, warm_start=True)
@@ -167,7 +149,7 @@ def test_a_warm_frame_is_a_function_of_its_input_state():
 
 
 def test_warm_start_settings_are_checked():
-    model, _ = _sheet(300.0, 3.0e-3)
+    model, _ = gravity_sheet(300.0, 3.0e-3)
     for schedule in ("jacobi", "coloured", "block"):
         with pytest.raises(SolverError, match="warm_start runs on the SEQUENTIAL schedule"):
             SolverXPBD(model, schedule=schedule, warm_start=True)
