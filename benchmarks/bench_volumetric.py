@@ -80,14 +80,40 @@ def _graphed(step, states, control_update, device):
 
 
 def default_schedules(device):
-    """The Gauss-Seidel path of the device (SEQUENTIAL on the CPU, COLOURED on CUDA) and JACOBI (CUDA's AUTO)."""
-    return ("coloured" if wp.get_device(device).is_cuda else "sequential", "jacobi")
+    """The Gauss-Seidel path of the device (SEQUENTIAL on the CPU, COLOURED on CUDA), JACOBI, and on CUDA PERSISTENT."""
+    if wp.get_device(device).is_cuda:
+        return ("coloured", "jacobi", "persistent")
+    return ("sequential", "jacobi")
 
 
-def run(mesh, *, device, frames, substeps, iterations, material, schedules=None, newton_peer=True):
-    """``schedules``: SolverVolumetric's to time (default :func:`default_schedules`). The record's
-    ``volumetric_ms_per_frame`` is the device's Gauss-Seidel path (SEQUENTIAL on the CPU, COLOURED on CUDA), as in
-    earlier results; every other schedule S gives ``volumetric_S_ms_per_frame``."""
+def _schedule_spec(spec):
+    """'persistent:128' -> ('persistent', {'persistent_threads': 128}, '_t128'); 'jacobi' -> ('jacobi', {}, '')."""
+    name, _, threads = spec.partition(":")
+    if not threads:
+        return name, {}, ""
+    return name, {"persistent_threads": int(threads)}, f"_t{int(threads)}"
+
+
+def _kernel_times(step, states, device):
+    """GPU ms per kernel name of one eager frame (Warp's CUDA activity timing), largest first."""
+    wp.synchronize_device(device)
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+    step(states[0], states[1])
+    results = wp.timing_end()
+    sums = {}
+    for r in results:
+        name = r.name.split("kernel ")[-1]
+        sums[name] = sums.get(name, 0.0) + r.elapsed
+    return {k: round(v, 4) for k, v in sorted(sums.items(), key=lambda kv: -kv[1])}
+
+
+def run(mesh, *, device, frames, substeps, iterations, material, schedules=None, newton_peer=True, nohand=(),
+        kernel_times=False):
+    """``schedules``: SolverVolumetric's to time (default :func:`default_schedules`; 'persistent:T' for T threads per
+    block). The record's ``volumetric_ms_per_frame`` is the device's Gauss-Seidel path (SEQUENTIAL on the CPU,
+    COLOURED on CUDA), as in earlier results; every other schedule S gives ``volumetric_S_ms_per_frame``, and each of
+    ``nohand`` ``volumetric_S_nohand_ms_per_frame`` on the same head without the hand (Newton's problem).
+    ``kernel_times`` (CUDA): ``kernel_ms_S``, each kernel's GPU ms in one eager frame."""
     from decafsim.sim.scene import SceneBuilder
     from decafsim.solvers import SolverVolumetric, SolverXPBD
     from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead, lame_parameters
@@ -105,30 +131,38 @@ def run(mesh, *, device, frames, substeps, iterations, material, schedules=None,
                kinematic_nodes=int(vh.kinematic.sum()), substeps=substeps, iterations=iterations, material=material,
                frames=frames, warp=wp.config.version)
 
-    b = VolumetricBuilder()
-    b.add_head(vh)
-    b.add_hand(C, smooth=float(z["smooth"]))
-    m = b.finalize(dev)
-    st = [m.state(), m.state()]
-    ctl = m.control()
-
-    def vhand(f):
-        k = f % CYCLE
-        ctl.set_hand(ca[k], cb[k], cr[k])
-
     gauss_seidel = default_schedules(dev)[0]
     rec["volumetric_schedules"] = {}
-    for schedule in schedules or default_schedules(dev):
-        st[0].assign(m.state())
+    runs = [(spec, True) for spec in schedules or default_schedules(dev)] + [(spec, False) for spec in nohand]
+    for spec, with_hand in runs:
+        b = VolumetricBuilder()
+        b.add_head(vh)
+        if with_hand:
+            b.add_hand(C, smooth=float(z["smooth"]))
+        m = b.finalize(dev)
+        st = [m.state(), m.state()]
+        ctl = m.control()
+
+        def vhand(f):
+            if with_hand:
+                k = f % CYCLE
+                ctl.set_hand(ca[k], cb[k], cr[k])
+
+        schedule, options, suffix = _schedule_spec(spec)
         solver = SolverVolumetric(m, substeps=substeps, iterations=iterations, schedule=schedule, material=material,
-                                  check_finite=False)
+                                  check_finite=False, **options)
         vhand(0)
         solver.step(st[0], st[1], ctl, dt)  # compile
+        if kernel_times and dev.is_cuda:
+            rec[f"kernel_ms_{schedule}{suffix}{'' if with_hand else '_nohand'}"] = _kernel_times(
+                lambda a, b: solver.step(a, b, ctl, dt), st, dev)
         vstep = _graphed(lambda a, b: solver.step(a, b, ctl, dt), st, vhand, dev)
         ran = solver.schedule.value
-        key = "volumetric_ms_per_frame" if ran == gauss_seidel else f"volumetric_{ran}_ms_per_frame"
+        key = ("volumetric_ms_per_frame" if ran == gauss_seidel and with_hand and not suffix
+               else f"volumetric_{ran}{suffix}{'' if with_hand else '_nohand'}_ms_per_frame")
         rec[key] = _time_frames(vstep, frames, dev)
-        rec["volumetric_schedules"][schedule] = f"{ran}: {solver.schedule_reason}"
+        solver.check(st[frames % 2])  # non-finite nodes, or a persistent grid barrier that timed out
+        rec["volumetric_schedules"][spec + ("" if with_hand else " (no hand)")] = f"{ran}: {solver.schedule_reason}"
     rec["graph_replay"] = bool(dev.is_cuda)
     rec["volumetric_colours"] = m.colour_count
 
@@ -210,7 +244,10 @@ def main(argv=None):
     ap.add_argument("--material", default="corotated", choices=["corotated", "neohookean"])
     ap.add_argument("--schedules", default=None,
                     help="comma list of SolverVolumetric's schedules to time (default: sequential on the CPU / coloured "
-                         "on CUDA, and jacobi)")
+                         "on CUDA, jacobi, and persistent on CUDA; 'persistent:T' for T threads per block)")
+    ap.add_argument("--nohand", default="",
+                    help="comma list of schedules also timed on the head without the hand (Newton's problem)")
+    ap.add_argument("--kernel-times", action="store_true", help="CUDA: each kernel's GPU ms in one eager frame")
     ap.add_argument("--no-newton", action="store_true")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
@@ -224,7 +261,8 @@ def main(argv=None):
         export(mesh, edge_length=args.edge_length)
     rec = run(mesh, device=args.device, frames=args.frames, substeps=args.substeps, iterations=args.iterations,
               material=args.material, schedules=tuple(args.schedules.split(",")) if args.schedules else None,
-              newton_peer=not args.no_newton)
+              newton_peer=not args.no_newton, nohand=tuple(x for x in args.nohand.split(",") if x),
+              kernel_times=args.kernel_times)
     for k, v in rec.items():
         print(f"{k:>26}: {v}")
     if args.json:

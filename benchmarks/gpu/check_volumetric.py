@@ -3,10 +3,11 @@
 Run on the GPU machine from the repository root (benchmarks/gpu/README.md); writes
 ``$OUT/check_volumetric_gpu.json``. Scene: a 40 x 30 x 12 mm tissue block of 864 tets on a
 rigid base, a sphere (capsule with a = b) pressed 3 mm into its top over 6 frames. Per schedule
-(COLOURED: Gauss-Seidel colour launches; JACOBI, CUDA's AUTO choice) and material the largest
+(COLOURED: Gauss-Seidel colour launches; JACOBI; PERSISTENT, JACOBI's passes in one launch, whose CPU reference
+is the same kernel in one thread) and material the largest
 |q_cuda - q_cpu| [m] (CPU: the same schedule) beside the CPU's own change for a 1e-9 m shift of the
 sphere (what the press amplifies rounding to), and whether two CUDA runs are bitwise equal; a
-3-scene batch on CUDA vs each scene alone; a captured frame vs eager; the Tape gradients
+3-scene batch on CUDA vs each scene alone (COLOURED and PERSISTENT); a captured frame vs eager (both); the Tape gradients
 d loss / d E (per tet) and d loss / d capsule translation, CUDA vs CPU. Timings belong to
 bench_volumetric.py. ``CHECK_DEVICE=cpu`` runs the script's logic here.
 """
@@ -105,7 +106,7 @@ def main():
     t0 = time.perf_counter()
     wp.init()
     R = {"device": wp.get_device(GPU).name, "tets": int(len(T)), "nodes": int(len(P)), "paths": {}}
-    for schedule in ("coloured", "jacobi"):
+    for schedule in ("coloured", "jacobi", "persistent"):
         for material in ("corotated", "neohookean"):
             n = STABLE_SUBSTEPS[material]
             cpu, skin_cpu = press("cpu", CENTRES[:1], schedule=schedule, material=material, substeps=n)
@@ -118,12 +119,14 @@ def main():
                 "max_abs_diff_m": float(np.abs(gpu - cpu).max()), "bitwise_deterministic": bool(np.array_equal(gpu, again)),
                 "max_displacement_m": float(np.abs(skin_gpu[0] - P[TOP]).max()), "min_sphere_distance_m": float(phi.min())}
             print(schedule, material, R["paths"][f"{schedule}/{material}"], flush=True)
-    _, batch = press(GPU, CENTRES)
-    R["batch_vs_alone_m"] = max(float(np.abs(batch[k] - press(GPU, CENTRES[k:k + 1])[1][0]).max()) for k in range(3))
-    eager, _ = press(GPU, CENTRES[:1])
-    captured, _ = press(GPU, CENTRES[:1], capture=True)
-    R["capture_vs_eager_m"] = float(np.abs(captured - eager).max())
-    print("batch", R["batch_vs_alone_m"], "capture", R["capture_vs_eager_m"], flush=True)
+    for schedule, tag in (("coloured", ""), ("persistent", "_persistent")):
+        _, batch = press(GPU, CENTRES, schedule=schedule)
+        R[f"batch_vs_alone{tag}_m"] = max(float(np.abs(batch[k] - press(GPU, CENTRES[k:k + 1], schedule=schedule)[1][0]).max())
+                                          for k in range(3))
+        eager, _ = press(GPU, CENTRES[:1], schedule=schedule)
+        captured, _ = press(GPU, CENTRES[:1], capture=True, schedule=schedule)
+        R[f"capture_vs_eager{tag}_m"] = float(np.abs(captured - eager).max())
+        print(schedule, "batch", R[f"batch_vs_alone{tag}_m"], "capture", R[f"capture_vs_eager{tag}_m"], flush=True)
     lc, ec, tc = taped("cpu")
     lg, eg, tg = taped(GPU)
     R["grad"] = {"loss_cpu": lc, "loss_gpu": lg, "dE_rel_diff": rel(eg, ec), "dtranslation_rel_diff": rel(tg, tc),

@@ -105,7 +105,7 @@ def choose_volumetric(requested: Schedule, *, device_is_cuda: bool, requires_gra
     AUTO: the CPU walks the tets in colour order in one thread per scene; CUDA runs Jacobi (H100, default head,
     10 x 10: 5.9 ms per frame against 47.8 for the colour launches); a differentiable model the colour launches.
     """
-    allowed = (Schedule.AUTO, Schedule.SEQUENTIAL, Schedule.COLOURED, Schedule.JACOBI)
+    allowed = (Schedule.AUTO, Schedule.SEQUENTIAL, Schedule.COLOURED, Schedule.JACOBI, Schedule.PERSISTENT)
     if requested not in allowed:
         raise SolverError(f"SolverVolumetric runs the schedules {', '.join(s.value for s in allowed)}, got "
                           f"{requested.value!r}")
@@ -115,6 +115,9 @@ def choose_volumetric(requested: Schedule, *, device_is_cuda: bool, requires_gra
                               "or 'jacobi'")
         if requested is Schedule.AUTO:
             return Schedule.COLOURED, "differentiable model: the taped Gauss-Seidel colour launches"
+        if requested is Schedule.PERSISTENT:
+            raise SolverError("schedule 'persistent' is not differentiable: a model with requires_grad runs 'coloured' "
+                              "or 'jacobi'")
         return requested, "requested (differentiable)"
     if requested is Schedule.SEQUENTIAL and device_is_cuda:
         raise SolverError("schedule 'sequential' is meant for the CPU; on CUDA use 'jacobi' or 'coloured'")

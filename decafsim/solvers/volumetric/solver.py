@@ -29,6 +29,10 @@ def _bytes(x):
 
 _MATERIALS = {"corotated": 0, "neohookean": 1}  # kernels/xpbd_tet.py MATERIAL_*
 
+PERSISTENT_MAX_THREADS = 256
+"""The persistent kernel's largest default block: one block per SM, so every block is resident at ~100 registers
+per thread (benchmarks/gpu/kernel_registers.py); more work than SMs x this many threads loops in each thread."""
+
 NEOHOOKEAN_STEP_LIMIT = 2.0
 """Largest stability number, max over tets t and their nodes k of mu_t V_t^(1/3) h^2 w_k (w_k: the inverse mass the
 tet projects with, the split one for Jacobi), at which SolverVolumetric does not warn for material='neohookean'. The
@@ -80,7 +84,7 @@ class SolverVolumetric(SolverBase):
     model_kind = ModelVolumetric
 
     def __init__(self, model, *, schedule=Schedule.AUTO, substeps=10, iterations=10, material="corotated", damping=0.0,
-                 check_finite=True, tape_frames=1):
+                 check_finite=True, tape_frames=1, persistent_threads=None):
         if material not in _MATERIALS:
             raise SolverError(f"material must be one of {tuple(_MATERIALS)}, got {material!r}")
         super().__init__(model, schedule=schedule, substeps=substeps, iterations=iterations, damping=damping,
@@ -89,6 +93,9 @@ class SolverVolumetric(SolverBase):
         self._material = _MATERIALS[material]
         # Jacobi tets are mass splitting (each tet sees w_k times the tets at node k; apply_delta divides by them)
         self._tet_inv_mass = model.split_inv_mass if self.method == "jacobi" else model.inv_mass
+        if persistent_threads is not None and not (isinstance(persistent_threads, int) and 32 <= persistent_threads
+                                                   <= 1024 and persistent_threads % 32 == 0):
+            raise SolverError(f"persistent_threads must be a multiple of 32 in [32, 1024], got {persistent_threads!r}")
         self.sequential = self.schedule is Schedule.SEQUENTIAL
         dev, N, S = model.device, model.node_count, model.skin_count
         self._x_prev = wp.zeros(N, dtype=wp.vec3, device=dev)
@@ -103,8 +110,11 @@ class SolverVolumetric(SolverBase):
         self._flag = wp.zeros(1, dtype=wp.int32, device=dev)
         self._colours = [(model.colour_offsets[k], model.colour_offsets[k + 1] - model.colour_offsets[k])
                          for k in range(model.colour_count)]
+        self.persistent = self.schedule is Schedule.PERSISTENT
         if self.sequential:
             self._alloc_sequential()
+        if self.persistent:
+            self._alloc_persistent(persistent_threads)
         # the launches' Gauss-Seidel skin contact: the skin points in colours that share no node
         self._skin_gs = self.method == "gauss_seidel" and not self.sequential and model.hand_count > 0
         if self._skin_gs:
@@ -144,6 +154,29 @@ class SolverVolumetric(SolverBase):
         self._pk.append(wp.zeros(groups * GROUP_FIELDS * LANES, dtype=float, device=dev))
         self._pk.append(wp.zeros(groups * 4 * LANES, dtype=wp.int32, device=dev))
         self._lanes = 1  # corotated tets LANES at a time (SIMD groups); 0: one by one
+
+    def _alloc_persistent(self, block_threads):
+        """The persistent kernel's moving tets (a free node), each node's count of them, its scratch and its grid:
+        on CUDA at most one block per SM of ``block_threads`` (default: enough that a block's threads take one moving
+        tet each, a multiple of 32 in [64, PERSISTENT_MAX_THREADS]); on the CPU one thread."""
+        m, dev = self.model, self.model.device
+        moving = np.flatnonzero((m.inv_mass.numpy()[m.tets_host] > 0.0).any(axis=1)).astype(np.int32)
+        self.moving_tet_count = M = len(moving)
+        self._moving = wp.array(moving, dtype=wp.int32, device=dev)
+        at = np.bincount(m.tets_host[moving].ravel(), minlength=m.node_count).astype(np.float32)
+        self._tets_at = wp.array(at, dtype=float, device=dev)
+        self._plam = wp.zeros(max(M, 1), dtype=wp.vec2, device=dev)
+        self._prot = wp.zeros(max(M, 1), dtype=wp.quat, device=dev)
+        self._capsule_now = wp.zeros(3 * max(m.capsule_count, 1), dtype=wp.vec4, device=dev)  # xpbd_contact.NOW_STRIDE
+        self._sync = wp.zeros(2, dtype=wp.int32, device=dev)  # grid barrier: arrivals, timed-out flag
+        if dev.is_cuda:
+            sms = int(dev.sm_count)
+            work = max(M, m.node_count, m.skin_count)
+            if block_threads is None:
+                block_threads = min(max(-(-(-(-work // sms)) // 32) * 32, 64), PERSISTENT_MAX_THREADS)
+            self._persistent_grid = (min(sms, -(-work // block_threads)), int(block_threads))
+        else:
+            self._persistent_grid = (1, 1)
 
     def _alloc_skin_colours(self):
         """Skin points coloured so that no two of a colour share a node of nonzero weight (greedy, all scenes at
@@ -209,6 +242,36 @@ class SolverVolumetric(SolverBase):
                   outputs=[state_out.q, state_out.qd, state_out.contact, self._x_prev, self._acc, self._src, self._delta,
                            self._count] + self._pk + [self._lanes])
 
+    def _step_persistent(self, state_in, state_out, control, dt):
+        """The persistent frame kernel (kernels/xpbd_tet_persistent.py): the JACOBI passes in one launch."""
+        from ...kernels import xpbd_frame as kf
+        from ...kernels import xpbd_misc as km
+        from ...kernels import xpbd_tet_persistent as kp
+        from ...kernels import xpbd_volumetric as kv
+
+        m, dev = self.model, self.model.device
+        h = dt / self.substeps
+        caps = self._capsules(control)
+        wp.launch(kv.begin_nodes, dim=m.node_count, device=dev, inputs=[state_in.q, state_in.qd],
+                  outputs=[state_out.q, state_out.qd])
+        wp.launch(km.fill_float, dim=m.skin_count, device=dev, inputs=[0.0], outputs=[state_out.contact])
+        if m.hand_count:
+            wp.launch(kf.hand_bounds, dim=m.hand_count, device=dev,
+                      inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness] + caps,
+                      outputs=[self._lo, self._hi])
+        self._sync.zero_()  # arrivals and the timed-out flag (check() reads the flag after the frame)
+        blocks, threads = self._persistent_grid
+        wp.launch(kp.persistent_kernel(dev.is_cuda), dim=blocks * threads, block_dim=threads, device=dev,
+                  inputs=[self._material, 1, self.substeps, self.iterations, h, 1.0 / (h * h),
+                          max(0.0, 1.0 - self.damping * h), m.gravity, blocks * threads, blocks, self._sync,
+                          self._moving, m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.split_inv_mass,
+                          self._tets_at, m.inv_mass, m.kinematic, m.skin_scene, m.skin_nodes, m.skin_weights,
+                          m.hand_count, m.capsule_count, m.scene_hand_start, m.scene_hand_count, m.hand_capsule_start,
+                          m.hand_capsule_count, m.hand_smooth, m.hand_thickness, m.hand_mu_static, m.hand_mu_kinetic,
+                          control.pin_target0, control.pin_target1, self._lo, self._hi] + caps,
+                  outputs=[state_out.q, state_out.qd, state_out.contact, self._x_prev, self._plam, self._prot,
+                           self._delta, self._count, self._acc, self._src, self._capsule_now])
+
     def _alloc_tape(self, frames):
         """Buffers of the differentiable path: per frame slot, substep, iteration (and colour)."""
         m, dev = self.model, self.model.device
@@ -264,6 +327,8 @@ class SolverVolumetric(SolverBase):
             self._step_tape(state_in, state_out, control, dt)
         elif self.sequential:
             self._step_sequential(state_in, state_out, control, dt)
+        elif self.persistent:
+            self._step_persistent(state_in, state_out, control, dt)
         else:
             self._step_fast(state_in, state_out, control, dt)
         self.frame += 1
@@ -430,6 +495,10 @@ class SolverVolumetric(SolverBase):
         """Raise :class:`SolverError` if any node position of ``state`` is NaN/inf (naming the first node)."""
         from ...kernels import xpbd_frame as kf
 
+        if self.persistent and int(self._sync.numpy()[1]):
+            self._sync.zero_()  # reported once
+            raise SolverError("the persistent kernel's grid barrier timed out (its blocks were not all resident: "
+                              "another kernel held the GPU's SMs); run schedule='jacobi'")
         self._flag.zero_()
         wp.launch(kf.flag_nonfinite_vec3, dim=self.model.node_count, device=self.model.device, inputs=[state.q],
                   outputs=[self._flag], record_tape=False)

@@ -1,0 +1,278 @@
+"""The volumetric solver's persistent Jacobi frame (``Schedule.PERSISTENT``): one CUDA launch per frame.
+
+The passes of the JACOBI launches (kernels/xpbd_volumetric.py) run as phases of one kernel whose blocks are all
+resident at once, separated by software grid barriers (:func:`~decafsim.kernels.grid_barrier.grid_barrier_acq_rel`)
+instead of kernel boundaries. Every phase is a grid-stride loop over its items (nodes, moving tets, skin points),
+so item i is always handled by the same thread: a phase that only reads and writes its own items (the substep's
+end, then the next substep's prediction) needs no barrier before the next. Per substep:
+
+1. predict the nodes (kinematic ones to their targets), reset the skin's contact multipliers and the tets'
+   multipliers, write the substep's capsules with their cull spheres (:func:`capsules_now_strided`); barrier;
+2. ``iterations`` times: every moving tet (a tet with a free node; the others move nothing) projects its coupled
+   pair with mass splitting (Tonge et al. 2012; the split inverse masses) from the same positions and adds its node
+   corrections to ``delta`` (barrier); each node moves by delta / (its tet count), a constant the model holds
+   (barrier); with a hand: the skin contact (Eq. 19 on the embedded points) adds into ``delta`` / ``count``
+   (barrier) and each node applies the average (barrier);
+3. with a hand: friction (Jacobi, barrier), its apply (barrier), one more contact pass (barrier);
+4. apply, and v = (x - x_prev) / h times the damping factor.
+
+The corotated tets warm-start their polar rotation from the tet's previous projection
+(:func:`~decafsim.kernels.xpbd_tet.polar_rotation_warm`, as the CPU frame kernel), starting each frame from the
+rotation of F at the frame's start, so a frame stays a function of its input state. On the CPU the same kernel
+runs in one thread (``threads`` 1: every grid-stride loop walks all items, the barriers are no-ops): the reference
+the CUDA kernel is checked against. Forward only.
+"""
+
+import warp as wp
+
+from decafsim.kernels.capsule_sweep import inside_box
+from decafsim.kernels.grid_barrier import grid_barrier_acq_rel
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, capsules_now_strided, contact_hands_now
+from decafsim.kernels.xpbd_contact import near_hands as near_hands_now
+from decafsim.kernels.xpbd_embedded import apply_node, apply_node_to, embed, embedded_inverse_mass, scatter, skin_friction
+from decafsim.kernels.xpbd_tet import (
+    MATERIAL_NEOHOOKEAN,
+    polar_rotation,
+    polar_rotation_warm,
+    tet_corotated_from_f,
+    tet_deformation_gradient,
+    tet_neohookean_correction,
+)
+
+
+@wp.func
+def moving_tet_correction(material: int, warm_polar: int, t: int, c: int, tets: wp.array[wp.vec4i],
+                          dm_inv: wp.array[wp.mat33], rest_volume: wp.array[float], tet_mu: wp.array[float],
+                          tet_lambda: wp.array[float], inv_mass: wp.array[float], inv_h2: float,
+                          q: wp.array[wp.vec3], lam: wp.array[wp.vec2], rot: wp.array[wp.quat],
+                          delta: wp.array[wp.vec3]):
+    """Project tet ``t`` (moving tet ``c``) from ``q``: its node corrections into ``delta`` (atomics), its multipliers
+    ``lam[c]`` and (corotated, ``warm_polar``) its rotation ``rot[c]`` updated."""
+    e = tets[t]
+    v0 = rest_volume[t]
+    mu = tet_mu[t]
+    la = tet_lambda[t]
+    l = lam[c]
+    dm = dm_inv[t]
+    x0 = q[e[0]]
+    x1 = q[e[1]]
+    x2 = q[e[2]]
+    x3 = q[e[3]]
+    w0 = inv_mass[e[0]]
+    w1 = inv_mass[e[1]]
+    w2 = inv_mass[e[2]]
+    w3 = inv_mass[e[3]]
+    zero = wp.vec3(0.0, 0.0, 0.0)
+    d0, d1, d2, d3, dlh, dld = zero, zero, zero, zero, float(0.0), float(0.0)
+    if material == MATERIAL_NEOHOOKEAN:
+        d0, d1, d2, d3, dlh, dld = tet_neohookean_correction(
+            x0, x1, x2, x3, w0, w1, w2, w3, dm, 1.0 + mu / la, inv_h2 / (la * v0), inv_h2 / (mu * v0), l[0], l[1])
+    else:
+        f = tet_deformation_gradient(x0, x1, x2, x3, dm)
+        r = wp.mat33()
+        if warm_polar != 0:
+            r, rq = polar_rotation_warm(f, rot[c])
+            rot[c] = rq
+        else:
+            r = polar_rotation(f)
+        d0, d1, d2, d3, dlh, dld = tet_corotated_from_f(f, r, w0, w1, w2, w3, dm, inv_h2 / (la * v0),
+                                                        inv_h2 / (2.0 * mu * v0), l[0], l[1])
+    wp.atomic_add(delta, e[0], d0)
+    wp.atomic_add(delta, e[1], d1)
+    wp.atomic_add(delta, e[2], d2)
+    wp.atomic_add(delta, e[3], d3)
+    lam[c] = wp.vec2(l[0] + dlh, l[1] + dld)
+
+
+@wp.func
+def skin_contact_now(j: int, box_lo: wp.vec3, box_hi: wp.vec3, skin_scene: wp.array[wp.int32],
+                     skin_nodes: wp.array[wp.vec4i], skin_weights: wp.array[wp.vec4], inv_mass: wp.array[float],
+                     scene_hand_start: wp.array[wp.int32], scene_hand_count: wp.array[wp.int32],
+                     hand_capsule_start: wp.array[wp.int32], hand_capsule_count: wp.array[wp.int32],
+                     hand_smooth: wp.array[float], hand_thickness: wp.array[float], hand_lo: wp.array[wp.vec3],
+                     hand_hi: wp.array[wp.vec3], capsule_now: wp.array[wp.vec4], q: wp.array[wp.vec3],
+                     acc: wp.array[float], src: wp.array[wp.int32], delta: wp.array[wp.vec3], count: wp.array[float]):
+    """The hand contact of skin point ``j`` (Eq. 19 on the embedded point) with this substep's capsules, Jacobi:
+    its node corrections into ``delta`` / ``count`` (:func:`~decafsim.kernels.xpbd_embedded.scatter`). A point
+    outside the union box of the hands or every capsule's cull sphere touches no hand."""
+    nodes = skin_nodes[j]
+    w = skin_weights[j]
+    p = embed(nodes, w, q)
+    if inside_box(p, box_lo, box_hi):
+        b = skin_scene[j]
+        if near_hands_now(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+                          hand_lo, hand_hi, capsule_now):
+            big_w = embedded_inverse_mass(nodes, w, inv_mass)
+            if big_w > 0.0:
+                dp, dacc, sr = contact_hands_now(p, src[j], b, scene_hand_start, scene_hand_count, hand_capsule_start,
+                                                 hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
+                                                 capsule_now)
+                if dacc > 0.0:
+                    scatter(nodes, w, inv_mass, big_w, dp, delta, count)
+                    acc[j] = acc[j] + dacc
+                    src[j] = sr
+
+
+def _solve_volumetric_persistent(
+    material: int,
+    warm_polar: int,
+    substeps: int,
+    iterations: int,
+    h: float,
+    inv_h2: float,
+    damping_factor: float,
+    gravity: wp.vec3,
+    threads: int,
+    blocks: int,
+    sync: wp.array[wp.int32],
+    # Model:
+    moving: wp.array[wp.int32],
+    tets: wp.array[wp.vec4i],
+    dm_inv: wp.array[wp.mat33],
+    rest_volume: wp.array[float],
+    tet_mu: wp.array[float],
+    tet_lambda: wp.array[float],
+    split_inv_mass: wp.array[float],
+    tets_at: wp.array[float],
+    inv_mass: wp.array[float],
+    kinematic: wp.array[wp.int32],
+    skin_scene: wp.array[wp.int32],
+    skin_nodes: wp.array[wp.vec4i],
+    skin_weights: wp.array[wp.vec4],
+    hand_count: int,
+    capsule_count: int,
+    scene_hand_start: wp.array[wp.int32],
+    scene_hand_count: wp.array[wp.int32],
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    hand_mu_static: wp.array[float],
+    hand_mu_kinetic: wp.array[float],
+    # Control:
+    pin_target0: wp.array[wp.vec3],
+    pin_target1: wp.array[wp.vec3],
+    hand_lo: wp.array[wp.vec3],
+    hand_hi: wp.array[wp.vec3],
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    # State (in place: q, qd hold the input state; contact zeroed):
+    q: wp.array[wp.vec3],
+    qd: wp.array[wp.vec3],
+    contact: wp.array[float],
+    # Scratch:
+    x_prev: wp.array[wp.vec3],
+    lam: wp.array[wp.vec2],
+    rot: wp.array[wp.quat],
+    delta: wp.array[wp.vec3],
+    count: wp.array[float],
+    acc: wp.array[float],
+    src: wp.array[wp.int32],
+    capsule_now: wp.array[wp.vec4],
+):
+    """One frame of every scene in place (the module docstring's phases). Launch ``blocks`` x (``threads`` /
+    ``blocks``) threads, all resident, with ``sync`` zeroed (arrivals, timed-out flag); on the CPU one thread
+    (``threads`` = ``blocks`` = 1). ``moving`` [M]: the tets with a free node; ``lam`` [M], ``rot`` [M] are indexed
+    like it. ``tets_at`` [N]: the moving tets at each node (the tet pass's averaging count)."""
+    tid = wp.tid()
+    N = q.shape[0]
+    M = moving.shape[0]
+    SK = skin_nodes.shape[0]
+    arrived = int(0)
+    hands = hand_count > 0
+    box_lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)  # the union of the hands' boxes: outside it no point touches a hand
+    box_hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
+    for hh in range(hand_count):
+        box_lo = wp.min(box_lo, hand_lo[hh])
+        box_hi = wp.max(box_hi, hand_hi[hh])
+    if material != MATERIAL_NEOHOOKEAN and warm_polar != 0:
+        for c in range(tid, M, threads):
+            e = tets[moving[c]]
+            rot[c] = wp.quat_from_matrix(polar_rotation(
+                tet_deformation_gradient(q[e[0]], q[e[1]], q[e[2]], q[e[3]], dm_inv[moving[c]])))
+    for sub in range(substeps):
+        s0 = float(sub) / float(substeps)
+        s1 = float(sub + 1) / float(substeps)
+        for i in range(tid, N, threads):  # predict (the same thread finished node i's last substep)
+            x = q[i]
+            x_prev[i] = x
+            p = x
+            if kinematic[i] != 0:
+                p = pin_target0[i] * (1.0 - s1) + pin_target1[i] * s1
+            elif inv_mass[i] > 0.0:
+                p = x + (qd[i] + gravity * h) * h
+            q[i] = p
+        for j in range(tid, SK, threads):
+            acc[j] = 0.0
+            src[j] = SOURCE_NONE
+        for c in range(tid, M, threads):
+            lam[c] = wp.vec2(0.0, 0.0)
+        if hands:
+            capsules_now_strided(tid, threads, 0, hand_count, capsule_count, hand_capsule_start, hand_capsule_count,
+                                 hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s1, capsule_now)
+        arrived += blocks
+        grid_barrier_acq_rel(sync, arrived)
+        for it in range(iterations):
+            for c in range(tid, M, threads):
+                moving_tet_correction(material, warm_polar, moving[c], c, tets, dm_inv, rest_volume, tet_mu,
+                                      tet_lambda, split_inv_mass, inv_h2, q, lam, rot, delta)
+            arrived += blocks
+            grid_barrier_acq_rel(sync, arrived)
+            for i in range(tid, N, threads):
+                n_tets = tets_at[i]
+                if n_tets > 0.0:
+                    q[i] = q[i] + delta[i] / n_tets
+                    delta[i] = wp.vec3(0.0, 0.0, 0.0)
+            arrived += blocks
+            grid_barrier_acq_rel(sync, arrived)
+            if hands:
+                for j in range(tid, SK, threads):
+                    skin_contact_now(j, box_lo, box_hi, skin_scene, skin_nodes, skin_weights, inv_mass,
+                                     scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+                                     hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now, q, acc, src, delta,
+                                     count)
+                arrived += blocks
+                grid_barrier_acq_rel(sync, arrived)
+                for i in range(tid, N, threads):
+                    apply_node(i, q, delta, count)
+                arrived += blocks
+                grid_barrier_acq_rel(sync, arrived)
+        if hands:  # friction (Jacobi), its apply, then the contact pass after it (friction_skin's comment)
+            for j in range(tid, SK, threads):
+                skin_friction(j, skin_nodes, skin_weights, inv_mass, hand_capsule_start, hand_capsule_count,
+                              hand_smooth, hand_mu_static, hand_mu_kinetic, a0, b0, a1, b1, r0, r1, s0, s1, x_prev, q,
+                              acc, src, delta, count, contact)
+            arrived += blocks
+            grid_barrier_acq_rel(sync, arrived)
+            for i in range(tid, N, threads):
+                apply_node(i, q, delta, count)
+            arrived += blocks
+            grid_barrier_acq_rel(sync, arrived)
+            for j in range(tid, SK, threads):
+                skin_contact_now(j, box_lo, box_hi, skin_scene, skin_nodes, skin_weights, inv_mass, scene_hand_start,
+                                 scene_hand_count, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
+                                 hand_lo, hand_hi, capsule_now, q, acc, src, delta, count)
+            arrived += blocks
+            grid_barrier_acq_rel(sync, arrived)
+        for i in range(tid, N, threads):  # finish; the next substep's prediction of node i runs in this thread
+            p = apply_node_to(i, q, delta, count, 1, q)
+            qd[i] = (p - x_prev[i]) * (damping_factor / h)
+
+
+solve_volumetric_persistent = wp.kernel(_solve_volumetric_persistent, name="solve_volumetric_persistent",
+                                        enable_backward=False)
+_KERNELS = {False: solve_volumetric_persistent}
+
+
+def persistent_kernel(fast_math: bool = False):
+    """The persistent frame kernel, with CUDA's fast math (approximate division, square root and exponential,
+    denormals flushed to zero: its own module; Warp's CPU builds ignore it) or without."""
+    key = bool(fast_math)
+    if key not in _KERNELS:
+        _KERNELS[key] = wp.kernel(_solve_volumetric_persistent, name="solve_volumetric_persistent_fastmath",
+                                  module="unique", enable_backward=False, module_options={"fast_math": True})
+    return _KERNELS[key]
