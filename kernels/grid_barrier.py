@@ -8,7 +8,8 @@ after each barrier. The fences make every block's stores before the barrier visi
 block after it (and invalidate L1: loads after a barrier go to L2).
 
 If a block waits longer than ~1 s (blocks not co-resident), it sets ``sync[1] = 1`` and goes
-on; the solver turns that flag into a SolverError instead of hanging the GPU.
+on, and the acquire / release barrier's later waits of that launch fall through once they see the flag; the solver
+turns that flag into a SolverError instead of hanging the GPU.
 """
 
 import warp as wp
@@ -48,7 +49,10 @@ if (threadIdx.x == 0) {
     while (true) {  // the acquiring load orders this block's later loads after every block's release
         asm volatile("ld.acquire.gpu.global.s32 %0, [%1];" : "=r"(seen) : "l"(s) : "memory");
         if (seen >= target) break;
-        if (++spins > 256) __nanosleep(64);
+        if (++spins > 256) {
+            __nanosleep(64);
+            if (((volatile int*)s)[1]) break;  // an earlier barrier of this launch timed out: do not wait again
+        }
         if (spins > 20000000LL) { atomicExch(&s[1], 1); break; }
     }
 }

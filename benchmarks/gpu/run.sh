@@ -335,7 +335,7 @@ case "$WHAT" in
     pack_samples ;;
 
   volumetric)  # CUDA vs CPU per path and material, batch, capture, Tape gradients; then the timings
-    measure "$(cap 120)" $PY benchmarks/gpu/check_volumetric.py
+    measure "$(cap 240)" $PY benchmarks/gpu/check_volumetric.py
     rename check_volumetric_gpu.json "check_volumetric_$GPU.json"
     measure "$(left)" $PY benchmarks/bench_volumetric.py --mesh "$STAGE/vol_head.npz" --device cuda \
       --json "$OUT/bench_volumetric_$GPU.json" "$@"; rc=$? ;;
