@@ -99,3 +99,34 @@ def normal_tangential(force, x, centre):
     n = (x - centre) / np.linalg.norm(x - centre)
     normal = float(force @ n)
     return normal, float(np.linalg.norm(force - normal * n))
+
+
+def finger_press(head, schedule, frames=12):
+    """Two scenes of the check block, each pressed 2 mm deep by its own three-capsule finger (soft minimum of
+    2 mm, friction 0.5) that slides 2 mm along x while it presses: (solver, node positions [2 N, 3] float64,
+    contact flags [2, S])."""
+    from decafsim.sim.volumetric import VolumetricBuilder
+    from decafsim.solvers import SolverVolumetric
+
+    b = VolumetricBuilder()
+    b.add_head(head)
+    b.add_hand(3, friction_static=0.5, friction_kinetic=0.5, smooth=0.002)
+    b.replicate(2)
+    m = b.finalize("cpu")
+    solver = SolverVolumetric(m, substeps=10, iterations=10, damping=10.0, schedule=schedule)
+    sa, sb, c = m.state(), m.state(), m.control()
+    r = 0.004
+    centres = np.array([[0.015, 0.015], [0.026, 0.012]])
+    x_off = np.array([-0.006, 0.0, 0.006])
+    for f in range(frames):
+        s = min(1.0, (f + 1) / 8)
+        a, bb = [], []
+        for cx, cy in centres:
+            for dx in x_off:
+                p = np.array([cx + dx + 0.002 * s, cy, 0.012 + r - 0.002 * s])
+                a.append(p - [0.002, 0.0, 0.0])
+                bb.append(p + [0.002, 0.0, 0.0])
+        c.set_hand(np.array(a, np.float32), np.array(bb, np.float32), np.full((6, 2), r, np.float32))
+        solver.step(sa, sb, c, 0.02)
+        sa, sb = sb, sa
+    return solver, sa.q.numpy().astype(np.float64), sa.contact.numpy().reshape(2, -1)

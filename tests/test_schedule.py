@@ -123,7 +123,7 @@ def test_block_starts_at_64_scenes():
 
 def _volumetric_table(requested, cuda, grad):
     S = Schedule
-    if requested in (S.BLOCK, S.PERSISTENT):
+    if requested is S.BLOCK:
         return "error"
     if grad:
         return {S.AUTO: S.COLOURED, S.COLOURED: S.COLOURED, S.JACOBI: S.JACOBI}.get(requested, "error")
@@ -141,16 +141,16 @@ VOLUMETRIC_CASES = list(itertools.product(Schedule, (False, True), (False, True)
                          ids=[f"{r.value}-{'cuda' if c else 'cpu'}-{'grad' if g else 'fwd'}" for r, c, g in VOLUMETRIC_CASES])
 def test_choose_volumetric_follows_the_documented_table(requested, cuda, grad):
     """choose_volumetric on every requested schedule, device and requires_grad: SEQUENTIAL on the CPU, JACOBI on
-    CUDA and COLOURED differentiable for AUTO; BLOCK and PERSISTENT refused naming the schedules it runs; SEQUENTIAL
-    refused on CUDA and for a differentiable model."""
+    CUDA and COLOURED differentiable for AUTO; BLOCK refused naming the schedules it runs; SEQUENTIAL refused on CUDA
+    and for a differentiable model, PERSISTENT for a differentiable one (on the CPU it runs its one-thread reference)."""
     want = _volumetric_table(requested, cuda, grad)
     if want == "error":
         with pytest.raises(SolverError) as err:
             choose_volumetric(requested, device_is_cuda=cuda, requires_grad=grad)
         msg = str(err.value)
         assert requested.value in msg, msg
-        if requested in (Schedule.BLOCK, Schedule.PERSISTENT):
-            assert all(s in msg for s in ("auto", "sequential", "coloured", "jacobi")), msg
+        if requested is Schedule.BLOCK:
+            assert all(s in msg for s in ("auto", "sequential", "coloured", "jacobi", "persistent")), msg
         elif grad:
             assert "requires_grad" in msg, msg
         else:
@@ -251,17 +251,16 @@ def test_solver_xpbd_schedule_on_cpu():
 
 def test_solver_volumetric_schedule_on_cpu():
     """SolverVolumetric(model) runs SEQUENTIAL on the CPU, COLOURED for a differentiable model; COLOURED and JACOBI
-    on request; BLOCK and PERSISTENT are refused."""
+    on request, and PERSISTENT (its one-thread reference, Jacobi); BLOCK is refused."""
     m = _volumetric()
     s = SolverVolumetric(m, substeps=2, iterations=2)
     assert s.schedule is Schedule.SEQUENTIAL and s.method == "gauss_seidel" and s.schedule_reason, s.schedule_reason
     assert isinstance(s, SolverBase)
-    for name in (Schedule.SEQUENTIAL, Schedule.COLOURED, Schedule.JACOBI):
+    for name in (Schedule.SEQUENTIAL, Schedule.COLOURED, Schedule.JACOBI, Schedule.PERSISTENT):
         s = SolverVolumetric(m, schedule=name.value, substeps=2, iterations=2)
         assert s.schedule is name and s.method == name.method, (name, s.schedule)
-    for name in ("block", "persistent"):
-        with pytest.raises(SolverError, match="SolverVolumetric runs the schedules"):
-            SolverVolumetric(m, schedule=name)
+    with pytest.raises(SolverError, match="SolverVolumetric runs the schedules"):
+        SolverVolumetric(m, schedule="block")
     g = _volumetric(requires_grad=True)
     assert SolverVolumetric(g, substeps=2, iterations=2).schedule is Schedule.COLOURED
     assert SolverVolumetric(g, schedule="jacobi", substeps=2, iterations=2).schedule is Schedule.JACOBI

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import warp as wp
 from decafsim.kernels.xpbd_tet import polar_rotation_warm
-from shapes import CHECK_BLOCK_YOUNGS, check_block
+from shapes import CHECK_BLOCK_YOUNGS, check_block, finger_press
 from shapes import tet_block as block
 
 from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead
@@ -128,33 +128,6 @@ def _quat_matrix(q):
         np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1)], axis=1)
 
 
-def _finger_press(head, schedule, frames=12):
-    """Two scenes of the check block, each pressed 2 mm deep by its own three-capsule finger (soft minimum of
-    2 mm, friction 0.5) that slides 2 mm along x while it presses."""
-    b = VolumetricBuilder()
-    b.add_head(head)
-    b.add_hand(3, friction_static=0.5, friction_kinetic=0.5, smooth=0.002)
-    b.replicate(2)
-    m = b.finalize("cpu")
-    solver = SolverVolumetric(m, substeps=10, iterations=10, damping=10.0, schedule=schedule)
-    sa, sb, c = m.state(), m.state(), m.control()
-    r = 0.004
-    centres = np.array([[0.015, 0.015], [0.026, 0.012]])
-    x_off = np.array([-0.006, 0.0, 0.006])
-    for f in range(frames):
-        s = min(1.0, (f + 1) / 8)
-        a, bb = [], []
-        for cx, cy in centres:
-            for dx in x_off:
-                p = np.array([cx + dx + 0.002 * s, cy, 0.012 + r - 0.002 * s])
-                a.append(p - [0.002, 0.0, 0.0])
-                bb.append(p + [0.002, 0.0, 0.0])
-        c.set_hand(np.array(a, np.float32), np.array(bb, np.float32), np.full((6, 2), r, np.float32))
-        solver.step(sa, sb, c, 0.02)
-        sa, sb = sb, sa
-    return solver, sa.q.numpy().astype(np.float64), sa.contact.numpy().reshape(2, -1)
-
-
 def test_finger_press_equals_the_coloured_launches_in_a_batch():
     """The frame kernel's contact (the substep's capsules with their cull spheres, corrections applied to the
     nodes of the touched skin points) and its SIMD groups give the coloured launches' positions within float32, in
@@ -163,9 +136,9 @@ def test_finger_press_equals_the_coloured_launches_in_a_batch():
     E0, E1 = CHECK_BLOCK_YOUNGS
     head = VolumetricHead.from_tets(P, T, kinematic=base, skin_V=P[top], skin_F=np.zeros((0, 3), np.int64),
                                     youngs_modulus=E0 ** (1 - s) * E1 ** s, poisson_ratio=0.45)
-    seq_solver, seq, contact = _finger_press(head, "sequential")
+    seq_solver, seq, contact = finger_press(head, "sequential")
     assert seq_solver.schedule is Schedule.SEQUENTIAL
-    _, col, _ = _finger_press(head, "coloured")
+    _, col, _ = finger_press(head, "coloured")
     rest = np.tile(P, (2, 1))
     moved = np.abs(col - rest).max(axis=1).reshape(2, -1).max(axis=1)
     assert (moved > 1.5e-3).all() and (contact.sum(axis=1) >= 3).all(), (

@@ -1,0 +1,83 @@
+"""SolverVolumetric's persistent Jacobi frame (Schedule.PERSISTENT, kernels/xpbd_tet_persistent.py) run in one CPU
+thread, its reference: the JACOBI launches' iteration in every phase (a batched finger press with friction, the
+check block under gravity in both materials), only the moving tets swept, and the settings it refuses. CUDA against
+this reference: benchmarks/gpu/check_volumetric.py."""
+
+import numpy as np
+import pytest
+import warp as wp
+from shapes import CHECK_BLOCK_YOUNGS, check_block, finger_press
+
+from decafsim.errors import SolverError
+from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead
+from decafsim.solvers import Schedule, SolverVolumetric
+
+wp.config.log_level = wp.LOG_WARNING
+
+
+def _head(kinematic_below):
+    P, T, base, top, s = check_block()
+    kinematic = base if kinematic_below is None else P[:, 2] < kinematic_below
+    E0, E1 = CHECK_BLOCK_YOUNGS
+    return P, T, VolumetricHead.from_tets(P, T, kinematic=kinematic, skin_V=P[top], skin_F=np.zeros((0, 3), np.int64),
+                                          youngs_modulus=E0 ** (1 - s) * E1 ** s, poisson_ratio=0.45)
+
+
+def test_finger_press_equals_the_jacobi_launches_in_a_batch():
+    """Two scenes pressed 2 mm and slid by three-capsule fingers with friction: the one-thread persistent kernel
+    (grid-stride phases, constant tet counts, warm-started rotations, the substep's capsules with cull spheres)
+    ends where the JACOBI launches do, with the same skin points in contact (measured 7.5 nm apart after 3.4 mm;
+    1e-7 m is ~30 float32 steps of the block's 30 mm coordinates)."""
+    P, _, head = _head(None)
+    solver, x, contact = finger_press(head, "persistent")
+    assert solver.schedule is Schedule.PERSISTENT and solver._persistent_grid == (1, 1)
+    _, x_ref, contact_ref = finger_press(head, "jacobi")
+    moved = np.abs(x_ref - np.tile(P, (2, 1))).max()
+    assert moved > 1.5e-3 and (contact_ref.sum(axis=1) >= 3).all(), (
+        f"setup: the presses should move the block ~2 mm with several points in contact: {moved * 1e3:.3f} mm, "
+        f"{contact_ref.sum(axis=1)} in contact")
+    err = np.abs(x - x_ref).max()
+    assert err < 1e-7, f"persistent vs jacobi finger press differ by {err * 1e9:.2f} nm (moved {moved * 1e3:.3f} mm)"
+    assert np.array_equal(contact, contact_ref), f"contact flags differ: {contact.sum(axis=1)} vs {contact_ref.sum(axis=1)}"
+
+
+@pytest.mark.parametrize("material, substeps", [("corotated", 10), ("neohookean", 25)])
+def test_gravity_sag_equals_the_jacobi_launches_and_skips_static_tets(material, substeps):
+    """The check block on its two lowest node layers under gravity, no hand: the kernel's predict / tets / apply /
+    finish phases give the JACOBI launches' nodes (measured: the same bits for the stable Neo-Hookean pair, 3.7 nm
+    for the warm-started corotated rotations, on a ~55 um sag), sweeping only the tets with a free node."""
+    P, T, head = _head(0.0041)
+    out = {}
+    for schedule in ("persistent", "jacobi"):
+        b = VolumetricBuilder(gravity=(0.0, 0.0, -9.81))
+        b.add_head(head)
+        m = b.finalize("cpu")
+        solver = SolverVolumetric(m, substeps=substeps, iterations=10, damping=10.0, schedule=schedule, material=material)
+        sa, sb, c = m.state(), m.state(), m.control()
+        for _ in range(10):
+            solver.step(sa, sb, c, 0.02)
+            sa, sb = sb, sa
+        out[schedule] = sa.q.numpy().astype(np.float64)
+        if schedule == "persistent":
+            moving = (m.inv_mass.numpy()[T] > 0.0).any(axis=1)
+            assert solver.moving_tet_count == moving.sum() < len(T), (solver.moving_tet_count, moving.sum(), len(T))
+            at = np.bincount(T[moving].ravel(), minlength=len(P))
+            assert np.array_equal(solver._tets_at.numpy(), at), "tets_at is not the moving tets' count per node"
+    sag = np.abs(out["jacobi"] - P).max()
+    assert 2e-5 < sag < 5e-4, f"setup: the block should sag tens of um, sagged {sag * 1e6:.2f} um"
+    err = np.abs(out["persistent"] - out["jacobi"]).max()
+    assert err < 2e-8, f"{material}: persistent vs jacobi sag differ by {err * 1e9:.2f} nm (sag {sag * 1e6:.2f} um)"
+
+
+def test_persistent_refuses_a_differentiable_model_and_bad_block_sizes():
+    """A differentiable model has no persistent path (it is forward only); the block size must be a warp multiple
+    in [32, 1024]: one-line SolverErrors naming what to use."""
+    _, _, head = _head(None)
+    b = VolumetricBuilder()
+    b.add_head(head)
+    with pytest.raises(SolverError, match="not differentiable.*'coloured' or 'jacobi'"):
+        SolverVolumetric(b.finalize("cpu", requires_grad=True), schedule="persistent")
+    m = b.finalize("cpu")
+    for bad in (16, 100, 2048, 64.0):
+        with pytest.raises(SolverError, match="persistent_threads must be a multiple of 32"):
+            SolverVolumetric(m, schedule="persistent", persistent_threads=bad)
