@@ -108,15 +108,17 @@ def _kernel_times(step, states, device):
 
 
 def run(mesh, *, device, frames, substeps, iterations, material, schedules=None, newton_peer=True, nohand=(),
-        kernel_times=False):
+        kernel_times=False, scenes=1):
     """``schedules``: SolverVolumetric's to time (default :func:`default_schedules`; 'persistent:T' for T threads per
     block). The record's ``volumetric_ms_per_frame`` is the device's Gauss-Seidel path (SEQUENTIAL on the CPU,
     COLOURED on CUDA), as in earlier results; every other schedule S gives ``volumetric_S_ms_per_frame``, and each of
     ``nohand`` ``volumetric_S_nohand_ms_per_frame`` on the same head without the hand (Newton's problem).
-    ``kernel_times`` (CUDA): ``kernel_ms_S``, each kernel's GPU ms in one eager frame."""
+    ``kernel_times`` (CUDA): ``kernel_ms_S``, each kernel's GPU ms in one eager frame. ``scenes`` > 1: that many
+    heads in one model (scene k's hand ``k`` frames ahead in the cycle) and Newton's replicated worlds, no surface
+    head; the times are per frame of all heads."""
     from decafsim.sim.scene import SceneBuilder
     from decafsim.solvers import SolverVolumetric, SolverXPBD
-    from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead, lame_parameters
+    from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead
 
     z = np.load(mesh)
     dev = wp.get_device(device)
@@ -129,7 +131,7 @@ def run(mesh, *, device, frames, substeps, iterations, material, schedules=None,
     rec = dict(device=str(dev), device_name=dev.name, platform=platform.processor() or platform.machine(),
                tets=vh.tet_count, nodes=vh.node_count, skin_vertices=vh.skin_vertex_count,
                kinematic_nodes=int(vh.kinematic.sum()), substeps=substeps, iterations=iterations, material=material,
-               frames=frames, warp=wp.config.version)
+               frames=frames, scenes=int(scenes), warp=wp.config.version)
 
     gauss_seidel = default_schedules(dev)[0]
     rec["volumetric_schedules"] = {}
@@ -139,14 +141,16 @@ def run(mesh, *, device, frames, substeps, iterations, material, schedules=None,
         b.add_head(vh)
         if with_hand:
             b.add_hand(C, smooth=float(z["smooth"]))
+        if scenes > 1:
+            b.replicate(int(scenes))
         m = b.finalize(dev)
         st = [m.state(), m.state()]
         ctl = m.control()
 
         def vhand(f):
             if with_hand:
-                k = f % CYCLE
-                ctl.set_hand(ca[k], cb[k], cr[k])
+                k = (f + np.arange(scenes)) % CYCLE
+                ctl.set_hand(ca[k].reshape(-1, 3), cb[k].reshape(-1, 3), cr[k].reshape(-1, 2))
 
         schedule, options, suffix = _schedule_spec(spec)
         solver = SolverVolumetric(m, substeps=substeps, iterations=iterations, schedule=schedule, material=material,
@@ -166,6 +170,9 @@ def run(mesh, *, device, frames, substeps, iterations, material, schedules=None,
     rec["graph_replay"] = bool(dev.is_cuda)
     rec["volumetric_colours"] = m.colour_count
 
+    if scenes > 1:
+        _newton(rec, vh, dev, dt, substeps, iterations, frames, scenes, newton_peer)
+        return rec
     sb = SceneBuilder()
     sb.add_head(z["skin_V"], z["skin_F"], stiffness=z["stiffness"], pinned=z["neck"],
                 track_weight=0.01 * np.maximum(z["stiffness"], 0.05))
@@ -185,51 +192,62 @@ def run(mesh, *, device, frames, substeps, iterations, material, schedules=None,
     rec["surface_ms_per_frame"] = _time_frames(sstep, frames, dev)
     rec["surface_vertices"] = int(len(z["skin_V"]))
 
-    if newton_peer:
-        try:
-            import newton
-        except ImportError:
-            newton = None
-        if newton is not None:
-            mu, lam = lame_parameters(vh.youngs_modulus, vh.poisson_ratio)
-            with wp.ScopedDevice(dev):
-                nb = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
-                nb.add_soft_mesh(pos=wp.vec3(0.0, 0.0, 0.0), rot=wp.quat_identity(), scale=1.0, vel=wp.vec3(0.0, 0.0, 0.0),
-                                 vertices=[wp.vec3(*map(float, v)) for v in vh.nodes], indices=vh.tets.reshape(-1).tolist(),
-                                 density=vh.density, k_mu=mu, k_lambda=lam, k_damp=0.0, particle_radius=0.0)
-                for i in np.flatnonzero(vh.kinematic):
-                    nb.particle_mass[int(i)] = 0.0
-                nm_xpbd = nb.finalize()
-                nb.color()  # SolverVBD solves the particles colour by colour
-                nm_vbd = nb.finalize()
-                h = dt / substeps
-                for name, nm, make in (("newton", nm_xpbd, lambda m: newton.solvers.SolverXPBD(m, iterations=iterations)),
-                                       ("newton_vbd", nm_vbd, lambda m: newton.solvers.SolverVBD(m, iterations=iterations))):
-                    ns = make(nm)
-                    n0, n1 = nm.state(), nm.state()
-                    nc = nm.control()
-
-                    def nframe():
-                        nonlocal n0, n1
-                        for _ in range(substeps):
-                            n0.clear_forces()
-                            ns.step(n0, n1, nc, None, h)
-                            n0, n1 = n1, n0
-
-                    nframe()  # compile
-                    graph = None
-                    if dev.is_cuda:
-                        with wp.ScopedCapture() as cap:
-                            nframe()
-                        graph = cap.graph
-                    rec[f"{name}_ms_per_frame"] = _time_frames(lambda f: wp.capture_launch(graph) if graph else nframe(),
-                                                              frames, dev)
-                    q = n0.particle_q.numpy()
-                    rec[f"{name}_finite"] = bool(np.isfinite(q).all())
-                rec["newton_version"] = newton.__version__
-                rec["newton_note"] = ("SolverXPBD and SolverVBD tets (k_mu, k_lambda per tet), same masses/kinematic nodes, "
-                                      "no hand contact")
+    _newton(rec, vh, dev, dt, substeps, iterations, frames, scenes, newton_peer)
     return rec
+
+
+def _newton(rec, vh, dev, dt, substeps, iterations, frames, scenes, newton_peer):
+    """Newton's SolverXPBD and SolverVBD on the same tets (``scenes`` replicated worlds) into ``rec``: captured as one
+    graph per frame, as Newton's examples run."""
+    if not newton_peer:
+        return
+    try:
+        import newton
+    except ImportError:
+        return
+    from decafsim.sim.volumetric import lame_parameters
+
+    mu, lam = lame_parameters(vh.youngs_modulus, vh.poisson_ratio)
+    with wp.ScopedDevice(dev):
+        head = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+        head.add_soft_mesh(pos=wp.vec3(0.0, 0.0, 0.0), rot=wp.quat_identity(), scale=1.0, vel=wp.vec3(0.0, 0.0, 0.0),
+                           vertices=[wp.vec3(*map(float, v)) for v in vh.nodes], indices=vh.tets.reshape(-1).tolist(),
+                           density=vh.density, k_mu=mu, k_lambda=lam, k_damp=0.0, particle_radius=0.0)
+        for i in np.flatnonzero(vh.kinematic):
+            head.particle_mass[int(i)] = 0.0
+        nb = head
+        if scenes > 1:
+            nb = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
+            nb.replicate(head, int(scenes))
+        nm_xpbd = nb.finalize()
+        nb.color()  # SolverVBD solves the particles colour by colour
+        nm_vbd = nb.finalize()
+        h = dt / substeps
+        for name, nm, make in (("newton", nm_xpbd, lambda m: newton.solvers.SolverXPBD(m, iterations=iterations)),
+                               ("newton_vbd", nm_vbd, lambda m: newton.solvers.SolverVBD(m, iterations=iterations))):
+            ns = make(nm)
+            n0, n1 = nm.state(), nm.state()
+            nc = nm.control()
+
+            def nframe():
+                nonlocal n0, n1
+                for _ in range(substeps):
+                    n0.clear_forces()
+                    ns.step(n0, n1, nc, None, h)
+                    n0, n1 = n1, n0
+
+            nframe()  # compile
+            graph = None
+            if dev.is_cuda:
+                with wp.ScopedCapture() as cap:
+                    nframe()
+                graph = cap.graph
+            rec[f"{name}_ms_per_frame"] = _time_frames(lambda f: wp.capture_launch(graph) if graph else nframe(),
+                                                      frames, dev)
+            rec[f"{name}_finite"] = bool(np.isfinite(n0.particle_q.numpy()).all())
+        rec["newton_version"] = newton.__version__
+        rec["newton_note"] = ("SolverXPBD and SolverVBD tets (k_mu, k_lambda per tet), same masses/kinematic nodes, "
+                              "no hand contact" + (f", {scenes} replicated worlds" if scenes > 1 else ""))
 
 
 def main(argv=None):
@@ -248,6 +266,7 @@ def main(argv=None):
     ap.add_argument("--nohand", default="",
                     help="comma list of schedules also timed on the head without the hand (Newton's problem)")
     ap.add_argument("--kernel-times", action="store_true", help="CUDA: each kernel's GPU ms in one eager frame")
+    ap.add_argument("--scenes", type=int, default=1, help="heads in one model (and Newton's replicated worlds)")
     ap.add_argument("--no-newton", action="store_true")
     ap.add_argument("--json")
     args = ap.parse_args(argv)
@@ -262,7 +281,7 @@ def main(argv=None):
     rec = run(mesh, device=args.device, frames=args.frames, substeps=args.substeps, iterations=args.iterations,
               material=args.material, schedules=tuple(args.schedules.split(",")) if args.schedules else None,
               newton_peer=not args.no_newton, nohand=tuple(x for x in args.nohand.split(",") if x),
-              kernel_times=args.kernel_times)
+              kernel_times=args.kernel_times, scenes=args.scenes)
     for k, v in rec.items():
         print(f"{k:>26}: {v}")
     if args.json:
