@@ -125,12 +125,15 @@ def roofline(res, filt="h100"):
 
 
 def bench_volumetric(res, filt=None):
-    rows = [[device(r), count(r.get("tets")), r.get("material", ""), ms(r.get("volumetric_ms_per_frame")),
-             ms(r.get("volumetric_jacobi_ms_per_frame")), ms(r.get("surface_ms_per_frame")),
-             ms(r.get("newton_ms_per_frame")), f"`{commit(r)}`"]
+    rows = [[device(r), count(r.get("scenes", 1)), count(r.get("tets")), r.get("material", ""),
+             ms(r.get("volumetric_ms_per_frame")), ms(r.get("volumetric_jacobi_ms_per_frame")),
+             ms(r.get("volumetric_persistent_ms_per_frame")), ms(r.get("volumetric_persistent_nohand_ms_per_frame")),
+             ms(r.get("surface_ms_per_frame")), ms(r.get("newton_ms_per_frame")), ms(r.get("newton_vbd_ms_per_frame")),
+             f"`{commit(r)}`"]
             for _, r in select(res, "bench_volumetric_", filt)]
-    header = ["device", ">tets", "material", ">volumetric GS ms/frame", ">volumetric Jacobi ms/frame",
-              ">surface SolverXPBD ms/frame", ">Newton tets ms/frame (no hand)", "commit"]
+    header = ["device", ">heads", ">tets", "material", ">volumetric GS ms/frame", ">Jacobi launches", ">persistent",
+              ">persistent, no hand", ">surface SolverXPBD", ">Newton tet XPBD (no hand)", ">Newton VBD (no hand)",
+              "commit"]
     return table(header, rows) if rows else nothing("bench_volumetric")
 
 
@@ -203,8 +206,12 @@ def _check_solver(r):
 def _check_volumetric(r):
     paths = "; ".join(f"{k} {v['max_abs_diff_m']:.1e} m" for k, v in r.get("paths", {}).items())
     g = r.get("grad", {})
+    persistent = ""
+    if "batch_vs_alone_persistent_m" in r:
+        persistent = (f" (persistent: {sci(r['batch_vs_alone_persistent_m'])} m, "
+                      f"{sci(r.get('capture_vs_eager_persistent_m'))} m)")
     return (f"CUDA vs CPU: {paths}; batch vs alone {sci(r.get('batch_vs_alone_m'))} m, capture vs eager "
-            f"{sci(r.get('capture_vs_eager_m'))} m; Tape gradients d loss / d E {sci(g.get('dE_rel_diff'))}, "
+            f"{sci(r.get('capture_vs_eager_m'))} m{persistent}; Tape gradients d loss / d E {sci(g.get('dE_rel_diff'))}, "
             f"d loss / d translation {sci(g.get('dtranslation_rel_diff'))} (relative)")
 
 
