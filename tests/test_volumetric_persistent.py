@@ -11,6 +11,7 @@ from shapes import CHECK_BLOCK_YOUNGS, check_block, finger_press
 from decafsim.errors import SolverError
 from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead
 from decafsim.solvers import Schedule, SolverVolumetric
+from decafsim.solvers.volumetric.solver import PERSISTENT_MAX_THREADS, persistent_grid
 
 wp.config.log_level = wp.LOG_WARNING
 
@@ -81,3 +82,18 @@ def test_persistent_refuses_a_differentiable_model_and_bad_block_sizes():
     for bad in (16, 100, 2048, 64.0):
         with pytest.raises(SolverError, match="persistent_threads must be a multiple of 32"):
             SolverVolumetric(m, schedule="persistent", persistent_threads=bad)
+
+
+@pytest.mark.parametrize("work, sms", [(23_824, 132), (23_824, 78), (1_000, 132), (6_099_000, 132), (1, 132)])
+def test_persistent_grid_keeps_one_block_per_sm_and_covers_the_work(work, sms):
+    """The CUDA grid (host arithmetic): at most one block per SM (all resident, the grid barriers' premise), blocks a
+    warp multiple of at least 64 threads and at most PERSISTENT_MAX_THREADS, one item per thread wherever the SMs
+    hold that many (the default head's 23,824 moving tets on an H100's 132 SMs: 125 blocks of 192), and an explicit
+    block size kept."""
+    blocks, threads = persistent_grid(work, sms)
+    assert 1 <= blocks <= sms and threads % 32 == 0 and 64 <= threads <= PERSISTENT_MAX_THREADS, (blocks, threads)
+    assert blocks * threads >= min(work, sms * PERSISTENT_MAX_THREADS), (work, blocks, threads)
+    assert (blocks - 1) * threads < work, f"a whole block without work: {blocks} x {threads} for {work}"
+    if (work, sms) == (23_824, 132):
+        assert (blocks, threads) == (125, 192), (blocks, threads)
+    assert persistent_grid(work, sms, 128)[1] == 128

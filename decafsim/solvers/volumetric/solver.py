@@ -31,7 +31,20 @@ _MATERIALS = {"corotated": 0, "neohookean": 1}  # kernels/xpbd_tet.py MATERIAL_*
 
 PERSISTENT_MAX_THREADS = 256
 """The persistent kernel's largest default block: one block per SM, so every block is resident at ~100 registers
-per thread (benchmarks/gpu/kernel_registers.py); more work than SMs x this many threads loops in each thread."""
+per thread (benchmarks/gpu/kernel_registers.py: 127 without fast math); more work than SMs x this many threads loops
+in each thread."""
+
+
+def persistent_grid(work: int, sm_count: int, block_threads=None) -> tuple[int, int]:
+    """(blocks, threads per block) of the persistent kernel for ``work`` items in its largest phase (moving tets,
+    nodes or skin points): at most one block per SM, so all are resident; ``block_threads`` None gives each thread
+    one item where SMs x PERSISTENT_MAX_THREADS suffice (a multiple of 32, at least 64), else the largest block and
+    grid-stride loops."""
+    if block_threads is None:
+        per_sm = -(-int(work) // int(sm_count))
+        block_threads = min(max(32 * -(-per_sm // 32), 64), PERSISTENT_MAX_THREADS)
+    return min(int(sm_count), max(-(-int(work) // int(block_threads)), 1)), int(block_threads)
+
 
 NEOHOOKEAN_STEP_LIMIT = 2.0
 """Largest stability number, max over tets t and their nodes k of mu_t V_t^(1/3) h^2 w_k (w_k: the inverse mass the
@@ -169,14 +182,8 @@ class SolverVolumetric(SolverBase):
         self._prot = wp.zeros(max(M, 1), dtype=wp.quat, device=dev)
         self._capsule_now = wp.zeros(3 * max(m.capsule_count, 1), dtype=wp.vec4, device=dev)  # xpbd_contact.NOW_STRIDE
         self._sync = wp.zeros(2, dtype=wp.int32, device=dev)  # grid barrier: arrivals, timed-out flag
-        if dev.is_cuda:
-            sms = int(dev.sm_count)
-            work = max(M, m.node_count, m.skin_count)
-            if block_threads is None:
-                block_threads = min(max(-(-(-(-work // sms)) // 32) * 32, 64), PERSISTENT_MAX_THREADS)
-            self._persistent_grid = (min(sms, -(-work // block_threads)), int(block_threads))
-        else:
-            self._persistent_grid = (1, 1)
+        work = max(M, m.node_count, m.skin_count)
+        self._persistent_grid = persistent_grid(work, int(dev.sm_count), block_threads) if dev.is_cuda else (1, 1)
 
     def _alloc_skin_colours(self):
         """Skin points coloured so that no two of a colour share a node of nonzero weight (greedy, all scenes at
