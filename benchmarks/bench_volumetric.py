@@ -107,13 +107,23 @@ def _kernel_times(step, states, device):
     return {k: round(v, 4) for k, v in sorted(sums.items(), key=lambda kv: -kv[1])}
 
 
+PHASES = ("predict+finish", "predict wait", "tets", "tets wait", "tets apply", "apply wait", "contact", "contact wait",
+          "contact apply", "contact apply wait", "friction+post contact", "frame")
+
+
+def _phase_cycles(cycles):
+    """{phase: [mean, max] over blocks} of a persistent frame's per-block cycle counters (profile_frame)."""
+    return {name: [round(float(cycles[:, k].mean())), int(cycles[:, k].max())] for k, name in enumerate(PHASES)}
+
+
 def run(mesh, *, device, frames, substeps, iterations, material, schedules=None, newton_peer=True, nohand=(),
         kernel_times=False, scenes=1):
     """``schedules``: SolverVolumetric's to time (default :func:`default_schedules`; 'persistent:T' for T threads per
     block). The record's ``volumetric_ms_per_frame`` is the device's Gauss-Seidel path (SEQUENTIAL on the CPU,
     COLOURED on CUDA), as in earlier results; every other schedule S gives ``volumetric_S_ms_per_frame``, and each of
     ``nohand`` ``volumetric_S_nohand_ms_per_frame`` on the same head without the hand (Newton's problem).
-    ``kernel_times`` (CUDA): ``kernel_ms_S``, each kernel's GPU ms in one eager frame. ``scenes`` > 1: that many
+    ``kernel_times`` (CUDA): ``kernel_ms_S``, each kernel's GPU ms in one eager frame, and for PERSISTENT
+    ``phase_cycles_S``, each phase's cycles per frame (mean and max over blocks; thread 0's own work, then its wait). ``scenes`` > 1: that many
     heads in one model (scene k's hand ``k`` frames ahead in the cycle) and Newton's replicated worlds, no surface
     head; the times are per frame of all heads."""
     from decafsim.sim.scene import SceneBuilder
@@ -166,6 +176,9 @@ def run(mesh, *, device, frames, substeps, iterations, material, schedules=None,
                else f"volumetric_{ran}{suffix}{'' if with_hand else '_nohand'}_ms_per_frame")
         rec[key] = _time_frames(vstep, frames, dev)
         solver.check(st[frames % 2])  # non-finite nodes, or a persistent grid barrier that timed out
+        if kernel_times and dev.is_cuda and ran == "persistent":
+            rec[f"phase_cycles_{schedule}{suffix}{'' if with_hand else '_nohand'}"] = _phase_cycles(
+                solver.profile_frame(st[0], st[1], ctl, dt))
         rec["volumetric_schedules"][spec + ("" if with_hand else " (no hand)")] = f"{ran}: {solver.schedule_reason}"
     rec["graph_replay"] = bool(dev.is_cuda)
     rec["volumetric_colours"] = m.colour_count
@@ -265,7 +278,8 @@ def main(argv=None):
                          "on CUDA, jacobi, and persistent on CUDA; 'persistent:T' for T threads per block)")
     ap.add_argument("--nohand", default="",
                     help="comma list of schedules also timed on the head without the hand (Newton's problem)")
-    ap.add_argument("--kernel-times", action="store_true", help="CUDA: each kernel's GPU ms in one eager frame")
+    ap.add_argument("--kernel-times", action="store_true",
+                    help="CUDA: each kernel's GPU ms in one eager frame, and the persistent kernel's phase cycles")
     ap.add_argument("--scenes", type=int, default=1, help="heads in one model (and Newton's replicated worlds)")
     ap.add_argument("--no-newton", action="store_true")
     ap.add_argument("--json")

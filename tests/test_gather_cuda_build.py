@@ -16,18 +16,7 @@ import pytest
 import warp as wp
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "gpu"))
-from kernel_registers import blocks_per_sm, register_counts  # noqa: E402
-
-
-def _cubin_registers(module):
-    import glob
-
-    with tempfile.TemporaryDirectory() as out:
-        wp.compile_aot_module(module, arch=90, module_dir=out, use_ptx=False)  # the wheel ships NVRTC
-        counts = {}
-        for f in glob.glob(os.path.join(out, "*.cubin")):
-            counts.update(register_counts(f))
-    return counts
+from kernel_registers import blocks_per_sm, cubin_registers as _cubin_registers  # noqa: E402
 
 
 def test_blocks_per_sm_follows_the_drivers_limits():

@@ -3,6 +3,9 @@ thread, its reference: the JACOBI launches' iteration in every phase (a batched 
 check block under gravity in both materials), only the moving tets swept, and the settings it refuses. CUDA against
 this reference: benchmarks/gpu/check_volumetric.py."""
 
+import os
+import sys
+
 import numpy as np
 import pytest
 import warp as wp
@@ -97,3 +100,40 @@ def test_persistent_grid_keeps_one_block_per_sm_and_covers_the_work(work, sms):
     if (work, sms) == (23_824, 132):
         assert (blocks, threads) == (125, 192), (blocks, threads)
     assert persistent_grid(work, sms, 128)[1] == 128
+
+
+@pytest.mark.parametrize("profile", [False, True])
+def test_cuda_build_fits_one_block_per_sm(profile):
+    """The kernel as CUDA runs it (fast math; with and without the phase timers) compiles for sm_90 with NVRTC on
+    this driverless machine, and its registers let a block of PERSISTENT_MAX_THREADS launch, so one block per SM is
+    resident (a block left waiting would time out the grid barriers)."""
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "gpu"))
+    from kernel_registers import blocks_per_sm, cubin_registers
+
+    from decafsim.kernels.xpbd_tet_persistent import persistent_kernel
+
+    kernel = persistent_kernel(fast_math=True, profile=profile)
+    counts = {k: v for k, v in cubin_registers(kernel.module).items() if k.endswith("_cuda_kernel_forward")}
+    name = "solve_volumetric_persistent_fastmath" + ("_profile" if profile else "")
+    assert len(counts) == 1 and next(iter(counts)).startswith(name), sorted(counts)
+    regs = next(iter(counts.values()))
+    assert blocks_per_sm(regs, PERSISTENT_MAX_THREADS) >= 1, f"{regs} registers: no block of {PERSISTENT_MAX_THREADS}"
+
+
+def test_profile_frame_steps_the_frame_and_refuses_other_schedules():
+    """profile_frame runs the profiling kernel's frame (on the CPU its cycle counters read 0): the same nodes as a
+    plain step, [blocks, PROFILE_SLOTS] cycles; another schedule is refused in one line."""
+    from decafsim.kernels.xpbd_tet_persistent import PROFILE_SLOTS
+
+    _, _, head = _head(0.0041)
+    b = VolumetricBuilder(gravity=(0.0, 0.0, -9.81))
+    b.add_head(head)
+    m = b.finalize("cpu")
+    solver = SolverVolumetric(m, substeps=4, iterations=4, schedule="persistent")
+    sa, sb, sc, c = m.state(), m.state(), m.state(), m.control()
+    cycles = solver.profile_frame(sa, sb, c, 0.02)
+    solver.step(sa, sc, c, 0.02)
+    assert cycles.shape == (1, PROFILE_SLOTS) and not cycles.any(), cycles
+    assert np.array_equal(sb.q.numpy(), sc.q.numpy()), "the profiling frame moved the nodes differently"
+    with pytest.raises(SolverError, match="profile_frame times the persistent kernel"):
+        SolverVolumetric(m, schedule="jacobi").profile_frame(sa, sb, c, 0.02)

@@ -65,6 +65,16 @@ def register_counts(cubin_path):
     return counts
 
 
+def cubin_registers(module):
+    """{kernel symbol: registers per thread} of a Warp module compiled for sm_90 with NVRTC (no driver needed)."""
+    with tempfile.TemporaryDirectory() as out:
+        wp.compile_aot_module(module, arch=90, module_dir=out, use_ptx=False)  # the wheel ships NVRTC
+        counts = {}
+        for f in glob.glob(os.path.join(out, "*.cubin")):
+            counts.update(register_counts(f))
+    return counts
+
+
 def blocks_per_sm(regs, block_dim):
     """Resident blocks per SM: the registers sit in 4 sub-partitions of 16,384, each holding whole
     warps (see decafsim.solvers.xpbd.launch.register_cap; measured on an H100)."""

@@ -182,6 +182,7 @@ class SolverVolumetric(SolverBase):
         self._prot = wp.zeros(max(M, 1), dtype=wp.quat, device=dev)
         self._capsule_now = wp.zeros(3 * max(m.capsule_count, 1), dtype=wp.vec4, device=dev)  # xpbd_contact.NOW_STRIDE
         self._sync = wp.zeros(2, dtype=wp.int32, device=dev)  # grid barrier: arrivals, timed-out flag
+        self._profile_out = wp.zeros(1, dtype=wp.int64, device=dev)  # profile_frame's per-block cycles
         work = max(M, m.node_count, m.skin_count)
         self._persistent_grid = persistent_grid(work, int(dev.sm_count), block_threads) if dev.is_cuda else (1, 1)
 
@@ -249,6 +250,22 @@ class SolverVolumetric(SolverBase):
                   outputs=[state_out.q, state_out.qd, state_out.contact, self._x_prev, self._acc, self._src, self._delta,
                            self._count] + self._pk + [self._lanes])
 
+    def profile_frame(self, state_in, state_out, control, dt):
+        """PERSISTENT only: step one frame with the kernel's phase timers (eager, not for capture) and return each
+        block's cycles per phase, int64 [blocks, kernels.xpbd_tet_persistent.PROFILE_SLOTS] (zeros on the CPU)."""
+        from ...kernels.xpbd_tet_persistent import PROFILE_SLOTS
+
+        if not self.persistent:
+            raise SolverError(f"profile_frame times the persistent kernel's phases; this solver runs {self.schedule.value!r}")
+        blocks = self._persistent_grid[0]
+        plain = self._profile_out
+        self._profile_out = wp.zeros(blocks * PROFILE_SLOTS, dtype=wp.int64, device=self.model.device)
+        try:
+            self.step(state_in, state_out, control, dt)
+            return self._profile_out.numpy().reshape(blocks, PROFILE_SLOTS)
+        finally:
+            self._profile_out = plain
+
     def _step_persistent(self, state_in, state_out, control, dt):
         """The persistent frame kernel (kernels/xpbd_tet_persistent.py): the JACOBI passes in one launch."""
         from ...kernels import xpbd_frame as kf
@@ -268,7 +285,8 @@ class SolverVolumetric(SolverBase):
                       outputs=[self._lo, self._hi])
         self._sync.zero_()  # arrivals and the timed-out flag (check() reads the flag after the frame)
         blocks, threads = self._persistent_grid
-        wp.launch(kp.persistent_kernel(dev.is_cuda), dim=blocks * threads, block_dim=threads, device=dev,
+        profile = self._profile_out.shape[0] > 1
+        wp.launch(kp.persistent_kernel(dev.is_cuda, profile), dim=blocks * threads, block_dim=threads, device=dev,
                   inputs=[self._material, 1, self.substeps, self.iterations, h, 1.0 / (h * h),
                           max(0.0, 1.0 - self.damping * h), m.gravity, blocks * threads, blocks, self._sync,
                           self._moving, m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.split_inv_mass,
@@ -277,7 +295,7 @@ class SolverVolumetric(SolverBase):
                           m.hand_capsule_count, m.hand_smooth, m.hand_thickness, m.hand_mu_static, m.hand_mu_kinetic,
                           control.pin_target0, control.pin_target1, self._lo, self._hi] + caps,
                   outputs=[state_out.q, state_out.qd, state_out.contact, self._x_prev, self._plam, self._prot,
-                           self._delta, self._count, self._acc, self._src, self._capsule_now])
+                           self._delta, self._count, self._acc, self._src, self._capsule_now, self._profile_out])
 
     def _alloc_tape(self, frames):
         """Buffers of the differentiable path: per frame slot, substep, iteration (and colour)."""
