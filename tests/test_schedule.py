@@ -121,7 +121,7 @@ def test_block_starts_at_64_scenes():
     assert BLOCK_MIN_SCENES == 64
 
 
-def _volumetric_table(requested, cuda, grad):
+def _volumetric_table(requested, cuda, grad, fits=True):
     S = Schedule
     if requested is S.BLOCK:
         return "error"
@@ -130,23 +130,33 @@ def _volumetric_table(requested, cuda, grad):
     if requested is S.SEQUENTIAL and cuda:
         return "error"
     if requested is S.AUTO:
-        return S.JACOBI if cuda else S.SEQUENTIAL
+        return (S.PERSISTENT if fits else S.JACOBI) if cuda else S.SEQUENTIAL
     return requested
 
 
-VOLUMETRIC_CASES = list(itertools.product(Schedule, (False, True), (False, True)))
+VOLUMETRIC_CASES = list(itertools.product(Schedule, (False, True), (False, True), (False, True)))
 
 
-@pytest.mark.parametrize("requested, cuda, grad", VOLUMETRIC_CASES,
-                         ids=[f"{r.value}-{'cuda' if c else 'cpu'}-{'grad' if g else 'fwd'}" for r, c, g in VOLUMETRIC_CASES])
-def test_choose_volumetric_follows_the_documented_table(requested, cuda, grad):
-    """choose_volumetric on every requested schedule, device and requires_grad: SEQUENTIAL on the CPU, JACOBI on
-    CUDA and COLOURED differentiable for AUTO; BLOCK refused naming the schedules it runs; SEQUENTIAL refused on CUDA
-    and for a differentiable model, PERSISTENT for a differentiable one (on the CPU it runs its one-thread reference)."""
-    want = _volumetric_table(requested, cuda, grad)
+@pytest.mark.parametrize("requested, cuda, grad, fits", VOLUMETRIC_CASES,
+                         ids=[f"{r.value}-{'cuda' if c else 'cpu'}-{'grad' if g else 'fwd'}-{'fits' if f else 'loops'}"
+                              for r, c, g, f in VOLUMETRIC_CASES])
+def test_choose_volumetric_follows_the_documented_table(requested, cuda, grad, fits):
+    """choose_volumetric on every requested schedule, device, requires_grad and persistent fit: for AUTO SEQUENTIAL on
+    the CPU, on CUDA PERSISTENT where its grid holds one item per thread and JACOBI where it would loop, COLOURED
+    differentiable; BLOCK refused naming the schedules it runs; SEQUENTIAL refused on CUDA and for a differentiable
+    model, PERSISTENT for a differentiable one (on the CPU it runs its one-thread reference). The fit is asked only
+    for AUTO on CUDA, and its reason reaches the choice's."""
+    calls = []
+
+    def persistent_fit():
+        calls.append(1)
+        return fits, "WHY-FIT" if fits else "WHY-NOT"
+
+    kw = dict(device_is_cuda=cuda, requires_grad=grad, persistent_fit=persistent_fit)
+    want = _volumetric_table(requested, cuda, grad, fits)
     if want == "error":
         with pytest.raises(SolverError) as err:
-            choose_volumetric(requested, device_is_cuda=cuda, requires_grad=grad)
+            choose_volumetric(requested, **kw)
         msg = str(err.value)
         assert requested.value in msg, msg
         if requested is Schedule.BLOCK:
@@ -156,8 +166,11 @@ def test_choose_volumetric_follows_the_documented_table(requested, cuda, grad):
         else:
             assert "CPU" in msg, msg
     else:
-        got, reason = choose_volumetric(requested, device_is_cuda=cuda, requires_grad=grad)
+        got, reason = choose_volumetric(requested, **kw)
         assert got is want and isinstance(reason, str) and reason.strip(), (got, want, reason)
+        if requested is Schedule.AUTO and cuda and not grad:
+            assert ("WHY-FIT" if fits else "WHY-NOT") in reason, reason
+    assert len(calls) == int(requested is Schedule.AUTO and cuda and not grad), f"persistent_fit called {len(calls)} times"
 
 
 # ------------------------------------------------------------------ the persistent kernel's fit (CPU)

@@ -14,7 +14,7 @@ from shapes import CHECK_BLOCK_YOUNGS, check_block, finger_press
 from decafsim.errors import SolverError
 from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead
 from decafsim.solvers import Schedule, SolverVolumetric
-from decafsim.solvers.volumetric.solver import PERSISTENT_MAX_THREADS, persistent_grid
+from decafsim.solvers.volumetric.solver import PERSISTENT_MAX_THREADS, persistent_fit, persistent_grid
 
 wp.config.log_level = wp.LOG_WARNING
 
@@ -137,3 +137,17 @@ def test_profile_frame_steps_the_frame_and_refuses_other_schedules():
     assert np.array_equal(sb.q.numpy(), sc.q.numpy()), "the profiling frame moved the nodes differently"
     with pytest.raises(SolverError, match="profile_frame times the persistent kernel"):
         SolverVolumetric(m, schedule="jacobi").profile_frame(sa, sb, c, 0.02)
+
+
+def test_auto_fit_counts_the_largest_phase_of_every_scene():
+    """AUTO's persistent test (persistent_fit): the check block's largest phase is its 864 moving tets per scene
+    (more than its 252 nodes and its skin points), so one scene fits 4 SMs x 256 threads and five scenes do not, and
+    the reason names the counts."""
+    _, T, head = _head(None)
+    for scenes, fits in ((1, True), (5, False)):
+        b = VolumetricBuilder()
+        b.add_head(head)
+        if scenes > 1:
+            b.replicate(scenes)
+        got, why = persistent_fit(b.finalize("cpu"), 4)
+        assert got is fits and f"{scenes * len(T):,} items" in why and "4 SMs" in why, (scenes, got, why)

@@ -5,7 +5,7 @@ volumetric head of :mod:`decafsim.sim.volumetric`: the default head's tissue (th
 decafsim, :func:`decafsim.geometry.tetra.packaged_tissue`: 26,177 tets, 6,637 nodes, the skull nodes
 kinematic, the pinned neck's tets too), replicated ``batch_size`` times in one
 :class:`~decafsim.sim.volumetric.ModelVolumetric` and stepped by :class:`~decafsim.solvers.SolverVolumetric`
-(schedule AUTO: one thread per scene on the CPU, Jacobi on CUDA; corotated tets).
+(one thread per scene on the CPU, AUTO's SEQUENTIAL; the Jacobi launches on CUDA; corotated tets).
 
 Per episode:
 
@@ -94,7 +94,11 @@ class VolumetricEpisodeRunner(EpisodeRunner):
         if self.batch_size > 1:
             builder.replicate(self.batch_size)
         self.model = builder.finalize(device=self.device)
-        self.solver = SolverVolumetric(self.model, substeps=c.substeps, iterations=c.iterations, damping=c.damping)
+        # on CUDA the Jacobi launches, never the persistent kernel AUTO takes for one head: generation workers share
+        # the GPU, and grid-barrier kernels of several processes can each hold SMs the others' blocks wait for
+        schedule = "jacobi" if self.model.device.is_cuda else "auto"
+        self.solver = SolverVolumetric(self.model, substeps=c.substeps, iterations=c.iterations, damping=c.damping,
+                                       schedule=schedule)
         self._rest = []  # RestShape of each episode of the last simulate()
 
     def rest_shapes(self, refs) -> list:

@@ -99,11 +99,14 @@ def choose_xpbd(requested: Schedule, *, device_is_cuda: bool, scene_count: int, 
     return Schedule.COLOURED, f"CUDA, {scene_count} scene(s); the persistent kernel does not fit ({why})"
 
 
-def choose_volumetric(requested: Schedule, *, device_is_cuda: bool, requires_grad: bool) -> tuple[Schedule, str]:
-    """The volumetric solver's schedule (SEQUENTIAL, COLOURED or JACOBI) and the reason for it.
+def choose_volumetric(requested: Schedule, *, device_is_cuda: bool, requires_grad: bool,
+                      persistent_fit=None) -> tuple[Schedule, str]:
+    """The volumetric solver's schedule (SEQUENTIAL, COLOURED, JACOBI or PERSISTENT) and the reason for it.
 
-    AUTO: the CPU walks the tets in colour order in one thread per scene; CUDA runs Jacobi (H100, default head,
-    10 x 10: 5.9 ms per frame against 47.8 for the colour launches); a differentiable model the colour launches.
+    AUTO: the CPU walks the tets in colour order in one thread per scene; CUDA runs the persistent Jacobi kernel
+    where ``persistent_fit()`` -> (fits, why) says its grid gives every thread at most one item of a phase (H100,
+    default head, 10 x 10 with the hand: 3.13 ms per frame against 5.89 for the Jacobi launches and 104 for the
+    colour launches), else the Jacobi launches; a differentiable model the colour launches.
     """
     allowed = (Schedule.AUTO, Schedule.SEQUENTIAL, Schedule.COLOURED, Schedule.JACOBI, Schedule.PERSISTENT)
     if requested not in allowed:
@@ -124,5 +127,8 @@ def choose_volumetric(requested: Schedule, *, device_is_cuda: bool, requires_gra
     if requested is not Schedule.AUTO:
         return requested, "requested"
     if device_is_cuda:
-        return Schedule.JACOBI, "CUDA: Jacobi over all tets, two launches per iteration"
+        fits, why = persistent_fit() if persistent_fit is not None else (False, "no fit given")
+        if fits:
+            return Schedule.PERSISTENT, f"CUDA: the Jacobi passes in one persistent launch per frame ({why})"
+        return Schedule.JACOBI, f"CUDA: Jacobi launches, four per iteration (the persistent grid would loop: {why})"
     return Schedule.SEQUENTIAL, "CPU: one thread per scene walks the tets in colour order"

@@ -35,6 +35,24 @@ per thread (benchmarks/gpu/kernel_registers.py: 127 without fast math); more wor
 in each thread."""
 
 
+def moving_tets(model) -> np.ndarray:
+    """Indices of the tets with a node of nonzero inverse mass (the others move nothing), int32."""
+    return np.flatnonzero((model.inv_mass.numpy()[model.tets_host] > 0.0).any(axis=1)).astype(np.int32)
+
+
+def persistent_work(model) -> int:
+    """Items in the persistent kernel's largest phase: moving tets, nodes or skin points."""
+    return max(len(moving_tets(model)), model.node_count, model.skin_count)
+
+
+def persistent_fit(model, sm_count: int) -> tuple[bool, str]:
+    """(fits, why): whether the persistent grid on ``sm_count`` SMs gives each thread at most one moving tet, node and
+    skin point of ``model`` (:func:`persistent_work`), the regime it was measured in (AUTO's test); more work loops
+    in each thread."""
+    work, cap = persistent_work(model), int(sm_count) * PERSISTENT_MAX_THREADS
+    return work <= cap, f"{work:,} items in its largest phase, {sm_count} SMs x {PERSISTENT_MAX_THREADS} threads = {cap:,}"
+
+
 def persistent_grid(work: int, sm_count: int, block_threads=None) -> tuple[int, int]:
     """(blocks, threads per block) of the persistent kernel for ``work`` items in its largest phase (moving tets,
     nodes or skin points): at most one block per SM, so all are resident; ``block_threads`` None gives each thread
@@ -70,9 +88,13 @@ class SolverVolumetric(SolverBase):
     Args:
         model: the finalized :class:`~decafsim.sim.volumetric.ModelVolumetric`.
         schedule: :class:`~decafsim.solvers.schedule.Schedule` or its name: AUTO (default) is SEQUENTIAL
-            on the CPU (one thread per scene walks the tets in colour order; Gauss-Seidel), JACOBI on
-            CUDA (all tets at once, mass splitting; the contacts are always Jacobi) and COLOURED (one
-            launch per colour) for a differentiable model. ``solver.schedule`` says which runs.
+            on the CPU (one thread per scene walks the tets in colour order; Gauss-Seidel); on CUDA
+            PERSISTENT (JACOBI's passes in one launch per frame, kernels/xpbd_tet_persistent.py) where its
+            grid holds one moving tet per thread (one default head on an H100), else JACOBI (all tets at
+            once, mass splitting; the contacts are always Jacobi); COLOURED (one launch per colour) for a
+            differentiable model. ``solver.schedule`` says which runs.
+        persistent_threads: PERSISTENT's threads per block on CUDA (a multiple of 32; default
+            :func:`persistent_grid`'s choice).
         substeps, iterations, damping, check_finite: :class:`~decafsim.solvers.base.SolverBase`.
         material: "corotated" (default: C_D = ||F - R||, C_H = det F - 1, linear elasticity for
             small strain, unconditionally rest-stable) or "neohookean" (the stable Neo-Hookean
@@ -146,7 +168,10 @@ class SolverVolumetric(SolverBase):
 
     def _choose_schedule(self, requested):
         return choose_volumetric(requested, device_is_cuda=self.model.device.is_cuda,
-                                 requires_grad=self.model.requires_grad)
+                                 requires_grad=self.model.requires_grad, persistent_fit=self._persistent_fit)
+
+    def _persistent_fit(self):
+        return persistent_fit(self.model, int(self.model.device.sm_count))
 
     def _alloc_sequential(self):
         """The CPU frame kernel's tet order (the colour order without the tets of four static nodes) and scratch."""
@@ -173,7 +198,7 @@ class SolverVolumetric(SolverBase):
         on CUDA at most one block per SM of ``block_threads`` (default: enough that a block's threads take one moving
         tet each, a multiple of 32 in [64, PERSISTENT_MAX_THREADS]); on the CPU one thread."""
         m, dev = self.model, self.model.device
-        moving = np.flatnonzero((m.inv_mass.numpy()[m.tets_host] > 0.0).any(axis=1)).astype(np.int32)
+        moving = moving_tets(m)
         self.moving_tet_count = M = len(moving)
         self._moving = wp.array(moving, dtype=wp.int32, device=dev)
         at = np.bincount(m.tets_host[moving].ravel(), minlength=m.node_count).astype(np.float32)
@@ -183,7 +208,7 @@ class SolverVolumetric(SolverBase):
         self._capsule_now = wp.zeros(3 * max(m.capsule_count, 1), dtype=wp.vec4, device=dev)  # xpbd_contact.NOW_STRIDE
         self._sync = wp.zeros(2, dtype=wp.int32, device=dev)  # grid barrier: arrivals, timed-out flag
         self._profile_out = wp.zeros(1, dtype=wp.int64, device=dev)  # profile_frame's per-block cycles
-        work = max(M, m.node_count, m.skin_count)
+        work = persistent_work(m)
         self._persistent_grid = persistent_grid(work, int(dev.sm_count), block_threads) if dev.is_cuda else (1, 1)
 
     def _alloc_skin_colours(self):
