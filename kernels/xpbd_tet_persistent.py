@@ -49,13 +49,13 @@ def lap(total: wp.int64, last: wp.int64):
 
 
 @wp.func
-def moving_tet_correction(material: int, warm_polar: int, t: int, c: int, tets: wp.array[wp.vec4i],
+def moving_tet_correction(material: int, t: int, c: int, tets: wp.array[wp.vec4i],
                           dm_inv: wp.array[wp.mat33], rest_volume: wp.array[float], tet_mu: wp.array[float],
                           tet_lambda: wp.array[float], inv_mass: wp.array[float], inv_h2: float,
                           q: wp.array[wp.vec3], lam: wp.array[wp.vec2], rot: wp.array[wp.quat],
                           delta: wp.array[wp.vec3]):
     """Project tet ``t`` (moving tet ``c``) from ``q``: its node corrections into ``delta`` (atomics), its multipliers
-    ``lam[c]`` and (corotated, ``warm_polar``) its rotation ``rot[c]`` updated."""
+    ``lam[c]`` and (corotated) its rotation ``rot[c]``, warm-started from the last one, updated."""
     e = tets[t]
     v0 = rest_volume[t]
     mu = tet_mu[t]
@@ -77,12 +77,8 @@ def moving_tet_correction(material: int, warm_polar: int, t: int, c: int, tets: 
             x0, x1, x2, x3, w0, w1, w2, w3, dm, 1.0 + mu / la, inv_h2 / (la * v0), inv_h2 / (mu * v0), l[0], l[1])
     else:
         f = tet_deformation_gradient(x0, x1, x2, x3, dm)
-        r = wp.mat33()
-        if warm_polar != 0:
-            r, rq = polar_rotation_warm(f, rot[c])
-            rot[c] = rq
-        else:
-            r = polar_rotation(f)
+        r, rq = polar_rotation_warm(f, rot[c])
+        rot[c] = rq
         d0, d1, d2, d3, dlh, dld = tet_corotated_from_f(f, r, w0, w1, w2, w3, dm, inv_h2 / (la * v0),
                                                         inv_h2 / (2.0 * mu * v0), l[0], l[1])
     wp.atomic_add(delta, e[0], d0)
@@ -122,11 +118,11 @@ def skin_contact_now(j: int, box_lo: wp.vec3, box_hi: wp.vec3, skin_scene: wp.ar
 
 
 PROFILE_SLOTS = 12
-PROFILE_SLOTS_C = wp.constant(PROFILE_SLOTS)
 """Per-block cycle sums a ``profile`` kernel writes (thread 0 of each block; ``profile[block * 12 + k]``), the work of
 thread 0's own items then the wait at the barrier after it (other warps of the block, then the other blocks): prediction
-(0, 1), tets (2, 3), their apply (4, 5), skin contact (6, 7), its apply (8, 9), friction with its apply and the contact
-after it (10, 11; work and waits together in 10); the substep's end is counted in 0."""
+(0, 1; the substep's end counts in 0), tets (2, 3), their apply (4, 5), skin contact (6, 7), its apply (8, 9),
+friction with its apply and the contact after it (10, work and waits together), the whole frame (11)."""
+PROFILE_SLOTS_C = wp.constant(PROFILE_SLOTS)
 
 
 def _make_kernel(fast_math: bool, profile: bool):
@@ -134,7 +130,6 @@ def _make_kernel(fast_math: bool, profile: bool):
 
     def solve_volumetric_persistent(
         material: int,
-        warm_polar: int,
         substeps: int,
         iterations: int,
         h: float,
@@ -213,7 +208,7 @@ def _make_kernel(fast_math: bool, profile: bool):
         for hh in range(hand_count):
             box_lo = wp.min(box_lo, hand_lo[hh])
             box_hi = wp.max(box_hi, hand_hi[hh])
-        if material != MATERIAL_NEOHOOKEAN and warm_polar != 0:
+        if material != MATERIAL_NEOHOOKEAN:  # each rotation starts the frame as the polar rotation of F
             for c in range(tid, M, threads):
                 e = tets[moving[c]]
                 rot[c] = wp.quat_from_matrix(polar_rotation(
@@ -246,7 +241,7 @@ def _make_kernel(fast_math: bool, profile: bool):
                 t1, last = lap(t1, last)
             for it in range(iterations):
                 for c in range(tid, M, threads):
-                    moving_tet_correction(material, warm_polar, moving[c], c, tets, dm_inv, rest_volume, tet_mu,
+                    moving_tet_correction(material, moving[c], c, tets, dm_inv, rest_volume, tet_mu,
                                           tet_lambda, split_inv_mass, inv_h2, q, lam, rot, delta)
                 if wp.static(PROFILE):
                     t2, last = lap(t2, last)

@@ -312,7 +312,7 @@ class SolverVolumetric(SolverBase):
         blocks, threads = self._persistent_grid
         profile = self._profile_out.shape[0] > 1
         wp.launch(kp.persistent_kernel(dev.is_cuda, profile), dim=blocks * threads, block_dim=threads, device=dev,
-                  inputs=[self._material, 1, self.substeps, self.iterations, h, 1.0 / (h * h),
+                  inputs=[self._material, self.substeps, self.iterations, h, 1.0 / (h * h),
                           max(0.0, 1.0 - self.damping * h), m.gravity, blocks * threads, blocks, self._sync,
                           self._moving, m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.split_inv_mass,
                           self._tets_at, m.inv_mass, m.kinematic, m.skin_scene, m.skin_nodes, m.skin_weights,
