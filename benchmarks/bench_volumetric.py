@@ -228,12 +228,12 @@ def _newton(rec, vh, dev, dt, substeps, iterations, frames, scenes, newton_peer)
                            density=vh.density, k_mu=mu, k_lambda=lam, k_damp=0.0, particle_radius=0.0)
         for i in np.flatnonzero(vh.kinematic):
             head.particle_mass[int(i)] = 0.0
-        nb = head
+        head.color()  # SolverVBD solves the particles colour by colour; replicate merges the heads' colour groups
+        nb = head     # (colouring the replicated model instead took 29 s for 64 heads on the 2-core CPU, ~n^1.6)
         if scenes > 1:
             nb = newton.ModelBuilder(gravity=(0.0, 0.0, 0.0))
             nb.replicate(head, int(scenes))
         nm_xpbd = nb.finalize()
-        nb.color()  # SolverVBD solves the particles colour by colour
         nm_vbd = nb.finalize()
         h = dt / substeps
         for name, nm, make in (("newton", nm_xpbd, lambda m: newton.solvers.SolverXPBD(m, iterations=iterations)),
