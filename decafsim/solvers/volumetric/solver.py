@@ -251,21 +251,27 @@ class SolverVolumetric(SolverBase):
             q = q_out
         return q, acc_out, src_out
 
-    def _step_sequential(self, state_in, state_out, control, dt):
-        """The CPU frame kernel (kernels/xpbd_tet_sequential.py): one launch for all substeps of all scenes."""
+    def _begin_frame(self, state_in, state_out, caps):
+        """The frame kernels' start: the input state copied to the output state, the hands' swept boxes."""
         from ...kernels import xpbd_frame as kf
-        from ...kernels import xpbd_tet_sequential as ks
         from ...kernels import xpbd_volumetric as kv
 
         m, dev = self.model, self.model.device
-        h = dt / self.substeps
-        caps = self._capsules(control)
         wp.launch(kv.begin_nodes, dim=m.node_count, device=dev, inputs=[state_in.q, state_in.qd],
                   outputs=[state_out.q, state_out.qd])
         if m.hand_count:
             wp.launch(kf.hand_bounds, dim=m.hand_count, device=dev,
                       inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness] + caps,
                       outputs=[self._lo, self._hi])
+
+    def _step_sequential(self, state_in, state_out, control, dt):
+        """The CPU frame kernel (kernels/xpbd_tet_sequential.py): one launch for all substeps of all scenes."""
+        from ...kernels import xpbd_tet_sequential as ks
+
+        m, dev = self.model, self.model.device
+        h = dt / self.substeps
+        caps = self._capsules(control)
+        self._begin_frame(state_in, state_out, caps)
         wp.launch(ks.solve_volumetric_frame, dim=m.scene_count, device=dev,
                   inputs=[self._material, self.substeps, self.iterations, h, 1.0 / (h * h), max(0.0, 1.0 - self.damping * h), m.gravity,
                           m.scene_count, m.colour_count, self._seq_seg, self._order, m.tets, m.dm_inv, m.rest_volume,
@@ -293,21 +299,14 @@ class SolverVolumetric(SolverBase):
 
     def _step_persistent(self, state_in, state_out, control, dt):
         """The persistent frame kernel (kernels/xpbd_tet_persistent.py): the JACOBI passes in one launch."""
-        from ...kernels import xpbd_frame as kf
         from ...kernels import xpbd_misc as km
         from ...kernels import xpbd_tet_persistent as kp
-        from ...kernels import xpbd_volumetric as kv
 
         m, dev = self.model, self.model.device
         h = dt / self.substeps
         caps = self._capsules(control)
-        wp.launch(kv.begin_nodes, dim=m.node_count, device=dev, inputs=[state_in.q, state_in.qd],
-                  outputs=[state_out.q, state_out.qd])
+        self._begin_frame(state_in, state_out, caps)
         wp.launch(km.fill_float, dim=m.skin_count, device=dev, inputs=[0.0], outputs=[state_out.contact])
-        if m.hand_count:
-            wp.launch(kf.hand_bounds, dim=m.hand_count, device=dev,
-                      inputs=[m.hand_capsule_start, m.hand_capsule_count, m.hand_smooth, m.hand_thickness] + caps,
-                      outputs=[self._lo, self._hi])
         self._sync.zero_()  # arrivals and the timed-out flag (check() reads the flag after the frame)
         blocks, threads = self._persistent_grid
         profile = self._profile_out.shape[0] > 1
