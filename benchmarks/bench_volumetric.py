@@ -2,11 +2,14 @@
 
 The default head's tissue tetrahedralised (decafsim.sim.volumetric, fTetWild, cached), a pointing
 finger pressing the left cheek in a cycle of frames; 50 fps, 10 substeps x 10 iterations.
-Each of ``--schedules`` of the volumetric solver (Gauss-Seidel: sequential on the CPU, coloured; Jacobi) and, in the same process, same
+Each of ``--schedules`` of the volumetric solver (Gauss-Seidel: sequential on the CPU, coloured; Jacobi: the
+launches, and on CUDA the persistent kernel; ``--nohand`` also without the hand) and, in the same process, same
 machine, interleaved, the peers: decafsim's surface SolverXPBD on the skin mesh, and Newton 1.8's SolverXPBD and
-SolverVBD (vertex block descent, Newton's soft-body solver; the particles coloured) on the *same tet mesh* (add_soft_mesh, same Lame parameters per tet, same masses, kinematic nodes with mass 0, no
-hand: Newton has no capsule SDF) captured as one graph per frame as Newton's examples do. On CUDA decafsim's two solvers
-replay captured graphs too (one per state parity; the hand's per-frame update stays a host copy).
+SolverVBD (vertex block descent, Newton's soft-body solver; the particles coloured) on the *same tet mesh*
+(add_soft_mesh, same Lame parameters per tet, same masses, kinematic nodes with mass 0, no hand: Newton has no
+capsule SDF) captured as one graph per frame as Newton's examples do; ``--scenes N`` puts N heads in one model beside
+Newton's N replicated worlds. On CUDA decafsim's two solvers replay captured graphs too (one per state parity; the
+hand's per-frame update stays a host copy).
 
     python benchmarks/bench_volumetric.py --export .device/bench/vol_head.npz     # needs pytetwild etc.
     python benchmarks/bench_volumetric.py --mesh .device/bench/vol_head.npz --device cuda \\
@@ -123,9 +126,9 @@ def run(mesh, *, device, frames, substeps, iterations, material, schedules=None,
     COLOURED on CUDA), as in earlier results; every other schedule S gives ``volumetric_S_ms_per_frame``, and each of
     ``nohand`` ``volumetric_S_nohand_ms_per_frame`` on the same head without the hand (Newton's problem).
     ``kernel_times`` (CUDA): ``kernel_ms_S``, each kernel's GPU ms in one eager frame, and for PERSISTENT
-    ``phase_cycles_S``, each phase's cycles per frame (mean and max over blocks; thread 0's own work, then its wait). ``scenes`` > 1: that many
-    heads in one model (scene k's hand ``k`` frames ahead in the cycle) and Newton's replicated worlds, no surface
-    head; the times are per frame of all heads."""
+    ``phase_cycles_S``, each phase's cycles per frame (mean and max over blocks; thread 0's own work, then its
+    wait). ``scenes`` > 1: that many heads in one model (scene k's hand ``k`` frames ahead in the cycle) and Newton's
+    replicated worlds, no surface head; the times are per frame of all heads."""
     from decafsim.sim.scene import SceneBuilder
     from decafsim.solvers import SolverVolumetric, SolverXPBD
     from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead
