@@ -63,7 +63,7 @@ return 0;
 def grid_barrier_acq_rel(sync: wp.array[wp.int32], target: int) -> int:
     """:func:`grid_barrier` with a releasing add and acquiring loads (PTX ``red.release.gpu``,
     ``ld.acquire.gpu``) instead of two sequentially consistent fences (``__threadfence``); measured
-    beside it by ``benchmarks/gpu/barrier_probe.py`` and in the shared kernel (``acq_rel_barrier``),
-    not the solver's default."""
+    beside it by ``benchmarks/gpu/barrier_probe.py`` and in the surface's shared kernel, whose grid-barrier
+    form and the volumetric persistent kernel (kernels/xpbd_tet_persistent.py) use it."""
     ...
 

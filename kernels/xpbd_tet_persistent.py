@@ -18,7 +18,9 @@ end, then the next substep's prediction) needs no barrier before the next. Per s
 
 The corotated tets warm-start their polar rotation from the tet's previous projection
 (:func:`~decafsim.kernels.xpbd_tet.polar_rotation_warm`, as the CPU frame kernel), starting each frame from the
-rotation of F at the frame's start, so a frame stays a function of its input state. On the CPU the same kernel
+rotation of F at the frame's start, so a frame stays a function of its input state. On CUDA the solver builds the
+kernel with fast math (as the surface's persistent kernel), where the JACOBI launches use IEEE division and square
+roots. On the CPU the same kernel
 runs in one thread (``threads`` 1: every grid-stride loop walks all items, the barriers are no-ops): the reference
 the CUDA kernel is checked against. Forward only.
 """
@@ -120,7 +122,7 @@ def skin_contact_now(j: int, box_lo: wp.vec3, box_hi: wp.vec3, skin_scene: wp.ar
 PROFILE_SLOTS = 12
 """Per-block cycle sums a ``profile`` kernel writes (thread 0 of each block; ``profile[block * 12 + k]``), the work of
 thread 0's own items then the wait at the barrier after it (other warps of the block, then the other blocks): prediction
-(0, 1; the substep's end counts in 0), tets (2, 3), their apply (4, 5), skin contact (6, 7), its apply (8, 9),
+(0, 1; the substep's end counts in 0), tets (2, 3; the frame's first pass also starts the rotations), their apply (4, 5), skin contact (6, 7), its apply (8, 9),
 friction with its apply and the contact after it (10, work and waits together), the whole frame (11)."""
 PROFILE_SLOTS_C = wp.constant(PROFILE_SLOTS)
 
@@ -190,7 +192,8 @@ def _make_kernel(fast_math: bool, profile: bool):
         profile_out: wp.array[wp.int64],
     ):
         """One frame of every scene in place (the module docstring's phases). Launch ``blocks`` x (``threads`` /
-        ``blocks``) threads, all resident, with ``sync`` zeroed (arrivals, timed-out flag); on the CPU one thread
+        ``blocks``) threads, all resident, with ``sync[0:2]`` zeroed (arrivals, this launch's timed-out flag; each block
+        then sets ``sync[2]``, which persists until the solver's check, if a barrier timed out); on the CPU one thread
         (``threads`` = ``blocks`` = 1). ``moving`` [M]: the tets with a free node; ``lam`` [M], ``rot`` [M] are indexed
         like it. ``tets_at`` [N]: the moving tets at each node (the tet pass's averaging count)."""
         tid = wp.tid()
@@ -208,11 +211,6 @@ def _make_kernel(fast_math: bool, profile: bool):
         for hh in range(hand_count):
             box_lo = wp.min(box_lo, hand_lo[hh])
             box_hi = wp.max(box_hi, hand_hi[hh])
-        if material != MATERIAL_NEOHOOKEAN:  # each rotation starts the frame as the polar rotation of F
-            for c in range(tid, M, threads):
-                e = tets[moving[c]]
-                rot[c] = wp.quat_from_matrix(polar_rotation(
-                    tet_deformation_gradient(q[e[0]], q[e[1]], q[e[2]], q[e[3]], dm_inv[moving[c]])))
         for sub in range(substeps):
             s0 = float(sub) / float(substeps)
             s1 = float(sub + 1) / float(substeps)
@@ -241,6 +239,12 @@ def _make_kernel(fast_math: bool, profile: bool):
                 t1, last = lap(t1, last)
             for it in range(iterations):
                 for c in range(tid, M, threads):
+                    if sub == 0 and it == 0 and material != MATERIAL_NEOHOOKEAN:
+                        # each rotation starts the frame as the polar rotation of F at the input state, read from
+                        # x_prev (the frame's start, every node's since the barrier; q is the prediction by now)
+                        e = tets[moving[c]]
+                        rot[c] = wp.quat_from_matrix(polar_rotation(tet_deformation_gradient(
+                            x_prev[e[0]], x_prev[e[1]], x_prev[e[2]], x_prev[e[3]], dm_inv[moving[c]])))
                     moving_tet_correction(material, moving[c], c, tets, dm_inv, rest_volume, tet_mu,
                                           tet_lambda, split_inv_mass, inv_h2, q, lam, rot, delta)
                 if wp.static(PROFILE):
@@ -302,9 +306,11 @@ def _make_kernel(fast_math: bool, profile: bool):
             for i in range(tid, N, threads):  # finish; the next substep's prediction of node i runs in this thread
                 p = apply_node_to(i, q, delta, count, 1, q)
                 qd[i] = (p - x_prev[i]) * (damping_factor / h)
+        per_block = threads // blocks
+        if tid % per_block == 0 and sync[1] != 0:  # a barrier of this launch timed out: the flag check() reads
+            sync[2] = 1
         if wp.static(PROFILE):
             t0, last = lap(t0, last)
-            per_block = threads // blocks
             if tid % per_block == 0:
                 o = (tid // per_block) * PROFILE_SLOTS_C
                 profile_out[o + 0] = t0

@@ -75,14 +75,14 @@ def test_gravity_sag_equals_the_jacobi_launches_and_skips_static_tets(material, 
 
 def test_persistent_refuses_a_differentiable_model_and_bad_block_sizes():
     """A differentiable model has no persistent path (it is forward only); the block size must be a warp multiple
-    in [32, 1024]: one-line SolverErrors naming what to use."""
+    in [32, 512] (larger blocks do not launch at the kernel's registers): one-line SolverErrors naming what to use."""
     _, _, head = _head(None)
     b = VolumetricBuilder()
     b.add_head(head)
     with pytest.raises(SolverError, match="not differentiable.*'coloured' or 'jacobi'"):
         SolverVolumetric(b.finalize("cpu", requires_grad=True), schedule="persistent")
     m = b.finalize("cpu")
-    for bad in (16, 100, 2048, 64.0):
+    for bad in (16, 100, 640, 2048, 64.0, True):
         with pytest.raises(SolverError, match="persistent_threads must be a multiple of 32"):
             SolverVolumetric(m, schedule="persistent", persistent_threads=bad)
 
@@ -149,5 +149,24 @@ def test_auto_fit_counts_the_largest_phase_of_every_scene():
         b.add_head(head)
         if scenes > 1:
             b.replicate(scenes)
-        got, why = persistent_fit(b.finalize("cpu"), 4)
+        model = b.finalize("cpu")
+        got, why = persistent_fit(model, 4)
         assert got is fits and f"{scenes * len(T):,} items" in why and "4 SMs" in why, (scenes, got, why)
+        assert persistent_fit(model, 4, 64)[0] is False, "64-thread blocks on 4 SMs hold 256 items, not 864"
+
+
+def test_a_timed_out_barrier_is_reported_once_by_the_next_check():
+    """The flag a timed-out grid barrier leaves (sync[2], set by the kernel's blocks; a CPU thread never waits, so it
+    is set here by hand) survives later frames, makes check() raise a one-line SolverError naming the cause and the
+    schedule to use, and is cleared by that report."""
+    _, _, head = _head(None)
+    b = VolumetricBuilder()
+    b.add_head(head)
+    m = b.finalize("cpu")
+    solver = SolverVolumetric(m, substeps=2, iterations=2, schedule="persistent", check_finite=False)
+    sa, sb, c = m.state(), m.state(), m.control()
+    solver._sync.assign(np.array([0, 0, 1], np.int32))
+    solver.step(sa, sb, c, 0.02)  # a later frame zeroes only its own arrivals and flag
+    with pytest.raises(SolverError, match="grid barrier timed out.*schedule='jacobi'"):
+        solver.check(sb)
+    solver.check(sb)  # reported once

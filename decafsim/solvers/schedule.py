@@ -26,9 +26,11 @@ class Schedule(str, enum.Enum):
     BLOCK = "block"
     """Gauss-Seidel, one CUDA block of 256 threads per scene runs the whole frame in one launch (batches)."""
     JACOBI = "jacobi"
-    """Jacobi with mass splitting, two launches per iteration (any device; differentiable)."""
+    """Jacobi with mass splitting, launches per iteration (any device; differentiable): two for the surface solver,
+    four for the volumetric one."""
     PERSISTENT = "persistent"
-    """Jacobi with mass splitting, one persistent CUDA launch per frame (the mesh in shared-memory tiles)."""
+    """Jacobi with mass splitting, one persistent CUDA launch per frame (the surface solver: the mesh in shared-memory
+    tiles; the volumetric one: its launches' passes between grid barriers, and a one-thread CPU reference)."""
 
     @property
     def method(self) -> str:

@@ -29,6 +29,9 @@ def _bytes(x):
 
 _MATERIALS = {"corotated": 0, "neohookean": 1}  # kernels/xpbd_tet.py MATERIAL_*
 
+PERSISTENT_LARGEST_BLOCK = 512
+"""The largest block the persistent kernel launches with: 65,536 registers per SM over its ~100-128 per thread."""
+
 PERSISTENT_MAX_THREADS = 256
 """The persistent kernel's largest default block: one block per SM, so every block is resident at ~100 registers
 per thread (benchmarks/gpu/kernel_registers.py: 127 without fast math); more work than SMs x this many threads loops
@@ -45,12 +48,13 @@ def persistent_work(model) -> int:
     return max(len(moving_tets(model)), model.node_count, model.skin_count)
 
 
-def persistent_fit(model, sm_count: int) -> tuple[bool, str]:
-    """(fits, why): whether the persistent grid on ``sm_count`` SMs gives each thread at most one moving tet, node and
-    skin point of ``model`` (:func:`persistent_work`), the regime it was measured in (AUTO's test); more work loops
-    in each thread."""
-    work, cap = persistent_work(model), int(sm_count) * PERSISTENT_MAX_THREADS
-    return work <= cap, f"{work:,} items in its largest phase, {sm_count} SMs x {PERSISTENT_MAX_THREADS} threads = {cap:,}"
+def persistent_fit(model, sm_count: int, block_threads=None) -> tuple[bool, str]:
+    """(fits, why): whether the persistent grid on ``sm_count`` SMs of ``block_threads`` (default
+    PERSISTENT_MAX_THREADS) gives each thread at most one moving tet, node and skin point of ``model``
+    (:func:`persistent_work`), the regime it was measured in (AUTO's test); more work loops in each thread."""
+    threads = PERSISTENT_MAX_THREADS if block_threads is None else int(block_threads)
+    work, cap = persistent_work(model), int(sm_count) * threads
+    return work <= cap, f"{work:,} items in its largest phase, {sm_count} SMs x {threads} threads = {cap:,}"
 
 
 def persistent_grid(work: int, sm_count: int, block_threads=None) -> tuple[int, int]:
@@ -93,8 +97,9 @@ class SolverVolumetric(SolverBase):
             grid holds one moving tet per thread (one default head on an H100), else JACOBI (all tets at
             once, mass splitting; the contacts are always Jacobi); COLOURED (one launch per colour) for a
             differentiable model. ``solver.schedule`` says which runs.
-        persistent_threads: PERSISTENT's threads per block on CUDA (a multiple of 32; default
-            :func:`persistent_grid`'s choice).
+        persistent_threads: PERSISTENT's threads per block on CUDA (a multiple of 32 up to
+            PERSISTENT_LARGEST_BLOCK; default :func:`persistent_grid`'s choice); AUTO's fit counts with it. Ignored
+            by the other schedules and on the CPU (one thread).
         substeps, iterations, damping, check_finite: :class:`~decafsim.solvers.base.SolverBase`.
         material: "corotated" (default: C_D = ||F - R||, C_H = det F - 1, linear elasticity for
             small strain, unconditionally rest-stable) or "neohookean" (the stable Neo-Hookean
@@ -122,15 +127,17 @@ class SolverVolumetric(SolverBase):
                  check_finite=True, tape_frames=1, persistent_threads=None):
         if material not in _MATERIALS:
             raise SolverError(f"material must be one of {tuple(_MATERIALS)}, got {material!r}")
+        if persistent_threads is not None and not (isinstance(persistent_threads, int) and 32 <= persistent_threads
+                                                   <= PERSISTENT_LARGEST_BLOCK and persistent_threads % 32 == 0):
+            raise SolverError(f"persistent_threads must be a multiple of 32 in [32, {PERSISTENT_LARGEST_BLOCK}], got "
+                              f"{persistent_threads!r}")
+        self._persistent_threads = persistent_threads  # AUTO's persistent fit reads it
         super().__init__(model, schedule=schedule, substeps=substeps, iterations=iterations, damping=damping,
                          check_finite=check_finite, tape_frames=tape_frames)
         self.material = material
         self._material = _MATERIALS[material]
         # Jacobi tets are mass splitting (each tet sees w_k times the tets at node k; apply_delta divides by them)
         self._tet_inv_mass = model.split_inv_mass if self.method == "jacobi" else model.inv_mass
-        if persistent_threads is not None and not (isinstance(persistent_threads, int) and 32 <= persistent_threads
-                                                   <= 1024 and persistent_threads % 32 == 0):
-            raise SolverError(f"persistent_threads must be a multiple of 32 in [32, 1024], got {persistent_threads!r}")
         self.sequential = self.schedule is Schedule.SEQUENTIAL
         dev, N, S = model.device, model.node_count, model.skin_count
         self._x_prev = wp.zeros(N, dtype=wp.vec3, device=dev)
@@ -171,7 +178,7 @@ class SolverVolumetric(SolverBase):
                                  requires_grad=self.model.requires_grad, persistent_fit=self._persistent_fit)
 
     def _persistent_fit(self):
-        return persistent_fit(self.model, int(self.model.device.sm_count))
+        return persistent_fit(self.model, int(self.model.device.sm_count), self._persistent_threads)
 
     def _alloc_sequential(self):
         """The CPU frame kernel's tet order (the colour order without the tets of four static nodes) and scratch."""
@@ -206,7 +213,9 @@ class SolverVolumetric(SolverBase):
         self._plam = wp.zeros(max(M, 1), dtype=wp.vec2, device=dev)
         self._prot = wp.zeros(max(M, 1), dtype=wp.quat, device=dev)
         self._capsule_now = wp.zeros(3 * max(m.capsule_count, 1), dtype=wp.vec4, device=dev)  # xpbd_contact.NOW_STRIDE
-        self._sync = wp.zeros(2, dtype=wp.int32, device=dev)  # grid barrier: arrivals, timed-out flag
+        # grid barrier: arrivals and this launch's timed-out flag (zeroed per frame), the flag kept for check()
+        self._sync = wp.zeros(3, dtype=wp.int32, device=dev)
+        self._sync_frame = self._sync[0:2]
         self._profile_out = wp.zeros(1, dtype=wp.int64, device=dev)  # profile_frame's per-block cycles
         work = persistent_work(m)
         self._persistent_grid = persistent_grid(work, int(dev.sm_count), block_threads) if dev.is_cuda else (1, 1)
@@ -307,7 +316,7 @@ class SolverVolumetric(SolverBase):
         caps = self._capsules(control)
         self._begin_frame(state_in, state_out, caps)
         wp.launch(km.fill_float, dim=m.skin_count, device=dev, inputs=[0.0], outputs=[state_out.contact])
-        self._sync.zero_()  # arrivals and the timed-out flag (check() reads the flag after the frame)
+        self._sync_frame.zero_()  # arrivals and this launch's flag; sync[2] keeps any timeout until check()
         blocks, threads = self._persistent_grid
         profile = self._profile_out.shape[0] > 1
         wp.launch(kp.persistent_kernel(dev.is_cuda, profile), dim=blocks * threads, block_dim=threads, device=dev,
@@ -541,10 +550,12 @@ class SolverVolumetric(SolverBase):
             q, qd = q_end, qd_end
 
     def check(self, state):
-        """Raise :class:`SolverError` if any node position of ``state`` is NaN/inf (naming the first node)."""
+        """Raise :class:`SolverError` if any node position of ``state`` is NaN/inf (naming the first node), or if a
+        PERSISTENT frame since the last check had a grid barrier time out (its blocks not all resident). Steps with
+        ``check_finite`` call it after every eager frame; replays of a captured graph need an explicit call."""
         from ...kernels import xpbd_frame as kf
 
-        if self.persistent and int(self._sync.numpy()[1]):
+        if self.persistent and int(self._sync.numpy()[2]):
             self._sync.zero_()  # reported once
             raise SolverError("the persistent kernel's grid barrier timed out (its blocks were not all resident: "
                               "another kernel held the GPU's SMs); run schedule='jacobi'")
