@@ -90,11 +90,16 @@ def default_schedules(device):
 
 
 def _schedule_spec(spec):
-    """'persistent:128' -> ('persistent', {'persistent_threads': 128}, '_t128'); 'jacobi' -> ('jacobi', {}, '')."""
-    name, _, threads = spec.partition(":")
-    if not threads:
-        return name, {}, ""
-    return name, {"persistent_threads": int(threads)}, f"_t{int(threads)}"
+    """'persistent:128' -> ('persistent', {'persistent_threads': 128}, '_t128'); 'persistent:192:4' also sets
+    persistent_lanes (suffix '_t192_l4'), 'persistent::4' only the lanes ('_l4'); 'jacobi' -> ('jacobi', {}, '')."""
+    name, _, rest = spec.partition(":")
+    threads, _, lanes = rest.partition(":")
+    kwargs, suffix = {}, ""
+    if threads:
+        kwargs["persistent_threads"], suffix = int(threads), f"_t{int(threads)}"
+    if lanes:
+        kwargs["persistent_lanes"], suffix = int(lanes), f"{suffix}_l{int(lanes)}"
+    return name, kwargs, suffix
 
 
 def _kernel_times(step, states, device):
@@ -278,7 +283,8 @@ def main(argv=None):
     ap.add_argument("--material", default="corotated", choices=["corotated", "neohookean"])
     ap.add_argument("--schedules", default=None,
                     help="comma list of SolverVolumetric's schedules to time (default: sequential on the CPU / coloured "
-                         "on CUDA, jacobi, and persistent on CUDA; 'persistent:T' for T threads per block)")
+                         "on CUDA, jacobi, and persistent on CUDA; 'persistent:T' for T threads per block, "
+                         "'persistent:T:L' or 'persistent::L' for L lanes per skin point)")
     ap.add_argument("--nohand", default="",
                     help="comma list of schedules also timed on the head without the hand (Newton's problem)")
     ap.add_argument("--kernel-times", action="store_true",

@@ -10,29 +10,37 @@ end, then the next substep's prediction) needs no barrier before the next. Per s
    multipliers, write the substep's capsules with their cull spheres (:func:`capsules_now_strided`); barrier;
 2. ``iterations`` times: every moving tet (a tet with a free node; the others move nothing) projects its coupled
    pair with mass splitting (Tonge et al. 2012; the split inverse masses) from the same positions and adds its node
-   corrections to ``delta`` (barrier); each node moves by delta / (its tet count), a constant the model holds
-   (barrier); with a hand: the skin contact (Eq. 19 on the embedded points) adds into ``delta`` / ``count``
-   (barrier) and each node applies the average (barrier);
+   corrections to ``delta_tets`` (barrier); each node applies the last skin contact pass's average, then moves by
+   delta_tets / (its tet count), a constant the model holds (barrier); with a hand: the skin contact (Eq. 19 on the
+   embedded points) adds into ``delta`` / ``count`` (barrier). Those corrections stay pending: the next tet pass
+   reads each node with them applied (:func:`pending`, the bits :func:`apply_node` stores) and its apply stores
+   them, so a contact pass costs one barrier, not two; after the last iteration an apply of its own (barrier);
 3. with a hand: friction (Jacobi, barrier), its apply (barrier), one more contact pass (barrier);
 4. apply, and v = (x - x_prev) / h times the damping factor.
 
+The skin phases give each skin point a group of ``lanes`` threads of a warp that split the hand's capsules
+(:func:`~decafsim.kernels.xpbd_group.group_hand_contact`, :func:`~decafsim.kernels.xpbd_group.group_friction`), so
+the points under the finger, which all sit in a few blocks, cost a few capsules' latency each instead of every
+capsule's in one thread while the other blocks wait at the next barrier.
+
 The corotated tets warm-start their polar rotation from the tet's previous projection
 (:func:`~decafsim.kernels.xpbd_tet.polar_rotation_warm`, as the CPU frame kernel), starting each frame from the
-rotation of F at the frame's start, so a frame stays a function of its input state. On CUDA the solver builds the
-kernel with fast math (as the surface's persistent kernel), where the JACOBI launches use IEEE division and square
-roots. On the CPU the same kernel
-runs in one thread (``threads`` 1: every grid-stride loop walks all items, the barriers are no-ops): the reference
-the CUDA kernel is checked against. Forward only.
+rotation of F at the frame's start, so a frame stays a function of its input state. Where the grid has a thread per
+moving tet (``one_tet``), each thread keeps its tet's nodes, constants, multipliers and rotation in registers over
+the frame instead of reading them every pass. On CUDA the solver builds the kernel with fast math (as the surface's
+persistent kernel), where the JACOBI launches use IEEE division and square roots. On the CPU the same kernel runs in
+one thread (``threads`` and ``lanes`` 1: every grid-stride loop walks all items, the barriers and the lanes'
+shuffles are no-ops): the reference the CUDA kernel is checked against. Forward only.
 """
 
 import warp as wp
 
 from decafsim.kernels.capsule_sweep import inside_box
 from decafsim.kernels.grid_barrier import grid_barrier_acq_rel
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, capsules_now_strided, contact_hands_now
-from decafsim.kernels.xpbd_contact import near_hands as near_hands_now
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, capsules_now_strided
+from decafsim.kernels.xpbd_group import group_friction, group_hand_contact
 from decafsim.kernels.xpbd_lanes import cycle_clock
-from decafsim.kernels.xpbd_embedded import apply_node, apply_node_to, embed, embedded_inverse_mass, scatter, skin_friction
+from decafsim.kernels.xpbd_embedded import apply_node, apply_node_to, embed, embedded_inverse_mass, scatter
 from decafsim.kernels.xpbd_tet import (
     MATERIAL_NEOHOOKEAN,
     polar_rotation,
@@ -51,84 +59,133 @@ def lap(total: wp.int64, last: wp.int64):
 
 
 @wp.func
-def moving_tet_correction(material: int, t: int, c: int, tets: wp.array[wp.vec4i],
-                          dm_inv: wp.array[wp.mat33], rest_volume: wp.array[float], tet_mu: wp.array[float],
-                          tet_lambda: wp.array[float], inv_mass: wp.array[float], inv_h2: float,
-                          q: wp.array[wp.vec3], lam: wp.array[wp.vec2], rot: wp.array[wp.quat],
-                          delta: wp.array[wp.vec3]):
-    """Project tet ``t`` (moving tet ``c``) from ``q``: its node corrections into ``delta`` (atomics), its multipliers
-    ``lam[c]`` and (corotated) its rotation ``rot[c]``, warm-started from the last one, updated."""
-    e = tets[t]
-    v0 = rest_volume[t]
-    mu = tet_mu[t]
-    la = tet_lambda[t]
-    l = lam[c]
-    dm = dm_inv[t]
-    x0 = q[e[0]]
-    x1 = q[e[1]]
-    x2 = q[e[2]]
-    x3 = q[e[3]]
-    w0 = inv_mass[e[0]]
-    w1 = inv_mass[e[1]]
-    w2 = inv_mass[e[2]]
-    w3 = inv_mass[e[3]]
+def pending(q: wp.array[wp.vec3], delta: wp.array[wp.vec3], count: wp.array[float], i: int):
+    """Node ``i`` with the skin's pending Jacobi corrections applied: what
+    :func:`~decafsim.kernels.xpbd_embedded.apply_node` would store, to the bit."""
+    x = q[i]
+    c = count[i]
+    if c > 0.0:
+        x = x + delta[i] / wp.max(c, 1.0)
+    return x
+
+
+@wp.func
+def tet_pair_step(material: int, e: wp.vec4i, dm: wp.mat33, v0: float, mu: float, la: float, w0: float, w1: float,
+                  w2: float, w3: float, inv_h2: float, q: wp.array[wp.vec3], skin_delta: wp.array[wp.vec3],
+                  skin_count: wp.array[float], l: wp.vec2, rq: wp.quat, delta: wp.array[wp.vec3]):
+    """Project the tet of nodes ``e`` (Dm^-1 ``dm``, rest volume ``v0`` [m^3], Lame ``mu``, ``la`` [Pa], the split
+    inverse masses ``w0..w3`` [1/kg], multipliers ``l``, corotated: last rotation ``rq``) from ``q`` with the skin
+    contact's pending corrections (:func:`pending`): its node corrections into ``delta`` (atomics); returns the
+    updated (multipliers, rotation), the rotation warm-started from ``rq``."""
+    x0 = pending(q, skin_delta, skin_count, e[0])
+    x1 = pending(q, skin_delta, skin_count, e[1])
+    x2 = pending(q, skin_delta, skin_count, e[2])
+    x3 = pending(q, skin_delta, skin_count, e[3])
     zero = wp.vec3(0.0, 0.0, 0.0)
     d0, d1, d2, d3, dlh, dld = zero, zero, zero, zero, float(0.0), float(0.0)
+    rq_new = rq
     if material == MATERIAL_NEOHOOKEAN:
         d0, d1, d2, d3, dlh, dld = tet_neohookean_correction(
             x0, x1, x2, x3, w0, w1, w2, w3, dm, 1.0 + mu / la, inv_h2 / (la * v0), inv_h2 / (mu * v0), l[0], l[1])
     else:
         f = tet_deformation_gradient(x0, x1, x2, x3, dm)
-        r, rq = polar_rotation_warm(f, rot[c])
-        rot[c] = rq
+        r, rq_new = polar_rotation_warm(f, rq)
         d0, d1, d2, d3, dlh, dld = tet_corotated_from_f(f, r, w0, w1, w2, w3, dm, inv_h2 / (la * v0),
                                                         inv_h2 / (2.0 * mu * v0), l[0], l[1])
     wp.atomic_add(delta, e[0], d0)
     wp.atomic_add(delta, e[1], d1)
     wp.atomic_add(delta, e[2], d2)
     wp.atomic_add(delta, e[3], d3)
-    lam[c] = wp.vec2(l[0] + dlh, l[1] + dld)
+    return wp.vec2(l[0] + dlh, l[1] + dld), rq_new
 
 
 @wp.func
-def skin_contact_now(j: int, box_lo: wp.vec3, box_hi: wp.vec3, skin_scene: wp.array[wp.int32],
-                     skin_nodes: wp.array[wp.vec4i], skin_weights: wp.array[wp.vec4], inv_mass: wp.array[float],
-                     scene_hand_start: wp.array[wp.int32], scene_hand_count: wp.array[wp.int32],
-                     hand_capsule_start: wp.array[wp.int32], hand_capsule_count: wp.array[wp.int32],
-                     hand_smooth: wp.array[float], hand_thickness: wp.array[float], hand_lo: wp.array[wp.vec3],
-                     hand_hi: wp.array[wp.vec3], capsule_now: wp.array[wp.vec4], q: wp.array[wp.vec3],
-                     acc: wp.array[float], src: wp.array[wp.int32], delta: wp.array[wp.vec3], count: wp.array[float]):
-    """The hand contact of skin point ``j`` (Eq. 19 on the embedded point) with this substep's capsules, Jacobi:
-    its node corrections into ``delta`` / ``count`` (:func:`~decafsim.kernels.xpbd_embedded.scatter`). A point
-    outside the union box of the hands or every capsule's cull sphere touches no hand."""
+def moving_tet_correction(material: int, t: int, c: int, tets: wp.array[wp.vec4i],
+                          dm_inv: wp.array[wp.mat33], rest_volume: wp.array[float], tet_mu: wp.array[float],
+                          tet_lambda: wp.array[float], inv_mass: wp.array[float], inv_h2: float,
+                          q: wp.array[wp.vec3], skin_delta: wp.array[wp.vec3], skin_count: wp.array[float],
+                          lam: wp.array[wp.vec2], rot: wp.array[wp.quat], delta: wp.array[wp.vec3]):
+    """:func:`tet_pair_step` of tet ``t`` (moving tet ``c``), its data read from the model's arrays and its multipliers
+    and rotation from and back to ``lam[c]``, ``rot[c]`` (the grid-stride kernel)."""
+    e = tets[t]
+    l, rq = tet_pair_step(material, e, dm_inv[t], rest_volume[t], tet_mu[t], tet_lambda[t], inv_mass[e[0]],
+                          inv_mass[e[1]], inv_mass[e[2]], inv_mass[e[3]], inv_h2, q, skin_delta, skin_count, lam[c],
+                          rot[c], delta)
+    lam[c] = l
+    if material != MATERIAL_NEOHOOKEAN:
+        rot[c] = rq
+
+
+@wp.func
+def skin_contact_group(j: int, lane: int, lanes: int, box_lo: wp.vec3, box_hi: wp.vec3, skin_scene: wp.array[wp.int32],
+                       skin_nodes: wp.array[wp.vec4i], skin_weights: wp.array[wp.vec4], inv_mass: wp.array[float],
+                       scene_hand_start: wp.array[wp.int32], scene_hand_count: wp.array[wp.int32],
+                       hand_capsule_start: wp.array[wp.int32], hand_capsule_count: wp.array[wp.int32],
+                       hand_smooth: wp.array[float], hand_thickness: wp.array[float], hand_lo: wp.array[wp.vec3],
+                       hand_hi: wp.array[wp.vec3], capsule_now: wp.array[wp.vec4], q: wp.array[wp.vec3],
+                       acc: wp.array[float], src: wp.array[wp.int32], delta: wp.array[wp.vec3], count: wp.array[float]):
+    """The hand contact of skin point ``j`` (Eq. 19 on the embedded point) with this substep's capsules, Jacobi, the
+    capsules split over the ``lanes`` of a group (:func:`~decafsim.kernels.xpbd_group.group_hand_contact`; every lane
+    computes the same point, so every branch is uniform over the group): lane 0 adds the node corrections to
+    ``delta`` / ``count`` (:func:`~decafsim.kernels.xpbd_embedded.scatter`). A point outside the union box of the
+    hands or every capsule's cull sphere touches no hand. Call with every lane of the group."""
     nodes = skin_nodes[j]
     w = skin_weights[j]
     p = embed(nodes, w, q)
     if inside_box(p, box_lo, box_hi):
-        b = skin_scene[j]
-        if near_hands_now(p, b, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
-                          hand_lo, hand_hi, capsule_now):
-            big_w = embedded_inverse_mass(nodes, w, inv_mass)
-            if big_w > 0.0:
-                dp, dacc, sr = contact_hands_now(p, src[j], b, scene_hand_start, scene_hand_count, hand_capsule_start,
-                                                 hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
-                                                 capsule_now)
-                if dacc > 0.0:
-                    scatter(nodes, w, inv_mass, big_w, dp, delta, count)
-                    acc[j] = acc[j] + dacc
-                    src[j] = sr
+        big_w = embedded_inverse_mass(nodes, w, inv_mass)
+        if big_w > 0.0:
+            dp, dacc, sr = group_hand_contact(p, src[j], skin_scene[j], lane, lanes, 0, scene_hand_start,
+                                              scene_hand_count, hand_capsule_start, hand_capsule_count, hand_smooth,
+                                              hand_thickness, hand_lo, hand_hi, capsule_now)
+            if dacc > 0.0 and lane == 0:
+                scatter(nodes, w, inv_mass, big_w, dp, delta, count)
+                acc[j] = acc[j] + dacc
+                src[j] = sr
+
+
+@wp.func
+def skin_friction_group(j: int, lane: int, lanes: int, skin_nodes: wp.array[wp.vec4i], skin_weights: wp.array[wp.vec4],
+                        inv_mass: wp.array[float], hand_capsule_start: wp.array[wp.int32],
+                        hand_capsule_count: wp.array[wp.int32], hand_smooth: wp.array[float],
+                        hand_mu_static: wp.array[float], hand_mu_kinetic: wp.array[float], a0: wp.array[wp.vec3],
+                        b0: wp.array[wp.vec3], a1: wp.array[wp.vec3], b1: wp.array[wp.vec3],
+                        capsule_now: wp.array[wp.vec4], s0: float, s1: float, x_prev: wp.array[wp.vec3],
+                        q: wp.array[wp.vec3], acc: wp.array[float], src: wp.array[wp.int32], delta: wp.array[wp.vec3],
+                        count: wp.array[float], contact: wp.array[float]):
+    """Coulomb friction of skin point ``j`` against the hand it touched in this substep
+    (:func:`~decafsim.kernels.xpbd_embedded.skin_friction`), the hand's capsules at ``s1`` from this substep's
+    ``capsule_now`` split over the group's lanes (:func:`~decafsim.kernels.xpbd_group.group_friction`); lane 0 adds
+    the node corrections. Call with every lane of the group."""
+    ac = acc[j]
+    if ac > 0.0:
+        nodes = skin_nodes[j]
+        w = skin_weights[j]
+        big_w = embedded_inverse_mass(nodes, w, inv_mass)
+        if lane == 0:
+            contact[j] = 1.0
+        if big_w > 0.0:
+            p = embed(nodes, w, q)
+            x = embed(nodes, w, x_prev)
+            p_new = group_friction(p, x, ac, src[j], lane, lanes, hand_capsule_start, hand_capsule_count, hand_smooth,
+                                   hand_mu_static, hand_mu_kinetic, wp.uint64(0), 0.0, 0.0, 0.0, 0.0, a0, b0, a1, b1,
+                                   capsule_now, 0, s0, s1)
+            if lane == 0:
+                scatter(nodes, w, inv_mass, big_w, p_new - p, delta, count)
 
 
 PROFILE_SLOTS = 12
 """Per-block cycle sums a ``profile`` kernel writes (thread 0 of each block; ``profile[block * 12 + k]``), the work of
-thread 0's own items then the wait at the barrier after it (other warps of the block, then the other blocks): prediction
-(0, 1; the substep's end counts in 0), tets (2, 3; the frame's first pass also starts the rotations), their apply (4, 5), skin contact (6, 7), its apply (8, 9),
-friction with its apply and the contact after it (10, work and waits together), the whole frame (11)."""
+thread 0's own items then the wait at the barrier after it (other warps of the block, then the other blocks):
+prediction (0, 1; the substep's end counts in 0), tets (2, 3; the frame's first pass also starts the rotations),
+their apply with the pending contact (4, 5), skin contact (6, 7), the last iteration's contact apply (8, 9), friction
+with its apply and the contact after it (10, work and waits together), the whole frame (11)."""
 PROFILE_SLOTS_C = wp.constant(PROFILE_SLOTS)
 
 
-def _make_kernel(fast_math: bool, profile: bool):
+def _make_kernel(fast_math: bool, profile: bool, one_tet: bool):
     PROFILE = bool(profile)
+    ONE_TET = bool(one_tet)  # each thread at most one moving tet, its data in registers over the frame
 
     def solve_volumetric_persistent(
         material: int,
@@ -140,6 +197,7 @@ def _make_kernel(fast_math: bool, profile: bool):
         gravity: wp.vec3,
         threads: int,
         blocks: int,
+        lanes: int,
         sync: wp.array[wp.int32],
         # Model:
         moving: wp.array[wp.int32],
@@ -184,6 +242,7 @@ def _make_kernel(fast_math: bool, profile: bool):
         x_prev: wp.array[wp.vec3],
         lam: wp.array[wp.vec2],
         rot: wp.array[wp.quat],
+        delta_tets: wp.array[wp.vec3],
         delta: wp.array[wp.vec3],
         count: wp.array[float],
         acc: wp.array[float],
@@ -202,6 +261,9 @@ def _make_kernel(fast_math: bool, profile: bool):
         SK = skin_nodes.shape[0]
         arrived = int(0)
         hands = hand_count > 0
+        group = tid // lanes  # the skin phases: a group of lanes threads per skin point (aligned in a warp)
+        lane = tid - group * lanes
+        groups = threads // lanes
         last = cycle_clock()
         start = last
         t0, t1, t2, t3, t4, t5 = wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0)
@@ -211,6 +273,26 @@ def _make_kernel(fast_math: bool, profile: bool):
         for hh in range(hand_count):
             box_lo = wp.min(box_lo, hand_lo[hh])
             box_hi = wp.max(box_hi, hand_hi[hh])
+        # ONE_TET: moving tet tid's nodes, constants, multipliers and rotation, held in registers over the frame
+        mine = tid < M
+        e1 = wp.vec4i(0, 0, 0, 0)
+        dm1 = wp.mat33(0.0)
+        v01, mu1, la1 = float(1.0), float(1.0), float(1.0)
+        w01, w11, w21, w31 = float(0.0), float(0.0), float(0.0), float(0.0)
+        lam1 = wp.vec2(0.0, 0.0)
+        rot1 = wp.quat_identity()
+        if wp.static(ONE_TET):
+            if mine:
+                tet1 = moving[tid]
+                e1 = tets[tet1]
+                dm1 = dm_inv[tet1]
+                v01 = rest_volume[tet1]
+                mu1 = tet_mu[tet1]
+                la1 = tet_lambda[tet1]
+                w01 = split_inv_mass[e1[0]]
+                w11 = split_inv_mass[e1[1]]
+                w21 = split_inv_mass[e1[2]]
+                w31 = split_inv_mass[e1[3]]
         for sub in range(substeps):
             s0 = float(sub) / float(substeps)
             s1 = float(sub + 1) / float(substeps)
@@ -226,8 +308,11 @@ def _make_kernel(fast_math: bool, profile: bool):
             for j in range(tid, SK, threads):
                 acc[j] = 0.0
                 src[j] = SOURCE_NONE
-            for c in range(tid, M, threads):
-                lam[c] = wp.vec2(0.0, 0.0)
+            if wp.static(ONE_TET):
+                lam1 = wp.vec2(0.0, 0.0)
+            else:
+                for c in range(tid, M, threads):
+                    lam[c] = wp.vec2(0.0, 0.0)
             if hands:
                 capsules_now_strided(tid, threads, 0, hand_count, capsule_count, hand_capsule_start, hand_capsule_count,
                                      hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s1, capsule_now)
@@ -238,26 +323,40 @@ def _make_kernel(fast_math: bool, profile: bool):
             if wp.static(PROFILE):
                 t1, last = lap(t1, last)
             for it in range(iterations):
-                for c in range(tid, M, threads):
-                    if sub == 0 and it == 0 and material != MATERIAL_NEOHOOKEAN:
-                        # each rotation starts the frame as the polar rotation of F at the input state, read from
-                        # x_prev (the frame's start, every node's since the barrier; q is the prediction by now)
-                        e = tets[moving[c]]
-                        rot[c] = wp.quat_from_matrix(polar_rotation(tet_deformation_gradient(
-                            x_prev[e[0]], x_prev[e[1]], x_prev[e[2]], x_prev[e[3]], dm_inv[moving[c]])))
-                    moving_tet_correction(material, moving[c], c, tets, dm_inv, rest_volume, tet_mu,
-                                          tet_lambda, split_inv_mass, inv_h2, q, lam, rot, delta)
+                # each rotation starts the frame as the polar rotation of F at the input state, read from x_prev (the
+                # frame's start, every node's since the barrier; q is the prediction by now)
+                first = sub == 0 and it == 0 and material != MATERIAL_NEOHOOKEAN
+                if wp.static(ONE_TET):
+                    if mine:
+                        if first:
+                            rot1 = wp.quat_from_matrix(polar_rotation(tet_deformation_gradient(
+                                x_prev[e1[0]], x_prev[e1[1]], x_prev[e1[2]], x_prev[e1[3]], dm1)))
+                        lam1, rot1 = tet_pair_step(material, e1, dm1, v01, mu1, la1, w01, w11, w21, w31, inv_h2, q,
+                                                   delta, count, lam1, rot1, delta_tets)
+                else:
+                    for c in range(tid, M, threads):
+                        if first:
+                            e = tets[moving[c]]
+                            rot[c] = wp.quat_from_matrix(polar_rotation(tet_deformation_gradient(
+                                x_prev[e[0]], x_prev[e[1]], x_prev[e[2]], x_prev[e[3]], dm_inv[moving[c]])))
+                        moving_tet_correction(material, moving[c], c, tets, dm_inv, rest_volume, tet_mu,
+                                              tet_lambda, split_inv_mass, inv_h2, q, delta, count, lam, rot, delta_tets)
                 if wp.static(PROFILE):
                     t2, last = lap(t2, last)
                 arrived += blocks
                 grid_barrier_acq_rel(sync, arrived)
                 if wp.static(PROFILE):
                     t3, last = lap(t3, last)
-                for i in range(tid, N, threads):
+                for i in range(tid, N, threads):  # the last contact pass's corrections, then the tets'
+                    x = pending(q, delta, count, i)
+                    if count[i] > 0.0:
+                        delta[i] = wp.vec3(0.0, 0.0, 0.0)
+                        count[i] = 0.0
                     n_tets = tets_at[i]
                     if n_tets > 0.0:
-                        q[i] = q[i] + delta[i] / n_tets
-                        delta[i] = wp.vec3(0.0, 0.0, 0.0)
+                        x = x + delta_tets[i] / n_tets
+                        delta_tets[i] = wp.vec3(0.0, 0.0, 0.0)
+                    q[i] = x
                 if wp.static(PROFILE):
                     t4, last = lap(t4, last)
                 arrived += blocks
@@ -265,40 +364,42 @@ def _make_kernel(fast_math: bool, profile: bool):
                 if wp.static(PROFILE):
                     t5, last = lap(t5, last)
                 if hands:
-                    for j in range(tid, SK, threads):
-                        skin_contact_now(j, box_lo, box_hi, skin_scene, skin_nodes, skin_weights, inv_mass,
-                                         scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
-                                         hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now, q, acc, src, delta,
-                                         count)
+                    for j in range(group, SK, groups):
+                        skin_contact_group(j, lane, lanes, box_lo, box_hi, skin_scene, skin_nodes, skin_weights,
+                                           inv_mass, scene_hand_start, scene_hand_count, hand_capsule_start,
+                                           hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
+                                           capsule_now, q, acc, src, delta, count)
                     if wp.static(PROFILE):
                         t6, last = lap(t6, last)
                     arrived += blocks
                     grid_barrier_acq_rel(sync, arrived)
                     if wp.static(PROFILE):
                         t7, last = lap(t7, last)
-                    for i in range(tid, N, threads):
-                        apply_node(i, q, delta, count)
-                    if wp.static(PROFILE):
-                        t8, last = lap(t8, last)
-                    arrived += blocks
-                    grid_barrier_acq_rel(sync, arrived)
-                    if wp.static(PROFILE):
-                        t9, last = lap(t9, last)
+                    if it == iterations - 1:  # else the next tet pass reads them pending and its apply applies them
+                        for i in range(tid, N, threads):
+                            apply_node(i, q, delta, count)
+                        if wp.static(PROFILE):
+                            t8, last = lap(t8, last)
+                        arrived += blocks
+                        grid_barrier_acq_rel(sync, arrived)
+                        if wp.static(PROFILE):
+                            t9, last = lap(t9, last)
             if hands:  # friction (Jacobi), its apply, then the contact pass after it (friction_skin's comment)
-                for j in range(tid, SK, threads):
-                    skin_friction(j, skin_nodes, skin_weights, inv_mass, hand_capsule_start, hand_capsule_count,
-                                  hand_smooth, hand_mu_static, hand_mu_kinetic, a0, b0, a1, b1, r0, r1, s0, s1, x_prev, q,
-                                  acc, src, delta, count, contact)
+                for j in range(group, SK, groups):
+                    skin_friction_group(j, lane, lanes, skin_nodes, skin_weights, inv_mass, hand_capsule_start,
+                                        hand_capsule_count, hand_smooth, hand_mu_static, hand_mu_kinetic, a0, b0, a1,
+                                        b1, capsule_now, s0, s1, x_prev, q, acc, src, delta, count, contact)
                 arrived += blocks
                 grid_barrier_acq_rel(sync, arrived)
                 for i in range(tid, N, threads):
                     apply_node(i, q, delta, count)
                 arrived += blocks
                 grid_barrier_acq_rel(sync, arrived)
-                for j in range(tid, SK, threads):
-                    skin_contact_now(j, box_lo, box_hi, skin_scene, skin_nodes, skin_weights, inv_mass, scene_hand_start,
-                                     scene_hand_count, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
-                                     hand_lo, hand_hi, capsule_now, q, acc, src, delta, count)
+                for j in range(group, SK, groups):
+                    skin_contact_group(j, lane, lanes, box_lo, box_hi, skin_scene, skin_nodes, skin_weights, inv_mass,
+                                       scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+                                       hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now, q, acc, src, delta,
+                                       count)
                 arrived += blocks
                 grid_barrier_acq_rel(sync, arrived)
                 if wp.static(PROFILE):
@@ -326,25 +427,27 @@ def _make_kernel(fast_math: bool, profile: bool):
                 profile_out[o + 10] = t10
                 profile_out[o + 11] = last - start
 
-    suffix = ("_fastmath" if fast_math else "") + ("_profile" if PROFILE else "")
+    suffix = ("_fastmath" if fast_math else "") + ("_profile" if PROFILE else "") + ("_one_tet" if ONE_TET else "")
     options = {"name": "solve_volumetric_persistent" + suffix, "enable_backward": False}
-    if fast_math or PROFILE:  # module options and variants: the kernel's own module
+    if fast_math or PROFILE or ONE_TET:  # module options and variants: the kernel's own module
         options["module"] = "unique"
     if fast_math:
         options["module_options"] = {"fast_math": True}
     return wp.kernel(solve_volumetric_persistent, **options)
 
 
-solve_volumetric_persistent = _make_kernel(False, False)
-_KERNELS = {(False, False): solve_volumetric_persistent}
+solve_volumetric_persistent = _make_kernel(False, False, False)
+_KERNELS = {(False, False, False): solve_volumetric_persistent}
 
 
-def persistent_kernel(fast_math: bool = False, profile: bool = False):
+def persistent_kernel(fast_math: bool = False, profile: bool = False, one_tet: bool = False):
     """The persistent frame kernel, with CUDA's fast math (approximate division, square root and exponential,
     denormals flushed to zero; Warp's CPU builds ignore it) or without; ``profile``: each block's thread 0 writes its
-    cycles per phase (:data:`PROFILE_SLOTS`) to ``profile_out`` (``[blocks * PROFILE_SLOTS]``; else ``[1]``, unused).
-    Each variant but the plain one is its own small module, compiled when first used."""
-    key = (bool(fast_math), bool(profile))
+    cycles per phase (:data:`PROFILE_SLOTS`) to ``profile_out`` (``[blocks * PROFILE_SLOTS]``; else ``[1]``, unused);
+    ``one_tet``: for a grid with a thread per moving tet, each tet's data held in registers over the frame (``lam``
+    and ``rot`` unused) instead of read from the arrays every pass. Each variant but the plain one is its own small
+    module, compiled when first used."""
+    key = (bool(fast_math), bool(profile), bool(one_tet))
     if key not in _KERNELS:
         _KERNELS[key] = _make_kernel(*key)
     return _KERNELS[key]

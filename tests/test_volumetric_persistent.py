@@ -75,14 +75,14 @@ def test_gravity_sag_equals_the_jacobi_launches_and_skips_static_tets(material, 
 
 def test_persistent_refuses_a_differentiable_model_and_bad_block_sizes():
     """A differentiable model has no persistent path (it is forward only); the block size must be a warp multiple
-    in [32, 512] (larger blocks do not launch at the kernel's registers): one-line SolverErrors naming what to use."""
+    in [32, 256] (larger blocks need not launch at the kernel's registers): one-line SolverErrors naming what to use."""
     _, _, head = _head(None)
     b = VolumetricBuilder()
     b.add_head(head)
     with pytest.raises(SolverError, match="not differentiable.*'coloured' or 'jacobi'"):
         SolverVolumetric(b.finalize("cpu", requires_grad=True), schedule="persistent")
     m = b.finalize("cpu")
-    for bad in (16, 100, 640, 2048, 64.0, True):
+    for bad in (16, 100, 288, 640, 2048, 64.0, True):
         with pytest.raises(SolverError, match="persistent_threads must be a multiple of 32"):
             SolverVolumetric(m, schedule="persistent", persistent_threads=bad)
 
@@ -102,19 +102,20 @@ def test_persistent_grid_keeps_one_block_per_sm_and_covers_the_work(work, sms):
     assert persistent_grid(work, sms, 128)[1] == 128
 
 
-@pytest.mark.parametrize("profile", [False, True])
-def test_cuda_build_fits_one_block_per_sm(profile):
-    """The kernel as CUDA runs it (fast math; with and without the phase timers) compiles for sm_90 with NVRTC on
-    this driverless machine, and its registers let a block of PERSISTENT_MAX_THREADS launch, so one block per SM is
-    resident (a block left waiting would time out the grid barriers)."""
+@pytest.mark.parametrize("profile, one_tet", [(False, False), (True, False), (False, True), (True, True)])
+def test_cuda_build_fits_one_block_per_sm(profile, one_tet):
+    """The kernel as CUDA runs it (fast math; with and without the phase timers; with the tets' data in registers or
+    read per pass) compiles for sm_90 with NVRTC on this driverless machine, and its registers let a block of
+    PERSISTENT_MAX_THREADS launch, so one block per SM is resident (a block left waiting would time out the grid
+    barriers)."""
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "gpu"))
     from kernel_registers import blocks_per_sm, cubin_registers
 
     from decafsim.kernels.xpbd_tet_persistent import persistent_kernel
 
-    kernel = persistent_kernel(fast_math=True, profile=profile)
+    kernel = persistent_kernel(fast_math=True, profile=profile, one_tet=one_tet)
     counts = {k: v for k, v in cubin_registers(kernel.module).items() if k.endswith("_cuda_kernel_forward")}
-    name = "solve_volumetric_persistent_fastmath" + ("_profile" if profile else "")
+    name = "solve_volumetric_persistent_fastmath" + ("_profile" if profile else "") + ("_one_tet" if one_tet else "")
     assert len(counts) == 1 and next(iter(counts)).startswith(name), sorted(counts)
     regs = next(iter(counts.values()))
     assert blocks_per_sm(regs, PERSISTENT_MAX_THREADS) >= 1, f"{regs} registers: no block of {PERSISTENT_MAX_THREADS}"

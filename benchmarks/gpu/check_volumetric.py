@@ -4,7 +4,9 @@ Run on the GPU machine from the repository root (benchmarks/gpu/README.md); writ
 ``$OUT/check_volumetric_gpu.json``. Scene: a 40 x 30 x 12 mm tissue block of 864 tets on a
 rigid base, a sphere (capsule with a = b) pressed 3 mm into its top over 6 frames. Per schedule
 (COLOURED: Gauss-Seidel colour launches; JACOBI; PERSISTENT, JACOBI's passes in one launch, whose CPU reference
-is the same kernel in one thread) and material the largest
+is the same kernel in one thread, as CUDA runs it by default (a thread per moving tet, its data in registers, 8 lanes
+per skin point) and ``persistent-strided``, its grid-stride tet loop with one lane per skin point) and material the
+largest
 |q_cuda - q_cpu| [m] (CPU: the same schedule) beside the CPU's own change for a 1e-9 m shift of the
 sphere (what the press amplifies rounding to), and whether two CUDA runs are bitwise equal; a
 3-scene batch on CUDA vs each scene alone (COLOURED and PERSISTENT); a captured frame vs eager (both); the Tape gradients
@@ -60,7 +62,11 @@ def press(device, centres, *, schedule="coloured", material="corotated", frames=
         b.replicate(len(centres))
     m = b.finalize(device)
     sa, sb, c = m.state(), m.state(), m.control()
-    solver = SolverVolumetric(m, substeps=substeps, iterations=5, schedule=schedule, material=material, damping=5.0)
+    strided = schedule == "persistent-strided"
+    solver = SolverVolumetric(m, substeps=substeps, iterations=5, schedule="persistent" if strided else schedule,
+                              material=material, damping=5.0)
+    if strided:  # the kernel variant of more moving tets than threads, and the serial skin contact
+        solver._persistent_one_tet, solver._persistent_lanes = False, 1
     for f in range(frames):
         c.set_hand(*sphere_at(centres, f, frames))
         if capture and f == frames - 1:
@@ -106,7 +112,7 @@ def main():
     t0 = time.perf_counter()
     wp.init()
     R = {"device": wp.get_device(GPU).name, "tets": int(len(T)), "nodes": int(len(P)), "paths": {}}
-    for schedule in ("coloured", "jacobi", "persistent"):
+    for schedule in ("coloured", "jacobi", "persistent", "persistent-strided"):
         for material in ("corotated", "neohookean"):
             n = STABLE_SUBSTEPS[material]
             cpu, skin_cpu = press("cpu", CENTRES[:1], schedule=schedule, material=material, substeps=n)

@@ -29,13 +29,16 @@ def _bytes(x):
 
 _MATERIALS = {"corotated": 0, "neohookean": 1}  # kernels/xpbd_tet.py MATERIAL_*
 
-PERSISTENT_LARGEST_BLOCK = 512
-"""The largest block the persistent kernel launches with: 65,536 registers per SM over its ~100-128 per thread."""
-
 PERSISTENT_MAX_THREADS = 256
-"""The persistent kernel's largest default block: one block per SM, so every block is resident at ~100 registers
-per thread (benchmarks/gpu/kernel_registers.py: 127 without fast math); more work than SMs x this many threads loops
-in each thread."""
+"""The persistent kernel's largest block: one block per SM, resident at any register count (65,536 per SM over at most
+255 per thread; benchmarks/gpu/kernel_registers.py counts 140 to 248 across its variants for sm_90); more work than
+SMs x this many threads loops in each thread."""
+
+
+PERSISTENT_SKIN_LANES = 8
+"""Threads per skin point in the persistent kernel's contact and friction phases on CUDA (a power of two <= 32): each
+takes every 8th capsule of the hand's soft minimum, so the points under the finger cost a few capsules' latency
+each instead of all of them in one thread."""
 
 
 def moving_tets(model) -> np.ndarray:
@@ -98,8 +101,10 @@ class SolverVolumetric(SolverBase):
             once, mass splitting; the contacts are always Jacobi); COLOURED (one launch per colour) for a
             differentiable model. ``solver.schedule`` says which runs.
         persistent_threads: PERSISTENT's threads per block on CUDA (a multiple of 32 up to
-            PERSISTENT_LARGEST_BLOCK; default :func:`persistent_grid`'s choice); AUTO's fit counts with it. Ignored
+            PERSISTENT_MAX_THREADS; default :func:`persistent_grid`'s choice); AUTO's fit counts with it. Ignored
             by the other schedules and on the CPU (one thread).
+        persistent_lanes: PERSISTENT's threads per skin point in its contact and friction phases on CUDA (a power
+            of two up to 32; default PERSISTENT_SKIN_LANES); 1 on the CPU.
         substeps, iterations, damping, check_finite: :class:`~decafsim.solvers.base.SolverBase`.
         material: "corotated" (default: C_D = ||F - R||, C_H = det F - 1, linear elasticity for
             small strain, unconditionally rest-stable) or "neohookean" (the stable Neo-Hookean
@@ -124,13 +129,15 @@ class SolverVolumetric(SolverBase):
     model_kind = ModelVolumetric
 
     def __init__(self, model, *, schedule=Schedule.AUTO, substeps=10, iterations=10, material="corotated", damping=0.0,
-                 check_finite=True, tape_frames=1, persistent_threads=None):
+                 check_finite=True, tape_frames=1, persistent_threads=None, persistent_lanes=PERSISTENT_SKIN_LANES):
         if material not in _MATERIALS:
             raise SolverError(f"material must be one of {tuple(_MATERIALS)}, got {material!r}")
         if persistent_threads is not None and not (isinstance(persistent_threads, int) and 32 <= persistent_threads
-                                                   <= PERSISTENT_LARGEST_BLOCK and persistent_threads % 32 == 0):
-            raise SolverError(f"persistent_threads must be a multiple of 32 in [32, {PERSISTENT_LARGEST_BLOCK}], got "
+                                                   <= PERSISTENT_MAX_THREADS and persistent_threads % 32 == 0):
+            raise SolverError(f"persistent_threads must be a multiple of 32 in [32, {PERSISTENT_MAX_THREADS}], got "
                               f"{persistent_threads!r}")
+        if persistent_lanes not in (1, 2, 4, 8, 16, 32):
+            raise SolverError(f"persistent_lanes must be a power of two in [1, 32], got {persistent_lanes!r}")
         self._persistent_threads = persistent_threads  # AUTO's persistent fit reads it
         super().__init__(model, schedule=schedule, substeps=substeps, iterations=iterations, damping=damping,
                          check_finite=check_finite, tape_frames=tape_frames)
@@ -156,7 +163,7 @@ class SolverVolumetric(SolverBase):
         if self.sequential:
             self._alloc_sequential()
         if self.persistent:
-            self._alloc_persistent(persistent_threads)
+            self._alloc_persistent(persistent_threads, persistent_lanes)
         # the launches' Gauss-Seidel skin contact: the skin points in colours that share no node
         self._skin_gs = self.method == "gauss_seidel" and not self.sequential and model.hand_count > 0
         if self._skin_gs:
@@ -200,7 +207,7 @@ class SolverVolumetric(SolverBase):
         self._pk.append(wp.zeros(groups * 4 * LANES, dtype=wp.int32, device=dev))
         self._lanes = 1  # corotated tets LANES at a time (SIMD groups); 0: one by one
 
-    def _alloc_persistent(self, block_threads):
+    def _alloc_persistent(self, block_threads, lanes):
         """The persistent kernel's moving tets (a free node), each node's count of them, its scratch and its grid:
         on CUDA at most one block per SM of ``block_threads`` (default: enough that a block's threads take one moving
         tet each, a multiple of 32 in [64, PERSISTENT_MAX_THREADS]); on the CPU one thread."""
@@ -213,12 +220,16 @@ class SolverVolumetric(SolverBase):
         self._plam = wp.zeros(max(M, 1), dtype=wp.vec2, device=dev)
         self._prot = wp.zeros(max(M, 1), dtype=wp.quat, device=dev)
         self._capsule_now = wp.zeros(3 * max(m.capsule_count, 1), dtype=wp.vec4, device=dev)  # xpbd_contact.NOW_STRIDE
+        self._delta_tets = wp.zeros(m.node_count, dtype=wp.vec3, device=dev)  # the tet pass's sums (delta: the skin's)
         # grid barrier: arrivals and this launch's timed-out flag (zeroed per frame), the flag kept for check()
         self._sync = wp.zeros(3, dtype=wp.int32, device=dev)
         self._sync_frame = self._sync[0:2]
         self._profile_out = wp.zeros(1, dtype=wp.int64, device=dev)  # profile_frame's per-block cycles
         work = persistent_work(m)
         self._persistent_grid = persistent_grid(work, int(dev.sm_count), block_threads) if dev.is_cuda else (1, 1)
+        self._persistent_lanes = lanes if dev.is_cuda else 1
+        # a thread per moving tet: each tet's data stays in registers (the CPU's one thread loops over them)
+        self._persistent_one_tet = M <= self._persistent_grid[0] * self._persistent_grid[1] and dev.is_cuda
 
     def _alloc_skin_colours(self):
         """Skin points coloured so that no two of a colour share a node of nonzero weight (greedy, all scenes at
@@ -319,16 +330,17 @@ class SolverVolumetric(SolverBase):
         self._sync_frame.zero_()  # arrivals and this launch's flag; sync[2] keeps any timeout until check()
         blocks, threads = self._persistent_grid
         profile = self._profile_out.shape[0] > 1
-        wp.launch(kp.persistent_kernel(dev.is_cuda, profile), dim=blocks * threads, block_dim=threads, device=dev,
+        wp.launch(kp.persistent_kernel(dev.is_cuda, profile, self._persistent_one_tet), dim=blocks * threads, block_dim=threads, device=dev,
                   inputs=[self._material, self.substeps, self.iterations, h, 1.0 / (h * h),
-                          max(0.0, 1.0 - self.damping * h), m.gravity, blocks * threads, blocks, self._sync,
+                          max(0.0, 1.0 - self.damping * h), m.gravity, blocks * threads, blocks,
+                          self._persistent_lanes, self._sync,
                           self._moving, m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.split_inv_mass,
                           self._tets_at, m.inv_mass, m.kinematic, m.skin_scene, m.skin_nodes, m.skin_weights,
                           m.hand_count, m.capsule_count, m.scene_hand_start, m.scene_hand_count, m.hand_capsule_start,
                           m.hand_capsule_count, m.hand_smooth, m.hand_thickness, m.hand_mu_static, m.hand_mu_kinetic,
                           control.pin_target0, control.pin_target1, self._lo, self._hi] + caps,
                   outputs=[state_out.q, state_out.qd, state_out.contact, self._x_prev, self._plam, self._prot,
-                           self._delta, self._count, self._acc, self._src, self._capsule_now, self._profile_out])
+                           self._delta_tets, self._delta, self._count, self._acc, self._src, self._capsule_now, self._profile_out])
 
     def _alloc_tape(self, frames):
         """Buffers of the differentiable path: per frame slot, substep, iteration (and colour)."""
