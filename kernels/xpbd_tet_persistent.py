@@ -37,7 +37,8 @@ import warp as wp
 
 from decafsim.kernels.capsule_sweep import inside_box
 from decafsim.kernels.grid_barrier import grid_barrier_acq_rel
-from decafsim.kernels.xpbd_contact import SOURCE_NONE, capsules_now_strided
+from decafsim.kernels.xpbd_block import block_sync
+from decafsim.kernels.xpbd_contact import SOURCE_NONE, capsule_now_one, capsules_now_strided
 from decafsim.kernels.xpbd_group import group_friction, group_hand_contact
 from decafsim.kernels.xpbd_lanes import cycle_clock
 from decafsim.kernels.xpbd_embedded import apply_node, apply_node_to, embed, embedded_inverse_mass, scatter
@@ -174,6 +175,21 @@ def skin_friction_group(j: int, lane: int, lanes: int, skin_nodes: wp.array[wp.v
                 scatter(nodes, w, inv_mass, big_w, p_new - p, delta, count)
 
 
+@wp.func
+def grid_phase_end(sync: wp.array[wp.int32], arrived: int, blocks: int):
+    """End a phase of the whole grid (one scene or all): every block arrives at the grid barrier; returns the count."""
+    arrived += blocks
+    grid_barrier_acq_rel(sync, arrived)
+    return arrived
+
+
+@wp.func
+def block_phase_end(sync: wp.array[wp.int32], arrived: int, blocks: int):
+    """End a phase of one block's scene (``block``): the block barrier; no other block is waited for."""
+    block_sync()
+    return arrived
+
+
 PROFILE_SLOTS = 12
 """Per-block cycle sums a ``profile`` kernel writes (thread 0 of each block; ``profile[block * 12 + k]``), the work of
 thread 0's own items then the wait at the barrier after it (other warps of the block, then the other blocks):
@@ -183,9 +199,11 @@ with its apply and the contact after it (10, work and waits together), the whole
 PROFILE_SLOTS_C = wp.constant(PROFILE_SLOTS)
 
 
-def _make_kernel(fast_math: bool, profile: bool, one_tet: bool):
+def _make_kernel(fast_math: bool, profile: bool, one_tet: bool, block: bool):
     PROFILE = bool(profile)
-    ONE_TET = bool(one_tet)  # each thread at most one moving tet, its data in registers over the frame
+    ONE_TET = bool(one_tet) and not block  # each thread at most one moving tet, its data in registers over the frame
+    BLOCK = bool(block)  # one block per scene, block barriers (Schedule.BLOCK)
+    phase_end = block_phase_end if BLOCK else grid_phase_end
 
     def solve_volumetric_persistent(
         material: int,
@@ -201,6 +219,9 @@ def _make_kernel(fast_math: bool, profile: bool, one_tet: bool):
         sync: wp.array[wp.int32],
         # Model:
         moving: wp.array[wp.int32],
+        scene_moving_start: wp.array[wp.int32],
+        scene_node_start: wp.array[wp.int32],
+        scene_skin_start: wp.array[wp.int32],
         tets: wp.array[wp.vec4i],
         dm_inv: wp.array[wp.mat33],
         rest_volume: wp.array[float],
@@ -253,16 +274,30 @@ def _make_kernel(fast_math: bool, profile: bool, one_tet: bool):
         """One frame of every scene in place (the module docstring's phases). Launch ``blocks`` x (``threads`` /
         ``blocks``) threads, all resident, with ``sync[0:2]`` zeroed (arrivals, this launch's timed-out flag; each block
         then sets ``sync[2]``, which persists until the solver's check, if a barrier timed out); on the CPU one thread
-        (``threads`` = ``blocks`` = 1). ``moving`` [M]: the tets with a free node; ``lam`` [M], ``rot`` [M] are indexed
-        like it. ``tets_at`` [N]: the moving tets at each node (the tet pass's averaging count)."""
+        (``threads`` = ``blocks`` = 1). BLOCK: ``blocks`` = scene count blocks of ``threads`` threads (on the CPU 1).
+        ``moving`` [M]: the tets with a free node (BLOCK: grouped by scene, scene b's from ``scene_moving_start[b]``);
+        ``lam`` [M], ``rot`` [M] are indexed like it. ``tets_at`` [N]: the moving tets at each node (the tet pass's
+        averaging count). ``lanes``: threads per skin point, a power of two dividing the block."""
         tid = wp.tid()
         N = q.shape[0]
         M = moving.shape[0]
         SK = skin_nodes.shape[0]
         arrived = int(0)
         hands = hand_count > 0
-        group = tid // lanes  # the skin phases: a group of lanes threads per skin point (aligned in a warp)
-        lane = tid - group * lanes
+        # this thread's place among the threads that share the phases' items: the grid (all scenes), or (BLOCK)
+        # block b of ``threads`` threads, whose items are scene b's
+        t, n0, n1, c0, c1, j0, j1 = tid, 0, N, 0, M, 0, SK
+        h0, hn = 0, hand_count
+        if wp.static(BLOCK):
+            b = tid // threads
+            t = tid - b * threads
+            n0, n1 = int(scene_node_start[b]), int(scene_node_start[b + 1])
+            c0, c1 = int(scene_moving_start[b]), int(scene_moving_start[b + 1])
+            j0, j1 = int(scene_skin_start[b]), int(scene_skin_start[b + 1])
+            if hand_count > 0:
+                h0, hn = int(scene_hand_start[b]), int(scene_hand_count[b])
+        group = t // lanes  # the skin phases: a group of lanes threads per skin point (aligned in a warp)
+        lane = t - group * lanes
         groups = threads // lanes
         last = cycle_clock()
         start = last
@@ -270,7 +305,7 @@ def _make_kernel(fast_math: bool, profile: bool, one_tet: bool):
         t6, t7, t8, t9, t10 = wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0), wp.int64(0)
         box_lo = wp.vec3(1.0e30, 1.0e30, 1.0e30)  # the union of the hands' boxes: outside it no point touches a hand
         box_hi = wp.vec3(-1.0e30, -1.0e30, -1.0e30)
-        for hh in range(hand_count):
+        for hh in range(h0, h0 + hn):
             box_lo = wp.min(box_lo, hand_lo[hh])
             box_hi = wp.max(box_hi, hand_hi[hh])
         # ONE_TET: moving tet tid's nodes, constants, multipliers and rotation, held in registers over the frame
@@ -296,7 +331,7 @@ def _make_kernel(fast_math: bool, profile: bool, one_tet: bool):
         for sub in range(substeps):
             s0 = float(sub) / float(substeps)
             s1 = float(sub + 1) / float(substeps)
-            for i in range(tid, N, threads):  # predict (the same thread finished node i's last substep)
+            for i in range(n0 + t, n1, threads):  # predict (the same thread finished node i's last substep)
                 x = q[i]
                 x_prev[i] = x
                 p = x
@@ -305,21 +340,27 @@ def _make_kernel(fast_math: bool, profile: bool, one_tet: bool):
                 elif inv_mass[i] > 0.0:
                     p = x + (qd[i] + gravity * h) * h
                 q[i] = p
-            for j in range(tid, SK, threads):
+            for j in range(j0 + t, j1, threads):
                 acc[j] = 0.0
                 src[j] = SOURCE_NONE
             if wp.static(ONE_TET):
                 lam1 = wp.vec2(0.0, 0.0)
             else:
-                for c in range(tid, M, threads):
+                for c in range(c0 + t, c1, threads):
                     lam[c] = wp.vec2(0.0, 0.0)
             if hands:
-                capsules_now_strided(tid, threads, 0, hand_count, capsule_count, hand_capsule_start, hand_capsule_count,
-                                     hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s1, capsule_now)
+                if wp.static(BLOCK):  # this scene's capsules
+                    for hh in range(h0, h0 + hn):
+                        for k in range(t, hand_capsule_count[hh], threads):
+                            capsule_now_one(hh, hand_capsule_start[hh] + k, 0, hand_capsule_count, hand_smooth,
+                                            hand_thickness, a0, b0, a1, b1, r0, r1, s1, capsule_now)
+                else:
+                    capsules_now_strided(tid, threads, 0, hand_count, capsule_count, hand_capsule_start,
+                                         hand_capsule_count, hand_smooth, hand_thickness, a0, b0, a1, b1, r0, r1, s1,
+                                         capsule_now)
             if wp.static(PROFILE):
                 t0, last = lap(t0, last)
-            arrived += blocks
-            grid_barrier_acq_rel(sync, arrived)
+            arrived = phase_end(sync, arrived, blocks)
             if wp.static(PROFILE):
                 t1, last = lap(t1, last)
             for it in range(iterations):
@@ -334,7 +375,7 @@ def _make_kernel(fast_math: bool, profile: bool, one_tet: bool):
                         lam1, rot1 = tet_pair_step(material, e1, dm1, v01, mu1, la1, w01, w11, w21, w31, inv_h2, q,
                                                    delta, count, lam1, rot1, delta_tets)
                 else:
-                    for c in range(tid, M, threads):
+                    for c in range(c0 + t, c1, threads):
                         if first:
                             e = tets[moving[c]]
                             rot[c] = wp.quat_from_matrix(polar_rotation(tet_deformation_gradient(
@@ -343,11 +384,10 @@ def _make_kernel(fast_math: bool, profile: bool, one_tet: bool):
                                               tet_lambda, split_inv_mass, inv_h2, q, delta, count, lam, rot, delta_tets)
                 if wp.static(PROFILE):
                     t2, last = lap(t2, last)
-                arrived += blocks
-                grid_barrier_acq_rel(sync, arrived)
+                arrived = phase_end(sync, arrived, blocks)
                 if wp.static(PROFILE):
                     t3, last = lap(t3, last)
-                for i in range(tid, N, threads):  # the last contact pass's corrections, then the tets'
+                for i in range(n0 + t, n1, threads):  # the last contact pass's corrections, then the tets'
                     x = pending(q, delta, count, i)
                     if count[i] > 0.0:
                         delta[i] = wp.vec3(0.0, 0.0, 0.0)
@@ -359,55 +399,51 @@ def _make_kernel(fast_math: bool, profile: bool, one_tet: bool):
                     q[i] = x
                 if wp.static(PROFILE):
                     t4, last = lap(t4, last)
-                arrived += blocks
-                grid_barrier_acq_rel(sync, arrived)
+                arrived = phase_end(sync, arrived, blocks)
                 if wp.static(PROFILE):
                     t5, last = lap(t5, last)
                 if hands:
-                    for j in range(group, SK, groups):
+                    for j in range(j0 + group, j1, groups):
                         skin_contact_group(j, lane, lanes, box_lo, box_hi, skin_scene, skin_nodes, skin_weights,
                                            inv_mass, scene_hand_start, scene_hand_count, hand_capsule_start,
                                            hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi,
                                            capsule_now, q, acc, src, delta, count)
                     if wp.static(PROFILE):
                         t6, last = lap(t6, last)
-                    arrived += blocks
-                    grid_barrier_acq_rel(sync, arrived)
+                    arrived = phase_end(sync, arrived, blocks)
                     if wp.static(PROFILE):
                         t7, last = lap(t7, last)
                     if it == iterations - 1:  # else the next tet pass reads them pending and its apply applies them
-                        for i in range(tid, N, threads):
+                        for i in range(n0 + t, n1, threads):
                             apply_node(i, q, delta, count)
                         if wp.static(PROFILE):
                             t8, last = lap(t8, last)
-                        arrived += blocks
-                        grid_barrier_acq_rel(sync, arrived)
+                        arrived = phase_end(sync, arrived, blocks)
                         if wp.static(PROFILE):
                             t9, last = lap(t9, last)
             if hands:  # friction (Jacobi), its apply, then the contact pass after it (friction_skin's comment)
-                for j in range(group, SK, groups):
+                for j in range(j0 + group, j1, groups):
                     skin_friction_group(j, lane, lanes, skin_nodes, skin_weights, inv_mass, hand_capsule_start,
                                         hand_capsule_count, hand_smooth, hand_mu_static, hand_mu_kinetic, a0, b0, a1,
                                         b1, capsule_now, s0, s1, x_prev, q, acc, src, delta, count, contact)
-                arrived += blocks
-                grid_barrier_acq_rel(sync, arrived)
-                for i in range(tid, N, threads):
+                arrived = phase_end(sync, arrived, blocks)
+                for i in range(n0 + t, n1, threads):
                     apply_node(i, q, delta, count)
-                arrived += blocks
-                grid_barrier_acq_rel(sync, arrived)
-                for j in range(group, SK, groups):
+                arrived = phase_end(sync, arrived, blocks)
+                for j in range(j0 + group, j1, groups):
                     skin_contact_group(j, lane, lanes, box_lo, box_hi, skin_scene, skin_nodes, skin_weights, inv_mass,
                                        scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
                                        hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now, q, acc, src, delta,
                                        count)
-                arrived += blocks
-                grid_barrier_acq_rel(sync, arrived)
+                arrived = phase_end(sync, arrived, blocks)
                 if wp.static(PROFILE):
                     t10, last = lap(t10, last)
-            for i in range(tid, N, threads):  # finish; the next substep's prediction of node i runs in this thread
+            for i in range(n0 + t, n1, threads):  # finish; the next substep's prediction of node i runs in this thread
                 p = apply_node_to(i, q, delta, count, 1, q)
                 qd[i] = (p - x_prev[i]) * (damping_factor / h)
         per_block = threads // blocks
+        if wp.static(BLOCK):
+            per_block = threads
         if tid % per_block == 0 and sync[1] != 0:  # a barrier of this launch timed out: the flag check() reads
             sync[2] = 1
         if wp.static(PROFILE):
@@ -427,27 +463,30 @@ def _make_kernel(fast_math: bool, profile: bool, one_tet: bool):
                 profile_out[o + 10] = t10
                 profile_out[o + 11] = last - start
 
-    suffix = ("_fastmath" if fast_math else "") + ("_profile" if PROFILE else "") + ("_one_tet" if ONE_TET else "")
+    suffix = (("_fastmath" if fast_math else "") + ("_profile" if PROFILE else "") + ("_one_tet" if ONE_TET else "")
+              + ("_block" if BLOCK else ""))
     options = {"name": "solve_volumetric_persistent" + suffix, "enable_backward": False}
-    if fast_math or PROFILE or ONE_TET:  # module options and variants: the kernel's own module
+    if fast_math or PROFILE or ONE_TET or BLOCK:  # module options and variants: the kernel's own module
         options["module"] = "unique"
     if fast_math:
         options["module_options"] = {"fast_math": True}
     return wp.kernel(solve_volumetric_persistent, **options)
 
 
-solve_volumetric_persistent = _make_kernel(False, False, False)
-_KERNELS = {(False, False, False): solve_volumetric_persistent}
+solve_volumetric_persistent = _make_kernel(False, False, False, False)
+_KERNELS = {(False, False, False, False): solve_volumetric_persistent}
 
 
-def persistent_kernel(fast_math: bool = False, profile: bool = False, one_tet: bool = False):
+def persistent_kernel(fast_math: bool = False, profile: bool = False, one_tet: bool = False, block: bool = False):
     """The persistent frame kernel, with CUDA's fast math (approximate division, square root and exponential,
     denormals flushed to zero; Warp's CPU builds ignore it) or without; ``profile``: each block's thread 0 writes its
     cycles per phase (:data:`PROFILE_SLOTS`) to ``profile_out`` (``[blocks * PROFILE_SLOTS]``; else ``[1]``, unused);
     ``one_tet``: for a grid with a thread per moving tet, each tet's data held in registers over the frame (``lam``
-    and ``rot`` unused) instead of read from the arrays every pass. Each variant but the plain one is its own small
-    module, compiled when first used."""
-    key = (bool(fast_math), bool(profile), bool(one_tet))
+    and ``rot`` unused) instead of read from the arrays every pass; ``block``: one block of ``threads`` threads per
+    scene (``Schedule.BLOCK``; the moving tets grouped by scene, ``scene_moving_start``), block barriers instead of
+    grid barriers, so blocks need not be resident together (on the CPU one thread per block). Each variant but the
+    plain one is its own small module, compiled when first used."""
+    key = (bool(fast_math), bool(profile), bool(one_tet), bool(block))
     if key not in _KERNELS:
         _KERNELS[key] = _make_kernel(*key)
     return _KERNELS[key]

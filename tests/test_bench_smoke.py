@@ -366,9 +366,10 @@ def test_bench_capture_times_the_fits_on_the_device_it_is_given(tmp_path, small_
 
 
 def test_bench_volumetric_tiny_batched_run_times_every_schedule(tmp_path):
-    """bench_volumetric --mesh on the check block (two heads, so no surface head; no Newton): the persistent and
-    Jacobi paths with the hand, the persistent path without it, each a finite time under the key its schedule
-    names, the spec 'persistent:64:4' taken as a block size and lanes per skin point, and the schedule that ran recorded for each."""
+    """bench_volumetric --mesh on the check block (two heads, so no surface head; no Newton): the persistent, Jacobi
+    and block paths with the hand, the persistent path without it, each a finite time under the key its schedule
+    names, the spec 'persistent:64:4' taken as a block size and lanes per skin point, and the schedule that ran
+    recorded for each."""
     from shapes import check_block
 
     from decafsim.sim.volumetric import VolumetricHead
@@ -384,10 +385,11 @@ def test_bench_volumetric_tiny_batched_run_times_every_schedule(tmp_path):
              skin_tet=vh.skin_tet, skin_weights=vh.skin_weights, youngs=8e3, poisson=0.45, density=1050.0,
              capsule_a=a, capsule_b=a.copy(), capsule_radius=np.full((cycle, 1, 2), 0.005, np.float32), smooth=1e-4)
     rec = bench.run(str(mesh), device="cpu", frames=2, substeps=2, iterations=2, material="corotated",
-                    schedules=("persistent:64:4", "jacobi"), newton_peer=False, nohand=("persistent",), scenes=2)
+                    schedules=("persistent:64:4", "jacobi", "block"), newton_peer=False, nohand=("persistent",), scenes=2)
     for key in ("volumetric_persistent_t64_l4_ms_per_frame", "volumetric_jacobi_ms_per_frame",
+                "volumetric_block_ms_per_frame",
                 "volumetric_persistent_nohand_ms_per_frame"):
         assert math.isfinite(rec[key]) and rec[key] > 0.0, (key, rec.get(key))
     assert rec["scenes"] == 2 and "surface_ms_per_frame" not in rec, rec
-    assert set(rec["volumetric_schedules"]) == {"persistent:64:4", "jacobi", "persistent (no hand)"}, rec
+    assert set(rec["volumetric_schedules"]) == {"persistent:64:4", "jacobi", "block", "persistent (no hand)"}, rec
     assert all(v.startswith(k.split(":")[0].split(" ")[0]) for k, v in rec["volumetric_schedules"].items()), rec

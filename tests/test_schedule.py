@@ -123,8 +123,6 @@ def test_block_starts_at_64_scenes():
 
 def _volumetric_table(requested, cuda, grad, fits=True):
     S = Schedule
-    if requested is S.BLOCK:
-        return "error"
     if grad:
         return {S.AUTO: S.COLOURED, S.COLOURED: S.COLOURED, S.JACOBI: S.JACOBI}.get(requested, "error")
     if requested is S.SEQUENTIAL and cuda:
@@ -143,8 +141,8 @@ VOLUMETRIC_CASES = list(itertools.product(Schedule, (False, True), (False, True)
 def test_choose_volumetric_follows_the_documented_table(requested, cuda, grad, fits):
     """choose_volumetric on every requested schedule, device, requires_grad and persistent fit: for AUTO SEQUENTIAL on
     the CPU, on CUDA PERSISTENT where its grid holds one item per thread and JACOBI where it would loop, COLOURED
-    differentiable; BLOCK refused naming the schedules it runs; SEQUENTIAL refused on CUDA and for a differentiable
-    model, PERSISTENT for a differentiable one (on the CPU it runs its one-thread reference). The fit is asked only
+    differentiable; SEQUENTIAL refused on CUDA and for a differentiable model, PERSISTENT and BLOCK for a
+    differentiable one (on the CPU they run their one-thread references). The fit is asked only
     for AUTO on CUDA, and its reason reaches the choice's."""
     calls = []
 
@@ -159,9 +157,7 @@ def test_choose_volumetric_follows_the_documented_table(requested, cuda, grad, f
             choose_volumetric(requested, **kw)
         msg = str(err.value)
         assert requested.value in msg, msg
-        if requested is Schedule.BLOCK:
-            assert all(s in msg for s in ("auto", "sequential", "coloured", "jacobi", "persistent")), msg
-        elif grad:
+        if grad:
             assert "requires_grad" in msg, msg
         else:
             assert "CPU" in msg, msg
@@ -264,7 +260,8 @@ def test_solver_xpbd_schedule_on_cpu():
 
 def test_solver_volumetric_schedule_on_cpu():
     """SolverVolumetric(model) runs SEQUENTIAL on the CPU, COLOURED for a differentiable model; COLOURED and JACOBI
-    on request, and PERSISTENT (its one-thread reference, Jacobi); BLOCK is refused."""
+    on request, and PERSISTENT and BLOCK (their one-thread references, Jacobi); a differentiable model refuses
+    SEQUENTIAL, PERSISTENT and BLOCK."""
     m = _volumetric()
     s = SolverVolumetric(m, substeps=2, iterations=2)
     assert s.schedule is Schedule.SEQUENTIAL and s.method == "gauss_seidel" and s.schedule_reason, s.schedule_reason
@@ -272,13 +269,14 @@ def test_solver_volumetric_schedule_on_cpu():
     for name in (Schedule.SEQUENTIAL, Schedule.COLOURED, Schedule.JACOBI, Schedule.PERSISTENT):
         s = SolverVolumetric(m, schedule=name.value, substeps=2, iterations=2)
         assert s.schedule is name and s.method == name.method, (name, s.schedule)
-    with pytest.raises(SolverError, match="SolverVolumetric runs the schedules"):
-        SolverVolumetric(m, schedule="block")
+    s = SolverVolumetric(m, schedule="block", substeps=2, iterations=2)
+    assert s.schedule is Schedule.BLOCK and s.method == "jacobi" and s._persistent_grid == (m.scene_count, 1), s.method
     g = _volumetric(requires_grad=True)
     assert SolverVolumetric(g, substeps=2, iterations=2).schedule is Schedule.COLOURED
     assert SolverVolumetric(g, schedule="jacobi", substeps=2, iterations=2).schedule is Schedule.JACOBI
-    with pytest.raises(SolverError, match="requires_grad"):
-        SolverVolumetric(g, schedule="sequential")
+    for name in ("sequential", "persistent", "block"):
+        with pytest.raises(SolverError, match="requires_grad"):
+            SolverVolumetric(g, schedule=name)
 
 
 def test_each_solver_refuses_the_other_model_naming_the_right_solver():

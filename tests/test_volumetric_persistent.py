@@ -14,7 +14,7 @@ from shapes import CHECK_BLOCK_YOUNGS, check_block, finger_press
 from decafsim.errors import SolverError
 from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead
 from decafsim.solvers import Schedule, SolverVolumetric
-from decafsim.solvers.volumetric.solver import PERSISTENT_MAX_THREADS, persistent_fit, persistent_grid
+from decafsim.solvers.volumetric.solver import BLOCK_THREADS, PERSISTENT_MAX_THREADS, persistent_fit, persistent_grid
 
 wp.config.log_level = wp.LOG_WARNING
 
@@ -43,6 +43,25 @@ def test_finger_press_equals_the_jacobi_launches_in_a_batch():
     err = np.abs(x - x_ref).max()
     assert err < 1e-7, f"persistent vs jacobi finger press differ by {err * 1e9:.2f} nm (moved {moved * 1e3:.3f} mm)"
     assert np.array_equal(contact, contact_ref), f"contact flags differ: {contact.sum(axis=1)} vs {contact_ref.sum(axis=1)}"
+
+
+def test_block_runs_each_scene_in_its_block_with_the_grid_kernels_bits():
+    """BLOCK (one block per scene, block barriers; on the CPU one thread per scene) on the batched finger press ends
+    on the bits of the whole-grid kernel and its contact flags: each scene's moving tets are its block's, in their
+    order within the scene, so every node sums its tets' corrections in the same order."""
+    _, _, head = _head(None)
+    solver, x, contact = finger_press(head, "block")
+    _, x_grid, contact_grid = finger_press(head, "persistent")
+    assert solver.schedule is Schedule.BLOCK and solver._persistent_grid == (2, 1), solver._persistent_grid
+    m = solver.model
+    moving, start = solver._moving.numpy(), solver._moving_start.numpy()
+    assert start.tolist() == [0, solver.moving_tet_count // 2, solver.moving_tet_count], start
+    assert (m.tet_scene[moving[:start[1]]] == 0).all() and (m.tet_scene[moving[start[1]:]] == 1).all()
+    grid_moving = SolverVolumetric(m, schedule="persistent")._moving.numpy()
+    assert np.array_equal(np.sort(moving), np.sort(grid_moving)), "BLOCK sweeps other tets than the grid kernel"
+    err = np.abs(x - x_grid).max()
+    assert err == 0.0, f"BLOCK vs the grid kernel: {err * 1e9:.3f} nm apart"
+    assert np.array_equal(contact, contact_grid) and contact.sum() >= 6, contact.sum(axis=1)
 
 
 @pytest.mark.parametrize("material, substeps", [("corotated", 10), ("neohookean", 25)])
@@ -102,23 +121,27 @@ def test_persistent_grid_keeps_one_block_per_sm_and_covers_the_work(work, sms):
     assert persistent_grid(work, sms, 128)[1] == 128
 
 
-@pytest.mark.parametrize("profile, one_tet", [(False, False), (True, False), (False, True), (True, True)])
-def test_cuda_build_fits_one_block_per_sm(profile, one_tet):
+@pytest.mark.parametrize("profile, one_tet, block", [(False, False, False), (True, False, False), (False, True, False),
+                                                     (True, True, False), (False, False, True), (True, False, True)])
+def test_cuda_build_fits_one_block_per_sm(profile, one_tet, block):
     """The kernel as CUDA runs it (fast math; with and without the phase timers; with the tets' data in registers or
-    read per pass) compiles for sm_90 with NVRTC on this driverless machine, and its registers let a block of
-    PERSISTENT_MAX_THREADS launch, so one block per SM is resident (a block left waiting would time out the grid
-    barriers)."""
+    read per pass; a grid or a block per scene) compiles for sm_90 with NVRTC on this driverless machine, and its
+    registers let a block of PERSISTENT_MAX_THREADS launch, so one block per SM is resident (a block left waiting
+    would time out the grid barriers), and BLOCK's default block twice per SM."""
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "gpu"))
     from kernel_registers import blocks_per_sm, cubin_registers
 
     from decafsim.kernels.xpbd_tet_persistent import persistent_kernel
 
-    kernel = persistent_kernel(fast_math=True, profile=profile, one_tet=one_tet)
+    kernel = persistent_kernel(fast_math=True, profile=profile, one_tet=one_tet, block=block)
     counts = {k: v for k, v in cubin_registers(kernel.module).items() if k.endswith("_cuda_kernel_forward")}
-    name = "solve_volumetric_persistent_fastmath" + ("_profile" if profile else "") + ("_one_tet" if one_tet else "")
+    name = ("solve_volumetric_persistent_fastmath" + ("_profile" if profile else "") + ("_one_tet" if one_tet else "")
+            + ("_block" if block else ""))
     assert len(counts) == 1 and next(iter(counts)).startswith(name), sorted(counts)
     regs = next(iter(counts.values()))
     assert blocks_per_sm(regs, PERSISTENT_MAX_THREADS) >= 1, f"{regs} registers: no block of {PERSISTENT_MAX_THREADS}"
+    if block and not profile:
+        assert blocks_per_sm(regs, BLOCK_THREADS) >= 2, f"{regs} registers: fewer than 2 blocks of {BLOCK_THREADS} per SM"
 
 
 def test_profile_frame_steps_the_frame_and_refuses_other_schedules():

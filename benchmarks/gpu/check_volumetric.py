@@ -5,11 +5,11 @@ Run on the GPU machine from the repository root (benchmarks/gpu/README.md); writ
 rigid base, a sphere (capsule with a = b) pressed 3 mm into its top over 6 frames. Per schedule
 (COLOURED: Gauss-Seidel colour launches; JACOBI; PERSISTENT, JACOBI's passes in one launch, whose CPU reference
 is the same kernel in one thread, as CUDA runs it by default (a thread per moving tet, its data in registers, 8 lanes
-per skin point) and ``persistent-strided``, its grid-stride tet loop with one lane per skin point) and material the
-largest
+per skin point) and ``persistent-strided``, its grid-stride tet loop with one lane per skin point; BLOCK, that
+kernel with a block per scene) and material the largest
 |q_cuda - q_cpu| [m] (CPU: the same schedule) beside the CPU's own change for a 1e-9 m shift of the
 sphere (what the press amplifies rounding to), and whether two CUDA runs are bitwise equal; a
-3-scene batch on CUDA vs each scene alone (COLOURED and PERSISTENT); a captured frame vs eager (both); the Tape gradients
+3-scene batch on CUDA vs each scene alone (COLOURED, PERSISTENT and BLOCK); a captured frame vs eager (each); the Tape gradients
 d loss / d E (per tet) and d loss / d capsule translation, CUDA vs CPU. Timings belong to
 bench_volumetric.py. ``CHECK_DEVICE=cpu`` runs the script's logic here.
 """
@@ -112,7 +112,7 @@ def main():
     t0 = time.perf_counter()
     wp.init()
     R = {"device": wp.get_device(GPU).name, "tets": int(len(T)), "nodes": int(len(P)), "paths": {}}
-    for schedule in ("coloured", "jacobi", "persistent", "persistent-strided"):
+    for schedule in ("coloured", "jacobi", "persistent", "persistent-strided", "block"):
         for material in ("corotated", "neohookean"):
             n = STABLE_SUBSTEPS[material]
             cpu, skin_cpu = press("cpu", CENTRES[:1], schedule=schedule, material=material, substeps=n)
@@ -125,7 +125,7 @@ def main():
                 "max_abs_diff_m": float(np.abs(gpu - cpu).max()), "bitwise_deterministic": bool(np.array_equal(gpu, again)),
                 "max_displacement_m": float(np.abs(skin_gpu[0] - P[TOP]).max()), "min_sphere_distance_m": float(phi.min())}
             print(schedule, material, R["paths"][f"{schedule}/{material}"], flush=True)
-    for schedule, tag in (("coloured", ""), ("persistent", "_persistent")):
+    for schedule, tag in (("coloured", ""), ("persistent", "_persistent"), ("block", "_block")):
         _, batch = press(GPU, CENTRES, schedule=schedule)
         R[f"batch_vs_alone{tag}_m"] = max(float(np.abs(batch[k] - press(GPU, CENTRES[k:k + 1], schedule=schedule)[1][0]).max())
                                           for k in range(3))

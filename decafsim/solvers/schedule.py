@@ -24,7 +24,8 @@ class Schedule(str, enum.Enum):
     COLOURED = "coloured"
     """Gauss-Seidel, one launch per colour of constraints (any device; the differentiable path)."""
     BLOCK = "block"
-    """Gauss-Seidel, one CUDA block of 256 threads per scene runs the whole frame in one launch (batches)."""
+    """One CUDA block per scene runs the whole frame in one launch (batches): Gauss-Seidel for the surface solver, the
+    persistent kernel's Jacobi phases for the volumetric one."""
     JACOBI = "jacobi"
     """Jacobi with mass splitting, launches per iteration (any device; differentiable): two for the surface solver,
     four for the volumetric one."""
@@ -103,14 +104,16 @@ def choose_xpbd(requested: Schedule, *, device_is_cuda: bool, scene_count: int, 
 
 def choose_volumetric(requested: Schedule, *, device_is_cuda: bool, requires_grad: bool,
                       persistent_fit=None) -> tuple[Schedule, str]:
-    """The volumetric solver's schedule (SEQUENTIAL, COLOURED, JACOBI or PERSISTENT) and the reason for it.
+    """The volumetric solver's schedule (SEQUENTIAL, COLOURED, JACOBI, PERSISTENT or BLOCK: the persistent kernel's
+    Jacobi phases with one block per scene, block barriers) and the reason for it.
 
     AUTO: the CPU walks the tets in colour order in one thread per scene; CUDA runs the persistent Jacobi kernel
     where ``persistent_fit()`` -> (fits, why) says its grid gives every thread at most one item of a phase (H100,
     default head, 10 x 10 with the hand: 3.13 ms per frame against 5.89 for the Jacobi launches and 104 for the
     colour launches), else the Jacobi launches; a differentiable model the colour launches.
     """
-    allowed = (Schedule.AUTO, Schedule.SEQUENTIAL, Schedule.COLOURED, Schedule.JACOBI, Schedule.PERSISTENT)
+    allowed = (Schedule.AUTO, Schedule.SEQUENTIAL, Schedule.COLOURED, Schedule.JACOBI, Schedule.PERSISTENT,
+               Schedule.BLOCK)
     if requested not in allowed:
         raise SolverError(f"SolverVolumetric runs the schedules {', '.join(s.value for s in allowed)}, got "
                           f"{requested.value!r}")
@@ -120,9 +123,9 @@ def choose_volumetric(requested: Schedule, *, device_is_cuda: bool, requires_gra
                               "or 'jacobi'")
         if requested is Schedule.AUTO:
             return Schedule.COLOURED, "differentiable model: the taped Gauss-Seidel colour launches"
-        if requested is Schedule.PERSISTENT:
-            raise SolverError("schedule 'persistent' is not differentiable: a model with requires_grad runs 'coloured' "
-                              "or 'jacobi'")
+        if requested in (Schedule.PERSISTENT, Schedule.BLOCK):
+            raise SolverError(f"schedule {requested.value!r} is not differentiable: a model with requires_grad runs "
+                              "'coloured' or 'jacobi'")
         return requested, "requested (differentiable)"
     if requested is Schedule.SEQUENTIAL and device_is_cuda:
         raise SolverError("schedule 'sequential' is meant for the CPU; on CUDA use 'jacobi' or 'coloured'")

@@ -35,6 +35,9 @@ PERSISTENT_MAX_THREADS = 256
 SMs x this many threads loops in each thread."""
 
 
+BLOCK_THREADS = 192
+"""BLOCK's threads per block (one block per scene): two blocks per SM at the kernel's ~140 registers per thread."""
+
 PERSISTENT_SKIN_LANES = 8
 """Threads per skin point in the persistent kernel's contact and friction phases on CUDA (a power of two <= 32): each
 takes every 8th capsule of the hand's soft minimum, so the points under the finger cost a few capsules' latency
@@ -159,7 +162,8 @@ class SolverVolumetric(SolverBase):
         self._flag = wp.zeros(1, dtype=wp.int32, device=dev)
         self._colours = [(model.colour_offsets[k], model.colour_offsets[k + 1] - model.colour_offsets[k])
                          for k in range(model.colour_count)]
-        self.persistent = self.schedule is Schedule.PERSISTENT
+        # BLOCK is the persistent kernel with one block per scene
+        self.persistent = self.schedule in (Schedule.PERSISTENT, Schedule.BLOCK)
         if self.sequential:
             self._alloc_sequential()
         if self.persistent:
@@ -179,6 +183,12 @@ class SolverVolumetric(SolverBase):
             per_tet = model.tet_mu.numpy().astype(np.float64) * np.cbrt(model.rest_volume.numpy().astype(np.float64))
             w = self._tet_inv_mass.numpy().astype(np.float64)
             self._neohookean_rate = float((per_tet[:, None] * w[model.tets.numpy()]).max(initial=0.0))
+
+    @property
+    def method(self) -> str:
+        """The iteration of the running schedule: "gauss_seidel" or "jacobi" (BLOCK runs the persistent kernel's
+        Jacobi phases, one block per scene)."""
+        return "jacobi" if self.schedule is Schedule.BLOCK else self.schedule.method
 
     def _choose_schedule(self, requested):
         return choose_volumetric(requested, device_is_cuda=self.model.device.is_cuda,
@@ -210,11 +220,21 @@ class SolverVolumetric(SolverBase):
     def _alloc_persistent(self, block_threads, lanes):
         """The persistent kernel's moving tets (a free node), each node's count of them, its scratch and its grid:
         on CUDA at most one block per SM of ``block_threads`` (default: enough that a block's threads take one moving
-        tet each, a multiple of 32 in [64, PERSISTENT_MAX_THREADS]); on the CPU one thread."""
+        tet each, a multiple of 32 in [64, PERSISTENT_MAX_THREADS]); on the CPU one thread. BLOCK: one block of
+        ``block_threads`` (default BLOCK_THREADS) per scene, the moving tets grouped by scene (in their order within
+        it, so each node sums its tets' corrections in the order of the whole-grid kernel); on the CPU one thread per
+        scene."""
         m, dev = self.model, self.model.device
         moving = moving_tets(m)
         self.moving_tet_count = M = len(moving)
+        self._block = self.schedule is Schedule.BLOCK
+        starts = [0, M]
+        if self._block:
+            scene = m.tet_scene[moving]
+            moving = moving[np.argsort(scene, kind="stable")]
+            starts = np.searchsorted(np.sort(scene), np.arange(m.scene_count + 1))
         self._moving = wp.array(moving, dtype=wp.int32, device=dev)
+        self._moving_start = wp.array(np.asarray(starts, np.int32), dtype=wp.int32, device=dev)
         at = np.bincount(m.tets_host[moving].ravel(), minlength=m.node_count).astype(np.float32)
         self._tets_at = wp.array(at, dtype=float, device=dev)
         self._plam = wp.zeros(max(M, 1), dtype=wp.vec2, device=dev)
@@ -226,10 +246,14 @@ class SolverVolumetric(SolverBase):
         self._sync_frame = self._sync[0:2]
         self._profile_out = wp.zeros(1, dtype=wp.int64, device=dev)  # profile_frame's per-block cycles
         work = persistent_work(m)
-        self._persistent_grid = persistent_grid(work, int(dev.sm_count), block_threads) if dev.is_cuda else (1, 1)
+        if self._block:
+            self._persistent_grid = (m.scene_count, (block_threads or BLOCK_THREADS) if dev.is_cuda else 1)
+        else:
+            self._persistent_grid = persistent_grid(work, int(dev.sm_count), block_threads) if dev.is_cuda else (1, 1)
         self._persistent_lanes = lanes if dev.is_cuda else 1
         # a thread per moving tet: each tet's data stays in registers (the CPU's one thread loops over them)
-        self._persistent_one_tet = M <= self._persistent_grid[0] * self._persistent_grid[1] and dev.is_cuda
+        self._persistent_one_tet = (M <= self._persistent_grid[0] * self._persistent_grid[1] and dev.is_cuda
+                                    and not self._block)
 
     def _alloc_skin_colours(self):
         """Skin points coloured so that no two of a colour share a node of nonzero weight (greedy, all scenes at
@@ -318,7 +342,8 @@ class SolverVolumetric(SolverBase):
             self._profile_out = plain
 
     def _step_persistent(self, state_in, state_out, control, dt):
-        """The persistent frame kernel (kernels/xpbd_tet_persistent.py): the JACOBI passes in one launch."""
+        """The persistent frame kernel (kernels/xpbd_tet_persistent.py): the JACOBI passes in one launch (BLOCK: a
+        block per scene)."""
         from ...kernels import xpbd_misc as km
         from ...kernels import xpbd_tet_persistent as kp
 
@@ -330,17 +355,20 @@ class SolverVolumetric(SolverBase):
         self._sync_frame.zero_()  # arrivals and this launch's flag; sync[2] keeps any timeout until check()
         blocks, threads = self._persistent_grid
         profile = self._profile_out.shape[0] > 1
-        wp.launch(kp.persistent_kernel(dev.is_cuda, profile, self._persistent_one_tet), dim=blocks * threads, block_dim=threads, device=dev,
+        kernel = kp.persistent_kernel(dev.is_cuda, profile, self._persistent_one_tet, self._block)
+        # the threads that share a phase's items: the grid's, or (BLOCK) a block's
+        sharing = threads if self._block else blocks * threads
+        wp.launch(kernel, dim=blocks * threads, block_dim=threads, device=dev,
                   inputs=[self._material, self.substeps, self.iterations, h, 1.0 / (h * h),
-                          max(0.0, 1.0 - self.damping * h), m.gravity, blocks * threads, blocks,
-                          self._persistent_lanes, self._sync,
-                          self._moving, m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.split_inv_mass,
-                          self._tets_at, m.inv_mass, m.kinematic, m.skin_scene, m.skin_nodes, m.skin_weights,
+                          max(0.0, 1.0 - self.damping * h), m.gravity, sharing, blocks, self._persistent_lanes,
+                          self._sync, self._moving, self._moving_start, m.scene_node_start, m.scene_skin_start,
+                          m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.split_inv_mass, self._tets_at, m.inv_mass, m.kinematic, m.skin_scene, m.skin_nodes, m.skin_weights,
                           m.hand_count, m.capsule_count, m.scene_hand_start, m.scene_hand_count, m.hand_capsule_start,
                           m.hand_capsule_count, m.hand_smooth, m.hand_thickness, m.hand_mu_static, m.hand_mu_kinetic,
                           control.pin_target0, control.pin_target1, self._lo, self._hi] + caps,
                   outputs=[state_out.q, state_out.qd, state_out.contact, self._x_prev, self._plam, self._prot,
-                           self._delta_tets, self._delta, self._count, self._acc, self._src, self._capsule_now, self._profile_out])
+                           self._delta_tets, self._delta, self._count, self._acc, self._src, self._capsule_now,
+                           self._profile_out])
 
     def _alloc_tape(self, frames):
         """Buffers of the differentiable path: per frame slot, substep, iteration (and colour)."""
