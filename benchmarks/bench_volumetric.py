@@ -8,8 +8,9 @@ machine, interleaved, the peers: decafsim's surface SolverXPBD on the skin mesh,
 SolverVBD (vertex block descent, Newton's soft-body solver; the particles coloured) on the *same tet mesh*
 (add_soft_mesh, same Lame parameters per tet, same masses, kinematic nodes with mass 0, no hand: Newton has no
 capsule SDF) captured as one graph per frame as Newton's examples do; ``--scenes N`` puts N heads in one model beside
-Newton's N replicated worlds. On CUDA decafsim's two solvers replay captured graphs too (one per state parity; the
-hand's per-frame update stays a host copy).
+Newton's N replicated worlds. On CUDA decafsim's two solvers replay captured graphs too: with the hand one graph of
+the whole cycle, the hand's poses read from the device (Control.advance_hand, as bench_solver.py), so no frame waits
+on a host copy; without it one graph per state parity.
 
     python benchmarks/bench_volumetric.py --export .device/bench/vol_head.npz     # needs pytetwild etc.
     python benchmarks/bench_volumetric.py --mesh .device/bench/vol_head.npz --device cuda \\
@@ -60,26 +61,49 @@ def export(path, *, edge_length):
     print(f"wrote {path}: {vh.tet_count} tets, {vh.node_count} nodes")
 
 
-def _time_frames(step, frames, device):
+def _time_frames(step, frames, device, per_call=1):
+    """ms per frame of ``step(call)``, called ceil(frames / per_call) times, each advancing ``per_call`` frames."""
+    calls = -(-int(frames) // int(per_call))
     wp.synchronize_device(device)
     t0 = time.perf_counter()
-    for f in range(frames):
+    for f in range(calls):
         step(f)
     wp.synchronize_device(device)
-    return (time.perf_counter() - t0) * 1e3 / frames
+    return (time.perf_counter() - t0) * 1e3 / (calls * per_call)
 
 
-def _graphed(step, states, control_update, device):
-    """A frame function ``f -> None``: ``control_update(f)`` then the solver's frame ``states[f % 2] ->
-    states[(f + 1) % 2]``; on CUDA the solver's launches replay from one captured graph per parity."""
+def _graphed(step, states, control_update, device, advance=None):
+    """(frame function, frames per call): ``control_update(f)`` then the solver's frame ``states[f % 2] ->
+    states[(f + 1) % 2]``, one frame per call. On CUDA the solver's launches replay from captured graphs: with
+    ``advance`` (``advance(k)`` moves the hand to frame k of the cycle on the device, Control.advance_hand) one graph
+    of the whole cycle, CYCLE frames per call, as bench_solver.py replays its cycle (no host copy per frame);
+    otherwise one graph per parity."""
     if not wp.get_device(device).is_cuda:
-        return lambda f: (control_update(f), step(states[f % 2], states[(f + 1) % 2]))
+        return (lambda f: (control_update(f), step(states[f % 2], states[(f + 1) % 2]))), 1
+    if advance is not None:
+        with wp.ScopedCapture(device=device) as cap:
+            for k in range(CYCLE):
+                advance(k)
+                step(states[k % 2], states[(k + 1) % 2])
+        return (lambda f: wp.capture_launch(cap.graph)), CYCLE
     graphs = []
     for parity in (0, 1):
         with wp.ScopedCapture(device=device) as cap:
             step(states[parity], states[1 - parity])
         graphs.append(cap.graph)
-    return lambda f: (control_update(f), wp.capture_launch(graphs[f % 2]))
+    return (lambda f: (control_update(f), wp.capture_launch(graphs[f % 2]))), 1
+
+
+def _hand_cycle(ca, cb, scenes, device):
+    """The hand's capsule ends over the cycle on the device, for Control.advance_hand: ``advance(control)`` ->
+    ``k -> None`` (frame k of the cycle; scene s's hand ``s`` frames ahead), or None on the CPU."""
+    if not wp.get_device(device).is_cuda:
+        return None
+    k = (np.arange(CYCLE)[:, None] + np.arange(scenes)[None, :]) % CYCLE  # [CYCLE, scenes]
+    n = scenes * ca.shape[1]
+    a = wp.array(ca[k].reshape(-1, 3), dtype=wp.vec3, device=device)
+    b = wp.array(cb[k].reshape(-1, 3), dtype=wp.vec3, device=device)
+    return lambda control: (lambda f: control.advance_hand(a[f * n:(f + 1) * n], b[f * n:(f + 1) * n]))
 
 
 def default_schedules(device):
@@ -178,12 +202,14 @@ def run(mesh, *, device, frames, substeps, iterations, material, schedules=None,
         if kernel_times and dev.is_cuda:
             rec[f"kernel_ms_{schedule}{suffix}{'' if with_hand else '_nohand'}"] = _kernel_times(
                 lambda a, b: solver.step(a, b, ctl, dt), st, dev)
-        vstep = _graphed(lambda a, b: solver.step(a, b, ctl, dt), st, vhand, dev)
+        cycle = _hand_cycle(ca, cb, scenes, dev) if with_hand else None
+        vstep, per_call = _graphed(lambda a, b: solver.step(a, b, ctl, dt), st, vhand, dev,
+                                   cycle(ctl) if cycle else None)
         ran = solver.schedule.value
         key = ("volumetric_ms_per_frame" if ran == gauss_seidel and with_hand and not suffix
                else f"volumetric_{ran}{suffix}{'' if with_hand else '_nohand'}_ms_per_frame")
-        rec[key] = _time_frames(vstep, frames, dev)
-        solver.check(st[frames % 2])  # non-finite nodes, or a persistent grid barrier that timed out
+        rec[key] = _time_frames(vstep, frames, dev, per_call)
+        solver.check(st[(-(-frames // per_call) * per_call) % 2])  # non-finite nodes, or a persistent grid barrier that timed out
         if kernel_times and dev.is_cuda and ran == "persistent":
             rec[f"phase_cycles_{schedule}{suffix}{'' if with_hand else '_nohand'}"] = _phase_cycles(
                 solver.profile_frame(st[0], st[1], ctl, dt))
@@ -209,8 +235,9 @@ def run(mesh, *, device, frames, substeps, iterations, material, schedules=None,
 
     shand(0)
     ssolver.step(ss[0], ss[1], sc, dt)  # compile
-    sstep = _graphed(lambda a, b: ssolver.step(a, b, sc, dt), ss, shand, dev)
-    rec["surface_ms_per_frame"] = _time_frames(sstep, frames, dev)
+    cycle = _hand_cycle(ca, cb, 1, dev)
+    sstep, per_call = _graphed(lambda a, b: ssolver.step(a, b, sc, dt), ss, shand, dev, cycle(sc) if cycle else None)
+    rec["surface_ms_per_frame"] = _time_frames(sstep, frames, dev, per_call)
     rec["surface_vertices"] = int(len(z["skin_V"]))
 
     _newton(rec, vh, dev, dt, substeps, iterations, frames, scenes, newton_peer)

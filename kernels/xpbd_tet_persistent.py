@@ -190,6 +190,10 @@ def block_phase_end(sync: wp.array[wp.int32], arrived: int, blocks: int):
     return arrived
 
 
+BLOCK_MAX_REGISTERS = 128
+"""The BLOCK variant's register cap: two blocks of 256 threads per SM (65,536 registers), so 256 scenes run in one
+wave on an H100's 132 SMs (uncapped it takes ~150 registers: one block per SM, two waves)."""
+
 PROFILE_SLOTS = 12
 """Per-block cycle sums a ``profile`` kernel writes (thread 0 of each block; ``profile[block * 12 + k]``), the work of
 thread 0's own items then the wait at the barrier after it (other warps of the block, then the other blocks):
@@ -470,6 +474,8 @@ def _make_kernel(fast_math: bool, profile: bool, one_tet: bool, block: bool):
         options["module"] = "unique"
     if fast_math:
         options["module_options"] = {"fast_math": True}
+    if BLOCK:
+        options["cuda_max_registers"] = BLOCK_MAX_REGISTERS
     return wp.kernel(solve_volumetric_persistent, **options)
 
 

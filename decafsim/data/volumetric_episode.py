@@ -94,9 +94,10 @@ class VolumetricEpisodeRunner(EpisodeRunner):
         if self.batch_size > 1:
             builder.replicate(self.batch_size)
         self.model = builder.finalize(device=self.device)
-        # on CUDA the Jacobi launches, never the persistent kernel AUTO takes for one head: generation workers share
-        # the GPU, and grid-barrier kernels of several processes can each hold SMs the others' blocks wait for
-        schedule = "jacobi" if self.model.device.is_cuda else "auto"
+        # on CUDA BLOCK (a block per scene, block barriers), never the whole-grid persistent kernel AUTO takes for
+        # one head: generation workers share the GPU, and grid-barrier kernels of several processes can each hold
+        # SMs the others' blocks wait for
+        schedule = "block" if self.model.device.is_cuda else "auto"
         self.solver = SolverVolumetric(self.model, substeps=c.substeps, iterations=c.iterations, damping=c.damping,
                                        schedule=schedule)
         self._rest = []  # RestShape of each episode of the last simulate()

@@ -35,8 +35,9 @@ PERSISTENT_MAX_THREADS = 256
 SMs x this many threads loops in each thread."""
 
 
-BLOCK_THREADS = 192
-"""BLOCK's threads per block (one block per scene): two blocks per SM at the kernel's ~140 registers per thread."""
+BLOCK_THREADS = 256
+"""BLOCK's threads per block (one block per scene): two per SM at the kernel's register cap
+(kernels/xpbd_tet_persistent.py BLOCK_MAX_REGISTERS)."""
 
 PERSISTENT_SKIN_LANES = 8
 """Threads per skin point in the persistent kernel's contact and friction phases on CUDA (a power of two <= 32): each
