@@ -94,7 +94,8 @@ def test_gravity_sag_equals_the_jacobi_launches_and_skips_static_tets(material, 
 
 def test_persistent_refuses_a_differentiable_model_and_bad_block_sizes():
     """A differentiable model has no persistent path (it is forward only); the block size must be a warp multiple
-    in [32, 256] (larger blocks need not launch at the kernel's registers): one-line SolverErrors naming what to use."""
+    in [32, 256] (larger blocks need not launch at the kernel's registers; BLOCK's, capped at 128 registers, in
+    [32, 512]): one-line SolverErrors naming what to use."""
     _, _, head = _head(None)
     b = VolumetricBuilder()
     b.add_head(head)
@@ -102,8 +103,12 @@ def test_persistent_refuses_a_differentiable_model_and_bad_block_sizes():
         SolverVolumetric(b.finalize("cpu", requires_grad=True), schedule="persistent")
     m = b.finalize("cpu")
     for bad in (16, 100, 288, 640, 2048, 64.0, True):
-        with pytest.raises(SolverError, match="persistent_threads must be a multiple of 32"):
+        with pytest.raises(SolverError, match=r"persistent_threads must be a multiple of 32 in \[32, 256\]"):
             SolverVolumetric(m, schedule="persistent", persistent_threads=bad)
+    for bad in (16, 100, 544, 1024):  # BLOCK's register cap launches up to 512
+        with pytest.raises(SolverError, match=r"persistent_threads must be a multiple of 32 in \[32, 512\]"):
+            SolverVolumetric(m, schedule="block", persistent_threads=bad)
+    assert SolverVolumetric(m, schedule="block", persistent_threads=512).schedule is Schedule.BLOCK
 
 
 @pytest.mark.parametrize("work, sms", [(23_824, 132), (23_824, 78), (1_000, 132), (6_099_000, 132), (1, 132)])

@@ -13,7 +13,7 @@ import warp as wp
 from ...errors import SolverError
 from ...sim.volumetric import ModelVolumetric
 from ..base import SolverBase
-from ..schedule import Schedule, choose_volumetric
+from ..schedule import Schedule, choose_volumetric, parse_schedule
 
 
 def _bytes(x):
@@ -38,6 +38,9 @@ SMs x this many threads loops in each thread."""
 BLOCK_THREADS = 256
 """BLOCK's threads per block (one block per scene): two per SM at the kernel's register cap
 (kernels/xpbd_tet_persistent.py BLOCK_MAX_REGISTERS)."""
+
+BLOCK_MAX_THREADS = 512
+"""BLOCK's largest block: one per SM at its register cap of 128."""
 
 PERSISTENT_SKIN_LANES = 8
 """Threads per skin point in the persistent kernel's contact and friction phases on CUDA (a power of two <= 32): each
@@ -103,10 +106,12 @@ class SolverVolumetric(SolverBase):
             PERSISTENT (JACOBI's passes in one launch per frame, kernels/xpbd_tet_persistent.py) where its
             grid holds one moving tet per thread (one default head on an H100), else JACOBI (all tets at
             once, mass splitting; the contacts are always Jacobi); COLOURED (one launch per colour) for a
-            differentiable model. ``solver.schedule`` says which runs.
+            differentiable model. BLOCK (on request): PERSISTENT's phases with one block per scene and block
+            barriers (batches; processes sharing a GPU). ``solver.schedule`` says which runs.
         persistent_threads: PERSISTENT's threads per block on CUDA (a multiple of 32 up to
-            PERSISTENT_MAX_THREADS; default :func:`persistent_grid`'s choice); AUTO's fit counts with it. Ignored
-            by the other schedules and on the CPU (one thread).
+            PERSISTENT_MAX_THREADS; default :func:`persistent_grid`'s choice); AUTO's fit counts with it. BLOCK's
+            (up to BLOCK_MAX_THREADS, default BLOCK_THREADS). Ignored by the other schedules and on the CPU (one
+            thread).
         persistent_lanes: PERSISTENT's threads per skin point in its contact and friction phases on CUDA (a power
             of two up to 32; default PERSISTENT_SKIN_LANES); 1 on the CPU.
         substeps, iterations, damping, check_finite: :class:`~decafsim.solvers.base.SolverBase`.
@@ -136,9 +141,10 @@ class SolverVolumetric(SolverBase):
                  check_finite=True, tape_frames=1, persistent_threads=None, persistent_lanes=PERSISTENT_SKIN_LANES):
         if material not in _MATERIALS:
             raise SolverError(f"material must be one of {tuple(_MATERIALS)}, got {material!r}")
+        largest = BLOCK_MAX_THREADS if parse_schedule(schedule) is Schedule.BLOCK else PERSISTENT_MAX_THREADS
         if persistent_threads is not None and not (isinstance(persistent_threads, int) and 32 <= persistent_threads
-                                                   <= PERSISTENT_MAX_THREADS and persistent_threads % 32 == 0):
-            raise SolverError(f"persistent_threads must be a multiple of 32 in [32, {PERSISTENT_MAX_THREADS}], got "
+                                                   <= largest and persistent_threads % 32 == 0):
+            raise SolverError(f"persistent_threads must be a multiple of 32 in [32, {largest}], got "
                               f"{persistent_threads!r}")
         if persistent_lanes not in (1, 2, 4, 8, 16, 32):
             raise SolverError(f"persistent_lanes must be a power of two in [1, 32], got {persistent_lanes!r}")
