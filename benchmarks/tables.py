@@ -69,7 +69,7 @@ def solver_path(r):
 
 def by_scenes(pairs):
     """(file, record) pairs by device, then scene count (stable: a file's records keep their order)."""
-    return sorted(pairs, key=lambda nr: (DEVICE_ORDER.get(device(nr[1]), 9), device(nr[1]), int(nr[1]["scenes"])))
+    return sorted(pairs, key=lambda nr: (DEVICE_ORDER.get(device(nr[1]), 9), device(nr[1]), int(nr[1].get("scenes", 1))))
 
 
 def bench_solver(res, filt=None):
@@ -124,16 +124,23 @@ def roofline(res, filt="h100"):
     return table(header, rows) if rows else nothing("bench_solver roofline")
 
 
+def _fastest_block(r):
+    """'ms (threads)' of the fastest BLOCK block size a bench_volumetric record timed with the hand, or '-'."""
+    got = [(v, k[len("volumetric_block_t"):-len("_ms_per_frame")] if "_t" in k[len("volumetric_block"):] else "default")
+           for k, v in r.items() if k.startswith("volumetric_block") and k.endswith("_ms_per_frame") and "nohand" not in k]
+    return f"{ms(min(got)[0])} ({min(got)[1]})" if got else "-"
+
+
 def bench_volumetric(res, filt=None):
     rows = [[device(r), count(r.get("scenes", 1)), count(r.get("tets")), r.get("material", ""),
              ms(r.get("volumetric_ms_per_frame")), ms(r.get("volumetric_jacobi_ms_per_frame")),
              ms(r.get("volumetric_persistent_ms_per_frame")), ms(r.get("volumetric_persistent_nohand_ms_per_frame")),
-             ms(r.get("surface_ms_per_frame")), ms(r.get("newton_ms_per_frame")), ms(r.get("newton_vbd_ms_per_frame")),
-             f"`{commit(r)}`"]
-            for _, r in select(res, "bench_volumetric_", filt)]
+             _fastest_block(r), ms(r.get("surface_ms_per_frame")), ms(r.get("newton_ms_per_frame")),
+             ms(r.get("newton_vbd_ms_per_frame")), f"`{commit(r)}`"]
+            for _, r in by_scenes(select(res, "bench_volumetric_", filt))]
     header = ["device", ">heads", ">tets", "material", ">volumetric GS ms/frame", ">Jacobi launches", ">persistent",
-              ">persistent, no hand", ">surface SolverXPBD", ">Newton tet XPBD (no hand)", ">Newton VBD (no hand)",
-              "commit"]
+              ">persistent, no hand", ">block (threads)", ">surface SolverXPBD", ">Newton tet XPBD (no hand)",
+              ">Newton VBD (no hand)", "commit"]
     return table(header, rows) if rows else nothing("bench_volumetric")
 
 

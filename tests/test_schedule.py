@@ -15,7 +15,8 @@ import pytest
 from decafsim.errors import SolverError
 from decafsim.sim.scene import SceneBuilder
 from decafsim.solvers import Schedule, SolverBase, SolverVolumetric, SolverXPBD
-from decafsim.solvers.schedule import BLOCK_MIN_SCENES, choose_volumetric, choose_xpbd, parse_schedule
+from decafsim.solvers.schedule import (BLOCK_MIN_SCENES, VOLUMETRIC_BLOCK_MIN_SCENES, choose_volumetric, choose_xpbd,
+                                       parse_schedule)
 from shapes import box, grid, tet_block
 
 FPS = 50.0
@@ -121,27 +122,32 @@ def test_block_starts_at_64_scenes():
     assert BLOCK_MIN_SCENES == 64
 
 
-def _volumetric_table(requested, cuda, grad, fits=True):
+def _volumetric_table(requested, cuda, grad, fits=True, scenes=1):
     S = Schedule
     if grad:
         return {S.AUTO: S.COLOURED, S.COLOURED: S.COLOURED, S.JACOBI: S.JACOBI}.get(requested, "error")
     if requested is S.SEQUENTIAL and cuda:
         return "error"
     if requested is S.AUTO:
-        return (S.PERSISTENT if fits else S.JACOBI) if cuda else S.SEQUENTIAL
+        if not cuda:
+            return S.SEQUENTIAL
+        return S.PERSISTENT if fits or scenes < VOLUMETRIC_BLOCK_MIN_SCENES else S.BLOCK
     return requested
 
 
-VOLUMETRIC_CASES = list(itertools.product(Schedule, (False, True), (False, True), (False, True)))
+VOLUMETRIC_CASES = [(r, c, g, f, n) for r, c, g, f in itertools.product(Schedule, (False, True), (False, True),
+                                                                          (False, True))
+                    for n in ((1, VOLUMETRIC_BLOCK_MIN_SCENES - 1, VOLUMETRIC_BLOCK_MIN_SCENES)
+                              if r is Schedule.AUTO and c and not g else (1,))]
 
 
-@pytest.mark.parametrize("requested, cuda, grad, fits", VOLUMETRIC_CASES,
-                         ids=[f"{r.value}-{'cuda' if c else 'cpu'}-{'grad' if g else 'fwd'}-{'fits' if f else 'loops'}"
-                              for r, c, g, f in VOLUMETRIC_CASES])
-def test_choose_volumetric_follows_the_documented_table(requested, cuda, grad, fits):
+@pytest.mark.parametrize("requested, cuda, grad, fits, scenes", VOLUMETRIC_CASES,
+                         ids=[f"{r.value}-{'cuda' if c else 'cpu'}-{'grad' if g else 'fwd'}-{'fits' if f else 'loops'}-{n}"
+                              for r, c, g, f, n in VOLUMETRIC_CASES])
+def test_choose_volumetric_follows_the_documented_table(requested, cuda, grad, fits, scenes):
     """choose_volumetric on every requested schedule, device, requires_grad and persistent fit: for AUTO SEQUENTIAL on
-    the CPU, on CUDA PERSISTENT where its grid holds one item per thread and JACOBI where it would loop, COLOURED
-    differentiable; SEQUENTIAL refused on CUDA and for a differentiable model, PERSISTENT and BLOCK for a
+    the CPU, on CUDA PERSISTENT where its grid holds one item per thread or there are fewer than
+    VOLUMETRIC_BLOCK_MIN_SCENES heads (it loops), BLOCK from that many heads on, COLOURED differentiable; SEQUENTIAL refused on CUDA and for a differentiable model, PERSISTENT and BLOCK for a
     differentiable one (on the CPU they run their one-thread references). The fit is asked only
     for AUTO on CUDA, and its reason reaches the choice's."""
     calls = []
@@ -150,8 +156,8 @@ def test_choose_volumetric_follows_the_documented_table(requested, cuda, grad, f
         calls.append(1)
         return fits, "WHY-FIT" if fits else "WHY-NOT"
 
-    kw = dict(device_is_cuda=cuda, requires_grad=grad, persistent_fit=persistent_fit)
-    want = _volumetric_table(requested, cuda, grad, fits)
+    kw = dict(device_is_cuda=cuda, requires_grad=grad, persistent_fit=persistent_fit, scene_count=scenes)
+    want = _volumetric_table(requested, cuda, grad, fits, scenes)
     if want == "error":
         with pytest.raises(SolverError) as err:
             choose_volumetric(requested, **kw)

@@ -14,7 +14,8 @@ from shapes import CHECK_BLOCK_YOUNGS, check_block, finger_press
 from decafsim.errors import SolverError
 from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead
 from decafsim.solvers import Schedule, SolverVolumetric
-from decafsim.solvers.volumetric.solver import BLOCK_THREADS, PERSISTENT_MAX_THREADS, persistent_fit, persistent_grid
+from decafsim.solvers.volumetric.solver import (BLOCK_MAX_THREADS, BLOCK_THREADS, PERSISTENT_MAX_THREADS,
+                                                persistent_fit, persistent_grid)
 
 wp.config.log_level = wp.LOG_WARNING
 
@@ -132,7 +133,7 @@ def test_cuda_build_fits_one_block_per_sm(profile, one_tet, block):
     """The kernel as CUDA runs it (fast math; with and without the phase timers; with the tets' data in registers or
     read per pass; a grid or a block per scene) compiles for sm_90 with NVRTC on this driverless machine, and its
     registers let a block of PERSISTENT_MAX_THREADS launch, so one block per SM is resident (a block left waiting
-    would time out the grid barriers), and BLOCK's default block twice per SM."""
+    would time out the grid barriers), and BLOCK's largest block of 512."""
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "gpu"))
     from kernel_registers import blocks_per_sm, cubin_registers
 
@@ -145,8 +146,9 @@ def test_cuda_build_fits_one_block_per_sm(profile, one_tet, block):
     assert len(counts) == 1 and next(iter(counts)).startswith(name), sorted(counts)
     regs = next(iter(counts.values()))
     assert blocks_per_sm(regs, PERSISTENT_MAX_THREADS) >= 1, f"{regs} registers: no block of {PERSISTENT_MAX_THREADS}"
-    if block and not profile:
-        assert blocks_per_sm(regs, BLOCK_THREADS) >= 2, f"{regs} registers: fewer than 2 blocks of {BLOCK_THREADS} per SM"
+    if block:  # the register cap launches BLOCK's largest block (its default)
+        assert BLOCK_THREADS <= BLOCK_MAX_THREADS and blocks_per_sm(regs, BLOCK_MAX_THREADS) >= 1, (
+            f"{regs} registers: no block of {BLOCK_MAX_THREADS}")
 
 
 def test_profile_frame_steps_the_frame_and_refuses_other_schedules():

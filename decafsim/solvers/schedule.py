@@ -11,7 +11,8 @@ import enum
 
 from ..errors import SolverError
 
-__all__ = ["Schedule", "parse_schedule", "choose_xpbd", "choose_volumetric", "BLOCK_MIN_SCENES"]
+__all__ = ["Schedule", "parse_schedule", "choose_xpbd", "choose_volumetric", "BLOCK_MIN_SCENES",
+           "VOLUMETRIC_BLOCK_MIN_SCENES"]
 
 
 class Schedule(str, enum.Enum):
@@ -44,6 +45,12 @@ class Schedule(str, enum.Enum):
 BLOCK_MIN_SCENES = 64
 """From this many scenes on, AUTO runs BLOCK on CUDA: fewer cannot hide one block's latency (H200, default
 head, 10 x 10: one scene 32.9 ms per frame in BLOCK vs 22.0 COLOURED; 64 scenes 37.9 vs 39.1; 256 55.9 vs 93.4)."""
+
+
+VOLUMETRIC_BLOCK_MIN_SCENES = 64
+"""From this many volumetric heads on, AUTO runs BLOCK on CUDA (H100, default head, 10 x 10, ms per frame of all
+heads, BLOCK / persistent kernel / Jacobi launches: 16 heads 40.4 / 13.0 / 19.3; 64 heads 45.0 / 47.8 / 49.9; 128 heads
+67.5 / 102.5 / 95.8; benchmarks/results/bench_volumetric_h100_x*.json)."""
 
 
 def parse_schedule(value) -> Schedule:
@@ -103,14 +110,15 @@ def choose_xpbd(requested: Schedule, *, device_is_cuda: bool, scene_count: int, 
 
 
 def choose_volumetric(requested: Schedule, *, device_is_cuda: bool, requires_grad: bool,
-                      persistent_fit=None) -> tuple[Schedule, str]:
+                      persistent_fit=None, scene_count: int = 1) -> tuple[Schedule, str]:
     """The volumetric solver's schedule (SEQUENTIAL, COLOURED, JACOBI, PERSISTENT or BLOCK: the persistent kernel's
     Jacobi phases with one block per scene, block barriers) and the reason for it.
 
     AUTO: the CPU walks the tets in colour order in one thread per scene; CUDA runs the persistent Jacobi kernel
     where ``persistent_fit()`` -> (fits, why) says its grid gives every thread at most one item of a phase (H100,
-    default head, 10 x 10 with the hand: 3.13 ms per frame against 5.89 for the Jacobi launches and 104 for the
-    colour launches), else the Jacobi launches; a differentiable model the colour launches.
+    default head, 10 x 10 with the hand: 1.83 ms per frame against 9.25 for the Jacobi launches), BLOCK from
+    VOLUMETRIC_BLOCK_MIN_SCENES scenes on, and between them the persistent kernel looping over its items; a
+    differentiable model the colour launches.
     """
     allowed = (Schedule.AUTO, Schedule.SEQUENTIAL, Schedule.COLOURED, Schedule.JACOBI, Schedule.PERSISTENT,
                Schedule.BLOCK)
@@ -135,5 +143,9 @@ def choose_volumetric(requested: Schedule, *, device_is_cuda: bool, requires_gra
         fits, why = persistent_fit() if persistent_fit is not None else (False, "no fit given")
         if fits:
             return Schedule.PERSISTENT, f"CUDA: the Jacobi passes in one persistent launch per frame ({why})"
-        return Schedule.JACOBI, f"CUDA: Jacobi launches, four per iteration (the persistent grid would loop: {why})"
+        if scene_count >= VOLUMETRIC_BLOCK_MIN_SCENES:
+            return Schedule.BLOCK, (f"CUDA, {scene_count} heads >= {VOLUMETRIC_BLOCK_MIN_SCENES}: the persistent "
+                                    f"kernel's phases with one block per head (its whole grid would loop: {why})")
+        return Schedule.PERSISTENT, (f"CUDA, {scene_count} heads < {VOLUMETRIC_BLOCK_MIN_SCENES}: one persistent "
+                                     f"launch per frame, each thread looping over its items ({why})")
     return Schedule.SEQUENTIAL, "CPU: one thread per scene walks the tets in colour order"

@@ -35,9 +35,11 @@ PERSISTENT_MAX_THREADS = 256
 SMs x this many threads loops in each thread."""
 
 
-BLOCK_THREADS = 256
-"""BLOCK's threads per block (one block per scene): two per SM at the kernel's register cap
-(kernels/xpbd_tet_persistent.py BLOCK_MAX_REGISTERS)."""
+BLOCK_THREADS = 512
+"""BLOCK's threads per block (one block per scene, one per SM at the kernel's register cap,
+kernels/xpbd_tet_persistent.py BLOCK_MAX_REGISTERS). H100, 256 default heads, ms per frame: 512 threads 134.8, 384
+137.0, 256 (two blocks per SM, 256 heads at once) 167.5; the Jacobi launches 225.5, Newton's tet XPBD 255.6
+(benchmarks/results/bench_volumetric_h100_x256.json)."""
 
 BLOCK_MAX_THREADS = 512
 """BLOCK's largest block: one per SM at its register cap of 128."""
@@ -104,10 +106,11 @@ class SolverVolumetric(SolverBase):
         schedule: :class:`~decafsim.solvers.schedule.Schedule` or its name: AUTO (default) is SEQUENTIAL
             on the CPU (one thread per scene walks the tets in colour order; Gauss-Seidel); on CUDA
             PERSISTENT (JACOBI's passes in one launch per frame, kernels/xpbd_tet_persistent.py) where its
-            grid holds one moving tet per thread (one default head on an H100), else JACOBI (all tets at
-            once, mass splitting; the contacts are always Jacobi); COLOURED (one launch per colour) for a
-            differentiable model. BLOCK (on request): PERSISTENT's phases with one block per scene and block
-            barriers (batches; processes sharing a GPU). ``solver.schedule`` says which runs.
+            grid holds one moving tet per thread (one default head on an H100), from
+            VOLUMETRIC_BLOCK_MIN_SCENES heads on BLOCK (PERSISTENT's phases with one block per scene and block
+            barriers; also for processes sharing a GPU), between them PERSISTENT looping over its items; JACOBI
+            (launches: all tets at once, mass splitting) on request; COLOURED (one launch per colour) for a
+            differentiable model. ``solver.schedule`` says which runs.
         persistent_threads: PERSISTENT's threads per block on CUDA (a multiple of 32 up to
             PERSISTENT_MAX_THREADS; default :func:`persistent_grid`'s choice); AUTO's fit counts with it. BLOCK's
             (up to BLOCK_MAX_THREADS, default BLOCK_THREADS). Ignored by the other schedules and on the CPU (one
@@ -199,7 +202,8 @@ class SolverVolumetric(SolverBase):
 
     def _choose_schedule(self, requested):
         return choose_volumetric(requested, device_is_cuda=self.model.device.is_cuda,
-                                 requires_grad=self.model.requires_grad, persistent_fit=self._persistent_fit)
+                                 requires_grad=self.model.requires_grad, persistent_fit=self._persistent_fit,
+                                 scene_count=self.model.scene_count)
 
     def _persistent_fit(self):
         return persistent_fit(self.model, int(self.model.device.sm_count), self._persistent_threads)
