@@ -209,7 +209,8 @@ def run(mesh, *, device, frames, substeps, iterations, material, schedules=None,
         key = ("volumetric_ms_per_frame" if ran == gauss_seidel and with_hand and not suffix
                else f"volumetric_{ran}{suffix}{'' if with_hand else '_nohand'}_ms_per_frame")
         rec[key] = _time_frames(vstep, frames, dev, per_call)
-        solver.check(st[(-(-frames // per_call) * per_call) % 2])  # non-finite nodes, or a persistent grid barrier that timed out
+        # non-finite nodes, or a persistent grid barrier that timed out, in the state the last frame wrote
+        solver.check(st[(-(-frames // per_call) * per_call) % 2])
         if kernel_times and dev.is_cuda and ran == "persistent":
             rec[f"phase_cycles_{schedule}{suffix}{'' if with_hand else '_nohand'}"] = _phase_cycles(
                 solver.profile_frame(st[0], st[1], ctl, dt))

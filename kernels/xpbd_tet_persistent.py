@@ -193,7 +193,7 @@ def block_phase_end(sync: wp.array[wp.int32], arrived: int, blocks: int):
 BLOCK_MAX_REGISTERS = 128
 """The BLOCK variant's register cap: a block of up to 512 threads per SM (65,536 registers; uncapped it takes ~150 per
 thread, which launches at most 416). More threads per head hide more of its latency; two heads per SM were slower
-(H100: solver.py's BLOCK_THREADS)."""
+(H100: decafsim/solvers/volumetric/persistent.py's BLOCK_THREADS)."""
 
 PROFILE_SLOTS = 12
 """Per-block cycle sums a ``profile`` kernel writes (thread 0 of each block; ``profile[block * 12 + k]``), the work of

@@ -98,14 +98,18 @@ def test_tasks_write_their_episodes_and_return_no_arrays(cluster, single, tmp_pa
 
 def test_a_node_that_leaves_mid_run_changes_nothing(cluster, single, tmp_path, monkeypatch):
     """When the first task result arrives, a worker node that did not send it is removed (3 slots, 6
-    one-episode tasks: it holds one); Ray retries its task on the others, the removed node registers no
-    episode and the digest equals the single-process run."""
+    one-episode tasks: it holds one); Ray retries its task on the others and the digest equals the
+    single-process run. The removed node (one CPU, one task at a time) delivers at most the one result that
+    was already finished and on its way when it left (under load that race is real), never one of a task
+    started later."""
     c, workers = cluster
-    gone = []
+    gone, after = [], []
     real = ray_tasks.run_on_ray
 
     def on_first(r):
-        if not gone:
+        if gone:
+            after.append(r["node"])
+        else:
             node = next(w for w in workers if w.node_id != r["node"])
             gone.append(node.node_id)
             c.remove_node(node)
@@ -119,7 +123,8 @@ def test_a_node_that_leaves_mid_run_changes_nothing(cluster, single, tmp_path, m
     result = gen.generate(out, episodes=EPISODES, seed=SEED, config=CFG, ray=c.address, device="cpu", progress=False,
                           contact_sheet=False)
     assert gone and result.written == EPISODES, (gone, result)
-    assert gone[0] not in result.nodes, f"the removed node {gone[0][:8]} registered episodes: {result.nodes}"
+    late = after.count(gone[0])
+    assert late <= 1, f"the removed node {gone[0][:8]} delivered {late} results after it left"
     assert gen.dataset_digest(out) == single[1]
     assert _no_staging(out) == [] and check_dataset(out) == [], check_dataset(out)
 

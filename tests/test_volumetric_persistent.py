@@ -14,8 +14,8 @@ from shapes import CHECK_BLOCK_YOUNGS, check_block, finger_press
 from decafsim.errors import SolverError
 from decafsim.sim.volumetric import VolumetricBuilder, VolumetricHead
 from decafsim.solvers import Schedule, SolverVolumetric
-from decafsim.solvers.volumetric.solver import (BLOCK_MAX_THREADS, BLOCK_THREADS, PERSISTENT_MAX_THREADS,
-                                                persistent_fit, persistent_grid)
+from decafsim.solvers.volumetric.persistent import (BLOCK_MAX_THREADS, BLOCK_THREADS, PERSISTENT_MAX_THREADS,
+                                                    persistent_fit, persistent_grid)
 
 wp.config.log_level = wp.LOG_WARNING
 
@@ -96,7 +96,7 @@ def test_gravity_sag_equals_the_jacobi_launches_and_skips_static_tets(material, 
 def test_persistent_refuses_a_differentiable_model_and_bad_block_sizes():
     """A differentiable model has no persistent path (it is forward only); the block size must be a warp multiple
     in [32, 256] (larger blocks need not launch at the kernel's registers; BLOCK's, capped at 128 registers, in
-    [32, 512]): one-line SolverErrors naming what to use."""
+    [32, 512]); lanes per skin point a power of two up to a warp: one-line SolverErrors naming what to use."""
     _, _, head = _head(None)
     b = VolumetricBuilder()
     b.add_head(head)
@@ -110,6 +110,9 @@ def test_persistent_refuses_a_differentiable_model_and_bad_block_sizes():
         with pytest.raises(SolverError, match=r"persistent_threads must be a multiple of 32 in \[32, 512\]"):
             SolverVolumetric(m, schedule="block", persistent_threads=bad)
     assert SolverVolumetric(m, schedule="block", persistent_threads=512).schedule is Schedule.BLOCK
+    for bad in (0, 3, 64, 8.0, True):
+        with pytest.raises(SolverError, match=r"persistent_lanes must be a power of two in \[1, 32\]"):
+            SolverVolumetric(m, schedule="persistent", persistent_lanes=bad)
 
 
 @pytest.mark.parametrize("work, sms", [(23_824, 132), (23_824, 78), (1_000, 132), (6_099_000, 132), (1, 132)])

@@ -1,8 +1,9 @@
 """XPBD solver of the volumetric head (:class:`SolverVolumetric`): tets + contact on the embedded skin.
 
 The model, its states and the tissue mesh live in :mod:`decafsim.sim.volumetric`; the kernels in
-``kernels/xpbd_volumetric.py`` (launches), ``kernels/xpbd_tet.py`` (tet constraints) and
-``kernels/xpbd_embedded.py`` (the embedded skin's contact and friction).
+``kernels/xpbd_volumetric.py`` (launches), ``kernels/xpbd_tet_sequential.py`` (the CPU frame),
+``kernels/xpbd_tet_persistent.py`` (the CUDA frame: PERSISTENT and BLOCK, its grid in :mod:`.persistent`),
+``kernels/xpbd_tet.py`` (tet constraints) and ``kernels/xpbd_embedded.py`` (the embedded skin's contact and friction).
 """
 
 import warnings
@@ -14,6 +15,8 @@ from ...errors import SolverError
 from ...sim.volumetric import ModelVolumetric
 from ..base import SolverBase
 from ..schedule import Schedule, choose_volumetric, parse_schedule
+from .persistent import (BLOCK_MAX_THREADS, BLOCK_THREADS, PERSISTENT_MAX_THREADS, PERSISTENT_SKIN_LANES, moving_tets,
+                         persistent_fit, persistent_grid, persistent_work)
 
 
 def _bytes(x):
@@ -28,57 +31,6 @@ def _bytes(x):
 
 
 _MATERIALS = {"corotated": 0, "neohookean": 1}  # kernels/xpbd_tet.py MATERIAL_*
-
-PERSISTENT_MAX_THREADS = 256
-"""The persistent kernel's largest block: one block per SM, resident at any register count (65,536 per SM over at most
-255 per thread; benchmarks/gpu/kernel_registers.py counts 140 to 248 across its variants for sm_90); more work than
-SMs x this many threads loops in each thread."""
-
-
-BLOCK_THREADS = 512
-"""BLOCK's threads per block (one block per scene, one per SM at the kernel's register cap,
-kernels/xpbd_tet_persistent.py BLOCK_MAX_REGISTERS). H100, 256 default heads, ms per frame: 512 threads 134.8, 384
-137.0, 256 (two blocks per SM, 256 heads at once) 167.5; the Jacobi launches 225.5, Newton's tet XPBD 255.6
-(benchmarks/results/bench_volumetric_h100_x256.json)."""
-
-BLOCK_MAX_THREADS = 512
-"""BLOCK's largest block: one per SM at its register cap of 128."""
-
-PERSISTENT_SKIN_LANES = 8
-"""Threads per skin point in the persistent kernel's contact and friction phases on CUDA (a power of two <= 32): each
-takes every 8th capsule of the hand's soft minimum, so the points under the finger cost a few capsules' latency
-each instead of all of them in one thread."""
-
-
-def moving_tets(model) -> np.ndarray:
-    """Indices of the tets with a node of nonzero inverse mass (the others move nothing), int32."""
-    return np.flatnonzero((model.inv_mass.numpy()[model.tets_host] > 0.0).any(axis=1)).astype(np.int32)
-
-
-def persistent_work(model) -> int:
-    """Items in the persistent kernel's largest phase: moving tets, nodes or skin points."""
-    return max(len(moving_tets(model)), model.node_count, model.skin_count)
-
-
-def persistent_fit(model, sm_count: int, block_threads=None) -> tuple[bool, str]:
-    """(fits, why): whether the persistent grid on ``sm_count`` SMs of ``block_threads`` (default
-    PERSISTENT_MAX_THREADS) gives each thread at most one moving tet, node and skin point of ``model``
-    (:func:`persistent_work`), the regime it was measured in (AUTO's test); more work loops in each thread."""
-    threads = PERSISTENT_MAX_THREADS if block_threads is None else int(block_threads)
-    work, cap = persistent_work(model), int(sm_count) * threads
-    return work <= cap, f"{work:,} items in its largest phase, {sm_count} SMs x {threads} threads = {cap:,}"
-
-
-def persistent_grid(work: int, sm_count: int, block_threads=None) -> tuple[int, int]:
-    """(blocks, threads per block) of the persistent kernel for ``work`` items in its largest phase (moving tets,
-    nodes or skin points): at most one block per SM, so all are resident; ``block_threads`` None gives each thread
-    one item where SMs x PERSISTENT_MAX_THREADS suffice (a multiple of 32, at least 64), else the largest block and
-    grid-stride loops."""
-    if block_threads is None:
-        per_sm = -(-int(work) // int(sm_count))
-        block_threads = min(max(32 * -(-per_sm // 32), 64), PERSISTENT_MAX_THREADS)
-    return min(int(sm_count), max(-(-int(work) // int(block_threads)), 1)), int(block_threads)
-
 
 NEOHOOKEAN_STEP_LIMIT = 2.0
 """Largest stability number, max over tets t and their nodes k of mu_t V_t^(1/3) h^2 w_k (w_k: the inverse mass the
@@ -149,7 +101,8 @@ class SolverVolumetric(SolverBase):
                                                    <= largest and persistent_threads % 32 == 0):
             raise SolverError(f"persistent_threads must be a multiple of 32 in [32, {largest}], got "
                               f"{persistent_threads!r}")
-        if persistent_lanes not in (1, 2, 4, 8, 16, 32):
+        if not (isinstance(persistent_lanes, int) and not isinstance(persistent_lanes, bool)
+                and persistent_lanes in (1, 2, 4, 8, 16, 32)):
             raise SolverError(f"persistent_lanes must be a power of two in [1, 32], got {persistent_lanes!r}")
         self._persistent_threads = persistent_threads  # AUTO's persistent fit reads it
         super().__init__(model, schedule=schedule, substeps=substeps, iterations=iterations, damping=damping,
@@ -373,7 +326,8 @@ class SolverVolumetric(SolverBase):
                   inputs=[self._material, self.substeps, self.iterations, h, 1.0 / (h * h),
                           max(0.0, 1.0 - self.damping * h), m.gravity, sharing, blocks, self._persistent_lanes,
                           self._sync, self._moving, self._moving_start, m.scene_node_start, m.scene_skin_start,
-                          m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.split_inv_mass, self._tets_at, m.inv_mass, m.kinematic, m.skin_scene, m.skin_nodes, m.skin_weights,
+                          m.tets, m.dm_inv, m.rest_volume, m.tet_mu, m.tet_lambda, m.split_inv_mass, self._tets_at,
+                          m.inv_mass, m.kinematic, m.skin_scene, m.skin_nodes, m.skin_weights,
                           m.hand_count, m.capsule_count, m.scene_hand_start, m.scene_hand_count, m.hand_capsule_start,
                           m.hand_capsule_count, m.hand_smooth, m.hand_thickness, m.hand_mu_static, m.hand_mu_kinetic,
                           control.pin_target0, control.pin_target1, self._lo, self._hi] + caps,
