@@ -147,8 +147,9 @@ VOLUMETRIC_CASES = [(r, c, g, f, n) for r, c, g, f in itertools.product(Schedule
 def test_choose_volumetric_follows_the_documented_table(requested, cuda, grad, fits, scenes):
     """choose_volumetric on every requested schedule, device, requires_grad and persistent fit: for AUTO SEQUENTIAL on
     the CPU, on CUDA PERSISTENT where its grid holds one item per thread or there are fewer than
-    VOLUMETRIC_BLOCK_MIN_SCENES heads (it loops), BLOCK from that many heads on, COLOURED differentiable; SEQUENTIAL refused on CUDA and for a differentiable model, PERSISTENT and BLOCK for a
-    differentiable one (on the CPU they run their one-thread references). The fit is asked only
+    VOLUMETRIC_BLOCK_MIN_SCENES heads (it loops), BLOCK from that many heads on, COLOURED differentiable; SEQUENTIAL
+    refused on CUDA and for a differentiable model, PERSISTENT and BLOCK for a differentiable one (on the CPU they
+    run their one-thread references). The fit is asked only
     for AUTO on CUDA, and its reason reaches the choice's."""
     calls = []
 
