@@ -26,10 +26,11 @@ heads on an H100 (3.5x Newton's XPBD in the same call; benchmarks/README.md).
 import warp as wp
 
 from decafsim.kernels.xpbd_contact import SOURCE_NONE, hand_capsules_now
-from decafsim.kernels.xpbd_element import element_correction
+from decafsim.kernels.xpbd_element import element_correction, element_force, element_stiffness_diag
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums
 from decafsim.kernels.xpbd_solve import vertex_correction
+from decafsim.kernels.xpbd_warm import warm_contact_correction, warm_scale_of, warm_start_move
 
 wp.set_module_options({"enable_backward": False})
 
@@ -80,9 +81,10 @@ def _vertex_access(shared: bool, capacity: int):
     return vfill, vload, wload, vstore
 
 
-def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: bool = False):
+def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: bool = False, warm_start: bool = False):
     """Build one variant of the block kernel (see :func:`block_kernel`); the body is the same for all."""
     SHARED = shared_capacity > 0
+    WARM = bool(warm_start)
     CAPACITY = max(int(shared_capacity), 1)
     vfill, vload, wload, vstore = _vertex_access(SHARED, CAPACITY)
     TILE_DTYPE = wp.vec3
@@ -123,6 +125,7 @@ def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: b
         mesh_clearance: wp.array[float],
         inv_h2: float,
         record: int,
+        warm_gain: float,
         # Control:
         pin_target0: wp.array[wp.vec3],
         pin_target1: wp.array[wp.vec3],
@@ -149,8 +152,15 @@ def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: b
         capsule_now: wp.array[wp.vec4],
         plane: wp.array[wp.vec4],
         plane_mode: wp.array[wp.int32],
+        warm_move: wp.array[wp.vec3],
+        warm_scale: wp.array[float],
+        warm_held: wp.array[float],
     ):
-        """One whole frame of one scene per thread block (Eq. 17-20), in place, barriers between passes."""
+        """One whole frame of one scene per thread block (Eq. 17-20), in place, barriers between passes.
+
+        Built with ``warm_start``: the multipliers are kept and each substep starts with their forces' move and a
+        contact pass, the same steps in the same order as the sequential kernel's ``warm`` (kernels/xpbd_warm.py);
+        ``warm_move``, ``warm_scale``, ``warm_held`` [N] are its scratch (unused otherwise)."""
         tid = wp.tid()
         b = tid / block_dim
         lane = tid - b * block_dim
@@ -161,6 +171,28 @@ def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: b
             for j in range(lane, v1 - v0, block_dim):
                 vfill(q, inv_mass, sh, j, v0)
             block_sync()
+        if wp.static(WARM):  # each vertex's scale of the warm start's move, from the frame's start positions
+            for i in range(v0 + lane, v1, block_dim):
+                warm_scale[i] = warm_scale_of(track_weight[i], track_compliance[i], inv_h2, warm_gain)
+            block_sync()
+            for k in range(colour_count):
+                t0 = colour_start[k]
+                n = colour_start[k + 1] - t0
+                dc = t0 * (scene_count - 1) + b * n
+                for t in range(t0 + lane, t0 + n, block_dim):
+                    e = scene_elem_idx[t]
+                    g = element_stiffness_diag(e, vload(q, sh, e[0], v0), vload(q, sh, e[1], v0),
+                                               vload(q, sh, wp.max(e[2], 0), v0), vload(q, sh, wp.max(e[3], 0), v0),
+                                               elem_compliance[t + dc] * inv_h2)
+                    warm_scale[v0 + e[0]] = warm_scale[v0 + e[0]] + g[0]
+                    warm_scale[v0 + e[1]] = warm_scale[v0 + e[1]] + g[1]
+                    if e[2] >= 0:
+                        warm_scale[v0 + e[2]] = warm_scale[v0 + e[2]] + g[2]
+                        warm_scale[v0 + e[3]] = warm_scale[v0 + e[3]] + g[3]
+                block_sync()
+            for i in range(v0 + lane, v1, block_dim):
+                warm_scale[i] = 1.0 / (1.0 + inv_mass[i] * warm_scale[i] / warm_gain)
+            block_sync()
         for sub in range(substeps):
             s0 = float(sub) / float(substeps)
             s = float(sub + 1) / float(substeps)
@@ -170,8 +202,9 @@ def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: b
                 vstore(q, sh, i - v0, v0, predict_vertex(i, x, qd[i], inv_mass, pinned, gravity, h, s, pin_target0, pin_target1))
                 acc[i] = 0.0
                 src[i] = SOURCE_NONE
-                lam_track[i] = 0.0
-            for k in range(colour_count):
+                if not wp.static(WARM):
+                    lam_track[i] = 0.0
+            for k in range(colour_count * int(not WARM)):
                 t0 = colour_start[k]
                 n = colour_start[k + 1] - t0
                 c0 = t0 * scene_count + b * n
@@ -188,6 +221,40 @@ def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: b
                 pl, mode = contact_plane(p0, inv_mass[i], ps, n, md)
                 plane[i] = pl
                 plane_mode[i] = mode
+            if wp.static(WARM):  # the multipliers' forces at the substep's start, then one contact pass
+                for i in range(v0 + lane, v1, block_dim):
+                    warm_move[i] = wp.vec3(0.0, 0.0, 0.0)
+                block_sync()
+                for k in range(colour_count):
+                    t0 = colour_start[k]
+                    n = colour_start[k + 1] - t0
+                    dc = t0 * (scene_count - 1) + b * n
+                    for t in range(t0 + lane, t0 + n, block_dim):
+                        e = scene_elem_idx[t]
+                        i3 = wp.max(e[2], 0)
+                        i4 = wp.max(e[3], 0)
+                        f1, f2, f3, f4 = element_force(
+                            e, x_prev[v0 + e[0]], x_prev[v0 + e[1]], x_prev[v0 + i3], x_prev[v0 + i4], inv_mass[v0 + e[0]],
+                            inv_mass[v0 + e[1]], inv_mass[v0 + i3], inv_mass[v0 + i4], lam[t + dc])
+                        warm_move[v0 + e[0]] = warm_move[v0 + e[0]] + f1
+                        warm_move[v0 + e[1]] = warm_move[v0 + e[1]] + f2
+                        if e[2] >= 0:
+                            warm_move[v0 + e[2]] = warm_move[v0 + e[2]] + f3
+                            warm_move[v0 + e[3]] = warm_move[v0 + e[3]] + f4
+                    block_sync()
+                for i in range(v0 + lane, v1, block_dim):
+                    f, held = warm_start_move(warm_move[i], x_prev[i], inv_mass[i], track_weight[i], lam_track[i],
+                                              track_target[i], warm_scale[i], plane[i], plane_mode[i], gravity, h)
+                    warm_held[i] = held
+                    p, ac, sr = warm_contact_correction(
+                        i, vload(q, sh, i - v0, v0) + f, acc[i], src[i], held, plane[i], plane_mode[i], inv_mass, b,
+                        scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count, hand_smooth,
+                        hand_thickness, hand_lo, hand_hi, capsule_now, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
+                        mesh_clearance)
+                    vstore(q, sh, i - v0, v0, p)
+                    acc[i] = ac
+                    src[i] = sr
+                block_sync()
             for it in range(iterations):
                 for k in range(colour_count):
                     t0 = colour_start[k]
@@ -256,7 +323,7 @@ def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: b
                 q[i] = vload(q, sh, i - v0, v0)
 
     suffix = ((f"_shared{shared_capacity}" if SHARED else "") + (f"_r{max_registers}" if max_registers else "")
-              + ("_fastmath" if fast_math else ""))
+              + ("_fastmath" if fast_math else "") + ("_warm" if WARM else ""))
     options = {"module": module, "enable_backward": False}
     if fast_math:  # a module option: the kernel's own module
         options["module"] = "unique"
@@ -267,7 +334,7 @@ def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: b
 
 
 solve_scene_block = _make_block_kernel(0, None, module=None)
-_KERNELS = {(0, None, False): solve_scene_block}
+_KERNELS = {(0, None, False, False): solve_scene_block}
 
 SHARED_GRANULE = 512
 """Shared capacities are rounded up to a multiple of this many vertices (one compiled kernel each)."""
@@ -278,7 +345,7 @@ def shared_capacity_for(max_scene_vertices: int) -> int:
     return -(-max(int(max_scene_vertices), 1) // SHARED_GRANULE) * SHARED_GRANULE
 
 
-def block_kernel(shared_capacity: int = 0, max_registers=None, fast_math: bool = False):
+def block_kernel(shared_capacity: int = 0, max_registers=None, fast_math: bool = False, warm_start: bool = False):
     """The block kernel: positions in global memory (``shared_capacity`` 0, :data:`solve_scene_block`)
     or in a shared tile of that many vertices (at least the largest scene's vertex count; see
     :func:`shared_capacity_for`) holding the positions (12 B per vertex), compiled with at most ``max_registers`` registers per thread (CUDA
@@ -291,7 +358,7 @@ def block_kernel(shared_capacity: int = 0, max_registers=None, fast_math: bool =
     local memory (benchmarks/gpu/kernel_registers.py). Every variant is the same code with the same
     result; each is its own small module, compiled when first used.
     """
-    key = (int(shared_capacity), None if max_registers is None else int(max_registers), bool(fast_math))
+    key = (int(shared_capacity), None if max_registers is None else int(max_registers), bool(fast_math), bool(warm_start))
     if key not in _KERNELS:
-        _KERNELS[key] = _make_block_kernel(key[0], key[1], module="unique", fast_math=key[2])
+        _KERNELS[key] = _make_block_kernel(key[0], key[1], module="unique", fast_math=key[2], warm_start=key[3])
     return _KERNELS[key]

@@ -23,6 +23,7 @@ from decafsim.kernels.xpbd_element import element_correction, element_force, ele
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_track import track_correction
+from decafsim.kernels.xpbd_warm import warm_scale_of, warm_start_move
 
 wp.set_module_options({"enable_backward": False})
 
@@ -281,11 +282,7 @@ def solve_scene_sequential(
             elem_k[c] = wp.vec4(r2[0], r2[1], a2[0], a2[1])
     if warm != 0:
         for i in range(v0, v1):
-            dg = float(0.0)
-            tw = track_weight[i]
-            if tw > 0.0:
-                dg = tw / (track_compliance[i] * inv_h2) * warm_gain  # tracking at gain 1 (see docstring)
-            warm_scale[i] = dg
+            warm_scale[i] = warm_scale_of(track_weight[i], track_compliance[i], inv_h2, warm_gain)
         for k in range(colour_count):
             for c in range(seg_start[k * scene_count + b], seg_start[k * scene_count + b + 1]):
                 e = elem_idx[c]
@@ -339,22 +336,8 @@ def solve_scene_sequential(
                         warm_move[e[3]] = warm_move[e[3]] + f4
             for i in range(v0, v1):
                 xw = qw[i]
-                f = warm_move[i]
-                tw = track_weight[i]
-                lt = lam_track[i]
-                if tw > 0.0 and lt != 0.0 and xw[3] > 0.0:
-                    dd = x_prev[i] - track_target[i]
-                    cc = wp.length(dd)
-                    if cc > 1.0e-12:
-                        f = f + dd * (xw[3] * lt / cc)
-                held = float(0.0)
-                if xw[3] > 0.0:  # the scaled move includes the prediction's gravity, so at rest it is zero
-                    sc = warm_scale[i]
-                    mode = plane_mode[i]
-                    if mode >= 0:  # the normal push the scale holds back, for the friction cone (below)
-                        pl = plane[i]
-                        held = (1.0 - sc) * wp.max(0.0, -wp.dot(wp.vec3(pl[0], pl[1], pl[2]), f + gravity * (h * h)))
-                    f = f * sc - gravity * ((1.0 - sc) * h * h)
+                f, held = warm_start_move(warm_move[i], x_prev[i], xw[3], track_weight[i], lam_track[i], track_target[i],
+                                          warm_scale[i], plane[i], plane_mode[i], gravity, h)
                 warm_held[i] = held
                 qw[i] = wp.vec4(xw[0] + f[0], xw[1] + f[1], xw[2] + f[2], xw[3])
         if warm == 0:

@@ -276,17 +276,6 @@ def test_sim_config_dynamics_is_checked_and_recorded_only_when_not_xpbd():
     assert "dynamics" not in SimConfig().to_dict(), "the default must serialise as before (dataset digests)"
 
 
-def test_warm_dynamics_on_cuda_is_refused_before_anything_is_written(tmp_path):
-    """--dynamics xpbd_warm has no CUDA path: generate says so in one line and leaves no folder behind."""
-    from decafsim.data.generate import generate
-
-    out = tmp_path / "warm_cuda"
-    with pytest.raises(SceneError, match="xpbd_warm runs on the CPU only"):
-        generate(out, episodes=1, seed=0, config=SimConfig(frames=2, resolution=16, crop_size=8, dynamics="xpbd_warm"),
-                 device="cuda", progress=False)
-    assert not out.exists()
-
-
 def test_write_episode_usd_round_trip(reference_run, tmp_path):
     """decafsim.usd.write_episode writes a stage whose frames read back equal the dataset's head vertices."""
     pytest.importorskip("pxr")

@@ -7,7 +7,7 @@ import pytest
 
 from decafsim.errors import SolverError
 from decafsim.sim.scene import SceneBuilder
-from decafsim.solvers import SolverXPBD
+from decafsim.solvers import Schedule, SolverXPBD
 from decafsim.solvers import reference as ref
 from shapes import grid
 from test_implicit_solver import gravity_sheet
@@ -150,9 +150,56 @@ def test_a_warm_frame_is_a_function_of_its_input_state():
 
 def test_warm_start_settings_are_checked():
     model, _ = gravity_sheet(300.0, 3.0e-3)
-    for schedule in ("jacobi", "coloured", "block"):
-        with pytest.raises(SolverError, match="warm_start runs on the SEQUENTIAL schedule"):
+    for schedule in ("jacobi", "coloured", "persistent"):
+        with pytest.raises(SolverError, match="warm_start runs on the 'sequential' \\(CPU\\) and 'block' schedules"):
             SolverXPBD(model, schedule=schedule, warm_start=True)
+    assert SolverXPBD(model, warm_start=True).schedule is Schedule.SEQUENTIAL
+    assert SolverXPBD(model, schedule="block", warm_start=True).schedule is Schedule.BLOCK
+    taped = SceneBuilder()
+    taped.add_head(*grid(4, 4, 0.01))
+    with pytest.raises(SolverError, match="warm_start is forward only"):
+        SolverXPBD(taped.finalize("cpu", requires_grad=True), warm_start=True)
     for gain in (0.0, -1.0, float("inf"), float("nan")):
         with pytest.raises(SolverError, match="warm_start_gain must be finite and > 0"):
             SolverXPBD(model, warm_start=True, warm_start_gain=gain)
+
+
+def _slide(model, solver, frames, offsets=(0.0, 0.003)):
+    """Each scene's two-capsule finger pressed 4 mm into the grid over 4 frames, then slid 0.6 mm a frame along x
+    (friction at the cone's edge): the last State."""
+    from test_solver_engine import finger
+
+    sa, sb, c = model.state(), model.state(), model.control()
+    for f in range(frames):
+        for s, dx in enumerate(offsets):
+            c.set_hand(*finger(0.004 * min(f + 1, 4) / 4, x=0.02 + dx + 6.0e-4 * max(0, f - 3)), scene=s)
+        solver.step(sa, sb, c, 1.0 / FPS)
+        sa, sb = sb, sa
+    return sa
+
+
+@pytest.mark.parametrize("shared", [False, True], ids=["global", "shared-tile"])
+def test_warm_started_block_kernel_equals_sequential(shared):
+    """BLOCK with warm-started multipliers (what CUDA runs, kernels/xpbd_block.py) equals the CPU sequential kernel
+    bitwise on the CPU (one thread per block), positions in global memory and in the shared tile: two scenes pressed
+    at different places and slid, with pinned rows, tracking, gravity and friction; positions, velocities, contacts
+    and both kinds of multipliers. The restarted BLOCK ends elsewhere, so the comparison sees the warm start."""
+    from decafsim.kernels import xpbd_block as kb
+    from test_solver_engine import press_model
+
+    m, V = press_model(scenes=2, stiffness=1.0)
+    seq = SolverXPBD(m, substeps=4, iterations=4, warm_start=True)
+    a = _slide(m, seq, 10)
+    solver = SolverXPBD(m, substeps=4, iterations=4, schedule="block", warm_start=True)
+    if shared:
+        solver.block_shared = kb.shared_capacity_for(m.vertex_count // m.scene_count)
+    b = _slide(m, solver, 10)
+    assert a.contact.numpy().sum() >= 2, "the press touched no vertex: the comparison misses the contact pass"
+    assert np.abs(a.track_multipliers.numpy()).max() > 0.0, "no tracking multiplier: the comparison misses tracking"
+    assert seq._warm_held.numpy().max() > 0.0, "no held push: the comparison misses the friction cone's share"
+    for name in ("q", "qd", "contact", "multipliers", "track_multipliers"):
+        x1, x2 = getattr(a, name).numpy(), getattr(b, name).numpy()
+        assert np.array_equal(x1, x2), f"{name}: BLOCK and SEQUENTIAL differ by {np.abs(x1 - x2).max():.3e}"
+    cold = _slide(m, SolverXPBD(m, substeps=4, iterations=4, schedule="block"), 10)
+    gap = float(np.abs(cold.q.numpy() - a.q.numpy()).max())
+    assert gap > 1.0e-6, f"the restarted BLOCK ends {gap:.2e} m from the warm start: the warm start did nothing"

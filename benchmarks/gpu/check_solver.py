@@ -5,7 +5,8 @@ Run on the GPU machine from the repository root (benchmarks/gpu/README.md); writ
 sheet and on a 72 x 72 one, 5,184 vertices as many as a head, "_head") the largest |q_cuda - q_cpu| [m]
 after a 6-frame press against the CPU schedule of the same iteration (SEQUENTIAL for Gauss-Seidel, JACOBI
 for Jacobi), whether two CUDA runs are bitwise equal, the closest hand distance [m] and the schedule AUTO
-took; BLOCK and AUTO on 3 and 64 scenes of different stiffness; capture vs eager; "ok" where a NaN injected
+took; BLOCK and AUTO on 3 and 64 scenes of different stiffness; the warm start (``warm_start=True``: AUTO's
+BLOCK against the CPU's SEQUENTIAL, tags "warm", "warm_head", "warm_x3", "warm_x64"); capture vs eager; "ok" where a NaN injected
 into a tracking target, a capsule end or a rest length raises SolverError naming the frame and kind (every
 CUDA schedule); relative CPU-vs-CUDA differences of the Tape gradients (COLOURED and JACOBI). CHECK_ONLY (a
 substring) or CHECK_TAGS (a comma list) narrows the per-schedule checks to those tags. Timings belong to
@@ -42,7 +43,7 @@ def finger(depth, x=0.02, z=0.02):
     return a, b, np.array([[0.005, 0.0055], [0.0055, 0.006]])
 
 
-def press(device, schedule="sequential", frames=6, requires_grad=False, scenes=1, n=9):
+def press(device, schedule="sequential", frames=6, requires_grad=False, scenes=1, n=9, warm_start=False):
     """``scenes`` > 1: replicas with stiffness scales 1, 0.2, 5, ... and the finger 3 mm further along x per scene.
     ``n``: an n x n sheet, 5 mm spacing (72: 5,184 vertices, as many as a head). Returns the final positions, the
     closest hand distance [m] and the solver."""
@@ -56,7 +57,7 @@ def press(device, schedule="sequential", frames=6, requires_grad=False, scenes=1
     m = b.finalize(device, requires_grad=requires_grad)
     if scenes > 1:
         m.stiffness_scale.assign(np.resize(np.array([1.0, 0.2, 5.0], np.float32), scenes))
-    s = SolverXPBD(m, substeps=5, iterations=5, schedule=schedule)
+    s = SolverXPBD(m, substeps=5, iterations=5, schedule=schedule, warm_start=warm_start)
     sa, sb, c = m.state(), m.state(), m.control()
     for f in range(frames):
         for k in range(scenes):
@@ -111,6 +112,22 @@ def checks():
         R[f"schedule_{tag}"] = f"{s.schedule.value}: {s.schedule_reason}"
         R[f"cpu_vs_cuda_{tag}_max_m"] = float(np.abs(qc - qg).max())
         R[f"scene_spread_{tag}_m"] = float(np.abs(qc.reshape(scenes, -1, 3)[1] - qc.reshape(scenes, -1, 3)[2]).max())
+    # warm-started multipliers: AUTO's BLOCK on CUDA against SEQUENTIAL on the CPU (bitwise equal there)
+    for n, scenes in ((9, 1), (72, 1), (9, 3), (9, 64)):
+        tag = "warm" + ("_head" if n != 9 else "") + (f"_x{scenes}" if scenes > 1 else "")
+        if not _selected(tag):
+            continue
+        try:
+            qg, pen, s = press(GPU, "auto", n=n, scenes=scenes, warm_start=True)
+            qg2, _, _ = press(GPU, "auto", n=n, scenes=scenes, warm_start=True)
+            qc, _, _ = press("cpu", "sequential", n=n, scenes=scenes, warm_start=True)
+        except Exception as e:  # noqa: BLE001
+            R[f"{tag}_error"] = repr(e)[:300]
+            continue
+        R[f"schedule_{tag}"] = f"{s.schedule.value}: {s.schedule_reason}"
+        R[f"cpu_vs_cuda_{tag}_max_m"] = float(np.abs(qc - qg).max())
+        R[f"cuda_deterministic_{tag}"] = bool(np.array_equal(qg, qg2))
+        R[f"cuda_min_hand_distance_{tag}_m"] = float(pen)
     # capture == eager on CUDA
     V, F = grid(9, 9, 0.005)
     b = SceneBuilder(gravity=(0, -9.81, 0))

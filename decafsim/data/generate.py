@@ -354,9 +354,6 @@ def generate(out, *, episodes: int, seed: int = 0, config: SimConfig | None = No
                          "skull) and does not take --head-model / --skull; drop one of them")
     if cuda_mps not in _cuda_mps.SETTINGS:
         raise SceneError(f"generate: cuda_mps {cuda_mps!r} must be one of {_cuda_mps.SETTINGS}")
-    if config.dynamics == "xpbd_warm" and str(device).startswith("cuda"):
-        raise SceneError("generate: --dynamics xpbd_warm runs on the CPU only (the CUDA paths restart the "
-                         "multipliers); use --device cpu, or --dynamics implicit on the GPU")
     cuda_workers = str(device).startswith("cuda") and int(workers) > 1 and ray is None
     if cuda_mps == "on" and not cuda_workers:
         raise SceneError(f"cuda_mps='on' (--cuda-mps on) shares one GPU among worker processes: it needs a CUDA device and "

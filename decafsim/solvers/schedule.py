@@ -67,17 +67,34 @@ def parse_schedule(value) -> Schedule:
 
 
 def choose_xpbd(requested: Schedule, *, device_is_cuda: bool, scene_count: int, requires_grad: bool,
-                persistent_fit) -> tuple[Schedule, str]:
+                persistent_fit, warm_start: bool = False) -> tuple[Schedule, str]:
     """The surface solver's schedule and the reason for it.
 
     Args:
         requested: the user's schedule (AUTO or a path).
         persistent_fit: callable -> (fits: bool, why: str), whether the mesh fits the persistent kernel's
             shared-memory blocks on this device (called only where PERSISTENT is considered).
+        warm_start: warm-started multipliers (kernels/xpbd_warm.py), which SEQUENTIAL (CPU) and BLOCK (CPU for tests,
+            CUDA) run: AUTO takes SEQUENTIAL on the CPU and BLOCK on CUDA at any scene count.
 
     Raises:
         SolverError: an explicit schedule the model or device cannot run, with the reason.
     """
+    if warm_start:
+        if requires_grad:
+            raise SolverError("warm_start is forward only: a model with requires_grad restarts its multipliers "
+                              "(warm_start=False)")
+        if requested is Schedule.AUTO:
+            if device_is_cuda:
+                return Schedule.BLOCK, f"CUDA, warm start: one block per scene ({scene_count} scene(s))"
+            return Schedule.SEQUENTIAL, "CPU, warm start: one thread per scene, one launch per frame"
+        if requested not in (Schedule.SEQUENTIAL, Schedule.BLOCK):
+            raise SolverError(f"warm_start runs on the 'sequential' (CPU) and 'block' schedules; {requested.value!r} "
+                              "restarts its multipliers every substep")
+        if requested is Schedule.SEQUENTIAL and device_is_cuda:
+            raise SolverError("schedule 'sequential' runs one thread per scene and is meant for the CPU; on CUDA the "
+                              "warm start runs 'block' (or 'auto')")
+        return requested, "requested (warm start)"
     if requires_grad:
         if requested is Schedule.AUTO:
             return Schedule.COLOURED, "differentiable model: the taped Gauss-Seidel colour launches"

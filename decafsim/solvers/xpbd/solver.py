@@ -65,7 +65,8 @@ class SolverXPBD(SolverBase):
             (frame k uses slot k % tape_frames), so a taped rollout must not exceed it.
         warm_start: keep the multipliers from substep to substep and frame to frame (in the State) instead of
             restarting them at zero, so the rest state is the energy's equilibrium at any substep count
-            (SEQUENTIAL only; kernels/xpbd_sequential.py says how). warm_start_gain: :data:`WARM_START_GAIN`.
+            (kernels/xpbd_warm.py says how): SEQUENTIAL on the CPU, BLOCK on CUDA (AUTO picks them; forward only).
+            warm_start_gain: :data:`WARM_START_GAIN`.
         record_residual: keep max|C|/l0 of the stretch constraints after every iteration
             (see :attr:`residual`).
 
@@ -85,12 +86,9 @@ class SolverXPBD(SolverBase):
                  record_residual=False, check_finite=True, tape_frames=1, warm_start=False,
                  warm_start_gain=WARM_START_GAIN):
         self._layout = None  # the persistent kernel's block layout, computed once where PERSISTENT is considered
+        self.warm_start, self.warm_start_gain = bool(warm_start), float(warm_start_gain)  # (read by the schedule choice)
         super().__init__(model, schedule=schedule, substeps=substeps, iterations=iterations, damping=damping,
                          check_finite=check_finite, tape_frames=tape_frames)
-        self.warm_start, self.warm_start_gain = bool(warm_start), float(warm_start_gain)
-        if self.warm_start and self.schedule is not Schedule.SEQUENTIAL:
-            raise SolverError(f"warm_start runs on the SEQUENTIAL schedule (CPU, not differentiable) only; this model "
-                              f"runs {self.schedule.value}")
         if not (self.warm_start_gain > 0.0 and np.isfinite(self.warm_start_gain)):
             raise SolverError(f"warm_start_gain must be finite and > 0, got {warm_start_gain}")
         self.record_residual = bool(record_residual)
@@ -121,7 +119,8 @@ class SolverXPBD(SolverBase):
         self._capsule_now = z(3 * max(model.capsule_count, 1), wp.vec4)  # kernels.xpbd_contact.NOW_STRIDE
         if self.sequential:  # scratch of the CPU frame kernel: (q, inv_mass) and (rest, compliance / h^2)
             self._qw, self._elem_k = z(N, wp.vec4), z(M, wp.vec4)
-            self._warm_scale, self._warm_held = z(N), z(N)  # warm start: each vertex's scale of the move, held push
+        if self.sequential or self.block_dim:  # the warm start's scratch: each vertex's scale of the move, held push
+            self._warm_scale, self._warm_held = z(N), z(N)
         self._residual = z(self.substeps * self.iterations)
         self._flag = z(1, wp.int32)
         # Jacobi is mass splitting (Tonge et al. 2012): each element sees w_i n_i (n_i elements at vertex i) and the
@@ -139,7 +138,7 @@ class SolverXPBD(SolverBase):
     def _choose_schedule(self, requested):
         m = self.model
         return choose_xpbd(requested, device_is_cuda=m.device.is_cuda, scene_count=m.scene_count,
-                           requires_grad=m.requires_grad, persistent_fit=self._persistent_fit)
+                           requires_grad=m.requires_grad, persistent_fit=self._persistent_fit, warm_start=self.warm_start)
 
     def _persistent_fit(self):
         """(fits, why) for the persistent kernel's blocks on this device (the layout kept for the setup)."""
@@ -396,8 +395,10 @@ class SolverXPBD(SolverBase):
         mm = self._vertex_model(1.0 / (h * h), 1.0)
         bd = self.block_dim
         if bd:
-            kernel = kb.block_kernel(self.block_shared, self.block_registers, fast_math=dev.is_cuda)
-            dim, extra, scratch = m.scene_count * bd, [bd], [self._capsule_now, self._plane, self._plane_mode]
+            kernel = kb.block_kernel(self.block_shared, self.block_registers, fast_math=dev.is_cuda,
+                                     warm_start=self.warm_start)
+            dim, extra = m.scene_count * bd, [bd]
+            scratch = [self._capsule_now, self._plane, self._plane_mode, self._delta, self._warm_scale, self._warm_held]
             elements = [m.colour_start, m.scene_elem_idx, m.scene_elem_rest]
         else:
             kernel, dim, extra = ks.solve_scene_sequential, m.scene_count, []
@@ -408,7 +409,7 @@ class SolverXPBD(SolverBase):
                   inputs=extra + [S, I, h, max(0.0, 1.0 - self.damping * h), m.gravity, m.pinned, m.hand_mu_static,
                                   m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
                                   m.colour_count, m.scene_count] + elements + [self._compliance, m.scene_vertex_start]
-                  + mm[:-1] + [int(self.record_residual)] + ([] if bd else [int(self.warm_start), self.warm_start_gain])
+                  + mm[:-1] + [int(self.record_residual)] + ([] if bd else [int(self.warm_start)]) + [self.warm_start_gain]
                   + [control.pin_target0, control.pin_target1]
                   + self._vertex_control(control, self._lo, self._hi),
                   outputs=[state_out.q, state_out.qd, state_out.contact, self._x_prev, lam, self._acc, self._src,

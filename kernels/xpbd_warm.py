@@ -1,0 +1,113 @@
+"""The warm start's per-vertex steps (``SolverXPBD(warm_start=True)``), shared by the CPU sequential kernel
+(kernels/xpbd_sequential.py) and the CUDA block kernel (kernels/xpbd_block.py).
+
+XPBD that restarts its multipliers at zero every substep comes to rest where its substep's bias puts it, not at the
+energy's minimum (docs/solver.md, "Convergence"). Kept instead, each substep starts with a move by the multipliers'
+forces at the substep's start,
+
+    x_i <- x_i + s_i (sum_c w_i grad_i C_c lambda_c + h^2 g) - h^2 g,    s_i = 1 / (1 + w_i D_i / gain),
+
+with D_i = sum_c |grad_i C_c|^2 / alpha~_c at the frame's start (the tracking term counted ``gain`` times: at gain 1),
+followed by one contact pass before the element sweeps. At rest that move is zero exactly where the energy is
+stationary, so the rest state is the equilibrium at any substep count. The functions below are the per-vertex parts;
+both kernels sum the element terms (``element_force``, ``element_stiffness_diag`` of kernels/xpbd_element.py) in the
+same colour order, so the two paths give the same bits on the CPU.
+"""
+
+import warp as wp
+
+from decafsim.kernels.xpbd_contact import contact_hands_now, contact_mesh, near_hands
+from decafsim.kernels.xpbd_planes import needs_exact_contact, plane_push
+
+
+@wp.func
+def warm_scale_of(track_weight: float, track_compliance: float, inv_h2: float, gain: float):
+    """The tracking spring's share of D_i, counted ``gain`` times (at gain 1): its push alone is then the exact local
+    implicit step of the spring (at the elements' gain a stiff tracking pull diverged)."""
+    dg = float(0.0)
+    if track_weight > 0.0:
+        dg = track_weight / (track_compliance * inv_h2) * gain
+    return dg
+
+
+@wp.func
+def warm_start_move(
+    f: wp.vec3,
+    x_prev: wp.vec3,
+    w: float,
+    track_weight: float,
+    lam_track: float,
+    track_target: wp.vec3,
+    scale: float,
+    plane: wp.vec4,
+    plane_mode: int,
+    gravity: wp.vec3,
+    h: float,
+):
+    """One vertex's warm-start move [m] and the normal push its scale holds back [m].
+
+    ``f``: the summed element forces w_i grad_i C lambda at the substep's start; the tracking multiplier's force is
+    added here. The move includes the prediction's gravity scaled alike, so at rest it is zero. The held push is
+    counted into a touching vertex's removed depth so that the friction cone sees the whole normal force."""
+    if track_weight > 0.0 and lam_track != 0.0 and w > 0.0:
+        dd = x_prev - track_target
+        cc = wp.length(dd)
+        if cc > 1.0e-12:
+            f = f + dd * (w * lam_track / cc)
+    held = float(0.0)
+    if w > 0.0:
+        if plane_mode >= 0:
+            held = (1.0 - scale) * wp.max(0.0, -wp.dot(wp.vec3(plane[0], plane[1], plane[2]), f + gravity * (h * h)))
+        f = f * scale - gravity * ((1.0 - scale) * h * h)
+    return f, held
+
+
+@wp.func
+def warm_contact_correction(
+    i: int,
+    p: wp.vec3,
+    acc: float,
+    src: int,
+    held: float,
+    plane: wp.vec4,
+    plane_mode: int,
+    inv_mass: wp.array[float],
+    scene: int,
+    scene_hand_start: wp.array[wp.int32],
+    scene_hand_count: wp.array[wp.int32],
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    hand_lo: wp.array[wp.vec3],
+    hand_hi: wp.array[wp.vec3],
+    capsule_now: wp.array[wp.vec4],
+    mesh: wp.uint64,
+    mesh_thickness: float,
+    mesh_max_dist: float,
+    mesh_rest: wp.array[wp.vec3],
+    mesh_clearance: wp.array[float],
+):
+    """The warm start's contact pass at one vertex (before the element sweeps): the sweeps' per-vertex pass without
+    tracking (tracking there would pull a pushed contact vertex along its target, and the plane keeps only the normal
+    part), the held push added to a plane contact's removed depth. Returns (position [m], removed depth, source)."""
+    if inv_mass[i] == 0.0:
+        return p, acc, src
+    if plane_mode >= 0:
+        dp, removed = plane_push(p, plane)
+        if removed != 0.0:
+            p = p + dp
+            acc = acc + removed
+            src = plane_mode
+            acc = acc + held
+    elif needs_exact_contact(p, plane, plane_mode):
+        if near_hands(p, scene, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count, hand_lo,
+                      hand_hi, capsule_now):
+            dp, dacc, sr = contact_hands_now(p, src, scene, scene_hand_start, scene_hand_count, hand_capsule_start,
+                                             hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now)
+            p = p + dp
+            acc = acc + dacc
+            src = sr
+    if mesh != wp.uint64(0) and wp.length(p - mesh_rest[i]) > mesh_clearance[i]:
+        p, acc, src = contact_mesh(p, acc, src, mesh, mesh_thickness, mesh_max_dist)
+    return p, acc, src
