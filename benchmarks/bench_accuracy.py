@@ -50,6 +50,8 @@ many frames: float32 rounding then moves vertices by more than STILL from frame 
 SETTINGS = ("10x10:sequential", "40x10:sequential", "100x10:sequential", "10x100:sequential",
             "10x10:jacobi", "40x10:jacobi", "100x10:jacobi", "10x100:jacobi", "10x10:warm", "static", "implicit")
 QUICK_SETTINGS = ("10x10:sequential", "40x10:sequential", "10x10:jacobi", "10x10:warm", "static", "implicit")
+WARM = {"warm": "sequential", "jacobi_warm": "jacobi"}
+"""Settings' schedules with warm-started multipliers -> the schedule they run."""
 CASES = ("shell_soft", "shell_stiff", "sheet_soft", "sheet_stiff", "head_ssd", "head_stiff")
 QUICK_CASES = ("shell_soft", "shell_stiff", "sheet_soft", "sheet_stiff")
 SOFT, STIFF = (50.0, 1.0e-3), (5000.0, 0.05)
@@ -150,8 +152,8 @@ def make_solver(model, substeps, iterations, schedule, damping):
 
     if schedule == "implicit":
         return SolverImplicit(model, damping=damping)
-    if schedule == "warm":  # Gauss-Seidel with the multipliers warm-started (SolverXPBD(warm_start=True))
-        return SolverXPBD(model, substeps=substeps, iterations=iterations, damping=damping, schedule="sequential",
+    if schedule in WARM:  # the multipliers warm-started (SolverXPBD(warm_start=True)): Gauss-Seidel or Jacobi
+        return SolverXPBD(model, substeps=substeps, iterations=iterations, damping=damping, schedule=WARM[schedule],
                           warm_start=True)
     return SolverXPBD(model, substeps=substeps, iterations=iterations, damping=damping, schedule=schedule)
 
@@ -187,7 +189,7 @@ def run_to_rest(model, poses, *, substeps, iterations, schedule, damping, frame_
             elif f - best_frame >= FLOOR_FRAMES:
                 status = "floor"  # the change has stopped shrinking: float32 jitter, not motion
                 break
-    ran = schedule if schedule in ("implicit", "warm") else solver.schedule.value
+    ran = schedule if schedule == "implicit" or schedule in WARM else solver.schedule.value
     ms = 1e3 * np.asarray(step_s)
     costs = dict(ms_per_frame_mean=float(ms.mean()), ms_per_frame_ramp=float(ms[:RAMP - 1].mean()),
                  ms_per_frame_max=float(ms.max()))
@@ -495,8 +497,8 @@ def _commit():
 
 def parse_settings(spec):
     """"10x10:sequential,40x10,static" -> [(10, 10, "sequential"), (40, 10, "sequential"), (0, 0, "static")]
-    (schedule default sequential; "warm": sequential with warm-started multipliers; "static": the quasi-static solve,
-    SolverStatic; "implicit": SolverImplicit)."""
+    (schedule default sequential; "warm" / "jacobi_warm": sequential / jacobi with warm-started multipliers; "static":
+    the quasi-static solve, SolverStatic; "implicit": SolverImplicit)."""
     out = []
     for item in filter(None, (s.strip() for s in spec.split(","))):
         if item in ("static", "implicit"):

@@ -1,5 +1,6 @@
 """The warm start's per-vertex steps (``SolverXPBD(warm_start=True)``), shared by the CPU sequential kernel
-(kernels/xpbd_sequential.py) and the CUDA block kernel (kernels/xpbd_block.py).
+(kernels/xpbd_sequential.py) and the CUDA block kernel (kernels/xpbd_block.py), and the launches of the COLOURED and
+JACOBI schedules (below).
 
 XPBD that restarts its multipliers at zero every substep comes to rest where its substep's bias puts it, not at the
 energy's minimum (docs/solver.md, "Convergence"). Kept instead, each substep starts with a move by the multipliers'
@@ -17,6 +18,7 @@ same colour order, so the two paths give the same bits on the CPU.
 import warp as wp
 
 from decafsim.kernels.xpbd_contact import contact_hands_now, contact_mesh, near_hands
+from decafsim.kernels.xpbd_element import element_force, element_stiffness_diag
 from decafsim.kernels.xpbd_planes import needs_exact_contact, plane_push
 
 
@@ -111,3 +113,104 @@ def warm_contact_correction(
     if mesh != wp.uint64(0) and wp.length(p - mesh_rest[i]) > mesh_clearance[i]:
         p, acc, src = contact_mesh(p, acc, src, mesh, mesh_thickness, mesh_max_dist)
     return p, acc, src
+
+
+# --------------------------------------------------------------------------------------------- the launch schedules
+# COLOURED and JACOBI (forward): the same steps as launches over all vertices or elements. On the CPU a launch walks
+# its threads in order, so the atomic sums below add each vertex's element terms in the sequential kernel's order.
+
+
+@wp.kernel(enable_backward=False)
+def warm_scale_start(track_weight: wp.array[float], track_compliance: wp.array[float], inv_h2: float, gain: float,
+                     warm_scale: wp.array[float]):
+    """D_i's tracking share (:func:`warm_scale_of`); the elements' shares follow (:func:`warm_scale_elements`)."""
+    i = wp.tid()
+    warm_scale[i] = warm_scale_of(track_weight[i], track_compliance[i], inv_h2, gain)
+
+
+@wp.kernel(enable_backward=False)
+def warm_scale_elements(elem_idx: wp.array[wp.vec4i], compliance: wp.array[wp.vec2], inv_h2: float,
+                        q: wp.array[wp.vec3], warm_scale: wp.array[float]):
+    """Each element's sum_c |grad_k C_c|^2 / alpha~_c added to its vertices' D (positions ``q`` at the frame's start)."""
+    c = wp.tid()
+    e = elem_idx[c]
+    g = element_stiffness_diag(e, q[e[0]], q[e[1]], q[wp.max(e[2], 0)], q[wp.max(e[3], 0)], compliance[c] * inv_h2)
+    wp.atomic_add(warm_scale, e[0], g[0])
+    wp.atomic_add(warm_scale, e[1], g[1])
+    if e[2] >= 0:
+        wp.atomic_add(warm_scale, e[2], g[2])
+        wp.atomic_add(warm_scale, e[3], g[3])
+
+
+@wp.kernel(enable_backward=False)
+def warm_scale_finish(inv_mass: wp.array[float], gain: float, warm_scale: wp.array[float]):
+    """s_i = 1 / (1 + w_i D_i / gain)."""
+    i = wp.tid()
+    warm_scale[i] = 1.0 / (1.0 + inv_mass[i] * warm_scale[i] / gain)
+
+
+@wp.kernel(enable_backward=False)
+def warm_forces(elem_idx: wp.array[wp.vec4i], x_prev: wp.array[wp.vec3], inv_mass: wp.array[float],
+                lam: wp.array[wp.vec2], warm_move: wp.array[wp.vec3]):
+    """Each element's w_k grad_k C lambda at the substep's start ``x_prev`` added to its vertices' ``warm_move``."""
+    c = wp.tid()
+    e = elem_idx[c]
+    e3 = wp.max(e[2], 0)
+    e4 = wp.max(e[3], 0)
+    f1, f2, f3, f4 = element_force(e, x_prev[e[0]], x_prev[e[1]], x_prev[e3], x_prev[e4], inv_mass[e[0]], inv_mass[e[1]],
+                                   inv_mass[e3], inv_mass[e4], lam[c])
+    wp.atomic_add(warm_move, e[0], f1)
+    wp.atomic_add(warm_move, e[1], f2)
+    if e[2] >= 0:
+        wp.atomic_add(warm_move, e[2], f3)
+        wp.atomic_add(warm_move, e[3], f4)
+
+
+@wp.kernel(enable_backward=False)
+def warm_vertices(
+    inv_mass: wp.array[float],
+    vertex_scene: wp.array[wp.int32],
+    scene_hand_start: wp.array[wp.int32],
+    scene_hand_count: wp.array[wp.int32],
+    hand_capsule_start: wp.array[wp.int32],
+    hand_capsule_count: wp.array[wp.int32],
+    hand_smooth: wp.array[float],
+    hand_thickness: wp.array[float],
+    mesh: wp.uint64,
+    mesh_thickness: float,
+    mesh_max_dist: float,
+    mesh_rest: wp.array[wp.vec3],
+    mesh_clearance: wp.array[float],
+    gravity: wp.vec3,
+    h: float,
+    track_weight: wp.array[float],
+    track_target: wp.array[wp.vec3],
+    hand_lo: wp.array[wp.vec3],
+    hand_hi: wp.array[wp.vec3],
+    capsule_now: wp.array[wp.vec4],
+    warm_move: wp.array[wp.vec3],
+    x_prev: wp.array[wp.vec3],
+    lam_track: wp.array[float],
+    warm_scale: wp.array[float],
+    plane: wp.array[wp.vec4],
+    plane_mode: wp.array[wp.int32],
+    q: wp.array[wp.vec3],
+    acc: wp.array[float],
+    src: wp.array[wp.int32],
+    warm_held: wp.array[float],
+):
+    """Each vertex's warm-start move (:func:`warm_start_move`) and the contact pass (:func:`warm_contact_correction`,
+    the hands' contact read from this substep's ``capsule_now``), in place in ``q``, ``acc``, ``src``."""
+    i = wp.tid()
+    pl = plane[i]
+    mode = plane_mode[i]
+    f, held = warm_start_move(warm_move[i], x_prev[i], inv_mass[i], track_weight[i], lam_track[i], track_target[i],
+                              warm_scale[i], pl, mode, gravity, h)
+    warm_held[i] = held
+    p, ac, sr = warm_contact_correction(i, q[i] + f, acc[i], src[i], held, pl, mode, inv_mass, vertex_scene[i],
+                                        scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
+                                        hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now, mesh, mesh_thickness,
+                                        mesh_max_dist, mesh_rest, mesh_clearance)
+    q[i] = p
+    acc[i] = ac
+    src[i] = sr

@@ -117,30 +117,29 @@ def test_choose_xpbd_follows_the_documented_table(requested, cuda, scenes, grad,
     assert len(calls) == int(considered), f"persistent_fit called {len(calls)} times"
 
 
-def _xpbd_warm_table(requested, cuda, grad):
-    """docs/solver.md's rule for ``warm_start=True``: SEQUENTIAL on the CPU, BLOCK on CUDA, forward only."""
+def _xpbd_warm_table(requested, cuda, scenes, grad):
+    """docs/solver.md's rule for ``warm_start=True``: forward only, every schedule but PERSISTENT; AUTO: SEQUENTIAL on
+    the CPU, on CUDA BLOCK from 64 scenes on and COLOURED below."""
     S = Schedule
-    if grad:
+    if grad or requested is S.PERSISTENT or (requested is S.SEQUENTIAL and cuda):
         return "error"
     if requested is S.AUTO:
-        return S.BLOCK if cuda else S.SEQUENTIAL
-    if requested is S.BLOCK or (requested is S.SEQUENTIAL and not cuda):
-        return requested
-    return "error"
+        return (S.BLOCK if scenes >= 64 else S.COLOURED) if cuda else S.SEQUENTIAL
+    return requested
 
 
-WARM_CASES = list(itertools.product(Schedule, (False, True), (1, 64), (False, True)))
+WARM_CASES = list(itertools.product(Schedule, (False, True), (1, 63, 64), (False, True)))
 
 
 @pytest.mark.parametrize("requested, cuda, scenes, grad", WARM_CASES,
                          ids=[f"{r.value}-{'cuda' if c else 'cpu'}-x{n}-{'grad' if g else 'fwd'}" for r, c, n, g in WARM_CASES])
 def test_choose_xpbd_with_warm_start_follows_the_documented_rule(requested, cuda, scenes, grad):
-    """With warm-started multipliers every request lands on SEQUENTIAL (CPU) or BLOCK (CUDA, any scene count) or is
-    refused in one line naming the schedules that warm-start; the persistent kernel's fit is never computed."""
+    """With warm-started multipliers every request lands on the documented schedule or is refused in one line naming
+    why (a taped model, the persistent kernel, SEQUENTIAL on CUDA); the persistent kernel's fit is never computed."""
     def fit():
         raise AssertionError("persistent_fit called with warm_start")
 
-    want = _xpbd_warm_table(requested, cuda, grad)
+    want = _xpbd_warm_table(requested, cuda, scenes, grad)
     kw = dict(device_is_cuda=cuda, scene_count=scenes, requires_grad=grad, persistent_fit=fit, warm_start=True)
     if want == "error":
         with pytest.raises(SolverError) as err:

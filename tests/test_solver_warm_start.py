@@ -150,11 +150,11 @@ def test_a_warm_frame_is_a_function_of_its_input_state():
 
 def test_warm_start_settings_are_checked():
     model, _ = gravity_sheet(300.0, 3.0e-3)
-    for schedule in ("jacobi", "coloured", "persistent"):
-        with pytest.raises(SolverError, match="warm_start runs on the 'sequential' \\(CPU\\) and 'block' schedules"):
-            SolverXPBD(model, schedule=schedule, warm_start=True)
+    with pytest.raises(SolverError, match="'persistent' restarts its multipliers"):
+        SolverXPBD(model, schedule="persistent", warm_start=True)
     assert SolverXPBD(model, warm_start=True).schedule is Schedule.SEQUENTIAL
-    assert SolverXPBD(model, schedule="block", warm_start=True).schedule is Schedule.BLOCK
+    for schedule in ("block", "coloured", "jacobi"):
+        assert SolverXPBD(model, schedule=schedule, warm_start=True).schedule.value == schedule
     taped = SceneBuilder()
     taped.add_head(*grid(4, 4, 0.01))
     with pytest.raises(SolverError, match="warm_start is forward only"):
@@ -178,19 +178,21 @@ def _slide(model, solver, frames, offsets=(0.0, 0.003)):
     return sa
 
 
-@pytest.mark.parametrize("shared", [False, True], ids=["global", "shared-tile"])
-def test_warm_started_block_kernel_equals_sequential(shared):
-    """BLOCK with warm-started multipliers (what CUDA runs, kernels/xpbd_block.py) equals the CPU sequential kernel
-    bitwise on the CPU (one thread per block), positions in global memory and in the shared tile: two scenes pressed
-    at different places and slid, with pinned rows, tracking, gravity and friction; positions, velocities, contacts
-    and both kinds of multipliers. The restarted BLOCK ends elsewhere, so the comparison sees the warm start."""
+@pytest.mark.parametrize("schedule, shared", [("block", False), ("block", True), ("coloured", False)],
+                         ids=["block-global", "block-shared-tile", "coloured"])
+def test_warm_started_schedules_equal_sequential(schedule, shared):
+    """The Gauss-Seidel schedules CUDA runs, warm-started, equal the CPU sequential kernel bitwise on the CPU: BLOCK
+    (kernels/xpbd_block.py, one thread per block; positions in global memory and in the shared tile) and the COLOURED
+    launches (solvers/xpbd/warm.py). Two scenes pressed at different places and slid, with pinned rows, tracking,
+    gravity and friction; positions, velocities, contacts and both kinds of multipliers. The restarted schedule ends
+    elsewhere, so the comparison sees the warm start."""
     from decafsim.kernels import xpbd_block as kb
     from test_solver_engine import press_model
 
     m, V = press_model(scenes=2, stiffness=1.0)
     seq = SolverXPBD(m, substeps=4, iterations=4, warm_start=True)
     a = _slide(m, seq, 10)
-    solver = SolverXPBD(m, substeps=4, iterations=4, schedule="block", warm_start=True)
+    solver = SolverXPBD(m, substeps=4, iterations=4, schedule=schedule, warm_start=True)
     if shared:
         solver.block_shared = kb.shared_capacity_for(m.vertex_count // m.scene_count)
     b = _slide(m, solver, 10)
@@ -200,6 +202,21 @@ def test_warm_started_block_kernel_equals_sequential(shared):
     for name in ("q", "qd", "contact", "multipliers", "track_multipliers"):
         x1, x2 = getattr(a, name).numpy(), getattr(b, name).numpy()
         assert np.array_equal(x1, x2), f"{name}: BLOCK and SEQUENTIAL differ by {np.abs(x1 - x2).max():.3e}"
-    cold = _slide(m, SolverXPBD(m, substeps=4, iterations=4, schedule="block"), 10)
+    cold = _slide(m, SolverXPBD(m, substeps=4, iterations=4, schedule=schedule), 10)
     gap = float(np.abs(cold.q.numpy() - a.q.numpy()).max())
-    assert gap > 1.0e-6, f"the restarted BLOCK ends {gap:.2e} m from the warm start: the warm start did nothing"
+    assert gap > 1.0e-6, f"the restarted {schedule} ends {gap:.2e} m from the warm start: the warm start did nothing"
+
+
+def test_warm_started_jacobi_rests_at_the_static_equilibrium():
+    """JACOBI (mass splitting, the iteration of the persistent kernel) warm-started: the sphere 3 mm into the soft
+    sheet under gravity at 10 x 10, 240 frames with damping 100 1/s, rests at the float64 minimiser within 0.1 % of
+    the peak displacement (measured 0.008 %, as SEQUENTIAL); restarted it rests 36 % away (120 frames)."""
+    model, V = gravity_sheet(300.0, 3.0e-3)
+    control = model.control()
+    control.set_hand(*_sphere(0.003))
+    eq = ref.equilibrium(model, control, tol=1e-10)
+    peak = float(np.linalg.norm(eq.x - V, axis=1).max())
+    x = _press(SolverXPBD(model, damping=100.0, warm_start=True, schedule="jacobi"), model, 0.003, 240)
+    err = float(np.linalg.norm(x - eq.x, axis=1).max())
+    assert err <= 1.0e-3 * peak, (f"warm-started JACOBI rests {err * 1e6:.3f} um = {100 * err / peak:.4f} % of the "
+                                  f"{peak * 1e3:.3f} mm peak from the static minimiser")

@@ -74,8 +74,8 @@ def choose_xpbd(requested: Schedule, *, device_is_cuda: bool, scene_count: int, 
         requested: the user's schedule (AUTO or a path).
         persistent_fit: callable -> (fits: bool, why: str), whether the mesh fits the persistent kernel's
             shared-memory blocks on this device (called only where PERSISTENT is considered).
-        warm_start: warm-started multipliers (kernels/xpbd_warm.py), which SEQUENTIAL (CPU) and BLOCK (CPU for tests,
-            CUDA) run: AUTO takes SEQUENTIAL on the CPU and BLOCK on CUDA at any scene count.
+        warm_start: warm-started multipliers (kernels/xpbd_warm.py), forward only, on every schedule but PERSISTENT:
+            AUTO takes SEQUENTIAL on the CPU, and on CUDA BLOCK from BLOCK_MIN_SCENES scenes on, COLOURED below.
 
     Raises:
         SolverError: an explicit schedule the model or device cannot run, with the reason.
@@ -85,12 +85,14 @@ def choose_xpbd(requested: Schedule, *, device_is_cuda: bool, scene_count: int, 
             raise SolverError("warm_start is forward only: a model with requires_grad restarts its multipliers "
                               "(warm_start=False)")
         if requested is Schedule.AUTO:
-            if device_is_cuda:
-                return Schedule.BLOCK, f"CUDA, warm start: one block per scene ({scene_count} scene(s))"
-            return Schedule.SEQUENTIAL, "CPU, warm start: one thread per scene, one launch per frame"
-        if requested not in (Schedule.SEQUENTIAL, Schedule.BLOCK):
-            raise SolverError(f"warm_start runs on the 'sequential' (CPU) and 'block' schedules; {requested.value!r} "
-                              "restarts its multipliers every substep")
+            if not device_is_cuda:
+                return Schedule.SEQUENTIAL, "CPU, warm start: one thread per scene, one launch per frame"
+            if scene_count >= BLOCK_MIN_SCENES:
+                return Schedule.BLOCK, f"CUDA, warm start, {scene_count} scenes >= {BLOCK_MIN_SCENES}: one block per scene"
+            return Schedule.COLOURED, f"CUDA, warm start, {scene_count} scene(s): the colour launches"
+        if requested is Schedule.PERSISTENT:
+            raise SolverError("warm_start runs on the 'sequential', 'coloured', 'block' and 'jacobi' schedules; "
+                              "'persistent' restarts its multipliers every substep")
         if requested is Schedule.SEQUENTIAL and device_is_cuda:
             raise SolverError("schedule 'sequential' runs one thread per scene and is meant for the CPU; on CUDA the "
                               "warm start runs 'block' (or 'auto')")

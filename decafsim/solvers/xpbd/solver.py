@@ -40,6 +40,7 @@ from ...kernels import xpbd_solve as kv
 from ..base import SolverBase
 from ..schedule import Schedule, choose_xpbd
 from .diagnose import diagnose_nonfinite
+from .warm import warm_frame_start, warm_substep_start
 from .launch import CUDA_BLOCK_DIM, PERSISTENT_LANES, block_register_cap, persistent_layout, register_cap, vertex_incidences
 
 __all__ = ["SolverXPBD", "hand_distance"]
@@ -65,7 +66,8 @@ class SolverXPBD(SolverBase):
             (frame k uses slot k % tape_frames), so a taped rollout must not exceed it.
         warm_start: keep the multipliers from substep to substep and frame to frame (in the State) instead of
             restarting them at zero, so the rest state is the energy's equilibrium at any substep count
-            (kernels/xpbd_warm.py says how): SEQUENTIAL on the CPU, BLOCK on CUDA (AUTO picks them; forward only).
+            (kernels/xpbd_warm.py says how): forward only, on every schedule but PERSISTENT (AUTO: SEQUENTIAL on
+            the CPU; on CUDA BLOCK from 64 scenes on, COLOURED below).
             warm_start_gain: :data:`WARM_START_GAIN`.
         record_residual: keep max|C|/l0 of the stretch constraints after every iteration
             (see :attr:`residual`).
@@ -119,8 +121,9 @@ class SolverXPBD(SolverBase):
         self._capsule_now = z(3 * max(model.capsule_count, 1), wp.vec4)  # kernels.xpbd_contact.NOW_STRIDE
         if self.sequential:  # scratch of the CPU frame kernel: (q, inv_mass) and (rest, compliance / h^2)
             self._qw, self._elem_k = z(N, wp.vec4), z(M, wp.vec4)
-        if self.sequential or self.block_dim:  # the warm start's scratch: each vertex's scale of the move, held push
+        if self.sequential or self.block_dim or self.warm_start:  # the warm start's scratch: scale, held push, move
             self._warm_scale, self._warm_held = z(N), z(N)
+            self._warm_move = self._delta if self.sequential or self.block_dim else z(N, wp.vec3)
         self._residual = z(self.substeps * self.iterations)
         self._flag = z(1, wp.int32)
         # Jacobi is mass splitting (Tonge et al. 2012): each element sees w_i n_i (n_i elements at vertex i) and the
@@ -428,26 +431,38 @@ class SolverXPBD(SolverBase):
         N = m.vertex_count
         q, qd = state_out.q, state_out.qd
         wp.launch(kf.begin_frame, dim=N, device=dev, inputs=[state_in.q, state_in.qd], outputs=[q, qd, state_out.contact])
+        lam, lam_track = self._lam, self._lam_track
+        warm = self.warm_start and not diagnose  # (the NaN search re-runs the frame with the multipliers restarted)
+        if warm:  # the input state's multipliers, updated in place in the output state's
+            lam, lam_track = state_out.multipliers, state_out.track_multipliers
+            wp.copy(lam, state_in.multipliers)
+            wp.copy(lam_track, state_in.track_multipliers)
         self._frame_setup(control, self._compliance, self._lo, self._hi)
+        if warm:
+            warm_frame_start(self, control, q, inv_h2)
         if diagnose:
             diagnose("setup", -1, -1, None)
         for s in range(S):
             s0, s1 = s / S, (s + 1) / S
-            self._predict(control, h, s1, q, qd, self._x_prev, q, self._acc, self._src, self._lam_track)
+            # warm: the prediction's reset of the tracking multipliers goes to scratch (_warm_held, written below)
+            self._predict(control, h, s1, q, qd, self._x_prev, q, self._acc, self._src,
+                          self._warm_held if warm else lam_track)
             if diagnose:
                 diagnose("integration", s, -1, None)
-            vtx = (q, self._acc, self._src, self._lam_track) * 2
-            if m.element_count:
-                wp.launch(km.fill_vec2, dim=len(self._lam), outputs=[self._lam], device=dev)
+            vtx = (q, self._acc, self._src, lam_track) * 2
+            if m.element_count and not warm:
+                wp.launch(km.fill_vec2, dim=len(lam), outputs=[lam], device=dev)
             if self.method == "jacobi" and s == 0:
                 wp.launch(km.fill_vec3, dim=N, outputs=[self._delta], device=dev)
             self._capsules_now(control, s1)
             self._planes(control, self._lo, self._hi, s1, q, self._plane, self._plane_mode, cull=True)
             planes = (self._plane, self._plane_mode)
+            if warm:
+                warm_substep_start(self, control, h, self._x_prev, q, lam, lam_track)
             for it in range(I):
                 if self.method == "gauss_seidel":
                     for k in range(m.colour_count):
-                        self._elements(k, inv_h2, self._compliance, q, self._lam, q, self._lam)
+                        self._elements(k, inv_h2, self._compliance, q, lam, q, lam)
                         if diagnose:
                             diagnose("elements", s, it, k)
                     self._vertices(control, self._lo, self._hi, inv_h2, s1, *vtx, planes, cull=True)
@@ -462,8 +477,8 @@ class SolverXPBD(SolverBase):
                     diagnose("elements", s, it, None)
                     self._vertices(control, self._lo, self._hi, inv_h2, s1, *vtx, planes, cull=True)
                 else:
-                    self._jacobi(control, self._lo, self._hi, inv_h2, s1, self._compliance, q, self._lam, self._delta,
-                                 self._lam, True, *vtx[1:], planes, cull=True)
+                    self._jacobi(control, self._lo, self._hi, inv_h2, s1, self._compliance, q, lam, self._delta,
+                                 lam, True, *vtx[1:], planes, cull=True)
                 if diagnose:
                     diagnose("vertices", s, it, None)
                 self._record(s * I + it, q)
