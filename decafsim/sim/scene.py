@@ -461,16 +461,15 @@ class State:
     contact [N] float (1 where a vertex touched a collider during the last step, else 0);
     multipliers vec2 [elements] (stretch, bend) and track_multipliers [N]: the XPBD multipliers at
     the end of the last step, kept only by a warm-starting solver (``SolverXPBD(warm_start=True)``),
-    else zero; on CUDA, where no path warm-starts, one entry each (a batch's states stay small)."""
+    else zero (8 B per element and 4 B per vertex: 0.14 MB for the default head)."""
 
     def __init__(self, model: Model):
         rg = model.requires_grad
         self.q = wp.clone(model.rest_q, requires_grad=rg)
         self.qd = wp.zeros(model.vertex_count, dtype=wp.vec3, device=model.device, requires_grad=rg)
         self.contact = wp.zeros(model.vertex_count, dtype=float, device=model.device)
-        cpu = not model.device.is_cuda
-        self.multipliers = wp.zeros(max(model.element_count, 1) if cpu else 1, dtype=wp.vec2, device=model.device)
-        self.track_multipliers = wp.zeros(model.vertex_count if cpu else 1, dtype=float, device=model.device)
+        self.multipliers = wp.zeros(max(model.element_count, 1), dtype=wp.vec2, device=model.device)
+        self.track_multipliers = wp.zeros(model.vertex_count, dtype=float, device=model.device)
 
     def assign(self, other: "State"):
         """Copy q, qd, contact and the multipliers from ``other`` (no allocation)."""
