@@ -220,3 +220,28 @@ def test_warm_started_jacobi_rests_at_the_static_equilibrium():
     err = float(np.linalg.norm(x - eq.x, axis=1).max())
     assert err <= 1.0e-3 * peak, (f"warm-started JACOBI rests {err * 1e6:.3f} um = {100 * err / peak:.4f} % of the "
                                   f"{peak * 1e3:.3f} mm peak from the static minimiser")
+
+
+def test_warm_started_jacobi_is_stable_on_the_stiff_shell():
+    """bench_accuracy's stiff shell (icosphere 642 vertices, k_e 5,000 N/m, k_b 0.05 N m, a 20 mm sphere 6 mm in),
+    JACOBI warm-started at 10 x 10 and the default gain: within 0.1 % of the float64 minimiser after 300 frames
+    (measured 0.007 %). Its scale counts each vertex's split mass w_i n_i, as the Jacobi elements do; with w_i
+    alone the same gain oscillated 190 % away from it."""
+    import os
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+    import bench_accuracy as ba
+
+    model, V, poses = ba.shell_case(ba.STIFF)
+    eq, _, _ = ba.reference(model, poses, tol=1e-10)
+    peak = float(np.linalg.norm(eq.x - V, axis=1).max())
+    solver = SolverXPBD(model, substeps=10, iterations=10, damping=100.0, schedule="jacobi", warm_start=True)
+    sa, sb, c = model.state(), model.state(), model.control()
+    for f in range(300):
+        c.set_hand(*poses[min(f, len(poses) - 1)])
+        solver.step(sa, sb, c, 1.0 / 50.0)
+        sa, sb = sb, sa
+    err = float(np.linalg.norm(sa.q.numpy() - eq.x, axis=1).max())
+    assert err <= 1.0e-3 * peak, (f"warm-started JACOBI on the stiff shell rests {100 * err / peak:.4f} % of the "
+                                  f"{peak * 1e3:.3f} mm peak from the static minimiser")

@@ -19,7 +19,8 @@ def warm_frame_start(solver, control, q, inv_h2: float) -> None:
     if m.element_count:
         wp.launch(kw.warm_scale_elements, dim=m.element_count, device=dev,
                   inputs=[m.elem_idx, solver._compliance, inv_h2, q], outputs=[solver._warm_scale])
-    wp.launch(kw.warm_scale_finish, dim=m.vertex_count, device=dev, inputs=[m.inv_mass, gain],
+    # Jacobi's mass splitting: each element sees w_i n_i (n_i elements at vertex i), and so does the scale
+    wp.launch(kw.warm_scale_finish, dim=m.vertex_count, device=dev, inputs=[solver._elem_inv_mass, gain],
               outputs=[solver._warm_scale])
 
 
