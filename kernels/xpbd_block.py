@@ -249,8 +249,8 @@ def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: b
                     p, ac, sr = warm_contact_correction(
                         i, vload(q, sh, i - v0, v0) + f, acc[i], src[i], held, plane[i], plane_mode[i], inv_mass, b,
                         scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count, hand_smooth,
-                        hand_thickness, hand_lo, hand_hi, capsule_now, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
-                        mesh_clearance)
+                        hand_thickness, hand_lo, hand_hi, 1, capsule_now, a0, b0, a1, b1, r0, r1, s, mesh,
+                        mesh_thickness, mesh_max_dist, mesh_rest, mesh_clearance)
                     vstore(q, sh, i - v0, v0, p)
                     acc[i] = ac
                     src[i] = sr

@@ -17,7 +17,7 @@ same colour order, so the two paths give the same bits on the CPU.
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import contact_hands_now, contact_mesh, near_hands
+from decafsim.kernels.xpbd_contact import contact_hands, contact_hands_now, contact_mesh, near_hands
 from decafsim.kernels.xpbd_element import element_force, element_stiffness_diag
 from decafsim.kernels.xpbd_planes import needs_exact_contact, plane_push
 
@@ -83,7 +83,15 @@ def warm_contact_correction(
     hand_thickness: wp.array[float],
     hand_lo: wp.array[wp.vec3],
     hand_hi: wp.array[wp.vec3],
+    cull: int,
     capsule_now: wp.array[wp.vec4],
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
+    s: float,
     mesh: wp.uint64,
     mesh_thickness: float,
     mesh_max_dist: float,
@@ -92,7 +100,10 @@ def warm_contact_correction(
 ):
     """The warm start's contact pass at one vertex (before the element sweeps): the sweeps' per-vertex pass without
     tracking (tracking there would pull a pushed contact vertex along its target, and the plane keeps only the normal
-    part), the held push added to a plane contact's removed depth. Returns (position [m], removed depth, source)."""
+    part), the held push added to a plane contact's removed depth. ``cull`` != 0: the exact hand contact reads this
+    substep's ``capsule_now`` and runs only inside a capsule's cull sphere (the forward passes); 0: the capsules swept
+    to frame fraction ``s`` (the taped passes, whose adjoint Warp generates). Returns (position [m], removed depth,
+    source)."""
     if inv_mass[i] == 0.0:
         return p, acc, src
     if plane_mode >= 0:
@@ -103,8 +114,15 @@ def warm_contact_correction(
             src = plane_mode
             acc = acc + held
     elif needs_exact_contact(p, plane, plane_mode):
-        if near_hands(p, scene, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count, hand_lo,
-                      hand_hi, capsule_now):
+        if cull == 0:
+            dp, dacc, sr = contact_hands(p, src, scene, scene_hand_start, scene_hand_count, hand_capsule_start,
+                                         hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1,
+                                         r0, r1, s)
+            p = p + dp
+            acc = acc + dacc
+            src = sr
+        elif near_hands(p, scene, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count, hand_lo,
+                        hand_hi, capsule_now):
             dp, dacc, sr = contact_hands_now(p, src, scene, scene_hand_start, scene_hand_count, hand_capsule_start,
                                              hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now)
             p = p + dp
@@ -116,40 +134,41 @@ def warm_contact_correction(
 
 
 # --------------------------------------------------------------------------------------------- the launch schedules
-# COLOURED and JACOBI (forward): the same steps as launches over all vertices or elements. On the CPU a launch walks
-# its threads in order, so the atomic sums below add each vertex's element terms in the sequential kernel's order.
+# COLOURED and JACOBI, forward and taped: the same steps as launches over all vertices or elements, each writing
+# arrays it does not read (the forward passes alias them). On the CPU a launch walks its threads in order, so the
+# atomic sums below add each vertex's element terms in the sequential kernel's order.
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def warm_scale_start(track_weight: wp.array[float], track_compliance: wp.array[float], inv_h2: float, gain: float,
-                     warm_scale: wp.array[float]):
+                     diag: wp.array[float]):
     """D_i's tracking share (:func:`warm_scale_of`); the elements' shares follow (:func:`warm_scale_elements`)."""
     i = wp.tid()
-    warm_scale[i] = warm_scale_of(track_weight[i], track_compliance[i], inv_h2, gain)
+    diag[i] = warm_scale_of(track_weight[i], track_compliance[i], inv_h2, gain)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def warm_scale_elements(elem_idx: wp.array[wp.vec4i], compliance: wp.array[wp.vec2], inv_h2: float,
-                        q: wp.array[wp.vec3], warm_scale: wp.array[float]):
+                        q: wp.array[wp.vec3], diag: wp.array[float]):
     """Each element's sum_c |grad_k C_c|^2 / alpha~_c added to its vertices' D (positions ``q`` at the frame's start)."""
     c = wp.tid()
     e = elem_idx[c]
     g = element_stiffness_diag(e, q[e[0]], q[e[1]], q[wp.max(e[2], 0)], q[wp.max(e[3], 0)], compliance[c] * inv_h2)
-    wp.atomic_add(warm_scale, e[0], g[0])
-    wp.atomic_add(warm_scale, e[1], g[1])
+    wp.atomic_add(diag, e[0], g[0])
+    wp.atomic_add(diag, e[1], g[1])
     if e[2] >= 0:
-        wp.atomic_add(warm_scale, e[2], g[2])
-        wp.atomic_add(warm_scale, e[3], g[3])
+        wp.atomic_add(diag, e[2], g[2])
+        wp.atomic_add(diag, e[3], g[3])
 
 
-@wp.kernel(enable_backward=False)
-def warm_scale_finish(inv_mass: wp.array[float], gain: float, warm_scale: wp.array[float]):
-    """s_i = 1 / (1 + w_i D_i / gain)."""
+@wp.kernel
+def warm_scale_finish(inv_mass: wp.array[float], gain: float, diag: wp.array[float], scale: wp.array[float]):
+    """s_i = 1 / (1 + w_i D_i / gain) (``inv_mass``: Jacobi's split masses w_i n_i, as its elements see them)."""
     i = wp.tid()
-    warm_scale[i] = 1.0 / (1.0 + inv_mass[i] * warm_scale[i] / gain)
+    scale[i] = 1.0 / (1.0 + inv_mass[i] * diag[i] / gain)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def warm_forces(elem_idx: wp.array[wp.vec4i], x_prev: wp.array[wp.vec3], inv_mass: wp.array[float],
                 lam: wp.array[wp.vec2], warm_move: wp.array[wp.vec3]):
     """Each element's w_k grad_k C lambda at the substep's start ``x_prev`` added to its vertices' ``warm_move``."""
@@ -166,7 +185,7 @@ def warm_forces(elem_idx: wp.array[wp.vec4i], x_prev: wp.array[wp.vec3], inv_mas
         wp.atomic_add(warm_move, e[3], f4)
 
 
-@wp.kernel(enable_backward=False)
+@wp.kernel
 def warm_vertices(
     inv_mass: wp.array[float],
     vertex_scene: wp.array[wp.int32],
@@ -183,34 +202,45 @@ def warm_vertices(
     mesh_clearance: wp.array[float],
     gravity: wp.vec3,
     h: float,
+    s: float,
+    cull: int,
+    capsule_now: wp.array[wp.vec4],
     track_weight: wp.array[float],
     track_target: wp.array[wp.vec3],
     hand_lo: wp.array[wp.vec3],
     hand_hi: wp.array[wp.vec3],
-    capsule_now: wp.array[wp.vec4],
+    a0: wp.array[wp.vec3],
+    b0: wp.array[wp.vec3],
+    a1: wp.array[wp.vec3],
+    b1: wp.array[wp.vec3],
+    r0: wp.array[wp.vec2],
+    r1: wp.array[wp.vec2],
     warm_move: wp.array[wp.vec3],
     x_prev: wp.array[wp.vec3],
     lam_track: wp.array[float],
     warm_scale: wp.array[float],
     plane: wp.array[wp.vec4],
     plane_mode: wp.array[wp.int32],
-    q: wp.array[wp.vec3],
-    acc: wp.array[float],
-    src: wp.array[wp.int32],
+    q_in: wp.array[wp.vec3],
+    acc_in: wp.array[float],
+    src_in: wp.array[wp.int32],
+    q_out: wp.array[wp.vec3],
+    acc_out: wp.array[float],
+    src_out: wp.array[wp.int32],
     warm_held: wp.array[float],
 ):
-    """Each vertex's warm-start move (:func:`warm_start_move`) and the contact pass (:func:`warm_contact_correction`,
-    the hands' contact read from this substep's ``capsule_now``), in place in ``q``, ``acc``, ``src``."""
+    """Each vertex's warm-start move (:func:`warm_start_move`) and the contact pass (:func:`warm_contact_correction`;
+    ``cull`` as there) from ``q_in``, ``acc_in``, ``src_in`` into the outputs."""
     i = wp.tid()
     pl = plane[i]
     mode = plane_mode[i]
     f, held = warm_start_move(warm_move[i], x_prev[i], inv_mass[i], track_weight[i], lam_track[i], track_target[i],
                               warm_scale[i], pl, mode, gravity, h)
     warm_held[i] = held
-    p, ac, sr = warm_contact_correction(i, q[i] + f, acc[i], src[i], held, pl, mode, inv_mass, vertex_scene[i],
+    p, ac, sr = warm_contact_correction(i, q_in[i] + f, acc_in[i], src_in[i], held, pl, mode, inv_mass, vertex_scene[i],
                                         scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
-                                        hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now, mesh, mesh_thickness,
-                                        mesh_max_dist, mesh_rest, mesh_clearance)
-    q[i] = p
-    acc[i] = ac
-    src[i] = sr
+                                        hand_smooth, hand_thickness, hand_lo, hand_hi, cull, capsule_now, a0, b0, a1, b1,
+                                        r0, r1, s, mesh, mesh_thickness, mesh_max_dist, mesh_rest, mesh_clearance)
+    q_out[i] = p
+    acc_out[i] = ac
+    src_out[i] = sr

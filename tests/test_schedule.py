@@ -118,10 +118,12 @@ def test_choose_xpbd_follows_the_documented_table(requested, cuda, scenes, grad,
 
 
 def _xpbd_warm_table(requested, cuda, scenes, grad):
-    """docs/solver.md's rule for ``warm_start=True``: forward only, every schedule but PERSISTENT; AUTO: SEQUENTIAL on
-    the CPU, on CUDA BLOCK from 64 scenes on and COLOURED below."""
+    """docs/solver.md's rule for ``warm_start=True``: every schedule but PERSISTENT; a differentiable model as without
+    it (COLOURED or JACOBI, taped); AUTO: SEQUENTIAL on the CPU, on CUDA BLOCK from 64 scenes on and COLOURED below."""
     S = Schedule
-    if grad or requested is S.PERSISTENT or (requested is S.SEQUENTIAL and cuda):
+    if grad:
+        return {S.AUTO: S.COLOURED, S.COLOURED: S.COLOURED, S.JACOBI: S.JACOBI}.get(requested, "error")
+    if requested is S.PERSISTENT or (requested is S.SEQUENTIAL and cuda):
         return "error"
     if requested is S.AUTO:
         return (S.BLOCK if scenes >= 64 else S.COLOURED) if cuda else S.SEQUENTIAL
@@ -135,7 +137,8 @@ WARM_CASES = list(itertools.product(Schedule, (False, True), (1, 63, 64), (False
                          ids=[f"{r.value}-{'cuda' if c else 'cpu'}-x{n}-{'grad' if g else 'fwd'}" for r, c, n, g in WARM_CASES])
 def test_choose_xpbd_with_warm_start_follows_the_documented_rule(requested, cuda, scenes, grad):
     """With warm-started multipliers every request lands on the documented schedule or is refused in one line naming
-    why (a taped model, the persistent kernel, SEQUENTIAL on CUDA); the persistent kernel's fit is never computed."""
+    why (a one-launch schedule for a taped model, the persistent kernel, SEQUENTIAL on CUDA); the persistent kernel's
+    fit is never computed."""
     def fit():
         raise AssertionError("persistent_fit called with warm_start")
 
@@ -148,7 +151,7 @@ def test_choose_xpbd_with_warm_start_follows_the_documented_rule(requested, cuda
         assert "\n" not in msg and ("requires_grad" in msg if grad else "'block'" in msg), msg
     else:
         got, reason = choose_xpbd(requested, **kw)
-        assert got is want and "warm start" in reason, (got, want, reason)
+        assert got is want and ("differentiable" if grad else "warm start") in reason, (got, want, reason)
 
 
 def test_block_starts_at_64_scenes():

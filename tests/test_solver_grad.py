@@ -45,7 +45,7 @@ def build(requires_grad, mu=0.0):
 
 
 def forward(*, stiffness=S0, scale=1.0, shift=(0.0, 0.0, 0.0), da=0.0, db=0.0, target=TARGET, contact=False,
-            schedule="sequential", mu=0.0):
+            schedule="sequential", mu=0.0, warm_start=False):
     """Loss of a rollout on the fast (non-differentiable) path (and the contact flags); da, db
     move the capsules' a and b end points one by one [m]."""
     m = build(False, mu)
@@ -54,7 +54,7 @@ def forward(*, stiffness=S0, scale=1.0, shift=(0.0, 0.0, 0.0), da=0.0, db=0.0, t
     c = m.control()
     c.set_hand(CA + shift + da, CB + shift + db, CR)
     c.set_track_targets(target)
-    solver = SolverXPBD(m, substeps=S, iterations=I, schedule=schedule)
+    solver = SolverXPBD(m, substeps=S, iterations=I, schedule=schedule, warm_start=warm_start)
     sa, sb = m.state(), m.state()
     for _ in range(K):
         solver.step(sa, sb, c, 1.0 / FPS)
@@ -69,12 +69,12 @@ def taped(request):
     return tape_grads(request.param)
 
 
-def tape_grads(schedule="coloured", mu=0.0):
+def tape_grads(schedule="coloured", mu=0.0, warm_start=False):
     m = build(True, mu)
     c = m.control()
     c.set_hand(CA, CB, CR)
     c.set_track_targets(TARGET)
-    solver = SolverXPBD(m, substeps=S, iterations=I, tape_frames=K, schedule=schedule)
+    solver = SolverXPBD(m, substeps=S, iterations=I, tape_frames=K, schedule=schedule, warm_start=warm_start)
     states = [m.state() for _ in range(K + 1)]
     tape = wp.Tape()
     with tape:

@@ -157,8 +157,10 @@ def test_warm_start_settings_are_checked():
         assert SolverXPBD(model, schedule=schedule, warm_start=True).schedule.value == schedule
     taped = SceneBuilder()
     taped.add_head(*grid(4, 4, 0.01))
-    with pytest.raises(SolverError, match="warm_start is forward only"):
-        SolverXPBD(taped.finalize("cpu", requires_grad=True), warm_start=True)
+    taped = taped.finalize("cpu", requires_grad=True)
+    assert SolverXPBD(taped, warm_start=True).schedule is Schedule.COLOURED
+    with pytest.raises(SolverError, match="'block' is not differentiable"):
+        SolverXPBD(taped, schedule="block", warm_start=True)
     for gain in (0.0, -1.0, float("inf"), float("nan")):
         with pytest.raises(SolverError, match="warm_start_gain must be finite and > 0"):
             SolverXPBD(model, warm_start=True, warm_start_gain=gain)

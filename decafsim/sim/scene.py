@@ -468,8 +468,8 @@ class State:
         self.q = wp.clone(model.rest_q, requires_grad=rg)
         self.qd = wp.zeros(model.vertex_count, dtype=wp.vec3, device=model.device, requires_grad=rg)
         self.contact = wp.zeros(model.vertex_count, dtype=float, device=model.device)
-        self.multipliers = wp.zeros(max(model.element_count, 1), dtype=wp.vec2, device=model.device)
-        self.track_multipliers = wp.zeros(model.vertex_count, dtype=float, device=model.device)
+        self.multipliers = wp.zeros(max(model.element_count, 1), dtype=wp.vec2, device=model.device, requires_grad=rg)
+        self.track_multipliers = wp.zeros(model.vertex_count, dtype=float, device=model.device, requires_grad=rg)
 
     def assign(self, other: "State"):
         """Copy q, qd, contact and the multipliers from ``other`` (no allocation)."""

@@ -74,16 +74,14 @@ def choose_xpbd(requested: Schedule, *, device_is_cuda: bool, scene_count: int, 
         requested: the user's schedule (AUTO or a path).
         persistent_fit: callable -> (fits: bool, why: str), whether the mesh fits the persistent kernel's
             shared-memory blocks on this device (called only where PERSISTENT is considered).
-        warm_start: warm-started multipliers (kernels/xpbd_warm.py), forward only, on every schedule but PERSISTENT:
-            AUTO takes SEQUENTIAL on the CPU, and on CUDA BLOCK from BLOCK_MIN_SCENES scenes on, COLOURED below.
+        warm_start: warm-started multipliers (kernels/xpbd_warm.py) on every schedule but PERSISTENT: AUTO takes
+            COLOURED for a differentiable model (COLOURED or JACOBI taped), SEQUENTIAL on the CPU, and on CUDA BLOCK
+            from BLOCK_MIN_SCENES scenes on, COLOURED below.
 
     Raises:
         SolverError: an explicit schedule the model or device cannot run, with the reason.
     """
-    if warm_start:
-        if requires_grad:
-            raise SolverError("warm_start is forward only: a model with requires_grad restarts its multipliers "
-                              "(warm_start=False)")
+    if warm_start and not requires_grad:
         if requested is Schedule.AUTO:
             if not device_is_cuda:
                 return Schedule.SEQUENTIAL, "CPU, warm start: one thread per scene, one launch per frame"

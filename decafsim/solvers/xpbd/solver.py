@@ -40,6 +40,7 @@ from ...kernels import xpbd_solve as kv
 from ..base import SolverBase
 from ..schedule import Schedule, choose_xpbd
 from .diagnose import diagnose_nonfinite
+from .tape import alloc_tape, step_tape
 from .warm import warm_frame_start, warm_substep_start
 from .launch import CUDA_BLOCK_DIM, PERSISTENT_LANES, block_register_cap, persistent_layout, register_cap, vertex_incidences
 
@@ -135,7 +136,7 @@ class SolverXPBD(SolverBase):
                          for k in range(model.colour_count)]
         self._slots = []
         if model.requires_grad:
-            self._alloc_tape(int(tape_frames))
+            alloc_tape(self, int(tape_frames))
         self._compile_modules()
 
     def _choose_schedule(self, requested):
@@ -210,33 +211,6 @@ class SolverXPBD(SolverBase):
         if 12 * capacity + 4096 > m.device.max_shared_memory_per_block:  # + Warp's per-thread tile bookkeeping
             return 0, None
         return capacity, block_register_cap(m.scene_count, m.device.sm_count)
-
-    def _alloc_tape(self, frames):
-        m, dev = self.model, self.model.device
-        N, M, H = m.vertex_count, max(m.element_count, 1), max(m.hand_count, 1)
-        v3 = lambda: wp.zeros(N, dtype=wp.vec3, device=dev, requires_grad=True)  # noqa: E731
-        f1 = lambda n: wp.zeros(n, dtype=float, device=dev, requires_grad=True)  # noqa: E731
-        f2 = lambda n: wp.zeros(n, dtype=wp.vec2, device=dev, requires_grad=True)  # noqa: E731
-        touched = np.zeros((max(m.colour_count, 1), N), np.int32)
-        for k, (off, cnt) in enumerate(self._colours):
-            e = m.elem_idx_host[off:off + cnt]
-            touched[k, e[e >= 0]] = 1
-        self._touched = [wp.array(touched[k], dtype=wp.int32, device=dev) for k in range(m.colour_count)]
-        self._lam_zero = f2(M)
-        gs = self.method == "gauss_seidel"
-        for _ in range(frames):
-            slot = dict(compliance=f2(M), lo=wp.zeros(H, dtype=wp.vec3, device=dev), hi=wp.zeros(H, dtype=wp.vec3, device=dev), sub=[])
-            for _ in range(self.substeps):
-                sub = dict(x_prev=v3(), q0=v3(), acc0=f1(N), src0=wp.zeros(N, dtype=wp.int32, device=dev), lt0=f1(N),
-                           q_end=v3(), qd_end=v3(), it=[], plane=wp.zeros(N, dtype=wp.vec4, device=dev, requires_grad=True),
-                           mode=wp.zeros(N, dtype=wp.int32, device=dev))
-                for _ in range(self.iterations):
-                    sub["it"].append(dict(
-                        q_col=[v3() for _ in self._colours] if gs else [],
-                        delta=v3() if not gs else None,
-                        lam=f2(M), q_v=v3(), acc=f1(N), src=wp.zeros(N, dtype=wp.int32, device=dev), lt=f1(N)))
-                slot["sub"].append(sub)
-            self._slots.append(slot)
 
     # ------------------------------------------------------------------ launch helpers
     def _vertex_model(self, inv_h2, s):
@@ -346,7 +320,7 @@ class SolverXPBD(SolverBase):
             wp.launch(km.fill_float, dim=len(self._residual), inputs=[0.0], outputs=[self._residual], device=m.device,
                       record_tape=False)
         if m.requires_grad:
-            self._step_tape(state_in, state_out, control, dt)
+            step_tape(self, state_in, state_out, control, dt)
         else:
             self._step_fast(state_in, state_out, control, dt)
         self.frame += 1
@@ -439,7 +413,7 @@ class SolverXPBD(SolverBase):
             wp.copy(lam_track, state_in.track_multipliers)
         self._frame_setup(control, self._compliance, self._lo, self._hi)
         if warm:
-            warm_frame_start(self, control, q, inv_h2)
+            warm_frame_start(self, control, q, inv_h2, self._compliance, self._warm_scale, self._warm_scale)
         if diagnose:
             diagnose("setup", -1, -1, None)
         for s in range(S):
@@ -458,7 +432,9 @@ class SolverXPBD(SolverBase):
             self._planes(control, self._lo, self._hi, s1, q, self._plane, self._plane_mode, cull=True)
             planes = (self._plane, self._plane_mode)
             if warm:
-                warm_substep_start(self, control, h, self._x_prev, q, lam, lam_track)
+                warm_substep_start(self, control, h, s1, self._x_prev, lam, lam_track, self._warm_scale, planes,
+                                   self._warm_move, q, self._acc, self._src, q, self._acc, self._src, self._warm_held,
+                                   lo=self._lo, hi=self._hi, cull=True)
             for it in range(I):
                 if self.method == "gauss_seidel":
                     for k in range(m.colour_count):
@@ -485,48 +461,6 @@ class SolverXPBD(SolverBase):
             self._finish(control, h, s0, s1, self._x_prev, q, self._acc, self._src, q, qd, state_out.contact)
             if diagnose:
                 diagnose("friction", s, -1, None)
-
-    def _step_tape(self, state_in, state_out, control, dt):
-        m = self.model
-        S, I = self.substeps, self.iterations
-        h = dt / S
-        inv_h2 = 1.0 / (h * h)
-        slot = self._slots[(self.frame) % len(self._slots)]
-        self._frame_setup(control, slot["compliance"], slot["lo"], slot["hi"])
-        comp, lo, hi = slot["compliance"], slot["lo"], slot["hi"]
-        q, qd = state_in.q, state_in.qd
-        for s in range(S):
-            s0, s1 = s / S, (s + 1) / S
-            b = slot["sub"][s]
-            self._predict(control, h, s1, q, qd, b["x_prev"], b["q0"], b["acc0"], b["src0"], b["lt0"])
-            q, lam, acc, src, lt = b["q0"], self._lam_zero, b["acc0"], b["src0"], b["lt0"]
-            self._planes(control, lo, hi, s1, q, b["plane"], b["mode"])
-            planes = (b["plane"], b["mode"])
-            for it in range(I):
-                r = b["it"][it]
-                if self.method == "gauss_seidel":
-                    for k in range(m.colour_count):
-                        q_next = r["q_col"][k]
-                        wp.launch(km.copy_untouched, dim=m.vertex_count, device=m.device,
-                                  inputs=[self._touched[k], q], outputs=[q_next])
-                        self._elements(k, inv_h2, comp, q, lam, q_next, r["lam"])
-                        q = q_next
-                    self._vertices(control, lo, hi, inv_h2, s1, q, acc, src, lt, r["q_v"], r["acc"], r["src"], r["lt"], planes)
-                else:
-                    r["delta"].zero_()
-                    self._jacobi(control, lo, hi, inv_h2, s1, comp, q, lam, r["delta"], r["lam"], False,
-                                 acc, src, lt, r["q_v"], r["acc"], r["src"], r["lt"], planes)
-                lam = r["lam"]
-                q, acc, src, lt = r["q_v"], r["acc"], r["src"], r["lt"]
-                self._record(s * I + it, q)
-            last = s == S - 1
-            q_end = state_out.q if last else b["q_end"]
-            qd_end = state_out.qd if last else b["qd_end"]
-            if s == 0:
-                wp.launch(km.fill_float, dim=m.vertex_count, inputs=[0.0], outputs=[state_out.contact], device=m.device,
-                          record_tape=False)  # contact flags: labels, not differentiated
-            self._finish(control, h, s0, s1, b["x_prev"], q, acc, src, q_end, qd_end, state_out.contact)
-            q, qd = q_end, qd_end
 
     # ------------------------------------------------------------------ statistics and checks
     @property
