@@ -249,7 +249,8 @@ class DecafCase:
     velocity field (:func:`peer_newton.initial_velocity`): the same problem Newton solves.
     """
 
-    def __init__(self, inputs, *, scenes, device, substeps, iterations, fps, schedule="auto", variant="full"):
+    def __init__(self, inputs, *, scenes, device, substeps, iterations, fps, schedule="auto", variant="full",
+                 warm_start=False):
         from decafsim.errors import SolverError
         from decafsim.sim.scene import SceneBuilder
         from decafsim.solvers import SolverXPBD
@@ -275,7 +276,8 @@ class DecafCase:
         self.s0, self.s1 = model.state(), model.state()
         self.ctrl = model.control()
         try:
-            self.solver = SolverXPBD(model, schedule=self.requested, substeps=substeps, iterations=iterations)
+            self.solver = SolverXPBD(model, schedule=self.requested, substeps=substeps, iterations=iterations,
+                                     warm_start=warm_start)
         except SolverError as exc:  # e.g. persistent on the CPU, sequential on CUDA
             raise SystemExit(f"--schedule {self.requested.value}: {exc}") from None
         t0 = time.perf_counter()
@@ -358,7 +360,7 @@ class DecafCase:
         from decafsim.solvers import SolverXPBD
 
         solver = SolverXPBD(self.model, schedule=self.solver.schedule, substeps=self.solver.substeps,
-                            iterations=self.solver.iterations, record_residual=True)
+                            iterations=self.solver.iterations, record_residual=True, warm_start=self.solver.warm_start)
         s0, s1 = self.model.state(), self.model.state()
         s0.assign(self.s0)
         solver.step(s0, s1, self.ctrl, self.dt)
@@ -507,11 +509,12 @@ def _schedule_suffix(case):
     from decafsim.solvers.xpbd.launch import PERSISTENT_LANES
 
     s = case.solver
+    warm = "_warm" if s.warm_start else ""
     if s.schedule is Schedule.BLOCK:
         return (f"_block{s.block_dim}" + (f"r{s.block_registers}" if s.block_registers else "")
-                + ("s3" if s.block_shared else ""))
+                + ("s3" if s.block_shared else "") + warm)
     return {Schedule.SEQUENTIAL: "", Schedule.COLOURED: "_colours", Schedule.JACOBI: "_jacobi",
-            Schedule.PERSISTENT: f"_jacobi_gather{PERSISTENT_LANES}"}[s.schedule]
+            Schedule.PERSISTENT: f"_jacobi_gather{PERSISTENT_LANES}"}[s.schedule] + warm
 
 
 def _median(x):
@@ -542,7 +545,7 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
         "mesh": inputs["name"], "hand": inputs["hand"] if full else "none (seeded random initial velocity)",
         "device": str(dev), "device_name": dev.name, "host": platform.node(),
         "warp_version": wp.__version__, "schedule": s.schedule.value, "schedule_requested": case.requested.value,
-        "schedule_reason": s.schedule_reason, "method": s.method, "block_dim": s.block_dim,
+        "schedule_reason": s.schedule_reason, "method": s.method, "warm_start": s.warm_start, "block_dim": s.block_dim,
         "block_registers": s.block_registers, "block_shared": s.block_shared, "persistent": s.persistent,
         "persistent_lanes": PERSISTENT_LANES if persistent else 0,
         "gather_kind": "shared" if persistent else None, "shared_layout": "element" if persistent else None,
@@ -594,7 +597,7 @@ def _record(case, inputs, d_ms, *, frames, rounds, profile, bandwidth, launch_s)
 
 def bench_case(inputs, *, scenes, device, substeps=10, iterations=10, fps=50.0, frames=10, rounds=5,
                schedule="auto", newton=True, profile=True, bandwidth=None, launch_s=None,
-               variants=("full", "stretch_bend")):
+               variants=("full", "stretch_bend"), warm_start=False):
     """One scene count: each decafsim schedule (a comma list or a list) x variant and Newton, interleaved ``rounds``
     times.
 
@@ -603,7 +606,7 @@ def bench_case(inputs, *, scenes, device, substeps=10, iterations=10, fps=50.0, 
     """
     dev = wp.get_device(device)
     cases = [DecafCase(inputs, scenes=scenes, device=dev, substeps=substeps, iterations=iterations, fps=fps,
-                       schedule=sch, variant=v) for sch in parse_schedules(schedule) for v in variants]
+                       schedule=sch, variant=v, warm_start=warm_start) for sch in parse_schedules(schedule) for v in variants]
     peer = newton_peer(inputs, scenes=scenes, device=dev, substeps=substeps, iterations=iterations,
                        fps=fps) if newton else None
     d_ms, n_ms = [[] for _ in cases], []
@@ -662,6 +665,8 @@ def main(argv=None):
     p.add_argument("--variants", default="full,stretch_bend",
                    help="full (stretch+bending+collision+tracking, hand cycle), stretch_bend (Newton's problem) and/or "
                         "tracking (stretch_bend with the tracking constraint)")
+    p.add_argument("--warm-start", action="store_true",
+                   help="SolverXPBD(warm_start=True): multipliers kept across substeps and frames (not PERSISTENT)")
     p.add_argument("--no-newton", action="store_true")
     p.add_argument("--no-profile", action="store_true")
     p.add_argument("--probe", action="store_true", help="measure copy bandwidth and graph launch time first")
@@ -693,7 +698,7 @@ def main(argv=None):
         for rec in bench_case(inputs, scenes=B, device=dev, substeps=a.substeps, iterations=a.iterations, fps=a.fps,
                               frames=a.frames, rounds=a.rounds, schedule=a.schedule, newton=not a.no_newton,
                               profile=not a.no_profile, launch_s=probes.get("seconds_per_graph_launch"),
-                              variants=a.variants.split(",")):
+                              variants=a.variants.split(","), warm_start=a.warm_start):
             rec.update({f"probe_{k}": v for k, v in probes.items()})
             records.append(rec)
             _print(rec)

@@ -359,7 +359,8 @@ def targets(res, filt=None):
     row("H100: >= 1,000 labelled frames/s (generate's defaults, 16 workers; slowest run)", v, n,
         f"{v:,.1f} frames/s" if v else "", v is not None and v >= 1000)
     for setting, record in (("implicit", "bench_accuracy_cpu"), ("static", "bench_accuracy_cpu"),
-                            ("10x10:warm", "bench_accuracy_warm_cpu")):
+                            ("10x10:warm", "bench_accuracy_warm_cpu"),
+                            ("10x10:jacobi_warm", "bench_accuracy_jacobi_warm_cpu")):
         recs = [(name, r) for name, r in select(res, record) if r.get("setting") == setting
                 and r.get("case") in ACCURACY_CASES]
         if recs:

@@ -287,6 +287,7 @@ case "$WHAT" in
     for SCH in ${SCHEDULES:-auto}; do
       PEER=""; { [ "${NEWTON:-1}" = 0 ] || { [ $N -gt 0 ] && [ "${NEWTON:-1}" != all ]; }; } && PEER=--no-newton
       NAME=x${S//,/_x}; [ "$SCH" = auto ] || NAME=${NAME}_$SCH
+      case " $* " in *" --warm-start "*) NAME=${NAME}_warm ;; esac  # its own file beside the restarted run's
       measure "$(left)" "${SOLVER[@]}" --scenes "$S" --schedule "$SCH" --variants full --frames 2 --rounds "${ROUNDS:-2}" \
         --no-profile $PEER --json "$OUT/bench_solver_${GPU}_$NAME.json" "$@" || rc=$?
       N=$((N + 1))

@@ -40,9 +40,8 @@ def add_arguments(parser):
                              "kinematic) instead of the surface head; same episodes and file schema (docs/generate.md)")
     parser.add_argument("--dynamics", choices=("xpbd", "xpbd_warm", "implicit"), default="xpbd",
                         help="the surface head's time stepping: xpbd (default, --substeps x --iterations), xpbd_warm "
-                             "(the same with warm-started multipliers: rests at the material's equilibrium; the CPU's "
-                             "sequential kernel, CUDA's block kernel) or implicit (backward Euler: rests at the material's equilibrium; slower); "
-                             "docs/solver.md")
+                             "(the same with warm-started multipliers: rests at the material's equilibrium) or implicit "
+                             "(backward Euler: rests at the material's equilibrium; slower); docs/solver.md")
     parser.add_argument("--cheek-sides", choices=("random", "alternate"), default="random",
                         help="the cheek side of each episode's target: random (default) or alternate (per 24 episodes: "
                              "any 48 from a multiple of 24 hold every action x expression x side once)")

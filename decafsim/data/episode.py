@@ -63,7 +63,7 @@ class SimConfig:
         resolution: image width = height [px]; crop_size: face / hand crop side [px].
         substeps, iterations: XPBD substeps per frame and passes per substep.
         dynamics: "xpbd" (SolverXPBD at substeps x iterations), "xpbd_warm" (the same, multipliers warm-started:
-            resting at the material's equilibrium; the CPU's sequential kernel, CUDA's block kernel) or "implicit"
+            resting at the material's equilibrium; SolverXPBD(warm_start=True)) or "implicit"
             (SolverImplicit: backward Euler, the hand's friction on, resting at the material's equilibrium; substeps
             and iterations unused); both the surface head only; recorded in the generator parameters only when not
             "xpbd".
