@@ -204,12 +204,13 @@ def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: b
                 src[i] = SOURCE_NONE
                 if not wp.static(WARM):
                     lam_track[i] = 0.0
-            for k in range(colour_count * int(not WARM)):
-                t0 = colour_start[k]
-                n = colour_start[k + 1] - t0
-                c0 = t0 * scene_count + b * n
-                for c in range(c0 + lane, c0 + n, block_dim):
-                    lam[c] = wp.vec2(0.0, 0.0)
+            if not wp.static(WARM):  # the multipliers restart every substep
+                for k in range(colour_count):
+                    t0 = colour_start[k]
+                    n = colour_start[k + 1] - t0
+                    c0 = t0 * scene_count + b * n
+                    for c in range(c0 + lane, c0 + n, block_dim):
+                        lam[c] = wp.vec2(0.0, 0.0)
             for hk in range(lane, scene_hand_count[b], block_dim):
                 hand_capsules_now(scene_hand_start[b] + hk, 0, hand_capsule_start, hand_capsule_count, hand_smooth, hand_thickness,
                                   a0, b0, a1, b1, r0, r1, s, capsule_now)

@@ -10,11 +10,11 @@ Per frame of length dt the solver runs ``substeps`` substeps of h = dt / substep
 predicts positions (pinned vertices go to their kinematic targets), runs ``iterations``
 passes over stretch + bending elements (Eq. 17, 18) and then tracking (Eq. 20) and collision
 (Eq. 19) per vertex, applies friction once, and sets v = (p - x) / h. XPBD multipliers reset
-every substep. The :class:`~decafsim.solvers.schedule.Schedule` says how (same wp.func
-projections, same physics): SEQUENTIAL (kernels/xpbd_sequential.py), BLOCK (kernels/xpbd_block.py)
-and PERSISTENT (kernels/xpbd_gather_shared.py) run a frame in one launch; COLOURED and JACOBI
-launch per pass, and with ``model.requires_grad`` every pass writes a fresh pre-allocated buffer
-(ping-pong), so a wp.Tape sees pure kernels.
+every substep, unless ``warm_start`` keeps them (solvers/xpbd/warm.py, tape.py). The
+:class:`~decafsim.solvers.schedule.Schedule` says how (same wp.func projections, same physics): SEQUENTIAL
+(kernels/xpbd_sequential.py), BLOCK (kernels/xpbd_block.py) and PERSISTENT (kernels/xpbd_gather_shared.py) run a
+frame in one launch; COLOURED and JACOBI launch per pass, and with ``model.requires_grad`` every pass writes a
+fresh pre-allocated buffer (ping-pong, solvers/xpbd/tape.py), so a wp.Tape sees pure kernels.
 
 Limitations: the hand is kinematic (no reaction on it); the mesh collider is static; no
 velocity clamp; tracking targets are constant over a frame.
@@ -67,8 +67,8 @@ class SolverXPBD(SolverBase):
             (frame k uses slot k % tape_frames), so a taped rollout must not exceed it.
         warm_start: keep the multipliers from substep to substep and frame to frame (in the State) instead of
             restarting them at zero, so the rest state is the energy's equilibrium at any substep count
-            (kernels/xpbd_warm.py says how): forward only, on every schedule but PERSISTENT (AUTO: SEQUENTIAL on
-            the CPU; on CUDA BLOCK from 64 scenes on, COLOURED below).
+            (kernels/xpbd_warm.py says how), on every schedule but PERSISTENT, the taped passes too (AUTO:
+            SEQUENTIAL on the CPU; on CUDA BLOCK from 64 scenes on, COLOURED below; COLOURED taped).
             warm_start_gain: :data:`WARM_START_GAIN`.
         record_residual: keep max|C|/l0 of the stretch constraints after every iteration
             (see :attr:`residual`).
