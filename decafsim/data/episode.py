@@ -150,21 +150,24 @@ def episode_camera(params: EpisodeParams, ref: Reference, *, resolution: int):
     """
     from ..render import look_at
 
-    points = np.concatenate([ref.head_vertices.reshape(-1, 3), ref.hand_vertices.reshape(-1, 3)]).astype(np.float64)
-    centre = 0.5 * (points.min(axis=0) + points.max(axis=0)) + np.asarray(params.camera_target_jitter)
+    # per coordinate (contiguous columns): a reduction or a 3 x 3 product over the long axis of [N, 3] is ~15x slower
+    cols = [np.concatenate([ref.head_vertices[..., k].ravel(), ref.hand_vertices[..., k].ravel()]).astype(np.float64)
+            for k in range(3)]
+    centre = 0.5 * (np.array([c.min() for c in cols]) + np.array([c.max() for c in cols]))
+    centre = centre + np.asarray(params.camera_target_jitter)
     az, el = params.camera_azimuth, params.camera_elevation
     eye = centre + params.camera_distance * np.array([np.sin(az) * np.cos(el), np.sin(el), np.cos(az) * np.cos(el)])
     n = int(resolution)
     focal = params.camera_focal_scale * n
     camera = look_at(eye, centre, width=n, height=n, focal_length_px=focal)
-    E = camera.world_to_camera
-    xc = points @ E[:3, :3].T + E[:3, 3]
-    if np.min(xc[:, 2]) <= 1e-3:
+    E = np.asarray(camera.world_to_camera, np.float64)
+    xc = [cols[0] * E[i, 0] + cols[1] * E[i, 1] + cols[2] * E[i, 2] + E[i, 3] for i in range(3)]
+    if xc[2].min() <= 1e-3:
         raise SceneError(f"episode_camera: the camera at {params.camera_distance:.3f} m is inside the head or hand "
-                         f"(nearest point {np.min(xc[:, 2]):.4f} m in front of it); sample a larger camera_distance")
+                         f"(nearest point {xc[2].min():.4f} m in front of it); sample a larger camera_distance")
     # u - cx = f x / z must stay within (1/2 - margin) n: the largest f that keeps the farthest point inside
     half = (0.5 - FRAME_MARGIN) * (n - 1)
-    reach = np.max(np.abs(xc[:, :2]) / xc[:, 2:3])
+    reach = max(float(np.max(np.abs(xc[0]) / xc[2])), float(np.max(np.abs(xc[1]) / xc[2])))
     if reach * focal > half:
         camera = look_at(eye, centre, width=n, height=n, focal_length_px=half / reach)
     return camera

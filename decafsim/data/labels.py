@@ -51,13 +51,20 @@ __all__ = [
 NO_BOX = np.array([-1.0, -1.0, -1.0, -1.0], np.float32)
 
 
-def to_camera(points, camera: Camera) -> np.ndarray:
-    """World points [m], [..., 3] -> camera-frame points [m], float64 [..., 3]."""
+def _camera_columns(points, camera: Camera, where: str):
+    """The camera-frame x, y, z [m] of world points [..., 3], each float64 [...] (per coordinate: a 3 x 3 product
+    over the long axis of [N, 3] is several times slower)."""
     P = np.asarray(points, np.float64)
     if P.shape[-1] != 3:
-        raise ShapeError(f"to_camera: points have shape {P.shape}, expected [..., 3]")
+        raise ShapeError(f"{where}: points have shape {P.shape}, expected [..., 3]")
     E = np.asarray(camera.world_to_camera, np.float64)
-    return P @ E[:3, :3].T + E[:3, 3]
+    x, y, z = P[..., 0], P[..., 1], P[..., 2]
+    return [x * E[i, 0] + y * E[i, 1] + z * E[i, 2] + E[i, 3] for i in range(3)]
+
+
+def to_camera(points, camera: Camera) -> np.ndarray:
+    """World points [m], [..., 3] -> camera-frame points [m], float64 [..., 3]."""
+    return np.stack(_camera_columns(points, camera, "to_camera"), axis=-1)
 
 
 def project(points, camera: Camera):
@@ -68,11 +75,10 @@ def project(points, camera: Camera):
     Returns:
         (uv, z): pixel coordinates float64 [..., 2] (NaN where z <= 0) and camera depth z [m] [...].
     """
-    Pc = to_camera(points, camera)
-    z = Pc[..., 2]
-    h = Pc @ np.asarray(camera.K, np.float64).T
+    x, y, z = _camera_columns(points, camera, "project")
+    K = np.asarray(camera.K, np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = h[..., :2] / z[..., None]
+        uv = np.stack([(x * K[i, 0] + y * K[i, 1] + z * K[i, 2]) / z for i in range(2)], axis=-1)
     uv[z <= 0] = np.nan
     return uv, z
 

@@ -230,9 +230,11 @@ def build_reference(params: EpisodeParams, head, hand_model, *, frames: int, fps
     trans = np.asarray(params.head_translation0) + np.asarray(params.head_translation_amplitude) * np.sin(w * time[:, None] + ph[3:])
     head_V = model.pose_frames(shape, expr, jaw, rot, trans)
     Rw = axis_angle_to_matrix(rot)
+    # each frame's mean vertex, per coordinate (a mean over the long axis of [V, 3] is several times slower)
+    mean_t = np.stack([head_V[..., k].astype(np.float64).mean(axis=1) for k in range(3)], axis=1)
     tw = np.empty((T, 3))
     for f in range(T):
-        tw[f] = head_V[f].astype(np.float64).mean(axis=0) - Rw[f] @ mean_c  # exact for a rigid head pose
+        tw[f] = mean_t[f] - Rw[f] @ mean_c  # exact for a rigid head pose
 
     # hand trajectory in the canonical head frame
     hshape = np.asarray(params.hand_shape, np.float64)[: hand_model.shape_count]
