@@ -124,3 +124,25 @@ def test_another_head_or_option_does_not_take_the_shipped_mesh():
     assert packaged_tissue(*args, **{**DEFAULT_TISSUE_OPTIONS, "edge_length": 0.008}) is None
     moved = head.V + np.float32(1e-5)
     assert packaged_tissue(moved, *args[1:], **DEFAULT_TISSUE_OPTIONS) is None
+
+
+def test_edge_frames_are_the_inverse_and_determinant_of_the_edge_matrix():
+    """edge_frames(e1, e2, e3): for 1,000 random tets (edge lengths 1-10 mm, right- and left-handed) inverse @ M is the
+    identity and det matches np.linalg.det, both within 1e-12 of their scale (float64 round-off times the
+    condition numbers here, below 1e3); a degenerate tet gives a zero determinant and no finite inverse."""
+    from decafsim.geometry.tetra import edge_frames
+
+    rng = np.random.default_rng(5)
+    e = [rng.uniform(1e-3, 1e-2, size=(1000, 1)) * rng.normal(size=(1000, 3)) for _ in range(3)]
+    M = np.stack(e, axis=-1)  # columns e1, e2, e3
+    cond = np.linalg.cond(M)
+    keep = cond < 1e3
+    inv, det = edge_frames(*e)
+    err = np.abs(inv[keep] @ M[keep] - np.eye(3)).max()
+    assert err < 1e-12 * 1e3, f"inverse @ M differs from the identity by {err:.2e}"
+    ref = np.linalg.det(M)
+    rel = np.abs(det - ref)[keep] / np.abs(ref[keep])
+    assert rel.max() < 1e-12, f"determinants differ by {rel.max():.2e} (relative)"
+    assert (det < 0).any() and (det > 0).any(), "the sample should hold both orientations"
+    flat_inv, flat_det = edge_frames(np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]), np.array([[1.0, 1.0, 0]]))
+    assert flat_det[0] == 0.0 and not np.isfinite(flat_inv).all(), (flat_det, flat_inv)

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import MeshError, SceneError, ShapeError
+from ..geometry.tetra import edge_frames
 
 __all__ = ["RestExtension", "RestShape", "set_volumetric_rest", "nearest_points", "UNTANGLE_RATIO", "UNTANGLE_ROUNDS"]
 
@@ -310,7 +311,7 @@ class RestExtension:
         """Each skin vertex in the candidate tet it lies most inside: (tet [S] int32, barycentric [S, 4] float64)."""
         t = self.tets
         origin = X[t[:, 0]]
-        inverse = np.linalg.inv(np.stack([X[t[:, k]] - origin for k in (1, 2, 3)], axis=-1))  # [T, 3, 3], volumes > 0
+        inverse, _ = edge_frames(*(X[t[:, k]] - origin for k in (1, 2, 3)))  # [T, 3, 3], volumes > 0
         c = self.candidates
         local = np.einsum("skij,skj->ski", inverse[c], V[:, None, :] - origin[c])  # [S, K, 3]
         w = np.concatenate([1.0 - local.sum(axis=-1, keepdims=True), local], axis=-1)
@@ -351,8 +352,8 @@ def set_volumetric_rest(model, shapes) -> None:
     starts = np.searchsorted(scene[by_scene], np.arange(B + 1))
     for b, shape in enumerate(shapes):
         X = shape.nodes.astype(np.float32).astype(np.float64)  # what rest_q holds: Dm from the same numbers
-        Dm = np.stack([X[tets1[:, i]] - X[tets1[:, 0]] for i in (1, 2, 3)], axis=2)  # [T1, 3, 3] columns
-        vol = np.linalg.det(Dm) / 6.0
+        Dm_inv, det = edge_frames(*(X[tets1[:, i]] - X[tets1[:, 0]] for i in (1, 2, 3)))  # Dm: these columns
+        vol = det / 6.0
         if not np.all(vol > 0.0):
             t = int(np.argmin(vol))
             raise SceneError(f"set_volumetric_rest: scene {b} tet {t} has volume {vol[t]:.3e} m^3 <= 0")
@@ -360,7 +361,7 @@ def set_volumetric_rest(model, shapes) -> None:
         w = np.where(head.kinematic, 0.0, 1.0 / np.maximum(mass, 1e-30))
         inv_mass[b], split[b] = w, w * tets_at
         rows = by_scene[starts[b]:starts[b + 1]]
-        dm_inv[rows] = np.linalg.inv(Dm)[src[rows]]
+        dm_inv[rows] = Dm_inv[src[rows]]
         volume[rows] = vol[src[rows]]
     model.rest_q.assign(np.concatenate([s.nodes for s in shapes]).astype(np.float32))
     model.inv_mass.assign(inv_mass.reshape(-1))
