@@ -11,10 +11,10 @@ Cases:
 - ``stages`` (``--stages``): one in-process EpisodeRunner batch, timed per stage (reference on
   the host, XPBD solve, labels + images, writing the episode folders), to show where the time
   goes; ``host_top`` lists the functions with the most own time in the label + write stages
-  (cProfile), ms per frame, and ``host_ms_per_frame`` the host work a GPU worker pays too: the reference, and the
-  label + write stages' own time less Warp's kernel runs, mesh builds / refits and fsync. On CUDA also
-  ``gpu_ms_per_frame``: the GPU's busy time (kernels,
-  Warp's built-in kernels such as BVH refits, copies; CUDA activity timing) per labelled frame of the
+  (cProfile), ms per frame, and ``host_ms_per_frame`` the host work a GPU worker pays too: the reference, and
+  the label + write stages' CPU time, profiled (on the CPU: their own time less Warp's kernel runs, mesh builds /
+  refits and fsync). On CUDA also ``gpu_ms_per_frame``: the GPU's busy time (kernels, Warp's built-in kernels
+  such as BVH refits, copies; CUDA activity timing) per labelled frame of the
   solve and of the labelling of up to 8 episodes, with the largest activities in ``gpu_top``. Worker
   processes time-slice one GPU, so their GPU busy times add up; by default (``--cuda-mps auto``)
   several CUDA workers share it through a private MPS daemon instead, and their kernels overlap
@@ -224,6 +224,7 @@ def run_stages(args, substeps, iterations):
     profile = cProfile.Profile()
     write_s = 0.0
     try:
+        cpu0 = time.process_time()
         profile.enable()
         for p, r, d in zip(params, refs, deformed):
             result = runner.label(p, r, d)
@@ -233,6 +234,7 @@ def run_stages(args, substeps, iterations):
                                  content_sha256=result.meta.get("content_sha256"))  # as generate writes it
             write_s += time.perf_counter() - tw
         profile.disable()
+        cpu_s = time.process_time() - cpu0
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     t3 = time.perf_counter()
@@ -246,14 +248,16 @@ def run_stages(args, substeps, iterations):
         gpu = {"gpu_ms_per_frame": {"solve": solve_ms, "label": label_ms}, "gpu_top": {"solve": solve_top, "label": label_top}}
     stats = pstats.Stats(profile).stats  # (file, line, name) -> (calls, primitive, own s, cumulative s, callers)
     top = sorted(stats.items(), key=lambda kv: -kv[1][2])[:15]
-    # the label + write stages' host work a GPU worker pays too: their own time less Warp's kernel runs and mesh
-    # builds / refits (CPU kernels run on the host; on CUDA they are the GPU's) and fsync (the disk's)
+    # the label + write stages' host work a GPU worker pays too. CUDA: the process's CPU time (launches and copies
+    # included, blocking waits not). CPU: their own time less Warp's kernel runs and mesh builds / refits (there CPU
+    # kernels run on the host; on CUDA they are the GPU's) and fsync (the disk's), from the profile
     import inspect
 
     mesh = {(inspect.getsourcefile(f), inspect.getsourcelines(f)[1]) for f in (wp.Mesh.__init__, wp.Mesh.refit)}
     device_side = sum(v[2] for k, v in stats.items() if (k[0].endswith("context.py") and k[2] == "invoke")
                       or (k[0], k[1]) in mesh or k[2] == "<built-in method posix.fsync>")
-    host_ms = 1e3 * (sum(v[2] for v in stats.values()) - device_side) / frames
+    host_s = cpu_s if runner.device.is_cuda else sum(v[2] for v in stats.values()) - device_side
+    host_ms = 1e3 * host_s / frames
     host_top = [{"function": f"{Path(k[0]).name}:{k[1]}({k[2]})", "calls": v[0], "own_ms_per_frame": round(v[2] * 1e3 / frames, 3)}
                 for k, v in top]
     return {"case": "stages", "head": _head(args), "device": args.device, "device_name": _device_name(args.device), "workers": 1,
