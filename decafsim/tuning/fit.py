@@ -117,6 +117,9 @@ class Rollout:
             raise ShapeError(f"adjoint must have shape {(P, self.frames, n, 3)}, got {adj.shape}")
         a_q = np.zeros((P * n, 3), np.float32)
         a_qd = np.zeros((P * n, 3), np.float32)
+        warm = self.solver.warm_start  # the multipliers are part of the state the frames hand on
+        a_lam = np.zeros((m.element_count if warm else 0, 2), np.float32)
+        a_lt = np.zeros(P * n if warm else 0, np.float32)
         g_s = np.zeros(P * n)
         g_tw = np.zeros(P * n)
         g_scale = 0.0
@@ -129,14 +132,23 @@ class Rollout:
                 self._in.assign(self.states[f])
                 self._in.q.grad.zero_()
                 self._in.qd.grad.zero_()
+                if warm:
+                    self._in.multipliers.grad.zero_()
+                    self._in.track_multipliers.grad.zero_()
                 tape = wp.Tape()
                 with tape:
                     self.solver.step(self._in, self._out, c, pr.dt)
-                seed_q = wp.array(a_q + adj[:, f].reshape(-1, 3), dtype=wp.vec3, device=m.device)
-                seed_qd = wp.array(a_qd, dtype=wp.vec3, device=m.device)
-                tape.backward(grads={self._out.q: seed_q, self._out.qd: seed_qd})
+                seeds = {self._out.q: wp.array(a_q + adj[:, f].reshape(-1, 3), dtype=wp.vec3, device=m.device),
+                         self._out.qd: wp.array(a_qd, dtype=wp.vec3, device=m.device)}
+                if warm:
+                    seeds[self._out.multipliers] = wp.array(a_lam, dtype=wp.vec2, device=m.device)
+                    seeds[self._out.track_multipliers] = wp.array(a_lt, dtype=float, device=m.device)
+                tape.backward(grads=seeds)
                 a_q = self._in.q.grad.numpy().copy()
                 a_qd = self._in.qd.grad.numpy().copy()
+                if warm:
+                    a_lam = self._in.multipliers.grad.numpy().copy()
+                    a_lt = self._in.track_multipliers.grad.numpy().copy()
                 g_s += m.vertex_stiffness.grad.numpy()
                 g_tw += c.track_weight.grad.numpy()
                 g_scale += float(m.stiffness_scale.grad.numpy().sum())

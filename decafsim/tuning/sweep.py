@@ -48,7 +48,8 @@ class TuneProblem:
         hand_a, hand_b: capsule end points [m] float32 [P, T, C, 3]; hand_r: radii [m] [P, T, C, 2].
         hand_smooth: capsule union width [m]. skull_V, skull_F: skull collider or None.
         track_scale: skull-backing weight scale (0: no tracking). fps [1/s], substeps,
-        iterations, schedule, damping: as the scene file's solver section.
+        iterations, schedule, damping: as the scene file's solver section; dynamics: its ``dynamics``, "xpbd" or
+        "xpbd_warm" (the multipliers warm-started, taped too); "implicit" is refused by the XPBD rollouts.
         hand_faces / hand_vertices [P, T, h, 3]: the hand mesh for recordings (optional).
         params: JSON-able provenance (scene dict).
     """
@@ -73,6 +74,7 @@ class TuneProblem:
     iterations: int = 10
     schedule: str = "auto"
     damping: float = 0.0
+    dynamics: str = "xpbd"
     hand_faces: np.ndarray | None = None
     hand_vertices: np.ndarray | None = None
     params: dict = field(default_factory=dict)
@@ -137,7 +139,7 @@ class TuneProblem:
             skull_clearance=SKULL_CLEARANCE, track_scale=scenario.solver["track_scale"], fps=scenario.fps,
             substeps=scenario.solver["substeps"], iterations=scenario.solver["iterations"],
             schedule=scenario.solver["schedule"], damping=scenario.solver["damping"],
-            hand_faces=hand_model.faces, hand_vertices=np.stack([p.vertices for p in poses])[None],
+            dynamics=scenario.solver.get("dynamics", "xpbd"), hand_faces=hand_model.faces, hand_vertices=np.stack([p.vertices for p in poses])[None],
             params={"scenario": scenario.to_dict(), "source": scenario.source},
         )
 
@@ -176,10 +178,14 @@ def set_frame(control, problem: TuneProblem, frame: int, pokes) -> None:
 
 
 def _solver(problem, model, **kw):
+    from ..errors import SceneError
     from ..solvers import SolverXPBD
 
+    if problem.dynamics not in ("xpbd", "xpbd_warm"):
+        raise SceneError(f"tuning runs the scene's XPBD rollout; solver.dynamics {problem.dynamics!r} has none (use "
+                         "'xpbd' or 'xpbd_warm', or `decafsim tune fit --solver static`)")
     return SolverXPBD(model, schedule=problem.schedule, substeps=problem.substeps, iterations=problem.iterations,
-                      damping=problem.damping, **kw)
+                      damping=problem.damping, warm_start=problem.dynamics == "xpbd_warm", **kw)
 
 
 def simulate_batch(problem: TuneProblem, stiffness, *, scales=None, track_scales=None, pokes=None, frames=None,
