@@ -2,17 +2,18 @@
 (kernels/xpbd_sequential.py) and the CUDA block kernel (kernels/xpbd_block.py), and the launches of the COLOURED and
 JACOBI schedules (below).
 
-XPBD that restarts its multipliers at zero every substep comes to rest where its substep's bias puts it, not at the
-energy's minimum (docs/solver.md, "Convergence"). Kept instead, each substep starts with a move by the multipliers'
-forces at the substep's start,
+XPBD (paper Sec. 4.3, Eq. 17-20) that restarts its multipliers at zero every substep comes to rest where its
+substep's bias puts it, not at the energy's minimum (docs/solver.md, "XPBD's rest state against the float64
+equilibrium"). Kept instead, each substep starts with a move by the multipliers' forces at the substep's start,
 
     x_i <- x_i + s_i (sum_c w_i grad_i C_c lambda_c + h^2 g) - h^2 g,    s_i = 1 / (1 + w_i D_i / gain),
 
 with D_i = sum_c |grad_i C_c|^2 / alpha~_c at the frame's start (the tracking term counted ``gain`` times: at gain 1),
 followed by one contact pass before the element sweeps. At rest that move is zero exactly where the energy is
 stationary, so the rest state is the equilibrium at any substep count. The functions below are the per-vertex parts;
-both kernels sum the element terms (``element_force``, ``element_stiffness_diag`` of kernels/xpbd_element.py) in the
-same colour order, so the two paths give the same bits on the CPU.
+every path sums the element terms (``element_force``, ``element_stiffness_diag`` of kernels/xpbd_element.py) in the
+same colour order, so the Gauss-Seidel paths give the same bits on the CPU; Jacobi counts its split masses w_i n_i in
+s_i, as its elements see them.
 """
 
 import warp as wp
