@@ -247,3 +247,25 @@ def test_warm_started_jacobi_is_stable_on_the_stiff_shell():
     err = float(np.linalg.norm(sa.q.numpy() - eq.x, axis=1).max())
     assert err <= 1.0e-3 * peak, (f"warm-started JACOBI on the stiff shell rests {100 * err / peak:.4f} % of the "
                                   f"{peak * 1e3:.3f} mm peak from the static minimiser")
+
+
+def test_warm_block_kernel_builds_for_cuda_within_the_register_caps():
+    """The warm-started block kernel as CUDA runs it (positions in the head's shared tile, fast math) compiles for
+    sm_90 with NVRTC on this driverless machine, and under the caps the solver sets where scenes share an SM (128,
+    80) it keeps the restart kernel's blocks per SM at 256 threads (2, 3): the warm start costs no occupancy there."""
+    import os
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "gpu"))
+    from kernel_registers import blocks_per_sm, cubin_registers
+
+    from decafsim.kernels import xpbd_block as kb
+    from decafsim.solvers.xpbd.launch import CUDA_BLOCK_DIM
+
+    for cap, blocks in ((128, 2), (80, 3)):
+        kernel = kb.block_kernel(kb.shared_capacity_for(4980), cap, fast_math=True, warm_start=True)
+        counts = {k: v for k, v in cubin_registers(kernel.module).items() if k.endswith("_cuda_kernel_forward")}
+        assert len(counts) == 1 and "_warm" in next(iter(counts)), sorted(counts)
+        regs = next(iter(counts.values()))
+        assert regs <= cap and blocks_per_sm(regs, CUDA_BLOCK_DIM) == blocks, (
+            f"cap {cap}: {regs} registers give {blocks_per_sm(regs, CUDA_BLOCK_DIM)} blocks per SM, want {blocks}")
