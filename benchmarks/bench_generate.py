@@ -13,7 +13,7 @@ Cases:
   goes; ``host_top`` lists the functions with the most own time in the label + write stages
   (cProfile), ms per frame, and ``host_ms_per_frame`` the host work a GPU worker pays too: the reference, and
   the label + write stages' CPU time, profiled (on the CPU: their own time less Warp's kernel runs, mesh builds /
-  refits and fsync). On CUDA also ``gpu_ms_per_frame``: the GPU's busy time (kernels, Warp's built-in kernels
+  refits and fsync), and with ``--volumetric`` the rest shapes (timed apart; the solve stage makes them again). On CUDA also ``gpu_ms_per_frame``: the GPU's busy time (kernels, Warp's built-in kernels
   such as BVH refits, copies; CUDA activity timing) per labelled frame of the
   solve and of the labelling of up to 8 episodes, with the largest activities in ``gpu_top``. Worker
   processes time-slice one GPU, so their GPU busy times add up; by default (``--cuda-mps auto``)
@@ -211,6 +211,15 @@ def run_stages(args, substeps, iterations):
     runner.simulate(runner.references(params[:1]))  # compile / load kernels
     t0 = time.perf_counter()
     refs = runner.references(params)
+    tr0 = t1 = time.perf_counter()
+    host = {}
+    if args.volumetric:  # the host's share of the solve stage: each episode's rest shape and the model's update
+        from decafsim.sim.volumetric_rest import set_volumetric_rest
+
+        tr = time.perf_counter()
+        rests = runner.rest_shapes(refs)
+        set_volumetric_rest(runner.model, rests + [rests[0]] * (runner.batch_size - len(rests)))
+        host["rest_shapes"] = round(1e3 * (time.perf_counter() - tr) / (args.batch * args.frames), 3)
     t1 = time.perf_counter()
     deformed = runner.simulate(refs)
     wp.synchronize_device(runner.device)
@@ -266,7 +275,7 @@ def run_stages(args, substeps, iterations):
             "label_render_s": round(t3 - t2 - write_s, 3), "write_s": round(write_s, 3), "compress": not args.no_compress,
             "deflater": _deflater(), "refit_streams": _refit_streams(args.device),
             "simulate_frames_per_s": round(frames / (t2 - t1), 1), "frames_per_s": round(frames / (t3 - t0), 2),
-            "host_ms_per_frame": {"reference": round(1e3 * (t1 - t0) / frames, 3), "label_write": round(host_ms, 3)},
+            "host_ms_per_frame": {"reference": round(1e3 * (tr0 - t0) / frames, 3), **host, "label_write": round(host_ms, 3)},
             "host_top": host_top, **gpu}
 
 
