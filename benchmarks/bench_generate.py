@@ -13,9 +13,10 @@ Cases:
   goes; ``host_top`` lists the functions with the most own time in the label + write stages
   (cProfile), ms per frame, and ``host_ms_per_frame`` the host work a GPU worker pays too: the reference, and
   the label + write stages' CPU time, profiled (on the CPU: their own time less Warp's kernel runs, mesh builds /
-  refits and fsync), and with ``--volumetric`` the rest shapes (timed apart; the solve stage makes them again). On CUDA also ``gpu_ms_per_frame``: the GPU's busy time (kernels, Warp's built-in kernels
-  such as BVH refits, copies; CUDA activity timing) per labelled frame of the
-  solve and of the labelling of up to 8 episodes, with the largest activities in ``gpu_top``. Worker
+  refits and fsync), and with ``--volumetric`` the rest shapes (timed apart; the solve stage makes them again).
+  On CUDA also ``gpu_ms_per_frame``: the GPU's busy time (kernels, Warp's built-in kernels such as BVH refits,
+  copies; CUDA activity timing) per labelled frame of the solve and of the labelling of up to 8 episodes, with
+  the largest activities in ``gpu_top``. Worker
   processes time-slice one GPU, so their GPU busy times add up; by default (``--cuda-mps auto``)
   several CUDA workers share it through a private MPS daemon instead, and their kernels overlap
   (``cuda_mps`` in the record: whether they did).
@@ -271,11 +272,13 @@ def run_stages(args, substeps, iterations):
                 for k, v in top]
     return {"case": "stages", "head": _head(args), "device": args.device, "device_name": _device_name(args.device), "workers": 1,
             "batch": args.batch, "resolution": args.resolution, "frames": frames, "substeps": substeps,
-            "iterations": iterations, "reference_s": round(t1 - t0, 3), "simulate_s": round(t2 - t1, 3),
+            "iterations": iterations, "reference_s": round(tr0 - t0, 3), "simulate_s": round(t2 - t1, 3),
             "label_render_s": round(t3 - t2 - write_s, 3), "write_s": round(write_s, 3), "compress": not args.no_compress,
             "deflater": _deflater(), "refit_streams": _refit_streams(args.device),
-            "simulate_frames_per_s": round(frames / (t2 - t1), 1), "frames_per_s": round(frames / (t3 - t0), 2),
-            "host_ms_per_frame": {"reference": round(1e3 * (tr0 - t0) / frames, 3), **host, "label_write": round(host_ms, 3)},
+            "simulate_frames_per_s": round(frames / (t2 - t1), 1),
+            "frames_per_s": round(frames / (t3 - t0 - (t1 - tr0)), 2),  # the stages, without the rest shapes' timing
+            "host_ms_per_frame": {"reference": round(1e3 * (tr0 - t0) / frames, 3), **host,
+                                  "label_write": round(host_ms, 3)},
             "host_top": host_top, **gpu}
 
 

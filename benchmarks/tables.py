@@ -167,11 +167,13 @@ def bench_generate_stages(res, filt=None):
         per = 1e3 / r["frames"]
         gpu = r.get("gpu_ms_per_frame") or {}
         stages = (ms(r.get(k, float("nan")) * per) for k in ("reference_s", "simulate_s", "label_render_s", "write_s"))
-        rows.append([device(r), count(r.get("batch")), f"{r['frames_per_s']:,.1f}", *stages, ms(gpu.get("solve")),
-                     ms(gpu.get("label")), f"`{commit(r)}`"])
-    header = ["device", ">batch", ">frames/s, stages in sequence", ">reference ms/frame", ">solve ms/frame",
-              ">label + render ms/frame", ">write ms/frame", ">GPU busy: solve ms/frame", ">GPU busy: labels ms/frame",
-              "commit"]
+        host = r.get("host_ms_per_frame")  # the host work a GPU worker pays too (bench_generate.py's docstring)
+        rows.append([device(r), r.get("head", "surface"), count(r.get("batch")), f"{r['frames_per_s']:,.1f}", *stages,
+                     ms(sum(host.values())) if host else "-", ms(gpu.get("solve")), ms(gpu.get("label")),
+                     f"`{commit(r)}`"])
+    header = ["device", "head", ">batch", ">frames/s, stages in sequence", ">reference ms/frame", ">solve ms/frame",
+              ">label + render ms/frame", ">write ms/frame", ">host work ms/frame", ">GPU busy: solve ms/frame",
+              ">GPU busy: labels ms/frame", "commit"]
     return table(header, rows) if rows else nothing("bench_generate --stages")
 
 
