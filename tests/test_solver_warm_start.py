@@ -269,3 +269,31 @@ def test_warm_block_kernel_builds_for_cuda_within_the_register_caps():
         regs = next(iter(counts.values()))
         assert regs <= cap and blocks_per_sm(regs, CUDA_BLOCK_DIM) == blocks, (
             f"cap {cap}: {regs} registers give {blocks_per_sm(regs, CUDA_BLOCK_DIM)} blocks per SM, want {blocks}")
+
+
+@pytest.mark.parametrize("schedule", ["block", "coloured"])
+def test_warm_started_schedules_equal_sequential_on_a_mesh_collider(schedule):
+    """A sheet thrown sliding onto a box mesh collider (the skull's kind of collider), warm-started: BLOCK and the
+    COLOURED launches equal SEQUENTIAL bitwise on the CPU, positions and multipliers, with the box touched."""
+    from shapes import sheet_over_box
+
+    Vs, Fs, bx, bf = sheet_over_box(0.003)
+    b = SceneBuilder(gravity=(0.0, -9.81, 0.0))
+    b.add_head(Vs, Fs, stiffness=1.0)
+    b.add_mesh_collider(bx, bf, thickness=2.0e-4)
+    m = b.finalize("cpu")
+    runs = []
+    for sch in ("sequential", schedule):
+        solver = SolverXPBD(m, substeps=4, iterations=4, schedule=sch, warm_start=True)
+        sa, sb, c = m.state(), m.state(), m.control()
+        sa.qd.assign(np.tile(np.float32([0.05, -0.4, 0.0]), (m.vertex_count, 1)))
+        touched = 0.0
+        for _ in range(20):
+            solver.step(sa, sb, c, 1.0 / FPS)
+            sa, sb = sb, sa
+            touched += float(sa.contact.numpy().sum())
+        runs.append((sa.q.numpy(), sa.multipliers.numpy(), touched))
+    (q0, l0, t0), (q1, l1, t1) = runs
+    assert t0 > 0 and t0 == t1, f"contacts {t0} (sequential) and {t1} ({schedule}): the box must be touched alike"
+    assert np.array_equal(q0, q1) and np.array_equal(l0, l1), (
+        f"{schedule}: positions differ by {np.abs(q0 - q1).max():.3e} m, multipliers by {np.abs(l0 - l1).max():.3e}")
