@@ -6,8 +6,8 @@ sheet and on a 72 x 72 one, 5,184 vertices as many as a head, "_head") the large
 after a 6-frame press against the CPU schedule of the same iteration (SEQUENTIAL for Gauss-Seidel, JACOBI
 for Jacobi), whether two CUDA runs are bitwise equal, the closest hand distance [m] and the schedule AUTO
 took; BLOCK and AUTO on 3 and 64 scenes of different stiffness; the warm start (``warm_start=True``: AUTO's
-BLOCK against the CPU's SEQUENTIAL, tags "warm", "warm_head", "warm_x3", "warm_x64"); capture vs eager; "ok" where a NaN injected
-into a tracking target, a capsule end or a rest length raises SolverError naming the frame and kind (every
+COLOURED or BLOCK against the CPU's SEQUENTIAL, tags "warm", "warm_head", "warm_x3", "warm_x64"); capture vs eager;
+"ok" where a NaN injected into a tracking target, a capsule end or a rest length raises SolverError naming the frame and kind (every
 CUDA schedule); relative CPU-vs-CUDA differences of the Tape gradients (COLOURED and JACOBI). CHECK_ONLY (a
 substring) or CHECK_TAGS (a comma list) narrows the per-schedule checks to those tags. Timings belong to
 bench_solver.py.

@@ -24,8 +24,9 @@ to a default). Example (``examples/poke_cheek.yaml``)::
 :func:`decafsim.sim.simulation.skull_backing_weights`); 0 turns tracking off. ``solver.dynamics``
 (optional) picks the time stepping: ``xpbd`` (the default, SolverXPBD at ``substeps`` x
 ``iterations`` on ``schedule``), ``xpbd_warm`` (the same with its multipliers warm-started: rests at the
-material's equilibrium at any substep count; surface head, any ``schedule`` but persistent) or ``implicit`` (SolverImplicit: backward
-Euler, rests at the material's equilibrium; the hand's friction on; substeps, iterations and schedule unused).
+material's equilibrium at any substep count; surface head, any ``schedule`` but persistent) or ``implicit``
+(SolverImplicit: backward Euler, rests at the material's equilibrium; the hand's friction on; substeps, iterations
+and schedule unused).
 
 Depth is measured along the inward skin normal at the target: the fingertip's skin point
 sits ``depth`` metres below the undeformed surface (negative: in front of it). Between

@@ -139,7 +139,8 @@ class TuneProblem:
             skull_clearance=SKULL_CLEARANCE, track_scale=scenario.solver["track_scale"], fps=scenario.fps,
             substeps=scenario.solver["substeps"], iterations=scenario.solver["iterations"],
             schedule=scenario.solver["schedule"], damping=scenario.solver["damping"],
-            dynamics=scenario.solver.get("dynamics", "xpbd"), hand_faces=hand_model.faces, hand_vertices=np.stack([p.vertices for p in poses])[None],
+            dynamics=scenario.solver.get("dynamics", "xpbd"), hand_faces=hand_model.faces,
+            hand_vertices=np.stack([p.vertices for p in poses])[None],
             params={"scenario": scenario.to_dict(), "source": scenario.source},
         )
 
