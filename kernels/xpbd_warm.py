@@ -135,9 +135,10 @@ def warm_contact_correction(
 
 
 # --------------------------------------------------------------------------------------------- the launch schedules
-# COLOURED and JACOBI, forward and taped: the same steps as launches over all vertices or elements, each writing
-# arrays it does not read (the forward passes alias them). On the CPU a launch walks its threads in order, so the
-# atomic sums below add each vertex's element terms in the sequential kernel's order.
+# COLOURED and JACOBI, forward and taped: the same steps as launches over all vertices or over one colour's elements,
+# each writing arrays it does not read (the forward passes alias them). A colour's elements share no vertex, so its
+# atomic adds never meet: launched colour by colour, each vertex's element terms add in the sequential kernel's order
+# on every device (deterministic on CUDA too).
 
 
 @wp.kernel
@@ -149,10 +150,11 @@ def warm_scale_start(track_weight: wp.array[float], track_compliance: wp.array[f
 
 
 @wp.kernel
-def warm_scale_elements(elem_idx: wp.array[wp.vec4i], compliance: wp.array[wp.vec2], inv_h2: float,
+def warm_scale_elements(offset: int, elem_idx: wp.array[wp.vec4i], compliance: wp.array[wp.vec2], inv_h2: float,
                         q: wp.array[wp.vec3], diag: wp.array[float]):
-    """Each element's sum_c |grad_k C_c|^2 / alpha~_c added to its vertices' D (positions ``q`` at the frame's start)."""
-    c = wp.tid()
+    """Each element's sum_c |grad_k C_c|^2 / alpha~_c added to its vertices' D (positions ``q`` at the frame's start);
+    elements ``offset`` + thread (one colour)."""
+    c = offset + wp.tid()
     e = elem_idx[c]
     g = element_stiffness_diag(e, q[e[0]], q[e[1]], q[wp.max(e[2], 0)], q[wp.max(e[3], 0)], compliance[c] * inv_h2)
     wp.atomic_add(diag, e[0], g[0])
@@ -170,10 +172,11 @@ def warm_scale_finish(inv_mass: wp.array[float], gain: float, diag: wp.array[flo
 
 
 @wp.kernel
-def warm_forces(elem_idx: wp.array[wp.vec4i], x_prev: wp.array[wp.vec3], inv_mass: wp.array[float],
+def warm_forces(offset: int, elem_idx: wp.array[wp.vec4i], x_prev: wp.array[wp.vec3], inv_mass: wp.array[float],
                 lam: wp.array[wp.vec2], warm_move: wp.array[wp.vec3]):
-    """Each element's w_k grad_k C lambda at the substep's start ``x_prev`` added to its vertices' ``warm_move``."""
-    c = wp.tid()
+    """Each element's w_k grad_k C lambda at the substep's start ``x_prev`` added to its vertices' ``warm_move``;
+    elements ``offset`` + thread (one colour)."""
+    c = offset + wp.tid()
     e = elem_idx[c]
     e3 = wp.max(e[2], 0)
     e4 = wp.max(e[3], 0)

@@ -1,6 +1,7 @@
 """The warm start's launches for SolverXPBD's COLOURED and JACOBI schedules, forward and taped (kernels/xpbd_warm.py):
-the frame's per-vertex scales, and each substep's move by the multipliers' forces with its contact pass. SEQUENTIAL
-and BLOCK do the same inside their one launch."""
+the frame's per-vertex scales, and each substep's move by the multipliers' forces with its contact pass. The element
+terms are launched colour by colour, so their sums are deterministic on CUDA. SEQUENTIAL and BLOCK do the same inside
+their one launch."""
 
 import warp as wp
 
@@ -15,9 +16,9 @@ def warm_frame_start(solver, control, q, inv_h2: float, compliance, diag, scale)
     m, dev, gain = solver.model, solver.model.device, solver.warm_start_gain
     wp.launch(kw.warm_scale_start, dim=m.vertex_count, device=dev,
               inputs=[control.track_weight, m.track_compliance, inv_h2, gain], outputs=[diag])
-    if m.element_count:
-        wp.launch(kw.warm_scale_elements, dim=m.element_count, device=dev,
-                  inputs=[m.elem_idx, compliance, inv_h2, q], outputs=[diag])
+    for off, cnt in solver._colours:  # colour by colour: no two adds meet, the sequential kernel's order
+        wp.launch(kw.warm_scale_elements, dim=cnt, device=dev, inputs=[off, m.elem_idx, compliance, inv_h2, q],
+                  outputs=[diag])
     # Jacobi's mass splitting: each element sees w_i n_i (n_i elements at vertex i), and so does the scale
     wp.launch(kw.warm_scale_finish, dim=m.vertex_count, device=dev, inputs=[solver._elem_inv_mass, gain, diag],
               outputs=[scale])
@@ -32,8 +33,8 @@ def warm_substep_start(solver, control, h: float, s: float, x_prev, lam, lam_tra
     ``solver._capsule_now`` (forward), else the capsules swept to frame fraction ``s`` (taped)."""
     m, dev = solver.model, solver.model.device
     move.zero_()
-    if m.element_count:
-        wp.launch(kw.warm_forces, dim=m.element_count, device=dev, inputs=[m.elem_idx, x_prev, m.inv_mass, lam],
+    for off, cnt in solver._colours:
+        wp.launch(kw.warm_forces, dim=cnt, device=dev, inputs=[off, m.elem_idx, x_prev, m.inv_mass, lam],
                   outputs=[move])
     wp.launch(kw.warm_vertices, dim=m.vertex_count, device=dev,
               inputs=[m.inv_mass, m.vertex_scene, m.scene_hand_start, m.scene_hand_count, m.hand_capsule_start,
