@@ -16,6 +16,7 @@
 #               check-solver             SolverXPBD CUDA vs CPU, every path (CHECK_ONLY, CHECK_TAGS, SKIP_GRAD)
 #               head                     one head, each of SCHEDULES vs Newton, launch profile, CPU check (SWEEP)
 #               persistent               the persistent kernel: checks, barrier probe, one head (SCHEDULES, VARIANTS)
+#               warm                     warm-started XPBD: checks, SCENES heads with and without the warm start
 #               phases [BASE_STAGE]      one head for SCHEDULES (and a base package), per-phase cycle counters
 #               profile                  ncu source-level profile of the persistent kernel (SCHEDULES, VARIANTS)
 #               batched                  SCENES heads, one run per schedule of SCHEDULES (NEWTON)
@@ -223,6 +224,15 @@ case "$WHAT" in
     measure "$(left)" "${SOLVER[@]}" --scenes 1 --schedule "${SCHEDULES:-persistent,jacobi}" --frames 10 \
       --rounds "${ROUNDS:-5}" --variants "${VARIANTS:-full,stretch_bend,tracking}" \
       --json "$OUT/bench_solver_${GPU}_x1_persistent.json"; rc=$? ;;
+
+  warm)  # the warm-started XPBD paths (SolverXPBD(warm_start=True)): CUDA vs CPU (CHECK_ONLY=warm), then SCENES
+         # (1,64,1024) heads under AUTO (COLOURED below 64 scenes, BLOCK from 64) warm-started and restarted, in one call
+    CHECK_ONLY=${CHECK_ONLY:-warm} SKIP_GRAD=1 check_solver 150
+    S=${SCENES:-1,64,1024}; NAME=x${S//,/_x}
+    for W in --warm-start ""; do
+      measure "$(cap $(( $(left) / 2 + 30 )))" "${SOLVER[@]}" --scenes "$S" --schedule auto --variants full --frames 2 \
+        --rounds "${ROUNDS:-2}" --no-profile --no-newton $W --json "$OUT/bench_solver_${GPU}_${NAME}${W:+_warm}.json" || rc=$?
+    done ;;
 
   phases)  # CHECK_ONLY (persistent) against the CPU, one head for SCHEDULES x BENCH_VARIANTS (the base package's
            # first where given, each twice if time is left; BENCH_RUNS=0: none), per-warp cycle counters of the
