@@ -30,7 +30,7 @@ from decafsim.kernels.xpbd_element import element_correction, element_force, ele
 from decafsim.kernels.xpbd_integrate import finish_vertex, predict_vertex
 from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums
 from decafsim.kernels.xpbd_solve import vertex_correction
-from decafsim.kernels.xpbd_warm import warm_contact_correction, warm_scale_of, warm_start_move
+from decafsim.kernels.xpbd_warm import warm_scale_of, warm_start_move
 
 wp.set_module_options({"enable_backward": False})
 
@@ -247,11 +247,13 @@ def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: b
                     f, held = warm_start_move(warm_move[i], x_prev[i], inv_mass[i], track_weight[i], lam_track[i],
                                               track_target[i], warm_scale[i], plane[i], plane_mode[i], gravity, h)
                     warm_held[i] = held
-                    p, ac, sr = warm_contact_correction(
-                        i, vload(q, sh, i - v0, v0) + f, acc[i], src[i], held, plane[i], plane_mode[i], inv_mass, b,
-                        scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count, hand_smooth,
-                        hand_thickness, hand_lo, hand_hi, 1, capsule_now, a0, b0, a1, b1, r0, r1, s, mesh,
-                        mesh_thickness, mesh_max_dist, mesh_rest, mesh_clearance)
+                    p, ac, sr, _lt = vertex_correction(  # the contact pass: no tracking, the held push counted
+                        i, vload(q, sh, i - v0, v0) + f, acc[i], src[i], lam_track[i], plane[i], plane_mode[i], 0, held,
+                        inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
+                        hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
+                        mesh_clearance, inv_h2, s, 1, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0,
+                        a1, b1, r0, r1,
+                    )
                     vstore(q, sh, i - v0, v0, p)
                     acc[i] = ac
                     src[i] = sr
@@ -285,7 +287,7 @@ def _make_block_kernel(shared_capacity: int, max_registers, module, fast_math: b
                 for i in range(v0 + lane, v1, block_dim):
                     # tracking, hand (culled by the capsule spheres: exact), mesh: as the per-colour path
                     p, ac, sr, lt = vertex_correction(
-                        i, vload(q, sh, i - v0, v0), acc[i], src[i], lam_track[i], plane[i], plane_mode[i],
+                        i, vload(q, sh, i - v0, v0), acc[i], src[i], lam_track[i], plane[i], plane_mode[i], 1, 0.0,
                         inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
                         hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
                         mesh_clearance, inv_h2, s, 1, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,

@@ -25,6 +25,7 @@ from decafsim.kernels.xpbd_contact import contact_hands, contact_hands_now, cont
 from decafsim.kernels.xpbd_element import element_correction
 from decafsim.kernels.xpbd_planes import needs_exact_contact, plane_push
 from decafsim.kernels.xpbd_track import track_correction
+from decafsim.kernels.xpbd_warm import warm_start_move
 
 
 @wp.kernel
@@ -140,8 +141,9 @@ def vertex_pass(module: str, *, culled_contact: bool, mesh_colliders: bool, enab
                 methods=("gauss_seidel", "jacobi")) -> types.SimpleNamespace:
     """The per-vertex pass (tracking Eq. 20, collisions Eq. 19) built for one set of features, in Warp module ``module``.
 
-    Returns ``vertex_correction`` and the kernels of ``methods``: ``solve_vertices`` (Gauss-Seidel) and
-    ``solve_vertices_jacobi`` (Jacobi; Warp compiles a module whole, so a path builds only its own). The features are
+    Returns ``vertex_correction`` and the kernels of ``methods``: ``solve_vertices`` (Gauss-Seidel),
+    ``solve_vertices_jacobi`` (Jacobi) and ``warm_vertices`` ("warm": the warm start's substep start; Warp compiles a
+    module whole, so a path builds only its own). The features are
     fixed when the code is generated (``wp.static``): ``culled_contact`` compiles the culled hand contact of the
     forward-only passes, which the kernels' ``cull`` argument then chooses at run time (without the feature ``cull`` is
     ignored and the contact is the exact one); ``mesh_colliders`` compiles the mesh colliders (without it the ``mesh``
@@ -158,6 +160,8 @@ def vertex_pass(module: str, *, culled_contact: bool, mesh_colliders: bool, enab
         lam_t: float,
         plane: wp.vec4,
         plane_mode: int,
+        track: int,
+        held: float,
         # Model:
         inv_mass: wp.array[float],
         vertex_scene: wp.array[wp.int32],
@@ -191,6 +195,9 @@ def vertex_pass(module: str, *, culled_contact: bool, mesh_colliders: bool, enab
     ):
         """Per-vertex constraints of one iteration: tracking (Eq. 20), then collisions (Eq. 19).
 
+        ``track`` 0 leaves the tracking out and ``held`` [m] is added to a plane contact's removed depth: the warm
+        start's contact pass (kernels/xpbd_warm.py); the sweeps pass 1 and 0.0.
+
         The hand: the substep's plane of :mod:`~decafsim.kernels.xpbd_planes` (``plane``, ``plane_mode``) where the
         vertex has one, else the exact contact below where :func:`~decafsim.kernels.xpbd_planes.needs_exact_contact`.
 
@@ -203,7 +210,8 @@ def vertex_pass(module: str, *, culled_contact: bool, mesh_colliders: bool, enab
         """
         w = inv_mass[i]
         if w > 0.0:
-            p, lam_t = track_correction(p, w, track_target[i], track_weight[i], track_compliance[i], inv_h2, lam_t)
+            if track != 0:
+                p, lam_t = track_correction(p, w, track_target[i], track_weight[i], track_compliance[i], inv_h2, lam_t)
             b = vertex_scene[i]
             if plane_mode >= 0:  # the substep's contact plane (kernels/xpbd_planes.py)
                 dp, removed = plane_push(p, plane)
@@ -211,6 +219,8 @@ def vertex_pass(module: str, *, culled_contact: bool, mesh_colliders: bool, enab
                     p = p + dp
                     acc = acc + removed
                     src = plane_mode
+                    if held != 0.0:
+                        acc = acc + held
             elif needs_exact_contact(p, plane, plane_mode):
                 culled = False
                 if wp.static(culled_contact):
@@ -288,7 +298,7 @@ def vertex_pass(module: str, *, culled_contact: bool, mesh_colliders: bool, enab
             """One iteration of the per-vertex constraints (tracking Eq. 20, collision Eq. 19)."""
             i = wp.tid()
             p, acc, src, lam_t = vertex_correction(
-                i, q_in[i], acc_in[i], src_in[i], lam_track_in[i], plane[i], plane_mode[i],
+                i, q_in[i], acc_in[i], src_in[i], lam_track_in[i], plane[i], plane_mode[i], 1, 0.0,
                 inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
                 hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest, mesh_clearance, inv_h2, s,
                 cull, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
@@ -359,7 +369,7 @@ def vertex_pass(module: str, *, culled_contact: bool, mesh_colliders: bool, enab
             if clear_delta != 0:
                 delta_in[i] = wp.vec3(0.0, 0.0, 0.0)
             p, acc, src, lam_t = vertex_correction(
-                i, p, acc_in[i], src_in[i], lam_track_in[i], plane[i], plane_mode[i],
+                i, p, acc_in[i], src_in[i], lam_track_in[i], plane[i], plane_mode[i], 1, 0.0,
                 inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
                 hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest, mesh_clearance, inv_h2, s,
                 cull, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1, r0, r1,
@@ -370,29 +380,105 @@ def vertex_pass(module: str, *, culled_contact: bool, mesh_colliders: bool, enab
             lam_track_out[i] = lam_t
 
         passes.solve_vertices_jacobi = solve_vertices_jacobi
+    if "warm" in methods:
+
+        @local_kernel(module, enable_backward=enable_backward)
+        def warm_vertices(
+            # Model:
+            inv_mass: wp.array[float],
+            vertex_scene: wp.array[wp.int32],
+            track_compliance: wp.array[float],
+            scene_hand_start: wp.array[wp.int32],
+            scene_hand_count: wp.array[wp.int32],
+            hand_capsule_start: wp.array[wp.int32],
+            hand_capsule_count: wp.array[wp.int32],
+            hand_smooth: wp.array[float],
+            hand_thickness: wp.array[float],
+            mesh: wp.uint64,
+            mesh_thickness: float,
+            mesh_max_dist: float,
+            mesh_rest: wp.array[wp.vec3],
+            mesh_clearance: wp.array[float],
+            gravity: wp.vec3,
+            h: float,
+            s: float,
+            cull: int,
+            capsule_now: wp.array[wp.vec4],
+            # Control:
+            track_weight: wp.array[float],
+            track_target: wp.array[wp.vec3],
+            hand_lo: wp.array[wp.vec3],
+            hand_hi: wp.array[wp.vec3],
+            a0: wp.array[wp.vec3],
+            b0: wp.array[wp.vec3],
+            a1: wp.array[wp.vec3],
+            b1: wp.array[wp.vec3],
+            r0: wp.array[wp.vec2],
+            r1: wp.array[wp.vec2],
+            # State in:
+            warm_move: wp.array[wp.vec3],
+            x_prev: wp.array[wp.vec3],
+            lam_track: wp.array[float],
+            warm_scale: wp.array[float],
+            plane: wp.array[wp.vec4],
+            plane_mode: wp.array[wp.int32],
+            q_in: wp.array[wp.vec3],
+            acc_in: wp.array[float],
+            src_in: wp.array[wp.int32],
+            # State out:
+            q_out: wp.array[wp.vec3],
+            acc_out: wp.array[float],
+            src_out: wp.array[wp.int32],
+            warm_held: wp.array[float],
+        ):
+            """The warm start's substep start at each vertex (kernels/xpbd_warm.py): the move by the multipliers'
+            forces (:func:`~decafsim.kernels.xpbd_warm.warm_start_move`), then :func:`vertex_correction`'s contact
+            pass without tracking, the held push counted into a plane contact."""
+            i = wp.tid()
+            pl = plane[i]
+            mode = plane_mode[i]
+            f, held = warm_start_move(warm_move[i], x_prev[i], inv_mass[i], track_weight[i], lam_track[i],
+                                      track_target[i], warm_scale[i], pl, mode, gravity, h)
+            warm_held[i] = held
+            p, acc, src, _lt = vertex_correction(
+                i, q_in[i] + f, acc_in[i], src_in[i], lam_track[i], pl, mode, 0, held,
+                inv_mass, vertex_scene, track_compliance, scene_hand_start, scene_hand_count, hand_capsule_start,
+                hand_capsule_count, hand_smooth, hand_thickness, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
+                mesh_clearance, 0.0, s, cull, capsule_now, track_weight, track_target, hand_lo, hand_hi, a0, b0, a1, b1,
+                r0, r1,
+            )
+            q_out[i] = p
+            acc_out[i] = acc
+            src_out[i] = src
+
+        passes.warm_vertices = warm_vertices
     return passes
 
 
 # for models without requires_grad (kernels.forward_only: with adjoints this module compiles ~4x longer cold)
-_FORWARD_VERTICES = vertex_pass(__name__ + "_forward", culled_contact=True, mesh_colliders=True, enable_backward=False)
+_FORWARD_VERTICES = vertex_pass(__name__ + "_forward", culled_contact=True, mesh_colliders=True, enable_backward=False,
+                                methods=("gauss_seidel", "jacobi", "warm"))
 vertex_correction = _FORWARD_VERTICES.vertex_correction  # with every feature (kernels/xpbd_block.py calls it)
 FORWARD = forward_only(__name__ + "_forward", solve_elements, solve_elements_jacobi, apply_delta, stretch_residual)
 FORWARD.solve_vertices = _FORWARD_VERTICES.solve_vertices
 FORWARD.solve_vertices_jacobi = _FORWARD_VERTICES.solve_vertices_jacobi
+FORWARD.warm_vertices = _FORWARD_VERTICES.warm_vertices
 
 
 @functools.cache
-def taped(method: str, mesh_colliders: bool) -> types.SimpleNamespace:
+def taped(method: str, mesh_colliders: bool, warm_start: bool = False) -> types.SimpleNamespace:
     """The passes of the differentiable path for ``method`` ("gauss_seidel" or "jacobi"), with adjoints.
 
     One Warp module per (method, mesh_colliders), holding only what that path launches: its element and vertex
     passes (the vertex pass without the culled contact, and with the mesh colliders only for a model that has
-    some; :func:`vertex_pass`) and ``stretch_residual`` (forward only), under the names :data:`FORWARD` gives them.
+    some; :func:`vertex_pass`; ``warm_vertices`` with ``warm_start``) and ``stretch_residual`` (forward only), under the
+    names :data:`FORWARD` gives them.
     A cold kernel cache compiles ~4 s here instead of ~10 s for every pass with every feature.
     """
     jacobi = method == "jacobi"
-    name = f"{__name__}_taped_{'jacobi' if jacobi else 'gs'}{'_mesh' if mesh_colliders else ''}"
-    vertices = vertex_pass(name, culled_contact=False, mesh_colliders=mesh_colliders, enable_backward=True, methods=(method,))
+    name = f"{__name__}_taped_{'jacobi' if jacobi else 'gs'}{'_mesh' if mesh_colliders else ''}{'_warm' if warm_start else ''}"
+    vertices = vertex_pass(name, culled_contact=False, mesh_colliders=mesh_colliders, enable_backward=True,
+                           methods=(method, "warm") if warm_start else (method,))
     passes = (solve_elements_jacobi, apply_delta) if jacobi else (solve_elements,)
     ns = types.SimpleNamespace(**{k.func.__name__: wp.kernel(k.func, module=name) for k in passes})
     ns.stretch_residual = wp.kernel(stretch_residual.func, module=name, enable_backward=False)
@@ -400,4 +486,6 @@ def taped(method: str, mesh_colliders: bool) -> types.SimpleNamespace:
         ns.solve_vertices_jacobi = vertices.solve_vertices_jacobi
     else:
         ns.solve_vertices = vertices.solve_vertices
+    if warm_start:
+        ns.warm_vertices = vertices.warm_vertices
     return ns

@@ -10,17 +10,16 @@ equilibrium"). Kept instead, each substep starts with a move by the multipliers'
 
 with D_i = sum_c |grad_i C_c|^2 / alpha~_c at the frame's start (the tracking term counted ``gain`` times: at gain 1),
 followed by one contact pass before the element sweeps. At rest that move is zero exactly where the energy is
-stationary, so the rest state is the equilibrium at any substep count. The functions below are the per-vertex parts;
-every path sums the element terms (``element_force``, ``element_stiffness_diag`` of kernels/xpbd_element.py) in the
+stationary, so the rest state is the equilibrium at any substep count. The contact pass is
+:func:`decafsim.kernels.xpbd_solve.vertex_correction` without tracking (its ``warm_vertices`` kernel runs the launch
+schedules' substep start). The functions below are the per-vertex parts; every path sums the element terms (``element_force``, ``element_stiffness_diag`` of kernels/xpbd_element.py) in the
 same colour order, so the Gauss-Seidel paths give the same bits on the CPU; Jacobi counts its split masses w_i n_i in
 s_i, as its elements see them.
 """
 
 import warp as wp
 
-from decafsim.kernels.xpbd_contact import contact_hands, contact_hands_now, contact_mesh, near_hands
 from decafsim.kernels.xpbd_element import element_force, element_stiffness_diag
-from decafsim.kernels.xpbd_planes import needs_exact_contact, plane_push
 
 
 @wp.func
@@ -64,79 +63,9 @@ def warm_start_move(
         f = f * scale - gravity * ((1.0 - scale) * h * h)
     return f, held
 
-
-@wp.func
-def warm_contact_correction(
-    i: int,
-    p: wp.vec3,
-    acc: float,
-    src: int,
-    held: float,
-    plane: wp.vec4,
-    plane_mode: int,
-    inv_mass: wp.array[float],
-    scene: int,
-    scene_hand_start: wp.array[wp.int32],
-    scene_hand_count: wp.array[wp.int32],
-    hand_capsule_start: wp.array[wp.int32],
-    hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_thickness: wp.array[float],
-    hand_lo: wp.array[wp.vec3],
-    hand_hi: wp.array[wp.vec3],
-    cull: int,
-    capsule_now: wp.array[wp.vec4],
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    s: float,
-    mesh: wp.uint64,
-    mesh_thickness: float,
-    mesh_max_dist: float,
-    mesh_rest: wp.array[wp.vec3],
-    mesh_clearance: wp.array[float],
-):
-    """The warm start's contact pass at one vertex (before the element sweeps): the sweeps' per-vertex pass without
-    tracking (tracking there would pull a pushed contact vertex along its target, and the plane keeps only the normal
-    part), the held push added to a plane contact's removed depth. ``cull`` != 0: the exact hand contact reads this
-    substep's ``capsule_now`` and runs only inside a capsule's cull sphere (the forward passes); 0: the capsules swept
-    to frame fraction ``s`` (the taped passes, whose adjoint Warp generates). Returns (position [m], removed depth,
-    source)."""
-    if inv_mass[i] == 0.0:
-        return p, acc, src
-    if plane_mode >= 0:
-        dp, removed = plane_push(p, plane)
-        if removed != 0.0:
-            p = p + dp
-            acc = acc + removed
-            src = plane_mode
-            acc = acc + held
-    elif needs_exact_contact(p, plane, plane_mode):
-        if cull == 0:
-            dp, dacc, sr = contact_hands(p, src, scene, scene_hand_start, scene_hand_count, hand_capsule_start,
-                                         hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, a0, b0, a1, b1,
-                                         r0, r1, s)
-            p = p + dp
-            acc = acc + dacc
-            src = sr
-        elif near_hands(p, scene, scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count, hand_lo,
-                        hand_hi, capsule_now):
-            dp, dacc, sr = contact_hands_now(p, src, scene, scene_hand_start, scene_hand_count, hand_capsule_start,
-                                             hand_capsule_count, hand_smooth, hand_thickness, hand_lo, hand_hi, capsule_now)
-            p = p + dp
-            acc = acc + dacc
-            src = sr
-    if mesh != wp.uint64(0) and wp.length(p - mesh_rest[i]) > mesh_clearance[i]:
-        p, acc, src = contact_mesh(p, acc, src, mesh, mesh_thickness, mesh_max_dist)
-    return p, acc, src
-
-
 # --------------------------------------------------------------------------------------------- the launch schedules
-# COLOURED and JACOBI, forward and taped: the same steps as launches over all vertices or over one colour's elements,
-# each writing arrays it does not read (the forward passes alias them). A colour's elements share no vertex, so its
+# COLOURED and JACOBI, forward and taped: the element terms as launches over one colour's elements (the per-vertex
+# step is kernels/xpbd_solve.py's warm_vertices), each writing arrays it does not read (the forward passes alias them). A colour's elements share no vertex, so its
 # atomic adds never meet: launched colour by colour, each vertex's element terms add in the sequential kernel's order
 # on every device (deterministic on CUDA too).
 
@@ -187,64 +116,3 @@ def warm_forces(offset: int, elem_idx: wp.array[wp.vec4i], x_prev: wp.array[wp.v
     if e[2] >= 0:
         wp.atomic_add(warm_move, e[2], f3)
         wp.atomic_add(warm_move, e[3], f4)
-
-
-@wp.kernel
-def warm_vertices(
-    inv_mass: wp.array[float],
-    vertex_scene: wp.array[wp.int32],
-    scene_hand_start: wp.array[wp.int32],
-    scene_hand_count: wp.array[wp.int32],
-    hand_capsule_start: wp.array[wp.int32],
-    hand_capsule_count: wp.array[wp.int32],
-    hand_smooth: wp.array[float],
-    hand_thickness: wp.array[float],
-    mesh: wp.uint64,
-    mesh_thickness: float,
-    mesh_max_dist: float,
-    mesh_rest: wp.array[wp.vec3],
-    mesh_clearance: wp.array[float],
-    gravity: wp.vec3,
-    h: float,
-    s: float,
-    cull: int,
-    capsule_now: wp.array[wp.vec4],
-    track_weight: wp.array[float],
-    track_target: wp.array[wp.vec3],
-    hand_lo: wp.array[wp.vec3],
-    hand_hi: wp.array[wp.vec3],
-    a0: wp.array[wp.vec3],
-    b0: wp.array[wp.vec3],
-    a1: wp.array[wp.vec3],
-    b1: wp.array[wp.vec3],
-    r0: wp.array[wp.vec2],
-    r1: wp.array[wp.vec2],
-    warm_move: wp.array[wp.vec3],
-    x_prev: wp.array[wp.vec3],
-    lam_track: wp.array[float],
-    warm_scale: wp.array[float],
-    plane: wp.array[wp.vec4],
-    plane_mode: wp.array[wp.int32],
-    q_in: wp.array[wp.vec3],
-    acc_in: wp.array[float],
-    src_in: wp.array[wp.int32],
-    q_out: wp.array[wp.vec3],
-    acc_out: wp.array[float],
-    src_out: wp.array[wp.int32],
-    warm_held: wp.array[float],
-):
-    """Each vertex's warm-start move (:func:`warm_start_move`) and the contact pass (:func:`warm_contact_correction`;
-    ``cull`` as there) from ``q_in``, ``acc_in``, ``src_in`` into the outputs."""
-    i = wp.tid()
-    pl = plane[i]
-    mode = plane_mode[i]
-    f, held = warm_start_move(warm_move[i], x_prev[i], inv_mass[i], track_weight[i], lam_track[i], track_target[i],
-                              warm_scale[i], pl, mode, gravity, h)
-    warm_held[i] = held
-    p, ac, sr = warm_contact_correction(i, q_in[i] + f, acc_in[i], src_in[i], held, pl, mode, inv_mass, vertex_scene[i],
-                                        scene_hand_start, scene_hand_count, hand_capsule_start, hand_capsule_count,
-                                        hand_smooth, hand_thickness, hand_lo, hand_hi, cull, capsule_now, a0, b0, a1, b1,
-                                        r0, r1, s, mesh, mesh_thickness, mesh_max_dist, mesh_rest, mesh_clearance)
-    q_out[i] = p
-    acc_out[i] = ac
-    src_out[i] = sr

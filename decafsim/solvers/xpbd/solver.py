@@ -99,7 +99,7 @@ class SolverXPBD(SolverBase):
         # model has some: kernels.xpbd_solve.taped), else their forward-only copies (kernels.forward_only)
         if model.requires_grad:
             meshes = model.mesh is not None
-            self._kv, self._ki, self._kp = kv.taped(self.method, meshes), ki.taped(meshes), kp.TAPED
+            self._kv, self._ki, self._kp = kv.taped(self.method, meshes, self.warm_start), ki.taped(meshes), kp.TAPED
         else:
             self._kv, self._ki, self._kp = kv.FORWARD, ki.FORWARD, kp.FORWARD
         self.sequential = self.schedule is Schedule.SEQUENTIAL

@@ -28,7 +28,7 @@ def warm_substep_start(solver, control, h: float, s: float, x_prev, lam, lam_tra
                        src_in, q_out, acc_out, src_out, held, *, lo, hi, cull: bool) -> None:
     """The substep's warm start after the prediction and the contact planes: every vertex moved by its multipliers'
     forces at the substep's start ``x_prev`` (``lam``, ``lam_track``; ``move`` [N] is zeroed and summed into), then
-    one contact pass, from ``q_in``, ``acc_in``, ``src_in`` into the outputs (the same arrays in the forward passes),
+    one contact pass (kernels/xpbd_solve.py's ``warm_vertices``), from ``q_in``, ``acc_in``, ``src_in`` into the outputs (the same arrays in the forward passes),
     ``held`` [N] the normal push each scale held back. ``cull``: the hands' contact from this substep's
     ``solver._capsule_now`` (forward), else the capsules swept to frame fraction ``s`` (taped)."""
     m, dev = solver.model, solver.model.device
@@ -36,11 +36,8 @@ def warm_substep_start(solver, control, h: float, s: float, x_prev, lam, lam_tra
     for off, cnt in solver._colours:
         wp.launch(kw.warm_forces, dim=cnt, device=dev, inputs=[off, m.elem_idx, x_prev, m.inv_mass, lam],
                   outputs=[move])
-    wp.launch(kw.warm_vertices, dim=m.vertex_count, device=dev,
-              inputs=[m.inv_mass, m.vertex_scene, m.scene_hand_start, m.scene_hand_count, m.hand_capsule_start,
-                      m.hand_capsule_count, m.hand_smooth, m.hand_thickness, m.mesh_id, float(m.mesh_thickness),
-                      float(m.mesh_max_dist), m.mesh_rest, m.mesh_clearance, m.gravity, h, s, int(cull),
-                      solver._capsule_now, control.track_weight, control.track_target, lo, hi, control.capsule_a0,
-                      control.capsule_b0, control.capsule_a1, control.capsule_b1, control.capsule_radius0,
-                      control.capsule_radius1, move, x_prev, lam_track, scale, planes[0], planes[1], q_in, acc_in, src_in],
+    wp.launch(solver._kv.warm_vertices, dim=m.vertex_count, device=dev,
+              inputs=solver._vertex_model(0.0, s)[:-2] + [m.gravity, h, s, int(cull), solver._capsule_now]
+              + solver._vertex_control(control, lo, hi) + [move, x_prev, lam_track, scale, planes[0], planes[1], q_in,
+                                                          acc_in, src_in],
               outputs=[q_out, acc_out, src_out, held])
