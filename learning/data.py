@@ -335,6 +335,52 @@ class FrameDataset(torch.utils.data.Dataset):
             out["hand_joints"] = torch.from_numpy(a["hand_joints"][t].copy())
         return out
 
+    def batch(self, indices, device=None) -> dict:
+        """The items ``indices`` stacked as ``torch.utils.data.default_collate`` stacks them, built faster.
+
+        A DefConNet batch gathers the stored uint8 crops of every window with one index per episode and
+        converts them to float32 / 255 (and resamples to ``image_size``) on ``device`` (None: the host), so
+        the host moves a quarter of the bytes and converts nothing; on the CPU the result is bitwise the
+        collated items'. A DePriNet batch stacks its rows of Theta and joints the same way.
+        """
+        idx = [int(i) for i in indices]
+        dev = torch.device("cpu") if device is None else torch.device(device)
+        kt = self.index[idx]
+        if self.network != "defconnet":
+            rows = [(self._episode(int(k)), int(t)) for k, t in kt]
+            out = {"episode": torch.tensor([self.episode_ids[k] for k in kt[:, 0]]),
+                   "frame": torch.from_numpy(kt[:, 1].copy()),
+                   "condition": torch.from_numpy(np.stack([a["condition"][t] for a, t in rows])),
+                   "hand_joints": torch.from_numpy(np.stack([a["hand_joints"][t] for a, t in rows]))}
+            return {k: v.to(dev, non_blocking=True) for k, v in out.items()}
+        T = self.sequence_length
+        windows = np.stack([window_frames(t, T) for t in kt[:, 1]])
+        crops = {"face_image": [], "hand_image": []}
+        labels = {"displacement": [], "face_contact": [], "hand_contact": []}
+        for k, t, w in zip(kt[:, 0], kt[:, 1], windows):
+            a = self._episode(int(k))
+            crops["face_image"].append(a["face_crop"][w])
+            crops["hand_image"].append(a["hand_crop"][w])
+            labels["displacement"].append(np.asarray(a["displacement"][t], np.float32))
+            labels["face_contact"].append(a["face_contact"][t].astype(np.float32))
+            labels["hand_contact"].append(a["hand_contact"][t].astype(np.float32))
+        out = {"episode": torch.tensor([self.episode_ids[k] for k in kt[:, 0]]), "frame": torch.from_numpy(kt[:, 1].copy())}
+        if T > 1:
+            out["window"] = torch.from_numpy(windows)
+        out = {k: v.to(dev) for k, v in out.items()}
+        B, P = len(idx), self.image_size
+        for name, stack in crops.items():
+            x = torch.from_numpy(np.stack(stack)).to(dev, non_blocking=True)  # uint8 [B, T, S, S, 3]
+            x = x.permute(0, 1, 4, 2, 3).to(torch.float32) / 255.0
+            if P != x.shape[-1]:
+                x = torch.nn.functional.interpolate(x.reshape(B * T, 3, *x.shape[-2:]), size=(P, P), mode="bilinear",
+                                                    align_corners=False, antialias=True).reshape(B, T, 3, P, P)
+            out[name] = x if T > 1 else x[:, 0]
+        for name, rows in labels.items():
+            out[name] = torch.from_numpy(np.stack(rows)).to(dev, non_blocking=True)
+        out["flipped"] = torch.tensor([self.flipped(k) for k in kt[:, 0]], device=dev)
+        return out
+
     def episode_frames(self) -> list:
         """Dataset item indices per chosen episode: list of int arrays."""
         return [np.flatnonzero(self.index[:, 0] == k) for k in range(len(self._entries))]

@@ -197,10 +197,7 @@ def _batches(dataset, indices, batch_size, *, drop_single, device=None):
         chunk = idx[s : s + batch_size]
         if drop_single and len(chunk) < 2:
             continue  # batch norm cannot train on one sample
-        batch = torch.utils.data.default_collate([dataset[i] for i in chunk])
-        if device is not None and device.type != "cpu":
-            batch = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
-        yield batch
+        yield dataset.batch(chunk, device)
 
 
 def training_device(device=None):

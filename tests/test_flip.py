@@ -181,6 +181,29 @@ def mixed(tmp_path_factory):
     return out
 
 
+@pytest.mark.parametrize("T, size", [(1, None), (5, None), (5, 48)])
+def test_a_batch_is_bitwise_the_collated_items(mixed, T, size):
+    """FrameDataset.batch (the training loop's: uint8 crops gathered per window, converted once) against
+    default_collate of the items, over right and flipped left frames, windows that repeat frame 0, a resampling."""
+    ds = FrameDataset(mixed, sequence_length=T, image_size=size)
+    idx = [1, 9, 14, 0, 12, 7]
+    ref, got = torch.utils.data.default_collate([ds[i] for i in idx]), ds.batch(idx)
+    assert sorted(ref) == sorted(got)
+    for k in ref:
+        assert ref[k].dtype == got[k].dtype and ref[k].shape == got[k].shape, (k, ref[k].shape, got[k].shape)
+        assert torch.equal(ref[k], got[k]), (k, float((ref[k].double() - got[k].double()).abs().max()))
+    assert got["flipped"].tolist() == [False, True, True, False, True, False]
+
+
+def test_a_deprinet_batch_is_bitwise_the_collated_items(mixed):
+    from decafsim.learning.detector import DetectorModel
+
+    ds = FrameDataset(mixed, network="deprinet", detector=DetectorModel(scale=1.0))
+    idx = [3, 8, 15, 0]
+    ref, got = torch.utils.data.default_collate([ds[i] for i in idx]), ds.batch(idx)
+    assert sorted(ref) == sorted(got) and all(torch.equal(ref[k], got[k]) for k in ref)
+
+
 def _tiny_net(ds, T=1):
     torch.manual_seed(0)
     return DefConNet(ds.face_vertex_count, ds.hand_vertex_count, hidden=16, sequence_length=T).eval()
