@@ -54,6 +54,8 @@ def solver_path(r):
     ``schedule`` or, for records older than that field, from the case name's kernel spec."""
     spec = re.sub(r"^(head|mesh)_(stretch_bend_|tracking_)?", "", r["case"])
     spec = re.sub(r"_?x\d+$", "", re.sub(r"^(head|mesh)$", "", spec))
+    if r.get("warm_start") or spec.endswith("_warm"):  # SolverXPBD(warm_start=True) on the same kernel
+        return solver_path({**r, "case": r["case"].replace("_warm", ""), "warm_start": False}) + ", warm-started"
     m = re.fullmatch(r"block(\d+)(?:r(\d+))?(s3|s)?(p)?", spec)
     if m:
         parts = [f"{m.group(1)} threads"] + ([f"<= {m.group(2)} registers"] if m.group(2) else [])
@@ -88,6 +90,8 @@ def solver_paths(res, filt=None):
     """The fastest path per device, scene count and constraint set."""
     best = {}
     for _, r in select(res, "bench_solver_", filt):
+        if r.get("warm_start") or "_warm" in r["case"]:
+            continue  # another setting (the multipliers kept), not another path to the same frame
         key = (DEVICE_ORDER.get(device(r), 9), device(r), int(r["scenes"]), r.get("variant"))
         if num(r["ms_per_frame"]) is not None and (key not in best or r["ms_per_frame"] < best[key]["ms_per_frame"]):
             best[key] = r
