@@ -44,11 +44,13 @@ torch = require("torch")
 __all__ = ["TrainConfig", "TrainResult", "Checkpoint", "CheckpointError", "TrainingError", "build_network", "compute_loss",
            "training_device",
            "evaluate", "train", "save_checkpoint", "load_checkpoint", "plot_loss_curve",
-           "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION"]
+           "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "DEFAULT_SEQUENCE_LENGTH"]
 
 CHECKPOINT_FORMAT = "decafsim-checkpoint"
 CHECKPOINT_VERSION = 1
 CHECKPOINT_FILE, BEST_FILE, METRICS_FILE, CURVE_FILE = "checkpoint.pt", "best.pt", "metrics.json", "loss_curve.png"
+DEFAULT_SEQUENCE_LENGTH = 5
+"""DefConNet's default window T: "T = 5 frames" (paper Sec. 3.1)."""
 RESUME_FILE = "resume.pt"
 """After every epoch: the network, Adam's state, the random generator, the history so far (``train(resume=True)``)."""
 
@@ -69,8 +71,9 @@ class TrainConfig:
         kl_weight: factor on the KL term of Eq. 12 (1).
         rest_tolerance [m]: |p_hat| at most this counts as undeformed in Eq. 3.
         cache_episodes: episodes kept decompressed in memory (and shuffled together).
-        sequence_length: DefConNet's frames per prediction T (1; 5 in the paper, Sec. 3.1): the causal
-            window t-T+1 .. t of :class:`~decafsim.learning.data.FrameDataset`; DePriNet takes 1 only.
+        sequence_length: DefConNet's frames per prediction T (None: the paper's 5 for DefConNet, Sec. 3.1; 1
+            for DePriNet, which takes 1 only): the causal window t-T+1 .. t of
+            :class:`~decafsim.learning.data.FrameDataset`.
         detector_noise: DePriNet: ``scale`` of the :class:`~decafsim.learning.detector.DetectorModel` whose
             keypoints and confidences make Theta (1: published detector errors; the fit uses the same model).
         encoder_weights: DefConNet: a local ResNet-18 state dict (torchvision layout, e.g. ImageNet
@@ -95,7 +98,7 @@ class TrainConfig:
     kl_weight: float = 1.0
     rest_tolerance: float = L.REST_TOLERANCE
     cache_episodes: int = 8
-    sequence_length: int = 1
+    sequence_length: int | None = None
     detector_noise: float = 1.0
     encoder_weights: str | None = None
 
@@ -112,6 +115,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig: contact_pos_weight {self.contact_pos_weight} must be finite and > 0 (or None)")
         if self.image_size is not None and int(self.image_size) < 32:
             raise ValueError(f"TrainConfig: image_size {self.image_size} px must be >= 32")
+        if self.sequence_length is None:
+            self.sequence_length = DEFAULT_SEQUENCE_LENGTH if self.network == "defconnet" else 1
         self.sequence_length = check_sequence_length(self.sequence_length, where="TrainConfig")
         if self.network != "defconnet" and self.sequence_length != 1:
             raise ValueError(f"TrainConfig: sequence_length {self.sequence_length} is for DefConNet; {self.network} "
@@ -327,7 +332,8 @@ def load_checkpoint(path, *, dataset=None) -> Checkpoint:
     if network not in NETWORKS:
         raise CheckpointError(f"{path}: unknown network {network!r}, expected one of {NETWORKS}")
     try:
-        config = TrainConfig(**blob["config"])
+        # a checkpoint from before windows stores no sequence_length: its network read single frames
+        config = TrainConfig(**{"sequence_length": 1, **blob["config"]})
         model = _make(network, blob["network_args"])
         model.load_state_dict(blob["state_dict"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:

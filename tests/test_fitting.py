@@ -507,7 +507,7 @@ def test_fit_command_with_network_checkpoints(episode, tmp_path):
     info = {"face_vertex_count": V, "hand_vertex_count": Vh, "crop_size": 32, "image_size": 32}
     torch.manual_seed(0)
     dc, dp = tmp_path / "defconnet.pt", tmp_path / "deprinet.pt"
-    save_checkpoint(dc, DefConNet(V, Vh, hidden=8), TrainConfig(network="defconnet", decoder_hidden=8, image_size=32),
+    save_checkpoint(dc, DefConNet(V, Vh, hidden=8), TrainConfig(network="defconnet", decoder_hidden=8, image_size=32, sequence_length=1),
                     info, epoch=0, metrics={})
     save_checkpoint(dp, DePriNet(hidden=16), TrainConfig(network="deprinet", cvae_hidden=16), info, epoch=0, metrics={})
     pred = cmd.defconnet_predictions(dc, root, ep, [0, 2])

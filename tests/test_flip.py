@@ -284,7 +284,8 @@ def test_training_on_a_mixed_dataset_and_predicting_a_left_episode(mixed, tmp_pa
     from decafsim.learning import defconnet_predictions
     from decafsim.learning.train import TrainConfig, load_checkpoint, train
 
-    cfg = TrainConfig(epochs=1, batch_size=4, image_size=32, decoder_hidden=16, val_fraction=0.25, seed=0)
+    cfg = TrainConfig(epochs=1, batch_size=4, image_size=32, decoder_hidden=16, val_fraction=0.25, seed=0,
+                      sequence_length=1)
     res = train(mixed, tmp_path / "run", cfg, progress=False, plot=False)
     assert len(res.history) == 1 and np.isfinite(res.history[0]["train_loss"])
     ck = load_checkpoint(res.checkpoint)

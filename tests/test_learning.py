@@ -221,7 +221,7 @@ def test_overfits_one_batch(data):
     by a clear factor."""
     ds = FrameDataset(data, image_size=32)
     frames = [i for i in range(len(ds)) if float(ds[i]["face_contact"].sum()) > 0][:2] + [0, 11]
-    cfg = TrainConfig(decoder_hidden=64, seed=0)
+    cfg = TrainConfig(decoder_hidden=64, seed=0, sequence_length=1)
     net = build_network(cfg, face_vertex_count=ds.face_vertex_count, hand_vertex_count=ds.hand_vertex_count)
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     batch, losses = _batch(ds, frames), []
@@ -247,7 +247,8 @@ def test_overfits_one_batch(data):
 
 
 def _small(**kw):
-    return TrainConfig(**{"epochs": 1, "batch_size": 4, "image_size": 32, "decoder_hidden": 32, "seed": 0, **kw})
+    return TrainConfig(**{"epochs": 1, "batch_size": 4, "image_size": 32, "decoder_hidden": 32, "seed": 0,
+                          "sequence_length": 1, **kw})
 
 
 def test_training_is_deterministic_and_seeded(data):

@@ -30,7 +30,7 @@ def data(small_dataset):
 def runs(data, tmp_path_factory):
     """One-epoch DefConNet (32 px, hidden 32) and two-epoch DePriNet checkpoints on ``data``."""
     root = tmp_path_factory.mktemp("runs")
-    d = train(data, root / "defconnet", TrainConfig(epochs=1, batch_size=4, image_size=32, decoder_hidden=32),
+    d = train(data, root / "defconnet", TrainConfig(epochs=1, batch_size=4, image_size=32, decoder_hidden=32, sequence_length=1),
               progress=False, plot=False)
     p = train(data, root / "deprinet", TrainConfig(network="deprinet", epochs=2, batch_size=4), progress=False,
               plot=False)
@@ -149,7 +149,7 @@ def test_errors(runs, data, tmp_path, capsys):
 
     ds = FrameDataset(data)
     V, Vh = ds.face_vertex_count, ds.hand_vertex_count
-    cfg = TrainConfig(decoder_hidden=8, image_size=32)
+    cfg = TrainConfig(decoder_hidden=8, image_size=32, sequence_length=1)
     save_checkpoint(tmp_path / "other.pt", DefConNet(V + 3, Vh, hidden=8), cfg,
                     {"face_vertex_count": V + 3, "hand_vertex_count": Vh, "image_size": 32}, epoch=0, metrics={})
     with pytest.raises(CheckpointError, match=f"trained for {V + 3} head"):

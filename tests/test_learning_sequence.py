@@ -33,7 +33,8 @@ def _batch(ds, idx):
 
 
 def _small(**kw):
-    return TrainConfig(**{"epochs": 1, "batch_size": 4, "image_size": 32, "decoder_hidden": 32, "seed": 0, **kw})
+    return TrainConfig(**{"epochs": 1, "batch_size": 4, "image_size": 32, "decoder_hidden": 32, "seed": 0,
+                          "sequence_length": 1, **kw})
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -194,6 +195,15 @@ def test_bad_sequence_lengths_and_shapes(data):
         net(torch.rand(2, T5, 3, 32, 32), torch.rand(1, T5, 3, 32, 32))
     with pytest.raises(ShapeError, match=r"expected \[B, 1, 3, H, W\] or \[B, 3, H, W\]"):
         DefConNet(4, 3, hidden=8)(torch.rand(2, 2, 3, 32, 32), torch.rand(2, 2, 3, 32, 32))
+
+
+def test_defconnet_defaults_to_the_papers_window_and_deprinet_to_one_frame():
+    from decafsim.cli import build_parser
+
+    assert TrainConfig().sequence_length == 5 and TrainConfig(network="deprinet").sequence_length == 1
+    args = build_parser().parse_args(["train", "defconnet", "--data", "D", "--out", "O"])
+    assert args.sequence_length is None  # TrainConfig decides: 5 for DefConNet, 1 for DePriNet
+    assert TrainConfig(network=args.network, sequence_length=args.sequence_length).sequence_length == 5
 
 
 # ------------------------------------------------------------------------------------------------ training

@@ -17,8 +17,9 @@ def add_arguments(parser):
     parser.add_argument("--seed", type=int, default=0, help="seed of weights, split and shuffling (default 0)")
     parser.add_argument("--image-size", type=int, default=None,
                         help="crop side [px] fed to DefConNet (default: the stored crop size)")
-    parser.add_argument("--sequence-length", type=int, default=1, metavar="T",
-                        help="DefConNet: frames per prediction, the causal window t-T+1..t (default 1; 5 in the paper)")
+    parser.add_argument("--sequence-length", type=int, default=None, metavar="T",
+                        help="DefConNet: frames per prediction, the causal window t-T+1..t (default 5, the paper's; "
+                             "1: single frames)")
     parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default 3e-4, the paper's)")
     parser.add_argument("--val-fraction", type=float, default=0.2, help="share of episodes for validation (0.2)")
     parser.add_argument("--hidden", type=int, default=None,
