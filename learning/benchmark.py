@@ -35,7 +35,9 @@ elsewhere decafsim's head and hand, whose ``neck`` region is zeroed and not scor
 detector model defaults to ``scale`` 0: the release's keypoints already are a detector's output.
 
 Rows: ``ours`` (every term), ``ours_without_touch`` / ``_collision`` / ``_depth`` (one term off),
-``ours_without_refinement`` (p = DefConNet's p0, not optimised; L_col still on), ``benchmark`` (keypoints
+``ours_without_refinement`` (p = DefConNet's p0, not optimised; L_col still on), ``ours_exact_keypoints`` (``ours``
+with the detector model at ``scale`` 0, the same DefConNet outputs: the ceiling the detector's noise leaves; not run
+where the detector's noise is 0 already, as on a Decaf release), ``benchmark`` (keypoints
 only: no contacts, no deformation, no depth prior: the paper's MediaPipe + FLAME baseline), ``oracle``,
 and ``ours_unseen_action`` (a DefConNet trained without one action, on every test episode).
 """
@@ -54,10 +56,17 @@ from decafsim.errors import DatasetError
 from .benchmark_data import ground_truth_arrays, make_split, read_split
 from .benchmark_fit import FitTask, fit_episodes, fit_row, fit_worker_start, row_config
 
-__all__ = ["Preset", "PRESETS", "ROWS", "run_capture_benchmark", "fit_row", "row_config", "write_fig13", "STAGES"]
+__all__ = ["Preset", "PRESETS", "ROWS", "benchmark_rows", "run_capture_benchmark", "fit_row", "row_config", "write_fig13", "STAGES"]
 
 ROWS = ("ours", "ours_without_touch", "ours_without_collision", "ours_without_depth", "ours_without_refinement",
-        "benchmark", "oracle")
+        "ours_exact_keypoints", "benchmark", "oracle")
+def benchmark_rows(detector_noise: float, unseen_action=None) -> list:
+    """The rows a run fits: :data:`ROWS`, less ``ours_exact_keypoints`` where the detector's noise is 0 already (it
+    would repeat ``ours``), plus ``ours_unseen_action`` with an unseen action."""
+    rows = [r for r in ROWS if not (r == "ours_exact_keypoints" and float(detector_noise) == 0.0)]
+    return rows + (["ours_unseen_action"] if unseen_action is not None else [])
+
+
 STAGES = ("split", "train_defconnet", "train_deprinet", "train_defconnet_unseen", "ground_truth", "fit", "score")
 SETTINGS_FILE = "benchmark.json"
 
@@ -309,7 +318,7 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
         return {"episodes": [ep.id for ep in test_eps]}
 
     stage("ground_truth", write_truth)
-    rows = list(ROWS) + (["ours_unseen_action"] if unseen_action is not None else [])
+    rows = benchmark_rows(detector_noise, unseen_action)
     detector = DetectorModel(scale=float(detector_noise), hand_world_error_m=hand_world_error_m)
 
     def fit_all():

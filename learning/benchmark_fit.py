@@ -57,6 +57,16 @@ def _row_inputs(episode, row, *, preset, detector, models, head, hand, neck_mask
                                         known_shapes=preset.known_shapes)
     inputs, net_s = observed[net]
     config = row_config(row, preset)
+    if row == "ours_exact_keypoints":  # the ceiling: DefConNet's same outputs, the detector without its noise
+        if "exact" not in observed:
+            V = getattr(head, "model", head).vertex_count
+            observed["exact"] = observe_episode(episode, detector=dataclasses.replace(detector, scale=0.0),
+                                                vertex_counts=(V, hand.vertex_count), frames=frames,
+                                                known_shapes=preset.known_shapes, pictures=False)
+        exact = observed["exact"][0]
+        inputs = dataclasses.replace(exact, face_contact=inputs.face_contact, hand_contact=inputs.hand_contact,
+                                     displacement0=inputs.displacement0, rgb=inputs.rgb,
+                                     source=inputs.source.replace("observations only", "observations only, exact keypoints"))
     if row == "oracle":  # the upper bound: the ground truth's contacts and deformation replace DefConNet's
         L = episode.labels
         sel = np.arange(episode.frames) if frames is None else np.asarray(frames, np.int64)

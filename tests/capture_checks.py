@@ -12,10 +12,10 @@ TIMINGS = ("fit_seconds", "network_seconds")
 ALWAYS = ("pve_mm", "pve_rel_mm", "col_dist_mm", "non_col_pct", "defe_mm", "fit_s_per_frame")
 
 
-def check_rows(doc: dict, frames: int) -> dict:
-    """Every row of table.json ``doc`` in order with every key, ``frames`` frames, the ALWAYS metrics finite and >= 0,
-    the others finite or None; returns {row: row dict}."""
-    assert [r["row"] for r in doc["rows"]] == list(ROWS), [r["row"] for r in doc["rows"]]
+def check_rows(doc: dict, frames: int, rows=ROWS) -> dict:
+    """Every row (``rows``, in order) of table.json ``doc`` with every key, ``frames`` frames, the ALWAYS metrics finite
+    and >= 0, the others finite or None; returns {row: row dict}."""
+    assert [r["row"] for r in doc["rows"]] == list(rows), [r["row"] for r in doc["rows"]]
     for r in doc["rows"]:
         assert tuple(r) == TABLE_KEYS, (r["row"], sorted(r))
         assert r["frames"] == frames, (r["row"], r["frames"], frames)
@@ -33,11 +33,11 @@ def prediction_differences(old: dict, new: dict) -> list:
             and not np.array_equal(np.asarray(new[k], old[k].dtype), old[k], equal_nan=True)]
 
 
-def check_fit_ignores_ground_truth(ep, out, **kw):
-    """``ep`` (its ground truth corrupted by the caller) fitted again for ``ours``, ``benchmark`` and ``oracle`` with
-    :func:`fit_row`'s ``kw``: the first two give the stored predictions in ``out`` bitwise, the oracle does not."""
+def check_fit_ignores_ground_truth(ep, out, rows=("ours", "ours_exact_keypoints", "benchmark", "oracle"), **kw):
+    """``ep`` (its ground truth corrupted by the caller) fitted again for ``rows`` with :func:`fit_row`'s ``kw``: all
+    but ``oracle`` give the stored predictions in ``out`` bitwise, the oracle does not."""
     observed = {}
-    for row in ("ours", "benchmark", "oracle"):
+    for row in rows:
         got = fit_row(ep, row, observed=observed, **kw)
         stored = dict(np.load(out / "predictions" / row / f"ep_{ep.id:06d}.npz"))
         diff = prediction_differences(stored, got)

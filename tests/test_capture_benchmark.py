@@ -316,6 +316,39 @@ def test_fit_reads_no_ground_truth(bench):
                                    hand=default_hand("right"), neck_mask=np.asarray(head.regions["neck"], bool))
 
 
+def test_the_exact_keypoint_row_reads_the_projections_and_ours_network_outputs(bench):
+    """``ours_exact_keypoints``: the detector model at scale 0 (every reported keypoint is the exact projection,
+    where ``ours`` reads noisy ones), DefConNet's contacts and deformation and the fit's settings as ``ours``."""
+    import decafsim.data.dataset
+    from decafsim.assets import default_hand, default_head
+    from decafsim.learning import load_checkpoint
+    from decafsim.learning.benchmark import row_config
+    from decafsim.learning.benchmark_data import read_split
+    from decafsim.learning.benchmark_fit import _row_inputs
+
+    out, _ = bench
+    s = read_split(out)
+    ep = decafsim.data.dataset.open(s.test_root).episode(s.test_episodes[0])
+    ck = {k: load_checkpoint(out / "train" / k / "best.pt") for k in ("defconnet", "deprinet")}
+    models = {k: c.model for k, c in ck.items()}
+    models["image_size"] = ck["defconnet"].dataset["image_size"]
+    head = default_head()
+    kw = dict(preset=PRESETS["smoke"], detector=DetectorModel(), models=models, head=head, hand=default_hand("right"),
+              neck_mask=np.asarray(head.regions["neck"], bool), contact_mask=None, frames=None, observed={})
+    ours, exact = (_row_inputs(ep, row, **kw) for row in ("ours", "ours_exact_keypoints"))
+    assert exact[1] == ours[1] == row_config("ours", PRESETS["smoke"]) and exact[2] is ours[2]  # config, DePriNet
+    ours, exact = ours[0], exact[0]
+    for part in ("face", "hand"):
+        truth = np.asarray(ep.labels[f"{part}_keypoints2d"], np.float64)
+        reported = getattr(exact, f"{part}_confidence") > 0
+        assert reported.mean() > 0.5, (part, reported.mean())
+        assert np.array_equal(getattr(exact, f"{part}_keypoints2d")[reported], truth[reported]), part
+        noisy = np.abs(getattr(ours, f"{part}_keypoints2d") - truth)[getattr(ours, f"{part}_confidence") > 0]
+        assert np.max(noisy) > 0.1, (part, np.max(noisy))  # ours reads the detector's noise
+    for k in ("face_contact", "hand_contact", "displacement0"):
+        assert np.array_equal(getattr(exact, k), getattr(ours, k)), k
+
+
 def test_fit_device_is_refused_before_any_work(tmp_path, capsys):
     """`benchmark capture --fit-device` names a device that is not there: one line, exit 1, no folder written."""
     from decafsim.cli import main

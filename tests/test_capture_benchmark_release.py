@@ -24,7 +24,7 @@ import decafsim.data.dataset  # noqa: E402
 from decafsim import cli  # noqa: E402
 from decafsim.errors import DatasetError  # noqa: E402
 from decafsim.io.decaf import OFFICIAL_SPLIT, episode_models, open_release  # noqa: E402
-from decafsim.learning.benchmark import PRESETS, ROWS, fit_row, run_capture_benchmark  # noqa: E402
+from decafsim.learning.benchmark import PRESETS, benchmark_rows, fit_row, run_capture_benchmark  # noqa: E402
 from decafsim.learning.benchmark_data import episode_facts, read_split  # noqa: E402
 from decafsim.learning.detector import DetectorModel  # noqa: E402
 from decafsim.learning.observe import OBSERVED_LABELS  # noqa: E402
@@ -79,7 +79,8 @@ def test_every_row_and_key_with_finite_values(run):
     doc = _table(out)
     assert doc["preset"] == "smoke" and doc["data"] == "decaf-release" and doc["wall_time_s"] > 0, doc
     split = read_split(out)
-    rows = check_rows(doc, sum(decafsim.data.dataset.open(split.test_root).episode(i).frames for i in split.test_episodes))
+    frames = sum(decafsim.data.dataset.open(split.test_root).episode(i).frames for i in split.test_episodes)
+    rows = check_rows(doc, frames, benchmark_rows(0.0))  # the release's keypoints are detections: no exact row
     assert rows["benchmark"]["face_contact_f1"] is None and rows["oracle"]["face_contact_f1"] == 1.0, rows["oracle"]
     assert rows["oracle"]["defe_mm"] < rows["ours"]["defe_mm"], (rows["oracle"]["defe_mm"], rows["ours"]["defe_mm"])
     md = (out / "table.md").read_text()
@@ -97,7 +98,7 @@ def test_predictions_are_in_flame_and_mano_topology_with_the_release_neck_masks(
     assert index["models"] == {"topology": ["flame"], "head": [str(root / "assets" / "generic_model.pkl")],
                                "hand": [str(root / "assets" / "mano_v1_2" / "models" / "MANO_RIGHT.pkl")]}, index["models"]
     files = sorted((out / "predictions").rglob("ep_*.npz"))
-    assert len(files) == (len(ROWS) + 1) * len(index["episodes"]), [f.name for f in files]
+    assert len(files) == (len(benchmark_rows(0.0)) + 1) * len(index["episodes"]), [f.name for f in files]
     for f in files:
         p = np.load(f)
         T = len(p["frames"])
@@ -167,7 +168,7 @@ def test_fit_reads_no_ground_truth(run):
     m = episode_models(ep)
     noise = json.loads((out / "benchmark.json").read_text())["detector_noise"]
     assert noise == 0.0, "on a release the detector model defaults to scale 0: its keypoints are detections already"
-    check_fit_ignores_ground_truth(ep, out, preset=RELEASE_PRESET, detector=DetectorModel(scale=noise), models=models,
+    check_fit_ignores_ground_truth(ep, out, ("ours", "benchmark", "oracle"), preset=RELEASE_PRESET, detector=DetectorModel(scale=noise), models=models,
                                    head=m.head, hand=m.hand, neck_mask=m.no_deformation, contact_mask=m.no_contact)
 
 

@@ -29,7 +29,7 @@ __all__ = [
 ]
 
 ROWS = ("ours", "ours_without_touch", "ours_without_collision", "ours_without_depth", "ours_without_refinement",
-        "benchmark", "oracle", "ours_unseen_action")
+        "ours_exact_keypoints", "benchmark", "oracle", "ours_unseen_action")
 """The benchmark's rows, in table order (paper Tables 2 and 3; ``ours_unseen_action`` is Fig. 11's experiment)."""
 
 # key -> (dtype, shape in symbols and integers, what it is)

@@ -33,6 +33,7 @@ LABELS = {
     "ours_without_collision": "Ours w/o L_col.",
     "ours_without_depth": "Ours w/o L_depth",
     "ours_without_refinement": "Ours w/o refinement",
+    "ours_exact_keypoints": "Ours, exact keypoints (detector noise 0: the ceiling)",
     "benchmark": "Benchmark (keypoints only)",
     "oracle": "Oracle: ground-truth contacts and deformations (upper bound)",
     "ours_unseen_action": "Ours, action unseen in training (Fig. 11)",
