@@ -56,10 +56,13 @@ from decafsim.errors import DatasetError
 from .benchmark_data import ground_truth_arrays, make_split, read_split
 from .benchmark_fit import FitTask, fit_episodes, fit_row, fit_worker_start, row_config
 
-__all__ = ["Preset", "PRESETS", "ROWS", "benchmark_rows", "run_capture_benchmark", "fit_row", "row_config", "write_fig13", "STAGES"]
+__all__ = ["Preset", "PRESETS", "ROWS", "benchmark_rows", "run_capture_benchmark", "fit_row", "row_config", "write_fig13",
+           "STAGES"]
 
 ROWS = ("ours", "ours_without_touch", "ours_without_collision", "ours_without_depth", "ours_without_refinement",
         "ours_exact_keypoints", "benchmark", "oracle")
+
+
 def benchmark_rows(detector_noise: float, unseen_action=None) -> list:
     """The rows a run fits: :data:`ROWS`, less ``ours_exact_keypoints`` where the detector's noise is 0 already (it
     would repeat ``ours``), plus ``ours_unseen_action`` with an unseen action."""
