@@ -407,7 +407,10 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
     pool = list(range(len(decafsim.data.dataset.open(data)))) if episodes is None else [int(i) for i in episodes]
     train_eps, val_eps = split_episodes(len(pool), val_fraction=config.val_fraction, seed=config.seed)
     train_eps, val_eps = [pool[i] for i in train_eps], [pool[i] for i in val_eps]
-    kw = {"network": config.network, "image_size": config.image_size, "cache_episodes": config.cache_episodes,
+    # DePriNet's arrays are ~35 kB an episode: keep them all instead of running the detector model again every epoch
+    # (the sampler's blocks, and so the order, stay config.cache_episodes)
+    cache = len(pool) if config.network == "deprinet" else config.cache_episodes
+    kw = {"network": config.network, "image_size": config.image_size, "cache_episodes": cache,
           "sequence_length": config.sequence_length, "detector": DetectorModel(scale=config.detector_noise)}
     train_ds = FrameDataset(data, episodes=train_eps, **kw) if train_eps else None
     if train_ds is None or len(train_ds) < 2:

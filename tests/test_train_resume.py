@@ -57,3 +57,17 @@ def test_resume_with_other_settings_starts_over(data, tmp_path):
     logged = []
     again = train(data, tmp_path / "run", other, progress=False, plot=False, resume=True, log=logged.append)
     assert len(logged) == 2 and again.step_losses == fresh.step_losses, f"a resume file of other settings was used: {logged}"
+
+
+def test_deprinet_runs_the_detector_model_once_per_episode(data, monkeypatch):
+    """DePriNet keeps every episode's Theta (~35 kB each) whatever ``cache_episodes`` says: over 4 epochs the detector
+    model runs once per episode (the sampler's blocks of 1 episode would otherwise evict each one every epoch)."""
+    from decafsim.learning.detector import DetectorModel
+
+    calls = []
+    real = DetectorModel.detect
+    monkeypatch.setattr(DetectorModel, "detect", lambda self, *a, **k: calls.append(k.get("key")) or real(self, *a, **k))
+    cfg = TrainConfig(network="deprinet", epochs=4, batch_size=2, lr=1e-3, val_fraction=0.34, cvae_hidden=16,
+                      cache_episodes=1)
+    train(data, None, cfg, progress=False, plot=False)
+    assert sorted(calls) == [(0,), (1,), (2,)], calls
