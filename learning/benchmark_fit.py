@@ -45,7 +45,13 @@ def _deprinet_seconds(deprinet, inputs, samples):
 
 
 def _row_inputs(episode, row, *, preset, detector, models, head, hand, neck_mask, contact_mask, frames, observed):
-    """(FitInputs, FitConfig, depth prior, network seconds) of one row's fit of one episode."""
+    """(FitInputs, FitConfig, depth prior, network seconds, start, start seconds) of one row's fit of one episode.
+
+    The start (:func:`~decafsim.learning.fit_init.default_init`) reads only the keypoints, the camera and the identity,
+    which every row but ``ours_exact_keypoints`` shares: it is solved once per episode and keypoint set (the 3D
+    keypoints' inverse kinematics costs ~4 s a 30-frame episode on one core) and given each row with its own p0.
+    """
+    from .fit_init import default_init
     from .observe import observe_episode
 
     net = {"benchmark": None, "ours_unseen_action": "defconnet_unseen"}.get(row, "defconnet")
@@ -77,7 +83,12 @@ def _row_inputs(episode, row, *, preset, detector, models, head, hand, neck_mask
     prior = models.get("deprinet") if config.use_depth else None
     if prior is not None:
         net_s = net_s + _deprinet_seconds(prior, inputs, config.depth_samples)
-    return inputs, config, prior, net_s
+    key = "start_exact" if row == "ours_exact_keypoints" else "start"
+    if key not in observed:
+        t0 = time.perf_counter()
+        observed[key] = (default_init(inputs, getattr(head, "model", head), hand), time.perf_counter() - t0)
+    start, start_s = observed[key]
+    return inputs, config, prior, net_s, dataclasses.replace(start, displacement=inputs.displacement0), start_s
 
 
 def _row_prediction(result, inputs, row, seconds, net_s, episode, frames) -> dict:
@@ -115,7 +126,8 @@ def fit_row(episode, row, *, preset, detector, models, head, hand, neck_mask, co
 
 def _fit_rows(episodes, row, *, preset, detector, models, head, hand, masks, frames, observed, device) -> list:
     """One row's predictions for episodes of one length and the same models, in one fit; each episode's
-    ``fit_seconds`` is its share of the batch's wall time (the batch's over the episode count)."""
+    ``fit_seconds`` is its start's solve time plus its share of the batch's wall time (the batch's over the episode
+    count)."""
     from .fitting import fit_sequences
 
     prepared = [_row_inputs(ep, row, preset=preset, detector=detector, models=models, head=head, hand=hand,
@@ -124,9 +136,10 @@ def _fit_rows(episodes, row, *, preset, detector, models, head, hand, masks, fra
     config, prior = prepared[0][1], prepared[0][2]
     t0 = time.perf_counter()
     results = fit_sequences([p[0] for p in prepared], config, head_model=head, hand_model=hand, depth_prior=prior,
-                            progress=False, device=device)
+                            inits=[p[4] for p in prepared], progress=False, device=device)
     seconds = (time.perf_counter() - t0) / len(episodes)
-    return [_row_prediction(r, p[0], row, seconds, p[3], ep, f) for r, p, ep, f in zip(results, prepared, episodes, frames)]
+    return [_row_prediction(r, p[0], row, p[5] + seconds, p[3], ep, f)
+            for r, p, ep, f in zip(results, prepared, episodes, frames)]
 
 
 @dataclasses.dataclass(frozen=True)

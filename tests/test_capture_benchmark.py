@@ -316,25 +316,31 @@ def test_fit_reads_no_ground_truth(bench):
                                    hand=default_hand("right"), neck_mask=np.asarray(head.regions["neck"], bool))
 
 
-def test_the_exact_keypoint_row_reads_the_projections_and_ours_network_outputs(bench):
-    """``ours_exact_keypoints``: the detector model at scale 0 (every reported keypoint is the exact projection,
-    where ``ours`` reads noisy ones), DefConNet's contacts and deformation and the fit's settings as ``ours``."""
+def _smoke_fit_args(out):
+    """(first test episode, fit_row's keyword arguments) of the smoke run in ``out``, its trained networks."""
     import decafsim.data.dataset
     from decafsim.assets import default_hand, default_head
     from decafsim.learning import load_checkpoint
-    from decafsim.learning.benchmark import row_config
     from decafsim.learning.benchmark_data import read_split
-    from decafsim.learning.benchmark_fit import _row_inputs
 
-    out, _ = bench
     s = read_split(out)
     ep = decafsim.data.dataset.open(s.test_root).episode(s.test_episodes[0])
     ck = {k: load_checkpoint(out / "train" / k / "best.pt") for k in ("defconnet", "deprinet")}
     models = {k: c.model for k, c in ck.items()}
     models["image_size"] = ck["defconnet"].dataset["image_size"]
     head = default_head()
-    kw = dict(preset=PRESETS["smoke"], detector=DetectorModel(), models=models, head=head, hand=default_hand("right"),
-              neck_mask=np.asarray(head.regions["neck"], bool), contact_mask=None, frames=None, observed={})
+    return ep, dict(preset=PRESETS["smoke"], detector=DetectorModel(), models=models, head=head,
+                    hand=default_hand(ep.meta.get("hand_side", "right")), neck_mask=np.asarray(head.regions["neck"], bool))
+
+
+def test_the_exact_keypoint_row_reads_the_projections_and_ours_network_outputs(bench):
+    """``ours_exact_keypoints``: the detector model at scale 0 (every reported keypoint is the exact projection,
+    where ``ours`` reads noisy ones), DefConNet's contacts and deformation and the fit's settings as ``ours``."""
+    from decafsim.learning.benchmark import row_config
+    from decafsim.learning.benchmark_fit import _row_inputs
+
+    ep, kw = _smoke_fit_args(bench[0])
+    kw.update(contact_mask=None, frames=None, observed={})
     ours, exact = (_row_inputs(ep, row, **kw) for row in ("ours", "ours_exact_keypoints"))
     assert exact[1] == ours[1] == row_config("ours", PRESETS["smoke"]) and exact[2] is ours[2]  # config, DePriNet
     ours, exact = ours[0], exact[0]
@@ -347,6 +353,25 @@ def test_the_exact_keypoint_row_reads_the_projections_and_ours_network_outputs(b
         assert np.max(noisy) > 0.1, (part, np.max(noisy))  # ours reads the detector's noise
     for k in ("face_contact", "hand_contact", "displacement0"):
         assert np.array_equal(getattr(exact, k), getattr(ours, k)), k
+
+
+def test_rows_share_one_start_per_keypoint_set_bitwise(bench, monkeypatch):
+    """The start is solved once per episode and keypoint set for all rows (its own p0 each): the predictions equal,
+    bitwise, those of rows that each solve their own start."""
+    from decafsim.learning import benchmark_fit, fit_init
+
+    ep, kw = _smoke_fit_args(bench[0])
+    calls = []
+    real = fit_init.default_init
+    monkeypatch.setattr(fit_init, "default_init", lambda *a, **k: calls.append(1) or real(*a, **k))
+    rows = ("ours", "ours_without_depth", "ours_exact_keypoints", "benchmark", "oracle")
+    shared = {}
+    together = {row: benchmark_fit.fit_row(ep, row, observed=shared, **kw) for row in rows}
+    assert len(calls) == 2, len(calls)  # the detector's keypoints, and the exact ones
+    for row in rows:
+        alone = benchmark_fit.fit_row(ep, row, observed={}, **kw)
+        assert not prediction_differences(alone, together[row]), (row, prediction_differences(alone, together[row]))
+    assert not np.array_equal(together["ours"]["displacement"], together["benchmark"]["displacement"])
 
 
 def test_fit_device_is_refused_before_any_work(tmp_path, capsys):
