@@ -206,6 +206,39 @@ def hand_skin_vertices(
 
 
 @wp.kernel
+def hand_skin_tips(
+    # Model:
+    v_template: wp.array[wp.vec3],
+    shapedirs: wp.array2d[wp.vec3],
+    posedirs: wp.array2d[wp.vec3],
+    weights: wp.array2d[float],
+    tip_vertex_ids: wp.array[int],
+    vertex_count: int,
+    joint_count: int,
+    shape_count: int,
+    posedir_count: int,
+    # State in:
+    shape_in: wp.array2d[float],
+    joint_rotation_in: wp.array[wp.mat33],
+    joint_local_rotation_in: wp.array[wp.mat33],
+    skin_translation_in: wp.array[wp.vec3],
+    # State out:
+    vertices_out: wp.array[wp.vec3],
+):
+    """:func:`hand_skin_vertices` for the fingertip vertices only (the keypoints' skin tips); one thread per (hand,
+    tip): the other vertices are not written."""
+    tid = wp.tid()
+    tips = tip_vertex_ids.shape[0]
+    b = tid // tips
+    i = tip_vertex_ids[tid - b * tips]
+    base = b * joint_count
+    v = v_template[i] + blend_vec3(shapedirs, i, shape_in, b, shape_count)
+    if posedir_count > 0:
+        v = v + pose_corrective(posedirs, i, joint_local_rotation_in, base, joint_count)
+    vertices_out[b * vertex_count + i] = skin_sum(weights, i, joint_rotation_in, skin_translation_in, base, joint_count, v)
+
+
+@wp.kernel
 def hand_keypoints(
     # Model:
     keypoint_source: wp.array[int],

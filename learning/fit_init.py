@@ -199,7 +199,7 @@ def _hand_ik(hand_model, keypoints3d, iterations, shape=None):
     T = len(keypoints3d)
     if keypoints3d.shape != (T, 21, 3):
         raise ShapeError(f"default_init: hand_keypoints3d has shape {list(keypoints3d.shape)}, expected [T, 21, 3]")
-    kin = HandKinematics(hand_model, batch_size=T, device="cpu", requires_grad=True)
+    kin = HandKinematics(hand_model, batch_size=T, device="cpu", requires_grad=True, keypoints_only=True)
     seen = torch.from_numpy(np.isfinite(keypoints3d).all(axis=(1, 2)))  # frames the detector reported the hand in
     target = torch.from_numpy(np.nan_to_num(keypoints3d - keypoints3d[:, :1]).astype(np.float32))
     pose = torch.zeros(T, 45, requires_grad=True)

@@ -87,6 +87,39 @@ def test_pose_correctives_kernel_matches_numpy(hand, device):
         "posedirs had no effect"
 
 
+@pytest.mark.parametrize("posedirs", [False, True])
+def test_keypoints_only_equals_the_full_evaluation_and_its_gradient(hand, device, posedirs):
+    """``HandKinematics(keypoints_only=True)`` (inverse kinematics' mode: FK and the 5 fingertip vertices): the 21
+    keypoints bitwise the full update's, and the Tape gradient of a keypoint loss w.r.t. pose, shape, rotation and
+    translation equal to the full path's within float32 summation order (1e-5 relative)."""
+    rng = np.random.default_rng(9)
+    model = hand
+    if posedirs:
+        model = HandModel(**{k: getattr(hand, k) for k in (
+            "v_template", "faces", "weights", "parents", "joints_rest", "shapedirs", "joint_shapedirs",
+            "tip_vertex_ids", "capsule_joint_pairs", "capsule_radius", "capsule_radius_shapedirs")},
+            posedirs=rng.normal(0, 0.002, (hand.vertex_count, 3, 135)))
+    pose, shape, rot, trans = _random_params(rng, 3)
+    weights = wp.array(rng.normal(0, 1, (3 * 21, 3)).astype(np.float32), dtype=wp.vec3, device=device)
+    out = {}
+    for only in (False, True):
+        hk = HandKinematics(model, batch_size=3, device=device, requires_grad=True, keypoints_only=only)
+        hk.set_parameters(pose, shape, rot, trans)
+        tape = wp.Tape()
+        with tape:
+            hk.update()
+        tape.backward(grads={hk.joints: weights})
+        out[only] = {"joints": hk.joints.numpy(), **{k: getattr(hk, k).grad.numpy().reshape(3, -1)
+                                                   for k in ("pose", "shape", "rotation", "translation")}}
+        tips = hk.vertices.numpy().reshape(3, -1, 3)[:, model.tip_vertex_ids]
+        assert np.isfinite(tips).all() and np.abs(tips).max() > 0.01, "the tip vertices were not skinned"
+    assert np.array_equal(out[True]["joints"], out[False]["joints"]), np.abs(out[True]["joints"] - out[False]["joints"]).max()
+    for k in ("pose", "shape", "rotation", "translation"):
+        a, b = out[True][k], out[False][k]
+        rel = np.abs(a - b).max() / np.abs(b).max()
+        assert rel < 1e-5 and np.abs(b).max() > 0, (k, rel)
+
+
 def test_rest_pose_is_template(hand, device):
     """Zero parameters give v_template (NumPy and kernels) and the rest joints."""
     rest = hand.forward()

@@ -29,6 +29,9 @@ class HandKinematics:
         device: Warp device (default: Warp's current device).
         requires_grad: allocate gradients so ``wp.Tape`` can differentiate the outputs
             with respect to ``pose``, ``shape``, ``rotation`` and ``translation``.
+        keypoints_only: :meth:`update` evaluates only what ``joints`` needs: FK and the fingertip vertices (the
+            keypoints' skin tips); the other vertices and the capsules are not written (inverse kinematics on
+            keypoints: 5 of the embedded hand's 1,500 vertices skinned).
 
     Attributes (inputs, write them before :meth:`update`; :meth:`set_parameters` helps):
         pose: float32 [B, 45] axis-angle [rad]. shape: float32 [B, shape_count].
@@ -41,7 +44,8 @@ class HandKinematics:
         capsule_count, vertex_count, sdf_smooth (the model's soft-minimum width [m]).
     """
 
-    def __init__(self, model: HandModel, *, batch_size: int = 1, device=None, requires_grad: bool = False):
+    def __init__(self, model: HandModel, *, batch_size: int = 1, device=None, requires_grad: bool = False,
+                 keypoints_only: bool = False):
         if int(batch_size) < 1:
             raise ShapeError(f"HandKinematics: batch_size is {batch_size}, expected >= 1.")
         self.model = model
@@ -51,6 +55,7 @@ class HandKinematics:
         self.capsule_count = C = model.capsule_count
         self.shape_count = S = model.shape_count
         self.sdf_smooth = float(model.sdf_smooth)
+        self.keypoints_only = bool(keypoints_only)
         d = self.device
         g = bool(requires_grad)
 
@@ -133,7 +138,8 @@ class HandKinematics:
             self.translation.assign(fit("translation", translation, 3))
 
     def update(self):
-        """Evaluate shape, FK, skinning, keypoints and capsules for every hand (no allocation)."""
+        """Evaluate shape, FK, skinning, keypoints and capsules for every hand (no allocation); with
+        ``keypoints_only`` the skinning of the fingertip vertices alone and no capsules."""
         B, n, C, d = self.batch_size, self.vertex_count, self.capsule_count, self.device
         S = self.shape_count
         wp.launch(hand_fk.hand_shape_joints, B * 16, device=d,
@@ -142,17 +148,25 @@ class HandKinematics:
         wp.launch(hand_fk.hand_forward_kinematics, B * 16, device=d,
                   inputs=[self._joint_chain, 16, self.joints_shaped, self.pose, self.rotation, self.translation],
                   outputs=[self.joint_rotation, self.joint_local_rotation, self.joint_position, self.skin_translation])
-        wp.launch(hand_fk.hand_skin_vertices, B * n, device=d,
-                  inputs=[self._v_template, self._shapedirs, self._posedirs, self._weights, n, 16, S,
-                          self._posedir_count, self.shape, self.joint_rotation, self.joint_local_rotation,
-                          self.skin_translation],
-                  outputs=[self.vertices])
+        if self.keypoints_only:
+            wp.launch(hand_fk.hand_skin_tips, B * self._tip_vertex_ids.shape[0], device=d,
+                      inputs=[self._v_template, self._shapedirs, self._posedirs, self._weights, self._tip_vertex_ids,
+                              n, 16, S, self._posedir_count, self.shape, self.joint_rotation, self.joint_local_rotation,
+                              self.skin_translation],
+                      outputs=[self.vertices])
+        else:
+            wp.launch(hand_fk.hand_skin_vertices, B * n, device=d,
+                      inputs=[self._v_template, self._shapedirs, self._posedirs, self._weights, n, 16, S,
+                              self._posedir_count, self.shape, self.joint_rotation, self.joint_local_rotation,
+                              self.skin_translation],
+                      outputs=[self.vertices])
         wp.launch(hand_fk.hand_keypoints, B * 21, device=d,
                   inputs=[self._keypoint_source, self._tip_vertex_ids, 16, n, self.joint_position, self.vertices],
                   outputs=[self.joints])
-        wp.launch(hand_fk.hand_capsules, B * C, device=d,
-                  inputs=[self._pairs, self._radius, self._radius_dirs, C, S, self.shape, self.joints],
-                  outputs=[self.capsule_a, self.capsule_b, self.capsule_radius])
+        if not self.keypoints_only:
+            wp.launch(hand_fk.hand_capsules, B * C, device=d,
+                      inputs=[self._pairs, self._radius, self._radius_dirs, C, S, self.shape, self.joints],
+                      outputs=[self.capsule_a, self.capsule_b, self.capsule_radius])
 
     def numpy(self, b: int = 0):
         """Hand ``b``'s outputs as a :class:`~decafsim.assets.hand.HandPose` (host copy, float32)."""
