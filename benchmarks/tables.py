@@ -87,13 +87,17 @@ def bench_solver(res, filt=None):
 
 
 def solver_paths(res, filt=None):
-    """The fastest path per device, scene count and constraint set."""
+    """The fastest path per device, scene count and constraint set, among the records timed beside Newton where there
+    are any (the table's point is the comparison; a record without Newton only where none has it)."""
     best = {}
     for _, r in select(res, "bench_solver_", filt):
         if r.get("warm_start") or "_warm" in r["case"]:
             continue  # another setting (the multipliers kept), not another path to the same frame
         key = (DEVICE_ORDER.get(device(r), 9), device(r), int(r["scenes"]), r.get("variant"))
-        if num(r["ms_per_frame"]) is not None and (key not in best or r["ms_per_frame"] < best[key]["ms_per_frame"]):
+        if num(r["ms_per_frame"]) is None:
+            continue
+        rank = (num(r.get("newton_ms_per_frame")) is None, r["ms_per_frame"])
+        if key not in best or rank < (num(best[key].get("newton_ms_per_frame")) is None, best[key]["ms_per_frame"]):
             best[key] = r
     order = sorted(best.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2], kv[0][3] != "full"))
     rows = [[k[1], count(k[2]), VARIANTS.get(k[3], k[3]), solver_path(r), ms(r["ms_per_frame"]),
