@@ -12,7 +12,7 @@ from .fitting_terms import HandFK
 __all__ = ["default_init"]
 
 
-def default_init(inputs, model, hand_model, *, ik_iterations: int = 150, pose_iterations: int = 30):
+def default_init(inputs, model, hand_model, *, ik_iterations: int = 200, pose_iterations: int = 30):
     """A start for :func:`~decafsim.learning.fitting.fit_sequence` from the observations alone.
 
     Head: the identity ``inputs.head_shape`` when known (else zero shape), zero expression. Its pose per frame
@@ -25,7 +25,7 @@ def default_init(inputs, model, hand_model, *, ik_iterations: int = 150, pose_it
     valley where rotation and translation trade against each other.
     Hand: the identity ``inputs.hand_shape`` when known (else zero shape); with ``inputs.hand_keypoints3d``
     (wrist-relative 3D keypoints, MediaPipe's world landmarks in the paper) pose and rotation by inverse
-    kinematics (``ik_iterations`` Adam steps on :class:`HandFK`, as the paper's optional step), else the flat
+    kinematics (at most ``ik_iterations`` L-BFGS iterations on :class:`HandFK`, as the paper's optional step), else the flat
     rest hand. Its rotation and translation per frame are then the perspective-n-point solution
     (:func:`_hand_pose`) on the observed keypoints whose place on the hand the start knows: all 21 when the
     pose came from 3D keypoints, else the six palm points (:data:`PALM_KEYPOINTS`), which move with the wrist
@@ -192,8 +192,16 @@ def _rigid_pose_lm(X, pivot, K, world_to_camera, keypoints, weights, R, t, itera
 
 
 def _hand_ik(hand_model, keypoints3d, iterations, shape=None):
-    """Pose [T, 45] and rotation [T, 3] whose wrist-relative keypoints match ``keypoints3d`` [T, 21, 3] (Adam, HandFK);
-    frames without them (NaN: the hand not detected) keep the flat rest hand."""
+    """Pose [T, 45] and rotation [T, 3] whose wrist-relative keypoints match ``keypoints3d`` [T, 21, 3]; frames without
+    them (NaN: the hand not detected) keep the flat rest hand.
+
+    L-BFGS (strong Wolfe line search, at most ``iterations`` iterations) on the frames' mean squared keypoint error plus
+    1e-4 |theta|^2 [rad^2], through :class:`HandFK` with the keypoints-only kinematics. The frames are independent and
+    share only the line search, so a converged frame's solution does not depend on the others (within 0.05 mm at 200
+    iterations, 0.4 mm at 100: tests/test_fit_start.py). On exact keypoints of the paper preset's test episodes 100
+    iterations leave 0.04-1.0 mm of keypoint error (~0.35 s a 30-frame episode on one core); the 150 Adam steps used
+    before left 10-21 mm, and Adam needed 2,000 for 0.04-1.1 mm.
+    """
     from decafsim.assets.hand_kinematics import HandKinematics
 
     T = len(keypoints3d)
@@ -207,11 +215,16 @@ def _hand_ik(hand_model, keypoints3d, iterations, shape=None):
     beta = np.zeros(max(hand_model.shape_count, 0)) if shape is None else np.asarray(shape, np.float64)
     shape = torch.from_numpy(np.tile(beta.astype(np.float32), (T, 1)))
     zero = torch.zeros(T, 3)
-    opt = torch.optim.Adam([{"params": [rot], "lr": 0.05}, {"params": [pose], "lr": 0.02}])
-    for it in range(int(iterations)):
+    opt = torch.optim.LBFGS([rot, pose], lr=1.0, max_iter=int(iterations), history_size=20,
+                            line_search_fn="strong_wolfe", tolerance_grad=1e-12, tolerance_change=1e-14)
+
+    def closure():
         opt.zero_grad(set_to_none=True)
         _, J = HandFK.apply(kin, pose, shape, rot, zero)
         loss = (((J - J[:, :1]) - target).pow(2).sum(-1).mean(-1) * seen).mean() + 1e-4 * pose.pow(2).mean()
         loss.backward()
-        opt.step()
+        return loss
+
+    if int(iterations) > 0:
+        opt.step(closure)
     return pose.detach().double().numpy(), rot.detach().double().numpy()

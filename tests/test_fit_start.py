@@ -181,8 +181,10 @@ def test_detector_3d_hand_keypoints_have_the_set_mean_error():
 
 def test_hand_start_from_3d_keypoints_skips_frames_without_them(assets):
     """The inverse-kinematics start on exact 3D keypoints of posed hands recovers their wrist-relative keypoints to a
-    mean of 8 mm (the bound of test_fitting's start from a generated episode: Adam on 45 joint angles from the flat
-    hand); a frame the detector missed (NaN) keeps the flat rest hand, and the others do not depend on it."""
+    mean of 1 mm (L-BFGS on 45 joint angles from the flat hand; the pose term 1e-4 |theta|^2 holds its minimiser
+    0.41-0.62 mm from these targets, reached by 200 iterations; 150 Adam steps left 10-21 mm on generated episodes);
+    a frame the detector missed (NaN) keeps the flat rest hand, and the others' solutions do not depend on it (the
+    frames share only L-BFGS's line search: the same keypoints within 0.1 mm; 0.04 mm measured)."""
     from decafsim.learning.fit_init import _hand_ik
 
     _, hand = assets
@@ -192,17 +194,22 @@ def test_hand_start_from_3d_keypoints_skips_frames_without_them(assets):
     J = np.stack([hand.forward64(pose[t], None, rot[t], None)[1] for t in range(3)])
     k3 = J - J[:, :1]
     k3[1] = np.nan
-    p, r = _hand_ik(hand, k3, 150)
+    p, r = _hand_ik(hand, k3, 200)
+
+    def keypoints(pose, rotation, t):
+        Jt = hand.forward64(pose[t], None, rotation[t], None)[1]
+        return Jt - Jt[0]
+
     for t in (0, 2):
-        Jt = hand.forward64(p[t], None, r[t], None)[1]
-        err = np.linalg.norm((Jt - Jt[0]) - k3[t], axis=-1).mean() * 1e3
-        assert err < 8.0, f"frame {t}: IK keypoints {err:.2f} mm from the targets on average"
+        err = np.linalg.norm(keypoints(p, r, t) - k3[t], axis=-1).mean() * 1e3
+        assert err < 1.0, f"frame {t}: IK keypoints {err:.3f} mm from the targets on average"
     assert np.abs(p[1]).max() < 1e-6 and np.abs(r[1]).max() < 1e-9, "the missed frame moved"
     seen = k3.copy()
     seen[1] = (J - J[:, :1])[1]
-    p_all, r_all = _hand_ik(hand, seen, 150)  # the same frames with frame 1 reported: frames 0 and 2 bitwise unchanged
-    np.testing.assert_array_equal(p_all[[0, 2]], p[[0, 2]])
-    np.testing.assert_array_equal(r_all[[0, 2]], r[[0, 2]])
+    p_all, r_all = _hand_ik(hand, seen, 200)  # the same frames with frame 1 reported
+    for t in (0, 2):
+        d = np.linalg.norm(keypoints(p_all, r_all, t) - keypoints(p, r, t), axis=-1).max() * 1e3
+        assert d < 0.1, f"frame {t}: its IK keypoints moved {d:.3f} mm when frame 1 was reported"
 
 
 def test_hand_pose_weight_holds_the_start_pose(episode, assets):
