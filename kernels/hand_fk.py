@@ -170,6 +170,30 @@ def hand_forward_kinematics(
     skin_translation_out[tid] = t - R @ joints_shaped_in[tid] + tr
 
 
+@wp.func
+def skinned_vertex(
+    i: int,
+    b: int,
+    v_template: wp.array[wp.vec3],
+    shapedirs: wp.array2d[wp.vec3],
+    posedirs: wp.array2d[wp.vec3],
+    weights: wp.array2d[float],
+    joint_count: int,
+    shape_count: int,
+    posedir_count: int,
+    shape_in: wp.array2d[float],
+    joint_rotation_in: wp.array[wp.mat33],
+    joint_local_rotation_in: wp.array[wp.mat33],
+    skin_translation_in: wp.array[wp.vec3],
+):
+    """Vertex ``i`` of hand ``b`` by linear blend skinning (:func:`hand_skin_vertices`' formula) [m]."""
+    base = b * joint_count
+    v = v_template[i] + blend_vec3(shapedirs, i, shape_in, b, shape_count)
+    if posedir_count > 0:
+        v = v + pose_corrective(posedirs, i, joint_local_rotation_in, base, joint_count)
+    return skin_sum(weights, i, joint_rotation_in, skin_translation_in, base, joint_count, v)
+
+
 @wp.kernel
 def hand_skin_vertices(
     # Model:
@@ -198,11 +222,9 @@ def hand_skin_vertices(
     tid = wp.tid()
     b = tid // vertex_count
     i = tid - b * vertex_count
-    base = b * joint_count
-    v = v_template[i] + blend_vec3(shapedirs, i, shape_in, b, shape_count)
-    if posedir_count > 0:
-        v = v + pose_corrective(posedirs, i, joint_local_rotation_in, base, joint_count)
-    vertices_out[tid] = skin_sum(weights, i, joint_rotation_in, skin_translation_in, base, joint_count, v)
+    vertices_out[tid] = skinned_vertex(i, b, v_template, shapedirs, posedirs, weights, joint_count, shape_count,
+                                       posedir_count, shape_in, joint_rotation_in, joint_local_rotation_in,
+                                       skin_translation_in)
 
 
 @wp.kernel
@@ -231,11 +253,9 @@ def hand_skin_tips(
     tips = tip_vertex_ids.shape[0]
     b = tid // tips
     i = tip_vertex_ids[tid - b * tips]
-    base = b * joint_count
-    v = v_template[i] + blend_vec3(shapedirs, i, shape_in, b, shape_count)
-    if posedir_count > 0:
-        v = v + pose_corrective(posedirs, i, joint_local_rotation_in, base, joint_count)
-    vertices_out[b * vertex_count + i] = skin_sum(weights, i, joint_rotation_in, skin_translation_in, base, joint_count, v)
+    vertices_out[b * vertex_count + i] = skinned_vertex(i, b, v_template, shapedirs, posedirs, weights, joint_count,
+                                                        shape_count, posedir_count, shape_in, joint_rotation_in,
+                                                        joint_local_rotation_in, skin_translation_in)
 
 
 @wp.kernel
