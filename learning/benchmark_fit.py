@@ -48,8 +48,8 @@ def _row_inputs(episode, row, *, preset, detector, models, head, hand, neck_mask
     """(FitInputs, FitConfig, depth prior, network seconds, start, start seconds) of one row's fit of one episode.
 
     The start (:func:`~decafsim.learning.fit_init.default_init`) reads only the keypoints, the camera and the identity,
-    which every row but ``ours_exact_keypoints`` shares: it is solved once per episode and keypoint set (the 3D
-    keypoints' inverse kinematics costs ~4 s a 30-frame episode on one core) and given each row with its own p0.
+    which every row but ``ours_exact_keypoints`` shares: it is solved once per episode and keypoint set (with 3D hand
+    keypoints, inverse kinematics included, ~2.4 s a 30-frame episode on one core) and given each row with its own p0.
     """
     from .fit_init import default_init
     from .observe import observe_episode

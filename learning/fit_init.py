@@ -25,8 +25,8 @@ def default_init(inputs, model, hand_model, *, ik_iterations: int = 200, pose_it
     valley where rotation and translation trade against each other.
     Hand: the identity ``inputs.hand_shape`` when known (else zero shape); with ``inputs.hand_keypoints3d``
     (wrist-relative 3D keypoints, MediaPipe's world landmarks in the paper) pose and rotation by inverse
-    kinematics (at most ``ik_iterations`` L-BFGS iterations on :class:`HandFK`, as the paper's optional step), else the flat
-    rest hand. Its rotation and translation per frame are then the perspective-n-point solution
+    kinematics (at most ``ik_iterations`` L-BFGS iterations on :class:`HandFK`, as the paper's optional step), else
+    the flat rest hand. Its rotation and translation per frame are then the perspective-n-point solution
     (:func:`_hand_pose`) on the observed keypoints whose place on the hand the start knows: all 21 when the
     pose came from 3D keypoints, else the six palm points (:data:`PALM_KEYPOINTS`), which move with the wrist
     alone, so that the known hand size fixes the depth. A frame with fewer than four such keypoints puts the
