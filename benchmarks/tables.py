@@ -87,17 +87,12 @@ def bench_solver(res, filt=None):
 
 
 def solver_paths(res, filt=None):
-    """The fastest path per device, scene count and constraint set, among the records timed beside Newton where there
-    are any (the table's point is the comparison; a record without Newton only where none has it)."""
-    best = {}
-    for _, r in select(res, "bench_solver_", filt):
-        if r.get("warm_start") or "_warm" in r["case"]:
-            continue  # another setting (the multipliers kept), not another path to the same frame
+    """The fastest path per device, scene count and constraint set; a record timed beside Newton before any without."""
+    best, rank = {}, lambda r: (num(r.get("newton_ms_per_frame")) is None, r["ms_per_frame"])
+    for _, r in select(res, "bench_solver_", filt):  # warm-started: another setting, not another path to the frame
         key = (DEVICE_ORDER.get(device(r), 9), device(r), int(r["scenes"]), r.get("variant"))
-        if num(r["ms_per_frame"]) is None:
-            continue
-        rank = (num(r.get("newton_ms_per_frame")) is None, r["ms_per_frame"])
-        if key not in best or rank < (num(best[key].get("newton_ms_per_frame")) is None, best[key]["ms_per_frame"]):
+        ok = num(r["ms_per_frame"]) is not None and not (r.get("warm_start") or "_warm" in r["case"])
+        if ok and (key not in best or rank(r) < rank(best[key])):
             best[key] = r
     order = sorted(best.items(), key=lambda kv: (kv[0][0], kv[0][1], kv[0][2], kv[0][3] != "full"))
     rows = [[k[1], count(k[2]), VARIANTS.get(k[3], k[3]), solver_path(r), ms(r["ms_per_frame"]),

@@ -168,3 +168,21 @@ def test_stamp_adds_what_is_missing_and_appends_into_a_file(tmp_path):
     recs = t.records(json.loads(wrapped.read_text()))
     assert (recs[0]["command"], recs[0]["commit"], recs[0]["device_name"]) == ("bench C", "7654321", "CPU"), recs
     assert t.problems({"bench_generate_cpu.json": json.loads(wrapped.read_text())}) == []
+
+
+def test_fastest_paths_prefer_records_beside_newton_and_skip_the_warm_start():
+    """solver_paths: per device, scene count and variant, the fastest record timed beside Newton wins over a faster
+    one without Newton's time; a warm-started record (another setting) is never the fastest path; the bench_solver
+    table names it warm-started."""
+    t = _tables()
+    fast_alone = _solver_record(case="head_block256s3_x64", scenes=64, ms_per_frame=10.0, newton_ms_per_frame=None,
+                                ratio=None)
+    beside = _solver_record(case="head_block256s3_x64", scenes=64, ms_per_frame=12.0)
+    warm = _solver_record(case="head_block256s3_warm_x64", scenes=64, ms_per_frame=5.0, warm_start=True,
+                          newton_ms_per_frame=None, ratio=None)
+    res = {"bench_solver_a.json": [fast_alone, warm], "bench_solver_b.json": [beside]}
+    rows = [line for line in t.solver_paths(res) if line.startswith("| CPU")]
+    assert len(rows) == 1 and "| 12.0 |" in rows[0] and "| 140.0 |" in rows[0], rows
+    alone = [line for line in t.solver_paths({"bench_solver_a.json": [fast_alone, warm]}) if line.startswith("| CPU")]
+    assert len(alone) == 1 and "| 10.0 |" in alone[0], alone  # no record beside Newton: the fastest, never the warm
+    assert t.solver_path(warm).endswith(", warm-started") and "warm" not in t.solver_path(beside)
