@@ -49,7 +49,7 @@ def _row_inputs(episode, row, *, preset, detector, models, head, hand, neck_mask
 
     The start (:func:`~decafsim.learning.fit_init.default_init`) reads only the keypoints, the camera and the identity,
     which every row but ``ours_exact_keypoints`` shares: it is solved once per episode and keypoint set (with 3D hand
-    keypoints, inverse kinematics included, ~2.4 s a 30-frame episode on one core) and given each row with its own p0.
+    keypoints, inverse kinematics included, ~1 s a 30-frame episode on one core) and given each row with its own p0.
     """
     from .fit_init import default_init
     from .observe import observe_episode

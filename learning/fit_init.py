@@ -54,54 +54,68 @@ def default_init(inputs, model, hand_model, *, ik_iterations: int = 200, pose_it
         p.hand_pose, p.hand_rotation = _hand_ik(hand_model, k3, ik_iterations, hand_shape)
         ik = np.isfinite(k3).all(axis=(1, 2))
     rest_hand = hand_model.forward64_batch(p.hand_pose, hand_shape)[1]  # [T, 21, 3], each frame's pose unrotated
+    Ks, Es = np.asarray(inputs.camera_K, np.float64), np.asarray(inputs.world_to_camera, np.float64)
+
+    def seen(kp, conf):
+        ok = (np.asarray(conf) > 0) & np.isfinite(kp).all(-1)
+        return ok if ok.sum() >= 2 else None
+
+    def point_at(t, uv, depth):
+        Rwc, twc = Es[t, :3, :3], Es[t, :3, 3]
+        return Rwc.T @ (depth * (np.linalg.inv(Ks[t]) @ np.array([uv[0], uv[1], 1.0])) - twc)
+
+    # the head: a coarse pose per frame, then one Levenberg-Marquardt solve over every frame with >= 4 landmarks
+    depth, centre, lm_seen = np.full(T, 0.6), np.tile([inputs.image_size[0] / 2, inputs.image_size[1] / 2], (T, 1)), []
     for t in range(T):
-        E, K = inputs.world_to_camera[t], inputs.camera_K[t]
-        Rwc, twc = E[:3, :3], E[:3, 3]
+        Rwc = Es[t, :3, :3]
         fwd, up = Rwc.T @ [0.0, 0.0, 1.0], Rwc.T @ [0.0, -1.0, 0.0]
         z = -fwd
         y = up - z * (up @ z)
         y /= np.linalg.norm(y)
         p.head_rotation[t] = matrix_to_axis_angle(np.stack([np.cross(y, z), y, z], axis=1))
-        Kinv, f = np.linalg.inv(K), float(K[0, 0])
-
-        def seen(kp, conf):
-            ok = (np.asarray(conf) > 0) & np.isfinite(kp).all(-1)
-            return ok if ok.sum() >= 2 else None
-
-        def point_at(uv, depth):
-            return Rwc.T @ (depth * (Kinv @ np.array([uv[0], uv[1], 1.0])) - twc)
-
         fk, ok = inputs.face_keypoints2d[t], seen(inputs.face_keypoints2d[t], inputs.face_confidence[t])
-        depth = 0.6
-        centre = np.array([inputs.image_size[0] / 2, inputs.image_size[1] / 2], np.float64)
         if ok is not None:
             s2 = np.sqrt(((fk[ok] - fk[ok].mean(0)) ** 2).sum(-1).mean())
             s3 = np.sqrt((((lms[ok] - lms[ok].mean(0))[:, :2]) ** 2).sum(-1).mean())  # the face seen from the front
-            depth = float(np.clip(f * s3 / max(s2, 1e-6), 0.1, 10.0))
-            centre = fk[ok].mean(0)
+            depth[t] = float(np.clip(float(Ks[t, 0, 0]) * s3 / max(s2, 1e-6), 0.1, 10.0))
+            centre[t] = fk[ok].mean(0)
+        lm_seen.append(ok)
         lm_ok = lms[ok].mean(0) if ok is not None else lm
-        p.head_translation[t] = point_at(centre, depth) - axis_angle_to_matrix(p.head_rotation[t]) @ (lm_ok - J0) - J0
-        if ok is not None and ok.sum() >= 4 and pose_iterations > 0:
-            w = np.asarray(inputs.face_confidence[t], np.float64) * ok
-            R, tr, _ = _rigid_pose_lm((lms - J0)[w > 0], J0, K, E, fk[w > 0], w[w > 0],
-                                      axis_angle_to_matrix(p.head_rotation[t])[None], p.head_translation[t][None],
-                                      pose_iterations)
-            R, p.head_translation[t] = R[0], tr[0]
-            p.head_rotation[t] = matrix_to_axis_angle(R)
-            depth = float(np.mean(((lms[ok] - J0) @ R.T + J0 + p.head_translation[t]) @ Rwc.T + twc, axis=0)[2])
+        p.head_translation[t] = point_at(t, centre[t], depth[t]) - axis_angle_to_matrix(p.head_rotation[t]) @ (lm_ok - J0) - J0
+    solve = [t for t in range(T) if lm_seen[t] is not None and lm_seen[t].sum() >= 4 and pose_iterations > 0]
+    if solve:
+        w = np.stack([np.asarray(inputs.face_confidence[t], np.float64) * lm_seen[t] for t in solve])
+        kp = np.nan_to_num(np.asarray(inputs.face_keypoints2d, np.float64)[solve])
+        R, tr, _ = _rigid_pose_lm(np.broadcast_to(lms - J0, (len(solve),) + lms.shape), np.broadcast_to(J0, (len(solve), 3)),
+                                  Ks[solve], Es[solve], kp, w, axis_angle_to_matrix(p.head_rotation[solve]),
+                                  p.head_translation[solve], pose_iterations)
+        for k, t in enumerate(solve):
+            p.head_rotation[t], p.head_translation[t] = matrix_to_axis_angle(R[k]), tr[k]
+            ok = lm_seen[t]
+            depth[t] = float(np.mean(((lms[ok] - J0) @ R[k].T + J0 + tr[k]) @ Es[t, :3, :3].T + Es[t, :3, 3], axis=0)[2])
+    # the hand: its keypoints' centroid on their ray at the face's depth, then one solve over every frame with >= 4
+    # keypoints whose place on the hand the start knows, from the IK's rotation or the 24 cube rotations
+    problems = []
+    for t in range(T):
         hk, okh = inputs.hand_keypoints2d[t], seen(inputs.hand_keypoints2d[t], inputs.hand_confidence[t])
         Jr = rest_hand[t]  # the hand turns rigidly about its wrist Jr[0]
         J = (Jr - Jr[0]) @ axis_angle_to_matrix(p.hand_rotation[t]).T + Jr[0]
         sel = okh if okh is not None else np.ones(21, bool)
-        uv = hk[sel].mean(0) if okh is not None else centre
-        p.hand_translation[t] = point_at(uv, depth) - J[sel].mean(0)
+        uv = hk[sel].mean(0) if okh is not None else centre[t]
+        p.hand_translation[t] = point_at(t, uv, depth[t]) - J[sel].mean(0)
         known = np.ones(21, bool) if ik[t] else np.isin(np.arange(21), PALM_KEYPOINTS)
         w = np.asarray(inputs.hand_confidence[t], np.float64) * (okh if okh is not None else False) * known
         if np.count_nonzero(w) >= 4 and pose_iterations > 0:
-            starts = [p.hand_rotation[t]] if ik[t] else [*_ROTATION_STARTS] + ([p.hand_rotation[t - 1]] if t else [])
-            p.hand_rotation[t], p.hand_translation[t] = _hand_pose(Jr - Jr[0], Jr[0], K, E, hk, w, starts,
-                                                                   p.hand_translation[t] + J[sel].mean(0),
-                                                                   int(pose_iterations))
+            problems.append((t, w, [p.hand_rotation[t]] if ik[t] else list(_ROTATION_STARTS),
+                             p.hand_translation[t] + J[sel].mean(0)))
+    best = _hand_poses(rest_hand, Ks, Es, inputs.hand_keypoints2d, problems, pose_iterations)
+    # the previous frame's solution as one more start (the turn seldom jumps between frames)
+    again = [(t, w, [best[t - 1][0]], c) for t, w, _, c in problems if not ik[t] and t - 1 in best]
+    for t, (r, tr, e) in _hand_poses(rest_hand, Ks, Es, inputs.hand_keypoints2d, again, pose_iterations).items():
+        if e < best[t][2]:
+            best[t] = (r, tr, e)
+    for t, (r, tr, _) in best.items():
+        p.hand_rotation[t], p.hand_translation[t] = r, tr
     return p
 
 
@@ -127,6 +141,37 @@ parent is the wrist, so their places depend on the hand's shape and global rotat
 _ROTATION_STARTS = _octahedral_rotations()
 
 
+def _hand_poses(rest_hand, Ks, Es, keypoints2d, problems, iterations) -> dict:
+    """The hand's rigid pose in several frames at once: ``problems`` [(frame t, weights [21], starts [axis-angle],
+    centre [3] world [m])] -> {t: (rotation [3] axis-angle about the wrist [rad], translation [3] [m], weighted squared
+    reprojection error [px^2])}, the best of each frame's starts (:func:`_hand_pose`'s solve, one
+    :func:`_rigid_pose_lm` over every (frame, start) pair)."""
+    from decafsim.assets.hand import matrix_to_axis_angle
+    from decafsim.assets.head_model import axis_angle_to_matrix
+
+    if not problems:
+        return {}
+    frame, X, pivot, K, E, kp, w, R, t = [], [], [], [], [], [], [], [], []
+    n = max(int(np.count_nonzero(weights)) for _, weights, _, _ in problems)  # the used keypoints, padded to n
+    for f, weights, starts, centre in problems:
+        offsets, pv = rest_hand[f] - rest_hand[f][0], rest_hand[f][0]
+        use = np.flatnonzero(weights > 0)
+        c = (weights[use, None] * offsets[use]).sum(0) / weights[use].sum()
+        pad = lambda a: np.concatenate([a, np.zeros((n - len(use),) + a.shape[1:])])  # noqa: E731  weight 0
+        Xf, kf, wf = pad(offsets[use]), pad(np.asarray(keypoints2d[f], np.float64)[use]), pad(weights[use])
+        for Rk in axis_angle_to_matrix(np.asarray(starts, np.float64).reshape(-1, 3)):
+            frame.append(f)
+            X.append(Xf), pivot.append(pv), K.append(Ks[f]), E.append(Es[f]), kp.append(kf), w.append(wf)
+            R.append(Rk), t.append(centre - Rk @ c - pv)
+    R, t, err = _rigid_pose_lm(np.stack(X), np.stack(pivot), np.stack(K), np.stack(E), np.stack(kp), np.stack(w),
+                               np.stack(R), np.stack(t), iterations)
+    out = {}
+    for k, f in enumerate(frame):
+        if f not in out or err[k] < out[f][2]:
+            out[f] = (matrix_to_axis_angle(R[k]), t[k], float(err[k]))
+    return out
+
+
 def _hand_pose(offsets, pivot, K, world_to_camera, keypoints, weights, starts, centre, iterations):
     """The hand's (rotation [3] axis-angle about the wrist [rad], translation [3] [m]) whose keypoints ``pivot`` +
     R ``offsets`` + t ([21, 3], ``offsets`` relative to the wrist ``pivot`` at rotation zero) project onto
@@ -134,50 +179,48 @@ def _hand_pose(offsets, pivot, K, world_to_camera, keypoints, weights, starts, c
     at once, each with the keypoints' weighted centroid placed at ``centre`` [3] world [m], and the pose of least
     reprojection error kept. Several starts because a hand seen from one view fits a mirrored palm nearly as well
     as the true one, and a start facing the wrong way stays in that valley."""
-    from decafsim.assets.hand import matrix_to_axis_angle
-    from decafsim.assets.head_model import axis_angle_to_matrix
-
-    use = weights > 0
-    c = (weights[use, None] * offsets[use]).sum(0) / weights[use].sum()
-    R = axis_angle_to_matrix(np.asarray(starts, np.float64))
-    t = centre - R @ c - pivot
-    R, t, err = _rigid_pose_lm(offsets[use], pivot, K, world_to_camera, keypoints[use], weights[use], R, t, iterations)
-    b = int(np.argmin(err))
-    return matrix_to_axis_angle(R[b]), t[b]
+    rest = (np.asarray(offsets, np.float64) + pivot)[None]
+    r, t, _ = _hand_poses(rest, np.asarray(K)[None], np.asarray(world_to_camera)[None], np.asarray(keypoints)[None],
+                          [(0, np.asarray(weights, np.float64), starts, np.asarray(centre, np.float64))], iterations)[0]
+    return r, t
 
 
 def _rigid_pose_lm(X, pivot, K, world_to_camera, keypoints, weights, R, t, iterations):
     """Levenberg-Marquardt on S rigid poses at once, with the analytic Jacobian: rotations R [S, 3, 3] and translations
-    t [S, 3] [m] such that the points R ``X`` + ``pivot`` + t (``X`` [N, 3] relative to the pivot) project through K,
-    ``world_to_camera`` onto ``keypoints`` [N, 2] px, weighted by ``weights`` [N] > 0. Rotation updates left-multiply
-    (R <- exp(d) R); per pose, a step that raises the error or puts a point behind the camera is refused and its
-    damping raised. Returns (R, t, weighted squared error [S] [px^2], inf for a pose with a point behind the camera)."""
+    t [S, 3] [m] such that the points R ``X`` + ``pivot`` + t (``X`` [S, N, 3] relative to ``pivot`` [S, 3]) project
+    through ``K`` [S, 3, 3], ``world_to_camera`` [S, 4, 4] onto ``keypoints`` [S, N, 2] px, weighted by ``weights``
+    [S, N] >= 0 (0: the point is not used). Rotation updates left-multiply (R <- exp(d) R); per pose, a step that
+    raises the error or puts a used point behind the camera is refused and its damping raised. Returns (R, t,
+    weighted squared error [S] [px^2], inf for a pose with a used point behind the camera)."""
     from decafsim.assets.head_model import axis_angle_to_matrix
 
-    Rwc, twc, sw = world_to_camera[:3, :3], world_to_camera[:3, 3], np.sqrt(weights)[None, :, None]
+    X, pivot, K, E = (np.asarray(a, np.float64) for a in (X, pivot, K, world_to_camera))
+    keypoints, weights = np.asarray(keypoints, np.float64), np.asarray(weights, np.float64)
+    Rwc, twc, sw, used = E[:, :3, :3], E[:, :3, 3], np.sqrt(weights)[..., None], weights > 0
 
     def evaluate(R, t):
-        xc = np.einsum("ij,snj->sni", Rwc, np.einsum("sij,nj->sni", R, X) + pivot + t[:, None]) + twc
-        uvw = xc @ K.T
+        xc = np.einsum("sij,snj->sni", Rwc, np.einsum("sij,snj->sni", R, X) + (pivot + t)[:, None]) + twc[:, None]
+        uvw = np.einsum("snj,sij->sni", xc, K)
         z = uvw[..., 2:3]
         z = np.where(np.abs(z) > 1e-9, z, 1e-9)
         r = (uvw[..., :2] / z - keypoints) * sw  # [S, N, 2]
-        e = np.where(np.min(xc[..., 2], axis=1) > 1e-6, (r ** 2).sum((1, 2)), np.inf)
+        e = np.where(np.where(used, xc[..., 2], np.inf).min(axis=1) > 1e-6, (r ** 2).sum((1, 2)), np.inf)
         return r, e, uvw, z
 
+    S = len(R)
     r, e, uvw, z = evaluate(R, t)
-    damping = np.full(len(R), 1e-3)
+    damping = np.full(S, 1e-3)
     for _ in range(int(iterations)):
         # d uv / d xc = (K[:2] - uv K[2]) / w ; d xc / d omega = -Rwc [R X]x ; d xc / d t = Rwc
         uv = uvw[..., :2] / z
-        duv = (K[None, None, :2] - uv[..., None] * K[2][None, None, None]) / z[..., None]  # [S, N, 2, 3]
-        duv = np.einsum("snak,kj->snaj", duv, Rwc) * sw[..., None]
-        RX = np.einsum("sij,nj->sni", R, X)
+        duv = (K[:, None, :2] - uv[..., None] * K[:, None, None, 2]) / z[..., None]  # [S, N, 2, 3]
+        duv = np.einsum("snak,skj->snaj", duv, Rwc) * sw[..., None]
+        RX = np.einsum("sij,snj->sni", R, X)
         cross = np.zeros(RX.shape + (3,))  # -[RX]x
         cross[..., 0, 1], cross[..., 0, 2], cross[..., 1, 2] = RX[..., 2], -RX[..., 1], RX[..., 0]
         cross[..., 1, 0], cross[..., 2, 0], cross[..., 2, 1] = -RX[..., 2], RX[..., 1], -RX[..., 0]
-        Jac = np.concatenate([np.einsum("snaj,snjk->snak", duv, cross), duv], axis=-1).reshape(len(R), -1, 6)
-        A, g = np.einsum("smi,smj->sij", Jac, Jac), np.einsum("smi,sm->si", Jac, r.reshape(len(R), -1))
+        Jac = np.concatenate([np.einsum("snaj,snjk->snak", duv, cross), duv], axis=-1).reshape(S, -1, 6)
+        A, g = np.einsum("smi,smj->sij", Jac, Jac), np.einsum("smi,sm->si", Jac, r.reshape(S, -1))
         step = np.linalg.solve(A + damping[:, None, None] * (np.diagonal(A, axis1=1, axis2=2)[:, :, None] * np.eye(6)
                                                              + 1e-12 * np.eye(6)), -g[..., None])[..., 0]
         Rn = axis_angle_to_matrix(step[:, :3]) @ R

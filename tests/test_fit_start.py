@@ -255,3 +255,29 @@ def test_hand_terms_do_not_move_the_head(episode, assets):
         np.testing.assert_array_equal(getattr(res[0.1], name), getattr(res[10.0], name), err_msg=name)
     moved = np.abs(res[10.0].hand_translation - res[0.1].hand_translation).max()
     assert moved > 1e-4, f"lambda_touch 0.1 and 10 moved the hand alike ({moved:.2e} m): the test checks nothing"
+
+
+def test_the_batched_pose_solve_ignores_zero_weight_points_and_solves_each_pose_alone():
+    """_rigid_pose_lm over several poses with per-pose cameras and points: points of weight 0 (the padding of
+    frames with fewer keypoints, here put behind the camera) change nothing, and each pose's solution equals its
+    solve alone to 1e-9."""
+    from decafsim.assets.head_model import axis_angle_to_matrix
+    from decafsim.learning.fit_init import _rigid_pose_lm
+
+    rng = np.random.default_rng(3)
+    K = np.array([[400.0, 0.0, 128.0], [0.0, 400.0, 128.0], [0.0, 0.0, 1.0]])
+    E = np.eye(4)
+    E[:3, 3] = [0.0, 0.0, 0.6]
+    X = rng.normal(0.0, 0.04, (3, 6, 3))
+    R_true, t_true = axis_angle_to_matrix(rng.normal(0.0, 0.4, (3, 3))), rng.normal(0.0, 0.02, (3, 3))
+    xc = np.einsum("sij,snj->sni", R_true, X) + t_true[:, None] + E[:3, 3]
+    uv = (xc @ K.T)[..., :2] / (xc @ K.T)[..., 2:]
+    R0, t0 = axis_angle_to_matrix(rng.normal(0.0, 0.1, (3, 3))) @ R_true, t_true + 0.01
+    alone = [_rigid_pose_lm(X[s:s + 1], np.zeros((1, 3)), K[None], E[None], uv[s:s + 1], np.ones((1, 6)), R0[s:s + 1],
+                            t0[s:s + 1], 30) for s in range(3)]
+    pad = lambda a, v: np.concatenate([a, np.full(a.shape[:1] + (2,) + a.shape[2:], v)], axis=1)  # noqa: E731
+    R, t, e = _rigid_pose_lm(pad(X, -10.0), np.zeros((3, 3)), np.repeat(K[None], 3, 0), np.repeat(E[None], 3, 0),
+                             pad(uv, 1e3), pad(np.ones((3, 6)), 0.0), R0, t0, 30)
+    for s in range(3):
+        assert np.isfinite(e[s]) and np.abs(R[s] - alone[s][0][0]).max() < 1e-9, (s, e[s])
+        assert np.abs(t[s] - alone[s][1][0]).max() < 1e-9 and np.abs(t[s] - t_true[s]).max() < 1e-6, s
