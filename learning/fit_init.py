@@ -65,7 +65,8 @@ def default_init(inputs, model, hand_model, *, ik_iterations: int = 200, pose_it
         return Rwc.T @ (depth * (np.linalg.inv(Ks[t]) @ np.array([uv[0], uv[1], 1.0])) - twc)
 
     # the head: a coarse pose per frame, then one Levenberg-Marquardt solve over every frame with >= 4 landmarks
-    depth, centre, lm_seen = np.full(T, 0.6), np.tile([inputs.image_size[0] / 2, inputs.image_size[1] / 2], (T, 1)), []
+    depth, lm_seen = np.full(T, 0.6), []
+    centre = np.tile([inputs.image_size[0] / 2, inputs.image_size[1] / 2], (T, 1)).astype(np.float64)
     for t in range(T):
         Rwc = Es[t, :3, :3]
         fwd, up = Rwc.T @ [0.0, 0.0, 1.0], Rwc.T @ [0.0, -1.0, 0.0]
@@ -81,18 +82,21 @@ def default_init(inputs, model, hand_model, *, ik_iterations: int = 200, pose_it
             centre[t] = fk[ok].mean(0)
         lm_seen.append(ok)
         lm_ok = lms[ok].mean(0) if ok is not None else lm
-        p.head_translation[t] = point_at(t, centre[t], depth[t]) - axis_angle_to_matrix(p.head_rotation[t]) @ (lm_ok - J0) - J0
+        R0 = axis_angle_to_matrix(p.head_rotation[t])
+        p.head_translation[t] = point_at(t, centre[t], depth[t]) - R0 @ (lm_ok - J0) - J0
     solve = [t for t in range(T) if lm_seen[t] is not None and lm_seen[t].sum() >= 4 and pose_iterations > 0]
     if solve:
         w = np.stack([np.asarray(inputs.face_confidence[t], np.float64) * lm_seen[t] for t in solve])
         kp = np.nan_to_num(np.asarray(inputs.face_keypoints2d, np.float64)[solve])
-        R, tr, _ = _rigid_pose_lm(np.broadcast_to(lms - J0, (len(solve),) + lms.shape), np.broadcast_to(J0, (len(solve), 3)),
-                                  Ks[solve], Es[solve], kp, w, axis_angle_to_matrix(p.head_rotation[solve]),
+        n = len(solve)
+        R, tr, _ = _rigid_pose_lm(np.broadcast_to(lms - J0, (n,) + lms.shape), np.broadcast_to(J0, (n, 3)), Ks[solve],
+                                  Es[solve], kp, w, axis_angle_to_matrix(p.head_rotation[solve]),
                                   p.head_translation[solve], pose_iterations)
         for k, t in enumerate(solve):
             p.head_rotation[t], p.head_translation[t] = matrix_to_axis_angle(R[k]), tr[k]
             ok = lm_seen[t]
-            depth[t] = float(np.mean(((lms[ok] - J0) @ R[k].T + J0 + tr[k]) @ Es[t, :3, :3].T + Es[t, :3, 3], axis=0)[2])
+            world = (lms[ok] - J0) @ R[k].T + J0 + tr[k]
+            depth[t] = float(np.mean(world @ Es[t, :3, :3].T + Es[t, :3, 3], axis=0)[2])
     # the hand: its keypoints' centroid on their ray at the face's depth, then one solve over every frame with >= 4
     # keypoints whose place on the hand the start knows, from the IK's rotation or the 24 cube rotations
     problems = []
