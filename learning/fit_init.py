@@ -246,8 +246,8 @@ def _hand_ik(hand_model, keypoints3d, iterations, shape=None):
     1e-4 |theta|^2 [rad^2], through :class:`HandFK` with the keypoints-only kinematics. The frames are independent and
     share only the line search, so a converged frame's solution does not depend on the others (within 0.05 mm at 200
     iterations, 0.4 mm at 100: tests/test_fit_start.py). On exact keypoints of the paper preset's test episodes 100
-    iterations leave 0.04-1.0 mm of keypoint error (~0.35 s a 30-frame episode on one core); the 150 Adam steps used
-    before left 10-21 mm, and Adam needed 2,000 for 0.04-1.1 mm.
+    iterations leave 0.04-1.0 mm of keypoint error (~0.35 s a 30-frame episode on one core); 150 Adam steps on the
+    same loss leave 10-21 mm, and Adam needs 2,000 for 0.04-1.1 mm.
     """
     from decafsim.assets.hand_kinematics import HandKinematics
 
