@@ -10,29 +10,34 @@ vertices (:class:`decafsim.solvers.xpbd.shared_layout.BlockHalo`) wait for their
 (``dataflow``); where the residual is recorded or the capsules and hand tables do not fit shared memory
 (``shared_contact``), an acquire / release grid barrier per iteration takes its place. The sums are the Jacobi
 launches' in their order; each vertex's state and each element's multipliers stay in registers. Built with CUDA's
-fast math (3.7e-9 m from the CPU on the press check). CUDA only, forward only, for meshes whose blocks are all
-resident at once; what was tried and measured on the way: docs/design/solver.md.
+fast math (3.7e-9 m from the CPU on the press check). With ``warm_start`` (the dataflow form) the multipliers are
+kept, and each substep starts with their forces' move at the substep's start, exchanged and gathered as an
+iteration's corrections, then a contact pass (kernels/xpbd_warm.py; the JACOBI launches' warm start in one kernel).
+CUDA only, forward only, for meshes whose blocks are all resident at once; what was tried and measured on the way:
+docs/design/solver.md.
 """
 
 import warp as wp
 
 from decafsim.kernels.grid_barrier import grid_barrier_acq_rel
 from decafsim.kernels.xpbd_block import block_sync
-from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, capsules_now_strided, contact_mesh
-from decafsim.kernels.xpbd_group import group_friction, group_hand_contact, strided_stretch_residual
-from decafsim.kernels.xpbd_lanes import cycle_clock, group_sum3
-from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums, needs_exact_contact, plane_push
+from decafsim.kernels.xpbd_contact import NOW_STRIDE, SOURCE_NONE, capsules_now_strided
+from decafsim.kernels.xpbd_gather_tiles import shared_tiles
+from decafsim.kernels.xpbd_group import group_friction, strided_stretch_residual
+from decafsim.kernels.xpbd_lanes import cycle_clock
+from decafsim.kernels.xpbd_planes import contact_plane, hand_plane_sums
 from decafsim.kernels.xpbd_integrate import predict_vertex
 from decafsim.kernels.xpbd_frame import capsule_sweep_box, element_alpha, padded_hand_box
 from decafsim.kernels.tagged_positions import tagged_store, tagged_wait
-from decafsim.kernels.xpbd_element import element_correction
+from decafsim.kernels.xpbd_element import element_correction, element_force, element_stiffness_diag
 from decafsim.kernels.xpbd_track import track_correction
+from decafsim.kernels.xpbd_warm import warm_scale_of, warm_start_move
 
 wp.set_module_options({"enable_backward": False})
 
 
 def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, shared_contact: bool,
-                        profile: bool = False, dataflow: int = 0):
+                        profile: bool = False, dataflow: int = 0, warm_start: bool = False):
     T = int(block_threads)
     TILE = int(tile_entries)
     CONTACT = bool(shared_contact)  # the contact's capsules and hand tables in shared memory
@@ -40,6 +45,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
     # block makes the substep's capsules itself, so it needs them in shared memory
     DATAFLOW = bool(dataflow) and CONTACT
     POS_TILE = int(dataflow) if DATAFLOW else 1  # the block's own and halo positions (decafsim.solvers.xpbd.shared_layout.BlockHalo)
+    WARM = bool(warm_start) and DATAFLOW  # kept multipliers (kernels/xpbd_warm.py); the dataflow form only
     BUFFERS = 2 if DATAFLOW else 1  # the tile and the capsules double-buffered: no __syncthreads before a rewrite
     TILE_ALL = BUFFERS * TILE
     CAPSULE_TILE = BUFFERS * int(NOW_STRIDE) * MAX_SHARED_CAPSULES if CONTACT else 1
@@ -48,79 +54,14 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
     barrier = grid_barrier_acq_rel
     PROFILE = bool(profile)  # per-warp cycles of each phase into residual_out (benchmarks/gpu/phase_profile.py)
     WARPS = (T + 31) // 32
-    tile_type = wp.tile(dtype=wp.vec3, shape=(TILE_ALL,), storage="shared")
-    capsule_tile = wp.tile(dtype=wp.vec4, shape=(CAPSULE_TILE,), storage="shared")
-    box_tile = wp.tile(dtype=wp.vec3, shape=(BOX_TILE,), storage="shared")  # hand_lo, then hand_hi
-    int_tile = wp.tile(dtype=wp.int32, shape=(INT_TILE,), storage="shared")  # capsule start, count; scene's hand start, count
-    float_tile = wp.tile(dtype=float, shape=(FLOAT_TILE,), storage="shared")  # smooth, thickness
-    plane_tile = wp.tile(dtype=wp.vec4, shape=(T,), storage="shared")  # each thread's copy of its vertex's plane
-    mode_tile = wp.tile(dtype=wp.int32, shape=(T,), storage="shared")
-    slot_tile = wp.tile(dtype=float, shape=(T,), storage="shared")
-    pos_tile = wp.tile(dtype=wp.vec3, shape=(POS_TILE,), storage="shared")
-
-    # stores into and array views of the shared tiles, without the barrier of Warp's tile assignment
-    @wp.func_native("t.data.ptr[i] = v;\n")
-    def capsule_store(t: capsule_tile, i: int, v: wp.vec4): ...
-
-    @wp.func_native("return wp::array_t<wp::vec4>(t.data.ptr, n);\n")
-    def capsule_view(t: capsule_tile, n: int) -> wp.array(dtype=wp.vec4): ...
-
-    @wp.func_native("t.data.ptr[i] = v;\n")
-    def box_store(t: box_tile, i: int, v: wp.vec3): ...
-
-    @wp.func_native("return wp::array_t<wp::vec3>(t.data.ptr + offset, n);\n")
-    def box_view(t: box_tile, offset: int, n: int) -> wp.array(dtype=wp.vec3): ...
-
-    @wp.func_native("t.data.ptr[i] = v;\n")
-    def int_store(t: int_tile, i: int, v: int): ...
-
-    @wp.func_native("return wp::array_t<int>(t.data.ptr + offset, n);\n")
-    def int_view(t: int_tile, offset: int, n: int) -> wp.array(dtype=wp.int32): ...
-
-    @wp.func_native("t.data.ptr[i] = v;\n")
-    def float_store(t: float_tile, i: int, v: float): ...
-
-    @wp.func_native("return wp::array_t<float>(t.data.ptr + offset, n);\n")
-    def float_view(t: float_tile, offset: int, n: int) -> wp.array(dtype=float): ...
-
-    # each thread's own slot of the plane tiles (it reads back only what it wrote: no barrier); the planes live in
-    # shared memory, not registers, which the kernel's cap already spills
-    @wp.func_native("t.data.ptr[i] = v;\n")
-    def plane_store(t: plane_tile, i: int, v: wp.vec4): ...
-
-    @wp.func_native("return t.data.ptr[i];\n")
-    def plane_load(t: plane_tile, i: int) -> wp.vec4: ...
-
-    @wp.func_native("t.data.ptr[i] = v;\n")
-    def mode_store(t: mode_tile, i: int, v: int): ...
-
-    @wp.func_native("t.data.ptr[i] = v;\n")
-    def float_slot_store(t: slot_tile, i: int, v: float): ...
-
-    @wp.func_native("return t.data.ptr[i];\n")
-    def float_slot_load(t: slot_tile, i: int) -> float: ...
-
-    @wp.func_native("return t.data.ptr[i];\n")
-    def mode_load(t: mode_tile, i: int) -> int: ...
-
-    # element access without the barrier that Warp's tile element assignment adds
-    @wp.func_native("auto& e = t.data.ptr[i];\ne[0] = v[0];\ne[1] = v[1];\ne[2] = v[2];\n")
-    def tile_store(t: tile_type, i: int, v: wp.vec3): ...
-
-    @wp.func_native("return t.data.ptr[i];\n")
-    def tile_load(t: tile_type, i: int) -> wp.vec3: ...
-
-    @wp.func_native("auto& e = t.data.ptr[i];\ne[0] = v[0];\ne[1] = v[1];\ne[2] = v[2];\n")
-    def pos_store(t: pos_tile, i: int, v: wp.vec3): ...
-
-    @wp.func_native("return t.data.ptr[i];\n")
-    def pos_load(t: pos_tile, i: int) -> wp.vec3: ...
-
-    @wp.func
-    def pos_at(t: pos_tile, i: int):
-        if i < 0:
-            return wp.vec3(0.0, 0.0, 0.0)
-        return pos_load(t, i)
+    tl = shared_tiles(T, TILE_ALL, CAPSULE_TILE, BOX_TILE, INT_TILE, FLOAT_TILE, POS_TILE)  # the tiles' accessors
+    (capsule_store, capsule_view, box_store, box_view, int_store, int_view, float_store, float_view, plane_store,
+     plane_load, mode_store, float_slot_store, float_slot_load, mode_load, tile_store, tile_load, pos_store,
+     pos_load, pos_at, slot_store4, slot_sum, vertex_contact) = (
+        tl.capsule_store, tl.capsule_view, tl.box_store, tl.box_view, tl.int_store, tl.int_view,
+        tl.float_store, tl.float_view, tl.plane_store, tl.plane_load, tl.mode_store, tl.float_slot_store,
+        tl.float_slot_load, tl.mode_load, tl.tile_store, tl.tile_load, tl.pos_store, tl.pos_load, tl.pos_at,
+        tl.slot_store4, tl.slot_sum, tl.vertex_contact)
 
     def solve_frame_shared(
         # Model:
@@ -171,6 +112,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         record: int,
         hand_count: int,
         capsule_count: int,
+        warm_gain: float,
         # Control:
         pin_target0: wp.array[wp.vec3],
         pin_target1: wp.array[wp.vec3],
@@ -192,6 +134,7 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         acc: wp.array[float],
         src: wp.array[wp.int32],
         lam_track: wp.array[float],
+        lam_io: wp.array[wp.vec2],
         residual_out: wp.array[float],
         capsule_now: wp.array[wp.vec4],
         sync: wp.array[wp.int32],
@@ -211,7 +154,8 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         before it), each thread's element compliance from the stiffness at the frame's start, the ``blk_*`` arrays of a
         :class:`decafsim.solvers.xpbd.shared_layout.SharedLayout` (``threads`` = blocks x the compiled block size);
         with ``shared_contact`` each block makes the hands' boxes (else ``hand_lo`` / ``hand_hi``). ``acc``, ``src``
-        and ``lam_track`` get the last substep's values. With ``dataflow`` the blocks exchange positions through
+        and ``lam_track`` get the last substep's values. Built with ``warm_start`` the element multipliers ``lam_io``
+        and ``lam_track`` are read at the frame's start and written at its end. With ``dataflow`` the blocks exchange positions through
         ``tagged`` ([8 N] words, kernels/tagged_positions.py) and ``block_version[b]`` ([blocks], zero at first)
         holds the last version block b wrote (the next frame goes on from it)."""
         tid = wp.tid()
@@ -340,6 +284,22 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
         hv0 = blk_halo_start[b]
         hv1 = blk_halo_start[b + 1]
         n_own = kv1 - kv0
+        fw = wp.vec3(0.0, 0.0, 0.0)  # warm start: the vertex's summed multiplier forces at the substep's start
+        if wp.static(WARM):
+            # the kept multipliers, and the vertex's scale s_i of the warm start's move (kernels/xpbd_warm.py) from
+            # D_i at the frame's start: the tracking's share and its elements' terms, gathered like corrections
+            wsh = wp.tile_zeros(shape=T, dtype=float, storage="shared")
+            lt = lam_track[vi]
+            if has_el:
+                lam = lam_io[c]
+                gd = element_stiffness_diag(e, q_in[i1], q_in[i2], q_in[i3], q_in[i4], comp * inv_h2)
+                slot_store4(sh, toff, slot, wp.vec3(gd[0], 0.0, 0.0), wp.vec3(gd[1], 0.0, 0.0), wp.vec3(gd[2], 0.0, 0.0),
+                            wp.vec3(gd[3], 0.0, 0.0))
+            block_sync()
+            dd = slot_sum(sh, toff, j0, j1, lane, lanes)[0] + warm_scale_of(track_weight[vi], track_compliance[vi],
+                                                                            inv_h2, warm_gain)
+            float_slot_store(wsh, t, 1.0 / (1.0 + elem_inv_mass[vi] * dd / warm_gain))  # Jacobi: the split mass
+            toff = TILE - toff
         # profile: cycles in the element phase, the gather, tracking, the hand contact, the iteration's
         # store and barrier, each substep's start (predict, capsules, barrier, copy), friction, the frame
         c_el = wp.int64(0)
@@ -361,12 +321,31 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             s = float(sub + 1) / float(substeps)
             base = (sub % 2) * NOW_STRIDE * capsule_count
             x = p
-            p = predict_vertex(vi, x, v, inv_mass, pinned, gravity, h, s, pin_target0, pin_target1)
-            if wp.static(DATAFLOW):
+            if wp.static(WARM):
+                # every element's multiplier forces at the substep's start x (its vertices' positions exchanged as
+                # an iteration's are), summed per vertex in the tile's next half
                 ver += 1
                 if active and lane == 0:
-                    tagged_store(tagged, vertex_count, vi, ver, p)
-                    pos_store(xsh, g, p)
+                    tagged_store(tagged, vertex_count, vi, ver, x)
+                    pos_store(xsh, g, x)
+                for kh in range(hv0 + t, hv1, T):
+                    pos_store(xsh, n_own + kh - hv0, tagged_wait(tagged, vertex_count, blk_halo[kh], ver, sync))
+                block_sync()
+                if has_el:
+                    f1, f2, f3, f4 = element_force(e, pos_at(xsh, loc[0]), pos_at(xsh, loc[1]), pos_at(xsh, loc[2]),
+                                                   pos_at(xsh, loc[3]), inv_mass[i1], inv_mass[i2], inv_mass[i3],
+                                                   inv_mass[i4], lam)
+                    slot_store4(sh, toff, slot, f1, f2, f3, f4)
+                block_sync()
+                fw = slot_sum(sh, toff, j0, j1, lane, lanes)
+                toff = TILE - toff
+            p = predict_vertex(vi, x, v, inv_mass, pinned, gravity, h, s, pin_target0, pin_target1)
+            if wp.static(DATAFLOW):
+                if not wp.static(WARM):  # (warm: stored after the warm start's move, below)
+                    ver += 1
+                    if active and lane == 0:
+                        tagged_store(tagged, vertex_count, vi, ver, p)
+                        pos_store(xsh, g, p)
             elif active and lane == 0:
                 if parity == 1:
                     q_alt[vi] = p
@@ -374,8 +353,9 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                     q[vi] = p
             ac = float(0.0)
             sr = int(SOURCE_NONE)
-            lt = float(0.0)
-            lam = wp.vec2(0.0, 0.0)
+            if not wp.static(WARM):  # the multipliers restart every substep
+                lt = float(0.0)
+                lam = wp.vec2(0.0, 0.0)
             alpha = comp * inv_h2
             caps = capsule_now
             cbase = base
@@ -407,6 +387,22 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             pl0, pmode0 = contact_plane(p, w, ps, n_in, md)
             plane_store(psh, t, pl0)
             mode_store(msh, t, pmode0)
+            if wp.static(WARM):
+                # the move by the multipliers' forces (with the prediction's gravity, scaled alike), then one contact
+                # pass without the tracking; the predicted positions go to the neighbours from here
+                tr = plane_load(tsh, t)
+                fm, held = warm_start_move(fw, x, w, tr[3], lt, wp.vec3(tr[0], tr[1], tr[2]), float_slot_load(wsh, t),
+                                           pl0, pmode0, gravity, h)
+                p = p + fm
+                if w > 0.0:
+                    p, ac, sr = vertex_contact(p, ac, sr, held, pl0, pmode0, active, vi, scene, lane, lanes, cbase,
+                                               s_hand_start, s_hand_count, h_cap_start, h_cap_count, h_smooth, h_thick,
+                                               h_lo, h_hi, caps, mesh, mesh_thickness, mesh_max_dist, mesh_rest,
+                                               mesh_clearance)
+                ver += 1
+                if active and lane == 0:
+                    tagged_store(tagged, vertex_count, vi, ver, p)
+                    pos_store(xsh, g, p)
             if wp.static(PROFILE):
                 t_b = cycle_clock()
                 c_su += t_b - t_a
@@ -441,24 +437,13 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                 if has_el:
                     d1, d2, d3, d4, dl = element_correction(e, x1, x2, x3, x4, w1, w2, w3, w4, rest, alpha, lam)
                     lam = lam + dl
-                    if slot[0] >= 0:
-                        tile_store(sh, toff + slot[0], d1)
-                    if slot[1] >= 0:
-                        tile_store(sh, toff + slot[1], d2)
-                    if slot[2] >= 0:
-                        tile_store(sh, toff + slot[2], d3)
-                    if slot[3] >= 0:
-                        tile_store(sh, toff + slot[3], d4)
+                    slot_store4(sh, toff, slot, d1, d2, d3, d4)
                 block_sync()
                 if wp.static(PROFILE):
                     t_b = cycle_clock()
                     c_el += t_b - t_a
                     t_a = t_b
-                dsum = wp.vec3(0.0, 0.0, 0.0)
-                for j in range(j0 + lane, j1, lanes):
-                    dsum = dsum + tile_load(sh, toff + j)
-                dsum = group_sum3(dsum, lanes)
-                p = p + dsum * ic
+                p = p + slot_sum(sh, toff, j0, j1, lane, lanes) * ic
                 if wp.static(PROFILE):
                     t_b = cycle_clock()
                     c_ga += t_b - t_a
@@ -471,23 +456,10 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
                     c_tr += t_b - t_a
                     t_a = t_b
                 if w > 0.0:
-                    pl = plane_load(psh, t)
-                    pmode = mode_load(msh, t)
-                    if pmode >= 0:
-                        dp, removed = plane_push(p, pl)
-                        if removed != 0.0:
-                            p = p + dp
-                            ac = ac + removed
-                            sr = pmode
-                    elif active and needs_exact_contact(p, pl, pmode):  # rare: the hands' boxes from shared memory
-                        dp, dacc, sr = group_hand_contact(
-                            p, sr, scene, lane, lanes, cbase, s_hand_start, s_hand_count, h_cap_start,
-                            h_cap_count, h_smooth, h_thick, h_lo, h_hi, caps,
-                        )
-                        p = p + dp
-                        ac = ac + dacc
-                    if mesh != wp.uint64(0) and wp.length(p - mesh_rest[vi]) > mesh_clearance[vi]:
-                        p, ac, sr = contact_mesh(p, ac, sr, mesh, mesh_thickness, mesh_max_dist)
+                    p, ac, sr = vertex_contact(p, ac, sr, 0.0, plane_load(psh, t), mode_load(msh, t), active, vi, scene,
+                                               lane, lanes, cbase, s_hand_start, s_hand_count, h_cap_start, h_cap_count,
+                                               h_smooth, h_thick, h_lo, h_hi, caps, mesh, mesh_thickness, mesh_max_dist,
+                                               mesh_rest, mesh_clearance)
                 if wp.static(PROFILE):
                     t_b = cycle_clock()
                     c_co += t_b - t_a
@@ -555,9 +527,13 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
             acc[vi] = ac
             src[vi] = sr
             lam_track[vi] = lt
+        if wp.static(WARM):
+            if has_el:  # (an element of two blocks is evaluated in both, to the same bits)
+                lam_io[c] = lam
 
     suffix = (f"_t{T}" + (f"_s{TILE}" if TILE != T else "") + ("_c" if CONTACT else "") + ("_profile" if PROFILE else "")
-              + (f"_dataflow{POS_TILE}" if DATAFLOW else "") + (f"_r{int(max_registers)}" if max_registers else ""))
+              + (f"_dataflow{POS_TILE}" if DATAFLOW else "") + ("_warm" if WARM else "")
+              + (f"_r{int(max_registers)}" if max_registers else ""))
     options = {"name": "solve_frame_shared" + suffix, "module": "unique", "enable_backward": False,
                "module_options": {"fast_math": True}}
     if max_registers:
@@ -578,7 +554,7 @@ MAX_SHARED_HANDS = 16
 
 
 def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, shared_contact: bool = False,
-                  profile: bool = False, dataflow: int = 0):
+                  profile: bool = False, dataflow: int = 0, warm_start: bool = False):
     """The persistent kernel for blocks of ``block_threads`` (a multiple of 32 in [32, 1024]) threads and a tile of
     ``tile_entries`` incidences, compiled with at most ``max_registers`` registers per thread (its own module,
     compiled when first used). ``shared_contact``: each substep's capsules and the hand tables in shared memory
@@ -587,13 +563,17 @@ def shared_kernel(block_threads: int, tile_entries: int, max_registers=None, sha
     (:data:`PROFILE_SLOTS`) to ``residual_out`` instead of residuals (``record`` 0; for
     ``benchmarks/gpu/phase_profile.py``). ``dataflow`` > 0 (with ``shared_contact``): the shared position tile's
     entries (:attr:`decafsim.solvers.xpbd.shared_layout.BlockHalo.capacity`) and tagged positions instead of grid
-    barriers; 0: a grid barrier per iteration."""
+    barriers; 0: a grid barrier per iteration. ``warm_start`` (the dataflow form only): the multipliers kept from
+    substep to substep and frame to frame, each substep starting with their forces' move (kernels/xpbd_warm.py)."""
     if not 32 <= int(block_threads) <= 1024 or int(block_threads) % 32:
         raise ValueError(f"shared kernel: block_threads must be a multiple of 32 in [32, 1024], got {block_threads!r}")
     if not 1 <= int(tile_entries) <= 4096:
         raise ValueError(f"shared kernel: tile_entries must be in [1, 4096], got {tile_entries!r}")
+    dataflow = int(dataflow) if shared_contact else 0
+    if warm_start and not dataflow:
+        raise ValueError("shared kernel: warm_start needs the dataflow form (shared_contact and dataflow > 0)")
     key = (int(block_threads), int(tile_entries), None if max_registers is None else int(max_registers),
-           bool(shared_contact), bool(profile), int(dataflow) if shared_contact else 0)
+           bool(shared_contact), bool(profile), dataflow, bool(warm_start))
     if key not in _KERNELS:
         _KERNELS[key] = _make_shared_kernel(*key)
     return _KERNELS[key]

@@ -25,24 +25,26 @@ def test_blocks_per_sm_follows_the_drivers_limits():
     assert got == [1, 0, 1, 1], got
 
 
-@pytest.mark.parametrize("threads, tile, contact, dataflow, profile, name", [
-    (192, 544, True, 128, False, "solve_frame_shared_t192_s544_c_dataflow128"),
-    (192, 544, True, 0, False, "solve_frame_shared_t192_s544_c"),
-    (192, 544, False, 0, False, "solve_frame_shared_t192_s544"),
-    (192, 544, True, 128, True, "solve_frame_shared_t192_s544_c_profile_dataflow128")])
-def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, contact, dataflow, profile, name):
+@pytest.mark.parametrize("threads, tile, contact, dataflow, profile, warm, name", [
+    (192, 544, True, 128, False, False, "solve_frame_shared_t192_s544_c_dataflow128"),
+    (192, 544, True, 0, False, False, "solve_frame_shared_t192_s544_c"),
+    (192, 544, False, 0, False, False, "solve_frame_shared_t192_s544"),
+    (192, 544, True, 128, True, False, "solve_frame_shared_t192_s544_c_profile_dataflow128"),
+    (192, 544, True, 128, False, True, "solve_frame_shared_t192_s544_c_dataflow128_warm")])
+def test_shared_kernel_compiles_for_sm90_within_its_blocks_cap(threads, tile, contact, dataflow, profile, warm, name):
     """kernels/xpbd_gather_shared.py as the solver builds it for the default head on an H100 (the element layout's
     128 blocks of 192 threads, a tile of 544 incidences, 4 lanes, uncapped at register_cap's share; the acquire /
     release grid barrier and CUDA's fast math): the dataflow form (tagged positions, kernels/tagged_positions.py)
     with the contact's capsules and hand tables in shared memory, the grid-barrier form the solver runs while it
     records the residual, the form reading the contact tables from global memory (a model with more capsules,
-    hands or scenes), and the dataflow form with per-warp cycle counters (benchmarks/gpu/phase_profile.py); its
-    registers must let the block launch."""
+    hands or scenes), the dataflow form with per-warp cycle counters (benchmarks/gpu/phase_profile.py) and the
+    dataflow form with warm-started multipliers; its registers must let the block launch."""
     from decafsim.kernels.xpbd_gather_shared import shared_kernel
     from decafsim.solvers.xpbd.launch import register_cap
 
     cap = register_cap(threads)
-    kernel = shared_kernel(threads, tile, cap if cap < 255 else None, contact, profile=profile, dataflow=dataflow)
+    kernel = shared_kernel(threads, tile, cap if cap < 255 else None, contact, profile=profile, dataflow=dataflow,
+                           warm_start=warm)
     counts = {k: v for k, v in _cubin_registers(kernel.module).items() if k.endswith("_cuda_kernel_forward")}
     assert len(counts) == 1 and next(iter(counts)).startswith(name), sorted(counts)
     regs = next(iter(counts.values()))
@@ -83,12 +85,13 @@ def _arg_matches(arg_type, value):
     return length is not None and len(value) == length
 
 
-@pytest.mark.parametrize("record_residual", [False, True])
-def test_shared_kernel_launch_arguments_match_its_signature(monkeypatch, record_residual):
+@pytest.mark.parametrize("record_residual, warm", [(False, False), (True, False), (False, True)])
+def test_shared_kernel_launch_arguments_match_its_signature(monkeypatch, record_residual, warm):
     """The solver's launch of the shared-memory persistent kernel passes, in order, one value of the
     right type per parameter (a mismatch is an error only at launch, on a GPU). The step runs on CPU
     with the kernel layout an H100 would get (the solver set up as PERSISTENT would be on CUDA) and
-    ``wp.launch`` recorded instead of executed."""
+    ``wp.launch`` recorded instead of executed. Warm-started, the kernel reads and writes the output state's
+    multipliers (the input state's copied there first) with the solver's gain."""
     from decafsim.sim.scene import SceneBuilder
     from decafsim.solvers import SolverXPBD
     from decafsim.solvers.xpbd.launch import persistent_layout, vertex_incidences
@@ -99,7 +102,7 @@ def test_shared_kernel_launch_arguments_match_its_signature(monkeypatch, record_
     b.add_head(V, F, stiffness=0.5, pinned=np.arange(len(V)) < 24, track_weight=0.1)
     b.add_hand(2)
     m = b.finalize("cpu")
-    solver = SolverXPBD(m, schedule="jacobi", record_residual=record_residual)  # PERSISTENT is CUDA only
+    solver = SolverXPBD(m, schedule="jacobi", record_residual=record_residual, warm_start=warm)  # PERSISTENT: CUDA only
     start, code = vertex_incidences(m.elem_idx_host, m.vertex_count)
     solver._layout = persistent_layout(m.elem_idx_host, start, code, m.rest_q.numpy(), m.scene_vertex_start.numpy(),
                                        sm_count=132)
@@ -112,7 +115,9 @@ def test_shared_kernel_launch_arguments_match_its_signature(monkeypatch, record_
     c = m.control()
     c.set_hand([[0.02, 0.01, 0.02], [0.02, 0.02, 0.02]], [[0.02, 0.02, 0.02], [0.02, 0.03, 0.02]], [[0.005, 0.005]] * 2)
     solver.check_finite = False
-    solver.step(m.state(), m.state(), c, 0.02)
+    state_in, state_out = m.state(), m.state()
+    state_in.multipliers.fill_(wp.vec2(0.5, -0.25))
+    solver.step(state_in, state_out, c, 0.02)
     shared = [(k, v) for k, v in launches if k.key.startswith("solve_frame_shared")]
     assert len(shared) == 1, f"one shared-kernel launch per frame, got {[k.key for k, _ in launches]}"
     kernel, values = shared[0]
@@ -125,6 +130,14 @@ def test_shared_kernel_launch_arguments_match_its_signature(monkeypatch, record_
     got = dict(zip(names, values))
     assert got["elem_inv_mass"] is m.split_inv_mass and got["inv_mass"] is m.inv_mass, \
         "the elements take the split inverse masses, the vertices their own"
+    assert kernel.key.endswith("_warm") == warm and ("_dataflow" in kernel.key) != record_residual, kernel.key
+    if warm:
+        assert got["lam_io"] is state_out.multipliers and got["lam_track"] is state_out.track_multipliers
+        assert got["warm_gain"] == solver.warm_start_gain
+        assert np.array_equal(state_out.multipliers.numpy(), state_in.multipliers.numpy()), \
+            "the input state's multipliers are the kernel's start"
+    else:
+        assert got["lam_io"] is solver._lam and got["lam_track"] is solver._lam_track
 
 
 def test_forward_only_pass_kernels_build_for_sm90_without_adjoints():

@@ -117,41 +117,25 @@ def test_choose_xpbd_follows_the_documented_table(requested, cuda, scenes, grad,
     assert len(calls) == int(considered), f"persistent_fit called {len(calls)} times"
 
 
-def _xpbd_warm_table(requested, cuda, scenes, grad):
-    """docs/solver.md's rule for ``warm_start=True``: every schedule but PERSISTENT; a differentiable model as without
-    it (COLOURED or JACOBI, taped); AUTO: SEQUENTIAL on the CPU, on CUDA BLOCK from 64 scenes on and COLOURED below."""
-    S = Schedule
-    if grad:
-        return {S.AUTO: S.COLOURED, S.COLOURED: S.COLOURED, S.JACOBI: S.JACOBI}.get(requested, "error")
-    if requested is S.PERSISTENT or (requested is S.SEQUENTIAL and cuda):
-        return "error"
-    if requested is S.AUTO:
-        return (S.BLOCK if scenes >= 64 else S.COLOURED) if cuda else S.SEQUENTIAL
-    return requested
-
-
-WARM_CASES = list(itertools.product(Schedule, (False, True), (1, 63, 64), (False, True)))
-
-
-@pytest.mark.parametrize("requested, cuda, scenes, grad", WARM_CASES,
-                         ids=[f"{r.value}-{'cuda' if c else 'cpu'}-x{n}-{'grad' if g else 'fwd'}" for r, c, n, g in WARM_CASES])
-def test_choose_xpbd_with_warm_start_follows_the_documented_rule(requested, cuda, scenes, grad):
-    """With warm-started multipliers every request lands on the documented schedule or is refused in one line naming
-    why (a one-launch schedule for a taped model, the persistent kernel, SEQUENTIAL on CUDA); the persistent kernel's
-    fit is never computed."""
+@pytest.mark.parametrize("requested, cuda, scenes, grad, fits", XPBD_CASES,
+                         ids=[f"{r.value}-{'cuda' if c else 'cpu'}-x{n}-{'grad' if g else 'fwd'}-{'fits' if f else 'nofit'}"
+                              for r, c, n, g, f in XPBD_CASES])
+def test_choose_xpbd_with_warm_start_follows_the_same_table(requested, cuda, scenes, grad, fits):
+    """With warm-started multipliers every schedule runs (PERSISTENT where its fit, which then also asks for the
+    dataflow form, admits it): the same choice or the same refusal as without, the reason saying "warm start"."""
     def fit():
-        raise AssertionError("persistent_fit called with warm_start")
+        return fits, "WHY-FIT" if fits else "WHY-NOT"
 
-    want = _xpbd_warm_table(requested, cuda, scenes, grad)
-    kw = dict(device_is_cuda=cuda, scene_count=scenes, requires_grad=grad, persistent_fit=fit, warm_start=True)
+    want = _xpbd_table(requested, cuda, scenes, grad, fits)
+    kw = dict(device_is_cuda=cuda, scene_count=scenes, requires_grad=grad, persistent_fit=fit)
     if want == "error":
-        with pytest.raises(SolverError) as err:
-            choose_xpbd(requested, **kw)
-        msg = str(err.value)
-        assert "\n" not in msg and ("requires_grad" in msg if grad else "'block'" in msg), msg
+        for warm in (False, True):
+            with pytest.raises(SolverError):
+                choose_xpbd(requested, **kw, warm_start=warm)
     else:
-        got, reason = choose_xpbd(requested, **kw)
-        assert got is want and ("differentiable" if grad else "warm start") in reason, (got, want, reason)
+        got, reason = choose_xpbd(requested, **kw, warm_start=True)
+        assert got is want and reason.endswith(", warm start"), (got, want, reason)
+        assert reason == choose_xpbd(requested, **kw)[1] + ", warm start", reason
 
 
 def test_block_starts_at_64_scenes():
@@ -232,11 +216,12 @@ def test_auto_falls_back_to_coloured_where_the_persistent_layout_does_not_fit():
     assert sorted(lay.vertex.tolist()) == list(range(m.vertex_count)), "every vertex in one block"
     assert persistent_layout(*args, sm_count=4) is None, "5,184 vertices do not fit 4 blocks"
 
-    def fit_on(sm_count):
+    def fit_on(sm_count, warm_start=False, record_residual=False, capsules=2):
         model = SimpleNamespace(elem_idx_host=m.elem_idx_host, vertex_count=m.vertex_count, rest_q=m.rest_q,
                                 scene_vertex_start=m.scene_vertex_start, scene_count=m.scene_count,
-                                device=SimpleNamespace(sm_count=sm_count))
-        fake = SimpleNamespace(model=model, _layout=None)
+                                capsule_count=capsules, hand_count=1, device=SimpleNamespace(sm_count=sm_count))
+        fake = SimpleNamespace(model=model, _layout=None, warm_start=warm_start, record_residual=record_residual)
+        fake._dataflow_fits = lambda: SolverXPBD._dataflow_fits(fake)
         return fake, lambda: SolverXPBD._persistent_fit(fake)
 
     fake, fit = fit_on(132)
@@ -248,6 +233,13 @@ def test_auto_falls_back_to_coloured_where_the_persistent_layout_does_not_fit():
     assert got is Schedule.COLOURED and "4 SMs" in reason and "5184 vertices" in reason, (got, reason)
     with pytest.raises(SolverError, match="does not fit"):
         choose_xpbd(Schedule.PERSISTENT, device_is_cuda=True, scene_count=1, requires_grad=False, persistent_fit=fit)
+    # warm-started: PERSISTENT in its dataflow form only (no recorded residual, the contact tables in shared memory)
+    for record, capsules, want in ((False, 2, Schedule.PERSISTENT), (True, 2, Schedule.COLOURED),
+                                   (False, 65, Schedule.COLOURED)):
+        fake, fit = fit_on(132, warm_start=True, record_residual=record, capsules=capsules)
+        got, reason = choose_xpbd(Schedule.AUTO, device_is_cuda=True, scene_count=1, requires_grad=False,
+                                  persistent_fit=fit, warm_start=True)
+        assert got is want and ("dataflow form" in reason) == (want is Schedule.COLOURED), (record, capsules, reason)
 
 
 # ------------------------------------------------------------------ the solvers' constructors

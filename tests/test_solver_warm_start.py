@@ -150,7 +150,7 @@ def test_a_warm_frame_is_a_function_of_its_input_state():
 
 def test_warm_start_settings_are_checked():
     model, _ = gravity_sheet(300.0, 3.0e-3)
-    with pytest.raises(SolverError, match="'persistent' restarts its multipliers"):
+    with pytest.raises(SolverError, match="'persistent' is a CUDA kernel"):
         SolverXPBD(model, schedule="persistent", warm_start=True)
     assert SolverXPBD(model, warm_start=True).schedule is Schedule.SEQUENTIAL
     for schedule in ("block", "coloured", "jacobi"):

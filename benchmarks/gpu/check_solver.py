@@ -6,7 +6,8 @@ sheet and on a 72 x 72 one, 5,184 vertices as many as a head, "_head") the large
 after a 6-frame press against the CPU schedule of the same iteration (SEQUENTIAL for Gauss-Seidel, JACOBI
 for Jacobi), whether two CUDA runs are bitwise equal, the closest hand distance [m] and the schedule AUTO
 took; BLOCK and AUTO on 3 and 64 scenes of different stiffness; the warm start (``warm_start=True``: AUTO's
-COLOURED or BLOCK against the CPU's SEQUENTIAL, tags "warm", "warm_head", "warm_x3", "warm_x64"); capture vs eager;
+PERSISTENT, COLOURED or BLOCK, and the colour and Jacobi launches, against the CPU schedule of the same iteration,
+tags "warm", "warm_head", "warm_x3", "warm_x64", "warm_coloured_head", "warm_jacobi_head"); capture vs eager;
 "ok" where a NaN injected into a tracking target, a capsule end or a rest length raises SolverError naming the frame and kind (every
 CUDA schedule); relative CPU-vs-CUDA differences of the Tape gradients (COLOURED and JACOBI). CHECK_ONLY (a
 substring) or CHECK_TAGS (a comma list) narrows the per-schedule checks to those tags. Timings belong to
@@ -112,15 +113,18 @@ def checks():
         R[f"schedule_{tag}"] = f"{s.schedule.value}: {s.schedule_reason}"
         R[f"cpu_vs_cuda_{tag}_max_m"] = float(np.abs(qc - qg).max())
         R[f"scene_spread_{tag}_m"] = float(np.abs(qc.reshape(scenes, -1, 3)[1] - qc.reshape(scenes, -1, 3)[2]).max())
-    # warm-started multipliers: AUTO's BLOCK on CUDA against SEQUENTIAL on the CPU (bitwise equal there)
-    for n, scenes in ((9, 1), (72, 1), (9, 3), (9, 64)):
-        tag = "warm" + ("_head" if n != 9 else "") + (f"_x{scenes}" if scenes > 1 else "")
+    # warm-started multipliers: AUTO (PERSISTENT for one scene, COLOURED for 3, BLOCK for 64) and the colour and Jacobi
+    # launches on CUDA against the CPU schedule of the same iteration
+    for schedule, n, scenes in (("auto", 9, 1), ("auto", 72, 1), ("auto", 9, 3), ("auto", 9, 64), ("coloured", 72, 1),
+                                ("jacobi", 72, 1)):
+        tag = ("warm" + ("" if schedule == "auto" else f"_{schedule}") + ("_head" if n != 9 else "")
+               + (f"_x{scenes}" if scenes > 1 else ""))
         if not _selected(tag):
             continue
         try:
-            qg, pen, s = press(GPU, "auto", n=n, scenes=scenes, warm_start=True)
-            qg2, _, _ = press(GPU, "auto", n=n, scenes=scenes, warm_start=True)
-            qc, _, _ = press("cpu", "sequential", n=n, scenes=scenes, warm_start=True)
+            qg, pen, s = press(GPU, schedule, n=n, scenes=scenes, warm_start=True)
+            qg2, _, _ = press(GPU, schedule, n=n, scenes=scenes, warm_start=True)
+            qc, _, _ = press("cpu", cpu_reference(s), n=n, scenes=scenes, warm_start=True)
         except Exception as e:  # noqa: BLE001
             R[f"{tag}_error"] = repr(e)[:300]
             continue
@@ -135,11 +139,12 @@ def checks():
     b.add_hand(2)
     m = b.finalize(GPU)
     # AUTO and the one-launch schedules (the persistent kernel's blocks' versions go on across the graph's replays)
-    for schedule in ("auto", "block", "persistent"):
+    for schedule, warm in (("auto", False), ("block", False), ("persistent", False), ("persistent", True)):
+        name = schedule + ("_warm" if warm else "")
         try:
-            s = SolverXPBD(m, substeps=4, iterations=4, schedule=schedule)
+            s = SolverXPBD(m, substeps=4, iterations=4, schedule=schedule, warm_start=warm)
         except Exception as e:  # noqa: BLE001
-            R[f"cuda_capture_vs_eager_{schedule}_error"] = repr(e)[:300]
+            R[f"cuda_capture_vs_eager_{name}_error"] = repr(e)[:300]
             continue
         c = m.control()
         c.set_hand(*finger(0.003))
@@ -155,10 +160,12 @@ def checks():
             s.step(sb, sa, c, 0.02)
         sa.q.assign(m.rest_q)
         sa.qd.zero_()
+        sa.multipliers.zero_()
+        sa.track_multipliers.zero_()
         for _ in range(3):
             wp.capture_launch(cap.graph)
-        R[f"cuda_capture_vs_eager_{schedule}_max_m"] = float(np.abs(sa.q.numpy() - ea.q.numpy()).max())
-        R[f"schedule_capture_{schedule}"] = s.schedule.value
+        R[f"cuda_capture_vs_eager_{name}_max_m"] = float(np.abs(sa.q.numpy() - ea.q.numpy()).max())
+        R[f"schedule_capture_{name}"] = s.schedule.value
 
 
 def nan_checks():

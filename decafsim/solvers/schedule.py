@@ -74,27 +74,19 @@ def choose_xpbd(requested: Schedule, *, device_is_cuda: bool, scene_count: int, 
         requested: the user's schedule (AUTO or a path).
         persistent_fit: callable -> (fits: bool, why: str), whether the mesh fits the persistent kernel's
             shared-memory blocks on this device (called only where PERSISTENT is considered).
-        warm_start: warm-started multipliers (kernels/xpbd_warm.py) on every schedule but PERSISTENT: AUTO takes
-            COLOURED for a differentiable model (COLOURED or JACOBI taped), SEQUENTIAL on the CPU, and on CUDA BLOCK
-            from BLOCK_MIN_SCENES scenes on, COLOURED below.
+        warm_start: warm-started multipliers (kernels/xpbd_warm.py), which every schedule runs (PERSISTENT where
+            ``persistent_fit`` admits it: its dataflow form); the choice is the same, its reason says so.
 
     Raises:
         SolverError: an explicit schedule the model or device cannot run, with the reason.
     """
-    if warm_start and not requires_grad:
-        if requested is Schedule.AUTO:
-            if not device_is_cuda:
-                return Schedule.SEQUENTIAL, "CPU, warm start: one thread per scene, one launch per frame"
-            if scene_count >= BLOCK_MIN_SCENES:
-                return Schedule.BLOCK, f"CUDA, warm start, {scene_count} scenes >= {BLOCK_MIN_SCENES}: one block per scene"
-            return Schedule.COLOURED, f"CUDA, warm start, {scene_count} scene(s): the colour launches"
-        if requested is Schedule.PERSISTENT:
-            raise SolverError("warm_start runs on the 'sequential', 'coloured', 'block' and 'jacobi' schedules; "
-                              "'persistent' restarts its multipliers every substep")
-        if requested is Schedule.SEQUENTIAL and device_is_cuda:
-            raise SolverError("schedule 'sequential' runs one thread per scene and is meant for the CPU; on CUDA the "
-                              "warm start runs 'block' (or 'auto')")
-        return requested, "requested (warm start)"
+    schedule, why = _choose_xpbd(requested, device_is_cuda=device_is_cuda, scene_count=scene_count,
+                                 requires_grad=requires_grad, persistent_fit=persistent_fit)
+    return schedule, (why + ", warm start" if warm_start else why)
+
+
+def _choose_xpbd(requested: Schedule, *, device_is_cuda: bool, scene_count: int, requires_grad: bool,
+                 persistent_fit) -> tuple[Schedule, str]:
     if requires_grad:
         if requested is Schedule.AUTO:
             return Schedule.COLOURED, "differentiable model: the taped Gauss-Seidel colour launches"

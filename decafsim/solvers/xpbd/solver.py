@@ -67,8 +67,8 @@ class SolverXPBD(SolverBase):
             (frame k uses slot k % tape_frames), so a taped rollout must not exceed it.
         warm_start: keep the multipliers from substep to substep and frame to frame (in the State) instead of
             restarting them at zero, so the rest state is the energy's equilibrium at any substep count
-            (kernels/xpbd_warm.py says how), on every schedule but PERSISTENT, the taped passes too (AUTO:
-            SEQUENTIAL on the CPU; on CUDA BLOCK from 64 scenes on, COLOURED below; COLOURED taped).
+            (kernels/xpbd_warm.py says how), on every schedule, the taped passes too (AUTO as without it;
+            PERSISTENT only in its dataflow form, else COLOURED; COLOURED taped).
             warm_start_gain: :data:`WARM_START_GAIN`.
         record_residual: keep max|C|/l0 of the stretch constraints after every iteration
             (see :attr:`residual`).
@@ -90,11 +90,11 @@ class SolverXPBD(SolverBase):
                  warm_start_gain=WARM_START_GAIN):
         self._layout = None  # the persistent kernel's block layout, computed once where PERSISTENT is considered
         self.warm_start, self.warm_start_gain = bool(warm_start), float(warm_start_gain)  # (read by the schedule choice)
+        self.record_residual = bool(record_residual)
         super().__init__(model, schedule=schedule, substeps=substeps, iterations=iterations, damping=damping,
                          check_finite=check_finite, tape_frames=tape_frames)
         if not (self.warm_start_gain > 0.0 and np.isfinite(self.warm_start_gain)):
             raise SolverError(f"warm_start_gain must be finite and > 0, got {warm_start_gain}")
-        self.record_residual = bool(record_residual)
         # the pass kernels: with adjoints for a taped model (only this method's passes, mesh colliders only if the
         # model has some: kernels.xpbd_solve.taped), else their forward-only copies (kernels.forward_only)
         if model.requires_grad:
@@ -153,7 +153,17 @@ class SolverXPBD(SolverBase):
         if self._layout is None:
             return False, (f"{m.vertex_count} vertices in {m.scene_count} scene(s) need more blocks than the "
                            f"{m.device.sm_count} SMs hold at once")
+        if self.warm_start and not self._dataflow_fits():
+            return False, ("its warm start runs in the dataflow form only: no record_residual, at most "
+                           f"{kgs.MAX_SHARED_CAPSULES} capsules and {kgs.MAX_SHARED_HANDS} hands and scenes")
         return True, f"{self._layout.blocks} blocks of {self._layout.threads} threads on {m.device.sm_count} SMs"
+
+    def _dataflow_fits(self) -> bool:
+        """Whether the persistent kernel runs its dataflow form (tagged positions, no grid barrier): the contact's
+        capsules and hand tables fit its shared memory, and the residual is not recorded."""
+        m = self.model
+        return (m.capsule_count <= kgs.MAX_SHARED_CAPSULES and m.hand_count <= kgs.MAX_SHARED_HANDS
+                and m.scene_count <= kgs.MAX_SHARED_HANDS and not self.record_residual)
 
     def _compile_modules(self):
         """For a taped model on CPU, compile (or load from the kernel cache) the pass modules on two cores at once.
@@ -338,11 +348,19 @@ class SolverXPBD(SolverBase):
                    and m.scene_count <= kgs.MAX_SHARED_HANDS)
         if not contact:
             self._frame_setup(control, self._compliance, self._lo, self._hi, elements=False)
-        dataflow = contact and not self.record_residual  # tagged positions, no grid barrier (else it counts arrivals)
+        dataflow = self._dataflow_fits()  # tagged positions, no grid barrier (else it counts arrivals)
         if not dataflow:
             self._sync.zero_()  # (the timed-out flag is cleared by check() when it reports it)
         (blocks, bd), regs, tile, extra = self._gather_shared
-        kernel = kgs.shared_kernel(bd, tile, regs, contact, dataflow=self._halo_capacity if dataflow else 0)
+        warm = self.warm_start  # (_persistent_fit admits it only where the dataflow form runs)
+        lam, lam_track = self._lam, self._lam_track
+        if warm:  # the input state's multipliers, read and updated in the output state's
+            lam, lam_track = state_out.multipliers, state_out.track_multipliers
+            if state_out is not state_in:
+                wp.copy(lam, state_in.multipliers)
+                wp.copy(lam_track, state_in.track_multipliers)
+        kernel = kgs.shared_kernel(bd, tile, regs, contact, dataflow=self._halo_capacity if dataflow else 0,
+                                   warm_start=warm)
         tagged = [self._tagged, self._block_version, state_in.q, state_in.qd, m.elem_scene, m.vertex_stiffness,
                   m.stiffness_scale, m.elem_log_alpha]
         wp.launch(kernel, dim=blocks * bd, block_dim=bd, device=dev,
@@ -351,9 +369,10 @@ class SolverXPBD(SolverBase):
                           m.hand_mu_static, m.hand_mu_kinetic, float(m.mesh_mu_static), float(m.mesh_mu_kinetic),
                           m.element_count, N, m.elem_idx, m.elem_rest] + extra + [self._vertex_inv_count, self._elem_inv_mass]
                   + self._vertex_model(1.0 / (h * h), 1.0)[:-1] + [int(self.record_residual), m.hand_count,
-                                                                    m.capsule_count, control.pin_target0, control.pin_target1]
+                                                                    m.capsule_count, self.warm_start_gain,
+                                                                    control.pin_target0, control.pin_target1]
                   + self._vertex_control(control, self._lo, self._hi),
-                  outputs=[state_out.q, state_out.qd, state_out.contact, self._q_alt, self._acc, self._src, self._lam_track,
+                  outputs=[state_out.q, state_out.qd, state_out.contact, self._q_alt, self._acc, self._src, lam_track, lam,
                            self._residual, self._capsule_now2, self._sync, self._plane] + tagged)
 
     def _step_one_launch(self, state_in, state_out, control, dt):
