@@ -356,10 +356,14 @@ class DecafCase:
 
     def residual_trace(self):
         """Per-iteration stretch residual max|C|/l0 of one eager frame (a second solver of the schedule that runs, not
-        timed; PERSISTENT records it with a grid barrier per iteration instead of the tagged positions)."""
-        from decafsim.solvers import SolverXPBD
+        timed; PERSISTENT records it with a grid barrier per iteration instead of the tagged positions, and
+        warm-started, whose kernel runs only the tagged form, by the JACOBI launches of the same iteration)."""
+        from decafsim.solvers import Schedule, SolverXPBD
 
-        solver = SolverXPBD(self.model, schedule=self.solver.schedule, substeps=self.solver.substeps,
+        schedule = self.solver.schedule
+        if schedule is Schedule.PERSISTENT and self.solver.warm_start:
+            schedule = Schedule.JACOBI
+        solver = SolverXPBD(self.model, schedule=schedule, substeps=self.solver.substeps,
                             iterations=self.solver.iterations, record_residual=True, warm_start=self.solver.warm_start)
         s0, s1 = self.model.state(), self.model.state()
         s0.assign(self.s0)
@@ -666,7 +670,7 @@ def main(argv=None):
                    help="full (stretch+bending+collision+tracking, hand cycle), stretch_bend (Newton's problem) and/or "
                         "tracking (stretch_bend with the tracking constraint)")
     p.add_argument("--warm-start", action="store_true",
-                   help="SolverXPBD(warm_start=True): multipliers kept across substeps and frames (not PERSISTENT)")
+                   help="SolverXPBD(warm_start=True): multipliers kept across substeps and frames")
     p.add_argument("--no-newton", action="store_true")
     p.add_argument("--no-profile", action="store_true")
     p.add_argument("--probe", action="store_true", help="measure copy bandwidth and graph launch time first")
