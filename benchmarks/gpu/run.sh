@@ -367,7 +367,7 @@ case "$WHAT" in
 
   capture)  # decafsim benchmark capture on CUDA (generation and training there, the fit on WORKERS processes, all
     # cores by default) into STAGE/capture_PRESET, resumed from where an earlier call stopped (each call is bounded by
-    # LIMIT: call again until it prints 'capture done'); table.json / table.md, the figures and the stage markers to OUT
+    # LIMIT: call again until it prints 'capture done'); table.json / table.md and a tar of the rest to OUT (below)
     P=${PRESET:-smoke}; DIR="$STAGE/capture_$P"
     CMD=(python3 -c "import sys; from decafsim.cli import main; sys.exit(main(sys.argv[1:]))" --quiet benchmark capture
          --out "$DIR" --preset "$P" --device "${DEV%%:*}" --fit-device "${FIT_DEVICE:-cpu}" --fit-batch "${FIT_BATCH:-1}"
@@ -376,18 +376,13 @@ case "$WHAT" in
     CMD[0]=$PY
     echo "$(shown "${CMD[@]}")"
     timeout "$(cap 560)" "${CMD[@]}" 2>&1 | grep -v Warning | tail -40; rc=${PIPESTATUS[0]}
-    # flat: OUT/capture_PRESET/ holds table.*, the figures, NAME_metrics.json / NAME_loss_curve.png of each network
-    # and stage_STAGE.json of each finished stage (what comes back from the machine keeps its folders shallow)
+    # at most 8 files come back from a call: OUT/capture_PRESET/ holds table.json and table.md as they are, and one
+    # capture_PRESET.tar of the figures, each network's metrics.json / loss_curve.png and each finished stage's
+    # stages/STAGE.json (paths as in DIR)
     mkdir -p "$OUT/capture_$P"
-    for f in table.json table.md fig12_occlusion_deformation.png fig13_reconstructions.png; do
-      [ -f "$DIR/$f" ] && cp "$DIR/$f" "$OUT/capture_$P/$f"
-    done
-    for n in defconnet deprinet defconnet_unseen; do
-      for f in metrics.json loss_curve.png; do
-        [ -f "$DIR/train/$n/$f" ] && cp "$DIR/train/$n/$f" "$OUT/capture_$P/${n}_$f"
-      done
-    done
-    for f in "$DIR"/stages/*.json; do [ -f "$f" ] && cp "$f" "$OUT/capture_$P/stage_$(basename "$f")"; done
+    for f in table.json table.md; do [ -f "$DIR/$f" ] && cp "$DIR/$f" "$OUT/capture_$P/$f"; done
+    (cd "$DIR" && ls fig*.png train/*/metrics.json train/*/loss_curve.png stages/*.json 2>/dev/null \
+      | tar cf "$OUT/capture_$P/capture_$P.tar" -T - 2>/dev/null)
     [ -f "$DIR/stages/score.json" ] && echo "capture done" ;;
 
   static)  # bench_static.py (SolverStatic) on the staged head, SCENES (1,1024) heads, frictionless and with the hand's
