@@ -142,7 +142,7 @@ def main(argv=None):
         extra = {}
         if wdev.is_cuda:  # the same fit on the CPU: how far the two devices' fits end apart
             ref = fit_sequence(inputs, config, head_model=head, hand_model=hand, depth_prior=prior, progress=False)
-            extra["cpu_agreement"] = agreement(result, ref, inputs, episode, face_mask)
+            extra["cpu_agreement"] = agreement(result, ref, inputs, episode, face_mask, batched=len(batch) > 1)
         rec = {"case": "fit", "row": name, "warmup_iterations": config.warmup_iterations, "iterations": config.iterations,
                "depth_samples": config.depth_samples if prior is not None else 0, "fit_s": s, "fit_s_per_frame": s / T,
                "fit_s_each": times, "frames_per_s": T / s, "load_average_1min": load,
@@ -185,15 +185,16 @@ def main(argv=None):
     write(records, args.json)
 
 
-def agreement(result, ref, inputs, episode, face_mask) -> dict:
+def agreement(result, ref, inputs, episode, face_mask, *, batched=False) -> dict:
     """How far a device's fit ends from the CPU's fit of the same inputs: the largest head / hand vertex distance
-    [mm], the PVE difference [mm] and the final loss ratio."""
+    [mm], the PVE difference [mm] and the final loss ratio (None for a ``batched`` fit, whose final loss is the
+    batch's sum over its sequences, not the first sequence's)."""
     mm = 1e3
     head = float(np.abs(result.head_vertices - ref.head_vertices).max() * mm)
     hand = float(np.abs(result.hand_vertices - ref.hand_vertices).max() * mm)
     pve = fit_errors(result, inputs, episode, face_mask)["pve_mm"] - fit_errors(ref, inputs, episode, face_mask)["pve_mm"]
     return {"head_max_mm": head, "hand_max_mm": hand, "pve_difference_mm": float(pve),
-            "final_loss_ratio": float(result.final["total"] / ref.final["total"])}
+            "final_loss_ratio": None if batched else float(result.final["total"] / ref.final["total"])}
 
 
 def write(records, path):
