@@ -24,9 +24,11 @@ of the 21 hand keypoints lie in the image.
 """
 
 import argparse
+import atexit
 import dataclasses
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -46,7 +48,9 @@ def paper_episodes(episodes, seed, workers=1):
     from decafsim.learning.benchmark import PRESETS
 
     P = PRESETS["paper"]
-    root = os.path.join(tempfile.mkdtemp(prefix="probe_capture_start_"), "ds")
+    tmp = tempfile.mkdtemp(prefix="probe_capture_start_")
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)  # the generated episodes go when the probe ends
+    root = os.path.join(tmp, "ds")
     cfg = SimConfig(frames=P.frames, resolution=P.resolution, crop_size=P.crop_size, substeps=P.sim_substeps,
                     iterations=P.sim_iterations)
     generate(root, episodes=int(episodes), seed=int(seed), config=cfg, workers=int(workers), device="cpu",
