@@ -221,6 +221,7 @@ def test_auto_falls_back_to_coloured_where_the_persistent_layout_does_not_fit():
                                 scene_vertex_start=m.scene_vertex_start, scene_count=m.scene_count,
                                 capsule_count=capsules, hand_count=1, device=SimpleNamespace(sm_count=sm_count))
         fake = SimpleNamespace(model=model, _layout=None, warm_start=warm_start, record_residual=record_residual)
+        fake._shared_contact = lambda: SolverXPBD._shared_contact(fake)
         fake._dataflow_fits = lambda: SolverXPBD._dataflow_fits(fake)
         return fake, lambda: SolverXPBD._persistent_fit(fake)
 

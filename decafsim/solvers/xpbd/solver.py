@@ -158,12 +158,16 @@ class SolverXPBD(SolverBase):
                            f"{kgs.MAX_SHARED_CAPSULES} capsules and {kgs.MAX_SHARED_HANDS} hands and scenes")
         return True, f"{self._layout.blocks} blocks of {self._layout.threads} threads on {m.device.sm_count} SMs"
 
-    def _dataflow_fits(self) -> bool:
-        """Whether the persistent kernel runs its dataflow form (tagged positions, no grid barrier): the contact's
-        capsules and hand tables fit its shared memory, and the residual is not recorded."""
+    def _shared_contact(self) -> bool:
+        """Whether the contact's capsules and hand tables fit the persistent kernel's shared memory."""
         m = self.model
         return (m.capsule_count <= kgs.MAX_SHARED_CAPSULES and m.hand_count <= kgs.MAX_SHARED_HANDS
-                and m.scene_count <= kgs.MAX_SHARED_HANDS and not self.record_residual)
+                and m.scene_count <= kgs.MAX_SHARED_HANDS)
+
+    def _dataflow_fits(self) -> bool:
+        """Whether the persistent kernel runs its dataflow form (tagged positions, no grid barrier): the contact
+        tables in shared memory and no recorded residual."""
+        return self._shared_contact() and not self.record_residual
 
     def _compile_modules(self):
         """For a taped model on CPU, compile (or load from the kernel cache) the pass modules on two cores at once.
@@ -344,8 +348,7 @@ class SolverXPBD(SolverBase):
         h = dt / S
         N = m.vertex_count
         # the contact's capsules and hand tables in shared memory where they fit, else read from global memory
-        contact = (m.capsule_count <= kgs.MAX_SHARED_CAPSULES and m.hand_count <= kgs.MAX_SHARED_HANDS
-                   and m.scene_count <= kgs.MAX_SHARED_HANDS)
+        contact = self._shared_contact()
         if not contact:
             self._frame_setup(control, self._compliance, self._lo, self._hi, elements=False)
         dataflow = self._dataflow_fits()  # tagged positions, no grid barrier (else it counts arrivals)
