@@ -18,7 +18,7 @@
 
 Units: the networks take and return metres. Internally DefConNet's deformation decoder predicts in
 ``displacement_unit`` (1 mm by default) and DePriNet reads and writes joints in ``joint_unit``
-(1 cm by default), so that the raw activations are O(1); the paper does not state its units.
+(10 cm by default), so that the raw activations are O(1); the paper does not state its units.
 """
 
 from decafsim._optional import require
@@ -191,7 +191,8 @@ class DePriNet(nn.Module):
             :func:`decafsim.learning.data.conditioning_vector`).
         joint_count: hand joints Kh (21).
         hidden: hidden width (128); latent: latent size (50).
-        joint_unit: unit of the joints inside the network [m] (1e-2: centimetres).
+        joint_unit: unit of the joints inside the network [m] (0.1: 10 cm; :class:`~decafsim.learning.train.TrainConfig`
+            says why).
 
     ``forward(joints, condition)``: ground-truth joints float [B, Kh, 3] [m] in the canonical face
     frame and Theta float [B, condition_dim] -> dict ``joints`` [B, Kh, 3] [m] (reconstruction),
@@ -199,7 +200,7 @@ class DePriNet(nn.Module):
     """
 
     def __init__(self, condition_dim: int = 273, joint_count: int = 21, *, hidden: int = 128, latent: int = 50,
-                 joint_unit: float = 1e-2):
+                 joint_unit: float = 0.1):
         super().__init__()
         self.condition_dim, self.joint_count, self.latent = int(condition_dim), int(joint_count), int(latent)
         self.joint_unit = float(joint_unit)

@@ -66,7 +66,9 @@ class TrainConfig:
         val_fraction: share of the episodes held out for validation (by episode).
         decoder_hidden: DefConNet decoder width (1024); cvae_hidden, latent: DePriNet (128, 50).
         displacement_unit [m]: DefConNet output unit and length unit of Eq. 2 (1e-3: mm).
-        joint_unit [m]: DePriNet joint unit and length unit of Eq. 12 (1e-2: cm).
+        joint_unit [m]: DePriNet joint unit and length unit of Eq. 12 (0.1: 10 cm), which sets how much the KL
+            term weighs against the reconstruction (the paper does not state its units); chosen by the validation
+            MPJPE of prior samples (benchmarks/probe_depth_prior.py: 40 mm at 0.1 m, 76 mm at 1 cm).
         deformation_weight: factor on L_def; contact_pos_weight: BCE positive-class weight (None: 1).
         kl_weight: factor on the KL term of Eq. 12 (1).
         rest_tolerance [m]: |p_hat| at most this counts as undeformed in Eq. 3.
@@ -92,7 +94,7 @@ class TrainConfig:
     cvae_hidden: int = 128
     latent: int = 50
     displacement_unit: float = 1e-3
-    joint_unit: float = 1e-2
+    joint_unit: float = 0.1
     deformation_weight: float = 1.0
     contact_pos_weight: float | None = None
     kl_weight: float = 1.0

@@ -123,6 +123,27 @@ def test_deprinet_shapes_and_sampling():
     assert torch.equal(a, b), "the same generator seed gave other samples"
 
 
+def test_deprinet_checkpoint_keeps_its_joint_unit(tmp_path):
+    """A DePriNet saved with another joint unit (1 cm, the unit before 10 cm was chosen) loads with its own unit and
+    weights: the same outputs bitwise, while a network of the default unit on the same weights gives others."""
+    cfg = TrainConfig(network="deprinet", joint_unit=0.01, seed=0)
+    assert TrainConfig(network="deprinet").joint_unit != cfg.joint_unit
+    torch.manual_seed(0)
+    net = build_network(cfg, face_vertex_count=0, hand_vertex_count=0).eval()
+    save_checkpoint(tmp_path / "cm.pt", net, cfg, {"face_vertex_count": 0, "hand_vertex_count": 0}, epoch=1, metrics={})
+    ck = load_checkpoint(tmp_path / "cm.pt")
+    assert ck.model.joint_unit == 0.01 and ck.config.joint_unit == 0.01, (ck.model.joint_unit, ck.config)
+    cond = torch.rand(4, CONDITION_DIM, generator=torch.Generator().manual_seed(2))
+    z = torch.randn(4, 50, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        want, got = net.decode(z, cond), ck.model.eval().decode(z, cond)
+        other = DePriNet()
+        other.load_state_dict(net.state_dict())
+        moved = other.eval().decode(z, cond)
+    assert torch.equal(want, got), f"max |diff| {float((want - got).abs().max()):.3g} m"
+    assert not torch.allclose(moved, want), "the unit should scale the decoder's output"
+
+
 # ------------------------------------------------------------------------------------------------ data
 def test_defconnet_items_match_the_reader(data):
     """Items have the documented shapes and dtypes and equal the reader's arrays."""
