@@ -56,12 +56,11 @@ def _make_shared_kernel(block_threads: int, tile_entries: int, max_registers, sh
     WARPS = (T + 31) // 32
     tl = shared_tiles(T, TILE_ALL, CAPSULE_TILE, BOX_TILE, INT_TILE, FLOAT_TILE, POS_TILE)  # the tiles' accessors
     (capsule_store, capsule_view, box_store, box_view, int_store, int_view, float_store, float_view, plane_store,
-     plane_load, mode_store, float_slot_store, float_slot_load, mode_load, tile_store, tile_load, pos_store,
-     pos_load, pos_at, slot_store4, slot_sum, vertex_contact) = (
+     plane_load, mode_store, float_slot_store, float_slot_load, mode_load, pos_store, pos_at, slot_store4, slot_sum,
+     vertex_contact) = (
         tl.capsule_store, tl.capsule_view, tl.box_store, tl.box_view, tl.int_store, tl.int_view,
         tl.float_store, tl.float_view, tl.plane_store, tl.plane_load, tl.mode_store, tl.float_slot_store,
-        tl.float_slot_load, tl.mode_load, tl.tile_store, tl.tile_load, tl.pos_store, tl.pos_load, tl.pos_at,
-        tl.slot_store4, tl.slot_sum, tl.vertex_contact)
+        tl.float_slot_load, tl.mode_load, tl.pos_store, tl.pos_at, tl.slot_store4, tl.slot_sum, tl.vertex_contact)
 
     def solve_frame_shared(
         # Model:
