@@ -1,6 +1,6 @@
 """The quasi-static solve by Newton's method (``decafsim.solvers.static``, method "newton"): one scene per thread
-block, the whole solve in one launch (paper Sec. 4.3; energy: kernels/static_energy.py; vertex terms and the
-contacts: kernels/static_vertex.py).
+group (kernels/static_types.py), the whole solve in one launch (paper Sec. 4.3; energy: kernels/static_energy.py;
+vertex terms and the contacts: kernels/static_vertex.py).
 
 Per scene and load increment (the hand at frame fraction s = k / increments, the pins at their targets there;
 from the third increment on, the secant prediction of the last two equilibria as the start) the free vertices are
@@ -30,7 +30,7 @@ import warp as wp
 from decafsim.kernels.static_energy import block_inverse, element_energy64, hinge_terms, stretch_terms
 from decafsim.kernels.static_types import (BAD_RESULT, STAT_CONVERGED, STAT_GRADIENT, STAT_INNER, STAT_ITERATIONS,
                                            STAT_OUTER, STAT_STEP, STAT_VIOLATION, StaticControl, StaticModel,
-                                           StaticWork, block_max, block_sum, block_sync, elem_global)
+                                           StaticWork, elem_global, scene_reduce, scene_sum, scene_sync)
 from decafsim.kernels.static_vertex import (contact_curvature, estimate_multipliers, is_free, lag_friction, setup_pass,
                                             start_increment, update_multipliers, vertex_contact,
                                             vertex_energy_change, vertex_terms)
@@ -49,7 +49,7 @@ def predict_increment(sm: StaticModel, wk: StaticWork, x: wp.array[wp.vec3], b: 
         if k >= 2 and is_free(sm, i) != 0:
             x[i] = xi * 2.0 - wk.x_prev[i]
         wk.x_prev[i] = xi
-    block_sync()
+    scene_sync(wk, b)
 
 
 @wp.func
@@ -114,7 +114,7 @@ def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.arra
         wk.elem_u[4 * c + 2] = u3
         wk.elem_u[4 * c + 3] = u4
         e_sum += wp.float64(en)
-    block_sync()
+    scene_sync(wk, b)
     n = sm.scene_vertex_count
     gmax = float(0.0)
     bad = float(0.0)
@@ -157,7 +157,8 @@ def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.arra
         gmax = wp.max(gmax, gl)
         if not wp.isfinite(gl):
             bad = 1.0
-    return block_max(gmax), block_sum(e_sum), block_max(bad)
+    e_all, g_all, bad_all, unused = scene_reduce(wk, b, e_sum, gmax, bad, 0.0)
+    return g_all, e_all, bad_all
 
 
 @wp.func
@@ -191,7 +192,7 @@ def hessian_product(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: int,
             wk.elem_hv[c] = wp.vec4(kd[0], kd[1], kd[2], sb)
     if scatter != 0:
         return pap
-    block_sync()
+    scene_sync(wk, b)
     n = sm.scene_vertex_count
     for il in range(lane, n, bd):
         i = b * n + il
@@ -212,7 +213,7 @@ def hessian_product(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: int,
             ap += wk.elem_u[4 * c + a] * hv[3]
         wk.ap[i] = ap
         pap += wp.float64(wp.dot(pi, ap))
-    return block_sum(pap)
+    return scene_sum(wk, b, pap)
 
 
 @wp.func
@@ -236,7 +237,7 @@ def conjugate_gradients(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: 
             wk.ap[i] = ap
             vpp += wp.float64(wp.dot(z, ap))
         rz_l += wp.float64(wp.dot(r, z))
-    rz = block_sum(rz_l)
+    rz = scene_sum(wk, b, rz_l)
     stop = wp.float64(eta) * wp.float64(eta) * rz
     it = int(0)
     while it < cg_max and rz > stop:
@@ -245,7 +246,7 @@ def conjugate_gradients(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: 
             if it == 0:
                 for il in range(lane, n, bd):
                     wk.d[b * n + il] = wk.p[b * n + il]
-                block_sync()
+                scene_sync(wk, b)
             break
         alpha = float(rz / pap)
         rz_l = wp.float64(0.0)
@@ -257,7 +258,7 @@ def conjugate_gradients(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: 
             wk.r[i] = r
             wk.z[i] = z
             rz_l += wp.float64(wp.dot(r, z))
-        rz_new = block_sum(rz_l)
+        rz_new = scene_sum(wk, b, rz_l)
         beta = float(rz_new / rz)
         rz = rz_new
         vpp = wp.float64(0.0)
@@ -269,7 +270,7 @@ def conjugate_gradients(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: 
                 ap = wk.v_hess[i] * pn
                 wk.ap[i] = ap
                 vpp += wp.float64(wp.dot(pn, ap))
-        block_sync()
+        scene_sync(wk, b)
         it += 1
     return it
 
@@ -299,7 +300,7 @@ def merit_change(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array
         dv = vertex_energy_change(sm, sc, i, p, pb)
         P, G, H, deep, change = vertex_contact(sm, sc, wk, i, b, p, s, 0)
         de += wp.float64(dv) + wp.float64(P - wk.v_al[i])
-    return block_sum(de)
+    return scene_sum(wk, b, de)
 
 
 @wp.func
@@ -324,10 +325,7 @@ def line_search(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[
         dmax = wp.max(dmax, wp.length(wk.d[i]))
         peak = wp.max(peak, wp.length(x[i] - sm.rest[i]))
         xmax = wp.max(xmax, wp.max(wp.abs(x[i][0]), wp.max(wp.abs(x[i][1]), wp.abs(x[i][2]))))
-    slope = block_sum(slope_l)
-    dmax = block_max(dmax)
-    peak = block_max(peak)
-    xmax = block_max(xmax)
+    slope, dmax, peak, xmax = scene_reduce(wk, b, slope_l, dmax, peak, xmax)
     t = float(1.0)
     if dmax > cap:
         t = cap / dmax
@@ -339,7 +337,7 @@ def line_search(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[
         for il in range(lane, n, bd):
             i = b * n + il
             x[i] = wk.x_base[i] + wk.d[i] * t
-        block_sync()
+        scene_sync(wk, b)
         de = merit_change(sm, sc, wk, x, b, lane, bd, s)
         if de <= wp.float64(1.0e-4 * t) * slope + slack:
             ok = 1
@@ -351,7 +349,7 @@ def line_search(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[
         for il in range(lane, n, bd):
             i = b * n + il
             x[i] = wk.x_base[i]
-        block_sync()
+        scene_sync(wk, b)
         t = 0.0
         moved = 2
     result = int(0)  # 0: shortened, 1: the first step, -1: no decrease found (the merit's float32 floor)
@@ -382,12 +380,13 @@ def solve_newton(
     # State (in place):
     x: wp.array[wp.vec3],
 ):
-    """The quasi-static solve of scene tid / block_dim (module docstring), in place on ``x``; statistics per scene
-    in ``wk.stat`` (a scene whose inputs were flagged, ``wk.bad[scene, 0]`` != 0, is left as it is)."""
+    """The quasi-static solve of scene tid / (block_dim x wk.group) (module docstring), in place on ``x``;
+    statistics per scene in ``wk.stat`` (a scene whose inputs were flagged, ``wk.bad[scene, 0]`` != 0, is left as
+    it is)."""
     tid = wp.tid()
-    b = tid / block_dim
-    lane = tid - b * block_dim
-    bd = block_dim
+    bd = block_dim * wk.group
+    b = tid / bd
+    lane = tid - b * bd
     if wk.bad[b, 0] != 0:
         return
     scatter = int(block_dim == 1)

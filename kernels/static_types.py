@@ -1,16 +1,17 @@
 """What the quasi-static solve kernels share (``decafsim.solvers.static``): the model, control and scratch arrays
-as Warp structs, the block reductions, and the map from a scene's local elements to the model's.
+as Warp structs, the scene reductions and barriers, and the map from a scene's local elements to the model's.
 
-Both solve kernels (kernels/static_newton.py, kernels/static_vbd.py) run one scene per thread block: on the CPU
-a block is one thread (the scene's loops are then plain serial loops, one launch per solve), on CUDA ``block_dim``
-threads stride over the scene's vertices and elements with block barriers between passes, and the scalars of
-the iteration (dot products, step norms) are block reductions every thread of the block receives, so the
-block's control flow stays uniform.
+Both solve kernels (kernels/static_newton.py, kernels/static_vbd.py) run one scene per thread group: on the CPU
+a group is one thread (the scene's loops are then plain serial loops, one launch per solve); on CUDA it is
+``StaticWork.group`` blocks of ``block_dim`` threads (one block for batches; several for a few scenes, which then
+spread over several SMs), whose threads stride over the scene's vertices and elements with a scene barrier
+(:func:`scene_sync`) between passes. The scalars of the iteration (dot products, step norms) are scene reductions
+(:func:`scene_reduce`) every thread of the group receives, summed in a fixed order (deterministic, and the same
+value in every block), so the group's control flow stays uniform.
 """
 
 import warp as wp
 
-from decafsim.kernels.xpbd_block import block_sync
 
 wp.set_module_options({"enable_backward": False})
 
@@ -35,7 +36,8 @@ BAD_RESULT = wp.constant(6)
 BAD_KINDS = 7
 """Kinds of bad input or result flagged in ``StaticWork.bad`` (bit k of column 0; column 1 + k: first index)."""
 
-__all__ = ["StaticModel", "StaticControl", "StaticWork", "block_sync", "block_sum", "block_max", "elem_global"]
+__all__ = ["StaticModel", "StaticControl", "StaticWork", "scene_sync", "scene_reduce", "scene_sum", "scene_max",
+           "elem_global"]
 
 
 @wp.struct
@@ -115,7 +117,9 @@ class StaticWork:
     constants [hands], each vertex's last exact hand distance (x, g) [N x hands_per_scene] (kernels/static_vertex.py);
     the friction's lagged terms per contact [N x hands_per_scene]: fric_nl (normal, mu x normal force [N]) and fric_m
     (the hand surface's move over the load increment [m]); per scene [B]: ``stat`` [B, STAT_COUNT] (STAT_* columns)
-    and ``bad`` [B, 1 + BAD_KINDS] (the input flags' bits, then the first flagged index of each kind)."""
+    and ``bad`` [B, 1 + BAD_KINDS] (the input flags' bits, then the first flagged index of each kind); ``group``: CUDA
+    blocks per scene; ``sync`` [2 B] per scene its barrier's arrivals and a timeout flag (zeroed before each launch);
+    ``red`` [B x 2 x group x 4] the blocks' partial reductions (two slots: :func:`scene_reduce`)."""
 
     x_base: wp.array[wp.vec3]
     x_prev: wp.array[wp.vec3]
@@ -147,58 +151,129 @@ class StaticWork:
     stat: wp.array2d[float]
     trace: wp.array2d[float]
     bad: wp.array2d[wp.int32]
+    group: int
+    sync: wp.array[wp.int32]
+    red: wp.array[wp.float64]
+
+
+_ARRIVE_AND_WAIT = """
+        int* cnt = sync.data + 2 * scene;
+        int old;
+        asm volatile("atom.add.release.gpu.s32 %0, [%1], 1;" : "=r"(old) : "l"(cnt) : "memory");
+        const int target = (old / group + 1) * group;
+        long long spins = 0;
+        int seen;
+        while (true) {  // the acquiring load orders this block's later loads after every block's release
+            asm volatile("ld.acquire.gpu.global.s32 %0, [%1];" : "=r"(seen) : "l"(cnt) : "memory");
+            if (seen >= target) break;
+            if (++spins > 256) {
+                __nanosleep(64);
+                if (((volatile int*)cnt)[1]) break;  // an earlier wait of this launch timed out: do not wait again
+            }
+            if (spins > 20000000LL) { atomicExch(&cnt[1], 1); break; }
+        }
+"""
+"""Thread 0 of a block: arrive at scene ``scene``'s counter (releasing the block's stores) and wait until all
+``group`` blocks have arrived (acquiring theirs): kernels/grid_barrier.py's acquire / release barrier with a
+counter that needs no per-block state (the target is the next multiple of ``group`` above the arrival). A wait of
+more than ~1 s (blocks not co-resident) sets ``sync[2 scene + 1]`` and goes on (``SolverStatic`` raises)."""
 
 
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
-    __shared__ double red_sum[32];
-    double v = x;
-    for (int o = 16; o > 0; o >>= 1) v += __shfl_down_sync(0xffffffff, v, o);
-    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
     __syncthreads();
-    if (lane == 0) red_sum[warp] = v;
-    __syncthreads();
-    if (warp == 0) {
-        v = (lane < (int)(blockDim.x >> 5)) ? red_sum[lane] : 0.0;
-        for (int o = 16; o > 0; o >>= 1) v += __shfl_down_sync(0xffffffff, v, o);
-        if (lane == 0) red_sum[0] = v;
+    if (group > 1) {
+        if (threadIdx.x == 0) {""" + _ARRIVE_AND_WAIT + """        }
+        __syncthreads();
     }
-    __syncthreads();
-    return red_sum[0];
-#else
-    return x;
 #endif
+    return 0;
 """)
-def block_sum(x: wp.float64) -> wp.float64:
-    """Sum of ``x`` over the thread block, returned to every thread (a barrier; CPU: one thread, ``x``).
-    CUDA blocks must be a multiple of 32 threads, all of which call it."""
+def scene_barrier(sync: wp.array[wp.int32], scene: int, group: int) -> int:
+    """Barrier of scene ``scene``'s ``group`` blocks (one block: ``__syncthreads``; a no-op on CPU, one thread)."""
     ...
 
 
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
-    __shared__ float red_max[32];
-    float v = x;
-    for (int o = 16; o > 0; o >>= 1) v = fmaxf(v, __shfl_down_sync(0xffffffff, v, o));
-    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5;
+    __shared__ double red_s[33];
+    __shared__ float red_m[3][33];
+    double a = s;
+    float c1 = m1, c2 = m2, c3 = m3;
+    for (int o = 16; o > 0; o >>= 1) {
+        a += __shfl_down_sync(0xffffffff, a, o);
+        c1 = fmaxf(c1, __shfl_down_sync(0xffffffff, c1, o));
+        c2 = fmaxf(c2, __shfl_down_sync(0xffffffff, c2, o));
+        c3 = fmaxf(c3, __shfl_down_sync(0xffffffff, c3, o));
+    }
+    const int lane = threadIdx.x & 31, warp = threadIdx.x >> 5, warps = blockDim.x >> 5;
     __syncthreads();
-    if (lane == 0) red_max[warp] = v;
+    if (lane == 0) { red_s[warp] = a; red_m[0][warp] = c1; red_m[1][warp] = c2; red_m[2][warp] = c3; }
     __syncthreads();
     if (warp == 0) {
-        v = (lane < (int)(blockDim.x >> 5)) ? red_max[lane] : -INFINITY;
-        for (int o = 16; o > 0; o >>= 1) v = fmaxf(v, __shfl_down_sync(0xffffffff, v, o));
-        if (lane == 0) red_max[0] = v;
+        a = lane < warps ? red_s[lane] : 0.0;
+        c1 = lane < warps ? red_m[0][lane] : -INFINITY;
+        c2 = lane < warps ? red_m[1][lane] : -INFINITY;
+        c3 = lane < warps ? red_m[2][lane] : -INFINITY;
+        for (int o = 16; o > 0; o >>= 1) {
+            a += __shfl_down_sync(0xffffffff, a, o);
+            c1 = fmaxf(c1, __shfl_down_sync(0xffffffff, c1, o));
+            c2 = fmaxf(c2, __shfl_down_sync(0xffffffff, c2, o));
+            c3 = fmaxf(c3, __shfl_down_sync(0xffffffff, c3, o));
+        }
+        if (lane == 0 && group > 1) {  // the blocks' partials through slot k % 2 of barrier k, summed in block order
+            const int k = ((volatile int*)sync.data)[2 * scene] / group;
+            volatile double* slots = red.data + (size_t)(2 * scene + (k & 1)) * group * 4;
+            volatile double* mine = slots + (size_t)(blockIdx.x % group) * 4;
+            mine[0] = a; mine[1] = c1; mine[2] = c2; mine[3] = c3;""" + _ARRIVE_AND_WAIT + """
+            a = 0.0; c1 = c2 = c3 = -INFINITY;
+            for (int j = 0; j < group; ++j) {
+                a += slots[4 * j];
+                c1 = fmaxf(c1, (float)slots[4 * j + 1]);
+                c2 = fmaxf(c2, (float)slots[4 * j + 2]);
+                c3 = fmaxf(c3, (float)slots[4 * j + 3]);
+            }
+        }
+        if (lane == 0) { red_s[32] = a; red_m[0][32] = c1; red_m[1][32] = c2; red_m[2][32] = c3; }
     }
     __syncthreads();
-    return red_max[0];
+    return wp::vec4d(red_s[32], (double)red_m[0][32], (double)red_m[1][32], (double)red_m[2][32]);
 #else
-    return x;
+    return wp::vec4d(s, (double)m1, (double)m2, (double)m3);
 #endif
 """)
-def block_max(x: float) -> float:
-    """Maximum of ``x`` over the thread block, returned to every thread (as :func:`block_sum`; NaN is dropped by
-    fmaxf, so non-finite values are flagged separately)."""
+def scene_reduce_native(s: wp.float64, m1: float, m2: float, m3: float, sync: wp.array[wp.int32],
+                        red: wp.array[wp.float64], scene: int, group: int) -> wp.vec4d:
+    """(sum of ``s``, max of ``m1``, ``m2``, ``m3``) over scene ``scene``'s ``group`` blocks, returned to every thread
+    (a barrier). Slot k % 2 of the k-th barrier is safe to reuse: a block writes it again only after the next
+    barrier, which every block reaches after reading it. CUDA blocks must be a multiple of 32 threads, all of which
+    call it; NaN is dropped by fmaxf, so non-finite values are flagged separately. CPU: one thread, the inputs."""
     ...
+
+
+@wp.func
+def scene_sync(wk: StaticWork, b: int):
+    """Barrier of scene ``b``'s thread group (:func:`scene_barrier`)."""
+    scene_barrier(wk.sync, b, wk.group)
+
+
+@wp.func
+def scene_reduce(wk: StaticWork, b: int, s: wp.float64, m1: float, m2: float, m3: float):
+    """(sum of ``s`` [float64], max of ``m1``, ``m2``, ``m3``) over scene ``b``'s thread group, one barrier."""
+    r = scene_reduce_native(s, m1, m2, m3, wk.sync, wk.red, b, wk.group)
+    return r[0], float(r[1]), float(r[2]), float(r[3])
+
+
+@wp.func
+def scene_sum(wk: StaticWork, b: int, s: wp.float64):
+    """Sum of ``s`` over scene ``b``'s thread group (float64), every thread receives it."""
+    return scene_reduce_native(s, 0.0, 0.0, 0.0, wk.sync, wk.red, b, wk.group)[0]
+
+
+@wp.func
+def scene_max(wk: StaticWork, b: int, m: float):
+    """Maximum of ``m`` over scene ``b``'s thread group, every thread receives it."""
+    return float(scene_reduce_native(wp.float64(0.0), m, 0.0, 0.0, wk.sync, wk.red, b, wk.group)[1])
 
 
 @wp.func(inline=True)

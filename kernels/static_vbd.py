@@ -1,14 +1,14 @@
 """The quasi-static solve by vertex block descent (``decafsim.solvers.static``, method "vbd"; Chen, Macklin, Yuksel,
 Wang, Karamouzas 2024, "Vertex Block Descent", TOG 43(4)), kept beside Newton's method for comparison.
 
-One scene per thread block, the whole solve in one launch. A sweep visits the vertices colour by colour (two
-vertices of a colour share no element, so a colour's vertices update in parallel: Gauss-Seidel): each takes the
-Newton step of its local energy, -H_i^-1 g_i with the gradient and PSD 3 x 3 block of its incident stretch and
-hinge terms (kernels/static_energy.py), tracking and the contacts' augmented-Lagrangian terms, capped at ``cap``
-[m]. With ``spectral_radius`` > 0 the sweeps are Chebyshev-accelerated (Wang 2015, as VBD does) with that
-estimate. The contacts' multipliers take the contact forces after every sweep (as Augmented VBD does, Giles et al.
-2025); the solve ends when a sweep moves no vertex more than the tolerance and no multiplier moves a contact more
-than the contact tolerance.
+One scene per thread group (kernels/static_types.py), the whole solve in one launch. A sweep visits the vertices
+colour by colour (two vertices of a colour share no element, so a colour's vertices update in parallel:
+Gauss-Seidel): each takes the Newton step of its local energy, -H_i^-1 g_i with the gradient and PSD 3 x 3 block of
+its incident stretch and hinge terms (kernels/static_energy.py), tracking and the contacts' augmented-Lagrangian
+terms, capped at ``cap`` [m]. With ``spectral_radius`` > 0 the sweeps are Chebyshev-accelerated (Wang 2015, as VBD
+does) with that estimate. The contacts' multipliers take the contact forces after every sweep (as Augmented VBD
+does, Giles et al. 2025); the solve ends when a sweep moves no vertex more than the tolerance and no multiplier
+moves a contact more than the contact tolerance.
 """
 
 import warp as wp
@@ -17,7 +17,8 @@ from decafsim.kernels.static_energy import block_inverse, hinge_terms, stretch_t
 from decafsim.kernels.static_vertex import (is_free, setup_pass, start_increment, update_multipliers, vertex_contact,
                                             vertex_terms)
 from decafsim.kernels.static_types import (STAT_CONVERGED, STAT_ITERATIONS, STAT_OUTER, STAT_STEP, STAT_VIOLATION,
-                                           StaticControl, StaticModel, StaticWork, block_max, block_sync, elem_global)
+                                           StaticControl, StaticModel, StaticWork, elem_global, scene_reduce,
+                                           scene_sync)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -84,8 +85,9 @@ def sweep(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[wp.vec
             x[i] = p + dx
             move = wp.max(move, dl)
             peak = wp.max(peak, wp.length(p + dx - sm.rest[i]))
-        block_sync()
-    return block_max(move), block_max(peak)
+        scene_sync(wk, b)
+    unused, move_all, peak_all, none = scene_reduce(wk, b, wp.float64(0.0), move, peak, 0.0)
+    return move_all, peak_all
 
 
 @wp.func
@@ -100,7 +102,7 @@ def chebyshev(sm: StaticModel, wk: StaticWork, x: wp.array[wp.vec3], b: int, lan
         wk.x_base[i] = wk.x_prev[i]
         wk.x_prev[i] = xn
         x[i] = xn
-    block_sync()
+    scene_sync(wk, b)
 
 
 @wp.kernel
@@ -121,11 +123,12 @@ def solve_vbd(
     # State (in place):
     x: wp.array[wp.vec3],
 ):
-    """The quasi-static solve of scene tid / block_dim by VBD sweeps (module docstring), in place on ``x``."""
+    """The quasi-static solve of scene tid / (block_dim x wk.group) by VBD sweeps (module docstring), in place on
+    ``x``."""
     tid = wp.tid()
-    b = tid / block_dim
-    lane = tid - b * block_dim
-    bd = block_dim
+    bd = block_dim * wk.group
+    b = tid / bd
+    lane = tid - b * bd
     if wk.bad[b, 0] != 0:
         return
     setup_pass(sm, sc, wk, b, lane, bd, rho_scale)
@@ -142,7 +145,7 @@ def solve_vbd(
         for il in range(lane, n, bd):
             wk.x_base[b * n + il] = x[b * n + il]
             wk.x_prev[b * n + il] = x[b * n + il]
-        block_sync()
+        scene_sync(wk, b)
         omega = float(1.0)
         sweeps = int(0)
         done = int(0)

@@ -15,7 +15,7 @@ import warp as wp
 from decafsim.kernels.capsule_sweep import hand_surface_motion
 from decafsim.kernels.static_energy import (NOT_FOUND, al_term, friction_term, hand_box, hand_constraint, hand_hessian,
                                             mesh_constraint, mesh_hessian, project_out, track_stiffness)
-from decafsim.kernels.static_types import StaticControl, StaticModel, StaticWork, block_max, block_sync, elem_global
+from decafsim.kernels.static_types import StaticControl, StaticModel, StaticWork, elem_global, scene_reduce, scene_sync
 from decafsim.kernels.xpbd_frame import element_alpha
 
 wp.set_module_options({"enable_backward": False})
@@ -213,7 +213,7 @@ def setup_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, b: int, lane:
         wk.hand_lo[h0 + hk] = lo
         wk.hand_hi[h0 + hk] = hi
         wk.hand_lip[h0 + hk] = lip
-    block_sync()
+    scene_sync(wk, b)
     n = sm.scene_vertex_count
     for il in range(lane, n, bd):
         i = b * n + il
@@ -226,7 +226,7 @@ def setup_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, b: int, lane:
             l0 = sm.elem_rest[elem_global(sm, code / 4, b)][0]
             k += kk[1] / wp.max(l0 * l0, 1.0e-30)
         wk.rho[i] = rho_scale * wp.max(k, 1.0e-12)
-    block_sync()
+    scene_sync(wk, b)
 
 
 @wp.func
@@ -257,7 +257,7 @@ def start_increment(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.ar
                                         sm.mesh_clearance)
                 p = p + project_out(g, gr)
             x[i] = p
-    block_sync()
+    scene_sync(wk, b)
 
 
 @wp.func
@@ -274,4 +274,5 @@ def update_multipliers(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp
             P, G, H, d, c = vertex_contact(sm, sc, wk, i, b, x[i], s, 1)
             deep = wp.max(deep, d)
             change = wp.max(change, c)
-    return block_max(deep), block_max(change)
+    unused, deep_all, change_all, none = scene_reduce(wk, b, wp.float64(0.0), deep, change, 0.0)
+    return deep_all, change_all

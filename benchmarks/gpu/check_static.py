@@ -5,11 +5,14 @@
    mu = 0.5, within 1 %).
 2. bench_static's press of the staged head from rest to the cycle's deepest pose in 4 increments, frictionless and
    with the hand's friction 0.5, on CUDA and on the CPU: the largest node difference [m], each side's convergence
-   and iterations.
+   and iterations; on CUDA with the solver's blocks per scene (its default, one scene over several SMs), solved
+   twice (bitwise the same), and with 1 and 8 blocks (the same equilibrium: within the solve's tolerance, rtol x the
+   peak displacement, of the CPU's where the press converges).
 3. SolverImplicit (backward Euler) through that cycle from rest on CUDA and on the CPU, frictionless and with the
    hand's friction 0.5: the largest node difference per frame [m] and how many steps converged on each.
 
-Writes ``$OUT/check_static_gpu.json`` and exits 1 if a Coulomb check fails or a friction press does not converge.
+Writes ``$OUT/check_static_gpu.json`` and exits 1 if a Coulomb check fails, a friction press does not converge or
+lands farther than the tolerance from the CPU's, or a repeated press differs.
 ``CHECK_DEVICE`` (cuda:0) is the device checked; ``MESH`` the staged head (``$STAGE/head.npz``).
 """
 
@@ -67,19 +70,20 @@ def coulomb(device):
     return out
 
 
-def press(device, friction, inputs):
+def press(device, friction, inputs, scene_blocks=None):
+    """The press from rest on ``device``: positions float64 [N, 3], the StaticStats, the solver."""
     from bench_static import _set, build
 
     from decafsim.solvers import SolverStatic
 
     model, poses = build(inputs, 1, device, friction=friction)
     deepest = int(np.argmax([float(np.abs(p[0] - poses[0][0]).max()) for p in poses]))
-    solver = SolverStatic(model, increments=4, friction=friction > 0.0)
+    solver = SolverStatic(model, increments=4, friction=friction > 0.0, scene_blocks=scene_blocks)
     control, state = model.control(), model.state()
     _set(control, poses[0])
     _set(control, poses[deepest], teleport=False)
     stats = solver.solve(state, control)
-    return state.q.numpy().astype(np.float64), stats
+    return state.q.numpy().astype(np.float64), stats, solver
 
 
 def implicit(device, inputs, friction):
@@ -116,16 +120,31 @@ def main():
               "coulomb": coulomb(GPU), "press": []}
     ok = record["coulomb"]["ok"]
     for friction in (0.0, 0.5):
-        xg, sg = press(GPU, friction, inputs)
-        xc, sc = press("cpu", friction, inputs)
-        row = {"friction": friction, "max_node_difference_m": float(np.abs(xg - xc).max()),
+        xg, sg, solver = press(GPU, friction, inputs)
+        xg2, _, _ = press(GPU, friction, inputs)
+        xc, sc, cpu_solver = press("cpu", friction, inputs)
+        peak = float(np.linalg.norm(xc - cpu_solver.model.rest_q.numpy(), axis=1).max())
+        row = {"friction": friction, "scene_blocks": solver.scene_blocks,
+               "max_node_difference_m": float(np.abs(xg - xc).max()),
+               "repeat_bitwise": bool(np.array_equal(xg, xg2)),
                "converged": {"gpu": bool(sg.all_converged), "cpu": bool(sc.all_converged)},
                "iterations": {"gpu": int(sg.iterations[0]), "cpu": int(sc.iterations[0])},
-               "shortest_edge": {"gpu": float(sg.shortest_edge[0]), "cpu": float(sc.shortest_edge[0])}}
+               "cg": {"gpu": int(sg.inner[0]), "cpu": int(sc.inner[0])},
+               "shortest_edge": {"gpu": float(sg.shortest_edge[0]), "cpu": float(sc.shortest_edge[0])},
+               "tolerance_m": cpu_solver.rtol * peak, "by_scene_blocks": []}
+        for g in (1, 8):
+            xb, sb, _ = press(GPU, friction, inputs, scene_blocks=g)
+            row["by_scene_blocks"].append({"scene_blocks": g, "max_node_difference_m": float(np.abs(xb - xc).max()),
+                                           "converged": bool(sb.all_converged), "iterations": int(sb.iterations[0]),
+                                           "cg": int(sb.inner[0])})
         record["press"].append(row)
         print(json.dumps(row), flush=True)
+        ok = ok and row["repeat_bitwise"]
         if friction > 0.0:
             ok = ok and row["converged"]["gpu"] and row["converged"]["cpu"]
+            ok = ok and row["max_node_difference_m"] <= row["tolerance_m"]
+            ok = ok and all(r["converged"] and r["max_node_difference_m"] <= row["tolerance_m"]
+                            for r in row["by_scene_blocks"])
     record["implicit"] = []
     for friction in (0.0, 0.5):
         xg, cg, _ = implicit(GPU, inputs, friction)

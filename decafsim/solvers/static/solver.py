@@ -21,7 +21,7 @@ from ..base import SolverBase
 from ..schedule import Schedule
 from .layout import scene_layout
 
-__all__ = ["SolverStatic", "StaticStats", "METHODS"]
+__all__ = ["SolverStatic", "StaticStats", "METHODS", "blocks_per_scene"]
 
 METHODS = ("newton", "vbd")
 """The solve methods: "newton" (the default, measured fastest: this package's docstring) and "vbd"."""
@@ -30,7 +30,28 @@ COLLAPSED_EDGE = 0.05
 """An edge shorter than this fraction of its rest length counts as squeezed shut (:attr:`StaticStats.shortest_edge`)."""
 
 CUDA_BLOCK_DIM = 256
-"""CUDA threads per scene (one block each)."""
+"""CUDA threads per block."""
+
+SCENE_BLOCKS_MAX = 32
+"""The most CUDA blocks one scene's solve spreads over (:func:`blocks_per_scene`): one block per SM (the Newton kernel
+takes 255 registers), scene barriers between its passes (kernels/static_types.py)."""
+
+
+def blocks_per_scene(scene_count: int, sm_count: int, requested=None) -> int:
+    """CUDA blocks per scene: ``requested``, or as many as leave every scene's blocks resident at once (one block per
+    SM), at most :data:`SCENE_BLOCKS_MAX`; 1 where fewer than two fit (batches: a block per scene). Raises
+    :class:`SolverError` for a request that cannot be resident at once."""
+    if requested is not None:
+        g = int(requested)
+        if g < 1 or g != requested:
+            raise SolverError(f"scene_blocks must be an integer >= 1, got {requested!r}")
+        if g > 1 and g * scene_count > sm_count:
+            raise SolverError(f"scene_blocks={g} for {scene_count} scene(s) needs {g * scene_count} co-resident "
+                              f"blocks; the device has {sm_count} SMs (one block each): use at most "
+                              f"{max(sm_count // scene_count, 1)}")
+        return g
+    g = min(SCENE_BLOCKS_MAX, sm_count // max(scene_count, 1))
+    return g if g >= 2 else 1
 
 _BAD_NAMES = {kt.BAD_STATE: "state.q", kt.BAD_PIN: "control.pin_target0/pin_target1",
               kt.BAD_TRACK_TARGET: "control.track_target", kt.BAD_TRACK_WEIGHT: "control.track_weight",
@@ -106,7 +127,11 @@ class SolverStatic(SolverBase):
             pose); :func:`decafsim.solvers.static.equilibrium_vjp` differentiates the frictionless one.
         strict: raise :class:`SolverError` when a scene does not converge within ``max_iterations``.
         check_finite: raise :class:`SolverError` on non-finite inputs or results (naming them).
-        block_dim: CUDA threads per scene (a multiple of 32; the CPU runs one thread per scene).
+        block_dim: CUDA threads per block (a multiple of 32; the CPU runs one thread per scene).
+        scene_blocks: CUDA blocks per scene (default :func:`blocks_per_scene`: up to :data:`SCENE_BLOCKS_MAX` while
+            every scene's blocks fit one per SM, else 1); the result does not depend on it beyond the rounding of
+            the sums. The blocks of a scene wait for each other, so nothing else may occupy the device's SMs while
+            it solves (a wait of ~1 s raises :class:`SolverError`); the CPU runs one thread per scene.
 
     ``solve`` and ``step`` allocate no ``wp.array`` (all buffers are made here); the solve is one launch (plus
     the input checks), so it captures into a CUDA graph (with ``check=False``).
@@ -135,7 +160,7 @@ class SolverStatic(SolverBase):
     def __init__(self, model, *, method="newton", tol=1.0e-7, rtol=1.0e-3, tol_contact=None, max_iterations=200,
                  increments=1, max_stages=10, cg_max=100, eta_max=0.1, line_search=20, rho_scale=10.0,
                  sweep_omega=0.0, friction=False, friction_slip=1.0e-5, strict=False, check_finite=True,
-                 block_dim=None):
+                 block_dim=None, scene_blocks=None):
         if method not in METHODS:
             raise SolverError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
         if friction and method != "newton":
@@ -152,6 +177,10 @@ class SolverStatic(SolverBase):
         for name, value in (("max_stages", max_stages), ("cg_max", cg_max), ("line_search", line_search)):
             if int(value) < 1:
                 raise SolverError(f"{name} must be >= 1, got {value}")
+        if not model.device.is_cuda and scene_blocks not in (None, 1):
+            raise SolverError(f"scene_blocks applies to CUDA (the CPU runs one thread per scene), got {scene_blocks}")
+        self.scene_blocks = (blocks_per_scene(model.scene_count, model.device.sm_count, scene_blocks)
+                             if model.device.is_cuda else 1)
         super().__init__(model, substeps=increments, iterations=max_iterations, check_finite=check_finite)
         self._method = method
         self.tol, self.rtol = float(tol), float(rtol)
@@ -182,6 +211,7 @@ class SolverStatic(SolverBase):
         self._energy_host = wp.empty(model.scene_count, dtype=wp.float64, device="cpu", pinned=pinned)
         self._edge = wp.zeros(model.scene_count, dtype=float, device=dev)
         self._edge_host = wp.empty(model.scene_count, dtype=float, device="cpu", pinned=pinned)
+        self._sync_host = wp.empty(2 * model.scene_count, dtype=wp.int32, device="cpu", pinned=pinned)
         self.last_stats = None
 
     # ------------------------------------------------------------------ construction
@@ -190,6 +220,9 @@ class SolverStatic(SolverBase):
             raise SolverError(f"SolverStatic runs one scene per thread (CPU) or block (CUDA); schedule "
                               f"{requested.value!r} does not apply")
         if self.model.device.is_cuda:
+            g = self.scene_blocks
+            if g > 1:
+                return Schedule.BLOCK, f"CUDA: {g} blocks per scene run the whole solve, one launch"
             return Schedule.BLOCK, "CUDA: one block per scene runs the whole solve, one launch"
         return Schedule.SEQUENTIAL, "CPU: one thread per scene runs the whole solve, one launch"
 
@@ -255,6 +288,9 @@ class SolverStatic(SolverBase):
         wk.stat = wp.zeros((B, kt.STAT_COUNT), dtype=float, device=dev)
         wk.trace = wp.zeros((self.iterations, 6), dtype=float, device=dev)
         wk.bad = wp.zeros((B, 1 + kt.BAD_KINDS), dtype=wp.int32, device=dev)
+        wk.group = self.scene_blocks
+        wk.sync = wp.zeros(2 * B, dtype=wp.int32, device=dev)
+        wk.red = wp.zeros(B * 2 * self.scene_blocks * 4, dtype=wp.float64, device=dev)
         return wk
 
     # ------------------------------------------------------------------ solving
@@ -281,19 +317,21 @@ class SolverStatic(SolverBase):
         sm, sc, wk = self._sm, self._bind_control(control), self._wk
         wp.copy(wk.bad, self._bad_init)
         wk.stat.zero_()
+        wk.sync.zero_()
         state.qd.zero_()
         wp.launch(kc.flag_vertex_inputs, dim=m.vertex_count, inputs=[sm, sc, state.q], outputs=[wk.bad], device=dev)
         if m.capsule_count:
             wp.launch(kc.flag_capsule_inputs, dim=m.capsule_count, inputs=[sc, m.scene_capsule_count],
                       outputs=[wk.bad], device=dev)
         common = [sm, sc, wk, self.block_dim, self.increments, self.max_iterations]
+        threads = m.scene_count * self.block_dim * self.scene_blocks
         if self._method == "newton":
-            wp.launch(kn.solve_newton, dim=m.scene_count * self.block_dim, block_dim=max(self.block_dim, 1), device=dev,
+            wp.launch(kn.solve_newton, dim=threads, block_dim=self.block_dim, device=dev,
                       inputs=common + [self.max_stages, self.cg_max, self.line_search, self.tol, self.rtol,
                                        self.tol_contact, self.eta_max, self.layout.cap, self.rho_scale],
                       outputs=[state.q])
         else:
-            wp.launch(kv.solve_vbd, dim=m.scene_count * self.block_dim, block_dim=max(self.block_dim, 1), device=dev,
+            wp.launch(kv.solve_vbd, dim=threads, block_dim=self.block_dim, device=dev,
                       inputs=common + [self.max_stages, self.tol, self.rtol, self.tol_contact, self.sweep_omega,
                                        self.layout.cap, self.rho_scale], outputs=[state.q])
         wp.launch(kc.flag_result, dim=m.vertex_count, inputs=[m.scene_vertex_count, state.q], outputs=[wk.bad],
@@ -311,7 +349,13 @@ class SolverStatic(SolverBase):
         wp.copy(self._bad_host, self._wk.bad)
         wp.copy(self._stat_host, self._wk.stat)
         wp.copy(self._edge_host, self._edge)
+        wp.copy(self._sync_host, self._wk.sync)
         wp.synchronize_device(self.model.device)
+        late = np.flatnonzero(self._sync_host.numpy()[1::2])
+        if len(late):
+            raise SolverError(f"SolverStatic.solve: the {self.scene_blocks} blocks of scene {int(late[0])} were not "
+                              f"resident at once (another kernel or process shares the GPU's SMs?); pass "
+                              f"scene_blocks=1")
         bad = self._bad_host.numpy()
         if self.check_finite and bad[:, 0].any():
             b = int(np.flatnonzero(bad[:, 0])[0])
