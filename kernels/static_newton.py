@@ -161,26 +161,39 @@ def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.arra
     return g_all, e_all, bad_all
 
 
+@wp.func(inline=True)
+def direction(wk: StaticWork, j: int, beta: float, fold: int):
+    """Vertex j's conjugate direction: z_j + beta p_j (``fold`` 1: the update of p not yet stored) or p_j."""
+    if fold != 0:
+        return wk.z[j] + wk.p[j] * beta
+    return wk.p[j]
+
+
 @wp.func
-def hessian_product(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: int, scatter: int):
-    """ap = H p and p . H p (float64, the block's sum), matrix-free: per element K (p1 - p2) and
-    s = sqrt(k_b) grad theta . p. ``scatter`` 0 (CUDA): the element terms go to ``elem_hv`` and every vertex gathers
-    its incidences' (no atomics, deterministic); 1 (a CPU thread per scene): each element adds its terms to its
-    vertices, onto ap = (vertex block) p that the previous pass left (:func:`conjugate_gradients`), and
-    p . H p = sum over elements of (p1 - p2) . K (p1 - p2) + s^2 plus the vertex blocks' part ``vpp``."""
+def hessian_product(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: int, scatter: int, beta: float):
+    """ap = H p and p . H p (float64, the scene's sum), matrix-free: per element K (p1 - p2) and
+    s = sqrt(k_b) grad theta . p. ``scatter`` 0 (CUDA): p is first updated to z + beta p (the last iteration's
+    update, folded in here: the elements compute it for their vertices, each vertex stores its own after the
+    elements' pass, which saves a scene barrier per iteration), the element terms go to ``elem_hv`` and every vertex
+    gathers its incidences' (no atomics, deterministic); 1 (a CPU thread per scene): p is already updated, each
+    element adds its terms to its vertices, onto ap = (vertex block) p that the previous pass left
+    (:func:`conjugate_gradients`), and p . H p = sum over elements of (p1 - p2) . K (p1 - p2) + s^2 plus the vertex
+    blocks' part ``vpp``."""
     m1 = sm.scene_element_count
     pap = wp.float64(0.0)
+    fold = int(scatter == 0)
     for e in range(lane, m1, bd):
         c = b * m1 + e
         ei = sm.elem_v[c]
-        p1 = wk.p[ei[0]]
-        p2 = wk.p[ei[1]]
+        p1 = direction(wk, ei[0], beta, fold)
+        p2 = direction(wk, ei[1], beta, fold)
         dp = p1 - p2
         kd = wk.elem_k3[c] * dp
         sb = float(0.0)
         if ei[2] >= 0:
             sb = (wp.dot(wk.elem_u[4 * c], p1) + wp.dot(wk.elem_u[4 * c + 1], p2)
-                  + wp.dot(wk.elem_u[4 * c + 2], wk.p[ei[2]]) + wp.dot(wk.elem_u[4 * c + 3], wk.p[ei[3]]))
+                  + wp.dot(wk.elem_u[4 * c + 2], direction(wk, ei[2], beta, fold))
+                  + wp.dot(wk.elem_u[4 * c + 3], direction(wk, ei[3], beta, fold)))
         if scatter != 0:
             wk.ap[ei[0]] = wk.ap[ei[0]] + kd + wk.elem_u[4 * c] * sb
             wk.ap[ei[1]] = wk.ap[ei[1]] - kd + wk.elem_u[4 * c + 1] * sb
@@ -199,7 +212,8 @@ def hessian_product(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: int,
         if is_free(sm, i) == 0:
             wk.ap[i] = wp.vec3(0.0, 0.0, 0.0)
             continue
-        pi = wk.p[i]
+        pi = direction(wk, i, beta, 1)
+        wk.p[i] = pi
         ap = wk.v_hess[i] * pi
         for inc in range(sm.inc_start[il], sm.inc_start[il + 1]):
             code = sm.inc_code[inc]
@@ -240,8 +254,9 @@ def conjugate_gradients(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: 
     rz = scene_sum(wk, b, rz_l)
     stop = wp.float64(eta) * wp.float64(eta) * rz
     it = int(0)
+    beta = float(0.0)  # p = z already
     while it < cg_max and rz > stop:
-        pap = hessian_product(sm, wk, b, lane, bd, scatter) + vpp
+        pap = hessian_product(sm, wk, b, lane, bd, scatter, beta) + vpp
         if not (pap > wp.float64(0.0)):  # negative curvature (Steihaug): keep d, or take p (= M^-1 (-g)) first
             if it == 0:
                 for il in range(lane, n, bd):
@@ -261,16 +276,15 @@ def conjugate_gradients(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: 
         rz_new = scene_sum(wk, b, rz_l)
         beta = float(rz_new / rz)
         rz = rz_new
-        vpp = wp.float64(0.0)
-        for il in range(lane, n, bd):
-            i = b * n + il
-            pn = wk.z[i] + wk.p[i] * beta
-            wk.p[i] = pn
-            if scatter != 0:
+        if scatter != 0:  # CUDA: p = z + beta p in the next hessian_product
+            vpp = wp.float64(0.0)
+            for il in range(lane, n, bd):
+                i = b * n + il
+                pn = wk.z[i] + wk.p[i] * beta
+                wk.p[i] = pn
                 ap = wk.v_hess[i] * pn
                 wk.ap[i] = ap
                 vpp += wp.float64(wp.dot(pn, ap))
-        scene_sync(wk, b)
         it += 1
     return it
 
