@@ -63,14 +63,16 @@ IMPLICIT_DT = 1.0 / 50.0
 """SolverImplicit's step [s] through the cycle: one frame of bench_solver's 50 fps."""
 
 
-def time_solves(model, poses, *, increments, rounds, fractions=(), friction=False, scene_blocks=None):
+def time_solves(model, poses, *, increments, rounds, fractions=(), friction=False, scene_blocks=None,
+                cluster=False):
     """{"step_ms": per frame [frames], "press_ms": [rounds], iterations...} on ``model`` (``scene_blocks``: the
-    solvers' CUDA blocks per scene, None their default)."""
+    solvers' CUDA blocks per scene, None their default; ``cluster``: as one thread block cluster)."""
     from decafsim.solvers import SolverImplicit, SolverStatic
 
     dev = model.device
-    step_solver = SolverStatic(model, friction=friction, scene_blocks=scene_blocks)
-    press_solver = SolverStatic(model, increments=increments, friction=friction, scene_blocks=scene_blocks)
+    blocks = {"scene_blocks": scene_blocks, "cluster": cluster}
+    step_solver = SolverStatic(model, friction=friction, **blocks)
+    press_solver = SolverStatic(model, increments=increments, friction=friction, **blocks)
     control, state = model.control(), model.state()
     rest = wp.clone(model.rest_q)
     deepest = int(np.argmax([float(np.abs(p[0] - poses[0][0]).max()) for p in poses]))
@@ -101,7 +103,7 @@ def time_solves(model, poses, *, increments, rounds, fractions=(), friction=Fals
         wp.synchronize_device(dev)
         return 1e3 * (time.perf_counter() - t0), stats
 
-    implicit_solver = SolverImplicit(model, friction=friction, scene_blocks=scene_blocks)
+    implicit_solver = SolverImplicit(model, friction=friction, **blocks)
     sa, sb = model.state(), model.state()
 
     def implicit_cycle():  # backward Euler through the same poses, one frame each at bench_solver's 50 fps
@@ -153,6 +155,7 @@ def time_solves(model, poses, *, increments, rounds, fractions=(), friction=Fals
                           x - model.rest_q.numpy()[:model.scene_vertex_count], axis=1).max()),
                       "shortest_edge_ratio": float(stats.shortest_edge[0])})
     return {"frames": len(poses), "deepest_frame": deepest, "scene_blocks": press_solver.scene_blocks,
+            "cluster": press_solver.cluster,
             "step_ms": steps.tolist(), "step_iterations": step_its,
             "step_converged": step_conv,
             "step_ms_deepest": float(steps[deepest]), "step_ms_mean": float(np.mean(steps)),
@@ -192,8 +195,9 @@ def main(argv=None):
                         help="the press from rest also to these fractions of the way from the first pose to the "
                              "deepest (comma list; default 0.25,0.5,0.75,1; '' for none)")
     parser.add_argument("--scene-blocks", default="",
-                        help="comma list of SolverStatic's CUDA blocks per scene, each timed at every batch size "
-                             "(default '': the solver's choice, decafsim.solvers.static.solver.blocks_per_scene)")
+                        help="comma list of SolverStatic's CUDA blocks per scene, each timed at every batch size, "
+                             "'Nc' for N blocks as one thread block cluster (default '': the solver's choice, "
+                             "decafsim.solvers.static.solver.blocks_per_scene)")
     parser.add_argument("--json", help="write the record here")
     args = parser.parse_args(argv)
     from bench_solver import default_inputs, load_inputs
@@ -206,17 +210,19 @@ def main(argv=None):
     record = {"benchmark": "bench_static", "device": str(device), "device_name": device.name,
               "platform": platform.platform(), "warp": wp.config.version, "head": inputs["name"],
               "vertices": int(len(inputs["V"])), "increments": args.increments, "friction": args.friction, "runs": []}
-    groups = [int(g) for g in args.scene_blocks.split(",") if g.strip()] or [None]
-    for scenes, group in ((int(s), g) for s in args.scenes.split(",") for g in groups):
+    groups = [(int(g.strip().rstrip("c")), g.strip().endswith("c")) for g in args.scene_blocks.split(",")
+              if g.strip()] or [(None, False)]
+    for scenes, (group, cluster) in ((int(s), g) for s in args.scenes.split(",") for g in groups):
         model, poses = build(inputs, scenes, device, friction=args.friction)
         fractions = [float(f) for f in args.fractions.split(",") if f.strip()]
         r = time_solves(model, poses, increments=args.increments, rounds=args.rounds, fractions=fractions,
-                        friction=args.friction > 0.0, scene_blocks=group)
+                        friction=args.friction > 0.0, scene_blocks=group, cluster=cluster)
         r["scenes"] = scenes
         r["step_ms_per_head_deepest"] = r["step_ms_deepest"] / scenes
         r["press_ms_per_head"] = r["press_ms_best"] / scenes
         record["runs"].append(r)
-        print(f"{device} B={scenes:5d} x{r['scene_blocks']} blocks: step {r['step_ms_mean']:.2f} ms mean, {r['step_ms_deepest']:.2f} ms at the "
+        form = " (cluster)" if r["cluster"] else ""
+        print(f"{device} B={scenes:5d} x{r['scene_blocks']} blocks{form}: step {r['step_ms_mean']:.2f} ms mean, {r['step_ms_deepest']:.2f} ms at the "
               f"deepest frame ({r['step_ms_per_head_deepest']:.3f} ms/head); press from rest {r['press_ms_best']:.1f} ms "
               f"({r['press_ms_per_head']:.3f} ms/head, {r['press_iterations']} its, {r['press_cg']} CG, peak "
               f"{r['press_peak_displacement_mm']:.2f} mm, converged {r['press_converged']}); implicit step "

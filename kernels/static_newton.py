@@ -374,8 +374,7 @@ def line_search(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[
     return t * dmax, result, peak, moved
 
 
-@wp.kernel
-def solve_newton(
+def _solve_newton(
     sm: StaticModel,
     sc: StaticControl,
     wk: StaticWork,
@@ -474,3 +473,20 @@ def solve_newton(
         wk.stat[b, STAT_CONVERGED] = float(converged)
         if bad != 0.0:
             wp.atomic_or(wk.bad, b, 0, 1 << BAD_RESULT)
+
+
+solve_newton = wp.kernel(_solve_newton, name="solve_newton")
+"""The solve kernel (one block per scene, or ``wk.group`` blocks with scene barriers in global memory)."""
+
+_CLUSTERED = {}
+
+
+def clustered_newton(cluster_dim: int):
+    """:data:`solve_newton` launched as thread block clusters of ``cluster_dim`` blocks, one cluster per scene
+    (``wk.group`` = ``cluster_dim``, ``wk.cluster`` = 1: the scene barriers are the cluster's hardware barrier; its
+    own module, compiled when first launched; sm_90+)."""
+    g = int(cluster_dim)
+    if g not in _CLUSTERED:
+        _CLUSTERED[g] = wp.kernel(_solve_newton, name=f"solve_newton_cluster{g}", module="unique", cluster_dim=g,
+                                  enable_backward=False)
+    return _CLUSTERED[g]

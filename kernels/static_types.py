@@ -118,7 +118,7 @@ class StaticWork:
     the friction's lagged terms per contact [N x hands_per_scene]: fric_nl (normal, mu x normal force [N]) and fric_m
     (the hand surface's move over the load increment [m]); per scene [B]: ``stat`` [B, STAT_COUNT] (STAT_* columns)
     and ``bad`` [B, 1 + BAD_KINDS] (the input flags' bits, then the first flagged index of each kind); ``group``: CUDA
-    blocks per scene; ``sync`` [2 B] per scene its barrier's arrivals and a timeout flag (zeroed before each launch);
+    blocks per scene (``cluster`` 1: they are one thread block cluster, launched so, sm_90+); ``sync`` [2 B] per scene its barrier's arrivals and a timeout flag (zeroed before each launch);
     ``red`` [B x 2 x group x 4] the blocks' partial reductions (two slots: :func:`scene_reduce`)."""
 
     x_base: wp.array[wp.vec3]
@@ -152,6 +152,7 @@ class StaticWork:
     trace: wp.array2d[float]
     bad: wp.array2d[wp.int32]
     group: int
+    cluster: int
     sync: wp.array[wp.int32]
     red: wp.array[wp.float64]
 
@@ -179,8 +180,18 @@ counter that needs no per-block state (the target is the next multiple of ``grou
 more than ~1 s (blocks not co-resident) sets ``sync[2 scene + 1]`` and goes on (``SolverStatic`` raises)."""
 
 
+_CLUSTER_BARRIER = """
+#if __CUDA_ARCH__ >= 900
+    asm volatile("barrier.cluster.arrive.release.aligned;\\n\\tbarrier.cluster.wait.acquire.aligned;" ::: "memory");
+#endif
+"""
+"""Every thread of a thread block cluster (sm_90's hardware barrier; release / acquire at cluster scope)."""
+
+
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
+    if (cluster && group > 1) {""" + _CLUSTER_BARRIER + """        return 0;
+    }
     __syncthreads();
     if (group > 1) {
         if (threadIdx.x == 0) {""" + _ARRIVE_AND_WAIT + """        }
@@ -189,8 +200,9 @@ more than ~1 s (blocks not co-resident) sets ``sync[2 scene + 1]`` and goes on (
 #endif
     return 0;
 """)
-def scene_barrier(sync: wp.array[wp.int32], scene: int, group: int) -> int:
-    """Barrier of scene ``scene``'s ``group`` blocks (one block: ``__syncthreads``; a no-op on CPU, one thread)."""
+def scene_barrier(sync: wp.array[wp.int32], scene: int, group: int, cluster: int) -> int:
+    """Barrier of scene ``scene``'s ``group`` blocks (one block: ``__syncthreads``; ``cluster``: the cluster's
+    hardware barrier; a no-op on CPU, one thread)."""
     ...
 
 
@@ -221,11 +233,21 @@ def scene_barrier(sync: wp.array[wp.int32], scene: int, group: int) -> int:
             c2 = fmaxf(c2, __shfl_down_sync(0xffffffff, c2, o));
             c3 = fmaxf(c3, __shfl_down_sync(0xffffffff, c3, o));
         }
-        if (lane == 0 && group > 1) {  // the blocks' partials through slot k % 2 of barrier k, summed in block order
-            const int k = ((volatile int*)sync.data)[2 * scene] / group;
-            volatile double* slots = red.data + (size_t)(2 * scene + (k & 1)) * group * 4;
-            volatile double* mine = slots + (size_t)(blockIdx.x % group) * 4;
-            mine[0] = a; mine[1] = c1; mine[2] = c2; mine[3] = c3;""" + _ARRIVE_AND_WAIT + """
+    }
+    // the blocks' partials through slot k % 2 of the k-th reduction, summed in block order
+    volatile double* slots = red.data + (size_t)(2 * scene) * group * 4;
+    if (threadIdx.x == 0 && group > 1) {
+        const int k = ((volatile int*)sync.data)[2 * scene] / group;
+        slots += (size_t)(k & 1) * group * 4;
+        volatile double* mine = slots + (size_t)(blockIdx.x % group) * 4;
+        mine[0] = a; mine[1] = c1; mine[2] = c2; mine[3] = c3;
+        if (cluster) {
+            atomicAdd(&sync.data[2 * scene], 1);  // counts reductions only: the slot's parity
+        } else {""" + _ARRIVE_AND_WAIT + """        }
+    }
+    if (cluster && group > 1) {""" + _CLUSTER_BARRIER + """    }
+    if (threadIdx.x == 0) {
+        if (group > 1) {
             a = 0.0; c1 = c2 = c3 = -INFINITY;
             for (int j = 0; j < group; ++j) {
                 a += slots[4 * j];
@@ -234,7 +256,7 @@ def scene_barrier(sync: wp.array[wp.int32], scene: int, group: int) -> int:
                 c3 = fmaxf(c3, (float)slots[4 * j + 3]);
             }
         }
-        if (lane == 0) { red_s[32] = a; red_m[0][32] = c1; red_m[1][32] = c2; red_m[2][32] = c3; }
+        red_s[32] = a; red_m[0][32] = c1; red_m[1][32] = c2; red_m[2][32] = c3;
     }
     __syncthreads();
     return wp::vec4d(red_s[32], (double)red_m[0][32], (double)red_m[1][32], (double)red_m[2][32]);
@@ -243,10 +265,11 @@ def scene_barrier(sync: wp.array[wp.int32], scene: int, group: int) -> int:
 #endif
 """)
 def scene_reduce_native(s: wp.float64, m1: float, m2: float, m3: float, sync: wp.array[wp.int32],
-                        red: wp.array[wp.float64], scene: int, group: int) -> wp.vec4d:
+                        red: wp.array[wp.float64], scene: int, group: int, cluster: int) -> wp.vec4d:
     """(sum of ``s``, max of ``m1``, ``m2``, ``m3``) over scene ``scene``'s ``group`` blocks, returned to every thread
     (a barrier). Slot k % 2 of the k-th barrier is safe to reuse: a block writes it again only after the next
-    barrier, which every block reaches after reading it. CUDA blocks must be a multiple of 32 threads, all of which
+    barrier, which every block reaches after reading it (in a cluster the counter counts the reductions and the
+    cluster's barrier waits). CUDA blocks must be a multiple of 32 threads, all of which
     call it; NaN is dropped by fmaxf, so non-finite values are flagged separately. CPU: one thread, the inputs."""
     ...
 
@@ -254,26 +277,26 @@ def scene_reduce_native(s: wp.float64, m1: float, m2: float, m3: float, sync: wp
 @wp.func
 def scene_sync(wk: StaticWork, b: int):
     """Barrier of scene ``b``'s thread group (:func:`scene_barrier`)."""
-    scene_barrier(wk.sync, b, wk.group)
+    scene_barrier(wk.sync, b, wk.group, wk.cluster)
 
 
 @wp.func
 def scene_reduce(wk: StaticWork, b: int, s: wp.float64, m1: float, m2: float, m3: float):
     """(sum of ``s`` [float64], max of ``m1``, ``m2``, ``m3``) over scene ``b``'s thread group, one barrier."""
-    r = scene_reduce_native(s, m1, m2, m3, wk.sync, wk.red, b, wk.group)
+    r = scene_reduce_native(s, m1, m2, m3, wk.sync, wk.red, b, wk.group, wk.cluster)
     return r[0], float(r[1]), float(r[2]), float(r[3])
 
 
 @wp.func
 def scene_sum(wk: StaticWork, b: int, s: wp.float64):
     """Sum of ``s`` over scene ``b``'s thread group (float64), every thread receives it."""
-    return scene_reduce_native(s, 0.0, 0.0, 0.0, wk.sync, wk.red, b, wk.group)[0]
+    return scene_reduce_native(s, 0.0, 0.0, 0.0, wk.sync, wk.red, b, wk.group, wk.cluster)[0]
 
 
 @wp.func
 def scene_max(wk: StaticWork, b: int, m: float):
     """Maximum of ``m`` over scene ``b``'s thread group, every thread receives it."""
-    return float(scene_reduce_native(wp.float64(0.0), m, 0.0, 0.0, wk.sync, wk.red, b, wk.group)[1])
+    return float(scene_reduce_native(wp.float64(0.0), m, 0.0, 0.0, wk.sync, wk.red, b, wk.group, wk.cluster)[1])
 
 
 @wp.func(inline=True)
