@@ -478,15 +478,24 @@ def _solve_newton(
 solve_newton = wp.kernel(_solve_newton, name="solve_newton")
 """The solve kernel (one block per scene, or ``wk.group`` blocks with scene barriers in global memory)."""
 
-_CLUSTERED = {}
+_VARIANTS = {}
 
 
-def clustered_newton(cluster_dim: int):
-    """:data:`solve_newton` launched as thread block clusters of ``cluster_dim`` blocks, one cluster per scene
-    (``wk.group`` = ``cluster_dim``, ``wk.cluster`` = 1: the scene barriers are the cluster's hardware barrier; its
-    own module, compiled when first launched; sm_90+)."""
-    g = int(cluster_dim)
-    if g not in _CLUSTERED:
-        _CLUSTERED[g] = wp.kernel(_solve_newton, name=f"solve_newton_cluster{g}", module="unique", cluster_dim=g,
-                                  enable_backward=False)
-    return _CLUSTERED[g]
+def newton_kernel(cluster_dim: int = 1, max_registers=None):
+    """:data:`solve_newton` as thread block clusters of ``cluster_dim`` blocks, one cluster per scene (``wk.group`` =
+    ``cluster_dim``, ``wk.cluster`` = 1: the scene barriers are the cluster's hardware barrier; sm_90+), and / or
+    compiled with at most ``max_registers`` registers per thread (more blocks per SM for batches); each variant its
+    own module, compiled when first launched. (1, None): :data:`solve_newton` itself."""
+    key = (int(cluster_dim), None if max_registers is None else int(max_registers))
+    if key == (1, None):
+        return solve_newton
+    if key not in _VARIANTS:
+        g, r = key
+        options = {"name": "solve_newton" + (f"_cluster{g}" if g > 1 else "") + (f"_r{r}" if r else ""),
+                   "module": "unique", "enable_backward": False}
+        if g > 1:
+            options["cluster_dim"] = g
+        if r:
+            options["cuda_max_registers"] = r
+        _VARIANTS[key] = wp.kernel(_solve_newton, **options)
+    return _VARIANTS[key]

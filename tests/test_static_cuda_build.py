@@ -29,7 +29,7 @@ def test_static_kernels_compile_for_sm90_with_a_block_per_sm(variant):
     from decafsim.kernels import static_newton as kn
     from decafsim.kernels import static_vbd as kv
 
-    kernel = {"newton": kn.solve_newton, "newton_cluster16": kn.clustered_newton(16), "vbd": kv.solve_vbd}[variant]
+    kernel = {"newton": kn.solve_newton, "newton_cluster16": kn.newton_kernel(16), "vbd": kv.solve_vbd}[variant]
     counts = {k: v for k, v in cubin_registers(kernel.module).items() if k.endswith("_cuda_kernel_forward")}
     assert len(counts) == 1, sorted(counts)
     regs = next(iter(counts.values()))

@@ -139,6 +139,8 @@ class SolverStatic(SolverBase):
         cluster: Newton only, CUDA sm_90+: launch each scene's ``scene_blocks`` (2-16) blocks as one thread block
             cluster, whose hardware barrier replaces the barrier in global memory (and which the GPU schedules
             together, so the blocks need not all fit the device at once).
+        register_cap: Newton only, CUDA: at most this many registers per thread (None: the compiler's choice, 255:
+            one block of 256 threads per SM; 128: two, with spills), each cap its own module.
 
     ``solve`` and ``step`` allocate no ``wp.array`` (all buffers are made here); the solve is one launch (plus
     the input checks), so it captures into a CUDA graph (with ``check=False``).
@@ -167,7 +169,7 @@ class SolverStatic(SolverBase):
     def __init__(self, model, *, method="newton", tol=1.0e-7, rtol=1.0e-3, tol_contact=None, max_iterations=200,
                  increments=1, max_stages=10, cg_max=100, eta_max=0.1, line_search=20, rho_scale=10.0,
                  sweep_omega=0.0, friction=False, friction_slip=1.0e-5, strict=False, check_finite=True,
-                 block_dim=None, scene_blocks=None, cluster=False):
+                 block_dim=None, scene_blocks=None, cluster=False, register_cap=None):
         if method not in METHODS:
             raise SolverError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
         if friction and method != "newton":
@@ -187,6 +189,11 @@ class SolverStatic(SolverBase):
         if not model.device.is_cuda and scene_blocks not in (None, 1):
             raise SolverError(f"scene_blocks applies to CUDA (the CPU runs one thread per scene), got {scene_blocks}")
         self.cluster = bool(cluster)
+        self.register_cap = None if register_cap is None else int(register_cap)
+        if self.register_cap is not None and not (model.device.is_cuda and method == "newton"
+                                                  and 32 <= self.register_cap <= 255):
+            raise SolverError(f"register_cap needs the newton method on CUDA and a value in [32, 255], got "
+                              f"{register_cap!r} ({method!r} on {model.device})")
         if self.cluster:
             if method != "newton" or not model.device.is_cuda or model.device.arch < 90:
                 raise SolverError(f"cluster needs the newton method on a CUDA device of sm_90 or later, got "
@@ -344,7 +351,7 @@ class SolverStatic(SolverBase):
         common = [sm, sc, wk, self.block_dim, self.increments, self.max_iterations]
         threads = m.scene_count * self.block_dim * self.scene_blocks
         if self._method == "newton":
-            kernel = kn.clustered_newton(self.scene_blocks) if self.cluster else kn.solve_newton
+            kernel = kn.newton_kernel(self.scene_blocks if self.cluster else 1, self.register_cap)
             wp.launch(kernel, dim=threads, block_dim=self.block_dim, device=dev,
                       inputs=common + [self.max_stages, self.cg_max, self.line_search, self.tol, self.rtol,
                                        self.tol_contact, self.eta_max, self.layout.cap, self.rho_scale],
