@@ -37,7 +37,7 @@ BAD_KINDS = 7
 """Kinds of bad input or result flagged in ``StaticWork.bad`` (bit k of column 0; column 1 + k: first index)."""
 
 __all__ = ["StaticModel", "StaticControl", "StaticWork", "scene_sync", "scene_reduce", "scene_sum", "scene_max",
-           "elem_global"]
+           "lanes_sum3", "lanes_sum33", "elem_global"]
 
 
 @wp.struct
@@ -107,19 +107,21 @@ class StaticControl:
 
 @wp.struct
 class StaticWork:
-    """Scratch of the solve, allocated once by the solver. Per vertex [N]: x_base (line-search start), d (step),
-    r, z, p, ap (conjugate gradients), grad [N], v_hess (tracking + contact block), m_inv (block-Jacobi
-    preconditioner), rho (contact penalty [N/m]), v_al (the vertex's augmented-Lagrangian energy [J]), lam
-    (hand multipliers [N], N x hands_per_scene), lam_mesh; per element [M]: elem_k (k_s, k_b), elem_e64 (energy,
-    float64, at the line search's start), elem_e64_trial (the same at its last trial point: the next assembly at
-    that point copies it instead of evaluating it again), elem_k3 (PSD stretch block), elem_f / elem_u [4 M]
-    (gradient, sqrt(k_b) grad theta per slot), elem_hv (Hessian-vector scratch); hand boxes and Lipschitz
-    constants [hands], each vertex's last exact hand distance (x, g) [N x hands_per_scene] (kernels/static_vertex.py);
-    the friction's lagged terms per contact [N x hands_per_scene]: fric_nl (normal, mu x normal force [N]) and fric_m
-    (the hand surface's move over the load increment [m]); per scene [B]: ``stat`` [B, STAT_COUNT] (STAT_* columns)
-    and ``bad`` [B, 1 + BAD_KINDS] (the input flags' bits, then the first flagged index of each kind); ``group``: CUDA
-    blocks per scene (``cluster`` 1: they are one thread block cluster, launched so, sm_90+); ``sync`` [2 B] per scene its barrier's arrivals and a timeout flag (zeroed before each launch);
-    ``red`` [B x 2 x group x 4] the blocks' partial reductions (two slots: :func:`scene_reduce`)."""
+    """Scratch of the solve, allocated once by the solver. Per vertex [N]: x_base (line-search start), d (step), r, z,
+    p, ap (conjugate gradients), grad [N], v_hess (tracking + contact block), m_inv (block-Jacobi preconditioner),
+    rho (contact penalty [N/m]), v_al (the vertex's augmented-Lagrangian energy [J]), lam (hand multipliers [N], N x
+    hands_per_scene), lam_mesh; per element [M]: elem_k (k_s, k_b), elem_e64 (energy, float64, at the line search's
+    start), elem_e64_trial (the same at its last trial point: the next assembly at that point copies it instead of
+    evaluating it again), elem_k3 (PSD stretch block), elem_f / elem_u [4 M] (gradient, sqrt(k_b) grad theta per
+    slot), elem_hv (Hessian-vector scratch); hand boxes and Lipschitz constants [hands], each vertex's last exact
+    hand distance (x, g) [N x hands_per_scene] (kernels/static_vertex.py); the friction's lagged terms per contact [N
+    x hands_per_scene]: fric_nl (normal, mu x normal force [N]) and fric_m (the hand surface's move over the load
+    increment [m]); per scene [B]: ``stat`` [B, STAT_COUNT] (STAT_* columns) and ``bad`` [B, 1 + BAD_KINDS] (the
+    input flags' bits, then the first flagged index of each kind); ``group``: CUDA blocks per scene (``cluster`` 1:
+    they are one thread block cluster, launched so, sm_90+); ``lanes``: CUDA threads per vertex in the gathers over a
+    vertex's incidences (1, 2, 4 or 8; CPU 1: :func:`lanes_sum`); ``sync`` [2 B] per scene its barrier's arrivals and
+    a timeout flag (zeroed before each launch); ``red`` [B x 2 x group x 4] the blocks' partial reductions (two
+    slots: :func:`scene_reduce`)."""
 
     x_base: wp.array[wp.vec3]
     x_prev: wp.array[wp.vec3]
@@ -153,6 +155,7 @@ class StaticWork:
     bad: wp.array2d[wp.int32]
     group: int
     cluster: int
+    lanes: int
     sync: wp.array[wp.int32]
     red: wp.array[wp.float64]
 
@@ -234,29 +237,41 @@ def scene_barrier(sync: wp.array[wp.int32], scene: int, group: int, cluster: int
             c3 = fmaxf(c3, __shfl_down_sync(0xffffffff, c3, o));
         }
     }
-    // the blocks' partials through slot k % 2 of the k-th reduction, summed in block order
+    // the blocks' partials through slot k % 2 of the k-th reduction; warp 0 of every block sums them in the same
+    // fixed order (lane j the blocks j, j + 32, ...; then a shuffle tree), so every block gets the same bits
     volatile double* slots = red.data + (size_t)(2 * scene) * group * 4;
-    if (threadIdx.x == 0 && group > 1) {
-        const int k = ((volatile int*)sync.data)[2 * scene] / group;
+    if (warp == 0 && group > 1) {
+        int k = 0;
+        if (lane == 0) k = ((volatile int*)sync.data)[2 * scene] / group;
+        k = __shfl_sync(0xffffffff, k, 0);
         slots += (size_t)(k & 1) * group * 4;
-        volatile double* mine = slots + (size_t)(blockIdx.x % group) * 4;
-        mine[0] = a; mine[1] = c1; mine[2] = c2; mine[3] = c3;
-        if (cluster) {
-            atomicAdd(&sync.data[2 * scene], 1);  // counts reductions only: the slot's parity
-        } else {""" + _ARRIVE_AND_WAIT + """        }
+        if (lane == 0) {
+            volatile double* mine = slots + (size_t)(blockIdx.x % group) * 4;
+            mine[0] = a; mine[1] = c1; mine[2] = c2; mine[3] = c3;
+            if (cluster) {
+                atomicAdd(&sync.data[2 * scene], 1);  // counts reductions only: the slot's parity
+            } else {""" + _ARRIVE_AND_WAIT + """            }
+        }
+        __syncwarp();
     }
     if (cluster && group > 1) {""" + _CLUSTER_BARRIER + """    }
-    if (threadIdx.x == 0) {
+    if (warp == 0) {
         if (group > 1) {
             a = 0.0; c1 = c2 = c3 = -INFINITY;
-            for (int j = 0; j < group; ++j) {
+            for (int j = lane; j < group; j += 32) {
                 a += slots[4 * j];
                 c1 = fmaxf(c1, (float)slots[4 * j + 1]);
                 c2 = fmaxf(c2, (float)slots[4 * j + 2]);
                 c3 = fmaxf(c3, (float)slots[4 * j + 3]);
             }
+            for (int o = 16; o > 0; o >>= 1) {
+                a += __shfl_down_sync(0xffffffff, a, o);
+                c1 = fmaxf(c1, __shfl_down_sync(0xffffffff, c1, o));
+                c2 = fmaxf(c2, __shfl_down_sync(0xffffffff, c2, o));
+                c3 = fmaxf(c3, __shfl_down_sync(0xffffffff, c3, o));
+            }
         }
-        red_s[32] = a; red_m[0][32] = c1; red_m[1][32] = c2; red_m[2][32] = c3;
+        if (lane == 0) { red_s[32] = a; red_m[0][32] = c1; red_m[1][32] = c2; red_m[2][32] = c3; }
     }
     __syncthreads();
     return wp::vec4d(red_s[32], (double)red_m[0][32], (double)red_m[1][32], (double)red_m[2][32]);
@@ -272,6 +287,36 @@ def scene_reduce_native(s: wp.float64, m1: float, m2: float, m3: float, sync: wp
     cluster's barrier waits). CUDA blocks must be a multiple of 32 threads, all of which
     call it; NaN is dropped by fmaxf, so non-finite values are flagged separately. CPU: one thread, the inputs."""
     ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    for (int o = width >> 1; o > 0; o >>= 1) x += __shfl_xor_sync(0xffffffff, x, o);
+#endif
+    return x;
+""")
+def lanes_sum(x: float, width: int) -> float:
+    """Sum of ``x`` over the aligned group of ``width`` lanes (a power of two <= 32) of the warp, every lane of the
+    group receiving the same bits (a butterfly of commutative adds); all 32 lanes must call it. CPU: ``x``."""
+    ...
+
+
+@wp.func
+def lanes_sum3(v: wp.vec3, width: int):
+    """:func:`lanes_sum` of a vec3."""
+    if width == 1:
+        return v
+    return wp.vec3(lanes_sum(v[0], width), lanes_sum(v[1], width), lanes_sum(v[2], width))
+
+
+@wp.func
+def lanes_sum33(m: wp.mat33, width: int):
+    """:func:`lanes_sum` of a mat33."""
+    if width == 1:
+        return m
+    return wp.mat33(lanes_sum(m[0, 0], width), lanes_sum(m[0, 1], width), lanes_sum(m[0, 2], width),
+                    lanes_sum(m[1, 0], width), lanes_sum(m[1, 1], width), lanes_sum(m[1, 2], width),
+                    lanes_sum(m[2, 0], width), lanes_sum(m[2, 1], width), lanes_sum(m[2, 2], width))
 
 
 @wp.func

@@ -37,6 +37,9 @@ SCENE_BLOCKS_MAX = 32
 takes 255 registers), scene barriers between its passes (kernels/static_types.py)."""
 
 
+VERTEX_LANES = 1
+"""CUDA threads per vertex in the Newton passes' gathers over its incidences (``vertex_lanes``)."""
+
 CLUSTER_BLOCKS_MAX = 16
 """The largest thread block cluster (Hopper's non-portable size; 8 is portable)."""
 
@@ -139,6 +142,9 @@ class SolverStatic(SolverBase):
         cluster: Newton only, CUDA sm_90+: launch each scene's ``scene_blocks`` (2-16) blocks as one thread block
             cluster, whose hardware barrier replaces the barrier in global memory (and which the GPU schedules
             together, so the blocks need not all fit the device at once).
+        vertex_lanes: CUDA threads per vertex (1, 2, 4 or 8; default :data:`VERTEX_LANES`) in the Newton passes
+            that gather a vertex's incidences (gradient, Hessian blocks, Hessian products), summed by warp shuffles;
+            the CPU runs 1.
         register_cap: Newton only, CUDA: at most this many registers per thread (None: the compiler's choice, 255:
             one block of 256 threads per SM; 128: two, with spills), each cap its own module.
 
@@ -169,7 +175,7 @@ class SolverStatic(SolverBase):
     def __init__(self, model, *, method="newton", tol=1.0e-7, rtol=1.0e-3, tol_contact=None, max_iterations=200,
                  increments=1, max_stages=10, cg_max=100, eta_max=0.1, line_search=20, rho_scale=10.0,
                  sweep_omega=0.0, friction=False, friction_slip=1.0e-5, strict=False, check_finite=True,
-                 block_dim=None, scene_blocks=None, cluster=False, register_cap=None):
+                 block_dim=None, scene_blocks=None, cluster=False, register_cap=None, vertex_lanes=None):
         if method not in METHODS:
             raise SolverError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
         if friction and method != "newton":
@@ -189,6 +195,15 @@ class SolverStatic(SolverBase):
         if not model.device.is_cuda and scene_blocks not in (None, 1):
             raise SolverError(f"scene_blocks applies to CUDA (the CPU runs one thread per scene), got {scene_blocks}")
         self.cluster = bool(cluster)
+        lanes = VERTEX_LANES if vertex_lanes is None else vertex_lanes
+        if not model.device.is_cuda:
+            if vertex_lanes not in (None, 1):
+                raise SolverError(f"vertex_lanes applies to CUDA (the CPU runs one thread per scene), got "
+                                  f"{vertex_lanes!r}")
+            lanes = 1
+        if lanes not in (1, 2, 4, 8):
+            raise SolverError(f"vertex_lanes must be 1, 2, 4 or 8, got {vertex_lanes!r}")
+        self.vertex_lanes = int(lanes)
         self.register_cap = None if register_cap is None else int(register_cap)
         if self.register_cap is not None and not (model.device.is_cuda and method == "newton"
                                                   and 32 <= self.register_cap <= 255):
@@ -314,6 +329,7 @@ class SolverStatic(SolverBase):
         wk.bad = wp.zeros((B, 1 + kt.BAD_KINDS), dtype=wp.int32, device=dev)
         wk.group = self.scene_blocks
         wk.cluster = int(self.cluster)
+        wk.lanes = self.vertex_lanes
         wk.sync = wp.zeros(2 * B, dtype=wp.int32, device=dev)
         wk.red = wp.zeros(B * 2 * self.scene_blocks * 4, dtype=wp.float64, device=dev)
         return wk
