@@ -381,6 +381,23 @@ class FrameDataset(torch.utils.data.Dataset):
         out["flipped"] = torch.tensor([self.flipped(k) for k in kt[:, 0]], device=dev)
         return out
 
+    def contact_rates(self):
+        """Each vertex's contact frequency over every frame of the chosen episodes, as the network sees them
+        (left-hand episodes mirrored when :meth:`flipped`): (face float64 [V], hand float64 [Vh]) in [0, 1].
+        Reads the labels only (no crops)."""
+        from .flip import flip_face_contact, flip_hand_contact
+
+        face, hand, n = np.zeros(self.face_vertex_count), np.zeros(self.hand_vertex_count), 0
+        for k, ep in enumerate(self._entries):
+            fc, hc = np.asarray(ep.labels["head_contact"]) > 0, np.asarray(ep.labels["hand_contact"]) > 0
+            if self.flipped(k):
+                m = self.mirror(k)
+                fc, hc = flip_face_contact(fc, m), flip_hand_contact(hc, m)
+            face += fc.sum(axis=0)
+            hand += hc.sum(axis=0)
+            n += len(fc)
+        return face / max(n, 1), hand / max(n, 1)
+
     def episode_frames(self) -> list:
         """Dataset item indices per chosen episode: list of int arrays."""
         return [np.flatnonzero(self.index[:, 0] == k) for k in range(len(self._entries))]

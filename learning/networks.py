@@ -152,6 +152,21 @@ class DefConNet(nn.Module):
         self.face_contact_decoder = MLPDecoder(feat, self.face_vertex_count, hidden=hidden)
         self.hand_contact_decoder = MLPDecoder(feat, self.hand_vertex_count, hidden=hidden)
 
+    @torch.no_grad()
+    def init_contact_bias(self, face_rate, hand_rate, *, floor: float = 1e-3):
+        """Set the contact decoders' output biases to logit(rate) per vertex, each rate clipped to [floor, 1 - floor]:
+        at the start the network predicts each vertex's contact frequency (``FrameDataset.contact_rates`` of the
+        training frames) instead of 1/2 everywhere, so the first steps of Eq. 1 do not go into learning that
+        constant map."""
+        for dec, rate, n in ((self.face_contact_decoder, face_rate, self.face_vertex_count),
+                             (self.hand_contact_decoder, hand_rate, self.hand_vertex_count)):
+            r = torch.as_tensor(rate, dtype=torch.float64).reshape(-1)
+            if r.numel() != n:
+                raise ShapeError(f"DefConNet.init_contact_bias: {r.numel()} rates for {n} vertices")
+            r = r.clamp(float(floor), 1.0 - float(floor))
+            bias = dec.net[-1].bias
+            bias.copy_(torch.log(r / (1.0 - r)).to(bias.dtype))
+
     def _frames(self, x, name):
         """[B, T, 3, H, W] (or [B, 3, H, W] when T = 1) -> [B * T, 3, H, W]."""
         T = self.sequence_length

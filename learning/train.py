@@ -44,13 +44,19 @@ torch = require("torch")
 __all__ = ["TrainConfig", "TrainResult", "Checkpoint", "CheckpointError", "TrainingError", "build_network", "compute_loss",
            "training_device",
            "evaluate", "train", "save_checkpoint", "load_checkpoint", "plot_loss_curve",
-           "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "DEFAULT_SEQUENCE_LENGTH"]
+           "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "DEFAULT_SEQUENCE_LENGTH", "DEFAULT_CONTACT_POS_WEIGHT"]
 
 CHECKPOINT_FORMAT = "decafsim-checkpoint"
 CHECKPOINT_VERSION = 1
 CHECKPOINT_FILE, BEST_FILE, METRICS_FILE, CURVE_FILE = "checkpoint.pt", "best.pt", "metrics.json", "loss_curve.png"
 DEFAULT_SEQUENCE_LENGTH = 5
 """DefConNet's default window T: "T = 5 frames" (paper Sec. 3.1)."""
+LR_SCHEDULES = ("constant", "cosine")
+DEFAULT_CONTACT_POS_WEIGHT = 4.0
+"""DefConNet's default weight of the contact class in Eq. 1's BCE (the paper weighs both classes 1). Eq. 1 with weight
+w puts the metrics' decision sigmoid > 0.5 at a contact probability of 1 / (1 + w) = 0.2, near the F1-optimal
+threshold of calibrated probabilities (F1 / 2: 0.2 at F1 0.4); unweighted, contacts (~1 % of the head's vertices, ~2 %
+of the hand's) are predicted where their probability exceeds 1/2, which few vertices reach."""
 RESUME_FILE = "resume.pt"
 """After every epoch: the network, Adam's state, the random generator, the history so far (``train(resume=True)``)."""
 
@@ -69,10 +75,19 @@ class TrainConfig:
         joint_unit [m]: DePriNet joint unit and length unit of Eq. 12 (0.1: 10 cm), which sets how much the KL
             term weighs against the reconstruction (the paper does not state its units); chosen by the validation
             MPJPE of prior samples (benchmarks/probe_depth_prior.py: 40 mm at 0.1 m, 76 mm at 1 cm).
-        deformation_weight: factor on L_def; contact_pos_weight: BCE positive-class weight (None: 1).
+        deformation_weight: factor on L_def.
+        contact_pos_weight: DefConNet: BCE positive-class weight (:data:`DEFAULT_CONTACT_POS_WEIGHT`, 4; None or 1:
+            the paper's unweighted Eq. 1; None for DePriNet).
+        contact_prior_init: DefConNet: start the contact decoders' output biases at logit of each vertex's contact
+            rate over the training frames (:meth:`~decafsim.learning.networks.DefConNet.init_contact_bias`; False:
+            torch's initialisation, every vertex near 1/2).
+        lr_schedule: "constant" (``lr`` throughout, the paper's) or "cosine" (step s of S: lr (1 + cos(pi s / S)) / 2).
         kl_weight: factor on the KL term of Eq. 12 (1).
         rest_tolerance [m]: |p_hat| at most this counts as undeformed in Eq. 3.
-        cache_episodes: episodes kept decompressed in memory (and shuffled together).
+        cache_episodes: episodes kept decompressed in memory and shuffled together (64: ~0.7 GB of 224 px crops
+            and labels). Blocks of few episodes see few actions at a time, and the decoders drift to them between
+            blocks: with one-hot action features in place of the encoders, blocks of 8 episodes left the
+            validation contact F1 0.01-0.03 below a full shuffle after 1,000-3,000 steps and 0.2 below after 300.
         sequence_length: DefConNet's frames per prediction T (None: the paper's 5 for DefConNet, Sec. 3.1; 1
             for DePriNet, which takes 1 only): the causal window t-T+1 .. t of
             :class:`~decafsim.learning.data.FrameDataset`.
@@ -96,13 +111,15 @@ class TrainConfig:
     displacement_unit: float = 1e-3
     joint_unit: float = 0.1
     deformation_weight: float = 1.0
-    contact_pos_weight: float | None = None
+    contact_pos_weight: float | None = DEFAULT_CONTACT_POS_WEIGHT
     kl_weight: float = 1.0
     rest_tolerance: float = L.REST_TOLERANCE
-    cache_episodes: int = 8
+    cache_episodes: int = 64
     sequence_length: int | None = None
     detector_noise: float = 1.0
     encoder_weights: str | None = None
+    contact_prior_init: bool = True
+    lr_schedule: str = "constant"
 
     def __post_init__(self):
         if self.network not in NETWORKS:
@@ -117,6 +134,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig: contact_pos_weight {self.contact_pos_weight} must be finite and > 0 (or None)")
         if self.image_size is not None and int(self.image_size) < 32:
             raise ValueError(f"TrainConfig: image_size {self.image_size} px must be >= 32")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"TrainConfig: lr_schedule {self.lr_schedule!r} must be one of {LR_SCHEDULES}")
+        if self.network != "defconnet":
+            self.contact_pos_weight = None  # DePriNet has no contact term
         if self.sequence_length is None:
             self.sequence_length = DEFAULT_SEQUENCE_LENGTH if self.network == "defconnet" else 1
         self.sequence_length = check_sequence_length(self.sequence_length, where="TrainConfig")
@@ -434,9 +455,13 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
     try:
         model = build_network(config, face_vertex_count=train_ds.face_vertex_count,
                               hand_vertex_count=train_ds.hand_vertex_count)
+        if config.network == "defconnet" and config.contact_prior_init:
+            model.init_contact_bias(*train_ds.contact_rates())
         model.to(dev)
         model.train()
-        opt = torch.optim.Adam(model.parameters(), lr=float(config.lr))
+        # fused: one kernel over all parameters (on the CPU ~8x faster than the per-tensor loop on DefConNet's
+        # 25-50 M parameters, where the update cost as much as the backward pass)
+        opt = torch.optim.Adam(model.parameters(), lr=float(config.lr), fused=True)
         gen = torch.Generator(device=dev).manual_seed(int(config.seed) + 1)
         sampler = EpisodeBlockSampler(train_ds, block_episodes=config.cache_episodes, seed=config.seed)
         per_epoch = sum(1 for _ in range(0, len(train_ds), config.batch_size))
@@ -471,6 +496,10 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
                                             f"{len(step_losses) + 1}; lower the learning rate ({config.lr})")
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
+                    if config.lr_schedule == "cosine":  # a function of the step: a resumed run continues it
+                        for group in opt.param_groups:
+                            group["lr"] = float(config.lr) * 0.5 * (1.0 + math.cos(
+                                math.pi * len(step_losses) / (per_epoch * int(config.epochs))))
                     opt.step()
                     b = len(batch["episode"])
                     tot, n = tot + lv * b, n + b

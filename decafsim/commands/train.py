@@ -21,12 +21,15 @@ def add_arguments(parser):
                         help="DefConNet: frames per prediction, the causal window t-T+1..t (default 5, the paper's; "
                              "1: single frames)")
     parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (default 3e-4, the paper's)")
+    parser.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+                        help="constant (default, the paper's) or cosine: the learning rate decays to 0 over the run")
     parser.add_argument("--val-fraction", type=float, default=0.2, help="share of episodes for validation (0.2)")
     parser.add_argument("--hidden", type=int, default=None,
                         help="decoder hidden width (default: 1024 for DefConNet, 128 for DePriNet, the paper's)")
     parser.add_argument("--contact-pos-weight", type=float, default=None, metavar="W",
-                        help="DefConNet: weight of the contact class in Eq. 1's BCE (default: none, both classes 1, the "
-                             "paper's; contacts are ~1 %% of the head's vertices)")
+                        help="DefConNet: weight of the contact class in Eq. 1's BCE (default 4: the 0.5 decision at a "
+                             "contact probability of 0.2; 1: both classes 1, the paper's; contacts are ~1 %% of the "
+                             "head's vertices)")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads (default: torch's choice; results are bitwise reproducible per thread count)")
     parser.add_argument("--no-plot", action="store_true", help="do not write loss_curve.png (no matplotlib needed)")
@@ -40,12 +43,14 @@ def run(args) -> int:
     from ..learning import TrainConfig, train
 
     kw = {}
+    if args.contact_pos_weight is not None:
+        kw["contact_pos_weight"] = args.contact_pos_weight
     if args.hidden is not None:
         kw["decoder_hidden" if args.network == "defconnet" else "cvae_hidden"] = args.hidden
     try:
         config = TrainConfig(network=args.network, epochs=args.epochs, batch_size=args.batch, seed=args.seed,
-                             image_size=args.image_size, lr=args.lr, val_fraction=args.val_fraction,
-                             sequence_length=args.sequence_length, contact_pos_weight=args.contact_pos_weight, **kw)
+                             image_size=args.image_size, lr=args.lr, lr_schedule=args.lr_schedule, val_fraction=args.val_fraction,
+                             sequence_length=args.sequence_length, **kw)
     except ValueError as exc:
         print(f"decafsim train: error: {exc}", file=sys.stderr)
         return 2
