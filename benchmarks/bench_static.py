@@ -25,7 +25,6 @@ import argparse
 import json
 import os
 import platform
-import re
 import sys
 import time
 
@@ -64,16 +63,13 @@ IMPLICIT_DT = 1.0 / 50.0
 """SolverImplicit's step [s] through the cycle: one frame of bench_solver's 50 fps."""
 
 
-def time_solves(model, poses, *, increments, rounds, fractions=(), friction=False, scene_blocks=None,
-                cluster=False, register_cap=None, vertex_lanes=None):
+def time_solves(model, poses, *, increments, rounds, fractions=(), friction=False, scene_blocks=None):
     """{"step_ms": per frame [frames], "press_ms": [rounds], iterations...} on ``model`` (``scene_blocks``: the
-    solvers' CUDA blocks per scene, None their default; ``cluster``: as one thread block cluster; ``register_cap``:
-    the Newton kernel's registers per thread; ``vertex_lanes``: threads per vertex in its gathers)."""
+    solvers' CUDA blocks per scene, None their default)."""
     from decafsim.solvers import SolverImplicit, SolverStatic
 
     dev = model.device
-    blocks = {"scene_blocks": scene_blocks, "cluster": cluster, "register_cap": register_cap,
-              "vertex_lanes": vertex_lanes}
+    blocks = {"scene_blocks": scene_blocks}
     step_solver = SolverStatic(model, friction=friction, **blocks)
     press_solver = SolverStatic(model, increments=increments, friction=friction, **blocks)
     control, state = model.control(), model.state()
@@ -158,8 +154,6 @@ def time_solves(model, poses, *, increments, rounds, fractions=(), friction=Fals
                           x - model.rest_q.numpy()[:model.scene_vertex_count], axis=1).max()),
                       "shortest_edge_ratio": float(stats.shortest_edge[0])})
     return {"frames": len(poses), "deepest_frame": deepest, "scene_blocks": press_solver.scene_blocks,
-            "cluster": press_solver.cluster, "register_cap": press_solver.register_cap,
-            "vertex_lanes": press_solver.vertex_lanes,
             "step_ms": steps.tolist(), "step_iterations": step_its,
             "step_converged": step_conv,
             "step_ms_deepest": float(steps[deepest]), "step_ms_mean": float(np.mean(steps)),
@@ -185,15 +179,6 @@ def _fingertip_depth(poses, deepest, f):
     return float(d[0] + (d[deepest] - d[0]) * f)
 
 
-def _blocks_entry(text):
-    """'8', '16c', '1r128', '8cr128', '32l4' -> (blocks per scene, cluster, register cap, vertex lanes)."""
-    m = re.fullmatch(r"(\d+)(c?)(?:r(\d+))?(?:l(\d+))?", text.strip())
-    if not m:
-        raise SystemExit(f"--scene-blocks: {text!r} is not N, Nc, NrK, NlL or a combination such as NcrKlL")
-    value = lambda k: int(m.group(k)) if m.group(k) else None  # noqa: E731
-    return int(m.group(1)), m.group(2) == "c", value(3), value(4)
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu")
@@ -208,10 +193,8 @@ def main(argv=None):
                         help="the press from rest also to these fractions of the way from the first pose to the "
                              "deepest (comma list; default 0.25,0.5,0.75,1; '' for none)")
     parser.add_argument("--scene-blocks", default="",
-                        help="comma list of SolverStatic's CUDA blocks per scene, each timed at every batch size, "
-                             "'Nc' for N blocks as one thread block cluster, 'NrK' with K registers per thread, "
-                             "'NlL' with L threads per vertex in the gathers (combined: 'NcrKlL'; default '': the "
-                             "solver's choice, decafsim.solvers.static.solver.blocks_per_scene)")
+                        help="comma list of SolverStatic's CUDA blocks per scene, each timed at every batch size "
+                             "(default '': the solver's choice, decafsim.solvers.static.solver.blocks_per_scene)")
     parser.add_argument("--json", help="write the record here")
     args = parser.parse_args(argv)
     from bench_solver import default_inputs, load_inputs
@@ -224,22 +207,18 @@ def main(argv=None):
     record = {"benchmark": "bench_static", "device": str(device), "device_name": device.name,
               "platform": platform.platform(), "warp": wp.config.version, "head": inputs["name"],
               "vertices": int(len(inputs["V"])), "increments": args.increments, "friction": args.friction, "runs": []}
-    groups = [_blocks_entry(g) for g in args.scene_blocks.split(",") if g.strip()] or [(None, False, None, None)]
-    for scenes, (group, cluster, regs, lanes) in ((int(s), g) for s in args.scenes.split(",") for g in groups):
+    groups = [int(g) for g in args.scene_blocks.split(",") if g.strip()] or [None]
+    for scenes, group in ((int(s), g) for s in args.scenes.split(",") for g in groups):
         model, poses = build(inputs, scenes, device, friction=args.friction)
         fractions = [float(f) for f in args.fractions.split(",") if f.strip()]
         r = time_solves(model, poses, increments=args.increments, rounds=args.rounds, fractions=fractions,
-                        friction=args.friction > 0.0, scene_blocks=group, cluster=cluster, register_cap=regs,
-                        vertex_lanes=lanes)
+                        friction=args.friction > 0.0, scene_blocks=group)
         r["scenes"] = scenes
         r["step_ms_per_head_deepest"] = r["step_ms_deepest"] / scenes
         r["press_ms_per_head"] = r["press_ms_best"] / scenes
         record["runs"].append(r)
-        form = ((" (cluster)" if r["cluster"] else "") + (f" ({regs} registers)" if regs else "")
-                + f" {r['vertex_lanes']} lane(s) per vertex")
-        print(f"{device} B={scenes:5d} x{r['scene_blocks']} blocks{form}: step {r['step_ms_mean']:.2f} ms mean, "
-              f"{r['step_ms_deepest']:.2f} ms at the deepest frame ({r['step_ms_per_head_deepest']:.3f} ms/head); "
-              f"press from rest {r['press_ms_best']:.1f} ms "
+        print(f"{device} B={scenes:5d} x{r['scene_blocks']} blocks: step {r['step_ms_mean']:.2f} ms mean, {r['step_ms_deepest']:.2f} ms at the "
+              f"deepest frame ({r['step_ms_per_head_deepest']:.3f} ms/head); press from rest {r['press_ms_best']:.1f} ms "
               f"({r['press_ms_per_head']:.3f} ms/head, {r['press_iterations']} its, {r['press_cg']} CG, peak "
               f"{r['press_peak_displacement_mm']:.2f} mm, converged {r['press_converged']}); implicit step "
               f"{r['implicit_ms_mean']:.2f} ms mean, {r['implicit_ms_max']:.2f} max, "

@@ -30,8 +30,7 @@ import warp as wp
 from decafsim.kernels.static_energy import block_inverse, element_energy64, hinge_terms, stretch_terms
 from decafsim.kernels.static_types import (BAD_RESULT, STAT_CONVERGED, STAT_GRADIENT, STAT_INNER, STAT_ITERATIONS,
                                            STAT_OUTER, STAT_STEP, STAT_VIOLATION, StaticControl, StaticModel,
-                                           StaticWork, elem_global, lanes_sum3, lanes_sum33, scene_reduce,
-                                           scene_sum, scene_sync)
+                                           StaticWork, elem_global, scene_reduce, scene_sum, scene_sync)
 from decafsim.kernels.static_vertex import (contact_curvature, estimate_multipliers, is_free, lag_friction, setup_pass,
                                             start_increment, update_multipliers, vertex_contact,
                                             vertex_energy_change, vertex_terms)
@@ -120,40 +119,26 @@ def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.arra
     gmax = float(0.0)
     bad = float(0.0)
     eye = wp.identity(n=3, dtype=float)
-    nl = wk.lanes
-    for t in range(lane, lane_span(n, nl, bd), bd):  # nl lanes per vertex gather its incidences (lanes_sum)
-        il = t / nl
-        sub = t - il * nl
-        i = b * n + wp.min(il, n - 1)
-        free = int(0)
-        if il < n:
-            free = is_free(sm, i)
-        p = x[i]
-        G = zero
-        kt = float(0.0)
-        D = wp.mat33(0.0)
-        if free != 0:
-            if sub == 0:
-                E, G, kt = vertex_terms(sm, sc, i, p)
-            for inc in range(sm.inc_start[il] + sub, sm.inc_start[il + 1], nl):
-                code = sm.inc_code[inc]
-                a = code % 4
-                c = b * m1 + code / 4
-                G += wk.elem_f[4 * c + a]
-                u = wk.elem_u[4 * c + a]
-                D += wp.outer(u, u)
-                if a < 2:
-                    D += wk.elem_k3[c]
-        G = lanes_sum3(G, nl)
-        D = lanes_sum33(D, nl)
-        if sub != 0 or il >= n:
-            continue
-        if free == 0:
+    for il in range(lane, n, bd):
+        i = b * n + il
+        if is_free(sm, i) == 0:
             wk.grad[i] = zero
             wk.v_hess[i] = wp.mat33(0.0)
             wk.m_inv[i] = wp.mat33(0.0)
             wk.v_al[i] = 0.0
             continue
+        p = x[i]
+        E, G, kt = vertex_terms(sm, sc, i, p)
+        D = wp.mat33(0.0)
+        for inc in range(sm.inc_start[il], sm.inc_start[il + 1]):
+            code = sm.inc_code[inc]
+            a = code % 4
+            c = b * m1 + code / 4
+            G += wk.elem_f[4 * c + a]
+            u = wk.elem_u[4 * c + a]
+            D += wp.outer(u, u)
+            if a < 2:
+                D += wk.elem_k3[c]
         if touch > 0.0:
             estimate_multipliers(sm, sc, wk, i, b, p, s, G, touch)
             if sm.friction != 0:
@@ -174,13 +159,6 @@ def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.arra
             bad = 1.0
     e_all, g_all, bad_all, unused = scene_reduce(wk, b, e_sum, gmax, bad, 0.0)
     return g_all, e_all, bad_all
-
-
-@wp.func(inline=True)
-def lane_span(n: int, lanes: int, bd: int):
-    """The range of a pass with ``lanes`` threads per vertex over ``n`` vertices, rounded up to whole strides of
-    ``bd`` threads, so that every thread of a warp runs the same iterations (:func:`lanes_sum` shuffles)."""
-    return ((n * lanes + bd - 1) / bd) * bd
 
 
 @wp.func(inline=True)
@@ -229,37 +207,24 @@ def hessian_product(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: int,
         return pap
     scene_sync(wk, b)
     n = sm.scene_vertex_count
-    nl = wk.lanes
-    for t in range(lane, lane_span(n, nl, bd), bd):  # nl lanes per vertex gather its incidences (lanes_sum)
-        il = t / nl
-        sub = t - il * nl
-        i = b * n + wp.min(il, n - 1)
-        free = int(0)
-        if il < n:
-            free = is_free(sm, i)
-        pi = wp.vec3(0.0, 0.0, 0.0)
-        ap = wp.vec3(0.0, 0.0, 0.0)
-        if free != 0:
-            pi = direction(wk, i, beta, 1)
-            if sub == 0:
-                ap = wk.v_hess[i] * pi
-            for inc in range(sm.inc_start[il] + sub, sm.inc_start[il + 1], nl):
-                code = sm.inc_code[inc]
-                a = code % 4
-                c = b * m1 + code / 4
-                hv = wk.elem_hv[c]
-                if a == 0:
-                    ap += wp.vec3(hv[0], hv[1], hv[2])
-                elif a == 1:
-                    ap -= wp.vec3(hv[0], hv[1], hv[2])
-                ap += wk.elem_u[4 * c + a] * hv[3]
-        ap = lanes_sum3(ap, nl)
-        if sub != 0 or il >= n:
-            continue
-        if free == 0:
+    for il in range(lane, n, bd):
+        i = b * n + il
+        if is_free(sm, i) == 0:
             wk.ap[i] = wp.vec3(0.0, 0.0, 0.0)
             continue
+        pi = direction(wk, i, beta, 1)
         wk.p[i] = pi
+        ap = wk.v_hess[i] * pi
+        for inc in range(sm.inc_start[il], sm.inc_start[il + 1]):
+            code = sm.inc_code[inc]
+            a = code % 4
+            c = b * m1 + code / 4
+            hv = wk.elem_hv[c]
+            if a == 0:
+                ap += wp.vec3(hv[0], hv[1], hv[2])
+            elif a == 1:
+                ap -= wp.vec3(hv[0], hv[1], hv[2])
+            ap += wk.elem_u[4 * c + a] * hv[3]
         wk.ap[i] = ap
         pap += wp.float64(wp.dot(pi, ap))
     return scene_sum(wk, b, pap)
@@ -409,7 +374,8 @@ def line_search(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[
     return t * dmax, result, peak, moved
 
 
-def _solve_newton(
+@wp.kernel
+def solve_newton(
     sm: StaticModel,
     sc: StaticControl,
     wk: StaticWork,
@@ -509,28 +475,3 @@ def _solve_newton(
         if bad != 0.0:
             wp.atomic_or(wk.bad, b, 0, 1 << BAD_RESULT)
 
-
-solve_newton = wp.kernel(_solve_newton, name="solve_newton")
-"""The solve kernel (one block per scene, or ``wk.group`` blocks with scene barriers in global memory)."""
-
-_VARIANTS = {}
-
-
-def newton_kernel(cluster_dim: int = 1, max_registers=None):
-    """:data:`solve_newton` as thread block clusters of ``cluster_dim`` blocks, one cluster per scene (``wk.group`` =
-    ``cluster_dim``, ``wk.cluster`` = 1: the scene barriers are the cluster's hardware barrier; sm_90+), and / or
-    compiled with at most ``max_registers`` registers per thread (more blocks per SM for batches); each variant its
-    own module, compiled when first launched. (1, None): :data:`solve_newton` itself."""
-    key = (int(cluster_dim), None if max_registers is None else int(max_registers))
-    if key == (1, None):
-        return solve_newton
-    if key not in _VARIANTS:
-        g, r = key
-        options = {"name": "solve_newton" + (f"_cluster{g}" if g > 1 else "") + (f"_r{r}" if r else ""),
-                   "module": "unique", "enable_backward": False}
-        if g > 1:
-            options["cluster_dim"] = g
-        if r:
-            options["cuda_max_registers"] = r
-        _VARIANTS[key] = wp.kernel(_solve_newton, **options)
-    return _VARIANTS[key]

@@ -37,7 +37,7 @@ BAD_KINDS = 7
 """Kinds of bad input or result flagged in ``StaticWork.bad`` (bit k of column 0; column 1 + k: first index)."""
 
 __all__ = ["StaticModel", "StaticControl", "StaticWork", "scene_sync", "scene_reduce", "scene_sum", "scene_max",
-           "lanes_sum3", "lanes_sum33", "elem_global"]
+           "elem_global"]
 
 
 @wp.struct
@@ -117,9 +117,7 @@ class StaticWork:
     hand distance (x, g) [N x hands_per_scene] (kernels/static_vertex.py); the friction's lagged terms per contact [N
     x hands_per_scene]: fric_nl (normal, mu x normal force [N]) and fric_m (the hand surface's move over the load
     increment [m]); per scene [B]: ``stat`` [B, STAT_COUNT] (STAT_* columns) and ``bad`` [B, 1 + BAD_KINDS] (the
-    input flags' bits, then the first flagged index of each kind); ``group``: CUDA blocks per scene (``cluster`` 1:
-    they are one thread block cluster, launched so, sm_90+); ``lanes``: CUDA threads per vertex in the gathers over a
-    vertex's incidences (1, 2, 4 or 8; CPU 1: :func:`lanes_sum`); ``sync`` [2 B] per scene its barrier's arrivals and
+    input flags' bits, then the first flagged index of each kind); ``group``: CUDA blocks per scene; ``sync`` [2 B] per scene its barrier's arrivals and
     a timeout flag (zeroed before each launch); ``red`` [B x 2 x group x 4] the blocks' partial reductions (two
     slots: :func:`scene_reduce`)."""
 
@@ -154,8 +152,6 @@ class StaticWork:
     trace: wp.array2d[float]
     bad: wp.array2d[wp.int32]
     group: int
-    cluster: int
-    lanes: int
     sync: wp.array[wp.int32]
     red: wp.array[wp.float64]
 
@@ -183,18 +179,8 @@ counter that needs no per-block state (the target is the next multiple of ``grou
 more than ~1 s (blocks not co-resident) sets ``sync[2 scene + 1]`` and goes on (``SolverStatic`` raises)."""
 
 
-_CLUSTER_BARRIER = """
-#if __CUDA_ARCH__ >= 900
-    asm volatile("barrier.cluster.arrive.release.aligned;\\n\\tbarrier.cluster.wait.acquire.aligned;" ::: "memory");
-#endif
-"""
-"""Every thread of a thread block cluster (sm_90's hardware barrier; release / acquire at cluster scope)."""
-
-
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
-    if (cluster && group > 1) {""" + _CLUSTER_BARRIER + """        return 0;
-    }
     __syncthreads();
     if (group > 1) {
         if (threadIdx.x == 0) {""" + _ARRIVE_AND_WAIT + """        }
@@ -203,9 +189,8 @@ _CLUSTER_BARRIER = """
 #endif
     return 0;
 """)
-def scene_barrier(sync: wp.array[wp.int32], scene: int, group: int, cluster: int) -> int:
-    """Barrier of scene ``scene``'s ``group`` blocks (one block: ``__syncthreads``; ``cluster``: the cluster's
-    hardware barrier; a no-op on CPU, one thread)."""
+def scene_barrier(sync: wp.array[wp.int32], scene: int, group: int) -> int:
+    """Barrier of scene ``scene``'s ``group`` blocks (one block: ``__syncthreads``; a no-op on CPU, one thread)."""
     ...
 
 
@@ -248,13 +233,9 @@ def scene_barrier(sync: wp.array[wp.int32], scene: int, group: int, cluster: int
         if (lane == 0) {
             volatile double* mine = slots + (size_t)(blockIdx.x % group) * 4;
             mine[0] = a; mine[1] = c1; mine[2] = c2; mine[3] = c3;
-            if (cluster) {
-                atomicAdd(&sync.data[2 * scene], 1);  // counts reductions only: the slot's parity
-            } else {""" + _ARRIVE_AND_WAIT + """            }
-        }
+""" + _ARRIVE_AND_WAIT + """        }
         __syncwarp();
     }
-    if (cluster && group > 1) {""" + _CLUSTER_BARRIER + """    }
     if (warp == 0) {
         if (group > 1) {
             a = 0.0; c1 = c2 = c3 = -INFINITY;
@@ -280,68 +261,37 @@ def scene_barrier(sync: wp.array[wp.int32], scene: int, group: int, cluster: int
 #endif
 """)
 def scene_reduce_native(s: wp.float64, m1: float, m2: float, m3: float, sync: wp.array[wp.int32],
-                        red: wp.array[wp.float64], scene: int, group: int, cluster: int) -> wp.vec4d:
+                        red: wp.array[wp.float64], scene: int, group: int) -> wp.vec4d:
     """(sum of ``s``, max of ``m1``, ``m2``, ``m3``) over scene ``scene``'s ``group`` blocks, returned to every thread
     (a barrier). Slot k % 2 of the k-th barrier is safe to reuse: a block writes it again only after the next
-    barrier, which every block reaches after reading it (in a cluster the counter counts the reductions and the
-    cluster's barrier waits). CUDA blocks must be a multiple of 32 threads, all of which
+    barrier, which every block reaches after reading it. CUDA blocks must be a multiple of 32 threads, all of which
     call it; NaN is dropped by fmaxf, so non-finite values are flagged separately. CPU: one thread, the inputs."""
     ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    for (int o = width >> 1; o > 0; o >>= 1) x += __shfl_xor_sync(0xffffffff, x, o);
-#endif
-    return x;
-""")
-def lanes_sum(x: float, width: int) -> float:
-    """Sum of ``x`` over the aligned group of ``width`` lanes (a power of two <= 32) of the warp, every lane of the
-    group receiving the same bits (a butterfly of commutative adds); all 32 lanes must call it. CPU: ``x``."""
-    ...
-
-
-@wp.func
-def lanes_sum3(v: wp.vec3, width: int):
-    """:func:`lanes_sum` of a vec3."""
-    if width == 1:
-        return v
-    return wp.vec3(lanes_sum(v[0], width), lanes_sum(v[1], width), lanes_sum(v[2], width))
-
-
-@wp.func
-def lanes_sum33(m: wp.mat33, width: int):
-    """:func:`lanes_sum` of a mat33."""
-    if width == 1:
-        return m
-    return wp.mat33(lanes_sum(m[0, 0], width), lanes_sum(m[0, 1], width), lanes_sum(m[0, 2], width),
-                    lanes_sum(m[1, 0], width), lanes_sum(m[1, 1], width), lanes_sum(m[1, 2], width),
-                    lanes_sum(m[2, 0], width), lanes_sum(m[2, 1], width), lanes_sum(m[2, 2], width))
 
 
 @wp.func
 def scene_sync(wk: StaticWork, b: int):
     """Barrier of scene ``b``'s thread group (:func:`scene_barrier`)."""
-    scene_barrier(wk.sync, b, wk.group, wk.cluster)
+    scene_barrier(wk.sync, b, wk.group)
 
 
 @wp.func
 def scene_reduce(wk: StaticWork, b: int, s: wp.float64, m1: float, m2: float, m3: float):
     """(sum of ``s`` [float64], max of ``m1``, ``m2``, ``m3``) over scene ``b``'s thread group, one barrier."""
-    r = scene_reduce_native(s, m1, m2, m3, wk.sync, wk.red, b, wk.group, wk.cluster)
+    r = scene_reduce_native(s, m1, m2, m3, wk.sync, wk.red, b, wk.group)
     return r[0], float(r[1]), float(r[2]), float(r[3])
 
 
 @wp.func
 def scene_sum(wk: StaticWork, b: int, s: wp.float64):
     """Sum of ``s`` over scene ``b``'s thread group (float64), every thread receives it."""
-    return scene_reduce_native(s, 0.0, 0.0, 0.0, wk.sync, wk.red, b, wk.group, wk.cluster)[0]
+    return scene_reduce_native(s, 0.0, 0.0, 0.0, wk.sync, wk.red, b, wk.group)[0]
 
 
 @wp.func
 def scene_max(wk: StaticWork, b: int, m: float):
     """Maximum of ``m`` over scene ``b``'s thread group, every thread receives it."""
-    return float(scene_reduce_native(wp.float64(0.0), m, 0.0, 0.0, wk.sync, wk.red, b, wk.group, wk.cluster)[1])
+    return float(scene_reduce_native(wp.float64(0.0), m, 0.0, 0.0, wk.sync, wk.red, b, wk.group)[1])
 
 
 @wp.func(inline=True)

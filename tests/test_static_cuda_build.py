@@ -23,13 +23,12 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), os.pardir, "benchmark
 from kernel_registers import blocks_per_sm, cubin_registers  # noqa: E402
 
 
-@pytest.mark.parametrize("variant", ["newton", "newton_cluster16", "vbd"])
+@pytest.mark.parametrize("variant", ["newton", "vbd"])
 def test_static_kernels_compile_for_sm90_with_a_block_per_sm(variant):
-    """Both methods' kernels and the Newton kernel as clusters of 16 blocks (the cluster barrier's PTX)."""
     from decafsim.kernels import static_newton as kn
     from decafsim.kernels import static_vbd as kv
 
-    kernel = {"newton": kn.solve_newton, "newton_cluster16": kn.newton_kernel(16), "vbd": kv.solve_vbd}[variant]
+    kernel = {"newton": kn.solve_newton, "vbd": kv.solve_vbd}[variant]
     counts = {k: v for k, v in cubin_registers(kernel.module).items() if k.endswith("_cuda_kernel_forward")}
     assert len(counts) == 1, sorted(counts)
     regs = next(iter(counts.values()))
@@ -61,5 +60,3 @@ def test_scene_blocks_is_one_thread_per_scene_on_the_cpu():
     assert SolverStatic(model).scene_blocks == 1 and SolverStatic(model, scene_blocks=1).scene_blocks == 1
     with pytest.raises(SolverError, match="scene_blocks applies to CUDA"):
         SolverStatic(model, scene_blocks=4)
-    with pytest.raises(SolverError, match="cluster needs the newton method on a CUDA device"):
-        SolverStatic(model, cluster=True)

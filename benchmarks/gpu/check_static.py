@@ -6,8 +6,7 @@
 2. bench_static's press of the staged head from rest to the cycle's deepest pose in 4 increments, frictionless and
    with the hand's friction 0.5, on CUDA and on the CPU: the largest node difference [m], each side's convergence
    and iterations; on CUDA with the solver's blocks per scene (its default, one scene over several SMs), solved
-   twice (bitwise the same), with 1 and 8 blocks, with 2, 4 and 8 threads per vertex in the gathers, and as a
-   thread block cluster of 16 blocks (the same
+   twice (bitwise the same), and with 1, 8 and 64 blocks (the same
    equilibrium: within the solve's tolerance, rtol x the peak displacement, of the CPU's where the press converges).
 3. SolverImplicit (backward Euler) through that cycle from rest on CUDA and on the CPU, frictionless and with the
    hand's friction 0.5: the largest node difference per frame [m] and how many steps converged on each.
@@ -71,7 +70,7 @@ def coulomb(device):
     return out
 
 
-def press(device, friction, inputs, scene_blocks=None, cluster=False, lanes=None):
+def press(device, friction, inputs, scene_blocks=None):
     """The press from rest on ``device``: positions float64 [N, 3], the StaticStats, the solver."""
     from bench_static import _set, build
 
@@ -79,8 +78,7 @@ def press(device, friction, inputs, scene_blocks=None, cluster=False, lanes=None
 
     model, poses = build(inputs, 1, device, friction=friction)
     deepest = int(np.argmax([float(np.abs(p[0] - poses[0][0]).max()) for p in poses]))
-    solver = SolverStatic(model, increments=4, friction=friction > 0.0, scene_blocks=scene_blocks, cluster=cluster,
-                          vertex_lanes=lanes)
+    solver = SolverStatic(model, increments=4, friction=friction > 0.0, scene_blocks=scene_blocks)
     control, state = model.control(), model.state()
     _set(control, poses[0])
     _set(control, poses[deepest], teleport=False)
@@ -134,10 +132,9 @@ def main():
                "cg": {"gpu": int(sg.inner[0]), "cpu": int(sc.inner[0])},
                "shortest_edge": {"gpu": float(sg.shortest_edge[0]), "cpu": float(sc.shortest_edge[0])},
                "tolerance_m": cpu_solver.rtol * peak, "by_scene_blocks": []}
-        for g, cluster, lanes in ((1, False, 1), (8, False, 1), (32, False, 2), (32, False, 4), (32, False, 8),
-                                  (16, True, 4)):
-            xb, sb, _ = press(GPU, friction, inputs, scene_blocks=g, cluster=cluster, lanes=lanes)
-            row["by_scene_blocks"].append({"scene_blocks": g, "cluster": cluster, "vertex_lanes": lanes,
+        for g in (1, 8, 64):
+            xb, sb, _ = press(GPU, friction, inputs, scene_blocks=g)
+            row["by_scene_blocks"].append({"scene_blocks": g,
                                            "max_node_difference_m": float(np.abs(xb - xc).max()),
                                            "converged": bool(sb.all_converged), "iterations": int(sb.iterations[0]),
                                            "cg": int(sb.inner[0])})

@@ -25,6 +25,7 @@
 #               data-mps                 workers under generate's MPS defaults and without (RUNS, WARM)
 #               volumetric               check_volumetric, then bench_volumetric beside Newton's tet XPBD
 #               static | check-static    bench_static (frictionless and with friction); CUDA vs CPU static solve
+#               profile-static           ncu source-level profile of one SolverStatic press
 #               demo | grad | check-labels
 #               python SCRIPT [ARGS...]  any script of the staged sources (paths relative to STAGE/src)
 # ARGS after head, batched, volumetric, static, grad and check-solver go to that script. LIMIT (570 s) bounds one call;
@@ -289,6 +290,18 @@ case "$WHAT" in
     CU=$(ls -t "$CACHE"/wp_solve_frame_shared*/*.cu 2>/dev/null | head -1)
     [ -n "$CU" ] && cp "$CU" "$OUT/solve_frame_shared.cu"
     rm -rf "$TMPD" ;;
+
+  profile-static)  # ncu samples one SolverStatic press (profile_static.py; ARGS go to it, e.g. --scene-blocks 1) with
+    # source lines: the source page (CSV, one row per SASS instruction with its stall samples) and the details page
+    NCU=${NCU:-$(command -v ncu || echo "${CUDA_HOME:-/usr/local/cuda}/bin/ncu")}
+    TMPD=$(mktemp -d)
+    timeout "$(cap 300)" "$NCU" --kernel-name regex:solve_newton --launch-skip 2 --launch-count 1 --import-source yes \
+      --section WarpStateStats --section SchedulerStats --section SourceCounters --section LaunchStats \
+      -f -o "$TMPD/prof_static" $PY benchmarks/gpu/profile_static.py --mesh "$STAGE/head.npz" --lineinfo "$@" 2>&1 \
+      | grep -v Warning | tail -4
+    "$NCU" -i "$TMPD/prof_static.ncu-rep" --page details > "$OUT/ncu_details_static.txt" 2>&1
+    "$NCU" -i "$TMPD/prof_static.ncu-rep" --page source --csv --print-source sass > "$OUT/ncu_sass_static.csv" 2>&1
+    rc=$?; wc -c "$OUT"/ncu_*static*; rm -rf "$TMPD" ;;
 
   batched)  # SCENES (1024; "64,256" for both), SCHEDULES (auto: BLOCK from 64 scenes): one run per schedule (a killed
             # call keeps what finished), full variant, one hand cycle x 2 rounds; Newton beside the first schedule

@@ -37,13 +37,6 @@ SCENE_BLOCKS_MAX = 32
 takes 255 registers), scene barriers between its passes (kernels/static_types.py)."""
 
 
-VERTEX_LANES = 1
-"""CUDA threads per vertex in the Newton passes' gathers over its incidences (``vertex_lanes``)."""
-
-CLUSTER_BLOCKS_MAX = 16
-"""The largest thread block cluster (Hopper's non-portable size; 8 is portable)."""
-
-
 def blocks_per_scene(scene_count: int, sm_count: int, requested=None) -> int:
     """CUDA blocks per scene: ``requested``, or as many as leave every scene's blocks resident at once (one block per
     SM), at most :data:`SCENE_BLOCKS_MAX`; 1 where fewer than two fit (batches: a block per scene). Raises
@@ -139,14 +132,6 @@ class SolverStatic(SolverBase):
             every scene's blocks fit one per SM, else 1); the result does not depend on it beyond the rounding of
             the sums. The blocks of a scene wait for each other, so nothing else may occupy the device's SMs while
             it solves (a wait of ~1 s raises :class:`SolverError`); the CPU runs one thread per scene.
-        cluster: Newton only, CUDA sm_90+: launch each scene's ``scene_blocks`` (2-16) blocks as one thread block
-            cluster, whose hardware barrier replaces the barrier in global memory (and which the GPU schedules
-            together, so the blocks need not all fit the device at once).
-        vertex_lanes: CUDA threads per vertex (1, 2, 4 or 8; default :data:`VERTEX_LANES`) in the Newton passes
-            that gather a vertex's incidences (gradient, Hessian blocks, Hessian products), summed by warp shuffles;
-            the CPU runs 1.
-        register_cap: Newton only, CUDA: at most this many registers per thread (None: the compiler's choice, 255:
-            one block of 256 threads per SM; 128: two, with spills), each cap its own module.
 
     ``solve`` and ``step`` allocate no ``wp.array`` (all buffers are made here); the solve is one launch (plus
     the input checks), so it captures into a CUDA graph (with ``check=False``).
@@ -175,7 +160,7 @@ class SolverStatic(SolverBase):
     def __init__(self, model, *, method="newton", tol=1.0e-7, rtol=1.0e-3, tol_contact=None, max_iterations=200,
                  increments=1, max_stages=10, cg_max=100, eta_max=0.1, line_search=20, rho_scale=10.0,
                  sweep_omega=0.0, friction=False, friction_slip=1.0e-5, strict=False, check_finite=True,
-                 block_dim=None, scene_blocks=None, cluster=False, register_cap=None, vertex_lanes=None):
+                 block_dim=None, scene_blocks=None):
         if method not in METHODS:
             raise SolverError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
         if friction and method != "newton":
@@ -194,31 +179,8 @@ class SolverStatic(SolverBase):
                 raise SolverError(f"{name} must be >= 1, got {value}")
         if not model.device.is_cuda and scene_blocks not in (None, 1):
             raise SolverError(f"scene_blocks applies to CUDA (the CPU runs one thread per scene), got {scene_blocks}")
-        self.cluster = bool(cluster)
-        lanes = VERTEX_LANES if vertex_lanes is None else vertex_lanes
-        if not model.device.is_cuda:
-            if vertex_lanes not in (None, 1):
-                raise SolverError(f"vertex_lanes applies to CUDA (the CPU runs one thread per scene), got "
-                                  f"{vertex_lanes!r}")
-            lanes = 1
-        if lanes not in (1, 2, 4, 8):
-            raise SolverError(f"vertex_lanes must be 1, 2, 4 or 8, got {vertex_lanes!r}")
-        self.vertex_lanes = int(lanes)
-        self.register_cap = None if register_cap is None else int(register_cap)
-        if self.register_cap is not None and not (model.device.is_cuda and method == "newton"
-                                                  and 32 <= self.register_cap <= 255):
-            raise SolverError(f"register_cap needs the newton method on CUDA and a value in [32, 255], got "
-                              f"{register_cap!r} ({method!r} on {model.device})")
-        if self.cluster:
-            if method != "newton" or not model.device.is_cuda or model.device.arch < 90:
-                raise SolverError(f"cluster needs the newton method on a CUDA device of sm_90 or later, got "
-                                  f"{method!r} on {model.device} (arch {getattr(model.device, 'arch', None)})")
-            if scene_blocks is None or not 2 <= int(scene_blocks) <= CLUSTER_BLOCKS_MAX:
-                raise SolverError(f"cluster needs scene_blocks in [2, {CLUSTER_BLOCKS_MAX}], got {scene_blocks!r}")
-            self.scene_blocks = int(scene_blocks)
-        else:
-            self.scene_blocks = (blocks_per_scene(model.scene_count, model.device.sm_count, scene_blocks)
-                                 if model.device.is_cuda else 1)
+        self.scene_blocks = (blocks_per_scene(model.scene_count, model.device.sm_count, scene_blocks)
+                             if model.device.is_cuda else 1)
         super().__init__(model, substeps=increments, iterations=max_iterations, check_finite=check_finite)
         self._method = method
         self.tol, self.rtol = float(tol), float(rtol)
@@ -260,8 +222,7 @@ class SolverStatic(SolverBase):
         if self.model.device.is_cuda:
             g = self.scene_blocks
             if g > 1:
-                form = "a thread block cluster of " if self.cluster else ""
-                return Schedule.BLOCK, f"CUDA: {form}{g} blocks per scene run the whole solve, one launch"
+                return Schedule.BLOCK, f"CUDA: {g} blocks per scene run the whole solve, one launch"
             return Schedule.BLOCK, "CUDA: one block per scene runs the whole solve, one launch"
         return Schedule.SEQUENTIAL, "CPU: one thread per scene runs the whole solve, one launch"
 
@@ -328,8 +289,6 @@ class SolverStatic(SolverBase):
         wk.trace = wp.zeros((self.iterations, 6), dtype=float, device=dev)
         wk.bad = wp.zeros((B, 1 + kt.BAD_KINDS), dtype=wp.int32, device=dev)
         wk.group = self.scene_blocks
-        wk.cluster = int(self.cluster)
-        wk.lanes = self.vertex_lanes
         wk.sync = wp.zeros(2 * B, dtype=wp.int32, device=dev)
         wk.red = wp.zeros(B * 2 * self.scene_blocks * 4, dtype=wp.float64, device=dev)
         return wk
@@ -367,8 +326,7 @@ class SolverStatic(SolverBase):
         common = [sm, sc, wk, self.block_dim, self.increments, self.max_iterations]
         threads = m.scene_count * self.block_dim * self.scene_blocks
         if self._method == "newton":
-            kernel = kn.newton_kernel(self.scene_blocks if self.cluster else 1, self.register_cap)
-            wp.launch(kernel, dim=threads, block_dim=self.block_dim, device=dev,
+            wp.launch(kn.solve_newton, dim=threads, block_dim=self.block_dim, device=dev,
                       inputs=common + [self.max_stages, self.cg_max, self.line_search, self.tol, self.rtol,
                                        self.tol_contact, self.eta_max, self.layout.cap, self.rho_scale],
                       outputs=[state.q])
