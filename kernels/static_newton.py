@@ -172,16 +172,17 @@ def direction(wk: StaticWork, j: int, beta: float, fold: int):
 @wp.func
 def hessian_product(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: int, scatter: int, beta: float):
     """ap = H p and p . H p (float64, the scene's sum), matrix-free: per element K (p1 - p2) and
-    s = sqrt(k_b) grad theta . p. ``scatter`` 0 (CUDA): p is first updated to z + beta p (the last iteration's
-    update, folded in here: the elements compute it for their vertices, each vertex stores its own after the
-    elements' pass, which saves a scene barrier per iteration), the element terms go to ``elem_hv`` and every vertex
-    gathers its incidences' (no atomics, deterministic); 1 (a CPU thread per scene): p is already updated, each
+    s = sqrt(k_b) grad theta . p. ``scatter`` 0 (CUDA): on several blocks per scene p is first updated to
+    z + beta p (the last iteration's update, folded in here: the elements compute it for their vertices, each vertex
+    stores its own after the elements' pass, which saves a scene barrier per iteration; on one block the update's own
+    pass costs less than the elements' second loads), the element terms go to ``elem_hv`` and every vertex gathers
+    its incidences' (no atomics, deterministic); 1 (a CPU thread per scene): p is already updated, each
     element adds its terms to its vertices, onto ap = (vertex block) p that the previous pass left
     (:func:`conjugate_gradients`), and p . H p = sum over elements of (p1 - p2) . K (p1 - p2) + s^2 plus the vertex
     blocks' part ``vpp``."""
     m1 = sm.scene_element_count
     pap = wp.float64(0.0)
-    fold = int(scatter == 0)
+    fold = int(scatter == 0 and wk.group > 1)
     for e in range(lane, m1, bd):
         c = b * m1 + e
         ei = sm.elem_v[c]
@@ -212,8 +213,9 @@ def hessian_product(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: int,
         if is_free(sm, i) == 0:
             wk.ap[i] = wp.vec3(0.0, 0.0, 0.0)
             continue
-        pi = direction(wk, i, beta, 1)
-        wk.p[i] = pi
+        pi = direction(wk, i, beta, fold)
+        if fold != 0:
+            wk.p[i] = pi
         ap = wk.v_hess[i] * pi
         for inc in range(sm.inc_start[il], sm.inc_start[il + 1]):
             code = sm.inc_code[inc]
@@ -276,15 +278,18 @@ def conjugate_gradients(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: 
         rz_new = scene_sum(wk, b, rz_l)
         beta = float(rz_new / rz)
         rz = rz_new
-        if scatter != 0:  # CUDA: p = z + beta p in the next hessian_product
+        if scatter != 0 or wk.group == 1:  # several CUDA blocks: p = z + beta p in the next hessian_product
             vpp = wp.float64(0.0)
             for il in range(lane, n, bd):
                 i = b * n + il
                 pn = wk.z[i] + wk.p[i] * beta
                 wk.p[i] = pn
-                ap = wk.v_hess[i] * pn
-                wk.ap[i] = ap
-                vpp += wp.float64(wp.dot(pn, ap))
+                if scatter != 0:
+                    ap = wk.v_hess[i] * pn
+                    wk.ap[i] = ap
+                    vpp += wp.float64(wp.dot(pn, ap))
+            if scatter == 0:
+                scene_sync(wk, b)
         it += 1
     return it
 
