@@ -34,8 +34,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # its helpers, b
 from table_format import (  # noqa: E402
     DEVICE_ORDER, RESULTS, commit, count, device, load, ms, nothing, num, problems, ratio, records, sci, select, table)
 from tables_accuracy import (  # noqa: E402
-    ACCURACY_CASES, bench_accuracy, bench_accuracy_volumetric, bench_capture, bench_static, bench_static_sweep,
-    capture_paper, probe_capture_start)
+    ACCURACY_CASES, bench_accuracy, bench_accuracy_volumetric, bench_capture, bench_static, bench_static_blocks,
+    bench_static_sweep, capture_paper, probe_capture_start)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -404,6 +404,8 @@ def targets(res, filt=None):
         row(f"{dev}: the paper preset's fits >= 20 frames/s (table.json, slowest row)", fps, name,
             f"{fps:.3g} frames/s (`{slow['row']}`)", fps >= 20)
     for name, r in select(res, "bench_static_"):
+        if name.endswith("_blocks.json"):  # a sweep over blocks per scene, not the solver's default
+            continue
         one = next((run for run in r.get("runs", []) if run["scenes"] == 1), None)
         if one is None:
             continue
@@ -432,7 +434,7 @@ def results_index(res, filt=None):
 TABLES = {
     "bench_capture": bench_capture, "capture_paper": capture_paper, "probe_capture_start": probe_capture_start,
     "bench_accuracy": bench_accuracy, "bench_static": bench_static,
-    "bench_static_sweep": bench_static_sweep,
+    "bench_static_sweep": bench_static_sweep, "bench_static_blocks": bench_static_blocks,
     "bench_accuracy_volumetric": bench_accuracy_volumetric,
     "results": results_index, "bench_solver": bench_solver, "solver_paths": solver_paths, "roofline": roofline,
     "bench_volumetric": bench_volumetric, "bench_generate": bench_generate,

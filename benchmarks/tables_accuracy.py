@@ -82,13 +82,17 @@ def bench_accuracy_volumetric(res, filt=None):
 
 
 def bench_static(res, filt=None):
-    """bench_static.py: the quasi-static solve of the pressed default head, one head and per head of a batch, and
-    SolverImplicit's step through the same cycle."""
+    """bench_static.py: the quasi-static solve of the pressed default head, one head and per head of a batch (CUDA:
+    on the solver's blocks per scene; records without them ran one block per scene), and SolverImplicit's step
+    through the same cycle."""
     rows = []
-    for _, r in select(res, "bench_static_", filt):
+    for name, r in select(res, "bench_static_", filt):
+        if name.endswith("_blocks.json"):  # bench_static_blocks's
+            continue
         for run in r.get("runs", []):
             B = run["scenes"]
-            rows.append([device(r), f"{r.get('friction', 0.0):g}", count(B), f"{run['step_ms_mean']:.1f}",
+            rows.append([device(r), f"{r.get('friction', 0.0):g}", count(B), count(run.get("scene_blocks", 1)),
+                         f"{run['step_ms_mean']:.1f}",
                          f"{run['step_ms_per_head_deepest']:.3g}",
                          f"{run['press_ms_best']:.1f}", f"{run['press_ms_per_head']:.3g}",
                          ratio(run.get("per_head_speedup_press")) if B > 1 else "-",
@@ -99,11 +103,29 @@ def bench_static(res, filt=None):
                          f"{sum(run['implicit_converged'])} / {len(run['implicit_converged'])}"
                          if "implicit_converged" in run else "-",
                          f"`{commit(r)}`"])
-    header = ["device", ">hand friction", ">heads", ">step ms (mean over the cycle)", ">step ms per head (deepest frame)",
+    header = ["device", ">hand friction", ">heads", ">CUDA blocks per head", ">step ms (mean over the cycle)",
+              ">step ms per head (deepest frame)",
               ">press from rest ms", ">press ms per head", ">per-head speed-up", "press Newton / CG iterations",
               "press converged", ">steps converged", ">implicit step ms (mean / max)", ">implicit steps converged",
               "commit"]
     return table(header, rows) if rows else nothing("bench_static")
+
+
+def bench_static_blocks(res, filt=None):
+    """bench_static.py --scene-blocks: one head's press from rest (the hand's friction) on each number of CUDA blocks
+    per scene (``bench_static_GPU_blocks.json``)."""
+    rows = []
+    for name, r in select(res, "bench_static_", filt):
+        if not name.endswith("_blocks.json"):
+            continue
+        for run in r.get("runs", []):
+            form = " (a thread block cluster)" if run.get("cluster") else ""
+            rows.append([device(r), count(run.get("scene_blocks", 1)) + form, f"{run['press_ms_best']:.1f}",
+                         f"{run['step_ms_mean']:.2f}", f"{run['implicit_ms_mean']:.2f}",
+                         f"{run['press_iterations']} / {run['press_cg']}", f"`{commit(r)}`"])
+    header = ["device", ">CUDA blocks per head", ">press from rest ms", ">step ms (mean over the cycle)",
+              ">implicit step ms (mean)", "press Newton / CG iterations", "commit"]
+    return table(header, rows) if rows else nothing("bench_static --scene-blocks")
 
 
 def bench_static_sweep(res, filt=None):

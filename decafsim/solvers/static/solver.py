@@ -141,9 +141,10 @@ class SolverStatic(SolverBase):
     solve of a frame's press step (the finger ~1.4-5 mm deeper than at the last equilibrium) 15 Newton iterations,
     ~300 CG, ~100-150 ms; the whole press from 1.5 mm in front of the skin in ``increments=4``: 57 iterations,
     1,225 CG, 1.0-1.7 s while an XPBD frame took 70-98 ms (27.8 ms on a quiet machine: ~0.3-0.5 s there),
-    within 0.05 % of the reference's peak. On CUDA (H200, benchmarks/bench_static.py; the Newton kernel takes 255
-    registers: one block of 256 threads per SM) one head's press from rest takes 78 ms (latency-bound: one block),
-    1,024 heads 1.05 ms per head.
+    within 0.05 % of the reference's peak. On CUDA (H100, benchmarks/bench_static.py; the Newton kernel takes 255
+    registers: one block of 256 threads per SM) one head's press from rest with the hand's friction takes 33.1 ms on
+    one block and 5.9 ms on its default 32 (frictionless, unconverged: 15.4 ms), 1,024 heads 0.46 ms per head
+    (docs/solver.md).
 
     Limitations: no tape (gradients of the equilibrium by its adjoint: :func:`decafsim.solvers.static.equilibrium_vjp`);
     without friction a deep press centred on a vertex buckles (the vertex slides off the fingertip and collapses an
