@@ -36,8 +36,7 @@ BAD_RESULT = wp.constant(6)
 BAD_KINDS = 7
 """Kinds of bad input or result flagged in ``StaticWork.bad`` (bit k of column 0; column 1 + k: first index)."""
 
-__all__ = ["StaticModel", "StaticControl", "StaticWork", "scene_sync", "scene_reduce", "scene_sum", "scene_max",
-           "elem_global"]
+__all__ = ["StaticModel", "StaticControl", "StaticWork", "scene_sync", "scene_reduce", "scene_sum", "elem_global"]
 
 
 @wp.struct
@@ -117,9 +116,9 @@ class StaticWork:
     hand distance (x, g) [N x hands_per_scene] (kernels/static_vertex.py); the friction's lagged terms per contact [N
     x hands_per_scene]: fric_nl (normal, mu x normal force [N]) and fric_m (the hand surface's move over the load
     increment [m]); per scene [B]: ``stat`` [B, STAT_COUNT] (STAT_* columns) and ``bad`` [B, 1 + BAD_KINDS] (the
-    input flags' bits, then the first flagged index of each kind); ``group``: CUDA blocks per scene; ``sync`` [2 B] per scene its barrier's arrivals and
-    a timeout flag (zeroed before each launch); ``red`` [B x 2 x group x 4] the blocks' partial reductions (two
-    slots: :func:`scene_reduce`)."""
+    input flags' bits, then the first flagged index of each kind); ``group``: CUDA blocks per scene; ``sync`` [2 B]
+    per scene its barrier's arrivals and a timeout flag (zeroed before each launch); ``red`` [B x 2 x group x 4] the
+    blocks' partial reductions (two slots: :func:`scene_reduce`)."""
 
     x_base: wp.array[wp.vec3]
     x_prev: wp.array[wp.vec3]
@@ -286,12 +285,6 @@ def scene_reduce(wk: StaticWork, b: int, s: wp.float64, m1: float, m2: float, m3
 def scene_sum(wk: StaticWork, b: int, s: wp.float64):
     """Sum of ``s`` over scene ``b``'s thread group (float64), every thread receives it."""
     return scene_reduce_native(s, 0.0, 0.0, 0.0, wk.sync, wk.red, b, wk.group)[0]
-
-
-@wp.func
-def scene_max(wk: StaticWork, b: int, m: float):
-    """Maximum of ``m`` over scene ``b``'s thread group, every thread receives it."""
-    return float(scene_reduce_native(wp.float64(0.0), m, 0.0, 0.0, wk.sync, wk.red, b, wk.group)[1])
 
 
 @wp.func(inline=True)

@@ -60,3 +60,6 @@ def test_scene_blocks_is_one_thread_per_scene_on_the_cpu():
     assert SolverStatic(model).scene_blocks == 1 and SolverStatic(model, scene_blocks=1).scene_blocks == 1
     with pytest.raises(SolverError, match="scene_blocks applies to CUDA"):
         SolverStatic(model, scene_blocks=4)
+    with pytest.raises(SolverError, match="measured for the newton method only"):
+        SolverStatic(model, method="vbd", scene_blocks=2)
+    assert SolverStatic(model, method="vbd").scene_blocks == 1

@@ -128,9 +128,9 @@ class SolverStatic(SolverBase):
         strict: raise :class:`SolverError` when a scene does not converge within ``max_iterations``.
         check_finite: raise :class:`SolverError` on non-finite inputs or results (naming them).
         block_dim: CUDA threads per block (a multiple of 32; the CPU runs one thread per scene).
-        scene_blocks: CUDA blocks per scene (default :func:`blocks_per_scene`: up to :data:`SCENE_BLOCKS_MAX` while
-            every scene's blocks fit one per SM, else 1); the result does not depend on it beyond the rounding of
-            the sums. The blocks of a scene wait for each other, so nothing else may occupy the device's SMs while
+        scene_blocks: Newton only, CUDA blocks per scene (default :func:`blocks_per_scene`: up to
+            :data:`SCENE_BLOCKS_MAX` while every scene's blocks fit one per SM, else 1; VBD runs 1); the result does
+            not depend on it beyond the rounding of the sums. The blocks of a scene wait for each other, so nothing else may occupy the device's SMs while
             it solves (a wait of ~1 s raises :class:`SolverError`); the CPU runs one thread per scene.
 
     ``solve`` and ``step`` allocate no ``wp.array`` (all buffers are made here); the solve is one launch (plus
@@ -178,10 +178,13 @@ class SolverStatic(SolverBase):
         for name, value in (("max_stages", max_stages), ("cg_max", cg_max), ("line_search", line_search)):
             if int(value) < 1:
                 raise SolverError(f"{name} must be >= 1, got {value}")
+        if method == "vbd" and scene_blocks not in (None, 1):
+            raise SolverError(f"scene_blocks > 1 is measured for the newton method only; vbd runs one block per "
+                              f"scene, got {scene_blocks}")
         if not model.device.is_cuda and scene_blocks not in (None, 1):
             raise SolverError(f"scene_blocks applies to CUDA (the CPU runs one thread per scene), got {scene_blocks}")
         self.scene_blocks = (blocks_per_scene(model.scene_count, model.device.sm_count, scene_blocks)
-                             if model.device.is_cuda else 1)
+                             if model.device.is_cuda and method == "newton" else 1)
         super().__init__(model, substeps=increments, iterations=max_iterations, check_finite=check_finite)
         self._method = method
         self.tol, self.rtol = float(tol), float(rtol)
