@@ -217,8 +217,9 @@ def main(argv=None):
         r["step_ms_per_head_deepest"] = r["step_ms_deepest"] / scenes
         r["press_ms_per_head"] = r["press_ms_best"] / scenes
         record["runs"].append(r)
-        print(f"{device} B={scenes:5d} x{r['scene_blocks']} blocks: step {r['step_ms_mean']:.2f} ms mean, {r['step_ms_deepest']:.2f} ms at the "
-              f"deepest frame ({r['step_ms_per_head_deepest']:.3f} ms/head); press from rest {r['press_ms_best']:.1f} ms "
+        print(f"{device} B={scenes:5d} x{r['scene_blocks']} blocks: step {r['step_ms_mean']:.2f} ms mean, "
+              f"{r['step_ms_deepest']:.2f} ms at the deepest frame ({r['step_ms_per_head_deepest']:.3f} ms/head); "
+              f"press from rest {r['press_ms_best']:.1f} ms "
               f"({r['press_ms_per_head']:.3f} ms/head, {r['press_iterations']} its, {r['press_cg']} CG, peak "
               f"{r['press_peak_displacement_mm']:.2f} mm, converged {r['press_converged']}); implicit step "
               f"{r['implicit_ms_mean']:.2f} ms mean, {r['implicit_ms_max']:.2f} max, "

@@ -49,8 +49,8 @@ def run(args) -> int:
         kw["decoder_hidden" if args.network == "defconnet" else "cvae_hidden"] = args.hidden
     try:
         config = TrainConfig(network=args.network, epochs=args.epochs, batch_size=args.batch, seed=args.seed,
-                             image_size=args.image_size, lr=args.lr, lr_schedule=args.lr_schedule, val_fraction=args.val_fraction,
-                             sequence_length=args.sequence_length, **kw)
+                             image_size=args.image_size, lr=args.lr, lr_schedule=args.lr_schedule,
+                             val_fraction=args.val_fraction, sequence_length=args.sequence_length, **kw)
     except ValueError as exc:
         print(f"decafsim train: error: {exc}", file=sys.stderr)
         return 2

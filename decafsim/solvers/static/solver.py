@@ -129,9 +129,10 @@ class SolverStatic(SolverBase):
         check_finite: raise :class:`SolverError` on non-finite inputs or results (naming them).
         block_dim: CUDA threads per block (a multiple of 32; the CPU runs one thread per scene).
         scene_blocks: Newton only, CUDA blocks per scene (default :func:`blocks_per_scene`: up to
-            :data:`SCENE_BLOCKS_MAX` while every scene's blocks fit one per SM, else 1; VBD runs 1); the result does
-            not depend on it beyond the rounding of the sums. The blocks of a scene wait for each other, so nothing else may occupy the device's SMs while
-            it solves (a wait of ~1 s raises :class:`SolverError`); the CPU runs one thread per scene.
+            :data:`SCENE_BLOCKS_MAX` while every scene's blocks fit one per SM, else 1; VBD runs 1); the result does not
+            depend on it beyond the rounding of the sums. The blocks of a scene wait for each other, so nothing else may
+            occupy the device's SMs while it solves (a wait of ~1 s raises :class:`SolverError`); the CPU runs one
+            thread per scene.
 
     ``solve`` and ``step`` allocate no ``wp.array`` (all buffers are made here); the solve is one launch (plus
     the input checks), so it captures into a CUDA graph (with ``check=False``).
