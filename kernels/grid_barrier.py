@@ -38,13 +38,7 @@ def grid_barrier(sync: wp.array[wp.int32], target: int) -> int:
     ...
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-__syncthreads();
-if (threadIdx.x == 0) {
-    int* s = sync.data;
-    asm volatile("red.release.gpu.global.add.s32 [%0], 1;" :: "l"(s) : "memory");
-    long long spins = 0;
+ACQUIRE_WAIT = """    long long spins = 0;
     int seen;
     while (true) {  // the acquiring load orders this block's later loads after every block's release
         asm volatile("ld.acquire.gpu.global.s32 %0, [%1];" : "=r"(seen) : "l"(s) : "memory");
@@ -55,7 +49,19 @@ if (threadIdx.x == 0) {
         }
         if (spins > 20000000LL) { atomicExch(&s[1], 1); break; }
     }
-}
+"""
+"""Thread 0 of a block waits until the counter ``s[0]`` (``int* s``) reaches ``target``, acquiring what the arriving
+blocks released; after ~1 s it sets ``s[1] = 1`` and goes on, and a later wait that sees the flag falls through (CUDA
+source, shared with kernels/static_types.py's scene barrier)."""
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+__syncthreads();
+if (threadIdx.x == 0) {
+    int* s = sync.data;
+    asm volatile("red.release.gpu.global.add.s32 [%0], 1;" :: "l"(s) : "memory");
+""" + ACQUIRE_WAIT + """}
 __syncthreads();
 #endif
 return 0;

@@ -12,6 +12,7 @@ value in every block), so the group's control flow stays uniform.
 
 import warp as wp
 
+from decafsim.kernels.grid_barrier import ACQUIRE_WAIT
 
 wp.set_module_options({"enable_backward": False})
 
@@ -156,25 +157,14 @@ class StaticWork:
 
 
 _ARRIVE_AND_WAIT = """
-        int* cnt = sync.data + 2 * scene;
-        int old;
-        asm volatile("atom.add.release.gpu.s32 %0, [%1], 1;" : "=r"(old) : "l"(cnt) : "memory");
-        const int target = (old / group + 1) * group;
-        long long spins = 0;
-        int seen;
-        while (true) {  // the acquiring load orders this block's later loads after every block's release
-            asm volatile("ld.acquire.gpu.global.s32 %0, [%1];" : "=r"(seen) : "l"(cnt) : "memory");
-            if (seen >= target) break;
-            if (++spins > 256) {
-                __nanosleep(64);
-                if (((volatile int*)cnt)[1]) break;  // an earlier wait of this launch timed out: do not wait again
-            }
-            if (spins > 20000000LL) { atomicExch(&cnt[1], 1); break; }
-        }
-"""
+    int* s = sync.data + 2 * scene;
+    int old;
+    asm volatile("atom.add.release.gpu.s32 %0, [%1], 1;" : "=r"(old) : "l"(s) : "memory");
+    const int target = (old / group + 1) * group;
+""" + ACQUIRE_WAIT
 """Thread 0 of a block: arrive at scene ``scene``'s counter (releasing the block's stores) and wait until all
-``group`` blocks have arrived (acquiring theirs): kernels/grid_barrier.py's acquire / release barrier with a
-counter that needs no per-block state (the target is the next multiple of ``group`` above the arrival). A wait of
+``group`` blocks have arrived (acquiring theirs): kernels/grid_barrier.py's acquire / release wait, on a counter
+that needs no per-block state (the target is the next multiple of ``group`` above the arrival). A wait of
 more than ~1 s (blocks not co-resident) sets ``sync[2 scene + 1]`` and goes on (``SolverStatic`` raises)."""
 
 
@@ -197,7 +187,7 @@ def scene_barrier(sync: wp.array[wp.int32], scene: int, group: int) -> int:
 #if defined(__CUDA_ARCH__)
     __shared__ double red_s[33];
     __shared__ float red_m[3][33];
-    double a = s;
+    double a = total;
     float c1 = m1, c2 = m2, c3 = m3;
     for (int o = 16; o > 0; o >>= 1) {
         a += __shfl_down_sync(0xffffffff, a, o);
@@ -256,12 +246,12 @@ def scene_barrier(sync: wp.array[wp.int32], scene: int, group: int) -> int:
     __syncthreads();
     return wp::vec4d(red_s[32], (double)red_m[0][32], (double)red_m[1][32], (double)red_m[2][32]);
 #else
-    return wp::vec4d(s, (double)m1, (double)m2, (double)m3);
+    return wp::vec4d(total, (double)m1, (double)m2, (double)m3);
 #endif
 """)
-def scene_reduce_native(s: wp.float64, m1: float, m2: float, m3: float, sync: wp.array[wp.int32],
+def scene_reduce_native(total: wp.float64, m1: float, m2: float, m3: float, sync: wp.array[wp.int32],
                         red: wp.array[wp.float64], scene: int, group: int) -> wp.vec4d:
-    """(sum of ``s``, max of ``m1``, ``m2``, ``m3``) over scene ``scene``'s ``group`` blocks, returned to every thread
+    """(sum of ``total``, max of ``m1``, ``m2``, ``m3``) over scene ``scene``'s ``group`` blocks, returned to every thread
     (a barrier). Slot k % 2 of the k-th barrier is safe to reuse: a block writes it again only after the next
     barrier, which every block reaches after reading it. CUDA blocks must be a multiple of 32 threads, all of which
     call it; NaN is dropped by fmaxf, so non-finite values are flagged separately. CPU: one thread, the inputs."""
