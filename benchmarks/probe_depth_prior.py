@@ -53,6 +53,16 @@ def ridge_mpjpe(Xt, Jt, Xv, Jv, lam):
     return mpjpe_mm((np.concatenate([Xv, np.ones((len(Xv), 1))], 1) @ W).reshape(Jv.shape), Jv)
 
 
+def deprinet_config(unit):
+    """DePriNet's TrainConfig with the paper preset's settings and joint unit ``unit`` [m]."""
+    from decafsim.learning.benchmark import PRESETS
+    from decafsim.learning.train import TrainConfig
+
+    P = PRESETS["paper"]
+    return TrainConfig(network="deprinet", epochs=P.deprinet_epochs, batch_size=P.deprinet_batch,
+                       cvae_hidden=P.deprinet_hidden, lr=P.lr, val_fraction=P.val_fraction, joint_unit=unit)
+
+
 def prior_scores(model, root, episodes):
     """MPJPE [mm] of one prior sample and of the mean of 100 on the episodes' frames."""
     import torch
@@ -66,13 +76,10 @@ def side_records(root, train_eps, val_eps, unit):
     """Per hand side: DePriNet (the paper preset's settings, joint unit ``unit`` [m]) trained on both sides'
     training episodes against one trained on that side's alone, each scored on that side's validation episodes."""
     import decafsim.data.dataset
-    from decafsim.learning.benchmark import PRESETS
     from decafsim.learning.flip import episode_hand_side
-    from decafsim.learning.train import TrainConfig, train
+    from decafsim.learning.train import train
 
-    P = PRESETS["paper"]
-    cfg = TrainConfig(network="deprinet", epochs=P.deprinet_epochs, batch_size=P.deprinet_batch,
-                      cvae_hidden=P.deprinet_hidden, lr=P.lr, val_fraction=P.val_fraction, joint_unit=unit)
+    cfg = deprinet_config(unit)
 
     ds = decafsim.data.dataset.open(root)
     side = {i: episode_hand_side(ds.episode(i)) for i in list(train_eps) + list(val_eps)}
@@ -116,7 +123,7 @@ def main(argv=None):
     import decafsim.data.dataset
     from decafsim.learning.benchmark import PRESETS
     from decafsim.learning.data import split_episodes
-    from decafsim.learning.train import TrainConfig, train
+    from decafsim.learning.train import train
 
     P = PRESETS["paper"]
     n = len(decafsim.data.dataset.open(args.data))
@@ -129,8 +136,7 @@ def main(argv=None):
           + ", ".join(f"{k} {v:.1f}" for k, v in baselines.items()), flush=True)
     records = []
     for unit in units:
-        cfg = TrainConfig(network="deprinet", epochs=P.deprinet_epochs, batch_size=P.deprinet_batch,
-                          cvae_hidden=P.deprinet_hidden, lr=P.lr, val_fraction=P.val_fraction, joint_unit=unit)
+        cfg = deprinet_config(unit)
         t0 = time.perf_counter()
         # split seed 0: train()'s own split holds out the same validation episodes; another: train on the rest
         res = train(args.data, None, cfg, progress=False, plot=False,

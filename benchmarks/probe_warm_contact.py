@@ -43,6 +43,21 @@ def run(inputs, substeps, iterations, warm, schedule, frames):
     return gap, flags
 
 
+def parse_warm_setting(item, *, schedules=True):
+    """"10x10:warm:jacobi" -> (10, 10, True, "jacobi"): substeps, iterations, warm start, schedule (default
+    "sequential"; ``schedules`` False refuses one). Raises SystemExit naming the format."""
+    fmt = "SUBSTEPSxITERATIONS:restart|warm" + ("[:SCHEDULE]" if schedules else "")
+    size, _, rest = item.partition(":")
+    mode, _, schedule = rest.partition(":")
+    try:
+        S, I = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise SystemExit(f"--settings: {item!r} is not {fmt}") from None
+    if mode not in ("restart", "warm") or (schedule and not schedules):
+        raise SystemExit(f"--settings: {item!r} is not {fmt}")
+    return S, I, mode == "warm", schedule or "sequential"
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--settings", default=",".join(SETTINGS),
@@ -56,15 +71,11 @@ def main(argv=None):
     records = []
     print(f"{'setting':<22} smallest distance to the finger per frame [mm] (vertices in contact)", flush=True)
     for item in filter(None, (s.strip() for s in args.settings.split(","))):
-        size, _, rest = item.partition(":")
-        mode, _, schedule = rest.partition(":")
-        if mode not in ("restart", "warm"):
-            raise SystemExit(f"--settings: {item!r} is not SUBSTEPSxITERATIONS:restart|warm[:SCHEDULE]")
-        S, I = (int(v) for v in size.lower().split("x"))
+        S, I, warm, schedule = parse_warm_setting(item)
         t0 = time.perf_counter()
-        gap, flags = run(inputs, S, I, mode == "warm", schedule or "sequential", args.frames)
-        records.append(dict(setting=item, substeps=S, iterations=I, warm_start=mode == "warm",
-                            schedule=schedule or "sequential", gap_mm=gap, contact_vertices=flags,
+        gap, flags = run(inputs, S, I, warm, schedule, args.frames)
+        records.append(dict(setting=item, substeps=S, iterations=I, warm_start=warm,
+                            schedule=schedule, gap_mm=gap, contact_vertices=flags,
                             max_gap_mm=max(gap), min_gap_mm=min(gap), seconds=time.perf_counter() - t0))
         print(f"{item:<22} " + " ".join(f"{g:.3f} ({n})" for g, n in zip(gap, flags)), flush=True)
     if args.json:

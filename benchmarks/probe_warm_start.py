@@ -24,6 +24,8 @@ import numpy as np
 import warp as wp
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from probe_warm_contact import parse_warm_setting  # noqa: E402
 from test_tuning import sphere_problem  # noqa: E402  (tests/test_tuning.py: the sweep's test problem)
 
 from decafsim.solvers import SolverXPBD, hand_distance  # noqa: E402
@@ -69,14 +71,11 @@ def main(argv=None):
     records = []
     print(f"{'setting':<16} " + " ".join(f"front x{f:<5g}" for f in FRONT) + "   s", flush=True)
     for item in filter(None, (s.strip() for s in args.settings.split(","))):
-        size, _, mode = item.partition(":")
-        if mode not in ("restart", "warm"):
-            raise SystemExit(f"--settings: {item!r} is not SUBSTEPSxITERATIONS:restart|warm")
-        S, I = (int(v) for v in size.lower().split("x"))
+        S, I, warm, _ = parse_warm_setting(item, schedules=False)
         t0 = time.perf_counter()
-        means = run(problem, S, I, mode == "warm")
+        means = run(problem, S, I, warm)
         seconds = time.perf_counter() - t0
-        records.append(dict(setting=item, substeps=S, iterations=I, warm_start=mode == "warm", front_factors=list(FRONT),
+        records.append(dict(setting=item, substeps=S, iterations=I, warm_start=warm, front_factors=list(FRONT),
                             front_mean_mm=means, seconds=seconds))
         print(f"{item:<16} " + " ".join(f"{m:>11.3f}" for m in means) + f"   {seconds:.1f}", flush=True)
     if args.json:

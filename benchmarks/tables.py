@@ -35,7 +35,7 @@ from table_format import (  # noqa: E402
     DEVICE_ORDER, RESULTS, commit, count, device, load, ms, nothing, num, problems, ratio, records, sci, select, table)
 from tables_accuracy import (  # noqa: E402
     ACCURACY_CASES, bench_accuracy, bench_accuracy_volumetric, bench_capture, bench_static, bench_static_blocks,
-    bench_static_sweep, capture_paper, probe_capture_start)
+    bench_static_sweep, capture_paper, probe_capture_start, static_blocks_sweep)
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -404,7 +404,7 @@ def targets(res, filt=None):
         row(f"{dev}: the paper preset's fits >= 20 frames/s (table.json, slowest row)", fps, name,
             f"{fps:.3g} frames/s (`{slow['row']}`)", fps >= 20)
     for name, r in select(res, "bench_static_"):
-        if name.endswith("_blocks.json"):  # a sweep over blocks per scene, not the solver's default
+        if static_blocks_sweep(name):
             continue
         one = next((run for run in r.get("runs", []) if run["scenes"] == 1), None)
         if one is None:

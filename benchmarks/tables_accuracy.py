@@ -81,13 +81,19 @@ def bench_accuracy_volumetric(res, filt=None):
     return table(header, rows) if rows else nothing("bench_accuracy_volumetric")
 
 
+def static_blocks_sweep(name):
+    """Whether a bench_static results file is a sweep over CUDA blocks per scene (``--scene-blocks``:
+    ``bench_static_GPU_blocks.json``), not the solver's default."""
+    return name.endswith("_blocks.json")
+
+
 def bench_static(res, filt=None):
     """bench_static.py: the quasi-static solve of the pressed default head, one head and per head of a batch (CUDA:
     on the solver's blocks per scene; records without them ran one block per scene), and SolverImplicit's step
     through the same cycle."""
     rows = []
     for name, r in select(res, "bench_static_", filt):
-        if name.endswith("_blocks.json"):  # bench_static_blocks's
+        if static_blocks_sweep(name):  # bench_static_blocks's
             continue
         for run in r.get("runs", []):
             B = run["scenes"]
@@ -116,7 +122,7 @@ def bench_static_blocks(res, filt=None):
     per scene (``bench_static_GPU_blocks.json``)."""
     rows = []
     for name, r in select(res, "bench_static_", filt):
-        if not name.endswith("_blocks.json"):
+        if not static_blocks_sweep(name):
             continue
         for run in r.get("runs", []):
             form = " (a thread block cluster)" if run.get("cluster") else ""

@@ -322,7 +322,8 @@ class SolverStatic(SolverBase):
         sm, sc, wk = self._sm, self._bind_control(control), self._wk
         wp.copy(wk.bad, self._bad_init)
         wk.stat.zero_()
-        wk.sync.zero_()
+        if self.scene_blocks > 1:  # the scene barriers' counters and timeout flags
+            wk.sync.zero_()
         state.qd.zero_()
         wp.launch(kc.flag_vertex_inputs, dim=m.vertex_count, inputs=[sm, sc, state.q], outputs=[wk.bad], device=dev)
         if m.capsule_count:
@@ -354,9 +355,10 @@ class SolverStatic(SolverBase):
         wp.copy(self._bad_host, self._wk.bad)
         wp.copy(self._stat_host, self._wk.stat)
         wp.copy(self._edge_host, self._edge)
-        wp.copy(self._sync_host, self._wk.sync)
+        if self.scene_blocks > 1:
+            wp.copy(self._sync_host, self._wk.sync)
         wp.synchronize_device(self.model.device)
-        late = np.flatnonzero(self._sync_host.numpy()[1::2])
+        late = np.flatnonzero(self._sync_host.numpy()[1::2]) if self.scene_blocks > 1 else ()
         if len(late):
             raise SolverError(f"SolverStatic.solve: the {self.scene_blocks} blocks of scene {int(late[0])} were not "
                               f"resident at once (another kernel or process shares the GPU's SMs?); pass "
