@@ -14,7 +14,7 @@ The only part of decafsim that imports torch. ``import decafsim`` does not impor
 - :mod:`.inference`: :func:`defconnet_predictions` for an episode, :func:`set_torch_threads` (what the commands need).
 - :mod:`.flip`: left hands through the right-hand DefConNet by mirroring (paper Sec. 5.1), NumPy only.
 
-See docs/learning.md.
+See docs/learning.md, docs/fitting.md and docs/capture.md.
 """
 
 from .data import (CONDITION_DIM, EpisodeBlockSampler, FrameDataset, canonical_hand_joints, conditioning_vector,

@@ -130,7 +130,7 @@ PRESETS = {
                     defconnet_hidden=32, deprinet_epochs=2, deprinet_batch=8, deprinet_hidden=32, lr=3e-4,
                     val_fraction=0.25, fit_iterations=8, fit_warmup=12, depth_samples=8),
     # the paper's settings: 224 px crops, T = 5, Adam 3e-4 (Sec. 5.1), decoder 1024, CVAE 128 / 50,
-    # 10 DefConNet epochs (batch 8) and 50 DePriNet epochs (batch 64) as docs/learning.md, u = 100 (Eq. 13)
+    # 10 DefConNet epochs (batch 8) and 50 DePriNet epochs (batch 64) as docs/capture.md, u = 100 (Eq. 13)
     "paper": Preset(name="paper", train_episodes=240, test_episodes=48, max_test_episodes=192, full_coverage=True,
                     frames=30, resolution=224, crop_size=224, sim_substeps=10, sim_iterations=10, train_seed=1001,
                     test_seed=2002, sequence_length=5, defconnet_epochs=10, defconnet_batch=8, defconnet_image_size=224,

@@ -15,7 +15,7 @@ Adam. The head model runs in torch (:class:`~decafsim.learning.fitting_terms.Tor
 the hand (:class:`~decafsim.assets.hand_kinematics.HandKinematics`) and Eq. 9-11 run in Warp kernels
 recorded on ``wp.Tape`` and bridged into autograd (:mod:`decafsim.learning.fitting_terms`).
 
-Choices the paper leaves open (docs/learning.md, "Global fitting"): L_2D is measured in image
+Choices the paper leaves open (docs/fitting.md): L_2D is measured in image
 coordinates divided by the image width and height (as the Decaf code normalises keypoints), 3D terms
 in metres, angles in radians; L_hand's terms are functions of Phi_h and p as Eq. 8 writes them, so the head's
 Phi_f is a constant in L_touch, L_col and L_depth and only L_face moves the head (the face, seen through 68
@@ -65,7 +65,7 @@ class FitConfig:
             averaged over frames, theta_h^0 the start's hand pose (the inverse kinematics' on 3D keypoints, else the
             flat hand): 0 (off) by default. 45 joint angles and 6 rigid parameters per frame outnumber the 42
             coordinates of 21 keypoints, so the 2D fit alone bends the fingers to the detector's noise and moves
-            the hand in depth to match (docs/learning.md).
+            the hand in depth to match (docs/capture.md, finding 6).
         touch_weight, collision_weight, depth_weight: lambda_touch 0.1, lambda_col 1.0, lambda_depth 3e-3 (Eq. 8).
         regdef_edge_weight, regdef_bend_weight, regdef_displacement_weight: factors on the three terms
             of Eq. 11 (1: the paper's sum).
@@ -93,7 +93,7 @@ class FitConfig:
         threads: torch's CPU threads while the fit runs (restored after it; None: leave torch's setting).
             1 by default: the fit's tensors ([T, 3, V], V ~ 5,000) are too small to share out, and on a
             shared CPU a second OpenMP thread mostly waits for a core (2.3 s/frame with 2 threads against
-            0.35 s/frame with 1 on the 2-core machine of docs/learning.md, another job running).
+            0.35 s/frame with 1 on the 2-core machine of docs/fitting.md, another job running).
     """
 
     iterations: int = 200

@@ -12,7 +12,7 @@ Examples::
 
 Generates (or splits) the data, trains DefConNet (T = 5) and DePriNet, fits every test episode for every
 row from observations only, and writes DIR/predictions/, DIR/table.json, DIR/table.md, DIR/fig12*.png and
-DIR/fig13_reconstructions.png (:mod:`decafsim.learning.benchmark`; docs/learning.md, "Capture benchmark").
+DIR/fig13_reconstructions.png (:mod:`decafsim.learning.benchmark`; docs/capture.md).
 torch is imported only when the command runs.
 """
 
@@ -58,7 +58,7 @@ def add_arguments(parser):
                           "protocol: 'the face identity and hand shape parameters are known')")
     cap.add_argument("--hand-pose-weight", type=float, default=0.0, metavar="W",
                      help="every row's fit adds W |theta_h - theta_h^0|^2, holding the hand's joint angles near the "
-                          "start's (default 0: the paper's objective; see docs/learning.md)")
+                          "start's (default 0: the paper's objective; see docs/capture.md)")
     cap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     cap.add_argument("--workers", type=int, default=1, metavar="N",
                      help="fit N test episodes side by side, one process and torch thread each, and score (row, "

@@ -4,7 +4,7 @@ Observations come from the episode (2D keypoints through the detector model, the
 displacement p0 are the episode's ground truth unless ``--defconnet`` gives a checkpoint whose predictions
 replace them; ``--deprinet`` adds the depth prior (Eq. 13). Writes ``OUT/fit.json`` (per-term losses, 2D
 reprojection error [px], 3D errors against the ground truth [mm], the fitted parameters) and ``OUT/fit.png``
-(loss curves and the fitted keypoints over the image). See docs/learning.md. torch is imported only when
+(loss curves and the fitted keypoints over the image). See docs/fitting.md. torch is imported only when
 the command runs.
 
 On a Decaf release folder (docs/dataset.md, "Real captures") the fit uses the release's own FLAME and MANO files,
@@ -53,7 +53,7 @@ def add_arguments(parser):
     parser.add_argument("--naive", action="store_true", help="2D-only fit: no touch, collision or depth terms (Fig. 3)")
     parser.add_argument("--deformation", choices=("refine", "static"), default="refine",
                         help="refine: p optimised under Eq. 10-11 (the paper's, default); static: p becomes each frame's "
-                             "quasi-static equilibrium under the fitted hand after the optimisation (docs/learning.md)")
+                             "quasi-static equilibrium under the fitted hand after the optimisation (docs/fitting.md)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads of the fit (default 1: on a shared CPU a second thread mostly waits)")
     parser.add_argument("--device", default="cpu", metavar="DEVICE",
                         help="where the optimisation runs: cpu (default), cuda or cuda:K (torch and Warp alike)")
