@@ -15,10 +15,13 @@ press cycle into the left cheek (bench_solver's ``hand_cycle``: in to its deepes
   at 50 fps from rest: ms per step (mean, largest) and which steps converged.
 
 ``--scenes B`` replicates the head B times in one model (every scene the same press): one launch solves them all,
-and the per-head cost is the batch's time / B. The solve is timed after an untimed warm-up (kernel compilation).
+and the per-head cost is the batch's time / B. ``--scene-blocks`` and ``--hand-lanes`` (CUDA: a scene's blocks, the
+lanes that evaluate one contact vertex's hand together) time every combination in the same run, each run's row naming
+its values. The solve is timed after an untimed warm-up (kernel compilation).
 
     python benchmarks/bench_static.py --device cpu --json benchmarks/results/bench_static_cpu.json
     python benchmarks/bench_static.py --mesh .device/gpu/head.npz --device cuda --scenes 1,1024 --json out.json
+    python benchmarks/bench_static.py --mesh .device/gpu/head.npz --device cuda --hand-lanes 1,32 --json out.json
 """
 
 import argparse
@@ -63,13 +66,15 @@ IMPLICIT_DT = 1.0 / 50.0
 """SolverImplicit's step [s] through the cycle: one frame of bench_solver's 50 fps."""
 
 
-def time_solves(model, poses, *, increments, rounds, fractions=(), friction=False, scene_blocks=None):
+def time_solves(model, poses, *, increments, rounds, fractions=(), friction=False, scene_blocks=None,
+                hand_lanes=None):
     """{"step_ms": per frame [frames], "press_ms": [rounds], iterations...} on ``model`` (``scene_blocks``: the
-    solvers' CUDA blocks per scene, None their default)."""
+    solvers' CUDA blocks per scene, ``hand_lanes``: their lanes per contact vertex's hand evaluation; None their
+    defaults)."""
     from decafsim.solvers import SolverImplicit, SolverStatic
 
     dev = model.device
-    blocks = {"scene_blocks": scene_blocks}
+    blocks = {"scene_blocks": scene_blocks, "hand_lanes": hand_lanes}
     step_solver = SolverStatic(model, friction=friction, **blocks)
     press_solver = SolverStatic(model, increments=increments, friction=friction, **blocks)
     control, state = model.control(), model.state()
@@ -154,6 +159,7 @@ def time_solves(model, poses, *, increments, rounds, fractions=(), friction=Fals
                           x - model.rest_q.numpy()[:model.scene_vertex_count], axis=1).max()),
                       "shortest_edge_ratio": float(stats.shortest_edge[0])})
     return {"frames": len(poses), "deepest_frame": deepest, "scene_blocks": press_solver.scene_blocks,
+            "hand_lanes": press_solver.hand_lanes,
             "step_ms": steps.tolist(), "step_iterations": step_its,
             "step_converged": step_conv,
             "step_ms_deepest": float(steps[deepest]), "step_ms_mean": float(np.mean(steps)),
@@ -195,6 +201,10 @@ def main(argv=None):
     parser.add_argument("--scene-blocks", default="",
                         help="comma list of SolverStatic's CUDA blocks per scene, each timed at every batch size "
                              "(default '': the solver's choice, decafsim.solvers.static.solver.blocks_per_scene)")
+    parser.add_argument("--hand-lanes", default="",
+                        help="comma list of SolverStatic's lanes per contact vertex's hand evaluation (CUDA: 1 ... "
+                             "32), each timed with every scene-blocks value (default '': the solver's choice, "
+                             "decafsim.solvers.static.solver.hand_lanes_per_vertex)")
     parser.add_argument("--json", help="write the record here")
     args = parser.parse_args(argv)
     from bench_solver import default_inputs, load_inputs
@@ -208,16 +218,18 @@ def main(argv=None):
               "platform": platform.platform(), "warp": wp.config.version, "head": inputs["name"],
               "vertices": int(len(inputs["V"])), "increments": args.increments, "friction": args.friction, "runs": []}
     groups = [int(g) for g in args.scene_blocks.split(",") if g.strip()] or [None]
-    for scenes, group in ((int(s), g) for s in args.scenes.split(",") for g in groups):
+    lanes = [int(g) for g in args.hand_lanes.split(",") if g.strip()] or [None]
+    for scenes, group, lane in ((int(s), g, k) for s in args.scenes.split(",") for g in groups for k in lanes):
         model, poses = build(inputs, scenes, device, friction=args.friction)
         fractions = [float(f) for f in args.fractions.split(",") if f.strip()]
         r = time_solves(model, poses, increments=args.increments, rounds=args.rounds, fractions=fractions,
-                        friction=args.friction > 0.0, scene_blocks=group)
+                        friction=args.friction > 0.0, scene_blocks=group, hand_lanes=lane)
         r["scenes"] = scenes
         r["step_ms_per_head_deepest"] = r["step_ms_deepest"] / scenes
         r["press_ms_per_head"] = r["press_ms_best"] / scenes
         record["runs"].append(r)
-        print(f"{device} B={scenes:5d} x{r['scene_blocks']} blocks: step {r['step_ms_mean']:.2f} ms mean, "
+        print(f"{device} B={scenes:5d} x{r['scene_blocks']} blocks x{r['hand_lanes']} hand lanes: step "
+              f"{r['step_ms_mean']:.2f} ms mean, "
               f"{r['step_ms_deepest']:.2f} ms at the deepest frame ({r['step_ms_per_head_deepest']:.3f} ms/head); "
               f"press from rest {r['press_ms_best']:.1f} ms "
               f"({r['press_ms_per_head']:.3f} ms/head, {r['press_iterations']} its, {r['press_cg']} CG, peak "

@@ -23,16 +23,29 @@ Steihaug 1982):
 A stage ends when a full (unshortened) step is at most max(tol, rtol x the largest displacement from rest) [m], or
 when no step decreases the merit any more (float32's floor); the multipliers then take the contact forces mu, and
 the stages end when the update moved no contact by more than max(tol_contact, rtol x the displacement) [m].
+
+On CUDA a scene spread over several blocks has about one vertex per thread, so the pass's barrier waits for its
+slowest thread: a vertex the hand presses, whose hand terms evaluate the smooth union of the hand's capsules up to 9
+times (the multiplier estimate, the terms, the curvature's distance and 6 differenced points; the stage's lagged
+friction once more, per lane, in a stage's first pass). The assembly's and the line search's
+vertex loops (:func:`assemble_pass`, :func:`merit_change`) therefore share that work among aligned groups of
+``StaticWork.hand_lanes`` consecutive threads of a warp (kernels/static_hand_lanes.py). Those loops are warp-uniform:
+a group's lanes iterate the same ``base`` (vertex ``base + lane % hand_lanes``, inactive past the scene's vertices or
+where pinned), with no early exit before the group calls, and every lane-dependent condition of a hand evaluation
+(free, near the hand, in contact) is the call's ``active`` flag rather than a branch around it. The element terms,
+the mesh collider and the stores stay per lane; the multiplier update and the increment's start keep the per-lane
+forms of kernels/static_vertex.py (their loops are not uniform). With one lane, and on the CPU, the shared forms are
+the serial ones bit for bit.
 """
 
 import warp as wp
 
 from decafsim.kernels.static_energy import block_inverse, element_energy64, hinge_terms, stretch_terms
+from decafsim.kernels.static_hand_lanes import group_contact_curvature, group_estimate_multipliers, group_vertex_contact
 from decafsim.kernels.static_types import (BAD_RESULT, STAT_CONVERGED, STAT_GRADIENT, STAT_INNER, STAT_ITERATIONS,
                                            STAT_OUTER, STAT_STEP, STAT_VIOLATION, StaticControl, StaticModel,
                                            StaticWork, elem_global, scene_reduce, scene_sum, scene_sync)
-from decafsim.kernels.static_vertex import (contact_curvature, estimate_multipliers, is_free, lag_friction, setup_pass,
-                                            start_increment, update_multipliers, vertex_contact,
+from decafsim.kernels.static_vertex import (is_free, lag_friction, setup_pass, start_increment, update_multipliers,
                                             vertex_energy_change, vertex_terms)
 
 wp.set_module_options({"enable_backward": False})
@@ -66,8 +79,9 @@ def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.arra
     was accepted, near the minimum, as the reference does; farther away it can make the Hessian indefinite and
     the Gauss-Newton blocks globalise better). ``reuse`` 1: ``x`` is the last line search's last trial point, whose
     float64 element energies ``elem_e64_trial`` holds (copied, not evaluated again); 2: ``elem_e64`` already holds
-    them (the line search stayed at its start). Returns (max |gradient| over free
-    vertices [N], elastic energy [J], 1 if a value is not finite)."""
+    them (the line search stayed at its start). The vertex loop is warp-uniform and its hand terms are the group
+    forms of kernels/static_hand_lanes.py (module docstring). Returns (max |gradient| over free vertices [N], elastic
+    energy [J], 1 if a value is not finite)."""
     zero = wp.vec3(0.0, 0.0, 0.0)
     e_sum = wp.float64(0.0)
     m1 = sm.scene_element_count
@@ -119,44 +133,60 @@ def assemble_pass(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.arra
     gmax = float(0.0)
     bad = float(0.0)
     eye = wp.identity(n=3, dtype=float)
-    for il in range(lane, n, bd):
+    lanes = wk.hand_lanes
+    gi = lane % lanes
+    for base in range(lane - gi, n, bd):  # warp-uniform: every lane of a hand group the same trips (module docstring)
+        il = base + gi
         i = b * n + il
-        if is_free(sm, i) == 0:
-            wk.grad[i] = zero
-            wk.v_hess[i] = wp.mat33(0.0)
-            wk.m_inv[i] = wp.mat33(0.0)
-            wk.v_al[i] = 0.0
-            continue
-        p = x[i]
-        E, G, kt = vertex_terms(sm, sc, i, p)
+        free = int(0)
+        if il < n:
+            free = is_free(sm, i)
+            if free == 0:
+                wk.grad[i] = zero
+                wk.v_hess[i] = wp.mat33(0.0)
+                wk.m_inv[i] = wp.mat33(0.0)
+                wk.v_al[i] = 0.0
+        p = zero
+        G = zero
+        kt = float(0.0)
         D = wp.mat33(0.0)
-        for inc in range(sm.inc_start[il], sm.inc_start[il + 1]):
-            code = sm.inc_code[inc]
-            a = code % 4
-            c = b * m1 + code / 4
-            G += wk.elem_f[4 * c + a]
-            u = wk.elem_u[4 * c + a]
-            D += wp.outer(u, u)
-            if a < 2:
-                D += wk.elem_k3[c]
+        if free != 0:
+            p = x[i]
+            E, G, kt = vertex_terms(sm, sc, i, p)
+            for inc in range(sm.inc_start[il], sm.inc_start[il + 1]):
+                code = sm.inc_code[inc]
+                a = code % 4
+                c = b * m1 + code / 4
+                G += wk.elem_f[4 * c + a]
+                u = wk.elem_u[4 * c + a]
+                D += wp.outer(u, u)
+                if a < 2:
+                    D += wk.elem_k3[c]
         if touch > 0.0:
-            estimate_multipliers(sm, sc, wk, i, b, p, s, G, touch)
-            if sm.friction != 0:
+            group_estimate_multipliers(sm, sc, wk, i, b, p, s, G, touch, free, gi, lanes)
+            if sm.friction != 0 and free != 0:  # per lane (once per stage; no group call inside)
                 lag_friction(sm, sc, wk, i, b, p, s0, s)
-        P, Gc, Hc, deep, change = vertex_contact(sm, sc, wk, i, b, p, s, 0)
-        G += Gc
-        H = eye * kt + Hc
-        D += H  # the preconditioner: Gauss-Newton contact blocks (positive semi-definite)
-        if curvature != 0 and Hc[0, 0] + Hc[1, 1] + Hc[2, 2] > 0.0:
-            H += contact_curvature(sm, sc, wk, i, b, p, s)
-        wk.grad[i] = G
-        wk.v_hess[i] = H
-        wk.v_al[i] = P
-        wk.m_inv[i] = block_inverse(D)
-        gl = wp.length(G)
-        gmax = wp.max(gmax, gl)
-        if not wp.isfinite(gl):
-            bad = 1.0
+        P, Gc, Hc, deep = group_vertex_contact(sm, sc, wk, i, b, p, s, free, gi, lanes)
+        bent = int(0)
+        if free != 0 and curvature != 0 and Hc[0, 0] + Hc[1, 1] + Hc[2, 2] > 0.0:
+            bent = 1
+        Hk = wp.mat33(0.0)
+        if curvature != 0:  # uniform
+            Hk = group_contact_curvature(sm, sc, wk, i, b, p, s, bent, gi, lanes)
+        if free != 0:
+            G += Gc
+            H = eye * kt + Hc
+            D += H  # the preconditioner: Gauss-Newton contact blocks (positive semi-definite)
+            if bent != 0:
+                H += Hk
+            wk.grad[i] = G
+            wk.v_hess[i] = H
+            wk.v_al[i] = P
+            wk.m_inv[i] = block_inverse(D)
+            gl = wp.length(G)
+            gmax = wp.max(gmax, gl)
+            if not wp.isfinite(gl):
+                bad = 1.0
     e_all, g_all, bad_all, unused = scene_reduce(wk, b, e_sum, gmax, bad, 0.0)
     return g_all, e_all, bad_all
 
@@ -298,7 +328,8 @@ def conjugate_gradients(sm: StaticModel, wk: StaticWork, b: int, lane: int, bd: 
 def merit_change(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array[wp.vec3], b: int, lane: int,
                  bd: int, s: float):
     """E(x) - E(x_base) of the merit function [J] (float64; per element and vertex from the stored terms); each
-    element's energy at ``x`` is kept in ``elem_e64_trial`` (:func:`assemble_pass`'s ``reuse``)."""
+    element's energy at ``x`` is kept in ``elem_e64_trial`` (:func:`assemble_pass`'s ``reuse``); the vertices' hand
+    terms by the group forms, in a warp-uniform loop as :func:`assemble_pass`'s."""
     de = wp.float64(0.0)
     m1 = sm.scene_element_count
     for e in range(lane, m1, bd):
@@ -310,15 +341,22 @@ def merit_change(sm: StaticModel, sc: StaticControl, wk: StaticWork, x: wp.array
         wk.elem_e64_trial[c] = en
         de += en - wk.elem_e64[c]
     n = sm.scene_vertex_count
-    for il in range(lane, n, bd):
+    lanes = wk.hand_lanes
+    gi = lane % lanes
+    for base in range(lane - gi, n, bd):  # warp-uniform, as assemble_pass's
+        il = base + gi
         i = b * n + il
-        if is_free(sm, i) == 0:
-            continue
-        p = x[i]
-        pb = wk.x_base[i]
-        dv = vertex_energy_change(sm, sc, i, p, pb)
-        P, G, H, deep, change = vertex_contact(sm, sc, wk, i, b, p, s, 0)
-        de += wp.float64(dv) + wp.float64(P - wk.v_al[i])
+        free = int(0)
+        if il < n:
+            free = is_free(sm, i)
+        p = wp.vec3(0.0, 0.0, 0.0)
+        dv = float(0.0)
+        if free != 0:
+            p = x[i]
+            dv = vertex_energy_change(sm, sc, i, p, wk.x_base[i])
+        P, G, H, deep = group_vertex_contact(sm, sc, wk, i, b, p, s, free, gi, lanes)
+        if free != 0:
+            de += wp.float64(dv) + wp.float64(P - wk.v_al[i])
     return scene_sum(wk, b, de)
 
 

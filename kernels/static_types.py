@@ -117,7 +117,9 @@ class StaticWork:
     hand distance (x, g) [N x hands_per_scene] (kernels/static_vertex.py); the friction's lagged terms per contact [N
     x hands_per_scene]: fric_nl (normal, mu x normal force [N]) and fric_m (the hand surface's move over the load
     increment [m]); per scene [B]: ``stat`` [B, STAT_COUNT] (STAT_* columns) and ``bad`` [B, 1 + BAD_KINDS] (the
-    input flags' bits, then the first flagged index of each kind); ``group``: CUDA blocks per scene; ``sync`` [2 B]
+    input flags' bits, then the first flagged index of each kind); ``group``: CUDA blocks per scene; ``hand_lanes``:
+    the lanes of a warp that evaluate one contact vertex's hand together in the Newton solve's vertex passes (a power
+    of two <= 32; 1 on the CPU and in VBD: kernels/static_hand_lanes.py); ``sync`` [2 B]
     per scene its barrier's arrivals and a timeout flag (zeroed before each launch); ``red`` [B x 2 x group x 4] the
     blocks' partial reductions (two slots: :func:`scene_reduce`)."""
 
@@ -152,6 +154,7 @@ class StaticWork:
     trace: wp.array2d[float]
     bad: wp.array2d[wp.int32]
     group: int
+    hand_lanes: int
     sync: wp.array[wp.int32]
     red: wp.array[wp.float64]
 

@@ -8,6 +8,11 @@ far from it: each vertex keeps its last exact distance g_ref at x_ref per hand (
 distance is Lipschitz with constant L (``hand_lip``: 1 + the steepest capsule taper |rb - ra| / |b - a|), g(x) >=
 g_ref - L |x - x_ref|; while that bound exceeds the distance below which the contact acts (lambda / rho, and the
 multiplier estimate's ``touch``), the exact value is not needed: the bound gives the same terms (mu = 0) exactly.
+
+These are the per-lane forms: one thread evaluates a vertex's hand. Newton's assembly and line search
+(kernels/static_newton.py) call their group forms instead (kernels/static_hand_lanes.py: the bound per lane, each exact
+evaluation of the union shared by ``StaticWork.hand_lanes`` lanes of a warp, bitwise these with one lane); the setup,
+the increment's start, the multiplier update and VBD (kernels/static_vbd.py) call these.
 """
 
 import warp as wp

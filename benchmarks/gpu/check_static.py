@@ -6,8 +6,9 @@
 2. bench_static's press of the staged head from rest to the cycle's deepest pose in 4 increments, frictionless and
    with the hand's friction 0.5, on CUDA and on the CPU: the largest node difference [m], each side's convergence
    and iterations; on CUDA with the solver's blocks per scene (its default, one scene over several SMs), solved
-   twice (bitwise the same), and with 1, 8 and 64 blocks (the same
-   equilibrium: within the solve's tolerance, rtol x the peak displacement, of the CPU's where the press converges).
+   twice (bitwise the same), with 1, 8 and 64 blocks, and at the default blocks with 1 and 32 lanes per contact
+   vertex's hand evaluation (``hand_lanes``: the same equilibrium: within the solve's tolerance, rtol x the peak
+   displacement, of the CPU's where the press converges).
 3. SolverImplicit (backward Euler) through that cycle from rest on CUDA and on the CPU, frictionless and with the
    hand's friction 0.5: the largest node difference per frame [m] and how many steps converged on each.
 
@@ -70,15 +71,17 @@ def coulomb(device):
     return out
 
 
-def press(device, friction, inputs, scene_blocks=None):
-    """The press from rest on ``device``: positions float64 [N, 3], the StaticStats, the solver."""
+def press(device, friction, inputs, scene_blocks=None, hand_lanes=None):
+    """The press from rest on ``device`` (``scene_blocks``, ``hand_lanes``: SolverStatic's, None its defaults):
+    positions float64 [N, 3], the StaticStats, the solver."""
     from bench_static import _set, build
 
     from decafsim.solvers import SolverStatic
 
     model, poses = build(inputs, 1, device, friction=friction)
     deepest = int(np.argmax([float(np.abs(p[0] - poses[0][0]).max()) for p in poses]))
-    solver = SolverStatic(model, increments=4, friction=friction > 0.0, scene_blocks=scene_blocks)
+    solver = SolverStatic(model, increments=4, friction=friction > 0.0, scene_blocks=scene_blocks,
+                          hand_lanes=hand_lanes)
     control, state = model.control(), model.state()
     _set(control, poses[0])
     _set(control, poses[deepest], teleport=False)
@@ -124,20 +127,26 @@ def main():
         xg2, _, _ = press(GPU, friction, inputs)
         xc, sc, cpu_solver = press("cpu", friction, inputs)
         peak = float(np.linalg.norm(xc - cpu_solver.model.rest_q.numpy(), axis=1).max())
-        row = {"friction": friction, "scene_blocks": solver.scene_blocks,
+        row = {"friction": friction, "scene_blocks": solver.scene_blocks, "hand_lanes": solver.hand_lanes,
                "max_node_difference_m": float(np.abs(xg - xc).max()),
                "repeat_bitwise": bool(np.array_equal(xg, xg2)),
                "converged": {"gpu": bool(sg.all_converged), "cpu": bool(sc.all_converged)},
                "iterations": {"gpu": int(sg.iterations[0]), "cpu": int(sc.iterations[0])},
                "cg": {"gpu": int(sg.inner[0]), "cpu": int(sc.inner[0])},
                "shortest_edge": {"gpu": float(sg.shortest_edge[0]), "cpu": float(sc.shortest_edge[0])},
-               "tolerance_m": cpu_solver.rtol * peak, "by_scene_blocks": []}
+               "tolerance_m": cpu_solver.rtol * peak, "by_scene_blocks": [], "by_hand_lanes": []}
         for g in (1, 8, 64):
             xb, sb, _ = press(GPU, friction, inputs, scene_blocks=g)
             row["by_scene_blocks"].append({"scene_blocks": g,
                                            "max_node_difference_m": float(np.abs(xb - xc).max()),
                                            "converged": bool(sb.all_converged), "iterations": int(sb.iterations[0]),
                                            "cg": int(sb.inner[0])})
+        for lanes in (1, 32):
+            xl, sl, ls = press(GPU, friction, inputs, hand_lanes=lanes)
+            row["by_hand_lanes"].append({"hand_lanes": lanes, "scene_blocks": ls.scene_blocks,
+                                         "max_node_difference_m": float(np.abs(xl - xc).max()),
+                                         "converged": bool(sl.all_converged), "iterations": int(sl.iterations[0]),
+                                         "cg": int(sl.inner[0])})
         record["press"].append(row)
         print(json.dumps(row), flush=True)
         ok = ok and row["repeat_bitwise"]
@@ -145,7 +154,7 @@ def main():
             ok = ok and row["converged"]["gpu"] and row["converged"]["cpu"]
             ok = ok and row["max_node_difference_m"] <= row["tolerance_m"]
             ok = ok and all(r["converged"] and r["max_node_difference_m"] <= row["tolerance_m"]
-                            for r in row["by_scene_blocks"])
+                            for r in row["by_scene_blocks"] + row["by_hand_lanes"])
     record["implicit"] = []
     for friction in (0.0, 0.5):
         xg, cg, _ = implicit(GPU, inputs, friction)

@@ -21,7 +21,7 @@ from ..base import SolverBase
 from ..schedule import Schedule
 from .layout import scene_layout
 
-__all__ = ["SolverStatic", "StaticStats", "METHODS", "blocks_per_scene"]
+__all__ = ["SolverStatic", "StaticStats", "METHODS", "blocks_per_scene", "hand_lanes_per_vertex"]
 
 METHODS = ("newton", "vbd")
 """The solve methods: "newton" (the default, measured fastest: this package's docstring) and "vbd"."""
@@ -52,6 +52,24 @@ def blocks_per_scene(scene_count: int, sm_count: int, requested=None) -> int:
         return g
     g = min(SCENE_BLOCKS_MAX, sm_count // max(scene_count, 1))
     return g if g >= 2 else 1
+
+
+HAND_LANES_MAX = 32
+"""The most lanes (a warp) that evaluate one contact vertex's hand together (kernels/static_hand_lanes.py)."""
+
+
+def hand_lanes_per_vertex(scene_blocks: int, requested=None) -> int:
+    """Lanes of a warp per contact vertex's hand evaluation in the Newton solve on CUDA: ``requested`` (a power of
+    two in [1, :data:`HAND_LANES_MAX`]), or :data:`HAND_LANES_MAX` where a scene spans several blocks (about one
+    vertex per thread: the thread of a vertex the hand presses would keep the scene's others waiting at the pass's
+    barrier) and 1 for a block per scene (batches: every thread has many vertices to share the wait). Raises
+    :class:`SolverError` for another value."""
+    if requested is None:
+        return HAND_LANES_MAX if scene_blocks > 1 else 1
+    g = int(requested) if isinstance(requested, (int, np.integer)) else 0
+    if not 1 <= g <= HAND_LANES_MAX or g & (g - 1):
+        raise SolverError(f"hand_lanes must be a power of two in [1, {HAND_LANES_MAX}], got {requested!r}")
+    return g
 
 _BAD_NAMES = {kt.BAD_STATE: "state.q", kt.BAD_PIN: "control.pin_target0/pin_target1",
               kt.BAD_TRACK_TARGET: "control.track_target", kt.BAD_TRACK_WEIGHT: "control.track_weight",
@@ -133,6 +151,12 @@ class SolverStatic(SolverBase):
             depend on it beyond the rounding of the sums. The blocks of a scene wait for each other, so nothing else may
             occupy the device's SMs while it solves (a wait of ~1 s raises :class:`SolverError`); the CPU runs one
             thread per scene.
+        hand_lanes: Newton on CUDA only, the lanes of a warp (a power of two <= 32) that evaluate one contact vertex's
+            hand together in the assembly's and the line search's vertex passes: each lane takes every
+            ``hand_lanes``-th capsule of the smooth union (kernels/static_hand_lanes.py), so a vertex the hand presses
+            (up to 9 union evaluations per pass) no longer keeps the scene's other threads waiting at the pass's
+            barrier. Default :func:`hand_lanes_per_vertex`: 32 where a scene spans several blocks, else 1; the result
+            does not depend on it beyond the rounding of the soft-min sums. The CPU and VBD run 1.
 
     ``solve`` and ``step`` allocate no ``wp.array`` (all buffers are made here); the solve is one launch (plus
     the input checks), so it captures into a CUDA graph (with ``check=False``).
@@ -144,8 +168,8 @@ class SolverStatic(SolverBase):
     1,225 CG, 1.0-1.7 s while an XPBD frame took 70-98 ms (27.8 ms on a quiet machine: ~0.3-0.5 s there),
     within 0.05 % of the reference's peak. On CUDA (H100, benchmarks/bench_static.py; the Newton kernel takes 255
     registers: one block of 256 threads per SM) one head's press from rest with the hand's friction takes 33.1 ms on
-    one block and 5.9 ms on its default 32 (frictionless, unconverged: 15.4 ms), 1,024 heads 0.46 ms per head
-    (docs/solver.md).
+    one block and 5.9 ms on its default 32 with one lane per vertex's hand (``hand_lanes=1``; frictionless,
+    unconverged: 15.4 ms), 1,024 heads 0.46 ms per head (docs/solver.md).
 
     Limitations: no tape (gradients of the equilibrium by its adjoint: :func:`decafsim.solvers.static.equilibrium_vjp`);
     without friction a deep press centred on a vertex buckles (the vertex slides off the fingertip and collapses an
@@ -162,7 +186,7 @@ class SolverStatic(SolverBase):
     def __init__(self, model, *, method="newton", tol=1.0e-7, rtol=1.0e-3, tol_contact=None, max_iterations=200,
                  increments=1, max_stages=10, cg_max=100, eta_max=0.1, line_search=20, rho_scale=10.0,
                  sweep_omega=0.0, friction=False, friction_slip=1.0e-5, strict=False, check_finite=True,
-                 block_dim=None, scene_blocks=None):
+                 block_dim=None, scene_blocks=None, hand_lanes=None):
         if method not in METHODS:
             raise SolverError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
         if friction and method != "newton":
@@ -186,6 +210,15 @@ class SolverStatic(SolverBase):
             raise SolverError(f"scene_blocks applies to CUDA (the CPU runs one thread per scene), got {scene_blocks}")
         self.scene_blocks = (blocks_per_scene(model.scene_count, model.device.sm_count, scene_blocks)
                              if model.device.is_cuda and method == "newton" else 1)
+        if hand_lanes is not None:
+            hand_lanes_per_vertex(1, hand_lanes)  # the value's check before the method's and device's
+        if method == "vbd" and hand_lanes not in (None, 1):
+            raise SolverError(f"hand_lanes > 1 is measured for the newton method only; vbd evaluates a vertex's hand "
+                              f"on one thread, got {hand_lanes}")
+        if not model.device.is_cuda and hand_lanes not in (None, 1):
+            raise SolverError(f"hand_lanes applies to CUDA (the CPU runs one thread per scene), got {hand_lanes}")
+        self.hand_lanes = (hand_lanes_per_vertex(self.scene_blocks, hand_lanes)
+                           if model.device.is_cuda and method == "newton" else 1)
         super().__init__(model, substeps=increments, iterations=max_iterations, check_finite=check_finite)
         self._method = method
         self.tol, self.rtol = float(tol), float(rtol)
@@ -294,6 +327,7 @@ class SolverStatic(SolverBase):
         wk.trace = wp.zeros((self.iterations, 6), dtype=float, device=dev)
         wk.bad = wp.zeros((B, 1 + kt.BAD_KINDS), dtype=wp.int32, device=dev)
         wk.group = self.scene_blocks
+        wk.hand_lanes = self.hand_lanes
         wk.sync = wp.zeros(2 * B, dtype=wp.int32, device=dev)
         wk.red = wp.zeros(B * 2 * self.scene_blocks * 4, dtype=wp.float64, device=dev)
         return wk
