@@ -17,7 +17,12 @@ Variants (``--variants``, comma separated):
 Each variant runs ``--warmup`` steps, then ``--steps`` timed steps (synchronised at the end); the record has the
 median of ``--rounds`` rounds in ms per step and the images per second through the encoders.
 
+``--train DATASET`` times ``decafsim.learning.train`` itself instead (a dataset with the preset's crop size, e.g. 224 px):
+``--epochs`` epochs at the preset's DefConNet settings, no validation split, nothing written; the record has the
+run's seconds per training step (the per-epoch evaluation pass included) beside the network's own step (``fp32``).
+
     python benchmarks/bench_defconnet.py --device cpu --image-size 64 --steps 2 --rounds 1      # a quick look
+    python benchmarks/bench_defconnet.py --device cpu --train DS --epochs 1 --image-size 32 --variants fp32
     bash benchmarks/gpu/run.sh ~/w $OUT python benchmarks/bench_defconnet.py --device cuda \\
         --json $OUT/bench_defconnet_h100.json                                             # on a GPU
 """
@@ -100,6 +105,20 @@ def time_variant(variant, *, config, batch, face_vertices, hand_vertices, device
         torch.backends.cudnn.benchmark = False
 
 
+def time_training(data, *, config, device, repeat=1):
+    """{"case": "train", "s": [per run], "steps": training steps per run, "ms_per_step": the fastest run's time per
+    step} of ``train(data, None, config, device=device)`` (wall time, the first run's CUDA start-up included)."""
+    from decafsim.learning.train import train
+
+    times, steps = [], 0
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        r = train(data, None, config, progress=False, plot=False, device=device)
+        times.append(time.perf_counter() - t0)
+        steps = len(r.step_losses)
+    return {"case": "train", "s": times, "steps": steps, "ms_per_step": min(times) / max(steps, 1) * 1e3}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -110,6 +129,10 @@ def main(argv=None) -> int:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--train", default=None, metavar="DATASET",
+                        help="also time decafsim.learning.train on this dataset (--epochs epochs)")
+    parser.add_argument("--epochs", type=int, default=2, help="epochs of --train (2)")
+    parser.add_argument("--repeat", type=int, default=2, help="runs of --train; the fastest counts (2)")
     parser.add_argument("--json", default=None, help="write the record here")
     args = parser.parse_args(argv)
 
@@ -138,6 +161,13 @@ def main(argv=None) -> int:
         rows.append(r)
         print(f"{v:20s} {r['ms_per_step']:8.2f} ms/step  {r['images_per_s']:8.0f} images/s  loss {r['loss']:.4g}",
               flush=True)
+    if args.train:
+        cfg = TrainConfig(network="defconnet", epochs=args.epochs, batch_size=batch_size, lr=preset.lr,
+                          image_size=size, decoder_hidden=preset.defconnet_hidden,
+                          sequence_length=preset.sequence_length, val_fraction=0.0)
+        r = time_training(args.train, config=cfg, device=str(device), repeat=args.repeat)
+        rows.append(r)
+        print(f"{'train':20s} {r['ms_per_step']:8.2f} ms/step  ({r['steps']} steps, runs {r['s']} s)", flush=True)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
     doc = {"command": " ".join([os.path.basename(sys.executable), *sys.argv]), "device": str(device),
            "device_name": name, "torch_version": str(torch.__version__), "batch": batch_size,

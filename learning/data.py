@@ -292,6 +292,7 @@ class FrameDataset(torch.utils.data.Dataset):
             arrays = {"condition": conditioning_vector(*obs, (W, H), rot_cam),
                       "hand_joints": canonical_hand_joints(L["hand_joints3d"], L["head_rest"], L["head_param_rotation"])}
         arrays["_counts"], arrays["_crop"] = counts, crop
+        ep.forget()  # the cache below holds what is needed: without this the episode kept every decoded stack
         self._cache[k] = arrays
         while len(self._cache) > self.cache_episodes:
             self._cache.popitem(last=False)
@@ -341,10 +342,13 @@ class FrameDataset(torch.utils.data.Dataset):
         A DefConNet batch gathers the stored uint8 crops of every window with one index per episode and
         converts them to float32 / 255 (and resamples to ``image_size``) on ``device`` (None: the host), so
         the host moves a quarter of the bytes and converts nothing; on the CPU the result is bitwise the
-        collated items'. A DePriNet batch stacks its rows of Theta and joints the same way.
+        collated items'. A DePriNet batch stacks its rows of Theta and joints the same way. For a CUDA device every
+        array goes through pinned host memory and is copied without waiting: a copy from pageable memory would
+        wait for the GPU's queued work, and the host could not batch the next step while the GPU runs this one.
         """
         idx = [int(i) for i in indices]
         dev = torch.device("cpu") if device is None else torch.device(device)
+        move = _mover(dev)
         kt = self.index[idx]
         if self.network != "defconnet":
             rows = [(self._episode(int(k)), int(t)) for k, t in kt]
@@ -352,7 +356,7 @@ class FrameDataset(torch.utils.data.Dataset):
                    "frame": torch.from_numpy(kt[:, 1].copy()),
                    "condition": torch.from_numpy(np.stack([a["condition"][t] for a, t in rows])),
                    "hand_joints": torch.from_numpy(np.stack([a["hand_joints"][t] for a, t in rows]))}
-            return {k: v.to(dev, non_blocking=True) for k, v in out.items()}
+            return {k: move(v) for k, v in out.items()}
         T = self.sequence_length
         windows = np.stack([window_frames(t, T) for t in kt[:, 1]])
         crops = {"face_image": [], "hand_image": []}
@@ -367,18 +371,18 @@ class FrameDataset(torch.utils.data.Dataset):
         out = {"episode": torch.tensor([self.episode_ids[k] for k in kt[:, 0]]), "frame": torch.from_numpy(kt[:, 1].copy())}
         if T > 1:
             out["window"] = torch.from_numpy(windows)
-        out = {k: v.to(dev) for k, v in out.items()}
+        out = {k: move(v) for k, v in out.items()}
         B, P = len(idx), self.image_size
         for name, stack in crops.items():
-            x = torch.from_numpy(np.stack(stack)).to(dev, non_blocking=True)  # uint8 [B, T, S, S, 3]
+            x = move(torch.from_numpy(np.stack(stack)))  # uint8 [B, T, S, S, 3]
             x = x.permute(0, 1, 4, 2, 3).to(torch.float32) / 255.0
             if P != x.shape[-1]:
                 x = torch.nn.functional.interpolate(x.reshape(B * T, 3, *x.shape[-2:]), size=(P, P), mode="bilinear",
                                                     align_corners=False, antialias=True).reshape(B, T, 3, P, P)
             out[name] = x if T > 1 else x[:, 0]
         for name, rows in labels.items():
-            out[name] = torch.from_numpy(np.stack(rows)).to(dev, non_blocking=True)
-        out["flipped"] = torch.tensor([self.flipped(k) for k in kt[:, 0]], device=dev)
+            out[name] = move(torch.from_numpy(np.stack(rows)))
+        out["flipped"] = move(torch.tensor([self.flipped(k) for k in kt[:, 0]]))
         return out
 
     def contact_rates(self):
@@ -396,11 +400,33 @@ class FrameDataset(torch.utils.data.Dataset):
             face += fc.sum(axis=0)
             hand += hc.sum(axis=0)
             n += len(fc)
+            ep.forget()
         return face / max(n, 1), hand / max(n, 1)
 
     def episode_frames(self) -> list:
         """Dataset item indices per chosen episode: list of int arrays."""
         return [np.flatnonzero(self.index[:, 0] == k) for k in range(len(self._entries))]
+
+
+def episodes_in_memory(dataset, fraction: float = 0.25) -> int:
+    """How many episodes of a DefConNet :class:`FrameDataset` fit, decompressed (both crops and the labels, for the
+    longest episode), in ``fraction`` of this machine's physical memory; 0 where that memory is not known."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, OSError, ValueError):
+        return 0
+    frames = max((len(g) for g in dataset.episode_frames()), default=0)
+    S, V, Vh = dataset.crop_size, dataset.face_vertex_count, dataset.hand_vertex_count
+    per_episode = frames * (2 * S * S * 3 + 3 * 4 * V + V + Vh)
+    return int(total * float(fraction) // max(per_episode, 1))
+
+
+def _mover(dev):
+    """host tensor -> the same on ``dev``: itself on the CPU, else through pinned memory without waiting (torch's
+    pinned-memory cache keeps a buffer until its copy has run)."""
+    if dev.type == "cpu":
+        return lambda t: t
+    return lambda t: t.pin_memory().to(dev, non_blocking=True)
 
 
 class EpisodeBlockSampler(torch.utils.data.Sampler):

@@ -34,8 +34,8 @@ from decafsim._optional import require
 from decafsim.errors import CheckpointError, DatasetError, TrainingError
 
 from . import losses as L
-from .data import (CONDITION_DIM, NETWORKS, EpisodeBlockSampler, FrameDataset, check_sequence_length, manifest_digest,
-                   split_episodes)
+from .data import (CONDITION_DIM, NETWORKS, EpisodeBlockSampler, FrameDataset, check_sequence_length,
+                   episodes_in_memory, manifest_digest, split_episodes)
 from .detector import DetectorModel
 from .networks import DefConNet, DePriNet, load_encoder_weights
 
@@ -84,8 +84,10 @@ class TrainConfig:
         lr_schedule: "constant" (``lr`` throughout, the paper's) or "cosine" (step s of S: lr (1 + cos(pi s / S)) / 2).
         kl_weight: factor on the KL term of Eq. 12 (1).
         rest_tolerance [m]: |p_hat| at most this counts as undeformed in Eq. 3.
-        cache_episodes: episodes kept decompressed in memory and shuffled together (64: ~0.7 GB of 224 px crops
-            and labels). Blocks of few episodes see few actions at a time, and the decoders drift to them between
+        cache_episodes: episodes shuffled together (64). DefConNet's training keeps at least as many episodes
+            decompressed in memory, and every training episode where they fit in a quarter of the machine's memory
+            (:func:`~decafsim.learning.data.episodes_in_memory`; ~11 MB an episode of 30 frames with 224 px crops
+            on the default head), so each is read once per run. Blocks of few episodes see few actions at a time, and the decoders drift to them between
             blocks: with one-hot action features in place of the encoders, blocks of 8 episodes left the
             validation contact F1 0.01-0.03 below a full shuffle after 1,000-3,000 steps and 0.2 below after 300.
         sequence_length: DefConNet's frames per prediction T (None: the paper's 5 for DefConNet, Sec. 3.1; 1
@@ -202,21 +204,50 @@ def build_network(config: TrainConfig, *, face_vertex_count: int, hand_vertex_co
     return model
 
 
-def compute_loss(model, batch: dict, config: TrainConfig, *, generator=None):
+def compute_loss(model, batch: dict, config: TrainConfig, *, generator=None, with_parts: bool = True):
     """Training loss of one batch (items of :class:`FrameDataset`, stacked): (scalar tensor, dict of
     float parts, the network's output dict), DefConNet Eq. 1 + Eq. 2, DePriNet Eq. 12 (``generator``
-    drives the CVAE noise)."""
+    drives the CVAE noise). ``with_parts`` False leaves the dict empty: reading the parts back waits for the
+    device, which a training step on CUDA should not (:func:`train`)."""
     if config.network == "defconnet":
         out = model(batch["face_image"], batch["hand_image"])
         lab = L.contact_loss(out["face_contact_logits"], batch["face_contact"], out["hand_contact_logits"],
                              batch["hand_contact"], pos_weight=config.contact_pos_weight)
         dfm = L.deformation_loss(out["displacement"], batch["displacement"], length_unit=config.displacement_unit,
                                  rest_tolerance=config.rest_tolerance)
-        return lab + config.deformation_weight * dfm, {"labels": lab.item(), "deformation": dfm.item()}, out
+        return lab + config.deformation_weight * dfm, (
+            {"labels": lab.item(), "deformation": dfm.item()} if with_parts else {}), out
     out = model(batch["hand_joints"], batch["condition"], generator=generator)
     total, recon, kl = L.cvae_loss(out["joints"], batch["hand_joints"], out["mu"], out["logvar"],
                                    length_unit=config.joint_unit, kl_weight=config.kl_weight)
-    return total, {"reconstruction": recon.item(), "kl": kl.item()}, out
+    return total, (
+        {"reconstruction": recon.item(), "kl": kl.item()} if with_parts else {}), out
+
+
+LOSS_READ_EVERY = {"cpu": 1, "cuda": 50}
+"""Training steps between reads of their losses back to the host, by device type (1 where not listed). On a GPU a
+read waits for the device, so reading every step would serialise the host's batching of the next step with the GPU's
+work on this one; a non-finite loss is still reported with its own step, at most this many steps later. On the CPU
+every step is read before its update, as a non-finite loss then changes nothing."""
+
+
+def _read_losses(pending, step_losses, tot, n, *, epoch, lr, bar):
+    """The losses of ``pending`` steps read back in one wait: each checked, appended to ``step_losses`` and summed,
+    weighted by its batch size, into (``tot``, ``n``), which are returned; ``pending`` is emptied."""
+    if not pending:
+        return tot, n
+    values = torch.stack([loss for loss, _ in pending]).tolist()
+    for (_, b), lv in zip(pending, values):
+        if not math.isfinite(lv):
+            raise TrainingError(f"train: non-finite loss {lv} at epoch {epoch}, step {len(step_losses) + 1}; "
+                                f"lower the learning rate ({lr})")
+        tot, n = tot + lv * b, n + b
+        step_losses.append(lv)
+    if bar is not None:
+        bar.update(len(values))
+        bar.set_postfix(loss=f"{values[-1]:.4g}")
+    pending.clear()
+    return tot, n
 
 
 def _batches(dataset, indices, batch_size, *, drop_single, device=None):
@@ -439,6 +470,8 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
     if train_ds is None or len(train_ds) < 2:
         raise DatasetError(f"{data}: {0 if train_ds is None else len(train_ds)} training frames; batch norm needs at "
                            "least 2: generate more episodes or frames")
+    if config.network == "defconnet":  # every episode decompressed once per run where they fit in memory
+        train_ds.cache_episodes = max(train_ds.cache_episodes, episodes_in_memory(train_ds))
     val_ds = FrameDataset(data, episodes=val_eps, **kw) if val_eps else None
     if val_ds is not None and (val_ds.face_vertex_count, val_ds.hand_vertex_count) != (
             train_ds.face_vertex_count, train_ds.hand_vertex_count):
@@ -469,6 +502,7 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
         if out is not None:
             os.makedirs(out, exist_ok=True)
         history, step_losses, best_loss = [], [], math.inf
+        read_every = max(1, int(LOSS_READ_EVERY.get(dev.type, 1)))
         paths = {k: (None if out is None else os.path.join(out, f)) for k, f in
                  (("last", CHECKPOINT_FILE), ("best", BEST_FILE), ("metrics", METRICS_FILE), ("curve", CURVE_FILE),
                   ("resume", RESUME_FILE))}
@@ -488,25 +522,21 @@ def train(data, out=None, config: TrainConfig | None = None, *, progress: bool =
             for epoch in range(first, int(config.epochs) + 1):
                 sampler.set_epoch(epoch)
                 tot, n = 0.0, 0
+                pending = []  # (loss on the device, batch size) of the steps not read back yet
                 for batch in _batches(train_ds, sampler, config.batch_size, drop_single=True, device=dev):
-                    loss, _, _ = compute_loss(model, batch, config, generator=gen)
-                    lv = loss.item()
-                    if not math.isfinite(lv):
-                        raise TrainingError(f"train: non-finite loss {lv} at epoch {epoch}, step "
-                                            f"{len(step_losses) + 1}; lower the learning rate ({config.lr})")
+                    loss, _, _ = compute_loss(model, batch, config, generator=gen, with_parts=False)
+                    step = len(step_losses) + len(pending)  # this step's index in the run
+                    pending.append((loss.detach(), len(batch["episode"])))
+                    if len(pending) >= read_every:
+                        tot, n = _read_losses(pending, step_losses, tot, n, epoch=epoch, lr=config.lr, bar=bar)
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
                     if config.lr_schedule == "cosine":  # a function of the step: a resumed run continues it
                         for group in opt.param_groups:
                             group["lr"] = float(config.lr) * 0.5 * (1.0 + math.cos(
-                                math.pi * len(step_losses) / (per_epoch * int(config.epochs))))
+                                math.pi * step / (per_epoch * int(config.epochs))))
                     opt.step()
-                    b = len(batch["episode"])
-                    tot, n = tot + lv * b, n + b
-                    step_losses.append(lv)
-                    if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix(loss=f"{lv:.4g}")
+                tot, n = _read_losses(pending, step_losses, tot, n, epoch=epoch, lr=config.lr, bar=bar)
                 rec = {"epoch": epoch, "train_loss": tot / max(n, 1)}
                 ev = evaluate(model, val_ds if val_ds is not None else train_ds, config)
                 rec["metrics_on"] = "validation" if val_ds is not None else "train"

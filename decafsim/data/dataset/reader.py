@@ -175,6 +175,12 @@ class Episode:
                     raise DatasetError(f"{self.path}/{fmt.IMAGES_FILE}: corrupt ({exc}); run `decafsim dataset-check`") from exc
         return self._images[kind]
 
+    def forget(self):
+        """Drop the labels and image stacks this episode keeps once read (:attr:`labels`, :meth:`images`), so that
+        a caller with its own bounded cache bounds the memory; the next access reads the files again."""
+        self._labels = None
+        self._images = {}
+
     def frame(self, t: int, *, images=tuple(fmt.IMAGES)) -> dict:
         """Frame ``t``: every per-frame label at t, the static labels, and the image kinds asked for."""
         if not -self.frames <= t < self.frames:
