@@ -82,9 +82,10 @@ def bench_accuracy_volumetric(res, filt=None):
 
 
 def static_blocks_sweep(name):
-    """Whether a bench_static results file is a sweep over CUDA blocks per scene (``--scene-blocks``:
-    ``bench_static_GPU_blocks.json``), not the solver's default."""
-    return name.endswith("_blocks.json")
+    """Whether a bench_static results file is a sweep over CUDA blocks per scene or hand lanes per contact vertex
+    (``--scene-blocks`` / ``--hand-lanes``: ``bench_static_GPU_blocks.json``, ``bench_static_GPU_lanes.json``), not the
+    solver's default."""
+    return name.endswith(("_blocks.json", "_lanes.json"))
 
 
 def bench_static(res, filt=None):
@@ -118,18 +119,21 @@ def bench_static(res, filt=None):
 
 
 def bench_static_blocks(res, filt=None):
-    """bench_static.py --scene-blocks: one head's press from rest (the hand's friction) on each number of CUDA blocks
-    per scene (``bench_static_GPU_blocks.json``)."""
+    """bench_static.py --scene-blocks / --hand-lanes: one head's press from rest (the hand's friction) on each number
+    of CUDA blocks per scene and of lanes per contact vertex's hand (``bench_static_GPU_blocks.json``,
+    ``bench_static_GPU_lanes.json``; records without lanes ran one)."""
     rows = []
     for name, r in select(res, "bench_static_", filt):
         if not static_blocks_sweep(name):
             continue
         for run in r.get("runs", []):
             form = " (a thread block cluster)" if run.get("cluster") else ""
-            rows.append([device(r), count(run.get("scene_blocks", 1)) + form, f"{run['press_ms_best']:.1f}",
+            rows.append([device(r), count(run.get("scene_blocks", 1)) + form, count(run.get("hand_lanes", 1)),
+                         f"{run['press_ms_best']:.1f}",
                          f"{run['step_ms_mean']:.2f}", f"{run['implicit_ms_mean']:.2f}",
                          f"{run['press_iterations']} / {run['press_cg']}", f"`{commit(r)}`"])
-    header = ["device", ">CUDA blocks per head", ">press from rest ms", ">step ms (mean over the cycle)",
+    header = ["device", ">CUDA blocks per head", ">hand lanes per contact vertex", ">press from rest ms",
+              ">step ms (mean over the cycle)",
               ">implicit step ms (mean)", "press Newton / CG iterations", "commit"]
     return table(header, rows) if rows else nothing("bench_static --scene-blocks")
 
