@@ -17,9 +17,9 @@ Variants (``--variants``, comma separated):
 Each variant runs ``--warmup`` steps, then ``--steps`` timed steps (synchronised at the end); the record has the
 median of ``--rounds`` rounds in ms per step and the images per second through the encoders.
 
-``--train DATASET`` times ``decafsim.learning.train`` itself instead (a dataset with the preset's crop size, e.g. 224 px):
-``--epochs`` epochs at the preset's DefConNet settings, no validation split, nothing written; the record has the
-run's seconds per training step (the per-epoch evaluation pass included) beside the network's own step (``fp32``).
+``--train DATASET`` also times ``decafsim.learning.train`` itself (a dataset with the preset's crop size, e.g.
+224 px): ``--epochs`` epochs at the preset's DefConNet settings, no validation split, nothing written; the record has
+the run's time per training step (start-up and the per-epoch evaluation pass included) beside the network's own.
 
     python benchmarks/bench_defconnet.py --device cpu --image-size 64 --steps 2 --rounds 1      # a quick look
     python benchmarks/bench_defconnet.py --device cpu --train DS --epochs 1 --image-size 32 --variants fp32

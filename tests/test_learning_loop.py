@@ -51,8 +51,8 @@ def test_an_evicted_episode_is_read_again_and_a_cached_one_is_not(data, image_re
         second = [i for i, (k, _) in enumerate(fd.index) if k == 1][0]
         for i in (first, second, first):
             fd.batch([i])
-        assert len(image_reads) == expected, (
-            f"cache {cache}: {len(image_reads)} image reads for episodes 0, 1, 0 (ids {image_reads}), expected {expected}")
+        assert len(image_reads) == expected, (f"cache {cache}: {len(image_reads)} image reads for episodes 0, 1, 0 "
+                                              f"(ids {image_reads}), expected {expected}")
 
 
 def test_episodes_in_memory_counts_the_bytes_an_episode_takes(data):
@@ -65,7 +65,8 @@ def test_episodes_in_memory_counts_the_bytes_an_episode_takes(data):
     for fraction in (1e-12, 1e-6, 0.25):
         got = episodes_in_memory(fd, fraction)
         want = int(total * fraction // measured)
-        assert got == want, f"fraction {fraction}: {got} episodes, expected {want} ({measured} B an episode of {total} B)"
+        assert got == want, (f"fraction {fraction}: {got} episodes, expected {want} "
+                             f"({measured} B an episode of {total} B)")
 
 
 def _small(**kw):
