@@ -333,6 +333,11 @@ class DecafEpisode:
         raise DatasetError(f"{self.path}: the Decaf release has no {kind!r} images; kinds: {list(IMAGE_KINDS)}"
                            + (" (segmentation: no segmentations/ video for this camera)" if kind == "segmentation" else ""))
 
+    def forget(self):
+        """Drop the labels this episode keeps once read (as :meth:`decafsim.data.dataset.Episode.forget`; its crops
+        are read from the crop cache each time, never kept); the next access builds them again."""
+        self._labels = None
+
     def frame(self, t: int, *, images=("face_crop", "hand_crop")) -> dict:
         """Frame ``t``: every per-frame label at t, the static labels, and the image kinds asked for."""
         if not -self.frames <= t < self.frames:
