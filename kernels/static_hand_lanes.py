@@ -79,20 +79,8 @@ def drop_lowest_bit(m: int) -> int:
 #endif
 return x;
 """)
-def group_shfl(x: float, src: int, lanes: int) -> float:
-    """``x`` of lane ``src`` (lane_in_group) of the group, to every lane (CPU: ``x``)."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-""" + _GROUP_MASK + """
-    return __shfl_sync(mask, x, src, lanes);
-#endif
-return x;
-""")
 def group_shfl_int(x: int, src: int, lanes: int) -> int:
-    """``x`` of lane ``src`` of the group, to every lane (CPU: ``x``)."""
+    """``x`` of lane ``src`` (lane_in_group) of the group, to every lane (CPU: ``x``)."""
     ...
 
 

@@ -9,7 +9,7 @@ import warp as wp
 from decafsim.errors import SolverError
 from decafsim.kernels.static_energy import NOT_FOUND, hand_box, hand_constraint, hand_hessian
 from decafsim.kernels.static_hand_lanes import drop_lowest_bit, group_ballot, group_hand_constraint, group_hand_hessian
-from decafsim.kernels.static_hand_lanes import group_shfl, group_shfl3, group_shfl_int, lowest_bit
+from decafsim.kernels.static_hand_lanes import group_shfl3, group_shfl_int, lowest_bit
 from decafsim.sim.scene import SceneBuilder
 from decafsim.solvers import SolverStatic
 from decafsim.solvers.static.solver import HAND_LANES_MAX, hand_lanes_per_vertex
@@ -127,7 +127,7 @@ def _primitives(m: wp.array[wp.int32], out: wp.array2d[wp.int32], fout: wp.array
     out[t, 1] = lowest_bit(m[t])
     out[t, 2] = drop_lowest_bit(m[t])
     out[t, 3] = group_shfl_int(m[t], 0, 1)
-    fout[t, 0] = group_shfl(float(t) + 0.5, 0, 1)
+    fout[t, 0] = group_shfl3(wp.vec3(float(t) + 0.5, 2.0, float(t)), 0, 1)[0]
     fout[t, 1] = group_shfl3(wp.vec3(1.0, 2.0, float(t)), 0, 1)[2]
 
 
