@@ -70,6 +70,11 @@ def benchmark_rows(detector_noise: float, unseen_action=None) -> list:
     return rows + (["ours_unseen_action"] if unseen_action is not None else [])
 
 
+DEPRINET_DEVICE = "cpu"
+"""Where the benchmark trains DePriNet, whatever ``device``: a CVAE of three 128-wide layers at batch 64 is bound by
+kernel launches on a GPU. The paper preset's 50 epochs on 216 episodes took 115-183 s on an H100 / H200 and 37 s on
+one core of a 2-core CPU (``decafsim train deprinet --epochs 50 --batch 64 --val-fraction 0.1 --threads 1``)."""
+
 STAGES = ("split", "train_defconnet", "train_deprinet", "train_defconnet_unseen", "ground_truth", "fit", "score")
 SETTINGS_FILE = "benchmark.json"
 
@@ -204,7 +209,8 @@ def _train(out, name, data, episodes, preset, network, *, weights, progress, log
     last = r.history[-1]
     if log:
         log(f"benchmark: {name}: {len(r.history)} epochs, train loss {last['train_loss']:.4g}; {folder}/loss_curve.png")
-    return {"checkpoint": r.best, "curve": os.path.join(folder, "loss_curve.png"), "epochs": r.history}
+    return {"checkpoint": r.best, "curve": os.path.join(folder, "loss_curve.png"), "epochs": r.history,
+            "device": str(device or "cpu")}
 
 
 def preset_detector_noise(out) -> float:
@@ -220,7 +226,8 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
     Args:
         preset: "smoke" / "paper" or a :class:`Preset`; data: an existing dataset to split instead of generating,
             or a Decaf release folder (its train/ and test/ subjects; the release's FLAME and MANO are fitted);
-        device: Warp device of the generator and torch device of the training ("cuda": both on the GPU);
+        device: Warp device of the generator and torch device of DefConNet's training ("cuda": both on the GPU;
+            DePriNet always trains on :data:`DEPRINET_DEVICE`);
             resume: skip finished stages;
         detector_noise: the detector model's ``scale`` (0: exact keypoints, the ceiling; None: 1, or 0 on a Decaf
             release, whose keypoints are the detectors' output already);
@@ -296,19 +303,23 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
         return doc
 
     train_device = str(device) if str(device).startswith("cuda") else "cpu"
+    devices = {"defconnet": train_device, "deprinet": DEPRINET_DEVICE}
     stage("split", lambda: make_split(out, P, data=data, device=device, resume=resume, progress=progress,
                                       models=None if data is not None else models).to_dict())
     split = read_split(out)
-    common = {"progress": progress, "log": log, "device": train_device, "resume": bool(resume)}
+    common = {"progress": progress, "log": log, "resume": bool(resume)}
     trained = {"defconnet": stage("train_defconnet", lambda: _train(out, "defconnet", split.train_root, split.train_episodes, P,
-                                                                   "defconnet", weights=weights, **common)),
+                                                                   "defconnet", weights=weights, device=devices["defconnet"],
+                                                                   **common)),
                "deprinet": stage("train_deprinet", lambda: _train(out, "deprinet", split.train_root, split.train_episodes, P,
-                                                                 "deprinet", weights=None, **common))}
+                                                                 "deprinet", weights=None, device=devices["deprinet"],
+                                                                 **common))}
     train_ds, test_ds = decafsim.data.dataset.open(split.train_root), decafsim.data.dataset.open(split.test_root)
     if unseen_action is not None:
         seen = [i for i in split.train_episodes if train_ds.episode(i).meta.get("params", {}).get("action") != unseen_action]
         trained["defconnet_unseen"] = stage("train_defconnet_unseen", lambda: _train(
-            out, "defconnet_unseen", split.train_root, seen, P, "defconnet", weights=weights, **common))
+            out, "defconnet_unseen", split.train_root, seen, P, "defconnet", weights=weights, device=devices["defconnet"],
+            **common))
     test_eps = [test_ds.episode(i) for i in split.test_episodes]
     # the release's FLAME / MANO, a generated dataset's recorded FLAME / MANO files (sha256 checked), or decafsim's own
     chosen = {ep.id: episode_models(ep, models=models if data is not None else None) for ep in test_eps}
