@@ -305,15 +305,12 @@ def run_capture_benchmark(out, *, preset="smoke", data=None, device="cpu", resum
     train_device = str(device) if str(device).startswith("cuda") else "cpu"
     devices = {"defconnet": train_device, "deprinet": DEPRINET_DEVICE}
     stage("split", lambda: make_split(out, P, data=data, device=device, resume=resume, progress=progress,
-                                      models=None if data is not None else models).to_dict())
+                                      workers=workers, models=None if data is not None else models).to_dict())
     split = read_split(out)
     common = {"progress": progress, "log": log, "resume": bool(resume)}
-    trained = {"defconnet": stage("train_defconnet", lambda: _train(out, "defconnet", split.train_root, split.train_episodes, P,
-                                                                   "defconnet", weights=weights, device=devices["defconnet"],
-                                                                   **common)),
-               "deprinet": stage("train_deprinet", lambda: _train(out, "deprinet", split.train_root, split.train_episodes, P,
-                                                                 "deprinet", weights=None, device=devices["deprinet"],
-                                                                 **common))}
+    trained = {net: stage(f"train_{net}", lambda net=net: _train(
+        out, net, split.train_root, split.train_episodes, P, net, weights=weights if net == "defconnet" else None,
+        device=devices[net], **common)) for net in ("defconnet", "deprinet")}
     train_ds, test_ds = decafsim.data.dataset.open(split.train_root), decafsim.data.dataset.open(split.test_root)
     if unseen_action is not None:
         seen = [i for i in split.train_episodes if train_ds.episode(i).meta.get("params", {}).get("action") != unseen_action]

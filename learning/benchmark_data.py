@@ -107,11 +107,14 @@ def hand_side_counts(facts) -> dict:
     return {"right": sides.count("right"), "left": sides.count("left")}
 
 
-def _generate_sides(root, *, episodes, seed, share, config, device, progress, models, resume):
-    """Episodes 0 .. episodes-1 of run ``seed`` into ``root``, the left-hand ones (:func:`is_left_hand`) first, then
-    the rest (right hands) by :func:`decafsim.data.generate.generate`; complete episodes on disk are kept."""
+def _generate_sides(root, *, episodes, seed, share, config, device, progress, models, resume, workers=1):
+    """Episodes 0 .. episodes-1 of run ``seed`` into ``root``, the left-hand ones (:func:`is_left_hand`) first (in this
+    process), then the rest (right hands) by :func:`decafsim.data.generate.generate` in ``workers`` processes;
+    complete episodes on disk are kept. On CUDA each solve takes a batch of episodes
+    (:func:`~decafsim.data.generate.default_batch` for the side's count over the workers); the episodes do not
+    depend on the workers or the batch."""
     from decafsim.data.dataset.writer import EpisodeWriter
-    from decafsim.data.generate import generate, generator_params, write_episodes
+    from decafsim.data.generate import default_batch, generate, generator_params, write_episodes
 
     left = [i for i in range(int(episodes)) if is_left_hand(i, share)] if models is None else []
     if left:
@@ -123,13 +126,16 @@ def _generate_sides(root, *, episodes, seed, share, config, device, progress, mo
             bar = tqdm(total=len(todo) * config.frames, unit="frame", desc="generate left hands",
                        disable=not (progress and todo), dynamic_ncols=True)
             if todo:
-                writer.add_episodes(write_episodes(root, int(seed), todo, config, 1, device, "left", contact_sheet=False,
+                batch = default_batch(None, device or "cpu", episodes=len(todo))
+                writer.add_episodes(write_episodes(root, int(seed), todo, config, batch, device, "left", contact_sheet=False,
                                                    generator=writer.manifest["generator"], models=models,
                                                    on_written=lambda e: bar.update(config.frames)))
             bar.close()
         resume = True  # the folder holds the left-hand episodes: generate() completes it
-    generate(root, episodes=int(episodes), seed=int(seed), config=config, workers=1, device=device, progress=progress,
-             contact_sheet=False, models=models, resume=resume)
+    right = int(episodes) - len(left)
+    generate(root, episodes=int(episodes), seed=int(seed), config=config, workers=max(1, min(int(workers), right)),
+             device=device, batch_size=default_batch(None, device or "cpu", episodes=right, workers=workers),
+             progress=progress, contact_sheet=False, models=models, resume=resume)
 
 
 def _facts(root):
@@ -216,7 +222,7 @@ def _release_split(data, preset) -> "Split":
                  source="decaf-release", subjects=subjects)
 
 
-def make_split(out, preset, *, data=None, device=None, resume=False, progress=True, models=None) -> Split:
+def make_split(out, preset, *, data=None, device=None, resume=False, progress=True, models=None, workers=1) -> Split:
     """Generate (or split ``data``) into the benchmark's training and test episodes; writes ``out/split.json``.
 
     Args:
@@ -224,7 +230,8 @@ def make_split(out, preset, *, data=None, device=None, resume=False, progress=Tr
         preset: a :class:`~decafsim.learning.benchmark.Preset` (counts, seeds, simulation settings).
         data: an existing dataset folder to split instead of generating, or a Decaf release folder (split by its
             train/ and test/ folders, module docstring).
-        device: Warp device of the generator; resume: finish interrupted generation.
+        device: Warp device of the generator; resume: finish interrupted generation; workers: the generator's
+            processes for the right-hand episodes (the same episodes with any count).
         models: None, or a :class:`decafsim.io.UserModels` whose FLAME / MANO topologies the generated episodes take
             (ignored with ``data``).
 
@@ -254,7 +261,7 @@ def make_split(out, preset, *, data=None, device=None, resume=False, progress=Tr
                         substeps=preset.sim_substeps, iterations=preset.sim_iterations)
         roots = {k: os.path.join(os.fspath(out), "data", k) for k in ("train", "test")}
         share = float(getattr(preset, "left_hand_share", 0.0))
-        common = dict(config=cfg, device=device, progress=progress, models=models, share=share)
+        common = dict(config=cfg, device=device, progress=progress, models=models, share=share, workers=workers)
         _generate_sides(roots["train"], episodes=preset.train_episodes, seed=preset.train_seed, resume=resume, **common)
         if preset.full_coverage:  # cheek sides alternate per 24 episodes: the first 48 hold every combination once
             common["config"] = dataclasses.replace(cfg, cheek_sides="alternate")

@@ -83,3 +83,28 @@ def test_paper_style_split_covers_table_1_with_48_test_episodes(tmp_path):
     cov = split.coverage
     assert cov["covered"] == cov["combinations"] == 48 and not cov["missing"], cov
     assert len(split.test_episodes) == 48, f"{len(split.test_episodes)} test episodes"
+
+
+def test_split_generated_in_worker_processes_is_the_one_process_split(tmp_path, monkeypatch):
+    """The benchmark's split with 2 generator processes (the right-hand episodes; the left ones in the driver) writes
+    the same episodes, arrays and split as one process."""
+    import decafsim.data.generate as gen
+    from decafsim.data.generate import dataset_digest
+    from decafsim.learning.benchmark import PRESETS
+    from decafsim.learning.benchmark_data import make_split
+
+    calls, generate = [], gen.generate
+    monkeypatch.setattr(gen, "generate", lambda *a, **kw: calls.append(kw["workers"]) or generate(*a, **kw))
+    preset = dataclasses.replace(PRESETS["smoke"], name="workers", train_episodes=4, test_episodes=2, frames=2,
+                                 resolution=32, crop_size=16, sim_substeps=1, sim_iterations=1)
+    splits = {w: make_split(tmp_path / f"w{w}", preset, progress=False, workers=w) for w in (1, 2)}
+    # (train, test) per run: one process each; then 2 for the 2 right-hand training episodes, 1 for the one test one
+    assert calls == [1, 1, 2, 1], f"generator processes per call: {calls}"
+    for side in ("train", "test"):
+        digests = {w: dataset_digest(tmp_path / f"w{w}" / "data" / side) for w in splits}
+        assert digests[1] == digests[2], f"{side}: {digests}"
+    same = {k: [getattr(s, k) for s in splits.values()] for k in ("train_episodes", "test_episodes", "test_ids",
+                                                                  "coverage")}
+    assert all(a == b for a, b in same.values()), same
+    sides = splits[2].coverage["train_hand_sides"]
+    assert sides == {"right": 2, "left": 2}, f"{sides}: the two workers must have had right-hand episodes to write"

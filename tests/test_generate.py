@@ -387,9 +387,13 @@ def test_single_gpu_worker_note():
 def test_default_batch_is_one_on_cpu_and_in_the_block_kernel_range_on_cuda():
     """--batch defaults to 1 episode per solve on CPU and to CUDA_BATCH (128) scenes on CUDA, within the
     block kernel's range (>= BLOCK_MIN_SCENES, where AUTO picks BLOCK); an explicit value wins."""
-    from decafsim.commands.generate import CUDA_BATCH, default_batch
+    from decafsim.data.generate import CUDA_BATCH, default_batch
     from decafsim.solvers.schedule import BLOCK_MIN_SCENES
 
     got = (default_batch(None, "cpu"), default_batch(None, "cuda"), default_batch(None, "cuda:1"), default_batch(3, "cuda"))
     assert got == (1, 128, 128, 3) and CUDA_BATCH == 128, got
     assert CUDA_BATCH >= BLOCK_MIN_SCENES > 1, (CUDA_BATCH, BLOCK_MIN_SCENES)
+    # with a run's size: every worker gets a batch (288 episodes over 16 workers: 18 each), never more than 128
+    sized = tuple(default_batch(None, dev, episodes=n, workers=16)
+                  for dev, n in (("cuda", 288), ("cuda", 5000), ("cuda", 3), ("cpu", 288)))
+    assert sized == (18, 128, 1, 1), sized

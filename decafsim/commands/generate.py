@@ -83,22 +83,9 @@ def add_arguments(parser):
     parser.add_argument("--no-compress", action="store_true", help="store the npz files uncompressed (faster)")
 
 
-CUDA_BATCH = 128
-"""Default ``--batch`` on CUDA: episodes per solve. The block kernel needs >= ``decafsim.solvers.schedule.BLOCK_MIN_SCENES``
-(64) scenes; on an H100 a solve of 128 kept the GPU 0.25 ms per labelled frame, one of 64 0.43
-(benchmarks/README.md; same solver)."""
-
-
-def default_batch(batch, device) -> int:
-    """``--batch``, or its default: 1 on CPU, :data:`CUDA_BATCH` on CUDA."""
-    if batch is not None:
-        return int(batch)
-    return CUDA_BATCH if str(device).startswith("cuda") else 1
-
-
 def run(args) -> int:
     from decafsim.data.episode import SimConfig
-    from decafsim.data.generate import generate
+    from decafsim.data.generate import default_batch, generate
     from decafsim.io import UserModels
 
     config = SimConfig(frames=args.frames, fps=args.fps, resolution=args.resolution,

@@ -153,6 +153,24 @@ WRITE_THREADS = 1
 (deflate, sha256, file writes and fsync release the GIL); 0 writes in the computing thread."""
 
 
+CUDA_BATCH = 128
+"""Default batch on CUDA (``generate --batch``): episodes per solve. The block kernel needs >=
+``decafsim.solvers.schedule.BLOCK_MIN_SCENES`` (64) scenes; on an H100 a solve of 128 kept the GPU 0.25 ms per
+labelled frame, one of 64 0.43 (benchmarks/README.md; same solver)."""
+
+
+def default_batch(batch, device, *, episodes=None, workers=1) -> int:
+    """``batch``, or its default: 1 on CPU, :data:`CUDA_BATCH` on CUDA; with ``episodes``, at most what gives each of
+    ``workers`` processes a batch (``ceil(episodes / workers)``, at least 1)."""
+    if batch is not None:
+        return int(batch)
+    if not str(device).startswith("cuda"):
+        return 1
+    if episodes is None:
+        return CUDA_BATCH
+    return max(1, min(CUDA_BATCH, -(-int(episodes) // max(1, int(workers)))))
+
+
 def write_episodes(out, seed: int, ids, config: SimConfig, batch_size: int, device, hand_side: str, *,
                    compress: bool = True, contact_sheet: bool = True, write_threads: int | None = None,
                    on_written=None, generator: dict | None = None, models=None) -> list:
