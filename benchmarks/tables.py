@@ -404,7 +404,7 @@ def targets(res, filt=None):
         row(f"{dev}: the paper preset's fits >= 20 frames/s (table.json, slowest row)", fps, name,
             f"{fps:.3g} frames/s (`{slow['row']}`)", fps >= 20)
     for name, r in select(res, "bench_static_"):
-        if static_blocks_sweep(name):
+        if static_blocks_sweep(name) or name.endswith("_sweep.json"):  # sweeps; older records kept for their fractions
             continue
         one = next((run for run in r.get("runs", []) if run["scenes"] == 1), None)
         if one is None:
@@ -414,6 +414,11 @@ def targets(res, filt=None):
         row(f"{device(r)}: one default-head press from rest <= {limit:g} ms, converged{fric}", one["press_ms_best"],
             name, f"{one['press_ms_best']:.1f} ms, {'converged' if one.get('press_converged') else 'not converged'}",
             one["press_ms_best"] <= limit and bool(one.get("press_converged")))
+        batch = next((run for run in r.get("runs", []) if run["scenes"] == 1024), None)
+        if batch is not None and device(r) != "CPU":
+            gain = batch["per_head_speedup_press"]
+            row(f"{device(r)}: 1,024 heads' press >= 10x faster per head than one head's{fric}", gain, name,
+                f"{gain:.3g}x ({batch['press_ms_per_head']:.3g} against {one['press_ms_best']:.3g} ms)", gain >= 10)
     return table(["target", "measured", "file", "met"], rows) if rows else nothing("target")
 
 
