@@ -6,8 +6,8 @@ training episodes first, then the dataset's episodes from ``--base`` on, in id o
 the base split's own training episodes for E epochs and a run on M x more episodes for E / M epochs take the same
 steps, and both are scored on the same validation frames (contact F1 at 0.5, DefE; ``train``'s metrics).
 
-    decafsim generate --out DS --episodes 1800 --seed 2002 --resolution 128 --crop-size 64 --substeps 4 --iterations 4
-    python benchmarks/probe_defconnet_data.py --data DS --train-episodes 1435 --epochs 1 --json OUT.json
+    decafsim generate --out DIR --episodes 1800 --seed 2002 --resolution 128 --crop-size 64 --substeps 4 --iterations 4
+    python benchmarks/probe_defconnet_data.py --data DIR --train-episodes 1435 --epochs 1 --json OUT.json
 
 (the first 256 episodes of that run are ``--episodes 256``'s: episode i is seeded by (seed, i) alone).
 """
