@@ -65,14 +65,13 @@ def main(argv=None) -> int:
     from decafsim.learning.train import TrainConfig, train
 
     torch.set_num_threads(1)
-    total = len(decafsim.data.dataset.open(args.data))
-    pool, fraction, val, chosen = episode_pool(args.base, args.val_fraction, total, args.train_episodes)
+    ds = decafsim.data.dataset.open(args.data)
+    pool, fraction, val, chosen = episode_pool(args.base, args.val_fraction, len(ds), args.train_episodes)
     cfg = TrainConfig(network="defconnet", epochs=args.epochs, batch_size=args.batch, image_size=args.image_size,
                       decoder_hidden=args.hidden, sequence_length=1, val_fraction=fraction)
     t0 = time.perf_counter()
     r = train(args.data, args.out, cfg, episodes=pool, progress=True, plot=args.out is not None)
     seconds = time.perf_counter() - t0
-    ds = decafsim.data.dataset.open(args.data)
     frames = sum(ds.episode(i).frames for i in chosen)
     steps = args.epochs * -(-frames // args.batch)
     keys = ("epoch", "train_loss", "val_loss", "face_f1", "hand_f1", "defe_mm", "defe_moved_mm")

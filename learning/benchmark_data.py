@@ -126,7 +126,7 @@ def _generate_sides(root, *, episodes, seed, share, config, device, progress, mo
             bar = tqdm(total=len(todo) * config.frames, unit="frame", desc="generate left hands",
                        disable=not (progress and todo), dynamic_ncols=True)
             if todo:
-                batch = default_batch(None, device or "cpu", episodes=len(todo))
+                batch = default_batch(None, device, episodes=len(todo))
                 writer.add_episodes(write_episodes(root, int(seed), todo, config, batch, device, "left", contact_sheet=False,
                                                    generator=writer.manifest["generator"], models=models,
                                                    on_written=lambda e: bar.update(config.frames)))
@@ -134,7 +134,7 @@ def _generate_sides(root, *, episodes, seed, share, config, device, progress, mo
         resume = True  # the folder holds the left-hand episodes: generate() completes it
     right = int(episodes) - len(left)
     generate(root, episodes=int(episodes), seed=int(seed), config=config, workers=max(1, min(int(workers), right)),
-             device=device, batch_size=default_batch(None, device or "cpu", episodes=right, workers=workers),
+             device=device, batch_size=default_batch(None, device, episodes=right, workers=workers),
              progress=progress, contact_sheet=False, models=models, resume=resume)
 
 

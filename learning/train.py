@@ -89,7 +89,8 @@ class TrainConfig:
             (:func:`~decafsim.learning.data.episodes_in_memory`; ~11 MB an episode of 30 frames with 224 px crops
             on the default head), so each is read once per run. Blocks of few episodes see few actions at a time,
             and the decoders drift to them between blocks: with one-hot action features in place of the encoders,
-            blocks of 8 episodes left the validation contact F1 0.01-0.03 below a full shuffle after 1,000-3,000 steps and 0.2 below after 300.
+            blocks of 8 episodes left the validation contact F1 0.01-0.03 below a full shuffle after 1,000-3,000
+            steps and 0.2 below after 300.
         sequence_length: DefConNet's frames per prediction T (None: the paper's 5 for DefConNet, Sec. 3.1; 1
             for DePriNet, which takes 1 only): the causal window t-T+1 .. t of
             :class:`~decafsim.learning.data.FrameDataset`.

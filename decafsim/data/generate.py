@@ -160,8 +160,8 @@ labelled frame, one of 64 0.43 (benchmarks/README.md; same solver)."""
 
 
 def default_batch(batch, device, *, episodes=None, workers=1) -> int:
-    """``batch``, or its default: 1 on CPU, :data:`CUDA_BATCH` on CUDA; with ``episodes``, at most what gives each of
-    ``workers`` processes a batch (``ceil(episodes / workers)``, at least 1)."""
+    """``batch``, or its default: 1 on CPU (and for ``device`` None), :data:`CUDA_BATCH` on CUDA; with ``episodes``, at
+    most what gives each of ``workers`` processes a batch (``ceil(episodes / workers)``, at least 1)."""
     if batch is not None:
         return int(batch)
     if not str(device).startswith("cuda"):
